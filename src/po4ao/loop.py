@@ -1,0 +1,187 @@
+"""The one control loop used by warm-up, integrator runs and PO4AO episodes.
+
+Per frame ``t`` (see docs/architecture.md)::
+
+    a_t = controller.act(history)          # integrator | policy | integrator + noise
+    v_t = clip(l v_{t-1} + a_t)            # CommandIntegrator
+    o_{t+1} = plant.step(v_t)              # the pipeline contract
+    history.push(a_t, o_{t+1}); recorder.append(a_t, o_{t+1}); metrics
+
+The loop keeps its state (history, command, time) between :meth:`ControlLoop.run`
+calls, so consecutive episodes continue the same closed loop.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import torch
+
+from .control.history import CommandIntegrator, History
+from .pipeline import PipelineError, check_observation
+
+__all__ = ["ControlLoop", "LoopResult", "run_loop", "settle_frames"]
+
+
+def settle_frames(frames: int) -> int:
+    """Frames discarded as loop settling: 20% of the run, at most 200."""
+    return min(200, frames // 5)
+
+
+@dataclass
+class LoopResult:
+    """Per-frame metrics of one :meth:`ControlLoop.run` call (tensors on the CPU).
+
+    Attributes
+    ----------
+    obs_sq : torch.Tensor
+        ``(frames, batch)`` ‖o_{t+1}‖² (normalised units²), the paper's negative reward.
+    residual_rms_nm, open_loop_rms_nm, strehl : torch.Tensor or None
+        ``(frames, batch)`` plant metrics when the plant provides ``metrics()``.
+    wall_s : float
+        Wall time of the run.
+    """
+
+    obs_sq: torch.Tensor
+    residual_rms_nm: torch.Tensor | None = None
+    open_loop_rms_nm: torch.Tensor | None = None
+    strehl: torch.Tensor | None = None
+    wall_s: float = 0.0
+    extra: dict = field(default_factory=dict)
+
+    @property
+    def frames(self) -> int:
+        return int(self.obs_sq.shape[0])
+
+    def residual_var_per_system(self, settle: int | None = None) -> torch.Tensor:
+        """Mean ‖o‖² per frame after ``settle`` frames (default :func:`settle_frames`), ``(batch,)``.
+
+        A diverged (non-finite) system reports ``inf``.
+        """
+        s = settle_frames(self.frames) if settle is None else settle
+        v = self.obs_sq[s:].double().mean(0)
+        return torch.where(torch.isfinite(v), v, torch.full_like(v, float("inf")))
+
+    def summary(self, settle: int | None = None) -> dict:
+        """Scalar summary of system 0 after settling."""
+        s = settle_frames(self.frames) if settle is None else settle
+        out = {"frames": self.frames, "residual_var": float(self.residual_var_per_system(s)[0])}
+        if self.residual_rms_nm is not None:
+            # RMS of the residual over the run = sqrt(mean variance)
+            out["residual_rms_nm"] = float(self.residual_rms_nm[s:, 0].double().pow(2).mean().sqrt())
+            out["open_loop_rms_nm"] = float(self.open_loop_rms_nm[:, 0].double().pow(2).mean().sqrt())
+            out["strehl"] = float(self.strehl[s:, 0].double().mean())
+        out["wall_s"] = self.wall_s
+        return out
+
+
+class ControlLoop:
+    """Closed loop around one pipeline: history, command integrator and time.
+
+    Parameters
+    ----------
+    plant : Pipeline
+        Anything implementing the pipeline contract.
+    k : int
+        History length kept for controllers that need it (the integrator needs 1).
+    leak : float
+        Leak of the command integrator.
+    device : str or torch.device, optional
+        Device of history and commands (the inference device); default: the plant's.
+    validate : bool
+        Check every observation against the contract (shape, dtype, NaN, mask); cheap
+        checks that turn a broken RTC stream into a clear error.
+    """
+
+    def __init__(self, plant, k: int = 1, leak: float = 0.99, device=None, validate: bool = False):
+        self.plant = plant
+        self.grid = plant.grid
+        self.batch = plant.batch
+        self.device = torch.device(device) if device is not None else torch.device(getattr(plant, "device", "cpu"))
+        self.history = History(self.batch, self.grid.shape, k, device=self.device)
+        self.command = CommandIntegrator(self.grid.mask, self.batch, leak, device=self.device)
+        self.validate = validate
+        self.t = 0
+        self._has_metrics = callable(getattr(plant, "metrics", None))
+
+    def reset(self, seed: int | None = 0) -> torch.Tensor:
+        """Reset plant, history and command; returns o_0."""
+        o = self.plant.reset(seed)
+        if self.validate:
+            check_observation(o, self.grid, self.batch, "reset() observation")
+        self.command.reset()
+        self.history.reset(o.to(self.device))
+        self.t = 0
+        return o
+
+    def run(self, controller, frames: int, recorder=None, progress=None, metrics: bool = True,
+            frame_hook=None) -> LoopResult:
+        """Run ``frames`` frames with ``controller``; state carries over between calls.
+
+        Parameters
+        ----------
+        controller
+            Object with ``act(history) -> (batch, n_act, n_act)`` action.
+        recorder : optional
+            Object with ``append(action, next_obs)`` called every frame (replay buffer).
+        progress : optional
+            Object with ``update(n)`` (e.g. a tqdm bar).
+        metrics : bool
+            Record the plant's per-frame metrics.
+        frame_hook : callable, optional
+            ``frame_hook(t, obs)`` after each frame (safety guards, misregistration
+            schedules, pacing).
+        """
+        if frames < 1:
+            raise ValueError(f"frames must be >= 1, got {frames}")
+        b = self.batch
+        obs_sq = torch.zeros((frames, b), device=self.device)
+        use_m = metrics and self._has_metrics
+        if use_m:
+            m_res = torch.zeros((frames, b), device=self.device)
+            m_ol = torch.zeros((frames, b), device=self.device)
+            m_sr = torch.zeros((frames, b), device=self.device)
+        hist, cmd, plant = self.history, self.command, self.plant
+        t0 = time.perf_counter()
+        with torch.inference_mode():
+            for i in range(frames):
+                a = controller.act(hist)
+                v = cmd.update(a)
+                o = plant.step(v)
+                if self.validate:
+                    check_observation(o, self.grid, b, f"observation at frame {self.t + 1}")
+                if o.device != self.device:
+                    o = o.to(self.device)
+                hist.push_action(a)
+                hist.push_obs(o)
+                if recorder is not None:
+                    recorder.append(a, o)
+                torch.sum(o * o, dim=(1, 2), out=obs_sq[i])
+                if use_m:
+                    m = plant.metrics()
+                    m_res[i] = m["residual_rms_nm"]
+                    m_ol[i] = m["open_loop_rms_nm"]
+                    m_sr[i] = m["strehl"]
+                self.t += 1
+                if frame_hook is not None:
+                    frame_hook(self.t, o)
+                if progress is not None and (i + 1) % 100 == 0:
+                    progress.update(100)
+        if progress is not None and frames % 100:
+            progress.update(frames % 100)
+        wall = time.perf_counter() - t0
+        if not bool(torch.isfinite(obs_sq).all()):
+            raise PipelineError("non-finite observation norm in the loop (NaN/Inf from the plant or controller)")
+        res = LoopResult(obs_sq=obs_sq.cpu(), wall_s=wall)
+        if use_m:
+            res.residual_rms_nm, res.open_loop_rms_nm, res.strehl = m_res.cpu(), m_ol.cpu(), m_sr.cpu()
+        return res
+
+
+def run_loop(plant, controller, frames: int, seed: int | None = 0, leak: float = 0.99, k: int = 1,
+             progress=None) -> LoopResult:
+    """Reset ``plant`` with ``seed`` and run ``controller`` for ``frames`` frames."""
+    loop = ControlLoop(plant, k=k, leak=leak)
+    loop.reset(seed)
+    return loop.run(controller, frames, progress=progress)

@@ -1,0 +1,301 @@
+"""Named, documented scenario presets for the simulated AO systems.
+
+A :class:`Scenario` holds every physical parameter of a simulated single-stage AO loop.
+Presets:
+
+``ghost-like`` (default)
+    Table 2 atmosphere of the paper (8 m telescope, r0 = 15 cm at 500 nm, L0 = 30 m,
+    9 frozen-flow layers, effective wind 34 m/s) seen through a 24x24 DM (484 valid
+    actuators, close to GHOST's DM-492) and a 23x23 Shack-Hartmann, 300 KL modes, at
+    500 Hz: with 2 frames total delay the integrator residual is dominated by servo-lag.
+    Bright source (1.87e5 photons per WFS frame, S/N ~ 20 per subaperture).
+``ghost-like-bright``
+    Same, very bright (1e8 photons/frame, noise negligible).
+``ghost-like-faint``
+    Same with 6e3 photons per frame and 1 e- read noise per pixel: S/N ~ 2 per
+    subaperture, the paper's low-flux experiment.
+``tiny``
+    A 2 m telescope with an 8x8 DM, 2 layers, 20 KL modes; for tests (thousands of
+    frames per second, servo-lag dominated).
+
+The base ``loop.delay_frames`` is 1 (the unavoidable frame: WFS integration plus DM
+hold, as on GHOST); ``loop.extra_delay_frames`` adds the paper's external buffer.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+from dataclasses import dataclass, field
+from typing import Literal
+
+from ..config import ConfigError, apply_overrides, check, validate
+
+__all__ = [
+    "TelescopeConfig",
+    "AtmosphereConfig",
+    "DMConfig",
+    "WFSConfig",
+    "LoopConfig",
+    "ControlConfig",
+    "ScienceConfig",
+    "Scenario",
+    "SCENARIOS",
+    "get_scenario",
+    "effective_wind_speed",
+]
+
+
+@dataclass
+class TelescopeConfig:
+    """Telescope pupil."""
+
+    diameter_m: float = 8.0
+    """Pupil diameter (m)."""
+    obstruction: float = 0.0
+    """Central obstruction diameter as a fraction of the pupil diameter."""
+
+    def validate(self, key: str) -> None:
+        check(self.diameter_m > 0, f"{key}.diameter_m", f"must be > 0, got {self.diameter_m}")
+        check(0 <= self.obstruction < 0.9, f"{key}.obstruction", f"must be in [0, 0.9), got {self.obstruction}")
+
+
+@dataclass
+class AtmosphereConfig:
+    """Multi-layer frozen-flow Von Kármán atmosphere."""
+
+    r0_m: float = 0.15
+    """Fried parameter at 500 nm (m)."""
+    L0_m: float = 30.0
+    """Outer scale (m)."""
+    cn2_fractions: tuple[float, ...] = (0.50, 0.10, 0.08, 0.07, 0.06, 0.05, 0.05, 0.05, 0.04)
+    """Fraction of the turbulence strength in each layer (sums to 1)."""
+    wind_speed_mps: tuple[float, ...] = (15.2, 22.8, 30.4, 38.0, 45.7, 60.9, 76.1, 68.5, 53.3)
+    """Wind speed of each layer (m/s)."""
+    wind_dir_deg: tuple[float, ...] = (0.0, 40.0, 80.0, 120.0, 160.0, 200.0, 240.0, 280.0, 320.0)
+    """Wind direction of each layer (degrees, 0 = +x, counter-clockwise)."""
+    wind_scale: float = 1.0
+    """Multiplier applied to every wind speed (servo-lag experiments)."""
+    screen_size_m: float = 64.0
+    """Side of each periodic phase screen (m); frozen flow wraps around it."""
+    enabled: bool = True
+    """False gives no turbulence at all (calibration, tests)."""
+
+    def validate(self, key: str) -> None:
+        n = len(self.cn2_fractions)
+        check(self.r0_m > 0, f"{key}.r0_m", f"must be > 0, got {self.r0_m}")
+        check(self.L0_m > 0, f"{key}.L0_m", f"must be > 0, got {self.L0_m}")
+        check(n >= 1, f"{key}.cn2_fractions", "needs at least one layer")
+        check(all(c >= 0 for c in self.cn2_fractions), f"{key}.cn2_fractions", "fractions must be >= 0")
+        check(abs(sum(self.cn2_fractions) - 1) < 1e-3, f"{key}.cn2_fractions",
+              f"must sum to 1, sums to {sum(self.cn2_fractions):.4f}")
+        check(len(self.wind_speed_mps) == n, f"{key}.wind_speed_mps", f"needs {n} values (one per layer)")
+        check(len(self.wind_dir_deg) == n, f"{key}.wind_dir_deg", f"needs {n} values (one per layer)")
+        check(all(v >= 0 for v in self.wind_speed_mps), f"{key}.wind_speed_mps", "speeds must be >= 0")
+        check(self.wind_scale >= 0, f"{key}.wind_scale", f"must be >= 0, got {self.wind_scale}")
+        check(self.screen_size_m > 0, f"{key}.screen_size_m", "must be > 0")
+
+
+@dataclass
+class DMConfig:
+    """Deformable mirror with Gaussian influence functions."""
+
+    n_act: int = 24
+    """Actuators across the grid (Fried geometry: n_act - 1 subapertures across)."""
+    coupling: float = 0.3
+    """Influence function value at the neighbouring actuator (0-1)."""
+    stroke_nm: float = 3500.0
+    """Optical path difference (nm) for a unit normalised command; ±1 is the full stroke."""
+    mask_radius_pitch: float = 0.0
+    """Radius (pitches) of the valid-actuator disc; 0 means n_act/2 + 0.5."""
+    shift_x_pitch: float = 0.0
+    """Misregistration: DM shift along x (fraction of the pitch)."""
+    shift_y_pitch: float = 0.0
+    """Misregistration: DM shift along y (fraction of the pitch)."""
+    rotation_deg: float = 0.0
+    """Misregistration: DM rotation about the pupil centre (degrees)."""
+
+    def validate(self, key: str) -> None:
+        check(self.n_act >= 3, f"{key}.n_act", f"must be >= 3, got {self.n_act}")
+        check(0 < self.coupling < 1, f"{key}.coupling", f"must be in (0, 1), got {self.coupling}")
+        check(self.stroke_nm > 0, f"{key}.stroke_nm", f"must be > 0, got {self.stroke_nm}")
+        check(self.mask_radius_pitch >= 0, f"{key}.mask_radius_pitch", "must be >= 0")
+        for f in ("shift_x_pitch", "shift_y_pitch"):
+            check(abs(getattr(self, f)) <= 2, f"{key}.{f}", "must be within ±2 pitches")
+
+
+@dataclass
+class WFSConfig:
+    """Shack-Hartmann wavefront sensor (geometric slope model with detector noise)."""
+
+    kind: Literal["shack-hartmann"] = "shack-hartmann"
+    """Sensor type of the embedded simulator (the OOPAO backend also offers a pyramid)."""
+    px_per_subap: int = 4
+    """Phase-screen pixels across one subaperture (pupil sampling)."""
+    wavelength_nm: float = 770.0
+    """Sensing wavelength (nm), used for the noise model."""
+    photons_per_frame: float = 1.87e5
+    """Photons detected per frame over all valid subapertures."""
+    read_noise_e: float = 0.0
+    """Detector read-out noise per pixel (e- RMS)."""
+    detector_px_per_subap: int = 6
+    """Detector pixels across one subaperture used by the centroider (read-noise term)."""
+    spot_fwhm_px: float = 2.0
+    """Spot FWHM on the detector (pixels)."""
+    noise: bool = True
+    """False disables photon and read-out noise."""
+    min_illumination: float = 0.5
+    """A subaperture is valid when at least this fraction of it is inside the pupil."""
+
+    def validate(self, key: str) -> None:
+        check(self.px_per_subap >= 2, f"{key}.px_per_subap", f"must be >= 2, got {self.px_per_subap}")
+        check(self.wavelength_nm > 0, f"{key}.wavelength_nm", "must be > 0")
+        check(self.photons_per_frame > 0, f"{key}.photons_per_frame", f"must be > 0, got {self.photons_per_frame}")
+        check(self.read_noise_e >= 0, f"{key}.read_noise_e", "must be >= 0")
+        check(self.detector_px_per_subap >= 2, f"{key}.detector_px_per_subap", "must be >= 2")
+        check(self.spot_fwhm_px > 0, f"{key}.spot_fwhm_px", "must be > 0")
+        check(0 < self.min_illumination <= 1, f"{key}.min_illumination", "must be in (0, 1]")
+
+
+@dataclass
+class LoopConfig:
+    """Loop timing."""
+
+    frame_rate_hz: float = 500.0
+    """Loop frame rate (Hz)."""
+    delay_frames: int = 1
+    """Natural total loop delay (frames, >= 1): a command sent after measurement t is first seen by measurement t + delay."""
+    extra_delay_frames: int = 0
+    """Extra delay unknown to the controller (the paper's external buffer), added to delay_frames."""
+
+    def validate(self, key: str) -> None:
+        check(self.frame_rate_hz > 0, f"{key}.frame_rate_hz", f"must be > 0, got {self.frame_rate_hz}")
+        check(self.delay_frames >= 1, f"{key}.delay_frames", f"must be >= 1, got {self.delay_frames}")
+        check(self.extra_delay_frames >= 0, f"{key}.extra_delay_frames", f"must be >= 0, got {self.extra_delay_frames}")
+
+    @property
+    def total_delay(self) -> int:
+        """Total delay in frames."""
+        return self.delay_frames + self.extra_delay_frames
+
+
+@dataclass
+class ControlConfig:
+    """Reconstruction and integrator defaults."""
+
+    n_modes: int = 300
+    """KL modes controlled (m in C_m = (D P_m)^†)."""
+    leak: float = 0.99
+    """Integrator leak l."""
+    gain: float = 0.4
+    """Default integrator gain (use a gain scan for the best value per case)."""
+    poke_amplitude: float = 0.01
+    """Push-pull amplitude for the interaction matrix (normalised units)."""
+
+    def validate(self, key: str) -> None:
+        check(self.n_modes >= 1, f"{key}.n_modes", f"must be >= 1, got {self.n_modes}")
+        check(0 < self.leak <= 1, f"{key}.leak", f"must be in (0, 1], got {self.leak}")
+        check(self.gain >= 0, f"{key}.gain", f"must be >= 0, got {self.gain}")
+        check(0 < self.poke_amplitude <= 0.5, f"{key}.poke_amplitude", "must be in (0, 0.5]")
+
+
+@dataclass
+class ScienceConfig:
+    """Science channel for the Strehl estimate."""
+
+    wavelength_nm: float = 1650.0
+    """Science wavelength (nm), H band by default."""
+
+    def validate(self, key: str) -> None:
+        check(self.wavelength_nm > 0, f"{key}.wavelength_nm", "must be > 0")
+
+
+@dataclass
+class Scenario:
+    """Every physical parameter of a simulated AO loop."""
+
+    name: str = "ghost-like"
+    """Preset name (informational)."""
+    telescope: TelescopeConfig = field(default_factory=TelescopeConfig)
+    atmosphere: AtmosphereConfig = field(default_factory=AtmosphereConfig)
+    dm: DMConfig = field(default_factory=DMConfig)
+    wfs: WFSConfig = field(default_factory=WFSConfig)
+    loop: LoopConfig = field(default_factory=LoopConfig)
+    control: ControlConfig = field(default_factory=ControlConfig)
+    science: ScienceConfig = field(default_factory=ScienceConfig)
+
+    def validate(self, key: str) -> None:
+        n_sub = self.dm.n_act - 1
+        max_modes = int(round(math.pi * (self.dm.n_act / 2) ** 2 * 1.2))
+        check(self.control.n_modes <= max_modes, "control.n_modes",
+              f"{self.control.n_modes} modes exceed what a {self.dm.n_act}x{self.dm.n_act} DM can make")
+        check(n_sub >= 2, "dm.n_act", "needs at least 2 subapertures across")
+
+    def replace(self, overrides: list[str] | None = None, **sections) -> "Scenario":
+        """Copy with ``section.key=value`` overrides applied and validated."""
+        new = copy.deepcopy(self)
+        for k, v in sections.items():
+            setattr(new, k, v)
+        return apply_overrides(new, overrides) if overrides else (validate(new) or new)
+
+
+def effective_wind_speed(atm: AtmosphereConfig) -> float:
+    """Turbulence-weighted effective wind speed ``(Σ c_l v_l^{5/3})^{3/5}`` (m/s)."""
+    s = sum(c * (v * atm.wind_scale) ** (5 / 3) for c, v in zip(atm.cn2_fractions, atm.wind_speed_mps))
+    return s ** 0.6
+
+
+def _ghost_like() -> Scenario:
+    return Scenario(name="ghost-like")
+
+
+def _ghost_like_bright() -> Scenario:
+    s = Scenario(name="ghost-like-bright")
+    s.wfs.photons_per_frame = 1e8
+    return s
+
+
+def _ghost_like_faint() -> Scenario:
+    s = Scenario(name="ghost-like-faint")
+    s.wfs.photons_per_frame = 6e3
+    s.wfs.read_noise_e = 1.0
+    return s
+
+
+def _tiny() -> Scenario:
+    return Scenario(
+        name="tiny",
+        telescope=TelescopeConfig(diameter_m=2.0),
+        atmosphere=AtmosphereConfig(
+            r0_m=0.12, L0_m=20.0, cn2_fractions=(0.7, 0.3), wind_speed_mps=(15.0, 25.0),
+            wind_dir_deg=(0.0, 60.0), screen_size_m=24.0,
+        ),
+        dm=DMConfig(n_act=8),
+        wfs=WFSConfig(px_per_subap=4, photons_per_frame=1e6),
+        loop=LoopConfig(frame_rate_hz=500.0),
+        control=ControlConfig(n_modes=20),
+    )
+
+
+SCENARIOS = {
+    "ghost-like": _ghost_like,
+    "ghost-like-bright": _ghost_like_bright,
+    "ghost-like-faint": _ghost_like_faint,
+    "tiny": _tiny,
+}
+"""Preset name -> factory returning a fresh :class:`Scenario`."""
+
+
+def get_scenario(name: str, overrides: list[str] | None = None) -> Scenario:
+    """Return preset ``name`` with ``section.key=value`` overrides applied and validated.
+
+    Raises
+    ------
+    ConfigError
+        Unknown preset name (key ``scenario``) or an invalid override.
+    """
+    if name not in SCENARIOS:
+        raise ConfigError("scenario", f"unknown scenario {name!r} (known: {', '.join(SCENARIOS)})")
+    s = SCENARIOS[name]()
+    validate(s)
+    return apply_overrides(s, overrides) if overrides else s

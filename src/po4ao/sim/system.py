@@ -1,0 +1,348 @@
+"""The embedded AO simulator: atmosphere + DM + Shack-Hartmann + delay + calibration.
+
+:class:`AOSystem` implements the pipeline contract (:mod:`po4ao.pipeline`) for a
+batch of independent systems that share one geometry.  Every frame it
+
+1. advances the frozen-flow atmosphere by one frame period,
+2. applies the DM command that was sent ``total_delay`` frames earlier,
+3. measures the residual OPD with a geometric Shack-Hartmann (mean phase difference
+   across each subaperture, photon and read-out noise),
+4. projects the slopes to DM space, ``o = -C_m Δw`` with ``C_m = (D P_m)^†``.
+
+Units: OPD in nm; slopes are the mean OPD difference across a subaperture (nm);
+commands and observations in normalised DM units (±1 = full stroke).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+
+from ..geometry import ActuatorGrid, circular_actuator_mask, kl_basis
+from ..pipeline import PipelineError
+from .atmosphere import FrozenFlowAtmosphere, von_karman_covariance
+from .scenarios import Scenario
+
+__all__ = ["AOSystem", "slope_noise_rad"]
+
+
+def slope_noise_rad(photons: float, read_noise_e: float, n_det_px: int, fwhm_px: float) -> float:
+    """RMS noise (rad) of the phase difference across a subaperture, per axis.
+
+    Centroiding noise of a diffraction-limited spot (Rousset 1999): photon noise
+    ``π²/(2 N)`` and read-out noise ``(π²/3) (σ_e/N)² (N_s²/N_D)²`` (rad²), with N
+    photons per subaperture, N_s² pixels and a spot of N_D pixels FWHM.
+    """
+    ph = math.pi**2 / (2 * photons)
+    ron = (math.pi**2 / 3) * (read_noise_e / photons) ** 2 * (n_det_px**2 / fwhm_px) ** 2
+    return math.sqrt(ph + ron)
+
+
+def _gaussian_if(d: np.ndarray, pitch: float, coupling: float) -> np.ndarray:
+    """1-D Gaussian influence profile; equals ``coupling`` at one pitch."""
+    return np.exp(math.log(coupling) * (d / pitch) ** 2)
+
+
+class AOSystem:
+    """Batched single-conjugate AO loop implementing the pipeline contract.
+
+    Parameters
+    ----------
+    scenario : Scenario
+        Physical parameters (see :mod:`po4ao.sim.scenarios`).
+    batch : int
+        Number of independent systems simulated together (shared geometry and
+        calibration, independent turbulence and noise).
+    device : str or torch.device
+        Torch device for the per-frame work (``"cpu"``, ``"cuda:0"``, ...).
+    dtype : torch.dtype
+        Floating point type of the per-frame work.
+    identical_batch : bool
+        Give every system of the batch the same turbulence (noise stays independent):
+        side-by-side comparisons such as gain scans.
+
+    Attributes
+    ----------
+    grid : ActuatorGrid
+        Actuator geometry, frame rate, stroke and KL modes.
+    total_delay : int
+        Frames between a command and the first measurement that sees it.
+    """
+
+    def __init__(self, scenario: Scenario, batch: int = 1, device="cpu", dtype=torch.float32,
+                 identical_batch: bool = False):
+        if batch < 1:
+            raise ValueError(f"batch must be >= 1, got {batch}")
+        self.scenario = scenario
+        self.batch = int(batch)
+        self.device = torch.device(device)
+        self.dtype = dtype
+        sc = scenario
+        self.n_act = sc.dm.n_act
+        self.n_sub = self.n_act - 1
+        self.p = sc.wfs.px_per_subap
+        self.n_px = self.n_sub * self.p
+        self.D = sc.telescope.diameter_m
+        self.pitch = self.D / self.n_sub
+        self.dx = self.D / self.n_px
+        self.frame_rate = sc.loop.frame_rate_hz
+        self.total_delay = sc.loop.total_delay
+        self.stroke = sc.dm.stroke_nm
+        radius = sc.dm.mask_radius_pitch or None
+        self.act_mask = circular_actuator_mask(self.n_act, radius)
+
+        # pupil on the phase grid
+        c = (np.arange(self.n_px) + 0.5) * self.dx - self.D / 2
+        self._px_coord = c
+        yy, xx = np.meshgrid(c, c, indexing="ij")
+        rr = np.hypot(xx, yy)
+        pupil = (rr <= self.D / 2) & (rr >= sc.telescope.obstruction * self.D / 2)
+        self.pupil = pupil
+        self._pupil_w = torch.from_numpy(pupil.ravel() / pupil.sum()).to(self.device, dtype)
+
+        # Shack-Hartmann: valid subapertures and in-pupil pixel pairs
+        p, ns = self.p, self.n_sub
+        illum = pupil.reshape(ns, p, ns, p).mean(axis=(1, 3))
+        self.subap_mask = illum >= sc.wfs.min_illumination
+        # The masked mean of in-pupil pixel differences inside a subaperture is a fixed linear
+        # form of its pixels: kernel K[axis, i, r, j, c] (telescoped differences), so the
+        # slopes are one product and one sum over the subaperture pixels.
+        mx = (pupil[:, 1:] & pupil[:, :-1]).astype(float)  # pairs (c, c+1) both in the pupil
+        my = (pupil[1:, :] & pupil[:-1, :]).astype(float)
+        mx = np.concatenate([mx, np.zeros((self.n_px, 1))], 1).reshape(ns, p, ns, p)
+        my = np.concatenate([my, np.zeros((1, self.n_px))], 0).reshape(ns, p, ns, p)
+        mx[..., -1] = 0.0  # pairs crossing into the next subaperture
+        my[:, -1] = 0.0
+        cx = mx.sum(axis=(1, 3))
+        cy = my.sum(axis=(1, 3))
+        kx = np.zeros_like(mx)
+        kx[..., 1:] += mx[..., :-1]
+        kx[..., :-1] -= mx[..., :-1]
+        ky = np.zeros_like(my)
+        ky[:, 1:] += my[:, :-1]
+        ky[:, :-1] -= my[:, :-1]
+        # mean pixel difference x p = OPD difference across the subaperture width
+        kx *= (p / np.maximum(cx, 1))[:, None, :, None]
+        ky *= (p / np.maximum(cy, 1))[:, None, :, None]
+        sub_idx = np.flatnonzero(self.subap_mask.ravel())
+        self._slope_kernel = torch.from_numpy(np.stack([kx, ky])).to(self.device, dtype)  # (2, ns, p, ns, p)
+        self._slope_idx = torch.from_numpy(np.concatenate([sub_idx, sub_idx + ns * ns])).to(self.device)
+        self.n_subaps = len(sub_idx)
+        self.n_slopes = 2 * self.n_subaps
+
+        # noise (nm OPD difference per axis)
+        w = sc.wfs
+        self.photons_per_subap = w.photons_per_frame / self.n_subaps
+        n_pix = w.detector_px_per_subap**2
+        self.snr = self.photons_per_subap / math.sqrt(self.photons_per_subap + n_pix * w.read_noise_e**2)
+        sig_rad = slope_noise_rad(self.photons_per_subap, w.read_noise_e, w.detector_px_per_subap, w.spot_fwhm_px)
+        self.noise_nm = sig_rad * w.wavelength_nm / (2 * math.pi) if w.noise else 0.0
+
+        # DM operator (built for the current misregistration)
+        self._act_idx = torch.from_numpy(np.flatnonzero(self.act_mask.ravel())).to(self.device)
+        self._mask_t = torch.from_numpy(self.act_mask).to(self.device, dtype)
+        self.misregistration = (0.0, 0.0, 0.0)
+        self.set_misregistration(sc.dm.shift_x_pitch, sc.dm.shift_y_pitch, sc.dm.rotation_deg)
+
+        a = sc.atmosphere
+        self.wind_scale = a.wind_scale
+        self.atmosphere = (
+            FrozenFlowAtmosphere(self.batch, self.n_px, self.dx, a.r0_m, a.L0_m, a.cn2_fractions,
+                                 a.wind_speed_mps, a.wind_dir_deg, a.screen_size_m, dtype, self.device,
+                                 identical_batch=identical_batch)
+            if a.enabled else None
+        )
+
+        self._calibrate()
+        self.t = 0
+        self._ring = torch.zeros((self.total_delay, self.batch, self.n_act, self.n_act), device=self.device, dtype=dtype)
+        self._gen = None
+        self._last = None
+
+    # ------------------------------------------------------------------ geometry
+    def actuator_positions(self, shift_x=0.0, shift_y=0.0, rotation_deg=0.0) -> tuple[np.ndarray, np.ndarray]:
+        """Actuator centres (m) on the pupil, ``(n_act, n_act)`` arrays x and y."""
+        c = (np.arange(self.n_act) - (self.n_act - 1) / 2) * self.pitch
+        y, x = np.meshgrid(c, c, indexing="ij")
+        th = math.radians(rotation_deg)
+        xr = math.cos(th) * x - math.sin(th) * y + shift_x * self.pitch
+        yr = math.sin(th) * x + math.cos(th) * y + shift_y * self.pitch
+        return xr, yr
+
+    def influence_matrix(self, px_coord: np.ndarray | None = None, shift_x=0.0, shift_y=0.0,
+                         rotation_deg=0.0) -> np.ndarray:
+        """Dense influence functions ``(n_pix², n_valid)``, OPD (nm) per unit command."""
+        c = self._px_coord if px_coord is None else px_coord
+        xa, ya = self.actuator_positions(shift_x, shift_y, rotation_deg)
+        xa, ya = xa[self.act_mask], ya[self.act_mask]
+        gx = _gaussian_if(c[:, None] - xa[None, :], self.pitch, self.scenario.dm.coupling)  # (n, n_valid)
+        gy = _gaussian_if(c[:, None] - ya[None, :], self.pitch, self.scenario.dm.coupling)
+        return self.stroke * (gy[:, None, :] * gx[None, :, :]).reshape(len(c) ** 2, -1)
+
+    def set_misregistration(self, shift_x_pitch: float = 0.0, shift_y_pitch: float = 0.0,
+                            rotation_deg: float = 0.0) -> None:
+        """Move the DM relative to the pupil and WFS; takes effect at the next frame.
+
+        The calibration (interaction matrix, reconstructor) is *not* redone, exactly as
+        when a real DM drifts after calibration.
+        """
+        c = self._px_coord
+        if rotation_deg == 0.0:
+            # axis-aligned grid: influence functions are separable, DM phase = Gy V Gx^T
+            xa = (np.arange(self.n_act) - (self.n_act - 1) / 2 + shift_x_pitch) * self.pitch
+            ya = (np.arange(self.n_act) - (self.n_act - 1) / 2 + shift_y_pitch) * self.pitch
+            cpl = self.scenario.dm.coupling
+            self._gx = torch.from_numpy(_gaussian_if(c[:, None] - xa[None, :], self.pitch, cpl) * self.stroke).to(self.device, self.dtype)
+            self._gy = torch.from_numpy(_gaussian_if(c[:, None] - ya[None, :], self.pitch, cpl)).to(self.device, self.dtype)
+            self._gxT = self._gx.T.contiguous()
+            self._dense_if = None
+        else:
+            f = self.influence_matrix(None, shift_x_pitch, shift_y_pitch, rotation_deg)
+            self._dense_if = torch.from_numpy(f.T.copy()).to(self.device, self.dtype)  # (n_valid, n_pix²)
+        self.misregistration = (float(shift_x_pitch), float(shift_y_pitch), float(rotation_deg))
+
+    def dm_phase(self, command: torch.Tensor) -> torch.Tensor:
+        """DM OPD (nm) ``(B, n_px, n_px)`` for command images ``(B, n_act, n_act)``."""
+        if self._dense_if is None:
+            return torch.matmul(torch.matmul(self._gy, command), self._gxT)
+        v = command.flatten(1)[:, self._act_idx]
+        return (v @ self._dense_if).view(-1, self.n_px, self.n_px)
+
+    def slopes(self, opd: torch.Tensor) -> torch.Tensor:
+        """Geometric Shack-Hartmann slopes of ``opd`` (B, n_px, n_px) -> (B, n_slopes) nm."""
+        b = opd.shape[0]
+        r = opd.reshape(b, 1, self.n_sub, self.p, self.n_sub, self.p)
+        # reduce the contiguous last axis first: ~1.5x faster than one sum over (3, 5)
+        return (r * self._slope_kernel).sum(-1).sum(3).view(b, -1)[:, self._slope_idx]
+
+    # --------------------------------------------------------------- calibration
+    def _calibrate(self) -> None:
+        """KL basis, push-pull interaction matrix and modal reconstructor (centred DM)."""
+        sc = self.scenario
+        saved = self.misregistration
+        # KL modes from the Von Kármán covariance on a 2 px/subaperture grid
+        n_kl = self.n_sub * 2
+        dxk = self.D / n_kl
+        ck = (np.arange(n_kl) + 0.5) * dxk - self.D / 2
+        yy, xx = np.meshgrid(ck, ck, indexing="ij")
+        pk = (np.hypot(xx, yy) <= self.D / 2).ravel()
+        f = self.influence_matrix(ck)[pk]
+        pts = np.stack([xx.ravel()[pk], yy.ravel()[pk]], 1)
+        dist = np.sqrt(((pts[:, None, :] - pts[None, :, :]) ** 2).sum(-1))
+        cov = von_karman_covariance(dist, sc.atmosphere.r0_m, sc.atmosphere.L0_m)
+        cov = cov - cov.mean(0, keepdims=True)
+        cov = cov - cov.mean(1, keepdims=True)  # piston removed: Q C Q
+        modes, var = kl_basis(f, cov)
+        n_keep = min(modes.shape[1], self.act_mask.sum() - 1)
+        self.kl_variances = var[:n_keep]
+        modes_t = torch.from_numpy(modes[:, :n_keep]).to(torch.float64)
+
+        # push-pull interaction matrix on the calibration (centred) DM, no turbulence, no noise
+        self.set_misregistration(0.0, 0.0, 0.0)
+        amp = sc.control.poke_amplitude
+        nv = int(self.act_mask.sum())
+        eye = torch.zeros((nv, self.n_act * self.n_act), device=self.device, dtype=self.dtype)
+        eye[torch.arange(nv), self._act_idx] = amp
+        pokes = eye.view(nv, self.n_act, self.n_act)
+        s_push = self.slopes(-self.dm_phase(pokes))
+        s_pull = self.slopes(-self.dm_phase(-pokes))
+        self.interaction_matrix = ((s_push - s_pull) / (2 * amp)).T.double().cpu()  # (n_slopes, n_valid)
+        self.set_misregistration(*saved)
+
+        m = sc.control.n_modes
+        if m > n_keep:
+            raise PipelineError(f"control.n_modes={m} but the DM supports only {n_keep} KL modes")
+        q, _ = torch.linalg.qr(modes_t[:, :m])
+        dq = self.interaction_matrix @ q
+        self.reconstructor = (q @ torch.linalg.pinv(dq)).to(self.device, self.dtype)  # C_m (n_valid, n_slopes)
+        # o = -C_m Δw (Δw sees atmosphere minus DM); columns scattered onto the full actuator
+        # image so that one product gives the observation image, zero outside the mask.
+        rec_img = torch.zeros((self.n_slopes, self.n_act * self.n_act), device=self.device, dtype=self.dtype)
+        rec_img[:, self._act_idx] = -self.reconstructor.T
+        self._rec_img = rec_img
+        self.grid = ActuatorGrid(
+            mask=torch.from_numpy(self.act_mask), pitch_m=self.pitch, frame_rate_hz=self.frame_rate,
+            stroke_nm=self.stroke, modes=modes_t.to(torch.float32),
+        )
+        self.n_modes = m
+
+    # ------------------------------------------------------------------ pipeline
+    def reset(self, seed: int | None = 0) -> torch.Tensor:
+        """Start a new run: new turbulence and noise from ``seed``, flat DM, t = 0.
+
+        Returns
+        -------
+        torch.Tensor
+            ``(batch, n_act, n_act)`` first observation o_0.
+        """
+        seed = 0 if seed is None else int(seed)
+        g = torch.Generator().manual_seed(seed)
+        if self.atmosphere is not None:
+            self.atmosphere.reset(g)
+        self._gen = torch.Generator(device=self.device).manual_seed(seed + 7919)
+        self.t = 0
+        self._ring.zero_()
+        return self._measure(self._ring[0])
+
+    def step(self, command: torch.Tensor) -> torch.Tensor:
+        """Send DM command v_t (``(batch, n_act, n_act)``); return the next observation o_{t+1}.
+
+        The command is clipped to the stroke (±1) and zeroed outside the valid mask.
+        """
+        if self._gen is None:
+            raise PipelineError("step() called before reset(seed)")
+        if command.shape != self._ring.shape[1:]:
+            if command.shape == self._ring.shape[2:] and self.batch == 1:
+                command = command.unsqueeze(0)
+            else:
+                raise PipelineError(
+                    f"command has shape {tuple(command.shape)}, expected {tuple(self._ring.shape[1:])} "
+                    "(batch, n_act, n_act)")
+        d = self.total_delay
+        slot = self._ring[self.t % d]
+        torch.clamp(command.to(self.device, self.dtype), -1.0, 1.0, out=slot)
+        slot.mul_(self._mask_t)
+        self.t += 1
+        return self._measure(self._ring[self.t % d])
+
+    def _measure(self, applied: torch.Tensor) -> torch.Tensor:
+        if self.atmosphere is not None:
+            atm = self.atmosphere.phase(self.t / self.frame_rate, self.wind_scale)
+        else:
+            atm = torch.zeros((self.batch, self.n_px, self.n_px), device=self.device, dtype=self.dtype)
+        res = atm - self.dm_phase(applied)
+        s = self.slopes(res)
+        if self.noise_nm > 0:
+            s = s + self.noise_nm * torch.randn(s.shape, generator=self._gen, device=self.device, dtype=self.dtype)
+        self._last = (res, atm)
+        return (s @ self._rec_img).view(self.batch, self.n_act, self.n_act)
+
+    def metrics(self) -> dict[str, torch.Tensor]:
+        """Metrics of the last measured frame, each ``(batch,)``.
+
+        ``residual_rms_nm`` and ``open_loop_rms_nm`` are the piston-removed OPD RMS over
+        the pupil with and without the DM; ``strehl`` is the Maréchal estimate
+        ``exp(-(2π σ/λ_sci)²)`` at the science wavelength.
+        """
+        res, atm = self._last
+        w = self._pupil_w
+        out = {}
+        for name, x in (("residual_rms_nm", res), ("open_loop_rms_nm", atm)):
+            xf = x.flatten(1)
+            mean = xf @ w
+            out[name] = torch.sqrt(torch.clamp((xf * xf) @ w - mean * mean, min=0))
+        k = 2 * math.pi / self.scenario.science.wavelength_nm
+        out["strehl"] = torch.exp(-(k * out["residual_rms_nm"]) ** 2)
+        return out
+
+    def describe(self) -> dict:
+        """Physical summary of the system (for logs and run directories)."""
+        return {
+            "n_act": self.n_act, "n_valid_act": self.grid.n_valid, "n_subaps": self.n_subaps,
+            "n_modes": self.n_modes, "pitch_m": self.pitch, "pupil_px": self.n_px,
+            "frame_rate_hz": self.frame_rate, "total_delay_frames": self.total_delay,
+            "photons_per_subap": self.photons_per_subap, "snr_per_subap": self.snr,
+            "slope_noise_nm": self.noise_nm, "misregistration": self.misregistration,
+        }
