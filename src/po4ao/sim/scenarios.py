@@ -7,7 +7,9 @@ Presets:
     Table 2 atmosphere of the paper (8 m telescope, r0 = 15 cm at 500 nm, L0 = 30 m,
     9 frozen-flow layers, effective wind 34 m/s) seen through a 24x24 DM (484 valid
     actuators, close to GHOST's DM-492) and a 23x23 Shack-Hartmann, 300 KL modes, at
-    500 Hz: with 2 frames total delay the integrator residual is dominated by servo-lag.
+    GHOST's 350 Hz: with 2 frames total delay the best-gain integrator leaves ~220 nm
+    RMS, of which ~195 nm is servo-lag (the frozen-wind floor of fitting, aliasing and
+    noise is ~110 nm).
     Bright source (1.87e5 photons per WFS frame, S/N ~ 20 per subaperture).
 ``ghost-like-bright``
     Same, very bright (1e8 photons/frame, noise negligible).
@@ -161,8 +163,8 @@ class WFSConfig:
 class LoopConfig:
     """Loop timing."""
 
-    frame_rate_hz: float = 500.0
-    """Loop frame rate (Hz)."""
+    frame_rate_hz: float = 350.0
+    """Loop frame rate (Hz); GHOST ran at 350 Hz."""
     delay_frames: int = 1
     """Natural total loop delay (frames, >= 1): a command sent after measurement t is first seen by measurement t + delay."""
     extra_delay_frames: int = 0

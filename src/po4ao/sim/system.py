@@ -62,6 +62,10 @@ class AOSystem:
     identical_batch : bool
         Give every system of the batch the same turbulence (noise stays independent):
         side-by-side comparisons such as gain scans.
+    disturbance : object, optional
+        Replaces the frozen-flow atmosphere: any object with ``reset(generator)`` and
+        ``phase(t_s, wind_scale) -> (batch, n_px, n_px)`` OPD in nm (e.g. replayed
+        first-stage residuals of a cascade).
 
     Attributes
     ----------
@@ -72,7 +76,7 @@ class AOSystem:
     """
 
     def __init__(self, scenario: Scenario, batch: int = 1, device="cpu", dtype=torch.float32,
-                 identical_batch: bool = False):
+                 identical_batch: bool = False, disturbance=None):
         if batch < 1:
             raise ValueError(f"batch must be >= 1, got {batch}")
         self.scenario = scenario
@@ -153,7 +157,7 @@ class AOSystem:
                                  a.wind_speed_mps, a.wind_dir_deg, a.screen_size_m, dtype, self.device,
                                  identical_batch=identical_batch)
             if a.enabled else None
-        )
+        ) if disturbance is None else disturbance
 
         self._calibrate()
         self.t = 0
