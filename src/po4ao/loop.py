@@ -115,6 +115,21 @@ class ControlLoop:
         self.t = 0
         return o
 
+    def get_state(self) -> dict:
+        """Loop state (history, command, time, and the plant's if it can be checkpointed)."""
+        d = {"history": self.history.get_state(), "command": self.command.command.cpu().clone(), "t": self.t}
+        if callable(getattr(self.plant, "get_state", None)):
+            d["plant"] = self.plant.get_state()
+        return d
+
+    def set_state(self, d: dict) -> None:
+        """Restore :meth:`get_state`; a plant that cannot be checkpointed is reset instead."""
+        if "plant" in d and callable(getattr(self.plant, "set_state", None)):
+            self.plant.set_state(d["plant"])
+        self.history.set_state(d["history"])
+        self.command.command.copy_(d["command"])
+        self.t = int(d["t"])
+
     def run(self, controller, frames: int, recorder=None, progress=None, metrics: bool = True,
             frame_hook=None) -> LoopResult:
         """Run ``frames`` frames with ``controller``; state carries over between calls.

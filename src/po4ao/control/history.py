@@ -84,6 +84,14 @@ class History:
         """``(batch, k, n_act, n_act)`` view, oldest first."""
         return self._act[:, self._pa : self._pa + self.k]
 
+    def get_state(self) -> dict:
+        return {"obs": self._obs.cpu().clone(), "act": self._act.cpu().clone(), "po": self._po, "pa": self._pa}
+
+    def set_state(self, d: dict) -> None:
+        self._obs.copy_(d["obs"])
+        self._act.copy_(d["act"])
+        self._po, self._pa = int(d["po"]), int(d["pa"])
+
     def state(self) -> torch.Tensor:
         """The state image ``(batch, 2k + 1, n_act, n_act)`` (a reused buffer)."""
         torch.cat([self.obs_window(), self.act_window()], dim=1, out=self._state)

@@ -282,6 +282,7 @@ class AOSystem:
             ``(batch, n_act, n_act)`` first observation o_0.
         """
         seed = 0 if seed is None else int(seed)
+        self._seed = seed
         g = torch.Generator().manual_seed(seed)
         if self.atmosphere is not None:
             self.atmosphere.reset(g)
@@ -350,3 +351,20 @@ class AOSystem:
             "photons_per_subap": self.photons_per_subap, "snr_per_subap": self.snr,
             "slope_noise_nm": self.noise_nm, "misregistration": self.misregistration,
         }
+
+    # ------------------------------------------------------------- checkpoints
+    def get_state(self) -> dict:
+        """Everything needed to continue this run bit-identically after :meth:`set_state`.
+
+        The turbulence screens are not stored: they are redrawn from the seed.
+        """
+        return {"seed": self._seed, "t": self.t, "ring": self._ring.cpu().clone(),
+                "noise_generator": self._gen.get_state(), "misregistration": self.misregistration}
+
+    def set_state(self, state: dict) -> None:
+        """Restore a state from :meth:`get_state` (same scenario and batch)."""
+        self.reset(state["seed"])
+        self.t = int(state["t"])
+        self._ring.copy_(state["ring"])
+        self._gen.set_state(state["noise_generator"])
+        self.set_misregistration(*state["misregistration"])

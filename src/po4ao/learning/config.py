@@ -1,0 +1,251 @@
+"""PO4AO hyper-parameters (Table 1 of the paper) as typed, documented dataclasses.
+
+Presets (:data:`PRESETS`):
+
+``paper``
+    Exactly Table 1: 500-frame episodes, 20 warm-up episodes with 2% -> 1% noise,
+    α = 0.1, 300/150 warm-up and 30/15 per-episode gradient steps, batch 32, k = 32,
+    H = 4, 20/20-episode buffers, 20% warm-up sampling; 64 filters per layer.  Sized
+    for a GPU.
+``cpu``
+    Scaled so that the main job on ``ghost-like`` finishes in ~10 minutes on 2 CPU
+    cores.  What changes and why: k = 8 history frames and 32 filters (the first two
+    layers' cost scales with k x filters and filters²: ~20x fewer FLOPs per sample);
+    an ensemble of 3 instead of 5; 10 warm-up episodes instead of 20 (half the
+    warm-up data still covers the noisy-integrator regime); 30 episodes of 500 frames
+    after warm-up.  Every other Table 1 value is kept.
+``quick``
+    The ``cpu`` preset with a smaller budget (``--quick``): 4 warm-up and 12 PO4AO
+    episodes of 300 frames, fewer gradient steps; a smoke-level run in a few minutes.
+"""
+
+from __future__ import annotations
+
+import copy
+from dataclasses import dataclass, field
+from typing import Literal
+
+from ..config import ConfigError, apply_overrides, check, validate
+
+__all__ = [
+    "RLConfig", "TrainingConfig", "MDPConfig", "ReplayConfig", "IntegratorConfig", "NNConfig",
+    "DeviceConfig", "PO4AOConfig", "PRESETS", "get_preset",
+]
+
+
+@dataclass
+class RLConfig:
+    """Reinforcement-learning parameters (Table 1)."""
+
+    episode_length: int = 500
+    """Frames per episode T; the policy is updated between episodes."""
+    warmup_episodes: int = 20
+    """Episodes of noisy integrator before training starts (W)."""
+    warmup_noise_initial_pct: float = 2.0
+    """Exploration noise RMS per actuator in the first warm-up episode (% of the maximum stroke)."""
+    warmup_noise_min_pct: float = 1.0
+    """Noise RMS in the last warm-up episode (% of the maximum stroke); σ falls linearly."""
+    reward_alpha: float = 0.1
+    """Action penalty α in r = -‖o_{t+1}‖² - α‖a_t‖²."""
+    episodes: int = 100
+    """PO4AO episodes after the warm-up."""
+
+    def validate(self, key: str) -> None:
+        check(self.episode_length >= 10, f"{key}.episode_length", f"must be >= 10, got {self.episode_length}")
+        check(self.warmup_episodes >= 1, f"{key}.warmup_episodes", f"must be >= 1, got {self.warmup_episodes}")
+        check(self.warmup_noise_initial_pct >= 0, f"{key}.warmup_noise_initial_pct", "must be >= 0")
+        check(0 <= self.warmup_noise_min_pct <= self.warmup_noise_initial_pct, f"{key}.warmup_noise_min_pct",
+              "must be in [0, warmup_noise_initial_pct]")
+        check(self.reward_alpha >= 0, f"{key}.reward_alpha", "must be >= 0")
+        check(self.episodes >= 0, f"{key}.episodes", "must be >= 0")
+
+
+@dataclass
+class TrainingConfig:
+    """Gradient steps and optimiser settings (Table 1 + NN settings)."""
+
+    warmup_dynamics_steps: int = 300
+    """Dynamics gradient steps after the warm-up."""
+    warmup_policy_steps: int = 150
+    """Policy gradient steps after the warm-up."""
+    dynamics_steps: int = 30
+    """Dynamics gradient steps per episode (K_d)."""
+    policy_steps: int = 15
+    """Policy gradient steps per episode (K_p)."""
+    batch_size: int = 32
+    """Minibatch size B (windows per gradient step; per ensemble member for the dynamics)."""
+    lr_dynamics: float = 1e-3
+    """Adam learning rate of the dynamics ensemble."""
+    lr_policy: float = 1e-3
+    """Adam learning rate of the policy."""
+    grad_clip: float = 1.0
+    """Global gradient-norm clip (0 disables)."""
+
+    def validate(self, key: str) -> None:
+        for f in ("warmup_dynamics_steps", "warmup_policy_steps", "dynamics_steps", "policy_steps"):
+            check(getattr(self, f) >= 0, f"{key}.{f}", "must be >= 0")
+        check(self.batch_size >= 1, f"{key}.batch_size", f"must be >= 1, got {self.batch_size}")
+        check(self.lr_dynamics > 0, f"{key}.lr_dynamics", "must be > 0")
+        check(self.lr_policy > 0, f"{key}.lr_policy", "must be > 0")
+        check(self.grad_clip >= 0, f"{key}.grad_clip", "must be >= 0")
+
+
+@dataclass
+class MDPConfig:
+    """Markov decision process (Table 1)."""
+
+    n_history: int = 32
+    """History frames k: s_t = (o_t ... o_{t-k}, a_{t-1} ... a_{t-k})."""
+    horizon: int = 4
+    """Planning horizon H of the policy rollouts (frames)."""
+
+    def validate(self, key: str) -> None:
+        check(self.n_history >= 1, f"{key}.n_history", f"must be >= 1, got {self.n_history}")
+        check(self.horizon >= 1, f"{key}.horizon", f"must be >= 1, got {self.horizon}")
+
+
+@dataclass
+class ReplayConfig:
+    """Replay buffers (Table 1)."""
+
+    replay_episodes: int = 20
+    """Replay buffer size: the most recent episodes kept."""
+    warmup_buffer_episodes: int = 20
+    """Warm-up buffer size (episodes); fixed after the warm-up."""
+    warmup_fraction: float = 0.2
+    """Probability p_w that a training window comes from the warm-up buffer."""
+
+    def validate(self, key: str) -> None:
+        check(self.replay_episodes >= 1, f"{key}.replay_episodes", "must be >= 1")
+        check(self.warmup_buffer_episodes >= 1, f"{key}.warmup_buffer_episodes", "must be >= 1")
+        check(0 <= self.warmup_fraction <= 1, f"{key}.warmup_fraction", f"must be in [0, 1], got {self.warmup_fraction}")
+
+
+@dataclass
+class IntegratorConfig:
+    """The internal integrator used in warm-up and integrator mode."""
+
+    gain: float = 0.0
+    """Integrator gain; 0 means: tune it with a gain scan on the same scenario and seed."""
+    leak: float = 0.99
+    """Leak l of the command integrator v_t = l v_{t-1} + a_t (also used by PO4AO)."""
+    integrator_mode: bool = False
+    """Collect data and train while the integrator keeps control (the reference's 'integrator' flag)."""
+    scan_frames: int = 1000
+    """Frames per gain in the gain scan."""
+
+    def validate(self, key: str) -> None:
+        check(self.gain >= 0, f"{key}.gain", "must be >= 0")
+        check(0 < self.leak <= 1, f"{key}.leak", f"must be in (0, 1], got {self.leak}")
+        check(self.scan_frames >= 50, f"{key}.scan_frames", "must be >= 50")
+
+
+@dataclass
+class NNConfig:
+    """Neural-network settings."""
+
+    filters: int = 64
+    """Convolution filters per hidden layer (both networks)."""
+    ensemble_size: int = 5
+    """Members M of the dynamics ensemble (one grouped convolution, not a loop)."""
+    leaky_slope: float = 0.01
+    """Negative slope of the LeakyReLU activations."""
+    policy_bound: float = 0.2
+    """Bound on the policy output before the modal filter (normalised DM units per frame)."""
+    policy_skip: bool = True
+    """Add a learnable skip a += g o_t initialised to the integrator gain, so the untrained
+    policy is the tuned integrator (set false for the paper's plain CNN)."""
+    rollout: Literal["mean", "member0", "members"] = "mean"
+    """How the ensemble is used in policy rollouts: ``mean`` propagates and scores the
+    ensemble mean; ``member0`` propagates the mean but scores member 0 (the reference
+    implementation); ``members`` rolls every member out on its own and averages the
+    rewards (M x the cost)."""
+    predict_delta: bool = True
+    """The dynamics network predicts o_{t+1} - o_t (then adds o_t back)."""
+
+    def validate(self, key: str) -> None:
+        check(self.filters >= 1, f"{key}.filters", f"must be >= 1, got {self.filters}")
+        check(self.ensemble_size >= 1, f"{key}.ensemble_size", f"must be >= 1, got {self.ensemble_size}")
+        check(0 <= self.leaky_slope < 1, f"{key}.leaky_slope", "must be in [0, 1)")
+        check(self.policy_bound > 0, f"{key}.policy_bound", "must be > 0")
+
+
+@dataclass
+class DeviceConfig:
+    """Where inference and training run (set independently, like GHOST's two GPUs)."""
+
+    inference: str = "cpu"
+    """Torch device of the control loop and policy inference."""
+    training: str = "cpu"
+    """Torch device of the training."""
+    threads: int = 0
+    """Torch CPU threads (0 = torch default)."""
+
+    def validate(self, key: str) -> None:
+        for f in ("inference", "training"):
+            v = getattr(self, f)
+            check(v == "cpu" or v == "cuda" or v.startswith("cuda:") or v == "mps", f"{key}.{f}",
+                  f"must be 'cpu', 'cuda', 'cuda:N' or 'mps', got {v!r}")
+        check(self.threads >= 0, f"{key}.threads", "must be >= 0")
+
+
+@dataclass
+class PO4AOConfig:
+    """Every PO4AO setting; defaults are the paper's (Table 1)."""
+
+    preset: str = "paper"
+    """Name of the preset these values started from (informational)."""
+    rl: RLConfig = field(default_factory=RLConfig)
+    training: TrainingConfig = field(default_factory=TrainingConfig)
+    mdp: MDPConfig = field(default_factory=MDPConfig)
+    replay: ReplayConfig = field(default_factory=ReplayConfig)
+    integrator: IntegratorConfig = field(default_factory=IntegratorConfig)
+    nn: NNConfig = field(default_factory=NNConfig)
+    device: DeviceConfig = field(default_factory=DeviceConfig)
+
+    def validate(self, key: str) -> None:
+        check(self.mdp.n_history < self.rl.episode_length - 1, "mdp.n_history",
+              f"must be shorter than the episode ({self.rl.episode_length} frames)")
+
+
+def _paper() -> PO4AOConfig:
+    return PO4AOConfig(preset="paper")
+
+
+def _cpu() -> PO4AOConfig:
+    c = PO4AOConfig(preset="cpu")
+    c.mdp.n_history = 8
+    c.nn.filters = 32
+    c.nn.ensemble_size = 3
+    c.rl.warmup_episodes = 10
+    c.replay.warmup_buffer_episodes = 10
+    c.rl.episodes = 30
+    return c
+
+
+def _quick() -> PO4AOConfig:
+    c = _cpu()
+    c.preset = "quick"
+    c.rl.episode_length = 300
+    c.rl.warmup_episodes = 4
+    c.replay.warmup_buffer_episodes = 4
+    c.rl.episodes = 12
+    c.training.warmup_dynamics_steps = 200
+    c.training.warmup_policy_steps = 100
+    c.training.dynamics_steps = 20
+    c.training.policy_steps = 10
+    c.integrator.scan_frames = 500
+    return c
+
+
+PRESETS = {"paper": _paper, "cpu": _cpu, "quick": _quick}
+"""Preset name -> factory of a fresh :class:`PO4AOConfig`."""
+
+
+def get_preset(name: str, overrides: list[str] | None = None) -> PO4AOConfig:
+    """Preset ``name`` with ``section.key=value`` overrides, validated."""
+    if name not in PRESETS:
+        raise ConfigError("preset", f"unknown preset {name!r} (known: {', '.join(PRESETS)})")
+    c = PRESETS[name]()
+    validate(c)
+    return apply_overrides(c, overrides) if overrides else copy.deepcopy(c)

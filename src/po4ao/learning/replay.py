@@ -1,0 +1,172 @@
+"""Replay buffers of whole episodes and window sampling for training.
+
+An episode of ``T`` frames is stored as ``obs[0..T]`` (o_0 and the observation after
+each action) and ``act[0..T-1]``.  A training window ending at frame ``t`` holds the
+state ``s_t`` (o_{t-k..t}, a_{t-k..t-1}), the action a_t and the target o_{t+1}: it
+spans ``k + 2`` observations inside one episode, so windows never cross an episode
+boundary (the policy, the misregistration or the plant may change there).
+
+Buffers are preallocated tensors (bounded memory; ``share_memory()`` makes them
+visible to a training process without copies).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import torch
+
+from ..runs import atomic_torch_save, load_checkpoint_file
+
+__all__ = ["EpisodeBuffer", "ReplayMixture", "Batch"]
+
+
+class Batch(tuple):
+    """``(states (n, 2k+1, H, W), actions (n, H, W), next_obs (n, H, W))``."""
+
+    @property
+    def states(self):
+        return self[0]
+
+    @property
+    def actions(self):
+        return self[1]
+
+    @property
+    def next_obs(self):
+        return self[2]
+
+
+class EpisodeBuffer:
+    """Ring of the most recent ``capacity`` episodes.
+
+    Parameters
+    ----------
+    capacity : int
+        Episodes kept (the oldest is overwritten).
+    episode_length : int
+        Frames per episode T.
+    shape : tuple
+        Actuator image shape.
+    k : int
+        History length of the windows.
+    """
+
+    def __init__(self, capacity: int, episode_length: int, shape, k: int, dtype=torch.float32):
+        if episode_length < k + 2:
+            raise ValueError(f"episode_length {episode_length} is too short for windows of k={k}")
+        self.capacity = int(capacity)
+        self.T = int(episode_length)
+        self.k = int(k)
+        self.shape = tuple(shape)
+        self.obs = torch.zeros((capacity, self.T + 1) + self.shape, dtype=dtype)
+        self.act = torch.zeros((capacity, self.T) + self.shape, dtype=dtype)
+        self.lengths = torch.zeros(capacity, dtype=torch.int64)  # frames stored per slot (T when complete)
+        self.complete = torch.zeros(capacity, dtype=torch.bool)
+        self.count = torch.zeros((), dtype=torch.int64)  # episodes ever started
+        self._slot = -1
+        self._t = 0
+
+    def share_memory(self) -> "EpisodeBuffer":
+        """Move storage to shared memory (for a training process)."""
+        for t in (self.obs, self.act, self.lengths, self.complete, self.count):
+            t.share_memory_()
+        return self
+
+    @property
+    def n_complete(self) -> int:
+        return int(self.complete.sum())
+
+    def begin_episode(self, obs0: torch.Tensor) -> None:
+        """Start a new episode at o_0 ``(H, W)`` or ``(1, H, W)``."""
+        self._slot = int(self.count) % self.capacity
+        self.complete[self._slot] = False
+        self.lengths[self._slot] = 0
+        self.obs[self._slot, 0].copy_(obs0.reshape(self.shape))
+        self._t = 0
+        self.count += 1
+
+    def append(self, action: torch.Tensor, next_obs: torch.Tensor) -> None:
+        """Record a_t and o_{t+1} (``(H, W)`` or ``(1, H, W)``, any device)."""
+        if self._slot < 0:
+            raise RuntimeError("begin_episode() must be called before append()")
+        if self._t >= self.T:
+            raise RuntimeError(f"episode is full ({self.T} frames)")
+        self.act[self._slot, self._t].copy_(action.reshape(self.shape))
+        self.obs[self._slot, self._t + 1].copy_(next_obs.reshape(self.shape))
+        self._t += 1
+        self.lengths[self._slot] = self._t
+
+    def end_episode(self) -> None:
+        """Mark the current episode complete (available for sampling)."""
+        if self._slot >= 0 and self._t >= self.k + 1:
+            self.complete[self._slot] = True
+        self._slot = -1
+
+    def sample(self, n: int, generator: torch.Generator, device="cpu") -> Batch:
+        """``n`` windows drawn uniformly over all complete episodes and valid end frames."""
+        k = self.k
+        e, t = self.window_indices(n, generator)
+        steps = torch.arange(-k, 1)
+        obs = self.obs[e[:, None], t[:, None] + steps[None, :]]          # (n, k+1, H, W)
+        acts = self.act[e[:, None], t[:, None] + steps[None, :]]          # (n, k+1, H, W): a_{t-k..t}
+        nxt = self.obs[e, t + 1]
+        states = torch.cat([obs, acts[:, :-1]], dim=1)
+        return Batch((states.to(device), acts[:, -1].to(device), nxt.to(device)))
+
+    def window_indices(self, n: int, generator: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
+        """(episode slot, end frame t) of ``n`` uniformly drawn windows.
+
+        ``t`` lies in ``[k, length - 1]``: the window needs o_{t-k..t+1} and a_{t-k..t}.
+        """
+        slots = torch.nonzero(self.complete).squeeze(1)
+        if slots.numel() == 0:
+            raise RuntimeError("no complete episode to sample from")
+        e = slots[torch.randint(slots.numel(), (n,), generator=generator)]
+        u = torch.rand(n, generator=generator, dtype=torch.float64)
+        t = self.k + (u * (self.lengths[e] - self.k).double()).long()
+        return e, t
+
+    def state_dict(self) -> dict:
+        return {"obs": self.obs, "act": self.act, "lengths": self.lengths, "complete": self.complete,
+                "count": self.count, "capacity": self.capacity, "T": self.T, "k": self.k, "shape": self.shape}
+
+    def load_state_dict(self, d: dict, what: str = "buffer") -> None:
+        for key in ("capacity", "T", "k"):
+            if int(d[key]) != getattr(self, "T" if key == "T" else key):
+                raise ValueError(f"{what}: checkpoint has {key}={d[key]}, this run has {getattr(self, key)}")
+        if tuple(d["shape"]) != self.shape:
+            raise ValueError(f"{what}: checkpoint actuator shape {tuple(d['shape'])} != {self.shape}")
+        for key in ("obs", "act", "lengths", "complete", "count"):
+            getattr(self, key).copy_(d[key])
+
+    def save(self, path: str | Path) -> None:
+        """Write the buffer atomically."""
+        atomic_torch_save(self.state_dict(), path)
+
+    def load(self, path: str | Path) -> None:
+        """Read a buffer written by :meth:`save` (clear error if corrupt or mismatched)."""
+        self.load_state_dict(load_checkpoint_file(path), what=str(path))
+
+
+class ReplayMixture:
+    """Minibatches from the warm-up buffer with probability ``p_warmup``, else the replay buffer."""
+
+    def __init__(self, warmup: EpisodeBuffer, replay: EpisodeBuffer, p_warmup: float):
+        self.warmup = warmup
+        self.replay = replay
+        self.p_warmup = float(p_warmup)
+
+    def sample(self, n: int, generator: torch.Generator, device="cpu") -> Batch:
+        """``n`` windows; the warm-up share is Binomial(n, p_warmup) (all of them while the replay is empty)."""
+        if self.replay.n_complete == 0:
+            return self.warmup.sample(n, generator, device)
+        if self.warmup.n_complete == 0:
+            return self.replay.sample(n, generator, device)
+        n_w = int((torch.rand(n, generator=generator) < self.p_warmup).sum())
+        parts = []
+        if n_w:
+            parts.append(self.warmup.sample(n_w, generator, device))
+        if n - n_w:
+            parts.append(self.replay.sample(n - n_w, generator, device))
+        return Batch(tuple(torch.cat([p[i] for p in parts]) for i in range(3)))
