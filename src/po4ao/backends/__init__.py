@@ -21,6 +21,10 @@ def make_plant(scenario, backend: str = "embedded", batch: int = 1, device="cpu"
         Independent systems (backends without batching raise for ``batch > 1`` or
         return ``batch == 1``; callers check ``plant.batch``).
     """
+    if getattr(scenario, "cascade", None) is not None:  # two-stage: replayed first-stage residuals
+        from ..sim.cascade import make_cascade_plant
+
+        return make_cascade_plant(scenario, backend, batch=batch, device=device, identical_batch=identical_batch)
     if backend == "embedded":
         from ..sim import AOSystem
 

@@ -16,6 +16,11 @@ Presets:
 ``ghost-like-faint``
     Same with 6e3 photons per frame and 1 e- read noise per pixel: S/N ~ 2 per
     subaperture, the paper's low-flux experiment.
+``ghost-cascade``
+    Paper Table 2 two-stage system: a first stage (41x41 DM, 900 KL modes, integrator
+    gain 0.5, 1 kHz, 2 frames delay, atmosphere sampled at 2 kHz) simulated once, its
+    residual OPD cached on disk (:mod:`po4ao.sim.cascade`) and replayed bit-identically
+    as the disturbance of the ghost-like 24x24 second stage running at 2 kHz.
 ``tiny``
     A 2 m telescope with an 8x8 DM, 2 layers, 20 KL modes; for tests (thousands of
     frames per second, servo-lag dominated).
@@ -41,6 +46,7 @@ __all__ = [
     "LoopConfig",
     "ControlConfig",
     "ScienceConfig",
+    "CascadeConfig",
     "Scenario",
     "SCENARIOS",
     "get_scenario",
@@ -130,8 +136,8 @@ class DMConfig:
 class WFSConfig:
     """Shack-Hartmann wavefront sensor (geometric slope model with detector noise)."""
 
-    kind: Literal["shack-hartmann"] = "shack-hartmann"
-    """Sensor type of the embedded simulator (the OOPAO backend also offers a pyramid)."""
+    kind: Literal["shack-hartmann", "pyramid"] = "shack-hartmann"
+    """Sensor type; the embedded simulator has only "shack-hartmann", the OOPAO backend also "pyramid"."""
     px_per_subap: int = 4
     """Phase-screen pixels across one subaperture (pupil sampling)."""
     wavelength_nm: float = 770.0
@@ -148,8 +154,15 @@ class WFSConfig:
     """False disables photon and read-out noise."""
     min_illumination: float = 0.5
     """A subaperture is valid when at least this fraction of it is inside the pupil."""
+    modulation_lambda_over_d: float = 4.0
+    """Pyramid only (OOPAO backend): tip-tilt modulation radius (λ/D at the sensing wavelength); GHOST uses 4."""
+    pyramid_px_per_subap: int = 2
+    """Pyramid only (OOPAO backend): pupil pixels per subaperture (2 keeps OOPAO fast)."""
 
     def validate(self, key: str) -> None:
+        check(self.modulation_lambda_over_d >= 0, f"{key}.modulation_lambda_over_d", "must be >= 0")
+        check(self.pyramid_px_per_subap >= 1 and (self.pyramid_px_per_subap == 1 or self.pyramid_px_per_subap % 2 == 0),
+              f"{key}.pyramid_px_per_subap", f"must be 1 or even, got {self.pyramid_px_per_subap}")
         check(self.px_per_subap >= 2, f"{key}.px_per_subap", f"must be >= 2, got {self.px_per_subap}")
         check(self.wavelength_nm > 0, f"{key}.wavelength_nm", "must be > 0")
         check(self.photons_per_frame > 0, f"{key}.photons_per_frame", f"must be > 0, got {self.photons_per_frame}")
@@ -213,6 +226,52 @@ class ScienceConfig:
 
 
 @dataclass
+class CascadeConfig:
+    """First stage of a two-stage (cascade) system; see :mod:`po4ao.sim.cascade`.
+
+    The first stage (embedded simulator, integrator) sees the scenario's atmosphere
+    sampled at ``2 x frame_rate_hz``; its residual OPD is cached on disk and replayed as
+    the disturbance of the second stage (the scenario's own DM and WFS), which runs at
+    the atmosphere rate (``loop.frame_rate_hz`` must equal ``2 x frame_rate_hz``).
+    """
+
+    n_act: int = 41
+    """First-stage DM actuators across (paper Table 2: 41)."""
+    frame_rate_hz: float = 1000.0
+    """First-stage loop (DM) rate (Hz); the atmosphere is sampled at twice this rate."""
+    delay_frames: int = 2
+    """First-stage total delay in first-stage frames."""
+    gain: float = 0.5
+    """First-stage integrator gain."""
+    leak: float = 0.99
+    """First-stage integrator leak."""
+    n_modes: int = 900
+    """First-stage controlled KL modes (paper: 900)."""
+    px_per_subap: int = 4
+    """First-stage pupil pixels per subaperture."""
+    photons_per_frame: float = 1e7
+    """First-stage WFS photons per first-stage frame (bright NGS)."""
+    replay_frames: int = 4000
+    """Residual frames cached (at the atmosphere rate); the replay loops when exhausted."""
+    settle_frames: int = 200
+    """Atmosphere-rate frames run before recording (first-stage loop settling)."""
+    seed: int = 1
+    """Seed of the first-stage turbulence and noise (the cache is the same for every controller)."""
+
+    def validate(self, key: str) -> None:
+        check(self.n_act >= 3, f"{key}.n_act", f"must be >= 3, got {self.n_act}")
+        check(self.frame_rate_hz > 0, f"{key}.frame_rate_hz", "must be > 0")
+        check(self.delay_frames >= 1, f"{key}.delay_frames", "must be >= 1")
+        check(self.gain >= 0, f"{key}.gain", "must be >= 0")
+        check(0 < self.leak <= 1, f"{key}.leak", "must be in (0, 1]")
+        check(self.n_modes >= 1, f"{key}.n_modes", "must be >= 1")
+        check(self.px_per_subap >= 2, f"{key}.px_per_subap", "must be >= 2")
+        check(self.photons_per_frame > 0, f"{key}.photons_per_frame", "must be > 0")
+        check(self.replay_frames >= 1, f"{key}.replay_frames", "must be >= 1")
+        check(self.settle_frames >= 0, f"{key}.settle_frames", "must be >= 0")
+
+
+@dataclass
 class Scenario:
     """Every physical parameter of a simulated AO loop."""
 
@@ -225,6 +284,8 @@ class Scenario:
     loop: LoopConfig = field(default_factory=LoopConfig)
     control: ControlConfig = field(default_factory=ControlConfig)
     science: ScienceConfig = field(default_factory=ScienceConfig)
+    cascade: CascadeConfig | None = None
+    """Two-stage system: the first stage whose cached residuals are this scenario's disturbance."""
 
     def validate(self, key: str) -> None:
         n_sub = self.dm.n_act - 1
@@ -232,6 +293,10 @@ class Scenario:
         check(self.control.n_modes <= max_modes, "control.n_modes",
               f"{self.control.n_modes} modes exceed what a {self.dm.n_act}x{self.dm.n_act} DM can make")
         check(n_sub >= 2, "dm.n_act", "needs at least 2 subapertures across")
+        if self.cascade is not None:
+            check(abs(self.loop.frame_rate_hz - 2 * self.cascade.frame_rate_hz) < 1e-6, "loop.frame_rate_hz",
+                  f"a cascade second stage runs at twice the first stage's rate "
+                  f"(2 x cascade.frame_rate_hz = {2 * self.cascade.frame_rate_hz:g} Hz), got {self.loop.frame_rate_hz:g}")
 
     def replace(self, overrides: list[str] | None = None, **sections) -> "Scenario":
         """Copy with ``section.key=value`` overrides applied and validated."""
@@ -264,6 +329,13 @@ def _ghost_like_faint() -> Scenario:
     return s
 
 
+def _ghost_cascade() -> Scenario:
+    s = Scenario(name="ghost-cascade")
+    s.cascade = CascadeConfig()
+    s.loop.frame_rate_hz = 2 * s.cascade.frame_rate_hz
+    return s
+
+
 def _tiny() -> Scenario:
     return Scenario(
         name="tiny",
@@ -283,6 +355,7 @@ SCENARIOS = {
     "ghost-like": _ghost_like,
     "ghost-like-bright": _ghost_like_bright,
     "ghost-like-faint": _ghost_like_faint,
+    "ghost-cascade": _ghost_cascade,
     "tiny": _tiny,
 }
 """Preset name -> factory returning a fresh :class:`Scenario`."""

@@ -79,6 +79,9 @@ class AOSystem:
                  identical_batch: bool = False, disturbance=None):
         if batch < 1:
             raise ValueError(f"batch must be >= 1, got {batch}")
+        if scenario.wfs.kind != "shack-hartmann":
+            raise PipelineError(f"wfs.kind={scenario.wfs.kind!r}: the embedded simulator has only a Shack-Hartmann "
+                                "(use --backend oopao for a pyramid)")
         self.scenario = scenario
         self.batch = int(batch)
         self.device = torch.device(device)

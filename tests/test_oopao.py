@@ -1,0 +1,85 @@
+"""OOPAO backend: pipeline contract, delay, misregistration, sign convention (needs the oopao extra)."""
+
+import pytest
+import torch
+
+pytest.importorskip("OOPAO")
+
+from po4ao.backends import make_plant  # noqa: E402
+from po4ao.pipeline import check_pipeline  # noqa: E402
+from po4ao.sim.scenarios import get_scenario  # noqa: E402
+
+QUIET = ["atmosphere.enabled=false", "wfs.noise=false"]
+
+
+@pytest.fixture(scope="module")
+def tiny_plant():
+    return make_plant(get_scenario("tiny"), "oopao")
+
+
+def test_contract(tiny_plant):
+    check_pipeline(tiny_plant)
+    assert tiny_plant.batch == 1
+    g = tiny_plant.grid
+    assert g.modes.shape == (g.n_valid, tiny_plant.kl_variances.shape[0])
+    assert tiny_plant.interaction_matrix.shape[1] == g.n_valid
+    # the same valid actuators and geometry as the embedded simulator
+    emb = make_plant(get_scenario("tiny"), "embedded")
+    assert torch.equal(emb.grid.mask, g.mask)
+    assert emb.grid.pitch_m == pytest.approx(g.pitch_m)
+
+
+@pytest.mark.parametrize("extra", [0, 2])
+def test_delay_impulse(extra):
+    """A DM poke appears in the observation exactly total_delay frames later, not before."""
+    p = make_plant(get_scenario("tiny", QUIET + [f"loop.extra_delay_frames={extra}"]), "oopao")
+    d = p.total_delay
+    assert d == 1 + extra
+    o0 = p.reset(0)
+    assert float(o0.abs().max()) < 1e-6
+    poke = torch.zeros((1,) + p.grid.shape)
+    poke.view(-1)[p.grid.index[len(p.grid.index) // 2]] = 0.05
+    obs = [p.step(poke)] + [p.step(torch.zeros_like(poke)) for _ in range(d + 1)]
+    for k in range(1, d):
+        assert float(obs[k - 1].abs().max()) < 1e-6, f"poke seen after {k} < {d} frames"
+    seen = obs[d - 1]
+    assert float(seen.abs().max()) > 0.01
+    # sign convention: the observation asks to remove the poke (v += g o corrects)
+    assert float((seen * poke).sum()) < 0
+    assert float(obs[d].abs().max()) < 1e-6  # one frame only
+
+
+def test_misregistration_changes_response(tiny_plant):
+    p = make_plant(get_scenario("tiny", QUIET), "oopao")
+    poke = torch.zeros((1,) + p.grid.shape)
+    poke.view(-1)[p.grid.index[len(p.grid.index) // 2 + 3]] = 0.05
+    p.reset(0)
+    a = p.step(poke)
+    p.set_misregistration(0.2, 0.0, 0.0)
+    p.reset(0)
+    b = p.step(poke)
+    p.set_misregistration(0.0, 0.0, 0.0)
+    p.reset(0)
+    c = p.step(poke)
+    assert torch.allclose(a, c)
+    assert float((a - b).norm()) > 0.05 * float(a.norm())
+    # scenario field -> OOPAO MisRegistration at construction
+    q = make_plant(get_scenario("tiny", QUIET + ["dm.shift_x_pitch=0.2"]), "oopao")
+    assert q.misregistration == (0.2, 0.0, 0.0)
+    q.reset(0)
+    assert torch.allclose(q.step(poke), b, atol=1e-5)
+
+
+def test_closed_loop_corrects(tiny_plant):
+    from po4ao.control.integrator import IntegratorController
+    from po4ao.loop import run_loop
+
+    s = run_loop(tiny_plant, IntegratorController(0.4), 400).summary()
+    assert s["residual_rms_nm"] < 0.5 * s["open_loop_rms_nm"]
+    assert 0 < s["strehl"] <= 1
+
+
+def test_pyramid_contract():
+    p = make_plant(get_scenario("tiny", ["wfs.kind=pyramid"]), "oopao")
+    assert p.kind == "pyramid"
+    check_pipeline(p, n_steps=3)
