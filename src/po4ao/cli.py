@@ -21,6 +21,7 @@ __all__ = ["main", "emit_json", "progress_bar", "scenario_from_args", "add_scena
 
 COMMAND_MODULES = (
     "po4ao.cli",  # integrator, bench sim
+    "po4ao.learning.cli",  # run, bench train
     "po4ao.validate",  # validate-sim
 )
 

@@ -80,6 +80,7 @@ class EnsembleDynamics(_Scaled):
         self.conv1 = nn.Conv2d(m * self.c_in, m * f, 3, padding=1, groups=m)
         self.conv2 = nn.Conv2d(m * f, m * f, 3, padding=1, groups=m)
         self.conv3 = nn.Conv2d(m * f, m, 3, padding=1, groups=m)
+        self.member_loop = False  # benchmark switch: evaluate members one by one
 
     def forward(self, state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         """Predict o_{t+1} for every member.
@@ -94,6 +95,8 @@ class EnsembleDynamics(_Scaled):
         torch.Tensor
             ``(B, M, H, W)`` predictions in normalised DM units, zero outside the mask.
         """
+        if self.member_loop:
+            return self.forward_loop(state, action)
         x = torch.cat([self._normalise_state(state), (action / self.act_scale).unsqueeze(-3)], dim=-3)
         b = x.shape[0]
         h, w = x.shape[-2:]
@@ -111,21 +114,23 @@ class EnsembleDynamics(_Scaled):
         return y * self.mask
 
     def forward_loop(self, state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
-        """Same as :meth:`forward` (shared state) with a Python loop over members.
+        """Same as :meth:`forward`, with a Python loop over the members.
 
-        Only for the ``ensemble_speedup`` benchmark: it shows what the grouped
-        convolution saves.
+        Only for the ``ensemble_speedup`` benchmark (``po4ao bench train``): it shows
+        what evaluating the ensemble as one grouped convolution saves.
         """
         x = torch.cat([self._normalise_state(state), (action / self.act_scale).unsqueeze(-3)], dim=-3)
-        s, m, f, c = self.leaky_slope, self.members, self.filters, self.c_in
+        s, f = self.leaky_slope, self.filters
         outs = []
-        for i in range(m):
-            y = F.leaky_relu(F.conv2d(x, self.conv1.weight[i * f:(i + 1) * f], self.conv1.bias[i * f:(i + 1) * f], padding=1), s)
+        for i in range(self.members):
+            xi = x if x.ndim == 4 else x[:, i]
+            y = F.leaky_relu(F.conv2d(xi, self.conv1.weight[i * f:(i + 1) * f], self.conv1.bias[i * f:(i + 1) * f], padding=1), s)
             y = F.leaky_relu(F.conv2d(y, self.conv2.weight[i * f:(i + 1) * f], self.conv2.bias[i * f:(i + 1) * f], padding=1), s)
             outs.append(F.conv2d(y, self.conv3.weight[i:i + 1], self.conv3.bias[i:i + 1], padding=1))
         y = torch.cat(outs, 1) * self.obs_scale
         if self.predict_delta:
-            y = y + state[:, self.k].unsqueeze(1)
+            o_t = state[..., self.k, :, :]
+            y = y + (o_t.unsqueeze(1) if o_t.ndim == 3 else o_t)
         return y * self.mask
 
 

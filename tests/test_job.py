@@ -1,0 +1,121 @@
+"""The main job end to end: learning outcome, determinism, resume, checkpoints, CLI."""
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+from po4ao.learning.config import get_preset
+from po4ao.learning.job import RunConfig, RunSpec, run_job
+from po4ao.runs import CheckpointError
+from po4ao.sim import get_scenario
+
+TIMING_KEYS = {"control_s", "control_fps", "train_s", "dynamics_s", "policy_s", "episode_s"}
+
+
+def _cfg(episodes=2, warmup=2, T=60, extra=None, seed=0, **po):
+    over = [f"rl.episodes={episodes}", f"rl.warmup_episodes={warmup}", f"replay.warmup_buffer_episodes={warmup}",
+            f"rl.episode_length={T}", "mdp.n_history=2", "nn.filters=8", "nn.ensemble_size=2",
+            "training.batch_size=8", "training.warmup_dynamics_steps=10", "training.warmup_policy_steps=5",
+            "training.dynamics_steps=3", "training.policy_steps=2", "integrator.scan_frames=100"]
+    over += [f"{k}={v}" for k, v in po.items()]
+    sc = get_scenario("tiny", ["loop.extra_delay_frames=1"] + (extra or []))
+    return RunConfig(run=RunSpec(scenario="tiny", seed=seed, checkpoint_every=1), po4ao=get_preset("cpu", over),
+                     scenario=sc)
+
+
+def _strip(rows):
+    return [{k: v for k, v in r.items() if k not in TIMING_KEYS} for r in rows]
+
+
+def _rows(d):
+    return [json.loads(x) for x in (d / "metrics.jsonl").read_text().splitlines()]
+
+
+def test_po4ao_beats_best_gain_integrator_on_tiny(tmp_path):
+    """2 frames total delay: PO4AO's residual is >= 1.5x lower than the best-gain integrator's."""
+    cfg = RunConfig(run=RunSpec(scenario="tiny", seed=3), po4ao=get_preset("quick", ["rl.episodes=10"]),
+                    scenario=get_scenario("tiny", ["loop.extra_delay_frames=1"]))
+    assert cfg.scenario.loop.total_delay == 2
+    s = run_job(cfg, tmp_path / "run", progress=False, log=lambda m: None)
+    assert s["ratio"] >= 1.5, s
+    assert s["frames_to_beat_integrator"] is not None
+    for f in ("config.toml", "metrics.jsonl", "checkpoint.pt", "learning_curve.png", "summary.json", "summary.md",
+              "integrator.json"):
+        assert (tmp_path / "run" / f).is_file(), f
+    rows = _rows(tmp_path / "run")
+    assert [r["phase"] for r in rows] == ["warmup"] * 4 + ["po4ao"] * 10
+    # warm-up noise falls linearly from 2% to 1% of the stroke
+    sig = [r["noise_sigma"] for r in rows[:4]]
+    assert sig[0] == pytest.approx(0.02) and sig[-1] == pytest.approx(0.01)
+
+
+def test_same_seed_gives_identical_metrics(tmp_path):
+    a = run_job(_cfg(), tmp_path / "a", progress=False, log=lambda m: None)
+    b = run_job(_cfg(), tmp_path / "b", progress=False, log=lambda m: None)
+    assert _strip(_rows(tmp_path / "a")) == _strip(_rows(tmp_path / "b"))
+    assert a["po4ao_residual"] == b["po4ao_residual"]
+    c = run_job(_cfg(seed=1), tmp_path / "c", progress=False, log=lambda m: None)
+    assert c["po4ao_residual"] != a["po4ao_residual"]
+
+
+def test_save_load_continue_equals_uninterrupted(tmp_path):
+    run_job(_cfg(episodes=3), tmp_path / "full", progress=False, log=lambda m: None)
+    run_job(_cfg(episodes=1), tmp_path / "part", progress=False, log=lambda m: None)
+    run_job(_cfg(episodes=3), tmp_path / "part", resume=True, progress=False, log=lambda m: None)
+    full, part = _strip(_rows(tmp_path / "full")), _strip(_rows(tmp_path / "part"))
+    assert len(full) == len(part) == 5
+    assert full == part
+
+
+def test_corrupt_and_mismatched_checkpoints(tmp_path):
+    run_job(_cfg(episodes=1), tmp_path / "r", progress=False, log=lambda m: None)
+    ck = tmp_path / "r" / "checkpoint.pt"
+    good = ck.read_bytes()
+    ck.write_bytes(good[: len(good) // 2])
+    with pytest.raises(CheckpointError, match="checkpoint.pt"):
+        run_job(None, tmp_path / "r", resume=True, progress=False, log=lambda m: None)
+    ck.write_bytes(good)
+    other = _cfg(episodes=1, **{"mdp.n_history": 3})
+    with pytest.raises(CheckpointError, match="n_history"):
+        run_job(other, tmp_path / "p", pretrained=tmp_path / "r", progress=False, log=lambda m: None)
+    with pytest.raises(CheckpointError, match="not a run directory"):
+        run_job(None, tmp_path / "nothing", resume=True, progress=False, log=lambda m: None)
+
+
+def test_pretrained_skips_warmup(tmp_path):
+    run_job(_cfg(episodes=1), tmp_path / "base", progress=False, log=lambda m: None)
+    s = run_job(_cfg(episodes=2), tmp_path / "pre", pretrained=tmp_path / "base", progress=False,
+                log=lambda m: None)
+    rows = _rows(tmp_path / "pre")
+    assert [r["phase"] for r in rows] == ["po4ao", "po4ao"]
+    assert s["warmup_episodes"] == 0
+
+
+def test_integrator_mode_keeps_integrator_in_control(tmp_path):
+    run_job(_cfg(episodes=2, **{"integrator.integrator_mode": "true"}), tmp_path / "im", progress=False,
+            log=lambda m: None)
+    rows = _rows(tmp_path / "im")
+    assert [r["phase"] for r in rows] == ["warmup", "warmup", "integrator", "integrator"]
+    assert all(r.get("dynamics_steps") == 3 for r in rows[2:])  # training continues
+
+
+def test_cli_run_smoke(tmp_path):
+    out = tmp_path / "cli"
+    cmd = [sys.executable, "-m", "po4ao.cli", "run", "--scenario", "tiny", "--quick", "--episodes", "1",
+           "--extra-delay", "1", "--set", "rl.warmup_episodes=1", "--set", "replay.warmup_buffer_episodes=1",
+           "--set", "rl.episode_length=40", "--set", "training.warmup_dynamics_steps=5",
+           "--set", "training.warmup_policy_steps=2", "--set", "integrator.scan_frames=60",
+           "--out", str(out), "--json"]
+    p = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stderr
+    s = json.loads(p.stdout.strip().splitlines()[-1])
+    for k in ("integrator_gain", "integrator_residual", "po4ao_residual", "ratio", "frames_to_beat_integrator",
+              "frames_to_90pct", "wall_s"):
+        assert k in s
+    text = (out / "config.toml").read_text()
+    assert "n_history = 8" in text and "extra_delay_frames = 1" in text
+    bad = subprocess.run(cmd[:4] + ["--set", "mdp.horizon=0", "--out", str(tmp_path / "bad")],
+                         capture_output=True, text=True, timeout=120)
+    assert bad.returncode != 0 and "mdp.horizon" in bad.stderr

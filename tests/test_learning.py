@@ -1,0 +1,226 @@
+"""PO4AO core: models, replay windows, training behaviour, config errors."""
+
+import pytest
+import torch
+
+from po4ao.config import ConfigError
+from po4ao.geometry import circular_actuator_mask, modal_projector
+from po4ao.learning.config import get_preset
+from po4ao.learning.models import EnsembleDynamics, Policy, shift_state
+from po4ao.learning.replay import EpisodeBuffer, ReplayMixture
+from po4ao.learning.trainer import Trainer
+
+
+def _mask(n=8):
+    return torch.from_numpy(circular_actuator_mask(n))
+
+
+def _projector(mask, m=10, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    modes = torch.randn(int(mask.sum()), m, generator=g)
+    return modal_projector(modes)
+
+
+def test_dynamics_ensemble_shapes_and_mask():
+    mask = _mask()
+    k, m = 3, 4
+    dyn = EnsembleDynamics(mask, k, members=m, filters=8)
+    s = torch.randn(5, 2 * k + 1, 8, 8)
+    a = torch.randn(5, 8, 8)
+    out = dyn(s, a)
+    assert out.shape == (5, m, 8, 8)
+    assert torch.all(out[..., ~mask] == 0)
+    # per-member inputs give member m exactly what the shared input gives it
+    per = dyn(s.unsqueeze(1).expand(-1, m, -1, -1, -1), a.unsqueeze(1).expand(-1, m, -1, -1))
+    torch.testing.assert_close(per, out)
+    # the grouped convolution equals a loop over members
+    torch.testing.assert_close(dyn.forward_loop(s, a), out, rtol=1e-5, atol=1e-6)
+
+
+def test_ensemble_members_are_independent():
+    mask = _mask()
+    dyn = EnsembleDynamics(mask, 2, members=3, filters=4)
+    s = torch.randn(2, 5, 8, 8)
+    a = torch.randn(2, 8, 8)
+    before = dyn(s, a).detach()
+    with torch.no_grad():  # change member 1 only (channel group 1 of every layer)
+        dyn.conv1.weight[4:8] += 1.0
+    after = dyn(s, a).detach()
+    assert torch.equal(before[:, 0], after[:, 0]) and torch.equal(before[:, 2], after[:, 2])
+    assert not torch.equal(before[:, 1], after[:, 1])
+
+
+def test_policy_output_is_modal_bounded_and_starts_as_integrator():
+    mask = _mask()
+    p = _projector(mask, 10)
+    k = 3
+    pol = Policy(mask, k, p, filters=8, bound=0.05, skip_gain=0.5)
+    s = torch.randn(6, 2 * k + 1, 8, 8) * 0.01 * mask
+    a = pol(s)
+    assert a.shape == (6, 8, 8)
+    assert torch.all(a[..., ~mask] == 0)
+    vec = a[..., mask]
+    torch.testing.assert_close(vec @ p, vec, rtol=1e-4, atol=1e-6)  # in the span of the KL modes
+    # untrained: a = P_m b tanh(g o_t / b), the integrator for small o_t
+    o_t = s[:, k][..., mask]
+    expected = (0.05 * torch.tanh(0.5 * o_t / 0.05)) @ p
+    torch.testing.assert_close(vec, expected, rtol=1e-4, atol=1e-6)
+    # bounded before the filter whatever the input
+    big = pol(torch.randn(2, 2 * k + 1, 8, 8) * 100 * mask)
+    q = torch.linalg.norm(p, 2)
+    assert big[..., mask].abs().max() <= 0.05 * q * mask.sum().sqrt() + 1e-5
+
+
+def test_shift_state_moves_history():
+    k = 2
+    s = torch.arange(5.0).view(1, 5, 1, 1).expand(1, 5, 2, 2).clone()  # o: 0,1,2 a: 3,4
+    o = torch.full((1, 2, 2), 10.0)
+    a = torch.full((1, 2, 2), 20.0)
+    n = shift_state(s, o, a, k)
+    assert n[0, :, 0, 0].tolist() == [1, 2, 10, 4, 20]
+
+
+def _filled_buffer(T=20, k=3, episodes=3, cap=5):
+    buf = EpisodeBuffer(cap, T, (2, 2), k)
+    for e in range(episodes):
+        # value = episode * 1000 + frame: windows reveal where they come from
+        buf.begin_episode(torch.full((2, 2), e * 1000.0))
+        for t in range(T):
+            buf.append(torch.full((2, 2), e * 1000.0 + t + 0.5), torch.full((2, 2), e * 1000.0 + t + 1))
+        buf.end_episode()
+    return buf
+
+
+def test_windows_never_cross_episode_boundaries():
+    k, T = 3, 20
+    buf = _filled_buffer(T, k, episodes=4, cap=3)  # the first episode was overwritten
+    g = torch.Generator().manual_seed(0)
+    b = buf.sample(2000, g)
+    obs = b.states[:, : k + 1, 0, 0]
+    acts = b.states[:, k + 1 :, 0, 0]
+    ep = torch.div(obs[:, 0], 1000, rounding_mode="floor")
+    for x in (obs, acts, b.actions[:, None, 0, 0], b.next_obs[:, None, 0, 0]):
+        assert torch.all(torch.div(x, 1000, rounding_mode="floor") == ep[:, None])
+    assert set(ep.long().tolist()) == {1, 2, 3}
+    # contiguous: o_{t-k..t}, a_{t-k..t-1}, a_t, o_{t+1}
+    t = obs[:, -1] - ep * 1000
+    assert torch.all(torch.diff(obs, dim=1) == 1)
+    assert torch.all(acts[:, -1] == obs[:, -1] - 0.5)
+    assert torch.all(b.actions[:, 0, 0] == obs[:, -1] + 0.5)
+    assert torch.all(b.next_obs[:, 0, 0] == obs[:, -1] + 1)
+    assert t.min() >= k and t.max() <= T - 1
+    assert t.min() == k and t.max() == T - 1  # every valid end frame is reachable
+
+
+def test_incomplete_episode_is_not_sampled_and_mixture_fraction():
+    k, T = 2, 10
+    warm = _filled_buffer(T, k, episodes=2, cap=2)
+    rep = EpisodeBuffer(4, T, (2, 2), k)
+    mix = ReplayMixture(warm, rep, 0.2)
+    g = torch.Generator().manual_seed(1)
+    assert mix.sample(50, g).states.shape == (50, 2 * k + 1, 2, 2)  # replay empty: warm-up only
+    rep.begin_episode(torch.full((2, 2), 5000.0))
+    for t in range(T):
+        rep.append(torch.full((2, 2), 5000.0 + t + 0.5), torch.full((2, 2), 5000.0 + t + 1))
+    with pytest.raises(RuntimeError):
+        rep.sample(1, g)  # not complete yet
+    rep.end_episode()
+    b = mix.sample(4000, g)
+    frac = float((b.states[:, 0, 0, 0] < 5000).double().mean())
+    assert 0.17 < frac < 0.23
+
+
+def test_buffer_save_load_round_trip(tmp_path):
+    buf = _filled_buffer()
+    buf.save(tmp_path / "b.pt")
+    other = EpisodeBuffer(5, 20, (2, 2), 3)
+    other.load(tmp_path / "b.pt")
+    for key in ("obs", "act", "lengths", "complete"):
+        assert torch.equal(getattr(buf, key), getattr(other, key))
+    wrong = EpisodeBuffer(5, 30, (2, 2), 3)
+    with pytest.raises(ValueError, match="T=20"):
+        wrong.load(tmp_path / "b.pt")
+
+
+def _tiny_cfg(**over):
+    items = ["mdp.n_history=2", "nn.filters=8", "nn.ensemble_size=2", "training.batch_size=16",
+             "rl.episode_length=50"] + [f"{k}={v}" for k, v in over.items()]
+    return get_preset("cpu", items)
+
+
+def test_dynamics_learns_a_known_linear_system():
+    """o_{t+1} = 0.9 o_t - a_t (a delay-free AO loop on frozen noise): loss falls > 10x."""
+    mask = _mask()
+    cfg = _tiny_cfg(**{"training.lr_dynamics": 3e-3, "nn.predict_delta": "false"})
+    tr = Trainer(cfg, mask, _projector(mask), skip_gain=0.0, seed=0)
+    tr.set_scales(1.0, 1.0)
+    g = torch.Generator().manual_seed(0)
+    k = cfg.mdp.n_history
+
+    def batch(n):
+        s = torch.randn(n, 2 * k + 1, 8, 8, generator=g) * mask
+        a = torch.randn(n, 8, 8, generator=g) * mask
+        return (s, a, (0.9 * s[:, k] - a) * mask)
+
+    first = sum(tr.dynamics_step(batch(32)) for _ in range(5)) / 5
+    for _ in range(400):
+        tr.dynamics_step(batch(32))
+    last = sum(tr.dynamics_step(batch(32)) for _ in range(5)) / 5
+    assert last < first / 10, (first, last)
+
+
+def test_policy_step_updates_only_the_policy():
+    mask = _mask()
+    cfg = _tiny_cfg()
+    tr = Trainer(cfg, mask, _projector(mask), skip_gain=0.3, seed=0)
+    k = cfg.mdp.n_history
+    dyn_before = {n: p.detach().clone() for n, p in tr.dynamics.named_parameters()}
+    pol_before = {n: p.detach().clone() for n, p in tr.policy.named_parameters()}
+    states = torch.randn(8, 2 * k + 1, 8, 8) * mask
+    tr.policy_step(states)
+    assert all(p.grad is None for p in tr.dynamics.parameters())
+    assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in tr.policy.parameters())
+    assert all(torch.equal(dyn_before[n], p) for n, p in tr.dynamics.named_parameters())
+    assert any(not torch.equal(pol_before[n], p) for n, p in tr.policy.named_parameters())
+    assert all(p.requires_grad for p in tr.dynamics.parameters())  # re-enabled afterwards
+
+
+@pytest.mark.parametrize("mode", ["mean", "member0", "members"])
+def test_rollout_modes_run(mode):
+    mask = _mask()
+    cfg = _tiny_cfg(**{"nn.rollout": f'"{mode}"'})
+    tr = Trainer(cfg, mask, _projector(mask), skip_gain=0.3, seed=0)
+    loss = tr.policy_step(torch.randn(4, 5, 8, 8) * mask)
+    assert loss > 0 and loss == loss
+
+
+def test_config_errors_name_the_key():
+    with pytest.raises(ConfigError) as e:
+        get_preset("cpu", ["mdp.n_history=0"])
+    assert e.value.key == "mdp.n_history"
+    with pytest.raises(ConfigError) as e:
+        get_preset("cpu", ["rl.no_such_key=3"])
+    assert e.value.key == "rl.no_such_key"
+    with pytest.raises(ConfigError) as e:
+        get_preset("cpu", ["replay.warmup_fraction=1.5"])
+    assert e.value.key == "replay.warmup_fraction"
+    with pytest.raises(ConfigError) as e:
+        get_preset("cpu", ['nn.rollout="best"'])
+    assert e.value.key == "nn.rollout"
+    with pytest.raises(ConfigError) as e:
+        get_preset("cpu", ["training.batch_size=abc"])
+    assert e.value.key == "training.batch_size"
+    with pytest.raises(ConfigError) as e:
+        get_preset("nope")
+    assert e.value.key == "preset"
+
+
+def test_paper_preset_is_table_1():
+    c = get_preset("paper")
+    assert (c.rl.episode_length, c.rl.warmup_episodes, c.rl.warmup_noise_initial_pct, c.rl.warmup_noise_min_pct,
+            c.rl.reward_alpha) == (500, 20, 2.0, 1.0, 0.1)
+    assert (c.training.warmup_dynamics_steps, c.training.warmup_policy_steps, c.training.dynamics_steps,
+            c.training.policy_steps, c.training.batch_size) == (300, 150, 30, 15, 32)
+    assert (c.mdp.n_history, c.mdp.horizon) == (32, 4)
+    assert (c.replay.replay_episodes, c.replay.warmup_buffer_episodes, c.replay.warmup_fraction) == (20, 20, 0.2)
+    assert c.nn.filters == 64
