@@ -1,0 +1,21 @@
+#!/usr/bin/env bash
+# Set up a virtual environment for po4ao in .venv (or $VENV).
+#
+# torch is installed first, on its own, so that pip never resolves a bare "torch"
+# requirement to a multi-GB CUDA build on a CPU-only machine:
+#   TORCH_SPEC   torch requirement (default torch==2.13.0: the CPU wheel on this
+#                project's machines; GPU users: the CUDA build of their choice, or
+#                TORCH_SPEC=skip to keep the torch already in the environment)
+#   PO4AO_EXTRAS optional extras to install (default "test"; e.g. "test,onnx,oopao")
+set -euo pipefail
+cd "$(dirname "$0")/.."
+VENV=${VENV:-.venv}
+TORCH_SPEC=${TORCH_SPEC:-torch==2.13.0}
+PO4AO_EXTRAS=${PO4AO_EXTRAS:-test}
+PY=${PYTHON:-python3}
+[ -x "$VENV/bin/python" ] || "$PY" -m venv "$VENV"
+if [ "$TORCH_SPEC" != "skip" ] && ! "$VENV/bin/python" -c "import torch" 2>/dev/null; then
+  "$VENV/bin/pip" install -q "$TORCH_SPEC"
+fi
+"$VENV/bin/pip" install -q -e ".[${PO4AO_EXTRAS}]"
+"$VENV/bin/python" -c "import torch, po4ao; print('po4ao ready: torch', torch.__version__, '| CUDA available:', torch.cuda.is_available())"
