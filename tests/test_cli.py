@@ -1,0 +1,69 @@
+"""Subprocess smoke tests of the ``po4ao`` command line (tiny budgets)."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+
+
+def po4ao(*args, timeout=120):
+    env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
+    return subprocess.run([sys.executable, "-m", "po4ao.cli", *args], capture_output=True, text=True,
+                          timeout=timeout, env=env)
+
+
+def last_json(proc):
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    lines = [ln for ln in proc.stdout.splitlines() if ln.strip()]
+    assert lines, f"no stdout; stderr: {proc.stderr[-2000:]}"
+    return json.loads(lines[-1])
+
+
+def test_integrator_json():
+    out = last_json(po4ao("integrator", "--scenario", "tiny", "--frames", "300", "--json"))
+    for key in ("scenario", "frames", "gain", "residual_var", "residual_rms_nm", "open_loop_rms_nm", "strehl"):
+        assert key in out, key
+    assert out["scenario"] == "tiny" and out["frames"] == 300
+    assert out["gain"] == pytest.approx(0.4)  # the scenario default
+    assert 0 < out["residual_rms_nm"] < 0.5 * out["open_loop_rms_nm"]
+    assert 0 < out["strehl"] <= 1
+    assert out["residual_var"] > 0
+
+
+def test_integrator_tune_gain_and_overrides():
+    out = last_json(po4ao("integrator", "--scenario", "tiny", "--frames", "200", "--tune-gain",
+                          "--scan-frames", "200", "--extra-delay", "1", "--set", "wfs.noise=false", "--json"))
+    assert out["total_delay_frames"] == 2
+    scan = out["gain_scan"]
+    assert len(scan["gains"]) == len(scan["residual_var"]) >= 15
+    best = scan["gains"][scan["residual_var"].index(min(scan["residual_var"]))]
+    assert out["gain"] == pytest.approx(best)
+    assert 0.1 < out["gain"] < 1.0  # delay 2: the integrator is unstable above g = 1
+
+
+def test_bench_sim_json():
+    out = last_json(po4ao("bench", "sim", "--scenario", "tiny", "--frames", "200", "--batch", "2", "--json"))
+    assert out["batch"] == 2
+    assert out["frames_per_s"] > 0 and out["total_frames_per_s"] > 0
+    assert out["batch_gain"] == pytest.approx(out["total_frames_per_s"] / out["frames_per_s"])
+
+
+def test_bad_override_exits_nonzero_naming_the_key():
+    p = po4ao("integrator", "--scenario", "tiny", "--frames", "10", "--set", "loop.delay_frames=0", "--json")
+    assert p.returncode != 0
+    assert "loop.delay_frames" in p.stderr
+    assert "Traceback" not in p.stderr
+    p = po4ao("integrator", "--scenario", "no-such-scenario", "--frames", "10")
+    assert p.returncode != 0 and "no-such-scenario" in p.stderr and "Traceback" not in p.stderr
+
+
+def test_installed_script_runs_if_present():
+    script = os.path.join(os.path.dirname(sys.executable), "po4ao")
+    if not os.path.exists(script):
+        pytest.skip("po4ao console script not installed next to the interpreter")
+    p = subprocess.run([script, "--help"], capture_output=True, text=True, timeout=60)
+    assert p.returncode == 0 and "integrator" in p.stdout
