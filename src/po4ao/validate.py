@@ -34,7 +34,7 @@ CASES = (
 REDUCED_CASES = ("baseline", "delay3", "faint", "misreg0.2", "wind0.5")
 """Case names of ``--reduced`` (Shack-Hartmann; the pyramid runs the baseline only)."""
 
-VALIDATION_GAINS = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.8, 1.0)
+VALIDATION_GAINS = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.8, 1.0, 1.2, 1.5, 1.8)
 """Coarse gain grid of the scans (refined by ±0.05 around the best), the same on both backends."""
 
 
@@ -76,8 +76,8 @@ def validate_sim(scenario_name: str = "ghost-like", reduced: bool = False, frame
     from .bench import machine_info
     from .sim.scenarios import get_scenario
 
-    frames = frames or (1000 if reduced else 600)
-    scan_frames = scan_frames or (300 if reduced else 200)
+    frames = frames or (600 if reduced else 500)
+    scan_frames = scan_frames or (200 if reduced else 150)
     names = list(cases) if cases else (list(REDUCED_CASES) if reduced else [n for n, _ in CASES])
     table = dict(CASES)
     unknown = [n for n in names if n not in table]
@@ -120,14 +120,14 @@ def validate_sim(scenario_name: str = "ghost-like", reduced: bool = False, frame
 def cmd_validate_sim(args) -> int:
     from .cli import emit_json
 
-    try:
-        import OOPAO  # noqa: F401
-    except ImportError:
+    import importlib.util
+
+    if importlib.util.find_spec("OOPAO") is None:
         print("po4ao validate-sim needs OOPAO: pip install 'po4ao[oopao]'", file=sys.stderr)
         return 1
     from .backends.oopao import import_oopao
 
-    import_oopao()  # silent first import (banner)
+    import_oopao()  # silent first import (OOPAO prints a banner)
     scenario = args.scenario or ("tiny" if args.reduced else "ghost-like")
     out = validate_sim(scenario, reduced=args.reduced, frames=args.frames, scan_frames=args.scan_frames,
                        wfs=args.wfs, seed=args.seed, overrides=args.overrides, cases=args.cases)
@@ -141,8 +141,8 @@ def add_parser(sub, bench) -> None:
     p = sub.add_parser("validate-sim", help="cross-validate the embedded simulator against OOPAO")
     p.add_argument("--scenario", default=None, help="scenario preset (default: ghost-like; tiny with --reduced)")
     p.add_argument("--reduced", action="store_true", help="small case set on a small scenario (CI)")
-    p.add_argument("--frames", type=int, default=None, help="closed-loop frames with the best gain (default 600; 1000 reduced)")
-    p.add_argument("--scan-frames", type=int, default=None, help="frames per gain of the scans (default 200; 300 reduced)")
+    p.add_argument("--frames", type=int, default=None, help="closed-loop frames with the best gain (default 500; 600 reduced)")
+    p.add_argument("--scan-frames", type=int, default=None, help="frames per gain of the scans (default 150; 200 reduced)")
     p.add_argument("--wfs", choices=["both", "sh", "pyramid"], default="both", help="OOPAO sensors to validate")
     p.add_argument("--case", dest="cases", action="append", default=None, metavar="NAME",
                    help=f"run only this case (repeatable; known: {', '.join(n for n, _ in CASES)})")
