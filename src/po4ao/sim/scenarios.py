@@ -23,7 +23,9 @@ Presets:
     as the disturbance of the ghost-like 24x24 second stage running at 2 kHz.
 ``tiny``
     A 2 m telescope with an 8x8 DM, 2 layers, 20 KL modes; for tests (thousands of
-    frames per second, servo-lag dominated).
+    frames per second).  Its residual phase is dominated by the fitting error of the
+    coarse DM (~140 nm), but what the WFS sees, ‖o‖², is dominated by servo-lag, so a
+    predictive controller has something to learn.
 
 The base ``loop.delay_frames`` is 1 (the unavoidable frame: WFS integration plus DM
 hold, as on GHOST); ``loop.extra_delay_frames`` adds the paper's external buffer.
