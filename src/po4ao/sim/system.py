@@ -335,15 +335,13 @@ class AOSystem:
         ``exp(-(2π σ/λ_sci)²)`` at the science wavelength.
         """
         res, atm = self._last
+        b = res.shape[0]
+        x = torch.stack([res.reshape(b, -1), atm.reshape(b, -1)])  # (2, B, n_pix): one pass for both
         w = self._pupil_w
-        out = {}
-        for name, x in (("residual_rms_nm", res), ("open_loop_rms_nm", atm)):
-            xf = x.flatten(1)
-            mean = xf @ w
-            out[name] = torch.sqrt(torch.clamp((xf * xf) @ w - mean * mean, min=0))
-        k = 2 * math.pi / self.scenario.science.wavelength_nm
-        out["strehl"] = torch.exp(-(k * out["residual_rms_nm"]) ** 2)
-        return out
+        mean = x @ w
+        rms = ((x * x) @ w - mean * mean).clamp_(min=0).sqrt_()
+        k2 = (2 * math.pi / self.scenario.science.wavelength_nm) ** 2
+        return {"residual_rms_nm": rms[0], "open_loop_rms_nm": rms[1], "strehl": torch.exp(rms[0] * rms[0] * -k2)}
 
     def describe(self) -> dict:
         """Physical summary of the system (for logs and run directories)."""
