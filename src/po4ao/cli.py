@@ -23,6 +23,7 @@ COMMAND_MODULES = (
     "po4ao.cli",  # integrator, bench sim
     "po4ao.learning.cli",  # run, bench train
     "po4ao.validate",  # validate-sim
+    "po4ao.realtime.cli",  # bench latency, export-onnx
 )
 
 

@@ -131,7 +131,7 @@ class ControlLoop:
         self.t = int(d["t"])
 
     def run(self, controller, frames: int, recorder=None, progress=None, metrics: bool = True,
-            frame_hook=None) -> LoopResult:
+            frame_hook=None, latency=None) -> LoopResult:
         """Run ``frames`` frames with ``controller``; state carries over between calls.
 
         Parameters
@@ -147,9 +147,14 @@ class ControlLoop:
         frame_hook : callable, optional
             ``frame_hook(t, obs)`` after each frame (safety guards, misregistration
             schedules, pacing).
+        latency : po4ao.realtime.timing.LatencyRecorder, optional
+            Stamp every frame's stages (state update, inference, command written to host
+            memory, data saving); off by default, and the plain loop below is untouched.
         """
         if frames < 1:
             raise ValueError(f"frames must be >= 1, got {frames}")
+        if latency is not None:
+            return self._run_timed(controller, frames, recorder, progress, metrics, frame_hook, latency)
         b = self.batch
         obs_sq = torch.zeros((frames, b), device=self.device)
         use_m = metrics and self._has_metrics
@@ -172,6 +177,74 @@ class ControlLoop:
                 hist.push_obs(o)
                 if recorder is not None:
                     recorder.append(a, o)
+                torch.sum(o * o, dim=(1, 2), out=obs_sq[i])
+                if use_m:
+                    m = plant.metrics()
+                    m_res[i] = m["residual_rms_nm"]
+                    m_ol[i] = m["open_loop_rms_nm"]
+                    m_sr[i] = m["strehl"]
+                self.t += 1
+                if frame_hook is not None:
+                    frame_hook(self.t, o)
+                if progress is not None and (i + 1) % 100 == 0:
+                    progress.update(100)
+        if progress is not None and frames % 100:
+            progress.update(frames % 100)
+        wall = time.perf_counter() - t0
+        if not bool(torch.isfinite(obs_sq).all()):
+            raise PipelineError("non-finite observation norm in the loop (NaN/Inf from the plant or controller)")
+        res = LoopResult(obs_sq=obs_sq.cpu(), wall_s=wall)
+        if use_m:
+            res.residual_rms_nm, res.open_loop_rms_nm, res.strehl = m_res.cpu(), m_ol.cpu(), m_sr.cpu()
+        return res
+
+    def _run_timed(self, controller, frames, recorder, progress, metrics, frame_hook, lat) -> LoopResult:
+        """:meth:`run` with per-frame timestamps into ``lat`` (same frame, same order)."""
+        b = self.batch
+        obs_sq = torch.zeros((frames, b), device=self.device)
+        use_m = metrics and self._has_metrics
+        if use_m:
+            m_res = torch.zeros((frames, b), device=self.device)
+            m_ol = torch.zeros((frames, b), device=self.device)
+            m_sr = torch.zeros((frames, b), device=self.device)
+        hist, cmd, plant = self.history, self.command, self.plant
+        host = lat.host_buffer(cmd.command)
+        ns, valid, cap = lat.ns, lat.e2e_valid, lat.capacity
+        pc = time.perf_counter_ns
+        if self.device.type == "cuda":
+            sync = lambda: torch.cuda.synchronize(self.device)  # noqa: E731
+        else:
+            sync = lambda: None  # noqa: E731
+        t0 = time.perf_counter()
+        with torch.inference_mode():
+            for i in range(frames):
+                t_start = pc()
+                a = controller.act(hist)
+                sync()
+                t_inf = pc()
+                v = cmd.update(a)
+                host.copy_(v)  # the command written to host memory (the DM's shared buffer)
+                t_cmd = pc()
+                o = plant.step(v)
+                t_avail = pc()
+                if self.validate:
+                    check_observation(o, self.grid, b, f"observation at frame {self.t + 1}")
+                if o.device != self.device:
+                    o = o.to(self.device)
+                hist.push_action(a)
+                hist.push_obs(o)
+                sync()
+                t_state = pc()
+                if recorder is not None:
+                    recorder.append(a, o)
+                    sync()
+                t_save = pc()
+                r = lat.n
+                if r < cap:
+                    row = ns[r]
+                    row[0], row[1], row[2], row[3], row[4], row[5] = t_avail, t_start, t_inf, t_cmd, t_state, t_save
+                    valid[r] = i > 0
+                    lat.n = r + 1
                 torch.sum(o * o, dim=(1, 2), out=obs_sq[i])
                 if use_m:
                     m = plant.metrics()

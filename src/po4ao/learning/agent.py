@@ -168,11 +168,16 @@ class PO4AOAgent:
             row["strehl"] = float(res.strehl[:, 0].double().mean())
         if train is not None:
             row.update({k: v for k, v in train.items()})
+        row.update(self.episode_extras(row))
         row["episode_s"] = time.perf_counter() - t0
         self.episode += 1
         if self.run_dir is not None:
             self.run_dir.append_metrics(row)
         return row
+
+    def episode_extras(self, row: dict) -> dict:
+        """Extra metrics of the episode just run (hook for subclasses, e.g. the real-time agent)."""
+        return {}
 
     def run(self, episodes: int | None = None, checkpoint_every: int = 1, progress=None, on_episode=None) -> list[dict]:
         """Run until ``episodes`` episodes (default: warm-up + cfg.rl.episodes) are done."""

@@ -44,22 +44,46 @@ def build_run_config(args) -> RunConfig:
         po = apply_overrides(po, [f"rl.episodes={args.episodes}"])
     if args.device:
         po = apply_overrides(po, [f"device.inference=\"{args.device}\"", f"device.training=\"{args.train_device or args.device}\""])
+    po = apply_overrides(po, _realtime_overrides(args))
     spec = RunSpec(scenario=args.scenario, backend=args.backend, seed=args.seed,
                    checkpoint_every=args.checkpoint_every)
     return RunConfig(run=spec, po4ao=po, scenario=scenario)
 
 
+def _realtime_overrides(args) -> list[str]:
+    """``--parallel``, ``--realtime``, ``--latency``, ``--compile`` as ``realtime.*`` overrides."""
+    over = []
+    if getattr(args, "parallel", None):
+        over.append(f'realtime.mode="{args.parallel}"')
+    if getattr(args, "realtime", None) is not None:
+        over.append(f"realtime.hz={float(args.realtime)}")
+    if getattr(args, "latency", False):
+        over.append("realtime.latency=true")
+    if getattr(args, "compile", None):
+        over.append(f'realtime.compile="{args.compile}"')
+    return over
+
+
 def cmd_run(args) -> int:
     if args.resume:
         cfg = None
-        if args.episodes is not None:
+        rt_over = _realtime_overrides(args)
+        if args.episodes is not None or rt_over:
             cfg = load_toml(RunConfig, Path(args.resume) / "config.toml")
-            cfg.po4ao = apply_overrides(cfg.po4ao, [f"rl.episodes={args.episodes}"])
+            if args.episodes is not None:
+                cfg.po4ao = apply_overrides(cfg.po4ao, [f"rl.episodes={args.episodes}"])
+            cfg.po4ao = apply_overrides(cfg.po4ao, rt_over)
         out = args.resume
     else:
         cfg = build_run_config(args)
         out = args.out or f"runs/{time.strftime('%Y%m%d-%H%M%S')}-{cfg.scenario.name}-{cfg.po4ao.preset}"
     summary = run_job(cfg, out, resume=bool(args.resume), pretrained=args.pretrained, progress=True)
+    if summary.get("interrupted"):
+        print(f"interrupted after episode {summary['episodes_done']}; resume with: po4ao run --resume "
+              f"{summary['run_dir']}", file=sys.stderr)
+        if args.json:
+            emit_json(summary)
+        return 130
     keys = ("integrator_gain", "integrator_residual", "po4ao_residual", "ratio", "frames_to_beat_integrator",
             "frames_to_90pct", "wall_s")
     print("\n".join(f"{k:>26}: {summary.get(k)}" for k in keys), file=sys.stderr)
@@ -96,6 +120,14 @@ def add_parser(sub, bench) -> None:
     p.add_argument("--pretrained", default=None, metavar="RUN_DIR", help="start from a run's models and buffers, no warm-up")
     p.add_argument("--train-device", default=None, help="training device (default: --device)")
     p.add_argument("--checkpoint-every", type=int, default=5, help="episodes between checkpoints (default 5)")
+    p.add_argument("--parallel", default=None, choices=["sync", "thread", "process"],
+                   help="training between episodes (sync, the default) or in parallel with control (thread, process)")
+    p.add_argument("--realtime", type=float, default=None, metavar="HZ",
+                   help="pace the simulated loop at HZ frames per second (GHOST: 350) and report whether each "
+                        "training round fits in its episode")
+    p.add_argument("--latency", action="store_true", help="record per-frame latency and report it per episode")
+    p.add_argument("--compile", default=None, choices=["none", "script", "compile"],
+                   help="inference path: eager, TorchScript trace or torch.compile")
     p.set_defaults(func=cmd_run)
 
     b = bench.add_parser("train", help="seconds per dynamics and policy step, grouped ensemble vs member loop")

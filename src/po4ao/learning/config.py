@@ -29,7 +29,7 @@ from ..config import ConfigError, apply_overrides, check, validate
 
 __all__ = [
     "RLConfig", "TrainingConfig", "MDPConfig", "ReplayConfig", "IntegratorConfig", "NNConfig",
-    "DeviceConfig", "PO4AOConfig", "PRESETS", "get_preset",
+    "DeviceConfig", "RealtimeConfig", "PO4AOConfig", "PRESETS", "get_preset",
 ]
 
 
@@ -190,6 +190,52 @@ class DeviceConfig:
 
 
 @dataclass
+class RealtimeConfig:
+    """Training in parallel with control, pacing, latency instrumentation and safety (docs/realtime.md)."""
+
+    mode: Literal["sync", "thread", "process"] = "sync"
+    """``sync``: train between episodes (reproducible, the default); ``thread``/``process``: a
+    training worker trains while the loop runs and new weights are taken at episode boundaries."""
+    hz: float = 0.0
+    """Pace the loop at this frame rate (GHOST: 350 Hz); 0 runs as fast as possible."""
+    worker_threads: int = 1
+    """Torch CPU threads of the training worker process (0 = torch default)."""
+    respawn: bool = True
+    """Restart a dead training worker from its last snapshot (control never stops)."""
+    max_respawns: int = 3
+    """Worker restarts allowed in one run."""
+    max_norm_factor: float = 10.0
+    """Reject new policy weights whose parameter norm exceeds this factor x the current one (0 disables)."""
+    guard: bool = True
+    """Divergence guard: fall back to the integrator when the residual explodes (re-armed at the next accepted swap)."""
+    guard_factor: float = 10.0
+    """The guard trips when ‖o‖² exceeds this multiple of the integrator's level ..."""
+    guard_frames: int = 50
+    """... for this many consecutive frames."""
+    latency: bool = False
+    """Record per-frame latency (state update, inference, saving, end to end) and report it per episode."""
+    compile: Literal["none", "script", "compile"] = "none"
+    """Inference path: eager, TorchScript trace, or torch.compile (falls back to eager if unavailable)."""
+    cuda_graph: bool = True
+    """Replay the policy as a CUDA graph when the inference device is CUDA."""
+    step_sleep_s: float = 0.0
+    """Testing only: artificial sleep per gradient step in the worker (an overloaded trainer)."""
+
+    def validate(self, key: str) -> None:
+        check(self.mode in ("sync", "thread", "process"), f"{key}.mode",
+              f"must be 'sync', 'thread' or 'process', got {self.mode!r}")
+        check(self.hz >= 0, f"{key}.hz", "must be >= 0")
+        check(self.worker_threads >= 0, f"{key}.worker_threads", "must be >= 0")
+        check(self.max_respawns >= 0, f"{key}.max_respawns", "must be >= 0")
+        check(self.max_norm_factor >= 0, f"{key}.max_norm_factor", "must be >= 0")
+        check(self.guard_factor > 1, f"{key}.guard_factor", "must be > 1")
+        check(self.guard_frames >= 1, f"{key}.guard_frames", "must be >= 1")
+        check(self.compile in ("none", "script", "compile"), f"{key}.compile",
+              f"must be 'none', 'script' or 'compile', got {self.compile!r}")
+        check(self.step_sleep_s >= 0, f"{key}.step_sleep_s", "must be >= 0")
+
+
+@dataclass
 class PO4AOConfig:
     """Every PO4AO setting; defaults are the paper's (Table 1)."""
 
@@ -202,6 +248,7 @@ class PO4AOConfig:
     integrator: IntegratorConfig = field(default_factory=IntegratorConfig)
     nn: NNConfig = field(default_factory=NNConfig)
     device: DeviceConfig = field(default_factory=DeviceConfig)
+    realtime: RealtimeConfig = field(default_factory=RealtimeConfig)
 
     def validate(self, key: str) -> None:
         check(self.mdp.n_history < self.rl.episode_length - 1, "mdp.n_history",

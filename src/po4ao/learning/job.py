@@ -150,6 +150,8 @@ def run_job(cfg: RunConfig | None, out: str | Path, resume: bool = False, pretra
         saved = load_toml(RunConfig, rd.config_path)
         if cfg is not None and cfg.po4ao.rl.episodes != saved.po4ao.rl.episodes:
             saved.po4ao.rl.episodes = cfg.po4ao.rl.episodes  # extending a run is allowed
+        if cfg is not None:
+            saved.po4ao.realtime = cfg.po4ao.realtime  # so is changing how it runs (parallel, pacing)
         cfg = saved
     if cfg is None:
         raise ConfigError("config", "a new run needs a configuration")
@@ -189,7 +191,17 @@ def run_job(cfg: RunConfig | None, out: str | Path, resume: bool = False, pretra
 
     # 3. PO4AO
     plant = make_plant(sc, spec.backend, batch=1, device=dev)
-    agent = PO4AOAgent(pc, plant, sc.control.n_modes, spec.integrator_gain, seed=spec.seed, run_dir=rd, log=log)
+    rt = pc.realtime
+    if rt.mode != "sync" or rt.hz > 0 or rt.latency:
+        from ..realtime.agent import RealtimeAgent
+
+        level = sum(ref["mean_obs_sq"]) / len(ref["mean_obs_sq"])  # the best-gain integrator's ‖o‖² level
+        agent = RealtimeAgent(pc, plant, sc.control.n_modes, spec.integrator_gain, seed=spec.seed, run_dir=rd,
+                              log=log, guard_reference=level)
+        log(f"real-time agent: training {rt.mode}, pacing {rt.hz or 'off'} Hz, guard "
+            f"{'on' if rt.guard else 'off'}, inference {pc.device.inference}, training {pc.device.training}")
+    else:
+        agent = PO4AOAgent(pc, plant, sc.control.n_modes, spec.integrator_gain, seed=spec.seed, run_dir=rd, log=log)
     if resume and rd.checkpoint_path.exists():
         agent.load_checkpoint(rd.checkpoint_path, resume=True)
         rd.truncate_metrics(agent.episode - first_episode if pretrained else agent.episode)
@@ -219,6 +231,10 @@ def run_job(cfg: RunConfig | None, out: str | Path, resume: bool = False, pretra
     agent.run(checkpoint_every=spec.checkpoint_every, progress=bar, on_episode=on_episode)
     if bar is not None:
         bar.close()
+    if getattr(agent, "interrupted", False):
+        log(f"interrupted: checkpoint of episode {agent.episode} in {rd.path}; continue with --resume {rd.path}")
+        return {"interrupted": True, "run_dir": str(rd.path), "episodes_done": agent.episode,
+                "wall_s": time.perf_counter() - t_start}
 
     # 4. summary, figure
     rows = rd.read_metrics()

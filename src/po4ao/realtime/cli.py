@@ -1,0 +1,60 @@
+"""``po4ao bench latency`` and ``po4ao export-onnx``."""
+
+from __future__ import annotations
+
+import sys
+
+from ..cli import emit_json
+
+__all__ = ["add_parser"]
+
+
+def cmd_bench_latency(args) -> int:
+    import torch
+
+    from .bench import HISTORIES, bench_latency, format_table
+
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    hist = args.history or list(HISTORIES)
+    out = bench_latency(device=args.device, frames=args.frames, histories=hist, filters=args.filters,
+                        compile=args.compile, train_steps=args.train_steps, train_device=args.train_device,
+                        integrator=not args.no_integrator, log=lambda m: print(m, file=sys.stderr))
+    print(format_table(out), file=sys.stderr)
+    if args.json:
+        emit_json(out)
+    return 0
+
+
+def cmd_export_onnx(args) -> int:
+    from .export import export_onnx
+
+    path, info = export_onnx(args.run_dir, args.out)
+    print(f"wrote {path} (input state (batch, {info['channels']}, {info['grid'][0]}, {info['grid'][1]}) "
+          f"-> action (batch, {info['grid'][0]}, {info['grid'][1]}))", file=sys.stderr)
+    if args.json:
+        emit_json(info)
+    return 0
+
+
+def add_parser(sub, bench) -> None:
+    """Register ``export-onnx`` on ``sub`` and ``latency`` on the ``bench`` sub-parsers."""
+    b = bench.add_parser("latency", help="control-loop latency table (paper Tables 3-4): integrator and k=4..128")
+    b.add_argument("--device", default="cpu", help="inference device (cpu, cuda:0, ...)")
+    b.add_argument("--train-device", default=None, help="training device for the training-time column (default --device)")
+    b.add_argument("--frames", type=int, default=10000, help="timed frames per row (default 10000)")
+    b.add_argument("--history", type=int, action="append", default=None, help="history length(s) k (default 4..128)")
+    b.add_argument("--filters", type=int, default=64, help="filters per layer (default 64)")
+    b.add_argument("--compile", default="none", choices=["none", "script", "compile"], help="inference path")
+    b.add_argument("--train-steps", type=int, default=1,
+                   help="timed gradient steps of each kind for the training column (0 skips it; default 1)")
+    b.add_argument("--no-integrator", action="store_true", help="skip the integrator row")
+    b.add_argument("--threads", type=int, default=1, help="torch CPU threads (default 1; 0 = torch default)")
+    b.add_argument("--json", action="store_true")
+    b.set_defaults(func=cmd_bench_latency)
+
+    e = sub.add_parser("export-onnx", help="write a run's policy (with its modal filter) as ONNX")
+    e.add_argument("run_dir", help="run directory (config.toml + checkpoint.pt)")
+    e.add_argument("--out", default=None, help="output file (default RUN_DIR/policy.onnx)")
+    e.add_argument("--json", action="store_true")
+    e.set_defaults(func=cmd_export_onnx)

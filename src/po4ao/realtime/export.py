@@ -1,0 +1,64 @@
+"""``po4ao export-onnx``: the trained policy (modal filter included) as an ONNX model."""
+
+from __future__ import annotations
+
+import warnings
+from pathlib import Path
+
+import torch
+
+from ..config import load_toml
+from ..learning.models import Policy
+from ..runs import CheckpointError, RunDir, load_checkpoint_file
+
+__all__ = ["policy_from_run", "export_onnx"]
+
+
+def policy_from_run(run_dir: str | Path) -> tuple[Policy, dict]:
+    """Rebuild the run's policy from ``config.toml`` and ``checkpoint["trainer"]["policy"]``.
+
+    The valid-actuator mask, the image-space modal projector and the input scales are
+    buffers of the state dict, so no plant is needed.
+    """
+    from ..learning.job import RunConfig
+
+    rd = RunDir(run_dir)
+    if not rd.config_path.exists():
+        raise CheckpointError(f"{rd.config_path}: no config.toml, {run_dir} is not a run directory")
+    cfg = load_toml(RunConfig, rd.config_path)
+    ck = load_checkpoint_file(rd.checkpoint_path)
+    try:
+        sd = ck["trainer"]["policy"]
+    except (KeyError, TypeError):
+        raise CheckpointError(f"{rd.checkpoint_path}: no trainer policy in the checkpoint") from None
+    nn_cfg, k = cfg.po4ao.nn, cfg.po4ao.mdp.n_history
+    mask = sd["mask"] > 0.5
+    n_valid = int(mask.sum())
+    skip = 0.0 if "skip" in sd else None
+    pol = Policy(mask, k, torch.eye(n_valid), nn_cfg.filters, nn_cfg.policy_bound, skip, nn_cfg.leaky_slope)
+    try:
+        pol.load_state_dict(sd)
+    except RuntimeError as e:
+        raise CheckpointError(f"{rd.checkpoint_path}: policy does not match config.toml ({e})") from None
+    pol.eval().requires_grad_(False)
+    info = {"n_history": k, "filters": nn_cfg.filters, "grid": list(mask.shape), "channels": 2 * k + 1,
+            "episode": ck.get("episode")}
+    return pol, info
+
+
+def export_onnx(run_dir: str | Path, out: str | Path | None = None, opset: int = 17) -> tuple[Path, dict]:
+    """Write the policy as ONNX: input ``state`` (batch, 2k+1, H, W) -> output ``action`` (batch, H, W)."""
+    pol, info = policy_from_run(run_dir)
+    out = Path(out) if out is not None else Path(run_dir) / "policy.onnx"
+    h, w = info["grid"]
+    example = torch.zeros((1, info["channels"], h, w))
+    kwargs = dict(input_names=["state"], output_names=["action"], opset_version=opset,
+                  dynamic_axes={"state": {0: "batch"}, "action": {0: "batch"}})
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DeprecationWarning)  # the TorchScript exporter needs no onnxscript
+        try:
+            torch.onnx.export(pol, (example,), str(out), dynamo=False, **kwargs)
+        except TypeError:  # torch without the dynamo switch
+            torch.onnx.export(pol, (example,), str(out), **kwargs)
+    info["path"] = str(out)
+    return out, info

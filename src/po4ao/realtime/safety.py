@@ -1,0 +1,140 @@
+"""Safety at swap time and while the loop runs.
+
+* :func:`check_weights` rejects a new weight set with NaN/Inf or with a parameter norm
+  above ``max_norm_factor`` x the current one;
+* :class:`DivergenceGuard` watches ‖o‖² and trips when it exceeds ``factor`` x the
+  integrator's level for ``frames`` consecutive frames; :class:`GuardedController`
+  then hands control to the integrator until the guard is re-armed (the next accepted
+  weight swap, i.e. after retraining).
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+
+__all__ = ["check_weights", "DivergenceGuard", "GuardedController"]
+
+
+def check_weights(new: torch.Tensor, current: torch.Tensor | None, param_mask: torch.Tensor | None = None,
+                  max_norm_factor: float = 10.0) -> str | None:
+    """Why the flat weight vector ``new`` must be rejected, or None if it is acceptable."""
+    if not bool(torch.isfinite(new).all()):
+        n_bad = int((~torch.isfinite(new)).sum())
+        return f"non-finite weights ({n_bad} NaN/Inf entries)"
+    if current is not None and max_norm_factor > 0:
+        sel_new = new[param_mask] if param_mask is not None else new
+        sel_cur = current[param_mask] if param_mask is not None else current
+        n_new, n_cur = float(sel_new.double().norm()), float(sel_cur.double().norm())
+        if n_new > max_norm_factor * max(n_cur, 1e-6):
+            return f"parameter norm {n_new:.4g} > {max_norm_factor:g} x current {n_cur:.4g}"
+    return None
+
+
+class DivergenceGuard:
+    """Trips when ‖o_t‖² > ``factor`` x ``reference`` for ``frames`` consecutive frames.
+
+    Use :meth:`frame_hook` as (part of) the loop's ``frame_hook``.  On the CPU the test
+    is a Python scalar comparison per frame; on other devices it stays on the device
+    (no host synchronisation) and the controller blends actions with ``torch.where``.
+
+    Attributes
+    ----------
+    tripped : bool
+        The fallback is active (CPU; see :meth:`is_tripped` for any device).
+    trips : list of int
+        Loop frame counts at which the guard tripped.
+    """
+
+    def __init__(self, reference: float, factor: float = 10.0, frames: int = 50, device="cpu"):
+        self.reference = float(reference)
+        self.factor = float(factor)
+        self.frames = int(frames)
+        self.device = torch.device(device)
+        self.on_cpu = self.device.type == "cpu"
+        self.trips: list[int] = []
+        self._run = 0
+        self.tripped = False
+        self._first_over = None
+        if not self.on_cpu:
+            self._run_t = torch.zeros((), dtype=torch.int64, device=self.device)
+            self._tripped_t = torch.zeros((), dtype=torch.bool, device=self.device)
+            self._trip_frame_t = torch.full((), -1, dtype=torch.int64, device=self.device)
+
+    @property
+    def threshold(self) -> float:
+        return self.factor * self.reference
+
+    def set_reference(self, reference: float) -> None:
+        if math.isfinite(reference) and reference > 0:
+            self.reference = float(reference)
+
+    def frame_hook(self, t: int, obs: torch.Tensor) -> None:
+        if self.on_cpu:
+            sq = float(torch.sum(obs * obs))
+            if sq > self.threshold or not math.isfinite(sq):
+                self._run += 1
+                if self._run >= self.frames and not self.tripped:
+                    self.tripped = True
+                    self.trips.append(t)
+            else:
+                self._run = 0
+        else:
+            sq = torch.sum(obs * obs)
+            over = (sq > self.threshold) | ~torch.isfinite(sq)
+            self._run_t.add_(1).mul_(over)
+            newly = (self._run_t >= self.frames) & ~self._tripped_t
+            self._trip_frame_t.copy_(torch.where(newly, torch.full_like(self._trip_frame_t, t), self._trip_frame_t))
+            self._tripped_t |= self._run_t >= self.frames
+
+    def sync(self) -> None:
+        """Bring device-side state to the host (call between episodes)."""
+        if not self.on_cpu:
+            tf = int(self._trip_frame_t)
+            if tf >= 0 and (not self.trips or self.trips[-1] != tf):
+                self.trips.append(tf)
+            self.tripped = bool(self._tripped_t)
+
+    def rearm(self) -> None:
+        """Give control back to the policy (after an accepted swap)."""
+        self.tripped = False
+        self._run = 0
+        if not self.on_cpu:
+            self._run_t.zero_()
+            self._tripped_t.zero_()
+            self._trip_frame_t.fill_(-1)
+
+    def state_dict(self) -> dict:
+        self.sync()
+        return {"reference": self.reference, "tripped": self.tripped, "trips": list(self.trips)}
+
+    def load_state_dict(self, d: dict) -> None:
+        self.reference = float(d["reference"])
+        self.trips = list(d.get("trips", []))
+        self.rearm()
+        if d.get("tripped"):
+            self.tripped = True
+            if not self.on_cpu:
+                self._tripped_t.fill_(True)
+
+
+class GuardedController:
+    """The policy while the guard is armed, the fallback (integrator) once it tripped."""
+
+    def __init__(self, policy, fallback, guard: DivergenceGuard):
+        self.policy = policy
+        self.fallback = fallback
+        self.guard = guard
+
+    @property
+    def version(self) -> int:
+        return self.policy.version
+
+    def act(self, history) -> torch.Tensor:
+        g = self.guard
+        if g.on_cpu:
+            return self.fallback.act(history) if g.tripped else self.policy.act(history)
+        a_pol = self.policy.act(history)
+        a_int = self.fallback.act(history)
+        return torch.where(g._tripped_t, a_int, a_pol)

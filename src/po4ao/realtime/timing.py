@@ -1,0 +1,135 @@
+"""Per-frame latency recording and real-time pacing of the simulated loop."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import torch
+
+__all__ = ["LatencyRecorder", "Pacer", "chain_hooks", "latency_stats"]
+
+# columns of LatencyRecorder.ns
+AVAIL, START, INFER, CMD, STATE, SAVE = range(6)
+
+
+class LatencyRecorder:
+    """Timestamps (``perf_counter_ns``) of the stages of every frame, preallocated.
+
+    Passed as ``ControlLoop.run(..., latency=rec)``; the loop then stamps, per frame:
+    measurement available (``plant.step`` returned), start of inference, action ready,
+    command written to host memory (``host_command`` copy), state updated (history push),
+    data saved (recorder).  On CUDA the loop synchronises at each stamp so that the
+    component times are real (end to end needs no extra synchronisation: the copy of
+    the command to host memory waits for it).
+
+    Derived per frame (µs): ``state`` = history push, ``inference`` = policy forward,
+    ``save`` = replay append, ``end_to_end`` = measurement available -> command written
+    (state + save + metrics + hooks + inference + command update + host copy).
+    """
+
+    def __init__(self, capacity: int, command_shape=None):
+        self.capacity = int(capacity)
+        self.ns = np.zeros((self.capacity, 6), dtype=np.int64)
+        self.e2e_valid = np.zeros(self.capacity, dtype=bool)
+        self.n = 0
+        self.host_command = torch.zeros(command_shape) if command_shape is not None else None
+
+    def clear(self) -> None:
+        self.n = 0
+        self.e2e_valid[:] = False
+
+    def host_buffer(self, like: torch.Tensor) -> torch.Tensor:
+        if self.host_command is None or self.host_command.shape != like.shape:
+            pin = like.device.type == "cuda"
+            self.host_command = torch.zeros(like.shape, dtype=like.dtype, pin_memory=pin)
+        return self.host_command
+
+    def stats(self) -> dict:
+        return latency_stats(self)
+
+
+def _pct(x: np.ndarray) -> dict:
+    if x.size == 0:
+        return {"p50_us": None, "p99_us": None, "p999_us": None, "max_us": None, "jitter_us": None, "mean_us": None}
+    return {"p50_us": float(np.percentile(x, 50)), "p99_us": float(np.percentile(x, 99)),
+            "p999_us": float(np.percentile(x, 99.9)), "max_us": float(x.max()),
+            "jitter_us": float(x.std()), "mean_us": float(x.mean())}
+
+
+def latency_stats(rec: LatencyRecorder, skip: int = 0) -> dict:
+    """p50/p99/p99.9/max/std of the end-to-end latency; mean and p50 of each component (µs)."""
+    n = rec.n
+    ns = rec.ns[skip:n].astype(np.float64)
+    valid = rec.e2e_valid[skip:n]
+    # end to end of frame i: command written in frame i - measurement available from frame i-1
+    avail_prev = np.empty(len(ns))
+    if len(ns):
+        avail_prev[1:] = ns[:-1, AVAIL]
+        avail_prev[0] = np.nan
+    e2e = (ns[:, CMD] - avail_prev)[valid] / 1e3
+    out = {"frames": int(len(ns)), "e2e_frames": int(valid.sum()), **_pct(e2e)}
+    for name, a, b in (("inference", START, INFER), ("command", INFER, CMD), ("state", AVAIL, STATE),
+                       ("save", STATE, SAVE)):
+        d = (ns[:, b] - ns[:, a]) / 1e3
+        out[f"{name}_us"] = float(d.mean()) if len(d) else None
+        out[f"{name}_p50_us"] = float(np.median(d)) if len(d) else None
+        out[f"{name}_p99_us"] = float(np.percentile(d, 99)) if len(d) else None
+    return out
+
+
+class Pacer:
+    """Holds the loop to ``hz`` frames per second (sleep, then a short spin).
+
+    :meth:`start` (re)starts the schedule (each episode: the boundary pause is not
+    counted); :meth:`frame_hook` waits for the next frame's deadline.  A frame that
+    ends after its deadline counts in ``late_frames``; after a long stall the schedule
+    restarts from now instead of racing to catch up.
+    """
+
+    def __init__(self, hz: float, spin_s: float = 2e-4):
+        if hz <= 0:
+            raise ValueError(f"hz must be > 0, got {hz}")
+        self.hz = float(hz)
+        self.period = 1.0 / self.hz
+        self.spin_s = float(spin_s)
+        self.late_frames = 0
+        self.frames = 0
+        self._next = None
+
+    def start(self) -> None:
+        self._next = time.perf_counter() + self.period
+        self.late_frames = 0
+        self.frames = 0
+
+    def frame_hook(self, t: int, obs) -> None:
+        if self._next is None:
+            self.start()
+        now = time.perf_counter()
+        self.frames += 1
+        if now > self._next:
+            self.late_frames += 1
+            if now > self._next + self.period:
+                self._next = now  # stall: do not burst to catch up
+        else:
+            rest = self._next - now
+            if rest > self.spin_s:
+                time.sleep(rest - self.spin_s)
+            while time.perf_counter() < self._next:
+                pass
+        self._next += self.period
+
+
+def chain_hooks(*hooks):
+    """One ``frame_hook(t, obs)`` calling every non-None hook in order (None if there is none)."""
+    hs = [h for h in hooks if h is not None]
+    if not hs:
+        return None
+    if len(hs) == 1:
+        return hs[0]
+
+    def hook(t, obs):
+        for h in hs:
+            h(t, obs)
+
+    return hook

@@ -1,0 +1,344 @@
+"""Real-time PO4AO: parallel training, hot swaps, safety, latency, ONNX, SIGINT."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+
+import numpy as np
+import pytest
+import torch
+
+from po4ao.backends import make_plant
+from po4ao.control.integrator import IntegratorController
+from po4ao.learning.config import get_preset
+from po4ao.learning.job import RunConfig, RunSpec, run_job
+from po4ao.learning.models import Policy
+from po4ao.loop import ControlLoop
+from po4ao.realtime.agent import RealtimeAgent
+from po4ao.realtime.inference import FastPolicyController
+from po4ao.realtime.safety import DivergenceGuard, GuardedController, check_weights
+from po4ao.realtime.slot import FlatLayout, WeightSlot
+from po4ao.realtime.timing import LatencyRecorder, Pacer, latency_stats
+from po4ao.sim import get_scenario
+
+QUIET = dict(progress=False, log=lambda m: None)
+
+
+def _po(T=60, warmup=2, episodes=4, **kw):
+    over = [f"rl.episodes={episodes}", f"rl.warmup_episodes={warmup}", f"replay.warmup_buffer_episodes={warmup}",
+            f"rl.episode_length={T}", "mdp.n_history=2", "nn.filters=8", "nn.ensemble_size=2",
+            "training.batch_size=8", "training.warmup_dynamics_steps=10", "training.warmup_policy_steps=5",
+            "training.dynamics_steps=3", "training.policy_steps=2", "integrator.scan_frames=100"]
+    over += [f"{k}={v}" for k, v in kw.items()]
+    return get_preset("cpu", over)
+
+
+def _agent(po, log=None, **kw):
+    sc = get_scenario("tiny", ["loop.extra_delay_frames=1"])
+    plant = make_plant(sc, "embedded", batch=1)
+    agent = RealtimeAgent(po, plant, sc.control.n_modes, 0.5, seed=0, log=log or (lambda m: None), **kw)
+    agent.reset()
+    return agent
+
+
+# ------------------------------------------------------------------------------ slot
+def test_slot_reader_never_sees_a_torn_or_incomplete_version():
+    n = 200_000
+    slot = WeightSlot(n)
+    out = torch.empty(n)
+    assert slot.read(out) is None and slot.version == 0
+    stop = threading.Event()
+
+    def writer():
+        v = 0
+        src = torch.empty(n)
+        while not stop.is_set():
+            v += 1
+            src.fill_(float(v))
+            slot.write(src, v)
+
+    th = threading.Thread(target=writer)
+    th.start()
+    seen = []
+    try:
+        t_end = time.monotonic() + 1.0
+        while time.monotonic() < t_end:
+            v = slot.read(out)
+            if v is not None:
+                lo, hi = float(out.min()), float(out.max())
+                assert lo == hi == float(v), (v, lo, hi)  # one complete set, the one announced
+                seen.append(v)
+    finally:
+        stop.set()
+        th.join()
+    assert len(seen) > 5 and seen == sorted(seen)
+    # a writer that dies half-way: the previous complete version stays the readable one
+    good = slot.version
+    with pytest.raises(RuntimeError):
+        slot.write(torch.full((n,), -1.0), good + 1, _fail_midway=True)
+    assert slot.read(out) == good and float(out.min()) == float(out.max()) == float(good)
+    slot.write(torch.full((n,), 7.0), good + 2)  # a new writer recovers the torn buffer
+    assert slot.read(out, newer_than=good) == good + 2 and float(out.max()) == 7.0
+
+
+def test_flat_layout_roundtrip_in_place():
+    mask = torch.ones(8, 8, dtype=torch.bool)
+    a = Policy(mask, 2, torch.eye(64), 8, 0.2, 0.3)
+    b = Policy(mask, 2, torch.eye(64), 8, 0.2, 0.1)
+    lay = FlatLayout(a)
+    ptr = b.conv1.weight.data_ptr()
+    lay.copy_into(b, lay.flatten(a))
+    assert b.conv1.weight.data_ptr() == ptr  # in place: traced / captured graphs stay valid
+    for (n1, t1), (n2, t2) in zip(a.state_dict().items(), b.state_dict().items()):
+        assert torch.equal(t1, t2), n1
+    assert lay.param_mask.sum() == sum(p.numel() for p in a.parameters())
+
+
+def test_weight_checks_reject_nan_inf_and_exploding_norm():
+    cur = torch.randn(100)
+    pm = torch.ones(100, dtype=torch.bool)
+    assert check_weights(cur * 1.5, cur, pm, 10.0) is None
+    bad = cur.clone()
+    bad[3] = float("nan")
+    assert "non-finite" in check_weights(bad, cur, pm, 10.0)
+    bad[3] = float("inf")
+    assert "non-finite" in check_weights(bad, cur, pm, 10.0)
+    assert "norm" in check_weights(cur * 50, cur, pm, 10.0)
+    assert check_weights(cur * 50, cur, pm, 0.0) is None  # factor 0 disables the norm check
+
+
+# ----------------------------------------------------------------- parallel agent
+def test_frames_keep_flowing_while_the_trainer_is_slow():
+    """A round takes >= 2.5 s (sleep hook); five 60-frame episodes run at full rate meanwhile."""
+    po = _po(episodes=5, **{"realtime.mode": '"thread"', "realtime.step_sleep_s": 0.5})
+    agent = _agent(po)
+    rows = agent.run()
+    warm, pol = rows[:2], rows[2:]
+    assert [r["phase"] for r in pol] == ["po4ao"] * 5
+    fps_warm = min(r["control_fps"] for r in warm)
+    assert all(r["control_fps"] > 0.3 * fps_warm for r in pol), [(r["control_fps"], fps_warm) for r in rows]
+    assert sum(r["episode_s"] for r in pol) < 2.5  # less than one training round: nobody waited for it
+    assert all(r["train_fit"] in (None, False) for r in pol)
+    assert all(r["trainer_alive"] for r in pol)
+
+
+def test_swaps_happen_only_at_episode_boundaries():
+    po = _po(episodes=6, **{"realtime.mode": '"thread"', "realtime.hz": 600.0})
+    agent = _agent(po)
+    versions = []
+    agent.extra_hook = lambda t, o: versions.append((agent.episode, agent.controller.version))
+    rows = agent.run()
+    per_ep = {}
+    for e, v in versions:
+        per_ep.setdefault(e, set()).add(v)
+    assert all(len(vs) == 1 for vs in per_ep.values()), per_ep  # never mid-episode
+    po_eps = [r["episode"] for r in rows if r["phase"] == "po4ao"]
+    seq = [next(iter(per_ep[e])) for e in po_eps]
+    assert seq == sorted(seq) and seq[-1] > seq[0], seq  # new versions were taken, in order
+    swapped = [r for r in rows if "swapped_to" in r]
+    assert swapped and all(r["swapped_to"] == r["policy_version"] for r in swapped if r["phase"] == "po4ao")
+    assert any(r["train_fit"] for r in rows if r["phase"] == "po4ao")
+    assert all(r["pacing_hz"] == 600.0 and "late_frames" in r for r in rows)
+
+
+def test_nan_weights_are_rejected_and_control_continues():
+    po = _po(episodes=3, **{"realtime.mode": '"thread"'})
+    logs = []
+    agent = _agent(po, log=logs.append)
+    agent.worker_faults = {"nan_round": 1}
+    for _ in range(3):  # warm-up + first policy episode: the worker trains round 1 on it
+        agent.step_episode()
+    v0 = agent.controller.version
+    rows = []
+    for _ in range(2):
+        deadline = time.monotonic() + 20
+        while agent.worker is not None and agent.worker.rounds < 1 and time.monotonic() < deadline:
+            time.sleep(0.02)
+        rows.append(agent.step_episode())
+    agent._finish_worker()
+    rejected = [r for r in rows if "swap_rejected" in r]
+    assert rejected and "non-finite" in rejected[0]["swap_rejected"][0]
+    assert rejected[0]["policy_version"] == v0
+    assert all(np.isfinite(r["mean_obs_sq"]) for r in rows)
+    assert torch.isfinite(agent.controller.flat).all()
+    assert any("rejected policy version" in m for m in logs)
+
+
+def test_trainer_crash_in_a_thread_is_logged_and_respawned():
+    po = _po(episodes=5, **{"realtime.mode": '"thread"', "realtime.hz": 400.0})
+    logs = []
+    agent = _agent(po, log=logs.append)
+    agent.worker_faults = {"crash_round": 1}
+    rows = agent.run()
+    fail = [r for r in rows if "trainer_failure" in r]
+    assert fail and "injected trainer failure" in fail[0]["trainer_failure"]
+    assert rows[-1]["trainer_respawns"] == 1 and rows[-1]["trainer_failures"] == 1
+    assert len(rows) == 7 and all(np.isfinite(r["mean_obs_sq"]) for r in rows)
+    assert any("training worker died" in m for m in logs)
+
+
+def test_killed_trainer_process_leaves_control_running():
+    """SIGKILL the worker process mid-round: episodes go on, the failure is recorded, a new worker starts."""
+    po = _po(episodes=8, **{"realtime.mode": '"process"', "realtime.step_sleep_s": 0.2})
+    agent = _agent(po)
+    rows = [agent.step_episode() for _ in range(3)]  # warm-up + 1 policy episode: worker spawned, notified
+    w = agent.worker
+    deadline = time.monotonic() + 30
+    while not w.busy and time.monotonic() < deadline:  # wait until it is in the middle of a round
+        time.sleep(0.05)
+    assert w.busy
+    w.kill()
+    time.sleep(0.3)
+    for _ in range(4):
+        rows.append(agent.step_episode())
+    agent._finish_worker()
+    fail = [r for r in rows if "trainer_failure" in r]
+    assert fail, rows
+    assert rows[-1]["trainer_failures"] == 1 and rows[-1]["trainer_respawns"] == 1
+    assert all(np.isfinite(r["mean_obs_sq"]) for r in rows)
+    assert len(rows) == 7
+
+
+# ------------------------------------------------------------------------- guard
+def test_divergence_guard_catches_an_unstable_policy():
+    sc = get_scenario("tiny", ["loop.extra_delay_frames=1"])
+    plant = make_plant(sc, "embedded", batch=1)
+    grid = plant.grid
+    loop = ControlLoop(plant, k=2)
+    loop.reset(0)
+    ref = loop.run(IntegratorController(0.5), 300).obs_sq[100:, 0].mean().item()
+    bad = Policy(grid.mask, 2, grid.projector(sc.control.n_modes), 8, 0.2, skip_gain=-1.5)  # positive feedback
+    pol = FastPolicyController(bad)
+    guard = DivergenceGuard(ref, factor=10.0, frames=20)
+    ctrl = GuardedController(pol, IntegratorController(0.5), guard)
+    t0 = loop.t
+    res = loop.run(ctrl, 400, frame_hook=guard.frame_hook)
+    assert guard.tripped and len(guard.trips) == 1
+    over = (res.obs_sq[:, 0] > guard.threshold).numpy()
+    run = 0
+    first_trip = None
+    for i, o in enumerate(over):  # where 20 consecutive frames over the threshold end
+        run = run + 1 if o else 0
+        if run >= 20:
+            first_trip = t0 + i + 1
+            break
+    assert guard.trips[0] == first_trip  # caught exactly after `frames` frames over the threshold
+    assert first_trip - t0 < 150  # the unstable policy was caught early
+    assert res.obs_sq[-100:, 0].mean() < guard.threshold  # the integrator brought it back
+    guard.rearm()
+    assert not guard.tripped
+
+
+# ------------------------------------------------------------------- latency, pacing
+def test_latency_recorder_and_pacer():
+    sc = get_scenario("tiny")
+    plant = make_plant(sc, "embedded", batch=1)
+    loop = ControlLoop(plant, k=2)
+    loop.reset(0)
+    rec = LatencyRecorder(500)
+    pacer = Pacer(1000.0)
+    pacer.start()
+    t0 = time.perf_counter()
+    loop.run(IntegratorController(0.5), 200, frame_hook=pacer.frame_hook, latency=rec)
+    wall = time.perf_counter() - t0
+    st = latency_stats(rec)
+    assert st["frames"] == 200 and st["e2e_frames"] == 199
+    for k in ("p50_us", "p99_us", "p999_us", "max_us", "jitter_us", "inference_us", "state_us", "save_us"):
+        assert st[k] is not None and st[k] >= 0, k
+    assert st["p50_us"] <= st["p99_us"] <= st["p999_us"] <= st["max_us"]
+    assert wall >= 0.19  # 200 frames at 1 kHz
+
+
+def test_bench_latency_cli_json():
+    p = subprocess.run([sys.executable, "-m", "po4ao.cli", "bench", "latency", "--frames", "300", "--history", "4",
+                        "--train-steps", "0", "--json"], capture_output=True, text=True, timeout=120)
+    assert p.returncode == 0, p.stderr
+    out = json.loads(p.stdout.strip().splitlines()[-1])
+    assert [r["history"] for r in out["rows"]] == [None, 4]
+    for r in out["rows"]:
+        for k in ("p50_us", "p99_us", "p999_us", "jitter_us", "inference_us", "state_us", "save_us",
+                  "train_s_per_episode"):
+            assert k in r
+    assert out["grid"] == [24, 24] and out["filters"] == 64
+
+
+# --------------------------------------------------------------------- job, ONNX
+def _run_cfg(**kw):
+    return RunConfig(run=RunSpec(scenario="tiny", seed=0, checkpoint_every=1), po4ao=_po(**kw),
+                     scenario=get_scenario("tiny", ["loop.extra_delay_frames=1"]))
+
+
+def test_sync_realtime_job_reports_fit_and_onnx_parity(tmp_path):
+    import onnxruntime as ort
+
+    from po4ao.realtime.export import export_onnx, policy_from_run
+
+    run = tmp_path / "r"
+    s = run_job(_run_cfg(episodes=2, **{"realtime.hz": 3000.0, "realtime.latency": "true"}), run, **QUIET)
+    rows = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
+    assert s["po4ao_episodes"] == 2
+    po_rows = [r for r in rows if r["phase"] == "po4ao"]
+    assert all(isinstance(r["train_fit"], bool) and r["episode_period_s"] == pytest.approx(60 / 3000) for r in po_rows)
+    assert all(r["latency_p99_us"] > 0 for r in rows)
+    path, info = export_onnx(run)
+    pol, _ = policy_from_run(run)
+    sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    x = torch.randn(4, info["channels"], *info["grid"]) * 0.05 * pol.mask
+    ref = pol(x).detach().numpy()
+    got = sess.run(None, {"state": x.numpy()})[0]
+    assert np.abs(got - ref).max() <= 1e-5
+    assert np.abs(ref).max() > 0
+
+
+@pytest.mark.slow
+def test_sigint_leaves_a_resumable_run_directory(tmp_path):
+    """~30 s: a spawned worker, Ctrl-C, --resume, export-onnx of the resumed run."""
+    out = tmp_path / "sig"
+    base = [sys.executable, "-m", "po4ao.cli", "run"]
+    cmd = base + ["--scenario", "tiny", "--quick", "--extra-delay", "1", "--parallel", "process",
+                  "--episodes", "500", "--checkpoint-every", "50",
+                  "--set", "rl.warmup_episodes=1", "--set", "replay.warmup_buffer_episodes=1",
+                  "--set", "rl.episode_length=40", "--set", "training.warmup_dynamics_steps=5",
+                  "--set", "training.warmup_policy_steps=2", "--set", "training.dynamics_steps=2",
+                  "--set", "training.policy_steps=1", "--set", "integrator.scan_frames=60", "--out", str(out)]
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    metrics = out / "metrics.jsonl"
+    deadline = time.monotonic() + 120
+    try:
+        while time.monotonic() < deadline:
+            if metrics.exists() and len(metrics.read_text().splitlines()) >= 4:
+                break
+            if p.poll() is not None:
+                break
+            time.sleep(0.1)
+        assert p.poll() is None, p.communicate()[1]
+        p.send_signal(signal.SIGINT)
+        _, err = p.communicate(timeout=60)
+    finally:
+        if p.poll() is None:
+            p.kill()
+    assert p.returncode == 130, err
+    assert "resume with" in err
+    rows = [json.loads(x) for x in metrics.read_text().splitlines()]
+    ck = torch.load(out / "checkpoint.pt", weights_only=False)
+    assert ck["episode"] == len(rows) and len(rows) < 501
+    assert "realtime" in ck
+    n = len(rows) + 2 - 1  # two more PO4AO episodes
+    r = subprocess.run(base + ["--resume", str(out), "--episodes", str(n), "--json"], capture_output=True, text=True,
+                       timeout=120, env=env)
+    assert r.returncode == 0, r.stderr
+    rows2 = [json.loads(x) for x in metrics.read_text().splitlines()]
+    assert len(rows2) == len(rows) + 2 and [x["episode"] for x in rows2] == list(range(len(rows2)))
+    s = json.loads(r.stdout.strip().splitlines()[-1])
+    assert s["episodes"] == len(rows2)
+    e = subprocess.run(base[:3] + ["export-onnx", str(out), "--out", str(tmp_path / "p.onnx")], capture_output=True,
+                       text=True, timeout=120)
+    assert e.returncode == 0, e.stderr
+    assert (tmp_path / "p.onnx").stat().st_size > 0
