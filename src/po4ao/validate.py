@@ -2,7 +2,8 @@
 
 For matched cases (total delay 1/2/3 frames, bright and faint flux, misregistration
 0 and 0.2 pitch, wind x0.5 and x1) both backends run the best-gain leaky integrator
-(a gain scan on each backend, then a longer closed loop with the best gain) and the
+(a gain scan on each backend that minimises the true residual RMS, then a longer
+closed loop with the best gain, another seed) and the
 residual RMS (nm, piston-removed OPD over the pupil) of each is reported with the
 ratio OOPAO / embedded.  The cases vary one parameter at a time around the scenario's
 baseline (delay 1, bright, centred DM, wind x1).
@@ -19,7 +20,7 @@ from __future__ import annotations
 import sys
 import time
 
-__all__ = ["CASES", "REDUCED_CASES", "VALIDATION_GAINS", "tuned_integrator", "validate_sim", "add_parser"]
+__all__ = ["CASES", "REDUCED_CASES", "VALIDATION_GAINS", "scan_gains", "tuned_integrator", "validate_sim", "add_parser"]
 
 CASES = (
     ("baseline", []),
@@ -38,34 +39,66 @@ VALIDATION_GAINS = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.8, 1.0, 1.2, 1.5, 1.8)
 """Coarse gain grid of the scans (refined by ±0.05 around the best), the same on both backends."""
 
 
+def scan_gains(make, gains, frames: int, seed: int, leak: float, batched: bool) -> dict[float, float]:
+    """Residual RMS (nm, after settling) of the integrator for each gain, same seed.
+
+    The *true* residual (the plant's ``residual_rms_nm``) is the criterion, not the
+    measured ‖o‖²: a diverged loop saturates a diffractive Shack-Hartmann (spots leave
+    the subaperture field) and then reports small slopes.
+    """
+    import torch
+
+    from .control.integrator import IntegratorController
+    from .loop import run_loop, settle_frames
+
+    def rms(res):
+        s = settle_frames(res.frames)
+        v = res.residual_rms_nm[s:].double().pow(2).mean(0).sqrt()
+        return torch.where(torch.isfinite(v), v, torch.full_like(v, float("inf"))).tolist()
+
+    gains = [float(g) for g in gains]
+    if batched:
+        res = run_loop(make(len(gains)), IntegratorController(torch.tensor(gains)), frames, seed=seed, leak=leak)
+        return dict(zip(gains, rms(res)))
+    plant = make(1)
+    return {g: rms(run_loop(plant, IntegratorController(g), frames, seed=seed, leak=leak))[0] for g in gains}
+
+
 def tuned_integrator(scenario, backend: str, frames: int, scan_frames: int, seed: int = 0,
                      gains=VALIDATION_GAINS) -> dict:
-    """Gain scan on ``backend`` then a ``frames``-frame closed loop with the best gain.
+    """Gain scan on ``backend`` (grid, then ±0.05 around the best) and a ``frames``-frame run with the best gain.
 
     OOPAO plants are built once and reused for every gain (each run starts with ``reset``).
     """
     from .backends import make_plant
-    from .control.integrator import IntegratorController, gain_scan
+    from .control.integrator import IntegratorController
     from .loop import run_loop
 
     cache = {}
+    batched = backend == "embedded"
 
     def make(b):
-        if backend == "embedded":
+        if batched:
             return make_plant(scenario, backend, batch=b, identical_batch=True)
         if "p" not in cache:
             cache["p"] = make_plant(scenario, backend, batch=1)
         return cache["p"]
 
     t0 = time.perf_counter()
-    scan = gain_scan(make, gains=gains, frames=scan_frames, seed=seed, leak=scenario.control.leak)
-    plant = make(1) if backend != "embedded" else make_plant(scenario, backend, batch=1)
-    res = run_loop(plant, IntegratorController(scan.best_gain), frames, seed=seed + 1, leak=scenario.control.leak)
+    leak = scenario.control.leak
+    tried = scan_gains(make, gains, scan_frames, seed, leak, batched)
+    best = min(tried, key=tried.get)
+    extra = [g for g in (round(best - 0.05, 3), round(best + 0.05, 3)) if g > 0 and g not in tried]
+    if extra:
+        tried.update(scan_gains(make, extra, scan_frames, seed, leak, batched))
+    best = min(tried, key=tried.get)
+    plant = make(1) if not batched else make_plant(scenario, backend, batch=1)
+    res = run_loop(plant, IntegratorController(best), frames, seed=seed + 1, leak=leak)
     s = res.summary()
     return {
-        "gain": scan.best_gain, "residual_rms_nm": s["residual_rms_nm"], "open_loop_rms_nm": s["open_loop_rms_nm"],
+        "gain": best, "residual_rms_nm": s["residual_rms_nm"], "open_loop_rms_nm": s["open_loop_rms_nm"],
         "strehl": s["strehl"], "residual_var": s["residual_var"], "frames_per_s": frames / res.wall_s,
-        "wall_s": time.perf_counter() - t0,
+        "scan": {str(g): tried[g] for g in sorted(tried)}, "wall_s": time.perf_counter() - t0,
     }
 
 
