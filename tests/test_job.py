@@ -115,7 +115,7 @@ def test_cli_run_smoke(tmp_path):
               "frames_to_90pct", "wall_s"):
         assert k in s
     text = (out / "config.toml").read_text()
-    assert "n_history = 8" in text and "extra_delay_frames = 1" in text
+    assert "n_history = 16" in text and "extra_delay_frames = 1" in text
     bad = subprocess.run(cmd[:4] + ["--set", "mdp.horizon=0", "--out", str(tmp_path / "bad")],
                          capture_output=True, text=True, timeout=120)
     assert bad.returncode != 0 and "mdp.horizon" in bad.stderr

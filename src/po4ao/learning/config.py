@@ -8,12 +8,14 @@ Presets (:data:`PRESETS`):
     H = 4, 20/20-episode buffers, 20% warm-up sampling; 64 filters per layer.  Sized
     for a GPU.
 ``cpu``
-    Scaled so that the main job on ``ghost-like`` finishes in ~10 minutes on 2 CPU
-    cores.  What changes and why: k = 8 history frames and 32 filters (the first two
-    layers' cost scales with k x filters and filters²: ~20x fewer FLOPs per sample);
-    an ensemble of 3 instead of 5; 10 warm-up episodes instead of 20 (half the
-    warm-up data still covers the noisy-integrator regime); 30 episodes of 500 frames
-    after warm-up.  Every other Table 1 value is kept.
+    Scaled so that the main job on ``ghost-like`` finishes within ~10 minutes on 2 CPU
+    cores.  What changes and why: k = 16 history frames and 16 filters (the cost of
+    a step scales with (2k+2) x filters + filters²: ~8x fewer FLOPs per sample than
+    k = 32 / 64 filters; on ghost-like 32 filters learned no better than 16, while
+    k = 16 beat k = 8); an ensemble of 3 instead of 5 and minibatches of 16 instead of
+    32 (half the cost per step, more steps per second of wall time); 10 warm-up
+    episodes instead of 20 (the noisy-integrator regime is still covered); 50
+    episodes of 500 frames after the warm-up.  Every other Table 1 value is kept.
 ``quick``
     The ``cpu`` preset with a smaller budget (``--quick``): 4 warm-up and 12 PO4AO
     episodes of 300 frames, fewer gradient steps; a smoke-level run in a few minutes.
@@ -76,8 +78,8 @@ class TrainingConfig:
     """Minibatch size B (windows per gradient step; per ensemble member for the dynamics)."""
     lr_dynamics: float = 1e-3
     """Adam learning rate of the dynamics ensemble."""
-    lr_policy: float = 1e-3
-    """Adam learning rate of the policy."""
+    lr_policy: float = 5e-4
+    """Adam learning rate of the policy (on ghost-like, 1e-3 gave occasional divergent episodes)."""
     grad_clip: float = 1.0
     """Global gradient-norm clip (0 disables)."""
 
@@ -150,8 +152,9 @@ class NNConfig:
     """Members M of the dynamics ensemble (one grouped convolution, not a loop)."""
     leaky_slope: float = 0.01
     """Negative slope of the LeakyReLU activations."""
-    policy_bound: float = 0.2
-    """Bound on the policy output before the modal filter (normalised DM units per frame)."""
+    policy_bound: float = 0.1
+    """Bound on the policy output before the modal filter (normalised DM units per frame;
+    ~5x the typical integrator action on ghost-like, limiting the damage of a bad update)."""
     policy_skip: bool = True
     """Add a learnable skip a += g o_t initialised to the integrator gain, so the untrained
     policy is the tuned integrator (set false for the paper's plain CNN)."""
@@ -261,12 +264,13 @@ def _paper() -> PO4AOConfig:
 
 def _cpu() -> PO4AOConfig:
     c = PO4AOConfig(preset="cpu")
-    c.mdp.n_history = 8
-    c.nn.filters = 32
+    c.mdp.n_history = 16
+    c.nn.filters = 16
     c.nn.ensemble_size = 3
+    c.training.batch_size = 16
     c.rl.warmup_episodes = 10
     c.replay.warmup_buffer_episodes = 10
-    c.rl.episodes = 30
+    c.rl.episodes = 50
     return c
 
 
