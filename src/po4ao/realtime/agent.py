@@ -202,7 +202,7 @@ class RealtimeAgent(PO4AOAgent):
         if res.residual_rms_nm is not None:
             row["residual_rms_nm"] = float(res.residual_rms_nm[:, 0].double().pow(2).mean().sqrt())
             row["strehl"] = float(res.strehl[:, 0].double().mean())
-        lr = self._last_round
+        lr, self._last_round = self._last_round, None  # only a round that finished during this episode
         if lr is not None:
             for k in ("dynamics_loss", "policy_loss", "dynamics_s", "policy_s", "train_s", "dynamics_steps",
                       "policy_steps"):

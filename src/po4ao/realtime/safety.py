@@ -85,7 +85,7 @@ class DivergenceGuard:
             over = (sq > self.threshold) | ~torch.isfinite(sq)
             self._run_t.add_(1).mul_(over)
             newly = (self._run_t >= self.frames) & ~self._tripped_t
-            self._trip_frame_t.copy_(torch.where(newly, torch.full_like(self._trip_frame_t, t), self._trip_frame_t))
+            self._trip_frame_t.masked_fill_(newly, t)
             self._tripped_t |= self._run_t >= self.frames
 
     def sync(self) -> None:
