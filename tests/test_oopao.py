@@ -83,3 +83,24 @@ def test_pyramid_contract():
     p = make_plant(get_scenario("tiny", ["wfs.kind=pyramid"]), "oopao")
     assert p.kind == "pyramid"
     check_pipeline(p, n_steps=3)
+
+
+def test_validate_sim_one_case():
+    from po4ao.cli import build_parser
+    from po4ao.validate import validate_sim
+
+    args = build_parser().parse_args(["validate-sim", "--reduced", "--json", "--wfs", "sh"])
+    assert args.reduced and args.func.__name__ == "cmd_validate_sim"
+    out = validate_sim("tiny", reduced=True, frames=150, scan_frames=60, wfs="sh", cases=["baseline"])
+    (c,) = out["cases"]
+    assert c["case"] == "baseline" and c["wfs"] == "shack-hartmann"
+    assert c["ratio"] == pytest.approx(c["oopao"]["residual_rms_nm"] / c["embedded"]["residual_rms_nm"])
+    assert 0.6 < c["ratio"] < 1.6
+
+
+@pytest.mark.slow
+def test_validate_sim_reduced_within_20pct():
+    from po4ao.validate import validate_sim
+
+    out = validate_sim("tiny", reduced=True, wfs="sh")
+    assert out["sh_all_within_20pct"], [(c["case"], c["ratio"]) for c in out["cases"]]
