@@ -62,6 +62,9 @@ def add_scenario_args(p: argparse.ArgumentParser, backend: bool = True) -> None:
     if backend:
         p.add_argument("--backend", default="embedded", choices=["embedded", "oopao"], help="plant backend")
     p.add_argument("--device", default="cpu", help="torch device of the simulator and controller")
+    p.add_argument("--threads", type=int, default=1,
+                   help="torch CPU threads (default 1: the loop's tensors are small, and a thread pool "
+                        "competing with other processes for the cores slows it down by orders of magnitude; 0 = torch default)")
     p.add_argument("--json", action="store_true", help="print a JSON summary as the last stdout line")
 
 
@@ -173,6 +176,10 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    if getattr(args, "threads", 0):
+        import torch
+
+        torch.set_num_threads(args.threads)
     try:
         return int(args.func(args) or 0)
     except ConfigError as e:

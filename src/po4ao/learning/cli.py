@@ -42,6 +42,7 @@ def build_run_config(args) -> RunConfig:
         po = get_preset(preset, po_over)
     if args.episodes is not None:
         po = apply_overrides(po, [f"rl.episodes={args.episodes}"])
+    po = apply_overrides(po, [f"device.threads={args.threads}"])
     if args.device:
         po = apply_overrides(po, [f"device.inference=\"{args.device}\"", f"device.training=\"{args.train_device or args.device}\""])
     po = apply_overrides(po, _realtime_overrides(args))

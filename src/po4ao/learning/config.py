@@ -181,8 +181,10 @@ class DeviceConfig:
     """Torch device of the control loop and policy inference."""
     training: str = "cpu"
     """Torch device of the training."""
-    threads: int = 0
-    """Torch CPU threads (0 = torch default)."""
+    threads: int = 1
+    """Torch CPU threads of the control loop and synchronous training (0 = torch default).
+    1 by default: the tensors are small, and a thread pool competing with any other
+    process for the cores slowed the simulator 45x on the 2-core machine."""
 
     def validate(self, key: str) -> None:
         for f in ("inference", "training"):
