@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import importlib.util
 import io
 import platform
 import time
@@ -50,9 +51,7 @@ def bench_sim(scenario, batch: int = 8, frames: int = 2000, device="cpu", backen
         out["batch"] = batch
         out["total_frames_per_s"] = fps_b * batch
         out["batch_gain"] = out["total_frames_per_s"] / out["frames_per_s"]
-        try:
-            import oopao  # noqa: F401
-        except ImportError:
+        if importlib.util.find_spec("OOPAO") is None:
             out["oopao_frames_per_s"] = None
         else:
             with contextlib.redirect_stdout(io.StringIO()):

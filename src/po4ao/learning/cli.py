@@ -136,5 +136,6 @@ def add_parser(sub, bench) -> None:
     b.add_argument("--steps", type=int, default=5, help="timed steps per measurement (default 5)")
     b.add_argument("--scenario", default="ghost-like")
     b.add_argument("--device", default="cpu")
+    b.add_argument("--threads", type=int, default=1, help="torch CPU threads (default 1; 0 = torch default)")
     b.add_argument("--json", action="store_true")
     b.set_defaults(func=cmd_bench_train)
