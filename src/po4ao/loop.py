@@ -76,6 +76,32 @@ class LoopResult:
         return out
 
 
+class _FrameMetrics:
+    """Preallocated per-frame ‖o‖² and plant metrics of one run (shared by both loop variants)."""
+
+    def __init__(self, frames: int, batch: int, device, plant=None):
+        self.obs_sq = torch.zeros((frames, batch), device=device)
+        self.plant = plant
+        if plant is not None:
+            self.res, self.ol, self.sr = (torch.zeros((frames, batch), device=device) for _ in range(3))
+
+    def record(self, i: int, o: torch.Tensor) -> None:
+        torch.sum(o * o, dim=(1, 2), out=self.obs_sq[i])
+        if self.plant is not None:
+            m = self.plant.metrics()
+            self.res[i] = m["residual_rms_nm"]
+            self.ol[i] = m["open_loop_rms_nm"]
+            self.sr[i] = m["strehl"]
+
+    def result(self, wall: float) -> LoopResult:
+        if not bool(torch.isfinite(self.obs_sq).all()):
+            raise PipelineError("non-finite observation norm in the loop (NaN/Inf from the plant or controller)")
+        res = LoopResult(obs_sq=self.obs_sq.cpu(), wall_s=wall)
+        if self.plant is not None:
+            res.residual_rms_nm, res.open_loop_rms_nm, res.strehl = self.res.cpu(), self.ol.cpu(), self.sr.cpu()
+        return res
+
+
 class ControlLoop:
     """Closed loop around one pipeline: history, command integrator and time.
 
@@ -156,12 +182,7 @@ class ControlLoop:
         if latency is not None:
             return self._run_timed(controller, frames, recorder, progress, metrics, frame_hook, latency)
         b = self.batch
-        obs_sq = torch.zeros((frames, b), device=self.device)
-        use_m = metrics and self._has_metrics
-        if use_m:
-            m_res = torch.zeros((frames, b), device=self.device)
-            m_ol = torch.zeros((frames, b), device=self.device)
-            m_sr = torch.zeros((frames, b), device=self.device)
+        fm = _FrameMetrics(frames, b, self.device, self.plant if metrics and self._has_metrics else None)
         hist, cmd, plant = self.history, self.command, self.plant
         t0 = time.perf_counter()
         with torch.inference_mode():
@@ -177,12 +198,7 @@ class ControlLoop:
                 hist.push_obs(o)
                 if recorder is not None:
                     recorder.append(a, o)
-                torch.sum(o * o, dim=(1, 2), out=obs_sq[i])
-                if use_m:
-                    m = plant.metrics()
-                    m_res[i] = m["residual_rms_nm"]
-                    m_ol[i] = m["open_loop_rms_nm"]
-                    m_sr[i] = m["strehl"]
+                fm.record(i, o)
                 self.t += 1
                 if frame_hook is not None:
                     frame_hook(self.t, o)
@@ -190,23 +206,12 @@ class ControlLoop:
                     progress.update(100)
         if progress is not None and frames % 100:
             progress.update(frames % 100)
-        wall = time.perf_counter() - t0
-        if not bool(torch.isfinite(obs_sq).all()):
-            raise PipelineError("non-finite observation norm in the loop (NaN/Inf from the plant or controller)")
-        res = LoopResult(obs_sq=obs_sq.cpu(), wall_s=wall)
-        if use_m:
-            res.residual_rms_nm, res.open_loop_rms_nm, res.strehl = m_res.cpu(), m_ol.cpu(), m_sr.cpu()
-        return res
+        return fm.result(time.perf_counter() - t0)
 
     def _run_timed(self, controller, frames, recorder, progress, metrics, frame_hook, lat) -> LoopResult:
         """:meth:`run` with per-frame timestamps into ``lat`` (same frame, same order)."""
         b = self.batch
-        obs_sq = torch.zeros((frames, b), device=self.device)
-        use_m = metrics and self._has_metrics
-        if use_m:
-            m_res = torch.zeros((frames, b), device=self.device)
-            m_ol = torch.zeros((frames, b), device=self.device)
-            m_sr = torch.zeros((frames, b), device=self.device)
+        fm = _FrameMetrics(frames, b, self.device, self.plant if metrics and self._has_metrics else None)
         hist, cmd, plant = self.history, self.command, self.plant
         host = lat.host_buffer(cmd.command)
         ns, valid, cap = lat.ns, lat.e2e_valid, lat.capacity
@@ -245,12 +250,7 @@ class ControlLoop:
                     row[0], row[1], row[2], row[3], row[4], row[5] = t_avail, t_start, t_inf, t_cmd, t_state, t_save
                     valid[r] = i > 0
                     lat.n = r + 1
-                torch.sum(o * o, dim=(1, 2), out=obs_sq[i])
-                if use_m:
-                    m = plant.metrics()
-                    m_res[i] = m["residual_rms_nm"]
-                    m_ol[i] = m["open_loop_rms_nm"]
-                    m_sr[i] = m["strehl"]
+                fm.record(i, o)
                 self.t += 1
                 if frame_hook is not None:
                     frame_hook(self.t, o)
@@ -258,13 +258,7 @@ class ControlLoop:
                     progress.update(100)
         if progress is not None and frames % 100:
             progress.update(frames % 100)
-        wall = time.perf_counter() - t0
-        if not bool(torch.isfinite(obs_sq).all()):
-            raise PipelineError("non-finite observation norm in the loop (NaN/Inf from the plant or controller)")
-        res = LoopResult(obs_sq=obs_sq.cpu(), wall_s=wall)
-        if use_m:
-            res.residual_rms_nm, res.open_loop_rms_nm, res.strehl = m_res.cpu(), m_ol.cpu(), m_sr.cpu()
-        return res
+        return fm.result(time.perf_counter() - t0)
 
 
 def run_loop(plant, controller, frames: int, seed: int | None = 0, leak: float = 0.99, k: int = 1,

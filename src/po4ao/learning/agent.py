@@ -168,6 +168,10 @@ class PO4AOAgent:
             row["strehl"] = float(res.strehl[:, 0].double().mean())
         if train is not None:
             row.update({k: v for k, v in train.items()})
+        return self._finish_episode(row, t0)
+
+    def _finish_episode(self, row: dict, t0: float) -> dict:
+        """Add extras and timing, count the episode, append the metrics row."""
         row.update(self.episode_extras(row))
         row["episode_s"] = time.perf_counter() - t0
         self.episode += 1

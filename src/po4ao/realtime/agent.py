@@ -213,12 +213,7 @@ class RealtimeAgent(PO4AOAgent):
         row["trainer_alive"] = self.worker is not None and not self.worker.failed
         row["trainer_failures"] = self.trainer_failures
         row["trainer_respawns"] = self.respawns
-        row.update(self.episode_extras(row))
-        row["episode_s"] = time.perf_counter() - t0
-        self.episode += 1
-        if self.run_dir is not None:
-            self.run_dir.append_metrics(row)
-        return row
+        return self._finish_episode(row, t0)
 
     # ----------------------------------------------------------------- worker
     def _ensure_worker(self) -> None:
