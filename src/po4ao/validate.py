@@ -12,7 +12,8 @@ Shack-Hartmann cases are expected within ±20 %; pyramid cases (OOPAO only; comp
 with the embedded Shack-Hartmann of the same case) should show the same trends, see
 docs/validation.md for why they differ (optical gain, aliasing).
 
-``--reduced`` runs a small case set on the ``tiny`` scenario (CI, about a minute).
+``--reduced`` runs a small case set on the ``tiny`` scenario (CI, under a minute; the
+pyramid there uses 4 pupil pixels per subaperture).
 """
 
 from __future__ import annotations
@@ -129,7 +130,11 @@ def validate_sim(scenario_name: str = "ghost-like", reduced: bool = False, frame
             if name not in embedded_cache:
                 embedded_cache[name] = tuned_integrator(sc, "embedded", frames, scan_frames, seed)
             emb = embedded_cache[name]
-            sc_o = get_scenario(scenario_name, ov + [f"wfs.kind={kind}"])
+            extra = [f"wfs.kind={kind}"]
+            if kind == "pyramid" and reduced:
+                # 2 px per subaperture on tiny's 7-subaperture pupil (14 px) can lose lock at high gain
+                extra.append("wfs.pyramid_px_per_subap=4")
+            sc_o = get_scenario(scenario_name, ov + extra)
             oo = tuned_integrator(sc_o, "oopao", frames, scan_frames, seed)
             ratio = oo["residual_rms_nm"] / emb["residual_rms_nm"]
             row = {
