@@ -90,3 +90,13 @@ def test_oopao_second_stage():
     pytest.importorskip("OOPAO")
     p = make_plant(small(), "oopao")
     check_pipeline(p, n_steps=3)
+
+
+def test_batched_second_stage():
+    p = make_plant(small(), "embedded", batch=3, identical_batch=True)
+    assert p.batch == 3
+    check_pipeline(p, n_steps=3)
+    p.reset(0)
+    p.step(torch.zeros((3,) + p.grid.shape))
+    ol = p.metrics()["open_loop_rms_nm"]
+    assert torch.equal(ol, ol[:1].expand(3))  # the same replayed first-stage residual for every system
