@@ -12,7 +12,7 @@ from .history import History
 
 __all__ = ["IntegratorController", "ModalNoise", "GainScanResult", "gain_scan", "DEFAULT_GAINS"]
 
-DEFAULT_GAINS = tuple(round(g, 2) for g in np.arange(0.1, 1.51, 0.1))
+DEFAULT_GAINS = tuple(round(g, 2) for g in np.arange(0.1, 1.91, 0.1))
 """Coarse grid of the gain scan; refined by ±0.05 around the best value."""
 
 
