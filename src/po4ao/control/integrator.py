@@ -96,21 +96,33 @@ def gain_scan(make_plant, gains=DEFAULT_GAINS, frames: int = 1000, seed: int = 0
         Frames per gain (the first 20%, at most 200, are discarded as settling).
     refine : bool
         Also try ±0.05 around the best coarse gain.
+
+    Notes
+    -----
+    When the plant reports ``metrics()``, a gain whose true residual RMS is not below
+    90% of the open-loop RMS is scored ``inf``: a diverged loop saturates the DM, and a
+    diffractive sensor (OOPAO's Shack-Hartmann at long delays) then *under*-reports the
+    residual, so ‖o‖² alone can pick a diverging gain.
     """
-    from ..loop import run_loop
+    from ..loop import run_loop, settle_frames
+
+    def score(res):
+        v = res.residual_var_per_system()
+        if res.residual_rms_nm is not None:
+            s0 = settle_frames(res.frames)
+            rms = res.residual_rms_nm[s0:].double().pow(2).mean(0).sqrt()
+            ol = res.open_loop_rms_nm[s0:].double().pow(2).mean(0).sqrt()
+            v = torch.where(rms < 0.9 * ol, v, torch.full_like(v, float("inf")))
+        return v.tolist()
 
     def evaluate(gs):
         gs = [float(g) for g in gs]
         plant = make_plant(len(gs))
         if plant.batch == len(gs):
             ctrl = IntegratorController(torch.tensor(gs))
-            res = run_loop(plant, ctrl, frames, seed=seed, leak=leak, progress=progress)
-            return res.residual_var_per_system().tolist()
-        out = []
-        for g in gs:
-            res = run_loop(plant, IntegratorController(g), frames, seed=seed, leak=leak, progress=progress)
-            out.append(float(res.residual_var_per_system()[0]))
-        return out
+            return score(run_loop(plant, ctrl, frames, seed=seed, leak=leak, progress=progress))
+        return [score(run_loop(plant, IntegratorController(g), frames, seed=seed, leak=leak, progress=progress))[0]
+                for g in gs]
 
     tried = dict(zip([float(g) for g in gains], evaluate(gains)))
     if refine:
