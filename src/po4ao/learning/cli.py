@@ -7,7 +7,7 @@ import time
 from pathlib import Path
 
 from ..cli import add_scenario_args, emit_json, scenario_from_args
-from ..config import ConfigError, apply_overrides, load_toml
+from ..config import apply_overrides, load_toml
 from .config import get_preset
 from .job import SCENARIO_SECTIONS, RunConfig, RunSpec, run_job
 
