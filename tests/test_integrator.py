@@ -187,3 +187,31 @@ def test_modal_noise_is_in_the_controlled_modes_with_requested_rms():
     a, b = ModalNoise(g, 10, 2, seed=5), ModalNoise(g, 10, 2, seed=5)
     a.sigma = b.sigma = 0.1
     assert torch.equal(a.sample(), b.sample())
+
+
+class _SaturatingSensor:
+    """Wraps a plant; once the loop has diverged the sensor under-reports (like saturated spots)."""
+
+    def __init__(self, plant):
+        self.p = plant
+        self.grid, self.batch = plant.grid, plant.batch
+
+    def reset(self, seed=0):
+        return self.p.reset(seed)
+
+    def step(self, cmd):
+        o = self.p.step(cmd)
+        m = self.p.metrics()
+        bad = (m["residual_rms_nm"] > m["open_loop_rms_nm"]).view(-1, 1, 1)
+        return torch.where(bad, o * 1e-3, o)
+
+    def metrics(self):
+        return self.p.metrics()
+
+
+def test_gain_scan_rejects_a_diverged_loop_that_the_sensor_under_reports():
+    sc = get_scenario("tiny", ["loop.extra_delay_frames=2"])  # 3 frames: gains above ~0.6 diverge
+    make = lambda b: _SaturatingSensor(AOSystem(sc, batch=b, identical_batch=True))  # noqa: E731
+    r = gain_scan(make, gains=(0.2, 0.3, 1.5, 1.9), frames=400, refine=False)
+    assert r.best_gain in (0.2, 0.3)
+    assert r.residual_var[-1] == float("inf")
