@@ -40,7 +40,8 @@ def test_integrator_tune_gain_and_overrides():
     assert out["total_delay_frames"] == 2
     scan = out["gain_scan"]
     assert len(scan["gains"]) == len(scan["residual_var"]) >= 15
-    best = scan["gains"][scan["residual_var"].index(min(scan["residual_var"]))]
+    var = [float("inf") if v is None else v for v in scan["residual_var"]]  # null: the loop did not close
+    best = scan["gains"][var.index(min(var))]
     assert out["gain"] == pytest.approx(best)
     assert 0.1 < out["gain"] < 1.0  # delay 2: the integrator is unstable above g = 1
 
