@@ -121,8 +121,10 @@ def test_frames_keep_flowing_while_the_trainer_is_slow():
     rows = agent.run()
     warm, pol = rows[:2], rows[2:]
     assert [r["phase"] for r in pol] == ["po4ao"] * 5
-    fps_warm = min(r["control_fps"] for r in warm)
-    assert all(r["control_fps"] > 0.3 * fps_warm for r in pol), [(r["control_fps"], fps_warm) for r in rows]
+    assert len(warm) == 2
+    # The policy loop is slower than the warm-up integrator (it runs a CNN), so the floor is absolute:
+    # a loop that waited for a 0.5 s training step could not exceed 120 frames/s.
+    assert all(r["control_fps"] > 200 for r in pol), [r["control_fps"] for r in rows]
     assert sum(r["episode_s"] for r in pol) < 2.5  # less than one training round: nobody waited for it
     assert all(r["train_fit"] in (None, False) for r in pol)
     assert all(r["trainer_alive"] for r in pol)
