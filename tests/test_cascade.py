@@ -1,4 +1,8 @@
-"""Two-stage cascade: preset, on-disk cache, bit-identical replay, regeneration on change."""
+"""make_plant: two-stage cascade as a disturbance (preset, cache, bit-identical replay), plugin backends."""
+
+import importlib.metadata
+import sys
+import textwrap
 
 import pytest
 import torch
@@ -90,6 +94,9 @@ def test_oopao_second_stage():
     pytest.importorskip("OOPAO")
     p = make_plant(small(), "oopao")
     check_pipeline(p, n_steps=3)
+    d = p.disturbance  # on the OOPAO pupil grid, on the CPU, one system
+    assert isinstance(d, cascade.ReplayDisturbance)
+    assert d.frames.shape[1:] == (p.n_px, p.n_px) and d.frames.device.type == "cpu" and d.batch == 1
 
 
 def test_batched_second_stage():
@@ -100,3 +107,104 @@ def test_batched_second_stage():
     p.step(torch.zeros((3,) + p.grid.shape))
     ol = p.metrics()["open_loop_rms_nm"]
     assert torch.equal(ol, ol[:1].expand(3))  # the same replayed first-stage residual for every system
+
+
+# --------------------------------------------------------------------------- plugins
+PLUGIN = """
+import torch
+
+from po4ao.geometry import ActuatorGrid, circular_actuator_mask
+
+
+class TinyPlant:
+    \"\"\"Minimal pipeline (a DM seen one frame later, o = -v); records the keywords make_plant passed.\"\"\"
+
+    def __init__(self, scenario, batch=1, disturbance=None):  # no device=, no identical_batch=
+        self.kwargs = {"batch": batch, "disturbance": disturbance}
+        self.batch = batch
+        self.disturbance = disturbance
+        self.grid = ActuatorGrid(mask=torch.from_numpy(circular_actuator_mask(scenario.dm.n_act)))
+
+    def reset(self, seed=0):
+        return torch.zeros((self.batch,) + self.grid.shape)
+
+    def step(self, command):
+        return -command.clamp(-1.0, 1.0) * self.grid.mask
+
+
+class GridPlant(TinyPlant):
+    @staticmethod
+    def pupil_px(scenario):
+        return 10
+
+
+def anything(scenario, **kwargs):
+    p = TinyPlant(scenario, batch=kwargs["batch"], disturbance=kwargs["disturbance"])
+    p.kwargs = kwargs
+    return p
+
+
+NOT_CALLABLE = 3
+"""
+
+
+@pytest.fixture
+def plugin(tmp_path, monkeypatch):
+    name = "po4ao_test_plugin_backend"
+    (tmp_path / f"{name}.py").write_text(textwrap.dedent(PLUGIN))
+    monkeypatch.syspath_prepend(str(tmp_path))
+    monkeypatch.delitem(sys.modules, name, raising=False)
+    return name
+
+
+def test_plugin_module_factory_gets_only_the_keywords_it_accepts(plugin):
+    p = make_plant(get_scenario("tiny"), f"{plugin}:TinyPlant", batch=2, device="cpu", identical_batch=True)
+    assert type(p).__name__ == "TinyPlant" and type(p).__module__ == plugin
+    assert p.kwargs == {"batch": 2, "disturbance": None}
+    check_pipeline(p)
+    q = make_plant(get_scenario("tiny"), f"{plugin}:anything", batch=3, device="cpu", identical_batch=True)
+    assert q.kwargs == {"batch": 3, "device": "cpu", "identical_batch": True, "disturbance": None}
+
+
+def test_plugin_receives_the_cascade_disturbance(plugin):
+    sc = small()
+    p = make_plant(sc, f"{plugin}:TinyPlant", batch=2)
+    d = p.disturbance
+    n_px = (sc.dm.n_act - 1) * sc.wfs.px_per_subap  # default grid
+    assert isinstance(d, cascade.ReplayDisturbance) and d.batch == 2
+    assert d.phase(0.0).shape == (2, n_px, n_px)
+    # the same replayed frames as the embedded simulator's
+    emb = make_plant(sc, "embedded")
+    assert torch.equal(d.frames, emb.atmosphere.frames)
+    # a factory may name its own pupil grid
+    g = make_plant(sc, f"{plugin}:GridPlant")
+    assert g.disturbance.frames.shape[1:] == (10, 10)
+
+
+def test_plugin_entry_point(plugin, monkeypatch):
+    ep = importlib.metadata.EntryPoint(name="tinyplug", value=f"{plugin}:TinyPlant", group="po4ao.backends")
+    real = importlib.metadata.entry_points
+
+    def fake(**kw):
+        return [ep] if kw.get("group") == "po4ao.backends" else real(**kw)
+
+    monkeypatch.setattr(importlib.metadata, "entry_points", fake)
+    p = make_plant(get_scenario("tiny"), "tinyplug", batch=2)
+    assert type(p).__name__ == "TinyPlant" and p.batch == 2
+    with pytest.raises(ValueError, match="tinyplug"):  # the known names include entry points
+        make_plant(get_scenario("tiny"), "no-such-backend")
+
+
+def test_unknown_backend_lists_the_known_ones():
+    with pytest.raises(ValueError, match="backend") as e:
+        make_plant(get_scenario("tiny"), "nope")
+    assert "'nope'" in str(e.value) and "embedded" in str(e.value) and "oopao" in str(e.value)
+
+
+def test_plugin_import_failures_name_the_module(plugin):
+    with pytest.raises(RuntimeError, match="po4ao_no_such_module_xyz"):
+        make_plant(get_scenario("tiny"), "po4ao_no_such_module_xyz:Factory")
+    with pytest.raises(RuntimeError, match=f"{plugin}.*Missing"):
+        make_plant(get_scenario("tiny"), f"{plugin}:Missing")
+    with pytest.raises(RuntimeError, match="not callable"):
+        make_plant(get_scenario("tiny"), f"{plugin}:NOT_CALLABLE")

@@ -22,7 +22,7 @@ from po4ao.sim.scenarios import SCENARIOS, Scenario, effective_wind_speed, get_s
         ("atmosphere.wind_speed_mps=[10.0]", "atmosphere.wind_speed_mps"),
         ("dm.coupling=1.5", "dm.coupling"),
         ("wfs.photons_per_frame=0", "wfs.photons_per_frame"),
-        ("control.leak=0", "control.leak"),
+        ("control.n_modes=0", "control.n_modes"),
         ("control.n_modes=5000", "control.n_modes"),
         ("telescope.obstruction=0.95", "telescope.obstruction"),
     ],

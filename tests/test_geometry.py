@@ -7,9 +7,9 @@ import pytest
 import scipy.linalg
 import torch
 
+from po4ao.calibration import piston_removed_covariance
 from po4ao.geometry import ActuatorGrid, circular_actuator_mask, kl_basis, modal_projector
 from po4ao.sim import AOSystem, get_scenario
-from po4ao.sim.atmosphere import von_karman_covariance
 
 
 def _count_disc(n_act, radius):
@@ -87,19 +87,11 @@ def tiny_system():
 
 @pytest.fixture(scope="module")
 def kl_grid(tiny_system):
-    """Influence functions and Von Kármán covariance on the KL grid (2 px per subaperture)."""
+    """Influence functions and piston-removed Von Kármán covariance on the KL grid (po4ao.calibration)."""
     s = tiny_system
-    n = s.n_sub * 2
-    dx = s.D / n
-    c = (np.arange(n) + 0.5) * dx - s.D / 2
-    yy, xx = np.meshgrid(c, c, indexing="ij")
-    pk = (np.hypot(xx, yy) <= s.D / 2).ravel()
-    f = s.influence_matrix(c)[pk]
-    pts = np.stack([xx.ravel()[pk], yy.ravel()[pk]], 1)
+    f, pts = s.kl_sample_points()
     a = s.scenario.atmosphere
-    cov = von_karman_covariance(np.sqrt(((pts[:, None] - pts[None]) ** 2).sum(-1)), a.r0_m, a.L0_m)
-    q = np.eye(len(pts)) - 1.0 / len(pts)
-    return f, q @ cov @ q, pts
+    return f, piston_removed_covariance(pts, a.r0_m, a.L0_m), pts
 
 
 def test_kl_modes_orthonormal_in_phase_metric(tiny_system, kl_grid):

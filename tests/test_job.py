@@ -7,7 +7,7 @@ import sys
 import pytest
 
 from po4ao.learning.config import get_preset
-from po4ao.learning.job import RunConfig, RunSpec, run_job
+from po4ao.jobs.main import RunConfig, RunSpec, run_job
 from po4ao.runs import CheckpointError
 from po4ao.sim import get_scenario
 

@@ -6,7 +6,9 @@ import torch
 from po4ao.config import ConfigError
 from po4ao.geometry import circular_actuator_mask, modal_projector
 from po4ao.learning.config import get_preset
-from po4ao.learning.models import EnsembleDynamics, Policy, shift_state
+from po4ao.control.state import StateLayout
+from po4ao.jobs.bench_train import ensemble_forward_loop
+from po4ao.learning.models import EnsembleDynamics, Policy
 from po4ao.learning.replay import EpisodeBuffer, ReplayMixture
 from po4ao.learning.trainer import Trainer
 
@@ -34,7 +36,7 @@ def test_dynamics_ensemble_shapes_and_mask():
     per = dyn(s.unsqueeze(1).expand(-1, m, -1, -1, -1), a.unsqueeze(1).expand(-1, m, -1, -1))
     torch.testing.assert_close(per, out)
     # the grouped convolution equals a loop over members
-    torch.testing.assert_close(dyn.forward_loop(s, a), out, rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(ensemble_forward_loop(dyn, s, a), out, rtol=1e-5, atol=1e-6)
 
 
 def test_ensemble_members_are_independent():
@@ -76,7 +78,7 @@ def test_shift_state_moves_history():
     s = torch.arange(5.0).view(1, 5, 1, 1).expand(1, 5, 2, 2).clone()  # o: 0,1,2 a: 3,4
     o = torch.full((1, 2, 2), 10.0)
     a = torch.full((1, 2, 2), 20.0)
-    n = shift_state(s, o, a, k)
+    n = StateLayout(k).shift(s, o, a)
     assert n[0, :, 0, 0].tolist() == [1, 2, 10, 4, 20]
 
 

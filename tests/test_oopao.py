@@ -87,7 +87,7 @@ def test_pyramid_contract():
 
 def test_validate_sim_one_case():
     from po4ao.cli import build_parser
-    from po4ao.validate import validate_sim
+    from po4ao.jobs.validate import validate_sim
 
     args = build_parser().parse_args(["validate-sim", "--reduced", "--json", "--wfs", "sh"])
     assert args.reduced and args.func.__name__ == "cmd_validate_sim"
@@ -100,7 +100,7 @@ def test_validate_sim_one_case():
 
 @pytest.mark.slow
 def test_validate_sim_reduced_within_20pct():
-    from po4ao.validate import validate_sim
+    from po4ao.jobs.validate import validate_sim
 
     out = validate_sim("tiny", reduced=True, wfs="sh")
     assert out["sh_all_within_20pct"], [(c["case"], c["ratio"]) for c in out["cases"]]

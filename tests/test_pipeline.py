@@ -2,11 +2,18 @@
 
 from __future__ import annotations
 
+import importlib.util
+import json
+from pathlib import Path
+
+import numpy as np
 import pytest
 import torch
 
+from po4ao.config import ConfigError
 from po4ao.geometry import ActuatorGrid, circular_actuator_mask
-from po4ao.pipeline import Pipeline, PipelineError, check_observation, check_pipeline
+from po4ao.pipeline import (METRIC_KEYS, Pipeline, PipelineError, PipelineReport, check_metrics, check_n_modes,
+                            check_observation, check_pipeline)
 from po4ao.sim import AOSystem, get_scenario
 
 
@@ -135,3 +142,184 @@ def test_check_observation_directly():
         check_observation(bad, grid, 2, "telemetry frame")
     with pytest.raises(PipelineError, match="^telemetry frame"):
         check_observation(bad, grid, 2, "telemetry frame")
+
+
+# ------------------------------------------------------------ a user's own plant, first class
+def _load_example():
+    path = Path(__file__).resolve().parents[1] / "examples" / "numpy_plant.py"
+    spec = importlib.util.spec_from_file_location("numpy_plant_example", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod.NumpyPlant
+
+
+NumpyPlant = _load_example()
+
+
+def test_example_numpy_plant_passes_and_reports_delay_2():
+    p = NumpyPlant(batch=2)
+    assert isinstance(p, Pipeline) and p.grid.shape == (12, 12) and p.grid.modes is None
+    r = check_pipeline(p)
+    assert isinstance(r, PipelineReport)
+    assert r.delay_frames == 2 and r.sign == 1
+    assert r.gain == pytest.approx(1.0, abs=1e-5) and r.correlation == pytest.approx(1.0, abs=1e-6)
+    assert r.poke.startswith("actuator")  # no KL modes: the central actuator is pushed
+    assert r.response[0] == 0.0 and r.response[1] == pytest.approx(1.0, abs=1e-5)
+    # only residual_rms_nm: every metric key is optional
+    assert r.metric_keys == ("residual_rms_nm",) and set(r.metric_keys) <= set(METRIC_KEYS)
+    assert r.reproducible and {"reproducible", "command copy", "push", "metrics"} <= set(r.checks)
+    assert r.n_modes_available == p.grid.n_valid
+    json.dumps(r.to_dict())
+    assert "delay 2 frame(s), sign OK" in str(r)
+    # an optical gain is measured, not rejected
+    assert check_pipeline(NumpyPlant(gain=0.6)).gain == pytest.approx(0.6, abs=1e-5)
+    assert check_pipeline(NumpyPlant(delay=4)).delay_frames == 4
+
+
+def test_embedded_simulator_reports_its_delay_and_sign():
+    r = check_pipeline(AOSystem(get_scenario("tiny", ["loop.extra_delay_frames=1"])))
+    assert r.delay_frames == 2 and r.sign == 1 and r.poke == "KL mode 0"
+    assert r.gain == pytest.approx(1.0, abs=1e-3)
+    assert set(r.metric_keys) == set(METRIC_KEYS)
+
+
+def test_sign_flipped_plant_is_rejected():
+    class Flipped(NumpyPlant):
+        def step(self, command):
+            return -super().step(command)
+
+    with pytest.raises(PipelineError, match="sign is inverted.*o_t is the command change that cancels the residual"):
+        check_pipeline(Flipped())
+
+
+def test_plant_that_does_not_apply_the_command_is_rejected():
+    class Deaf(NumpyPlant):
+        def step(self, command):
+            return super().step(torch.zeros_like(command))
+
+    with pytest.raises(PipelineError, match="no response"):
+        check_pipeline(Deaf())
+    with pytest.raises(PipelineError, match="max_delay=10"):
+        check_pipeline(NumpyPlant(delay=12))
+    assert check_pipeline(NumpyPlant(delay=12), max_delay=12).delay_frames == 12
+
+
+def test_aliasing_plant_is_rejected():
+    class Aliasing(NumpyPlant):
+        """Keeps the caller's command tensor itself in its delay ring."""
+
+        def reset(self, seed=0):
+            self._kept = [torch.zeros((self.batch,) + self.grid.shape)]
+            return super().reset(seed)
+
+        def step(self, command):
+            self._kept.append(command)  # the bug: a reference, not a copy
+            sent = self._kept.pop(0)  # the command of the previous step: delay 2
+            self.t += 1
+            return self._measure(sent.numpy().reshape(self.batch, -1)[:, self._mask.ravel()])
+
+    with pytest.raises(PipelineError, match="keeps a reference to the command tensor"):
+        check_pipeline(Aliasing())
+
+
+def test_plant_modifying_the_command_in_place_warns():
+    class Clamping(NumpyPlant):
+        def step(self, command):
+            command.mul_(0.5)
+            return super().step(command)
+
+    with pytest.warns(UserWarning, match="in place"):
+        r = check_pipeline(Clamping(), poke=None)
+    assert any("in place" in w for w in r.warnings) and r.delay_frames is None and "push: poke=None" in r.skipped
+
+
+@pytest.mark.parametrize(
+    "metrics,message",
+    [
+        (lambda b: {"residual_rms_nm": torch.ones(b, 1)}, r"\['residual_rms_nm'\] has shape \(2, 1\), expected \(2,\)"),
+        (lambda b: {"strehl": torch.ones(())}, r"\['strehl'\] has shape \(\), expected \(2,\)"),
+        (lambda b: {"residual_rms_nm": np.ones(b)}, r"must be a torch.Tensor of shape \(2,\), got ndarray"),
+        (lambda b: {"strehl": 0.5}, "must be a torch.Tensor.*got float"),
+        (lambda b: {"residual_rms_nm": torch.ones(b, dtype=torch.int64)}, "dtype torch.int64"),
+        (lambda b: {"open_loop_rms_nm": torch.full((b,), float("nan"))}, "NaN"),
+        (lambda b: [1.0] * b, "must return a dict"),
+    ],
+    ids=["extra-dim", "scalar", "numpy", "float", "int", "nan", "list"],
+)
+def test_bad_metrics_are_rejected(metrics, message):
+    class BadMetrics(NumpyPlant):
+        def metrics(self):
+            return metrics(self.batch)
+
+    with pytest.raises(PipelineError, match=message):
+        check_pipeline(BadMetrics(batch=2))
+
+
+def test_check_metrics_accepts_any_subset_and_own_keys():
+    assert check_metrics({}, 3) == ()
+    assert check_metrics({"strehl": torch.ones(3), "my_flux": torch.zeros(3, dtype=torch.float64)}, 3) == (
+        "strehl", "my_flux")
+
+
+def test_non_reproducible_plant_is_measured_on_the_live_disturbance():
+    class Live(NumpyPlant):
+        reproducible = False
+        calls = 0
+
+        def reset(self, seed=0):  # hardware: the turbulence cannot be replayed, whatever the seed
+            Live.calls += 1
+            return super().reset(1000 + Live.calls)
+
+    with pytest.warns(UserWarning, match="reproducible = False"):
+        r = check_pipeline(Live())
+    assert not r.reproducible and "reproducible" not in r.checks and "command copy" not in r.checks
+    assert any(s.startswith("reproducible") for s in r.skipped)
+    assert r.delay_frames == 2 and r.sign == 1 and 0.5 < r.gain < 1.5
+
+    class LiveFlipped(Live):
+        def step(self, command):
+            return -super().step(command)
+
+    with pytest.warns(UserWarning), pytest.raises(PipelineError, match="sign is inverted"):
+        check_pipeline(LiveFlipped())
+
+
+def test_reset_none_must_work():
+    class SeedOnly(NumpyPlant):
+        def reset(self, seed=0):
+            return super().reset(int(seed))
+
+    with pytest.raises(PipelineError, match=r"reset\(None\) raised TypeError"):
+        check_pipeline(SeedOnly())
+
+
+# ----------------------------------------------------------------- n_modes and the zonal fallback
+def test_projector_without_modes_is_the_zonal_identity():
+    grid = NumpyPlant().grid
+    assert grid.modes is None and grid.n_modes_available == grid.n_valid
+    for n in (1, 20, grid.n_valid):
+        assert torch.equal(grid.projector(n), torch.eye(grid.n_valid))
+    with pytest.raises(ValueError, match="no modal basis"):
+        grid.projector()
+    with pytest.raises(ValueError, match=rf"between 1 and {grid.n_valid}"):
+        grid.projector(grid.n_valid + 1)
+    assert check_n_modes(grid, 20) == grid.n_valid  # the zonal projector keeps every actuator
+
+
+def test_n_modes_is_validated():
+    mask = torch.from_numpy(circular_actuator_mask(12))
+    grid = ActuatorGrid(mask=mask, modes=torch.linalg.qr(torch.randn(int(mask.sum()), 111))[0])
+    assert grid.n_modes_available == 111
+    assert check_n_modes(grid, 111) == 111 and check_n_modes(grid, np.int64(5)) == 5
+    for bad in (0, -1, 500):
+        with pytest.raises(ConfigError, match=r"control.n_modes: must be between 1 and 111") as e:
+            check_n_modes(grid, bad)
+        assert e.value.key == "control.n_modes" and isinstance(e.value, ValueError)
+        with pytest.raises(ValueError, match="between 1 and 111"):
+            grid.projector(bad)
+    for bad in (2.5, True, "10"):
+        with pytest.raises(ConfigError, match="control.n_modes: must be an int"):
+            check_n_modes(grid, bad)
+        with pytest.raises(ValueError, match="must be an int"):
+            grid.projector(bad)
+    assert int(torch.linalg.matrix_rank(grid.projector(7).double(), atol=1e-6)) == 7

@@ -17,15 +17,17 @@ import torch
 from po4ao.backends import make_plant
 from po4ao.control.integrator import IntegratorController
 from po4ao.learning.config import get_preset
-from po4ao.learning.job import RunConfig, RunSpec, run_job
+from po4ao.jobs.main import RunConfig, RunSpec, run_job
 from po4ao.learning.models import Policy
 from po4ao.loop import ControlLoop
-from po4ao.realtime.agent import RealtimeAgent
-from po4ao.realtime.inference import FastPolicyController
-from po4ao.realtime.safety import DivergenceGuard, GuardedController, check_weights
-from po4ao.realtime.slot import FlatLayout, WeightSlot
-from po4ao.realtime.timing import LatencyRecorder, Pacer, latency_stats
+from po4ao.agent import PO4AOAgent
+from po4ao.agent.inference import PolicyController
+from po4ao.agent.safety import DivergenceGuard, GuardedController, check_weights
+from po4ao.agent.slot import FlatLayout, WeightSlot
+from po4ao.agent.timing import LatencyRecorder, Pacer, latency_stats
 from po4ao.sim import get_scenario
+
+from _trainers import CrashOnceTrainer, NaNOnceTrainer, SlowTrainer
 
 QUIET = dict(progress=False, log=lambda m: None)
 
@@ -42,7 +44,7 @@ def _po(T=60, warmup=2, episodes=4, **kw):
 def _agent(po, log=None, **kw):
     sc = get_scenario("tiny", ["loop.extra_delay_frames=1"])
     plant = make_plant(sc, "embedded", batch=1)
-    agent = RealtimeAgent(po, plant, sc.control.n_modes, 0.5, seed=0, log=log or (lambda m: None), **kw)
+    agent = PO4AOAgent(po, plant, sc.control.n_modes, 0.5, seed=0, log=log or (lambda m: None), **kw)
     agent.reset()
     return agent
 
@@ -80,8 +82,9 @@ def test_slot_reader_never_sees_a_torn_or_incomplete_version():
     assert len(seen) > 5 and seen == sorted(seen)
     # a writer that dies half-way: the previous complete version stays the readable one
     good = slot.version
-    with pytest.raises(RuntimeError):
-        slot.write(torch.full((n,), -1.0), good + 1, _fail_midway=True)
+    i = 1 - int(slot.meta[2])  # the buffer a writer fills next (not the latest)
+    slot.meta[i] += 1  # a writer that dies half-way: sequence odd, half the new data written
+    slot.buf[i, : n // 2] = -1.0
     assert slot.read(out) == good and float(out.min()) == float(out.max()) == float(good)
     slot.write(torch.full((n,), 7.0), good + 2)  # a new writer recovers the torn buffer
     assert slot.read(out, newer_than=good) == good + 2 and float(out.max()) == 7.0
@@ -116,8 +119,8 @@ def test_weight_checks_reject_nan_inf_and_exploding_norm():
 # ----------------------------------------------------------------- parallel agent
 def test_frames_keep_flowing_while_the_trainer_is_slow():
     """A round takes >= 2.5 s (sleep hook); five 60-frame episodes run at full rate meanwhile."""
-    po = _po(episodes=5, **{"realtime.mode": '"thread"', "realtime.step_sleep_s": 0.5})
-    agent = _agent(po)
+    po = _po(episodes=5, **{"realtime.mode": '"thread"'})
+    agent = _agent(po, trainer_factory=SlowTrainer)
     rows = agent.run()
     warm, pol = rows[:2], rows[2:]
     assert [r["phase"] for r in pol] == ["po4ao"] * 5
@@ -132,9 +135,8 @@ def test_frames_keep_flowing_while_the_trainer_is_slow():
 
 def test_swaps_happen_only_at_episode_boundaries():
     po = _po(episodes=6, **{"realtime.mode": '"thread"', "realtime.hz": 600.0})
-    agent = _agent(po)
     versions = []
-    agent.extra_hook = lambda t, o: versions.append((agent.episode, agent.controller.version))
+    agent = _agent(po, frame_hooks=[lambda t, o: versions.append((agent.episode, agent.controller.version))])
     rows = agent.run()
     per_ep = {}
     for e, v in versions:
@@ -149,24 +151,28 @@ def test_swaps_happen_only_at_episode_boundaries():
     assert all(r["pacing_hz"] == 600.0 and "late_frames" in r for r in rows)
 
 
+def _wait_for_round(agent, n=1, timeout=20.0):
+    w = agent.training.worker
+    deadline = time.monotonic() + timeout
+    while w is not None and w.rounds < n and time.monotonic() < deadline:
+        time.sleep(0.02)
+
+
 def test_nan_weights_are_rejected_and_control_continues():
     po = _po(episodes=3, **{"realtime.mode": '"thread"'})
     logs = []
-    agent = _agent(po, log=logs.append)
-    agent.worker_faults = {"nan_round": 1}
-    for _ in range(3):  # warm-up + first policy episode: the worker trains round 1 on it
-        agent.step_episode()
-    v0 = agent.controller.version
-    rows = []
-    for _ in range(2):
-        deadline = time.monotonic() + 20
-        while agent.worker is not None and agent.worker.rounds < 1 and time.monotonic() < deadline:
-            time.sleep(0.02)
-        rows.append(agent.step_episode())
-    agent._finish_worker()
+    agent = _agent(po, log=logs.append, trainer_factory=NaNOnceTrainer)
+    v0 = []
+
+    def after(row):  # after the first policy episode the worker trains round 1 (NaN): wait for it
+        if row["phase"] == "po4ao":
+            v0.append(agent.controller.version)
+            _wait_for_round(agent, len(v0))
+
+    rows = agent.run(on_episode=after)[3:]
     rejected = [r for r in rows if "swap_rejected" in r]
     assert rejected and "non-finite" in rejected[0]["swap_rejected"][0]
-    assert rejected[0]["policy_version"] == v0
+    assert rejected[0]["policy_version"] == v0[0]
     assert all(np.isfinite(r["mean_obs_sq"]) for r in rows)
     assert torch.isfinite(agent.controller.flat).all()
     assert any("rejected policy version" in m for m in logs)
@@ -175,8 +181,8 @@ def test_nan_weights_are_rejected_and_control_continues():
 def test_trainer_crash_in_a_thread_is_logged_and_respawned():
     po = _po(episodes=5, **{"realtime.mode": '"thread"', "realtime.hz": 400.0})
     logs = []
-    agent = _agent(po, log=logs.append)
-    agent.worker_faults = {"crash_round": 1}
+    CrashOnceTrainer.crashed = False
+    agent = _agent(po, log=logs.append, trainer_factory=CrashOnceTrainer)
     rows = agent.run()
     fail = [r for r in rows if "trainer_failure" in r]
     assert fail and "injected trainer failure" in fail[0]["trainer_failure"]
@@ -187,19 +193,25 @@ def test_trainer_crash_in_a_thread_is_logged_and_respawned():
 
 def test_killed_trainer_process_leaves_control_running():
     """SIGKILL the worker process mid-round: episodes go on, the failure is recorded, a new worker starts."""
-    po = _po(episodes=8, **{"realtime.mode": '"process"', "realtime.step_sleep_s": 0.2})
-    agent = _agent(po)
-    rows = [agent.step_episode() for _ in range(3)]  # warm-up + 1 policy episode: worker spawned, notified
-    w = agent.worker
-    deadline = time.monotonic() + 30
-    while not w.busy and time.monotonic() < deadline:  # wait until it is in the middle of a round
-        time.sleep(0.05)
-    assert w.busy
-    w.kill()
-    time.sleep(0.3)
-    for _ in range(4):
-        rows.append(agent.step_episode())
-    agent._finish_worker()
+    import functools
+
+    po = _po(episodes=5, **{"realtime.mode": '"process"'})
+    agent = _agent(po, trainer_factory=functools.partial(SlowTrainer, sleep_s=0.2))
+    killed = []
+
+    def after(row):  # warm-up + 1 policy episode: the worker was spawned and notified; kill it mid-round
+        if row["episode"] == 2:
+            w = agent.training.worker
+            deadline = time.monotonic() + 30
+            while not w.busy and time.monotonic() < deadline:
+                time.sleep(0.05)
+            assert w.busy
+            os.kill(w.pid, signal.SIGKILL)
+            killed.append(w.pid)
+            time.sleep(0.3)
+
+    rows = agent.run(on_episode=after)
+    assert killed
     fail = [r for r in rows if "trainer_failure" in r]
     assert fail, rows
     assert rows[-1]["trainer_failures"] == 1 and rows[-1]["trainer_respawns"] == 1
@@ -216,7 +228,7 @@ def test_divergence_guard_catches_an_unstable_policy():
     loop.reset(0)
     ref = loop.run(IntegratorController(0.5), 300).obs_sq[100:, 0].mean().item()
     bad = Policy(grid.mask, 2, grid.projector(sc.control.n_modes), 8, 0.2, skip_gain=-1.5)  # positive feedback
-    pol = FastPolicyController(bad)
+    pol = PolicyController(bad)
     guard = DivergenceGuard(ref, factor=10.0, frames=20)
     ctrl = GuardedController(pol, IntegratorController(0.5), guard)
     t0 = loop.t
@@ -247,7 +259,7 @@ def test_latency_recorder_and_pacer():
     pacer = Pacer(1000.0)
     pacer.start()
     t0 = time.perf_counter()
-    loop.run(IntegratorController(0.5), 200, frame_hook=pacer.frame_hook, latency=rec)
+    loop.run(IntegratorController(0.5), 200, frame_hook=pacer.frame_hook, stamper=rec)
     wall = time.perf_counter() - t0
     st = latency_stats(rec)
     assert st["frames"] == 200 and st["e2e_frames"] == 199
@@ -279,7 +291,7 @@ def _run_cfg(**kw):
 def test_sync_realtime_job_reports_fit_and_onnx_parity(tmp_path):
     import onnxruntime as ort
 
-    from po4ao.realtime.export import export_onnx, policy_from_run
+    from po4ao.jobs.export import export_onnx, policy_from_run
 
     run = tmp_path / "r"
     s = run_job(_run_cfg(episodes=2, **{"realtime.hz": 3000.0, "realtime.latency": "true"}), run, **QUIET)

@@ -12,6 +12,7 @@ Conventions
 
 from __future__ import annotations
 
+import operator
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -51,7 +52,9 @@ class ActuatorGrid:
         actuator; used only to convert command units to physical units.
     modes : torch.Tensor or None
         ``(n_valid, n_modes)`` KL modes as command vectors (columns), ordered by
-        decreasing turbulence variance; None if the pipeline provides no modal basis.
+        decreasing turbulence variance; None if the pipeline provides no modal basis
+        (then :meth:`projector` falls back to zonal control, the identity on the
+        valid actuators).
     """
 
     mask: torch.Tensor
@@ -103,13 +106,51 @@ class ActuatorGrid:
             raise ValueError(f"image has shape {tuple(img.shape[-2:])}, grid is {self.shape}")
         return img.flatten(-2)[..., self._index.to(img.device)]
 
+    @property
+    def n_modes_available(self) -> int:
+        """Modes a projector can keep: ``modes.shape[1]``, or ``n_valid`` (zonal) when ``modes`` is None."""
+        return self.n_valid if self.modes is None else int(self.modes.shape[1])
+
     def projector(self, n_modes: int | None = None) -> torch.Tensor:
         """Modal projector P_m = B_m^† B_m on command vectors, ``(n_valid, n_valid)``.
 
-        Uses the first ``n_modes`` KL modes (all if None).
+        Parameters
+        ----------
+        n_modes : int, optional
+            Number of KL modes kept, ``1 <= n_modes <= n_modes_available``; all if None.
+
+        Returns
+        -------
+        torch.Tensor
+            With KL modes: the projector on the first ``n_modes`` of them (rank
+            ``n_modes``).  **Zonal fallback** when ``modes`` is None (a plant that
+            provides no modal basis): the identity on the valid actuators, i.e. all
+            ``n_valid`` actuators are kept as "modes" whatever ``n_modes`` is (a zonal
+            basis has no variance ordering to truncate); ``n_modes`` is still validated
+            against ``n_valid``, and must be given explicitly.
+
+        Raises
+        ------
+        ValueError
+            ``n_modes`` is not an int in ``[1, n_modes_available]``, or it is None on a
+            grid without modes.
         """
+        available = self.n_modes_available
+        if n_modes is not None:
+            if isinstance(n_modes, bool):
+                raise ValueError(f"n_modes must be an int, got {n_modes!r}")
+            try:
+                n_modes = operator.index(n_modes)
+            except TypeError:
+                raise ValueError(f"n_modes must be an int, got {n_modes!r}") from None
+            if not 1 <= n_modes <= available:
+                what = "KL modes" if self.modes is not None else "valid actuators (zonal, grid.modes is None)"
+                raise ValueError(f"n_modes must be between 1 and {available} (the {what} of this grid), got {n_modes}")
         if self.modes is None:
-            raise ValueError("this grid has no modal basis (grid.modes is None)")
+            if n_modes is None:
+                raise ValueError("this grid has no modal basis (grid.modes is None): pass n_modes "
+                                 f"(1..{available}) for the zonal fallback, the identity on the valid actuators")
+            return torch.eye(self.n_valid)
         m = self.modes if n_modes is None else self.modes[:, :n_modes]
         return modal_projector(m)
 

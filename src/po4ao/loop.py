@@ -4,8 +4,11 @@ Per frame ``t`` (see docs/architecture.md)::
 
     a_t = controller.act(history)          # integrator | policy | integrator + noise
     v_t = clip(l v_{t-1} + a_t)            # CommandIntegrator
-    o_{t+1} = plant.step(v_t)              # the pipeline contract
-    history.push(a_t, o_{t+1}); recorder.append(a_t, o_{t+1}); metrics
+    o_{t+1} = plant.step(copy of v_t)      # the pipeline contract
+    history.push(a_t, o_{t+1}); recorder.append(a_t, o_{t+1}); metrics; frame_hook
+
+An optional stamper (:class:`po4ao.agent.timing.LatencyRecorder`) timestamps the stages
+of every frame in the same loop.
 
 The loop keeps its state (history, command, time) between :meth:`ControlLoop.run`
 calls, so consecutive episodes continue the same closed loop.
@@ -67,38 +70,44 @@ class LoopResult:
         """Scalar summary of system 0 after settling."""
         s = settle_frames(self.frames) if settle is None else settle
         out = {"frames": self.frames, "residual_var": float(self.residual_var_per_system(s)[0])}
+        # RMS of a residual over the run = sqrt(mean variance)
         if self.residual_rms_nm is not None:
-            # RMS of the residual over the run = sqrt(mean variance)
             out["residual_rms_nm"] = float(self.residual_rms_nm[s:, 0].double().pow(2).mean().sqrt())
+        if self.open_loop_rms_nm is not None:
             out["open_loop_rms_nm"] = float(self.open_loop_rms_nm[:, 0].double().pow(2).mean().sqrt())
+        if self.strehl is not None:
             out["strehl"] = float(self.strehl[s:, 0].double().mean())
         out["wall_s"] = self.wall_s
         return out
 
 
 class _FrameMetrics:
-    """Preallocated per-frame ‖o‖² and plant metrics of one run (shared by both loop variants)."""
+    """Preallocated per-frame ‖o‖² and the plant metrics it reports (each key optional)."""
+
+    KEYS = ("residual_rms_nm", "open_loop_rms_nm", "strehl")
 
     def __init__(self, frames: int, batch: int, device, plant=None):
         self.obs_sq = torch.zeros((frames, batch), device=device)
+        self.frames, self.batch, self.device = frames, batch, device
         self.plant = plant
-        if plant is not None:
-            self.res, self.ol, self.sr = (torch.zeros((frames, batch), device=device) for _ in range(3))
+        self.cols: dict[str, torch.Tensor] | None = None  # allocated at the first frame, for the keys present
 
     def record(self, i: int, o: torch.Tensor) -> None:
         torch.sum(o * o, dim=(1, 2), out=self.obs_sq[i])
         if self.plant is not None:
             m = self.plant.metrics()
-            self.res[i] = m["residual_rms_nm"]
-            self.ol[i] = m["open_loop_rms_nm"]
-            self.sr[i] = m["strehl"]
+            if self.cols is None:
+                self.cols = {k: torch.zeros((self.frames, self.batch), device=self.device) for k in self.KEYS
+                             if k in m}
+            for k, col in self.cols.items():
+                col[i] = m[k]
 
     def result(self, wall: float) -> LoopResult:
         if not bool(torch.isfinite(self.obs_sq).all()):
             raise PipelineError("non-finite observation norm in the loop (NaN/Inf from the plant or controller)")
         res = LoopResult(obs_sq=self.obs_sq.cpu(), wall_s=wall)
-        if self.plant is not None:
-            res.residual_rms_nm, res.open_loop_rms_nm, res.strehl = self.res.cpu(), self.ol.cpu(), self.sr.cpu()
+        for k, col in (self.cols or {}).items():
+            setattr(res, k, col.cpu())
         return res
 
 
@@ -156,100 +165,80 @@ class ControlLoop:
         self.command.command.copy_(d["command"])
         self.t = int(d["t"])
 
+    @property
+    def latest_obs(self) -> torch.Tensor:
+        """o_t, ``(batch, n_act, n_act)`` (a view into the history)."""
+        return self.history.latest_obs
+
     def run(self, controller, frames: int, recorder=None, progress=None, metrics: bool = True,
-            frame_hook=None, latency=None) -> LoopResult:
+            frame_hook=None, stamper=None) -> LoopResult:
         """Run ``frames`` frames with ``controller``; state carries over between calls.
 
         Parameters
         ----------
-        controller
-            Object with ``act(history) -> (batch, n_act, n_act)`` action.
+        controller : Controller
+            ``act(history) -> (batch, n_act, n_act)`` action (:mod:`po4ao.control.controller`).
         recorder : optional
             Object with ``append(action, next_obs)`` called every frame (replay buffer).
         progress : optional
             Object with ``update(n)`` (e.g. a tqdm bar).
         metrics : bool
-            Record the plant's per-frame metrics.
+            Record the plant's per-frame metrics (the keys it reports).
         frame_hook : callable, optional
-            ``frame_hook(t, obs)`` after each frame (safety guards, misregistration
-            schedules, pacing).
-        latency : po4ao.realtime.timing.LatencyRecorder, optional
-            Stamp every frame's stages (state update, inference, command written to host
-            memory, data saving); off by default, and the plain loop below is untouched.
+            ``frame_hook(t, obs)`` after each frame (safety guards, schedules, pacing).
+        stamper : po4ao.agent.timing.LatencyRecorder, optional
+            Stamp every frame's stages (inference, command written to host memory,
+            measurement available, state updated, data saved); off by default.
+
+        Notes
+        -----
+        The plant receives a fresh copy of the command each frame, so a plant may keep
+        it (e.g. in its own delay line) without seeing later frames overwrite it.
         """
         if frames < 1:
             raise ValueError(f"frames must be >= 1, got {frames}")
-        if latency is not None:
-            return self._run_timed(controller, frames, recorder, progress, metrics, frame_hook, latency)
         b = self.batch
         fm = _FrameMetrics(frames, b, self.device, self.plant if metrics and self._has_metrics else None)
-        hist, cmd, plant = self.history, self.command, self.plant
+        hist, cmd, plant, validate = self.history, self.command, self.plant, self.validate
+        timed = stamper is not None
+        if timed:
+            host = stamper.host_buffer(cmd.command)
+            pc = time.perf_counter_ns
+            if self.device.type == "cuda":
+                sync = lambda: torch.cuda.synchronize(self.device)  # noqa: E731
+            else:
+                sync = lambda: None  # noqa: E731
         t0 = time.perf_counter()
         with torch.inference_mode():
             for i in range(frames):
+                if timed:
+                    t_start = pc()
                 a = controller.act(hist)
-                v = cmd.update(a)
-                o = plant.step(v)
-                if self.validate:
-                    check_observation(o, self.grid, b, f"observation at frame {self.t + 1}")
-                if o.device != self.device:
-                    o = o.to(self.device)
-                hist.push_action(a)
-                hist.push_obs(o)
-                if recorder is not None:
-                    recorder.append(a, o)
-                fm.record(i, o)
-                self.t += 1
-                if frame_hook is not None:
-                    frame_hook(self.t, o)
-                if progress is not None and (i + 1) % 100 == 0:
-                    progress.update(100)
-        if progress is not None and frames % 100:
-            progress.update(frames % 100)
-        return fm.result(time.perf_counter() - t0)
-
-    def _run_timed(self, controller, frames, recorder, progress, metrics, frame_hook, lat) -> LoopResult:
-        """:meth:`run` with per-frame timestamps into ``lat`` (same frame, same order)."""
-        b = self.batch
-        fm = _FrameMetrics(frames, b, self.device, self.plant if metrics and self._has_metrics else None)
-        hist, cmd, plant = self.history, self.command, self.plant
-        host = lat.host_buffer(cmd.command)
-        ns, valid, cap = lat.ns, lat.e2e_valid, lat.capacity
-        pc = time.perf_counter_ns
-        if self.device.type == "cuda":
-            sync = lambda: torch.cuda.synchronize(self.device)  # noqa: E731
-        else:
-            sync = lambda: None  # noqa: E731
-        t0 = time.perf_counter()
-        with torch.inference_mode():
-            for i in range(frames):
-                t_start = pc()
-                a = controller.act(hist)
-                sync()
-                t_inf = pc()
-                v = cmd.update(a)
-                host.copy_(v)  # the command written to host memory (the DM's shared buffer)
-                t_cmd = pc()
-                o = plant.step(v)
-                t_avail = pc()
-                if self.validate:
-                    check_observation(o, self.grid, b, f"observation at frame {self.t + 1}")
-                if o.device != self.device:
-                    o = o.to(self.device)
-                hist.push_action(a)
-                hist.push_obs(o)
-                sync()
-                t_state = pc()
-                if recorder is not None:
-                    recorder.append(a, o)
+                if timed:
                     sync()
-                t_save = pc()
-                r = lat.n
-                if r < cap:
-                    row = ns[r]
-                    row[0], row[1], row[2], row[3], row[4], row[5] = t_avail, t_start, t_inf, t_cmd, t_state, t_save
-                    valid[r] = i > 0
-                    lat.n = r + 1
+                    t_inf = pc()
+                v = cmd.update(a)
+                if timed:
+                    host.copy_(v)  # the command written to host memory (the DM's shared buffer)
+                    t_cmd = pc()
+                o = plant.step(v.clone())
+                if timed:
+                    t_avail = pc()
+                if validate:
+                    check_observation(o, self.grid, b, f"observation at frame {self.t + 1}")
+                if o.device != self.device:
+                    o = o.to(self.device)
+                hist.push_action(a)
+                hist.push_obs(o)
+                if timed:
+                    sync()
+                    t_state = pc()
+                if recorder is not None:
+                    recorder.append(a, o)
+                if timed:
+                    if recorder is not None:
+                        sync()
+                    stamper.stamp(i, t_avail, t_start, t_inf, t_cmd, t_state, pc())
                 fm.record(i, o)
                 self.t += 1
                 if frame_hook is not None:

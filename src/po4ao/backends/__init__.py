@@ -1,11 +1,113 @@
-"""Plants other than the embedded simulator, and the factory that picks one by name."""
+"""Plants other than the embedded simulator, and the one factory that picks a plant by name.
+
+:func:`make_plant` is the only backend switch.  A backend is a *factory*: a callable
+(usually a class) ``factory(scenario, **options) -> pipeline`` taking any of the
+keywords ``batch``, ``device``, ``identical_batch`` and ``disturbance`` (only those its
+signature accepts are passed).  Names:
+
+* ``"embedded"`` — :class:`po4ao.sim.AOSystem`, the fast torch simulator;
+* ``"oopao"`` — :class:`po4ao.backends.oopao.OOPAOPlant` (``pip install 'po4ao[oopao]'``);
+* ``"package.module:Factory"`` — a plugin, imported on demand;
+* the name of an entry point in the group ``"po4ao.backends"`` (:data:`ENTRY_POINT_GROUP`)
+  of an installed distribution, whose object is a factory.
+
+A cascade scenario (``scenario.cascade`` set) is not a backend: :func:`make_plant` builds
+the replayed first-stage disturbance (:func:`po4ao.sim.cascade.replay_disturbance`) and
+passes it as ``disturbance=`` to whichever plant it builds.  A factory may say how:
+
+``pupil_px(scenario) -> int``
+    pixels across its phase grid, on which the disturbance is rendered (default
+    ``(dm.n_act - 1) * wfs.px_per_subap``);
+``disturbance_device``
+    where the disturbance lives (default: the ``device`` passed to :func:`make_plant`).
+"""
 
 from __future__ import annotations
 
-__all__ = ["BACKENDS", "make_plant"]
+import importlib
+import importlib.metadata
+import inspect
+
+__all__ = ["BACKENDS", "ENTRY_POINT_GROUP", "make_plant", "resolve_backend", "known_backends"]
 
 BACKENDS = ("embedded", "oopao")
-"""Names accepted by ``--backend``."""
+"""Built-in backend names (accepted by ``--backend``)."""
+
+ENTRY_POINT_GROUP = "po4ao.backends"
+"""Entry-point group in which installed distributions register plugin backends."""
+
+_BUILTIN = {"embedded": "po4ao.sim.system:AOSystem", "oopao": "po4ao.backends.oopao:OOPAOPlant"}
+_OPTIONS = ("batch", "device", "identical_batch", "disturbance")
+
+
+def _entry_points() -> dict:
+    return {ep.name: ep for ep in importlib.metadata.entry_points(group=ENTRY_POINT_GROUP)}
+
+
+def known_backends() -> list[str]:
+    """Built-in names followed by the entry points of group :data:`ENTRY_POINT_GROUP`."""
+    return list(BACKENDS) + sorted(n for n in _entry_points() if n not in BACKENDS)
+
+
+def _load(spec: str, backend: str):
+    """Import ``"module:attr"`` (``attr`` may be dotted) and return the object."""
+    mod_name, _, attr = spec.partition(":")
+    if not mod_name or not attr:
+        raise ValueError(f"backend: {backend!r} is not 'package.module:Factory'")
+    try:
+        obj = importlib.import_module(mod_name)
+    except ImportError as e:
+        hint = " (the OOPAO backend needs the optional extra: pip install 'po4ao[oopao]')" if backend == "oopao" else ""
+        raise RuntimeError(f"backend {backend!r}: cannot import module {mod_name!r}: {e}{hint}") from e
+    try:
+        for part in attr.split("."):
+            obj = getattr(obj, part)
+    except AttributeError as e:
+        raise RuntimeError(f"backend {backend!r}: module {mod_name!r} has no attribute {attr!r}") from e
+    if not callable(obj):
+        raise RuntimeError(f"backend {backend!r}: {spec!r} is not callable")
+    return obj
+
+
+def resolve_backend(backend: str):
+    """The factory named by ``backend`` (see the module docstring).
+
+    Raises
+    ------
+    ValueError
+        Unknown name (the message lists the known ones).
+    RuntimeError
+        The backend's module (or entry point) cannot be imported.
+    """
+    if not isinstance(backend, str) or not backend:
+        raise ValueError(f"backend: expected a backend name, got {backend!r} (known: {', '.join(known_backends())})")
+    if backend in _BUILTIN:
+        return _load(_BUILTIN[backend], backend)
+    if ":" in backend:
+        return _load(backend, backend)
+    eps = _entry_points()
+    if backend in eps:
+        ep = eps[backend]
+        try:
+            return ep.load()
+        except ImportError as e:
+            raise RuntimeError(f"backend {backend!r}: cannot import entry point {ep.value!r} "
+                               f"(group {ENTRY_POINT_GROUP!r}): {e}") from e
+    raise ValueError(f"backend: unknown backend {backend!r} (known: {', '.join(known_backends())}; "
+                     "or 'package.module:Factory')")
+
+
+def _accepted(factory, options: dict) -> dict:
+    """The keywords of ``options`` that ``factory``'s signature accepts."""
+    try:
+        params = inspect.signature(factory).parameters
+    except (TypeError, ValueError):  # no introspectable signature: pass everything
+        return dict(options)
+    if any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params.values()):
+        return dict(options)
+    ok = {n for n, p in params.items() if p.kind in (inspect.Parameter.POSITIONAL_OR_KEYWORD,
+                                                       inspect.Parameter.KEYWORD_ONLY)}
+    return {k: v for k, v in options.items() if k in ok}
 
 
 def make_plant(scenario, backend: str = "embedded", batch: int = 1, device="cpu", identical_batch: bool = False):
@@ -14,25 +116,43 @@ def make_plant(scenario, backend: str = "embedded", batch: int = 1, device="cpu"
     Parameters
     ----------
     scenario : po4ao.sim.Scenario
-        Physical parameters; every backend maps the same fields.
-    backend : {"embedded", "oopao"}
-        ``embedded`` is the fast torch simulator; ``oopao`` needs ``pip install 'po4ao[oopao]'``.
+        Physical parameters; every backend maps the same fields.  With
+        ``scenario.cascade`` set, the plant is the second stage and its disturbance the
+        replayed first-stage residuals.
+    backend : str
+        ``"embedded"``, ``"oopao"``, ``"package.module:Factory"`` or an entry point of
+        group ``"po4ao.backends"`` (see the module docstring).
     batch : int
-        Independent systems (backends without batching raise for ``batch > 1`` or
-        return ``batch == 1``; callers check ``plant.batch``).
+        Independent systems (backends without batching ignore it and return
+        ``batch == 1``; callers check ``plant.batch``).
+    device : str or torch.device
+        Torch device of the plant's tensors.
+    identical_batch : bool
+        Same turbulence for every system of the batch (where the backend batches).
+
+    Raises
+    ------
+    ValueError
+        Unknown ``backend``.
+    RuntimeError
+        The backend cannot be imported (e.g. a missing optional extra).
     """
+    factory = resolve_backend(backend)
+    options = _accepted(factory, {"batch": batch, "device": device, "identical_batch": identical_batch,
+                                  "disturbance": None})
     if getattr(scenario, "cascade", None) is not None:  # two-stage: replayed first-stage residuals
-        from ..sim.cascade import make_cascade_plant
+        if "disturbance" not in options:
+            raise ValueError(f"backend: {backend!r} takes no disturbance= and cannot run the cascade scenario "
+                             f"{scenario.name!r}")
+        from ..sim.cascade import replay_disturbance
 
-        return make_cascade_plant(scenario, backend, batch=batch, device=device, identical_batch=identical_batch)
-    if backend == "embedded":
-        from ..sim import AOSystem
-
-        return AOSystem(scenario, batch=batch, device=device, identical_batch=identical_batch)
-    if backend == "oopao":
-        try:
-            from .oopao import OOPAOPlant
-        except ImportError as e:  # the optional extra is missing
-            raise RuntimeError(f"the OOPAO backend needs the optional extra: pip install 'po4ao[oopao]' ({e})") from e
-        return OOPAOPlant(scenario, device=device)
-    raise ValueError(f"backend: unknown backend {backend!r} (known: {', '.join(BACKENDS)})")
+        pupil_px = getattr(factory, "pupil_px", None)
+        n_px = int(pupil_px(scenario)) if pupil_px is not None else (scenario.dm.n_act - 1) * scenario.wfs.px_per_subap
+        options["disturbance"] = replay_disturbance(
+            scenario, n_px, batch=int(options.get("batch", 1)),
+            device=getattr(factory, "disturbance_device", device))
+    try:
+        return factory(scenario, **options)
+    except ImportError as e:  # e.g. OOPAO itself is imported when the plant is built
+        hint = ": pip install 'po4ao[oopao]'" if backend == "oopao" else ""
+        raise RuntimeError(f"backend {backend!r} failed to import a dependency{hint} ({e})") from e

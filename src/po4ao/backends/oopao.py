@@ -28,12 +28,13 @@ Mapping of the scenario fields
   ``wfs.modulation_lambda_over_d`` λ/D, slopes maps); sensing wavelength
   ``wfs.wavelength_nm``; ``photons_per_frame`` photons per frame over the pupil,
   photon noise and ``read_noise_e`` e- per pixel when ``wfs.noise``.
-* calibration: KL basis of the DM (po4ao's :func:`~po4ao.geometry.kl_basis` on OOPAO's
-  own influence functions and the Von Kármán covariance), push-pull zonal interaction
-  matrix of amplitude ``control.poke_amplitude``, modal reconstructor
+* calibration: :mod:`po4ao.calibration`, as for the embedded simulator — KL basis of
+  the DM (:func:`~po4ao.calibration.kl_modes_von_karman` on OOPAO's own influence
+  functions), push-pull zonal interaction matrix of amplitude
+  ``control.poke_amplitude`` measured with OOPAO's WFS, modal reconstructor
   ``C_m = (D P_m)^†`` with ``control.n_modes`` modes, ``o = -C_m s``.
-* loop: ``frame_rate_hz`` (OOPAO ``samplingTime``), ``total_delay`` frames in a ring
-  buffer exactly as :class:`po4ao.sim.AOSystem`.
+* loop: ``frame_rate_hz`` (OOPAO ``samplingTime``), ``total_delay`` frames in a
+  :class:`~po4ao.calibration.DelayLine` exactly as :class:`po4ao.sim.AOSystem`.
 
 batch is always 1 and the plant runs on the CPU (NumPy); observations are float32
 torch tensors on ``device``.
@@ -49,7 +50,8 @@ import os
 import numpy as np
 import torch
 
-from ..geometry import ActuatorGrid, circular_actuator_mask, kl_basis
+from ..calibration import DelayLine, kl_modes_von_karman, modal_reconstructor, push_pull
+from ..geometry import ActuatorGrid, circular_actuator_mask
 from ..pipeline import PipelineError
 
 __all__ = ["OOPAOPlant", "import_oopao"]
@@ -114,6 +116,14 @@ class OOPAOPlant:
     """
 
     batch = 1
+    disturbance_device = "cpu"
+    """Where :func:`po4ao.backends.make_plant` puts a disturbance for this plant (NumPy simulation)."""
+
+    @staticmethod
+    def pupil_px(scenario) -> int:
+        """Pupil pixels across the phase grid for ``scenario`` (the grid a disturbance must use)."""
+        p = scenario.wfs.pyramid_px_per_subap if scenario.wfs.kind == "pyramid" else scenario.wfs.px_per_subap
+        return (scenario.dm.n_act - 1) * p
 
     def __init__(self, scenario, device="cpu", geometric_sh: bool = False, disturbance=None):
         self.scenario = sc = scenario
@@ -138,6 +148,7 @@ class OOPAOPlant:
         radius = sc.dm.mask_radius_pitch or (self.n_act / 2 + 0.5)
         self.act_mask = circular_actuator_mask(self.n_act, radius)
         self._act_idx = np.flatnonzero(self.act_mask.ravel())
+        self._act_idx_t = torch.from_numpy(self._act_idx)
         self.geometric_sh = geometric_sh
         self.disturbance = disturbance
         self._oo = import_oopao()
@@ -145,8 +156,7 @@ class OOPAOPlant:
             self._build(radius)
             self._calibrate()
             self.set_misregistration(sc.dm.shift_x_pitch, sc.dm.shift_y_pitch, sc.dm.rotation_deg)
-        self.t = 0
-        self._ring = np.zeros((self.total_delay, self.grid.n_valid), dtype=np.float32)
+        self._delay = DelayLine(self.total_delay, (self.grid.n_valid,), dtype=torch.float32, device="cpu")
         self._started = False
         self._last = None
 
@@ -211,12 +221,11 @@ class OOPAOPlant:
 
     # --------------------------------------------------------------- calibration
     def _calibrate(self) -> None:
+        """KL basis, push-pull interaction matrix and reconstructor (:mod:`po4ao.calibration`)."""
         sc = self.scenario
         modes_if = np.asarray(self.dm_calib.modes, dtype=np.float64)  # (n_px², n_valid), 1 m per unit coef
         nv = modes_if.shape[1]
         # KL modes from the Von Kármán covariance on a ~2 px/subaperture grid
-        from ..sim.atmosphere import von_karman_covariance
-
         step = max(1, self.p // 2)
         f2d = modes_if.reshape(self.n_px, self.n_px, nv)[step // 2::step, step // 2::step]
         nk = f2d.shape[0]
@@ -226,37 +235,17 @@ class OOPAOPlant:
         pk = self.pupil[step // 2::step, step // 2::step].ravel()
         f = f2d.reshape(nk * nk, nv)[pk] * self.stroke  # nm per unit command
         pts = np.stack([xx.ravel()[pk], yy.ravel()[pk]], 1)
-        dist = np.sqrt(((pts[:, None, :] - pts[None, :, :]) ** 2).sum(-1))
-        cov = von_karman_covariance(dist, sc.atmosphere.r0_m, sc.atmosphere.L0_m)
-        cov = cov - cov.mean(0, keepdims=True)
-        cov = cov - cov.mean(1, keepdims=True)
-        modes, var = kl_basis(f, cov)
-        n_keep = min(modes.shape[1], nv - 1)
-        self.kl_variances = var[:n_keep]
-        modes_t = torch.from_numpy(modes[:, :n_keep]).to(torch.float64)
+        modes_t, self.kl_variances = kl_modes_von_karman(f, pts, sc.atmosphere.r0_m, sc.atmosphere.L0_m, nv)
 
         # push-pull zonal interaction matrix, no turbulence, no noise; residual = -DM (po4ao sign)
         self.wfs.cam.photonNoise = False
         self.wfs.cam.readoutNoise = 0
-        amp = sc.control.poke_amplitude
-        chunk = 64
-        cols = []
-        for i0 in range(0, nv, chunk):
-            idx = np.arange(i0, min(nv, i0 + chunk))
-            e = np.zeros((nv, len(idx)), dtype=np.float32)
-            e[idx, np.arange(len(idx))] = amp * self.stroke_m
-            sp = self._measure_signal(-e, atm=False)
-            sm = self._measure_signal(e, atm=False)
-            cols.append((sp - sm).reshape(-1, len(idx)) / (2 * amp))
+        d = push_pull(self._calibration_signals, nv, sc.control.poke_amplitude, chunk=64, dtype=torch.float64)
         self.dm.coefs = 0
-        d = np.concatenate(cols, axis=1)  # (n_signals, n_valid)
+        self.interaction_matrix = d.contiguous()  # (n_signals, n_valid)
         self.n_signals = d.shape[0]
-        self.interaction_matrix = torch.from_numpy(d)
         m = sc.control.n_modes
-        if m > n_keep:
-            raise PipelineError(f"control.n_modes={m} but the DM supports only {n_keep} KL modes")
-        q, _ = torch.linalg.qr(modes_t[:, :m])
-        self.reconstructor = (q @ torch.linalg.pinv(self.interaction_matrix @ q))  # (n_valid, n_signals)
+        self.reconstructor = modal_reconstructor(self.interaction_matrix, modes_t, m)  # (n_valid, n_signals)
         self._rec_neg = (-self.reconstructor).numpy().astype(np.float32)
         self.grid = ActuatorGrid(mask=torch.from_numpy(self.act_mask), pitch_m=self.pitch,
                                  frame_rate_hz=self.frame_rate, stroke_nm=self.stroke,
@@ -267,6 +256,12 @@ class OOPAOPlant:
         w = sc.wfs
         self.wfs.cam.photonNoise = bool(w.noise)
         self.wfs.cam.readoutNoise = float(w.read_noise_e) if w.noise else 0
+
+    def _calibration_signals(self, commands: torch.Tensor) -> np.ndarray:
+        """Noiseless WFS signals ``(k, n_signals)`` of the residual ``-DM(v)``, command vectors ``(k, n_valid)``."""
+        k = commands.shape[0]
+        coefs = np.ascontiguousarray((-(commands.numpy().T * self.stroke_m)).astype(np.float32))  # m, (n_valid, k)
+        return self._measure_signal(coefs, atm=False).reshape(-1, k).T
 
     def set_misregistration(self, shift_x_pitch: float = 0.0, shift_y_pitch: float = 0.0,
                             rotation_deg: float = 0.0) -> None:
@@ -282,6 +277,15 @@ class OOPAOPlant:
                 self.dm = self._oo["DeformableMirror"](misReg=mr, **self._dm_kwargs)
         self.misregistration = (float(shift_x_pitch), float(shift_y_pitch), float(rotation_deg))
 
+    @property
+    def t(self) -> int:
+        """Frames since the last :meth:`reset` (the delay line's clock)."""
+        return self._delay.t
+
+    @t.setter
+    def t(self, value: int) -> None:
+        self._delay.t = int(value)
+
     # ------------------------------------------------------------------ pipeline
     def reset(self, seed: int | None = 0) -> torch.Tensor:
         """New turbulence and noise from ``seed``, flat DM, t = 0; returns o_0 ``(1, n_act, n_act)``."""
@@ -293,10 +297,8 @@ class OOPAOPlant:
                 self.disturbance.reset(torch.Generator().manual_seed(seed))
         self.wfs.cam.random_state_photon_noise = np.random.RandomState(seed + 7919)
         self.wfs.cam.random_state_readout_noise = np.random.RandomState(seed + 104729)
-        self.t = 0
-        self._ring[:] = 0
         self._started = True
-        return self._measure(self._ring[0])
+        return self._measure(self._delay.reset().numpy())
 
     def step(self, command: torch.Tensor) -> torch.Tensor:
         """Send DM command v_t ``(1, n_act, n_act)``; return o_{t+1}. Clipped to ±1, masked."""
@@ -307,14 +309,12 @@ class OOPAOPlant:
             c = c.unsqueeze(0)
         if tuple(c.shape) != (1, self.n_act, self.n_act):
             raise PipelineError(f"command has shape {tuple(command.shape)}, expected (1, {self.n_act}, {self.n_act})")
-        v = c.to("cpu", torch.float32).reshape(-1).numpy()[self._act_idx]
-        d = self.total_delay
-        self._ring[self.t % d] = np.clip(v, -1.0, 1.0)
-        self.t += 1
+        v = c.to("cpu", torch.float32).reshape(-1)[self._act_idx_t]
+        applied = self._delay.push(v, clip=1.0)
         with _quiet():
             if self.atm is not None:
                 self.atm.update()
-        return self._measure(self._ring[self.t % d])
+        return self._measure(applied.numpy())
 
     def _measure(self, applied: np.ndarray) -> torch.Tensor:
         with _quiet():

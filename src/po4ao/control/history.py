@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import torch
 
+from .state import StateLayout
+
 __all__ = ["History", "CommandIntegrator"]
 
 
@@ -15,8 +17,8 @@ class History:
     contiguous slice, oldest first.  :meth:`state` assembles them into one preallocated
     tensor with one copy; nothing is allocated per frame.
 
-    Channel layout of the state, ``(batch, 2k + 1, n_act, n_act)``:
-    ``[o_{t-k}, ..., o_t, a_{t-k}, ..., a_{t-1}]`` (oldest first in each group).
+    The channel layout of the state, ``(batch, 2k + 1, n_act, n_act)``, is
+    :class:`~po4ao.control.state.StateLayout`'s (``self.layout``).
 
     Parameters
     ----------
@@ -31,8 +33,7 @@ class History:
     """
 
     def __init__(self, batch: int, shape: tuple[int, int], k: int, device="cpu", dtype=torch.float32):
-        if k < 1:
-            raise ValueError(f"history length k must be >= 1, got {k}")
+        self.layout = StateLayout(k)
         self.k = int(k)
         self.batch = int(batch)
         self.shape = tuple(shape)
@@ -46,7 +47,7 @@ class History:
     @property
     def channels(self) -> int:
         """Number of state channels, ``2k + 1``."""
-        return 2 * self.k + 1
+        return self.layout.channels
 
     def reset(self, obs0: torch.Tensor | None = None) -> None:
         """Clear the history (zeros) and optionally push a first observation."""
@@ -94,8 +95,7 @@ class History:
 
     def state(self) -> torch.Tensor:
         """The state image ``(batch, 2k + 1, n_act, n_act)`` (a reused buffer)."""
-        torch.cat([self.obs_window(), self.act_window()], dim=1, out=self._state)
-        return self._state
+        return self.layout.assemble(self.obs_window(), self.act_window(), out=self._state, dim=1)
 
 
 class CommandIntegrator:

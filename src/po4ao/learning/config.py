@@ -125,12 +125,16 @@ class ReplayConfig:
 
 @dataclass
 class IntegratorConfig:
-    """The internal integrator used in warm-up and integrator mode."""
+    """The integrator of the run: the baseline, the warm-up controller, the guard's fallback.
+
+    This section is the only home of the gain and the leak (the scenario holds physics only).
+    """
 
     gain: float = 0.0
-    """Integrator gain; 0 means: tune it with a gain scan on the same scenario and seed."""
+    """Integrator gain; 0 means: tune it with a gain scan on the same scenario and seed (the
+    run directory's config.toml then holds the gain found)."""
     leak: float = 0.99
-    """Leak l of the command integrator v_t = l v_{t-1} + a_t (also used by PO4AO)."""
+    """Leak l of the command integrator v_t = l v_{t-1} + a_t (the baseline's and PO4AO's)."""
     integrator_mode: bool = False
     """Collect data and train while the integrator keeps control (the reference's 'integrator' flag)."""
     scan_frames: int = 1000
@@ -223,8 +227,6 @@ class RealtimeConfig:
     """Inference path: eager, TorchScript trace, or torch.compile (falls back to eager if unavailable)."""
     cuda_graph: bool = True
     """Replay the policy as a CUDA graph when the inference device is CUDA."""
-    step_sleep_s: float = 0.0
-    """Testing only: artificial sleep per gradient step in the worker (an overloaded trainer)."""
 
     def validate(self, key: str) -> None:
         check(self.mode in ("sync", "thread", "process"), f"{key}.mode",
@@ -237,7 +239,6 @@ class RealtimeConfig:
         check(self.guard_frames >= 1, f"{key}.guard_frames", "must be >= 1")
         check(self.compile in ("none", "script", "compile"), f"{key}.compile",
               f"must be 'none', 'script' or 'compile', got {self.compile!r}")
-        check(self.step_sleep_s >= 0, f"{key}.step_sleep_s", "must be >= 0")
 
 
 @dataclass

@@ -2,8 +2,8 @@
 
 Both are 3-layer fully-convolutional networks (3x3 kernels, LeakyReLU, no up/down
 sampling) on the actuator image, as in Fig. 3 of the paper.  Inputs are the state
-image ``s_t`` of :class:`po4ao.control.history.History`:
-``[o_{t-k} ... o_t, a_{t-k} ... a_{t-1}]`` (``2k + 1`` channels).
+image ``s_t`` (``2k + 1`` channels) in the layout of
+:class:`po4ao.control.state.StateLayout`, available as ``model.layout``.
 
 Observations and actions are normalised inside the networks by fixed scales measured
 on the warm-up data (``obs_scale``, ``act_scale``, normalised DM units), so the
@@ -16,20 +16,9 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-__all__ = ["EnsembleDynamics", "Policy", "shift_state"]
+from ..control.state import StateLayout
 
-
-def shift_state(state: torch.Tensor, obs: torch.Tensor, act: torch.Tensor, k: int) -> torch.Tensor:
-    """s_{t+1} from s_t, the new observation o_{t+1} and the action a_t (differentiable).
-
-    Parameters
-    ----------
-    state : ``(..., 2k + 1, H, W)``
-    obs, act : ``(..., H, W)``
-    """
-    o = state[..., : k + 1, :, :]
-    a = state[..., k + 1 :, :, :]
-    return torch.cat([o[..., 1:, :, :], obs.unsqueeze(-3), a[..., 1:, :, :], act.unsqueeze(-3)], dim=-3)
+__all__ = ["EnsembleDynamics", "Policy"]
 
 
 _CL = torch.channels_last
@@ -45,7 +34,8 @@ class _Scaled(nn.Module):
 
     def __init__(self, mask: torch.Tensor, k: int):
         super().__init__()
-        self.k = int(k)
+        self.layout = StateLayout(k)
+        self.k = self.layout.k
         self.register_buffer("mask", mask.to(torch.float32).clone())
         self.register_buffer("obs_scale", torch.tensor(1.0))
         self.register_buffer("act_scale", torch.tensor(1.0))
@@ -56,8 +46,7 @@ class _Scaled(nn.Module):
         self.act_scale.fill_(max(float(act_scale), 1e-12))
 
     def _normalise_state(self, state: torch.Tensor) -> torch.Tensor:
-        k = self.k
-        return torch.cat([state[..., : k + 1, :, :] / self.obs_scale, state[..., k + 1 :, :, :] / self.act_scale], dim=-3)
+        return self.layout.normalise(state, self.obs_scale, self.act_scale)
 
 
 class EnsembleDynamics(_Scaled):
@@ -80,7 +69,7 @@ class EnsembleDynamics(_Scaled):
                  leaky_slope: float = 0.01, predict_delta: bool = True):
         super().__init__(mask, k)
         self.members = int(members)
-        self.c_in = 2 * k + 2
+        self.c_in = self.layout.channels + 1  # state + action
         self.filters = int(filters)
         self.leaky_slope = float(leaky_slope)
         self.predict_delta = bool(predict_delta)
@@ -88,7 +77,6 @@ class EnsembleDynamics(_Scaled):
         self.conv1 = nn.Conv2d(m * self.c_in, m * f, 3, padding=1, groups=m)
         self.conv2 = nn.Conv2d(m * f, m * f, 3, padding=1, groups=m)
         self.conv3 = nn.Conv2d(m * f, m, 3, padding=1, groups=m)
-        self.member_loop = False  # benchmark switch: evaluate members one by one
         self.to(memory_format=_CL)
 
     def forward(self, state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
@@ -104,8 +92,6 @@ class EnsembleDynamics(_Scaled):
         torch.Tensor
             ``(B, M, H, W)`` predictions in normalised DM units, zero outside the mask.
         """
-        if self.member_loop:
-            return self.forward_loop(state, action)
         x = torch.cat([self._normalise_state(state), (action / self.act_scale).unsqueeze(-3)], dim=-3)
         b = x.shape[0]
         h, w = x.shape[-2:]
@@ -119,30 +105,9 @@ class EnsembleDynamics(_Scaled):
         y = F.leaky_relu(self.conv2(y), s)
         y = self.conv3(y) * self.obs_scale  # (B, M, H, W)
         if self.predict_delta:
-            o_t = state[..., self.k, :, :]
+            o_t = self.layout.latest_obs(state)
             y = y + (o_t.unsqueeze(1) if o_t.ndim == 3 else o_t)
         return y * self.mask
-
-    def forward_loop(self, state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
-        """Same as :meth:`forward`, with a Python loop over the members.
-
-        Only for the ``ensemble_speedup`` benchmark (``po4ao bench train``): it shows
-        what evaluating the ensemble as one grouped convolution saves.
-        """
-        x = torch.cat([self._normalise_state(state), (action / self.act_scale).unsqueeze(-3)], dim=-3)
-        s, f = self.leaky_slope, self.filters
-        outs = []
-        for i in range(self.members):
-            xi = (x if x.ndim == 4 else x[:, i]).contiguous(memory_format=_CL)
-            y = F.leaky_relu(F.conv2d(xi, self.conv1.weight[i * f:(i + 1) * f], self.conv1.bias[i * f:(i + 1) * f], padding=1), s)
-            y = F.leaky_relu(F.conv2d(y, self.conv2.weight[i * f:(i + 1) * f], self.conv2.bias[i * f:(i + 1) * f], padding=1), s)
-            outs.append(F.conv2d(y, self.conv3.weight[i:i + 1], self.conv3.bias[i:i + 1], padding=1))
-        y = torch.cat(outs, 1) * self.obs_scale
-        if self.predict_delta:
-            o_t = state[..., self.k, :, :]
-            y = y + (o_t.unsqueeze(1) if o_t.ndim == 3 else o_t)
-        return y * self.mask
-
 
 class Policy(_Scaled):
     """π(s_t) = P_m [ b tanh( (F_θ(s_t) + g o_t) / b ) ]: a CNN, a bound and the KL modal filter.
@@ -161,7 +126,7 @@ class Policy(_Scaled):
     def __init__(self, mask: torch.Tensor, k: int, projector: torch.Tensor, filters: int = 64,
                  bound: float = 0.2, skip_gain: float | None = None, leaky_slope: float = 0.01):
         super().__init__(mask, k)
-        self.c_in = 2 * k + 1
+        self.c_in = self.layout.channels
         self.bound = float(bound)
         self.leaky_slope = float(leaky_slope)
         self.conv1 = nn.Conv2d(self.c_in, filters, 3, padding=1)
@@ -190,7 +155,7 @@ class Policy(_Scaled):
         y = F.leaky_relu(self.conv2(y), s)
         y = self.conv3(y)[:, 0] * self.act_scale
         if self.skip is not None:
-            y = y + self.skip * state.reshape(x.shape)[:, self.k]
+            y = y + self.skip * self.layout.latest_obs(state.reshape(x.shape))
         y = self.bound * torch.tanh(y / self.bound)
         a = (y.flatten(1) @ self.projector_img).view(y.shape)
         return a.reshape(lead + a.shape[-2:])

@@ -7,7 +7,11 @@ spans ``k + 2`` observations inside one episode, so windows never cross an episo
 boundary (the policy, the misregistration or the plant may change there).
 
 Buffers are preallocated tensors (bounded memory; ``share_memory()`` makes them
-visible to a training process without copies).
+visible to a training process without copies).  There is one sampler,
+:meth:`EpisodeBuffer.sample`: it keeps a gathered minibatch only if every episode it read
+is still complete *after* the gather (the control side clears a slot's flag before it
+starts overwriting it), so a trainer in another thread or process never mixes a recycled
+slot's old and new episode; within one process the check always passes at once.
 """
 
 from __future__ import annotations
@@ -16,6 +20,7 @@ from pathlib import Path
 
 import torch
 
+from ..control.state import StateLayout
 from ..runs import atomic_torch_save, load_checkpoint_file
 
 __all__ = ["EpisodeBuffer", "ReplayMixture", "Batch"]
@@ -58,6 +63,7 @@ class EpisodeBuffer:
         self.capacity = int(capacity)
         self.T = int(episode_length)
         self.k = int(k)
+        self.layout = StateLayout(k)
         self.shape = tuple(shape)
         self.obs = torch.zeros((capacity, self.T + 1) + self.shape, dtype=dtype)
         self.act = torch.zeros((capacity, self.T) + self.shape, dtype=dtype)
@@ -103,16 +109,18 @@ class EpisodeBuffer:
             self.complete[self._slot] = True
         self._slot = -1
 
-    def sample(self, n: int, generator: torch.Generator, device="cpu") -> Batch:
-        """``n`` windows drawn uniformly over all complete episodes and valid end frames."""
-        k = self.k
-        e, t = self.window_indices(n, generator)
-        steps = torch.arange(-k, 1)
-        obs = self.obs[e[:, None], t[:, None] + steps[None, :]]          # (n, k+1, H, W)
-        acts = self.act[e[:, None], t[:, None] + steps[None, :]]          # (n, k+1, H, W): a_{t-k..t}
-        nxt = self.obs[e, t + 1]
-        states = torch.cat([obs, acts[:, :-1]], dim=1)
-        return Batch((states.to(device), acts[:, -1].to(device), nxt.to(device)))
+    def sample(self, n: int, generator: torch.Generator, device="cpu", retries: int = 10) -> Batch:
+        """``n`` windows drawn uniformly over all complete episodes and valid end frames.
+
+        A draw whose episodes were recycled while it was gathered (possible only when the
+        buffer is written by another thread or process) is redrawn, up to ``retries`` times.
+        """
+        for _ in range(retries):
+            e, t = self.window_indices(n, generator)
+            states, actions, nxt = self.layout.windows(self.obs, self.act, e, t)
+            if bool(self.complete[e].all()):  # no slot was recycled while we read it
+                return Batch((states.to(device), actions.to(device), nxt.to(device)))
+        raise RuntimeError("could not sample a consistent minibatch (episodes recycled too fast)")
 
     def window_indices(self, n: int, generator: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
         """(episode slot, end frame t) of ``n`` uniformly drawn windows.

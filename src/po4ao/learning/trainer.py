@@ -8,8 +8,8 @@ import torch
 from torch import nn
 
 from .config import PO4AOConfig
-from .models import EnsembleDynamics, Policy, shift_state
-from .replay import Batch
+from .models import EnsembleDynamics, Policy
+from .replay import Batch, EpisodeBuffer
 
 __all__ = ["Trainer"]
 
@@ -34,11 +34,14 @@ class Trainer:
         self.device = torch.device(cfg.device.training)
         k = cfg.mdp.n_history
         nn_cfg = cfg.nn
-        torch.manual_seed(seed)  # parameter initialisation only; sampling uses self.generator
-        self.dynamics = EnsembleDynamics(mask, k, nn_cfg.ensemble_size, nn_cfg.filters, nn_cfg.leaky_slope,
-                                         nn_cfg.predict_delta).to(self.device)
-        self.policy = Policy(mask, k, projector, nn_cfg.filters, nn_cfg.policy_bound,
-                             skip_gain if nn_cfg.policy_skip else None, nn_cfg.leaky_slope).to(self.device)
+        with torch.random.fork_rng(devices=[]):  # seeded initialisation, the caller's global RNG untouched
+            torch.manual_seed(seed)
+            self.dynamics = EnsembleDynamics(mask, k, nn_cfg.ensemble_size, nn_cfg.filters, nn_cfg.leaky_slope,
+                                             nn_cfg.predict_delta).to(self.device)
+            self.policy = Policy(mask, k, projector, nn_cfg.filters, nn_cfg.policy_bound,
+                                 skip_gain if nn_cfg.policy_skip else None, nn_cfg.leaky_slope).to(self.device)
+        self.layout = self.policy.layout
+        self.mask = mask
         self.opt_dynamics = torch.optim.Adam(self.dynamics.parameters(), lr=cfg.training.lr_dynamics)
         self.opt_policy = torch.optim.Adam(self.policy.parameters(), lr=cfg.training.lr_policy)
         self.generator = torch.Generator().manual_seed(seed + 104729)
@@ -50,6 +53,28 @@ class Trainer:
         """Input normalisation of both networks (from warm-up data)."""
         self.dynamics.set_scales(obs_scale, act_scale)
         self.policy.set_scales(obs_scale, act_scale)
+
+    def fit_scales(self, warmup: EpisodeBuffer) -> None:
+        """Input scales from the complete episodes of the warm-up buffer (RMS per valid actuator)."""
+        n = warmup.n_complete
+        obs = warmup.obs[:n][..., self.mask]
+        act = warmup.act[:n][..., self.mask]
+        self.set_scales(float(obs.pow(2).mean().sqrt()), float(act.pow(2).mean().sqrt()))
+
+    def pretrain(self, warmup: EpisodeBuffer, data, should_stop=None) -> dict:
+        """The end of the warm-up (Algorithm 1): fix the input scales, then the warm-up round.
+
+        ``cfg.training.warmup_dynamics_steps`` dynamics and ``warmup_policy_steps`` policy
+        steps on ``data`` (the warm-up buffer alone at this point).
+        """
+        self.fit_scales(warmup)
+        t = self.cfg.training
+        return self.train_round(data, t.warmup_dynamics_steps, t.warmup_policy_steps, should_stop)
+
+    def episode_round(self, data, should_stop=None) -> dict:
+        """One training round between episodes: K_d dynamics then K_p policy steps."""
+        t = self.cfg.training
+        return self.train_round(data, t.dynamics_steps, t.policy_steps, should_stop)
 
     def _clip(self, params) -> None:
         if self.cfg.training.grad_clip > 0:
@@ -83,7 +108,7 @@ class Trainer:
         Loss = mean over the batch of Σ_h (‖ô_{h+1}‖² + α‖a_h‖²) / (n_valid obs_scale²).
         """
         cfg = self.cfg
-        k, alpha, mode = cfg.mdp.n_history, cfg.rl.reward_alpha, cfg.nn.rollout
+        alpha, mode = cfg.rl.reward_alpha, cfg.nn.rollout
         m = self.dynamics.members
         s = states
         if mode == "members":
@@ -98,7 +123,7 @@ class Trainer:
                 o_next = pred.mean(1)
                 scored = pred[:, 0] if mode == "member0" else o_next
             total = total + scored.pow(2).sum(dim=(-2, -1)).mean() + alpha * a.pow(2).sum(dim=(-2, -1)).mean()
-            s = shift_state(s, o_next, a, k)
+            s = self.layout.shift(s, o_next, a)
         return total / (self.n_valid * self.dynamics.obs_scale**2)
 
     def policy_step(self, states: torch.Tensor) -> float:

@@ -1,7 +1,9 @@
 """Von Kármán phase screens and multi-layer frozen-flow turbulence.
 
 All phases are optical path differences in nm.  The Fried parameter is given at
-500 nm; because OPD is achromatic the screens are valid at every wavelength.
+500 nm; because OPD is achromatic the screens are valid at every wavelength.  The
+Von Kármán PSD, covariance and structure function are defined in
+:mod:`po4ao.turbulence` and re-exported here.
 """
 
 from __future__ import annotations
@@ -10,7 +12,9 @@ import math
 
 import numpy as np
 import torch
-from scipy.special import gamma, kv
+
+# the pure statistics live in po4ao.turbulence (shared with the calibration); re-exported here
+from ..turbulence import von_karman_covariance, von_karman_psd, von_karman_structure_function
 
 __all__ = [
     "von_karman_psd",
@@ -21,28 +25,6 @@ __all__ = [
 ]
 
 _RAD_TO_NM_500 = 500.0 / (2 * math.pi)  # rad of phase at 500 nm -> nm of OPD
-
-
-def von_karman_psd(f: np.ndarray, r0: float, L0: float) -> np.ndarray:
-    """Phase power spectral density (rad² m² at 500 nm) at spatial frequency ``f`` (1/m)."""
-    return 0.0229 * r0 ** (-5 / 3) * (f**2 + 1 / L0**2) ** (-11 / 6)
-
-
-def von_karman_covariance(r: np.ndarray, r0: float, L0: float) -> np.ndarray:
-    """Phase covariance (rad² at 500 nm) at separation ``r`` (m)."""
-    r = np.asarray(r, dtype=float)
-    c0 = (L0 / r0) ** (5 / 3) * gamma(11 / 6) / (2 ** (5 / 6) * math.pi ** (8 / 3)) * (
-        24 / 5 * gamma(6 / 5)
-    ) ** (5 / 6)
-    x = 2 * math.pi * np.maximum(r, 1e-12) / L0
-    cov = c0 * x ** (5 / 6) * kv(5 / 6, x)
-    var = c0 * gamma(5 / 6) * 2 ** (-1 / 6)  # limit of x^{5/6} K_{5/6}(x) at x -> 0
-    return np.where(r < 1e-12, var, cov)
-
-
-def von_karman_structure_function(r: np.ndarray, r0: float, L0: float) -> np.ndarray:
-    """Phase structure function D(r) = 2 (C(0) - C(r)) in rad² at 500 nm."""
-    return 2 * (von_karman_covariance(0.0, r0, L0) - von_karman_covariance(r, r0, L0))
 
 
 def fft_phase_screens(

@@ -8,6 +8,11 @@ the embedded simulator, stored in an on-disk cache and replayed *bit-identically
 disturbance of the second stage (the scenario's own 24x24 DM and WFS) running at 2 kHz,
 for every controller and every seed (the seed changes only the second stage's noise).
 
+This module only builds the disturbance (:func:`replay_disturbance`, a
+:class:`ReplayDisturbance`); it knows no backend.  :func:`po4ao.backends.make_plant`
+builds it when ``scenario.cascade`` is set and hands it, as ``disturbance=``, to
+whichever plant it builds, on that plant's pupil grid.
+
 Cache
 -----
 ``$PO4AO_CACHE/cascade/stage1-<hash>.pt`` (default ``~/.cache/po4ao``); the hash covers
@@ -37,7 +42,7 @@ from ..config import ConfigError
 
 __all__ = [
     "CACHE_VERSION", "cache_dir", "cache_path", "stage1_scenario", "simulate_first_stage",
-    "load_or_build_residuals", "ReplayDisturbance", "make_cascade_plant", "second_stage_pupil_px",
+    "load_or_build_residuals", "ReplayDisturbance", "replay_disturbance",
 ]
 
 CACHE_VERSION = 1
@@ -48,14 +53,6 @@ def cache_dir() -> Path:
     """``$PO4AO_CACHE`` or ``~/.cache/po4ao``, with a ``cascade`` sub-folder."""
     root = os.environ.get("PO4AO_CACHE") or os.path.join(os.path.expanduser("~"), ".cache", "po4ao")
     return Path(root) / "cascade"
-
-
-def second_stage_pupil_px(scenario, backend: str = "embedded") -> int:
-    """Pupil pixels across of the second-stage plant (the replay grid)."""
-    n_sub = scenario.dm.n_act - 1
-    if backend == "oopao" and scenario.wfs.kind == "pyramid":
-        return n_sub * scenario.wfs.pyramid_px_per_subap
-    return n_sub * scenario.wfs.px_per_subap
 
 
 def _params(scenario, n_px_out: int) -> dict:
@@ -95,8 +92,6 @@ def stage1_scenario(scenario):
     s.loop.delay_frames = 1
     s.loop.extra_delay_frames = 0
     s.control.n_modes = c.n_modes
-    s.control.leak = c.leak
-    s.control.gain = c.gain
     return s
 
 
@@ -204,31 +199,35 @@ class ReplayDisturbance:
         """Nothing random: the replay restarts at frame 0 (t = 0)."""
 
     def phase(self, t_s: float, wind_scale: float = 1.0) -> torch.Tensor:
+        """OPD (nm) ``(batch, n_px, n_px)`` of frame ``round(t_s * frame_rate)`` (modulo the frame count)."""
         k = int(round(t_s * self.frame_rate)) % self.n_frames
         f = self.frames[k].to(self.dtype)
         return f.unsqueeze(0).expand(self.batch, -1, -1).contiguous()
 
 
-def make_cascade_plant(scenario, backend: str = "embedded", batch: int = 1, device="cpu",
-                       identical_batch: bool = False, progress: bool = True):
-    """Second-stage plant of a cascade scenario: the scenario's DM/WFS with the replayed first stage.
+def replay_disturbance(scenario, n_px: int, batch: int = 1, device="cpu", dtype=torch.float32,
+                       progress: bool = True) -> ReplayDisturbance:
+    """The second stage's disturbance: the cached first-stage residuals, replayed.
 
-    The first stage is simulated (once, then cached) on the first call; see the module docstring.
+    Parameters
+    ----------
+    scenario : po4ao.sim.Scenario
+        A cascade scenario (``scenario.cascade`` set).
+    n_px : int
+        Pupil pixels across of the plant that takes the disturbance (its phase grid).
+    batch : int
+        Systems of that plant (every one sees the same replayed frames).
+    device, dtype
+        Where and how :meth:`ReplayDisturbance.phase` returns the OPD.
+    progress : bool
+        Progress bar while the first stage is simulated (cache miss only).
+
+    Returns
+    -------
+    ReplayDisturbance
+        ``phase(t_s) -> (batch, n_px, n_px)`` OPD (nm) at the second stage's frame rate.
     """
     if scenario.cascade is None:
         raise ConfigError("cascade", f"scenario {scenario.name!r} has no cascade section")
-    n_px = second_stage_pupil_px(scenario, backend)
     frames, _ = load_or_build_residuals(scenario, n_px, progress=progress)
-    rate = scenario.loop.frame_rate_hz
-    if backend == "embedded":
-        from .system import AOSystem
-
-        dist = ReplayDisturbance(frames, rate, batch=batch, device=device)
-        return AOSystem(scenario, batch=batch, device=device, identical_batch=identical_batch, disturbance=dist)
-    if backend == "oopao":
-        try:
-            from ..backends.oopao import OOPAOPlant
-        except ImportError as e:
-            raise RuntimeError(f"the OOPAO backend needs the optional extra: pip install 'po4ao[oopao]' ({e})") from e
-        return OOPAOPlant(scenario, device=device, disturbance=ReplayDisturbance(frames, rate, batch=1))
-    raise ValueError(f"backend: unknown backend {backend!r} (known: embedded, oopao)")
+    return ReplayDisturbance(frames, scenario.loop.frame_rate_hz, batch=batch, device=device, dtype=dtype)

@@ -198,21 +198,15 @@ class LoopConfig:
 
 @dataclass
 class ControlConfig:
-    """Reconstruction and integrator defaults."""
+    """The RTC's modal reconstruction (controller gains and leaks live with the controllers)."""
 
     n_modes: int = 300
-    """KL modes controlled (m in C_m = (D P_m)^†)."""
-    leak: float = 0.99
-    """Integrator leak l."""
-    gain: float = 0.4
-    """Default integrator gain (use a gain scan for the best value per case)."""
+    """KL modes controlled (m in C_m = (D P_m)^†, and PO4AO's modal filter P_m)."""
     poke_amplitude: float = 0.01
     """Push-pull amplitude for the interaction matrix (normalised units)."""
 
     def validate(self, key: str) -> None:
         check(self.n_modes >= 1, f"{key}.n_modes", f"must be >= 1, got {self.n_modes}")
-        check(0 < self.leak <= 1, f"{key}.leak", f"must be in (0, 1], got {self.leak}")
-        check(self.gain >= 0, f"{key}.gain", f"must be >= 0, got {self.gain}")
         check(0 < self.poke_amplitude <= 0.5, f"{key}.poke_amplitude", "must be in (0, 0.5]")
 
 

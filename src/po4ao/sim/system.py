@@ -9,6 +9,9 @@ batch of independent systems that share one geometry.  Every frame it
    across each subaperture, photon and read-out noise),
 4. projects the slopes to DM space, ``o = -C_m Δw`` with ``C_m = (D P_m)^†``.
 
+The calibration (KL basis, push-pull interaction matrix, modal reconstructor) and the
+delay ring are :mod:`po4ao.calibration`'s, shared with every other plant.
+
 Units: OPD in nm; slopes are the mean OPD difference across a subaperture (nm);
 commands and observations in normalised DM units (±1 = full stroke).
 """
@@ -20,9 +23,10 @@ import math
 import numpy as np
 import torch
 
-from ..geometry import ActuatorGrid, circular_actuator_mask, kl_basis
+from ..calibration import DelayLine, kl_modes_von_karman, modal_reconstructor, push_pull
+from ..geometry import ActuatorGrid, circular_actuator_mask
 from ..pipeline import PipelineError
-from .atmosphere import FrozenFlowAtmosphere, von_karman_covariance
+from .atmosphere import FrozenFlowAtmosphere
 from .scenarios import Scenario
 
 __all__ = ["AOSystem", "slope_noise_rad"]
@@ -163,8 +167,8 @@ class AOSystem:
         ) if disturbance is None else disturbance
 
         self._calibrate()
-        self.t = 0
-        self._ring = torch.zeros((self.total_delay, self.batch, self.n_act, self.n_act), device=self.device, dtype=dtype)
+        self._delay = DelayLine(self.total_delay, (self.batch, self.n_act, self.n_act), dtype=dtype,
+                                device=self.device)
         self._gen = None
         self._last = None
 
@@ -226,44 +230,28 @@ class AOSystem:
 
     # --------------------------------------------------------------- calibration
     def _calibrate(self) -> None:
-        """KL basis, push-pull interaction matrix and modal reconstructor (centred DM)."""
+        """KL basis, push-pull interaction matrix and modal reconstructor (centred DM).
+
+        See :mod:`po4ao.calibration`; this method only supplies the simulator's influence
+        functions (KL sampling grid) and its noiseless WFS.
+        """
         sc = self.scenario
         saved = self.misregistration
         # KL modes from the Von Kármán covariance on a 2 px/subaperture grid
-        n_kl = self.n_sub * 2
-        dxk = self.D / n_kl
-        ck = (np.arange(n_kl) + 0.5) * dxk - self.D / 2
-        yy, xx = np.meshgrid(ck, ck, indexing="ij")
-        pk = (np.hypot(xx, yy) <= self.D / 2).ravel()
-        f = self.influence_matrix(ck)[pk]
-        pts = np.stack([xx.ravel()[pk], yy.ravel()[pk]], 1)
-        dist = np.sqrt(((pts[:, None, :] - pts[None, :, :]) ** 2).sum(-1))
-        cov = von_karman_covariance(dist, sc.atmosphere.r0_m, sc.atmosphere.L0_m)
-        cov = cov - cov.mean(0, keepdims=True)
-        cov = cov - cov.mean(1, keepdims=True)  # piston removed: Q C Q
-        modes, var = kl_basis(f, cov)
-        n_keep = min(modes.shape[1], self.act_mask.sum() - 1)
-        self.kl_variances = var[:n_keep]
-        modes_t = torch.from_numpy(modes[:, :n_keep]).to(torch.float64)
-
-        # push-pull interaction matrix on the calibration (centred) DM, no turbulence, no noise
-        self.set_misregistration(0.0, 0.0, 0.0)
-        amp = sc.control.poke_amplitude
+        f, pts = self.kl_sample_points()
         nv = int(self.act_mask.sum())
-        eye = torch.zeros((nv, self.n_act * self.n_act), device=self.device, dtype=self.dtype)
-        eye[torch.arange(nv), self._act_idx] = amp
-        pokes = eye.view(nv, self.n_act, self.n_act)
-        s_push = self.slopes(-self.dm_phase(pokes))
-        s_pull = self.slopes(-self.dm_phase(-pokes))
-        self.interaction_matrix = ((s_push - s_pull) / (2 * amp)).T.double().cpu()  # (n_slopes, n_valid)
+        modes_t, self.kl_variances = kl_modes_von_karman(f, pts, sc.atmosphere.r0_m, sc.atmosphere.L0_m, nv)
+
+        # push-pull interaction matrix on the calibration (centred) DM, no turbulence, no noise;
+        # the WFS sees the residual, i.e. minus the DM
+        self.set_misregistration(0.0, 0.0, 0.0)
+        self.interaction_matrix = push_pull(self._calibration_slopes, nv, sc.control.poke_amplitude,
+                                            dtype=self.dtype, device=self.device)  # (n_slopes, n_valid)
         self.set_misregistration(*saved)
 
         m = sc.control.n_modes
-        if m > n_keep:
-            raise PipelineError(f"control.n_modes={m} but the DM supports only {n_keep} KL modes")
-        q, _ = torch.linalg.qr(modes_t[:, :m])
-        dq = self.interaction_matrix @ q
-        self.reconstructor = (q @ torch.linalg.pinv(dq)).to(self.device, self.dtype)  # C_m (n_valid, n_slopes)
+        self.reconstructor = modal_reconstructor(self.interaction_matrix, modes_t, m).to(
+            self.device, self.dtype)  # C_m (n_valid, n_slopes)
         # o = -C_m Δw (Δw sees atmosphere minus DM); columns scattered onto the full actuator
         # image so that one product gives the observation image, zero outside the mask.
         rec_img = torch.zeros((self.n_slopes, self.n_act * self.n_act), device=self.device, dtype=self.dtype)
@@ -274,6 +262,46 @@ class AOSystem:
             stroke_nm=self.stroke, modes=modes_t.to(torch.float32),
         )
         self.n_modes = m
+
+    def kl_sample_points(self) -> tuple[np.ndarray, np.ndarray]:
+        """Where the KL basis is computed: a 2 px/subaperture grid over the (unobstructed) pupil disc.
+
+        Returns
+        -------
+        influence_nm : ndarray
+            ``(n_pts, n_valid)`` float64 influence functions of the centred DM, OPD (nm)
+            per unit command, at the sample points.
+        pixel_xy_m : ndarray
+            ``(n_pts, 2)`` float64 sample positions ``(x, y)`` (m).
+        """
+        n_kl = self.n_sub * 2
+        dxk = self.D / n_kl
+        ck = (np.arange(n_kl) + 0.5) * dxk - self.D / 2
+        yy, xx = np.meshgrid(ck, ck, indexing="ij")
+        pk = (np.hypot(xx, yy) <= self.D / 2).ravel()
+        f = self.influence_matrix(ck)[pk]
+        pts = np.stack([xx.ravel()[pk], yy.ravel()[pk]], 1)
+        return f, pts
+
+    def _calibration_slopes(self, commands: torch.Tensor) -> torch.Tensor:
+        """Noiseless slopes ``(k, n_slopes)`` of the residual ``-DM(v)`` for command vectors ``(k, n_valid)``."""
+        img = torch.zeros((commands.shape[0], self.n_act * self.n_act), device=self.device, dtype=self.dtype)
+        img[:, self._act_idx] = commands
+        return self.slopes(-self.dm_phase(img.view(-1, self.n_act, self.n_act)))
+
+    @staticmethod
+    def pupil_px(scenario: Scenario) -> int:
+        """Pupil pixels across the phase grid for ``scenario`` (the grid a disturbance must use)."""
+        return (scenario.dm.n_act - 1) * scenario.wfs.px_per_subap
+
+    @property
+    def t(self) -> int:
+        """Frames since the last :meth:`reset` (the delay line's clock)."""
+        return self._delay.t
+
+    @t.setter
+    def t(self, value: int) -> None:
+        self._delay.t = int(value)
 
     # ------------------------------------------------------------------ pipeline
     def reset(self, seed: int | None = 0) -> torch.Tensor:
@@ -290,9 +318,7 @@ class AOSystem:
         if self.atmosphere is not None:
             self.atmosphere.reset(g)
         self._gen = torch.Generator(device=self.device).manual_seed(seed + 7919)
-        self.t = 0
-        self._ring.zero_()
-        return self._measure(self._ring[0])
+        return self._measure(self._delay.reset())
 
     def step(self, command: torch.Tensor) -> torch.Tensor:
         """Send DM command v_t (``(batch, n_act, n_act)``); return the next observation o_{t+1}.
@@ -301,19 +327,14 @@ class AOSystem:
         """
         if self._gen is None:
             raise PipelineError("step() called before reset(seed)")
-        if command.shape != self._ring.shape[1:]:
-            if command.shape == self._ring.shape[2:] and self.batch == 1:
+        shape = self._delay.shape
+        if tuple(command.shape) != shape:
+            if tuple(command.shape) == shape[1:] and self.batch == 1:
                 command = command.unsqueeze(0)
             else:
                 raise PipelineError(
-                    f"command has shape {tuple(command.shape)}, expected {tuple(self._ring.shape[1:])} "
-                    "(batch, n_act, n_act)")
-        d = self.total_delay
-        slot = self._ring[self.t % d]
-        torch.clamp(command.to(self.device, self.dtype), -1.0, 1.0, out=slot)
-        slot.mul_(self._mask_t)
-        self.t += 1
-        return self._measure(self._ring[self.t % d])
+                    f"command has shape {tuple(command.shape)}, expected {shape} (batch, n_act, n_act)")
+        return self._measure(self._delay.push(command, clip=1.0, mask=self._mask_t))
 
     def _measure(self, applied: torch.Tensor) -> torch.Tensor:
         if self.atmosphere is not None:
@@ -359,13 +380,13 @@ class AOSystem:
 
         The turbulence screens are not stored: they are redrawn from the seed.
         """
-        return {"seed": self._seed, "t": self.t, "ring": self._ring.cpu().clone(),
+        delay = self._delay.get_state()
+        return {"seed": self._seed, "t": delay["t"], "ring": delay["ring"],
                 "noise_generator": self._gen.get_state(), "misregistration": self.misregistration}
 
     def set_state(self, state: dict) -> None:
         """Restore a state from :meth:`get_state` (same scenario and batch)."""
         self.reset(state["seed"])
-        self.t = int(state["t"])
-        self._ring.copy_(state["ring"])
+        self._delay.set_state(state)
         self._gen.set_state(state["noise_generator"])
         self.set_misregistration(*state["misregistration"])

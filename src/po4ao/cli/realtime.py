@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import sys
 
-from ..cli import emit_json
+from . import emit_json
 
 __all__ = ["add_parser"]
 
@@ -12,7 +12,7 @@ __all__ = ["add_parser"]
 def cmd_bench_latency(args) -> int:
     import torch
 
-    from .bench import HISTORIES, bench_latency, format_table
+    from ..jobs.bench_latency import HISTORIES, bench_latency, format_table
 
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -27,7 +27,7 @@ def cmd_bench_latency(args) -> int:
 
 
 def cmd_export_onnx(args) -> int:
-    from .export import export_onnx
+    from ..jobs.export import export_onnx
 
     path, info = export_onnx(args.run_dir, args.out)
     print(f"wrote {path} (input state (batch, {info['channels']}, {info['grid'][0]}, {info['grid'][1]}) "

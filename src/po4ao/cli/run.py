@@ -6,32 +6,17 @@ import sys
 import time
 from pathlib import Path
 
-from ..cli import add_scenario_args, emit_json, scenario_from_args
 from ..config import apply_overrides, load_toml
-from .config import get_preset
-from .job import SCENARIO_SECTIONS, RunConfig, RunSpec, run_job
+from ..jobs.main import RunConfig, RunSpec, run_job, split_overrides
+from ..learning.config import get_preset
+from . import add_scenario_args, emit_json, scenario_from_args
 
 __all__ = ["add_parser"]
 
 
-def _split_overrides(items: list[str]) -> tuple[list[str], list[str]]:
-    """Route ``--set`` items to the scenario (physics sections) or to the PO4AO config."""
-    scen, po = [], []
-    for it in items:
-        key = it.split("=", 1)[0].strip()
-        head = key.split(".", 1)[0]
-        if head == "scenario":
-            scen.append(it.split(".", 1)[1])
-        elif head in SCENARIO_SECTIONS:
-            scen.append(it)
-        else:
-            po.append(it)
-    return scen, po
-
-
 def build_run_config(args) -> RunConfig:
     """RunConfig from the CLI: preset (or --config file) + --set overrides + flags."""
-    scen_over, po_over = _split_overrides(args.overrides)
+    scen_over, po_over = split_overrides(args.overrides)
     args_s = type("A", (), {"scenario": args.scenario, "overrides": scen_over, "extra_delay": args.extra_delay})
     scenario = scenario_from_args(args_s)
     if args.config:
@@ -95,7 +80,7 @@ def cmd_run(args) -> int:
 
 
 def cmd_bench_train(args) -> int:
-    from .bench import bench_train
+    from ..jobs.bench_train import bench_train
 
     out = bench_train(presets=args.preset, steps=args.steps, scenario_name=args.scenario, device=args.device)
     for row in out["rows"]:

@@ -1,4 +1,7 @@
-"""A versioned slot for policy weights, shared between the trainer and the controller.
+"""The one versioned slot through which policy weights go from the trainer to the controller.
+
+Every training mode publishes here (``sync`` too), and the agent reads it at episode
+boundaries only.
 
 The weights travel as one flat float32 vector (:class:`FlatLayout`).  The slot is a
 double buffer with a sequence counter per buffer (a seqlock):
@@ -98,8 +101,24 @@ class WeightSlot:
             self.buf.share_memory_()
             self.meta.share_memory_()
 
+    def share_memory(self) -> "WeightSlot":
+        """Move the storage to shared memory (a training process), keeping the content."""
+        self.buf.share_memory_()
+        self.meta.share_memory_()
+        return self
+
+    def state_dict(self) -> dict:
+        """The latest complete set and its version (checkpoints)."""
+        i = int(self.meta[_LATEST])
+        return {"version": self.version, "flat": self.buf[i].clone() if i >= 0 else None}
+
+    def load_state_dict(self, d: dict) -> None:
+        """Publish a checkpoint's latest set again (nothing if it had none)."""
+        if d.get("flat") is not None and int(d["version"]) > 0:
+            self.write(d["flat"], int(d["version"]))
+
     # ---------------------------------------------------------------- writer
-    def write(self, flat: torch.Tensor, version: int, _fail_midway: bool = False) -> None:
+    def write(self, flat: torch.Tensor, version: int) -> None:
         """Publish a complete weight set as ``version`` (> every earlier version)."""
         m = self.meta
         latest = int(m[_LATEST])
@@ -107,9 +126,6 @@ class WeightSlot:
         if int(m[_SEQ0 + i]) & 1:  # left odd by a writer that died mid-write: close it first
             m[_SEQ0 + i] += 1
         m[_SEQ0 + i] += 1  # odd: being written
-        if _fail_midway:  # testing: a writer that dies half-way
-            self.buf[i, : self.numel // 2].copy_(flat[: self.numel // 2])
-            raise RuntimeError("simulated writer failure mid-write")
         self.buf[i].copy_(flat)
         m[_VER0 + i] = int(version)
         m[_SEQ0 + i] += 1  # even: complete

@@ -21,7 +21,7 @@ from __future__ import annotations
 import sys
 import time
 
-__all__ = ["CASES", "REDUCED_CASES", "VALIDATION_GAINS", "scan_gains", "tuned_integrator", "validate_sim", "add_parser"]
+__all__ = ["CASES", "REDUCED_CASES", "VALIDATION_GAINS", "tuned_integrator", "validate_sim"]
 
 CASES = (
     ("baseline", []),
@@ -40,40 +40,20 @@ VALIDATION_GAINS = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.8, 1.0, 1.2, 1.5, 1.8)
 """Coarse gain grid of the scans (refined by ±0.05 around the best), the same on both backends."""
 
 
-def scan_gains(make, gains, frames: int, seed: int, leak: float, batched: bool) -> dict[float, float]:
-    """Residual RMS (nm, after settling) of the integrator for each gain, same seed.
-
-    The *true* residual (the plant's ``residual_rms_nm``) is the criterion, not the
-    measured ‖o‖²: a diverged loop saturates a diffractive Shack-Hartmann (spots leave
-    the subaperture field) and then reports small slopes.
-    """
-    import torch
-
-    from .control.integrator import IntegratorController
-    from .loop import run_loop, settle_frames
-
-    def rms(res):
-        s = settle_frames(res.frames)
-        v = res.residual_rms_nm[s:].double().pow(2).mean(0).sqrt()
-        return torch.where(torch.isfinite(v), v, torch.full_like(v, float("inf"))).tolist()
-
-    gains = [float(g) for g in gains]
-    if batched:
-        res = run_loop(make(len(gains)), IntegratorController(torch.tensor(gains)), frames, seed=seed, leak=leak)
-        return dict(zip(gains, rms(res)))
-    plant = make(1)
-    return {g: rms(run_loop(plant, IntegratorController(g), frames, seed=seed, leak=leak))[0] for g in gains}
-
-
 def tuned_integrator(scenario, backend: str, frames: int, scan_frames: int, seed: int = 0,
-                     gains=VALIDATION_GAINS) -> dict:
-    """Gain scan on ``backend`` (grid, then ±0.05 around the best) and a ``frames``-frame run with the best gain.
+                     gains=VALIDATION_GAINS, leak: float = 0.99) -> dict:
+    """Gain scan on ``backend`` (grid, then ±0.05 around the best) on the *true* residual RMS,
+    and a ``frames``-frame run with the best gain on the next seed.
 
-    OOPAO plants are built once and reused for every gain (each run starts with ``reset``).
+    The true residual (the plant's ``residual_rms_nm``) is the criterion, not the measured
+    ‖o‖²: a diverged loop saturates a diffractive Shack-Hartmann (spots leave the
+    subaperture field) and then reports small slopes.  OOPAO plants are built once and
+    reused for every gain (each run starts with ``reset``).
     """
-    from .backends import make_plant
-    from .control.integrator import IntegratorController
-    from .loop import run_loop
+    from ..backends import make_plant
+    from ..control.integrator import IntegratorController
+    from ..loop import run_loop
+    from .gain_scan import gain_scan, score_true_residual
 
     cache = {}
     batched = backend == "embedded"
@@ -86,20 +66,15 @@ def tuned_integrator(scenario, backend: str, frames: int, scan_frames: int, seed
         return cache["p"]
 
     t0 = time.perf_counter()
-    leak = scenario.control.leak
-    tried = scan_gains(make, gains, scan_frames, seed, leak, batched)
-    best = min(tried, key=tried.get)
-    extra = [g for g in (round(best - 0.05, 3), round(best + 0.05, 3)) if g > 0 and g not in tried]
-    if extra:
-        tried.update(scan_gains(make, extra, scan_frames, seed, leak, batched))
-    best = min(tried, key=tried.get)
+    scan = gain_scan(make, gains, scan_frames, seed=seed, leak=leak, score=score_true_residual)
+    best = scan.best_gain
     plant = make(1) if not batched else make_plant(scenario, backend, batch=1)
     res = run_loop(plant, IntegratorController(best), frames, seed=seed + 1, leak=leak)
     s = res.summary()
     return {
         "gain": best, "residual_rms_nm": s["residual_rms_nm"], "open_loop_rms_nm": s["open_loop_rms_nm"],
         "strehl": s["strehl"], "residual_var": s["residual_var"], "frames_per_s": frames / res.wall_s,
-        "scan": {str(g): tried[g] for g in sorted(tried)}, "wall_s": time.perf_counter() - t0,
+        "scan": {str(g): v for g, v in zip(scan.gains, scan.residual_var)}, "wall_s": time.perf_counter() - t0,
     }
 
 
@@ -107,8 +82,8 @@ def validate_sim(scenario_name: str = "ghost-like", reduced: bool = False, frame
                  scan_frames: int | None = None, wfs: str = "both", seed: int = 0, overrides=None,
                  cases: list[str] | None = None, log=sys.stderr) -> dict:
     """Run the validation cases; returns the JSON summary (see the module docstring)."""
-    from .bench import machine_info
-    from .sim.scenarios import get_scenario
+    from ..sim.scenarios import get_scenario
+    from .bench_sim import machine_info
 
     frames = frames or (600 if reduced else 500)
     scan_frames = scan_frames or (200 if reduced else 150)
@@ -153,39 +128,3 @@ def validate_sim(scenario_name: str = "ghost-like", reduced: bool = False, frame
         "sh_all_within_20pct": all(c["within_20pct"] for c in sh) if sh else None,
         "wall_s": time.perf_counter() - t0, **machine_info(),
     }
-
-
-def cmd_validate_sim(args) -> int:
-    from .cli import emit_json
-
-    import importlib.util
-
-    if importlib.util.find_spec("OOPAO") is None:
-        print("po4ao validate-sim needs OOPAO: pip install 'po4ao[oopao]'", file=sys.stderr)
-        return 1
-    from .backends.oopao import import_oopao
-
-    import_oopao()  # silent first import (OOPAO prints a banner)
-    scenario = args.scenario or ("tiny" if args.reduced else "ghost-like")
-    out = validate_sim(scenario, reduced=args.reduced, frames=args.frames, scan_frames=args.scan_frames,
-                       wfs=args.wfs, seed=args.seed, overrides=args.overrides, cases=args.cases)
-    if args.json:
-        emit_json(out)
-    return 0
-
-
-def add_parser(sub, bench) -> None:
-    """Register ``validate-sim`` on the top-level sub-parsers (``bench`` is unused)."""
-    p = sub.add_parser("validate-sim", help="cross-validate the embedded simulator against OOPAO")
-    p.add_argument("--scenario", default=None, help="scenario preset (default: ghost-like; tiny with --reduced)")
-    p.add_argument("--reduced", action="store_true", help="small case set on a small scenario (CI)")
-    p.add_argument("--frames", type=int, default=None, help="closed-loop frames with the best gain (default 500; 600 reduced)")
-    p.add_argument("--scan-frames", type=int, default=None, help="frames per gain of the scans (default 150; 200 reduced)")
-    p.add_argument("--wfs", choices=["both", "sh", "pyramid"], default="both", help="OOPAO sensors to validate")
-    p.add_argument("--case", dest="cases", action="append", default=None, metavar="NAME",
-                   help=f"run only this case (repeatable; known: {', '.join(n for n, _ in CASES)})")
-    p.add_argument("--seed", type=int, default=0, help="random seed")
-    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                   help="extra scenario override applied to every case (repeatable)")
-    p.add_argument("--json", action="store_true", help="print a JSON summary as the last stdout line")
-    p.set_defaults(func=cmd_validate_sim)

@@ -20,7 +20,7 @@ def policy_from_run(run_dir: str | Path) -> tuple[Policy, dict]:
     The valid-actuator mask, the image-space modal projector and the input scales are
     buffers of the state dict, so no plant is needed.
     """
-    from ..learning.job import RunConfig
+    from .main import RunConfig
 
     rd = RunDir(run_dir)
     if not rd.config_path.exists():

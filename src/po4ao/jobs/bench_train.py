@@ -3,16 +3,42 @@
 from __future__ import annotations
 
 import time
+import types
 
 import torch
+import torch.nn.functional as F
 
-from ..bench import machine_info
+from ..learning.config import get_preset
+from ..learning.models import EnsembleDynamics
+from ..learning.replay import Batch
+from ..learning.trainer import Trainer
 from ..sim import AOSystem, get_scenario
-from .config import get_preset
-from .replay import Batch
-from .trainer import Trainer
+from .bench_sim import machine_info
 
-__all__ = ["bench_train"]
+__all__ = ["bench_train", "ensemble_forward_loop"]
+
+
+def ensemble_forward_loop(dyn: EnsembleDynamics, state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+    """``dyn(state, action)`` with a Python loop over the members (the comparison point).
+
+    Uses member ``i``'s slice of every grouped convolution; shows what evaluating the
+    ensemble as one grouped convolution saves.
+    """
+    x = torch.cat([dyn._normalise_state(state), (action / dyn.act_scale).unsqueeze(-3)], dim=-3)
+    s, f = dyn.leaky_slope, dyn.filters
+    outs = []
+    for i in range(dyn.members):
+        xi = (x if x.ndim == 4 else x[:, i]).contiguous(memory_format=torch.channels_last)
+        y = F.leaky_relu(F.conv2d(xi, dyn.conv1.weight[i * f:(i + 1) * f], dyn.conv1.bias[i * f:(i + 1) * f],
+                                  padding=1), s)
+        y = F.leaky_relu(F.conv2d(y, dyn.conv2.weight[i * f:(i + 1) * f], dyn.conv2.bias[i * f:(i + 1) * f],
+                                  padding=1), s)
+        outs.append(F.conv2d(y, dyn.conv3.weight[i:i + 1], dyn.conv3.bias[i:i + 1], padding=1))
+    y = torch.cat(outs, 1) * dyn.obs_scale
+    if dyn.predict_delta:
+        o_t = dyn.layout.latest_obs(state)
+        y = y + (o_t.unsqueeze(1) if o_t.ndim == 3 else o_t)
+    return y * dyn.mask
 
 
 def _time(fn, steps: int) -> float:
@@ -46,14 +72,17 @@ def bench_train(presets=None, steps: int = 5, scenario_name: str = "ghost-like",
                        torch.randn((bs * m,) + grid.shape, generator=g) * 0.05 * mask))
         row = {"preset": name, "n_history": k, "filters": cfg.nn.filters, "ensemble_size": m,
                "batch_size": bs, "horizon": cfg.mdp.horizon, "device": device}
+        grouped_forward = tr.dynamics.forward
         for impl in ("grouped", "loop"):
-            tr.dynamics.member_loop = impl == "loop"
+            # the loop variant replaces this instance's forward for the timing only
+            tr.dynamics.forward = (grouped_forward if impl == "grouped"
+                                   else types.MethodType(ensemble_forward_loop, tr.dynamics))
             d = _time(lambda: tr.dynamics_step(batch), steps)
             p = _time(lambda: tr.policy_step(states[:bs]), steps)
             suffix = "" if impl == "grouped" else "_loop"
             row[f"dynamics_step{suffix}_s"] = d
             row[f"policy_step{suffix}_s"] = p
-        tr.dynamics.member_loop = False
+        tr.dynamics.forward = grouped_forward
         row["ensemble_speedup"] = row["dynamics_step_loop_s"] / row["dynamics_step_s"]
         row["policy_ensemble_speedup"] = row["policy_step_loop_s"] / row["policy_step_s"]
         row["train_s_per_episode"] = (cfg.training.dynamics_steps * row["dynamics_step_s"]

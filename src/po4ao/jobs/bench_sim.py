@@ -10,9 +10,9 @@ import time
 
 import torch
 
-from .backends import make_plant
-from .control.integrator import IntegratorController
-from .loop import ControlLoop
+from ..backends import make_plant
+from ..control.integrator import IntegratorController
+from ..loop import ControlLoop
 
 __all__ = ["bench_sim", "machine_info", "loop_fps"]
 

@@ -1,4 +1,4 @@
-"""The fast policy controller of the real-time loop.
+"""The policy controller: PO4AO's policy on the inference device, weights swapped in place.
 
 Per frame: ``history.state()`` assembles the CNN input into the history's preallocated
 buffer (one copy), the policy runs under ``torch.inference_mode`` (the loop's), and the
@@ -23,10 +23,10 @@ import torch
 
 from .slot import FlatLayout
 
-__all__ = ["FastPolicyController"]
+__all__ = ["PolicyController"]
 
 
-class FastPolicyController:
+class PolicyController:
     """Policy inference on ``device`` with in-place weight swaps.
 
     Parameters

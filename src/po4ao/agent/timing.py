@@ -16,7 +16,7 @@ AVAIL, START, INFER, CMD, STATE, SAVE = range(6)
 class LatencyRecorder:
     """Timestamps (``perf_counter_ns``) of the stages of every frame, preallocated.
 
-    Passed as ``ControlLoop.run(..., latency=rec)``; the loop then stamps, per frame:
+    Passed as ``ControlLoop.run(..., stamper=rec)``; the loop then stamps, per frame:
     measurement available (``plant.step`` returned), start of inference, action ready,
     command written to host memory (``host_command`` copy), state updated (history push),
     data saved (recorder).  On CUDA the loop synchronises at each stamp so that the
@@ -38,6 +38,16 @@ class LatencyRecorder:
     def clear(self) -> None:
         self.n = 0
         self.e2e_valid[:] = False
+
+    def stamp(self, i: int, t_avail: int, t_start: int, t_inf: int, t_cmd: int, t_state: int, t_save: int) -> None:
+        """Record frame ``i`` of the current run (ns); end to end is valid from the second frame."""
+        r = self.n
+        if r < self.capacity:
+            row = self.ns[r]
+            row[AVAIL], row[START], row[INFER], row[CMD], row[STATE], row[SAVE] = (
+                t_avail, t_start, t_inf, t_cmd, t_state, t_save)
+            self.e2e_valid[r] = i > 0
+            self.n = r + 1
 
     def host_buffer(self, like: torch.Tensor) -> torch.Tensor:
         if self.host_command is None or self.host_command.shape != like.shape:

@@ -88,6 +88,10 @@ class DivergenceGuard:
             self._trip_frame_t.masked_fill_(newly, t)
             self._tripped_t |= self._run_t >= self.frames
 
+    def select(self, policy_action: torch.Tensor, fallback_action: torch.Tensor) -> torch.Tensor:
+        """The fallback's action where the guard tripped, the policy's elsewhere (on the device)."""
+        return torch.where(self._tripped_t, fallback_action, policy_action)
+
     def sync(self) -> None:
         """Bring device-side state to the host (call between episodes)."""
         if not self.on_cpu:
@@ -135,6 +139,4 @@ class GuardedController:
         g = self.guard
         if g.on_cpu:
             return self.fallback.act(history) if g.tripped else self.policy.act(history)
-        a_pol = self.policy.act(history)
-        a_int = self.fallback.act(history)
-        return torch.where(g._tripped_t, a_int, a_pol)
+        return g.select(self.policy.act(history), self.fallback.act(history))

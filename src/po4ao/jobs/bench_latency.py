@@ -17,15 +17,15 @@ import time
 
 import torch
 
-from ..bench import machine_info
+from ..agent.inference import PolicyController
+from ..agent.timing import LatencyRecorder, latency_stats
 from ..control.integrator import IntegratorController
 from ..learning.config import get_preset
 from ..learning.models import Policy
 from ..learning.replay import Batch, EpisodeBuffer
 from ..learning.trainer import Trainer
 from ..loop import ControlLoop
-from .inference import FastPolicyController
-from .timing import LatencyRecorder, latency_stats
+from .bench_sim import machine_info
 
 __all__ = ["StubPlant", "bench_latency", "HISTORIES"]
 
@@ -63,15 +63,15 @@ def _ghost_grid(scenario: str):
 
 def _measure(loop: ControlLoop, ctrl, buffer: EpisodeBuffer, frames: int, episode: int, warmup: int) -> dict:
     loop.reset(0)
-    buffer.begin_episode(loop.history.latest_obs)
+    buffer.begin_episode(loop.latest_obs)
     loop.run(ctrl, warmup, recorder=buffer, metrics=False)  # warm-up: allocator, kernels, trace
     buffer.end_episode()
     rec = LatencyRecorder(frames)
     left = frames
     while left > 0:
         n = min(episode, left)
-        buffer.begin_episode(loop.history.latest_obs)
-        loop.run(ctrl, n, recorder=buffer, metrics=False, latency=rec)
+        buffer.begin_episode(loop.latest_obs)
+        loop.run(ctrl, n, recorder=buffer, metrics=False, stamper=rec)
         buffer.end_episode()
         left -= n
     return latency_stats(rec)
@@ -130,7 +130,7 @@ def bench_latency(device: str = "cpu", frames: int = 10000, histories=HISTORIES,
         pol = Policy(grid.mask, k, projector, filters, 0.2, 0.3)
         with torch.no_grad():  # a trained-looking policy (the untrained one has a zero last layer)
             pol.conv3.weight.normal_(0, 0.01)
-        ctrl = FastPolicyController(pol, dev, compile=compile)
+        ctrl = PolicyController(pol, dev, compile=compile)
         loop = ControlLoop(plant, k=k, device=dev)
         buf = EpisodeBuffer(2, episode_length, grid.shape, k)
         st = _measure(loop, ctrl, buf, frames, episode_length, warmup)

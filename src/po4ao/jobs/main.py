@@ -1,7 +1,8 @@
-"""The main job: best-gain integrator, then PO4AO, on the same scenario, seed and frames.
+"""The main job: best-gain integrator, then PO4AO, on the same plant, seed and frames.
 
-:func:`run_job` is what ``po4ao run`` executes; it is a library function so tests and
-experiments call it directly.
+:func:`run_job` is what ``po4ao run`` executes; :func:`run` is the same job on a plant
+object the user built (``po4ao.run(plant, ...)``).  Both are library functions, so tests
+and experiments call them directly.
 """
 
 from __future__ import annotations
@@ -15,18 +16,18 @@ from pathlib import Path
 
 import torch
 
+from ..agent import PO4AOAgent
 from ..backends import make_plant
 from ..config import ConfigError, check, load_toml, to_toml
-from ..control.integrator import IntegratorController, gain_scan
+from ..control.integrator import IntegratorController
+from ..learning.config import PO4AOConfig, get_preset
 from ..loop import ControlLoop
+from ..pipeline import check_pipeline
 from ..runs import CheckpointError, RunDir, atomic_write_text
 from ..sim.scenarios import Scenario
-from .agent import PO4AOAgent
-from .config import PO4AOConfig
+from .gain_scan import gain_scan
 
-__all__ = ["RunSpec", "RunConfig", "run_job", "summarise"]
-
-SCENARIO_SECTIONS = ("telescope", "atmosphere", "dm", "wfs", "loop", "control", "science")
+__all__ = ["RunSpec", "RunConfig", "run_job", "run", "summarise", "split_overrides"]
 
 
 @dataclass
@@ -36,16 +37,14 @@ class RunSpec:
     scenario: str = "ghost-like"
     """Scenario preset the physics started from."""
     backend: str = "embedded"
-    """Plant backend (embedded | oopao)."""
+    """Plant backend: embedded | oopao | package.module:Factory | an entry point of group po4ao.backends."""
     seed: int = 0
     """Seed of the plant (turbulence, noise) and of PO4AO (networks, sampling, exploration)."""
-    integrator_gain: float = 0.0
-    """Resolved best integrator gain (0 before the gain scan)."""
     checkpoint_every: int = 5
     """Episodes between checkpoints (a checkpoint is also written at the end)."""
 
     def validate(self, key: str) -> None:
-        check(self.backend in ("embedded", "oopao"), f"{key}.backend", f"unknown backend {self.backend!r}")
+        check(bool(self.backend), f"{key}.backend", "must name a backend")
         check(self.checkpoint_every >= 1, f"{key}.checkpoint_every", "must be >= 1")
 
 
@@ -58,10 +57,35 @@ class RunConfig:
     scenario: Scenario = field(default_factory=Scenario)
 
 
-def _integrator_reference(scenario, backend, gain, seed, episodes, T, device, progress):
+def split_overrides(items: list[str]) -> tuple[list[str], list[str]]:
+    """Route ``section.key=value`` items to the scenario or to the PO4AO config.
+
+    The section names are read from the two dataclasses (no hand-kept list);
+    ``scenario.`` and ``po4ao.`` prefixes are also accepted.  An unknown section stays
+    with the PO4AO config, whose loader names it in its error.
+    """
+    import dataclasses
+
+    scen_sections = {f.name for f in dataclasses.fields(Scenario)}
+    scen, po = [], []
+    for it in items:
+        key = it.split("=", 1)[0].strip()
+        head, _, rest = key.partition(".")
+        if head == "scenario":
+            scen.append(it.split(".", 1)[1])
+        elif head == "po4ao":
+            po.append(it.split(".", 1)[1])
+        elif head in scen_sections:
+            scen.append(it)
+        else:
+            po.append(it)
+    return scen, po
+
+
+def _integrator_reference(make, gain, leak, seed, episodes, T, progress):
     """Per-episode cumulative and mean ‖o‖² of the best-gain integrator over ``episodes`` x ``T`` frames."""
-    plant = make_plant(scenario, backend, batch=1, device=device)
-    loop = ControlLoop(plant, leak=scenario.control.leak)
+    plant = make(1)
+    loop = ControlLoop(plant, leak=leak)
     loop.reset(seed)
     res = loop.run(IntegratorController(gain), episodes * T, progress=progress)
     s = res.obs_sq[:, 0].double().view(episodes, T)
@@ -70,6 +94,7 @@ def _integrator_reference(scenario, backend, gain, seed, episodes, T, device, pr
     if res.residual_rms_nm is not None:
         r = res.residual_rms_nm[:, 0].double().view(episodes, T)
         out["residual_rms_nm"] = r.pow(2).mean(1).sqrt().tolist()
+    if res.strehl is not None:
         out["strehl"] = res.strehl[:, 0].double().view(episodes, T).mean(1).tolist()
     return out
 
@@ -112,6 +137,7 @@ def summarise(rows: list[dict], ref: dict, warmup_episodes: int, first_episode: 
         out["po4ao_residual_rms_nm"] = math.sqrt(sum(r["residual_rms_nm"] ** 2 for r in last) / n_last)
         out["integrator_residual_rms_nm"] = math.sqrt(
             sum(ref["residual_rms_nm"][r["episode"] - first_episode] ** 2 for r in last) / n_last)
+    if "strehl" in last[0] and "strehl" in ref:
         out["po4ao_strehl"] = sum(r["strehl"] for r in last) / n_last
         out["integrator_strehl"] = sum(ref["strehl"][r["episode"] - first_episode] for r in last) / n_last
     return out
@@ -126,7 +152,7 @@ def _progress(total, desc, enabled):
 
 
 def run_job(cfg: RunConfig | None, out: str | Path, resume: bool = False, pretrained: str | Path | None = None,
-            progress: bool = True, log=None) -> dict:
+            progress: bool = True, log=None, plant=None, n_modes: int | None = None) -> dict:
     """Run (or resume) the main job in run directory ``out``; returns the summary.
 
     Parameters
@@ -140,6 +166,19 @@ def run_job(cfg: RunConfig | None, out: str | Path, resume: bool = False, pretra
         embedded simulator).
     pretrained : path, optional
         Run directory whose trained models and buffers start this run; no warm-up.
+    plant : Pipeline, optional
+        A plant object to control instead of building one from ``cfg.scenario`` and
+        ``cfg.run.backend`` (batch 1; the gain scan, the integrator reference and PO4AO
+        all run on it, each after ``reset(seed)``).
+    n_modes : int, optional
+        With ``plant``: the policy's controlled modes (default all of ``plant.grid``'s).
+
+    Notes
+    -----
+    Steps: (1) the best integrator gain for this exact case (a gain scan unless
+    ``po4ao.integrator.gain`` is set); (2) the integrator on the same turbulence (same
+    seed, same frames) as the reference; (3) PO4AO (:class:`~po4ao.agent.PO4AOAgent`);
+    (4) the summary and the learning-curve figure.
     """
     log = log or (lambda msg: print(msg, file=sys.stderr))
     t_start = time.perf_counter()
@@ -160,20 +199,35 @@ def run_job(cfg: RunConfig | None, out: str | Path, resume: bool = False, pretra
     sc, pc, spec = cfg.scenario, cfg.po4ao, cfg.run
     T = pc.rl.episode_length
     dev = pc.device.inference
+    leak = pc.integrator.leak
+    if plant is not None:
+        if plant.batch != 1:
+            raise ValueError(f"plant.batch is {plant.batch}: po4ao.run controls one system (batch 1)")
+
+        def make(batch, identical=False):
+            return plant
+        n_modes = int(n_modes or plant.grid.n_modes_available)
+        label = type(plant).__name__
+        delay = getattr(plant, "total_delay", None)
+    else:
+        def make(batch, identical=False):
+            return make_plant(sc, spec.backend, batch=batch, device=dev, identical_batch=identical)
+        n_modes = sc.control.n_modes
+        label = sc.name
+        delay = sc.loop.total_delay
 
     # 1. best-gain integrator for this exact case
-    if spec.integrator_gain <= 0:
-        if pc.integrator.gain > 0:
-            spec.integrator_gain = pc.integrator.gain
-        else:
-            log(f"gain scan on {sc.name} ({spec.backend}, {pc.integrator.scan_frames} frames per gain)...")
-            make = (lambda b: make_plant(sc, spec.backend, batch=b if spec.backend == "embedded" else 1,
-                                         device=dev, identical_batch=True))
-            scan = gain_scan(make, frames=pc.integrator.scan_frames, seed=spec.seed, leak=sc.control.leak)
-            spec.integrator_gain = scan.best_gain
-            atomic_write_text(rd.path / "gain_scan.json", json.dumps(
-                {"gains": scan.gains, "residual_var": scan.residual_var, "best_gain": scan.best_gain}))
-            log(f"best integrator gain {scan.best_gain:.2f}")
+    if pc.integrator.gain <= 0:
+        log(f"gain scan on {label} ({spec.backend if plant is None else 'user plant'}, "
+            f"{pc.integrator.scan_frames} frames per gain)...")
+        batched = plant is None and spec.backend == "embedded"  # all gains side by side, same turbulence
+        scan = gain_scan(lambda b: make(b if batched else 1, identical=True),
+                         frames=pc.integrator.scan_frames, seed=spec.seed, leak=leak)
+        pc.integrator.gain = scan.best_gain
+        atomic_write_text(rd.path / "gain_scan.json", json.dumps(
+            {"gains": scan.gains, "residual_var": scan.residual_var, "best_gain": scan.best_gain}))
+        log(f"best integrator gain {scan.best_gain:.2f}")
+    gain = pc.integrator.gain
     header = "po4ao run configuration (resolved); edit and pass to --config, or resume with --resume"
     rd.write_config(to_toml(cfg, header=header))
     first_episode = pc.rl.warmup_episodes if pretrained else 0
@@ -182,26 +236,23 @@ def run_job(cfg: RunConfig | None, out: str | Path, resume: bool = False, pretra
     # 2. integrator reference on the same turbulence (same seed, same frames)
     ref_path = rd.path / "integrator.json"
     ref = json.loads(ref_path.read_text()) if ref_path.exists() else None
-    if ref is None or ref.get("episodes") != n_ref or ref.get("gain") != spec.integrator_gain:
+    if ref is None or ref.get("episodes") != n_ref or ref.get("gain") != gain:
         bar = _progress(n_ref * T, "integrator", progress)
-        ref = _integrator_reference(sc, spec.backend, spec.integrator_gain, spec.seed, n_ref, T, dev, bar)
+        ref = _integrator_reference(lambda b: make(1), gain, leak, spec.seed, n_ref, T, bar)
         if bar is not None:
             bar.close()
         atomic_write_text(ref_path, json.dumps(ref))
 
     # 3. PO4AO
-    plant = make_plant(sc, spec.backend, batch=1, device=dev)
+    # the guard's reference: the integrator's ‖o‖² level over the warm-up's span (episode 0, the
+    # loop closing from a flat DM, left out), the same however many episodes the run has
+    span = ref["mean_obs_sq"][1:pc.rl.warmup_episodes + 1] or ref["mean_obs_sq"]
+    level = sum(span) / len(span)
     rt = pc.realtime
+    agent = PO4AOAgent(pc, make(1), n_modes, gain, seed=spec.seed, run_dir=rd, log=log, guard_reference=level)
     if rt.mode != "sync" or rt.hz > 0 or rt.latency:
-        from ..realtime.agent import RealtimeAgent
-
-        level = sum(ref["mean_obs_sq"]) / len(ref["mean_obs_sq"])  # the best-gain integrator's ‖o‖² level
-        agent = RealtimeAgent(pc, plant, sc.control.n_modes, spec.integrator_gain, seed=spec.seed, run_dir=rd,
-                              log=log, guard_reference=level)
-        log(f"real-time agent: training {rt.mode}, pacing {rt.hz or 'off'} Hz, guard "
+        log(f"real-time: training {rt.mode}, pacing {rt.hz or 'off'} Hz, guard "
             f"{'on' if rt.guard else 'off'}, inference {pc.device.inference}, training {pc.device.training}")
-    else:
-        agent = PO4AOAgent(pc, plant, sc.control.n_modes, spec.integrator_gain, seed=spec.seed, run_dir=rd, log=log)
     if resume and rd.checkpoint_path.exists():
         agent.load_checkpoint(rd.checkpoint_path, resume=True)
         rd.truncate_metrics(agent.episode - first_episode if pretrained else agent.episode)
@@ -226,12 +277,12 @@ def run_job(cfg: RunConfig | None, out: str | Path, resume: bool = False, pretra
         ir = ref["mean_obs_sq"][e - first_episode]
         log(f"episode {e + 1}/{agent.total_episodes} [{r['phase']}] <|o|^2> {r['mean_obs_sq']:.4g} "
             f"(integrator {ir:.4g}, ratio {ir / r['mean_obs_sq']:.2f}) "
-            f"control {r['control_s']:.1f}s train {r.get('train_s', 0.0):.1f}s")
+            f"control {r['control_s']:.1f}s train {r.get('train_s') or 0.0:.1f}s")
 
     agent.run(checkpoint_every=spec.checkpoint_every, progress=bar, on_episode=on_episode)
     if bar is not None:
         bar.close()
-    if getattr(agent, "interrupted", False):
+    if agent.interrupted:
         log(f"interrupted: checkpoint of episode {agent.episode} in {rd.path}; continue with --resume {rd.path}")
         return {"interrupted": True, "run_dir": str(rd.path), "episodes_done": agent.episode,
                 "wall_s": time.perf_counter() - t_start}
@@ -244,17 +295,65 @@ def run_job(cfg: RunConfig | None, out: str | Path, resume: bool = False, pretra
     po_cum = [r["cum_obs_sq"] for r in rows]
     fig = learning_curve(po_cum, ref["cum_obs_sq"], 0 if pretrained else pc.rl.warmup_episodes,
                          rd.path / "learning_curve.png",
-                         title=f"{sc.name}, delay {sc.loop.total_delay} frames, preset {pc.preset}", episode_length=T)
+                         title=f"{label}, delay {delay if delay is not None else '?'} frames, preset {pc.preset}",
+                         episode_length=T)
     summary.update({
-        "run_dir": str(rd.path), "scenario": sc.name, "backend": spec.backend, "preset": pc.preset,
-        "seed": spec.seed, "total_delay_frames": sc.loop.total_delay, "episode_length": T,
+        "run_dir": str(rd.path), "scenario": label, "backend": spec.backend if plant is None else "python",
+        "preset": pc.preset, "seed": spec.seed, "total_delay_frames": delay, "episode_length": T,
         "warmup_episodes": 0 if pretrained else pc.rl.warmup_episodes, "episodes": len(rows),
-        "integrator_gain": spec.integrator_gain, "figure": str(fig),
+        "integrator_gain": gain, "figure": str(fig),
         "wall_s": time.perf_counter() - t_start,
     })
     atomic_write_text(rd.path / "summary.json", json.dumps(summary, indent=2))
     atomic_write_text(rd.path / "summary.md", _summary_md(summary))
     return summary
+
+
+def run(plant, preset: str = "cpu", out: str | Path | None = None, seed: int = 0, n_modes: int | None = None,
+        resume: bool = False, validate: bool = True, progress: bool = True, log=None, **overrides) -> dict:
+    """Run the main job (gain scan, integrator reference, PO4AO) on a plant object.
+
+    Parameters
+    ----------
+    plant : Pipeline
+        Any object implementing the pipeline contract (:mod:`po4ao.pipeline`), batch 1.
+    preset : {"cpu", "paper", "quick"}
+        PO4AO hyper-parameters.
+    out : path, optional
+        Run directory (default ``runs/<time>-<PlantClass>-<preset>``).
+    seed : int
+        Seed passed to ``plant.reset`` and of PO4AO's networks, sampling and noise.
+    n_modes : int, optional
+        Controlled modes of the policy's modal filter (default: all of ``plant.grid.modes``,
+        zonal control when the grid has none).
+    validate : bool
+        Run :func:`po4ao.pipeline.check_pipeline` on the plant first.
+    **overrides
+        PO4AO settings as dotted keys, e.g. ``**{"rl.episodes": 20, "realtime.mode": "thread"}``.
+
+    Returns
+    -------
+    dict
+        The summary, same keys as ``po4ao run --json``; ``scenario`` is the plant's class
+        name and ``total_delay_frames`` its ``total_delay`` attribute (None if absent).
+    """
+    if validate:
+        check_pipeline(plant)
+    items = [f"{k}={_toml_value(v)}" for k, v in overrides.items()]
+    po = get_preset(preset, items)
+    po.validate("po4ao")
+    cfg = RunConfig(run=RunSpec(scenario=type(plant).__name__, backend="python", seed=int(seed)), po4ao=po)
+    if out is None:
+        out = f"runs/{time.strftime('%Y%m%d-%H%M%S')}-{type(plant).__name__}-{po.preset}"
+    return run_job(cfg, out, resume=resume, progress=progress, log=log, plant=plant, n_modes=n_modes)
+
+
+def _toml_value(v) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, str):
+        return json.dumps(v)
+    return repr(v)
 
 
 def _summary_md(s: dict) -> str:

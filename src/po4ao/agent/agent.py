@@ -1,0 +1,407 @@
+"""PO4AO around any pipeline: Algorithm 1 of the paper, once, for every training mode.
+
+:meth:`PO4AOAgent.run` reads top to bottom like Algorithm 1:
+
+1. **warm-up**: ``W`` episodes of the integrator plus modal exploration noise (σ falling
+   linearly from ``warmup_noise_initial_pct`` to ``warmup_noise_min_pct`` % of the
+   stroke) fill the warm-up buffer;
+2. **pre-training**: input scales from the warm-up data, then the warm-up round of
+   dynamics and policy steps; the loop waits for it, as in the paper;
+3. **episodes**: at each boundary the newest complete policy version is taken from the
+   weight slot (checked, copied in place), ``T`` frames are controlled, and the episode
+   is handed to the training (``sync``: one round now; ``thread``/``process``: the
+   worker trains while the next episodes run).
+
+Training sits behind one interface (:mod:`po4ao.agent.training`) and publishes through one
+:class:`~po4ao.agent.slot.WeightSlot`.  The divergence guard, pacing and latency stamps
+are hooks of the episode (``realtime.*`` settings); extra per-frame hooks can be passed
+as ``frame_hooks``.  Sync mode is deterministic: the same seed gives bit-identical
+metrics, and a resumed run equals an uninterrupted one.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import signal
+import threading
+import time
+
+import torch
+
+from ..control.integrator import IntegratorController, ModalNoise
+from ..learning.config import PO4AOConfig
+from ..learning.replay import EpisodeBuffer
+from ..learning.trainer import Trainer
+from ..loop import ControlLoop
+from ..pipeline import check_n_modes
+from ..runs import CheckpointError, RunDir, load_checkpoint_file
+from .inference import PolicyController
+from .safety import DivergenceGuard, GuardedController, check_weights
+from .timing import LatencyRecorder, Pacer, chain_hooks, latency_stats
+from .training import TrainingSpec, make_training
+
+__all__ = ["PO4AOAgent", "CHECKPOINT_VERSION"]
+
+CHECKPOINT_VERSION = 2
+"""Version 2: one agent for every mode (slot, controller and training states)."""
+
+LATENCY_KEYS = ("p50_us", "p99_us", "p999_us", "max_us", "jitter_us", "inference_us", "state_us", "save_us")
+
+
+class PO4AOAgent:
+    """PO4AO controlling one pipeline (``batch == 1``).
+
+    Parameters
+    ----------
+    cfg : PO4AOConfig
+        Hyper-parameters (Table 1), training mode and real-time settings.
+    plant : Pipeline
+        The plant; its ``grid.modes`` give the KL modal filter (zonal when None).
+    n_modes : int
+        Controlled KL modes m (P_m of the policy and of the warm-up noise).
+    integrator_gain : float
+        Gain of the warm-up integrator, of the guard's fallback and of the policy skip's start.
+    seed : int
+        Seeds networks, sampling and exploration noise (the plant is seeded by :meth:`reset`).
+    run_dir : RunDir, optional
+        Where metrics rows and checkpoints go.
+    log : callable, optional
+        ``log(message)`` for events (swaps, guard trips, worker failures).
+    guard_reference : float, optional
+        The integrator's mean ‖o‖² per frame; the guard trips at ``realtime.guard_factor``
+        times it.  Default: the lowest warm-up episode level.
+    trainer_factory : callable
+        Builds the trainer (:class:`~po4ao.learning.trainer.Trainer` by default); in
+        ``process`` mode it must be a module-level callable.
+    frame_hooks : sequence of callables
+        Extra ``hook(t, obs)`` called after every frame of every episode.
+    """
+
+    def __init__(self, cfg: PO4AOConfig, plant, n_modes: int, integrator_gain: float, seed: int = 0,
+                 run_dir: RunDir | None = None, log=None, guard_reference: float | None = None,
+                 trainer_factory=Trainer, frame_hooks=()):
+        if plant.batch != 1:
+            raise ValueError(f"PO4AO controls one system; plant.batch is {plant.batch}")
+        self.cfg = cfg
+        self.rt = rt = cfg.realtime
+        self.mode = rt.mode
+        self.plant = plant
+        self.grid = plant.grid
+        self.seed = int(seed)
+        self.run_dir = run_dir
+        self.log = log or (lambda msg: None)
+        self.n_modes = int(n_modes)
+        self.gain = float(integrator_gain)
+        k, T, dev = cfg.mdp.n_history, cfg.rl.episode_length, cfg.device.inference
+        check_n_modes(self.grid, self.n_modes)  # a clear error now, not deep in a worker
+        if self.grid.modes is None:
+            self.log("the plant's grid has no modal basis: zonal control (P_m = identity on the valid actuators)")
+        projector = self.grid.projector(self.n_modes)
+        self.loop = ControlLoop(plant, k=k, leak=cfg.integrator.leak, device=dev)
+        self.warmup_buffer = EpisodeBuffer(cfg.replay.warmup_buffer_episodes, T, self.grid.shape, k)
+        self.replay_buffer = EpisodeBuffer(cfg.replay.replay_episodes, T, self.grid.shape, k)
+        self.noise = ModalNoise(self.grid, self.n_modes, 1, seed=self.seed + 15485863, device=dev)
+        self.integrator = IntegratorController(self.gain, self.noise)
+        spec = TrainingSpec(cfg=cfg, mask=self.grid.mask.clone(), projector=projector.clone(), skip_gain=self.gain,
+                            seed=self.seed, trainer_factory=trainer_factory)
+        self.training = make_training(self.mode, spec, self.warmup_buffer, self.replay_buffer, self.log)
+        self.slot = self.training.slot
+        self.controller = PolicyController(self.training.policy_template, dev, compile=rt.compile,
+                                           cuda_graph=rt.cuda_graph)
+        self.layout = self.controller.layout
+        self._cand = torch.empty(self.layout.numel, dtype=torch.float32)
+
+        # hooks of the episode: guard, pacing, latency, extras
+        self.fallback = IntegratorController(self.gain)
+        self.guard = None
+        self._guard_ref_given = bool(guard_reference and guard_reference > 0)
+        if rt.guard:
+            ref = guard_reference if self._guard_ref_given else float("inf")
+            self.guard = DivergenceGuard(ref, rt.guard_factor, rt.guard_frames, device=dev)
+        self.pacer = Pacer(rt.hz) if rt.hz > 0 else None
+        self.latency = LatencyRecorder(T) if rt.latency else None
+        self.frame_hooks = list(frame_hooks)
+        rate = rt.hz if rt.hz > 0 else float(getattr(self.grid, "frame_rate_hz", 0) or 0)
+        self.episode_period_s = T / rate if rate > 0 else None
+
+        self.episode = 0  # episodes done, warm-up included
+        self.trained = False
+        self.rejected_version = 0
+        self.swaps = {"accepted": 0, "rejected": 0}
+        self._warm_levels: list[float] = []
+        self._info: dict = {}
+        self._loop_end: float | None = None
+        self.stop_requested = False
+        self.interrupted = False
+
+    # --------------------------------------------------------------- schedule
+    @property
+    def total_episodes(self) -> int:
+        return self.cfg.rl.warmup_episodes + self.cfg.rl.episodes
+
+    def warmup_sigma(self, episode: int) -> float:
+        """Noise RMS (normalised units) of warm-up episode ``episode``: linear from initial to minimum."""
+        rl = self.cfg.rl
+        w = rl.warmup_episodes
+        frac = episode / (w - 1) if w > 1 else 1.0
+        pct = rl.warmup_noise_initial_pct + (rl.warmup_noise_min_pct - rl.warmup_noise_initial_pct) * frac
+        return pct / 100.0
+
+    def reset(self) -> None:
+        """Reset the plant with the run seed (start of a run)."""
+        self.loop.reset(self.seed)
+
+    # -------------------------------------------------------------------- run
+    def run(self, episodes: int | None = None, checkpoint_every: int = 1, progress=None,
+            on_episode=None) -> list[dict]:
+        """Run until ``episodes`` episodes (default warm-up + ``rl.episodes``) are done, or Ctrl-C.
+
+        The first Ctrl-C finishes the current episode (and, in sync mode, its training
+        round) and writes the checkpoint; a second one interrupts at once.  A checkpoint
+        is written every ``checkpoint_every`` episodes and at the end.
+        """
+        target = self.total_episodes if episodes is None else int(episodes)
+        W = self.cfg.rl.warmup_episodes
+        every = max(1, int(checkpoint_every or 1))
+        self.training.snapshot_every = every
+        rows: list[dict] = []
+
+        def done(row: dict) -> None:
+            rows.append(self._finish(row))
+            if on_episode is not None:
+                on_episode(row)
+            if self.run_dir is not None and not self.stop_requested and self.episode % every == 0 \
+                    and self.episode < target:
+                self.save_checkpoint()
+
+        with self._sigint_finishes_episode():
+            try:
+                # 1. warm-up: the noisy integrator fills the warm-up buffer
+                while self.episode < min(W, target) and not self.stop_requested:
+                    self.noise.sigma = self.warmup_sigma(self.episode)
+                    row = self._control_episode(self.integrator, self.warmup_buffer, "warmup", progress)
+                    row["noise_sigma"] = self.noise.sigma
+                    if self.episode == W - 1:
+                        # 2. pre-training on the warm-up data (dynamics, then policy); the loop waits
+                        row.update(self._pretrain())
+                    done(row)
+                # 3. each episode: newest weights -> T frames of control -> training round
+                while self.episode < target and not self.stop_requested:
+                    self._take_newest_weights()
+                    controller, phase = self._episode_controller()
+                    row = self._control_episode(controller, self.replay_buffer, phase, progress)
+                    row.update(self.training.episode_done(self.episode + 1))
+                    done(row)
+                self.interrupted = self.stop_requested and self.episode < target
+            finally:
+                self.training.stop()
+        if self.run_dir is not None and (rows or self.interrupted):
+            self.save_checkpoint()
+        return rows
+
+    @contextlib.contextmanager
+    def _sigint_finishes_episode(self):
+        if threading.current_thread() is not threading.main_thread():
+            yield
+            return
+
+        def on_sigint(signum, frame):
+            self.stop_requested = True
+            self.log("SIGINT: stopping after this episode (Ctrl-C again to abort now)")
+            signal.signal(signal.SIGINT, signal.default_int_handler)
+
+        old = signal.signal(signal.SIGINT, on_sigint)
+        try:
+            yield
+        finally:
+            signal.signal(signal.SIGINT, old)
+
+    # ----------------------------------------------------------- the steps
+    def _pretrain(self) -> dict:
+        self.log("warm-up done: pre-training the dynamics and the policy on the warm-up data")
+        stats = self.training.pretrain()
+        self.trained = True
+        if self.guard is not None and not self._guard_ref_given and self._warm_levels:
+            self.guard.set_reference(min(self._warm_levels))
+        return stats
+
+    def _episode_controller(self):
+        if self.cfg.integrator.integrator_mode:  # train while the integrator keeps control
+            self.noise.sigma = 0.0
+            return self.integrator, "integrator"
+        if self.guard is not None:
+            return GuardedController(self.controller, self.fallback, self.guard), "po4ao"
+        return self.controller, "po4ao"
+
+    def _take_newest_weights(self) -> None:
+        """The newest complete version in the slot, checked, copied in place (episode boundary)."""
+        v = self.slot.read(self._cand, newer_than=max(self.controller.version, self.rejected_version))
+        if v is None:
+            return
+        reason = check_weights(self._cand, self.controller.flat, self.layout.param_mask, self.rt.max_norm_factor)
+        if reason is not None:
+            self.swaps["rejected"] += 1
+            self.rejected_version = max(self.rejected_version, int(v))
+            self.training.min_version = self.rejected_version
+            self._info.setdefault("swap_rejected", []).append(f"v{v}: {reason}")
+            self.log(f"episode {self.episode}: rejected policy version {v}: {reason}; "
+                     f"keeping version {self.controller.version}")
+            return
+        self.controller.load_flat(self._cand, v)
+        self.swaps["accepted"] += 1
+        self._info["swapped_to"] = int(v)
+        if self.guard is not None:
+            self.guard.sync()
+            if self.guard.tripped:
+                self._info["guard_rearmed"] = True
+                self.log(f"episode {self.episode}: divergence guard re-armed with policy version {v}")
+            self.guard.rearm()
+
+    def _control_episode(self, controller, buffer: EpisodeBuffer, phase: str, progress=None) -> dict:
+        """``T`` frames of ``controller`` recorded into ``buffer``; returns the episode's metrics row."""
+        t0 = time.perf_counter()
+        info = self._info
+        guarded = isinstance(controller, GuardedController)
+        n_trips = len(self.guard.trips) if guarded else 0
+        hook = chain_hooks(self.guard.frame_hook if guarded else None, *self.frame_hooks,
+                           self.pacer.frame_hook if self.pacer is not None else None)
+        if self.latency is not None:
+            self.latency.clear()
+        instrumented = self.pacer is not None or self.latency is not None or self.mode != "sync"
+        if instrumented and self._loop_end is not None:
+            info["boundary_s"] = t0 - self._loop_end  # time between two episodes' last and first frames
+        buffer.begin_episode(self.loop.latest_obs)
+        if self.pacer is not None:
+            self.pacer.start()
+        res = self.loop.run(controller, self.cfg.rl.episode_length, recorder=buffer, progress=progress,
+                            frame_hook=hook, stamper=self.latency)
+        buffer.end_episode()
+        self._loop_end = time.perf_counter()
+        if guarded:
+            self.guard.sync()
+            new = self.guard.trips[n_trips:]
+            info["guard_tripped"] = self.guard.tripped
+            if new:
+                info["guard_trip_frames"] = new
+                self.log(f"episode {self.episode}: divergence guard tripped at frame {new[0]} "
+                         f"(|o|^2 > {self.guard.factor:g} x {self.guard.reference:.4g} for {self.guard.frames} "
+                         "frames); integrator in control until the next accepted swap")
+        row = {"episode": self.episode, "phase": phase}
+        if phase != "warmup":
+            row["policy_version"] = self.controller.version
+        s = res.obs_sq[:, 0].double()
+        row.update(frames_total=(self.episode + 1) * self.cfg.rl.episode_length, cum_obs_sq=float(s.sum()),
+                   mean_obs_sq=float(s.mean()), control_s=res.wall_s, control_fps=res.frames / res.wall_s)
+        if res.residual_rms_nm is not None:
+            row["residual_rms_nm"] = float(res.residual_rms_nm[:, 0].double().pow(2).mean().sqrt())
+        if res.strehl is not None:
+            row["strehl"] = float(res.strehl[:, 0].double().mean())
+        if phase == "warmup":
+            self._warm_levels.append(row["mean_obs_sq"])
+        if self.pacer is not None:
+            info["pacing_hz"] = self.pacer.hz
+            info["late_frames"] = self.pacer.late_frames
+        if self.latency is not None:
+            st = latency_stats(self.latency)
+            info.update({f"latency_{k}": st[k] for k in LATENCY_KEYS})
+        row["_t0"] = t0
+        return row
+
+    def _finish(self, row: dict) -> dict:
+        """Add the episode's events and timing, count the episode, append the metrics row."""
+        t0 = row.pop("_t0")
+        info, self._info = self._info, {}
+        row.update(info)
+        row["realtime_mode"] = self.mode
+        if self.guard is not None:
+            row["guard_reference"] = self.guard.reference
+        if self.episode_period_s is not None:
+            row["episode_period_s"] = self.episode_period_s
+            if self.mode == "sync" and self.pacer is not None and row.get("train_s") is not None:
+                row["train_fit"] = row["train_s"] <= self.episode_period_s  # the paper's rule
+        row["episode_s"] = time.perf_counter() - t0
+        self.episode += 1
+        if self.run_dir is not None:
+            self.run_dir.append_metrics(row)
+        return row
+
+    # ------------------------------------------------------------- checkpoints
+    def _arch(self) -> dict:
+        c = self.cfg
+        return {"n_history": c.mdp.n_history, "filters": c.nn.filters, "ensemble_size": c.nn.ensemble_size,
+                "grid": list(self.grid.shape), "n_valid": self.grid.n_valid, "policy_skip": c.nn.policy_skip,
+                "episode_length": c.rl.episode_length}
+
+    def state_dict(self) -> dict:
+        """Everything needed to continue the run (see :meth:`load_checkpoint`)."""
+        return {
+            "version": CHECKPOINT_VERSION,
+            "episode": self.episode, "trained": self.trained, "seed": self.seed,
+            "gain": self.gain, "n_modes": self.n_modes, "mode": self.mode, "arch": self._arch(),
+            "trainer": self.training.trainer_state(),
+            "controller": {"flat": self.controller.flat.clone(), "version": self.controller.version},
+            "slot": self.slot.state_dict(),
+            "warmup_buffer": self.warmup_buffer.state_dict(),
+            "replay_buffer": self.replay_buffer.state_dict(),
+            "noise": self.noise.get_state(),
+            "loop": self.loop.get_state(),
+            "realtime": {
+                "guard": self.guard.state_dict() if self.guard is not None else None,
+                "warm_levels": list(self._warm_levels), "rejected_version": self.rejected_version,
+                "swaps": dict(self.swaps),
+                "trainer_failures": getattr(self.training, "failures", 0),
+                "respawns": getattr(self.training, "respawns", 0),
+            },
+        }
+
+    def save_checkpoint(self) -> None:
+        if self.run_dir is None:
+            raise RuntimeError("no run directory to checkpoint into")
+        self.run_dir.save_checkpoint(self.state_dict())
+
+    def _check_arch(self, d: dict, path) -> None:
+        if d.get("version") != CHECKPOINT_VERSION:
+            raise CheckpointError(f"{path}: checkpoint version {d.get('version')} != {CHECKPOINT_VERSION} "
+                                  "(written by another po4ao version)")
+        mine, theirs = self._arch(), d.get("arch", {})
+        diff = {k: (theirs.get(k), v) for k, v in mine.items() if theirs.get(k) != v}
+        if diff:
+            desc = ", ".join(f"{k}: checkpoint {a} vs run {b}" for k, (a, b) in diff.items())
+            raise CheckpointError(f"{path}: checkpoint does not match this run ({desc})")
+
+    def load_checkpoint(self, path, resume: bool = True) -> None:
+        """Load a checkpoint.
+
+        ``resume=True`` restores everything (continue the same run; bit-identical in sync
+        mode on a plant with ``get_state``); ``resume=False`` takes only the trained models
+        and the buffers (``--pretrained``): the warm-up is skipped and the loaded policy is
+        published as the first version.
+        """
+        d = load_checkpoint_file(path)
+        self._check_arch(d, path)
+        try:
+            self.training.load_trainer_state(d["trainer"])
+            self.warmup_buffer.load_state_dict(d["warmup_buffer"], "warm-up buffer")
+            self.replay_buffer.load_state_dict(d["replay_buffer"], "replay buffer")
+            policy_flat = self.layout.flatten(d["trainer"]["policy"])
+        except (KeyError, RuntimeError, ValueError, TypeError) as e:
+            raise CheckpointError(f"{path}: checkpoint content does not load ({type(e).__name__}: {e})") from None
+        self.trained = bool(d["trained"])
+        rt = d.get("realtime") or {}
+        self._warm_levels = list(rt.get("warm_levels", []))
+        if resume:
+            self.episode = int(d["episode"])
+            self.noise.set_state(d["noise"])
+            self.loop.set_state(d["loop"])
+            self.controller.load_flat(d["controller"]["flat"], version=d["controller"]["version"])
+            self.slot.load_state_dict(d["slot"])
+            self.rejected_version = int(rt.get("rejected_version", 0))
+            if self.guard is not None and rt.get("guard") is not None and not self._guard_ref_given:
+                self.guard.load_state_dict(rt["guard"])
+        else:
+            if not self.trained:
+                raise CheckpointError(f"{path}: the pretrained run has not finished its warm-up")
+            self.episode = self.cfg.rl.warmup_episodes
+            self.slot.write(policy_flat, self.slot.version + 1)
+        self.training.min_version = max(self.controller.version, self.rejected_version)
+

@@ -1,0 +1,108 @@
+"""``po4ao`` command line: one module tree, argument parsing and printing only.
+
+Each group of sub-commands lives in a module of this package with
+``add_parser(sub, bench)`` (the top-level and the ``bench`` sub-parsers); each parser
+sets ``func(args) -> int`` and calls the jobs layer (:mod:`po4ao.jobs`).  With ``--json``
+the last line on stdout is one JSON object; progress bars and logs go to stderr.
+Adding a command means one module here and one entry in :data:`COMMAND_MODULES`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import json
+import math
+import sys
+import time
+
+from ..config import ConfigError
+
+__all__ = ["main", "build_parser", "emit_json", "progress_bar", "scenario_from_args", "add_scenario_args"]
+
+COMMAND_MODULES = (
+    "po4ao.cli.integrator",  # integrator, bench sim
+    "po4ao.cli.run",  # run, bench train
+    "po4ao.cli.validate",  # validate-sim
+    "po4ao.cli.realtime",  # bench latency, export-onnx
+)
+
+
+def emit_json(obj: dict) -> None:
+    """Print ``obj`` as the last stdout line (non-finite floats become null)."""
+
+    def clean(v):
+        if isinstance(v, float) and not math.isfinite(v):
+            return None
+        if isinstance(v, dict):
+            return {k: clean(x) for k, x in v.items()}
+        if isinstance(v, (list, tuple)):
+            return [clean(x) for x in v]
+        return v
+
+    sys.stdout.write(json.dumps(clean(obj)) + "\n")
+    sys.stdout.flush()
+
+
+def progress_bar(total: int, desc: str, enabled: bool = True):
+    """A tqdm bar on stderr (shown on terminals only), or None."""
+    if not enabled:
+        return None
+    from tqdm import tqdm
+
+    return tqdm(total=total, desc=desc, unit="frame", file=sys.stderr, disable=None, leave=False)
+
+
+def add_scenario_args(p: argparse.ArgumentParser, backend: bool = True) -> None:
+    """Arguments shared by every command that builds a plant."""
+    p.add_argument("--scenario", default="ghost-like", help="scenario preset (default: ghost-like)")
+    p.add_argument("--extra-delay", type=int, default=None, help="extra loop delay in frames (unknown to the controller)")
+    p.add_argument("--seed", type=int, default=0, help="random seed (turbulence, noise, networks)")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a scenario field, e.g. --set atmosphere.wind_scale=0.5 (repeatable)")
+    if backend:
+        p.add_argument("--backend", default="embedded",
+                       help="plant backend: embedded (default), oopao, package.module:Factory, or an entry point "
+                            "of group po4ao.backends")
+    p.add_argument("--device", default="cpu", help="torch device of the simulator and controller")
+    p.add_argument("--threads", type=int, default=1,
+                   help="torch CPU threads (default 1: the loop's tensors are small, and a thread pool "
+                        "competing with other processes for the cores slows it down by orders of magnitude; 0 = torch default)")
+    p.add_argument("--json", action="store_true", help="print a JSON summary as the last stdout line")
+
+
+def scenario_from_args(args):
+    """Scenario preset + ``--set`` overrides + ``--extra-delay``."""
+    from ..sim.scenarios import get_scenario
+
+    overrides = list(getattr(args, "overrides", []) or [])
+    if getattr(args, "extra_delay", None) is not None:
+        overrides.append(f"loop.extra_delay_frames={args.extra_delay}")
+    return get_scenario(args.scenario, overrides)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="po4ao", description="Policy Optimization for Adaptive Optics")
+    sub = parser.add_subparsers(dest="command", required=True)
+    bench = sub.add_parser("bench", help="benchmarks (sim, train, latency)").add_subparsers(dest="bench", required=True)
+    for name in COMMAND_MODULES:
+        importlib.import_module(name).add_parser(sub, bench)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if getattr(args, "threads", 0):
+        import torch
+
+        torch.set_num_threads(args.threads)
+    try:
+        return int(args.func(args) or 0)
+    except ConfigError as e:
+        print(f"po4ao: configuration error: {e}", file=sys.stderr)
+        return 2
+    except (FileNotFoundError, ValueError, RuntimeError) as e:
+        print(f"po4ao: error: {e}", file=sys.stderr)
+        return 1
+

@@ -1,0 +1,7 @@
+"""``python -m po4ao.cli``."""
+
+import sys
+
+from . import main
+
+sys.exit(main())

@@ -1,0 +1,96 @@
+"""The integrator gain scan: the best-gain baseline for one exact case."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from ..control.integrator import IntegratorController
+from ..loop import LoopResult, run_loop, settle_frames
+
+__all__ = ["DEFAULT_GAINS", "GainScanResult", "gain_scan", "score_obs_sq", "score_true_residual"]
+
+DEFAULT_GAINS = tuple(round(g, 2) for g in np.arange(0.1, 1.91, 0.1))
+"""Coarse grid of the gain scan; refined by ±0.05 around the best value."""
+
+
+@dataclass
+class GainScanResult:
+    """Outcome of :func:`gain_scan`."""
+
+    best_gain: float
+    gains: list[float]
+    residual_var: list[float]
+    """The score of each gain (by default mean ‖o‖² per frame after settling)."""
+
+
+def score_obs_sq(res: LoopResult) -> list[float]:
+    """Mean ‖o‖² per system after settling; a gain whose loop does not close scores ``inf``.
+
+    When the plant reports the true residual and open-loop RMS, a gain whose residual is
+    not below 90% of the open loop is scored ``inf``: a diverged loop saturates the DM,
+    and a diffractive sensor (OOPAO's Shack-Hartmann at long delays) then *under*-reports
+    the residual, so ‖o‖² alone can pick a diverging gain.
+    """
+    v = res.residual_var_per_system()
+    if res.residual_rms_nm is not None and res.open_loop_rms_nm is not None:
+        s0 = settle_frames(res.frames)
+        rms = res.residual_rms_nm[s0:].double().pow(2).mean(0).sqrt()
+        ol = res.open_loop_rms_nm[s0:].double().pow(2).mean(0).sqrt()
+        v = torch.where(rms < 0.9 * ol, v, torch.full_like(v, float("inf")))
+    return v.tolist()
+
+
+def score_true_residual(res: LoopResult) -> list[float]:
+    """Residual RMS (nm) per system after settling (the plant's ``residual_rms_nm``)."""
+    if res.residual_rms_nm is None:
+        raise ValueError("score_true_residual needs a plant that reports metrics()['residual_rms_nm']")
+    s = settle_frames(res.frames)
+    v = res.residual_rms_nm[s:].double().pow(2).mean(0).sqrt()
+    return torch.where(torch.isfinite(v), v, torch.full_like(v, float("inf"))).tolist()
+
+
+def gain_scan(make_plant, gains=DEFAULT_GAINS, frames: int = 1000, seed: int = 0, leak: float = 0.99,
+              refine: bool = True, progress=None, score=score_obs_sq) -> GainScanResult:
+    """Find the integrator gain with the lowest score for a fixed frame budget and seed.
+
+    Parameters
+    ----------
+    make_plant : callable
+        ``make_plant(batch) -> pipeline``; when the pipeline supports ``batch > 1`` all
+        gains of one pass run side by side (same turbulence when the plant shares it
+        across the batch, see :class:`po4ao.sim.AOSystem`).  A plant whose ``batch``
+        differs from the request is run one gain at a time.
+    gains : sequence of float
+        Coarse grid.
+    frames : int
+        Frames per gain (the first 20%, at most 200, are discarded as settling).
+    leak : float
+        Integrator leak (the run's ``integrator.leak``).
+    refine : bool
+        Also try ±0.05 around the best coarse gain.
+    score : callable
+        ``score(LoopResult) -> list`` of one value per system, lower is better:
+        :func:`score_obs_sq` (default) or :func:`score_true_residual`.
+    """
+
+    def evaluate(gs):
+        gs = [float(g) for g in gs]
+        plant = make_plant(len(gs))
+        if plant.batch == len(gs):
+            ctrl = IntegratorController(torch.tensor(gs))
+            return score(run_loop(plant, ctrl, frames, seed=seed, leak=leak, progress=progress))
+        return [score(run_loop(plant, IntegratorController(g), frames, seed=seed, leak=leak, progress=progress))[0]
+                for g in gs]
+
+    tried = dict(zip([float(g) for g in gains], evaluate(gains)))
+    if refine:
+        best = min(tried, key=tried.get)
+        extra = [g for g in (round(best - 0.05, 3), round(best + 0.05, 3)) if g > 0 and g not in tried]
+        if extra:
+            tried.update(zip(extra, evaluate(extra)))
+    gs = sorted(tried)
+    best = min(tried, key=tried.get)
+    return GainScanResult(best_gain=best, gains=gs, residual_var=[tried[g] for g in gs])
