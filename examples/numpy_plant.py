@@ -25,7 +25,7 @@ class NumpyPlant:
                  noise=0.01, gain=1.0, n_waves=40, frame_rate_hz=1000.0, stroke_nm=1000.0):
         mask = circular_actuator_mask(n_act)
         self.grid = ActuatorGrid(mask=torch.from_numpy(mask), frame_rate_hz=frame_rate_hz, stroke_nm=stroke_nm)
-        self.batch, self.device, self.delay = batch, "cpu", delay  # the scenario is not used
+        self.batch, self.device, self.total_delay = batch, "cpu", delay  # the scenario is not used
         self.rms, self.wind, self.noise, self.gain, self.n_waves = rms, wind, noise, gain, n_waves
         self._mask = mask
         self._xy = np.argwhere(mask).astype(np.float64)  # (n_valid, 2) actuator coordinates (pitches)
@@ -42,15 +42,15 @@ class NumpyPlant:
         self._base = 2 * np.pi * k @ self._xy.T + rng.uniform(0, 2 * np.pi, (b, j, 1))  # (b, j, n_valid)
         wind = self.wind * np.concatenate([np.cos(wdir), np.sin(wdir)], -1)  # (b, 2) pitches per frame
         self._omega = 2 * np.pi * np.einsum("bjx,bx->bj", k, wind)  # frozen flow: phase drift per frame
-        self._ring = np.zeros((self.delay, b, len(self._xy)))
+        self._ring = np.zeros((self.total_delay, b, len(self._xy)))
         self.t = 0
         return self._measure(self._ring[0])
 
     def step(self, command):
         v = command.detach().cpu().numpy().astype(np.float64).reshape(self.batch, -1)  # astype copies: keep no view
-        self._ring[self.t % self.delay] = np.clip(v[:, self._mask.ravel()], -1, 1)
+        self._ring[self.t % self.total_delay] = np.clip(v[:, self._mask.ravel()], -1, 1)
         self.t += 1
-        return self._measure(self._ring[self.t % self.delay])  # the command sent delay - 1 steps ago
+        return self._measure(self._ring[self.t % self.total_delay])  # the command sent delay - 1 steps ago
 
     def _measure(self, applied):
         d = np.einsum("bj,bjn->bn", self._amp, np.cos(self._base - self._omega[..., None] * self.t))

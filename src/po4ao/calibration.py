@@ -36,6 +36,7 @@ from .pipeline import PipelineError
 from .turbulence import von_karman_covariance
 
 __all__ = [
+    "delay_clock",
     "CalibrationError", "piston_removed_covariance", "kl_modes_von_karman", "push_pull", "modal_reconstructor",
     "DelayLine",
 ]
@@ -268,3 +269,15 @@ class DelayLine:
         """Restore :meth:`get_state` (same delay and shape)."""
         self.t = int(state["t"])
         self.buffer.copy_(state["ring"])
+
+
+def delay_clock(attr: str = "_delay") -> property:
+    """A plant's ``t`` (frames since the last reset) backed by its :class:`DelayLine` ``attr``."""
+
+    def get(self) -> int:
+        return getattr(self, attr).t
+
+    def put(self, value: int) -> None:
+        getattr(self, attr).t = int(value)
+
+    return property(get, put, doc="Frames since the last reset (the delay line's clock).")

@@ -50,7 +50,7 @@ import os
 import numpy as np
 import torch
 
-from ..calibration import DelayLine, kl_modes_von_karman, modal_reconstructor, push_pull
+from ..calibration import DelayLine, delay_clock, kl_modes_von_karman, modal_reconstructor, push_pull
 from ..geometry import ActuatorGrid, circular_actuator_mask
 from ..pipeline import PipelineError
 
@@ -277,14 +277,7 @@ class OOPAOPlant:
                 self.dm = self._oo["DeformableMirror"](misReg=mr, **self._dm_kwargs)
         self.misregistration = (float(shift_x_pitch), float(shift_y_pitch), float(rotation_deg))
 
-    @property
-    def t(self) -> int:
-        """Frames since the last :meth:`reset` (the delay line's clock)."""
-        return self._delay.t
-
-    @t.setter
-    def t(self, value: int) -> None:
-        self._delay.t = int(value)
+    t = delay_clock()
 
     # ------------------------------------------------------------------ pipeline
     def reset(self, seed: int | None = 0) -> torch.Tensor:

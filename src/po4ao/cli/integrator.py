@@ -27,7 +27,7 @@ def tune_gain(scenario, backend: str, frames: int, seed: int, device="cpu", leak
 
 # ----------------------------------------------------------------------------- integrator
 def cmd_integrator(args) -> int:
-    from ..backends import make_plant
+    from ..backends import BACKENDS, make_plant
     from ..control.integrator import IntegratorController
     from ..loop import ControlLoop
 
@@ -49,9 +49,12 @@ def cmd_integrator(args) -> int:
     if bar is not None:
         bar.close()
     s = res.summary()
+    builtin = args.backend in BACKENDS  # a plugin plant has its own name and delay, not the scenario's
+    name = sc.name if builtin else args.backend
+    delay = sc.loop.total_delay if builtin else getattr(plant, "total_delay", None)
     out = {
-        "scenario": sc.name, "backend": args.backend, "frames": args.frames, "gain": gain, "leak": args.leak,
-        "total_delay_frames": sc.loop.total_delay, "seed": args.seed,
+        "scenario": name, "backend": args.backend, "frames": args.frames, "gain": gain, "leak": args.leak,
+        "total_delay_frames": delay, "seed": args.seed,
         "residual_var": s["residual_var"], "residual_rms_nm": s.get("residual_rms_nm"),
         "open_loop_rms_nm": s.get("open_loop_rms_nm"), "strehl": s.get("strehl"),
         "science_wavelength_nm": sc.science.wavelength_nm,
@@ -59,9 +62,12 @@ def cmd_integrator(args) -> int:
     }
     if scan is not None:
         out["gain_scan"] = {"gains": scan.gains, "residual_var": scan.residual_var}
-    print(f"{sc.name}: gain {gain:.2f}, delay {sc.loop.total_delay} frames, residual "
-          f"{out['residual_rms_nm']:.1f} nm RMS (open loop {out['open_loop_rms_nm']:.1f} nm), "
-          f"Strehl {out['strehl']:.3f} at {sc.science.wavelength_nm:.0f} nm, <|o|^2> {out['residual_var']:.4g}",
+    def f(key, fmt):
+        return "n/a" if out.get(key) is None else format(out[key], fmt)
+
+    print(f"{name}: gain {gain:.2f}, delay {delay} frames, residual "
+          f"{f('residual_rms_nm', '.1f')} nm RMS (open loop {f('open_loop_rms_nm', '.1f')} nm), "
+          f"Strehl {f('strehl', '.3f')} at {sc.science.wavelength_nm:.0f} nm, <|o|^2> {out['residual_var']:.4g}",
           file=sys.stderr)
     if args.json:
         emit_json(out)

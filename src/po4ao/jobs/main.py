@@ -17,7 +17,7 @@ from pathlib import Path
 import torch
 
 from ..agent import PO4AOAgent
-from ..backends import make_plant
+from ..backends import BACKENDS, make_plant
 from ..config import ConfigError, check, load_toml, to_toml
 from ..control.integrator import IntegratorController
 from ..learning.config import PO4AOConfig, get_preset
@@ -249,7 +249,14 @@ def run_job(cfg: RunConfig | None, out: str | Path, resume: bool = False, pretra
     span = ref["mean_obs_sq"][1:pc.rl.warmup_episodes + 1] or ref["mean_obs_sq"]
     level = sum(span) / len(span)
     rt = pc.realtime
-    agent = PO4AOAgent(pc, make(1), n_modes, gain, seed=spec.seed, run_dir=rd, log=log, guard_reference=level)
+    po_plant = make(1)
+    if plant is None and spec.backend not in BACKENDS:
+        # a plugin plant: the policy filters the modes its grid provides (the scenario is the built-in
+        # simulators' physics)
+        n_modes = po_plant.grid.n_modes_available
+        label = f"{spec.backend}"
+        delay = getattr(po_plant, "total_delay", None)
+    agent = PO4AOAgent(pc, po_plant, n_modes, gain, seed=spec.seed, run_dir=rd, log=log, guard_reference=level)
     if rt.mode != "sync" or rt.hz > 0 or rt.latency:
         log(f"real-time: training {rt.mode}, pacing {rt.hz or 'off'} Hz, guard "
             f"{'on' if rt.guard else 'off'}, inference {pc.device.inference}, training {pc.device.training}")
@@ -372,10 +379,10 @@ def _summary_md(s: dict) -> str:
         f"{f(s.get('integrator_residual'))} | {f(s.get('po4ao_residual'))} |",
     ]
     if "po4ao_residual_rms_nm" in s:
-        lines += [
-            f"| residual RMS (nm) | {f(s['integrator_residual_rms_nm'], '{:.1f}')} | {f(s['po4ao_residual_rms_nm'], '{:.1f}')} |",
-            f"| Strehl (Maréchal) | {f(s['integrator_strehl'], '{:.3f}')} | {f(s['po4ao_strehl'], '{:.3f}')} |",
-        ]
+        lines.append(f"| residual RMS (nm) | {f(s['integrator_residual_rms_nm'], '{:.1f}')} | "
+                     f"{f(s['po4ao_residual_rms_nm'], '{:.1f}')} |")
+    if "po4ao_strehl" in s:
+        lines.append(f"| Strehl (Maréchal) | {f(s['integrator_strehl'], '{:.3f}')} | {f(s['po4ao_strehl'], '{:.3f}')} |")
     lines += [
         "",
         f"- ratio integrator / PO4AO: **{f(s.get('ratio'), '{:.2f}')}**",

@@ -142,8 +142,9 @@ def simulate_first_stage(scenario, n_px_out: int, progress: bool = True) -> torc
                 s = s_acc
                 if sys1.noise_nm > 0:
                     s = s + sys1.noise_nm * torch.randn(s.shape, generator=gen)
-                o = (s @ sys1._rec_img).view_as(v)
-                v = torch.clamp(c.leak * v + c.gain * o, -1.0, 1.0) * sys1._mask_t
+                o = sys1.reconstruct(s)
+                # the first stage's own integrator: part of the disturbance the second stage sees
+                v = torch.clamp(c.leak * v + c.gain * o, -1.0, 1.0) * sys1.command_mask
                 pending.append((2 * (k // 2 + c.delay_frames), v.clone()))
             if bar is not None and (k + 1) % 100 == 0:
                 bar.update(100)

@@ -23,7 +23,7 @@ import math
 import numpy as np
 import torch
 
-from ..calibration import DelayLine, kl_modes_von_karman, modal_reconstructor, push_pull
+from ..calibration import DelayLine, delay_clock, kl_modes_von_karman, modal_reconstructor, push_pull
 from ..geometry import ActuatorGrid, circular_actuator_mask
 from ..pipeline import PipelineError
 from .atmosphere import FrozenFlowAtmosphere
@@ -221,6 +221,15 @@ class AOSystem:
         v = command.flatten(1)[:, self._act_idx]
         return (v @ self._dense_if).view(-1, self.n_px, self.n_px)
 
+    def reconstruct(self, slopes: torch.Tensor) -> torch.Tensor:
+        """Observation images ``o = -C_m Δw`` ``(B, n_act, n_act)`` for slopes ``(B, n_slopes)`` (nm)."""
+        return (slopes @ self._rec_img).view(slopes.shape[0], self.n_act, self.n_act)
+
+    @property
+    def command_mask(self) -> torch.Tensor:
+        """``(n_act, n_act)`` valid-actuator mask as a float tensor on the simulator's device."""
+        return self._mask_t
+
     def slopes(self, opd: torch.Tensor) -> torch.Tensor:
         """Geometric Shack-Hartmann slopes of ``opd`` (B, n_px, n_px) -> (B, n_slopes) nm."""
         b = opd.shape[0]
@@ -294,14 +303,7 @@ class AOSystem:
         """Pupil pixels across the phase grid for ``scenario`` (the grid a disturbance must use)."""
         return (scenario.dm.n_act - 1) * scenario.wfs.px_per_subap
 
-    @property
-    def t(self) -> int:
-        """Frames since the last :meth:`reset` (the delay line's clock)."""
-        return self._delay.t
-
-    @t.setter
-    def t(self, value: int) -> None:
-        self._delay.t = int(value)
+    t = delay_clock()
 
     # ------------------------------------------------------------------ pipeline
     def reset(self, seed: int | None = 0) -> torch.Tensor:
@@ -346,7 +348,7 @@ class AOSystem:
         if self.noise_nm > 0:
             s = s + self.noise_nm * torch.randn(s.shape, generator=self._gen, device=self.device, dtype=self.dtype)
         self._last = (res, atm)
-        return (s @ self._rec_img).view(self.batch, self.n_act, self.n_act)
+        return self.reconstruct(s)
 
     def metrics(self) -> dict[str, torch.Tensor]:
         """Metrics of the last measured frame, each ``(batch,)``.

@@ -1,0 +1,83 @@
+"""The layering of docs/architecture.md, checked on the source: no import runs upwards."""
+
+from __future__ import annotations
+
+import ast
+import re
+from pathlib import Path
+
+SRC = Path(__file__).resolve().parents[1] / "src" / "po4ao"
+
+LAYERS = {
+    # shared ground: the contract, geometry, calibration, config, run directories
+    "config": 0, "runs": 0, "pipeline": 0, "geometry": 0, "calibration": 0, "turbulence": 0,
+    "sim": 1, "backends": 1,  # plants
+    "control": 2, "loop": 2,  # controllers, history, the frame loop
+    "learning": 3,  # models, replay, trainer
+    "agent": 4,  # Algorithm 1, training workers, weight slot, hooks
+    "jobs": 5, "plots": 5,  # orchestration
+    "cli": 6,
+    "__init__": 7,  # po4ao's lazy top-level exports
+}
+
+
+def _module(path: Path) -> str:
+    rel = path.relative_to(SRC.parent).with_suffix("")
+    parts = list(rel.parts)
+    if parts[-1] == "__init__":
+        parts = parts[:-1]
+    return ".".join(parts)
+
+
+def _layer(module: str) -> int | None:
+    parts = module.split(".")
+    return LAYERS.get(parts[1] if len(parts) > 1 else "__init__")
+
+
+def _imports(path: Path):
+    mod = _module(path)
+    pkg = mod.split(".") if path.name == "__init__.py" else mod.split(".")[:-1]
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.ImportFrom):
+            if node.level:
+                base = pkg[: len(pkg) - (node.level - 1)]
+                yield ".".join(base + ([node.module] if node.module else [])), node.lineno
+            elif node.module and node.module.startswith("po4ao"):
+                yield node.module, node.lineno
+        elif isinstance(node, ast.Import):
+            for a in node.names:
+                if a.name.startswith("po4ao"):
+                    yield a.name, node.lineno
+
+
+def test_every_module_has_a_layer():
+    for path in SRC.rglob("*.py"):
+        assert _layer(_module(path)) is not None, f"{path}: add its package to LAYERS (and to docs/architecture.md)"
+
+
+def test_no_import_runs_from_a_lower_layer_to_a_higher_one():
+    upward = []
+    for path in SRC.rglob("*.py"):
+        me = _layer(_module(path))
+        for target, line in _imports(path):
+            t = _layer(target)
+            if t is not None and t > me:
+                upward.append(f"{path.relative_to(SRC)}:{line} imports {target}")
+    assert not upward, "\n".join(upward)
+
+
+def test_no_global_seeding_and_no_test_switches_in_production_code():
+    bad = []
+    for path in SRC.rglob("*.py"):
+        text = path.read_text()
+        for needle in (r"torch\.manual_seed\(", r"_fail_midway", r"step_sleep", r"member_loop", r"\bfaults\b"):
+            for i, line in enumerate(text.splitlines(), 1):
+                if re.search(needle, line) and not (needle.startswith("torch") and _in_fork(text, i)):
+                    bad.append(f"{path.relative_to(SRC)}:{i}: {line.strip()}")
+    assert not bad, "\n".join(bad)
+
+
+def _in_fork(text: str, lineno: int) -> bool:
+    """``torch.manual_seed`` inside a ``torch.random.fork_rng()`` block (the caller's RNG untouched)."""
+    lines = text.splitlines()
+    return any("fork_rng" in lines[j] for j in range(max(0, lineno - 3), lineno - 1))

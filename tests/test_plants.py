@@ -1,0 +1,72 @@
+"""A user's own plant, first class: po4ao.run(plant), --backend module:Factory, the example plant."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+import po4ao
+
+EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
+sys.path.insert(0, str(EXAMPLES))
+
+from numpy_plant import NumpyPlant  # noqa: E402
+
+SMALL = {"rl.episodes": 2, "rl.warmup_episodes": 2, "replay.warmup_buffer_episodes": 2, "rl.episode_length": 60,
+         "mdp.n_history": 2, "nn.filters": 8, "nn.ensemble_size": 2, "training.batch_size": 8,
+         "training.warmup_dynamics_steps": 10, "training.warmup_policy_steps": 5, "training.dynamics_steps": 3,
+         "training.policy_steps": 2, "integrator.scan_frames": 100}
+JOB_KEYS = {"integrator_gain", "integrator_residual", "po4ao_residual", "ratio", "frames_to_beat_integrator",
+            "frames_to_90pct", "scenario", "total_delay_frames", "run_dir", "episodes", "seed", "wall_s"}
+
+
+def test_top_level_exports_are_lazy_and_present():
+    code = ("import sys, po4ao; assert 'torch' not in sys.modules, 'import po4ao imported torch';"
+            "print(po4ao.__version__, po4ao.check_pipeline.__name__, po4ao.ActuatorGrid.__name__, po4ao.run.__name__)")
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert p.returncode == 0, p.stderr
+    assert p.stdout.split()[1:] == ["check_pipeline", "ActuatorGrid", "run"]
+    with pytest.raises(AttributeError):
+        po4ao.no_such_name  # noqa: B018
+
+
+def test_po4ao_run_on_a_user_plant(tmp_path):
+    plant = NumpyPlant()
+    s = po4ao.run(plant, preset="cpu", out=tmp_path / "mine", seed=0, progress=False, log=lambda m: None, **SMALL)
+    assert JOB_KEYS <= set(s), JOB_KEYS - set(s)
+    assert s["scenario"] == "NumpyPlant" and s["total_delay_frames"] == 2 and s["backend"] == "python"
+    assert s["po4ao_episodes"] == 2 and s["episodes"] == 4
+    assert s["integrator_gain"] > 0  # the gain scan ran on the user's plant
+    rows = [json.loads(x) for x in (tmp_path / "mine" / "metrics.jsonl").read_text().splitlines()]
+    assert [r["phase"] for r in rows] == ["warmup", "warmup", "po4ao", "po4ao"]
+    assert all("residual_rms_nm" in r and "strehl" not in r for r in rows)  # only the keys the plant reports
+    assert (tmp_path / "mine" / "learning_curve.png").is_file()
+
+
+def test_po4ao_run_rejects_a_broken_plant_before_running(tmp_path):
+    class Flipped(NumpyPlant):
+        def _measure(self, applied):
+            return -super()._measure(applied)
+
+    with pytest.raises(po4ao.PipelineError, match="sign"):
+        po4ao.run(Flipped(), out=tmp_path / "x", progress=False, log=lambda m: None, **SMALL)
+    assert not (tmp_path / "x").exists()
+
+
+def test_cli_backend_plugin_runs_the_main_job(tmp_path):
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(EXAMPLES), os.environ.get("PYTHONPATH", "")]),
+               OMP_NUM_THREADS="1")
+    args = [sys.executable, "-m", "po4ao.cli", "run", "--backend", "numpy_plant:NumpyPlant", "--out", str(tmp_path / "r"),
+            "--json"] + [a for k, v in SMALL.items() for a in ("--set", f"{k}={v}")]
+    p = subprocess.run(args, capture_output=True, text=True, timeout=300, env=env)
+    assert p.returncode == 0, p.stderr[-3000:]
+    s = json.loads(p.stdout.strip().splitlines()[-1])
+    assert s["backend"] == "numpy_plant:NumpyPlant" and s["total_delay_frames"] == 2 and s["po4ao_episodes"] == 2
+    bad = subprocess.run([sys.executable, "-m", "po4ao.cli", "integrator", "--backend", "no_such_module:Plant",
+                          "--frames", "10"], capture_output=True, text=True, timeout=120, env=env)
+    assert bad.returncode != 0 and "no_such_module" in bad.stderr and "Traceback" not in bad.stderr
