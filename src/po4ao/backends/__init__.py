@@ -2,8 +2,8 @@
 
 :func:`make_plant` is the only backend switch.  A backend is a *factory*: a callable
 (usually a class) ``factory(scenario, **options) -> pipeline`` taking any of the
-keywords ``batch``, ``device``, ``identical_batch`` and ``disturbance`` (only those its
-signature accepts are passed).  Names:
+keywords ``batch``, ``device``, ``identical_batch``, ``disturbance`` and ``bench`` (only
+those its signature accepts are passed).  Names:
 
 * ``"embedded"`` — :class:`po4ao.sim.AOSystem`, the fast torch simulator;
 * ``"oopao"`` — :class:`po4ao.backends.oopao.OOPAOPlant` (``pip install 'po4ao[oopao]'``);
@@ -37,7 +37,7 @@ ENTRY_POINT_GROUP = "po4ao.backends"
 """Entry-point group in which installed distributions register plugin backends."""
 
 _BUILTIN = {"embedded": "po4ao.sim.system:AOSystem", "oopao": "po4ao.backends.oopao:OOPAOPlant"}
-_OPTIONS = ("batch", "device", "identical_batch", "disturbance")
+_OPTIONS = ("batch", "device", "identical_batch", "disturbance", "bench")
 
 
 def _entry_points() -> dict:
@@ -110,7 +110,8 @@ def _accepted(factory, options: dict) -> dict:
     return {k: v for k, v in options.items() if k in ok}
 
 
-def make_plant(scenario, backend: str = "embedded", batch: int = 1, device="cpu", identical_batch: bool = False):
+def make_plant(scenario, backend: str = "embedded", batch: int = 1, device="cpu", identical_batch: bool = False,
+               bench: str | None = None):
     """Build a pipeline for ``scenario`` on the named backend.
 
     Parameters
@@ -129,6 +130,9 @@ def make_plant(scenario, backend: str = "embedded", batch: int = 1, device="cpu"
         Torch device of the plant's tensors.
     identical_batch : bool
         Same turbulence for every system of the batch (where the backend batches).
+    bench : str, optional
+        A bench description file (``--bench``) for backends that take ``bench=`` (e.g. a
+        real RTC reached through shared memory); an error for a backend that does not.
 
     Raises
     ------
@@ -138,8 +142,12 @@ def make_plant(scenario, backend: str = "embedded", batch: int = 1, device="cpu"
         The backend cannot be imported (e.g. a missing optional extra).
     """
     factory = resolve_backend(backend)
-    options = _accepted(factory, {"batch": batch, "device": device, "identical_batch": identical_batch,
-                                  "disturbance": None})
+    wanted = {"batch": batch, "device": device, "identical_batch": identical_batch, "disturbance": None}
+    if bench:
+        wanted["bench"] = bench
+    options = _accepted(factory, wanted)
+    if bench and "bench" not in options:
+        raise ValueError(f"backend: {backend!r} takes no bench file (--bench {bench})")
     if getattr(scenario, "cascade", None) is not None:  # two-stage: replayed first-stage residuals
         if "disturbance" not in options:
             raise ValueError(f"backend: {backend!r} takes no disturbance= and cannot run the cascade scenario "

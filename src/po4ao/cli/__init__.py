@@ -64,6 +64,8 @@ def add_scenario_args(p: argparse.ArgumentParser, backend: bool = True) -> None:
         p.add_argument("--backend", default="embedded",
                        help="plant backend: embedded (default), oopao, package.module:Factory, or an entry point "
                             "of group po4ao.backends")
+        p.add_argument("--bench", default=None, metavar="FILE",
+                       help="bench description file for backends that take one (a real RTC)")
     p.add_argument("--device", default="cpu", help="torch device of the simulator and controller")
     p.add_argument("--threads", type=int, default=1,
                    help="torch CPU threads (default 1: the loop's tensors are small, and a thread pool "

@@ -13,14 +13,14 @@ DEFAULT_GAIN = 0.4
 """Gain of ``po4ao integrator`` without ``--gain`` or ``--tune-gain``."""
 
 
-def tune_gain(scenario, backend: str, frames: int, seed: int, device="cpu", leak: float = 0.99):
+def tune_gain(scenario, backend: str, frames: int, seed: int, device="cpu", leak: float = 0.99, bench=None):
     """Best-gain integrator for ``scenario`` (batched when the backend allows)."""
     from ..backends import make_plant
     from ..jobs.gain_scan import gain_scan
 
     def make(b):
         return make_plant(scenario, backend, batch=b if backend == "embedded" else 1, device=device,
-                          identical_batch=True)
+                          identical_batch=True, bench=bench)
 
     return gain_scan(make, frames=frames, seed=seed, leak=leak)
 
@@ -35,13 +35,13 @@ def cmd_integrator(args) -> int:
     t0 = time.perf_counter()
     scan = None
     if args.tune_gain:
-        scan = tune_gain(sc, args.backend, args.scan_frames, args.seed, args.device, args.leak)
+        scan = tune_gain(sc, args.backend, args.scan_frames, args.seed, args.device, args.leak, args.bench)
         gain = scan.best_gain
         print(f"gain scan: best gain {gain:.2f} over {len(scan.gains)} gains x {args.scan_frames} frames",
               file=sys.stderr)
     else:
         gain = args.gain
-    plant = make_plant(sc, args.backend, batch=1, device=args.device)
+    plant = make_plant(sc, args.backend, batch=1, device=args.device, bench=args.bench)
     loop = ControlLoop(plant, leak=args.leak)
     loop.reset(args.seed)
     bar = progress_bar(args.frames, "integrator")

@@ -31,7 +31,7 @@ def build_run_config(args) -> RunConfig:
     if args.device:
         po = apply_overrides(po, [f"device.inference=\"{args.device}\"", f"device.training=\"{args.train_device or args.device}\""])
     po = apply_overrides(po, _realtime_overrides(args))
-    spec = RunSpec(scenario=args.scenario, backend=args.backend, seed=args.seed,
+    spec = RunSpec(scenario=args.scenario, backend=args.backend, bench=args.bench or "", seed=args.seed,
                    checkpoint_every=args.checkpoint_every)
     return RunConfig(run=spec, po4ao=po, scenario=scenario)
 

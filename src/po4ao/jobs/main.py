@@ -38,6 +38,8 @@ class RunSpec:
     """Scenario preset the physics started from."""
     backend: str = "embedded"
     """Plant backend: embedded | oopao | package.module:Factory | an entry point of group po4ao.backends."""
+    bench: str = ""
+    """Bench description file passed to backends that take one ("" for none)."""
     seed: int = 0
     """Seed of the plant (turbulence, noise) and of PO4AO (networks, sampling, exploration)."""
     checkpoint_every: int = 5
@@ -211,7 +213,8 @@ def run_job(cfg: RunConfig | None, out: str | Path, resume: bool = False, pretra
         delay = getattr(plant, "total_delay", None)
     else:
         def make(batch, identical=False):
-            return make_plant(sc, spec.backend, batch=batch, device=dev, identical_batch=identical)
+            return make_plant(sc, spec.backend, batch=batch, device=dev, identical_batch=identical,
+                              bench=spec.bench or None)
         n_modes = sc.control.n_modes
         label = sc.name
         delay = sc.loop.total_delay
@@ -256,6 +259,10 @@ def run_job(cfg: RunConfig | None, out: str | Path, resume: bool = False, pretra
         n_modes = po_plant.grid.n_modes_available
         label = f"{spec.backend}"
         delay = getattr(po_plant, "total_delay", None)
+    replayed = bool(getattr(po_plant, "reproducible", True))
+    if not replayed:
+        log("the plant is not reproducible (reproducible = False): the integrator reference ran on other "
+            "turbulence than PO4AO; compare A-B-A-B blocks on the live turbulence instead (docs/plants.md)")
     agent = PO4AOAgent(pc, po_plant, n_modes, gain, seed=spec.seed, run_dir=rd, log=log, guard_reference=level)
     if rt.mode != "sync" or rt.hz > 0 or rt.latency:
         log(f"real-time: training {rt.mode}, pacing {rt.hz or 'off'} Hz, guard "
@@ -308,7 +315,7 @@ def run_job(cfg: RunConfig | None, out: str | Path, resume: bool = False, pretra
         "run_dir": str(rd.path), "scenario": label, "backend": spec.backend if plant is None else "python",
         "preset": pc.preset, "seed": spec.seed, "total_delay_frames": delay, "episode_length": T,
         "warmup_episodes": 0 if pretrained else pc.rl.warmup_episodes, "episodes": len(rows),
-        "integrator_gain": gain, "figure": str(fig),
+        "integrator_gain": gain, "figure": str(fig), "turbulence_replayed": replayed,
         "wall_s": time.perf_counter() - t_start,
     })
     atomic_write_text(rd.path / "summary.json", json.dumps(summary, indent=2))
