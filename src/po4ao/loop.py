@@ -16,6 +16,7 @@ calls, so consecutive episodes continue the same closed loop.
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass, field
 
@@ -193,7 +194,10 @@ class ControlLoop:
         Notes
         -----
         The plant receives a fresh copy of the command each frame, so a plant may keep
-        it (e.g. in its own delay line) without seeing later frames overwrite it.
+        it (e.g. in its own delay line) without seeing later frames overwrite it.  A
+        non-finite observation (NaN/Inf from the plant, or after a NaN command) stops the
+        loop with a :class:`~po4ao.pipeline.PipelineError` at once: checked every frame on
+        the CPU, every 50 frames on other devices (a host synchronisation).
         """
         if frames < 1:
             raise ValueError(f"frames must be >= 1, got {frames}")
@@ -201,6 +205,8 @@ class ControlLoop:
         fm = _FrameMetrics(frames, b, self.device, self.plant if metrics and self._has_metrics else None)
         hist, cmd, plant, validate = self.history, self.command, self.plant, self.validate
         timed = stamper is not None
+        every = 1 if self.device.type == "cpu" else 50
+        obs_sq = fm.obs_sq
         if timed:
             host = stamper.host_buffer(cmd.command)
             pc = time.perf_counter_ns
@@ -241,6 +247,9 @@ class ControlLoop:
                     stamper.stamp(i, t_avail, t_start, t_inf, t_cmd, t_state, pc())
                 fm.record(i, o)
                 self.t += 1
+                if i % every == 0 and not math.isfinite(float(obs_sq[i].sum())):
+                    raise PipelineError(f"non-finite observation at frame {self.t} (NaN/Inf from the plant, or "
+                                        "after a NaN command): the loop stopped")
                 if frame_hook is not None:
                     frame_hook(self.t, o)
                 if progress is not None and (i + 1) % 100 == 0:

@@ -412,45 +412,55 @@ def check_pipeline(p, n_steps: int = 5, seed: int = 123, *, poke: float | None =
             obs.append(o.detach().cpu().clone())
         return torch.stack(obs)
 
-    with torch.no_grad():
-        a = run(seed, n_steps)
-        if has_metrics:
-            checks.append("metrics")
-        if reproducible:
-            b = run(seed, n_steps)
-            if not torch.equal(a, b):
-                diff = float((a - b).abs().max())
-                raise PipelineError(f"reset({seed}) is not reproducible: two runs differ by up to {diff:.3g}")
-            checks.append("reproducible")
-            n_alias = max(n_steps, 8)
-            fresh = a if n_alias == n_steps else run(seed, n_alias)
-            reused = run(seed, n_alias, reuse=True)
-            if not torch.equal(fresh, reused):
-                k = int((fresh != reused).flatten(1).any(1).nonzero()[0])
-                raise PipelineError(
-                    "step() keeps a reference to the command tensor instead of a copy: overwriting the caller's "
-                    f"tensor after step() changed observation {k} (a delay ring must store command.clone() or "
-                    "command.numpy().copy() — command.numpy() alone is a view)")
-            checks.append("command copy")
-        else:
-            for what in ("reproducible", "command copy"):
-                skipped.append(f"{what}: the plant declares reproducible = False")
-            warn("reproducible = False: skipped the reproducibility and command-copy checks (they need replay)")
+    try:
+        with torch.no_grad():
+            a = run(seed, n_steps)
+            if has_metrics:
+                checks.append("metrics")
+            if reproducible:
+                b = run(seed, n_steps)
+                if not torch.equal(a, b):
+                    diff = float((a - b).abs().max())
+                    raise PipelineError(f"reset({seed}) is not reproducible: two runs differ by up to {diff:.3g}")
+                checks.append("reproducible")
+                c = run(seed + 1, n_steps)
+                if torch.equal(a, c):
+                    warn(f"reset({seed}) and reset({seed + 1}) give identical observations: if the plant has "
+                         "turbulence or noise, reset ignores its seed, and 'unseen seeds' would be the same "
+                         "turbulence")
+                n_alias = max(n_steps, 8)
+                fresh = a if n_alias == n_steps else run(seed, n_alias)
+                reused = run(seed, n_alias, reuse=True)
+                if not torch.equal(fresh, reused):
+                    k = int((fresh != reused).flatten(1).any(1).nonzero()[0])
+                    raise PipelineError(
+                        "step() keeps a reference to the command tensor instead of a copy: overwriting the caller's "
+                        f"tensor after step() changed observation {k} (a delay ring must store command.clone() or "
+                        "command.numpy().copy() — command.numpy() alone is a view)")
+                checks.append("command copy")
+            else:
+                for what in ("reproducible", "command copy"):
+                    skipped.append(f"{what}: the plant declares reproducible = False")
+                warn("reproducible = False: skipped the reproducibility and command-copy checks (they need replay)")
 
-        try:
-            o_none = p.reset(None)
-        except Exception as e:
-            raise PipelineError(f"reset(None) raised {type(e).__name__}: {e}; by the contract reset(None) means "
-                                "'no seed requested', the plant picks its own seed or state") from e
-        check_observation(o_none, grid, batch, "reset(None) observation")
+            try:
+                o_none = p.reset(None)
+            except Exception as e:
+                raise PipelineError(f"reset(None) raised {type(e).__name__}: {e}; by the contract reset(None) means "
+                                    "'no seed requested', the plant picks its own seed or state") from e
+            check_observation(o_none, grid, batch, "reset(None) observation")
 
-        res = dict(delay_frames=None, sign=None, gain=None, correlation=None, poke=None, response=())
-        if poke:
-            res = _measure_push(p, grid, batch, seed, float(poke), int(max_delay), float(min_gain), int(cycles),
-                                reproducible, do_step)
-            checks.append("push")
-        else:
-            skipped.append("push: poke=None")
+            res = dict(delay_frames=None, sign=None, gain=None, correlation=None, poke=None, response=())
+            if poke:
+                res = _measure_push(p, grid, batch, seed, float(poke), int(max_delay), float(min_gain), int(cycles),
+                                    reproducible, do_step)
+                checks.append("push")
+            else:
+                skipped.append("push: poke=None")
+    except PipelineError:
+        raise
+    except Exception as e:  # the plant itself failed: say so, with what it raised
+        raise PipelineError(f"the plant raised {type(e).__name__} during check_pipeline: {e}") from e
 
     return PipelineReport(poke_amplitude=float(poke or 0.0), reproducible=reproducible,
                           metric_keys=tuple(metric_keys), n_modes_available=grid.n_modes_available,

@@ -1,28 +1,54 @@
-"""Run directories: resolved config, per-episode metrics, atomic checkpoints, resume.
+"""Run directories: resolved config, per-episode metrics, atomic checkpoints, locks, resume.
 
 Layout of a run directory::
 
-    config.toml        resolved PO4AO config + scenario (written at start)
+    config.toml        resolved PO4AO config + scenario (written at start, updated when resolved)
     metrics.jsonl      one JSON object per episode (appended, flushed)
     checkpoint.pt      models, optimisers, buffers, RNG and loop state (atomic)
+    gain_scan.json     the integrator gain scan
+    integrator.json    the best-gain integrator on the same turbulence (keyed on what it depends on)
     learning_curve.png the paper's Fig. 4 for this run
     summary.json/.md   final comparison with the best-gain integrator
+    .lock              held (``flock``) by the process running in the directory: who and since when
+
+Guarantees (docs/reliability.md): files are replaced atomically (temporary file, fsync,
+rename) with the umask's permissions; checkpoints load with ``torch.load(weights_only=True)``
+(no code runs from a crafted file); a directory is used by one process at a time; a torn
+last metrics line (a crash mid-append) is dropped on resume.
 """
 
 from __future__ import annotations
 
 import json
+import math
 import os
+import socket
 import tempfile
+import time
 from pathlib import Path
 
 import torch
 
-__all__ = ["atomic_write_text", "atomic_torch_save", "load_checkpoint_file", "CheckpointError", "RunDir"]
+__all__ = ["atomic_write_text", "atomic_torch_save", "load_checkpoint_file", "CheckpointError", "RunDir",
+           "RunDirError", "RUN_FILES"]
+
+RUN_FILES = ("config.toml", "metrics.jsonl", "checkpoint.pt", "gain_scan.json", "integrator.json",
+             "learning_curve.png", "summary.json", "summary.md")
+"""Files po4ao writes in a run directory (``--overwrite`` removes exactly these)."""
 
 
 class CheckpointError(RuntimeError):
-    """A checkpoint is missing, corrupt or does not match this run."""
+    """A checkpoint is missing, corrupt, unsafe or does not match this run."""
+
+
+class RunDirError(RuntimeError):
+    """A run directory cannot be used as asked (not empty, missing, locked, not writable)."""
+
+
+def _umask() -> int:
+    m = os.umask(0)
+    os.umask(m)
+    return m
 
 
 def _atomic(path: Path, write) -> None:
@@ -33,10 +59,17 @@ def _atomic(path: Path, write) -> None:
             write(f)
             f.flush()
             os.fsync(f.fileno())
+        os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes 0600; a result file is as readable as any other
         os.replace(tmp, path)  # readers see the old file or the new one, never half of one
-    except BaseException:
+    except BaseException as e:
         Path(tmp).unlink(missing_ok=True)
-        raise
+        if isinstance(e, (KeyboardInterrupt, SystemExit)):
+            raise
+        if isinstance(e, OSError):
+            raise OSError(e.errno, f"{path}: could not write ({e.strerror or e}); the previous file is intact") from None
+        # torch.save reports a full disk or a file-size limit as a RuntimeError of its own
+        raise OSError(f"{path}: could not write ({type(e).__name__}: {e}); disk full or file too large? "
+                      "The previous file is intact") from None
 
 
 def atomic_write_text(path: str | Path, text: str) -> None:
@@ -50,25 +83,50 @@ def atomic_torch_save(obj, path: str | Path) -> None:
 
 
 def load_checkpoint_file(path: str | Path) -> dict:
-    """Load a torch checkpoint, turning every failure into a :class:`CheckpointError` naming the file."""
+    """Load a torch checkpoint safely (``weights_only=True``); every failure is a :class:`CheckpointError`.
+
+    Only tensors and plain containers/numbers/strings load: a file that needs arbitrary
+    unpickling (e.g. crafted to run code) is refused.
+    """
     path = Path(path)
     if not path.is_file():
         raise CheckpointError(f"{path}: checkpoint not found")
     try:
-        obj = torch.load(path, map_location="cpu", weights_only=False)
-    except Exception as e:  # truncated, not a torch file, unpickling error...
-        raise CheckpointError(f"{path}: corrupt or unreadable checkpoint ({type(e).__name__}: {e})") from None
+        obj = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:  # truncated, not a torch file, or it needs unsafe unpickling
+        msg = str(e).splitlines()[0] if str(e) else type(e).__name__
+        unsafe = "weights_only" in str(e) or "Unsupported global" in str(e)
+        what = "unsafe checkpoint (it needs arbitrary code to load; refused)" if unsafe else "corrupt or unreadable checkpoint"
+        raise CheckpointError(f"{path}: {what} ({type(e).__name__}: {msg[:200]})") from None
     if not isinstance(obj, dict):
         raise CheckpointError(f"{path}: not a po4ao checkpoint (got {type(obj).__name__})")
     return obj
 
 
 class RunDir:
-    """A run directory (created if missing)."""
+    """A run directory.
 
-    def __init__(self, path: str | Path):
+    Parameters
+    ----------
+    path : str or Path
+    create : bool
+        Create the directory if missing (a new run); False for reading an existing one
+        (``--resume``, ``--pretrained``, ``export-onnx``): a mistyped path is an error, not
+        a new empty directory.
+    """
+
+    def __init__(self, path: str | Path, create: bool = True):
         self.path = Path(path)
-        self.path.mkdir(parents=True, exist_ok=True)
+        if self.path.exists() and not self.path.is_dir():
+            raise RunDirError(f"{self.path}: exists and is not a directory")
+        if create:
+            try:
+                self.path.mkdir(parents=True, exist_ok=True)
+            except OSError as e:
+                raise RunDirError(f"{self.path}: cannot create the run directory ({e.strerror or e})") from None
+        elif not self.path.is_dir():
+            raise RunDirError(f"{self.path}: no such run directory")
+        self._lock_fd: int | None = None
 
     @property
     def config_path(self) -> Path:
@@ -82,34 +140,128 @@ class RunDir:
     def checkpoint_path(self) -> Path:
         return self.path / "checkpoint.pt"
 
+    @property
+    def lock_path(self) -> Path:
+        return self.path / ".lock"
+
+    # ------------------------------------------------------------------ state
+    def po4ao_files(self) -> list[Path]:
+        """po4ao's files present in the directory."""
+        return [self.path / f for f in RUN_FILES if (self.path / f).exists()]
+
+    def clear(self) -> None:
+        """Remove po4ao's files (``--overwrite``); anything else in the directory stays."""
+        for f in self.po4ao_files():
+            f.unlink()
+
+    def clean_temporaries(self) -> list[Path]:
+        """Remove ``.<file>.*.tmp`` left by a process killed mid-write (call with the lock held)."""
+        gone = []
+        for f in self.path.glob(".*.tmp"):
+            try:
+                f.unlink()
+                gone.append(f)
+            except OSError:
+                pass
+        return gone
+
+    # ------------------------------------------------------------------ lock
+    def lock(self, what: str = "po4ao run") -> None:
+        """Take the directory's lock (non-blocking); :class:`RunDirError` names the holder."""
+        import fcntl
+
+        fd = os.open(self.lock_path, os.O_RDWR | os.O_CREAT, 0o666 & ~_umask())
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = os.pread(fd, 4096, 0).decode(errors="replace").strip() or "another process"
+            os.close(fd)
+            raise RunDirError(f"{self.path} is in use by {holder}; wait for it to finish or stop it") from None
+        info = f"PID {os.getpid()} on {socket.gethostname()} ({what}, since {time.strftime('%Y-%m-%d %H:%M:%S')})"
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, info.encode(), 0)
+        self._lock_fd = fd
+
+    def unlock(self) -> None:
+        if self._lock_fd is not None:
+            import fcntl
+
+            try:
+                os.ftruncate(self._lock_fd, 0)
+                fcntl.flock(self._lock_fd, fcntl.LOCK_UN)
+            finally:
+                os.close(self._lock_fd)
+                self._lock_fd = None
+
+    # ------------------------------------------------------------------ files
     def write_config(self, text: str) -> None:
         atomic_write_text(self.config_path, text)
 
     def append_metrics(self, row: dict) -> None:
         """Append one JSON line and flush (a crash loses at most the current episode)."""
+        line = json.dumps(_finite(row), allow_nan=False)
         with open(self.metrics_path, "a") as f:
-            f.write(json.dumps(row) + "\n")
+            f.write(line + "\n")
             f.flush()
 
-    def read_metrics(self) -> list[dict]:
+    def read_metrics(self, tolerate_torn_tail: bool = False) -> list[dict]:
+        """The metrics rows.
+
+        A last line without its newline (a crash in the middle of an append) is dropped when
+        ``tolerate_torn_tail`` (resume: that row lies after the checkpoint anyway); any other
+        unreadable line is a :class:`CheckpointError` naming the file and the line.
+        """
         if not self.metrics_path.exists():
             return []
+        raw = self.metrics_path.read_bytes()
+        try:
+            text = raw.decode()
+        except UnicodeDecodeError as e:
+            if not tolerate_torn_tail:
+                raise CheckpointError(f"{self.metrics_path}: not UTF-8 text ({e})") from None
+            text = raw[: raw.rfind(b"\n") + 1].decode(errors="strict")
+        lines = text.split("\n")
+        torn = lines[-1] != ""
         rows = []
-        for i, line in enumerate(self.metrics_path.read_text().splitlines()):
-            if line.strip():
-                try:
-                    rows.append(json.loads(line))
-                except json.JSONDecodeError as e:
-                    raise CheckpointError(f"{self.metrics_path}: line {i + 1} is not JSON ({e})") from None
+        for i, line in enumerate(lines):
+            if not line.strip():
+                continue
+            try:
+                rows.append(json.loads(line))
+            except json.JSONDecodeError as e:
+                if torn and i == len(lines) - 1 and tolerate_torn_tail:
+                    break
+                raise CheckpointError(f"{self.metrics_path}: line {i + 1} is not JSON ({e})") from None
         return rows
 
     def truncate_metrics(self, n_rows: int) -> None:
         """Keep the first ``n_rows`` rows (resume drops rows written after the last checkpoint)."""
-        rows = self.read_metrics()[:n_rows]
+        rows = self.read_metrics(tolerate_torn_tail=True)[:n_rows]
         atomic_write_text(self.metrics_path, "".join(json.dumps(r) + "\n" for r in rows))
+
+    def read_json(self, name: str):
+        """A JSON file of the directory, or None when absent; unreadable is a CheckpointError naming it."""
+        p = self.path / name
+        if not p.exists():
+            return None
+        try:
+            return json.loads(p.read_text())
+        except (UnicodeDecodeError, json.JSONDecodeError) as e:
+            raise CheckpointError(f"{p}: unreadable JSON ({e})") from None
 
     def save_checkpoint(self, state: dict) -> None:
         atomic_torch_save(state, self.checkpoint_path)
 
     def load_checkpoint(self) -> dict:
         return load_checkpoint_file(self.checkpoint_path)
+
+
+def _finite(v):
+    """JSON has no NaN/Inf: non-finite floats become None (and say so in the key's place)."""
+    if isinstance(v, float) and not math.isfinite(v):
+        return None
+    if isinstance(v, dict):
+        return {k: _finite(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [_finite(x) for x in v]
+    return v

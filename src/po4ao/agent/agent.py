@@ -75,11 +75,14 @@ class PO4AOAgent:
         ``process`` mode it must be a module-level callable.
     frame_hooks : sequence of callables
         Extra ``hook(t, obs)`` called after every frame of every episode.
+    plant_delay : int, optional
+        The plant's total delay when known (recorded in checkpoints: a checkpoint of a
+        plant with another delay is refused by name).
     """
 
     def __init__(self, cfg: PO4AOConfig, plant, n_modes: int, integrator_gain: float, seed: int = 0,
                  run_dir: RunDir | None = None, log=None, guard_reference: float | None = None,
-                 trainer_factory=Trainer, frame_hooks=()):
+                 trainer_factory=Trainer, frame_hooks=(), plant_delay: int | None = None):
         if plant.batch != 1:
             raise ValueError(f"PO4AO controls one system; plant.batch is {plant.batch}")
         self.cfg = cfg
@@ -92,6 +95,7 @@ class PO4AOAgent:
         self.log = log or (lambda msg: None)
         self.n_modes = int(n_modes)
         self.gain = float(integrator_gain)
+        self.plant_delay = plant_delay if plant_delay is not None else getattr(plant, "total_delay", None)
         k, T, dev = cfg.mdp.n_history, cfg.rl.episode_length, cfg.device.inference
         check_n_modes(self.grid, self.n_modes)  # a clear error now, not deep in a worker
         if self.grid.modes is None:
@@ -133,6 +137,12 @@ class PO4AOAgent:
         self._loop_end: float | None = None
         self.stop_requested = False
         self.interrupted = False
+
+    def set_guard_reference(self, level: float) -> None:
+        """The integrator's mean ‖o‖² per frame, the divergence guard's reference (kept across resumes)."""
+        self._guard_ref_given = bool(level and level > 0)
+        if self.guard is not None:
+            self.guard.set_reference(level)
 
     # --------------------------------------------------------------- schedule
     @property
@@ -330,7 +340,7 @@ class PO4AOAgent:
         c = self.cfg
         return {"n_history": c.mdp.n_history, "filters": c.nn.filters, "ensemble_size": c.nn.ensemble_size,
                 "grid": list(self.grid.shape), "n_valid": self.grid.n_valid, "policy_skip": c.nn.policy_skip,
-                "episode_length": c.rl.episode_length}
+                "episode_length": c.rl.episode_length, "plant_delay_frames": self.plant_delay}
 
     def state_dict(self) -> dict:
         """Everything needed to continue the run (see :meth:`load_checkpoint`)."""
@@ -380,12 +390,24 @@ class PO4AOAgent:
         d = load_checkpoint_file(path)
         self._check_arch(d, path)
         try:
-            self.training.load_trainer_state(d["trainer"])
-            self.warmup_buffer.load_state_dict(d["warmup_buffer"], "warm-up buffer")
-            self.replay_buffer.load_state_dict(d["replay_buffer"], "replay buffer")
-            policy_flat = self.layout.flatten(d["trainer"]["policy"])
-        except (KeyError, RuntimeError, ValueError, TypeError) as e:
+            self._load(d, resume, path)
+        except CheckpointError:
+            raise
+        except KeyError as e:
+            raise CheckpointError(f"{path}: checkpoint has no {e.args[0]!r} entry (incomplete or from another "
+                                  "program)") from None
+        except (RuntimeError, ValueError, TypeError, IndexError, AttributeError) as e:
             raise CheckpointError(f"{path}: checkpoint content does not load ({type(e).__name__}: {e})") from None
+
+    def _load(self, d: dict, resume: bool, path) -> None:
+        bad = [n for n, t in d["trainer"]["policy"].items() if t.is_floating_point() and not bool(torch.isfinite(t).all())]
+        bad += ["controller weights"] if resume and not bool(torch.isfinite(d["controller"]["flat"]).all()) else []
+        if bad:
+            raise CheckpointError(f"{path}: non-finite (NaN/Inf) policy weights in {', '.join(bad)}; refused")
+        self.training.load_trainer_state(d["trainer"])
+        self.warmup_buffer.load_state_dict(d["warmup_buffer"], "warm-up buffer")
+        self.replay_buffer.load_state_dict(d["replay_buffer"], "replay buffer")
+        policy_flat = self.layout.flatten(d["trainer"]["policy"])
         self.trained = bool(d["trained"])
         rt = d.get("realtime") or {}
         self._warm_levels = list(rt.get("warm_levels", []))

@@ -72,7 +72,7 @@ def serialise(obj) -> bytes:
 
 
 def deserialise(data: bytes):
-    return torch.load(io.BytesIO(data), map_location="cpu", weights_only=False)
+    return torch.load(io.BytesIO(data), map_location="cpu", weights_only=True)
 
 
 @dataclass

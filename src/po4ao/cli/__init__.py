@@ -25,6 +25,8 @@ COMMAND_MODULES = (
     "po4ao.cli.run",  # run, bench train
     "po4ao.cli.validate",  # validate-sim
     "po4ao.cli.realtime",  # bench latency, export-onnx
+    "po4ao.cli.rtc",  # bench-emulator, rtc selftest, rtc check
+    "po4ao.cli.linear",
 )
 
 
@@ -53,11 +55,38 @@ def progress_bar(total: int, desc: str, enabled: bool = True):
     return tqdm(total=total, desc=desc, unit="frame", file=sys.stderr, disable=None, leave=False)
 
 
+def _typed(name: str, conv, ok, what: str):
+    def parse(text: str):
+        try:
+            v = conv(text)
+        except (TypeError, ValueError, OverflowError):
+            raise argparse.ArgumentTypeError(f"{text!r} is not {what}") from None
+        if not ok(v):
+            raise argparse.ArgumentTypeError(f"{text!r} is not {what}")
+        return v
+
+    parse.__name__ = name
+    return parse
+
+
+MAX_FRAMES = 100_000_000
+"""Largest frame count a command accepts (the per-frame metrics are preallocated)."""
+MAX_SEED = 2**62
+"""Seeds are offset for the noise and sampling generators; this keeps every offset in range."""
+
+nonneg_int = _typed("nonneg_int", int, lambda v: v >= 0, "an integer >= 0")
+pos_int = _typed("pos_int", int, lambda v: v >= 1, "an integer >= 1")
+frames_int = _typed("frames", int, lambda v: 1 <= v <= MAX_FRAMES, f"a frame count in 1..{MAX_FRAMES}")
+seed_int = _typed("seed", int, lambda v: 0 <= v <= MAX_SEED, f"a seed in 0..2**62")
+nonneg_float = _typed("nonneg_float", float, lambda v: math.isfinite(v) and v >= 0, "a finite number >= 0")
+
+
 def add_scenario_args(p: argparse.ArgumentParser, backend: bool = True) -> None:
     """Arguments shared by every command that builds a plant."""
     p.add_argument("--scenario", default="ghost-like", help="scenario preset (default: ghost-like)")
-    p.add_argument("--extra-delay", type=int, default=None, help="extra loop delay in frames (unknown to the controller)")
-    p.add_argument("--seed", type=int, default=0, help="random seed (turbulence, noise, networks)")
+    p.add_argument("--extra-delay", type=nonneg_int, default=None,
+                   help="extra loop delay in frames (unknown to the controller)")
+    p.add_argument("--seed", type=seed_int, default=0, help="random seed (turbulence, noise, networks)")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="override a scenario field, e.g. --set atmosphere.wind_scale=0.5 (repeatable)")
     if backend:
@@ -67,7 +96,7 @@ def add_scenario_args(p: argparse.ArgumentParser, backend: bool = True) -> None:
         p.add_argument("--bench", default=None, metavar="FILE",
                        help="bench description file for backends that take one (a real RTC)")
     p.add_argument("--device", default="cpu", help="torch device of the simulator and controller")
-    p.add_argument("--threads", type=int, default=1,
+    p.add_argument("--threads", type=nonneg_int, default=1,
                    help="torch CPU threads (default 1: the loop's tensors are small, and a thread pool "
                         "competing with other processes for the cores slows it down by orders of magnitude; 0 = torch default)")
     p.add_argument("--json", action="store_true", help="print a JSON summary as the last stdout line")
@@ -93,18 +122,42 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Run the ``po4ao`` command line; returns the exit status.
+
+    0 success; 2 bad input (configuration, arguments, files, run directories, checkpoints),
+    with one line naming what is wrong; 1 a failure while running (a plant or a loop that
+    broke); 130 interrupted (Ctrl-C), the run directory resumable.
+    """
+    from ..pipeline import PipelineError
+    from ..runs import CheckpointError, RunDirError
+
     parser = build_parser()
     args = parser.parse_args(argv)
-    if getattr(args, "threads", 0):
-        import torch
-
-        torch.set_num_threads(args.threads)
     try:
+        if getattr(args, "threads", 0):
+            import torch
+
+            torch.set_num_threads(args.threads)
         return int(args.func(args) or 0)
     except ConfigError as e:
         print(f"po4ao: configuration error: {e}", file=sys.stderr)
         return 2
-    except (FileNotFoundError, ValueError, RuntimeError) as e:
+    except (RunDirError, CheckpointError) as e:
         print(f"po4ao: error: {e}", file=sys.stderr)
+        return 2
+    except OSError as e:  # FileNotFoundError, PermissionError, IsADirectoryError, a full disk, ...
+        where = f"{e.filename}: " if getattr(e, "filename", None) and str(e.filename) not in str(e) else ""
+        print(f"po4ao: error: {where}{e.strerror or e}" if where else f"po4ao: error: {e}", file=sys.stderr)
+        return 2
+    except PipelineError as e:
+        print(f"po4ao: plant error: {e}", file=sys.stderr)
         return 1
-
+    except ValueError as e:
+        print(f"po4ao: error: {str(e).splitlines()[0] if str(e) else type(e).__name__}", file=sys.stderr)
+        return 2
+    except (RuntimeError, MemoryError) as e:
+        print(f"po4ao: error: {str(e).splitlines()[0] if str(e) else type(e).__name__}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print("po4ao: interrupted", file=sys.stderr)
+        return 130

@@ -6,34 +6,67 @@ import sys
 import time
 from pathlib import Path
 
-from ..config import apply_overrides, load_toml
+from ..config import ConfigError, apply_overrides, load_toml, validate
 from ..jobs.main import RunConfig, RunSpec, run_job, split_overrides
 from ..learning.config import get_preset
-from . import add_scenario_args, emit_json, scenario_from_args
+from . import add_scenario_args, emit_json, nonneg_float, nonneg_int, pos_int
 
 __all__ = ["add_parser"]
 
 
+RESUME_FLAGS = ("episodes", "parallel", "realtime", "latency", "compile", "threads", "json")
+"""What ``--resume`` may change; every other flag is refused (the run's config.toml holds the rest)."""
+
+_NOT_WITH_RESUME = (("scenario", "--scenario"), ("seed", "--seed"), ("overrides", "--set"), ("extra_delay", "--extra-delay"),
+                    ("config", "--config"), ("preset", "--preset"), ("quick", "--quick"), ("backend", "--backend"),
+                    ("bench", "--bench"), ("out", "--out"), ("pretrained", "--pretrained"),
+                    ("overwrite", "--overwrite"), ("checkpoint_every", "--checkpoint-every"), ("device", "--device"),
+                    ("train_device", "--train-device"))
+
+
 def build_run_config(args) -> RunConfig:
-    """RunConfig from the CLI: preset (or --config file) + --set overrides + flags."""
+    """RunConfig from the CLI: preset or ``--config`` file, then ``--set`` overrides, then explicit flags.
+
+    A ``--config`` file (e.g. a run's config.toml) supplies every section — ``[run]``
+    (seed, backend, ...), ``[po4ao]`` and ``[scenario]``; flags given explicitly override it.
+    """
+    from ..sim.scenarios import get_scenario
+
     scen_over, po_over = split_overrides(args.overrides)
-    args_s = type("A", (), {"scenario": args.scenario, "overrides": scen_over, "extra_delay": args.extra_delay})
-    scenario = scenario_from_args(args_s)
+    if args.extra_delay is not None:
+        scen_over.append(f"loop.extra_delay_frames={args.extra_delay}")
     if args.config:
+        if args.preset is not None or args.quick:
+            raise ConfigError("preset", "--preset/--quick and --config exclude each other (the file holds the "
+                                        "hyper-parameters)")
         base = load_toml(RunConfig, args.config)
+        scenario = (get_scenario(args.scenario, scen_over) if args.scenario
+                    else apply_overrides(base.scenario, scen_over))
         po = apply_overrides(base.po4ao, po_over)
+        spec = base.run
+        if args.scenario:
+            spec.scenario = args.scenario
     else:
-        preset = "quick" if args.quick else args.preset
-        po = get_preset(preset, po_over)
+        scenario = get_scenario(args.scenario or "ghost-like", scen_over)
+        po = get_preset("quick" if args.quick else (args.preset or "cpu"), po_over)
+        spec = RunSpec(scenario=args.scenario or "ghost-like")
+    if args.seed is not None:
+        spec.seed = args.seed
+    if args.backend is not None:
+        spec.backend = args.backend
+    if args.bench is not None:
+        spec.bench = args.bench
+    if args.checkpoint_every is not None:
+        spec.checkpoint_every = args.checkpoint_every
     if args.episodes is not None:
         po = apply_overrides(po, [f"rl.episodes={args.episodes}"])
     po = apply_overrides(po, [f"device.threads={args.threads}"])
     if args.device:
         po = apply_overrides(po, [f"device.inference=\"{args.device}\"", f"device.training=\"{args.train_device or args.device}\""])
     po = apply_overrides(po, _realtime_overrides(args))
-    spec = RunSpec(scenario=args.scenario, backend=args.backend, bench=args.bench or "", seed=args.seed,
-                   checkpoint_every=args.checkpoint_every)
-    return RunConfig(run=spec, po4ao=po, scenario=scenario)
+    cfg = RunConfig(run=spec, po4ao=po, scenario=scenario)
+    validate(cfg)
+    return cfg
 
 
 def _realtime_overrides(args) -> list[str]:
@@ -52,6 +85,11 @@ def _realtime_overrides(args) -> list[str]:
 
 def cmd_run(args) -> int:
     if args.resume:
+        given = [flag for name, flag in _NOT_WITH_RESUME if getattr(args, name, None) not in (None, False, [])]
+        if given:
+            raise ConfigError("resume", f"--resume continues the run as its config.toml says; {', '.join(given)} "
+                                        "cannot change it (allowed: --episodes, --parallel, --realtime, --latency, "
+                                        "--compile, --threads)")
         cfg = None
         rt_over = _realtime_overrides(args)
         if args.episodes is not None or rt_over:
@@ -63,10 +101,11 @@ def cmd_run(args) -> int:
     else:
         cfg = build_run_config(args)
         out = args.out or f"runs/{time.strftime('%Y%m%d-%H%M%S')}-{cfg.scenario.name}-{cfg.po4ao.preset}"
-    summary = run_job(cfg, out, resume=bool(args.resume), pretrained=args.pretrained, progress=True)
+    summary = run_job(cfg, out, resume=bool(args.resume), pretrained=args.pretrained, progress=True,
+                      overwrite=bool(getattr(args, "overwrite", False)))
     if summary.get("interrupted"):
-        print(f"interrupted after episode {summary['episodes_done']}; resume with: po4ao run --resume "
-              f"{summary['run_dir']}", file=sys.stderr)
+        print(f"interrupted ({summary.get('phase')}) after episode {summary['episodes_done']}; resume with: "
+              f"po4ao run --resume {summary['run_dir']}", file=sys.stderr)
         if args.json:
             emit_json(summary)
         return 130
@@ -96,19 +135,22 @@ def add_parser(sub, bench) -> None:
     """Register ``run`` and ``bench train``."""
     p = sub.add_parser("run", help="the main job: best-gain integrator, then PO4AO, same scenario and seed")
     add_scenario_args(p)
-    p.set_defaults(device=None)
-    p.add_argument("--preset", default="cpu", choices=["cpu", "paper", "quick"], help="PO4AO hyper-parameters (default cpu)")
+    # None = not given: a --config file or the run being resumed supplies these
+    p.set_defaults(device=None, scenario=None, seed=None, backend=None)
+    p.add_argument("--preset", default=None, choices=["cpu", "paper", "quick"], help="PO4AO hyper-parameters (default cpu)")
     p.add_argument("--config", default=None, help="TOML file with a RunConfig (e.g. a run's config.toml)")
-    p.add_argument("--episodes", type=int, default=None, help="PO4AO episodes after the warm-up")
-    p.add_argument("--out", default=None, help="run directory (default runs/<time>-<scenario>-<preset>)")
+    p.add_argument("--episodes", type=nonneg_int, default=None, help="PO4AO episodes after the warm-up")
+    p.add_argument("--out", default=None, help="run directory (default runs/<time>-<scenario>-<preset>); "
+                                                "a directory holding a run is refused unless --overwrite")
+    p.add_argument("--overwrite", action="store_true", help="replace the run in --out")
     p.add_argument("--quick", action="store_true", help="small budget (preset quick): a few minutes")
     p.add_argument("--resume", default=None, metavar="RUN_DIR", help="continue a run from its last checkpoint")
     p.add_argument("--pretrained", default=None, metavar="RUN_DIR", help="start from a run's models and buffers, no warm-up")
     p.add_argument("--train-device", default=None, help="training device (default: --device)")
-    p.add_argument("--checkpoint-every", type=int, default=5, help="episodes between checkpoints (default 5)")
+    p.add_argument("--checkpoint-every", type=pos_int, default=None, help="episodes between checkpoints (default 5)")
     p.add_argument("--parallel", default=None, choices=["sync", "thread", "process"],
                    help="training between episodes (sync, the default) or in parallel with control (thread, process)")
-    p.add_argument("--realtime", type=float, default=None, metavar="HZ",
+    p.add_argument("--realtime", type=nonneg_float, default=None, metavar="HZ",
                    help="pace the simulated loop at HZ frames per second (GHOST: 350) and report whether each "
                         "training round fits in its episode")
     p.add_argument("--latency", action="store_true", help="record per-frame latency and report it per episode")
@@ -118,9 +160,9 @@ def add_parser(sub, bench) -> None:
 
     b = bench.add_parser("train", help="seconds per dynamics and policy step, grouped ensemble vs member loop")
     b.add_argument("--preset", action="append", default=None, help="preset(s) to measure (default: paper and cpu)")
-    b.add_argument("--steps", type=int, default=5, help="timed steps per measurement (default 5)")
+    b.add_argument("--steps", type=pos_int, default=5, help="timed steps per measurement (default 5)")
     b.add_argument("--scenario", default="ghost-like")
     b.add_argument("--device", default="cpu")
-    b.add_argument("--threads", type=int, default=1, help="torch CPU threads (default 1; 0 = torch default)")
+    b.add_argument("--threads", type=nonneg_int, default=1, help="torch CPU threads (default 1; 0 = torch default)")
     b.add_argument("--json", action="store_true")
     b.set_defaults(func=cmd_bench_train)

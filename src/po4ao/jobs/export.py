@@ -22,7 +22,7 @@ def policy_from_run(run_dir: str | Path) -> tuple[Policy, dict]:
     """
     from .main import RunConfig
 
-    rd = RunDir(run_dir)
+    rd = RunDir(run_dir, create=False)
     if not rd.config_path.exists():
         raise CheckpointError(f"{rd.config_path}: no config.toml, {run_dir} is not a run directory")
     cfg = load_toml(RunConfig, rd.config_path)

@@ -10,7 +10,7 @@ import torch
 from ..control.integrator import IntegratorController
 from ..loop import LoopResult, run_loop, settle_frames
 
-__all__ = ["DEFAULT_GAINS", "GainScanResult", "gain_scan", "score_obs_sq", "score_true_residual"]
+__all__ = ["DEFAULT_GAINS", "GainScanResult", "gain_scan", "loop_closed", "score_obs_sq", "score_true_residual"]
 
 DEFAULT_GAINS = tuple(round(g, 2) for g in np.arange(0.1, 1.91, 0.1))
 """Coarse grid of the gain scan; refined by ±0.05 around the best value."""
@@ -24,6 +24,23 @@ class GainScanResult:
     gains: list[float]
     residual_var: list[float]
     """The score of each gain (by default mean ‖o‖² per frame after settling)."""
+
+
+def loop_closed(res: LoopResult) -> list[bool]:
+    """Per system: did the loop close?
+
+    With the plant's true metrics: the residual RMS after settling is below 90% of the
+    open-loop RMS.  Without them: ‖o‖² after settling is finite and below the first
+    frame's (the loop starts open, from a flat DM).
+    """
+    s0 = settle_frames(res.frames)
+    if res.residual_rms_nm is not None and res.open_loop_rms_nm is not None:
+        rms = res.residual_rms_nm[s0:].double().pow(2).mean(0).sqrt()
+        ol = res.open_loop_rms_nm[s0:].double().pow(2).mean(0).sqrt()
+        return (torch.isfinite(rms) & (rms < 0.9 * ol)).tolist()
+    v = res.residual_var_per_system(s0)
+    first = res.obs_sq[0].double()
+    return (torch.isfinite(v) & (v < first)).tolist()
 
 
 def score_obs_sq(res: LoopResult) -> list[float]:

@@ -90,6 +90,9 @@ def _integrator_reference(make, gain, leak, seed, episodes, T, progress):
     loop = ControlLoop(plant, leak=leak)
     loop.reset(seed)
     res = loop.run(IntegratorController(gain), episodes * T, progress=progress)
+    from .gain_scan import loop_closed
+
+    closed = bool(loop_closed(res)[0])
     s = res.obs_sq[:, 0].double().view(episodes, T)
     out = {"gain": gain, "episodes": episodes, "episode_length": T, "cum_obs_sq": s.sum(1).tolist(),
            "mean_obs_sq": s.mean(1).tolist(), "fps": res.frames / res.wall_s}
@@ -98,7 +101,7 @@ def _integrator_reference(make, gain, leak, seed, episodes, T, progress):
         out["residual_rms_nm"] = r.pow(2).mean(1).sqrt().tolist()
     if res.strehl is not None:
         out["strehl"] = res.strehl[:, 0].double().view(episodes, T).mean(1).tolist()
-    return out
+    return out, closed
 
 
 def summarise(rows: list[dict], ref: dict, warmup_episodes: int, first_episode: int = 0) -> dict:
@@ -154,18 +157,22 @@ def _progress(total, desc, enabled):
 
 
 def run_job(cfg: RunConfig | None, out: str | Path, resume: bool = False, pretrained: str | Path | None = None,
-            progress: bool = True, log=None, plant=None, n_modes: int | None = None) -> dict:
+            progress: bool = True, log=None, plant=None, n_modes: int | None = None, overwrite: bool = False) -> dict:
     """Run (or resume) the main job in run directory ``out``; returns the summary.
 
     Parameters
     ----------
     cfg : RunConfig or None
-        Configuration of a new run; None with ``resume=True`` reads ``out/config.toml``.
+        Configuration of a new run; None with ``resume=True`` reads ``out/config.toml``
+        (with ``resume``, only ``rl.episodes`` and the ``realtime`` section of ``cfg`` are
+        taken: extending a run and changing how it runs are allowed).
     out : path
-        Run directory.
+        Run directory.  A new run refuses a directory that already holds one, unless
+        ``overwrite`` (which removes po4ao's files there first).
     resume : bool
         Continue the run in ``out`` from its last checkpoint (bit-identical on the
-        embedded simulator).
+        embedded simulator).  Nothing in the directory changes until the checkpoint has
+        loaded and matches.
     pretrained : path, optional
         Run directory whose trained models and buffers start this run; no warm-up.
     plant : Pipeline, optional
@@ -174,28 +181,99 @@ def run_job(cfg: RunConfig | None, out: str | Path, resume: bool = False, pretra
         all run on it, each after ``reset(seed)``).
     n_modes : int, optional
         With ``plant``: the policy's controlled modes (default all of ``plant.grid``'s).
+    overwrite : bool
+        Replace the run in ``out`` (new runs only).
+
+    Returns
+    -------
+    dict
+        The summary; ``{"interrupted": True, ...}`` after a Ctrl-C (the directory is
+        resumable with ``resume=True``).
 
     Notes
     -----
     Steps: (1) the best integrator gain for this exact case (a gain scan unless
     ``po4ao.integrator.gain`` is set); (2) the integrator on the same turbulence (same
     seed, same frames) as the reference; (3) PO4AO (:class:`~po4ao.agent.PO4AOAgent`);
-    (4) the summary and the learning-curve figure.
+    (4) the summary and the learning-curve figure.  The directory is locked for the
+    duration (a second process on it gets an error naming the holder).
     """
     log = log or (lambda msg: print(msg, file=sys.stderr))
+    if resume and overwrite:
+        raise ConfigError("overwrite", "--overwrite and --resume exclude each other")
+    if resume and not Path(out).is_dir():
+        raise CheckpointError(f"{out}: no such directory, so not a run directory to resume")
+    rd = RunDir(out, create=not resume)
+    rd.lock("po4ao run --resume" if resume else "po4ao run")
+    try:
+        gone = rd.clean_temporaries()
+        if gone:
+            log(f"removed {len(gone)} temporary file(s) left by an interrupted write in {rd.path}")
+        return _run_locked(rd, cfg, resume, pretrained, progress, log, plant, n_modes, overwrite)
+    finally:
+        rd.unlock()
+
+
+def _reference_key(cfg: RunConfig, label: str, gain: float, n_ref: int, first_episode: int) -> str:
+    """Everything the integrator reference depends on, hashed (a cached integrator.json must match it)."""
+    import hashlib
+
+    from ..config import to_dict
+
+    d = {"scenario": to_dict(cfg.scenario), "backend": cfg.run.backend, "bench": cfg.run.bench, "plant": label,
+         "seed": cfg.run.seed, "gain": gain, "leak": cfg.po4ao.integrator.leak, "episodes": n_ref,
+         "episode_length": cfg.po4ao.rl.episode_length, "first_episode": first_episode,
+         "device": cfg.po4ao.device.inference, "version": 1}
+    return hashlib.sha256(json.dumps(d, sort_keys=True, default=str).encode()).hexdigest()[:20]
+
+
+def _check_devices(pc: PO4AOConfig) -> None:
+    for key, dev in (("device.inference", pc.device.inference), ("device.training", pc.device.training)):
+        if dev.startswith("cuda") and not torch.cuda.is_available():
+            raise ConfigError(key, f"{dev!r} requested but CUDA is not available on this machine (torch "
+                                   f"{torch.__version__}); use cpu")
+        if dev.startswith("cuda:") and int(dev.split(":")[1]) >= torch.cuda.device_count():
+            raise ConfigError(key, f"{dev!r} requested but only {torch.cuda.device_count()} CUDA device(s) exist")
+        if dev == "mps" and not (getattr(torch.backends, "mps", None) and torch.backends.mps.is_available()):
+            raise ConfigError(key, "'mps' requested but MPS is not available on this machine")
+
+
+def _run_locked(rd: RunDir, cfg, resume, pretrained, progress, log, plant, n_modes, overwrite) -> dict:
+    from ..config import validate as validate_config
+    from ..runs import RunDirError, load_checkpoint_file
+
     t_start = time.perf_counter()
-    rd = RunDir(out)
+    header = "po4ao run configuration (resolved); edit and pass to --config, or resume with --resume"
+    ck_episode = None
     if resume:
         if not rd.config_path.exists():
-            raise CheckpointError(f"{rd.config_path}: no config.toml, {out} is not a run directory")
+            raise CheckpointError(f"{rd.config_path}: no config.toml, {rd.path} is not a run directory")
         saved = load_toml(RunConfig, rd.config_path)
-        if cfg is not None and cfg.po4ao.rl.episodes != saved.po4ao.rl.episodes:
-            saved.po4ao.rl.episodes = cfg.po4ao.rl.episodes  # extending a run is allowed
         if cfg is not None:
+            saved.po4ao.rl.episodes = cfg.po4ao.rl.episodes  # extending a run is allowed
             saved.po4ao.realtime = cfg.po4ao.realtime  # so is changing how it runs (parallel, pacing)
         cfg = saved
-    if cfg is None:
-        raise ConfigError("config", "a new run needs a configuration")
+        if rd.checkpoint_path.exists():
+            ck_episode = int(load_checkpoint_file(rd.checkpoint_path).get("episode", 0))
+            total = cfg.po4ao.rl.warmup_episodes + cfg.po4ao.rl.episodes
+            if ck_episode > total:
+                raise ConfigError("rl.episodes", f"{cfg.po4ao.rl.episodes} PO4AO episodes asked, but the checkpoint "
+                                  f"in {rd.path} is at episode {ck_episode} ({ck_episode - cfg.po4ao.rl.warmup_episodes} "
+                                  f"PO4AO episodes done): give --episodes >= "
+                                  f"{ck_episode - cfg.po4ao.rl.warmup_episodes}; nothing was changed")
+    else:
+        if cfg is None:
+            raise ConfigError("config", "a new run needs a configuration")
+        existing = rd.po4ao_files()
+        if existing:
+            if not overwrite:
+                raise RunDirError(f"{rd.path} already holds a run ({', '.join(f.name for f in existing)}); "
+                                  f"continue it with --resume {rd.path}, replace it with --overwrite, or choose "
+                                  "another --out")
+            log(f"--overwrite: removing the run in {rd.path}")
+            rd.clear()
+    validate_config(cfg)
+    _check_devices(cfg.po4ao)
     if cfg.po4ao.device.threads:
         torch.set_num_threads(cfg.po4ao.device.threads)
     sc, pc, spec = cfg.scenario, cfg.po4ao, cfg.run
@@ -218,69 +296,91 @@ def run_job(cfg: RunConfig | None, out: str | Path, resume: bool = False, pretra
         n_modes = sc.control.n_modes
         label = sc.name
         delay = sc.loop.total_delay
+    if not resume:
+        rd.write_config(to_toml(cfg, header=header))  # from now on the directory is resumable
+    phase = "gain scan"
+    try:
+        # 1. best-gain integrator for this exact case
+        if pc.integrator.gain <= 0:
+            log(f"gain scan on {label} ({spec.backend if plant is None else 'user plant'}, "
+                f"{pc.integrator.scan_frames} frames per gain)...")
+            batched = plant is None and spec.backend == "embedded"  # all gains side by side, same turbulence
+            scan = gain_scan(lambda b: make(b if batched else 1, identical=True),
+                             frames=pc.integrator.scan_frames, seed=spec.seed, leak=leak)
+            if not math.isfinite(min(scan.residual_var)):
+                raise RuntimeError(f"gain scan on {label}: no gain of {scan.gains[0]:g}..{scan.gains[-1]:g} closes "
+                                   "the loop (every one diverged or left the residual >= 90% of open loop); "
+                                   "there is no integrator baseline for this case")
+            pc.integrator.gain = scan.best_gain
+            atomic_write_text(rd.path / "gain_scan.json", json.dumps(
+                {"gains": scan.gains, "residual_var": [v if math.isfinite(v) else None for v in scan.residual_var],
+                 "best_gain": scan.best_gain, "seed": spec.seed, "frames": pc.integrator.scan_frames}))
+            log(f"best integrator gain {scan.best_gain:.2f}")
+            if not resume:
+                rd.write_config(to_toml(cfg, header=header))
+        gain = pc.integrator.gain
+        first_episode = pc.rl.warmup_episodes if pretrained else 0
+        n_ref = pc.rl.warmup_episodes + pc.rl.episodes - first_episode
 
-    # 1. best-gain integrator for this exact case
-    if pc.integrator.gain <= 0:
-        log(f"gain scan on {label} ({spec.backend if plant is None else 'user plant'}, "
-            f"{pc.integrator.scan_frames} frames per gain)...")
-        batched = plant is None and spec.backend == "embedded"  # all gains side by side, same turbulence
-        scan = gain_scan(lambda b: make(b if batched else 1, identical=True),
-                         frames=pc.integrator.scan_frames, seed=spec.seed, leak=leak)
-        pc.integrator.gain = scan.best_gain
-        atomic_write_text(rd.path / "gain_scan.json", json.dumps(
-            {"gains": scan.gains, "residual_var": scan.residual_var, "best_gain": scan.best_gain}))
-        log(f"best integrator gain {scan.best_gain:.2f}")
-    gain = pc.integrator.gain
-    header = "po4ao run configuration (resolved); edit and pass to --config, or resume with --resume"
-    rd.write_config(to_toml(cfg, header=header))
-    first_episode = pc.rl.warmup_episodes if pretrained else 0
-    n_ref = pc.rl.warmup_episodes + pc.rl.episodes - first_episode
+        # PO4AO's agent, and on resume its checkpoint, before anything else in the directory changes
+        po_plant = make(1)
+        if plant is None and spec.backend not in BACKENDS:
+            # a plugin plant: the policy filters the modes its grid provides (the scenario is the built-in
+            # simulators' physics)
+            n_modes = po_plant.grid.n_modes_available
+            label = f"{spec.backend}"
+            delay = getattr(po_plant, "total_delay", None)
+        replayed = bool(getattr(po_plant, "reproducible", True))
+        if not replayed:
+            log("the plant is not reproducible (reproducible = False): the integrator reference ran on other "
+                "turbulence than PO4AO; compare A-B-A-B blocks on the live turbulence instead (docs/plants.md)")
+        agent = PO4AOAgent(pc, po_plant, n_modes, gain, seed=spec.seed, run_dir=rd, log=log,
+                           plant_delay=delay)
+        if resume and ck_episode is not None:
+            agent.load_checkpoint(rd.checkpoint_path, resume=True)
+            rd.write_config(to_toml(cfg, header=header))  # the resume works: record what changed
+            rd.truncate_metrics(agent.episode - first_episode if pretrained else agent.episode)
+            log(f"resumed {rd.path} at episode {agent.episode}")
+        else:
+            if resume:
+                log(f"{rd.path}: no checkpoint yet, starting from the beginning")
+            if rd.metrics_path.exists():
+                rd.metrics_path.unlink()
+            agent.reset()
+            if pretrained:
+                src = RunDir(pretrained, create=False).checkpoint_path
+                agent.load_checkpoint(src, resume=False)
+                log(f"starting from the models and buffers of {pretrained} (no warm-up)")
 
-    # 2. integrator reference on the same turbulence (same seed, same frames)
-    ref_path = rd.path / "integrator.json"
-    ref = json.loads(ref_path.read_text()) if ref_path.exists() else None
-    if ref is None or ref.get("episodes") != n_ref or ref.get("gain") != gain:
-        bar = _progress(n_ref * T, "integrator", progress)
-        ref = _integrator_reference(lambda b: make(1), gain, leak, spec.seed, n_ref, T, bar)
-        if bar is not None:
-            bar.close()
-        atomic_write_text(ref_path, json.dumps(ref))
+        # 2. integrator reference on the same turbulence (same seed, same frames)
+        phase = "integrator reference"
+        key = _reference_key(cfg, label, gain, n_ref, first_episode)
+        ref = rd.read_json("integrator.json")
+        if ref is None or ref.get("key") != key:
+            bar = _progress(n_ref * T, "integrator", progress)
+            ref, closed = _integrator_reference(lambda b: make(1), gain, leak, spec.seed, n_ref, T, bar)
+            if bar is not None:
+                bar.close()
+            if not closed:
+                raise RuntimeError(f"the integrator (gain {gain:g}, leak {leak:g}) does not close the loop on "
+                                   f"{label}: it is no baseline, and a ratio against it would be meaningless "
+                                   "(set integrator.gain=0 to scan for the best gain)")
+            ref["key"] = key
+            atomic_write_text(rd.path / "integrator.json", json.dumps(ref))
+    except KeyboardInterrupt:
+        log(f"interrupted during the {phase}; {rd.path} is resumable: po4ao run --resume {rd.path}")
+        return {"interrupted": True, "phase": phase, "run_dir": str(rd.path), "episodes_done": 0,
+                "wall_s": time.perf_counter() - t_start}
 
     # 3. PO4AO
     # the guard's reference: the integrator's ‖o‖² level over the warm-up's span (episode 0, the
     # loop closing from a flat DM, left out), the same however many episodes the run has
     span = ref["mean_obs_sq"][1:pc.rl.warmup_episodes + 1] or ref["mean_obs_sq"]
-    level = sum(span) / len(span)
+    agent.set_guard_reference(sum(span) / len(span))
     rt = pc.realtime
-    po_plant = make(1)
-    if plant is None and spec.backend not in BACKENDS:
-        # a plugin plant: the policy filters the modes its grid provides (the scenario is the built-in
-        # simulators' physics)
-        n_modes = po_plant.grid.n_modes_available
-        label = f"{spec.backend}"
-        delay = getattr(po_plant, "total_delay", None)
-    replayed = bool(getattr(po_plant, "reproducible", True))
-    if not replayed:
-        log("the plant is not reproducible (reproducible = False): the integrator reference ran on other "
-            "turbulence than PO4AO; compare A-B-A-B blocks on the live turbulence instead (docs/plants.md)")
-    agent = PO4AOAgent(pc, po_plant, n_modes, gain, seed=spec.seed, run_dir=rd, log=log, guard_reference=level)
     if rt.mode != "sync" or rt.hz > 0 or rt.latency:
         log(f"real-time: training {rt.mode}, pacing {rt.hz or 'off'} Hz, guard "
             f"{'on' if rt.guard else 'off'}, inference {pc.device.inference}, training {pc.device.training}")
-    if resume and rd.checkpoint_path.exists():
-        agent.load_checkpoint(rd.checkpoint_path, resume=True)
-        rd.truncate_metrics(agent.episode - first_episode if pretrained else agent.episode)
-        log(f"resumed {out} at episode {agent.episode}")
-    else:
-        if resume:
-            log(f"{out}: no checkpoint yet, starting from the beginning")
-        if rd.metrics_path.exists():
-            rd.metrics_path.unlink()
-        agent.reset()
-        if pretrained:
-            src = RunDir(pretrained).checkpoint_path
-            agent.load_checkpoint(src, resume=False)
-            log(f"starting from the models and buffers of {pretrained} (no warm-up)")
     total_frames = agent.total_episodes * T
     bar = _progress(total_frames, "po4ao", progress)
     if bar is not None:
@@ -289,8 +389,9 @@ def run_job(cfg: RunConfig | None, out: str | Path, resume: bool = False, pretra
     def on_episode(r):
         e = r["episode"]
         ir = ref["mean_obs_sq"][e - first_episode]
+        ratio = f"{ir / r['mean_obs_sq']:.2f}" if r["mean_obs_sq"] > 0 else "inf"
         log(f"episode {e + 1}/{agent.total_episodes} [{r['phase']}] <|o|^2> {r['mean_obs_sq']:.4g} "
-            f"(integrator {ir:.4g}, ratio {ir / r['mean_obs_sq']:.2f}) "
+            f"(integrator {ir:.4g}, ratio {ratio}) "
             f"control {r['control_s']:.1f}s train {r.get('train_s') or 0.0:.1f}s")
 
     agent.run(checkpoint_every=spec.checkpoint_every, progress=bar, on_episode=on_episode)
@@ -298,7 +399,7 @@ def run_job(cfg: RunConfig | None, out: str | Path, resume: bool = False, pretra
         bar.close()
     if agent.interrupted:
         log(f"interrupted: checkpoint of episode {agent.episode} in {rd.path}; continue with --resume {rd.path}")
-        return {"interrupted": True, "run_dir": str(rd.path), "episodes_done": agent.episode,
+        return {"interrupted": True, "phase": "po4ao", "run_dir": str(rd.path), "episodes_done": agent.episode,
                 "wall_s": time.perf_counter() - t_start}
 
     # 4. summary, figure
@@ -315,7 +416,8 @@ def run_job(cfg: RunConfig | None, out: str | Path, resume: bool = False, pretra
         "run_dir": str(rd.path), "scenario": label, "backend": spec.backend if plant is None else "python",
         "preset": pc.preset, "seed": spec.seed, "total_delay_frames": delay, "episode_length": T,
         "warmup_episodes": 0 if pretrained else pc.rl.warmup_episodes, "episodes": len(rows),
-        "integrator_gain": gain, "figure": str(fig), "turbulence_replayed": replayed,
+        "integrator_gain": gain, "figure": str(fig), "turbulence_replayed": replayed, "mode": rt.mode,
+        "guard_trips": sum(len(r.get("guard_trip_frames", [])) for r in rows),
         "wall_s": time.perf_counter() - t_start,
     })
     atomic_write_text(rd.path / "summary.json", json.dumps(summary, indent=2))
@@ -324,7 +426,8 @@ def run_job(cfg: RunConfig | None, out: str | Path, resume: bool = False, pretra
 
 
 def run(plant, preset: str = "cpu", out: str | Path | None = None, seed: int = 0, n_modes: int | None = None,
-        resume: bool = False, validate: bool = True, progress: bool = True, log=None, **overrides) -> dict:
+        resume: bool = False, overwrite: bool = False, validate: bool = True, progress: bool = True, log=None,
+        **overrides) -> dict:
     """Run the main job (gain scan, integrator reference, PO4AO) on a plant object.
 
     Parameters
@@ -359,7 +462,8 @@ def run(plant, preset: str = "cpu", out: str | Path | None = None, seed: int = 0
     cfg = RunConfig(run=RunSpec(scenario=type(plant).__name__, backend="python", seed=int(seed)), po4ao=po)
     if out is None:
         out = f"runs/{time.strftime('%Y%m%d-%H%M%S')}-{type(plant).__name__}-{po.preset}"
-    return run_job(cfg, out, resume=resume, progress=progress, log=log, plant=plant, n_modes=n_modes)
+    return run_job(cfg, out, resume=resume, progress=progress, log=log, plant=plant, n_modes=n_modes,
+                   overwrite=overwrite)
 
 
 def _toml_value(v) -> str:
