@@ -301,7 +301,7 @@ def _poke_pattern(grid: ActuatorGrid) -> tuple[torch.Tensor, str]:
 
 
 def check_pipeline(p, n_steps: int = 5, seed: int = 123, *, poke: float | None = 0.05, max_delay: int = 10,
-                   min_gain: float = 0.05, cycles: int = 16) -> PipelineReport:
+                   min_gain: float = 0.05, cycles: int = 16, soak: int = 200) -> PipelineReport:
     """Validate any pipeline implementation against the contract, and measure it.
 
     Checks, in order:
@@ -309,8 +309,9 @@ def check_pipeline(p, n_steps: int = 5, seed: int = 123, *, poke: float | None =
     1. ``grid`` (an :class:`ActuatorGrid`, modes ``(n_valid, n_modes)``), ``batch``,
        callable ``reset``/``step``;
     2. observations of ``reset(seed)``, ``reset(None)`` and ``step`` (flat and random
-       commands): shape, dtype, finite, zero outside the mask; ``metrics()`` after each
-       step when the plant has one (:func:`check_metrics`);
+       commands, and a ``soak`` of consecutive steps after one reset): shape, dtype,
+       finite, zero outside the mask; ``metrics()`` after each step when the plant has
+       one (:func:`check_metrics`);
     3. ``reset(seed)`` is reproducible (same seed and commands, identical observations);
     4. the plant does not keep a reference to the command: the same run with one
        command buffer reused and overwritten after every ``step()`` must give the same
@@ -345,6 +346,9 @@ def check_pipeline(p, n_steps: int = 5, seed: int = 123, *, poke: float | None =
         Below this |gain| the push counts as "no response".
     cycles : int
         Push-pull cycles for non-reproducible plants.
+    soak : int
+        Consecutive steps after one reset whose observations are all checked (a NaN
+        that appears only after a while); 0 skips it.
 
     Returns
     -------
@@ -386,8 +390,8 @@ def check_pipeline(p, n_steps: int = 5, seed: int = 123, *, poke: float | None =
                 metric_keys[k] = None
         return o
 
-    def run(seed_, steps, reuse=False):
-        gen = torch.Generator().manual_seed(seed_)
+    def run(seed_, steps, reuse=False, cmd_seed=None):
+        gen = torch.Generator().manual_seed(seed_ if cmd_seed is None else cmd_seed)
         o = p.reset(seed_)
         check_observation(o, grid, batch, "reset() observation")
         obs = [o.detach().cpu().clone()]
@@ -415,6 +419,8 @@ def check_pipeline(p, n_steps: int = 5, seed: int = 123, *, poke: float | None =
     try:
         with torch.no_grad():
             a = run(seed, n_steps)
+            if soak > 0:
+                run(seed, int(soak))
             if has_metrics:
                 checks.append("metrics")
             if reproducible:
@@ -423,7 +429,7 @@ def check_pipeline(p, n_steps: int = 5, seed: int = 123, *, poke: float | None =
                     diff = float((a - b).abs().max())
                     raise PipelineError(f"reset({seed}) is not reproducible: two runs differ by up to {diff:.3g}")
                 checks.append("reproducible")
-                c = run(seed + 1, n_steps)
+                c = run(seed + 1, n_steps, cmd_seed=seed)  # same commands, another plant seed
                 if torch.equal(a, c):
                     warn(f"reset({seed}) and reset({seed + 1}) give identical observations: if the plant has "
                          "turbulence or noise, reset ignores its seed, and 'unseen seeds' would be the same "

@@ -36,7 +36,8 @@ BACKENDS = ("embedded", "oopao")
 ENTRY_POINT_GROUP = "po4ao.backends"
 """Entry-point group in which installed distributions register plugin backends."""
 
-_BUILTIN = {"embedded": "po4ao.sim.system:AOSystem", "oopao": "po4ao.backends.oopao:OOPAOPlant"}
+_BUILTIN = {"embedded": "po4ao.sim.system:AOSystem", "oopao": "po4ao.backends.oopao:OOPAOPlant",
+            "rtc": "po4ao.rtc.plant:RTCPlant"}  # rtc: a real bench over ImageStreamIO streams (--bench FILE)
 _OPTIONS = ("batch", "device", "identical_batch", "disturbance", "bench")
 
 

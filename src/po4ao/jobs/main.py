@@ -274,6 +274,13 @@ def _run_locked(rd: RunDir, cfg, resume, pretrained, progress, log, plant, n_mod
             rd.clear()
     validate_config(cfg)
     _check_devices(cfg.po4ao)
+    if plant is None:  # an unknown or uninstalled backend is bad input: say so before any work
+        from ..backends import resolve_backend
+
+        try:
+            resolve_backend(cfg.run.backend)
+        except (ValueError, RuntimeError) as e:
+            raise ConfigError("run.backend", str(e)) from None
     if cfg.po4ao.device.threads:
         torch.set_num_threads(cfg.po4ao.device.threads)
     sc, pc, spec = cfg.scenario, cfg.po4ao, cfg.run

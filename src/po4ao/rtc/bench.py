@@ -1,0 +1,205 @@
+"""The bench file: what po4ao needs to know about a real AO bench (TOML).
+
+Example (every key but ``streams.residual``, ``streams.dm`` and ``grid.mask`` optional)::
+
+    [streams]
+    port = "isio"              # ImageStreamIO v2.00 (milk, cacao, COSMIC)
+    directory = "/milk/shm"    # default: $MILK_SHM_DIR, else /milk/shm, else /tmp
+    residual = "po4ao_resid"   # DM-space residual, written by the RTC every frame
+    dm = "po4ao_dm"            # DM command, written by po4ao
+    metrics = "po4ao_metrics"  # optional: float64 [cnt0, residual_rms_nm, open_loop_rms_nm, strehl, ...]
+    timeout_s = 1.0            # a residual stream silent this long stops the loop
+    spin_us = 0.0              # busy-poll the residual this long before sleeping (lower latency, one core)
+
+    [grid]
+    mask = "mask.npy"          # (n_act, n_act) bool valid actuators (.npy, or .fits with astropy)
+    modes = "kl.npy"           # (n_valid, n_modes) KL command vectors; absent: zonal control
+    frame_rate_hz = 1000.0
+    stroke_nm = 1000.0         # nm of optical path per unit normalised command
+    pitch_m = 0.3
+
+    [format]
+    residual = "vector"        # "vector": (n_valid,) valid actuators row-major; "image": (n_act, n_act)
+    dm = "vector"
+    sign = 1                   # o_t = sign * residual_scale * residual  (see po4ao.pipeline's convention)
+    residual_scale = 1.0       # residual stream units -> normalised DM units
+    dm_scale = 1.0             # normalised command -> DM stream units (e.g. stroke in µm, volts)
+    commands = "absolute"      # "absolute": the DM stream is the command; "delta": its change per frame
+
+Relative file names are relative to the bench file.
+"""
+
+from __future__ import annotations
+
+import os
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ..config import ConfigError
+
+__all__ = ["Bench", "load_bench", "write_bench", "METRIC_COLUMNS"]
+
+METRIC_COLUMNS = ("cnt0", "residual_rms_nm", "open_loop_rms_nm", "strehl", "sim_step_s", "crc32",
+                  "late_frames", "dm_dropped")
+"""Columns of the optional metrics stream (float64 vector); a bench may send only the first ones.
+
+``cnt0`` is the residual frame the row belongs to; ``sim_step_s``, ``crc32`` (of the residual
+frame's bytes), ``late_frames`` and ``dm_dropped`` are written by ``po4ao bench-emulator``.
+"""
+
+
+@dataclass
+class Bench:
+    """A parsed bench file (see the module docstring for the keys and units).
+
+    Attributes
+    ----------
+    mask : numpy.ndarray
+        ``(n_act, n_act)`` bool valid actuators.
+    modes : numpy.ndarray or None
+        ``(n_valid, n_modes)`` float64 KL command vectors.
+    """
+
+    path: str
+    residual: str
+    dm: str
+    mask: np.ndarray
+    metrics: str | None = None
+    directory: str | None = None
+    port: str = "isio"
+    timeout_s: float = 1.0
+    spin_us: float = 0.0
+    modes: np.ndarray | None = None
+    frame_rate_hz: float = 1000.0
+    stroke_nm: float = 1.0
+    pitch_m: float = 1.0
+    residual_format: str = "vector"
+    dm_format: str = "vector"
+    sign: int = 1
+    residual_scale: float = 1.0
+    dm_scale: float = 1.0
+    commands: str = "absolute"
+
+    @property
+    def n_valid(self) -> int:
+        return int(self.mask.sum())
+
+
+def _array(path: Path, key: str, bench: str) -> np.ndarray:
+    if not path.exists():
+        raise ConfigError(key, f"file {path} not found (bench file {bench})")
+    if path.suffix.lower() in (".fits", ".fit", ".fts"):
+        try:
+            from astropy.io import fits
+        except ImportError as e:
+            raise ConfigError(key, f"{path} is FITS: reading it needs astropy (pip install astropy), or save "
+                                   "the array as .npy") from e
+        return np.asarray(fits.getdata(path))
+    try:
+        return np.load(path, allow_pickle=False)
+    except Exception as e:
+        raise ConfigError(key, f"cannot read {path} as .npy: {e}") from e
+
+
+def load_bench(path: str | os.PathLike) -> Bench:
+    """Read and validate a bench file.
+
+    Raises
+    ------
+    FileNotFoundError
+        No such bench file.
+    ConfigError
+        A missing or invalid key (the message names it and the file).
+    """
+    p = Path(path)
+    if not p.is_file():
+        raise FileNotFoundError(f"bench file {p} not found")
+    try:
+        d = tomllib.loads(p.read_text())
+    except tomllib.TOMLDecodeError as e:
+        raise ConfigError("bench", f"{p} is not valid TOML: {e}") from e
+    known = {"streams": {"port", "directory", "residual", "dm", "metrics", "timeout_s", "spin_us"},
+             "grid": {"mask", "modes", "frame_rate_hz", "stroke_nm", "pitch_m"},
+             "format": {"residual", "dm", "sign", "residual_scale", "dm_scale", "commands"}}
+    for sec, v in d.items():
+        if sec not in known or not isinstance(v, dict):
+            raise ConfigError(sec, f"unknown section in bench file {p} (known: {', '.join(known)})")
+        for k in v:
+            if k not in known[sec]:
+                raise ConfigError(f"{sec}.{k}", f"unknown key in bench file {p} (known: {', '.join(sorted(known[sec]))})")
+    st, gr, fm = d.get("streams", {}), d.get("grid", {}), d.get("format", {})
+    for key, sec in (("streams.residual", st), ("streams.dm", st), ("grid.mask", gr)):
+        if key.split(".")[1] not in sec:
+            raise ConfigError(key, f"required in bench file {p}")
+    base = p.parent
+    mask = _array(base / gr["mask"], "grid.mask", str(p))
+    if mask.ndim != 2 or mask.shape[0] != mask.shape[1] or not mask.any():
+        raise ConfigError("grid.mask", f"{gr['mask']}: expected a square (n_act, n_act) mask with valid actuators, "
+                                       f"got shape {mask.shape}")
+    mask = mask.astype(bool)
+    modes = None
+    if gr.get("modes"):
+        modes = _array(base / gr["modes"], "grid.modes", str(p)).astype(np.float64)
+        if modes.ndim != 2 or modes.shape[0] != int(mask.sum()):
+            raise ConfigError("grid.modes", f"{gr['modes']}: expected (n_valid={int(mask.sum())}, n_modes), "
+                                            f"got shape {modes.shape}")
+    b = Bench(path=str(p), residual=str(st["residual"]), dm=str(st["dm"]), mask=mask, modes=modes,
+              metrics=st.get("metrics") or None, directory=st.get("directory") or None,
+              port=str(st.get("port", "isio")), timeout_s=float(st.get("timeout_s", 1.0)),
+              spin_us=float(st.get("spin_us", 0.0)),
+              frame_rate_hz=float(gr.get("frame_rate_hz", 1000.0)), stroke_nm=float(gr.get("stroke_nm", 1.0)),
+              pitch_m=float(gr.get("pitch_m", 1.0)), residual_format=str(fm.get("residual", "vector")),
+              dm_format=str(fm.get("dm", "vector")), sign=int(fm.get("sign", 1)),
+              residual_scale=float(fm.get("residual_scale", 1.0)), dm_scale=float(fm.get("dm_scale", 1.0)),
+              commands=str(fm.get("commands", "absolute")))
+    if b.directory is not None and not os.path.isabs(b.directory):
+        b.directory = str(base / b.directory)
+    for key, val, ok in (("streams.port", b.port, ("isio",)), ("format.residual", b.residual_format, ("vector", "image")),
+                         ("format.dm", b.dm_format, ("vector", "image")),
+                         ("format.commands", b.commands, ("absolute", "delta"))):
+        if val not in ok:
+            extra = " (the DAO port is not implemented yet)" if key == "streams.port" and val == "dao" else ""
+            raise ConfigError(key, f"{val!r} in bench file {p}: expected one of {', '.join(ok)}{extra}")
+    if b.sign not in (1, -1):
+        raise ConfigError("format.sign", f"{b.sign} in bench file {p}: expected 1 or -1")
+    for key, val in (("streams.timeout_s", b.timeout_s), ("grid.frame_rate_hz", b.frame_rate_hz),
+                     ("format.residual_scale", b.residual_scale), ("format.dm_scale", b.dm_scale)):
+        if not np.isfinite(val) or val <= 0:
+            raise ConfigError(key, f"{val} in bench file {p}: expected a positive number")
+    if not np.isfinite(b.spin_us) or b.spin_us < 0:
+        raise ConfigError("streams.spin_us", f"{b.spin_us} in bench file {p}: expected a number >= 0")
+    return b
+
+
+def write_bench(path: str | os.PathLike, *, residual: str, dm: str, mask: np.ndarray, modes: np.ndarray | None = None,
+                metrics: str | None = None, directory: str | None = None, frame_rate_hz: float = 1000.0,
+                stroke_nm: float = 1.0, pitch_m: float = 1.0, residual_format: str = "vector",
+                dm_format: str = "vector", sign: int = 1, timeout_s: float = 1.0, spin_us: float = 0.0) -> Path:
+    """Write a bench file and its ``.npy`` arrays (``<stem>_mask.npy``, ``<stem>_modes.npy``) beside it."""
+    p = Path(path)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    np.save(p.with_name(p.stem + "_mask.npy"), np.asarray(mask, bool))
+    lines = ["[streams]", 'port = "isio"']
+    if directory is not None:
+        lines.append(f"directory = {_q(str(directory))}")
+    lines += [f"residual = {_q(residual)}", f"dm = {_q(dm)}"]
+    if metrics:
+        lines.append(f"metrics = {_q(metrics)}")
+    lines += [f"timeout_s = {float(timeout_s)!r}", f"spin_us = {float(spin_us)!r}", "", "[grid]", f"mask = {_q(p.stem + '_mask.npy')}"]
+    if modes is not None:
+        np.save(p.with_name(p.stem + "_modes.npy"), np.asarray(modes, np.float64))
+        lines.append(f"modes = {_q(p.stem + '_modes.npy')}")
+    lines += [f"frame_rate_hz = {float(frame_rate_hz)!r}", f"stroke_nm = {float(stroke_nm)!r}",
+              f"pitch_m = {float(pitch_m)!r}", "", "[format]", f"residual = {_q(residual_format)}",
+              f"dm = {_q(dm_format)}", f"sign = {int(sign)}", 'commands = "absolute"', ""]
+    tmp = p.with_name(p.name + ".tmp")
+    tmp.write_text("\n".join(lines))
+    os.replace(tmp, p)
+    return p
+
+
+def _q(s: str) -> str:
+    return '"' + s.replace("\\", "\\\\").replace('"', '\\"') + '"'

@@ -1,0 +1,248 @@
+"""``RTCPlant``: the pipeline contract over two shared-memory streams of a real RTC.
+
+Per ``step(v_t)``: the command image ``v_t`` (normalised units) goes to the DM stream
+(as the valid-actuator vector or the image, times ``format.dm_scale``; its change
+since the last step with ``format.commands = "delta"``), then the plant waits for the
+next frame of the residual stream and returns it as ``o_{t+1} = sign * residual_scale
+* residual`` on the actuator grid.  The bench runs on its own clock: the plant cannot
+replay turbulence, so it declares ``reproducible = False`` and ``reset(seed)`` only
+returns the current residual (the seed is not used).
+"""
+
+from __future__ import annotations
+
+import os
+import time
+import zlib
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from ..geometry import ActuatorGrid
+from .bench import Bench, load_bench
+from .isio import IsioStream
+from .stream import FrameReader, StreamMismatch
+
+__all__ = ["RTCPlant", "PlantStats"]
+
+
+@dataclass
+class PlantStats:
+    """Counters of an :class:`RTCPlant` since it was built.
+
+    Attributes
+    ----------
+    steps : int
+        ``step()`` calls.
+    torn : int
+        Residual frames whose bytes did not match the CRC the bench sent with them
+        (metrics stream column ``crc32``; counted only when the row is that frame's).
+    """
+
+    steps: int = 0
+    torn: int = 0
+
+
+class RTCPlant:
+    """A real AO bench (or ``po4ao bench-emulator``) behind ImageStreamIO streams.
+
+    Parameters
+    ----------
+    scenario : optional
+        Ignored (the bench file describes the bench); accepted so that
+        ``make_plant(scenario, "rtc", bench=...)`` works like every backend.
+    bench : str, os.PathLike or Bench
+        The bench file (``--bench``), see :mod:`po4ao.rtc.bench`.
+    device : str or torch.device
+        Device of the returned observations.
+    record_timing : int
+        Keep the per-frame timing of the first ``record_timing`` steps
+        (:attr:`step_s`, :attr:`bench_s`).
+
+    Attributes
+    ----------
+    grid : ActuatorGrid
+        From the bench file: mask, KL modes (or None: zonal), frame rate, stroke, pitch.
+    batch : int
+        1.
+    reproducible : bool
+        False: a bench cannot replay its turbulence.
+    step_s : numpy.ndarray
+        ``(record_timing,)`` seconds from the start of the DM write to the next
+        residual frame read, per step.
+    bench_s : numpy.ndarray
+        ``(record_timing,)`` the bench's own compute time for that frame (metrics column
+        ``sim_step_s``; NaN without it): ``step_s - bench_s`` is the shared-memory overhead.
+
+    Raises
+    ------
+    ValueError
+        No bench file.
+    po4ao.rtc.stream.StreamNotFound, StreamMismatch
+        A stream is missing or not the shape and datatype the bench file implies.
+    """
+
+    reproducible = False
+    batch = 1
+
+    def __init__(self, scenario=None, bench=None, device="cpu", record_timing: int = 0):
+        if bench is None:
+            raise ValueError("backend 'rtc' needs a bench file: --bench bench.toml (make_plant(..., bench=...); "
+                             "see docs/rtc.md)")
+        b = bench if isinstance(bench, Bench) else load_bench(bench)
+        if b.port != "isio":
+            raise ValueError(f"bench {b.path}: streams.port {b.port!r} is not supported (isio)")
+        self.bench = b
+        self.device = torch.device(device)
+        modes = None if b.modes is None else torch.from_numpy(b.modes).to(torch.float32)
+        self.grid = ActuatorGrid(mask=torch.from_numpy(b.mask), pitch_m=b.pitch_m, frame_rate_hz=b.frame_rate_hz,
+                                 stroke_nm=b.stroke_nm, modes=modes)
+        n, nv = self.grid.n_act, self.grid.n_valid
+        self._index = np.flatnonzero(b.mask.ravel())
+        self._streams: list[IsioStream] = []
+        res_shape = (nv,) if b.residual_format == "vector" else (n, n)
+        dm_shape = (nv,) if b.dm_format == "vector" else (n, n)
+        self.residual = self._open(b.residual, res_shape)
+        self.dm = self._open(b.dm, dm_shape)
+        self.metrics_stream = self._open(b.metrics, None) if b.metrics else None
+        self.reader = FrameReader(self.residual, spin_s=b.spin_us * 1e-6)
+        self._img = np.zeros(n * n, np.float32)
+        self._out = np.zeros(self.dm.shape, self.dm.dtype)
+        self._out_flat = self._out.reshape(-1)
+        self._prev = np.zeros(nv, np.float64)
+        self._scale = float(b.sign * b.residual_scale)
+        self._row = np.full(self.metrics_stream.shape if self.metrics_stream else (0,), np.nan)
+        self._row_ok = False
+        self.stats = PlantStats()
+        self.step_s = np.full(int(record_timing), np.nan)
+        self.bench_s = np.full(int(record_timing), np.nan)
+
+    def _open(self, name: str, shape):
+        s = IsioStream.open(name, self.bench.directory, shape=shape)
+        self._streams.append(s)
+        if s.dtype.kind != "f":
+            s.close()
+            raise StreamMismatch(f"stream {name!r} ({s.path}): datatype {s.dtype} found, float32 or float64 expected "
+                                 f"(bench file {self.bench.path})")
+        return s
+
+    # ------------------------------------------------------------------ contract
+    def reset(self, seed: int | None = None) -> torch.Tensor:
+        """The current residual frame (waiting for the first one if the stream has none yet).
+
+        ``seed`` is not used: a bench cannot be re-seeded.  The command state of
+        ``format.commands = "delta"`` is zeroed (po4ao's, not the DM's).
+        """
+        self._prev[:] = 0
+        self._relink_dm()
+        f = self.reader.latest(self.bench.timeout_s)
+        self._read_metrics(f)
+        return self._observation(f.data)
+
+    def step(self, command: torch.Tensor) -> torch.Tensor:
+        """Write ``command`` ``(1, n_act, n_act)`` to the DM stream, return the next residual.
+
+        Raises
+        ------
+        po4ao.rtc.stream.StreamTimeout
+            No residual frame within ``streams.timeout_s`` (names the stream).
+        """
+        b = self.bench
+        v = command.detach().to("cpu", torch.float64 if self.dm.dtype == np.float64 else torch.float32)
+        v = v.numpy().reshape(-1)  # a view of a fresh tensor (or of the caller's): only read here
+        i = self.stats.steps
+        t0 = time.perf_counter()
+        if b.dm_format == "vector":
+            vec = v[self._index]
+            if b.commands == "delta":
+                d = vec - self._prev
+                self._prev[:] = vec
+                vec = d
+            self._out[:] = vec if b.dm_scale == 1.0 else vec * b.dm_scale
+        else:
+            if b.commands == "delta":
+                vec = v[self._index]
+                d = vec - self._prev
+                self._prev[:] = vec
+                self._out_flat[:] = 0
+                self._out_flat[self._index] = d
+            else:
+                self._out_flat[:] = v
+            if b.dm_scale != 1.0:
+                self._out *= b.dm_scale
+        self.dm.write(self._out)
+        relinks = self.reader.stats.relinked
+        f = self.reader.next(b.timeout_s)
+        dt = f.t_ready - t0
+        if self.reader.stats.relinked != relinks or i % 256 == 255:
+            self._relink_dm()
+        self._read_metrics(f)
+        if i < self.step_s.shape[0]:
+            self.step_s[i] = dt
+            if self._row_ok and self._row.shape[0] > 4:
+                self.bench_s[i] = self._row[4]
+        self.stats.steps += 1
+        return self._observation(f.data)
+
+    def metrics(self) -> dict[str, torch.Tensor]:
+        """The metrics stream's row for the last frame: ``residual_rms_nm``, ``open_loop_rms_nm``,
+        ``strehl`` (the columns it has), each ``(1,)``; ``{}`` without a metrics stream."""
+        r = self._row
+        keys = ("residual_rms_nm", "open_loop_rms_nm", "strehl")
+        return {k: torch.tensor([r[j + 1]], dtype=torch.float32, device=self.device)
+                for j, k in enumerate(keys) if j + 1 < r.shape[0]}
+
+    # ------------------------------------------------------------------ helpers
+    def _observation(self, data: np.ndarray) -> torch.Tensor:
+        img = self._img
+        if self.bench.residual_format == "vector":
+            img[self._index] = data.reshape(-1)
+        else:
+            img[self._index] = data.reshape(-1)[self._index]
+        if self._scale != 1.0:
+            img[self._index] *= self._scale
+        o = torch.from_numpy(img.copy()).view((1,) + self.grid.shape)
+        return o if self.device.type == "cpu" else o.to(self.device)
+
+    def _read_metrics(self, f) -> None:
+        ms = self.metrics_stream
+        if ms is None:
+            return
+        ms.read(self._row)
+        r = self._row
+        self._row_ok = bool(r.shape[0] > 0 and r[0] == f.cnt0)
+        if self._row_ok and r.shape[0] > 5 and zlib.crc32(f.data.tobytes()) != int(r[5]):
+            self.stats.torn += 1
+
+    def _relink_dm(self) -> None:
+        for s in (self.dm, self.metrics_stream):
+            if s is not None and s.is_stale():
+                s.reopen(timeout_s=self.bench.timeout_s)
+
+    @property
+    def total_delay(self) -> None:
+        """Unknown until measured (``po4ao rtc check``)."""
+        return None
+
+    def describe(self) -> dict:
+        """Bench file, streams and counters (for logs and run directories)."""
+        st = self.reader.stats
+        return {"bench": self.bench.path, "residual": self.residual.path, "dm": self.dm.path,
+                "metrics": self.metrics_stream.path if self.metrics_stream else None,
+                "n_act": self.grid.n_act, "n_valid_act": self.grid.n_valid,
+                "n_modes": None if self.grid.modes is None else int(self.grid.modes.shape[1]),
+                "frames": st.frames, "dropped": st.dropped, "out_of_order": st.out_of_order,
+                "torn": self.stats.torn, "timeouts": st.timeouts, "relinked": st.relinked, "pid": os.getpid()}
+
+    def close(self) -> None:
+        """Unmap the streams (they stay: they belong to the RTC)."""
+        for s in self._streams:
+            s.close()
+        self._streams = []
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()

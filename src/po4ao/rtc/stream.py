@@ -1,0 +1,233 @@
+"""The stream interface shared by the ISIO and DAO ports, and the frame reader.
+
+A *stream* is one shared-memory array with a frame counter (``cnt0``) and
+semaphores posted by its writer on every update.  Both ports
+(:class:`po4ao.rtc.isio.IsioStream`, :class:`po4ao.rtc.dao.DaoStream`) provide:
+
+``name``, ``path``, ``shape``, ``dtype``
+    Identity; ``shape`` is the numpy shape of one frame (row-major).
+``cnt0``
+    Frames written so far (monotonic for one writer).
+``read(out=None) -> (array, cnt0)``
+    A tear-free copy of the current frame and the counter it belongs to.
+``write(array) -> cnt0``
+    Write a frame, bump ``cnt0`` and post every semaphore.
+``claim_semaphore(index=None) -> Semaphore``
+    A semaphore for this reader (flushed).
+``is_stale() -> bool``, ``reopen()``, ``close()``
+    The file was replaced (the stream re-created by its writer); map the new one.
+
+:class:`FrameReader` turns a stream into "the next frame": it waits on the claimed
+semaphore with a timeout, drains posts that queued while the caller was busy, reads
+the newest frame only, and counts the frames it skipped from the ``cnt0`` gap.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = ["StreamError", "StreamNotFound", "StreamMismatch", "StreamTimeout", "Frame", "FrameReader",
+           "ReaderStats", "check_layout"]
+
+
+class StreamError(RuntimeError):
+    """A shared-memory stream is unusable; the message names the stream and its file."""
+
+
+class StreamNotFound(StreamError, FileNotFoundError):
+    """The stream's file does not exist."""
+
+
+class StreamMismatch(StreamError, ValueError):
+    """The stream exists but its shape or datatype is not the expected one."""
+
+
+class StreamTimeout(StreamError, TimeoutError):
+    """No new frame within the timeout (the writer went silent)."""
+
+
+def check_layout(stream, shape=None, dtype=None) -> None:
+    """Raise :class:`StreamMismatch` (expected vs found) if ``stream`` is not ``shape``/``dtype``.
+
+    Parameters
+    ----------
+    stream : a stream of either port
+    shape : tuple of int, optional
+        Expected numpy shape of a frame; a 1-D expectation ``(n,)`` also accepts any shape
+        with ``n`` elements whose other axes are 1 (``(1, n)`` or ``(n, 1)``).
+    dtype : numpy dtype-like, optional
+    """
+    if dtype is not None and np.dtype(dtype) != stream.dtype:
+        raise StreamMismatch(f"stream {stream.name!r} ({stream.path}): datatype {stream.dtype} found, "
+                             f"{np.dtype(dtype)} expected")
+    if shape is not None:
+        shape = tuple(int(s) for s in shape)
+        found = tuple(stream.shape)
+        squeezed = tuple(s for s in found if s != 1) or (1,)
+        ok = found == shape or (len(shape) == 1 and squeezed == shape)
+        if not ok:
+            raise StreamMismatch(f"stream {stream.name!r} ({stream.path}): shape {found} found, {shape} expected")
+
+
+@dataclass
+class Frame:
+    """One frame handed out by :class:`FrameReader`.
+
+    Attributes
+    ----------
+    data : numpy.ndarray
+        The frame (the reader's own buffer, overwritten by the next read: copy to keep).
+    cnt0 : int
+        The stream counter of this frame.
+    dropped : int
+        Frames written since the previous one handed out that were skipped.
+    t_ready : float
+        ``time.perf_counter()`` when the frame had been read.
+    """
+
+    data: np.ndarray
+    cnt0: int
+    dropped: int
+    t_ready: float
+
+
+@dataclass
+class ReaderStats:
+    """Counters of a :class:`FrameReader`.
+
+    Attributes
+    ----------
+    frames : int
+        Frames handed out.
+    dropped : int
+        Frames skipped (cnt0 gaps: the reader fell behind and took only the newest).
+    out_of_order : int
+        Frames whose cnt0 was not above the previous one (writer restarted or re-created).
+    drained : int
+        Stale semaphore posts taken without a new frame behind them.
+    timeouts : int
+        Waits that ran out.
+    relinked : int
+        Times the stream file was replaced and re-opened.
+    """
+
+    frames: int = 0
+    dropped: int = 0
+    out_of_order: int = 0
+    drained: int = 0
+    timeouts: int = 0
+    relinked: int = 0
+
+
+class FrameReader:
+    """Hand out each new frame of a stream once, newest first.
+
+    Parameters
+    ----------
+    stream : a stream of either port
+        Opened stream; the reader claims a semaphore of it.
+    semaphore : int, optional
+        Preferred semaphore index (ISIO: the first free one by default).
+    poll_s : float
+        Longest single semaphore wait: between two, the reader checks whether the
+        stream file was re-created and re-opens it (the writer posts on the new file).
+    fresh : bool
+        True: the frames written before the reader existed count as seen (the first
+        :meth:`next` waits for a new one); False: the current frame, if any, is the
+        first one handed out.
+    spin_s : float
+        Busy-poll ``cnt0`` this long before sleeping on the semaphore: saves the
+        scheduler's wake-up latency at the price of a core (0: never spin).
+    """
+
+    def __init__(self, stream, semaphore: int | None = None, poll_s: float = 0.05, fresh: bool = True,
+                 spin_s: float = 0.0):
+        self.stream = stream
+        self._sem_index = semaphore
+        self.poll_s = float(poll_s)
+        self._sem = stream.claim_semaphore(semaphore)
+        self._buf = np.empty(stream.shape, stream.dtype)
+        self.last_cnt0: int | None = stream.cnt0 if fresh else 0
+        self.stats = ReaderStats()
+        self.spin_s = float(spin_s)
+
+    def mark_seen(self, cnt0: int) -> None:
+        """Treat every frame up to ``cnt0`` as handed out (the next one is ``cnt0 + 1``)."""
+        self.last_cnt0 = int(cnt0)
+
+    def latest(self, timeout_s: float | None) -> Frame:
+        """The current frame (waiting only if none was ever written), marked as seen."""
+        if self.stream.cnt0 == 0:
+            return self.next(timeout_s)
+        self._sem.drain()
+        data, c = self.stream.read(self._buf)
+        self.last_cnt0 = c
+        self.stats.frames += 1
+        return Frame(data, c, 0, time.perf_counter())
+
+    def _relink(self) -> bool:
+        if not self.stream.is_stale():
+            return False
+        self.stream.reopen()
+        self._sem = self.stream.claim_semaphore(self._sem_index)
+        self._buf = np.empty(self.stream.shape, self.stream.dtype)
+        self.last_cnt0 = None
+        self.stats.relinked += 1
+        return True
+
+    def next(self, timeout_s: float | None) -> Frame:
+        """Wait for a frame newer than the last one handed out.
+
+        Parameters
+        ----------
+        timeout_s : float or None
+            Longest wait (s); None waits forever.
+
+        Raises
+        ------
+        StreamTimeout
+            No new frame within ``timeout_s`` (names the stream and the wait).
+        """
+        st = self.stream
+        t0 = time.perf_counter()
+        deadline = None if timeout_s is None else t0 + timeout_s
+        last = self.last_cnt0
+        if self.spin_s > 0 and last is not None:
+            t_end = t0 + self.spin_s
+            while st.cnt0 == last and time.perf_counter() < t_end:
+                pass
+        while True:
+            c = st.cnt0
+            if c != last and not (last is None and c == 0):  # None: after a relink, any written frame
+                break
+            left = self.poll_s if deadline is None else min(self.poll_s, deadline - time.perf_counter())
+            if left <= 0:
+                self.stats.timeouts += 1
+                raise StreamTimeout(f"stream {st.name!r} ({st.path}) went silent: no new frame for "
+                                    f"{time.perf_counter() - t0:.3g} s (last cnt0 {last}, writer PID "
+                                    f"{getattr(st, 'creator_pid', '?')})")
+            if not self._sem.wait(left):
+                if self._relink():
+                    last = None
+                continue
+            if st.cnt0 == last:  # a post left over from a frame already read
+                self.stats.drained += 1
+        self.stats.drained += self._sem.drain()  # posts queued while we were busy: take only the newest frame
+        data, c = st.read(self._buf)
+        dropped = 0
+        if last is not None:
+            if c <= last:
+                self.stats.out_of_order += 1
+            else:
+                dropped = c - last - 1
+        self.stats.dropped += dropped
+        self.stats.frames += 1
+        self.last_cnt0 = c
+        return Frame(data, c, dropped, time.perf_counter())
+
+    def close(self) -> None:
+        """Forget the stream (the stream object itself is closed by its owner)."""
+        self._sem = None

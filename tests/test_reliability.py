@@ -1,0 +1,399 @@
+"""Nothing lost, nothing silent: run directories, interrupts, safe loading, clear errors (issue 10)."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+
+from po4ao.config import ConfigError
+from po4ao.jobs.main import RunConfig, RunSpec, run_job
+from po4ao.learning.config import get_preset
+from po4ao.pipeline import PipelineError, check_pipeline
+from po4ao.runs import CheckpointError, RunDir, RunDirError, atomic_torch_save, load_checkpoint_file
+from po4ao.sim import AOSystem, get_scenario
+
+QUIET = dict(progress=False, log=lambda m: None)
+SMALL = ["rl.warmup_episodes=2", "replay.warmup_buffer_episodes=2", "rl.episode_length=60", "mdp.n_history=2",
+         "nn.filters=8", "nn.ensemble_size=2", "training.batch_size=8", "training.warmup_dynamics_steps=10",
+         "training.warmup_policy_steps=5", "training.dynamics_steps=3", "training.policy_steps=2",
+         "integrator.scan_frames=100"]
+CLI_SMALL = [a for kv in SMALL for a in ("--set", kv)]
+
+
+def _cfg(episodes=2, seed=0, extra=(), **po):
+    over = SMALL + [f"rl.episodes={episodes}"] + [f"{k}={v}" for k, v in po.items()]
+    return RunConfig(run=RunSpec(scenario="tiny", seed=seed, checkpoint_every=1), po4ao=get_preset("cpu", over),
+                     scenario=get_scenario("tiny", ["loop.extra_delay_frames=1", *extra]))
+
+
+def po4ao(*args, timeout=180, **kw):
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    return subprocess.run([sys.executable, "-m", "po4ao.cli", *map(str, args)], capture_output=True, text=True,
+                          timeout=timeout, env=env, **kw)
+
+
+def one_clear_line(p, code=2, *needles):
+    assert p.returncode == code, (p.returncode, p.stderr[-2000:])
+    assert "Traceback" not in p.stderr, p.stderr[-3000:]
+    err = [ln for ln in p.stderr.splitlines() if ln.startswith("po4ao")]
+    assert err, p.stderr[-2000:]
+    for n in needles:
+        assert n in p.stderr, (n, p.stderr[-2000:])
+
+
+def _snapshot(d: Path) -> dict:
+    return {f.name: f.read_bytes() for f in sorted(d.iterdir()) if f.is_file() and f.name != ".lock"}
+
+
+# ------------------------------------------------------------------ data loss, wrong results
+def test_a_run_directory_is_never_overwritten_silently(tmp_path):
+    run_job(_cfg(episodes=1), tmp_path / "r", **QUIET)
+    before = _snapshot(tmp_path / "r")
+    with pytest.raises(RunDirError, match="already holds a run.*--resume.*--overwrite"):
+        run_job(_cfg(episodes=1, seed=1), tmp_path / "r", **QUIET)
+    assert _snapshot(tmp_path / "r") == before
+    s = run_job(_cfg(episodes=1, seed=1), tmp_path / "r", overwrite=True, **QUIET)
+    assert s["seed"] == 1
+
+
+def test_the_integrator_reference_is_keyed_on_what_it_depends_on(tmp_path):
+    """A cached integrator.json of another seed or wind is never reused (it gave ratio 0.21 for 1.69)."""
+    run_job(_cfg(episodes=1), tmp_path / "r", **QUIET)
+    ref0 = json.loads((tmp_path / "r" / "integrator.json").read_text())
+    cfg = _cfg(episodes=1, seed=5, extra=["atmosphere.wind_scale=0.5"], **{"integrator.gain": ref0["gain"]})
+    (tmp_path / "r" / "checkpoint.pt").unlink()
+    (tmp_path / "r" / "metrics.jsonl").unlink()
+    run_job(cfg, tmp_path / "r", overwrite=True, **QUIET)
+    ref1 = json.loads((tmp_path / "r" / "integrator.json").read_text())
+    assert ref1["key"] != ref0["key"] and ref1["mean_obs_sq"] != ref0["mean_obs_sq"]
+
+
+def test_config_file_applies_every_section(tmp_path):
+    run_job(_cfg(episodes=1), tmp_path / "a", **QUIET)
+    text = (tmp_path / "a" / "config.toml").read_text()
+    text = text.replace("seed = 0", "seed = 4").replace("wind_scale = 1.0", "wind_scale = 0.5")
+    (tmp_path / "edited.toml").write_text(text)
+    p = po4ao("run", "--config", tmp_path / "edited.toml", "--out", tmp_path / "b", "--json")
+    assert p.returncode == 0, p.stderr[-2000:]
+    s = json.loads(p.stdout.strip().splitlines()[-1])
+    assert s["seed"] == 4 and s["scenario"] == "tiny"
+    saved = (tmp_path / "b" / "config.toml").read_text()
+    assert "seed = 4" in saved and "wind_scale = 0.5" in saved
+
+
+@pytest.mark.parametrize("args,needles", [
+    (["--checkpoint-every", "0"], ["--checkpoint-every"]),
+    (["--checkpoint-every", "-3"], ["--checkpoint-every"]),
+    (["--threads", "-1"], ["--threads"]),
+    (["--seed", "100000000000000000000"], ["--seed"]),
+    (["--seed", "1e20"], ["--seed"]),
+    (["--episodes", "-1"], ["--episodes"]),
+    (["--device", "cuda"], ["device.inference", "CUDA"]),
+    (["--set", "integrator.gain=nan"], ["integrator.gain"]),
+    (["--set", "no_section.key=1"], ["no_section"]),
+    (["--backend", "no_such_module:Plant"], ["no_such_module"]),
+    (["--config", "/"], ["directory"]),
+    (["--preset", "cpu", "--config", "x.toml"], ["--config"]),
+])
+def test_bad_run_arguments_are_one_clear_line(tmp_path, args, needles):
+    p = po4ao("run", "--scenario", "tiny", "--out", tmp_path / "r", *CLI_SMALL, *args)
+    assert p.returncode == 2, (p.returncode, p.stderr[-2000:])
+    assert "Traceback" not in p.stderr, p.stderr[-3000:]
+    for n in needles:
+        assert n in p.stderr, (n, p.stderr[-1500:])
+    assert not (tmp_path / "r" / "checkpoint.pt").exists()
+
+
+@pytest.mark.parametrize("args,code,needles", [
+    (["--gain", "-1"], 2, ["--gain"]),
+    (["--gain", "nan"], 2, ["--gain"]),
+    (["--leak", "0"], 2, ["--leak"]),
+    (["--frames", str(2**63)], 2, ["--frames"]),
+    (["--frames", "1e12"], 2, ["--frames"]),
+    (["--frames", "0"], 2, ["--frames"]),
+    (["--tune-gain", "--extra-delay", "100", "--scan-frames", "200"], 1, ["no gain", "closes"]),
+])
+def test_bad_integrator_arguments_are_one_clear_line(args, code, needles):
+    p = po4ao("integrator", "--scenario", "tiny", "--frames", "50", *args)
+    assert p.returncode == code, (p.returncode, p.stderr[-2000:])
+    assert "Traceback" not in p.stderr
+    for n in needles:
+        assert n in p.stderr, (n, p.stderr[-1500:])
+
+
+def test_a_diverged_integrator_is_reported_as_such_never_as_a_baseline(tmp_path):
+    p = po4ao("integrator", "--scenario", "tiny", "--frames", "300", "--gain", "1e9", "--json")
+    assert p.returncode == 0 and "did not close" in p.stderr
+    assert json.loads(p.stdout.strip().splitlines()[-1])["loop_closed"] is False
+    with pytest.raises(RuntimeError, match="does not close the loop"):
+        run_job(_cfg(episodes=1, **{"integrator.gain": 1e9}), tmp_path / "r", **QUIET)
+    assert not (tmp_path / "r" / "checkpoint.pt").exists()
+
+
+def test_resume_below_the_episodes_done_changes_nothing(tmp_path):
+    run_job(_cfg(episodes=3), tmp_path / "r", **QUIET)
+    before = _snapshot(tmp_path / "r")
+    with pytest.raises(ConfigError, match="rl.episodes.*nothing was changed"):
+        run_job(_cfg(episodes=1), tmp_path / "r", resume=True, **QUIET)
+    assert _snapshot(tmp_path / "r") == before
+
+
+def test_resume_refuses_what_it_cannot_honour(tmp_path):
+    run_job(_cfg(episodes=1), tmp_path / "r", **QUIET)
+    for flag in (["--seed", "3"], ["--scenario", "ghost-like"], ["--set", "atmosphere.wind_scale=2.0"]):
+        p = po4ao("run", "--resume", tmp_path / "r", *flag)
+        one_clear_line(p, 2, flag[0], "--resume")
+
+
+def test_two_processes_on_one_run_directory(tmp_path):
+    run_job(_cfg(episodes=1), tmp_path / "r", **QUIET)
+    holder = RunDir(tmp_path / "r", create=False)
+    holder.lock("a test holding it")
+    try:
+        with pytest.raises(RunDirError, match=f"in use by PID {os.getpid()}.*a test holding it"):
+            run_job(_cfg(episodes=2), tmp_path / "r", resume=True, **QUIET)
+        p = po4ao("run", "--resume", tmp_path / "r", "--episodes", "2")
+        one_clear_line(p, 2, "in use by PID")
+    finally:
+        holder.unlock()
+    run_job(_cfg(episodes=2), tmp_path / "r", resume=True, **QUIET)  # free again
+    rows = (tmp_path / "r" / "metrics.jsonl").read_text().splitlines()
+    assert [json.loads(r)["episode"] for r in rows] == [0, 1, 2, 3]  # no duplicated rows
+
+
+def test_a_torn_last_metrics_line_does_not_block_resume(tmp_path):
+    run_job(_cfg(episodes=1), tmp_path / "r", **QUIET)
+    with open(tmp_path / "r" / "metrics.jsonl", "a") as f:
+        f.write('{"episode": 3, "phase": "po4a')  # a crash in the middle of an append
+    s = run_job(_cfg(episodes=2), tmp_path / "r", resume=True, **QUIET)
+    assert s["episodes"] == 4
+    rows = [json.loads(x) for x in (tmp_path / "r" / "metrics.jsonl").read_text().splitlines()]
+    assert [r["episode"] for r in rows] == [0, 1, 2, 3]
+    (tmp_path / "r" / "metrics.jsonl").write_text('{"episode": 0}\nnot json\n{"episode": 2}\n')
+    with pytest.raises(CheckpointError, match="metrics.jsonl: line 2"):
+        RunDir(tmp_path / "r", create=False).read_metrics(tolerate_torn_tail=True)
+
+
+# ------------------------------------------------------------------------------- security
+class _Evil:
+    def __init__(self, marker):
+        self.marker = marker
+
+    def __reduce__(self):
+        return (os.system, (f"touch {self.marker}",))
+
+
+def test_a_crafted_checkpoint_runs_no_code(tmp_path):
+    marker = tmp_path / "pwned"
+    run_job(_cfg(episodes=1), tmp_path / "r", **QUIET)
+    torch.save({"version": 2, "payload": _Evil(marker)}, tmp_path / "r" / "checkpoint.pt")
+    with pytest.raises(CheckpointError, match="unsafe"):
+        load_checkpoint_file(tmp_path / "r" / "checkpoint.pt")
+    for args in (["run", "--resume", tmp_path / "r"], ["export-onnx", tmp_path / "r"],
+                 ["run", "--scenario", "tiny", "--pretrained", tmp_path / "r", "--out", tmp_path / "p", *CLI_SMALL]):
+        p = po4ao(*args)
+        one_clear_line(p, 2, "unsafe")
+    assert not marker.exists()
+
+
+# ------------------------------------------------------------------- checkpoints, messages
+def test_checkpoint_problems_are_named(tmp_path):
+    run_job(_cfg(episodes=1), tmp_path / "r", **QUIET)
+    ck = tmp_path / "r" / "checkpoint.pt"
+    good = torch.load(ck, weights_only=True)
+    bad = dict(good)
+    del bad["loop"]
+    torch.save(bad, ck)
+    with pytest.raises(CheckpointError, match="'loop'"):
+        run_job(_cfg(episodes=2), tmp_path / "r", resume=True, **QUIET)
+    nan = {**good, "trainer": {**good["trainer"], "policy": {k: v.clone() for k, v in good["trainer"]["policy"].items()}}}
+    nan["trainer"]["policy"]["conv1.weight"].fill_(float("nan"))
+    torch.save(nan, ck)
+    with pytest.raises(CheckpointError, match="non-finite.*conv1.weight"):
+        run_job(_cfg(episodes=2), tmp_path / "r", resume=True, **QUIET)
+    torch.save(good, ck)
+    other = _cfg(episodes=1, extra=["loop.extra_delay_frames=2"])
+    with pytest.raises(CheckpointError, match="plant_delay_frames: checkpoint 2 vs run 3"):
+        run_job(other, tmp_path / "p", pretrained=tmp_path / "r", **QUIET)
+    (tmp_path / "r" / "config.toml").write_bytes(b"\xff\xfe not utf-8")
+    p = po4ao("run", "--resume", tmp_path / "r")
+    one_clear_line(p, 2, "config.toml", "UTF-8")
+
+
+def test_mistyped_paths_are_errors_not_new_directories(tmp_path):
+    for args in (["run", "--resume", tmp_path / "nope"], ["export-onnx", tmp_path / "nope2"],
+                 ["run", "--scenario", "tiny", "--pretrained", tmp_path / "nope3", "--out", tmp_path / "o", *CLI_SMALL]):
+        p = po4ao(*args)
+        one_clear_line(p, 2)
+    assert not any((tmp_path / n).exists() for n in ("nope", "nope2", "nope3"))
+    (tmp_path / "afile").write_text("x")
+    one_clear_line(po4ao("run", "--scenario", "tiny", "--out", tmp_path / "afile", *CLI_SMALL), 2, "not a directory")
+
+
+def test_temporaries_are_cleaned_and_files_follow_the_umask(tmp_path):
+    run_job(_cfg(episodes=1), tmp_path / "r", **QUIET)
+    stale = tmp_path / "r" / ".checkpoint.pt.abc123.tmp"
+    stale.write_bytes(b"half a checkpoint")
+    run_job(_cfg(episodes=2), tmp_path / "r", resume=True, **QUIET)
+    assert not stale.exists()
+    old = os.umask(0o022)
+    try:
+        atomic_torch_save({"a": torch.zeros(1)}, tmp_path / "m.pt")
+    finally:
+        os.umask(old)
+    assert (tmp_path / "m.pt").stat().st_mode & 0o777 == 0o644
+
+
+# ------------------------------------------------------------------------ faults
+_KILL_WRITER = """
+import sys, torch
+from po4ao.runs import atomic_torch_save
+i = 0
+while True:
+    i += 1
+    atomic_torch_save({"i": i, "x": torch.full((4_000_000,), float(i))}, sys.argv[1])
+    print(i, flush=True)
+"""
+
+
+def test_sigkill_during_a_checkpoint_write_leaves_the_previous_one(tmp_path):
+    path = tmp_path / "checkpoint.pt"
+    p = subprocess.Popen([sys.executable, "-c", _KILL_WRITER, str(path)], stdout=subprocess.PIPE, text=True)
+    try:
+        assert p.stdout.readline().strip() == "1"  # one complete file on disk
+        time.sleep(0.15)  # somewhere inside a later write
+    finally:
+        p.kill()
+        p.wait()
+    d = load_checkpoint_file(path)
+    assert d["i"] >= 1 and float(d["x"][0]) == d["i"] and float(d["x"][-1]) == d["i"]  # complete, not torn
+    RunDir(tmp_path, create=False).clean_temporaries()
+    assert not list(tmp_path.glob(".*.tmp"))
+
+
+_FULL_DISK = """
+import resource, signal, sys, torch
+from po4ao.runs import atomic_torch_save
+atomic_torch_save({"good": torch.zeros(10)}, sys.argv[1])
+signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+resource.setrlimit(resource.RLIMIT_FSIZE, (200_000, 200_000))  # a disk that fills up
+try:
+    atomic_torch_save({"big": torch.zeros(1_000_000)}, sys.argv[1])
+except OSError as e:
+    print("OSError", e)
+"""
+
+
+def test_a_full_disk_during_a_checkpoint_write(tmp_path):
+    path = tmp_path / "checkpoint.pt"
+    p = subprocess.run([sys.executable, "-c", _FULL_DISK, str(path)], capture_output=True, text=True, timeout=120)
+    assert p.returncode == 0, p.stderr
+    assert p.stdout.startswith("OSError") and "checkpoint.pt" in p.stdout and "intact" in p.stdout
+    assert torch.equal(load_checkpoint_file(path)["good"], torch.zeros(10))
+    assert not list(tmp_path.glob(".*.tmp"))
+
+
+def _interrupt(tmp_path, wait_for: str, extra=(), name="r"):
+    """Start a tiny run, send SIGINT once ``wait_for`` appears on stderr; return (returncode, stderr)."""
+    out = tmp_path / name
+    cmd = [sys.executable, "-m", "po4ao.cli", "run", "--scenario", "tiny", "--extra-delay", "1", "--out", str(out),
+           "--checkpoint-every", "50", *CLI_SMALL, *extra]
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    seen = []
+    try:
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline:
+            line = p.stderr.readline()
+            if not line:
+                break
+            seen.append(line)
+            if wait_for in line:
+                p.send_signal(signal.SIGINT)
+                break
+        _, err = p.communicate(timeout=120)
+    finally:
+        if p.poll() is None:
+            p.kill()
+    return p.returncode, "".join(seen) + err, out
+
+
+@pytest.mark.parametrize("mode", ["sync", "thread"])
+@pytest.mark.parametrize("phase,wait_for,extra", [
+    ("gain scan", "gain scan on", ["--set", "integrator.scan_frames=20000"]),
+    ("integrator reference", "best integrator gain", ["--episodes", "3000"]),
+    ("warm-up", "episode 1/", ["--episodes", "3"]),
+    ("po4ao", "episode 3/", ["--episodes", "40"]),
+])
+def test_ctrl_c_in_every_phase_leaves_a_resumable_directory(tmp_path, mode, phase, wait_for, extra):
+    if mode == "thread" and phase in ("gain scan", "integrator reference"):
+        pytest.skip("the training mode plays no part before PO4AO starts")
+    code, err, out = _interrupt(tmp_path, wait_for, [*extra, "--parallel", mode])
+    assert code == 130, err[-3000:]
+    assert "Traceback" not in err and "resume" in err
+    assert (out / "config.toml").is_file()
+    n_rows = len((out / "metrics.jsonl").read_text().splitlines()) if (out / "metrics.jsonl").exists() else 0
+    if phase in ("warm-up", "po4ao"):
+        ck = load_checkpoint_file(out / "checkpoint.pt")
+        assert ck["episode"] == n_rows >= 1  # the episode in progress was finished and checkpointed
+    p = po4ao("run", "--resume", out, "--episodes", "1" if phase != "po4ao" else str(max(1, n_rows - 1)),
+              "--json", timeout=300)
+    assert p.returncode == 0, p.stderr[-3000:]
+    s = json.loads(p.stdout.strip().splitlines()[-1])
+    rows = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines()]
+    assert [r["episode"] for r in rows] == list(range(len(rows))) and s["episodes"] == len(rows)
+
+
+# ---------------------------------------------------------------- plants: NaN, exceptions
+class _NaNAfter:
+    """The tiny simulator, returning NaN from frame ``n`` on."""
+
+    def __init__(self, n):
+        self.p = AOSystem(get_scenario("tiny"))
+        self.grid, self.batch, self.n, self.t = self.p.grid, 1, n, 0
+
+    def reset(self, seed=0):
+        self.t = 0
+        return self.p.reset(seed)
+
+    def step(self, v):
+        self.t += 1
+        o = self.p.step(v)
+        return o * float("nan") if self.t >= self.n else o
+
+
+def test_nan_from_the_plant_stops_the_loop_at_once():
+    from po4ao.control.integrator import IntegratorController
+    from po4ao.loop import ControlLoop
+
+    loop = ControlLoop(_NaNAfter(50))
+    loop.reset(0)
+    with pytest.raises(PipelineError, match="non-finite observation at frame 50"):
+        loop.run(IntegratorController(0.4), 500)
+    assert loop.t == 50
+    with pytest.raises(PipelineError, match="step"):
+        check_pipeline(_NaNAfter(30))  # after the 5 plain steps: caught by the push
+
+
+def test_check_pipeline_wraps_plant_exceptions_and_warns_on_an_ignored_seed():
+    class Raises(_NaNAfter):
+        def step(self, v):
+            raise ZeroDivisionError("inside the plant")
+
+    with pytest.raises(PipelineError, match="raised ZeroDivisionError.*inside the plant"):
+        check_pipeline(Raises(10**9))
+
+    class IgnoresSeed(_NaNAfter):
+        def reset(self, seed=0):
+            return super().reset(0)
+
+    with pytest.warns(UserWarning, match="ignores its seed"):
+        check_pipeline(IgnoresSeed(10**9))
