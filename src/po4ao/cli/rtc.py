@@ -6,18 +6,13 @@ through shared memory and in-process, the comparison); it belongs in ``jobs/``.
 
 from __future__ import annotations
 
-import os
-import shutil
 import signal
-import subprocess
 import sys
-import tempfile
 import time
-from pathlib import Path
 
 from . import add_scenario_args, emit_json, scenario_from_args
 
-__all__ = ["add_parser", "selftest"]
+__all__ = ["add_parser"]
 
 
 # ------------------------------------------------------------------------------ bench-emulator
@@ -44,115 +39,9 @@ def cmd_bench_emulator(args) -> int:
 
 
 # ------------------------------------------------------------------------------ selftest
-def _percentile_us(x, q):
-    import numpy as np
-
-    x = x[np.isfinite(x)]
-    return float(np.percentile(x, q) * 1e6) if x.size else None
-
-
-def selftest(frames: int = 2000, scenario: str = "tiny", overrides=(), seed: int = 0, gain: float = 0.4,
-             leak: float = 0.99, fmt: str = "vector", spin_us: float = 0.0, startup_timeout_s: float = 120.0,
-             log=None) -> dict:
-    """Run the integrator through an emulator process and in-process on the same seed; compare.
-
-    Returns
-    -------
-    dict
-        ``frames``, ``lost`` (residual frames skipped + DM commands the emulator skipped),
-        ``torn`` (frames whose CRC did not match), ``out_of_order``, ``bit_identical``
-        (observations and metrics, every frame), ``overhead_p50_us``/``overhead_p99_us``
-        (per frame: time from the DM write to the residual read, minus the emulator's
-        simulator step), ``inprocess_frame_us``/``shm_frame_us`` (loop wall time per frame).
-    """
-    import numpy as np
-    import torch
-
-    from ..control.integrator import IntegratorController
-    from ..loop import ControlLoop
-    from ..rtc.isio import IsioStream
-    from ..rtc.plant import RTCPlant
-    from ..sim.scenarios import get_scenario
-    from ..sim.system import AOSystem
-
-    log = log or (lambda m: None)
-    sc = get_scenario(scenario, list(overrides))
-    tmp = Path(tempfile.mkdtemp(prefix="po4ao-rtc-selftest-"))
-    bench = tmp / "bench.toml"
-    cmd = [sys.executable, "-m", "po4ao.cli", "bench-emulator", "--scenario", scenario, "--seed", str(seed),
-           "--dir", str(tmp), "--write-bench", str(bench), "--format", fmt, "--idle-timeout", "30",
-           "--threads", "1", "--spin-us", str(spin_us)] + [a for o in overrides for a in ("--set", o)]
-    errlog = open(tmp / "emulator.log", "w")
-    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=errlog, env=dict(os.environ))
-    plant = None
-    try:
-        def record(store):
-            def hook(t, o):
-                store[t % frames].copy_(o[0])
-            return hook
-
-        # in-process reference (built while the emulator starts)
-        ref_plant = AOSystem(sc)
-        shape = ref_plant.grid.shape
-        ref_obs = torch.zeros((frames,) + tuple(shape))
-        loop = ControlLoop(ref_plant, leak=leak)
-        ref_o0 = loop.reset(seed).clone()
-        ref = loop.run(IntegratorController(gain), frames, frame_hook=record(ref_obs))
-        log(f"in-process: {frames} frames, {ref.wall_s / frames * 1e6:.0f} us/frame")
-
-        t0 = time.monotonic()
-        while True:
-            if proc.poll() is not None:
-                errlog.flush()
-                raise RuntimeError(f"bench-emulator exited with code {proc.returncode}: "
-                                   f"{(tmp / 'emulator.log').read_text()[-2000:]}")
-            if bench.exists():
-                try:
-                    with IsioStream.open("po4ao_residual", tmp) as s:
-                        if s.cnt0 >= 1:
-                            break
-                except (FileNotFoundError, RuntimeError):
-                    pass
-            if time.monotonic() - t0 > startup_timeout_s:
-                raise RuntimeError(f"bench-emulator did not publish its first frame within {startup_timeout_s:g} s")
-            time.sleep(0.02)
-        plant = RTCPlant(bench=str(bench), record_timing=frames)
-        plant.bench.timeout_s = 10.0
-        shm_obs = torch.zeros_like(ref_obs)
-        loop2 = ControlLoop(plant, leak=leak)
-        o0 = loop2.reset(seed).clone()
-        res = loop2.run(IntegratorController(gain), frames, frame_hook=record(shm_obs))
-        log(f"shared memory: {frames} frames, {res.wall_s / frames * 1e6:.0f} us/frame")
-        same = bool(torch.equal(o0, ref_o0) and torch.equal(shm_obs, ref_obs) and torch.equal(res.obs_sq, ref.obs_sq)
-                    and all(torch.equal(getattr(res, k), getattr(ref, k))
-                            for k in ("residual_rms_nm", "open_loop_rms_nm", "strehl")))
-        over = plant.step_s - plant.bench_s
-        row = plant._row
-        st = plant.reader.stats
-        out = {
-            "frames": frames, "lost": int(st.dropped + int(row[7])), "torn": int(plant.stats.torn),
-            "out_of_order": int(st.out_of_order), "bit_identical": same,
-            "overhead_p50_us": _percentile_us(over, 50), "overhead_p99_us": _percentile_us(over, 99),
-            "inprocess_frame_us": ref.wall_s / frames * 1e6, "shm_frame_us": res.wall_s / frames * 1e6,
-            "scenario": scenario, "seed": seed, "gain": gain, "format": fmt, "spin_us": spin_us,
-            "residual_var_inprocess": ref.summary()["residual_var"], "residual_var_shm": res.summary()["residual_var"],
-        }
-        return out
-    finally:
-        if plant is not None:
-            plant.close()
-        if proc.poll() is None:
-            proc.send_signal(signal.SIGTERM)
-            try:
-                proc.wait(10)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait(5)
-        errlog.close()
-        shutil.rmtree(tmp, ignore_errors=True)
-
-
 def cmd_selftest(args) -> int:
+    from ..jobs.rtc_selftest import selftest
+
     out = selftest(frames=args.frames, scenario=args.scenario, overrides=args.overrides, seed=args.seed,
                    gain=args.gain, fmt=args.format, spin_us=args.spin_us, log=lambda m: print(m, file=sys.stderr))
     keys = ("frames", "lost", "torn", "out_of_order", "bit_identical", "overhead_p50_us", "overhead_p99_us")
