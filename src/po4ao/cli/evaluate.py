@@ -1,0 +1,40 @@
+"""``po4ao evaluate``: a trained policy on held-out seeds, frozen or still learning."""
+
+from __future__ import annotations
+
+import sys
+
+from . import emit_json, frames_int, pos_int, seed_int
+
+__all__ = ["add_parser"]
+
+
+def cmd_evaluate(args) -> int:
+    from ..jobs.evaluate import evaluate
+
+    out = evaluate(args.run_dir, args.seeds, frames=args.frames, block=args.block, train=args.train,
+                   log=lambda m: print(m, file=sys.stderr))
+
+    def f(v, fmt=".3g"):
+        return "n/a" if v is None else format(v, fmt)
+
+    print(f"{out['mode']} policy of {out['run_dir']} on seeds {out['seeds']} ({out['frames']} frames each): "
+          f"ratio {f(out['ratio_mean'])} ± {f(out['ratio_std'])}, worst {out['block']}-frame block "
+          f"{f(out['min_block_ratio_mean'])}, true-residual ratio {f(out['rms_ratio_mean'])}", file=sys.stderr)
+    if args.json:
+        emit_json(out)
+    return 0
+
+
+def add_parser(sub, bench) -> None:
+    """Register ``evaluate``."""
+    p = sub.add_parser("evaluate", help="a run's policy vs its best-gain integrator on held-out seeds, per block")
+    p.add_argument("run_dir", help="run directory (config.toml + checkpoint.pt)")
+    p.add_argument("--seeds", type=seed_int, nargs="+", default=[1000, 1001, 1002],
+                   help="turbulence/noise seeds, not the training seed (default 1000 1001 1002)")
+    p.add_argument("--frames", type=frames_int, default=10000, help="frames per seed (default 10000)")
+    p.add_argument("--block", type=pos_int, default=500, help="frames per reported block (default 500)")
+    p.add_argument("--train", action="store_true", help="keep learning from the checkpoint (default: frozen)")
+    p.add_argument("--threads", type=int, default=1, help="torch CPU threads (default 1)")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_evaluate)

@@ -1,0 +1,178 @@
+"""Held-out evaluation: a trained policy, frozen or still learning, against the best-gain integrator.
+
+``po4ao evaluate RUN_DIR --seeds S ...`` runs, for each seed (turbulence and noise the
+controller was not trained or tuned on), the run's best-gain integrator and the run's
+final policy on the same frames, and reports the ratio per block of frames, so a decay of
+a frozen policy is visible:
+
+* ``frozen`` (default): the policy of the checkpoint, weights fixed, no training;
+* ``train``: PO4AO continues to learn from the checkpoint's models and buffers on the new
+  turbulence (``--pretrained`` semantics: no warm-up), as a real-time loop whose trainer
+  keeps up would.
+
+Ratios are integrator ÷ PO4AO of the mean ‖o‖² per frame (> 1: PO4AO better), and of the
+true residual variance (``rms_ratio``) when the plant reports ``residual_rms_nm``.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import torch
+
+__all__ = ["evaluate", "evaluate_frozen_policy", "block_means"]
+
+
+def block_means(x: torch.Tensor, block: int) -> list[float]:
+    """Means of consecutive blocks of ``block`` frames of ``x`` ``(frames,)`` (a last partial block dropped)."""
+    n = (int(x.shape[0]) // block) * block
+    return x[:n].double().view(-1, block).mean(1).tolist() if n else []
+
+
+def _run_frozen(plant, policy, k: int, leak: float, seed: int, frames: int, device):
+    from ..agent.inference import PolicyController
+    from ..loop import ControlLoop
+
+    loop = ControlLoop(plant, k=k, leak=leak, device=device)
+    loop.reset(seed)
+    return loop.run(PolicyController(policy, device), frames)
+
+
+def _run_training(cfg, plant, checkpoint: Path, n_modes: int, gain: float, seed: int, frames: int):
+    """PO4AO continuing to learn from ``checkpoint`` on ``plant`` (no warm-up); per-frame ‖o‖² and residual."""
+    import copy
+
+    from ..agent import PO4AOAgent
+
+    pc = copy.deepcopy(cfg.po4ao)
+    T = pc.rl.episode_length
+    pc.rl.episodes = math.ceil(frames / T)
+    obs_sq, res_nm = [], []
+
+    def hook(t, o):
+        obs_sq.append(float(torch.sum(o * o)))
+        if callable(getattr(plant, "metrics", None)):
+            m = plant.metrics()
+            if "residual_rms_nm" in m:
+                res_nm.append(float(m["residual_rms_nm"][0]))
+
+    agent = PO4AOAgent(pc, plant, n_modes, gain, seed=seed, frame_hooks=[hook])
+    agent.reset()
+    agent.load_checkpoint(checkpoint, resume=False)
+    agent.run()
+    o = torch.tensor(obs_sq[:frames])
+    r = torch.tensor(res_nm[:frames]) if len(res_nm) >= frames else None
+    return o, r
+
+
+def evaluate_frozen_policy(cfg, policy, make, seeds, frames: int, block: int, gain: float) -> list[dict]:
+    """Frozen ``policy`` vs the integrator of ``gain`` on each seed; ``make()`` builds a fresh plant."""
+    from ..control.integrator import IntegratorController
+    from ..loop import ControlLoop
+
+    pc = cfg.po4ao
+    rows = []
+    for seed in seeds:
+        loop = ControlLoop(make(), leak=pc.integrator.leak, device=pc.device.inference)
+        loop.reset(seed)
+        ri = loop.run(IntegratorController(gain), frames)
+        rp = _run_frozen(make(), policy, pc.mdp.n_history, pc.integrator.leak, seed, frames, pc.device.inference)
+        rows.append(_compare(seed, ri.obs_sq[:, 0], rp.obs_sq[:, 0], ri.residual_rms_nm, rp.residual_rms_nm, block))
+    return rows
+
+
+def _compare(seed, o_int, o_po, r_int, r_po, block) -> dict:
+    bi, bp = block_means(o_int, block), block_means(o_po, block)
+    out = {"seed": int(seed), "frames": int(o_int.shape[0]), "block": block,
+           "integrator_residual": float(o_int.double().mean()), "po4ao_residual": float(o_po.double().mean()),
+           "integrator_blocks": bi, "po4ao_blocks": bp,
+           "block_ratios": [a / b if b > 0 else float("inf") for a, b in zip(bi, bp)]}
+    out["ratio"] = out["integrator_residual"] / out["po4ao_residual"] if out["po4ao_residual"] > 0 else float("inf")
+    out["min_block_ratio"] = min(out["block_ratios"]) if out["block_ratios"] else None
+    if r_int is not None and r_po is not None:
+        ri = r_int.reshape(-1)[: o_int.shape[0]].double()
+        rp = r_po.reshape(-1)[: o_po.shape[0]].double()
+        out["integrator_residual_rms_nm"] = float(ri.pow(2).mean().sqrt())
+        out["po4ao_residual_rms_nm"] = float(rp.pow(2).mean().sqrt())
+        out["rms_ratio"] = (out["integrator_residual_rms_nm"] / out["po4ao_residual_rms_nm"]) ** 2
+    return out
+
+
+def summarise_seeds(rows: list[dict]) -> dict:
+    """Mean and spread (sample std) over seeds of the ratios."""
+    def stats(key):
+        v = [r[key] for r in rows if r.get(key) is not None and math.isfinite(r[key])]
+        if not v:
+            return None, None
+        m = sum(v) / len(v)
+        sd = math.sqrt(sum((x - m) ** 2 for x in v) / (len(v) - 1)) if len(v) > 1 else 0.0
+        return m, sd
+
+    out = {}
+    for key in ("ratio", "rms_ratio", "min_block_ratio"):
+        m, sd = stats(key)
+        out[f"{key}_mean"], out[f"{key}_std"] = m, sd
+    return out
+
+
+def evaluate(run_dir: str | Path, seeds, frames: int = 10000, block: int = 500, train: bool = False,
+             log=None) -> dict:
+    """Evaluate a run directory's final policy on ``seeds`` (see the module docstring)."""
+    from ..backends import make_plant
+    from ..config import load_toml
+    from ..runs import CheckpointError, RunDir, atomic_write_text
+    from .export import policy_from_run
+    from .main import RunConfig
+
+    log = log or (lambda m: None)
+    rd = RunDir(run_dir, create=False)
+    if not rd.config_path.exists():
+        raise CheckpointError(f"{rd.config_path}: no config.toml, {run_dir} is not a run directory")
+    cfg = load_toml(RunConfig, rd.config_path)
+    seeds = [int(s) for s in seeds]
+    if cfg.run.seed in seeds:
+        log(f"warning: seed {cfg.run.seed} is the training seed, not a held-out one")
+    gain = cfg.po4ao.integrator.gain
+    if gain <= 0:
+        raise CheckpointError(f"{rd.config_path}: no resolved integrator gain (the run stopped before its gain scan)")
+
+    def make():
+        return make_plant(cfg.scenario, cfg.run.backend, batch=1, device=cfg.po4ao.device.inference,
+                          bench=cfg.run.bench or None)
+
+    if train:
+        rows = []
+        for seed in seeds:
+            from ..control.integrator import IntegratorController
+            from ..loop import ControlLoop
+
+            loop = ControlLoop(make(), leak=cfg.po4ao.integrator.leak)
+            loop.reset(seed)
+            ri = loop.run(IntegratorController(gain), frames)
+            o, r = _run_training(cfg, make(), rd.checkpoint_path, cfg.scenario.control.n_modes, gain, seed, frames)
+            rows.append(_compare(seed, ri.obs_sq[:, 0], o, ri.residual_rms_nm, r, block))
+            log(f"seed {seed} (still learning): ratio {rows[-1]['ratio']:.3g}, min block {rows[-1]['min_block_ratio']:.3g}")
+    else:
+        policy, _ = policy_from_run(run_dir)
+        rows = []
+        for seed in seeds:
+            rows += evaluate_frozen_policy(cfg, policy, make, [seed], frames, block, gain)
+            log(f"seed {seed} (frozen): ratio {rows[-1]['ratio']:.3g}, min block {rows[-1]['min_block_ratio']:.3g}")
+    out = {"run_dir": str(rd.path), "mode": "train" if train else "frozen", "seeds": seeds, "frames": frames,
+           "block": block, "integrator_gain": gain, "training_seed": cfg.run.seed, "per_seed": rows,
+           **summarise_seeds(rows)}
+    import json
+
+    atomic_write_text(rd.path / f"evaluate-{out['mode']}.json", json.dumps(_clean(out), indent=1))
+    return out
+
+
+def _clean(v):
+    if isinstance(v, float) and not math.isfinite(v):
+        return None
+    if isinstance(v, dict):
+        return {k: _clean(x) for k, x in v.items()}
+    if isinstance(v, list):
+        return [_clean(x) for x in v]
+    return v

@@ -1,0 +1,48 @@
+"""Held-out evaluation: a trained policy frozen on turbulence it never saw (issue 9)."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+import torch
+
+from po4ao.jobs.evaluate import block_means, evaluate
+from po4ao.jobs.main import RunConfig, RunSpec, run_job
+from po4ao.learning.config import get_preset
+from po4ao.sim import get_scenario
+
+
+def test_block_means():
+    x = torch.arange(10.0)
+    assert block_means(x, 4) == [1.5, 5.5]  # the partial last block is dropped
+    assert block_means(x, 20) == []
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("heldout") / "run"
+    cfg = RunConfig(run=RunSpec(scenario="tiny", seed=3), po4ao=get_preset("quick", ["rl.episodes=10"]),
+                    scenario=get_scenario("tiny", ["loop.extra_delay_frames=1"]))
+    run_job(cfg, out, progress=False, log=lambda m: None)
+    return out
+
+
+def test_a_frozen_policy_holds_its_gain_on_unseen_seeds(tiny_run):
+    """On tiny (+1 frame) the frozen final policy stays >= 1.4x below the integrator in every
+    300-frame block of 3000 frames on two unseen seeds, on ||o||^2 and on the true residual."""
+    out = evaluate(tiny_run, seeds=[100, 101], frames=3000, block=300)
+    assert out["mode"] == "frozen" and out["training_seed"] == 3
+    for r in out["per_seed"]:
+        assert len(r["block_ratios"]) == 10
+        assert min(r["block_ratios"]) >= 1.4, r["block_ratios"]  # no decay back to the integrator
+        assert r["rms_ratio"] > 1.1, r  # the true residual improves too, not only what the WFS sees
+    saved = json.loads((tiny_run / "evaluate-frozen.json").read_text())
+    assert saved["seeds"] == [100, 101] and saved["ratio_mean"] == pytest.approx(out["ratio_mean"])
+
+
+def test_evaluation_while_still_learning(tiny_run):
+    out = evaluate(tiny_run, seeds=[100], frames=900, block=300, train=True)
+    r = out["per_seed"][0]
+    assert out["mode"] == "train" and r["frames"] == 900 and len(r["block_ratios"]) == 3
+    assert r["ratio"] > 1.2, r
