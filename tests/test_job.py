@@ -40,6 +40,8 @@ def test_po4ao_beats_best_gain_integrator_on_tiny(tmp_path):
     assert cfg.scenario.loop.total_delay == 2
     s = run_job(cfg, tmp_path / "run", progress=False, log=lambda m: None)
     assert s["ratio"] >= 1.5, s
+    # not only what the WFS sees: the true residual variance is lower too (measured 1.29)
+    assert (s["integrator_residual_rms_nm"] / s["po4ao_residual_rms_nm"]) ** 2 >= 1.15, s
     assert s["frames_to_beat_integrator"] is not None
     for f in ("config.toml", "metrics.jsonl", "checkpoint.pt", "learning_curve.png", "summary.json", "summary.md",
               "integrator.json"):

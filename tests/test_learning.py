@@ -189,10 +189,38 @@ def test_policy_step_updates_only_the_policy():
 
 @pytest.mark.parametrize("mode", ["mean", "member0", "members"])
 def test_rollout_modes_run(mode):
+    """Every rollout mode gives the same loss when the ensemble members are identical, and the
+    ensemble-aware modes differ from member 0 alone when they are not."""
     mask = _mask()
+    losses = {}
+    for m in ("mean", "member0", "members"):
+        cfg = _tiny_cfg(**{"nn.rollout": f'"{m}"'})
+        tr = Trainer(cfg, mask, _projector(mask), skip_gain=0.3, seed=0)
+        with torch.no_grad():  # make the policy act, and every member a copy of member 0
+            tr.policy.conv3.weight.normal_(0, 0.05, generator=torch.Generator().manual_seed(1))
+            dyn = tr.dynamics
+            for conv in (dyn.conv1, dyn.conv2, dyn.conv3):
+                per = conv.weight.shape[0] // dyn.members
+                for i in range(1, dyn.members):
+                    conv.weight[i * per:(i + 1) * per] = conv.weight[:per]
+                    conv.bias[i * per:(i + 1) * per] = conv.bias[:per]
+        states = torch.randn(4, 5, 8, 8, generator=torch.Generator().manual_seed(2)) * mask
+        losses[m] = float(tr.rollout_loss(states))
+    assert losses["mean"] > 0
+    assert losses[mode] == pytest.approx(losses["mean"], rel=1e-5)
     cfg = _tiny_cfg(**{"nn.rollout": f'"{mode}"'})
-    tr = Trainer(cfg, mask, _projector(mask), skip_gain=0.3, seed=0)
-    loss = tr.policy_step(torch.randn(4, 5, 8, 8) * mask)
+    tr = Trainer(cfg, mask, _projector(mask), skip_gain=0.3, seed=0)  # distinct members
+    with torch.no_grad():
+        tr.policy.conv3.weight.normal_(0, 0.05, generator=torch.Generator().manual_seed(1))
+    states = torch.randn(4, 5, 8, 8, generator=torch.Generator().manual_seed(2)) * mask
+    own = float(tr.rollout_loss(states))
+    tr.cfg.nn.rollout = "member0"
+    m0 = float(tr.rollout_loss(states))
+    if mode == "member0":
+        assert own == m0
+    else:
+        assert own != pytest.approx(m0, rel=1e-6)
+    loss = tr.policy_step(states)
     assert loss > 0 and loss == loss
 
 
