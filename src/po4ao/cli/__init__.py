@@ -26,6 +26,7 @@ COMMAND_MODULES = (
     "po4ao.cli.realtime",  # bench latency, export-onnx
     "po4ao.cli.rtc",  # bench-emulator, rtc selftest, rtc check
     "po4ao.cli.evaluate",  # evaluate
+    "po4ao.cli.linear",
 )
 
 

@@ -1,0 +1,65 @@
+"""``po4ao linear``: the linear predictive controller and the modal-gain integrator vs the best-gain integrator."""
+
+from __future__ import annotations
+
+import sys
+
+from . import add_scenario_args, emit_json, progress_bar, scenario_from_args
+
+__all__ = ["add_parser"]
+
+
+def cmd_linear(args) -> int:
+    from ..control.linear import DEFAULT_RIDGE
+    from ..jobs.linear import LinearSpec, run_linear
+
+    spec = LinearSpec(
+        scenario=scenario_from_args(args), backend=args.backend, history=args.history,
+        train_frames=args.train_frames, train_seeds=tuple(args.train_seeds), tune_seed=args.tune_seed,
+        eval_seed=args.seed if args.eval_seed is None else args.eval_seed, frames=args.frames,
+        scan_frames=args.scan_frames, leak=args.leak, noise_sigma=args.noise, delay=args.delay,
+        ridge=tuple(args.ridge) if args.ridge else DEFAULT_RIDGE, modal=not args.no_modal,
+        local_radius=args.local_radius, device=args.device,
+        bench=args.bench)
+    out = run_linear(spec, log=lambda s: print(s, file=sys.stderr),
+                     progress=lambda total, desc: progress_bar(total, desc))
+
+    def f(key, fmt):
+        return "n/a" if out.get(key) is None else format(out[key], fmt)
+
+    print(f"{out['scenario']}: delay {out['delay_frames']} frames, held-out seed {out['eval_seed']}: "
+          f"integrator (g {out['integrator_gain']:.2f}) / linear = {f('ratio', '.2f')} in <|o|^2>, "
+          f"{f('rms_ratio', '.2f')} in residual variance ({f('integrator_rms_nm', '.1f')} -> "
+          f"{f('linear_rms_nm', '.1f')} nm); modal integrator {f('modal_ratio', '.2f')}; fit {out['fit_s']:.1f} s"
+          + (f"; local {f('local_ratio', '.2f')}" if "local_ratio" in out else ""),
+          file=sys.stderr)
+    if args.json:
+        emit_json(out)
+    return 0
+
+
+def add_parser(sub, bench) -> None:
+    """Register ``linear`` on ``sub``."""
+    p = sub.add_parser("linear", help="data-driven linear predictive control and the modal-gain integrator "
+                                      "vs the best-gain integrator, on a held-out seed")
+    add_scenario_args(p)
+    p.add_argument("--history", type=int, default=24, help="past POL frames per prediction (default 24)")
+    p.add_argument("--train-frames", type=int, default=25000,
+                   help="telemetry frames in all, split over the training seeds (default 25000)")
+    p.add_argument("--train-seeds", type=int, nargs="+", default=[1, 2, 3, 4], metavar="SEED",
+                   help="turbulence seeds of the telemetry; the last one holds out the ridge choice (default 1 2 3 4)")
+    p.add_argument("--tune-seed", type=int, default=5, help="seed of the integrator gain scan (default 5)")
+    p.add_argument("--eval-seed", type=int, default=None, help="held-out seed of the comparison (default: --seed)")
+    p.add_argument("--frames", type=int, default=5000, help="frames per controller on the eval seed (default 5000)")
+    p.add_argument("--scan-frames", type=int, default=1000, help="frames per gain in the scan (default 1000)")
+    p.add_argument("--leak", type=float, default=0.99, help="loop leak l in v_t = l v_(t-1) + a_t (default 0.99)")
+    p.add_argument("--noise", type=float, default=0.005,
+                   help="modal noise of the telemetry integrator, RMS per actuator (default 0.005)")
+    p.add_argument("--delay", type=int, default=None, help="total delay in frames (default: measured by a poke)")
+    p.add_argument("--ridge", type=float, nargs="+", default=None, metavar="LAMBDA",
+                   help="relative ridge grid, chosen per mode on held-out frames (default 1e-5 1e-4 1e-3 1e-2 1e-1)")
+    p.add_argument("--no-modal", action="store_true", help="skip the modal-gain integrator")
+    p.add_argument("--local-radius", type=int, default=None, metavar="R",
+                   help="also fit and run the spatially-local predictor (one shared filter over a (2R+1)^2 "
+                        "neighbourhood of actuators)")
+    p.set_defaults(func=cmd_linear)

@@ -1,0 +1,275 @@
+"""``po4ao linear``: the linear predictor and the modal-gain integrator against the best-gain integrator.
+
+One comparison on held-out turbulence (issue 11):
+
+1. the plant's delay, from a poke (:func:`po4ao.control.linear.identify_delay`) unless given;
+2. the single-gain integrator's best gain, from a gain scan on the *tuning* seed;
+3. POL telemetry on the *training* seeds: that integrator plus a little modal noise,
+   ``train_frames / len(train_seeds)`` frames per seed;
+4. the ridge MIMO predictor (ridge chosen per mode on the last training seed, held out),
+   optionally its spatially-local variant, and the per-mode integrator gains, all from
+   that telemetry;
+5. the three controllers on the *evaluation* seed, the same frames for each (same
+   turbulence and noise), scored after :func:`po4ao.loop.settle_frames`.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import torch
+
+from ..config import ConfigError
+from ..control.integrator import IntegratorController, ModalNoise
+from ..control.linear import (DEFAULT_RIDGE, LinearPredictiveController, ModalIntegratorController, PolRecorder,
+                              PseudoOpenLoop, fit_local_predictor, fit_predictor, identify_delay,
+                              optimise_modal_gains)
+from ..loop import ControlLoop, LoopResult, settle_frames
+from .gain_scan import gain_scan
+
+__all__ = ["LinearSpec", "run_linear", "collect_pol", "evaluate"]
+
+
+@dataclass
+class LinearSpec:
+    """What :func:`run_linear` compares.
+
+    Attributes
+    ----------
+    scenario : po4ao.sim.scenarios.Scenario
+        The plant's scenario.
+    backend : str
+        ``make_plant`` backend.
+    history : int
+        POL frames per prediction ``n``.
+    train_frames : int
+        Telemetry frames in all, split evenly over ``train_seeds``.
+    train_seeds : tuple of int
+        Turbulence seeds of the telemetry (the last one holds out the ridge choice).
+    tune_seed : int
+        Seed of the integrator gain scan.
+    eval_seed : int
+        Held-out seed of the comparison (not a training or tuning seed).
+    frames : int
+        Frames of each controller on the evaluation seed.
+    scan_frames : int
+        Frames per gain in the scan.
+    leak : float
+        Loop leak ``l`` (every controller).
+    noise_sigma : float
+        Modal exploration noise of the telemetry integrator (RMS per actuator, normalised units).
+    delay : int or None
+        The plant's total delay; None: measured by a poke.
+    ridge : tuple of float
+        Relative ridge grid.
+    modal : bool
+        Also optimise and evaluate the modal-gain integrator.
+    local_radius : int or None
+        Also fit and evaluate the spatially-local predictor
+        (:func:`~po4ao.control.linear.fit_local_predictor`) with this neighbourhood radius.
+    """
+
+    scenario: object
+    backend: str = "embedded"
+    history: int = 24
+    train_frames: int = 25000
+    train_seeds: tuple = (1, 2, 3, 4)
+    tune_seed: int = 5
+    eval_seed: int = 0
+    frames: int = 5000
+    scan_frames: int = 1000
+    leak: float = 0.99
+    noise_sigma: float = 0.005
+    delay: int | None = None
+    ridge: tuple = DEFAULT_RIDGE
+    modal: bool = True
+    local_radius: int | None = None
+    device: str = "cpu"
+    bench: str | None = None
+
+    def validate(self) -> None:
+        """Raise :class:`ConfigError` naming the field of an inconsistent spec."""
+        seeds = tuple(int(s) for s in self.train_seeds)
+        if not seeds or len(set(seeds)) != len(seeds):
+            raise ConfigError("train_seeds", f"must be distinct seeds, at least one, got {self.train_seeds}")
+        if self.eval_seed in seeds:
+            raise ConfigError("eval_seed", f"{self.eval_seed} is a training seed ({seeds}): the comparison must be "
+                                           "on held-out turbulence")
+        if self.tune_seed == self.eval_seed:
+            raise ConfigError("tune_seed", f"must differ from eval_seed ({self.eval_seed})")
+        for key in ("history", "train_frames", "frames", "scan_frames"):
+            v = getattr(self, key)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise ConfigError(key, f"must be an int >= 1, got {v!r}")
+        if self.train_frames // len(seeds) < 2:
+            raise ConfigError("train_frames", f"{self.train_frames} frames over {len(seeds)} seeds is too few")
+        if self.delay is not None and (not isinstance(self.delay, int) or self.delay < 1):
+            raise ConfigError("delay", f"must be None (measured) or an int >= 1, got {self.delay!r}")
+        if not 0 < self.leak <= 1:
+            raise ConfigError("leak", f"must be in (0, 1], got {self.leak}")
+        if self.local_radius is not None and (not isinstance(self.local_radius, int) or self.local_radius < 0):
+            raise ConfigError("local_radius", f"must be None or an int >= 0, got {self.local_radius!r}")
+        if self.noise_sigma < 0:
+            raise ConfigError("noise_sigma", f"must be >= 0, got {self.noise_sigma}")
+
+
+def collect_pol(plant, controller, frames: int, seed: int, n_modes: int, delay: int, leak: float = 0.99,
+                progress=None) -> torch.Tensor:
+    """POL telemetry of ``controller`` on ``plant``: ``(batch, frames, m)`` coefficients (nm).
+
+    The loop is reset with ``seed``; :class:`~po4ao.control.linear.PolRecorder` wraps the controller.
+    """
+    loop = ControlLoop(plant, leak=leak)
+    pol = PseudoOpenLoop(plant.grid, n_modes, delay, plant.batch, leak, device=loop.device)
+    rec = PolRecorder(controller, pol, frames)
+    loop.reset(seed)
+    rec.reset()
+    loop.run(rec, frames, progress=progress, metrics=False)
+    return rec.pol_runs().cpu()
+
+
+def evaluate(plant, controller, frames: int, seed: int, leak: float = 0.99, progress=None) -> tuple[dict, LoopResult]:
+    """Run ``controller`` from a reset with ``seed``; mean ‖o‖² and true residual after settling."""
+    loop = ControlLoop(plant, leak=leak)
+    loop.reset(seed)
+    if callable(getattr(controller, "reset", None)):
+        controller.reset()
+    res = loop.run(controller, frames, progress=progress)
+    s = settle_frames(frames)
+    out = {"residual": float(res.residual_var_per_system(s)[0])}
+    if res.residual_rms_nm is not None:
+        out["residual_var_nm2"] = float(res.residual_rms_nm[s:, 0].double().pow(2).mean())
+        out["residual_rms_nm"] = out["residual_var_nm2"] ** 0.5
+    if res.open_loop_rms_nm is not None:
+        out["open_loop_rms_nm"] = float(res.open_loop_rms_nm[s:, 0].double().pow(2).mean().sqrt())
+    if res.strehl is not None:
+        out["strehl"] = float(res.strehl[s:, 0].double().mean())
+    out["frames_per_s"] = frames / res.wall_s
+    return out, res
+
+
+def _ratio(a, b):
+    return a / b if a is not None and b else None
+
+
+def run_linear(spec: LinearSpec, log=None, progress=None) -> dict:
+    """The comparison of the module docstring; returns the JSON summary (see ``po4ao linear``).
+
+    Parameters
+    ----------
+    spec : LinearSpec
+    log : callable, optional
+        ``log(str)`` for progress lines.
+    progress : callable, optional
+        ``progress(total, desc)`` returning a bar with ``update(n)``/``close()``, or None.
+    """
+    from ..backends import make_plant
+
+    spec.validate()
+    say = log or (lambda s: None)
+    bar = progress or (lambda total, desc: None)
+    sc, t_all = spec.scenario, time.perf_counter()
+    plant = make_plant(sc, spec.backend, batch=1, device=spec.device, bench=spec.bench)
+    n_modes = int(getattr(plant, "n_modes", None) or plant.grid.n_modes_available)
+
+    t0 = time.perf_counter()
+    delay = spec.delay if spec.delay is not None else identify_delay(plant)
+    delay_s = time.perf_counter() - t0
+    say(f"delay: {delay} frame(s){' (given)' if spec.delay is not None else f' (poke, {delay_s:.1f} s)'}")
+
+    t0 = time.perf_counter()
+    embedded = spec.backend == "embedded"
+    scan = gain_scan(lambda b: make_plant(sc, spec.backend, batch=b if embedded else 1, device=spec.device,
+                                          identical_batch=True, bench=spec.bench),
+                     frames=spec.scan_frames, seed=spec.tune_seed, leak=spec.leak)
+    gain, scan_s = scan.best_gain, time.perf_counter() - t0
+    say(f"gain scan on seed {spec.tune_seed}: best gain {gain:.2f} ({scan_s:.0f} s)")
+
+    t0 = time.perf_counter()
+    per_seed = spec.train_frames // len(spec.train_seeds)
+    runs = []
+    for i, seed in enumerate(spec.train_seeds):
+        noise = None
+        if spec.noise_sigma > 0:
+            noise = ModalNoise(plant.grid, n_modes, plant.batch, seed=seed, device=getattr(plant, "device", "cpu"))
+            noise.sigma = spec.noise_sigma
+        b = bar(per_seed, f"telemetry {i + 1}/{len(spec.train_seeds)}")
+        runs.append(collect_pol(plant, IntegratorController(gain, noise), per_seed, seed, n_modes, delay,
+                                spec.leak, b)[0])
+        if b is not None:
+            b.close()
+    telemetry_s = time.perf_counter() - t0
+    say(f"telemetry: {per_seed} frames x {len(runs)} seeds ({telemetry_s:.0f} s)")
+
+    pred = fit_predictor(runs, spec.history, delay, spec.ridge)
+    say(f"fit: {spec.history} frames x {n_modes} modes in {pred.fit_s:.1f} s; held-out prediction error "
+        f"{float(pred.val_error.sum()):.4g} nm² vs {float(pred.persistence_error.sum()):.4g} nm² for c_t")
+    local = None
+    if spec.local_radius is not None:
+        local = fit_local_predictor(runs, plant.grid, spec.history, delay, spec.local_radius, spec.ridge)
+        say(f"local fit (radius {spec.local_radius}, {local.info['kernel'].numel()} weights) in {local.fit_s:.1f} s")
+    modal = optimise_modal_gains(runs, delay, spec.leak) if spec.modal else None
+    if modal is not None:
+        say(f"modal gains in {modal.fit_s:.1f} s: {float(modal.gains.min()):.2f}..{float(modal.gains.max()):.2f} "
+            f"(replayed single gain {modal.single_gain:.2f})")
+    del runs
+
+    dev = getattr(plant, "device", "cpu")
+    controllers = {"integrator": IntegratorController(gain)}
+    if modal is not None:
+        controllers["modal_integrator"] = ModalIntegratorController(plant.grid, modal.gains, plant.batch, device=dev)
+    controllers["linear"] = LinearPredictiveController(
+        pred, PseudoOpenLoop(plant.grid, n_modes, delay, plant.batch, spec.leak, device=dev))
+    if local is not None:
+        controllers["local"] = LinearPredictiveController(
+            local, PseudoOpenLoop(plant.grid, n_modes, delay, plant.batch, spec.leak, device=dev))
+    scores = {}
+    for name, ctrl in controllers.items():
+        b = bar(spec.frames, name)
+        scores[name], _ = evaluate(plant, ctrl, spec.frames, spec.eval_seed, spec.leak, b)
+        if b is not None:
+            b.close()
+        say(f"{name}: <|o|^2> {scores[name]['residual']:.4g}"
+            + (f", {scores[name]['residual_rms_nm']:.1f} nm RMS" if "residual_rms_nm" in scores[name] else ""))
+
+    integ, lin = scores["integrator"], scores["linear"]
+    out = {
+        "scenario": sc.name, "backend": spec.backend, "history": spec.history, "n_modes": n_modes,
+        "delay_frames": delay, "delay_measured": spec.delay is None,
+        "train_frames": per_seed * len(spec.train_seeds), "train_seeds": list(spec.train_seeds),
+        "tune_seed": spec.tune_seed, "eval_seed": spec.eval_seed, "frames": spec.frames,
+        "settle_frames": settle_frames(spec.frames), "leak": spec.leak, "noise_sigma": spec.noise_sigma,
+        "fit_s": pred.fit_s, "telemetry_s": telemetry_s, "gain_scan_s": scan_s,
+        "ridge_grid": pred.info["ridge_grid"], "ridge_counts": pred.info["ridge_counts"],
+        "held_out_prediction_error_nm2": float(pred.val_error.sum()),
+        "held_out_persistence_error_nm2": float(pred.persistence_error.sum()),
+        "integrator_gain": gain,
+        "integrator_residual": integ["residual"], "linear_residual": lin["residual"],
+        "ratio": _ratio(integ["residual"], lin["residual"]),
+        "rms_ratio": _ratio(integ.get("residual_var_nm2"), lin.get("residual_var_nm2")),
+        "integrator_rms_nm": integ.get("residual_rms_nm"), "linear_rms_nm": lin.get("residual_rms_nm"),
+        "open_loop_rms_nm": integ.get("open_loop_rms_nm"),
+        "integrator_strehl": integ.get("strehl"), "linear_strehl": lin.get("strehl"),
+        "linear_frames_per_s": lin["frames_per_s"], "integrator_frames_per_s": integ["frames_per_s"],
+    }
+    if modal is not None:
+        mi = scores["modal_integrator"]
+        out.update({
+            "modal_integrator_residual": mi["residual"], "modal_ratio": _ratio(integ["residual"], mi["residual"]),
+            "modal_rms_ratio": _ratio(integ.get("residual_var_nm2"), mi.get("residual_var_nm2")),
+            "modal_integrator_rms_nm": mi.get("residual_rms_nm"), "modal_fit_s": modal.fit_s,
+            "modal_gain_min": float(modal.gains.min()), "modal_gain_max": float(modal.gains.max()),
+            "modal_gain_median": float(modal.gains.median()),
+            "linear_vs_modal_ratio": _ratio(mi["residual"], lin["residual"]),
+        })
+    if local is not None:
+        lo = scores["local"]
+        out.update({
+            "local_radius": spec.local_radius, "local_ridge": local.info["ridge"], "local_fit_s": local.fit_s,
+            "local_residual": lo["residual"], "local_ratio": _ratio(integ["residual"], lo["residual"]),
+            "local_rms_ratio": _ratio(integ.get("residual_var_nm2"), lo.get("residual_var_nm2")),
+            "local_rms_nm": lo.get("residual_rms_nm"),
+        })
+    out["wall_s"] = time.perf_counter() - t_all
+    return out
