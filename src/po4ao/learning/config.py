@@ -167,8 +167,13 @@ class NNConfig:
     ensemble mean; ``member0`` propagates the mean but scores member 0 (the reference
     implementation); ``members`` rolls every member out on its own and averages the
     rewards (M x the cost)."""
-    predict_delta: bool = True
-    """The dynamics network predicts o_{t+1} - o_t (then adds o_t back)."""
+    predict_delta: bool = False
+    """The dynamics network predicts o_{t+1} - o_t (then adds o_t back) instead of o_{t+1}.
+    Off by default, as in the paper: on ghost-like (+1 frame, cpu preset, tuning seed 0) the
+    Δo model gave a policy that only held its gain while being retrained every episode —
+    frozen, it decayed to the integrator's ‖o‖² within ~1 000 frames on unseen seeds —
+    while the direct model's frozen policy holds 3.2x flat over 5 000 frames
+    (benchmarks/RESULTS.md, "Frozen policy on held-out seeds")."""
 
     def validate(self, key: str) -> None:
         check(self.filters >= 1, f"{key}.filters", f"must be >= 1, got {self.filters}")
