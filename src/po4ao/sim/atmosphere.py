@@ -112,9 +112,10 @@ class FrozenFlowAtmosphere:
 
     def reset(self, generator: torch.Generator) -> None:
         """Draw new screens for every system and layer from ``generator``."""
+        # identical systems share one set of screens: memory does not grow with the batch
         nb = 1 if self.identical_batch else self.batch
         scr = fft_phase_screens(nb * self.n_layers, self.size, self.dx, self.r0, self.L0, generator)
-        scr = scr.view(nb, self.n_layers, self.size, self.size).expand(self.batch, -1, -1, -1)
+        scr = scr.view(nb, self.n_layers, self.size, self.size)
         scr = scr * torch.from_numpy(np.sqrt(self.fractions)).view(1, -1, 1, 1)  # r0_l = r0 f_l^{-3/5}
         # pad by wrapping so that any window of n_px+1 pixels starting inside [0, size) is contiguous
         idx = torch.arange(self.pad) % self.size
@@ -122,7 +123,7 @@ class FrozenFlowAtmosphere:
         self.screens = scr.to(self.dtype).to(self.device).contiguous()  # (B, L, pad, pad)
         if self.device.type == "cpu":
             self._np_screens = self.screens.numpy()
-            self._win = torch.empty((self.batch, self.n_layers, self.n_px + 1, self.n_px + 1), dtype=self.dtype)
+            self._win = torch.empty((nb, self.n_layers, self.n_px + 1, self.n_px + 1), dtype=self.dtype)
             self._np_win = self._win.numpy()
 
     def phase(self, t: float, wind_scale: float = 1.0) -> torch.Tensor:
@@ -144,9 +145,11 @@ class FrozenFlowAtmosphere:
             win = self._win
         else:
             win = torch.stack([self.screens[:, l, y : y + n1, x : x + n1] for l, (x, y) in enumerate(i0)], dim=1)
-        r = torch.matmul(torch.from_numpy(w).to(self.device, self.dtype), win.view(self.batch, self.n_layers, n1 * n1))
+        nb = win.shape[0]  # 1 when the systems share their screens
+        r = torch.matmul(torch.from_numpy(w).to(self.device, self.dtype), win.view(nb, self.n_layers, n1 * n1))
         span = n1 * (n - 1) + n
         out = r[:, 0, :span] + r[:, 1, 1 : 1 + span]
         out += r[:, 2, n1 : n1 + span]
         out += r[:, 3, n1 + 1 : n1 + 1 + span]
-        return torch.as_strided(out, (self.batch, n, n), (span, n1, 1))
+        out = torch.as_strided(out, (nb, n, n), (span, n1, 1))
+        return out.expand(self.batch, n, n) if nb != self.batch else out
