@@ -15,7 +15,10 @@ Presets (:data:`PRESETS`):
     k = 16 beat k = 8); an ensemble of 3 instead of 5 and minibatches of 16 instead of
     32 (half the cost per step, more steps per second of wall time); 10 warm-up
     episodes instead of 20 (the noisy-integrator regime is still covered); 50
-    episodes of 500 frames after the warm-up.  Every other Table 1 value is kept.
+    episodes of 500 frames after the warm-up, all kept in the replay buffer (50 episodes
+    instead of 20: with the last 20 only, the final policy of training seed 2 lost half
+    its gain once frozen on held-out seeds, 1.84x against 3.16x with all of them; the
+    reference implementation keeps 160).  Every other Table 1 value is kept.
 ``quick``
     The ``cpu`` preset with a smaller budget (``--quick``): 4 warm-up and 12 PO4AO
     episodes of 300 frames, fewer gradient steps; a smoke-level run in a few minutes.
@@ -279,6 +282,7 @@ def _cpu() -> PO4AOConfig:
     c.rl.warmup_episodes = 10
     c.replay.warmup_buffer_episodes = 10
     c.rl.episodes = 50
+    c.replay.replay_episodes = 50  # the whole run: a frozen policy then holds its gain (see the docstring)
     return c
 
 
