@@ -15,7 +15,7 @@ LAYERS = {
     "control": 2, "loop": 2,  # controllers, history, the frame loop
     "learning": 3,  # models, replay, trainer
     "agent": 4,  # Algorithm 1, training workers, weight slot, hooks
-    "jobs": 5, "plots": 5,  # orchestration
+    "jobs": 5, "plots": 5, "gym": 5,  # orchestration; Gymnasium environments over the plants
     "cli": 6,
     "__init__": 7,  # po4ao's lazy top-level exports
 }
