@@ -397,3 +397,239 @@ def test_check_pipeline_wraps_plant_exceptions_and_warns_on_an_ignored_seed():
 
     with pytest.warns(UserWarning, match="ignores its seed"):
         check_pipeline(IgnoresSeed(10**9))
+
+
+# ------------------------------------------------------------- the battery's findings (benchmarks/bad_input_battery.py)
+def _main(argv, capsys) -> tuple[int, str]:
+    """``po4ao ARGV`` in this process: (exit status, stderr); argparse errors are SystemExit(2)."""
+    from po4ao.cli import main
+
+    capsys.readouterr()
+    try:
+        code = main([str(a) for a in argv])
+    except SystemExit as e:
+        code = e.code
+    return code, capsys.readouterr().err
+
+
+def _one_line(code, err, want, *needles):
+    assert code == want, (code, err[-1500:])
+    assert "Traceback" not in err
+    lines = [ln for ln in err.splitlines() if ln.startswith("po4ao") and "error:" in ln]
+    assert len(lines) == 1, err[-1500:]
+    for n in needles:
+        assert n in lines[0], (n, lines[0])
+
+
+@pytest.mark.parametrize("argv,needles", [
+    (["integrator", "--device", "cuda"], ["--device", "CUDA"]),
+    (["integrator", "--device", "tpu"], ["--device", "'tpu' is not a device"]),
+    (["integrator", "--backend", "no_such_module:Plant"], ["--backend", "no_such_module"]),
+    (["integrator", "--set", 'wfs.kind="pyramid"'], ["wfs.kind", "Shack-Hartmann"]),
+    (["integrator", "--set", "loop.extra_delay_frames=1000000000"], ["loop.extra_delay_frames", "0..10000"]),
+    (["bench", "sim", "--device", "cuda"], ["--device", "CUDA"]),
+    (["bench", "train", "--device", "cuda"], ["--device", "CUDA"]),
+    (["bench", "latency", "--frames", "0"], ["--frames"]),
+    (["bench", "latency", "--history", "0"], ["--history"]),
+    (["bench", "latency", "--filters", "0"], ["--filters"]),
+    (["bench", "latency", "--train-steps", "-1"], ["--train-steps"]),
+    (["bench", "latency", "--threads", "-1"], ["--threads"]),
+    (["bench", "latency", "--device", "cuda"], ["--device", "CUDA"]),
+    (["validate-sim", "--reduced", "--frames", "0"], ["--frames"]),
+    (["validate-sim", "--reduced", "--seed", "-1"], ["--seed"]),
+    (["rtc", "check", "--bench", "b.toml", "--poke", "nan"], ["--poke"]),
+    (["rtc", "check", "--bench", "b.toml", "--cycles", "0"], ["--cycles"]),
+    (["rtc", "check", "--bench", "b.toml", "--max-delay", "-1"], ["--max-delay"]),
+    (["rtc", "selftest", "--frames", "-5"], ["--frames"]),
+    (["rtc", "selftest", "--gain", "nan"], ["--gain"]),
+    (["rtc", "selftest", "--seed", "-1"], ["--seed"]),
+    (["rtc", "selftest", "--spin-us", "-1"], ["--spin-us"]),
+    (["bench-emulator", "--frames", "-1"], ["--frames"]),
+    (["bench-emulator", "--hz", "-1"], ["--hz"]),
+    (["bench-emulator", "--idle-timeout", "nan"], ["--idle-timeout"]),
+    (["bench-emulator", "--prefix", "a/b"], ["--prefix"]),
+    (["bench-emulator", "--spin-us", "-1"], ["--spin-us"]),
+])
+def test_every_command_checks_its_arguments(capsys, argv, needles):
+    """Before the battery: tracebacks (CUDA assertion, zero-size tensors), allocation failures, runs accepting
+    negative frame counts or clocks, exit 1 for bad input."""
+    if argv[0] in ("integrator", "bench") and argv[1] != "latency":
+        argv = argv[:2] + ["--scenario", "tiny", "--frames", "50"] + argv[2:] if argv[0] == "bench" else \
+            argv[:1] + ["--scenario", "tiny", "--frames", "50"] + argv[1:]
+    if argv[:2] == ["bench", "train"]:
+        argv = [a for a in argv if a != "--frames" and a != "50"]
+    code, err = _main(argv, capsys)
+    _one_line(code, err, 2, *needles)
+
+
+def test_a_bench_file_that_is_not_text_is_named(tmp_path, capsys):
+    (tmp_path / "b.toml").write_bytes(b"\xff\xfe")
+    code, err = _main(["rtc", "check", "--bench", tmp_path / "b.toml"], capsys)
+    _one_line(code, err, 2, "--bench", "b.toml", "UTF-8")
+    code, err = _main(["rtc", "check", "--bench", tmp_path], capsys)
+    _one_line(code, err, 2, "--bench", "directory")
+
+
+@pytest.mark.parametrize("args,needles", [
+    (["--train-device", "cuda"], ["device.training", "CUDA"]),  # was accepted: only --device set the training device
+    (["--set", "rl.episode_length=1000000000"], ["does not fit", "rl.episode_length"]),  # was an allocator error, exit 1
+    (["--set", "replay.replay_episodes=100000000"], ["does not fit", "replay.replay_episodes"]),
+])
+def test_a_run_that_cannot_work_is_refused_up_front(tmp_path, capsys, args, needles):
+    code, err = _main(["run", "--scenario", "tiny", "--out", tmp_path / "r", *CLI_SMALL, *args], capsys)
+    _one_line(code, err, 2, *needles)
+    assert not (tmp_path / "r" / "config.toml").exists()
+
+
+def test_a_config_file_seed_out_of_range_is_named(tmp_path, capsys):
+    run_job(_cfg(episodes=1), tmp_path / "a", **QUIET)
+    for seed in ("-1", "9223372036854775807"):
+        (tmp_path / "c.toml").write_text((tmp_path / "a" / "config.toml").read_text().replace("seed = 0", f"seed = {seed}"))
+        code, err = _main(["run", "--config", tmp_path / "c.toml", "--out", tmp_path / "b"], capsys)
+        _one_line(code, err, 2, "run.seed", "c.toml")
+
+
+@pytest.fixture(scope="module")
+def base_run(tmp_path_factory):
+    """One finished tiny run (2 warm-up + 1 PO4AO episodes, a checkpoint every episode) for the cases to copy."""
+    d = tmp_path_factory.mktemp("base") / "r"
+    run_job(_cfg(episodes=1), d, **QUIET)
+    return d
+
+
+def _copy(base: Path, to: Path) -> Path:
+    import shutil
+
+    shutil.copytree(base, to, ignore=shutil.ignore_patterns(".lock"))
+    return to
+
+
+def _set_episode(v):
+    def f(d: Path):
+        ck = torch.load(d / "checkpoint.pt", weights_only=True)
+        ck["episode"] = v
+        torch.save(ck, d / "checkpoint.pt")
+    return f
+
+
+def _metrics(edit):
+    def f(d: Path):
+        p = d / "metrics.jsonl"
+        if edit is None:
+            p.unlink()
+        else:
+            p.write_bytes(edit(p.read_bytes()))
+    return f
+
+
+@pytest.mark.parametrize("damage,error,match", [
+    (_set_episode("three"), CheckpointError, "'episode' is 'three'.*nothing was changed"),
+    (_set_episode(-4), CheckpointError, "'episode' is -4"),  # was resumed, rewriting the whole directory
+    (_metrics(None), CheckpointError, "metrics.jsonl: the checkpoint is at episode 3 but the file holds 0 of its 3"),
+    (_metrics(lambda b: b.split(b"\n", 1)[0] + b"\n"), CheckpointError, "holds 1 of its 3 rows"),
+    (_metrics(lambda b: b.replace(b"\n", b"\nnot json\n", 1)), CheckpointError, "metrics.jsonl: line 2 is not JSON"),
+    (_metrics(lambda b: b"\xff\xfe\n" + b), CheckpointError, "metrics.jsonl: line 1 is not UTF-8"),
+])
+def test_a_damaged_run_directory_is_named_and_left_as_it_was(base_run, tmp_path, damage, error, match):
+    """The metrics used to be read after config.toml was rewritten; a missing or short file was resumed into a
+    summary over the wrong episodes."""
+    d = _copy(base_run, tmp_path / "r")
+    damage(d)
+    before = _snapshot(d)
+    with pytest.raises(error, match=match):
+        run_job(_cfg(episodes=2), d, resume=True, **QUIET)
+    assert _snapshot(d) == before
+
+
+@pytest.mark.parametrize("content", [b"{not json", b"[]", b"\xff\xfe", "short"])
+def test_a_damaged_integrator_cache_is_recomputed(base_run, tmp_path, content):
+    """integrator.json is a cache: unreadable (was an error), not an object (was a raw AttributeError) or with the
+    right key but too few episodes (was an IndexError) -> recomputed."""
+    d = _copy(base_run, tmp_path / "r")
+    good = json.loads((d / "integrator.json").read_text())
+    if content == "short":
+        content = json.dumps({**good, "mean_obs_sq": good["mean_obs_sq"][:1]}).encode()
+    (d / "integrator.json").write_bytes(content)
+    seen = []
+    s = run_job(_cfg(episodes=1), d, resume=True, progress=False, log=seen.append)
+    assert any("recomputing the integrator reference" in m for m in seen), seen
+    new = json.loads((d / "integrator.json").read_text())
+    assert {k: v for k, v in new.items() if k != "fps"} == {k: v for k, v in good.items() if k != "fps"}
+    assert s["episodes"] == 3 and s["ratio"] > 0
+
+
+def test_random_bytes_are_a_corrupt_checkpoint_not_an_unsafe_one(tmp_path):
+    import random
+
+    (tmp_path / "checkpoint.pt").write_bytes(random.Random(0).randbytes(4096))
+    with pytest.raises(CheckpointError, match="corrupt or unreadable") as e:
+        load_checkpoint_file(tmp_path / "checkpoint.pt")
+    assert "unsafe" not in str(e.value) and "Please file an issue" not in str(e.value)
+    (tmp_path / "d.pt").mkdir()
+    with pytest.raises(CheckpointError, match="is a directory"):
+        load_checkpoint_file(tmp_path / "d.pt")
+
+
+def test_a_pretrained_run_resumes_comparing_the_same_episodes(base_run, tmp_path):
+    """A --pretrained run resumed used to compare its episodes with the integrator's episodes W.. from a warm
+    start (first-episode ratio 4.93 became 0.76), and reported a warm-up it never ran."""
+    s1 = run_job(_cfg(episodes=1), tmp_path / "p", pretrained=base_run, **QUIET)
+    saved = (tmp_path / "p" / "config.toml").read_text()
+    assert f'pretrained = "{base_run.resolve()}"' in saved
+    s2 = run_job(_cfg(episodes=2), tmp_path / "p", resume=True, **QUIET)
+    rows = [json.loads(x) for x in (tmp_path / "p" / "metrics.jsonl").read_text().splitlines()]
+    assert [r["episode"] for r in rows] == [2, 3]
+    assert s2["warmup_episodes"] == 0 and s2["first_episode_ratio"] == s1["first_episode_ratio"]
+
+
+def test_overwrite_loses_nothing_to_bad_input(base_run, tmp_path):
+    d = _copy(base_run, tmp_path / "r")
+    before = _snapshot(d)
+    with pytest.raises(ConfigError, match="device.inference"):
+        run_job(_cfg(episodes=1, **{"device.inference": '"tpu"'}), d, overwrite=True, **QUIET)
+    with pytest.raises(ConfigError, match="the run directory itself"):
+        run_job(_cfg(episodes=1), d, overwrite=True, pretrained=d, **QUIET)
+    assert _snapshot(d) == before
+
+
+def test_export_names_a_policy_without_its_mask(base_run, tmp_path):
+    from po4ao.jobs.export import export_onnx
+
+    d = _copy(base_run, tmp_path / "r")
+    ck = torch.load(d / "checkpoint.pt", weights_only=True)
+    del ck["trainer"]["policy"]["mask"]
+    torch.save(ck, d / "checkpoint.pt")
+    with pytest.raises(CheckpointError, match="checkpoint.pt: the trainer policy has no valid 'mask'"):
+        export_onnx(d)
+
+
+@pytest.mark.parametrize("kw,match", [
+    (dict(n_modes=0), "control.n_modes: must be between 1 and"),  # 0 meant "all modes" silently
+    (dict(seed=-1), "seed: must be in 0..2"),  # was accepted
+    (dict(seed="abc"), "seed: must be an integer"),  # was int()'s bare ValueError
+])
+def test_po4ao_run_names_bad_arguments(tmp_path, kw, match):
+    import po4ao
+
+    with pytest.raises(ConfigError, match=match):
+        po4ao.run(_NaNAfter(10**9), out=tmp_path / "r", validate=False, progress=False, log=lambda m: None,
+                  **{k: json.loads(v) for k, v in [kv.split("=") for kv in SMALL]}, **kw)
+    assert not (tmp_path / "r" / "config.toml").exists()
+
+
+def test_messages_say_what_is_expected(base_run, tmp_path, capsys):
+    """An unknown section lists the valid ones (an absent optional one says so); an OSError names the file without
+    "[Errno N]"; a file in the way of --write-bench or --resume is named as a file."""
+    from po4ao.sim import get_scenario
+
+    with pytest.raises(ConfigError, match=r"nosuch: unknown section \(valid sections: atmosphere, cascade, control"):
+        get_scenario("tiny", ["nosuch.x=1"])
+    with pytest.raises(ConfigError, match="no 'cascade' section \\(it is not set\\)"):
+        get_scenario("tiny", ["cascade.n_act=5"])
+    code, err = _main(["export-onnx", base_run, "--out", tmp_path / "nodir" / "p.onnx"], capsys)
+    _one_line(code, err, 2, "nodir/p.onnx: No such file or directory")
+    (tmp_path / "afile").write_text("x")
+    code, err = _main(["bench-emulator", "--scenario", "tiny", "--write-bench", tmp_path / "afile" / "b.toml"], capsys)
+    _one_line(code, err, 2, "--write-bench", "afile is a file")
+    code, err = _main(["run", "--resume", tmp_path / "afile"], capsys)
+    _one_line(code, err, 2, "afile: is not a directory")

@@ -30,6 +30,7 @@ __all__ = [
     "load_toml",
     "validate",
     "check",
+    "device_problem",
 ]
 
 
@@ -170,8 +171,15 @@ def apply_overrides(cfg, overrides: list[str] | None):
         parts = path.strip().split(".")
         node = data
         for i, p in enumerate(parts[:-1]):
+            where = ".".join(parts[: i + 1])
+            if isinstance(node, dict) and p in node and node[p] is None:
+                raise ConfigError(where, f"this configuration has no {p!r} section (it is not set), so it has no "
+                                         "keys to override")
             if not isinstance(node, dict) or p not in node or not isinstance(node[p], dict):
-                raise ConfigError(".".join(parts[: i + 1]), "unknown section")
+                known = sorted(k for k, v in node.items() if isinstance(v, dict) or v is None) \
+                    if isinstance(node, dict) else []
+                raise ConfigError(where, "unknown section" + (f" (valid sections: {', '.join(known)})" if known else
+                                                              f" ({'.'.join(parts[:i]) or 'it'} has no sections)"))
             node = node[p]
         if parts[-1] not in node:
             raise ConfigError(path.strip(), f"unknown key (valid keys: {', '.join(sorted(node))})")
@@ -251,3 +259,19 @@ def load_toml(cls, path: str | Path):
     except ConfigError as e:
         raise ConfigError(e.key, f"{e.message} (in {path})") from None
     return cfg
+
+
+def device_problem(dev: str) -> str | None:
+    """What is wrong with torch device ``dev`` on this machine, or None (``cpu``, ``cuda``, ``cuda:N``, ``mps``)."""
+    import torch
+
+    if not isinstance(dev, str) or not (dev in ("cpu", "cuda", "mps") or
+                                        (dev.startswith("cuda:") and dev[5:].isdigit())):
+        return f"{dev!r} is not a device: expected 'cpu', 'cuda', 'cuda:N' or 'mps'"
+    if dev.startswith("cuda") and not torch.cuda.is_available():
+        return f"{dev!r} requested but CUDA is not available on this machine (torch {torch.__version__}); use cpu"
+    if dev.startswith("cuda:") and int(dev.split(":")[1]) >= torch.cuda.device_count():
+        return f"{dev!r} requested but only {torch.cuda.device_count()} CUDA device(s) exist"
+    if dev == "mps" and not (getattr(torch.backends, "mps", None) and torch.backends.mps.is_available()):
+        return "'mps' requested but MPS is not available on this machine"
+    return None

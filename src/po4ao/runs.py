@@ -89,14 +89,26 @@ def load_checkpoint_file(path: str | Path) -> dict:
     unpickling (e.g. crafted to run code) is refused.
     """
     path = Path(path)
+    if path.is_dir():
+        raise CheckpointError(f"{path}: is a directory, not a checkpoint file")
     if not path.is_file():
         raise CheckpointError(f"{path}: checkpoint not found")
     try:
         obj = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:  # truncated, not a torch file, or it needs unsafe unpickling
-        msg = str(e).splitlines()[0] if str(e) else type(e).__name__
-        unsafe = "weights_only" in str(e) or "Unsupported global" in str(e)
-        what = "unsafe checkpoint (it needs arbitrary code to load; refused)" if unsafe else "corrupt or unreadable checkpoint"
+        text = str(e)
+        # the safe unpickler names the global it refused ("unsupported GLOBAL posix.system ..."); anything
+        # else (random bytes, a truncated file, an empty one) is damage, not an attack
+        lines = [ln.strip() for ln in text.splitlines() if ln.strip()]
+        glob = next((ln for ln in lines if "GLOBAL" in ln or "Unsupported global" in ln), None)
+        if glob is not None:
+            what, msg = "unsafe checkpoint (it needs arbitrary code to load; refused, nothing ran)", glob
+        else:
+            what = "corrupt or unreadable checkpoint (truncated, or not a torch file)"
+            boiler = ("Weights only load failed", "Please file an issue", "Check the documentation", "Re-running",
+                      "In PyTorch 2.6")
+            msg = next((ln for ln in lines if not ln.startswith(boiler)), lines[0] if lines else "")
+            msg = msg or type(e).__name__
         raise CheckpointError(f"{path}: {what} ({type(e).__name__}: {msg[:200]})") from None
     if not isinstance(obj, dict):
         raise CheckpointError(f"{path}: not a po4ao checkpoint (got {type(obj).__name__})")
@@ -217,9 +229,14 @@ class RunDir:
         try:
             text = raw.decode()
         except UnicodeDecodeError as e:
-            if not tolerate_torn_tail:
-                raise CheckpointError(f"{self.metrics_path}: not UTF-8 text ({e})") from None
-            text = raw[: raw.rfind(b"\n") + 1].decode(errors="strict")
+            try:
+                if not tolerate_torn_tail:
+                    raise
+                text = raw[: raw.rfind(b"\n") + 1].decode(errors="strict")  # only a torn last line may be bad
+            except UnicodeDecodeError:
+                line = raw[: e.start].count(b"\n") + 1
+                raise CheckpointError(f"{self.metrics_path}: line {line} is not UTF-8 text ({e.reason} at byte "
+                                      f"{e.start})") from None
         lines = text.split("\n")
         torn = lines[-1] != ""
         rows = []
@@ -248,6 +265,22 @@ class RunDir:
             return json.loads(p.read_text())
         except (UnicodeDecodeError, json.JSONDecodeError) as e:
             raise CheckpointError(f"{p}: unreadable JSON ({e})") from None
+        except IsADirectoryError:
+            raise CheckpointError(f"{p}: is a directory, not a JSON file") from None
+
+    def read_cache(self, name: str, valid) -> tuple[dict | None, str | None]:
+        """A cached JSON artefact (``integrator.json``): ``(content, None)`` when present and ``valid(content)``
+        holds, else ``(None, why)`` (``why`` None when the file is simply absent).  A cache is never an error:
+        an unreadable, stale or malformed one is recomputed."""
+        p = self.path / name
+        if not p.exists():
+            return None, None
+        try:
+            d = json.loads(p.read_bytes().decode())
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+            return None, f"{p} is unreadable ({type(e).__name__}: {str(e)[:120]})"
+        problem = valid(d)
+        return (d, None) if problem is None else (None, f"{p} {problem}")
 
     def save_checkpoint(self, state: dict) -> None:
         atomic_torch_save(state, self.checkpoint_path)

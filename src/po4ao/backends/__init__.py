@@ -142,6 +142,15 @@ def make_plant(scenario, backend: str = "embedded", batch: int = 1, device="cpu"
     RuntimeError
         The backend cannot be imported (e.g. a missing optional extra).
     """
+    from ..config import device_problem
+    from ..sim.scenarios import Scenario
+
+    if not isinstance(scenario, Scenario):
+        raise ValueError(f"scenario: expected a po4ao Scenario (e.g. po4ao.sim.get_scenario({scenario!r})), "
+                         f"got {type(scenario).__name__}")
+    problem = device_problem(str(device))
+    if problem:
+        raise ValueError(f"device: {problem}")
     factory = resolve_backend(backend)
     wanted = {"batch": batch, "device": device, "identical_batch": identical_batch, "disturbance": None}
     if bench:

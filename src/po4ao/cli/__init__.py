@@ -78,11 +78,39 @@ nonneg_int = _typed("nonneg_int", int, lambda v: v >= 0, "an integer >= 0")
 pos_int = _typed("pos_int", int, lambda v: v >= 1, "an integer >= 1")
 frames_int = _typed("frames", int, lambda v: 1 <= v <= MAX_FRAMES, f"a frame count in 1..{MAX_FRAMES}")
 seed_int = _typed("seed", int, lambda v: 0 <= v <= MAX_SEED, "a seed in 0..2**62")
+seed32_int = _typed("seed", int, lambda v: 0 <= v < 2**32, "a seed in 0..2**32-1")
 nonneg_float = _typed("nonneg_float", float, lambda v: math.isfinite(v) and v >= 0, "a finite number >= 0")
+pos_float = _typed("pos_float", float, lambda v: math.isfinite(v) and v > 0, "a finite number > 0")
 
 
-def add_scenario_args(p: argparse.ArgumentParser, backend: bool = True) -> None:
-    """Arguments shared by every command that builds a plant."""
+def device_arg(text: str) -> str:
+    """A torch device that exists here: ``cpu``, ``cuda``, ``cuda:N``, ``mps`` (checked at parse time)."""
+    import argparse
+
+    from ..config import device_problem
+
+    problem = device_problem(text)
+    if problem:
+        raise argparse.ArgumentTypeError(problem)
+    return text
+
+
+device_arg.__name__ = "device"
+
+
+def check_backend_arg(backend: str, scenario=None, flag: str = "--backend") -> None:
+    """Bad input before any work: an unknown or uninstalled ``--backend``, or a scenario it cannot simulate."""
+    from ..jobs.main import check_plant_request
+
+    check_plant_request(scenario, backend, flag)
+
+
+def add_scenario_args(p: argparse.ArgumentParser, backend: bool = True, typed_device: bool = True) -> None:
+    """Arguments shared by every command that builds a plant.
+
+    ``typed_device``: ``--device`` is checked when parsed (False for ``po4ao run``, whose
+    configuration names the device keys in its own error).
+    """
     p.add_argument("--scenario", default="ghost-like", help="scenario preset (default: ghost-like)")
     p.add_argument("--extra-delay", type=nonneg_int, default=None,
                    help="extra loop delay in frames (unknown to the controller)")
@@ -95,7 +123,8 @@ def add_scenario_args(p: argparse.ArgumentParser, backend: bool = True) -> None:
                             "of group po4ao.backends")
         p.add_argument("--bench", default=None, metavar="FILE",
                        help="bench description file for backends that take one (a real RTC)")
-    p.add_argument("--device", default="cpu", help="torch device of the simulator and controller")
+    p.add_argument("--device", default="cpu", type=device_arg if typed_device else str,
+                   help="torch device of the simulator and controller")
     p.add_argument("--threads", type=nonneg_int, default=1,
                    help="torch CPU threads (default 1: the loop's tensors are small, and a thread pool "
                         "competing with other processes for the cores slows it down by orders of magnitude; 0 = torch default)")
@@ -146,8 +175,10 @@ def main(argv: list[str] | None = None) -> int:
         print(f"po4ao: error: {e}", file=sys.stderr)
         return 2
     except OSError as e:  # FileNotFoundError, PermissionError, IsADirectoryError, a full disk, ...
-        where = f"{e.filename}: " if getattr(e, "filename", None) and str(e.filename) not in str(e) else ""
-        print(f"po4ao: error: {where}{e.strerror or e}" if where else f"po4ao: error: {e}", file=sys.stderr)
+        if getattr(e, "filename", None) and e.strerror:  # "<file>: No such file or directory", not "[Errno 2] ..."
+            print(f"po4ao: error: {e.filename}: {e.strerror}", file=sys.stderr)
+        else:  # po4ao's own OSError(errno, "<file>: could not write ...") reads best without "[Errno N]"
+            print(f"po4ao: error: {e.strerror or e}", file=sys.stderr)
         return 2
     except PipelineError as e:
         print(f"po4ao: plant error: {e}", file=sys.stderr)

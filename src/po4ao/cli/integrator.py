@@ -6,7 +6,7 @@ import math
 import sys
 import time
 
-from . import add_scenario_args, emit_json, frames_int, nonneg_float, pos_int, progress_bar, scenario_from_args
+from . import add_scenario_args, check_backend_arg, emit_json, frames_int, nonneg_float, pos_int, progress_bar, scenario_from_args
 
 __all__ = ["add_parser", "DEFAULT_GAIN"]
 
@@ -49,6 +49,7 @@ def cmd_integrator(args) -> int:
     from ..loop import ControlLoop
 
     sc = scenario_from_args(args)
+    check_backend_arg(args.backend, sc)
     t0 = time.perf_counter()
     scan = None
     if args.tune_gain:
@@ -102,6 +103,7 @@ def cmd_bench_sim(args) -> int:
     from ..jobs.bench_sim import bench_sim
 
     sc = scenario_from_args(args)
+    check_backend_arg(args.backend, sc)
     out = bench_sim(sc, batch=args.batch, frames=args.frames, device=args.device, backend=args.backend)
     for k, v in out.items():
         print(f"{k:>24}: {v}", file=sys.stderr)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import sys
 
-from . import emit_json
+from . import device_arg, emit_json, frames_int, nonneg_int, pos_int
 
 __all__ = ["add_parser"]
 
@@ -40,16 +40,17 @@ def cmd_export_onnx(args) -> int:
 def add_parser(sub, bench) -> None:
     """Register ``export-onnx`` on ``sub`` and ``latency`` on the ``bench`` sub-parsers."""
     b = bench.add_parser("latency", help="control-loop latency table (paper Tables 3-4): integrator and k=4..128")
-    b.add_argument("--device", default="cpu", help="inference device (cpu, cuda:0, ...)")
-    b.add_argument("--train-device", default=None, help="training device for the training-time column (default --device)")
-    b.add_argument("--frames", type=int, default=10000, help="timed frames per row (default 10000)")
-    b.add_argument("--history", type=int, action="append", default=None, help="history length(s) k (default 4..128)")
-    b.add_argument("--filters", type=int, default=64, help="filters per layer (default 64)")
+    b.add_argument("--device", default="cpu", type=device_arg, help="inference device (cpu, cuda:0, ...)")
+    b.add_argument("--train-device", default=None, type=device_arg,
+                   help="training device for the training-time column (default --device)")
+    b.add_argument("--frames", type=frames_int, default=10000, help="timed frames per row (default 10000)")
+    b.add_argument("--history", type=pos_int, action="append", default=None, help="history length(s) k (default 4..128)")
+    b.add_argument("--filters", type=pos_int, default=64, help="filters per layer (default 64)")
     b.add_argument("--compile", default="none", choices=["none", "script", "compile"], help="inference path")
-    b.add_argument("--train-steps", type=int, default=1,
+    b.add_argument("--train-steps", type=nonneg_int, default=1,
                    help="timed gradient steps of each kind for the training column (0 skips it; default 1)")
     b.add_argument("--no-integrator", action="store_true", help="skip the integrator row")
-    b.add_argument("--threads", type=int, default=1, help="torch CPU threads (default 1; 0 = torch default)")
+    b.add_argument("--threads", type=nonneg_int, default=1, help="torch CPU threads (default 1; 0 = torch default)")
     b.add_argument("--json", action="store_true")
     b.set_defaults(func=cmd_bench_latency)
 

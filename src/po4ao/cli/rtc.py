@@ -10,16 +10,47 @@ import signal
 import sys
 import time
 
-from . import add_scenario_args, emit_json, scenario_from_args
+from . import (ConfigError, add_scenario_args, emit_json, frames_int, nonneg_float, nonneg_int, pos_float, pos_int,
+               scenario_from_args, seed_int)
 
 __all__ = ["add_parser"]
 
 
 # ------------------------------------------------------------------------------ bench-emulator
+def _check_bench_file(path: str) -> None:
+    """``--bench FILE`` must be a readable UTF-8 file (the bench loader then names the keys)."""
+    from pathlib import Path
+
+    p = Path(path)
+    if not p.exists():
+        raise ConfigError("--bench", f"{p}: no such bench file")
+    if not p.is_file():
+        raise ConfigError("--bench", f"{p}: is a directory, not a bench file")
+    try:
+        p.read_text()
+    except UnicodeDecodeError as e:
+        raise ConfigError("--bench", f"{p}: not UTF-8 text ({e})") from None
+
+
+def _stream_prefix(text: str) -> str:
+    import argparse
+    import re
+
+    if not re.fullmatch(r"[A-Za-z0-9_.-]+", text or ""):
+        raise argparse.ArgumentTypeError(f"{text!r} is not a stream name prefix (letters, digits, '_', '.', '-')")
+    return text
+
+
 def cmd_bench_emulator(args) -> int:
     from ..rtc.emulator import run_emulator
 
     sc = scenario_from_args(args)
+    if args.write_bench:
+        from pathlib import Path
+
+        blocker = next((d for d in Path(args.write_bench).absolute().parents if d.exists() and not d.is_dir()), None)
+        if blocker is not None:
+            raise ConfigError("--write-bench", f"{args.write_bench}: {blocker} is a file, not a directory")
     stopping = []
 
     def on_signal(signum, frame):
@@ -61,6 +92,7 @@ def cmd_check(args) -> int:
     from ..pipeline import check_pipeline
     from ..rtc.plant import RTCPlant
 
+    _check_bench_file(args.bench)
     with RTCPlant(bench=args.bench) as plant:
         o = plant.reset(None)
         t0 = time.perf_counter()
@@ -86,35 +118,36 @@ def add_parser(sub, bench) -> None:
     e = sub.add_parser("bench-emulator", help="the embedded simulator as a bench behind ImageStreamIO streams")
     add_scenario_args(e, backend=False)
     e.add_argument("--dir", default=None, help="stream directory (default: $MILK_SHM_DIR, /milk/shm, /tmp)")
-    e.add_argument("--prefix", default="po4ao", help="stream names PREFIX_residual, PREFIX_dm, PREFIX_metrics")
+    e.add_argument("--prefix", default="po4ao", type=_stream_prefix,
+                   help="stream names PREFIX_residual, PREFIX_dm, PREFIX_metrics")
     e.add_argument("--format", default="vector", choices=["vector", "image"], help="residual and DM stream format")
-    e.add_argument("--hz", type=float, default=None, help="frame clock (default: lockstep, one frame per command)")
-    e.add_argument("--frames", type=int, default=None, help="stop after this many frames")
-    e.add_argument("--idle-timeout", type=float, default=None, help="stop after this many seconds without a command")
+    e.add_argument("--hz", type=pos_float, default=None, help="frame clock (default: lockstep, one frame per command)")
+    e.add_argument("--frames", type=frames_int, default=None, help="stop after this many frames")
+    e.add_argument("--idle-timeout", type=pos_float, default=None, help="stop after this many seconds without a command")
     e.add_argument("--write-bench", default=None, metavar="FILE", help="write a bench file for these streams")
-    e.add_argument("--spin-us", type=float, default=0.0,
+    e.add_argument("--spin-us", type=nonneg_float, default=0.0,
                    help="busy-poll for a command this long before sleeping (and streams.spin_us of the bench file)")
     e.set_defaults(func=cmd_bench_emulator)
 
     r = sub.add_parser("rtc", help="real-time-controller port: selftest, check").add_subparsers(dest="rtc",
                                                                                                  required=True)
     s = r.add_parser("selftest", help="integrator through an emulator process vs in-process: lost, torn, bit-identical")
-    s.add_argument("--frames", type=int, default=2000, help="frames (default 2000)")
+    s.add_argument("--frames", type=frames_int, default=2000, help="frames (default 2000)")
     s.add_argument("--scenario", default="tiny", help="scenario of the emulator (default tiny)")
     s.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
-    s.add_argument("--seed", type=int, default=0)
-    s.add_argument("--gain", type=float, default=0.4, help="integrator gain (default 0.4)")
+    s.add_argument("--seed", type=seed_int, default=0)
+    s.add_argument("--gain", type=nonneg_float, default=0.4, help="integrator gain (default 0.4)")
     s.add_argument("--format", default="vector", choices=["vector", "image"])
-    s.add_argument("--spin-us", type=float, default=0.0, help="busy-poll before sleeping, both sides (default 0)")
-    s.add_argument("--threads", type=int, default=1)
+    s.add_argument("--spin-us", type=nonneg_float, default=0.0, help="busy-poll before sleeping, both sides (default 0)")
+    s.add_argument("--threads", type=nonneg_int, default=1)
     s.add_argument("--json", action="store_true")
     s.set_defaults(func=cmd_selftest)
 
     c = r.add_parser("check", help="read frames from a bench, push a mode: sign and delay (check_pipeline)")
     c.add_argument("--bench", required=True, metavar="FILE", help="bench file (docs/rtc.md)")
-    c.add_argument("--poke", type=float, default=0.05, help="push amplitude, peak, normalised units (default 0.05)")
-    c.add_argument("--max-delay", type=int, default=10, help="longest delay searched for (frames)")
-    c.add_argument("--cycles", type=int, default=16, help="push-pull cycles (default 16)")
-    c.add_argument("--threads", type=int, default=1)
+    c.add_argument("--poke", type=pos_float, default=0.05, help="push amplitude, peak, normalised units (default 0.05)")
+    c.add_argument("--max-delay", type=pos_int, default=10, help="longest delay searched for (frames)")
+    c.add_argument("--cycles", type=pos_int, default=16, help="push-pull cycles (default 16)")
+    c.add_argument("--threads", type=nonneg_int, default=1)
     c.add_argument("--json", action="store_true")
     c.set_defaults(func=cmd_check)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import sys
 import time
 from pathlib import Path
@@ -9,7 +10,7 @@ from pathlib import Path
 from ..config import ConfigError, apply_overrides, load_toml, validate
 from ..jobs.main import RunConfig, RunSpec, run_job, split_overrides
 from ..learning.config import get_preset
-from . import add_scenario_args, emit_json, nonneg_float, nonneg_int, pos_int
+from . import add_scenario_args, device_arg, emit_json, nonneg_float, nonneg_int, pos_int
 
 __all__ = ["add_parser"]
 
@@ -62,7 +63,9 @@ def build_run_config(args) -> RunConfig:
         po = apply_overrides(po, [f"rl.episodes={args.episodes}"])
     po = apply_overrides(po, [f"device.threads={args.threads}"])
     if args.device:
-        po = apply_overrides(po, [f"device.inference=\"{args.device}\"", f"device.training=\"{args.train_device or args.device}\""])
+        po = apply_overrides(po, [f"device.inference={json.dumps(args.device)}"])
+    if args.device or args.train_device:
+        po = apply_overrides(po, [f"device.training={json.dumps(args.train_device or args.device)}"])
     po = apply_overrides(po, _realtime_overrides(args))
     cfg = RunConfig(run=spec, po4ao=po, scenario=scenario)
     validate(cfg)
@@ -134,7 +137,7 @@ def cmd_bench_train(args) -> int:
 def add_parser(sub, bench) -> None:
     """Register ``run`` and ``bench train``."""
     p = sub.add_parser("run", help="the main job: best-gain integrator, then PO4AO, same scenario and seed")
-    add_scenario_args(p)
+    add_scenario_args(p, typed_device=False)  # the configuration names device.inference/.training in its error
     # None = not given: a --config file or the run being resumed supplies these
     p.set_defaults(device=None, scenario=None, seed=None, backend=None)
     p.add_argument("--preset", default=None, choices=["cpu", "paper", "quick"], help="PO4AO hyper-parameters (default cpu)")
@@ -162,7 +165,7 @@ def add_parser(sub, bench) -> None:
     b.add_argument("--preset", action="append", default=None, help="preset(s) to measure (default: paper and cpu)")
     b.add_argument("--steps", type=pos_int, default=5, help="timed steps per measurement (default 5)")
     b.add_argument("--scenario", default="ghost-like")
-    b.add_argument("--device", default="cpu")
+    b.add_argument("--device", default="cpu", type=device_arg, help="torch device (default cpu)")
     b.add_argument("--threads", type=nonneg_int, default=1, help="torch CPU threads (default 1; 0 = torch default)")
     b.add_argument("--json", action="store_true")
     b.set_defaults(func=cmd_bench_train)

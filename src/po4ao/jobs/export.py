@@ -32,6 +32,9 @@ def policy_from_run(run_dir: str | Path) -> tuple[Policy, dict]:
     except (KeyError, TypeError):
         raise CheckpointError(f"{rd.checkpoint_path}: no trainer policy in the checkpoint") from None
     nn_cfg, k = cfg.po4ao.nn, cfg.po4ao.mdp.n_history
+    if not isinstance(sd, dict) or not isinstance(sd.get("mask"), torch.Tensor) or sd["mask"].ndim != 2:
+        raise CheckpointError(f"{rd.checkpoint_path}: the trainer policy has no valid 'mask' entry (the valid-actuator "
+                              "mask, (n_act, n_act)); incomplete or from another program")
     mask = sd["mask"] > 0.5
     n_valid = int(mask.sum())
     skip = 0.0 if "skip" in sd else None

@@ -18,16 +18,19 @@ import torch
 
 from ..agent import PO4AOAgent
 from ..backends import BACKENDS, make_plant
-from ..config import ConfigError, check, load_toml, to_toml
+from ..config import ConfigError, check, device_problem, load_toml, to_toml
 from ..control.integrator import IntegratorController
 from ..learning.config import PO4AOConfig, get_preset
 from ..loop import ControlLoop
-from ..pipeline import check_pipeline
+from ..pipeline import check_n_modes, check_pipeline
 from ..runs import CheckpointError, RunDir, atomic_write_text
 from ..sim.scenarios import Scenario
 from .gain_scan import gain_scan
 
-__all__ = ["RunSpec", "RunConfig", "run_job", "run", "summarise", "split_overrides"]
+__all__ = ["RunSpec", "RunConfig", "run_job", "run", "summarise", "split_overrides", "device_problem", "MAX_SEED"]
+
+MAX_SEED = 2**62
+"""Largest seed (the noise and sampling generators use offsets of it, which must stay in int64)."""
 
 
 @dataclass
@@ -44,10 +47,13 @@ class RunSpec:
     """Seed of the plant (turbulence, noise) and of PO4AO (networks, sampling, exploration)."""
     checkpoint_every: int = 5
     """Episodes between checkpoints (a checkpoint is also written at the end)."""
+    pretrained: str = ""
+    """Run directory whose trained models and buffers started this run ("" for none: a warm-up)."""
 
     def validate(self, key: str) -> None:
         check(bool(self.backend), f"{key}.backend", "must name a backend")
         check(self.checkpoint_every >= 1, f"{key}.checkpoint_every", "must be >= 1")
+        check(0 <= self.seed <= MAX_SEED, f"{key}.seed", f"must be in 0..2**62, got {self.seed}")
 
 
 @dataclass
@@ -202,7 +208,8 @@ def run_job(cfg: RunConfig | None, out: str | Path, resume: bool = False, pretra
     if resume and overwrite:
         raise ConfigError("overwrite", "--overwrite and --resume exclude each other")
     if resume and not Path(out).is_dir():
-        raise CheckpointError(f"{out}: no such directory, so not a run directory to resume")
+        what = "is not a directory" if Path(out).exists() else "no such directory"
+        raise CheckpointError(f"{out}: {what}, so not a run directory to resume")
     rd = RunDir(out, create=not resume)
     rd.lock("po4ao run --resume" if resume else "po4ao run")
     try:
@@ -212,6 +219,66 @@ def run_job(cfg: RunConfig | None, out: str | Path, resume: bool = False, pretra
         return _run_locked(rd, cfg, resume, pretrained, progress, log, plant, n_modes, overwrite)
     finally:
         rd.unlock()
+
+
+def _span(eps: list) -> str:
+    if not eps:
+        return "none"
+    return f"{eps[0]}..{eps[-1]}" if eps == list(range(eps[0], eps[0] + len(eps))) else str(eps[:6])[:-1] + ", ...]"
+
+
+def _reference_problem(d, key: str, n_ref: int) -> str | None:
+    """Why a cached integrator.json cannot be used for this run (None: it can)."""
+    if not isinstance(d, dict):
+        return f"is not a JSON object (a {type(d).__name__})"
+    if d.get("key") != key:
+        return None if "key" not in d else "belongs to another configuration (its key differs)"
+    for name in ("mean_obs_sq", "cum_obs_sq"):
+        v = d.get(name)
+        if not isinstance(v, list) or len(v) != n_ref or not all(
+                isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) for x in v):
+            return f"has no valid {name!r} ({n_ref} finite numbers expected)"
+    for name in ("residual_rms_nm", "strehl"):
+        if name in d and (not isinstance(d[name], list) or len(d[name]) != n_ref):
+            return f"has a malformed {name!r}"
+    return None
+
+
+def _check_memory(pc: PO4AOConfig, grid_shape: tuple, n_ref: int) -> None:
+    """Refuse, before any work, a budget whose preallocated buffers cannot fit in this machine's memory."""
+    import os
+
+    try:
+        ram = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    except (ValueError, OSError, AttributeError):
+        return
+    px = math.prod(grid_shape)
+    T = pc.rl.episode_length
+    n_buf = pc.replay.replay_episodes + pc.replay.warmup_buffer_episodes
+    buffers = n_buf * (2 * T + 1) * px * 4  # observations and actions, float32
+    reference = n_ref * T * 4 * 4  # the integrator reference's per-frame metrics
+    if buffers + reference <= ram:
+        return
+    gb = 1e9
+    shape = "x".join(map(str, grid_shape))
+    raise ConfigError("", f"the budget does not fit in this machine's {ram / gb:.3g} GB of memory: replay buffers of "
+                          f"{pc.replay.replay_episodes} + {pc.replay.warmup_buffer_episodes} episodes "
+                          f"(replay.replay_episodes, replay.warmup_buffer_episodes) x {T} frames (rl.episode_length) "
+                          f"on a {shape} grid need {buffers / gb:.3g} GB, the integrator reference over {n_ref} "
+                          f"episodes (rl.episodes + rl.warmup_episodes) {reference / gb:.3g} GB")
+
+
+def check_plant_request(scenario: Scenario | None, backend: str, key: str = "run.backend") -> None:
+    """Bad input before any work: an unknown or uninstalled backend, or a scenario the embedded one cannot run."""
+    from ..backends import resolve_backend
+
+    try:
+        resolve_backend(backend)
+    except (ValueError, RuntimeError) as e:
+        raise ConfigError(key, str(e)) from None
+    if scenario is not None and backend == "embedded" and scenario.wfs.kind != "shack-hartmann":
+        raise ConfigError("wfs.kind", f"{scenario.wfs.kind!r}: the embedded simulator has only a Shack-Hartmann "
+                                      "(use --backend oopao for a pyramid)")
 
 
 def _reference_key(cfg: RunConfig, label: str, gain: float, n_ref: int, first_episode: int) -> str:
@@ -229,13 +296,9 @@ def _reference_key(cfg: RunConfig, label: str, gain: float, n_ref: int, first_ep
 
 def _check_devices(pc: PO4AOConfig) -> None:
     for key, dev in (("device.inference", pc.device.inference), ("device.training", pc.device.training)):
-        if dev.startswith("cuda") and not torch.cuda.is_available():
-            raise ConfigError(key, f"{dev!r} requested but CUDA is not available on this machine (torch "
-                                   f"{torch.__version__}); use cpu")
-        if dev.startswith("cuda:") and int(dev.split(":")[1]) >= torch.cuda.device_count():
-            raise ConfigError(key, f"{dev!r} requested but only {torch.cuda.device_count()} CUDA device(s) exist")
-        if dev == "mps" and not (getattr(torch.backends, "mps", None) and torch.backends.mps.is_available()):
-            raise ConfigError(key, "'mps' requested but MPS is not available on this machine")
+        problem = device_problem(dev)
+        if problem:
+            raise ConfigError(key, problem)
 
 
 def _run_locked(rd: RunDir, cfg, resume, pretrained, progress, log, plant, n_modes, overwrite) -> dict:
@@ -253,34 +316,51 @@ def _run_locked(rd: RunDir, cfg, resume, pretrained, progress, log, plant, n_mod
             saved.po4ao.rl.episodes = cfg.po4ao.rl.episodes  # extending a run is allowed
             saved.po4ao.realtime = cfg.po4ao.realtime  # so is changing how it runs (parallel, pacing)
         cfg = saved
+        pretrained = cfg.run.pretrained or None  # a run that started from another run's models stays one
         if rd.checkpoint_path.exists():
-            ck_episode = int(load_checkpoint_file(rd.checkpoint_path).get("episode", 0))
+            ck_episode = load_checkpoint_file(rd.checkpoint_path).get("episode", 0)
             total = cfg.po4ao.rl.warmup_episodes + cfg.po4ao.rl.episodes
+            first = cfg.po4ao.rl.warmup_episodes if pretrained else 0
+            if isinstance(ck_episode, bool) or not isinstance(ck_episode, int) or ck_episode < first:
+                raise CheckpointError(f"{rd.checkpoint_path}: 'episode' is {ck_episode!r}, not a count of episodes "
+                                      f"done (an integer >= {first}); nothing was changed")
             if ck_episode > total:
                 raise ConfigError("rl.episodes", f"{cfg.po4ao.rl.episodes} PO4AO episodes asked, but the checkpoint "
                                   f"in {rd.path} is at episode {ck_episode} ({ck_episode - cfg.po4ao.rl.warmup_episodes} "
                                   f"PO4AO episodes done): give --episodes >= "
                                   f"{ck_episode - cfg.po4ao.rl.warmup_episodes}; nothing was changed")
+            # the metrics must hold every episode the checkpoint has done (rows after it are dropped)
+            rows = rd.read_metrics(tolerate_torn_tail=True)
+            want = list(range(first, ck_episode))
+            have = [r.get("episode") if isinstance(r, dict) else None for r in rows[:len(want)]]
+            if have != want:
+                raise CheckpointError(
+                    f"{rd.metrics_path}: the checkpoint is at episode {ck_episode} but the file holds "
+                    + (f"{len(rows)} of its {len(want)} rows" if len(rows) < len(want) else
+                       f"episodes {_span(have)} where {_span(want)} belong")
+                    + " (restore the file, or start a new run); nothing was changed")
     else:
         if cfg is None:
             raise ConfigError("config", "a new run needs a configuration")
         existing = rd.po4ao_files()
-        if existing:
-            if not overwrite:
-                raise RunDirError(f"{rd.path} already holds a run ({', '.join(f.name for f in existing)}); "
-                                  f"continue it with --resume {rd.path}, replace it with --overwrite, or choose "
-                                  "another --out")
-            log(f"--overwrite: removing the run in {rd.path}")
-            rd.clear()
+        if existing and not overwrite:
+            raise RunDirError(f"{rd.path} already holds a run ({', '.join(f.name for f in existing)}); "
+                              f"continue it with --resume {rd.path}, replace it with --overwrite, or choose "
+                              "another --out")
+        pretrained = pretrained or cfg.run.pretrained or None
+        if pretrained:
+            src = RunDir(pretrained, create=False)  # a mistyped path is an error, not a new directory
+            if not src.checkpoint_path.exists():
+                raise CheckpointError(f"{src.checkpoint_path}: checkpoint not found (--pretrained {pretrained})")
+            if src.path.resolve() == rd.path.resolve():
+                raise ConfigError("pretrained", f"{pretrained} is the run directory itself (--out): a run cannot "
+                                                "start from the models it would replace")
+            pretrained = str(src.path.resolve())
+        cfg.run.pretrained = pretrained or ""
     validate_config(cfg)
     _check_devices(cfg.po4ao)
     if plant is None:  # an unknown or uninstalled backend is bad input: say so before any work
-        from ..backends import resolve_backend
-
-        try:
-            resolve_backend(cfg.run.backend)
-        except (ValueError, RuntimeError) as e:
-            raise ConfigError("run.backend", str(e)) from None
+        check_plant_request(cfg.scenario, cfg.run.backend, "run.backend")
     if cfg.po4ao.device.threads:
         torch.set_num_threads(cfg.po4ao.device.threads)
     sc, pc, spec = cfg.scenario, cfg.po4ao, cfg.run
@@ -293,7 +373,11 @@ def _run_locked(rd: RunDir, cfg, resume, pretrained, progress, log, plant, n_mod
 
         def make(batch, identical=False):
             return plant
-        n_modes = int(n_modes or plant.grid.n_modes_available)
+        if n_modes is None:
+            n_modes = plant.grid.n_modes_available
+        else:
+            check_n_modes(plant.grid, n_modes)  # 0, too many or not an int: named now, before any work
+            n_modes = int(n_modes)
         label = type(plant).__name__
         delay = getattr(plant, "total_delay", None)
     else:
@@ -303,7 +387,13 @@ def _run_locked(rd: RunDir, cfg, resume, pretrained, progress, log, plant, n_mod
         n_modes = sc.control.n_modes
         label = sc.name
         delay = sc.loop.total_delay
+    first_episode = pc.rl.warmup_episodes if pretrained else 0
+    n_ref = pc.rl.warmup_episodes + pc.rl.episodes - first_episode
+    _check_memory(pc, tuple(plant.grid.shape) if plant is not None else (sc.dm.n_act, sc.dm.n_act), n_ref)
     if not resume:
+        if overwrite and rd.po4ao_files():  # only now that everything checked: --overwrite never loses a run to bad input
+            log(f"--overwrite: removing the run in {rd.path}")
+            rd.clear()
         rd.write_config(to_toml(cfg, header=header))  # from now on the directory is resumable
     phase = "gain scan"
     try:
@@ -326,8 +416,6 @@ def _run_locked(rd: RunDir, cfg, resume, pretrained, progress, log, plant, n_mod
             if not resume:
                 rd.write_config(to_toml(cfg, header=header))
         gain = pc.integrator.gain
-        first_episode = pc.rl.warmup_episodes if pretrained else 0
-        n_ref = pc.rl.warmup_episodes + pc.rl.episodes - first_episode
 
         # PO4AO's agent, and on resume its checkpoint, before anything else in the directory changes
         po_plant = make(1)
@@ -362,8 +450,10 @@ def _run_locked(rd: RunDir, cfg, resume, pretrained, progress, log, plant, n_mod
         # 2. integrator reference on the same turbulence (same seed, same frames)
         phase = "integrator reference"
         key = _reference_key(cfg, label, gain, n_ref, first_episode)
-        ref = rd.read_json("integrator.json")
-        if ref is None or ref.get("key") != key:
+        ref, why = rd.read_cache("integrator.json", lambda d: _reference_problem(d, key, n_ref))
+        if why:
+            log(f"{why}: recomputing the integrator reference")
+        if ref is None:
             bar = _progress(n_ref * T, "integrator", progress)
             ref, closed = _integrator_reference(lambda b: make(1), gain, leak, spec.seed, n_ref, T, bar)
             if bar is not None:
@@ -461,12 +551,21 @@ def run(plant, preset: str = "cpu", out: str | Path | None = None, seed: int = 0
         The summary, same keys as ``po4ao run --json``; ``scenario`` is the plant's class
         name and ``total_delay_frames`` its ``total_delay`` attribute (None if absent).
     """
+    import operator
+
+    if isinstance(seed, bool):
+        raise ConfigError("seed", f"must be an integer in 0..2**62, got {seed!r}")
+    try:
+        seed = operator.index(seed)
+    except TypeError:
+        raise ConfigError("seed", f"must be an integer in 0..2**62, got {seed!r}") from None
+    check(0 <= seed <= MAX_SEED, "seed", f"must be in 0..2**62, got {seed}")
+    items = [f"{k}={_toml_value(v)}" for k, v in overrides.items()]
+    po = get_preset(preset, items)  # bad settings are named before the plant is exercised
+    po.validate("po4ao")
     if validate:
         check_pipeline(plant)
-    items = [f"{k}={_toml_value(v)}" for k, v in overrides.items()]
-    po = get_preset(preset, items)
-    po.validate("po4ao")
-    cfg = RunConfig(run=RunSpec(scenario=type(plant).__name__, backend="python", seed=int(seed)), po4ao=po)
+    cfg = RunConfig(run=RunSpec(scenario=type(plant).__name__, backend="python", seed=seed), po4ao=po)
     if out is None:
         out = f"runs/{time.strftime('%Y%m%d-%H%M%S')}-{type(plant).__name__}-{po.preset}"
     return run_job(cfg, out, resume=resume, progress=progress, log=log, plant=plant, n_modes=n_modes,

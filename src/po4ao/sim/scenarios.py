@@ -174,6 +174,10 @@ class WFSConfig:
         check(0 < self.min_illumination <= 1, f"{key}.min_illumination", "must be in (0, 1]")
 
 
+MAX_DELAY_FRAMES = 10_000
+"""Longest ``loop.delay_frames`` / ``loop.extra_delay_frames`` accepted (the delay line holds that many commands)."""
+
+
 @dataclass
 class LoopConfig:
     """Loop timing."""
@@ -187,8 +191,10 @@ class LoopConfig:
 
     def validate(self, key: str) -> None:
         check(self.frame_rate_hz > 0, f"{key}.frame_rate_hz", f"must be > 0, got {self.frame_rate_hz}")
-        check(self.delay_frames >= 1, f"{key}.delay_frames", f"must be >= 1, got {self.delay_frames}")
-        check(self.extra_delay_frames >= 0, f"{key}.extra_delay_frames", f"must be >= 0, got {self.extra_delay_frames}")
+        check(1 <= self.delay_frames <= MAX_DELAY_FRAMES, f"{key}.delay_frames",
+              f"must be in 1..{MAX_DELAY_FRAMES}, got {self.delay_frames}")
+        check(0 <= self.extra_delay_frames <= MAX_DELAY_FRAMES, f"{key}.extra_delay_frames",
+              f"must be in 0..{MAX_DELAY_FRAMES}, got {self.extra_delay_frames}")
 
     @property
     def total_delay(self) -> int:
