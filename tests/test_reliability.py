@@ -633,3 +633,13 @@ def test_messages_say_what_is_expected(base_run, tmp_path, capsys):
     _one_line(code, err, 2, "--write-bench", "afile is a file")
     code, err = _main(["run", "--resume", tmp_path / "afile"], capsys)
     _one_line(code, err, 2, "afile: is not a directory")
+
+
+def test_make_plant_checks_its_arguments():
+    import po4ao
+
+    with pytest.raises(ValueError, match="scenario: expected a po4ao Scenario"):
+        po4ao.make_plant("tiny")
+    if not torch.cuda.is_available():
+        with pytest.raises(ValueError, match="device: 'cuda' requested but CUDA is not available"):
+            po4ao.make_plant(get_scenario("tiny"), device="cuda")
