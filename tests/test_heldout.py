@@ -22,7 +22,7 @@ def test_block_means():
 @pytest.fixture(scope="module")
 def tiny_run(tmp_path_factory):
     out = tmp_path_factory.mktemp("heldout") / "run"
-    cfg = RunConfig(run=RunSpec(scenario="tiny", seed=3), po4ao=get_preset("quick", ["rl.episodes=10"]),
+    cfg = RunConfig(run=RunSpec(scenario="tiny", seed=3, heldout_frames=900), po4ao=get_preset("quick", ["rl.episodes=10"]),
                     scenario=get_scenario("tiny", ["loop.extra_delay_frames=1"]))
     run_job(cfg, out, progress=False, log=lambda m: None)
     return out
@@ -39,6 +39,15 @@ def test_a_frozen_policy_holds_its_gain_on_unseen_seeds(tiny_run):
         assert r["rms_ratio"] > 1.1, r  # the true residual improves too, not only what the WFS sees
     saved = json.loads((tiny_run / "evaluate-frozen.json").read_text())
     assert saved["seeds"] == [100, 101] and saved["ratio_mean"] == pytest.approx(out["ratio_mean"])
+
+
+def test_the_main_job_reports_the_frozen_held_out_ratio(tiny_run):
+    s = json.loads((tiny_run / "summary.json").read_text())
+    assert s["heldout_seeds"] == [1003, 1004] and s["heldout_frames"] == 900
+    assert s["heldout_ratio"] >= 1.4 and s["heldout_min_block_ratio"] >= 1.3, s
+    assert s["rms_ratio"] == pytest.approx((s["integrator_residual_rms_nm"] / s["po4ao_residual_rms_nm"]) ** 2)
+    assert s["mode"] == "sync" and s["guard_trips"] == 0
+    assert "held-out" in (tiny_run / "summary.md").read_text()
 
 
 def test_evaluation_while_still_learning(tiny_run):

@@ -22,7 +22,8 @@ _NOT_WITH_RESUME = (("scenario", "--scenario"), ("seed", "--seed"), ("overrides"
                     ("config", "--config"), ("preset", "--preset"), ("quick", "--quick"), ("backend", "--backend"),
                     ("bench", "--bench"), ("out", "--out"), ("pretrained", "--pretrained"),
                     ("overwrite", "--overwrite"), ("checkpoint_every", "--checkpoint-every"), ("device", "--device"),
-                    ("train_device", "--train-device"))
+                    ("train_device", "--train-device"), ("heldout_frames", "--heldout-frames"),
+                    ("heldout_seeds", "--heldout-seeds"))
 
 
 def build_run_config(args) -> RunConfig:
@@ -59,6 +60,10 @@ def build_run_config(args) -> RunConfig:
         spec.bench = args.bench
     if args.checkpoint_every is not None:
         spec.checkpoint_every = args.checkpoint_every
+    if args.heldout_frames is not None or not args.config:
+        spec.heldout_frames = 5000 if args.heldout_frames is None else args.heldout_frames
+    if args.heldout_seeds is not None:
+        spec.heldout_seeds = list(args.heldout_seeds)
     if args.episodes is not None:
         po = apply_overrides(po, [f"rl.episodes={args.episodes}"])
     po = apply_overrides(po, [f"device.threads={args.threads}"])
@@ -146,6 +151,11 @@ def add_parser(sub, bench) -> None:
     p.add_argument("--out", default=None, help="run directory (default runs/<time>-<scenario>-<preset>); "
                                                 "a directory holding a run is refused unless --overwrite")
     p.add_argument("--overwrite", action="store_true", help="replace the run in --out")
+    p.add_argument("--heldout-frames", type=nonneg_int, default=None,
+                   help="after training, the final policy frozen vs the integrator on held-out seeds, frames per "
+                        "seed (default 5000; 0 skips)")
+    p.add_argument("--heldout-seeds", type=nonneg_int, nargs="+", default=None, metavar="SEED",
+                   help="held-out seeds (default: seed + 1000, seed + 1001)")
     p.add_argument("--quick", action="store_true", help="small budget (preset quick): a few minutes")
     p.add_argument("--resume", default=None, metavar="RUN_DIR", help="continue a run from its last checkpoint")
     p.add_argument("--pretrained", default=None, metavar="RUN_DIR", help="start from a run's models and buffers, no warm-up")

@@ -49,9 +49,17 @@ class RunSpec:
     """Episodes between checkpoints (a checkpoint is also written at the end)."""
     pretrained: str = ""
     """Run directory whose trained models and buffers started this run ("" for none: a warm-up)."""
+    heldout_frames: int = 0
+    """Frames per held-out seed on which the final policy, frozen, is compared with the integrator
+    after training (0: none; ``po4ao run`` uses 5000)."""
+    heldout_seeds: list[int] = field(default_factory=list)
+    """Held-out turbulence/noise seeds ([] = seed + 1000 and seed + 1001)."""
 
     def validate(self, key: str) -> None:
         check(bool(self.backend), f"{key}.backend", "must name a backend")
+        check(0 <= self.heldout_frames <= 10**7, f"{key}.heldout_frames", "must be in 0..10**7")
+        check(all(0 <= x <= MAX_SEED and x != self.seed for x in self.heldout_seeds), f"{key}.heldout_seeds",
+              "must be seeds in 0..2**62 other than the training seed")
         check(self.checkpoint_every >= 1, f"{key}.checkpoint_every", "must be >= 1")
         check(0 <= self.seed <= MAX_SEED, f"{key}.seed", f"must be in 0..2**62, got {self.seed}")
 
@@ -509,6 +517,21 @@ def _run_locked(rd: RunDir, cfg, resume, pretrained, progress, log, plant, n_mod
                          rd.path / "learning_curve.png",
                          title=f"{label}, delay {delay if delay is not None else '?'} frames, preset {pc.preset}",
                          episode_length=T)
+    if "po4ao_residual_rms_nm" in summary:
+        summary["rms_ratio"] = (summary["integrator_residual_rms_nm"] / summary["po4ao_residual_rms_nm"]) ** 2
+    if spec.heldout_frames > 0 and replayed:
+        from .evaluate import evaluate_frozen_policy, summarise_seeds
+
+        seeds = list(spec.heldout_seeds) or [spec.seed + 1000, spec.seed + 1001]
+        log(f"held-out evaluation: the final policy, frozen, on seeds {seeds} x {spec.heldout_frames} frames")
+        agent._take_newest_weights()  # the last round's policy
+        held = evaluate_frozen_policy(cfg, agent.controller.policy, lambda: make(1), seeds, spec.heldout_frames,
+                                      min(T, spec.heldout_frames), gain)
+        hs = summarise_seeds(held)
+        summary.update({"heldout_seeds": seeds, "heldout_frames": spec.heldout_frames,
+                        "heldout_ratio": hs["ratio_mean"], "heldout_ratio_std": hs["ratio_std"],
+                        "heldout_min_block_ratio": min(r["min_block_ratio"] for r in held),
+                        "heldout_rms_ratio": hs["rms_ratio_mean"]})
     summary.update({
         "run_dir": str(rd.path), "scenario": label, "backend": spec.backend if plant is None else "python",
         "preset": pc.preset, "seed": spec.seed, "total_delay_frames": delay, "episode_length": T,
@@ -602,7 +625,11 @@ def _summary_md(s: dict) -> str:
         lines.append(f"| Strehl (Maréchal) | {f(s['integrator_strehl'], '{:.3f}')} | {f(s['po4ao_strehl'], '{:.3f}')} |")
     lines += [
         "",
-        f"- ratio integrator / PO4AO: **{f(s.get('ratio'), '{:.2f}')}**",
+        f"- ratio integrator / PO4AO: **{f(s.get('ratio'), '{:.2f}')}** while training (mode {s.get('mode')})",
+        *([f"- frozen final policy on held-out seeds {s['heldout_seeds']} ({s['heldout_frames']} frames each): "
+           f"ratio {f(s.get('heldout_ratio'), '{:.2f}')} ± {f(s.get('heldout_ratio_std'), '{:.2f}')}, worst block "
+           f"{f(s.get('heldout_min_block_ratio'), '{:.2f}')}, true-residual ratio "
+           f"{f(s.get('heldout_rms_ratio'), '{:.2f}')}"] if "heldout_ratio" in s else []),
         f"- frames to beat the integrator: {s.get('frames_to_beat_integrator')}",
         f"- frames to 90% of the final gain: {s.get('frames_to_90pct')}",
         f"- training time per episode: {f(s.get('train_s_per_episode'), '{:.2f}')} s; wall time {s['wall_s']:.0f} s",
