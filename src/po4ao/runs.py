@@ -30,7 +30,7 @@ from pathlib import Path
 import torch
 
 __all__ = ["atomic_write_text", "atomic_torch_save", "load_checkpoint_file", "CheckpointError", "RunDir",
-           "RunDirError", "RUN_FILES"]
+           "RunDirError", "RUN_FILES", "json_safe"]
 
 RUN_FILES = ("config.toml", "metrics.jsonl", "checkpoint.pt", "gain_scan.json", "integrator.json",
              "learning_curve.png", "summary.json", "summary.md")
@@ -211,7 +211,7 @@ class RunDir:
 
     def append_metrics(self, row: dict) -> None:
         """Append one JSON line and flush (a crash loses at most the current episode)."""
-        line = json.dumps(_finite(row), allow_nan=False)
+        line = json.dumps(json_safe(row), allow_nan=False)
         with open(self.metrics_path, "a") as f:
             f.write(line + "\n")
             f.flush()
@@ -289,12 +289,12 @@ class RunDir:
         return load_checkpoint_file(self.checkpoint_path)
 
 
-def _finite(v):
-    """JSON has no NaN/Inf: non-finite floats become None (and say so in the key's place)."""
+def json_safe(v):
+    """``v`` with every non-finite float replaced by None (JSON has no NaN/Inf), recursively."""
     if isinstance(v, float) and not math.isfinite(v):
         return None
     if isinstance(v, dict):
-        return {k: _finite(x) for k, x in v.items()}
+        return {k: json_safe(x) for k, x in v.items()}
     if isinstance(v, (list, tuple)):
-        return [_finite(x) for x in v]
+        return [json_safe(x) for x in v]
     return v

@@ -16,6 +16,7 @@ import math
 import sys
 
 from ..config import ConfigError
+from ..runs import json_safe
 
 __all__ = ["main", "build_parser", "emit_json", "progress_bar", "scenario_from_args", "add_scenario_args"]
 
@@ -33,16 +34,8 @@ COMMAND_MODULES = (
 def emit_json(obj: dict) -> None:
     """Print ``obj`` as the last stdout line (non-finite floats become null)."""
 
-    def clean(v):
-        if isinstance(v, float) and not math.isfinite(v):
-            return None
-        if isinstance(v, dict):
-            return {k: clean(x) for k, x in v.items()}
-        if isinstance(v, (list, tuple)):
-            return [clean(x) for x in v]
-        return v
 
-    sys.stdout.write(json.dumps(clean(obj)) + "\n")
+    sys.stdout.write(json.dumps(json_safe(obj)) + "\n")
     sys.stdout.flush()
 
 

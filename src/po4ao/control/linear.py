@@ -361,6 +361,17 @@ class _Moments:
         self.windows += other.windows
 
 
+
+def _split_runs(runs, single: bool, val_fraction: float):
+    """(fit runs, validation runs): the last training seed held out to choose the ridge (the end
+    of the only run when there is one); nothing held out for a single ridge value (a refit)."""
+    if single:
+        return runs, []
+    if len(runs) >= 2:
+        return runs[:-1], runs[-1:]
+    cut = int(round(runs[0].shape[0] * (1 - val_fraction)))
+    return [runs[0][:cut]], [runs[0][cut:]]
+
 def _ridge_solve(mo: _Moments, lam: float) -> torch.Tensor:
     """``W^T`` ``(n·m, m)`` of the standardised ridge ``(G + λ diag(G)) W^T = X^T Y``."""
     a = mo.gram.clone()
@@ -427,13 +438,7 @@ def fit_predictor(pol, history: int, delay: int, ridge=DEFAULT_RIDGE, val_fracti
     m = runs[0].shape[1]
     length = n + d
     single = len(ridge) == 1  # nothing to choose: one solve on every window (a refit), nothing held out
-    if single:
-        fit_runs, val_runs = runs, []
-    elif len(runs) >= 2:
-        fit_runs, val_runs = runs[:-1], runs[-1:]
-    else:
-        cut = int(round(runs[0].shape[0] * (1 - val_fraction)))
-        fit_runs, val_runs = [runs[0][:cut]], [runs[0][cut:]]
+    fit_runs, val_runs = _split_runs(runs, single, val_fraction)
     windows = sum(max(r.shape[0] - length + 1, 0) for r in fit_runs)
     val_windows = sum(max(r.shape[0] - length + 1, 0) for r in val_runs)
     frames = sum(r.shape[0] for r in runs)
@@ -527,13 +532,7 @@ def fit_local_predictor(pol, grid: ActuatorGrid, history: int, delay: int, radiu
         return u[:, :, idx].transpose(1, 2).contiguous()
 
     single = len(ridge) == 1
-    if single:
-        fit_runs, val_runs = runs, []
-    elif len(runs) >= 2:
-        fit_runs, val_runs = runs[:-1], runs[-1:]
-    else:
-        cut = int(round(runs[0].shape[0] * (1 - val_fraction)))
-        fit_runs, val_runs = [runs[0][:cut]], [runs[0][cut:]]
+    fit_runs, val_runs = _split_runs(runs, single, val_fraction)
     length = n + d
     frames = sum(max(x.shape[0] - length + 1, 0) for x in fit_runs)
     if frames * grid.n_valid < n * f or (not single and sum(max(x.shape[0] - length + 1, 0) for x in val_runs) < 1):

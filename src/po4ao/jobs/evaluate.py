@@ -121,7 +121,7 @@ def evaluate(run_dir: str | Path, seeds, frames: int = 10000, block: int = 500, 
     """Evaluate a run directory's final policy on ``seeds`` (see the module docstring)."""
     from ..backends import make_plant
     from ..config import load_toml
-    from ..runs import CheckpointError, RunDir, atomic_write_text
+    from ..runs import CheckpointError, RunDir, atomic_write_text, json_safe
     from .export import policy_from_run
     from .main import RunConfig
 
@@ -164,15 +164,5 @@ def evaluate(run_dir: str | Path, seeds, frames: int = 10000, block: int = 500, 
            **summarise_seeds(rows)}
     import json
 
-    atomic_write_text(rd.path / f"evaluate-{out['mode']}.json", json.dumps(_clean(out), indent=1))
+    atomic_write_text(rd.path / f"evaluate-{out['mode']}.json", json.dumps(json_safe(out), indent=1))
     return out
-
-
-def _clean(v):
-    if isinstance(v, float) and not math.isfinite(v):
-        return None
-    if isinstance(v, dict):
-        return {k: _clean(x) for k, x in v.items()}
-    if isinstance(v, list):
-        return [_clean(x) for x in v]
-    return v
