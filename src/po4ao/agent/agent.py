@@ -197,7 +197,7 @@ class PO4AOAgent:
                     done(row)
                 # 3. each episode: newest weights -> T frames of control -> training round
                 while self.episode < target and not self.stop_requested:
-                    self._take_newest_weights()
+                    self.take_newest_weights()
                     controller, phase = self._episode_controller()
                     row = self._control_episode(controller, self.replay_buffer, phase, progress)
                     row.update(self.training.episode_done(self.episode + 1))
@@ -243,7 +243,7 @@ class PO4AOAgent:
             return GuardedController(self.controller, self.fallback, self.guard), "po4ao"
         return self.controller, "po4ao"
 
-    def _take_newest_weights(self) -> None:
+    def take_newest_weights(self) -> None:
         """The newest complete version in the slot, checked, copied in place (episode boundary)."""
         v = self.slot.read(self._cand, newer_than=max(self.controller.version, self.rejected_version))
         if v is None:

@@ -524,7 +524,7 @@ def _run_locked(rd: RunDir, cfg, resume, pretrained, progress, log, plant, n_mod
 
         seeds = list(spec.heldout_seeds) or [spec.seed + 1000, spec.seed + 1001]
         log(f"held-out evaluation: the final policy, frozen, on seeds {seeds} x {spec.heldout_frames} frames")
-        agent._take_newest_weights()  # the last round's policy
+        agent.take_newest_weights()  # the last round's policy
         held = evaluate_frozen_policy(cfg, agent.controller.policy, lambda: make(1), seeds, spec.heldout_frames,
                                       min(T, spec.heldout_frames), gain)
         hs = summarise_seeds(held)
