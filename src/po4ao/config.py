@@ -30,6 +30,7 @@ __all__ = [
     "load_toml",
     "validate",
     "check",
+    "as_int",
     "device_problem",
 ]
 
@@ -41,6 +42,18 @@ class ConfigError(ValueError):
         self.key = key
         self.message = message
         super().__init__(f"{key}: {message}" if key else message)
+
+
+def as_int(value, key: str, message: str) -> int:
+    """``value`` as an int (anything with ``__index__``, not a bool) or :class:`ConfigError` ``message`` for ``key``."""
+    import operator
+
+    if isinstance(value, bool):
+        raise ConfigError(key, message)
+    try:
+        return operator.index(value)
+    except TypeError:
+        raise ConfigError(key, message) from None
 
 
 def check(condition: bool, key: str, message: str) -> None:

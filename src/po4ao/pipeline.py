@@ -50,7 +50,6 @@ controller.
 
 from __future__ import annotations
 
-import operator
 import warnings
 from collections.abc import Mapping
 from dataclasses import asdict, dataclass, field
@@ -58,7 +57,7 @@ from typing import Protocol, runtime_checkable
 
 import torch
 
-from .config import ConfigError
+from .config import ConfigError, as_int
 from .geometry import ActuatorGrid
 
 __all__ = ["Pipeline", "PipelineError", "PipelineReport", "METRIC_KEYS", "check_pipeline", "check_observation",
@@ -197,12 +196,7 @@ def check_n_modes(grid: ActuatorGrid, n_modes) -> int:
     """
     available = grid.n_modes_available
     what = "KL modes" if grid.modes is not None else "valid actuators (zonal control: grid.modes is None)"
-    if isinstance(n_modes, bool):
-        raise ConfigError("control.n_modes", f"must be an int, got {n_modes!r}")
-    try:
-        n = operator.index(n_modes)
-    except TypeError:
-        raise ConfigError("control.n_modes", f"must be an int, got {n_modes!r}") from None
+    n = as_int(n_modes, "control.n_modes", f"must be an int, got {n_modes!r}")
     if not 1 <= n <= available:
         raise ConfigError("control.n_modes", f"must be between 1 and {available} (the {what} of this plant's grid), "
                                              f"got {n}")

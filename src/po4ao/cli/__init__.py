@@ -176,12 +176,9 @@ def main(argv: list[str] | None = None) -> int:
     except PipelineError as e:
         print(f"po4ao: plant error: {e}", file=sys.stderr)
         return 1
-    except ValueError as e:
+    except (ValueError, RuntimeError, MemoryError) as e:  # ValueError: bad input (2); the others: a failure (1)
         print(f"po4ao: error: {str(e).splitlines()[0] if str(e) else type(e).__name__}", file=sys.stderr)
-        return 2
-    except (RuntimeError, MemoryError) as e:
-        print(f"po4ao: error: {str(e).splitlines()[0] if str(e) else type(e).__name__}", file=sys.stderr)
-        return 1
+        return 2 if isinstance(e, ValueError) else 1
     except KeyboardInterrupt:
         print("po4ao: interrupted", file=sys.stderr)
         return 130

@@ -18,7 +18,7 @@ import torch
 
 from ..agent import PO4AOAgent
 from ..backends import BACKENDS, make_plant
-from ..config import ConfigError, check, device_problem, load_toml, to_toml
+from ..config import ConfigError, as_int, check, device_problem, load_toml, to_toml
 from ..control.integrator import IntegratorController
 from ..learning.config import PO4AOConfig, get_preset
 from ..loop import ControlLoop
@@ -574,14 +574,7 @@ def run(plant, preset: str = "cpu", out: str | Path | None = None, seed: int = 0
         The summary, same keys as ``po4ao run --json``; ``scenario`` is the plant's class
         name and ``total_delay_frames`` its ``total_delay`` attribute (None if absent).
     """
-    import operator
-
-    if isinstance(seed, bool):
-        raise ConfigError("seed", f"must be an integer in 0..2**62, got {seed!r}")
-    try:
-        seed = operator.index(seed)
-    except TypeError:
-        raise ConfigError("seed", f"must be an integer in 0..2**62, got {seed!r}") from None
+    seed = as_int(seed, "seed", f"must be an integer in 0..2**62, got {seed!r}")
     check(0 <= seed <= MAX_SEED, "seed", f"must be in 0..2**62, got {seed}")
     items = [f"{k}={_toml_value(v)}" for k, v in overrides.items()]
     po = get_preset(preset, items)  # bad settings are named before the plant is exercised
