@@ -21,6 +21,17 @@ Presets:
     gain 0.5, 1 kHz, 2 frames delay, atmosphere sampled at 2 kHz) simulated once, its
     residual OPD cached on disk (:mod:`po4ao.sim.cascade`) and replayed bit-identically
     as the disturbance of the ghost-like 24x24 second stage running at 2 kHz.
+``ghost-like-vibration``
+    The history/vibration experiment of the paper (Sec. "Vibration reduction"): ghost-like
+    with the slower wind profile (every layer scaled so that the effective wind speed is
+    26 m/s) and the 16 Hz vibration line seen in the PSD of mode #1 (tip in the direction
+    of the dominant, ground-layer wind: +x).  The paper gives no amplitude; 20 nm RMS on
+    the pupil is our choice (2.1 mas RMS on the 8 m pupil, 0.05 λ/D in H): a clear spike in
+    the residual PSD of the tip mode, which an integrator only attenuates at 16 Hz (error
+    transfer 0.4-0.9 for gains 0.3-0.7 at 350 Hz, 1-2 frames delay), and small beside the
+    ~220 nm RMS integrator residual.  The paper's experiment also added one frame of
+    delay (``loop.extra_delay_frames=1``), not part of this preset.  See
+    :mod:`po4ao.sim.vibration`.
 ``tiny``
     A 2 m telescope with an 8x8 DM, 2 layers, 20 KL modes; for tests (thousands of
     frames per second).  Its residual phase is dominated by the fitting error of the
@@ -48,6 +59,7 @@ __all__ = [
     "LoopConfig",
     "ControlConfig",
     "ScienceConfig",
+    "VibrationConfig",
     "CascadeConfig",
     "Scenario",
     "SCENARIOS",
@@ -228,6 +240,44 @@ class ScienceConfig:
 
 
 @dataclass
+class VibrationConfig:
+    """Vibration lines added to the disturbance OPD (:mod:`po4ao.sim.vibration`).
+
+    Each line is a sinusoid of one pupil-plane mode (unit RMS over the pupil, piston
+    removed) whose coefficient has RMS ``amplitude_nm``: ``√2 a sin(φ_t)``, with the phase
+    advancing by ``2π (f + δf_t)/frame_rate`` per frame.  The optional frequency jitter
+    ``δf_t`` is a random walk pulled back to 0 (Ornstein-Uhlenbeck) with RMS ``jitter_hz``
+    and correlation time ``jitter_time_s``.  Random phases and jitter are drawn from the
+    run seed (an independent stream: the same seed gives the same vibration whatever the
+    noise and turbulence settings).
+    """
+
+    lines: tuple[tuple[float, ...], ...] = ()
+    """Lines ``(frequency_hz, amplitude_nm[, jitter_hz[, phase_deg]])``: frequency (Hz, 0 < f < frame_rate/2),
+    RMS amplitude on the pupil (nm), RMS frequency jitter (Hz, default 0), initial phase (degrees; default: drawn
+    from the seed, independently for every system of a batch)."""
+    mode: Literal["tip", "tilt", "kl"] = "tip"
+    """Mode that vibrates: "tip" (OPD ∝ x, the direction of wind_dir_deg = 0), "tilt" (∝ y) or "kl" (the
+    controller's KL mode ``kl_index``, as the centred DM makes it)."""
+    kl_index: int = 0
+    """0-based KL mode index when ``mode = "kl"`` (must be < control.n_modes)."""
+    jitter_time_s: float = 1.0
+    """Correlation time (s) of the frequency random walk (lines with jitter_hz > 0)."""
+
+    def validate(self, key: str) -> None:
+        for i, line in enumerate(self.lines):
+            k = f"{key}.lines[{i}]"
+            check(2 <= len(line) <= 4, k, f"a line is (frequency_hz, amplitude_nm[, jitter_hz[, phase_deg]]), "
+                                          f"got {len(line)} values")
+            check(all(math.isfinite(v) for v in line), k, f"values must be finite, got {list(line)}")
+            check(line[0] > 0, k, f"frequency_hz must be > 0, got {line[0]}")
+            check(line[1] >= 0, k, f"amplitude_nm must be >= 0, got {line[1]}")
+            check(len(line) < 3 or line[2] >= 0, k, f"jitter_hz must be >= 0, got {line[2] if len(line) > 2 else 0}")
+        check(self.kl_index >= 0, f"{key}.kl_index", f"must be >= 0, got {self.kl_index}")
+        check(self.jitter_time_s > 0, f"{key}.jitter_time_s", f"must be > 0, got {self.jitter_time_s}")
+
+
+@dataclass
 class CascadeConfig:
     """First stage of a two-stage (cascade) system; see :mod:`po4ao.sim.cascade`.
 
@@ -288,6 +338,8 @@ class Scenario:
     science: ScienceConfig = field(default_factory=ScienceConfig)
     cascade: CascadeConfig | None = None
     """Two-stage system: the first stage whose cached residuals are this scenario's disturbance."""
+    vibration: VibrationConfig = field(default_factory=VibrationConfig)
+    """Vibration lines added to the disturbance (default: no lines, no vibration)."""
 
     def validate(self, key: str) -> None:
         n_sub = self.dm.n_act - 1
@@ -299,6 +351,16 @@ class Scenario:
             check(abs(self.loop.frame_rate_hz - 2 * self.cascade.frame_rate_hz) < 1e-6, "loop.frame_rate_hz",
                   f"a cascade second stage runs at twice the first stage's rate "
                   f"(2 x cascade.frame_rate_hz = {2 * self.cascade.frame_rate_hz:g} Hz), got {self.loop.frame_rate_hz:g}")
+        if self.vibration.lines:
+            nyquist = self.loop.frame_rate_hz / 2
+            for i, line in enumerate(self.vibration.lines):
+                check(line[0] < nyquist, f"vibration.lines[{i}]",
+                      f"frequency_hz {line[0]:g} must be below the Nyquist frequency {nyquist:g} Hz "
+                      f"(loop.frame_rate_hz / 2)")
+            if self.vibration.mode == "kl":
+                check(self.vibration.kl_index < self.control.n_modes, "vibration.kl_index",
+                      f"{self.vibration.kl_index} is not a controlled KL mode "
+                      f"(control.n_modes = {self.control.n_modes})")
 
     def replace(self, overrides: list[str] | None = None, **sections) -> "Scenario":
         """Copy with ``section.key=value`` overrides applied and validated."""
@@ -338,6 +400,21 @@ def _ghost_cascade() -> Scenario:
     return s
 
 
+GHOST_VIBRATION_HZ = 16.0
+"""The vibration line of the paper's history experiment (PSD of mode #1, tip)."""
+GHOST_VIBRATION_NM = 20.0
+"""Its RMS amplitude on the pupil (nm): not given in the paper, chosen (see ``ghost-like-vibration``)."""
+GHOST_VIBRATION_WIND_MPS = 26.0
+"""Effective wind speed of the paper's history experiment (m/s)."""
+
+
+def _ghost_like_vibration() -> Scenario:
+    s = Scenario(name="ghost-like-vibration")
+    s.atmosphere.wind_scale = GHOST_VIBRATION_WIND_MPS / effective_wind_speed(s.atmosphere)
+    s.vibration = VibrationConfig(lines=((GHOST_VIBRATION_HZ, GHOST_VIBRATION_NM),), mode="tip")
+    return s
+
+
 def _tiny() -> Scenario:
     return Scenario(
         name="tiny",
@@ -358,6 +435,7 @@ SCENARIOS = {
     "ghost-like-bright": _ghost_like_bright,
     "ghost-like-faint": _ghost_like_faint,
     "ghost-cascade": _ghost_cascade,
+    "ghost-like-vibration": _ghost_like_vibration,
     "tiny": _tiny,
 }
 """Preset name -> factory returning a fresh :class:`Scenario`."""

@@ -28,6 +28,7 @@ from ..geometry import ActuatorGrid, circular_actuator_mask
 from ..pipeline import PipelineError
 from .atmosphere import FrozenFlowAtmosphere
 from .scenarios import Scenario
+from .vibration import Vibration
 
 __all__ = ["AOSystem", "slope_noise_rad"]
 
@@ -171,6 +172,8 @@ class AOSystem:
                                 device=self.device)
         self._gen = None
         self._last = None
+        vib = getattr(sc, "vibration", None)  # vibration lines (po4ao.sim.vibration), added to the disturbance
+        self.vibration = Vibration.from_system(self, vib, identical_batch) if vib is not None and vib.lines else None
 
     # ------------------------------------------------------------------ geometry
     def actuator_positions(self, shift_x=0.0, shift_y=0.0, rotation_deg=0.0) -> tuple[np.ndarray, np.ndarray]:
@@ -343,6 +346,8 @@ class AOSystem:
             atm = self.atmosphere.phase(self.t / self.frame_rate, self.wind_scale)
         else:
             atm = torch.zeros((self.batch, self.n_px, self.n_px), device=self.device, dtype=self.dtype)
+        if self.vibration is not None:
+            atm = atm + self.vibration.opd(self.t, self._seed)
         res = atm - self.dm_phase(applied)
         s = self.slopes(res)
         if self.noise_nm > 0:
