@@ -4,8 +4,9 @@
 module                 holds
 =====================  ==============================================================
 ``rtc.isio``           pure-Python ImageStreamIO v2.00 streams (milk, cacao, COSMIC)
-``rtc.stream``         the stream interface, errors, :class:`FrameReader` (catch-up)
-``rtc.bench``          the bench file (TOML): streams, mask, modes, units, sign
+``rtc.dao``            pure-Python DAO streams (Durham-Adaptive-Optics/daoBase)
+``rtc.stream``         the stream interface (``Stream``, ``open_stream``), errors, :class:`FrameReader`
+``rtc.bench``          the bench file (TOML): port, streams, mask, modes, units, sign
 ``rtc.plant``          :class:`RTCPlant`, the pipeline contract over two streams
 ``rtc.emulator``       the embedded simulator behind streams (``po4ao bench-emulator``)
 =====================  ==============================================================

@@ -3,13 +3,15 @@
 Example (every key but ``streams.residual``, ``streams.dm`` and ``grid.mask`` optional)::
 
     [streams]
-    port = "isio"              # ImageStreamIO v2.00 (milk, cacao, COSMIC)
-    directory = "/milk/shm"    # default: $MILK_SHM_DIR, else /milk/shm, else /tmp
+    port = "isio"              # "isio": ImageStreamIO v2.00 (milk, cacao, COSMIC); "dao": daoBase
+    directory = "/milk/shm"    # isio default: $MILK_SHM_DIR, else /milk/shm, else /tmp; dao default: /tmp
     residual = "po4ao_resid"   # DM-space residual, written by the RTC every frame
     dm = "po4ao_dm"            # DM command, written by po4ao
     metrics = "po4ao_metrics"  # optional: float64 [cnt0, residual_rms_nm, open_loop_rms_nm, strehl, ...]
     timeout_s = 1.0            # a residual stream silent this long stops the loop
     spin_us = 0.0              # busy-poll the residual this long before sleeping (lower latency, one core)
+    semaphore = 9              # residual semaphore index to wait on (isio: preferred, default first free;
+                               # dao: required distinct from other readers' of the stream, default the last)
 
     [grid]
     mask = "mask.npy"          # (n_act, n_act) bool valid actuators (.npy, or .fits with astropy)
@@ -72,6 +74,7 @@ class Bench:
     port: str = "isio"
     timeout_s: float = 1.0
     spin_us: float = 0.0
+    semaphore: int | None = None
     modes: np.ndarray | None = None
     frame_rate_hz: float = 1000.0
     stroke_nm: float = 1.0
@@ -121,7 +124,8 @@ def load_bench(path: str | os.PathLike) -> Bench:
         d = tomllib.loads(p.read_text())
     except tomllib.TOMLDecodeError as e:
         raise ConfigError("bench", f"{p} is not valid TOML: {e}") from e
-    known = {"streams": {"port", "directory", "residual", "dm", "metrics", "timeout_s", "spin_us"},
+    known = {"streams": {"port", "directory", "residual", "dm", "metrics", "timeout_s", "spin_us",
+                         "semaphore"},
              "grid": {"mask", "modes", "frame_rate_hz", "stroke_nm", "pitch_m"},
              "format": {"residual", "dm", "sign", "residual_scale", "dm_scale", "commands"}}
     for sec, v in d.items():
@@ -149,7 +153,7 @@ def load_bench(path: str | os.PathLike) -> Bench:
     b = Bench(path=str(p), residual=str(st["residual"]), dm=str(st["dm"]), mask=mask, modes=modes,
               metrics=st.get("metrics") or None, directory=st.get("directory") or None,
               port=str(st.get("port", "isio")), timeout_s=float(st.get("timeout_s", 1.0)),
-              spin_us=float(st.get("spin_us", 0.0)),
+              spin_us=float(st.get("spin_us", 0.0)), semaphore=st.get("semaphore"),
               frame_rate_hz=float(gr.get("frame_rate_hz", 1000.0)), stroke_nm=float(gr.get("stroke_nm", 1.0)),
               pitch_m=float(gr.get("pitch_m", 1.0)), residual_format=str(fm.get("residual", "vector")),
               dm_format=str(fm.get("dm", "vector")), sign=int(fm.get("sign", 1)),
@@ -157,18 +161,22 @@ def load_bench(path: str | os.PathLike) -> Bench:
               commands=str(fm.get("commands", "absolute")))
     if b.directory is not None and not os.path.isabs(b.directory):
         b.directory = str(base / b.directory)
-    for key, val, ok in (("streams.port", b.port, ("isio",)), ("format.residual", b.residual_format, ("vector", "image")),
+    for key, val, ok in (("streams.port", b.port, ("isio", "dao")),
+                         ("format.residual", b.residual_format, ("vector", "image")),
                          ("format.dm", b.dm_format, ("vector", "image")),
                          ("format.commands", b.commands, ("absolute", "delta"))):
         if val not in ok:
-            extra = " (the DAO port is not implemented yet)" if key == "streams.port" and val == "dao" else ""
-            raise ConfigError(key, f"{val!r} in bench file {p}: expected one of {', '.join(ok)}{extra}")
+            raise ConfigError(key, f"{val!r} in bench file {p}: expected one of {', '.join(ok)}")
     if b.sign not in (1, -1):
         raise ConfigError("format.sign", f"{b.sign} in bench file {p}: expected 1 or -1")
     for key, val in (("streams.timeout_s", b.timeout_s), ("grid.frame_rate_hz", b.frame_rate_hz),
                      ("format.residual_scale", b.residual_scale), ("format.dm_scale", b.dm_scale)):
         if not np.isfinite(val) or val <= 0:
             raise ConfigError(key, f"{val} in bench file {p}: expected a positive number")
+    if b.semaphore is not None and (isinstance(b.semaphore, bool) or not isinstance(b.semaphore, int)
+                                    or not 0 <= b.semaphore <= 99):
+        raise ConfigError("streams.semaphore", f"{b.semaphore!r} in bench file {p}: expected an integer 0..99 "
+                                               "(a semaphore index of the residual stream)")
     if not np.isfinite(b.spin_us) or b.spin_us < 0:
         raise ConfigError("streams.spin_us", f"{b.spin_us} in bench file {p}: expected a number >= 0")
     return b
@@ -177,17 +185,20 @@ def load_bench(path: str | os.PathLike) -> Bench:
 def write_bench(path: str | os.PathLike, *, residual: str, dm: str, mask: np.ndarray, modes: np.ndarray | None = None,
                 metrics: str | None = None, directory: str | None = None, frame_rate_hz: float = 1000.0,
                 stroke_nm: float = 1.0, pitch_m: float = 1.0, residual_format: str = "vector",
-                dm_format: str = "vector", sign: int = 1, timeout_s: float = 1.0, spin_us: float = 0.0) -> Path:
+                dm_format: str = "vector", sign: int = 1, timeout_s: float = 1.0, spin_us: float = 0.0,
+                port: str = "isio", semaphore: int | None = None) -> Path:
     """Write a bench file and its ``.npy`` arrays (``<stem>_mask.npy``, ``<stem>_modes.npy``) beside it."""
     p = Path(path)
     p.parent.mkdir(parents=True, exist_ok=True)
     np.save(p.with_name(p.stem + "_mask.npy"), np.asarray(mask, bool))
-    lines = ["[streams]", 'port = "isio"']
+    lines = ["[streams]", f"port = {_q(port)}"]
     if directory is not None:
         lines.append(f"directory = {_q(str(directory))}")
     lines += [f"residual = {_q(residual)}", f"dm = {_q(dm)}"]
     if metrics:
         lines.append(f"metrics = {_q(metrics)}")
+    if semaphore is not None:
+        lines.append(f"semaphore = {int(semaphore)}")
     lines += [f"timeout_s = {float(timeout_s)!r}", f"spin_us = {float(spin_us)!r}", "", "[grid]", f"mask = {_q(p.stem + '_mask.npy')}"]
     if modes is not None:
         np.save(p.with_name(p.stem + "_modes.npy"), np.asarray(modes, np.float64))

@@ -21,8 +21,7 @@ import torch
 
 from ..geometry import ActuatorGrid
 from .bench import Bench, load_bench
-from .isio import IsioStream
-from .stream import FrameReader, StreamMismatch
+from .stream import PORTS, FrameReader, StreamMismatch, open_stream
 
 __all__ = ["RTCPlant", "PlantStats"]
 
@@ -45,7 +44,7 @@ class PlantStats:
 
 
 class RTCPlant:
-    """A real AO bench (or ``po4ao bench-emulator``) behind ImageStreamIO streams.
+    """A real AO bench (or ``po4ao bench-emulator``) behind shared-memory streams (ISIO or DAO).
 
     Parameters
     ----------
@@ -91,8 +90,8 @@ class RTCPlant:
             raise ValueError("backend 'rtc' needs a bench file: --bench bench.toml (make_plant(..., bench=...); "
                              "see docs/rtc.md)")
         b = bench if isinstance(bench, Bench) else load_bench(bench)
-        if b.port != "isio":
-            raise ValueError(f"bench {b.path}: streams.port {b.port!r} is not supported (isio)")
+        if b.port not in PORTS:
+            raise ValueError(f"bench {b.path}: streams.port {b.port!r} is not supported ({', '.join(PORTS)})")
         self.bench = b
         self.device = torch.device(device)
         modes = None if b.modes is None else torch.from_numpy(b.modes).to(torch.float32)
@@ -100,26 +99,29 @@ class RTCPlant:
                                  stroke_nm=b.stroke_nm, modes=modes)
         n, nv = self.grid.n_act, self.grid.n_valid
         self._index = np.flatnonzero(b.mask.ravel())
-        self._streams: list[IsioStream] = []
+        self._streams: list = []
         res_shape = (nv,) if b.residual_format == "vector" else (n, n)
         dm_shape = (nv,) if b.dm_format == "vector" else (n, n)
         self.residual = self._open(b.residual, res_shape)
         self.dm = self._open(b.dm, dm_shape)
         self.metrics_stream = self._open(b.metrics, None) if b.metrics else None
-        self.reader = FrameReader(self.residual, spin_s=b.spin_us * 1e-6)
+        self.reader = FrameReader(self.residual, semaphore=b.semaphore, spin_s=b.spin_us * 1e-6)
         self._img = np.zeros(n * n, np.float32)
         self._out = np.zeros(self.dm.shape, self.dm.dtype)
         self._out_flat = self._out.reshape(-1)
         self._prev = np.zeros(nv, np.float64)
         self._scale = float(b.sign * b.residual_scale)
-        self._row = np.full(self.metrics_stream.shape if self.metrics_stream else (0,), np.nan)
+        # flat buffers over the streams' shapes: DAO stores a vector as (n, 1)
+        ms = self.metrics_stream
+        self._row = np.full(int(np.prod(ms.shape)) if ms else 0, np.nan)
+        self._row_frame = self._row.reshape(ms.shape) if ms else self._row
         self._row_ok = False
         self.stats = PlantStats()
         self.step_s = np.full(int(record_timing), np.nan)
         self.bench_s = np.full(int(record_timing), np.nan)
 
     def _open(self, name: str, shape):
-        s = IsioStream.open(name, self.bench.directory, shape=shape)
+        s = open_stream(self.bench.port, name, self.bench.directory, shape=shape)
         self._streams.append(s)
         if s.dtype.kind != "f":
             s.close()
@@ -159,7 +161,7 @@ class RTCPlant:
                 d = vec - self._prev
                 self._prev[:] = vec
                 vec = d
-            self._out[:] = vec if b.dm_scale == 1.0 else vec * b.dm_scale
+            self._out_flat[:] = vec if b.dm_scale == 1.0 else vec * b.dm_scale
         else:
             if b.commands == "delta":
                 vec = v[self._index]
@@ -209,7 +211,7 @@ class RTCPlant:
         ms = self.metrics_stream
         if ms is None:
             return
-        ms.read(self._row)
+        ms.read(self._row_frame)
         r = self._row
         self._row_ok = bool(r.shape[0] > 0 and r[0] == f.cnt0)
         if self._row_ok and r.shape[0] > 5 and zlib.crc32(f.data.tobytes()) != int(r[5]):

@@ -17,6 +17,9 @@ semaphores posted by its writer on every update.  Both ports
 ``is_stale() -> bool``, ``reopen()``, ``close()``
     The file was replaced (the stream re-created by its writer); map the new one.
 
+:class:`Stream` states this as a typing protocol; :func:`open_stream` opens a stream of
+either port by name (``PORTS``), as the bench file's ``streams.port`` asks.
+
 :class:`FrameReader` turns a stream into "the next frame": it waits on the claimed
 semaphore with a timeout, drains posts that queued while the caller was busy, reads
 the newest frame only, and counts the frames it skipped from the ``cnt0`` gap.
@@ -24,13 +27,80 @@ the newest frame only, and counts the frames it skipped from the ``cnt0`` gap.
 
 from __future__ import annotations
 
+import os
 import time
 from dataclasses import dataclass
+from typing import Protocol, runtime_checkable
 
 import numpy as np
 
 __all__ = ["StreamError", "StreamNotFound", "StreamMismatch", "StreamTimeout", "Frame", "FrameReader",
-           "ReaderStats", "check_layout"]
+           "ReaderStats", "check_layout", "Stream", "open_stream", "create_stream", "PORTS"]
+
+PORTS = ("isio", "dao")
+"""Shared-memory stream formats: ImageStreamIO v2.00 (:mod:`po4ao.rtc.isio`) and DAO (:mod:`po4ao.rtc.dao`)."""
+
+
+@runtime_checkable
+class Stream(Protocol):
+    """One shared-memory frame stream, the interface both ports implement.
+
+    Built by the port's ``open(name, directory=None, shape=None, dtype=None)`` (raises
+    :class:`StreamNotFound` naming the stream and the directory, :class:`StreamMismatch`
+    with expected vs found) or ``create(name, shape, dtype, directory=None, ...)``.
+    """
+
+    name: str
+    path: str
+    shape: tuple
+    dtype: np.dtype
+
+    @property
+    def cnt0(self) -> int:
+        """Frames written so far (monotonic for one writer)."""
+
+    def read(self, out: np.ndarray | None = None) -> tuple[np.ndarray, int]:
+        """A tear-free copy of the current frame and its ``cnt0``."""
+
+    def write(self, frame) -> int:
+        """Write a frame, bump ``cnt0``, post the readers' semaphores; returns the new ``cnt0``."""
+
+    def claim_semaphore(self, index: int | None = None):
+        """A flushed semaphore for one reader (``wait(timeout_s)`` with the GIL released, ``drain()``)."""
+
+    def is_stale(self) -> bool:
+        """The file at ``path`` is not the mapped stream any more."""
+
+    def reopen(self, timeout_s: float = 2.0) -> None:
+        """Map the stream now at ``path`` (same shape and dtype, else :class:`StreamMismatch`)."""
+
+    def close(self) -> None:
+        """Unmap (the stream itself stays)."""
+
+
+def _port(port: str):
+    if port == "isio":
+        from .isio import IsioStream
+        return IsioStream
+    if port == "dao":
+        from .dao import DaoStream
+        return DaoStream
+    raise ValueError(f"stream port {port!r}: expected one of {', '.join(PORTS)}")
+
+
+def open_stream(port: str, name: str, directory: str | os.PathLike | None = None, shape=None, dtype=None):
+    """Open stream ``name`` of ``port`` (``"isio"`` or ``"dao"``), checking ``shape``/``dtype`` if given.
+
+    ``directory`` None: the port's default (ISIO: ``$MILK_SHM_DIR``, ``/milk/shm`` or ``/tmp``;
+    DAO: ``/tmp``).
+    """
+    return _port(port).open(name, directory, shape=shape, dtype=dtype)
+
+
+def create_stream(port: str, name: str, shape, dtype=np.float32, directory: str | os.PathLike | None = None,
+                  **kw):
+    """Create (or replace) stream ``name`` of ``port``; ``kw`` go to the port's ``create``."""
+    return _port(port).create(name, shape, dtype, directory, **kw)
 
 
 class StreamError(RuntimeError):
@@ -206,9 +276,10 @@ class FrameReader:
             left = self.poll_s if deadline is None else min(self.poll_s, deadline - time.perf_counter())
             if left <= 0:
                 self.stats.timeouts += 1
+                pid = getattr(st, "creator_pid", None)
                 raise StreamTimeout(f"stream {st.name!r} ({st.path}) went silent: no new frame for "
-                                    f"{time.perf_counter() - t0:.3g} s (last cnt0 {last}, writer PID "
-                                    f"{getattr(st, 'creator_pid', '?')})")
+                                    f"{time.perf_counter() - t0:.3g} s (last cnt0 {last}"
+                                    + (f", writer PID {pid})" if pid is not None else ")"))
             if not self._sem.wait(left):
                 if self._relink():
                     last = None

@@ -1,0 +1,691 @@
+"""A pure-Python client of DAO shared-memory streams (Durham-Adaptive-Optics/daoBase).
+
+Byte-compatible with daoBase's ``IMAGE_METADATA`` for x86_64/aarch64 Linux built
+without ``DATA_PACKED`` (its default), written from the header layout and the
+documented behaviour of ``dao.h``/``dao.c``, not from its code.  Two generations of
+the file layout are read and written:
+
+``"fifo"`` (daoBase from 2026-02, ``daoShmImageCreate_FIFO``; the default)
+    ``fifo_size`` metadata records of :data:`MD_SIZE` = 4304 bytes, then
+    ``fifo_size`` frames, then the keywords.  ``md[0].fifo_size`` and
+    ``md[0].fifo_last_written`` (the slot of the newest frame) live in the first record;
+    every slot has its own ``cnt0``, ``write`` and ``atime``.
+``"classic"`` (daoBase before the FIFO: one record of :data:`MD_SIZE_CLASSIC` = 4296 bytes)
+    metadata, one frame, the keywords.
+
+The generation of an existing file is recognised from its size (the two differ by 8
+bytes per slot); anything else is rejected with the sizes found and expected.
+
+File.  A DAO stream is named by its *path*: by convention ``/tmp/<name>.im.shm``
+(:data:`DEFAULT_DIR`; :func:`stream_path`), and the metadata's ``name`` holds that path
+(79 bytes at most).
+
+Semaphores.  Named POSIX semaphores (``sem_open``, on Linux the files
+``/dev/shm/sem.<local>_semNN``), ``<local>`` being the file name up to its first ``.``:
+``<local>_sem00`` ... ``<local>_sem09`` (``md.sem`` of them, 10 by default) and
+``<local>_semlog``.  Two stream files with the same ``<local>`` in two directories
+share their semaphores.  A writer posts a semaphore only while its value is below 1
+(``SEMAPHORE_MAXVAL``): at most one post is ever queued, so a reader that fell behind
+finds one post and the newest frame, and counts what it skipped from the ``cnt0`` gap.
+There is no claim table in the file (unlike ISIO's ``semReadPID``): readers of one
+stream must agree on distinct semaphore indices (``streams.semaphore`` of the bench
+file); by default a reader here takes the highest index (9), daoBase's own Python
+reader the lowest (0).
+
+Protocol of one write (daoBase's ``daoShmImage2Shm``): slot ``i = (last + 1) %
+fifo_size``; ``write[i] = 1``, copy the frame, ``write[i] = 0``, ``fifo_last_written =
+i``, ``atime[i]`` (its second int64: nanoseconds since the epoch, ``CLOCK_REALTIME``),
+``cnt0[i] = cnt0[last] + 1``, post every semaphore below 1, then ``semlog``.  This
+client's writer stores ``cnt0`` and ``atime`` *before* clearing ``write`` (same final
+state, and a reader that checks ``write`` and ``cnt0`` around its copy can never accept
+a torn frame); daoBase's order leaves a window of a few instructions (after ``write``
+is cleared, before ``cnt0`` moves) in which a reader whose copy spanned the writer's
+whole copy cannot tell.
+
+Shape.  A frame of ``naxis`` axes has numpy shape ``tuple(size[:naxis])`` (row-major),
+the convention of daoBase's Python binding (``size = data.shape``); ISIO stores the
+reverse.  daoBase's C reader refuses ``size[1] = 0``, so a 1-D stream is created as
+``daoShmInit1D`` does: ``naxis = 2``, ``size = (n, 1)``, numpy shape ``(n, 1)``.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import mmap
+import os
+import platform
+import struct
+import time
+
+import numpy as np
+
+from ._posix import Libc, Semaphore
+from .stream import StreamError, StreamMismatch, StreamNotFound, check_layout
+
+__all__ = ["DaoStream", "stream_path", "semaphore_names", "layout", "MD_FIELDS", "FIFO_FIELDS", "KW_FIELDS",
+           "MD_SIZE", "MD_SIZE_CLASSIC", "KW_SIZE", "DATATYPES", "DEFAULT_DIR", "NB_SEM", "SEM_MAXVAL"]
+
+DEFAULT_DIR = "/tmp"
+MD_SIZE = 4304
+"""``sizeof(IMAGE_METADATA)`` of daoBase with the FIFO members (x86_64/aarch64 Linux, not packed)."""
+MD_SIZE_CLASSIC = 4296
+"""``sizeof(IMAGE_METADATA)`` of daoBase before the FIFO members."""
+KW_SIZE = 120
+NB_SEM = 10
+SEM_MAXVAL = 1
+NAME_LEN = 80
+
+MD_FIELDS: dict[str, tuple[int, str]] = {
+    "name": (0, "S80"), "naxis": (80, "u1"), "size": (84, "3u4"), "nelement": (96, "u8"), "atype": (104, "u1"),
+    "creation_time": (112, "f8"), "last_access": (120, "f8"), "atime": (128, "2i8"), "shared": (144, "u1"),
+    "status": (145, "u1"), "logflag": (146, "u1"), "sem": (148, "u2"), "cnt0": (152, "u8"), "cnt1": (160, "u8"),
+    "cnt2": (168, "u8"), "write": (176, "u1"), "NBkw": (178, "u2"), "lastPos": (180, "u4"), "lastNb": (184, "u4"),
+    "packetNb": (188, "u4"), "packetTotal": (192, "u4"), "lastNbArray": (200, "512u8"),
+}
+"""``IMAGE_METADATA`` field -> (byte offset, numpy dtype), common to both generations."""
+
+FIFO_FIELDS: dict[str, tuple[int, str]] = {"fifo_size": (4296, "u4"), "fifo_last_written": (4300, "u4")}
+"""The FIFO members (``"fifo"`` generation only; meaningful in the first record)."""
+
+KW_FIELDS: dict[str, tuple[int, str]] = {"name": (0, "S16"), "type": (16, "S1"), "value": (24, "S16"),
+                                         "comment": (40, "S80")}
+"""``IMAGE_KEYWORD`` field -> (byte offset, numpy dtype); ``value`` is a union (int64, double, char[16])."""
+
+DATATYPES: dict[int, np.dtype] = {1: np.dtype("u1"), 2: np.dtype("i1"), 3: np.dtype("u2"), 4: np.dtype("i2"),
+                                  5: np.dtype("u4"), 6: np.dtype("i4"), 7: np.dtype("u8"), 8: np.dtype("i8"),
+                                  9: np.dtype("f4"), 10: np.dtype("f8"), 11: np.dtype("c8"), 12: np.dtype("c16")}
+"""DAO ``_DATATYPE_*`` code -> numpy dtype."""
+
+_OFF_ATIME_NS = MD_FIELDS["atime"][0] + 8  # tsfixed.secondlong
+_OFF_CNT0, _OFF_WRITE = MD_FIELDS["cnt0"][0], MD_FIELDS["write"][0]
+_OFF_FIFO_SIZE, _OFF_LAST = FIFO_FIELDS["fifo_size"][0], FIFO_FIELDS["fifo_last_written"][0]
+_OFF_CTIME = MD_FIELDS["creation_time"][0]
+# glibc's sem_t with 64-bit atomics keeps the value in the low 32 bits of its first word (x86_64, aarch64)
+_FAST_SEMVALUE = platform.system() == "Linux" and platform.machine() in ("x86_64", "aarch64") \
+    and platform.libc_ver()[0] == "glibc"
+_O_CREAT = getattr(os, "O_CREAT", 0o100)
+_SEM_FAILED = ctypes.c_void_p(-1).value
+
+_MD_DTYPE = np.dtype({"names": list(MD_FIELDS), "formats": [f for _, f in MD_FIELDS.values()],
+                      "offsets": [o for o, _ in MD_FIELDS.values()], "itemsize": MD_SIZE_CLASSIC})
+_KW_DTYPE = np.dtype({"names": list(KW_FIELDS), "formats": [f for _, f in KW_FIELDS.values()],
+                      "offsets": [o for o, _ in KW_FIELDS.values()], "itemsize": KW_SIZE})
+
+
+def stream_path(name: str, directory: str | os.PathLike | None = None) -> str:
+    """``<directory>/<name>.im.shm`` (``directory`` default ``/tmp``); a ``name`` that is
+    already a path ending in ``.im.shm`` is returned as it is."""
+    if name.endswith(".im.shm") and os.sep in name:
+        return name
+    return os.path.join(os.fspath(directory) if directory is not None else DEFAULT_DIR, f"{name}.im.shm")
+
+
+def local_name(path: str) -> str:
+    """The semaphores' stem: the file name up to its first ``.``."""
+    base = os.path.basename(path)
+    stem = base.split(".")[0]
+    if not stem:
+        raise ValueError(f"DAO stream file {path!r}: its name must not start with '.' (expected <name>.im.shm)")
+    return stem
+
+
+def semaphore_names(path: str, n_sem: int = NB_SEM) -> tuple[list[str], str]:
+    """The ``sem_open`` names of a stream's semaphores and of its log semaphore."""
+    stem = local_name(path)
+    return [f"/{stem}_sem{i:02d}" for i in range(n_sem)], f"/{stem}_semlog"
+
+
+def layout(nbytes_frame: int, fifo_size: int = 1, nb_kw: int = 0, generation: str = "fifo") -> dict:
+    """Byte offset of each block of a stream file and ``"total"`` (the file size).
+
+    Parameters
+    ----------
+    nbytes_frame : int
+        Bytes of one frame (``nelement`` times the datatype's size).
+    fifo_size : int
+        Frames kept (``"fifo"`` generation; 1 for ``"classic"``).
+    nb_kw : int
+        Keyword slots (``NBkw``).
+    generation : {"fifo", "classic"}
+    """
+    if generation not in ("fifo", "classic"):
+        raise ValueError(f"DAO layout generation {generation!r}: expected 'fifo' or 'classic'")
+    md = MD_SIZE if generation == "fifo" else MD_SIZE_CLASSIC
+    f = int(fifo_size) if generation == "fifo" else 1
+    out = {"metadata": 0, "md_size": md, "data": f * md}
+    out["keywords"] = out["data"] + f * int(nbytes_frame)
+    out["total"] = out["keywords"] + KW_SIZE * int(nb_kw)
+    return out
+
+
+def _sem_open(libc: Libc, name: str, create: bool):
+    flags = _O_CREAT if create else 0
+    addr = libc.sem_open(name.encode(), flags, 0o644, 0)
+    if addr in (None, 0, _SEM_FAILED):
+        return None, ctypes.get_errno()
+    return addr, 0
+
+
+class DaoStream:
+    """One DAO stream, mapped into this process, behind the interface of :mod:`po4ao.rtc.stream`.
+
+    Build with :meth:`open` (an existing stream) or :meth:`create`.
+
+    Attributes
+    ----------
+    name : str
+        Stream name (the file name without ``.im.shm``).
+    path : str
+        The file.
+    shape : tuple of int
+        Numpy shape of a frame, ``tuple(size[:naxis])``.
+    dtype : numpy.dtype
+    generation : str
+        ``"fifo"`` or ``"classic"``.
+    fifo_size : int
+        Frames kept in the file (1 for ``"classic"``).
+    n_sem : int
+        Semaphores (``md[0].sem``).
+    """
+
+    def __init__(self, path: str, name: str, owner: bool = False):
+        self.path, self.name, self._owner = path, name, owner
+        self._libc = Libc()
+        self._sem_addrs: list[int] = []
+        self._semlog_addr = None
+        self._map()
+
+    # ------------------------------------------------------------------ mapping
+    def _map(self) -> None:
+        path = self.path
+        try:
+            fd = os.open(path, os.O_RDWR)
+        except FileNotFoundError:
+            d = os.path.dirname(path)
+            hint = "" if os.path.isdir(d) else " (the directory does not exist)"
+            raise StreamNotFound(f"DAO stream {self.name!r} not found: no file {path} in directory {d}{hint}; "
+                                 "is the RTC running, and the stream directory the RTC's?") from None
+        try:
+            st = os.fstat(fd)
+            if st.st_size < MD_SIZE_CLASSIC:
+                raise StreamError(f"DAO stream {self.name!r} ({path}): file of {st.st_size} bytes, too small for "
+                                  f"the DAO metadata ({MD_SIZE_CLASSIC} bytes)")
+            mm = mmap.mmap(fd, st.st_size, mmap.MAP_SHARED, mmap.PROT_READ | mmap.PROT_WRITE)
+        finally:
+            os.close(fd)
+        md = np.ndarray((), _MD_DTYPE, buffer=mm, offset=0)
+        naxis, size, code = int(md["naxis"]), [int(s) for s in md["size"]], int(md["atype"])
+        nel, nkw, nsem = int(md["nelement"]), int(md["NBkw"]), int(md["sem"])
+        ctime = float(md["creation_time"])
+        del md
+
+        def fail(msg):
+            mm.close()
+            raise StreamError(f"DAO stream {self.name!r} ({path}): {msg}")
+
+        if code not in DATATYPES:
+            fail(f"unknown DAO datatype {code} (or the stream is still being created)")
+        if not 1 <= naxis <= 3 or min(size[:naxis]) < 1:
+            fail(f"naxis={naxis}, size={size}: expected 1 to 3 positive axes")
+        shape = tuple(size[:naxis])
+        if int(np.prod(shape)) != nel:
+            fail(f"nelement {nel} is not the product of size {shape}")
+        dt = DATATYPES[code]
+        nbytes = nel * dt.itemsize
+        classic = layout(nbytes, 1, nkw, "classic")
+        fifo_size = struct.unpack_from("<I", mm, _OFF_FIFO_SIZE)[0] if st.st_size >= MD_SIZE else 0
+        fifo = layout(nbytes, max(fifo_size, 1), nkw, "fifo")
+        if fifo_size >= 1 and st.st_size == fifo["total"]:
+            generation, lay = "fifo", fifo
+        elif st.st_size == classic["total"]:
+            generation, lay, fifo_size = "classic", classic, 1
+        else:
+            fail(f"file of {st.st_size} bytes: the DAO layout of its metadata needs {fifo['total']} "
+                 f"({fifo_size} x {MD_SIZE}-byte records with the FIFO) or {classic['total']} (one {MD_SIZE_CLASSIC}-"
+                 "byte record, before the FIFO); not an x86_64 Linux daoBase stream (packed, or another version?)")
+        self._mm, self._inode, self._size, self._ctime = mm, st.st_ino, st.st_size, ctime
+        self.shape, self.dtype, self.generation, self.fifo_size = shape, dt, generation, int(fifo_size)
+        self.layout, self.n_sem, self._nkw = lay, nsem, nkw
+        self._mdsz = lay["md_size"]
+        self._md = np.ndarray((), _MD_DTYPE, buffer=mm, offset=0)
+        self._slots = np.ndarray((self.fifo_size,) + shape, dt, buffer=mm, offset=lay["data"])
+        self.data = self._slots[0]
+        self._kw = np.ndarray((nkw,), _KW_DTYPE, buffer=mm, offset=lay["keywords"])
+        self._claimed: list[int] = []
+        try:
+            self._open_semaphores()
+        except BaseException:
+            self._unmap()
+            raise
+
+    def _open_semaphores(self) -> None:
+        names, logname = semaphore_names(self.path, self.n_sem)
+        addrs = []
+        for i, nm in enumerate(names):
+            a, err = _sem_open(self._libc, nm, create=False)
+            if a is None:
+                for b in addrs:
+                    self._libc.sem_close(b)
+                raise StreamError(f"DAO stream {self.name!r} ({self.path}): semaphore {nm} ({i} of {self.n_sem}) "
+                                  f"cannot be opened: {os.strerror(err)} (on Linux: /dev/shm/sem.{nm[1:]}; was the "
+                                  "stream created on this machine, by a running writer?)")
+            addrs.append(a)
+        self._sem_addrs = addrs
+        self._semlog_addr, _ = _sem_open(self._libc, logname, create=False)  # optional, like daoBase's reader
+        self._sems = [Semaphore(self._libc, a, f"{self.name}.sem[{i}] ({names[i]})") for i, a in enumerate(addrs)]
+        self._semlog = None if self._semlog_addr is None else Semaphore(self._libc, self._semlog_addr,
+                                                                        f"{self.name}.semlog ({logname})")
+        all_addrs = addrs + ([self._semlog_addr] if self._semlog_addr is not None else [])
+        self._semvals = [ctypes.c_uint32.from_address(a) for a in all_addrs] if _FAST_SEMVALUE else None
+
+    def _unmap(self) -> None:
+        libc = self._libc
+        for a in self._sem_addrs:
+            libc.sem_close(a)
+        if self._semlog_addr is not None:
+            libc.sem_close(self._semlog_addr)
+        self._sem_addrs, self._semlog_addr = [], None
+        for attr in ("_md", "data", "_slots", "_kw", "_sems", "_semlog", "_semvals"):
+            if hasattr(self, attr):
+                setattr(self, attr, None)
+        mm = getattr(self, "_mm", None)
+        if mm is not None:
+            self._mm = None
+            try:
+                mm.close()
+            except BufferError:  # a caller still holds a view of .data: the mapping goes with it
+                pass
+
+    # ---------------------------------------------------------------- builders
+    @classmethod
+    def open(cls, name: str, directory: str | os.PathLike | None = None, shape=None, dtype=None) -> DaoStream:
+        """Map the existing stream ``name``.
+
+        Parameters
+        ----------
+        name : str
+            Stream name (file ``<directory>/<name>.im.shm``), or the file's path.
+        directory : str, optional
+            Stream directory (default ``/tmp``).
+        shape, dtype : optional
+            Expected frame shape and datatype; a mismatch raises (expected vs found).  An
+            expected ``(n,)`` accepts daoBase's 1-D form ``(n, 1)``.
+
+        Raises
+        ------
+        StreamNotFound
+            No such file (names the stream and the directory).
+        StreamMismatch
+            Wrong shape or datatype.
+        StreamError
+            Not a DAO stream this client supports, or its semaphores are missing.
+        """
+        path = stream_path(name, directory)
+        s = cls(path, _display_name(name))
+        try:
+            check_layout(s, shape, dtype)
+        except StreamMismatch:
+            s.close()
+            raise
+        return s
+
+    @classmethod
+    def create(cls, name: str, shape, dtype=np.float32, directory: str | os.PathLike | None = None,
+               n_sem: int = NB_SEM, n_keywords: int = 0, fifo_size: int = 1, generation: str = "fifo") -> DaoStream:
+        """Create (or replace) stream ``name`` like ``daoShmImageCreate_FIFO``.
+
+        The semaphores are opened or created and emptied (those numbered ``n_sem`` to 99
+        removed, as daoBase does); the file is written under a temporary name and renamed
+        into place, so no reader maps a half-initialised file and a writer re-creating a
+        stream never truncates a file that another process has mapped.  ``cnt0 = 0``;
+        the newest slot is the last one.
+
+        Parameters
+        ----------
+        shape : tuple of int
+            Numpy shape of a frame (1 to 3 axes); a 1-D ``(n,)`` is stored as ``(n, 1)``.
+        dtype : numpy dtype-like
+            One of :data:`DATATYPES`.
+        n_sem, n_keywords : int
+            Semaphores (daoBase creates 10) and keyword slots.
+        fifo_size : int
+            Frames kept (``"fifo"`` generation).
+        generation : {"fifo", "classic"}
+            File layout (``"classic"``: daoBase before its FIFO).
+        """
+        shape = tuple(int(s) for s in np.atleast_1d(shape))
+        if len(shape) == 1:
+            shape = (shape[0], 1)
+        dt = np.dtype(dtype)
+        codes = {v: k for k, v in DATATYPES.items()}
+        if dt not in codes:
+            raise ValueError(f"DAO stream {name!r}: datatype {dt} has no DAO code (supported: "
+                             f"{', '.join(str(d) for d in DATATYPES.values())})")
+        if not 1 <= len(shape) <= 3 or min(shape) < 1:
+            raise ValueError(f"DAO stream {name!r}: shape {shape} must have 1 to 3 positive axes")
+        if generation == "classic" and fifo_size != 1:
+            raise ValueError(f"DAO stream {name!r}: the classic layout keeps one frame (fifo_size {fifo_size})")
+        if fifo_size < 1 or not 0 <= n_sem <= 99:
+            raise ValueError(f"DAO stream {name!r}: fifo_size {fifo_size} must be >= 1 and n_sem {n_sem} in 0..99")
+        path = stream_path(name, directory)
+        if len(path.encode()) >= NAME_LEN:
+            raise ValueError(f"DAO stream path {path!r} is longer than {NAME_LEN - 1} bytes (the metadata holds it)")
+        d = os.path.dirname(path)
+        if not os.path.isdir(d):
+            raise StreamNotFound(f"DAO stream {name!r}: directory {d} does not exist")
+        libc = Libc()
+        names, logname = semaphore_names(path, 99)
+        for i, nm in enumerate(names):
+            if i < n_sem:
+                a, err = _sem_open(libc, nm, create=True)
+                if a is None:
+                    raise StreamError(f"DAO stream {name!r}: cannot create semaphore {nm}: {os.strerror(err)}")
+                Semaphore(libc, a, nm).drain()
+                libc.sem_close(a)
+            else:
+                libc.sem_unlink(nm.encode())  # readers of daoBase count semaphores until one is missing
+        a, err = _sem_open(libc, logname, create=True)
+        if a is not None:
+            Semaphore(libc, a, logname).drain()
+            libc.sem_close(a)
+        nel = int(np.prod(shape))
+        lay = layout(nel * dt.itemsize, fifo_size, n_keywords, generation)
+        md_size = lay["md_size"]
+        tmp = f"{path}.{os.getpid()}.creating"
+        fd = os.open(tmp, os.O_RDWR | os.O_CREAT | os.O_EXCL | os.O_TRUNC, 0o666)
+        try:
+            os.ftruncate(fd, lay["total"])
+            with mmap.mmap(fd, lay["total"], mmap.MAP_SHARED, mmap.PROT_READ | mmap.PROT_WRITE) as mm:
+                now = time.clock_gettime(time.CLOCK_REALTIME)
+                for i in range(fifo_size):
+                    md = np.ndarray((), _MD_DTYPE, buffer=mm, offset=i * md_size)
+                    md["name"] = path.encode()
+                    md["naxis"] = len(shape)
+                    md["size"] = list(shape) + [0] * (3 - len(shape))
+                    md["nelement"], md["atype"], md["NBkw"] = nel, codes[dt], n_keywords
+                    md["creation_time"] = md["last_access"] = now
+                    md["shared"], md["sem"] = 1, (n_sem if i == 0 else 0)
+                    del md
+                if generation == "fifo":
+                    struct.pack_into("<II", mm, _OFF_FIFO_SIZE, fifo_size, fifo_size - 1)
+                kw = np.ndarray((n_keywords,), _KW_DTYPE, buffer=mm, offset=lay["keywords"])
+                kw["type"] = b"N"
+                del kw
+                mm.flush()
+            os.replace(tmp, path)
+        except BaseException:
+            os.close(fd)
+            if os.path.exists(tmp):
+                os.unlink(tmp)
+            raise
+        os.close(fd)
+        return cls(path, _display_name(name), owner=True)
+
+    # ---------------------------------------------------------------- metadata
+    def _check(self):
+        if self._mm is None:
+            raise StreamError(f"DAO stream {self.name!r} ({self.path}) is closed")
+
+    def _newest(self) -> tuple[int, int]:
+        """(slot, cnt0) of the newest complete frame."""
+        mm, unpack = self._mm, struct.unpack_from
+        f = self.fifo_size
+        if f == 1:
+            return 0, unpack("<Q", mm, _OFF_CNT0)[0]
+        i = unpack("<I", mm, _OFF_LAST)[0] % f
+        p = (i - 1) % f
+        c, cp = unpack("<Q", mm, i * self._mdsz + _OFF_CNT0)[0], unpack("<Q", mm, p * self._mdsz + _OFF_CNT0)[0]
+        return (i, c) if c >= cp else (p, cp)  # daoBase moves fifo_last_written before the slot's cnt0
+
+    @property
+    def cnt0(self) -> int:
+        """Frames written (``cnt0`` of the newest slot)."""
+        return self._newest()[1]
+
+    @property
+    def writing(self) -> bool:
+        """``write`` of the newest slot: a writer is in the middle of a frame."""
+        i = self._newest()[0]
+        return bool(self._mm[i * self._mdsz + _OFF_WRITE])
+
+    @property
+    def atime(self) -> float:
+        """Time stamp of the newest frame (s since the epoch, ``CLOCK_REALTIME``)."""
+        i = self._newest()[0]
+        return struct.unpack_from("<q", self._mm, i * self._mdsz + _OFF_ATIME_NS)[0] * 1e-9
+
+    @property
+    def creation_time(self) -> float:
+        """``md.creation_time`` (s since the epoch)."""
+        return float(self._md["creation_time"])
+
+    def header(self) -> dict:
+        """Every field of the first metadata record as a plain Python value (names as in
+        ``IMAGE_METADATA``; ``lastNbArray`` left out), plus the FIFO members when present."""
+        self._check()
+        out = {}
+        for k in MD_FIELDS:
+            if k == "lastNbArray":
+                continue
+            v = self._md[k]
+            if v.dtype.kind == "S":
+                out[k] = bytes(v).split(b"\0")[0].decode("utf-8", "replace")
+            elif v.ndim:
+                out[k] = [int(x) for x in v]
+            elif v.dtype.kind == "f":
+                out[k] = float(v)
+            else:
+                out[k] = int(v)
+        if self.generation == "fifo":
+            out["fifo_size"], out["fifo_last_written"] = struct.unpack_from("<II", self._mm, _OFF_FIFO_SIZE)
+        return out
+
+    def keywords(self) -> dict:
+        """Keywords ``name -> (value, comment)``; types L (int), D (float), S (str); others are skipped."""
+        out = {}
+        for kw in self._kw:
+            t = bytes(kw["type"])
+            if t not in (b"L", b"D", b"S"):
+                continue
+            raw = np.frombuffer(bytes(kw["value"]).ljust(16, b"\0"), np.uint8)
+            val = (int(raw[:8].view(np.int64)[0]) if t == b"L" else float(raw[:8].view(np.float64)[0]) if t == b"D"
+                   else raw.tobytes().split(b"\0")[0].decode("utf-8", "replace"))
+            out[bytes(kw["name"]).split(b"\0")[0].decode("utf-8", "replace")] = (
+                val, bytes(kw["comment"]).split(b"\0")[0].decode("utf-8", "replace"))
+        return out
+
+    # --------------------------------------------------------------- frames
+    def read(self, out: np.ndarray | None = None, retries: int = 10000) -> tuple[np.ndarray, int]:
+        """A tear-free copy of the newest frame and its ``cnt0``.
+
+        The copy is retried while the slot's ``write`` is set or its ``cnt0`` changed
+        during it (see the module docstring for the one window a daoBase writer leaves).
+
+        Raises
+        ------
+        StreamError
+            The writer kept the frame busy for all ``retries`` attempts.
+        """
+        self._check()
+        if out is None:
+            out = np.empty(self.shape, self.dtype)
+        mm, slots, unpack, mdsz = self._mm, self._slots, struct.unpack_from, self._mdsz
+        for k in range(retries):
+            i, c = self._newest()
+            w = i * mdsz + _OFF_WRITE
+            if mm[w]:
+                if k > 100:
+                    time.sleep(0)
+                continue
+            np.copyto(out, slots[i])
+            if not mm[w] and unpack("<Q", mm, i * mdsz + _OFF_CNT0)[0] == c:
+                return out, c
+        raise StreamError(f"DAO stream {self.name!r} ({self.path}): no consistent frame after {retries} reads: "
+                          "is a writer stuck mid-frame?")
+
+    def write(self, frame, atime: float | None = None) -> int:
+        """Write one frame into the next slot and notify readers, like ``daoShmImage2Shm``.
+
+        Parameters
+        ----------
+        frame : array-like
+            Values of the frame's shape (or as many values: a vector fills an ``(n, 1)``
+            stream), cast to the stream's dtype.
+        atime : float, optional
+            Time stamp to store (s since the epoch); default: now (``CLOCK_REALTIME``).
+
+        Returns
+        -------
+        int
+            The new ``cnt0``.
+        """
+        mm = self._mm
+        if mm is None:
+            self._check()
+        f, mdsz, unpack, pack = self.fifo_size, self._mdsz, struct.unpack_from, struct.pack_into
+        if f == 1:
+            i = last = 0
+        else:
+            last = unpack("<I", mm, _OFF_LAST)[0] % f
+            i = (last + 1) % f
+        c = unpack("<Q", mm, last * mdsz + _OFF_CNT0)[0] + 1
+        base = i * mdsz
+        mm[base + _OFF_WRITE] = 1
+        dst = self._slots[i]
+        arr = np.asarray(frame)
+        if arr.shape != dst.shape and arr.size == dst.size:
+            arr = arr.reshape(dst.shape)
+        np.copyto(dst, arr, casting="same_kind")
+        ns = time.clock_gettime_ns(time.CLOCK_REALTIME) if atime is None else int(round(atime * 1e9))
+        pack("<q", mm, base + _OFF_ATIME_NS, ns)
+        pack("<Q", mm, base + _OFF_CNT0, c)
+        mm[base + _OFF_WRITE] = 0
+        if f > 1:
+            pack("<I", mm, _OFF_LAST, i)
+        self.post()
+        return c
+
+    def post(self) -> None:
+        """Post every semaphore whose value is below 1 (daoBase's ``SEMAPHORE_MAXVAL``), then semlog."""
+        sems = self._sems + ([self._semlog] if self._semlog is not None else [])
+        vals = self._semvals
+        for j, s in enumerate(sems):
+            v = vals[j].value if vals is not None else s.value()
+            if v < SEM_MAXVAL:
+                s.post()
+
+    def claim_semaphore(self, index: int | None = None) -> Semaphore:
+        """The semaphore a reader waits on, flushed.
+
+        DAO keeps no record of which reader uses which semaphore: readers of one stream
+        (in any process) must use distinct indices.  ``index`` if given; otherwise the
+        highest index not yet handed out by this object (9, then 8, ...).
+
+        Raises
+        ------
+        StreamError
+            ``index`` out of range, or every semaphore already handed out.
+        """
+        self._check()
+        if index is not None:
+            if not 0 <= int(index) < self.n_sem:
+                raise StreamError(f"DAO stream {self.name!r} ({self.path}): semaphore {index} requested, the stream "
+                                  f"has {self.n_sem} (0..{self.n_sem - 1})")
+            i = int(index)
+        else:
+            free = [j for j in range(self.n_sem - 1, -1, -1) if j not in self._claimed]
+            if not free:
+                raise StreamError(f"DAO stream {self.name!r} ({self.path}): all {self.n_sem} semaphores already "
+                                  "handed out to readers of this process")
+            i = free[0]
+        self._claimed.append(i)
+        sem = self._sems[i]
+        sem.drain()
+        return sem
+
+    def semaphore(self, index: int) -> Semaphore:
+        """Semaphore ``index`` (no claim)."""
+        return self._sems[index]
+
+    # --------------------------------------------------------------- lifecycle
+    def is_stale(self) -> bool:
+        """True if the file at ``path`` is not the mapped stream any more: removed, replaced
+        (another inode or size), or re-created in place (daoBase truncates and rewrites the
+        same file: its ``creation_time`` changed; read through the file, not the mapping)."""
+        try:
+            fd = os.open(self.path, os.O_RDONLY)
+        except FileNotFoundError:
+            return True
+        try:
+            st = os.fstat(fd)
+            if st.st_ino != self._inode or st.st_size != self._size:
+                return True
+            raw = os.pread(fd, 8, _OFF_CTIME)
+        finally:
+            os.close(fd)
+        return len(raw) == 8 and struct.unpack("<d", raw)[0] != self._ctime
+
+    def reopen(self, timeout_s: float = 2.0) -> None:
+        """Map the stream now at ``path`` (after :meth:`is_stale`); waits up to ``timeout_s`` for it.
+
+        Raises
+        ------
+        StreamMismatch
+            The new stream has another shape or datatype.
+        """
+        shape, dtype = self.shape, self.dtype
+        self._claimed = []
+        self._unmap()
+        t0 = time.monotonic()
+        while True:
+            try:
+                self._map()
+                break
+            except StreamError:
+                if time.monotonic() - t0 > timeout_s:
+                    raise
+                time.sleep(0.01)
+        check_layout(self, shape, dtype)
+
+    def close(self) -> None:
+        """Close the semaphores and unmap (the file and the semaphores stay)."""
+        if getattr(self, "_mm", None) is None:
+            return
+        self._claimed = []
+        self._unmap()
+
+    def destroy(self) -> None:
+        """Close, remove the file (if it is still ours) and unlink the named semaphores."""
+        path, ino, nsem = self.path, getattr(self, "_inode", None), getattr(self, "n_sem", NB_SEM)
+        self.close()
+        try:
+            if os.stat(path).st_ino == ino:
+                os.unlink(path)
+                names, logname = semaphore_names(path, nsem)
+                for nm in names + [logname]:
+                    self._libc.sem_unlink(nm.encode())
+        except FileNotFoundError:
+            pass
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    def __del__(self):
+        try:
+            self.close()
+        except Exception:
+            pass
+
+    def __repr__(self) -> str:
+        return (f"DaoStream({self.name!r}, shape={self.shape}, dtype={self.dtype}, path={self.path!r}, "
+                f"generation={self.generation!r}, fifo_size={self.fifo_size})")
+
+
+def _display_name(name: str) -> str:
+    if name.endswith(".im.shm"):
+        return os.path.basename(name)[: -len(".im.shm")]
+    return name
+
