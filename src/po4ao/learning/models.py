@@ -150,12 +150,68 @@ class Policy(_Scaled):
         """Action a_t ``(..., H, W)`` for states ``(..., 2k+1, H, W)``."""
         lead = state.shape[:-3]
         x = self._normalise_state(state).reshape((-1,) + state.shape[-3:]).contiguous(memory_format=_CL)
+        a = self.head(self.conv1(x), self.layout.latest_obs(state.reshape(x.shape)))
+        return a.reshape(lead + a.shape[-2:])
+
+    def head(self, z1: torch.Tensor, o_t: torch.Tensor) -> torch.Tensor:
+        """Everything after the first convolution: activations, layers 2-3, skip, bound, P_m.
+
+        Shared by :meth:`forward` and the incremental control step
+        (:class:`po4ao.agent.inference.PolicyController`), so both compute the same function.
+
+        Parameters
+        ----------
+        z1 : ``(B, filters, H, W)``
+            Pre-activation of the first layer, ``conv1(normalised s_t)`` (bias included).
+        o_t : ``(B, H, W)``
+            The newest observation (un-normalised), for the integrator skip.
+
+        Returns
+        -------
+        torch.Tensor
+            ``(B, H, W)`` action a_t.
+        """
         s = self.leaky_slope
-        y = F.leaky_relu(self.conv1(x), s)
+        y = F.leaky_relu(z1, s)
         y = F.leaky_relu(self.conv2(y), s)
         y = self.conv3(y)[:, 0] * self.act_scale
         if self.skip is not None:
-            y = y + self.skip * self.layout.latest_obs(state.reshape(x.shape))
+            y = y + self.skip * o_t
         y = self.bound * torch.tanh(y / self.bound)
-        a = (y.flatten(1) @ self.projector_img).view(y.shape)
-        return a.reshape(lead + a.shape[-2:])
+        return (y.flatten(1) @ self.projector_img).view(y.shape)
+
+    def split_first_layer(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The first layer split into the o_t channel and the ``2k`` other ("known") channels.
+
+        ``conv1(normalised s_t) = conv(o_t, w_latest) + conv(known_t, w_known) + bias`` up to
+        float rounding, where ``known_t`` is the state without channel ``k``, un-normalised:
+        ``[o_{t-k} .. o_{t-1}, a_{t-k} .. a_{t-1}]`` (the input scales are folded into the
+        weights).  The tensors are copies: call again after the weights or scales change.
+
+        Returns
+        -------
+        w_latest : ``(filters, 1, 3, 3)``
+        w_known : ``(filters, 2k, 3, 3)``
+        bias : ``(filters,)``
+        """
+        w, k = self.conv1.weight.detach(), self.k
+        w_latest = (w[:, k : k + 1] / self.obs_scale).contiguous(memory_format=_CL)
+        w_known = torch.cat([w[:, :k] / self.obs_scale, w[:, k + 1 :] / self.act_scale], dim=1)
+        return w_latest, w_known.contiguous(memory_format=_CL), self.conv1.bias.detach().clone()
+
+    def first_layer_part(self, x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None = None) -> torch.Tensor:
+        """``conv1``'s geometry (padding, stride) applied with a slice of its weights.
+
+        Parameters
+        ----------
+        x : ``(B, C, H, W)``
+        weight : ``(filters, C, 3, 3)`` (from :meth:`split_first_layer`)
+        bias : ``(filters,)`` or None
+
+        Returns
+        -------
+        torch.Tensor
+            ``(B, filters, H, W)``
+        """
+        c = self.conv1
+        return F.conv2d(x, weight, bias, c.stride, c.padding, c.dilation)
