@@ -105,9 +105,10 @@ def test_screens_seeded_determinism():
 
 
 # ------------------------------------------------------------------------ frozen flow
-def _single_layer(speed, direction_deg, n_px=32, dx=0.1, size_m=12.8, batch=1, identical=False, seed=0):
+def _single_layer(speed, direction_deg, n_px=32, dx=0.1, size_m=12.8, batch=1, identical=False, seed=0,
+                  screens="periodic"):
     atm = FrozenFlowAtmosphere(batch, n_px, dx, 0.1, 5.0, (1.0,), (speed,), (direction_deg,), size_m,
-                               dtype=torch.float64, identical_batch=identical)
+                               dtype=torch.float64, identical_batch=identical, screens=screens)
     atm.reset(torch.Generator().manual_seed(seed))
     return atm
 
@@ -180,7 +181,7 @@ def test_frozen_flow_is_periodic_and_wind_scale_is_time_scale():
 def test_layer_fractions_scale_layer_variance():
     """Layer l has r0_l = r0 f_l^{-3/5}: its variance is f_l times the total."""
     atm = FrozenFlowAtmosphere(4, 16, 0.1, 0.1, 5.0, (0.8, 0.2), (10.0, 10.0), (0.0, 90.0), 25.6,
-                               dtype=torch.float64)
+                               dtype=torch.float64, screens="periodic")
     atm.reset(torch.Generator().manual_seed(2))
     scr = atm.screens[:, :, : atm.size, : atm.size] / NM_PER_RAD_500
     var = scr.var(dim=(2, 3)).mean(0).numpy()
@@ -195,11 +196,12 @@ def test_atmosphere_requires_reset():
         atm.phase(0.0)
 
 
-def test_identical_batch_gives_identical_screens():
-    same = _single_layer(10.0, 20.0, batch=3, identical=True)
+@pytest.mark.parametrize("screens", ["periodic", "extruded"])
+def test_identical_batch_gives_identical_screens(screens):
+    same = _single_layer(10.0, 20.0, batch=3, identical=True, screens=screens)
     p = same.phase(0.123)
     assert torch.equal(p[0], p[1]) and torch.equal(p[0], p[2])
-    diff = _single_layer(10.0, 20.0, batch=3, identical=False)
+    diff = _single_layer(10.0, 20.0, batch=3, identical=False, screens=screens)
     q = diff.phase(0.123)
     assert not torch.allclose(q[0], q[1]) and not torch.allclose(q[1], q[2])
 
@@ -242,3 +244,160 @@ def test_aosystem_open_loop_variance_vs_theory():
             var.append(ph.var(axis=1))
     var = np.concatenate(var)
     assert var.mean() == pytest.approx(theory, rel=0.15)
+
+
+# ------------------------------------------------------------------ extruded (never repeating) screens
+# Defaults of the ghost-like system: 8 m pupil on 92 px, r0 = 15 cm, L0 = 30 m, 350 Hz.
+GL_DX, GL_R0, GL_L0, GL_RATE = 8.0 / 92, 0.15, 30.0, 350.0
+
+
+def _extruded(batch, px_per_frame, n_px=92, dx=GL_DX, seed=1, layers=None):
+    """One layer moving by ``px_per_frame = (sx, sy)`` pupil pixels per 350 Hz frame."""
+    sx, sy = px_per_frame
+    speed, ang = math.hypot(sx, sy) * dx * GL_RATE, math.degrees(math.atan2(sy, sx))
+    atm = FrozenFlowAtmosphere(batch, n_px, dx, GL_R0, GL_L0, (1.0,), (speed,), (ang,), 64.0,
+                               dtype=torch.float64, screens="extruded")
+    atm.reset(torch.Generator().manual_seed(seed))
+    return atm
+
+
+@pytest.mark.parametrize("px_per_frame", [(1, 0), (-2, 1)])
+def test_extruded_screen_structure_function_vs_von_karman(px_per_frame):
+    """After 2+ screen widths of extrusion the screen is all extruded content; its structure
+    function along and across the flow matches Von Kármán within 10 % from 1 px to the
+    pupil size, at the default outer scale (L0 = 30 m, ~4 pupils) and pupil sampling."""
+    atm = _extruded(128, px_per_frame)
+    n = atm.n_ext
+    frames = 2 * n // max(abs(px_per_frame[0]), abs(px_per_frame[1])) + 5
+    acc = {sep: [] for sep in (1, 3, 10, 30, 60, 80)}
+    for k in range(frames + 4 * 40):
+        atm.phase(k / GL_RATE)
+        if k >= frames and (k - frames) % 40 == 0:
+            scr = atm.screen()[0][:, 0].numpy() / NM_PER_RAD_500  # (B, n, n) rad
+            for sep in acc:
+                acc[sep].append((((scr[:, :, sep:] - scr[:, :, :-sep]) ** 2).mean(),
+                                 ((scr[:, sep:] - scr[:, :-sep]) ** 2).mean()))
+    assert (np.abs(atm._corner[0]) > 2 * n).any()  # the first (FFT) screen has long left
+    for sep, v in acc.items():
+        theory = float(von_karman_structure_function(sep * GL_DX, GL_R0, GL_L0))
+        along_x, along_y = np.mean(v, axis=0) / theory
+        assert along_x == pytest.approx(1.0, abs=0.10), (sep, along_x)
+        assert along_y == pytest.approx(1.0, abs=0.10), (sep, along_y)
+
+
+@pytest.mark.parametrize("px_per_frame", [(1, 0), (0, -1), (2, 1), (-1.5, 0.7)])
+def test_extruded_flow_is_a_translation(px_per_frame):
+    """Frozen flow: the phase k frames later is the earlier phase moved by k v / dx, on the overlap."""
+    atm = _extruded(2, px_per_frame, n_px=40)
+    for k in range(300):  # far into the extruded part
+        atm.phase(k / GL_RATE)
+    p0 = atm.phase(300 / GL_RATE).numpy()
+    sx, sy = px_per_frame
+    for k in (2, 6):
+        dx_px, dy_px = sx * k, sy * k
+        p = atm.phase((300 + k) / GL_RATE).numpy()
+        if float(dx_px).is_integer() and float(dy_px).is_integer():
+            ix, iy = int(dx_px), int(dy_px)
+            n = p.shape[-1]
+            a = p[:, max(iy, 0) : n + min(iy, 0), max(ix, 0) : n + min(ix, 0)]
+            b = p0[:, max(-iy, 0) : n + min(-iy, 0), max(-ix, 0) : n + min(-ix, 0)]
+            np.testing.assert_allclose(a, b, rtol=0, atol=1e-9)
+        else:  # sub-pixel: bilinear interpolation of the current screen at the wind position
+            scr, corner = atm.screen()
+            shift = -np.array([sx, sy]) * (300 + k)  # window start (content px) at this time
+            x0, y0 = np.floor(shift).astype(int) - corner[0]
+            fx, fy = shift - np.floor(shift)
+            s = scr[:, 0].numpy()
+            n = p.shape[-1]
+            w = lambda ox, oy: s[:, y0 + oy : y0 + oy + n, x0 + ox : x0 + ox + n]  # noqa: E731
+            expected = ((1 - fx) * (1 - fy) * w(0, 0) + fx * (1 - fy) * w(1, 0)
+                        + (1 - fx) * fy * w(0, 1) + fx * fy * w(1, 1))
+            np.testing.assert_allclose(p, expected, rtol=0, atol=1e-9)
+
+
+def test_extruded_temporal_cross_correlation_peaks_at_the_wind_shift():
+    """Cross-correlating two phases τ apart (gradients, to whiten) peaks at v τ / dx pixels."""
+    sx, sy = 1.3, -0.6  # px per frame
+    atm = _extruded(4, (sx, sy), n_px=64)
+    for k in range(200):
+        atm.phase(k / GL_RATE)
+    lag = 10
+    a = np.diff(atm.phase(200 / GL_RATE).numpy(), axis=2)
+    b = np.diff(atm.phase((200 + lag) / GL_RATE).numpy(), axis=2)
+    a, b = a - a.mean(axis=(1, 2), keepdims=True), b - b.mean(axis=(1, 2), keepdims=True)
+    xc = np.fft.ifft2(np.conj(np.fft.fft2(a)) * np.fft.fft2(b)).real.sum(0)
+    iy, ix = np.unravel_index(np.argmax(xc), xc.shape)
+    iy, ix = (iy + xc.shape[0] // 2) % xc.shape[0] - xc.shape[0] // 2, (ix + xc.shape[1] // 2) % xc.shape[1] - xc.shape[1] // 2
+    assert (ix, iy) == (round(sx * lag), round(sy * lag))  # content moves along +v
+
+
+def test_extruded_turbulence_never_repeats_in_1e5_frames():
+    """No frame of 10⁵ comes back: the best match of a frame's phase gradient among all frames
+    more than a screen crossing away stays far from a repeat.  The periodic screen, run the
+    same way, repeats exactly (correlation 1) — the check can fail."""
+    def best_match(screens, frames):
+        atm = FrozenFlowAtmosphere(1, 16, 0.1, 0.15, 30.0, (1.0,), (0.1 * GL_RATE,), (0.0,), 6.4,
+                                   dtype=torch.float64, screens=screens)
+        atm.reset(torch.Generator().manual_seed(4))
+        anchors, best, chunk = None, 0.0, []
+        for k in range(frames):
+            g = np.diff(atm.phase(k / GL_RATE)[0].numpy(), axis=1).ravel()  # 1 px per frame along x
+            g = (g - g.mean()) / np.linalg.norm(g - g.mean())
+            if k < 8:
+                anchors = g[None] if anchors is None else np.vstack([anchors, g])
+            chunk.append(g)
+            if len(chunk) == 2000 or k == frames - 1:
+                c = np.abs(np.stack(chunk) @ anchors.T)  # (frames, anchors)
+                frame = np.arange(k - len(chunk) + 1, k + 1)[:, None]
+                far = frame - np.arange(8)[None] > 3 * 16  # more than 3 windows of flow apart
+                best = max(best, float(c[far].max(initial=0.0)))
+                chunk = []
+        return best
+
+    assert best_match("periodic", 200) > 0.999  # period: 64 px = 64 frames
+    assert best_match("extruded", 100_000) < 0.6
+
+
+def test_extruded_atmosphere_state_round_trip_is_bit_identical():
+    sc = get_scenario("tiny")
+    s = AOSystem(sc, batch=2)
+    s.reset(3)
+    zero = torch.zeros((2, sc.dm.n_act, sc.dm.n_act))
+    for _ in range(100):
+        s.step(zero)
+    state = s.get_state()
+    assert "atmosphere" in state
+    ref = [s.step(zero).clone() for _ in range(200)]
+    s2 = AOSystem(sc, batch=2)
+    s2.set_state(state)
+    got = [s2.step(zero).clone() for _ in range(200)]
+    assert all(torch.equal(a, b) for a, b in zip(ref, got))
+    # same seed, same turbulence; another seed, another one
+    s.reset(3)
+    s2.reset(3)
+    assert torch.equal(s.step(zero), s2.step(zero))
+    s2.reset(4)
+    assert not torch.equal(s.step(zero), s2.step(zero))
+
+
+def test_extruded_long_jump_and_variance_stay_von_karman():
+    """A jump of many screens (e.g. phase(t) far ahead) gives fresh turbulence of the right variance."""
+    atm = _extruded(64, (1, 0), n_px=40)
+    v0 = atm.phase(0.0).numpy().var(axis=(1, 2)).mean()
+    p = atm.phase(1e4).numpy()  # 3.5 million px of flow
+    assert np.isfinite(p).all()
+    assert p.var(axis=(1, 2)).mean() == pytest.approx(v0, rel=0.3)
+    pts = np.stack(np.meshgrid(np.arange(40), np.arange(40)), -1).reshape(-1, 2) * GL_DX
+    d = np.sqrt(((pts[:, None] - pts[None]) ** 2).sum(-1))
+    theory = 0.5 * von_karman_structure_function(d, GL_R0, GL_L0).mean() * NM_PER_RAD_500**2
+    assert p.var(axis=(1, 2)).mean() == pytest.approx(theory, rel=0.2)
+
+
+def test_atmosphere_screens_config_is_validated():
+    from po4ao.config import ConfigError
+
+    with pytest.raises(ConfigError, match="atmosphere.screens"):
+        get_scenario("tiny", ["atmosphere.screens=frozen"])
+    assert get_scenario("ghost-like").atmosphere.screens == "extruded"
+    with pytest.raises(ValueError, match="screens"):
+        FrozenFlowAtmosphere(1, 8, 0.1, 0.1, 5.0, (1.0,), (1.0,), (0.0,), 3.2, screens="tiled")

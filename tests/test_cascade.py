@@ -14,7 +14,7 @@ from po4ao.sim import cascade
 from po4ao.sim.scenarios import CascadeConfig, get_scenario
 
 SMALL = CascadeConfig(n_act=13, frame_rate_hz=250.0, n_modes=60, px_per_subap=2, replay_frames=120,
-                      settle_frames=40)
+                      settle_frames=40, mode="replay")
 
 
 def small(**kw):
@@ -208,3 +208,64 @@ def test_plugin_import_failures_name_the_module(plugin):
         make_plant(get_scenario("tiny"), f"{plugin}:Missing")
     with pytest.raises(RuntimeError, match="not callable"):
         make_plant(get_scenario("tiny"), f"{plugin}:NOT_CALLABLE")
+
+
+# --------------------------------------------------------------------------- live first stage
+def test_live_cascade_is_seeded_reproducible_and_never_loops(cache):
+    sc = small(mode="live")
+    p = make_plant(sc, "embedded")
+    d = p.atmosphere
+    assert isinstance(d, cascade.LiveCascade)
+    assert list((cache / "cascade").glob("stage1cal-*.pt"))  # the first stage's calibration is cached
+
+    def run(plant, seed, n):
+        plant.reset(seed)
+        zero = torch.zeros((1,) + plant.grid.shape)
+        out = []
+        for _ in range(n):
+            plant.step(zero)
+            out.append(plant.metrics()["open_loop_rms_nm"].clone())
+        return torch.cat(out)
+
+    a, b = run(p, 5, 300), run(make_plant(sc, "embedded"), 5, 300)
+    assert torch.equal(a, b)  # same seed, same first-stage turbulence and noise
+    c = run(p, 6, 300)
+    assert not torch.allclose(a, c)  # another seed, other turbulence (the replay gives the same for all)
+    # the replayed sequence loops after replay_frames (120 ticks); the live one does not
+    rep = make_plant(small(), "embedded")
+    r = run(rep, 5, 300)
+    assert torch.equal(r[:60], r[120:180])
+    assert not torch.allclose(a[:60], a[120:180])
+    # both are the same physics: a first-stage residual of similar size
+    assert float(a.mean()) == pytest.approx(float(r.mean()), rel=0.35)
+
+
+def test_live_cascade_state_round_trip_and_batches(cache):
+    sc = small(mode="live")
+    p = make_plant(sc, "embedded", batch=2)
+    p.reset(3)
+    zero = torch.zeros((2,) + p.grid.shape)
+    for _ in range(50):
+        p.step(zero)
+    state = p.get_state()
+    ref = [p.step(zero).clone() for _ in range(40)]
+    q = make_plant(sc, "embedded", batch=2)
+    q.set_state(state)
+    assert all(torch.equal(x, q.step(zero)) for x in ref)
+    ol = p.metrics()["open_loop_rms_nm"]
+    assert not torch.equal(ol[0], ol[1])  # one first stage per system
+    same = make_plant(sc, "embedded", batch=3, identical_batch=True)
+    same.reset(0)
+    same.step(torch.zeros((3,) + same.grid.shape))
+    ol = same.metrics()["open_loop_rms_nm"]
+    assert torch.equal(ol, ol[:1].expand(3))  # gain scans: one first stage for all
+    with pytest.raises(RuntimeError, match="forward"):
+        same.atmosphere.phase(0.0)
+
+
+def test_cascade_mode_is_validated():
+    from po4ao.config import ConfigError
+
+    with pytest.raises(ConfigError, match="cascade.mode"):
+        get_scenario("ghost-cascade", ["cascade.mode=loop"])
+    assert get_scenario("ghost-cascade").cascade.mode == "live"

@@ -46,7 +46,8 @@ def test_pol_equals_the_open_loop_measurement_of_the_same_turbulence():
 
 def test_pol_matches_the_simulators_turbulence_phase():
     """M c_t on the DM reproduces the atmosphere's phase about as well as the best fit by the same modes."""
-    plant = tiny("loop.delay_frames=2", "wfs.noise=false")
+    # periodic screens: the test reads the atmosphere back at past times (extruded screens only run forward)
+    plant = tiny("loop.delay_frames=2", "wfs.noise=false", "atmosphere.screens=periodic")
     c = _pol_run(plant, 0.5, 60, seed=4, delay=2).double()
     modes, _ = modal_basis(plant.grid, plant.n_modes)
     pupil = torch.from_numpy(plant.pupil.ravel())
@@ -143,7 +144,9 @@ def test_local_predictor_is_one_shared_filter_and_needs_few_frames():
     # with 900 frames it already predicts frozen flow about as well as the full MIMO fit
     integ, _ = evaluate(plant, IntegratorController(0.7), 1000, 0)
     local, _ = evaluate(plant, LinearPredictiveController(p, PseudoOpenLoop(plant.grid, plant.n_modes, 2)), 1000, 0)
-    assert integ["residual"] / local["residual"] > 3.0
+    # measured 2.69-2.75 (eval seeds 0, 10) on extruded screens; 3.28-3.30 on the old periodic FFT
+    # screens, which lack ~9 % of the structure function at 1 px (less unpredictable fine structure)
+    assert integ["residual"] / local["residual"] > 2.4
     with pytest.raises(ConfigError) as e:
         fit_local_predictor(runs, plant.grid, history=4, delay=2, radius=-1)
     assert e.value.key == "radius"

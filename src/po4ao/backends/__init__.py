@@ -12,7 +12,7 @@ those its signature accepts are passed).  Names:
   of an installed distribution, whose object is a factory.
 
 A cascade scenario (``scenario.cascade`` set) is not a backend: :func:`make_plant` builds
-the replayed first-stage disturbance (:func:`po4ao.sim.cascade.replay_disturbance`) and
+the first-stage disturbance (:func:`po4ao.sim.cascade.make_disturbance`, live or replayed) and
 passes it as ``disturbance=`` to whichever plant it builds.  A factory may say how:
 
 ``pupil_px(scenario) -> int``
@@ -120,7 +120,7 @@ def make_plant(scenario, backend: str = "embedded", batch: int = 1, device="cpu"
     scenario : po4ao.sim.Scenario
         Physical parameters; every backend maps the same fields.  With
         ``scenario.cascade`` set, the plant is the second stage and its disturbance the
-        replayed first-stage residuals.
+        first-stage residuals (live or replayed, ``cascade.mode``).
     backend : str
         ``"embedded"``, ``"oopao"``, ``"package.module:Factory"`` or an entry point of
         group ``"po4ao.backends"`` (see the module docstring).
@@ -162,12 +162,12 @@ def make_plant(scenario, backend: str = "embedded", batch: int = 1, device="cpu"
         if "disturbance" not in options:
             raise ValueError(f"backend: {backend!r} takes no disturbance= and cannot run the cascade scenario "
                              f"{scenario.name!r}")
-        from ..sim.cascade import replay_disturbance
+        from ..sim.cascade import make_disturbance
 
         pupil_px = getattr(factory, "pupil_px", None)
         n_px = int(pupil_px(scenario)) if pupil_px is not None else (scenario.dm.n_act - 1) * scenario.wfs.px_per_subap
-        options["disturbance"] = replay_disturbance(
-            scenario, n_px, batch=int(options.get("batch", 1)),
+        options["disturbance"] = make_disturbance(
+            scenario, n_px, batch=int(options.get("batch", 1)), identical_batch=bool(identical_batch),
             device=getattr(factory, "disturbance_device", device))
     try:
         return factory(scenario, **options)

@@ -1,5 +1,15 @@
 """Von Kármán phase screens and multi-layer frozen-flow turbulence.
 
+Two kinds of layer screens (``AtmosphereConfig.screens``):
+
+``"extruded"`` (default)
+    A screen just larger than the pupil that is *extruded* line by line as the wind
+    moves it (conditional Gaussian extrusion, after Assémat et al. 2006, with our own
+    stencil): the turbulence never repeats, however long the run.
+``"periodic"``
+    A large periodic FFT screen translated by the wind; it repeats every
+    ``screen_size_m / v`` seconds.
+
 All phases are optical path differences in nm.  The Fried parameter is given at
 500 nm; because OPD is achromatic the screens are valid at every wavelength.  The
 Von Kármán PSD, covariance and structure function are defined in
@@ -21,10 +31,15 @@ __all__ = [
     "von_karman_structure_function",
     "von_karman_covariance",
     "fft_phase_screens",
+    "ExtrusionOperator",
     "FrozenFlowAtmosphere",
+    "SCREEN_KINDS",
 ]
 
 _RAD_TO_NM_500 = 500.0 / (2 * math.pi)  # rad of phase at 500 nm -> nm of OPD
+
+SCREEN_KINDS = ("extruded", "periodic")
+"""Values of ``AtmosphereConfig.screens``."""
 
 
 def fft_phase_screens(
@@ -62,12 +77,88 @@ def fft_phase_screens(
     return screens * _RAD_TO_NM_500
 
 
+
+class ExtrusionOperator:
+    """Conditional-Gaussian extrusion of a Von Kármán screen by one line (after Assémat et al. 2006).
+
+    A new line ``x`` (``n`` points next to the screen's edge) is drawn from its exact
+    Von Kármán distribution conditioned on a *stencil* ``z`` of existing points:
+    ``x = A z + B w`` with ``A = C_xz C_zz⁻¹``, ``B Bᵀ = C_xx - A C_zx`` and white ``w``.
+    The stencil is our choice: the two lines next to the edge in full, and lines at
+    distances 4, 8, 16, ... pixels subsampled every ``d/2`` pixels (plus the last point),
+    which keeps the low spatial frequencies of the extruded screen within a few per cent
+    of Von Kármán (tests/test_atmosphere.py measures it).
+
+    Covariances are isotropic, so one operator serves all four edges (mirror the stencil
+    for the opposite edge, transpose it for columns), and it is independent of the
+    turbulence strength up to the factor ``sqrt(fraction)`` on ``B``.
+
+    Parameters
+    ----------
+    n : int
+        Line length (screen side, pixels).
+    dx : float
+        Pixel size (m).
+    r0, L0 : float
+        Fried parameter at 500 nm and outer scale (m) of the whole atmosphere.
+
+    Attributes
+    ----------
+    depth : ndarray
+        ``(n_z,)`` int distance (lines, ≥ 1) of each stencil point from the new line.
+    pos : ndarray
+        ``(n_z,)`` int position of each stencil point along the line.
+    A : ndarray
+        ``(n, n_z)`` float64 conditional-mean operator.
+    B : ndarray
+        ``(n, n)`` float64 innovation operator, nm of OPD for a layer holding all of the turbulence.
+    """
+
+    def __init__(self, n: int, dx: float, r0: float, L0: float):
+        self.n = n = int(n)
+        depth, pos = [], []
+        for d in (1, 2):
+            depth += [d] * n
+            pos += list(range(n))
+        d = 4
+        while d <= n:
+            xs = sorted(set(range(0, n, max(1, d // 2))) | {n - 1})
+            depth += [d] * len(xs)
+            pos += xs
+            d *= 2
+        self.depth = np.asarray(depth, dtype=np.int64)
+        self.pos = np.asarray(pos, dtype=np.int64)
+        z = np.stack([-self.depth, self.pos], 1).astype(float)
+        x = np.stack([np.zeros(n), np.arange(n)], 1)
+
+        def cov(a, b):
+            return von_karman_covariance(np.hypot(*(a[:, None] - b[None]).transpose(2, 0, 1)) * dx, r0, L0)
+
+        czz, cxz, cxx = cov(z, z), cov(x, z), cov(x, x)
+        # pseudo-inverse by eigen-decomposition: C_zz is close to singular (points 1 px apart)
+        lam, v = np.linalg.eigh(czz)
+        keep = lam > lam.max() * 1e-13
+        self.A = (cxz @ v[:, keep] / lam[keep]) @ v[:, keep].T
+        bb = cxx - self.A @ cxz.T
+        lb, vb = np.linalg.eigh(0.5 * (bb + bb.T))
+        self.B = vb * np.sqrt(np.clip(lb, 0.0, None)) * _RAD_TO_NM_500
+
+
 class FrozenFlowAtmosphere:
-    """Layers of periodic Von Kármán screens translated by the wind (Taylor hypothesis).
+    """Layers of Von Kármán screens translated by the wind (Taylor hypothesis).
 
     The phase in the pupil at time ``t`` is ``Σ_l screen_l(x - v_l t)``, sampled with
-    bilinear interpolation for sub-pixel translations; the screens are periodic so the
-    flow never runs out (the period is ``screen_size_m``).
+    bilinear interpolation for sub-pixel translations.  With ``screens="extruded"`` each
+    layer keeps a screen of ``n_px + 3`` pixels that follows the pupil: whenever the
+    wind has moved it by a whole pixel a new line is extruded on the upwind edge
+    (:class:`ExtrusionOperator`) and the downwind line is dropped, so the flow never
+    repeats.  The first screen is cut from a ``screen_size_m`` FFT screen.  With
+    ``screens="periodic"`` the ``screen_size_m`` FFT screen itself wraps around.
+
+    Extruded screens depend on the order of calls: ``phase`` extrudes from the last
+    position it was called at (any direction, any step).  :meth:`get_state` /
+    :meth:`set_state` carry the screens and the generator so that a restored run
+    continues bit-identically.
 
     Parameters
     ----------
@@ -82,15 +173,23 @@ class FrozenFlowAtmosphere:
     cn2_fractions, wind_speed_mps, wind_dir_deg : sequence of float
         Per-layer turbulence fraction, speed (m/s) and direction (degrees).
     screen_size_m : float
-        Side of each periodic screen (m); rounded up to an even pixel count.
+        Side of the FFT screen drawn at reset (m); rounded up to an even pixel count.
+        For periodic screens it is the period of the flow.
     dtype, device
-        Storage of the screens.
+        Dtype of the returned phase and device of all tensors.  Extruded screens are
+        float32 numpy arrays on the host (the extrusion is many small products; its
+        operator has row sums |A| < 3, so float32 rounding does not build up).
     identical_batch : bool
         Draw one set of screens and give it to every system of the batch.
+    screens : {"extruded", "periodic"}
+        Kind of layer screen.
     """
 
     def __init__(self, batch, n_px, dx, r0, L0, cn2_fractions, wind_speed_mps, wind_dir_deg,
-                 screen_size_m, dtype=torch.float32, device="cpu", identical_batch=False):
+                 screen_size_m, dtype=torch.float32, device="cpu", identical_batch=False, screens="extruded"):
+        if screens not in SCREEN_KINDS:
+            raise ValueError(f"screens={screens!r}: must be one of {SCREEN_KINDS}")
+        self.kind = screens
         self.identical_batch = bool(identical_batch)
         self.batch = int(batch)
         self.n_px = int(n_px)
@@ -102,38 +201,173 @@ class FrozenFlowAtmosphere:
         ang = np.deg2rad(np.asarray(wind_dir_deg, dtype=float))
         self.velocity = np.stack([speeds * np.cos(ang), speeds * np.sin(ang)], axis=1)  # (L, 2) m/s (x, y)
         self.n_layers = len(self.fractions)
-        size = max(int(math.ceil(screen_size_m / dx)), self.n_px + 2)
+        size = max(int(math.ceil(screen_size_m / dx)), self.n_px + 4)
         self.size = size + (size % 2)
         self.dtype = dtype
         self.device = torch.device(device)
-        self.pad = self.size + self.n_px + 1
         self.screens = None
         self._np_screens = None
+        self._nb = 1 if self.identical_batch else self.batch
+        n1 = self.n_px + 1
+        if self.kind == "periodic":
+            self.pad = self.size + n1
+        else:
+            # logical screen: the (n_px+1)^2 window and one guard pixel on each side, in a
+            # buffer twice as large so that a step is a write and, every n steps, one copy
+            self.guard = 1
+            self.n_ext = n1 + 2 * self.guard
+            self.buf_side = 2 * self.n_ext
+            n = self.n_ext
+            self.operator = ExtrusionOperator(n, self.dx, self.r0, self.L0)
+            op = self.operator
+            self._AB = np.ascontiguousarray(np.concatenate([op.A, op.B], axis=1).T, dtype=np.float32)  # (n_z + n, n)
+            self._sqrt_f = np.sqrt(self.fractions).astype(np.float32)
+            self._rngs = None
+            # flat offsets (from a screen's [0, 0] in the buffer) of the stencil and of the new
+            # line, for the four edges 2 * axis + (step > 0): x-, x+, y-, y+
+            m, z_off, w_off = self.buf_side, [], []
+            for ax in (0, 1):
+                for s in (-1, 1):
+                    line = n if s > 0 else -1
+                    along, across = line - s * op.depth, op.pos
+                    span = np.arange(n)
+                    if ax == 0:  # a new column: along = x
+                        z_off.append(across * m + along)
+                        w_off.append(span * m + line)
+                    else:
+                        z_off.append(along * m + across)
+                        w_off.append(line * m + span)
+            self._z_off, self._w_off = np.stack(z_off), np.stack(w_off)
 
+    # ------------------------------------------------------------------ reset
     def reset(self, generator: torch.Generator) -> None:
         """Draw new screens for every system and layer from ``generator``."""
         # identical systems share one set of screens: memory does not grow with the batch
-        nb = 1 if self.identical_batch else self.batch
+        nb = self._nb
+        # drawn first: the extrusion seed must not depend on how many screens the batch draws
+        ext_seed = int(torch.randint(0, 2**62, (1,), generator=generator)) if self.kind == "extruded" else None
         scr = fft_phase_screens(nb * self.n_layers, self.size, self.dx, self.r0, self.L0, generator)
         scr = scr.view(nb, self.n_layers, self.size, self.size)
         scr = scr * torch.from_numpy(np.sqrt(self.fractions)).view(1, -1, 1, 1)  # r0_l = r0 f_l^{-3/5}
-        # pad by wrapping so that any window of n_px+1 pixels starting inside [0, size) is contiguous
-        idx = torch.arange(self.pad) % self.size
-        scr = scr[:, :, idx][:, :, :, idx]
-        self.screens = scr.to(self.dtype).to(self.device).contiguous()  # (B, L, pad, pad)
-        if self.device.type == "cpu":
-            self._np_screens = self.screens.numpy()
-            self._win = torch.empty((nb, self.n_layers, self.n_px + 1, self.n_px + 1), dtype=self.dtype)
+        n1 = self.n_px + 1
+        if self.kind == "periodic":
+            # pad by wrapping so that any window of n_px+1 pixels starting inside [0, size) is contiguous
+            idx = torch.arange(self.pad) % self.size
+            scr = scr[:, :, idx][:, :, :, idx]
+            self.screens = scr.to(self.dtype).to(self.device).contiguous()  # (B, L, pad, pad)
+            store = self.screens
+        else:
+            # the extrusion is many tiny steps: it runs in numpy on the host, on any device
+            n, m = self.n_ext, self.buf_side
+            self._np_screens = np.zeros((nb, self.n_layers, m, m), dtype=np.float32)
+            self._np_screens[:, :, :n, :n] = scr[:, :, :n, :n].numpy()
+            self._flat = self._np_screens.reshape(nb, -1)
+            self.screens = torch.from_numpy(self._np_screens)
+            self._origin = [[0, 0] for _ in range(self.n_layers)]  # buffer index (x, y) of each screen's [0, 0]
+            self._corner = [[-self.guard, -self.guard] for _ in range(self.n_layers)]  # its content coordinate
+            self._zw = np.empty((nb, self.n_layers, self.operator.depth.size + n), dtype=np.float32)
+            # one generator per system, so that system b of a batch sees the turbulence of a batch-1
+            # run with the same seed whatever the batch size (independent streams of one seed)
+            self._rngs = [np.random.Generator(np.random.PCG64(s)) for s in np.random.SeedSequence(ext_seed).spawn(nb)]
+            store = self.screens
+        if self.device.type == "cpu" or self.kind == "extruded":
+            self._np_screens = store.numpy()
+            self._win = torch.empty((nb, self.n_layers, n1, n1), dtype=self.dtype)
             self._np_win = self._win.numpy()
 
+    # ------------------------------------------------------------------ extrusion
+    def _extrude(self, target: np.ndarray) -> None:
+        """Extrude every layer until its screen corner sits at ``target`` ((L, 2) content px).
+
+        Each layer takes its column steps, then its row steps; round ``r`` makes the
+        ``r``-th step of every layer that has one, as one gather, one product and one
+        scatter (the bookkeeping is plain Python: a few layers, a few steps per frame).
+        """
+        n, m, nz = self.n_ext, self.buf_side, self.operator.depth.size
+        corner, origin = self._corner, self._origin  # lists of [x, y]: content / buffer index of [0, 0]
+        plans, total = [], 0
+        for l in range(self.n_layers):
+            plan = []
+            for axis in (0, 1):
+                d = int(target[l][axis]) - corner[l][axis]
+                if abs(d) > 2 * n:  # a jump far beyond the screen: extrude the new place afresh
+                    corner[l][axis] = int(target[l][axis]) - (2 * n if d > 0 else -2 * n)
+                    d = 2 * n if d > 0 else -2 * n
+                plan += [(axis, 1 if d > 0 else -1)] * abs(d)
+            plans.append(plan)
+            total += len(plan)
+        if total == 0:
+            return
+        noise = np.stack([r.standard_normal((total, n), dtype=np.float32) for r in self._rngs])  # one draw per frame
+        flat, zw, used = self._flat, self._zw, 0
+        for r in range(max(len(p) for p in plans)):
+            layers, edges, bases = [], [], []
+            for l, plan in enumerate(plans):
+                if r >= len(plan):
+                    continue
+                axis, step = plan[r]
+                lead = origin[l][axis]
+                if step > 0 and lead + n == m:  # no room on the leading side: move the screen back
+                    self._move(l, axis, 0)
+                elif step < 0 and lead == 0:
+                    self._move(l, axis, m - n)
+                layers.append(l)
+                edges.append(2 * axis + (step > 0))
+                bases.append(l * m * m + origin[l][1] * m + origin[l][0])
+                origin[l][axis] += step
+                corner[l][axis] += step
+            k = len(layers)
+            base = np.array(bases)[:, None]
+            zw[:, :k, :nz] = flat[:, base + self._z_off[edges]]
+            np.multiply(noise[:, used : used + k], self._sqrt_f[layers][None, :, None], out=zw[:, :k, nz:])
+            flat[:, base + self._w_off[edges]] = zw[:, :k] @ self._AB
+            used += k
+
+    def _move(self, l: int, axis: int, to: int) -> None:
+        """Copy layer ``l``'s screen inside its buffer so that it starts at ``to`` along ``axis``."""
+        n, o = self.n_ext, self._origin[l]
+        x0, y0 = o
+        block = self._np_screens[:, l, y0 : y0 + n, x0 : x0 + n].copy()
+        o[axis] = to
+        x0, y0 = o
+        self._np_screens[:, l, y0 : y0 + n, x0 : x0 + n] = block
+
+    def screen(self) -> tuple[torch.Tensor, np.ndarray]:
+        """The current screens and their content coordinates.
+
+        Returns
+        -------
+        screens : torch.Tensor
+            ``(nb, L, n, n)`` OPD (nm), ``nb`` = 1 with ``identical_batch``; for extruded
+            screens a view of the live screen (the next call to :meth:`phase` may change it).
+        corner : ndarray
+            ``(L, 2)`` int content coordinate (x, y) of pixel ``[0, 0]`` of each layer's
+            screen, in the frame in which layer ``l``'s window at time ``t`` starts at
+            ``-v_l t / dx``.
+        """
+        if self.screens is None:
+            raise RuntimeError("atmosphere.reset(generator) must be called first")
+        if self.kind == "periodic":
+            return self.screens[:, :, : self.size, : self.size], np.zeros((self.n_layers, 2), dtype=np.int64)
+        n = self.n_ext
+        views = [self._np_screens[:, l, y : y + n, x : x + n] for l, (x, y) in enumerate(self._origin)]
+        return torch.from_numpy(np.stack(views, axis=1)), np.array(self._corner, dtype=np.int64)
+
+    # ------------------------------------------------------------------ sampling
     def phase(self, t: float, wind_scale: float = 1.0) -> torch.Tensor:
         """Pupil-plane OPD (nm) at time ``t`` (s), ``(batch, n_px, n_px)``."""
         if self.screens is None:
             raise RuntimeError("atmosphere.reset(generator) must be called first")
         shift = -self.velocity * (t * wind_scale) / self.dx  # (L, 2) px; content moves along +v
-        start = np.mod(shift, self.size)
-        i0 = np.minimum(np.floor(start).astype(np.int64), self.size - 1)
-        fx, fy = (start - i0).T
+        if self.kind == "periodic":
+            start = np.mod(shift, self.size)
+            i0 = np.minimum(np.floor(start).astype(np.int64), self.size - 1)
+            fx, fy = (start - i0).T
+        else:
+            cell = np.floor(shift).astype(np.int64)
+            self._extrude(cell - self.guard)
+            i0 = [(x + self.guard, y + self.guard) for x, y in self._origin]  # buffer index of each window
+            fx, fy = (shift - cell).T
         n, n1 = self.n_px, self.n_px + 1
         # One (n+1)^2 window per layer is copied; a single (4, L) @ (L, N) product applies
         # the bilinear weights of the four corners and sums the layers; the corners are
@@ -142,9 +376,10 @@ class FrozenFlowAtmosphere:
         if self._np_screens is not None:  # CPU: numpy slicing into a preallocated buffer is cheapest
             np.stack([self._np_screens[:, l, y : y + n1, x : x + n1] for l, (x, y) in enumerate(i0)],
                      axis=1, out=self._np_win)
-            win = self._win
+            win = self._win.to(self.device)
         else:
-            win = torch.stack([self.screens[:, l, y : y + n1, x : x + n1] for l, (x, y) in enumerate(i0)], dim=1)
+            win = torch.stack([self.screens[:, l, y : y + n1, x : x + n1] for l, (x, y) in enumerate(i0)],
+                              dim=1).to(self.dtype)
         nb = win.shape[0]  # 1 when the systems share their screens
         r = torch.matmul(torch.from_numpy(w).to(self.device, self.dtype), win.view(nb, self.n_layers, n1 * n1))
         span = n1 * (n - 1) + n
@@ -153,3 +388,32 @@ class FrozenFlowAtmosphere:
         out += r[:, 3, n1 + 1 : n1 + 1 + span]
         out = torch.as_strided(out, (nb, n, n), (span, n1, 1))
         return out.expand(self.batch, n, n) if nb != self.batch else out
+
+    # ------------------------------------------------------------------ checkpoints
+    def get_state(self) -> dict | None:
+        """State that a restored run needs to continue bit-identically (None for periodic screens).
+
+        Periodic screens are a function of the seed alone; extruded screens carry their
+        current screens (``(nb, L, n, n)`` float32), corners and extrusion generators.
+        """
+        if self.kind == "periodic" or self.screens is None:
+            return None
+        scr, corner = self.screen()
+        return {"screens": scr, "corner": torch.from_numpy(corner),
+                "generators": [r.bit_generator.state for r in self._rngs]}
+
+    def set_state(self, state: dict | None) -> None:
+        """Restore :meth:`get_state` after :meth:`reset` (same configuration)."""
+        if state is None or self.kind == "periodic":
+            return
+        scr = state["screens"]
+        n = self.n_ext
+        if tuple(scr.shape) != (self._nb, self.n_layers, n, n):
+            raise ValueError(f"atmosphere state has screens of shape {tuple(scr.shape)}, "
+                             f"expected {(self._nb, self.n_layers, n, n)}")
+        self._np_screens[...] = 0.0
+        self._np_screens[:, :, :n, :n] = scr.float().numpy()
+        self._origin = [[0, 0] for _ in range(self.n_layers)]
+        self._corner = [[int(x), int(y)] for x, y in np.asarray(state["corner"])]
+        for r, g in zip(self._rngs, state["generators"], strict=True):
+            r.bit_generator.state = g

@@ -99,7 +99,11 @@ class AtmosphereConfig:
     wind_scale: float = 1.0
     """Multiplier applied to every wind speed (servo-lag experiments)."""
     screen_size_m: float = 64.0
-    """Side of each periodic phase screen (m); frozen flow wraps around it."""
+    """Side of the FFT phase screen drawn at reset (m): the period of the flow with
+    ``screens="periodic"``, the screen the first extruded window is cut from otherwise."""
+    screens: str = "extruded"
+    """``"extruded"``: screens extruded line by line as the wind moves them, never repeating
+    (default); ``"periodic"``: the ``screen_size_m`` FFT screen wraps around."""
     enabled: bool = True
     """False gives no turbulence at all (calibration, tests)."""
 
@@ -116,6 +120,8 @@ class AtmosphereConfig:
         check(all(v >= 0 for v in self.wind_speed_mps), f"{key}.wind_speed_mps", "speeds must be >= 0")
         check(self.wind_scale >= 0, f"{key}.wind_scale", f"must be >= 0, got {self.wind_scale}")
         check(self.screen_size_m > 0, f"{key}.screen_size_m", "must be > 0")
+        check(self.screens in ("extruded", "periodic"), f"{key}.screens",
+              f"must be 'extruded' or 'periodic', got {self.screens!r}")
 
 
 @dataclass
@@ -282,9 +288,10 @@ class CascadeConfig:
     """First stage of a two-stage (cascade) system; see :mod:`po4ao.sim.cascade`.
 
     The first stage (embedded simulator, integrator) sees the scenario's atmosphere
-    sampled at ``2 x frame_rate_hz``; its residual OPD is cached on disk and replayed as
-    the disturbance of the second stage (the scenario's own DM and WFS), which runs at
-    the atmosphere rate (``loop.frame_rate_hz`` must equal ``2 x frame_rate_hz``).
+    sampled at ``2 x frame_rate_hz``; its residual OPD is the disturbance of the second
+    stage (the scenario's own DM and WFS), which runs at the atmosphere rate
+    (``loop.frame_rate_hz`` must equal ``2 x frame_rate_hz``): computed live (default) or
+    cached on disk and replayed (``mode``).
     """
 
     n_act: int = 41
@@ -308,7 +315,12 @@ class CascadeConfig:
     settle_frames: int = 200
     """Atmosphere-rate frames run before recording (first-stage loop settling)."""
     seed: int = 1
-    """Seed of the first-stage turbulence and noise (the cache is the same for every controller)."""
+    """Seed of the replayed first stage's turbulence and noise (``mode="replay"`` only)."""
+    mode: str = "live"
+    """``"live"``: the first stage runs beside the second, one atmosphere tick per frame, on
+    turbulence and noise drawn from the run's seed (never repeats, differs between seeds);
+    ``"replay"``: ``replay_frames`` cached frames of seed ``seed``, the same for every run,
+    looped (fast, like a bench replaying a recorded sequence)."""
 
     def validate(self, key: str) -> None:
         check(self.n_act >= 3, f"{key}.n_act", f"must be >= 3, got {self.n_act}")
@@ -321,6 +333,7 @@ class CascadeConfig:
         check(self.photons_per_frame > 0, f"{key}.photons_per_frame", "must be > 0")
         check(self.replay_frames >= 1, f"{key}.replay_frames", "must be >= 1")
         check(self.settle_frames >= 0, f"{key}.settle_frames", "must be >= 0")
+        check(self.mode in ("live", "replay"), f"{key}.mode", f"must be 'live' or 'replay', got {self.mode!r}")
 
 
 @dataclass

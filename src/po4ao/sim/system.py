@@ -71,6 +71,8 @@ class AOSystem:
         Replaces the frozen-flow atmosphere: any object with ``reset(generator)`` and
         ``phase(t_s, wind_scale) -> (batch, n_px, n_px)`` OPD in nm (e.g. replayed
         first-stage residuals of a cascade).
+    calibration : dict, optional
+        :meth:`calibration_state` of a system of the same scenario: skips the calibration.
 
     Attributes
     ----------
@@ -81,7 +83,7 @@ class AOSystem:
     """
 
     def __init__(self, scenario: Scenario, batch: int = 1, device="cpu", dtype=torch.float32,
-                 identical_batch: bool = False, disturbance=None):
+                 identical_batch: bool = False, disturbance=None, calibration: dict | None = None):
         if batch < 1:
             raise ValueError(f"batch must be >= 1, got {batch}")
         if scenario.wfs.kind != "shack-hartmann":
@@ -163,11 +165,14 @@ class AOSystem:
         self.atmosphere = (
             FrozenFlowAtmosphere(self.batch, self.n_px, self.dx, a.r0_m, a.L0_m, a.cn2_fractions,
                                  a.wind_speed_mps, a.wind_dir_deg, a.screen_size_m, dtype, self.device,
-                                 identical_batch=identical_batch)
+                                 identical_batch=identical_batch, screens=a.screens)
             if a.enabled else None
         ) if disturbance is None else disturbance
 
-        self._calibrate()
+        if calibration is None:
+            self._calibrate()
+        else:
+            self._apply_calibration(calibration)
         self._delay = DelayLine(self.total_delay, (self.batch, self.n_act, self.n_act), dtype=dtype,
                                 device=self.device)
         self._gen = None
@@ -262,8 +267,30 @@ class AOSystem:
         self.set_misregistration(*saved)
 
         m = sc.control.n_modes
-        self.reconstructor = modal_reconstructor(self.interaction_matrix, modes_t, m).to(
-            self.device, self.dtype)  # C_m (n_valid, n_slopes)
+        reconstructor = modal_reconstructor(self.interaction_matrix, modes_t, m)
+        self._apply_calibration({"modes": modes_t, "kl_variances": self.kl_variances,
+                                 "interaction_matrix": self.interaction_matrix, "reconstructor": reconstructor})
+
+    def calibration_state(self) -> dict:
+        """The calibration (KL modes, interaction matrix, reconstructor) as CPU tensors.
+
+        Handing it to a new :class:`AOSystem` of the same scenario as ``calibration=``
+        skips the calibration (e.g. the cascade's first stage, cached on disk).
+        """
+        return {"modes": self.grid.modes.cpu(), "kl_variances": torch.as_tensor(self.kl_variances).cpu(),
+                "interaction_matrix": self.interaction_matrix.cpu(), "reconstructor": self.reconstructor.cpu()}
+
+    def _apply_calibration(self, cal: dict) -> None:
+        sc = self.scenario
+        modes_t = cal["modes"]
+        nv = int(self.act_mask.sum())
+        if modes_t.shape[0] != nv or tuple(cal["reconstructor"].shape) != (nv, self.n_slopes):
+            raise ValueError(f"calibration: modes {tuple(modes_t.shape)} / reconstructor "
+                             f"{tuple(cal['reconstructor'].shape)} do not fit {nv} valid actuators and "
+                             f"{self.n_slopes} slopes")
+        self.kl_variances = cal["kl_variances"]
+        self.interaction_matrix = cal["interaction_matrix"].to(self.device, self.dtype)
+        self.reconstructor = cal["reconstructor"].to(self.device, self.dtype)  # C_m (n_valid, n_slopes)
         # o = -C_m Δw (Δw sees atmosphere minus DM); columns scattered onto the full actuator
         # image so that one product gives the observation image, zero outside the mask.
         rec_img = torch.zeros((self.n_slopes, self.n_act * self.n_act), device=self.device, dtype=self.dtype)
@@ -273,7 +300,7 @@ class AOSystem:
             mask=torch.from_numpy(self.act_mask), pitch_m=self.pitch, frame_rate_hz=self.frame_rate,
             stroke_nm=self.stroke, modes=modes_t.to(torch.float32),
         )
-        self.n_modes = m
+        self.n_modes = sc.control.n_modes
 
     def kl_sample_points(self) -> tuple[np.ndarray, np.ndarray]:
         """Where the KL basis is computed: a 2 px/subaperture grid over the (unobstructed) pupil disc.
@@ -385,15 +412,22 @@ class AOSystem:
     def get_state(self) -> dict:
         """Everything needed to continue this run bit-identically after :meth:`set_state`.
 
-        The turbulence screens are not stored: they are redrawn from the seed.
+        Periodic turbulence screens are not stored (they are redrawn from the seed);
+        extruded ones are, with their generator (``"atmosphere"``, ~1 MB per layer and system).
         """
         delay = self._delay.get_state()
-        return {"seed": self._seed, "t": delay["t"], "ring": delay["ring"],
-                "noise_generator": self._gen.get_state(), "misregistration": self.misregistration}
+        d = {"seed": self._seed, "t": delay["t"], "ring": delay["ring"],
+             "noise_generator": self._gen.get_state(), "misregistration": self.misregistration}
+        atm = getattr(self.atmosphere, "get_state", None)
+        if callable(atm) and (a := atm()) is not None:
+            d["atmosphere"] = a
+        return d
 
     def set_state(self, state: dict) -> None:
         """Restore a state from :meth:`get_state` (same scenario and batch)."""
         self.reset(state["seed"])
+        if "atmosphere" in state:
+            self.atmosphere.set_state(state["atmosphere"])
         self._delay.set_state(state)
         self._gen.set_state(state["noise_generator"])
         self.set_misregistration(*state["misregistration"])
