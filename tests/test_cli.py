@@ -6,6 +6,7 @@ import json
 import os
 import subprocess
 import sys
+import time
 
 import pytest
 
@@ -47,9 +48,24 @@ def test_integrator_tune_gain_and_overrides():
 
 
 def test_bench_sim_json():
+    """Every rate is the frames it timed over the seconds it reports, and those seconds were spent
+    inside the process (a rate in the wrong unit, or of the wrong frame count, breaks it)."""
+    t0 = time.perf_counter()
     out = last_json(po4ao("bench", "sim", "--scenario", "tiny", "--frames", "200", "--batch", "2", "--json"))
-    assert out["batch"] == 2
-    assert out["frames_per_s"] > 0 and out["total_frames_per_s"] > 0
+    process_s = time.perf_counter() - t0
+    assert out["scenario"] == "tiny" and out["frames"] == 200 and out["batch"] == 2
+    assert out["batch_frames"] == 100  # max(frames // batch, 100) loop frames of 2 systems each
+    timed = [(out["frames"], out["wall_s"], out["frames_per_s"]),
+             (out["batch"] * out["batch_frames"], out["batch_wall_s"], out["total_frames_per_s"])]
+    if out.get("oopao_frames_per_s") is not None:
+        assert out["oopao_frames"] == 100
+        timed.append((out["oopao_frames"], out["oopao_wall_s"], out["oopao_frames_per_s"]))
+        assert out["speedup"] == pytest.approx(out["frames_per_s"] / out["oopao_frames_per_s"])
+    for frames, wall, fps in timed:
+        assert 0 < wall < process_s
+        assert fps == pytest.approx(frames / wall, rel=1e-9)
+        assert 5 < fps < 1e6  # tiny runs ~800 frames/s on one loaded core
+    assert sum(w for _, w, _ in timed) < process_s
     assert out["batch_gain"] == pytest.approx(out["total_frames_per_s"] / out["frames_per_s"])
 
 

@@ -1,6 +1,7 @@
 """The main job end to end: learning outcome, determinism, resume, checkpoints, CLI."""
 
 import json
+import math
 import subprocess
 import sys
 
@@ -39,9 +40,22 @@ def test_po4ao_beats_best_gain_integrator_on_tiny(tmp_path):
                     scenario=get_scenario("tiny", ["loop.extra_delay_frames=1"]))
     assert cfg.scenario.loop.total_delay == 2
     s = run_job(cfg, tmp_path / "run", progress=False, log=lambda m: None)
+    # seeds 0-8 of this configuration measured ‖o‖² ratios 1.69-1.96 (seed 3: 1.94; 1.83-2.09 with the
+    # periodic screens used before the extruded atmosphere)
     assert s["ratio"] >= 1.5, s
-    # not only what the WFS sees: the true residual variance is lower too (measured 1.29)
+    # not only what the WFS sees: the true residual (piston-removed pupil OPD, the plant's residual_rms_nm)
+    # is lower too.  Its variance ratio is capped by the DM fitting error that no controller removes:
+    # seeds 0-8 measured 1.20-1.30 (seed 3: 1.30; periodic screens 1.28-1.32); 1.0 is no improvement
     assert (s["integrator_residual_rms_nm"] / s["po4ao_residual_rms_nm"]) ** 2 >= 1.15, s
+    # the same from the files, episode by episode: every scored PO4AO episode beats the integrator on the
+    # same turbulence (integrator.json holds the integrator's residual of each episode); seeds 0-8: every
+    # PO4AO episode 1.17-1.37
+    ref = json.loads((tmp_path / "run" / "integrator.json").read_text())
+    last = [r for r in _rows(tmp_path / "run") if r["phase"] == "po4ao"][-s["last_episodes_scored"]:]
+    per_episode = [(ref["residual_rms_nm"][r["episode"]] / r["residual_rms_nm"]) ** 2 for r in last]
+    assert len(per_episode) == 2 and all(x >= 1.1 for x in per_episode), per_episode
+    assert s["po4ao_residual_rms_nm"] == pytest.approx(
+        math.sqrt(sum(r["residual_rms_nm"] ** 2 for r in last) / len(last)), rel=1e-9)
     assert s["frames_to_beat_integrator"] is not None
     for f in ("config.toml", "metrics.jsonl", "checkpoint.pt", "learning_curve.png", "summary.json", "summary.md",
               "integrator.json"):

@@ -1,5 +1,7 @@
 """PO4AO core: models, replay windows, training behaviour, config errors."""
 
+import math
+
 import pytest
 import torch
 
@@ -187,10 +189,95 @@ def test_policy_step_updates_only_the_policy():
     assert all(p.requires_grad for p in tr.dynamics.parameters())  # re-enabled afterwards
 
 
+class _LinearEnsemble(torch.nn.Module):
+    """Member m predicts ô_{t+1} = c_m o_t + a_t (o_t read from the state image)."""
+
+    def __init__(self, k, coefs, obs_scale):
+        super().__init__()
+        self.k = k
+        self.c = torch.nn.Parameter(torch.tensor(coefs, dtype=torch.float64))
+        self.members = len(coefs)
+        self.obs_scale = obs_scale
+
+    def forward(self, state, action):
+        o = state[..., self.k, :, :]
+        if action.dim() == state.dim() - 1 and state.dim() == 5:  # per-member inputs (B, M, ...)
+            return self.c.view(-1, 1, 1) * o + action
+        return self.c.view(-1, 1, 1) * o.unsqueeze(1) + action.unsqueeze(1)
+
+
+class _GainPolicy(torch.nn.Module):
+    """a_t = θ o_t."""
+
+    def __init__(self, k, theta):
+        super().__init__()
+        self.k = k
+        self.theta = torch.nn.Parameter(torch.tensor(theta, dtype=torch.float64))
+
+    def forward(self, state):
+        return self.theta * state[..., self.k, :, :]
+
+
+def _closed_form(mode, coefs, theta, horizon, alpha):
+    """Σ_h (‖ô_{h+1}‖² + α‖a_h‖²) / ‖o_0‖² for o' = (c + θ) o, a = θ o, by hand.
+
+    mean: the mean member is propagated and scored; member0: the mean is propagated but
+    member 0's prediction is scored; members: every member follows (and is scored on) its
+    own trajectory, the scores averaged.
+    """
+    cbar = sum(coefs) / len(coefs)
+    r = cbar + theta
+    if mode == "mean":
+        return sum(r ** (2 * h + 2) + alpha * theta**2 * r ** (2 * h) for h in range(horizon))
+    if mode == "member0":
+        return sum(((coefs[0] + theta) ** 2 + alpha * theta**2) * r ** (2 * h) for h in range(horizon))
+    return sum(sum((c + theta) ** (2 * h + 2) + alpha * theta**2 * (c + theta) ** (2 * h) for h in range(horizon))
+               for c in coefs) / len(coefs)
+
+
 @pytest.mark.parametrize("mode", ["mean", "member0", "members"])
-def test_rollout_modes_run(mode):
-    """Every rollout mode gives the same loss when the ensemble members are identical, and the
-    ensemble-aware modes differ from member 0 alone when they are not."""
+def test_rollout_loss_matches_the_closed_form_of_a_linear_ensemble(mode):
+    """A linear ensemble (o' = c_m o + a) and policy (a = θ o): the rollout loss, its gradient and
+    the first Adam step equal what the documented scoring of each mode gives by hand."""
+    mask = _mask()
+    cfg = _tiny_cfg(**{"nn.rollout": f'"{mode}"'})
+    k, horizon, alpha = cfg.mdp.n_history, cfg.mdp.horizon, cfg.rl.reward_alpha
+    coefs, theta, scale = (0.5, 0.9, 1.4), -0.3, 2.0
+    tr = Trainer(cfg, mask, _projector(mask), seed=0)
+    tr.dynamics = _LinearEnsemble(k, coefs, scale)
+    tr.policy = _GainPolicy(k, theta)
+    tr.opt_policy = torch.optim.Adam(tr.policy.parameters(), lr=cfg.training.lr_policy)
+    states = torch.randn(6, 2 * k + 1, 8, 8, generator=torch.Generator().manual_seed(2), dtype=torch.float64) * mask
+    x2 = float(states[:, k].pow(2).sum(dim=(-2, -1)).mean())  # mean ‖o_t‖² over the batch
+    norm = x2 / (float(mask.sum()) * scale**2)
+
+    th = torch.tensor(theta, dtype=torch.float64, requires_grad=True)
+    want = _closed_form(mode, coefs, th, horizon, alpha) * norm
+    (want_grad,) = torch.autograd.grad(want, th)
+    want = float(want.detach())
+    loss = tr.rollout_loss(states)
+    (grad,) = torch.autograd.grad(loss, tr.policy.theta)
+    assert float(loss.detach()) == pytest.approx(want, rel=1e-9)
+    assert float(grad) == pytest.approx(float(want_grad), rel=1e-9)
+    # the three modes give different numbers on this ensemble (the scoring is not a no-op)
+    others = {m: float(_closed_form(m, coefs, theta, horizon, alpha)) for m in ("mean", "member0", "members")}
+    assert len({round(v, 6) for v in others.values()}) == 3, others
+
+    # one policy step: the dynamics gets no gradient, θ moves by lr against the gradient (Adam's first step)
+    before = tr.policy.theta.detach().clone()
+    reported = tr.policy_step(states)
+    assert reported == pytest.approx(want, rel=1e-9)
+    assert tr.dynamics.c.grad is None
+    step = float(tr.policy.theta.detach() - before)
+    assert step == pytest.approx(-cfg.training.lr_policy * math.copysign(1.0, float(want_grad)), rel=1e-3)
+    assert float(tr.rollout_loss(states).detach()) < want
+
+
+@pytest.mark.parametrize("mode", ["mean", "member0", "members"])
+def test_rollout_modes_agree_on_identical_members_and_train_the_policy(mode):
+    """Real networks: with identical ensemble members every mode gives the same loss; with distinct
+    members the ensemble-aware modes differ from member 0 alone; and a few policy steps on one
+    fixed batch lower the mode's own loss."""
     mask = _mask()
     losses = {}
     for m in ("mean", "member0", "members"):
@@ -205,23 +292,27 @@ def test_rollout_modes_run(mode):
                     conv.weight[i * per:(i + 1) * per] = conv.weight[:per]
                     conv.bias[i * per:(i + 1) * per] = conv.bias[:per]
         states = torch.randn(4, 5, 8, 8, generator=torch.Generator().manual_seed(2)) * mask
-        losses[m] = float(tr.rollout_loss(states))
-    assert losses["mean"] > 0
+        losses[m] = float(tr.rollout_loss(states).detach())
     assert losses[mode] == pytest.approx(losses["mean"], rel=1e-5)
-    cfg = _tiny_cfg(**{"nn.rollout": f'"{mode}"'})
+    cfg = _tiny_cfg(**{"nn.rollout": f'"{mode}"', "training.lr_policy": 3e-3})
     tr = Trainer(cfg, mask, _projector(mask), skip_gain=0.3, seed=0)  # distinct members
+    tr.set_scales(0.05, 0.02)
     with torch.no_grad():
         tr.policy.conv3.weight.normal_(0, 0.05, generator=torch.Generator().manual_seed(1))
-    states = torch.randn(4, 5, 8, 8, generator=torch.Generator().manual_seed(2)) * mask
-    own = float(tr.rollout_loss(states))
+    states = torch.randn(16, 5, 8, 8, generator=torch.Generator().manual_seed(2)) * mask * 0.05
+    own = float(tr.rollout_loss(states).detach())
     tr.cfg.nn.rollout = "member0"
-    m0 = float(tr.rollout_loss(states))
+    m0 = float(tr.rollout_loss(states).detach())
+    tr.cfg.nn.rollout = mode
     if mode == "member0":
         assert own == m0
     else:
-        assert own != pytest.approx(m0, rel=1e-6)
-    loss = tr.policy_step(states)
-    assert loss > 0 and loss == loss
+        assert own != pytest.approx(m0, rel=1e-3)
+    steps = [tr.policy_step(states) for _ in range(31)]
+    assert steps[0] == pytest.approx(own, rel=1e-6)  # the step reports the loss before its update
+    # measured 0.90 (mean), 0.91 (member0), 0.93 (members) after 30 steps at lr 3e-3
+    assert steps[-1] < 0.97 * steps[0], steps
+    assert all(b <= a * (1 + 1e-4) for a, b in zip(steps, steps[1:])), steps
 
 
 def test_config_errors_name_the_key():

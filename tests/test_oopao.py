@@ -1,5 +1,7 @@
 """OOPAO backend: pipeline contract, delay, misregistration, sign convention (needs the oopao extra)."""
 
+import math
+
 import pytest
 import torch
 
@@ -85,17 +87,52 @@ def test_pyramid_contract():
     check_pipeline(p, n_steps=3)
 
 
-def test_validate_sim_one_case():
+def test_kl_modes_are_sensed_with_unit_gain_and_their_rms():
+    """OOPAO's diffractive Shack-Hartmann and DM, through the shared calibration: a 20 nm RMS KL mode
+    (its phase normalisation comes from the KL sampling grid) is seen by OOPAO's own telescope as 20 nm
+    RMS of piston-removed OPD (measured 19.7-20.0 nm), and it comes back as exactly minus itself,
+    C_m D P_m = I on the controlled modes with a linear sensor (measured 0.998-1.000)."""
+    p = make_plant(get_scenario("tiny", QUIET), "oopao")
+    g = p.grid
+    assert p.total_delay == 1
+    for j in (0, 2, 5, p.n_modes - 1):
+        p.reset(0)
+        v = g.to_image(g.modes[:, j] * 20.0).unsqueeze(0)
+        o = p.step(v)
+        assert float(p.metrics()["residual_rms_nm"][0]) == pytest.approx(20.0, rel=0.03), j
+        ov, vv = g.to_vector(o[0]).double(), g.to_vector(v[0]).double()
+        assert float(-(ov @ vv) / (vv @ vv)) == pytest.approx(1.0, abs=0.01), j
+        assert float((ov + vv).norm() / vv.norm()) < 0.02, j
+
+
+def test_validate_sim_reduced_cases_within_20pct():
+    """``validate-sim --reduced`` on two cases (~20 s): OOPAO's best-gain integrator residual within
+    ±20 % of the embedded simulator's (measured 0.99-1.14 over seeds 0-2 of the 5 reduced cases), and
+    the servo-lag physics on both: 3 frames of delay raise the residual by about the same factor
+    (measured 1.31-1.40 embedded, 1.27-1.32 OOPAO) and put the best gain below the integrator's
+    stability limit 2 sin(π/10) = 0.618 (roots of z^d - z^(d-1) + g on the unit circle, d = 3;
+    measured 0.40-0.50; 1.45-1.8 at d = 1)."""
     from po4ao.cli import build_parser
     from po4ao.jobs.validate import validate_sim
 
     args = build_parser().parse_args(["validate-sim", "--reduced", "--json", "--wfs", "sh"])
     assert args.reduced and args.func.__name__ == "cmd_validate_sim"
-    out = validate_sim("tiny", reduced=True, frames=150, scan_frames=60, wfs="sh", cases=["baseline"])
-    (c,) = out["cases"]
-    assert c["case"] == "baseline" and c["wfs"] == "shack-hartmann"
-    assert c["ratio"] == pytest.approx(c["oopao"]["residual_rms_nm"] / c["embedded"]["residual_rms_nm"])
-    assert 0.6 < c["ratio"] < 1.6
+    out = validate_sim("tiny", reduced=True, wfs="sh", cases=["baseline", "delay3"])
+    base, slow = out["cases"]
+    assert (base["case"], slow["case"]) == ("baseline", "delay3")
+    assert (base["total_delay_frames"], slow["total_delay_frames"]) == (1, 3)
+    for c in (base, slow):
+        assert c["wfs"] == "shack-hartmann"
+        assert abs(c["ratio"] - 1) <= 0.2, (c["case"], c["ratio"])
+        assert c["within_20pct"]
+    assert out["sh_all_within_20pct"]
+    limit = 2 * math.sin(math.pi / 10)
+    growth = {}
+    for backend in ("embedded", "oopao"):
+        assert slow[backend]["gain"] < limit < base[backend]["gain"], backend
+        growth[backend] = slow[backend]["residual_rms_nm"] / base[backend]["residual_rms_nm"]
+        assert growth[backend] > 1.15, growth
+    assert growth["oopao"] / growth["embedded"] == pytest.approx(1.0, abs=0.2), growth
 
 
 @pytest.mark.slow

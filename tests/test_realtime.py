@@ -270,16 +270,39 @@ def test_latency_recorder_and_pacer():
 
 
 def test_bench_latency_cli_json():
+    """The latency table's values, not only its keys: counts, order statistics, units."""
+    t0 = time.perf_counter()
     p = subprocess.run([sys.executable, "-m", "po4ao.cli", "bench", "latency", "--frames", "300", "--history", "4",
                         "--train-steps", "0", "--json"], capture_output=True, text=True, timeout=120)
+    process_s = time.perf_counter() - t0
     assert p.returncode == 0, p.stderr
     out = json.loads(p.stdout.strip().splitlines()[-1])
     assert [r["history"] for r in out["rows"]] == [None, 4]
+    assert out["grid"] == [24, 24] and out["filters"] == 64 and out["frames"] == 300
+    timed_s = 0.0
     for r in out["rows"]:
-        for k in ("p50_us", "p99_us", "p999_us", "jitter_us", "inference_us", "state_us", "save_us",
-                  "train_s_per_episode"):
-            assert k in r
-    assert out["grid"] == [24, 24] and out["filters"] == 64
+        # every requested frame is stamped; end to end needs the previous frame's stamp, so the first
+        # frame of each loop run (300 frames < the 500-frame episode: one run) has none
+        assert r["frames"] == 300 and r["e2e_frames"] == 299, r
+        assert 0 < r["p50_us"] <= r["p99_us"] <= r["p999_us"] <= r["max_us"], r
+        assert 0 < r["mean_us"] <= r["max_us"]
+        # a standard deviation is bounded by the range (Bhatia-Davis, the minimum is >= 0)
+        assert 0 <= r["jitter_us"] ** 2 <= (r["max_us"] - r["mean_us"]) * r["mean_us"] + 1e-9, r
+        for c in ("inference", "command", "state", "save"):
+            assert 0 < r[f"{c}_p50_us"] <= r[f"{c}_p99_us"], (c, r)
+            assert r[f"{c}_us"] > 0
+        # end to end (measurement available -> command written) spans the state update and the save of the
+        # previous frame and the inference and command update of this one, frame by frame
+        parts = r["state_us"] + r["save_us"] + r["inference_us"] + r["command_us"]
+        assert r["mean_us"] >= 0.95 * parts, (r["mean_us"], parts)
+        assert r["train_s_per_episode"] is None  # --train-steps 0
+        timed_s += r["frames"] * r["mean_us"] * 1e-6
+    # units: microseconds.  The integrator frame takes ~35 us here, the k=4 CNN ~800 us (one core); in ns or
+    # ms these bounds fail by 1000x, and the timed frames must fit in the process's own run time
+    integ, cnn = out["rows"]
+    assert 1 < integ["p50_us"] < 2e4 and 1 < cnn["p50_us"] < 2e5
+    assert cnn["inference_p50_us"] > integ["inference_p50_us"]  # a CNN forward costs more than a gain
+    assert timed_s < process_s
 
 
 # --------------------------------------------------------------------- job, ONNX

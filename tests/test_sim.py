@@ -225,14 +225,106 @@ def test_read_noise_scales_as_one_over_flux_squared():
     assert p_lo / p_hi > 80  # photon-limited would be 10
 
 
-def test_photon_noise_amplitude_matches_centroiding_theory():
-    """E‖o‖² = σ² ‖C_m‖_F² with σ the Rousset photon-noise phase difference π²/(2N) rad² at λ_WFS."""
+def _noise_slopes(photons, read_noise, frames=300, batch=4):
+    """Slopes (frames, batch, n_slopes) nm and observations of a flat DM without turbulence.
+
+    With no turbulence and a flat DM the noiseless slopes are zero: what the simulator
+    hands to its reconstructor is the WFS noise alone (captured at that call).
+    """
+    s = tiny(["atmosphere.enabled=false", f"wfs.photons_per_frame={photons}", f"wfs.read_noise_e={read_noise}"],
+             batch=batch)
+    captured = []
+    reconstruct = s.reconstruct
+
+    def spy(slopes):
+        captured.append(slopes.detach().double().clone())
+        return reconstruct(slopes)
+
+    s.reconstruct = spy
+    o = s.reset(0)
+    z = torch.zeros_like(o)
+    obs = [s.step(z).double() for _ in range(frames)]
+    return torch.stack(captured[1:]), torch.stack(obs), s
+
+
+def _valid_subapertures(n_sub, min_illumination, f=64):
+    """Subapertures of an n_sub x n_sub Fried grid with >= min_illumination of their area in the pupil disc."""
+    c = (np.arange(n_sub * f) + 0.5) / f - n_sub / 2
+    yy, xx = np.meshgrid(c, c, indexing="ij")
+    inside = (np.hypot(xx, yy) <= n_sub / 2).reshape(n_sub, f, n_sub, f).mean(axis=(1, 3))
+    return int((inside >= min_illumination).sum())
+
+
+def _rad2_to_nm2(var_rad2, wavelength_nm):
+    return var_rad2 * (wavelength_nm / (2 * math.pi)) ** 2
+
+
+def test_photon_noise_on_the_slopes_matches_rousset():
+    """Measured slope noise = Rousset's photon noise of a diffraction-limited spot.
+
+    Rousset (1999, in Roddier, *Adaptive Optics in Astronomy*, ch. 5): the phase difference
+    across a subaperture measured by the centre of gravity of N photons has variance
+    σ² = π²/(2 N) (N_T/N_D)² rad², N_T/N_D = 1 for a diffraction-limited spot; the slope is
+    that phase difference as OPD, λ_WFS/(2π) nm per rad, per axis.  (A Gaussian-spot
+    derivation, Thomas et al. 2006, gives π²/(2 ln 2 N): 1/ln 2 = 1.44x more.)
+    """
     photons = 1e4
-    power, s = _noise_only_obs_power(photons, 0.0)
-    n = photons / s.n_subaps
-    sigma_nm = math.sqrt(math.pi**2 / (2 * n)) * s.scenario.wfs.wavelength_nm / (2 * math.pi)
-    expected = sigma_nm**2 * float(s.reconstructor.double().pow(2).sum())
-    assert power == pytest.approx(expected, rel=0.05)
+    sl, obs, s = _noise_slopes(photons, 0.0)
+    w = s.scenario.wfs
+    n_sub = _valid_subapertures(s.scenario.dm.n_act - 1, w.min_illumination)
+    assert n_sub == s.n_subaps == 37
+    n = photons / n_sub  # photons per subaperture and frame
+    expected = _rad2_to_nm2(math.pi**2 / (2 * n), w.wavelength_nm)
+    x, y = sl[..., :n_sub], sl[..., n_sub:]
+    count = x.numel()
+    tol = 4 * math.sqrt(2 / count)  # 4 sigma of a variance estimate (~2.7 %)
+    assert float(x.pow(2).mean()) == pytest.approx(expected, rel=tol)
+    assert float(y.pow(2).mean()) == pytest.approx(expected, rel=tol)
+    # white, zero-mean noise: no bias, no correlation frame to frame, between neighbouring
+    # subapertures, between the axes, or between the systems of the batch
+    sd = math.sqrt(expected)
+    assert abs(float(sl.mean())) < 4 * sd / math.sqrt(sl.numel())
+    lim = 4 / math.sqrt(count)
+
+    def corr(a, b):
+        return float((a * b).mean() / math.sqrt(float(a.pow(2).mean() * b.pow(2).mean())))
+
+    assert abs(corr(sl[1:], sl[:-1])) < lim
+    assert abs(corr(x[..., 1:], x[..., :-1])) < lim
+    assert abs(corr(x, y)) < lim
+    assert abs(corr(sl[:, 0], sl[:, 1])) < 2 * lim
+    # propagated through o = -C_m s: E‖o‖² = σ² ‖C_m‖_F², and o is exactly that reconstruction
+    rec = s.reconstructor.double()
+    torch.testing.assert_close(obs[..., s.grid.mask], -(sl @ rec.T), rtol=1e-4, atol=1e-6 * sd)
+    power = float(obs.pow(2).sum(dim=(-2, -1)).mean())
+    assert power == pytest.approx(expected * float(rec.pow(2).sum()), rel=0.03)
+
+
+def test_read_noise_matches_the_centre_of_gravity_variance():
+    """Measured slope noise = photon noise + the read noise of a centre of gravity, derived here.
+
+    The centre of gravity over an N_s x N_s window, x_c = Σ x_i I_i / N, with independent read
+    noise σ_e on every pixel, fluctuates by var(x_c) = σ_e² Σ x_i² / N² (pixel²); a spot of
+    N_D pixels FWHM is λ/d wide, so x pixels are a phase difference 2π x / N_D across the
+    subaperture.  Σ x_i² is summed over the pixel centres (Rousset's N_s⁴/12 is its continuum
+    limit, 2.8 % more for N_s = 6).
+    """
+    photons_per_subap, read_e = 300.0, 3.0
+    sl, _, s = _noise_slopes(photons_per_subap * 37, read_e)
+    w = s.scenario.wfs
+    ns, nd = w.detector_px_per_subap, w.spot_fwhm_px
+    xi = np.arange(ns) - (ns - 1) / 2
+    sum_x2 = ns * float((xi**2).sum())  # Σ over the window of x_i² (x along the slope axis)
+    ron_rad2 = (2 * math.pi / nd) ** 2 * read_e**2 * sum_x2 / photons_per_subap**2
+    photon_rad2 = math.pi**2 / (2 * photons_per_subap)
+    assert ron_rad2 > 5 * photon_rad2  # read-noise dominated
+    expected = _rad2_to_nm2(ron_rad2 + photon_rad2, w.wavelength_nm)
+    measured = float(sl.pow(2).mean())
+    assert measured == pytest.approx(expected, rel=0.05), (measured, expected)
+    # 4x the read noise: the read-noise term 16x, the photon term unchanged
+    sl4, _, _ = _noise_slopes(photons_per_subap * 37, 4 * read_e, frames=100)
+    expected4 = _rad2_to_nm2(16 * ron_rad2 + photon_rad2, w.wavelength_nm)
+    assert float(sl4.pow(2).mean()) == pytest.approx(expected4, rel=0.05)
 
 
 def test_misregistration_degrades_the_centred_calibration():
