@@ -4,8 +4,17 @@ Per frame ``t`` (see docs/architecture.md)::
 
     a_t = controller.act(history)          # integrator | policy | integrator + noise
     v_t = clip(l v_{t-1} + a_t)            # CommandIntegrator
-    o_{t+1} = plant.step(copy of v_t)      # the pipeline contract
+    plant.write_command(copy of v_t)       # only a plant with the optional split (docs/plants.md)
+    controller.after_write(history, a_t)   # only a controller that has it: off the critical path
+    o_{t+1} = plant.read_observation()     # or plant.step(copy of v_t): the pipeline contract
     history.push(a_t, o_{t+1}); recorder.append(a_t, o_{t+1}); metrics; frame_hook
+
+``after_write`` runs once the command is written and before the history receives a_t and
+o_{t+1}: for a plant with ``write_command``/``read_observation`` (a real RTC,
+:class:`po4ao.rtc.plant.RTCPlant`) between the DM write and the wait for the next
+measurement; for a plant with ``step`` only (an in-process simulator, whose ``step`` is
+both the hand-over and the wait) just before ``step``.  Either way it is never between a
+measurement and the command computed from it.
 
 An optional stamper (:class:`po4ao.agent.timing.LatencyRecorder`) timestamps the stages
 of every frame in the same loop.
@@ -140,6 +149,8 @@ class ControlLoop:
         self.validate = validate
         self.t = 0
         self._has_metrics = callable(getattr(plant, "metrics", None))
+        # the optional write_command/read_observation split of the contract (docs/plants.md): both or neither
+        self._split = all(callable(getattr(plant, m, None)) for m in ("write_command", "read_observation"))
 
     def reset(self, seed: int | None = 0) -> torch.Tensor:
         """Reset plant, history and command; returns o_0."""
@@ -189,7 +200,8 @@ class ControlLoop:
             ``frame_hook(t, obs)`` after each frame (safety guards, schedules, pacing).
         stamper : po4ao.agent.timing.LatencyRecorder, optional
             Stamp every frame's stages (inference, command written to host memory,
-            measurement available, state updated, data saved); off by default.
+            after-write precompute, measurement available, state updated, data saved);
+            off by default.
 
         Notes
         -----
@@ -198,6 +210,10 @@ class ControlLoop:
         non-finite observation (NaN/Inf from the plant, or after a NaN command) stops the
         loop with a :class:`~po4ao.pipeline.PipelineError` at once: checked every frame on
         the CPU, every 50 frames on other devices (a host synchronisation).
+
+        A controller with ``after_write(history, action)`` (the policy's incremental step,
+        :class:`po4ao.agent.inference.PolicyController`) gets it called every frame once the
+        command is written, before the plant's next measurement is read (module docstring).
         """
         if frames < 1:
             raise ValueError(f"frames must be >= 1, got {frames}")
@@ -207,6 +223,9 @@ class ControlLoop:
         timed = stamper is not None
         every = 1 if self.device.type == "cpu" else 50
         obs_sq = fm.obs_sq
+        after_write = getattr(controller, "after_write", None)
+        after_write = after_write if callable(after_write) else None
+        split = self._split
         if timed:
             host = stamper.host_buffer(cmd.command)
             pc = time.perf_counter_ns
@@ -227,7 +246,19 @@ class ControlLoop:
                 if timed:
                     host.copy_(v)  # the command written to host memory (the DM's shared buffer)
                     t_cmd = pc()
-                o = plant.step(v.clone())
+                if split:
+                    vc = v.clone()
+                    plant.write_command(vc)
+                if after_write is not None:
+                    if timed:
+                        t_pre = pc()
+                    after_write(hist, a)
+                    if timed:
+                        sync()
+                        t_pre_end = pc()
+                elif timed:
+                    t_pre = t_pre_end = 0
+                o = plant.read_observation() if split else plant.step(v.clone())
                 if timed:
                     t_avail = pc()
                 if validate:
@@ -244,7 +275,7 @@ class ControlLoop:
                 if timed:
                     if recorder is not None:
                         sync()
-                    stamper.stamp(i, t_avail, t_start, t_inf, t_cmd, t_state, pc())
+                    stamper.stamp(i, t_avail, t_start, t_inf, t_cmd, t_state, pc(), t_pre, t_pre_end)
                 fm.record(i, o)
                 self.t += 1
                 if i % every == 0 and not math.isfinite(float(obs_sq[i].sum())):

@@ -13,9 +13,11 @@ and nothing synchronises with the host.  Options:
 
 Incremental control step.  The first convolution is linear in its ``2k + 1`` input
 channels and at frame t only o_t is new, so ``conv1(s_t) = conv(o_t, w_latest) + P_t``
-where ``P_t`` (bias included) depends only on o_{t-k..t-1} and a_{t-k..t-1}.  A loop
-that calls :meth:`PolicyController.after_write` right after writing the command v_t
-(before o_{t+1} arrives) gets ``P_{t+1}`` computed off the critical path; the next
+where ``P_t`` (bias included) depends only on o_{t-k..t-1} and a_{t-k..t-1}.
+:class:`po4ao.loop.ControlLoop` calls :meth:`PolicyController.after_write` once the
+command v_t is written and before o_{t+1} is read (between the plant's
+``write_command`` and ``read_observation``, or before ``step``), so ``P_{t+1}`` is
+computed off the critical path; the next
 :meth:`~PolicyController.act` then runs one 1-channel convolution of o_t, adds ``P_t``
 and runs the remaining layers (:meth:`po4ao.learning.models.Policy.head`, shared with
 the full forward, so the skip, bound and modal filter are the same code).  ``act``
@@ -71,8 +73,9 @@ class IncrementalStep:
     Expected call order per frame t (the order of :class:`po4ao.loop.ControlLoop`)::
 
         a_t = act(history)              # o_t: 1-channel conv + P_t, remaining layers
-        write v_t = clip(l v_{t-1} + a_t)
+        write v_t = clip(l v_{t-1} + a_t)   # plant.write_command(v_t) with the split
         after_write(history, a_t)       # P_{t+1} from o_{t-k+1..t}, a_{t-k+1..t}
+        o_{t+1} = plant.read_observation()  # or plant.step(v_t)
         history.push_action(a_t); history.push_obs(o_{t+1})
 
     ``P_{t+1}`` is used by the next :meth:`act` only when the history is the same object,

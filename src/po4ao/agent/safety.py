@@ -135,6 +135,21 @@ class GuardedController:
     def version(self) -> int:
         return self.policy.version
 
+    def after_write(self, history, action: torch.Tensor) -> None:
+        """Forward the loop's ``after_write`` to the policy (and to a fallback that has one).
+
+        On the CPU a tripped guard skips the policy's precompute: the policy does not act
+        again before the next accepted swap, which invalidates the precompute anyway.
+        """
+        g = self.guard
+        if not (g.on_cpu and g.tripped):
+            f = getattr(self.policy, "after_write", None)
+            if f is not None:
+                f(history, action)
+        f = getattr(self.fallback, "after_write", None)
+        if f is not None:
+            f(history, action)
+
     def act(self, history) -> torch.Tensor:
         g = self.guard
         if g.on_cpu:

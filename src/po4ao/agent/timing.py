@@ -1,16 +1,19 @@
-"""Per-frame latency recording and real-time pacing of the simulated loop."""
+"""Per-frame latency recording, real-time pacing of the simulated loop, core pinning."""
 
 from __future__ import annotations
 
+import os
 import time
 
 import numpy as np
 import torch
 
-__all__ = ["LatencyRecorder", "Pacer", "chain_hooks", "latency_stats"]
+from ..learning.config import parse_pin_cores
+
+__all__ = ["LatencyRecorder", "Pacer", "CorePinning", "chain_hooks", "latency_stats"]
 
 # columns of LatencyRecorder.ns
-AVAIL, START, INFER, CMD, STATE, SAVE = range(6)
+AVAIL, START, INFER, CMD, STATE, SAVE, PRE, PRE_END = range(8)
 
 
 class LatencyRecorder:
@@ -25,12 +28,16 @@ class LatencyRecorder:
 
     Derived per frame (µs): ``state`` = history push, ``inference`` = policy forward,
     ``save`` = replay append, ``end_to_end`` = measurement available -> command written
-    (state + save + metrics + hooks + inference + command update + host copy).
+    (state + save + metrics + hooks + inference + command update + host copy),
+    ``after_write`` = the controller's precompute after the write (``after_write``; 0 for a
+    controller without it).  The precompute runs after the command is written and before
+    the next measurement is read, so it is *not* part of ``end_to_end``; it is reported
+    on its own (it has to fit in the time the plant takes to deliver the next measurement).
     """
 
     def __init__(self, capacity: int, command_shape=None):
         self.capacity = int(capacity)
-        self.ns = np.zeros((self.capacity, 6), dtype=np.int64)
+        self.ns = np.zeros((self.capacity, 8), dtype=np.int64)
         self.e2e_valid = np.zeros(self.capacity, dtype=bool)
         self.n = 0
         self.host_command = torch.zeros(command_shape) if command_shape is not None else None
@@ -39,13 +46,17 @@ class LatencyRecorder:
         self.n = 0
         self.e2e_valid[:] = False
 
-    def stamp(self, i: int, t_avail: int, t_start: int, t_inf: int, t_cmd: int, t_state: int, t_save: int) -> None:
-        """Record frame ``i`` of the current run (ns); end to end is valid from the second frame."""
+    def stamp(self, i: int, t_avail: int, t_start: int, t_inf: int, t_cmd: int, t_state: int, t_save: int,
+              t_pre: int = 0, t_pre_end: int = 0) -> None:
+        """Record frame ``i`` of the current run (ns); end to end is valid from the second frame.
+
+        ``t_pre``, ``t_pre_end``: start and end of the controller's ``after_write`` (equal
+        when there is none)."""
         r = self.n
         if r < self.capacity:
             row = self.ns[r]
-            row[AVAIL], row[START], row[INFER], row[CMD], row[STATE], row[SAVE] = (
-                t_avail, t_start, t_inf, t_cmd, t_state, t_save)
+            row[AVAIL], row[START], row[INFER], row[CMD], row[STATE], row[SAVE], row[PRE], row[PRE_END] = (
+                t_avail, t_start, t_inf, t_cmd, t_state, t_save, t_pre, t_pre_end)
             self.e2e_valid[r] = i > 0
             self.n = r + 1
 
@@ -68,7 +79,10 @@ def _pct(x: np.ndarray) -> dict:
 
 
 def latency_stats(rec: LatencyRecorder, skip: int = 0) -> dict:
-    """p50/p99/p99.9/max/std of the end-to-end latency; mean and p50 of each component (µs)."""
+    """p50/p99/p99.9/max/std of the end-to-end latency; mean, p50 and p99 of each component (µs).
+
+    Components: ``inference``, ``command``, ``state``, ``save`` (parts of the end to end) and
+    ``after_write`` (the precompute after the write, not part of it)."""
     n = rec.n
     ns = rec.ns[skip:n].astype(np.float64)
     valid = rec.e2e_valid[skip:n]
@@ -80,7 +94,7 @@ def latency_stats(rec: LatencyRecorder, skip: int = 0) -> dict:
     e2e = (ns[:, CMD] - avail_prev)[valid] / 1e3
     out = {"frames": int(len(ns)), "e2e_frames": int(valid.sum()), **_pct(e2e)}
     for name, a, b in (("inference", START, INFER), ("command", INFER, CMD), ("state", AVAIL, STATE),
-                       ("save", STATE, SAVE)):
+                       ("save", STATE, SAVE), ("after_write", PRE, PRE_END)):
         d = (ns[:, b] - ns[:, a]) / 1e3
         out[f"{name}_us"] = float(d.mean()) if len(d) else None
         out[f"{name}_p50_us"] = float(np.median(d)) if len(d) else None
@@ -143,3 +157,106 @@ def chain_hooks(*hooks):
             h(t, obs)
 
     return hook
+
+
+def _available_cores() -> set[int] | None:
+    """Cores this process may run on (None where affinity cannot be set: not Linux)."""
+    if not (hasattr(os, "sched_getaffinity") and hasattr(os, "sched_setaffinity")):
+        return None
+    return set(os.sched_getaffinity(0))
+
+
+class CorePinning:
+    """The control thread on one core, the training worker on the others (``realtime.pin_cores``).
+
+    Parameters
+    ----------
+    spec : str
+        ``"auto"``: the first core this process may use for control and the others for
+        training, when there are at least 2 (otherwise, or where affinity cannot be set,
+        nothing is pinned); ``"off"``; ``"C:T[,T...]"``: those cores, which must be
+        available to the process.
+    available : set of int, optional
+        The cores to choose from (default: the process's affinity, ``os.sched_getaffinity``).
+
+    Attributes
+    ----------
+    control : int or None
+        The control thread's core (None: no pinning).
+    training : tuple of int or None
+        The training worker's cores.
+
+    Raises
+    ------
+    ValueError
+        Naming ``realtime.pin_cores``: a malformed spec, or cores the process may not use.
+
+    Notes
+    -----
+    ``os.sched_setaffinity(0, ...)`` applies to the calling *thread* on Linux, so
+    :meth:`pin_control` pins the thread that calls it (the loop's) and
+    :meth:`pin_training` is called first thing in the worker thread or process, before
+    its torch thread pool exists (threads inherit the affinity of their creator).
+    """
+
+    def __init__(self, spec: str = "auto", available: set[int] | None = None):
+        try:
+            parsed = parse_pin_cores(spec)
+        except ValueError as e:
+            raise ValueError(f"realtime.pin_cores: {e}") from None
+        avail = _available_cores() if available is None else set(available)
+        self.spec = spec
+        self.control: int | None = None
+        self.training: tuple[int, ...] | None = None
+        self._saved: set[int] | None = None
+        if parsed == "off":
+            return
+        if parsed == "auto":
+            if avail is None or len(avail) < 2:
+                return  # one core (or no affinity API): nothing to separate
+            cores = sorted(avail)
+            self.control, self.training = cores[0], tuple(cores[1:])
+            return
+        if avail is None:
+            raise ValueError(f"realtime.pin_cores = {spec!r}: core pinning needs os.sched_setaffinity (Linux); "
+                             "use 'auto' or 'off'")
+        c, t = parsed
+        missing = sorted({c, *t} - avail)
+        if missing:
+            raise ValueError(f"realtime.pin_cores = {spec!r}: core(s) {missing} not available to this process "
+                             f"(available: {sorted(avail)})")
+        self.control, self.training = c, t
+
+    @property
+    def active(self) -> bool:
+        """Cores were chosen (the option is on and applies here)."""
+        return self.control is not None
+
+    @property
+    def pinned(self) -> bool:
+        """:meth:`pin_control` ran and :meth:`restore` has not yet."""
+        return self._saved is not None
+
+    def pin_control(self) -> None:
+        """Pin the calling thread to the control core (remembering its affinity for :meth:`restore`)."""
+        if self.control is None:
+            return
+        if self._saved is None:
+            self._saved = set(os.sched_getaffinity(0))
+        os.sched_setaffinity(0, {self.control})
+
+    def restore(self) -> None:
+        """Give the thread that called :meth:`pin_control` its previous affinity back."""
+        if self._saved is not None:
+            os.sched_setaffinity(0, self._saved)
+            self._saved = None
+
+    def pin_training(self) -> None:
+        """Pin the calling thread (the training worker's) to the training cores."""
+        if self.training is not None:
+            os.sched_setaffinity(0, set(self.training))
+
+    def describe(self) -> str:
+        if self.control is None:
+            return "no core pinning"
+        return f"control thread on core {self.control}, training worker on core(s) {list(self.training)}"

@@ -54,6 +54,7 @@ import torch
 from ..learning.replay import ReplayMixture
 from ..learning.trainer import Trainer
 from .slot import FlatLayout, WeightSlot
+from .timing import CorePinning
 
 __all__ = ["TrainingSpec", "SyncTraining", "ParallelTraining", "TrainingWorker", "make_training",
            "serialise", "deserialise"]
@@ -153,6 +154,8 @@ class _WorkerArgs:
     pretrain: bool
     snapshot_every: int = 1
     threads: int = 1
+    cores: tuple[int, ...] | None = None
+    """Pin the worker to these cores first thing (``realtime.pin_cores``); None: no pinning."""
 
 
 def worker_loop(args: _WorkerArgs, warm, replay, slot: WeightSlot, ctrl: torch.Tensor, out) -> None:
@@ -210,6 +213,11 @@ def worker_loop(args: _WorkerArgs, warm, replay, slot: WeightSlot, ctrl: torch.T
 
 
 def _entry(args, warm, replay, slot, ctrl, out, in_process: bool) -> None:
+    if args.cores is not None:  # before the worker's torch thread pool exists (its threads inherit it)
+        try:
+            os.sched_setaffinity(0, set(args.cores))
+        except OSError:  # cores gone since the control side checked: run unpinned
+            pass
     if in_process:
         signal.signal(signal.SIGINT, signal.SIG_IGN)  # the control side stops us (Ctrl-C reaches the group)
         if args.threads:
@@ -339,7 +347,13 @@ class TrainingWorker:
 
 
 class ParallelTraining:
-    """Training in a worker thread or process next to the loop, with respawn on failure."""
+    """Training in a worker thread or process next to the loop, with respawn on failure.
+
+    With ``realtime.pin_cores`` (default ``auto``: on with at least 2 cores) the thread that
+    starts the worker (the loop's) is pinned to the control core and the worker to the
+    training cores (:class:`~po4ao.agent.timing.CorePinning`); :meth:`stop` restores the
+    loop thread's affinity.
+    """
 
     def __init__(self, mode: str, spec: TrainingSpec, warm, replay, log=None):
         self.mode = mode
@@ -347,6 +361,7 @@ class ParallelTraining:
         self.warm, self.replay = warm, replay
         self.rt = spec.cfg.realtime
         self.log = log or (lambda m: None)
+        self.pinning = CorePinning(getattr(self.rt, "pin_cores", "auto"))  # a bad core list fails here, clearly
         self.worker: TrainingWorker | None = None
         initial = spec.build()  # the worker starts from this state (same seed, same networks as sync)
         self.policy_template = initial.policy
@@ -370,9 +385,13 @@ class ParallelTraining:
             self.replay.share_memory()
             self.slot.share_memory()
             self._shared = True
+        if self.pinning.active and not self.pinning.pinned:
+            self.pinning.pin_control()  # the calling thread runs the loop; restored by stop()
+            self.log(f"core pinning: {self.pinning.describe()}")
         args = _WorkerArgs(spec=self.spec, trainer_state=self.snapshot,
                            first_version=max(self.slot.version, self.min_version), start_episodes=self._episodes,
-                           pretrain=pretrain, snapshot_every=self.snapshot_every, threads=self.rt.worker_threads)
+                           pretrain=pretrain, snapshot_every=self.snapshot_every, threads=self.rt.worker_threads,
+                           cores=self.pinning.training)
         self.worker = TrainingWorker(self.mode, args, self.warm, self.replay, self.slot).start()
         self._requested = None
         self._last_round = None
@@ -459,6 +478,7 @@ class ParallelTraining:
         if self.worker is not None:
             self._handle(self.worker.stop())
             self.worker = None
+        self.pinning.restore()
 
 
 def make_training(mode: str, spec: TrainingSpec, warm, replay, log=None):

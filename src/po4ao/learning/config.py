@@ -34,7 +34,7 @@ from ..config import ConfigError, apply_overrides, check, validate
 
 __all__ = [
     "RLConfig", "TrainingConfig", "MDPConfig", "ReplayConfig", "IntegratorConfig", "NNConfig",
-    "DeviceConfig", "RealtimeConfig", "PO4AOConfig", "PRESETS", "get_preset",
+    "DeviceConfig", "RealtimeConfig", "PO4AOConfig", "PRESETS", "get_preset", "parse_pin_cores",
 ]
 
 
@@ -206,6 +206,33 @@ class DeviceConfig:
         check(self.threads >= 0, f"{key}.threads", "must be >= 0")
 
 
+def parse_pin_cores(spec: str) -> tuple[int, tuple[int, ...]] | str:
+    """``realtime.pin_cores`` parsed: ``"auto"``, ``"off"`` or ``(control core, training cores)``.
+
+    Raises
+    ------
+    ValueError
+        Not ``auto``, ``off`` or ``C:T[,T...]`` with distinct non-negative core numbers.
+    """
+    s = str(spec).strip().lower()
+    if s in ("auto", "off"):
+        return s
+    form = f"must be 'auto', 'off' or 'CONTROL:TRAINING[,TRAINING...]' core numbers, e.g. '0:1', got {spec!r}"
+    ctl, sep, rest = s.partition(":")
+    if not sep:
+        raise ValueError(form)
+    try:
+        c = int(ctl)
+        t = tuple(int(x) for x in rest.split(","))
+    except ValueError:
+        raise ValueError(form) from None
+    if c < 0 or min(t) < 0:
+        raise ValueError(f"core numbers must be >= 0, got {spec!r}")
+    if c in t or len(set(t)) != len(t):
+        raise ValueError(f"the control core and the training cores must be distinct, got {spec!r}")
+    return c, t
+
+
 @dataclass
 class RealtimeConfig:
     """Training in parallel with control, pacing, latency instrumentation and safety (docs/realtime.md)."""
@@ -235,8 +262,17 @@ class RealtimeConfig:
     """Inference path: eager, TorchScript trace, or torch.compile (falls back to eager if unavailable)."""
     cuda_graph: bool = True
     """Replay the policy as a CUDA graph when the inference device is CUDA."""
+    pin_cores: str = "auto"
+    """Core pinning with a training worker (``thread``/``process``): ``"auto"`` pins the control
+    thread to the first core this process may use and the worker to the others when there are
+    at least 2 (a no-op otherwise); ``"off"``; or ``"C:T[,T...]"``, e.g. ``"0:1"``: control on
+    core C, the worker on cores T (:func:`po4ao.agent.timing.CorePinning`)."""
 
     def validate(self, key: str) -> None:
+        try:
+            parse_pin_cores(self.pin_cores)
+        except ValueError as e:
+            raise ConfigError(f"{key}.pin_cores", str(e)) from None
         check(self.mode in ("sync", "thread", "process"), f"{key}.mode",
               f"must be 'sync', 'thread' or 'process', got {self.mode!r}")
         check(self.hz >= 0, f"{key}.hz", "must be >= 0")

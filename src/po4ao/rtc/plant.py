@@ -1,6 +1,8 @@
 """``RTCPlant``: the pipeline contract over two shared-memory streams of a real RTC.
 
-Per ``step(v_t)``: the command image ``v_t`` (normalised units) goes to the DM stream
+Per ``step(v_t)`` (= ``write_command(v_t)`` then ``read_observation()``, the contract's
+optional split: the loop runs the policy's precompute in between): the command image
+``v_t`` (normalised units) goes to the DM stream
 (as the valid-actuator vector or the image, times ``format.dm_scale``; its change
 since the last step with ``format.commands = "delta"``), then the plant waits for the
 next frame of the residual stream and returns it as ``o_{t+1} = sign * residual_scale
@@ -69,7 +71,8 @@ class RTCPlant:
         False: a bench cannot replay its turbulence.
     step_s : numpy.ndarray
         ``(record_timing,)`` seconds from the start of the DM write to the next
-        residual frame read, per step.
+        residual frame read, per step (work done between :meth:`write_command` and
+        :meth:`read_observation` included).
     bench_s : numpy.ndarray
         ``(record_timing,)`` the bench's own compute time for that frame (metrics column
         ``sim_step_s``; NaN without it): ``step_s - bench_s`` is the shared-memory overhead.
@@ -119,6 +122,7 @@ class RTCPlant:
         self.stats = PlantStats()
         self.step_s = np.full(int(record_timing), np.nan)
         self.bench_s = np.full(int(record_timing), np.nan)
+        self._t_write: float | None = None  # perf_counter of the last write_command (step_s)
 
     def _open(self, name: str, shape):
         s = open_stream(self.bench.port, name, self.bench.directory, shape=shape)
@@ -145,16 +149,24 @@ class RTCPlant:
     def step(self, command: torch.Tensor) -> torch.Tensor:
         """Write ``command`` ``(1, n_act, n_act)`` to the DM stream, return the next residual.
 
+        The same as :meth:`write_command` then :meth:`read_observation` (the contract's
+        optional split, which :class:`po4ao.loop.ControlLoop` uses to run the policy's
+        precompute between the two).
+
         Raises
         ------
         po4ao.rtc.stream.StreamTimeout
             No residual frame within ``streams.timeout_s`` (names the stream).
         """
+        self.write_command(command)
+        return self.read_observation()
+
+    def write_command(self, command: torch.Tensor) -> None:
+        """Write ``command`` ``(1, n_act, n_act)`` to the DM stream (first half of :meth:`step`)."""
         b = self.bench
         v = command.detach().to("cpu", torch.float64 if self.dm.dtype == np.float64 else torch.float32)
         v = v.numpy().reshape(-1)  # a view of a fresh tensor (or of the caller's): only read here
-        i = self.stats.steps
-        t0 = time.perf_counter()
+        self._t_write = time.perf_counter()
         if b.dm_format == "vector":
             vec = v[self._index]
             if b.commands == "delta":
@@ -174,6 +186,19 @@ class RTCPlant:
             if b.dm_scale != 1.0:
                 self._out *= b.dm_scale
         self.dm.write(self._out)
+
+    def read_observation(self) -> torch.Tensor:
+        """Wait for the next residual frame and return it (second half of :meth:`step`).
+
+        Raises
+        ------
+        po4ao.rtc.stream.StreamTimeout
+            No residual frame within ``streams.timeout_s`` (names the stream).
+        """
+        b = self.bench
+        i = self.stats.steps
+        t0 = self._t_write if self._t_write is not None else time.perf_counter()
+        self._t_write = None
         relinks = self.reader.stats.relinked
         f = self.reader.next(b.timeout_s)
         dt = f.t_ready - t0
