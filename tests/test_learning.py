@@ -336,6 +336,58 @@ def test_config_errors_name_the_key():
     assert e.value.key == "preset"
 
 
+def test_paper_preset_is_the_published_method_and_full_is_ours_at_table_1_size():
+    paper, full, cpu, cpu_paper = (get_preset(n) for n in ("paper", "full", "cpu", "cpu-paper"))
+    # the published method: plain CNN + P_m, reference head and rollout scoring, raw inputs, Adam 1e-3
+    assert (paper.nn.policy_skip, paper.nn.policy_head, paper.nn.policy_bound, paper.nn.rollout,
+            paper.nn.input_scaling, paper.nn.predict_delta) == (False, "clamp", 0.08, "member0", False, False)
+    assert (paper.training.lr_policy, paper.training.grad_clip) == (1e-3, 0.0)
+    # ours at Table 1 size differs from it only in the named deviations
+    assert (full.nn.policy_skip, full.nn.policy_head, full.nn.rollout, full.nn.input_scaling) == (
+        True, "tanh", "mean", True)
+    for a, b in ((paper, full), (cpu_paper, cpu)):
+        assert (a.mdp, a.rl, a.nn.filters, a.nn.ensemble_size) == (b.mdp, b.rl, b.nn.filters, b.nn.ensemble_size)
+        assert a.training.batch_size == b.training.batch_size
+    assert cpu_paper.replay.replay_episodes == 20 and cpu.replay.replay_episodes == 50
+
+
+def test_policy_heads_bound_the_output_smoothly_or_hard():
+    mask = torch.ones(5, 5, dtype=torch.bool)
+    proj = torch.eye(25)
+    state = torch.randn(4, 2 * 3 + 1, 5, 5)
+
+    def policy(head, bound):
+        torch.manual_seed(0)
+        p = Policy(mask, 3, proj, filters=4, bound=bound, skip_gain=None, head=head)
+        with torch.no_grad():
+            p.conv3.weight.mul_(20.0)  # drive the CNN past the bound
+        return p
+
+    with torch.no_grad():
+        raw = policy("clamp", 1e6)(state)  # the unbounded CNN output
+        assert float(raw.abs().max()) > 0.1
+        torch.testing.assert_close(policy("clamp", 0.05)(state), raw.clamp(-0.05, 0.05))
+        torch.testing.assert_close(policy("tanh", 0.05)(state), 0.05 * torch.tanh(raw / 0.05))
+    with pytest.raises(ValueError, match="head"):
+        Policy(mask, 3, proj, filters=4, head="sigmoid")
+    with pytest.raises(ConfigError, match="nn.policy_head"):
+        get_preset("cpu", ["nn.policy_head=sigmoid"])
+
+
+def test_raw_inputs_keep_unit_scales():
+    c = get_preset("quick", ["nn.input_scaling=false"])
+    mask = torch.ones(4, 4, dtype=torch.bool)
+    tr = Trainer(c, mask, torch.eye(16))
+    buf = EpisodeBuffer(2, 20, (4, 4), c.mdp.n_history)
+    for _ in range(2):
+        buf.begin_episode(torch.randn(4, 4) * 7)
+        for _ in range(20):
+            buf.append(torch.randn(4, 4) * 3, torch.randn(4, 4) * 7)
+        buf.end_episode()
+    tr.fit_scales(buf)
+    assert float(tr.policy.obs_scale) == 1.0 and float(tr.dynamics.act_scale) == 1.0
+
+
 def test_paper_preset_is_table_1():
     c = get_preset("paper")
     assert (c.rl.episode_length, c.rl.warmup_episodes, c.rl.warmup_noise_initial_pct, c.rl.warmup_noise_min_pct,

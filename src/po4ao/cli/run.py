@@ -9,7 +9,7 @@ from pathlib import Path
 
 from ..config import ConfigError, apply_overrides, load_toml, validate
 from ..jobs.main import RunConfig, RunSpec, run_job, split_overrides
-from ..learning.config import get_preset
+from ..learning.config import PRESETS, get_preset
 from . import add_scenario_args, device_arg, emit_json, nonneg_float, nonneg_int, pos_int
 
 __all__ = ["add_parser"]
@@ -145,7 +145,7 @@ def add_parser(sub, bench) -> None:
     add_scenario_args(p, typed_device=False)  # the configuration names device.inference/.training in its error
     # None = not given: a --config file or the run being resumed supplies these
     p.set_defaults(device=None, scenario=None, seed=None, backend=None)
-    p.add_argument("--preset", default=None, choices=["cpu", "paper", "quick"], help="PO4AO hyper-parameters (default cpu)")
+    p.add_argument("--preset", default=None, choices=list(PRESETS), help="PO4AO hyper-parameters (default cpu)")
     p.add_argument("--config", default=None, help="TOML file with a RunConfig (e.g. a run's config.toml)")
     p.add_argument("--episodes", type=nonneg_int, default=None, help="PO4AO episodes after the warm-up")
     p.add_argument("--out", default=None, help="run directory (default runs/<time>-<scenario>-<preset>); "

@@ -38,7 +38,8 @@ def policy_from_run(run_dir: str | Path) -> tuple[Policy, dict]:
     mask = sd["mask"] > 0.5
     n_valid = int(mask.sum())
     skip = 0.0 if "skip" in sd else None
-    pol = Policy(mask, k, torch.eye(n_valid), nn_cfg.filters, nn_cfg.policy_bound, skip, nn_cfg.leaky_slope)
+    pol = Policy(mask, k, torch.eye(n_valid), nn_cfg.filters, nn_cfg.policy_bound, skip, nn_cfg.leaky_slope,
+                 nn_cfg.policy_head)
     try:
         pol.load_state_dict(sd)
     except RuntimeError as e:

@@ -3,10 +3,24 @@
 Presets (:data:`PRESETS`):
 
 ``paper``
-    Exactly Table 1: 500-frame episodes, 20 warm-up episodes with 2% -> 1% noise,
-    α = 0.1, 300/150 warm-up and 30/15 per-episode gradient steps, batch 32, k = 32,
-    H = 4, 20/20-episode buffers, 20% warm-up sampling; 64 filters per layer.  Sized
-    for a GPU.
+    The method as published: exactly Table 1 (500-frame episodes, 20 warm-up episodes
+    with 2% -> 1% noise, α = 0.1, 300/150 warm-up and 30/15 per-episode gradient steps,
+    batch 32, k = 32, H = 4, 20/20-episode buffers, 20% warm-up sampling; 64 filters per
+    layer, an ensemble of 5; sized for a GPU), a plain CNN policy followed by P_m, and
+    where the text is silent the reference implementation's choices (jnousi/PO4AO): hard
+    output limit ±0.08, rollouts scored on ensemble member 0, raw network inputs, Adam at
+    1e-3 without gradient clipping.
+``full``
+    Table 1 sizes with po4ao's method (the defaults of :class:`PO4AOConfig`).  Its
+    deviations from ``paper``, each a named option: ``nn.policy_skip`` (a learnable
+    integrator skip, so the untrained policy is the tuned integrator), ``nn.policy_head``
+    / ``nn.policy_bound`` (smooth tanh bound 0.1), ``nn.rollout = "mean"`` (rollouts on
+    the ensemble mean), ``nn.input_scaling`` (inputs divided by the warm-up RMS),
+    ``training.lr_policy = 5e-4`` with ``training.grad_clip = 1``.
+``cpu-paper``
+    The ``cpu`` sizes with the ``paper`` method (and Table 1's 20-episode replay
+    buffer): ``cpu`` against ``cpu-paper`` on the same seeds is the value of po4ao's
+    deviations on a CPU budget.
 ``cpu``
     Scaled so that the main job on ``ghost-like`` finishes within ~10 minutes on 2 CPU
     cores.  What changes and why: k = 16 history frames and 16 filters (the cost of
@@ -165,6 +179,12 @@ class NNConfig:
     policy_skip: bool = True
     """Add a learnable skip a += g o_t initialised to the integrator gain, so the untrained
     policy is the tuned integrator (set false for the paper's plain CNN)."""
+    policy_head: Literal["tanh", "clamp"] = "tanh"
+    """How ``policy_bound`` limits the output: ``tanh`` (smooth, b tanh(x/b)) or ``clamp``
+    (hard, the reference implementation's)."""
+    input_scaling: bool = True
+    """Divide the networks' inputs by the RMS of the warm-up observations and actions
+    (false: raw inputs, as the reference implementation)."""
     rollout: Literal["mean", "member0", "members"] = "mean"
     """How the ensemble is used in policy rollouts: ``mean`` propagates and scores the
     ensemble mean; ``member0`` propagates the mean but scores member 0 (the reference
@@ -183,6 +203,10 @@ class NNConfig:
         check(self.ensemble_size >= 1, f"{key}.ensemble_size", f"must be >= 1, got {self.ensemble_size}")
         check(0 <= self.leaky_slope < 1, f"{key}.leaky_slope", "must be in [0, 1)")
         check(self.policy_bound > 0, f"{key}.policy_bound", "must be > 0")
+        check(self.policy_head in ("tanh", "clamp"), f"{key}.policy_head",
+              f"must be 'tanh' or 'clamp', got {self.policy_head!r}")
+        check(self.rollout in ("mean", "member0", "members"), f"{key}.rollout",
+              f"must be 'mean', 'member0' or 'members', got {self.rollout!r}")
 
 
 @dataclass
@@ -305,8 +329,32 @@ class PO4AOConfig:
               f"must be shorter than the episode ({self.rl.episode_length} frames)")
 
 
+def _paper_method(c: PO4AOConfig) -> PO4AOConfig:
+    """The method as published, where po4ao's defaults deviate (each a named option)."""
+    c.nn.policy_skip = False  # the paper: a plain CNN followed by P_m
+    c.nn.policy_head = "clamp"  # reference implementation: hard limit ±0.08 (the text gives none)
+    c.nn.policy_bound = 0.08
+    c.nn.rollout = "member0"  # reference implementation: rollouts scored on member 0
+    c.nn.input_scaling = False  # reference implementation: raw inputs
+    c.nn.predict_delta = False  # the paper: the model predicts o_{t+1}
+    c.training.lr_policy = 1e-3  # reference implementation: Adam 1e-3, no gradient clipping
+    c.training.grad_clip = 0.0
+    return c
+
+
 def _paper() -> PO4AOConfig:
-    return PO4AOConfig(preset="paper")
+    return _paper_method(PO4AOConfig(preset="paper"))
+
+
+def _full() -> PO4AOConfig:
+    return PO4AOConfig(preset="full")
+
+
+def _cpu_paper() -> PO4AOConfig:
+    c = _paper_method(_cpu())
+    c.preset = "cpu-paper"
+    c.replay.replay_episodes = 20  # Table 1
+    return c
 
 
 def _cpu() -> PO4AOConfig:
@@ -337,7 +385,7 @@ def _quick() -> PO4AOConfig:
     return c
 
 
-PRESETS = {"paper": _paper, "cpu": _cpu, "quick": _quick}
+PRESETS = {"paper": _paper, "full": _full, "cpu": _cpu, "cpu-paper": _cpu_paper, "quick": _quick}
 """Preset name -> factory of a fresh :class:`PO4AOConfig`."""
 
 

@@ -110,7 +110,11 @@ class EnsembleDynamics(_Scaled):
         return y * self.mask
 
 class Policy(_Scaled):
-    """π(s_t) = P_m [ b tanh( (F_θ(s_t) + g o_t) / b ) ]: a CNN, a bound and the KL modal filter.
+    """π(s_t) = P_m [ bound_b( F_θ(s_t) + g o_t ) ]: a CNN, a bound and the KL modal filter.
+
+    ``bound_b`` is ``b tanh(x / b)`` (``head="tanh"``, smooth) or ``clamp(x, -b, b)``
+    (``head="clamp"``, the reference implementation's hard limit); the paper's text gives
+    only the CNN and P_m.
 
     Parameters
     ----------
@@ -121,11 +125,16 @@ class Policy(_Scaled):
     bound : output bound b (normalised DM units per frame) before the modal filter.
     skip_gain : initial value of the learnable integrator skip g, or None for none.
     leaky_slope : LeakyReLU slope.
+    head : ``"tanh"`` or ``"clamp"``: how the bound is applied.
     """
 
     def __init__(self, mask: torch.Tensor, k: int, projector: torch.Tensor, filters: int = 64,
-                 bound: float = 0.2, skip_gain: float | None = None, leaky_slope: float = 0.01):
+                 bound: float = 0.2, skip_gain: float | None = None, leaky_slope: float = 0.01,
+                 head: str = "tanh"):
         super().__init__(mask, k)
+        if head not in ("tanh", "clamp"):
+            raise ValueError(f"head={head!r}: must be 'tanh' or 'clamp'")
+        self.head_kind = head
         self.c_in = self.layout.channels
         self.bound = float(bound)
         self.leaky_slope = float(leaky_slope)
@@ -177,7 +186,10 @@ class Policy(_Scaled):
         y = self.conv3(y)[:, 0] * self.act_scale
         if self.skip is not None:
             y = y + self.skip * o_t
-        y = self.bound * torch.tanh(y / self.bound)
+        if self.head_kind == "tanh":
+            y = self.bound * torch.tanh(y / self.bound)
+        else:
+            y = y.clamp(-self.bound, self.bound)
         return (y.flatten(1) @ self.projector_img).view(y.shape)
 
     def split_first_layer(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:

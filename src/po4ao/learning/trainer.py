@@ -39,7 +39,8 @@ class Trainer:
             self.dynamics = EnsembleDynamics(mask, k, nn_cfg.ensemble_size, nn_cfg.filters, nn_cfg.leaky_slope,
                                              nn_cfg.predict_delta).to(self.device)
             self.policy = Policy(mask, k, projector, nn_cfg.filters, nn_cfg.policy_bound,
-                                 skip_gain if nn_cfg.policy_skip else None, nn_cfg.leaky_slope).to(self.device)
+                                 skip_gain if nn_cfg.policy_skip else None, nn_cfg.leaky_slope,
+                                 nn_cfg.policy_head).to(self.device)
         self.layout = self.policy.layout
         self.mask = mask
         self.opt_dynamics = torch.optim.Adam(self.dynamics.parameters(), lr=cfg.training.lr_dynamics)
@@ -56,6 +57,9 @@ class Trainer:
 
     def fit_scales(self, warmup: EpisodeBuffer) -> None:
         """Input scales from the complete episodes of the warm-up buffer (RMS per valid actuator)."""
+        if not self.cfg.nn.input_scaling:  # raw inputs, as the reference implementation
+            self.set_scales(1.0, 1.0)
+            return
         n = warmup.n_complete
         obs = warmup.obs[:n][..., self.mask]
         act = warmup.act[:n][..., self.mask]
