@@ -1,0 +1,146 @@
+"""Regenerate benchmarks/RESULTS.md from the code: every table between run_all markers.
+
+Each benchmark below is a script (or po4ao command) that measures side by side and
+prints markdown (and a JSON line last).  ``run_all`` runs the selected ones, and replaces
+the block of each in RESULTS.md::
+
+    <!-- BEGIN run_all:NAME -->
+    ... generated: stamp (date, commit, machine, load, wall time) + the script's markdown ...
+    <!-- END run_all:NAME -->
+
+Prose outside the markers is kept.  A block missing from the file is appended under a new
+heading.  A benchmark that fails leaves its old block in place, marked as not regenerated
+at this commit, and makes ``run_all`` exit non-zero.  The whole set takes about two hours
+on the 2-core machine; ``--only`` selects::
+
+    python benchmarks/run_all.py --list
+    python benchmarks/run_all.py --only turbulence_cost latency_history
+    python benchmarks/run_all.py            # everything
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import re
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+PY = sys.executable
+
+
+def _po4ao(*args: str) -> list[str]:
+    return [PY, "-m", "po4ao.cli", *args]
+
+
+def _script(name: str, *args: str) -> list[str]:
+    return [PY, str(HERE / name), *args]
+
+
+BENCHMARKS: dict[str, tuple[list[str], float, str]] = {
+    # name: (command, minutes on the 2-core machine, what it measures)
+    "main_job": (_script("main_job.py"), 6, "the main job on ghost-like, cpu preset, +1 frame, seed 0 (sync)"),
+    "main_job_realtime": (_script("main_job.py", "--po4ao-arg=--parallel", "--po4ao-arg=process",
+                                  "--po4ao-arg=--realtime", "--po4ao-arg=350"), 7,
+                          "the same job with training in a process, paced at 350 Hz"),
+    "heldout_seeds": (_script("heldout_seeds.py", "--seeds", "4", "5", "6", "--heldout", "2000", "2001",
+                              "--out", "/tmp/po4ao-run-all-heldout"), 25,
+                      "three training seeds, each frozen on two held-out seeds"),
+    "paper_method": (_script("main_job.py", "--preset", "cpu-paper"), 6,
+                     "the paper's method at cpu size (ablation of po4ao's deviations), seed 0"),
+    "cascade": (_script("main_job.py", "--scenario", "ghost-cascade"), 15,
+                "PO4AO on the paper's two-stage setting, live first stage"),
+    "turbulence_cost": (_script("turbulence_cost.py", "--cascade"), 3,
+                        "simulator frames/s, extruded vs periodic screens, live vs replayed cascade"),
+    "sim_speed": (_script("sim_speed.py"), 5, "simulator frames/s, one system and batched"),
+    "latency_history": (_script("latency_history.py"), 3, "control step with/without the history precompute"),
+    "forward_backends": (_script("forward_backends.py"), 3, "CPU forward backends and core pinning"),
+    "bench_latency_rtc": (_po4ao("bench", "latency", "--backend", "rtc"), 5,
+                          "end-to-end latency through shared memory vs in process"),
+    "bad_input_battery": (_script("bad_input_battery.py"), 10, "every bad input: one clear error, nothing lost"),
+}
+
+
+def _commit() -> str:
+    r = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, cwd=HERE)
+    dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], capture_output=True, text=True,
+                           cwd=HERE).stdout.strip()
+    return r.stdout.strip() + ("+dirty" if dirty else "")
+
+
+def _markdown(stdout: str) -> str:
+    """The script's output without a trailing JSON line."""
+    lines = stdout.rstrip().splitlines()
+    if lines and lines[-1].lstrip().startswith("{"):
+        lines = lines[:-1]
+    return "\n".join(lines).strip()
+
+
+def replace_block(text: str, name: str, body: str) -> str:
+    """``text`` with the run_all block ``name`` replaced by ``body`` (appended if missing)."""
+    begin, end = f"<!-- BEGIN run_all:{name} -->", f"<!-- END run_all:{name} -->"
+    block = f"{begin}\n{body}\n{end}"
+    pat = re.compile(re.escape(begin) + r".*?" + re.escape(end), re.S)
+    if pat.search(text):
+        return pat.sub(lambda _: block, text, count=1)
+    return text.rstrip() + f"\n\n## {name} (`benchmarks/run_all.py`)\n\n{block}\n"
+
+
+def mark_failed(text: str, name: str, commit: str, why: str) -> str:
+    """Prefix the old block ``name`` with a line saying it was not regenerated at ``commit``."""
+    begin = f"<!-- BEGIN run_all:{name} -->"
+    note = f"> **Not regenerated at {commit}** ({why}); the numbers below are from an older commit."
+    if begin not in text:
+        return replace_block(text, name, note)
+    return text.replace(begin, f"{begin}\n{note}", 1)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--only", nargs="+", default=None, metavar="NAME", help="benchmarks to run (default: all)")
+    ap.add_argument("--list", action="store_true", help="list the benchmarks and exit")
+    ap.add_argument("--results", default=str(HERE / "RESULTS.md"), help="file to update")
+    args = ap.parse_args(argv)
+    if args.list:
+        for name, (cmd, minutes, what) in BENCHMARKS.items():
+            print(f"{name:20s} ~{minutes:>3.0f} min  {what}")
+        return 0
+    names = args.only or list(BENCHMARKS)
+    unknown = [n for n in names if n not in BENCHMARKS]
+    if unknown:
+        print(f"run_all: error: unknown benchmark(s) {', '.join(unknown)} (known: {', '.join(BENCHMARKS)})",
+              file=sys.stderr)
+        return 2
+    path = Path(args.results)
+    failed = []
+    for name in names:
+        cmd, _, what = BENCHMARKS[name]
+        commit, load0, t0 = _commit(), os.getloadavg()[0], time.time()
+        print(f"run_all: {name}: {what} ...", file=sys.stderr, flush=True)
+        p = subprocess.run(cmd, capture_output=True, text=True, cwd=HERE.parent,
+                           env=dict(os.environ, OMP_NUM_THREADS="1"))
+        wall = time.time() - t0
+        text = path.read_text() if path.exists() else "# Benchmark results\n"
+        if p.returncode != 0:
+            failed.append(name)
+            text = mark_failed(text, name, commit, f"exit status {p.returncode}")
+            print(p.stderr[-2000:], file=sys.stderr)
+        else:
+            stamp = (f"*Regenerated by `benchmarks/run_all.py --only {name}` on "
+                     f"{time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}, commit {commit}, "
+                     f"{platform.machine()} {os.cpu_count()} cores, load {load0:.1f} -> {os.getloadavg()[0]:.1f}, "
+                     f"{wall:.0f} s: {what}.*")
+            text = replace_block(text, name, f"{stamp}\n\n{_markdown(p.stdout)}")
+        path.write_text(text)
+    if failed:
+        print(f"run_all: error: failed: {', '.join(failed)}", file=sys.stderr)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
