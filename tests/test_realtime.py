@@ -12,6 +12,7 @@ import time
 
 import numpy as np
 import pytest
+from po4ao.config import ConfigError
 import torch
 
 from po4ao.backends import make_plant
@@ -379,3 +380,24 @@ def test_sigint_leaves_a_resumable_run_directory(tmp_path):
                        text=True, timeout=120)
     assert e.returncode == 0, e.stderr
     assert (tmp_path / "p.onnx").stat().st_size > 0
+
+
+def test_warmup_noise_relative_to_the_integrator():
+    """rl.warmup_noise_reference: % of the stroke (paper) or of the integrator's observation RMS per actuator."""
+    stroke = _agent(_po(warmup=3))
+    assert stroke.warmup_sigma(0) == pytest.approx(0.02) and stroke.warmup_sigma(2) == pytest.approx(0.01)
+    po = _po(warmup=3, **{"rl.warmup_noise_reference": '"integrator"', "rl.warmup_noise_initial_pct": 50.0,
+                          "rl.warmup_noise_min_pct": 25.0})
+    rel = _agent(po)
+    with pytest.raises(ValueError, match="warmup_noise_reference"):
+        rel.warmup_sigma(0)  # no integrator level known yet
+    level = 0.37  # mean ‖o‖² per frame of the integrator
+    rel.set_guard_reference(level)
+    rms = (level / rel.grid.n_valid) ** 0.5
+    assert rel.warmup_sigma(0) == pytest.approx(0.5 * rms) and rel.warmup_sigma(2) == pytest.approx(0.25 * rms)
+    # the noise the warm-up injects has that RMS per valid actuator
+    rel.noise.sigma = rel.warmup_sigma(0)
+    x = torch.stack([rel.noise.sample()[0][rel.grid.mask] for _ in range(400)])
+    assert float(x.pow(2).mean().sqrt()) == pytest.approx(0.5 * rms, rel=0.05)
+    with pytest.raises(ConfigError, match="rl.warmup_noise_reference"):
+        get_preset("cpu", ['rl.warmup_noise_reference="residual"'])

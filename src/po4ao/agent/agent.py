@@ -4,7 +4,8 @@
 
 1. **warm-up**: ``W`` episodes of the integrator plus modal exploration noise (σ falling
    linearly from ``warmup_noise_initial_pct`` to ``warmup_noise_min_pct`` % of the
-   stroke) fill the warm-up buffer;
+   stroke, or of the integrator's observation RMS: ``warmup_noise_reference``) fill the
+   warm-up buffer;
 2. **pre-training**: input scales from the warm-up data, then the warm-up round of
    dynamics and policy steps; the loop waits for it, as in the paper;
 3. **episodes**: at each boundary the newest complete policy version is taken from the
@@ -119,6 +120,7 @@ class PO4AOAgent:
         self.fallback = IntegratorController(self.gain)
         self.guard = None
         self._guard_ref_given = bool(guard_reference and guard_reference > 0)
+        self._integrator_level = float(guard_reference) if self._guard_ref_given else None
         if rt.guard:
             ref = guard_reference if self._guard_ref_given else float("inf")
             self.guard = DivergenceGuard(ref, rt.guard_factor, rt.guard_frames, device=dev)
@@ -141,6 +143,7 @@ class PO4AOAgent:
     def set_guard_reference(self, level: float) -> None:
         """The integrator's mean ‖o‖² per frame, the divergence guard's reference (kept across resumes)."""
         self._guard_ref_given = bool(level and level > 0)
+        self._integrator_level = float(level) if self._guard_ref_given else None
         if self.guard is not None:
             self.guard.set_reference(level)
 
@@ -150,12 +153,21 @@ class PO4AOAgent:
         return self.cfg.rl.warmup_episodes + self.cfg.rl.episodes
 
     def warmup_sigma(self, episode: int) -> float:
-        """Noise RMS (normalised units) of warm-up episode ``episode``: linear from initial to minimum."""
+        """Noise RMS (normalised units) of warm-up episode ``episode``: linear from initial to minimum.
+
+        Percent of the stroke (1 in normalised units) or of the integrator's observation RMS
+        per valid actuator (``rl.warmup_noise_reference``).
+        """
         rl = self.cfg.rl
         w = rl.warmup_episodes
         frac = episode / (w - 1) if w > 1 else 1.0
         pct = rl.warmup_noise_initial_pct + (rl.warmup_noise_min_pct - rl.warmup_noise_initial_pct) * frac
-        return pct / 100.0
+        if rl.warmup_noise_reference == "stroke":
+            return pct / 100.0
+        if self._integrator_level is None:
+            raise ValueError("rl.warmup_noise_reference = 'integrator' needs the integrator's ‖o‖² level: "
+                             "call set_guard_reference(level) before the warm-up (the main job does)")
+        return pct / 100.0 * (self._integrator_level / self.grid.n_valid) ** 0.5
 
     def reset(self) -> None:
         """Reset the plant with the run seed (start of a run)."""

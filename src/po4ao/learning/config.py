@@ -61,9 +61,16 @@ class RLConfig:
     warmup_episodes: int = 20
     """Episodes of noisy integrator before training starts (W)."""
     warmup_noise_initial_pct: float = 2.0
-    """Exploration noise RMS per actuator in the first warm-up episode (% of the maximum stroke)."""
+    """Exploration noise RMS per actuator in the first warm-up episode (% of the reference)."""
     warmup_noise_min_pct: float = 1.0
-    """Noise RMS in the last warm-up episode (% of the maximum stroke); σ falls linearly."""
+    """Noise RMS in the last warm-up episode (% of the reference); σ falls linearly."""
+    warmup_noise_reference: Literal["stroke", "integrator"] = "stroke"
+    """What the warm-up noise percentages refer to: ``stroke``, the maximum DM stroke (the
+    paper, Table 1), or ``integrator``, the best-gain integrator's closed-loop observation
+    RMS per valid actuator, sqrt(‖o‖² / n_valid) (a system-relative level, as a bench
+    operator would set it: a second stage behind a first one, e.g. ``ghost-cascade``,
+    sees residuals far below 1 % of its stroke; on ``ghost-like`` the paper's 2 % -> 1 %
+    of stroke is about 47 % -> 23 % of this reference)."""
     reward_alpha: float = 0.1
     """Action penalty α in r = -‖o_{t+1}‖² - α‖a_t‖²."""
     episodes: int = 100
@@ -75,6 +82,8 @@ class RLConfig:
         check(self.warmup_noise_initial_pct >= 0, f"{key}.warmup_noise_initial_pct", "must be >= 0")
         check(0 <= self.warmup_noise_min_pct <= self.warmup_noise_initial_pct, f"{key}.warmup_noise_min_pct",
               "must be in [0, warmup_noise_initial_pct]")
+        check(self.warmup_noise_reference in ("stroke", "integrator"), f"{key}.warmup_noise_reference",
+              f"must be 'stroke' or 'integrator', got {self.warmup_noise_reference!r}")
         check(self.reward_alpha >= 0, f"{key}.reward_alpha", "must be >= 0")
         check(self.episodes >= 0, f"{key}.episodes", "must be >= 0")
 
