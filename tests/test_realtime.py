@@ -12,10 +12,10 @@ import time
 
 import numpy as np
 import pytest
-from po4ao.config import ConfigError
 import torch
 
 from po4ao.backends import make_plant
+from po4ao.config import ConfigError
 from po4ao.control.integrator import IntegratorController
 from po4ao.learning.config import get_preset
 from po4ao.jobs.main import RunConfig, RunSpec, run_job
