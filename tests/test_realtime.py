@@ -401,3 +401,21 @@ def test_warmup_noise_relative_to_the_integrator():
     assert float(x.pow(2).mean().sqrt()) == pytest.approx(0.5 * rms, rel=0.05)
     with pytest.raises(ConfigError, match="rl.warmup_noise_reference"):
         get_preset("cpu", ['rl.warmup_noise_reference="residual"'])
+
+
+def test_first_po4ao_episode_has_a_tight_guard():
+    """The first trained policy on the loop trips the guard at guard_first_factor x the integrator's level."""
+    from po4ao.jobs.main import _divergent_episodes
+
+    po = _po(warmup=2, episodes=2)
+    assert (po.realtime.guard_factor, po.realtime.guard_frames, po.realtime.guard_first_factor) == (3.0, 10, 1.5)
+    agent = _agent(po)
+    agent.set_guard_reference(1e-9)  # any policy is "clearly worse" than this level: the guard must trip
+    rows = agent.run(episodes=3)
+    first = rows[2]
+    assert first["phase"] != "warmup" and first.get("guard_trip_frames")
+    assert first["guard_trip_frames"][0] < 2 * 60 + 10 + 2  # within guard_frames of the episode start
+    assert first.get("guard_factor") == 1.5 and agent.guard.factor == 3.0  # restored after the episode
+    assert _divergent_episodes([{"episode": 0, "phase": "warmup", "mean_obs_sq": 1.0},
+                                {"episode": 1, "phase": "po4ao", "mean_obs_sq": 1.6},
+                                {"episode": 2, "phase": "po4ao", "mean_obs_sq": 2.0}]) == [1]

@@ -285,6 +285,9 @@ class PO4AOAgent:
         info = self._info
         guarded = isinstance(controller, GuardedController)
         n_trips = len(self.guard.trips) if guarded else 0
+        first_po4ao = guarded and self.episode == self.cfg.rl.warmup_episodes
+        if first_po4ao:  # the first policy on the loop: any sign of doing worse than the integrator trips
+            self.guard.factor = self.rt.guard_first_factor
         hook = chain_hooks(self.guard.frame_hook if guarded else None, *self.frame_hooks,
                            self.pacer.frame_hook if self.pacer is not None else None)
         if self.latency is not None:
@@ -301,6 +304,9 @@ class PO4AOAgent:
         self._loop_end = time.perf_counter()
         if guarded:
             self.guard.sync()
+            if first_po4ao:
+                info["guard_factor"] = self.guard.factor
+                self.guard.factor = self.rt.guard_factor
             new = self.guard.trips[n_trips:]
             info["guard_tripped"] = self.guard.tripped
             if new:
