@@ -246,8 +246,11 @@ class FrozenFlowAtmosphere:
         nb = self._nb
         # drawn first: the extrusion seed must not depend on how many screens the batch draws
         ext_seed = int(torch.randint(0, 2**62, (1,), generator=generator)) if self.kind == "extruded" else None
-        scr = fft_phase_screens(nb * self.n_layers, self.size, self.dx, self.r0, self.L0, generator)
-        scr = scr.view(nb, self.n_layers, self.size, self.size)
+        # one FFT screen at a time (peak memory of one, ~30 MB at 64 m / 8.7 cm), cropped at once
+        # to the extruded screen: only the periodic kind keeps the whole screen
+        keep = self.size if self.kind == "periodic" else self.n_ext
+        scr = torch.stack([fft_phase_screens(1, self.size, self.dx, self.r0, self.L0, generator)[0, :keep, :keep]
+                           for _ in range(nb * self.n_layers)]).view(nb, self.n_layers, keep, keep)
         scr = scr * torch.from_numpy(np.sqrt(self.fractions)).view(1, -1, 1, 1)  # r0_l = r0 f_l^{-3/5}
         n1 = self.n_px + 1
         if self.kind == "periodic":
