@@ -419,3 +419,12 @@ def test_first_po4ao_episode_has_a_tight_guard():
     assert _divergent_episodes([{"episode": 0, "phase": "warmup", "mean_obs_sq": 1.0},
                                 {"episode": 1, "phase": "po4ao", "mean_obs_sq": 1.6},
                                 {"episode": 2, "phase": "po4ao", "mean_obs_sq": 2.0}]) == [1]
+
+
+def test_settings_not_in_effect_are_named():
+    po = get_preset("cpu", ["realtime.respawn=false", "realtime.worker_threads=2", "realtime.cuda_graph=false"])
+    assert po.realtime.not_in_effect("cpu") == ["realtime.respawn", "realtime.worker_threads", "realtime.cuda_graph"]
+    assert po.realtime.not_in_effect("cuda:0") == ["realtime.respawn", "realtime.worker_threads"]
+    proc = get_preset("cpu", ['realtime.mode="process"', "realtime.worker_threads=2"])
+    assert proc.realtime.not_in_effect("cpu") == []
+    assert get_preset("cpu").realtime.not_in_effect() == []

@@ -305,6 +305,23 @@ class RealtimeConfig:
     at least 2 (a no-op otherwise); ``"off"``; or ``"C:T[,T...]"``, e.g. ``"0:1"``: control on
     core C, the worker on cores T (:func:`po4ao.agent.timing.CorePinning`)."""
 
+    def not_in_effect(self, inference_device: str = "cpu") -> list[str]:
+        """Settings changed from their defaults that the chosen mode and device ignore.
+
+        The worker settings (``worker_threads``, ``respawn``, ``max_respawns``, ``pin_cores``)
+        apply to ``thread``/``process`` training only (``worker_threads`` to ``process``);
+        ``cuda_graph`` to a CUDA inference device only.
+        """
+        d = RealtimeConfig()
+        out = []
+        if self.mode == "sync":
+            out += [f for f in ("respawn", "max_respawns", "pin_cores") if getattr(self, f) != getattr(d, f)]
+        if self.mode != "process" and self.worker_threads != d.worker_threads:
+            out.append("worker_threads")
+        if not str(inference_device).startswith("cuda") and self.cuda_graph != d.cuda_graph:
+            out.append("cuda_graph")
+        return [f"realtime.{f}" for f in out]
+
     def validate(self, key: str) -> None:
         try:
             parse_pin_cores(self.pin_cores)
