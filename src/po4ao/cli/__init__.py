@@ -28,6 +28,7 @@ COMMAND_MODULES = (
     "po4ao.cli.rtc",  # bench-emulator, rtc selftest, rtc check
     "po4ao.cli.evaluate",  # evaluate
     "po4ao.cli.linear",
+    "po4ao.cli.experiment",  # experiment delay|flux|history|misregistration
 )
 
 

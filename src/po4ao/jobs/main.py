@@ -162,6 +162,16 @@ def summarise(rows: list[dict], ref: dict, warmup_episodes: int, first_episode: 
     return out
 
 
+def _divergent_episodes(rows: list[dict], factor: float = 1.5) -> list[int]:
+    """PO4AO episodes whose mean ‖o‖² exceeds ``factor`` x the previous episode's (issue 9's definition)."""
+    out = []
+    for prev, r in zip(rows, rows[1:]):
+        if r.get("phase") != "warmup" and prev.get("mean_obs_sq", 0) > 0 and \
+                r.get("mean_obs_sq", 0) > factor * prev["mean_obs_sq"]:
+            out.append(int(r["episode"]))
+    return out
+
+
 def _progress(total, desc, enabled):
     if not enabled:
         return None
@@ -171,7 +181,8 @@ def _progress(total, desc, enabled):
 
 
 def run_job(cfg: RunConfig | None, out: str | Path, resume: bool = False, pretrained: str | Path | None = None,
-            progress: bool = True, log=None, plant=None, n_modes: int | None = None, overwrite: bool = False) -> dict:
+            progress: bool = True, log=None, plant=None, n_modes: int | None = None, overwrite: bool = False,
+            plant_wrapper=None) -> dict:
     """Run (or resume) the main job in run directory ``out``; returns the summary.
 
     Parameters
@@ -197,6 +208,11 @@ def run_job(cfg: RunConfig | None, out: str | Path, resume: bool = False, pretra
         With ``plant``: the policy's controlled modes (default all of ``plant.grid``'s).
     overwrite : bool
         Replace the run in ``out`` (new runs only).
+    plant_wrapper : callable, optional
+        ``plant_wrapper(plant, role) -> plant`` applied to every plant the job uses, ``role``
+        one of ``"gain scan"``, ``"po4ao"``, ``"integrator"`` (the reference) and ``"held-out"``:
+        experiments (:mod:`po4ao.jobs.experiment`) instrument them (a science camera, a
+        misregistration schedule) without another copy of the job.
 
     Returns
     -------
@@ -224,7 +240,7 @@ def run_job(cfg: RunConfig | None, out: str | Path, resume: bool = False, pretra
         gone = rd.clean_temporaries()
         if gone:
             log(f"removed {len(gone)} temporary file(s) left by an interrupted write in {rd.path}")
-        return _run_locked(rd, cfg, resume, pretrained, progress, log, plant, n_modes, overwrite)
+        return _run_locked(rd, cfg, resume, pretrained, progress, log, plant, n_modes, overwrite, plant_wrapper)
     finally:
         rd.unlock()
 
@@ -309,7 +325,8 @@ def _check_devices(pc: PO4AOConfig) -> None:
             raise ConfigError(key, problem)
 
 
-def _run_locked(rd: RunDir, cfg, resume, pretrained, progress, log, plant, n_modes, overwrite) -> dict:
+def _run_locked(rd: RunDir, cfg, resume, pretrained, progress, log, plant, n_modes, overwrite,
+                plant_wrapper=None) -> dict:
     from ..config import validate as validate_config
     from ..runs import RunDirError, load_checkpoint_file
 
@@ -379,7 +396,7 @@ def _run_locked(rd: RunDir, cfg, resume, pretrained, progress, log, plant, n_mod
         if plant.batch != 1:
             raise ValueError(f"plant.batch is {plant.batch}: po4ao.run controls one system (batch 1)")
 
-        def make(batch, identical=False):
+        def make(batch, identical=False, role=None):
             return plant
         if n_modes is None:
             n_modes = plant.grid.n_modes_available
@@ -389,12 +406,17 @@ def _run_locked(rd: RunDir, cfg, resume, pretrained, progress, log, plant, n_mod
         label = type(plant).__name__
         delay = getattr(plant, "total_delay", None)
     else:
-        def make(batch, identical=False):
+        def make(batch, identical=False, role=None):
             return make_plant(sc, spec.backend, batch=batch, device=dev, identical_batch=identical,
                               bench=spec.bench or None)
         n_modes = sc.control.n_modes
         label = sc.name
         delay = sc.loop.total_delay
+    if plant_wrapper is not None:
+        build = make
+
+        def make(batch, identical=False, role=None):
+            return plant_wrapper(build(batch, identical), role)
     first_episode = pc.rl.warmup_episodes if pretrained else 0
     n_ref = pc.rl.warmup_episodes + pc.rl.episodes - first_episode
     _check_memory(pc, tuple(plant.grid.shape) if plant is not None else (sc.dm.n_act, sc.dm.n_act), n_ref)
@@ -410,7 +432,7 @@ def _run_locked(rd: RunDir, cfg, resume, pretrained, progress, log, plant, n_mod
             log(f"gain scan on {label} ({spec.backend if plant is None else 'user plant'}, "
                 f"{pc.integrator.scan_frames} frames per gain)...")
             batched = plant is None and spec.backend == "embedded"  # all gains side by side, same turbulence
-            scan = gain_scan(lambda b: make(b if batched else 1, identical=True),
+            scan = gain_scan(lambda b: make(b if batched else 1, identical=True, role="gain scan"),
                              frames=pc.integrator.scan_frames, seed=spec.seed, leak=leak)
             if not math.isfinite(min(scan.residual_var)):
                 raise RuntimeError(f"gain scan on {label}: no gain of {scan.gains[0]:g}..{scan.gains[-1]:g} closes "
@@ -426,7 +448,7 @@ def _run_locked(rd: RunDir, cfg, resume, pretrained, progress, log, plant, n_mod
         gain = pc.integrator.gain
 
         # PO4AO's agent, and on resume its checkpoint, before anything else in the directory changes
-        po_plant = make(1)
+        po_plant = make(1, role="po4ao")
         if plant is None and spec.backend not in BACKENDS:
             # a plugin plant: the policy filters the modes its grid provides (the scenario is the built-in
             # simulators' physics)
@@ -463,7 +485,8 @@ def _run_locked(rd: RunDir, cfg, resume, pretrained, progress, log, plant, n_mod
             log(f"{why}: recomputing the integrator reference")
         if ref is None:
             bar = _progress(n_ref * T, "integrator", progress)
-            ref, closed = _integrator_reference(lambda b: make(1), gain, leak, spec.seed, n_ref, T, bar)
+            ref, closed = _integrator_reference(lambda b: make(1, role="integrator"), gain, leak, spec.seed, n_ref,
+                                                T, bar)
             if bar is not None:
                 bar.close()
             if not closed:
@@ -483,6 +506,10 @@ def _run_locked(rd: RunDir, cfg, resume, pretrained, progress, log, plant, n_mod
     span = ref["mean_obs_sq"][1:pc.rl.warmup_episodes + 1] or ref["mean_obs_sq"]
     agent.set_guard_reference(sum(span) / len(span))
     rt = pc.realtime
+    ignored = rt.not_in_effect(pc.device.inference)
+    if ignored:
+        log(f"warning: {', '.join(ignored)} set but not in effect with realtime.mode = {rt.mode!r} "
+            f"and inference on {pc.device.inference} (recorded in config.toml, ignored)")
     if rt.mode != "sync" or rt.hz > 0 or rt.latency:
         log(f"real-time: training {rt.mode}, pacing {rt.hz or 'off'} Hz, guard "
             f"{'on' if rt.guard else 'off'}, inference {pc.device.inference}, training {pc.device.training}")
@@ -525,7 +552,8 @@ def _run_locked(rd: RunDir, cfg, resume, pretrained, progress, log, plant, n_mod
         seeds = list(spec.heldout_seeds) or [spec.seed + 1000, spec.seed + 1001]
         log(f"held-out evaluation: the final policy, frozen, on seeds {seeds} x {spec.heldout_frames} frames")
         agent.take_newest_weights()  # the last round's policy
-        held = evaluate_frozen_policy(cfg, agent.controller.policy, lambda: make(1), seeds, spec.heldout_frames,
+        held = evaluate_frozen_policy(cfg, agent.controller.policy, lambda: make(1, role="held-out"), seeds,
+                                      spec.heldout_frames,
                                       min(T, spec.heldout_frames), gain)
         hs = summarise_seeds(held)
         summary.update({"heldout_seeds": seeds, "heldout_frames": spec.heldout_frames,
@@ -538,6 +566,7 @@ def _run_locked(rd: RunDir, cfg, resume, pretrained, progress, log, plant, n_mod
         "warmup_episodes": 0 if pretrained else pc.rl.warmup_episodes, "episodes": len(rows),
         "integrator_gain": gain, "figure": str(fig), "turbulence_replayed": replayed, "mode": rt.mode,
         "guard_trips": sum(len(r.get("guard_trip_frames", [])) for r in rows),
+        "divergent_episodes": _divergent_episodes(rows),
         "wall_s": time.perf_counter() - t_start,
     })
     atomic_write_text(rd.path / "summary.json", json.dumps(summary, indent=2))
@@ -625,6 +654,9 @@ def _summary_md(s: dict) -> str:
            f"{f(s.get('heldout_rms_ratio'), '{:.2f}')}"] if "heldout_ratio" in s else []),
         f"- frames to beat the integrator: {s.get('frames_to_beat_integrator')}",
         f"- frames to 90% of the final gain: {s.get('frames_to_90pct')}",
+        f"- first PO4AO episode ratio {f(s.get('first_episode_ratio'), '{:.2f}')}; guard trips "
+        f"{s.get('guard_trips')}; divergent episodes (> 1.5x the previous one's ‖o‖²): "
+        f"{s.get('divergent_episodes') or 'none'}",
         f"- training time per episode: {f(s.get('train_s_per_episode'), '{:.2f}')} s; wall time {s['wall_s']:.0f} s",
         "",
         "![learning curve](learning_curve.png)",

@@ -1,0 +1,132 @@
+"""``po4ao experiment NAME``: the paper's experiments (delay, flux, history, misregistration), one command each."""
+
+from __future__ import annotations
+
+import argparse
+import shlex
+import sys
+import time
+
+from . import device_arg, emit_json, nonneg_int, pos_float, pos_int, seed_int
+
+__all__ = ["add_parser"]
+
+
+def _list_of(conv, what: str, name: str):
+    def parse(text: str):
+        items = [t for t in text.replace(",", " ").split() if t]
+        if not items:
+            raise argparse.ArgumentTypeError(f"{text!r} is not a list of {what}")
+        out = []
+        for t in items:
+            try:
+                out.append(conv(t))
+            except (TypeError, ValueError, argparse.ArgumentTypeError):
+                raise argparse.ArgumentTypeError(f"{t!r} in {text!r} is not {what}") from None
+        return out
+
+    parse.__name__ = name
+    return parse
+
+
+def _nonneg_float(text: str) -> float:
+    import math
+
+    v = float(text)
+    if not (math.isfinite(v) and v >= 0):
+        raise ValueError(text)
+    return v
+
+
+def _episode_range(text: str) -> tuple[int, int]:
+    a, sep, b = text.partition(":")
+    try:
+        first, last = int(a), int(b if sep else a)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not FIRST:LAST (1-based episodes, inclusive)") from None
+    if first < 1 or last < first:
+        raise argparse.ArgumentTypeError(f"{text!r} is not FIRST:LAST with 1 <= FIRST <= LAST")
+    return first, last
+
+
+_episode_range.__name__ = "episode range"
+
+
+def cmd_experiment(args) -> int:
+    from ..jobs.experiment import ExperimentOptions, run_experiment
+
+    opts = ExperimentOptions(
+        scenario=args.scenario, preset=args.preset, quick=args.quick, seeds=list(args.seeds),
+        episodes=args.episodes, warmup=args.warmup, episode_length=args.episode_length,
+        extra_delay=args.extra_delay, delays=args.delays, history=args.history, shifts_um=args.shifts_um,
+        pitch_um=args.pitch_um, pretrain_episodes=args.pretrain_episodes, late_episodes=args.late_episodes,
+        heldout_frames=args.heldout_frames, camera_every=args.camera_every, overrides=list(args.overrides),
+        device=args.device, threads=args.threads)
+    out = args.out or f"runs/experiment-{args.name}-{time.strftime('%Y%m%d-%H%M%S')}"
+    command = "po4ao " + " ".join(shlex.quote(a) for a in sys.argv[1:]) if sys.argv[1:] else None
+    summary = run_experiment(args.name, opts, out, jobs=args.jobs, overwrite=args.overwrite, resume=args.resume,
+                             command=command)
+    print(f"experiment {args.name}: {summary['cells']} cells in {summary['wall_s']:.1f} s; table "
+          f"{summary['table']}; figures {', '.join(summary['figures'].values())}", file=sys.stderr)
+    if args.json:
+        emit_json(summary)
+    return 0
+
+
+def add_parser(sub, bench) -> None:
+    """Register ``experiment``."""
+    from ..jobs.experiment import EXPERIMENTS
+    from ..learning.config import PRESETS
+
+    p = sub.add_parser("experiment", help="one of the paper's experiments: figures, table, the paper's numbers",
+                       description="Run one of the paper's experiments as independent cells (controller "
+                                   "configuration x seed) and write its figures (PNG), PSFs (FITS), a results "
+                                   "table (markdown + JSON) with the paper's statements beside ours. "
+                                   "See docs/experiments.md.")
+    p.add_argument("name", choices=EXPERIMENTS, metavar="NAME", help=f"one of: {', '.join(EXPERIMENTS)}")
+    p.add_argument("--scenario", default=None,
+                   help="scenario preset (default: delay/misregistration ghost-like, flux ghost-like-faint, "
+                        "history ghost-like-vibration)")
+    p.add_argument("--preset", default="cpu", choices=list(PRESETS),
+                   help="PO4AO hyper-parameters (learning preset; default cpu)")
+    p.add_argument("--quick", action="store_true",
+                   help="smoke budget: the quick preset with 100-frame episodes, 2 warm-up and a few episodes "
+                        "(on --scenario tiny each experiment takes well under a minute)")
+    p.add_argument("--seeds", type=seed_int, nargs="+", default=[0], metavar="SEED",
+                   help="training seeds, one cell per configuration and seed (default 0)")
+    p.add_argument("--episodes", type=pos_int, default=None,
+                   help="PO4AO episodes after the warm-up (default: the preset's; flux 140 with the warm-up; "
+                        "misregistration: the whole schedule, 320)")
+    p.add_argument("--warmup", type=pos_int, default=None, help="warm-up episodes (default: the preset's)")
+    p.add_argument("--episode-length", type=pos_int, default=None, help="frames per episode (default: the preset's)")
+    p.add_argument("--extra-delay", type=nonneg_int, default=None,
+                   help="extra loop delay in frames (flux and history: default 1, as in the paper; "
+                        "misregistration: 0)")
+    p.add_argument("--delays", type=_list_of(nonneg_int, "frame counts >= 0", "delays"), default=None,
+                   metavar="D,D,...", help="delay: extra delays (default 0,1,2)")
+    p.add_argument("--history", type=_list_of(pos_int, "history lengths >= 1", "history"), default=None,
+                   metavar="K,K,...", help="history: history lengths k (default 4,8,16,32,64,128)")
+    p.add_argument("--shifts-um", type=_list_of(_nonneg_float, "shifts in µm >= 0", "shifts"), default=None,
+                   metavar="U,U,...", help="misregistration: cumulative DM shifts in µm (default 40,80,120)")
+    p.add_argument("--pitch-um", type=pos_float, default=None,
+                   help="misregistration: the actuator pitch the shifts are fractions of (default 300 µm, GHOST)")
+    p.add_argument("--pretrain-episodes", type=pos_int, default=None,
+                   help="misregistration: PO4AO episodes of the centred pre-training (default: the preset's)")
+    p.add_argument("--late-episodes", type=_episode_range, default=None, metavar="FIRST:LAST",
+                   help="1-based episodes (warm-up included) of the science-camera exposure (delay, flux; default "
+                        "the last 6) or of the PSD (history; default the last 10)")
+    p.add_argument("--heldout-frames", type=nonneg_int, default=None,
+                   help="frames per held-out seed of the frozen evaluation (default 5000, --quick 100; 0 skips)")
+    p.add_argument("--camera-every", type=pos_int, default=None,
+                   help="image one frame in N of the exposure (default 1, --quick 2)")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a scenario or PO4AO setting, e.g. --set science.wavelength_nm=770 (repeatable)")
+    p.add_argument("--out", default=None, help="output directory (default runs/experiment-NAME-<time>)")
+    p.add_argument("--overwrite", action="store_true", help="replace the experiment in --out")
+    p.add_argument("--resume", action="store_true", help="keep the finished cells in --out, run the others")
+    p.add_argument("--jobs", type=pos_int, default=1, help="cells run side by side in worker processes (default 1)")
+    p.add_argument("--device", default="cpu", type=device_arg,
+                   help="torch device of the simulator, inference and training")
+    p.add_argument("--threads", type=nonneg_int, default=1, help="torch CPU threads per cell (default 1)")
+    p.add_argument("--json", action="store_true", help="print the summary as the last stdout line")
+    p.set_defaults(func=cmd_experiment)

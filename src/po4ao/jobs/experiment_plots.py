@@ -1,0 +1,165 @@
+"""Figures of the paper's experiments (Figs. 4-11), matplotlib, headless, one PNG each.
+
+Every function takes plain lists and arrays (what the cells wrote) and a path, and returns the path.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["learning_curves", "psf_grid", "contrast_curves", "psd_figure", "misregistration_figure"]
+
+PO4AO_COLOR, INTEGRATOR_COLOR = "tab:red", "tab:blue"
+_STYLES = ("-", "--", ":", "-.", (0, (5, 1)), (0, (3, 1, 1, 1)))
+
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _save(fig, path) -> Path:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path)
+    _plt().close(fig)
+    return path
+
+
+def learning_curves(panels: list[dict], path, title: str = "", episode_length: int | None = None,
+                    floor: list[dict] | None = None) -> Path:
+    """Cumulative ‖o‖² per episode, one panel per entry (Figs. 4 and 7).
+
+    ``panels``: ``{"title", "po4ao": [...], "integrator": [...], "warmup": W}`` (one value per
+    episode, episode 1 first); ``floor``: extra dashed curves ``{"label", "values", "color"}``
+    drawn on every panel (the low-flux noise floor).
+    """
+    plt = _plt()
+    n = len(panels)
+    fig, axes = plt.subplots(n, 1, figsize=(7, 2.6 * n + 0.6), dpi=110, sharex=True, squeeze=False)
+    for ax, p in zip(axes[:, 0], panels):
+        ax.semilogy(range(1, len(p["integrator"]) + 1), p["integrator"], color=INTEGRATOR_COLOR,
+                    label="integrator (best gain)")
+        ax.semilogy(range(1, len(p["po4ao"]) + 1), p["po4ao"], color=PO4AO_COLOR, label="PO4AO")
+        for fl in floor or []:
+            ax.semilogy(range(1, len(fl["values"]) + 1), fl["values"], color=fl.get("color", "tab:green"),
+                        ls=fl.get("ls", "--"), label=fl["label"])
+        if p.get("warmup"):
+            ax.axvline(p["warmup"] + 0.5, color="gray", ls="--", lw=1, label="end of warm-up")
+        ax.set_ylabel(r"cumulative $\|o_t\|^2$")
+        ax.set_title(p.get("title", ""), fontsize=10)
+        ax.grid(True, which="both", alpha=0.3)
+    axes[0, 0].legend(fontsize=8)
+    axes[-1, 0].set_xlabel("episode" + (f" ({episode_length} frames)" if episode_length else ""))
+    if title:
+        fig.suptitle(title, fontsize=11)
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+def psf_grid(images: list[list[np.ndarray]], row_labels: list[str], col_labels: list[str], path,
+             sampling: float, control_radius: float | None = None, title: str = "") -> Path:
+    """Long-exposure PSFs (units of the diffraction-limited peak), log scale, one colour scale (Figs. 5, 8)."""
+    plt = _plt()
+    from matplotlib.colors import LogNorm
+
+    nr, nc = len(images), len(images[0])
+    vals = np.concatenate([im[im > 0].ravel() for row in images for im in row])
+    vmax = float(vals.max()) if vals.size else 1.0
+    vmin = max(vmax * 1e-6, float(np.percentile(vals, 1)) if vals.size else 1e-8)
+    fig, axes = plt.subplots(nr, nc, figsize=(3.0 * nc + 0.8, 3.0 * nr + 0.4), dpi=110, squeeze=False)
+    im_h = None
+    for i, row in enumerate(images):
+        for j, im in enumerate(row):
+            ax = axes[i, j]
+            h = im.shape[0] / 2 / sampling
+            im_h = ax.imshow(np.clip(im, vmin, None), origin="lower", norm=LogNorm(vmin=vmin, vmax=vmax),
+                             extent=(-h, h, -h, h), cmap="inferno")
+            if control_radius:
+                t = np.linspace(0, 2 * np.pi, 200)
+                ax.plot(control_radius * np.cos(t), control_radius * np.sin(t), color="w", lw=0.6, ls="--")
+            if i == 0:
+                ax.set_title(col_labels[j], fontsize=9)
+            if j == 0:
+                ax.set_ylabel(f"{row_labels[i]}\nλ/D", fontsize=9)
+            if i == nr - 1:
+                ax.set_xlabel("λ/D", fontsize=9)
+            ax.tick_params(labelsize=7)
+    fig.colorbar(im_h, ax=axes.ravel().tolist(), shrink=0.8, label="intensity / diffraction-limited peak")
+    if title:
+        fig.suptitle(title, fontsize=10)
+    return _save(fig, path)
+
+
+def contrast_curves(curves: list[dict], path, control_radius: float | None = None, title: str = "") -> Path:
+    """Azimuthal average contrast (Fig. 6): ``{"radius", "contrast", "label", "color", "ls"}`` each."""
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(7, 4.2), dpi=110)
+    for c in curves:
+        ax.semilogy(c["radius"], c["contrast"], color=c.get("color"), ls=c.get("ls", "-"), lw=c.get("lw", 1.3),
+                    label=c["label"])
+    if control_radius:
+        ax.axvline(control_radius, color="gray", ls=":", lw=1, label=f"DM control radius {control_radius:.1f} λ/D")
+    ax.set_xlabel("separation (λ/D)")
+    ax.set_ylabel("contrast (azimuthal mean / unmasked peak)")
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(fontsize=7, ncol=2)
+    if title:
+        ax.set_title(title, fontsize=10)
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+def psd_figure(series: list[dict], path, line_hz: float | None = None, title: str = "") -> Path:
+    """Temporal PSDs of mode #1 (tip), log-log (Fig. 10): ``{"f", "psd", "label", "color", "ls"}`` each."""
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(7, 4.2), dpi=110)
+    for s in series:
+        f, p = np.asarray(s["f"]), np.asarray(s["psd"])
+        keep = f > 0
+        ax.loglog(f[keep], p[keep], color=s.get("color"), ls=s.get("ls", "-"), lw=s.get("lw", 1.2), label=s["label"])
+    if line_hz:
+        ax.axvline(line_hz, color="gray", ls=":", lw=1, label=f"vibration line {line_hz:g} Hz")
+    ax.set_xlabel("frequency (Hz)")
+    ax.set_ylabel("PSD of the tip coefficient (nm²/Hz)")
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(fontsize=8)
+    if title:
+        ax.set_title(title, fontsize=10)
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+def misregistration_figure(curves: list[dict], shifts: list[tuple[int, float]], path, title: str = "") -> Path:
+    """Cumulative ‖o‖² and residual RMS per episode under a misregistration schedule (Fig. 11).
+
+    ``curves``: ``{"label", "color", "cum_obs_sq": [...], "residual_rms_nm": [...], "ls"}``;
+    ``shifts``: ``(first episode of the new position, 1-based; label)``, drawn as dashed lines.
+    """
+    plt = _plt()
+    fig, (a1, a2) = plt.subplots(2, 1, figsize=(7.5, 6.4), dpi=110, sharex=True)
+    for c in curves:
+        kw = dict(color=c.get("color"), ls=c.get("ls", "-"), lw=c.get("lw", 1.3), label=c["label"])
+        a1.semilogy(range(1, len(c["cum_obs_sq"]) + 1), c["cum_obs_sq"], **kw)
+        if c.get("residual_rms_nm"):
+            a2.plot(range(1, len(c["residual_rms_nm"]) + 1), c["residual_rms_nm"], **kw)
+    for ep, label in shifts:
+        for ax in (a1, a2):
+            ax.axvline(ep - 0.5, color="k", ls="--", lw=0.8)
+        a1.text(ep - 0.5, 1.0, f" {label}", transform=a1.get_xaxis_transform(), fontsize=7, va="bottom")
+    a1.set_ylabel(r"cumulative $\|o_t\|^2$ per episode")
+    a2.set_ylabel("true residual RMS (nm)")
+    a2.set_xlabel("episode")
+    for ax in (a1, a2):
+        ax.grid(True, which="both", alpha=0.3)
+    a1.legend(fontsize=8)
+    if title:
+        fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    return _save(fig, path)

@@ -1,0 +1,257 @@
+"""``po4ao experiment NAME``: smoke runs of the paper's four experiments on ``tiny``, outputs, errors."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+PNG = b"\x89PNG\r\n\x1a\n"
+
+
+def po4ao(*args, timeout=120):
+    env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
+    return subprocess.run([sys.executable, "-m", "po4ao.cli", *args], capture_output=True, text=True,
+                          timeout=timeout, env=env)
+
+
+def run_ok(*args):
+    p = po4ao(*args, "--json")
+    assert p.returncode == 0, p.stderr[-3000:]
+    assert "Traceback" not in p.stderr
+    return json.loads([ln for ln in p.stdout.splitlines() if ln.strip()][-1])
+
+
+def read_jsonl(path):
+    return [json.loads(ln) for ln in path.read_text().splitlines() if ln.strip()]
+
+
+def check_common(out, summary, n_cells):
+    """config, metrics per cell, cell.json, results table (markdown + JSON), figures."""
+    cfg = json.loads((out / "config.json").read_text())
+    assert len(cfg["cells"]) == n_cells == summary["cells"]
+    assert cfg["training_seeds"] == [0]
+    for c in cfg["cells"]:
+        cell = json.loads((out / "cells" / c["name"] / "cell.json").read_text())
+        assert cell["key"] == c["key"] and cell["name"] == c["name"]
+    results = json.loads((out / "results.json").read_text())
+    assert results["experiment"] == summary["experiment"]
+    assert results["paper"]["quotes"] and results["paper"]["section"]
+    md = (out / "results.md").read_text()
+    assert "## The paper beside ours" in md and "training seeds" in md
+    for name, path in summary["figures"].items():
+        with open(path, "rb") as f:
+            assert f.read(8) == PNG, name
+    lines = read_jsonl(out / "metrics.jsonl")
+    assert {ln["cell"] for ln in lines} <= {c["name"] for c in cfg["cells"]}
+    return cfg, md, lines
+
+
+def table_rows(md: str, cell: str) -> list[str]:
+    """Rows of the results table (not of the list of cells at the end) that belong to ``cell``."""
+    results = md.split("## Results", 1)[1].split("\n## ", 1)[0]
+    return [ln for ln in results.splitlines() if ln.startswith(f"| {cell} |")]
+
+
+# ---------------------------------------------------------------------- the four experiments
+def test_delay_smoke(tmp_path):
+    from po4ao.sim.camera import read_fits
+
+    out = tmp_path / "delay"
+    s = run_ok("experiment", "delay", "--scenario", "tiny", "--quick", "--episodes", "2", "--out", str(out))
+    cfg, md, lines = check_common(out, s, 4)  # 3 delays + the references
+    assert set(s["figures"]) == {"fig4", "fig5", "fig6"}
+    T, W, E = cfg["episode_length"], cfg["warmup_episodes"], cfg["episodes"]
+    assert cfg["late_episodes"] == [W + 1, W + E]  # the last PO4AO episodes, never the warm-up
+    for d in (0, 1, 2):
+        name = f"delay{d}-seed0"
+        assert len(table_rows(md, name)) == 1
+        mine = [ln for ln in lines if ln["cell"] == name]
+        assert sum(ln["controller"] == "po4ao" for ln in mine) == W + E
+        assert sum(ln["controller"] == "integrator" for ln in mine) == W + E
+        for ctrl in ("integrator", "po4ao"):
+            f = read_fits(out / "psf" / f"{name}-{ctrl}.fits")
+            h = f["header"]
+            assert h["CORONAG"] == "lyot" and h["CELL"] == name and h["CONTROLR"] == ctrl
+            assert (h["EPIFIRST"], h["EPILAST"]) == tuple(cfg["late_episodes"])
+            assert h["NFRAMES"] == E * T and h["DELAY"] == d + 1
+            assert f["psf"].ndim == 2 and np.isfinite(f["psf"]).all() and f["unmasked"] is not None
+            assert 0 < h["STREHL"] <= 1
+    for ref in ("bench-limit", "open-loop"):
+        assert (out / "psf" / f"references-seed0-{ref}.fits").exists()
+    rows = {r["cell"]: r for r in s["rows"]}
+    assert all(r["heldout_seeds"] == [1000, 1001] for r in rows.values())
+    # servo lag: the best integrator gain falls with the delay (each delay scanned on its own)
+    gains = {d: json.loads((out / "cells" / f"delay{d}-seed0" / "gain_scan.json").read_text())["best_gain"]
+             for d in (0, 1, 2)}
+    assert gains[2] < gains[0], gains
+    assert gains == {int(k): v for k, v in s["gain_by_delay"].items()}
+    assert s["rows"][0]["contrast_gain"]["mean"] > 0
+
+
+def test_flux_smoke(tmp_path):
+    out = tmp_path / "flux"
+    s = run_ok("experiment", "flux", "--scenario", "tiny", "--quick", "--out", str(out))
+    cfg, md, lines = check_common(out, s, 4)
+    assert cfg["extra_delay"] == 1
+    assert {"fig7", "fig8"} <= set(s["figures"])
+    rows = {r["cell"]: r for r in s["rows"]}
+    po = rows["faint-seed0"]
+    floor_open, floor_closed = rows["floor-open-loop-seed0"], rows["floor-integrator-seed0"]
+    # the noise floor (turbulence off) is far below anything with turbulence
+    assert 0 < floor_open["integrator_residual"] < 0.1 * po["integrator_residual"]
+    assert 0 < floor_closed["integrator_residual"] < 0.1 * po["integrator_residual"]
+    assert floor_open["integrator_gain"] == 0.0 and floor_closed["integrator_gain"] == po["integrator_gain"]
+    total = cfg["warmup_episodes"] + cfg["episodes"]
+    for name in ("floor-open-loop-seed0", "floor-integrator-seed0"):
+        assert len(read_jsonl(out / "cells" / name / "metrics.jsonl")) == total
+        assert len(table_rows(md, name)) == 1
+
+
+def test_history_smoke(tmp_path):
+    out = tmp_path / "history"
+    s = run_ok("experiment", "history", "--scenario", "tiny", "--quick", "--history", "2,6",
+               "--set", "vibration.lines=[[16.0, 20.0]]", "--out", str(out))
+    cfg, md, lines = check_common(out, s, 2)
+    assert cfg["history"] == [2, 6] and cfg["extra_delay"] == 1 and cfg["vibration_line_hz"] == 16.0
+    assert {"fig9", "fig10"} <= set(s["figures"])
+    assert s["shared_warmup"] is True  # one warm-up for every k: identical warm-up episodes
+    po_rows = [r for r in s["rows"] if r["controller"].startswith("PO4AO")]
+    assert [r["history"] for r in po_rows] == [2, 6]
+    for r in po_rows + [s["rows"][-1]]:
+        assert r["line_db"] is not None and math.isfinite(r["line_db"])
+        assert r["tip_rms"] > 0
+    for k in (2, 6):
+        tip = np.load(out / "cells" / f"k{k}-seed0" / "tip-po4ao.npz")
+        assert tip["residual_nm"].shape == tip["disturbance_nm"].shape == (cfg["episodes"] * cfg["episode_length"],)
+        assert len(table_rows(md, f"k{k}-seed0")) == 2 - (k == 6)  # k2's cell also carries the integrator row
+
+
+def test_misregistration_smoke_and_resume(tmp_path):
+    out = tmp_path / "misreg"
+    s = run_ok("experiment", "misregistration", "--scenario", "tiny", "--quick", "--out", str(out))
+    cfg, md, lines = check_common(out, s, 4)
+    E = cfg["episodes"]
+    assert [x["first_episode"] for x in cfg["schedule"]] == [1, 1 + E // 4, 1 + E // 2, 1 + 3 * E // 4]
+    assert [round(x["shift_pitch"], 4) for x in cfg["schedule"]] == [0.0, 0.1333, 0.2667, 0.4]
+    assert set(s["figures"]) == {"fig11"}
+    controllers = {r["controller"] for r in s["rows"]}
+    assert {"PO4AO (calibrated, tuned, pre-trained centred)", "integrator calibrated centred",
+            "integrator re-calibrated + re-tuned at each shift"} <= controllers
+    for r in s["rows"]:
+        assert len(r["segments"]) == 4 and all(x["residual_rms_nm"] > 0 for x in r["segments"])
+    po = [ln for ln in lines if ln["cell"] == "po4ao-seed0" and ln["controller"] == "po4ao"]
+    assert [ln["episode"] for ln in po] == list(range(1, E + 1))
+    assert all(ln["phase"] == "po4ao" for ln in po)  # pre-trained: no warm-up
+    rec = read_jsonl(out / "cells" / "integrator-recalibrated-seed0" / "metrics.jsonl")
+    assert [round(r["misregistration_pitch"], 4) for r in rec[E // 4 - 1:E // 4 + 1]] == [0.0, 0.1333]
+    # a finished experiment: refused without a flag, every cell kept with --resume
+    p = po4ao("experiment", "misregistration", "--scenario", "tiny", "--quick", "--out", str(out))
+    assert p.returncode == 2 and "--resume" in p.stderr and "Traceback" not in p.stderr
+    p = po4ao("experiment", "misregistration", "--scenario", "tiny", "--quick", "--out", str(out), "--resume")
+    assert p.returncode == 0, p.stderr[-2000:]
+    assert p.stderr.count("(--resume): kept") == 4
+
+
+@pytest.mark.slow  # two experiments and spawned workers: ~20 s idle, ~35 s on a loaded machine
+def test_jobs_run_cells_in_worker_processes(tmp_path):
+    out = tmp_path / "misreg-jobs"
+    s = run_ok("experiment", "misregistration", "--scenario", "tiny", "--quick", "--jobs", "2", "--out", str(out))
+    assert s["jobs"] == 2 and s["cells"] == 4
+    one = run_ok("experiment", "misregistration", "--scenario", "tiny", "--quick", "--out", str(tmp_path / "one"))
+    # cells are independent units: in workers they give the same numbers (sync training is deterministic)
+    assert [r["segments"] for r in s["rows"]] == [r["segments"] for r in one["rows"]]
+
+
+# ---------------------------------------------------------------------- bad input
+@pytest.mark.parametrize("args, needle", [
+    (["nope"], "NAME"),
+    (["flux", "--delays", "0,1"], "--delays"),
+    (["delay", "--history", "4"], "--history"),
+    (["history", "--history", "2,x"], "--history"),
+    (["history", "--quick", "--scenario", "tiny", "--history", "4,200"], "--history"),
+    (["delay", "--quick", "--scenario", "tiny", "--late-episodes", "1:99"], "--late-episodes"),
+    (["delay", "--late-episodes", "5:3"], "--late-episodes"),
+    (["misregistration", "--quick", "--scenario", "tiny", "--shifts-um", "900"], "--shifts-um"),
+    (["misregistration", "--late-episodes", "1:2"], "--late-episodes"),
+    (["delay", "--extra-delay", "1"], "--extra-delay"),
+    (["delay", "--seeds", "1", "1"], "--seeds"),
+    (["delay", "--scenario", "no-such"], "no-such"),
+    (["delay", "--set", "rl.no_such_key=1"], "rl.no_such_key"),
+    (["delay", "--jobs", "0"], "--jobs"),
+])
+def test_bad_name_and_options_name_the_option(args, needle, tmp_path, capsys):
+    from po4ao.cli import main
+
+    try:
+        rc = main(["experiment", *args, "--out", str(tmp_path / "x")])
+    except SystemExit as e:  # argparse
+        rc = e.code
+    err = capsys.readouterr().err
+    assert rc == 2, err
+    assert needle in err, err
+    assert "Traceback" not in err
+    assert not (tmp_path / "x").exists()  # refused before any work
+
+
+# ---------------------------------------------------------------------- the instruments
+def test_instrumented_plant_schedule_and_recorders():
+    from po4ao.backends import make_plant
+    from po4ao.control.integrator import IntegratorController
+    from po4ao.jobs.experiment_cells import InstrumentedPlant, ModeRecorder, _tip_shape
+    from po4ao.loop import ControlLoop
+    from po4ao.sim.scenarios import get_scenario
+
+    plant = make_plant(get_scenario("tiny"), "embedded", batch=1)
+    seen = []
+
+    class Probe:
+        def on_frame(self, frame, p):
+            seen.append((frame, p.misregistration[0]))
+
+    rec = ModeRecorder(plant, _tip_shape(plant), 11, 20)
+    schedule = [(0, lambda p: p.set_misregistration(0.0)), (11, lambda p: p.set_misregistration(0.25))]
+    ip = InstrumentedPlant(plant, schedule, [Probe(), rec])
+    loop = ControlLoop(ip, leak=0.99)
+    loop.reset(0)
+    loop.run(IntegratorController(0.5), 30)
+    assert seen[0] == (0, 0.0) and [f for f, _ in seen] == list(range(31))
+    assert all(s == 0.0 for f, s in seen if f <= 10) and all(s == 0.25 for f, s in seen if f >= 11)
+    assert len(rec.residual) == len(rec.disturbance) == 10
+    loop.reset(0)  # a reset applies frame 0's entries: centred again
+    assert plant.misregistration[0] == 0.0 and ip.frame == 0
+
+
+def test_recalibrate_centred_is_the_original_calibration():
+    from po4ao.backends import make_plant
+    from po4ao.jobs.experiment_cells import recalibrate
+    from po4ao.sim.scenarios import get_scenario
+
+    plant = make_plant(get_scenario("tiny"), "embedded", batch=1)
+    rec0, img0 = plant.reconstructor.clone(), plant._rec_img.clone()
+    recalibrate(plant)
+    assert torch.allclose(plant.reconstructor, rec0, atol=1e-5 * float(rec0.abs().max()))
+    plant.set_misregistration(0.4)
+    recalibrate(plant)
+    assert not torch.allclose(plant._rec_img, img0, atol=1e-3 * float(img0.abs().max()))
+
+
+def test_line_attenuation_of_a_known_sinusoid():
+    from po4ao.jobs.experiment_cells import line_attenuation, tip_psd
+
+    fs, n = 350.0, 8192
+    t = np.arange(n) / fs
+    rng = np.random.default_rng(0)
+    dist = 20 * math.sqrt(2) * np.sin(2 * np.pi * 16 * t) + rng.normal(0, 1, n)
+    res = 2 * math.sqrt(2) * np.sin(2 * np.pi * 16 * t) + rng.normal(0, 1, n)  # the line cut 10x in amplitude
+    f, pd = tip_psd(dist, fs)
+    _, pr = tip_psd(res, fs)
+    out = line_attenuation(f, pr, pd, 16.0)
+    assert out["attenuation_db"] == pytest.approx(-20.0, abs=0.5)
+    assert out["spike_db"] > 10  # the residual line still stands out of its noise
