@@ -48,6 +48,28 @@ def test_po4ao_run_on_a_user_plant(tmp_path):
     assert (tmp_path / "mine" / "learning_curve.png").is_file()
 
 
+def test_po4ao_run_on_a_user_plant_starts_po4ao_from_its_own_reset(tmp_path):
+    """One plant object serves the gain scan, the integrator reference and PO4AO: PO4AO's frames must
+    follow a reset with the run seed (same turbulence as the reference), not the reference's last frame."""
+    log = []
+
+    class Logged(NumpyPlant):
+        def reset(self, seed=0):
+            log.append(("reset", seed))
+            return super().reset(seed)
+
+        def step(self, command):
+            log.append(("step", None))
+            return super().step(command)
+
+    po4ao.run(Logged(), preset="cpu", out=tmp_path / "mine", seed=3, progress=False, log=lambda m: None,
+              **{**SMALL, "realtime.guard": False})
+    po4ao_frames = (SMALL["rl.warmup_episodes"] + SMALL["rl.episodes"]) * SMALL["rl.episode_length"]
+    last_reset = max(i for i, (what, _) in enumerate(log) if what == "reset")
+    assert log[last_reset] == ("reset", 3)
+    assert sum(1 for what, _ in log[last_reset:] if what == "step") == po4ao_frames
+
+
 def test_po4ao_run_rejects_a_broken_plant_before_running(tmp_path):
     class Flipped(NumpyPlant):
         def _measure(self, applied):

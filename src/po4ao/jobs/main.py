@@ -487,6 +487,11 @@ def _run_locked(rd: RunDir, cfg, resume, pretrained, progress, log, plant, n_mod
             bar = _progress(n_ref * T, "integrator", progress)
             ref, closed = _integrator_reference(lambda b: make(1, role="integrator"), gain, leak, spec.seed, n_ref,
                                                 T, bar)
+            if plant is not None:  # one plant object: the reference ran on it after PO4AO's reset
+                if resume and ck_episode is not None:
+                    agent.load_checkpoint(rd.checkpoint_path, resume=True)
+                else:
+                    agent.reset()
             if bar is not None:
                 bar.close()
             if not closed:
