@@ -216,13 +216,7 @@ def _save_psf(camera, path: Path, spec: dict, controller: str, episodes) -> str:
              "SCENARIO": spec["cfg"].scenario.name, "DELAY": (spec["cfg"].scenario.loop.total_delay,
                                                               "total loop delay (frames)")}
     extra.update(spec.get("fits_cards", {}))
-    import warnings
-
-    from astropy.io.fits.verify import VerifyWarning
-
-    with warnings.catch_warnings():  # the camera's own BUNIT comment is longer than a card holds
-        warnings.simplefilter("ignore", VerifyWarning)
-        camera.save_fits(path, extra, controller=controller, episodes=episodes, overwrite=True)
+    camera.save_fits(path, extra, controller=controller, episodes=episodes, overwrite=True)
     return str(path)
 
 

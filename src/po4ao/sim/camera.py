@@ -425,7 +425,7 @@ class ScienceCamera:
             "CORONAG": (self.coronagraph, "coronagraph: none, lyot or perfect"),
             "CENTRE": (self.centre, "0-based pixel of the optical axis (both axes)"),
             "FIELD": (self.field_lambda_over_d, "half field of view (lambda/D)"),
-            "BUNIT": ("diffraction-limited peak", "image / peak of flat wavefront without focal mask"),
+            "BUNIT": ("peak", "units of the flat-wavefront peak, no focal mask"),
             "NORMPEAK": ("same exposure, focal mask removed", "contrast normalisation"),
         }
         if self.coronagraph == "lyot":
