@@ -193,7 +193,7 @@ def test_clocked_emulator_counts_late_frames_and_the_plant_counts_dropped_ones(s
             time.sleep(0.006 if i % 2 else 0.0)  # slower than the 2.5 ms clock every other frame
         st = p.reader.stats
         assert st.dropped > 0 and st.out_of_order == 0
-        assert p._row[6] > 0  # the emulator's late frames (the DM kept the previous command)
+        assert p.metrics_row()["late_frames"] > 0  # the emulator's late frames (the DM kept the previous command)
         assert p.stats.torn == 0
         p.close()
     finally:

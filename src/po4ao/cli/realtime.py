@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import sys
 
-from . import device_arg, emit_json, frames_int, nonneg_int, pos_int
+from . import ConfigError, device_arg, emit_json, frames_int, nonneg_float, nonneg_int, pos_int
 
 __all__ = ["add_parser"]
 
@@ -16,11 +16,37 @@ def cmd_bench_latency(args) -> int:
 
     if args.threads:
         torch.set_num_threads(args.threads)
+    if args.backend == "rtc":
+        return _bench_latency_rtc(args)
+    if args.bench or args.port or args.markdown or args.spin_us or args.overrides:
+        raise ConfigError("--backend", "--bench, --port, --set, --spin-us and --markdown need --backend rtc")
     hist = args.history or list(HISTORIES)
     out = bench_latency(device=args.device, frames=args.frames, histories=hist, filters=args.filters,
                         compile=args.compile, train_steps=args.train_steps, train_device=args.train_device,
                         integrator=not args.no_integrator, log=lambda m: print(m, file=sys.stderr))
     print(format_table(out), file=sys.stderr)
+    if args.json:
+        emit_json(out)
+    return 0
+
+
+def _bench_latency_rtc(args) -> int:
+    from pathlib import Path
+
+    from ..jobs.bench_latency import bench_latency_rtc, format_rtc_markdown
+
+    if args.device != "cpu":
+        raise ConfigError("--device", f"{args.device}: the latency through shared memory is measured on the CPU")
+    if args.bench is not None and not Path(args.bench).is_file():
+        raise ConfigError("--bench", f"{args.bench}: no such bench file")
+    out = bench_latency_rtc(bench=args.bench, scenario=args.scenario, overrides=args.overrides,
+                            port=args.port or "isio", frames=args.frames, histories=args.history or [4, 16, 32],
+                            filters=args.filters, compile=args.compile, integrator=not args.no_integrator,
+                            spin_us=args.spin_us, log=lambda m: print(m, file=sys.stderr))
+    md = format_rtc_markdown(out)
+    print(md, file=sys.stderr)
+    if args.markdown:
+        Path(args.markdown).write_text(md + "\n")
     if args.json:
         emit_json(out)
     return 0
@@ -51,6 +77,18 @@ def add_parser(sub, bench) -> None:
                    help="timed gradient steps of each kind for the training column (0 skips it; default 1)")
     b.add_argument("--no-integrator", action="store_true", help="skip the integrator row")
     b.add_argument("--threads", type=nonneg_int, default=1, help="torch CPU threads (default 1; 0 = torch default)")
+    b.add_argument("--backend", default="inprocess", choices=["inprocess", "rtc"],
+                   help="inprocess (default): the loop with an instant stub plant; rtc: through shared memory "
+                        "against po4ao bench-emulator (or --bench), beside the in-process rows")
+    b.add_argument("--bench", default=None, metavar="FILE",
+                   help="--backend rtc: bench file of a running RTC (default: start an emulator)")
+    b.add_argument("--scenario", default="ghost-like", help="--backend rtc: the emulator's scenario (default ghost-like)")
+    b.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="--backend rtc: scenario override for the emulator")
+    b.add_argument("--port", default=None, choices=["isio", "dao"], help="--backend rtc: stream format (default isio)")
+    b.add_argument("--spin-us", type=nonneg_float, default=0.0,
+                   help="--backend rtc: busy-poll before sleeping on a semaphore, both sides (default 0)")
+    b.add_argument("--markdown", default=None, metavar="FILE", help="--backend rtc: also write the table there")
     b.add_argument("--json", action="store_true")
     b.set_defaults(func=cmd_bench_latency)
 

@@ -1,7 +1,8 @@
 """``po4ao bench-emulator``, ``po4ao rtc selftest`` and ``po4ao rtc check``.
 
-The selftest's orchestration lives here for now (an emulator process, the integrator
-through shared memory and in-process, the comparison); it belongs in ``jobs/``.
+Parsing and printing only: the emulator is :func:`po4ao.rtc.emulator.run_emulator`, the
+selftest :func:`po4ao.jobs.rtc_selftest.selftest` (``po4ao bench latency --backend rtc``
+is wired in :mod:`po4ao.cli.realtime`).
 """
 
 from __future__ import annotations
@@ -61,7 +62,7 @@ def cmd_bench_emulator(args) -> int:
     out = run_emulator(sc, seed=args.seed, directory=args.dir, prefix=args.prefix, fmt=args.format, hz=args.hz,
                        frames=args.frames, idle_timeout_s=args.idle_timeout, bench_path=args.write_bench,
                        device=args.device, stop=lambda: bool(stopping), log=lambda m: print(m, file=sys.stderr),
-                       spin_us=args.spin_us)
+                       spin_us=args.spin_us, port=args.port)
     print(f"bench-emulator: {out['frames']} frames, {out['late_frames']} late, {out['dm_dropped']} DM commands "
           f"dropped, {out['wall_s']:.2f} s", file=sys.stderr)
     if args.json:
@@ -74,7 +75,8 @@ def cmd_selftest(args) -> int:
     from ..jobs.rtc_selftest import selftest
 
     out = selftest(frames=args.frames, scenario=args.scenario, overrides=args.overrides, seed=args.seed,
-                   gain=args.gain, fmt=args.format, spin_us=args.spin_us, log=lambda m: print(m, file=sys.stderr))
+                   gain=args.gain, fmt=args.format, spin_us=args.spin_us, port=args.port,
+                   log=lambda m: print(m, file=sys.stderr))
     keys = ("frames", "lost", "torn", "out_of_order", "bit_identical", "overhead_p50_us", "overhead_p99_us")
     for k in keys:
         v = out[k]
@@ -115,9 +117,12 @@ def cmd_check(args) -> int:
 
 def add_parser(sub, bench) -> None:
     """Register ``bench-emulator`` and ``rtc {selftest, check}`` on ``sub``."""
-    e = sub.add_parser("bench-emulator", help="the embedded simulator as a bench behind ImageStreamIO streams")
+    e = sub.add_parser("bench-emulator", help="the embedded simulator as a bench behind ImageStreamIO (or DAO) streams")
     add_scenario_args(e, backend=False)
-    e.add_argument("--dir", default=None, help="stream directory (default: $MILK_SHM_DIR, /milk/shm, /tmp)")
+    e.add_argument("--port", default="isio", choices=["isio", "dao"],
+                   help="stream format: isio (ImageStreamIO v2.00, default) or dao (daoBase)")
+    e.add_argument("--dir", default=None,
+                   help="stream directory (default: isio $MILK_SHM_DIR, /milk/shm, /tmp; dao /tmp)")
     e.add_argument("--prefix", default="po4ao", type=_stream_prefix,
                    help="stream names PREFIX_residual, PREFIX_dm, PREFIX_metrics")
     e.add_argument("--format", default="vector", choices=["vector", "image"], help="residual and DM stream format")
@@ -138,6 +143,7 @@ def add_parser(sub, bench) -> None:
     s.add_argument("--seed", type=seed_int, default=0)
     s.add_argument("--gain", type=nonneg_float, default=0.4, help="integrator gain (default 0.4)")
     s.add_argument("--format", default="vector", choices=["vector", "image"])
+    s.add_argument("--port", default="isio", choices=["isio", "dao"], help="stream format (default isio)")
     s.add_argument("--spin-us", type=nonneg_float, default=0.0, help="busy-poll before sleeping, both sides (default 0)")
     s.add_argument("--threads", type=nonneg_int, default=1)
     s.add_argument("--json", action="store_true")

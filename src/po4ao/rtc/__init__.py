@@ -8,7 +8,8 @@ module                 holds
 ``rtc.stream``         the stream interface (``Stream``, ``open_stream``), errors, :class:`FrameReader`
 ``rtc.bench``          the bench file (TOML): port, streams, mask, modes, units, sign
 ``rtc.plant``          :class:`RTCPlant`, the pipeline contract over two streams
-``rtc.emulator``       the embedded simulator behind streams (``po4ao bench-emulator``)
+``rtc.emulator``       the embedded simulator behind streams (``po4ao bench-emulator``), fault
+                       injection, :class:`EmulatorProcess` (the emulator as a separate process)
 =====================  ==============================================================
 
 Nothing is imported until used (``from po4ao.rtc.plant import RTCPlant``).

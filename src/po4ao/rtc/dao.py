@@ -186,10 +186,17 @@ class DaoStream:
         Frames kept in the file (1 for ``"classic"``).
     n_sem : int
         Semaphores (``md[0].sem``).
+    clock : int
+        ``time.CLOCK_REALTIME``: the clock of the time stamps (``atime``, :meth:`frame_time_ns`).
+    last_write_ns : int or None
+        Time stamp (ns, :attr:`clock`) of this object's last :meth:`write`.
     """
+
+    clock = time.CLOCK_REALTIME
 
     def __init__(self, path: str, name: str, owner: bool = False):
         self.path, self.name, self._owner = path, name, owner
+        self.last_write_ns: int | None = None
         self._libc = Libc()
         self._sem_addrs: list[int] = []
         self._semlog_addr = None
@@ -454,6 +461,11 @@ class DaoStream:
         i = self._newest()[0]
         return struct.unpack_from("<q", self._mm, i * self._mdsz + _OFF_ATIME_NS)[0] * 1e-9
 
+    def frame_time_ns(self) -> int:
+        """Time stamp of the newest frame in ns of :attr:`clock` (``CLOCK_REALTIME``): when its writer wrote it."""
+        i = self._newest()[0]
+        return struct.unpack_from("<q", self._mm, i * self._mdsz + _OFF_ATIME_NS)[0]
+
     @property
     def creation_time(self) -> float:
         """``md.creation_time`` (s since the epoch)."""
@@ -558,6 +570,7 @@ class DaoStream:
         np.copyto(dst, arr, casting="same_kind")
         ns = time.clock_gettime_ns(time.CLOCK_REALTIME) if atime is None else int(round(atime * 1e9))
         pack("<q", mm, base + _OFF_ATIME_NS, ns)
+        self.last_write_ns = ns
         pack("<Q", mm, base + _OFF_CNT0, c)
         mm[base + _OFF_WRITE] = 0
         if f > 1:

@@ -160,10 +160,17 @@ class IsioStream:
     dtype : numpy.dtype
     data : numpy.ndarray
         The frame in shared memory (a live view; use :meth:`read` for a consistent copy).
+    clock : int
+        ``time.CLOCK_TAI``: the clock of the time stamps (``writetime``, :meth:`frame_time_ns`).
+    last_write_ns : int or None
+        ``writetime`` (ns, :attr:`clock`) of this object's last :meth:`write`.
     """
+
+    clock = time.CLOCK_TAI
 
     def __init__(self, path: str, name: str, owner: bool = False):
         self.path, self.name, self._owner = path, name, owner
+        self.last_write_ns: int | None = None
         self._libc = Libc()
         self._map()
 
@@ -375,6 +382,11 @@ class IsioStream:
         t = self._md["writetime"]
         return int(t[0]) + int(t[1]) * 1e-9
 
+    def frame_time_ns(self) -> int:
+        """``md.writetime`` of the current frame in ns of :attr:`clock` (``CLOCK_TAI``): when its writer wrote it."""
+        s, n = struct.unpack_from("<qq", self._mm, _OFF_ATIME + 16)
+        return s * 1_000_000_000 + n
+
     @property
     def creator_pid(self) -> int:
         """``md.creatorPID``."""
@@ -500,6 +512,7 @@ class IsioStream:
         s, n = divmod(ns, 1_000_000_000)
         a = (s, n) if atime is None else _split(atime)
         struct.pack_into("<qqqq", mm, _OFF_ATIME, a[0], a[1], s, n)  # atime, writetime (adjacent)
+        self.last_write_ns = ns
         c = struct.unpack_from("<Q", mm, _OFF_CNT0)[0] + 1
         struct.pack_into("<Q", mm, _OFF_CNT0, c)
         mm[_OFF_WRITE] = 0

@@ -22,7 +22,7 @@ import numpy as np
 import torch
 
 from ..geometry import ActuatorGrid
-from .bench import Bench, load_bench
+from .bench import METRIC_COLUMNS, Bench, load_bench
 from .stream import PORTS, FrameReader, StreamMismatch, open_stream
 
 __all__ = ["RTCPlant", "PlantStats"]
@@ -59,7 +59,8 @@ class RTCPlant:
         Device of the returned observations.
     record_timing : int
         Keep the per-frame timing of the first ``record_timing`` steps
-        (:attr:`step_s`, :attr:`bench_s`).
+        (:attr:`step_s`, :attr:`bench_s`) and the time stamps of the first
+        ``record_timing`` frames after :meth:`clear_timing` (:meth:`latency_us`).
 
     Attributes
     ----------
@@ -76,6 +77,8 @@ class RTCPlant:
     bench_s : numpy.ndarray
         ``(record_timing,)`` the bench's own compute time for that frame (metrics column
         ``sim_step_s``; NaN without it): ``step_s - bench_s`` is the shared-memory overhead.
+    stats : PlantStats
+        Steps and torn frames; the reader's counters are ``reader.stats``.
 
     Raises
     ------
@@ -123,6 +126,12 @@ class RTCPlant:
         self.step_s = np.full(int(record_timing), np.nan)
         self.bench_s = np.full(int(record_timing), np.nan)
         self._t_write: float | None = None  # perf_counter of the last write_command (step_s)
+        # time stamps (ns, the streams' clock) for latency_us(): per command and per observation read
+        n_rec = int(record_timing)
+        self._clock = self.residual.clock
+        self._lat = np.full((3, n_rec), np.nan)  # end to end, write, read (ns)
+        self._n_cmd = self._n_read = 0
+        self._pending_ns: int | None = None  # residual writer's stamp of the last observation handed out
 
     def _open(self, name: str, shape):
         s = open_stream(self.bench.port, name, self.bench.directory, shape=shape)
@@ -144,6 +153,8 @@ class RTCPlant:
         self._relink_dm()
         f = self.reader.latest(self.bench.timeout_s)
         self._read_metrics(f)
+        if self._lat.shape[1]:
+            self._pending_ns = self._frame_stamp(f.cnt0)
         return self._observation(f.data)
 
     def step(self, command: torch.Tensor) -> torch.Tensor:
@@ -164,6 +175,9 @@ class RTCPlant:
     def write_command(self, command: torch.Tensor) -> None:
         """Write ``command`` ``(1, n_act, n_act)`` to the DM stream (first half of :meth:`step`)."""
         b = self.bench
+        timed = self._lat.shape[1] > 0
+        if timed:
+            t_w = time.clock_gettime_ns(self._clock)
         v = command.detach().to("cpu", torch.float64 if self.dm.dtype == np.float64 else torch.float32)
         v = v.numpy().reshape(-1)  # a view of a fresh tensor (or of the caller's): only read here
         self._t_write = time.perf_counter()
@@ -186,6 +200,15 @@ class RTCPlant:
             if b.dm_scale != 1.0:
                 self._out *= b.dm_scale
         self.dm.write(self._out)
+        if timed:
+            j = self._n_cmd
+            if j < self._lat.shape[1]:
+                t_dm = self.dm.last_write_ns
+                self._lat[1, j] = t_dm - t_w
+                if self._pending_ns is not None:
+                    self._lat[0, j] = t_dm - self._pending_ns
+                self._n_cmd = j + 1
+            self._pending_ns = None
 
     def read_observation(self) -> torch.Tensor:
         """Wait for the next residual frame and return it (second half of :meth:`step`).
@@ -210,7 +233,15 @@ class RTCPlant:
             if self._row_ok and self._row.shape[0] > 4:
                 self.bench_s[i] = self._row[4]
         self.stats.steps += 1
-        return self._observation(f.data)
+        o = self._observation(f.data)
+        if self._lat.shape[1]:
+            t_w = self._frame_stamp(f.cnt0)
+            j = self._n_read
+            if j < self._lat.shape[1] and t_w is not None:
+                self._lat[2, j] = time.clock_gettime_ns(self._clock) - t_w
+                self._n_read = j + 1
+            self._pending_ns = t_w
+        return o
 
     def metrics(self) -> dict[str, torch.Tensor]:
         """The metrics stream's row for the last frame: ``residual_rms_nm``, ``open_loop_rms_nm``,
@@ -220,7 +251,64 @@ class RTCPlant:
         return {k: torch.tensor([r[j + 1]], dtype=torch.float32, device=self.device)
                 for j, k in enumerate(keys) if j + 1 < r.shape[0]}
 
+    # ------------------------------------------------------------------ public counters
+    @property
+    def last_cnt0(self) -> int | None:
+        """``cnt0`` of the last residual frame handed out (None before the first one)."""
+        return self.reader.last_cnt0
+
+    def metrics_row(self) -> dict[str, float]:
+        """The metrics stream's last row, column name -> value (:data:`po4ao.rtc.bench.METRIC_COLUMNS`,
+        the columns the stream has; extra ones as ``col<i>``); ``{}`` without a metrics stream.
+
+        ``po4ao bench-emulator`` fills every column: ``late_frames`` (frames the DM kept the
+        previous command) and ``dm_dropped`` (DM commands the emulator skipped) are its
+        counters since it started.  :attr:`metrics_row_current` says whether the row is the
+        last frame's.
+        """
+        r = self._row
+        return {(METRIC_COLUMNS[j] if j < len(METRIC_COLUMNS) else f"col{j}"): float(r[j]) for j in range(r.shape[0])}
+
+    @property
+    def metrics_row_current(self) -> bool:
+        """The metrics row read with the last frame carries that frame's ``cnt0`` (it describes it)."""
+        return self._row_ok
+
+    # ------------------------------------------------------------------ latency
+    def clear_timing(self) -> None:
+        """Restart :meth:`latency_us` (e.g. after a warm-up, or after the caller paused between frames:
+        the next command's end to end is not recorded, as its residual frame is not this run's)."""
+        self._lat[:] = np.nan
+        self._n_cmd = self._n_read = 0
+        self._pending_ns = None
+
+    def latency_us(self) -> dict[str, np.ndarray]:
+        """Per-frame latency (µs) since the plant was built or :meth:`clear_timing`, from the streams' time stamps.
+
+        Needs ``record_timing > 0`` (that many frames are kept).
+
+        Returns
+        -------
+        dict of numpy.ndarray
+            ``end_to_end``: per command, from the residual frame it was computed from
+            being written by the RTC (the residual stream's ``writetime``/``atime``) to
+            the command written to the DM stream (the DM stream's time stamp), the
+            paper's Table 4 definition; NaN for a command without its frame (the first one
+            after :meth:`clear_timing`).  ``write``: per command, from :meth:`write_command`
+            called to the DM stream written.  ``read``: per residual frame, from written by
+            the RTC to the observation returned by :meth:`read_observation` (wake-up,
+            copy, metrics row, conversion).
+        """
+        nc, nr = self._n_cmd, self._n_read
+        return {"end_to_end": self._lat[0, :nc] / 1e3, "write": self._lat[1, :nc] / 1e3,
+                "read": self._lat[2, :nr] / 1e3}
+
     # ------------------------------------------------------------------ helpers
+    def _frame_stamp(self, cnt0: int) -> int | None:
+        """The residual writer's stamp of frame ``cnt0`` (None if a newer frame replaced it meanwhile)."""
+        t = self.residual.frame_time_ns()
+        return t if self.residual.cnt0 == cnt0 else None
+
     def _observation(self, data: np.ndarray) -> torch.Tensor:
         img = self._img
         if self.bench.residual_format == "vector":

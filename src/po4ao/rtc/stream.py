@@ -8,6 +8,9 @@ semaphores posted by its writer on every update.  Both ports
     Identity; ``shape`` is the numpy shape of one frame (row-major).
 ``cnt0``
     Frames written so far (monotonic for one writer).
+``clock``, ``frame_time_ns()``, ``last_write_ns``
+    The writers' time stamps (ISIO ``writetime`` in ``CLOCK_TAI``, DAO ``atime`` in
+    ``CLOCK_REALTIME``): of the current frame, and of this object's last write.
 ``read(out=None) -> (array, cnt0)``
     A tear-free copy of the current frame and the counter it belongs to.
 ``write(array) -> cnt0``
@@ -54,10 +57,17 @@ class Stream(Protocol):
     path: str
     shape: tuple
     dtype: np.dtype
+    clock: int
+    """The ``time.clock_gettime`` clock of the writers' time stamps (ISIO ``CLOCK_TAI``, DAO ``CLOCK_REALTIME``)."""
+    last_write_ns: int | None
+    """Time stamp (ns, :attr:`clock`) this object stored with its last :meth:`write`."""
 
     @property
     def cnt0(self) -> int:
         """Frames written so far (monotonic for one writer)."""
+
+    def frame_time_ns(self) -> int:
+        """The writer's time stamp of the current frame (ns, :attr:`clock`): when it was written."""
 
     def read(self, out: np.ndarray | None = None) -> tuple[np.ndarray, int]:
         """A tear-free copy of the current frame and its ``cnt0``."""
