@@ -146,9 +146,8 @@ def test_a_fault_mid_episode_stops_the_job_cleanly_and_the_run_resumes(tmp_path,
         t0 = time.monotonic()
         rc = main(_small_run(emu.bench, run))
         err = capsys.readouterr().err
-        # a failure while running (1); a silent stream is a StreamTimeout, a TimeoutError and so an OSError,
-        # which the command line reports like a file error (2)
-        assert rc == (1 if fault == "nan" else 2), err
+        # a failure while running (1): NaN, or a silent stream (a StreamTimeout, reported as a failure, not bad input)
+        assert rc == 1, err
         if fault == "nan":
             assert "non-finite observation at frame" in err and "the loop stopped" in err, err
         else:

@@ -168,6 +168,9 @@ def main(argv: list[str] | None = None) -> int:
     except (RunDirError, CheckpointError) as e:
         print(f"po4ao: error: {e}", file=sys.stderr)
         return 2
+    except TimeoutError as e:  # e.g. an RTC stream that went silent while running: a failure, not bad input
+        print(f"po4ao: error: {e}", file=sys.stderr)
+        return 1
     except OSError as e:  # FileNotFoundError, PermissionError, IsADirectoryError, a full disk, ...
         if getattr(e, "filename", None) and e.strerror:  # "<file>: No such file or directory", not "[Errno 2] ..."
             print(f"po4ao: error: {e.filename}: {e.strerror}", file=sys.stderr)
