@@ -1,4 +1,10 @@
-"""``po4ao bench train``: seconds per gradient step, grouped ensemble vs a loop over members."""
+"""``po4ao bench train``: seconds per gradient step, grouped ensemble vs a loop over members.
+
+Also per preset: the policy step with the reference rollout (``policy_step_reference_s``,
+state shifted and both networks re-run per step) against the default split rollout, and
+both steps under the bfloat16 autocast option (``*_bf16_s``).  The whole cpu-preset round
+with sampling, side by side and with a second core busy: ``benchmarks/train_round.py``.
+"""
 
 from __future__ import annotations
 
@@ -72,17 +78,27 @@ def bench_train(presets=None, steps: int = 5, scenario_name: str = "ghost-like",
                        torch.randn((bs * m,) + grid.shape, generator=g) * 0.05 * mask))
         row = {"preset": name, "n_history": k, "filters": cfg.nn.filters, "ensemble_size": m,
                "batch_size": bs, "horizon": cfg.mdp.horizon, "device": device}
-        grouped_forward = tr.dynamics.forward
         for impl in ("grouped", "loop"):
-            # the loop variant replaces this instance's forward for the timing only
-            tr.dynamics.forward = (grouped_forward if impl == "grouped"
-                                   else types.MethodType(ensemble_forward_loop, tr.dynamics))
+            # the loop variant replaces this instance's forward for the timing only (the trainer
+            # then takes its reference paths, which call forward)
+            if impl == "loop":
+                tr.dynamics.forward = types.MethodType(ensemble_forward_loop, tr.dynamics)
             d = _time(lambda: tr.dynamics_step(batch), steps)
             p = _time(lambda: tr.policy_step(states[:bs]), steps)
             suffix = "" if impl == "grouped" else "_loop"
             row[f"dynamics_step{suffix}_s"] = d
             row[f"policy_step{suffix}_s"] = p
-        tr.dynamics.forward = grouped_forward
+        del tr.dynamics.forward  # the class's forward again
+        tr.fast_rollout = False  # the rollout as it was: shift the state, re-run both networks per step
+        row["policy_step_reference_s"] = _time(lambda: tr.policy_step(states[:bs]), steps)
+        tr.fast_rollout = True
+        tr.precision = "bf16"  # the bfloat16 autocast option (Trainer(precision="bf16"))
+        row["dynamics_step_bf16_s"] = _time(lambda: tr.dynamics_step(batch), steps)
+        row["policy_step_bf16_s"] = _time(lambda: tr.policy_step(states[:bs]), steps)
+        tr.precision = "fp32"
+        row["split_rollout_speedup"] = row["policy_step_reference_s"] / row["policy_step_s"]
+        row["train_s_per_episode_bf16"] = (cfg.training.dynamics_steps * row["dynamics_step_bf16_s"]
+                                           + cfg.training.policy_steps * row["policy_step_bf16_s"])
         row["ensemble_speedup"] = row["dynamics_step_loop_s"] / row["dynamics_step_s"]
         row["policy_ensemble_speedup"] = row["policy_step_loop_s"] / row["policy_step_s"]
         row["train_s_per_episode"] = (cfg.training.dynamics_steps * row["dynamics_step_s"]

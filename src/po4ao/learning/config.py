@@ -108,6 +108,11 @@ class TrainingConfig:
     """Adam learning rate of the policy (on ghost-like, 1e-3 gave occasional divergent episodes)."""
     grad_clip: float = 1.0
     """Global gradient-norm clip (0 disables)."""
+    precision: Literal["fp32", "bf16"] = "fp32"
+    """Arithmetic of the training steps: ``bf16`` runs the forward and backward passes under
+    bfloat16 autocast (weights, optimiser state and losses stay float32): ~2x faster rounds on
+    CPUs with AMX/AVX512-BF16 (benchmarks/train_round.py), a different trajectory beyond
+    rounding (checked on ``tiny`` only: ratios within 0.2 %), so off by default."""
 
     def validate(self, key: str) -> None:
         for f in ("warmup_dynamics_steps", "warmup_policy_steps", "dynamics_steps", "policy_steps"):
@@ -115,6 +120,8 @@ class TrainingConfig:
         check(self.batch_size >= 1, f"{key}.batch_size", f"must be >= 1, got {self.batch_size}")
         check(self.lr_dynamics > 0, f"{key}.lr_dynamics", "must be > 0")
         check(self.lr_policy > 0, f"{key}.lr_policy", "must be > 0")
+        check(self.precision in ("fp32", "bf16"), f"{key}.precision",
+              f"must be 'fp32' or 'bf16', got {self.precision!r}")
         check(self.grad_clip >= 0, f"{key}.grad_clip", "must be >= 0")
 
 

@@ -117,10 +117,26 @@ class EpisodeBuffer:
         """
         for _ in range(retries):
             e, t = self.window_indices(n, generator)
-            states, actions, nxt = self.layout.windows(self.obs, self.act, e, t)
+            states, actions, nxt = self.windows(e, t)
             if bool(self.complete[e].all()):  # no slot was recycled while we read it
                 return Batch((states.to(device), actions.to(device), nxt.to(device)))
         raise RuntimeError("could not sample a consistent minibatch (episodes recycled too fast)")
+
+    def windows(self, e: torch.Tensor, t: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The windows ending at frames ``t`` of slots ``e``: ``StateLayout.windows`` of this buffer.
+
+        The same tensors, gathered as rows of the flattened storage (one ``index_select`` per
+        stored tensor: a window's k + 2 observations and k + 1 actions are consecutive rows)
+        instead of by two-dimensional advanced indexing: a pure copy, bit-identical.
+        """
+        k, shape = self.k, self.shape
+        n = e.numel()
+        rows_o = (e * (self.T + 1) + t).unsqueeze(1) + torch.arange(-k, 2)  # o_{t-k} .. o_{t+1}
+        rows_a = (e * self.T + t).unsqueeze(1) + torch.arange(-k, 1)  # a_{t-k} .. a_t
+        o = self.obs.reshape((-1,) + shape).index_select(0, rows_o.flatten()).view((n, k + 2) + shape)
+        a = self.act.reshape((-1,) + shape).index_select(0, rows_a.flatten()).view((n, k + 1) + shape)
+        states = self.layout.assemble(o[:, : k + 1], a[:, :k], dim=1)
+        return states, a[:, k].contiguous(), o[:, k + 1].contiguous()
 
     def window_indices(self, n: int, generator: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
         """(episode slot, end frame t) of ``n`` uniformly drawn windows.

@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import contextlib
 import time
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 from .config import PO4AOConfig
@@ -12,6 +14,11 @@ from .models import EnsembleDynamics, Policy
 from .replay import Batch, EpisodeBuffer
 
 __all__ = ["Trainer"]
+
+
+def _full(x: torch.Tensor) -> torch.Tensor:
+    """``x`` in float32 if autocast left it in a reduced precision, else unchanged."""
+    return x.float() if x.dtype in (torch.bfloat16, torch.float16) else x
 
 
 class Trainer:
@@ -29,7 +36,7 @@ class Trainer:
     """
 
     def __init__(self, cfg: PO4AOConfig, mask: torch.Tensor, projector: torch.Tensor, skip_gain: float = 0.0,
-                 seed: int = 0):
+                 seed: int = 0, fast_rollout: bool = True, precision: str | None = None):
         self.cfg = cfg
         self.device = torch.device(cfg.device.training)
         k = cfg.mdp.n_history
@@ -48,6 +55,21 @@ class Trainer:
         self.generator = torch.Generator().manual_seed(seed + 104729)
         self.n_valid = float(mask.sum())
         self.steps = {"dynamics": 0, "policy": 0}
+        self.fast_rollout = bool(fast_rollout)
+        """Policy rollouts by :meth:`_rollout_loss_split` where it applies (False: the reference)."""
+        precision = precision or cfg.training.precision
+        if precision not in ("fp32", "bf16"):
+            raise ValueError(f"precision={precision!r}: must be 'fp32' or 'bf16'")
+        self.precision = precision
+        """``fp32`` (default) or ``bf16``: forward passes of both steps under bfloat16 autocast
+        (weights, optimiser state and losses stay float32).  Changes the training trajectory
+        beyond rounding, hence off by default (benchmarks/train_round.py measures it)."""
+
+    def _autocast(self):
+        """bfloat16 autocast for ``precision="bf16"``, else nothing."""
+        if self.precision == "bf16":
+            return torch.autocast(self.device.type, dtype=torch.bfloat16)
+        return contextlib.nullcontext()
 
     # ------------------------------------------------------------------ steps
     def set_scales(self, obs_scale: float, act_scale: float) -> None:
@@ -90,13 +112,18 @@ class Trainer:
         ``batch`` holds ``B * M`` windows; member ``m`` trains on windows ``m::M``
         (independent minibatches keep the members diverse).
         """
-        m = self.dynamics.members
+        dyn = self.dynamics
+        m = dyn.members
         states, actions, target = (x.to(self.device) for x in batch)
         b = states.shape[0] // m
         states = states[: b * m].view(b, m, *states.shape[1:])
         actions = actions[: b * m].view(b, m, *actions.shape[1:])
         target = target[: b * m].view(b, m, *target.shape[1:])
-        pred = self.dynamics(states, actions)
+        with self._autocast():
+            pred = dyn(states, actions)
+        return self._dynamics_update(_full(pred), target)
+
+    def _dynamics_update(self, pred: torch.Tensor, target: torch.Tensor) -> float:
         scale = self.dynamics.obs_scale
         loss = ((pred - target) / scale).pow(2).sum(dim=(-2, -1)).mean() / self.n_valid
         self.opt_dynamics.zero_grad(set_to_none=True)
@@ -110,7 +137,17 @@ class Trainer:
         """Negative H-step model return from ``states`` (B, 2k+1, H, W), normalised per actuator.
 
         Loss = mean over the batch of Σ_h (‖ô_{h+1}‖² + α‖a_h‖²) / (n_valid obs_scale²).
+
+        With ``self.fast_rollout`` (default) and the stock networks, the shared-state modes
+        (``mean``, ``member0``) run :meth:`_rollout_loss_split`: the same function, equal
+        within float rounding; otherwise :meth:`rollout_loss_reference`.
         """
+        if self.fast_rollout and self._split_applies(states):
+            return self._rollout_loss_split(states)
+        return self.rollout_loss_reference(states)
+
+    def rollout_loss_reference(self, states: torch.Tensor) -> torch.Tensor:
+        """:meth:`rollout_loss` as written: the state is shifted and both networks re-evaluated per step."""
         cfg = self.cfg
         alpha, mode = cfg.rl.reward_alpha, cfg.nn.rollout
         m = self.dynamics.members
@@ -130,12 +167,98 @@ class Trainer:
             s = self.layout.shift(s, o_next, a)
         return total / (self.n_valid * self.dynamics.obs_scale**2)
 
+    # ------------------------------------------------------- split rollout
+    def _split_applies(self, states: torch.Tensor) -> bool:
+        """The split rollout needs the stock networks, a shared state and H <= k + 1."""
+        pol, dyn = self.policy, self.dynamics
+        return (type(pol) is Policy and type(dyn) is EnsembleDynamics
+                and "forward" not in vars(pol) and "forward" not in vars(dyn)
+                and self.cfg.nn.rollout in ("mean", "member0") and states.ndim == 4
+                and self.cfg.mdp.horizon <= self.layout.k + 1
+                and bool(torch.equal(pol.obs_scale, dyn.obs_scale)) and bool(torch.equal(pol.act_scale, dyn.act_scale)))
+
+    def _shifted_first_layer(self, w: torch.Tensor, h: int) -> torch.Tensor:
+        """First-layer weights for the *data* channels of s_0 as they sit in s_h.
+
+        After h shifts, channel ``i`` of s_0's observation group (and of its action group)
+        occupies slot ``i - h``: its weight is ``w[:, i - h]``, and channels ``i < h`` have
+        left the state (weight zero).  ``w``'s channels beyond ``2k + 1`` (the dynamics'
+        action input) are dropped.
+        """
+        k = self.layout.k
+        z = w.new_zeros((w.shape[0], h) + w.shape[2:])
+        return torch.cat([z, w[:, : k + 1 - h], z, w[:, k + 1 : 2 * k + 1 - h]], dim=1)
+
+    def _new_channel_weights(self, w: torch.Tensor, h: int) -> torch.Tensor:
+        """First-layer weights of the ``2h`` rollout channels of s_h: ô_1..ô_h, then a_0..a_{h-1}."""
+        k = self.layout.k
+        return torch.cat([w[:, k + 1 - h : k + 1], w[:, 2 * k + 1 - h : 2 * k + 1]], dim=1)
+
+    def _rollout_loss_split(self, states: torch.Tensor) -> torch.Tensor:
+        """:meth:`rollout_loss_reference` for a shared state, with the first layers split by channel.
+
+        Both first convolutions are linear in their input channels, and the channels of s_h
+        that still hold *data* (from ``states``) are s_0's channels shifted by h.  So
+        (1) the data part of every step's first layer is one convolution of the normalised
+        s_0 with the H shifted weight sets stacked (the policy's with gradients into its
+        weights only; the frozen dynamics' without autograd); (2) each step adds the
+        convolution of its few rollout channels (ô_1..ô_h, a_0..a_h) only, the sole path
+        gradients take back through the first layers; (3) the ensemble's first layer on a
+        shared state is one dense convolution with its stacked member weights (the grouped
+        convolution of the input repeated M times, the same sums).  No state is shifted or
+        re-normalised.  Equal to the reference within float rounding (summation order).
+        """
+        cfg = self.cfg
+        alpha, mode, horizon = cfg.rl.reward_alpha, cfg.nn.rollout, cfg.mdp.horizon
+        pol, dyn = self.policy, self.dynamics
+        k, cl = self.layout.k, torch.channels_last
+        f_p, f_d = pol.conv1.out_channels, dyn.conv1.out_channels
+        obs_scale, act_scale = dyn.obs_scale, dyn.act_scale
+        slope_d = dyn.leaky_slope
+        x0 = self.layout.normalise(states, obs_scale, act_scale).contiguous(memory_format=cl)
+        wp, bp = pol.conv1.weight, pol.conv1.bias
+        wd, bd = dyn.conv1.weight.detach(), dyn.conv1.bias.detach()
+        w_stack = torch.cat([self._shifted_first_layer(wp, h) for h in range(horizon)])
+        # one output per step; split (not sliced) so that backward concatenates the steps' gradients
+        data_p = F.conv2d(x0, w_stack.contiguous(memory_format=cl), None, 1, 1).split(f_p, dim=1)
+        with torch.no_grad():
+            wd_stack = torch.cat([self._shifted_first_layer(wd, h) for h in range(horizon)])
+            data_d = F.conv2d(x0, wd_stack.contiguous(memory_format=cl), None, 1, 1).split(f_d, dim=1)
+        bp4 = bp.view(1, -1, 1, 1)
+        new_obs, new_act = [], []  # normalised rollout channels (B, 1, H, W): ô_1.., a_0..
+        o_t = self.layout.latest_obs(states)
+        total = states.new_zeros(())
+        for h in range(horizon):
+            z = data_p[h]
+            if h:
+                new = torch.cat(new_obs + new_act, dim=1).contiguous(memory_format=cl)
+                z = z + F.conv2d(new, self._new_channel_weights(wp, h).contiguous(memory_format=cl), None, 1, 1)
+            a = pol.head(z + bp4, o_t)  # (B, H, W)
+            a_n = (a / act_scale).unsqueeze(1)
+            new = torch.cat(new_obs + new_act + [a_n], dim=1).contiguous(memory_format=cl)
+            w_new = torch.cat([self._new_channel_weights(wd, h), wd[:, 2 * k + 1 :]], dim=1)
+            zd = data_d[h] + F.conv2d(new, w_new.contiguous(memory_format=cl), bd, 1, 1)
+            y = F.leaky_relu(zd, slope_d)
+            y = F.leaky_relu(dyn.conv2(y), slope_d)
+            y = dyn.conv3(y) * obs_scale  # (B, M, H, W)
+            if dyn.predict_delta:
+                y = y + o_t.unsqueeze(1)
+            pred = y * dyn.mask
+            o_next = pred.mean(1)
+            scored = pred[:, 0] if mode == "member0" else o_next
+            total = total + scored.pow(2).sum(dim=(-2, -1)).mean() + alpha * a.pow(2).sum(dim=(-2, -1)).mean()
+            new_obs.append((o_next / obs_scale).unsqueeze(1))
+            new_act.append(a_n)
+            o_t = o_next
+        return total / (self.n_valid * obs_scale**2)
+
     def policy_step(self, states: torch.Tensor) -> float:
         """One Adam step of the policy through the (frozen) dynamics ensemble."""
         states = states.to(self.device)
         self.dynamics.requires_grad_(False)
         try:
-            loss = self.rollout_loss(states)
+            with self._autocast():
+                loss = _full(self.rollout_loss(states))
             self.opt_policy.zero_grad(set_to_none=True)
             loss.backward()
         finally:
