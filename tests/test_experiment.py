@@ -21,11 +21,22 @@ def po4ao(*args, timeout=120):
                           timeout=timeout, env=env)
 
 
-def run_ok(*args):
+def run_ok(*args, stderr=False):
     p = po4ao(*args, "--json")
     assert p.returncode == 0, p.stderr[-3000:]
     assert "Traceback" not in p.stderr
-    return json.loads([ln for ln in p.stdout.splitlines() if ln.strip()][-1])
+    s = json.loads([ln for ln in p.stdout.splitlines() if ln.strip()][-1])
+    return (s, p.stderr) if stderr else s
+
+
+ENTRY_KEYS = {"experiment", "cell", "kind", "seed", "ratio", "rms_ratio", "integrator_residual", "po4ao_residual"}
+
+
+def numbers(summary):
+    """What a run computed (its cells' entries and table rows), without wall times and paths."""
+    def strip(d):
+        return {k: v for k, v in d.items() if k not in ("wall_s", "fits")}
+    return [strip(e) for e in summary["cells"]], [strip(r) for r in summary["rows"]]
 
 
 def read_jsonl(path):
@@ -35,7 +46,11 @@ def read_jsonl(path):
 def check_common(out, summary, n_cells):
     """config, metrics per cell, cell.json, results table (markdown + JSON), figures."""
     cfg = json.loads((out / "config.json").read_text())
-    assert len(cfg["cells"]) == n_cells == summary["cells"]
+    assert len(cfg["cells"]) == n_cells == summary["n_cells"] == len(summary["cells"])
+    assert summary["experiment"] == cfg["experiment"] and summary["dir"] == str(out)
+    assert [e["cell"] for e in summary["cells"]] == [c["name"] for c in cfg["cells"]]
+    for e in summary["cells"]:  # --json: one entry per cell with its parameters and numbers
+        assert ENTRY_KEYS <= set(e) and e["experiment"] == cfg["experiment"]
     assert cfg["training_seeds"] == [0]
     for c in cfg["cells"]:
         cell = json.loads((out / "cells" / c["name"] / "cell.json").read_text())
@@ -48,6 +63,13 @@ def check_common(out, summary, n_cells):
     for name, path in summary["figures"].items():
         with open(path, "rb") as f:
             assert f.read(8) == PNG, name
+        with open(os.path.splitext(path)[0] + ".pdf", "rb") as f:  # a PDF beside every PNG
+            assert f.read(5) == b"%PDF-", name
+    import csv
+
+    with open(out / "results.csv", newline="") as f:
+        csv_rows = list(csv.DictReader(f))
+    assert [r["cell"] for r in csv_rows] == [r["cell"] for r in results["rows"]]
     lines = read_jsonl(out / "metrics.jsonl")
     assert {ln["cell"] for ln in lines} <= {c["name"] for c in cfg["cells"]}
     return cfg, md, lines
@@ -64,8 +86,19 @@ def test_delay_smoke(tmp_path):
     from po4ao.sim.camera import read_fits
 
     out = tmp_path / "delay"
-    s = run_ok("experiment", "delay", "--scenario", "tiny", "--quick", "--episodes", "2", "--out", str(out))
+    s, err = run_ok("experiment", "delay", "--scenario", "tiny", "--quick", "--episodes", "2", "--out", str(out),
+                    stderr=True)
     cfg, md, lines = check_common(out, s, 4)  # 3 delays + the references
+    # one progress line per cell: done/total and the ratio so far
+    progress = [ln for ln in err.splitlines() if ln.startswith("[") and "/4] " in ln]
+    assert [ln.split("]")[0] for ln in progress] == ["[1/4", "[2/4", "[3/4", "[4/4"]
+    assert "ratio" in progress[0] and "so far: mean ratio" in progress[-1]
+    entries = {e["cell"]: e for e in s["cells"]}
+    for d in (0, 1, 2):
+        e = entries[f"delay{d}-seed0"]
+        assert e["extra_delay"] == d and e["seed"] == 0 and e["kind"] == "po4ao"
+        assert e["ratio"] == pytest.approx(e["integrator_residual"] / e["po4ao_residual"])
+        assert e["rms_ratio"] > 0
     assert set(s["figures"]) == {"fig4", "fig5", "fig6"}
     T, W, E = cfg["episode_length"], cfg["warmup_episodes"], cfg["episodes"]
     assert cfg["late_episodes"] == [W + 1, W + E]  # the last PO4AO episodes, never the warm-up
@@ -93,6 +126,14 @@ def test_delay_smoke(tmp_path):
     assert gains[2] < gains[0], gains
     assert gains == {int(k): v for k, v in s["gain_by_delay"].items()}
     assert s["rows"][0]["contrast_gain"]["mean"] > 0
+    # --plot-only: the figures and tables come back from the saved results alone, the same numbers
+    for f in (out / "figures").iterdir():
+        f.unlink()
+    (out / "results.csv").unlink()
+    again = run_ok("experiment", "delay", "--plot-only", str(out))
+    assert again["plot_only"] is True and set(again["figures"]) == set(s["figures"])
+    assert numbers(again) == numbers(s)
+    check_common(out, again, 4)
 
 
 def test_flux_smoke(tmp_path):
@@ -146,6 +187,11 @@ def test_misregistration_smoke_and_resume(tmp_path):
             "integrator re-calibrated + re-tuned at each shift"} <= controllers
     for r in s["rows"]:
         assert len(r["segments"]) == 4 and all(x["residual_rms_nm"] > 0 for x in r["segments"])
+    entries = {e["cell"]: e for e in s["cells"]}
+    po = entries["po4ao-seed0"]  # at the last DM position, against the integrator calibrated centred
+    assert po["shift_um"] == 120.0 and po["shifts_um"] == [0.0, 40.0, 80.0, 120.0]
+    assert po["integrator_residual"] == entries["integrator-centred-seed0"]["integrator_residual"]
+    assert po["ratio"] == pytest.approx(po["integrator_residual"] / po["po4ao_residual"])
     po = [ln for ln in lines if ln["cell"] == "po4ao-seed0" and ln["controller"] == "po4ao"]
     assert [ln["episode"] for ln in po] == list(range(1, E + 1))
     assert all(ln["phase"] == "po4ao" for ln in po)  # pre-trained: no warm-up
@@ -159,14 +205,77 @@ def test_misregistration_smoke_and_resume(tmp_path):
     assert p.stderr.count("(--resume): kept") == 4
 
 
-@pytest.mark.slow  # two experiments and spawned workers: ~20 s idle, ~35 s on a loaded machine
-def test_jobs_run_cells_in_worker_processes(tmp_path):
-    out = tmp_path / "misreg-jobs"
-    s = run_ok("experiment", "misregistration", "--scenario", "tiny", "--quick", "--jobs", "2", "--out", str(out))
-    assert s["jobs"] == 2 and s["cells"] == 4
-    one = run_ok("experiment", "misregistration", "--scenario", "tiny", "--quick", "--out", str(tmp_path / "one"))
-    # cells are independent units: in workers they give the same numbers (sync training is deterministic)
-    assert [r["segments"] for r in s["rows"]] == [r["segments"] for r in one["rows"]]
+MISREG_SMALL = ("experiment", "misregistration", "--scenario", "tiny", "--quick", "--episodes", "4",
+                "--pretrain-episodes", "2")
+
+
+@pytest.fixture(scope="module")
+def one_by_one(tmp_path_factory):
+    """The small misregistration experiment (a dependency: pre-training -> PO4AO), cells one by one."""
+    return run_ok(*MISREG_SMALL, "--out", str(tmp_path_factory.mktemp("one") / "x"))
+
+
+@pytest.mark.parametrize("how", [
+    pytest.param(["--jobs", "2"], id="pool"),
+    pytest.param(["--ray"], id="ray", marks=pytest.mark.skipif(
+        __import__("importlib.util").util.find_spec("ray") is None, reason="ray is not installed (po4ao[ray])")),
+])
+def test_pool_and_ray_give_the_numbers_of_cells_one_by_one(how, one_by_one, tmp_path):
+    # ~15-25 s each on 2 loaded cores (a local Ray instance starts in ~5 s)
+    out = tmp_path / "x"
+    s = run_ok(*MISREG_SMALL, *how, "--out", str(out))
+    assert s["n_cells"] == 4 and (s["ray"] == "local") == ("--ray" in how)
+    # cells are independent units: in workers or Ray tasks they give the same numbers (sync training)
+    assert numbers(s) == numbers(one_by_one)
+    # results gathered back into the experiment directory, paths rewritten to it
+    for c in ("pretrain-seed0", "po4ao-seed0", "integrator-centred-seed0", "integrator-recalibrated-seed0"):
+        cell = json.loads((out / "cells" / c / "cell.json").read_text())
+        assert cell["dir"] == str(out / "cells" / c)
+        assert (out / "cells" / c / "metrics.jsonl").exists()
+    assert (out / "cells" / "po4ao-seed0" / "checkpoint.pt").exists()
+    assert (out / "figures" / "fig11_misregistration.png").exists()
+    assert "/tmp/po4ao-cell-" not in (out / "results.json").read_text()
+
+
+@pytest.mark.slow  # the four experiments on a small budget: ~35 s on 2 loaded cores
+def test_all_one_report_beside_the_paper(tmp_path):
+    out = tmp_path / "all"
+    s = run_ok("experiment", "all", "--scenario", "tiny", "--quick", "--episodes", "4", "--delays", "0",
+               "--history", "2", "--heldout-frames", "0", "--set", "vibration.lines=[[16.0, 20.0]]",
+               "--out", str(out))
+    assert s["experiment"] == "all" and s["dir"] == str(out)
+    assert {e["experiment"] for e in s["cells"]} == {"delay", "flux", "history", "misregistration"}
+    assert all(ENTRY_KEYS <= set(e) for e in s["cells"])
+    assert {e["history"] for e in s["cells"] if e["experiment"] == "history"} == {2}
+    for name in ("delay", "flux", "history", "misregistration"):
+        sub = json.loads((out / name / "results.json").read_text())
+        assert sub["experiment"] == name and (out / name / "results.csv").exists()
+    md = (out / "report.md").read_text()
+    assert "## The paper beside ours" in md and "Smoke budget" in md
+    claims = {(c["experiment"], c["claim"]) for c in s["comparisons"]}
+    assert ("delay", "residual variance ratio integrator ÷ PO4AO, converged") in claims
+    assert ("misregistration", "the re-calibrated integrator still loses to PO4AO") in claims
+    assert "~3 at all delays" in md and "1.5-3" in md
+    with open(s["figures"]["summary"], "rb") as f:
+        assert f.read(8) == PNG
+    assert (out / "figures" / "summary.pdf").exists()
+    assert len((out / "results.csv").read_text().splitlines()) == 1 + len(s["cells"])
+    again = run_ok("experiment", "all", "--plot-only", str(out))
+    assert numbers({"cells": again["cells"], "rows": []}) == numbers({"cells": s["cells"], "rows": []})
+    assert again["comparisons"] == s["comparisons"]
+
+
+def test_several_seeds_mean_and_spread(tmp_path):
+    out = tmp_path / "seeds"
+    s = run_ok("experiment", "delay", "--scenario", "tiny", "--quick", "--episodes", "1", "--delays", "0",
+               "--heldout-frames", "0", "--seeds", "0", "1", "--out", str(out))
+    md = (out / "results.md").read_text()
+    assert "## Over seeds (mean ± standard deviation over 2 training seeds)" in md
+    (over,) = s["over_seeds"]
+    ratios = [e["ratio"] for e in s["cells"] if e["kind"] == "po4ao"]
+    assert over["n_seeds"] == 2 and over["ratio_mean"] == pytest.approx(sum(ratios) / 2)
+    assert over["ratio_std"] == pytest.approx(float(np.std(ratios, ddof=1)))
+    assert "± " in s["ours"]["ratio"]  # the paper comparison quotes mean ± spread
 
 
 # ---------------------------------------------------------------------- bad input
@@ -185,6 +294,9 @@ def test_jobs_run_cells_in_worker_processes(tmp_path):
     (["delay", "--scenario", "no-such"], "no-such"),
     (["delay", "--set", "rl.no_such_key=1"], "rl.no_such_key"),
     (["delay", "--jobs", "0"], "--jobs"),
+    (["delay", "--cpus-per-cell", "2"], "--cpus-per-cell"),
+    (["all", "--delays", "0,0"], "--delays"),
+    (["all", "--history", "4,x"], "--history"),
 ])
 def test_bad_name_and_options_name_the_option(args, needle, tmp_path, capsys):
     from po4ao.cli import main
@@ -198,6 +310,26 @@ def test_bad_name_and_options_name_the_option(args, needle, tmp_path, capsys):
     assert needle in err, err
     assert "Traceback" not in err
     assert not (tmp_path / "x").exists()  # refused before any work
+
+
+def test_ray_missing_is_bad_input_naming_the_extra(tmp_path, capsys, monkeypatch):
+    import po4ao.jobs.experiment_ray as er
+    from po4ao.cli import main
+
+    monkeypatch.setattr(er, "ray_available", lambda: False)
+    assert main(["experiment", "delay", "--ray", "--out", str(tmp_path / "x")]) == 2
+    err = capsys.readouterr().err
+    assert "--ray" in err and "po4ao[ray]" in err and not (tmp_path / "x").exists()
+
+
+def test_plot_only_needs_a_finished_experiment(tmp_path, capsys):
+    from po4ao.cli import main
+
+    assert main(["experiment", "delay", "--plot-only", str(tmp_path)]) == 2
+    assert "no config.json" in capsys.readouterr().err
+    (tmp_path / "config.json").write_text(json.dumps({"experiment": "flux"}))
+    assert main(["experiment", "delay", "--plot-only", str(tmp_path)]) == 2
+    assert "'flux'" in capsys.readouterr().err
 
 
 # ---------------------------------------------------------------------- the instruments

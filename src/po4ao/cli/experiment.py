@@ -6,6 +6,7 @@ import argparse
 import shlex
 import sys
 import time
+from pathlib import Path
 
 from . import device_arg, emit_json, nonneg_int, pos_float, pos_int, seed_int
 
@@ -53,24 +54,62 @@ _episode_range.__name__ = "episode range"
 
 
 def cmd_experiment(args) -> int:
-    from ..jobs.experiment import ExperimentOptions, run_experiment
+    from ..jobs.experiment import ExperimentOptions, RayOptions, plot_only, run_experiment
 
-    opts = ExperimentOptions(
-        scenario=args.scenario, preset=args.preset, quick=args.quick, seeds=list(args.seeds),
-        episodes=args.episodes, warmup=args.warmup, episode_length=args.episode_length,
-        extra_delay=args.extra_delay, delays=args.delays, history=args.history, shifts_um=args.shifts_um,
-        pitch_um=args.pitch_um, pretrain_episodes=args.pretrain_episodes, late_episodes=args.late_episodes,
-        heldout_frames=args.heldout_frames, camera_every=args.camera_every, overrides=list(args.overrides),
-        device=args.device, threads=args.threads)
-    out = args.out or f"runs/experiment-{args.name}-{time.strftime('%Y%m%d-%H%M%S')}"
-    command = "po4ao " + " ".join(shlex.quote(a) for a in sys.argv[1:]) if sys.argv[1:] else None
-    summary = run_experiment(args.name, opts, out, jobs=args.jobs, overwrite=args.overwrite, resume=args.resume,
-                             command=command)
-    print(f"experiment {args.name}: {summary['cells']} cells in {summary['wall_s']:.1f} s; table "
-          f"{summary['table']}; figures {', '.join(summary['figures'].values())}", file=sys.stderr)
+    log = (lambda m: print(m, file=sys.stderr, flush=True))
+    if args.plot_only is not None:
+        summary = plot_only(args.name, args.plot_only, log=log)
+        what = "redrawn from the saved results"
+    else:
+        opts = ExperimentOptions(
+            scenario=args.scenario, preset=args.preset, quick=args.quick, seeds=list(args.seeds),
+            episodes=args.episodes, warmup=args.warmup, episode_length=args.episode_length,
+            extra_delay=args.extra_delay, delays=args.delays, history=args.history, shifts_um=args.shifts_um,
+            pitch_um=args.pitch_um, pretrain_episodes=args.pretrain_episodes, late_episodes=args.late_episodes,
+            heldout_frames=args.heldout_frames, camera_every=args.camera_every, overrides=list(args.overrides),
+            device=args.device, threads=args.threads)
+        ray = None
+        if args.ray is not None:
+            cuda = str(args.device).startswith("cuda")
+            ray = RayOptions(address=args.ray or None,
+                             cpus_per_cell=args.cpus_per_cell if args.cpus_per_cell is not None
+                             else float(max(1, args.threads)),
+                             gpus_per_cell=args.gpus_per_cell if args.gpus_per_cell is not None else (1.0 if cuda
+                                                                                                       else 0.0),
+                             local_cpus=None if args.jobs <= 1 else args.jobs)
+        elif args.cpus_per_cell is not None or args.gpus_per_cell is not None:
+            from ..config import ConfigError
+
+            raise ConfigError("--cpus-per-cell" if args.cpus_per_cell is not None else "--gpus-per-cell",
+                              "applies with --ray only (cells on the local pool: --jobs, --threads)")
+        out = args.out or f"runs/experiment-{args.name}-{time.strftime('%Y%m%d-%H%M%S')}"
+        command = "po4ao " + " ".join(shlex.quote(a) for a in sys.argv[1:]) if sys.argv[1:] else None
+        summary = run_experiment(args.name, opts, out, jobs=args.jobs, overwrite=args.overwrite, resume=args.resume,
+                                 command=command, ray=ray, log=log)
+        what = f"{summary['wall_s']:.1f} s"
+    try:  # the report at the end: the paper beside ours
+        md = Path(summary["table"]).read_text()
+        part = md.split("## The paper beside ours", 1)[1].split("\n## ", 1)[0]
+        print("\nThe paper beside ours" + part.rstrip() + "\n", file=sys.stderr)
+    except (OSError, IndexError):
+        pass
+    figs = ", ".join(summary["figures"].values())
+    print(f"experiment {args.name}: {len(summary['cells'])} cells, {what}; table {summary['table']}; "
+          f"CSV {summary['csv']}; figures {figs or 'none'}" + (" (each experiment's in its directory)"
+                                                              if args.name == "all" else ""), file=sys.stderr)
     if args.json:
         emit_json(summary)
     return 0
+
+
+def _nonneg_float_arg(text: str) -> float:
+    try:
+        return _nonneg_float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number >= 0") from None
+
+
+_nonneg_float_arg.__name__ = "number >= 0"
 
 
 def add_parser(sub, bench) -> None:
@@ -83,7 +122,9 @@ def add_parser(sub, bench) -> None:
                                    "configuration x seed) and write its figures (PNG), PSFs (FITS), a results "
                                    "table (markdown + JSON) with the paper's statements beside ours. "
                                    "See docs/experiments.md.")
-    p.add_argument("name", choices=EXPERIMENTS, metavar="NAME", help=f"one of: {', '.join(EXPERIMENTS)}")
+    p.add_argument("name", choices=(*EXPERIMENTS, "all"), metavar="NAME",
+                   help=f"one of: {', '.join(EXPERIMENTS)}, or all (every experiment and one report beside the "
+                        "paper's numbers)")
     p.add_argument("--scenario", default=None,
                    help="scenario preset (default: delay/misregistration ghost-like, flux ghost-like-faint, "
                         "history ghost-like-vibration)")
@@ -124,7 +165,20 @@ def add_parser(sub, bench) -> None:
     p.add_argument("--out", default=None, help="output directory (default runs/experiment-NAME-<time>)")
     p.add_argument("--overwrite", action="store_true", help="replace the experiment in --out")
     p.add_argument("--resume", action="store_true", help="keep the finished cells in --out, run the others")
-    p.add_argument("--jobs", type=pos_int, default=1, help="cells run side by side in worker processes (default 1)")
+    p.add_argument("--jobs", type=pos_int, default=1,
+                   help="cells run side by side in worker processes (default 1; with --ray and no address: the "
+                        "CPUs of the local Ray instance)")
+    p.add_argument("--ray", nargs="?", const="", default=None, metavar="ADDRESS",
+                   help="run the cells as Ray tasks (pip install 'po4ao[ray]'): on the cluster at ADDRESS "
+                        "(ray.init(address=...), e.g. auto or ray://host:10001), or on a local instance without "
+                        "one; results and figures come back into --out")
+    p.add_argument("--cpus-per-cell", type=_nonneg_float_arg, default=None,
+                   help="with --ray: CPUs each cell asks for (default --threads)")
+    p.add_argument("--gpus-per-cell", type=_nonneg_float_arg, default=None,
+                   help="with --ray: GPUs each cell on a CUDA --device asks for (default 1; fractions share a GPU)")
+    p.add_argument("--plot-only", default=None, metavar="DIR",
+                   help="run nothing: redraw the figures and rewrite the tables of the finished experiment in DIR "
+                        "from its saved results")
     p.add_argument("--device", default="cpu", type=device_arg,
                    help="torch device of the simulator, inference and training")
     p.add_argument("--threads", type=nonneg_int, default=1, help="torch CPU threads per cell (default 1)")

@@ -1,9 +1,12 @@
-"""The paper's four experiments, each one command: ``po4ao experiment delay|flux|history|misregistration``.
+"""The paper's four experiments, each one command: ``po4ao experiment delay|flux|history|misregistration|all``.
 
 :func:`run_experiment` plans an experiment as independent *cells* (one controller
 configuration on one seed, :func:`po4ao.jobs.experiment_cells.run_cell`), runs them one after
-the other or in worker processes (``jobs``), then draws the paper's figures and writes a
-results table (markdown and JSON) with the paper's own statements beside ours.
+the other, in worker processes (``jobs``) or as Ray tasks (``ray``,
+:mod:`po4ao.jobs.experiment_ray`), then draws the paper's figures and writes a results table
+(markdown, CSV and JSON) with the paper's own statements beside ours.  ``all`` runs every
+experiment (:func:`run_all`) and writes one report beside them; :func:`plot_only` redraws
+the figures and tables of a finished experiment from its saved results.
 
 ========================  =====================================================================
 ``delay``                 extra delay 0, 1, 2 frames, same PO4AO hyper-parameters, each against
@@ -31,8 +34,9 @@ Output directory::
                            an integrator's (config.toml, metrics.jsonl, gain_scan.json), cell.json
     metrics.jsonl          every episode of every controller of every cell, one line each
     psf/*.fits             long-exposure PSFs (ScienceCamera.save_fits; headers name the cell)
-    figures/*.png          the paper's figures
-    results.md, results.json   the table, one row per cell, and the paper's numbers beside ours
+    figures/*.png, *.pdf   the paper's figures
+    results.md, results.json, results.csv   the table, one row per cell (mean ± spread over seeds
+                           with several seeds), and the paper's numbers beside ours
 """
 
 from __future__ import annotations
@@ -50,8 +54,8 @@ from pathlib import Path
 
 from ..config import ConfigError, to_dict
 
-__all__ = ["EXPERIMENTS", "DEFAULT_SCENARIOS", "PAPER", "ExperimentOptions", "plan_experiment", "run_experiment",
-           "run_cells"]
+__all__ = ["EXPERIMENTS", "DEFAULT_SCENARIOS", "PAPER", "ExperimentOptions", "RayOptions", "plan_experiment",
+           "run_experiment", "run_all", "run_cells", "plot_only", "options_for"]
 
 EXPERIMENTS = ("delay", "flux", "history", "misregistration")
 """Experiment names (``po4ao experiment NAME``)."""
@@ -387,75 +391,158 @@ def _pretrain_default(o: ExperimentOptions) -> int:
 
 
 # ---------------------------------------------------------------------- running
-def run_cells(cells: list[dict], jobs: int = 1, resume: bool = False, log=None) -> dict[str, dict]:
-    """Run ``cells`` (dependencies first); ``jobs > 1`` runs independent cells in worker processes.
+@dataclass
+class RayOptions:
+    """``--ray [ADDRESS]``: run the cells as Ray tasks (:mod:`po4ao.jobs.experiment_ray`)."""
 
-    With ``resume``, a cell whose directory holds a finished ``cell.json`` of the same key is
-    taken as it is.  Returns ``{name: result}``.
+    address: str | None = None
+    """Cluster address for ``ray.init``; None starts a local instance."""
+    cpus_per_cell: float = 1.0
+    gpus_per_cell: float = 0.0
+    """GPUs of a cell whose device is CUDA (cells on the CPU ask for none)."""
+    local_cpus: int | None = None
+    """CPUs of a local instance (None: Ray's choice, every core)."""
+
+
+def _uid(c: dict) -> tuple[str, str]:
+    return (c.get("experiment", ""), c["name"])
+
+
+def _load_cell(path: Path, key: str | None = None) -> dict | None:
+    """A finished cell's ``cell.json`` (with ``key``: only if it is the same cell), its paths re-based to
+    where it is now (a moved or gathered directory)."""
+    try:
+        r = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+    if not isinstance(r, dict) or (key is not None and r.get("key") != key):
+        return None
+    cell_dir = path.parent
+    psf = cell_dir.parent.parent / "psf"
+    r["dir"] = str(cell_dir)
+    if isinstance(r.get("fits"), dict):
+        r["fits"] = {k: str(psf / Path(v).name) for k, v in r["fits"].items()}
+    return r
+
+
+def _progress_value(r: dict) -> tuple[float | None, str]:
+    s = r.get("summary") or {}
+    if s.get("ratio") is not None:
+        return float(s["ratio"]), f"ratio {s['ratio']:.3g}"
+    ctrls = r.get("controllers") or {}
+    if r.get("kind") == "integrator" and ctrls:
+        eps = next(iter(ctrls.values()))
+        rms = [e.get("residual_rms_nm") for e in eps if e.get("residual_rms_nm") is not None]
+        if rms:
+            return None, f"residual RMS {rms[-1]:.1f} nm (last episode)"
+    return None, "no ratio (reference cell)"
+
+
+def _run_all_cells(cells: list[dict], jobs: int = 1, resume: bool = False, log=None,
+                   ray: RayOptions | None = None) -> dict[tuple[str, str], dict]:
+    """Run ``cells`` (of one or several experiments; dependencies first) and return ``{(experiment, name): result}``.
+
+    One progress line per finished cell: ``[done/total] cell: ratio ... (so far: mean ratio ...)``.
     """
     from .experiment_cells import run_cell
 
     log = log or (lambda m: print(m, file=sys.stderr, flush=True))
-    results: dict[str, dict] = {}
+    results: dict[tuple[str, str], dict] = {}
+    total = len(cells)
+    ratios: list[float] = []
     todo = []
     for c in cells:
-        p = Path(c["dir"]) / "cell.json"
-        if resume and p.exists():
-            try:
-                r = json.loads(p.read_text())
-            except (OSError, ValueError):
-                r = None
-            if isinstance(r, dict) and r.get("key") == c["key"]:
-                results[c["name"]] = r
-                log(f"[{c['name']}] finished before (--resume): kept")
-                continue
-        todo.append(c)
-    if jobs <= 1:
+        r = _load_cell(Path(c["dir"]) / "cell.json", c["key"]) if resume else None
+        if r is not None:
+            results[_uid(c)] = r
+            log(f"[{c['name']}] finished before (--resume): kept")
+        else:
+            todo.append(c)
+
+    def done(c, r):
+        results[_uid(c)] = r
+        v, what = _progress_value(r)
+        if v is not None:
+            ratios.append(v)
+        sofar = f"mean ratio {sum(ratios) / len(ratios):.3g} over {len(ratios)} cell(s)" if ratios else "no ratio yet"
+        exp = f"{c['experiment']} " if c.get("experiment") and len({x.get('experiment') for x in cells}) > 1 else ""
+        log(f"[{len(results)}/{total}] {exp}{c['name']} done in {r.get('wall_s') or 0:.1f} s: {what} "
+            f"(so far: {sofar})")
+
+    if jobs <= 1 and ray is None:
         for c in todo:
             log(f"[{c['name']}] start")
-            results[c["name"]] = run_cell(c)
+            done(c, run_cell(c))
+        return results
+    pending = {_uid(c): c for c in todo}
+
+    def ready():
+        for u, c in list(pending.items()):
+            if all((c.get("experiment", ""), d) in results for d in c["deps"]):
+                del pending[u]
+                yield c
+
+    if ray is not None:
+        from .experiment_ray import RayRunner
+
+        runner = RayRunner(ray.address, ray.cpus_per_cell, ray.gpus_per_cell, ray.local_cpus, log=log)
+        running = {}
+        try:
+            while pending or running:
+                for c in ready():
+                    log(f"[{c['name']}] start (Ray task)")
+                    deps = [{"dir": results[(c.get("experiment", ""), d)]["dir"], "psf_dir": c["psf_dir"]}
+                            for d in c["deps"]]
+                    running[runner.submit(c, deps)] = c
+                if not running:
+                    raise RuntimeError(f"cells {sorted(n for _, n in pending)} wait for cells that never ran")
+                for ref in runner.wait(list(running)):
+                    done(running.pop(ref), runner.result(ref))
+        finally:
+            runner.close()
         return results
     import multiprocessing
     from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 
-    pending = {c["name"]: c for c in todo}
     running = {}
     with ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context("spawn")) as ex:
         while pending or running:
-            for n, c in list(pending.items()):
-                if all(d in results for d in c["deps"]):
-                    log(f"[{n}] start (worker)")
-                    running[ex.submit(run_cell, c)] = n
-                    del pending[n]
+            for c in ready():
+                log(f"[{c['name']}] start (worker)")
+                running[ex.submit(run_cell, c)] = c
             if not running:
-                raise RuntimeError(f"cells {sorted(pending)} wait for cells that never ran")
+                raise RuntimeError(f"cells {sorted(n for _, n in pending)} wait for cells that never ran")
             finished, _ = wait(list(running), return_when=FIRST_COMPLETED)
             for fut in finished:
-                n = running.pop(fut)
-                results[n] = fut.result()  # a failed cell raises here, naming its error
+                done(running.pop(fut), fut.result())  # a failed cell raises here, naming its error
     return results
 
 
-def run_experiment(name: str, opts: ExperimentOptions, out: str | Path, jobs: int = 1, overwrite: bool = False,
-                   resume: bool = False, log=None, command: str | None = None) -> dict:
-    """Plan, run and report one experiment in directory ``out``; returns the summary (results.json).
+def run_cells(cells: list[dict], jobs: int = 1, resume: bool = False, log=None,
+              ray: RayOptions | None = None) -> dict[str, dict]:
+    """Run the cells of one experiment (dependencies first): one after the other, in ``jobs`` worker
+    processes, or as Ray tasks (``ray``).
 
-    ``out`` must be new or empty, unless ``overwrite`` (po4ao's experiment files there are
-    removed first) or ``resume`` (finished cells of the same plan are kept).
+    With ``resume``, a cell whose directory holds a finished ``cell.json`` of the same key is
+    taken as it is.  Returns ``{name: result}``.
     """
-    from ..runs import RunDirError, atomic_write_text, json_safe
+    return {n: r for (_, n), r in _run_all_cells(cells, jobs, resume, log, ray).items()}
 
-    log = log or (lambda m: print(m, file=sys.stderr, flush=True))
-    _check(jobs >= 1, "jobs", f"must be >= 1, got {jobs}")
-    if overwrite and resume:
-        raise ConfigError("--overwrite", "--overwrite and --resume exclude each other")
-    meta, cells = plan_experiment(name, opts, out)
-    out = Path(out)
-    ours = ("config.json", "metrics.jsonl", "results.md", "results.json", "cells", "figures", "psf")
+
+_OURS = ("config.json", "metrics.jsonl", "results.md", "results.json", "results.csv", "cells", "figures", "psf")
+_OURS_ALL = ("config.json", "report.md", "report.json", "results.csv", "figures", *EXPERIMENTS)
+
+
+def _prepare_dir(out: Path, name: str, ours, overwrite: bool, resume: bool, log, dry: bool = False) -> None:
+    """Refuse a non-empty ``out`` unless ``overwrite`` (remove ``ours`` there) or ``resume`` (same experiment)."""
+    from ..runs import RunDirError
+
     if out.exists() and not out.is_dir():
         raise RunDirError(f"{out} exists and is not a directory")
     if out.exists() and any(out.iterdir()):
         if overwrite:
+            if dry:
+                return
             log(f"--overwrite: removing the experiment in {out}")
             for n in ours:
                 p = out / n
@@ -471,16 +558,157 @@ def run_experiment(name: str, opts: ExperimentOptions, out: str | Path, jobs: in
                     raise RunDirError(f"{out} holds the {prev.get('experiment')!r} experiment, not {name!r}")
         else:
             raise RunDirError(f"{out} is not empty; choose another --out, --overwrite it, or --resume it")
+
+
+def _check_run(jobs, overwrite, resume, ray):
+    _check(jobs >= 1, "jobs", f"must be >= 1, got {jobs}")
+    if overwrite and resume:
+        raise ConfigError("--overwrite", "--overwrite and --resume exclude each other")
+    if ray is not None:
+        _check(ray.cpus_per_cell > 0, "cpus_per_cell", f"must be > 0, got {ray.cpus_per_cell}")
+        _check(ray.gpus_per_cell >= 0, "gpus_per_cell", f"must be >= 0, got {ray.gpus_per_cell}")
+        from .experiment_ray import ray_available
+
+        if not ray_available():
+            raise ConfigError("--ray", "needs Ray, which is not installed: pip install 'po4ao[ray]'")
+
+
+def _write_config(out: Path, meta: dict, command: str | None) -> None:
+    from ..runs import atomic_write_text, json_safe
+
     out.mkdir(parents=True, exist_ok=True)
     meta["command"] = command
     meta["started"] = time.strftime("%Y-%m-%d %H:%M:%S")
     atomic_write_text(out / "config.json", json.dumps(json_safe(meta), indent=1, default=str))
-    t0 = time.perf_counter()
-    results = run_cells(cells, jobs=jobs, resume=resume, log=log)
-    wall = time.perf_counter() - t0
+
+
+def _finish(name: str, meta: dict, cells: list[dict], results: dict, out: Path, **extra) -> dict:
+    """Report one experiment (figures, results.md/.csv/.json); returns the summary."""
+    from ..runs import atomic_write_text, json_safe
     from . import experiment_report
 
     summary = experiment_report.report(name, meta, cells, results, out)
-    summary.update(out=str(out), wall_s=wall, cells=len(cells), jobs=jobs)
+    summary.update(out=str(out), dir=str(out), **extra)
     atomic_write_text(out / "results.json", json.dumps(json_safe(summary), indent=1))
     return summary
+
+
+def run_experiment(name: str, opts: ExperimentOptions, out: str | Path, jobs: int = 1, overwrite: bool = False,
+                   resume: bool = False, log=None, command: str | None = None,
+                   ray: RayOptions | None = None) -> dict:
+    """Plan, run and report one experiment in directory ``out``; returns the summary (results.json).
+
+    ``name`` may be ``all``: every experiment, in ``out/<name>/``, and one report (:func:`run_all`).
+    ``out`` must be new or empty, unless ``overwrite`` (po4ao's experiment files there are
+    removed first) or ``resume`` (finished cells of the same plan are kept).  ``ray``: the cells
+    run as Ray tasks, their files gathered back into ``out``.
+    """
+    if name == "all":
+        return run_all(opts, out, jobs=jobs, overwrite=overwrite, resume=resume, log=log, command=command, ray=ray)
+    log = log or (lambda m: print(m, file=sys.stderr, flush=True))
+    _check_run(jobs, overwrite, resume, ray)
+    meta, cells = plan_experiment(name, opts, out)
+    out = Path(out)
+    _prepare_dir(out, name, _OURS, overwrite, resume, log)
+    _write_config(out, meta, command)
+    t0 = time.perf_counter()
+    results = run_cells(cells, jobs=jobs, resume=resume, log=log, ray=ray)
+    wall = time.perf_counter() - t0
+    return _finish(name, meta, cells, results, out, wall_s=wall, n_cells=len(cells), jobs=jobs,
+                   ray=None if ray is None else (ray.address or "local"))
+
+
+def options_for(name: str, opts: ExperimentOptions) -> ExperimentOptions:
+    """``opts`` as experiment ``name`` takes them: the options that do not apply to it dropped (for ``all``)."""
+    o = copy.deepcopy(opts)
+    for opt, names in APPLIES.items():
+        if name not in names:
+            setattr(o, opt, None)
+    return o
+
+
+def run_all(opts: ExperimentOptions, out: str | Path, jobs: int = 1, overwrite: bool = False, resume: bool = False,
+            log=None, command: str | None = None, ray: RayOptions | None = None) -> dict:
+    """``po4ao experiment all``: every experiment in ``out/<name>/`` (one pool or Ray session for all
+    their cells), then one report (``report.md``, ``report.json``, ``results.csv``, ``figures/``)
+    with each of our results beside the paper's numbers.
+
+    Every option is passed to the experiments it applies to (``--delays`` to ``delay``, ...).
+    """
+    log = log or (lambda m: print(m, file=sys.stderr, flush=True))
+    _check_run(jobs, overwrite, resume, ray)
+    out = Path(out)
+    plans = {n: plan_experiment(n, options_for(n, opts), out / n) for n in EXPERIMENTS}  # every option checked first
+    _prepare_dir(out, "all", _OURS_ALL, overwrite, resume, log)
+    for n in EXPERIMENTS:
+        _prepare_dir(out / n, n, _OURS, overwrite, resume, log)
+    _write_config(out, {"experiment": "all", "experiments": list(EXPERIMENTS), "options": dataclasses.asdict(opts)},
+                  command)
+    for n, (meta, _) in plans.items():
+        _write_config(out / n, meta, command)
+    t0 = time.perf_counter()
+    every = [c for n in EXPERIMENTS for c in plans[n][1]]
+    results = _run_all_cells(every, jobs=jobs, resume=resume, log=log, ray=ray)
+    wall = time.perf_counter() - t0
+    subs = {}
+    for n, (meta, cells) in plans.items():
+        res = {c["name"]: results[_uid(c)] for c in cells}
+        subs[n] = _finish(n, meta, cells, res, out / n, wall_s=sum(r.get("wall_s") or 0 for r in res.values()),
+                          n_cells=len(cells), jobs=jobs, ray=None if ray is None else (ray.address or "local"))
+    return _finish_all(subs, out, wall_s=wall, jobs=jobs, ray=None if ray is None else (ray.address or "local"))
+
+
+def _finish_all(subs: dict, out: Path, **extra) -> dict:
+    from ..runs import atomic_write_text, json_safe
+    from . import experiment_report
+
+    summary = experiment_report.report_all(subs, out)
+    summary.update(experiment="all", dir=str(out), out=str(out), n_cells=len(summary["cells"]), **extra)
+    atomic_write_text(out / "report.json", json.dumps(json_safe(summary), indent=1))
+    return summary
+
+
+def plot_only(name: str, out: str | Path, log=None) -> dict:
+    """``--plot-only DIR``: redraw the figures and rewrite the tables of a finished experiment from its saved results.
+
+    Nothing runs: the plan is rebuilt from ``DIR/config.json`` and every cell's ``cell.json`` must
+    be there with the plan's key (an unfinished experiment: ``--resume`` it first).
+    """
+    from ..runs import RunDirError
+
+    out = Path(out)
+    p = out / "config.json"
+    if not p.exists():
+        raise RunDirError(f"{out} holds no experiment (no config.json)")
+    meta = json.loads(p.read_text())
+    if meta.get("experiment") != name:
+        raise RunDirError(f"{out} holds the {meta.get('experiment')!r} experiment, not {name!r}")
+    old = {}
+    for f in ("results.json", "report.json"):
+        if (out / f).exists():
+            try:
+                old = json.loads((out / f).read_text())
+            except ValueError:
+                old = {}
+    if name == "all":
+        subs = {n: plot_only(n, out / n, log) for n in meta.get("experiments", EXPERIMENTS)}
+        return _finish_all(subs, out, wall_s=old.get("wall_s"), jobs=old.get("jobs"), ray=old.get("ray"),
+                           plot_only=True)
+    o = dict(meta["options"])
+    if o.get("late_episodes") is not None:
+        o["late_episodes"] = tuple(o["late_episodes"])
+    fields = {f.name for f in dataclasses.fields(ExperimentOptions)}
+    _, cells = plan_experiment(name, ExperimentOptions(**{k: v for k, v in o.items() if k in fields}), out)
+    keys = {c["name"]: c["key"] for c in meta.get("cells", [])}
+    results, missing = {}, []
+    for c in cells:
+        r = _load_cell(Path(c["dir"]) / "cell.json", keys.get(c["name"], c["key"]))
+        if r is None:
+            missing.append(c["name"])
+        else:
+            results[c["name"]] = r
+    if missing:
+        raise RunDirError(f"{out}: no finished results for cell(s) {', '.join(missing)}; "
+                          f"run `po4ao experiment {name} --resume --out {out}` first")
+    return _finish(name, meta, cells, results, out, wall_s=old.get("wall_s"), n_cells=len(cells),
+                   jobs=old.get("jobs"), ray=old.get("ray"), plot_only=True)

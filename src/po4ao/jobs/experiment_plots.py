@@ -1,6 +1,8 @@
-"""Figures of the paper's experiments (Figs. 4-11), matplotlib, headless, one PNG each.
+"""Figures of the paper's experiments (Figs. 4-11), matplotlib, headless, one PNG each and a PDF beside it.
 
-Every function takes plain lists and arrays (what the cells wrote) and a path, and returns the path.
+Every function takes plain lists and arrays (what the cells wrote) and a path, and returns the
+path of the PNG.  A curve given as a list of series (one per seed) is drawn as their mean with a
+shaded band from their minimum to their maximum.
 """
 
 from __future__ import annotations
@@ -9,7 +11,8 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["learning_curves", "psf_grid", "contrast_curves", "psd_figure", "misregistration_figure"]
+__all__ = ["learning_curves", "psf_grid", "contrast_curves", "psd_figure", "misregistration_figure", "band",
+           "summary_figure"]
 
 PO4AO_COLOR, INTEGRATOR_COLOR = "tab:red", "tab:blue"
 _STYLES = ("-", "--", ":", "-.", (0, (5, 1)), (0, (3, 1, 1, 1)))
@@ -25,11 +28,39 @@ def _plt():
 
 
 def _save(fig, path) -> Path:
+    """Save ``fig`` as ``path`` (PNG) and the same name with ``.pdf``; returns the PNG's path."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path)
+    fig.savefig(path.with_suffix(".pdf"))
     _plt().close(fig)
     return path
+
+
+def _is_multi(values) -> bool:
+    return len(values) > 0 and isinstance(values[0], (list, tuple, np.ndarray))
+
+
+def band(ax, x, values, label: str = "", log: bool = False, **kw):
+    """Draw one curve (a list of values) or, for a list of series (one per seed), their mean and a
+    shaded min-max band; ``x`` is the abscissa (or None: 1, 2, ...)."""
+    if _is_multi(values):
+        n = min(len(v) for v in values)
+        arr = np.array([[np.nan if y is None else y for y in v[:n]] for v in values], dtype=float)
+        mean = np.nanmean(arr, axis=0)
+        xs = np.arange(1, n + 1) if x is None else np.asarray(x)[:n]
+        if len(values) > 1:
+            label = f"{label} (mean, min-max of {len(values)} seeds)" if label else label
+            ax.fill_between(xs, np.nanmin(arr, axis=0), np.nanmax(arr, axis=0), color=kw.get("color"),
+                            alpha=0.2, lw=0)
+        values = mean
+    else:
+        values = np.array([np.nan if y is None else y for y in values], dtype=float)
+        xs = np.arange(1, len(values) + 1) if x is None else np.asarray(x)[:len(values)]
+    line = ax.plot(xs, values, label=label, **kw)
+    if log:
+        ax.set_yscale("log")
+    return line
 
 
 def learning_curves(panels: list[dict], path, title: str = "", episode_length: int | None = None,
@@ -37,19 +68,18 @@ def learning_curves(panels: list[dict], path, title: str = "", episode_length: i
     """Cumulative ‖o‖² per episode, one panel per entry (Figs. 4 and 7).
 
     ``panels``: ``{"title", "po4ao": [...], "integrator": [...], "warmup": W}`` (one value per
-    episode, episode 1 first); ``floor``: extra dashed curves ``{"label", "values", "color"}``
-    drawn on every panel (the low-flux noise floor).
+    episode, episode 1 first; or one such list per seed: mean and band); ``floor``: extra dashed
+    curves ``{"label", "values", "color"}`` drawn on every panel (the low-flux noise floor).
     """
     plt = _plt()
     n = len(panels)
     fig, axes = plt.subplots(n, 1, figsize=(7, 2.6 * n + 0.6), dpi=110, sharex=True, squeeze=False)
     for ax, p in zip(axes[:, 0], panels):
-        ax.semilogy(range(1, len(p["integrator"]) + 1), p["integrator"], color=INTEGRATOR_COLOR,
-                    label="integrator (best gain)")
-        ax.semilogy(range(1, len(p["po4ao"]) + 1), p["po4ao"], color=PO4AO_COLOR, label="PO4AO")
+        band(ax, None, p["integrator"], "integrator (best gain)", log=True, color=INTEGRATOR_COLOR)
+        band(ax, None, p["po4ao"], "PO4AO", log=True, color=PO4AO_COLOR)
         for fl in floor or []:
-            ax.semilogy(range(1, len(fl["values"]) + 1), fl["values"], color=fl.get("color", "tab:green"),
-                        ls=fl.get("ls", "--"), label=fl["label"])
+            band(ax, None, fl["values"], fl["label"], log=True, color=fl.get("color", "tab:green"),
+                 ls=fl.get("ls", "--"))
         if p.get("warmup"):
             ax.axvline(p["warmup"] + 0.5, color="gray", ls="--", lw=1, label="end of warm-up")
         ax.set_ylabel(r"cumulative $\|o_t\|^2$")
@@ -98,12 +128,13 @@ def psf_grid(images: list[list[np.ndarray]], row_labels: list[str], col_labels: 
 
 
 def contrast_curves(curves: list[dict], path, control_radius: float | None = None, title: str = "") -> Path:
-    """Azimuthal average contrast (Fig. 6): ``{"radius", "contrast", "label", "color", "ls"}`` each."""
+    """Azimuthal average contrast (Fig. 6): ``{"radius", "contrast", "label", "color", "ls"}`` each
+    (``contrast``: one curve, or a list of curves, one per seed: mean and band)."""
     plt = _plt()
     fig, ax = plt.subplots(figsize=(7, 4.2), dpi=110)
     for c in curves:
-        ax.semilogy(c["radius"], c["contrast"], color=c.get("color"), ls=c.get("ls", "-"), lw=c.get("lw", 1.3),
-                    label=c["label"])
+        band(ax, c["radius"], c["contrast"], c["label"], log=True, color=c.get("color"), ls=c.get("ls", "-"),
+             lw=c.get("lw", 1.3))
     if control_radius:
         ax.axvline(control_radius, color="gray", ls=":", lw=1, label=f"DM control radius {control_radius:.1f} λ/D")
     ax.set_xlabel("separation (λ/D)")
@@ -146,9 +177,9 @@ def misregistration_figure(curves: list[dict], shifts: list[tuple[int, float]], 
     fig, (a1, a2) = plt.subplots(2, 1, figsize=(7.5, 6.4), dpi=110, sharex=True)
     for c in curves:
         kw = dict(color=c.get("color"), ls=c.get("ls", "-"), lw=c.get("lw", 1.3), label=c["label"])
-        a1.semilogy(range(1, len(c["cum_obs_sq"]) + 1), c["cum_obs_sq"], **kw)
+        band(a1, None, c["cum_obs_sq"], log=True, **kw)
         if c.get("residual_rms_nm"):
-            a2.plot(range(1, len(c["residual_rms_nm"]) + 1), c["residual_rms_nm"], **kw)
+            band(a2, None, c["residual_rms_nm"], **kw)
     for ep, label in shifts:
         for ax in (a1, a2):
             ax.axvline(ep - 0.5, color="k", ls="--", lw=0.8)
@@ -161,5 +192,55 @@ def misregistration_figure(curves: list[dict], shifts: list[tuple[int, float]], 
     a1.legend(fontsize=8)
     if title:
         fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+def summary_figure(panels: list[dict], path, title: str = "") -> Path:
+    """``po4ao experiment all``: one panel per comparison with the paper, side by side.
+
+    ``panels``: ``{"title", "ylabel", "labels": [...], "series": [{"label", "values": [[per seed] per
+    label], "color"}], "paper": value, (lo, hi) band or None, "log": bool}``: points with min-max
+    error bars over seeds, the paper's value as a dashed line (a band: shaded).
+    """
+    plt = _plt()
+    n = len(panels)
+    cols = 2 if n > 1 else 1
+    rows = (n + cols - 1) // cols
+    fig, axes = plt.subplots(rows, cols, figsize=(6.2 * cols, 3.6 * rows), dpi=110, squeeze=False)
+    for ax in axes.ravel()[n:]:
+        ax.axis("off")
+    for ax, p in zip(axes.ravel(), panels):
+        labels = p["labels"]
+        x = np.arange(len(labels))
+        k = len(p["series"])
+        for i, s in enumerate(p["series"]):
+            off = (i - (k - 1) / 2) * 0.12
+            mean, lo, hi = [], [], []
+            for v in s["values"]:
+                v = [y for y in (v or []) if y is not None and np.isfinite(y)]
+                mean.append(np.mean(v) if v else np.nan)
+                lo.append(min(v) if v else np.nan)
+                hi.append(max(v) if v else np.nan)
+            mean, lo, hi = (np.array(a, dtype=float) for a in (mean, lo, hi))
+            ax.errorbar(x + off, mean, yerr=[mean - lo, hi - mean], fmt=s.get("marker", "o"), color=s.get("color"),
+                        capsize=3, label=s["label"])
+        paper = p.get("paper")
+        if isinstance(paper, (list, tuple)):
+            ax.axhspan(paper[0], paper[1], color="0.5", alpha=0.2, label=f"paper {paper[0]:g}-{paper[1]:g}")
+        elif paper is not None:
+            ax.axhline(paper, color="0.3", ls="--", lw=1, label=f"paper ~{paper:g}")
+        if p.get("one", False):
+            ax.axhline(1.0, color="0.6", ls=":", lw=1)
+        if p.get("log"):
+            ax.set_yscale("log")
+        ax.set_xticks(x)
+        ax.set_xticklabels(labels, fontsize=8)
+        ax.set_ylabel(p.get("ylabel", ""), fontsize=9)
+        ax.set_title(p.get("title", ""), fontsize=10)
+        ax.grid(True, axis="y", alpha=0.3)
+        ax.legend(fontsize=7)
+    if title:
+        fig.suptitle(title, fontsize=11)
     fig.tight_layout()
     return _save(fig, path)
