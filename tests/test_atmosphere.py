@@ -401,3 +401,73 @@ def test_atmosphere_screens_config_is_validated():
     assert get_scenario("ghost-like").atmosphere.screens == "extruded"
     with pytest.raises(ValueError, match="screens"):
         FrozenFlowAtmosphere(1, 8, 0.1, 0.1, 5.0, (1.0,), (1.0,), (0.0,), 3.2, screens="tiled")
+
+
+def _reference_frame(atm, screens, corner, target, noise):
+    """One frame of extrusion, line by line in float64, from the operator's definition.
+
+    ``screens`` (L, n, n) and ``corner`` (L, 2) are the screens before the frame; each layer
+    takes its column steps, then its row steps; the lines draw their white noise in round-major
+    order (round r, then the layers that have an r-th step), as the simulator does.
+    """
+    op, n = atm.operator, atm.n_ext
+    a, b = op.A, op.B
+    plans = []
+    for l in range(atm.n_layers):
+        dx, dy = (target[l] - corner[l]).tolist()
+        plans.append([(0, int(np.sign(dx)))] * abs(dx) + [(1, int(np.sign(dy)))] * abs(dy))
+    s = [screens[l].astype(np.float64).copy() for l in range(atm.n_layers)]
+    row = 0
+    for r in range(max(len(p) for p in plans)):
+        for l, plan in enumerate(plans):
+            if r >= len(plan):
+                continue
+            axis, step = plan[r]
+            scr = s[l] if axis == 0 else s[l].T  # a new column of scr (x = columns)
+            along = n - op.depth if step > 0 else op.depth - 1
+            new = a @ scr[op.pos, along] + math.sqrt(atm.fractions[l]) * (b @ noise[row])
+            row += 1
+            scr = np.concatenate([scr[:, 1:], new[:, None]], 1) if step > 0 else np.concatenate([new[:, None], scr[:, :-1]], 1)
+            s[l] = scr if axis == 0 else scr.T
+    return np.stack(s), row
+
+
+def test_extrusion_matches_the_line_by_line_reference():
+    """The batched extrusion (one gather, product and scatter per round, innovations of the whole
+    frame in one product) is the operator's definition applied line by line, to float32 rounding,
+    for the ghost-like layers (up to ~3.4 lines per frame, all four edges)."""
+    a = get_scenario("ghost-like").atmosphere
+    atm = FrozenFlowAtmosphere(1, 40, GL_DX, a.r0_m, a.L0_m, a.cn2_fractions, a.wind_speed_mps, a.wind_dir_deg,
+                               64.0, dtype=torch.float64, screens="extruded")
+    atm.reset(torch.Generator().manual_seed(4))
+    for k in range(40):  # past the first buffer moves of the fast layers
+        atm.phase(k / GL_RATE)
+    for k in range(40, 140):
+        scr, corner = atm.screen()
+        scr = scr[0].numpy().copy()
+        state = atm._rngs[0].bit_generator.state
+        shift = -atm.velocity * (k / GL_RATE) / atm.dx
+        target = np.floor(shift).astype(np.int64) - atm.guard
+        atm.phase(k / GL_RATE)
+        total = int(np.abs(target - corner).sum())
+        rng = np.random.Generator(np.random.PCG64())
+        rng.bit_generator.state = state
+        noise = rng.standard_normal((total, atm.n_ext), dtype=np.float32).astype(np.float64)
+        ref, used = _reference_frame(atm, scr, corner, target, noise)
+        got, got_corner = atm.screen()
+        assert used == total and np.array_equal(got_corner, target)
+        np.testing.assert_allclose(got[0].numpy(), ref, rtol=0, atol=2e-5 * np.abs(ref).max())
+        # and the next frame continues from the simulator's own screens (no drift builds up)
+
+
+def test_phase_out_buffer_and_padded_rows():
+    """``phase(t, out=)`` writes the OPD into the first n_px columns of padded rows and returns that
+    view; without ``out`` the same numbers come back."""
+    atm = _extruded(2, (1.3, -0.6), n_px=40)
+    for k in range(50):
+        atm.phase(k / GL_RATE)
+    ref = atm.phase(50 / GL_RATE).clone()
+    out = torch.full((2, 40, 41), float("nan"), dtype=torch.float64)
+    got = atm.phase(50 / GL_RATE, out=out)
+    assert got.data_ptr() == out.data_ptr() and got.shape == (2, 40, 40)
+    assert torch.equal(got, ref) and torch.isfinite(out).all()

@@ -463,3 +463,44 @@ def test_describe_reports_physical_summary():
     assert d["pitch_m"] == pytest.approx(2.0 / 7)
     assert d["frame_rate_hz"] == 500.0 and d["total_delay_frames"] == 1
     assert d["photons_per_subap"] == pytest.approx(1e6 / s.n_subaps)
+
+
+@pytest.mark.parametrize("batch", [1, 3])
+def test_frame_is_the_sum_of_its_parts(batch):
+    """One frame, recomputed from the public pieces: residual = disturbance - DM(applied command),
+    slopes = the subaperture kernel (the definition) of the residual, o = reconstruct(slopes), and
+    the metrics are the piston-removed pupil RMS in float64 (tolerances: float32 rounding)."""
+    s = AOSystem(get_scenario("ghost-like", ["wfs.noise=false"]), batch=batch)
+    s.reset(0)
+    g = torch.Generator().manual_seed(2)
+    for _ in range(3):
+        cmd = 0.3 * torch.randn((batch,) + tuple(s.grid.shape), generator=g)
+        o = s.step(cmd)
+    applied = cmd.clamp(-1, 1) * s.command_mask  # total delay 1: the command just sent
+    res, atm = s._last
+    scale = float(atm.abs().max())
+    torch.testing.assert_close(res, atm - s.dm_phase(applied), rtol=0, atol=2e-6 * scale)
+    r = res.reshape(batch, 1, s.n_sub, s.p, s.n_sub, s.p)
+    kernel = (r * s._slope_kernel).sum(-1).sum(3).reshape(batch, -1)[:, s._slope_idx]
+    sl = s.slopes(res)
+    torch.testing.assert_close(sl, kernel, rtol=0, atol=1e-5 * float(kernel.abs().max()))
+    ref_o = s.reconstruct(kernel)
+    torch.testing.assert_close(o, ref_o, rtol=0, atol=1e-5 * float(ref_o.abs().max()))
+    m = s.metrics()
+    pup = torch.from_numpy(s.pupil)
+    for key, x in (("residual_rms_nm", res), ("open_loop_rms_nm", atm)):
+        want = x.double()[:, pup].std(dim=1, correction=0)
+        torch.testing.assert_close(m[key].double(), want, rtol=2e-4, atol=0)
+    k2 = (2 * math.pi / s.scenario.science.wavelength_nm) ** 2
+    torch.testing.assert_close(m["strehl"].double(), torch.exp(-k2 * m["residual_rms_nm"].double() ** 2),
+                               rtol=1e-5, atol=0)
+
+
+def test_dm_operators_hold_no_subnormal_floats():
+    """The influence tails are cut at 1e-12 of the peak: float32 subnormals (100x slower products
+    on x86) never enter the per-frame DM operators."""
+    tiny_f32 = torch.finfo(torch.float32).tiny
+    for ov in ([], ["dm.rotation_deg=2.0"]):
+        s = AOSystem(get_scenario("ghost-like", ov))
+        for op in (s._gx, s._gy, s._gxT_pad) if s._dense_if is None else (s._dense_if, s._dense_if_pad):
+            assert not ((op != 0) & (op.abs() < tiny_f32)).any()

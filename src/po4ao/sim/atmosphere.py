@@ -220,7 +220,8 @@ class FrozenFlowAtmosphere:
             n = self.n_ext
             self.operator = ExtrusionOperator(n, self.dx, self.r0, self.L0)
             op = self.operator
-            self._AB = np.ascontiguousarray(np.concatenate([op.A, op.B], axis=1).T, dtype=np.float32)  # (n_z + n, n)
+            self._A_t = torch.from_numpy(np.ascontiguousarray(op.A.T, dtype=np.float32))  # (n_z, n)
+            self._B_t = torch.from_numpy(np.ascontiguousarray(op.B.T, dtype=np.float32))  # (n, n)
             self._sqrt_f = np.sqrt(self.fractions).astype(np.float32)
             self._rngs = None
             # flat offsets (from a screen's [0, 0] in the buffer) of the stencil and of the new
@@ -237,7 +238,7 @@ class FrozenFlowAtmosphere:
                     else:
                         z_off.append(along * m + across)
                         w_off.append(line * m + span)
-            self._z_off, self._w_off = np.stack(z_off), np.stack(w_off)
+            self._zw_off = np.concatenate([np.stack(z_off), np.stack(w_off)], axis=1)  # (4 edges, n_z + n)
 
     # ------------------------------------------------------------------ reset
     def reset(self, generator: torch.Generator) -> None:
@@ -268,63 +269,103 @@ class FrozenFlowAtmosphere:
             self.screens = torch.from_numpy(self._np_screens)
             self._origin = [[0, 0] for _ in range(self.n_layers)]  # buffer index (x, y) of each screen's [0, 0]
             self._corner = [[-self.guard, -self.guard] for _ in range(self.n_layers)]  # its content coordinate
-            self._zw = np.empty((nb, self.n_layers, self.operator.depth.size + n), dtype=np.float32)
             # one generator per system, so that system b of a batch sees the turbulence of a batch-1
             # run with the same seed whatever the batch size (independent streams of one seed)
             self._rngs = [np.random.Generator(np.random.PCG64(s)) for s in np.random.SeedSequence(ext_seed).spawn(nb)]
             store = self.screens
+        # the layers' windows, flat, with one spare (zero) element so that all four corners of
+        # the bilinear interpolation are slices of one length
+        self._win = torch.zeros((nb, self.n_layers, n1 * n1 + 1), dtype=self.dtype, device=self.device)
+        self._np_dtype = torch.empty(0, dtype=self.dtype).numpy().dtype
         if self.device.type == "cpu" or self.kind == "extruded":
             self._np_screens = store.numpy()
-            self._win = torch.empty((nb, self.n_layers, n1, n1), dtype=self.dtype)
-            self._np_win = self._win.numpy()
+            if self.device.type != "cpu":
+                self._win = torch.zeros((nb, self.n_layers, n1 * n1 + 1), dtype=self.dtype)
+            self._np_win4 = self._win.numpy()[..., : n1 * n1].reshape(nb, self.n_layers, n1, n1)
 
     # ------------------------------------------------------------------ extrusion
     def _extrude(self, target: np.ndarray) -> None:
         """Extrude every layer until its screen corner sits at ``target`` ((L, 2) content px).
 
         Each layer takes its column steps, then its row steps; round ``r`` makes the
-        ``r``-th step of every layer that has one, as one gather, one product and one
-        scatter (the bookkeeping is plain Python: a few layers, a few steps per frame).
+        ``r``-th step of every layer that has one, as one gather, one product with ``A``
+        and one scatter.  The bookkeeping of the whole frame comes first (plain Python on
+        a few ints: room in the buffers, the order of the lines), then one array operation
+        gives the flat indices of every stencil and new line, and one product the
+        innovations ``B w`` of every line of the frame.
         """
-        n, m, nz = self.n_ext, self.buf_side, self.operator.depth.size
+        n, m = self.n_ext, self.buf_side
+        room, mm = m - n, m * m
         corner, origin = self._corner, self._origin  # lists of [x, y]: content / buffer index of [0, 0]
-        plans, total = [], 0
-        for l in range(self.n_layers):
-            plan = []
-            for axis in (0, 1):
-                d = int(target[l][axis]) - corner[l][axis]
-                if abs(d) > 2 * n:  # a jump far beyond the screen: extrude the new place afresh
-                    corner[l][axis] = int(target[l][axis]) - (2 * n if d > 0 else -2 * n)
-                    d = 2 * n if d > 0 else -2 * n
-                plan += [(axis, 1 if d > 0 else -1)] * abs(d)
-            plans.append(plan)
-            total += len(plan)
-        if total == 0:
+        steps = [(tx - c[0], ty - c[1]) for (tx, ty), c in zip(target.tolist(), corner)]
+        if not all(-room <= dx <= room and -room <= dy <= room for dx, dy in steps):
+            for l, (dx, dy) in enumerate(steps):  # a jump far beyond the screen: extrude the new place afresh
+                c = corner[l]
+                if abs(dx) > 2 * n:
+                    c[0] += dx - (2 * n if dx > 0 else -2 * n)
+                if abs(dy) > 2 * n:
+                    c[1] += dy - (2 * n if dy > 0 else -2 * n)
+            # more steps than a buffer has room for: in parts
+            self._extrude(np.array([[c[0] + max(-room, min(room, tx - c[0])), c[1] + max(-room, min(room, ty - c[1]))]
+                                    for (tx, ty), c in zip(target.tolist(), corner)]))
+            return self._extrude(target)
+        lines = []  # (round, layer, edge 2 * axis + (step > 0), flat index of the screen's [0, 0] before the step)
+        for l, (dx, dy) in enumerate(steps):
+            if not (dx or dy):
+                continue
+            o = origin[l]
+            if dx > 0 and o[0] + dx > room or dx < 0 and o[0] + dx < 0:  # room on the leading side
+                self._move(l, 0, 0 if dx > 0 else room)
+            if dy > 0 and o[1] + dy > room or dy < 0 and o[1] + dy < 0:
+                self._move(l, 1, 0 if dy > 0 else room)
+            b = l * mm + o[1] * m + o[0]
+            ax = abs(dx)
+            if dx:
+                e, s = (1, 1) if dx > 0 else (0, -1)
+                lines += [(j, l, e, b + s * j) for j in range(ax)]
+                b += dx
+            if dy:
+                e, s = (3, m) if dy > 0 else (2, -m)
+                lines += [(ax + j, l, e, b + s * j) for j in range(abs(dy))]
+            o[0] += dx
+            o[1] += dy
+            c = corner[l]
+            c[0] += dx
+            c[1] += dy
+        if not lines:
             return
-        noise = np.stack([r.standard_normal((total, n), dtype=np.float32) for r in self._rngs])  # one draw per frame
-        flat, zw, used = self._flat, self._zw, 0
-        for r in range(max(len(p) for p in plans)):
-            layers, edges, bases = [], [], []
-            for l, plan in enumerate(plans):
-                if r >= len(plan):
-                    continue
-                axis, step = plan[r]
-                lead = origin[l][axis]
-                if step > 0 and lead + n == m:  # no room on the leading side: move the screen back
-                    self._move(l, axis, 0)
-                elif step < 0 and lead == 0:
-                    self._move(l, axis, m - n)
-                layers.append(l)
-                edges.append(2 * axis + (step > 0))
-                bases.append(l * m * m + origin[l][1] * m + origin[l][0])
-                origin[l][axis] += step
-                corner[l][axis] += step
-            k = len(layers)
-            base = np.array(bases)[:, None]
-            zw[:, :k, :nz] = flat[:, base + self._z_off[edges]]
-            np.multiply(noise[:, used : used + k], self._sqrt_f[layers][None, :, None], out=zw[:, :k, nz:])
-            flat[:, base + self._w_off[edges]] = zw[:, :k] @ self._AB
-            used += k
+        lines.sort()  # round-major: round r, then the layers that have an r-th step
+        rr, lay, edges, bases = zip(*lines)
+        rounds = rr[-1] + 1
+        bounds = [0] * (rounds + 1)
+        for r in rr:
+            bounds[r + 1] += 1
+        for r in range(rounds):
+            bounds[r + 1] += bounds[r]
+        total, nb, nz = len(lines), self._nb, self.operator.depth.size
+        idx = self._zw_off[edges,] + np.array(bases)[:, None]  # (total, n_z + n): stencil, then new line
+        if nb == 1:
+            noise = self._rngs[0].standard_normal((total, n), dtype=np.float32)  # one draw per frame
+        else:
+            noise = np.stack([g.standard_normal((total, n), dtype=np.float32) for g in self._rngs])
+        noise *= self._sqrt_f[lay,][:, None]
+        # products in torch: numpy's BLAS would start its own threads for the batched ones
+        inno = torch.mm(torch.from_numpy(noise.reshape(nb * total, n)), self._B_t)  # B w of every line
+        A_t, flat = self._A_t, self._flat
+        if nb == 1:
+            flat = flat[0]
+            for r in range(rounds):
+                a, b = bounds[r], bounds[r + 1]
+                i = idx[a:b]
+                flat[i[:, nz:]] = torch.addmm(inno[a:b], torch.from_numpy(flat.take(i[:, :nz])), A_t).numpy()
+        else:
+            inno = inno.view(nb, total, n)
+            for r in range(rounds):
+                a, b = bounds[r], bounds[r + 1]
+                z = torch.from_numpy(flat.take(idx[a:b, :nz], axis=1)).view(nb * (b - a), nz)
+                x = torch.mm(z, A_t).view(nb, b - a, n)
+                x += inno[:, a:b]
+                flat[:, idx[a:b, nz:]] = x.numpy()
 
     def _move(self, l: int, axis: int, to: int) -> None:
         """Copy layer ``l``'s screen inside its buffer so that it starts at ``to`` along ``axis``."""
@@ -357,8 +398,15 @@ class FrozenFlowAtmosphere:
         return torch.from_numpy(np.stack(views, axis=1)), np.array(self._corner, dtype=np.int64)
 
     # ------------------------------------------------------------------ sampling
-    def phase(self, t: float, wind_scale: float = 1.0) -> torch.Tensor:
-        """Pupil-plane OPD (nm) at time ``t`` (s), ``(batch, n_px, n_px)``."""
+    def phase(self, t: float, wind_scale: float = 1.0, out: torch.Tensor | None = None) -> torch.Tensor:
+        """Pupil-plane OPD (nm) at time ``t`` (s), ``(batch, n_px, n_px)``.
+
+        ``out``, if given, is a ``(batch, n_px, n_px + 1)`` tensor of the atmosphere's dtype
+        and device (rows padded by one column): the OPD is written into ``out[..., :n_px]``
+        (the pad column gets finite filler) and that view is returned.  Without it a new
+        padded tensor is allocated; either way the result is a view with row stride
+        ``n_px + 1``.
+        """
         if self.screens is None:
             raise RuntimeError("atmosphere.reset(generator) must be called first")
         shift = -self.velocity * (t * wind_scale) / self.dx  # (L, 2) px; content moves along +v
@@ -366,31 +414,46 @@ class FrozenFlowAtmosphere:
             start = np.mod(shift, self.size)
             i0 = np.minimum(np.floor(start).astype(np.int64), self.size - 1)
             fx, fy = (start - i0).T
+            i0 = i0.tolist()
         else:
             cell = np.floor(shift).astype(np.int64)
             self._extrude(cell - self.guard)
-            i0 = [(x + self.guard, y + self.guard) for x, y in self._origin]  # buffer index of each window
+            g = self.guard
+            i0 = [(x + g, y + g) for x, y in self._origin]  # buffer index of each window
             fx, fy = (shift - cell).T
-        n, n1 = self.n_px, self.n_px + 1
-        # One (n+1)^2 window per layer is copied; a single (4, L) @ (L, N) product applies
-        # the bilinear weights of the four corners and sums the layers; the corners are
-        # then shifted flat slices of its four rows.
-        w = np.stack([(1 - fx) * (1 - fy), fx * (1 - fy), (1 - fx) * fy, fx * fy], axis=0)  # (4, L)
-        if self._np_screens is not None:  # CPU: numpy slicing into a preallocated buffer is cheapest
-            np.stack([self._np_screens[:, l, y : y + n1, x : x + n1] for l, (x, y) in enumerate(i0)],
-                     axis=1, out=self._np_win)
-            win = self._win.to(self.device)
+        n, n1, nb = self.n_px, self.n_px + 1, self._nb
+        # One (n+1)^2 window per layer is copied (flat, one spare element at the end); a single
+        # (4, L) @ (L, N) product applies the bilinear weights of the four corners and sums the
+        # layers; the corners are then flat slices of its four rows, shifted by 0, 1, n+1 and
+        # n+2, summed straight into rows of n+1 pixels (the last one is the pad column).
+        gx, gy = 1 - fx, 1 - fy
+        w = torch.from_numpy(np.array([gx * gy, fx * gy, gx * fy, fx * fy], dtype=self._np_dtype))  # (4, L)
+        cpu = self.device.type == "cpu"
+        if self._np_screens is not None:  # numpy slicing into a preallocated buffer is cheapest
+            scr, win4 = self._np_screens, self._np_win4
+            for l, (x, y) in enumerate(i0):
+                win4[:, l] = scr[:, l, y : y + n1, x : x + n1]
+            win = self._win if cpu else self._win.to(self.device)
         else:
-            win = torch.stack([self.screens[:, l, y : y + n1, x : x + n1] for l, (x, y) in enumerate(i0)],
-                              dim=1).to(self.dtype)
-        nb = win.shape[0]  # 1 when the systems share their screens
-        r = torch.matmul(torch.from_numpy(w).to(self.device, self.dtype), win.view(nb, self.n_layers, n1 * n1))
-        span = n1 * (n - 1) + n
-        out = r[:, 0, :span] + r[:, 1, 1 : 1 + span]
-        out += r[:, 2, n1 : n1 + span]
-        out += r[:, 3, n1 + 1 : n1 + 1 + span]
-        out = torch.as_strided(out, (nb, n, n), (span, n1, 1))
-        return out.expand(self.batch, n, n) if nb != self.batch else out
+            self._win[..., : n1 * n1].view(nb, self.n_layers, n1, n1).copy_(torch.stack(
+                [self.screens[:, l, y : y + n1, x : x + n1] for l, (x, y) in enumerate(i0)], dim=1))
+            win = self._win
+        if out is None:
+            out = torch.empty((self.batch, n, n1), dtype=self.dtype, device=self.device)
+        span = n * n1
+        if cpu:  # the shifted sums in numpy: a few microseconds less per operation than torch
+            r = (torch.mm(w, win[0]) if nb == 1 else torch.matmul(w, win)).numpy().reshape(nb, 4, -1)
+            o = out.numpy().reshape(self.batch, span)[:nb]
+            np.add(r[:, 0, :span], r[:, 1, 1 : 1 + span], out=o)
+        else:
+            r = torch.matmul(w.to(self.device), win)  # (nb, 4, n1 * n1 + 1)
+            o = out[:nb].view(nb, span)
+            torch.add(r[:, 0, :span], r[:, 1, 1 : 1 + span], out=o)
+        o += r[:, 2, n1 : n1 + span]
+        o += r[:, 3, n1 + 1 : n1 + 1 + span]
+        if nb != self.batch:  # the systems share their screens
+            out[nb:] = out[:1]
+        return out[..., :n]
 
     # ------------------------------------------------------------------ checkpoints
     def get_state(self) -> dict | None:

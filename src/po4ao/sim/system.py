@@ -19,6 +19,7 @@ commands and observations in normalised DM units (±1 = full stroke).
 from __future__ import annotations
 
 import math
+import warnings
 
 import numpy as np
 import torch
@@ -48,6 +49,22 @@ def slope_noise_rad(photons: float, read_noise_e: float, n_det_px: int, fwhm_px:
 def _gaussian_if(d: np.ndarray, pitch: float, coupling: float) -> np.ndarray:
     """1-D Gaussian influence profile; equals ``coupling`` at one pitch."""
     return np.exp(math.log(coupling) * (d / pitch) ** 2)
+
+
+_IF_FLOOR = 1e-12
+"""Influence values below this fraction of the peak are set to zero in the per-frame DM operators.
+
+The Gaussian tails fall to float32 subnormals (< 1.2e-38) a few pitches away, and products with
+subnormal operands or results take a microcode assist on x86: ~15x slower DM phase for the
+ghost-like DM.  A value of 1e-12 of the peak (~4.8 pitches at 30 % coupling) changes the OPD by at
+most 1e-12 x the largest command x stroke per actuator, far below float32 rounding (6e-8)."""
+
+
+def _flush_tails(f: np.ndarray) -> np.ndarray:
+    """``f`` with the entries below :data:`_IF_FLOOR` of its largest magnitude set to zero."""
+    f = np.array(f, dtype=np.float64)
+    f[np.abs(f) < _IF_FLOOR * np.abs(f).max()] = 0.0
+    return f
 
 
 class AOSystem:
@@ -145,6 +162,21 @@ class AOSystem:
         self._slope_idx = torch.from_numpy(np.concatenate([sub_idx, sub_idx + ns * ns])).to(self.device)
         self.n_subaps = len(sub_idx)
         self.n_slopes = 2 * self.n_subaps
+        # The same linear form as one sparse (n_slopes, pixels) matrix (16 pixels per slope at
+        # most): one product per frame, for images of rows of n_px (``_slope_op``) and, inside
+        # a frame, of rows padded to n_px + 1 (``_slope_op_pad``, see _measure).
+        k = np.stack([kx, ky])
+        ax, i, r, j, c = np.nonzero(k)
+        row_of = np.full(2 * ns * ns, -1)
+        row_of[np.concatenate([sub_idx, sub_idx + ns * ns])] = np.arange(self.n_slopes)
+        rows = row_of[(ax * ns + i) * ns + j]
+        keep = rows >= 0
+        rows, vals, y, x = rows[keep], k[ax, i, r, j, c][keep], (i * p + r)[keep], (j * p + c)[keep]
+        self._slope_op = self._sparse_rows(rows, y * self.n_px + x, vals, self.n_px * self.n_px)
+        self._slope_op_pad = self._sparse_rows(rows, y * (self.n_px + 1) + x, vals, self.n_px * (self.n_px + 1))
+        w_pad = np.zeros((self.n_px, self.n_px + 1))
+        w_pad[:, : self.n_px] = pupil / pupil.sum()
+        self._pupil_w_pad = torch.from_numpy(w_pad.ravel()).to(self.device, dtype)
 
         # noise (nm OPD difference per axis)
         w = sc.wfs
@@ -176,7 +208,7 @@ class AOSystem:
         self._delay = DelayLine(self.total_delay, (self.batch, self.n_act, self.n_act), dtype=dtype,
                                 device=self.device)
         self._gen = None
-        self._last = None
+        self._last = self._x = None
         vib = getattr(sc, "vibration", None)  # vibration lines (po4ao.sim.vibration), added to the disturbance
         self.vibration = Vibration.from_system(self, vib, identical_batch) if vib is not None and vib.lines else None
 
@@ -213,13 +245,19 @@ class AOSystem:
             xa = (np.arange(self.n_act) - (self.n_act - 1) / 2 + shift_x_pitch) * self.pitch
             ya = (np.arange(self.n_act) - (self.n_act - 1) / 2 + shift_y_pitch) * self.pitch
             cpl = self.scenario.dm.coupling
-            self._gx = torch.from_numpy(_gaussian_if(c[:, None] - xa[None, :], self.pitch, cpl) * self.stroke).to(self.device, self.dtype)
-            self._gy = torch.from_numpy(_gaussian_if(c[:, None] - ya[None, :], self.pitch, cpl)).to(self.device, self.dtype)
+            gx = _flush_tails(_gaussian_if(c[:, None] - xa[None, :], self.pitch, cpl) * self.stroke)
+            gy = _flush_tails(_gaussian_if(c[:, None] - ya[None, :], self.pitch, cpl))
+            self._gx = torch.from_numpy(gx).to(self.device, self.dtype)
+            self._gy = torch.from_numpy(gy).to(self.device, self.dtype)
             self._gxT = self._gx.T.contiguous()
-            self._dense_if = None
+            self._gxT_pad = torch.cat([self._gxT, self._gxT.new_zeros(self.n_act, 1)], 1)  # rows padded to n_px + 1
+            self._dense_if = self._dense_if_pad = None
         else:
-            f = self.influence_matrix(None, shift_x_pitch, shift_y_pitch, rotation_deg)
+            f = _flush_tails(self.influence_matrix(None, shift_x_pitch, shift_y_pitch, rotation_deg))
             self._dense_if = torch.from_numpy(f.T.copy()).to(self.device, self.dtype)  # (n_valid, n_pix²)
+            pad = self._dense_if.new_zeros(len(self._act_idx), self.n_px, self.n_px + 1)
+            pad[..., : self.n_px] = self._dense_if.view(-1, self.n_px, self.n_px)
+            self._dense_if_pad = pad.view(len(self._act_idx), -1)  # rows padded to n_px + 1
         self.misregistration = (float(shift_x_pitch), float(shift_y_pitch), float(rotation_deg))
 
     def dm_phase(self, command: torch.Tensor) -> torch.Tensor:
@@ -240,10 +278,15 @@ class AOSystem:
 
     def slopes(self, opd: torch.Tensor) -> torch.Tensor:
         """Geometric Shack-Hartmann slopes of ``opd`` (B, n_px, n_px) -> (B, n_slopes) nm."""
-        b = opd.shape[0]
-        r = opd.reshape(b, 1, self.n_sub, self.p, self.n_sub, self.p)
-        # reduce the contiguous last axis first: ~1.5x faster than one sum over (3, 5)
-        return (r * self._slope_kernel).sum(-1).sum(3).view(b, -1)[:, self._slope_idx]
+        return torch.mm(self._slope_op, opd.reshape(opd.shape[0], -1).T).T
+
+    def _sparse_rows(self, rows, cols, vals, n_cols: int) -> torch.Tensor:
+        """``(n_slopes, n_cols)`` sparse CSR matrix of the given entries, on the device."""
+        m = torch.sparse_coo_tensor(torch.from_numpy(np.stack([rows, cols])), torch.from_numpy(np.asarray(vals, dtype=np.float64)),
+                                    (self.n_slopes, n_cols), check_invariants=True).coalesce()
+        with warnings.catch_warnings():  # "sparse CSR support is in beta": matrix-vector products are all we use
+            warnings.simplefilter("ignore", UserWarning)
+            return m.to(self.dtype).to_sparse_csr().to(self.device)
 
     # --------------------------------------------------------------- calibration
     def _calibrate(self) -> None:
@@ -369,17 +412,40 @@ class AOSystem:
         return self._measure(self._delay.push(command, clip=1.0, mask=self._mask_t))
 
     def _measure(self, applied: torch.Tensor) -> torch.Tensor:
-        if self.atmosphere is not None:
-            atm = self.atmosphere.phase(self.t / self.frame_rate, self.wind_scale)
+        # One frame in a few products, on images whose rows are padded to n_px + 1 pixels (the
+        # frozen-flow atmosphere sums its bilinear corners straight into that layout; the pad
+        # column holds finite filler that every operator below weighs by zero):
+        # res = atm - DM(v), slopes + noise = one sparse product, o = one product.
+        b, n = self.batch, self.n_px
+        x = torch.empty((2, b, n, n + 1), device=self.device, dtype=self.dtype)  # [residual, disturbance]
+        res, atm = x[0], x[1]
+        if isinstance(self.atmosphere, FrozenFlowAtmosphere):
+            self.atmosphere.phase(self.t / self.frame_rate, self.wind_scale, out=atm)
+        elif self.atmosphere is not None:
+            atm[..., :n] = self.atmosphere.phase(self.t / self.frame_rate, self.wind_scale)
+            atm[..., n] = 0.0
         else:
-            atm = torch.zeros((self.batch, self.n_px, self.n_px), device=self.device, dtype=self.dtype)
+            atm.zero_()
         if self.vibration is not None:
-            atm = atm + self.vibration.opd(self.t, self._seed)
-        res = atm - self.dm_phase(applied)
-        s = self.slopes(res)
+            atm[..., :n] += self.vibration.opd(self.t, self._seed)
+        if self._dense_if_pad is None:
+            gv = torch.matmul(self._gy, applied)  # (B, n_px, n_act); then atm - gv Gx^T, padded rows
+            if b == 1:
+                torch.addmm(atm[0], gv[0], self._gxT_pad, alpha=-1, out=res[0])
+            else:
+                torch.baddbmm(atm, gv, self._gxT_pad.expand(b, -1, -1), alpha=-1, out=res)
+        else:
+            v = applied.flatten(1)[:, self._act_idx]
+            torch.addmm(atm.view(b, -1), v, self._dense_if_pad, alpha=-1, out=res.view(b, -1))
+        if b == 1:  # the sparse matrix-vector product is ~4x faster than the matrix-matrix one
+            s = torch.mv(self._slope_op_pad, res.view(-1)).view(1, -1)
+        else:
+            s = torch.mm(self._slope_op_pad, res.view(b, -1).T).T  # (B, n_slopes)
         if self.noise_nm > 0:
-            s = s + self.noise_nm * torch.randn(s.shape, generator=self._gen, device=self.device, dtype=self.dtype)
-        self._last = (res, atm)
+            s.add_(torch.randn((b, self.n_slopes), generator=self._gen, device=self.device, dtype=self.dtype),
+                   alpha=self.noise_nm)
+        self._x = x
+        self._last = (res[..., :n], atm[..., :n])
         return self.reconstruct(s)
 
     def metrics(self) -> dict[str, torch.Tensor]:
@@ -389,14 +455,14 @@ class AOSystem:
         the pupil with and without the DM; ``strehl`` is the Maréchal estimate
         ``exp(-(2π σ/λ_sci)²)`` at the science wavelength.
         """
-        res, atm = self._last
-        b = res.shape[0]
-        x = torch.stack([res.reshape(b, -1), atm.reshape(b, -1)])  # (2, B, n_pix): one pass for both
-        w = self._pupil_w
-        mean = x @ w
-        rms = ((x * x) @ w - mean * mean).clamp_(min=0).sqrt_()
-        k2 = (2 * math.pi / self.scenario.science.wavelength_nm) ** 2
-        return {"residual_rms_nm": rms[0], "open_loop_rms_nm": rms[1], "strehl": torch.exp(rms[0] * rms[0] * -k2)}
+        b = self.batch
+        x = self._x.view(2 * b, -1)  # residual and disturbance rows (padded): one pass for both
+        w = self._pupil_w_pad
+        mean = torch.mv(x, w)
+        var = torch.addcmul(torch.mv(x * x, w), mean, mean, value=-1).clamp_(min=0)
+        rms = var.sqrt()
+        strehl = torch.exp(var[:b] * -(2 * math.pi / self.scenario.science.wavelength_nm) ** 2)
+        return {"residual_rms_nm": rms[:b], "open_loop_rms_nm": rms[b:], "strehl": strehl}
 
     def describe(self) -> dict:
         """Physical summary of the system (for logs and run directories)."""
