@@ -332,7 +332,7 @@ class AOSystem:
                              f"{tuple(cal['reconstructor'].shape)} do not fit {nv} valid actuators and "
                              f"{self.n_slopes} slopes")
         self.kl_variances = cal["kl_variances"]
-        self.interaction_matrix = cal["interaction_matrix"].to(self.device, self.dtype)
+        self.interaction_matrix = cal["interaction_matrix"].to(self.device)  # kept in its own (float64) precision
         self.reconstructor = cal["reconstructor"].to(self.device, self.dtype)  # C_m (n_valid, n_slopes)
         # o = -C_m Δw (Δw sees atmosphere minus DM); columns scattered onto the full actuator
         # image so that one product gives the observation image, zero outside the mask.
