@@ -407,8 +407,9 @@ def test_first_po4ao_episode_has_a_tight_guard():
     """The first trained policy on the loop trips the guard at guard_first_factor x the integrator's level."""
     from po4ao.jobs.main import _divergent_episodes
 
-    po = _po(warmup=2, episodes=2)
-    assert (po.realtime.guard_factor, po.realtime.guard_frames, po.realtime.guard_first_factor) == (3.0, 10, 1.5)
+    assert get_preset("cpu").realtime.guard_first_factor == 0  # off by default: same as guard_factor
+    po = _po(warmup=2, episodes=2, **{"realtime.guard_factor": 3.0, "realtime.guard_frames": 10,
+                                      "realtime.guard_first_factor": 1.5})
     agent = _agent(po)
     agent.set_guard_reference(1e-9)  # any policy is "clearly worse" than this level: the guard must trip
     rows = agent.run(episodes=3)

@@ -285,7 +285,7 @@ class PO4AOAgent:
         info = self._info
         guarded = isinstance(controller, GuardedController)
         n_trips = len(self.guard.trips) if guarded else 0
-        first_po4ao = guarded and self.episode == self.cfg.rl.warmup_episodes
+        first_po4ao = guarded and self.episode == self.cfg.rl.warmup_episodes and self.rt.guard_first_factor > 0
         if first_po4ao:  # the first policy on the loop: any sign of doing worse than the integrator trips
             self.guard.factor = self.rt.guard_first_factor
         hook = chain_hooks(self.guard.frame_hook if guarded else None, *self.frame_hooks,

@@ -292,14 +292,17 @@ class RealtimeConfig:
     """Reject new policy weights whose parameter norm exceeds this factor x the current one (0 disables)."""
     guard: bool = True
     """Divergence guard: fall back to the integrator when the residual explodes (re-armed at the next accepted swap)."""
-    guard_factor: float = 3.0
+    guard_factor: float = 10.0
     """The guard trips when ‖o‖² exceeds this multiple of the integrator's level ..."""
-    guard_frames: int = 10
-    """... for this many consecutive frames."""
-    guard_first_factor: float = 1.5
+    guard_frames: int = 50
+    """... for this many consecutive frames.  (A tighter guard, 3x for 10 frames, tripped at the
+    start of every PO4AO episode through shared memory on ``tiny``, where the early policies are
+    worse than the integrator for their first frames, and starved PO4AO of its own data: ratio
+    0.77 instead of 1.44.)"""
+    guard_first_factor: float = 0.0
     """``guard_factor`` during the first PO4AO episode (the first trained policy on the loop,
-    the dangerous one on a bench): the integrator takes over as soon as the new policy does
-    clearly worse than it."""
+    the dangerous one on a bench), e.g. 1.5: the integrator takes over as soon as the new policy
+    does clearly worse than it; 0 uses ``guard_factor``."""
     latency: bool = False
     """Record per-frame latency (state update, inference, saving, end to end) and report it per episode."""
     compile: Literal["none", "script", "compile"] = "none"
@@ -342,7 +345,8 @@ class RealtimeConfig:
         check(self.max_norm_factor >= 0, f"{key}.max_norm_factor", "must be >= 0")
         check(self.guard_factor > 1, f"{key}.guard_factor", "must be > 1")
         check(self.guard_frames >= 1, f"{key}.guard_frames", "must be >= 1")
-        check(self.guard_first_factor > 1, f"{key}.guard_first_factor", "must be > 1")
+        check(self.guard_first_factor == 0 or self.guard_first_factor > 1, f"{key}.guard_first_factor",
+              "must be 0 (same as guard_factor) or > 1")
         check(self.compile in ("none", "script", "compile"), f"{key}.compile",
               f"must be 'none', 'script' or 'compile', got {self.compile!r}")
 
