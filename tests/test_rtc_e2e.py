@@ -78,9 +78,6 @@ def _rows(d):
 
 
 # ------------------------------------------------------------------------------------------ PO4AO vs integrator
-@pytest.mark.xfail(strict=False, reason="known bug (issue 13): at commit 37384e2+ PO4AO through shared memory on tiny is "
-                   "not reproducible run to run and often diverges (ratios 0.03, 0.04, 0.35, 0.65, 0.77, 1.44 in six "
-                   "runs on 2026-12-14; 1.71-1.96 on the code of ~01:30 UTC); the in-process job is stable")
 def test_po4ao_through_shared_memory_beats_the_integrator_on_tiny(tmp_path, capsys):
     """``po4ao run --backend rtc --bench`` against the emulator (tiny, 2 frames delay, quick preset): PO4AO's
     ‖o‖² and its true residual (the emulator's metrics stream) beat the best-gain integrator, as in-process
