@@ -431,8 +431,9 @@ def test_rtc_plant_over_dao_streams(shm, tmp_path):
     assert np.array_equal(o0.numpy().reshape(-1)[idx], np.arange(32))
     cmd = torch.zeros(1, 6, 6)
     cmd.view(-1)[idx] = torch.linspace(-0.5, 0.5, 32)
-    res.write(np.full(32, 0.25, np.float32))
-    o1 = p.step(cmd)
+    p.write_command(cmd)
+    res.write(np.full(32, 0.25, np.float32))  # the RTC's next frame, once the command is written
+    o1 = p.read_observation()
     assert np.array_equal(dm.read()[0].ravel(), cmd.view(-1)[idx].numpy()) and dm.cnt0 == 1
     assert torch.all(o1.view(-1)[idx] == 0.25)
     with pytest.raises(StreamTimeout, match=rf"'{pre}res'.*went silent"):

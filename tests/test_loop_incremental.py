@@ -203,9 +203,11 @@ def test_rtc_plant_split_writes_the_dm_before_the_precompute(tmp_path, monkeypat
     loop.run(ctrl, 12, metrics=False)
     assert seen == list(range(1, 13))
     assert ctrl.incremental.precomputed == 11 and plant.stats.steps == 12
-    p2 = plant.step  # step is write_command + read_observation
+    # step is write_command + read_observation; a frame written before the command is not its measurement
+    res.write(np.full(nv, 1.0, np.float32))
+    plant.write_command(torch.zeros(1, 6, 6))
     res.write(np.zeros(nv, np.float32))
-    assert float(p2(torch.zeros(1, 6, 6)).abs().sum()) == 0 and int(dm.cnt0) == 13
+    assert float(plant.read_observation().abs().sum()) == 0 and int(dm.cnt0) == 13
     plant.close()
 
 

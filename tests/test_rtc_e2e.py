@@ -78,9 +78,6 @@ def _rows(d):
 
 
 # ------------------------------------------------------------------------------------------ PO4AO vs integrator
-@pytest.mark.xfail(strict=False, reason="known bug (issue 13): PO4AO through shared memory on tiny is not reproducible "
-                   "run to run and often diverges (ratios 0.03-1.44 with the history precompute; 1.85-1.89 in five local "
-                   "runs without it, but 0.05 once in CI without it); the in-process job is stable")
 def test_po4ao_through_shared_memory_beats_the_integrator_on_tiny(tmp_path, capsys):
     """``po4ao run --backend rtc --bench`` against the emulator (tiny, 2 frames delay, quick preset): PO4AO's
     ‖o‖² and its true residual (the emulator's metrics stream) beat the best-gain integrator, as in-process
@@ -92,9 +89,9 @@ def test_po4ao_through_shared_memory_beats_the_integrator_on_tiny(tmp_path, caps
         assert rc == 0, emu.log_text()[-2000:]
         s = _last_json(capsys)
     assert s["backend"] == "rtc" and s["turbulence_replayed"] is False
-    # the integrator reference ran as its own episodes on the live (continuing) turbulence; seeds 0, 1, 3
-    # measured ‖o‖² ratios 1.71-1.96 and true-residual variance ratios 1.21-1.31 (seed 3: 1.89 and 1.24;
-    # in-process, seed 3: 1.94 and 1.30); ~40 s
+    # the integrator reference ran as its own episodes on the live (continuing) turbulence.  Seed 3 gives
+    # ratio 1.886 run after run since frames written before a command are never its measurement (issue 13:
+    # before, a stale frame could add one frame of delay at random and the loop diverged); in-process 1.88; ~40 s
     assert s["ratio"] >= 1.4, s
     assert (s["integrator_residual_rms_nm"] / s["po4ao_residual_rms_nm"]) ** 2 >= 1.1, s
     rows = _rows(tmp_path / "run")

@@ -97,12 +97,42 @@ def test_step_writes_the_command_and_returns_the_next_residual(shm):
     assert np.array_equal(o0.numpy().reshape(-1)[idx], np.arange(32)) and float(o0[0][~torch.from_numpy(mask)].abs().sum()) == 0
     cmd = torch.zeros(1, 6, 6)
     cmd.view(-1)[idx] = torch.linspace(-0.5, 0.5, 32)
-    res.write(np.full(32, 0.25, np.float32))  # the RTC's next frame
-    o1 = p.step(cmd)
+    p.write_command(cmd)
+    res.write(np.full(32, 0.25, np.float32))  # the RTC's next frame, once the command is written
+    o1 = p.read_observation()
     assert np.array_equal(dm.read()[0], cmd.view(-1)[idx].numpy()) and dm.cnt0 == 1
     assert torch.all(o1.view(-1)[idx] == 0.25)
     with pytest.raises(StreamTimeout, match=r"'res'.*went silent"):  # no new residual frame: the writer stopped
         p.step(cmd)
+    p.close()
+
+
+def test_a_frame_published_before_the_command_is_never_its_measurement(shm):
+    """Issue 13: a bench that kept publishing while the loop paused (training, another plant on the same
+    streams, a slow frame) must not hand the loop one of those frames as the response to its next command:
+    that added one frame of delay depending on timing, and PO4AO through shared memory diverged."""
+    import threading
+
+    mask = circular_actuator_mask(6)
+    res, dm, path = _streams(shm, mask)
+    res.write(np.zeros(32, np.float32))
+    p = RTCPlant(bench=str(path))
+    p.reset(None)
+    for v in (1.0, 2.0, 3.0):  # the bench ran on while po4ao was busy (or someone else drove it)
+        res.write(np.full(32, v, np.float32))
+
+    def bench():  # lockstep: the measurement of the command comes after it
+        t0 = time.monotonic()
+        while dm.cnt0 < 1 and time.monotonic() - t0 < 5:
+            time.sleep(1e-4)
+        res.write(np.full(32, 7.0, np.float32))
+
+    th = threading.Thread(target=bench)
+    th.start()
+    o = p.step(torch.zeros(1, 6, 6))
+    th.join()
+    assert torch.all(o.view(-1)[np.flatnonzero(mask.ravel())] == 7.0)  # not 3.0, the frame written before it
+    assert p.reader.stats.stale == 3 and p.reader.stats.dropped == 0 and p.describe()["stale"] == 3
     p.close()
 
 
@@ -120,8 +150,9 @@ def test_image_format_sign_scale_and_delta_commands(shm):
     cmd = torch.zeros(1, 6, 6)
     cmd.view(-1)[idx] = 0.1
     for k, expect in ((1, 1.0), (2, 0.0)):  # delta: the change of the command, times dm_scale
+        p.write_command(cmd)
         res.write(img)
-        p.step(cmd)
+        p.read_observation()
         out = dm.read()[0].reshape(-1)
         assert np.allclose(out[idx], expect) and np.all(out[np.setdiff1d(np.arange(36), idx)] == 0)
     p.close()
@@ -183,7 +214,7 @@ def test_rtc_check_against_the_emulator_then_the_emulator_dies(shm, capsys):
         _stop(proc)
 
 
-def test_clocked_emulator_counts_late_frames_and_the_plant_counts_dropped_ones(shm):
+def test_clocked_emulator_counts_late_frames_and_the_plant_counts_stale_ones(shm):
     proc, bench = _start_emulator(shm, "--hz", "400")
     try:
         p = RTCPlant(bench=bench)
@@ -192,7 +223,8 @@ def test_clocked_emulator_counts_late_frames_and_the_plant_counts_dropped_ones(s
             o = p.step(torch.zeros_like(o))
             time.sleep(0.006 if i % 2 else 0.0)  # slower than the 2.5 ms clock every other frame
         st = p.reader.stats
-        assert st.dropped > 0 and st.out_of_order == 0
+        # frames the clock published while the loop slept were written before its next command: passed over
+        assert st.stale > 0 and st.out_of_order == 0
         assert p.metrics_row()["late_frames"] > 0  # the emulator's late frames (the DM kept the previous command)
         assert p.stats.torn == 0
         p.close()

@@ -111,12 +111,8 @@ class PO4AOAgent:
                             seed=self.seed, trainer_factory=trainer_factory)
         self.training = make_training(self.mode, spec, self.warmup_buffer, self.replay_buffer, self.log)
         self.slot = self.training.slot
-        # Known bug (issue 13): with a plant that splits write_command/read_observation (an RTC),
-        # the history precompute made PO4AO runs non-reproducible and often divergent; until it is
-        # found, such plants use the full forward (in-process plants keep the precompute).
-        split = callable(getattr(plant, "write_command", None))
         self.controller = PolicyController(self.training.policy_template, dev, compile=rt.compile,
-                                           cuda_graph=rt.cuda_graph, incremental=not split)
+                                           cuda_graph=rt.cuda_graph)
         self.layout = self.controller.layout
         self._cand = torch.empty(self.layout.numel, dtype=torch.float32)
 

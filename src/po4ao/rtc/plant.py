@@ -5,7 +5,9 @@ optional split: the loop runs the policy's precompute in between): the command i
 ``v_t`` (normalised units) goes to the DM stream
 (as the valid-actuator vector or the image, times ``format.dm_scale``; its change
 since the last step with ``format.commands = "delta"``), then the plant waits for the
-next frame of the residual stream and returns it as ``o_{t+1} = sign * residual_scale
+first residual frame written after the command (frames the bench published while the
+loop was paused or behind are passed over and counted, ``reader.stats.stale``: handing
+one out would add a frame of delay that depends on timing) and returns it as ``o_{t+1} = sign * residual_scale
 * residual`` on the actuator grid.  The bench runs on its own clock: the plant cannot
 replay turbulence, so it declares ``reproducible = False`` and ``reset(seed)`` only
 returns the current residual (the seed is not used).
@@ -126,6 +128,7 @@ class RTCPlant:
         self.step_s = np.full(int(record_timing), np.nan)
         self.bench_s = np.full(int(record_timing), np.nan)
         self._t_write: float | None = None  # perf_counter of the last write_command (step_s)
+        self._cnt0_at_write: int | None = None  # residual cnt0 when the last command was written
         # time stamps (ns, the streams' clock) for latency_us(): per command and per observation read
         n_rec = int(record_timing)
         self._clock = self.residual.clock
@@ -199,6 +202,9 @@ class RTCPlant:
                 self._out_flat[:] = v
             if b.dm_scale != 1.0:
                 self._out *= b.dm_scale
+        # the frame the bench has now: read_observation() returns a newer one, a measurement taken
+        # after this command, however long the loop paused since the last read (issue 13)
+        self._cnt0_at_write = self.residual.cnt0
         self.dm.write(self._out)
         if timed:
             j = self._n_cmd
@@ -211,7 +217,7 @@ class RTCPlant:
             self._pending_ns = None
 
     def read_observation(self) -> torch.Tensor:
-        """Wait for the next residual frame and return it (second half of :meth:`step`).
+        """Wait for the first residual frame written after the last command and return it (second half of :meth:`step`).
 
         Raises
         ------
@@ -223,6 +229,9 @@ class RTCPlant:
         t0 = self._t_write if self._t_write is not None else time.perf_counter()
         self._t_write = None
         relinks = self.reader.stats.relinked
+        if self._cnt0_at_write is not None:
+            self.reader.skip_to(self._cnt0_at_write)
+            self._cnt0_at_write = None
         f = self.reader.next(b.timeout_s)
         dt = f.t_ready - t0
         if self.reader.stats.relinked != relinks or i % 256 == 255:
@@ -347,7 +356,7 @@ class RTCPlant:
                 "metrics": self.metrics_stream.path if self.metrics_stream else None,
                 "n_act": self.grid.n_act, "n_valid_act": self.grid.n_valid,
                 "n_modes": None if self.grid.modes is None else int(self.grid.modes.shape[1]),
-                "frames": st.frames, "dropped": st.dropped, "out_of_order": st.out_of_order,
+                "frames": st.frames, "dropped": st.dropped, "stale": st.stale, "out_of_order": st.out_of_order,
                 "torn": self.stats.torn, "timeouts": st.timeouts, "relinked": st.relinked, "pid": os.getpid()}
 
     def close(self) -> None:

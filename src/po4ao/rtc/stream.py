@@ -192,6 +192,9 @@ class ReaderStats:
         Waits that ran out.
     relinked : int
         Times the stream file was replaced and re-opened.
+    stale : int
+        Frames passed over by :meth:`FrameReader.skip_to`: written before the caller's
+        command, so not a measurement of it (the caller was paused or behind).
     """
 
     frames: int = 0
@@ -200,6 +203,7 @@ class ReaderStats:
     drained: int = 0
     timeouts: int = 0
     relinked: int = 0
+    stale: int = 0
 
 
 class FrameReader:
@@ -237,6 +241,23 @@ class FrameReader:
     def mark_seen(self, cnt0: int) -> None:
         """Treat every frame up to ``cnt0`` as handed out (the next one is ``cnt0 + 1``)."""
         self.last_cnt0 = int(cnt0)
+
+    def skip_to(self, cnt0: int) -> int:
+        """Pass over the frames up to ``cnt0`` not handed out yet (counted as ``stale``); returns how many.
+
+        A controller calls it with the stream's ``cnt0`` read just before it wrote a
+        command, so that the next :meth:`next` returns a frame written after the command,
+        never one the bench published while the controller was paused or behind (which
+        would add a frame of delay that depends on timing).  No effect after a relink
+        or when ``cnt0`` is not ahead of the last frame handed out.
+        """
+        last = self.last_cnt0
+        cnt0 = int(cnt0)
+        if last is None or cnt0 <= last or cnt0 > self.stream.cnt0:  # re-created meanwhile: nothing to skip
+            return 0
+        self.stats.stale += cnt0 - last
+        self.last_cnt0 = cnt0
+        return cnt0 - last
 
     def latest(self, timeout_s: float | None) -> Frame:
         """The current frame (waiting only if none was ever written), marked as seen."""
