@@ -61,6 +61,7 @@ BENCHMARKS: dict[str, tuple[list[str], float, str]] = {
     "forward_backends": (_script("forward_backends.py"), 3, "CPU forward backends and core pinning"),
     "bench_latency_rtc": (_po4ao("bench", "latency", "--backend", "rtc"), 5,
                           "end-to-end latency through shared memory vs in process"),
+    "shm_floor": (_script("shm_floor.py"), 1, "process-to-process wake-up: pipe and ISIO ping-pong (the overhead's floor)"),
     "rtc_po4ao": (_script("rtc_po4ao.py"), 5, "PO4AO through shared memory vs in process on tiny, five seeds"),
     "bad_input_battery": (_script("bad_input_battery.py"), 10, "every bad input: one clear error, nothing lost"),
 }

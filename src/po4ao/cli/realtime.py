@@ -44,7 +44,7 @@ def _bench_latency_rtc(args) -> int:
                             filters=args.filters, compile=args.compile, integrator=not args.no_integrator,
                             spin_us=args.spin_us, log=lambda m: print(m, file=sys.stderr))
     md = format_rtc_markdown(out)
-    print(md, file=sys.stderr)
+    print(md)  # stdout: the table (benchmarks/run_all.py keeps it); the JSON line, if asked, comes last
     if args.markdown:
         Path(args.markdown).write_text(md + "\n")
     if args.json:
