@@ -366,12 +366,15 @@ def test_recalibrate_centred_is_the_original_calibration():
     from po4ao.sim.scenarios import get_scenario
 
     plant = make_plant(get_scenario("tiny"), "embedded", batch=1)
-    rec0, img0 = plant.reconstructor.clone(), plant._rec_img.clone()
-    recalibrate(plant)
+    rec0, d0, grid0 = plant.reconstructor.clone(), plant.interaction_matrix.clone(), plant.grid
+    recalibrate(plant)  # the experiments' name for AOSystem.recalibrate
     assert torch.allclose(plant.reconstructor, rec0, atol=1e-5 * float(rec0.abs().max()))
     plant.set_misregistration(0.4)
-    recalibrate(plant)
-    assert not torch.allclose(plant._rec_img, img0, atol=1e-3 * float(img0.abs().max()))
+    assert torch.equal(plant.interaction_matrix, d0)  # a drifting DM keeps the old calibration
+    plant.recalibrate()
+    assert not torch.allclose(plant.interaction_matrix, d0, atol=1e-3 * float(d0.abs().max()))
+    assert not torch.allclose(plant.reconstructor, rec0, atol=1e-3 * float(rec0.abs().max()))
+    assert plant.grid is grid0 and torch.equal(plant.grid.modes, grid0.modes)  # the modes stay the centred ones
 
 
 def test_line_attenuation_of_a_known_sinusoid():

@@ -123,23 +123,8 @@ class ModeRecorder:
 
 
 def recalibrate(system) -> None:
-    """Re-calibrate ``system`` where its DM is now: a new push-pull interaction matrix and reconstructor.
-
-    The KL modes and their number stay those of the centred calibration (the paper: "the number
-    of modes is kept the same").  :class:`~po4ao.sim.AOSystem` calibrates its centred DM only
-    (a later misregistration leaves the calibration as it was, as when a real DM drifts); this
-    repeats its calibration step with the DM where it is, from the shared calibration functions.
-    """
-    from ..calibration import modal_reconstructor, push_pull
-
-    sc = system.scenario
-    nv = system.grid.n_valid
-    d = push_pull(system._calibration_slopes, nv, sc.control.poke_amplitude, dtype=system.dtype,
-                  device=system.device)
-    rec = modal_reconstructor(d, system.grid.modes.double(), system.n_modes).to(system.device, system.dtype)
-    system.interaction_matrix = d
-    system.reconstructor = rec
-    system._rec_img[:, system._act_idx] = -rec.T
+    """Re-calibrate ``system`` where its DM is now (:meth:`po4ao.sim.AOSystem.recalibrate`)."""
+    system.recalibrate()
 
 
 # ---------------------------------------------------------------------- analysis

@@ -314,6 +314,25 @@ class AOSystem:
         self._apply_calibration({"modes": modes_t, "kl_variances": self.kl_variances,
                                  "interaction_matrix": self.interaction_matrix, "reconstructor": reconstructor})
 
+    def recalibrate(self) -> None:
+        """Re-measure the interaction matrix and reconstructor with the DM where it is now.
+
+        A misregistration (:meth:`set_misregistration`) leaves the calibration of the centred
+        DM in place, as when a real DM drifts; this is the operator's re-calibration: a new
+        push-pull interaction matrix (no turbulence, no noise) and modal reconstructor.  The
+        KL modes and their number stay those of the centred calibration (the paper keeps the
+        number of modes the same), so a policy's modal filter still applies.
+        """
+        from ..calibration import modal_reconstructor, push_pull
+
+        nv = self.grid.n_valid
+        d = push_pull(self._calibration_slopes, nv, self.scenario.control.poke_amplitude, dtype=self.dtype,
+                      device=self.device)
+        rec = modal_reconstructor(d, self.grid.modes.double(), self.n_modes).to(self.device, self.dtype)
+        self.interaction_matrix = d
+        self.reconstructor = rec
+        self._rec_img[:, self._act_idx] = -rec.T  # in place: the grid and everything holding it stay valid
+
     def calibration_state(self) -> dict:
         """The calibration (KL modes, interaction matrix, reconstructor) as CPU tensors.
 
