@@ -35,7 +35,7 @@ import io
 import json
 import multiprocessing as mp
 import os
-import platform
+import sys
 import time
 import warnings
 
@@ -43,28 +43,13 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-
-def _grid(scenario: str):
-    from po4ao.sim import AOSystem, get_scenario
-
-    sc = get_scenario(scenario)
-    grid = AOSystem(sc).grid
-    return grid, grid.projector(sc.control.n_modes)
+if os.path.dirname(os.path.abspath(__file__)) not in sys.path:  # _timing.py beside this script, however started
+    sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from _timing import ControlStep, grid_and_projector, machine, make_policy, percentiles_us  # noqa: E402
 
 
 def _policy(grid, projector, k: int, filters: int, seed: int = 0):
-    from po4ao.learning.models import Policy
-
-    pol = Policy(grid.mask, k, projector, filters, 0.2, 0.3)
-    g = torch.Generator().manual_seed(seed)
-    with torch.no_grad():
-        for conv in (pol.conv1, pol.conv2, pol.conv3):
-            bound = 1.0 / (conv.in_channels * 9) ** 0.5
-            conv.weight.uniform_(-bound, bound, generator=g)
-            conv.bias.normal_(0, 0.01, generator=g)
-        pol.conv3.weight.mul_(0.1)
-    pol.set_scales(0.05, 0.02)
-    return pol.eval().requires_grad_(False)
+    return make_policy(grid, projector, k, filters, seed, init="all").eval().requires_grad_(False)
 
 
 class Step(torch.nn.Module):
@@ -157,12 +142,6 @@ def build_backends(policy, o, partial, log=print) -> list[dict]:
     return out
 
 
-def _pct(x_ns: np.ndarray) -> dict:
-    x = np.asarray(x_ns, dtype=np.float64) / 1e3
-    return {"p50": float(np.percentile(x, 50)), "p99": float(np.percentile(x, 99)),
-            "p999": float(np.percentile(x, 99.9)), "mean": float(x.mean())}
-
-
 def bench_backends(grid, projector, k: int, filters: int, frames: int, warmup: int, log=print) -> list[dict]:
     pol = _policy(grid, projector, k, filters)
     g = torch.Generator().manual_seed(1)
@@ -207,7 +186,7 @@ def bench_backends(grid, projector, k: int, filters: int, frames: int, warmup: i
     for b in backends:
         r = {"backend": b["name"], "k": k, "filters": filters, "build_s": b.get("build_s")}
         if "fn" in b:
-            r.update(_pct(ns[b["name"]]))
+            r.update(percentiles_us(ns[b["name"]]))
             r["max_rel_diff"] = err[b["name"]] / max(scale, 1e-30)
         else:
             r["unavailable"] = b["unavailable"]
@@ -241,33 +220,14 @@ def _trainer_proc(filters: int, k: int, n: int, core, ready, stop) -> None:
 def _control_phase(grid, pol, k: int, frames: int, warmup: int, stream) -> tuple[np.ndarray, np.ndarray]:
     """The loop's control step: push, act, command update (critical) | after_write."""
     from po4ao.agent.inference import PolicyController
-    from po4ao.control.history import CommandIntegrator, History
 
     ctrl = PolicyController(pol)
-    hist = History(1, grid.shape, k)
-    hist.reset(stream[0])
-    cmd = CommandIntegrator(grid.mask, 1, 0.99)
-    host = torch.zeros((1,) + tuple(grid.shape))
-    crit = np.zeros(frames, np.int64)
-    aw = np.zeros(frames, np.int64)
-    pc = time.perf_counter_ns
-    a = None
+    step = ControlStep(ctrl, grid, k, stream[0], frames)
     with torch.inference_mode():
         for j in range(warmup + frames):
-            o = stream[j % len(stream)]
-            t0 = pc()
-            if a is not None:
-                hist.push_action(a)
-                hist.push_obs(o)
-            a = ctrl.act(hist)
-            host.copy_(cmd.update(a))
-            t1 = pc()
-            ctrl.after_write(hist, a)
-            t2 = pc()
-            if j >= warmup:
-                crit[j - warmup], aw[j - warmup] = t1 - t0, t2 - t1
+            step.frame(j - warmup, stream[j % len(stream)], j >= warmup)
     assert ctrl.incremental.caught_up == 1
-    return crit, aw
+    return step.ns[:, 0].copy(), step.ns[:, 1].copy()
 
 
 def bench_pinning(grid, projector, k: int, filters: int, frames: int, warmup: int, log=print) -> list[dict]:
@@ -310,7 +270,8 @@ def bench_pinning(grid, projector, k: int, filters: int, frames: int, warmup: in
     rows = []
     for (name, pinned, train), (c, a) in pooled.items():
         rows.append({"phase": name, "pinned": pinned, "k": k, "filters": filters, "frames": int(sum(map(len, c))),
-                     "critical_us": _pct(np.concatenate(c)), "after_write_us": _pct(np.concatenate(a))})
+                     "critical_us": percentiles_us(np.concatenate(c)),
+                     "after_write_us": percentiles_us(np.concatenate(a))})
     return rows
 
 
@@ -356,7 +317,7 @@ def main(argv=None) -> dict:
     torch.set_num_threads(1)
     if args.no_compile:
         torch.compile = None  # noqa: the backend reports itself unavailable
-    grid, projector = _grid(args.scenario)
+    grid, projector = grid_and_projector(args.scenario)
     load_before = os.getloadavg()
     t0 = time.perf_counter()
     back, pin = [], []
@@ -369,10 +330,7 @@ def main(argv=None) -> dict:
             for r in bench_pinning(grid, projector, k, filters, args.frames // 2, args.warmup):
                 pin.append({"preset": preset, **r})
     out = {"benchmark": "forward_backends", "scenario": args.scenario, "grid": list(grid.shape), "frames": args.frames,
-           "threads": torch.get_num_threads(), "loadavg_before": list(load_before), "loadavg_after": list(os.getloadavg()),
-           "wall_s": time.perf_counter() - t0, "processor": platform.processor() or platform.machine(),
-           "cpu_count": os.cpu_count(), "torch": torch.__version__, "date": time.strftime("%Y-%m-%d %H:%M"),
-           "backends": back, "pinning": pin}
+           **machine(load_before, t0), "backends": back, "pinning": pin}
     print(format_tables(out))
     print(json.dumps(out))
     return out

@@ -32,84 +32,27 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
+import sys
 import time
 
-import numpy as np
 import torch
 
-
-def _grid(scenario: str):
-    """The scenario's actuator grid and its modal projector (embedded simulator's calibration)."""
-    from po4ao.sim import AOSystem, get_scenario
-
-    sc = get_scenario(scenario)
-    grid = AOSystem(sc).grid
-    return grid, grid.projector(sc.control.n_modes)
-
-
-def _policy(grid, projector, k: int, filters: int, seed: int = 0):
-    """A trained-looking policy (the untrained one has a zero last layer) with realistic scales."""
-    from po4ao.learning.models import Policy
-
-    pol = Policy(grid.mask, k, projector, filters, 0.2, 0.3)
-    g = torch.Generator().manual_seed(seed)
-    with torch.no_grad():
-        pol.conv3.weight.normal_(0, 0.01, generator=g)
-    pol.set_scales(0.05, 0.02)
-    return pol
-
-
-class _Variant:
-    """One controller with its own history, command integrator and host command buffer."""
-
-    def __init__(self, name: str, ctrl, grid, k: int, first_obs: torch.Tensor, frames: int,
-                 after_write: bool = True):
-        from po4ao.control.history import CommandIntegrator, History
-
-        self.name, self.ctrl = name, ctrl
-        self.after_write = ctrl.after_write if after_write else (lambda history, action: None)
-        self.hist = History(1, grid.shape, k)
-        self.hist.reset(first_obs)
-        self.cmd = CommandIntegrator(grid.mask, 1, 0.99)
-        self.host = torch.zeros((1,) + tuple(grid.shape))
-        self.a = None
-        self.ns = np.zeros((frames, 2), dtype=np.int64)  # critical path, after-write
-
-    def frame(self, i: int, obs: torch.Tensor, record: bool) -> torch.Tensor:
-        pc = time.perf_counter_ns
-        t0 = pc()  # the measurement o_t is available
-        if self.a is not None:
-            self.hist.push_action(self.a)
-            self.hist.push_obs(obs)
-        a = self.ctrl.act(self.hist)
-        self.host.copy_(self.cmd.update(a))
-        t1 = pc()  # the command is written
-        self.after_write(self.hist, a)
-        t2 = pc()
-        self.a = a.clone()  # what the loop keeps (the controller's buffer is reused)
-        if record:
-            self.ns[i] = (t1 - t0, t2 - t1)
-        return self.a
-
-
-def _pct(x_ns: np.ndarray) -> dict:
-    x = x_ns / 1e3
-    return {"p50": float(np.percentile(x, 50)), "p99": float(np.percentile(x, 99)),
-            "p999": float(np.percentile(x, 99.9)), "mean": float(x.mean())}
+if os.path.dirname(os.path.abspath(__file__)) not in sys.path:  # _timing.py beside this script, however started
+    sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from _timing import ControlStep, grid_and_projector, machine, make_policy, percentiles_us  # noqa: E402
 
 
 def bench_pair(grid, projector, k: int, filters: int, frames: int, warmup: int, seed: int = 0) -> dict:
     """Both variants on one (k, filters), interleaved; latencies in µs."""
     from po4ao.agent.inference import PolicyController
 
-    pol = _policy(grid, projector, k, filters, seed)
+    pol = make_policy(grid, projector, k, filters, seed, init="last")
     g = torch.Generator().manual_seed(seed + 1)
     mask = grid.mask.to(torch.float32)
     stream = torch.randn((256, 1) + tuple(grid.shape), generator=g) * 0.05 * mask
-    variants = [_Variant("full", PolicyController(pol, incremental=False), grid, k, stream[0], frames),
-                _Variant("incremental", PolicyController(pol), grid, k, stream[0], frames),
-                _Variant("catch_up", PolicyController(pol), grid, k, stream[0], frames, after_write=False)]
+    variants = [ControlStep(PolicyController(pol, incremental=False), grid, k, stream[0], frames, name="full"),
+                ControlStep(PolicyController(pol), grid, k, stream[0], frames, name="incremental"),
+                ControlStep(PolicyController(pol), grid, k, stream[0], frames, after_write=False, name="catch_up")]
     assert variants[1].ctrl.incremental is not None and variants[0].ctrl.incremental is None
     err = scale = 0.0
     with torch.inference_mode():
@@ -127,7 +70,7 @@ def bench_pair(grid, projector, k: int, filters: int, frames: int, warmup: int, 
            "precomputed_frames": inc.precomputed, "caught_up_frames": inc.caught_up,
            "max_rel_diff": err / max(scale, 1e-30)}
     for v in variants:
-        row[v.name] = {"critical_us": _pct(v.ns[:, 0]), "after_write_us": _pct(v.ns[:, 1])}
+        row[v.name] = {"critical_us": percentiles_us(v.ns[:, 0]), "after_write_us": percentiles_us(v.ns[:, 1])}
     f, n = row["full"]["critical_us"], row["incremental"]["critical_us"]
     row["ratio_full_over_incremental"] = {q: f[q] / n[q] for q in ("p50", "p99", "p999")}
     row["ratio_catch_up_over_full_p50"] = row["catch_up"]["critical_us"]["p50"] / f["p50"]
@@ -167,7 +110,7 @@ def main(argv=None) -> dict:
     from po4ao.learning.config import get_preset
 
     torch.set_num_threads(1)
-    grid, projector = _grid(args.scenario)
+    grid, projector = grid_and_projector(args.scenario)
     load_before = os.getloadavg()
     t0 = time.perf_counter()
     rows = []
@@ -181,10 +124,7 @@ def main(argv=None) -> dict:
                   f"{inc['critical_us']['p50']:.0f} us (+{inc['after_write_us']['p50']:.0f} after write), "
                   f"max rel diff {row['max_rel_diff']:.1e}", flush=True)
     out = {"benchmark": "latency_history", "scenario": args.scenario, "grid": list(grid.shape),
-           "n_valid": grid.n_valid, "frames": args.frames, "warmup": args.warmup, "threads": torch.get_num_threads(),
-           "loadavg_before": list(load_before), "loadavg_after": list(os.getloadavg()),
-           "wall_s": time.perf_counter() - t0, "processor": platform.processor() or platform.machine(),
-           "cpu_count": os.cpu_count(), "torch": torch.__version__, "date": time.strftime("%Y-%m-%d %H:%M"),
+           "n_valid": grid.n_valid, "frames": args.frames, "warmup": args.warmup, **machine(load_before, t0),
            "rows": rows}
     print(format_table(out))
     print(json.dumps(out))

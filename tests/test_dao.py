@@ -12,10 +12,7 @@ import json
 import os
 import shutil
 import struct
-import subprocess
-import sys
 import tempfile
-import textwrap
 import time
 from pathlib import Path
 
@@ -32,7 +29,8 @@ from po4ao.rtc.plant import RTCPlant
 from po4ao.rtc.stream import (FrameReader, Stream, StreamError, StreamMismatch, StreamNotFound, StreamTimeout,
                               create_stream, open_stream)
 
-SRC = str(Path(__file__).resolve().parents[1] / "src")
+from _stream_helpers import child, reaped, receive, signed, wait_file
+
 _ids = itertools.count()
 
 
@@ -46,21 +44,6 @@ def shm():
     shutil.rmtree(d, ignore_errors=True)
     for f in Path("/dev/shm").glob(f"sem.{prefix}*"):
         f.unlink(missing_ok=True)
-
-
-def _child(code: str, *args, stdin=False):
-    env = dict(os.environ, PYTHONPATH=SRC + os.pathsep + os.environ.get("PYTHONPATH", ""))
-    return subprocess.Popen([sys.executable, "-c", textwrap.dedent(code), *map(str, args)], env=env,
-                            stdin=subprocess.PIPE if stdin else None, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)
-
-
-def _wait_file(path: Path, p, timeout=30):
-    t0 = time.monotonic()
-    while not path.exists():
-        assert p.poll() is None, p.stderr.read()
-        assert time.monotonic() - t0 < timeout
-        time.sleep(0.01)
 
 
 # ------------------------------------------------------------------------------------------ layout
@@ -338,26 +321,13 @@ def test_two_processes_lockstep_nothing_lost_or_torn(shm, depth):
     d, pre = shm
     n, size = 3000, 512
     ack = DaoStream.create(pre + "ack", (1,), np.float64, d)
-    p = _child(PINGPONG_WRITER, d, pre, n, size, depth)
-    try:
-        _wait_file(d / f"{pre}frames.im.shm", p)
+    with reaped(child(PINGPONG_WRITER, d, pre, n, size, depth)) as p:
+        wait_file(d / f"{pre}frames.im.shm", p)
         fr = FrameReader(DaoStream.open(pre + "frames", d, shape=(size,), dtype=np.float64), fresh=False)
-        got, torn, prev = 0, 0, 0
-        for _ in range(n):
-            f = fr.next(10.0)
-            k = f.cnt0
-            assert k > prev  # cnt0 monotonic
-            prev = k
-            v = f.data.ravel()
-            torn += int(not (v[0] == -k and np.all(v[1:] == k)))
-            got += 1
-            ack.write(np.array([k], np.float64))
+        got, torn = receive(fr, n, 10.0, signed, answer=lambda f: ack.write(np.array([f.cnt0], np.float64)))
         out, err = p.communicate(timeout=30)
-    finally:
-        if p.poll() is None:
-            p.kill()
     assert p.returncode == 0, err
-    assert (got, torn, fr.stats.dropped, fr.stats.out_of_order, prev) == (n, 0, 0, 0, n)
+    assert (got, torn, fr.stats.dropped, fr.stats.out_of_order, fr.last_cnt0) == (n, 0, 0, 0, n)
     assert out.split() == ["done", "0"]
     fr.stream.destroy()
     ack.destroy()
@@ -381,18 +351,9 @@ def test_two_processes_free_running_every_frame_accounted_for(shm, depth):
     n, size = 5000, 4096  # large frames: copies long enough for the writer to overlap them
     s = DaoStream.create(pre + "free", (size,), np.float64, d, fifo_size=depth)
     fr = FrameReader(s)
-    p = _child(FREE_WRITER, d, pre + "free", n, size)
-    torn = prev = 0
-    try:
-        while prev < n:
-            f = fr.next(20.0)
-            assert f.cnt0 > prev
-            prev = f.cnt0
-            torn += int(not np.all(f.data == f.cnt0))
+    with reaped(child(FREE_WRITER, d, pre + "free", n, size)) as p:
+        _, torn = receive(fr, n, 20.0)  # cnt0 increasing
         assert p.wait(30) == 0, p.stderr.read()
-    finally:
-        if p.poll() is None:
-            p.kill()
     st = fr.stats
     assert torn == 0 and st.out_of_order == 0
     assert st.frames + st.dropped == n  # every frame either handed out or counted as dropped
@@ -503,8 +464,7 @@ def _fifo_library(path) -> bool:
 def test_c_writer_our_reader(shm):
     d, pre = shm
     n, path = 100, d / f"{pre}c.im.shm"
-    p = _child(C_SIDE, _c_library(), "writer", path, n, stdin=True)
-    try:
+    with reaped(child(C_SIDE, _c_library(), "writer", path, n, stdin=True)) as p:
         assert p.stdout.readline().strip() == "ready", p.stderr.read()
         s = DaoStream.open(str(path), shape=(6, 7), dtype=np.float32)
         assert s.generation == ("fifo" if _fifo_library(_c_library()) else "classic")
@@ -513,20 +473,15 @@ def test_c_writer_our_reader(shm):
         fr = FrameReader(s, semaphore=9)
         p.stdin.write("go\n")
         p.stdin.flush()
-        prev, ramp = 0, (np.arange(42) / 64).astype(np.float32).reshape(6, 7)
-        while prev < n:
-            f = fr.next(5.0)
-            assert f.cnt0 > prev and np.array_equal(f.data, np.float32(f.cnt0) + ramp)
-            prev = f.cnt0
+        ramp = (np.arange(42) / 64).astype(np.float32).reshape(6, 7)
+        _, bad = receive(fr, n, 5.0, lambda f: np.array_equal(f.data, np.float32(f.cnt0) + ramp))  # cnt0 increasing
+        assert bad == 0  # frame k is k + ramp, bit for bit
         assert fr.stats.frames + fr.stats.dropped == n and fr.stats.frames > n // 2
         assert abs(s.atime - time.time()) < 5
         s.close()
         p.stdin.write("end\n")
         p.stdin.flush()
         assert p.wait(10) == 0, p.stderr.read()
-    finally:
-        if p.poll() is None:
-            p.kill()
 
 
 @needs_c
@@ -535,17 +490,13 @@ def test_our_writer_c_reader(shm):
     n = 50
     gen = "fifo" if _fifo_library(_c_library()) else "classic"
     s = DaoStream.create(pre + "py", (5,), np.float32, d, generation=gen)
-    p = _child(C_SIDE, _c_library(), "reader", s.path, n)
-    try:
+    with reaped(child(C_SIDE, _c_library(), "reader", s.path, n)) as p:
         assert p.stdout.readline().strip() == "ready", p.stderr.read()
         for k in range(1, n + 1):
             s.write(np.arange(5, dtype=np.float32) + k)
             time.sleep(0.003)
         got = json.loads(p.stdout.readline())
         assert p.wait(10) == 0, p.stderr.read()
-    finally:
-        if p.poll() is None:
-            p.kill()
     cnts = [g[0] for g in got]
     assert cnts[-1] == n and all(b > a for a, b in zip(cnts, cnts[1:])) and len(cnts) > n // 2
     assert all(g[1:] == [g[0] + i for i in range(5)] for g in got)  # each frame whole, with its counter

@@ -10,9 +10,6 @@ import ctypes
 import ctypes.util
 import json
 import os
-import subprocess
-import sys
-import textwrap
 import time
 from pathlib import Path
 
@@ -23,7 +20,7 @@ from po4ao.rtc import isio
 from po4ao.rtc.isio import IsioStream
 from po4ao.rtc.stream import FrameReader, StreamError, StreamMismatch, StreamNotFound, StreamTimeout
 
-SRC = str(Path(__file__).resolve().parents[1] / "src")
+from _stream_helpers import child, reaped, receive, signed, wait_file
 
 
 @pytest.fixture
@@ -34,13 +31,9 @@ def shm(tmp_path, monkeypatch):
     return d
 
 
-def _child(code: str, *args, env_dir=None, stdin=False):
-    env = dict(os.environ, PYTHONPATH=SRC + os.pathsep + os.environ.get("PYTHONPATH", ""))
-    if env_dir is not None:
-        env["MILK_SHM_DIR"] = str(env_dir)
-    return subprocess.Popen([sys.executable, "-c", textwrap.dedent(code), *map(str, args)], env=env,
-                            stdin=subprocess.PIPE if stdin else None, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)
+def _child(code: str, *args, shm, stdin=False):
+    """The other process, on the same stream directory."""
+    return child(code, *args, env={"MILK_SHM_DIR": shm}, stdin=stdin)
 
 
 # ------------------------------------------------------------------------------------------ layout
@@ -248,29 +241,13 @@ print("done", ack.stats.dropped)
 def test_two_processes_10000_frames_lockstep_nothing_lost_or_torn(shm):
     n, size = 10_000, 512
     ack = IsioStream.create("ack", (1,), np.float64)
-    p = _child(PINGPONG_WRITER, n, size, env_dir=shm)
-    t0 = time.monotonic()
-    while not (shm / "frames.im.shm").exists():
-        assert time.monotonic() - t0 < 30 and p.poll() is None, p.stderr.read() if p.poll() is not None else ""
-        time.sleep(0.01)
-    fr = FrameReader(IsioStream.open("frames", shape=(size,), dtype=np.float64), fresh=False)
-    got, torn, prev = 0, 0, 0
-    try:
-        for _ in range(n):
-            f = fr.next(10.0)
-            k = f.cnt0
-            assert k > prev  # cnt0 monotonic
-            prev = k
-            if not (f.data[0] == -k and np.all(f.data[1:] == k)):
-                torn += 1
-            got += 1
-            ack.write(np.array([k], np.float64))
+    with reaped(_child(PINGPONG_WRITER, n, size, shm=shm)) as p:
+        wait_file(shm / "frames.im.shm", p)
+        fr = FrameReader(IsioStream.open("frames", shape=(size,), dtype=np.float64), fresh=False)
+        got, torn = receive(fr, n, 10.0, signed, answer=lambda f: ack.write(np.array([f.cnt0], np.float64)))
         out, err = p.communicate(timeout=30)
-    finally:
-        if p.poll() is None:
-            p.kill()
     assert p.returncode == 0, err
-    assert (got, torn, fr.stats.dropped, fr.stats.out_of_order, prev) == (n, 0, 0, 0, n)
+    assert (got, torn, fr.stats.dropped, fr.stats.out_of_order, fr.last_cnt0) == (n, 0, 0, 0, n)
     assert out.split() == ["done", "0"]
     fr.stream.close()
     ack.destroy()
@@ -292,18 +269,9 @@ def test_two_processes_10000_frames_free_running_every_frame_accounted_for(shm):
     n, size = 10_000, 4096  # large frames: copies long enough for a writer to overlap them
     s = IsioStream.create("free", (size,), np.float64)
     fr = FrameReader(s)
-    p = _child(FREE_WRITER, n, size, env_dir=shm)
-    torn = prev = 0
-    try:
-        while prev < n:
-            f = fr.next(20.0)
-            assert f.cnt0 > prev
-            prev = f.cnt0
-            torn += int(not np.all(f.data == f.cnt0))
+    with reaped(_child(FREE_WRITER, n, size, shm=shm)) as p:
+        _, torn = receive(fr, n, 20.0)  # cnt0 increasing
         assert p.wait(30) == 0, p.stderr.read()
-    finally:
-        if p.poll() is None:
-            p.kill()
     st = fr.stats
     assert torn == 0 and st.out_of_order == 0
     assert st.frames + st.dropped == n  # every frame either handed out or counted as dropped
@@ -366,8 +334,7 @@ else:                                            # C opens our stream and reads 
 @needs_c
 def test_c_writer_our_reader(shm):
     n = 100
-    p = _child(C_SIDE, _c_library(), "writer", "cstream", n, env_dir=shm, stdin=True)
-    try:
+    with reaped(_child(C_SIDE, _c_library(), "writer", "cstream", n, shm=shm, stdin=True)) as p:
         assert p.stdout.readline().strip() == "ready", p.stderr.read()
         s = IsioStream.open("cstream", shape=(6, 7), dtype=np.float32)
         h = s.header()
@@ -376,20 +343,14 @@ def test_c_writer_our_reader(shm):
         fr = FrameReader(s)
         p.stdin.write("go\n")
         p.stdin.flush()
-        prev = 0
-        while prev < n:
-            f = fr.next(5.0)
-            assert f.cnt0 > prev and np.all(f.data == f.cnt0)
-            prev = f.cnt0
+        _, bad = receive(fr, n, 5.0)  # cnt0 increasing
+        assert bad == 0  # every value of a frame is its cnt0
         assert fr.stats.frames + fr.stats.dropped == n and fr.stats.frames > n // 2
         assert abs(s.writetime - time.clock_gettime(time.CLOCK_TAI)) < 5
         s.close()
         p.stdin.write("end\n")
         p.stdin.flush()
         assert p.wait(10) == 0, p.stderr.read()
-    finally:
-        if p.poll() is None:
-            p.kill()
     assert not (shm / "cstream.im.shm").exists()
 
 
@@ -397,8 +358,7 @@ def test_c_writer_our_reader(shm):
 def test_our_writer_c_reader(shm):
     n = 50
     s = IsioStream.create("pystream", (5,), np.float32, n_keywords=1)
-    p = _child(C_SIDE, _c_library(), "reader", "pystream", n, env_dir=shm)
-    try:
+    with reaped(_child(C_SIDE, _c_library(), "reader", "pystream", n, shm=shm)) as p:
         line = p.stdout.readline().split()
         assert line[0] == "ready", p.stderr.read()
         assert s._read_pid[int(line[1])] == p.pid  # the C reader claimed a slot in our file
@@ -407,9 +367,6 @@ def test_our_writer_c_reader(shm):
             time.sleep(0.003)
         got = json.loads(p.stdout.readline())
         assert p.wait(10) == 0, p.stderr.read()
-    finally:
-        if p.poll() is None:
-            p.kill()
     assert len(got) == n
     assert [g[0] for g in got] == list(range(1, n + 1))
     assert all(g[1:] == [g[0]] * 5 for g in got)

@@ -15,12 +15,19 @@ import ctypes
 import ctypes.util
 import errno
 import os
+import platform
 import time
 
-__all__ = ["Libc", "Semaphore", "SEM_T_SIZE"]
+__all__ = ["Libc", "Semaphore", "SEM_T_SIZE", "FAST_SEMVALUE"]
 
 SEM_T_SIZE = 32
 """``sizeof(sem_t)`` on x86_64 glibc (and aarch64): the stride of ISIO's semaphore array."""
+
+FAST_SEMVALUE = platform.system() == "Linux" and platform.machine() in ("x86_64", "aarch64") \
+    and platform.libc_ver()[0] == "glibc"
+"""A semaphore's value can be read from memory: glibc's ``sem_t`` with 64-bit atomics keeps it
+in the low 32 bits of its first word (x86_64, aarch64).  Writers read every value before each
+post this way instead of one ``sem_getvalue`` call per semaphore."""
 
 
 class _Timespec(ctypes.Structure):

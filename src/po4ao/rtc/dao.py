@@ -51,16 +51,16 @@ reverse.  daoBase's C reader refuses ``size[1] = 0``, so a 1-D stream is created
 from __future__ import annotations
 
 import ctypes
-import mmap
+import math
 import os
-import platform
 import struct
 import time
 
 import numpy as np
 
-from ._posix import Libc, Semaphore
-from .stream import StreamError, StreamMismatch, StreamNotFound, check_layout
+from ._mapped import MappedStream, struct_dtype
+from ._posix import FAST_SEMVALUE, Libc, Semaphore
+from .stream import StreamError
 
 __all__ = ["DaoStream", "stream_path", "semaphore_names", "layout", "MD_FIELDS", "FIFO_FIELDS", "KW_FIELDS",
            "MD_SIZE", "MD_SIZE_CLASSIC", "KW_SIZE", "DATATYPES", "DEFAULT_DIR", "NB_SEM", "SEM_MAXVAL"]
@@ -97,19 +97,14 @@ DATATYPES: dict[int, np.dtype] = {1: np.dtype("u1"), 2: np.dtype("i1"), 3: np.dt
 """DAO ``_DATATYPE_*`` code -> numpy dtype."""
 
 _OFF_ATIME_NS = MD_FIELDS["atime"][0] + 8  # tsfixed.secondlong
-_OFF_CNT0, _OFF_WRITE = MD_FIELDS["cnt0"][0], MD_FIELDS["write"][0]
+_OFF_CNT0 = MD_FIELDS["cnt0"][0]
 _OFF_FIFO_SIZE, _OFF_LAST = FIFO_FIELDS["fifo_size"][0], FIFO_FIELDS["fifo_last_written"][0]
 _OFF_CTIME = MD_FIELDS["creation_time"][0]
-# glibc's sem_t with 64-bit atomics keeps the value in the low 32 bits of its first word (x86_64, aarch64)
-_FAST_SEMVALUE = platform.system() == "Linux" and platform.machine() in ("x86_64", "aarch64") \
-    and platform.libc_ver()[0] == "glibc"
 _O_CREAT = getattr(os, "O_CREAT", 0o100)
 _SEM_FAILED = ctypes.c_void_p(-1).value
 
-_MD_DTYPE = np.dtype({"names": list(MD_FIELDS), "formats": [f for _, f in MD_FIELDS.values()],
-                      "offsets": [o for o, _ in MD_FIELDS.values()], "itemsize": MD_SIZE_CLASSIC})
-_KW_DTYPE = np.dtype({"names": list(KW_FIELDS), "formats": [f for _, f in KW_FIELDS.values()],
-                      "offsets": [o for o, _ in KW_FIELDS.values()], "itemsize": KW_SIZE})
+_MD_DTYPE = struct_dtype(MD_FIELDS, MD_SIZE_CLASSIC)
+_KW_DTYPE = struct_dtype(KW_FIELDS, KW_SIZE)
 
 
 def stream_path(name: str, directory: str | os.PathLike | None = None) -> str:
@@ -166,7 +161,7 @@ def _sem_open(libc: Libc, name: str, create: bool):
     return addr, 0
 
 
-class DaoStream:
+class DaoStream(MappedStream):
     """One DAO stream, mapped into this process, behind the interface of :mod:`po4ao.rtc.stream`.
 
     Build with :meth:`open` (an existing stream) or :meth:`create`.
@@ -193,50 +188,27 @@ class DaoStream:
     """
 
     clock = time.CLOCK_REALTIME
-
-    def __init__(self, path: str, name: str, owner: bool = False):
-        self.path, self.name, self._owner = path, name, owner
-        self.last_write_ns: int | None = None
-        self._libc = Libc()
-        self._sem_addrs: list[int] = []
-        self._semlog_addr = None
-        self._map()
+    _LABEL, _FORMAT, _ENCODING, _DATATYPES = "DAO stream", "DAO", "utf-8", DATATYPES
+    _NOT_FOUND_HINT = "the stream directory the RTC's"
+    _MD_SIZE = _MIN_FILE_SIZE = MD_SIZE_CLASSIC
+    _OFF_CNT0, _OFF_WRITE = MD_FIELDS["cnt0"][0], MD_FIELDS["write"][0]
+    _sem_addrs: list[int] | tuple = ()  # sem_open handles, closed on unmap
+    _semlog_addr = None
 
     # ------------------------------------------------------------------ mapping
-    def _map(self) -> None:
-        path = self.path
-        try:
-            fd = os.open(path, os.O_RDWR)
-        except FileNotFoundError:
-            d = os.path.dirname(path)
-            hint = "" if os.path.isdir(d) else " (the directory does not exist)"
-            raise StreamNotFound(f"DAO stream {self.name!r} not found: no file {path} in directory {d}{hint}; "
-                                 "is the RTC running, and the stream directory the RTC's?") from None
-        try:
-            st = os.fstat(fd)
-            if st.st_size < MD_SIZE_CLASSIC:
-                raise StreamError(f"DAO stream {self.name!r} ({path}): file of {st.st_size} bytes, too small for "
-                                  f"the DAO metadata ({MD_SIZE_CLASSIC} bytes)")
-            mm = mmap.mmap(fd, st.st_size, mmap.MAP_SHARED, mmap.PROT_READ | mmap.PROT_WRITE)
-        finally:
-            os.close(fd)
+    def _attach(self, mm, st) -> None:
         md = np.ndarray((), _MD_DTYPE, buffer=mm, offset=0)
         naxis, size, code = int(md["naxis"]), [int(s) for s in md["size"]], int(md["atype"])
         nel, nkw, nsem = int(md["nelement"]), int(md["NBkw"]), int(md["sem"])
         ctime = float(md["creation_time"])
         del md
-
-        def fail(msg):
-            mm.close()
-            raise StreamError(f"DAO stream {self.name!r} ({path}): {msg}")
-
         if code not in DATATYPES:
-            fail(f"unknown DAO datatype {code} (or the stream is still being created)")
+            raise self._error(f"unknown DAO datatype {code} (or the stream is still being created)")
         if not 1 <= naxis <= 3 or min(size[:naxis]) < 1:
-            fail(f"naxis={naxis}, size={size}: expected 1 to 3 positive axes")
+            raise self._error(f"naxis={naxis}, size={size}: expected 1 to 3 positive axes")
         shape = tuple(size[:naxis])
         if int(np.prod(shape)) != nel:
-            fail(f"nelement {nel} is not the product of size {shape}")
+            raise self._error(f"nelement {nel} is not the product of size {shape}")
         dt = DATATYPES[code]
         nbytes = nel * dt.itemsize
         classic = layout(nbytes, 1, nkw, "classic")
@@ -247,23 +219,19 @@ class DaoStream:
         elif st.st_size == classic["total"]:
             generation, lay, fifo_size = "classic", classic, 1
         else:
-            fail(f"file of {st.st_size} bytes: the DAO layout of its metadata needs {fifo['total']} "
-                 f"({fifo_size} x {MD_SIZE}-byte records with the FIFO) or {classic['total']} (one {MD_SIZE_CLASSIC}-"
-                 "byte record, before the FIFO); not an x86_64 Linux daoBase stream (packed, or another version?)")
-        self._mm, self._inode, self._size, self._ctime = mm, st.st_ino, st.st_size, ctime
+            raise self._error(
+                f"file of {st.st_size} bytes: the DAO layout of its metadata needs {fifo['total']} "
+                f"({fifo_size} x {MD_SIZE}-byte records with the FIFO) or {classic['total']} (one {MD_SIZE_CLASSIC}-"
+                "byte record, before the FIFO); not an x86_64 Linux daoBase stream (packed, or another version?)")
+        self._size, self._ctime = st.st_size, ctime
         self.shape, self.dtype, self.generation, self.fifo_size = shape, dt, generation, int(fifo_size)
         self.layout, self.n_sem, self._nkw = lay, nsem, nkw
         self._mdsz = lay["md_size"]
         self._md = np.ndarray((), _MD_DTYPE, buffer=mm, offset=0)
-        self._slots = np.ndarray((self.fifo_size,) + shape, dt, buffer=mm, offset=lay["data"])
+        self._slots = list(np.ndarray((self.fifo_size,) + shape, dt, buffer=mm, offset=lay["data"]))
         self.data = self._slots[0]
         self._kw = np.ndarray((nkw,), _KW_DTYPE, buffer=mm, offset=lay["keywords"])
-        self._claimed: list[int] = []
-        try:
-            self._open_semaphores()
-        except BaseException:
-            self._unmap()
-            raise
+        self._open_semaphores()
 
     def _open_semaphores(self) -> None:
         names, logname = semaphore_names(self.path, self.n_sem)
@@ -283,7 +251,7 @@ class DaoStream:
         self._semlog = None if self._semlog_addr is None else Semaphore(self._libc, self._semlog_addr,
                                                                         f"{self.name}.semlog ({logname})")
         all_addrs = addrs + ([self._semlog_addr] if self._semlog_addr is not None else [])
-        self._semvals = [ctypes.c_uint32.from_address(a) for a in all_addrs] if _FAST_SEMVALUE else None
+        self._semvals = [ctypes.c_uint32.from_address(a) for a in all_addrs] if FAST_SEMVALUE else None
 
     def _unmap(self) -> None:
         libc = self._libc
@@ -292,16 +260,7 @@ class DaoStream:
         if self._semlog_addr is not None:
             libc.sem_close(self._semlog_addr)
         self._sem_addrs, self._semlog_addr = [], None
-        for attr in ("_md", "data", "_slots", "_kw", "_sems", "_semlog", "_semvals"):
-            if hasattr(self, attr):
-                setattr(self, attr, None)
-        mm = getattr(self, "_mm", None)
-        if mm is not None:
-            self._mm = None
-            try:
-                mm.close()
-            except BufferError:  # a caller still holds a view of .data: the mapping goes with it
-                pass
+        super()._unmap()
 
     # ---------------------------------------------------------------- builders
     @classmethod
@@ -327,14 +286,12 @@ class DaoStream:
         StreamError
             Not a DAO stream this client supports, or its semaphores are missing.
         """
-        path = stream_path(name, directory)
-        s = cls(path, _display_name(name))
-        try:
-            check_layout(s, shape, dtype)
-        except StreamMismatch:
-            s.close()
-            raise
-        return s
+        return cls._open_checked(stream_path(name, directory), _display_name(name), shape, dtype)
+
+    @staticmethod
+    def _frame_shape(shape: tuple) -> tuple:
+        # daoBase's C reader refuses size[1] = 0: a 1-D stream is (n, 1), as daoShmInit1D makes it
+        return (shape[0], 1) if len(shape) == 1 else shape
 
     @classmethod
     def create(cls, name: str, shape, dtype=np.float32, directory: str | os.PathLike | None = None,
@@ -360,16 +317,7 @@ class DaoStream:
         generation : {"fifo", "classic"}
             File layout (``"classic"``: daoBase before its FIFO).
         """
-        shape = tuple(int(s) for s in np.atleast_1d(shape))
-        if len(shape) == 1:
-            shape = (shape[0], 1)
-        dt = np.dtype(dtype)
-        codes = {v: k for k, v in DATATYPES.items()}
-        if dt not in codes:
-            raise ValueError(f"DAO stream {name!r}: datatype {dt} has no DAO code (supported: "
-                             f"{', '.join(str(d) for d in DATATYPES.values())})")
-        if not 1 <= len(shape) <= 3 or min(shape) < 1:
-            raise ValueError(f"DAO stream {name!r}: shape {shape} must have 1 to 3 positive axes")
+        shape, dt, code = cls._new_frame(name, shape, dtype)
         if generation == "classic" and fifo_size != 1:
             raise ValueError(f"DAO stream {name!r}: the classic layout keeps one frame (fifo_size {fifo_size})")
         if fifo_size < 1 or not 0 <= n_sem <= 99:
@@ -377,9 +325,7 @@ class DaoStream:
         path = stream_path(name, directory)
         if len(path.encode()) >= NAME_LEN:
             raise ValueError(f"DAO stream path {path!r} is longer than {NAME_LEN - 1} bytes (the metadata holds it)")
-        d = os.path.dirname(path)
-        if not os.path.isdir(d):
-            raise StreamNotFound(f"DAO stream {name!r}: directory {d} does not exist")
+        cls._check_directory(name, path)
         libc = Libc()
         names, logname = semaphore_names(path, 99)
         for i, nm in enumerate(names):
@@ -398,41 +344,26 @@ class DaoStream:
         nel = int(np.prod(shape))
         lay = layout(nel * dt.itemsize, fifo_size, n_keywords, generation)
         md_size = lay["md_size"]
-        tmp = f"{path}.{os.getpid()}.creating"
-        fd = os.open(tmp, os.O_RDWR | os.O_CREAT | os.O_EXCL | os.O_TRUNC, 0o666)
-        try:
-            os.ftruncate(fd, lay["total"])
-            with mmap.mmap(fd, lay["total"], mmap.MAP_SHARED, mmap.PROT_READ | mmap.PROT_WRITE) as mm:
-                now = time.clock_gettime(time.CLOCK_REALTIME)
-                for i in range(fifo_size):
-                    md = np.ndarray((), _MD_DTYPE, buffer=mm, offset=i * md_size)
-                    md["name"] = path.encode()
-                    md["naxis"] = len(shape)
-                    md["size"] = list(shape) + [0] * (3 - len(shape))
-                    md["nelement"], md["atype"], md["NBkw"] = nel, codes[dt], n_keywords
-                    md["creation_time"] = md["last_access"] = now
-                    md["shared"], md["sem"] = 1, (n_sem if i == 0 else 0)
-                    del md
-                if generation == "fifo":
-                    struct.pack_into("<II", mm, _OFF_FIFO_SIZE, fifo_size, fifo_size - 1)
-                kw = np.ndarray((n_keywords,), _KW_DTYPE, buffer=mm, offset=lay["keywords"])
-                kw["type"] = b"N"
-                del kw
-                mm.flush()
-            os.replace(tmp, path)
-        except BaseException:
-            os.close(fd)
-            if os.path.exists(tmp):
-                os.unlink(tmp)
-            raise
-        os.close(fd)
+
+        def fill(mm, ino):
+            now = time.clock_gettime(time.CLOCK_REALTIME)
+            for i in range(fifo_size):
+                md = np.ndarray((), _MD_DTYPE, buffer=mm, offset=i * md_size)
+                md["name"] = path.encode()
+                md["naxis"] = len(shape)
+                md["size"] = list(shape) + [0] * (3 - len(shape))
+                md["nelement"], md["atype"], md["NBkw"] = nel, code, n_keywords
+                md["creation_time"] = md["last_access"] = now
+                md["shared"], md["sem"] = 1, (n_sem if i == 0 else 0)
+            if generation == "fifo":
+                struct.pack_into("<II", mm, _OFF_FIFO_SIZE, fifo_size, fifo_size - 1)
+            kw = np.ndarray((n_keywords,), _KW_DTYPE, buffer=mm, offset=lay["keywords"])
+            kw["type"] = b"N"
+
+        cls._create_file(path, lay["total"], fill)
         return cls(path, _display_name(name), owner=True)
 
     # ---------------------------------------------------------------- metadata
-    def _check(self):
-        if self._mm is None:
-            raise StreamError(f"DAO stream {self.name!r} ({self.path}) is closed")
-
     def _newest(self) -> tuple[int, int]:
         """(slot, cnt0) of the newest complete frame."""
         mm, unpack = self._mm, struct.unpack_from
@@ -450,16 +381,9 @@ class DaoStream:
         return self._newest()[1]
 
     @property
-    def writing(self) -> bool:
-        """``write`` of the newest slot: a writer is in the middle of a frame."""
-        i = self._newest()[0]
-        return bool(self._mm[i * self._mdsz + _OFF_WRITE])
-
-    @property
     def atime(self) -> float:
         """Time stamp of the newest frame (s since the epoch, ``CLOCK_REALTIME``)."""
-        i = self._newest()[0]
-        return struct.unpack_from("<q", self._mm, i * self._mdsz + _OFF_ATIME_NS)[0] * 1e-9
+        return self.frame_time_ns() * 1e-9
 
     def frame_time_ns(self) -> int:
         """Time stamp of the newest frame in ns of :attr:`clock` (``CLOCK_REALTIME``): when its writer wrote it."""
@@ -474,66 +398,24 @@ class DaoStream:
     def header(self) -> dict:
         """Every field of the first metadata record as a plain Python value (names as in
         ``IMAGE_METADATA``; ``lastNbArray`` left out), plus the FIFO members when present."""
-        self._check()
-        out = {}
-        for k in MD_FIELDS:
-            if k == "lastNbArray":
-                continue
-            v = self._md[k]
-            if v.dtype.kind == "S":
-                out[k] = bytes(v).split(b"\0")[0].decode("utf-8", "replace")
-            elif v.ndim:
-                out[k] = [int(x) for x in v]
-            elif v.dtype.kind == "f":
-                out[k] = float(v)
-            else:
-                out[k] = int(v)
+        out = self._header_fields([k for k in MD_FIELDS if k != "lastNbArray"])
         if self.generation == "fifo":
             out["fifo_size"], out["fifo_last_written"] = struct.unpack_from("<II", self._mm, _OFF_FIFO_SIZE)
         return out
 
-    def keywords(self) -> dict:
-        """Keywords ``name -> (value, comment)``; types L (int), D (float), S (str); others are skipped."""
-        out = {}
-        for kw in self._kw:
-            t = bytes(kw["type"])
-            if t not in (b"L", b"D", b"S"):
-                continue
-            raw = np.frombuffer(bytes(kw["value"]).ljust(16, b"\0"), np.uint8)
-            val = (int(raw[:8].view(np.int64)[0]) if t == b"L" else float(raw[:8].view(np.float64)[0]) if t == b"D"
-                   else raw.tobytes().split(b"\0")[0].decode("utf-8", "replace"))
-            out[bytes(kw["name"]).split(b"\0")[0].decode("utf-8", "replace")] = (
-                val, bytes(kw["comment"]).split(b"\0")[0].decode("utf-8", "replace"))
-        return out
-
     # --------------------------------------------------------------- frames
-    def read(self, out: np.ndarray | None = None, retries: int = 10000) -> tuple[np.ndarray, int]:
-        """A tear-free copy of the newest frame and its ``cnt0``.
+    def _next_slot(self) -> tuple[int, int]:
+        last = struct.unpack_from("<I", self._mm, _OFF_LAST)[0] % self.fifo_size
+        return (last + 1) % self.fifo_size, last
 
-        The copy is retried while the slot's ``write`` is set or its ``cnt0`` changed
-        during it (see the module docstring for the one window a daoBase writer leaves).
+    def _stamp(self, offset: int, atime: float | None) -> int:
+        # atime.tsfixed.secondlong: ns since the epoch
+        ns = time.clock_gettime_ns(time.CLOCK_REALTIME) if atime is None else int(round(atime * 1e9))
+        struct.pack_into("<q", self._mm, offset + _OFF_ATIME_NS, ns)
+        return ns
 
-        Raises
-        ------
-        StreamError
-            The writer kept the frame busy for all ``retries`` attempts.
-        """
-        self._check()
-        if out is None:
-            out = np.empty(self.shape, self.dtype)
-        mm, slots, unpack, mdsz = self._mm, self._slots, struct.unpack_from, self._mdsz
-        for k in range(retries):
-            i, c = self._newest()
-            w = i * mdsz + _OFF_WRITE
-            if mm[w]:
-                if k > 100:
-                    time.sleep(0)
-                continue
-            np.copyto(out, slots[i])
-            if not mm[w] and unpack("<Q", mm, i * mdsz + _OFF_CNT0)[0] == c:
-                return out, c
-        raise StreamError(f"DAO stream {self.name!r} ({self.path}): no consistent frame after {retries} reads: "
-                          "is a writer stuck mid-frame?")
+    def _published(self, slot: int) -> None:
+        struct.pack_into("<I", self._mm, _OFF_LAST, slot)
 
     def write(self, frame, atime: float | None = None) -> int:
         """Write one frame into the next slot and notify readers, like ``daoShmImage2Shm``.
@@ -551,32 +433,10 @@ class DaoStream:
         int
             The new ``cnt0``.
         """
-        mm = self._mm
-        if mm is None:
-            self._check()
-        f, mdsz, unpack, pack = self.fifo_size, self._mdsz, struct.unpack_from, struct.pack_into
-        if f == 1:
-            i = last = 0
-        else:
-            last = unpack("<I", mm, _OFF_LAST)[0] % f
-            i = (last + 1) % f
-        c = unpack("<Q", mm, last * mdsz + _OFF_CNT0)[0] + 1
-        base = i * mdsz
-        mm[base + _OFF_WRITE] = 1
-        dst = self._slots[i]
         arr = np.asarray(frame)
-        if arr.shape != dst.shape and arr.size == dst.size:
-            arr = arr.reshape(dst.shape)
-        np.copyto(dst, arr, casting="same_kind")
-        ns = time.clock_gettime_ns(time.CLOCK_REALTIME) if atime is None else int(round(atime * 1e9))
-        pack("<q", mm, base + _OFF_ATIME_NS, ns)
-        self.last_write_ns = ns
-        pack("<Q", mm, base + _OFF_CNT0, c)
-        mm[base + _OFF_WRITE] = 0
-        if f > 1:
-            pack("<I", mm, _OFF_LAST, i)
-        self.post()
-        return c
+        if arr.shape != self.shape and arr.size == math.prod(self.shape):
+            arr = arr.reshape(self.shape)
+        return super().write(arr, atime)
 
     def post(self) -> None:
         """Post every semaphore whose value is below 1 (daoBase's ``SEMAPHORE_MAXVAL``), then semlog."""
@@ -611,14 +471,7 @@ class DaoStream:
                 raise StreamError(f"DAO stream {self.name!r} ({self.path}): all {self.n_sem} semaphores already "
                                   "handed out to readers of this process")
             i = free[0]
-        self._claimed.append(i)
-        sem = self._sems[i]
-        sem.drain()
-        return sem
-
-    def semaphore(self, index: int) -> Semaphore:
-        """Semaphore ``index`` (no claim)."""
-        return self._sems[index]
+        return self._claim(i)
 
     # --------------------------------------------------------------- lifecycle
     def is_stale(self) -> bool:
@@ -638,67 +491,16 @@ class DaoStream:
             os.close(fd)
         return len(raw) == 8 and struct.unpack("<d", raw)[0] != self._ctime
 
-    def reopen(self, timeout_s: float = 2.0) -> None:
-        """Map the stream now at ``path`` (after :meth:`is_stale`); waits up to ``timeout_s`` for it.
+    def _unlinked(self, path: str) -> None:
+        names, logname = semaphore_names(path, getattr(self, "n_sem", NB_SEM))
+        for nm in names + [logname]:
+            self._libc.sem_unlink(nm.encode())
 
-        Raises
-        ------
-        StreamMismatch
-            The new stream has another shape or datatype.
-        """
-        shape, dtype = self.shape, self.dtype
-        self._claimed = []
-        self._unmap()
-        t0 = time.monotonic()
-        while True:
-            try:
-                self._map()
-                break
-            except StreamError:
-                if time.monotonic() - t0 > timeout_s:
-                    raise
-                time.sleep(0.01)
-        check_layout(self, shape, dtype)
-
-    def close(self) -> None:
-        """Close the semaphores and unmap (the file and the semaphores stay)."""
-        if getattr(self, "_mm", None) is None:
-            return
-        self._claimed = []
-        self._unmap()
-
-    def destroy(self) -> None:
-        """Close, remove the file (if it is still ours) and unlink the named semaphores."""
-        path, ino, nsem = self.path, getattr(self, "_inode", None), getattr(self, "n_sem", NB_SEM)
-        self.close()
-        try:
-            if os.stat(path).st_ino == ino:
-                os.unlink(path)
-                names, logname = semaphore_names(path, nsem)
-                for nm in names + [logname]:
-                    self._libc.sem_unlink(nm.encode())
-        except FileNotFoundError:
-            pass
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        self.close()
-
-    def __del__(self):
-        try:
-            self.close()
-        except Exception:
-            pass
-
-    def __repr__(self) -> str:
-        return (f"DaoStream({self.name!r}, shape={self.shape}, dtype={self.dtype}, path={self.path!r}, "
-                f"generation={self.generation!r}, fifo_size={self.fifo_size})")
+    def _repr_extra(self) -> str:
+        return f", generation={self.generation!r}, fifo_size={self.fifo_size}"
 
 
 def _display_name(name: str) -> str:
     if name.endswith(".im.shm"):
         return os.path.basename(name)[: -len(".im.shm")]
     return name
-

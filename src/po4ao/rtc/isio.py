@@ -36,16 +36,15 @@ shape ``(size[1], size[0])``.
 from __future__ import annotations
 
 import ctypes
-import mmap
 import os
-import platform
 import struct
 import time
 
 import numpy as np
 
-from ._posix import SEM_T_SIZE, Libc, Semaphore
-from .stream import StreamError, StreamMismatch, StreamNotFound, check_layout
+from ._mapped import MappedStream, c_string, struct_dtype
+from ._posix import FAST_SEMVALUE, SEM_T_SIZE, Libc, Semaphore
+from .stream import StreamError
 
 __all__ = ["IsioStream", "shm_dir", "stream_path", "MD_FIELDS", "MD_SIZE", "KW_SIZE", "DATATYPES", "VERSION",
            "layout"]
@@ -82,14 +81,10 @@ DATATYPES: dict[int, np.dtype] = {1: np.dtype("u1"), 2: np.dtype("i1"), 3: np.dt
                                   13: np.dtype("f2")}
 """ISIO ``_DATATYPE_*`` code -> numpy dtype."""
 
-_OFF_ATIME, _OFF_CNT0, _OFF_WRITE = MD_FIELDS["atime"][0], MD_FIELDS["cnt0"][0], MD_FIELDS["write"][0]
-_FAST_SEMVALUE = platform.system() == "Linux" and platform.machine() in ("x86_64", "aarch64") \
-    and platform.libc_ver()[0] == "glibc"
+_OFF_ATIME = MD_FIELDS["atime"][0]
 
-_MD_DTYPE = np.dtype({"names": list(MD_FIELDS), "formats": [f for _, f in MD_FIELDS.values()],
-                      "offsets": [o for o, _ in MD_FIELDS.values()], "itemsize": MD_SIZE})
-_KW_DTYPE = np.dtype({"names": list(KW_FIELDS), "formats": [f for _, f in KW_FIELDS.values()],
-                      "offsets": [o for o, _ in KW_FIELDS.values()], "itemsize": KW_SIZE})
+_MD_DTYPE = struct_dtype(MD_FIELDS, MD_SIZE)
+_KW_DTYPE = struct_dtype(KW_FIELDS, KW_SIZE)
 
 
 def _r8(n: int) -> int:
@@ -143,7 +138,7 @@ def _pid_alive(pid: int) -> bool:
         return False
 
 
-class IsioStream:
+class IsioStream(MappedStream):
     """One ISIO v2.00 stream, mapped into this process.
 
     Build with :meth:`open` (an existing stream) or :meth:`create`.
@@ -167,63 +162,39 @@ class IsioStream:
     """
 
     clock = time.CLOCK_TAI
-
-    def __init__(self, path: str, name: str, owner: bool = False):
-        self.path, self.name, self._owner = path, name, owner
-        self.last_write_ns: int | None = None
-        self._libc = Libc()
-        self._map()
+    _FORMAT, _ENCODING, _DATATYPES = "ISIO", "ascii", DATATYPES
+    _NOT_FOUND_HINT = "MILK_SHM_DIR the same as the RTC's"
+    _MD_SIZE, _MIN_FILE_SIZE = MD_SIZE, MD_SIZE + 1  # metadata and at least one byte of data
+    _OFF_CNT0, _OFF_WRITE = MD_FIELDS["cnt0"][0], MD_FIELDS["write"][0]
+    _VIEWS = MappedStream._VIEWS + ("_read_pid", "_write_pid", "_anchor")
 
     # ------------------------------------------------------------------ mapping
-    def _map(self) -> None:
-        path = self.path
-        try:
-            fd = os.open(path, os.O_RDWR)
-        except FileNotFoundError:
-            d = os.path.dirname(path)
-            hint = "" if os.path.isdir(d) else " (the directory does not exist)"
-            raise StreamNotFound(f"stream {self.name!r} not found: no file {path} in directory {d}{hint}; "
-                                 "is the RTC running, and MILK_SHM_DIR the same as the RTC's?") from None
-        try:
-            st = os.fstat(fd)
-            if st.st_size <= MD_SIZE:
-                raise StreamError(f"stream {self.name!r} ({path}): file of {st.st_size} bytes, too small for the "
-                                  f"ISIO metadata ({MD_SIZE} bytes)")
-            self._mm = mmap.mmap(fd, st.st_size, mmap.MAP_SHARED, mmap.PROT_READ | mmap.PROT_WRITE)
-        finally:
-            os.close(fd)
-        self._inode = st.st_ino
-        self._md = np.ndarray((), _MD_DTYPE, buffer=self._mm, offset=0)
-        md = self._md
-        version = bytes(md["version"]).split(b"\0")[0].decode("ascii", "replace")
+    def _attach(self, mm, st) -> None:
+        md = self._md = np.ndarray((), _MD_DTYPE, buffer=mm, offset=0)
+        version = c_string(md["version"], "ascii")
         if version != VERSION:
-            self._unmap()
-            raise StreamError(f"stream {self.name!r} ({path}): ISIO version {version!r} found, {VERSION!r} expected "
+            raise self._error(f"ISIO version {version!r} found, {VERSION!r} expected "
                               "(or the stream is still being created)")
         naxis, size, code = int(md["naxis"]), [int(s) for s in md["size"]], int(md["datatype"])
         if code not in DATATYPES:
-            self._unmap()
-            raise StreamError(f"stream {self.name!r} ({path}): unknown ISIO datatype {code}")
+            raise self._error(f"unknown ISIO datatype {code}")
         if not 1 <= naxis <= 3 or int(md["location"]) != -1 or int(md["shared"]) != 1:
-            self._unmap()
-            raise StreamError(f"stream {self.name!r} ({path}): naxis={naxis}, location={int(md['location'])}, "
-                              f"shared={int(md['shared'])}: only CPU shared-memory streams with 1-3 axes are supported")
+            raise self._error(f"naxis={naxis}, location={int(md['location'])}, shared={int(md['shared'])}: "
+                              "only CPU shared-memory streams with 1-3 axes are supported")
         if int(md["CBsize"]) or (int(md["imagetype"]) & 0xF000F) == 0x20001:
-            self._unmap()
-            raise StreamError(f"stream {self.name!r} ({path}): circular-buffer streams are not supported")
+            raise self._error("circular-buffer streams are not supported")
         self.shape = tuple(reversed(size[:naxis]))
         self.dtype = DATATYPES[code]
         nsem, nkw, ntrace = int(md["sem"]), int(md["NBkw"]), int(md["NBproctrace"])
         lay = layout(int(md["imdatamemsize"]), nsem, nkw, ntrace)
         if lay["total"] != st.st_size or int(md["imdatamemsize"]) != self.dtype.itemsize * int(md["nelement"]):
-            self._unmap()
-            raise StreamError(f"stream {self.name!r} ({path}): file of {st.st_size} bytes, the ISIO v{VERSION} "
-                              f"layout of its metadata needs {lay['total']} (not an x86_64 ImageStreamIO v2.00 "
-                              "stream, or built with DAO_COMPAT / IMAGESTRUCT_WRITEHISTORY)")
+            raise self._error(f"file of {st.st_size} bytes, the ISIO v{VERSION} layout of its metadata needs "
+                              f"{lay['total']} (not an x86_64 ImageStreamIO v2.00 stream, or built with DAO_COMPAT "
+                              "/ IMAGESTRUCT_WRITEHISTORY)")
         self.layout = lay
         self.n_sem = nsem
-        mm = self._mm
         self.data = np.ndarray(self.shape, self.dtype, buffer=mm, offset=lay["data"])
+        self._slots = [self.data]
         self._kw = np.ndarray((nkw,), _KW_DTYPE, buffer=mm, offset=lay["keywords"])
         self._read_pid = np.ndarray((nsem,), np.int32, buffer=mm, offset=lay["semReadPID"])
         self._write_pid = np.ndarray((nsem,), np.int32, buffer=mm, offset=lay["semWritePID"])
@@ -232,25 +203,10 @@ class IsioStream:
         self._sems = [Semaphore(self._libc, base + lay["semaphores"] + SEM_T_SIZE * i, f"{self.name}.sem[{i}]")
                       for i in range(nsem)]
         self._semlog = Semaphore(self._libc, base + lay["semlog"], f"{self.name}.semlog")
-        # sem_getvalue of every semaphore in one read: glibc's 64-bit-atomics sem_t keeps the value in the
-        # low 32 bits of its first word (x86_64, aarch64); elsewhere each value comes from sem_getvalue
+        # every value in one read (FAST_SEMVALUE), semlog's as the last
         self._semvals = (np.ndarray((nsem + 1,), np.uint32, buffer=mm, offset=lay["semaphores"], strides=(SEM_T_SIZE,))
-                         if _FAST_SEMVALUE else None)
-        self._claimed: list[int] = []
+                         if FAST_SEMVALUE else None)
         self._pid = os.getpid()
-
-    def _unmap(self) -> None:
-        for attr in ("_md", "data", "_kw", "_read_pid", "_write_pid", "_anchor",
-                     "_sems", "_semlog", "_semvals"):
-            if hasattr(self, attr):
-                setattr(self, attr, None)
-        mm = getattr(self, "_mm", None)
-        if mm is not None:
-            self._mm = None
-            try:
-                mm.close()
-            except BufferError:  # a caller still holds a view of .data: the mapping goes with it
-                pass
 
     # ---------------------------------------------------------------- builders
     @classmethod
@@ -275,21 +231,15 @@ class IsioStream:
         StreamError
             Not an ISIO v2.00 stream this client supports.
         """
-        s = cls(stream_path(name, directory), name)
-        try:
-            check_layout(s, shape, dtype)
-        except StreamMismatch:
-            s.close()
-            raise
-        return s
+        return cls._open_checked(stream_path(name, directory), name, shape, dtype)
 
     @classmethod
     def create(cls, name: str, shape, dtype=np.float32, directory: str | os.PathLike | None = None,
                n_sem: int = NB_SEM, n_keywords: int = 0) -> IsioStream:
         """Create (or replace) stream ``name`` like ``ImageStreamIO_createIm``.
 
-        An existing file of that name is unlinked first (readers holding it keep the old
-        mapping until they re-open).  The data is zeroed, ``cnt0 = 0``, the semaphores
+        An existing file of that name is replaced atomically (a new file renamed over it);
+        readers holding it keep the old mapping until they re-open.  The data is zeroed, ``cnt0 = 0``, the semaphores
         initialised to 0 (process-shared) and the version written last.
 
         Parameters
@@ -301,80 +251,46 @@ class IsioStream:
         n_sem, n_keywords : int
             Semaphores (ISIO default 10) and keyword slots.
         """
-        shape = tuple(int(s) for s in np.atleast_1d(shape))
-        dt = np.dtype(dtype)
-        codes = {v: k for k, v in DATATYPES.items()}
-        if dt not in codes:
-            raise ValueError(f"stream {name!r}: datatype {dt} has no ISIO code (supported: "
-                             f"{', '.join(str(d) for d in DATATYPES.values())})")
-        if not 1 <= len(shape) <= 3 or min(shape) < 1:
-            raise ValueError(f"stream {name!r}: shape {shape} must have 1 to 3 positive axes")
+        shape, dt, code = cls._new_frame(name, shape, dtype)
         if len(name.encode()) >= 80:
             raise ValueError(f"stream name {name!r} is longer than 79 bytes")
         path = stream_path(name, directory)
-        d = os.path.dirname(path)
-        if not os.path.isdir(d):
-            raise StreamNotFound(f"stream {name!r}: directory {d} does not exist")
+        cls._check_directory(name, path)
         nel = int(np.prod(shape))
         lay = layout(nel * dt.itemsize, n_sem, n_keywords)
-        tmp = f"{path}.{os.getpid()}.creating"
-        fd = os.open(tmp, os.O_RDWR | os.O_CREAT | os.O_EXCL | os.O_TRUNC, 0o666)
-        try:
-            os.ftruncate(fd, lay["total"])
-            ino = os.fstat(fd).st_ino
-            with mmap.mmap(fd, lay["total"], mmap.MAP_SHARED, mmap.PROT_READ | mmap.PROT_WRITE) as mm:
-                md = np.ndarray((), _MD_DTYPE, buffer=mm, offset=0)
-                md["name"] = name.encode()
-                md["naxis"] = len(shape)
-                md["size"] = list(reversed(shape)) + [0] * (3 - len(shape))
-                md["nelement"], md["datatype"], md["imagetype"] = nel, codes[dt], MATH_DATA
-                now = _now_tai()
-                md["creationtime"] = md["lastaccesstime"] = now
-                md["creatorPID"], md["ownerPID"], md["shared"], md["inode"] = os.getpid(), 0, 1, ino
-                md["location"], md["sem"], md["NBproctrace"], md["NBkw"] = -1, n_sem, NB_PROCTRACE, n_keywords
-                md["imdatamemsize"] = nel * dt.itemsize
-                np.ndarray((n_sem,), np.int32, buffer=mm, offset=lay["semReadPID"])[:] = -1
-                np.ndarray((n_sem,), np.int32, buffer=mm, offset=lay["semWritePID"])[:] = -1
-                trace = np.ndarray((NB_PROCTRACE, 16), np.int32, buffer=mm, offset=lay["proctrace"])
-                trace[:, 12] = -1  # trigsemindex
-                kw = np.ndarray((n_keywords,), _KW_DTYPE, buffer=mm, offset=lay["keywords"])
-                kw["type"] = b"N"
-                anchor = ctypes.c_char.from_buffer(mm)
-                libc = Libc()
-                base = ctypes.addressof(anchor)
-                for i in range(n_sem):
-                    Semaphore(libc, base + lay["semaphores"] + SEM_T_SIZE * i).init(0)
-                del anchor, md, kw, trace
-                mm[0:len(VERSION)] = VERSION.encode()  # last: the stream is usable from here
-                mm.flush()
-            os.replace(tmp, path)  # readers never see a half-initialised file
-        except BaseException:
-            os.close(fd)
-            if os.path.exists(tmp):
-                os.unlink(tmp)
-            raise
-        os.close(fd)
+
+        def fill(mm, ino):
+            md = np.ndarray((), _MD_DTYPE, buffer=mm, offset=0)
+            md["name"] = name.encode()
+            md["naxis"] = len(shape)
+            md["size"] = list(reversed(shape)) + [0] * (3 - len(shape))
+            md["nelement"], md["datatype"], md["imagetype"] = nel, code, MATH_DATA
+            now = _now_tai()
+            md["creationtime"] = md["lastaccesstime"] = now
+            md["creatorPID"], md["ownerPID"], md["shared"], md["inode"] = os.getpid(), 0, 1, ino
+            md["location"], md["sem"], md["NBproctrace"], md["NBkw"] = -1, n_sem, NB_PROCTRACE, n_keywords
+            md["imdatamemsize"] = nel * dt.itemsize
+            np.ndarray((n_sem,), np.int32, buffer=mm, offset=lay["semReadPID"])[:] = -1
+            np.ndarray((n_sem,), np.int32, buffer=mm, offset=lay["semWritePID"])[:] = -1
+            trace = np.ndarray((NB_PROCTRACE, 16), np.int32, buffer=mm, offset=lay["proctrace"])
+            trace[:, 12] = -1  # trigsemindex
+            kw = np.ndarray((n_keywords,), _KW_DTYPE, buffer=mm, offset=lay["keywords"])
+            kw["type"] = b"N"
+            anchor = ctypes.c_char.from_buffer(mm)
+            libc = Libc()
+            base = ctypes.addressof(anchor)
+            for i in range(n_sem):
+                Semaphore(libc, base + lay["semaphores"] + SEM_T_SIZE * i).init(0)
+            mm[0:len(VERSION)] = VERSION.encode()  # last: the stream is usable from here
+
+        cls._create_file(path, lay["total"], fill)
         return cls(path, name, owner=True)
 
     # ---------------------------------------------------------------- metadata
-    def _check(self):
-        if self._mm is None:
-            raise StreamError(f"stream {self.name!r} ({self.path}) is closed")
-
-    @property
-    def cnt0(self) -> int:
-        """Frames written (``md.cnt0``)."""
-        return struct.unpack_from("<Q", self._mm, _OFF_CNT0)[0]
-
     @property
     def cnt1(self) -> int:
         """``md.cnt1`` (last slice written of a rolling cube; 0 otherwise)."""
         return int(self._md["cnt1"])
-
-    @property
-    def writing(self) -> bool:
-        """``md.write``: a writer is in the middle of a frame."""
-        return bool(self._mm[_OFF_WRITE])
 
     @property
     def writetime(self) -> float:
@@ -399,31 +315,7 @@ class IsioStream:
 
     def header(self) -> dict:
         """Every metadata field as a plain Python value (names as in ``IMAGE_METADATA``)."""
-        self._check()
-        out = {}
-        for k in MD_FIELDS:
-            v = self._md[k]
-            if v.dtype.kind == "S":
-                out[k] = bytes(v).split(b"\0")[0].decode("ascii", "replace") if k != "cudaMemHandle" else bytes(v)
-            elif v.ndim:
-                out[k] = [int(x) for x in v]
-            else:
-                out[k] = int(v)
-        return out
-
-    def keywords(self) -> dict:
-        """Keywords ``name -> (value, comment)``; types L (int), D (float), S (str); N slots are skipped."""
-        out = {}
-        for kw in self._kw:
-            t = bytes(kw["type"])
-            if t not in (b"L", b"D", b"S"):
-                continue
-            raw = np.frombuffer(bytes(kw["value"]).ljust(16, b"\0"), np.uint8)
-            val = (int(raw[:8].view(np.int64)[0]) if t == b"L" else float(raw[:8].view(np.float64)[0]) if t == b"D"
-                   else raw.tobytes().split(b"\0")[0].decode("ascii", "replace"))
-            out[bytes(kw["name"]).split(b"\0")[0].decode("ascii", "replace")] = (
-                val, bytes(kw["comment"]).split(b"\0")[0].decode("ascii", "replace"))
-        return out
+        return self._header_fields(MD_FIELDS, raw=("cudaMemHandle",))
 
     def set_keyword(self, name: str, value, comment: str = "") -> None:
         """Write keyword ``name`` (int -> L, float -> D, str -> S; 15 characters at most) into
@@ -450,74 +342,13 @@ class IsioStream:
         kw["cnt"] = int(kw["cnt"]) + 1
 
     # --------------------------------------------------------------- frames
-    def read(self, out: np.ndarray | None = None, retries: int = 10000) -> tuple[np.ndarray, int]:
-        """A tear-free copy of the current frame.
-
-        The copy is retried while ``write`` is set or ``cnt0`` changed during it.
-
-        Parameters
-        ----------
-        out : numpy.ndarray, optional
-            Destination of the frame's shape and dtype (default: a new array).
-        retries : int
-            Attempts before giving up.
-
-        Returns
-        -------
-        (numpy.ndarray, int)
-            The frame and the ``cnt0`` it belongs to.
-
-        Raises
-        ------
-        StreamError
-            The writer kept the frame busy for all ``retries`` attempts.
-        """
-        self._check()
-        if out is None:
-            out = np.empty(self.shape, self.dtype)
-        mm, src, unpack = self._mm, self.data, struct.unpack_from
-        for i in range(retries):
-            c = unpack("<Q", mm, _OFF_CNT0)[0]
-            if mm[_OFF_WRITE]:
-                if i > 100:
-                    time.sleep(0)
-                continue
-            np.copyto(out, src)
-            if not mm[_OFF_WRITE] and unpack("<Q", mm, _OFF_CNT0)[0] == c:
-                return out, c
-        raise StreamError(f"stream {self.name!r} ({self.path}): no consistent frame after {retries} reads "
-                          f"(write flag {mm[_OFF_WRITE]}): is a writer stuck mid-frame?")
-
-    def write(self, frame, atime: float | None = None) -> int:
-        """Write one frame and notify readers, like ``ImageStreamIO_UpdateIm``.
-
-        Parameters
-        ----------
-        frame : array-like
-            Values of the frame's shape (cast to the stream's dtype).
-        atime : float, optional
-            Acquisition time (s, ``CLOCK_TAI``) to store; default: the write time.
-
-        Returns
-        -------
-        int
-            The new ``cnt0``.
-        """
-        mm = self._mm
-        if mm is None:
-            self._check()
-        mm[_OFF_WRITE] = 1
-        np.copyto(self.data, frame, casting="same_kind")
+    def _stamp(self, offset: int, atime: float | None) -> int:
+        # atime and writetime (adjacent timespecs, CLOCK_TAI) like ImageStreamIO_UpdateIm
         ns = time.clock_gettime_ns(time.CLOCK_TAI)
         s, n = divmod(ns, 1_000_000_000)
         a = (s, n) if atime is None else _split(atime)
-        struct.pack_into("<qqqq", mm, _OFF_ATIME, a[0], a[1], s, n)  # atime, writetime (adjacent)
-        self.last_write_ns = ns
-        c = struct.unpack_from("<Q", mm, _OFF_CNT0)[0] + 1
-        struct.pack_into("<Q", mm, _OFF_CNT0, c)
-        mm[_OFF_WRITE] = 0
-        self.post()
-        return c
+        struct.pack_into("<qqqq", self._mm, _OFF_ATIME, a[0], a[1], s, n)
+        return ns
 
     def post(self) -> None:
         """Post every semaphore below ``SEMAPHORE_MAXVAL`` (recording this PID), then semlog."""
@@ -559,14 +390,14 @@ class IsioStream:
                               f"processes (semReadPID {list(map(int, rp))})")
         i = slots[0]
         rp[i] = pid
-        self._claimed.append(i)
-        sem = self._sems[i]
-        sem.drain()
-        return sem
+        return self._claim(i)
 
-    def semaphore(self, index: int) -> Semaphore:
-        """Semaphore ``index`` (no claim)."""
-        return self._sems[index]
+    def _release_claims(self) -> None:
+        if self._mm is not None and self._read_pid is not None:
+            for i in self._claimed:
+                if int(self._read_pid[i]) == self._pid:
+                    self._read_pid[i] = 0
+        self._claimed = []
 
     # --------------------------------------------------------------- lifecycle
     def is_stale(self) -> bool:
@@ -576,67 +407,6 @@ class IsioStream:
             return os.stat(self.path).st_ino != self._inode
         except FileNotFoundError:
             return True
-
-    def reopen(self, timeout_s: float = 2.0) -> None:
-        """Map the file now at ``path`` (after :meth:`is_stale`); waits up to ``timeout_s`` for it to appear.
-
-        Raises
-        ------
-        StreamMismatch
-            The new stream has another shape or datatype.
-        """
-        shape, dtype = self.shape, self.dtype
-        self._release_claims()
-        self._unmap()
-        t0 = time.monotonic()
-        while True:
-            try:
-                self._map()
-                break
-            except StreamError:
-                if time.monotonic() - t0 > timeout_s:
-                    raise
-                time.sleep(0.01)
-        check_layout(self, shape, dtype)
-
-    def _release_claims(self) -> None:
-        if self._mm is not None and self._read_pid is not None:
-            for i in self._claimed:
-                if int(self._read_pid[i]) == self._pid:
-                    self._read_pid[i] = 0
-        self._claimed = []
-
-    def close(self) -> None:
-        """Release claimed semaphores and unmap (the file stays)."""
-        if getattr(self, "_mm", None) is None:
-            return
-        self._release_claims()
-        self._unmap()
-
-    def destroy(self) -> None:
-        """Close and remove the file (``ImageStreamIO_destroyIm``), if it is still ours."""
-        path, ino = self.path, getattr(self, "_inode", None)
-        self.close()
-        try:
-            if os.stat(path).st_ino == ino:
-                os.unlink(path)
-        except FileNotFoundError:
-            pass
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        self.close()
-
-    def __del__(self):  # a plant dropped without close() (a gain scan builds several) frees its semaphore slots
-        try:
-            self.close()
-        except Exception:
-            pass
-
-    def __repr__(self) -> str:
-        return f"IsioStream({self.name!r}, shape={self.shape}, dtype={self.dtype}, path={self.path!r})"
 
 
 def _split(t: float) -> list[int]:

@@ -2,7 +2,8 @@
 
 A *stream* is one shared-memory array with a frame counter (``cnt0``) and
 semaphores posted by its writer on every update.  Both ports
-(:class:`po4ao.rtc.isio.IsioStream`, :class:`po4ao.rtc.dao.DaoStream`) provide:
+(:class:`po4ao.rtc.isio.IsioStream`, :class:`po4ao.rtc.dao.DaoStream`, built on the
+logic they share in :mod:`po4ao.rtc._mapped`) provide:
 
 ``name``, ``path``, ``shape``, ``dtype``
     Identity; ``shape`` is the numpy shape of one frame (row-major).
