@@ -1,0 +1,105 @@
+"""PO4AO against the linear predictor on held-out seeds, and what the training budget buys (issue 11).
+
+For each PO4AO variant and training seed: ``po4ao run`` (sync mode), then ``po4ao evaluate`` of the
+final policy, frozen, on held-out seeds; beside it ``po4ao linear`` (ridge MIMO predictor on POL
+telemetry of seeds 1-4, integrator gain scanned on seed 5) on the same held-out seeds.  The
+comparison that does not depend on whose integrator gain is used is the absolute mean ‖o‖² per
+frame: ``PO4AO ÷ linear`` (1 = equal, > 1 = the linear predictor is better).  Windows: ``evaluate``
+scores all frames, ``linear`` drops 200 settling frames (on tiny the difference in PO4AO's ratio
+is below 1 %).  Prints a markdown table and a JSON line::
+
+    python benchmarks/linear_gap.py [--scenario tiny] [--seeds 4 5 6] [--heldout 3000 3001]
+        [--variant NAME=KEY=VALUE,KEY=VALUE ...]
+
+Default variants: the ``cpu`` preset, and the ``cpu`` preset with 3x the gradient steps of every
+round.  On tiny each run takes ~1-2 min on the 2-core machine.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+STEPS_3X = ("training.dynamics_steps=90,training.policy_steps=45,training.warmup_dynamics_steps=900,"
+            "training.warmup_policy_steps=450")
+
+
+def _po4ao(*args) -> dict:
+    p = subprocess.run([sys.executable, "-m", "po4ao.cli", *map(str, args), "--json"], capture_output=True,
+                       text=True, env=dict(os.environ, OMP_NUM_THREADS="1"))
+    if p.returncode != 0:
+        raise SystemExit(f"po4ao {' '.join(map(str, args))} failed:\n{p.stderr[-3000:]}")
+    return json.loads(p.stdout.strip().splitlines()[-1])
+
+
+def _ms(v) -> str:
+    v = [x for x in v if x is not None and math.isfinite(x)]
+    m = sum(v) / len(v)
+    sd = math.sqrt(sum((x - m) ** 2 for x in v) / (len(v) - 1)) if len(v) > 1 else 0.0
+    return f"{m:.3f} ± {sd:.3f}"
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--scenario", default="tiny")
+    ap.add_argument("--extra-delay", type=int, default=1)
+    ap.add_argument("--preset", default="cpu")
+    ap.add_argument("--seeds", type=int, nargs="+", default=[4, 5, 6], help="PO4AO training seeds")
+    ap.add_argument("--heldout", type=int, nargs="+", default=[3000, 3001], help="held-out evaluation seeds")
+    ap.add_argument("--frames", type=int, default=5000)
+    ap.add_argument("--variant", action="append", default=None,
+                    help="NAME=KEY=VALUE,KEY=VALUE (PO4AO overrides; repeatable); NAME= alone: the preset")
+    ap.add_argument("--out", default=None)
+    args = ap.parse_args()
+    variants = args.variant or [f"{args.preset}=", f"{args.preset}, 3x steps={STEPS_3X}"]
+    root = Path(args.out or tempfile.mkdtemp(prefix="po4ao-linear-gap-"))
+    lin = {}
+    for s in args.heldout:
+        lin[s] = _po4ao("linear", "--scenario", args.scenario, "--extra-delay", args.extra_delay, "--eval-seed", s,
+                        "--frames", args.frames)
+        print(f"linear, eval seed {s}: ratio {lin[s]['ratio']:.3f}", file=sys.stderr, flush=True)
+    rows = []
+    for v in variants:
+        name, _, sets = v.partition("=")
+        overrides = [x for x in sets.split(",") if x]
+        for seed in args.seeds:
+            out = root / f"{len(rows)}-seed{seed}"
+            s = _po4ao("run", "--scenario", args.scenario, "--extra-delay", args.extra_delay, "--preset", args.preset,
+                       "--seed", seed, "--heldout-frames", 0, "--out", out, "--overwrite",
+                       *[a for o in overrides for a in ("--set", o)])
+            e = _po4ao("evaluate", out, "--seeds", *args.heldout, "--frames", args.frames)
+            for r in e["per_seed"]:
+                L = lin[r["seed"]]
+                rows.append({"variant": name, "seed": seed, "eval_seed": r["seed"], "train_ratio": s["ratio"],
+                             "frozen_ratio": r["ratio"], "frozen_rms_ratio": r.get("rms_ratio"),
+                             "po4ao_o2": r["po4ao_residual"], "linear_o2": L["linear_residual"],
+                             "vs_linear": r["po4ao_residual"] / L["linear_residual"], "train_s": s["wall_s"]})
+                print(json.dumps(rows[-1]), file=sys.stderr, flush=True)
+    print(f"`{args.scenario}` +{args.extra_delay} frame(s), sync mode; PO4AO training seeds {args.seeds}, frozen on "
+          f"held-out seeds {args.heldout} x {args.frames} frames; linear predictor (`po4ao linear`, 24 frames, "
+          "telemetry seeds 1-4) on the same held-out seeds. Ratios are best-gain integrator ÷ controller (‖o‖², "
+          "and true-residual variance in brackets); **PO4AO ÷ linear** is the ratio of the two controllers' "
+          "mean ‖o‖² (> 1: the linear predictor is better). Mean ± std over training x held-out seeds.\n")
+    print("| controller | ratio while training | frozen ratio (true residual) | PO4AO ÷ linear, ‖o‖² | run wall s |")
+    print("|---|---|---|---|---|")
+    lr = [lin[s]["ratio"] for s in args.heldout]
+    lrms = [lin[s]["rms_ratio"] for s in args.heldout]
+    print(f"| linear predictor | - | {_ms(lr)} ({_ms(lrms)}) | 1 | - |")
+    for v in variants:
+        name = v.partition("=")[0]
+        rr = [r for r in rows if r["variant"] == name]
+        print(f"| PO4AO, {name} | {_ms(r['train_ratio'] for r in rr)} | {_ms(r['frozen_ratio'] for r in rr)} "
+              f"({_ms(r['frozen_rms_ratio'] for r in rr)}) | {_ms(r['vs_linear'] for r in rr)} | "
+              f"{_ms(r['train_s'] for r in rr)} |")
+    print(json.dumps({"scenario": args.scenario, "rows": rows, "linear": {str(k): v["ratio"] for k, v in lin.items()}}))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
