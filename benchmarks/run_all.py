@@ -54,6 +54,7 @@ BENCHMARKS: dict[str, tuple[list[str], float, str]] = {
                                     "--heldout", "2000", "2001", "--out", "/tmp/po4ao-run-all-heldout-paper"), 25,
                             "the paper's method (cpu-paper) on the same three training seeds and held-out seeds"),
     "linear_gap": (_script("linear_gap.py"), 20, "PO4AO (cpu, cpu with 3x steps) vs the linear predictor, tiny, held-out seeds"),
+    "linear_frames": (_script("linear_frames.py"), 10, "the linear predictor's ratio against its telemetry frames, ghost-like"),
     "paper_method": (_script("main_job.py", "--preset", "cpu-paper"), 6,
                      "the paper's method at cpu size (ablation of po4ao's deviations), seed 0"),
     "cascade": (_script("main_job.py", "--scenario", "ghost-cascade"), 15,

@@ -1,0 +1,55 @@
+"""How much telemetry the linear predictor needs: its ratio to the integrator against training frames (issue 11).
+
+``po4ao linear --train-frames N`` for several N (telemetry of the integrator with noise on seeds
+1-4, the last one holding out the ridge choice; gain scan on seed 5), each scored on the same
+held-out seed.  PO4AO's counterpart is ``frames_to_beat_integrator`` of ``po4ao run`` (warm-up
+included), reported by ``benchmarks/heldout_seeds.py``.  Prints a markdown table and a JSON line::
+
+    python benchmarks/linear_frames.py [--scenario ghost-like] [--frames-list 2500 5000 10000 25000]
+
+On ghost-like each point takes ~1-2 min on the 2-core machine.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--scenario", default="ghost-like")
+    ap.add_argument("--extra-delay", type=int, default=1)
+    ap.add_argument("--eval-seed", type=int, default=3000)
+    ap.add_argument("--frames-list", type=int, nargs="+", default=[2500, 5000, 7500, 10000, 25000])
+    args = ap.parse_args()
+    rows = []
+    for n in args.frames_list:
+        p = subprocess.run([sys.executable, "-m", "po4ao.cli", "linear", "--scenario", args.scenario, "--extra-delay",
+                            str(args.extra_delay), "--eval-seed", str(args.eval_seed), "--train-frames", str(n),
+                            "--json"], capture_output=True, text=True, env=dict(os.environ, OMP_NUM_THREADS="1"))
+        if p.returncode != 0:
+            raise SystemExit(f"po4ao linear --train-frames {n} failed:\n{p.stderr[-3000:]}")
+        r = json.loads(p.stdout.strip().splitlines()[-1])
+        rows.append(r)
+        print(f"{n} frames: ratio {r['ratio']:.3f}", file=sys.stderr, flush=True)
+    print(f"`po4ao linear --scenario {args.scenario} --extra-delay {args.extra_delay} --eval-seed {args.eval_seed} "
+          "--train-frames N` (24 past frames; telemetry split over seeds 1-4, the last holding out the ridge "
+          "choice). Ratio = best-gain integrator ÷ linear predictor on the held-out seed, ‖o‖² (true-residual "
+          "variance in brackets).\n")
+    print("| telemetry frames N | ratio | residual RMS | fit s |")
+    print("|---|---|---|---|")
+    for r in rows:
+        print(f"| {r['train_frames']} | {r['ratio']:.3f} ({r['rms_ratio']:.3f}) | {r['linear_rms_nm']:.1f} nm "
+              f"(integrator {r['integrator_rms_nm']:.1f}) | {r['fit_s']:.1f} |")
+    print(json.dumps({"scenario": args.scenario, "eval_seed": args.eval_seed,
+                      "points": [{"train_frames": r["train_frames"], "ratio": r["ratio"], "rms_ratio": r["rms_ratio"]}
+                                 for r in rows]}))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
