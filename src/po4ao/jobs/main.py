@@ -487,7 +487,9 @@ def _run_locked(rd: RunDir, cfg, resume, pretrained, progress, log, plant, n_mod
             bar = _progress(n_ref * T, "integrator", progress)
             ref, closed = _integrator_reference(lambda b: make(1, role="integrator"), gain, leak, spec.seed, n_ref,
                                                 T, bar)
-            if plant is not None:  # one plant object: the reference ran on it after PO4AO's reset
+            # one plant object: the reference ran on it after PO4AO's reset; a live plant (a bench): its
+            # residual moved on meanwhile, so PO4AO's history starts from the frame of now, not a stale one
+            if plant is not None or not replayed:
                 if resume and ck_episode is not None:
                     agent.load_checkpoint(rd.checkpoint_path, resume=True)
                 else:
