@@ -3,9 +3,11 @@
 ``po4ao linear --train-frames N`` for several N (telemetry of the integrator with noise on seeds
 1-4, the last one holding out the ridge choice; gain scan on seed 5), each scored on the same
 held-out seed.  PO4AO's counterpart is ``frames_to_beat_integrator`` of ``po4ao run`` (warm-up
-included), reported by ``benchmarks/heldout_seeds.py``.  Prints a markdown table and a JSON line::
+included), reported by ``benchmarks/heldout_seeds.py``.  With 24 past frames and 300 modes the fit
+needs at least 24 x 300 = 7 200 training windows (80 % of the frames, 4 runs): below ~9 700
+telemetry frames ``po4ao linear`` refuses to fit (ghost-like).  Prints a markdown table and a JSON line::
 
-    python benchmarks/linear_frames.py [--scenario ghost-like] [--frames-list 2500 5000 10000 25000]
+    python benchmarks/linear_frames.py [--scenario ghost-like] [--frames-list 10000 15000 25000]
 
 On ghost-like each point takes ~1-2 min on the 2-core machine.
 """
@@ -24,7 +26,7 @@ def main() -> int:
     ap.add_argument("--scenario", default="ghost-like")
     ap.add_argument("--extra-delay", type=int, default=1)
     ap.add_argument("--eval-seed", type=int, default=3000)
-    ap.add_argument("--frames-list", type=int, nargs="+", default=[2500, 5000, 7500, 10000, 25000])
+    ap.add_argument("--frames-list", type=int, nargs="+", default=[10000, 12500, 15000, 20000, 25000])
     args = ap.parse_args()
     rows = []
     for n in args.frames_list:
