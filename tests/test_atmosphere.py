@@ -432,20 +432,22 @@ def _reference_frame(atm, screens, corner, target, noise):
     return np.stack(s), row
 
 
-def test_extrusion_matches_the_line_by_line_reference():
-    """The batched extrusion (one gather, product and scatter per round, innovations of the whole
-    frame in one product) is the operator's definition applied line by line, to float32 rounding,
-    for the ghost-like layers (up to ~3.4 lines per frame, all four edges)."""
+@pytest.mark.parametrize("batch", [1, 3])
+def test_extrusion_matches_the_line_by_line_reference(batch):
+    """The batched extrusion (per round one gather of stencils and innovation noise, one product
+    with [A B]ᵀ and one scatter; the noise of the whole frame drawn at once) is the operator's
+    definition applied line by line, to float32 rounding, for the ghost-like layers (up to ~3.4
+    lines per frame, all four edges), for every system of a batch (the last one checked)."""
     a = get_scenario("ghost-like").atmosphere
-    atm = FrozenFlowAtmosphere(1, 40, GL_DX, a.r0_m, a.L0_m, a.cn2_fractions, a.wind_speed_mps, a.wind_dir_deg,
+    atm = FrozenFlowAtmosphere(batch, 40, GL_DX, a.r0_m, a.L0_m, a.cn2_fractions, a.wind_speed_mps, a.wind_dir_deg,
                                64.0, dtype=torch.float64, screens="extruded")
     atm.reset(torch.Generator().manual_seed(4))
     for k in range(40):  # past the first buffer moves of the fast layers
         atm.phase(k / GL_RATE)
     for k in range(40, 140):
         scr, corner = atm.screen()
-        scr = scr[0].numpy().copy()
-        state = atm._rngs[0].bit_generator.state
+        scr = scr[-1].numpy().copy()
+        state = atm._rngs[-1].bit_generator.state
         shift = -atm.velocity * (k / GL_RATE) / atm.dx
         target = np.floor(shift).astype(np.int64) - atm.guard
         atm.phase(k / GL_RATE)
@@ -456,7 +458,7 @@ def test_extrusion_matches_the_line_by_line_reference():
         ref, used = _reference_frame(atm, scr, corner, target, noise)
         got, got_corner = atm.screen()
         assert used == total and np.array_equal(got_corner, target)
-        np.testing.assert_allclose(got[0].numpy(), ref, rtol=0, atol=2e-5 * np.abs(ref).max())
+        np.testing.assert_allclose(got[-1].numpy(), ref, rtol=0, atol=2e-5 * np.abs(ref).max())
         # and the next frame continues from the simulator's own screens (no drift builds up)
 
 

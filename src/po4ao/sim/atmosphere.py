@@ -220,9 +220,15 @@ class FrozenFlowAtmosphere:
             n = self.n_ext
             self.operator = ExtrusionOperator(n, self.dx, self.r0, self.L0)
             op = self.operator
-            self._A_t = torch.from_numpy(np.ascontiguousarray(op.A.T, dtype=np.float32))  # (n_z, n)
-            self._B_t = torch.from_numpy(np.ascontiguousarray(op.B.T, dtype=np.float32))  # (n, n)
+            # [A B]ᵀ: a new line is one product of its gathered [stencil, noise] with this
+            self._AB_t = torch.from_numpy(np.ascontiguousarray(np.concatenate([op.A.T, op.B.T]), dtype=np.float32))
             self._sqrt_f = np.sqrt(self.fractions).astype(np.float32)
+            # one system: a round's [stencil, noise] rows and new lines in fixed buffers, as numpy and
+            # torch views of the first k rows (k <= L: one line per layer and round), no allocation
+            zb = torch.empty((self.n_layers, op.depth.size + n), dtype=torch.float32)
+            xb = torch.empty((self.n_layers, n), dtype=torch.float32)
+            self._round_bufs = [None] + [(zb[:k].numpy(), zb[:k], xb[:k], xb[:k].numpy())
+                                         for k in range(1, self.n_layers + 1)]
             self._rngs = None
             # flat offsets (from a screen's [0, 0] in the buffer) of the stencil and of the new
             # line, for the four edges 2 * axis + (step > 0): x-, x+, y-, y+
@@ -284,20 +290,23 @@ class FrozenFlowAtmosphere:
             self._np_win4 = self._win.numpy()[..., : n1 * n1].reshape(nb, self.n_layers, n1, n1)
 
     # ------------------------------------------------------------------ extrusion
-    def _extrude(self, target: np.ndarray) -> None:
-        """Extrude every layer until its screen corner sits at ``target`` ((L, 2) content px).
+    def _extrude(self, target) -> None:
+        """Extrude every layer until its screen corner sits at ``target`` ((L, 2) int content px, array or pairs).
 
         Each layer takes its column steps, then its row steps; round ``r`` makes the
-        ``r``-th step of every layer that has one, as one gather, one product with ``A``
-        and one scatter.  The bookkeeping of the whole frame comes first (plain Python on
-        a few ints: room in the buffers, the order of the lines), then one array operation
-        gives the flat indices of every stencil and new line, and one product the
-        innovations ``B w`` of every line of the frame.
+        ``r``-th step of every layer that has one, as one gather of ``[z, w]`` (stencil and
+        innovation noise), one product with ``[A B]ᵀ`` and one scatter.  The bookkeeping of
+        the whole frame comes first (plain Python on a few ints: room in the buffers, the
+        order of the lines), then one array operation gives the flat indices of every
+        stencil and new line, and one draw the noise of every line of the frame, in the
+        order (round, layer) of the lines: the random stream is that of one line at a time.
         """
         n, m = self.n_ext, self.buf_side
         room, mm = m - n, m * m
         corner, origin = self._corner, self._origin  # lists of [x, y]: content / buffer index of [0, 0]
-        steps = [(tx - c[0], ty - c[1]) for (tx, ty), c in zip(target.tolist(), corner)]
+        if isinstance(target, np.ndarray):
+            target = target.tolist()
+        steps = [(tx - c[0], ty - c[1]) for (tx, ty), c in zip(target, corner)]
         if not all(-room <= dx <= room and -room <= dy <= room for dx, dy in steps):
             for l, (dx, dy) in enumerate(steps):  # a jump far beyond the screen: extrude the new place afresh
                 c = corner[l]
@@ -307,7 +316,7 @@ class FrozenFlowAtmosphere:
                     c[1] += dy - (2 * n if dy > 0 else -2 * n)
             # more steps than a buffer has room for: in parts
             self._extrude(np.array([[c[0] + max(-room, min(room, tx - c[0])), c[1] + max(-room, min(room, ty - c[1]))]
-                                    for (tx, ty), c in zip(target.tolist(), corner)]))
+                                    for (tx, ty), c in zip(target, corner)]))
             return self._extrude(target)
         lines = []  # (round, layer, edge 2 * axis + (step > 0), flat index of the screen's [0, 0] before the step)
         for l, (dx, dy) in enumerate(steps):
@@ -342,30 +351,37 @@ class FrozenFlowAtmosphere:
             bounds[r + 1] += 1
         for r in range(rounds):
             bounds[r + 1] += bounds[r]
-        total, nb, nz = len(lines), self._nb, self.operator.depth.size
+        total, nb, nz, flat = len(lines), self._nb, self.operator.depth.size, self._flat
         idx = self._zw_off[edges,] + np.array(bases)[:, None]  # (total, n_z + n): stencil, then new line
+        # Each line's innovation noise waits in the line's own (not yet extruded) pixels, so that one
+        # gather per round fetches [stencil, noise] and one product with [A B]ᵀ gives the line.  No
+        # stencil of an earlier round reaches them: stencils lie behind their line, and a layer's
+        # rows lie outside the columns it extrudes first.
         if nb == 1:
             noise = self._rngs[0].standard_normal((total, n), dtype=np.float32)  # one draw per frame
         else:
             noise = np.stack([g.standard_normal((total, n), dtype=np.float32) for g in self._rngs])
         noise *= self._sqrt_f[lay,][:, None]
+        new = idx[:, nz:]
         # products in torch: numpy's BLAS would start its own threads for the batched ones
-        inno = torch.mm(torch.from_numpy(noise.reshape(nb * total, n)), self._B_t)  # B w of every line
-        A_t, flat = self._A_t, self._flat
+        AB = self._AB_t
         if nb == 1:
             flat = flat[0]
+            flat[new] = noise
+            bufs = self._round_bufs
             for r in range(rounds):
                 a, b = bounds[r], bounds[r + 1]
                 i = idx[a:b]
-                flat[i[:, nz:]] = torch.addmm(inno[a:b], torch.from_numpy(flat.take(i[:, :nz])), A_t).numpy()
+                z_np, z_t, x_t, x_np = bufs[b - a]
+                flat.take(i, out=z_np, mode="clip")  # indices in range by construction: no checks
+                torch.mm(z_t, AB, out=x_t)
+                flat[i[:, nz:]] = x_np
         else:
-            inno = inno.view(nb, total, n)
+            flat[:, new] = noise
             for r in range(rounds):
                 a, b = bounds[r], bounds[r + 1]
-                z = torch.from_numpy(flat.take(idx[a:b, :nz], axis=1)).view(nb * (b - a), nz)
-                x = torch.mm(z, A_t).view(nb, b - a, n)
-                x += inno[:, a:b]
-                flat[:, idx[a:b, nz:]] = x.numpy()
+                z = torch.from_numpy(flat.take(idx[a:b], axis=1)).view(nb * (b - a), nz + n)
+                flat[:, idx[a:b, nz:]] = torch.mm(z, AB).view(nb, b - a, n).numpy()
 
     def _move(self, l: int, axis: int, to: int) -> None:
         """Copy layer ``l``'s screen inside its buffer so that it starts at ``to`` along ``axis``."""
@@ -409,25 +425,30 @@ class FrozenFlowAtmosphere:
         """
         if self.screens is None:
             raise RuntimeError("atmosphere.reset(generator) must be called first")
-        shift = -self.velocity * (t * wind_scale) / self.dx  # (L, 2) px; content moves along +v
         if self.kind == "periodic":
+            shift = -self.velocity * (t * wind_scale) / self.dx  # (L, 2) px; content moves along +v
             start = np.mod(shift, self.size)
             i0 = np.minimum(np.floor(start).astype(np.int64), self.size - 1)
             fx, fy = (start - i0).T
             i0 = i0.tolist()
+            gx, gy = 1 - fx, 1 - fy
+            w = torch.from_numpy(np.array([gx * gy, fx * gy, gx * fy, fx * fy], dtype=self._np_dtype))  # (4, L)
         else:
-            cell = np.floor(shift).astype(np.int64)
-            self._extrude(cell - self.guard)
-            g = self.guard
+            # the arithmetic of the periodic branch in plain Python (the same float64 operations):
+            # a few layers, and a dozen small array calls saved per frame
+            st, dx, g = t * wind_scale, self.dx, self.guard
+            shift = [(-vx * st / dx, -vy * st / dx) for vx, vy in self.velocity.tolist()]
+            cell = [(math.floor(sx), math.floor(sy)) for sx, sy in shift]
+            self._extrude([(cx - g, cy - g) for cx, cy in cell])
             i0 = [(x + g, y + g) for x, y in self._origin]  # buffer index of each window
-            fx, fy = (shift - cell).T
+            fr = [(sx - cx, sy - cy) for (sx, sy), (cx, cy) in zip(shift, cell)]
+            w = [((1 - fx) * (1 - fy), fx * (1 - fy), (1 - fx) * fy, fx * fy) for fx, fy in fr]
+            w = torch.from_numpy(np.array(w, dtype=self._np_dtype).T)  # (4, L) bilinear weights of the corners
         n, n1, nb = self.n_px, self.n_px + 1, self._nb
         # One (n+1)^2 window per layer is copied (flat, one spare element at the end); a single
         # (4, L) @ (L, N) product applies the bilinear weights of the four corners and sums the
         # layers; the corners are then flat slices of its four rows, shifted by 0, 1, n+1 and
         # n+2, summed straight into rows of n+1 pixels (the last one is the pad column).
-        gx, gy = 1 - fx, 1 - fy
-        w = torch.from_numpy(np.array([gx * gy, fx * gy, gx * fy, fx * fy], dtype=self._np_dtype))  # (4, L)
         cpu = self.device.type == "cpu"
         if self._np_screens is not None:  # numpy slicing into a preallocated buffer is cheapest
             scr, win4 = self._np_screens, self._np_win4

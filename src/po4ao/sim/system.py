@@ -208,7 +208,7 @@ class AOSystem:
         self._delay = DelayLine(self.total_delay, (self.batch, self.n_act, self.n_act), dtype=dtype,
                                 device=self.device)
         self._gen = None
-        self._last = self._x = None
+        self._x = None
         vib = getattr(sc, "vibration", None)  # vibration lines (po4ao.sim.vibration), added to the disturbance
         self.vibration = Vibration.from_system(self, vib, identical_batch) if vib is not None and vib.lines else None
 
@@ -269,7 +269,10 @@ class AOSystem:
 
     def reconstruct(self, slopes: torch.Tensor) -> torch.Tensor:
         """Observation images ``o = -C_m Δw`` ``(B, n_act, n_act)`` for slopes ``(B, n_slopes)`` (nm)."""
-        return (slopes @ self._rec_img).view(slopes.shape[0], self.n_act, self.n_act)
+        if slopes.dim() != 2:
+            return (slopes @ self._rec_img).view(-1, self.n_act, self.n_act)
+        # torch.mm, not matmul: the same product without the dispatch (every call counts at ~2 000 frames/s)
+        return torch.mm(slopes, self._rec_img).view(slopes.shape[0], self.n_act, self.n_act)
 
     @property
     def command_mask(self) -> torch.Tensor:
@@ -448,10 +451,10 @@ class AOSystem:
         if self.vibration is not None:
             atm[..., :n] += self.vibration.opd(self.t, self._seed)
         if self._dense_if_pad is None:
-            gv = torch.matmul(self._gy, applied)  # (B, n_px, n_act); then atm - gv Gx^T, padded rows
-            if b == 1:
-                torch.addmm(atm[0], gv[0], self._gxT_pad, alpha=-1, out=res[0])
+            if b == 1:  # 2-D products: no batched dispatch for one system
+                torch.addmm(atm[0], torch.mm(self._gy, applied[0]), self._gxT_pad, alpha=-1, out=res[0])
             else:
+                gv = torch.matmul(self._gy, applied)  # (B, n_px, n_act); then atm - gv Gx^T, padded rows
                 torch.baddbmm(atm, gv, self._gxT_pad.expand(b, -1, -1), alpha=-1, out=res)
         else:
             v = applied.flatten(1)[:, self._act_idx]
@@ -464,8 +467,16 @@ class AOSystem:
             s.add_(torch.randn((b, self.n_slopes), generator=self._gen, device=self.device, dtype=self.dtype),
                    alpha=self.noise_nm)
         self._x = x
-        self._last = (res[..., :n], atm[..., :n])
         return self.reconstruct(s)
+
+    @property
+    def _last(self) -> tuple[torch.Tensor, torch.Tensor] | None:
+        """``(residual, disturbance)`` OPD (nm) of the last measured frame, ``(batch, n_px, n_px)`` views
+        (None before the first frame); each frame has its own buffer, so earlier views stay valid."""
+        if self._x is None:
+            return None
+        n = self.n_px
+        return self._x[0, ..., :n], self._x[1, ..., :n]
 
     def metrics(self) -> dict[str, torch.Tensor]:
         """Metrics of the last measured frame, each ``(batch,)``.
