@@ -33,6 +33,12 @@ from _trainers import CrashOnceTrainer, NaNOnceTrainer, SlowTrainer
 QUIET = dict(progress=False, log=lambda m: None)
 
 
+
+def _interruptible():
+    """In the child: SIGINT as a terminal's Ctrl-C delivers it, even when the test runner was started in the
+    background (a shell starts background jobs with SIGINT ignored, and Python then keeps it ignored)."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
 def _po(T=60, warmup=2, episodes=4, **kw):
     over = [f"rl.episodes={episodes}", f"rl.warmup_episodes={warmup}", f"replay.warmup_buffer_episodes={warmup}",
             f"rl.episode_length={T}", "mdp.n_history=2", "nn.filters=8", "nn.ensemble_size=2",
@@ -346,7 +352,8 @@ def test_sigint_leaves_a_resumable_run_directory(tmp_path):
                   "--set", "training.warmup_policy_steps=2", "--set", "training.dynamics_steps=2",
                   "--set", "training.policy_steps=1", "--set", "integrator.scan_frames=60", "--out", str(out)]
     env = dict(os.environ, OMP_NUM_THREADS="1")
-    p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
+                         preexec_fn=_interruptible)
     metrics = out / "metrics.jsonl"
     deadline = time.monotonic() + 120
     try:

@@ -28,6 +28,12 @@ SMALL = ["rl.warmup_episodes=2", "replay.warmup_buffer_episodes=2", "rl.episode_
 CLI_SMALL = [a for kv in SMALL for a in ("--set", kv)]
 
 
+
+def _interruptible():
+    """In the child: SIGINT as a terminal's Ctrl-C delivers it, even when the test runner was started in the
+    background (a shell starts background jobs with SIGINT ignored, and Python then keeps it ignored)."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
 def _cfg(episodes=2, seed=0, extra=(), **po):
     over = SMALL + [f"rl.episodes={episodes}"] + [f"{k}={v}" for k, v in po.items()]
     return RunConfig(run=RunSpec(scenario="tiny", seed=seed, checkpoint_every=1), po4ao=get_preset("cpu", over),
@@ -307,7 +313,8 @@ def _interrupt(tmp_path, wait_for: str, extra=(), name="r"):
     cmd = [sys.executable, "-m", "po4ao.cli", "run", "--scenario", "tiny", "--extra-delay", "1", "--out", str(out),
            "--checkpoint-every", "50", *CLI_SMALL, *extra]
     env = dict(os.environ, OMP_NUM_THREADS="1")
-    p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
+                         preexec_fn=_interruptible)
     seen = []
     try:
         deadline = time.monotonic() + 120
