@@ -25,6 +25,7 @@ from pathlib import Path
 
 
 def _po4ao(*args) -> dict:
+    """``po4ao ARGS --json`` in a subprocess (one thread); its last stdout line, parsed."""
     p = subprocess.run([sys.executable, "-m", "po4ao.cli", *map(str, args), "--json"], capture_output=True,
                        text=True, env=dict(os.environ, OMP_NUM_THREADS="1"))
     if p.returncode != 0:
@@ -33,7 +34,8 @@ def _po4ao(*args) -> dict:
 
 
 def _ms(values) -> str:
-    v = [x for x in values if x is not None]
+    """``"mean ± sample std"`` of the finite values (``"n/a"`` without any)."""
+    v = [x for x in values if x is not None and math.isfinite(x)]
     if not v:
         return "n/a"
     m = sum(v) / len(v)

@@ -19,30 +19,17 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import os
-import subprocess
 import sys
 import tempfile
 from pathlib import Path
 
+if os.path.dirname(os.path.abspath(__file__)) not in sys.path:  # heldout_seeds.py beside this script
+    sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from heldout_seeds import _ms, _po4ao  # noqa: E402
+
 STEPS_3X = ("training.dynamics_steps=90,training.policy_steps=45,training.warmup_dynamics_steps=900,"
             "training.warmup_policy_steps=450")
-
-
-def _po4ao(*args) -> dict:
-    p = subprocess.run([sys.executable, "-m", "po4ao.cli", *map(str, args), "--json"], capture_output=True,
-                       text=True, env=dict(os.environ, OMP_NUM_THREADS="1"))
-    if p.returncode != 0:
-        raise SystemExit(f"po4ao {' '.join(map(str, args))} failed:\n{p.stderr[-3000:]}")
-    return json.loads(p.stdout.strip().splitlines()[-1])
-
-
-def _ms(v) -> str:
-    v = [x for x in v if x is not None and math.isfinite(x)]
-    m = sum(v) / len(v)
-    sd = math.sqrt(sum((x - m) ** 2 for x in v) / (len(v) - 1)) if len(v) > 1 else 0.0
-    return f"{m:.3f} ± {sd:.3f}"
 
 
 def main() -> int:
