@@ -362,12 +362,11 @@ def test_instrumented_plant_schedule_and_recorders():
 
 def test_recalibrate_centred_is_the_original_calibration():
     from po4ao.backends import make_plant
-    from po4ao.jobs.experiment_cells import recalibrate
     from po4ao.sim.scenarios import get_scenario
 
     plant = make_plant(get_scenario("tiny"), "embedded", batch=1)
     rec0, d0, grid0 = plant.reconstructor.clone(), plant.interaction_matrix.clone(), plant.grid
-    recalibrate(plant)  # the experiments' name for AOSystem.recalibrate
+    plant.recalibrate()
     assert torch.allclose(plant.reconstructor, rec0, atol=1e-5 * float(rec0.abs().max()))
     plant.set_misregistration(0.4)
     assert torch.equal(plant.interaction_matrix, d0)  # a drifting DM keeps the old calibration

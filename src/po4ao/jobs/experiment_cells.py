@@ -35,7 +35,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-__all__ = ["InstrumentedPlant", "CameraRecorder", "ModeRecorder", "recalibrate", "tip_psd", "line_attenuation",
+__all__ = ["InstrumentedPlant", "CameraRecorder", "ModeRecorder", "tip_psd", "line_attenuation",
            "run_cell", "episode_rows"]
 
 
@@ -120,11 +120,6 @@ class ModeRecorder:
             res, dist = plant._last  # the residual and the disturbance OPD (nm) of the frame just measured
             self.residual.append(float((res[0].double().cpu() * self.w).sum()))
             self.disturbance.append(float((dist[0].double().cpu() * self.w).sum()))
-
-
-def recalibrate(system) -> None:
-    """Re-calibrate ``system`` where its DM is now (:meth:`po4ao.sim.AOSystem.recalibrate`)."""
-    system.recalibrate()
 
 
 # ---------------------------------------------------------------------- analysis
@@ -313,7 +308,7 @@ def _scan_gain(sc, pc, seed: int, out: Path, recalibrated: bool = False) -> floa
     def make(b):
         p = make_plant(sc, "embedded", batch=b, device=pc.device.inference, identical_batch=True)
         if recalibrated:
-            recalibrate(p)
+            p.recalibrate()
         return p
 
     scan = gain_scan(make, frames=pc.integrator.scan_frames, seed=seed, leak=pc.integrator.leak)
@@ -362,7 +357,7 @@ def _cell_integrator(spec: dict, out: Path, log) -> dict:
             plant.set_misregistration(s, 0.0, 0.0)
             if recal:
                 t0 = time.perf_counter()
-                recalibrate(plant)
+                plant.recalibrate()
                 sc_s = copy.deepcopy(sc)
                 sc_s.dm.shift_x_pitch = s
                 scan_dir = out / f"scan-shift{s:.4f}"

@@ -487,13 +487,14 @@ def _run_locked(rd: RunDir, cfg, resume, pretrained, progress, log, plant, n_mod
             bar = _progress(n_ref * T, "integrator", progress)
             ref, closed = _integrator_reference(lambda b: make(1, role="integrator"), gain, leak, spec.seed, n_ref,
                                                 T, bar)
-            # one plant object: the reference ran on it after PO4AO's reset; a live plant (a bench): its
-            # residual moved on meanwhile, so PO4AO's history starts from the frame of now, not a stale one
-            if plant is not None or not replayed:
-                if resume and ck_episode is not None:
+            resumed = resume and ck_episode is not None
+            if plant is not None:  # one plant object: the reference ran on it after PO4AO's reset
+                if resumed:
                     agent.load_checkpoint(rd.checkpoint_path, resume=True)
                 else:
                     agent.reset()
+            elif not replayed and not resumed:
+                agent.reset()  # a live bench moved on meanwhile: PO4AO's history starts from its frame of now
             if bar is not None:
                 bar.close()
             if not closed:

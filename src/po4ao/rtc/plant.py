@@ -5,10 +5,10 @@ optional split: the loop runs the policy's precompute in between): the command i
 ``v_t`` (normalised units) goes to the DM stream
 (as the valid-actuator vector or the image, times ``format.dm_scale``; its change
 since the last step with ``format.commands = "delta"``), then the plant waits for the
-first residual frame written after the command (frames the bench published while the
-loop was paused or behind are passed over and counted, ``reader.stats.stale``: handing
-one out would add a frame of delay that depends on timing) and returns it as ``o_{t+1} = sign * residual_scale
-* residual`` on the actuator grid.  The bench runs on its own clock: the plant cannot
+first residual frame written after the command and returns it as
+``o_{t+1} = sign * residual_scale * residual`` on the actuator grid (frames the bench
+published while the loop was paused or behind are passed over and counted,
+``reader.stats.stale``: handing one out would add a frame of delay that depends on timing).  The bench runs on its own clock: the plant cannot
 replay turbulence, so it declares ``reproducible = False`` and ``reset(seed)`` only
 returns the current residual (the seed is not used).
 """
@@ -217,7 +217,7 @@ class RTCPlant:
             self._pending_ns = None
 
     def read_observation(self) -> torch.Tensor:
-        """Wait for the first residual frame written after the last command and return it (second half of :meth:`step`).
+        """Wait for the first residual frame written after the last command; return it (second half of :meth:`step`).
 
         Raises
         ------

@@ -239,10 +239,6 @@ class FrameReader:
         self.stats = ReaderStats()
         self.spin_s = float(spin_s)
 
-    def mark_seen(self, cnt0: int) -> None:
-        """Treat every frame up to ``cnt0`` as handed out (the next one is ``cnt0 + 1``)."""
-        self.last_cnt0 = int(cnt0)
-
     def skip_to(self, cnt0: int) -> int:
         """Pass over the frames up to ``cnt0`` not handed out yet (counted as ``stale``); returns how many.
 
