@@ -158,6 +158,55 @@ def test_image_format_sign_scale_and_delta_commands(shm):
     p.close()
 
 
+def test_metrics_row_and_torn_frames_from_the_crc(shm):
+    """The metrics stream describes a frame when its first column is that frame's cnt0; its CRC column
+    catches a residual frame whose bytes are not the ones the bench sent (a torn or corrupted copy).
+    The CRC is compared off the measurement-to-command path, but before any counter is read."""
+    import zlib
+
+    from po4ao.rtc.bench import METRIC_COLUMNS
+
+    mask = circular_actuator_mask(6)
+    idx = np.flatnonzero(mask.ravel())
+    res, dm, _ = _streams(shm, mask)
+    met = IsioStream.create("met", (len(METRIC_COLUMNS),), np.float64, shm)
+    path = write_bench(shm.parent / "bench_m.toml", residual="res", dm="dm", metrics="met", mask=mask,
+                       directory=str(shm), timeout_s=0.2)
+    p = RTCPlant(bench=path)
+    row = np.zeros(len(METRIC_COLUMNS))
+
+    def publish(frame, crc=None, rms=0.0):  # as the emulator does: the row first, then the frame it describes
+        row[0], row[1], row[3] = res.cnt0 + 1, rms, 0.5
+        row[5] = zlib.crc32(frame) if crc is None else crc
+        met.write(row)
+        res.write(frame)
+
+    publish(np.zeros(32, np.float32))
+    p.reset(None)
+    cmd = torch.zeros(1, 6, 6)
+    seen = []
+    for k in range(4):
+        frame = np.full(32, k + 1, np.float32)
+        p.write_command(cmd)
+        publish(frame, crc=12345 if k == 2 else None, rms=10.0 * (k + 1))  # frame 3: bytes and CRC disagree
+        o = p.read_observation()
+        assert torch.all(o.view(-1)[idx] == k + 1) and p.metrics_row_current
+        seen.append(p.metrics())
+        assert p.stats.torn == (1 if k >= 2 else 0)  # counted as soon as the counters are read
+    # each call gives tensors of its own (a caller may keep them), float32 (1,), per the contract
+    assert [float(m["residual_rms_nm"][0]) for m in seen] == [10.0, 20.0, 30.0, 40.0]
+    assert all(m["strehl"].shape == (1,) and m["strehl"].dtype == torch.float32 for m in seen)
+    assert p.describe()["torn"] == 1
+    # a row that is not the frame's (the bench fell behind with its metrics) is not current: no CRC check
+    p.write_command(cmd)
+    row[0] = 0
+    met.write(row)
+    res.write(np.full(32, 9.0, np.float32))
+    p.read_observation()
+    assert not p.metrics_row_current and p.stats.torn == 1
+    p.close()
+
+
 # ------------------------------------------------------------------------------------------ the emulator
 def _start_emulator(shm, *extra, prefix="po4ao"):
     bench = shm.parent / f"{prefix}.toml"

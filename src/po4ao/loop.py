@@ -4,7 +4,7 @@ Per frame ``t`` (see docs/architecture.md)::
 
     a_t = controller.act(history)          # integrator | policy | integrator + noise
     v_t = clip(l v_{t-1} + a_t)            # CommandIntegrator
-    plant.write_command(copy of v_t)       # only a plant with the optional split (docs/plants.md)
+    plant.write_command(copy of v_t)       # only a plant with the optional split (docs/plants.md); v_t if it copies
     controller.after_write(history, a_t)   # only a controller that has it: off the critical path
     o_{t+1} = plant.read_observation()     # or plant.step(copy of v_t): the pipeline contract
     history.push(a_t, o_{t+1}); recorder.append(a_t, o_{t+1}); metrics; frame_hook
@@ -151,6 +151,8 @@ class ControlLoop:
         self._has_metrics = callable(getattr(plant, "metrics", None))
         # the optional write_command/read_observation split of the contract (docs/plants.md): both or neither
         self._split = all(callable(getattr(plant, m, None)) for m in ("write_command", "read_observation"))
+        # a plant that copies the command inside write_command gets the loop's own tensor (docs/plants.md)
+        self._pass_command = self._split and bool(getattr(plant, "copies_command", False))
 
     def reset(self, seed: int | None = 0) -> torch.Tensor:
         """Reset plant, history and command; returns o_0."""
@@ -225,7 +227,7 @@ class ControlLoop:
         obs_sq = fm.obs_sq
         after_write = getattr(controller, "after_write", None)
         after_write = after_write if callable(after_write) else None
-        split = self._split
+        split, pass_command = self._split, self._pass_command
         if timed:
             host = stamper.host_buffer(cmd.command)
             pc = time.perf_counter_ns
@@ -247,8 +249,7 @@ class ControlLoop:
                     host.copy_(v)  # the command written to host memory (the DM's shared buffer)
                     t_cmd = pc()
                 if split:
-                    vc = v.clone()
-                    plant.write_command(vc)
+                    plant.write_command(v if pass_command else v.clone())
                 if after_write is not None:
                     if timed:
                         t_pre = pc()

@@ -92,6 +92,7 @@ class RTCPlant:
 
     reproducible = False
     batch = 1
+    copies_command = True  # write_command copies the command into the DM buffer: the loop need not copy it
 
     def __init__(self, scenario=None, bench=None, device="cpu", record_timing: int = 0):
         if bench is None:
@@ -114,9 +115,18 @@ class RTCPlant:
         self.dm = self._open(b.dm, dm_shape)
         self.metrics_stream = self._open(b.metrics, None) if b.metrics else None
         self.reader = FrameReader(self.residual, semaphore=b.semaphore, spin_s=b.spin_us * 1e-6)
-        self._img = np.zeros(n * n, np.float32)
+        # the reader copies each frame into _pad[:m]; _pad[m] stays 0, so one gather through _inv
+        # (valid pixel -> its element, others -> m) makes the observation image (_observation)
+        m = nv if b.residual_format == "vector" else n * n
+        self._pad = np.zeros(m + 1, self.residual.dtype)
+        self._frame = self._pad[:m].reshape(self.residual.shape)
+        inv = np.full(n * n, m, np.intp)
+        inv[self._index] = np.arange(nv) if b.residual_format == "vector" else self._index
+        self._inv = inv.reshape((1, n, n))
+        self._crc_due: int | None = None  # CRC the bench sent with the frame in _frame (checked off the path)
         self._out = np.zeros(self.dm.shape, self.dm.dtype)
         self._out_flat = self._out.reshape(-1)
+        self._cmd_dtype = torch.float64 if self.dm.dtype == np.float64 else torch.float32
         self._prev = np.zeros(nv, np.float64)
         self._scale = float(b.sign * b.residual_scale)
         # flat buffers over the streams' shapes: DAO stores a vector as (n, 1)
@@ -124,7 +134,8 @@ class RTCPlant:
         self._row = np.full(int(np.prod(ms.shape)) if ms else 0, np.nan)
         self._row_frame = self._row.reshape(ms.shape) if ms else self._row
         self._row_ok = False
-        self.stats = PlantStats()
+        self._row32 = np.zeros(self._row.shape[0], np.float32)
+        self._stats = PlantStats()
         self.step_s = np.full(int(record_timing), np.nan)
         self.bench_s = np.full(int(record_timing), np.nan)
         self._t_write: float | None = None  # perf_counter of the last write_command (step_s)
@@ -154,7 +165,8 @@ class RTCPlant:
         """
         self._prev[:] = 0
         self._relink_dm()
-        f = self.reader.latest(self.bench.timeout_s)
+        self._check_torn()
+        f = self.reader.latest(self.bench.timeout_s, out=self._frame)
         self._read_metrics(f)
         if self._lat.shape[1]:
             self._pending_ns = self._frame_stamp(f.cnt0)
@@ -181,16 +193,22 @@ class RTCPlant:
         timed = self._lat.shape[1] > 0
         if timed:
             t_w = time.clock_gettime_ns(self._clock)
-        v = command.detach().to("cpu", torch.float64 if self.dm.dtype == np.float64 else torch.float32)
-        v = v.numpy().reshape(-1)  # a view of a fresh tensor (or of the caller's): only read here
+        if command.requires_grad:
+            command = command.detach()
+        if command.device.type != "cpu" or command.dtype != self._cmd_dtype:
+            command = command.to("cpu", self._cmd_dtype)
+        v = command.numpy().reshape(-1)  # a view of a fresh tensor (or of the caller's): only read here
         self._t_write = time.perf_counter()
         if b.dm_format == "vector":
-            vec = v[self._index]
             if b.commands == "delta":
+                vec = v[self._index]
                 d = vec - self._prev
                 self._prev[:] = vec
-                vec = d
-            self._out_flat[:] = vec if b.dm_scale == 1.0 else vec * b.dm_scale
+                self._out_flat[:] = d
+            else:  # the common case (a gather and a copy: faster than numpy's take with out=)
+                self._out_flat[:] = v[self._index]
+            if b.dm_scale != 1.0:
+                self._out_flat *= b.dm_scale
         else:
             if b.commands == "delta":
                 vec = v[self._index]
@@ -225,14 +243,17 @@ class RTCPlant:
             No residual frame within ``streams.timeout_s`` (names the stream).
         """
         b = self.bench
-        i = self.stats.steps
+        st = self._stats
+        i = st.steps
         t0 = self._t_write if self._t_write is not None else time.perf_counter()
         self._t_write = None
+        if self._crc_due is not None:  # the previous frame, while the bench computes this one
+            self._check_torn()
         relinks = self.reader.stats.relinked
         if self._cnt0_at_write is not None:
             self.reader.skip_to(self._cnt0_at_write)
             self._cnt0_at_write = None
-        f = self.reader.next(b.timeout_s)
+        f = self.reader.next(b.timeout_s, out=self._frame)
         dt = f.t_ready - t0
         if self.reader.stats.relinked != relinks or i % 256 == 255:
             self._relink_dm()
@@ -241,7 +262,7 @@ class RTCPlant:
             self.step_s[i] = dt
             if self._row_ok and self._row.shape[0] > 4:
                 self.bench_s[i] = self._row[4]
-        self.stats.steps += 1
+        st.steps += 1
         o = self._observation(f.data)
         if self._lat.shape[1]:
             t_w = self._frame_stamp(f.cnt0)
@@ -255,12 +276,21 @@ class RTCPlant:
     def metrics(self) -> dict[str, torch.Tensor]:
         """The metrics stream's row for the last frame: ``residual_rms_nm``, ``open_loop_rms_nm``,
         ``strehl`` (the columns it has), each ``(1,)``; ``{}`` without a metrics stream."""
-        r = self._row
+        r = self._row32
+        np.copyto(r, self._row)
+        t = torch.from_numpy(r.copy())  # one fresh tensor per call, the keys views of it
+        if self.device.type != "cpu":
+            t = t.to(self.device)
         keys = ("residual_rms_nm", "open_loop_rms_nm", "strehl")
-        return {k: torch.tensor([r[j + 1]], dtype=torch.float32, device=self.device)
-                for j, k in enumerate(keys) if j + 1 < r.shape[0]}
+        return {k: t[j + 1:j + 2] for j, k in enumerate(keys) if j + 1 < r.shape[0]}
 
     # ------------------------------------------------------------------ public counters
+    @property
+    def stats(self) -> PlantStats:
+        """Steps and torn frames (the last frame's CRC checked first)."""
+        self._check_torn()
+        return self._stats
+
     @property
     def last_cnt0(self) -> int | None:
         """``cnt0`` of the last residual frame handed out (None before the first one)."""
@@ -319,14 +349,11 @@ class RTCPlant:
         return t if self.residual.cnt0 == cnt0 else None
 
     def _observation(self, data: np.ndarray) -> torch.Tensor:
-        img = self._img
-        if self.bench.residual_format == "vector":
-            img[self._index] = data.reshape(-1)
-        else:
-            img[self._index] = data.reshape(-1)[self._index]
-        if self._scale != 1.0:
-            img[self._index] *= self._scale
-        o = torch.from_numpy(img.copy()).view((1,) + self.grid.shape)
+        """The observation image of the frame the reader copied into ``_pad`` (``data`` is its view)."""
+        img = self._pad.take(self._inv)  # valid pixels from the frame, the others the zero at _pad[m]
+        if self._scale != 1.0 or img.dtype != np.float32:
+            img = np.multiply(img, self._scale, dtype=np.float32)
+        o = torch.from_numpy(img)  # (1, n_act, n_act), a fresh array (numpy's take: faster than with out=)
         return o if self.device.type == "cpu" else o.to(self.device)
 
     def _read_metrics(self, f) -> None:
@@ -336,8 +363,15 @@ class RTCPlant:
         ms.read(self._row_frame)
         r = self._row
         self._row_ok = bool(r.shape[0] > 0 and r[0] == f.cnt0)
-        if self._row_ok and r.shape[0] > 5 and zlib.crc32(f.data.tobytes()) != int(r[5]):
-            self.stats.torn += 1
+        # the frame's CRC is compared later (_check_torn: before the next wait, or when the
+        # counters are read), off the measurement-to-command path
+        self._crc_due = int(r[5]) if self._row_ok and r.shape[0] > 5 else None
+
+    def _check_torn(self) -> None:
+        """Compare the frame in ``_frame`` with the CRC the bench sent with it (once)."""
+        due, self._crc_due = self._crc_due, None
+        if due is not None and zlib.crc32(self._frame) != due:
+            self._stats.torn += 1
 
     def _relink_dm(self) -> None:
         for s in (self.dm, self.metrics_stream):

@@ -256,12 +256,15 @@ class FrameReader:
         self.last_cnt0 = cnt0
         return cnt0 - last
 
-    def latest(self, timeout_s: float | None) -> Frame:
-        """The current frame (waiting only if none was ever written), marked as seen."""
+    def latest(self, timeout_s: float | None, out: np.ndarray | None = None) -> Frame:
+        """The current frame (waiting only if none was ever written), marked as seen.
+
+        ``out``: where to copy it (the stream's frame shape; default the reader's buffer).
+        """
         if self.stream.cnt0 == 0:
-            return self.next(timeout_s)
+            return self.next(timeout_s, out)
         self._sem.drain()
-        data, c = self.stream.read(self._buf)
+        data, c = self.stream.read(self._buf if out is None else out)
         self.last_cnt0 = c
         self.stats.frames += 1
         return Frame(data, c, 0, time.perf_counter())
@@ -276,13 +279,19 @@ class FrameReader:
         self.stats.relinked += 1
         return True
 
-    def next(self, timeout_s: float | None) -> Frame:
+    def next(self, timeout_s: float | None, out: np.ndarray | None = None) -> Frame:
         """Wait for a frame newer than the last one handed out.
+
+        Posts left from frames already handed out are drained *before* the wait, so that
+        nothing but the copy stands between a new frame and its return.
 
         Parameters
         ----------
         timeout_s : float or None
             Longest wait (s); None waits forever.
+        out : numpy.ndarray, optional
+            Where to copy the frame (the stream's frame shape and dtype; default the
+            reader's own buffer).
 
         Raises
         ------
@@ -293,6 +302,9 @@ class FrameReader:
         t0 = time.perf_counter()
         deadline = None if timeout_s is None else t0 + timeout_s
         last = self.last_cnt0
+        n = self._sem.drain()  # posts of frames already handed out (or of the newest, read below)
+        if st.cnt0 == last:
+            self.stats.drained += n
         if self.spin_s > 0 and last is not None:
             t_end = t0 + self.spin_s
             while st.cnt0 == last and time.perf_counter() < t_end:
@@ -314,8 +326,7 @@ class FrameReader:
                 continue
             if st.cnt0 == last:  # a post left over from a frame already read
                 self.stats.drained += 1
-        self.stats.drained += self._sem.drain()  # posts queued while we were busy: take only the newest frame
-        data, c = st.read(self._buf)
+        data, c = st.read(self._buf if out is None else out)  # the newest frame; its post stays for the next drain
         dropped = 0
         if last is not None:
             if c <= last:
