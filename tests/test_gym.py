@@ -51,6 +51,7 @@ def test_same_seed_same_episode_and_registered_ids():
     assert e1.step(a)[1] == e2.step(a)[1]
     o3, _ = e1.reset(seed=4)
     assert not np.array_equal(o1, o3)
+    assert e1.spec.max_episode_steps == 300 and gymnasium.make("po4ao/GhostLike-v0").spec.max_episode_steps == 500
 
 
 def test_vector_env_steps_independent_systems_and_autoresets():
@@ -62,5 +63,5 @@ def test_vector_env_steps_independent_systems_and_autoresets():
         obs, rew, term, trunc, info = env.step(acts)
     assert rew.shape == (3,) and trunc.all() and not term.any()
     assert len(set(np.round(rew, 12))) == 3  # independent turbulence per system
-    obs, rew, term, trunc, _ = env.step(acts)  # the autoreset step
-    assert (rew == 0).all() and not trunc.any()
+    obs, rew, term, trunc, info = env.step(acts)  # the autoreset step
+    assert (rew == 0).all() and not trunc.any() and np.isnan(info["obs_sq"]).all()  # same keys, no frame run

@@ -170,9 +170,9 @@ class PO4AOVectorEnv(gymnasium.vector.VectorEnv):
     def step(self, actions):
         n = self.num_envs
         if self._needs_reset:  # autoreset (NextStep): this step only resets
-            obs, info = self.reset()
-            zeros = np.zeros(n, dtype=np.float64)
-            return obs, zeros, np.zeros(n, bool), np.zeros(n, bool), info
+            obs, _ = self.reset()
+            zeros = np.zeros(n, dtype=np.float64)  # the same info keys as every step (no frame was run)
+            return obs, zeros, np.zeros(n, bool), np.zeros(n, bool), {"obs_sq": np.full(n, np.nan)}
         a = torch.as_tensor(np.asarray(actions, dtype=np.float32)).reshape((n,) + tuple(self.grid.shape))
         a = a.clamp(-self.bound, self.bound) * self.mask
         self._ctrl.a.copy_(a)
@@ -189,4 +189,6 @@ def register_envs() -> None:
     """Register :data:`ENV_IDS` with gymnasium (idempotent)."""
     for env_id, kwargs in ENV_IDS.items():
         if env_id not in gymnasium.registry:
-            gymnasium.register(id=env_id, entry_point="po4ao.gym:PO4AOEnv", kwargs=dict(kwargs))
+            # max_episode_steps: the env truncates itself there; tools read it from the spec
+            gymnasium.register(id=env_id, entry_point="po4ao.gym:PO4AOEnv", kwargs=dict(kwargs),
+                               max_episode_steps=int(kwargs["episode_length"]))
