@@ -21,8 +21,8 @@ def po4ao(*args, timeout=120):
                           timeout=timeout, env=env)
 
 
-def run_ok(*args, stderr=False):
-    p = po4ao(*args, "--json")
+def run_ok(*args, stderr=False, timeout=120):
+    p = po4ao(*args, "--json", timeout=timeout)
     assert p.returncode == 0, p.stderr[-3000:]
     assert "Traceback" not in p.stderr
     s = json.loads([ln for ln in p.stdout.splitlines() if ln.strip()][-1])
@@ -223,7 +223,8 @@ def one_by_one(tmp_path_factory):
 def test_pool_and_ray_give_the_numbers_of_cells_one_by_one(how, one_by_one, tmp_path):
     # ~15-25 s each on 2 loaded cores (a local Ray instance starts in ~5 s)
     out = tmp_path / "x"
-    s = run_ok(*MISREG_SMALL, *how, "--out", str(out))
+    # Ray: its local instance and a worker process per cell (each importing torch) take minutes on loaded cores
+    s = run_ok(*MISREG_SMALL, *how, "--out", str(out), timeout=600 if "--ray" in how else 120)
     assert s["n_cells"] == 4 and (s["ray"] == "local") == ("--ray" in how)
     # cells are independent units: in workers or Ray tasks they give the same numbers (sync training)
     assert numbers(s) == numbers(one_by_one)
