@@ -353,8 +353,8 @@ class IsioStream(MappedStream):
     def post(self) -> None:
         """Post every semaphore below ``SEMAPHORE_MAXVAL`` (recording this PID), then semlog."""
         pid = self._pid
-        if self._semvals is not None:
-            below = np.flatnonzero(self._semvals < SEM_MAXVAL).tolist()  # semlog is index n_sem
+        if self._semvals is not None:  # one read of every value (semlog is index n_sem): cheaper than numpy's nonzero
+            below = [i for i, v in enumerate(self._semvals.tolist()) if v < SEM_MAXVAL]
         else:
             below = [i for i, s in enumerate(self._sems + [self._semlog]) if s.value() < SEM_MAXVAL]
         n = self.n_sem
