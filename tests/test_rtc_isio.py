@@ -311,22 +311,21 @@ if mode == "writer":                             # C creates, writes 6x7 float32
         time.sleep(0.002)
     sys.stdin.readline()
     lib.ImageStreamIO_destroyIm(img)
-else:                                            # C opens our stream and reads n frames on a semaphore
-    assert lib.ImageStreamIO_openIm(img, name.encode()) == 0
+else:                                            # C opens our stream and reads n frames on a semaphore,
+    assert lib.ImageStreamIO_openIm(img, name.encode()) == 0   # each answered on stdout (lockstep)
     lib.ImageStreamIO_getsemwaitindex.restype = ctypes.c_int
     idx = lib.ImageStreamIO_getsemwaitindex(img, 3)
     lib.ImageStreamIO_semflush(img, ctypes.c_long(idx))
     print("ready", idx, flush=True)
-    got = []
     import time
-    while len(got) < n:
+    for _ in range(n):
         t = time.clock_gettime(time.CLOCK_REALTIME) + 5
         ts = TS(int(t), int((t % 1) * 1e9))
         if lib.ImageStreamIO_semtimedwait(img, idx, ctypes.byref(ts)) != 0:
             break
         vals = (ctypes.c_float * 5).from_address(arr())
-        got.append([cnt0()] + list(vals))
-    print(json.dumps(got), flush=True)
+        print(json.dumps([cnt0()] + list(vals)), flush=True)
+    print("done", flush=True)
     lib.ImageStreamIO_closeIm(img)
 """
 
@@ -362,10 +361,11 @@ def test_our_writer_c_reader(shm):
         line = p.stdout.readline().split()
         assert line[0] == "ready", p.stderr.read()
         assert s._read_pid[int(line[1])] == p.pid  # the C reader claimed a slot in our file
-        for k in range(1, n + 1):
+        got = []
+        for k in range(1, n + 1):  # lockstep: the next frame once the C reader has answered this one
             s.write(np.full(5, k, np.float32))
-            time.sleep(0.003)
-        got = json.loads(p.stdout.readline())
+            got.append(json.loads(p.stdout.readline()))
+        assert p.stdout.readline().strip() == "done"
         assert p.wait(10) == 0, p.stderr.read()
     assert len(got) == n
     assert [g[0] for g in got] == list(range(1, n + 1))
