@@ -48,6 +48,11 @@ def test_the_main_job_reports_the_frozen_held_out_ratio(tiny_run):
     assert s["rms_ratio"] == pytest.approx((s["integrator_residual_rms_nm"] / s["po4ao_residual_rms_nm"]) ** 2)
     assert s["mode"] == "sync" and s["guard_trips"] == 0
     assert "held-out" in (tiny_run / "summary.md").read_text()
+    # the preallocated buffers: (4 warm-up + 12 replay episodes of the quick preset) x (2T + 1) float32 8x8 images
+    q = get_preset("quick", ["rl.episodes=10"])
+    n_buf = q.replay.warmup_buffer_episodes + q.replay.replay_episodes
+    images = n_buf * (2 * q.rl.episode_length + 1) * 64 * 4
+    assert images / 2**20 <= s["replay_buffers_mb"] < images / 2**20 * 1.01, s["replay_buffers_mb"]
 
 
 def test_evaluation_while_still_learning(tiny_run):

@@ -575,6 +575,8 @@ def _run_locked(rd: RunDir, cfg, resume, pretrained, progress, log, plant, n_mod
         "integrator_gain": gain, "figure": str(fig), "turbulence_replayed": replayed, "mode": rt.mode,
         "guard_trips": sum(len(r.get("guard_trip_frames", [])) for r in rows),
         "divergent_episodes": _divergent_episodes(rows),
+        # the run's largest preallocation (issue 12): warm-up + replay episodes, float32 images
+        "replay_buffers_mb": (agent.warmup_buffer.nbytes + agent.replay_buffer.nbytes) / 2**20,
         "wall_s": time.perf_counter() - t_start,
     })
     atomic_write_text(rd.path / "summary.json", json.dumps(summary, indent=2))
@@ -665,7 +667,8 @@ def _summary_md(s: dict) -> str:
         f"- first PO4AO episode ratio {f(s.get('first_episode_ratio'), '{:.2f}')}; guard trips "
         f"{s.get('guard_trips')}; divergent episodes (> 1.5x the previous one's ‖o‖²): "
         f"{s.get('divergent_episodes') or 'none'}",
-        f"- training time per episode: {f(s.get('train_s_per_episode'), '{:.2f}')} s; wall time {s['wall_s']:.0f} s",
+        f"- training time per episode: {f(s.get('train_s_per_episode'), '{:.2f}')} s; wall time {s['wall_s']:.0f} s; "
+        f"replay buffers {f(s.get('replay_buffers_mb'), '{:.0f}')} MB",
         "",
         "![learning curve](learning_curve.png)",
         "",

@@ -80,6 +80,11 @@ class EpisodeBuffer:
         return self
 
     @property
+    def nbytes(self) -> int:
+        """Bytes of the preallocated storage (observations, actions, counters)."""
+        return sum(t.numel() * t.element_size() for t in (self.obs, self.act, self.lengths, self.complete, self.count))
+
+    @property
     def n_complete(self) -> int:
         return int(self.complete.sum())
 
