@@ -106,7 +106,9 @@ def test_batched_second_stage():
     p.reset(0)
     p.step(torch.zeros((3,) + p.grid.shape))
     ol = p.metrics()["open_loop_rms_nm"]
-    assert torch.equal(ol, ol[:1].expand(3))  # the same replayed first-stage residual for every system
+    # the same replayed first-stage residual for every system: equal to float32 rounding (the batched
+    # reduction's summation order depends on the row on some CPUs: 1.5e-5 nm of 194.5 on an AMD EPYC VM)
+    torch.testing.assert_close(ol, ol[:1].expand(3), rtol=1e-6, atol=0.0)
 
 
 # --------------------------------------------------------------------------- plugins
