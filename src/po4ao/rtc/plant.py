@@ -134,7 +134,6 @@ class RTCPlant:
         self._row = np.full(int(np.prod(ms.shape)) if ms else 0, np.nan)
         self._row_frame = self._row.reshape(ms.shape) if ms else self._row
         self._row_ok = False
-        self._row32 = np.zeros(self._row.shape[0], np.float32)
         self._stats = PlantStats()
         self.step_s = np.full(int(record_timing), np.nan)
         self.bench_s = np.full(int(record_timing), np.nan)
@@ -170,7 +169,7 @@ class RTCPlant:
         self._read_metrics(f)
         if self._lat.shape[1]:
             self._pending_ns = self._frame_stamp(f.cnt0)
-        return self._observation(f.data)
+        return self._observation()
 
     def step(self, command: torch.Tensor) -> torch.Tensor:
         """Write ``command`` ``(1, n_act, n_act)`` to the DM stream, return the next residual.
@@ -247,8 +246,7 @@ class RTCPlant:
         i = st.steps
         t0 = self._t_write if self._t_write is not None else time.perf_counter()
         self._t_write = None
-        if self._crc_due is not None:  # the previous frame, while the bench computes this one
-            self._check_torn()
+        self._check_torn()  # the previous frame's CRC, while the bench computes this one
         relinks = self.reader.stats.relinked
         if self._cnt0_at_write is not None:
             self.reader.skip_to(self._cnt0_at_write)
@@ -263,7 +261,7 @@ class RTCPlant:
             if self._row_ok and self._row.shape[0] > 4:
                 self.bench_s[i] = self._row[4]
         st.steps += 1
-        o = self._observation(f.data)
+        o = self._observation()
         if self._lat.shape[1]:
             t_w = self._frame_stamp(f.cnt0)
             j = self._n_read
@@ -276,13 +274,11 @@ class RTCPlant:
     def metrics(self) -> dict[str, torch.Tensor]:
         """The metrics stream's row for the last frame: ``residual_rms_nm``, ``open_loop_rms_nm``,
         ``strehl`` (the columns it has), each ``(1,)``; ``{}`` without a metrics stream."""
-        r = self._row32
-        np.copyto(r, self._row)
-        t = torch.from_numpy(r.copy())  # one fresh tensor per call, the keys views of it
+        t = torch.from_numpy(self._row.astype(np.float32))  # one fresh tensor per call, the keys views of it
         if self.device.type != "cpu":
             t = t.to(self.device)
         keys = ("residual_rms_nm", "open_loop_rms_nm", "strehl")
-        return {k: t[j + 1:j + 2] for j, k in enumerate(keys) if j + 1 < r.shape[0]}
+        return {k: t[j + 1:j + 2] for j, k in enumerate(keys) if j + 1 < t.shape[0]}
 
     # ------------------------------------------------------------------ public counters
     @property
@@ -348,8 +344,8 @@ class RTCPlant:
         t = self.residual.frame_time_ns()
         return t if self.residual.cnt0 == cnt0 else None
 
-    def _observation(self, data: np.ndarray) -> torch.Tensor:
-        """The observation image of the frame the reader copied into ``_pad`` (``data`` is its view)."""
+    def _observation(self) -> torch.Tensor:
+        """The observation image of the frame the reader copied into ``_pad``."""
         img = self._pad.take(self._inv)  # valid pixels from the frame, the others the zero at _pad[m]
         if self._scale != 1.0 or img.dtype != np.float32:
             img = np.multiply(img, self._scale, dtype=np.float32)
