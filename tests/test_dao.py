@@ -164,6 +164,25 @@ def test_fifo_reader_is_not_fooled_by_the_c_writers_order(shm):
     s.destroy()
 
 
+def test_fifo_counter_never_goes_back_while_a_write_is_being_published(shm):
+    # This client's writer stores a slot's cnt0 before it moves fifo_last_written.  A reader
+    # that read the pointer just before the writer lapped the FIFO finds the new count in the
+    # pointer's slot; the next read, with the pointer not moved yet, must not report the older
+    # frame (a FrameReader then saw one cnt0 twice: CI, 2026-12-18, free-running writer, depth 4).
+    d, pre = shm
+    s = DaoStream.create(f"{pre}p", (4,), np.float32, d, fifo_size=3)
+    for k in range(1, 4):
+        s.write(np.full(4, k))  # slots 0, 1, 2; the pointer on slot 2
+    mm = s._mm
+    assert s.header()["fifo_last_written"] == 2
+    s._slots[0][:] = 4  # frame 4 written into slot 0 and its counter stored; the pointer still on 2
+    struct.pack_into("<Q", mm, 152, 4)
+    assert s.cnt0 == 4 and np.all(s.read()[0] == 4)
+    struct.pack_into("<I", mm, 4300, 0)  # published
+    assert s.cnt0 == 4 and np.all(s.read()[0] == 4)
+    s.destroy()
+
+
 # ------------------------------------------------------------------------------------------ errors
 def test_missing_stream_names_stream_and_directory(shm):
     d, pre = shm

@@ -370,10 +370,16 @@ class DaoStream(MappedStream):
         f = self.fifo_size
         if f == 1:
             return 0, unpack("<Q", mm, _OFF_CNT0)[0]
-        i = unpack("<I", mm, _OFF_LAST)[0] % f
-        p = (i - 1) % f
-        c, cp = unpack("<Q", mm, i * self._mdsz + _OFF_CNT0)[0], unpack("<Q", mm, p * self._mdsz + _OFF_CNT0)[0]
-        return (i, c) if c >= cp else (p, cp)  # daoBase moves fifo_last_written before the slot's cnt0
+        # The slot with the highest cnt0, not fifo_last_written: a slot's cnt0 is stored only
+        # once its frame is complete (by daoBase after the pointer, by this client before
+        # it) and never decreases, so the maximum read slot by slot never goes back in time.
+        # Reading the pointer first and then its slot's cnt0 can: a writer that laps the FIFO
+        # between the two reads leaves a count newer than the pointer, which a later read
+        # (still at the old pointer) undercuts (seen as a repeated cnt0 by a FrameReader).
+        md = self._mdsz
+        cs = [unpack("<Q", mm, k * md + _OFF_CNT0)[0] for k in range(f)]
+        c = max(cs)
+        return cs.index(c), c
 
     @property
     def cnt0(self) -> int:
