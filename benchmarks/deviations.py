@@ -38,6 +38,9 @@ VARIANTS = {
     "rollout": ("cpu", ["nn.rollout=member0"], "rollouts scored on ensemble member 0, not the mean"),
     "inputs": ("cpu", ["nn.input_scaling=false"], "raw inputs, not divided by the warm-up RMS"),
     "optim": ("cpu", ["training.lr_policy=1e-3", "training.grad_clip=0"], "policy Adam 1e-3, no gradient clipping"),
+    # the two halves of "optim", apart (which of them makes the frozen policy unsafe on tuning seed 2)
+    "lr": ("cpu", ["training.lr_policy=1e-3"], "policy Adam 1e-3, gradient clipping kept"),
+    "noclip": ("cpu", ["training.grad_clip=0"], "no gradient clipping, policy Adam 5e-4 kept"),
     "replay": ("cpu", ["replay.replay_episodes=20"], "replay of the last 20 episodes, not the whole run"),
     "cpu-paper": ("cpu-paper", [], "the paper's method (every deviation reverted)"),
 }
@@ -70,7 +73,9 @@ def main(argv=None) -> int:
     ap.add_argument("--jobs", type=int, default=2, help="runs at a time")
     ap.add_argument("--out", default="/tmp/po4ao-deviations")
     args = ap.parse_args(argv)
-    names = args.only or [v for v in VARIANTS if v != "cpu-paper"]  # cpu-paper: --only (run_all heldout_seeds_paper)
+    # by default the deviations one by one; cpu-paper (run_all heldout_seeds_paper) and the halves of
+    # "optim" only with --only
+    names = args.only or [v for v in VARIANTS if v not in ("cpu-paper", "lr", "noclip")]
     load0, t0 = os.getloadavg()[0], time.time()
     tasks = [(v, s) for v in names for s in args.seeds]
     with ThreadPoolExecutor(max_workers=max(1, args.jobs)) as pool:  # each task runs its own processes
