@@ -113,12 +113,17 @@ def scan_gain(seed: int) -> float:
 def build_model(algo: str, env, steps: int, seed: int):
     """An SB3 model with defaults, except a replay buffer / rollout sized to ``steps``."""
     import stable_baselines3 as sb3
+    from stable_baselines3.common.logger import Logger
 
     if algo == "ppo":
-        return sb3.PPO("MlpPolicy", env, n_steps=min(512, steps), batch_size=64, seed=seed, verbose=0)
-    cls = {"sac": sb3.SAC, "td3": sb3.TD3}[algo]
-    return cls("MlpPolicy", env, buffer_size=max(steps, 1), learning_starts=min(100, steps // 2), seed=seed,
-               verbose=0)
+        model = sb3.PPO("MlpPolicy", env, n_steps=min(512, steps), batch_size=64, seed=seed, verbose=0)
+    else:
+        cls = {"sac": sb3.SAC, "td3": sb3.TD3}[algo]
+        model = cls("MlpPolicy", env, buffer_size=max(steps, 1), learning_starts=min(100, steps // 2), seed=seed,
+                    verbose=0)
+    # a logger with no outputs: SB3's default makes an empty SB3-<date> folder in the temp directory per run
+    model.set_logger(Logger(folder=None, output_formats=[]))
+    return model
 
 
 def _policy_params(model) -> torch.Tensor:
