@@ -48,6 +48,12 @@ def test_the_main_job_reports_the_frozen_held_out_ratio(tiny_run):
     assert s["rms_ratio"] == pytest.approx((s["integrator_residual_rms_nm"] / s["po4ao_residual_rms_nm"]) ** 2)
     assert s["mode"] == "sync" and s["guard_trips"] == 0
     assert "held-out" in (tiny_run / "summary.md").read_text()
+    # every episode's worst 10-frame stretch, and the summary's worst one over the PO4AO episodes
+    rows = [json.loads(line) for line in (tiny_run / "metrics.jsonl").read_text().splitlines()]
+    assert all(r["peak_obs_sq"] >= r["mean_obs_sq"] for r in rows)
+    po = [r["peak_obs_sq"] / r["guard_reference"] for r in rows if r["phase"] == "po4ao"]
+    assert s["peak_ratio_max"] == pytest.approx(max(po))
+    assert len(s["divergent_peak_ratios"]) == len(s["divergent_episodes"])
     # the preallocated buffers: (4 warm-up + 12 replay episodes of the quick preset) x (2T + 1) float32 8x8 images
     q = get_preset("quick", ["rl.episodes=10"])
     n_buf = q.replay.warmup_buffer_episodes + q.replay.replay_episodes

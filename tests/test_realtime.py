@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 import os
 import signal
 import subprocess
@@ -256,6 +257,40 @@ def test_divergence_guard_catches_an_unstable_policy():
     assert not guard.tripped
 
 
+def _feed(guard, values, t0=0):
+    """Frames of ‖o‖² = ``values`` (an observation of one entry of value sqrt(v))."""
+    for i, v in enumerate(values):
+        guard.frame_hook(t0 + i, torch.tensor([math.sqrt(v) if v == v else v]))
+
+
+def test_guard_fast_rule_trips_when_the_window_mean_crosses_its_level():
+    base, high = [1.0] * 100, [4.0] * 30
+    slow_only = DivergenceGuard(1.0, factor=10.0, frames=50)
+    _feed(slow_only, base + high)
+    assert not slow_only.tripped  # 4x the integrator for 30 frames: not enough for the slow rule
+    g = DivergenceGuard(1.0, factor=10.0, frames=50, fast_factor=3.0, fast_frames=10)
+    _feed(g, base + [2.9] * 200)
+    assert not g.tripped  # a mean below 3x never trips, however long
+    g = DivergenceGuard(1.0, factor=10.0, frames=50, fast_factor=3.0, fast_frames=10)
+    _feed(g, base + high)
+    # mean of the last 10 frames = (10 + 3j) / 10 after j frames at 4: > 3 from j = 7 (frame 106)
+    assert g.trips == [106] and g.tripped
+    assert "mean over 10 frames > 3 x 1" in g.describe()
+
+
+def test_guard_fast_rule_nan_and_rearm():
+    g = DivergenceGuard(1.0, factor=10.0, frames=50, fast_factor=3.0, fast_frames=10)
+    _feed(g, [1.0] * 20 + [float("nan")])
+    assert g.trips == [20]  # a non-finite frame: at once (the window was full)
+    g.rearm()
+    _feed(g, [100.0] * 9, t0=21)
+    assert not g.tripped  # the window restarts at the rearm: a new policy's own 10 frames first
+    _feed(g, [100.0], t0=30)
+    assert g.trips == [20, 30]
+    with pytest.raises(ValueError, match="fast_frames"):
+        DivergenceGuard(1.0, fast_factor=3.0, fast_frames=0)
+
+
 # ------------------------------------------------------------------- latency, pacing
 def test_latency_recorder_and_pacer():
     sc = get_scenario("tiny")
@@ -427,6 +462,17 @@ def test_first_po4ao_episode_has_a_tight_guard():
     assert _divergent_episodes([{"episode": 0, "phase": "warmup", "mean_obs_sq": 1.0},
                                 {"episode": 1, "phase": "po4ao", "mean_obs_sq": 1.6},
                                 {"episode": 2, "phase": "po4ao", "mean_obs_sq": 2.0}]) == [1]
+
+
+def test_fast_guard_rule_in_the_agent():
+    """With the fast rule on, a policy worse than the level trips within guard_fast_frames frames."""
+    po = _po(warmup=2, episodes=1, **{"realtime.guard_fast_factor": 2.0, "realtime.guard_fast_frames": 5})
+    agent = _agent(po)
+    agent.set_guard_reference(1e-9)
+    rows = agent.run(episodes=3)
+    first = rows[2]
+    assert first["guard_trip_frames"] == [2 * 60 + 5]  # the episode's 5th frame (counts from 1): the first full window
+    assert "mean over 5 frames > 2 x" in agent.guard.describe()
 
 
 def test_settings_not_in_effect_are_named():

@@ -123,7 +123,8 @@ class PO4AOAgent:
         self._integrator_level = float(guard_reference) if self._guard_ref_given else None
         if rt.guard:
             ref = guard_reference if self._guard_ref_given else float("inf")
-            self.guard = DivergenceGuard(ref, rt.guard_factor, rt.guard_frames, device=dev)
+            self.guard = DivergenceGuard(ref, rt.guard_factor, rt.guard_frames, device=dev,
+                                         fast_factor=rt.guard_fast_factor, fast_frames=rt.guard_fast_frames)
         self.pacer = Pacer(rt.hz) if rt.hz > 0 else None
         self.latency = LatencyRecorder(T) if rt.latency else None
         self.frame_hooks = list(frame_hooks)
@@ -312,14 +313,16 @@ class PO4AOAgent:
             if new:
                 info["guard_trip_frames"] = new
                 self.log(f"episode {self.episode}: divergence guard tripped at frame {new[0]} "
-                         f"(|o|^2 > {self.guard.factor:g} x {self.guard.reference:.4g} for {self.guard.frames} "
-                         "frames); integrator in control until the next accepted swap")
+                         f"({self.guard.describe()}); integrator in control until the next accepted swap")
         row = {"episode": self.episode, "phase": phase}
         if phase != "warmup":
             row["policy_version"] = self.controller.version
         s = res.obs_sq[:, 0].double()
         row.update(frames_total=(self.episode + 1) * self.cfg.rl.episode_length, cum_obs_sq=float(s.sum()),
                    mean_obs_sq=float(s.mean()), control_s=res.wall_s, control_fps=res.frames / res.wall_s)
+        w = min(self.rt.guard_fast_frames, s.numel())
+        if w:  # the episode's worst short stretch: what a fast divergence guard would have seen
+            row["peak_obs_sq"] = float(s.unfold(0, w, 1).mean(1).max())
         if res.residual_rms_nm is not None:
             row["residual_rms_nm"] = float(res.residual_rms_nm[:, 0].double().pow(2).mean().sqrt())
         if res.strehl is not None:

@@ -3,7 +3,9 @@
 * :func:`check_weights` rejects a new weight set with NaN/Inf or with a parameter norm
   above ``max_norm_factor`` x the current one;
 * :class:`DivergenceGuard` watches ‖o‖² and trips when it exceeds ``factor`` x the
-  integrator's level for ``frames`` consecutive frames; :class:`GuardedController`
+  integrator's level for ``frames`` consecutive frames, or (optional fast rule) when its
+  mean over the last ``fast_frames`` frames exceeds ``fast_factor`` x that level;
+  :class:`GuardedController`
   then hands control to the integrator until the guard is re-armed (the next accepted
   weight swap, i.e. after retraining).
 """
@@ -33,7 +35,16 @@ def check_weights(new: torch.Tensor, current: torch.Tensor | None, param_mask: t
 
 
 class DivergenceGuard:
-    """Trips when ‖o_t‖² > ``factor`` x ``reference`` for ``frames`` consecutive frames.
+    """Trips when ‖o_t‖² > ``factor`` x ``reference`` for ``frames`` consecutive frames, or
+    when the mean of ‖o‖² over the last ``fast_frames`` frames exceeds ``fast_factor`` x
+    ``reference`` (``fast_factor`` 0: that rule is off).  A non-finite ‖o‖² counts as over
+    both thresholds.
+
+    The slow rule tolerates anything shorter than ``frames`` frames (a new policy's first
+    frames can be far above the integrator and settle); the fast rule acts within
+    ``fast_frames`` frames on any stretch whose mean is worse than ``fast_factor`` x the
+    integrator, transients included.  Its window restarts at :meth:`rearm`, so that a new
+    policy is judged on its own frames.
 
     Use :meth:`frame_hook` as (part of) the loop's ``frame_hook``.  On the CPU the test
     is a Python scalar comparison per frame; on other devices it stays on the device
@@ -47,46 +58,82 @@ class DivergenceGuard:
         Loop frame counts at which the guard tripped.
     """
 
-    def __init__(self, reference: float, factor: float = 10.0, frames: int = 50, device="cpu"):
+    def __init__(self, reference: float, factor: float = 10.0, frames: int = 50, device="cpu",
+                 fast_factor: float = 0.0, fast_frames: int = 10):
         self.reference = float(reference)
         self.factor = float(factor)
         self.frames = int(frames)
+        self.fast_factor = float(fast_factor)
+        self.fast_frames = int(fast_frames)
+        if self.fast_frames < 1:
+            raise ValueError(f"fast_frames must be >= 1, got {fast_frames}")
         self.device = torch.device(device)
         self.on_cpu = self.device.type == "cpu"
         self.trips: list[int] = []
         self._run = 0
         self.tripped = False
-        self._first_over = None
+        self._win = [0.0] * self.fast_frames  # the last fast_frames values of ‖o‖² (ring)
+        self._n_win = 0  # frames seen since the last rearm
         if not self.on_cpu:
             self._run_t = torch.zeros((), dtype=torch.int64, device=self.device)
             self._tripped_t = torch.zeros((), dtype=torch.bool, device=self.device)
             self._trip_frame_t = torch.full((), -1, dtype=torch.int64, device=self.device)
+            self._win_t = torch.zeros(self.fast_frames, dtype=torch.float32, device=self.device)
+            self._n_win_t = torch.zeros((), dtype=torch.int64, device=self.device)
 
     @property
     def threshold(self) -> float:
+        """‖o‖² level of the slow rule."""
         return self.factor * self.reference
+
+    @property
+    def fast_threshold(self) -> float:
+        """Mean ‖o‖² level of the fast rule (inf when it is off)."""
+        return self.fast_factor * self.reference if self.fast_factor > 0 else math.inf
+
+    def describe(self) -> str:
+        """The rules in words (for log lines)."""
+        s = f"|o|^2 > {self.factor:g} x {self.reference:.4g} for {self.frames} frames"
+        if self.fast_factor > 0:
+            s += f", or its mean over {self.fast_frames} frames > {self.fast_factor:g} x {self.reference:.4g}"
+        return s
 
     def set_reference(self, reference: float) -> None:
         if math.isfinite(reference) and reference > 0:
             self.reference = float(reference)
 
     def frame_hook(self, t: int, obs: torch.Tensor) -> None:
+        fast = self.fast_factor > 0
         if self.on_cpu:
             sq = float(torch.sum(obs * obs))
-            if sq > self.threshold or not math.isfinite(sq):
+            finite = math.isfinite(sq)
+            if sq > self.threshold or not finite:
                 self._run += 1
-                if self._run >= self.frames and not self.tripped:
-                    self.tripped = True
-                    self.trips.append(t)
             else:
                 self._run = 0
+            trip = self._run >= self.frames
+            if fast:
+                self._win[self._n_win % self.fast_frames] = sq if finite else math.inf
+                self._n_win += 1
+                if self._n_win >= self.fast_frames:
+                    trip = trip or sum(self._win) > self.fast_frames * self.fast_threshold
+            if trip and not self.tripped:
+                self.tripped = True
+                self.trips.append(t)
         else:
             sq = torch.sum(obs * obs)
-            over = (sq > self.threshold) | ~torch.isfinite(sq)
+            bad = ~torch.isfinite(sq)
+            over = (sq > self.threshold) | bad
             self._run_t.add_(1).mul_(over)
-            newly = (self._run_t >= self.frames) & ~self._tripped_t
+            trip = self._run_t >= self.frames
+            if fast:
+                self._win_t[t % self.fast_frames] = torch.where(bad, torch.inf, sq)
+                self._n_win_t.add_(1)
+                trip = trip | ((self._n_win_t >= self.fast_frames)
+                               & (self._win_t.sum() > self.fast_frames * self.fast_threshold))
+            newly = trip & ~self._tripped_t
             self._trip_frame_t.masked_fill_(newly, t)
-            self._tripped_t |= self._run_t >= self.frames
+            self._tripped_t |= trip
 
     def select(self, policy_action: torch.Tensor, fallback_action: torch.Tensor) -> torch.Tensor:
         """The fallback's action where the guard tripped, the policy's elsewhere (on the device)."""
@@ -104,8 +151,10 @@ class DivergenceGuard:
         """Give control back to the policy (after an accepted swap)."""
         self.tripped = False
         self._run = 0
+        self._n_win = 0
         if not self.on_cpu:
             self._run_t.zero_()
+            self._n_win_t.zero_()
             self._tripped_t.zero_()
             self._trip_frame_t.fill_(-1)
 

@@ -172,6 +172,14 @@ def _divergent_episodes(rows: list[dict], factor: float = 1.5) -> list[int]:
     return out
 
 
+def _peak_ratio(rows: list[dict], episodes: list[int]) -> float | None:
+    """Highest ``peak_obs_sq / guard_reference`` over ``episodes`` (None without the fields)."""
+    vals = [r["peak_obs_sq"] / r["guard_reference"] for r in rows
+            if r["episode"] in episodes and r.get("peak_obs_sq") is not None
+            and 0 < r.get("guard_reference", 0) < math.inf]
+    return max(vals) if vals else None
+
+
 def _progress(total, desc, enabled):
     if not enabled:
         return None
@@ -575,6 +583,10 @@ def _run_locked(rd: RunDir, cfg, resume, pretrained, progress, log, plant, n_mod
         "integrator_gain": gain, "figure": str(fig), "turbulence_replayed": replayed, "mode": rt.mode,
         "guard_trips": sum(len(r.get("guard_trip_frames", [])) for r in rows),
         "divergent_episodes": _divergent_episodes(rows),
+        # the worst short stretch (realtime.guard_fast_frames frames) of any PO4AO episode, and of each
+        # divergent one, in units of the guard's integrator level: what a fast guard would have seen
+        "peak_ratio_max": _peak_ratio(rows, [r["episode"] for r in rows if r.get("phase") == "po4ao"]),
+        "divergent_peak_ratios": [_peak_ratio(rows, [e]) for e in _divergent_episodes(rows)],
         # the run's largest preallocation (issue 12): warm-up + replay episodes, float32 images
         "replay_buffers_mb": (agent.warmup_buffer.nbytes + agent.replay_buffer.nbytes) / 2**20,
         "wall_s": time.perf_counter() - t_start,
@@ -666,7 +678,8 @@ def _summary_md(s: dict) -> str:
         f"- frames to 90% of the final gain: {s.get('frames_to_90pct')}",
         f"- first PO4AO episode ratio {f(s.get('first_episode_ratio'), '{:.2f}')}; guard trips "
         f"{s.get('guard_trips')}; divergent episodes (> 1.5x the previous one's ‖o‖²): "
-        f"{s.get('divergent_episodes') or 'none'}",
+        f"{s.get('divergent_episodes') or 'none'}; worst short stretch of a PO4AO episode "
+        f"{f(s.get('peak_ratio_max'), '{:.2f}')}x the integrator's level",
         f"- training time per episode: {f(s.get('train_s_per_episode'), '{:.2f}')} s; wall time {s['wall_s']:.0f} s; "
         f"replay buffers {f(s.get('replay_buffers_mb'), '{:.0f}')} MB",
         "",

@@ -303,6 +303,14 @@ class RealtimeConfig:
     """``guard_factor`` during the first PO4AO episode (the first trained policy on the loop,
     the dangerous one on a bench), e.g. 1.5: the integrator takes over as soon as the new policy
     does clearly worse than it; 0 uses ``guard_factor``."""
+    guard_fast_factor: float = 0.0
+    """A second, fast rule: the guard also trips when the mean ‖o‖² over the last
+    ``guard_fast_frames`` frames exceeds this multiple of the integrator's level (0: off).
+    It catches a divergence within ``guard_fast_frames`` frames of its crossing the level,
+    where the slow rule needs ``guard_frames`` frames above ``guard_factor``."""
+    guard_fast_frames: int = 10
+    """Window of the fast rule, and of the episode metric ``peak_obs_sq`` (the highest mean
+    ‖o‖² over this many consecutive frames of the episode, whether or not the rule is on)."""
     latency: bool = False
     """Record per-frame latency (state update, inference, saving, end to end) and report it per episode."""
     compile: Literal["none", "script", "compile"] = "none"
@@ -347,6 +355,9 @@ class RealtimeConfig:
         check(self.guard_frames >= 1, f"{key}.guard_frames", "must be >= 1")
         check(self.guard_first_factor == 0 or self.guard_first_factor > 1, f"{key}.guard_first_factor",
               "must be 0 (same as guard_factor) or > 1")
+        check(self.guard_fast_factor == 0 or self.guard_fast_factor > 1, f"{key}.guard_fast_factor",
+              "must be 0 (off) or > 1")
+        check(self.guard_fast_frames >= 1, f"{key}.guard_fast_frames", "must be >= 1")
         check(self.compile in ("none", "script", "compile"), f"{key}.compile",
               f"must be 'none', 'script' or 'compile', got {self.compile!r}")
 
