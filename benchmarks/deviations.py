@@ -57,9 +57,20 @@ def _one(variant: str, seed: int, args) -> dict:
            "first": s.get("first_episode_ratio"), "frozen": e["ratio_mean"],
            "frozen_min_block": min(r["min_block_ratio"] for r in e["per_seed"]), "frozen_rms": e["rms_ratio_mean"],
            "guard_trips": int(s.get("guard_trips") or 0), "divergent": len(s.get("divergent_episodes") or []),
+           "peak": s.get("peak_ratio_max"), "divergent_peaks": s.get("divergent_peak_ratios"),
            "wall_s": s["wall_s"]}
     print(json.dumps(row), file=sys.stderr, flush=True)
     return row
+
+
+def _peaks(rs: list[dict]) -> str:
+    """The worst 10-frame stretch of any PO4AO episode over the runs ÷ the integrator's level, and
+    each divergent episode's (what a fast guard would have seen; n/a from older summaries)."""
+    p = [r["peak"] for r in rs if r.get("peak") is not None]
+    if not p:
+        return "n/a"
+    d = [x for r in rs for x in (r.get("divergent_peaks") or []) if x is not None]
+    return f"{max(p):.2f}" + (f" ({', '.join(f'{x:.2f}' for x in d)})" if d else "")
 
 
 def main(argv=None) -> int:
@@ -87,14 +98,15 @@ def main(argv=None) -> int:
           f"{time.strftime('%Y-%m-%d')}, {platform.machine()} {os.cpu_count()} cores, commit {commit}, "
           f"load {load0:.1f} -> {os.getloadavg()[0]:.1f}, {time.time() - t0:.0f} s.\n")
     print("| variant | what differs from `cpu` | ratio while training | frozen held-out ratio | worst frozen block "
-          "| true-residual ratio (training) | first PO4AO episode | guard trips | divergent episodes |")
-    print("|---|---|---|---|---|---|---|---|---|")
+          "| true-residual ratio (training) | first PO4AO episode | guard trips | divergent episodes "
+          "| worst 10-frame stretch ÷ integrator (of the divergent episodes) |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
     for v in names:
         rs = [r for r in rows if r["variant"] == v]
         print(f"| {v} | {VARIANTS[v][2]} | {_ms(r['ratio'] for r in rs)} | {_ms(r['frozen'] for r in rs)} | "
               f"{min(r['frozen_min_block'] for r in rs):.2f} | {_ms(r['rms_ratio'] for r in rs)} | "
               f"{_ms(r['first'] for r in rs)} | {sum(r['guard_trips'] for r in rs)} | "
-              f"{sum(r['divergent'] for r in rs)} |")
+              f"{sum(r['divergent'] for r in rs)} | {_peaks(rs)} |")
     print("\nPer seed (ratio while training / frozen): " + "; ".join(
         f"{v}: " + ", ".join(f"{r['seed']} {r['ratio']:.2f}/{r['frozen']:.2f}" for r in rows if r["variant"] == v)
         for v in names))
