@@ -41,6 +41,9 @@ VARIANTS = {
     # the two halves of "optim", apart (which of them makes the frozen policy unsafe on tuning seed 2)
     "lr": ("cpu", ["training.lr_policy=1e-3"], "policy Adam 1e-3, gradient clipping kept"),
     "noclip": ("cpu", ["training.grad_clip=0"], "no gradient clipping, policy Adam 5e-4 kept"),
+    # the paper's rate early (faster learning), a quarter of it by the last round (a steadier final policy)
+    "lrdecay": ("cpu", ["training.lr_policy=1e-3", "training.lr_policy_final=2.5e-4"],
+                "policy Adam 1e-3 falling linearly to 2.5e-4 over the run, clipping kept"),
     "replay": ("cpu", ["replay.replay_episodes=20"], "replay of the last 20 episodes, not the whole run"),
     "cpu-paper": ("cpu-paper", [], "the paper's method (every deviation reverted)"),
 }
@@ -84,9 +87,9 @@ def main(argv=None) -> int:
     ap.add_argument("--jobs", type=int, default=2, help="runs at a time")
     ap.add_argument("--out", default="/tmp/po4ao-deviations")
     args = ap.parse_args(argv)
-    # by default the deviations one by one; cpu-paper (run_all heldout_seeds_paper) and the halves of
-    # "optim" only with --only
-    names = args.only or [v for v in VARIANTS if v not in ("cpu-paper", "lr", "noclip")]
+    # by default the deviations one by one; cpu-paper (run_all heldout_seeds_paper), the halves of
+    # "optim" and the decaying rate only with --only
+    names = args.only or [v for v in VARIANTS if v not in ("cpu-paper", "lr", "noclip", "lrdecay")]
     load0, t0 = os.getloadavg()[0], time.time()
     tasks = [(v, s) for v in names for s in args.seeds]
     with ThreadPoolExecutor(max_workers=max(1, args.jobs)) as pool:  # each task runs its own processes

@@ -397,3 +397,22 @@ def test_paper_preset_is_table_1():
     assert (c.mdp.n_history, c.mdp.horizon) == (32, 4)
     assert (c.replay.replay_episodes, c.replay.warmup_buffer_episodes, c.replay.warmup_fraction) == (20, 20, 0.2)
     assert c.nn.filters == 64
+
+
+def test_policy_learning_rate_schedule_falls_linearly_and_survives_a_checkpoint():
+    mask = _mask()
+    cfg = _tiny_cfg(**{"rl.episodes": 5, "training.lr_policy": 1e-3, "training.lr_policy_final": 2e-4})
+    tr = Trainer(cfg, mask, _projector(mask), seed=0)
+    seen = []
+    tr.train_round = lambda data, kd, kp, stop=None: seen.append(tr.opt_policy.param_groups[0]["lr"]) or {}
+    for _ in range(3):
+        tr.episode_round(None)
+    assert seen == pytest.approx([1e-3, 8e-4, 6e-4])  # one step of (1e-3 - 2e-4) / 4 per round
+    assert tr.policy_lr(4) == pytest.approx(2e-4) and tr.policy_lr(40) == pytest.approx(2e-4)  # then held
+    again = Trainer(cfg, mask, _projector(mask), seed=0)
+    again.load_state_dict(tr.state_dict())
+    assert again.rounds == 3 and again.policy_lr(again.rounds) == pytest.approx(4e-4)
+    const = Trainer(_tiny_cfg(), mask, _projector(mask), seed=0)  # default: constant
+    assert const.policy_lr(0) == const.policy_lr(99) == const.cfg.training.lr_policy
+    with pytest.raises(ConfigError, match="lr_policy_final"):
+        _tiny_cfg(**{"training.lr_policy_final": -1})

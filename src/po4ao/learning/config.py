@@ -106,6 +106,10 @@ class TrainingConfig:
     """Adam learning rate of the dynamics ensemble."""
     lr_policy: float = 5e-4
     """Adam learning rate of the policy (on ghost-like, 1e-3 gave occasional divergent episodes)."""
+    lr_policy_final: float = 0.0
+    """Policy learning rate of the last PO4AO round: the rate falls linearly from
+    ``lr_policy`` (the warm-up round and the first PO4AO round) to this over ``rl.episodes``
+    rounds, and stays there; 0 keeps ``lr_policy`` throughout (the default)."""
     grad_clip: float = 1.0
     """Global gradient-norm clip (0 disables)."""
     precision: Literal["fp32", "bf16"] = "fp32"
@@ -120,6 +124,7 @@ class TrainingConfig:
         check(self.batch_size >= 1, f"{key}.batch_size", f"must be >= 1, got {self.batch_size}")
         check(self.lr_dynamics > 0, f"{key}.lr_dynamics", "must be > 0")
         check(self.lr_policy > 0, f"{key}.lr_policy", "must be > 0")
+        check(self.lr_policy_final >= 0, f"{key}.lr_policy_final", "must be >= 0 (0: constant lr_policy)")
         check(self.precision in ("fp32", "bf16"), f"{key}.precision",
               f"must be 'fp32' or 'bf16', got {self.precision!r}")
         check(self.grad_clip >= 0, f"{key}.grad_clip", "must be >= 0")

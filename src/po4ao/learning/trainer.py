@@ -55,6 +55,7 @@ class Trainer:
         self.generator = torch.Generator().manual_seed(seed + 104729)
         self.n_valid = float(mask.sum())
         self.steps = {"dynamics": 0, "policy": 0}
+        self.rounds = 0  # episode rounds done (the policy learning-rate schedule's clock)
         self.fast_rollout = bool(fast_rollout)
         """Policy rollouts by :meth:`_rollout_loss_split` where it applies (False: the reference)."""
         precision = precision or cfg.training.precision
@@ -97,10 +98,23 @@ class Trainer:
         t = self.cfg.training
         return self.train_round(data, t.warmup_dynamics_steps, t.warmup_policy_steps, should_stop)
 
+    def policy_lr(self, round_index: int) -> float:
+        """Policy learning rate of episode round ``round_index`` (0-based; see ``training.lr_policy_final``)."""
+        t = self.cfg.training
+        if t.lr_policy_final <= 0:
+            return t.lr_policy
+        frac = min(1.0, round_index / max(1, self.cfg.rl.episodes - 1))
+        return t.lr_policy + (t.lr_policy_final - t.lr_policy) * frac
+
     def episode_round(self, data, should_stop=None) -> dict:
         """One training round between episodes: K_d dynamics then K_p policy steps."""
         t = self.cfg.training
-        return self.train_round(data, t.dynamics_steps, t.policy_steps, should_stop)
+        lr = self.policy_lr(self.rounds)
+        for g in self.opt_policy.param_groups:
+            g["lr"] = lr
+        out = self.train_round(data, t.dynamics_steps, t.policy_steps, should_stop)
+        self.rounds += 1
+        return out
 
     def _clip(self, params) -> None:
         if self.cfg.training.grad_clip > 0:
@@ -298,7 +312,7 @@ class Trainer:
         return {
             "dynamics": self.dynamics.state_dict(), "policy": self.policy.state_dict(),
             "opt_dynamics": self.opt_dynamics.state_dict(), "opt_policy": self.opt_policy.state_dict(),
-            "generator": self.generator.get_state(), "steps": dict(self.steps),
+            "generator": self.generator.get_state(), "steps": dict(self.steps), "rounds": self.rounds,
         }
 
     def load_state_dict(self, d: dict) -> None:
@@ -308,3 +322,4 @@ class Trainer:
         self.opt_policy.load_state_dict(d["opt_policy"])
         self.generator.set_state(d["generator"])
         self.steps = dict(d["steps"])
+        self.rounds = int(d.get("rounds", 0))  # checkpoints before the schedule: a constant rate anyway
