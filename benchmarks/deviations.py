@@ -44,6 +44,9 @@ VARIANTS = {
     # the paper's rate early (faster learning), a quarter of it by the last round (a steadier final policy)
     "lrdecay": ("cpu", ["training.lr_policy=1e-3", "training.lr_policy_final=2.5e-4"],
                 "policy Adam 1e-3 falling linearly to 2.5e-4 over the run, clipping kept"),
+    # the failure case above with the fast divergence guard on (a 10-frame mean above 2x the integrator)
+    "inputs-fast": ("cpu", ["nn.input_scaling=false", "realtime.guard_fast_factor=2"],
+                    "raw inputs, with the fast guard (10-frame mean > 2x the integrator)"),
     "replay": ("cpu", ["replay.replay_episodes=20"], "replay of the last 20 episodes, not the whole run"),
     "cpu-paper": ("cpu-paper", [], "the paper's method (every deviation reverted)"),
 }
@@ -88,8 +91,8 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default="/tmp/po4ao-deviations")
     args = ap.parse_args(argv)
     # by default the deviations one by one; cpu-paper (run_all heldout_seeds_paper), the halves of
-    # "optim" and the decaying rate only with --only
-    names = args.only or [v for v in VARIANTS if v not in ("cpu-paper", "lr", "noclip", "lrdecay")]
+    # "optim", the decaying rate and the fast guard only with --only
+    names = args.only or [v for v in VARIANTS if v not in ("cpu-paper", "lr", "noclip", "lrdecay", "inputs-fast")]
     load0, t0 = os.getloadavg()[0], time.time()
     tasks = [(v, s) for v in names for s in args.seeds]
     with ThreadPoolExecutor(max_workers=max(1, args.jobs)) as pool:  # each task runs its own processes
