@@ -37,15 +37,13 @@ class NaNOnceTrainer(Trainer):
 
     def __init__(self, *args, **kw):
         super().__init__(*args, **kw)
-        self.rounds = 0
         self._good = None
 
     def episode_round(self, data, should_stop=None) -> dict:
         if self._good is not None:  # undo the poisoning: the trainer itself was fine
             self.policy.load_state_dict(self._good)
             self._good = None
-        stats = super().episode_round(data, should_stop)
-        self.rounds += 1
+        stats = super().episode_round(data, should_stop)  # counts Trainer.rounds
         if self.rounds == 1:
             self._good = {k: v.clone() for k, v in self.policy.state_dict().items()}
             with torch.no_grad():
