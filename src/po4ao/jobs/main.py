@@ -172,7 +172,7 @@ def _divergent_episodes(rows: list[dict], factor: float = 1.5) -> list[int]:
     return out
 
 
-def _peak_ratio(rows: list[dict], episodes: list[int]) -> float | None:
+def _peak_ratio(rows: list[dict], episodes: set[int]) -> float | None:
     """Highest ``peak_obs_sq / guard_reference`` over ``episodes`` (None without the fields)."""
     vals = [r["peak_obs_sq"] / r["guard_reference"] for r in rows
             if r["episode"] in episodes and r.get("peak_obs_sq") is not None
@@ -576,17 +576,18 @@ def _run_locked(rd: RunDir, cfg, resume, pretrained, progress, log, plant, n_mod
                         "heldout_ratio": hs["ratio_mean"], "heldout_ratio_std": hs["ratio_std"],
                         "heldout_min_block_ratio": min(r["min_block_ratio"] for r in held),
                         "heldout_rms_ratio": hs["rms_ratio_mean"]})
+    divergent = _divergent_episodes(rows)
     summary.update({
         "run_dir": str(rd.path), "scenario": label, "backend": spec.backend if plant is None else "python",
         "preset": pc.preset, "seed": spec.seed, "total_delay_frames": delay, "episode_length": T,
         "warmup_episodes": 0 if pretrained else pc.rl.warmup_episodes, "episodes": len(rows),
         "integrator_gain": gain, "figure": str(fig), "turbulence_replayed": replayed, "mode": rt.mode,
         "guard_trips": sum(len(r.get("guard_trip_frames", [])) for r in rows),
-        "divergent_episodes": _divergent_episodes(rows),
+        "divergent_episodes": divergent,
         # the worst short stretch (realtime.guard_fast_frames frames) of any PO4AO episode, and of each
         # divergent one, in units of the guard's integrator level: what a fast guard would have seen
-        "peak_ratio_max": _peak_ratio(rows, [r["episode"] for r in rows if r.get("phase") == "po4ao"]),
-        "divergent_peak_ratios": [_peak_ratio(rows, [e]) for e in _divergent_episodes(rows)],
+        "peak_ratio_max": _peak_ratio(rows, {r["episode"] for r in rows if r.get("phase") == "po4ao"}),
+        "divergent_peak_ratios": [_peak_ratio(rows, {e}) for e in divergent],
         # the run's largest preallocation (issue 12): warm-up + replay episodes, float32 images
         "replay_buffers_mb": (agent.warmup_buffer.nbytes + agent.replay_buffer.nbytes) / 2**20,
         "wall_s": time.perf_counter() - t_start,
