@@ -66,3 +66,46 @@ def test_evaluation_while_still_learning(tiny_run):
     r = out["per_seed"][0]
     assert out["mode"] == "train" and r["frames"] == 900 and len(r["block_ratios"]) == 3
     assert r["ratio"] > 1.2, r
+
+
+def test_hand_over_from_a_closed_loop(tiny_run):
+    """``handover=n``: the integrator closes the loop for n frames, then the policy takes over;
+    both controllers are scored on the same frames after it, so the loop closing from a flat DM
+    is in neither first block."""
+    from po4ao.backends import make_plant
+    from po4ao.control.integrator import IntegratorController
+    from po4ao.loop import ControlLoop
+
+    n, frames = 150, 900
+    flat = evaluate(tiny_run, seeds=[100], frames=frames, block=300)
+    out = evaluate(tiny_run, seeds=[100], frames=frames, block=300, handover=n)
+    r, r0 = out["per_seed"][0], flat["per_seed"][0]
+    assert out["handover"] == n and r["handover"] == n and r["frames"] == frames
+    # the integrator's scored frames are frames n..n+frames of one run from a flat DM
+    cfg_gain = out["integrator_gain"]
+    from po4ao.config import load_toml
+    from po4ao.jobs.main import RunConfig as RC
+
+    cfg = load_toml(RC, tiny_run / "config.toml")
+    loop = ControlLoop(make_plant(cfg.scenario, "embedded"), leak=cfg.po4ao.integrator.leak)
+    loop.reset(100)
+    ref = loop.run(IntegratorController(cfg_gain), n + frames).obs_sq[n:, 0]
+    assert r["integrator_blocks"] == pytest.approx(block_means(ref, 300), rel=1e-6)
+    # no loop closing in the first block: the integrator's first block is lower than from a flat DM
+    assert r["integrator_blocks"][0] < r0["integrator_blocks"][0]
+    assert min(r["block_ratios"]) >= 1.4, r["block_ratios"]
+    with pytest.raises(ValueError, match="handover"):
+        evaluate(tiny_run, seeds=[100], frames=300, block=300, handover=-1)
+
+
+def test_evaluate_cli_hand_over(tiny_run, capsys):
+    from po4ao.cli import main
+
+    assert main(["evaluate", str(tiny_run), "--seeds", "100", "--frames", "300", "--block", "300",
+                 "--handover", "100", "--json"]) == 0
+    cap = capsys.readouterr()
+    out = json.loads(cap.out.strip().splitlines()[-1])
+    assert out["handover"] == 100 and out["per_seed"][0]["frames"] == 300
+    assert "after 100 integrator frames" in cap.err
+    with pytest.raises(SystemExit):
+        main(["evaluate", str(tiny_run), "--seeds", "100", "--handover", "-5"])

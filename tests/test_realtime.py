@@ -475,6 +475,37 @@ def test_fast_guard_rule_in_the_agent():
     assert "mean over 5 frames > 2 x" in agent.guard.describe()
 
 
+def test_guard_level_follows_the_fallback_integrator():
+    """realtime.guard_follow: after a trip, the fallback integrator's mean ‖o‖² over the episode's
+    settled remaining frames becomes the guard's level; without it the (stale) level stays."""
+    kw = {"realtime.guard_fast_factor": 2.0, "realtime.guard_fast_frames": 5}
+    assert get_preset("cpu").realtime.guard_follow is False
+    stale = _agent(_po(warmup=2, episodes=1, **kw))
+    stale.set_guard_reference(1e-9)
+    stale.run(episodes=3)
+    assert stale.guard.reference == 1e-9 and stale.guard.trips
+
+    sq = []
+    po = _po(warmup=2, episodes=1, **kw, **{"realtime.guard_follow": "true", "realtime.guard_follow_settle": 10})
+    agent = _agent(po, frame_hooks=[lambda t, o: sq.append(float(torch.sum(o * o)))])
+    agent.set_guard_reference(1e-9)
+    logs = []
+    agent.log = logs.append
+    rows = agent.run(episodes=3)
+    ep = torch.tensor(sq[2 * 60:3 * 60], dtype=torch.float64)
+    trip = rows[2]["guard_trip_frames"][0] - 2 * 60  # the fallback acts from the episode's frame `trip` on
+    level = float(ep[trip + 10:].mean())
+    assert agent.guard.reference == pytest.approx(level, rel=1e-6)
+    assert rows[2]["guard_reference_followed"] == pytest.approx(level, rel=1e-6)
+    assert rows[2]["guard_reference"] == pytest.approx(level, rel=1e-6)
+    # the integrator's level on this system, not the policy's: within the warm-up episodes' range
+    warm = [r["mean_obs_sq"] for r in rows[:2]]
+    assert 0.3 * min(warm) < level < 3 * max(warm)
+    assert any("follows the fallback integrator" in m for m in logs)
+    with pytest.raises(ConfigError, match="realtime.guard_follow_settle"):
+        get_preset("cpu", ["realtime.guard_follow_settle=-1"])
+
+
 def test_settings_not_in_effect_are_named():
     po = get_preset("cpu", ["realtime.respawn=false", "realtime.worker_threads=2", "realtime.cuda_graph=false"])
     assert po.realtime.not_in_effect("cpu") == ["realtime.respawn", "realtime.worker_threads", "realtime.cuda_graph"]

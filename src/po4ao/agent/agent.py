@@ -23,6 +23,7 @@ metrics, and a resumed run equals an uninterrupted one.
 from __future__ import annotations
 
 import contextlib
+import math
 import signal
 import threading
 import time
@@ -286,6 +287,8 @@ class PO4AOAgent:
         info = self._info
         guarded = isinstance(controller, GuardedController)
         n_trips = len(self.guard.trips) if guarded else 0
+        tripped_before = guarded and self.guard.tripped  # synced at the end of the previous episode
+        t_begin = self.loop.t
         first_po4ao = guarded and self.episode == self.cfg.rl.warmup_episodes and self.rt.guard_first_factor > 0
         if first_po4ao:  # the first policy on the loop: any sign of doing worse than the integrator trips
             self.guard.factor = self.rt.guard_first_factor
@@ -314,6 +317,9 @@ class PO4AOAgent:
                 info["guard_trip_frames"] = new
                 self.log(f"episode {self.episode}: divergence guard tripped at frame {new[0]} "
                          f"({self.guard.describe()}); integrator in control until the next accepted swap")
+            if self.rt.guard_follow and self.guard.tripped:
+                # the fallback's frames start the frame after the trip (frame_hook(t) follows frame t)
+                self._follow_fallback_level(res.obs_sq[:, 0], 0 if tripped_before else new[0] - t_begin)
         row = {"episode": self.episode, "phase": phase}
         if phase != "warmup":
             row["policy_version"] = self.controller.version
@@ -337,6 +343,21 @@ class PO4AOAgent:
             info.update({f"latency_{k}": st[k] for k in LATENCY_KEYS})
         row["_t0"] = t0
         return row
+
+    def _follow_fallback_level(self, obs_sq: torch.Tensor, first: int) -> None:
+        """Set the guard's level to the fallback integrator's mean ‖o‖² over ``obs_sq[first + settle:]``."""
+        settle = self.rt.guard_follow_settle
+        tail = obs_sq[first + settle:].double()
+        if tail.numel() < max(settle, 10):
+            return  # too few settled integrator frames in this episode; the next one measures it
+        level = float(tail.mean())
+        if not (math.isfinite(level) and level > 0):
+            return
+        old = self.guard.reference
+        self.guard.set_reference(level)
+        self._info["guard_reference_followed"] = level
+        self.log(f"episode {self.episode}: the guard's level follows the fallback integrator: "
+                 f"{old:.4g} -> {level:.4g} (mean |o|^2 over its last {tail.numel()} frames)")
 
     def _finish(self, row: dict) -> dict:
         """Add the episode's events and timing, count the episode, append the metrics row."""
@@ -439,7 +460,8 @@ class PO4AOAgent:
             self.controller.load_flat(d["controller"]["flat"], version=d["controller"]["version"])
             self.slot.load_state_dict(d["slot"])
             self.rejected_version = int(rt.get("rejected_version", 0))
-            if self.guard is not None and rt.get("guard") is not None and not self._guard_ref_given:
+            if self.guard is not None and rt.get("guard") is not None and (
+                    not self._guard_ref_given or self.rt.guard_follow):  # a followed level outlives a resume
                 self.guard.load_state_dict(rt["guard"])
         else:
             if not self.trained:

@@ -71,6 +71,7 @@ MAX_SEED = 2**62
 nonneg_int = _typed("nonneg_int", int, lambda v: v >= 0, "an integer >= 0")
 pos_int = _typed("pos_int", int, lambda v: v >= 1, "an integer >= 1")
 frames_int = _typed("frames", int, lambda v: 1 <= v <= MAX_FRAMES, f"a frame count in 1..{MAX_FRAMES}")
+frames0_int = _typed("frames", int, lambda v: 0 <= v <= MAX_FRAMES, f"a frame count in 0..{MAX_FRAMES}")
 seed_int = _typed("seed", int, lambda v: 0 <= v <= MAX_SEED, "a seed in 0..2**62")
 seed32_int = _typed("seed", int, lambda v: 0 <= v < 2**32, "a seed in 0..2**32-1")
 nonneg_float = _typed("nonneg_float", float, lambda v: math.isfinite(v) and v >= 0, "a finite number >= 0")

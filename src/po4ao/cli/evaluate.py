@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import sys
 
-from . import emit_json, frames_int, pos_int, seed_int
+from . import emit_json, frames0_int, frames_int, pos_int, seed_int
 
 __all__ = ["add_parser"]
 
@@ -13,12 +13,13 @@ def cmd_evaluate(args) -> int:
     from ..jobs.evaluate import evaluate
 
     out = evaluate(args.run_dir, args.seeds, frames=args.frames, block=args.block, train=args.train,
-                   log=lambda m: print(m, file=sys.stderr))
+                   log=lambda m: print(m, file=sys.stderr), handover=args.handover)
 
     def f(v, fmt=".3g"):
         return "n/a" if v is None else format(v, fmt)
 
-    print(f"{out['mode']} policy of {out['run_dir']} on seeds {out['seeds']} ({out['frames']} frames each): "
+    print(f"{out['mode']} policy of {out['run_dir']} on seeds {out['seeds']} ({out['frames']} frames each"
+          f"{', after ' + str(out['handover']) + ' integrator frames' if out['handover'] else ''}): "
           f"ratio {f(out['ratio_mean'])} ± {f(out['ratio_std'])}, worst {out['block']}-frame block "
           f"{f(out['min_block_ratio_mean'])}, true-residual ratio {f(out['rms_ratio_mean'])}", file=sys.stderr)
     if args.json:
@@ -34,6 +35,10 @@ def add_parser(sub, bench) -> None:
                    help="turbulence/noise seeds, not the training seed (default 1000 1001 1002)")
     p.add_argument("--frames", type=frames_int, default=10000, help="frames per seed (default 10000)")
     p.add_argument("--block", type=pos_int, default=500, help="frames per reported block (default 500)")
+    p.add_argument("--handover", type=frames0_int, default=0, metavar="N",
+                   help="close the loop with the integrator for N frames, then hand it to the policy; "
+                        "only the frames after it are scored, for both controllers (default 0: both "
+                        "start from a flat DM)")
     p.add_argument("--train", action="store_true", help="keep learning from the checkpoint (default: frozen)")
     p.add_argument("--threads", type=int, default=1, help="torch CPU threads (default 1)")
     p.add_argument("--json", action="store_true")

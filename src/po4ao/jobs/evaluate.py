@@ -12,6 +12,13 @@ a frozen policy is visible:
 
 Ratios are integrator ÷ PO4AO of the mean ‖o‖² per frame (> 1: PO4AO better), and of the
 true residual variance (``rms_ratio``) when the plant reports ``residual_rms_nm``.
+
+By default both controllers start from a flat DM, so the first block holds the loop closing
+for both.  With ``handover = n`` the loop is first closed by the integrator for ``n`` frames
+(identical frames in both runs: same seed, same controller) and the policy then takes over
+the running loop, its history holding the integrator's frames, as in operation, where
+PO4AO is engaged on a loop the integrator closed.  Only the frames after the hand-over are
+scored, for both controllers.
 """
 
 from __future__ import annotations
@@ -30,16 +37,38 @@ def block_means(x: torch.Tensor, block: int) -> list[float]:
     return x[:n].double().view(-1, block).mean(1).tolist() if n else []
 
 
-def _run_frozen(plant, policy, k: int, leak: float, seed: int, frames: int, device):
+def _close_with_integrator(loop, gain: float, handover: int) -> None:
+    """Run the integrator for ``handover`` frames on a reset ``loop`` (state carries over)."""
+    if handover > 0:
+        from ..control.integrator import IntegratorController
+
+        loop.run(IntegratorController(gain), handover, metrics=False)
+
+
+def _run_integrator(plant, gain: float, leak: float, seed: int, frames: int, handover: int, device=None):
+    """The integrator for ``handover + frames`` frames; the scored frames are those after the hand-over."""
+    from ..control.integrator import IntegratorController
+    from ..loop import ControlLoop
+
+    loop = ControlLoop(plant, leak=leak, device=device)
+    loop.reset(seed)
+    _close_with_integrator(loop, gain, handover)
+    return loop.run(IntegratorController(gain), frames)
+
+
+def _run_frozen(plant, policy, k: int, leak: float, seed: int, frames: int, device, gain: float = 0.0,
+                handover: int = 0):
     from ..agent.inference import PolicyController
     from ..loop import ControlLoop
 
     loop = ControlLoop(plant, k=k, leak=leak, device=device)
     loop.reset(seed)
+    _close_with_integrator(loop, gain, handover)
     return loop.run(PolicyController(policy, device), frames)
 
 
-def _run_training(cfg, plant, checkpoint: Path, n_modes: int, gain: float, seed: int, frames: int):
+def _run_training(cfg, plant, checkpoint: Path, n_modes: int, gain: float, seed: int, frames: int,
+                  handover: int = 0):
     """PO4AO continuing to learn from ``checkpoint`` on ``plant`` (no warm-up); per-frame ‖o‖² and residual."""
     import copy
 
@@ -60,26 +89,37 @@ def _run_training(cfg, plant, checkpoint: Path, n_modes: int, gain: float, seed:
     agent = PO4AOAgent(pc, plant, n_modes, gain, seed=seed, frame_hooks=[hook])
     agent.reset()
     agent.load_checkpoint(checkpoint, resume=False)
+    _close_with_integrator(agent.loop, gain, handover)  # not recorded: the agent's buffers start after it
     agent.run()
     o = torch.tensor(obs_sq[:frames])
     r = torch.tensor(res_nm[:frames]) if len(res_nm) >= frames else None
     return o, r
 
 
-def evaluate_frozen_policy(cfg, policy, make, seeds, frames: int, block: int, gain: float) -> list[dict]:
-    """Frozen ``policy`` vs the integrator of ``gain`` on each seed; ``make()`` builds a fresh plant."""
-    from ..control.integrator import IntegratorController
-    from ..loop import ControlLoop
+def evaluate_frozen_policy(cfg, policy, make, seeds, frames: int, block: int, gain: float,
+                           handover: int = 0) -> list[dict]:
+    """Frozen ``policy`` vs the integrator of ``gain`` on each seed; ``make()`` builds a fresh plant.
 
+    ``handover`` frames of the integrator close the loop before the scored ``frames`` (module
+    docstring); 0 starts both controllers from a flat DM.
+    """
     pc = cfg.po4ao
+    handover = _check_handover(handover)
     rows = []
     for seed in seeds:
-        loop = ControlLoop(make(), leak=pc.integrator.leak, device=pc.device.inference)
-        loop.reset(seed)
-        ri = loop.run(IntegratorController(gain), frames)
-        rp = _run_frozen(make(), policy, pc.mdp.n_history, pc.integrator.leak, seed, frames, pc.device.inference)
-        rows.append(_compare(seed, ri.obs_sq[:, 0], rp.obs_sq[:, 0], ri.residual_rms_nm, rp.residual_rms_nm, block))
+        ri = _run_integrator(make(), gain, pc.integrator.leak, seed, frames, handover, pc.device.inference)
+        rp = _run_frozen(make(), policy, pc.mdp.n_history, pc.integrator.leak, seed, frames, pc.device.inference,
+                         gain=gain, handover=handover)
+        row = _compare(seed, ri.obs_sq[:, 0], rp.obs_sq[:, 0], ri.residual_rms_nm, rp.residual_rms_nm, block)
+        row["handover"] = handover
+        rows.append(row)
     return rows
+
+
+def _check_handover(handover) -> int:
+    if isinstance(handover, bool) or not isinstance(handover, int) or handover < 0:
+        raise ValueError(f"handover must be an integer number of frames >= 0, got {handover!r}")
+    return handover
 
 
 def _compare(seed, o_int, o_po, r_int, r_po, block) -> dict:
@@ -117,7 +157,7 @@ def summarise_seeds(rows: list[dict]) -> dict:
 
 
 def evaluate(run_dir: str | Path, seeds, frames: int = 10000, block: int = 500, train: bool = False,
-             log=None) -> dict:
+             log=None, handover: int = 0) -> dict:
     """Evaluate a run directory's final policy on ``seeds`` (see the module docstring)."""
     from ..backends import make_plant
     from ..config import load_toml
@@ -126,6 +166,7 @@ def evaluate(run_dir: str | Path, seeds, frames: int = 10000, block: int = 500, 
     from .main import RunConfig
 
     log = log or (lambda m: None)
+    handover = _check_handover(handover)
     rd = RunDir(run_dir, create=False)
     if not rd.config_path.exists():
         raise CheckpointError(f"{rd.config_path}: no config.toml, {run_dir} is not a run directory")
@@ -144,23 +185,20 @@ def evaluate(run_dir: str | Path, seeds, frames: int = 10000, block: int = 500, 
     if train:
         rows = []
         for seed in seeds:
-            from ..control.integrator import IntegratorController
-            from ..loop import ControlLoop
-
-            loop = ControlLoop(make(), leak=cfg.po4ao.integrator.leak)
-            loop.reset(seed)
-            ri = loop.run(IntegratorController(gain), frames)
-            o, r = _run_training(cfg, make(), rd.checkpoint_path, cfg.scenario.control.n_modes, gain, seed, frames)
+            ri = _run_integrator(make(), gain, cfg.po4ao.integrator.leak, seed, frames, handover)
+            o, r = _run_training(cfg, make(), rd.checkpoint_path, cfg.scenario.control.n_modes, gain, seed, frames,
+                                 handover=handover)
             rows.append(_compare(seed, ri.obs_sq[:, 0], o, ri.residual_rms_nm, r, block))
+            rows[-1]["handover"] = handover
             log(f"seed {seed} (still learning): ratio {rows[-1]['ratio']:.3g}, min block {rows[-1]['min_block_ratio']:.3g}")
     else:
         policy, _ = policy_from_run(run_dir)
         rows = []
         for seed in seeds:
-            rows += evaluate_frozen_policy(cfg, policy, make, [seed], frames, block, gain)
+            rows += evaluate_frozen_policy(cfg, policy, make, [seed], frames, block, gain, handover=handover)
             log(f"seed {seed} (frozen): ratio {rows[-1]['ratio']:.3g}, min block {rows[-1]['min_block_ratio']:.3g}")
     out = {"run_dir": str(rd.path), "mode": "train" if train else "frozen", "seeds": seeds, "frames": frames,
-           "block": block, "integrator_gain": gain, "training_seed": cfg.run.seed, "per_seed": rows,
+           "block": block, "handover": handover, "integrator_gain": gain, "training_seed": cfg.run.seed, "per_seed": rows,
            **summarise_seeds(rows)}
     import json
 
