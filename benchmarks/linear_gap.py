@@ -4,12 +4,14 @@ For each PO4AO variant and training seed: ``po4ao run`` (sync mode), then ``po4a
 final policy, frozen, on held-out seeds; beside it ``po4ao linear`` (ridge MIMO predictor on POL
 telemetry of seeds 1-4, integrator gain scanned on seed 5) on the same held-out seeds.  The
 comparison that does not depend on whose integrator gain is used is the absolute mean ‖o‖² per
-frame: ``PO4AO ÷ linear`` (1 = equal, > 1 = the linear predictor is better).  Windows: ``evaluate``
-scores all frames, ``linear`` drops 200 settling frames (on tiny the difference in PO4AO's ratio
-is below 1 %).  Prints a markdown table and a JSON line::
+frame: ``PO4AO ÷ linear`` (1 = equal, > 1 = the linear predictor is better).  Windows: ``linear``
+drops 200 settling frames; ``evaluate`` scores all frames from a flat DM, or with ``--handover
+200`` exactly the frames ``linear`` scores (the integrator closes the loop for 200 frames, then
+the policy takes over; on tiny the difference in PO4AO's ratio is below 1 %).  Prints a markdown
+table and a JSON line::
 
     python benchmarks/linear_gap.py [--scenario tiny] [--seeds 4 5 6] [--heldout 3000 3001]
-        [--variant NAME=KEY=VALUE,KEY=VALUE ...]
+        [--handover 200] [--variant NAME=KEY=VALUE,KEY=VALUE ...]
 
 Default variants: the ``cpu`` preset, and the ``cpu`` preset with 3x the gradient steps of every
 round.  On tiny each run takes ~1-2 min on the 2-core machine.
@@ -40,6 +42,9 @@ def main() -> int:
     ap.add_argument("--seeds", type=int, nargs="+", default=[4, 5, 6], help="PO4AO training seeds")
     ap.add_argument("--heldout", type=int, nargs="+", default=[3000, 3001], help="held-out evaluation seeds")
     ap.add_argument("--frames", type=int, default=5000)
+    ap.add_argument("--handover", type=int, default=0,
+                    help="integrator frames before the policy takes over in the frozen evaluation (200: the "
+                         "frames `po4ao linear` scores; default 0: all frames from a flat DM)")
     ap.add_argument("--variant", action="append", default=None,
                     help="NAME=KEY=VALUE,KEY=VALUE (PO4AO overrides; repeatable); NAME= alone: the preset")
     ap.add_argument("--out", default=None)
@@ -60,7 +65,8 @@ def main() -> int:
             s = _po4ao("run", "--scenario", args.scenario, "--extra-delay", args.extra_delay, "--preset", args.preset,
                        "--seed", seed, "--heldout-frames", 0, "--out", out, "--overwrite",
                        *[a for o in overrides for a in ("--set", o)])
-            e = _po4ao("evaluate", out, "--seeds", *args.heldout, "--frames", args.frames)
+            e = _po4ao("evaluate", out, "--seeds", *args.heldout, "--frames", args.frames - args.handover,
+                       "--handover", args.handover)
             for r in e["per_seed"]:
                 L = lin[r["seed"]]
                 rows.append({"variant": name, "seed": seed, "eval_seed": r["seed"], "train_ratio": s["ratio"],
@@ -68,8 +74,10 @@ def main() -> int:
                              "po4ao_o2": r["po4ao_residual"], "linear_o2": L["linear_residual"],
                              "vs_linear": r["po4ao_residual"] / L["linear_residual"], "train_s": s["wall_s"]})
                 print(json.dumps(rows[-1]), file=sys.stderr, flush=True)
+    ho = (f" (PO4AO scored after a {args.handover}-frame integrator hand-over: the frames the linear predictor "
+          "is scored on)") if args.handover else ""
     print(f"`{args.scenario}` +{args.extra_delay} frame(s), sync mode; PO4AO training seeds {args.seeds}, frozen on "
-          f"held-out seeds {args.heldout} x {args.frames} frames; linear predictor (`po4ao linear`, 24 frames, "
+          f"held-out seeds {args.heldout} x {args.frames} frames{ho}; linear predictor (`po4ao linear`, 24 frames, "
           "telemetry seeds 1-4) on the same held-out seeds. Ratios are best-gain integrator ÷ controller (‖o‖², "
           "and true-residual variance in brackets); **PO4AO ÷ linear** is the ratio of the two controllers' "
           "mean ‖o‖² (> 1: the linear predictor is better). Mean ± std over training x held-out seeds.\n")
