@@ -278,6 +278,20 @@ def test_guard_fast_rule_trips_when_the_window_mean_crosses_its_level():
     assert "mean over 10 frames > 3 x 1" in g.describe()
 
 
+def test_guard_fast_rule_lets_the_loop_close_after_a_reset():
+    """The fast rule ignores loop frames t <= settle (the loop closing from a flat DM); the slow one does not."""
+    g = DivergenceGuard(1.0, factor=10.0, frames=5, fast_factor=3.0, fast_frames=10, settle=50)
+    _feed(g, [5.0] * 50, t0=1)  # frames 1..50 at 5x: the closing transient, not judged by the fast rule
+    assert not g.tripped
+    _feed(g, [5.0] * 10, t0=51)  # the first full window after the settling frames trips
+    assert g.tripped and g.trips == [60]
+    slow = DivergenceGuard(1.0, factor=2.0, frames=5, fast_factor=3.0, fast_frames=10, settle=50)
+    _feed(slow, [5.0] * 5, t0=1)
+    assert slow.trips == [5]  # the slow rule judges the settling frames too
+    with pytest.raises(ValueError, match="settle"):
+        DivergenceGuard(1.0, settle=-1)
+
+
 def test_guard_fast_rule_nan_and_rearm():
     g = DivergenceGuard(1.0, factor=10.0, frames=50, fast_factor=3.0, fast_frames=10)
     _feed(g, [1.0] * 20 + [float("nan")])
@@ -486,7 +500,7 @@ def test_guard_level_follows_the_fallback_integrator():
     assert stale.guard.reference == 1e-9 and stale.guard.trips
 
     sq = []
-    po = _po(warmup=2, episodes=1, **kw, **{"realtime.guard_follow": "true", "realtime.guard_follow_settle": 10})
+    po = _po(warmup=2, episodes=1, **kw, **{"realtime.guard_follow": "true", "realtime.guard_settle": 10})
     agent = _agent(po, frame_hooks=[lambda t, o: sq.append(float(torch.sum(o * o)))])
     agent.set_guard_reference(1e-9)
     logs = []
@@ -502,8 +516,8 @@ def test_guard_level_follows_the_fallback_integrator():
     warm = [r["mean_obs_sq"] for r in rows[:2]]
     assert 0.3 * min(warm) < level < 3 * max(warm)
     assert any("follows the fallback integrator" in m for m in logs)
-    with pytest.raises(ConfigError, match="realtime.guard_follow_settle"):
-        get_preset("cpu", ["realtime.guard_follow_settle=-1"])
+    with pytest.raises(ConfigError, match="realtime.guard_settle"):
+        get_preset("cpu", ["realtime.guard_settle=-1"])
 
 
 def test_settings_not_in_effect_are_named():

@@ -125,7 +125,8 @@ class PO4AOAgent:
         if rt.guard:
             ref = guard_reference if self._guard_ref_given else float("inf")
             self.guard = DivergenceGuard(ref, rt.guard_factor, rt.guard_frames, device=dev,
-                                         fast_factor=rt.guard_fast_factor, fast_frames=rt.guard_fast_frames)
+                                         fast_factor=rt.guard_fast_factor, fast_frames=rt.guard_fast_frames,
+                                         settle=rt.guard_settle)
         self.pacer = Pacer(rt.hz) if rt.hz > 0 else None
         self.latency = LatencyRecorder(T) if rt.latency else None
         self.frame_hooks = list(frame_hooks)
@@ -346,7 +347,7 @@ class PO4AOAgent:
 
     def _follow_fallback_level(self, obs_sq: torch.Tensor, first: int) -> None:
         """Set the guard's level to the fallback integrator's mean ‖o‖² over ``obs_sq[first + settle:]``."""
-        settle = self.rt.guard_follow_settle
+        settle = self.rt.guard_settle
         tail = obs_sq[first + settle:].double()
         if tail.numel() < max(settle, 10):
             return  # too few settled integrator frames in this episode; the next one measures it

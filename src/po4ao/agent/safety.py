@@ -44,7 +44,9 @@ class DivergenceGuard:
     frames can be far above the integrator and settle); the fast rule acts within
     ``fast_frames`` frames on any stretch whose mean is worse than ``fast_factor`` x the
     integrator, transients included.  Its window restarts at :meth:`rearm`, so that a new
-    policy is judged on its own frames.
+    policy is judged on its own frames, and it ignores loop frames ``t <= settle`` (the loop
+    closing after a reset from a flat DM, where no controller is at the integrator's
+    closed-loop level).
 
     Use :meth:`frame_hook` as (part of) the loop's ``frame_hook``.  On the CPU the test
     is a Python scalar comparison per frame; on other devices it stays on the device
@@ -59,7 +61,7 @@ class DivergenceGuard:
     """
 
     def __init__(self, reference: float, factor: float = 10.0, frames: int = 50, device="cpu",
-                 fast_factor: float = 0.0, fast_frames: int = 10):
+                 fast_factor: float = 0.0, fast_frames: int = 10, settle: int = 0):
         self.reference = float(reference)
         self.factor = float(factor)
         self.frames = int(frames)
@@ -67,6 +69,9 @@ class DivergenceGuard:
         self.fast_frames = int(fast_frames)
         if self.fast_frames < 1:
             raise ValueError(f"fast_frames must be >= 1, got {fast_frames}")
+        self.settle = int(settle)
+        if self.settle < 0:
+            raise ValueError(f"settle must be >= 0, got {settle}")
         self.device = torch.device(device)
         self.on_cpu = self.device.type == "cpu"
         self.trips: list[int] = []
@@ -103,7 +108,7 @@ class DivergenceGuard:
             self.reference = float(reference)
 
     def frame_hook(self, t: int, obs: torch.Tensor) -> None:
-        fast = self.fast_factor > 0
+        fast = self.fast_factor > 0 and t > self.settle
         if self.on_cpu:
             sq = float(torch.sum(obs * obs))
             finite = math.isfinite(sq)

@@ -315,15 +315,17 @@ class RealtimeConfig:
     where the slow rule needs ``guard_frames`` frames above ``guard_factor``."""
     guard_follow: bool = False
     """Let the guard's level follow the system: after a trip, the fallback integrator's own mean
-    ‖o‖² on the episode's remaining frames (after ``guard_follow_settle`` frames, when at least
-    as many follow) becomes the level.  Without it the level stays the integrator's at
-    calibration (the gain scan); on a system that drifted (misregistration, seeing) that level
-    is stale, and a guard tighter than the integrator's current level would hand control to
-    a worse controller.  Only integrator frames set it, so a diverging policy never raises its
-    own threshold."""
-    guard_follow_settle: int = 50
-    """Frames after a trip before the fallback's frames count toward the followed level (the
-    loop settling from the state the policy left)."""
+    ‖o‖² on the episode's remaining frames (after ``guard_settle`` frames, when at least as many
+    follow) becomes the level.  Without it the level stays the integrator's at calibration (the
+    gain scan); on a system that drifted (misregistration, seeing) that level is stale, and a
+    guard tighter than the integrator's current level would hand control to a worse
+    controller.  Only integrator frames set it, so a diverging policy never raises its own
+    threshold."""
+    guard_settle: int = 50
+    """Frames the loop needs to settle: the fast rule does not judge the first ``guard_settle``
+    frames after a reset (the loop closing from a flat DM, where no controller is at the
+    integrator's closed-loop level; the slow rule still does), and after a trip the fallback's
+    frames count toward the followed level only after as many frames."""
     guard_fast_frames: int = 10
     """Window of the fast rule, and of the episode metric ``peak_obs_sq`` (the highest mean
     ‖o‖² over this many consecutive frames of the episode, whether or not the rule is on)."""
@@ -374,7 +376,7 @@ class RealtimeConfig:
         check(self.guard_fast_factor == 0 or self.guard_fast_factor > 1, f"{key}.guard_fast_factor",
               "must be 0 (off) or > 1")
         check(self.guard_fast_frames >= 1, f"{key}.guard_fast_frames", "must be >= 1")
-        check(self.guard_follow_settle >= 0, f"{key}.guard_follow_settle", "must be >= 0")
+        check(self.guard_settle >= 0, f"{key}.guard_settle", "must be >= 0")
         check(self.compile in ("none", "script", "compile"), f"{key}.compile",
               f"must be 'none', 'script' or 'compile', got {self.compile!r}")
 
