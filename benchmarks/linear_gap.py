@@ -11,7 +11,7 @@ the policy takes over; on tiny the difference in PO4AO's ratio is below 1 %).  P
 table and a JSON line::
 
     python benchmarks/linear_gap.py [--scenario tiny] [--seeds 4 5 6] [--heldout 3000 3001]
-        [--handover 200] [--variant NAME=KEY=VALUE,KEY=VALUE ...]
+        [--handover 200] [--backend oopao] [--set wfs.kind=pyramid] [--variant NAME=KEY=VALUE,KEY=VALUE ...]
 
 Default variants: the ``cpu`` preset, and the ``cpu`` preset with 3x the gradient steps of every
 round.  On tiny each run takes ~1-2 min on the 2-core machine.
@@ -39,6 +39,9 @@ def main() -> int:
     ap.add_argument("--scenario", default="tiny")
     ap.add_argument("--extra-delay", type=int, default=1)
     ap.add_argument("--preset", default="cpu")
+    ap.add_argument("--backend", default="embedded", help="plant backend of every run (e.g. oopao)")
+    ap.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE",
+                    help="scenario override for both controllers, e.g. wfs.kind=pyramid (repeatable)")
     ap.add_argument("--seeds", type=int, nargs="+", default=[4, 5, 6], help="PO4AO training seeds")
     ap.add_argument("--heldout", type=int, nargs="+", default=[3000, 3001], help="held-out evaluation seeds")
     ap.add_argument("--frames", type=int, default=5000)
@@ -51,10 +54,11 @@ def main() -> int:
     args = ap.parse_args()
     variants = args.variant or [f"{args.preset}=", f"{args.preset}, 3x steps={STEPS_3X}"]
     root = Path(args.out or tempfile.mkdtemp(prefix="po4ao-linear-gap-"))
+    scenario_sets = [a for o in args.sets for a in ("--set", o)]
     lin = {}
     for s in args.heldout:
         lin[s] = _po4ao("linear", "--scenario", args.scenario, "--extra-delay", args.extra_delay, "--eval-seed", s,
-                        "--frames", args.frames)
+                        "--frames", args.frames, "--backend", args.backend, *scenario_sets)
         print(f"linear, eval seed {s}: ratio {lin[s]['ratio']:.3f}", file=sys.stderr, flush=True)
     rows = []
     for v in variants:
@@ -63,8 +67,8 @@ def main() -> int:
         for seed in args.seeds:
             out = root / f"{len(rows)}-seed{seed}"
             s = _po4ao("run", "--scenario", args.scenario, "--extra-delay", args.extra_delay, "--preset", args.preset,
-                       "--seed", seed, "--heldout-frames", 0, "--out", out, "--overwrite",
-                       *[a for o in overrides for a in ("--set", o)])
+                       "--seed", seed, "--heldout-frames", 0, "--out", out, "--overwrite", "--backend", args.backend,
+                       *scenario_sets, *[a for o in overrides for a in ("--set", o)])
             e = _po4ao("evaluate", out, "--seeds", *args.heldout, "--frames", args.frames - args.handover,
                        "--handover", args.handover)
             for r in e["per_seed"]:
@@ -76,7 +80,8 @@ def main() -> int:
                 print(json.dumps(rows[-1]), file=sys.stderr, flush=True)
     ho = (f" (PO4AO scored after a {args.handover}-frame integrator hand-over: the frames the linear predictor "
           "is scored on)") if args.handover else ""
-    print(f"`{args.scenario}` +{args.extra_delay} frame(s), sync mode; PO4AO training seeds {args.seeds}, frozen on "
+    plant = "".join(f", {o}" for o in args.sets) + (f", backend {args.backend}" if args.backend != "embedded" else "")
+    print(f"`{args.scenario}`{plant} +{args.extra_delay} frame(s), sync mode; PO4AO training seeds {args.seeds}, frozen on "
           f"held-out seeds {args.heldout} x {args.frames} frames{ho}; linear predictor (`po4ao linear`, 24 frames, "
           "telemetry seeds 1-4) on the same held-out seeds. Ratios are best-gain integrator ÷ controller (‖o‖², "
           "and true-residual variance in brackets); **PO4AO ÷ linear** is the ratio of the two controllers' "
