@@ -48,6 +48,8 @@ VARIANTS = {
     "inputs-fast": ("cpu", ["nn.input_scaling=false", "realtime.guard_fast_factor=2"],
                     "raw inputs, with the fast guard (10-frame mean > 2x the integrator)"),
     "replay": ("cpu", ["replay.replay_episodes=20"], "replay of the last 20 episodes, not the whole run"),
+    # a candidate, not a deviation: the command leak that stopped the frozen k = 32 vibration decay
+    "leak98": ("cpu", ["integrator.leak=0.98"], "command leak 0.98 instead of 0.99 (integrator and PO4AO)"),
     "cpu-paper": ("cpu-paper", [], "the paper's method (every deviation reverted)"),
 }
 
@@ -92,7 +94,7 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     # by default the deviations one by one; cpu-paper (run_all heldout_seeds_paper), the halves of
     # "optim", the decaying rate and the fast guard only with --only
-    names = args.only or [v for v in VARIANTS if v not in ("cpu-paper", "lr", "noclip", "lrdecay", "inputs-fast")]
+    names = args.only or [v for v in VARIANTS if v not in ("cpu-paper", "lr", "noclip", "lrdecay", "inputs-fast", "leak98")]
     load0, t0 = os.getloadavg()[0], time.time()
     tasks = [(v, s) for v in names for s in args.seeds]
     with ThreadPoolExecutor(max_workers=max(1, args.jobs)) as pool:  # each task runs its own processes
