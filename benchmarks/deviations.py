@@ -93,8 +93,9 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default="/tmp/po4ao-deviations")
     args = ap.parse_args(argv)
     # by default the deviations one by one; cpu-paper (run_all heldout_seeds_paper), the halves of
-    # "optim", the decaying rate and the fast guard only with --only
-    names = args.only or [v for v in VARIANTS if v not in ("cpu-paper", "lr", "noclip", "lrdecay", "inputs-fast", "leak98")]
+    # "optim", the decaying rate, the fast guard and the leak candidate only with --only
+    opt_in = ("cpu-paper", "lr", "noclip", "lrdecay", "inputs-fast", "leak98")
+    names = args.only or [v for v in VARIANTS if v not in opt_in]
     load0, t0 = os.getloadavg()[0], time.time()
     tasks = [(v, s) for v in names for s in args.seeds]
     with ThreadPoolExecutor(max_workers=max(1, args.jobs)) as pool:  # each task runs its own processes
