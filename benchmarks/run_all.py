@@ -91,8 +91,10 @@ BENCHMARKS: dict[str, tuple[list[str], float, str]] = {
 
 def _commit() -> str:
     r = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, cwd=HERE)
-    dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], capture_output=True, text=True,
-                           cwd=HERE).stdout.strip()
+    # RESULTS.md itself is what run_all rewrites between benchmarks: not a change to the measured code
+    dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no", "--", ":/",
+                            ":(top,exclude)benchmarks/RESULTS.md"],
+                           capture_output=True, text=True, cwd=HERE).stdout.strip()
     return r.stdout.strip() + ("+dirty" if dirty else "")
 
 
