@@ -10,6 +10,11 @@ grow, and the leaks whether the drift is of the integrated command (a larger lea
 
     python benchmarks/frozen_drift.py RUN_DIR [--seed 0] [--frames 4000] [--block 500]
         [--leaks 0.99 0.98 0.95] [--handover 50] [--groups 0 2 10 50 150 250 300]
+        [--train "po4ao run arguments"]
+
+``--train ARGS`` first trains the run (``po4ao run ARGS --out RUN_DIR --overwrite
+--heldout-frames 0``), e.g. ``--train "--scenario ghost-like-vibration --preset cpu --extra-delay 1
+--seed 0 --set mdp.n_history=32"`` (the history experiment's k = 32 cell).
 
 Prints a markdown table and a JSON line.  One thread; ~1 min per 4 000 frames on ghost-like.
 """
@@ -20,6 +25,7 @@ import argparse
 import json
 import os
 import platform
+import shlex
 import subprocess
 import sys
 from pathlib import Path
@@ -66,8 +72,15 @@ def main(argv=None) -> int:
                     help="command-integrator leaks (default: the run's, then 0.98 and 0.95)")
     ap.add_argument("--groups", type=int, nargs="+", default=[0, 2, 10, 50, 150, 250, 300],
                     help="KL-mode group edges (the last group runs to the run's controlled modes)")
+    ap.add_argument("--train", default=None, metavar="ARGS", help="train the run first with these po4ao run arguments")
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
+    if args.train:
+        cmd = [sys.executable, "-m", "po4ao.cli", "run", *shlex.split(args.train), "--out", args.run_dir,
+               "--overwrite", "--heldout-frames", "0"]
+        p = subprocess.run(cmd, capture_output=True, text=True, env=dict(os.environ, OMP_NUM_THREADS="1"))
+        if p.returncode != 0:
+            raise SystemExit(f"{' '.join(cmd)} failed:\n{p.stderr[-3000:]}")
     cfg = load_toml(RunConfig, Path(args.run_dir) / "config.toml")
     policy, _ = policy_from_run(args.run_dir)
     leaks = args.leaks or [cfg.po4ao.integrator.leak, 0.98, 0.95]

@@ -41,6 +41,10 @@ def _script(name: str, *args: str) -> list[str]:
     return [PY, str(HERE / name), *args]
 
 
+STEPS_3X_LRDECAY = ("training.dynamics_steps=90,training.policy_steps=45,training.warmup_dynamics_steps=900,"
+                    "training.warmup_policy_steps=450,training.lr_policy=1e-3,training.lr_policy_final=2.5e-4")
+
+
 BENCHMARKS: dict[str, tuple[list[str], float, str]] = {
     # name: (command, minutes on the 2-core machine, what it measures)
     "main_job": (_script("main_job.py"), 6, "the main job on ghost-like, cpu preset, +1 frame, seed 0 (sync)"),
@@ -86,6 +90,38 @@ BENCHMARKS: dict[str, tuple[list[str], float, str]] = {
     "shm_floor": (_script("shm_floor.py"), 1, "process-to-process wake-up: pipe and ISIO ping-pong (the overhead's floor)"),
     "rtc_po4ao": (_script("rtc_po4ao.py"), 5, "PO4AO through shared memory vs in process on tiny, five seeds"),
     "bad_input_battery": (_script("bad_input_battery.py"), 10, "every bad input: one clear error, nothing lost"),
+    "handover": (_script("handover.py"), 20,
+                 "the frozen policy engaged after an integrator hand-over, 10 000 frames on two unseen seeds"),
+    "linear_sweep": (_script("linear_gap.py", "--scenario", "ghost-like", "--seeds", "0", "--heldout", "1000",
+                             "--handover", "200", "--variant", "cpu=", "--variant", "cpu, 32 filters=nn.filters=32",
+                             "--variant", "cpu, k 32=mdp.n_history=32", "--variant", "cpu, horizon 8=mdp.horizon=8",
+                             "--variant", "cpu, ensemble 5=nn.ensemble_size=5",
+                             "--variant", "cpu, 3x steps + lr decay=" + STEPS_3X_LRDECAY), 60,
+                     "one change at a time against the linear predictor, ghost-like, tuning seed 0"),
+    "frozen_drift": (_script("frozen_drift.py", "/tmp/po4ao-run-all-vib32", "--train",
+                             "--scenario ghost-like-vibration --preset cpu --extra-delay 1 --seed 0 "
+                             "--set mdp.n_history=32"), 12,
+                     "the frozen k = 32 vibration policy per block at leaks 0.99/0.98/0.95, by KL-mode group"),
+    "linear_gap_faint": (_script("linear_gap.py", "--scenario", "ghost-like-faint", "--seeds", "4", "--heldout", "3000",
+                                 "--variant", "cpu, 130 episodes=rl.episodes=130"), 25,
+                         "PO4AO vs the linear predictor at low flux (ghost-like-faint)"),
+    "linear_gap_pyramid": (_script("linear_gap.py", "--scenario", "ghost-like", "--backend", "oopao", "--set",
+                                   "wfs.kind=pyramid", "--seeds", "4", "--heldout", "3000", "--handover", "200",
+                                   "--variant", "cpu="), 45,
+                           "PO4AO vs the linear predictor on OOPAO's pyramid WFS"),
+    "deviations_tuning": (_script("deviations.py", "--only", "cpu", "optim", "lr", "noclip", "lrdecay", "leak98",
+                                  "--seeds", "0", "2", "--heldout", "1000", "1001", "--jobs", "2",
+                                  "--out", "/tmp/po4ao-run-all-deviations-tuning"), 40,
+                          "the optimiser, the decaying rate and the leak candidate on the tuning seeds 0 and 2"),
+    "experiment_delay": (_script("experiment.py", "delay", "--", "--jobs", "2"), 15, "the paper's delay experiment"),
+    "experiment_flux": (_script("experiment.py", "flux", "--", "--jobs", "2"), 10, "the paper's low-flux experiment"),
+    "experiment_history": (_script("experiment.py", "history", "--", "--jobs", "2"), 30,
+                           "the paper's history-length experiment"),
+    "experiment_misregistration": (_script("experiment.py", "misregistration"), 40,
+                                   "the paper's misregistration experiment"),
+    "experiment_misregistration_fast": (_script("experiment.py", "misregistration", "--", "--set",
+                                                "realtime.guard_fast_factor=2", "--set", "realtime.guard_follow=true"),
+                                        40, "the same with the fast guard at 2x and a level that follows the system"),
 }
 
 
