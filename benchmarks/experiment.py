@@ -18,11 +18,13 @@ import json
 import os
 import platform
 import shlex
-import subprocess
 import sys
 import tempfile
 import time
 from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from heldout_seeds import _child_json, _commit  # noqa: E402
 
 
 def _sections(md: str, titles: tuple[str, ...]) -> str:
@@ -45,14 +47,9 @@ def main(argv=None) -> int:
     out = args.out or tempfile.mkdtemp(prefix=f"po4ao-experiment-{args.name}-")
     cmd = [sys.executable, "-m", "po4ao.cli", "experiment", args.name, "--out", out, "--overwrite", "--json", *rest]
     load0, t0 = os.getloadavg()[0], time.time()
-    p = subprocess.run(cmd, capture_output=True, text=True, env=dict(os.environ, OMP_NUM_THREADS="1"))
+    summary = _child_json(cmd)
     wall = time.time() - t0
-    if p.returncode != 0:
-        print(p.stderr[-3000:], file=sys.stderr)
-        return p.returncode
-    summary = json.loads(p.stdout.strip().splitlines()[-1])
-    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
-                            cwd=Path(__file__).parent).stdout.strip()
+    commit = _commit()
     md = Path(summary["table"]).read_text()
     shown = " ".join(shlex.quote(a) for a in ["po4ao", "experiment", args.name, "--out", "DIR", "--json", *rest])
     print(f"`{shown}`, {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime(t0))}, {platform.machine()} "

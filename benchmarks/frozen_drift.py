@@ -26,11 +26,13 @@ import json
 import os
 import platform
 import shlex
-import subprocess
 import sys
 from pathlib import Path
 
 import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from heldout_seeds import _commit, _po4ao  # noqa: E402
 
 
 def _run(cfg, policy, seed: int, frames: int, handover: int, leak: float, modes_pinv=None):
@@ -76,11 +78,7 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
     if args.train:
-        cmd = [sys.executable, "-m", "po4ao.cli", "run", *shlex.split(args.train), "--out", args.run_dir,
-               "--overwrite", "--heldout-frames", "0"]
-        p = subprocess.run(cmd, capture_output=True, text=True, env=dict(os.environ, OMP_NUM_THREADS="1"))
-        if p.returncode != 0:
-            raise SystemExit(f"{' '.join(cmd)} failed:\n{p.stderr[-3000:]}")
+        _po4ao("run", *shlex.split(args.train), "--out", args.run_dir, "--overwrite", "--heldout-frames", 0)
     cfg = load_toml(RunConfig, Path(args.run_dir) / "config.toml")
     policy, _ = policy_from_run(args.run_dir)
     leaks = args.leaks or [cfg.po4ao.integrator.leak, 0.98, 0.95]
@@ -106,8 +104,7 @@ def main(argv=None) -> int:
                 dm = (v[:n, lo:hi] @ m[:, lo:hi].T).pow(2).sum(1).view(nb, args.block).mean(1)
                 groups.append({"modes": [lo, hi], "obs_sq_blocks": part.tolist(), "command_sq_blocks": dm.tolist()})
         print(json.dumps(rows[-1]), file=sys.stderr, flush=True)
-    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
-                            cwd=Path(__file__).parent).stdout.strip()
+    commit = _commit()
     print(f"Frozen final policy of `{args.run_dir}` (scenario `{cfg.scenario.name}`, k = {cfg.po4ao.mdp.n_history}, "
           f"trained at leak {cfg.po4ao.integrator.leak}), seed {args.seed}, engaged after {args.handover} integrator "
           f"frames; mean ‖o‖² per {args.block}-frame block. Commit {commit}, {platform.machine()} "

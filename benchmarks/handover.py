@@ -15,14 +15,13 @@ import argparse
 import json
 import os
 import platform
-import subprocess
 import sys
 import tempfile
 import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from heldout_seeds import _po4ao  # noqa: E402
+from heldout_seeds import _commit, _po4ao  # noqa: E402
 
 
 def main(argv=None) -> int:
@@ -49,8 +48,7 @@ def main(argv=None) -> int:
             rows.append({"handover": h, "seed": r["seed"], "ratio": r["ratio"], "blocks": r["block_ratios"],
                          "min_block": r["min_block_ratio"], "rms_ratio": r.get("rms_ratio")})
         print(json.dumps(rows[-1]), file=sys.stderr, flush=True)
-    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
-                            cwd=Path(__file__).parent).stdout.strip()
+    commit = _commit()
     print(f"`po4ao run --scenario {args.scenario} --preset {args.preset} --extra-delay {args.extra_delay} --seed "
           f"{args.seed}` (sync; ratio {s['ratio']:.3f} while training), its final policy frozen on held-out seeds "
           f"{args.heldout} x {args.frames} frames after an integrator hand-over of H frames (`po4ao evaluate "

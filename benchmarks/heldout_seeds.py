@@ -24,13 +24,23 @@ import time
 from pathlib import Path
 
 
+def _commit() -> str:
+    """The repository's short HEAD commit (for the tables' stamps)."""
+    return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
+                          cwd=Path(__file__).parent).stdout.strip()
+
+
+def _child_json(cmd: list[str]) -> dict:
+    """Run ``cmd`` (one thread); its last stdout line, parsed, or exit with the end of its stderr."""
+    p = subprocess.run(cmd, capture_output=True, text=True, env=dict(os.environ, OMP_NUM_THREADS="1"))
+    if p.returncode != 0:
+        raise SystemExit(f"{' '.join(map(str, cmd))} failed:\n{p.stderr[-3000:]}")
+    return json.loads(p.stdout.strip().splitlines()[-1])
+
+
 def _po4ao(*args) -> dict:
     """``po4ao ARGS --json`` in a subprocess (one thread); its last stdout line, parsed."""
-    p = subprocess.run([sys.executable, "-m", "po4ao.cli", *map(str, args), "--json"], capture_output=True,
-                       text=True, env=dict(os.environ, OMP_NUM_THREADS="1"))
-    if p.returncode != 0:
-        raise SystemExit(f"po4ao {' '.join(map(str, args))} failed:\n{p.stderr[-3000:]}")
-    return json.loads(p.stdout.strip().splitlines()[-1])
+    return _child_json([sys.executable, "-m", "po4ao.cli", *map(str, args), "--json"])
 
 
 def _ms(values) -> str:
@@ -68,8 +78,7 @@ def main() -> int:
                      "frozen": e["ratio_mean"], "frozen_min_block": min(r["min_block_ratio"] for r in e["per_seed"]),
                      "frozen_rms": e["rms_ratio_mean"], "guard_trips": s.get("guard_trips"), "wall_s": s["wall_s"]})
         print(json.dumps(rows[-1]), file=sys.stderr, flush=True)
-    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
-                            cwd=Path(__file__).parent).stdout.strip()
+    commit = _commit()
     print(f"{args.scenario} +{args.extra_delay} frame(s), preset {args.preset} {' '.join(args.overrides)}, sync mode; "
           f"training seeds {args.seeds}, frozen evaluation on held-out seeds {args.heldout} x {args.frames} frames. "
           f"{time.strftime('%Y-%m-%d')}, {platform.machine()} {os.cpu_count()} cores, commit {commit}, "
