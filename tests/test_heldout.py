@@ -47,6 +47,7 @@ def test_the_main_job_reports_the_frozen_held_out_ratio(tiny_run):
     assert s["heldout_ratio"] >= 1.4 and s["heldout_min_block_ratio"] >= 1.3, s
     assert s["rms_ratio"] == pytest.approx((s["integrator_residual_rms_nm"] / s["po4ao_residual_rms_nm"]) ** 2)
     assert s["mode"] == "sync" and s["guard_trips"] == 0
+    assert s["first_episode_ratio"] >= 1.0, s["first_episode_ratio"]  # issue 9: the first PO4AO episode no worse
     assert "held-out" in (tiny_run / "summary.md").read_text()
     # every episode's worst 10-frame stretch, and the summary's worst one over the PO4AO episodes
     rows = [json.loads(line) for line in (tiny_run / "metrics.jsonl").read_text().splitlines()]
