@@ -45,26 +45,16 @@ def _close_with_integrator(loop, gain: float, handover: int) -> None:
         loop.run(IntegratorController(gain), handover, metrics=False)
 
 
-def _run_integrator(plant, gain: float, leak: float, seed: int, frames: int, handover: int, device=None):
-    """The integrator for ``handover + frames`` frames; the scored frames are those after the hand-over."""
-    from ..control.integrator import IntegratorController
-    from ..loop import ControlLoop
-
-    loop = ControlLoop(plant, leak=leak, device=device)
-    loop.reset(seed)
-    _close_with_integrator(loop, gain, handover)
-    return loop.run(IntegratorController(gain), frames)
-
-
-def _run_frozen(plant, policy, k: int, leak: float, seed: int, frames: int, device, gain: float = 0.0,
-                handover: int = 0):
-    from ..agent.inference import PolicyController
+def _run_after_handover(plant, controller, k: int, leak: float, seed: int, frames: int, gain: float,
+                        handover: int, device=None):
+    """``controller`` for ``frames`` frames on a loop reset with ``seed`` and first closed by the
+    integrator of ``gain`` for ``handover`` frames (not scored)."""
     from ..loop import ControlLoop
 
     loop = ControlLoop(plant, k=k, leak=leak, device=device)
     loop.reset(seed)
     _close_with_integrator(loop, gain, handover)
-    return loop.run(PolicyController(policy, device), frames)
+    return loop.run(controller, frames)
 
 
 def _run_training(cfg, plant, checkpoint: Path, n_modes: int, gain: float, seed: int, frames: int,
@@ -103,13 +93,17 @@ def evaluate_frozen_policy(cfg, policy, make, seeds, frames: int, block: int, ga
     ``handover`` frames of the integrator close the loop before the scored ``frames`` (module
     docstring); 0 starts both controllers from a flat DM.
     """
+    from ..agent.inference import PolicyController
+    from ..control.integrator import IntegratorController
+
     pc = cfg.po4ao
     handover = _check_handover(handover)
     rows = []
     for seed in seeds:
-        ri = _run_integrator(make(), gain, pc.integrator.leak, seed, frames, handover, pc.device.inference)
-        rp = _run_frozen(make(), policy, pc.mdp.n_history, pc.integrator.leak, seed, frames, pc.device.inference,
-                         gain=gain, handover=handover)
+        dev, leak = pc.device.inference, pc.integrator.leak
+        ri = _run_after_handover(make(), IntegratorController(gain), 1, leak, seed, frames, gain, handover, dev)
+        rp = _run_after_handover(make(), PolicyController(policy, dev), pc.mdp.n_history, leak, seed, frames,
+                                 gain, handover, dev)
         row = _compare(seed, ri.obs_sq[:, 0], rp.obs_sq[:, 0], ri.residual_rms_nm, rp.residual_rms_nm, block)
         row["handover"] = handover
         rows.append(row)
@@ -185,7 +179,10 @@ def evaluate(run_dir: str | Path, seeds, frames: int = 10000, block: int = 500, 
     if train:
         rows = []
         for seed in seeds:
-            ri = _run_integrator(make(), gain, cfg.po4ao.integrator.leak, seed, frames, handover)
+            from ..control.integrator import IntegratorController
+
+            ri = _run_after_handover(make(), IntegratorController(gain), 1, cfg.po4ao.integrator.leak, seed, frames,
+                                     gain, handover)
             o, r = _run_training(cfg, make(), rd.checkpoint_path, cfg.scenario.control.n_modes, gain, seed, frames,
                                  handover=handover)
             rows.append(_compare(seed, ri.obs_sq[:, 0], o, ri.residual_rms_nm, r, block))
@@ -198,7 +195,8 @@ def evaluate(run_dir: str | Path, seeds, frames: int = 10000, block: int = 500, 
             rows += evaluate_frozen_policy(cfg, policy, make, [seed], frames, block, gain, handover=handover)
             log(f"seed {seed} (frozen): ratio {rows[-1]['ratio']:.3g}, min block {rows[-1]['min_block_ratio']:.3g}")
     out = {"run_dir": str(rd.path), "mode": "train" if train else "frozen", "seeds": seeds, "frames": frames,
-           "block": block, "handover": handover, "integrator_gain": gain, "training_seed": cfg.run.seed, "per_seed": rows,
+           "block": block, "handover": handover, "integrator_gain": gain, "training_seed": cfg.run.seed,
+           "per_seed": rows,
            **summarise_seeds(rows)}
     import json
 
