@@ -41,6 +41,21 @@ def test_a_frozen_policy_holds_its_gain_on_unseen_seeds(tiny_run):
     assert saved["seeds"] == [100, 101] and saved["ratio_mean"] == pytest.approx(out["ratio_mean"])
 
 
+def test_a_misregistered_dm_costs_both_controllers(tiny_run):
+    """The DM shifted by 0.4 pitch after calibration and training: both controllers' true
+    residual grows against the centred evaluation on the same seed and frames, and the result
+    file names the shift."""
+    centred = evaluate(tiny_run, seeds=[102], frames=900, block=300)
+    shifted = evaluate(tiny_run, seeds=[102], frames=900, block=300, misregistration=0.4)
+    assert shifted["misregistration_pitch"] == 0.4 and centred["misregistration_pitch"] == 0.0
+    c, s = centred["per_seed"][0], shifted["per_seed"][0]
+    for k in ("integrator_residual_rms_nm", "po4ao_residual_rms_nm"):
+        assert s[k] > c[k], (k, c[k], s[k])
+    assert json.loads((tiny_run / "evaluate-frozen-shift0.4.json").read_text())["misregistration_pitch"] == 0.4
+    with pytest.raises(ValueError, match="misregistration"):
+        evaluate(tiny_run, seeds=[102], frames=300, misregistration=float("inf"))
+
+
 def test_the_main_job_reports_the_frozen_held_out_ratio(tiny_run):
     s = json.loads((tiny_run / "summary.json").read_text())
     assert s["heldout_seeds"] == [1003, 1004] and s["heldout_frames"] == 900

@@ -263,7 +263,8 @@ def test_cli_linear_json_and_bad_input(capsys):
 
     out = last_json(po4ao("linear", "--scenario", "tiny", "--extra-delay", "1", "--history", "3",
                           "--train-frames", "1500", "--train-seeds", "1", "2", "--frames", "400",
-                          "--scan-frames", "200", "--json"))
+                          "--scan-frames", "200", "--misregistration", "0.25", "--json"))
+    assert [r["shift_x_pitch"] for r in out["misregistration"]] == [0.25]
     for key in ("scenario", "history", "train_frames", "train_seeds", "eval_seed", "fit_s", "integrator_residual",
                 "linear_residual", "ratio", "rms_ratio", "modal_integrator_residual", "modal_ratio"):
         assert key in out, key
@@ -274,3 +275,20 @@ def test_cli_linear_json_and_bad_input(capsys):
     assert main(["linear", "--scenario", "tiny", "--train-seeds", "0", "--eval-seed", "0"]) == 2
     assert "eval_seed" in capsys.readouterr().err
     json.dumps(out)
+
+
+def test_misregistration_rows_reuse_the_centred_fits(frozen_flow):
+    """Shift 0 reproduces the centred scores exactly; a DM shifted by 0.4 pitch after the
+    calibration and fits raises every fixed controller's true residual."""
+    spec, out = frozen_flow
+    spec2 = LinearSpec(**{**spec.__dict__, "misregistration": (0.0, 0.4), "modal": False})
+    res = run_linear(spec2)
+    assert [r["shift_x_pitch"] for r in res["misregistration"]] == [0.0, 0.4]
+    centred, shifted = res["misregistration"]
+    assert centred["linear_residual"] == res["linear_residual"] == out["linear_residual"]
+    assert centred["integrator_residual"] == res["integrator_residual"]
+    for name in ("integrator", "linear"):
+        assert shifted[f"{name}_rms_nm"] > centred[f"{name}_rms_nm"], (name, shifted, centred)
+    assert shifted["ratio"] == pytest.approx(shifted["integrator_residual"] / shifted["linear_residual"])
+    with pytest.raises(ConfigError, match="misregistration"):
+        LinearSpec(spec.scenario, misregistration=(float("nan"),)).validate()

@@ -13,7 +13,8 @@ def cmd_evaluate(args) -> int:
     from ..jobs.evaluate import evaluate
 
     out = evaluate(args.run_dir, args.seeds, frames=args.frames, block=args.block, train=args.train,
-                   log=lambda m: print(m, file=sys.stderr), handover=args.handover)
+                   log=lambda m: print(m, file=sys.stderr), handover=args.handover,
+                   misregistration=args.misregistration)
 
     def f(v, fmt=".3g"):
         return "n/a" if v is None else format(v, fmt)
@@ -39,6 +40,9 @@ def add_parser(sub, bench) -> None:
                    help="close the loop with the integrator for N frames, then hand it to the policy; "
                         "only the frames after it are scored, for both controllers (default 0: both "
                         "start from a flat DM)")
+    p.add_argument("--misregistration", type=float, default=0.0, metavar="PITCH",
+                   help="shift the DM along x by this fraction of the actuator pitch after calibration, for "
+                        "both controllers (a DM that drifted after training; default 0)")
     p.add_argument("--train", action="store_true", help="keep learning from the checkpoint (default: frozen)")
     p.add_argument("--threads", type=int, default=1, help="torch CPU threads (default 1)")
     p.add_argument("--json", action="store_true")

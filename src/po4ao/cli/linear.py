@@ -20,7 +20,7 @@ def cmd_linear(args) -> int:
         scan_frames=args.scan_frames, leak=args.leak, noise_sigma=args.noise, delay=args.delay,
         ridge=tuple(args.ridge) if args.ridge else DEFAULT_RIDGE, modal=not args.no_modal,
         local_radius=args.local_radius, device=args.device,
-        bench=args.bench)
+        bench=args.bench, misregistration=tuple(args.misregistration or ()))
     out = run_linear(spec, log=lambda s: print(s, file=sys.stderr),
                      progress=lambda total, desc: progress_bar(total, desc))
 
@@ -62,4 +62,8 @@ def add_parser(sub, bench) -> None:
     p.add_argument("--local-radius", type=int, default=None, metavar="R",
                    help="also fit and run the spatially-local predictor (one shared filter over a (2R+1)^2 "
                         "neighbourhood of actuators)")
+    p.add_argument("--misregistration", type=float, nargs="+", default=None, metavar="PITCH",
+                   help="also evaluate every controller with the DM shifted along x by these fractions of "
+                        "the actuator pitch, calibrated, tuned and fitted centred (e.g. 0.1333 0.2667 0.4: "
+                        "40, 80, 120 µm of GHOST's 300 µm pitch)")
     p.set_defaults(func=cmd_linear)

@@ -151,8 +151,14 @@ def summarise_seeds(rows: list[dict]) -> dict:
 
 
 def evaluate(run_dir: str | Path, seeds, frames: int = 10000, block: int = 500, train: bool = False,
-             log=None, handover: int = 0) -> dict:
-    """Evaluate a run directory's final policy on ``seeds`` (see the module docstring)."""
+             log=None, handover: int = 0, misregistration: float = 0.0) -> dict:
+    """Evaluate a run directory's final policy on ``seeds`` (see the module docstring).
+
+    ``misregistration`` shifts the DM along x by this fraction of the actuator pitch after the
+    plant's (centred) calibration, for the integrator and the policy alike: a DM that drifted
+    after calibration, tuning and training.  The result file is then
+    ``evaluate-<mode>-shift<s>.json``.
+    """
     from ..backends import make_plant
     from ..config import load_toml
     from ..runs import CheckpointError, RunDir, atomic_write_text, json_safe
@@ -172,9 +178,18 @@ def evaluate(run_dir: str | Path, seeds, frames: int = 10000, block: int = 500, 
     if gain <= 0:
         raise CheckpointError(f"{rd.config_path}: no resolved integrator gain (the run stopped before its gain scan)")
 
+    shift = float(misregistration)
+    if not math.isfinite(shift) or abs(shift) > 2:
+        raise ValueError(f"misregistration must be a fraction of the actuator pitch within ±2, got {misregistration!r}")
+
     def make():
-        return make_plant(cfg.scenario, cfg.run.backend, batch=1, device=cfg.po4ao.device.inference,
-                          bench=cfg.run.bench or None)
+        plant = make_plant(cfg.scenario, cfg.run.backend, batch=1, device=cfg.po4ao.device.inference,
+                           bench=cfg.run.bench or None)
+        if shift:
+            if not callable(getattr(plant, "set_misregistration", None)):
+                raise ValueError(f"misregistration: the {cfg.run.backend!r} backend cannot move its DM")
+            plant.set_misregistration(shift, 0.0, 0.0)
+        return plant
 
     if train:
         rows = []
@@ -195,10 +210,12 @@ def evaluate(run_dir: str | Path, seeds, frames: int = 10000, block: int = 500, 
             rows += evaluate_frozen_policy(cfg, policy, make, [seed], frames, block, gain, handover=handover)
             log(f"seed {seed} (frozen): ratio {rows[-1]['ratio']:.3g}, min block {rows[-1]['min_block_ratio']:.3g}")
     out = {"run_dir": str(rd.path), "mode": "train" if train else "frozen", "seeds": seeds, "frames": frames,
-           "block": block, "handover": handover, "integrator_gain": gain, "training_seed": cfg.run.seed,
+           "block": block, "handover": handover, "misregistration_pitch": shift, "integrator_gain": gain,
+           "training_seed": cfg.run.seed,
            "per_seed": rows,
            **summarise_seeds(rows)}
     import json
 
-    atomic_write_text(rd.path / f"evaluate-{out['mode']}.json", json.dumps(json_safe(out), indent=1))
+    name = f"evaluate-{out['mode']}" + (f"-shift{shift:g}" if shift else "")
+    atomic_write_text(rd.path / f"{name}.json", json.dumps(json_safe(out), indent=1))
     return out

@@ -15,6 +15,7 @@ One comparison on held-out turbulence (issue 11):
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass
 
@@ -68,6 +69,10 @@ class LinearSpec:
     local_radius : int or None
         Also fit and evaluate the spatially-local predictor
         (:func:`~po4ao.control.linear.fit_local_predictor`) with this neighbourhood radius.
+    misregistration : tuple of float
+        DM shifts along x (fractions of the actuator pitch) at which every controller is
+        evaluated again on ``eval_seed``, after the delay, gain, telemetry and fits were all
+        obtained on the centred DM (the calibration is not redone: a DM that drifted).
     """
 
     scenario: object
@@ -87,6 +92,7 @@ class LinearSpec:
     local_radius: int | None = None
     device: str = "cpu"
     bench: str | None = None
+    misregistration: tuple = ()
 
     def validate(self) -> None:
         """Raise :class:`ConfigError` naming the field of an inconsistent spec."""
@@ -112,6 +118,10 @@ class LinearSpec:
             raise ConfigError("local_radius", f"must be None or an int >= 0, got {self.local_radius!r}")
         if self.noise_sigma < 0:
             raise ConfigError("noise_sigma", f"must be >= 0, got {self.noise_sigma}")
+        for v in self.misregistration:
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or abs(v) > 2:
+                raise ConfigError("misregistration", f"shifts are fractions of the actuator pitch within ±2, "
+                                                     f"got {v!r}")
 
 
 def collect_pol(plant, controller, frames: int, seed: int, n_modes: int, delay: int, leak: float = 0.99,
@@ -233,6 +243,26 @@ def run_linear(spec: LinearSpec, log=None, progress=None) -> dict:
         say(f"{name}: <|o|^2> {scores[name]['residual']:.4g}"
             + (f", {scores[name]['residual_rms_nm']:.1f} nm RMS" if "residual_rms_nm" in scores[name] else ""))
 
+    shifted = []
+    if spec.misregistration:
+        if not callable(getattr(plant, "set_misregistration", None)):
+            raise ConfigError("misregistration", f"the {spec.backend!r} backend cannot move its DM "
+                                                 "(no set_misregistration)")
+        for shift in spec.misregistration:
+            plant.set_misregistration(float(shift), 0.0, 0.0)
+            row = {"shift_x_pitch": float(shift)}
+            for name, ctrl in controllers.items():
+                sc_, _ = evaluate(plant, ctrl, spec.frames, spec.eval_seed, spec.leak)
+                row[f"{name}_residual"] = sc_["residual"]
+                row[f"{name}_rms_nm"] = sc_.get("residual_rms_nm")
+                row[f"{name}_var_nm2"] = sc_.get("residual_var_nm2")
+            row["ratio"] = _ratio(row["integrator_residual"], row["linear_residual"])
+            row["rms_ratio"] = _ratio(row["integrator_var_nm2"], row["linear_var_nm2"])
+            say(f"DM shifted by {shift:g} pitch: " + ", ".join(
+                f"{n} {row[f'{n}_rms_nm']:.1f} nm" for n in controllers if row[f"{n}_rms_nm"] is not None))
+            shifted.append(row)
+        plant.set_misregistration(0.0, 0.0, 0.0)
+
     integ, lin = scores["integrator"], scores["linear"]
     out = {
         "scenario": sc.name, "backend": spec.backend, "history": spec.history, "n_modes": n_modes,
@@ -271,5 +301,7 @@ def run_linear(spec: LinearSpec, log=None, progress=None) -> dict:
             "local_rms_ratio": _ratio(integ.get("residual_var_nm2"), lo.get("residual_var_nm2")),
             "local_rms_nm": lo.get("residual_rms_nm"),
         })
+    if shifted:
+        out["misregistration"] = shifted
     out["wall_s"] = time.perf_counter() - t_all
     return out
