@@ -292,3 +292,19 @@ def test_misregistration_rows_reuse_the_centred_fits(frozen_flow):
     assert shifted["ratio"] == pytest.approx(shifted["integrator_residual"] / shifted["linear_residual"])
     with pytest.raises(ConfigError, match="misregistration"):
         LinearSpec(spec.scenario, misregistration=(float("nan"),)).validate()
+
+
+def test_local_only_runs_below_the_mimo_fits_minimum(capsys):
+    """With too few frames for the MIMO fit, --no-mimo still fits and scores the local predictor."""
+    from po4ao.cli import main
+    from tests.test_cli import last_json, po4ao
+
+    args = ("linear", "--scenario", "tiny", "--extra-delay", "1", "--history", "6", "--train-frames", "200",
+            "--train-seeds", "1", "2", "--frames", "400", "--scan-frames", "200", "--no-modal")
+    assert main([*args, "--local-radius", "1"]) == 2  # 6 x 20 windows needed from ~90: the MIMO fit refuses
+    assert "train_frames" in capsys.readouterr().err
+    out = last_json(po4ao(*args, "--local-radius", "1", "--no-mimo", "--json"))
+    assert out["linear_residual"] is None and out["ratio"] is None and out["fit_s"] is None
+    assert out["local_ratio"] > 1.0, out  # a 6 x 3 x 3 filter from 200 frames beats the integrator
+    assert main([*args, "--no-mimo"]) == 2
+    assert "mimo" in capsys.readouterr().err

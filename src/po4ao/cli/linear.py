@@ -20,7 +20,7 @@ def cmd_linear(args) -> int:
         scan_frames=args.scan_frames, leak=args.leak, noise_sigma=args.noise, delay=args.delay,
         ridge=tuple(args.ridge) if args.ridge else DEFAULT_RIDGE, modal=not args.no_modal,
         local_radius=args.local_radius, device=args.device,
-        bench=args.bench, misregistration=tuple(args.misregistration or ()))
+        bench=args.bench, mimo=not args.no_mimo, misregistration=tuple(args.misregistration or ()))
     out = run_linear(spec, log=lambda s: print(s, file=sys.stderr),
                      progress=lambda total, desc: progress_bar(total, desc))
 
@@ -30,7 +30,7 @@ def cmd_linear(args) -> int:
     print(f"{out['scenario']}: delay {out['delay_frames']} frames, held-out seed {out['eval_seed']}: "
           f"integrator (g {out['integrator_gain']:.2f}) / linear = {f('ratio', '.2f')} in <|o|^2>, "
           f"{f('rms_ratio', '.2f')} in residual variance ({f('integrator_rms_nm', '.1f')} -> "
-          f"{f('linear_rms_nm', '.1f')} nm); modal integrator {f('modal_ratio', '.2f')}; fit {out['fit_s']:.1f} s"
+          f"{f('linear_rms_nm', '.1f')} nm); modal integrator {f('modal_ratio', '.2f')}; fit {f('fit_s', '.1f')} s"
           + (f"; local {f('local_ratio', '.2f')}" if "local_ratio" in out else ""),
           file=sys.stderr)
     if args.json:
@@ -62,6 +62,9 @@ def add_parser(sub, bench) -> None:
     p.add_argument("--local-radius", type=int, default=None, metavar="R",
                    help="also fit and run the spatially-local predictor (one shared filter over a (2R+1)^2 "
                         "neighbourhood of actuators)")
+    p.add_argument("--no-mimo", action="store_true",
+                   help="skip the full MIMO predictor (with --local-radius: the local one only, e.g. with too "
+                        "few telemetry frames for the MIMO fit)")
     p.add_argument("--misregistration", type=float, nargs="+", default=None, metavar="PITCH",
                    help="also evaluate every controller with the DM shifted along x by these fractions of "
                         "the actuator pitch, calibrated, tuned and fitted centred (e.g. 0.1333 0.2667 0.4: "

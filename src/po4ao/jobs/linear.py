@@ -69,6 +69,9 @@ class LinearSpec:
     local_radius : int or None
         Also fit and evaluate the spatially-local predictor
         (:func:`~po4ao.control.linear.fit_local_predictor`) with this neighbourhood radius.
+    mimo : bool
+        Fit and evaluate the full MIMO predictor (False: only the local one and the
+        integrators, e.g. with too few frames for the MIMO fit; its JSON fields are then None).
     misregistration : tuple of float
         DM shifts along x (fractions of the actuator pitch) at which every controller is
         evaluated again on ``eval_seed``, after the delay, gain, telemetry and fits were all
@@ -92,6 +95,7 @@ class LinearSpec:
     local_radius: int | None = None
     device: str = "cpu"
     bench: str | None = None
+    mimo: bool = True
     misregistration: tuple = ()
 
     def validate(self) -> None:
@@ -116,6 +120,8 @@ class LinearSpec:
             raise ConfigError("leak", f"must be in (0, 1], got {self.leak}")
         if self.local_radius is not None and (not isinstance(self.local_radius, int) or self.local_radius < 0):
             raise ConfigError("local_radius", f"must be None or an int >= 0, got {self.local_radius!r}")
+        if not self.mimo and self.local_radius is None:
+            raise ConfigError("mimo", "without the MIMO predictor, local_radius must be given (nothing to fit)")
         if self.noise_sigma < 0:
             raise ConfigError("noise_sigma", f"must be >= 0, got {self.noise_sigma}")
         for v in self.misregistration:
@@ -212,9 +218,10 @@ def run_linear(spec: LinearSpec, log=None, progress=None) -> dict:
     telemetry_s = time.perf_counter() - t0
     say(f"telemetry: {per_seed} frames x {len(runs)} seeds ({telemetry_s:.0f} s)")
 
-    pred = fit_predictor(runs, spec.history, delay, spec.ridge)
-    say(f"fit: {spec.history} frames x {n_modes} modes in {pred.fit_s:.1f} s; held-out prediction error "
-        f"{float(pred.val_error.sum()):.4g} nm² vs {float(pred.persistence_error.sum()):.4g} nm² for c_t")
+    pred = fit_predictor(runs, spec.history, delay, spec.ridge) if spec.mimo else None
+    if pred is not None:
+        say(f"fit: {spec.history} frames x {n_modes} modes in {pred.fit_s:.1f} s; held-out prediction error "
+            f"{float(pred.val_error.sum()):.4g} nm² vs {float(pred.persistence_error.sum()):.4g} nm² for c_t")
     local = None
     if spec.local_radius is not None:
         local = fit_local_predictor(runs, plant.grid, spec.history, delay, spec.local_radius, spec.ridge)
@@ -229,8 +236,9 @@ def run_linear(spec: LinearSpec, log=None, progress=None) -> dict:
     controllers = {"integrator": IntegratorController(gain)}
     if modal is not None:
         controllers["modal_integrator"] = ModalIntegratorController(plant.grid, modal.gains, plant.batch, device=dev)
-    controllers["linear"] = LinearPredictiveController(
-        pred, PseudoOpenLoop(plant.grid, n_modes, delay, plant.batch, spec.leak, device=dev))
+    if pred is not None:
+        controllers["linear"] = LinearPredictiveController(
+            pred, PseudoOpenLoop(plant.grid, n_modes, delay, plant.batch, spec.leak, device=dev))
     if local is not None:
         controllers["local"] = LinearPredictiveController(
             local, PseudoOpenLoop(plant.grid, n_modes, delay, plant.batch, spec.leak, device=dev))
@@ -256,32 +264,36 @@ def run_linear(spec: LinearSpec, log=None, progress=None) -> dict:
                 row[f"{name}_residual"] = sc_["residual"]
                 row[f"{name}_rms_nm"] = sc_.get("residual_rms_nm")
                 row[f"{name}_var_nm2"] = sc_.get("residual_var_nm2")
-            row["ratio"] = _ratio(row["integrator_residual"], row["linear_residual"])
-            row["rms_ratio"] = _ratio(row["integrator_var_nm2"], row["linear_var_nm2"])
+            for name in controllers:
+                if name != "integrator":
+                    key = "" if name == "linear" else f"{name}_"
+                    row[f"{key}ratio"] = _ratio(row["integrator_residual"], row[f"{name}_residual"])
+                    row[f"{key}rms_ratio"] = _ratio(row["integrator_var_nm2"], row[f"{name}_var_nm2"])
             say(f"DM shifted by {shift:g} pitch: " + ", ".join(
                 f"{n} {row[f'{n}_rms_nm']:.1f} nm" for n in controllers if row[f"{n}_rms_nm"] is not None))
             shifted.append(row)
         plant.set_misregistration(0.0, 0.0, 0.0)
 
-    integ, lin = scores["integrator"], scores["linear"]
+    integ, lin = scores["integrator"], scores.get("linear", {})
+    pinfo = pred.info if pred is not None else {}
     out = {
         "scenario": sc.name, "backend": spec.backend, "history": spec.history, "n_modes": n_modes,
         "delay_frames": delay, "delay_measured": spec.delay is None,
         "train_frames": per_seed * len(spec.train_seeds), "train_seeds": list(spec.train_seeds),
         "tune_seed": spec.tune_seed, "eval_seed": spec.eval_seed, "frames": spec.frames,
         "settle_frames": settle_frames(spec.frames), "leak": spec.leak, "noise_sigma": spec.noise_sigma,
-        "fit_s": pred.fit_s, "telemetry_s": telemetry_s, "gain_scan_s": scan_s,
-        "ridge_grid": pred.info["ridge_grid"], "ridge_counts": pred.info["ridge_counts"],
-        "held_out_prediction_error_nm2": float(pred.val_error.sum()),
-        "held_out_persistence_error_nm2": float(pred.persistence_error.sum()),
+        "fit_s": pred.fit_s if pred is not None else None, "telemetry_s": telemetry_s, "gain_scan_s": scan_s,
+        "ridge_grid": pinfo.get("ridge_grid"), "ridge_counts": pinfo.get("ridge_counts"),
+        "held_out_prediction_error_nm2": float(pred.val_error.sum()) if pred is not None else None,
+        "held_out_persistence_error_nm2": float(pred.persistence_error.sum()) if pred is not None else None,
         "integrator_gain": gain,
-        "integrator_residual": integ["residual"], "linear_residual": lin["residual"],
-        "ratio": _ratio(integ["residual"], lin["residual"]),
+        "integrator_residual": integ["residual"], "linear_residual": lin.get("residual"),
+        "ratio": _ratio(integ["residual"], lin.get("residual")),
         "rms_ratio": _ratio(integ.get("residual_var_nm2"), lin.get("residual_var_nm2")),
         "integrator_rms_nm": integ.get("residual_rms_nm"), "linear_rms_nm": lin.get("residual_rms_nm"),
         "open_loop_rms_nm": integ.get("open_loop_rms_nm"),
         "integrator_strehl": integ.get("strehl"), "linear_strehl": lin.get("strehl"),
-        "linear_frames_per_s": lin["frames_per_s"], "integrator_frames_per_s": integ["frames_per_s"],
+        "linear_frames_per_s": lin.get("frames_per_s"), "integrator_frames_per_s": integ["frames_per_s"],
     }
     if modal is not None:
         mi = scores["modal_integrator"]
@@ -291,7 +303,7 @@ def run_linear(spec: LinearSpec, log=None, progress=None) -> dict:
             "modal_integrator_rms_nm": mi.get("residual_rms_nm"), "modal_fit_s": modal.fit_s,
             "modal_gain_min": float(modal.gains.min()), "modal_gain_max": float(modal.gains.max()),
             "modal_gain_median": float(modal.gains.median()),
-            "linear_vs_modal_ratio": _ratio(mi["residual"], lin["residual"]),
+            "linear_vs_modal_ratio": _ratio(mi["residual"], lin.get("residual")),
         })
     if local is not None:
         lo = scores["local"]
