@@ -61,6 +61,7 @@ def main() -> int:
     ap.add_argument("--frames", type=int, default=5000, help="frames per controller, settling included")
     ap.add_argument("--history", type=int, default=24)
     ap.add_argument("--train-frames", type=int, default=25000)
+    ap.add_argument("--local-radius", type=int, default=2, help="also the local predictor (-1: not)")
     args = ap.parse_args()
     torch.set_num_threads(1)
 
@@ -68,7 +69,7 @@ def main() -> int:
     from po4ao.config import load_toml
     from po4ao.control.integrator import IntegratorController, ModalNoise
     from po4ao.control.linear import (DEFAULT_RIDGE, LinearPredictiveController, PseudoOpenLoop,
-                                      fit_predictor, identify_delay, modal_basis)
+                                      fit_local_predictor, fit_predictor, identify_delay, modal_basis)
     from po4ao.jobs.evaluate import _close_with_integrator
     from po4ao.jobs.export import policy_from_run
     from po4ao.jobs.linear import collect_pol
@@ -95,6 +96,8 @@ def main() -> int:
         runs.append(collect_pol(plant, IntegratorController(gain, noise), args.train_frames // len(seeds), s,
                                 n_modes, delay, leak)[0])
     pred = fit_predictor(runs, args.history, delay, DEFAULT_RIDGE)
+    local = (fit_local_predictor(runs, plant.grid, args.history, delay, args.local_radius, DEFAULT_RIDGE)
+             if args.local_radius >= 0 else None)
     del runs
     print(f"delay {delay}, telemetry + fit {time.perf_counter() - t0:.0f} s", file=sys.stderr, flush=True)
 
@@ -110,28 +113,34 @@ def main() -> int:
 
     res = {"integrator": score(IntegratorController(gain)),
            "linear": score(LinearPredictiveController(pred, PseudoOpenLoop(plant.grid, n_modes, delay, 1, leak)))}
+    if local is not None:
+        res["local"] = score(LinearPredictiveController(local, PseudoOpenLoop(plant.grid, n_modes, delay, 1, leak)))
     for r, c in zip(args.runs, cfgs):
         policy, _ = policy_from_run(r)
-        res[os.path.basename(os.path.normpath(r))] = score(PolicyController(policy, "cpu"), c.po4ao.mdp.n_history, skip)
+        label = os.path.basename(os.path.normpath(r))
+        if label in res or sum(os.path.basename(os.path.normpath(x)) == label for x in args.runs) > 1:
+            label = os.path.join(os.path.basename(os.path.dirname(os.path.normpath(r))), label)
+        res[label] = score(PolicyController(policy, "cpu"), c.po4ao.mdp.n_history, skip)
         print(f"{r}: scored", file=sys.stderr, flush=True)
 
     names = list(res)
+    first = 2  # the controllers compared with the linear predictor: all but the integrator and itself
     groups = [(a, min(b, n_modes)) for a, b in GROUPS if a < n_modes]
     print(f"Held-out seed {args.seed}, frames {skip}-{args.frames}, {cfg.scenario.name} (delay {delay} frames): "
           "mean square per frame of the KL coefficients of o_t (nm² of phase) summed over each mode group, "
-          "and PO4AO ÷ linear per group; the last row is ‖o‖² per frame (command units, all valid actuators) "
+          "and each controller ÷ linear per group; the last row is ‖o‖² per frame (command units, all valid actuators) "
           "and its ratio.\n")
-    print("| KL modes | " + " | ".join(names) + " | " + " | ".join(f"{n} ÷ linear" for n in names[2:]) + " |")
+    print("| KL modes | " + " | ".join(names) + " | " + " | ".join(f"{n} ÷ linear" for n in names[first:]) + " |")
     print("|---" * (1 + len(names) + len(names) - 2) + "|")
     rows = []
     for a, b in groups + [(0, n_modes)]:
         v = {n: float(res[n].per_mode()[a:b].sum()) for n in names}
         rows.append({"modes": [a, b], **v})
         print(f"| {a + 1}-{b} | " + " | ".join(f"{v[n]:.0f}" for n in names) + " | "
-              + " | ".join(f"{v[n] / v['linear']:.2f}" for n in names[2:]) + " |")
+              + " | ".join(f"{v[n] / v['linear']:.2f}" for n in names[first:]) + " |")
     tot = {n: res[n].total / max(res[n].n, 1) for n in names}
     print("| ‖o‖² | " + " | ".join(f"{tot[n]:.4f}" for n in names) + " | "
-          + " | ".join(f"{tot[n] / tot['linear']:.2f}" for n in names[2:]) + " |")
+          + " | ".join(f"{tot[n] / tot['linear']:.2f}" for n in names[first:]) + " |")
     print(json.dumps({"seed": args.seed, "frames": args.frames, "skip": skip, "delay": delay, "groups": rows,
                       "obs_sq": tot, "ratio_to_integrator": {n: tot["integrator"] / tot[n] for n in names}}))
     return 0

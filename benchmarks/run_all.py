@@ -112,6 +112,12 @@ BENCHMARKS: dict[str, tuple[list[str], float, str]] = {
                                    "wfs.kind=pyramid", "--seeds", "4", "--heldout", "3000", "--handover", "200",
                                    "--variant", "cpu="), 45,
                            "PO4AO vs the linear predictor on OOPAO's pyramid WFS"),
+    "misregistration_linear": (_script("misregistration_linear.py"), 35,
+                               "PO4AO (frozen and still learning) vs the linear predictors and integrators, DM "
+                               "shifted after calibration"),
+    "linear_frames_local": (_script("linear_frames.py", "--local-radius", "2", "--no-mimo", "--frames-list", "1000",
+                                    "2500", "5000", "25000"), 8,
+                            "the local linear predictor's ratio against its telemetry frames, ghost-like"),
     "deviations_tuning": (_script("deviations.py", "--only", "cpu", "optim", "lr", "noclip", "lrdecay", "leak98",
                                   "--seeds", "0", "2", "--heldout", "1000", "1001", "--jobs", "2",
                                   "--out", "/tmp/po4ao-run-all-deviations-tuning"), 40,
