@@ -33,6 +33,12 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from heldout_seeds import _commit, _po4ao  # noqa: E402
 
 
+def _last_half(rms_blocks) -> float:
+    """RMS over the second half of the blocks (from per-block RMS values)."""
+    h = rms_blocks[len(rms_blocks) // 2:]
+    return (sum(v * v for v in h) / len(h)) ** 0.5
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--scenario", default="ghost-like")
@@ -77,8 +83,8 @@ def main(argv=None) -> int:
           f"{args.seed}` (ratio {s['ratio']:.3f} while training, centred). "
           f"{time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime(t0))}, {platform.machine()} {os.cpu_count()} cores, "
           f"commit {_commit()}, load {load0:.1f} -> {os.getloadavg()[0]:.1f}, {time.time() - t0:.0f} s.\n")
-    print("True residual RMS (nm) on the same frames (PO4AO still learning: its own 10 000 frames); "
-          "values above 1 000 nm are a diverged loop.\n")
+    print("True residual RMS (nm) on the same frames; PO4AO still learning: its own frames, all of them / "
+          "the second half. Values above 1 000 nm are a diverged loop.\n")
     print("| shift (pitch, µm) | integrator (centred) | modal integrator | linear MIMO | local predictor "
           "| PO4AO frozen | PO4AO still learning |")
     print("|---|---|---|---|---|---|---|")
@@ -91,18 +97,21 @@ def main(argv=None) -> int:
                "po4ao_frozen_integrator_rms_nm": f.get("integrator_residual_rms_nm"),
                "po4ao_frozen_ratio": f["ratio"],
                "po4ao_train_rms_nm": t.get("po4ao_residual_rms_nm") if t else None,
+               "po4ao_train_rms_last_nm": _last_half(t["po4ao_rms_blocks"]) if t else None,
                "po4ao_train_blocks": t["block_ratios"] if t else None}
         rows.append(row)
         print(f"| {sh:.3f} ({sh * args.pitch_um:.0f}) | {nm(row['integrator_rms_nm'])} | {nm(row['modal_rms_nm'])} | "
               f"{nm(row['linear_rms_nm'])} | {nm(row['local_rms_nm'])} | {nm(row['po4ao_frozen_rms_nm'])} | "
-              f"{nm(row['po4ao_train_rms_nm']) if t else '-'} |")
+              f"{nm(row['po4ao_train_rms_nm']) + ' / ' + nm(row['po4ao_train_rms_last_nm']) if t else '-'} |")
     if train:
-        print("\nPO4AO still learning on the shifted DM: integrator ÷ PO4AO ‖o‖² per 1 000-frame block "
-              "(same calibration for both, so comparable within a row).\n")
-        print("| shift (µm) | per block |")
-        print("|---|---|")
+        print("\nPO4AO still learning on the shifted DM, per 1 000-frame block: integrator ÷ PO4AO ‖o‖², and "
+              "PO4AO's true residual RMS (the integrator's in brackets).\n")
+        print("| shift (µm) | ‖o‖² ratio per block | true residual per block, nm |")
+        print("|---|---|---|")
         for sh, t in train.items():
-            print(f"| {sh * args.pitch_um:.0f} | {', '.join(f'{x:.2f}' for x in t['block_ratios'])} |")
+            print(f"| {sh * args.pitch_um:.0f} | {', '.join(f'{x:.2f}' for x in t['block_ratios'])} | "
+                  + ", ".join(f"{p:.0f} ({i:.0f})" for p, i in zip(t["po4ao_rms_blocks"], t["integrator_rms_blocks"]))
+                  + " |")
     print(json.dumps({"train_ratio": s["ratio"], "delay_frames": lin["delay_frames"], "rows": rows}))
     return 0
 

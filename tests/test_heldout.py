@@ -51,6 +51,9 @@ def test_a_misregistered_dm_costs_both_controllers(tiny_run):
     c, s = centred["per_seed"][0], shifted["per_seed"][0]
     for k in ("integrator_residual_rms_nm", "po4ao_residual_rms_nm"):
         assert s[k] > c[k], (k, c[k], s[k])
+    # the per-block true residual averages (in variance) to the whole run's
+    assert len(s["po4ao_rms_blocks"]) == 3
+    assert sum(v * v for v in s["po4ao_rms_blocks"]) / 3 == pytest.approx(s["po4ao_residual_rms_nm"] ** 2)
     assert json.loads((tiny_run / "evaluate-frozen-shift0.4.json").read_text())["misregistration_pitch"] == 0.4
     with pytest.raises(ValueError, match="misregistration"):
         evaluate(tiny_run, seeds=[102], frames=300, misregistration=float("inf"))

@@ -130,6 +130,9 @@ def _compare(seed, o_int, o_po, r_int, r_po, block) -> dict:
         out["integrator_residual_rms_nm"] = float(ri.pow(2).mean().sqrt())
         out["po4ao_residual_rms_nm"] = float(rp.pow(2).mean().sqrt())
         out["rms_ratio"] = (out["integrator_residual_rms_nm"] / out["po4ao_residual_rms_nm"]) ** 2
+        # true residual RMS (nm) per block: comparable across calibrations, unlike ||o||^2
+        out["integrator_rms_blocks"] = [v ** 0.5 for v in block_means(ri.pow(2), block)]
+        out["po4ao_rms_blocks"] = [v ** 0.5 for v in block_means(rp.pow(2), block)]
     return out
 
 
