@@ -416,3 +416,39 @@ def test_policy_learning_rate_schedule_falls_linearly_and_survives_a_checkpoint(
     assert const.policy_lr(0) == const.policy_lr(99) == const.cfg.training.lr_policy
     with pytest.raises(ConfigError, match="lr_policy_final"):
         _tiny_cfg(**{"training.lr_policy_final": -1})
+
+
+def test_modal_gain_filter_starts_as_the_projector_and_weights_each_mode(tmp_path):
+    """nn.modal_gain: M diag(g) M^+ equals P_m at g = 1; a zero gain removes exactly its mode;
+    the gains train, and a checkpoint rebuilds the same policy."""
+    mask = _mask()
+    g = torch.Generator().manual_seed(1)
+    modes = torch.randn(int(mask.sum()), 10, generator=g)
+    p = modal_projector(modes)
+    torch.manual_seed(0)
+    plain = Policy(mask, 3, p, filters=8, bound=0.05, skip_gain=0.5)
+    torch.manual_seed(0)
+    pol = Policy(mask, 3, p, filters=8, bound=0.05, skip_gain=0.5, modes=modes)
+    s = torch.randn(6, 7, 8, 8) * 0.01 * mask
+    torch.testing.assert_close(pol(s), plain(s), rtol=1e-4, atol=1e-7)
+    with torch.no_grad():
+        pol.mode_gain[4] = 0.0
+    coef = pol(s)[..., mask] @ torch.linalg.pinv(modes).T
+    assert coef[:, 4].abs().max() < 1e-6 * coef.abs().max()
+    with pytest.raises(ValueError, match="modes"):
+        Policy(mask, 3, p, modes=modes[:5])
+
+    from po4ao.jobs.export import policy_from_run
+    from po4ao.jobs.main import RunConfig, RunSpec, run_job
+    from po4ao.sim import get_scenario
+
+    cfg = RunConfig(run=RunSpec(scenario="tiny", seed=2, heldout_frames=0),
+                    po4ao=get_preset("quick", ["rl.episodes=3", "nn.modal_gain=true"]),
+                    scenario=get_scenario("tiny", ["loop.extra_delay_frames=1"]))
+    s_ = run_job(cfg, tmp_path / "run", progress=False, log=lambda m: None)
+    assert s_["ratio"] > 1.0, s_
+    rebuilt, _ = policy_from_run(tmp_path / "run")
+    gains = rebuilt.mode_gain.detach()
+    assert gains.shape == (20,) and (gains - 1).abs().max() > 1e-3  # trained away from 1
+    ck = torch.load(tmp_path / "run" / "checkpoint.pt", weights_only=False)
+    torch.testing.assert_close(gains, ck["trainer"]["policy"]["mode_gain"])

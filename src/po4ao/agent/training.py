@@ -93,9 +93,13 @@ class TrainingSpec:
     trainer_factory: Callable = Trainer
     """``factory(cfg, mask, projector, skip_gain=..., seed=...)`` -> trainer; a module-level
     callable (``process`` mode pickles it)."""
+    modes: torch.Tensor | None = None
+    """``(n_valid, m)`` controlled modes for ``nn.modal_gain`` (passed as ``modes=`` when set)."""
 
     def build(self, state: dict | None = None):
-        tr = self.trainer_factory(self.cfg, self.mask, self.projector, skip_gain=self.skip_gain, seed=self.seed)
+        extra = {} if self.modes is None else {"modes": self.modes}
+        tr = self.trainer_factory(self.cfg, self.mask, self.projector, skip_gain=self.skip_gain, seed=self.seed,
+                                  **extra)
         if state is not None:
             tr.load_state_dict(state)
         return tr

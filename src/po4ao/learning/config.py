@@ -203,6 +203,11 @@ class NNConfig:
     policy_head: Literal["tanh", "clamp"] = "tanh"
     """How ``policy_bound`` limits the output: ``tanh`` (smooth, b tanh(x/b)) or ``clamp``
     (hard, the reference implementation's)."""
+    modal_gain: bool = False
+    """A learnable gain per controlled KL mode in the policy's modal filter: P_m = M M^+
+    becomes M diag(g) M^+, g initialised to 1 (so the untrained policy is unchanged).  The
+    CNN is translation invariant; this lets the policy weight each mode, as the linear
+    predictor's per-mode ridge and the modal-gain integrator do (issue 11)."""
     input_scaling: bool = True
     """Divide the networks' inputs by the RMS of the warm-up observations and actions
     (false: raw inputs, as the reference implementation)."""

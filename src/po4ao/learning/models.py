@@ -126,11 +126,14 @@ class Policy(_Scaled):
     skip_gain : initial value of the learnable integrator skip g, or None for none.
     leaky_slope : LeakyReLU slope.
     head : ``"tanh"`` or ``"clamp"``: how the bound is applied.
+    modes : ``(n_valid, m)`` controlled modes M (command vectors), or None.  With them the
+        modal filter is ``M diag(g) M^+`` with a learnable gain ``g`` ``(m,)`` per mode,
+        initialised to 1 (then it equals ``projector`` if that is the projector on ``M``).
     """
 
     def __init__(self, mask: torch.Tensor, k: int, projector: torch.Tensor, filters: int = 64,
                  bound: float = 0.2, skip_gain: float | None = None, leaky_slope: float = 0.01,
-                 head: str = "tanh"):
+                 head: str = "tanh", modes: torch.Tensor | None = None):
         super().__init__(mask, k)
         if head not in ("tanh", "clamp"):
             raise ValueError(f"head={head!r}: must be 'tanh' or 'clamp'")
@@ -146,6 +149,19 @@ class Policy(_Scaled):
         p_img = torch.zeros((n, n), dtype=torch.float32)
         p_img[idx[:, None], idx[None, :]] = projector.to(torch.float32)
         self.register_buffer("projector_img", p_img)  # image-space P_m, zero outside the mask
+        if modes is not None:
+            if modes.ndim != 2 or modes.shape[0] != idx.numel():
+                raise ValueError(f"modes: expected (n_valid={idx.numel()}, m), got {tuple(modes.shape)}")
+            m = modes.shape[1]
+            m_img = torch.zeros((n, m), dtype=torch.float32)
+            m_img[idx] = modes.to(torch.float32)
+            pinv_img = torch.zeros((m, n), dtype=torch.float32)
+            pinv_img[:, idx] = torch.linalg.pinv(modes.double()).to(torch.float32)
+            self.register_buffer("modes_img", m_img)  # (n, m): coefficients -> image
+            self.register_buffer("pinv_img", pinv_img)  # (m, n): image -> coefficients
+            self.mode_gain = nn.Parameter(torch.ones(m))
+        else:
+            self.mode_gain = None
         if skip_gain is not None:
             self.skip = nn.Parameter(torch.tensor(float(skip_gain)))
             # the untrained policy is the integrator: the CNN correction starts at zero
@@ -190,6 +206,8 @@ class Policy(_Scaled):
             y = self.bound * torch.tanh(y / self.bound)
         else:
             y = y.clamp(-self.bound, self.bound)
+        if self.mode_gain is not None:
+            return (((y.flatten(1) @ self.pinv_img.T) * self.mode_gain) @ self.modes_img.T).view(y.shape)
         return (y.flatten(1) @ self.projector_img).view(y.shape)
 
     def split_first_layer(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:

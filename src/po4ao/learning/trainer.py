@@ -33,21 +33,25 @@ class Trainer:
         Initial integrator skip of the policy (used when ``cfg.nn.policy_skip``).
     seed : int
         Seeds network initialisation and minibatch sampling.
+    modes : ``(n_valid, m)`` controlled modes, or None; needed by ``cfg.nn.modal_gain``.
     """
 
     def __init__(self, cfg: PO4AOConfig, mask: torch.Tensor, projector: torch.Tensor, skip_gain: float = 0.0,
-                 seed: int = 0, fast_rollout: bool = True, precision: str | None = None):
+                 seed: int = 0, fast_rollout: bool = True, precision: str | None = None,
+                 modes: torch.Tensor | None = None):
         self.cfg = cfg
         self.device = torch.device(cfg.device.training)
         k = cfg.mdp.n_history
         nn_cfg = cfg.nn
+        if nn_cfg.modal_gain and modes is None:
+            raise ValueError("nn.modal_gain needs the controlled modes (Trainer(..., modes=...))")
         with torch.random.fork_rng(devices=[]):  # seeded initialisation, the caller's global RNG untouched
             torch.manual_seed(seed)
             self.dynamics = EnsembleDynamics(mask, k, nn_cfg.ensemble_size, nn_cfg.filters, nn_cfg.leaky_slope,
                                              nn_cfg.predict_delta).to(self.device)
             self.policy = Policy(mask, k, projector, nn_cfg.filters, nn_cfg.policy_bound,
                                  skip_gain if nn_cfg.policy_skip else None, nn_cfg.leaky_slope,
-                                 nn_cfg.policy_head).to(self.device)
+                                 nn_cfg.policy_head, modes if nn_cfg.modal_gain else None).to(self.device)
         self.layout = self.policy.layout
         self.mask = mask
         self.opt_dynamics = torch.optim.Adam(self.dynamics.parameters(), lr=cfg.training.lr_dynamics)
