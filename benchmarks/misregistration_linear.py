@@ -6,7 +6,8 @@ pitch: 40, 80, 120 µm) and every controller is scored again on the same frames:
 
 * ``po4ao linear --misregistration ...``: best-gain integrator, modal-gain integrator, the ridge
   MIMO predictor (25 000 frames of seeds 1-4) and, with ``--local-radius``, the local predictor,
-  fixed after their fits (scored on frames 200-5000);
+  fixed after their fits (scored on frames 200-5000), and the local predictor re-fitted at each
+  shift on ``--refit-frames`` frames of integrator telemetry taken there (``--refit-frames``);
 * ``po4ao run --extra-delay D --seed N`` (the experiment's pre-training: cpu preset, centred), then
   ``po4ao evaluate --misregistration S --handover 200 --frames 4800``: its final policy **frozen**
   (the same 4 800 frames), and ``--train --frames F``: PO4AO **still learning** on the shifted DM
@@ -50,6 +51,8 @@ def main(argv=None) -> int:
     ap.add_argument("--pitch-um", type=float, default=300.0, help="for the µm column only")
     ap.add_argument("--local-radius", type=int, default=2)
     ap.add_argument("--train-frames", type=int, default=10000, help="frames of PO4AO still learning per shift")
+    ap.add_argument("--refit-frames", type=int, default=1000,
+                    help="integrator telemetry frames at each shift for the re-fitted local predictor (0: none)")
     ap.add_argument("--out", default=None)
     args = ap.parse_args(argv)
     out = Path(args.out or tempfile.mkdtemp(prefix="po4ao-misreg-linear-"))
@@ -57,7 +60,8 @@ def main(argv=None) -> int:
     load0, t0 = os.getloadavg()[0], time.time()
 
     lin = _po4ao("linear", "--scenario", args.scenario, "--extra-delay", args.extra_delay, "--eval-seed",
-                 args.eval_seed, "--local-radius", args.local_radius, "--misregistration", *shifts)
+                 args.eval_seed, "--local-radius", args.local_radius, "--misregistration", *shifts,
+                 *(["--refit-frames", args.refit_frames] if args.refit_frames else []))
     run = out / "run"
     s = _po4ao("run", "--scenario", args.scenario, "--preset", args.preset, "--extra-delay", args.extra_delay,
                "--seed", args.seed, "--heldout-frames", 0, "--out", run, "--overwrite")
@@ -86,14 +90,15 @@ def main(argv=None) -> int:
     print("True residual RMS (nm) on the same frames; PO4AO still learning: its own frames, all of them / "
           "the second half. Values above 1 000 nm are a diverged loop.\n")
     print("| shift (pitch, µm) | integrator (centred) | modal integrator | linear MIMO | local predictor "
-          "| PO4AO frozen | PO4AO still learning |")
-    print("|---|---|---|---|---|---|---|")
+          f"| local re-fitted at the shift ({args.refit_frames} frames) | PO4AO frozen | PO4AO still learning |")
+    print("|---|---|---|---|---|---|---|---|")
     rows = []
     for sh in shifts:
         r, f, t = by[sh], frozen[sh], train.get(sh)
         row = {"shift_x_pitch": sh, "shift_um": sh * args.pitch_um, "integrator_rms_nm": r["integrator_rms_nm"],
                "modal_rms_nm": r.get("modal_integrator_rms_nm"), "linear_rms_nm": r.get("linear_rms_nm"),
-               "local_rms_nm": r.get("local_rms_nm"), "po4ao_frozen_rms_nm": f.get("po4ao_residual_rms_nm"),
+               "local_rms_nm": r.get("local_rms_nm"), "local_refit_rms_nm": r.get("local_refit_rms_nm"),
+               "po4ao_frozen_rms_nm": f.get("po4ao_residual_rms_nm"),
                "po4ao_frozen_integrator_rms_nm": f.get("integrator_residual_rms_nm"),
                "po4ao_frozen_ratio": f["ratio"],
                "po4ao_train_rms_nm": t.get("po4ao_residual_rms_nm") if t else None,
@@ -101,7 +106,8 @@ def main(argv=None) -> int:
                "po4ao_train_blocks": t["block_ratios"] if t else None}
         rows.append(row)
         print(f"| {sh:.3f} ({sh * args.pitch_um:.0f}) | {nm(row['integrator_rms_nm'])} | {nm(row['modal_rms_nm'])} | "
-              f"{nm(row['linear_rms_nm'])} | {nm(row['local_rms_nm'])} | {nm(row['po4ao_frozen_rms_nm'])} | "
+              f"{nm(row['linear_rms_nm'])} | {nm(row['local_rms_nm'])} | {nm(row['local_refit_rms_nm'])} | "
+              f"{nm(row['po4ao_frozen_rms_nm'])} | "
               f"{nm(row['po4ao_train_rms_nm']) + ' / ' + nm(row['po4ao_train_rms_last_nm']) if t else '-'} |")
     if train:
         print("\nPO4AO still learning on the shifted DM, per 1 000-frame block: integrator ÷ PO4AO ‖o‖², and "

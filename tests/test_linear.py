@@ -281,7 +281,8 @@ def test_misregistration_rows_reuse_the_centred_fits(frozen_flow):
     """Shift 0 reproduces the centred scores exactly; a DM shifted by 0.4 pitch after the
     calibration and fits raises every fixed controller's true residual."""
     spec, out = frozen_flow
-    spec2 = LinearSpec(**{**spec.__dict__, "misregistration": (0.0, 0.4), "modal": False})
+    spec2 = LinearSpec(**{**spec.__dict__, "misregistration": (0.0, 0.4), "modal": False, "local_radius": 1,
+                          "refit_frames": 900})
     res = run_linear(spec2)
     assert [r["shift_x_pitch"] for r in res["misregistration"]] == [0.0, 0.4]
     centred, shifted = res["misregistration"]
@@ -290,8 +291,13 @@ def test_misregistration_rows_reuse_the_centred_fits(frozen_flow):
     for name in ("integrator", "linear"):
         assert shifted[f"{name}_rms_nm"] > centred[f"{name}_rms_nm"], (name, shifted, centred)
     assert shifted["ratio"] == pytest.approx(shifted["integrator_residual"] / shifted["linear_residual"])
+    # the local predictor re-fitted at the shifted DM on 900 frames of integrator telemetry there
+    assert shifted["refit_frames"] == 900 and shifted["local_refit_rms_nm"] is not None
+    assert centred["local_refit_residual"] == pytest.approx(centred["local_residual"], rel=0.2)
     with pytest.raises(ConfigError, match="misregistration"):
         LinearSpec(spec.scenario, misregistration=(float("nan"),)).validate()
+    with pytest.raises(ConfigError, match="refit_frames"):
+        LinearSpec(spec.scenario, refit_frames=100).validate()
 
 
 def test_local_only_runs_below_the_mimo_fits_minimum(capsys):

@@ -20,7 +20,8 @@ def cmd_linear(args) -> int:
         scan_frames=args.scan_frames, leak=args.leak, noise_sigma=args.noise, delay=args.delay,
         ridge=tuple(args.ridge) if args.ridge else DEFAULT_RIDGE, modal=not args.no_modal,
         local_radius=args.local_radius, device=args.device,
-        bench=args.bench, mimo=not args.no_mimo, misregistration=tuple(args.misregistration or ()))
+        bench=args.bench, mimo=not args.no_mimo, misregistration=tuple(args.misregistration or ()),
+        refit_frames=args.refit_frames)
     out = run_linear(spec, log=lambda s: print(s, file=sys.stderr),
                      progress=lambda total, desc: progress_bar(total, desc))
 
@@ -69,4 +70,7 @@ def add_parser(sub, bench) -> None:
                    help="also evaluate every controller with the DM shifted along x by these fractions of "
                         "the actuator pitch, calibrated, tuned and fitted centred (e.g. 0.1333 0.2667 0.4: "
                         "40, 80, 120 µm of GHOST's 300 µm pitch)")
+    p.add_argument("--refit-frames", type=int, default=0, metavar="N",
+                   help="with --misregistration and --local-radius: also re-fit the local predictor at each "
+                        "shift on N frames of integrator telemetry taken there (default 0: no re-fit)")
     p.set_defaults(func=cmd_linear)

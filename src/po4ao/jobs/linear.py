@@ -76,6 +76,10 @@ class LinearSpec:
         DM shifts along x (fractions of the actuator pitch) at which every controller is
         evaluated again on ``eval_seed``, after the delay, gain, telemetry and fits were all
         obtained on the centred DM (the calibration is not redone: a DM that drifted).
+    refit_frames : int
+        With ``misregistration`` and ``local_radius``: also re-fit the local predictor at each
+        shift on this many frames of integrator telemetry taken there (``local_refit``; the
+        POL model, i.e. the calibration, stays the centred one).  0: no re-fit.
     """
 
     scenario: object
@@ -97,6 +101,7 @@ class LinearSpec:
     bench: str | None = None
     mimo: bool = True
     misregistration: tuple = ()
+    refit_frames: int = 0
 
     def validate(self) -> None:
         """Raise :class:`ConfigError` naming the field of an inconsistent spec."""
@@ -120,6 +125,11 @@ class LinearSpec:
             raise ConfigError("leak", f"must be in (0, 1], got {self.leak}")
         if self.local_radius is not None and (not isinstance(self.local_radius, int) or self.local_radius < 0):
             raise ConfigError("local_radius", f"must be None or an int >= 0, got {self.local_radius!r}")
+        if isinstance(self.refit_frames, bool) or not isinstance(self.refit_frames, int) or self.refit_frames < 0:
+            raise ConfigError("refit_frames", f"must be an int >= 0, got {self.refit_frames!r}")
+        if self.refit_frames and (self.local_radius is None or not self.misregistration):
+            raise ConfigError("refit_frames", "re-fits the local predictor at each shift: needs local_radius and "
+                                              "misregistration")
         if not self.mimo and self.local_radius is None:
             raise ConfigError("mimo", "without the MIMO predictor, local_radius must be given (nothing to fit)")
         if self.noise_sigma < 0:
@@ -202,19 +212,23 @@ def run_linear(spec: LinearSpec, log=None, progress=None) -> dict:
     gain, scan_s = scan.best_gain, time.perf_counter() - t0
     say(f"gain scan on seed {spec.tune_seed}: best gain {gain:.2f} ({scan_s:.0f} s)")
 
+    def telemetry(frames_per_seed: int, what: str) -> list:
+        runs_ = []
+        for i, seed in enumerate(spec.train_seeds):
+            noise = None
+            if spec.noise_sigma > 0:
+                noise = ModalNoise(plant.grid, n_modes, plant.batch, seed=seed, device=getattr(plant, "device", "cpu"))
+                noise.sigma = spec.noise_sigma
+            b = bar(frames_per_seed, f"{what} {i + 1}/{len(spec.train_seeds)}")
+            runs_.append(collect_pol(plant, IntegratorController(gain, noise), frames_per_seed, seed, n_modes, delay,
+                                     spec.leak, b)[0])
+            if b is not None:
+                b.close()
+        return runs_
+
     t0 = time.perf_counter()
     per_seed = spec.train_frames // len(spec.train_seeds)
-    runs = []
-    for i, seed in enumerate(spec.train_seeds):
-        noise = None
-        if spec.noise_sigma > 0:
-            noise = ModalNoise(plant.grid, n_modes, plant.batch, seed=seed, device=getattr(plant, "device", "cpu"))
-            noise.sigma = spec.noise_sigma
-        b = bar(per_seed, f"telemetry {i + 1}/{len(spec.train_seeds)}")
-        runs.append(collect_pol(plant, IntegratorController(gain, noise), per_seed, seed, n_modes, delay,
-                                spec.leak, b)[0])
-        if b is not None:
-            b.close()
+    runs = telemetry(per_seed, "telemetry")
     telemetry_s = time.perf_counter() - t0
     say(f"telemetry: {per_seed} frames x {len(runs)} seeds ({telemetry_s:.0f} s)")
 
@@ -259,18 +273,26 @@ def run_linear(spec: LinearSpec, log=None, progress=None) -> dict:
         for shift in spec.misregistration:
             plant.set_misregistration(float(shift), 0.0, 0.0)
             row = {"shift_x_pitch": float(shift)}
-            for name, ctrl in controllers.items():
+            ctrls = dict(controllers)
+            if spec.refit_frames and local is not None:
+                # the operator's re-fit: integrator telemetry at the new DM position, the same POL model
+                rr = telemetry(spec.refit_frames // len(spec.train_seeds), f"re-fit telemetry, shift {shift:g}")
+                refit = fit_local_predictor(rr, plant.grid, spec.history, delay, spec.local_radius, spec.ridge)
+                ctrls["local_refit"] = LinearPredictiveController(
+                    refit, PseudoOpenLoop(plant.grid, n_modes, delay, plant.batch, spec.leak, device=dev))
+                row["refit_frames"] = (spec.refit_frames // len(spec.train_seeds)) * len(spec.train_seeds)
+            for name, ctrl in ctrls.items():
                 sc_, _ = evaluate(plant, ctrl, spec.frames, spec.eval_seed, spec.leak)
                 row[f"{name}_residual"] = sc_["residual"]
                 row[f"{name}_rms_nm"] = sc_.get("residual_rms_nm")
                 row[f"{name}_var_nm2"] = sc_.get("residual_var_nm2")
-            for name in controllers:
+            for name in ctrls:
                 if name != "integrator":
                     key = "" if name == "linear" else f"{name}_"
                     row[f"{key}ratio"] = _ratio(row["integrator_residual"], row[f"{name}_residual"])
                     row[f"{key}rms_ratio"] = _ratio(row["integrator_var_nm2"], row[f"{name}_var_nm2"])
             say(f"DM shifted by {shift:g} pitch: " + ", ".join(
-                f"{n} {row[f'{n}_rms_nm']:.1f} nm" for n in controllers if row[f"{n}_rms_nm"] is not None))
+                f"{n} {row[f'{n}_rms_nm']:.1f} nm" for n in ctrls if row[f"{n}_rms_nm"] is not None))
             shifted.append(row)
         plant.set_misregistration(0.0, 0.0, 0.0)
 
