@@ -452,3 +452,40 @@ def test_modal_gain_filter_starts_as_the_projector_and_weights_each_mode(tmp_pat
     assert gains.shape == (20,) and (gains - 1).abs().max() > 1e-3  # trained away from 1
     ck = torch.load(tmp_path / "run" / "checkpoint.pt", weights_only=False)
     torch.testing.assert_close(gains, ck["trainer"]["policy"]["mode_gain"])
+
+
+def test_modal_arx_path_starts_at_zero_trains_and_survives_a_checkpoint(tmp_path):
+    """nn.modal_arx: a per-mode linear path over the state, zero at the start (the policy is
+    unchanged), trained by the policy step; the control step falls back to the full forward."""
+    from po4ao.agent.inference import IncrementalStep
+
+    mask = _mask()
+    modes = torch.randn(int(mask.sum()), 10, generator=torch.Generator().manual_seed(2))
+    p = modal_projector(modes)
+    torch.manual_seed(0)
+    plain = Policy(mask, 3, p, filters=8, bound=0.05, skip_gain=0.5)
+    torch.manual_seed(0)
+    pol = Policy(mask, 3, p, filters=8, bound=0.05, skip_gain=0.5, modes=modes, mode_gain=False, arx=True)
+    s = torch.randn(6, 7, 8, 8) * 0.01 * mask
+    torch.testing.assert_close(pol(s), plain(s), rtol=1e-4, atol=1e-7)
+    assert pol.arx_weight.shape == (7, 10) and pol.mode_gain is None
+    assert not IncrementalStep.supports(pol) and IncrementalStep.supports(plain)
+    pol(s).pow(2).sum().backward()
+    assert pol.arx_weight.grad.abs().sum() > 0
+    with pytest.raises(ValueError, match="modes"):
+        Policy(mask, 3, p, arx=True)
+
+    from po4ao.jobs.export import policy_from_run
+    from po4ao.jobs.main import RunConfig, RunSpec, run_job
+    from po4ao.sim import get_scenario
+
+    cfg = RunConfig(run=RunSpec(scenario="tiny", seed=2, heldout_frames=0),
+                    po4ao=get_preset("quick", ["rl.episodes=3", "nn.modal_arx=true"]),
+                    scenario=get_scenario("tiny", ["loop.extra_delay_frames=1"]))
+    out = run_job(cfg, tmp_path / "run", progress=False, log=lambda m: None)
+    assert out["ratio"] > 1.0, out
+    rebuilt, _ = policy_from_run(tmp_path / "run")
+    w = rebuilt.arx_weight.detach()
+    assert w.shape == (2 * cfg.po4ao.mdp.n_history + 1, 20) and w.abs().max() > 0  # trained away from zero
+    ck = torch.load(tmp_path / "run" / "checkpoint.pt", weights_only=False)
+    torch.testing.assert_close(w, ck["trainer"]["policy"]["arx_weight"])

@@ -109,7 +109,7 @@ class PO4AOAgent:
         self.noise = ModalNoise(self.grid, self.n_modes, 1, seed=self.seed + 15485863, device=dev)
         self.integrator = IntegratorController(self.gain, self.noise)
         modes = None
-        if cfg.nn.modal_gain:
+        if cfg.nn.modal_gain or cfg.nn.modal_arx:
             from ..control.linear import modal_basis
 
             modes = modal_basis(self.grid, self.n_modes)[0].to(torch.float32)

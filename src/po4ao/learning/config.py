@@ -208,6 +208,11 @@ class NNConfig:
     becomes M diag(g) M^+, g initialised to 1 (so the untrained policy is unchanged).  The
     CNN is translation invariant; this lets the policy weight each mode, as the linear
     predictor's per-mode ridge and the modal-gain integrator do (issue 11)."""
+    modal_arx: bool = False
+    """A per-mode linear path over the whole state, added to the CNN's output before the
+    bound: each controlled KL mode's coefficient of every state channel, weighted per mode
+    and channel (``(2k+1) x m`` weights, zero at the start), a temporal filter per mode
+    (issue 11).  The control step then runs the full forward (no history precompute)."""
     input_scaling: bool = True
     """Divide the networks' inputs by the RMS of the warm-up observations and actions
     (false: raw inputs, as the reference implementation)."""

@@ -126,14 +126,23 @@ class Policy(_Scaled):
     skip_gain : initial value of the learnable integrator skip g, or None for none.
     leaky_slope : LeakyReLU slope.
     head : ``"tanh"`` or ``"clamp"``: how the bound is applied.
-    modes : ``(n_valid, m)`` controlled modes M (command vectors), or None.  With them the
-        modal filter is ``M diag(g) M^+`` with a learnable gain ``g`` ``(m,)`` per mode,
-        initialised to 1 (then it equals ``projector`` if that is the projector on ``M``).
+    modes : ``(n_valid, m)`` controlled modes M (command vectors), or None; needed by
+        ``mode_gain`` and ``arx``.
+    mode_gain : bool
+        With ``modes``: the modal filter is ``M diag(g) M^+`` with a learnable gain ``g``
+        ``(m,)`` per mode, initialised to 1 (then it equals ``projector`` if that is the
+        projector on ``M``).
+    arx : bool
+        With ``modes``: add a per-mode linear path over the whole state before the bound,
+        ``u_j = sum_c W_cj c_j(s_c)`` (``c_j``: mode ``j``'s coefficient of normalised channel
+        ``c``), mapped back through ``M``; ``W`` ``(2k+1, m)`` starts at zero.  A temporal
+        filter per mode, which the translation-invariant CNN does not have (issue 11).
     """
 
     def __init__(self, mask: torch.Tensor, k: int, projector: torch.Tensor, filters: int = 64,
                  bound: float = 0.2, skip_gain: float | None = None, leaky_slope: float = 0.01,
-                 head: str = "tanh", modes: torch.Tensor | None = None):
+                 head: str = "tanh", modes: torch.Tensor | None = None, mode_gain: bool = True,
+                 arx: bool = False):
         super().__init__(mask, k)
         if head not in ("tanh", "clamp"):
             raise ValueError(f"head={head!r}: must be 'tanh' or 'clamp'")
@@ -157,11 +166,23 @@ class Policy(_Scaled):
             m_img[idx] = modes.to(torch.float32)
             pinv_img = torch.zeros((m, n), dtype=torch.float32)
             pinv_img[:, idx] = torch.linalg.pinv(modes.double()).to(torch.float32)
-            self.register_buffer("modes_img", m_img)  # (n, m): coefficients -> image
-            self.register_buffer("pinv_img", pinv_img)  # (m, n): image -> coefficients
-            self.mode_gain = nn.Parameter(torch.ones(m))
-        else:
             self.mode_gain = None
+            if mode_gain:
+                self.register_buffer("modes_img", m_img)  # (n, m): coefficients -> image
+                self.register_buffer("pinv_img", pinv_img)  # (m, n): image -> coefficients
+                self.mode_gain = nn.Parameter(torch.ones(m))
+            self.arx_weight = None
+            if arx:
+                # unit-norm analysis rows and matching synthesis columns: M_n B_n = M B
+                norm = pinv_img.norm(dim=1).clamp_min(1e-12)
+                self.register_buffer("arx_in", pinv_img / norm[:, None])  # (m, n)
+                self.register_buffer("arx_out", m_img * norm[None, :])  # (n, m)
+                self.arx_weight = nn.Parameter(torch.zeros(self.c_in, m))
+        else:
+            if mode_gain is not True or arx:
+                raise ValueError("modes: needed by mode_gain and arx")
+            self.mode_gain = None
+            self.arx_weight = None
         if skip_gain is not None:
             self.skip = nn.Parameter(torch.tensor(float(skip_gain)))
             # the untrained policy is the integrator: the CNN correction starts at zero
@@ -175,10 +196,11 @@ class Policy(_Scaled):
         """Action a_t ``(..., H, W)`` for states ``(..., 2k+1, H, W)``."""
         lead = state.shape[:-3]
         x = self._normalise_state(state).reshape((-1,) + state.shape[-3:]).contiguous(memory_format=_CL)
-        a = self.head(self.conv1(x), self.layout.latest_obs(state.reshape(x.shape)))
+        a = self.head(self.conv1(x), self.layout.latest_obs(state.reshape(x.shape)),
+                      x if self.arx_weight is not None else None)
         return a.reshape(lead + a.shape[-2:])
 
-    def head(self, z1: torch.Tensor, o_t: torch.Tensor) -> torch.Tensor:
+    def head(self, z1: torch.Tensor, o_t: torch.Tensor, x: torch.Tensor | None = None) -> torch.Tensor:
         """Everything after the first convolution: activations, layers 2-3, skip, bound, P_m.
 
         Shared by :meth:`forward` and the incremental control step
@@ -190,6 +212,8 @@ class Policy(_Scaled):
             Pre-activation of the first layer, ``conv1(normalised s_t)`` (bias included).
         o_t : ``(B, H, W)``
             The newest observation (un-normalised), for the integrator skip.
+        x : ``(B, 2k+1, H, W)``, optional
+            The normalised state, for the per-mode linear path (``arx``); needed with it.
 
         Returns
         -------
@@ -199,7 +223,12 @@ class Policy(_Scaled):
         s = self.leaky_slope
         y = F.leaky_relu(z1, s)
         y = F.leaky_relu(self.conv2(y), s)
-        y = self.conv3(y)[:, 0] * self.act_scale
+        y = self.conv3(y)[:, 0]
+        if self.arx_weight is not None:
+            c = x.flatten(2) @ self.arx_in.T  # (B, 2k+1, m)
+            u = (c * self.arx_weight).sum(1)  # (B, m)
+            y = y + (u @ self.arx_out.T).view(y.shape)
+        y = y * self.act_scale
         if self.skip is not None:
             y = y + self.skip * o_t
         if self.head_kind == "tanh":

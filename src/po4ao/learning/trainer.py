@@ -33,7 +33,7 @@ class Trainer:
         Initial integrator skip of the policy (used when ``cfg.nn.policy_skip``).
     seed : int
         Seeds network initialisation and minibatch sampling.
-    modes : ``(n_valid, m)`` controlled modes, or None; needed by ``cfg.nn.modal_gain``.
+    modes : ``(n_valid, m)`` controlled modes, or None; needed by ``cfg.nn.modal_gain`` and ``modal_arx``.
     """
 
     def __init__(self, cfg: PO4AOConfig, mask: torch.Tensor, projector: torch.Tensor, skip_gain: float = 0.0,
@@ -43,15 +43,17 @@ class Trainer:
         self.device = torch.device(cfg.device.training)
         k = cfg.mdp.n_history
         nn_cfg = cfg.nn
-        if nn_cfg.modal_gain and modes is None:
-            raise ValueError("nn.modal_gain needs the controlled modes (Trainer(..., modes=...))")
+        modal = nn_cfg.modal_gain or nn_cfg.modal_arx
+        if modal and modes is None:
+            raise ValueError("nn.modal_gain and nn.modal_arx need the controlled modes (Trainer(..., modes=...))")
         with torch.random.fork_rng(devices=[]):  # seeded initialisation, the caller's global RNG untouched
             torch.manual_seed(seed)
             self.dynamics = EnsembleDynamics(mask, k, nn_cfg.ensemble_size, nn_cfg.filters, nn_cfg.leaky_slope,
                                              nn_cfg.predict_delta).to(self.device)
             self.policy = Policy(mask, k, projector, nn_cfg.filters, nn_cfg.policy_bound,
                                  skip_gain if nn_cfg.policy_skip else None, nn_cfg.leaky_slope,
-                                 nn_cfg.policy_head, modes if nn_cfg.modal_gain else None).to(self.device)
+                                 nn_cfg.policy_head, modes if modal else None, mode_gain=nn_cfg.modal_gain,
+                                 arx=nn_cfg.modal_arx).to(self.device)
         self.layout = self.policy.layout
         self.mask = mask
         self.opt_dynamics = torch.optim.Adam(self.dynamics.parameters(), lr=cfg.training.lr_dynamics)
@@ -190,7 +192,7 @@ class Trainer:
         """The split rollout needs the stock networks, a shared state and H <= k + 1."""
         pol, dyn = self.policy, self.dynamics
         return (type(pol) is Policy and type(dyn) is EnsembleDynamics
-                and "forward" not in vars(pol) and "forward" not in vars(dyn)
+                and "forward" not in vars(pol) and "forward" not in vars(dyn) and pol.arx_weight is None
                 and self.cfg.nn.rollout in ("mean", "member0") and states.ndim == 4
                 and self.cfg.mdp.horizon <= self.layout.k + 1
                 and bool(torch.equal(pol.obs_scale, dyn.obs_scale)) and bool(torch.equal(pol.act_scale, dyn.act_scale)))
