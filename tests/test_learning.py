@@ -428,15 +428,18 @@ def test_modal_gain_filter_starts_as_the_projector_and_weights_each_mode(tmp_pat
     torch.manual_seed(0)
     plain = Policy(mask, 3, p, filters=8, bound=0.05, skip_gain=0.5)
     torch.manual_seed(0)
-    pol = Policy(mask, 3, p, filters=8, bound=0.05, skip_gain=0.5, modes=modes)
+    pol = Policy(mask, 3, p, filters=8, bound=0.05, skip_gain=0.5, modes=modes, mode_gain=True)
     s = torch.randn(6, 7, 8, 8) * 0.01 * mask
     torch.testing.assert_close(pol(s), plain(s), rtol=1e-4, atol=1e-7)
+    assert Policy(mask, 3, p, modes=modes).mode_gain is None  # modes alone change nothing
     with torch.no_grad():
         pol.mode_gain[4] = 0.0
     coef = pol(s)[..., mask] @ torch.linalg.pinv(modes).T
     assert coef[:, 4].abs().max() < 1e-6 * coef.abs().max()
     with pytest.raises(ValueError, match="modes"):
-        Policy(mask, 3, p, modes=modes[:5])
+        Policy(mask, 3, p, modes=modes[:5], mode_gain=True)
+    with pytest.raises(ValueError, match="modes"):
+        Policy(mask, 3, p, mode_gain=True)
 
     from po4ao.jobs.export import policy_from_run
     from po4ao.jobs.main import RunConfig, RunSpec, run_job

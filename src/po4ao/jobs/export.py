@@ -43,7 +43,7 @@ def policy_from_run(run_dir: str | Path) -> tuple[Policy, dict]:
         m = sd["mode_gain" if gain else "arx_weight"].shape[-1]
         modes = torch.eye(n_valid, m)  # placeholder: the buffers come from the state dict
     pol = Policy(mask, k, torch.eye(n_valid), nn_cfg.filters, nn_cfg.policy_bound, skip, nn_cfg.leaky_slope,
-                 nn_cfg.policy_head, modes, mode_gain=gain or modes is None, arx=arx)
+                 nn_cfg.policy_head, modes, mode_gain=gain, arx=arx)
     try:
         pol.load_state_dict(sd)
     except RuntimeError as e:

@@ -127,13 +127,13 @@ class Policy(_Scaled):
     leaky_slope : LeakyReLU slope.
     head : ``"tanh"`` or ``"clamp"``: how the bound is applied.
     modes : ``(n_valid, m)`` controlled modes M (command vectors), or None; needed by
-        ``mode_gain`` and ``arx``.
+        ``mode_gain`` and ``arx`` (and unused without them).
     mode_gain : bool
-        With ``modes``: the modal filter is ``M diag(g) M^+`` with a learnable gain ``g``
+        The modal filter is ``M diag(g) M^+`` with a learnable gain ``g``
         ``(m,)`` per mode, initialised to 1 (then it equals ``projector`` if that is the
         projector on ``M``).
     arx : bool
-        With ``modes``: add a per-mode linear path over the whole state before the bound,
+        Add a per-mode linear path over the whole state before the bound,
         ``u_j = sum_c W_cj c_j(s_c)`` (``c_j``: mode ``j``'s coefficient of normalised channel
         ``c``), mapped back through ``M``; ``W`` ``(2k+1, m)`` starts at zero.  A temporal
         filter per mode, which the translation-invariant CNN does not have (issue 11).
@@ -141,7 +141,7 @@ class Policy(_Scaled):
 
     def __init__(self, mask: torch.Tensor, k: int, projector: torch.Tensor, filters: int = 64,
                  bound: float = 0.2, skip_gain: float | None = None, leaky_slope: float = 0.01,
-                 head: str = "tanh", modes: torch.Tensor | None = None, mode_gain: bool = True,
+                 head: str = "tanh", modes: torch.Tensor | None = None, mode_gain: bool = False,
                  arx: bool = False):
         super().__init__(mask, k)
         if head not in ("tanh", "clamp"):
@@ -179,7 +179,7 @@ class Policy(_Scaled):
                 self.register_buffer("arx_out", m_img * norm[None, :])  # (n, m)
                 self.arx_weight = nn.Parameter(torch.zeros(self.c_in, m))
         else:
-            if mode_gain is not True or arx:
+            if mode_gain or arx:
                 raise ValueError("modes: needed by mode_gain and arx")
             self.mode_gain = None
             self.arx_weight = None
