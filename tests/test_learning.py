@@ -418,6 +418,22 @@ def test_policy_learning_rate_schedule_falls_linearly_and_survives_a_checkpoint(
         _tiny_cfg(**{"training.lr_policy_final": -1})
 
 
+def _tiny_run_with(tmp_path, option: str, param: str):
+    """A short tiny run with ``option``: the rebuilt policy's ``param``, the checkpoint's, and k."""
+    from po4ao.jobs.export import policy_from_run
+    from po4ao.jobs.main import RunConfig, RunSpec, run_job
+    from po4ao.sim import get_scenario
+
+    cfg = RunConfig(run=RunSpec(scenario="tiny", seed=2, heldout_frames=0),
+                    po4ao=get_preset("quick", ["rl.episodes=3", option]),
+                    scenario=get_scenario("tiny", ["loop.extra_delay_frames=1"]))
+    out = run_job(cfg, tmp_path / "run", progress=False, log=lambda m: None)
+    assert out["ratio"] > 1.0, out
+    rebuilt, _ = policy_from_run(tmp_path / "run")
+    ck = torch.load(tmp_path / "run" / "checkpoint.pt", weights_only=False)
+    return getattr(rebuilt, param).detach(), ck["trainer"]["policy"][param], cfg.po4ao.mdp.n_history
+
+
 def test_modal_gain_filter_starts_as_the_projector_and_weights_each_mode(tmp_path):
     """nn.modal_gain: M diag(g) M^+ equals P_m at g = 1; a zero gain removes exactly its mode;
     the gains train, and a checkpoint rebuilds the same policy."""
@@ -441,20 +457,9 @@ def test_modal_gain_filter_starts_as_the_projector_and_weights_each_mode(tmp_pat
     with pytest.raises(ValueError, match="modes"):
         Policy(mask, 3, p, mode_gain=True)
 
-    from po4ao.jobs.export import policy_from_run
-    from po4ao.jobs.main import RunConfig, RunSpec, run_job
-    from po4ao.sim import get_scenario
-
-    cfg = RunConfig(run=RunSpec(scenario="tiny", seed=2, heldout_frames=0),
-                    po4ao=get_preset("quick", ["rl.episodes=3", "nn.modal_gain=true"]),
-                    scenario=get_scenario("tiny", ["loop.extra_delay_frames=1"]))
-    s_ = run_job(cfg, tmp_path / "run", progress=False, log=lambda m: None)
-    assert s_["ratio"] > 1.0, s_
-    rebuilt, _ = policy_from_run(tmp_path / "run")
-    gains = rebuilt.mode_gain.detach()
+    gains, saved, _ = _tiny_run_with(tmp_path, "nn.modal_gain=true", "mode_gain")
     assert gains.shape == (20,) and (gains - 1).abs().max() > 1e-3  # trained away from 1
-    ck = torch.load(tmp_path / "run" / "checkpoint.pt", weights_only=False)
-    torch.testing.assert_close(gains, ck["trainer"]["policy"]["mode_gain"])
+    torch.testing.assert_close(gains, saved)
 
 
 def test_modal_arx_path_starts_at_zero_trains_and_survives_a_checkpoint(tmp_path):
@@ -478,17 +483,6 @@ def test_modal_arx_path_starts_at_zero_trains_and_survives_a_checkpoint(tmp_path
     with pytest.raises(ValueError, match="modes"):
         Policy(mask, 3, p, arx=True)
 
-    from po4ao.jobs.export import policy_from_run
-    from po4ao.jobs.main import RunConfig, RunSpec, run_job
-    from po4ao.sim import get_scenario
-
-    cfg = RunConfig(run=RunSpec(scenario="tiny", seed=2, heldout_frames=0),
-                    po4ao=get_preset("quick", ["rl.episodes=3", "nn.modal_arx=true"]),
-                    scenario=get_scenario("tiny", ["loop.extra_delay_frames=1"]))
-    out = run_job(cfg, tmp_path / "run", progress=False, log=lambda m: None)
-    assert out["ratio"] > 1.0, out
-    rebuilt, _ = policy_from_run(tmp_path / "run")
-    w = rebuilt.arx_weight.detach()
-    assert w.shape == (2 * cfg.po4ao.mdp.n_history + 1, 20) and w.abs().max() > 0  # trained away from zero
-    ck = torch.load(tmp_path / "run" / "checkpoint.pt", weights_only=False)
-    torch.testing.assert_close(w, ck["trainer"]["policy"]["arx_weight"])
+    w, saved, k = _tiny_run_with(tmp_path, "nn.modal_arx=true", "arx_weight")
+    assert w.shape == (2 * k + 1, 20) and w.abs().max() > 0  # trained away from zero
+    torch.testing.assert_close(w, saved)
