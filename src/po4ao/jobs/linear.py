@@ -198,6 +198,9 @@ def run_linear(spec: LinearSpec, log=None, progress=None) -> dict:
     sc, t_all = spec.scenario, time.perf_counter()
     plant = make_plant(sc, spec.backend, batch=1, device=spec.device, bench=spec.bench)
     n_modes = int(getattr(plant, "n_modes", None) or plant.grid.n_modes_available)
+    if spec.misregistration and not callable(getattr(plant, "set_misregistration", None)):
+        raise ConfigError("misregistration", f"the {spec.backend!r} backend cannot move its DM "
+                                             "(no set_misregistration)")
 
     t0 = time.perf_counter()
     delay = spec.delay if spec.delay is not None else identify_delay(plant)
@@ -267,9 +270,6 @@ def run_linear(spec: LinearSpec, log=None, progress=None) -> dict:
 
     shifted = []
     if spec.misregistration:
-        if not callable(getattr(plant, "set_misregistration", None)):
-            raise ConfigError("misregistration", f"the {spec.backend!r} backend cannot move its DM "
-                                                 "(no set_misregistration)")
         for shift in spec.misregistration:
             plant.set_misregistration(float(shift), 0.0, 0.0)
             row = {"shift_x_pitch": float(shift)}
