@@ -67,15 +67,15 @@ def main() -> int:
 
     from po4ao.backends import make_plant
     from po4ao.config import load_toml
-    from po4ao.control.integrator import IntegratorController, ModalNoise
+    from po4ao.control.integrator import IntegratorController
     from po4ao.control.linear import (DEFAULT_RIDGE, LinearPredictiveController, PseudoOpenLoop,
                                       fit_local_predictor, fit_predictor, identify_delay, modal_basis)
-    from po4ao.jobs.evaluate import _close_with_integrator
+    from po4ao.jobs.evaluate import _run_after_handover
     from po4ao.jobs.export import policy_from_run
-    from po4ao.jobs.linear import collect_pol
+    from po4ao.jobs.linear import collect_telemetry
     from po4ao.jobs.main import RunConfig
     from po4ao.agent.inference import PolicyController
-    from po4ao.loop import ControlLoop, settle_frames
+    from po4ao.loop import settle_frames
 
     cfgs = [load_toml(RunConfig, os.path.join(r, "config.toml")) for r in args.runs]
     cfg = cfgs[0]
@@ -89,12 +89,7 @@ def main() -> int:
     t0 = time.perf_counter()
     delay = identify_delay(plant)
     seeds = (1, 2, 3, 4)
-    runs = []
-    for s in seeds:
-        noise = ModalNoise(plant.grid, n_modes, plant.batch, seed=s)
-        noise.sigma = 0.005
-        runs.append(collect_pol(plant, IntegratorController(gain, noise), args.train_frames // len(seeds), s,
-                                n_modes, delay, leak)[0])
+    runs = collect_telemetry(plant, gain, seeds, args.train_frames // len(seeds), n_modes, delay, leak)
     pred = fit_predictor(runs, args.history, delay, DEFAULT_RIDGE)
     local = (fit_local_predictor(runs, plant.grid, args.history, delay, args.local_radius, DEFAULT_RIDGE)
              if args.local_radius >= 0 else None)
@@ -103,12 +98,10 @@ def main() -> int:
 
     def score(ctrl, k=1, handover=0):
         rec = ModalRecorder(pinv, idx, skip - handover)
-        loop = ControlLoop(plant, k=k, leak=leak)
-        loop.reset(args.seed)
         if callable(getattr(ctrl, "reset", None)):
             ctrl.reset()
-        _close_with_integrator(loop, gain, handover)
-        loop.run(ctrl, args.frames - handover, recorder=rec, metrics=False)
+        _run_after_handover(plant, ctrl, k, leak, args.seed, args.frames - handover, gain, handover,
+                            recorder=rec, metrics=False)
         return rec
 
     res = {"integrator": score(IntegratorController(gain)),

@@ -46,15 +46,16 @@ def _close_with_integrator(loop, gain: float, handover: int) -> None:
 
 
 def _run_after_handover(plant, controller, k: int, leak: float, seed: int, frames: int, gain: float,
-                        handover: int, device=None):
+                        handover: int, device=None, recorder=None, metrics: bool = True):
     """``controller`` for ``frames`` frames on a loop reset with ``seed`` and first closed by the
-    integrator of ``gain`` for ``handover`` frames (not scored)."""
+    integrator of ``gain`` for ``handover`` frames (not scored; ``recorder`` sees only the
+    ``frames`` after it)."""
     from ..loop import ControlLoop
 
     loop = ControlLoop(plant, k=k, leak=leak, device=device)
     loop.reset(seed)
     _close_with_integrator(loop, gain, handover)
-    return loop.run(controller, frames)
+    return loop.run(controller, frames, recorder=recorder, metrics=metrics)
 
 
 def _run_training(cfg, plant, checkpoint: Path, n_modes: int, gain: float, seed: int, frames: int,

@@ -29,7 +29,7 @@ from ..control.linear import (DEFAULT_RIDGE, LinearPredictiveController, ModalIn
 from ..loop import ControlLoop, LoopResult, settle_frames
 from .gain_scan import gain_scan
 
-__all__ = ["LinearSpec", "run_linear", "collect_pol", "evaluate"]
+__all__ = ["LinearSpec", "run_linear", "collect_pol", "collect_telemetry", "evaluate"]
 
 
 @dataclass
@@ -155,6 +155,28 @@ def collect_pol(plant, controller, frames: int, seed: int, n_modes: int, delay: 
     return rec.pol_runs().cpu()
 
 
+def collect_telemetry(plant, gain: float, seeds, frames_per_seed: int, n_modes: int, delay: int, leak: float = 0.99,
+                      noise_sigma: float = 0.005, progress=None, what: str = "telemetry") -> list:
+    """POL telemetry of the integrator of ``gain`` plus modal noise (RMS ``noise_sigma``), one run per seed.
+
+    Returns a list of ``(frames_per_seed, m)`` runs (nm), the input of the fits; ``progress`` as
+    for :func:`run_linear`.
+    """
+    bar = progress or (lambda total, desc: None)
+    runs = []
+    for i, seed in enumerate(seeds):
+        noise = None
+        if noise_sigma > 0:
+            noise = ModalNoise(plant.grid, n_modes, plant.batch, seed=seed, device=getattr(plant, "device", "cpu"))
+            noise.sigma = noise_sigma
+        b = bar(frames_per_seed, f"{what} {i + 1}/{len(seeds)}")
+        runs.append(collect_pol(plant, IntegratorController(gain, noise), frames_per_seed, seed, n_modes, delay,
+                                leak, b)[0])
+        if b is not None:
+            b.close()
+    return runs
+
+
 def evaluate(plant, controller, frames: int, seed: int, leak: float = 0.99, progress=None) -> tuple[dict, LoopResult]:
     """Run ``controller`` from a reset with ``seed``; mean ‖o‖² and true residual after settling."""
     loop = ControlLoop(plant, leak=leak)
@@ -216,18 +238,8 @@ def run_linear(spec: LinearSpec, log=None, progress=None) -> dict:
     say(f"gain scan on seed {spec.tune_seed}: best gain {gain:.2f} ({scan_s:.0f} s)")
 
     def telemetry(frames_per_seed: int, what: str) -> list:
-        runs_ = []
-        for i, seed in enumerate(spec.train_seeds):
-            noise = None
-            if spec.noise_sigma > 0:
-                noise = ModalNoise(plant.grid, n_modes, plant.batch, seed=seed, device=getattr(plant, "device", "cpu"))
-                noise.sigma = spec.noise_sigma
-            b = bar(frames_per_seed, f"{what} {i + 1}/{len(spec.train_seeds)}")
-            runs_.append(collect_pol(plant, IntegratorController(gain, noise), frames_per_seed, seed, n_modes, delay,
-                                     spec.leak, b)[0])
-            if b is not None:
-                b.close()
-        return runs_
+        return collect_telemetry(plant, gain, spec.train_seeds, frames_per_seed, n_modes, delay, spec.leak,
+                                 spec.noise_sigma, bar, what)
 
     t0 = time.perf_counter()
     per_seed = spec.train_frames // len(spec.train_seeds)
