@@ -109,12 +109,13 @@ class PO4AOAgent:
         self.noise = ModalNoise(self.grid, self.n_modes, 1, seed=self.seed + 15485863, device=dev)
         self.integrator = IntegratorController(self.gain, self.noise)
         modes = None
-        if cfg.nn.modal_gain or cfg.nn.modal_arx:
+        if cfg.nn.modal_gain or cfg.nn.modal_arx or cfg.nn.linear_path:
             from ..control.linear import modal_basis
 
             modes = modal_basis(self.grid, self.n_modes)[0].to(torch.float32)
         spec = TrainingSpec(cfg=cfg, mask=self.grid.mask.clone(), projector=projector.clone(), skip_gain=self.gain,
-                            seed=self.seed, trainer_factory=trainer_factory, modes=modes)
+                            seed=self.seed, trainer_factory=trainer_factory, modes=modes,
+                            delay=self.plant_delay)
         self.training = make_training(self.mode, spec, self.warmup_buffer, self.replay_buffer, self.log)
         self.slot = self.training.slot
         self.controller = PolicyController(self.training.policy_template, dev, compile=rt.compile,

@@ -103,8 +103,8 @@ class IncrementalStep:
         if not isinstance(policy, Policy) or type(policy).forward is not Policy.forward:
             return False
         c = policy.conv1
-        if getattr(policy, "arx_weight", None) is not None:  # its linear path reads the whole state
-            return False
+        if getattr(policy, "arx_weight", None) is not None or getattr(policy, "lin_weight", None) is not None:
+            return False  # their linear paths read the whole state
         return (type(c) is torch.nn.Conv2d and c.groups == 1 and c.padding_mode == "zeros"
                 and c.in_channels == policy.layout.channels and c.bias is not None)
 

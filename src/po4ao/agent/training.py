@@ -95,9 +95,13 @@ class TrainingSpec:
     callable (``process`` mode pickles it)."""
     modes: torch.Tensor | None = None
     """``(n_valid, m)`` controlled modes for ``nn.modal_gain`` (passed as ``modes=`` when set)."""
+    delay: int | None = None
+    """The plant's total delay (frames), passed as ``delay=`` with ``nn.linear_path`` (its fit)."""
 
     def build(self, state: dict | None = None):
         extra = {} if self.modes is None else {"modes": self.modes}
+        if self.cfg.nn.linear_path:
+            extra["delay"] = self.delay
         tr = self.trainer_factory(self.cfg, self.mask, self.projector, skip_gain=self.skip_gain, seed=self.seed,
                                   **extra)
         if state is not None:

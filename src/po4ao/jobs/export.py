@@ -38,12 +38,12 @@ def policy_from_run(run_dir: str | Path) -> tuple[Policy, dict]:
     mask = sd["mask"] > 0.5
     n_valid = int(mask.sum())
     skip = 0.0 if "skip" in sd else None
-    modes, gain, arx = None, "mode_gain" in sd, "arx_weight" in sd
-    if gain or arx:
-        m = sd["mode_gain" if gain else "arx_weight"].shape[-1]
+    modes, gain, arx, lin = None, "mode_gain" in sd, "arx_weight" in sd, "lin_weight" in sd
+    if gain or arx or lin:
+        m = sd["mode_gain" if gain else "arx_weight" if arx else "lin_weight"].shape[-1]
         modes = torch.eye(n_valid, m)  # placeholder: the buffers come from the state dict
     pol = Policy(mask, k, torch.eye(n_valid), nn_cfg.filters, nn_cfg.policy_bound, skip, nn_cfg.leaky_slope,
-                 nn_cfg.policy_head, modes, mode_gain=gain, arx=arx)
+                 nn_cfg.policy_head, modes, mode_gain=gain, arx=arx, linear_path=lin)
     try:
         pol.load_state_dict(sd)
     except RuntimeError as e:

@@ -213,6 +213,20 @@ class NNConfig:
     bound: each controlled KL mode's coefficient of every state channel, weighted per mode
     and channel (``(2k+1) x m`` weights, zero at the start), a temporal filter per mode
     (issue 11).  The control step then runs the full forward (no history precompute)."""
+    linear_path: bool = False
+    """A dense linear map from the modal coefficients of every state channel to the action's
+    (``((2k+1)·m) x m`` weights, zero at the start), added after the policy's bound
+    (:class:`~po4ao.learning.models.Policy`).  The control step then runs the full forward
+    (issue 11)."""
+    linear_path_fit_episodes: int = 0
+    """With ``linear_path``: once the replay buffer has received this many episodes, set the
+    path to the best linear controller in the policy's state fitted on the warm-up and
+    replay data (:func:`po4ao.control.state_linear.fit_state_linear`; the delay identified
+    from the same data), and restart the CNN's correction from zero (its last layer and the
+    skip).  0: never fit (the path only trains)."""
+    linear_path_trainable: bool = False
+    """Whether the policy's gradient steps also move the linear path (false: a fixed prior,
+    the CNN learns a correction to it)."""
     input_scaling: bool = True
     """Divide the networks' inputs by the RMS of the warm-up observations and actions
     (false: raw inputs, as the reference implementation)."""
@@ -236,6 +250,10 @@ class NNConfig:
         check(self.policy_bound > 0, f"{key}.policy_bound", "must be > 0")
         check(self.policy_head in ("tanh", "clamp"), f"{key}.policy_head",
               f"must be 'tanh' or 'clamp', got {self.policy_head!r}")
+        check(self.linear_path_fit_episodes >= 0, f"{key}.linear_path_fit_episodes",
+              f"must be >= 0, got {self.linear_path_fit_episodes}")
+        check(self.linear_path or self.linear_path_fit_episodes == 0, f"{key}.linear_path_fit_episodes",
+              "needs nn.linear_path = true")
         check(self.rollout in ("mean", "member0", "members"), f"{key}.rollout",
               f"must be 'mean', 'member0' or 'members', got {self.rollout!r}")
 

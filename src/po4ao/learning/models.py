@@ -142,7 +142,7 @@ class Policy(_Scaled):
     def __init__(self, mask: torch.Tensor, k: int, projector: torch.Tensor, filters: int = 64,
                  bound: float = 0.2, skip_gain: float | None = None, leaky_slope: float = 0.01,
                  head: str = "tanh", modes: torch.Tensor | None = None, mode_gain: bool = False,
-                 arx: bool = False):
+                 arx: bool = False, linear_path: bool = False):
         super().__init__(mask, k)
         if head not in ("tanh", "clamp"):
             raise ValueError(f"head={head!r}: must be 'tanh' or 'clamp'")
@@ -178,11 +178,17 @@ class Policy(_Scaled):
                 self.register_buffer("arx_in", pinv_img / norm[:, None])  # (m, n)
                 self.register_buffer("arx_out", m_img * norm[None, :])  # (n, m)
                 self.arx_weight = nn.Parameter(torch.zeros(self.c_in, m))
+            self.lin_weight = None
+            if linear_path:
+                self.register_buffer("lin_in", pinv_img)  # (m, n): image -> coefficients
+                self.register_buffer("lin_out", m_img)  # (n, m)
+                self.lin_weight = nn.Parameter(torch.zeros(self.c_in * m, m))
         else:
-            if mode_gain or arx:
-                raise ValueError("modes: needed by mode_gain and arx")
+            if mode_gain or arx or linear_path:
+                raise ValueError("modes: needed by mode_gain, arx and linear_path")
             self.mode_gain = None
             self.arx_weight = None
+            self.lin_weight = None
         if skip_gain is not None:
             self.skip = nn.Parameter(torch.tensor(float(skip_gain)))
             # the untrained policy is the integrator: the CNN correction starts at zero
@@ -197,7 +203,7 @@ class Policy(_Scaled):
         lead = state.shape[:-3]
         x = self._normalise_state(state).reshape((-1,) + state.shape[-3:]).contiguous(memory_format=_CL)
         a = self.head(self.conv1(x), self.layout.latest_obs(state.reshape(x.shape)),
-                      x if self.arx_weight is not None else None)
+                      x if self.arx_weight is not None or self.lin_weight is not None else None)
         return a.reshape(lead + a.shape[-2:])
 
     def head(self, z1: torch.Tensor, o_t: torch.Tensor, x: torch.Tensor | None = None) -> torch.Tensor:
@@ -213,7 +219,7 @@ class Policy(_Scaled):
         o_t : ``(B, H, W)``
             The newest observation (un-normalised), for the integrator skip.
         x : ``(B, 2k+1, H, W)``, optional
-            The normalised state, for the per-mode linear path (``arx``); needed with it.
+            The normalised state, for the linear paths (``arx``, ``linear_path``); needed with them.
 
         Returns
         -------
@@ -235,9 +241,19 @@ class Policy(_Scaled):
             y = self.bound * torch.tanh(y / self.bound)
         else:
             y = y.clamp(-self.bound, self.bound)
+        if self.lin_weight is not None:
+            y = y + self.linear_part(x)
         if self.mode_gain is not None:
             return (((y.flatten(1) @ self.pinv_img.T) * self.mode_gain) @ self.modes_img.T).view(y.shape)
         return (y.flatten(1) @ self.projector_img).view(y.shape)
+
+    def linear_part(self, x: torch.Tensor) -> torch.Tensor:
+        """The dense linear path ``M (C(s) @ W)`` ``(B, H, W)`` for normalised states ``x`` ``(B, 2k+1, H, W)``."""
+        k = self.k
+        c = x.flatten(2) @ self.lin_in.T  # (B, 2k+1, m) normalised coefficients
+        scale = torch.cat([self.obs_scale.expand(k + 1), self.act_scale.expand(k)])  # back to command units
+        u = (c * scale[:, None]).flatten(1) @ self.lin_weight  # (B, m)
+        return (u @ self.lin_out.T).view(x.shape[0], *x.shape[-2:])
 
     def split_first_layer(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """The first layer split into the o_t channel and the ``2k`` other ("known") channels.

@@ -33,19 +33,27 @@ class Trainer:
         Initial integrator skip of the policy (used when ``cfg.nn.policy_skip``).
     seed : int
         Seeds network initialisation and minibatch sampling.
-    modes : ``(n_valid, m)`` controlled modes, or None; needed by ``cfg.nn.modal_gain`` and ``modal_arx``.
+    modes : ``(n_valid, m)`` controlled modes, or None; needed by ``cfg.nn.modal_gain``, ``modal_arx``
+        and ``linear_path``.
+    delay : int, optional
+        The plant's total delay in frames, used by the linear path's fit
+        (:meth:`fit_linear_path`); None identifies it from the replay data.
     """
 
     def __init__(self, cfg: PO4AOConfig, mask: torch.Tensor, projector: torch.Tensor, skip_gain: float = 0.0,
                  seed: int = 0, fast_rollout: bool = True, precision: str | None = None,
-                 modes: torch.Tensor | None = None):
+                 modes: torch.Tensor | None = None, delay: int | None = None):
         self.cfg = cfg
+        self.delay = delay
+        """The plant's total delay (frames) for the linear path's fit; None: identified from the data."""
         self.device = torch.device(cfg.device.training)
         k = cfg.mdp.n_history
         nn_cfg = cfg.nn
-        modal = nn_cfg.modal_gain or nn_cfg.modal_arx
+        modal = nn_cfg.modal_gain or nn_cfg.modal_arx or nn_cfg.linear_path
         if modal and modes is None:
-            raise ValueError("nn.modal_gain and nn.modal_arx need the controlled modes (Trainer(..., modes=...))")
+            raise ValueError("nn.modal_gain, nn.modal_arx and nn.linear_path need the controlled modes "
+                             "(Trainer(..., modes=...))")
+        self.modes = modes if modal else None
         with torch.random.fork_rng(devices=[]):  # seeded initialisation, the caller's global RNG untouched
             torch.manual_seed(seed)
             self.dynamics = EnsembleDynamics(mask, k, nn_cfg.ensemble_size, nn_cfg.filters, nn_cfg.leaky_slope,
@@ -53,15 +61,19 @@ class Trainer:
             self.policy = Policy(mask, k, projector, nn_cfg.filters, nn_cfg.policy_bound,
                                  skip_gain if nn_cfg.policy_skip else None, nn_cfg.leaky_slope,
                                  nn_cfg.policy_head, modes if modal else None, mode_gain=nn_cfg.modal_gain,
-                                 arx=nn_cfg.modal_arx).to(self.device)
+                                 arx=nn_cfg.modal_arx, linear_path=nn_cfg.linear_path).to(self.device)
+        if self.policy.lin_weight is not None and not nn_cfg.linear_path_trainable:
+            self.policy.lin_weight.requires_grad_(False)
         self.layout = self.policy.layout
         self.mask = mask
         self.opt_dynamics = torch.optim.Adam(self.dynamics.parameters(), lr=cfg.training.lr_dynamics)
-        self.opt_policy = torch.optim.Adam(self.policy.parameters(), lr=cfg.training.lr_policy)
+        self.opt_policy = self._policy_optimiser()
         self.generator = torch.Generator().manual_seed(seed + 104729)
         self.n_valid = float(mask.sum())
         self.steps = {"dynamics": 0, "policy": 0}
         self.rounds = 0  # episode rounds done (the policy learning-rate schedule's clock)
+        self.linear_fit: dict | None = None
+        """Summary of the linear path's fit (``nn.linear_path_fit_episodes``) once done."""
         self.fast_rollout = bool(fast_rollout)
         """Policy rollouts by :meth:`_rollout_loss_split` where it applies (False: the reference)."""
         precision = precision or cfg.training.precision
@@ -71,6 +83,9 @@ class Trainer:
         """``fp32`` (default) or ``bf16``: forward passes of both steps under bfloat16 autocast
         (weights, optimiser state and losses stay float32).  Changes the training trajectory
         beyond rounding, hence off by default (benchmarks/train_round.py measures it)."""
+
+    def _policy_optimiser(self) -> torch.optim.Optimizer:
+        return torch.optim.Adam([p for p in self.policy.parameters() if p.requires_grad], lr=self.cfg.training.lr_policy)
 
     def _autocast(self):
         """bfloat16 autocast for ``precision="bf16"``, else nothing."""
@@ -115,12 +130,57 @@ class Trainer:
     def episode_round(self, data, should_stop=None) -> dict:
         """One training round between episodes: K_d dynamics then K_p policy steps."""
         t = self.cfg.training
+        fit = self.fit_linear_path(data)
         lr = self.policy_lr(self.rounds)
         for g in self.opt_policy.param_groups:
             g["lr"] = lr
         out = self.train_round(data, t.dynamics_steps, t.policy_steps, should_stop)
         self.rounds += 1
+        if fit is not None:
+            out["linear_fit"] = fit
         return out
+
+    def fit_linear_path(self, data, force: bool = False) -> dict | None:
+        """Set the policy's linear path to the best state-space linear controller of the replay data.
+
+        Done once, when ``nn.linear_path_fit_episodes > 0`` and ``data.replay`` has received
+        that many episodes (or at once with ``force``): the fit
+        (:func:`po4ao.control.state_linear.fit_state_linear`) on every complete episode of
+        ``data.warmup`` and ``data.replay``, with the plant's delay (:attr:`delay`) or, without
+        one, the delay identified from the data.  The CNN's
+        correction restarts from zero (last layer and skip), so the policy is then the fitted
+        law, and the policy optimiser restarts (its moments belong to the old function).
+
+        Returns
+        -------
+        dict or None
+            The fit's summary (also kept in :attr:`linear_fit` and the checkpoint), or None
+            when nothing was done.
+        """
+        from ..control.state_linear import fit_state_linear, modal_runs
+
+        n = self.cfg.nn.linear_path_fit_episodes
+        pol = self.policy
+        if pol.lin_weight is None or self.linear_fit is not None:
+            return None
+        if not force and (n <= 0 or int(data.replay.count) < n):
+            return None
+        runs = modal_runs([data.warmup, data.replay], torch.linalg.pinv(self.modes.double()), self.mask)
+        fit = fit_state_linear(runs, self.layout.k, self.delay)
+        with torch.no_grad():
+            pol.lin_weight.copy_(fit.weight.to(pol.lin_weight.device))
+            pol.conv3.weight.zero_()
+            pol.conv3.bias.zero_()
+            if pol.skip is not None:
+                pol.skip.zero_()
+        self.opt_policy = self._policy_optimiser()
+        self.linear_fit = {
+            "delay": fit.delay, "delay_from": "plant" if self.delay is not None else "data", "fit_s": fit.fit_s, "episodes": fit.info["episodes"], "windows": fit.n_windows,
+            "held_out_error": float(fit.val_error.sum()), "held_out_base_error": float(fit.base_error.sum()),
+            "held_out_energy": float(fit.val_energy.sum()), "ridge_counts": fit.info["ridge_counts"],
+            "at_round": self.rounds,
+        }
+        return dict(self.linear_fit)
 
     def _clip(self, params) -> None:
         if self.cfg.training.grad_clip > 0:
@@ -193,6 +253,7 @@ class Trainer:
         pol, dyn = self.policy, self.dynamics
         return (type(pol) is Policy and type(dyn) is EnsembleDynamics
                 and "forward" not in vars(pol) and "forward" not in vars(dyn) and pol.arx_weight is None
+                and pol.lin_weight is None
                 and self.cfg.nn.rollout in ("mean", "member0") and states.ndim == 4
                 and self.cfg.mdp.horizon <= self.layout.k + 1
                 and bool(torch.equal(pol.obs_scale, dyn.obs_scale)) and bool(torch.equal(pol.act_scale, dyn.act_scale)))
@@ -319,6 +380,7 @@ class Trainer:
             "dynamics": self.dynamics.state_dict(), "policy": self.policy.state_dict(),
             "opt_dynamics": self.opt_dynamics.state_dict(), "opt_policy": self.opt_policy.state_dict(),
             "generator": self.generator.get_state(), "steps": dict(self.steps), "rounds": self.rounds,
+            "linear_fit": self.linear_fit,
         }
 
     def load_state_dict(self, d: dict) -> None:
@@ -329,3 +391,4 @@ class Trainer:
         self.generator.set_state(d["generator"])
         self.steps = dict(d["steps"])
         self.rounds = int(d.get("rounds", 0))  # checkpoints before the schedule: a constant rate anyway
+        self.linear_fit = d.get("linear_fit")

@@ -1,0 +1,341 @@
+"""The best linear controller in PO4AO's own state, fitted on replay data (issue 11).
+
+PO4AO's policy sees only the state ``s_t = (o_{t-k} .. o_t, a_{t-k} .. a_{t-1})`` (no DM
+command, no delay).  This module fits the linear map from that state to the action that
+minimises ``E‖o_{t+d}‖²``, from the loop's own telemetry, and writes it as one dense
+matrix on the modal coefficients of the ``2k + 1`` state channels: the policy's
+``nn.linear_path`` (:class:`po4ao.learning.models.Policy`) and :class:`StateLinearController`
+run it.
+
+**The target.**  With the loop's convention (``o_t`` is the command change that cancels the
+residual, ``v_t = l v_{t-1} + a_t``, ``o_{t+d} = w_{t+d} - v_t`` + noise), the action that
+would have zeroed ``o_{t+d}`` is ``a*_t = a_t + o_{t+d}``: exact, whatever controller
+produced the data and whatever the leak (``v_t - a_t = l v_{t-1}`` does not depend on
+``a_t``).
+
+**The form.**  A plain regression of ``a*_t`` on the state is ill-posed in closed loop:
+under an integrator, ``a_{t-j} ≈ g o_{t-j}``, and the weights it finds split the two
+arbitrarily and close an unstable loop (tried: ghost-like +1 diverged within 300 frames).
+We fit instead the structured law
+
+``a_t = o_t - Σ_{j=1}^{d-1} a_{t-j} + Σ_{h<H} K_h Δ_{t-H+1+h}``,  ``Δ_s = o_s - o_{s-1} + a_{s-d}``,
+
+with ``H = k - d + 1``.  The first two terms would cancel ``o_{t+d}`` if the disturbance
+stopped changing (they move the command by what is left after the commands already in
+flight land); ``Δ_s`` is the disturbance's increment ``w_s - w_{s-1}`` up to the leak's
+``(1 - l) v_{s-d-1}``, so the ``K_h`` (ridge, chosen per mode on held-out episodes)
+predict the increment ``w_{t+d} - w_t`` from the past ones: a pseudo-open-loop predictor
+whose features barely depend on the controller, hence a closed loop that stays stable.
+
+**The delay** ``d`` is identified from the same data (:func:`identify_delay_from_data`):
+the response of ``o_{t+1} - o_t`` to the past actions is ``-1`` at lag ``d - 1`` and ``0``
+elsewhere.  PO4AO keeps needing no delay given.
+
+Everything is in the first ``m`` KL modes (coefficients ``B x``, ``B = M^†``; the action
+``M u``).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import torch
+
+from ..config import ConfigError
+from .linear import DEFAULT_RIDGE, _held_out_error, _ridge_solve
+
+__all__ = ["StateLinearFit", "modal_runs", "identify_delay_from_data", "fit_state_linear", "StateLinearController"]
+
+
+@dataclass
+class StateLinearFit:
+    """A fitted state-space linear controller.
+
+    Attributes
+    ----------
+    weight : torch.Tensor
+        ``((2k+1)·m, m)`` float32: row ``c·m + i`` is mode ``i`` of state channel ``c``
+        (the :class:`~po4ao.control.state.StateLayout` order), column ``j`` the action's mode
+        ``j``: ``u = C_flat @ weight``, ``a_t = M u``.
+    k, delay, n_modes : int
+        History of the state, the delay identified (or given), modes ``m``.
+    ridge : torch.Tensor
+        ``(m,)`` relative ridge chosen per action mode.
+    val_error, val_energy, base_error : torch.Tensor
+        ``(m,)`` held-out mean squares per mode (command units²): the fitted law's error on
+        ``a*_t``, the energy of ``a*_t``, and the error of the law without the predictor
+        (``K = 0``).
+    fit_s : float
+        Wall time of the fit.
+    n_windows : int
+        Windows of the final solve.
+    """
+
+    weight: torch.Tensor
+    k: int
+    delay: int
+    n_modes: int
+    ridge: torch.Tensor
+    val_error: torch.Tensor
+    val_energy: torch.Tensor
+    base_error: torch.Tensor
+    fit_s: float
+    n_windows: int
+    info: dict = field(default_factory=dict)
+
+
+def modal_runs(buffers, pinv: torch.Tensor, mask: torch.Tensor) -> list[tuple[torch.Tensor, torch.Tensor]]:
+    """The complete episodes of replay buffers as modal runs.
+
+    Parameters
+    ----------
+    buffers : sequence of :class:`~po4ao.learning.replay.EpisodeBuffer`
+    pinv : ``(m, n_valid)`` analysis matrix ``B``.
+    mask : ``(H, W)`` valid actuators.
+
+    Returns
+    -------
+    list of (obs, act)
+        ``(L + 1, m)`` coefficients of ``o_0 .. o_L`` and ``(L, m)`` of ``a_0 .. a_{L-1}``
+        (float64), one pair per complete episode, oldest episode first.
+    """
+    b = pinv.detach().cpu().double()
+    flat = mask.flatten().bool()
+    runs = []
+    for buf in buffers:
+        slots = [int(s) for s in torch.nonzero(buf.complete).squeeze(1)]
+        # oldest first: slot order of the ring from the next write position
+        start = int(buf.count) % buf.capacity
+        slots.sort(key=lambda s: (s - start) % buf.capacity)
+        for s in slots:
+            n = int(buf.lengths[s])
+            o = buf.obs[s, : n + 1].reshape(n + 1, -1)[:, flat].double() @ b.T
+            a = buf.act[s, :n].reshape(n, -1)[:, flat].double() @ b.T
+            runs.append((o, a))
+    return runs
+
+
+def identify_delay_from_data(runs, max_delay: int = 8) -> int:
+    """The loop's total delay ``d`` from closed-loop telemetry.
+
+    ``o_{t+1} - o_t`` is regressed on ``a_t .. a_{t-J+1}`` and, as controls,
+    ``o_t .. o_{t-J+1}`` (``J = max_delay``; one scalar coefficient per regressor, pooled
+    over modes and frames).  The plant gives a coefficient near ``-1`` at action lag
+    ``d - 1`` (the command sent after ``o_{t-d+1}`` lands).  Without the observations as
+    controls the feedback biases the answer: on ``tiny`` at 1 frame of delay an
+    integrator's own actions gave ``-0.35`` at lag 0; with them ``-0.89`` (and ``-0.88`` at
+    the right lag for 2 and 3 frames, every other lag above ``-0.3``).  The policy's
+    trainer uses the delay the plant reports where there is one and this where not.
+
+    Parameters
+    ----------
+    runs : list of (obs, act)
+        :func:`modal_runs`.
+    max_delay : int
+        Largest delay considered.
+
+    Returns
+    -------
+    int
+        ``d = 1 + argmin`` of the action coefficients.
+
+    Raises
+    ------
+    po4ao.config.ConfigError
+        (key ``delay``) if no action coefficient is below ``-0.5`` (too little data, an
+        open loop, or a plant that does not respond to the command).
+    """
+    J = int(max_delay)
+    xtx = torch.zeros((2 * J, 2 * J), dtype=torch.float64)
+    xty = torch.zeros(2 * J, dtype=torch.float64)
+    for o, a in runs:
+        n = a.shape[0]
+        if n <= J:
+            continue
+        dy = o[J: n + 1] - o[J - 1: n]  # o_{t+1} - o_t for t = J-1 .. n-1: (n - J + 1, m)
+        lags = torch.stack([a[J - 1 - j: n - j] for j in range(J)] + [o[J - 1 - j: n - j] for j in range(J)])
+        flat = lags.reshape(2 * J, -1)
+        xtx += flat @ flat.T
+        xty += flat @ dy.reshape(-1)
+    if float(torch.diagonal(xtx).min()) <= 0:
+        raise ConfigError("delay", f"no telemetry to identify the delay from (episodes longer than {J} frames "
+                                   "with non-zero actions are needed)")
+    beta = torch.linalg.lstsq(xtx, xty[:, None]).solution[:J, 0]
+    j = int(beta.argmin())
+    if float(beta[j]) > -0.5:
+        raise ConfigError("delay", "the delay could not be identified from the telemetry: the response of "
+                                   f"o_(t+1) - o_t to a_(t-j), j = 0..{J - 1}, is {[round(float(x), 3) for x in beta]}"
+                                   " with no lag near -1; give the plant's delay")
+    return j + 1
+
+
+def _features(o: torch.Tensor, a: torch.Tensor, k: int, d: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Windows of one run: features ``(N, H·m)``, predictor target ``(N, m)``, full target ``a*`` ``(N, m)``.
+
+    Window ``t = k .. L - d`` (``L`` actions): ``Δ_s`` for ``s = t-H+1 .. t`` oldest first,
+    ``y_t = a*_t - base_t`` with ``base_t = o_t - Σ_{j=1}^{d-1} a_{t-j}``.
+    """
+    L, m = a.shape
+    h = k - d + 1
+    last = L - d
+    if last < k:
+        return o.new_zeros((0, h * m)), o.new_zeros((0, m)), o.new_zeros((0, m))
+    delta = o[d: L + 1] - o[d - 1: L] + a[0: L - d + 1]  # Δ_s for s = d .. L
+    # windows t = k .. last use Δ_{t-h+1 .. t}: rows t-h+1-d .. t-d of delta
+    x = delta[: last - d + 1].unfold(0, h, 1).transpose(1, 2).reshape(-1, h * m)
+    t = torch.arange(k, last + 1)
+    base = o[t].clone()
+    for j in range(1, d):
+        base -= a[t - j]
+    star = a[t] + o[t + d]
+    return x, star - base, star
+
+
+class _Dense:
+    """Moments of a dense least-squares problem (the fields :func:`_ridge_solve` reads)."""
+
+    def __init__(self, f: int, q: int):
+        self.gram = torch.zeros((f, f), dtype=torch.float64)
+        self.cross = torch.zeros((f, q), dtype=torch.float64)
+        self.energy = torch.zeros(q, dtype=torch.float64)
+        self.star = torch.zeros(q, dtype=torch.float64)
+        self.windows = 0
+
+    def add(self, x, y, star) -> None:
+        self.gram.addmm_(x.T, x)
+        self.cross.addmm_(x.T, y)
+        self.energy += y.pow(2).sum(0)
+        self.star += star.pow(2).sum(0)
+        self.windows += x.shape[0]
+
+    def merge(self, other: "_Dense") -> None:
+        self.gram += other.gram
+        self.cross += other.cross
+        self.energy += other.energy
+        self.star += other.star
+        self.windows += other.windows
+
+
+def _dense_weight(kh: torch.Tensor, k: int, d: int, m: int) -> torch.Tensor:
+    """The structured law as one ``((2k+1)·m, m)`` matrix on the state's modal coefficients."""
+    h = k - d + 1
+    w = torch.zeros((2 * k + 1, m, m), dtype=torch.float64)
+    blocks = kh.reshape(h, m, m)
+    eye = torch.eye(m, dtype=torch.float64)
+    for i in range(h):  # Δ_s = o_s - o_{s-1} + a_{s-d}: channels d+i, d+i-1, k+1+i
+        w[d + i] += blocks[i]
+        w[d + i - 1] -= blocks[i]
+        w[k + 1 + i] += blocks[i]
+    w[k] += eye  # o_t
+    for j in range(1, d):
+        w[2 * k + 1 - j] -= eye  # a_{t-j}
+    return w.reshape((2 * k + 1) * m, m)
+
+
+def fit_state_linear(runs, k: int, delay: int | None = None, ridge=DEFAULT_RIDGE, val_every: int = 5,
+                     max_delay: int = 8) -> StateLinearFit:
+    """Fit the structured state-space law of the module docstring on modal runs.
+
+    Parameters
+    ----------
+    runs : list of (obs, act)
+        :func:`modal_runs` (episodes of ``L`` frames; windows never cross an episode).
+    k : int
+        The state's history length (the policy's ``mdp.n_history``).
+    delay : int, optional
+        The loop's total delay; None identifies it from ``runs``.
+    ridge : sequence of float
+        Relative ridge grid (``λ`` times each feature's own energy), chosen per action mode
+        on the held-out episodes.
+    val_every : int
+        Every ``val_every``-th episode is held out to choose the ridge (the final solve uses all).
+    max_delay : int
+        Largest delay :func:`identify_delay_from_data` considers.
+
+    Returns
+    -------
+    StateLinearFit
+
+    Raises
+    ------
+    po4ao.config.ConfigError
+        ``delay`` not in ``1..k`` (key ``delay``), an unidentifiable delay, or fewer
+        training windows than features ``(k - d + 1)·m`` (key ``train_frames``).
+    """
+    t0 = time.perf_counter()
+    runs = list(runs)
+    if not runs:
+        raise ConfigError("train_frames", "no complete episode to fit the state-space linear controller on")
+    d = identify_delay_from_data(runs, max_delay) if delay is None else int(delay)
+    if not 1 <= d <= k:
+        raise ConfigError("delay", f"the state-space law needs 1 <= delay <= k = {k}, got {d}")
+    m = runs[0][1].shape[1]
+    h = k - d + 1
+    fit, val = _Dense(h * m, m), _Dense(h * m, m)
+    base_val = torch.zeros(m, dtype=torch.float64)
+    for i, (o, a) in enumerate(runs):
+        x, y, star = _features(o, a, k, d)
+        if i % val_every == val_every - 1:
+            val.add(x, y, star)
+            base_val += y.pow(2).sum(0)
+        else:
+            fit.add(x, y, star)
+    if fit.windows < h * m or val.windows < 1:
+        raise ConfigError("train_frames", f"{len(runs)} episode(s) give {fit.windows} training and {val.windows} "
+                                          f"held-out windows; the fit needs at least (k - d + 1) x m = {h * m} "
+                                          f"training windows (k = {k}, d = {d}, m = {m}) and one held-out episode")
+    ridge = tuple(float(x) for x in ridge)
+    errors = torch.stack([_held_out_error(_ridge_solve(fit, lam), val) for lam in ridge])  # (n_ridge, m)
+    best = errors.argmin(0)
+    fit.merge(val)
+    kh = torch.zeros((h * m, m), dtype=torch.float64)
+    for j in sorted(set(best.tolist())):
+        cols = best == j
+        kh[:, cols] = _ridge_solve(fit, ridge[j])[:, cols]
+    nv = val.windows
+    return StateLinearFit(
+        weight=_dense_weight(kh, k, d, m).float().contiguous(), k=int(k), delay=d, n_modes=m,
+        ridge=torch.tensor(ridge, dtype=torch.float64)[best], val_error=errors.gather(0, best[None])[0] / nv,
+        val_energy=val.star / nv, base_error=base_val / nv, fit_s=time.perf_counter() - t0,
+        n_windows=fit.windows,
+        info={"episodes": len(runs), "held_out_windows": nv, "ridge_grid": list(ridge),
+              "ridge_counts": [int((best == j).sum()) for j in range(len(ridge))]})
+
+
+class StateLinearController:
+    """Run a :class:`StateLinearFit` as a controller: ``a_t = M (C(s_t) @ W)``.
+
+    Parameters
+    ----------
+    fit : StateLinearFit
+    modes : ``(n_valid, m)`` the controlled modes ``M`` (command vectors).
+    mask : ``(H, W)`` valid actuators.
+
+    Notes
+    -----
+    The loop's history must have the fit's ``k`` (``ControlLoop(plant, k=fit.k)``).
+    """
+
+    def __init__(self, fit: StateLinearFit, modes: torch.Tensor, mask: torch.Tensor):
+        self.fit = fit
+        self._idx = torch.nonzero(mask.flatten()).squeeze(1)
+        self._pinv_T = torch.linalg.pinv(modes.double()).T.float().contiguous()  # (n_valid, m)
+        self._modes_T = modes.T.float().contiguous()
+        self._w = fit.weight
+        self._out = None
+
+    def reset(self) -> None:
+        pass
+
+    def act(self, history) -> torch.Tensor:
+        s = history.state()  # (B, 2k+1, H, W)
+        if s.shape[1] != 2 * self.fit.k + 1:
+            raise ConfigError("k", f"the loop's history has {(s.shape[1] - 1) // 2} frames, the fit {self.fit.k}")
+        b = s.shape[0]
+        c = s.flatten(2).index_select(2, self._idx) @ self._pinv_T  # (B, 2k+1, m)
+        u = (c.reshape(b, -1) @ self._w) @ self._modes_T  # (B, n_valid)
+        if self._out is None or self._out.shape[0] != b:
+            self._out = s.new_zeros((b, s.shape[2] * s.shape[3]))
+        self._out.index_copy_(1, self._idx, u)
+        return self._out.view(b, s.shape[2], s.shape[3])
