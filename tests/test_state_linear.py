@@ -101,6 +101,12 @@ def test_state_linear_controller_beats_the_integrator_and_matches_the_policy_pat
     pol = Policy(grid.mask, K, grid.projector(m), filters=4, bound=0.05, skip_gain=0.0,
                  modes=modes.float(), linear_path=True)
     assert pol.lin_weight.abs().sum() == 0
+    from po4ao.agent.slot import FlatLayout
+
+    lay = FlatLayout(pol)  # the swap-time norm check leaves the fitted path out, the CNN in
+    o = lay.offsets[lay.names.index("lin_weight")]
+    assert not lay.param_mask[o: o + pol.lin_weight.numel()].any()
+    assert lay.param_mask[lay.offsets[lay.names.index("conv1.weight")]]
     with torch.no_grad():
         pol.lin_weight.copy_(fit.weight)
         pol.conv3.weight.zero_()
@@ -145,6 +151,7 @@ def test_main_job_fits_the_linear_path_once_and_a_checkpoint_keeps_it(tmp_path):
     info = ck["trainer"]["linear_fit"]
     assert info["delay"] == 2 and info["delay_from"] == "plant" and info["at_round"] == 1
     assert info["held_out_error"] < info["held_out_base_error"]
+    assert ck["realtime"]["swaps"]["rejected"] == 0  # the fit's one-off jump passes the norm check
     rebuilt, _ = policy_from_run(tmp_path / "run")
     saved = ck["trainer"]["policy"]["lin_weight"]
     assert saved.abs().max() > 0

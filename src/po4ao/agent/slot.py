@@ -32,12 +32,15 @@ class FlatLayout:
     """Order, shapes and offsets of a module's state dict in one flat float32 vector.
 
     ``param_mask`` marks the entries that are trainable parameters (norm checks use
-    those; buffers such as the modal projector would dominate the norm).
+    those; buffers such as the modal projector would dominate the norm).  Parameters a
+    module lists in ``norm_exempt`` are left out too: the policy's fitted linear path,
+    whose one-off fit is not a training step the norm check should judge.
     """
 
     def __init__(self, module: torch.nn.Module):
         sd = module.state_dict()
-        params = {n for n, _ in module.named_parameters()}
+        exempt = set(getattr(module, "norm_exempt", ()))
+        params = {n for n, _ in module.named_parameters() if n not in exempt}
         self.names, self.shapes, self.offsets = [], [], []
         off = 0
         for name, t in sd.items():

@@ -139,6 +139,10 @@ class Policy(_Scaled):
         filter per mode, which the translation-invariant CNN does not have (issue 11).
     """
 
+    norm_exempt = ("lin_weight",)
+    """Parameters the swap-time norm check ignores (:class:`po4ao.agent.slot.FlatLayout`): the
+    linear path's fit replaces it in one step, by design."""
+
     def __init__(self, mask: torch.Tensor, k: int, projector: torch.Tensor, filters: int = 64,
                  bound: float = 0.2, skip_gain: float | None = None, leaky_slope: float = 0.01,
                  head: str = "tanh", modes: torch.Tensor | None = None, mode_gain: bool = False,
