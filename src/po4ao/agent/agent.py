@@ -222,6 +222,13 @@ class PO4AOAgent:
                     controller, phase = self._episode_controller()
                     row = self._control_episode(controller, self.replay_buffer, phase, progress)
                     row.update(self.training.episode_done(self.episode + 1))
+                    fit = row.get("linear_fit")
+                    if fit:
+                        self.log(f"linear path fitted on {fit['episodes']} episodes ({fit['windows']} windows, "
+                                 f"delay {fit['delay']} from the {fit['delay_from']}) in {fit['fit_s']:.0f} s: "
+                                 f"held-out error {fit['held_out_error'] / fit['held_out_energy']:.3f} of the "
+                                 f"target's energy ({fit['held_out_base_error'] / fit['held_out_energy']:.3f} "
+                                 "without the predictor)")
                     done(row)
                 self.interrupted = self.stop_requested and self.episode < target
             finally:
