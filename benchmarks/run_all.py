@@ -105,6 +105,12 @@ BENCHMARKS: dict[str, tuple[list[str], float, str]] = {
                              "--scenario ghost-like-vibration --preset cpu --extra-delay 1 --seed 0 "
                              "--set mdp.n_history=32"), 12,
                      "the frozen k = 32 vibration policy per block at leaks 0.99/0.98/0.95, by KL-mode group"),
+    "state_linear": (_script("state_linear.py", "--k", "16", "24", "32"), 10,
+                     "the best linear controller in PO4AO's state alone, on the MIMO predictor's telemetry, ghost-like +1"),
+    "linear_path": (_script("linear_gap.py", "--scenario", "ghost-like", "--seeds", "4", "5", "6", "--heldout", "3000",
+                            "3001", "--handover", "200", "--variant",
+                            "linear path k32 fit30=mdp.n_history=32,nn.linear_path=true,nn.linear_path_fit_episodes=30"),
+                    45, "PO4AO with its linear path fitted after 30 episodes vs the MIMO predictor, held-out seeds"),
     "linear_gap_faint": (_script("linear_gap.py", "--scenario", "ghost-like-faint", "--seeds", "4", "--heldout", "3000",
                                  "--variant", "cpu, 130 episodes=rl.episodes=130"), 25,
                          "PO4AO vs the linear predictor at low flux (ghost-like-faint)"),
