@@ -133,23 +133,25 @@ def test_fit_needs_enough_windows():
         fit_state_linear(runs, K, delay=K + 1)
 
 
-def test_main_job_fits_the_linear_path_once_and_a_checkpoint_keeps_it(tmp_path):
+@pytest.mark.parametrize("mode", ["sync", "thread"])
+def test_main_job_fits_the_linear_path_once_and_a_checkpoint_keeps_it(tmp_path, mode):
     """nn.linear_path_fit_episodes: the trainer fits the path on the replay data after that many
-    episodes (the plant's delay), the CNN correction restarts at zero, a fixed path stays as
-    fitted, and the run directory rebuilds the same policy."""
+    episodes (the plant's delay), in the loop's thread or a training thread; the swap passes the
+    norm check, and the run directory rebuilds the same policy."""
     from po4ao.jobs.export import policy_from_run
     from po4ao.jobs.main import RunConfig, RunSpec, run_job
     from po4ao.learning.config import get_preset
 
     cfg = RunConfig(run=RunSpec(scenario="tiny", seed=2, heldout_frames=0),
-                    po4ao=get_preset("quick", ["rl.episodes=3", "nn.linear_path=true",
-                                               "nn.linear_path_fit_episodes=2"]),
+                    po4ao=get_preset("quick", [f"rl.episodes={3 if mode == 'sync' else 6}", "nn.linear_path=true",
+                                               "nn.linear_path_fit_episodes=2", f"realtime.mode={mode}"]),
                     scenario=get_scenario("tiny", ["loop.extra_delay_frames=1"]))
     out = run_job(cfg, tmp_path / "run", progress=False, log=lambda m: None)
     assert out["ratio"] > 1.0, out
     ck = torch.load(tmp_path / "run" / "checkpoint.pt", weights_only=False)
     info = ck["trainer"]["linear_fit"]
-    assert info["delay"] == 2 and info["delay_from"] == "plant" and info["at_round"] == 1
+    assert info["delay"] == 2 and info["delay_from"] == "plant"
+    assert info["at_round"] == 1 or mode != "sync"  # a training thread may merge rounds
     assert info["held_out_error"] < info["held_out_base_error"]
     assert ck["realtime"]["swaps"]["rejected"] == 0  # the fit's one-off jump passes the norm check
     rebuilt, _ = policy_from_run(tmp_path / "run")
