@@ -110,7 +110,7 @@ class EnsembleDynamics(_Scaled):
         return y * self.mask
 
 class Policy(_Scaled):
-    """π(s_t) = P_m [ bound_b( F_θ(s_t) + g o_t ) ]: a CNN, a bound and the KL modal filter.
+    """π(s_t) = P_m [ bound_b( F_θ(s_t) + g o_t ) (+ M C(s_t) W) ]: a CNN, a bound and the KL modal filter.
 
     ``bound_b`` is ``b tanh(x / b)`` (``head="tanh"``, smooth) or ``clamp(x, -b, b)``
     (``head="clamp"``, the reference implementation's hard limit); the paper's text gives
