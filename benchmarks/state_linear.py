@@ -38,6 +38,7 @@ def main() -> int:
     ap.add_argument("--episodes-per-seed", type=int, default=12, help="500-frame episodes per seed (default 12)")
     ap.add_argument("--gain", type=float, default=None, help="integrator gain (default: scan on seed 5)")
     ap.add_argument("--frames", type=int, default=5000)
+    ap.add_argument("--leak", type=float, default=0.99, help="loop leak of telemetry and evaluation (default 0.99)")
     args = ap.parse_args()
 
     from po4ao.backends import make_plant
@@ -57,12 +58,12 @@ def main() -> int:
     gain = args.gain
     if gain is None:
         gain = gain_scan(lambda b: make_plant(sc, "embedded", batch=b, identical_batch=True), frames=1000,
-                         seed=5).best_gain
+                         seed=5, leak=args.leak).best_gain
     modes, pinv = modal_basis(grid, m)
     buf = EpisodeBuffer(len(args.train_seeds) * args.episodes_per_seed, length, grid.shape, 1)
     t0 = time.perf_counter()
     for seed in args.train_seeds:
-        loop = ControlLoop(plant, leak=0.99)  # the integrator needs no history; the fits read the episodes
+        loop = ControlLoop(plant, leak=args.leak)  # the integrator needs no history; the fits read the episodes
         loop.reset(seed)
         noise = ModalNoise(grid, m, 1, seed=seed)
         noise.sigma = 0.005
@@ -75,7 +76,7 @@ def main() -> int:
     runs = modal_runs([buf], pinv, grid.mask)
 
     def score(ctl, k):
-        loop = ControlLoop(plant, k=k, leak=0.99)
+        loop = ControlLoop(plant, k=k, leak=args.leak)
         loop.reset(args.eval_seed)
         r = loop.run(ctl, args.frames)
         return (float(r.residual_var_per_system(200)[0]),
@@ -95,7 +96,7 @@ def main() -> int:
     n_frames = len(args.train_seeds) * args.episodes_per_seed * length
     print(f"The state-space linear law alone ({args.scenario} +{args.extra_delay}, {n_frames} frames of integrator "
           f"(g {gain:.2f}) + noise telemetry on seeds {' '.join(map(str, args.train_seeds))}, held-out seed "
-          f"{args.eval_seed}, frames 200-{args.frames}; ratio = integrator ÷ law, ‖o‖² (true-residual variance)):\n")
+          f"{args.eval_seed}, frames 200-{args.frames}, leak {args.leak}; ratio = integrator ÷ law, ‖o‖² (true-residual variance)):\n")
     print("| state history k | features | fit s | ratio | residual RMS |")
     print("|---|---|---|---|---|")
     print(f"| (best-gain integrator) | - | - | 1 | {ri:.1f} nm |")
@@ -104,7 +105,8 @@ def main() -> int:
               f"{r['state_linear_rms_nm']:.1f} nm |")
     print(json.dumps({
         "scenario": args.scenario, "extra_delay": args.extra_delay, "n_modes": m, "train_seeds": args.train_seeds,
-        "train_frames": n_frames, "eval_seed": args.eval_seed, "gain": gain, "telemetry_s": round(telemetry_s, 1),
+        "train_frames": n_frames, "eval_seed": args.eval_seed, "gain": gain, "leak": args.leak,
+        "telemetry_s": round(telemetry_s, 1),
         "integrator_residual": oi, "integrator_rms_nm": ri, "rows": rows,
         "wall_s": round(time.perf_counter() - t_all, 1), "commit": commit, "machine": platform.processor() or
         platform.machine(), "threads": torch.get_num_threads()}))
