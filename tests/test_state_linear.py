@@ -159,4 +159,6 @@ def test_main_job_fits_the_linear_path_once_and_a_checkpoint_keeps_it(tmp_path, 
     assert saved.abs().max() > 0
     torch.testing.assert_close(rebuilt.lin_weight.detach(), saved)
     with pytest.raises(ConfigError, match="linear_path_fit_episodes"):
-        get_preset("quick", ["nn.linear_path_fit_episodes=2"])
+        get_preset("quick", ["nn.linear_path_fit_episodes=2"])  # without nn.linear_path
+    with pytest.raises(ConfigError, match="linear_path_fit_episodes.*never"):
+        get_preset("quick", ["nn.linear_path=true", "nn.linear_path_fit_episodes=13"])  # 12 episodes

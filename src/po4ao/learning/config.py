@@ -427,6 +427,8 @@ class PO4AOConfig:
     def validate(self, key: str) -> None:
         check(self.mdp.n_history < self.rl.episode_length - 1, "mdp.n_history",
               f"must be shorter than the episode ({self.rl.episode_length} frames)")
+        check(self.nn.linear_path_fit_episodes <= self.rl.episodes, "nn.linear_path_fit_episodes",
+              f"must be <= rl.episodes = {self.rl.episodes}, or the fit never happens")
 
 
 def _paper_method(c: PO4AOConfig) -> PO4AOConfig:
