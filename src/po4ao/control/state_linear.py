@@ -273,12 +273,10 @@ def fit_state_linear(runs, k: int, delay: int | None = None, ridge=DEFAULT_RIDGE
     m = runs[0][1].shape[1]
     h = k - d + 1
     fit, val = _Dense(h * m, m), _Dense(h * m, m)
-    base_val = torch.zeros(m, dtype=torch.float64)
     for i, (o, a) in enumerate(runs):
         x, y, star = _features(o, a, k, d)
         if i % val_every == val_every - 1:
             val.add(x, y, star)
-            base_val += y.pow(2).sum(0)
         else:
             fit.add(x, y, star)
     if fit.windows < h * m or val.windows < 1:
@@ -297,7 +295,8 @@ def fit_state_linear(runs, k: int, delay: int | None = None, ridge=DEFAULT_RIDGE
     return StateLinearFit(
         weight=_dense_weight(kh, k, d, m).float().contiguous(), k=int(k), delay=d, n_modes=m,
         ridge=torch.tensor(ridge, dtype=torch.float64)[best], val_error=errors.gather(0, best[None])[0] / nv,
-        val_energy=val.star / nv, base_error=base_val / nv, fit_s=time.perf_counter() - t0,
+        val_energy=val.star / nv, base_error=val.energy / nv,  # with K = 0 the error is y itself
+        fit_s=time.perf_counter() - t0,
         n_windows=fit.windows,
         info={"episodes": len(runs), "held_out_windows": nv, "ridge_grid": list(ridge),
               "ridge_counts": [int((best == j).sum()) for j in range(len(ridge))]})
@@ -324,9 +323,6 @@ class StateLinearController:
         self._modes_T = modes.T.float().contiguous()
         self._w = fit.weight
         self._out = None
-
-    def reset(self) -> None:
-        pass
 
     def act(self, history) -> torch.Tensor:
         s = history.state()  # (B, 2k+1, H, W)

@@ -85,7 +85,8 @@ class Trainer:
         beyond rounding, hence off by default (benchmarks/train_round.py measures it)."""
 
     def _policy_optimiser(self) -> torch.optim.Optimizer:
-        return torch.optim.Adam([p for p in self.policy.parameters() if p.requires_grad], lr=self.cfg.training.lr_policy)
+        params = [p for p in self.policy.parameters() if p.requires_grad]  # a fixed linear path stays out
+        return torch.optim.Adam(params, lr=self.cfg.training.lr_policy)
 
     def _autocast(self):
         """bfloat16 autocast for ``precision="bf16"``, else nothing."""
@@ -140,11 +141,11 @@ class Trainer:
             out["linear_fit"] = fit
         return out
 
-    def fit_linear_path(self, data, force: bool = False) -> dict | None:
+    def fit_linear_path(self, data) -> dict | None:
         """Set the policy's linear path to the best state-space linear controller of the replay data.
 
         Done once, when ``nn.linear_path_fit_episodes > 0`` and ``data.replay`` has received
-        that many episodes (or at once with ``force``): the fit
+        that many episodes: the fit
         (:func:`po4ao.control.state_linear.fit_state_linear`) on every complete episode of
         ``data.warmup`` and ``data.replay``, with the plant's delay (:attr:`delay`) or, without
         one, the delay identified from the data.  The CNN's
@@ -163,7 +164,7 @@ class Trainer:
         pol = self.policy
         if pol.lin_weight is None or self.linear_fit is not None:
             return None
-        if not force and (n <= 0 or int(data.replay.count) < n):
+        if n <= 0 or int(data.replay.count) < n:
             return None
         runs = modal_runs([data.warmup, data.replay], torch.linalg.pinv(self.modes.double()), self.mask)
         fit = fit_state_linear(runs, self.layout.k, self.delay)
@@ -175,7 +176,8 @@ class Trainer:
                 pol.skip.zero_()
         self.opt_policy = self._policy_optimiser()
         self.linear_fit = {
-            "delay": fit.delay, "delay_from": "plant" if self.delay is not None else "data", "fit_s": fit.fit_s, "episodes": fit.info["episodes"], "windows": fit.n_windows,
+            "delay": fit.delay, "delay_from": "plant" if self.delay is not None else "data", "fit_s": fit.fit_s,
+            "episodes": fit.info["episodes"], "windows": fit.n_windows,
             "held_out_error": float(fit.val_error.sum()), "held_out_base_error": float(fit.base_error.sum()),
             "held_out_energy": float(fit.val_energy.sum()), "ridge_counts": fit.info["ridge_counts"],
             "at_round": self.rounds,
