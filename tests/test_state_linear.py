@@ -162,3 +162,148 @@ def test_main_job_fits_the_linear_path_once_and_a_checkpoint_keeps_it(tmp_path, 
         get_preset("quick", ["nn.linear_path_fit_episodes=2"])  # without nn.linear_path
     with pytest.raises(ConfigError, match="linear_path_fit_episodes.*never"):
         get_preset("quick", ["nn.linear_path=true", "nn.linear_path_fit_episodes=13"])  # 12 episodes
+
+
+def _command_buffer(g, m_side=2, episodes=6, length=60, leak=0.99):
+    """Random episodes whose recorded commands obey the loop's v_t = l v_(t-1) + a_t."""
+    buf = EpisodeBuffer(episodes, length, (m_side, m_side), K, commands=True)
+    v = torch.zeros(m_side, m_side)
+    for _ in range(episodes):
+        buf.begin_episode(torch.randn(m_side, m_side, generator=g), v)
+        for _ in range(length):
+            a = 0.1 * torch.randn(m_side, m_side, generator=g)
+            v = leak * v + a
+            buf.append(a, torch.randn(m_side, m_side, generator=g), v)
+        buf.end_episode()
+    return buf
+
+
+@pytest.mark.parametrize("levels", [1, 3, K])  # K = k - d + 2 with d = 2: the longest the roll-back allows
+def test_dense_weight_with_levels_reads_the_command_and_rolls_it_back(levels):
+    """With POL levels the dense matrix on (state, v_(t-1)) is base + K·Δ + L·p, p_s = o_s + v_(s-d):
+    the command d frames back is v_(t-1) with the state's actions rolled back through the leak."""
+    from po4ao.control.state_linear import _dense_weight
+
+    g = torch.Generator().manual_seed(5)
+    m, d, leak = 4, 2, 0.97
+    buf = _command_buffer(g, leak=leak)
+    runs = modal_runs([buf], torch.eye(m, dtype=torch.float64), torch.ones(2, 2, dtype=torch.bool))
+    assert len(runs[0]) == 3 and runs[0][2].shape == (61, m)
+    torch.testing.assert_close(runs[0][2][1:], leak * runs[0][2][:-1] + runs[0][1], rtol=1e-5, atol=1e-7)  # row i: v_(i-1)
+    o, a, v = runs[1]
+    x, y, star = _features(o, a, K, d, v, levels)
+    h = K - d + 1
+    assert x.shape[1] == (h + levels) * m
+    kh = torch.randn((h + levels) * m, m, generator=g, dtype=torch.float64)
+    w = _dense_weight(kh, K, d, m, levels, leak)
+    assert w.shape == ((2 * K + 2) * m, m)
+    e, t = torch.ones(6, dtype=torch.long), torch.arange(K, K + 6)
+    states, _, _ = buf.windows(e, t)
+    batch = buf.sample(3, torch.Generator().manual_seed(0))
+    assert len(batch) == 4 and batch.commands.shape == (3, 2, 2)
+    c = torch.cat([states, buf.cmd[e, t].unsqueeze(1)], dim=1).double().flatten(1)  # v_(t-1) at cmd[e, t]
+    torch.testing.assert_close(c @ w, (star - y)[:6] + x[:6] @ kh, rtol=1e-5, atol=1e-6)  # float32 storage
+    fit = fit_state_linear(runs, K, delay=d, ridge=(1e-3,), levels=levels, leak=leak)
+    assert fit.levels == levels and fit.weight.shape == ((2 * K + 2) * m, m)
+    with pytest.raises(ConfigError, match="linear_path_levels"):
+        fit_state_linear(runs, K, delay=d, levels=K + 1)
+    with pytest.raises(ConfigError, match="linear_path_levels"):
+        fit_state_linear([r[:2] for r in runs], K, delay=d, levels=1)  # runs without commands
+
+
+def test_command_buffer_round_trip_and_refusals(tmp_path):
+    g = torch.Generator().manual_seed(1)
+    buf = _command_buffer(g, episodes=2, length=20)
+    path = tmp_path / "buf.pt"
+    buf.save(path)
+    again = EpisodeBuffer(2, 20, (2, 2), K, commands=True)
+    again.load(path)
+    assert torch.equal(again.cmd, buf.cmd)
+    plain = EpisodeBuffer(2, 20, (2, 2), K)
+    with pytest.raises(ValueError, match="commands"):
+        plain.load(path)
+    with pytest.raises(ValueError, match="command0"):
+        again.begin_episode(torch.zeros(2, 2))
+    again.begin_episode(torch.zeros(2, 2), torch.zeros(2, 2))
+    with pytest.raises(ValueError, match="command"):
+        again.append(torch.zeros(2, 2), torch.zeros(2, 2))
+    assert buf.nbytes > plain.nbytes
+
+
+def test_level_law_in_the_loop_equals_the_policy_path_reading_the_loop_command():
+    """On tiny +1: the loop records the commands, the level law fits on them, and the policy's
+    linear path (reading history.command through PolicyController) takes the same actions."""
+    from po4ao.agent.inference import PolicyController
+
+    plant = make_plant(get_scenario("tiny", ["loop.extra_delay_frames=1"]), "embedded")
+    grid = plant.grid
+    m = int(plant.n_modes)
+    modes, pinv = modal_basis(grid, m)
+    buf = EpisodeBuffer(10, 300, grid.shape, K, commands=True)
+    loop = ControlLoop(plant, k=K, leak=0.99)
+    loop.reset(1)
+    noise = ModalNoise(grid, m, 1, seed=1)
+    noise.sigma = 0.005
+    ctl = IntegratorController(0.4, noise)
+    for _ in range(10):
+        buf.begin_episode(loop.latest_obs[0], loop.command.command[0])
+        loop.run(ctl, 300, recorder=buf, metrics=False)
+        buf.end_episode()
+    runs = modal_runs([buf], pinv, grid.mask)
+    v3, a3 = runs[3][2], runs[3][1]
+    assert float((v3[1:] - 0.99 * v3[:-1] - a3).abs().max()) < 1e-5 * float(v3.abs().max())  # float32 storage
+    fit = fit_state_linear(runs, K, levels=3, leak=0.99)
+    assert fit.delay == 2 and float(fit.val_error.sum()) < float(fit.base_error.sum())
+    lin = StateLinearController(fit, modes.float(), grid.mask)
+    pol = Policy(grid.mask, K, grid.projector(m), filters=4, bound=0.05, skip_gain=0.0, modes=modes.float(),
+                 linear_path=True, linear_path_command=True)
+    assert pol.lin_weight.shape == ((2 * K + 2) * m, m)
+    with torch.no_grad():
+        pol.lin_weight.copy_(fit.weight)
+        pol.conv3.weight.zero_()
+        pol.conv3.bias.zero_()
+    with pytest.raises(ValueError, match="command"):
+        pol(torch.zeros(1, 2 * K + 1, *grid.shape))
+    pc = PolicyController(pol)
+    loops = []
+    for c in (lin, pc):
+        lp = ControlLoop(plant, k=K, leak=0.99)
+        lp.reset(55)
+        res = lp.run(c, 400)
+        loops.append(res.residual_var_per_system(100))
+    torch.testing.assert_close(loops[0], loops[1], rtol=1e-3, atol=0)
+    assert torch.isfinite(loops[0]).all()
+
+
+def test_main_job_with_levels_records_commands_and_exports_a_command_input(tmp_path):
+    """nn.linear_path_levels: buffers record the command, the fit uses the levels, the swap passes,
+    and the exported ONNX policy has a second input (the command) matching the PyTorch forward."""
+    from po4ao.jobs.export import export_onnx, policy_from_run
+    from po4ao.jobs.main import RunConfig, RunSpec, run_job
+    from po4ao.learning.config import get_preset
+
+    over = ["rl.episodes=3", "nn.linear_path=true", "nn.linear_path_fit_episodes=2", "nn.linear_path_levels=2"]
+    cfg = RunConfig(run=RunSpec(scenario="tiny", seed=2, heldout_frames=0), po4ao=get_preset("quick", over),
+                    scenario=get_scenario("tiny", ["loop.extra_delay_frames=1"]))
+    out = run_job(cfg, tmp_path / "run", progress=False, log=lambda m: None)
+    assert out["ratio"] > 1.0, out
+    ck = torch.load(tmp_path / "run" / "checkpoint.pt", weights_only=False)
+    assert ck["trainer"]["linear_fit"]["levels"] == 2
+    assert ck["realtime"]["swaps"]["rejected"] == 0
+    pol, info = policy_from_run(tmp_path / "run")
+    assert info["command_input"] and pol.lin_command
+    ort = pytest.importorskip("onnxruntime")
+    pytest.importorskip("onnx")
+    path, _ = export_onnx(tmp_path / "run")
+    sess = ort.InferenceSession(str(path))
+    assert [i.name for i in sess.get_inputs()] == ["state", "command"]
+    g = torch.Generator().manual_seed(0)
+    s = 0.05 * torch.randn(2, 2 * pol.k + 1, *pol.mask.shape, generator=g)
+    v = 0.1 * torch.randn(2, *pol.mask.shape, generator=g)
+    got = sess.run(None, {"state": s.numpy(), "command": v.numpy()})[0]
+    torch.testing.assert_close(torch.from_numpy(got), pol(s, v), rtol=1e-4, atol=1e-6)
+    for bad, key in ((["nn.linear_path_levels=2"], "linear_path_levels"),
+                     (["nn.linear_path=true", "nn.linear_path_fit_episodes=2", "nn.linear_path_levels=-1"],
+                      "linear_path_levels")):
+        with pytest.raises(ConfigError, match=key):
+            get_preset("quick", bad)

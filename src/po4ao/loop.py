@@ -146,6 +146,8 @@ class ControlLoop:
         self.device = torch.device(device) if device is not None else torch.device(getattr(plant, "device", "cpu"))
         self.history = History(self.batch, self.grid.shape, k, device=self.device)
         self.command = CommandIntegrator(self.grid.mask, self.batch, leak, device=self.device)
+        # controllers that read the DM command (the policy's level path) find it beside the state
+        self.history.command = self.command.command
         self.validate = validate
         self.t = 0
         self._has_metrics = callable(getattr(plant, "metrics", None))
@@ -193,7 +195,8 @@ class ControlLoop:
         controller : Controller
             ``act(history) -> (batch, n_act, n_act)`` action (:mod:`po4ao.control.controller`).
         recorder : optional
-            Object with ``append(action, next_obs)`` called every frame (replay buffer).
+            Object with ``append(action, next_obs)`` called every frame (replay buffer);
+            ``append(action, next_obs, command)`` (v_t) if its ``records_command`` is true.
         progress : optional
             Object with ``update(n)`` (e.g. a tqdm bar).
         metrics : bool
@@ -228,6 +231,7 @@ class ControlLoop:
         after_write = getattr(controller, "after_write", None)
         after_write = after_write if callable(after_write) else None
         split, pass_command = self._split, self._pass_command
+        rec_cmd = recorder is not None and bool(getattr(recorder, "records_command", False))
         if timed:
             host = stamper.host_buffer(cmd.command)
             pc = time.perf_counter_ns
@@ -271,7 +275,9 @@ class ControlLoop:
                 if timed:
                     sync()
                     t_state = pc()
-                if recorder is not None:
+                if rec_cmd:
+                    recorder.append(a, o, v)
+                elif recorder is not None:
                     recorder.append(a, o)
                 if timed:
                     if recorder is not None:

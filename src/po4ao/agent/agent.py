@@ -104,8 +104,9 @@ class PO4AOAgent:
             self.log("the plant's grid has no modal basis: zonal control (P_m = identity on the valid actuators)")
         projector = self.grid.projector(self.n_modes)
         self.loop = ControlLoop(plant, k=k, leak=cfg.integrator.leak, device=dev)
-        self.warmup_buffer = EpisodeBuffer(cfg.replay.warmup_buffer_episodes, T, self.grid.shape, k)
-        self.replay_buffer = EpisodeBuffer(cfg.replay.replay_episodes, T, self.grid.shape, k)
+        rec_cmd = cfg.nn.linear_path_levels > 0  # the linear path's POL levels need the DM command
+        self.warmup_buffer = EpisodeBuffer(cfg.replay.warmup_buffer_episodes, T, self.grid.shape, k, commands=rec_cmd)
+        self.replay_buffer = EpisodeBuffer(cfg.replay.replay_episodes, T, self.grid.shape, k, commands=rec_cmd)
         self.noise = ModalNoise(self.grid, self.n_modes, 1, seed=self.seed + 15485863, device=dev)
         self.integrator = IntegratorController(self.gain, self.noise)
         modes = None
@@ -313,7 +314,7 @@ class PO4AOAgent:
         instrumented = self.pacer is not None or self.latency is not None or self.mode != "sync"
         if instrumented and self._loop_end is not None:
             info["boundary_s"] = t0 - self._loop_end  # time between two episodes' last and first frames
-        buffer.begin_episode(self.loop.latest_obs)
+        buffer.begin_episode(self.loop.latest_obs, self.loop.command.command)
         if self.pacer is not None:
             self.pacer.start()
         res = self.loop.run(controller, self.cfg.rl.episode_length, recorder=buffer, progress=progress,

@@ -283,10 +283,19 @@ class PolicyController:
             self.incremental.after_write(history, action)
 
     def act(self, history) -> torch.Tensor:
-        """a_t ``(batch, H, W)`` from the history at frame t (may be a reused buffer)."""
+        """a_t ``(batch, H, W)`` from the history at frame t (may be a reused buffer).
+
+        A policy whose linear path reads the DM command (``nn.linear_path_levels``) gets
+        ``history.command`` (attached by :class:`po4ao.loop.ControlLoop`) and runs eager.
+        """
         if self.incremental is not None:
             return self.incremental.act(history)
         s = history.state()
+        if getattr(self.policy, "lin_command", False):
+            if history.command is None:
+                raise RuntimeError("the policy's linear path reads the DM command: run it in a ControlLoop "
+                                   "(history.command is None)")
+            return self.policy(s, history.command)
         if self._fn is None:
             self._build(s)
         if self._graph is not None:

@@ -43,6 +43,11 @@ class History:
         self._state = torch.zeros((batch, no + na) + self.shape, device=device, dtype=dtype)
         self._po = 0
         self._pa = 0
+        self.command: torch.Tensor | None = None
+        """``(batch, n_act, n_act)`` the DM command the loop holds (v_{t-1} while a_t is
+        computed): :class:`po4ao.loop.ControlLoop` sets it to its integrator's buffer; None
+        for a history used alone.  Read by controllers that need the command level (the
+        policy's linear path with ``nn.linear_path_levels``)."""
 
     @property
     def channels(self) -> int:

@@ -31,6 +31,16 @@ whose features barely depend on the controller, hence a closed loop that stays s
 the response of ``o_{t+1} - o_t`` to the past actions is ``-1`` at lag ``d - 1`` and ``0``
 elsewhere.  PO4AO keeps needing no delay given.
 
+**Levels** (``levels = N > 0``).  The ``Δ_s`` carry the disturbance's increments only; its
+*level* ``w_s`` is what the MIMO predictor (:mod:`po4ao.control.linear`) also sees, and
+for a stationary disturbance it predicts the next increment too (the levels' mean
+reversion).  The level is the pseudo-open-loop measurement ``p_s = o_s + v_{s-d}``, which
+needs the DM command: with ``levels`` the law adds ``Σ_{i<N} L_i p_{t-N+1+i}`` (the most
+recent ``N`` frames, ``N <= k - d + 2``), and since the loop's command obeys
+``v_s = l v_{s-1} + a_s``, every ``v_{s-d}`` is ``v_{t-1}`` and the state's actions
+rolled back: the law stays one dense matrix, on the state's coefficients and those of
+``v_{t-1}`` (one extra block).  Exact up to the command's clipping at full stroke.
+
 Everything is in the first ``m`` KL modes (coefficients ``B x``, ``B = M^†``; the action
 ``M u``).
 """
@@ -55,9 +65,10 @@ class StateLinearFit:
     Attributes
     ----------
     weight : torch.Tensor
-        ``((2k+1)·m, m)`` float32: row ``c·m + i`` is mode ``i`` of state channel ``c``
-        (the :class:`~po4ao.control.state.StateLayout` order), column ``j`` the action's mode
-        ``j``: ``u = C_flat @ weight``, ``a_t = M u``.
+        ``((2k+1)·m, m)`` float32 (``((2k+2)·m, m)`` with ``levels``): row ``c·m + i`` is
+        mode ``i`` of state channel ``c`` (the :class:`~po4ao.control.state.StateLayout`
+        order; with ``levels``, channel ``2k+1`` is the DM command ``v_{t-1}``), column ``j``
+        the action's mode ``j``: ``u = C_flat @ weight``, ``a_t = M u``.
     k, delay, n_modes : int
         History of the state, the delay identified (or given), modes ``m``.
     ridge : torch.Tensor
@@ -70,6 +81,10 @@ class StateLinearFit:
         Wall time of the fit.
     n_windows : int
         Windows of the final solve.
+    levels : int
+        POL levels in the law (0: increments only).
+    leak : float
+        The loop's leak the level terms assume (unused without levels).
     """
 
     weight: torch.Tensor
@@ -83,6 +98,8 @@ class StateLinearFit:
     fit_s: float
     n_windows: int
     info: dict = field(default_factory=dict)
+    levels: int = 0
+    leak: float = 1.0
 
 
 def modal_runs(buffers, pinv: torch.Tensor, mask: torch.Tensor) -> list[tuple[torch.Tensor, torch.Tensor]]:
@@ -96,9 +113,11 @@ def modal_runs(buffers, pinv: torch.Tensor, mask: torch.Tensor) -> list[tuple[to
 
     Returns
     -------
-    list of (obs, act)
+    list of (obs, act) or (obs, act, cmd)
         ``(L + 1, m)`` coefficients of ``o_0 .. o_L`` and ``(L, m)`` of ``a_0 .. a_{L-1}``
-        (float64), one pair per complete episode, oldest episode first.
+        (float64), one pair per complete episode, oldest episode first; with buffers that
+        record the DM command, also ``(L + 1, m)`` of ``v_{-1} .. v_{L-1}`` (row ``i``: the
+        command the loop held when it computed ``a_i``).
     """
     b = pinv.detach().cpu().double()
     flat = mask.flatten().bool()
@@ -112,7 +131,10 @@ def modal_runs(buffers, pinv: torch.Tensor, mask: torch.Tensor) -> list[tuple[to
             n = int(buf.lengths[s])
             o = buf.obs[s, : n + 1].reshape(n + 1, -1)[:, flat].double() @ b.T
             a = buf.act[s, :n].reshape(n, -1)[:, flat].double() @ b.T
-            runs.append((o, a))
+            if getattr(buf, "cmd", None) is not None:
+                runs.append((o, a, buf.cmd[s, : n + 1].reshape(n + 1, -1)[:, flat].double() @ b.T))
+            else:
+                runs.append((o, a))
     return runs
 
 
@@ -149,7 +171,7 @@ def identify_delay_from_data(runs, max_delay: int = 8) -> int:
     J = int(max_delay)
     xtx = torch.zeros((2 * J, 2 * J), dtype=torch.float64)
     xty = torch.zeros(2 * J, dtype=torch.float64)
-    for o, a in runs:
+    for o, a, *_ in runs:
         n = a.shape[0]
         if n <= J:
             continue
@@ -170,20 +192,29 @@ def identify_delay_from_data(runs, max_delay: int = 8) -> int:
     return j + 1
 
 
-def _features(o: torch.Tensor, a: torch.Tensor, k: int, d: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Windows of one run: features ``(N, H·m)``, predictor target ``(N, m)``, full target ``a*`` ``(N, m)``.
+def _features(o: torch.Tensor, a: torch.Tensor, k: int, d: int, v: torch.Tensor | None = None,
+              levels: int = 0) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Windows of one run: features ``(N, (H + levels)·m)``, predictor target ``(N, m)``, full target ``a*`` ``(N, m)``.
 
     Window ``t = k .. L - d`` (``L`` actions): ``Δ_s`` for ``s = t-H+1 .. t`` oldest first,
-    ``y_t = a*_t - base_t`` with ``base_t = o_t - Σ_{j=1}^{d-1} a_{t-j}``.
+    then (``levels = N``) ``p_s = o_s + v_{s-d}`` for ``s = t-N+1 .. t`` (``v``: the run's
+    commands, row ``i`` = ``v_{i-1}``); ``y_t = a*_t - base_t`` with
+    ``base_t = o_t - Σ_{j=1}^{d-1} a_{t-j}``.
     """
     L, m = a.shape
     h = k - d + 1
     last = L - d
     if last < k:
-        return o.new_zeros((0, h * m)), o.new_zeros((0, m)), o.new_zeros((0, m))
+        f = (h + levels) * m
+        return o.new_zeros((0, f)), o.new_zeros((0, m)), o.new_zeros((0, m))
     delta = o[d: L + 1] - o[d - 1: L] + a[0: L - d + 1]  # Δ_s for s = d .. L
     # windows t = k .. last use Δ_{t-h+1 .. t}: rows t-h+1-d .. t-d of delta
     x = delta[: last - d + 1].unfold(0, h, 1).transpose(1, 2).reshape(-1, h * m)
+    if levels:
+        pol = o[d - 1: L + 1] + v[: L - d + 2]  # p_s for s = d-1 .. L (row s-d+1)
+        # windows t = k .. last use p_{t-N+1 .. t}: rows t-N+2-d .. t-d+1
+        xp = pol[k - levels + 2 - d: last - d + 2].unfold(0, levels, 1).transpose(1, 2).reshape(-1, levels * m)
+        x = torch.cat([x, xp], dim=1)
     t = torch.arange(k, last + 1)
     base = o[t].clone()
     for j in range(1, d):
@@ -217,11 +248,12 @@ class _Dense:
         self.windows += other.windows
 
 
-def _dense_weight(kh: torch.Tensor, k: int, d: int, m: int) -> torch.Tensor:
-    """The structured law as one ``((2k+1)·m, m)`` matrix on the state's modal coefficients."""
+def _dense_weight(kh: torch.Tensor, k: int, d: int, m: int, levels: int = 0, leak: float = 1.0) -> torch.Tensor:
+    """The structured law as one ``((2k+1)·m, m)`` matrix on the state's modal coefficients
+    (``((2k+2)·m, m)`` with ``levels``: the last block acts on ``v_{t-1}``)."""
     h = k - d + 1
-    w = torch.zeros((2 * k + 1, m, m), dtype=torch.float64)
-    blocks = kh.reshape(h, m, m)
+    w = torch.zeros((2 * k + 1 + (1 if levels else 0), m, m), dtype=torch.float64)
+    blocks = kh[: h * m].reshape(h, m, m)
     eye = torch.eye(m, dtype=torch.float64)
     for i in range(h):  # Δ_s = o_s - o_{s-1} + a_{s-d}: channels d+i, d+i-1, k+1+i
         w[d + i] += blocks[i]
@@ -230,11 +262,20 @@ def _dense_weight(kh: torch.Tensor, k: int, d: int, m: int) -> torch.Tensor:
     w[k] += eye  # o_t
     for j in range(1, d):
         w[2 * k + 1 - j] -= eye  # a_{t-j}
-    return w.reshape((2 * k + 1) * m, m)
+    if levels:
+        lb = kh[h * m:].reshape(levels, m, m)
+        for i in range(levels):  # p_s = o_s + v_q, q = s - d, s = t-N+1+i (times relative to t = 0)
+            s_, q = i + 1 - levels, i + 1 - levels - d
+            w[k + s_] += lb[i]
+            # v_q = l^-(t-1-q) v_{t-1} - Σ_{j=q+1}^{t-1} l^(q-j) a_j
+            w[2 * k + 1] += leak ** -(-1 - q) * lb[i]
+            for j in range(q + 1, 0):
+                w[j + 2 * k + 1] -= leak ** (q - j) * lb[i]
+    return w.reshape(-1, m)
 
 
 def fit_state_linear(runs, k: int, delay: int | None = None, ridge=DEFAULT_RIDGE, val_every: int = 5,
-                     max_delay: int = 8) -> StateLinearFit:
+                     max_delay: int = 8, levels: int = 0, leak: float = 0.99) -> StateLinearFit:
     """Fit the structured state-space law of the module docstring on modal runs.
 
     Parameters
@@ -252,6 +293,11 @@ def fit_state_linear(runs, k: int, delay: int | None = None, ridge=DEFAULT_RIDGE
         Every ``val_every``-th episode is held out to choose the ridge (the final solve uses all).
     max_delay : int
         Largest delay :func:`identify_delay_from_data` considers.
+    levels : int
+        POL levels ``N`` in the law (module docstring); ``0 <= N <= k - d + 2``.  Needs
+        runs with commands.
+    leak : float
+        The loop's leak (``integrator.leak``), for the levels' command roll-back.
 
     Returns
     -------
@@ -260,8 +306,9 @@ def fit_state_linear(runs, k: int, delay: int | None = None, ridge=DEFAULT_RIDGE
     Raises
     ------
     po4ao.config.ConfigError
-        ``delay`` not in ``1..k`` (key ``delay``), an unidentifiable delay, or fewer
-        training windows than features ``(k - d + 1)·m`` (key ``train_frames``).
+        ``delay`` not in ``1..k`` (key ``delay``), an unidentifiable delay, fewer training
+        windows than features ``(k - d + 1 + N)·m`` (key ``train_frames``), ``levels`` out of
+        range or runs without commands (key ``nn.linear_path_levels``).
     """
     t0 = time.perf_counter()
     runs = list(runs)
@@ -272,34 +319,44 @@ def fit_state_linear(runs, k: int, delay: int | None = None, ridge=DEFAULT_RIDGE
         raise ConfigError("delay", f"the state-space law needs 1 <= delay <= k = {k}, got {d}")
     m = runs[0][1].shape[1]
     h = k - d + 1
-    fit, val = _Dense(h * m, m), _Dense(h * m, m)
-    for i, (o, a) in enumerate(runs):
-        x, y, star = _features(o, a, k, d)
+    levels = int(levels)
+    if not 0 <= levels <= k - d + 2:
+        raise ConfigError("nn.linear_path_levels", f"must be in 0..k - d + 2 = {k - d + 2} (k = {k}, delay {d}), "
+                                                   f"got {levels}")
+    if levels and any(len(r) < 3 for r in runs):
+        raise ConfigError("nn.linear_path_levels", "the POL levels need the DM commands: runs from buffers that "
+                                                   "record them (EpisodeBuffer(commands=True))")
+    f = (h + levels) * m
+    fit, val = _Dense(f, m), _Dense(f, m)
+    for i, (o, a, *v) in enumerate(runs):
+        x, y, star = _features(o, a, k, d, v[0] if levels else None, levels)
         if i % val_every == val_every - 1:
             val.add(x, y, star)
         else:
             fit.add(x, y, star)
-    if fit.windows < h * m or val.windows < 1:
+    if fit.windows < f or val.windows < 1:
         raise ConfigError("train_frames", f"{len(runs)} episode(s) give {fit.windows} training and {val.windows} "
-                                          f"held-out windows; the fit needs at least (k - d + 1) x m = {h * m} "
-                                          f"training windows (k = {k}, d = {d}, m = {m}) and one held-out episode")
+                                          f"held-out windows; the fit needs at least (k - d + 1 + levels) x m = {f} "
+                                          f"training windows (k = {k}, d = {d}, levels = {levels}, m = {m}) and one "
+                                          "held-out episode")
     ridge = tuple(float(x) for x in ridge)
     errors = torch.stack([_held_out_error(_ridge_solve(fit, lam), val) for lam in ridge])  # (n_ridge, m)
     best = errors.argmin(0)
     fit.merge(val)
-    kh = torch.zeros((h * m, m), dtype=torch.float64)
+    kh = torch.zeros((f, m), dtype=torch.float64)
     for j in sorted(set(best.tolist())):
         cols = best == j
         kh[:, cols] = _ridge_solve(fit, ridge[j])[:, cols]
     nv = val.windows
     return StateLinearFit(
-        weight=_dense_weight(kh, k, d, m).float().contiguous(), k=int(k), delay=d, n_modes=m,
+        weight=_dense_weight(kh, k, d, m, levels, leak).float().contiguous(), k=int(k), delay=d, n_modes=m,
         ridge=torch.tensor(ridge, dtype=torch.float64)[best], val_error=errors.gather(0, best[None])[0] / nv,
         val_energy=val.star / nv, base_error=val.energy / nv,  # with K = 0 the error is y itself
         fit_s=time.perf_counter() - t0,
         n_windows=fit.windows,
         info={"episodes": len(runs), "held_out_windows": nv, "ridge_grid": list(ridge),
-              "ridge_counts": [int((best == j).sum()) for j in range(len(ridge))]})
+              "ridge_counts": [int((best == j).sum()) for j in range(len(ridge))]},
+        levels=levels, leak=float(leak))
 
 
 class StateLinearController:
@@ -313,7 +370,9 @@ class StateLinearController:
 
     Notes
     -----
-    The loop's history must have the fit's ``k`` (``ControlLoop(plant, k=fit.k)``).
+    The loop's history must have the fit's ``k`` (``ControlLoop(plant, k=fit.k)``), and with
+    levels the loop's leak the fit assumed; levels read the DM command the loop attaches to
+    the history (``history.command``).
     """
 
     def __init__(self, fit: StateLinearFit, modes: torch.Tensor, mask: torch.Tensor):
@@ -329,7 +388,12 @@ class StateLinearController:
         if s.shape[1] != 2 * self.fit.k + 1:
             raise ConfigError("k", f"the loop's history has {(s.shape[1] - 1) // 2} frames, the fit {self.fit.k}")
         b = s.shape[0]
-        c = s.flatten(2).index_select(2, self._idx) @ self._pinv_T  # (B, 2k+1, m)
+        if self.fit.levels:
+            if history.command is None:
+                raise ConfigError("levels", "the fit uses POL levels: the history needs the DM command "
+                                            "(run it in a ControlLoop)")
+            s = torch.cat([s, history.command.unsqueeze(1)], dim=1)
+        c = s.flatten(2).index_select(2, self._idx) @ self._pinv_T  # (B, 2k+1(+1), m)
         u = (c.reshape(b, -1) @ self._w) @ self._modes_T  # (B, n_valid)
         if self._out is None or self._out.shape[0] != b:
             self._out = s.new_zeros((b, s.shape[2] * s.shape[3]))

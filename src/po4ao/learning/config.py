@@ -227,6 +227,12 @@ class NNConfig:
     linear_path_trainable: bool = False
     """Whether the policy's gradient steps also move the linear path (false: a fixed prior,
     the CNN learns a correction to it)."""
+    linear_path_levels: int = 0
+    """With ``linear_path`` and ``linear_path_fit_episodes``: the fitted law also uses the
+    pseudo-open-loop *levels* ``p_s = o_s + v_{s-d}`` of the last N frames, not only their
+    increments (:mod:`po4ao.control.state_linear`), so the path also reads the DM command
+    v_{t-1} (which the replay buffers then record too: memory as for the observations).
+    At most ``k - d + 2``; 0: increments only."""
     input_scaling: bool = True
     """Divide the networks' inputs by the RMS of the warm-up observations and actions
     (false: raw inputs, as the reference implementation)."""
@@ -254,6 +260,9 @@ class NNConfig:
               f"must be >= 0, got {self.linear_path_fit_episodes}")
         check(self.linear_path or self.linear_path_fit_episodes == 0, f"{key}.linear_path_fit_episodes",
               "needs nn.linear_path = true")
+        check(self.linear_path_levels >= 0, f"{key}.linear_path_levels", f"must be >= 0, got {self.linear_path_levels}")
+        check(self.linear_path_levels == 0 or self.linear_path_fit_episodes > 0, f"{key}.linear_path_levels",
+              "needs nn.linear_path = true and nn.linear_path_fit_episodes > 0 (the levels come from the fit)")
         check(self.rollout in ("mean", "member0", "members"), f"{key}.rollout",
               f"must be 'mean', 'member0' or 'members', got {self.rollout!r}")
 
@@ -429,6 +438,8 @@ class PO4AOConfig:
               f"must be shorter than the episode ({self.rl.episode_length} frames)")
         check(self.nn.linear_path_fit_episodes <= self.rl.episodes, "nn.linear_path_fit_episodes",
               f"must be <= rl.episodes = {self.rl.episodes}, or the fit never happens")
+        check(self.nn.linear_path_levels <= self.mdp.n_history + 1, "nn.linear_path_levels",
+              f"must be <= mdp.n_history + 1 = {self.mdp.n_history + 1} (at most k - d + 2 for a delay of d frames)")
 
 
 def _paper_method(c: PO4AOConfig) -> PO4AOConfig:

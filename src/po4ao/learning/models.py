@@ -146,8 +146,11 @@ class Policy(_Scaled):
     def __init__(self, mask: torch.Tensor, k: int, projector: torch.Tensor, filters: int = 64,
                  bound: float = 0.2, skip_gain: float | None = None, leaky_slope: float = 0.01,
                  head: str = "tanh", modes: torch.Tensor | None = None, mode_gain: bool = False,
-                 arx: bool = False, linear_path: bool = False):
+                 arx: bool = False, linear_path: bool = False, linear_path_command: bool = False):
         super().__init__(mask, k)
+        if linear_path_command and not linear_path:
+            raise ValueError("linear_path_command needs linear_path")
+        self.lin_command = bool(linear_path_command)
         if head not in ("tanh", "clamp"):
             raise ValueError(f"head={head!r}: must be 'tanh' or 'clamp'")
         self.head_kind = head
@@ -186,7 +189,7 @@ class Policy(_Scaled):
             if linear_path:
                 self.register_buffer("lin_in", pinv_img)  # (m, n): image -> coefficients
                 self.register_buffer("lin_out", m_img)  # (n, m)
-                self.lin_weight = nn.Parameter(torch.zeros(self.c_in * m, m))
+                self.lin_weight = nn.Parameter(torch.zeros((self.c_in + self.lin_command) * m, m))
         else:
             if mode_gain or arx or linear_path:
                 raise ValueError("modes: needed by mode_gain, arx and linear_path")
@@ -202,15 +205,24 @@ class Policy(_Scaled):
             self.skip = None
         self.to(memory_format=_CL)
 
-    def forward(self, state: torch.Tensor) -> torch.Tensor:
-        """Action a_t ``(..., H, W)`` for states ``(..., 2k+1, H, W)``."""
+    def forward(self, state: torch.Tensor, command: torch.Tensor | None = None) -> torch.Tensor:
+        """Action a_t ``(..., H, W)`` for states ``(..., 2k+1, H, W)``.
+
+        ``command`` ``(..., H, W)``: the DM command v_{t-1} (un-normalised), read by the
+        linear path with ``linear_path_command`` only (and required there).
+        """
         lead = state.shape[:-3]
         x = self._normalise_state(state).reshape((-1,) + state.shape[-3:]).contiguous(memory_format=_CL)
+        if self.lin_command:
+            if command is None:
+                raise ValueError("this policy's linear path reads the DM command: forward(state, command)")
+            command = command.reshape((-1,) + state.shape[-2:])
         a = self.head(self.conv1(x), self.layout.latest_obs(state.reshape(x.shape)),
-                      x if self.arx_weight is not None or self.lin_weight is not None else None)
+                      x if self.arx_weight is not None or self.lin_weight is not None else None, command)
         return a.reshape(lead + a.shape[-2:])
 
-    def head(self, z1: torch.Tensor, o_t: torch.Tensor, x: torch.Tensor | None = None) -> torch.Tensor:
+    def head(self, z1: torch.Tensor, o_t: torch.Tensor, x: torch.Tensor | None = None,
+             command: torch.Tensor | None = None) -> torch.Tensor:
         """Everything after the first convolution: activations, layers 2-3, skip, bound, P_m.
 
         Shared by :meth:`forward` and the incremental control step
@@ -224,6 +236,8 @@ class Policy(_Scaled):
             The newest observation (un-normalised), for the integrator skip.
         x : ``(B, 2k+1, H, W)``, optional
             The normalised state, for the linear paths (``arx``, ``linear_path``); needed with them.
+        command : ``(B, H, W)``, optional
+            The DM command v_{t-1}, for the linear path with ``linear_path_command``.
 
         Returns
         -------
@@ -246,17 +260,26 @@ class Policy(_Scaled):
         else:
             y = y.clamp(-self.bound, self.bound)
         if self.lin_weight is not None:
-            y = y + self.linear_part(x)
+            y = y + self.linear_part(x, command)
         if self.mode_gain is not None:
             return (((y.flatten(1) @ self.pinv_img.T) * self.mode_gain) @ self.modes_img.T).view(y.shape)
         return (y.flatten(1) @ self.projector_img).view(y.shape)
 
-    def linear_part(self, x: torch.Tensor) -> torch.Tensor:
-        """The dense linear path ``M (C(s) @ W)`` ``(B, H, W)`` for normalised states ``x`` ``(B, 2k+1, H, W)``."""
+    def linear_part(self, x: torch.Tensor, command: torch.Tensor | None = None) -> torch.Tensor:
+        """The dense linear path ``M (C(s) @ W)`` ``(B, H, W)`` for normalised states ``x`` ``(B, 2k+1, H, W)``.
+
+        With ``linear_path_command`` the coefficients of ``command`` ``(B, H, W)`` (v_{t-1},
+        command units) are the last block of ``C``.
+        """
         k = self.k
         c = x.flatten(2) @ self.lin_in.T  # (B, 2k+1, m) normalised coefficients
         scale = torch.cat([self.obs_scale.expand(k + 1), self.act_scale.expand(k)])  # back to command units
-        u = (c * scale[:, None]).flatten(1) @ self.lin_weight  # (B, m)
+        c = c * scale[:, None]
+        if self.lin_command:
+            if command is None:
+                raise ValueError("this policy's linear path reads the DM command (command=None)")
+            c = torch.cat([c, (command.reshape(x.shape[0], -1) @ self.lin_in.T).unsqueeze(1)], dim=1)
+        u = c.flatten(1) @ self.lin_weight  # (B, m)
         return (u @ self.lin_out.T).view(x.shape[0], *x.shape[-2:])
 
     def split_first_layer(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:

@@ -27,7 +27,9 @@ __all__ = ["EpisodeBuffer", "ReplayMixture", "Batch"]
 
 
 class Batch(tuple):
-    """``(states (n, 2k+1, H, W), actions (n, H, W), next_obs (n, H, W))``."""
+    """``(states (n, 2k+1, H, W), actions (n, H, W), next_obs (n, H, W))``, and with a buffer
+    that records the DM command a fourth ``commands (n, H, W)``: v_{t-1}, the command the
+    loop held when it computed a_t."""
 
     @property
     def states(self):
@@ -40,6 +42,11 @@ class Batch(tuple):
     @property
     def next_obs(self):
         return self[2]
+
+    @property
+    def commands(self):
+        """v_{t-1} per window, or None when the buffer does not record commands."""
+        return self[3] if len(self) > 3 else None
 
 
 class EpisodeBuffer:
@@ -55,9 +62,16 @@ class EpisodeBuffer:
         Actuator image shape.
     k : int
         History length of the windows.
+    commands : bool
+        Also record the DM command: ``cmd[slot, i]`` is v_{i-1}, the command the loop held
+        when it computed a_i (``cmd[slot, 0]``, the command at the episode's start, comes
+        from :meth:`begin_episode`, the others from :meth:`append`).  Needed by the policy's
+        linear path with ``nn.linear_path_levels``; off by default (it costs as much memory
+        as the observations).
     """
 
-    def __init__(self, capacity: int, episode_length: int, shape, k: int, dtype=torch.float32):
+    def __init__(self, capacity: int, episode_length: int, shape, k: int, dtype=torch.float32,
+                 commands: bool = False):
         if episode_length < k + 2:
             raise ValueError(f"episode_length {episode_length} is too short for windows of k={k}")
         self.capacity = int(capacity)
@@ -67,42 +81,65 @@ class EpisodeBuffer:
         self.shape = tuple(shape)
         self.obs = torch.zeros((capacity, self.T + 1) + self.shape, dtype=dtype)
         self.act = torch.zeros((capacity, self.T) + self.shape, dtype=dtype)
+        self.cmd = torch.zeros((capacity, self.T + 1) + self.shape, dtype=dtype) if commands else None
         self.lengths = torch.zeros(capacity, dtype=torch.int64)  # frames stored per slot (T when complete)
         self.complete = torch.zeros(capacity, dtype=torch.bool)
         self.count = torch.zeros((), dtype=torch.int64)  # episodes ever started
         self._slot = -1
         self._t = 0
 
+    def _tensors(self) -> tuple[torch.Tensor, ...]:
+        extra = () if self.cmd is None else (self.cmd,)
+        return (self.obs, self.act, self.lengths, self.complete, self.count) + extra
+
+    @property
+    def records_command(self) -> bool:
+        """Whether :meth:`append` takes the command (:meth:`po4ao.loop.ControlLoop.run` passes it)."""
+        return self.cmd is not None
+
     def share_memory(self) -> "EpisodeBuffer":
         """Move storage to shared memory (for a training process)."""
-        for t in (self.obs, self.act, self.lengths, self.complete, self.count):
+        for t in self._tensors():
             t.share_memory_()
         return self
 
     @property
     def nbytes(self) -> int:
-        """Bytes of the preallocated storage (observations, actions, counters)."""
-        return sum(t.numel() * t.element_size() for t in (self.obs, self.act, self.lengths, self.complete, self.count))
+        """Bytes of the preallocated storage (observations, actions, commands, counters)."""
+        return sum(t.numel() * t.element_size() for t in self._tensors())
 
     @property
     def n_complete(self) -> int:
         return int(self.complete.sum())
 
-    def begin_episode(self, obs0: torch.Tensor) -> None:
-        """Start a new episode at o_0 ``(H, W)`` or ``(1, H, W)``."""
+    def begin_episode(self, obs0: torch.Tensor, command0: torch.Tensor | None = None) -> None:
+        """Start a new episode at o_0 ``(H, W)`` or ``(1, H, W)``.
+
+        ``command0`` (same shapes): the DM command at the start, needed when the buffer
+        records commands.
+        """
+        if self.cmd is not None and command0 is None:
+            raise ValueError("begin_episode: this buffer records commands; pass command0 (the DM command at o_0)")
         self._slot = int(self.count) % self.capacity
         self.complete[self._slot] = False
         self.lengths[self._slot] = 0
         self.obs[self._slot, 0].copy_(obs0.reshape(self.shape))
+        if self.cmd is not None:
+            self.cmd[self._slot, 0].copy_(command0.reshape(self.shape))
         self._t = 0
         self.count += 1
 
-    def append(self, action: torch.Tensor, next_obs: torch.Tensor) -> None:
-        """Record a_t and o_{t+1} (``(H, W)`` or ``(1, H, W)``, any device)."""
+    def append(self, action: torch.Tensor, next_obs: torch.Tensor, command: torch.Tensor | None = None) -> None:
+        """Record a_t, o_{t+1} and, when the buffer records commands, v_t (the command a_t
+        produced); ``(H, W)`` or ``(1, H, W)``, any device."""
         if self._slot < 0:
             raise RuntimeError("begin_episode() must be called before append()")
         if self._t >= self.T:
             raise RuntimeError(f"episode is full ({self.T} frames)")
+        if self.cmd is not None:
+            if command is None:
+                raise ValueError("append: this buffer records commands; pass command (v_t)")
+            self.cmd[self._slot, self._t + 1].copy_(command.reshape(self.shape))
         self.act[self._slot, self._t].copy_(action.reshape(self.shape))
         self.obs[self._slot, self._t + 1].copy_(next_obs.reshape(self.shape))
         self._t += 1
@@ -122,9 +159,12 @@ class EpisodeBuffer:
         """
         for _ in range(retries):
             e, t = self.window_indices(n, generator)
-            states, actions, nxt = self.windows(e, t)
+            parts = self.windows(e, t)
+            if self.cmd is not None:
+                rows = e * (self.T + 1) + t  # v_{t-1} sits at cmd[e, t]
+                parts = parts + (self.cmd.reshape((-1,) + self.shape).index_select(0, rows),)
             if bool(self.complete[e].all()):  # no slot was recycled while we read it
-                return Batch((states.to(device), actions.to(device), nxt.to(device)))
+                return Batch(tuple(x.to(device) for x in parts))
         raise RuntimeError("could not sample a consistent minibatch (episodes recycled too fast)")
 
     def windows(self, e: torch.Tensor, t: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -157,8 +197,11 @@ class EpisodeBuffer:
         return e, t
 
     def state_dict(self) -> dict:
-        return {"obs": self.obs, "act": self.act, "lengths": self.lengths, "complete": self.complete,
-                "count": self.count, "capacity": self.capacity, "T": self.T, "k": self.k, "shape": self.shape}
+        d = {"obs": self.obs, "act": self.act, "lengths": self.lengths, "complete": self.complete,
+             "count": self.count, "capacity": self.capacity, "T": self.T, "k": self.k, "shape": self.shape}
+        if self.cmd is not None:
+            d["cmd"] = self.cmd
+        return d
 
     def load_state_dict(self, d: dict, what: str = "buffer") -> None:
         for key in ("capacity", "T", "k"):
@@ -166,7 +209,10 @@ class EpisodeBuffer:
                 raise ValueError(f"{what}: checkpoint has {key}={d[key]}, this run has {getattr(self, key)}")
         if tuple(d["shape"]) != self.shape:
             raise ValueError(f"{what}: checkpoint actuator shape {tuple(d['shape'])} != {self.shape}")
-        for key in ("obs", "act", "lengths", "complete", "count"):
+        if (self.cmd is not None) != ("cmd" in d):
+            raise ValueError(f"{what}: the checkpoint {'has' if 'cmd' in d else 'has no'} DM commands, this run "
+                             f"{'records' if self.cmd is not None else 'does not record'} them (nn.linear_path_levels)")
+        for key in ("obs", "act", "lengths", "complete", "count") + (("cmd",) if self.cmd is not None else ()):
             getattr(self, key).copy_(d[key])
 
     def save(self, path: str | Path) -> None:
@@ -198,4 +244,4 @@ class ReplayMixture:
             parts.append(self.warmup.sample(n_w, generator, device))
         if n - n_w:
             parts.append(self.replay.sample(n - n_w, generator, device))
-        return Batch(tuple(torch.cat([p[i] for p in parts]) for i in range(3)))
+        return Batch(tuple(torch.cat([p[i] for p in parts]) for i in range(len(parts[0]))))

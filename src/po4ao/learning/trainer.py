@@ -61,7 +61,8 @@ class Trainer:
             self.policy = Policy(mask, k, projector, nn_cfg.filters, nn_cfg.policy_bound,
                                  skip_gain if nn_cfg.policy_skip else None, nn_cfg.leaky_slope,
                                  nn_cfg.policy_head, modes if modal else None, mode_gain=nn_cfg.modal_gain,
-                                 arx=nn_cfg.modal_arx, linear_path=nn_cfg.linear_path).to(self.device)
+                                 arx=nn_cfg.modal_arx, linear_path=nn_cfg.linear_path,
+                                 linear_path_command=nn_cfg.linear_path_levels > 0).to(self.device)
         if self.policy.lin_weight is not None and not nn_cfg.linear_path_trainable:
             self.policy.lin_weight.requires_grad_(False)
         self.layout = self.policy.layout
@@ -167,7 +168,8 @@ class Trainer:
         if n <= 0 or int(data.replay.count) < n:
             return None
         runs = modal_runs([data.warmup, data.replay], torch.linalg.pinv(self.modes.double()), self.mask)
-        fit = fit_state_linear(runs, self.layout.k, self.delay)
+        fit = fit_state_linear(runs, self.layout.k, self.delay, levels=self.cfg.nn.linear_path_levels,
+                               leak=self.cfg.integrator.leak)
         with torch.no_grad():
             pol.lin_weight.copy_(fit.weight.to(pol.lin_weight.device))
             pol.conv3.weight.zero_()
@@ -180,7 +182,7 @@ class Trainer:
             "episodes": fit.info["episodes"], "windows": fit.n_windows,
             "held_out_error": float(fit.val_error.sum()), "held_out_base_error": float(fit.base_error.sum()),
             "held_out_energy": float(fit.val_energy.sum()), "ridge_counts": fit.info["ridge_counts"],
-            "at_round": self.rounds,
+            "levels": fit.levels, "at_round": self.rounds,
         }
         return dict(self.linear_fit)
 
@@ -196,7 +198,7 @@ class Trainer:
         """
         dyn = self.dynamics
         m = dyn.members
-        states, actions, target = (x.to(self.device) for x in batch)
+        states, actions, target = (x.to(self.device) for x in batch[:3])
         b = states.shape[0] // m
         states = states[: b * m].view(b, m, *states.shape[1:])
         actions = actions[: b * m].view(b, m, *actions.shape[1:])
@@ -215,10 +217,13 @@ class Trainer:
         self.steps["dynamics"] += 1
         return float(loss.detach())
 
-    def rollout_loss(self, states: torch.Tensor) -> torch.Tensor:
+    def rollout_loss(self, states: torch.Tensor, commands: torch.Tensor | None = None) -> torch.Tensor:
         """Negative H-step model return from ``states`` (B, 2k+1, H, W), normalised per actuator.
 
         Loss = mean over the batch of Σ_h (‖ô_{h+1}‖² + α‖a_h‖²) / (n_valid obs_scale²).
+        ``commands`` (B, H, W): the DM command v_{t-1} of each state, for a policy whose
+        linear path reads it (``nn.linear_path_levels``); the rollout advances it as the
+        loop does, ``v ← l v + a``.
 
         With ``self.fast_rollout`` (default) and the stock networks, the shared-state modes
         (``mean``, ``member0``) run :meth:`_rollout_loss_split`: the same function, equal
@@ -226,19 +231,30 @@ class Trainer:
         """
         if self.fast_rollout and self._split_applies(states):
             return self._rollout_loss_split(states)
-        return self.rollout_loss_reference(states)
+        return self.rollout_loss_reference(states, commands)
 
-    def rollout_loss_reference(self, states: torch.Tensor) -> torch.Tensor:
+    def rollout_loss_reference(self, states: torch.Tensor, commands: torch.Tensor | None = None) -> torch.Tensor:
         """:meth:`rollout_loss` as written: the state is shifted and both networks re-evaluated per step."""
         cfg = self.cfg
         alpha, mode = cfg.rl.reward_alpha, cfg.nn.rollout
         m = self.dynamics.members
-        s = states
+        s, v = states, None
+        if getattr(self.policy, "lin_command", False):
+            if commands is None:
+                raise ValueError("the policy's linear path reads the DM command: rollout_loss(states, commands) "
+                                 "(a replay buffer that records commands)")
+            v = commands
         if mode == "members":
             s = s.unsqueeze(1).expand(-1, m, -1, -1, -1)
+            v = None if v is None else v.unsqueeze(1).expand(-1, m, -1, -1)
+        leak = cfg.integrator.leak
         total = s.new_zeros(())
         for _ in range(cfg.mdp.horizon):
-            a = self.policy(s)
+            if v is None:
+                a = self.policy(s)
+            else:
+                a = self.policy(s, v)
+                v = leak * v + a
             pred = self.dynamics(s, a)  # (B, M, H, W)
             if mode == "members":
                 o_next = scored = pred  # member m follows its own trajectory
@@ -335,13 +351,17 @@ class Trainer:
             o_t = o_next
         return total / (self.n_valid * obs_scale**2)
 
-    def policy_step(self, states: torch.Tensor) -> float:
-        """One Adam step of the policy through the (frozen) dynamics ensemble."""
+    def policy_step(self, states: torch.Tensor, commands: torch.Tensor | None = None) -> float:
+        """One Adam step of the policy through the (frozen) dynamics ensemble.
+
+        ``commands``: v_{t-1} per state, for a policy that reads the DM command.
+        """
         states = states.to(self.device)
+        commands = None if commands is None else commands.to(self.device)
         self.dynamics.requires_grad_(False)
         try:
             with self._autocast():
-                loss = _full(self.rollout_loss(states))
+                loss = _full(self.rollout_loss(states, commands))
             self.opt_policy.zero_grad(set_to_none=True)
             loss.backward()
         finally:
@@ -367,7 +387,9 @@ class Trainer:
         for _ in range(n_policy):
             if should_stop is not None and should_stop():
                 break
-            p_losses.append(self.policy_step(data.sample(bs, self.generator).states))
+            batch = data.sample(bs, self.generator)
+            reads = getattr(self.policy, "lin_command", False)
+            p_losses.append(self.policy_step(batch.states, batch.commands if reads else None))
         t2 = time.perf_counter()
         return {
             "dynamics_loss": sum(d_losses) / len(d_losses) if d_losses else None,
