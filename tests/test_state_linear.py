@@ -276,19 +276,21 @@ def test_level_law_in_the_loop_equals_the_policy_path_reading_the_loop_command()
 
 
 def test_main_job_with_levels_records_commands_and_exports_a_command_input(tmp_path):
-    """nn.linear_path_levels: buffers record the command, the fit uses the levels, the swap passes,
-    and the exported ONNX policy has a second input (the command) matching the PyTorch forward."""
+    """nn.linear_path_levels: buffers record the command, the fit uses the levels (and is redone
+    with nn.linear_path_refit_episodes), the swap passes, and the exported ONNX policy has a second input (the command) matching the PyTorch forward."""
     from po4ao.jobs.export import export_onnx, policy_from_run
     from po4ao.jobs.main import RunConfig, RunSpec, run_job
     from po4ao.learning.config import get_preset
 
-    over = ["rl.episodes=3", "nn.linear_path=true", "nn.linear_path_fit_episodes=2", "nn.linear_path_levels=2"]
+    over = ["rl.episodes=3", "nn.linear_path=true", "nn.linear_path_fit_episodes=2", "nn.linear_path_levels=2",
+            "nn.linear_path_refit_episodes=1"]
     cfg = RunConfig(run=RunSpec(scenario="tiny", seed=2, heldout_frames=0), po4ao=get_preset("quick", over),
                     scenario=get_scenario("tiny", ["loop.extra_delay_frames=1"]))
     out = run_job(cfg, tmp_path / "run", progress=False, log=lambda m: None)
     assert out["ratio"] > 1.0, out
     ck = torch.load(tmp_path / "run" / "checkpoint.pt", weights_only=False)
-    assert ck["trainer"]["linear_fit"]["levels"] == 2
+    fit = ck["trainer"]["linear_fit"]
+    assert fit["levels"] == 2 and fit["fits"] == 2 and fit["replay_episodes"] == 3  # fitted after 2, again after 3
     assert ck["realtime"]["swaps"]["rejected"] == 0
     pol, info = policy_from_run(tmp_path / "run")
     assert info["command_input"] and pol.lin_command
@@ -304,6 +306,7 @@ def test_main_job_with_levels_records_commands_and_exports_a_command_input(tmp_p
     torch.testing.assert_close(torch.from_numpy(got), pol(s, v), rtol=1e-4, atol=1e-6)
     for bad, key in ((["nn.linear_path_levels=2"], "linear_path_levels"),
                      (["nn.linear_path=true", "nn.linear_path_fit_episodes=2", "nn.linear_path_levels=-1"],
-                      "linear_path_levels")):
+                      "linear_path_levels"),
+                     (["nn.linear_path=true", "nn.linear_path_refit_episodes=5"], "linear_path_refit_episodes")):
         with pytest.raises(ConfigError, match=key):
             get_preset("quick", bad)

@@ -224,6 +224,11 @@ class NNConfig:
     replay data (:func:`po4ao.control.state_linear.fit_state_linear`; the delay identified
     from the same data), and restart the CNN's correction from zero (its last layer and the
     skip).  0: never fit (the path only trains)."""
+    linear_path_refit_episodes: int = 0
+    """With ``linear_path_fit_episodes``: fit the path again every this many replay episodes
+    after the first fit, on all the buffers hold then (the CNN's correction restarts each
+    time); 0: fit once.  Later fits see the loop run by the fitted law itself, closer to the
+    regime the law then controls."""
     linear_path_trainable: bool = False
     """Whether the policy's gradient steps also move the linear path (false: a fixed prior,
     the CNN learns a correction to it)."""
@@ -260,6 +265,10 @@ class NNConfig:
               f"must be >= 0, got {self.linear_path_fit_episodes}")
         check(self.linear_path or self.linear_path_fit_episodes == 0, f"{key}.linear_path_fit_episodes",
               "needs nn.linear_path = true")
+        check(self.linear_path_refit_episodes >= 0, f"{key}.linear_path_refit_episodes",
+              f"must be >= 0, got {self.linear_path_refit_episodes}")
+        check(self.linear_path_refit_episodes == 0 or self.linear_path_fit_episodes > 0,
+              f"{key}.linear_path_refit_episodes", "needs nn.linear_path_fit_episodes > 0 (a first fit)")
         check(self.linear_path_levels >= 0, f"{key}.linear_path_levels", f"must be >= 0, got {self.linear_path_levels}")
         check(self.linear_path_levels == 0 or self.linear_path_fit_episodes > 0, f"{key}.linear_path_levels",
               "needs nn.linear_path = true and nn.linear_path_fit_episodes > 0 (the levels come from the fit)")

@@ -137,6 +137,13 @@ class Policy(_Scaled):
         ``u_j = sum_c W_cj c_j(s_c)`` (``c_j``: mode ``j``'s coefficient of normalised channel
         ``c``), mapped back through ``M``; ``W`` ``(2k+1, m)`` starts at zero.  A temporal
         filter per mode, which the translation-invariant CNN does not have (issue 11).
+    linear_path : bool
+        Add the dense linear path ``M (C(s_t) W)`` after the bound (:meth:`linear_part`;
+        ``W`` ``((2k+1)·m, m)``, zero at the start), which the trainer can set to
+        :func:`po4ao.control.state_linear.fit_state_linear`'s law.
+    linear_path_command : bool
+        The linear path also reads the DM command v_{t-1} (``forward(state, command)``;
+        ``W`` gets one more block of ``m`` rows): the law with pseudo-open-loop levels.
     """
 
     norm_exempt = ("lin_weight",)

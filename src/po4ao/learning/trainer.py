@@ -145,8 +145,8 @@ class Trainer:
     def fit_linear_path(self, data) -> dict | None:
         """Set the policy's linear path to the best state-space linear controller of the replay data.
 
-        Done once, when ``nn.linear_path_fit_episodes > 0`` and ``data.replay`` has received
-        that many episodes: the fit
+        Done when ``nn.linear_path_fit_episodes > 0`` and ``data.replay`` has received that
+        many episodes, then again every ``nn.linear_path_refit_episodes`` episodes (if > 0): the fit
         (:func:`po4ao.control.state_linear.fit_state_linear`) on every complete episode of
         ``data.warmup`` and ``data.replay``, with the plant's delay (:attr:`delay`) or, without
         one, the delay identified from the data.  The CNN's
@@ -161,11 +161,13 @@ class Trainer:
         """
         from ..control.state_linear import fit_state_linear, modal_runs
 
-        n = self.cfg.nn.linear_path_fit_episodes
+        n, every = self.cfg.nn.linear_path_fit_episodes, self.cfg.nn.linear_path_refit_episodes
         pol = self.policy
-        if pol.lin_weight is None or self.linear_fit is not None:
+        count = int(data.replay.count)
+        if pol.lin_weight is None or n <= 0 or count < n:
             return None
-        if n <= 0 or int(data.replay.count) < n:
+        last = self.linear_fit
+        if last is not None and (every <= 0 or count < last.get("replay_episodes", count) + every):
             return None
         runs = modal_runs([data.warmup, data.replay], torch.linalg.pinv(self.modes.double()), self.mask)
         fit = fit_state_linear(runs, self.layout.k, self.delay, levels=self.cfg.nn.linear_path_levels,
@@ -182,7 +184,8 @@ class Trainer:
             "episodes": fit.info["episodes"], "windows": fit.n_windows,
             "held_out_error": float(fit.val_error.sum()), "held_out_base_error": float(fit.base_error.sum()),
             "held_out_energy": float(fit.val_energy.sum()), "ridge_counts": fit.info["ridge_counts"],
-            "levels": fit.levels, "at_round": self.rounds,
+            "levels": fit.levels, "at_round": self.rounds, "replay_episodes": count,
+            "fits": 1 if last is None else int(last.get("fits", 1)) + 1,
         }
         return dict(self.linear_fit)
 
