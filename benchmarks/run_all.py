@@ -118,6 +118,12 @@ BENCHMARKS: dict[str, tuple[list[str], float, str]] = {
                                    "linear path k32 fit30 levels4=mdp.n_history=32,nn.linear_path=true,"
                                    "nn.linear_path_fit_episodes=30,nn.linear_path_levels=4"),
                            50, "the same with 4 pseudo-open-loop levels in the path's law (it reads the DM command)"),
+    "linear_path_refit": (_script("linear_gap.py", "--scenario", "ghost-like", "--seeds", "4", "5", "6", "--heldout",
+                                  "3002", "3003", "--handover", "200", "--variant",
+                                  "linear path k32 fit30 refit10 levels4=mdp.n_history=32,nn.linear_path=true,"
+                                  "nn.linear_path_fit_episodes=30,nn.linear_path_refit_episodes=10,"
+                                  "nn.linear_path_levels=4"),
+                          100, "the level path refitted after 40 and 50 episodes, on held-out seeds 3002/3003"),
     "linear_gap_faint": (_script("linear_gap.py", "--scenario", "ghost-like-faint", "--seeds", "4", "--heldout", "3000",
                                  "--variant", "cpu, 130 episodes=rl.episodes=130"), 25,
                          "PO4AO vs the linear predictor at low flux (ghost-like-faint)"),

@@ -163,8 +163,10 @@ class Trainer:
 
         n, every = self.cfg.nn.linear_path_fit_episodes, self.cfg.nn.linear_path_refit_episodes
         pol = self.policy
+        if pol.lin_weight is None or n <= 0:
+            return None
         count = int(data.replay.count)
-        if pol.lin_weight is None or n <= 0 or count < n:
+        if count < n:
             return None
         last = self.linear_fit
         if last is not None and (every <= 0 or count < last.get("replay_episodes", count) + every):
