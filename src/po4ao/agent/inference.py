@@ -216,6 +216,7 @@ class PolicyController:
         use_inc = (incremental and compile == "none" and self.device.type == "cpu"
                    and IncrementalStep.supports(self.policy))
         self.incremental = IncrementalStep(self.policy) if use_inc else None
+        self._reads_command = bool(getattr(self.policy, "lin_command", False))  # fixed: not looked up per frame
         if use_inc:
             self.backend = "eager+incremental"
 
@@ -291,7 +292,7 @@ class PolicyController:
         if self.incremental is not None:
             return self.incremental.act(history)
         s = history.state()
-        if getattr(self.policy, "lin_command", False):
+        if self._reads_command:
             if history.command is None:
                 raise RuntimeError("the policy's linear path reads the DM command: run it in a ControlLoop "
                                    "(history.command is None)")

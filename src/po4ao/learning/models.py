@@ -220,9 +220,7 @@ class Policy(_Scaled):
         """
         lead = state.shape[:-3]
         x = self._normalise_state(state).reshape((-1,) + state.shape[-3:]).contiguous(memory_format=_CL)
-        if self.lin_command:
-            if command is None:
-                raise ValueError("this policy's linear path reads the DM command: forward(state, command)")
+        if command is not None:  # linear_part says so when it needs one and gets none
             command = command.reshape((-1,) + state.shape[-2:])
         a = self.head(self.conv1(x), self.layout.latest_obs(state.reshape(x.shape)),
                       x if self.arx_weight is not None or self.lin_weight is not None else None, command)
@@ -284,7 +282,7 @@ class Policy(_Scaled):
         c = c * scale[:, None]
         if self.lin_command:
             if command is None:
-                raise ValueError("this policy's linear path reads the DM command (command=None)")
+                raise ValueError("this policy's linear path reads the DM command: forward(state, command)")
             c = torch.cat([c, (command.reshape(x.shape[0], -1) @ self.lin_in.T).unsqueeze(1)], dim=1)
         u = c.flatten(1) @ self.lin_weight  # (B, m)
         return (u @ self.lin_out.T).view(x.shape[0], *x.shape[-2:])
