@@ -310,3 +310,31 @@ def test_main_job_with_levels_records_commands_and_exports_a_command_input(tmp_p
                      (["nn.linear_path=true", "nn.linear_path_refit_episodes=5"], "linear_path_refit_episodes")):
         with pytest.raises(ConfigError, match=key):
             get_preset("quick", bad)
+
+
+@pytest.mark.parametrize("levels", [0, 2, K])
+def test_lagged_moments_equal_the_dense_ones(levels):
+    """The fit's moments from lagged series (one product per diagonal, then the frames entering and
+    leaving each run's range) equal X^T X and X^T y of the windows :func:`_features` builds, to
+    float64 rounding, over runs of different lengths (one too short for any window)."""
+    from po4ao.control.state_linear import _channels, _Dense, _Lagged, _layout, _targets
+
+    g = torch.Generator().manual_seed(9)
+    m, d = 3, 2
+    lagged = None
+    for length in (50, 37, K, 61):
+        o = torch.randn(length + 1, m, generator=g, dtype=torch.float64)
+        a = torch.randn(length, m, generator=g, dtype=torch.float64)
+        v = torch.randn(length + 1, m, generator=g, dtype=torch.float64)
+        x, y, star = _features(o, a, K, d, v, levels)
+        if lagged is None:
+            dense, lagged = _Dense(x.shape[1], m), _Lagged(_layout(K, d, levels), m)
+        dense.add(x, y, star)
+        series, nw = _channels(o, a, K, d, v, levels)
+        assert nw == x.shape[0] == (0 if length == K else length - d - K + 1)
+        lagged.add(series, nw, *_targets(o, a, K, d))
+    assert len(lagged.runs) == 3
+    mo = lagged.dense()
+    for name in ("gram", "cross", "energy", "star"):
+        torch.testing.assert_close(getattr(mo, name), getattr(dense, name), rtol=1e-12, atol=1e-10)
+    assert mo.windows == dense.windows

@@ -215,12 +215,37 @@ def _features(o: torch.Tensor, a: torch.Tensor, k: int, d: int, v: torch.Tensor 
         # windows t = k .. last use p_{t-N+1 .. t}: rows t-N+2-d .. t-d+1
         xp = pol[k - levels + 2 - d: last - d + 2].unfold(0, levels, 1).transpose(1, 2).reshape(-1, levels * m)
         x = torch.cat([x, xp], dim=1)
-    t = torch.arange(k, last + 1)
+    y, star = _targets(o, a, k, d)
+    return x, y, star
+
+
+def _targets(o: torch.Tensor, a: torch.Tensor, k: int, d: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per window ``t = k .. L - d``: the predictor's target ``a*_t - base_t`` and ``a*_t``, ``(N, m)`` each."""
+    t = torch.arange(k, max(k, a.shape[0] - d + 1))
     base = o[t].clone()
     for j in range(1, d):
         base -= a[t - j]
     star = a[t] + o[t + d]
-    return x, star - base, star
+    return star - base, star
+
+
+def _layout(k: int, d: int, levels: int = 0) -> list[tuple[int, int]]:
+    """Feature block ``c`` of window ``w`` is ``series[i][o + w]`` for ``(i, o) = layout[c]``
+    (:func:`_channels`'s series; the block order of :func:`_features`)."""
+    return [(0, i) for i in range(k - d + 1)] + [(1, k - levels + 2 - d + i) for i in range(levels)]
+
+
+def _channels(o: torch.Tensor, a: torch.Tensor, k: int, d: int, v: torch.Tensor | None = None,
+              levels: int = 0) -> tuple[list[torch.Tensor], int]:
+    """The windows of :func:`_features` as lagged copies of (:func:`_layout`) the series
+    ``Δ_s`` for ``s = d .. L`` and, with ``levels``, ``p_s`` for ``s = d-1 .. L`` (each
+    ``(rows, m)``), without forming them.  Returns the series and the number of windows.
+    """
+    L = a.shape[0]
+    series = [o[d: L + 1] - o[d - 1: L] + a[0: L - d + 1]]
+    if levels:
+        series.append(o[d - 1: L + 1] + v[: L - d + 2])
+    return series, max(L - d - k + 1, 0)
 
 
 class _Dense:
@@ -246,6 +271,67 @@ class _Dense:
         self.energy += other.energy
         self.star += other.star
         self.windows += other.windows
+
+
+class _Lagged:
+    """The moments of :class:`_Dense` for features that are lagged copies of a few series
+    (:func:`_channels`), without forming the windows.
+
+    Blocks ``(c1, c2)`` with the same two series and the same offset difference lie on one
+    diagonal and differ only by a shift of each run's window range: the first block is one
+    product over all runs' windows, the next ones add the frame entering each run's range
+    and drop the one leaving it (one ``(m, runs) @ (runs, m)`` product per block).  The
+    Gram matrix costs ``C' · N · m²`` instead of ``N · (C m)²`` (``N`` windows, ``C`` blocks,
+    ``C'`` diagonals: 69 against 35² at k = 32 with 4 levels) and is written once, exact up
+    to float64 rounding.  The runs' series are kept until :meth:`dense` (a few MB per episode).
+    """
+
+    def __init__(self, chans: list[tuple[int, int]], m: int):
+        self.chans = chans
+        self.m = m
+        self.runs: list[tuple[list[torch.Tensor], int]] = []
+        self.moments = _Dense(len(chans) * m, m)
+
+    def add(self, series: list[torch.Tensor], nw: int, y: torch.Tensor, star: torch.Tensor) -> None:
+        """One run: its series (:func:`_channels`), windows and targets (:func:`_targets`)."""
+        if nw <= 0:
+            return
+        m, chans, mo = self.m, self.chans, self.moments
+        self.runs.append((series, nw))
+        for c, (s_, o_) in enumerate(chans):
+            mo.cross[c * m: (c + 1) * m].addmm_(series[s_][o_: o_ + nw].T, y)
+        mo.energy += y.pow(2).sum(0)
+        mo.star += star.pow(2).sum(0)
+        mo.windows += nw
+
+    def dense(self) -> _Dense:
+        """The moments with the Gram matrix ``(C m, C m)`` assembled."""
+        m, chans, mo = self.m, self.chans, self.moments
+        if not self.runs:
+            return mo
+        diagonals: dict[tuple[int, int, int], list[tuple[int, int, int]]] = {}
+        for c1, (s1, o1) in enumerate(chans):
+            for c2 in range(c1, len(chans)):
+                s2, o2 = chans[c2]
+                diagonals.setdefault((s1, s2, o2 - o1), []).append((o1, c1, c2))
+        for (s1, s2, lag), blocks in diagonals.items():
+            blocks.sort()
+            q0, q1 = blocks[0][0], blocks[-1][0]
+            acc = (torch.cat([z[s1][q0: q0 + n] for z, n in self.runs]).T
+                   @ torch.cat([z[s2][q0 + lag: q0 + lag + n] for z, n in self.runs]))[None]
+            if q1 > q0:  # block at q: the frames q0+n .. q+n-1 of each run enter, q0 .. q-1 leave
+                enter1 = torch.stack([z[s1][q0 + n: q1 + n] for z, n in self.runs], dim=1)  # (q1-q0, runs, m)
+                enter2 = torch.stack([z[s2][q0 + lag + n: q1 + lag + n] for z, n in self.runs], dim=1)
+                leave1 = torch.stack([z[s1][q0: q1] for z, _ in self.runs], dim=1)
+                leave2 = torch.stack([z[s2][q0 + lag: q1 + lag] for z, _ in self.runs], dim=1)
+                step = enter1.transpose(1, 2) @ enter2 - leave1.transpose(1, 2) @ leave2
+                acc = torch.cat([acc, acc + step.cumsum(0)])
+            for o1, c1, c2 in blocks:
+                b = acc[o1 - q0]
+                mo.gram[c1 * m: (c1 + 1) * m, c2 * m: (c2 + 1) * m] = b
+                if c2 != c1:
+                    mo.gram[c2 * m: (c2 + 1) * m, c1 * m: (c1 + 1) * m] = b.T
+        return mo
 
 
 def _dense_weight(kh: torch.Tensor, k: int, d: int, m: int, levels: int = 0, leak: float = 1.0) -> torch.Tensor:
@@ -327,13 +413,11 @@ def fit_state_linear(runs, k: int, delay: int | None = None, ridge=DEFAULT_RIDGE
         raise ConfigError("nn.linear_path_levels", "the POL levels need the DM commands: runs from buffers that "
                                                    "record them (EpisodeBuffer(commands=True))")
     f = (h + levels) * m
-    fit, val = _Dense(f, m), _Dense(f, m)
+    fit, val = _Lagged(_layout(k, d, levels), m), _Lagged(_layout(k, d, levels), m)
     for i, (o, a, *v) in enumerate(runs):
-        x, y, star = _features(o, a, k, d, v[0] if levels else None, levels)
-        if i % val_every == val_every - 1:
-            val.add(x, y, star)
-        else:
-            fit.add(x, y, star)
+        series, nw = _channels(o, a, k, d, v[0] if levels else None, levels)
+        (val if i % val_every == val_every - 1 else fit).add(series, nw, *_targets(o, a, k, d))
+    fit, val = fit.dense(), val.dense()
     if fit.windows < f or val.windows < 1:
         raise ConfigError("train_frames", f"{len(runs)} episode(s) give {fit.windows} training and {val.windows} "
                                           f"held-out windows; the fit needs at least (k - d + 1 + levels) x m = {f} "
