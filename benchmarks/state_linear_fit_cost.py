@@ -10,6 +10,13 @@ number of final solves) are those of noise, not of turbulence::
 
     python benchmarks/state_linear_fit_cost.py [--k 16 24 32] [--levels 4] [--modes 300] [--episodes 60]
 
+With ``--run RUN_DIR`` (a ``po4ao run`` with ``nn.linear_path_levels``), the
+last fit instead, on the telemetry the run's checkpoint holds (its warm-up and replay
+buffers), twice: the ridge grid tried from the largest value down with the early stop (the
+default), and the whole grid; their times, solves and the largest weight difference::
+
+    python benchmarks/state_linear_fit_cost.py --run RUN_DIR
+
 Prints a markdown table and a JSON line.
 """
 
@@ -34,8 +41,11 @@ def main() -> int:
     ap.add_argument("--length", type=int, default=500)
     ap.add_argument("--dense-episodes", type=int, default=3, help="episodes the dense Gram is timed on (then scaled)")
     ap.add_argument("--delay", type=int, default=2)
+    ap.add_argument("--run", default=None, help="a run directory: refit its checkpoint's telemetry (see above)")
     args = ap.parse_args()
     torch.set_num_threads(1)
+    if args.run:
+        return _refit(args)
     g = torch.Generator().manual_seed(0)
     m, d, n = args.modes, args.delay, args.length
     runs = [(torch.randn(n + 1, m, generator=g, dtype=torch.float64), torch.randn(n, m, generator=g, dtype=torch.float64),
@@ -73,6 +83,53 @@ def main() -> int:
         print(f"| {r['k']} | {r['levels']} | {r['features']} | {r['dense_gram_s']:.1f} s | {r['lagged_gram_s']:.1f} s | "
               f"{r['gram_speedup']:.1f} | {r['ridge_solve_s']:.1f} s | {r['fit_s']:.0f} s ({r['solves']}) |")
     print(json.dumps({"rows": rows}))
+    return 0
+
+
+def _refit(args) -> int:
+    """The run's last fit again, early-stopped and whole-grid, on its checkpoint's buffers."""
+    from po4ao.backends import make_plant
+    from po4ao.config import load_toml
+    from po4ao.control.linear import modal_basis
+    from po4ao.control.state_linear import modal_runs
+    from po4ao.jobs.main import RunConfig
+    from po4ao.learning.replay import EpisodeBuffer
+    from po4ao.runs import RunDir, load_checkpoint_file
+
+    rd = RunDir(args.run, create=False)
+    cfg = load_toml(RunConfig, rd.config_path)
+    ck = load_checkpoint_file(rd.checkpoint_path)
+    last = ck["trainer"]["linear_fit"]
+    if not last or not last.get("levels"):
+        raise SystemExit(f"{args.run}: the checkpoint has no level-path fit (nn.linear_path_levels)")
+    plant = make_plant(cfg.scenario, "embedded")
+    bufs = []
+    for key in ("warmup_buffer", "replay_buffer"):
+        d = ck[key]
+        b = EpisodeBuffer(d["capacity"], d["T"], d["shape"], d["k"], commands="cmd" in d)
+        b.load_state_dict(d, key)
+        bufs.append(b)
+    n_modes = int(ck["n_modes"])
+    modes = modal_basis(plant.grid, n_modes)[0].float()
+    runs = modal_runs(bufs, torch.linalg.pinv(modes.double()), plant.grid.mask)
+    k = bufs[0].k
+    leak = cfg.po4ao.integrator.leak
+    res = {}
+    for name, full in (("descent", False), ("whole grid", True)):
+        f = fit_state_linear(runs, k, last["delay"], levels=last["levels"], leak=leak, full_grid=full)
+        res[name] = f
+        print(json.dumps({"variant": name, "fit_s": f.fit_s, "ridge_tried": f.info["ridge_tried"],
+                          "ridge_counts": f.info["ridge_counts"]}), flush=True)
+    a, b = res["descent"], res["whole grid"]
+    diff = float((a.weight - b.weight).abs().max() / b.weight.abs().max())
+    print(f"\n{args.run}: {len(runs)} episodes, k = {k}, {last['levels']} levels, {n_modes} modes, one thread.\n")
+    print("| ridge grid | fit s | values tried | solves | ridge counts |")
+    print("|---|---|---|---|---|")
+    for name, f in res.items():
+        print(f"| {name} | {f.fit_s:.0f} | {f.info['ridge_tried']} | "
+              f"{f.info['ridge_tried'] + sum(1 for c in f.info['ridge_counts'] if c)} | {f.info['ridge_counts']} |")
+    print(f"\nLargest weight difference ÷ largest weight: {diff:.1e}")
+    print(json.dumps({"run": str(args.run), "fit_s": {n: f.fit_s for n, f in res.items()}, "weight_rel_diff": diff}))
     return 0
 
 

@@ -338,3 +338,29 @@ def test_lagged_moments_equal_the_dense_ones(levels):
     for name in ("gram", "cross", "energy", "star"):
         torch.testing.assert_close(getattr(mo, name), getattr(dense, name), rtol=1e-12, atol=1e-10)
     assert mo.windows == dense.windows
+
+
+def test_ridge_descent_stops_early_and_chooses_as_the_whole_grid():
+    """The grid is tried from the largest ridge down and stops at the first value no mode gains
+    from.  On telemetry without anything to predict (noise: every mode wants a large ridge) it
+    stops within the top half of the grid with the whole grid's choice; on closed-loop telemetry, where some
+    modes gain down to the grid's bottom, it tries everything.  A bad grid is refused by name."""
+    g = torch.Generator().manual_seed(2)
+    noise = [(torch.randn(81, 4, generator=g, dtype=torch.float64), torch.randn(80, 4, generator=g, dtype=torch.float64))
+             for _ in range(6)]
+    plant, buf, m = _telemetry(1, episodes=5, length=150)
+    loop = modal_runs([buf], modal_basis(plant.grid, m)[1], plant.grid.mask)
+    grid = (1e-6, 1e-5, 1e-4, 1e-3, 1e-2, 1e-1, 1.0, 10.0)
+    tried = []
+    for runs in (noise, loop):
+        full = fit_state_linear(runs, K, delay=2, ridge=grid, full_grid=True)
+        fast = fit_state_linear(runs, K, delay=2, ridge=grid)
+        assert full.info["ridge_tried"] == len(grid)
+        assert fast.info["ridge_counts"] == full.info["ridge_counts"]
+        torch.testing.assert_close(fast.weight, full.weight)
+        torch.testing.assert_close(fast.val_error, full.val_error)
+        tried.append(fast.info["ridge_tried"])
+    assert tried[0] <= len(grid) // 2 and tried[1] == len(grid)
+    for bad in ((), (0.0, 1e-3), (-1e-3,)):
+        with pytest.raises(ConfigError, match="ridge"):
+            fit_state_linear(loop, K, delay=2, ridge=bad)

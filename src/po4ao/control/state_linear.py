@@ -55,7 +55,11 @@ import torch
 from ..config import ConfigError
 from .linear import DEFAULT_RIDGE, _held_out_error, _ridge_solve
 
-__all__ = ["StateLinearFit", "modal_runs", "identify_delay_from_data", "fit_state_linear", "StateLinearController"]
+RIDGE_STOP_RTOL = 1e-6
+"""Relative held-out gain below which a smaller ridge counts as no gain (the descent stops):
+modes whose error is flat in ``λ`` (no signal to fit) otherwise keep the descent going."""
+
+__all__ = ["RIDGE_STOP_RTOL", "StateLinearFit", "modal_runs", "identify_delay_from_data", "fit_state_linear", "StateLinearController"]
 
 
 @dataclass
@@ -361,7 +365,7 @@ def _dense_weight(kh: torch.Tensor, k: int, d: int, m: int, levels: int = 0, lea
 
 
 def fit_state_linear(runs, k: int, delay: int | None = None, ridge=DEFAULT_RIDGE, val_every: int = 5,
-                     max_delay: int = 8, levels: int = 0, leak: float = 0.99) -> StateLinearFit:
+                     max_delay: int = 8, levels: int = 0, leak: float = 0.99, full_grid: bool = False) -> StateLinearFit:
     """Fit the structured state-space law of the module docstring on modal runs.
 
     Parameters
@@ -373,8 +377,12 @@ def fit_state_linear(runs, k: int, delay: int | None = None, ridge=DEFAULT_RIDGE
     delay : int, optional
         The loop's total delay; None identifies it from ``runs``.
     ridge : sequence of float
-        Relative ridge grid (``λ`` times each feature's own energy), chosen per action mode
-        on the held-out episodes.
+        Relative ridge grid (``λ`` times each feature's own energy, > 0), chosen per action
+        mode on the held-out episodes.  Tried from the largest down, stopping at the first
+        value that improves no mode's error by more than :data:`RIDGE_STOP_RTOL` (each value
+        is one float64 Cholesky of the ``(H + N) m``-feature system, the fit's main cost):
+        wherever a mode's held-out error is unimodal in ``λ``, the whole grid's choice or one
+        within that tolerance of its error.
     val_every : int
         Every ``val_every``-th episode is held out to choose the ridge (the final solve uses all).
     max_delay : int
@@ -384,6 +392,8 @@ def fit_state_linear(runs, k: int, delay: int | None = None, ridge=DEFAULT_RIDGE
         runs with commands.
     leak : float
         The loop's leak (``integrator.leak``), for the levels' command roll-back.
+    full_grid : bool
+        Try every ridge value (no early stop).
 
     Returns
     -------
@@ -394,7 +404,8 @@ def fit_state_linear(runs, k: int, delay: int | None = None, ridge=DEFAULT_RIDGE
     po4ao.config.ConfigError
         ``delay`` not in ``1..k`` (key ``delay``), an unidentifiable delay, fewer training
         windows than features ``(k - d + 1 + N)·m`` (key ``train_frames``), ``levels`` out of
-        range or runs without commands (key ``nn.linear_path_levels``).
+        range or runs without commands (key ``nn.linear_path_levels``), an empty or
+        non-positive ridge grid (key ``ridge``).
     """
     t0 = time.perf_counter()
     runs = list(runs)
@@ -423,8 +434,17 @@ def fit_state_linear(runs, k: int, delay: int | None = None, ridge=DEFAULT_RIDGE
                                           f"held-out windows; the fit needs at least (k - d + 1 + levels) x m = {f} "
                                           f"training windows (k = {k}, d = {d}, levels = {levels}, m = {m}) and one "
                                           "held-out episode")
-    ridge = tuple(float(x) for x in ridge)
-    errors = torch.stack([_held_out_error(_ridge_solve(fit, lam), val) for lam in ridge])  # (n_ridge, m)
+    ridge = tuple(sorted(float(x) for x in ridge))
+    if not ridge or ridge[0] <= 0:
+        raise ConfigError("ridge", f"the ridge grid must be non-empty and positive, got {list(ridge)}")
+    errors = torch.full((len(ridge), m), float("inf"), dtype=torch.float64)  # (n_ridge, m); inf: not tried
+    for j in reversed(range(len(ridge))):  # largest first: the cheap end of the trade-off
+        errors[j] = _held_out_error(_ridge_solve(fit, ridge[j]), val)
+        if not full_grid and j < len(ridge) - 1:
+            prev = errors[j + 1:].min(0).values
+            if not bool((errors[j] < prev * (1 - RIDGE_STOP_RTOL)).any()):
+                break  # no mode gained from less ridge: every mode is past its optimum (unimodal in λ)
+    tried = int(torch.isfinite(errors[:, 0]).sum())
     best = errors.argmin(0)
     fit.merge(val)
     kh = torch.zeros((f, m), dtype=torch.float64)
@@ -438,7 +458,7 @@ def fit_state_linear(runs, k: int, delay: int | None = None, ridge=DEFAULT_RIDGE
         val_energy=val.star / nv, base_error=val.energy / nv,  # with K = 0 the error is y itself
         fit_s=time.perf_counter() - t0,
         n_windows=fit.windows,
-        info={"episodes": len(runs), "held_out_windows": nv, "ridge_grid": list(ridge),
+        info={"episodes": len(runs), "held_out_windows": nv, "ridge_grid": list(ridge), "ridge_tried": tried,
               "ridge_counts": [int((best == j).sum()) for j in range(len(ridge))]},
         levels=levels, leak=float(leak))
 
