@@ -4,9 +4,9 @@ On synthetic telemetry of the ghost-like size (``--modes`` 300 KL modes, ``--epi
 500 frames, the main job's buffers when the path is refitted at the end), per state history k
 and POL levels: the Gram matrix formed from the windows (the dense ``X^T X``, timed on a few
 episodes and scaled, and the lagged assembly the fit uses, on all of them; both on one thread),
-then one ridge solve (float64 Cholesky), and the whole :func:`fit_state_linear` (5 ridge values
-tried, then one solve per value kept).  The data are random, so the ridge counts (and the
-number of final solves) are those of noise, not of turbulence::
+then one ridge solve (float64 Cholesky), and the whole :func:`fit_state_linear` (the ridge
+values tried, then one solve per value kept).  The data are random, so the ridge counts (and the
+number of solves) are those of noise, not of turbulence::
 
     python benchmarks/state_linear_fit_cost.py [--k 16 24 32] [--levels 4] [--modes 300] [--episodes 60]
 
@@ -74,7 +74,7 @@ def main() -> int:
         fit = fit_state_linear(runs, k, delay=d, levels=lv, leak=0.99)
         rows.append({"k": k, "levels": lv, "features": f, "dense_gram_s": t_dense, "lagged_gram_s": t_lag,
                      "gram_speedup": t_dense / t_lag, "ridge_solve_s": t_solve, "fit_s": fit.fit_s,
-                     "solves": 5 + sum(1 for c in fit.info["ridge_counts"] if c)})
+                     "solves": fit.info["ridge_tried"] + sum(1 for c in fit.info["ridge_counts"] if c)})
         print(json.dumps(rows[-1]), flush=True)
     print(f"\n{args.episodes} synthetic episodes x {n} frames, {m} modes, delay {d}, one thread.\n")
     print("| k | levels | features | Gram, dense (scaled) | Gram, lagged | dense ÷ lagged | one ridge solve | whole fit (solves) |")
