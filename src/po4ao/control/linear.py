@@ -372,15 +372,25 @@ def _split_runs(runs, single: bool, val_fraction: float):
     cut = int(round(runs[0].shape[0] * (1 - val_fraction)))
     return [runs[0][:cut]], [runs[0][cut:]]
 
-def _ridge_solve(mo: _Moments, lam: float) -> torch.Tensor:
-    """``W^T`` ``(n·m, m)`` of the standardised ridge ``(G + λ diag(G)) W^T = X^T Y``."""
-    a = mo.gram.clone()
-    dg = torch.diagonal(a)
-    dg += lam * dg.clamp_min(1e-300)
-    chol, info = torch.linalg.cholesky_ex(a)
-    if int(info) != 0:  # not positive definite in floating point: add a relative jitter
-        dg += 1e-10 * float(dg.mean())
-        chol = torch.linalg.cholesky(a)
+def _ridge_solve(mo: _Moments, lam: float, work: torch.Tensor | None = None) -> torch.Tensor:
+    """``W^T`` ``(n·m, m)`` of the standardised ridge ``(G + λ diag(G)) W^T = X^T Y``.
+
+    The ridge is added to ``G``'s diagonal in place and the diagonal restored afterwards
+    (bit for bit), so the only ``(f, f)`` allocation is the Cholesky factor; pass ``work``
+    (``(f, f)`` float64) to reuse one across solves.
+    """
+    g = mo.gram
+    dg = torch.diagonal(g)
+    d0 = dg.clone()
+    out = (work if work is not None else torch.empty_like(g), torch.empty((), dtype=torch.int32))
+    try:
+        dg += lam * d0.clamp_min(1e-300)
+        chol, info = torch.linalg.cholesky_ex(g, out=out)
+        if int(info) != 0:  # not positive definite in floating point: add a relative jitter
+            dg += 1e-10 * float(dg.mean())
+            chol = torch.linalg.cholesky(g, out=out[0])
+    finally:
+        dg.copy_(d0)
     return torch.cholesky_solve(mo.cross, chol)
 
 

@@ -438,8 +438,9 @@ def fit_state_linear(runs, k: int, delay: int | None = None, ridge=DEFAULT_RIDGE
     if not ridge or ridge[0] <= 0:
         raise ConfigError("ridge", f"the ridge grid must be non-empty and positive, got {list(ridge)}")
     errors = torch.full((len(ridge), m), float("inf"), dtype=torch.float64)  # (n_ridge, m); inf: not tried
+    work = torch.empty_like(fit.gram)  # the one Cholesky factor every solve reuses
     for j in reversed(range(len(ridge))):  # largest first: the cheap end of the trade-off
-        errors[j] = _held_out_error(_ridge_solve(fit, ridge[j]), val)
+        errors[j] = _held_out_error(_ridge_solve(fit, ridge[j], work), val)
         if not full_grid and j < len(ridge) - 1:
             prev = errors[j + 1:].min(0).values
             if not bool((errors[j] < prev * (1 - RIDGE_STOP_RTOL)).any()):
@@ -447,15 +448,16 @@ def fit_state_linear(runs, k: int, delay: int | None = None, ridge=DEFAULT_RIDGE
     tried = int(torch.isfinite(errors[:, 0]).sum())
     best = errors.argmin(0)
     fit.merge(val)
+    nv, val_star, val_energy = val.windows, val.star, val.energy
+    del val  # its Gram matrix: peak memory is fit's, val's and the factor's (3 (f, f) float64)
     kh = torch.zeros((f, m), dtype=torch.float64)
     for j in sorted(set(best.tolist())):
         cols = best == j
-        kh[:, cols] = _ridge_solve(fit, ridge[j])[:, cols]
-    nv = val.windows
+        kh[:, cols] = _ridge_solve(fit, ridge[j], work)[:, cols]
     return StateLinearFit(
         weight=_dense_weight(kh, k, d, m, levels, leak).float().contiguous(), k=int(k), delay=d, n_modes=m,
         ridge=torch.tensor(ridge, dtype=torch.float64)[best], val_error=errors.gather(0, best[None])[0] / nv,
-        val_energy=val.star / nv, base_error=val.energy / nv,  # with K = 0 the error is y itself
+        val_energy=val_star / nv, base_error=val_energy / nv,  # with K = 0 the error is y itself
         fit_s=time.perf_counter() - t0,
         n_windows=fit.windows,
         info={"episodes": len(runs), "held_out_windows": nv, "ridge_grid": list(ridge), "ridge_tried": tried,
