@@ -364,3 +364,16 @@ def test_ridge_descent_stops_early_and_chooses_as_the_whole_grid():
     for bad in ((), (0.0, 1e-3), (-1e-3,)):
         with pytest.raises(ConfigError, match="ridge"):
             fit_state_linear(loop, K, delay=2, ridge=bad)
+
+
+def test_cpu_path_preset_is_cpu_with_the_refitted_level_path():
+    from po4ao.learning.config import get_preset
+
+    path, cpu = get_preset("cpu-path"), get_preset("cpu")
+    assert (path.nn.linear_path, path.nn.linear_path_fit_episodes, path.nn.linear_path_refit_episodes,
+            path.nn.linear_path_levels, path.mdp.n_history) == (True, 30, 10, 4, 24)
+    assert (path.rl, path.training, path.replay, path.integrator) == (cpu.rl, cpu.training, cpu.replay, cpu.integrator)
+    assert (path.nn.filters, path.nn.ensemble_size, path.mdp.horizon) == (cpu.nn.filters, cpu.nn.ensemble_size,
+                                                                          cpu.mdp.horizon)
+    with pytest.raises(ConfigError, match="linear_path_levels"):
+        get_preset("cpu-path", ["nn.linear_path_levels=26"])  # more than k + 1

@@ -33,6 +33,15 @@ Presets (:data:`PRESETS`):
     instead of 20: with the last 20 only, the final policy of training seed 2 lost half
     its gain once frozen on held-out seeds, 1.84x against 3.16x with all of them; the
     reference implementation keeps 160).  Every other Table 1 value is kept.
+``cpu-path``
+    The ``cpu`` preset with the policy's linear path set to the best linear controller of its
+    own replay data (issue 11): ``nn.linear_path`` fitted after 30 episodes, with 4
+    pseudo-open-loop levels (the path then reads the DM command), refitted after 40 and 50
+    (``nn.linear_path_refit_episodes = 10``), and k = 24 history frames, the law's history
+    (at k = 16 it stays ~3 % behind the MIMO predictor in ‖o‖², at k = 32 each fit costs
+    twice as much).  On ghost-like +1 frame it beats the MIMO predictor on held-out seeds,
+    within the main job's ~10 minutes (benchmarks/RESULTS.md).  Not the default: the fitted
+    law diverges under DM misregistration, as the linear predictors do, where ``cpu`` holds.
 ``quick``
     The ``cpu`` preset with a smaller budget (``--quick``): 4 warm-up and 12 PO4AO
     episodes of 300 frames, fewer gradient steps; a smoke-level run in a few minutes.
@@ -492,6 +501,17 @@ def _cpu() -> PO4AOConfig:
     return c
 
 
+def _cpu_path() -> PO4AOConfig:
+    c = _cpu()
+    c.preset = "cpu-path"
+    c.mdp.n_history = 24  # the fitted law's history: at k = 16 it stays ~3 % behind the MIMO predictor
+    c.nn.linear_path = True
+    c.nn.linear_path_fit_episodes = 30
+    c.nn.linear_path_refit_episodes = 10
+    c.nn.linear_path_levels = 4
+    return c
+
+
 def _quick() -> PO4AOConfig:
     c = _cpu()
     c.preset = "quick"
@@ -507,7 +527,8 @@ def _quick() -> PO4AOConfig:
     return c
 
 
-PRESETS = {"paper": _paper, "full": _full, "cpu": _cpu, "cpu-paper": _cpu_paper, "quick": _quick}
+PRESETS = {"paper": _paper, "full": _full, "cpu": _cpu, "cpu-paper": _cpu_paper, "cpu-path": _cpu_path,
+           "quick": _quick}
 """Preset name -> factory of a fresh :class:`PO4AOConfig`."""
 
 
