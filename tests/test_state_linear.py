@@ -275,19 +275,29 @@ def test_level_law_in_the_loop_equals_the_policy_path_reading_the_loop_command()
     assert torch.isfinite(loops[0]).all()
 
 
-def test_main_job_with_levels_records_commands_and_exports_a_command_input(tmp_path):
+def test_main_job_with_levels_records_commands_and_exports_a_command_input(tmp_path, monkeypatch):
     """nn.linear_path_levels: buffers record the command, the fit uses the levels (and is redone
     with nn.linear_path_refit_episodes), the swap passes, and the exported ONNX policy has a second input (the command) matching the PyTorch forward."""
     from po4ao.jobs.export import export_onnx, policy_from_run
     from po4ao.jobs.main import RunConfig, RunSpec, run_job
     from po4ao.learning.config import get_preset
 
+    import po4ao.control.state_linear as sl
+
     over = ["rl.episodes=3", "nn.linear_path=true", "nn.linear_path_fit_episodes=2", "nn.linear_path_levels=2",
-            "nn.linear_path_refit_episodes=1"]
+            "nn.linear_path_refit_episodes=1", "nn.linear_path_fit_threads=2"]
     cfg = RunConfig(run=RunSpec(scenario="tiny", seed=2, heldout_frames=0), po4ao=get_preset("quick", over),
                     scenario=get_scenario("tiny", ["loop.extra_delay_frames=1"]))
+    threads, fit = [], sl.fit_state_linear
+
+    def counting(*args, **kwargs):  # the fits run on nn.linear_path_fit_threads threads (sync mode)
+        threads.append(torch.get_num_threads())
+        return fit(*args, **kwargs)
+
+    monkeypatch.setattr(sl, "fit_state_linear", counting)
     out = run_job(cfg, tmp_path / "run", progress=False, log=lambda m: None)
     assert out["ratio"] > 1.0, out
+    assert threads == [2, 2] and torch.get_num_threads() == cfg.po4ao.device.threads  # restored after each fit
     ck = torch.load(tmp_path / "run" / "checkpoint.pt", weights_only=False)
     fit = ck["trainer"]["linear_fit"]
     assert fit["levels"] == 2 and fit["fits"] == 2 and fit["replay_episodes"] == 3  # fitted after 2, again after 3
@@ -307,7 +317,8 @@ def test_main_job_with_levels_records_commands_and_exports_a_command_input(tmp_p
     for bad, key in ((["nn.linear_path_levels=2"], "linear_path_levels"),
                      (["nn.linear_path=true", "nn.linear_path_fit_episodes=2", "nn.linear_path_levels=-1"],
                       "linear_path_levels"),
-                     (["nn.linear_path=true", "nn.linear_path_refit_episodes=5"], "linear_path_refit_episodes")):
+                     (["nn.linear_path=true", "nn.linear_path_refit_episodes=5"], "linear_path_refit_episodes"),
+                     (["nn.linear_path_fit_threads=-1"], "linear_path_fit_threads")):
         with pytest.raises(ConfigError, match=key):
             get_preset("quick", bad)
 
@@ -371,7 +382,7 @@ def test_cpu_path_preset_is_cpu_with_the_refitted_level_path():
 
     path, cpu = get_preset("cpu-path"), get_preset("cpu")
     assert (path.nn.linear_path, path.nn.linear_path_fit_episodes, path.nn.linear_path_refit_episodes,
-            path.nn.linear_path_levels, path.mdp.n_history) == (True, 30, 10, 4, 24)
+            path.nn.linear_path_levels, path.mdp.n_history, path.nn.linear_path_fit_threads) == (True, 30, 10, 4, 24, 2)
     assert (path.rl, path.training, path.replay, path.integrator) == (cpu.rl, cpu.training, cpu.replay, cpu.integrator)
     assert (path.nn.filters, path.nn.ensemble_size, path.mdp.horizon) == (cpu.nn.filters, cpu.nn.ensemble_size,
                                                                           cpu.mdp.horizon)

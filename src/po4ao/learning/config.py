@@ -247,6 +247,11 @@ class NNConfig:
     increments (:mod:`po4ao.control.state_linear`), so the path also reads the DM command
     v_{t-1} (which the replay buffers then record too: memory as for the observations).
     At most ``k - d + 2``; 0: increments only."""
+    linear_path_fit_threads: int = 0
+    """Torch CPU threads of each linear-path fit (its Gram products and Choleskys dominate
+    the training time of a run that refits); 0: the run's own.  Applied in ``sync`` mode only,
+    where the loop waits for the fit (the thread count is process-wide, so a parallel mode's
+    control loop would share the fit's threads)."""
     input_scaling: bool = True
     """Divide the networks' inputs by the RMS of the warm-up observations and actions
     (false: raw inputs, as the reference implementation)."""
@@ -281,6 +286,8 @@ class NNConfig:
         check(self.linear_path_levels >= 0, f"{key}.linear_path_levels", f"must be >= 0, got {self.linear_path_levels}")
         check(self.linear_path_levels == 0 or self.linear_path_fit_episodes > 0, f"{key}.linear_path_levels",
               "needs nn.linear_path = true and nn.linear_path_fit_episodes > 0 (the levels come from the fit)")
+        check(self.linear_path_fit_threads >= 0, f"{key}.linear_path_fit_threads",
+              f"must be >= 0, got {self.linear_path_fit_threads}")
         check(self.rollout in ("mean", "member0", "members"), f"{key}.rollout",
               f"must be 'mean', 'member0' or 'members', got {self.rollout!r}")
 
@@ -509,6 +516,7 @@ def _cpu_path() -> PO4AOConfig:
     c.nn.linear_path_fit_episodes = 30
     c.nn.linear_path_refit_episodes = 10
     c.nn.linear_path_levels = 4
+    c.nn.linear_path_fit_threads = 2  # sync mode: the loop waits for the fit, both cores serve it
     return c
 
 

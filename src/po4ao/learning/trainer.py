@@ -151,7 +151,8 @@ class Trainer:
         ``data.warmup`` and ``data.replay``, with the plant's delay (:attr:`delay`) or, without
         one, the delay identified from the data.  The CNN's
         correction restarts from zero (last layer and skip), so the policy is then the fitted
-        law, and the policy optimiser restarts (its moments belong to the old function).
+        law, and the policy optimiser restarts (its moments belong to the old function).  In
+        ``sync`` mode the fit runs on ``nn.linear_path_fit_threads`` torch threads.
 
         Returns
         -------
@@ -172,8 +173,14 @@ class Trainer:
         if last is not None and (every <= 0 or count < last.get("replay_episodes", count) + every):
             return None
         runs = modal_runs([data.warmup, data.replay], torch.linalg.pinv(self.modes.double()), self.mask)
-        fit = fit_state_linear(runs, self.layout.k, self.delay, levels=self.cfg.nn.linear_path_levels,
-                               leak=self.cfg.integrator.leak)
+        threads, before = self.cfg.nn.linear_path_fit_threads, torch.get_num_threads()
+        if threads and self.cfg.realtime.mode == "sync":  # process-wide: only where nothing else runs meanwhile
+            torch.set_num_threads(threads)
+        try:
+            fit = fit_state_linear(runs, self.layout.k, self.delay, levels=self.cfg.nn.linear_path_levels,
+                                   leak=self.cfg.integrator.leak)
+        finally:
+            torch.set_num_threads(before)
         with torch.no_grad():
             pol.lin_weight.copy_(fit.weight.to(pol.lin_weight.device))
             pol.conv3.weight.zero_()
