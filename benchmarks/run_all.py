@@ -124,6 +124,13 @@ BENCHMARKS: dict[str, tuple[list[str], float, str]] = {
                                   "nn.linear_path_fit_episodes=30,nn.linear_path_refit_episodes=10,"
                                   "nn.linear_path_levels=4"),
                           100, "the level path refitted after 40 and 50 episodes, on held-out seeds 3002/3003"),
+    "state_linear_fit_cost": (_script("state_linear_fit_cost.py"), 12,
+                              "one fit of the state-space law, part by part (dense vs lagged Gram, a ridge solve)"),
+    "cpu_path": (_script("linear_gap.py", "--scenario", "ghost-like", "--preset", "cpu-path", "--seeds", "4", "5", "6",
+                         "--heldout", "3004", "3005", "--handover", "200", "--variant", "cpu-path="),
+                 60, "the cpu-path preset (k = 24, level path refitted) vs the MIMO predictor, held-out seeds 3004/3005"),
+    "main_job_cpu_path": (_script("main_job.py", "--preset", "cpu-path", "--seed", "6"), 15,
+                          "the main job with the cpu-path preset (run it alone: its fits use both cores)"),
     "linear_gap_faint": (_script("linear_gap.py", "--scenario", "ghost-like-faint", "--seeds", "4", "--heldout", "3000",
                                  "--variant", "cpu, 130 episodes=rl.episodes=130"), 25,
                          "PO4AO vs the linear predictor at low flux (ghost-like-faint)"),
