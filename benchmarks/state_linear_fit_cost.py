@@ -48,8 +48,10 @@ def main() -> int:
         return _refit(args)
     g = torch.Generator().manual_seed(0)
     m, d, n = args.modes, args.delay, args.length
-    runs = [(torch.randn(n + 1, m, generator=g, dtype=torch.float64), torch.randn(n, m, generator=g, dtype=torch.float64),
-             torch.randn(n + 1, m, generator=g, dtype=torch.float64)) for _ in range(args.episodes)]
+    def series(rows):
+        return torch.randn(rows, m, generator=g, dtype=torch.float64)
+
+    runs = [(series(n + 1), series(n), series(n + 1)) for _ in range(args.episodes)]
     rows = []
     for k in args.k:
         lv = args.levels
@@ -77,10 +79,12 @@ def main() -> int:
                      "solves": fit.info["ridge_tried"] + sum(1 for c in fit.info["ridge_counts"] if c)})
         print(json.dumps(rows[-1]), flush=True)
     print(f"\n{args.episodes} synthetic episodes x {n} frames, {m} modes, delay {d}, one thread.\n")
-    print("| k | levels | features | Gram, dense (scaled) | Gram, lagged | dense ÷ lagged | one ridge solve | whole fit (solves) |")
+    print("| k | levels | features | Gram, dense (scaled) | Gram, lagged | dense ÷ lagged | one ridge solve "
+          "| whole fit (solves) |")
     print("|---|---|---|---|---|---|---|---|")
     for r in rows:
-        print(f"| {r['k']} | {r['levels']} | {r['features']} | {r['dense_gram_s']:.1f} s | {r['lagged_gram_s']:.1f} s | "
+        print(f"| {r['k']} | {r['levels']} | {r['features']} | {r['dense_gram_s']:.1f} s | "
+              f"{r['lagged_gram_s']:.1f} s | "
               f"{r['gram_speedup']:.1f} | {r['ridge_solve_s']:.1f} s | {r['fit_s']:.0f} s ({r['solves']}) |")
     print(json.dumps({"rows": rows}))
     return 0

@@ -357,8 +357,8 @@ def test_ridge_descent_stops_early_and_chooses_as_the_whole_grid():
     stops within the top half of the grid with the whole grid's choice; on closed-loop telemetry, where some
     modes gain down to the grid's bottom, it tries everything.  A bad grid is refused by name."""
     g = torch.Generator().manual_seed(2)
-    noise = [(torch.randn(81, 4, generator=g, dtype=torch.float64), torch.randn(80, 4, generator=g, dtype=torch.float64))
-             for _ in range(6)]
+    noise = [(torch.randn(81, 4, generator=g, dtype=torch.float64),
+              torch.randn(80, 4, generator=g, dtype=torch.float64)) for _ in range(6)]
     plant, buf, m = _telemetry(1, episodes=5, length=150)
     loop = modal_runs([buf], modal_basis(plant.grid, m)[1], plant.grid.mask)
     grid = (1e-6, 1e-5, 1e-4, 1e-3, 1e-2, 1e-1, 1.0, 10.0)

@@ -59,7 +59,8 @@ RIDGE_STOP_RTOL = 1e-6
 """Relative held-out gain below which a smaller ridge counts as no gain (the descent stops):
 modes whose error is flat in ``λ`` (no signal to fit) otherwise keep the descent going."""
 
-__all__ = ["RIDGE_STOP_RTOL", "StateLinearFit", "modal_runs", "identify_delay_from_data", "fit_state_linear", "StateLinearController"]
+__all__ = ["RIDGE_STOP_RTOL", "StateLinearFit", "modal_runs", "identify_delay_from_data", "fit_state_linear",
+           "StateLinearController"]
 
 
 @dataclass
@@ -365,7 +366,8 @@ def _dense_weight(kh: torch.Tensor, k: int, d: int, m: int, levels: int = 0, lea
 
 
 def fit_state_linear(runs, k: int, delay: int | None = None, ridge=DEFAULT_RIDGE, val_every: int = 5,
-                     max_delay: int = 8, levels: int = 0, leak: float = 0.99, full_grid: bool = False) -> StateLinearFit:
+                     max_delay: int = 8, levels: int = 0, leak: float = 0.99,
+                     full_grid: bool = False) -> StateLinearFit:
     """Fit the structured state-space law of the module docstring on modal runs.
 
     Parameters
