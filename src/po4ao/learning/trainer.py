@@ -174,13 +174,15 @@ class Trainer:
             return None
         runs = modal_runs([data.warmup, data.replay], torch.linalg.pinv(self.modes.double()), self.mask)
         threads, before = self.cfg.nn.linear_path_fit_threads, torch.get_num_threads()
-        if threads and self.cfg.realtime.mode == "sync":  # process-wide: only where nothing else runs meanwhile
+        switch = bool(threads) and self.cfg.realtime.mode == "sync"  # process-wide: only where nothing else runs
+        if switch:
             torch.set_num_threads(threads)
         try:
             fit = fit_state_linear(runs, self.layout.k, self.delay, levels=self.cfg.nn.linear_path_levels,
                                    leak=self.cfg.integrator.leak)
         finally:
-            torch.set_num_threads(before)
+            if switch:  # a parallel mode's trainer thread never touches the process-wide setting
+                torch.set_num_threads(before)
         with torch.no_grad():
             pol.lin_weight.copy_(fit.weight.to(pol.lin_weight.device))
             pol.conv3.weight.zero_()
