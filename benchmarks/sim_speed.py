@@ -13,11 +13,14 @@ thread's CPU time (``time.thread_time``): on a shared, loaded machine the latter
 dedicated core would give (up to the cache the other processes take).
 
 All cases run interleaved in chunks, so that a shared machine's load hits them alike.
-With ``--baseline DIR`` the same cases also run on another copy of the package (``DIR``
+By default the columns are the simulator's two kernels (``AOSystem(kernel=...)``: the
+torch/numpy path and the compiled numba frame, :mod:`po4ao.sim.kernels`) and their ratio.
+With ``--baseline DIR`` they are instead this package and another copy of it (``DIR``
 holds a package directory ``po4ao_before``, e.g. a copy of ``src/po4ao`` of an earlier
-commit, renamed), side by side in the same process, and the table gets "before" columns.
+commit, renamed), each with its default kernel, side by side in the same process.
 
-    python benchmarks/sim_speed.py [--frames 3000] [--batches 1 4 16 64] [--baseline DIR] [--pin CORE]
+    python benchmarks/sim_speed.py [--frames 3000] [--batches 1 4 16 64] [--kernels torch numba]
+                                   [--baseline DIR] [--pin CORE]
 """
 
 from __future__ import annotations
@@ -38,11 +41,15 @@ import time  # noqa: E402
 import torch  # noqa: E402
 
 
-def _plant_case(pkg, screens: str, batch: int):
+def _kw(kernel):
+    return {} if kernel is None else {"kernel": kernel}  # None: a package without the argument
+
+
+def _plant_case(pkg, screens: str, batch: int, kernel=None):
     """``run(k)``: k frames of ``step`` + ``metrics`` of a ghost-like system of ``pkg``."""
     sim = importlib.import_module(f"{pkg}.sim")
     sc = sim.get_scenario("ghost-like", [f"atmosphere.screens={screens}"])
-    p = sim.AOSystem(sc, batch=batch)
+    p = sim.AOSystem(sc, batch=batch, **_kw(kernel))
     g = torch.Generator().manual_seed(5)
     cmd = (0.01 * torch.randn((batch,) + tuple(p.grid.shape), generator=g)) * p.command_mask
     p.reset(0)
@@ -55,12 +62,12 @@ def _plant_case(pkg, screens: str, batch: int):
     return run
 
 
-def _loop_case(pkg):
+def _loop_case(pkg, kernel=None):
     """``run(k)``: k closed-loop frames (integrator, metrics recorded) as in ``po4ao bench sim``."""
     sim = importlib.import_module(f"{pkg}.sim")
     loop_mod = importlib.import_module(f"{pkg}.loop")
     integ = importlib.import_module(f"{pkg}.control.integrator")
-    p = sim.AOSystem(sim.get_scenario("ghost-like"), batch=1)
+    p = sim.AOSystem(sim.get_scenario("ghost-like"), batch=1, **_kw(kernel))
     loop = loop_mod.ControlLoop(p)
     loop.reset(0)
     ctrl = integ.IntegratorController(0.3)
@@ -114,30 +121,33 @@ def main(argv=None) -> dict:
                     help="directory holding a package po4ao_before to measure side by side")
     ap.add_argument("--pin", type=int, default=None, metavar="CORE", help="pin the process to this core")
     ap.add_argument("--no-loop", action="store_true", help="skip the closed-loop (ControlLoop) case")
+    ap.add_argument("--kernels", nargs="+", default=["torch", "numba"], choices=["torch", "numba", "auto"],
+                    help="simulator kernels side by side (without --baseline; numba needs numba)")
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
     if args.pin is not None and hasattr(os, "sched_setaffinity"):
         os.sched_setaffinity(0, {args.pin})
-    pkgs = {"after": "po4ao"}
+    # column -> (package, kernel): the kernels of this package side by side, or before/after a change
+    pkgs = {k: ("po4ao", k) for k in args.kernels}
     if args.baseline:
         sys.path.insert(0, os.path.abspath(args.baseline))
-        pkgs = {"before": "po4ao_before", **pkgs}
+        pkgs = {"before": ("po4ao_before", None), "after": ("po4ao", None)}
 
     # one system: extruded, periodic, closed loop
     cases, frames = {}, {}
-    for tag, pkg in pkgs.items():
+    for tag, (pkg, kern) in pkgs.items():
         for screens in ("extruded", "periodic"):
-            cases[(tag, f"ghost-like {screens}, step+metrics")] = _plant_case(pkg, screens, 1)
+            cases[(tag, f"ghost-like {screens}, step+metrics")] = _plant_case(pkg, screens, 1, kern)
             frames[(tag, f"ghost-like {screens}, step+metrics")] = args.frames
         if not args.no_loop:
-            cases[(tag, "ghost-like extruded, closed loop (bench sim)")] = _loop_case(pkg)
+            cases[(tag, "ghost-like extruded, closed loop (bench sim)")] = _loop_case(pkg, kern)
             frames[(tag, "ghost-like extruded, closed loop (bench sim)")] = args.frames
     one, one_cpu = measure(cases, frames)
     # batched totals (extruded)
     bcases, bframes = {}, {}
-    for tag, pkg in pkgs.items():
+    for tag, (pkg, kern) in pkgs.items():
         for b in args.batches:
-            bcases[(tag, b)] = _plant_case(pkg, "extruded", b)
+            bcases[(tag, b)] = _plant_case(pkg, "extruded", b, kern)
             bframes[(tag, b)] = max(200, args.batch_frames // b)
     bat, bat_cpu = measure(bcases, bframes)
     bat = {k: v * k[1] for k, v in bat.items()}  # total system-frames per second
@@ -149,9 +159,10 @@ def main(argv=None) -> dict:
           + (f", pinned to core {args.pin}" if args.pin is not None else ""))
     tags = list(pkgs)
     two = len(tags) == 2
+    ratio_name = f"{tags[1]} / {tags[0]}" if two else ""
 
     def table(title, keys, wall, cpu, label):
-        head = " | ".join(f"{t} {label} (CPU)" for t in tags) + (" | after / before (CPU)" if two else "")
+        head = " | ".join(f"{t} {label} (CPU)" for t in tags) + (f" | {ratio_name} (CPU)" if two else "")
         print(f"\n| {title} | {head} |\n|---|" + "---|" * (len(tags) + two))
         for key in keys:
             vals = [f"{wall[(t, key)]:.0f} ({cpu[(t, key)]:.0f})" for t in tags]

@@ -229,10 +229,12 @@ def _noise_slopes(photons, read_noise, frames=300, batch=4):
     """Slopes (frames, batch, n_slopes) nm and observations of a flat DM without turbulence.
 
     With no turbulence and a flat DM the noiseless slopes are zero: what the simulator
-    hands to its reconstructor is the WFS noise alone (captured at that call).
+    hands to its reconstructor is the WFS noise alone (captured at that call).  The torch
+    kernel: the compiled frame does not call ``reconstruct`` (it draws the same noise,
+    tests/test_sim_kernels.py).
     """
     s = tiny(["atmosphere.enabled=false", f"wfs.photons_per_frame={photons}", f"wfs.read_noise_e={read_noise}"],
-             batch=batch)
+             batch=batch, kernel="torch")
     captured = []
     reconstruct = s.reconstruct
 

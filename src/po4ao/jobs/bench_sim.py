@@ -48,6 +48,7 @@ def bench_sim(scenario, batch: int = 8, frames: int = 2000, device="cpu", backen
     """
     out = {"scenario": scenario.name, "backend": backend, "frames": frames, **machine_info()}
     one = make_plant(scenario, backend, batch=1, device=device)
+    out["kernel"] = getattr(one, "kernel", None)  # the embedded simulator's frame: numba or torch
     out["wall_s"] = loop_wall_s(one, frames)
     out["frames_per_s"] = frames / out["wall_s"]
     if backend == "embedded":

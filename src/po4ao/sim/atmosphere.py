@@ -25,6 +25,8 @@ import torch
 
 # the pure statistics live in po4ao.turbulence (shared with the calibration); re-exported here
 from ..turbulence import von_karman_covariance, von_karman_psd, von_karman_structure_function
+from .kernels import load as load_kernels
+from .kernels import resolve as resolve_kernel
 
 __all__ = [
     "von_karman_psd",
@@ -183,12 +185,19 @@ class FrozenFlowAtmosphere:
         Draw one set of screens and give it to every system of the batch.
     screens : {"extruded", "periodic"}
         Kind of layer screen.
+    kernel : {"auto", "numba", "torch"}
+        Extrusion and sampling of extruded float32 screens on the CPU in one compiled call
+        per frame (:mod:`po4ao.sim.kernels`; ``auto``: when numba is importable), or the
+        numpy/torch path.  The two agree to float32 rounding and draw the same random
+        stream.  :attr:`kernel` is the one in use.
     """
 
     def __init__(self, batch, n_px, dx, r0, L0, cn2_fractions, wind_speed_mps, wind_dir_deg,
-                 screen_size_m, dtype=torch.float32, device="cpu", identical_batch=False, screens="extruded"):
+                 screen_size_m, dtype=torch.float32, device="cpu", identical_batch=False, screens="extruded",
+                 kernel="auto"):
         if screens not in SCREEN_KINDS:
             raise ValueError(f"screens={screens!r}: must be one of {SCREEN_KINDS}")
+        kernel = resolve_kernel(kernel)
         self.kind = screens
         self.identical_batch = bool(identical_batch)
         self.batch = int(batch)
@@ -245,6 +254,16 @@ class FrozenFlowAtmosphere:
                         z_off.append(along * m + across)
                         w_off.append(line * m + span)
             self._zw_off = np.concatenate([np.stack(z_off), np.stack(w_off)], axis=1)  # (4 edges, n_z + n)
+        # the compiled frame applies to extruded float32 screens sampled on the CPU
+        use = kernel == "numba" and self.kind == "extruded" and dtype == torch.float32 and self.device.type == "cpu"
+        self.kernel = "numba" if use else "torch"
+        self._kern = load_kernels() if use else None
+        if use:
+            self._neg_velocity = -self.velocity
+            self._AB_np = self._AB_t.numpy()
+            self._n_z = int(self.operator.depth.size)
+            self._target = np.zeros((self.n_layers, 2), dtype=np.int64)  # scratch of the plan
+            self._frac = np.zeros((self.n_layers, 2))
 
     # ------------------------------------------------------------------ reset
     def reset(self, generator: torch.Generator) -> None:
@@ -275,6 +294,9 @@ class FrozenFlowAtmosphere:
             self.screens = torch.from_numpy(self._np_screens)
             self._origin = [[0, 0] for _ in range(self.n_layers)]  # buffer index (x, y) of each screen's [0, 0]
             self._corner = [[-self.guard, -self.guard] for _ in range(self.n_layers)]  # its content coordinate
+            if self._kern is not None:  # the compiled frame updates them in place
+                self._origin = np.array(self._origin, dtype=np.int64)
+                self._corner = np.array(self._corner, dtype=np.int64)
             # one generator per system, so that system b of a batch sees the turbulence of a batch-1
             # run with the same seed whatever the batch size (independent streams of one seed)
             self._rngs = [np.random.Generator(np.random.PCG64(s)) for s in np.random.SeedSequence(ext_seed).spawn(nb)]
@@ -425,6 +447,8 @@ class FrozenFlowAtmosphere:
         """
         if self.screens is None:
             raise RuntimeError("atmosphere.reset(generator) must be called first")
+        if self._kern is not None:
+            return self._phase_compiled(t, wind_scale, out)
         if self.kind == "periodic":
             shift = -self.velocity * (t * wind_scale) / self.dx  # (L, 2) px; content moves along +v
             start = np.mod(shift, self.size)
@@ -476,6 +500,36 @@ class FrozenFlowAtmosphere:
             out[nb:] = out[:1]
         return out[..., :n]
 
+    def _phase_compiled(self, t: float, wind_scale: float, out: torch.Tensor | None) -> torch.Tensor:
+        """:meth:`phase` of extruded screens with the compiled frame (:mod:`po4ao.sim.kernels`).
+
+        The numpy path's arithmetic on (L, 2) arrays (the same float64 operations), its
+        random stream, and its bookkeeping; ``_origin`` and ``_corner`` are int64 arrays here.
+        """
+        g, room = self.guard, self.buf_side - self.n_ext
+        target, frac = self._target, self._frac
+        total = self._kern.atmosphere_plan(self._neg_velocity, t * wind_scale, self.dx, g, room, self._corner,
+                                           target, frac)
+        if total < 0:
+            self._extrude(target.copy())  # a jump beyond the buffer: in parts, as the numpy path does
+            total = 0
+        n, nb = self.n_ext, self._nb
+        if nb == 1:  # one draw per frame, the lines in (round, layer) order: the numpy path's stream
+            noise = self._rngs[0].standard_normal((total, n), dtype=np.float32)[None]
+        else:
+            noise = np.stack([r.standard_normal((total, n), dtype=np.float32) for r in self._rngs])
+        n_px = self.n_px
+        if out is None:
+            out = torch.empty((self.batch, n_px, n_px + 1), dtype=self.dtype)
+        elif not out.is_contiguous():
+            raise ValueError("phase(out=...): out must be a contiguous (batch, n_px, n_px + 1) tensor")
+        self._kern.atmosphere_frame(self._flat, self._origin, self._corner, target, self._AB_np, self._zw_off,
+                                    self._sqrt_f, noise, self.buf_side, n, self._n_z, g, frac, n_px,
+                                    out.numpy().reshape(self.batch, -1))
+        if nb != self.batch:  # the systems share their screens
+            out[nb:] = out[:1]
+        return out[..., :n_px]
+
     # ------------------------------------------------------------------ checkpoints
     def get_state(self) -> dict | None:
         """State that a restored run needs to continue bit-identically (None for periodic screens).
@@ -502,5 +556,8 @@ class FrozenFlowAtmosphere:
         self._np_screens[:, :, :n, :n] = scr.float().numpy()
         self._origin = [[0, 0] for _ in range(self.n_layers)]
         self._corner = [[int(x), int(y)] for x, y in np.asarray(state["corner"])]
+        if self._kern is not None:
+            self._origin = np.array(self._origin, dtype=np.int64)
+            self._corner = np.array(self._corner, dtype=np.int64)
         for r, g in zip(self._rngs, state["generators"], strict=True):
             r.bit_generator.state = g

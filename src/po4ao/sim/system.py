@@ -28,6 +28,8 @@ from ..calibration import DelayLine, delay_clock, kl_modes_von_karman, modal_rec
 from ..geometry import ActuatorGrid, circular_actuator_mask
 from ..pipeline import PipelineError
 from .atmosphere import FrozenFlowAtmosphere
+from .kernels import load as load_kernels
+from .kernels import resolve as resolve_kernel
 from .scenarios import Scenario
 from .vibration import Vibration
 
@@ -100,9 +102,11 @@ class AOSystem:
     """
 
     def __init__(self, scenario: Scenario, batch: int = 1, device="cpu", dtype=torch.float32,
-                 identical_batch: bool = False, disturbance=None, calibration: dict | None = None):
+                 identical_batch: bool = False, disturbance=None, calibration: dict | None = None,
+                 kernel: str = "auto"):
         if batch < 1:
             raise ValueError(f"batch must be >= 1, got {batch}")
+        kernel = resolve_kernel(kernel)
         if scenario.wfs.kind != "shack-hartmann":
             raise PipelineError(f"wfs.kind={scenario.wfs.kind!r}: the embedded simulator has only a Shack-Hartmann "
                                 "(use --backend oopao for a pyramid)")
@@ -197,7 +201,7 @@ class AOSystem:
         self.atmosphere = (
             FrozenFlowAtmosphere(self.batch, self.n_px, self.dx, a.r0_m, a.L0_m, a.cn2_fractions,
                                  a.wind_speed_mps, a.wind_dir_deg, a.screen_size_m, dtype, self.device,
-                                 identical_batch=identical_batch, screens=a.screens)
+                                 identical_batch=identical_batch, screens=a.screens, kernel=kernel)
             if a.enabled else None
         ) if disturbance is None else disturbance
 
@@ -209,6 +213,17 @@ class AOSystem:
                                 device=self.device)
         self._gen = None
         self._x = None
+        # the compiled measurement (po4ao.sim.kernels) for float32 on the CPU, separable DM frames
+        use = kernel == "numba" and self.device.type == "cpu" and dtype == torch.float32
+        self.kernel = "numba" if use else "torch"
+        self._kern = load_kernels() if use else None
+        self._metrics = None  # (batch, 3) float32 metrics of the last compiled frame
+        if use:  # numpy views of the operators (the reconstructor and DM ones refreshed when replaced)
+            op = self._slope_op_pad
+            self._np_ops = {"csr": (op.crow_indices().numpy(), op.col_indices().numpy(), op.values().numpy()),
+                            "w": self._pupil_w_pad.numpy(), "rec_src": None, "dm_src": None,
+                            "k_strehl": (2 * math.pi / sc.science.wavelength_nm) ** 2}
+            self._no_noise = np.zeros((self.batch, self.n_slopes), dtype=np.float32)
         vib = getattr(sc, "vibration", None)  # vibration lines (po4ao.sim.vibration), added to the disturbance
         self.vibration = Vibration.from_system(self, vib, identical_batch) if vib is not None and vib.lines else None
 
@@ -450,6 +465,9 @@ class AOSystem:
             atm.zero_()
         if self.vibration is not None:
             atm[..., :n] += self.vibration.opd(self.t, self._seed)
+        if self._kern is not None and self._dense_if_pad is None:
+            return self._measure_compiled(applied, x)
+        self._metrics = None
         if self._dense_if_pad is None:
             if b == 1:  # 2-D products: no batched dispatch for one system
                 torch.addmm(atm[0], torch.mm(self._gy, applied[0]), self._gxT_pad, alpha=-1, out=res[0])
@@ -469,6 +487,33 @@ class AOSystem:
         self._x = x
         return self.reconstruct(s)
 
+    def _measure_compiled(self, applied: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+        """The rest of :meth:`_measure` in one compiled call (:mod:`po4ao.sim.kernels`).
+
+        The same products (atm - DM(v), sparse slopes, noise, reconstruction) and the same
+        random stream; the metrics come from float64 pupil moments.
+        """
+        b = self.batch
+        xf = x.view(2, b, -1).numpy()
+        noise = (torch.randn((b, self.n_slopes), generator=self._gen, dtype=self.dtype).numpy()
+                 if self.noise_nm > 0 else self._no_noise)  # the torch path's draw
+        obs = torch.empty((b, self.n_act, self.n_act), dtype=self.dtype)
+        met = np.empty((b, 3), dtype=np.float32)
+        c = self._np_ops
+        if c["rec_src"] is not self._rec_img:  # recalibrated: the reconstructor's non-zero columns again
+            r = self._rec_img.numpy()
+            cols = np.flatnonzero(np.abs(r).sum(axis=0) > 0)
+            c.update(rec_src=self._rec_img, rec=np.ascontiguousarray(r[:, cols]), rec_cols=cols)
+        if c["dm_src"] is not self._gy:  # a new (separable) misregistration
+            c.update(dm_src=self._gy, gy=self._gy.numpy(), gxt=self._gxT_pad.numpy())
+        crow, col, val = c["csr"]
+        self._kern.measure_frame(xf[1], applied.contiguous().numpy(), c["gy"], c["gxt"], crow, col, val, noise,
+                                 float(self.noise_nm), c["rec"], c["rec_cols"], c["w"], c["k_strehl"],
+                                 xf[0], obs.view(b, -1).numpy(), met)
+        self._x = x
+        self._metrics = met
+        return obs
+
     @property
     def _last(self) -> tuple[torch.Tensor, torch.Tensor] | None:
         """``(residual, disturbance)`` OPD (nm) of the last measured frame, ``(batch, n_px, n_px)`` views
@@ -486,12 +531,16 @@ class AOSystem:
         ``exp(-(2π σ/λ_sci)²)`` at the science wavelength.
         """
         b = self.batch
+        lam = self.scenario.science.wavelength_nm
+        if self._metrics is not None:  # computed by the compiled frame
+            m = torch.from_numpy(self._metrics)
+            return {"residual_rms_nm": m[:, 0], "open_loop_rms_nm": m[:, 1], "strehl": m[:, 2]}
         x = self._x.view(2 * b, -1)  # residual and disturbance rows (padded): one pass for both
         w = self._pupil_w_pad
         mean = torch.mv(x, w)
         var = torch.addcmul(torch.mv(x * x, w), mean, mean, value=-1).clamp_(min=0)
         rms = var.sqrt()
-        strehl = torch.exp(var[:b] * -(2 * math.pi / self.scenario.science.wavelength_nm) ** 2)
+        strehl = torch.exp(var[:b] * -(2 * math.pi / lam) ** 2)
         return {"residual_rms_nm": rms[:b], "open_loop_rms_nm": rms[b:], "strehl": strehl}
 
     def describe(self) -> dict:
@@ -502,6 +551,7 @@ class AOSystem:
             "frame_rate_hz": self.frame_rate, "total_delay_frames": self.total_delay,
             "photons_per_subap": self.photons_per_subap, "snr_per_subap": self.snr,
             "slope_noise_nm": self.noise_nm, "misregistration": self.misregistration,
+            "kernel": self.kernel,
         }
 
     # ------------------------------------------------------------- checkpoints
