@@ -295,4 +295,5 @@ def _build():
             metrics[b, 1] = np.sqrt(var_a)
             metrics[b, 2] = np.exp(-k_strehl * var_r)
 
-    return types.SimpleNamespace(atmosphere_plan=atmosphere_plan, atmosphere_frame=atmosphere_frame, measure_frame=measure_frame)
+    return types.SimpleNamespace(atmosphere_plan=atmosphere_plan, atmosphere_frame=atmosphere_frame,
+                                 measure_frame=measure_frame)
