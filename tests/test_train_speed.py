@@ -121,8 +121,11 @@ def test_members_mode_and_custom_networks_use_the_reference():
     assert torch.equal(tr.rollout_loss(states), tr.rollout_loss_reference(states))
 
 
-def test_bf16_option_trains_close_to_fp32():
+def test_bf16_option_trains_close_to_fp32(monkeypatch):
     """precision="bf16": the losses within bf16 rounding of fp32's; float32 weights and losses."""
+    import po4ao.learning.trainer as trainer_mod
+
+    monkeypatch.setattr(trainer_mod, "cpu_has_native_bf16", lambda: True)  # the slow-CPU warning: its own test
     mask = _mask()
     cfg = _cfg()
     states = torch.randn(8, 9, 8, 8, generator=torch.Generator().manual_seed(2)) * 0.05 * mask
@@ -137,6 +140,26 @@ def test_bf16_option_trains_close_to_fp32():
     assert all(p.dtype == torch.float32 for p in b.policy.parameters())
     with pytest.raises(ValueError, match="precision"):
         Trainer(cfg, mask, _projector(mask), precision="fp16")
+
+
+def test_bf16_on_a_cpu_without_native_bfloat16_warns(monkeypatch):
+    """oneDNN emulates bf16 where the CPU lacks it (~10x slower): the trainer says so, and fp32 stays quiet."""
+    import warnings
+
+    import po4ao.learning.trainer as trainer_mod
+
+    assert isinstance(trainer_mod.cpu_has_native_bf16(), bool)  # the real probe answers on any CPU
+    mask, cfg = _mask(), _cfg()
+    monkeypatch.setattr(trainer_mod, "cpu_has_native_bf16", lambda: False)
+    with pytest.warns(RuntimeWarning, match="without native bfloat16"):
+        Trainer(cfg, mask, _projector(mask), precision="bf16")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        Trainer(cfg, mask, _projector(mask), precision="fp32")
+    monkeypatch.setattr(trainer_mod, "cpu_has_native_bf16", lambda: True)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        Trainer(cfg, mask, _projector(mask), precision="bf16")
 
 
 def test_train_round_follows_the_reference_round():

@@ -125,7 +125,8 @@ class TrainingConfig:
     """Arithmetic of the training steps: ``bf16`` runs the forward and backward passes under
     bfloat16 autocast (weights, optimiser state and losses stay float32): ~2x faster rounds on
     CPUs with AMX/AVX512-BF16 (benchmarks/train_round.py), a different trajectory beyond
-    rounding (checked on ``tiny`` only: ratios within 0.2 %), so off by default."""
+    rounding (checked on ``tiny`` only: ratios within 0.2 %), so off by default.  Without
+    native bfloat16 (e.g. AVX2 only) oneDNN emulates it, ~10x *slower*: the trainer warns."""
 
     def validate(self, key: str) -> None:
         for f in ("warmup_dynamics_steps", "warmup_policy_steps", "dynamics_steps", "policy_steps"):

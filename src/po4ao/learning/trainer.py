@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import time
+import warnings
 
 import torch
 import torch.nn.functional as F
@@ -14,6 +15,14 @@ from .models import EnsembleDynamics, Policy
 from .replay import Batch, EpisodeBuffer
 
 __all__ = ["Trainer"]
+
+
+def cpu_has_native_bf16() -> bool:
+    """Whether oneDNN runs bfloat16 natively on this CPU (AVX512-BF16 or AMX); False if unknown."""
+    try:
+        return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
+    except (AttributeError, RuntimeError):
+        return False
 
 
 def _full(x: torch.Tensor) -> torch.Tensor:
@@ -84,6 +93,11 @@ class Trainer:
         """``fp32`` (default) or ``bf16``: forward passes of both steps under bfloat16 autocast
         (weights, optimiser state and losses stay float32).  Changes the training trajectory
         beyond rounding, hence off by default (benchmarks/train_round.py measures it)."""
+        if precision == "bf16" and self.device.type == "cpu" and not cpu_has_native_bf16():
+            warnings.warn("training.precision = 'bf16' on a CPU without native bfloat16 (AVX512-BF16 or AMX): "
+                          "oneDNN emulates it, ~10x slower than fp32 (benchmarks/train_round.py measured 20.4 s "
+                          "against 2.1 s per cpu-preset round on an AVX2 machine); use fp32 here", RuntimeWarning,
+                          stacklevel=2)
 
     def _policy_optimiser(self) -> torch.optim.Optimizer:
         params = [p for p in self.policy.parameters() if p.requires_grad]  # a fixed linear path stays out
