@@ -80,7 +80,7 @@ def _reset_settings():
     torch.set_flush_denormal(False)
 
 
-def build_backends(policy, o, partial, log=print) -> list[dict]:
+def build_backends(policy, o, partial, log=print, compile: bool = True) -> list[dict]:
     """Each backend: name, fn(o, partial) -> a, settings to enter, build time; unavailable ones noted."""
     import copy
 
@@ -104,13 +104,15 @@ def build_backends(policy, o, partial, log=print) -> list[dict]:
 
     t0 = time.perf_counter()
     try:
+        if not compile:
+            raise RuntimeError("skipped (--no-compile)")
         cand = torch.compile(Step(copy.deepcopy(policy)), dynamic=False)
         with torch.no_grad():
             cand(o, partial)
         out.append({"name": "compile", "fn": cand, "enter": _settings(), "build_s": time.perf_counter() - t0})
     except Exception as e:
-        out.append({"name": "compile", "unavailable": f"{type(e).__name__}: {str(e)[:200]}",
-                    "build_s": time.perf_counter() - t0})
+        why = str(e) if not compile else f"{type(e).__name__}: {str(e)[:200]}"
+        out.append({"name": "compile", "unavailable": why, "build_s": time.perf_counter() - t0})
     log(f"# compile: {out[-1].get('build_s', 0):.1f} s {out[-1].get('unavailable', '')}")
 
     t0 = time.perf_counter()
@@ -142,7 +144,8 @@ def build_backends(policy, o, partial, log=print) -> list[dict]:
     return out
 
 
-def bench_backends(grid, projector, k: int, filters: int, frames: int, warmup: int, log=print) -> list[dict]:
+def bench_backends(grid, projector, k: int, filters: int, frames: int, warmup: int, log=print,
+                   compile: bool = True) -> list[dict]:
     pol = _policy(grid, projector, k, filters)
     g = torch.Generator().manual_seed(1)
     mask = grid.mask.to(torch.float32)
@@ -155,7 +158,7 @@ def bench_backends(grid, projector, k: int, filters: int, frames: int, warmup: i
         partials = [pol.first_layer_part(known[i : i + 1], w_known, bias) for i in range(64)]
     partials_nchw = [p.contiguous() for p in partials]
     with torch.no_grad():
-        backends = build_backends(pol, stream[0], partials[0], log)
+        backends = build_backends(pol, stream[0], partials[0], log, compile)
     live = [b for b in backends if "fn" in b]
     ns = {b["name"]: np.zeros(frames, np.int64) for b in live}
     err = {b["name"]: 0.0 for b in live}
@@ -315,8 +318,6 @@ def main(argv=None) -> dict:
     from po4ao.learning.config import get_preset
 
     torch.set_num_threads(1)
-    if args.no_compile:
-        torch.compile = None  # noqa: the backend reports itself unavailable
     grid, projector = grid_and_projector(args.scenario)
     load_before = os.getloadavg()
     t0 = time.perf_counter()
@@ -324,7 +325,7 @@ def main(argv=None) -> dict:
     for preset in args.presets:
         cfg = get_preset(preset)
         k, filters = cfg.mdp.n_history, cfg.nn.filters
-        for r in bench_backends(grid, projector, k, filters, args.frames, args.warmup):
+        for r in bench_backends(grid, projector, k, filters, args.frames, args.warmup, compile=not args.no_compile):
             back.append({"preset": preset, **r})
         if not args.no_pinning:
             for r in bench_pinning(grid, projector, k, filters, args.frames // 2, args.warmup):

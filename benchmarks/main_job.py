@@ -7,7 +7,10 @@ summary (both metrics, both controllers, held-out ratio, first episode, guard tr
 mode) and the JSON summary as the last line::
 
     python benchmarks/main_job.py [--scenario ghost-like] [--preset cpu] [--extra-delay 1] [--seed 0]
-        [--out DIR] [--set KEY=VALUE ...] [--po4ao-arg=--parallel --po4ao-arg=process ...]
+        [--out DIR] [--set KEY=VALUE ...] [--po4ao-arg=--parallel --po4ao-arg=process ...] [--no-numba]
+
+``--no-numba`` runs the child with ``PO4AO_NO_NUMBA=1``: the simulator's torch/numpy path instead
+of its compiled frame (docs/simulator.md); the kernel used is printed with the table.
 """
 
 from __future__ import annotations
@@ -33,13 +36,17 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default=None, help="run directory (default: a temporary one)")
     ap.add_argument("--set", dest="overrides", action="append", default=[])
     ap.add_argument("--po4ao-arg", dest="extra", action="append", default=[], help="passed to po4ao run")
+    ap.add_argument("--no-numba", action="store_true", help="the simulator's torch path (PO4AO_NO_NUMBA=1)")
     args = ap.parse_args(argv)
     out = args.out or tempfile.mkdtemp(prefix="po4ao-main-job-")
     cmd = [sys.executable, "-m", "po4ao.cli", "run", "--scenario", args.scenario, "--preset", args.preset,
            "--extra-delay", str(args.extra_delay), "--seed", str(args.seed), "--out", out, "--overwrite", "--json",
            *[a for o in args.overrides for a in ("--set", o)], *args.extra]
     load0, t0 = os.getloadavg()[0], time.time()
-    p = subprocess.run(cmd, capture_output=True, text=True, env=dict(os.environ, OMP_NUM_THREADS="1"))
+    env = dict(os.environ, OMP_NUM_THREADS="1", **({"PO4AO_NO_NUMBA": "1"} if args.no_numba else {}))
+    kernel = subprocess.run([sys.executable, "-c", "from po4ao.sim.kernels import resolve; print(resolve('auto'))"],
+                            capture_output=True, text=True, env=env).stdout.strip()
+    p = subprocess.run(cmd, capture_output=True, text=True, env=env)
     wall = time.time() - t0
     if p.returncode != 0:
         print(p.stderr[-3000:], file=sys.stderr)
@@ -50,7 +57,8 @@ def main(argv=None) -> int:
                             cwd=Path(__file__).parent).stdout.strip()
     print(f"`po4ao run --scenario {args.scenario} --preset {args.preset} --extra-delay {args.extra_delay} "
           f"--seed {args.seed}{''.join(' --set ' + o for o in args.overrides)}{''.join(' ' + a for a in args.extra)}`"
-          f" ({s.get('mode', '?')} mode). {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}, "
+          f" ({s.get('mode', '?')} mode, simulator kernel {kernel}). "
+          f"{time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}, "
           f"{platform.machine()} {os.cpu_count()} cores, commit {commit}, load {load0:.1f} -> "
           f"{os.getloadavg()[0]:.1f}.\n")
     g = s.get("integrator_gain")
@@ -72,7 +80,7 @@ def main(argv=None) -> int:
     print(f"- first PO4AO episode ratio {s.get('first_episode_ratio', float('nan')):.2f}; guard trips "
           f"{s.get('guard_trips')}")
     print(f"- wall time {wall:.0f} s; maximum RSS {rss_mb:.0f} MB")
-    s.update({"wall_s_measured": wall, "max_rss_mb": rss_mb, "commit": commit})
+    s.update({"wall_s_measured": wall, "max_rss_mb": rss_mb, "commit": commit, "sim_kernel": kernel})
     print(json.dumps(s))
     return 0
 

@@ -88,6 +88,13 @@ BENCHMARKS: dict[str, tuple[list[str], float, str]] = {
     "sim_speed": (_script("sim_speed.py"), 5, "simulator frames/s, one system and batched"),
     "latency_history": (_script("latency_history.py"), 3, "control step with/without the history precompute"),
     "forward_backends": (_script("forward_backends.py"), 3, "CPU forward backends and core pinning"),
+    "train_round": (_script("train_round.py"), 8,
+                    "the cpu preset's training round (fp32, bf16), alone and beside a busy core, "
+                    "and its arithmetic floor"),
+    "main_job_kernels": (_script("main_job.py", "--seed", "6"), 6,
+                         "the cpu main job with the simulator's compiled frame (compare main_job_torch_kernel)"),
+    "main_job_torch_kernel": (_script("main_job.py", "--seed", "6", "--no-numba"), 6,
+                              "the same job on the simulator's torch path"),
     "bench_latency_rtc": (_po4ao("bench", "latency", "--backend", "rtc"), 5,
                           "end-to-end latency through shared memory vs in process"),
     "shm_floor": (_script("shm_floor.py"), 1, "process-to-process wake-up: pipe and ISIO ping-pong (the overhead's floor)"),

@@ -16,6 +16,11 @@ Variants, interleaved round by round in one process (each its own trainer, same 
 * ``optimized+bf16``: the same under bfloat16 autocast (``Trainer(precision="bf16")``), an
   option: the training trajectory changes beyond rounding.
 
+It also counts the round's arithmetic (``torch.utils.flop_counter``) and measures this
+core's fp32 peak (a 1024^3 float32 product): their ratio is the shortest fp32 round any
+kernel could run, and the budget's GFLOP/s as a fraction of that peak says how far from
+the hardware the target sits.
+
 Two conditions: ``alone`` (one thread, pinned to core 0 where there are 2+ cores) and
 ``busy`` (a second process spins a control-like load, a small policy forward in a loop,
 pinned to core 1).  Prints a markdown table (median seconds per round and per step) and
@@ -140,6 +145,33 @@ def _accuracy(trainers, data) -> dict:
     return out
 
 
+def _sgemm_gflops(n: int = 1024, reps: int = 10) -> float:
+    """This core's practical fp32 peak: a square float32 matrix product, one thread (median)."""
+    a, b = torch.randn(n, n), torch.randn(n, n)
+    ts = []
+    for _ in range(reps + 2):
+        t0 = time.perf_counter()
+        a @ b
+        ts.append(time.perf_counter() - t0)
+    return 2 * n**3 / statistics.median(ts[2:]) / 1e9
+
+
+def _round_flops(trainer, data) -> tuple[float, float]:
+    """FLOPs of one dynamics step and one policy step (``torch.utils.flop_counter``: convolutions,
+    products, their gradients; elementwise work uncounted)."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    bs, m = trainer.cfg.training.batch_size, trainer.dynamics.members
+    batch = data.sample(bs * m, torch.Generator().manual_seed(11))
+    with FlopCounterMode(display=False) as fc:
+        trainer.dynamics_step(batch)
+    fd = fc.get_total_flops()
+    states = data.sample(bs, torch.Generator().manual_seed(12)).states
+    with FlopCounterMode(display=False) as fc:
+        trainer.policy_step(states)
+    return float(fd), float(fc.get_total_flops())
+
+
 def run(rounds: int, conditions, variants) -> dict:
     torch.set_num_threads(1)
     cores = sorted(os.sched_getaffinity(0))
@@ -150,6 +182,15 @@ def run(rounds: int, conditions, variants) -> dict:
     accuracy = _accuracy(trainers, data)
     if main_core is not None:
         os.sched_setaffinity(0, {main_core})
+    # the round's arithmetic against this core's peak: the least time any fp32 kernel could take
+    kd, kp = cfg.training.dynamics_steps, cfg.training.policy_steps
+    probe = _trainers(cfg, grid, projector, warm, ["optimized"])["optimized"]
+    fd, fp = _round_flops(probe, data)
+    peak = _sgemm_gflops()
+    floor = {"dynamics_step_gflop": fd / 1e9, "policy_step_gflop": fp / 1e9,
+             "round_gflop": (kd * fd + kp * fp) / 1e9, "sgemm_gflops": peak,
+             "round_floor_s": (kd * fd + kp * fp) / 1e9 / peak,
+             "needed_gflops": (kd * fd + kp * fp) / 1e9 / BUDGET_S}
     results = {}
     for cond in conditions:
         stop, proc = None, None
@@ -196,7 +237,7 @@ def run(rounds: int, conditions, variants) -> dict:
         "benchmark": "train_round", "preset": "cpu", "scenario": "ghost-like", "rounds": rounds,
         "K_d": cfg.training.dynamics_steps, "K_p": cfg.training.policy_steps, "budget_s": BUDGET_S,
         "threads": torch.get_num_threads(), "pinned_core": main_core, "busy_core": other_core,
-        "loadavg_before_after": None, "accuracy_vs_reference": accuracy, "rows": rows,
+        "loadavg_before_after": None, "accuracy_vs_reference": accuracy, "rows": rows, "floor": floor,
         "torch": torch.__version__, "bf16_supported": bool(torch.ops.mkldnn._is_mkldnn_bf16_supported()),
     }
 
@@ -222,6 +263,14 @@ def main(argv=None) -> None:
     for v, acc in out["accuracy_vs_reference"].items():
         print(f"\n{v} vs reference (same weights, one batch): rollout loss rel. diff {acc['loss_rel_diff']:.2e}, "
               f"policy gradient rel. diff {acc['grad_rel_diff']:.2e}")
+    f = out["floor"]
+    fp32 = [r for r in out["rows"] if r["variant"] == "optimized" and r["condition"] == "alone"]
+    got = f" (the fp32 round alone: {f['round_gflop'] / fp32[0]['round_s']:.0f} GFLOP/s)" if fp32 else ""
+    print(f"\nArithmetic: {f['round_gflop']:.1f} GFLOP per round (dynamics step {f['dynamics_step_gflop']:.2f}, "
+          f"policy step {f['policy_step_gflop']:.2f}); this core's fp32 sgemm peak {f['sgemm_gflops']:.0f} GFLOP/s, "
+          f"so no fp32 round is shorter than {f['round_floor_s']:.2f} s; the budget needs "
+          f"{f['needed_gflops']:.0f} GFLOP/s sustained, "
+          f"{f['needed_gflops'] / f['sgemm_gflops']:.0%} of that peak{got}.")
     print()
     print(json.dumps(out))
 

@@ -212,7 +212,7 @@ def _build():
 
     @jit
     def measure_frame(atm, v, gy, gxt, crow, col, val, noise, noise_nm, rec, rec_cols, w, k_strehl,
-                      res, obs, metrics):
+                      res, obs, slopes, metrics):
         """One frame's residual, slopes, noise, reconstruction and metrics.
 
         atm (nb, n_px*(n_px+1)) f32 disturbance OPD, rows padded by one column; v (nb, n_act,
@@ -223,7 +223,10 @@ def _build():
         image; w (n_px*(n_px+1),) f32 pupil weights (zero on the pad); k_strehl = (2 pi /
         lambda_sci)^2.  Writes res (nb, n_px*(n_px+1)) = atm - DM(v), obs (nb, n_act*n_act)
         (zero outside rec_cols) and metrics (nb, 3) f32: residual RMS, open-loop RMS (nm,
-        piston removed, from float64 moments) and the Marechal Strehl.
+        piston removed, from float64 moments) and the Marechal Strehl.  With ``slopes`` of
+        shape (nb, n_slopes) the noisy slopes go there instead and ``obs`` is not written
+        (a batch reconstructs in one matrix product, which reads ``rec`` once); pass a
+        (0, 0) array to reconstruct here.
         """
         nbat, n_px, n_act = atm.shape[0], gy.shape[0], gy.shape[1]
         n1 = n_px + 1
@@ -263,6 +266,9 @@ def _build():
                 nq = noise[b]
                 for q in range(n_s):
                     s[q] += np.float32(noise_nm) * nq[q]
+            if slopes.shape[0] > 0:
+                slopes[b, :] = s
+                n_c = 0  # no reconstruction here (u, obs untouched)
             u[:] = 0.0
             q = 0
             while q + 4 <= n_s:  # four rows a pass
@@ -276,10 +282,11 @@ def _build():
                 for j in range(n_c):
                     u[j] += s0 * r0[j]
                 q += 1
-            o = obs[b]
-            o[:] = 0.0
-            for j in range(n_c):
-                o[rec_cols[j]] = u[j]
+            if slopes.shape[0] == 0:
+                o = obs[b]
+                o[:] = 0.0
+                for j in range(n_c):
+                    o[rec_cols[j]] = u[j]
             m1r = m2r = m1a = m2a = 0.0  # float64 sums
             for p in range(n_px * n1):
                 wp = np.float64(w[p])

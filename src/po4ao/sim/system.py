@@ -222,7 +222,8 @@ class AOSystem:
             op = self._slope_op_pad
             self._np_ops = {"csr": (op.crow_indices().numpy(), op.col_indices().numpy(), op.values().numpy()),
                             "w": self._pupil_w_pad.numpy(), "rec_src": None, "dm_src": None,
-                            "k_strehl": (2 * math.pi / sc.science.wavelength_nm) ** 2}
+                            "k_strehl": (2 * math.pi / sc.science.wavelength_nm) ** 2,
+                            "no_slopes": np.zeros((0, 0), dtype=np.float32)}
             self._no_noise = np.zeros((self.batch, self.n_slopes), dtype=np.float32)
         vib = getattr(sc, "vibration", None)  # vibration lines (po4ao.sim.vibration), added to the disturbance
         self.vibration = Vibration.from_system(self, vib, identical_batch) if vib is not None and vib.lines else None
@@ -507,11 +508,15 @@ class AOSystem:
         if c["dm_src"] is not self._gy:  # a new (separable) misregistration
             c.update(dm_src=self._gy, gy=self._gy.numpy(), gxt=self._gxT_pad.numpy())
         crow, col, val = c["csr"]
+        # a batch reconstructs in one product (the 1.6 MB reconstructor read once, not per system)
+        s = torch.empty((b, self.n_slopes), dtype=self.dtype) if b > 1 else None
         self._kern.measure_frame(xf[1], applied.contiguous().numpy(), c["gy"], c["gxt"], crow, col, val, noise,
                                  float(self.noise_nm), c["rec"], c["rec_cols"], c["w"], c["k_strehl"],
-                                 xf[0], obs.view(b, -1).numpy(), met)
+                                 xf[0], obs.view(b, -1).numpy(), c["no_slopes"] if s is None else s.numpy(), met)
         self._x = x
         self._metrics = met
+        if s is not None:
+            torch.mm(s, self._rec_img, out=obs.view(b, -1))
         return obs
 
     @property
