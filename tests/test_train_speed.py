@@ -84,6 +84,42 @@ def test_split_rollout_equals_the_reference_rollout(mode, delta):
             assert float((a - b).norm()) <= rel * float(a.norm()) + 1e-30
 
 
+@pytest.mark.parametrize("levels", [0, 3])
+def test_split_rollout_with_the_linear_path_equals_the_reference(levels):
+    """nn.linear_path (and its DM-command levels): the coefficients rolled like the channels equal the
+    reference's per-step projections, loss and gradients (the path's weight made trainable to check its
+    gradient too)."""
+    mask = _mask()
+    n = int(mask.sum())
+    modes = torch.linalg.qr(torch.randn(n, 10, generator=torch.Generator().manual_seed(6), dtype=torch.float64))[0]
+    over = {"nn.linear_path": "true", "nn.linear_path_levels": str(levels), "nn.linear_path_trainable": "true",
+            "nn.linear_path_fit_episodes": "2"}
+    for dtype, rel in ((torch.float64, 1e-12), (torch.float32, 2e-5)):
+        tr = Trainer(_cfg(**over), mask, modal_projector(modes.float()), skip_gain=0.3, seed=0, modes=modes.float())
+        tr.set_scales(0.05, 0.02)
+        g = torch.Generator().manual_seed(1)
+        with torch.no_grad():
+            tr.policy.conv3.weight.normal_(0, 0.05, generator=g)
+            tr.policy.lin_weight.normal_(0, 0.02, generator=g)
+        tr.policy.to(dtype)
+        tr.dynamics.to(dtype)
+        g = torch.Generator().manual_seed(2)
+        states = (torch.randn(6, 9, 8, 8, generator=g, dtype=torch.float64) * 0.05 * mask).to(dtype)
+        commands = (torch.randn(6, 8, 8, generator=g, dtype=torch.float64) * 0.1 * mask).to(dtype) if levels else None
+        assert tr._split_applies(states, commands)
+        if levels:
+            assert not tr._split_applies(states)  # a path that reads the command needs the commands
+        params = [p for p in tr.policy.parameters() if p.requires_grad]
+        assert any(p is tr.policy.lin_weight for p in params)
+        ref = tr.rollout_loss_reference(states, commands)
+        g_ref = torch.autograd.grad(ref, params)
+        new = tr.rollout_loss(states, commands)
+        g_new = torch.autograd.grad(new, params)
+        assert float(new.detach()) == pytest.approx(float(ref.detach()), rel=rel)
+        for a, b in zip(g_ref, g_new):
+            assert float((a - b).norm()) <= rel * float(a.norm()) + 1e-30
+
+
 def test_split_rollout_with_the_horizon_at_the_history_length():
     """H = k + 1 (the last step's state holds one data observation, o_t, and no data action)."""
     mask = _mask()

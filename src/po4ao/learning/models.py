@@ -227,7 +227,7 @@ class Policy(_Scaled):
         return a.reshape(lead + a.shape[-2:])
 
     def head(self, z1: torch.Tensor, o_t: torch.Tensor, x: torch.Tensor | None = None,
-             command: torch.Tensor | None = None) -> torch.Tensor:
+             command: torch.Tensor | None = None, lin: torch.Tensor | None = None) -> torch.Tensor:
         """Everything after the first convolution: activations, layers 2-3, skip, bound, P_m.
 
         Shared by :meth:`forward` and the incremental control step
@@ -243,6 +243,9 @@ class Policy(_Scaled):
             The normalised state, for the linear paths (``arx``, ``linear_path``); needed with them.
         command : ``(B, H, W)``, optional
             The DM command v_{t-1}, for the linear path with ``linear_path_command``.
+        lin : ``(B, H, W)``, optional
+            The linear path's output :meth:`linear_part` computed by the caller (the trainer's
+            rollouts roll its coefficients); then ``x`` and ``command`` are not read for it.
 
         Returns
         -------
@@ -265,7 +268,7 @@ class Policy(_Scaled):
         else:
             y = y.clamp(-self.bound, self.bound)
         if self.lin_weight is not None:
-            y = y + self.linear_part(x, command)
+            y = y + (self.linear_part(x, command) if lin is None else lin)
         if self.mode_gain is not None:
             return (((y.flatten(1) @ self.pinv_img.T) * self.mode_gain) @ self.modes_img.T).view(y.shape)
         return (y.flatten(1) @ self.projector_img).view(y.shape)

@@ -257,8 +257,8 @@ class Trainer:
         (``mean``, ``member0``) run :meth:`_rollout_loss_split`: the same function, equal
         within float rounding; otherwise :meth:`rollout_loss_reference`.
         """
-        if self.fast_rollout and self._split_applies(states):
-            return self._rollout_loss_split(states)
+        if self.fast_rollout and self._split_applies(states, commands):
+            return self._rollout_loss_split(states, commands)
         return self.rollout_loss_reference(states, commands)
 
     def rollout_loss_reference(self, states: torch.Tensor, commands: torch.Tensor | None = None) -> torch.Tensor:
@@ -294,12 +294,13 @@ class Trainer:
         return total / (self.n_valid * self.dynamics.obs_scale**2)
 
     # ------------------------------------------------------- split rollout
-    def _split_applies(self, states: torch.Tensor) -> bool:
-        """The split rollout needs the stock networks, a shared state and H <= k + 1."""
+    def _split_applies(self, states: torch.Tensor, commands: torch.Tensor | None = None) -> bool:
+        """The split rollout needs the stock networks, a shared state and H <= k + 1 (and the
+        DM commands for a linear path that reads them)."""
         pol, dyn = self.policy, self.dynamics
         return (type(pol) is Policy and type(dyn) is EnsembleDynamics
                 and "forward" not in vars(pol) and "forward" not in vars(dyn) and pol.arx_weight is None
-                and pol.lin_weight is None
+                and (not getattr(pol, "lin_command", False) or commands is not None)
                 and self.cfg.nn.rollout in ("mean", "member0") and states.ndim == 4
                 and self.cfg.mdp.horizon <= self.layout.k + 1
                 and bool(torch.equal(pol.obs_scale, dyn.obs_scale)) and bool(torch.equal(pol.act_scale, dyn.act_scale)))
@@ -321,7 +322,7 @@ class Trainer:
         k = self.layout.k
         return torch.cat([w[:, k + 1 - h : k + 1], w[:, 2 * k + 1 - h : 2 * k + 1]], dim=1)
 
-    def _rollout_loss_split(self, states: torch.Tensor) -> torch.Tensor:
+    def _rollout_loss_split(self, states: torch.Tensor, commands: torch.Tensor | None = None) -> torch.Tensor:
         """:meth:`rollout_loss_reference` for a shared state, with the first layers split by channel.
 
         Both first convolutions are linear in their input channels, and the channels of s_h
@@ -334,6 +335,11 @@ class Trainer:
         shared state is one dense convolution with its stacked member weights (the grouped
         convolution of the input repeated M times, the same sums).  No state is shifted or
         re-normalised.  Equal to the reference within float rounding (summation order).
+
+        A linear path (``nn.linear_path``) reads every channel's modal coefficients: those of
+        s_0's channels are computed once and shifted like the channels, each step adds the
+        coefficients of its rollout channels (and of the DM command, advanced ``v <- l v + a``,
+        when the path reads it), and the path's output goes to :meth:`Policy.head` as ``lin``.
         """
         cfg = self.cfg
         alpha, mode, horizon = cfg.rl.reward_alpha, cfg.nn.rollout, cfg.mdp.horizon
@@ -354,13 +360,31 @@ class Trainer:
         bp4 = bp.view(1, -1, 1, 1)
         new_obs, new_act = [], []  # normalised rollout channels (B, 1, H, W): ô_1.., a_0..
         o_t = self.layout.latest_obs(states)
+        lin_w = pol.lin_weight
+        if lin_w is not None:  # the linear path's coefficients (command units), s_0's once
+            scale = torch.cat([obs_scale.expand(k + 1), act_scale.expand(k)])
+            c0 = (x0.flatten(2) @ pol.lin_in.T) * scale[:, None]  # (B, 2k+1, m)
+            c_obs, c_act = [], []  # coefficients of the rollout channels, (B, 1, m) each
+            v = commands if pol.lin_command else None
+            leak = cfg.integrator.leak
         total = states.new_zeros(())
         for h in range(horizon):
             z = data_p[h]
             if h:
                 new = torch.cat(new_obs + new_act, dim=1).contiguous(memory_format=cl)
                 z = z + F.conv2d(new, self._new_channel_weights(wp, h).contiguous(memory_format=cl), None, 1, 1)
-            a = pol.head(z + bp4, o_t)  # (B, H, W)
+            lin = None
+            if lin_w is not None:  # s_h's rows: s_0's shifted by h, then the rollout channels
+                rows = [c0[:, h: k + 1], *c_obs, c0[:, k + 1 + h:], *c_act]
+                if v is not None:
+                    rows.append((v.reshape(v.shape[0], -1) @ pol.lin_in.T).unsqueeze(1))
+                u = torch.cat(rows, dim=1).flatten(1) @ lin_w  # (B, m)
+                lin = (u @ pol.lin_out.T).view(states.shape[0], *states.shape[-2:])
+            a = pol.head(z + bp4, o_t, lin=lin)  # (B, H, W)
+            if lin_w is not None:
+                c_act.append(((a / act_scale).flatten(1) @ pol.lin_in.T * act_scale).unsqueeze(1))
+                if v is not None:
+                    v = leak * v + a
             a_n = (a / act_scale).unsqueeze(1)
             new = torch.cat(new_obs + new_act + [a_n], dim=1).contiguous(memory_format=cl)
             w_new = torch.cat([self._new_channel_weights(wd, h), wd[:, 2 * k + 1 :]], dim=1)
@@ -376,6 +400,8 @@ class Trainer:
             total = total + scored.pow(2).sum(dim=(-2, -1)).mean() + alpha * a.pow(2).sum(dim=(-2, -1)).mean()
             new_obs.append((o_next / obs_scale).unsqueeze(1))
             new_act.append(a_n)
+            if lin_w is not None:
+                c_obs.append(((o_next / obs_scale).flatten(1) @ pol.lin_in.T * obs_scale).unsqueeze(1))
             o_t = o_next
         return total / (self.n_valid * obs_scale**2)
 
