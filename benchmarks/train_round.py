@@ -50,8 +50,10 @@ BUDGET_S = 500 / 350.0
 VARIANTS = ("reference", "optimized", "optimized+bf16")
 
 
-def _smooth_ar1(buf, n_episodes: int, scale: float, act_scale: float, mask: torch.Tensor, seed: int) -> None:
-    """Fill ``n_episodes`` complete episodes with AR(1) (0.95), 3x3-smoothed images."""
+def _smooth_ar1(buf, n_episodes: int, scale: float, act_scale: float, mask: torch.Tensor, seed: int,
+                leak: float = 0.99) -> None:
+    """Fill ``n_episodes`` complete episodes with AR(1) (0.95), 3x3-smoothed images (and, for a
+    buffer that records them, the commands the actions integrate to, ``v <- l v + a``)."""
     g = torch.Generator().manual_seed(seed)
     kern = torch.full((1, 1, 3, 3), 1.0 / 9.0)
     for _ in range(n_episodes):
@@ -63,9 +65,12 @@ def _smooth_ar1(buf, n_episodes: int, scale: float, act_scale: float, mask: torc
             obs[t] = 0.95 * obs[t - 1] + 0.31 * noise[t]
         obs = obs * scale * mask
         act = (0.3 * obs[1:] + 0.2 * scale * torch.randn((buf.T,) + buf.shape, generator=g)) * mask * act_scale / scale
-        buf.begin_episode(obs[0])
+        rec = buf.cmd is not None
+        v = torch.zeros_like(obs[0])
+        buf.begin_episode(obs[0], v if rec else None)
         for t in range(buf.T):
-            buf.append(act[t], obs[t + 1])
+            v = leak * v + act[t]
+            buf.append(act[t], obs[t + 1], v if rec else None)
         buf.end_episode()
 
 
@@ -82,31 +87,38 @@ def _busy(stop, core: int | None) -> None:
             F.conv2d(F.leaky_relu(F.conv2d(x, w1, padding=1)), w2, padding=1)
 
 
-def _setup(cores: list[int]):
+def _setup(cores: list[int], preset: str = "cpu"):
+    from po4ao.control.linear import modal_basis
     from po4ao.learning.config import get_preset
     from po4ao.learning.replay import EpisodeBuffer, ReplayMixture
     from po4ao.sim import AOSystem, get_scenario
 
     plant = AOSystem(get_scenario("ghost-like"))
     grid = plant.grid
-    cfg = get_preset("cpu")
+    cfg = get_preset(preset)
     k, t_len = cfg.mdp.n_history, cfg.rl.episode_length
     mask = grid.mask.float()
-    warm = EpisodeBuffer(cfg.replay.warmup_buffer_episodes, t_len, grid.shape, k)
-    replay = EpisodeBuffer(cfg.replay.replay_episodes, t_len, grid.shape, k)
-    _smooth_ar1(warm, cfg.replay.warmup_buffer_episodes, 0.05, 0.02, mask, 1)
-    _smooth_ar1(replay, 20, 0.05, 0.02, mask, 2)
-    return cfg, grid, grid.projector(plant.n_modes), warm, replay, ReplayMixture(warm, replay, cfg.replay.warmup_fraction)
+    rec = cfg.nn.linear_path_levels > 0  # a path that reads the DM command: buffers record it
+    warm = EpisodeBuffer(cfg.replay.warmup_buffer_episodes, t_len, grid.shape, k, commands=rec)
+    replay = EpisodeBuffer(cfg.replay.replay_episodes, t_len, grid.shape, k, commands=rec)
+    _smooth_ar1(warm, cfg.replay.warmup_buffer_episodes, 0.05, 0.02, mask, 1, cfg.integrator.leak)
+    _smooth_ar1(replay, 20, 0.05, 0.02, mask, 2, cfg.integrator.leak)
+    modes = modal_basis(grid, plant.n_modes)[0].to(torch.float32) if cfg.nn.linear_path else None
+    return (cfg, grid, grid.projector(plant.n_modes), warm, replay,
+            ReplayMixture(warm, replay, cfg.replay.warmup_fraction), modes)
 
 
-def _trainers(cfg, grid, projector, warm, variants):
+def _trainers(cfg, grid, projector, warm, variants, modes=None):
     from po4ao.learning.trainer import Trainer
 
     out = {}
     for v in variants:
-        tr = Trainer(cfg, grid.mask, projector, skip_gain=0.3, seed=0,
+        tr = Trainer(cfg, grid.mask, projector, skip_gain=0.3, seed=0, modes=modes,
                      fast_rollout=(v != "reference"), precision="bf16" if v.endswith("bf16") else "fp32")
         tr.fit_scales(warm)
+        if tr.policy.lin_weight is not None:  # a fitted-looking path (its cost does not depend on the values)
+            with torch.no_grad():
+                tr.policy.lin_weight.normal_(0, 1e-3, generator=torch.Generator().manual_seed(3))
         out[v] = tr
     return out
 
@@ -123,13 +135,15 @@ def _accuracy(trainers, data) -> dict:
     ref = trainers.get("reference")
     if ref is None:
         return {}
-    states = data.sample(ref.cfg.training.batch_size, torch.Generator().manual_seed(7)).states
+    batch = data.sample(ref.cfg.training.batch_size, torch.Generator().manual_seed(7))
+    states = batch.states
+    commands = batch.commands if getattr(ref.policy, "lin_command", False) else None
     out = {}
 
     def lg(tr):
         tr.policy.zero_grad(set_to_none=True)
         with tr._autocast():
-            loss = tr.rollout_loss(states).float()
+            loss = tr.rollout_loss(states, commands).float()
         grads = torch.autograd.grad(loss, list(tr.policy.parameters()))
         return float(loss.detach()), torch.cat([g.flatten() for g in grads])
 
@@ -166,25 +180,25 @@ def _round_flops(trainer, data) -> tuple[float, float]:
     with FlopCounterMode(display=False) as fc:
         trainer.dynamics_step(batch)
     fd = fc.get_total_flops()
-    states = data.sample(bs, torch.Generator().manual_seed(12)).states
+    batch = data.sample(bs, torch.Generator().manual_seed(12))
     with FlopCounterMode(display=False) as fc:
-        trainer.policy_step(states)
+        trainer.policy_step(batch.states, batch.commands if getattr(trainer.policy, "lin_command", False) else None)
     return float(fd), float(fc.get_total_flops())
 
 
-def run(rounds: int, conditions, variants) -> dict:
+def run(rounds: int, conditions, variants, preset: str = "cpu") -> dict:
     torch.set_num_threads(1)
     cores = sorted(os.sched_getaffinity(0))
     main_core = cores[0] if len(cores) >= 2 else None
     other_core = cores[1] if len(cores) >= 2 else None
-    cfg, grid, projector, warm, replay, data = _setup(cores)
-    trainers = _trainers(cfg, grid, projector, warm, variants)
+    cfg, grid, projector, warm, replay, data, modes = _setup(cores, preset)
+    trainers = _trainers(cfg, grid, projector, warm, variants, modes)
     accuracy = _accuracy(trainers, data)
     if main_core is not None:
         os.sched_setaffinity(0, {main_core})
     # the round's arithmetic against this core's peak: the least time any fp32 kernel could take
     kd, kp = cfg.training.dynamics_steps, cfg.training.policy_steps
-    probe = _trainers(cfg, grid, projector, warm, ["optimized"])["optimized"]
+    probe = _trainers(cfg, grid, projector, warm, ["optimized"], modes)["optimized"]
     fd, fp = _round_flops(probe, data)
     peak = _sgemm_gflops()
     floor = {"dynamics_step_gflop": fd / 1e9, "policy_step_gflop": fp / 1e9,
@@ -234,7 +248,7 @@ def run(rounds: int, conditions, variants) -> dict:
                    fits_budget=res["round_s"] <= BUDGET_S)
         rows.append(res)
     return {
-        "benchmark": "train_round", "preset": "cpu", "scenario": "ghost-like", "rounds": rounds,
+        "benchmark": "train_round", "preset": preset, "scenario": "ghost-like", "rounds": rounds,
         "K_d": cfg.training.dynamics_steps, "K_p": cfg.training.policy_steps, "budget_s": BUDGET_S,
         "threads": torch.get_num_threads(), "pinned_core": main_core, "busy_core": other_core,
         "loadavg_before_after": None, "accuracy_vs_reference": accuracy, "rows": rows, "floor": floor,
@@ -245,13 +259,14 @@ def run(rounds: int, conditions, variants) -> dict:
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--rounds", type=int, default=5)
+    ap.add_argument("--preset", default="cpu", help="cpu (default) or cpu-path (k = 24 and the fitted linear path)")
     ap.add_argument("--conditions", nargs="+", default=["alone", "busy"], choices=["alone", "busy"])
     ap.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
     a = ap.parse_args(argv)
     load0 = os.getloadavg()
-    out = run(a.rounds, a.conditions, a.variants)
+    out = run(a.rounds, a.conditions, a.variants, a.preset)
     out["loadavg_before_after"] = [round(load0[0], 2), round(os.getloadavg()[0], 2)]
-    print(f"cpu preset round (K_d={out['K_d']} + K_p={out['K_p']}), ghost-like 24x24, 1 thread, "
+    print(f"{out['preset']} preset round (K_d={out['K_d']} + K_p={out['K_p']}), ghost-like 24x24, 1 thread, "
           f"budget {BUDGET_S:.2f} s; load average {out['loadavg_before_after'][0]} -> {out['loadavg_before_after'][1]}")
     print()
     print("| condition | variant | round s (median) | round s (min) | dynamics step ms | policy step ms | vs reference | ≤ 1.43 s |")
