@@ -144,7 +144,7 @@ def _accuracy(trainers, data) -> dict:
         tr.policy.zero_grad(set_to_none=True)
         with tr._autocast():
             loss = tr.rollout_loss(states, commands).float()
-        grads = torch.autograd.grad(loss, list(tr.policy.parameters()))
+        grads = torch.autograd.grad(loss, [p for p in tr.policy.parameters() if p.requires_grad])
         return float(loss.detach()), torch.cat([g.flatten() for g in grads])
 
     l0, g0 = lg(ref)
