@@ -157,3 +157,33 @@ def test_kernel_choice_and_errors(monkeypatch):
         monkeypatch.delenv("PO4AO_NO_NUMBA")
         K.load.cache_clear()
     assert K.resolve("auto") == "numba"
+
+
+def test_a_numba_that_cannot_compile_falls_back_to_the_torch_path_with_a_warning(monkeypatch):
+    def broken():
+        raise RuntimeError("LLVM says no")
+
+    monkeypatch.setattr(K, "_build", broken)
+    K.load.cache_clear()
+    try:
+        with pytest.warns(RuntimeWarning, match="could not compile"):
+            assert K.resolve("auto") == "torch"
+        assert AOSystem(get_scenario("tiny")).kernel == "torch"
+    finally:
+        monkeypatch.undo()
+        K.load.cache_clear()
+    assert K.resolve("auto") == "numba"
+
+
+def test_the_kernels_are_compiled_when_loaded_for_the_simulators_argument_types():
+    """No frame waits for the compiler: loading compiles each kernel once, for the types the
+    simulator passes, and running systems (one, a batch) adds no signature."""
+    ns = K.load()
+    before = {f: len(getattr(ns, f).signatures) for f in ("atmosphere_plan", "atmosphere_frame", "measure_frame")}
+    assert all(n >= 1 for n in before.values())
+    for b in (1, 2):
+        p = AOSystem(get_scenario("tiny"), batch=b)
+        p.reset(0)
+        p.step(torch.zeros((b, p.n_act, p.n_act)))
+        p.metrics()
+    assert {f: len(getattr(ns, f).signatures) for f in before} == before

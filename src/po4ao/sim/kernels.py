@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import functools
 import os
+import warnings
 
 KERNEL_CHOICES = ("auto", "numba", "torch")
 """Values of the simulator's ``kernel`` argument: ``auto`` = numba when importable."""
@@ -24,14 +25,48 @@ KERNEL_CHOICES = ("auto", "numba", "torch")
 
 @functools.lru_cache(maxsize=1)
 def load():
-    """The compiled kernels as a namespace, or None without numba (or with ``PO4AO_NO_NUMBA=1``)."""
+    """The compiled kernels as a namespace, or None without numba (or with ``PO4AO_NO_NUMBA=1``).
+
+    The kernels are compiled here, on tiny inputs of the simulator's argument types, so that
+    no frame of a run waits for the compiler (~9 s the first time on the project's VM, ~1-3 s
+    from numba's disk cache).  A numba that cannot compile them gives a warning and None (the
+    torch path).
+    """
     if os.environ.get("PO4AO_NO_NUMBA", "") not in ("", "0"):
         return None
     try:
         import numba  # noqa: F401
     except ImportError:
         return None
-    return _build()
+    try:
+        ns = _build()
+        _warm(ns)
+    except Exception as e:  # an incompatible numba/LLVM: the torch path still works
+        warnings.warn(f"po4ao.sim.kernels: numba could not compile the simulator's frame "
+                      f"({type(e).__name__}: {e}); using the torch path", RuntimeWarning, stacklevel=2)
+        return None
+    return ns
+
+
+def _warm(ns) -> None:
+    """Compile every kernel for the argument types the simulator passes (tiny, in-bounds inputs)."""
+    import numpy as np
+
+    f32, i64 = np.float32, np.int64
+    corner = np.zeros((1, 2), dtype=i64)
+    target, frac = np.zeros((1, 2), dtype=i64), np.zeros((1, 2))
+    ns.atmosphere_plan(np.ones((1, 2)), 0.0, 1.0, 1, 2, corner, target, frac)
+    # one layer, a 4 x 4 buffer, lines of 2, a 1-pixel pupil; no step (target == corner)
+    ns.atmosphere_frame(np.zeros((1, 16), dtype=f32), np.zeros((1, 2), dtype=i64), corner, corner.copy(),
+                        np.zeros((3, 2), dtype=f32), np.zeros((4, 3), dtype=i64), np.ones(1, dtype=f32),
+                        np.zeros((1, 0, 2), dtype=f32), 4, 2, 1, 1, frac, 1, np.zeros((1, 2), dtype=f32))
+    # a 1-pixel pupil (rows padded to 2), one actuator, one slope
+    for slopes in (np.zeros((0, 0), dtype=f32), np.zeros((1, 1), dtype=f32)):
+        ns.measure_frame(np.ones((1, 2), dtype=f32), np.ones((1, 1, 1), dtype=f32), np.ones((1, 1), dtype=f32),
+                         np.ones((1, 2), dtype=f32), np.array([0, 1], dtype=i64), np.zeros(1, dtype=i64),
+                         np.ones(1, dtype=f32), np.zeros((1, 1), dtype=f32), 1.0, np.ones((1, 1), dtype=f32),
+                         np.zeros(1, dtype=i64), np.array([1.0, 0.0], dtype=f32), 1.0, np.zeros((1, 2), dtype=f32),
+                         np.zeros((1, 1), dtype=f32), slopes, np.zeros((1, 3), dtype=f32))
 
 
 def resolve(kernel: str) -> str:
@@ -63,24 +98,6 @@ def _build():
     # reassociation lets LLVM vectorise the reductions; no 'nnan'/'ninf': NaN must propagate
     fm = {"reassoc", "contract"}
     jit = functools.partial(nb.njit, cache=True, fastmath=fm, nogil=True)
-
-    @jit
-    def _move(flat, l, origin, axis, to, m, n):
-        # copy layer l's n x n screen inside its m x m buffer so that it starts at `to` along `axis`
-        base = l * m * m
-        x0, y0 = origin[l, 0], origin[l, 1]
-        block = np.empty((n, n), dtype=flat.dtype)
-        for b in range(flat.shape[0]):
-            for i in range(n):
-                r = base + (y0 + i) * m + x0
-                for j in range(n):
-                    block[i, j] = flat[b, r + j]
-            x1, y1 = (to, y0) if axis == 0 else (x0, to)
-            for i in range(n):
-                r = base + (y1 + i) * m + x1
-                for j in range(n):
-                    flat[b, r + j] = block[i, j]
-        origin[l, axis] = to
 
     @jit
     def atmosphere_plan(neg_velocity, st, dx, guard, room, corner, target, frac):
@@ -120,6 +137,7 @@ def _build():
             total += abs(target[l, 0] - corner[l, 0]) + abs(target[l, 1] - corner[l, 1])
         edge = np.empty(total, dtype=np.int64)
         base = np.empty(total, dtype=np.int64)
+        block = np.empty((n, n), dtype=flat.dtype)  # a screen being moved inside its buffer
         cnt = 0
         for l in range(n_l):  # a layer's column steps are its rounds 0.., then its row steps
             start[l] = cnt
@@ -127,10 +145,21 @@ def _build():
             dy = target[l, 1] - corner[l, 1]
             if dx == 0 and dy == 0:
                 continue
-            if (dx > 0 and origin[l, 0] + dx > room) or (dx < 0 and origin[l, 0] + dx < 0):
-                _move(flat, l, origin, 0, 0 if dx > 0 else room, m, n)
-            if (dy > 0 and origin[l, 1] + dy > room) or (dy < 0 and origin[l, 1] + dy < 0):
-                _move(flat, l, origin, 1, 0 if dy > 0 else room, m, n)
+            for axis in range(2):  # no room on the leading side: copy the screen to the buffer's other end
+                d = dx if axis == 0 else dy
+                if (d > 0 and origin[l, axis] + d > room) or (d < 0 and origin[l, axis] + d < 0):
+                    x0, y0 = origin[l, 0], origin[l, 1]
+                    origin[l, axis] = 0 if d > 0 else room
+                    x1, y1 = origin[l, 0], origin[l, 1]
+                    for b in range(nbat):
+                        fb = flat[b]
+                        block[:, :] = 0.0
+                        for i in range(n):
+                            r = l * mm + (y0 + i) * m + x0
+                            block[i, :] = fb[r: r + n]
+                        for i in range(n):
+                            r = l * mm + (y1 + i) * m + x1
+                            fb[r: r + n] = block[i, :]
             b0 = l * mm + origin[l, 1] * m + origin[l, 0]
             if dx != 0:
                 e, s = (1, 1) if dx > 0 else (0, -1)
