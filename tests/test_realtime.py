@@ -145,7 +145,14 @@ def test_swaps_happen_only_at_episode_boundaries():
     po = _po(episodes=6, **{"realtime.mode": '"thread"', "realtime.hz": 600.0})
     versions = []
     agent = _agent(po, frame_hooks=[lambda t, o: versions.append((agent.episode, agent.controller.version))])
-    rows = agent.run()
+    n_po = []
+
+    def after(row):  # on a loaded machine the worker may lag: let it finish the round on each episode
+        if row["phase"] == "po4ao":
+            n_po.append(row["episode"])
+            _wait_for_round(agent, len(n_po))
+
+    rows = agent.run(on_episode=after)
     per_ep = {}
     for e, v in versions:
         per_ep.setdefault(e, set()).add(v)
