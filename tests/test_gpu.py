@@ -12,6 +12,7 @@ machine without one.
 from __future__ import annotations
 
 import json
+import math
 import os
 import subprocess
 import sys
@@ -54,7 +55,7 @@ def _history(mask, k, device, seed=1, frames=6):
     return h
 
 
-def test_cuda_graph_inference_matches_cpu_and_follows_weight_swaps():
+def test_cuda_graph_inference_matches_cpu_and_follows_weight_swaps(no_tf32):
     mask = torch.ones(8, 8)
     k = 4
     pol = _policy(mask, k)
@@ -77,7 +78,20 @@ def test_cuda_graph_inference_matches_cpu_and_follows_weight_swaps():
     assert torch.allclose(b_gpu.cpu(), b_cpu, rtol=1e-4, atol=1e-6)
 
 
-def test_a_training_step_on_the_gpu_matches_the_cpu():
+@pytest.fixture
+def no_tf32():
+    """TF32 off for convolutions and products (float32 rounding only), restored afterwards."""
+    conv, mm = torch.backends.cudnn.allow_tf32, torch.backends.cuda.matmul.allow_tf32
+    torch.backends.cudnn.allow_tf32 = torch.backends.cuda.matmul.allow_tf32 = False
+    try:
+        yield
+    finally:
+        torch.backends.cudnn.allow_tf32, torch.backends.cuda.matmul.allow_tf32 = conv, mm
+
+
+def test_a_training_step_on_the_gpu_matches_the_cpu(no_tf32):
+    """The rollout loss and its policy gradient on the device equal the CPU's (TF32 off: float32
+    rounding only); a policy step then runs there with a finite loss."""
     mask = torch.ones(8, 8)
     mask[0, 0] = 0
     n = int(mask.sum())
@@ -86,16 +100,24 @@ def test_a_training_step_on_the_gpu_matches_the_cpu():
     trs = {d: Trainer(c, mask, torch.eye(n), skip_gain=0.3, seed=0) for d, c in cfgs.items()}
     g = torch.Generator().manual_seed(3)
     states = torch.randn(4, 9, 8, 8, generator=g) * 0.05 * mask
-    for tr in trs.values():
+    out = {}
+    for d, tr in trs.items():
         tr.set_scales(0.05, 0.02)
-    losses = {d: tr.policy_step(states) for d, tr in trs.items()}
-    assert losses[DEV] == pytest.approx(losses["cpu"], rel=1e-3)
-    p_cpu = torch.cat([p.detach().flatten() for p in trs["cpu"].policy.parameters()])
-    p_gpu = torch.cat([p.detach().flatten().cpu() for p in trs[DEV].policy.parameters()])
-    assert torch.allclose(p_gpu, p_cpu, rtol=1e-3, atol=1e-6)
+        with torch.no_grad():  # a policy whose CNN acts (its last layer starts at zero)
+            tr.policy.conv3.weight.normal_(0, 0.05, generator=torch.Generator().manual_seed(1))
+        params = [p for p in tr.policy.parameters() if p.requires_grad]
+        loss = tr.rollout_loss(states.to(tr.device))
+        grads = torch.autograd.grad(loss, params)
+        out[d] = float(loss.detach()), torch.cat([x.detach().flatten().cpu() for x in grads])
+    (l_cpu, g_cpu), (l_dev, g_dev) = out["cpu"], out[DEV]
+    assert l_dev == pytest.approx(l_cpu, rel=1e-4)
+    assert float((g_dev - g_cpu).norm()) <= 1e-3 * float(g_cpu.norm())
+    tr = trs[DEV]
+    assert math.isfinite(tr.policy_step(states))
+    assert all(p.device.type == torch.device(DEV).type for p in tr.policy.parameters())
 
 
-def test_the_simulator_on_the_gpu_matches_the_cpu():
+def test_the_simulator_on_the_gpu_matches_the_cpu(no_tf32):
     sc = get_scenario("tiny", ["atmosphere.screens=periodic"])
     a, b = AOSystem(sc, kernel="torch"), AOSystem(sc, device=DEV, kernel="torch" if not CUDA else "auto")
     assert b.kernel == "torch"  # the compiled frame is for the CPU
