@@ -381,11 +381,11 @@ class Trainer:
                 u = torch.cat(rows, dim=1).flatten(1) @ lin_w  # (B, m)
                 lin = (u @ pol.lin_out.T).view(states.shape[0], *states.shape[-2:])
             a = pol.head(z + bp4, o_t, lin=lin)  # (B, H, W)
+            a_n = (a / act_scale).unsqueeze(1)
             if lin_w is not None:
-                c_act.append(((a / act_scale).flatten(1) @ pol.lin_in.T * act_scale).unsqueeze(1))
+                c_act.append((a_n.flatten(1) @ pol.lin_in.T * act_scale).unsqueeze(1))
                 if v is not None:
                     v = leak * v + a
-            a_n = (a / act_scale).unsqueeze(1)
             new = torch.cat(new_obs + new_act + [a_n], dim=1).contiguous(memory_format=cl)
             w_new = torch.cat([self._new_channel_weights(wd, h), wd[:, 2 * k + 1 :]], dim=1)
             zd = data_d[h] + F.conv2d(new, w_new.contiguous(memory_format=cl), bd, 1, 1)
@@ -401,7 +401,7 @@ class Trainer:
             new_obs.append((o_next / obs_scale).unsqueeze(1))
             new_act.append(a_n)
             if lin_w is not None:
-                c_obs.append(((o_next / obs_scale).flatten(1) @ pol.lin_in.T * obs_scale).unsqueeze(1))
+                c_obs.append((new_obs[-1].flatten(1) @ pol.lin_in.T * obs_scale).unsqueeze(1))
             o_t = o_next
         return total / (self.n_valid * obs_scale**2)
 

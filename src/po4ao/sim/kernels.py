@@ -153,7 +153,6 @@ def _build():
                     x1, y1 = origin[l, 0], origin[l, 1]
                     for b in range(nbat):
                         fb = flat[b]
-                        block[:, :] = 0.0
                         for i in range(n):
                             r = l * mm + (y0 + i) * m + x0
                             block[i, :] = fb[r: r + n]
