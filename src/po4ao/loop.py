@@ -26,6 +26,7 @@ calls, so consecutive episodes continue the same closed loop.
 from __future__ import annotations
 
 import math
+import threading
 import time
 from dataclasses import dataclass, field
 
@@ -34,7 +35,23 @@ import torch
 from .control.history import CommandIntegrator, History
 from .pipeline import PipelineError, check_observation
 
-__all__ = ["ControlLoop", "LoopResult", "run_loop", "settle_frames"]
+__all__ = ["ControlLoop", "LoopResult", "LoopBridge", "run_loop", "settle_frames", "plant_clock"]
+
+CLOCKS = ("lockstep", "free")
+
+
+def plant_clock(plant) -> str:
+    """``"free"`` for a plant that runs on its own clock, ``"lockstep"`` for one that waits for each command.
+
+    The contract's optional ``clock`` attribute (docs/plants.md).  A plant without it is
+    ``"lockstep"`` (every simulator waits for ``step``); a real RTC declares ``"free"``:
+    its camera runs whether or not a command came, so a loop that pauses leaves the DM
+    frozen and a command that is late is applied late or not at all.
+    """
+    c = getattr(plant, "clock", "lockstep")
+    if c not in CLOCKS:
+        raise PipelineError(f"{type(plant).__name__}.clock is {c!r}: expected one of {', '.join(CLOCKS)}")
+    return c
 
 
 def settle_frames(frames: int) -> int:
@@ -295,6 +312,105 @@ class ControlLoop:
         if progress is not None and frames % 100:
             progress.update(frames % 100)
         return fm.result(time.perf_counter() - t0)
+
+
+class LoopBridge:
+    """Keep a free-running plant's loop closed with ``controller`` while the calling thread works.
+
+    A real RTC does not wait while po4ao trains, saves a checkpoint or pre-trains: without
+    a controller the DM stays frozen on its last command while the turbulence moves on.
+    Inside ``with LoopBridge(loop, integrator):`` a thread runs ``loop`` in chunks of
+    ``chunk`` frames (nothing recorded into a replay buffer) until the block ends and at
+    least ``min_frames`` frames ran, so the history the next episode starts from is
+    fresh.  With ``enabled=False`` (a lockstep plant: it waits, and sync mode stays
+    bit-identical) it does nothing.
+
+    Parameters
+    ----------
+    loop : ControlLoop
+        The loop to keep running (nothing else may use it inside the block).
+    controller : Controller
+        What closes the loop meanwhile (the best-gain integrator).
+    min_frames : int
+        Frames run at least, however short the block: ``k + 1`` or more refills a
+        history of length ``k``.
+    chunk : int
+        Frames per :meth:`ControlLoop.run` call: the block's end waits at most one chunk.
+    enabled : bool
+        False: a no-op context.
+
+    Attributes
+    ----------
+    frames : int
+        Frames run by the bridge.
+    wall_s : float
+        Its wall time (s).
+    mean_obs_sq, residual_rms_nm : float or None
+        Mean ‖o‖² per frame and RMS true residual (nm, when the plant reports it) over those frames.
+
+    Raises
+    ------
+    Exception
+        Whatever the plant raised in the bridge's thread (a stream timeout, a NaN frame),
+        re-raised when the block ends (unless the block itself raised).
+    """
+
+    def __init__(self, loop: ControlLoop, controller, min_frames: int = 0, chunk: int = 10, enabled: bool = True):
+        self.loop, self.controller = loop, controller
+        self.min_frames, self.chunk, self.enabled = int(min_frames), max(1, int(chunk)), bool(enabled)
+        self.frames = 0
+        self.wall_s = 0.0
+        self.mean_obs_sq: float | None = None
+        self.residual_rms_nm: float | None = None
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._error: BaseException | None = None
+        self._sums = [0.0, 0.0, 0]  # sum of ‖o‖², sum of residual², frames with a residual
+
+    def _run(self) -> None:
+        t0 = time.perf_counter()
+        try:
+            while not self._stop.is_set() or self.frames < self.min_frames:
+                # once told to stop, only the frames still owed to min_frames
+                n = self.chunk if not self._stop.is_set() else min(self.chunk, self.min_frames - self.frames)
+                res = self.loop.run(self.controller, n)
+                self.frames += n
+                self._sums[0] += float(res.obs_sq[:, 0].double().sum())
+                if res.residual_rms_nm is not None:
+                    self._sums[1] += float(res.residual_rms_nm[:, 0].double().pow(2).sum())
+                    self._sums[2] += n
+        except BaseException as e:  # noqa: BLE001 - handed to the calling thread
+            self._error = e
+        finally:
+            self.wall_s = time.perf_counter() - t0
+
+    def __enter__(self) -> "LoopBridge":
+        if self.enabled:
+            self._thread = threading.Thread(target=self._run, name="po4ao-loop-bridge", daemon=True)
+            self._thread.start()
+        return self
+
+    def __exit__(self, et, ev, tb) -> None:
+        if self._thread is None:
+            return
+        self._stop.set()
+        self._thread.join()
+        self._thread = None
+        if self.frames:
+            self.mean_obs_sq = self._sums[0] / self.frames
+        if self._sums[2]:
+            self.residual_rms_nm = math.sqrt(self._sums[1] / self._sums[2])
+        if self._error is not None and et is None:
+            raise self._error
+
+    def stats(self) -> dict:
+        """``bridge_frames``, ``bridge_s``, ``bridge_mean_obs_sq`` (and ``bridge_residual_rms_nm``); ``{}`` if disabled."""
+        if not self.enabled:
+            return {}
+        d = {"bridge_frames": self.frames, "bridge_s": self.wall_s, "bridge_mean_obs_sq": self.mean_obs_sq}
+        if self.residual_rms_nm is not None:
+            d["bridge_residual_rms_nm"] = self.residual_rms_nm
+        return d
 
 
 def run_loop(plant, controller, frames: int, seed: int | None = 0, leak: float = 0.99, k: int = 1,

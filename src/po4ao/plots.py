@@ -8,7 +8,8 @@ __all__ = ["learning_curve"]
 
 
 def learning_curve(po4ao_cum: list[float], integrator_cum: list[float], warmup_episodes: int, path: str | Path,
-                   title: str = "", episode_length: int | None = None) -> Path:
+                   title: str = "", episode_length: int | None = None, po4ao_rms_nm: list[float] | None = None,
+                   integrator_rms_nm: list[float] | None = None) -> Path:
     """Cumulative ‖o‖² per episode for PO4AO and the integrator (the paper's Fig. 4).
 
     Parameters
@@ -19,13 +20,30 @@ def learning_curve(po4ao_cum: list[float], integrator_cum: list[float], warmup_e
         A dashed line marks the end of the warm-up.
     path : str or Path
         PNG file to write.
+    po4ao_rms_nm, integrator_rms_nm : list of float, optional
+        RMS true residual per episode (nm), when the plant reports it: drawn first, in its
+        own panel above ‖o‖² (the true residual leads; the WFS measurement can disagree).
     """
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(7, 4), dpi=120)
+    if po4ao_rms_nm is not None and integrator_rms_nm is not None:
+        fig, (top, ax) = plt.subplots(2, 1, figsize=(7, 6.5), dpi=120, sharex=True,
+                                      gridspec_kw={"height_ratios": [1, 1]})
+        top.plot(range(1, len(integrator_rms_nm) + 1), integrator_rms_nm, color="tab:blue",
+                 label="integrator (best gain)")
+        top.plot(range(1, len(po4ao_rms_nm) + 1), po4ao_rms_nm, color="tab:red", label="PO4AO")
+        top.axvline(warmup_episodes + 0.5, color="gray", ls="--", lw=1)
+        top.set_ylabel("true residual RMS (nm)")
+        top.grid(True, alpha=0.3)
+        top.legend()
+        if title:
+            top.set_title(title)
+            title = ""
+    else:
+        fig, ax = plt.subplots(figsize=(7, 4), dpi=120)
     ax.semilogy(range(1, len(integrator_cum) + 1), integrator_cum, color="tab:blue", label="integrator (best gain)")
     ax.semilogy(range(1, len(po4ao_cum) + 1), po4ao_cum, color="tab:red", label="PO4AO")
     ax.axvline(warmup_episodes + 0.5, color="gray", ls="--", lw=1, label="end of warm-up")

@@ -34,7 +34,7 @@ from ..control.integrator import IntegratorController, ModalNoise
 from ..learning.config import PO4AOConfig
 from ..learning.replay import EpisodeBuffer
 from ..learning.trainer import Trainer
-from ..loop import ControlLoop
+from ..loop import ControlLoop, LoopBridge, plant_clock
 from ..pipeline import check_n_modes
 from ..runs import CheckpointError, RunDir, load_checkpoint_file
 from .inference import PolicyController
@@ -46,6 +46,10 @@ __all__ = ["PO4AOAgent", "CHECKPOINT_VERSION"]
 
 CHECKPOINT_VERSION = 2
 """Version 2: one agent for every mode (slot, controller and training states)."""
+
+COUNTER_KEYS = ("late_frames", "dropped_commands", "late_commands", "stale_frames", "dropped_frames", "torn_frames",
+                "timeouts")
+"""Per-episode frame accounting copied from the plant's optional ``frame_counters()`` (differences)."""
 
 LATENCY_KEYS = ("p50_us", "p99_us", "p999_us", "max_us", "jitter_us", "inference_us", "state_us", "save_us")
 
@@ -98,6 +102,10 @@ class PO4AOAgent:
         self.n_modes = int(n_modes)
         self.gain = float(integrator_gain)
         self.plant_delay = plant_delay if plant_delay is not None else getattr(plant, "total_delay", None)
+        # a plant on its own clock (a bench) does not wait: the loop is kept closed between episodes
+        self.free_running = plant_clock(plant) == "free"
+        self._counters = getattr(plant, "frame_counters", None)
+        self._counters = self._counters if callable(self._counters) else None
         k, T, dev = cfg.mdp.n_history, cfg.rl.episode_length, cfg.device.inference
         check_n_modes(self.grid, self.n_modes)  # a clear error now, not deep in a worker
         if self.grid.modes is None:
@@ -131,8 +139,9 @@ class PO4AOAgent:
         self._integrator_level = float(guard_reference) if self._guard_ref_given else None
         if rt.guard:
             ref = guard_reference if self._guard_ref_given else float("inf")
+            fast = rt.guard_fast_factor or (rt.guard_free_fast_factor if self.free_running else 0.0)
             self.guard = DivergenceGuard(ref, rt.guard_factor, rt.guard_frames, device=dev,
-                                         fast_factor=rt.guard_fast_factor, fast_frames=rt.guard_fast_frames,
+                                         fast_factor=fast, fast_frames=rt.guard_fast_frames,
                                          settle=rt.guard_settle)
         self.pacer = Pacer(rt.hz) if rt.hz > 0 else None
         self.latency = LatencyRecorder(T) if rt.latency else None
@@ -213,30 +222,45 @@ class PO4AOAgent:
                     self.noise.sigma = self.warmup_sigma(self.episode)
                     row = self._control_episode(self.integrator, self.warmup_buffer, "warmup", progress)
                     row["noise_sigma"] = self.noise.sigma
-                    if self.episode == W - 1:
-                        # 2. pre-training on the warm-up data (dynamics, then policy); the loop waits
-                        row.update(self._pretrain())
-                    done(row)
+                    with self._bridge() as bridge:
+                        if self.episode == W - 1:
+                            # 2. pre-training on the warm-up data (dynamics, then policy); the loop waits
+                            # (on a bench the integrator keeps it closed meanwhile)
+                            row.update(self._pretrain())
+                        done(row)
+                    self._info.update(bridge.stats())
                 # 3. each episode: newest weights -> T frames of control -> training round
                 while self.episode < target and not self.stop_requested:
                     self.take_newest_weights()
                     controller, phase = self._episode_controller()
                     row = self._control_episode(controller, self.replay_buffer, phase, progress)
-                    row.update(self.training.episode_done(self.episode + 1))
-                    fit = row.get("linear_fit")
-                    if fit:
-                        self.log(f"linear path fitted on {fit['episodes']} episodes ({fit['windows']} windows, "
-                                 f"delay {fit['delay']} from the {fit['delay_from']}) in {fit['fit_s']:.0f} s: "
-                                 f"held-out error {fit['held_out_error'] / fit['held_out_energy']:.3f} of the "
-                                 f"target's energy ({fit['held_out_base_error'] / fit['held_out_energy']:.3f} "
-                                 "without the predictor)")
-                    done(row)
+                    with self._bridge() as bridge:
+                        row.update(self.training.episode_done(self.episode + 1))
+                        fit = row.get("linear_fit")
+                        if fit:
+                            self.log(f"linear path fitted on {fit['episodes']} episodes ({fit['windows']} windows, "
+                                     f"delay {fit['delay']} from the {fit['delay_from']}) in {fit['fit_s']:.0f} s: "
+                                     f"held-out error {fit['held_out_error'] / fit['held_out_energy']:.3f} of the "
+                                     f"target's energy ({fit['held_out_base_error'] / fit['held_out_energy']:.3f} "
+                                     "without the predictor)")
+                        done(row)
+                    self._info.update(bridge.stats())  # reported with the episode that follows it
                 self.interrupted = self.stop_requested and self.episode < target
             finally:
                 self.training.stop()
         if self.run_dir is not None and (rows or self.interrupted):
             self.save_checkpoint()
         return rows
+
+    def _bridge(self) -> LoopBridge:
+        """The integrator keeping a free-running plant's loop closed between two episodes (a no-op otherwise).
+
+        It runs at least ``k + 1`` frames plus the plant's delay (2 when unknown), so the
+        next episode's history holds only fresh frames.
+        """
+        k = self.cfg.mdp.n_history
+        return LoopBridge(self.loop, self.fallback, min_frames=k + 1 + (self.plant_delay or 2),
+                          enabled=self.free_running and self.rt.keep_closed)
 
     @contextlib.contextmanager
     def _sigint_finishes_episode(self):
@@ -317,8 +341,11 @@ class PO4AOAgent:
         buffer.begin_episode(self.loop.latest_obs, self.loop.command.command)
         if self.pacer is not None:
             self.pacer.start()
+        c0 = self._counters() if self._counters is not None else None
         res = self.loop.run(controller, self.cfg.rl.episode_length, recorder=buffer, progress=progress,
                             frame_hook=hook, stamper=self.latency)
+        if c0 is not None:
+            info.update(self._frame_accounting(c0, self._counters(), res.frames))
         buffer.end_episode()
         self._loop_end = time.perf_counter()
         if guarded:
@@ -352,12 +379,28 @@ class PO4AOAgent:
             self._warm_levels.append(row["mean_obs_sq"])
         if self.pacer is not None:
             info["pacing_hz"] = self.pacer.hz
-            info["late_frames"] = self.pacer.late_frames
+            # the pacer's own deadlines; a plant's count of late frames (its clock) takes the key
+            info["paced_late_frames" if "late_frames" in info else "late_frames"] = self.pacer.late_frames
         if self.latency is not None:
             st = latency_stats(self.latency)
             info.update({f"latency_{k}": st[k] for k in LATENCY_KEYS})
         row["_t0"] = t0
         return row
+
+    @staticmethod
+    def _frame_accounting(c0: dict, c1: dict, frames: int) -> dict:
+        """Per-episode differences of the plant's ``frame_counters()``, the late fraction and the frame jitter."""
+        out = {k: int(round(c1[k] - c0[k])) for k in COUNTER_KEYS if k in c0 and k in c1}
+        late = out.get("late_frames", out.get("late_commands"))
+        if late is not None:
+            out["late_fraction"] = late / frames
+        n = c1.get("frame_intervals", 0) - c0.get("frame_intervals", 0)
+        if n > 1:
+            m = (c1["frame_interval_sum_s"] - c0["frame_interval_sum_s"]) / n
+            var = (c1["frame_interval_sumsq_s2"] - c0["frame_interval_sumsq_s2"]) / n - m * m
+            out["frame_interval_us"] = m * 1e6
+            out["frame_jitter_us"] = math.sqrt(max(var, 0.0)) * 1e6
+        return out
 
     def _follow_fallback_level(self, obs_sq: torch.Tensor, first: int) -> None:
         """Set the guard's level to the fallback integrator's mean ‖o‖² over ``obs_sq[first + settle:]``."""

@@ -17,6 +17,7 @@ from pathlib import Path
 import torch
 
 from ..agent import PO4AOAgent
+from ..agent.agent import COUNTER_KEYS
 from ..backends import BACKENDS, make_plant
 from ..config import ConfigError, as_int, check, device_problem, load_toml, to_toml
 from ..control.integrator import IntegratorController
@@ -159,6 +160,52 @@ def summarise(rows: list[dict], ref: dict, warmup_episodes: int, first_episode: 
     if "strehl" in last[0] and "strehl" in ref:
         out["po4ao_strehl"] = sum(r["strehl"] for r in last) / n_last
         out["integrator_strehl"] = sum(ref["strehl"][r["episode"] - first_episode] for r in last) / n_last
+    return out
+
+
+LATE_WARN = 0.05
+"""Fraction of late PO4AO frames above which the job says the machine does not keep up."""
+
+
+def headline(summary: dict) -> dict:
+    """Which figure leads (the true residual wherever the plant reports it) and whether ‖o‖² disagrees with it.
+
+    Returns ``headline_metric`` (``"true_residual"`` or ``"obs_sq"``), ``headline_ratio``
+    (the integrator's residual variance over PO4AO's, or the ‖o‖² ratio) and, when the two
+    ratios fall on opposite sides of 1 or differ by more than a factor 1.5,
+    ``metrics_disagree``: a sentence saying so.
+    """
+    ratio, rms = summary.get("ratio"), summary.get("rms_ratio")
+    if rms is None or ratio is None:
+        return {"headline_metric": "obs_sq", "headline_ratio": ratio}
+    out = {"headline_metric": "true_residual", "headline_ratio": rms}
+    opposite = (ratio > 1) != (rms > 1)
+    if opposite or max(ratio, rms) > 1.5 * min(ratio, rms):
+        out["metrics_disagree"] = (f"the ‖o‖² ratio ({ratio:.2f}) and the true-residual variance ratio ({rms:.2f}) "
+                                   + ("disagree on which controller is better" if opposite else
+                                      "differ by more than 1.5x")
+                                   + ": the WFS measurement is not the residual here (noise, aliasing, "
+                                     "late frames, a misregistered DM); trust the true residual")
+    return out
+
+
+def frame_accounting(rows: list[dict]) -> dict:
+    """Run totals of the per-episode frame accounting (a plant with ``frame_counters``), PO4AO episodes apart.
+
+    Keys: each counter summed over all episodes, ``late_fraction`` (late PO4AO frames over
+    PO4AO frames), ``bridge_frames`` (frames the integrator closed
+    the loop between episodes) and ``frame_jitter_us`` (mean over episodes).
+    """
+    out: dict = {}
+    for k in COUNTER_KEYS + ("bridge_frames",):
+        if any(k in r for r in rows):
+            out[k] = sum(int(r.get(k, 0)) for r in rows)
+    po = [r for r in rows if r.get("phase") != "warmup" and "late_fraction" in r]
+    if po:  # every episode has T frames: the mean of the fractions is the fraction of frames
+        out["late_fraction"] = sum(r["late_fraction"] for r in po) / len(po)
+    jit = [r["frame_jitter_us"] for r in rows if "frame_jitter_us" in r]
+    if jit:
+        out["frame_jitter_us"] = sum(jit) / len(jit)
     return out
 
 
@@ -538,9 +585,14 @@ def _run_locked(rd: RunDir, cfg, resume, pretrained, progress, log, plant, n_mod
         e = r["episode"]
         ir = ref["mean_obs_sq"][e - first_episode]
         ratio = f"{ir / r['mean_obs_sq']:.2f}" if r["mean_obs_sq"] > 0 else "inf"
-        log(f"episode {e + 1}/{agent.total_episodes} [{r['phase']}] <|o|^2> {r['mean_obs_sq']:.4g} "
+        head = ""
+        if "residual_rms_nm" in r and "residual_rms_nm" in ref:  # the true residual leads where the plant has it
+            rn = ref["residual_rms_nm"][e - first_episode]
+            head = f"residual {r['residual_rms_nm']:.1f} nm (integrator {rn:.1f} nm) "
+        late = f" late {r['late_fraction']:.1%}" if "late_fraction" in r else ""
+        log(f"episode {e + 1}/{agent.total_episodes} [{r['phase']}] {head}<|o|^2> {r['mean_obs_sq']:.4g} "
             f"(integrator {ir:.4g}, ratio {ratio}) "
-            f"control {r['control_s']:.1f}s train {r.get('train_s') or 0.0:.1f}s")
+            f"control {r['control_s']:.1f}s train {r.get('train_s') or 0.0:.1f}s{late}")
 
     agent.run(checkpoint_every=spec.checkpoint_every, progress=bar, on_episode=on_episode)
     if bar is not None:
@@ -556,12 +608,23 @@ def _run_locked(rd: RunDir, cfg, resume, pretrained, progress, log, plant, n_mod
     from ..plots import learning_curve
 
     po_cum = [r["cum_obs_sq"] for r in rows]
+    has_rms = all("residual_rms_nm" in r for r in rows) and "residual_rms_nm" in ref
     fig = learning_curve(po_cum, ref["cum_obs_sq"], 0 if pretrained else pc.rl.warmup_episodes,
                          rd.path / "learning_curve.png",
                          title=f"{label}, delay {delay if delay is not None else '?'} frames, preset {pc.preset}",
-                         episode_length=T)
+                         episode_length=T,
+                         po4ao_rms_nm=[r["residual_rms_nm"] for r in rows] if has_rms else None,
+                         integrator_rms_nm=ref["residual_rms_nm"] if has_rms else None)
     if "po4ao_residual_rms_nm" in summary:
         summary["rms_ratio"] = (summary["integrator_residual_rms_nm"] / summary["po4ao_residual_rms_nm"]) ** 2
+    summary.update(headline(summary))
+    if summary.get("metrics_disagree"):
+        log(f"warning: {summary['metrics_disagree']}")
+    summary.update(frame_accounting(rows))
+    if summary.get("late_fraction", 0) > LATE_WARN:
+        log(f"warning: {summary['late_fraction']:.1%} of PO4AO's frames were late on this plant (the bench applied "
+            "the previous command): the machine does not keep up with its frame rate; lower the rate, use "
+            "--parallel process, or a smaller policy (docs/rtc.md)")
     if spec.heldout_frames > 0 and replayed:
         from .evaluate import evaluate_frozen_policy, summarise_seeds
 
@@ -668,9 +731,22 @@ def _summary_md(s: dict) -> str:
                      f"{f(s['po4ao_residual_rms_nm'], '{:.1f}')} |")
     if "po4ao_strehl" in s:
         lines.append(f"| Strehl (Maréchal) | {f(s['integrator_strehl'], '{:.3f}')} | {f(s['po4ao_strehl'], '{:.3f}')} |")
+    lead = []
+    if s.get("headline_metric") == "true_residual":
+        lead.append(f"- true-residual variance ratio integrator / PO4AO: **{f(s.get('rms_ratio'), '{:.2f}')}** "
+                    f"while training (mode {s.get('mode')})")
+    if s.get("metrics_disagree"):
+        lead.append(f"- **warning**: {s['metrics_disagree']}")
+    if "late_fraction" in s or "bridge_frames" in s:
+        lead.append(f"- frame accounting: late fraction of PO4AO frames {f(s.get('late_fraction'), '{:.1%}')}, "
+                    f"late frames {s.get('late_frames', 'n/a')}, dropped DM commands {s.get('dropped_commands', 'n/a')}, "
+                    f"stale frames {s.get('stale_frames', 'n/a')}, frame jitter "
+                    f"{f(s.get('frame_jitter_us'), '{:.0f}')} µs; frames closed by the integrator between "
+                    f"episodes {s.get('bridge_frames', 0)}")
     lines += [
         "",
-        f"- ratio integrator / PO4AO: **{f(s.get('ratio'), '{:.2f}')}** while training (mode {s.get('mode')})",
+        *lead,
+        f"- ratio integrator / PO4AO (‖o‖²): **{f(s.get('ratio'), '{:.2f}')}** while training (mode {s.get('mode')})",
         *([f"- frozen final policy on held-out seeds {s['heldout_seeds']} ({s['heldout_frames']} frames each): "
            f"ratio {f(s.get('heldout_ratio'), '{:.2f}')} ± {f(s.get('heldout_ratio_std'), '{:.2f}')}, worst block "
            f"{f(s.get('heldout_min_block_ratio'), '{:.2f}')}, true-residual ratio "

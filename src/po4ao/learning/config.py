@@ -376,6 +376,15 @@ class RealtimeConfig:
     ``guard_fast_frames`` frames exceeds this multiple of the integrator's level (0: off).
     It catches a divergence within ``guard_fast_frames`` frames of its crossing the level,
     where the slow rule needs ``guard_frames`` frames above ``guard_factor``."""
+    guard_free_fast_factor: float = 5.0
+    """``guard_fast_factor`` on a plant that runs on its own clock (a bench, ``clock = "free"``)
+    when ``guard_fast_factor`` is 0: a bench does not wait for a controller that has gone
+    wrong, so its short peaks are judged by default (0: off there too)."""
+    keep_closed: bool = True
+    """On a plant that runs on its own clock, keep the loop closed with the best-gain
+    integrator while po4ao trains, pre-trains or saves a checkpoint between episodes
+    (:class:`po4ao.loop.LoopBridge`), and refill the history with fresh frames before the
+    next policy episode.  False leaves the DM frozen on its last command meanwhile."""
     guard_follow: bool = False
     """Let the guard's level follow the system: after a trip, the fallback integrator's own mean
     ‖o‖² on the episode's remaining frames (after ``guard_settle`` frames, when at least as many
@@ -439,6 +448,8 @@ class RealtimeConfig:
         check(self.guard_fast_factor == 0 or self.guard_fast_factor > 1, f"{key}.guard_fast_factor",
               "must be 0 (off) or > 1")
         check(self.guard_fast_frames >= 1, f"{key}.guard_fast_frames", "must be >= 1")
+        check(self.guard_free_fast_factor == 0 or self.guard_free_fast_factor > 1, f"{key}.guard_free_fast_factor",
+              "must be 0 (off) or > 1")
         check(self.guard_settle >= 0, f"{key}.guard_settle", "must be >= 0")
         check(self.compile in ("none", "script", "compile"), f"{key}.compile",
               f"must be 'none', 'script' or 'compile', got {self.compile!r}")

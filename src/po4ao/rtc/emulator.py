@@ -142,7 +142,7 @@ def run_emulator(scenario, *, seed: int = 0, directory=None, prefix: str = "po4a
             write_bench(bench_path, residual=names["residual"], dm=names["dm"], metrics=names["metrics"],
                         directory=directory, mask=mask, modes=modes, frame_rate_hz=grid.frame_rate_hz,
                         stroke_nm=grid.stroke_nm, pitch_m=grid.pitch_m, residual_format=fmt, dm_format=fmt,
-                        spin_us=spin_us, port=port)
+                        spin_us=spin_us, port=port, clock="free" if hz else "lockstep")
         row = np.zeros(len(METRIC_COLUMNS))
         out = np.zeros(shape, np.float32)
         cmd = torch.zeros((1, n, n), dtype=torch.float32)

@@ -72,6 +72,10 @@ class RTCPlant:
         1.
     reproducible : bool
         False: a bench cannot replay its turbulence.
+    clock : {"free", "lockstep"}
+        ``streams.clock`` of the bench file: ``"free"`` (the default, a real RTC) runs on its
+        own camera clock, so po4ao keeps the loop closed while it trains
+        (:class:`po4ao.loop.LoopBridge`); ``"lockstep"`` waits for each command.
     step_s : numpy.ndarray
         ``(record_timing,)`` seconds from the start of the DM write to the next
         residual frame read, per step (work done between :meth:`write_command` and
@@ -102,6 +106,7 @@ class RTCPlant:
         if b.port not in PORTS:
             raise ValueError(f"bench {b.path}: streams.port {b.port!r} is not supported ({', '.join(PORTS)})")
         self.bench = b
+        self.clock = b.clock
         self.device = torch.device(device)
         modes = None if b.modes is None else torch.from_numpy(b.modes).to(torch.float32)
         self.grid = ActuatorGrid(mask=torch.from_numpy(b.mask), pitch_m=b.pitch_m, frame_rate_hz=b.frame_rate_hz,
@@ -145,6 +150,9 @@ class RTCPlant:
         self._lat = np.full((3, n_rec), np.nan)  # end to end, write, read (ns)
         self._n_cmd = self._n_read = 0
         self._pending_ns: int | None = None  # residual writer's stamp of the last observation handed out
+        self._late_commands = 0  # commands written after the bench had already published the next frame
+        self._t_last_frame: float | None = None  # perf_counter of the last frame handed out (frame intervals)
+        self._intervals = [0, 0.0, 0.0]  # count, sum (s), sum of squares (s^2) of the intervals between frames
 
     def _open(self, name: str, shape):
         s = open_stream(self.bench.port, name, self.bench.directory, shape=shape)
@@ -222,6 +230,8 @@ class RTCPlant:
         # the frame the bench has now: read_observation() returns a newer one, a measurement taken
         # after this command, however long the loop paused since the last read (issue 13)
         self._cnt0_at_write = self.residual.cnt0
+        if self.reader.last_cnt0 is not None and self._cnt0_at_write != self.reader.last_cnt0:
+            self._late_commands += 1  # a newer frame came before this command: it is applied a frame late
         self.dm.write(self._out)
         if timed:
             j = self._n_cmd
@@ -253,6 +263,13 @@ class RTCPlant:
             self._cnt0_at_write = None
         f = self.reader.next(b.timeout_s, out=self._frame)
         dt = f.t_ready - t0
+        if self._t_last_frame is not None:
+            iv = self._intervals
+            gap = f.t_ready - self._t_last_frame
+            iv[0] += 1
+            iv[1] += gap
+            iv[2] += gap * gap
+        self._t_last_frame = f.t_ready
         if self.reader.stats.relinked != relinks or i % 256 == 255:
             self._relink_dm()
         self._read_metrics(f)
@@ -286,6 +303,36 @@ class RTCPlant:
         """Steps and torn frames (the last frame's CRC checked first)."""
         self._check_torn()
         return self._stats
+
+    def frame_counters(self) -> dict[str, float]:
+        """Cumulative frame accounting since the plant was built (the contract's optional ``frame_counters``).
+
+        The loop's caller takes differences of two calls (per episode, see
+        :class:`po4ao.agent.PO4AOAgent`).
+
+        Returns
+        -------
+        dict of float
+            ``stale_frames``: residual frames passed over because they were written before
+            the last command (po4ao paused or behind); ``dropped_frames``: residual frames
+            never read (``cnt0`` gaps); ``late_commands``: commands written after the bench
+            had already published the next frame (applied a frame late);
+            ``torn_frames``, ``timeouts``; ``frame_intervals``, ``frame_interval_sum_s``,
+            ``frame_interval_sumsq_s2``: the intervals between consecutive frames handed
+            out (mean and jitter).  With the emulator's metrics columns:
+            ``late_frames`` (frames the DM kept the previous command) and
+            ``dropped_commands`` (DM commands the bench never applied).
+        """
+        st = self.reader.stats
+        iv = self._intervals
+        out = {"stale_frames": st.stale, "dropped_frames": st.dropped, "late_commands": self._late_commands,
+               "torn_frames": self.stats.torn, "timeouts": st.timeouts, "frame_intervals": iv[0],
+               "frame_interval_sum_s": iv[1], "frame_interval_sumsq_s2": iv[2]}
+        r = self._row
+        if r.shape[0] > 7 and np.isfinite(r[6]) and np.isfinite(r[7]):
+            out["late_frames"] = float(r[6])
+            out["dropped_commands"] = float(r[7])
+        return out
 
     @property
     def last_cnt0(self) -> int | None:

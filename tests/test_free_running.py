@@ -1,0 +1,250 @@
+"""A plant on its own clock (a bench): the loop is kept closed between episodes, every frame is accounted for.
+
+A real RTC does not wait while po4ao trains.  These tests use a *free-running* plant: the
+embedded simulator behind a thread that steps it every ``period`` seconds whatever the
+controller does, with the newest command it received (a command that comes after a frame's
+deadline is applied a frame late, and a frame without a new command keeps the previous one:
+late), like ``po4ao bench-emulator --hz``; and the emulator itself, in its own process.
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import math
+import threading
+import time
+
+import pytest
+import torch
+
+from po4ao.agent import PO4AOAgent
+from po4ao.control.integrator import IntegratorController
+from po4ao.learning.config import get_preset
+from po4ao.loop import ControlLoop, LoopBridge, plant_clock
+from po4ao.pipeline import PipelineError
+from po4ao.sim import AOSystem, get_scenario
+
+from _trainers import SlowTrainer
+
+
+class ClockedPlant:
+    """The tiny simulator stepped by its own clock thread every ``period`` s (a bench in miniature).
+
+    ``step(v)`` hands ``v`` to the clock and waits for the next frame the clock publishes.
+    The counters say what a bench would: frames the DM kept the previous command (late),
+    frames the controller never read (dropped).
+    """
+
+    clock = "free"
+    reproducible = False
+    batch = 1
+
+    def __init__(self, period: float = 0.002, fail_at: int | None = None):
+        sc = get_scenario("tiny", ["loop.extra_delay_frames=1"])
+        self.sim = AOSystem(sc, batch=1)
+        self.grid = self.sim.grid
+        self.n_modes = sc.control.n_modes
+        self.total_delay = sc.loop.total_delay
+        self.period = period
+        self.fail_at = fail_at
+        self._cv = threading.Condition()
+        self._cmd = torch.zeros((1,) + tuple(self.grid.shape))
+        self._new_cmd = False
+        self._obs = None
+        self._n = 0  # frames published
+        self._read = 0  # frame number last handed out
+        self.late = 0
+        self.steps_during: list[float] = []  # time of each controller step
+        self._stop = False
+        self._thread = None
+
+    def _tick(self):
+        t_next = time.perf_counter()
+        while not self._stop:
+            t_next += self.period
+            time.sleep(max(0.0, t_next - time.perf_counter()))
+            with self._cv:
+                if not self._new_cmd:
+                    self.late += 1
+                self._new_cmd = False
+                cmd = self._cmd.clone()
+            o = self.sim.step(cmd)
+            with self._cv:
+                self._obs = o
+                self._n += 1
+                self._cv.notify_all()
+
+    def reset(self, seed=None):
+        if self._thread is None:
+            self._obs = self.sim.reset(0)
+            self._thread = threading.Thread(target=self._tick, daemon=True)
+            self._thread.start()
+        with self._cv:
+            self._read = self._n
+            return self._obs.clone()
+
+    def step(self, command):
+        self.steps_during.append(time.perf_counter())
+        with self._cv:
+            self._cmd = command.clone()
+            self._new_cmd = True
+            n0 = self._n
+            if not self._cv.wait_for(lambda: self._n > n0, timeout=2.0):
+                raise TimeoutError("the clocked plant published no frame within 2 s")
+            self._read = self._n
+            o = self._obs.clone()
+        if self.fail_at is not None and len(self.steps_during) >= self.fail_at:
+            raise ConnectionError("residual stream gone")
+        return o
+
+    def metrics(self):
+        return self.sim.metrics()
+
+    def frame_counters(self):
+        with self._cv:
+            return {"late_frames": float(self.late), "dropped_frames": float(self._n - len(self.steps_during))}
+
+    def close(self):
+        self._stop = True
+        if self._thread is not None:
+            self._thread.join()
+
+
+@pytest.fixture
+def clocked():
+    plants = []
+
+    def make(**kw):
+        p = ClockedPlant(**kw)
+        plants.append(p)
+        return p
+
+    yield make
+    for p in plants:
+        p.close()
+
+
+def test_plant_clock_attribute():
+    sc = get_scenario("tiny")
+    assert plant_clock(AOSystem(sc)) == "lockstep"  # a simulator waits for its command
+
+    class Odd:
+        clock = "sometimes"
+
+    with pytest.raises(PipelineError, match="clock"):
+        plant_clock(Odd())
+
+
+def test_bridge_keeps_the_loop_running_while_the_caller_works(clocked):
+    plant = clocked()
+    loop = ControlLoop(plant, k=3)
+    loop.reset(0)
+    with LoopBridge(loop, IntegratorController(0.5), min_frames=5) as b:
+        time.sleep(0.3)  # a "training round": the bench keeps running
+    # at 500 Hz, 0.3 s is ~150 frames; the bridge ran most of them (a loaded machine loses some)
+    assert b.frames >= 40, b.stats()
+    assert b.stats()["bridge_frames"] == b.frames and b.mean_obs_sq > 0
+    assert math.isfinite(b.residual_rms_nm)
+    t = plant.steps_during
+    assert max(b - a for a, b in zip(t, t[1:])) < 0.2  # never left open for long
+
+
+def test_bridge_runs_its_minimum_frames_and_is_a_noop_when_disabled(clocked):
+    plant = clocked()
+    loop = ControlLoop(plant, k=3)
+    loop.reset(0)
+    with LoopBridge(loop, IntegratorController(0.5), min_frames=7) as b:
+        pass  # an instant boundary still refills the history
+    assert b.frames >= 7
+    t0 = loop.t
+    with LoopBridge(loop, IntegratorController(0.5), min_frames=7, enabled=False) as off:
+        time.sleep(0.05)
+    assert loop.t == t0 and off.stats() == {}
+
+
+def test_bridge_hands_a_plant_error_to_the_caller(clocked):
+    plant = clocked(fail_at=4)
+    loop = ControlLoop(plant, k=1)
+    loop.reset(0)
+    with pytest.raises(ConnectionError, match="residual stream"):
+        with LoopBridge(loop, IntegratorController(0.5), min_frames=2):
+            time.sleep(0.2)
+
+
+def _po(**kw):
+    over = ["rl.episodes=3", "rl.warmup_episodes=2", "replay.warmup_buffer_episodes=2", "rl.episode_length=60",
+            "mdp.n_history=2", "nn.filters=8", "nn.ensemble_size=2", "training.batch_size=8",
+            "training.warmup_dynamics_steps=10", "training.warmup_policy_steps=5", "training.dynamics_steps=3",
+            "training.policy_steps=2"]
+    return get_preset("cpu", over + [f"{k}={v}" for k, v in kw.items()])
+
+
+def test_sync_training_on_a_free_running_plant_keeps_the_loop_closed(clocked):
+    """The sync round (slowed to >= 0.5 s) runs while the integrator closes the loop; the next episode's
+    history is fresh; late frames and the jitter are counted per episode; the fast guard is on."""
+    plant = clocked()
+    agent = PO4AOAgent(_po(), plant, plant.n_modes, 0.5, seed=0, trainer_factory=functools.partial(SlowTrainer, sleep_s=0.1))
+    assert agent.free_running and agent.guard.fast_factor == agent.rt.guard_free_fast_factor > 1
+    agent.reset()
+    rows = agent.run()
+    assert [r["phase"] for r in rows] == ["warmup"] * 2 + ["po4ao"] * 3
+    k_min = 2 + 1 + plant.total_delay
+    for prev, r in zip(rows, rows[1:]):
+        assert r["bridge_frames"] >= k_min, r  # every boundary was bridged, the history refilled
+        assert r["bridge_s"] >= prev.get("train_s", 0.0) * 0.9, (prev, r)  # ... for the whole training round
+        assert math.isfinite(r["bridge_mean_obs_sq"])
+    for r in rows:
+        assert {"late_frames", "dropped_frames", "late_fraction"} <= r.keys(), r
+        assert 0 <= r["late_fraction"] <= 1
+    # no gap between two controller steps as long as a training round (>= 0.5 s a round)
+    t = plant.steps_during
+    assert max(b - a for a, b in zip(t, t[1:])) < 0.2
+
+
+def test_lockstep_plant_is_never_bridged():
+    sc = get_scenario("tiny", ["loop.extra_delay_frames=1"])
+    agent = PO4AOAgent(_po(), AOSystem(sc), sc.control.n_modes, 0.5, seed=0)
+    assert not agent.free_running and agent.guard.fast_factor == 0
+    agent.reset()
+    rows = agent.run()
+    assert not any("bridge_frames" in r or "late_frames" in r for r in rows)
+
+
+def test_keep_closed_off_leaves_the_dm_frozen_while_training(clocked):
+    plant = clocked()
+    agent = PO4AOAgent(_po(**{"realtime.keep_closed": "false"}), plant, plant.n_modes, 0.5, seed=0,
+                       trainer_factory=functools.partial(SlowTrainer, sleep_s=0.1))
+    agent.reset()
+    rows = agent.run()
+    assert not any("bridge_frames" in r for r in rows)
+    t = plant.steps_during
+    assert max(b - a for a, b in zip(t, t[1:])) >= 0.2  # the measured alternative: the loop open while training
+
+
+def test_job_against_the_clocked_emulator_accounts_for_every_frame(tmp_path, capsys):
+    """``po4ao run --backend rtc`` against ``po4ao bench-emulator --hz 250`` in its own process: late, dropped
+    and stale frames per episode and in the summary, the loop bridged between episodes, the true residual
+    leading the summary."""
+    from po4ao.cli import main
+    from po4ao.rtc.emulator import EmulatorProcess
+
+    with EmulatorProcess("tiny", ["loop.extra_delay_frames=1"], seed=2, hz=250, idle_timeout_s=600) as emu:
+        assert "clock = \"free\"" in emu.bench.read_text()
+        args = ["run", "--backend", "rtc", "--bench", str(emu.bench), "--scenario", "tiny", "--preset", "cpu",
+                "--heldout-frames", "0", "--seed", "1", "--out", str(tmp_path / "run"), "--json"]
+        for o in ["rl.episode_length=100", "rl.warmup_episodes=2", "replay.warmup_buffer_episodes=2",
+                  "rl.episodes=3", "mdp.n_history=2", "nn.filters=8", "nn.ensemble_size=2",
+                  "training.batch_size=8", "training.warmup_dynamics_steps=10", "training.warmup_policy_steps=5",
+                  "training.dynamics_steps=3", "training.policy_steps=2", "integrator.gain=0.4"]:
+            args += ["--set", o]
+        assert main(args) == 0, emu.log_text()[-2000:]
+    s = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    rows = [json.loads(line) for line in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
+    for r in rows:
+        assert {"late_frames", "dropped_commands", "late_commands", "stale_frames", "late_fraction",
+                "frame_jitter_us", "frame_interval_us"} <= r.keys(), r
+        assert 2000 < r["frame_interval_us"] < 40000  # the bench's 4 ms clock, as po4ao saw it
+    assert all(r["bridge_frames"] >= 2 + 1 + 2 for r in rows[1:])
+    assert s["headline_metric"] == "true_residual" and "late_fraction" in s and s["bridge_frames"] > 0
+    assert "late_frames" in s and "dropped_commands" in s and "stale_frames" in s
