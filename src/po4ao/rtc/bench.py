@@ -10,6 +10,8 @@ Example (every key but ``streams.residual``, ``streams.dm`` and ``grid.mask`` op
     metrics = "po4ao_metrics"  # optional: float64 [cnt0, residual_rms_nm, open_loop_rms_nm, strehl, ...]
     timeout_s = 1.0            # a residual stream silent this long stops the loop
     spin_us = 0.0              # busy-poll the residual this long before sleeping (lower latency, one core)
+    clock = "free"             # "free": the RTC's camera runs on its own clock (a real bench, the default);
+                               # "lockstep": it waits for each DM command (po4ao bench-emulator without --hz)
     semaphore = 9              # residual semaphore index to wait on (isio: preferred, default first free;
                                # dao: required distinct from other readers' of the stream, default the last)
 
@@ -85,6 +87,7 @@ class Bench:
     residual_scale: float = 1.0
     dm_scale: float = 1.0
     commands: str = "absolute"
+    clock: str = "free"
 
     @property
     def n_valid(self) -> int:
@@ -125,7 +128,7 @@ def load_bench(path: str | os.PathLike) -> Bench:
     except tomllib.TOMLDecodeError as e:
         raise ConfigError("bench", f"{p} is not valid TOML: {e}") from e
     known = {"streams": {"port", "directory", "residual", "dm", "metrics", "timeout_s", "spin_us",
-                         "semaphore"},
+                         "semaphore", "clock"},
              "grid": {"mask", "modes", "frame_rate_hz", "stroke_nm", "pitch_m"},
              "format": {"residual", "dm", "sign", "residual_scale", "dm_scale", "commands"}}
     for sec, v in d.items():
@@ -158,13 +161,14 @@ def load_bench(path: str | os.PathLike) -> Bench:
               pitch_m=float(gr.get("pitch_m", 1.0)), residual_format=str(fm.get("residual", "vector")),
               dm_format=str(fm.get("dm", "vector")), sign=int(fm.get("sign", 1)),
               residual_scale=float(fm.get("residual_scale", 1.0)), dm_scale=float(fm.get("dm_scale", 1.0)),
-              commands=str(fm.get("commands", "absolute")))
+              commands=str(fm.get("commands", "absolute")), clock=str(st.get("clock", "free")))
     if b.directory is not None and not os.path.isabs(b.directory):
         b.directory = str(base / b.directory)
     for key, val, ok in (("streams.port", b.port, ("isio", "dao")),
                          ("format.residual", b.residual_format, ("vector", "image")),
                          ("format.dm", b.dm_format, ("vector", "image")),
-                         ("format.commands", b.commands, ("absolute", "delta"))):
+                         ("format.commands", b.commands, ("absolute", "delta")),
+                         ("streams.clock", b.clock, ("free", "lockstep"))):
         if val not in ok:
             raise ConfigError(key, f"{val!r} in bench file {p}: expected one of {', '.join(ok)}")
     if b.sign not in (1, -1):
@@ -186,7 +190,7 @@ def write_bench(path: str | os.PathLike, *, residual: str, dm: str, mask: np.nda
                 metrics: str | None = None, directory: str | None = None, frame_rate_hz: float = 1000.0,
                 stroke_nm: float = 1.0, pitch_m: float = 1.0, residual_format: str = "vector",
                 dm_format: str = "vector", sign: int = 1, timeout_s: float = 1.0, spin_us: float = 0.0,
-                port: str = "isio", semaphore: int | None = None) -> Path:
+                port: str = "isio", semaphore: int | None = None, clock: str = "free") -> Path:
     """Write a bench file and its ``.npy`` arrays (``<stem>_mask.npy``, ``<stem>_modes.npy``) beside it."""
     p = Path(path)
     p.parent.mkdir(parents=True, exist_ok=True)
@@ -199,7 +203,8 @@ def write_bench(path: str | os.PathLike, *, residual: str, dm: str, mask: np.nda
         lines.append(f"metrics = {_q(metrics)}")
     if semaphore is not None:
         lines.append(f"semaphore = {int(semaphore)}")
-    lines += [f"timeout_s = {float(timeout_s)!r}", f"spin_us = {float(spin_us)!r}", "", "[grid]", f"mask = {_q(p.stem + '_mask.npy')}"]
+    lines += [f"timeout_s = {float(timeout_s)!r}", f"spin_us = {float(spin_us)!r}", f"clock = {_q(clock)}", "",
+              "[grid]", f"mask = {_q(p.stem + '_mask.npy')}"]
     if modes is not None:
         np.save(p.with_name(p.stem + "_modes.npy"), np.asarray(modes, np.float64))
         lines.append(f"modes = {_q(p.stem + '_modes.npy')}")
