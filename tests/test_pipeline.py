@@ -167,7 +167,8 @@ def test_example_numpy_plant_passes_and_reports_delay_2():
     assert r.response[0] == 0.0 and r.response[1] == pytest.approx(1.0, abs=1e-5)
     # only residual_rms_nm: every metric key is optional
     assert r.metric_keys == ("residual_rms_nm",) and set(r.metric_keys) <= set(METRIC_KEYS)
-    assert r.reproducible and {"reproducible", "command copy", "push", "metrics"} <= set(r.checks)
+    assert r.reproducible and {"reproducible", "command copy", "push", "metrics", "orientation"} <= set(r.checks)
+    assert r.orientation == "ok" and r.orientation_scores["ok"] == pytest.approx(1.0, abs=1e-6)
     assert r.n_modes_available == p.grid.n_valid
     json.dumps(r.to_dict())
     assert "delay 2 frame(s), sign OK" in str(r)

@@ -276,7 +276,7 @@ def test_rtc_check_against_a_dao_emulator(capsys):
         assert "port = \"dao\"" in emu.bench.read_text()
         assert main(["rtc", "check", "--bench", str(emu.bench), "--cycles", "8", "--json"]) == 0
         rep = _last_json(capsys)["report"]
-        assert rep["sign"] == 1 and rep["delay_frames"] == 1
+        assert rep["sign"] == 1 and rep["delay_frames"] == 1 and rep["orientation"] == "ok"
 
 
 # ------------------------------------------------------------------------------------------ latency

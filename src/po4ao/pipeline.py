@@ -60,8 +60,8 @@ import torch
 from .config import ConfigError, as_int
 from .geometry import ActuatorGrid
 
-__all__ = ["Pipeline", "PipelineError", "PipelineReport", "METRIC_KEYS", "check_pipeline", "check_observation",
-           "check_metrics", "check_n_modes"]
+__all__ = ["Pipeline", "PipelineError", "RegistrationError", "PipelineReport", "METRIC_KEYS", "ORIENTATIONS",
+           "check_pipeline", "check_observation", "check_metrics", "check_n_modes", "apply_orientation"]
 
 
 METRIC_KEYS: dict[str, str] = {
@@ -79,6 +79,93 @@ science camera).  Other keys are allowed and validated the same way.
 
 class PipelineError(RuntimeError):
     """A pipeline broke the contract (wrong shape, dtype, NaN, sign, ...)."""
+
+
+class RegistrationError(PipelineError):
+    """The DM is mis-oriented or shifted, or does not respond (raised by :func:`check_pipeline`).
+
+    Attributes
+    ----------
+    orientation : str
+        What the probe found: one of :data:`ORIENTATIONS` other than ``"ok"``, or
+        ``"no response"``.
+    report : PipelineReport
+        What was measured up to the failure (``report.orientation``,
+        ``report.orientation_scores``), for a caller that prints or records it.
+    """
+
+    def __init__(self, message: str, orientation: str, report: "PipelineReport"):
+        super().__init__(message)
+        self.orientation = orientation
+        self.report = report
+
+
+ORIENTATIONS: tuple[str, ...] = ("ok", "transposed", "anti_transposed", "flip_x", "flip_y", "rot90", "rot180",
+                                 "rot270", "shift +1 x", "shift -1 x", "shift +1 y", "shift -1 y")
+"""What a DM can do to the command image, as named by :func:`check_pipeline` (``report.orientation``).
+
+``x`` is the column index (the last axis of the ``(n_act, n_act)`` image), ``y`` the row
+index.  ``flip_x`` reverses the columns, ``flip_y`` the rows; ``rot90`` is
+``torch.rot90(v, 1, (-2, -1))`` (``numpy.rot90``: counter-clockwise with row 0 at the
+top), ``rot270`` its inverse; ``transposed`` swaps rows and columns, ``anti_transposed``
+mirrors about the other diagonal; ``shift +1 x`` moves the command one actuator towards
+larger column indices.  :func:`apply_orientation` applies one.
+"""
+
+_INVERSE = {"rot90": "rot270", "rot270": "rot90", "shift +1 x": "shift -1 x", "shift -1 x": "shift +1 x",
+            "shift +1 y": "shift -1 y", "shift -1 y": "shift +1 y"}  # the others are their own inverse
+
+_DESCRIBE = {"transposed": "transposed (rows and columns swapped)",
+             "anti_transposed": "mirrored about the anti-diagonal",
+             "flip_x": "flipped along x (columns reversed)", "flip_y": "flipped along y (rows reversed)",
+             "rot90": "rotated by 90° (torch.rot90(v, 1, (-2, -1)))", "rot180": "rotated by 180°",
+             "rot270": "rotated by 270° (torch.rot90(v, 3, (-2, -1)))",
+             "shift +1 x": "shifted by +1 actuator along x (towards larger column indices)",
+             "shift -1 x": "shifted by -1 actuator along x (towards smaller column indices)",
+             "shift +1 y": "shifted by +1 actuator along y (towards larger row indices)",
+             "shift -1 y": "shifted by -1 actuator along y (towards smaller row indices)"}
+
+
+def _shift(img: torch.Tensor, d: int, dim: int) -> torch.Tensor:
+    n = img.shape[dim]
+    out = torch.zeros_like(img)
+    if d > 0:
+        out.narrow(dim, d, n - d).copy_(img.narrow(dim, 0, n - d))
+    else:
+        out.narrow(dim, 0, n + d).copy_(img.narrow(dim, -d, n + d))
+    return out
+
+
+def apply_orientation(img: torch.Tensor, orientation: str) -> torch.Tensor:
+    """``img`` ``(..., n_act, n_act)`` as a DM with this orientation error applies it.
+
+    Parameters
+    ----------
+    img : torch.Tensor
+        ``(..., n_act, n_act)`` command image (any units).
+    orientation : str
+        One of :data:`ORIENTATIONS`.  A shift fills the vacated row or column with zeros
+        (the actuators pushed off the grid are lost); mask the result if needed.
+
+    Returns
+    -------
+    torch.Tensor
+        A new tensor of the same shape.  To undo an orientation found by
+        :func:`check_pipeline`, apply its inverse (``rot90`` <-> ``rot270``, ``shift +1 x``
+        <-> ``shift -1 x``, ...; the others are their own inverse).
+    """
+    t = {"ok": lambda x: x.clone(), "transposed": lambda x: x.transpose(-2, -1).clone(),
+         "anti_transposed": lambda x: torch.rot90(x, 2, (-2, -1)).transpose(-2, -1).clone(),
+         "flip_x": lambda x: x.flip(-1), "flip_y": lambda x: x.flip(-2),
+         "rot90": lambda x: torch.rot90(x, 1, (-2, -1)), "rot180": lambda x: torch.rot90(x, 2, (-2, -1)),
+         "rot270": lambda x: torch.rot90(x, 3, (-2, -1)),
+         "shift +1 x": lambda x: _shift(x, 1, -1), "shift -1 x": lambda x: _shift(x, -1, -1),
+         "shift +1 y": lambda x: _shift(x, 1, -2), "shift -1 y": lambda x: _shift(x, -1, -2)}
+    if orientation not in t:
+        raise ValueError(f"orientation {orientation!r}: expected one of {', '.join(ORIENTATIONS)}")
+    if img.shape[-1] != img.shape[-2]:
+        raise ValueError(f"image has shape {tuple(img.shape[-2:])}: expected a square (n_act, n_act) image")
+    return t[orientation](img)
 
 
 @runtime_checkable
@@ -231,6 +318,18 @@ class PipelineReport:
         the observation of the ``k``-th step with the push held (reproducible plants), or
         per frame after the push-pull switch (non-reproducible plants; the frames
         before the delay then read ``-gain``).
+    orientation : str or None
+        What the orientation probe found: ``"ok"``; one of :data:`ORIENTATIONS` (then
+        :func:`check_pipeline` raises :class:`RegistrationError`, whose ``report`` has
+        it); ``"no response"`` (neither the push nor the probe came back: raised too);
+        ``"undetermined"`` (the push came back, the probe did not decide: a warning);
+        None when the probe did not run.
+    orientation_scores : dict of str to float
+        Cosine between the probe's response and the probe as each orientation of
+        :data:`ORIENTATIONS` would apply it (1 = that orientation explains the
+        response exactly; a sign inversion gives -1); empty when the probe did not run.
+    probe : str or None
+        What the orientation probe pushed.
     reproducible : bool
         The plant's ``reproducible`` attribute (True when absent).
     metric_keys : tuple of str
@@ -252,6 +351,9 @@ class PipelineReport:
     poke: str | None = None
     poke_amplitude: float = 0.0
     response: tuple[float, ...] = ()
+    orientation: str | None = None
+    orientation_scores: dict[str, float] = field(default_factory=dict)
+    probe: str | None = None
     reproducible: bool = True
     metric_keys: tuple[str, ...] = ()
     n_modes_available: int = 0
@@ -269,11 +371,20 @@ class PipelineReport:
         if self.poke is not None:
             lines.append(f"  push of {self.poke} ({self.poke_amplitude:g} peak): delay {self.delay_frames} frame(s), "
                          f"sign OK, gain {self.gain:.3g}, correlation {self.correlation:.3g}")
+        if self.orientation is not None:
+            lines.append(f"  orientation {self.orientation} (probe of {self.probe}): "
+                         f"{_score_text(self.orientation_scores)}")
         lines.append(f"  metrics: {', '.join(self.metric_keys) or 'none'}; "
                      f"control.n_modes <= {self.n_modes_available}; reproducible: {self.reproducible}")
         lines += [f"  skipped {s}" for s in self.skipped]
         lines += [f"  warning: {w}" for w in self.warnings]
         return "\n".join(lines)
+
+
+def _score_text(scores: Mapping[str, float], n: int = 3) -> str:
+    """``"ok 0.98, shift +1 x 0.31, ..."``: the ``n`` orientations that explain the probe best."""
+    best = sorted(scores, key=lambda k: -abs(scores[k]))[:n]
+    return ", ".join(f"{k} {scores[k]:.2f}" for k in best) if best else "no scores"
 
 
 def _poke_pattern(grid: ActuatorGrid) -> tuple[torch.Tensor, str]:
@@ -295,7 +406,8 @@ def _poke_pattern(grid: ActuatorGrid) -> tuple[torch.Tensor, str]:
 
 
 def check_pipeline(p, n_steps: int = 5, seed: int = 123, *, poke: float | None = 0.05, max_delay: int = 10,
-                   min_gain: float = 0.05, cycles: int = 16, soak: int = 200) -> PipelineReport:
+                   min_gain: float = 0.05, cycles: int = 16, soak: int = 200,
+                   orientation: bool = True) -> PipelineReport:
     """Validate any pipeline implementation against the contract, and measure it.
 
     Checks, in order:
@@ -313,7 +425,16 @@ def check_pipeline(p, n_steps: int = 5, seed: int = 123, *, poke: float | None =
     5. the push: a small push of KL mode 0 (or of the central actuator when
        ``grid.modes`` is None) held on the DM must come back in the observation with
        the sign of the convention, ``Δo ≈ -gain · push``, after the plant's delay.
-       ``Δo`` is the difference to a reference run without the push on the same seed.
+       ``Δo`` is the difference to a reference run without the push on the same seed;
+    6. the orientation probe: ``±poke`` with a fixed pseudo-random sign on every valid
+       actuator (corners and off-diagonal ones included), held like the push; its
+       response is compared with the probe as a transposed, flipped (x or y), rotated
+       (90/180/270°) or one-actuator-shifted (±x, ±y) DM would apply it
+       (:data:`ORIENTATIONS`).  A DM that is any of these raises
+       :class:`RegistrationError` naming it (``report.orientation``); a DM that answers
+       neither the push nor the probe raises it with ``"no response"``.  A single
+       central actuator or KL mode cannot tell these apart: a transposed DM passes it,
+       and a flipped or shifted one looks like no response.
 
     For a plant with ``reproducible = False`` (hardware), checks 3 and 4 are skipped
     (with a warning) and the push is measured against the live disturbance: after a
@@ -343,6 +464,10 @@ def check_pipeline(p, n_steps: int = 5, seed: int = 123, *, poke: float | None =
     soak : int
         Consecutive steps after one reset whose observations are all checked (a NaN
         that appears only after a while); 0 skips it.
+    orientation : bool
+        Run the orientation probe (check 6; one more run of ``max_delay + 3`` frames, or
+        as many push-pull cycles again on a non-reproducible plant).  It needs the push:
+        with ``poke`` None it does not run either.
 
     Returns
     -------
@@ -353,6 +478,10 @@ def check_pipeline(p, n_steps: int = 5, seed: int = 123, *, poke: float | None =
     ------
     PipelineError
         With a message saying what is wrong.
+    RegistrationError
+        (a PipelineError) The DM is transposed, flipped, rotated or shifted, or answers
+        neither the push nor the probe; ``.orientation`` names it, ``.report`` has what
+        was measured.
     """
     grid = getattr(p, "grid", None)
     if not isinstance(grid, ActuatorGrid):
@@ -451,64 +580,126 @@ def check_pipeline(p, n_steps: int = 5, seed: int = 123, *, poke: float | None =
             check_observation(o_none, grid, batch, "reset(None) observation")
 
             res = dict(delay_frames=None, sign=None, gain=None, correlation=None, poke=None, response=())
+            failure = None
             if poke:
-                res = _measure_push(p, grid, batch, seed, float(poke), int(max_delay), float(min_gain), int(cycles),
-                                    reproducible, do_step)
+                res, failure = _measure_push(p, grid, batch, seed, float(poke), int(max_delay), float(min_gain),
+                                             int(cycles), reproducible, do_step, bool(orientation))
                 checks.append("push")
+                if orientation:
+                    checks.append("orientation")
+                else:
+                    skipped.append("orientation: orientation=False")
+                if res["orientation"] == "undetermined" and failure is None:
+                    warn(f"the orientation probe did not decide ({_score_text(res['orientation_scores'])}): the "
+                         "response is weak, or between two orientations (a misregistration of a fraction of an "
+                         "actuator?)")
             else:
-                skipped.append("push: poke=None")
+                skipped += ["push: poke=None", "orientation: poke=None"]
     except PipelineError:
         raise
     except Exception as e:  # the plant itself failed: say so, with what it raised
         raise PipelineError(f"the plant raised {type(e).__name__} during check_pipeline: {e}") from e
 
-    return PipelineReport(poke_amplitude=float(poke or 0.0), reproducible=reproducible,
-                          metric_keys=tuple(metric_keys), n_modes_available=grid.n_modes_available,
-                          checks=tuple(checks), skipped=tuple(skipped), warnings=tuple(notes), **res)
+    if failure is not None:  # checks lists what passed
+        checks = [c for c in checks if c not in ("push", "orientation")]
+    report = PipelineReport(poke_amplitude=float(poke or 0.0), reproducible=reproducible,
+                            metric_keys=tuple(metric_keys), n_modes_available=grid.n_modes_available,
+                            checks=tuple(checks), skipped=tuple(skipped), warnings=tuple(notes), **res)
+    if failure is not None:
+        raise RegistrationError(failure[0], failure[1], report)
+    return report
 
 
-def _measure_push(p, grid, batch, seed, poke, max_delay, min_gain, cycles, reproducible, do_step) -> dict:
-    """Check 5 of :func:`check_pipeline`; returns the report fields of the push."""
+def _probe_pattern(grid: ActuatorGrid, tries: int = 16) -> torch.Tensor:
+    """``(n_act, n_act)`` float64 ±1 on the valid actuators, 0 outside: the orientation probe.
+
+    A pseudo-random sign per valid actuator (corners and off-diagonal ones included), the
+    most distinguishable of ``tries`` fixed draws: each is scored by how far its
+    response through a broad symmetric kernel (a DM's neighbour coupling and a
+    reconstructor's smoothing) correlates better with the pattern itself than with any
+    other orientation or shift of it (:data:`ORIENTATIONS`).  Deterministic.
+    """
+    mask = grid.mask.cpu()
+    maskd = mask.double()
+    kernel = torch.tensor([[0.25, 0.5, 0.25], [0.5, 1.0, 0.5], [0.25, 0.5, 0.25]], dtype=torch.float64)
+    best, best_margin = None, -float("inf")
+    for i in range(tries):
+        gen = torch.Generator().manual_seed(1 + i)
+        v = torch.randint(0, 2, (grid.n_valid,), generator=gen).double() * 2 - 1
+        img = grid.to_image(v)
+        blurred = torch.nn.functional.conv2d(img[None, None], kernel[None, None], padding=1)[0, 0] * maskd
+        s = _scores(blurred, img, maskd)
+        margin = s["ok"] - max(abs(s[k]) for k in ORIENTATIONS[1:])
+        if margin > best_margin:
+            best, best_margin = img, margin
+    return best
+
+
+def _scores(response: torch.Tensor, pattern: torch.Tensor, maskd: torch.Tensor) -> dict[str, float]:
+    """Cosine between ``response`` ``(n, n)`` and ``pattern`` as each orientation would apply it (masked)."""
+    rn = float(response.norm())
+    out = {}
+    for name in ORIENTATIONS:
+        t = apply_orientation(pattern, name) * maskd
+        out[name] = float((response * t).sum()) / max(rn * float(t.norm()), 1e-300)
+    return out
+
+
+def _measure_push(p, grid, batch, seed, poke, max_delay, min_gain, cycles, reproducible, do_step,
+                  orientation) -> tuple[dict, tuple[str, str] | None]:
+    """Check 5 of :func:`check_pipeline` and the orientation probe.
+
+    Returns the report fields, and ``(message, orientation)`` when the DM is
+    mis-oriented, shifted or does not respond (the caller raises
+    :class:`RegistrationError` with the report); a wrong sign or a delay past
+    ``max_delay`` raise :class:`PipelineError` here.
+    """
     pattern, name = _poke_pattern(grid)
     length = max_delay + 3  # frames per block: the last 3 are past any delay searched for
-    norm = float((pattern * pattern).sum())
+    maskd = grid.mask.cpu().double()
+    probe_img = _probe_pattern(grid) if orientation else None
 
-    def project(o):  # (batch,) coefficient of the observation on the pattern, in push units
-        return (o.detach().cpu().double() * pattern).sum((-2, -1)) / (poke * norm)
+    def project(o, pat):  # (batch,) coefficient of the observation on the pattern, in push units
+        return (o.detach().cpu().double() * pat).sum((-2, -1)) / (poke * float((pat * pat).sum()))
 
-    def hold(level, frames, dtype, device, label):
-        img = (level * poke * pattern).to(device, dtype)
+    def hold(pat, level, frames, dtype, device, label):
+        img = (level * poke * pat).to(device, dtype)
         out = []
         for i in range(frames):
             out.append(do_step(img.expand((batch,) + grid.shape).clone(), i, label).detach().cpu().double())
         return torch.stack(out)  # (frames, batch, n_act, n_act)
 
+    # fit of a step -gain -> +gain at frame D to every frame (live plants): |gain_D| peaks at the true delay
+    ks = torch.arange(1, length + 1, dtype=torch.float64)
+    steps = (ks[None, :] >= ks[:, None]).double() * 2 - 1  # (D, frames): -1 before frame D, +1 from it
+
+    def live(pat, what):  # push-pull blocks on the live disturbance: (cycles, frames, batch, n, n)
+        hold(pat, 1.0, length, dt, dev, f"settling {what} step()")
+        minus = [hold(pat, -1.0, length, dt, dev, f"pulled {what} step()")]
+        plus = []
+        for _ in range(cycles):
+            plus.append(hold(pat, 1.0, length, dt, dev, f"pushed {what} step()"))
+            minus.append(hold(pat, -1.0, length, dt, dev, f"pulled {what} step()"))
+        # each + block against the mean of the - blocks around it: a linear drift of the disturbance cancels
+        m = torch.stack(minus)
+        return (torch.stack(plus) - (m[:-1] + m[1:]) / 2) / 2
+
     o0 = p.reset(seed)
     dt, dev = o0.dtype, o0.device
     if reproducible:
-        ref = hold(0.0, length, dt, dev, "reference step()")
+        ref = hold(pattern, 0.0, length, dt, dev, "reference step()")
         p.reset(seed)
-        pushed = hold(1.0, length, dt, dev, "pushed step()")
+        pushed = hold(pattern, 1.0, length, dt, dev, "pushed step()")
         delta = pushed - ref  # (frames, batch, n, n)
-        d = -torch.stack([project(x) for x in delta])  # (frames, batch): +gain once the push is seen
+        d = -torch.stack([project(x, pattern) for x in delta])  # (frames, batch): +gain once the push is seen
         steady = d[-3:].mean(0)  # (batch,)
         noise = torch.zeros_like(steady)
         late = delta[-3:].mean(0)
+        best = None
     else:
-        hold(1.0, length, dt, dev, "settling step()")
-        minus = [hold(-1.0, length, dt, dev, "pulled step()")]
-        plus = []
-        for _ in range(cycles):
-            plus.append(hold(1.0, length, dt, dev, "pushed step()"))
-            minus.append(hold(-1.0, length, dt, dev, "pulled step()"))
-        # each + block against the mean of the - blocks around it: a linear drift of the disturbance cancels
-        m = torch.stack(minus)
-        half = (torch.stack(plus) - (m[:-1] + m[1:]) / 2) / 2  # (cycles, frames, batch, n, n)
-        per = -torch.stack([torch.stack([project(x) for x in c]) for c in half])  # (cycles, frames, batch)
+        half = live(pattern, "push")  # (cycles, frames, batch, n, n)
+        per = -torch.stack([torch.stack([project(x, pattern) for x in c]) for c in half])  # (cycles, frames, batch)
         d = per.mean(0)
-        # fit a step -gain -> +gain at frame D to every frame: |gain_D| is largest at the true delay
-        ks = torch.arange(1, length + 1, dtype=torch.float64)
-        steps = (ks[None, :] >= ks[:, None]).double() * 2 - 1  # (D, frames): -1 before frame D, +1 from it
         fits = torch.einsum("dk,ckb->dcb", steps, per) / length  # (D, cycles, batch)
         best = int(fits.mean((1, 2)).abs().argmax())
         steady = fits[best].mean(0)
@@ -516,15 +707,65 @@ def _measure_push(p, grid, batch, seed, poke, max_delay, min_gain, cycles, repro
         late = torch.einsum("k,ckbij->bij", steps[best], half) / (cycles * length)
 
     gain_b = steady  # (batch,)
-    where = f"a push of {name} by {poke:g} (peak, normalised units)"
     weak = (gain_b.abs() < min_gain) | (gain_b.abs() <= 3 * noise)
+
+    # the orientation probe: which orientation of the probe pattern the DM applied
+    found, scores, probe_gain, probe_ok = None, {}, 0.0, False
+    if orientation:
+        if reproducible:
+            p.reset(seed)
+            probed = hold(probe_img, 1.0, length, dt, dev, "probe step()")
+            resp = -(probed - ref)[-3:].mean(0).mean(0) / poke  # (n, n), batch mean, in units of the probe
+            per_cycle = None
+        else:
+            half_p = live(probe_img, "probe")
+            # its own delay, where its response has the most energy (whatever the orientation; the push's
+            # delay is noise when a mis-oriented DM missed the push)
+            late_d = torch.einsum("dk,ckbij->dij", steps, half_p)
+            bp = int((late_d ** 2).sum((-2, -1)).argmax())
+            per_cycle = -torch.einsum("k,ckbij->cij", steps[bp], half_p) / (length * batch * poke)  # (cycles, n, n)
+            resp = per_cycle.mean(0)
+        scores = _scores(resp, probe_img, maskd)
+        found = max(ORIENTATIONS, key=lambda k: abs(scores[k]))
+        t = apply_orientation(probe_img, found) * maskd
+        norm_t = float((t * t).sum())
+        probe_gain = float((resp * t).sum()) / norm_t
+        probe_ok = abs(probe_gain) >= min_gain
+        if per_cycle is not None and cycles > 1:
+            g_c = (per_cycle * t).sum((-2, -1)) / norm_t
+            probe_ok = probe_ok and abs(probe_gain) > 3 * float(g_c.std()) / cycles ** 0.5
+        runner = max((k for k in ORIENTATIONS if k != found), key=lambda k: abs(scores[k]))
+        if probe_ok and found != "ok" and abs(scores[found]) - abs(scores[runner]) < 0.05:
+            found = "undetermined"  # between two orientations (a sub-actuator misregistration?): not a verdict
+        elif not probe_ok:
+            found = "no response" if bool(weak.any()) else "undetermined"
+    probe_text = f"±{poke:g} pseudo-random signs on all {grid.n_valid} valid actuators" if orientation else None
+    fields = dict(orientation=found, orientation_scores=scores, probe=probe_text)
+
+    where = f"a push of {name} by {poke:g} (peak, normalised units)"
+    if found in ORIENTATIONS and found != "ok":
+        inv = _INVERSE.get(found, found)
+        sign = " and the observation's sign inverted" if scores[found] < 0 else ""
+        msg = (f"DM orientation: the DM applies the command {_DESCRIBE[found]}{sign}: the probe "
+               f"({probe_text}) came back as {found!r} (cosine {scores[found]:+.2f}; as sent, 'ok' "
+               f"{scores['ok']:+.2f}; gain {abs(probe_gain):.3g}); "
+               + (f"the push of {name} was not seen, " if bool(weak.any()) else "")
+               + "fix the actuator map between po4ao's (n_act, n_act) command image and the DM "
+               f"(apply_orientation(command, {inv!r}) undoes it) or the bench's mask/ordering")
+        return dict(delay_frames=None, sign=None, gain=None, correlation=None, poke=name, response=(),
+                    **fields), (msg, found)
     if bool(weak.any()):
         b = int(weak.nonzero()[0])
-        raise PipelineError(
-            f"no response to {where} within {max_delay} frames: observation moved by "
-            f"{float(-gain_b[b]) + 0.0:+.3g}·push on system {b} (|gain| < {min_gain:g}{' or < 3 standard errors' if not reproducible else ''}); "
-            "does step() apply the command to the DM, and does the observation see the DM?"
-            + ("" if reproducible else " (live disturbance: raise poke= or cycles=, or stop the turbulence)"))
+        probe_note = {"no response": "; the orientation probe saw no response either",
+                      "ok": "; the orientation probe did come back, in the right orientation",
+                      "undetermined": "; the orientation probe did not decide"}.get(found, "")
+        msg = (f"no response to {where} within {max_delay} frames: observation moved by "
+               f"{float(-gain_b[b]) + 0.0:+.3g}·push on system {b} (|gain| < {min_gain:g}"
+               f"{' or < 3 standard errors' if not reproducible else ''}){probe_note}; "
+               "does step() apply the command to the DM, and does the observation see the DM?"
+               + ("" if reproducible else " (live disturbance: raise poke= or cycles=, or stop the turbulence)"))
+        return dict(delay_frames=None, sign=None, gain=None, correlation=None, poke=name, response=(),
+                    **fields), (msg, "no response")
     if bool((gain_b < 0).any()):
         b = int((gain_b < 0).nonzero()[0])
         raise PipelineError(
@@ -544,4 +785,4 @@ def _measure_push(p, grid, batch, seed, poke, max_delay, min_gain, cycles, repro
     ideal = -pattern
     corr = (late * ideal).sum((-2, -1)) / (late.flatten(-2).norm(dim=-1) * ideal.norm()).clamp_min(1e-300)
     return dict(delay_frames=k, sign=1, gain=g, correlation=float(corr.mean()), poke=name,
-                response=tuple(float(x) / g for x in dm))
+                response=tuple(float(x) / g for x in dm), **fields), None

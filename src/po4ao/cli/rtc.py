@@ -91,10 +91,11 @@ def cmd_selftest(args) -> int:
 def cmd_check(args) -> int:
     import warnings
 
-    from ..pipeline import check_pipeline
+    from ..pipeline import RegistrationError, check_pipeline
     from ..rtc.plant import RTCPlant
 
     _check_bench_file(args.bench)
+    failed = None
     with RTCPlant(bench=args.bench) as plant:
         o = plant.reset(None)
         t0 = time.perf_counter()
@@ -103,16 +104,28 @@ def cmd_check(args) -> int:
               f"{plant.residual.dtype}), DM {plant.dm.path}; |o_0| = {float(o.norm()):.4g}", file=sys.stderr)
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            rep = check_pipeline(plant, poke=args.poke, max_delay=args.max_delay, cycles=args.cycles)
+            try:
+                rep = check_pipeline(plant, poke=args.poke, max_delay=args.max_delay, cycles=args.cycles)
+            except RegistrationError as e:  # mis-oriented, shifted or deaf DM: the report still says what was seen
+                failed, rep = e, e.report
         wall = time.perf_counter() - t0
         d = plant.describe()
-    print(rep, file=sys.stderr)
+    if failed is None:
+        print(rep, file=sys.stderr)
+    else:
+        scores = ", ".join(f"{k} {v:+.2f}" for k, v in sorted(rep.orientation_scores.items(),
+                                                              key=lambda kv: -abs(kv[1]))[:4])
+        print(f"po4ao: plant error: {failed}", file=sys.stderr)
+        print(f"  orientation: {rep.orientation} ({scores or 'no scores'})", file=sys.stderr)
     frames = d["frames"]
     print(f"  {frames} frames in {wall:.2f} s ({frames / wall:.0f} frames/s), dropped {d['dropped']}, "
           f"out of order {d['out_of_order']}, torn {d['torn']}", file=sys.stderr)
     if args.json:
-        emit_json({"report": rep.to_dict(), "streams": d, "wall_s": wall})
-    return 0
+        out = {"report": rep.to_dict(), "streams": d, "wall_s": wall}
+        if failed is not None:
+            out["error"] = str(failed)
+        emit_json(out)
+    return 0 if failed is None else 1
 
 
 def add_parser(sub, bench) -> None:
@@ -149,7 +162,8 @@ def add_parser(sub, bench) -> None:
     s.add_argument("--json", action="store_true")
     s.set_defaults(func=cmd_selftest)
 
-    c = r.add_parser("check", help="read frames from a bench, push a mode: sign and delay (check_pipeline)")
+    c = r.add_parser("check", help="read frames from a bench, push a mode and an orientation probe: sign, delay, "
+                                    "orientation (check_pipeline)")
     c.add_argument("--bench", required=True, metavar="FILE", help="bench file (docs/rtc.md)")
     c.add_argument("--poke", type=pos_float, default=0.05, help="push amplitude, peak, normalised units (default 0.05)")
     c.add_argument("--max-delay", type=pos_int, default=10, help="longest delay searched for (frames)")
