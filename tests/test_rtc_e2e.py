@@ -99,6 +99,23 @@ def test_po4ao_through_shared_memory_beats_the_integrator_on_tiny(tmp_path, caps
     assert all(math.isfinite(r["residual_rms_nm"]) for r in rows)  # scored from the metrics stream
 
 
+def test_a_bench_run_is_labelled_by_its_bench_not_the_scenario(tmp_path, capsys):
+    """The logs, summary and figure title of a bench run name the bench file and say the delay is unknown
+    (not "gain scan on ghost-like (rtc, ...)", "delay None frames", "rtc (rtc)")."""
+    with EmulatorProcess("tiny", seed=1, idle_timeout_s=300) as emu:
+        args = [a if a != "integrator.gain=0.4" else "integrator.gain=0" for a in _small_run(emu.bench, tmp_path / "run")]
+        rc = main(args + ["--set", "integrator.scan_frames=50", "--json"])  # gain 0: the gain scan runs
+        assert rc == 0, emu.log_text()[-2000:]
+    cap = capsys.readouterr()
+    s = json.loads(cap.out.strip().splitlines()[-1])
+    name = f"bench {emu.bench.name}"
+    assert s["scenario"] == name and s["backend"] == "rtc" and s["total_delay_frames"] is None
+    assert f"gain scan on {name} (rtc, 50 frames per gain)" in cap.err and "ghost-like" not in cap.err
+    md = (tmp_path / "run" / "summary.md").read_text()
+    assert md.startswith(f"# PO4AO vs best-gain integrator: {name} (rtc)")
+    assert "Total delay unknown (po4ao rtc check measures it)" in md and "None frames" not in md
+
+
 # ------------------------------------------------------------------------------------------ faults, main job
 _SMALL = ["rl.episode_length=60", "rl.warmup_episodes=2", "replay.warmup_buffer_episodes=2", "rl.episodes=3",
           "mdp.n_history=2", "nn.filters=8", "nn.ensemble_size=2", "training.batch_size=8",

@@ -300,6 +300,20 @@ def run_job(cfg: RunConfig | None, out: str | Path, resume: bool = False, pretra
         rd.unlock()
 
 
+def _plant_label(plant, default: str) -> str:
+    """A plugin plant's name for logs, titles and summaries: its ``name``, its bench file's, or ``default``."""
+    name = getattr(plant, "name", None)
+    if isinstance(name, str) and name:
+        return name
+    path = getattr(getattr(plant, "bench", None), "path", None)
+    return f"bench {Path(path).name}" if path else default
+
+
+def _delay_text(delay) -> str:
+    """``"2 frames"``, or ``"unknown"`` for a plant that does not know its delay (a bench: po4ao rtc check)."""
+    return f"{delay} frames" if delay is not None else "unknown (po4ao rtc check measures it)"
+
+
 def _span(eps: list) -> str:
     if not eps:
         return "none"
@@ -465,8 +479,10 @@ def _run_locked(rd: RunDir, cfg, resume, pretrained, progress, log, plant, n_mod
             return make_plant(sc, spec.backend, batch=batch, device=dev, identical_batch=identical,
                               bench=spec.bench or None)
         n_modes = sc.control.n_modes
-        label = sc.name
-        delay = sc.loop.total_delay
+        # a plugin plant (a bench) is not the scenario: name it by its bench file until it is built
+        builtin = spec.backend in BACKENDS
+        label = sc.name if builtin else f"bench {Path(spec.bench).name}" if spec.bench else spec.backend
+        delay = sc.loop.total_delay if builtin else None
     if plant_wrapper is not None:
         build = make
 
@@ -508,7 +524,7 @@ def _run_locked(rd: RunDir, cfg, resume, pretrained, progress, log, plant, n_mod
             # a plugin plant: the policy filters the modes its grid provides (the scenario is the built-in
             # simulators' physics)
             n_modes = po_plant.grid.n_modes_available
-            label = f"{spec.backend}"
+            label = _plant_label(po_plant, label)
             delay = getattr(po_plant, "total_delay", None)
         replayed = bool(getattr(po_plant, "reproducible", True))
         if not replayed:
@@ -611,7 +627,8 @@ def _run_locked(rd: RunDir, cfg, resume, pretrained, progress, log, plant, n_mod
     has_rms = all("residual_rms_nm" in r for r in rows) and "residual_rms_nm" in ref
     fig = learning_curve(po_cum, ref["cum_obs_sq"], 0 if pretrained else pc.rl.warmup_episodes,
                          rd.path / "learning_curve.png",
-                         title=f"{label}, delay {delay if delay is not None else '?'} frames, preset {pc.preset}",
+                         title=f"{label}, delay {f'{delay} frames' if delay is not None else 'unknown'}, "
+                               f"preset {pc.preset}",
                          episode_length=T,
                          po4ao_rms_nm=[r["residual_rms_nm"] for r in rows] if has_rms else None,
                          integrator_rms_nm=ref["residual_rms_nm"] if has_rms else None)
@@ -718,7 +735,7 @@ def _summary_md(s: dict) -> str:
     lines = [
         f"# PO4AO vs best-gain integrator: {s['scenario']} ({s['backend']}), preset {s['preset']}",
         "",
-        f"Total delay {s['total_delay_frames']} frames, seed {s['seed']}, {s['episodes']} episodes of "
+        f"Total delay {_delay_text(s['total_delay_frames'])}, seed {s['seed']}, {s['episodes']} episodes of "
         f"{s['episode_length']} frames ({s['warmup_episodes']} warm-up).",
         "",
         "| | integrator (gain {:.2f}) | PO4AO |".format(s["integrator_gain"]),
