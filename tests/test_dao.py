@@ -296,12 +296,13 @@ def test_stream_recreated_while_open(shm):
     s.write(np.ones(4))
     assert fr.next(1.0).cnt0 == 1
     s.close()
-    s = DaoStream.create(f"{pre}r", (4,), np.float32, d)  # a new file under the name (rename)
-    assert r.is_stale()
+    ino = os.stat(s.path).st_ino
+    s = DaoStream.create(f"{pre}r", (4,), np.float32, d)  # re-created in place, as daoBase does
+    assert os.stat(s.path).st_ino == ino and r.is_stale()  # same inode, new creation_time
     s.write(np.full(4, 2))
     f = fr.next(2.0)
     assert f.cnt0 == 1 and float(f.data[0, 0]) == 2 and fr.stats.relinked == 1
-    # daoBase re-creates in place (same inode, new creation_time): detected too
+    # daoBase's own re-creation (the file rewritten through write()): detected too
     raw = bytearray(Path(s.path).read_bytes())
     struct.pack_into("<d", raw, 112, time.time() + 1)
     with open(s.path, "r+b") as fh:
@@ -519,4 +520,35 @@ def test_our_writer_c_reader(shm):
     cnts = [g[0] for g in got]
     assert cnts[-1] == n and all(b > a for a, b in zip(cnts, cnts[1:])) and len(cnts) > n // 2
     assert all(g[1:] == [g[0] + i for i in range(5)] for g in got)  # each frame whole, with its counter
+    s.destroy()
+
+
+@needs_c
+def test_c_reader_holding_the_mapping_sees_the_stream_recreated_in_place(shm):
+    d, pre = shm
+    n = 40
+    gen = "fifo" if _fifo_library(_c_library()) else "classic"
+    s = DaoStream.create(pre + "rc", (5,), np.float32, d, generation=gen)
+    ino = os.stat(s.path).st_ino
+    with reaped(child(C_SIDE, _c_library(), "reader", s.path, n)) as p:
+        assert p.stdout.readline().strip() == "ready", p.stderr.read()
+        for k in range(1, 11):
+            s.write(np.arange(5, dtype=np.float32) + k)
+            time.sleep(0.003)
+        s.close()
+        s = DaoStream.create(pre + "rc", (5,), np.float32, d, generation=gen)  # in place: the C mapping stays valid
+        assert os.stat(s.path).st_ino == ino
+        for k in range(1, n + 1):
+            s.write(np.arange(5, dtype=np.float32) + 100 + k)
+            time.sleep(0.003)
+        got = json.loads(p.stdout.readline())
+        assert p.wait(10) == 0, p.stderr.read()
+    cnts = [g[0] for g in got]
+    # the counter restarted once, then reached the new stream's n (a daoBase reader woken late may read a
+    # counter twice: equal neighbours are no restart)
+    restart = [i for i in range(1, len(cnts)) if cnts[i] < cnts[i - 1]]
+    assert len(restart) == 1 and cnts[-1] == n, cnts
+    before, after = got[:restart[0]], got[restart[0]:]
+    assert all(g[1:] == [g[0] + i for i in range(5)] for g in before)
+    assert all(g[1:] == [g[0] + 100 + i for i in range(5)] for g in after)  # each frame whole, the new stream's
     s.destroy()

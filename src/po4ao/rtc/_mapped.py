@@ -6,9 +6,15 @@ layout, where the semaphores live and how readers claim them, the file's locatio
 clock of the time stamps.  :class:`MappedStream` holds the logic that is the same:
 
 - mapping the file and unmapping it (views first, so the mapping can close);
-- creating a stream file under a temporary name, renamed into place when complete;
+- creating a stream file under a temporary name, renamed into place when complete, with
+  the C library's file mode (not narrowed by the umask), or rewriting an existing file of
+  the same layout in place (DAO, as daoBase does);
 - the tear-free copy (a sequence lock: ``write`` clear and ``cnt0`` unchanged around it)
   and the write protocol (set ``write``, copy, stamp, bump ``cnt0``, clear ``write``, post);
+- the header words another process polls (``cnt0``, the time stamps, DAO's newest-slot
+  index) are stored and loaded whole, through ctypes scalars over the mapping: never
+  ``struct.pack_into``, which zeroes its destination before it writes the value (a C
+  process polling ``cnt0`` would see 0 in between);
 - handing a claimed semaphore to a reader; re-opening, closing and destroying; the keyword table.
 
 A frame lives in a *slot*: ISIO has one, DAO's FIFO generation ``fifo_size`` of them,
@@ -20,8 +26,10 @@ the previous one.  A port sets the class attributes below, maps its header in
 
 from __future__ import annotations
 
+import ctypes
 import mmap
 import os
+import stat
 import struct
 import time
 
@@ -76,8 +84,10 @@ class MappedStream:
     """Smaller files are rejected before they are mapped."""
     _OFF_CNT0 = _OFF_WRITE = 0
     """Offsets of ``cnt0`` (uint64) and ``write`` (uint8) in a slot's metadata record."""
-    _VIEWS = ("_md", "data", "_slots", "_kw", "_sems", "_semlog", "_semvals")
+    _VIEWS = ("_md", "data", "_slots", "_kw", "_sems", "_semlog", "_semvals", "_cnt0v")
     """Attributes holding views of the mapping or semaphores in it: dropped on unmap."""
+    _FILE_MODE = 0o666
+    """Permission bits of a new stream file (the C library's), unless ``create(mode=...)``."""
     _mdsz = 0
     """Bytes from one slot's metadata record to the next (one slot: unused)."""
 
@@ -114,6 +124,9 @@ class MappedStream:
         self._inode = st.st_ino
         try:
             self._attach(self._mm, st)
+            # each slot's cnt0 as one aligned 8-byte word: a load or store never sees half of it
+            self._cnt0v = [ctypes.c_uint64.from_buffer(self._mm, k * self._mdsz + self._OFF_CNT0)
+                           for k in range(len(self._slots))]
         except BaseException:
             self._unmap()
             raise
@@ -179,24 +192,47 @@ class MappedStream:
         if not os.path.isdir(d):
             raise StreamNotFound(f"{cls._LABEL} {name!r}: directory {d} does not exist")
 
-    @staticmethod
-    def _create_file(path: str, nbytes: int, fill) -> None:
-        """Write a new stream file of ``nbytes`` (zeroed) under a temporary name, then rename it to ``path``.
+    @classmethod
+    def _create_file(cls, name: str, path: str, nbytes: int, fill, mode: int | None = None,
+                     layout_of=None, write_flags=()) -> None:
+        """Write the stream file ``path`` of ``nbytes``: a new file, or the existing one rewritten in place.
 
-        ``fill(mm, inode)`` writes the header into the mapping (its views of ``mm`` must end
-        with it: the mapping is closed when it returns).  The rename makes the new
-        stream appear complete or not at all, and a stream re-created by its writer a new
-        inode: its readers see :meth:`is_stale` instead of a file truncated under them.
+        ``fill(buf, inode)`` writes the header into ``buf`` (a zeroed mapping or buffer of
+        ``nbytes``; its views of ``buf`` must end with it).
+
+        A new file is written under a temporary name and renamed to ``path``: the stream
+        appears complete or not at all, and a stream re-created this way is a new inode
+        (its readers see :meth:`is_stale` instead of a file truncated under them).  Its
+        permission bits are ``mode`` (default :attr:`_FILE_MODE`), set with ``fchmod`` so that
+        the umask cannot narrow them.
+
+        ``layout_of(buf)``, given by a port whose C library re-creates a stream in the same
+        file (daoBase), returns what fixes a file's layout (shape, datatype, slots ...).  An
+        existing regular file at ``path`` of ``nbytes`` bytes and the same layout is then
+        rewritten in place (see :meth:`_rewrite`): same inode, so that a process holding its
+        mapping sees the new stream's frames; its mode is kept unless ``mode`` is given.
+        ``write_flags``: the offsets of every slot's ``write`` flag.  Anything else (another
+        size or layout) makes a new file.
         """
+        if layout_of is not None and cls._rewrite(name, path, nbytes, fill, mode, layout_of, write_flags):
+            return
+        mode = cls._FILE_MODE if mode is None else int(mode)
         tmp = f"{path}.{os.getpid()}.creating"
-        fd = os.open(tmp, os.O_RDWR | os.O_CREAT | os.O_EXCL | os.O_TRUNC, 0o666)
         try:
+            fd = os.open(tmp, os.O_RDWR | os.O_CREAT | os.O_EXCL | os.O_TRUNC, mode)
+        except OSError as e:
+            raise StreamError(f"{cls._LABEL} {name!r}: cannot create {tmp}: {e.strerror}") from e
+        try:
+            os.fchmod(fd, mode)  # the umask narrowed the mode given to open()
             os.ftruncate(fd, nbytes)
             ino = os.fstat(fd).st_ino
             with mmap.mmap(fd, nbytes, mmap.MAP_SHARED, mmap.PROT_READ | mmap.PROT_WRITE) as mm:
                 fill(mm, ino)
                 mm.flush()
-            os.replace(tmp, path)
+            try:
+                os.replace(tmp, path)
+            except OSError as e:
+                raise StreamError(f"{cls._LABEL} {name!r}: cannot replace {path}: {e.strerror}") from e
         except BaseException:
             os.close(fd)
             if os.path.exists(tmp):
@@ -204,15 +240,70 @@ class MappedStream:
             raise
         os.close(fd)
 
+    @classmethod
+    def _rewrite(cls, name: str, path: str, nbytes: int, fill, mode: int | None, layout_of, write_flags) -> bool:
+        """Rewrite the stream file at ``path`` in place if it has ``nbytes`` and the layout being
+        created; returns False (nothing touched) if not, or if there is no such file.
+
+        Never truncated (a process touching a truncated mapping gets SIGBUS).  Every slot's
+        ``write`` flag is set first, then only the 8-byte words that differ from the new
+        stream's are stored, each whole and in file order (so that a field such as DAO's
+        newest-slot index goes from its old value to its new one, never through another),
+        then the flags are cleared: a reader checking the flags never takes a frame of the
+        half-rewritten file.
+        """
+        try:
+            fd = os.open(path, os.O_RDWR)
+        except FileNotFoundError:
+            return False
+        except OSError as e:
+            raise StreamError(f"{cls._LABEL} {name!r}: cannot open {path} to re-create it: {e.strerror}") from e
+        try:
+            st = os.fstat(fd)
+            if not stat.S_ISREG(st.st_mode) or st.st_size != nbytes:
+                return False
+            new = bytearray(nbytes)
+            fill(new, st.st_ino)
+            with mmap.mmap(fd, nbytes, mmap.MAP_SHARED, mmap.PROT_READ | mmap.PROT_WRITE) as mm:
+                try:
+                    if layout_of(mm) != layout_of(new):
+                        return False
+                except (ValueError, IndexError, struct.error):
+                    return False
+                flags = [int(o) for o in write_flags]
+                for o in flags:
+                    mm[o] = 1
+                    new[o] = 1  # the words holding a flag are stored with it still set
+                n8 = nbytes // 8
+                old64 = np.frombuffer(mm, np.uint64, n8)
+                new64 = np.frombuffer(new, np.uint64, n8)
+                diff = old64 != new64
+                old64[diff] = new64[diff]  # aligned 8-byte copies, ascending
+                del old64, new64, diff
+                if nbytes % 8:
+                    mm[n8 * 8:] = new[n8 * 8:]
+                for o in flags:
+                    mm[o] = 0
+                mm.flush()
+            if mode is not None:
+                try:
+                    os.fchmod(fd, int(mode))
+                except OSError as e:
+                    raise StreamError(f"{cls._LABEL} {name!r}: rewritten in place, but cannot set the mode of "
+                                      f"{path} to {int(mode):o}: {e.strerror}") from e
+        finally:
+            os.close(fd)
+        return True
+
     # ---------------------------------------------------------------- metadata
     def _newest(self) -> tuple[int, int]:
         """(slot, cnt0) of the newest complete frame; a port with several slots overrides it."""
-        return 0, struct.unpack_from("<Q", self._mm, self._OFF_CNT0)[0]
+        return 0, self._cnt0v[0].value
 
     @property
     def cnt0(self) -> int:
         """Frames written (``cnt0`` of the newest frame)."""
-        return struct.unpack_from("<Q", self._mm, self._OFF_CNT0)[0]  # one slot (a FIFO port overrides it)
+        return self._cnt0v[0].value  # one slot (a FIFO port overrides it)
 
     @property
     def writing(self) -> bool:
@@ -276,22 +367,22 @@ class MappedStream:
         self._check()
         if out is None:
             out = np.empty(self.shape, self.dtype)
-        mm, slots, unpack = self._mm, self._slots, struct.unpack_from
-        i, oc, ow = 0, self._OFF_CNT0, self._OFF_WRITE
+        mm, slots, cnt0v = self._mm, self._slots, self._cnt0v
+        i, cv, ow = 0, cnt0v[0], self._OFF_WRITE
         # one slot, the common case, has fixed offsets: no call per attempt on a reader's critical path
         newest = None if len(slots) == 1 else self._newest
         for k in range(retries):
             if newest is None:
-                c = unpack("<Q", mm, oc)[0]
+                c = cv.value
             else:
                 i, c = newest()
-                oc, ow = i * self._mdsz + self._OFF_CNT0, i * self._mdsz + self._OFF_WRITE
+                cv, ow = cnt0v[i], i * self._mdsz + self._OFF_WRITE
             if mm[ow]:
                 if k > 100:
                     time.sleep(0)
                 continue
             np.copyto(out, slots[i])
-            if not mm[ow] and unpack("<Q", mm, oc)[0] == c:
+            if not mm[ow] and cv.value == c:
                 return out, c
         raise self._error(f"no consistent frame after {retries} reads (write flag {mm[ow]}): "
                           "is a writer stuck mid-frame?")
@@ -304,9 +395,9 @@ class MappedStream:
         """The frame in ``slot`` is complete (the FIFO's newest-slot index moves); only called with several slots."""
         raise NotImplementedError
 
-    def _stamp(self, offset: int, atime: float | None) -> int:
-        """Store the time stamps of the frame whose metadata record starts at ``offset``; returns
-        the one kept as :attr:`last_write_ns` (ns, :attr:`clock`)."""
+    def _stamp(self, slot: int, atime: float | None) -> int:
+        """Store the time stamps of the frame in ``slot`` (whole words, as the C library's plain
+        stores); returns the one kept as :attr:`last_write_ns` (ns, :attr:`clock`)."""
         raise NotImplementedError
 
     def write(self, frame, atime: float | None = None) -> int:
@@ -314,7 +405,10 @@ class MappedStream:
 
         ``write`` is set, the frame copied, the time stamps stored, ``cnt0`` bumped, then
         ``write`` cleared and every semaphore posted (:meth:`post`): a reader that sees
-        ``write`` clear and the same ``cnt0`` around its copy has a whole frame.
+        ``write`` clear and the same ``cnt0`` around its copy has a whole frame.  Each
+        header word is one plain store of its new value (as the C library's assignments):
+        another process polling ``cnt0`` or a time stamp sees the old value or the new one,
+        never 0 or a mix.
 
         Parameters
         ----------
@@ -331,20 +425,21 @@ class MappedStream:
         mm = self._mm
         if mm is None:
             self._check()
-        oc, ow = self._OFF_CNT0, self._OFF_WRITE
-        single = len(self._slots) == 1
-        if single:  # fixed offsets, as in read()
-            i = base = 0
-            oc_last = oc
+        cnt0v = self._cnt0v
+        if len(cnt0v) == 1:  # fixed offsets, as in read()
+            i, single = 0, True
+            cv = cv_last = cnt0v[0]
+            ow = self._OFF_WRITE
         else:
             i, last = self._next_slot()
-            base, oc_last = i * self._mdsz, last * self._mdsz + oc
-            oc, ow = base + oc, base + ow
+            single = False
+            cv, cv_last = cnt0v[i], cnt0v[last]
+            ow = i * self._mdsz + self._OFF_WRITE
         mm[ow] = 1
         np.copyto(self._slots[i], frame, casting="same_kind")
-        self.last_write_ns = self._stamp(base, atime)
-        c = struct.unpack_from("<Q", mm, oc_last)[0] + 1
-        struct.pack_into("<Q", mm, oc, c)
+        self.last_write_ns = self._stamp(i, atime)
+        c = cv_last.value + 1
+        cv.value = c
         mm[ow] = 0
         if not single:
             self._published(i)
@@ -404,16 +499,17 @@ class MappedStream:
         """The stream file was removed by :meth:`destroy` (a port removes what else it owns)."""
 
     def destroy(self) -> None:
-        """Close and remove the file if it is still the one this object mapped, with what the
-        port made alongside it (DAO: the named semaphores)."""
-        path, ino = self.path, getattr(self, "_inode", None)
+        """Close and remove the file if it is still the stream this object mapped (:meth:`is_stale`
+        false), with what the port made alongside it (DAO: the named semaphores)."""
+        path = self.path
+        mine = getattr(self, "_inode", None) is not None and not self.is_stale()  # not a stream re-created since
         self.close()
-        try:
-            if os.stat(path).st_ino == ino:
+        if mine:
+            try:
                 os.unlink(path)
                 self._unlinked(path)
-        except FileNotFoundError:
-            pass
+            except FileNotFoundError:
+                pass
 
     def __enter__(self):
         return self

@@ -36,11 +36,21 @@ Protocol of one write (daoBase's ``daoShmImage2Shm``): slot ``i = (last + 1) %
 fifo_size``; ``write[i] = 1``, copy the frame, ``write[i] = 0``, ``fifo_last_written =
 i``, ``atime[i]`` (its second int64: nanoseconds since the epoch, ``CLOCK_REALTIME``),
 ``cnt0[i] = cnt0[last] + 1``, post every semaphore below 1, then ``semlog``.  This
-client's writer stores ``cnt0`` and ``atime`` *before* clearing ``write`` (same final
-state, and a reader that checks ``write`` and ``cnt0`` around its copy can never accept
-a torn frame); daoBase's order leaves a window of a few instructions (after ``write``
-is cleared, before ``cnt0`` moves) in which a reader whose copy spanned the writer's
-whole copy cannot tell.
+client's writer stores ``cnt0`` and ``atime`` *before* clearing ``write`` and moving
+``fifo_last_written`` (same final state, and a reader that checks ``write`` and ``cnt0``
+around its copy can never accept a torn frame; a daoBase reader, which takes
+``md[fifo_last_written].cnt0``, never finds the new slot with its previous count);
+daoBase's order leaves a window of a few instructions (after ``write`` is cleared,
+before ``cnt0`` moves) in which a reader whose copy spanned the writer's whole copy
+cannot tell.  Each of these fields is one plain store of its new value (never zeroed on
+the way: another process polling ``cnt0``, ``atime`` or ``fifo_last_written`` sees the
+old value or the new one).
+
+Creation, as ``daoShmImageCreate``: an existing file of the same layout (size, shape,
+datatype, slots, semaphores, keywords) is rewritten in place, so a process holding its
+mapping (and woken by the same named semaphores) sees the new stream's frames; another
+layout makes a new file.  Files are created ``0600`` and semaphores ``0644``, daoBase's
+modes, unless ``create(mode=...)``.
 
 Shape.  A frame of ``naxis`` axes has numpy shape ``tuple(size[:naxis])`` (row-major),
 the convention of daoBase's Python binding (``size = data.shape``); ISIO stores the
@@ -51,6 +61,7 @@ reverse.  daoBase's C reader refuses ``size[1] = 0``, so a 1-D stream is created
 from __future__ import annotations
 
 import ctypes
+import errno
 import math
 import os
 import struct
@@ -63,7 +74,8 @@ from ._posix import FAST_SEMVALUE, Libc, Semaphore
 from .stream import StreamError
 
 __all__ = ["DaoStream", "stream_path", "semaphore_names", "layout", "MD_FIELDS", "FIFO_FIELDS", "KW_FIELDS",
-           "MD_SIZE", "MD_SIZE_CLASSIC", "KW_SIZE", "DATATYPES", "DEFAULT_DIR", "NB_SEM", "SEM_MAXVAL"]
+           "MD_SIZE", "MD_SIZE_CLASSIC", "KW_SIZE", "DATATYPES", "DEFAULT_DIR", "NB_SEM", "SEM_MAXVAL",
+           "FILE_MODE", "SEM_MODE"]
 
 DEFAULT_DIR = "/tmp"
 MD_SIZE = 4304
@@ -97,7 +109,6 @@ DATATYPES: dict[int, np.dtype] = {1: np.dtype("u1"), 2: np.dtype("i1"), 3: np.dt
 """DAO ``_DATATYPE_*`` code -> numpy dtype."""
 
 _OFF_ATIME_NS = MD_FIELDS["atime"][0] + 8  # tsfixed.secondlong
-_OFF_CNT0 = MD_FIELDS["cnt0"][0]
 _OFF_FIFO_SIZE, _OFF_LAST = FIFO_FIELDS["fifo_size"][0], FIFO_FIELDS["fifo_last_written"][0]
 _OFF_CTIME = MD_FIELDS["creation_time"][0]
 _O_CREAT = getattr(os, "O_CREAT", 0o100)
@@ -153,12 +164,54 @@ def layout(nbytes_frame: int, fifo_size: int = 1, nb_kw: int = 0, generation: st
     return out
 
 
-def _sem_open(libc: Libc, name: str, create: bool):
+SEM_MODE = 0o644
+"""Permission bits of the named semaphores daoBase creates."""
+FILE_MODE = 0o600
+"""Permission bits of the stream files daoBase creates."""
+
+
+def _sem_open(libc: Libc, name: str, create: bool, mode: int = SEM_MODE):
+    """``sem_open`` (``create``: ``O_CREAT``) -> (handle or None, errno)."""
     flags = _O_CREAT if create else 0
-    addr = libc.sem_open(name.encode(), flags, 0o644, 0)
+    addr = libc.sem_open(name.encode(), flags, mode, 0)
     if addr in (None, 0, _SEM_FAILED):
         return None, ctypes.get_errno()
     return addr, 0
+
+
+def _sem_create(libc: Libc, stream: str, name: str, mode: int, force_mode: bool):
+    """Open named semaphore ``name``, creating it if missing; a new one (or any, with
+    ``force_mode``) gets the permission bits ``mode``, not narrowed by the umask."""
+    addr = libc.sem_open(name.encode(), _O_CREAT | os.O_EXCL, mode, 0)
+    created = addr not in (None, 0, _SEM_FAILED)
+    if not created:
+        err = ctypes.get_errno()
+        if err == errno.EEXIST:  # reused as it is, like daoBase's sem_open(O_CREAT)
+            addr, err = _sem_open(libc, name, create=False)
+        if addr in (None, 0, _SEM_FAILED):
+            raise StreamError(f"DAO stream {stream!r}: cannot create semaphore {name}: {os.strerror(err)}")
+    if created or force_mode:
+        f = f"/dev/shm/sem.{name[1:]}"  # glibc's named semaphores (Linux); elsewhere the mode stays sem_open's
+        try:
+            os.chmod(f, mode)
+        except FileNotFoundError:
+            pass
+        except OSError as e:
+            libc.sem_close(addr)
+            raise StreamError(f"DAO stream {stream!r}: cannot set the mode of semaphore {name} ({f}) to "
+                              f"{mode:o}: {e.strerror}") from e
+    return addr
+
+
+def _layout_key(buf, generation: str) -> tuple:
+    """What fixes a stream file's layout, from its first metadata record (in-place re-creation)."""
+    md = np.ndarray((), _MD_DTYPE, buffer=buf, offset=0)
+    key = (int(md["naxis"]), tuple(int(x) for x in md["size"]), int(md["nelement"]), int(md["atype"]),
+           int(md["NBkw"]), int(md["sem"]))
+    del md  # no view of the mapping outlives the call
+    if generation == "fifo":
+        key += (struct.unpack_from("<I", buf, _OFF_FIFO_SIZE)[0],)
+    return key
 
 
 class DaoStream(MappedStream):
@@ -192,6 +245,8 @@ class DaoStream(MappedStream):
     _NOT_FOUND_HINT = "the stream directory the RTC's"
     _MD_SIZE = _MIN_FILE_SIZE = MD_SIZE_CLASSIC
     _OFF_CNT0, _OFF_WRITE = MD_FIELDS["cnt0"][0], MD_FIELDS["write"][0]
+    _VIEWS = MappedStream._VIEWS + ("_atimev", "_lastv")
+    _FILE_MODE = FILE_MODE
     _sem_addrs: list[int] | tuple = ()  # sem_open handles, closed on unmap
     _semlog_addr = None
 
@@ -231,6 +286,9 @@ class DaoStream(MappedStream):
         self._slots = list(np.ndarray((self.fifo_size,) + shape, dt, buffer=mm, offset=lay["data"]))
         self.data = self._slots[0]
         self._kw = np.ndarray((nkw,), _KW_DTYPE, buffer=mm, offset=lay["keywords"])
+        # each slot's atime.tsfixed.secondlong and the newest-slot index, whole aligned words
+        self._atimev = [ctypes.c_int64.from_buffer(mm, k * self._mdsz + _OFF_ATIME_NS) for k in range(self.fifo_size)]
+        self._lastv = ctypes.c_uint32.from_buffer(mm, _OFF_LAST) if generation == "fifo" else None
         self._open_semaphores()
 
     def _open_semaphores(self) -> None:
@@ -295,14 +353,18 @@ class DaoStream(MappedStream):
 
     @classmethod
     def create(cls, name: str, shape, dtype=np.float32, directory: str | os.PathLike | None = None,
-               n_sem: int = NB_SEM, n_keywords: int = 0, fifo_size: int = 1, generation: str = "fifo") -> DaoStream:
+               n_sem: int = NB_SEM, n_keywords: int = 0, fifo_size: int = 1, generation: str = "fifo",
+               mode: int | None = None) -> DaoStream:
         """Create (or replace) stream ``name`` like ``daoShmImageCreate_FIFO``.
 
         The semaphores are opened or created and emptied (those numbered ``n_sem`` to 99
-        removed, as daoBase does); the file is written under a temporary name and renamed
-        into place, so no reader maps a half-initialised file and a writer re-creating a
-        stream never truncates a file that another process has mapped.  ``cnt0 = 0``;
-        the newest slot is the last one.
+        removed, as daoBase does).  An existing file of the same layout (size, shape,
+        datatype, ``fifo_size``, ``n_sem``, ``n_keywords``) is rewritten in place, as daoBase
+        does, so that a process holding its mapping sees the new frames; but never
+        truncated (a mapping of a truncated file faults) and with every ``write`` flag set
+        while it changes.  Otherwise the file is written under a temporary name and renamed
+        into place, so no reader maps a half-initialised file.  ``cnt0 = 0``; the newest
+        slot is the last one.
 
         Parameters
         ----------
@@ -316,6 +378,11 @@ class DaoStream(MappedStream):
             Frames kept (``"fifo"`` generation).
         generation : {"fifo", "classic"}
             File layout (``"classic"``: daoBase before its FIFO).
+        mode : int, optional
+            Permission bits of the file and of the semaphores (default: daoBase's, ``0o600``
+            for the file and ``0o644`` for the semaphores; ``0o666`` lets processes of other
+            users open the stream).  Set after creation, so the umask does not narrow
+            them; given, they are also set on an existing file or semaphore it reuses.
         """
         shape, dt, code = cls._new_frame(name, shape, dtype)
         if generation == "classic" and fifo_size != 1:
@@ -327,20 +394,15 @@ class DaoStream(MappedStream):
             raise ValueError(f"DAO stream path {path!r} is longer than {NAME_LEN - 1} bytes (the metadata holds it)")
         cls._check_directory(name, path)
         libc = Libc()
+        sem_mode = SEM_MODE if mode is None else int(mode)
         names, logname = semaphore_names(path, 99)
-        for i, nm in enumerate(names):
-            if i < n_sem:
-                a, err = _sem_open(libc, nm, create=True)
-                if a is None:
-                    raise StreamError(f"DAO stream {name!r}: cannot create semaphore {nm}: {os.strerror(err)}")
+        for i, nm in enumerate(names + [logname]):
+            if i < n_sem or nm == logname:
+                a = _sem_create(libc, name, nm, sem_mode, mode is not None)
                 Semaphore(libc, a, nm).drain()
                 libc.sem_close(a)
             else:
                 libc.sem_unlink(nm.encode())  # readers of daoBase count semaphores until one is missing
-        a, err = _sem_open(libc, logname, create=True)
-        if a is not None:
-            Semaphore(libc, a, logname).drain()
-            libc.sem_close(a)
         nel = int(np.prod(shape))
         lay = layout(nel * dt.itemsize, fifo_size, n_keywords, generation)
         md_size = lay["md_size"]
@@ -360,24 +422,23 @@ class DaoStream(MappedStream):
             kw = np.ndarray((n_keywords,), _KW_DTYPE, buffer=mm, offset=lay["keywords"])
             kw["type"] = b"N"
 
-        cls._create_file(path, lay["total"], fill)
+        cls._create_file(name, path, lay["total"], fill, mode, layout_of=lambda buf: _layout_key(buf, generation),
+                         write_flags=[k * md_size + MD_FIELDS["write"][0] for k in range(fifo_size)])
         return cls(path, _display_name(name), owner=True)
 
     # ---------------------------------------------------------------- metadata
     def _newest(self) -> tuple[int, int]:
         """(slot, cnt0) of the newest complete frame."""
-        mm, unpack = self._mm, struct.unpack_from
-        f = self.fifo_size
-        if f == 1:
-            return 0, unpack("<Q", mm, _OFF_CNT0)[0]
+        cnt0v = self._cnt0v
+        if len(cnt0v) == 1:
+            return 0, cnt0v[0].value
         # The slot with the highest cnt0, not fifo_last_written: a slot's cnt0 is stored only
         # once its frame is complete (by daoBase after the pointer, by this client before
         # it) and never decreases, so the maximum read slot by slot never goes back in time.
         # Reading the pointer first and then its slot's cnt0 can: a writer that laps the FIFO
         # between the two reads leaves a count newer than the pointer, which a later read
         # (still at the old pointer) undercuts (seen as a repeated cnt0 by a FrameReader).
-        md = self._mdsz
-        cs = [unpack("<Q", mm, k * md + _OFF_CNT0)[0] for k in range(f)]
+        cs = [v.value for v in cnt0v]
         c = max(cs)
         return cs.index(c), c
 
@@ -393,8 +454,7 @@ class DaoStream(MappedStream):
 
     def frame_time_ns(self) -> int:
         """Time stamp of the newest frame in ns of :attr:`clock` (``CLOCK_REALTIME``): when its writer wrote it."""
-        i = self._newest()[0]
-        return struct.unpack_from("<q", self._mm, i * self._mdsz + _OFF_ATIME_NS)[0]
+        return self._atimev[self._newest()[0]].value
 
     @property
     def creation_time(self) -> float:
@@ -411,17 +471,17 @@ class DaoStream(MappedStream):
 
     # --------------------------------------------------------------- frames
     def _next_slot(self) -> tuple[int, int]:
-        last = struct.unpack_from("<I", self._mm, _OFF_LAST)[0] % self.fifo_size
+        last = self._lastv.value % self.fifo_size
         return (last + 1) % self.fifo_size, last
 
-    def _stamp(self, offset: int, atime: float | None) -> int:
+    def _stamp(self, slot: int, atime: float | None) -> int:
         # atime.tsfixed.secondlong: ns since the epoch
         ns = time.clock_gettime_ns(time.CLOCK_REALTIME) if atime is None else int(round(atime * 1e9))
-        struct.pack_into("<q", self._mm, offset + _OFF_ATIME_NS, ns)
+        self._atimev[slot].value = ns
         return ns
 
     def _published(self, slot: int) -> None:
-        struct.pack_into("<I", self._mm, _OFF_LAST, slot)
+        self._lastv.value = slot
 
     def write(self, frame, atime: float | None = None) -> int:
         """Write one frame into the next slot and notify readers, like ``daoShmImage2Shm``.

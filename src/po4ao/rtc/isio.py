@@ -26,18 +26,18 @@ proctrace             ``NBproctrace`` x ``STREAM_PROC_TRACE``      64 each
 Protocol.  A writer sets ``write = 1``, writes the data, then (``UpdateIm``) stamps
 ``writetime``/``atime`` (``CLOCK_TAI``), increments ``cnt0``, clears ``write`` and
 posts each semaphore whose value is below 10 (``SEMAPHORE_MAXVAL``), recording its
-PID in ``semWritePID``, then ``semlog`` likewise.  A reader claims one semaphore
-(its PID in ``semReadPID``; a slot is free if its PID is 0, -1 or dead), flushes it
-and waits on it; a copy is tear-free when ``write`` was 0 and ``cnt0`` unchanged
-around it.  Data of a 2-D image ``size = (nx, ny)`` is row-major ``[y, x]``: numpy
-shape ``(size[1], size[0])``.
+PID in ``semWritePID``, then ``semlog`` likewise; every header field is one plain store
+of its new value (another process polling ``cnt0`` or ``writetime`` never reads 0).  A
+reader claims one semaphore (its PID in ``semReadPID``; a slot is free if its PID is 0,
+-1 or dead), flushes it and waits on it; a copy is tear-free when ``write`` was 0 and
+``cnt0`` unchanged around it.  Data of a 2-D image ``size = (nx, ny)`` is row-major
+``[y, x]``: numpy shape ``(size[1], size[0])``.
 """
 
 from __future__ import annotations
 
 import ctypes
 import os
-import struct
 import time
 
 import numpy as np
@@ -166,7 +166,8 @@ class IsioStream(MappedStream):
     _NOT_FOUND_HINT = "MILK_SHM_DIR the same as the RTC's"
     _MD_SIZE, _MIN_FILE_SIZE = MD_SIZE, MD_SIZE + 1  # metadata and at least one byte of data
     _OFF_CNT0, _OFF_WRITE = MD_FIELDS["cnt0"][0], MD_FIELDS["write"][0]
-    _VIEWS = MappedStream._VIEWS + ("_read_pid", "_write_pid", "_anchor")
+    _VIEWS = MappedStream._VIEWS + ("_read_pid", "_write_pid", "_anchor", "_times")
+    _FILE_MODE = 0o666  # ImageStreamIO's FILEMODE (it clears its umask)
 
     # ------------------------------------------------------------------ mapping
     def _attach(self, mm, st) -> None:
@@ -198,6 +199,8 @@ class IsioStream(MappedStream):
         self._kw = np.ndarray((nkw,), _KW_DTYPE, buffer=mm, offset=lay["keywords"])
         self._read_pid = np.ndarray((nsem,), np.int32, buffer=mm, offset=lay["semReadPID"])
         self._write_pid = np.ndarray((nsem,), np.int32, buffer=mm, offset=lay["semWritePID"])
+        # atime and writetime (adjacent timespecs): [atime.s, atime.ns, writetime.s, writetime.ns], whole words
+        self._times = (ctypes.c_int64 * 4).from_buffer(mm, _OFF_ATIME)
         self._anchor = ctypes.c_char.from_buffer(mm)  # base address for the semaphores
         base = ctypes.addressof(self._anchor)
         self._sems = [Semaphore(self._libc, base + lay["semaphores"] + SEM_T_SIZE * i, f"{self.name}.sem[{i}]")
@@ -235,12 +238,15 @@ class IsioStream(MappedStream):
 
     @classmethod
     def create(cls, name: str, shape, dtype=np.float32, directory: str | os.PathLike | None = None,
-               n_sem: int = NB_SEM, n_keywords: int = 0) -> IsioStream:
+               n_sem: int = NB_SEM, n_keywords: int = 0, mode: int | None = None) -> IsioStream:
         """Create (or replace) stream ``name`` like ``ImageStreamIO_createIm``.
 
-        An existing file of that name is replaced atomically (a new file renamed over it);
-        readers holding it keep the old mapping until they re-open.  The data is zeroed, ``cnt0 = 0``, the semaphores
-        initialised to 0 (process-shared) and the version written last.
+        An existing file of that name is replaced by a new file (a new inode), as
+        ``ImageStreamIO_createIm`` does (it unlinks the old one), here atomically (the new
+        file renamed over it); readers holding the old one keep its mapping until they see
+        that its inode changed (:meth:`is_stale`, ``ImageStreamIO_check_image_inode``) and
+        re-open.  The data is zeroed, ``cnt0 = 0``, the semaphores initialised to 0
+        (process-shared) and the version written last.
 
         Parameters
         ----------
@@ -250,6 +256,10 @@ class IsioStream(MappedStream):
             One of :data:`DATATYPES`.
         n_sem, n_keywords : int
             Semaphores (ISIO default 10) and keyword slots.
+        mode : int, optional
+            Permission bits of the file (default ``0o666``, ImageStreamIO's: processes of
+            other users can open the stream); set after creation, so the umask does not
+            narrow them.
         """
         shape, dt, code = cls._new_frame(name, shape, dtype)
         if len(name.encode()) >= 80:
@@ -283,7 +293,7 @@ class IsioStream(MappedStream):
                 Semaphore(libc, base + lay["semaphores"] + SEM_T_SIZE * i).init(0)
             mm[0:len(VERSION)] = VERSION.encode()  # last: the stream is usable from here
 
-        cls._create_file(path, lay["total"], fill)
+        cls._create_file(name, path, lay["total"], fill, mode)
         return cls(path, name, owner=True)
 
     # ---------------------------------------------------------------- metadata
@@ -300,8 +310,8 @@ class IsioStream(MappedStream):
 
     def frame_time_ns(self) -> int:
         """``md.writetime`` of the current frame in ns of :attr:`clock` (``CLOCK_TAI``): when its writer wrote it."""
-        s, n = struct.unpack_from("<qq", self._mm, _OFF_ATIME + 16)
-        return s * 1_000_000_000 + n
+        t = self._times
+        return t[2] * 1_000_000_000 + t[3]
 
     @property
     def creator_pid(self) -> int:
@@ -342,12 +352,18 @@ class IsioStream(MappedStream):
         kw["cnt"] = int(kw["cnt"]) + 1
 
     # --------------------------------------------------------------- frames
-    def _stamp(self, offset: int, atime: float | None) -> int:
-        # atime and writetime (adjacent timespecs, CLOCK_TAI) like ImageStreamIO_UpdateIm
+    def _stamp(self, slot: int, atime: float | None) -> int:
+        # writetime, then atime (CLOCK_TAI), as ImageStreamIO_UpdateIm: one store per word
         ns = time.clock_gettime_ns(time.CLOCK_TAI)
         s, n = divmod(ns, 1_000_000_000)
-        a = (s, n) if atime is None else _split(atime)
-        struct.pack_into("<qqqq", self._mm, _OFF_ATIME, a[0], a[1], s, n)
+        t = self._times
+        t[2] = s
+        t[3] = n
+        if atime is None:
+            t[0] = s
+            t[1] = n
+        else:
+            t[0], t[1] = _split(atime)
         return ns
 
     def post(self) -> None:

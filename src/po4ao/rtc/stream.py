@@ -51,7 +51,9 @@ class Stream(Protocol):
 
     Built by the port's ``open(name, directory=None, shape=None, dtype=None)`` (raises
     :class:`StreamNotFound` naming the stream and the directory, :class:`StreamMismatch`
-    with expected vs found) or ``create(name, shape, dtype, directory=None, ...)``.
+    with expected vs found) or ``create(name, shape, dtype, directory=None, ..., mode=None)``
+    (``mode``: the file's permission bits, default the C library's: ISIO ``0o666``, DAO
+    ``0o600``).
     """
 
     name: str
@@ -110,7 +112,8 @@ def open_stream(port: str, name: str, directory: str | os.PathLike | None = None
 
 def create_stream(port: str, name: str, shape, dtype=np.float32, directory: str | os.PathLike | None = None,
                   **kw):
-    """Create (or replace) stream ``name`` of ``port``; ``kw`` go to the port's ``create``."""
+    """Create (or replace) stream ``name`` of ``port``; ``kw`` go to the port's ``create``
+    (``n_sem``, ``n_keywords``, ``mode``; DAO: ``fifo_size``, ``generation``)."""
     return _port(port).create(name, shape, dtype, directory, **kw)
 
 
