@@ -84,3 +84,101 @@ def test_installed_script_runs_if_present():
         pytest.skip("po4ao console script not installed next to the interpreter")
     p = subprocess.run([script, "--help"], capture_output=True, text=True, timeout=60)
     assert p.returncode == 0 and "integrator" in p.stdout
+
+
+# ------------------------------------------------------------------------------ a plant's own errors
+_PLUGIN = '''
+import torch
+from po4ao.geometry import ActuatorGrid, circular_actuator_mask
+
+
+class Plant:
+    """o_{t+1} = -v_t; ``step`` raises ``FAIL`` at the third call (None: never)."""
+
+    FAIL = None
+
+    def __init__(self, scenario=None):
+        self.grid = ActuatorGrid(mask=torch.from_numpy(circular_actuator_mask(6)))
+        self.batch, self.t = 1, 0
+
+    def reset(self, seed=0):
+        self.t = 0
+        return torch.zeros((1,) + self.grid.shape)
+
+    def step(self, command):
+        self.t += 1
+        if self.t == 3 and self.FAIL is not None:
+            raise self.FAIL
+        return -command * self.grid.mask
+
+
+class Disconnects(Plant):
+    FAIL = ConnectionResetError(104, "the bench closed the link")
+
+
+class EIO(Plant):
+    FAIL = OSError(5, "Input/output error")
+
+
+class Buggy(Plant):
+    FAIL = KeyError("slopes")
+
+
+class BadFrame(Plant):
+    FAIL = ValueError("frame 3 has 31 values, expected 32")
+
+
+def broken(scenario, **kw):
+    raise RuntimeError("no licence server")
+
+
+class Unreachable:
+    def __init__(self, scenario):
+        raise ConnectionRefusedError(111, "Connection refused")
+
+
+def missing_file(scenario, **kw):
+    open("/nonexistent/po4ao/calibration.fits")
+'''
+
+
+@pytest.fixture
+def plugin(tmp_path, monkeypatch):
+    (tmp_path / "po4ao_test_plugin.py").write_text(_PLUGIN)
+    monkeypatch.syspath_prepend(str(tmp_path))
+    yield "po4ao_test_plugin"
+    sys.modules.pop("po4ao_test_plugin", None)
+
+
+@pytest.mark.parametrize("factory,code,line", [
+    ("Disconnects", 1, "po4ao: plant error: backend 'po4ao_test_plugin:Disconnects': Disconnects.step() raised "
+                       "ConnectionResetError: [Errno 104] the bench closed the link"),
+    ("EIO", 1, "po4ao: plant error: backend 'po4ao_test_plugin:EIO': EIO.step() raised OSError: [Errno 5] "
+               "Input/output error"),
+    ("Buggy", 1, "po4ao: plant error: backend 'po4ao_test_plugin:Buggy': Buggy.step() raised KeyError: 'slopes' (at "),
+    ("BadFrame", 1, "po4ao: plant error: backend 'po4ao_test_plugin:BadFrame': BadFrame.step() raised ValueError: "
+                    "frame 3 has 31 values, expected 32"),
+    ("broken", 1, "po4ao: plant error: backend 'po4ao_test_plugin:broken': its factory broken raised RuntimeError: "
+                  "no licence server"),
+    ("Unreachable", 1, "po4ao: plant error: backend 'po4ao_test_plugin:Unreachable': its factory Unreachable raised "
+                       "ConnectionRefusedError: [Errno 111] Connection refused"),
+    ("missing_file", 2, "po4ao: error: backend 'po4ao_test_plugin:missing_file': its factory missing_file "
+                        "raised FileNotFoundError: [Errno 2] No such file or directory: '/nonexistent/po4ao/calibration.fits'"),
+], ids=["connection-error-in-step", "eio-in-step", "bug-in-step", "value-error-in-step", "factory-raises", "factory-cannot-connect",
+        "factory-missing-file"])
+def test_a_plant_or_factory_that_raises_is_named_with_the_exception_type(plugin, capsys, factory, code, line):
+    """A plant's ConnectionError/OSError while running is a failure (1), not bad input (2), and the line names
+    the backend and the exception type; so does a raising factory (a missing file there stays bad input)."""
+    from po4ao.cli import main
+
+    rc = main(["integrator", "--backend", f"{plugin}:{factory}", "--frames", "10"])
+    err = capsys.readouterr().err
+    assert rc == code, err
+    assert any(x.startswith(line) for x in err.splitlines()), err
+
+
+def test_the_same_plant_without_a_fault_runs(plugin, capsys):
+    from po4ao.cli import main
+
+    assert main(["integrator", "--backend", f"{plugin}:Plant", "--frames", "10", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out.strip().splitlines()[-1])["frames"] == 10

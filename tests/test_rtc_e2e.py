@@ -279,6 +279,52 @@ def test_streams_recreated_by_the_rtc_mid_episode(tmp_path, port):
     shutil.rmtree(shm, ignore_errors=True)
 
 
+# ------------------------------------------------------------------------------------------ relative paths
+def test_write_bench_makes_a_relative_stream_directory_absolute(tmp_path, monkeypatch):
+    from po4ao.rtc.bench import load_bench
+
+    monkeypatch.chdir(tmp_path)
+    mask = circular_actuator_mask(6)
+    write_bench("D/bench.toml", residual="r", dm="d", mask=mask, directory="D")
+    assert load_bench(tmp_path / "D" / "bench.toml").directory == str(tmp_path / "D")  # not D/D
+    write_bench("E/bench.toml", residual="r", dm="d", mask=mask, directory="/milk/shm")
+    assert load_bench("E/bench.toml").directory == "/milk/shm"
+
+
+def test_bench_emulator_with_a_relative_dir_writes_a_bench_file_its_readers_follow(tmp_path):
+    """``po4ao bench-emulator --dir D --write-bench D/bench.toml`` (D relative): the plant, from another
+    current directory, finds the streams in D, not in D/D."""
+    import subprocess
+    from pathlib import Path
+
+    from po4ao.rtc.isio import IsioStream
+
+    src = str(Path(__file__).resolve().parents[1] / "src")
+    env = dict(os.environ, PYTHONPATH=src + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    (tmp_path / "D").mkdir()
+    proc = subprocess.Popen([sys.executable, "-m", "po4ao.cli", "bench-emulator", "--scenario", "tiny", "--dir", "D",
+                             "--write-bench", "D/bench.toml", "--idle-timeout", "20", "--prefix", "rel"],
+                            cwd=tmp_path, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    bench = tmp_path / "D" / "bench.toml"
+    try:
+        t0 = time.monotonic()
+        while not bench.exists():
+            assert proc.poll() is None, proc.stderr.read()
+            assert time.monotonic() - t0 < 60, "emulator did not start"
+            time.sleep(0.02)
+        with IsioStream.open("rel_residual", tmp_path / "D") as s:
+            while s.cnt0 < 1:
+                assert time.monotonic() - t0 < 60, "emulator wrote no frame"
+                time.sleep(0.02)
+        with RTCPlant(bench=bench) as p:
+            assert p.residual.path.startswith(str(tmp_path / "D" / "rel_residual"))
+            o = p.reset(None)
+            assert p.step(o * 0).shape == o.shape
+    finally:
+        proc.terminate()
+        proc.wait(10)
+
+
 # ------------------------------------------------------------------------------------------ the DAO port
 def test_selftest_over_dao_streams(capsys):
     rc = main(["rtc", "selftest", "--frames", "300", "--port", "dao", "--json"])

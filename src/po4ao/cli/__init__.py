@@ -145,12 +145,48 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+_PLANT_METHODS = ("reset", "step", "write_command", "read_observation", "metrics")
+
+
+def _plant_origin(e: BaseException, args) -> str | None:
+    """Where in a plant ``e`` was raised, from its traceback: ``"backend 'rtc': RTCPlant.step()"``, or None.
+
+    A plant's factory (the call of :func:`po4ao.backends.make_plant` into it) or one of a
+    plant's methods (``step``, ``reset``, ... of an object with ``grid`` and ``batch``):
+    its exceptions are the plant's, not bad input of po4ao's, whatever their type.
+    """
+    frames = []
+    tb = e.__traceback__
+    while tb is not None:
+        frames.append(tb.tb_frame)
+        tb = tb.tb_next
+    backend = getattr(args, "backend", None)
+    for i, f in enumerate(frames[:-1]):
+        if f.f_code.co_name == "make_plant" and f.f_globals.get("__name__") == "po4ao.backends":
+            factory = f.f_locals.get("factory")
+            codes = {getattr(getattr(factory, a, None), "__code__", None) for a in ("__init__", "__new__", "__call__")}
+            codes.add(getattr(factory, "__code__", None))
+            if frames[i + 1].f_code in codes - {None}:
+                name = getattr(factory, "__qualname__", type(factory).__name__)
+                return f"backend {f.f_locals.get('backend', backend)!r}: its factory {name}"
+    for f in frames:
+        me = f.f_locals.get("self") if f.f_code.co_name in _PLANT_METHODS else None
+        if me is not None and hasattr(me, "grid") and hasattr(me, "batch"):
+            where = f"{type(me).__name__}.{f.f_code.co_name}()"
+            return f"backend {backend!r}: {where}" if backend else where
+    return None
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run the ``po4ao`` command line; returns the exit status.
 
     0 success; 2 bad input (configuration, arguments, files, run directories, checkpoints),
     with one line naming what is wrong; 1 a failure while running (a plant or a loop that
-    broke); 130 interrupted (Ctrl-C), the run directory resumable.
+    broke); 130 interrupted (Ctrl-C), the run directory resumable.  An exception raised by a
+    plant's method (``step``, ``reset``, ...) or by a backend's factory is reported with the
+    backend, where it was raised and its type; from a running plant it is a failure (1)
+    whatever its type (a ``ConnectionError`` from the bench link included), from a factory
+    bad input (2) unless it is a ``ConnectionError`` or not a ValueError/OSError.
     """
     from ..pipeline import PipelineError
     from ..runs import CheckpointError, RunDirError
@@ -173,6 +209,13 @@ def main(argv: list[str] | None = None) -> int:
         print(f"po4ao: error: {e}", file=sys.stderr)
         return 1
     except OSError as e:  # FileNotFoundError, PermissionError, IsADirectoryError, a full disk, ...
+        origin = _plant_origin(e, args)
+        if origin is not None:  # a plant's link to its hardware (ConnectionError, EIO, ...): a failure, named
+            # a factory that cannot find its files is bad input (2); one that cannot connect, a failure (1)
+            code = 2 if "factory" in origin and not isinstance(e, ConnectionError) else 1
+            print(f"po4ao: {'plant error' if code == 1 else 'error'}: {origin} raised {type(e).__name__}: "
+                  f"{str(e) or e.strerror or ''}", file=sys.stderr)
+            return code
         if getattr(e, "filename", None) and e.strerror:  # "<file>: No such file or directory", not "[Errno 2] ..."
             print(f"po4ao: error: {e.filename}: {e.strerror}", file=sys.stderr)
         else:  # po4ao's own OSError(errno, "<file>: could not write ...") reads best without "[Errno N]"
@@ -182,8 +225,27 @@ def main(argv: list[str] | None = None) -> int:
         print(f"po4ao: plant error: {e}", file=sys.stderr)
         return 1
     except (ValueError, RuntimeError, MemoryError) as e:  # ValueError: bad input (2); the others: a failure (1)
-        print(f"po4ao: error: {str(e).splitlines()[0] if str(e) else type(e).__name__}", file=sys.stderr)
-        return 2 if isinstance(e, ValueError) else 1
+        origin = _plant_origin(e, args)
+        first = str(e).splitlines()[0] if str(e) else ""
+        if origin is None:
+            print(f"po4ao: error: {first or type(e).__name__}", file=sys.stderr)
+            return 2 if isinstance(e, ValueError) else 1
+        # a raising factory or plant: which backend, and what it raised; a ValueError is bad input only
+        # from a factory (its options), from a running plant it is a failure
+        code = 2 if isinstance(e, ValueError) and "factory" in origin else 1
+        print(f"po4ao: {'plant error' if code == 1 else 'error'}: {origin} raised {type(e).__name__}"
+              + (f": {first}" if first else ""), file=sys.stderr)
+        return code
     except KeyboardInterrupt:
         print("po4ao: interrupted", file=sys.stderr)
         return 130
+    except Exception as e:  # a plugin's own bug (TypeError, KeyError, ...): name the backend and where
+        origin = _plant_origin(e, args)
+        if origin is None:
+            raise
+        tb = e.__traceback__
+        while tb.tb_next is not None:
+            tb = tb.tb_next
+        print(f"po4ao: plant error: {origin} raised {type(e).__name__}: {e} "
+              f"(at {tb.tb_frame.f_code.co_filename}:{tb.tb_lineno})", file=sys.stderr)
+        return 1

@@ -191,13 +191,19 @@ def write_bench(path: str | os.PathLike, *, residual: str, dm: str, mask: np.nda
                 stroke_nm: float = 1.0, pitch_m: float = 1.0, residual_format: str = "vector",
                 dm_format: str = "vector", sign: int = 1, timeout_s: float = 1.0, spin_us: float = 0.0,
                 port: str = "isio", semaphore: int | None = None, clock: str = "free") -> Path:
-    """Write a bench file and its ``.npy`` arrays (``<stem>_mask.npy``, ``<stem>_modes.npy``) beside it."""
+    """Write a bench file and its ``.npy`` arrays (``<stem>_mask.npy``, ``<stem>_modes.npy``) beside it.
+
+    ``directory`` is the stream directory as the caller sees it: a relative one (to the
+    current directory) is written absolute, since :func:`load_bench` reads a relative
+    ``streams.directory`` relative to the bench file (``--dir D --write-bench D/bench.toml``
+    would otherwise point its readers at ``D/D``).
+    """
     p = Path(path)
     p.parent.mkdir(parents=True, exist_ok=True)
     np.save(p.with_name(p.stem + "_mask.npy"), np.asarray(mask, bool))
     lines = ["[streams]", f"port = {_q(port)}"]
     if directory is not None:
-        lines.append(f"directory = {_q(str(directory))}")
+        lines.append(f"directory = {_q(os.path.abspath(directory))}")
     lines += [f"residual = {_q(residual)}", f"dm = {_q(dm)}"]
     if metrics:
         lines.append(f"metrics = {_q(metrics)}")
