@@ -248,3 +248,69 @@ def test_job_against_the_clocked_emulator_accounts_for_every_frame(tmp_path, cap
     assert all(r["bridge_frames"] >= 2 + 1 + 2 for r in rows[1:])
     assert s["headline_metric"] == "true_residual" and "late_fraction" in s and s["bridge_frames"] > 0
     assert "late_frames" in s and "dropped_commands" in s and "stale_frames" in s
+
+
+# ------------------------------------------------------------------------------ safe stop and start
+def test_noise_gain_matches_the_open_loop_sum_and_grows_with_the_gain():
+    from po4ao.control.integrator import noise_gain
+
+    # g = 0: the noise integrates with the leak alone, o_t = -l^(t-d): sum l^2t = 1 / (1 - l^2)
+    assert noise_gain(0.0, 0.9, 2) == pytest.approx(1 / (1 - 0.81), rel=1e-6)
+    # too low a gain lets the noise accumulate, too high a gain rings: a minimum near g = 0.5 at d = 2
+    g = [noise_gain(x, 0.99, 2) for x in (0.2, 0.5, 0.8)]
+    assert g[0] > g[1] < g[2]
+    # with 2 frames of delay the roots of z^2 - l z + g are complex with |z|^2 = g: unstable beyond g = 1
+    assert math.isfinite(noise_gain(0.98, 0.99, 2)) and math.isinf(noise_gain(1.02, 0.99, 2))
+
+
+def test_warmup_excess_prediction_matches_the_simulator():
+    """The printed expectation (σ² n_valid × noise gain) against the measured warm-up excess on tiny."""
+    from po4ao.backends import make_plant
+
+    sc = get_scenario("tiny", ["loop.extra_delay_frames=1"])
+    po = _po(**{"rl.warmup_episodes": 1, "replay.warmup_buffer_episodes": 1, "rl.episode_length": 1500})
+    plant = make_plant(sc, "embedded", batch=1)
+    ref = ControlLoop(plant, leak=po.integrator.leak)
+    ref.reset(4)
+    base = float(ref.run(IntegratorController(0.5), 1500).obs_sq[300:].double().mean())
+    agent = PO4AOAgent(po, plant, sc.control.n_modes, 0.5, seed=0)
+    agent.set_guard_reference(base)
+    ex = agent.warmup_excess()
+    agent.loop.reset(4)
+    agent.noise.sigma = ex["sigma_first"]
+    noisy = float(agent.loop.run(agent.integrator, 1500).obs_sq[300:].double().mean())
+    measured = (noisy - base) / base
+    assert measured == pytest.approx(ex["ratio_first"] - 1, rel=0.35), (measured, ex)
+
+
+def test_warmup_max_ratio_lowers_the_noise():
+    sc = get_scenario("tiny", ["loop.extra_delay_frames=1"])
+    agent = PO4AOAgent(_po(**{"safety.warmup_max_ratio": 1.2}), AOSystem(sc), sc.control.n_modes, 0.5, seed=0)
+    agent.set_guard_reference(1e-4)  # a quiet loop: the paper's 2% noise would be many times its level
+    ex = agent.warmup_excess()
+    assert ex["ratio_first"] == pytest.approx(1.2, rel=1e-6) and ex["ratio_last"] <= 1.2 + 1e-9
+
+
+@pytest.mark.parametrize("how", ["zero", "hold"])
+def test_the_bench_dm_is_left_safe_when_the_job_fails(tmp_path, how):
+    """A NaN residual frame mid-run stops the job (exit 1); with safety.dm_on_exit = zero the DM stream then
+    holds a zero command, with hold po4ao's last one."""
+    import numpy as np
+
+    from po4ao.cli import main
+    from po4ao.rtc.bench import load_bench
+    from po4ao.rtc.stream import open_stream
+    from test_rtc_e2e import FaultyEmulator, _small_run
+
+    (tmp_path / "shm").mkdir()
+    with FaultyEmulator("tiny", faults={500: "nan"}, directory=tmp_path / "shm", seed=1, idle_timeout_s=60) as emu:
+        args = _small_run(emu.bench, tmp_path / "run") + ["--set", f"safety.dm_on_exit={how}"]
+        assert main(args) == 1
+        b = load_bench(emu.bench)
+        dm = open_stream(b.port, b.dm, b.directory)
+        v, _ = dm.read()
+        dm.close()
+    if how == "zero":
+        assert not np.any(v)
+    else:
+        assert np.any(v)

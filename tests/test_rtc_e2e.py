@@ -220,8 +220,9 @@ def test_writer_that_stops_names_the_stream_and_the_silence(tmp_path):
 
 @pytest.mark.parametrize("port", ["isio", "dao"])
 def test_streams_recreated_by_the_rtc_mid_episode(tmp_path, port):
-    """The RTC re-creates its residual and DM streams (new files under the same names, cnt0 from 0) at
-    frame 30 of a closed loop: the plant re-opens both and the loop goes on, no frame lost, none twice."""
+    """The RTC re-creates its residual and DM streams (cnt0 from 0) at frame 30 of a closed loop: ISIO as new
+    files under the same names, which the plant re-opens; DAO in place (same file, as daoBase does); either
+    way the loop goes on, no frame lost, none twice."""
     import tempfile
     from pathlib import Path
 
@@ -270,7 +271,10 @@ def test_streams_recreated_by_the_rtc_mid_episode(tmp_path, port):
     assert not errors, errors
     assert seen == list(range(1, 81))  # every frame once, in order, across the re-creation
     st = p.reader.stats
-    assert (st.relinked, st.dropped, st.out_of_order, st.timeouts) == (1, 0, 0, 0)
+    if port == "isio":  # a new file, as the C library makes it: the reader re-opens it
+        assert (st.relinked, st.dropped, st.out_of_order, st.timeouts) == (1, 0, 0, 0)
+    else:  # daoBase rewrites a stream of the same layout in place (same inode): its counter restarts
+        assert (st.relinked, st.dropped, st.out_of_order, st.timeouts) == (0, 0, 1, 0)
     assert p.last_cnt0 == 80 - 30 + 1  # the new residual stream's counter
     # frames 31..80 answer commands written to the new DM stream: the plant re-opened it too
     p.close()

@@ -35,7 +35,7 @@ import torch
 from .control.history import CommandIntegrator, History
 from .pipeline import PipelineError, check_observation
 
-__all__ = ["ControlLoop", "LoopResult", "LoopBridge", "run_loop", "settle_frames", "plant_clock"]
+__all__ = ["ControlLoop", "LoopResult", "LoopBridge", "run_loop", "settle_frames", "plant_clock", "release_plant"]
 
 CLOCKS = ("lockstep", "free")
 
@@ -312,6 +312,37 @@ class ControlLoop:
         if progress is not None and frames % 100:
             progress.update(frames % 100)
         return fm.result(time.perf_counter() - t0)
+
+
+def release_plant(plant, how: str = "zero") -> str | None:
+    """Leave a bench's DM in the safe state once po4ao stops controlling it (``safety.dm_on_exit``).
+
+    Parameters
+    ----------
+    plant : Pipeline
+        A plant that is not ``reproducible`` (hardware); a simulator is left alone.
+    how : {"zero", "hold"}
+        ``"zero"`` writes one zero command (``write_command`` when the plant has the split,
+        so nothing waits for a frame; ``step`` otherwise); ``"hold"`` writes nothing.
+
+    Returns
+    -------
+    str or None
+        What the DM now holds, for the log; None for a reproducible plant.
+    """
+    if bool(getattr(plant, "reproducible", True)):
+        return None
+    if how == "hold":
+        return "the DM holds po4ao's last command (safety.dm_on_exit = 'hold')"
+    if how != "zero":
+        raise ValueError(f"safety.dm_on_exit {how!r}: expected 'zero' or 'hold'")
+    zero = torch.zeros((plant.batch,) + tuple(plant.grid.shape))
+    with torch.inference_mode():
+        if callable(getattr(plant, "write_command", None)):
+            plant.write_command(zero)
+        else:
+            plant.step(zero)
+    return "the DM was set to a zero command (safety.dm_on_exit = 'zero')"
 
 
 class LoopBridge:

@@ -30,7 +30,7 @@ import time
 
 import torch
 
-from ..control.integrator import IntegratorController, ModalNoise
+from ..control.integrator import IntegratorController, ModalNoise, noise_gain
 from ..learning.config import PO4AOConfig
 from ..learning.replay import EpisodeBuffer
 from ..learning.trainer import Trainer
@@ -43,6 +43,11 @@ from .timing import LatencyRecorder, Pacer, chain_hooks, latency_stats
 from .training import TrainingSpec, make_training
 
 __all__ = ["PO4AOAgent", "CHECKPOINT_VERSION"]
+
+
+def _raise_interrupt(signum, frame):
+    """A second SIGINT/SIGTERM: stop at once (``finally`` blocks still run: checkpoint, safe DM)."""
+    raise KeyboardInterrupt(signal.Signals(signum).name)
 
 CHECKPOINT_VERSION = 2
 """Version 2: one agent for every mode (slot, controller and training states)."""
@@ -182,11 +187,44 @@ class PO4AOAgent:
         frac = episode / (w - 1) if w > 1 else 1.0
         pct = rl.warmup_noise_initial_pct + (rl.warmup_noise_min_pct - rl.warmup_noise_initial_pct) * frac
         if rl.warmup_noise_reference == "stroke":
-            return pct / 100.0
-        if self._integrator_level is None:
+            sigma = pct / 100.0
+        elif self._integrator_level is None:
             raise ValueError("rl.warmup_noise_reference = 'integrator' needs the integrator's ‖o‖² level: "
                              "call set_guard_reference(level) before the warm-up (the main job does)")
-        return pct / 100.0 * (self._integrator_level / self.grid.n_valid) ** 0.5
+        else:
+            sigma = pct / 100.0 * (self._integrator_level / self.grid.n_valid) ** 0.5
+        bound = self.cfg.safety.warmup_max_ratio
+        if bound > 0 and self._integrator_level is not None:
+            # the σ whose predicted excess fills the allowed excess exactly
+            g = self._noise_gain()
+            sigma = min(sigma, ((bound - 1) * self._integrator_level / (self.grid.n_valid * g)) ** 0.5)
+        return sigma
+
+    def _noise_gain(self) -> float:
+        return noise_gain(self.gain, self.cfg.integrator.leak, self.plant_delay or 2)
+
+    def warmup_excess(self) -> dict:
+        """The warm-up's expected disturbance, before it starts (printed by the job; bounded by ``safety.warmup_max_ratio``).
+
+        Returns
+        -------
+        dict
+            ``sigma_first``, ``sigma_last``: noise RMS per actuator (normalised units) of the
+            first and last warm-up episode; ``excess_first``: the expected extra mean ‖o‖² per
+            frame of the first one (``σ² n_valid`` times :func:`noise_gain` for this gain, leak
+            and delay, 2 frames when the plant does not say); with the integrator's level,
+            ``ratio_first``/``ratio_last``: the expected warm-up ‖o‖² over the integrator's.
+        """
+        w = self.cfg.rl.warmup_episodes
+        s0, s1 = self.warmup_sigma(0), self.warmup_sigma(max(w - 1, 0))
+        g = self._noise_gain()
+        out = {"sigma_first": s0, "sigma_last": s1, "excess_first": s0 * s0 * self.grid.n_valid * g,
+               "delay_assumed": self.plant_delay is None}
+        if self._integrator_level:
+            lvl = self._integrator_level
+            out["ratio_first"] = 1 + out["excess_first"] / lvl
+            out["ratio_last"] = 1 + s1 * s1 * self.grid.n_valid * g / lvl
+        return out
 
     def reset(self) -> None:
         """Reset the plant with the run seed (start of a run)."""
@@ -268,16 +306,20 @@ class PO4AOAgent:
             yield
             return
 
-        def on_sigint(signum, frame):
+        def on_signal(signum, frame):
             self.stop_requested = True
-            self.log("SIGINT: stopping after this episode (Ctrl-C again to abort now)")
-            signal.signal(signal.SIGINT, signal.default_int_handler)
+            name = signal.Signals(signum).name
+            self.log(f"{name}: stopping after this episode ({'Ctrl-C' if signum == signal.SIGINT else name} "
+                     "again to abort now)")
+            signal.signal(signum, _raise_interrupt)
 
-        old = signal.signal(signal.SIGINT, on_sigint)
+        # SIGTERM (a service manager, kill) ends the run like Ctrl-C: the episode, a checkpoint, the DM safe
+        old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
         try:
             yield
         finally:
-            signal.signal(signal.SIGINT, old)
+            for s, h in old.items():
+                signal.signal(s, h)
 
     # ----------------------------------------------------------- the steps
     def _pretrain(self) -> dict:

@@ -5,13 +5,15 @@ The gain scan that tunes it is an experiment, in :mod:`po4ao.jobs.gain_scan`.
 
 from __future__ import annotations
 
+import math
+
 import torch
 
 from ..geometry import ActuatorGrid
 from ..pipeline import check_n_modes
 from .history import History
 
-__all__ = ["IntegratorController", "ModalNoise"]
+__all__ = ["IntegratorController", "ModalNoise", "noise_gain"]
 
 
 class ModalNoise:
@@ -45,6 +47,40 @@ class ModalNoise:
         """One noise image ``(batch, n_act, n_act)`` of RMS ``sigma`` per actuator."""
         self._xi.normal_(generator=self._gen)
         return self.grid.to_image((self._xi @ self._proj_T) * self.sigma)
+
+
+def noise_gain(gain: float, leak: float, delay: int, frames: int = 2000) -> float:
+    """Σ_t h_t², the power gain from noise added to the integrator's action to the observation.
+
+    The scalar loop ``o_t = w_t - v_{t-d}``, ``v_t = l v_{t-1} + g o_t + n_t`` (sign
+    convention of :mod:`po4ao.pipeline`, total delay ``d`` frames): white noise of RMS σ per
+    actuator in the sensed modes adds ``σ² n_valid noise_gain`` to the mean ‖o‖² per frame.
+    ``inf`` for a gain whose loop is unstable.
+
+    Parameters
+    ----------
+    gain, leak : float
+        The integrator's gain g and leak l.
+    delay : int
+        Total loop delay d in frames (>= 1).
+    frames : int
+        Length of the impulse response summed.
+    """
+    d = max(1, int(delay))
+    # v_t = l v_{t-1} - g v_{t-d}: stable when every root of z^d - l z^(d-1) + g lies inside the unit circle
+    import numpy as np
+
+    poly = np.zeros(d + 1)
+    poly[0], poly[1], poly[d] = 1.0, -leak, poly[d] + gain
+    if np.max(np.abs(np.roots(poly))) >= 1.0:
+        return float("inf")
+    v = [0.0] * (frames + 1)
+    total = 0.0
+    for t in range(frames + 1):
+        o = -v[t - d] if t >= d else 0.0
+        total += o * o
+        v[t] = (leak * v[t - 1] if t else 0.0) + gain * o + (1.0 if t == 0 else 0.0)
+    return total
 
 
 class IntegratorController:

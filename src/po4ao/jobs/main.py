@@ -7,9 +7,12 @@ and experiments call them directly.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
+import signal
 import sys
+import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -22,7 +25,7 @@ from ..backends import BACKENDS, make_plant
 from ..config import ConfigError, as_int, check, device_problem, load_toml, to_toml
 from ..control.integrator import IntegratorController
 from ..learning.config import PO4AOConfig, get_preset
-from ..loop import ControlLoop
+from ..loop import ControlLoop, release_plant
 from ..pipeline import check_n_modes, check_pipeline
 from ..runs import CheckpointError, RunDir, atomic_write_text
 from ..sim.scenarios import Scenario
@@ -291,13 +294,22 @@ def run_job(cfg: RunConfig | None, out: str | Path, resume: bool = False, pretra
         raise CheckpointError(f"{out}: {what}, so not a run directory to resume")
     rd = RunDir(out, create=not resume)
     rd.lock("po4ao run --resume" if resume else "po4ao run")
+    exit_state = {"plants": [], "how": "zero"}  # what the job built, and safety.dm_on_exit once the config is read
     try:
-        gone = rd.clean_temporaries()
-        if gone:
-            log(f"removed {len(gone)} temporary file(s) left by an interrupted write in {rd.path}")
-        return _run_locked(rd, cfg, resume, pretrained, progress, log, plant, n_modes, overwrite, plant_wrapper)
+        with _sigterm_interrupts():
+            gone = rd.clean_temporaries()
+            if gone:
+                log(f"removed {len(gone)} temporary file(s) left by an interrupted write in {rd.path}")
+            return _run_locked(rd, cfg, resume, pretrained, progress, log, plant, n_modes, overwrite,
+                               plant_wrapper, exit_state)
+    except BaseException as e:
+        exit_state["error"] = e
+        raise
     finally:
-        rd.unlock()
+        try:
+            _release(exit_state, log)
+        finally:
+            rd.unlock()
 
 
 def _plant_label(plant, default: str) -> str:
@@ -394,8 +406,48 @@ def _check_devices(pc: PO4AOConfig) -> None:
             raise ConfigError(key, problem)
 
 
+@contextlib.contextmanager
+def _sigterm_interrupts():
+    """SIGTERM (kill, a service manager) interrupts the job like Ctrl-C, so its ``finally`` blocks run.
+
+    Only in the main thread, and only where SIGTERM has its default action (an embedding
+    program's own handler is kept).  The agent's episodes handle it more gently (the
+    episode finishes, then a checkpoint).
+    """
+    if threading.current_thread() is not threading.main_thread() or \
+            signal.getsignal(signal.SIGTERM) is not signal.SIG_DFL:
+        yield
+        return
+
+    def on_term(signum, frame):
+        raise KeyboardInterrupt("SIGTERM")
+
+    signal.signal(signal.SIGTERM, on_term)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, signal.SIG_DFL)
+
+
+def _release(exit_state: dict, log) -> None:
+    """The DM of a bench in its safe state (``safety.dm_on_exit``) when the job ends, however it ends."""
+    plants = exit_state["plants"]
+    if not plants:
+        return
+    p = plants[-1]  # every plant the job built for a bench writes the same DM stream: the last one is open
+    err = exit_state.get("error")
+    why = "" if err is None else f" after {type(err).__name__}" + (f": {err}" if str(err) else "")
+    try:
+        said = release_plant(p, exit_state["how"])
+    except Exception as e:  # noqa: BLE001 - the DM stream itself may be what failed: say so, keep the first error
+        log(f"po4ao stopped{why}; could not set the DM to its safe state ({type(e).__name__}: {e}): check the DM")
+        return
+    if said:
+        log(f"po4ao stopped{why}: {said}")
+
+
 def _run_locked(rd: RunDir, cfg, resume, pretrained, progress, log, plant, n_modes, overwrite,
-                plant_wrapper=None) -> dict:
+                plant_wrapper=None, exit_state=None) -> dict:
     from ..config import validate as validate_config
     from ..runs import RunDirError, load_checkpoint_file
 
@@ -488,6 +540,14 @@ def _run_locked(rd: RunDir, cfg, resume, pretrained, progress, log, plant, n_mod
 
         def make(batch, identical=False, role=None):
             return plant_wrapper(build(batch, identical), role)
+    if exit_state is not None:
+        exit_state["how"] = pc.safety.dm_on_exit
+        tracked = make
+
+        def make(batch, identical=False, role=None):
+            p = tracked(batch, identical, role)
+            exit_state["plants"].append(p)
+            return p
     first_episode = pc.rl.warmup_episodes if pretrained else 0
     n_ref = pc.rl.warmup_episodes + pc.rl.episodes - first_episode
     _check_memory(pc, tuple(plant.grid.shape) if plant is not None else (sc.dm.n_act, sc.dm.n_act), n_ref)
@@ -592,6 +652,15 @@ def _run_locked(rd: RunDir, cfg, resume, pretrained, progress, log, plant, n_mod
     if rt.mode != "sync" or rt.hz > 0 or rt.latency:
         log(f"real-time: training {rt.mode}, pacing {rt.hz or 'off'} Hz, guard "
             f"{'on' if rt.guard else 'off'}, inference {pc.device.inference}, training {pc.device.training}")
+    if agent.episode < pc.rl.warmup_episodes:
+        ex = agent.warmup_excess()
+        if "ratio_first" in ex:
+            bound = pc.safety.warmup_max_ratio
+            log(f"warm-up: exploration noise {100 * ex['sigma_first']:.2g}% -> {100 * ex['sigma_last']:.2g}% of the "
+                f"stroke (RMS per actuator); expected mean |o|^2 {ex['ratio_first']:.2f}x -> {ex['ratio_last']:.2f}x "
+                f"the integrator's" + (" (2 frames of delay assumed)" if ex["delay_assumed"] else "")
+                + (f", bounded by safety.warmup_max_ratio = {bound:g}" if bound > 0 else
+                   "; bound it with --set safety.warmup_max_ratio=R"))
     total_frames = agent.total_episodes * T
     bar = _progress(total_frames, "po4ao", progress)
     if bar is not None:

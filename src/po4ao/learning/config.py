@@ -456,6 +456,30 @@ class RealtimeConfig:
 
 
 @dataclass
+class SafetyConfig:
+    """What po4ao leaves on a bench's DM, and how far its warm-up may disturb the loop (docs/rtc.md)."""
+
+    dm_on_exit: Literal["zero", "hold"] = "zero"
+    """What the DM holds once po4ao stops controlling a plant that is not reproducible (a bench):
+    at the end of a run, on Ctrl-C or SIGTERM, on an error and on a stream timeout.  ``"zero"``
+    writes one zero command (the flat DM: the RTC's flat map is its own, the safest state a
+    bench expects after its controller went away); ``"hold"`` leaves po4ao's last command on
+    the DM (noise included, when it stopped in the warm-up)."""
+    warmup_max_ratio: float = 0.0
+    """Bound on the warm-up's expected mean ‖o‖², as a multiple of the best-gain integrator's
+    level: the exploration noise σ of each warm-up episode is lowered so that the predicted
+    level (integrator + the noise through the integrator loop,
+    :func:`po4ao.control.integrator.noise_gain`) stays under it.  0: no bound (the paper's
+    schedule; the expected excess is still printed)."""
+
+    def validate(self, key: str) -> None:
+        check(self.dm_on_exit in ("zero", "hold"), f"{key}.dm_on_exit",
+              f"must be 'zero' or 'hold', got {self.dm_on_exit!r}")
+        check(self.warmup_max_ratio == 0 or self.warmup_max_ratio > 1, f"{key}.warmup_max_ratio",
+              "must be 0 (no bound) or > 1")
+
+
+@dataclass
 class PO4AOConfig:
     """Every PO4AO setting; defaults are the paper's (Table 1)."""
 
@@ -469,6 +493,7 @@ class PO4AOConfig:
     nn: NNConfig = field(default_factory=NNConfig)
     device: DeviceConfig = field(default_factory=DeviceConfig)
     realtime: RealtimeConfig = field(default_factory=RealtimeConfig)
+    safety: SafetyConfig = field(default_factory=SafetyConfig)
 
     def validate(self, key: str) -> None:
         check(self.mdp.n_history < self.rl.episode_length - 1, "mdp.n_history",

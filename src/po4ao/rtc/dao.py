@@ -361,7 +361,7 @@ class DaoStream(MappedStream):
         removed, as daoBase does).  An existing file of the same layout (size, shape,
         datatype, ``fifo_size``, ``n_sem``, ``n_keywords``) is rewritten in place, as daoBase
         does, so that a process holding its mapping sees the new frames; but never
-        truncated (a mapping of a truncated file faults) and with every ``write`` flag set
+        truncated (touching a mapping past a truncated file's end is a SIGBUS) and with every ``write`` flag set
         while it changes.  Otherwise the file is written under a temporary name and renamed
         into place, so no reader maps a half-initialised file.  ``cnt0 = 0``; the newest
         slot is the last one.
