@@ -84,7 +84,8 @@ def table(rows: list[dict]) -> str:
         rel = [r["rms_ratio"] / lock[r["seed"]]["rms_ratio"] for r in ok
                if clock != "lockstep" and r["seed"] in lock and lock[r["seed"]].get("rms_ratio")]
         err = len(g) - len(ok)
-        out.append(f"| {clock if clock == 'lockstep' else clock + ' Hz'} | {mode} | {len(ok)}"
+        label = clock if clock == "lockstep" else f"{float(clock):g} Hz"
+        out.append(f"| {label} | {mode} | {len(ok)}"
                    + (f" ({err} failed)" if err else "")
                    + f" | {_ms([r['rms_ratio'] for r in ok])} | {_ms([r['ratio'] for r in ok])} "
                    f"| {_ms([r['po4ao_residual_rms_nm'] for r in ok])} | {_ms([r['integrator_residual_rms_nm'] for r in ok])} "
