@@ -314,3 +314,21 @@ def test_the_bench_dm_is_left_safe_when_the_job_fails(tmp_path, how):
         assert not np.any(v)
     else:
         assert np.any(v)
+
+
+def test_bench_file_delay_frames_and_clock_are_read_and_checked(tmp_path):
+    from po4ao.config import ConfigError
+    from po4ao.geometry import circular_actuator_mask
+    from po4ao.rtc.bench import load_bench, write_bench
+
+    p = write_bench(tmp_path / "b.toml", residual="r", dm="d", mask=circular_actuator_mask(6))
+    assert load_bench(p).delay_frames is None and load_bench(p).clock == "free"
+    text = p.read_text().replace("[grid]\n", "[grid]\ndelay_frames = 3\n")
+    p.write_text(text)
+    assert load_bench(p).delay_frames == 3
+    p.write_text(text.replace("delay_frames = 3", "delay_frames = 0"))
+    with pytest.raises(ConfigError, match="grid.delay_frames"):
+        load_bench(p)
+    p.write_text(text.replace('clock = "free"', 'clock = "sometimes"'))
+    with pytest.raises(ConfigError, match="streams.clock"):
+        load_bench(p)

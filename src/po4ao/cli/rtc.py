@@ -112,6 +112,10 @@ def cmd_check(args) -> int:
         d = plant.describe()
     if failed is None:
         print(rep, file=sys.stderr)
+        if rep.delay_frames is not None and plant.bench.delay_frames != rep.delay_frames:
+            have = "has none" if plant.bench.delay_frames is None else f"says {plant.bench.delay_frames}"
+            print(f"  the bench file {have}: add 'delay_frames = {rep.delay_frames}' to its [grid] section (labels, "
+                  "checkpoints and the warm-up's expected excess use it)", file=sys.stderr)
     else:
         scores = ", ".join(f"{k} {v:+.2f}" for k, v in sorted(rep.orientation_scores.items(),
                                                               key=lambda kv: -abs(kv[1]))[:4])

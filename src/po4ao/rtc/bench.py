@@ -21,6 +21,8 @@ Example (every key but ``streams.residual``, ``streams.dm`` and ``grid.mask`` op
     frame_rate_hz = 1000.0
     stroke_nm = 1000.0         # nm of optical path per unit normalised command
     pitch_m = 0.3
+    delay_frames = 2           # optional: the loop's total delay, as `po4ao rtc check` measured it (labels,
+                               # checkpoints, the warm-up's expected excess); absent: unknown
 
     [format]
     residual = "vector"        # "vector": (n_valid,) valid actuators row-major; "image": (n_act, n_act)
@@ -88,6 +90,7 @@ class Bench:
     dm_scale: float = 1.0
     commands: str = "absolute"
     clock: str = "free"
+    delay_frames: int | None = None
 
     @property
     def n_valid(self) -> int:
@@ -129,7 +132,7 @@ def load_bench(path: str | os.PathLike) -> Bench:
         raise ConfigError("bench", f"{p} is not valid TOML: {e}") from e
     known = {"streams": {"port", "directory", "residual", "dm", "metrics", "timeout_s", "spin_us",
                          "semaphore", "clock"},
-             "grid": {"mask", "modes", "frame_rate_hz", "stroke_nm", "pitch_m"},
+             "grid": {"mask", "modes", "frame_rate_hz", "stroke_nm", "pitch_m", "delay_frames"},
              "format": {"residual", "dm", "sign", "residual_scale", "dm_scale", "commands"}}
     for sec, v in d.items():
         if sec not in known or not isinstance(v, dict):
@@ -171,6 +174,11 @@ def load_bench(path: str | os.PathLike) -> Bench:
                          ("streams.clock", b.clock, ("free", "lockstep"))):
         if val not in ok:
             raise ConfigError(key, f"{val!r} in bench file {p}: expected one of {', '.join(ok)}")
+    if "delay_frames" in gr:
+        dv = gr["delay_frames"]
+        if isinstance(dv, bool) or not isinstance(dv, int) or dv < 1:
+            raise ConfigError("grid.delay_frames", f"{dv!r} in bench file {p}: expected an integer >= 1 (frames)")
+        b.delay_frames = int(dv)
     if b.sign not in (1, -1):
         raise ConfigError("format.sign", f"{b.sign} in bench file {p}: expected 1 or -1")
     for key, val in (("streams.timeout_s", b.timeout_s), ("grid.frame_rate_hz", b.frame_rate_hz),

@@ -422,9 +422,9 @@ class RTCPlant:
                 s.reopen(timeout_s=self.bench.timeout_s)
 
     @property
-    def total_delay(self) -> None:
-        """Unknown until measured (``po4ao rtc check``)."""
-        return None
+    def total_delay(self) -> int | None:
+        """``grid.delay_frames`` of the bench file (as ``po4ao rtc check`` measured it); None when absent."""
+        return self.bench.delay_frames
 
     def describe(self) -> dict:
         """Bench file, streams and counters (for logs and run directories)."""
