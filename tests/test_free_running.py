@@ -202,6 +202,31 @@ def test_sync_training_on_a_free_running_plant_keeps_the_loop_closed(clocked):
     assert max(b - a for a, b in zip(t, t[1:])) < 0.2
 
 
+def test_the_guard_hands_over_when_po4ao_does_not_keep_up(clocked):
+    """A policy that takes 2.5 frame periods per frame (a hook sleeping 5 ms on a 2 ms bench): most of
+    the bench's frames are late, the late rule trips the guard within its window, and says why."""
+    plant = clocked()
+    slow = {"on": False}
+
+    def lag(t, o):
+        if slow["on"]:
+            slow.setdefault("first_t", t)  # the first frame of the first policy episode
+            time.sleep(0.005)
+
+    logs = []
+    agent = PO4AOAgent(_po(**{"realtime.guard_late_window": 20}), plant, plant.n_modes, 0.5, seed=0,
+                       frame_hooks=[lag], log=logs.append)
+    agent.reset()
+    agent.run(episodes=2)  # the warm-up, on time
+    slow["on"] = True
+    rows = agent.run(episodes=3)
+    r = rows[-1]
+    assert r["phase"] == "po4ao" and r["late_fraction"] > 0.3, r
+    assert r["guard_late_trip"] == r["guard_trip_frames"][0] and r["guard_tripped"]
+    assert r["guard_trip_frames"][0] - slow["first_t"] <= 2 * 20  # within the first two windows of the episode
+    assert any("does not keep up" in m for m in logs)
+
+
 def test_lockstep_plant_is_never_bridged():
     sc = get_scenario("tiny", ["loop.extra_delay_frames=1"])
     agent = PO4AOAgent(_po(), AOSystem(sc), sc.control.n_modes, 0.5, seed=0)

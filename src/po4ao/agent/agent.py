@@ -45,6 +45,20 @@ from .training import TrainingSpec, make_training
 __all__ = ["PO4AOAgent", "CHECKPOINT_VERSION"]
 
 
+def _late_and_published(c0: dict, c1: dict, frames: int) -> tuple[float | None, float]:
+    """Late frames between two ``frame_counters()`` readings, and the bench frames published meanwhile.
+
+    The bench published the ``frames`` po4ao read plus those it passed over (``stale_frames``)
+    or never saw (``dropped_frames``); ``late_frames`` (the bench's count) or po4ao's own
+    ``late_commands`` counts those without a new command.  The late fraction is their ratio.
+    """
+    key = "late_frames" if "late_frames" in c1 else "late_commands" if "late_commands" in c1 else None
+    if key is None or key not in c0:
+        return None, float(frames)
+    published = frames + sum(c1.get(k, 0) - c0.get(k, 0) for k in ("stale_frames", "dropped_frames"))
+    return c1[key] - c0[key], float(max(published, 1))
+
+
 def _raise_interrupt(signum, frame):
     """A second SIGINT/SIGTERM: stop at once (``finally`` blocks still run: checkpoint, safe DM)."""
     raise KeyboardInterrupt(signal.Signals(signum).name)
@@ -373,7 +387,8 @@ class PO4AOAgent:
         first_po4ao = guarded and self.episode == self.cfg.rl.warmup_episodes and self.rt.guard_first_factor > 0
         if first_po4ao:  # the first policy on the loop: any sign of doing worse than the integrator trips
             self.guard.factor = self.rt.guard_first_factor
-        hook = chain_hooks(self.guard.frame_hook if guarded else None, *self.frame_hooks,
+        late_hook = self._late_hook() if guarded else None
+        hook = chain_hooks(self.guard.frame_hook if guarded else None, late_hook, *self.frame_hooks,
                            self.pacer.frame_hook if self.pacer is not None else None)
         if self.latency is not None:
             self.latency.clear()
@@ -399,8 +414,11 @@ class PO4AOAgent:
             info["guard_tripped"] = self.guard.tripped
             if new:
                 info["guard_trip_frames"] = new
+                why = (f"more than {self.rt.guard_late_fraction:.0%} of the bench's frames late over "
+                       f"{self.rt.guard_late_window} frames: po4ao does not keep up"
+                       if info.get("guard_late_trip") == new[0] else self.guard.describe())
                 self.log(f"episode {self.episode}: divergence guard tripped at frame {new[0]} "
-                         f"({self.guard.describe()}); integrator in control until the next accepted swap")
+                         f"({why}); integrator in control until the next accepted swap")
             if self.rt.guard_follow and self.guard.tripped:
                 # the fallback's frames start the frame after the trip (frame_hook(t) follows frame t)
                 self._follow_fallback_level(res.obs_sq[:, 0], 0 if tripped_before else new[0] - t_begin)
@@ -429,13 +447,34 @@ class PO4AOAgent:
         row["_t0"] = t0
         return row
 
+    def _late_hook(self):
+        """The guard's late rule on a free-running plant (``realtime.guard_late_fraction``), or None."""
+        rt = self.rt
+        if not (self.free_running and self._counters is not None and rt.guard_late_fraction > 0):
+            return None
+        win, limit, counters, guard = rt.guard_late_window, rt.guard_late_fraction, self._counters, self.guard
+        state = {"n": 0, "c": counters()}
+
+        def hook(t, obs):
+            state["n"] += 1
+            if state["n"] < win:
+                return
+            c0, c1 = state["c"], counters()
+            state["n"], state["c"] = 0, c1
+            late, published = _late_and_published(c0, c1, win)
+            if late is not None and late > limit * published and not guard.tripped:
+                guard.trip(t)
+                self._info["guard_late_trip"] = t
+
+        return hook
+
     @staticmethod
     def _frame_accounting(c0: dict, c1: dict, frames: int) -> dict:
         """Per-episode differences of the plant's ``frame_counters()``, the late fraction and the frame jitter."""
         out = {k: int(round(c1[k] - c0[k])) for k in COUNTER_KEYS if k in c0 and k in c1}
-        late = out.get("late_frames", out.get("late_commands"))
+        late, published = _late_and_published(c0, c1, frames)
         if late is not None:
-            out["late_fraction"] = late / frames
+            out["late_fraction"] = late / published
         n = c1.get("frame_intervals", 0) - c0.get("frame_intervals", 0)
         if n > 1:
             m = (c1["frame_interval_sum_s"] - c0["frame_interval_sum_s"]) / n

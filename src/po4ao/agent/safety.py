@@ -140,6 +140,16 @@ class DivergenceGuard:
             self._trip_frame_t.masked_fill_(newly, t)
             self._tripped_t |= trip
 
+    def trip(self, t: int) -> None:
+        """Hand control to the fallback now, at loop frame ``t``, for a reason of the caller's (a late loop)."""
+        if self.on_cpu:
+            if not self.tripped:
+                self.tripped = True
+                self.trips.append(t)
+        else:
+            self._trip_frame_t.masked_fill_(~self._tripped_t, t)
+            self._tripped_t.fill_(True)
+
     def select(self, policy_action: torch.Tensor, fallback_action: torch.Tensor) -> torch.Tensor:
         """The fallback's action where the guard tripped, the policy's elsewhere (on the device)."""
         return torch.where(self._tripped_t, fallback_action, policy_action)

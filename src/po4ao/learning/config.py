@@ -380,6 +380,14 @@ class RealtimeConfig:
     """``guard_fast_factor`` on a plant that runs on its own clock (a bench, ``clock = "free"``)
     when ``guard_fast_factor`` is 0: a bench does not wait for a controller that has gone
     wrong, so its short peaks are judged by default (0: off there too)."""
+    guard_late_fraction: float = 0.3
+    """On a plant that runs on its own clock and counts its frames (``frame_counters``), the
+    guard also trips when more than this fraction of the bench's frames over the last
+    ``guard_late_window`` frames came without a new command: po4ao does not keep up with the
+    bench's rate, and the integrator, cheaper per frame, takes over until the next accepted
+    swap (0: off)."""
+    guard_late_window: int = 100
+    """Frames of the late rule's window (the plant's counters are read once per window)."""
     keep_closed: bool = True
     """On a plant that runs on its own clock, keep the loop closed with the best-gain
     integrator while po4ao trains, pre-trains or saves a checkpoint between episodes
@@ -450,6 +458,8 @@ class RealtimeConfig:
         check(self.guard_fast_frames >= 1, f"{key}.guard_fast_frames", "must be >= 1")
         check(self.guard_free_fast_factor == 0 or self.guard_free_fast_factor > 1, f"{key}.guard_free_fast_factor",
               "must be 0 (off) or > 1")
+        check(0 <= self.guard_late_fraction < 1, f"{key}.guard_late_fraction", "must be in [0, 1) (0: off)")
+        check(self.guard_late_window >= 10, f"{key}.guard_late_window", "must be >= 10")
         check(self.guard_settle >= 0, f"{key}.guard_settle", "must be >= 0")
         check(self.compile in ("none", "script", "compile"), f"{key}.compile",
               f"must be 'none', 'script' or 'compile', got {self.compile!r}")
