@@ -12,7 +12,8 @@ rate.  Prints a markdown table (mean ± standard deviation over seeds) and one J
 Columns: the true-residual variance ratio integrator / PO4AO (what leads), the ‖o‖² ratio, PO4AO's
 and the integrator's RMS residual (nm), the late fraction of PO4AO's frames (the emulator's count:
 frames the DM kept the previous command), DM commands dropped, guard trips, the worst 10-frame
-peak over the integrator's level, and the gain relative to the same seed's lockstep run.
+peak over the integrator's level, the gain relative to the same seed's lockstep run, and the
+machine's 1-minute load average around the jobs (a free-running result needs the cores it runs on).
 
 A free-running result depends on the machine's load: run it alone.  ~2 min per job at 200 Hz
 with ``--preset quick`` on the 2-core machine.
@@ -52,11 +53,13 @@ def one(scenario: str, over: list[str], preset: str, seed: int, hz: float | None
     from po4ao.rtc.emulator import EmulatorProcess
 
     tag = f"{'lockstep' if hz is None else f'{hz:g}Hz'}-{mode}-s{seed}"
+    load0 = os.getloadavg()[0]
     with EmulatorProcess(scenario, over, seed=seed, hz=hz, idle_timeout_s=None if hz else 900,
                          directory=tempfile.mkdtemp(prefix="po4ao-fr-")) as emu:
         s = _job(emu.bench, work / tag, over, preset, seed, mode)
     row = {"clock": "lockstep" if hz is None else hz, "mode": mode, "seed": seed}
     row.update({k: s.get(k) for k in KEYS})
+    row["load"] = [round(load0, 2), round(os.getloadavg()[0], 2)]  # 1-min load average before and after
     if "error" in s:
         row["error"] = s["error"]
     return row
@@ -77,8 +80,8 @@ def table(rows: list[dict]) -> str:
     for r in rows:
         groups.setdefault((str(r["clock"]), r["mode"]), []).append(r)
     out = ["| bench clock | training | seeds | true-residual var. ratio | ‖o‖² ratio | PO4AO nm | integrator nm "
-           "| late fraction | DM commands dropped | guard trips | worst peak / integrator | gain vs lockstep |",
-           "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+           "| late fraction | DM commands dropped | guard trips | worst peak / integrator | gain vs lockstep | load |",
+           "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for (clock, mode), g in groups.items():
         ok = [r for r in g if "error" not in r and r.get("rms_ratio")]
         rel = [r["rms_ratio"] / lock[r["seed"]]["rms_ratio"] for r in ok
@@ -91,7 +94,8 @@ def table(rows: list[dict]) -> str:
                    f"| {_ms([r['po4ao_residual_rms_nm'] for r in ok])} | {_ms([r['integrator_residual_rms_nm'] for r in ok])} "
                    f"| {_ms([r.get('late_fraction') for r in ok])} | {_ms([r.get('dropped_commands') for r in ok])} "
                    f"| {sum(r.get('guard_trips') or 0 for r in ok)} | {_ms([r.get('peak_ratio_max') for r in ok])} "
-                   f"| {_ms(rel) if rel else '—'} |")
+                   f"| {_ms(rel) if rel else '—'} "
+                   f"| {min(min(r['load']) for r in g):.1f}-{max(max(r['load']) for r in g):.1f} |")
     return "\n".join(out)
 
 
