@@ -99,6 +99,13 @@ BENCHMARKS: dict[str, tuple[list[str], float, str]] = {
                           "end-to-end latency through shared memory vs in process"),
     "shm_floor": (_script("shm_floor.py"), 1, "process-to-process wake-up: pipe and ISIO ping-pong (the overhead's floor)"),
     "rtc_po4ao": (_script("rtc_po4ao.py"), 5, "PO4AO through shared memory vs in process on tiny, five seeds"),
+    "free_running": (_script("free_running.py", "--scenario", "ghost-like", "--rates", "200", "350", "500",
+                             "--modes", "sync", "process", "--seeds", "0", "1", "2"), 30,
+                     "PO4AO against the emulator on its own clock (200/350/500 Hz, sync and process) vs lockstep, "
+                     "ghost-like +1, quick preset, three seeds (run it alone: the late fraction depends on the load)"),
+    "soak": (_script("soak.py", "--frames", "1000000", "--hz", "1000"), 20,
+             "1 000 000 frames through shared memory, process training, free-running emulator at 1 kHz: "
+             "lost/torn frames, each process's RSS and the control step's p99.9, first tenth vs last"),
     "bad_input_battery": (_script("bad_input_battery.py"), 10, "every bad input: one clear error, nothing lost"),
     "handover": (_script("handover.py"), 20,
                  "the frozen policy engaged after an integrator hand-over, 10 000 frames on two unseen seeds"),
