@@ -165,8 +165,9 @@ def test_a_fault_mid_episode_stops_the_job_cleanly_and_the_run_resumes(tmp_path,
         err = capsys.readouterr().err
         # a failure while running (1): NaN, or a silent stream (a StreamTimeout, reported as a failure, not bad input)
         assert rc == 1, err
-        if fault == "nan":
-            assert "non-finite observation at frame" in err and "the loop stopped" in err, err
+        if fault == "nan":  # the plant refuses the frame, naming the stream (before the loop's own check)
+            assert "'po4ao_residual'" in err and "non-finite observation in frame cnt0" in err, err
+            assert "the loop stopped" in err, err
         else:
             line = next(x for x in err.splitlines() if x.startswith("po4ao: error"))
             assert "'po4ao_residual'" in line and str(shm) in line and "went silent: no new frame for 1" in line, line
@@ -198,9 +199,11 @@ def test_nan_in_the_residual_stops_the_loop_at_that_frame(tmp_path):
         p = RTCPlant(bench=emu.bench)
         loop = ControlLoop(p)
         loop.reset(None)
-        with pytest.raises(PipelineError, match=r"non-finite observation at frame 7 .*the loop stopped"):
+        # o_7 is the stream's frame cnt0 8 (o_0 is cnt0 1); the plant refuses it: the loop's frame 7 never ran
+        with pytest.raises(PipelineError, match=r"'po4ao_residual'.*non-finite observation in frame cnt0 8 \(nan at "
+                                                r"actuator .*the loop stopped"):
             loop.run(IntegratorController(0.4), 20)
-        assert loop.t == 7 and p.stats.torn == 0
+        assert loop.t == 6 and p.stats.torn == 0
         p.close()
 
 

@@ -362,7 +362,9 @@ class MappedStream:
         Raises
         ------
         StreamError
-            The writer kept the frame busy for all ``retries`` attempts.
+            The writer kept the frame busy for all ``retries`` attempts: its ``write`` flag
+            stayed set (the message says the writer died or stopped mid-write, and names
+            its PID where the port records it) or the frame changed during every copy.
         """
         self._check()
         if out is None:
@@ -371,6 +373,7 @@ class MappedStream:
         i, cv, ow = 0, cnt0v[0], self._OFF_WRITE
         # one slot, the common case, has fixed offsets: no call per attempt on a reader's critical path
         newest = None if len(slots) == 1 else self._newest
+        t0 = time.monotonic()
         for k in range(retries):
             if newest is None:
                 c = cv.value
@@ -384,8 +387,30 @@ class MappedStream:
             np.copyto(out, slots[i])
             if not mm[ow] and cv.value == c:
                 return out, c
-        raise self._error(f"no consistent frame after {retries} reads (write flag {mm[ow]}): "
-                          "is a writer stuck mid-frame?")
+        ms = (time.monotonic() - t0) * 1e3
+        if mm[ow]:  # a live writer holds the flag for the copy of one frame (µs): this one died or hangs
+            raise self._error(f"no complete frame: the write flag stayed set for {retries} reads ({ms:.3g} ms); its "
+                              f"writer died or stopped in the middle of a frame{self._writer_hint()}, so the frame "
+                              "in the file is incomplete (the writer's next complete write clears the flag)")
+        raise self._error(f"no consistent frame after {retries} reads ({ms:.3g} ms): the frame changed during "
+                          "every copy (a writer faster than this reader's copy)")
+
+    def _writer_hint(self) -> str:
+        """``" (PID n, not running)"``: the last writer, where the port records it (ISIO ``semWritePID``)."""
+        pids = getattr(self, "_write_pid", None)  # ISIO's view of semWritePID; DAO records no writer
+        if pids is None:
+            return ""
+        live, dead = [], []
+        for pid in sorted({int(x) for x in pids} - {0, -1}):
+            try:
+                os.kill(pid, 0)
+                live.append(pid)
+            except ProcessLookupError:
+                dead.append(pid)
+            except PermissionError:  # another user's process: alive
+                live.append(pid)
+        parts = [f"PID {pid}, not running" for pid in dead] + [f"PID {pid}, running" for pid in live]
+        return f" (last writer {'; '.join(parts)})" if parts else ""
 
     def _next_slot(self) -> tuple[int, int]:
         """(slot to write, slot of the newest frame); only called with several slots."""

@@ -31,6 +31,9 @@ Example (every key but ``streams.residual``, ``streams.dm`` and ``grid.mask`` op
     residual_scale = 1.0       # residual stream units -> normalised DM units
     dm_scale = 1.0             # normalised command -> DM stream units (e.g. stroke in µm, volts)
     commands = "absolute"      # "absolute": the DM stream is the command; "delta": its change per frame
+    max_abs_residual = 100.0   # normalised units (after sign and residual_scale; 1 = the full stroke): a
+                               # residual frame with |o| above it stops the loop (names the stream, cnt0 and
+                               # the value); 0 disables the range check.  NaN/Inf frames always stop it
 
 Relative file names are relative to the bench file.
 """
@@ -91,6 +94,7 @@ class Bench:
     commands: str = "absolute"
     clock: str = "free"
     delay_frames: int | None = None
+    max_abs_residual: float = 100.0
 
     @property
     def n_valid(self) -> int:
@@ -133,7 +137,7 @@ def load_bench(path: str | os.PathLike) -> Bench:
     known = {"streams": {"port", "directory", "residual", "dm", "metrics", "timeout_s", "spin_us",
                          "semaphore", "clock"},
              "grid": {"mask", "modes", "frame_rate_hz", "stroke_nm", "pitch_m", "delay_frames"},
-             "format": {"residual", "dm", "sign", "residual_scale", "dm_scale", "commands"}}
+             "format": {"residual", "dm", "sign", "residual_scale", "dm_scale", "commands", "max_abs_residual"}}
     for sec, v in d.items():
         if sec not in known or not isinstance(v, dict):
             raise ConfigError(sec, f"unknown section in bench file {p} (known: {', '.join(known)})")
@@ -164,7 +168,8 @@ def load_bench(path: str | os.PathLike) -> Bench:
               pitch_m=float(gr.get("pitch_m", 1.0)), residual_format=str(fm.get("residual", "vector")),
               dm_format=str(fm.get("dm", "vector")), sign=int(fm.get("sign", 1)),
               residual_scale=float(fm.get("residual_scale", 1.0)), dm_scale=float(fm.get("dm_scale", 1.0)),
-              commands=str(fm.get("commands", "absolute")), clock=str(st.get("clock", "free")))
+              commands=str(fm.get("commands", "absolute")), clock=str(st.get("clock", "free")),
+              max_abs_residual=_number(fm.get("max_abs_residual", 100.0), "format.max_abs_residual", p))
     if b.directory is not None and not os.path.isabs(b.directory):
         b.directory = str(base / b.directory)
     for key, val, ok in (("streams.port", b.port, ("isio", "dao")),
@@ -191,6 +196,9 @@ def load_bench(path: str | os.PathLike) -> Bench:
                                                "(a semaphore index of the residual stream)")
     if not np.isfinite(b.spin_us) or b.spin_us < 0:
         raise ConfigError("streams.spin_us", f"{b.spin_us} in bench file {p}: expected a number >= 0")
+    if not np.isfinite(b.max_abs_residual) or b.max_abs_residual < 0:
+        raise ConfigError("format.max_abs_residual", f"{b.max_abs_residual} in bench file {p}: expected a number "
+                                                     ">= 0 (normalised units; 0 disables the range check)")
     return b
 
 
@@ -198,9 +206,11 @@ def write_bench(path: str | os.PathLike, *, residual: str, dm: str, mask: np.nda
                 metrics: str | None = None, directory: str | None = None, frame_rate_hz: float = 1000.0,
                 stroke_nm: float = 1.0, pitch_m: float = 1.0, residual_format: str = "vector",
                 dm_format: str = "vector", sign: int = 1, timeout_s: float = 1.0, spin_us: float = 0.0,
-                port: str = "isio", semaphore: int | None = None, clock: str = "free") -> Path:
+                port: str = "isio", semaphore: int | None = None, clock: str = "free",
+                max_abs_residual: float | None = None) -> Path:
     """Write a bench file and its ``.npy`` arrays (``<stem>_mask.npy``, ``<stem>_modes.npy``) beside it.
 
+    ``max_abs_residual``: ``format.max_abs_residual`` (None: not written, the default applies).
     ``directory`` is the stream directory as the caller sees it: a relative one (to the
     current directory) is written absolute, since :func:`load_bench` reads a relative
     ``streams.directory`` relative to the bench file (``--dir D --write-bench D/bench.toml``
@@ -224,11 +234,21 @@ def write_bench(path: str | os.PathLike, *, residual: str, dm: str, mask: np.nda
         lines.append(f"modes = {_q(p.stem + '_modes.npy')}")
     lines += [f"frame_rate_hz = {float(frame_rate_hz)!r}", f"stroke_nm = {float(stroke_nm)!r}",
               f"pitch_m = {float(pitch_m)!r}", "", "[format]", f"residual = {_q(residual_format)}",
-              f"dm = {_q(dm_format)}", f"sign = {int(sign)}", 'commands = "absolute"', ""]
+              f"dm = {_q(dm_format)}", f"sign = {int(sign)}", 'commands = "absolute"']
+    if max_abs_residual is not None:
+        lines.append(f"max_abs_residual = {float(max_abs_residual)!r}")
+    lines.append("")
     tmp = p.with_name(p.name + ".tmp")
     tmp.write_text("\n".join(lines))
     os.replace(tmp, p)
     return p
+
+
+def _number(v, key: str, path: Path) -> float:
+    """A TOML number (not a bool or a string) as a float, else a ConfigError naming ``key``."""
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        raise ConfigError(key, f"{v!r} in bench file {path}: expected a number")
+    return float(v)
 
 
 def _q(s: str) -> str:

@@ -11,6 +11,13 @@ published while the loop was paused or behind are passed over and counted,
 ``reader.stats.stale``: handing one out would add a frame of delay that depends on timing).  The bench runs on its own clock: the plant cannot
 replay turbulence, so it declares ``reproducible = False`` and ``reset(seed)`` only
 returns the current residual (the seed is not used).
+
+Faults it stops at (each error names the stream and its file): a residual frame with NaN/Inf
+or beyond ``format.max_abs_residual`` (:class:`po4ao.pipeline.PipelineError`, with the
+frame's ``cnt0`` and the value); a residual stream silent for ``streams.timeout_s``
+(:class:`~po4ao.rtc.stream.StreamTimeout`); a DM (or metrics) stream removed that does not
+come back within ``streams.timeout_s`` (:class:`~po4ao.rtc.stream.StreamNotFound`; checked
+every :data:`DM_CHECK_S` at most).  Streams re-created by the RTC are re-opened.
 """
 
 from __future__ import annotations
@@ -24,10 +31,18 @@ import numpy as np
 import torch
 
 from ..geometry import ActuatorGrid
+from ..pipeline import PipelineError
 from .bench import METRIC_COLUMNS, Bench, load_bench
-from .stream import PORTS, FrameReader, StreamMismatch, open_stream
+from .stream import PORTS, FrameReader, StreamMismatch, StreamNotFound, open_stream
 
-__all__ = ["RTCPlant", "PlantStats"]
+__all__ = ["RTCPlant", "PlantStats", "DM_CHECK_S"]
+
+DM_CHECK_S = 0.1
+"""Longest time (s) between two checks that the DM and metrics streams are still the files
+mapped (:meth:`RTCPlant._relink_dm`; also after each residual relink).  Per frame it costs a
+float comparison; the check itself (an ``os.stat``, DAO also a ``pread``) a few µs, too much
+for every frame at kHz rates.  A removed DM stream takes po4ao's commands into the removed
+file for this long at most."""
 
 
 @dataclass
@@ -128,6 +143,12 @@ class RTCPlant:
         inv = np.full(n * n, m, np.intp)
         inv[self._index] = np.arange(nv) if b.residual_format == "vector" else self._index
         self._inv = inv.reshape((1, n, n))
+        # range check of each observation (format.max_abs_residual, normalised units; 0: off, but NaN/Inf
+        # always refused: no finite float32 exceeds float32's max)
+        self._max_abs = float(b.max_abs_residual) if b.max_abs_residual > 0 else float(np.finfo(np.float32).max)
+        self._abs = np.empty((1, n, n), np.float32)
+        self._t_dm_check = 0.0  # perf_counter after which the next write checks the DM stream (DM_CHECK_S)
+        self._gone: str | None = None  # the message of a DM/metrics stream found removed for good
         self._crc_due: int | None = None  # CRC the bench sent with the frame in _frame (checked off the path)
         self._out = np.zeros(self.dm.shape, self.dm.dtype)
         self._out_flat = self._out.reshape(-1)
@@ -177,7 +198,7 @@ class RTCPlant:
         self._read_metrics(f)
         if self._lat.shape[1]:
             self._pending_ns = self._frame_stamp(f.cnt0)
-        return self._observation()
+        return self._observation(f.cnt0)
 
     def step(self, command: torch.Tensor) -> torch.Tensor:
         """Write ``command`` ``(1, n_act, n_act)`` to the DM stream, return the next residual.
@@ -190,12 +211,24 @@ class RTCPlant:
         ------
         po4ao.rtc.stream.StreamTimeout
             No residual frame within ``streams.timeout_s`` (names the stream).
+        po4ao.pipeline.PipelineError
+            The residual frame holds NaN/Inf or a value beyond ``format.max_abs_residual``.
+        po4ao.rtc.stream.StreamNotFound
+            The DM stream was removed and did not come back within ``streams.timeout_s``.
         """
         self.write_command(command)
         return self.read_observation()
 
     def write_command(self, command: torch.Tensor) -> None:
-        """Write ``command`` ``(1, n_act, n_act)`` to the DM stream (first half of :meth:`step`)."""
+        """Write ``command`` ``(1, n_act, n_act)`` to the DM stream (first half of :meth:`step`).
+
+        Raises
+        ------
+        po4ao.rtc.stream.StreamNotFound
+            The DM (or metrics) stream was removed and did not come back within
+            ``streams.timeout_s`` (checked every :data:`DM_CHECK_S` at most; once it has
+            been found removed, at once and without writing).
+        """
         b = self.bench
         timed = self._lat.shape[1] > 0
         if timed:
@@ -227,6 +260,9 @@ class RTCPlant:
                 self._out_flat[:] = v
             if b.dm_scale != 1.0:
                 self._out *= b.dm_scale
+        if self._gone is not None or self._t_write >= self._t_dm_check:  # still the DM file mapped? (in time)
+            self._t_dm_check = self._t_write + DM_CHECK_S
+            self._relink_dm()
         # the frame the bench has now: read_observation() returns a newer one, a measurement taken
         # after this command, however long the loop paused since the last read (issue 13)
         self._cnt0_at_write = self.residual.cnt0
@@ -250,6 +286,11 @@ class RTCPlant:
         ------
         po4ao.rtc.stream.StreamTimeout
             No residual frame within ``streams.timeout_s`` (names the stream).
+        po4ao.pipeline.PipelineError
+            The frame holds NaN/Inf or a value beyond ``format.max_abs_residual`` (names the
+            stream, the frame's ``cnt0``, the value and the actuator).
+        po4ao.rtc.stream.StreamNotFound
+            The residual stream was re-created and the DM or metrics stream not.
         """
         b = self.bench
         st = self._stats
@@ -270,7 +311,7 @@ class RTCPlant:
             iv[1] += gap
             iv[2] += gap * gap
         self._t_last_frame = f.t_ready
-        if self.reader.stats.relinked != relinks or i % 256 == 255:
+        if self.reader.stats.relinked != relinks:  # the RTC re-created its streams: the DM and metrics too?
             self._relink_dm()
         self._read_metrics(f)
         if i < self.step_s.shape[0]:
@@ -278,7 +319,7 @@ class RTCPlant:
             if self._row_ok and self._row.shape[0] > 4:
                 self.bench_s[i] = self._row[4]
         st.steps += 1
-        o = self._observation()
+        o = self._observation(f.cnt0)
         if self._lat.shape[1]:
             t_w = self._frame_stamp(f.cnt0)
             j = self._n_read
@@ -391,13 +432,33 @@ class RTCPlant:
         t = self.residual.frame_time_ns()
         return t if self.residual.cnt0 == cnt0 else None
 
-    def _observation(self) -> torch.Tensor:
-        """The observation image of the frame the reader copied into ``_pad``."""
+    def _observation(self, cnt0: int) -> torch.Tensor:
+        """The observation image of the frame ``cnt0`` the reader copied into ``_pad``, range-checked."""
         img = self._pad.take(self._inv)  # valid pixels from the frame, the others the zero at _pad[m]
         if self._scale != 1.0 or img.dtype != np.float32:
             img = np.multiply(img, self._scale, dtype=np.float32)
+        # max |o| over the valid actuators (the others are 0): about 2 µs per frame (1.9 µs on an 8x8 grid,
+        # 2.2 µs on 80x80, timeit on a shared 2-core x86); NaN propagates through max and fails the comparison
+        if not np.abs(img, out=self._abs).max() <= self._max_abs:
+            self._out_of_range(img, cnt0)
         o = torch.from_numpy(img)  # (1, n_act, n_act), a fresh array (numpy's take: faster than with out=)
         return o if self.device.type == "cpu" else o.to(self.device)
+
+    def _out_of_range(self, img: np.ndarray, cnt0: int) -> None:
+        """Raise the PipelineError of a residual frame with NaN/Inf or beyond ``format.max_abs_residual``."""
+        b, flat = self.bench, img.reshape(-1)
+        bad = ~np.isfinite(flat)
+        j = int(np.flatnonzero(bad)[0]) if bad.any() else int(np.argmax(np.abs(flat)))
+        v = float(flat[j])
+        where = f"actuator (row {j // self.grid.n_act}, column {j % self.grid.n_act})"
+        s = self.residual
+        if bad.any():
+            what = f"non-finite observation in frame cnt0 {cnt0} ({v} at {where}, {int(bad.sum())} values in all)"
+        else:
+            what = (f"observation beyond format.max_abs_residual = {self._max_abs:g} in frame cnt0 {cnt0} ({v:.4g} "
+                    f"normalised units, {v / b.sign / b.residual_scale:.4g} in stream units, at {where}; 0 "
+                    "disables the check)")
+        raise PipelineError(f"residual stream {s.name!r} ({s.path}): {what}: the loop stopped (bench file {b.path})")
 
     def _read_metrics(self, f) -> None:
         ms = self.metrics_stream
@@ -417,9 +478,29 @@ class RTCPlant:
             self._stats.torn += 1
 
     def _relink_dm(self) -> None:
-        for s in (self.dm, self.metrics_stream):
-            if s is not None and s.is_stale():
-                s.reopen(timeout_s=self.bench.timeout_s)
+        """Re-open the DM and metrics streams if the RTC re-created them; raise if one stays removed.
+
+        The old mapping is kept until the new file is there.  A removed stream that does not
+        come back within ``streams.timeout_s`` raises :class:`StreamNotFound` naming it; after
+        that, each call looks once more and raises at once if it is still missing (the
+        safe-state command on the way out says the DM could not be set, instead of waiting
+        again or writing into the removed file).
+        """
+        timeout = 0.0 if self._gone else self.bench.timeout_s
+        for s, role in ((self.dm, "DM"), (self.metrics_stream, "metrics")):
+            if s is None or not s.is_stale():
+                continue
+            t_end = time.monotonic() + timeout
+            while not os.path.exists(s.path):
+                if time.monotonic() >= t_end:
+                    self._gone = self._gone or (
+                        f"{role} stream {s.name!r} ({s.path}) was removed while po4ao was running and did not "
+                        f"come back within streams.timeout_s = {self.bench.timeout_s:g} s (bench file "
+                        f"{self.bench.path}): the RTC stopped or re-created it elsewhere")
+                    raise StreamNotFound(self._gone)
+                time.sleep(0.01)
+            s.reopen(timeout_s=self.bench.timeout_s)
+        self._gone = None
 
     @property
     def total_delay(self) -> int | None:
