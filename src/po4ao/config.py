@@ -6,7 +6,8 @@ the PO4AO hyper-parameters (:mod:`po4ao.learning.config`):
 
 * :func:`from_dict` builds a dataclass from a plain mapping, rejecting unknown keys and
   wrong types with a :class:`ConfigError` that names the dotted key;
-* :func:`apply_overrides` applies ``section.key=value`` strings (the CLI's ``--set``);
+* :func:`apply_overrides` applies ``section.key=value`` strings (the CLI's ``--set``), through
+  :func:`apply_values`, which also applies the values of a preset file;
 * :func:`to_toml` / :func:`load_toml` write and read the resolved configuration;
 * :func:`validate` calls each dataclass's ``validate()`` hook recursively.
 """
@@ -18,6 +19,7 @@ import math
 import tomllib
 import types
 import typing
+from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
@@ -26,6 +28,7 @@ __all__ = [
     "from_dict",
     "to_dict",
     "apply_overrides",
+    "apply_values",
     "to_toml",
     "load_toml",
     "validate",
@@ -176,12 +179,33 @@ def apply_overrides(cfg, overrides: list[str] | None):
     """
     if not overrides:
         return cfg
+    # a generator: each item is checked in turn, so the first bad item is the one named
+    return apply_values(cfg, (_split_override(item) for item in overrides))
+
+
+def _split_override(item: str) -> tuple[str, Any]:
+    if "=" not in item:
+        raise ConfigError(item, "override must look like section.key=value")
+    path, text = item.split("=", 1)
+    return path.strip(), _parse_literal(text.strip())
+
+
+def apply_values(cfg, items: Iterable[tuple[str, Any]]):
+    """Return a copy of ``cfg`` with ``(dotted key, value)`` pairs applied, then validated.
+
+    The path every override takes: :func:`apply_overrides` (``--set``) parses its strings
+    into such pairs, a preset file (:func:`po4ao.learning.config.get_preset`) supplies its
+    TOML values as they are.
+
+    Raises
+    ------
+    ConfigError
+        For an unknown section or key, a value of the wrong type or a value its section's
+        ``validate()`` refuses; the message names the dotted key.
+    """
     data = to_dict(cfg)
-    for item in overrides:
-        if "=" not in item:
-            raise ConfigError(item, "override must look like section.key=value")
-        path, text = item.split("=", 1)
-        parts = path.strip().split(".")
+    for path, value in items:
+        parts = path.split(".")
         node = data
         for i, p in enumerate(parts[:-1]):
             where = ".".join(parts[: i + 1])
@@ -195,8 +219,8 @@ def apply_overrides(cfg, overrides: list[str] | None):
                                                               f" ({'.'.join(parts[:i]) or 'it'} has no sections)"))
             node = node[p]
         if parts[-1] not in node:
-            raise ConfigError(path.strip(), f"unknown key (valid keys: {', '.join(sorted(node))})")
-        node[parts[-1]] = _parse_literal(text.strip())
+            raise ConfigError(path, f"unknown key (valid keys: {', '.join(sorted(node))})")
+        node[parts[-1]] = value
     new = from_dict(type(cfg), data)
     validate(new)
     return new

@@ -129,7 +129,7 @@ def add_parser(sub, bench) -> None:
                    help="scenario preset (default: delay/misregistration ghost-like, flux ghost-like-faint, "
                         "history ghost-like-vibration)")
     p.add_argument("--preset", default="cpu", choices=list(PRESETS),
-                   help="PO4AO hyper-parameters (learning preset; default cpu)")
+                   help="PO4AO hyper-parameters: a preset of po4ao run --help (default cpu)")
     p.add_argument("--quick", action="store_true",
                    help="smoke budget: the quick preset with 100-frame episodes, 2 warm-up and a few episodes "
                         "(on --scenario tiny each experiment takes well under a minute)")

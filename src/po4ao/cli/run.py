@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import argparse
 import json
 import sys
+import textwrap
 import time
 from pathlib import Path
 
@@ -139,13 +141,25 @@ def cmd_bench_train(args) -> int:
     return 0
 
 
+def presets_epilog() -> str:
+    """The presets, one line each (name and the file's ``description``), for a parser's epilog."""
+    width = max(len(n) for n in PRESETS)
+    lines = [textwrap.fill(p.description, 100, initial_indent=f"  {n:<{width}}  ", subsequent_indent=" " * (width + 4))
+             for n, p in PRESETS.items()]
+    return ("PO4AO presets (--preset NAME; the files src/po4ao/presets/NAME.toml; cpu is the default, --quick is "
+            "quick):\n" + "\n".join(lines))
+
+
 def add_parser(sub, bench) -> None:
     """Register ``run`` and ``bench train``."""
-    p = sub.add_parser("run", help="the main job: best-gain integrator, then PO4AO, same scenario and seed")
+    # the raw formatter keeps the epilog's one line per preset (this parser has no description to rewrap)
+    p = sub.add_parser("run", help="the main job: best-gain integrator, then PO4AO, same scenario and seed",
+                       epilog=presets_epilog(), formatter_class=argparse.RawDescriptionHelpFormatter)
     add_scenario_args(p, typed_device=False)  # the configuration names device.inference/.training in its error
     # None = not given: a --config file or the run being resumed supplies these
     p.set_defaults(device=None, scenario=None, seed=None, backend=None)
-    p.add_argument("--preset", default=None, choices=list(PRESETS), help="PO4AO hyper-parameters (default cpu)")
+    p.add_argument("--preset", default=None, choices=list(PRESETS),
+                   help="PO4AO hyper-parameters, one of the presets listed below (default cpu)")
     p.add_argument("--config", default=None, help="TOML file with a RunConfig (e.g. a run's config.toml)")
     p.add_argument("--episodes", type=nonneg_int, default=None, help="PO4AO episodes after the warm-up")
     p.add_argument("--out", default=None, help="run directory (default runs/<time>-<scenario>-<preset>); "
@@ -156,7 +170,8 @@ def add_parser(sub, bench) -> None:
                         "seed (default 5000; 0 skips)")
     p.add_argument("--heldout-seeds", type=nonneg_int, nargs="+", default=None, metavar="SEED",
                    help="held-out seeds (default: seed + 1000, seed + 1001)")
-    p.add_argument("--quick", action="store_true", help="small budget (preset quick): a few minutes")
+    p.add_argument("--quick", action="store_true",
+                   help="smoke-level budget (preset quick): shows the job runs end to end, not a result")
     p.add_argument("--resume", default=None, metavar="RUN_DIR", help="continue a run from its last checkpoint")
     p.add_argument("--pretrained", default=None, metavar="RUN_DIR", help="start from a run's models and buffers, no warm-up")
     p.add_argument("--train-device", default=None, help="training device (default: --device)")

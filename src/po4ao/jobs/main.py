@@ -755,8 +755,13 @@ def run(plant, preset: str = "cpu", out: str | Path | None = None, seed: int = 0
     ----------
     plant : Pipeline
         Any object implementing the pipeline contract (:mod:`po4ao.pipeline`), batch 1.
-    preset : {"cpu", "paper", "quick"}
-        PO4AO hyper-parameters.
+    preset : {"cpu", "cpu-paper", "cpu-path", "full", "paper", "quick", "tiny"}
+        PO4AO hyper-parameters, a file ``src/po4ao/presets/NAME.toml`` (``po4ao run --help``
+        lists them): ``cpu`` (the default: Table 1 scaled to 2 CPU cores), ``paper`` (the
+        method as published, GPU-sized), ``full`` (po4ao's method at Table 1 size),
+        ``cpu-paper`` (the paper's method at ``cpu`` size), ``cpu-path`` (``cpu`` with a
+        refitted linear path), ``quick`` (a smoke-level budget) or ``tiny`` (the smallest
+        budget, for tests).
     out : path, optional
         Run directory (default ``runs/<time>-<PlantClass>-<preset>``).
     seed : int

@@ -1,63 +1,31 @@
 """PO4AO hyper-parameters (Table 1 of the paper) as typed, documented dataclasses.
 
-Presets (:data:`PRESETS`):
-
-``paper``
-    The method as published: exactly Table 1 (500-frame episodes, 20 warm-up episodes
-    with 2% -> 1% noise, α = 0.1, 300/150 warm-up and 30/15 per-episode gradient steps,
-    batch 32, k = 32, H = 4, 20/20-episode buffers, 20% warm-up sampling; 64 filters per
-    layer, an ensemble of 5; sized for a GPU), a plain CNN policy followed by P_m, and
-    where the text is silent the reference implementation's choices (jnousi/PO4AO): hard
-    output limit ±0.08, rollouts scored on ensemble member 0, raw network inputs, Adam at
-    1e-3 without gradient clipping.
-``full``
-    Table 1 sizes with po4ao's method (the defaults of :class:`PO4AOConfig`).  Its
-    deviations from ``paper``, each a named option: ``nn.policy_skip`` (a learnable
-    integrator skip, so the untrained policy is the tuned integrator), ``nn.policy_head``
-    / ``nn.policy_bound`` (smooth tanh bound 0.1), ``nn.rollout = "mean"`` (rollouts on
-    the ensemble mean), ``nn.input_scaling`` (inputs divided by the warm-up RMS),
-    ``training.lr_policy = 5e-4`` with ``training.grad_clip = 1``.
-``cpu-paper``
-    The ``cpu`` sizes with the ``paper`` method (and Table 1's 20-episode replay
-    buffer): ``cpu`` against ``cpu-paper`` on the same seeds is the value of po4ao's
-    deviations on a CPU budget.
-``cpu``
-    Scaled so that the main job on ``ghost-like`` finishes within ~10 minutes on 2 CPU
-    cores.  What changes and why: k = 16 history frames and 16 filters (the cost of
-    a step scales with (2k+2) x filters + filters²: ~8x fewer FLOPs per sample than
-    k = 32 / 64 filters; on ghost-like 32 filters learned no better than 16, while
-    k = 16 beat k = 8); an ensemble of 3 instead of 5 and minibatches of 16 instead of
-    32 (half the cost per step, more steps per second of wall time); 10 warm-up
-    episodes instead of 20 (the noisy-integrator regime is still covered); 50
-    episodes of 500 frames after the warm-up, all kept in the replay buffer (50 episodes
-    instead of 20: with the last 20 only, the final policy of training seed 2 lost half
-    its gain once frozen on held-out seeds, 1.84x against 3.16x with all of them; the
-    reference implementation keeps 160).  Every other Table 1 value is kept.
-``cpu-path``
-    The ``cpu`` preset with the policy's linear path set to the best linear controller of its
-    own replay data (issue 11): ``nn.linear_path`` fitted after 30 episodes, with 4
-    pseudo-open-loop levels (the path then reads the DM command), refitted after 40 and 50
-    (``nn.linear_path_refit_episodes = 10``), and k = 24 history frames, the law's history
-    (at k = 16 it stays ~3 % behind the MIMO predictor in ‖o‖², at k = 32 each fit costs
-    twice as much).  On ghost-like +1 frame it beats the MIMO predictor on held-out seeds,
-    within the main job's ~10 minutes (benchmarks/RESULTS.md).  Not the default: the fitted
-    law diverges under DM misregistration, as the linear predictors do, where ``cpu`` holds.
-``quick``
-    The ``cpu`` preset with a smaller budget (``--quick``): 4 warm-up and 12 PO4AO
-    episodes of 300 frames, fewer gradient steps; a smoke-level run in a few minutes.
+The defaults of :class:`PO4AOConfig` are po4ao's method at Table 1 size (the ``full``
+preset).  The presets are data: one TOML file each, ``src/po4ao/presets/NAME.toml``,
+shipped with the package.  A file holds a one-line ``description``, the preset it
+``extends`` (none: the defaults) and only the values that differ from it, as the
+``[po4ao]`` section of a run's config.toml spells them; each file's comments say why.
+:func:`get_preset` resolves the chain and applies each file's values through
+:func:`po4ao.config.apply_values`, the path of ``--set``, so a bad value in a preset file is
+refused as ``--set`` would refuse it, naming the dotted key and the file.  ``po4ao run
+--help`` lists the presets: ``paper`` (the method as published), ``full``, ``cpu`` (the
+default of ``po4ao run``), ``cpu-paper``, ``cpu-path``, ``quick`` (``--quick``) and ``tiny``
+(tests and smoke runs).
 """
 
 from __future__ import annotations
 
-import copy
+import importlib.resources
+import tomllib
+from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import Any, Literal
 
-from ..config import ConfigError, apply_overrides, check, validate
+from ..config import ConfigError, apply_overrides, apply_values, check
 
 __all__ = [
     "RLConfig", "TrainingConfig", "MDPConfig", "ReplayConfig", "IntegratorConfig", "NNConfig",
-    "DeviceConfig", "RealtimeConfig", "PO4AOConfig", "PRESETS", "get_preset", "parse_pin_cores",
+    "DeviceConfig", "RealtimeConfig", "PO4AOConfig", "Preset", "PRESETS", "get_preset", "parse_pin_cores",
 ]
 
 
@@ -481,10 +449,14 @@ class SafetyConfig:
 
 @dataclass
 class PO4AOConfig:
-    """Every PO4AO setting; defaults are the paper's (Table 1)."""
+    """Every PO4AO setting; the defaults are Table 1's sizes with po4ao's method (the ``full`` preset).
 
-    preset: str = "paper"
-    """Name of the preset these values started from (informational)."""
+    The method as published differs in a few named options (the ``paper`` preset,
+    ``src/po4ao/presets/paper.toml``).
+    """
+
+    preset: str = "full"
+    """Name of the preset these values started from (informational; the bare defaults are ``full``)."""
     rl: RLConfig = field(default_factory=RLConfig)
     training: TrainingConfig = field(default_factory=TrainingConfig)
     mdp: MDPConfig = field(default_factory=MDPConfig)
@@ -504,83 +476,123 @@ class PO4AOConfig:
               f"must be <= mdp.n_history + 1 = {self.mdp.n_history + 1} (at most k - d + 2 for a delay of d frames)")
 
 
-def _paper_method(c: PO4AOConfig) -> PO4AOConfig:
-    """The method as published, where po4ao's defaults deviate (each a named option)."""
-    c.nn.policy_skip = False  # the paper: a plain CNN followed by P_m
-    c.nn.policy_head = "clamp"  # reference implementation: hard limit ±0.08 (the text gives none)
-    c.nn.policy_bound = 0.08
-    c.nn.rollout = "member0"  # reference implementation: rollouts scored on member 0
-    c.nn.input_scaling = False  # reference implementation: raw inputs
-    c.nn.predict_delta = False  # the paper: the model predicts o_{t+1}
-    c.training.lr_policy = 1e-3  # reference implementation: Adam 1e-3, no gradient clipping
-    c.training.grad_clip = 0.0
-    return c
+@dataclass(frozen=True)
+class Preset:
+    """One preset file, ``src/po4ao/presets/NAME.toml``, as read (its chain not resolved).
+
+    Calling it returns a fresh :class:`PO4AOConfig` of the preset, as the preset factories
+    of earlier versions did.
+    """
+
+    name: str
+    """The file's stem, the preset's name (``--preset NAME``)."""
+    description: str
+    """The file's one-line ``description``."""
+    extends: str | None
+    """The preset this one changes, or None: the defaults of :class:`PO4AOConfig`."""
+    values: tuple[tuple[str, Any], ...]
+    """The file's settings as ``(dotted key, value)`` pairs, in file order."""
+    source: str
+    """Where the file lies (named in every error about it)."""
+
+    def __call__(self) -> PO4AOConfig:
+        return get_preset(self.name)
 
 
-def _paper() -> PO4AOConfig:
-    return _paper_method(PO4AOConfig(preset="paper"))
+def _preset_dir():
+    # importlib.resources: the files ship as package data, so this also works installed (wheel, zip)
+    return importlib.resources.files("po4ao").joinpath("presets")
 
 
-def _full() -> PO4AOConfig:
-    return PO4AOConfig(preset="full")
+def _flatten(table: dict, prefix: str = "") -> Iterator[tuple[str, Any]]:
+    for k, v in table.items():
+        key = f"{prefix}.{k}" if prefix else k
+        if isinstance(v, dict):
+            yield from _flatten(v, key)
+        else:
+            yield key, v
 
 
-def _cpu_paper() -> PO4AOConfig:
-    c = _paper_method(_cpu())
-    c.preset = "cpu-paper"
-    c.replay.replay_episodes = 20  # Table 1
-    return c
+def _read_preset(name: str) -> Preset:
+    f = _preset_dir().joinpath(f"{name}.toml")
+    src = str(f)
+    try:
+        data = tomllib.loads(f.read_text(encoding="utf-8"))
+    except tomllib.TOMLDecodeError as e:
+        raise ConfigError(src, f"invalid TOML: {e}") from None
+    desc = data.pop("description", None)
+    check(isinstance(desc, str) and desc.strip() != "" and "\n" not in desc, "description",
+          f"a preset file needs a one-line description string, got {desc!r} (in {src})")
+    extends = data.pop("extends", None)
+    check(extends is None or isinstance(extends, str), "extends",
+          f"must be the name of a preset, got {extends!r} (in {src})")
+    check("preset" not in data, "preset", f"is the file's name ({name}), not a setting (in {src})")
+    return Preset(name, desc.strip(), extends, tuple(_flatten(data)), src)
 
 
-def _cpu() -> PO4AOConfig:
-    c = PO4AOConfig(preset="cpu")
-    c.mdp.n_history = 16
-    c.nn.filters = 16
-    c.nn.ensemble_size = 3
-    c.training.batch_size = 16
-    c.rl.warmup_episodes = 10
-    c.replay.warmup_buffer_episodes = 10
-    c.rl.episodes = 50
-    c.replay.replay_episodes = 50  # the whole run: a frozen policy then holds its gain (see the docstring)
-    return c
+class _PresetFiles(Mapping[str, Preset]):
+    """Preset name -> :class:`Preset`, read from the package's files at each access.
+
+    Nothing is cached and nothing is read at import: a file is parsed when it is looked up.
+    Iteration is in name order.
+    """
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(sorted(f.name[: -len(".toml")] for f in _preset_dir().iterdir() if f.name.endswith(".toml")))
+
+    def __len__(self) -> int:
+        return len(list(iter(self)))
+
+    def __contains__(self, name: object) -> bool:
+        return isinstance(name, str) and name in list(iter(self))  # only the listed names: no path tricks
+
+    def __getitem__(self, name: str) -> Preset:
+        if name not in self:
+            raise KeyError(name)
+        return _read_preset(name)
 
 
-def _cpu_path() -> PO4AOConfig:
-    c = _cpu()
-    c.preset = "cpu-path"
-    c.mdp.n_history = 24  # the fitted law's history: at k = 16 it stays ~3 % behind the MIMO predictor
-    c.nn.linear_path = True
-    c.nn.linear_path_fit_episodes = 30
-    c.nn.linear_path_refit_episodes = 10
-    c.nn.linear_path_levels = 4
-    c.nn.linear_path_fit_threads = 2  # sync mode: the loop waits for the fit, both cores serve it
-    return c
-
-
-def _quick() -> PO4AOConfig:
-    c = _cpu()
-    c.preset = "quick"
-    c.rl.episode_length = 300
-    c.rl.warmup_episodes = 4
-    c.replay.warmup_buffer_episodes = 4
-    c.rl.episodes = 12
-    c.training.warmup_dynamics_steps = 200
-    c.training.warmup_policy_steps = 100
-    c.training.dynamics_steps = 20
-    c.training.policy_steps = 10
-    c.integrator.scan_frames = 500
-    return c
-
-
-PRESETS = {"paper": _paper, "full": _full, "cpu": _cpu, "cpu-paper": _cpu_paper, "cpu-path": _cpu_path,
-           "quick": _quick}
-"""Preset name -> factory of a fresh :class:`PO4AOConfig`."""
+PRESETS: Mapping[str, Preset] = _PresetFiles()
+"""Preset name -> :class:`Preset` (``PRESETS[name]()`` is a fresh :class:`PO4AOConfig`)."""
 
 
 def get_preset(name: str, overrides: list[str] | None = None) -> PO4AOConfig:
-    """Preset ``name`` with ``section.key=value`` overrides, validated."""
+    """Preset ``name`` with ``section.key=value`` overrides, validated.
+
+    Parameters
+    ----------
+    name : str
+        A preset of :data:`PRESETS` (a file ``src/po4ao/presets/NAME.toml``).
+    overrides : list of str, optional
+        ``section.key=value`` items applied on top, as ``--set``.
+
+    Returns
+    -------
+    PO4AOConfig
+        A fresh configuration; ``preset`` is ``name``.
+
+    Raises
+    ------
+    ConfigError
+        For an unknown preset, an ``extends`` chain that is broken or runs in a circle, a bad
+        key or value in a preset file (the dotted key and the file named) or in ``overrides``.
+    """
     if name not in PRESETS:
         raise ConfigError("preset", f"unknown preset {name!r} (known: {', '.join(PRESETS)})")
-    c = PRESETS[name]()
-    validate(c)
-    return apply_overrides(c, overrides) if overrides else copy.deepcopy(c)
+    chain = [PRESETS[name]]  # the preset, its parent, ..., the root
+    while chain[-1].extends is not None:
+        parent, child = chain[-1].extends, chain[-1]
+        if parent in [p.name for p in chain]:
+            loop = " -> ".join(p.source for p in chain) + f" -> {PRESETS[parent].source}"
+            raise ConfigError("extends", f"the presets extend each other in a circle: {loop}")
+        if parent not in PRESETS:
+            raise ConfigError("extends", f"unknown preset {parent!r} (known: {', '.join(PRESETS)}) (in {child.source})")
+        chain.append(PRESETS[parent])
+    c = PO4AOConfig()
+    for p in reversed(chain):
+        values = p.values + ((("preset", name),) if p is chain[0] else ())
+        try:
+            c = apply_values(c, values)  # --set's path: the same keys, types and validation
+        except ConfigError as e:
+            raise ConfigError(e.key, f"{e.message} (in {p.source})") from None
+    return apply_overrides(c, overrides) if overrides else c
