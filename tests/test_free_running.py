@@ -173,11 +173,9 @@ def test_bridge_hands_a_plant_error_to_the_caller(clocked):
 
 
 def _po(**kw):
-    over = ["rl.episodes=3", "rl.warmup_episodes=2", "replay.warmup_buffer_episodes=2", "rl.episode_length=60",
-            "mdp.n_history=2", "nn.filters=8", "nn.ensemble_size=2", "training.batch_size=8",
-            "training.warmup_dynamics_steps=10", "training.warmup_policy_steps=5", "training.dynamics_steps=3",
-            "training.policy_steps=2"]
-    return get_preset("cpu", over + [f"{k}={v}" for k, v in kw.items()])
+    # the tiny preset (its integrator.scan_frames = 100, against cpu's 1000 in the copy this replaced, is read by
+    # the main job's gain scan only, which an agent built here never runs)
+    return get_preset("tiny", [f"{k}={v}" for k, v in kw.items()])
 
 
 def test_sync_training_on_a_free_running_plant_keeps_the_loop_closed(clocked):
@@ -231,12 +229,9 @@ def test_job_against_the_clocked_emulator_accounts_for_every_frame(tmp_path, cap
 
     with EmulatorProcess("tiny", ["loop.extra_delay_frames=1"], seed=2, hz=250, idle_timeout_s=600) as emu:
         assert "clock = \"free\"" in emu.bench.read_text()
-        args = ["run", "--backend", "rtc", "--bench", str(emu.bench), "--scenario", "tiny", "--preset", "cpu",
+        args = ["run", "--backend", "rtc", "--bench", str(emu.bench), "--scenario", "tiny", "--preset", "tiny",
                 "--heldout-frames", "0", "--seed", "1", "--out", str(tmp_path / "run"), "--json"]
-        for o in ["rl.episode_length=100", "rl.warmup_episodes=2", "replay.warmup_buffer_episodes=2",
-                  "rl.episodes=3", "mdp.n_history=2", "nn.filters=8", "nn.ensemble_size=2",
-                  "training.batch_size=8", "training.warmup_dynamics_steps=10", "training.warmup_policy_steps=5",
-                  "training.dynamics_steps=3", "training.policy_steps=2", "integrator.gain=0.4"]:
+        for o in ["rl.episode_length=100", "integrator.gain=0.4"]:  # a given gain: no scan
             args += ["--set", o]
         assert main(args) == 0, emu.log_text()[-2000:]
     s = json.loads(capsys.readouterr().out.strip().splitlines()[-1])

@@ -17,12 +17,10 @@ TIMING_KEYS = {"control_s", "control_fps", "train_s", "dynamics_s", "policy_s", 
 
 def _cfg(episodes=2, warmup=2, T=60, extra=None, seed=0, **po):
     over = [f"rl.episodes={episodes}", f"rl.warmup_episodes={warmup}", f"replay.warmup_buffer_episodes={warmup}",
-            f"rl.episode_length={T}", "mdp.n_history=2", "nn.filters=8", "nn.ensemble_size=2",
-            "training.batch_size=8", "training.warmup_dynamics_steps=10", "training.warmup_policy_steps=5",
-            "training.dynamics_steps=3", "training.policy_steps=2", "integrator.scan_frames=100"]
+            f"rl.episode_length={T}"]
     over += [f"{k}={v}" for k, v in po.items()]
     sc = get_scenario("tiny", ["loop.extra_delay_frames=1"] + (extra or []))
-    return RunConfig(run=RunSpec(scenario="tiny", seed=seed, checkpoint_every=1), po4ao=get_preset("cpu", over),
+    return RunConfig(run=RunSpec(scenario="tiny", seed=seed, checkpoint_every=1), po4ao=get_preset("tiny", over),
                      scenario=sc)
 
 

@@ -42,11 +42,9 @@ def _interruptible():
 
 def _po(T=60, warmup=2, episodes=4, **kw):
     over = [f"rl.episodes={episodes}", f"rl.warmup_episodes={warmup}", f"replay.warmup_buffer_episodes={warmup}",
-            f"rl.episode_length={T}", "mdp.n_history=2", "nn.filters=8", "nn.ensemble_size=2",
-            "training.batch_size=8", "training.warmup_dynamics_steps=10", "training.warmup_policy_steps=5",
-            "training.dynamics_steps=3", "training.policy_steps=2", "integrator.scan_frames=100"]
+            f"rl.episode_length={T}"]
     over += [f"{k}={v}" for k, v in kw.items()]
-    return get_preset("cpu", over)
+    return get_preset("tiny", over)
 
 
 def _agent(po, log=None, **kw):

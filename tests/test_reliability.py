@@ -35,8 +35,8 @@ def _interruptible():
     signal.signal(signal.SIGINT, signal.SIG_DFL)
 
 def _cfg(episodes=2, seed=0, extra=(), **po):
-    over = SMALL + [f"rl.episodes={episodes}"] + [f"{k}={v}" for k, v in po.items()]
-    return RunConfig(run=RunSpec(scenario="tiny", seed=seed, checkpoint_every=1), po4ao=get_preset("cpu", over),
+    over = [f"rl.episodes={episodes}"] + [f"{k}={v}" for k, v in po.items()]
+    return RunConfig(run=RunSpec(scenario="tiny", seed=seed, checkpoint_every=1), po4ao=get_preset("tiny", over),
                      scenario=get_scenario("tiny", ["loop.extra_delay_frames=1", *extra]))
 
 

@@ -117,16 +117,13 @@ def test_a_bench_run_is_labelled_by_its_bench_not_the_scenario(tmp_path, capsys)
 
 
 # ------------------------------------------------------------------------------------------ faults, main job
-_SMALL = ["rl.episode_length=60", "rl.warmup_episodes=2", "replay.warmup_buffer_episodes=2", "rl.episodes=3",
-          "mdp.n_history=2", "nn.filters=8", "nn.ensemble_size=2", "training.batch_size=8",
-          "training.warmup_dynamics_steps=10", "training.warmup_policy_steps=5", "training.dynamics_steps=3",
-          "training.policy_steps=2", "integrator.gain=0.4"]
+_SMALL = ["integrator.gain=0.4"]  # on the tiny preset; a given gain: no scan
 # frames the job consumes before PO4AO's 2nd episode: integrator reference 5 x 60, warm-up 2 x 60, PO4AO 1 x 60
 _MID_EPISODE_4 = 5 * 60 + 2 * 60 + 60 + 30
 
 
 def _small_run(bench, out) -> list[str]:
-    args = ["run", "--backend", "rtc", "--bench", str(bench), "--scenario", "tiny", "--preset", "cpu",
+    args = ["run", "--backend", "rtc", "--bench", str(bench), "--scenario", "tiny", "--preset", "tiny",
             "--heldout-frames", "0", "--checkpoint-every", "1", "--seed", "1", "--out", str(out)]
     for o in _SMALL:
         args += ["--set", o]
