@@ -148,6 +148,7 @@ def test_a_bench_fault_stops_the_run_safely_and_resume_continues(tmp_path, capsy
     shm.mkdir()
     run = tmp_path / "run"
     emu = FaultEmulator("tiny", directory=shm, plan={_MID_EPISODE_4: kind} if kind else {}, idle_timeout_s=300)
+    again = EmulatorProcess("tiny", directory=shm, seed=5, idle_timeout_s=300)  # the bench, restarted
     try:
         emu.start()
         removed: list = []
@@ -177,17 +178,23 @@ def test_a_bench_fault_stops_the_run_safely_and_resume_continues(tmp_path, capsy
             v, c = dm.read()
             dm.close()
             assert c > 0 and not np.any(v), (c, v)  # the DM stream holds the zero command
-    finally:
-        emu.stop()
-    # the episodes before the fault, complete, and a checkpoint of the last one (a removed DM stream is
-    # noticed within DM_CHECK_S: at lockstep speed the episode in progress may have finished by then)
-    rows = _rows(run)
-    episodes = [(0, "warmup"), (1, "warmup"), (2, "po4ao"), (3, "po4ao"), (4, "po4ao")]
-    assert [(r["episode"], r["phase"]) for r in rows] == episodes[:3 if fault != "dm_removed" else len(rows)], rows
-    assert len(rows) in (3, 4), rows
-    assert (run / "checkpoint.pt").is_file() and not any(p.name.endswith(".tmp") for p in run.iterdir())
-    with EmulatorProcess("tiny", directory=shm, seed=5, idle_timeout_s=300):  # the bench restarted
+        # the old bench killed (at once: its streams stay, the new one's replace them), the new one started
+        # while the run directory is checked (an emulator's start and stop are most of this test's time)
+        emu.kill()
+        again.launch()
+        # the episodes before the fault, complete, and a checkpoint of the last one (a removed DM stream is
+        # noticed within DM_CHECK_S: at lockstep speed the episode in progress may have finished by then)
+        rows = _rows(run)
+        episodes = [(0, "warmup"), (1, "warmup"), (2, "po4ao"), (3, "po4ao"), (4, "po4ao")]
+        assert [(r["episode"], r["phase"]) for r in rows] == episodes[:3 if fault != "dm_removed" else len(rows)]
+        assert len(rows) in (3, 4), rows
+        assert (run / "checkpoint.pt").is_file() and not any(p.name.endswith(".tmp") for p in run.iterdir())
+        again.wait_ready()
         assert main(["run", "--resume", str(run), "--json"]) == 0
+    finally:
+        for e in (emu, again):
+            e.kill()
+            e.stop()
     rows2 = _rows(run)
     assert rows2[:len(rows)] == rows  # nothing before the fault rewritten; the episodes continue without a gap
     assert [(r["episode"], r["phase"]) for r in rows2] == episodes, rows2
@@ -200,7 +207,9 @@ def test_streams_recreated_by_the_rtc_during_a_run_the_run_goes_on(tmp_path, cap
     shm = tmp_path / "shm"
     shm.mkdir()
     run = tmp_path / "run"
-    with FaultEmulator("tiny", directory=shm, plan={_MID_EPISODE_4: "recreate"}, idle_timeout_s=300) as emu:
+    emu = FaultEmulator("tiny", directory=shm, plan={_MID_EPISODE_4: "recreate"}, idle_timeout_s=300)
+    try:
+        emu.start()
         rc = main(_small_run(emu.bench, run) + ["--json"])
         cap = capsys.readouterr()
         assert rc == 0, cap.err
@@ -209,6 +218,9 @@ def test_streams_recreated_by_the_rtc_during_a_run_the_run_goes_on(tmp_path, cap
         dm = open_stream(b.port, b.dm, b.directory)
         v, c = dm.read()
         dm.close()
+    finally:
+        emu.kill()
+        emu.stop()
     # the re-created DM file got po4ao's commands since (a count from 0) and the zero command at the end
     assert 0 < c < 200 and not np.any(v), c
     rows = _rows(run)
