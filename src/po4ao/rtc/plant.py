@@ -40,8 +40,8 @@ __all__ = ["RTCPlant", "PlantStats", "DM_CHECK_S"]
 DM_CHECK_S = 0.1
 """Longest time (s) between two checks that the DM and metrics streams are still the files
 mapped (:meth:`RTCPlant._relink_dm`; also after each residual relink).  Per frame it costs a
-float comparison; the check itself (an ``os.stat``, DAO also a ``pread``) a few µs, too much
-for every frame at kHz rates.  A removed DM stream takes po4ao's commands into the removed
+float comparison; the check itself (``is_stale()``: an ``os.stat``, 1.9 µs; DAO also an open and
+a ``pread``, 4.8 µs, timeit on a shared 2-core x86) is too much for every frame at kHz rates.  A removed DM stream takes po4ao's commands into the removed
 file for this long at most."""
 
 
