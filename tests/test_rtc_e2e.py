@@ -273,8 +273,9 @@ def test_streams_recreated_by_the_rtc_mid_episode(tmp_path, port):
     st = p.reader.stats
     if port == "isio":  # a new file, as the C library makes it: the reader re-opens it
         assert (st.relinked, st.dropped, st.out_of_order, st.timeouts) == (1, 0, 0, 0)
-    else:  # daoBase rewrites a stream of the same layout in place (same inode): its counter restarts
-        assert (st.relinked, st.dropped, st.out_of_order, st.timeouts) == (0, 0, 1, 0)
+    else:  # daoBase rewrites a stream of the same layout in place (same inode): its counter restarts; the
+        # reader sees either the new creation time first (a re-open) or the counter going back (out of order)
+        assert (st.relinked + st.out_of_order, st.dropped, st.timeouts) == (1, 0, 0), st
     assert p.last_cnt0 == 80 - 30 + 1  # the new residual stream's counter
     # frames 31..80 answer commands written to the new DM stream: the plant re-opened it too
     p.close()

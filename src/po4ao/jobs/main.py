@@ -294,7 +294,8 @@ def run_job(cfg: RunConfig | None, out: str | Path, resume: bool = False, pretra
         raise CheckpointError(f"{out}: {what}, so not a run directory to resume")
     rd = RunDir(out, create=not resume)
     rd.lock("po4ao run --resume" if resume else "po4ao run")
-    exit_state = {"plants": [], "how": "zero"}  # what the job built, and safety.dm_on_exit once the config is read
+    # the (role, plant) pairs the job built, and safety.dm_on_exit once the config is read
+    exit_state = {"plants": [], "how": "zero"}
     try:
         with _sigterm_interrupts():
             gone = rd.clean_temporaries()
@@ -434,7 +435,9 @@ def _release(exit_state: dict, log) -> None:
     plants = exit_state["plants"]
     if not plants:
         return
-    p = plants[-1]  # every plant the job built for a bench writes the same DM stream: the last one is open
+    # every plant the job built for a bench writes the same DM stream; PO4AO's controlled it last (the
+    # integrator reference's ran before it), and it followed any re-creation of the streams
+    p = next((q for role, q in reversed(plants) if role == "po4ao"), plants[-1][1])
     err = exit_state.get("error")
     why = "" if err is None else f" after {type(err).__name__}" + (f": {err}" if str(err) else "")
     try:
@@ -546,7 +549,7 @@ def _run_locked(rd: RunDir, cfg, resume, pretrained, progress, log, plant, n_mod
 
         def make(batch, identical=False, role=None):
             p = tracked(batch, identical, role)
-            exit_state["plants"].append(p)
+            exit_state["plants"].append((role, p))
             return p
     first_episode = pc.rl.warmup_episodes if pretrained else 0
     n_ref = pc.rl.warmup_episodes + pc.rl.episodes - first_episode
