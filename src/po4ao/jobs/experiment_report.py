@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from . import experiment_plots as plots
+from .experiment_paper import PAPER
 
 __all__ = ["report", "report_all", "cell_entries", "write_csv", "last_fraction", "dark_hole_ratio"]
 
@@ -103,8 +104,6 @@ def _po4ao_row(c: dict, r: dict) -> dict:
 
 
 def _paper_lines(name: str, ours: dict) -> list[str]:
-    from .experiment import PAPER
-
     p = PAPER[name]
     lines = ["", f"## The paper beside ours ({p['section']})", "",
              "Quoted from `po4ao-ghost-paper.tex` (TeX markup rendered).", "",
@@ -728,7 +727,6 @@ def report(name: str, meta: dict, cells: list[dict], results: dict, out: Path) -
            f"{Path(c['dir']).relative_to(out)} |" for c in cells]
     atomic_write_text(out / "results.md", "\n".join(md) + "\n")
     write_csv(out / "results.csv", r["rows"])
-    from .experiment import PAPER
 
     return {"experiment": name, "scenario": meta["scenario"], "preset": meta["preset"],
             "training_seeds": meta["training_seeds"], "heldout_seeds": meta.get("heldout_seeds"),

@@ -5,7 +5,8 @@ module                 holds
 =====================  ==============================================================
 ``rtc.isio``           pure-Python ImageStreamIO v2.00 streams (milk, cacao, COSMIC)
 ``rtc.dao``            pure-Python DAO streams (Durham-Adaptive-Optics/daoBase)
-``rtc.stream``         the stream interface (``Stream``, ``open_stream``), errors, :class:`FrameReader`
+``rtc.stream``         the stream interface (``Stream``, ``open_stream``), :class:`FrameReader`
+``rtc.errors``         the stream errors and the layout check (re-exported by ``rtc.stream``)
 ``rtc.bench``          the bench file (TOML): port, streams, mask, modes, units, sign
 ``rtc.plant``          :class:`RTCPlant`, the pipeline contract over two streams
 ``rtc.emulator``       the embedded simulator behind streams (``po4ao bench-emulator``), fault

@@ -36,7 +36,7 @@ import time
 import numpy as np
 
 from ._posix import Libc, Semaphore
-from .stream import StreamError, StreamMismatch, StreamNotFound, check_layout
+from .errors import StreamError, StreamMismatch, StreamNotFound, check_layout
 
 __all__ = ["MappedStream", "struct_dtype", "c_string"]
 

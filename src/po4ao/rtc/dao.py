@@ -71,7 +71,7 @@ import numpy as np
 
 from ._mapped import MappedStream, struct_dtype
 from ._posix import FAST_SEMVALUE, Libc, Semaphore
-from .stream import StreamError
+from .errors import StreamError
 
 __all__ = ["DaoStream", "stream_path", "semaphore_names", "layout", "MD_FIELDS", "FIFO_FIELDS", "KW_FIELDS",
            "MD_SIZE", "MD_SIZE_CLASSIC", "KW_SIZE", "DATATYPES", "DEFAULT_DIR", "NB_SEM", "SEM_MAXVAL",

@@ -44,7 +44,7 @@ import numpy as np
 
 from ._mapped import MappedStream, c_string, struct_dtype
 from ._posix import FAST_SEMVALUE, SEM_T_SIZE, Libc, Semaphore
-from .stream import StreamError
+from .errors import StreamError
 
 __all__ = ["IsioStream", "shm_dir", "stream_path", "MD_FIELDS", "MD_SIZE", "KW_SIZE", "DATATYPES", "VERSION",
            "layout"]

@@ -38,6 +38,8 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
+from .errors import StreamError, StreamMismatch, StreamNotFound, StreamTimeout, check_layout
+
 __all__ = ["StreamError", "StreamNotFound", "StreamMismatch", "StreamTimeout", "Frame", "FrameReader",
            "ReaderStats", "check_layout", "Stream", "open_stream", "create_stream", "PORTS"]
 
@@ -115,45 +117,6 @@ def create_stream(port: str, name: str, shape, dtype=np.float32, directory: str 
     """Create (or replace) stream ``name`` of ``port``; ``kw`` go to the port's ``create``
     (``n_sem``, ``n_keywords``, ``mode``; DAO: ``fifo_size``, ``generation``)."""
     return _port(port).create(name, shape, dtype, directory, **kw)
-
-
-class StreamError(RuntimeError):
-    """A shared-memory stream is unusable; the message names the stream and its file."""
-
-
-class StreamNotFound(StreamError, FileNotFoundError):
-    """The stream's file does not exist."""
-
-
-class StreamMismatch(StreamError, ValueError):
-    """The stream exists but its shape or datatype is not the expected one."""
-
-
-class StreamTimeout(StreamError, TimeoutError):
-    """No new frame within the timeout (the writer went silent)."""
-
-
-def check_layout(stream, shape=None, dtype=None) -> None:
-    """Raise :class:`StreamMismatch` (expected vs found) if ``stream`` is not ``shape``/``dtype``.
-
-    Parameters
-    ----------
-    stream : a stream of either port
-    shape : tuple of int, optional
-        Expected numpy shape of a frame; a 1-D expectation ``(n,)`` also accepts any shape
-        with ``n`` elements whose other axes are 1 (``(1, n)`` or ``(n, 1)``).
-    dtype : numpy dtype-like, optional
-    """
-    if dtype is not None and np.dtype(dtype) != stream.dtype:
-        raise StreamMismatch(f"stream {stream.name!r} ({stream.path}): datatype {stream.dtype} found, "
-                             f"{np.dtype(dtype)} expected")
-    if shape is not None:
-        shape = tuple(int(s) for s in shape)
-        found = tuple(stream.shape)
-        squeezed = tuple(s for s in found if s != 1) or (1,)
-        ok = found == shape or (len(shape) == 1 and squeezed == shape)
-        if not ok:
-            raise StreamMismatch(f"stream {stream.name!r} ({stream.path}): shape {found} found, {shape} expected")
 
 
 @dataclass
