@@ -1,4 +1,4 @@
-"""The layering of docs/architecture.md, checked on the source: no import runs upwards."""
+"""The layering of docs/architecture.md, checked on the source: no import runs upwards, none runs in a circle."""
 
 from __future__ import annotations
 
@@ -64,6 +64,95 @@ def test_no_import_runs_from_a_lower_layer_to_a_higher_one():
             if t is not None and t > me:
                 upward.append(f"{path.relative_to(SRC)}:{line} imports {target}")
     assert not upward, "\n".join(upward)
+
+
+def _module_graph() -> dict[str, set[str]]:
+    """Every module of po4ao -> the po4ao modules it imports, at module or function level.
+
+    ``from .pkg import name`` counts as an import of the submodule ``pkg.name`` where one
+    exists, else of ``pkg`` itself; a name imported from a module is an import of that module.
+    """
+    paths = {_module(p): p for p in SRC.rglob("*.py")}
+    graph: dict[str, set[str]] = {m: set() for m in paths}
+    for mod, path in paths.items():
+        pkg = mod.split(".") if path.name == "__init__.py" else mod.split(".")[:-1]
+        for node in ast.walk(ast.parse(path.read_text())):
+            targets = []
+            if isinstance(node, ast.ImportFrom):
+                if node.level:
+                    base = ".".join(pkg[: len(pkg) - (node.level - 1)] + ([node.module] if node.module else []))
+                elif node.module and node.module.startswith("po4ao"):
+                    base = node.module
+                else:
+                    continue
+                targets = [f"{base}.{a.name}" if f"{base}.{a.name}" in paths else base for a in node.names]
+            elif isinstance(node, ast.Import):
+                targets = [a.name for a in node.names if a.name.startswith("po4ao")]
+            for t in targets:
+                while t not in paths and "." in t:  # po4ao.x.Name -> po4ao.x
+                    t = t.rsplit(".", 1)[0]
+                if t in paths and t != mod:
+                    graph[mod].add(t)
+    return graph
+
+
+def _cycles(graph: dict[str, set[str]]) -> list[list[str]]:
+    """The strongly connected components of more than one module (Tarjan, iterative), each sorted."""
+    index: dict[str, int] = {}
+    low: dict[str, int] = {}
+    stack: list[str] = []
+    on_stack: set[str] = set()
+    found = []
+    for root in sorted(graph):
+        if root in index:
+            continue
+        work = [(root, iter(sorted(graph[root])))]
+        index[root] = low[root] = len(index)
+        stack.append(root)
+        on_stack.add(root)
+        while work:
+            v, it = work[-1]
+            w = next(it, None)
+            if w is not None:
+                if w not in index:
+                    index[w] = low[w] = len(index)
+                    stack.append(w)
+                    on_stack.add(w)
+                    work.append((w, iter(sorted(graph[w]))))
+                elif w in on_stack:
+                    low[v] = min(low[v], index[w])
+                continue
+            work.pop()
+            if work:
+                low[work[-1][0]] = min(low[work[-1][0]], low[v])
+            if low[v] == index[v]:
+                comp = []
+                while True:
+                    w = stack.pop()
+                    on_stack.discard(w)
+                    comp.append(w)
+                    if w == v:
+                        break
+                if len(comp) > 1:
+                    found.append(sorted(comp))
+    return found
+
+
+def test_cycle_finder_finds_a_circle_hidden_in_a_function():
+    graph = {"p.a": {"p.b"}, "p.b": {"p.c"}, "p.c": {"p.a"}, "p.d": {"p.a"}, "p.e": set()}
+    assert _cycles(graph) == [["p.a", "p.b", "p.c"]]
+    assert _cycles({"p.a": {"p.b"}, "p.b": set()}) == []
+
+
+def test_no_import_circle():
+    """No two modules import each other, directly or round a circle, even from inside a function.
+
+    Within a package (jobs/, rtc/, ...) no layer forbids it, so this is the check; a circle
+    across packages would also be an upward import.
+    """
+    cycles = _cycles(_module_graph())
+    assert not cycles, "import circles (break each by moving what both need into a module of its own):\n" + \
+        "\n".join(" <-> ".join(c) for c in cycles)
 
 
 def test_no_global_seeding_and_no_test_switches_in_production_code():

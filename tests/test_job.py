@@ -135,3 +135,67 @@ def test_cli_run_smoke(tmp_path):
     bad = subprocess.run(cmd[:4] + ["--set", "mdp.horizon=0", "--out", str(tmp_path / "bad")],
                          capture_output=True, text=True, timeout=120)
     assert bad.returncode != 0 and "mdp.horizon" in bad.stderr
+
+
+def _best_gain(cfg, d):
+    """The main job's best-gain step alone (no agent, no reference) in run directory ``d``; returns its log."""
+    from po4ao.jobs.main import MainJob
+    from po4ao.jobs.plant_factory import PlantFactory
+    from po4ao.runs import RunDir
+
+    logs = []
+    job = MainJob(RunDir(d), logs.append, progress=False)
+    job.cfg, job.plants = cfg, PlantFactory(cfg)
+    job.best_gain()
+    return logs
+
+
+def test_a_gain_scanned_for_another_seed_or_physics_is_scanned_again(tmp_path):
+    """``po4ao run --config RUN/config.toml`` with a new seed or physics: RUN's scanned gain is found again,
+    and the log says why; the same case reuses it; a gain given (not scanned) is kept."""
+    from po4ao.config import apply_overrides
+    from po4ao.jobs.rundir import read_config
+
+    first = tmp_path / "first"
+    _best_gain(_cfg(seed=0), first)
+    saved = read_config(first / "config.toml")
+    assert saved.run.gain_scan_seed == 0 and saved.run.gain_scan_case and saved.po4ao.integrator.gain > 0
+    gain0 = saved.po4ao.integrator.gain
+
+    same = read_config(first / "config.toml")  # same seed, same physics: the scan would find the same gain
+    assert not any("gain scan" in m for m in _best_gain(same, tmp_path / "same"))
+    assert same.po4ao.integrator.gain == gain0 and not (tmp_path / "same" / "gain_scan.json").exists()
+
+    other_seed = read_config(first / "config.toml")
+    other_seed.run.seed = 1
+    logs = _best_gain(other_seed, tmp_path / "seed1")
+    assert any("scanned for another case (seed 0, not this run's 1)" in m for m in logs), logs
+    assert json.loads((tmp_path / "seed1" / "gain_scan.json").read_text())["seed"] == 1
+    assert read_config(tmp_path / "seed1" / "config.toml").run.gain_scan_seed == 1
+
+    windy = read_config(first / "config.toml")
+    windy.scenario = apply_overrides(windy.scenario, ["atmosphere.wind_scale=2.0"])
+    logs = _best_gain(windy, tmp_path / "windy")
+    assert any("the same seed, and other physics" in m for m in logs), logs
+    assert (tmp_path / "windy" / "gain_scan.json").exists()
+
+    given = read_config(first / "config.toml")
+    given.run.seed, given.run.gain_scan_seed, given.run.gain_scan_case = 1, -1, ""
+    assert _best_gain(given, tmp_path / "given") == [] and given.po4ao.integrator.gain == gain0
+
+
+def test_cli_set_integrator_gain_keeps_a_config_files_gain(tmp_path):
+    """``--config RUN/config.toml --set integrator.gain=G``: G is given, not a scan's, so it is not rescanned."""
+    from po4ao.cli import build_parser
+    from po4ao.cli.run import build_run_config
+    from po4ao.config import to_toml
+
+    cfg = _cfg(seed=0)
+    cfg.po4ao.integrator.gain, cfg.run.gain_scan_seed, cfg.run.gain_scan_case = 0.4, 0, "abc"
+    path = tmp_path / "config.toml"
+    path.write_text(to_toml(cfg))
+    parse = build_parser().parse_args
+    kept = build_run_config(parse(["run", "--config", str(path), "--seed", "3"]))
+    assert (kept.run.gain_scan_seed, kept.run.seed) == (0, 3)  # the job will rescan: seed 3 is not the scan's 0
+    given = build_run_config(parse(["run", "--config", str(path), "--seed", "3", "--set", "integrator.gain=0.4"]))
+    assert (given.run.gain_scan_seed, given.run.gain_scan_case, given.po4ao.integrator.gain) == (-1, "", 0.4)

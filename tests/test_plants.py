@@ -37,8 +37,12 @@ def test_top_level_exports_are_lazy_and_present():
 
 def test_po4ao_run_on_a_user_plant(tmp_path):
     plant = NumpyPlant()
-    s = po4ao.run(plant, preset="cpu", out=tmp_path / "mine", seed=0, progress=False, log=lambda m: None, **SMALL)
+    s = po4ao.run(plant, preset="cpu", out=tmp_path / "mine", seed=0, progress=False, log=lambda m: None,
+                  heldout_frames=120, **SMALL)
     assert JOB_KEYS <= set(s), JOB_KEYS - set(s)
+    # the held-out evaluation of po4ao run, on the user's (reproducible) plant
+    assert s["heldout_seeds"] == [1000, 1001] and s["heldout_frames"] == 120 and s["heldout_ratio"] > 0
+    assert s["heldout_rms_ratio"] is not None
     assert s["scenario"] == "NumpyPlant" and s["total_delay_frames"] == 2 and s["backend"] == "python"
     assert s["po4ao_episodes"] == 2 and s["episodes"] == 4
     assert s["integrator_gain"] > 0  # the gain scan ran on the user's plant
@@ -63,11 +67,37 @@ def test_po4ao_run_on_a_user_plant_starts_po4ao_from_its_own_reset(tmp_path):
             return super().step(command)
 
     po4ao.run(Logged(), preset="cpu", out=tmp_path / "mine", seed=3, progress=False, log=lambda m: None,
-              **{**SMALL, "realtime.guard": False})
+              heldout_frames=0, **{**SMALL, "realtime.guard": False})  # the held-out seeds' resets come after
     po4ao_frames = (SMALL["rl.warmup_episodes"] + SMALL["rl.episodes"]) * SMALL["rl.episode_length"]
     last_reset = max(i for i, (what, _) in enumerate(log) if what == "reset")
     assert log[last_reset] == ("reset", 3)
     assert sum(1 for what, _ in log[last_reset:] if what == "step") == po4ao_frames
+
+
+def test_a_user_plant_run_has_the_cli_keys_and_is_evaluated_from_python(tmp_path, capsys):
+    """``po4ao.run(plant)``'s summary has ``po4ao run --json``'s held-out keys (default 5000 frames per seed);
+    ``po4ao evaluate`` cannot rebuild the plant and says how to evaluate from Python, which works."""
+    from po4ao.cli import main as cli_main
+    from po4ao.config import ConfigError
+
+    plant = NumpyPlant()
+    s = po4ao.run(plant, preset="cpu", out=tmp_path / "mine", seed=0, progress=False, log=lambda m: None, **SMALL)
+    assert s["heldout_frames"] == 5000 and s["heldout_seeds"] == [1000, 1001]
+    assert {"heldout_ratio", "heldout_ratio_std", "heldout_min_block_ratio", "heldout_rms_ratio"} <= set(s)
+    hint = r"run\.backend.*po4ao\.run\(plant\).*po4ao\.evaluate\(run_dir, seeds, plant=plant\)"
+    with pytest.raises(ConfigError, match=hint):
+        po4ao.evaluate(tmp_path / "mine", [7])
+    assert cli_main(["evaluate", str(tmp_path / "mine"), "--seeds", "7", "--frames", "120", "--block", "60"]) == 2
+    err = capsys.readouterr().err
+    assert "po4ao.evaluate(run_dir, seeds, plant=plant)" in err and "unknown backend" not in err
+    out = po4ao.evaluate(tmp_path / "mine", [7, 8], frames=120, block=60, plant=NumpyPlant())
+    assert out["seeds"] == [7, 8] and out["ratio_mean"] > 0 and len(out["per_seed"]) == 2
+    # still learning: the run recorded the modes its policy controls (the plant's, not a scenario's)
+    from po4ao.jobs.rundir import open_run
+
+    assert open_run(tmp_path / "mine")[1].run.n_modes == plant.grid.n_modes_available > 0
+    t = po4ao.evaluate(tmp_path / "mine", [7], frames=120, block=60, train=True, plant=NumpyPlant())
+    assert t["mode"] == "train" and t["ratio_mean"] > 0
 
 
 def test_po4ao_run_rejects_a_broken_plant_before_running(tmp_path):

@@ -468,7 +468,7 @@ def test_warmup_noise_relative_to_the_integrator():
 
 def test_first_po4ao_episode_has_a_tight_guard():
     """The first trained policy on the loop trips the guard at guard_first_factor x the integrator's level."""
-    from po4ao.jobs.main import _divergent_episodes
+    from po4ao.jobs.summary import divergent_episodes as _divergent_episodes
 
     assert get_preset("cpu").realtime.guard_first_factor == 0  # off by default: same as guard_factor
     po = _po(warmup=2, episodes=2, **{"realtime.guard_factor": 3.0, "realtime.guard_frames": 10,

@@ -5,6 +5,9 @@ no side effects:
 
 ``po4ao.run(plant, preset=..., out=..., **overrides)``
     the main job on a plant object (:func:`po4ao.jobs.main.run`)
+``po4ao.evaluate(run_dir, seeds, plant=None, ...)``
+    a run's policy against its integrator on held-out seeds (:func:`po4ao.jobs.evaluate.evaluate`;
+    pass ``plant`` for a run made with ``po4ao.run(plant)``)
 ``po4ao.check_pipeline(plant)``, ``po4ao.Pipeline``, ``po4ao.PipelineError``
     the pipeline contract and its validator (:mod:`po4ao.pipeline`)
 ``po4ao.ActuatorGrid``
@@ -19,6 +22,7 @@ __version__ = "0.2.0"
 
 _EXPORTS = {
     "run": "po4ao.jobs.main",
+    "evaluate": "po4ao.jobs.evaluate",
     "check_pipeline": "po4ao.pipeline",
     "Pipeline": "po4ao.pipeline",
     "PipelineError": "po4ao.pipeline",

@@ -95,7 +95,7 @@ device_arg.__name__ = "device"
 
 def check_backend_arg(backend: str, scenario=None, flag: str = "--backend") -> None:
     """Bad input before any work: an unknown or uninstalled ``--backend``, or a scenario it cannot simulate."""
-    from ..jobs.main import check_plant_request
+    from ..jobs.plant_factory import check_plant_request
 
     check_plant_request(scenario, backend, flag)
 

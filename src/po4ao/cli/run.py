@@ -5,10 +5,10 @@ from __future__ import annotations
 import json
 import sys
 import time
-from pathlib import Path
 
-from ..config import ConfigError, apply_overrides, load_toml, validate
+from ..config import ConfigError, apply_overrides, validate
 from ..jobs.main import RunConfig, RunSpec, run_job, split_overrides
+from ..jobs.rundir import open_run, read_config
 from ..learning.config import PRESETS, get_preset
 from . import add_scenario_args, device_arg, emit_json, nonneg_float, nonneg_int, pos_int
 
@@ -31,6 +31,8 @@ def build_run_config(args) -> RunConfig:
 
     A ``--config`` file (e.g. a run's config.toml) supplies every section — ``[run]``
     (seed, backend, ...), ``[po4ao]`` and ``[scenario]``; flags given explicitly override it.
+    A gain the file's run scanned is scanned again where the seed or the case differ
+    (:meth:`po4ao.jobs.main.MainJob.best_gain`), unless ``--set integrator.gain=G`` gives it.
     """
     from ..sim.scenarios import get_scenario
 
@@ -41,11 +43,13 @@ def build_run_config(args) -> RunConfig:
         if args.preset is not None or args.quick:
             raise ConfigError("preset", "--preset/--quick and --config exclude each other (the file holds the "
                                         "hyper-parameters)")
-        base = load_toml(RunConfig, args.config)
+        base = read_config(args.config)
         scenario = (get_scenario(args.scenario, scen_over) if args.scenario
                     else apply_overrides(base.scenario, scen_over))
         po = apply_overrides(base.po4ao, po_over)
         spec = base.run
+        if any(o.split("=", 1)[0].strip().removeprefix("po4ao.") == "integrator.gain" for o in args.overrides):
+            spec.gain_scan_seed, spec.gain_scan_case = -1, ""  # a gain given on the command line is kept as given
         if args.scenario:
             spec.scenario = args.scenario
     else:
@@ -101,7 +105,7 @@ def cmd_run(args) -> int:
         cfg = None
         rt_over = _realtime_overrides(args)
         if args.episodes is not None or rt_over:
-            cfg = load_toml(RunConfig, Path(args.resume) / "config.toml")
+            _, cfg = open_run(args.resume)
             if args.episodes is not None:
                 cfg.po4ao = apply_overrides(cfg.po4ao, [f"rl.episodes={args.episodes}"])
             cfg.po4ao = apply_overrides(cfg.po4ao, rt_over)

@@ -155,26 +155,34 @@ def summarise_seeds(rows: list[dict]) -> dict:
 
 
 def evaluate(run_dir: str | Path, seeds, frames: int = 10000, block: int = 500, train: bool = False,
-             log=None, handover: int = 0, misregistration: float = 0.0) -> dict:
+             log=None, handover: int = 0, misregistration: float = 0.0, plant=None) -> dict:
     """Evaluate a run directory's final policy on ``seeds`` (see the module docstring).
 
     ``misregistration`` shifts the DM along x by this fraction of the actuator pitch after the
     plant's (centred) calibration, for the integrator and the policy alike: a DM that drifted
     after calibration, tuning and training.  The result file is then
     ``evaluate-<mode>-shift<s>.json``.
+
+    ``plant``: a plant object (batch 1) to evaluate on instead of the one the run's
+    config.toml describes; required for a run made with ``po4ao.run(plant)``, whose plant
+    only Python can rebuild (``po4ao.evaluate(run_dir, seeds, plant=plant)``).
     """
     from ..backends import make_plant
-    from ..config import load_toml
-    from ..runs import CheckpointError, RunDir, atomic_write_text, json_safe
+    from ..config import ConfigError
+    from ..runs import CheckpointError, atomic_write_text, json_safe
     from .export import policy_from_run
-    from .main import RunConfig
+    from .plant_factory import PYTHON_PLANT_HINT
+    from .rundir import open_run
 
     log = log or (lambda m: None)
     handover = _check_handover(handover)
-    rd = RunDir(run_dir, create=False)
-    if not rd.config_path.exists():
-        raise CheckpointError(f"{rd.config_path}: no config.toml, {run_dir} is not a run directory")
-    cfg = load_toml(RunConfig, rd.config_path)
+    rd, cfg = open_run(run_dir)
+    if plant is None and cfg.run.backend == "python":
+        raise ConfigError("run.backend", f"'python' in {rd.config_path}: {rd.path} was run on a plant object in "
+                                         f"Python (po4ao.run(plant)), which po4ao evaluate cannot rebuild: "
+                                         f"{PYTHON_PLANT_HINT}")
+    if plant is not None and getattr(plant, "batch", 1) != 1:
+        raise ValueError(f"plant.batch is {plant.batch}: the evaluation controls one system (batch 1)")
     seeds = [int(s) for s in seeds]
     if cfg.run.seed in seeds:
         log(f"warning: seed {cfg.run.seed} is the training seed, not a held-out one")
@@ -187,22 +195,24 @@ def evaluate(run_dir: str | Path, seeds, frames: int = 10000, block: int = 500, 
         raise ValueError(f"misregistration must be a fraction of the actuator pitch within ±2, got {misregistration!r}")
 
     def make():
-        plant = make_plant(cfg.scenario, cfg.run.backend, batch=1, device=cfg.po4ao.device.inference,
-                           bench=cfg.run.bench or None)
+        p = plant if plant is not None else make_plant(cfg.scenario, cfg.run.backend, batch=1,
+                                                       device=cfg.po4ao.device.inference, bench=cfg.run.bench or None)
         if shift:
-            if not callable(getattr(plant, "set_misregistration", None)):
-                raise ValueError(f"misregistration: the {cfg.run.backend!r} backend cannot move its DM")
-            plant.set_misregistration(shift, 0.0, 0.0)
-        return plant
+            if not callable(getattr(p, "set_misregistration", None)):
+                what = f"plant {type(p).__name__}" if plant is not None else f"the {cfg.run.backend!r} backend"
+                raise ValueError(f"misregistration: {what} cannot move its DM")
+            p.set_misregistration(shift, 0.0, 0.0)
+        return p
 
     if train:
+        n_modes = cfg.run.n_modes or cfg.scenario.control.n_modes  # a plant object's or plugin's, as the run recorded
         rows = []
         for seed in seeds:
             from ..control.integrator import IntegratorController
 
             ri = _run_after_handover(make(), IntegratorController(gain), 1, cfg.po4ao.integrator.leak, seed, frames,
                                      gain, handover)
-            o, r = _run_training(cfg, make(), rd.checkpoint_path, cfg.scenario.control.n_modes, gain, seed, frames,
+            o, r = _run_training(cfg, make(), rd.checkpoint_path, n_modes, gain, seed, frames,
                                  handover=handover)
             rows.append(_compare(seed, ri.obs_sq[:, 0], o, ri.residual_rms_nm, r, block))
             rows[-1]["handover"] = handover

@@ -137,7 +137,7 @@ def _spec_key(spec: dict, dep_keys: list[str]) -> str:
 def _budget(name: str, o: ExperimentOptions):
     """The PO4AO config (budget, device), the scenario overrides and the episode counts of the experiment."""
     from ..learning.config import get_preset
-    from .main import split_overrides
+    from .rundir import split_overrides
 
     for opt, names in APPLIES.items():
         v = getattr(o, opt)
@@ -185,7 +185,7 @@ def _late(name: str, o: ExperimentOptions, total: int, po4ao_episodes: int, defa
 
 
 def _run_config(scenario, pc, seed: int, heldout_frames: int):
-    from .main import RunConfig, RunSpec
+    from .rundir import RunConfig, RunSpec
 
     spec = RunSpec(scenario=scenario.name, seed=seed, heldout_frames=heldout_frames, checkpoint_every=10**6)
     return RunConfig(run=spec, po4ao=copy.deepcopy(pc), scenario=copy.deepcopy(scenario))

@@ -17,9 +17,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ..config import load_toml
 from ..learning.models import Policy
-from ..runs import CheckpointError, RunDir, load_checkpoint_file
+from ..runs import CheckpointError, load_checkpoint_file
+from .rundir import open_run
 
 __all__ = ["policy_from_run", "export_onnx", "onnx_metadata", "METADATA_FORMAT"]
 
@@ -33,12 +33,7 @@ def policy_from_run(run_dir: str | Path) -> tuple[Policy, dict]:
     The valid-actuator mask, the image-space modal projector and the input scales are
     buffers of the state dict, so no plant is needed.
     """
-    from .main import RunConfig
-
-    rd = RunDir(run_dir, create=False)
-    if not rd.config_path.exists():
-        raise CheckpointError(f"{rd.config_path}: no config.toml, {run_dir} is not a run directory")
-    cfg = load_toml(RunConfig, rd.config_path)
+    rd, cfg = open_run(run_dir)
     ck = load_checkpoint_file(rd.checkpoint_path)
     try:
         sd = ck["trainer"]["policy"]
@@ -95,7 +90,7 @@ def onnx_metadata(pol: Policy, info: dict, cfg, run_dir: str | Path, sidecar: st
         The policy as exported.
     info : dict
         :func:`policy_from_run`'s description.
-    cfg : po4ao.jobs.main.RunConfig
+    cfg : po4ao.jobs.rundir.RunConfig
         The run's configuration.
     run_dir : str or Path
         The run directory (its name is the run id).
@@ -197,10 +192,8 @@ def export_onnx(run_dir: str | Path, out: str | Path | None = None, opset: int =
     except ImportError as e:
         raise RuntimeError("export-onnx writes the model's metadata with the onnx package: "
                            "pip install 'po4ao[onnx]'") from e
-    from .main import RunConfig
-
     pol, info = policy_from_run(run_dir)
-    cfg = load_toml(RunConfig, RunDir(run_dir, create=False).config_path)
+    _, cfg = open_run(run_dir)
     out = Path(out) if out is not None else Path(run_dir) / "policy.onnx"
     h, w = info["grid"]
     example = (torch.zeros((1, info["channels"], h, w)),)

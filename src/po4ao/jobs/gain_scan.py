@@ -1,4 +1,4 @@
-"""The integrator gain scan: the best-gain baseline for one exact case."""
+"""The integrator gain scan: the best-gain baseline for one exact case, and that baseline's reference run."""
 
 from __future__ import annotations
 
@@ -8,9 +8,10 @@ import numpy as np
 import torch
 
 from ..control.integrator import IntegratorController
-from ..loop import LoopResult, run_loop, settle_frames
+from ..loop import ControlLoop, LoopResult, run_loop, settle_frames
 
-__all__ = ["DEFAULT_GAINS", "GainScanResult", "gain_scan", "loop_closed", "score_obs_sq", "score_true_residual"]
+__all__ = ["DEFAULT_GAINS", "GainScanResult", "gain_scan", "loop_closed", "score_obs_sq", "score_true_residual",
+           "integrator_reference"]
 
 DEFAULT_GAINS = tuple(round(g, 2) for g in np.arange(0.1, 1.91, 0.1))
 """Coarse grid of the gain scan; refined by ±0.05 around the best value."""
@@ -111,3 +112,24 @@ def gain_scan(make_plant, gains=DEFAULT_GAINS, frames: int = 1000, seed: int = 0
     gs = sorted(tried)
     best = min(tried, key=tried.get)
     return GainScanResult(best_gain=best, gains=gs, residual_var=[tried[g] for g in gs])
+
+
+def integrator_reference(plant, gain: float, leak: float, seed: int, episodes: int, T: int, progress=None):
+    """The main job's reference: the integrator of ``gain`` on ``plant`` (reset with ``seed``), ``episodes`` x ``T``.
+
+    Returns the per-episode cumulative and mean ‖o‖² (and the plant's residual RMS and
+    Strehl where it reports them) as integrator.json holds them, and whether the loop closed.
+    """
+    loop = ControlLoop(plant, leak=leak)
+    loop.reset(seed)
+    res = loop.run(IntegratorController(gain), episodes * T, progress=progress)
+    closed = bool(loop_closed(res)[0])
+    s = res.obs_sq[:, 0].double().view(episodes, T)
+    out = {"gain": gain, "episodes": episodes, "episode_length": T, "cum_obs_sq": s.sum(1).tolist(),
+           "mean_obs_sq": s.mean(1).tolist(), "fps": res.frames / res.wall_s}
+    if res.residual_rms_nm is not None:
+        r = res.residual_rms_nm[:, 0].double().view(episodes, T)
+        out["residual_rms_nm"] = r.pow(2).mean(1).sqrt().tolist()
+    if res.strehl is not None:
+        out["strehl"] = res.strehl[:, 0].double().view(episodes, T).mean(1).tolist()
+    return out, closed
