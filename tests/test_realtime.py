@@ -532,3 +532,22 @@ def test_settings_not_in_effect_are_named():
     proc = get_preset("cpu", ['realtime.mode="process"', "realtime.worker_threads=2"])
     assert proc.realtime.not_in_effect("cpu") == []
     assert get_preset("cpu").realtime.not_in_effect() == []
+
+
+@pytest.mark.parametrize("mode", ["thread", "process"])
+def test_the_training_worker_runs_niced(mode):
+    """realtime.worker_nice: the worker (thread or process) lowers its own priority, the loop keeps its own."""
+    mine = os.getpriority(os.PRIO_PROCESS, threading.get_native_id())
+    agent = _agent(_po(**{"realtime.mode": mode, "realtime.worker_nice": 7, "realtime.pin_cores": "off"}))
+    seen = []
+
+    def on_episode(row):  # while the run goes on: the worker of the pre-training and of the episodes
+        w = agent.training.worker
+        if w is not None and w._handle.is_alive():
+            tid = w._handle.pid if mode == "process" else w._handle.native_id
+            with open(f"/proc/{tid}/stat") as f:  # field 19: the task's nice value
+                seen.append(int(f.read().rsplit(")", 1)[1].split()[16]))
+
+    agent.run(episodes=agent.cfg.rl.warmup_episodes + 1, on_episode=on_episode)
+    assert seen and all(n == min(19, mine + 7) for n in seen), (seen, mine)
+    assert os.getpriority(os.PRIO_PROCESS, threading.get_native_id()) == mine

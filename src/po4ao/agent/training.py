@@ -164,6 +164,8 @@ class _WorkerArgs:
     threads: int = 1
     cores: tuple[int, ...] | None = None
     """Pin the worker to these cores first thing (``realtime.pin_cores``); None: no pinning."""
+    nice: int = 0
+    """Niceness the worker adds to itself first thing (``realtime.worker_nice``)."""
 
 
 def worker_loop(args: _WorkerArgs, warm, replay, slot: WeightSlot, ctrl: torch.Tensor, out) -> None:
@@ -225,6 +227,14 @@ def _entry(args, warm, replay, slot, ctrl, out, in_process: bool) -> None:
         try:
             os.sched_setaffinity(0, set(args.cores))
         except OSError:  # cores gone since the control side checked: run unpinned
+            pass
+    if args.nice > 0 and hasattr(os, "setpriority"):
+        # Linux: the calling thread only (the worker thread, or the worker process's main thread, whose
+        # torch threads inherit it); the control loop keeps its priority
+        try:
+            tid = threading.get_native_id()
+            os.setpriority(os.PRIO_PROCESS, tid, min(19, os.getpriority(os.PRIO_PROCESS, tid) + args.nice))
+        except OSError:
             pass
     if in_process:
         signal.signal(signal.SIGINT, signal.SIG_IGN)  # the control side stops us (Ctrl-C reaches the group)
@@ -399,7 +409,7 @@ class ParallelTraining:
         args = _WorkerArgs(spec=self.spec, trainer_state=self.snapshot,
                            first_version=max(self.slot.version, self.min_version), start_episodes=self._episodes,
                            pretrain=pretrain, snapshot_every=self.snapshot_every, threads=self.rt.worker_threads,
-                           cores=self.pinning.training)
+                           cores=self.pinning.training, nice=int(getattr(self.rt, "worker_nice", 0)))
         self.worker = TrainingWorker(self.mode, args, self.warm, self.replay, self.slot).start()
         self._requested = None
         self._last_round = None

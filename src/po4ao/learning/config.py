@@ -320,6 +320,10 @@ class RealtimeConfig:
     """Pace the loop at this frame rate (GHOST: 350 Hz); 0 runs as fast as possible."""
     worker_threads: int = 1
     """Torch CPU threads of the training worker process (0 = torch default)."""
+    worker_nice: int = 10
+    """Niceness added to the training worker (thread or process, Linux): when the cores are
+    contended (a bench's own processes, a 2-core machine) the control loop is scheduled before
+    the training, which only has to finish before the next episode boundary (0: unchanged)."""
     respawn: bool = True
     """Restart a dead training worker from its last snapshot (control never stops)."""
     max_respawns: int = 3
@@ -399,7 +403,8 @@ class RealtimeConfig:
         d = RealtimeConfig()
         out = []
         if self.mode == "sync":
-            out += [f for f in ("respawn", "max_respawns", "pin_cores") if getattr(self, f) != getattr(d, f)]
+            out += [f for f in ("respawn", "max_respawns", "pin_cores", "worker_nice")
+                    if getattr(self, f) != getattr(d, f)]
         if self.mode != "process" and self.worker_threads != d.worker_threads:
             out.append("worker_threads")
         if not str(inference_device).startswith("cuda") and self.cuda_graph != d.cuda_graph:
@@ -415,6 +420,7 @@ class RealtimeConfig:
               f"must be 'sync', 'thread' or 'process', got {self.mode!r}")
         check(self.hz >= 0, f"{key}.hz", "must be >= 0")
         check(self.worker_threads >= 0, f"{key}.worker_threads", "must be >= 0")
+        check(0 <= self.worker_nice <= 19, f"{key}.worker_nice", "must be in 0..19")
         check(self.max_respawns >= 0, f"{key}.max_respawns", "must be >= 0")
         check(self.max_norm_factor >= 0, f"{key}.max_norm_factor", "must be >= 0")
         check(self.guard_factor > 1, f"{key}.guard_factor", "must be > 1")
