@@ -100,6 +100,10 @@ class RegistrationError(PipelineError):
         self.report = report
 
 
+MIN_ORIENTATION_COSINE = 0.3
+"""A mis-orientation is reported only when the probe's echo in that orientation has at least this
+cosine with the response (the right orientation of a linear plant scores ~0.5 on ``tiny``)."""
+
 ORIENTATIONS: tuple[str, ...] = ("ok", "transposed", "anti_transposed", "flip_x", "flip_y", "rot90", "rot180",
                                  "rot270", "shift +1 x", "shift -1 x", "shift +1 y", "shift -1 y")
 """What a DM can do to the command image, as named by :func:`check_pipeline` (``report.orientation``).
@@ -735,8 +739,11 @@ def _measure_push(p, grid, batch, seed, poke, max_delay, min_gain, cycles, repro
             g_c = (per_cycle * t).sum((-2, -1)) / norm_t
             probe_ok = probe_ok and abs(probe_gain) > 3 * float(g_c.std()) / cycles ** 0.5
         runner = max((k for k in ORIENTATIONS if k != found), key=lambda k: abs(scores[k]))
-        if probe_ok and found != "ok" and abs(scores[found]) - abs(scores[runner]) < 0.05:
-            found = "undetermined"  # between two orientations (a sub-actuator misregistration?): not a verdict
+        if probe_ok and found != "ok" and (abs(scores[found]) - abs(scores[runner]) < 0.05
+                                           or abs(scores[found]) < MIN_ORIENTATION_COSINE):
+            # between two orientations (a sub-actuator misregistration?), or too faint an echo of the probe
+            # (a nonlinear sensor, e.g. OOPAO's pyramid: 'shift +1 y' 0.25 against 'ok' 0.19): not a verdict
+            found = "undetermined"
         elif not probe_ok:
             found = "no response" if bool(weak.any()) else "undetermined"
     probe_text = f"±{poke:g} pseudo-random signs on all {grid.n_valid} valid actuators" if orientation else None

@@ -35,14 +35,19 @@ from ..pipeline import PipelineError
 from .bench import METRIC_COLUMNS, Bench, load_bench
 from .stream import PORTS, FrameReader, StreamMismatch, StreamNotFound, open_stream
 
-__all__ = ["RTCPlant", "PlantStats", "DM_CHECK_S"]
+__all__ = ["RTCPlant", "PlantStats", "DM_CHECK_S", "DM_CHECK_STEPS"]
 
 DM_CHECK_S = 0.1
 """Longest time (s) between two checks that the DM and metrics streams are still the files
 mapped (:meth:`RTCPlant._relink_dm`; also after each residual relink).  Per frame it costs a
 float comparison; the check itself (``is_stale()``: an ``os.stat``, 1.9 µs; DAO also an open and
-a ``pread``, 4.8 µs, timeit on a shared 2-core x86) is too much for every frame at kHz rates.  A removed DM stream takes po4ao's commands into the removed
-file for this long at most."""
+a ``pread``, 4.8 µs, timeit on a shared 2-core x86) is too much for every frame at kHz rates.  A
+removed DM stream takes po4ao's commands into the removed file for this long at most."""
+
+DM_CHECK_STEPS = 32
+"""Most commands written between two such checks (a fast lockstep bench takes thousands a
+second, so a time bound alone would let a short run end unchecked): at most 4.8 / 32 = 0.15 µs
+a frame."""
 
 
 @dataclass
@@ -148,6 +153,7 @@ class RTCPlant:
         self._max_abs = float(b.max_abs_residual) if b.max_abs_residual > 0 else float(np.finfo(np.float32).max)
         self._abs = np.empty((1, n, n), np.float32)
         self._t_dm_check = 0.0  # perf_counter after which the next write checks the DM stream (DM_CHECK_S)
+        self._writes_unchecked = 0  # commands written since the last check (DM_CHECK_STEPS)
         self._gone: str | None = None  # the message of a DM/metrics stream found removed for good
         self._crc_due: int | None = None  # CRC the bench sent with the frame in _frame (checked off the path)
         self._out = np.zeros(self.dm.shape, self.dm.dtype)
@@ -260,8 +266,10 @@ class RTCPlant:
                 self._out_flat[:] = v
             if b.dm_scale != 1.0:
                 self._out *= b.dm_scale
-        if self._gone is not None or self._t_write >= self._t_dm_check:  # still the DM file mapped? (in time)
-            self._t_dm_check = self._t_write + DM_CHECK_S
+        self._writes_unchecked += 1
+        if self._gone is not None or self._t_write >= self._t_dm_check or self._writes_unchecked >= DM_CHECK_STEPS:
+            self._t_dm_check = self._t_write + DM_CHECK_S  # still the DM file mapped? (in time and in commands)
+            self._writes_unchecked = 0
             self._relink_dm()
         # the frame the bench has now: read_observation() returns a newer one, a measurement taken
         # after this command, however long the loop paused since the last read (issue 13)
