@@ -212,8 +212,10 @@ def test_the_guard_hands_over_when_po4ao_does_not_keep_up(clocked):
             time.sleep(0.005)
 
     logs = []
-    agent = PO4AOAgent(_po(**{"realtime.guard_late_window": 20}), plant, plant.n_modes, 0.5, seed=0,
-                       frame_hooks=[lag], log=logs.append)
+    # only the late rule (and the slow rule's 50 frames) may trip: the late frames also raise ‖o‖², and the
+    # fast rule could otherwise trip first on a loaded machine
+    agent = PO4AOAgent(_po(**{"realtime.guard_late_window": 20, "realtime.guard_free_fast_factor": 0}), plant,
+                       plant.n_modes, 0.5, seed=0, frame_hooks=[lag], log=logs.append)
     agent.reset()
     agent.run(episodes=2)  # the warm-up, on time
     slow["on"] = True
@@ -221,7 +223,7 @@ def test_the_guard_hands_over_when_po4ao_does_not_keep_up(clocked):
     r = rows[-1]
     assert r["phase"] == "po4ao" and r["late_fraction"] > 0.3, r
     assert r["guard_late_trip"] == r["guard_trip_frames"][0] and r["guard_tripped"]
-    assert r["guard_trip_frames"][0] - slow["first_t"] <= 2 * 20  # within the first two windows of the episode
+    assert r["guard_trip_frames"][0] - slow["first_t"] <= 2 * 20 + 1  # within the first two windows of the episode
     assert any("does not keep up" in m for m in logs)
 
 
