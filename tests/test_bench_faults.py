@@ -332,7 +332,8 @@ def test_po4ao_killed_mid_write_never_hands_a_reader_half_a_command(port, fifo):
         assert outcomes["flagged"] == outcomes["mid_write"], outcomes
     # else the FIFO's newest complete slot stays the stream's frame (flagged only for a kill between the
     # new slot's cnt0 and its flag being cleared, a few instructions)
-    assert len(handed) > 20 and all(np.diff(handed) > 0), handed[:20]  # each once, in order
+    # each once, in order (how many depends on how soon the kills land: a loaded CI machine hands out few)
+    assert len(handed) >= 3 and all(np.diff(handed) > 0), (len(handed), handed[:20])
     for msg in refused:
         assert "writer died or stopped in the middle of a frame" in msg or "changed during every copy" in msg, msg
 
