@@ -38,6 +38,7 @@ from ..loop import ControlLoop, LoopBridge, plant_clock
 from ..pipeline import check_n_modes
 from ..runs import CheckpointError, RunDir, load_checkpoint_file
 from .inference import PolicyController
+from .path_guard import PathSupervisor
 from .safety import DivergenceGuard, GuardedController, check_weights
 from .timing import LatencyRecorder, Pacer, chain_hooks, latency_stats
 from .training import TrainingSpec, make_training
@@ -162,6 +163,9 @@ class PO4AOAgent:
             self.guard = DivergenceGuard(ref, rt.guard_factor, rt.guard_frames, device=dev,
                                          fast_factor=fast, fast_frames=rt.guard_fast_frames,
                                          settle=rt.guard_settle)
+        self.path_guard = (PathSupervisor(self.controller, rt.path_guard_factor, rt.path_guard_frames,
+                                          settle=rt.guard_settle, log=self.log)
+                           if cfg.nn.linear_path and rt.path_guard_factor > 0 else None)
         self.pacer = Pacer(rt.hz) if rt.hz > 0 else None
         self.latency = LatencyRecorder(T) if rt.latency else None
         self.frame_hooks = list(frame_hooks)
@@ -348,9 +352,10 @@ class PO4AOAgent:
         if self.cfg.integrator.integrator_mode:  # train while the integrator keeps control
             self.noise.sigma = 0.0
             return self.integrator, "integrator"
+        policy = self.path_guard.wrap(self.controller) if self.path_guard is not None else self.controller
         if self.guard is not None:
-            return GuardedController(self.controller, self.fallback, self.guard), "po4ao"
-        return self.controller, "po4ao"
+            return GuardedController(policy, self.fallback, self.guard), "po4ao"
+        return policy, "po4ao"
 
     def take_newest_weights(self) -> None:
         """The newest complete version in the slot, checked, copied in place (episode boundary)."""
@@ -366,6 +371,8 @@ class PO4AOAgent:
             self.log(f"episode {self.episode}: rejected policy version {v}: {reason}; "
                      f"keeping version {self.controller.version}")
             return
+        if self.path_guard is not None:
+            self._info.update(self.path_guard.on_swap(self._cand, self.episode))
         self.controller.load_flat(self._cand, v)
         self.swaps["accepted"] += 1
         self._info["swapped_to"] = int(v)
@@ -388,7 +395,8 @@ class PO4AOAgent:
         if first_po4ao:  # the first policy on the loop: any sign of doing worse than the integrator trips
             self.guard.factor = self.rt.guard_first_factor
         late_hook = self._late_hook() if guarded else None
-        hook = chain_hooks(self.guard.frame_hook if guarded else None, late_hook, *self.frame_hooks,
+        path_hook = self.path_guard.frame_hook() if self.path_guard is not None and phase == "po4ao" else None
+        hook = chain_hooks(self.guard.frame_hook if guarded else None, path_hook, late_hook, *self.frame_hooks,
                            self.pacer.frame_hook if self.pacer is not None else None)
         if self.latency is not None:
             self.latency.clear()
@@ -437,6 +445,8 @@ class PO4AOAgent:
             row["strehl"] = float(res.strehl[:, 0].double().mean())
         if phase == "warmup":
             self._warm_levels.append(row["mean_obs_sq"])
+        elif self.path_guard is not None and phase == "po4ao":  # before the round: a trip steers its refit
+            info.update(self.path_guard.end_episode(row["mean_obs_sq"], buffer, self.episode, t_begin))
         if self.pacer is not None:
             info["pacing_hz"] = self.pacer.hz
             # the pacer's own deadlines; a plant's count of late frames (its clock) takes the key
@@ -542,6 +552,7 @@ class PO4AOAgent:
                 "swaps": dict(self.swaps),
                 "trainer_failures": getattr(self.training, "failures", 0),
                 "respawns": getattr(self.training, "respawns", 0),
+                "path_guard": self.path_guard.state_dict() if self.path_guard is not None else None,
             },
         }
 
@@ -592,6 +603,8 @@ class PO4AOAgent:
         self.trained = bool(d["trained"])
         rt = d.get("realtime") or {}
         self._warm_levels = list(rt.get("warm_levels", []))
+        if self.path_guard is not None:
+            self.path_guard.load_state_dict(rt.get("path_guard"))
         if resume:
             self.episode = int(d["episode"])
             self.noise.set_state(d["noise"])

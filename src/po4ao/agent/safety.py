@@ -203,16 +203,20 @@ class GuardedController:
         """Forward the loop's ``after_write`` to the policy (and to a fallback that has one).
 
         On the CPU a tripped guard skips the policy's precompute: the policy does not act
-        again before the next accepted swap, which invalidates the precompute anyway.
+        again before the next accepted swap, which invalidates the precompute anyway; and an
+        armed one skips the fallback's (a CNN-only fallback, :mod:`po4ao.agent.path_guard`):
+        the frame it takes over, it computes its step in full.
         """
         g = self.guard
-        if not (g.on_cpu and g.tripped):
+        cpu_tripped = g.on_cpu and g.tripped
+        if not cpu_tripped:
             f = getattr(self.policy, "after_write", None)
             if f is not None:
                 f(history, action)
-        f = getattr(self.fallback, "after_write", None)
-        if f is not None:
-            f(history, action)
+        if cpu_tripped or not g.on_cpu:
+            f = getattr(self.fallback, "after_write", None)
+            if f is not None:
+                f(history, action)
 
     def act(self, history) -> torch.Tensor:
         g = self.guard

@@ -107,7 +107,7 @@ class StateLinearFit:
     leak: float = 1.0
 
 
-def modal_runs(buffers, pinv: torch.Tensor, mask: torch.Tensor) -> list[tuple[torch.Tensor, torch.Tensor]]:
+def modal_runs(buffers, pinv: torch.Tensor, mask: torch.Tensor, first_episode=None) -> list[tuple[torch.Tensor, torch.Tensor]]:
     """The complete episodes of replay buffers as modal runs.
 
     Parameters
@@ -115,6 +115,9 @@ def modal_runs(buffers, pinv: torch.Tensor, mask: torch.Tensor) -> list[tuple[to
     buffers : sequence of :class:`~po4ao.learning.replay.EpisodeBuffer`
     pinv : ``(m, n_valid)`` analysis matrix ``B``.
     mask : ``(H, W)`` valid actuators.
+    first_episode : sequence of int or None, optional
+        Per buffer, the first episode number (:meth:`EpisodeBuffer.episode_index`) to use;
+        older episodes are left out (None: all).
 
     Returns
     -------
@@ -127,8 +130,11 @@ def modal_runs(buffers, pinv: torch.Tensor, mask: torch.Tensor) -> list[tuple[to
     b = pinv.detach().cpu().double()
     flat = mask.flatten().bool()
     runs = []
-    for buf in buffers:
+    for i, buf in enumerate(buffers):
         slots = [int(s) for s in torch.nonzero(buf.complete).squeeze(1)]
+        first = None if first_episode is None else first_episode[i]
+        if first is not None:
+            slots = [s for s in slots if buf.episode_index(s) >= first]
         # oldest first: slot order of the ring from the next write position
         start = int(buf.count) % buf.capacity
         slots.sort(key=lambda s: (s - start) % buf.capacity)

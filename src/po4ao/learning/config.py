@@ -381,6 +381,16 @@ class RealtimeConfig:
     guard_fast_frames: int = 10
     """Window of the fast rule, and of the episode metric ``peak_obs_sq`` (the highest mean
     ‖o‖² over this many consecutive frames of the episode, whether or not the rule is on)."""
+    path_guard_factor: float = 3.0
+    """The path supervisor (:mod:`po4ao.agent.path_guard`, with ``nn.linear_path``): once the
+    path's fitted law is on the loop, the policy of just before its first fit (CNN only) takes
+    over when the mean ‖o‖² over ``path_guard_frames`` frames exceeds this multiple of that
+    policy's own level; the replay data from then on refit the path (0: off)."""
+    path_guard_frames: int = 10
+    """Window of the path supervisor's rule (frames)."""
+    path_refit_episodes: int = 5
+    """After the path supervisor tripped: episodes of the new system's data the path's refit
+    waits for (the CNN-only policy controls meanwhile)."""
     latency: bool = False
     """Record per-frame latency (state update, inference, saving, end to end) and report it per episode."""
     compile: Literal["none", "script", "compile"] = "none"
@@ -416,6 +426,11 @@ class RealtimeConfig:
             parse_pin_cores(self.pin_cores)
         except ValueError as e:
             raise ConfigError(f"{key}.pin_cores", str(e)) from None
+        check(self.path_guard_factor == 0 or self.path_guard_factor > 1, f"{key}.path_guard_factor",
+              f"must be 0 (off) or > 1, got {self.path_guard_factor}")
+        check(self.path_guard_frames >= 1, f"{key}.path_guard_frames", f"must be >= 1, got {self.path_guard_frames}")
+        check(self.path_refit_episodes >= 1, f"{key}.path_refit_episodes",
+              f"must be >= 1, got {self.path_refit_episodes}")
         check(self.mode in ("sync", "thread", "process"), f"{key}.mode",
               f"must be 'sync', 'thread' or 'process', got {self.mode!r}")
         check(self.hz >= 0, f"{key}.hz", "must be >= 0")

@@ -197,6 +197,8 @@ class Policy(_Scaled):
                 self.register_buffer("lin_in", pinv_img)  # (m, n): image -> coefficients
                 self.register_buffer("lin_out", m_img)  # (n, m)
                 self.lin_weight = nn.Parameter(torch.zeros((self.c_in + self.lin_command) * m, m))
+                # fits done so far: travels with the weights, so the control side knows a new law came
+                self.register_buffer("lin_fits", torch.zeros(()))
         else:
             if mode_gain or arx or linear_path:
                 raise ValueError("modes: needed by mode_gain, arx and linear_path")

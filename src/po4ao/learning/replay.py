@@ -85,12 +85,15 @@ class EpisodeBuffer:
         self.lengths = torch.zeros(capacity, dtype=torch.int64)  # frames stored per slot (T when complete)
         self.complete = torch.zeros(capacity, dtype=torch.bool)
         self.count = torch.zeros((), dtype=torch.int64)  # episodes ever started
+        # the first episode a linear-path fit may use: set past a change of the system (the path
+        # supervisor's trip, po4ao.agent.path_guard), so that the refit sees only what followed it
+        self.fit_from = torch.zeros((), dtype=torch.int64)
         self._slot = -1
         self._t = 0
 
     def _tensors(self) -> tuple[torch.Tensor, ...]:
         extra = () if self.cmd is None else (self.cmd,)
-        return (self.obs, self.act, self.lengths, self.complete, self.count) + extra
+        return (self.obs, self.act, self.lengths, self.complete, self.count, self.fit_from) + extra
 
     @property
     def records_command(self) -> bool:
@@ -107,6 +110,11 @@ class EpisodeBuffer:
     def nbytes(self) -> int:
         """Bytes of the preallocated storage (observations, actions, commands, counters)."""
         return sum(t.numel() * t.element_size() for t in self._tensors())
+
+    def episode_index(self, slot: int) -> int:
+        """The episode number (0 = the first this buffer received) held in ``slot``."""
+        c = int(self.count)
+        return c - 1 - ((c - 1 - int(slot)) % self.capacity)
 
     @property
     def n_complete(self) -> int:
@@ -198,7 +206,8 @@ class EpisodeBuffer:
 
     def state_dict(self) -> dict:
         d = {"obs": self.obs, "act": self.act, "lengths": self.lengths, "complete": self.complete,
-             "count": self.count, "capacity": self.capacity, "T": self.T, "k": self.k, "shape": self.shape}
+             "count": self.count, "fit_from": self.fit_from, "capacity": self.capacity, "T": self.T, "k": self.k,
+             "shape": self.shape}
         if self.cmd is not None:
             d["cmd"] = self.cmd
         return d
@@ -214,6 +223,7 @@ class EpisodeBuffer:
                              f"{'records' if self.cmd is not None else 'does not record'} them (nn.linear_path_levels)")
         for key in ("obs", "act", "lengths", "complete", "count") + (("cmd",) if self.cmd is not None else ()):
             getattr(self, key).copy_(d[key])
+        self.fit_from.fill_(int(d.get("fit_from", 0)))  # absent from checkpoints of before the path supervisor
 
     def save(self, path: str | Path) -> None:
         """Write the buffer atomically."""

@@ -10,6 +10,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from ..config import ConfigError
 from .config import PO4AOConfig
 from .models import EnsembleDynamics, Policy
 from .replay import Batch, EpisodeBuffer
@@ -184,9 +185,16 @@ class Trainer:
         if count < n:
             return None
         last = self.linear_fit
-        if last is not None and (every <= 0 or count < last.get("replay_episodes", count) + every):
+        since = int(data.replay.fit_from)  # > 0: the system changed there (the path supervisor's trip)
+        if since > 0 and (last is None or since > last.get("fit_from", 0)):
+            # refit on what followed the change, once enough of it is in the replay buffer
+            if count < since + max(1, self.cfg.realtime.path_refit_episodes):
+                return None
+        elif last is not None and (every <= 0 or count < last.get("replay_episodes", count) + every):
             return None
-        runs = modal_runs([data.warmup, data.replay], torch.linalg.pinv(self.modes.double()), self.mask)
+        # past a change, only what followed it (not the warm-up); else every episode kept
+        buffers, first = ([data.replay], [since]) if since > 0 else ([data.warmup, data.replay], None)
+        runs = modal_runs(buffers, torch.linalg.pinv(self.modes.double()), self.mask, first_episode=first)
         threads, before = self.cfg.nn.linear_path_fit_threads, torch.get_num_threads()
         switch = bool(threads) and self.cfg.realtime.mode == "sync"  # process-wide: only where nothing else runs
         if switch:
@@ -194,6 +202,10 @@ class Trainer:
         try:
             fit = fit_state_linear(runs, self.layout.k, self.delay, levels=self.cfg.nn.linear_path_levels,
                                    leak=self.cfg.integrator.leak)
+        except ConfigError as e:
+            if since > 0 and e.key == "train_frames":  # too few post-change episodes yet: the next round
+                return None
+            raise
         finally:
             if switch:  # a parallel mode's trainer thread never touches the process-wide setting
                 torch.set_num_threads(before)
@@ -203,6 +215,7 @@ class Trainer:
             pol.conv3.bias.zero_()
             if pol.skip is not None:
                 pol.skip.zero_()
+            pol.lin_fits.add_(1)
         self.opt_policy = self._policy_optimiser()
         self.linear_fit = {
             "delay": fit.delay, "delay_from": "plant" if self.delay is not None else "data", "fit_s": fit.fit_s,
@@ -210,7 +223,7 @@ class Trainer:
             "held_out_error": float(fit.val_error.sum()), "held_out_base_error": float(fit.base_error.sum()),
             "held_out_energy": float(fit.val_energy.sum()), "ridge_counts": fit.info["ridge_counts"],
             "levels": fit.levels, "at_round": self.rounds, "replay_episodes": count,
-            "fits": 1 if last is None else int(last.get("fits", 1)) + 1,
+            "fits": 1 if last is None else int(last.get("fits", 1)) + 1, "fit_from": since,
         }
         return dict(self.linear_fit)
 

@@ -1,0 +1,154 @@
+"""The path supervisor: a fitted linear path is watched, and the CNN-only policy takes over when its law is wrong.
+
+The policy's linear path (``nn.linear_path``) is the best linear controller of the replay data
+(:mod:`po4ao.control.state_linear`): ahead of the CNN alone on the system it was fitted on,
+and, like every fitted linear predictor, unstable once the system changes under it (a DM
+shifted by a quarter of a pitch after the fit diverges within a few hundred frames, where
+the CNN-only policy holds; benchmarks/RESULTS.md).  The supervisor keeps what holds:
+
+* when a swap brings the path's **first** fit, the weights it replaces (the CNN-only policy,
+  trained up to then) are kept as the fallback, with their own level: the mean ‖o‖² of the
+  last episode they controlled;
+* every frame the path is on, a :class:`~po4ao.agent.safety.DivergenceGuard` with that level
+  and ``realtime.path_guard_factor`` (its fast rule, over ``realtime.path_guard_frames``
+  frames, and its slow rule over as many) hands control to the CNN-only fallback;
+* after a trip, the replay data from the next episode on are the only ones a refit may use
+  (:attr:`po4ao.learning.replay.EpisodeBuffer.fit_from`); once ``realtime.path_refit_episodes``
+  of them are in, the trainer refits the path, and the swap that brings the new law re-arms
+  the supervisor.
+
+The job's divergence guard (fallback: the integrator) stays outside all of this: a
+CNN-only fallback that also goes wrong still hands over to the integrator.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+
+from .safety import DivergenceGuard, GuardedController
+
+__all__ = ["PathSupervisor", "lin_fits"]
+
+
+def lin_fits(layout, flat: torch.Tensor) -> int:
+    """The number of path fits recorded in a flat weight vector (0 without a linear path)."""
+    if "lin_fits" not in layout.names:
+        return 0
+    i = layout.names.index("lin_fits")
+    return int(round(float(flat[layout.offsets[i]])))
+
+
+class PathSupervisor:
+    """Watches the policy's linear path; the CNN-only policy of before its first fit is the fallback.
+
+    Parameters
+    ----------
+    controller : po4ao.agent.inference.PolicyController
+        The control-side policy (its template builds the fallback's copy).
+    factor : float
+        ``realtime.path_guard_factor`` (> 1).
+    frames : int
+        ``realtime.path_guard_frames``.
+    settle : int
+        Loop frames after a reset that the fast rule does not judge (``realtime.guard_settle``).
+    log : callable, optional
+
+    Attributes
+    ----------
+    fallback : PolicyController or None
+        The CNN-only policy, once the first fit came.
+    guard : DivergenceGuard or None
+        The rule on the path's frames (reference: the fallback's level).
+    """
+
+    def __init__(self, controller, factor: float, frames: int, settle: int = 0, log=None):
+        self.controller = controller
+        self.layout = controller.layout
+        self.factor, self.frames, self.settle = float(factor), int(frames), int(settle)
+        self.log = log or (lambda msg: None)
+        self.fallback = None
+        self.fallback_version = None
+        self.guard = None
+        self.level = None  # mean ‖o‖² of the CNN-only policy's last episode
+        self._last_level = None  # of the last episode any policy controlled
+        self._path_on_since = None
+
+    @property
+    def tripped(self) -> bool:
+        return self.guard is not None and self.guard.tripped
+
+    def _make_fallback(self, flat: torch.Tensor, version: int) -> None:
+        from .inference import PolicyController
+
+        c = self.controller
+        fb = PolicyController(c.policy, c.device, compile="none", cuda_graph=False)
+        fb.load_flat(flat.clone(), version)
+        self.fallback, self.fallback_version = fb, int(version)
+        self.guard = DivergenceGuard(self.level, self.factor, self.frames, device=c.device,
+                                     fast_factor=self.factor, fast_frames=self.frames, settle=self.settle)
+
+    def on_swap(self, new_flat: torch.Tensor, episode: int) -> dict:
+        """Call before the controller loads ``new_flat``; returns events for the episode row."""
+        old, new = lin_fits(self.layout, self.controller.flat), lin_fits(self.layout, new_flat)
+        if new <= old:
+            return {}
+        if self.fallback is None:
+            level = self._last_level
+            if level is None or not (math.isfinite(level) and level > 0):
+                self.log(f"episode {episode}: the linear path's first fit came before any policy episode: "
+                         "no CNN-only level to supervise it with (path supervisor off)")
+                return {}
+            self.level = level
+            self._make_fallback(self.controller.flat, self.controller.version)
+            self.log(f"episode {episode}: the linear path is on; the CNN-only policy (version "
+                     f"{self.fallback_version}, mean |o|^2 {level:.4g}) takes over if the mean |o|^2 over "
+                     f"{self.frames} frames exceeds {self.factor:g} x that")
+            return {"path_guard_level": level, "path_fit": new}
+        was = self.guard.tripped
+        self.guard.rearm()
+        if was:
+            self.log(f"episode {episode}: the linear path is back on with its refit law (fit {new})")
+        return {"path_fit": new, **({"path_guard_rearmed": True} if was else {})}
+
+    def wrap(self, policy_controller):
+        """The controller of an episode: the path's policy, or the CNN-only fallback once tripped."""
+        if self.fallback is None:
+            return policy_controller
+        return GuardedController(policy_controller, self.fallback, self.guard)
+
+    def frame_hook(self):
+        return self.guard.frame_hook if self.guard is not None else None
+
+    def end_episode(self, mean_obs_sq: float, replay, episode: int, first_frame: int) -> dict:
+        """After a policy episode: the CNN level while the path is off; a new trip marks the replay."""
+        if self.fallback is None:
+            self._last_level = float(mean_obs_sq)
+            return {}
+        self.guard.sync()
+        info = {"path_guard_tripped": self.guard.tripped}
+        new = [t for t in self.guard.trips if t > first_frame]
+        if new:
+            # the refit may use the episodes from the next one on: all of them after the change
+            replay.fit_from.fill_(int(replay.count))
+            info["path_guard_trip_frames"] = new
+            self.log(f"episode {episode}: the linear path's law went wrong (mean |o|^2 over {self.frames} frames "
+                     f"> {self.factor:g} x {self.level:.4g}) at frame {new[0]}: the CNN-only policy is in "
+                     "control until a refit on the data from here on")
+        return info
+
+    def state_dict(self) -> dict | None:
+        if self.fallback is None:
+            return {"last_level": self._last_level}
+        return {"last_level": self._last_level, "level": self.level, "flat": self.fallback.flat.clone(),
+                "version": self.fallback_version, "guard": self.guard.state_dict()}
+
+    def load_state_dict(self, d: dict | None) -> None:
+        if not d:
+            return
+        self._last_level = d.get("last_level")
+        if "flat" in d:
+            self.level = float(d["level"])
+            self._make_fallback(d["flat"], int(d["version"]))
+            self.guard.load_state_dict(d["guard"])

@@ -1,0 +1,64 @@
+"""The path supervisor: a linear path whose law is wrong hands over to the CNN-only policy, and a
+refit on what followed the change brings the path back."""
+
+import json
+import math
+
+import pytest
+import torch
+
+from po4ao.control import state_linear
+from po4ao.sim.scenarios import get_scenario
+
+
+def _run(tmp_path, monkeypatch, wrong_fits, episodes=9, extra=()):
+    from po4ao.jobs.main import RunConfig, RunSpec, run_job
+    from po4ao.learning.config import get_preset
+
+    real = state_linear.fit_state_linear
+    calls = []
+
+    def sabotaged(*args, **kwargs):  # the first fits' laws are made wrong: an unstable loop
+        fit = real(*args, **kwargs)
+        calls.append(fit)
+        if len(calls) <= wrong_fits:
+            fit.weight = -2.0 * fit.weight
+        return fit
+
+    monkeypatch.setattr(state_linear, "fit_state_linear", sabotaged)
+    cfg = RunConfig(run=RunSpec(scenario="tiny", seed=2, heldout_frames=0),
+                    po4ao=get_preset("quick", [f"rl.episodes={episodes}", "nn.linear_path=true",
+                                               "nn.linear_path_fit_episodes=2",
+                                               *extra]),
+                    scenario=get_scenario("tiny", ["loop.extra_delay_frames=1"]))
+    out = run_job(cfg, tmp_path / "run", progress=False, log=lambda m: None)
+    rows = [json.loads(line) for line in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
+    return out, [r for r in rows if r.get("phase") == "po4ao"], calls
+
+
+def test_a_wrong_law_hands_over_to_the_cnn_only_policy_and_a_refit_brings_the_path_back(tmp_path, monkeypatch):
+    out, rows, calls = _run(tmp_path, monkeypatch, wrong_fits=1)
+    assert all(math.isfinite(r["mean_obs_sq"]) for r in rows)
+    on = next(i for i, r in enumerate(rows) if "path_guard_level" in r)  # the first fit's law came
+    assert rows[on]["path_guard_tripped"], rows[on]
+    trip = rows[on]["path_guard_trip_frames"][0]
+    level = rows[on]["path_guard_level"]
+    # the wrong law (loop gain -3) explodes within frames: the rule acts within its 10-frame window,
+    # and the CNN-only policy recovers the loop without the integrator's guard
+    start = rows[on - 1]["frames_total"]  # the episode's first loop frame
+    assert start < trip <= start + 20, "tripped within the episode's first frames"
+    assert not rows[on].get("guard_tripped"), "the integrator's guard was not needed"
+    assert rows[on + 1]["path_guard_tripped"] and rows[on + 1]["mean_obs_sq"] < 1.5 * level
+    back = [i for i, r in enumerate(rows) if r.get("path_guard_rearmed")]
+    assert back and back[0] > on, "the refit brought the path back"
+    assert len(calls) >= 2
+    ck = torch.load(tmp_path / "run" / "checkpoint.pt", weights_only=False)
+    assert ck["trainer"]["linear_fit"]["fit_from"] > 0  # the refit used the data after the trip only
+    assert ck["realtime"]["path_guard"]["level"] == pytest.approx(level)
+
+
+def test_a_right_law_is_left_alone(tmp_path, monkeypatch):
+    out, rows, calls = _run(tmp_path, monkeypatch, wrong_fits=0, episodes=4)
+    on = [r for r in rows if "path_guard_tripped" in r]
+    assert on and not any(r["path_guard_tripped"] for r in on)
+    assert len(calls) == 1
