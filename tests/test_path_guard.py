@@ -62,3 +62,25 @@ def test_a_right_law_is_left_alone(tmp_path, monkeypatch):
     on = [r for r in rows if "path_guard_tripped" in r]
     assert on and not any(r["path_guard_tripped"] for r in on)
     assert len(calls) == 1
+
+
+def test_frozen_evaluation_runs_the_jobs_guards(tmp_path, monkeypatch):
+    """po4ao evaluate: a wrong path law hands over to the CNN-only fallback, a wrong policy to the
+    integrator; both are reported and the scored loop stays finite."""
+    from po4ao.jobs.evaluate import evaluate
+
+    _run(tmp_path, monkeypatch, wrong_fits=0, episodes=4)
+    run = tmp_path / "run"
+    ck_path = run / "checkpoint.pt"
+    ck = torch.load(ck_path, weights_only=False)
+    assert ck["realtime"]["path_guard"]["flat"] is not None
+    ok = evaluate(run, seeds=[1234], frames=300, block=100)
+    assert ok["per_seed"][0]["guard_trip_frames"] == [] and ok["per_seed"][0]["path_guard_trip_frames"] == []
+    ck["trainer"]["policy"]["lin_weight"] *= -2.0  # the law turned wrong after the run
+    torch.save(ck, ck_path)
+    wrong_law = evaluate(run, seeds=[1234], frames=300, block=100)["per_seed"][0]
+    assert wrong_law["path_guard_trip_frames"] and wrong_law["path_guard_trip_frames"][0] <= 20
+    assert not wrong_law["guard_trip_frames"]
+    # the law (loop gain -3) explodes within the rule's window; the CNN-only policy then holds the loop
+    assert math.isfinite(wrong_law["po4ao_residual"])
+    assert wrong_law["po4ao_blocks"][-1] < 2.0 * ck["realtime"]["path_guard"]["level"]  # the CNN-only level

@@ -59,8 +59,11 @@ def _run_after_handover(plant, controller, k: int, leak: float, seed: int, frame
 
 
 def _run_training(cfg, plant, checkpoint: Path, n_modes: int, gain: float, seed: int, frames: int,
-                  handover: int = 0):
-    """PO4AO continuing to learn from ``checkpoint`` on ``plant`` (no warm-up); per-frame ‖o‖² and residual."""
+                  handover: int = 0, reference: float | None = None):
+    """PO4AO continuing to learn from ``checkpoint`` on ``plant`` (no warm-up); per-frame ‖o‖² and residual.
+
+    ``reference``: the divergence guard's level (the integrator's mean ‖o‖² on the same seed);
+    the agent's guards (divergence guard, path supervisor) run as in the job."""
     import copy
 
     from ..agent import PO4AOAgent
@@ -77,7 +80,7 @@ def _run_training(cfg, plant, checkpoint: Path, n_modes: int, gain: float, seed:
             if "residual_rms_nm" in m:
                 res_nm.append(float(m["residual_rms_nm"][0]))
 
-    agent = PO4AOAgent(pc, plant, n_modes, gain, seed=seed, frame_hooks=[hook])
+    agent = PO4AOAgent(pc, plant, n_modes, gain, seed=seed, frame_hooks=[hook], guard_reference=reference)
     agent.reset()
     agent.load_checkpoint(checkpoint, resume=False)
     _close_with_integrator(agent.loop, gain, handover)  # not recorded: the agent's buffers start after it
@@ -87,15 +90,48 @@ def _run_training(cfg, plant, checkpoint: Path, n_modes: int, gain: float, seed:
     return o, r
 
 
+def guarded_policy(pc, policy, gain: float, reference: float, path_state: dict | None = None):
+    """The frozen ``policy`` behind the job's guards: ``(controller, frame_hook, guards)``.
+
+    The divergence guard (``realtime.guard``: the integrator of ``gain`` takes over; level
+    ``reference``, the integrator's mean ‖o‖² on the same system) and, for a policy with a
+    fitted linear path, the path supervisor from the run's checkpoint (``path_state``: the
+    CNN-only fallback and its level, :mod:`po4ao.agent.path_guard`).  ``guards`` maps
+    ``"guard"`` / ``"path_guard"`` to the :class:`~po4ao.agent.safety.DivergenceGuard` in use.
+    """
+    from ..agent.inference import PolicyController
+    from ..agent.path_guard import PathSupervisor
+    from ..agent.safety import DivergenceGuard, GuardedController
+    from ..agent.timing import chain_hooks
+    from ..control.integrator import IntegratorController
+
+    rt, dev = pc.realtime, pc.device.inference
+    ctrl = PolicyController(policy, dev)
+    guards = {}
+    if path_state and "flat" in path_state and rt.path_guard_factor > 0:
+        sup = PathSupervisor(ctrl, rt.path_guard_factor, rt.path_guard_frames, settle=rt.guard_settle)
+        sup.load_state_dict(path_state)
+        sup.guard.rearm()  # judged afresh on the new system
+        ctrl, guards["path_guard"] = sup.wrap(ctrl), sup.guard
+    if rt.guard and math.isfinite(reference) and reference > 0:
+        g = DivergenceGuard(reference, rt.guard_factor, rt.guard_frames, device=dev,
+                            fast_factor=rt.guard_fast_factor, fast_frames=rt.guard_fast_frames, settle=rt.guard_settle)
+        ctrl, guards["guard"] = GuardedController(ctrl, IntegratorController(gain), g), g
+    hooks = [guards[k].frame_hook for k in ("guard", "path_guard") if k in guards]
+    return ctrl, (chain_hooks(*hooks) if hooks else None), guards
+
+
 def evaluate_frozen_policy(cfg, policy, make, seeds, frames: int, block: int, gain: float,
-                           handover: int = 0) -> list[dict]:
+                           handover: int = 0, path_state: dict | None = None) -> list[dict]:
     """Frozen ``policy`` vs the integrator of ``gain`` on each seed; ``make()`` builds a fresh plant.
 
     ``handover`` frames of the integrator close the loop before the scored ``frames`` (module
-    docstring); 0 starts both controllers from a flat DM.
+    docstring); 0 starts both controllers from a flat DM.  The policy runs behind the job's
+    guards (:func:`guarded_policy`), their level the integrator's on the same seed; a row
+    says where they tripped (``guard_trip_frames``, ``path_guard_trip_frames``: scored frames).
     """
-    from ..agent.inference import PolicyController
     from ..control.integrator import IntegratorController
+    from ..loop import ControlLoop, settle_frames
 
     pc = cfg.po4ao
     handover = _check_handover(handover)
@@ -103,10 +139,18 @@ def evaluate_frozen_policy(cfg, policy, make, seeds, frames: int, block: int, ga
     for seed in seeds:
         dev, leak = pc.device.inference, pc.integrator.leak
         ri = _run_after_handover(make(), IntegratorController(gain), 1, leak, seed, frames, gain, handover, dev)
-        rp = _run_after_handover(make(), PolicyController(policy, dev), pc.mdp.n_history, leak, seed, frames,
-                                 gain, handover, dev)
+        level = float(ri.obs_sq[settle_frames(frames):, 0].double().mean())
+        ctrl, hook, guards = guarded_policy(pc, policy, gain, level, path_state)
+        loop = ControlLoop(make(), k=pc.mdp.n_history, leak=leak, device=dev)
+        loop.reset(seed)
+        _close_with_integrator(loop, gain, handover)
+        start = loop.t
+        rp = loop.run(ctrl, frames, frame_hook=hook)
         row = _compare(seed, ri.obs_sq[:, 0], rp.obs_sq[:, 0], ri.residual_rms_nm, rp.residual_rms_nm, block)
         row["handover"] = handover
+        for name, g in guards.items():
+            g.sync()
+            row[f"{name}_trip_frames"] = [t - start for t in g.trips]
         rows.append(row)
     return rows
 
@@ -169,7 +213,8 @@ def evaluate(run_dir: str | Path, seeds, frames: int = 10000, block: int = 500, 
     """
     from ..backends import make_plant
     from ..config import ConfigError
-    from ..runs import CheckpointError, atomic_write_text, json_safe
+    from ..loop import settle_frames
+    from ..runs import CheckpointError, atomic_write_text, json_safe, load_checkpoint_file
     from .export import policy_from_run
     from .plant_factory import PYTHON_PLANT_HINT
     from .rundir import open_run
@@ -212,16 +257,19 @@ def evaluate(run_dir: str | Path, seeds, frames: int = 10000, block: int = 500, 
 
             ri = _run_after_handover(make(), IntegratorController(gain), 1, cfg.po4ao.integrator.leak, seed, frames,
                                      gain, handover)
+            level = float(ri.obs_sq[settle_frames(frames):, 0].double().mean())
             o, r = _run_training(cfg, make(), rd.checkpoint_path, n_modes, gain, seed, frames,
-                                 handover=handover)
+                                 handover=handover, reference=level)
             rows.append(_compare(seed, ri.obs_sq[:, 0], o, ri.residual_rms_nm, r, block))
             rows[-1]["handover"] = handover
             log(f"seed {seed} (still learning): ratio {rows[-1]['ratio']:.3g}, min block {rows[-1]['min_block_ratio']:.3g}")
     else:
         policy, _ = policy_from_run(run_dir)
+        path_state = (load_checkpoint_file(rd.checkpoint_path).get("realtime") or {}).get("path_guard")
         rows = []
         for seed in seeds:
-            rows += evaluate_frozen_policy(cfg, policy, make, [seed], frames, block, gain, handover=handover)
+            rows += evaluate_frozen_policy(cfg, policy, make, [seed], frames, block, gain, handover=handover,
+                                           path_state=path_state)
             log(f"seed {seed} (frozen): ratio {rows[-1]['ratio']:.3g}, min block {rows[-1]['min_block_ratio']:.3g}")
     out = {"run_dir": str(rd.path), "mode": "train" if train else "frozen", "seeds": seeds, "frames": frames,
            "block": block, "handover": handover, "misregistration_pitch": shift, "integrator_gain": gain,

@@ -53,6 +53,8 @@ def policy_from_run(run_dir: str | Path) -> tuple[Policy, dict]:
     pol = Policy(mask, k, torch.eye(n_valid), nn_cfg.filters, nn_cfg.policy_bound, skip, nn_cfg.leaky_slope,
                  nn_cfg.policy_head, modes, mode_gain=gain, arx=arx, linear_path=lin,
                  linear_path_command=lin and nn_cfg.linear_path_levels > 0)
+    if lin and "lin_fits" not in sd:  # a checkpoint of before the path supervisor: fits not counted
+        sd = {**sd, "lin_fits": torch.tensor(float(bool(sd["lin_weight"].abs().max() > 0)))}
     try:
         pol.load_state_dict(sd)
     except RuntimeError as e:

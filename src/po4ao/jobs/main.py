@@ -441,13 +441,17 @@ class MainJob:
         seeds = list(spec.heldout_seeds) or [spec.seed + 1000, spec.seed + 1001]
         self.log(f"held-out evaluation: the final policy, frozen, on seeds {seeds} x {spec.heldout_frames} frames")
         self.agent.take_newest_weights()  # the last round's policy
+        pg = self.agent.path_guard
         held = evaluate_frozen_policy(self.cfg, self.agent.controller.policy, lambda: self.plants("held-out"), seeds,
-                                      spec.heldout_frames, min(T, spec.heldout_frames), self.gain)
+                                      spec.heldout_frames, min(T, spec.heldout_frames), self.gain,
+                                      path_state=pg.state_dict() if pg is not None else None)
         hs = summarise_seeds(held)
         return {"heldout_seeds": seeds, "heldout_frames": spec.heldout_frames,
                 "heldout_ratio": hs["ratio_mean"], "heldout_ratio_std": hs["ratio_std"],
                 "heldout_min_block_ratio": min(r["min_block_ratio"] for r in held),
-                "heldout_rms_ratio": hs["rms_ratio_mean"]}
+                "heldout_rms_ratio": hs["rms_ratio_mean"],
+                "heldout_guard_trips": sum(len(r.get("guard_trip_frames", [])) + len(r.get("path_guard_trip_frames", []))
+                                           for r in held)}
 
     # ------------------------------------------------------------------ 6. the record
     def write_summary(self, summary: dict) -> dict:
