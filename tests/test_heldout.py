@@ -37,7 +37,7 @@ def test_a_frozen_policy_holds_its_gain_on_unseen_seeds(tiny_run):
         assert len(r["block_ratios"]) == 10
         assert min(r["block_ratios"]) >= 1.4, r["block_ratios"]  # no decay back to the integrator
         assert r["rms_ratio"] > 1.1, r  # the true residual improves too, not only what the WFS sees
-    saved = json.loads((tiny_run / "evaluate-frozen.json").read_text())
+    saved = json.loads(open(out["result_file"]).read())
     assert saved["seeds"] == [100, 101] and saved["ratio_mean"] == pytest.approx(out["ratio_mean"])
 
 
@@ -54,7 +54,8 @@ def test_a_misregistered_dm_costs_both_controllers(tiny_run):
     # the per-block true residual averages (in variance) to the whole run's
     assert len(s["po4ao_rms_blocks"]) == 3
     assert sum(v * v for v in s["po4ao_rms_blocks"]) / 3 == pytest.approx(s["po4ao_residual_rms_nm"] ** 2)
-    assert json.loads((tiny_run / "evaluate-frozen-shift0.4.json").read_text())["misregistration_pitch"] == 0.4
+    assert shifted["result_file"].endswith("-shift0.4.json")
+    assert json.loads(open(shifted["result_file"]).read())["misregistration_pitch"] == 0.4
     with pytest.raises(ValueError, match="misregistration"):
         evaluate(tiny_run, seeds=[102], frames=300, misregistration=float("inf"))
 

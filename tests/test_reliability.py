@@ -599,6 +599,32 @@ def test_overwrite_loses_nothing_to_bad_input(base_run, tmp_path):
     assert _snapshot(d) == before
 
 
+def test_a_second_evaluation_never_overwrites_the_first_and_a_held_lock_is_named(base_run, tmp_path, capsys):
+    """Two evaluations of one run (other seeds, the same ones again) each keep their result file; an
+    evaluation of a run directory in use (a run still training there) is refused, naming the holder."""
+    from po4ao.jobs.evaluate import evaluate
+
+    d = _copy(base_run, tmp_path / "r")
+    a = evaluate(d, [7], frames=60, block=30)
+    b = evaluate(d, [8], frames=60, block=30, handover=20)
+    c = evaluate(d, [7], frames=60, block=30)
+    files = {a["result_file"], b["result_file"], c["result_file"]}
+    assert len(files) == 3 and all(Path(f).parent == d for f in files), files
+    assert "seeds7" in a["result_file"] and "seeds8" in b["result_file"] and "handover20" in b["result_file"]
+    assert json.loads(Path(a["result_file"]).read_text())["seeds"] == [7]
+    assert json.loads(Path(b["result_file"]).read_text())["seeds"] == [8]
+    assert json.loads(Path(c["result_file"]).read_text())["seeds"] == [7]
+    held = RunDir(d, create=False)
+    held.lock("po4ao run")
+    try:
+        before = sorted(p.name for p in d.iterdir())
+        code, err = _main(["evaluate", d, "--seeds", "9", "--frames", "60", "--block", "30"], capsys)
+        _one_line(code, err, 2, str(d), "in use by", "po4ao run")
+        assert sorted(p.name for p in d.iterdir()) == before
+    finally:
+        held.unlock()
+
+
 def test_export_names_a_policy_without_its_mask(base_run, tmp_path):
     from po4ao.jobs.export import export_onnx
 

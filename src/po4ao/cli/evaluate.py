@@ -23,6 +23,7 @@ def cmd_evaluate(args) -> int:
           f"{', after ' + str(out['handover']) + ' integrator frames' if out['handover'] else ''}): "
           f"ratio {f(out['ratio_mean'])} ± {f(out['ratio_std'])}, worst {out['block']}-frame block "
           f"{f(out['min_block_ratio_mean'])}, true-residual ratio {f(out['rms_ratio_mean'])}", file=sys.stderr)
+    print(f"result: {out['result_file']}", file=sys.stderr)
     if args.json:
         emit_json(out)
     return 0
@@ -30,7 +31,10 @@ def cmd_evaluate(args) -> int:
 
 def add_parser(sub, bench) -> None:
     """Register ``evaluate``."""
-    p = sub.add_parser("evaluate", help="a run's policy vs its best-gain integrator on held-out seeds, per block")
+    p = sub.add_parser("evaluate", help="a run's policy vs its best-gain integrator on held-out seeds, per block",
+                       description="Each evaluation writes its own result file in the run directory, named by what "
+                                   "was evaluated (evaluate-MODE-seedsS-Nf[-handoverH][-shiftX][-K].json); the run "
+                                   "directory is locked while it runs.")
     p.add_argument("run_dir", help="run directory (config.toml + checkpoint.pt)")
     p.add_argument("--seeds", type=seed_int, nargs="+", default=[1000, 1001, 1002],
                    help="turbulence/noise seeds, not the training seed (default 1000 1001 1002)")

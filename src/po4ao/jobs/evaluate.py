@@ -28,7 +28,7 @@ from pathlib import Path
 
 import torch
 
-__all__ = ["evaluate", "evaluate_frozen_policy", "block_means"]
+__all__ = ["evaluate", "evaluate_frozen_policy", "block_means", "result_name"]
 
 
 def block_means(x: torch.Tensor, block: int) -> list[float]:
@@ -160,23 +160,58 @@ def evaluate(run_dir: str | Path, seeds, frames: int = 10000, block: int = 500, 
 
     ``misregistration`` shifts the DM along x by this fraction of the actuator pitch after the
     plant's (centred) calibration, for the integrator and the policy alike: a DM that drifted
-    after calibration, tuning and training.  The result file is then
-    ``evaluate-<mode>-shift<s>.json``.
+    after calibration, tuning and training.
+
+    The result is written to a new file of the run directory named by what was evaluated
+    (:func:`result_name`: mode, frames, seeds, hand-over, shift), numbered ``-2``, ``-3``, ...
+    where that name is taken, so no evaluation overwrites another's; ``out["result_file"]``
+    is its path.  The run directory's lock is held for the evaluation: a run still training
+    in it, or another evaluation, is a :class:`po4ao.runs.RunDirError` naming the holder.
 
     ``plant``: a plant object (batch 1) to evaluate on instead of the one the run's
     config.toml describes; required for a run made with ``po4ao.run(plant)``, whose plant
     only Python can rebuild (``po4ao.evaluate(run_dir, seeds, plant=plant)``).
     """
-    from ..backends import make_plant
-    from ..config import ConfigError
-    from ..runs import CheckpointError, atomic_write_text, json_safe
-    from .export import policy_from_run
-    from .plant_factory import PYTHON_PLANT_HINT
     from .rundir import open_run
 
     log = log or (lambda m: None)
     handover = _check_handover(handover)
     rd, cfg = open_run(run_dir)
+    rd.lock("po4ao evaluate")
+    try:
+        return _evaluate_locked(rd, cfg, run_dir, seeds, frames, block, train, log, handover, misregistration,
+                                plant)
+    finally:
+        rd.unlock()
+
+
+def result_name(mode: str, seeds, frames: int, handover: int = 0, shift: float = 0.0) -> str:
+    """The stem of an evaluation's result file: ``evaluate-frozen-seeds1000-1001-10000f[-handover500][-shift0.4]``."""
+    seeds = [int(s) for s in seeds]
+    if len(seeds) <= 6:
+        which = "-".join(map(str, seeds))
+    else:  # a long list: its first and last, and how many
+        which = f"{seeds[0]}..{seeds[-1]}x{len(seeds)}"
+    return (f"evaluate-{mode}-seeds{which}-{int(frames)}f" + (f"-handover{int(handover)}" if handover else "")
+            + (f"-shift{shift:g}" if shift else ""))
+
+
+def _new_result_path(directory: Path, stem: str) -> Path:
+    """``stem.json`` in ``directory``, or ``stem-2.json``, ``stem-3.json``, ... where it is taken."""
+    p, n = directory / f"{stem}.json", 1
+    while p.exists():
+        n += 1
+        p = directory / f"{stem}-{n}.json"
+    return p
+
+
+def _evaluate_locked(rd, cfg, run_dir, seeds, frames, block, train, log, handover, misregistration, plant) -> dict:
+    from ..backends import make_plant
+    from ..config import ConfigError
+    from ..runs import CheckpointError, atomic_write_text, json_safe
+    from .export import policy_from_run
+    from .plant_factory import PYTHON_PLANT_HINT
+
     if plant is None and cfg.run.backend == "python":
         raise ConfigError("run.backend", f"'python' in {rd.config_path}: {rd.path} was run on a plant object in "
                                          f"Python (po4ao.run(plant)), which po4ao evaluate cannot rebuild: "
@@ -230,6 +265,7 @@ def evaluate(run_dir: str | Path, seeds, frames: int = 10000, block: int = 500, 
            **summarise_seeds(rows)}
     import json
 
-    name = f"evaluate-{out['mode']}" + (f"-shift{shift:g}" if shift else "")
-    atomic_write_text(rd.path / f"{name}.json", json.dumps(json_safe(out), indent=1))
+    path = _new_result_path(rd.path, result_name(out["mode"], seeds, frames, handover, shift))
+    out["result_file"] = str(path)
+    atomic_write_text(path, json.dumps(json_safe(out), indent=1))
     return out
