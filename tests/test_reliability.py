@@ -488,6 +488,43 @@ def test_a_run_that_cannot_work_is_refused_up_front(tmp_path, capsys, args, need
     assert not (tmp_path / "r" / "config.toml").exists()
 
 
+@pytest.mark.parametrize("refusal", ["bench-file", "raising-factory", "memory"])
+@pytest.mark.parametrize("where", ["new", "existing"])
+def test_a_refused_run_leaves_out_as_it_found_it(tmp_path, capsys, monkeypatch, refusal, where):
+    """A bad bench file, a plant factory that raises or a budget that does not fit: ``--out`` keeps what it
+    held (nothing of this run: no config.toml, no .lock, no new directory), so the corrected command runs."""
+    (tmp_path / "b.toml").write_text("garbage = [\n")
+    (tmp_path / "refusing_plant.py").write_text("def factory(scenario, **kw):\n    raise ValueError('no such camera')\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    args = {"bench-file": ["--backend", "rtc", "--bench", tmp_path / "b.toml"],
+            "raising-factory": ["--backend", "refusing_plant:factory"],
+            "memory": ["--set", "replay.replay_episodes=100000000"]}[refusal]
+    out = tmp_path / "runs" / "r" if where == "new" else tmp_path / "mine"
+    if where == "existing":
+        out.mkdir()
+        (out / "notes.txt").write_text("mine")
+    code, err = _main(["run", "--scenario", "tiny", "--preset", "tiny", "--out", out, *args], capsys)
+    assert code == 2, err
+    if where == "new":
+        assert not (tmp_path / "runs").exists(), list((tmp_path / "runs").rglob("*"))
+    else:
+        assert sorted(f.name for f in out.iterdir()) == ["notes.txt"]
+        assert (out / "notes.txt").read_text() == "mine"
+    sys.modules.pop("refusing_plant", None)
+
+
+def test_overwrite_keeps_the_run_when_the_plant_cannot_be_built(base_run, tmp_path, capsys, monkeypatch):
+    (tmp_path / "refusing_plant2.py").write_text("def factory(scenario, **kw):\n    raise ValueError('no camera')\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    d = _copy(base_run, tmp_path / "r")
+    before = _snapshot(d)
+    code, err = _main(["run", "--scenario", "tiny", "--preset", "tiny", "--out", d, "--overwrite",
+                       "--backend", "refusing_plant2:factory"], capsys)
+    assert code == 2 and "no camera" in err, err
+    assert _snapshot(d) == before
+    sys.modules.pop("refusing_plant2", None)
+
+
 def test_a_config_file_seed_out_of_range_is_named(tmp_path, capsys):
     run_job(_cfg(episodes=1), tmp_path / "a", **QUIET)
     for seed in ("-1", "9223372036854775807"):

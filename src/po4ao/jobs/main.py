@@ -92,25 +92,63 @@ def run_job(cfg: RunConfig | None, out: str | Path, resume: bool = False, pretra
     if resume and not Path(out).is_dir():
         what = "is not a directory" if Path(out).exists() else "no such directory"
         raise CheckpointError(f"{out}: {what}, so not a run directory to resume")
+    # a new run refused before its first plant is built (bad input, a raising factory, a bench file it
+    # cannot read, a budget that does not fit) leaves ``out`` as it found it
+    out_path = Path(out)
+    created = None if resume else _first_missing(out_path)
+    before = set() if resume or not out_path.is_dir() else {f.name for f in out_path.iterdir()}
     rd = RunDir(out, create=not resume)
-    rd.lock("po4ao run --resume" if resume else "po4ao run")
     job = MainJob(rd, log, progress)
     error = None
     try:
-        with sigterm_interrupts():
-            gone = rd.clean_temporaries()
-            if gone:
-                log(f"removed {len(gone)} temporary file(s) left by an interrupted write in {rd.path}")
-            return job.run(cfg, resume=resume, pretrained=pretrained, plant=plant, n_modes=n_modes,
-                           overwrite=overwrite, plant_wrapper=plant_wrapper)
-    except BaseException as e:
-        error = e
-        raise
-    finally:
+        rd.lock("po4ao run --resume" if resume else "po4ao run")
         try:
-            job.release(error)
+            with sigterm_interrupts():
+                gone = rd.clean_temporaries()
+                if gone:
+                    log(f"removed {len(gone)} temporary file(s) left by an interrupted write in {rd.path}")
+                return job.run(cfg, resume=resume, pretrained=pretrained, plant=plant, n_modes=n_modes,
+                               overwrite=overwrite, plant_wrapper=plant_wrapper)
+        except BaseException as e:
+            error = e
+            raise
         finally:
-            rd.unlock()
+            try:
+                job.release(error)
+            finally:
+                rd.unlock()
+    finally:
+        if not resume and not job.committed:
+            _leave_as_found(out_path, before, created)
+
+
+def _first_missing(path: Path) -> Path | None:
+    """The topmost of ``path`` and its parents that does not exist (what ``mkdir(parents=True)`` creates), or None."""
+    missing = None
+    for p in (path, *path.parents):
+        if p.exists():
+            break
+        missing = p
+    return missing
+
+
+def _leave_as_found(out: Path, before: set, created: Path | None) -> None:
+    """Remove the files a refused run created in ``out`` (never one that was there), then the directories it made."""
+    if out.is_dir():
+        for f in out.iterdir():
+            if f.name not in before and not f.is_dir():
+                try:
+                    f.unlink()
+                except OSError:
+                    pass
+    if created is not None:
+        for d in (out, *out.parents):
+            try:
+                d.rmdir()  # only if empty
+            except OSError:
+                break
+            if d == created:
+                break
 
 
 class MainJob:
@@ -146,6 +184,8 @@ class MainJob:
         self.ref: dict | None = None  # the integrator reference (integrator.json)
         self.rows: list[dict] = []  # metrics.jsonl, once trained
         self.figure = None  # the learning curve's path
+        self.committed = False  # the directory holds this run (config.toml written): a failure leaves it resumable
+        self._overwrite = False
 
     def run(self, cfg: RunConfig | None, resume: bool = False, pretrained=None, plant=None,
             n_modes: int | None = None, overwrite: bool = False, plant_wrapper=None) -> dict:
@@ -154,6 +194,7 @@ class MainJob:
         self.check_request(plant is not None)
         self.plants = PlantFactory(self.cfg, plant, n_modes, plant_wrapper)
         self.prepare_directory(overwrite)
+        self.plants.on_built = self.commit_directory
         phase = "gain scan"
         try:
             self.best_gain()
@@ -224,8 +265,8 @@ class MainJob:
         self.dm_on_exit = cfg.po4ao.safety.dm_on_exit
 
     def prepare_directory(self, overwrite: bool) -> None:
-        """Refuse a budget that cannot fit in memory; then (a new run) clear an overwritten run and write
-        config.toml, from which on the directory is resumable."""
+        """Refuse a budget that cannot fit in memory; the directory itself is written by
+        :meth:`commit_directory` once the first plant is built."""
         pc = self.cfg.po4ao
         self.first_episode = pc.rl.warmup_episodes if self.pretrained else 0
         self.n_ref = pc.rl.warmup_episodes + pc.rl.episodes - self.first_episode
@@ -234,9 +275,17 @@ class MainJob:
         # for a built-in plant, whatever a --config file said; a plugin's once built (start_agent)
         plants, spec = self.plants, self.cfg.run
         spec.n_modes = plants.n_modes if plants.user_plant else 0 if plants.builtin else spec.n_modes
+        self._overwrite = overwrite
+
+    def commit_directory(self) -> None:
+        """Once the first plant is built (a new run): clear an overwritten run and write config.toml, from which
+        on the directory is resumable.  Only now that everything checked and the plant could be built:
+        ``--overwrite`` never loses a run, and a refused run leaves ``--out`` as it was."""
+        if self.committed:
+            return
+        self.committed = True
         if not self.resume:
-            # only now that everything checked: --overwrite never loses a run to bad input
-            if overwrite and self.rd.po4ao_files():
+            if self._overwrite and self.rd.po4ao_files():
                 self.log(f"--overwrite: removing the run in {self.rd.path}")
                 self.rd.clear()
             self._write_config()

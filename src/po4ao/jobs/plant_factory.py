@@ -89,6 +89,7 @@ class PlantFactory:
         self._scenario, self._spec, self._device = cfg.scenario, cfg.run, cfg.po4ao.device.inference
         self._plant, self._wrapper = plant, wrapper
         self.built: list = []
+        self.on_built = None  # called once a plant has been built (the main job then writes its directory)
         if plant is not None:
             if plant.batch != 1:
                 raise ValueError(f"plant.batch is {plant.batch}: po4ao.run controls one system (batch 1)")
@@ -134,6 +135,8 @@ class PlantFactory:
         else:
             p = make_plant(self._scenario, self._spec.backend, batch=batch, device=self._device,
                            identical_batch=identical, bench=self._spec.bench or None)
+        if self.on_built is not None:
+            self.on_built()
         if self._wrapper is not None:
             p = self._wrapper(p, role)
         self.built.append((role, p))
