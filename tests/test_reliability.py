@@ -456,6 +456,25 @@ def _one_line(code, err, want, *needles):
     (["bench-emulator", "--idle-timeout", "nan"], ["--idle-timeout"]),
     (["bench-emulator", "--prefix", "a/b"], ["--prefix"]),
     (["bench-emulator", "--spin-us", "-1"], ["--spin-us"]),
+    (["evaluate", "some_run", "--threads", "-1"], ["--threads"]),  # was exit 1 from torch, the flag not named
+    (["evaluate", "some_run", "--misregistration", "nan"], ["--misregistration"]),
+    (["evaluate", "some_run", "--seeds", "-1"], ["--seeds"]),
+    (["linear", "--train-seeds", "-1", "2"], ["--train-seeds"]),  # accepted
+    (["linear", "--tune-seed", "-1"], ["--tune-seed"]),  # accepted
+    (["linear", "--eval-seed", "-1"], ["--eval-seed"]),  # accepted
+    (["linear", "--history", "0"], ["--history"]),
+    (["linear", "--train-frames", "0"], ["--train-frames"]),
+    (["linear", "--frames", "-5"], ["--frames"]),
+    (["linear", "--scan-frames", "0"], ["--scan-frames"]),
+    (["linear", "--leak", "1.5"], ["--leak"]),
+    (["linear", "--noise", "-0.1"], ["--noise"]),
+    (["linear", "--delay", "0"], ["--delay"]),
+    (["linear", "--ridge", "0"], ["--ridge"]),
+    (["linear", "--local-radius", "-1"], ["--local-radius"]),
+    (["linear", "--misregistration", "inf"], ["--misregistration"]),
+    (["linear", "--refit-frames", "-1"], ["--refit-frames"]),
+    (["linear", "--threads", "-1"], ["--threads"]),
+    (["run", "--heldout-seeds", "-1"], ["--heldout-seeds"]),
 ])
 def test_every_command_checks_its_arguments(capsys, argv, needles):
     """Before the battery: tracebacks (CUDA assertion, zero-size tensors), allocation failures, runs accepting

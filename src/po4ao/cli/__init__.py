@@ -76,6 +76,8 @@ seed_int = _typed("seed", int, lambda v: 0 <= v <= MAX_SEED, "a seed in 0..2**62
 seed32_int = _typed("seed", int, lambda v: 0 <= v < 2**32, "a seed in 0..2**32-1")
 nonneg_float = _typed("nonneg_float", float, lambda v: math.isfinite(v) and v >= 0, "a finite number >= 0")
 pos_float = _typed("pos_float", float, lambda v: math.isfinite(v) and v > 0, "a finite number > 0")
+pitch_float = _typed("pitch", float, lambda v: math.isfinite(v) and abs(v) <= 2,
+                     "a fraction of the actuator pitch within ±2")
 
 
 def device_arg(text: str) -> str:

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import sys
 
-from . import emit_json, frames0_int, frames_int, pos_int, seed_int
+from . import emit_json, frames0_int, frames_int, nonneg_int, pitch_float, pos_int, seed_int
 
 __all__ = ["add_parser"]
 
@@ -44,10 +44,10 @@ def add_parser(sub, bench) -> None:
                    help="close the loop with the integrator for N frames, then hand it to the policy; "
                         "only the frames after it are scored, for both controllers (default 0: both "
                         "start from a flat DM)")
-    p.add_argument("--misregistration", type=float, default=0.0, metavar="PITCH",
+    p.add_argument("--misregistration", type=pitch_float, default=0.0, metavar="PITCH",
                    help="shift the DM along x by this fraction of the actuator pitch after calibration, for "
                         "both controllers (a DM that drifted after training; default 0)")
     p.add_argument("--train", action="store_true", help="keep learning from the checkpoint (default: frozen)")
-    p.add_argument("--threads", type=int, default=1, help="torch CPU threads (default 1)")
+    p.add_argument("--threads", type=nonneg_int, default=1, help="torch CPU threads (default 1; 0 = torch default)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_evaluate)

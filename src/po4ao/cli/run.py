@@ -12,7 +12,7 @@ from ..config import ConfigError, apply_overrides, validate
 from ..jobs.main import RunConfig, RunSpec, run_job, split_overrides
 from ..jobs.rundir import open_run, read_config
 from ..learning.config import PRESETS, get_preset
-from . import add_scenario_args, device_arg, emit_json, nonneg_float, nonneg_int, pos_int
+from . import add_scenario_args, device_arg, emit_json, nonneg_float, nonneg_int, pos_int, seed_int
 
 __all__ = ["add_parser"]
 
@@ -172,7 +172,7 @@ def add_parser(sub, bench) -> None:
     p.add_argument("--heldout-frames", type=nonneg_int, default=None,
                    help="after training, the final policy frozen vs the integrator on held-out seeds, frames per "
                         "seed (default 5000; 0 skips)")
-    p.add_argument("--heldout-seeds", type=nonneg_int, nargs="+", default=None, metavar="SEED",
+    p.add_argument("--heldout-seeds", type=seed_int, nargs="+", default=None, metavar="SEED",
                    help="held-out seeds (default: seed + 1000, seed + 1001)")
     p.add_argument("--quick", action="store_true",
                    help="smoke-level budget (preset quick): shows the job runs end to end, not a result")
