@@ -681,6 +681,24 @@ def test_a_second_evaluation_never_overwrites_the_first_and_a_held_lock_is_named
         held.unlock()
 
 
+@pytest.mark.parametrize("gain", [None, 0.3])  # scanned, or given (the integrator reference sees it first)
+def test_a_plant_without_signal_is_named_not_the_gains(tmp_path, gain):
+    """A plant whose observations are all zero: the error says the plant gives no signal, not that no gain
+    closes the loop or that the integrator is no baseline."""
+    import po4ao
+
+    sys.path.insert(0, str(Path(__file__).parents[1] / "examples"))
+    try:
+        from numpy_plant import NumpyPlant as _P
+    finally:
+        sys.path.pop(0)
+    over = {} if gain is None else {"integrator.gain": gain}
+    with pytest.raises(RuntimeError, match="gives no signal") as e:
+        po4ao.run(_P(rms=0.0, noise=0.0), preset="tiny", out=tmp_path / "r", validate=False, progress=False,
+                  log=lambda m: None, **over)
+    assert "does not close" not in str(e.value) and "no gain of" not in str(e.value)
+
+
 def test_export_names_a_policy_without_its_mask(base_run, tmp_path):
     from po4ao.jobs.export import export_onnx
 

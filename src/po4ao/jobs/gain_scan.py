@@ -10,7 +10,7 @@ import torch
 from ..control.integrator import IntegratorController
 from ..loop import ControlLoop, LoopResult, run_loop, settle_frames
 
-__all__ = ["DEFAULT_GAINS", "GainScanResult", "gain_scan", "loop_closed", "score_obs_sq", "score_true_residual",
+__all__ = ["DEFAULT_GAINS", "GainScanResult", "NoSignalError", "check_signal", "gain_scan", "loop_closed", "score_obs_sq", "score_true_residual",
            "integrator_reference"]
 
 DEFAULT_GAINS = tuple(round(g, 2) for g in np.arange(0.1, 1.91, 0.1))
@@ -70,6 +70,20 @@ def score_true_residual(res: LoopResult) -> list[float]:
     return torch.where(torch.isfinite(v), v, torch.full_like(v, float("inf"))).tolist()
 
 
+class NoSignalError(RuntimeError):
+    """The plant's observations were all zero: there is nothing for a controller to correct or a gain to tune."""
+
+
+def check_signal(res: LoopResult, plant, what: str) -> None:
+    """Raise :class:`NoSignalError` when every observation of ``res`` was zero (‖o‖² = 0 on every frame)."""
+    if res.frames and bool((res.obs_sq == 0).all()):
+        name = getattr(plant, "name", None) or type(plant).__name__
+        raise NoSignalError(f"the plant {name} gives no signal: its observation was zero on all {res.frames} frames "
+                            f"of the {what} (||o||^2 = 0), so no gain or controller can be compared; check the "
+                            "plant (a disturbance of amplitude 0, no flux, a sensor that is not read, or "
+                            "observations that are not the command change that cancels the residual)")
+
+
 def gain_scan(make_plant, gains=DEFAULT_GAINS, frames: int = 1000, seed: int = 0, leak: float = 0.99,
               refine: bool = True, progress=None, score=score_obs_sq) -> GainScanResult:
     """Find the integrator gain with the lowest score for a fixed frame budget and seed.
@@ -97,11 +111,15 @@ def gain_scan(make_plant, gains=DEFAULT_GAINS, frames: int = 1000, seed: int = 0
     def evaluate(gs):
         gs = [float(g) for g in gs]
         plant = make_plant(len(gs))
+
+        def run(ctrl):
+            res = run_loop(plant, ctrl, frames, seed=seed, leak=leak, progress=progress)
+            check_signal(res, plant, "gain scan")
+            return score(res)
+
         if plant.batch == len(gs):
-            ctrl = IntegratorController(torch.tensor(gs))
-            return score(run_loop(plant, ctrl, frames, seed=seed, leak=leak, progress=progress))
-        return [score(run_loop(plant, IntegratorController(g), frames, seed=seed, leak=leak, progress=progress))[0]
-                for g in gs]
+            return run(IntegratorController(torch.tensor(gs)))
+        return [run(IntegratorController(g))[0] for g in gs]
 
     tried = dict(zip([float(g) for g in gains], evaluate(gains)))
     if refine:
@@ -123,6 +141,7 @@ def integrator_reference(plant, gain: float, leak: float, seed: int, episodes: i
     loop = ControlLoop(plant, leak=leak)
     loop.reset(seed)
     res = loop.run(IntegratorController(gain), episodes * T, progress=progress)
+    check_signal(res, plant, "integrator reference")
     closed = bool(loop_closed(res)[0])
     s = res.obs_sq[:, 0].double().view(episodes, T)
     out = {"gain": gain, "episodes": episodes, "episode_length": T, "cum_obs_sq": s.sum(1).tolist(),
