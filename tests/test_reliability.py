@@ -699,6 +699,16 @@ def test_a_plant_without_signal_is_named_not_the_gains(tmp_path, gain):
     assert "does not close" not in str(e.value) and "no gain of" not in str(e.value)
 
 
+@pytest.mark.parametrize("item,needle", [("=5", "the key before '=' is empty"), (" =5", "the key before '=' is empty"),
+                                         ("rl.=5", "empty part"), ("rl..episodes=5", "empty part")])
+@pytest.mark.parametrize("cmd", ["run", "integrator"])
+def test_set_with_an_empty_key_says_so(tmp_path, capsys, cmd, item, needle):
+    code, err = _main([cmd, "--scenario", "tiny", "--set", item] + (
+        ["--preset", "tiny", "--out", tmp_path / "r"] if cmd == "run" else ["--frames", "10"]), capsys)
+    _one_line(code, err, 2, needle, repr(item))
+    assert not (tmp_path / "r").exists()
+
+
 def test_export_names_a_policy_without_its_mask(base_run, tmp_path):
     from po4ao.jobs.export import export_onnx
 

@@ -187,7 +187,13 @@ def _split_override(item: str) -> tuple[str, Any]:
     if "=" not in item:
         raise ConfigError(item, "override must look like section.key=value")
     path, text = item.split("=", 1)
-    return path.strip(), _parse_literal(text.strip())
+    path = path.strip()
+    if not path:
+        raise ConfigError("", f"--set {item!r}: the key before '=' is empty (expected section.key=value, "
+                              "e.g. rl.episodes=5)")
+    if any(not part.strip() for part in path.split(".")):
+        raise ConfigError(path, f"--set {item!r}: the key has an empty part (expected section.key=value)")
+    return path, _parse_literal(text.strip())
 
 
 def apply_values(cfg, items: Iterable[tuple[str, Any]]):
