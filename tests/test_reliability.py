@@ -709,6 +709,20 @@ def test_set_with_an_empty_key_says_so(tmp_path, capsys, cmd, item, needle):
     assert not (tmp_path / "r").exists()
 
 
+@pytest.mark.parametrize("argv", [["integrator", "--scenario", "tiny", "--frames", "10", "--backend", "oopao"],
+                                  ["run", "--scenario", "tiny", "--preset", "tiny", "--backend", "oopao"],
+                                  ["linear", "--scenario", "tiny", "--frames", "10", "--backend", "oopao"],
+                                  ["validate-sim", "--reduced"]])
+def test_a_missing_oopao_is_bad_input_exit_2(tmp_path, capsys, monkeypatch, argv):
+    """docs/reliability.md: an uninstalled backend is bad input (2), named with how to install it."""
+    monkeypatch.setitem(sys.modules, "OOPAO", None)  # as if OOPAO were not installed
+    if argv[0] == "run":
+        argv = argv + ["--out", tmp_path / "r"]
+    code, err = _main(argv, capsys)
+    _one_line(code, err, 2, "OOPAO", "not installed", "pip install 'po4ao[oopao]'")
+    assert not (tmp_path / "r").exists()
+
+
 def test_export_names_a_policy_without_its_mask(base_run, tmp_path):
     from po4ao.jobs.export import export_onnx
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import sys
 
-from . import (add_scenario_args, emit_json, frames0_int, frames_int, nonneg_float, nonneg_int, pitch_float,
+from . import (add_scenario_args, check_backend_arg, emit_json, frames0_int, frames_int, nonneg_float, nonneg_int, pitch_float,
                pos_float, pos_int, progress_bar, scenario_from_args, seed_int)
 from .integrator import leak_float
 
@@ -15,8 +15,10 @@ def cmd_linear(args) -> int:
     from ..control.linear import DEFAULT_RIDGE
     from ..jobs.linear import LinearSpec, run_linear
 
+    scenario = scenario_from_args(args)
+    check_backend_arg(args.backend, scenario)  # an unknown or uninstalled backend: bad input, before any work
     spec = LinearSpec(
-        scenario=scenario_from_args(args), backend=args.backend, history=args.history,
+        scenario=scenario, backend=args.backend, history=args.history,
         train_frames=args.train_frames, train_seeds=tuple(args.train_seeds), tune_seed=args.tune_seed,
         eval_seed=args.seed if args.eval_seed is None else args.eval_seed, frames=args.frames,
         scan_frames=args.scan_frames, leak=args.leak, noise_sigma=args.noise, delay=args.delay,

@@ -15,8 +15,9 @@ def cmd_validate_sim(args) -> int:
     from ..jobs.validate import validate_sim
 
     if importlib.util.find_spec("OOPAO") is None:
-        print("po4ao validate-sim needs OOPAO: pip install 'po4ao[oopao]'", file=sys.stderr)
-        return 1
+        print("po4ao: error: validate-sim needs OOPAO, which is not installed: pip install 'po4ao[oopao]'",
+              file=sys.stderr)
+        return 2  # an uninstalled backend is bad input, as for --backend oopao
     from ..backends.oopao import import_oopao
 
     import_oopao()  # silent first import (OOPAO prints a banner)

@@ -41,6 +41,12 @@ def check_plant_request(scenario: Scenario | None, backend: str, key: str = "run
         resolve_backend(backend)
     except (ValueError, RuntimeError) as e:
         raise ConfigError(key, str(e)) from None
+    if backend == "oopao":
+        import importlib.util
+
+        if importlib.util.find_spec("OOPAO") is None:  # po4ao's module imports OOPAO only when a plant is built
+            raise ConfigError(key, "'oopao': OOPAO is not installed; install the optional extra: "
+                                   "pip install 'po4ao[oopao]'")
     if scenario is not None and backend == "embedded" and scenario.wfs.kind != "shack-hartmann":
         raise ConfigError("wfs.kind", f"{scenario.wfs.kind!r}: the embedded simulator has only a Shack-Hartmann "
                                       "(use --backend oopao for a pyramid)")
