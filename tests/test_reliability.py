@@ -303,6 +303,8 @@ def test_a_full_disk_during_a_checkpoint_write(tmp_path):
     p = subprocess.run([sys.executable, "-c", _FULL_DISK, str(path)], capture_output=True, text=True, timeout=120)
     assert p.returncode == 0, p.stderr
     assert p.stdout.startswith("OSError") and "checkpoint.pt" in p.stdout and "intact" in p.stdout
+    assert f"no space left on device writing {path}" in p.stdout, p.stdout  # not torch's internal text
+    assert "inline_container" not in p.stdout and "enforce fail" not in p.stdout, p.stdout
     assert torch.equal(load_checkpoint_file(path)["good"], torch.zeros(10))
     assert not list(tmp_path.glob(".*.tmp"))
 

@@ -19,6 +19,7 @@ last metrics line (a crash mid-append) is dropped on resume.
 
 from __future__ import annotations
 
+import errno
 import json
 import math
 import os
@@ -66,10 +67,24 @@ def _atomic(path: Path, write) -> None:
         if isinstance(e, (KeyboardInterrupt, SystemExit)):
             raise
         if isinstance(e, OSError):
+            if e.errno == errno.ENOSPC:
+                raise OSError(e.errno, f"no space left on device writing {path}; the previous file is intact") from None
+            if e.errno == errno.EFBIG:
+                raise OSError(e.errno, f"file too large writing {path} (a file-size limit); the previous file is "
+                                       "intact") from None
             raise OSError(e.errno, f"{path}: could not write ({e.strerror or e}); the previous file is intact") from None
-        # torch.save reports a full disk or a file-size limit as a RuntimeError of its own
-        raise OSError(f"{path}: could not write ({type(e).__name__}: {e}); disk full or file too large? "
-                      "The previous file is intact") from None
+        if isinstance(e, RuntimeError) and _torch_write_failure(e):
+            # torch.save reports a full disk (or a file-size limit) as a RuntimeError of its own, whose text
+            # ("[enforce fail at inline_container.cc:...] unexpected pos ...") says nothing to a user
+            raise OSError(errno.ENOSPC, f"no space left on device writing {path} (or a file-size limit reached); "
+                                        "the previous file is intact") from None
+        raise OSError(f"{path}: could not write ({type(e).__name__}: {e}); the previous file is intact") from None
+
+
+def _torch_write_failure(e: RuntimeError) -> bool:
+    """``e`` is torch's serializer failing to write its file (what a full disk looks like from ``torch.save``)."""
+    text = str(e)
+    return any(m in text for m in ("inline_container", "unexpected pos", "PytorchStreamWriter", "file write failed"))
 
 
 def atomic_write_text(path: str | Path, text: str) -> None:
@@ -212,9 +227,13 @@ class RunDir:
     def append_metrics(self, row: dict) -> None:
         """Append one JSON line and flush (a crash loses at most the current episode)."""
         line = json.dumps(json_safe(row), allow_nan=False)
-        with open(self.metrics_path, "a") as f:
-            f.write(line + "\n")
-            f.flush()
+        try:
+            with open(self.metrics_path, "a") as f:
+                f.write(line + "\n")
+                f.flush()
+        except OSError as e:  # a full disk: name the file (a torn last line is dropped on resume)
+            what = "no space left on device" if e.errno == errno.ENOSPC else (e.strerror or str(e))
+            raise OSError(e.errno, f"{what} writing {self.metrics_path}") from None
 
     def read_metrics(self, tolerate_torn_tail: bool = False) -> list[dict]:
         """The metrics rows.
