@@ -361,6 +361,43 @@ def test_ctrl_c_in_every_phase_leaves_a_resumable_directory(tmp_path, mode, phas
     assert [r["episode"] for r in rows] == list(range(len(rows))) and s["episodes"] == len(rows)
 
 
+def _ignore_sigint():
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
+def test_a_run_started_with_sigint_ignored_keeps_it_ignored(tmp_path):
+    """``nohup po4ao run ... &`` starts the run with SIGINT ignored: a SIGINT during training neither stops
+    it after the episode nor aborts it; the run ends normally."""
+    out = tmp_path / "r"
+    cmd = [sys.executable, "-m", "po4ao.cli", "run", "--scenario", "tiny", "--extra-delay", "1", "--out", str(out),
+           "--heldout-frames", "0", *CLI_SMALL, "--episodes", "2"]
+    p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                         env=dict(os.environ, OMP_NUM_THREADS="1"), preexec_fn=_ignore_sigint)
+    seen, sent = [], 0
+    try:
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline:
+            line = p.stderr.readline()
+            if not line:
+                break
+            seen.append(line)
+            if "episode 1/" in line or "episode 2/" in line:  # in the warm-up, twice (the second one would abort)
+                p.send_signal(signal.SIGINT)
+                sent += 1
+                if sent == 2:
+                    break
+        _, err = p.communicate(timeout=120)
+    finally:
+        if p.poll() is None:
+            p.kill()
+    err = "".join(seen) + err
+    assert sent == 2, err[-2000:]
+    assert p.returncode == 0, err[-3000:]
+    assert "stopping after this episode" not in err and "interrupted" not in err, err[-2000:]
+    rows = (out / "metrics.jsonl").read_text().splitlines()
+    assert len(rows) == 4 and (out / "summary.json").is_file()  # 2 warm-up + 2 PO4AO episodes, all of them
+
+
 # ---------------------------------------------------------------- plants: NaN, exceptions
 class _NaNAfter:
     """The tiny simulator, returning NaN from frame ``n`` on."""

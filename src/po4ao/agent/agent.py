@@ -327,8 +327,11 @@ class PO4AOAgent:
                      "again to abort now)")
             signal.signal(signum, _raise_interrupt)
 
-        # SIGTERM (a service manager, kill) ends the run like Ctrl-C: the episode, a checkpoint, the DM safe
-        old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+        # SIGTERM (a service manager, kill) ends the run like Ctrl-C: the episode, a checkpoint, the DM safe.
+        # A signal the run was started with ignored (``nohup po4ao run ... &``: a shell starts background jobs
+        # with SIGINT ignored) stays ignored, as it is for the rest of the job
+        old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)
+               if signal.getsignal(s) is not signal.SIG_IGN}
         try:
             yield
         finally:
