@@ -8,6 +8,10 @@ full stroke); ``stroke_nm`` converts to nm for ``metrics()``.  See docs/plants.m
     import po4ao                          # with examples/ on sys.path
     from numpy_plant import NumpyPlant
     print(po4ao.check_pipeline(NumpyPlant()))   # delay 2 frame(s), sign OK, gain 1
+
+Run as a script (``python examples/numpy_plant.py [PRESET [OUT]]``, about 10 s with the
+default ``tiny`` preset) it checks the plant, runs the best-gain integrator and PO4AO on
+it and prints both controllers' mean ‖o‖² and their ratio.
 """
 
 import numpy as np
@@ -64,3 +68,29 @@ class NumpyPlant:
     def metrics(self):
         """Only ``residual_rms_nm`` (piston removed); every key of po4ao.pipeline.METRIC_KEYS is optional."""
         return {"residual_rms_nm": torch.from_numpy(self._res.std(1) * self.grid.stroke_nm).float()}
+
+
+def main(preset: str = "tiny", out: str | None = None) -> dict:
+    """Check the plant, then run the main job on it (best-gain integrator vs PO4AO) and print both."""
+    import tempfile
+
+    import po4ao
+
+    plant = NumpyPlant()
+    print("check_pipeline:", po4ao.check_pipeline(plant))
+    out = out or tempfile.mkdtemp(prefix="po4ao-numpy-plant-")
+    s = po4ao.run(plant, preset=preset, out=out, progress=False, heldout_frames=1000, log=lambda m: None)
+    print(f"PO4AO (preset {preset}, {s['episodes']} episodes) vs the best-gain integrator (gain "
+          f"{s['integrator_gain']:.2f}) on NumpyPlant, mean ||o||^2 per frame:")
+    print(f"  integrator {s['integrator_residual']:.4g}   PO4AO {s['po4ao_residual']:.4g}   "
+          f"ratio {s['ratio']:.2f} (> 1: PO4AO better)")
+    if s.get("heldout_ratio") is not None:
+        print(f"  frozen final policy on held-out seeds {s['heldout_seeds']}: ratio {s['heldout_ratio']:.2f}")
+    print(f"run directory: {s['run_dir']} (summary.md, learning_curve.png)")
+    return s
+
+
+if __name__ == "__main__":  # python examples/numpy_plant.py [PRESET [OUT]]
+    import sys
+
+    main(*sys.argv[1:3])

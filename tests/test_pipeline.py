@@ -156,6 +156,22 @@ def _load_example():
 NumpyPlant = _load_example()
 
 
+def test_running_the_example_prints_the_integrator_and_po4ao(tmp_path):
+    """``python examples/numpy_plant.py`` says what it did (it printed nothing): the check, both controllers'
+    ||o||^2 and their ratio, the run directory."""
+    import os
+    import subprocess
+    import sys
+
+    path = Path(__file__).resolve().parents[1] / "examples" / "numpy_plant.py"
+    p = subprocess.run([sys.executable, str(path), "tiny", str(tmp_path / "r")], capture_output=True, text=True,
+                       timeout=120, cwd=tmp_path, env=dict(os.environ, OMP_NUM_THREADS="1"))
+    assert p.returncode == 0, p.stderr[-2000:]
+    out = p.stdout
+    assert "pipeline OK" in out and "integrator" in out and "PO4AO" in out and "ratio" in out, out
+    assert f"run directory: {tmp_path / 'r'}" in out and (tmp_path / "r" / "summary.json").is_file()
+
+
 def test_example_numpy_plant_passes_and_reports_delay_2():
     p = NumpyPlant(batch=2)
     assert isinstance(p, Pipeline) and p.grid.shape == (12, 12) and p.grid.modes is None
