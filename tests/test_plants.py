@@ -122,3 +122,22 @@ def test_cli_backend_plugin_runs_the_main_job(tmp_path):
     bad = subprocess.run([sys.executable, "-m", "po4ao.cli", "integrator", "--backend", "no_such_module:Plant",
                           "--frames", "10"], capture_output=True, text=True, timeout=120, env=env)
     assert bad.returncode != 0 and "no_such_module" in bad.stderr and "Traceback" not in bad.stderr
+
+
+def test_a_module_backend_is_found_in_the_current_directory(tmp_path, monkeypatch, capsys):
+    """``po4ao run --backend myplant:MyPlant`` from the plant's directory finds ./myplant.py (the console script
+    does not put the current directory on sys.path, as ``python -m`` does); a module found nowhere says where
+    it looked and suggests PYTHONPATH."""
+    from po4ao.cli import main
+
+    (tmp_path / "cwdplant.py").write_text(
+        "from po4ao.sim import AOSystem\n\ndef make(scenario, batch=1, device='cpu'):\n"
+        "    return AOSystem(scenario, batch=batch, device=device)\n")
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setattr(sys, "path", [x for x in sys.path if x not in ("", ".", str(tmp_path))])
+    assert main(["integrator", "--scenario", "tiny", "--frames", "10", "--backend", "cwdplant:make"]) == 0
+    sys.modules.pop("cwdplant", None)
+    capsys.readouterr()
+    rc = main(["integrator", "--scenario", "tiny", "--frames", "10", "--backend", "nowhere_plant:make"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "No module named 'nowhere_plant'" in err and "PYTHONPATH" in err and str(tmp_path) in err, err

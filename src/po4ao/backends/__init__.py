@@ -27,6 +27,8 @@ from __future__ import annotations
 import importlib
 import importlib.metadata
 import inspect
+import os
+import sys
 
 __all__ = ["BACKENDS", "ENTRY_POINT_GROUP", "make_plant", "resolve_backend", "known_backends"]
 
@@ -55,10 +57,16 @@ def _load(spec: str, backend: str):
     mod_name, _, attr = spec.partition(":")
     if not mod_name or not attr:
         raise ValueError(f"backend: {backend!r} is not 'package.module:Factory'")
+    plugin = backend not in _BUILTIN
+    if plugin:
+        _search_cwd()
     try:
         obj = importlib.import_module(mod_name)
     except ImportError as e:
         hint = " (the OOPAO backend needs the optional extra: pip install 'po4ao[oopao]')" if backend == "oopao" else ""
+        if plugin and isinstance(e, ModuleNotFoundError) and e.name == mod_name.split(".")[0]:
+            hint = (f" (looked in the current directory {os.getcwd()} and on sys.path: run from the directory that "
+                    f"holds it, or set PYTHONPATH=<that directory>)")
         raise RuntimeError(f"backend {backend!r}: cannot import module {mod_name!r}: {e}{hint}") from e
     try:
         for part in attr.split("."):
@@ -68,6 +76,21 @@ def _load(spec: str, backend: str):
     if not callable(obj):
         raise RuntimeError(f"backend {backend!r}: {spec!r} is not callable")
     return obj
+
+
+def _search_cwd() -> None:
+    """Put the current directory on ``sys.path`` (last), as ``python -m`` does (first), so that
+    ``--backend myplant:MyPlant`` finds ``./myplant.py`` from the ``po4ao`` console script too."""
+    cwd = os.getcwd()
+    if "" not in sys.path and cwd not in sys.path and os.path.realpath(cwd) not in map(_real, sys.path):
+        sys.path.append(cwd)
+
+
+def _real(p: str) -> str:
+    try:
+        return os.path.realpath(p)
+    except (OSError, ValueError):
+        return p
 
 
 def resolve_backend(backend: str):
