@@ -124,6 +124,53 @@ def test_cli_backend_plugin_runs_the_main_job(tmp_path):
     assert bad.returncode != 0 and "no_such_module" in bad.stderr and "Traceback" not in bad.stderr
 
 
+_FACTORY = """
+import json
+from po4ao.sim import AOSystem
+
+
+def make(scenario, batch=1, device="cpu", identical_batch=False, record="", n=0, scale=1.0, flag=False, name=""):
+    with open(record, "a") as f:
+        f.write(json.dumps({"n": n, "scale": scale, "flag": flag, "name": name}) + "\\n")
+    return AOSystem(scenario, batch=batch, device=device, identical_batch=identical_batch)
+"""
+
+
+def test_backend_args_reach_the_factory_and_the_run_records_them(tmp_path, monkeypatch, capsys):
+    """--backend-arg KEY=VALUE (TOML values) are the factory's keyword arguments, in po4ao integrator and
+    po4ao run; the run's config.toml records them, so po4ao evaluate rebuilds the same plant; a key the factory
+    does not take, or one po4ao passes itself, is named."""
+    import json
+
+    from po4ao.cli import main
+
+    (tmp_path / "argplant.py").write_text(_FACTORY)
+    monkeypatch.syspath_prepend(str(tmp_path))
+    rec = tmp_path / "calls.jsonl"
+    args = ["--backend", "argplant:make", "--backend-arg", f"record={json.dumps(str(rec))}",
+            "--backend-arg", "n=3", "--backend-arg", "scale=0.5", "--backend-arg", "flag=true",
+            "--backend-arg", "name=bench-7"]
+    assert main(["integrator", "--scenario", "tiny", "--frames", "20", *args]) == 0
+    calls = [json.loads(x) for x in rec.read_text().splitlines()]
+    assert calls == [{"n": 3, "scale": 0.5, "flag": True, "name": "bench-7"}]
+    out = tmp_path / "r"
+    assert main(["run", "--scenario", "tiny", "--preset", "tiny", "--episodes", "1", "--heldout-frames", "0",
+                 "--set", "integrator.gain=0.4", "--out", str(out), *args]) == 0
+    assert "n=3" in (out / "config.toml").read_text()
+    n_run = len(rec.read_text().splitlines())
+    assert n_run > 1
+    assert main(["evaluate", str(out), "--seeds", "5", "--frames", "40", "--block", "20"]) == 0
+    calls = [json.loads(x) for x in rec.read_text().splitlines()]
+    assert len(calls) > n_run and all(c == calls[0] for c in calls)
+    capsys.readouterr()
+    for bad, needle in (("nosuch=1", "takes no keyword argument 'nosuch'"), ("batch=2", "po4ao passes 'batch'"),
+                        ("n", "KEY=VALUE"), ("=1", "is not a keyword argument name")):
+        rc = main(["integrator", "--scenario", "tiny", "--frames", "20", *args, "--backend-arg", bad])
+        err = capsys.readouterr().err
+        assert rc == 2 and "--backend-arg" in err and needle in err, (bad, err)
+    sys.modules.pop("argplant", None)
+
+
 def test_a_module_backend_is_found_in_the_current_directory(tmp_path, monkeypatch, capsys):
     """``po4ao run --backend myplant:MyPlant`` from the plant's directory finds ./myplant.py (the console script
     does not put the current directory on sys.path, as ``python -m`` does); a module found nowhere says where

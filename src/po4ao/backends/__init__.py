@@ -30,7 +30,7 @@ import inspect
 import os
 import sys
 
-__all__ = ["BACKENDS", "ENTRY_POINT_GROUP", "make_plant", "resolve_backend", "known_backends"]
+__all__ = ["BACKENDS", "ENTRY_POINT_GROUP", "make_plant", "resolve_backend", "known_backends", "parse_backend_args"]
 
 BACKENDS = ("embedded", "oopao")
 """Built-in backend names (accepted by ``--backend``)."""
@@ -134,8 +134,40 @@ def _accepted(factory, options: dict) -> dict:
     return {k: v for k, v in options.items() if k in ok}
 
 
+def parse_backend_args(items, key: str = "--backend-arg") -> dict:
+    """``["KEY=VALUE", ...]`` (``--backend-arg``, repeatable) as the factory's keyword arguments.
+
+    Values are TOML literals (``3``, ``0.5``, ``true``, ``[1, 2]``, ``"text"``); anything else is
+    taken as a string.  A key must be a Python identifier and not one po4ao passes itself
+    (``batch``, ``device``, ``identical_batch``, ``disturbance``, ``bench``).
+
+    Raises
+    ------
+    po4ao.config.ConfigError
+        An item without ``=``, a key that is not an identifier, one of po4ao's own, or given twice
+        (the message names ``key`` and the item).
+    """
+    from ..config import ConfigError, _parse_literal
+
+    out: dict = {}
+    for item in items or ():
+        name, eq, text = str(item).partition("=")
+        name = name.strip()
+        if not eq:
+            raise ConfigError(key, f"{item!r} must look like KEY=VALUE (a keyword argument of the backend's factory)")
+        if not name.isidentifier():
+            raise ConfigError(key, f"{item!r}: {name!r} is not a keyword argument name")
+        if name in _OPTIONS:
+            raise ConfigError(key, f"{item!r}: po4ao passes {name!r} itself" +
+                              (" (use --bench)" if name == "bench" else " (use --device)" if name == "device" else ""))
+        if name in out:
+            raise ConfigError(key, f"{item!r}: {name!r} given twice")
+        out[name] = _parse_literal(text.strip())
+    return out
+
+
 def make_plant(scenario, backend: str = "embedded", batch: int = 1, device="cpu", identical_batch: bool = False,
-               bench: str | None = None):
+               bench: str | None = None, options: dict | None = None):
     """Build a pipeline for ``scenario`` on the named backend.
 
     Parameters
@@ -157,6 +189,9 @@ def make_plant(scenario, backend: str = "embedded", batch: int = 1, device="cpu"
     bench : str, optional
         A bench description file (``--bench``) for backends that take ``bench=`` (e.g. a
         real RTC reached through shared memory); an error for a backend that does not.
+    options : dict, optional
+        More keyword arguments for the backend's factory (``--backend-arg KEY=VALUE``,
+        :func:`parse_backend_args`); a key its signature does not accept is an error.
 
     Raises
     ------
@@ -168,6 +203,7 @@ def make_plant(scenario, backend: str = "embedded", batch: int = 1, device="cpu"
     from ..config import device_problem
     from ..sim.scenarios import Scenario
 
+    user_options = options
     if not isinstance(scenario, Scenario):
         raise ValueError(f"scenario: expected a po4ao Scenario (e.g. po4ao.sim.get_scenario({scenario!r})), "
                          f"got {type(scenario).__name__}")
@@ -181,6 +217,16 @@ def make_plant(scenario, backend: str = "embedded", batch: int = 1, device="cpu"
     options = _accepted(factory, wanted)
     if bench and "bench" not in options:
         raise ValueError(f"backend: {backend!r} takes no bench file (--bench {bench})")
+    extra = dict(user_options or {})
+    if extra:
+        taken = sorted(set(extra) & set(_OPTIONS))
+        if taken:
+            raise ValueError(f"backend: po4ao passes {', '.join(taken)} itself; not as a factory option")
+        refused = sorted(set(extra) - set(_accepted(factory, extra)))
+        if refused:
+            raise ValueError(f"backend: {backend!r} takes no keyword argument {', '.join(map(repr, refused))} "
+                             f"(--backend-arg {refused[0]}=...)")
+        options.update(extra)
     if getattr(scenario, "cascade", None) is not None:  # two-stage: replayed first-stage residuals
         if "disturbance" not in options:
             raise ValueError(f"backend: {backend!r} takes no disturbance= and cannot run the cascade scenario "

@@ -120,6 +120,9 @@ def add_scenario_args(p: argparse.ArgumentParser, backend: bool = True, typed_de
                             "of group po4ao.backends")
         p.add_argument("--bench", default=None, metavar="FILE",
                        help="bench description file for backends that take one (a real RTC)")
+        p.add_argument("--backend-arg", dest="backend_args", action="append", default=[], metavar="KEY=VALUE",
+                       help="keyword argument for the backend's factory, the value a TOML literal (3, 0.5, true, "
+                            "\"text\"; anything else is a string), e.g. --backend-arg n_act=16 (repeatable)")
     p.add_argument("--device", default="cpu", type=device_arg if typed_device else str,
                    help="torch device of the simulator and controller")
     p.add_argument("--threads", type=nonneg_int, default=1,

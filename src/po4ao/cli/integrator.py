@@ -26,14 +26,15 @@ def leak_float(text: str) -> float:
     return v
 
 
-def tune_gain(scenario, backend: str, frames: int, seed: int, device="cpu", leak: float = 0.99, bench=None):
+def tune_gain(scenario, backend: str, frames: int, seed: int, device="cpu", leak: float = 0.99, bench=None,
+              options=None):
     """Best-gain integrator for ``scenario`` (batched when the backend allows)."""
     from ..backends import make_plant
     from ..jobs.gain_scan import gain_scan
 
     def make(b):
         return make_plant(scenario, backend, batch=b if backend == "embedded" else 1, device=device,
-                          identical_batch=True, bench=bench)
+                          identical_batch=True, bench=bench, options=options)
 
     scan = gain_scan(make, frames=frames, seed=seed, leak=leak)
     if not math.isfinite(min(scan.residual_var)):
@@ -48,18 +49,21 @@ def cmd_integrator(args) -> int:
     from ..control.integrator import IntegratorController
     from ..loop import ControlLoop
 
+    from ..backends import parse_backend_args
+
     sc = scenario_from_args(args)
     check_backend_arg(args.backend, sc)
+    options = parse_backend_args(args.backend_args)
     t0 = time.perf_counter()
     scan = None
     if args.tune_gain:
-        scan = tune_gain(sc, args.backend, args.scan_frames, args.seed, args.device, args.leak, args.bench)
+        scan = tune_gain(sc, args.backend, args.scan_frames, args.seed, args.device, args.leak, args.bench, options)
         gain = scan.best_gain
         print(f"gain scan: best gain {gain:.2f} over {len(scan.gains)} gains x {args.scan_frames} frames",
               file=sys.stderr)
     else:
         gain = args.gain
-    plant = make_plant(sc, args.backend, batch=1, device=args.device, bench=args.bench)
+    plant = make_plant(sc, args.backend, batch=1, device=args.device, bench=args.bench, options=options)
     loop = ControlLoop(plant, leak=args.leak)
     loop.reset(args.seed)
     bar = progress_bar(args.frames, "integrator")
@@ -102,9 +106,12 @@ def cmd_integrator(args) -> int:
 def cmd_bench_sim(args) -> int:
     from ..jobs.bench_sim import bench_sim
 
+    from ..backends import parse_backend_args
+
     sc = scenario_from_args(args)
     check_backend_arg(args.backend, sc)
-    out = bench_sim(sc, batch=args.batch, frames=args.frames, device=args.device, backend=args.backend)
+    out = bench_sim(sc, batch=args.batch, frames=args.frames, device=args.device, backend=args.backend,
+                    options=parse_backend_args(args.backend_args))
     for k, v in out.items():
         print(f"{k:>24}: {v}", file=sys.stderr)
     if args.json:

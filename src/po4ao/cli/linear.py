@@ -15,8 +15,11 @@ def cmd_linear(args) -> int:
     from ..control.linear import DEFAULT_RIDGE
     from ..jobs.linear import LinearSpec, run_linear
 
+    from ..backends import parse_backend_args
+
     scenario = scenario_from_args(args)
     check_backend_arg(args.backend, scenario)  # an unknown or uninstalled backend: bad input, before any work
+    options = parse_backend_args(args.backend_args)
     spec = LinearSpec(
         scenario=scenario, backend=args.backend, history=args.history,
         train_frames=args.train_frames, train_seeds=tuple(args.train_seeds), tune_seed=args.tune_seed,
@@ -24,7 +27,7 @@ def cmd_linear(args) -> int:
         scan_frames=args.scan_frames, leak=args.leak, noise_sigma=args.noise, delay=args.delay,
         ridge=tuple(args.ridge) if args.ridge else DEFAULT_RIDGE, modal=not args.no_modal,
         local_radius=args.local_radius, device=args.device,
-        bench=args.bench, mimo=not args.no_mimo, misregistration=tuple(args.misregistration or ()),
+        bench=args.bench, backend_options=options, mimo=not args.no_mimo, misregistration=tuple(args.misregistration or ()),
         refit_frames=args.refit_frames)
     out = run_linear(spec, log=lambda s: print(s, file=sys.stderr),
                      progress=lambda total, desc: progress_bar(total, desc))

@@ -22,7 +22,7 @@ RESUME_FLAGS = ("episodes", "parallel", "realtime", "latency", "compile", "threa
 
 _NOT_WITH_RESUME = (("scenario", "--scenario"), ("seed", "--seed"), ("overrides", "--set"), ("extra_delay", "--extra-delay"),
                     ("config", "--config"), ("preset", "--preset"), ("quick", "--quick"), ("backend", "--backend"),
-                    ("bench", "--bench"), ("out", "--out"), ("pretrained", "--pretrained"),
+                    ("bench", "--bench"), ("backend_args", "--backend-arg"), ("out", "--out"), ("pretrained", "--pretrained"),
                     ("overwrite", "--overwrite"), ("checkpoint_every", "--checkpoint-every"), ("device", "--device"),
                     ("train_device", "--train-device"), ("heldout_frames", "--heldout-frames"),
                     ("heldout_seeds", "--heldout-seeds"))
@@ -64,6 +64,8 @@ def build_run_config(args) -> RunConfig:
         spec.backend = args.backend
     if args.bench is not None:
         spec.bench = args.bench
+    if args.backend_args:
+        spec.backend_args = list(args.backend_args)
     if args.checkpoint_every is not None:
         spec.checkpoint_every = args.checkpoint_every
     if args.heldout_frames is not None or not args.config:

@@ -40,19 +40,20 @@ def loop_fps(plant, frames: int, seed: int = 0, gain: float = 0.3, warmup: int =
     return frames / loop_wall_s(plant, frames, seed, gain, warmup)
 
 
-def bench_sim(scenario, batch: int = 8, frames: int = 2000, device="cpu", backend: str = "embedded") -> dict:
+def bench_sim(scenario, batch: int = 8, frames: int = 2000, device="cpu", backend: str = "embedded",
+              options: dict | None = None) -> dict:
     """Frames per second of one system, of a batch, and of OOPAO on the matching system.
 
     Every number comes from the same process, one after the other, so ratios are
     meaningful on a noisy machine.
     """
     out = {"scenario": scenario.name, "backend": backend, "frames": frames, **machine_info()}
-    one = make_plant(scenario, backend, batch=1, device=device)
+    one = make_plant(scenario, backend, batch=1, device=device, options=options)
     out["kernel"] = getattr(one, "kernel", None)  # the embedded simulator's frame: numba or torch
     out["wall_s"] = loop_wall_s(one, frames)
     out["frames_per_s"] = frames / out["wall_s"]
     if backend == "embedded":
-        many = make_plant(scenario, backend, batch=batch, device=device)
+        many = make_plant(scenario, backend, batch=batch, device=device, options=options)
         out["batch"] = batch
         out["batch_frames"] = max(frames // batch, 100)  # loop frames, each steps every system of the batch
         out["batch_wall_s"] = loop_wall_s(many, out["batch_frames"])

@@ -206,7 +206,7 @@ def _new_result_path(directory: Path, stem: str) -> Path:
 
 
 def _evaluate_locked(rd, cfg, run_dir, seeds, frames, block, train, log, handover, misregistration, plant) -> dict:
-    from ..backends import make_plant
+    from ..backends import make_plant, parse_backend_args
     from ..config import ConfigError
     from ..runs import CheckpointError, atomic_write_text, json_safe
     from .export import policy_from_run
@@ -231,7 +231,9 @@ def _evaluate_locked(rd, cfg, run_dir, seeds, frames, block, train, log, handove
 
     def make():
         p = plant if plant is not None else make_plant(cfg.scenario, cfg.run.backend, batch=1,
-                                                       device=cfg.po4ao.device.inference, bench=cfg.run.bench or None)
+                                                       device=cfg.po4ao.device.inference, bench=cfg.run.bench or None,
+                                                       options=parse_backend_args(cfg.run.backend_args,
+                                                                                  "run.backend_args"))
         if shift:
             if not callable(getattr(p, "set_misregistration", None)):
                 what = f"plant {type(p).__name__}" if plant is not None else f"the {cfg.run.backend!r} backend"

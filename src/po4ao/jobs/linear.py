@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import torch
 
@@ -99,6 +99,8 @@ class LinearSpec:
     local_radius: int | None = None
     device: str = "cpu"
     bench: str | None = None
+    backend_options: dict = field(default_factory=dict)
+    """More keyword arguments of the backend's factory (``--backend-arg``)."""
     mimo: bool = True
     misregistration: tuple = ()
     refit_frames: int = 0
@@ -218,7 +220,7 @@ def run_linear(spec: LinearSpec, log=None, progress=None) -> dict:
     say = log or (lambda s: None)
     bar = progress or (lambda total, desc: None)
     sc, t_all = spec.scenario, time.perf_counter()
-    plant = make_plant(sc, spec.backend, batch=1, device=spec.device, bench=spec.bench)
+    plant = make_plant(sc, spec.backend, batch=1, device=spec.device, bench=spec.bench, options=spec.backend_options)
     n_modes = int(getattr(plant, "n_modes", None) or plant.grid.n_modes_available)
     if spec.misregistration and not callable(getattr(plant, "set_misregistration", None)):
         raise ConfigError("misregistration", f"the {spec.backend!r} backend cannot move its DM "
@@ -232,7 +234,7 @@ def run_linear(spec: LinearSpec, log=None, progress=None) -> dict:
     t0 = time.perf_counter()
     embedded = spec.backend == "embedded"
     scan = gain_scan(lambda b: make_plant(sc, spec.backend, batch=b if embedded else 1, device=spec.device,
-                                          identical_batch=True, bench=spec.bench),
+                                          identical_batch=True, bench=spec.bench, options=spec.backend_options),
                      frames=spec.scan_frames, seed=spec.tune_seed, leak=spec.leak)
     gain, scan_s = scan.best_gain, time.perf_counter() - t0
     say(f"gain scan on seed {spec.tune_seed}: best gain {gain:.2f} ({scan_s:.0f} s)")

@@ -92,7 +92,10 @@ class PlantFactory:
     """
 
     def __init__(self, cfg, plant=None, n_modes: int | None = None, wrapper=None):
+        from ..backends import parse_backend_args
+
         self._scenario, self._spec, self._device = cfg.scenario, cfg.run, cfg.po4ao.device.inference
+        self._options = parse_backend_args(cfg.run.backend_args, "run.backend_args")
         self._plant, self._wrapper = plant, wrapper
         self.built: list = []
         self.on_built = None  # called once a plant has been built (the main job then writes its directory)
@@ -140,7 +143,7 @@ class PlantFactory:
             p = self._plant
         else:
             p = make_plant(self._scenario, self._spec.backend, batch=batch, device=self._device,
-                           identical_batch=identical, bench=self._spec.bench or None)
+                           identical_batch=identical, bench=self._spec.bench or None, options=self._options)
         if self.on_built is not None:
             self.on_built()
         if self._wrapper is not None:

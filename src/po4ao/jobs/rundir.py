@@ -42,6 +42,8 @@ class RunSpec:
     ("python": a plant object given to ``po4ao.run``, which only Python can rebuild)."""
     bench: str = ""
     """Bench description file passed to backends that take one ("" for none)."""
+    backend_args: list[str] = field(default_factory=list)
+    """More keyword arguments of the backend's factory, ``KEY=VALUE`` with TOML values (``--backend-arg``)."""
     seed: int = 0
     """Seed of the plant (turbulence, noise) and of PO4AO (networks, sampling, exploration)."""
     checkpoint_every: int = 5
@@ -65,6 +67,9 @@ class RunSpec:
 
     def validate(self, key: str) -> None:
         check(bool(self.backend), f"{key}.backend", "must name a backend")
+        from ..backends import parse_backend_args
+
+        parse_backend_args(self.backend_args, f"{key}.backend_args")
         check(0 <= self.heldout_frames <= 10**7, f"{key}.heldout_frames", "must be in 0..10**7")
         check(all(0 <= x <= MAX_SEED and x != self.seed for x in self.heldout_seeds), f"{key}.heldout_seeds",
               "must be seeds in 0..2**62 other than the training seed")
@@ -94,6 +99,8 @@ def gain_scan_case(cfg: RunConfig, plant_label: str) -> str:
     d = {"scenario": to_dict(cfg.scenario), "backend": cfg.run.backend, "bench": cfg.run.bench,
          "plant": plant_label, "leak": cfg.po4ao.integrator.leak, "frames": cfg.po4ao.integrator.scan_frames,
          "version": 1}
+    if cfg.run.backend_args:  # only when given: the hashes of runs without them are unchanged
+        d["backend_args"] = list(cfg.run.backend_args)
     return hashlib.sha256(json.dumps(d, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
 
@@ -230,4 +237,6 @@ def reference_key(cfg: RunConfig, label: str, gain: float, n_ref: int, first_epi
          "seed": cfg.run.seed, "gain": gain, "leak": cfg.po4ao.integrator.leak, "episodes": n_ref,
          "episode_length": cfg.po4ao.rl.episode_length, "first_episode": first_episode,
          "device": cfg.po4ao.device.inference, "version": 1}
+    if cfg.run.backend_args:
+        d["backend_args"] = list(cfg.run.backend_args)
     return hashlib.sha256(json.dumps(d, sort_keys=True, default=str).encode()).hexdigest()[:20]
