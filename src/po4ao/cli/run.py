@@ -177,7 +177,8 @@ def add_parser(sub, bench) -> None:
     p.add_argument("--heldout-seeds", type=seed_int, nargs="+", default=None, metavar="SEED",
                    help="held-out seeds (default: seed + 1000, seed + 1001)")
     p.add_argument("--quick", action="store_true",
-                   help="smoke-level budget (preset quick): shows the job runs end to end, not a result")
+                   help="smoke-level budget (preset quick; 25-80 s on 2 CPU cores with --scenario tiny): shows the "
+                        "job runs end to end, not a result")
     p.add_argument("--resume", default=None, metavar="RUN_DIR", help="continue a run from its last checkpoint")
     p.add_argument("--pretrained", default=None, metavar="RUN_DIR", help="start from a run's models and buffers, no warm-up")
     p.add_argument("--train-device", default=None, help="training device (default: --device)")
