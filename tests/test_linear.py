@@ -270,8 +270,9 @@ def test_cli_linear_json_and_bad_input(capsys):
         assert key in out, key
     assert out["train_seeds"] == [1, 2] and out["history"] == 3 and out["eval_seed"] == 0
     assert math.isclose(out["ratio"], out["integrator_residual"] / out["linear_residual"])
-    assert main(["linear", "--scenario", "tiny", "--history", "0"]) == 2
-    assert "history" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as e:  # refused when parsed, the flag named
+        main(["linear", "--scenario", "tiny", "--history", "0"])
+    assert e.value.code == 2 and "--history" in capsys.readouterr().err
     assert main(["linear", "--scenario", "tiny", "--train-seeds", "0", "--eval-seed", "0"]) == 2
     assert "eval_seed" in capsys.readouterr().err
     json.dumps(out)
