@@ -303,6 +303,8 @@ def test_a_full_disk_during_a_checkpoint_write(tmp_path):
     p = subprocess.run([sys.executable, "-c", _FULL_DISK, str(path)], capture_output=True, text=True, timeout=120)
     assert p.returncode == 0, p.stderr
     assert p.stdout.startswith("OSError") and "checkpoint.pt" in p.stdout and "intact" in p.stdout
+    assert f"no space left on device writing {path}" in p.stdout, p.stdout  # not torch's internal text
+    assert "inline_container" not in p.stdout and "enforce fail" not in p.stdout, p.stdout
     assert torch.equal(load_checkpoint_file(path)["good"], torch.zeros(10))
     assert not list(tmp_path.glob(".*.tmp"))
 
@@ -357,6 +359,43 @@ def test_ctrl_c_in_every_phase_leaves_a_resumable_directory(tmp_path, mode, phas
     s = json.loads(p.stdout.strip().splitlines()[-1])
     rows = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines()]
     assert [r["episode"] for r in rows] == list(range(len(rows))) and s["episodes"] == len(rows)
+
+
+def _ignore_sigint():
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
+def test_a_run_started_with_sigint_ignored_keeps_it_ignored(tmp_path):
+    """``nohup po4ao run ... &`` starts the run with SIGINT ignored: a SIGINT during training neither stops
+    it after the episode nor aborts it; the run ends normally."""
+    out = tmp_path / "r"
+    cmd = [sys.executable, "-m", "po4ao.cli", "run", "--scenario", "tiny", "--extra-delay", "1", "--out", str(out),
+           "--heldout-frames", "0", *CLI_SMALL, "--episodes", "2"]
+    p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                         env=dict(os.environ, OMP_NUM_THREADS="1"), preexec_fn=_ignore_sigint)
+    seen, sent = [], 0
+    try:
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline:
+            line = p.stderr.readline()
+            if not line:
+                break
+            seen.append(line)
+            if "episode 1/" in line or "episode 2/" in line:  # in the warm-up, twice (the second one would abort)
+                p.send_signal(signal.SIGINT)
+                sent += 1
+                if sent == 2:
+                    break
+        _, err = p.communicate(timeout=120)
+    finally:
+        if p.poll() is None:
+            p.kill()
+    err = "".join(seen) + err
+    assert sent == 2, err[-2000:]
+    assert p.returncode == 0, err[-3000:]
+    assert "stopping after this episode" not in err and "interrupted" not in err, err[-2000:]
+    rows = (out / "metrics.jsonl").read_text().splitlines()
+    assert len(rows) == 4 and (out / "summary.json").is_file()  # 2 warm-up + 2 PO4AO episodes, all of them
 
 
 # ---------------------------------------------------------------- plants: NaN, exceptions
@@ -456,6 +495,25 @@ def _one_line(code, err, want, *needles):
     (["bench-emulator", "--idle-timeout", "nan"], ["--idle-timeout"]),
     (["bench-emulator", "--prefix", "a/b"], ["--prefix"]),
     (["bench-emulator", "--spin-us", "-1"], ["--spin-us"]),
+    (["evaluate", "some_run", "--threads", "-1"], ["--threads"]),  # was exit 1 from torch, the flag not named
+    (["evaluate", "some_run", "--misregistration", "nan"], ["--misregistration"]),
+    (["evaluate", "some_run", "--seeds", "-1"], ["--seeds"]),
+    (["linear", "--train-seeds", "-1", "2"], ["--train-seeds"]),  # accepted
+    (["linear", "--tune-seed", "-1"], ["--tune-seed"]),  # accepted
+    (["linear", "--eval-seed", "-1"], ["--eval-seed"]),  # accepted
+    (["linear", "--history", "0"], ["--history"]),
+    (["linear", "--train-frames", "0"], ["--train-frames"]),
+    (["linear", "--frames", "-5"], ["--frames"]),
+    (["linear", "--scan-frames", "0"], ["--scan-frames"]),
+    (["linear", "--leak", "1.5"], ["--leak"]),
+    (["linear", "--noise", "-0.1"], ["--noise"]),
+    (["linear", "--delay", "0"], ["--delay"]),
+    (["linear", "--ridge", "0"], ["--ridge"]),
+    (["linear", "--local-radius", "-1"], ["--local-radius"]),
+    (["linear", "--misregistration", "inf"], ["--misregistration"]),
+    (["linear", "--refit-frames", "-1"], ["--refit-frames"]),
+    (["linear", "--threads", "-1"], ["--threads"]),
+    (["run", "--heldout-seeds", "-1"], ["--heldout-seeds"]),
 ])
 def test_every_command_checks_its_arguments(capsys, argv, needles):
     """Before the battery: tracebacks (CUDA assertion, zero-size tensors), allocation failures, runs accepting
@@ -486,6 +544,43 @@ def test_a_run_that_cannot_work_is_refused_up_front(tmp_path, capsys, args, need
     code, err = _main(["run", "--scenario", "tiny", "--out", tmp_path / "r", *CLI_SMALL, *args], capsys)
     _one_line(code, err, 2, *needles)
     assert not (tmp_path / "r" / "config.toml").exists()
+
+
+@pytest.mark.parametrize("refusal", ["bench-file", "raising-factory", "memory"])
+@pytest.mark.parametrize("where", ["new", "existing"])
+def test_a_refused_run_leaves_out_as_it_found_it(tmp_path, capsys, monkeypatch, refusal, where):
+    """A bad bench file, a plant factory that raises or a budget that does not fit: ``--out`` keeps what it
+    held (nothing of this run: no config.toml, no .lock, no new directory), so the corrected command runs."""
+    (tmp_path / "b.toml").write_text("garbage = [\n")
+    (tmp_path / "refusing_plant.py").write_text("def factory(scenario, **kw):\n    raise ValueError('no such camera')\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    args = {"bench-file": ["--backend", "rtc", "--bench", tmp_path / "b.toml"],
+            "raising-factory": ["--backend", "refusing_plant:factory"],
+            "memory": ["--set", "replay.replay_episodes=100000000"]}[refusal]
+    out = tmp_path / "runs" / "r" if where == "new" else tmp_path / "mine"
+    if where == "existing":
+        out.mkdir()
+        (out / "notes.txt").write_text("mine")
+    code, err = _main(["run", "--scenario", "tiny", "--preset", "tiny", "--out", out, *args], capsys)
+    assert code == 2, err
+    if where == "new":
+        assert not (tmp_path / "runs").exists(), list((tmp_path / "runs").rglob("*"))
+    else:
+        assert sorted(f.name for f in out.iterdir()) == ["notes.txt"]
+        assert (out / "notes.txt").read_text() == "mine"
+    sys.modules.pop("refusing_plant", None)
+
+
+def test_overwrite_keeps_the_run_when_the_plant_cannot_be_built(base_run, tmp_path, capsys, monkeypatch):
+    (tmp_path / "refusing_plant2.py").write_text("def factory(scenario, **kw):\n    raise ValueError('no camera')\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    d = _copy(base_run, tmp_path / "r")
+    before = _snapshot(d)
+    code, err = _main(["run", "--scenario", "tiny", "--preset", "tiny", "--out", d, "--overwrite",
+                       "--backend", "refusing_plant2:factory"], capsys)
+    assert code == 2 and "no camera" in err, err
+    assert _snapshot(d) == before
+    sys.modules.pop("refusing_plant2", None)
 
 
 def test_a_config_file_seed_out_of_range_is_named(tmp_path, capsys):
@@ -597,6 +692,74 @@ def test_overwrite_loses_nothing_to_bad_input(base_run, tmp_path):
     with pytest.raises(ConfigError, match="the run directory itself"):
         run_job(_cfg(episodes=1), d, overwrite=True, pretrained=d, **QUIET)
     assert _snapshot(d) == before
+
+
+def test_a_second_evaluation_never_overwrites_the_first_and_a_held_lock_is_named(base_run, tmp_path, capsys):
+    """Two evaluations of one run (other seeds, the same ones again) each keep their result file; an
+    evaluation of a run directory in use (a run still training there) is refused, naming the holder."""
+    from po4ao.jobs.evaluate import evaluate
+
+    d = _copy(base_run, tmp_path / "r")
+    a = evaluate(d, [7], frames=60, block=30)
+    b = evaluate(d, [8], frames=60, block=30, handover=20)
+    c = evaluate(d, [7], frames=60, block=30)
+    files = {a["result_file"], b["result_file"], c["result_file"]}
+    assert len(files) == 3 and all(Path(f).parent == d for f in files), files
+    assert "seeds7" in a["result_file"] and "seeds8" in b["result_file"] and "handover20" in b["result_file"]
+    assert json.loads(Path(a["result_file"]).read_text())["seeds"] == [7]
+    assert json.loads(Path(b["result_file"]).read_text())["seeds"] == [8]
+    assert json.loads(Path(c["result_file"]).read_text())["seeds"] == [7]
+    held = RunDir(d, create=False)
+    held.lock("po4ao run")
+    try:
+        before = sorted(p.name for p in d.iterdir())
+        code, err = _main(["evaluate", d, "--seeds", "9", "--frames", "60", "--block", "30"], capsys)
+        _one_line(code, err, 2, str(d), "in use by", "po4ao run")
+        assert sorted(p.name for p in d.iterdir()) == before
+    finally:
+        held.unlock()
+
+
+@pytest.mark.parametrize("gain", [None, 0.3])  # scanned, or given (the integrator reference sees it first)
+def test_a_plant_without_signal_is_named_not_the_gains(tmp_path, gain):
+    """A plant whose observations are all zero: the error says the plant gives no signal, not that no gain
+    closes the loop or that the integrator is no baseline."""
+    import po4ao
+
+    sys.path.insert(0, str(Path(__file__).parents[1] / "examples"))
+    try:
+        from numpy_plant import NumpyPlant as _P
+    finally:
+        sys.path.pop(0)
+    over = {} if gain is None else {"integrator.gain": gain}
+    with pytest.raises(RuntimeError, match="gives no signal") as e:
+        po4ao.run(_P(rms=0.0, noise=0.0), preset="tiny", out=tmp_path / "r", validate=False, progress=False,
+                  log=lambda m: None, **over)
+    assert "does not close" not in str(e.value) and "no gain of" not in str(e.value)
+
+
+@pytest.mark.parametrize("item,needle", [("=5", "the key before '=' is empty"), (" =5", "the key before '=' is empty"),
+                                         ("rl.=5", "empty part"), ("rl..episodes=5", "empty part")])
+@pytest.mark.parametrize("cmd", ["run", "integrator"])
+def test_set_with_an_empty_key_says_so(tmp_path, capsys, cmd, item, needle):
+    code, err = _main([cmd, "--scenario", "tiny", "--set", item] + (
+        ["--preset", "tiny", "--out", tmp_path / "r"] if cmd == "run" else ["--frames", "10"]), capsys)
+    _one_line(code, err, 2, needle, repr(item))
+    assert not (tmp_path / "r").exists()
+
+
+@pytest.mark.parametrize("argv", [["integrator", "--scenario", "tiny", "--frames", "10", "--backend", "oopao"],
+                                  ["run", "--scenario", "tiny", "--preset", "tiny", "--backend", "oopao"],
+                                  ["linear", "--scenario", "tiny", "--frames", "10", "--backend", "oopao"],
+                                  ["validate-sim", "--reduced"]])
+def test_a_missing_oopao_is_bad_input_exit_2(tmp_path, capsys, monkeypatch, argv):
+    """docs/reliability.md: an uninstalled backend is bad input (2), named with how to install it."""
+    monkeypatch.setitem(sys.modules, "OOPAO", None)  # as if OOPAO were not installed
+    if argv[0] == "run":
+        argv = argv + ["--out", tmp_path / "r"]
+    code, err = _main(argv, capsys)
+    _one_line(code, err, 2, "OOPAO", "not installed", "pip install 'po4ao[oopao]'")
+    assert not (tmp_path / "r").exists()
 
 
 def test_export_names_a_policy_without_its_mask(base_run, tmp_path):

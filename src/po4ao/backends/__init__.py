@@ -27,8 +27,10 @@ from __future__ import annotations
 import importlib
 import importlib.metadata
 import inspect
+import os
+import sys
 
-__all__ = ["BACKENDS", "ENTRY_POINT_GROUP", "make_plant", "resolve_backend", "known_backends"]
+__all__ = ["BACKENDS", "ENTRY_POINT_GROUP", "make_plant", "resolve_backend", "known_backends", "parse_backend_args"]
 
 BACKENDS = ("embedded", "oopao")
 """Built-in backend names (accepted by ``--backend``)."""
@@ -55,10 +57,16 @@ def _load(spec: str, backend: str):
     mod_name, _, attr = spec.partition(":")
     if not mod_name or not attr:
         raise ValueError(f"backend: {backend!r} is not 'package.module:Factory'")
+    plugin = backend not in _BUILTIN
+    if plugin:
+        _search_cwd()
     try:
         obj = importlib.import_module(mod_name)
     except ImportError as e:
         hint = " (the OOPAO backend needs the optional extra: pip install 'po4ao[oopao]')" if backend == "oopao" else ""
+        if plugin and isinstance(e, ModuleNotFoundError) and e.name == mod_name.split(".")[0]:
+            hint = (f" (looked in the current directory {os.getcwd()} and on sys.path: run from the directory that "
+                    f"holds it, or set PYTHONPATH=<that directory>)")
         raise RuntimeError(f"backend {backend!r}: cannot import module {mod_name!r}: {e}{hint}") from e
     try:
         for part in attr.split("."):
@@ -68,6 +76,21 @@ def _load(spec: str, backend: str):
     if not callable(obj):
         raise RuntimeError(f"backend {backend!r}: {spec!r} is not callable")
     return obj
+
+
+def _search_cwd() -> None:
+    """Put the current directory on ``sys.path`` (last), as ``python -m`` does (first), so that
+    ``--backend myplant:MyPlant`` finds ``./myplant.py`` from the ``po4ao`` console script too."""
+    cwd = os.getcwd()
+    if "" not in sys.path and cwd not in sys.path and os.path.realpath(cwd) not in map(_real, sys.path):
+        sys.path.append(cwd)
+
+
+def _real(p: str) -> str:
+    try:
+        return os.path.realpath(p)
+    except (OSError, ValueError):
+        return p
 
 
 def resolve_backend(backend: str):
@@ -111,8 +134,40 @@ def _accepted(factory, options: dict) -> dict:
     return {k: v for k, v in options.items() if k in ok}
 
 
+def parse_backend_args(items, key: str = "--backend-arg") -> dict:
+    """``["KEY=VALUE", ...]`` (``--backend-arg``, repeatable) as the factory's keyword arguments.
+
+    Values are TOML literals (``3``, ``0.5``, ``true``, ``[1, 2]``, ``"text"``); anything else is
+    taken as a string.  A key must be a Python identifier and not one po4ao passes itself
+    (``batch``, ``device``, ``identical_batch``, ``disturbance``, ``bench``).
+
+    Raises
+    ------
+    po4ao.config.ConfigError
+        An item without ``=``, a key that is not an identifier, one of po4ao's own, or given twice
+        (the message names ``key`` and the item).
+    """
+    from ..config import ConfigError, _parse_literal
+
+    out: dict = {}
+    for item in items or ():
+        name, eq, text = str(item).partition("=")
+        name = name.strip()
+        if not eq:
+            raise ConfigError(key, f"{item!r} must look like KEY=VALUE (a keyword argument of the backend's factory)")
+        if not name.isidentifier():
+            raise ConfigError(key, f"{item!r}: {name!r} is not a keyword argument name")
+        if name in _OPTIONS:
+            raise ConfigError(key, f"{item!r}: po4ao passes {name!r} itself" +
+                              (" (use --bench)" if name == "bench" else " (use --device)" if name == "device" else ""))
+        if name in out:
+            raise ConfigError(key, f"{item!r}: {name!r} given twice")
+        out[name] = _parse_literal(text.strip())
+    return out
+
+
 def make_plant(scenario, backend: str = "embedded", batch: int = 1, device="cpu", identical_batch: bool = False,
-               bench: str | None = None):
+               bench: str | None = None, options: dict | None = None):
     """Build a pipeline for ``scenario`` on the named backend.
 
     Parameters
@@ -134,6 +189,9 @@ def make_plant(scenario, backend: str = "embedded", batch: int = 1, device="cpu"
     bench : str, optional
         A bench description file (``--bench``) for backends that take ``bench=`` (e.g. a
         real RTC reached through shared memory); an error for a backend that does not.
+    options : dict, optional
+        More keyword arguments for the backend's factory (``--backend-arg KEY=VALUE``,
+        :func:`parse_backend_args`); a key its signature does not accept is an error.
 
     Raises
     ------
@@ -145,6 +203,7 @@ def make_plant(scenario, backend: str = "embedded", batch: int = 1, device="cpu"
     from ..config import device_problem
     from ..sim.scenarios import Scenario
 
+    user_options = options
     if not isinstance(scenario, Scenario):
         raise ValueError(f"scenario: expected a po4ao Scenario (e.g. po4ao.sim.get_scenario({scenario!r})), "
                          f"got {type(scenario).__name__}")
@@ -158,6 +217,16 @@ def make_plant(scenario, backend: str = "embedded", batch: int = 1, device="cpu"
     options = _accepted(factory, wanted)
     if bench and "bench" not in options:
         raise ValueError(f"backend: {backend!r} takes no bench file (--bench {bench})")
+    extra = dict(user_options or {})
+    if extra:
+        taken = sorted(set(extra) & set(_OPTIONS))
+        if taken:
+            raise ValueError(f"backend: po4ao passes {', '.join(taken)} itself; not as a factory option")
+        refused = sorted(set(extra) - set(_accepted(factory, extra)))
+        if refused:
+            raise ValueError(f"backend: {backend!r} takes no keyword argument {', '.join(map(repr, refused))} "
+                             f"(--backend-arg {refused[0]}=...)")
+        options.update(extra)
     if getattr(scenario, "cascade", None) is not None:  # two-stage: replayed first-stage residuals
         if "disturbance" not in options:
             raise ValueError(f"backend: {backend!r} takes no disturbance= and cannot run the cascade scenario "

@@ -76,6 +76,8 @@ seed_int = _typed("seed", int, lambda v: 0 <= v <= MAX_SEED, "a seed in 0..2**62
 seed32_int = _typed("seed", int, lambda v: 0 <= v < 2**32, "a seed in 0..2**32-1")
 nonneg_float = _typed("nonneg_float", float, lambda v: math.isfinite(v) and v >= 0, "a finite number >= 0")
 pos_float = _typed("pos_float", float, lambda v: math.isfinite(v) and v > 0, "a finite number > 0")
+pitch_float = _typed("pitch", float, lambda v: math.isfinite(v) and abs(v) <= 2,
+                     "a fraction of the actuator pitch within ±2")
 
 
 def device_arg(text: str) -> str:
@@ -118,6 +120,9 @@ def add_scenario_args(p: argparse.ArgumentParser, backend: bool = True, typed_de
                             "of group po4ao.backends")
         p.add_argument("--bench", default=None, metavar="FILE",
                        help="bench description file for backends that take one (a real RTC)")
+        p.add_argument("--backend-arg", dest="backend_args", action="append", default=[], metavar="KEY=VALUE",
+                       help="keyword argument for the backend's factory, the value a TOML literal (3, 0.5, true, "
+                            "\"text\"; anything else is a string), e.g. --backend-arg n_act=16 (repeatable)")
     p.add_argument("--device", default="cpu", type=device_arg if typed_device else str,
                    help="torch device of the simulator and controller")
     p.add_argument("--threads", type=nonneg_int, default=1,

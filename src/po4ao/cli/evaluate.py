@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import sys
 
-from . import emit_json, frames0_int, frames_int, pos_int, seed_int
+from . import emit_json, frames0_int, frames_int, nonneg_int, pitch_float, pos_int, seed_int
 
 __all__ = ["add_parser"]
 
@@ -23,6 +23,7 @@ def cmd_evaluate(args) -> int:
           f"{', after ' + str(out['handover']) + ' integrator frames' if out['handover'] else ''}): "
           f"ratio {f(out['ratio_mean'])} ± {f(out['ratio_std'])}, worst {out['block']}-frame block "
           f"{f(out['min_block_ratio_mean'])}, true-residual ratio {f(out['rms_ratio_mean'])}", file=sys.stderr)
+    print(f"result: {out['result_file']}", file=sys.stderr)
     if args.json:
         emit_json(out)
     return 0
@@ -30,7 +31,10 @@ def cmd_evaluate(args) -> int:
 
 def add_parser(sub, bench) -> None:
     """Register ``evaluate``."""
-    p = sub.add_parser("evaluate", help="a run's policy vs its best-gain integrator on held-out seeds, per block")
+    p = sub.add_parser("evaluate", help="a run's policy vs its best-gain integrator on held-out seeds, per block",
+                       description="Each evaluation writes its own result file in the run directory, named by what "
+                                   "was evaluated (evaluate-MODE-seedsS-Nf[-handoverH][-shiftX][-K].json); the run "
+                                   "directory is locked while it runs.")
     p.add_argument("run_dir", help="run directory (config.toml + checkpoint.pt)")
     p.add_argument("--seeds", type=seed_int, nargs="+", default=[1000, 1001, 1002],
                    help="turbulence/noise seeds, not the training seed (default 1000 1001 1002)")
@@ -40,10 +44,10 @@ def add_parser(sub, bench) -> None:
                    help="close the loop with the integrator for N frames, then hand it to the policy; "
                         "only the frames after it are scored, for both controllers (default 0: both "
                         "start from a flat DM)")
-    p.add_argument("--misregistration", type=float, default=0.0, metavar="PITCH",
+    p.add_argument("--misregistration", type=pitch_float, default=0.0, metavar="PITCH",
                    help="shift the DM along x by this fraction of the actuator pitch after calibration, for "
                         "both controllers (a DM that drifted after training; default 0)")
     p.add_argument("--train", action="store_true", help="keep learning from the checkpoint (default: frozen)")
-    p.add_argument("--threads", type=int, default=1, help="torch CPU threads (default 1)")
+    p.add_argument("--threads", type=nonneg_int, default=1, help="torch CPU threads (default 1; 0 = torch default)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_evaluate)

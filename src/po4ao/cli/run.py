@@ -12,7 +12,7 @@ from ..config import ConfigError, apply_overrides, validate
 from ..jobs.main import RunConfig, RunSpec, run_job, split_overrides
 from ..jobs.rundir import open_run, read_config
 from ..learning.config import PRESETS, get_preset
-from . import add_scenario_args, device_arg, emit_json, nonneg_float, nonneg_int, pos_int
+from . import add_scenario_args, device_arg, emit_json, nonneg_float, nonneg_int, pos_int, seed_int
 
 __all__ = ["add_parser"]
 
@@ -22,7 +22,7 @@ RESUME_FLAGS = ("episodes", "parallel", "realtime", "latency", "compile", "threa
 
 _NOT_WITH_RESUME = (("scenario", "--scenario"), ("seed", "--seed"), ("overrides", "--set"), ("extra_delay", "--extra-delay"),
                     ("config", "--config"), ("preset", "--preset"), ("quick", "--quick"), ("backend", "--backend"),
-                    ("bench", "--bench"), ("out", "--out"), ("pretrained", "--pretrained"),
+                    ("bench", "--bench"), ("backend_args", "--backend-arg"), ("out", "--out"), ("pretrained", "--pretrained"),
                     ("overwrite", "--overwrite"), ("checkpoint_every", "--checkpoint-every"), ("device", "--device"),
                     ("train_device", "--train-device"), ("heldout_frames", "--heldout-frames"),
                     ("heldout_seeds", "--heldout-seeds"))
@@ -64,6 +64,8 @@ def build_run_config(args) -> RunConfig:
         spec.backend = args.backend
     if args.bench is not None:
         spec.bench = args.bench
+    if args.backend_args:
+        spec.backend_args = list(args.backend_args)
     if args.checkpoint_every is not None:
         spec.checkpoint_every = args.checkpoint_every
     if args.heldout_frames is not None or not args.config:
@@ -172,10 +174,11 @@ def add_parser(sub, bench) -> None:
     p.add_argument("--heldout-frames", type=nonneg_int, default=None,
                    help="after training, the final policy frozen vs the integrator on held-out seeds, frames per "
                         "seed (default 5000; 0 skips)")
-    p.add_argument("--heldout-seeds", type=nonneg_int, nargs="+", default=None, metavar="SEED",
+    p.add_argument("--heldout-seeds", type=seed_int, nargs="+", default=None, metavar="SEED",
                    help="held-out seeds (default: seed + 1000, seed + 1001)")
     p.add_argument("--quick", action="store_true",
-                   help="smoke-level budget (preset quick): shows the job runs end to end, not a result")
+                   help="smoke-level budget (preset quick; 25-80 s on 2 CPU cores with --scenario tiny): shows the "
+                        "job runs end to end, not a result")
     p.add_argument("--resume", default=None, metavar="RUN_DIR", help="continue a run from its last checkpoint")
     p.add_argument("--pretrained", default=None, metavar="RUN_DIR", help="start from a run's models and buffers, no warm-up")
     p.add_argument("--train-device", default=None, help="training device (default: --device)")

@@ -41,6 +41,12 @@ def check_plant_request(scenario: Scenario | None, backend: str, key: str = "run
         resolve_backend(backend)
     except (ValueError, RuntimeError) as e:
         raise ConfigError(key, str(e)) from None
+    if backend == "oopao":
+        import importlib.util
+
+        if importlib.util.find_spec("OOPAO") is None:  # po4ao's module imports OOPAO only when a plant is built
+            raise ConfigError(key, "'oopao': OOPAO is not installed; install the optional extra: "
+                                   "pip install 'po4ao[oopao]'")
     if scenario is not None and backend == "embedded" and scenario.wfs.kind != "shack-hartmann":
         raise ConfigError("wfs.kind", f"{scenario.wfs.kind!r}: the embedded simulator has only a Shack-Hartmann "
                                       "(use --backend oopao for a pyramid)")
@@ -86,9 +92,13 @@ class PlantFactory:
     """
 
     def __init__(self, cfg, plant=None, n_modes: int | None = None, wrapper=None):
+        from ..backends import parse_backend_args
+
         self._scenario, self._spec, self._device = cfg.scenario, cfg.run, cfg.po4ao.device.inference
+        self._options = parse_backend_args(cfg.run.backend_args, "run.backend_args")
         self._plant, self._wrapper = plant, wrapper
         self.built: list = []
+        self.on_built = None  # called once a plant has been built (the main job then writes its directory)
         if plant is not None:
             if plant.batch != 1:
                 raise ValueError(f"plant.batch is {plant.batch}: po4ao.run controls one system (batch 1)")
@@ -133,7 +143,9 @@ class PlantFactory:
             p = self._plant
         else:
             p = make_plant(self._scenario, self._spec.backend, batch=batch, device=self._device,
-                           identical_batch=identical, bench=self._spec.bench or None)
+                           identical_batch=identical, bench=self._spec.bench or None, options=self._options)
+        if self.on_built is not None:
+            self.on_built()
         if self._wrapper is not None:
             p = self._wrapper(p, role)
         self.built.append((role, p))
