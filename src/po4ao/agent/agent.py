@@ -37,6 +37,7 @@ from ..learning.trainer import Trainer
 from ..loop import ControlLoop, LoopBridge, plant_clock
 from ..pipeline import check_n_modes
 from ..runs import CheckpointError, RunDir, load_checkpoint_file
+from .frames import frame_accounting, late_hook
 from .inference import PolicyController
 from .path_guard import PathSupervisor
 from .safety import DivergenceGuard, GuardedController, check_weights
@@ -46,30 +47,12 @@ from .training import TrainingSpec, make_training
 __all__ = ["PO4AOAgent", "CHECKPOINT_VERSION"]
 
 
-def _late_and_published(c0: dict, c1: dict, frames: int) -> tuple[float | None, float]:
-    """Late frames between two ``frame_counters()`` readings, and the bench frames published meanwhile.
-
-    The bench published the ``frames`` po4ao read plus those it passed over (``stale_frames``)
-    or never saw (``dropped_frames``); ``late_frames`` (the bench's count) or po4ao's own
-    ``late_commands`` counts those without a new command.  The late fraction is their ratio.
-    """
-    key = "late_frames" if "late_frames" in c1 else "late_commands" if "late_commands" in c1 else None
-    if key is None or key not in c0:
-        return None, float(frames)
-    published = frames + sum(c1.get(k, 0) - c0.get(k, 0) for k in ("stale_frames", "dropped_frames"))
-    return c1[key] - c0[key], float(max(published, 1))
-
-
 def _raise_interrupt(signum, frame):
     """A second SIGINT/SIGTERM: stop at once (``finally`` blocks still run: checkpoint, safe DM)."""
     raise KeyboardInterrupt(signal.Signals(signum).name)
 
 CHECKPOINT_VERSION = 2
 """Version 2: one agent for every mode (slot, controller and training states)."""
-
-COUNTER_KEYS = ("late_frames", "dropped_commands", "late_commands", "stale_frames", "dropped_frames", "torn_frames",
-                "timeouts")
-"""Per-episode frame accounting copied from the plant's optional ``frame_counters()`` (differences)."""
 
 LATENCY_KEYS = ("p50_us", "p99_us", "p999_us", "max_us", "jitter_us", "inference_us", "state_us", "save_us")
 
@@ -397,7 +380,7 @@ class PO4AOAgent:
         first_po4ao = guarded and self.episode == self.cfg.rl.warmup_episodes and self.rt.guard_first_factor > 0
         if first_po4ao:  # the first policy on the loop: any sign of doing worse than the integrator trips
             self.guard.factor = self.rt.guard_first_factor
-        late_hook = self._late_hook() if guarded else None
+        late_hook = self._late_rule() if guarded else None
         path_hook = self.path_guard.frame_hook() if self.path_guard is not None and phase == "po4ao" else None
         hook = chain_hooks(self.guard.frame_hook if guarded else None, path_hook, late_hook, *self.frame_hooks,
                            self.pacer.frame_hook if self.pacer is not None else None)
@@ -413,7 +396,7 @@ class PO4AOAgent:
         res = self.loop.run(controller, self.cfg.rl.episode_length, recorder=buffer, progress=progress,
                             frame_hook=hook, stamper=self.latency)
         if c0 is not None:
-            info.update(self._frame_accounting(c0, self._counters(), res.frames))
+            info.update(frame_accounting(c0, self._counters(), res.frames))
         buffer.end_episode()
         self._loop_end = time.perf_counter()
         if guarded:
@@ -460,41 +443,13 @@ class PO4AOAgent:
         row["_t0"] = t0
         return row
 
-    def _late_hook(self):
+    def _late_rule(self):
         """The guard's late rule on a free-running plant (``realtime.guard_late_fraction``), or None."""
         rt = self.rt
         if not (self.free_running and self._counters is not None and rt.guard_late_fraction > 0):
             return None
-        win, limit, counters, guard = rt.guard_late_window, rt.guard_late_fraction, self._counters, self.guard
-        state = {"n": 0, "c": counters()}
-
-        def hook(t, obs):
-            state["n"] += 1
-            if state["n"] < win:
-                return
-            c0, c1 = state["c"], counters()
-            state["n"], state["c"] = 0, c1
-            late, published = _late_and_published(c0, c1, win)
-            if late is not None and late > limit * published and not guard.tripped:
-                guard.trip(t)
-                self._info["guard_late_trip"] = t
-
-        return hook
-
-    @staticmethod
-    def _frame_accounting(c0: dict, c1: dict, frames: int) -> dict:
-        """Per-episode differences of the plant's ``frame_counters()``, the late fraction and the frame jitter."""
-        out = {k: int(round(c1[k] - c0[k])) for k in COUNTER_KEYS if k in c0 and k in c1}
-        late, published = _late_and_published(c0, c1, frames)
-        if late is not None:
-            out["late_fraction"] = late / published
-        n = c1.get("frame_intervals", 0) - c0.get("frame_intervals", 0)
-        if n > 1:
-            m = (c1["frame_interval_sum_s"] - c0["frame_interval_sum_s"]) / n
-            var = (c1["frame_interval_sumsq_s2"] - c0["frame_interval_sumsq_s2"]) / n - m * m
-            out["frame_interval_us"] = m * 1e6
-            out["frame_jitter_us"] = math.sqrt(max(var, 0.0)) * 1e6
-        return out
+        return late_hook(self._counters, self.guard, rt.guard_late_window, rt.guard_late_fraction,
+                         lambda t: self._info.__setitem__("guard_late_trip", t))
 
     def _follow_fallback_level(self, obs_sq: torch.Tensor, first: int) -> None:
         """Set the guard's level to the fallback integrator's mean ‖o‖² over ``obs_sq[first + settle:]``."""

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import math
 
-from ..agent.agent import COUNTER_KEYS
+from ..agent.frames import COUNTER_KEYS
 
 __all__ = ["summarise", "headline", "frame_accounting", "divergent_episodes", "peak_ratio", "summary_md",
            "delay_text", "LATE_WARN"]
