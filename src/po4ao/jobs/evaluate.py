@@ -84,10 +84,16 @@ def _run_training(cfg, plant, checkpoint: Path, n_modes: int, gain: float, seed:
     agent.reset()
     agent.load_checkpoint(checkpoint, resume=False)
     _close_with_integrator(agent.loop, gain, handover)  # not recorded: the agent's buffers start after it
+    start = agent.loop.t
     agent.run()
     o = torch.tensor(obs_sq[:frames])
     r = torch.tensor(res_nm[:frames]) if len(res_nm) >= frames else None
-    return o, r
+    trips = {}
+    for name, g in (("guard", agent.guard), ("path_guard", getattr(agent.path_guard, "guard", None))):
+        if g is not None:
+            g.sync()
+            trips[f"{name}_trip_frames"] = [t - start for t in g.trips if t > start]
+    return o, r, trips
 
 
 def guarded_policy(pc, policy, gain: float, reference: float, path_state: dict | None = None):
@@ -295,9 +301,10 @@ def _evaluate_locked(rd, cfg, run_dir, seeds, frames, block, train, log, handove
             ri = _run_after_handover(make(), IntegratorController(gain), 1, cfg.po4ao.integrator.leak, seed, frames,
                                      gain, handover)
             level = float(ri.obs_sq[settle_frames(frames):, 0].double().mean())
-            o, r = _run_training(cfg, make(), rd.checkpoint_path, n_modes, gain, seed, frames,
-                                 handover=handover, reference=level)
+            o, r, trips = _run_training(cfg, make(), rd.checkpoint_path, n_modes, gain, seed, frames,
+                                        handover=handover, reference=level)
             rows.append(_compare(seed, ri.obs_sq[:, 0], o, ri.residual_rms_nm, r, block))
+            rows[-1].update(trips)
             rows[-1]["handover"] = handover
             log(f"seed {seed} (still learning): ratio {rows[-1]['ratio']:.3g}, min block {rows[-1]['min_block_ratio']:.3g}")
     else:
