@@ -445,7 +445,7 @@ def test_check_pipeline_wraps_plant_exceptions_and_warns_on_an_ignored_seed():
         check_pipeline(IgnoresSeed(10**9))
 
 
-# ------------------------------------------------------------- the battery's findings (benchmarks/bad_input_battery.py)
+# ------------------------------------------------------------- the battery's findings (tests/_bad_input_battery.py)
 def _main(argv, capsys) -> tuple[int, str]:
     """``po4ao ARGV`` in this process: (exit status, stderr); argparse errors are SystemExit(2)."""
     from po4ao.cli import main

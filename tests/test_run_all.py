@@ -42,3 +42,105 @@ def test_every_benchmark_script_exists_and_unknown_names_are_refused(tmp_path):
                        capture_output=True, text=True)
     assert p.returncode == 2 and "unknown benchmark" in p.stderr and "main_job" in p.stderr
     assert not (tmp_path / "R.md").exists()  # nothing written
+
+
+RESULTS = SCRIPT.parent / "RESULTS.md"
+BENCH = SCRIPT.parent
+
+
+def test_every_entry_has_a_block_and_its_minutes_are_the_blocks_wall_time():
+    """An entry of BENCHMARKS has a non-empty block, and its minutes are that block's wall time (rounded up)."""
+    import math
+    import re
+
+    ra = _load()
+    text = RESULTS.read_text()
+    for name, (cmd, minutes, what) in ra.BENCHMARKS.items():
+        assert ra.has_block(text, name), f"{name}: no block in RESULTS.md (move it to CANDIDATES)"
+        if name in ra.ESTIMATED:
+            continue
+        wall = ra.block_wall_s(text, name)
+        assert wall is not None, f"{name}: the block's stamp records no wall time"
+        assert minutes == max(1, math.ceil(wall / 60)), (name, minutes, wall)
+    for name in ra.CANDIDATES:
+        assert name not in ra.BENCHMARKS
+        assert not ra.has_block(text, name), f"{name} has a block now: move it to BENCHMARKS"
+    # the docstring's total is the sum of the entries
+    total = sum(m for _, m, _ in ra.BENCHMARKS.values())
+    stated = re.search(r"about (\d+) minutes", ra.__doc__)
+    assert stated and int(stated.group(1)) == total, (stated and stated.group(1), total)
+    cand = re.search(r"CANDIDATES` \((\d+) entries, about\s+(\d+) minutes", ra.__doc__)
+    assert cand and int(cand.group(1)) == len(ra.CANDIDATES)
+    assert int(cand.group(2)) == sum(m for _, m, _ in ra.CANDIDATES.values())
+
+
+def test_candidates_are_refused_nowhere_but_not_run_by_default(tmp_path):
+    ra = _load()
+    assert set(ra.CANDIDATES).isdisjoint(ra.BENCHMARKS)
+    for name, (cmd, minutes, what) in ra.CANDIDATES.items():
+        assert all(Path(c).exists() for c in cmd if c.endswith(".py")), name
+        assert minutes > 0 and what
+
+
+def test_front_table_is_built_from_records(tmp_path):
+    """Two records -> their rows, in the scenarios' order, a † on the transcribed one, '—' where not measured."""
+    import json
+
+    ra = _load()
+    (tmp_path / "b.json").write_text(json.dumps({
+        "name": "b", "provenance": "transcribed", "source": "RESULTS.md § x, commit abc1234", "commit": "abc1234",
+        "machine_short": "EPYC", "front": [{"scenario": "tiny +1", "controller": "PO4AO `cpu`", "training": [3.014, 0.055],
+                                            "frozen": [3.04, 0.04], "nm": None, "seeds": "4/5/6 / 3000/3001",
+                                            "link": "docs/notes/n.md#tiny"}]}))
+    (tmp_path / "a.json").write_text(json.dumps({
+        "name": "a", "provenance": "measured", "commit": "def5678", "machine": "Xeon, 2 cores",
+        "front": [{"scenario": "ghost-like +1", "controller": "PO4AO `cpu`", "training": [3.176, 0.023],
+                   "frozen": [3.173, 0.028], "nm": 131.3, "integrator_nm": 227.4, "seeds": "4/5/6 / 2000/2001"}]}))
+    table = ra.front_table(tmp_path).splitlines()
+    assert table[0].startswith("| scenario")
+    assert table[2] == ("| ghost-like +1 | PO4AO `cpu` | 3.18 ± 0.023 | 3.17 ± 0.028 | 131.3 (227.4) | "
+                        "4/5/6 / 2000/2001 | def5678 | Xeon, 2 cores |")
+    assert table[3] == ("| tiny +1 | [PO4AO `cpu`](docs/notes/n.md#tiny) | 3.01 ± 0.055 | 3.04 ± 0.04 | — | "
+                        "4/5/6 / 3000/3001 | abc1234† | EPYC |")
+    assert table[-1].startswith("† transcribed")
+    # and the block in RESULTS.md is replaced in place, nothing else touched
+    text = "# R\n\n<!-- BEGIN front_page -->\nold\n<!-- END front_page -->\n\nprose\n"
+    new = ra.replace_front_page(text, "T")
+    assert new == "# R\n\n<!-- BEGIN front_page -->\nT\n<!-- END front_page -->\n\nprose\n"
+
+
+def test_front_page_in_results_is_what_the_records_give():
+    """RESULTS.md's front table is the generated one (regenerate: run_all.py --front-page)."""
+    ra = _load()
+    text = RESULTS.read_text()
+    assert ra.replace_front_page(text, ra.front_table()) == text
+    assert text.index("<!-- BEGIN front_page -->") < 400  # at the top
+
+
+def test_records_say_where_they_come_from():
+    import json
+
+    for path in sorted((BENCH / "records").glob("*.json")):
+        rec = json.loads(path.read_text())
+        assert rec["provenance"] in ("measured", "transcribed"), path
+        assert rec.get("commit") and rec.get("date"), path
+        if rec["provenance"] == "transcribed":
+            assert "commit" in rec["source"] and ("RESULTS.md" in rec["source"] or "docs/notes" in rec["source"]), path
+
+
+def test_no_benchmark_script_imports_another_script():
+    """Scripts share helpers through benchmarks/_common.py only (issue 27 item 5)."""
+    import re
+
+    scripts = {p.stem for p in BENCH.rglob("*.py") if not p.name.startswith("_")}
+    # benchmarks/experiment.py belongs to the experiments branch, which drops its heldout_seeds import
+    checked = [p for p in BENCH.rglob("*.py") if p.name != "experiment.py"]
+    bad = []
+    for p in checked:
+        for line in p.read_text().splitlines():
+            m = re.match(r"\s*(?:from|import)\s+(\w+)", line)
+            if m and m.group(1) in scripts:
+                bad.append(f"{p.relative_to(BENCH)}: {line.strip()}")
+    assert not bad, bad
+    assert not list(BENCH.glob("*.py")) or {p.name for p in BENCH.glob("*.py")} <= {
+        "run_all.py", "experiment.py", "_common.py"}, "scripts belong in speed/ or studies/"

@@ -31,8 +31,8 @@ from pathlib import Path
 
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from heldout_seeds import _commit, _po4ao  # noqa: E402
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # benchmarks/_common.py
+from _common import commit as _commit, po4ao as _po4ao  # noqa: E402
 
 
 def _run(cfg, policy, seed: int, frames: int, handover: int, leak: float, modes_pinv=None):

@@ -26,9 +26,8 @@ import sys
 import tempfile
 from pathlib import Path
 
-if os.path.dirname(os.path.abspath(__file__)) not in sys.path:  # heldout_seeds.py beside this script
-    sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from heldout_seeds import _ms, _po4ao  # noqa: E402
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # benchmarks/_common.py
+from _common import ms as _ms, po4ao as _po4ao  # noqa: E402
 
 STEPS_3X = ("training.dynamics_steps=90,training.policy_steps=45,training.warmup_dynamics_steps=900,"
             "training.warmup_policy_steps=450")

@@ -15,42 +15,15 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import os
 import platform
-import subprocess
 import sys
 import time
 from pathlib import Path
 
 
-def _commit() -> str:
-    """The repository's short HEAD commit (for the tables' stamps)."""
-    return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
-                          cwd=Path(__file__).parent).stdout.strip()
-
-
-def _child_json(cmd: list[str]) -> dict:
-    """Run ``cmd`` (one thread); its last stdout line, parsed, or exit with the end of its stderr."""
-    p = subprocess.run(cmd, capture_output=True, text=True, env=dict(os.environ, OMP_NUM_THREADS="1"))
-    if p.returncode != 0:
-        raise SystemExit(f"{' '.join(map(str, cmd))} failed:\n{p.stderr[-3000:]}")
-    return json.loads(p.stdout.strip().splitlines()[-1])
-
-
-def _po4ao(*args) -> dict:
-    """``po4ao ARGS --json`` in a subprocess (one thread); its last stdout line, parsed."""
-    return _child_json([sys.executable, "-m", "po4ao.cli", *map(str, args), "--json"])
-
-
-def _ms(values) -> str:
-    """``"mean ± sample std"`` of the finite values (``"n/a"`` without any)."""
-    v = [x for x in values if x is not None and math.isfinite(x)]
-    if not v:
-        return "n/a"
-    m = sum(v) / len(v)
-    sd = math.sqrt(sum((x - m) ** 2 for x in v) / (len(v) - 1)) if len(v) > 1 else 0.0
-    return f"{m:.3f} ± {sd:.3f}"
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # benchmarks/_common.py
+from _common import commit as _commit, ms as _ms, po4ao as _po4ao  # noqa: E402
 
 
 def main() -> int:
@@ -93,6 +66,9 @@ def main() -> int:
     print(f"| **mean ± std** | **{_ms(r['ratio'] for r in rows)}** | {_ms(r['rms_ratio'] for r in rows)} | "
           f"{_ms(r['first'] for r in rows)} | **{_ms(r['frozen'] for r in rows)}** | "
           f"{_ms(r['frozen_min_block'] for r in rows)} | {_ms(r['frozen_rms'] for r in rows)} | |")
+    print(json.dumps({"scenario": args.scenario, "extra_delay": args.extra_delay, "preset": args.preset,
+                      "overrides": args.overrides, "heldout": args.heldout, "frames": args.frames, "mode": "sync",
+                      "rows": rows}))
     return 0
 
 

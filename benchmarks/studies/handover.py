@@ -20,8 +20,8 @@ import tempfile
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from heldout_seeds import _commit, _po4ao  # noqa: E402
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # benchmarks/_common.py
+from _common import commit as _commit, po4ao as _po4ao  # noqa: E402
 
 
 def main(argv=None) -> int:

@@ -14,12 +14,14 @@ library call in a child process — and classifies it:
 ``silent``     a bad input accepted silently, a wrong result, or a hang
 ``data_lost``  a run directory changed by a command that failed (or lost what it held)
 
-Usage::
+The test suite's slow tier runs every case as its own test
+(``tests/test_acceptance_bad_input.py``, ``pytest -m slow -k resume`` for a subset); the
+table of all of them::
 
-    python benchmarks/bad_input_battery.py            # table + summary line
-    python benchmarks/bad_input_battery.py --json     # ... and a JSON object as the last stdout line
-    python benchmarks/bad_input_battery.py -k resume  # only cases whose name contains "resume"
-    python benchmarks/bad_input_battery.py -j 2       # two cases at a time (default 2)
+    python tests/_bad_input_battery.py            # table + summary line
+    python tests/_bad_input_battery.py --json     # ... and a JSON object as the last stdout line
+    python tests/_bad_input_battery.py -k resume  # only cases whose name contains "resume"
+    python tests/_bad_input_battery.py -j 2       # two cases at a time (default 2)
 
 The exit status is 0 when every case is ``clear`` or ``edge_ok``.
 """

@@ -37,9 +37,8 @@ import time
 
 import torch
 
-if os.path.dirname(os.path.abspath(__file__)) not in sys.path:  # _timing.py beside this script, however started
-    sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from _timing import ControlStep, grid_and_projector, machine, make_policy, percentiles_us  # noqa: E402
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # benchmarks/_common.py
+from _common import ControlStep, grid_and_projector, machine, make_policy, percentiles_us  # noqa: E402
 
 
 def bench_pair(grid, projector, k: int, filters: int, frames: int, warmup: int, seed: int = 0) -> dict:

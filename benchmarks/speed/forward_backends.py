@@ -43,9 +43,8 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-if os.path.dirname(os.path.abspath(__file__)) not in sys.path:  # _timing.py beside this script, however started
-    sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from _timing import ControlStep, grid_and_projector, machine, make_policy, percentiles_us  # noqa: E402
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # benchmarks/_common.py
+from _common import ControlStep, grid_and_projector, machine, make_policy, percentiles_us  # noqa: E402
 
 
 def _policy(grid, projector, k: int, filters: int, seed: int = 0):

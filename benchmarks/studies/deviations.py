@@ -27,8 +27,8 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from heldout_seeds import _ms, _po4ao  # noqa: E402
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # benchmarks/_common.py
+from _common import ms as _ms, po4ao as _po4ao  # noqa: E402
 
 VARIANTS = {
     # name: (preset, overrides, what it is)
