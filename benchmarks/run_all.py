@@ -303,32 +303,43 @@ def write_record(name: str, cmd: list[str], stdout: str, commit: str, wall: floa
         values = json.loads(last) if last.startswith("{") else None
     except ValueError:
         values = None
+    path = records / f"{name}.json"
+    front = _front_rows(name, values)
+    if not front and path.exists():  # no extractor for this script: the old rows stay, shown as transcribed
+        old = json.loads(path.read_text())
+        front = [dict(r, transcribed=True, commit=r.get("commit", old.get("commit")),
+                      machine=r.get("machine", old.get("machine_short", old.get("machine"))))
+                 for r in old.get("front", [])]
     rec = {"name": name, "provenance": "measured", "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
            "commit": commit, "machine": machine_summary(), "mode": _mode(cmd),
            "seeds": _arg_values(cmd, "--seed", "--seeds"), "heldout": _arg_values(cmd, "--heldout"),
            "wall_s": round(wall, 1), "command": " ".join(c.replace(str(HERE.parent) + "/", "") for c in cmd[1:]),
-           "link": f"benchmarks/RESULTS.md#{name}", "values": values, "front": _front_rows(name, values)}
+           "link": f"#{name}", "values": values, "front": front}
     records.mkdir(parents=True, exist_ok=True)
-    path = records / f"{name}.json"
     path.write_text(json.dumps(rec, indent=1) + "\n")
     return path
 
 
 # The front table's order; a row of another scenario or controller goes after these, in file order.
 SCENARIOS = ["ghost-like +0", "ghost-like +1", "ghost-like +2", "ghost-like-faint +1", "OOPAO pyramid +1",
-             "misregistration 80 µm, +0", "ghost-like-vibration +1", "ghost-cascade +1", "tiny +1"]
+             "misregistration 80 µm, +0", "misregistration 80 µm, +1", "ghost-like-vibration +1", "ghost-cascade +1", "tiny +1"]
 CONTROLLERS = ["modal-gain integrator", "MIMO linear predictor", "local linear predictor", "PO4AO `cpu`",
                "PO4AO `cpu-path`"]
 
 
 def _cell(v) -> str:
+    """A number as the table prints it: ratios with 2 decimals, 3 with a spread, nm with 1; text as is."""
     if v is None:
         return "—"
     if isinstance(v, (list, tuple)):
-        return f"{v[0]:.3g} ± {v[1]:.2g}" if v[1] else f"{v[0]:.3g}"
-    if isinstance(v, float):
-        return f"{v:.3g}" if abs(v) < 100 else f"{v:.1f}"
+        return f"{v[0]:.3f} ± {v[1]:.3f}"
+    if isinstance(v, (int, float)):
+        return f"{v:.2f}" if abs(v) < 100 else f"{v:.1f}"
     return str(v)
+
+
+def _nm(v) -> str:
+    return f"{v:.1f}" if isinstance(v, (int, float)) else _cell(v)
 
 
 def front_table(records: Path = RECORDS) -> str:
@@ -357,16 +368,16 @@ def front_table(records: Path = RECORDS) -> str:
     for rec, r in rows:
         scen = r["scenario"] if r["scenario"] != last else ""
         last = r["scenario"]
-        nm = _cell(r.get("nm")) + (f" ({_cell(r['integrator_nm'])})" if r.get("integrator_nm") is not None else "")
-        mark = "†" if rec.get("provenance") == "transcribed" else ""
+        nm = _nm(r.get("nm")) + (f" ({_nm(r['integrator_nm'])})" if r.get("integrator_nm") is not None else "")
+        mark = "†" if rec.get("provenance") == "transcribed" or r.get("transcribed") else ""
         ctl = f"[{r['controller']}]({r['link']})" if r.get("link") else r["controller"]
         out.append(f"| {scen} | {ctl} | {_cell(r.get('training'))} | {_cell(r.get('frozen'))} | {nm} | "
                    f"{r.get('seeds', '—')} | {r.get('commit', rec.get('commit', '—'))}{mark} | "
                    f"{r.get('machine', rec.get('machine_short', rec.get('machine', '—')))} |")
-    if any(rec.get("provenance") == "transcribed" for rec, _ in rows):
+    if any(rec.get("provenance") == "transcribed" or r.get("transcribed") for rec, r in rows):
         out.append("")
-        out.append("† transcribed from a dated measurement (the record names its section); rerun "
-                   "`python benchmarks/run_all.py --only NAME` to re-measure.")
+        out.append("† transcribed from a dated measurement: its record (`benchmarks/records/NAME.json`) names the "
+                   "section and commit; `python benchmarks/run_all.py --only NAME` re-measures it where NAME is an entry.")
     return "\n".join(out)
 
 

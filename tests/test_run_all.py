@@ -98,9 +98,9 @@ def test_front_table_is_built_from_records(tmp_path):
                    "frozen": [3.173, 0.028], "nm": 131.3, "integrator_nm": 227.4, "seeds": "4/5/6 / 2000/2001"}]}))
     table = ra.front_table(tmp_path).splitlines()
     assert table[0].startswith("| scenario")
-    assert table[2] == ("| ghost-like +1 | PO4AO `cpu` | 3.18 ± 0.023 | 3.17 ± 0.028 | 131.3 (227.4) | "
+    assert table[2] == ("| ghost-like +1 | PO4AO `cpu` | 3.176 ± 0.023 | 3.173 ± 0.028 | 131.3 (227.4) | "
                         "4/5/6 / 2000/2001 | def5678 | Xeon, 2 cores |")
-    assert table[3] == ("| tiny +1 | [PO4AO `cpu`](docs/notes/n.md#tiny) | 3.01 ± 0.055 | 3.04 ± 0.04 | — | "
+    assert table[3] == ("| tiny +1 | [PO4AO `cpu`](docs/notes/n.md#tiny) | 3.014 ± 0.055 | 3.040 ± 0.040 | — | "
                         "4/5/6 / 3000/3001 | abc1234† | EPYC |")
     assert table[-1].startswith("† transcribed")
     # and the block in RESULTS.md is replaced in place, nothing else touched
@@ -144,3 +144,43 @@ def test_no_benchmark_script_imports_another_script():
     assert not bad, bad
     assert not list(BENCH.glob("*.py")) or {p.name for p in BENCH.glob("*.py")} <= {
         "run_all.py", "experiment.py", "_common.py"}, "scripts belong in speed/ or studies/"
+
+
+def _slugs(md: str) -> set[str]:
+    """GitHub's heading anchors of a markdown text (duplicates get -1, -2, ...)."""
+    import re
+
+    seen: dict[str, int] = {}
+    out = set()
+    in_code = False
+    for line in md.splitlines():
+        if line.startswith("```"):
+            in_code = not in_code
+        m = None if in_code else re.match(r"#{1,6} (.*)$", line)
+        if m:
+            s = re.sub(r"[^\w\- ]", "", m.group(1).strip().lower()).replace(" ", "-")
+            n = seen.get(s, 0)
+            seen[s] = n + 1
+            out.add(s if n == 0 else f"{s}-{n}")
+    return out
+
+
+def test_links_into_results_and_notes_resolve():
+    """Every relative link of README.md, RESULTS.md and docs/ (notes included) names a file and a heading there."""
+    import re
+
+    root = BENCH.parent
+    files = [root / "README.md", RESULTS, *sorted((root / "docs").rglob("*.md"))]
+    bad = []
+    for f in files:
+        text = f.read_text()
+        for target in re.findall(r"\]\(([^)\s]+)\)", text):
+            if re.match(r"[a-z]+:", target):
+                continue
+            path, _, anchor = target.partition("#")
+            dest = (f.parent / path).resolve() if path else f
+            if not dest.exists():
+                bad.append(f"{f.relative_to(root)}: {target} (no such file)")
+            elif anchor and dest.suffix == ".md" and anchor not in _slugs(dest.read_text()):
+                bad.append(f"{f.relative_to(root)}: {target} (no such heading)")
+    assert not bad, "\n".join(bad)

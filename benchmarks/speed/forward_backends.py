@@ -25,7 +25,7 @@ phases repeated in reverse order and pooled.
 Prints a markdown table and one JSON line.  The machine is shared: the load average is
 printed; compare rows of one run::
 
-    python benchmarks/forward_backends.py [--frames 2000] [--presets paper cpu]
+    python benchmarks/speed/forward_backends.py [--frames 2000] [--presets paper cpu]
 """
 
 from __future__ import annotations

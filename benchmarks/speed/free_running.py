@@ -6,7 +6,7 @@ reference: the bench waits for po4ao), then against the emulator free-running at
 ``--parallel process``.  Each job's own best-gain integrator runs on the same bench at the same
 rate.  Prints a markdown table (mean ± standard deviation over seeds) and one JSON line per job::
 
-    python benchmarks/free_running.py [--scenario ghost-like] [--rates 200 350 500] [--seeds 0 1 2]
+    python benchmarks/speed/free_running.py [--scenario ghost-like] [--rates 200 350 500] [--seeds 0 1 2]
         [--modes sync process] [--preset quick] [--json-out FILE]
 
 Columns: the true-residual variance ratio integrator / PO4AO (what leads), the ‖o‖² ratio, PO4AO's

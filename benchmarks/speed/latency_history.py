@@ -24,7 +24,7 @@ Prints a markdown table (µs: p50 / p99 / p99.9 of each, and the ratios full / i
 critical path) and one JSON line.  The machine is shared: compare the ratios, not the absolute
 numbers::
 
-    python benchmarks/latency_history.py [--frames 3000] [--histories 4 8 16 32 64]
+    python benchmarks/speed/latency_history.py [--frames 3000] [--histories 4 8 16 32 64]
 """
 
 from __future__ import annotations

@@ -17,7 +17,7 @@ run, as half the round trip of a ping-pong between two processes:
 
 ::
 
-    python benchmarks/shm_floor.py [--frames 5000]
+    python benchmarks/speed/shm_floor.py [--frames 5000]
 
 Prints a markdown table (µs, one way) and a JSON line.
 """

@@ -19,7 +19,7 @@ With ``--baseline DIR`` they are instead this package and another copy of it (``
 holds a package directory ``po4ao_before``, e.g. a copy of ``src/po4ao`` of an earlier
 commit, renamed), each with its default kernel, side by side in the same process.
 
-    python benchmarks/sim_speed.py [--frames 3000] [--batches 1 4 16 64] [--kernels torch numba]
+    python benchmarks/speed/sim_speed.py [--frames 3000] [--batches 1 4 16 64] [--kernels torch numba]
                                    [--baseline DIR] [--pin CORE]
 """
 

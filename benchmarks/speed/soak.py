@@ -6,7 +6,7 @@ episode records the control step's latency percentiles, the frame accounting (la
 stale, torn) and the resident memory of the three processes (control, training worker,
 emulator).  The verdict compares the first tenth of the run with the last::
 
-    python benchmarks/soak.py [--frames 1000000] [--hz 1000] [--scenario tiny] [--episode-length 1000]
+    python benchmarks/speed/soak.py [--frames 1000000] [--hz 1000] [--scenario tiny] [--episode-length 1000]
         [--json-out FILE]
 
 Targets (issue 26 item 8): 0 torn frames and none lost in transport, each process's RSS flat (< 5 %

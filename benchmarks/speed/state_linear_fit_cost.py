@@ -8,14 +8,14 @@ then one ridge solve (float64 Cholesky), and the whole :func:`fit_state_linear` 
 values tried, then one solve per value kept).  The data are random, so the ridge counts (and the
 number of solves) are those of noise, not of turbulence::
 
-    python benchmarks/state_linear_fit_cost.py [--k 16 24 32] [--levels 4] [--modes 300] [--episodes 60]
+    python benchmarks/speed/state_linear_fit_cost.py [--k 16 24 32] [--levels 4] [--modes 300] [--episodes 60]
 
 With ``--run RUN_DIR`` (a ``po4ao run`` with ``nn.linear_path_levels``), the
 last fit instead, on the telemetry the run's checkpoint holds (its warm-up and replay
 buffers), twice: the ridge grid tried from the largest value down with the early stop (the
 default), and the whole grid; their times, solves and the largest weight difference::
 
-    python benchmarks/state_linear_fit_cost.py --run RUN_DIR
+    python benchmarks/speed/state_linear_fit_cost.py --run RUN_DIR
 
 Prints a markdown table and a JSON line.
 """

@@ -26,7 +26,7 @@ Two conditions: ``alone`` (one thread, pinned to core 0 where there are 2+ cores
 pinned to core 1).  Prints a markdown table (median seconds per round and per step) and
 one JSON line.
 
-    python benchmarks/train_round.py [--rounds 5] [--conditions alone busy] [--variants ...]
+    python benchmarks/speed/train_round.py [--rounds 5] [--conditions alone busy] [--variants ...]
 """
 
 from __future__ import annotations

@@ -6,7 +6,7 @@ chunks so that a shared machine's load hits both alike, and, with ``--cascade``,
 ``ghost-cascade`` second stage with the live first stage vs the replayed one.  Prints a
 markdown table and a JSON line (frames/s and the ratio).
 
-    python benchmarks/turbulence_cost.py [--frames 3000] [--chunk 250] [--cascade]
+    python benchmarks/speed/turbulence_cost.py [--frames 3000] [--chunk 250] [--cascade]
 """
 
 from __future__ import annotations

@@ -7,7 +7,7 @@ mode, and evaluates each final policy frozen on held-out seeds (``po4ao evaluate
 the ``cpu`` preset itself in the same run (``--only ... cpu-paper`` adds the paper's method,
 every deviation reverted, which ``run_all --only heldout_seeds_paper`` measures on its own)::
 
-    python benchmarks/deviations.py --seeds 4 5 6 --heldout 2000 2001 --jobs 2 [--only skip head ...]
+    python benchmarks/studies/deviations.py --seeds 4 5 6 --heldout 2000 2001 --jobs 2 [--only skip head ...]
 
 A variant below ``cpu`` says what that deviation buys.  Runs are independent processes
 (one thread each), ``--jobs`` at a time; ~5-6 minutes per run on the 2-core machine.

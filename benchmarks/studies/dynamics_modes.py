@@ -8,7 +8,7 @@ predicted from its own ``k + 1`` past observations and ``k + 1`` actions (ridge 
 on the buffer's other episodes).  Errors are projected on the KL modes (nm² of phase, mean square
 per frame) and summed per mode group.  Prints a markdown table and one JSON line::
 
-    python benchmarks/dynamics_modes.py RUN_DIR [RUN_DIR ...] [--test-episodes 5]
+    python benchmarks/studies/dynamics_modes.py RUN_DIR [RUN_DIR ...] [--test-episodes 5]
 """
 
 from __future__ import annotations

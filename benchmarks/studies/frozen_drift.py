@@ -8,7 +8,7 @@ modal basis, which is not orthogonal in command space) and how much DM command e
 holds.  A decay of the frozen policy shows up as blocks that grow; the groups say which modes
 grow, and the leaks whether the drift is of the integrated command (a larger leak damps it)::
 
-    python benchmarks/frozen_drift.py RUN_DIR [--seed 0] [--frames 4000] [--block 500]
+    python benchmarks/studies/frozen_drift.py RUN_DIR [--seed 0] [--frames 4000] [--block 500]
         [--leaks 0.99 0.98 0.95] [--handover 50] [--groups 0 2 10 50 150 250 300]
         [--train "po4ao run arguments"]
 

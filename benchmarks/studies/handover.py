@@ -5,7 +5,7 @@ Trains the main job (``po4ao run --scenario S --preset P --extra-delay D --seed 
 on held-out seeds for each hand-over H, and prints the ratio and the per-block ratios as a
 markdown table (and a JSON line)::
 
-    python benchmarks/handover.py [--seed 0] [--heldout 5000 5001] [--frames 10000]
+    python benchmarks/studies/handover.py [--seed 0] [--heldout 5000 5001] [--frames 10000]
         [--block 1000] [--handovers 0 50 200]
 """
 

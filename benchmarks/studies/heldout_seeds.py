@@ -5,7 +5,7 @@ For each training seed: ``po4ao run`` (sync mode, the given preset and scenario)
 markdown table (mean ± sample std over the training seeds) stamped with date, machine,
 commit and load, for benchmarks/RESULTS.md::
 
-    python benchmarks/heldout_seeds.py --seeds 1 2 3 --heldout 2000 2001 --out /tmp/heldout \\
+    python benchmarks/studies/heldout_seeds.py --seeds 1 2 3 --heldout 2000 2001 --out /tmp/heldout \\
         [--scenario ghost-like] [--extra-delay 1] [--preset cpu] [--set KEY=VALUE ...]
 
 Each run takes ~3-6 minutes on the 2-core machine (ghost-like, cpu preset).

@@ -3,15 +3,15 @@
 ``po4ao linear --train-frames N`` for several N (telemetry of the integrator with noise on seeds
 1-4, the last one holding out the ridge choice; gain scan on seed 5), each scored on the same
 held-out seed.  PO4AO's counterpart is ``frames_to_beat_integrator`` of ``po4ao run`` (warm-up
-included), reported by ``benchmarks/heldout_seeds.py``.  With 24 past frames and 300 modes the fit
+included), reported by ``benchmarks/studies/heldout_seeds.py``.  With 24 past frames and 300 modes the fit
 needs at least 24 x 300 = 7 200 training windows (80 % of the frames, 4 runs): below ~9 700
 telemetry frames ``po4ao linear`` refuses to fit (ghost-like).  ``--local-radius R`` adds the
 spatially-local predictor (one ``n x (2R+1)²`` filter shared by all actuators), and ``--no-mimo``
 leaves the MIMO fit out, so the local one can be measured on fewer frames than the MIMO minimum.
 Prints a markdown table and a JSON line::
 
-    python benchmarks/linear_frames.py [--scenario ghost-like] [--frames-list 10000 15000 25000]
-    python benchmarks/linear_frames.py --local-radius 2 --no-mimo --frames-list 1000 2500 5000 25000
+    python benchmarks/studies/linear_frames.py [--scenario ghost-like] [--frames-list 10000 15000 25000]
+    python benchmarks/studies/linear_frames.py --local-radius 2 --no-mimo --frames-list 1000 2500 5000 25000
 
 On ghost-like each point takes ~1-2 min on the 2-core machine.
 """

@@ -10,7 +10,7 @@ drops 200 settling frames; ``evaluate`` scores all frames from a flat DM, or wit
 the policy takes over; on tiny the difference in PO4AO's ratio is below 1 %).  Prints a markdown
 table and a JSON line::
 
-    python benchmarks/linear_gap.py [--scenario tiny] [--seeds 4 5 6] [--heldout 3000 3001]
+    python benchmarks/studies/linear_gap.py [--scenario tiny] [--seeds 4 5 6] [--heldout 3000 3001]
         [--handover 200] [--backend oopao] [--set wfs.kind=pyramid] [--variant NAME=KEY=VALUE,KEY=VALUE ...]
 
 Default variants: the ``cpu`` preset, and the ``cpu`` preset with 3x the gradient steps of every

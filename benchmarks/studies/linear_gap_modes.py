@@ -9,7 +9,7 @@ integrator and the predictor start from a flat DM and are scored after
 so every controller is scored on the same frames.  Prints a markdown table (mean ‖o‖² per frame
 carried by each mode group, and PO4AO ÷ linear per group) and one JSON line::
 
-    python benchmarks/linear_gap_modes.py RUN_DIR [RUN_DIR ...] [--seed 1000] [--frames 5000]
+    python benchmarks/studies/linear_gap_modes.py RUN_DIR [RUN_DIR ...] [--seed 1000] [--frames 5000]
 
 The runs must share one scenario (ghost-like +1 frame: ~5 min for the fit and ~1 min per controller
 on the 2-core machine).

@@ -6,7 +6,7 @@ maximum resident set size (``resource.getrusage``), and prints a markdown table 
 summary (both metrics, both controllers, held-out ratio, first episode, guard trips,
 mode) and the JSON summary as the last line::
 
-    python benchmarks/main_job.py [--scenario ghost-like] [--preset cpu] [--extra-delay 1] [--seed 0]
+    python benchmarks/studies/main_job.py [--scenario ghost-like] [--preset cpu] [--extra-delay 1] [--seed 0]
         [--out DIR] [--set KEY=VALUE ...] [--po4ao-arg=--parallel --po4ao-arg=process ...] [--no-numba]
 
 ``--no-numba`` runs the child with ``PO4AO_NO_NUMBA=1``: the simulator's torch/numpy path instead

@@ -15,7 +15,7 @@ pitch: 40, 80, 120 µm) and every controller is scored again on the same frames:
 
 Prints markdown tables and a JSON line::
 
-    python benchmarks/misregistration_linear.py [--extra-delay 0] [--seed 0] [--eval-seed 3000]
+    python benchmarks/studies/misregistration_linear.py [--extra-delay 0] [--seed 0] [--eval-seed 3000]
         [--shifts 0.13333 0.26667 0.4] [--train-frames 10000]
 """
 

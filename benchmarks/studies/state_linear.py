@@ -9,7 +9,7 @@ state's history ``k`` (``--k``, one fit per value; default 16, the ``cpu`` prese
 after 200 frames against the integrator, as ``po4ao linear`` scores its controllers.  Prints a
 markdown table and a JSON line::
 
-    python benchmarks/state_linear.py [--scenario ghost-like] [--extra-delay 1] [--eval-seed 3000] [--k 16 24 32]
+    python benchmarks/studies/state_linear.py [--scenario ghost-like] [--extra-delay 1] [--eval-seed 3000] [--k 16 24 32]
         [--levels 0 1]
 
 ``--levels N ...``: the law also with the last N pseudo-open-loop levels (0: increments only,

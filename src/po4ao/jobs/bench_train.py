@@ -3,7 +3,7 @@
 Also per preset: the policy step with the reference rollout (``policy_step_reference_s``,
 state shifted and both networks re-run per step) against the default split rollout, and
 both steps under the bfloat16 autocast option (``*_bf16_s``).  The whole cpu-preset round
-with sampling, side by side and with a second core busy: ``benchmarks/train_round.py``.
+with sampling, side by side and with a second core busy: ``benchmarks/speed/train_round.py``.
 """
 
 from __future__ import annotations

@@ -92,7 +92,7 @@ class TrainingConfig:
     precision: Literal["fp32", "bf16"] = "fp32"
     """Arithmetic of the training steps: ``bf16`` runs the forward and backward passes under
     bfloat16 autocast (weights, optimiser state and losses stay float32): ~2x faster rounds on
-    CPUs with AMX/AVX512-BF16 (benchmarks/train_round.py), a different trajectory beyond
+    CPUs with AMX/AVX512-BF16 (benchmarks/speed/train_round.py), a different trajectory beyond
     rounding (checked on ``tiny`` only: ratios within 0.2 %), so off by default.  Without
     native bfloat16 (e.g. AVX2 only) oneDNN emulates it, ~10x *slower*: the trainer warns."""
 
@@ -235,7 +235,7 @@ class NNConfig:
     Δo model gave a policy that only held its gain while being retrained every episode —
     frozen, it decayed to the integrator's ‖o‖² within ~1 000 frames on unseen seeds —
     while the direct model's frozen policy holds 3.2x flat over 5 000 frames
-    (benchmarks/RESULTS.md, "Frozen policy on held-out seeds")."""
+    (docs/notes/2026-12-13-history.md, "Frozen policy on held-out seeds")."""
 
     def validate(self, key: str) -> None:
         check(self.filters >= 1, f"{key}.filters", f"must be >= 1, got {self.filters}")

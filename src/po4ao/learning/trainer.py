@@ -93,10 +93,10 @@ class Trainer:
         self.precision = precision
         """``fp32`` (default) or ``bf16``: forward passes of both steps under bfloat16 autocast
         (weights, optimiser state and losses stay float32).  Changes the training trajectory
-        beyond rounding, hence off by default (benchmarks/train_round.py measures it)."""
+        beyond rounding, hence off by default (benchmarks/speed/train_round.py measures it)."""
         if precision == "bf16" and self.device.type == "cpu" and not cpu_has_native_bf16():
             warnings.warn("training.precision = 'bf16' on a CPU without native bfloat16 (AVX512-BF16 or AMX): "
-                          "oneDNN emulates it, ~10x slower than fp32 (benchmarks/train_round.py measured 20.4 s "
+                          "oneDNN emulates it, ~10x slower than fp32 (benchmarks/speed/train_round.py measured 20.4 s "
                           "against 2.1 s per cpu-preset round on an AVX2 machine); use fp32 here", RuntimeWarning,
                           stacklevel=2)
 
