@@ -184,3 +184,49 @@ def test_links_into_results_and_notes_resolve():
             elif anchor and dest.suffix == ".md" and anchor not in _slugs(dest.read_text()):
                 bad.append(f"{f.relative_to(root)}: {target} (no such heading)")
     assert not bad, "\n".join(bad)
+
+
+def test_write_record_from_a_json_line_and_old_rows_kept_as_transcribed(tmp_path):
+    import json
+
+    ra = _load()
+    values = {"scenario": "ghost-like", "extra_delay": 1, "preset": "cpu", "overrides": [], "heldout": [2000, 2001],
+              "rows": [{"seed": 4, "ratio": 3.0, "frozen": 3.1, "po_nm": 130.0, "int_nm": 220.0},
+                       {"seed": 5, "ratio": 3.2, "frozen": 3.3, "po_nm": 132.0, "int_nm": 230.0}]}
+    cmd = [sys.executable, "benchmarks/studies/heldout_seeds.py", "--seeds", "4", "5", "--heldout", "2000", "2001"]
+    path = ra.write_record("heldout_seeds", cmd, "| table |\n" + json.dumps(values) + "\n", "abc1234", 61.0, tmp_path)
+    rec = json.loads(path.read_text())
+    assert rec["provenance"] == "measured" and rec["commit"] == "abc1234" and rec["mode"] == "sync"
+    assert rec["seeds"] == ["4", "5"] and rec["heldout"] == ["2000", "2001"] and rec["values"] == values
+    (row,) = rec["front"]
+    assert row["scenario"] == "ghost-like +1" and row["controller"] == "PO4AO `cpu`" and row["nm"] == 131.0
+    assert abs(row["training"][0] - 3.1) < 1e-12 and row["seeds"] == "4/5 / 2000/2001"
+    assert "†" not in ra.front_table(tmp_path)
+    # an entry without an extractor keeps its transcribed rows, still marked, with their own commit
+    (tmp_path / "linear_gap.json").write_text(json.dumps({
+        "name": "linear_gap", "provenance": "transcribed", "source": "RESULTS.md § x, commit old1234",
+        "commit": "old1234", "machine_short": "EPYC",
+        "front": [{"scenario": "tiny +1", "controller": "PO4AO `cpu`", "frozen": 3.04}]}))
+    ra.write_record("linear_gap", [sys.executable, "x.py", "--parallel", "process"], "no json\n", "new5678", 5.0,
+                    tmp_path)
+    rec = json.loads((tmp_path / "linear_gap.json").read_text())
+    assert rec["provenance"] == "measured" and rec["mode"] == "parallel" and rec["values"] is None
+    assert rec["front"][0]["transcribed"] and rec["front"][0]["commit"] == "old1234"
+    assert "| old1234† | EPYC |" in ra.front_table(tmp_path)
+
+
+def test_front_page_option_measures_nothing(tmp_path):
+    import json
+
+    (tmp_path / "rec").mkdir()
+    (tmp_path / "rec" / "a.json").write_text(json.dumps({
+        "name": "a", "provenance": "measured", "commit": "c0ffee1", "date": "d", "machine": "m",
+        "front": [{"scenario": "tiny +1", "controller": "PO4AO `cpu`", "frozen": 3.0}]}))
+    results = tmp_path / "R.md"
+    results.write_text("# R\n\nprose\n")
+    p = subprocess.run([sys.executable, str(SCRIPT), "--front-page", "--results", str(results), "--records",
+                        str(tmp_path / "rec")], capture_output=True, text=True, timeout=60)
+    assert p.returncode == 0, p.stderr
+    text = results.read_text()
+    assert text.startswith("# R\n\n<!-- BEGIN front_page -->\n| scenario") and text.endswith("prose\n")
+    assert "| tiny +1 | PO4AO `cpu` | — | 3.00 | — | — | c0ffee1 | m |" in text
