@@ -39,8 +39,9 @@ def base(tmp_path_factory):
 FINDINGS = {
     "dir-resume-config-delay-changed": "data_lost: `--resume` of a run whose config.toml changed its delay "
                                        "rewrites gain_scan.json before refusing (exit 2)",
-    "sig-int-in-gain-scan": "silent: SIGINT during the gain scan leaves no config.toml (the run directory "
-                            "is not resumable)",
+    "sig-int-in-gain-scan": "silent, timing-dependent: a SIGINT during the gain scan either leaves no "
+                            "config.toml (not resumable) or kills the process (exit -2, not 130) after it "
+                            "printed the resume line",
 }
 
 
