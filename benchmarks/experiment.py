@@ -24,7 +24,7 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from heldout_seeds import _child_json, _commit  # noqa: E402
+from _common import child_json as _child_json, commit as _commit  # noqa: E402
 
 
 def _sections(md: str, titles: tuple[str, ...]) -> str:

@@ -7,7 +7,7 @@ learning): the ‖o‖² ratio to the best-gain integrator on the same shifted D
 residuals, and where the guards tripped (the path supervisor's CNN-only fallback, the
 divergence guard's integrator)::
 
-    python benchmarks/path_supervisor.py [--presets cpu-path cpu] [--seed 6]
+    python benchmarks/studies/path_supervisor.py [--presets cpu-path cpu] [--seed 6]
         [--heldout 3004 3005] [--shifts 0 0.27 0.405] [--train-shift 0.27] [--out /tmp/po4ao-path-sup]
 
 Prints a markdown table and a JSON line.  ~25 min per preset on the 2-core machine (cpu-path:
@@ -18,29 +18,13 @@ from __future__ import annotations
 
 import argparse
 import json
-import platform
 import subprocess
 import sys
 import time
 from pathlib import Path
 
-
-def _commit() -> str:
-    try:
-        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
-                              cwd=Path(__file__).resolve().parent, check=True).stdout.strip()
-    except (OSError, subprocess.CalledProcessError):
-        return "unknown"
-
-
-def _cpu() -> str:
-    try:
-        info = Path("/proc/cpuinfo").read_text()
-        name = next(line.split(":", 1)[1].strip() for line in info.splitlines() if line.startswith("model name"))
-        flags = next(line for line in info.splitlines() if line.startswith("flags"))
-        return name + (" AVX-512" if "avx512f" in flags else " AVX2") + (" BF16" if "avx512_bf16" in flags else "")
-    except (OSError, StopIteration):
-        return platform.processor() or "unknown"
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # benchmarks/_common.py
+from _common import commit as _commit, machine_summary  # noqa: E402
 
 
 def main(argv=None) -> int:
@@ -77,7 +61,7 @@ def main(argv=None) -> int:
                              "worst_block_nm": max(r.get("po4ao_rms_blocks") or [float("nan")]),
                              "path_trips": r.get("path_guard_trip_frames", []),
                              "guard_trips": r.get("guard_trip_frames", [])})
-    print(f"{time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}, commit {_commit()}, {_cpu()}, "
+    print(f"{time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}, commit {_commit()}, {machine_summary()}, "
           f"{time.time() - t0:.0f} s, sync mode, training seed {args.seed}, ghost-like +1 frame\n")
     print("| preset | shift (pitch) | policy | held-out seed | ‖o‖² ratio | integrator nm | PO4AO nm | worst 500-frame block nm "
           "| path supervisor trips (frame) | integrator guard trips |")
@@ -86,7 +70,7 @@ def main(argv=None) -> int:
         print(f"| {r['preset']} | {r['shift_pitch']:g} | {r['mode']} | {r['seed']} | {r['ratio']:.2f} | "
               f"{r['integrator_nm']:.1f} | {r['po4ao_nm']:.1f} | {r['worst_block_nm']:.1f} | "
               f"{r['path_trips'] or '-'} | {r['guard_trips'] or '-'} |")
-    print(json.dumps({"rows": rows, "commit": _commit(), "cpu": _cpu()}))
+    print(json.dumps({"rows": rows, "commit": _commit(), "cpu": machine_summary()}))
     return 0
 
 
