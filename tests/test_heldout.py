@@ -129,3 +129,13 @@ def test_evaluate_cli_hand_over(tiny_run, capsys):
     assert "after 100 integrator frames" in cap.err
     with pytest.raises(SystemExit):
         main(["evaluate", str(tiny_run), "--seeds", "100", "--handover", "-5"])
+
+
+def test_evaluate_fewer_frames_than_a_block_scores_one_block(tiny_run, capsys):
+    from po4ao.cli import main
+
+    assert main(["evaluate", str(tiny_run), "--seeds", "101", "--frames", "200", "--json"]) == 0  # --block 500
+    cap = capsys.readouterr()
+    out = json.loads(cap.out.strip().splitlines()[-1])
+    assert out["block"] == 200 and len(out["per_seed"][0]["po4ao_blocks"]) == 1
+    assert "one block of 200 frames" in cap.err

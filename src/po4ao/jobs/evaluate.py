@@ -260,6 +260,10 @@ def _evaluate_locked(rd, cfg, run_dir, seeds, frames, block, train, log, handove
     from ..config import ConfigError
     from ..loop import settle_frames
     from ..runs import CheckpointError, atomic_write_text, json_safe, load_checkpoint_file
+
+    if block > frames:  # one block of every scored frame, not zero blocks
+        log(f"block {block} > frames {frames}: one block of {frames} frames")
+        block = frames
     from .export import policy_from_run
     from .plant_factory import PYTHON_PLANT_HINT
 
