@@ -17,7 +17,8 @@ from . import add_scenario_args, device_arg, emit_json, nonneg_float, nonneg_int
 __all__ = ["add_parser"]
 
 
-RESUME_FLAGS = ("episodes", "parallel", "realtime", "latency", "compile", "threads", "json")
+RESUME_FLAGS = ("episodes", "parallel", "realtime", "latency", "compile", "threads", "json", "monitor", "monitor_port",
+                "monitor_host")
 """What ``--resume`` may change; every other flag is refused (the run's config.toml holds the rest)."""
 
 _NOT_WITH_RESUME = (("scenario", "--scenario"), ("seed", "--seed"), ("overrides", "--set"), ("extra_delay", "--extra-delay"),
@@ -115,8 +116,13 @@ def cmd_run(args) -> int:
     else:
         cfg = build_run_config(args)
         out = args.out or f"runs/{time.strftime('%Y%m%d-%H%M%S')}-{cfg.scenario.name}-{cfg.po4ao.preset}"
-    summary = run_job(cfg, out, resume=bool(args.resume), pretrained=args.pretrained, progress=True,
-                      overwrite=bool(getattr(args, "overwrite", False)))
+    monitor = start_monitor(out, args.monitor_port, args.monitor_host) if getattr(args, "monitor", False) else None
+    try:
+        summary = run_job(cfg, out, resume=bool(args.resume), pretrained=args.pretrained, progress=True,
+                          overwrite=bool(getattr(args, "overwrite", False)))
+    finally:
+        if monitor is not None:
+            stop_monitor(monitor)
     if summary.get("interrupted"):
         print(f"interrupted ({summary.get('phase')}) after episode {summary['episodes_done']}; resume with: "
               f"po4ao run --resume {summary['run_dir']}", file=sys.stderr)
@@ -130,6 +136,59 @@ def cmd_run(args) -> int:
     if args.json:
         emit_json(summary)
     return 0
+
+
+def start_monitor(run_dir, port: int, host: str, timeout_s: float = 20.0):
+    """Start ``po4ao monitor run_dir`` as its own process (niced: the loop keeps the CPU) and print its URL.
+
+    The monitor reads what the loop writes; the loop never waits for it.  Returns the process
+    (or None when it could not start: the run goes on without it, with a warning).
+    """
+    import os
+    import subprocess
+    import threading
+
+    cmd = [sys.executable, "-m", "po4ao.monitor", str(run_dir), "--port", str(port), "--host", host]  # no torch import
+
+    def lower_priority():  # in the child, before exec
+        try:
+            os.nice(10)
+        except OSError:
+            pass
+
+    try:
+        proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, bufsize=1,
+                                preexec_fn=lower_priority if os.name == "posix" else None)
+    except OSError as e:
+        print(f"warning: the monitor did not start ({e}); the run goes on without it", file=sys.stderr)
+        return None
+    first = threading.Event()
+
+    def relay():  # the monitor's lines go to our stderr (its URL first)
+        for line in proc.stdout:
+            print(line.rstrip("\n"), file=sys.stderr, flush=True)
+            if "http://" in line:
+                first.set()
+        first.set()
+
+    threading.Thread(target=relay, daemon=True).start()
+    if not first.wait(timeout_s) or proc.poll() not in (None, 0):
+        print(f"warning: the monitor did not announce its URL (exit {proc.poll()}); the run goes on without it",
+              file=sys.stderr)
+    return proc
+
+
+def stop_monitor(proc, timeout_s: float = 5.0) -> None:
+    """End the monitor process started by :func:`start_monitor` (SIGTERM, then SIGKILL)."""
+    import subprocess
+
+    if proc.poll() is None:
+        proc.terminate()
+        try:
+            proc.wait(timeout_s)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(timeout_s)
 
 
 def cmd_bench_train(args) -> int:
@@ -188,6 +247,12 @@ def add_parser(sub, bench) -> None:
     p.add_argument("--latency", action="store_true", help="record per-frame latency and report it per episode")
     p.add_argument("--compile", default=None, choices=["none", "script", "compile"],
                    help="inference path: eager, TorchScript trace or torch.compile")
+    p.add_argument("--monitor", action="store_true",
+                   help="serve the live monitor of this run (po4ao monitor RUN_DIR, its own process) while it runs; "
+                        "the URL is printed")
+    p.add_argument("--monitor-port", type=nonneg_int, default=8765, help="the monitor's port (default 8765; 0 = any free)")
+    p.add_argument("--monitor-host", default="127.0.0.1",
+                   help="the monitor's interface (default 127.0.0.1; another one prints a URL with a token)")
     p.set_defaults(func=cmd_run)
 
     b = bench.add_parser("train", help="seconds per dynamics and policy step, grouped ensemble vs member loop")

@@ -131,7 +131,10 @@ class RunData:
         self.run_dir = Path(run_dir)
         self.ttl_s = float(ttl_s)
         self._metrics = JsonlTail(self.run_dir / "metrics.jsonl")
-        self._lock = threading.Lock()  # one reader of the files at a time
+        self._locks: dict = {}  # one per panel answer: a slow panel never holds up another
+        self._locks_lock = threading.Lock()
+        self._metrics_lock = threading.Lock()
+        self._tel_lock = threading.Lock()
         self._cache: dict = {}
         self._telemetry = None
         self._basis_cache = None
@@ -145,7 +148,11 @@ class RunData:
         hit = self._cache.get(key)
         if hit is not None and now - hit[0] < self.ttl_s:
             return hit[1]
-        with self._lock:
+        with self._locks_lock:
+            lock = self._locks.setdefault(key, threading.Lock())
+            if len(self._locks) > 256:
+                self._locks.clear()
+        with lock:  # N clients asking the same answer at once: one computes, the others reuse it
             hit = self._cache.get(key)
             if hit is not None and time.monotonic() - hit[0] < self.ttl_s:
                 return hit[1]
@@ -155,9 +162,9 @@ class RunData:
             except Exception as e:  # a panel's failure is that panel's, never the server's
                 out = {"error": f"{type(e).__name__}: {e}"}
             out.setdefault("t_unix", time.time())
-            self._cache[key] = (time.monotonic(), out)
             if len(self._cache) > 256:
                 self._cache.clear()
+            self._cache[key] = (time.monotonic(), out)
             return out
 
     PANELS = ("status", "episodes", "frames", "maps", "modes", "psd", "latency", "camera")
@@ -175,25 +182,29 @@ class RunData:
             return {}
 
     def _rows(self) -> list[dict]:
-        self._metrics.poll()
+        with self._metrics_lock:
+            self._metrics.poll()
+            got = list(self._metrics.rows)
         rows = {}
-        for r in self._metrics.rows:
+        for r in got:
             if "episode" in r:
                 rows[int(r["episode"])] = r  # an episode written again (resume): the last row wins
         return [rows[k] for k in sorted(rows)]
 
     def telemetry(self):
         """The run's :class:`TelemetryReader` (refreshed), or None when the run writes none (yet)."""
-        if not (self.run_dir / "telemetry" / "index.json").exists():
-            self._telemetry = None
-            return None
-        if self._telemetry is None:
-            from ..telemetry.store import TelemetryReader
+        with self._tel_lock:
+            if not (self.run_dir / "telemetry" / "index.json").exists():
+                self._telemetry = None
+                return None
+            if self._telemetry is None:
+                from ..telemetry.store import TelemetryReader
 
-            self._telemetry = TelemetryReader(self.run_dir)
-        else:
-            self._telemetry.refresh()
-        return self._telemetry if self._telemetry.exists else None
+                self._telemetry = TelemetryReader(self.run_dir)
+            elif time.monotonic() - getattr(self, "_tel_refreshed", 0) > self.ttl_s / 2:
+                self._telemetry.refresh()
+            self._tel_refreshed = time.monotonic()
+            return self._telemetry if self._telemetry.exists else None
 
     # ------------------------------------------------------------------ panels
     def p_status(self) -> dict:

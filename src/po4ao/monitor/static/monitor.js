@@ -59,6 +59,7 @@
     for (const [id, p] of Object.entries(plots)) p.setSize({ width: width(id), height: p.height });
   });
   const logY = { distr: 3 };
+  const INT_INCRS = [1, 2, 5, 10, 20, 50, 100, 200, 500, 1000, 2000, 5000, 10000];  // whole episodes on x
   const axis = (label, extra) => Object.assign({ label: label, labelSize: 18, size: 52 }, extra || {});
   // plain tick labels on log axes: 0.02, 0.05, 0.1 (not 2e-2)
   const logVals = (u, vals) => vals.map(v => v === null ? "" : (Math.abs(v) >= 1e4 || Math.abs(v) < 1e-3)
@@ -137,7 +138,7 @@
     if (!n) return;
     plot("plot-learning", {
       scales: { x: { time: false }, y: logY },
-      axes: [axis("episode"), axis("Σ‖o‖² per episode", { values: logVals, size: 60 })],
+      axes: [axis("episode", { incrs: INT_INCRS }), axis("Σ‖o‖² per episode", { values: logVals, size: 60 })],
       series: [{ label: "episode" },
                { label: "integrator (best gain" + (j.integrator.gain ? " " + j.integrator.gain : "") + ")", stroke: BLUE, width: 2 },
                { label: "PO4AO", stroke: RED, width: 2 }],
@@ -258,7 +259,7 @@
     if (j.late && j.late.length) {
       plot("plot-late", {
         scales: { x: { time: false } },
-        axes: [axis("episode"), axis("frames")],
+        axes: [axis("episode", { incrs: INT_INCRS }), axis("frames")],
         series: [{ label: "episode" },
                  { label: "late frames", stroke: ORANGE, fill: "rgba(255,127,14,0.3)", paths: uPlot.paths.bars({ size: [0.6, 40] }), points: { show: false } },
                  { label: "dropped frames", stroke: RED, width: 2 }],
@@ -276,7 +277,7 @@
     const pv = rows.map(r => (r.policy_version === undefined || r.policy_version === null ? null : r.policy_version));
     plot("plot-training", {
       scales: { x: { time: false }, v: { auto: true } },
-      axes: [axis("episode"), axis("seconds"), { scale: "v", side: 1, label: "policy version", labelSize: 18, size: 44, grid: { show: false } }],
+      axes: [axis("episode", { incrs: INT_INCRS }), axis("seconds"), { scale: "v", side: 1, label: "policy version", labelSize: 18, size: 44, grid: { show: false } }],
       series: [{ label: "episode" },
                { label: "training round (s)", stroke: GREEN, width: 2 },
                { label: "episode budget (s)", stroke: GREY, width: 1.5, dash: [6, 4] },
@@ -323,7 +324,7 @@
 
   // ------------------------------------------------------------------ the loop
   async function safely(fn) {
-    try { await fn(); } catch (e) { mon.errors.push(String(e)); }
+    try { await fn(); } catch (e) { mon.errors.push(String(e) + (e && e.stack ? " @ " + e.stack.split("\n")[1] : "")); }
   }
   async function tick() {
     const slow = state.tick % SLOW_EVERY === 0;
