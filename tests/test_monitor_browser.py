@@ -144,7 +144,7 @@ def test_monitor_in_chromium_live_then_replay(browser, tmp_path):
     t_start = time.monotonic()
     run = tmp_path / "run"
     cmd = [sys.executable, "-m", "po4ao", "run", "--preset", "tiny", "--out", str(run), "--episodes", "8",
-           "--heldout-frames", "0", "--set", "integrator.gain=1.5", "--realtime", "200", "--latency",
+           "--heldout-frames", "0", "--set", "integrator.gain=1.5", "--realtime", "1000", "--latency",
            "--monitor", "--monitor-port", "0"]
     if RECORDER:
         cmd.append("--telemetry")
