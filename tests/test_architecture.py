@@ -16,8 +16,11 @@ LAYERS = {
     "learning": 3,  # models, replay, trainer
     "agent": 4,  # Algorithm 1, training workers, weight slot, hooks
     "jobs": 5, "plots": 5, "gym": 5,  # orchestration; Gymnasium environments over the plants
+    "telemetry": 1,  # the frame-level telemetry store (written by the loop, read by the monitor)
+    "monitor": 5,  # the live monitor (its own process): reads run directories, serves a page
     "cli": 6,
     "__init__": 7,  # po4ao's lazy top-level exports
+    "__main__": 7,  # python -m po4ao
 }
 
 
