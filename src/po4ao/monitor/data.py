@@ -423,8 +423,17 @@ class RunData:
                 break
         if lat is None:
             return out
-        d = (lat[:, c] - lat[:, a]).astype(float) / 1e3
-        d = d[(lat[:, c] > 0) & (lat[:, a] > 0) & (d >= 0)]
+        lat = lat.astype(np.float64)
+        ok = (lat[:, c] > 0) & (lat[:, a] > 0)
+        same = lat[:, c] - lat[:, a]
+        if np.mean(same[ok] < 0) > 0.5 and len(lat) > 1:
+            # the LatencyRecorder's own rows: "available" is the next measurement's, so the command of
+            # frame i answers the measurement stamped in row i-1 (as po4ao.agent.timing.latency_stats)
+            d = lat[1:, c] - lat[:-1, a]
+            ok = ok[1:] & ok[:-1]
+        else:
+            d = same
+        d = d[ok & (d >= 0)] / 1e3
         if not len(d):
             return out
         hi = float(np.percentile(d, 99.9)) * 1.2

@@ -1,0 +1,188 @@
+"""What a connected live monitor costs the control step (issue 29, item 2).
+
+The loop: :class:`po4ao.loop.ControlLoop` on the ghost-like grid (24x24) with a policy
+(:class:`po4ao.agent.inference.PolicyController`, k = 4, 16 filters) and a plant that answers
+instantly (``po4ao.jobs.bench_latency.StubPlant``), its control step timed by
+:class:`po4ao.agent.timing.LatencyRecorder` (end to end: measurement available -> command written).
+Two arms, run in interleaved blocks (A B A B ..., the same frames per block), pooled per arm:
+
+``bare``     no telemetry, no monitor;
+``watched``  telemetry (see below) + a ``po4ao monitor`` process on a run directory and a client
+             process polling every panel of it at 2 Hz (the page's requests, ``since=0`` for the
+             frame panel: every poll re-reads the newest 6000 frames, more than the page asks).
+
+The monitor is started fresh for each ``watched`` block and stopped after it, so the ``bare``
+blocks run with neither process alive.  Target: p99(watched) <= max(1.05 p99(bare), p99(bare) +
+20 µs).
+
+Telemetry: the frame recorder of ``po4ao run --telemetry`` is not on this branch yet; until it
+is, the loop records latency only in both arms, and the monitor reads a synthetic run directory
+(tests/_monitor_synth.py) -- so this measures the monitor and its client, not the recorder.
+Plug the recorder in :func:`make_recorder` when it lands (the one place to change).
+
+    PYTHONPATH=src python benchmarks/monitor_cost.py [--blocks 6] [--frames 3000]
+
+Prints the table and one JSON line (date, CPU, commit, load average).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+HERE = Path(__file__).resolve().parent
+ROOT = HERE.parent
+sys.path.insert(0, str(HERE))
+sys.path.insert(0, str(ROOT / "tests"))
+
+CLIENT = r"""
+import json, sys, time, urllib.request
+base, period = sys.argv[1], float(sys.argv[2])
+panels = ["status", "episodes?since=0", "frames?since=0", "maps", "modes", "psd", "latency", "camera"]
+n = 0
+while True:
+    t0 = time.monotonic()
+    for p in panels:
+        try:
+            urllib.request.urlopen(base + "api/" + p, timeout=10).read()
+        except Exception as e:
+            print("client error", p, e, file=sys.stderr, flush=True)
+    n += 1
+    time.sleep(max(0.0, period - (time.monotonic() - t0)))
+"""
+
+
+def make_recorder(run_dir):
+    """The loop's telemetry recorder writing into ``run_dir``, or None when this po4ao has none."""
+    try:
+        import po4ao.telemetry.recorder  # noqa: F401  (the recorder's module, once it is on this branch)
+    except ImportError:
+        return None
+    return None  # TODO(issue 29 item 1): construct the recorder here and pass it to loop.run
+
+
+def start_watch(run_dir, poll_hz: float = 2.0):
+    """(monitor process, client process) on ``run_dir``: the monitor niced as po4ao run --monitor does."""
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(ROOT / "src"), os.environ.get("PYTHONPATH", "")]))
+    mon = subprocess.Popen([sys.executable, "-m", "po4ao.monitor", str(run_dir), "--port", "0"], env=env,
+                           stdout=subprocess.PIPE, text=True, preexec_fn=lambda: os.nice(10))
+    line = mon.stdout.readline()
+    url = line.split(" at ", 1)[1].strip()
+    cli = subprocess.Popen([sys.executable, "-c", CLIENT, url, str(1.0 / poll_hz)], env=env)
+    time.sleep(1.0)  # the client's first polls (the monitor's imports, the first reads) before timing
+    return mon, cli
+
+
+def stop(*procs):
+    for p in procs:
+        p.terminate()
+    for p in procs:
+        try:
+            p.wait(5)
+        except subprocess.TimeoutExpired:
+            p.kill()
+
+
+def git_commit() -> str:
+    try:
+        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True,
+                              check=True).stdout.strip()
+    except Exception:
+        return "unknown"
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--blocks", type=int, default=6, help="blocks per arm (interleaved)")
+    ap.add_argument("--frames", type=int, default=3000, help="timed frames per block")
+    ap.add_argument("--poll-hz", type=float, default=2.0)
+    args = ap.parse_args(argv)
+
+    from _monitor_synth import write_run
+    from _timing import grid_and_projector, machine, make_policy
+
+    from po4ao.agent.inference import PolicyController
+    from po4ao.agent.timing import LatencyRecorder
+    from po4ao.jobs.bench_latency import StubPlant
+    from po4ao.learning.replay import EpisodeBuffer
+    from po4ao.loop import ControlLoop
+
+    torch.set_num_threads(1)
+    t0, load0 = time.perf_counter(), os.getloadavg()
+    tmp = Path(tempfile.mkdtemp(prefix="po4ao-monitor-cost-"))
+    run_dir = write_run(tmp / "run", episodes=20, frames_per_ep=500)
+    recorder = make_recorder(run_dir)
+    grid, projector = grid_and_projector("ghost-like")
+    k = 4
+    ctrl = PolicyController(make_policy(grid, projector, k, 16), torch.device("cpu"))
+    plant = StubPlant(grid)
+    loop = ControlLoop(plant, k=k, device=torch.device("cpu"))
+    buf = EpisodeBuffer(2, args.frames, grid.shape, k)
+    loop.reset(0)
+    buf.begin_episode(loop.latest_obs)
+    loop.run(ctrl, 500, recorder=buf, metrics=False)  # warm-up
+    buf.end_episode()
+
+    def block() -> np.ndarray:
+        rec = LatencyRecorder(args.frames)
+        buf.begin_episode(loop.latest_obs)
+        loop.run(ctrl, args.frames, recorder=buf, metrics=False, stamper=rec)
+        buf.end_episode()
+        return rec, None
+
+    from po4ao.agent.timing import latency_stats
+
+    e2e = {"bare": [], "watched": []}
+    for b in range(args.blocks):
+        for arm in (("bare", "watched") if b % 2 == 0 else ("watched", "bare")):
+            procs = start_watch(run_dir, args.poll_hz) if arm == "watched" else ()
+            try:
+                rec, _ = block()
+            finally:
+                if procs:
+                    stop(*procs)
+            e2e[arm].append(_end_to_end_us(rec))
+            s = latency_stats(rec)
+            print(f"block {b} {arm:>7}: p50 {s['p50_us']:.0f} us, p99 {s['p99_us']:.0f} us", file=sys.stderr)
+    rows = {}
+    for arm, parts in e2e.items():
+        x = np.concatenate(parts)
+        rows[arm] = {"frames": int(len(x)), "p50_us": float(np.percentile(x, 50)), "p99_us": float(np.percentile(x, 99)),
+                     "p999_us": float(np.percentile(x, 99.9))}
+    a, w = rows["bare"], rows["watched"]
+    allowed = max(1.05 * a["p99_us"], a["p99_us"] + 20.0)
+    print(f"\nmonitor cost, {time.strftime('%Y-%m-%d %H:%M')}, commit {git_commit()}, "
+          f"{machine(load0, t0)['processor']} x{os.cpu_count()}, load {os.getloadavg()[0]:.1f}")
+    print("| arm | frames | p50 µs | p99 µs | p99.9 µs |\n|---|---|---|---|---|")
+    for arm, r in rows.items():
+        print(f"| {arm} | {r['frames']} | {r['p50_us']:.1f} | {r['p99_us']:.1f} | {r['p999_us']:.1f} |")
+    ok = w["p99_us"] <= allowed
+    print(f"p99 watched / bare = {w['p99_us'] / a['p99_us']:.3f} (allowed <= {allowed:.1f} µs): "
+          f"{'met' if ok else 'NOT met'}; telemetry recorder: {'on' if recorder else 'not on this branch (latency only)'}")
+    print(json.dumps({"bench": "monitor_cost", "rows": rows, "p99_ratio": w["p99_us"] / a["p99_us"],
+                      "p99_allowed_us": allowed, "met": ok, "blocks": args.blocks, "frames_per_block": args.frames,
+                      "poll_hz": args.poll_hz, "recorder": bool(recorder), "commit": git_commit(),
+                      **machine(load0, t0)}))
+    return 0
+
+
+def _end_to_end_us(rec) -> np.ndarray:
+    """Per-frame end-to-end latency (µs) of a :class:`LatencyRecorder`: command written − available."""
+    from po4ao.agent.timing import AVAIL, CMD
+
+    ns = rec.ns[: rec.n].astype(np.float64)  # as latency_stats: command of frame i - measurement of frame i-1
+    e2e = ns[1:, CMD] - ns[:-1, AVAIL]
+    return e2e[rec.e2e_valid[1: rec.n]] / 1e3
+
+
+if __name__ == "__main__":
+    sys.exit(main())
