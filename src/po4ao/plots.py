@@ -4,7 +4,46 @@ from __future__ import annotations
 
 from pathlib import Path
 
-__all__ = ["learning_curve"]
+__all__ = ["learning_curve", "plain_log_axis"]
+
+
+def _plain(v: float, pos=None) -> str:
+    """A log-axis tick as a plain number: 20, 300, 0.05."""
+    import math
+
+    if v <= 0 or not math.isfinite(v):
+        return ""
+    return f"{float(f'{v:.2g}'):g}"
+
+
+def plain_log_axis(ax, which: str = "y") -> None:
+    """Ticks of a log axis labelled as plain numbers ("20, 30, 50", not "2×10¹, 3×10¹").
+
+    Call after the data are drawn: the locator's steps follow the axis' range (1-2-3-5 within
+    about a decade, 1-2-5 within three, powers of ten beyond), minor ticks unlabelled.
+    """
+    import math
+
+    from matplotlib.ticker import FuncFormatter, LogLocator, NullFormatter
+
+    axis = ax.yaxis if which == "y" else ax.xaxis
+    lo, hi = ax.get_ylim() if which == "y" else ax.get_xlim()
+    if not (lo > 0 and hi > lo):
+        return
+    if lo < 1e-3 or hi > 1e5:  # many decades, tiny or huge values: powers of ten, all alike
+        from matplotlib.ticker import LogFormatterSciNotation
+
+        axis.set_major_locator(LogLocator(base=10, numticks=12))
+        axis.set_major_formatter(LogFormatterSciNotation())
+        axis.set_minor_formatter(NullFormatter())
+        return
+    decades = math.log10(hi / lo)
+    subs = (1.0, 2.0, 3.0, 5.0) if decades < 1.3 else (1.0, 2.0, 5.0) if decades < 3 else (1.0,)
+    axis.set_major_locator(LogLocator(base=10, subs=subs))
+    axis.set_major_formatter(FuncFormatter(_plain))
+    axis.set_minor_locator(LogLocator(base=10, subs=[k for k in range(1, 10) if float(k) not in subs]
+                                      if decades < 3 else "auto"))
+    axis.set_minor_formatter(NullFormatter())
 
 
 def learning_curve(po4ao_cum: list[float], integrator_cum: list[float], warmup_episodes: int, path: str | Path,
@@ -53,6 +92,10 @@ def learning_curve(po4ao_cum: list[float], integrator_cum: list[float], warmup_e
     if title:
         ax.set_title(title)
     ax.grid(True, which="both", alpha=0.3)
+    plain_log_axis(ax)
+    from matplotlib.ticker import MaxNLocator
+
+    ax.xaxis.set_major_locator(MaxNLocator(integer=True))
     ax.legend()
     fig.tight_layout()
     path = Path(path)

@@ -11,6 +11,8 @@ from pathlib import Path
 
 import numpy as np
 
+from ..plots import plain_log_axis
+
 __all__ = ["learning_curves", "psf_grid", "contrast_curves", "psd_figure", "misregistration_figure", "band",
            "summary_figure"]
 
@@ -85,7 +87,11 @@ def learning_curves(panels: list[dict], path, title: str = "", episode_length: i
         ax.set_ylabel(r"cumulative $\|o_t\|^2$")
         ax.set_title(p.get("title", ""), fontsize=10)
         ax.grid(True, which="both", alpha=0.3)
+        plain_log_axis(ax)
     axes[0, 0].legend(fontsize=8)
+    from matplotlib.ticker import MaxNLocator
+
+    axes[-1, 0].xaxis.set_major_locator(MaxNLocator(integer=True))  # whole episodes
     axes[-1, 0].set_xlabel("episode" + (f" ({episode_length} frames)" if episode_length else ""))
     if title:
         fig.suptitle(title, fontsize=11)
@@ -94,56 +100,95 @@ def learning_curves(panels: list[dict], path, title: str = "", episode_length: i
 
 
 def psf_grid(images: list[list[np.ndarray]], row_labels: list[str], col_labels: list[str], path,
-             sampling: float, control_radius: float | None = None, title: str = "") -> Path:
-    """Long-exposure PSFs (units of the diffraction-limited peak), log scale, one colour scale (Figs. 5, 8)."""
+             sampling: float, control_radius: float | None = None, title: str = "",
+             crop: float | None = None) -> Path:
+    """Long-exposure PSFs (units of the diffraction-limited peak), log scale, one colour scale (Figs. 5, 8).
+
+    ``crop``: half-width of the field shown (λ/D); default 1.25 × the control radius (the dark
+    hole and its edge), or the whole image without one.  Panels sit edge to edge with the
+    colour bar beside them (constrained layout: no empty margins).
+    """
     plt = _plt()
     from matplotlib.colors import LogNorm
 
     nr, nc = len(images), len(images[0])
-    vals = np.concatenate([im[im > 0].ravel() for row in images for im in row])
+    half = max(im.shape[0] for row in images for im in row) / 2 / sampling
+    c = min(half, crop if crop else (1.25 * control_radius if control_radius else half))
+    vals = []
+    for row in images:
+        for im in row:
+            h = im.shape[0] / 2 / sampling
+            k = int(round((h - c) * sampling)) if c < h else 0
+            sub = im[k:im.shape[0] - k, k:im.shape[1] - k] if k else im
+            vals.append(sub[sub > 0].ravel())
+    vals = np.concatenate(vals) if vals else np.zeros(0)
     vmax = float(vals.max()) if vals.size else 1.0
     vmin = max(vmax * 1e-6, float(np.percentile(vals, 1)) if vals.size else 1e-8)
-    fig, axes = plt.subplots(nr, nc, figsize=(3.0 * nc + 0.8, 3.0 * nr + 0.4), dpi=110, squeeze=False)
+    fig, axes = plt.subplots(nr, nc, figsize=(2.3 * nc + 1.1, 2.3 * nr + (0.45 if title else 0.15)), dpi=130,
+                             squeeze=False, sharex=True, sharey=True, layout="constrained")
+    fig.get_layout_engine().set(w_pad=0.02, h_pad=0.02, wspace=0.02, hspace=0.02)
     im_h = None
     for i, row in enumerate(images):
         for j, im in enumerate(row):
             ax = axes[i, j]
             h = im.shape[0] / 2 / sampling
             im_h = ax.imshow(np.clip(im, vmin, None), origin="lower", norm=LogNorm(vmin=vmin, vmax=vmax),
-                             extent=(-h, h, -h, h), cmap="inferno")
+                             extent=(-h, h, -h, h), cmap="inferno", interpolation="nearest")
+            ax.set_xlim(-c, c)
+            ax.set_ylim(-c, c)
             if control_radius:
                 t = np.linspace(0, 2 * np.pi, 200)
                 ax.plot(control_radius * np.cos(t), control_radius * np.sin(t), color="w", lw=0.6, ls="--")
             if i == 0:
                 ax.set_title(col_labels[j], fontsize=9)
             if j == 0:
-                ax.set_ylabel(f"{row_labels[i]}\nλ/D", fontsize=9)
+                ax.set_ylabel(f"{row_labels[i]}\nλ/D" if row_labels[i] else "λ/D", fontsize=9)
             if i == nr - 1:
                 ax.set_xlabel("λ/D", fontsize=9)
             ax.tick_params(labelsize=7)
-    fig.colorbar(im_h, ax=axes.ravel().tolist(), shrink=0.8, label="intensity / diffraction-limited peak")
+    fig.colorbar(im_h, ax=axes, shrink=0.9, pad=0.01, aspect=25 * nr,
+                 label="intensity / diffraction-limited peak")
     if title:
         fig.suptitle(title, fontsize=10)
     return _save(fig, path)
 
 
 def contrast_curves(curves: list[dict], path, control_radius: float | None = None, title: str = "") -> Path:
-    """Azimuthal average contrast (Fig. 6): ``{"radius", "contrast", "label", "color", "ls"}`` each
-    (``contrast``: one curve, or a list of curves, one per seed: mean and band)."""
+    """Azimuthal average contrast (Fig. 6): ``{"radius", "contrast", "label", "color", "ls", "group"}`` each
+    (``contrast``: one curve, or a list of curves, one per seed: mean and band).
+
+    Curves with a ``group`` (e.g. "extra delay 1") are drawn in one panel per group, side by side
+    on one y scale; curves without one (the references: flat DM, open loop) in every panel.  The
+    legend sits under the panels, outside the data.
+    """
     plt = _plt()
-    fig, ax = plt.subplots(figsize=(7, 4.2), dpi=110)
-    for c in curves:
-        band(ax, c["radius"], c["contrast"], c["label"], log=True, color=c.get("color"), ls=c.get("ls", "-"),
-             lw=c.get("lw", 1.3))
-    if control_radius:
-        ax.axvline(control_radius, color="gray", ls=":", lw=1, label=f"DM control radius {control_radius:.1f} λ/D")
-    ax.set_xlabel("separation (λ/D)")
-    ax.set_ylabel("contrast (azimuthal mean / unmasked peak)")
-    ax.grid(True, which="both", alpha=0.3)
-    ax.legend(fontsize=7, ncol=2)
+    groups = list(dict.fromkeys(c["group"] for c in curves if c.get("group") is not None))
+    common = [c for c in curves if c.get("group") is None]
+    n = max(1, len(groups))
+    fig, axes = plt.subplots(1, n, figsize=(3.6 * n + 0.8 if n > 1 else 7.0, 4.2), dpi=120, sharey=True,
+                             squeeze=False, layout="constrained")
+    handles = {}
+    for k, ax in enumerate(axes[0]):
+        mine = [c for c in curves if c.get("group") == groups[k]] if groups else curves
+        for c in (mine + common) if groups else mine:
+            ref = c.get("group") is None and groups
+            line = band(ax, c["radius"], c["contrast"], c["label"], log=True, color=c.get("color"),
+                        ls=c.get("ls", "-"), lw=c.get("lw", 1.0 if ref else 1.5), alpha=0.8 if ref else 1.0)
+            handles.setdefault(line[0].get_label(), line[0])
+        if control_radius:
+            v = ax.axvline(control_radius, color="gray", ls=":", lw=1,
+                           label=f"DM control radius {control_radius:.1f} λ/D")
+            handles.setdefault(v.get_label(), v)
+        if groups:
+            ax.set_title(str(groups[k]), fontsize=10)
+        ax.set_xlabel("separation (λ/D)")
+        ax.grid(True, which="both", alpha=0.3)
+        plain_log_axis(ax)
+    axes[0, 0].set_ylabel("contrast (azimuthal mean / unmasked peak)")
+    fig.legend(list(handles.values()), list(handles), loc="outside lower center", ncol=min(len(handles), 5),
+               fontsize=8, frameon=False)
     if title:
-        ax.set_title(title, fontsize=10)
-    fig.tight_layout()
+        fig.suptitle(title, fontsize=11)
     return _save(fig, path)
 
 
@@ -160,6 +205,8 @@ def psd_figure(series: list[dict], path, line_hz: float | None = None, title: st
     ax.set_xlabel("frequency (Hz)")
     ax.set_ylabel("PSD of the tip coefficient (nm²/Hz)")
     ax.grid(True, which="both", alpha=0.3)
+    plain_log_axis(ax, "x")
+    plain_log_axis(ax, "y")
     ax.legend(fontsize=8)
     if title:
         ax.set_title(title, fontsize=10)
@@ -189,6 +236,7 @@ def misregistration_figure(curves: list[dict], shifts: list[tuple[int, float]], 
     a2.set_xlabel("episode")
     for ax in (a1, a2):
         ax.grid(True, which="both", alpha=0.3)
+    plain_log_axis(a1)
     a1.legend(fontsize=8)
     if title:
         fig.suptitle(title, fontsize=10)
@@ -234,6 +282,7 @@ def summary_figure(panels: list[dict], path, title: str = "") -> Path:
             ax.axhline(1.0, color="0.6", ls=":", lw=1)
         if p.get("log"):
             ax.set_yscale("log")
+            plain_log_axis(ax)
         ax.set_xticks(x)
         ax.set_xticklabels(labels, fontsize=8)
         ax.set_ylabel(p.get("ylabel", ""), fontsize=9)

@@ -330,19 +330,19 @@ def _delay(meta, cells, results, out: Path) -> dict:
             figs / "fig5_psf_grid.png",
             float(h["SAMPLING"]), float(h.get("CTRLRAD", 0)) or None,
             f"Lyot coronagraph, episodes {late[0]}-{late[1]}, {h.get('WAVELEN'):g} nm"))
-        curves = []
-        for i, x in enumerate(mine):
-            ls = plots._STYLES[i % len(plots._STYLES)]
+        curves = []  # one panel per delay (controller = colour), the references in each
+        for x in mine:
             same = [y for y in rows if y["extra_delay"] == x["extra_delay"] and y.get("fits", {}).get("po4ao")]
-            for key, color, label in (("integrator", plots.INTEGRATOR_COLOR, "integrator"),
+            for key, color, label in (("integrator", plots.INTEGRATOR_COLOR, "integrator (best gain)"),
                                       ("po4ao", plots.PO4AO_COLOR, "PO4AO")):
                 ds = [_read(y["fits"][key]) for y in same]
                 curves.append({"radius": ds[0]["radius"], "contrast": [d["contrast"][0] for d in ds], "color": color,
-                               "ls": ls, "label": f"{label}, extra delay {x['extra_delay']}"})
-        for key, ls, label in (("bench_limit", "-", "flat DM, no turbulence"), ("open_loop", "--", "open loop")):
+                               "label": label, "group": f"extra delay {x['extra_delay']} (total {x['total_delay']})"})
+        for key, ls, color, label in (("bench_limit", "-", "0.55", "flat DM, no turbulence"),
+                                      ("open_loop", "--", "k", "open loop")):
             if key in ref:
                 d = _read(ref[key])
-                curves.append({"radius": d["radius"], "contrast": d["contrast"][0], "color": "k", "ls": ls,
+                curves.append({"radius": d["radius"], "contrast": d["contrast"][0], "color": color, "ls": ls,
                                "label": label, "lw": 1.0})
         figures["fig6"] = str(plots.contrast_curves(curves, figs / "fig6_contrast.png",
                                                     float(h.get("CTRLRAD", 0)) or None,
