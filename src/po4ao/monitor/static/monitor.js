@@ -47,6 +47,7 @@
     const el = document.getElementById(id);
     if (!plots[id]) {
       opts.width = width(id);
+      opts.legend = Object.assign({ live: false }, opts.legend || {});  // labels only: no "--" values
       opts.height = opts.height || 230;
       plots[id] = new uPlot(opts, data, el);
     } else {
