@@ -168,13 +168,18 @@ def test_monitor_in_chromium_live_then_replay(browser, tmp_path):
         for sel in ("#map-residual", "#map-command", "#plot-learning canvas"):
             assert browser.execute_script(NONBLANK, sel), f"{sel} is blank"
         assert proc.poll() is None or n1 >= 2, "the run ended before the page saw it live"
-        try:  # the screenshot a little later, PO4AO's episodes under way (not required)
-            _wait(browser, "const m = window.po4aoMonitor; return m.episodes >= 6 && m.drawn['plot-modes'] && "
-                           "m.drawn['plot-latency']", 12, "PO4AO episodes under way")
-        except AssertionError:
-            pass
-        _screenshot(browser, "monitor-live.png", tmp_path)
         assert not _severe(browser), _severe(browser)
+        t_soft = time.monotonic()  # the screenshot a little later, PO4AO's episodes under way (not required)
+        while time.monotonic() - t_soft < 12 and proc.poll() is None and not browser.execute_script(
+                "const m = window.po4aoMonitor; return m.episodes >= 6 && m.drawn['plot-modes'] && "
+                "m.drawn['plot-latency']"):
+            time.sleep(0.3)
+        _screenshot(browser, "monitor-live.png", tmp_path)
+        late = _severe(browser)
+        if proc.poll() is None:
+            assert not late, late
+        else:  # the run ended meanwhile and its monitor with it: the page's polls find the port closed
+            assert all("ERR_CONNECTION_REFUSED" in e["message"] for e in late), late
         assert not browser.execute_script("return window.po4aoMonitor.errors"), \
             browser.execute_script("return window.po4aoMonitor.errors")
         t_live = time.monotonic() - t_start

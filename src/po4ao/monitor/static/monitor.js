@@ -111,7 +111,7 @@
     const pv = (last.policy_version !== undefined && last.policy_version !== null) ? last.policy_version : "–";
     const trips = state.episodes.filter(r => r.guard_tripped).length;
     el.innerHTML = what + " · " + s.run_dir + " · " + (s.scenario || "?") + "/" + (s.preset || "?") +
-      " · episode " + s.episodes_done + (s.episodes_planned ? " of " + ((s.warmup_episodes || 0) + s.episodes_planned) : "") +
+      " · episode " + Math.max(state.episodes.length, s.episodes_done) + (s.episodes_planned ? " of " + ((s.warmup_episodes || 0) + s.episodes_planned) : "") +
       " · phase " + (last.phase || "–") + " · policy v" + pv + " · guard trips " + trips +
       (s.telemetry ? " · telemetry " + s.telemetry_frames + " frames" : " · no telemetry") +
       (s.finished && s.summary ? " · ratio " + fmt(s.summary.ratio) + " (‖o‖², PO4AO/integrator)" : "");
@@ -278,7 +278,7 @@
     const pv = rows.map(r => (r.policy_version === undefined || r.policy_version === null ? null : r.policy_version));
     plot("plot-training", {
       scales: { x: { time: false }, v: { auto: true } },
-      axes: [axis("episode", { incrs: INT_INCRS }), axis("seconds"), { scale: "v", side: 1, label: "policy version", labelSize: 18, size: 44, grid: { show: false } }],
+      axes: [axis("episode", { incrs: INT_INCRS }), axis("seconds"), { scale: "v", side: 1, label: "policy version", labelSize: 18, size: 44, grid: { show: false }, incrs: INT_INCRS }],
       series: [{ label: "episode" },
                { label: "training round (s)", stroke: GREEN, width: 2 },
                { label: "episode budget (s)", stroke: GREY, width: 1.5, dash: [6, 4] },
@@ -335,7 +335,12 @@
       safely(async () => showFrames(await get("frames", { since: state.fNext }))),
       safely(async () => showMaps(await get("maps"))),
     ]);
-    await safely(async () => showStatus(await get("status")));
+    try {
+      showStatus(await get("status"));
+    } catch (e) {  // the monitor process is gone (the run ended) or unreachable: say so, keep trying
+      document.getElementById("status").innerHTML = "<span class='stale'>monitor unreachable</span> (" +
+        String(e).slice(0, 80) + "); retrying";
+    }
     if (slow) {
       await Promise.all([
         safely(async () => showModes(await get("modes"))),
