@@ -313,3 +313,34 @@ def test_run_monitor_flag_is_parsed():
     assert a.monitor and a.monitor_port == 0 and a.monitor_host == "127.0.0.1"
     m = build_parser().parse_args(["monitor", "RUN", "--host", "0.0.0.0", "--port", "9000"])
     assert m.run_dir == "RUN" and m.port == 9000 and m.token is None
+
+
+def test_a_server_on_a_run_dir_that_does_not_exist_yet_answers_every_panel(tmp_path):
+    run = tmp_path / "not-yet"
+    url, stop = in_thread(run)
+    try:
+        for name in RunData.PANELS:
+            j = _json(url + f"api/{name}")
+            assert "error" not in j, (name, j)
+        assert _json(url + "api/status")["exists"] is False
+        run.mkdir()
+        write_run(run, episodes=3, finished=False)
+        time.sleep(0.5)  # past the cache's TTL
+        assert len(_json(url + "api/episodes?since=0")["rows"]) == 3
+        with pytest.raises(urllib.error.HTTPError) as e:
+            _get(url + "api/episodes?since=abc")
+        assert e.value.code == 400
+        assert not run.joinpath("monitor").exists() and "lock" not in " ".join(p.name for p in run.iterdir())
+    finally:
+        stop()
+
+
+def test_the_page_ships_as_package_data():
+    import fnmatch
+    import tomllib
+
+    globs = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]["package-data"]["po4ao"]
+    for f in STATIC.rglob("*"):
+        if f.is_file():
+            rel = f.relative_to(ROOT / "src" / "po4ao").as_posix()
+            assert any(fnmatch.fnmatch(rel, g) for g in globs), f"{rel} is not package data"
