@@ -344,3 +344,16 @@ def test_the_page_ships_as_package_data():
         if f.is_file():
             rel = f.relative_to(ROOT / "src" / "po4ao").as_posix()
             assert any(fnmatch.fnmatch(rel, g) for g in globs), f"{rel} is not package data"
+
+
+def test_an_unchanged_run_is_computed_once_a_changed_one_again(synth):
+    d = RunData(synth, ttl_s=0.05)
+    d.panel("modes")
+    n = d.reads
+    time.sleep(1.1)  # past the heavy panel's interval: the files are unchanged, the answer is reused
+    d.panel("modes")
+    assert d.reads == n
+    with open(synth / "metrics.jsonl", "a") as f:
+        f.write("\n")
+    d.panel("modes")
+    assert d.reads == n + 1

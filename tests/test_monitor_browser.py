@@ -2,7 +2,7 @@
 
 A short run (``po4ao run --preset tiny ... --monitor``) serves its monitor; the page must show
 new episodes arriving in the learning curve, draw the maps, and log no console error.  Then the
-finished run is replayed by ``po4ao monitor RUN``.  Screenshots go to ``tmp_path``, or to
+finished run is replayed by ``python -m po4ao.monitor RUN`` (``po4ao monitor RUN`` without the torch import).  Screenshots go to ``tmp_path``, or to
 ``$PO4AO_MONITOR_SCREENSHOTS`` (e.g. ``docs/figures``) when set: ``monitor-live.png`` and
 ``monitor-replay.png``.
 
@@ -98,15 +98,18 @@ def _start(cmd, url_pattern=r"(http://127\.0\.0\.1:\d+/\S*)"):
     return proc, lines, found, ev
 
 
-def _wait(driver, js: str, timeout: float, what: str):
+def _wait(driver, js: str, timeout: float, what: str, output=None):
     t0 = time.monotonic()
     while time.monotonic() - t0 < timeout:
         v = driver.execute_script(js)
         if v:
             return v
         time.sleep(0.2)
-    raise AssertionError(f"timed out after {timeout:.0f} s waiting for {what}; page state: "
-                         f"{driver.execute_script('return JSON.stringify(window.po4aoMonitor)')}")
+    state = driver.execute_script("const m = window.po4aoMonitor; m.errors = m.errors.slice(-3); "
+                                  "return JSON.stringify(m)")
+    tail = "".join((output or [])[-25:])
+    raise AssertionError(f"timed out after {timeout:.0f} s waiting for {what}; page state: {state}\n"
+                         f"the command's last lines:\n{tail}")
 
 
 NONBLANK = """
@@ -144,7 +147,7 @@ def test_monitor_in_chromium_live_then_replay(browser, tmp_path):
     t_start = time.monotonic()
     run = tmp_path / "run"
     cmd = [sys.executable, "-m", "po4ao", "run", "--preset", "tiny", "--out", str(run), "--episodes", "8",
-           "--heldout-frames", "0", "--set", "integrator.gain=1.5", "--realtime", "1000", "--latency",
+           "--heldout-frames", "0", "--set", "integrator.gain=1.5", "--realtime", "250", "--latency",
            "--monitor", "--monitor-port", "0"]
     if RECORDER:
         cmd.append("--telemetry")
@@ -159,12 +162,12 @@ def test_monitor_in_chromium_live_then_replay(browser, tmp_path):
         assert ev.wait(30) and "url" in found, "po4ao run --monitor printed no URL:\n" + "".join(lines)
         browser.get(found["url"])
         n0 = _wait(browser, "const m = window.po4aoMonitor; return m && m.episodes >= 1 && m.episodes", 40,
-                   "the first episodes in the learning curve")
+                   "the first episodes in the learning curve", lines)
         n1 = _wait(browser, f"const m = window.po4aoMonitor; return m.episodes > {n0} && m.episodes", 40,
-                   "new episodes arriving in the learning curve")
+                   "new episodes arriving in the learning curve", lines)
         assert n1 > n0
         _wait(browser, "const d = window.po4aoMonitor.drawn; return d['map-residual'] && d['map-command'] && "
-                       "d['plot-learning'] && d['plot-frames']", 20, "the maps and plots")
+                       "d['plot-learning'] && d['plot-frames']", 20, "the maps and plots", lines)
         for sel in ("#map-residual", "#map-command", "#plot-learning canvas"):
             assert browser.execute_script(NONBLANK, sel), f"{sel} is blank"
         assert proc.poll() is None or n1 >= 2, "the run ended before the page saw it live"
@@ -194,7 +197,7 @@ def test_monitor_in_chromium_live_then_replay(browser, tmp_path):
             feeder.join(5)
     assert feeder is None or feeder.error is None, feeder.error
     # the finished run, replayed by `po4ao monitor`
-    mon, mlines, mfound, mev = _start([sys.executable, "-m", "po4ao", "monitor", str(run), "--port", "0"])
+    mon, mlines, mfound, mev = _start([sys.executable, "-m", "po4ao.monitor", str(run), "--port", "0"])  # = po4ao monitor
     try:
         assert mev.wait(20) and "url" in mfound, "".join(mlines)
         browser.get_log("browser")  # drained: what follows is the replay's

@@ -162,7 +162,8 @@ def start_monitor(run_dir, port: int, host: str, timeout_s: float = 20.0):
     except OSError as e:
         print(f"warning: the monitor did not start ({e}); the run goes on without it", file=sys.stderr)
         return None
-    first = threading.Event()
+    first, stopping = threading.Event(), threading.Event()
+    proc.stopping = stopping
 
     def relay():  # the monitor's lines go to our stderr (its URL first)
         for line in proc.stdout:
@@ -170,6 +171,10 @@ def start_monitor(run_dir, port: int, host: str, timeout_s: float = 20.0):
             if "http://" in line:
                 first.set()
         first.set()
+        rc = proc.wait()
+        if rc not in (0, -15) and not stopping.is_set():  # not our terminate(): say so, the run goes on
+            print(f"warning: the monitor exited with status {rc}; the run goes on without it", file=sys.stderr,
+                  flush=True)
 
     threading.Thread(target=relay, daemon=True).start()
     if not first.wait(timeout_s) or proc.poll() not in (None, 0):
@@ -181,7 +186,9 @@ def start_monitor(run_dir, port: int, host: str, timeout_s: float = 20.0):
 def stop_monitor(proc, timeout_s: float = 5.0) -> None:
     """End the monitor process started by :func:`start_monitor` (SIGTERM, then SIGKILL)."""
     import subprocess
+    import threading
 
+    getattr(proc, "stopping", threading.Event()).set()
     if proc.poll() is None:
         proc.terminate()
         try:

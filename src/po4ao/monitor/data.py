@@ -141,12 +141,40 @@ class RunData:
         self.reads = 0  # how many times a panel was computed (the cache test counts them)
 
     # ------------------------------------------------------------------ plumbing
+    HEAVY = {"modes": 1.0, "psd": 1.0, "camera": 2.0}
+    """Panels that compute (eigenvectors, Welch, FITS): at most once per this many seconds."""
+
+    def _stamp(self) -> tuple:
+        """What the run directory looks like, cheaply (stat calls): an answer is reused while it holds."""
+        out = []
+        for p in (self.run_dir / "metrics.jsonl", self.run_dir / "telemetry" / "index.json",
+                  self.run_dir / "summary.json", self.run_dir / "integrator.json", self.run_dir / "config.toml"):
+            try:
+                st = p.stat()
+                out.append((st.st_mtime_ns, st.st_size, st.st_ino))
+            except OSError:
+                out.append(None)
+        return tuple(out)
+
     def panel(self, name: str, **kw) -> dict:
-        """The answer of panel ``name`` (cached ``ttl_s``); an exception becomes ``{"error": ...}``."""
+        """The answer of panel ``name``; an exception becomes ``{"error": ...}``.
+
+        An answer is reused for ``ttl_s`` (a heavy panel: :attr:`HEAVY` seconds), and beyond
+        that for as long as the run directory's files are unchanged (a finished run replayed:
+        computed once).  Clients asking the same answer at once wait for one computation.
+        """
         key = (name, tuple(sorted(kw.items())))
-        now = time.monotonic()
+        ttl = max(self.ttl_s, self.HEAVY.get(name, 0.0))
+
+        def fresh(hit) -> bool:
+            if hit is None:
+                return False
+            if time.monotonic() - hit[0] < ttl:
+                return True
+            return name != "camera" and hit[2] == self._stamp()  # camera files are not in the stamp
+
         hit = self._cache.get(key)
-        if hit is not None and now - hit[0] < self.ttl_s:
+        if fresh(hit):
             return hit[1]
         with self._locks_lock:
             lock = self._locks.setdefault(key, threading.Lock())
@@ -154,8 +182,9 @@ class RunData:
                 self._locks.clear()
         with lock:  # N clients asking the same answer at once: one computes, the others reuse it
             hit = self._cache.get(key)
-            if hit is not None and time.monotonic() - hit[0] < self.ttl_s:
+            if fresh(hit):
                 return hit[1]
+            stamp = self._stamp()
             try:
                 self.reads += 1
                 out = getattr(self, f"p_{name}")(**kw)
@@ -164,7 +193,7 @@ class RunData:
             out.setdefault("t_unix", time.time())
             if len(self._cache) > 256:
                 self._cache.clear()
-            self._cache[key] = (time.monotonic(), out)
+            self._cache[key] = (time.monotonic(), out, stamp)
             return out
 
     PANELS = ("status", "episodes", "frames", "maps", "modes", "psd", "latency", "camera")

@@ -213,8 +213,24 @@ def serve(run_dir, host: str = "127.0.0.1", port: int = 8765, token: str | None 
           ttl_s: float = 0.4) -> None:
     """Serve the monitor of ``run_dir`` until interrupted (binds first, then announces the URL)."""
     server, sock, url = build(run_dir, host, port, token, ttl_s)
+    _warm_imports()
     announce(url)
     server.run(sockets=[sock])
+
+
+def _warm_imports() -> None:
+    """Import what the heavy panels need in the background (scipy.signal, zarr: seconds on a loaded
+    machine), so the first browser does not wait for it."""
+    import threading
+
+    def imports():
+        try:
+            import scipy.signal  # noqa: F401
+            import zarr  # noqa: F401
+        except ImportError:
+            pass
+
+    threading.Thread(target=imports, daemon=True).start()
 
 
 def in_thread(run_dir, host: str = "127.0.0.1", port: int = 0, token: str | None = None, ttl_s: float = 0.4):

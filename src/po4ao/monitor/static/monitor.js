@@ -2,8 +2,8 @@
 // Plots: uPlot (vendored). Maps: drawn by hand on canvases (the actuator grid).
 "use strict";
 (function () {
-  const PERIOD_MS = 1000;          // fast panels (status, episodes, frames, maps)
-  const SLOW_EVERY = 3;            // the modal, PSD, latency and camera panels every 3rd tick
+  const PERIOD_MS = 1000;          // every panel, every second (the server computes the heavy ones at most 1/s)
+  const SLOW_EVERY = 1;            // the modal, PSD, latency and camera panels: every SLOW_EVERY periods
   const RED = "#d62728", BLUE = "#1f77b4", GREY = "#888", GREEN = "#2ca02c", ORANGE = "#ff7f0e";
   const qs = new URLSearchParams(location.search);
   const token = qs.get("token");
@@ -327,9 +327,8 @@
   async function safely(fn) {
     try { await fn(); } catch (e) { mon.errors.push(String(e) + (e && e.stack ? " @ " + e.stack.split("\n")[1] : "")); }
   }
+  // two independent loops: a slow panel (eigenvectors, Welch) never holds up the learning curve
   async function tick() {
-    const slow = state.tick % SLOW_EVERY === 0;
-    state.tick += 1;
     await Promise.all([
       safely(async () => showEpisodes(await get("episodes", { since: state.epNext }))),
       safely(async () => showFrames(await get("frames", { since: state.fNext }))),
@@ -341,17 +340,20 @@
       document.getElementById("status").innerHTML = "<span class='stale'>monitor unreachable</span> (" +
         String(e).slice(0, 80) + "); retrying";
     }
-    if (slow) {
-      await Promise.all([
-        safely(async () => showModes(await get("modes"))),
-        safely(async () => showPsd(await get("psd"))),
-        safely(async () => showLatency(await get("latency"))),
-        safely(async () => showCamera(await get("camera"))),
-      ]);
-    }
     mon.ticks += 1;
-    const done = state.status && state.status.finished;
-    setTimeout(tick, done ? PERIOD_MS * 5 : PERIOD_MS);  // a finished run (replay) changes no more
+    setTimeout(tick, finished() ? PERIOD_MS * 5 : PERIOD_MS);  // a finished run (replay) changes no more
   }
+  async function slowTick() {
+    await Promise.all([
+      safely(async () => showModes(await get("modes"))),
+      safely(async () => showPsd(await get("psd"))),
+      safely(async () => showLatency(await get("latency"))),
+      safely(async () => showCamera(await get("camera"))),
+    ]);
+    mon.slowTicks = (mon.slowTicks || 0) + 1;
+    setTimeout(slowTick, finished() ? PERIOD_MS * 5 : PERIOD_MS * SLOW_EVERY);
+  }
+  const finished = () => state.status && state.status.finished;
   tick();
+  slowTick();
 })();
