@@ -74,12 +74,21 @@ def start_watch(run_dir, poll_hz: float = 2.0):
     """(monitor process, client process) on ``run_dir``: the monitor niced as po4ao run --monitor does."""
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(ROOT / "src"), os.environ.get("PYTHONPATH", "")]))
     mon = subprocess.Popen([sys.executable, "-m", "po4ao.monitor", str(run_dir), "--port", "0"], env=env,
-                           stdout=subprocess.PIPE, text=True, preexec_fn=lambda: os.nice(10))
+                           stdout=subprocess.PIPE, text=True, preexec_fn=lambda: os.nice(19))
     line = mon.stdout.readline()
     url = line.split(" at ", 1)[1].strip()
     cli = subprocess.Popen([sys.executable, "-c", CLIENT, url, str(1.0 / poll_hz)], env=env)
     time.sleep(1.0)  # the client's first polls (the monitor's imports, the first reads) before timing
     return mon, cli
+
+
+def cpu_s(pid: int) -> float:
+    """CPU seconds (user + system) used so far by process ``pid`` (Linux /proc)."""
+    try:
+        f = open(f"/proc/{pid}/stat").read().rsplit(")", 1)[1].split()
+        return (int(f[11]) + int(f[12])) / os.sysconf("SC_CLK_TCK")
+    except (OSError, IndexError, ValueError):
+        return float("nan")
 
 
 def stop(*procs):
@@ -142,13 +151,20 @@ def main(argv=None) -> int:
     from po4ao.agent.timing import latency_stats
 
     e2e = {"bare": [], "watched": []}
+    cpu = {"monitor": 0.0, "client": 0.0, "wall": 0.0}
     for b in range(args.blocks):
         for arm in (("bare", "watched") if b % 2 == 0 else ("watched", "bare")):
             procs = start_watch(run_dir, args.poll_hz) if arm == "watched" else ()
+            c0 = [cpu_s(p.pid) for p in procs]
+            t_b = time.perf_counter()
             try:
                 rec, _ = block()
             finally:
                 if procs:
+                    c1 = [cpu_s(p.pid) for p in procs]
+                    cpu["wall"] += time.perf_counter() - t_b
+                    cpu["monitor"] += c1[0] - c0[0]
+                    cpu["client"] += c1[1] - c0[1]
                     stop(*procs)
             e2e[arm].append(_end_to_end_us(rec))
             s = latency_stats(rec)
@@ -166,11 +182,15 @@ def main(argv=None) -> int:
     for arm, r in rows.items():
         print(f"| {arm} | {r['frames']} | {r['p50_us']:.1f} | {r['p99_us']:.1f} | {r['p999_us']:.1f} |")
     ok = w["p99_us"] <= allowed
+    share = {k: cpu[k] / cpu["wall"] if cpu["wall"] else float("nan") for k in ("monitor", "client")}
+    print(f"during the watched blocks the monitor used {100 * share['monitor']:.1f} % of a core, the client "
+          f"{100 * share['client']:.1f} %")
     print(f"p99 watched / bare = {w['p99_us'] / a['p99_us']:.3f} (allowed <= {allowed:.1f} µs): "
           f"{'met' if ok else 'NOT met'}; telemetry recorder: {'on' if recorder else 'not on this branch (latency only)'}")
     print(json.dumps({"bench": "monitor_cost", "rows": rows, "p99_ratio": w["p99_us"] / a["p99_us"],
                       "p99_allowed_us": allowed, "met": ok, "blocks": args.blocks, "frames_per_block": args.frames,
-                      "poll_hz": args.poll_hz, "recorder": bool(recorder), "commit": git_commit(),
+                      "poll_hz": args.poll_hz, "recorder": bool(recorder),
+                      "monitor_core_share": share["monitor"], "client_core_share": share["client"], "commit": git_commit(),
                       **machine(load0, t0)}))
     return 0
 

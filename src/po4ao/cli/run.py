@@ -139,7 +139,7 @@ def cmd_run(args) -> int:
 
 
 def start_monitor(run_dir, port: int, host: str, timeout_s: float = 20.0):
-    """Start ``po4ao monitor run_dir`` as its own process (niced: the loop keeps the CPU) and print its URL.
+    """Start ``po4ao monitor run_dir`` as its own process (nice 19: the loop keeps the CPU) and print its URL.
 
     The monitor reads what the loop writes; the loop never waits for it.  Returns the process
     (or None when it could not start: the run goes on without it, with a warning).
@@ -152,7 +152,7 @@ def start_monitor(run_dir, port: int, host: str, timeout_s: float = 20.0):
 
     def lower_priority():  # in the child, before exec
         try:
-            os.nice(10)
+            os.nice(19)
         except OSError:
             pass
 

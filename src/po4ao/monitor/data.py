@@ -163,6 +163,13 @@ class RunData:
         that for as long as the run directory's files are unchanged (a finished run replayed:
         computed once).  Clients asking the same answer at once wait for one computation.
         """
+        return self._entry(name, kw)[1]
+
+    def panel_json(self, name: str, **kw) -> bytes:
+        """:meth:`panel` as JSON bytes, serialised once per answer (N browsers: one ``json.dumps``)."""
+        return self._entry(name, kw)[3]
+
+    def _entry(self, name: str, kw: dict) -> tuple:
         key = (name, tuple(sorted(kw.items())))
         ttl = max(self.ttl_s, self.HEAVY.get(name, 0.0))
 
@@ -175,7 +182,7 @@ class RunData:
 
         hit = self._cache.get(key)
         if fresh(hit):
-            return hit[1]
+            return hit
         with self._locks_lock:
             lock = self._locks.setdefault(key, threading.Lock())
             if len(self._locks) > 256:
@@ -183,18 +190,21 @@ class RunData:
         with lock:  # N clients asking the same answer at once: one computes, the others reuse it
             hit = self._cache.get(key)
             if fresh(hit):
-                return hit[1]
+                return hit
             stamp = self._stamp()
             try:
                 self.reads += 1
                 out = getattr(self, f"p_{name}")(**kw)
+                out.setdefault("t_unix", time.time())
+                body = json.dumps(out, ensure_ascii=False, allow_nan=False, separators=(",", ":")).encode()
             except Exception as e:  # a panel's failure is that panel's, never the server's
-                out = {"error": f"{type(e).__name__}: {e}"}
-            out.setdefault("t_unix", time.time())
+                out = {"error": f"{type(e).__name__}: {e}", "t_unix": time.time()}
+                body = json.dumps(out).encode()
             if len(self._cache) > 256:
                 self._cache.clear()
-            self._cache[key] = (time.monotonic(), out, stamp)
-            return out
+            entry = (time.monotonic(), out, stamp, body)
+            self._cache[key] = entry
+            return entry
 
     PANELS = ("status", "episodes", "frames", "maps", "modes", "psd", "latency", "camera")
 

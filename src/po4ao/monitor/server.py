@@ -148,7 +148,7 @@ def make_app(run_dir, token: str | None = None, loopback: bool = True, ttl_s: fl
     ``/healthz``.
     """
     from starlette.applications import Starlette
-    from starlette.responses import FileResponse, JSONResponse
+    from starlette.responses import FileResponse, JSONResponse, Response
     from starlette.routing import Mount, Route
     from starlette.staticfiles import StaticFiles
 
@@ -167,7 +167,7 @@ def make_app(run_dir, token: str | None = None, loopback: bool = True, ttl_s: fl
                 kw["since"] = max(0, int(request.query_params["since"]))
             except ValueError:
                 return JSONResponse({"error": "since must be an integer"}, 400)
-        return JSONResponse(data.panel(name, **kw))
+        return Response(data.panel_json(name, **kw), media_type="application/json")
 
     def healthz(request):
         return JSONResponse({"ok": True, "run_dir": str(data.run_dir)})
