@@ -357,3 +357,14 @@ def test_an_unchanged_run_is_computed_once_a_changed_one_again(synth):
         f.write("\n")
     d.panel("modes")
     assert d.reads == n + 1
+
+
+def test_a_raising_panel_answers_an_error_over_http_and_the_server_goes_on(synth, monkeypatch):
+    monkeypatch.setattr(RunData, "p_maps", lambda self: {}["no such key"])
+    url, stop = in_thread(synth)
+    try:
+        j = _json(url + "api/maps")
+        assert j["error"].startswith("KeyError")
+        assert "error" not in _json(url + "api/status") and _get(url)[0] == 200
+    finally:
+        stop()
