@@ -10,7 +10,7 @@ SRC = Path(__file__).resolve().parents[1] / "src" / "po4ao"
 
 LAYERS = {
     # shared ground: the contract, geometry, calibration, config, run directories
-    "config": 0, "runs": 0, "pipeline": 0, "geometry": 0, "calibration": 0, "turbulence": 0,
+    "config": 0, "runs": 0, "pipeline": 0, "pipeline_check": 0, "geometry": 0, "calibration": 0, "turbulence": 0,
     "sim": 1, "backends": 1, "rtc": 1,  # plants (rtc: shared-memory streams and the bench plant)
     "control": 2, "loop": 2,  # controllers, history, the frame loop
     "learning": 3,  # models, replay, trainer

@@ -9,7 +9,8 @@ import torch
 
 from po4ao.backends import make_plant
 from po4ao.config import ConfigError
-from po4ao.pipeline import PipelineError, check_pipeline
+from po4ao.pipeline import PipelineError
+from po4ao.pipeline_check import check_pipeline
 from po4ao.sim import cascade
 from po4ao.sim.scenarios import CascadeConfig, get_scenario
 

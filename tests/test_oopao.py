@@ -8,7 +8,7 @@ import torch
 pytest.importorskip("OOPAO")
 
 from po4ao.backends import make_plant  # noqa: E402
-from po4ao.pipeline import check_pipeline  # noqa: E402
+from po4ao.pipeline_check import check_pipeline  # noqa: E402
 from po4ao.sim.scenarios import get_scenario  # noqa: E402
 
 QUIET = ["atmosphere.enabled=false", "wfs.noise=false"]

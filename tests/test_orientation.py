@@ -16,7 +16,8 @@ import torch
 
 from po4ao.cli import main
 from po4ao.geometry import circular_actuator_mask
-from po4ao.pipeline import (ORIENTATIONS, PipelineError, RegistrationError, apply_orientation, check_pipeline)
+from po4ao.pipeline import ORIENTATIONS, PipelineError, RegistrationError, apply_orientation
+from po4ao.pipeline_check import check_pipeline
 from po4ao.sim import AOSystem, get_scenario
 
 

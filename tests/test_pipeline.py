@@ -12,8 +12,8 @@ import torch
 
 from po4ao.config import ConfigError
 from po4ao.geometry import ActuatorGrid, circular_actuator_mask
-from po4ao.pipeline import (METRIC_KEYS, Pipeline, PipelineError, PipelineReport, check_metrics, check_n_modes,
-                            check_observation, check_pipeline)
+from po4ao.pipeline import METRIC_KEYS, Pipeline, PipelineError, check_metrics, check_n_modes, check_observation
+from po4ao.pipeline_check import PipelineReport, check_pipeline
 from po4ao.sim import AOSystem, get_scenario
 
 

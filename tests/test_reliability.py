@@ -16,7 +16,8 @@ import torch
 from po4ao.config import ConfigError
 from po4ao.jobs.main import RunConfig, RunSpec, run_job
 from po4ao.learning.config import get_preset
-from po4ao.pipeline import PipelineError, check_pipeline
+from po4ao.pipeline import PipelineError
+from po4ao.pipeline_check import check_pipeline
 from po4ao.runs import CheckpointError, RunDir, RunDirError, atomic_torch_save, load_checkpoint_file
 from po4ao.sim import AOSystem, get_scenario
 

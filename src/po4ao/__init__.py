@@ -23,7 +23,7 @@ __version__ = "0.2.0"
 _EXPORTS = {
     "run": "po4ao.jobs.main",
     "evaluate": "po4ao.jobs.evaluate",
-    "check_pipeline": "po4ao.pipeline",
+    "check_pipeline": "po4ao.pipeline_check",
     "Pipeline": "po4ao.pipeline",
     "PipelineError": "po4ao.pipeline",
     "ActuatorGrid": "po4ao.geometry",

@@ -91,7 +91,8 @@ def cmd_selftest(args) -> int:
 def cmd_check(args) -> int:
     import warnings
 
-    from ..pipeline import RegistrationError, check_pipeline
+    from ..pipeline import RegistrationError
+    from ..pipeline_check import check_pipeline
     from ..rtc.plant import RTCPlant
 
     _check_bench_file(args.bench)

@@ -47,7 +47,8 @@ import torch
 
 from ..config import ConfigError
 from ..geometry import ActuatorGrid
-from ..pipeline import check_n_modes, check_pipeline
+from ..pipeline import check_n_modes
+from ..pipeline_check import check_pipeline
 from .history import CommandIntegrator
 
 __all__ = [
@@ -95,10 +96,10 @@ def modal_basis(grid: ActuatorGrid, n_modes: int) -> tuple[torch.Tensor, torch.T
 
 
 def identify_delay(plant, **kwargs) -> int:
-    """The plant's total delay in frames, measured by a poke (:func:`po4ao.pipeline.check_pipeline`).
+    """The plant's total delay in frames, measured by a poke (:func:`po4ao.pipeline_check.check_pipeline`).
 
     ``d`` such that the command sent after ``o_t`` is first seen by ``o_{t+d}``.  The
-    check resets the plant; ``kwargs`` go to :func:`~po4ao.pipeline.check_pipeline`.
+    check resets the plant; ``kwargs`` go to :func:`~po4ao.pipeline_check.check_pipeline`.
     """
     return int(check_pipeline(plant, **kwargs).delay_frames)
 

@@ -24,7 +24,7 @@ import torch
 from ..agent import PO4AOAgent
 from ..config import ConfigError, as_int, check, device_problem, to_toml
 from ..learning.config import PO4AOConfig, get_preset
-from ..pipeline import check_pipeline
+from ..pipeline_check import check_pipeline
 from ..runs import CheckpointError, RunDir, RunDirError, atomic_write_text
 from .evaluate import evaluate_frozen_policy, summarise_seeds
 from .gain_scan import gain_scan, integrator_reference
@@ -595,7 +595,7 @@ def run(plant, preset: str = "cpu", out: str | Path | None = None, seed: int = 0
         Controlled modes of the policy's modal filter (default: all of ``plant.grid.modes``,
         zonal control when the grid has none).
     validate : bool
-        Run :func:`po4ao.pipeline.check_pipeline` on the plant first.
+        Run :func:`po4ao.pipeline_check.check_pipeline` on the plant first.
     heldout_frames : int
         Frames per held-out seed on which the final policy, frozen, is compared with the
         integrator after training, as ``po4ao run`` does (0 skips; a plant with
