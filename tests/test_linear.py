@@ -10,9 +10,9 @@ import torch
 
 from po4ao.config import ConfigError
 from po4ao.control.integrator import IntegratorController
-from po4ao.control.linear import (LinearPredictiveController, LinearPredictor, ModalIntegratorController,
-                                  PolRecorder, PseudoOpenLoop, fit_local_predictor, fit_predictor, identify_delay,
-                                  modal_basis, optimise_modal_gains)
+from po4ao.control.linear import (LinearPredictiveController, LinearPredictor, PolRecorder, PseudoOpenLoop,
+                                  fit_local_predictor, fit_predictor, identify_delay, modal_basis)
+from po4ao.control.modal_gains import ModalIntegratorController, optimise_modal_gains
 from po4ao.jobs.linear import LinearSpec, collect_pol, evaluate, run_linear
 from po4ao.loop import ControlLoop
 from po4ao.sim import AOSystem, get_scenario

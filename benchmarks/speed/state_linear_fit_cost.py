@@ -28,7 +28,7 @@ import time
 
 import torch
 
-from po4ao.control.linear import _ridge_solve
+from po4ao.control.ridge import ridge_solve as _ridge_solve
 from po4ao.control.state_linear import _channels, _Dense, _features, _Lagged, _layout, _targets, fit_state_linear
 
 

@@ -5,7 +5,6 @@ The gain scan that tunes it is an experiment, in :mod:`po4ao.jobs.gain_scan`.
 
 from __future__ import annotations
 
-import math
 
 import torch
 

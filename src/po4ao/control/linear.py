@@ -39,7 +39,6 @@ projections ``B o_t``, ``M ĉ`` and ``B v_t``, into preallocated buffers (no all
 from __future__ import annotations
 
 import math
-import operator
 import time
 from dataclasses import dataclass, field
 
@@ -50,23 +49,12 @@ from ..geometry import ActuatorGrid
 from ..pipeline import check_n_modes
 from ..pipeline_check import check_pipeline
 from .history import CommandIntegrator
+from .ridge import DEFAULT_RIDGE, Moments, as_runs, held_out_error, positive_int, ridge_solve, split_runs
 
 __all__ = [
-    "DEFAULT_RIDGE", "DEFAULT_MODAL_GAINS", "modal_basis", "identify_delay", "PseudoOpenLoop", "PolRecorder",
-    "LinearPredictor", "fit_predictor", "fit_local_predictor", "LinearPredictiveController", "ModalGains",
-    "optimise_modal_gains", "ModalIntegratorController",
+    "DEFAULT_RIDGE", "modal_basis", "identify_delay", "PseudoOpenLoop", "PolRecorder", "LinearPredictor",
+    "fit_predictor", "fit_local_predictor", "LinearPredictiveController",
 ]
-
-DEFAULT_RIDGE = (1e-5, 1e-4, 1e-3, 1e-2, 1e-1)
-"""Relative ridge grid: ``λ`` times each feature's own energy (a standardised ridge).
-
-Chosen per mode on held-out frames.  On ghost-like (24 frames x 300 modes) every value
-of 1e-5..1e-2 is picked by some modes, and at +2 frames 71 modes picked 1e-2, the top
-of the grid then, hence 1e-1."""
-
-DEFAULT_MODAL_GAINS = tuple(round(0.05 * i, 2) for i in range(1, 39))
-"""Per-mode gain grid of :func:`optimise_modal_gains` (0.05 ... 1.9)."""
-
 
 def modal_basis(grid: ActuatorGrid, n_modes: int) -> tuple[torch.Tensor, torch.Tensor]:
     """The controlled modes ``M`` and their pseudo-inverse ``B = M^†`` (float64, CPU).
@@ -102,17 +90,6 @@ def identify_delay(plant, **kwargs) -> int:
     check resets the plant; ``kwargs`` go to :func:`~po4ao.pipeline_check.check_pipeline`.
     """
     return int(check_pipeline(plant, **kwargs).delay_frames)
-
-
-def _positive_int(value, key: str, minimum: int = 1) -> int:
-    """``value`` as an int ``>= minimum``, else :class:`ConfigError` naming ``key``."""
-    try:
-        v = operator.index(value) if not isinstance(value, bool) else None
-    except TypeError:
-        v = None
-    if v is None or v < minimum:
-        raise ConfigError(key, f"must be an int >= {minimum}, got {value!r}")
-    return int(v)
 
 
 class PseudoOpenLoop:
@@ -151,8 +128,8 @@ class PseudoOpenLoop:
     def __init__(self, grid: ActuatorGrid, n_modes: int, delay: int, batch: int = 1, leak: float = 0.99,
                  clip: float = 1.0, device="cpu", dtype=torch.float32):
         self.grid = grid
-        self.delay = _positive_int(delay, "delay")
-        self.batch = _positive_int(batch, "batch")
+        self.delay = positive_int(delay, "delay")
+        self.batch = positive_int(batch, "batch")
         modes, pinv = modal_basis(grid, n_modes)
         self.n_modes = int(modes.shape[1])
         self.device = torch.device(device)
@@ -213,7 +190,7 @@ class PolRecorder:
     def __init__(self, inner, pol: PseudoOpenLoop, capacity: int):
         self.inner = inner
         self.pol = pol
-        self.buffer = torch.zeros((_positive_int(capacity, "capacity"), pol.batch, pol.n_modes),
+        self.buffer = torch.zeros((positive_int(capacity, "capacity"), pol.batch, pol.n_modes),
                                   device=pol.device, dtype=pol.dtype)
         self.n = 0
 
@@ -286,120 +263,6 @@ class LinearPredictor:
         return x.to(self.weights_T.dtype) @ self.weights_T.to(pol.device)
 
 
-def _as_runs(pol) -> list[torch.Tensor]:
-    if isinstance(pol, torch.Tensor):
-        pol = [pol] if pol.ndim == 2 else list(pol.unbind(0))
-    runs = [torch.as_tensor(r).detach().cpu().double() for r in pol]
-    if not runs or any(r.ndim != 2 for r in runs) or len({r.shape[1] for r in runs}) != 1:
-        raise ConfigError("pol", "expects (runs, frames, m) or a list of (frames, m) POL runs with the same m, got "
-                          + ", ".join(str(tuple(r.shape)) for r in runs))
-    return runs
-
-
-class _Moments:
-    """Sufficient statistics of windowed least squares: feature Gram, cross terms, target energy.
-
-    For a POL run ``c`` ``(T, R, f)`` (``R`` rows of ``f`` features per frame: ``R = 1``,
-    ``f = m`` modes for the MIMO predictor; ``R`` actuators and ``f`` patch pixels for the
-    local one) and windows of ``L = n + d`` frames starting at ``s = 0 .. S - 1``
-    (``S = T - L + 1``), the lagged blocks ``G_ij = Σ_s c_{s+i}^T c_{s+j}`` give the feature
-    Gram (``i, j < n``), the cross terms with the targets (columns ``target`` of frame
-    ``L - 1``) and the target energy.  Along each diagonal ``j - i = k`` only the first
-    block is a GEMM; the others follow from the shift recursion
-    ``G_ij = G_{i-1,j-1} - c_{i-1}^T c_{j-1} + c_{S+i-1}^T c_{S+j-1}``, so the cost is
-    ``L · S · R · f²`` instead of ``L² · S · R · f²``, with one block in memory at a time.
-    """
-
-    def __init__(self, n: int, f: int, target=None):
-        self.n, self.f = n, f
-        self.target = torch.arange(f) if target is None else torch.as_tensor(target).flatten()
-        q = int(self.target.numel())
-        self.gram = torch.zeros((n * f, n * f), dtype=torch.float64)
-        self.cross = torch.zeros((n * f, q), dtype=torch.float64)
-        self.energy = torch.zeros(q, dtype=torch.float64)  # Σ y²
-        self.persist = torch.zeros(q, dtype=torch.float64)  # Σ (y - c_t)²
-        self.windows = 0
-
-    def add(self, c: torch.Tensor, d: int) -> None:
-        if c.ndim == 2:
-            c = c[:, None, :]
-        n, f, tg = self.n, self.f, self.target
-        length = n + d
-        s_n = c.shape[0] - length + 1
-        if s_n < 1:
-            return
-        rows = c.shape[1]
-        flat = c.reshape(-1, f)
-        xx = xy = yy = None
-        for k in range(length):
-            blk = flat[: s_n * rows].T @ flat[k * rows: (k + s_n) * rows]
-            for i in range(length - k):
-                j = i + k
-                if i > 0:
-                    blk.addmm_(c[i - 1].T, c[j - 1], alpha=-1.0).addmm_(c[s_n + i - 1].T, c[s_n + j - 1])
-                if j < n:
-                    self.gram[i * f:(i + 1) * f, j * f:(j + 1) * f] += blk
-                    if k:
-                        self.gram[j * f:(j + 1) * f, i * f:(i + 1) * f] += blk.T
-                elif j == length - 1 and i < n:
-                    self.cross[i * f:(i + 1) * f] += blk[:, tg]
-                if k == 0 and i == n - 1:
-                    xx = torch.diagonal(blk)[tg].clone()
-                if k == 0 and i == length - 1:
-                    yy = torch.diagonal(blk)[tg].clone()
-                if k == d and i == n - 1:
-                    xy = torch.diagonal(blk)[tg].clone()
-        self.energy += yy
-        self.persist += yy + xx - 2 * xy
-        self.windows += s_n * rows
-
-    def merge(self, other: "_Moments") -> None:
-        """Add ``other``'s statistics in place."""
-        self.gram += other.gram
-        self.cross += other.cross
-        self.energy += other.energy
-        self.persist += other.persist
-        self.windows += other.windows
-
-
-
-def _split_runs(runs, single: bool, val_fraction: float):
-    """(fit runs, validation runs): the last training seed held out to choose the ridge (the end
-    of the only run when there is one); nothing held out for a single ridge value (a refit)."""
-    if single:
-        return runs, []
-    if len(runs) >= 2:
-        return runs[:-1], runs[-1:]
-    cut = int(round(runs[0].shape[0] * (1 - val_fraction)))
-    return [runs[0][:cut]], [runs[0][cut:]]
-
-def _ridge_solve(mo: _Moments, lam: float, work: torch.Tensor | None = None) -> torch.Tensor:
-    """``W^T`` ``(n·m, m)`` of the standardised ridge ``(G + λ diag(G)) W^T = X^T Y``.
-
-    The ridge is added to ``G``'s diagonal in place and the diagonal restored afterwards
-    (bit for bit), so the only ``(f, f)`` allocation is the Cholesky factor; pass ``work``
-    (``(f, f)`` float64) to reuse one across solves.
-    """
-    g = mo.gram
-    dg = torch.diagonal(g)
-    d0 = dg.clone()
-    out = (work if work is not None else torch.empty_like(g), torch.empty((), dtype=torch.int32))
-    try:
-        dg += lam * d0.clamp_min(1e-300)
-        chol, info = torch.linalg.cholesky_ex(g, out=out)
-        if int(info) != 0:  # not positive definite in floating point: add a relative jitter
-            dg += 1e-10 * float(dg.mean())
-            chol = torch.linalg.cholesky(g, out=out[0])
-    finally:
-        dg.copy_(d0)
-    return torch.cholesky_solve(mo.cross, chol)
-
-
-def _held_out_error(wt: torch.Tensor, val: _Moments) -> torch.Tensor:
-    """Per-mode Σ (y - W x)² on the held-out windows, from their moments alone."""
-    return val.energy - 2 * (wt * val.cross).sum(0) + (wt * (val.gram @ wt)).sum(0)
-
-
 def fit_predictor(pol, history: int, delay: int, ridge=DEFAULT_RIDGE, val_fraction: float = 0.2) -> LinearPredictor:
     """Fit the ridge MIMO predictor of ``c_{t+d}`` from ``[c_{t-n+1} ... c_t]`` on POL telemetry.
 
@@ -440,16 +303,16 @@ def fit_predictor(pol, history: int, delay: int, ridge=DEFAULT_RIDGE, val_fracti
         as features ``n·m``.
     """
     t0 = time.perf_counter()
-    n = _positive_int(history, "history")
-    d = _positive_int(delay, "delay")
+    n = positive_int(history, "history")
+    d = positive_int(delay, "delay")
     ridge = tuple(float(x) for x in ridge)
     if not ridge or any(not (x > 0 and math.isfinite(x)) for x in ridge):
         raise ConfigError("ridge", f"must be a non-empty sequence of finite values > 0, got {ridge}")
-    runs = _as_runs(pol)
+    runs = as_runs(pol)
     m = runs[0].shape[1]
     length = n + d
     single = len(ridge) == 1  # nothing to choose: one solve on every window (a refit), nothing held out
-    fit_runs, val_runs = _split_runs(runs, single, val_fraction)
+    fit_runs, val_runs = split_runs(runs, single, val_fraction)
     windows = sum(max(r.shape[0] - length + 1, 0) for r in fit_runs)
     val_windows = sum(max(r.shape[0] - length + 1, 0) for r in val_runs)
     frames = sum(r.shape[0] for r in runs)
@@ -458,7 +321,7 @@ def fit_predictor(pol, history: int, delay: int, ridge=DEFAULT_RIDGE, val_fracti
                           f"{val_windows} held-out windows of {length} frames (history={n} + delay={d}); the fit "
                           f"needs at least history x n_modes = {n * m} training windows and one held-out window: "
                           "record more frames, or lower history")
-    fit, val = _Moments(n, m), _Moments(n, m)
+    fit, val = Moments(n, m), Moments(n, m)
     for r in fit_runs:
         fit.add(r, d)
     for r in val_runs:
@@ -466,7 +329,7 @@ def fit_predictor(pol, history: int, delay: int, ridge=DEFAULT_RIDGE, val_fracti
     if single:
         best = torch.zeros(m, dtype=torch.long)
     else:
-        errors = torch.stack([_held_out_error(_ridge_solve(fit, lam), val) for lam in ridge])  # (n_ridge, m)
+        errors = torch.stack([held_out_error(ridge_solve(fit, lam), val) for lam in ridge])  # (n_ridge, m)
         best = errors.argmin(0)
     lam_t = torch.tensor(ridge, dtype=torch.float64)[best]
     total = fit
@@ -475,10 +338,10 @@ def fit_predictor(pol, history: int, delay: int, ridge=DEFAULT_RIDGE, val_fracti
     wt = torch.zeros((n * m, m), dtype=torch.float64)
     for k in sorted(set(best.tolist())):
         cols = best == k
-        wt[:, cols] = _ridge_solve(total, ridge[k])[:, cols]
+        wt[:, cols] = ridge_solve(total, ridge[k])[:, cols]
     if single:  # no frame was held out: the errors are in-sample, over every window
         scored = total
-        val_err = _held_out_error(wt, total) / total.windows
+        val_err = held_out_error(wt, total) / total.windows
     else:
         scored = val
         val_err = errors.gather(0, best[None])[0] / val.windows
@@ -524,13 +387,13 @@ def fit_local_predictor(pol, grid: ActuatorGrid, history: int, delay: int, radiu
         actuator (command units²) and have one entry.
     """
     t0 = time.perf_counter()
-    n = _positive_int(history, "history")
-    d = _positive_int(delay, "delay")
-    r = _positive_int(radius, "radius", minimum=0)
+    n = positive_int(history, "history")
+    d = positive_int(delay, "delay")
+    r = positive_int(radius, "radius", minimum=0)
     ridge = tuple(float(x) for x in ridge)
     if not ridge or any(not (x > 0 and math.isfinite(x)) for x in ridge):
         raise ConfigError("ridge", f"must be a non-empty sequence of finite values > 0, got {ridge}")
-    runs = _as_runs(pol)
+    runs = as_runs(pol)
     m = runs[0].shape[1]
     modes, pinv = modal_basis(grid, m)
     k = 2 * r + 1
@@ -543,14 +406,14 @@ def fit_local_predictor(pol, grid: ActuatorGrid, history: int, delay: int, radiu
         return u[:, :, idx].transpose(1, 2).contiguous()
 
     single = len(ridge) == 1
-    fit_runs, val_runs = _split_runs(runs, single, val_fraction)
+    fit_runs, val_runs = split_runs(runs, single, val_fraction)
     length = n + d
     frames = sum(max(x.shape[0] - length + 1, 0) for x in fit_runs)
     if frames * grid.n_valid < n * f or (not single and sum(max(x.shape[0] - length + 1, 0) for x in val_runs) < 1):
         raise ConfigError("train_frames", f"too few POL frames for history={n} + delay={d} (at least one window in "
                                           "every training and held-out run)")
     centre = torch.tensor([r * k + r])
-    fit, val = _Moments(n, f, centre), _Moments(n, f, centre)
+    fit, val = Moments(n, f, centre), Moments(n, f, centre)
     for x in fit_runs:
         fit.add(patches(x), d)
     for x in val_runs:
@@ -558,12 +421,12 @@ def fit_local_predictor(pol, grid: ActuatorGrid, history: int, delay: int, radiu
     if single:
         best = 0
     else:
-        errors = torch.stack([_held_out_error(_ridge_solve(fit, lam), val) for lam in ridge])[:, 0]
+        errors = torch.stack([held_out_error(ridge_solve(fit, lam), val) for lam in ridge])[:, 0]
         best = int(errors.argmin())
     fit.merge(val)
-    kernel = _ridge_solve(fit, ridge[best])[:, 0]  # (n·k²,)
+    kernel = ridge_solve(fit, ridge[best])[:, 0]  # (n·k²,)
     scored = fit if single else val
-    err = (_held_out_error(kernel[:, None], fit) / fit.windows) if single else errors[best:best + 1] / val.windows
+    err = (held_out_error(kernel[:, None], fit) / fit.windows) if single else errors[best:best + 1] / val.windows
     # the MIMO form: W_j = B (K_j ⋆ M), block j of W^T is (K_j ⋆ M)^T B^T
     kern = kernel.view(n, 1, 1, k, k)
     mimg = grid.to_image(modes.T)[:, None]  # (m, 1, H, W)
@@ -669,121 +532,3 @@ class LinearPredictiveController:
 
 
 # ------------------------------------------------------------------- modal-gain integrator
-@dataclass
-class ModalGains:
-    """Per-mode integrator gains from :func:`optimise_modal_gains`.
-
-    Attributes
-    ----------
-    gains : torch.Tensor
-        ``(m,)`` the best gain of each mode.
-    grid : torch.Tensor
-        ``(n_gains,)`` the gains tried.
-    residual : torch.Tensor
-        ``(n_gains, m)`` mean squared measured residual per mode (nm²) for each gain.
-    single_gain : float
-        The best gain common to all modes on the same replay (the single-gain integrator).
-    fit_s : float
-        Wall time.
-    """
-
-    gains: torch.Tensor
-    grid: torch.Tensor
-    residual: torch.Tensor
-    single_gain: float
-    fit_s: float
-
-
-def optimise_modal_gains(pol, delay: int, leak: float = 0.99, gains=DEFAULT_MODAL_GAINS,
-                         settle: int = 200) -> ModalGains:
-    """Optimise one integrator gain per mode on POL telemetry (Gendron & Léna 1994).
-
-    For a linear sensor the modal closed loop is exactly replayable on the POL
-    coefficients: with ``y_t = c_t - z_{t-d}`` (the measured modal residual, noise
-    included) and ``z_t = l z_{t-1} + g y_t``, every gain of the grid and every mode run side
-    by side (a tensor ``(runs, n_gains, m)``).  The gain of each mode minimises its mean
-    ``y²`` after ``settle`` frames, i.e. its residual variance plus the (constant) noise:
-    the criterion of Gendron & Léna, evaluated in the time domain instead of from PSDs.
-
-    Parameters
-    ----------
-    pol : torch.Tensor or sequence
-        POL runs ``(runs, frames, m)`` or a list of ``(frames, m)`` (truncated to the shortest).
-    delay : int
-        The plant's total delay ``d``.
-    leak : float
-        The loop's leak.
-    gains : sequence of float
-        Gain grid.
-    settle : int
-        Frames discarded at the start of each replay.
-    """
-    t0 = time.perf_counter()
-    d = _positive_int(delay, "delay")
-    runs = _as_runs(pol)
-    t_n = min(r.shape[0] for r in runs)
-    if t_n <= settle + 1:
-        raise ConfigError("train_frames", f"the shortest POL run has {t_n} frames; the gain replay needs more than "
-                          f"settle={settle} + 1")
-    c = torch.stack([r[:t_n] for r in runs]).float()  # (R, T, m)
-    g = torch.tensor([float(x) for x in gains], dtype=torch.float32)
-    if g.numel() == 0 or bool((g <= 0).any()):
-        raise ConfigError("modal_gains", f"must be a non-empty sequence of gains > 0, got {tuple(gains)}")
-    r_n, m = c.shape[0], c.shape[2]
-    z = torch.zeros((d, r_n, g.numel(), m))
-    acc = torch.zeros((r_n, g.numel(), m), dtype=torch.float64)
-    y = torch.zeros((r_n, g.numel(), m))
-    gv = g.view(1, -1, 1)
-    l = float(leak)
-    for t in range(t_n):
-        zd = z[t % d]  # z_{t-d}
-        torch.sub(c[:, t, None, :], zd, out=y)
-        if t >= settle:
-            acc += y.double() ** 2
-        prev = z[(t - 1) % d]
-        torch.addcmul(prev * l, gv, y, out=zd)  # z_t overwrites z_{t-d}'s slot
-    res = acc.sum(0) / (r_n * (t_n - settle))  # (n_gains, m)
-    res = torch.where(torch.isfinite(res), res, torch.full_like(res, float("inf")))
-    best = res.argmin(0)
-    single = float(g[int(res.sum(1).argmin())])
-    return ModalGains(gains=g[best].clone(), grid=g, residual=res, single_gain=single, fit_s=time.perf_counter() - t0)
-
-
-class ModalIntegratorController:
-    """Leaky integrator with one gain per KL mode: ``a_t = M diag(g) B o_t``.
-
-    Parameters
-    ----------
-    grid : ActuatorGrid
-        The plant's grid.
-    gains : torch.Tensor
-        ``(m,)`` per-mode gains (:attr:`ModalGains.gains`); ``m`` = the modes controlled.
-    batch : int
-        Independent systems.
-
-    Notes
-    -----
-    One ``(n_valid x n_valid)`` matrix-vector product per frame, into reused buffers.
-    """
-
-    def __init__(self, grid: ActuatorGrid, gains: torch.Tensor, batch: int = 1, device="cpu", dtype=torch.float32):
-        gains = torch.as_tensor(gains, dtype=torch.float64).flatten()
-        modes, pinv = modal_basis(grid, int(gains.numel()))
-        self.grid = grid
-        self.batch = _positive_int(batch, "batch")
-        self.gains = gains
-        dev = torch.device(device)
-        self._k_T = ((modes * gains) @ pinv).T.contiguous().to(dev, dtype)  # (M diag(g) B)^T
-        self._idx = grid.index.to(dev)
-        self._vec = torch.zeros((self.batch, grid.n_valid), device=dev, dtype=dtype)
-        self._out = torch.zeros((self.batch, grid.n_valid), device=dev, dtype=dtype)
-        self._action = torch.zeros((self.batch, grid.n_act ** 2), device=dev, dtype=dtype)
-
-    def reset(self) -> None:
-        """Stateless (for symmetry with the other controllers)."""
-
-    def act(self, history) -> torch.Tensor:
-        torch.index_select(history.latest_obs.reshape(self.batch, -1), 1, self._idx, out=self._vec)
-        torch.mm(self._vec, self._k_T, out=self._out)
-        self._action.index_copy_(1, self._idx, self._out)
-        return self._action.view((self.batch,) + self.grid.shape)

@@ -53,7 +53,7 @@ from dataclasses import dataclass, field
 import torch
 
 from ..config import ConfigError
-from .linear import DEFAULT_RIDGE, _held_out_error, _ridge_solve
+from .ridge import DEFAULT_RIDGE, held_out_error, ridge_solve
 
 RIDGE_STOP_RTOL = 1e-6
 """Relative held-out gain below which a smaller ridge counts as no gain (the descent stops):
@@ -260,7 +260,7 @@ def _channels(o: torch.Tensor, a: torch.Tensor, k: int, d: int, v: torch.Tensor 
 
 
 class _Dense:
-    """Moments of a dense least-squares problem (the fields :func:`_ridge_solve` reads)."""
+    """Moments of a dense least-squares problem (the fields :func:`ridge_solve` reads)."""
 
     def __init__(self, f: int, q: int):
         self.gram = torch.zeros((f, f), dtype=torch.float64)
@@ -448,7 +448,7 @@ def fit_state_linear(runs, k: int, delay: int | None = None, ridge=DEFAULT_RIDGE
     errors = torch.full((len(ridge), m), float("inf"), dtype=torch.float64)  # (n_ridge, m); inf: not tried
     work = torch.empty_like(fit.gram)  # the one Cholesky factor every solve reuses
     for j in reversed(range(len(ridge))):  # largest first: the cheap end of the trade-off
-        errors[j] = _held_out_error(_ridge_solve(fit, ridge[j], work), val)
+        errors[j] = held_out_error(ridge_solve(fit, ridge[j], work), val)
         if not full_grid and j < len(ridge) - 1:
             prev = errors[j + 1:].min(0).values
             if not bool((errors[j] < prev * (1 - RIDGE_STOP_RTOL)).any()):
@@ -461,7 +461,7 @@ def fit_state_linear(runs, k: int, delay: int | None = None, ridge=DEFAULT_RIDGE
     kh = torch.zeros((f, m), dtype=torch.float64)
     for j in sorted(set(best.tolist())):
         cols = best == j
-        kh[:, cols] = _ridge_solve(fit, ridge[j], work)[:, cols]
+        kh[:, cols] = ridge_solve(fit, ridge[j], work)[:, cols]
     return StateLinearFit(
         weight=_dense_weight(kh, k, d, m, levels, leak).float().contiguous(), k=int(k), delay=d, n_modes=m,
         ridge=torch.tensor(ridge, dtype=torch.float64)[best], val_error=errors.gather(0, best[None])[0] / nv,

@@ -23,9 +23,9 @@ import torch
 
 from ..config import ConfigError
 from ..control.integrator import IntegratorController, ModalNoise
-from ..control.linear import (DEFAULT_RIDGE, LinearPredictiveController, ModalIntegratorController, PolRecorder,
-                              PseudoOpenLoop, fit_local_predictor, fit_predictor, identify_delay,
-                              optimise_modal_gains)
+from ..control.linear import (DEFAULT_RIDGE, LinearPredictiveController, PolRecorder, PseudoOpenLoop,
+                              fit_local_predictor, fit_predictor, identify_delay)
+from ..control.modal_gains import ModalIntegratorController, optimise_modal_gains
 from ..loop import ControlLoop, LoopResult, settle_frames
 from .gain_scan import gain_scan
 
