@@ -204,7 +204,7 @@ class ControlLoop:
         return self.history.latest_obs
 
     def run(self, controller, frames: int, recorder=None, progress=None, metrics: bool = True,
-            frame_hook=None, stamper=None) -> LoopResult:
+            frame_hook=None, stamper=None, tap=None) -> LoopResult:
         """Run ``frames`` frames with ``controller``; state carries over between calls.
 
         Parameters
@@ -224,6 +224,11 @@ class ControlLoop:
             Stamp every frame's stages (inference, command written to host memory,
             after-write precompute, measurement available, state updated, data saved);
             off by default.
+        tap : po4ao.telemetry.TelemetryTap, optional
+            Telemetry of every frame (``a_t``, ``v_t``, ``o_{t+1}``, read time, guard), copied
+            once the command is written: outside the end-to-end latency, like ``after_write``.
+            ‖o‖², the metrics and the stamps are copied from this run's own arrays once per
+            chunk.  It never waits for its writer (:mod:`po4ao.telemetry.tap`).
 
         Notes
         -----
@@ -256,8 +261,12 @@ class ControlLoop:
                 sync = lambda: torch.cuda.synchronize(self.device)  # noqa: E731
             else:
                 sync = lambda: None  # noqa: E731
+        tapped = tap is not None and tap.run_begin(self, fm, stamper)
+        if tapped:
+            tap_frame, time_ns = tap.frame, time.time_ns
+            t_obs = done = 0
         t0 = time.perf_counter()
-        with torch.inference_mode():
+        with torch.inference_mode(), _tap_end(tap if tapped else None, hist, lambda: (done, t_obs)):
             for i in range(frames):
                 if timed:
                     t_start = pc()
@@ -280,9 +289,13 @@ class ControlLoop:
                         t_pre_end = pc()
                 elif timed:
                     t_pre = t_pre_end = 0
+                if tapped:  # after the write, before the next measurement: outside the end to end
+                    tap_frame(i, a, v, hist.latest_obs, t_obs)
                 o = plant.read_observation() if split else plant.step(v.clone())
                 if timed:
                     t_avail = pc()
+                if tapped:
+                    t_obs = time_ns()
                 if validate:
                     check_observation(o, self.grid, b, f"observation at frame {self.t + 1}")
                 if o.device != self.device:
@@ -302,6 +315,8 @@ class ControlLoop:
                     stamper.stamp(i, t_avail, t_start, t_inf, t_cmd, t_state, pc(), t_pre, t_pre_end)
                 fm.record(i, o)
                 self.t += 1
+                if tapped:
+                    done = i + 1
                 if i % every == 0 and not math.isfinite(float(obs_sq[i].sum())):
                     raise PipelineError(f"non-finite observation at frame {self.t} (NaN/Inf from the plant, or "
                                         "after a NaN command): the loop stopped")
@@ -312,6 +327,24 @@ class ControlLoop:
         if progress is not None and frames % 100:
             progress.update(frames % 100)
         return fm.result(time.perf_counter() - t0)
+
+
+class _tap_end:
+    """At the end of a run (also one that raised): the tap gets the last complete frame."""
+
+    __slots__ = ("tap", "hist", "state")
+
+    def __init__(self, tap, hist, state):
+        self.tap, self.hist, self.state = tap, hist, state
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        if self.tap is not None:
+            n, t = self.state()
+            self.tap.run_end(n, self.hist.latest_obs, t)
+        return False
 
 
 def release_plant(plant, how: str = "zero") -> str | None:

@@ -22,6 +22,7 @@ from dataclasses import dataclass, field
 from typing import Any, Literal
 
 from ..config import ConfigError, apply_overrides, apply_values, check
+from ..telemetry.config import TelemetryConfig
 
 __all__ = [
     "RLConfig", "TrainingConfig", "MDPConfig", "ReplayConfig", "IntegratorConfig", "NNConfig",
@@ -482,6 +483,7 @@ class PO4AOConfig:
     device: DeviceConfig = field(default_factory=DeviceConfig)
     realtime: RealtimeConfig = field(default_factory=RealtimeConfig)
     safety: SafetyConfig = field(default_factory=SafetyConfig)
+    telemetry: TelemetryConfig = field(default_factory=TelemetryConfig)
 
     def validate(self, key: str) -> None:
         check(self.mdp.n_history < self.rl.episode_length - 1, "mdp.n_history",

@@ -24,6 +24,17 @@ flight.  An episode written again after a resume gets a new group (``ep000012.r1
 it replaces is kept and marked ``superseded``.  Fields are optional except ``obs``: a reader
 asks :meth:`TelemetryReader.fields` what an episode holds.
 
+Each episode entry also says its ``stream`` (``"main"``: PO4AO's episodes, warm-up included;
+``"reference"``: the main job's integrator reference, groups ``reference-ep000003``), and
+may say ``decimated`` (only the per-frame scalars: ``telemetry.decimate``; ``obs_sq``
+replaces ``obs`` as the required field) and ``dropped_frames``/``dropped_chunks`` (chunks
+the writer thread could not keep up with: their rows are committed as fill values, NaN
+for floats, 0 for integers, so frame numbers stay aligned).  ``index.json``'s ``meta``
+holds the run constants (``n_act``, ``batch``, ``mask``, ``frame_s``, ``delay_frames``,
+``plant``, ``integrator_gain``, ``leak``, ``units``, ...); ``meta["basis"]`` names a file
+``basis.npy`` (``(n_valid, m)``, the plant's modal basis, columns = modes, rows = the valid
+actuators in ``mask`` order), read with :meth:`TelemetryReader.array`.
+
 zarr is an optional dependency (``pip install 'po4ao[telemetry]'``), imported when a store is
 opened.
 """
@@ -123,20 +134,29 @@ class TelemetryStore:
 
     def begin_episode(self, episode: int, phase: str, capacity: int, batch: int, n_act: int,
                       fields, first_frame: int = 0, policy_version: int | None = None,
-                      chunk_frames: int = 100) -> "EpisodeWriter":
-        """Create the group of a new episode with arrays for ``fields`` (names of :data:`FIELDS`)."""
+                      chunk_frames: int = 100, stream: str = "main", decimated: bool = False) -> "EpisodeWriter":
+        """Create the group of a new episode with arrays for ``fields`` (names of :data:`FIELDS`).
+
+        ``stream`` names the sequence the episode belongs to (``"main"``: PO4AO's episodes,
+        warm-up included; ``"reference"``: the integrator reference of the main job): an
+        episode supersedes an earlier one of the same number in the same stream only.
+        ``decimated``: the episode keeps only its per-frame scalars (``telemetry.decimate``),
+        so ``obs`` may be missing (``obs_sq`` is then required).
+        """
         unknown = [f for f in fields if f not in FIELDS]
-        if unknown or "obs" not in fields:
+        need = "obs_sq" if decimated else "obs"
+        if unknown or need not in fields:
             raise TelemetryError(f"telemetry fields {sorted(fields)}: unknown {unknown}" if unknown
-                                 else "telemetry fields must include 'obs'")
+                                 else f"telemetry fields must include {need!r}")
         for e in self.index["episodes"]:  # a resumed run writes this episode again: keep the old one
-            if e["episode"] == episode and not e.get("superseded"):
+            if e["episode"] == episode and e.get("stream", "main") == stream and not e.get("superseded"):
                 e["superseded"] = True
         taken = {e["group"] for e in self.index["episodes"]}
-        group, r = f"ep{episode:06d}", 0
+        base = f"ep{episode:06d}" if stream == "main" else f"{stream}-ep{episode:06d}"
+        group, r = base, 0
         while group in taken or (self.root / group).exists():
             r += 1
-            group = f"ep{episode:06d}.r{r}"
+            group = f"{base}.r{r}"
         zarr = _zarr()
         g = zarr.open_group(str(self.root / group), mode="w")
         chunk = max(1, min(int(chunk_frames), int(capacity)))
@@ -151,13 +171,43 @@ class TelemetryStore:
         entry = {"episode": int(episode), "phase": str(phase), "group": group, "capacity": int(capacity),
                  "frames": 0, "first_frame": int(first_frame), "policy_version": policy_version,
                  "complete": False, "t_start_unix": time.time(), "fields": sorted(fields), "batch": int(batch),
-                 "n_act": int(n_act)}
+                 "n_act": int(n_act), "stream": str(stream)}
+        if decimated:
+            entry["decimated"] = True
         self.index["episodes"].append(entry)
         self.commit()
         return EpisodeWriter(self, entry, arrays)
 
     def bytes_on_disk(self) -> int:
         return sum(p.stat().st_size for p in self.root.rglob("*") if p.is_file())
+
+    def group_bytes(self, group: str) -> int:
+        """Bytes of one episode group on disk."""
+        return sum(p.stat().st_size for p in (self.root / group).rglob("*") if p.is_file())
+
+    def supersede_from(self, episode: int, stream: str = "main") -> list[str]:
+        """Mark the episodes ``>= episode`` of ``stream`` superseded (a resume re-runs them); returns their groups.
+
+        A run resumed from the checkpoint of episode ``N`` runs ``N, N+1, ...`` again; what a
+        crash left of them (committed frames of episodes after the checkpoint) stays on disk
+        but is no longer listed by :meth:`TelemetryReader.episodes`.
+        """
+        out = []
+        for e in self.index["episodes"]:
+            if e.get("stream", "main") == stream and e["episode"] >= int(episode) and not e.get("superseded"):
+                e["superseded"] = True
+                out.append(e["group"])
+        if out:
+            self.commit()
+        return out
+
+    def save_array(self, name: str, array) -> str:
+        """Save a run constant (e.g. the modal basis) as ``telemetry/NAME.npy``; returns the file name."""
+        fn = f"{name}.npy"
+        tmp = self.root / (fn + ".tmp.npy")
+        np.save(tmp, np.asarray(array))
+        os.replace(tmp, self.root / fn)
+        return fn
 
     def evict(self, group: str) -> None:
         """Delete an episode's frames (the disk bound); the index keeps a line saying so."""
@@ -245,16 +295,26 @@ class TelemetryReader:
     def meta(self) -> dict:
         return dict(self.index["meta"]) if self.index else {}
 
-    def episodes(self, superseded: bool = False) -> list[dict]:
-        """Index entries, oldest first (without episodes written again after a resume)."""
+    def episodes(self, superseded: bool = False, stream: str | None = None) -> list[dict]:
+        """Index entries, oldest first (without episodes written again after a resume).
+
+        ``stream``: only that stream's (``"main"``, ``"reference"``); default all.
+        """
         if not self.index:
             return []
-        return [dict(e) for e in self.index["episodes"] if superseded or not e.get("superseded")]
+        return [dict(e) for e in self.index["episodes"] if (superseded or not e.get("superseded"))
+                and (stream is None or e.get("stream", "main") == stream)]
+
+    def array(self, name: str) -> np.ndarray | None:
+        """A run constant saved with :meth:`TelemetryStore.save_array` (e.g. ``meta["basis"]``), or None."""
+        p = self.root / f"{name}.npy"
+        return np.load(p) if p.exists() else None
 
     def _entry(self, episode) -> dict:
         if isinstance(episode, dict):
             return episode
-        for e in reversed(self.episodes()):
+        eps = self.episodes()  # a number means the main stream's episode when there is one
+        for e in [e for e in reversed(eps) if e.get("stream", "main") == "main"] + list(reversed(eps)):
             if e["episode"] == int(episode):
                 return e
         raise TelemetryError(f"{self.root}: no telemetry for episode {episode}")
