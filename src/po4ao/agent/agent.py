@@ -103,11 +103,15 @@ class PO4AOAgent:
     plant_delay : int, optional
         The plant's total delay when known (recorded in checkpoints: a checkpoint of a
         plant with another delay is refused by name).
+    telemetry : po4ao.telemetry.Telemetry, optional
+        Records every frame of every episode (warm-up included) with its phase, episode,
+        policy version and guard state (``[telemetry]``, docs/telemetry.md); also settable
+        later as the ``telemetry`` attribute.
     """
 
     def __init__(self, cfg: PO4AOConfig, plant, n_modes: int, integrator_gain: float, seed: int = 0,
                  run_dir: RunDir | None = None, log=None, guard_reference: float | None = None,
-                 trainer_factory=Trainer, frame_hooks=(), plant_delay: int | None = None):
+                 trainer_factory=Trainer, frame_hooks=(), plant_delay: int | None = None, telemetry=None):
         if plant.batch != 1:
             raise ValueError(f"PO4AO controls one system; plant.batch is {plant.batch}")
         self.cfg = cfg
@@ -165,6 +169,7 @@ class PO4AOAgent:
         self.pacer = Pacer(rt.hz) if rt.hz > 0 else None
         self.latency = LatencyRecorder(T) if rt.latency else None
         self.frame_hooks = list(frame_hooks)
+        self.telemetry = telemetry
         rate = rt.hz if rt.hz > 0 else float(getattr(self.grid, "frame_rate_hz", 0) or 0)
         self.episode_period_s = T / rate if rate > 0 else None
 
@@ -399,8 +404,15 @@ class PO4AOAgent:
         if self.pacer is not None:
             self.pacer.start()
         c0 = self._counters() if self._counters is not None else None
+        tel = self.telemetry
+        if tel is not None:  # the warm-up's and the integrator mode's actions are no policy's: version -1
+            tel.begin_episode(self.episode, phase, self.cfg.rl.episode_length, self.loop.t,
+                              policy_version=self.controller.version if phase == "po4ao" else -1,
+                              guard=self.guard if guarded else None)
         res = self.loop.run(controller, self.cfg.rl.episode_length, recorder=buffer, progress=progress,
-                            frame_hook=hook, stamper=self.latency)
+                            frame_hook=hook, stamper=self.latency, tap=tel.tap if tel is not None else None)
+        if tel is not None:
+            tel.end_episode(complete=True)
         if c0 is not None:
             info.update(self._frame_accounting(c0, self._counters(), res.frames))
         buffer.end_episode()

@@ -17,7 +17,7 @@ from . import add_scenario_args, device_arg, emit_json, nonneg_float, nonneg_int
 __all__ = ["add_parser"]
 
 
-RESUME_FLAGS = ("episodes", "parallel", "realtime", "latency", "compile", "threads", "json")
+RESUME_FLAGS = ("episodes", "parallel", "realtime", "latency", "compile", "threads", "telemetry", "json")
 """What ``--resume`` may change; every other flag is refused (the run's config.toml holds the rest)."""
 
 _NOT_WITH_RESUME = (("scenario", "--scenario"), ("seed", "--seed"), ("overrides", "--set"), ("extra_delay", "--extra-delay"),
@@ -84,7 +84,7 @@ def build_run_config(args) -> RunConfig:
 
 
 def _realtime_overrides(args) -> list[str]:
-    """``--parallel``, ``--realtime``, ``--latency``, ``--compile`` as ``realtime.*`` overrides."""
+    """``--parallel``, ``--realtime``, ``--latency``, ``--compile`` as ``realtime.*`` overrides, ``--telemetry``."""
     over = []
     if getattr(args, "parallel", None):
         over.append(f'realtime.mode="{args.parallel}"')
@@ -94,6 +94,8 @@ def _realtime_overrides(args) -> list[str]:
         over.append("realtime.latency=true")
     if getattr(args, "compile", None):
         over.append(f'realtime.compile="{args.compile}"')
+    if getattr(args, "telemetry", False):
+        over.append("telemetry.enabled=true")
     return over
 
 
@@ -103,7 +105,7 @@ def cmd_run(args) -> int:
         if given:
             raise ConfigError("resume", f"--resume continues the run as its config.toml says; {', '.join(given)} "
                                         "cannot change it (allowed: --episodes, --parallel, --realtime, --latency, "
-                                        "--compile, --threads)")
+                                        "--compile, --threads, --telemetry)")
         cfg = None
         rt_over = _realtime_overrides(args)
         if args.episodes is not None or rt_over:
@@ -188,6 +190,9 @@ def add_parser(sub, bench) -> None:
     p.add_argument("--latency", action="store_true", help="record per-frame latency and report it per episode")
     p.add_argument("--compile", default=None, choices=["none", "script", "compile"],
                    help="inference path: eager, TorchScript trace or torch.compile")
+    p.add_argument("--telemetry", action="store_true",
+                   help="record every frame of every episode into RUN_DIR/telemetry (the [telemetry] section: "
+                        "--set telemetry.max_gb=..., keep_episodes, decimate; read with po4ao telemetry)")
     p.set_defaults(func=cmd_run)
 
     b = bench.add_parser("train", help="seconds per dynamics and policy step, grouped ensemble vs member loop")

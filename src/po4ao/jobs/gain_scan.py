@@ -114,15 +114,38 @@ def gain_scan(make_plant, gains=DEFAULT_GAINS, frames: int = 1000, seed: int = 0
     return GainScanResult(best_gain=best, gains=gs, residual_var=[tried[g] for g in gs])
 
 
-def integrator_reference(plant, gain: float, leak: float, seed: int, episodes: int, T: int, progress=None):
+def _concat(parts: list[LoopResult]) -> LoopResult:
+    """One :class:`LoopResult` of consecutive runs."""
+    out = LoopResult(obs_sq=torch.cat([p.obs_sq for p in parts]), wall_s=sum(p.wall_s for p in parts))
+    for k in ("residual_rms_nm", "open_loop_rms_nm", "strehl"):
+        if all(getattr(p, k) is not None for p in parts):
+            setattr(out, k, torch.cat([getattr(p, k) for p in parts]))
+    return out
+
+
+def integrator_reference(plant, gain: float, leak: float, seed: int, episodes: int, T: int, progress=None,
+                         telemetry=None, first_episode: int = 0):
     """The main job's reference: the integrator of ``gain`` on ``plant`` (reset with ``seed``), ``episodes`` x ``T``.
 
     Returns the per-episode cumulative and mean ‖o‖² (and the plant's residual RMS and
     Strehl where it reports them) as integrator.json holds them, and whether the loop closed.
+    With ``telemetry`` (:class:`po4ao.telemetry.Telemetry`) every frame is recorded, one
+    episode per ``T`` frames (stream ``"reference"``, phase ``"integrator"``, numbered from
+    ``first_episode`` like PO4AO's); the loop runs episode by episode then, with the same
+    frames and results (its state carries over between runs).
     """
     loop = ControlLoop(plant, leak=leak)
     loop.reset(seed)
-    res = loop.run(IntegratorController(gain), episodes * T, progress=progress)
+    ctl = IntegratorController(gain)
+    if telemetry is None:
+        res = loop.run(ctl, episodes * T, progress=progress)
+    else:
+        parts = []
+        for e in range(episodes):
+            telemetry.begin_episode(first_episode + e, "integrator", T, loop.t, stream="reference")
+            parts.append(loop.run(ctl, T, progress=progress, tap=telemetry.tap))
+            telemetry.end_episode()
+        res = _concat(parts)
     closed = bool(loop_closed(res)[0])
     s = res.obs_sq[:, 0].double().view(episodes, T)
     out = {"gain": gain, "episodes": episodes, "episode_length": T, "cum_obs_sq": s.sum(1).tolist(),

@@ -146,6 +146,7 @@ class MainJob:
         self.ref: dict | None = None  # the integrator reference (integrator.json)
         self.rows: list[dict] = []  # metrics.jsonl, once trained
         self.figure = None  # the learning curve's path
+        self.telemetry = None  # po4ao.telemetry.Telemetry when [telemetry] enabled
 
     def run(self, cfg: RunConfig | None, resume: bool = False, pretrained=None, plant=None,
             n_modes: int | None = None, overwrite: bool = False, plant_wrapper=None) -> dict:
@@ -183,6 +184,7 @@ class MainJob:
             if cfg is not None:
                 saved.po4ao.rl.episodes = cfg.po4ao.rl.episodes  # extending a run is allowed
                 saved.po4ao.realtime = cfg.po4ao.realtime  # so is changing how it runs (parallel, pacing)
+                saved.po4ao.telemetry = cfg.po4ao.telemetry  # and what it records
             self.cfg = saved
             self.pretrained = saved.run.pretrained or None  # a run that started from another run's models stays one
             self.ck_episode = resumable_episode(rd, saved, bool(self.pretrained))
@@ -313,6 +315,27 @@ class MainJob:
                 agent.load_checkpoint(RunDir(self.pretrained, create=False).checkpoint_path, resume=False)
                 self.log(f"starting from the models and buffers of {self.pretrained} (no warm-up)")
         self.agent = agent
+        self.start_telemetry(po_plant)
+
+    def start_telemetry(self, po_plant) -> None:
+        """The run's telemetry (``[telemetry]`` enabled): the store in RUN/telemetry with the run's constants,
+        its writer thread, the tap of PO4AO's loop; on resume it appends (the re-run episodes supersede theirs)."""
+        tc = self.cfg.po4ao.telemetry
+        if not tc.enabled:
+            return
+        from ..loop import plant_clock
+        from ..telemetry import Telemetry
+
+        meta, basis = telemetry_meta(self.cfg, po_plant, self.plants, self.gain)
+        tel = Telemetry(self.rd.path, tc, po_plant.batch, po_plant.grid.n_act, meta=meta, basis=basis,
+                        nice=self.cfg.po4ao.realtime.worker_nice, log=self.log, clock=plant_clock(po_plant))
+        self.telemetry = self.agent.telemetry = tel
+        if self.resume and self.ck_episode is not None:
+            tel.resume_from(self.agent.episode)
+        self.log(f"telemetry: every frame into {tel.store.root} (chunks of {tc.chunk_frames} frames, "
+                 f"{'at most ' + format(tc.max_gb, 'g') + ' GB' if tc.max_gb > 0 else 'no size bound'}"
+                 f"{f', the last {tc.keep_episodes} episodes' if tc.keep_episodes else ''}; when the writer is "
+                 f"behind: {tel.when_behind})")
 
     # ------------------------------------------------------------------ 2. the integrator reference
     def integrator_reference(self) -> None:
@@ -326,7 +349,8 @@ class MainJob:
             T = pc.rl.episode_length
             bar = _progress(self.n_ref * T, "integrator", self.progress)
             ref, closed = integrator_reference(plants("integrator"), self.gain, pc.integrator.leak,
-                                                self.cfg.run.seed, self.n_ref, T, bar)
+                                                self.cfg.run.seed, self.n_ref, T, bar, telemetry=self.telemetry,
+                                                first_episode=self.first_episode)
             resumed = self.resume and self.ck_episode is not None
             if plants.user_plant:  # one plant object: the reference ran on it after PO4AO's reset
                 if resumed:
@@ -482,8 +506,51 @@ class MainJob:
 
     def release(self, error: BaseException | None = None) -> None:
         """The bench's DM in ``safety.dm_on_exit`` through PO4AO's plant, however the job ended (``error``: how)."""
-        if self.plants is not None:
-            release_plants(self.plants.built, self.dm_on_exit, error, self.log)
+        try:
+            if self.plants is not None:
+                release_plants(self.plants.built, self.dm_on_exit, error, self.log)
+        finally:  # the DM first; then what the writer still holds goes to disk (a Ctrl-C loses at most a chunk)
+            if self.telemetry is not None:
+                st = self.telemetry.close()
+                if st.get("telemetry_dropped_chunks"):
+                    self.log(f"telemetry: {st['telemetry_dropped_chunks']} chunk(s) ({st['telemetry_dropped_frames']} "
+                             "frames) dropped: the writer did not keep up (telemetry.ring_chunks, a faster disk)")
+
+
+def telemetry_meta(cfg: RunConfig, plant, plants: PlantFactory, gain: float | None) -> tuple[dict, object]:
+    """The run constants the telemetry index holds (what a monitor and the AOT export need), and the modal basis.
+
+    Returns
+    -------
+    meta : dict
+        ``n_act``, ``batch``, ``mask`` (``n_act`` lists of 0/1: the valid actuators), ``n_valid``,
+        ``frame_s`` (s; from ``realtime.hz`` or the grid's frame rate, None if unknown),
+        ``delay_frames``, ``plant``, ``backend``, ``integrator_gain``, ``leak``, ``n_modes``,
+        ``episode_length``, ``warmup_episodes``, ``preset``, ``seed``, ``clock``, ``units``.
+    basis : numpy.ndarray or None
+        ``(n_valid, n_modes)`` float32: the grid's KL modes the policy controls (None: zonal).
+    """
+    from ..loop import plant_clock
+
+    grid, pc = plant.grid, cfg.po4ao
+    rate = pc.realtime.hz if pc.realtime.hz > 0 else float(getattr(grid, "frame_rate_hz", 0) or 0)
+    n_modes = plants.n_modes
+    basis = None
+    if grid.modes is not None:
+        basis = grid.modes[:, :n_modes].detach().cpu().float().numpy()
+    meta = {"n_act": int(grid.n_act), "batch": int(plant.batch), "mask": grid.mask.int().tolist(),
+            "n_valid": int(grid.n_valid), "frame_s": 1.0 / rate if rate > 0 else None,
+            "frame_rate_hz": rate or None, "delay_frames": plants.delay, "plant": plants.label,
+            "backend": cfg.run.backend, "integrator_gain": gain, "leak": pc.integrator.leak, "n_modes": n_modes,
+            "episode_length": pc.rl.episode_length, "warmup_episodes": pc.rl.warmup_episodes,
+            "preset": pc.preset, "seed": cfg.run.seed, "clock": plant_clock(plant),
+            "stroke_nm": float(getattr(grid, "stroke_nm", 0) or 0) or None,
+            "units": {"obs": "normalised residual on the actuator grid (command units: 1 = the DM stroke)",
+                      "action": "normalised command units", "command": "normalised command units",
+                      "obs_sq": "normalised units^2 (sum over the grid)", "residual_rms_nm": "nm",
+                      "open_loop_rms_nm": "nm", "strehl": "1", "t_ns": "ns since the Unix epoch (time.time_ns)",
+                      "latency_ns": "ns, time.perf_counter_ns", "basis": "command units per unit mode coefficient"}}
+    return meta, basis
 
 
 def _check_memory(pc: PO4AOConfig, grid_shape: tuple, n_ref: int) -> None:
