@@ -29,6 +29,7 @@ COMMAND_MODULES = (
     "po4ao.cli.evaluate",  # evaluate
     "po4ao.cli.linear",
     "po4ao.cli.experiment",  # experiment delay|flux|history|misregistration
+    "po4ao.cli.telemetry",  # telemetry info|export
 )
 
 
