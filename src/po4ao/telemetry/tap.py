@@ -155,13 +155,15 @@ class TelemetryWriter(threading.Thread):
         return False
 
     def _bound(self) -> None:
-        """Evict the oldest episodes beyond ``keep_episodes`` or ``max_gb``, never the one being written."""
+        """Evict the oldest episodes beyond ``keep_episodes`` or ``max_gb``, never the one being written (or the newest)."""
         st = self.store
         current = self.w.entry["group"] if self.w is not None else None
+        eps = st.index["episodes"]
+        keep = {current, eps[-1]["group"] if eps else None}  # the episode being written, or the newest
 
         def oldest():
-            for e in st.index["episodes"]:
-                if e["group"] != current:
+            for e in eps:
+                if e["group"] not in keep:
                     return e
             return None
 
@@ -312,8 +314,8 @@ class TelemetryTap:
             self.done = self.j
         self._copy_scalars(n)
         self.j = self.done  # a row begun but never completed (the run raised mid-frame) is dropped
-        if self.done == self.C:
-            self._seal(n)
+        if self.done:
+            self._seal(n)  # the loop may pause now (training, a bridge): the monitor gets every frame so far
         self.fm = None
 
     # ----------------------------------------------------------------- chunks

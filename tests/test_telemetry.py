@@ -1,0 +1,338 @@
+"""Frame-level telemetry (issue 29): the tap and writer, the main job's recording, resume, disk bound, export."""
+
+import json
+import time
+
+import numpy as np
+import pytest
+import torch
+
+from po4ao.agent.timing import LatencyRecorder
+from po4ao.config import ConfigError
+from po4ao.control.integrator import IntegratorController
+from po4ao.jobs.main import RunConfig, RunSpec, run_job
+from po4ao.learning.config import get_preset
+from po4ao.loop import ControlLoop
+from po4ao.sim import AOSystem, get_scenario
+from po4ao.telemetry import Telemetry, TelemetryConfig, TelemetryReader
+from po4ao.telemetry import store as store_mod
+
+pytest.importorskip("zarr")
+
+T = 60
+
+
+def _cfg(episodes=2, warmup=2, **po):
+    over = [f"rl.episodes={episodes}", f"rl.warmup_episodes={warmup}", f"replay.warmup_buffer_episodes={warmup}",
+            f"rl.episode_length={T}", "integrator.gain=0.75", "telemetry.enabled=true", "telemetry.chunk_frames=16"]
+    over += [f"{k}={v}" for k, v in po.items()]
+    return RunConfig(run=RunSpec(scenario="tiny", seed=0, checkpoint_every=1), po4ao=get_preset("tiny", over),
+                     scenario=get_scenario("tiny", ["loop.extra_delay_frames=1"]))
+
+
+def _rows(d):
+    return [json.loads(x) for x in (d / "metrics.jsonl").read_text().splitlines()]
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory):
+    d = tmp_path_factory.mktemp("tel") / "run"
+    run_job(_cfg(), d, progress=False, log=lambda m: None)
+    return d
+
+
+class _Recorder:
+    """What the loop saw, frame by frame (a replay buffer's view)."""
+
+    records_command = True
+
+    def __init__(self):
+        self.o, self.a, self.v = [], [], []
+
+    def append(self, a, o, v):
+        self.a.append(a.clone())
+        self.o.append(o.clone())
+        self.v.append(v.clone())
+
+    def arrays(self):
+        return [torch.stack(x).numpy() for x in (self.o, self.a, self.v)]
+
+
+def _loop():
+    p = AOSystem(get_scenario("tiny"), batch=1)
+    loop = ControlLoop(p, leak=0.99)
+    loop.reset(0)
+    return loop, IntegratorController(0.5)
+
+
+def _episodes(tel, loop, ctl, n, frames=100, split=(), **run):
+    """``n`` episodes of ``frames``, each in runs cut at ``split`` (an episode spanning several loop runs)."""
+    for ep in range(n):
+        tel.begin_episode(ep, "integrator", frames, loop.t)
+        cuts = [0, *split, frames]
+        for a, b in zip(cuts[:-1], cuts[1:]):
+            loop.run(ctl, b - a, tap=tel.tap, **run)
+        tel.end_episode()
+
+
+# ----------------------------------------------------------------------------- the main job
+def test_tiny_run_records_every_frame_of_every_episode(tiny_run):
+    r = TelemetryReader(tiny_run)
+    main = r.episodes(stream="main")
+    rows = _rows(tiny_run)
+    # warm-up included: every episode of metrics.jsonl, every frame
+    assert [e["episode"] for e in main] == [row["episode"] for row in rows] == [0, 1, 2, 3]
+    assert [e["phase"] for e in main] == ["warmup", "warmup", "po4ao", "po4ao"]
+    assert all(e["frames"] == T and e["complete"] for e in main)
+    assert [e["first_frame"] for e in main] == [0, T, 2 * T, 3 * T]
+    assert main[0]["policy_version"] is None and main[2]["policy_version"] >= 1
+    # equal to what the loop saw: the per-episode mean of ‖o‖² is the metrics row's, to float32 rounding
+    for e, row in zip(main, rows):
+        sq = r.read(e, "obs_sq")[:, 0].astype(np.float64)
+        assert sq.mean() == pytest.approx(row["mean_obs_sq"], rel=1e-6)
+        obs = r.read(e, "obs").astype(np.float64)
+        np.testing.assert_allclose((obs ** 2).sum((1, 2, 3)), sq, rtol=1e-5)
+        assert np.isfinite(r.read(e, "residual_rms_nm")).all()
+        assert (np.diff(r.read(e, "t_ns")) > 0).all()
+        assert set(r.read(e, "policy_version")) == {-1 if e["policy_version"] is None else e["policy_version"]}
+    # the integrator reference, one episode per T frames, against integrator.json
+    ref = json.loads((tiny_run / "integrator.json").read_text())
+    refs = r.episodes(stream="reference")
+    assert [e["episode"] for e in refs] == list(range(4)) and all(e["phase"] == "integrator" for e in refs)
+    for e, m in zip(refs, ref["mean_obs_sq"]):
+        assert r.read(e, "obs_sq")[:, 0].astype(np.float64).mean() == pytest.approx(m, rel=1e-6)
+    meta = r.meta
+    assert meta["n_act"] == 8 and meta["batch"] == 1 and meta["frame_s"] == pytest.approx(1 / 500)
+    assert meta["delay_frames"] == 2 and meta["integrator_gain"] == 0.75
+    mask = np.array(meta["mask"])
+    assert mask.shape == (8, 8) and set(np.unique(mask)) == {0, 1}
+    basis = r.array(meta["basis"].removesuffix(".npy"))
+    assert basis.shape == (int(mask.sum()), meta["n_modes"])
+
+
+def test_aot_export_round_trips_through_aotpy(tiny_run, tmp_path):
+    aotpy = pytest.importorskip("aotpy")
+    from po4ao.telemetry.export import export, gather, select_episodes
+
+    d = export(tiny_run, "aot", tmp_path / "t.fits", phase="po4ao")
+    assert d["episodes"] == 2 and d["frames"] == 2 * T
+    s = aotpy.AOSystem.read_from_file(tmp_path / "t.fits")
+    r = TelemetryReader(tiny_run)
+    g = gather(r, select_episodes(r, phase="po4ao"))
+    mask = np.array(r.meta["mask"], bool)
+    loop = s.loops[0]
+    np.testing.assert_array_equal(loop.commands.data, g["command"][:, 0][:, mask])
+    np.testing.assert_array_equal(s.wavefront_sensors[0].measurements.data[:, 0], g["obs"][:, 0][:, mask])
+    np.testing.assert_array_equal(loop.residual_commands.data, g["action"][:, 0][:, mask])
+    np.testing.assert_allclose(loop.time.timestamps, g["t_ns"] / 1e9, rtol=0, atol=1e-6)
+    assert list(loop.time.frame_numbers) == list(range(2 * T, 4 * T))
+    assert loop.framerate == pytest.approx(500) and loop.delay == 2
+    assert loop.modes_to_commands.data.shape == (int(mask.sum()), r.meta["n_modes"])
+    assert "reconstructed residual" in s.config
+    assert {m.key for m in s.metadata} >= {"PO4AO_MEAS_LAG", "PO4AO_GAIN"}
+
+
+def test_npz_and_fits_exports_and_the_cli(tiny_run, tmp_path, capsys):
+    from astropy.io import fits
+
+    from po4ao.cli import main
+
+    assert main(["telemetry", "export", str(tiny_run), "--format", "npz", "--out", str(tmp_path / "t.npz"),
+                 "--episodes", "1:3", "--json"]) == 0
+    z = np.load(tmp_path / "t.npz")
+    assert list(np.unique(z["episode"])) == [1, 2] and z["obs"].shape == (2 * T, 1, 8, 8)
+    assert json.loads(str(z["meta_json"]))["n_act"] == 8
+    assert main(["telemetry", "export", str(tiny_run), "--format", "fits", "--out", str(tmp_path / "t.fits")]) == 0
+    with fits.open(tmp_path / "t.fits") as h:
+        np.testing.assert_array_equal(h["OBS_SQ"].data, TelemetryReader(tiny_run).tail("obs_sq", 4 * T, ["warmup", "po4ao"]))
+        assert len(h["EPISODES"].data) == 4
+    capsys.readouterr()
+    assert main(["telemetry", "info", str(tiny_run), "--json"]) == 0
+    info = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert info["episodes"] == 8 and info["frames"] == 8 * T and info["bytes"] > 0
+    assert info["phases"]["main/warmup"]["episodes"] == 2
+    # a selection without frames is bad input (exit 2), naming what the store has
+    assert main(["telemetry", "export", str(tiny_run), "--format", "npz", "--out", str(tmp_path / "x"),
+                 "--phase", "nope"]) == 2
+    assert "warmup" in capsys.readouterr().err
+
+
+def test_resumed_run_appends_continuously(tmp_path, monkeypatch):
+    """A crash mid-episode loses no committed frame; the resumed run supersedes the cut episode and continues."""
+    import po4ao.agent.agent as agent_mod
+
+    real = agent_mod.chain_hooks
+    crash_at = 3 * T + 30  # in episode 3 (the second PO4AO one), after its checkpoint of episode 3
+
+    def chain(*hooks):
+        h = real(*hooks)
+
+        def hook(t, obs):
+            if h is not None:
+                h(t, obs)
+            if t == crash_at:
+                raise KeyboardInterrupt("test crash")
+
+        return hook
+
+    monkeypatch.setattr(agent_mod, "chain_hooks", chain)
+    with pytest.raises(KeyboardInterrupt):
+        run_job(_cfg(episodes=3), tmp_path / "r", progress=False, log=lambda m: None)
+    r = TelemetryReader(tmp_path / "r")
+    cut = r.episodes(stream="main")[-1]
+    assert cut["episode"] == 3 and not cut["complete"] and cut["frames"] == 30  # every frame that ran
+    monkeypatch.setattr(agent_mod, "chain_hooks", real)
+    run_job(None, tmp_path / "r", resume=True, progress=False, log=lambda m: None)
+    r.refresh()
+    main = r.episodes(stream="main")
+    assert [e["episode"] for e in main] == list(range(5))
+    assert all(e["frames"] == T and e["complete"] for e in main)
+    assert [e["first_frame"] for e in main] == [i * T for i in range(5)]
+    assert [e["group"] for e in r.episodes(superseded=True) if e.get("superseded")] == [cut["group"]]
+    for e, row in zip(main, _rows(tmp_path / "r")):
+        assert r.read(e, "obs_sq")[:, 0].astype(np.float64).mean() == pytest.approx(row["mean_obs_sq"], rel=1e-6)
+    t = np.concatenate([r.read(e, "t_ns") for e in main])
+    assert (np.diff(t) > 0).all()
+
+
+# ----------------------------------------------------------------------------- the tap and the writer
+def test_tap_records_what_the_loop_saw_across_runs_with_stamps(tmp_path):
+    loop, ctl = _loop()
+    rec, st = _Recorder(), LatencyRecorder(100)
+    with Telemetry(tmp_path, TelemetryConfig(chunk_frames=32), 1, loop.grid.n_act, clock="lockstep") as tel:
+        for ep in range(3):
+            st.clear()
+            tel.begin_episode(ep, "integrator", 100, loop.t)
+            loop.run(ctl, 37, recorder=rec, stamper=st, tap=tel.tap)
+            loop.run(ctl, 63, recorder=rec, stamper=st, tap=tel.tap)
+            tel.end_episode()
+    r = TelemetryReader(tmp_path)
+    assert [e["frames"] for e in r.episodes()] == [100] * 3
+    o, a, v = rec.arrays()
+    for name, want in (("obs", o), ("action", a), ("command", v)):
+        np.testing.assert_array_equal(np.concatenate([r.read(e, name) for e in r.episodes()]), want)
+    lat = r.read(2, "latency_ns")
+    np.testing.assert_array_equal(lat, st.ns[:100])
+    assert (lat[:, 0] > 0).all()
+
+
+def test_slow_writer_drops_chunks_and_never_blocks_the_loop(tmp_path, monkeypatch):
+    real = store_mod.EpisodeWriter.write
+
+    def slow(self, data, commit=True):
+        time.sleep(0.05)
+        real(self, data, commit)
+
+    monkeypatch.setattr(store_mod.EpisodeWriter, "write", slow)
+    loop, ctl = _loop()
+    rec = _Recorder()
+    cfg = TelemetryConfig(chunk_frames=10, ring_chunks=2, when_behind="drop")
+    tel = Telemetry(tmp_path, cfg, 1, loop.grid.n_act, clock="lockstep")
+    tel.begin_episode(0, "integrator", 400, loop.t)
+    loop.run(ctl, 400, recorder=rec, tap=tel.tap)  # 40 chunks; the writer takes 50 ms for each
+    tel.end_episode()
+    st = tel.close()
+    assert st["telemetry_dropped_chunks"] > 10 and st["telemetry_waits"] == 0
+    r = TelemetryReader(tmp_path)
+    (e,) = r.episodes()
+    assert e["frames"] == 400 and e["dropped_frames"] == st["telemetry_dropped_frames"] == 10 * e["dropped_chunks"]
+    assert r.index["dropped_chunks"] == st["telemetry_dropped_chunks"]
+    obs, want = r.read(e, "obs"), rec.arrays()[0]
+    kept = np.isfinite(obs).all((1, 2, 3))
+    assert kept.sum() == 400 - e["dropped_frames"]  # dropped rows read as NaN, the others as the loop saw them
+    np.testing.assert_array_equal(obs[kept], want[kept])
+
+
+def test_lockstep_plant_waits_for_the_writer_instead_of_dropping(tmp_path, monkeypatch):
+    real = store_mod.EpisodeWriter.write
+    monkeypatch.setattr(store_mod.EpisodeWriter, "write",
+                        lambda self, data, commit=True: (time.sleep(0.01), real(self, data, commit)))
+    loop, ctl = _loop()
+    with Telemetry(tmp_path, TelemetryConfig(chunk_frames=10, ring_chunks=2), 1, loop.grid.n_act,
+                   clock="lockstep") as tel:
+        _episodes(tel, loop, ctl, 1, 200)
+    assert tel.stats()["telemetry_dropped_chunks"] == 0 and tel.stats()["telemetry_waits"] > 0
+    assert TelemetryReader(tmp_path).episodes()[0]["frames"] == 200
+
+
+def test_a_live_reader_sees_frames_within_flush_s(tmp_path):
+    loop, ctl = _loop()
+    tel = Telemetry(tmp_path, TelemetryConfig(chunk_frames=10_000, flush_s=0.05), 1, loop.grid.n_act)
+    r = TelemetryReader(tmp_path)
+    tel.begin_episode(0, "integrator", 300, loop.t)
+    # ~0.2 s: a chunk of 10 000 frames would never fill, the flush hands parts of it over
+    loop.run(ctl, 150, tap=tel.tap, frame_hook=lambda t, o: time.sleep(0.001))
+    assert tel.tap.frames > 0
+    for _ in range(40):  # the writer's commit cadence (flush_s), the episode still open
+        time.sleep(0.05)
+        r.refresh()
+        if r.episodes() and r.episodes()[0]["frames"] == 150:
+            break
+    (e,) = r.episodes()
+    assert not e["complete"] and e["frames"] == 150
+    tel.close()
+    r.refresh()
+    assert r.episodes()[0]["frames"] == 150
+
+
+def test_disk_bound_keeps_the_newest_episodes(tmp_path):
+    loop, ctl = _loop()
+    with Telemetry(tmp_path / "a", TelemetryConfig(keep_episodes=2, chunk_frames=25), 1, loop.grid.n_act,
+                   clock="lockstep") as tel:
+        _episodes(tel, loop, ctl, 4, 50)
+    r = TelemetryReader(tmp_path / "a")
+    assert [e["episode"] for e in r.episodes()] == [2, 3]
+    assert [e["episode"] for e in r.index["evicted"]] == [0, 1]
+    assert sorted(p.name for p in (tmp_path / "a" / "telemetry").glob("ep*")) == ["ep000002", "ep000003"]
+
+    # max_gb: bytes stay below the bound plus one episode; the episode being written is never evicted
+    probe = tmp_path / "probe"
+    with Telemetry(probe, TelemetryConfig(chunk_frames=25), 1, loop.grid.n_act, clock="lockstep") as tel:
+        _episodes(tel, loop, ctl, 1, 50)
+    one = TelemetryReader(probe).episodes()[0]["bytes"]
+    bound = 2.5 * one
+    with Telemetry(tmp_path / "b", TelemetryConfig(max_gb=bound / 1e9, chunk_frames=25), 1, loop.grid.n_act,
+                   clock="lockstep") as tel:
+        for ep in range(5):
+            _episodes(tel, loop, ctl, 1, 50)  # (numbered 0 each time: superseded, then evicted)
+            size = sum(p.stat().st_size for p in (tmp_path / "b" / "telemetry").rglob("*") if p.is_file())
+            tel.sync()
+            assert size <= bound + 2 * one
+    r = TelemetryReader(tmp_path / "b")
+    eps = r.episodes(superseded=True)
+    assert 1 <= len(eps) <= 3 and len(r.index["evicted"]) == 5 - len(eps)
+    assert not eps[-1].get("superseded")  # the newest is kept
+    with Telemetry(tmp_path / "c", TelemetryConfig(max_gb=1e-9, chunk_frames=25), 1, loop.grid.n_act,
+                   clock="lockstep") as tel:
+        _episodes(tel, loop, ctl, 2, 50)
+    assert [e["episode"] for e in TelemetryReader(tmp_path / "c").episodes()] == [1]  # over the bound alone: kept
+
+
+def test_decimate_keeps_the_scalars_of_the_other_episodes(tmp_path):
+    loop, ctl = _loop()
+    with Telemetry(tmp_path, TelemetryConfig(decimate=2, chunk_frames=30), 1, loop.grid.n_act,
+                   clock="lockstep") as tel:
+        _episodes(tel, loop, ctl, 3, split=(40,))
+    r = TelemetryReader(tmp_path)
+    full, dec = r.episodes()[0], r.episodes()[1]
+    assert "obs" in full["fields"] and "obs" not in dec["fields"] and dec["decimated"]
+    assert {"obs_sq", "t_ns", "residual_rms_nm"} <= set(dec["fields"])
+    assert r.read(dec, "obs_sq").shape == (100, 1)
+
+
+@pytest.mark.parametrize("key,value", [("max_gb", "-1"), ("chunk_frames", "0"), ("decimate", "0"),
+                                       ("flush_s", "0"), ("keep_episodes", "-2"), ("when_behind", '"later"'),
+                                       ("fields", '["obs", "nope"]'), ("ring_chunks", "1")])
+def test_bad_telemetry_config_names_the_key(key, value):
+    with pytest.raises(ConfigError, match=rf"telemetry\.{key}"):
+        get_preset("tiny", [f"telemetry.{key}={value}"])
+
+
+def test_cli_telemetry_flag_turns_it_on():
+    from po4ao.cli import build_parser
+    from po4ao.cli.run import build_run_config
+
+    args = build_parser().parse_args(["run", "--preset", "tiny", "--scenario", "tiny", "--telemetry"])
+    assert build_run_config(args).po4ao.telemetry.enabled
+    args = build_parser().parse_args(["run", "--preset", "tiny", "--scenario", "tiny"])
+    assert not build_run_config(args).po4ao.telemetry.enabled
