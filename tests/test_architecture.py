@@ -12,7 +12,7 @@ LAYERS = {
     # shared ground: the contract, geometry, calibration, config, run directories
     "config": 0, "runs": 0, "pipeline": 0, "geometry": 0, "calibration": 0, "turbulence": 0,
     "sim": 1, "backends": 1, "rtc": 1,  # plants (rtc: shared-memory streams and the bench plant)
-    "control": 2, "loop": 2,  # controllers, history, the frame loop
+    "control": 2, "loop": 2, "telemetry": 2,  # controllers, history, the frame loop and its telemetry
     "learning": 3,  # models, replay, trainer
     "agent": 4,  # Algorithm 1, training workers, weight slot, hooks
     "jobs": 5, "plots": 5, "gym": 5,  # orchestration; Gymnasium environments over the plants
