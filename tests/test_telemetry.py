@@ -336,3 +336,65 @@ def test_cli_telemetry_flag_turns_it_on():
     assert build_run_config(args).po4ao.telemetry.enabled
     args = build_parser().parse_args(["run", "--preset", "tiny", "--scenario", "tiny"])
     assert not build_run_config(args).po4ao.telemetry.enabled
+
+
+class _FreeRunningPlant:
+    """The embedded simulator declared free-running (a bench's clock): the tap must drop, never wait."""
+
+    clock = "free"
+
+    def __init__(self):
+        self.sim = AOSystem(get_scenario("tiny", ["loop.extra_delay_frames=1"]), batch=1)
+        self.grid, self.batch, self.total_delay = self.sim.grid, 1, 2
+
+    def reset(self, seed=0):
+        return self.sim.reset(seed)
+
+    def step(self, command):
+        return self.sim.step(command)
+
+    def metrics(self):
+        return self.sim.metrics()
+
+
+def test_a_user_plant_on_its_own_clock_is_recorded_through_po4ao_run(tmp_path):
+    import po4ao
+
+    s = po4ao.run(_FreeRunningPlant(), preset="tiny", out=tmp_path / "r", progress=False, log=lambda m: None,
+                  heldout_frames=0, validate=False, **{"rl.episodes": 1, "rl.warmup_episodes": 2,
+                                                       "replay.warmup_buffer_episodes": 2, "rl.episode_length": T,
+                                                       "integrator.gain": 0.75, "telemetry.enabled": True})
+    r = TelemetryReader(tmp_path / "r")
+    assert r.meta["when_behind"] == "drop" and r.meta["clock"] == "free" and r.meta["plant"]
+    main = r.episodes(stream="main")
+    assert [e["phase"] for e in main] == ["warmup", "warmup", "po4ao"] and s["episodes"] == 3
+    for e, row in zip(main, _rows(tmp_path / "r")):
+        assert e["frames"] == T
+        if not e.get("dropped_frames"):
+            assert r.read(e, "obs_sq")[:, 0].astype(np.float64).mean() == pytest.approx(row["mean_obs_sq"], rel=1e-6)
+    # the bridge's frames between episodes (the loop kept closed) are not episodes: first_frame jumps over them
+    assert all(b["first_frame"] >= a["first_frame"] + T for a, b in zip(main, main[1:]))
+
+
+def test_backend_rtc_is_recorded_the_same_way(tmp_path, capsys):
+    """``po4ao run --backend rtc --telemetry`` against the emulator in its own process: the same store."""
+    from po4ao.cli import main
+    from po4ao.rtc.emulator import EmulatorProcess
+
+    with EmulatorProcess("tiny", seed=1, idle_timeout_s=300) as emu:
+        rc = main(["run", "--backend", "rtc", "--bench", str(emu.bench), "--scenario", "tiny", "--preset", "tiny",
+                   "--heldout-frames", "0", "--seed", "1", "--set", "integrator.gain=0.4", "--set", "rl.episodes=1",
+                   "--out", str(tmp_path / "run"), "--telemetry"])
+        assert rc == 0, emu.log_text()[-2000:]
+    r = TelemetryReader(tmp_path / "run")
+    # the emulator's bench file says lockstep or free; the tap waits only on a lockstep one
+    assert r.meta["backend"] == "rtc" and r.meta["when_behind"] == {"free": "drop", "lockstep": "wait"}[r.meta["clock"]]
+    rows = _rows(tmp_path / "run")
+    main_eps = r.episodes(stream="main")
+    assert [e["episode"] for e in main_eps] == [row["episode"] for row in rows]
+    assert r.episodes(stream="reference")
+    for e, row in zip(main_eps, rows):
+        assert e["frames"] == row["frames_total"] // (row["episode"] + 1)
+        if not e.get("dropped_frames"):
+            assert r.read(e, "obs_sq")[:, 0].astype(np.float64).mean() == pytest.approx(row["mean_obs_sq"], rel=1e-6)
+            assert np.isfinite(r.read(e, "residual_rms_nm")).all()  # the bench's metrics stream
