@@ -15,7 +15,6 @@ from po4ao.learning.config import get_preset
 from po4ao.loop import ControlLoop
 from po4ao.sim import AOSystem, get_scenario
 from po4ao.telemetry import Telemetry, TelemetryConfig, TelemetryReader
-from po4ao.telemetry import store as store_mod
 
 pytest.importorskip("zarr")
 
@@ -196,10 +195,12 @@ def test_resumed_run_appends_continuously(tmp_path, monkeypatch):
 
 
 # ----------------------------------------------------------------------------- the tap and the writer
-def test_tap_records_what_the_loop_saw_across_runs_with_stamps(tmp_path):
+@pytest.mark.parametrize("writer", ["process", "thread"])
+def test_tap_records_what_the_loop_saw_across_runs_with_stamps(tmp_path, writer):
     loop, ctl = _loop()
     rec, st = _Recorder(), LatencyRecorder(100)
-    with Telemetry(tmp_path, TelemetryConfig(chunk_frames=32), 1, loop.grid.n_act, clock="lockstep") as tel:
+    with Telemetry(tmp_path, TelemetryConfig(chunk_frames=32, writer=writer), 1, loop.grid.n_act,
+                   clock="lockstep") as tel:
         for ep in range(3):
             st.clear()
             tel.begin_episode(ep, "integrator", 100, loop.t)
@@ -216,18 +217,12 @@ def test_tap_records_what_the_loop_saw_across_runs_with_stamps(tmp_path):
     assert (lat[:, 0] > 0).all()
 
 
-def test_slow_writer_drops_chunks_and_never_blocks_the_loop(tmp_path, monkeypatch):
-    real = store_mod.EpisodeWriter.write
-
-    def slow(self, data, commit=True):
-        time.sleep(0.05)
-        real(self, data, commit)
-
-    monkeypatch.setattr(store_mod.EpisodeWriter, "write", slow)
+@pytest.mark.parametrize("writer", ["process", "thread"])
+def test_slow_writer_drops_chunks_and_never_blocks_the_loop(tmp_path, writer):
     loop, ctl = _loop()
     rec = _Recorder()
-    cfg = TelemetryConfig(chunk_frames=10, ring_chunks=2, when_behind="drop")
-    tel = Telemetry(tmp_path, cfg, 1, loop.grid.n_act, clock="lockstep")
+    cfg = TelemetryConfig(chunk_frames=10, ring_chunks=2, when_behind="drop", writer=writer)
+    tel = Telemetry(tmp_path, cfg, 1, loop.grid.n_act, clock="lockstep", write_delay_s=0.05)
     tel.begin_episode(0, "integrator", 400, loop.t)
     loop.run(ctl, 400, recorder=rec, tap=tel.tap)  # 40 chunks; the writer takes 50 ms for each
     tel.end_episode()
@@ -243,13 +238,10 @@ def test_slow_writer_drops_chunks_and_never_blocks_the_loop(tmp_path, monkeypatc
     np.testing.assert_array_equal(obs[kept], want[kept])
 
 
-def test_lockstep_plant_waits_for_the_writer_instead_of_dropping(tmp_path, monkeypatch):
-    real = store_mod.EpisodeWriter.write
-    monkeypatch.setattr(store_mod.EpisodeWriter, "write",
-                        lambda self, data, commit=True: (time.sleep(0.01), real(self, data, commit)))
+def test_lockstep_plant_waits_for_the_writer_instead_of_dropping(tmp_path):
     loop, ctl = _loop()
     with Telemetry(tmp_path, TelemetryConfig(chunk_frames=10, ring_chunks=2), 1, loop.grid.n_act,
-                   clock="lockstep") as tel:
+                   clock="lockstep", write_delay_s=0.01) as tel:
         _episodes(tel, loop, ctl, 1, 200)
     assert tel.stats()["telemetry_dropped_chunks"] == 0 and tel.stats()["telemetry_waits"] > 0
     assert TelemetryReader(tmp_path).episodes()[0]["frames"] == 200
@@ -322,7 +314,8 @@ def test_decimate_keeps_the_scalars_of_the_other_episodes(tmp_path):
 
 @pytest.mark.parametrize("key,value", [("max_gb", "-1"), ("chunk_frames", "0"), ("decimate", "0"),
                                        ("flush_s", "0"), ("keep_episodes", "-2"), ("when_behind", '"later"'),
-                                       ("fields", '["obs", "nope"]'), ("ring_chunks", "1")])
+                                       ("fields", '["obs", "nope"]'), ("ring_chunks", "1"),
+                                       ("writer", '"fork"')])
 def test_bad_telemetry_config_names_the_key(key, value):
     with pytest.raises(ConfigError, match=rf"telemetry\.{key}"):
         get_preset("tiny", [f"telemetry.{key}={value}"])

@@ -332,10 +332,10 @@ class MainJob:
         self.telemetry = self.agent.telemetry = tel
         if self.resume and self.ck_episode is not None:
             tel.resume_from(self.agent.episode)
-        self.log(f"telemetry: every frame into {tel.store.root} (chunks of {tc.chunk_frames} frames, "
+        self.log(f"telemetry: every frame into {tel.root} (chunks of {tc.chunk_frames} frames, "
                  f"{'at most ' + format(tc.max_gb, 'g') + ' GB' if tc.max_gb > 0 else 'no size bound'}"
                  f"{f', the last {tc.keep_episodes} episodes' if tc.keep_episodes else ''}; when the writer is "
-                 f"behind: {tel.when_behind})")
+                 f"behind: {tel.when_behind}; writer: {tc.writer})")
 
     # ------------------------------------------------------------------ 2. the integrator reference
     def integrator_reference(self) -> None:

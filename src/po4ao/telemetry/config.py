@@ -32,6 +32,10 @@ class TelemetryConfig:
     ``"drop"`` the next chunk (the loop never waits: a bench), ``"wait"`` for a free chunk (up to
     10 s, then drop), ``"auto"``: wait on a lockstep plant (a simulator, which waits for the loop
     anyway, so nothing is lost), drop on a free-running one (a bench, ``--backend rtc``)."""
+    writer: str = "process"
+    """Where the writer runs: ``"process"`` (a child process at a lower priority, the chunks in
+    shared memory: its zarr and Python work never hold the control process's GIL) or
+    ``"thread"`` (a daemon thread of the run's process: nothing to start, the GIL shared)."""
     keep_episodes: int = 0
     """Keep only the newest N episodes' frames (a ring; older groups are evicted, the index says
     so); 0: no count bound (a run's worth, within ``max_gb``)."""
@@ -51,6 +55,8 @@ class TelemetryConfig:
         check(2 <= self.ring_chunks <= 4096, f"{key}.ring_chunks", f"must be in 2..4096, got {self.ring_chunks}")
         check(self.when_behind in ("auto", "drop", "wait"), f"{key}.when_behind",
               f"must be 'auto', 'drop' or 'wait', got {self.when_behind!r}")
+        check(self.writer in ("process", "thread"), f"{key}.writer",
+              f"must be 'process' or 'thread', got {self.writer!r}")
         check(self.keep_episodes >= 0, f"{key}.keep_episodes", f"must be >= 0 (0: no count bound), got {self.keep_episodes}")
         check(math.isfinite(self.max_gb) and self.max_gb >= 0, f"{key}.max_gb",
               f"must be >= 0 GB (0: no bound), got {self.max_gb}")

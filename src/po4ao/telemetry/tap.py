@@ -1,165 +1,182 @@
 """Recording telemetry from the control loop without making it wait.
 
-Two halves, one queue between them:
+Two halves, a ring of preallocated chunks and two one-way channels between them:
 
 * :class:`TelemetryTap` runs on the control thread, inside :meth:`po4ao.loop.ControlLoop.run`.
-  Per frame it only copies ``a_t``, ``v_t`` and ``o_t`` into a preallocated chunk (on the
+  Per frame it only copies ``a_t``, ``v_t`` and ``o_t`` into the current chunk (on the
   loop's device; a CUDA loop copies the chunk to the host once per chunk) and notes the
   read time and the guard state.  It is called *after* the command is written, in the time
   the plant takes to deliver the next measurement, so none of it lies between a
   measurement and the command computed from it (the end-to-end latency).  ``‖o‖²``, the
   plant metrics and the latency stamps the loop keeps anyway are copied once per chunk.
-  A full chunk (or one older than ``flush_s``) goes on the queue; the tap takes the next
-  free chunk of the ring without waiting: when none is free (the writer is behind) the
-  next chunk is *dropped* (its frames written as fill values, counted in the index as
-  ``dropped_chunks``/``dropped_frames``) instead of stalling the loop.
-* :class:`TelemetryWriter` is a daemon thread at a lower priority (``nice``, Linux) that
-  takes the chunks off the queue, writes them with
+  A full chunk (or one older than ``flush_s``, or the last of a run) is handed over by its
+  index; the tap takes the next free chunk without waiting: when none is free (the writer
+  is behind) the next chunk is *dropped* (its rows written as fill values, counted in the
+  index as ``dropped_chunks``/``dropped_frames``) instead of stalling the loop.  Only on a
+  lockstep plant (a simulator, which waits for the loop anyway) does it wait for a chunk
+  by default (``telemetry.when_behind``).  Messages that the channel cannot take at once
+  wait in a local queue (the tap never blocks on a full pipe).
+* The writer (:func:`_serve` around :class:`_WriterCore`) writes the chunks with
   :meth:`po4ao.telemetry.store.EpisodeWriter.write`, commits the index at most every
   ``flush_s`` (so a live monitor sees frames within about a second), evicts old episodes
-  beyond the disk bound and returns the chunks to the ring.
+  beyond the disk bound and hands the chunks back.  ``telemetry.writer = "process"`` (the
+  default) runs it in a child process at a lower priority, the ring in shared memory: zarr's
+  compression and Python work never hold the control process's GIL (a thread would, for up
+  to ``sys.getswitchinterval()`` = 5 ms at a time).  ``"thread"`` runs it in a daemon
+  thread of this process (no child to start; the GIL is shared).
 
 :class:`Telemetry` holds both and is what the job and the agent use.
 """
 
 from __future__ import annotations
 
+import collections
 import os
 import queue
+import select
+import signal
+import sys
 import threading
 import time
 
 import numpy as np
-import torch
 
-from .store import FIELDS, LATENCY_STAGES, TelemetryStore
+from .store import FIELDS, LATENCY_STAGES, TelemetryReader, TelemetryStore
 
-__all__ = ["Telemetry", "TelemetryTap", "TelemetryWriter", "GRID_FIELDS", "METRIC_FIELDS"]
+__all__ = ["Telemetry", "TelemetryTap", "GRID_FIELDS", "METRIC_FIELDS"]
 
 GRID_FIELDS = ("obs", "action", "command")
 METRIC_FIELDS = ("residual_rms_nm", "open_loop_rms_nm", "strehl")
 _time_ns = time.time_ns
 
 
-class _Chunk:
-    """One preallocated chunk: numpy arrays ``(C, ...)`` per field and torch views of the grids."""
+def _layout(C: int, batch: int, n_act: int) -> tuple[list, int]:
+    """``[(field, shape, dtype, offset)]`` of one chunk and its size in bytes (8-byte aligned fields)."""
+    tails = {"frame": (), "system": (batch,), "grid": (batch, n_act, n_act), "stages": (len(LATENCY_STAGES),)}
+    out, off = [], 0
+    for name, (kind, dtype) in FIELDS.items():
+        shape = (C, *tails[kind])
+        out.append((name, shape, dtype, off))
+        off += -(-int(np.prod(shape)) * np.dtype(dtype).itemsize // 8) * 8
+    return out, off
 
-    __slots__ = ("arrays", "views")
 
-    def __init__(self, C: int, batch: int, n_act: int):
-        tails = {"frame": (), "system": (batch,), "grid": (batch, n_act, n_act), "stages": (len(LATENCY_STAGES),)}
-        self.arrays = {name: np.zeros((C, *tails[kind]), dtype=dtype) for name, (kind, dtype) in FIELDS.items()}
-        self.views = {name: torch.from_numpy(self.arrays[name]) for name in GRID_FIELDS}
+class _Ring:
+    """``count`` chunks of ``C`` frames in one buffer (shared memory for a writer process).
 
-
-class TelemetryWriter(threading.Thread):
-    """The writer thread: queue -> :class:`TelemetryStore`, with the disk bound.
-
-    Parameters
-    ----------
-    store : TelemetryStore
-        The run's store (only this thread writes it once started).
-    free : queue.SimpleQueue
-        Where written chunks go back to (the tap's ring).
-    flush_s : float
-        Longest time between two index commits while frames arrive (s).
-    keep_episodes, max_gb : int, float
-        The disk bound (``telemetry.keep_episodes``, ``telemetry.max_gb``; 0: none).
-    nice : int
-        Niceness added to this thread (Linux; 0: unchanged).
-    log : callable
-        ``log(message)`` for a write error (telemetry then stops; the run goes on).
+    ``chunks[i]`` is ``{field: numpy array (C, ...)}`` over the buffer; the same layout in
+    both processes, so a chunk travels as its index.
     """
 
-    def __init__(self, store: TelemetryStore, free, flush_s: float = 0.5, keep_episodes: int = 0,
-                 max_gb: float = 0.0, nice: int = 10, log=None):
-        super().__init__(name="po4ao-telemetry", daemon=True)
-        self.store, self.free = store, free
-        self.q: queue.SimpleQueue = queue.SimpleQueue()
-        self.flush_s, self.keep, self.max_bytes = float(flush_s), int(keep_episodes), float(max_gb) * 1e9
-        self.nice, self.log = int(nice), log or (lambda msg: None)
+    def __init__(self, C: int, batch: int, n_act: int, count: int, shared: bool = False, name: str | None = None):
+        self.args = (C, batch, n_act, count)
+        layout, size = _layout(C, batch, n_act)
+        self.shm = None
+        if shared or name is not None:
+            from multiprocessing import shared_memory
+
+            self.shm = shared_memory.SharedMemory(name=name, create=name is None, size=max(1, size * count))
+            buf = self.shm.buf
+        else:
+            buf = bytearray(max(1, size * count))
+        self.name = self.shm.name if self.shm is not None else None
+        self.chunks = [{f: np.ndarray(shape, dtype, buffer=buf, offset=i * size + off) for f, shape, dtype, off in layout}
+                       for i in range(count)]
+
+    def close(self, unlink: bool = False) -> None:
+        if self.shm is not None:
+            self.chunks = []
+            try:
+                self.shm.close()
+            except (OSError, BufferError):  # views still alive somewhere: the mapping goes with them
+                pass
+            if unlink:
+                try:
+                    self.shm.unlink()
+                except OSError:
+                    pass
+
+
+class _WriterCore:
+    """The writer's work: messages -> :class:`TelemetryStore`, with the disk bound (one writer: this).
+
+    Messages (tuples): ``("begin", spec)``, ``("data", chunk_index, n)``, ``("skip", n, chunks)``,
+    ``("close", complete, extra)``, ``("supersede", episode)``, ``("sync", token)``, ``("stop",)``.
+    Replies through ``reply``: ``("free", chunk_index)``, ``("synced", token)``, ``("stopped", stats)``.
+    """
+
+    def __init__(self, store: TelemetryStore, ring: _Ring, reply, keep_episodes: int = 0, max_gb: float = 0.0,
+                 log=None, delay_s: float = 0.0):
+        self.store, self.ring, self.reply = store, ring, reply
+        self.keep, self.max_bytes = int(keep_episodes), float(max_gb) * 1e9
+        self.log = log or (lambda msg: None)
+        self.delay_s = float(delay_s)  # tests: a writer slower than the loop
         self.w = None  # the episode being written
-        self.error: BaseException | None = None
+        self.error: str | None = None
         self.evicted = 0
 
-    def _lower_priority(self) -> None:
-        if self.nice > 0 and hasattr(os, "setpriority"):
-            try:  # Linux: this thread only; the control thread keeps its priority
-                tid = threading.get_native_id()
-                os.setpriority(os.PRIO_PROCESS, tid, min(19, os.getpriority(os.PRIO_PROCESS, tid) + self.nice))
-            except OSError:
-                pass
-
-    def run(self) -> None:
-        self._lower_priority()
-        pending, last = False, time.monotonic()
-        while True:
-            try:
-                msg = self.q.get(timeout=self.flush_s if pending else None)
-            except queue.Empty:
-                msg = None
-            try:
-                if msg is not None:
-                    stop = self._handle(msg)
-                    pending = pending or msg[0] in ("data", "skip")
-                    if stop:
-                        return
-                if pending and (msg is None or self.q.empty() or time.monotonic() - last >= self.flush_s):
-                    if self.error is None:
-                        self.store.commit()
-                    pending, last = False, time.monotonic()
-            except BaseException as e:  # noqa: BLE001 - telemetry must never stop the run
-                if self.error is None:
-                    self.error = e
-                    self.log(f"telemetry: writing {self.store.root} failed ({type(e).__name__}: {e}); "
-                             "no more telemetry this run")
-                self.w = None
-
-    def _handle(self, msg) -> bool:
+    def handle(self, msg) -> bool:
+        """Do one message; True after ``stop``."""
         kind = msg[0]
-        if kind == "data":
-            _, chunk, n = msg
-            try:
-                if self.w is not None and self.error is None:
-                    self.w.write({k: chunk.arrays[k][:n] for k in self.w.arrays}, commit=False)
-            finally:
-                self.free.put(chunk)  # always back to the ring, whatever happened
-        elif kind == "skip":
-            if self.w is not None and self.error is None:
-                e = self.w.entry
-                e["frames"] = min(e["capacity"], e["frames"] + msg[1])  # the rows keep their fill values
-                e["dropped_frames"] = e.get("dropped_frames", 0) + msg[1]
-                e["dropped_chunks"] = e.get("dropped_chunks", 0) + 1
-                meta = self.store.index
-                meta["dropped_chunks"] = meta.get("dropped_chunks", 0) + 1
-        elif kind == "begin":
-            if self.error is None:
+        try:
+            if kind == "data":
+                _, i, n = msg
+                try:
+                    if self.w is not None and self.error is None:
+                        if self.delay_s:
+                            time.sleep(self.delay_s)
+                        chunk = self.ring.chunks[i]
+                        self.w.write({k: chunk[k][:n] for k in self.w.arrays}, commit=False)
+                finally:
+                    self.reply(("free", i))  # always back to the ring, whatever happened
+            elif self.error is not None:
+                pass
+            elif kind == "skip":
+                if self.w is not None:
+                    e = self.w.entry
+                    e["frames"] = min(e["capacity"], e["frames"] + msg[1])  # the rows keep their fill values
+                    e["dropped_frames"] = e.get("dropped_frames", 0) + msg[1]
+                    e["dropped_chunks"] = e.get("dropped_chunks", 0) + msg[2]
+                    self.store.index["dropped_chunks"] = self.store.index.get("dropped_chunks", 0) + msg[2]
+            elif kind == "begin":
                 self.w = self.store.begin_episode(**msg[1])
                 self._bound()
-        elif kind == "close":
-            if self.w is not None and self.error is None:
-                self.w.close(complete=msg[1], **msg[2])
-                self.w.entry["bytes"] = self.store.group_bytes(self.w.entry["group"])
-                self.w = None
-                self._bound()
-                self.store.commit()
-        elif kind == "sync":
-            if self.error is None:
-                self.store.commit()
-            msg[1].set()
+            elif kind == "close":
+                if self.w is not None:
+                    self.w.close(complete=msg[1], **msg[2])
+                    self.w.entry["bytes"] = self.store.group_bytes(self.w.entry["group"])
+                    self.w = None
+                    self._bound()
+                    self.store.commit()
+            elif kind == "supersede":
+                self.store.supersede_from(msg[1])
+        except Exception as e:  # noqa: BLE001 - telemetry must never stop the run
+            self.error = f"{type(e).__name__}: {e}"
+            self.w = None
+            self.log(f"telemetry: writing {self.store.root} failed ({self.error}); no more telemetry this run")
+        if kind == "sync":
+            self.commit()
+            self.reply(("synced", msg[1]))
         elif kind == "stop":
-            if self.error is None:
-                self.store.commit()
-            msg[1].set()
+            self.commit()
+            self.reply(("stopped", {"evicted": self.evicted, "error": self.error}))
             return True
         return False
+
+    def commit(self) -> None:
+        if self.error is None:
+            try:
+                self.store.commit()
+            except Exception as e:  # noqa: BLE001
+                self.error = f"{type(e).__name__}: {e}"
+                self.log(f"telemetry: committing {self.store.index_path} failed ({self.error})")
 
     def _bound(self) -> None:
         """Evict the oldest episodes beyond ``keep_episodes`` or ``max_gb``, never the one being written (or the newest)."""
         st = self.store
         current = self.w.entry["group"] if self.w is not None else None
         eps = st.index["episodes"]
-        keep = {current, eps[-1]["group"] if eps else None}  # the episode being written, or the newest
+        keep = {current, eps[-1]["group"] if eps else None}
 
         def oldest():
             for e in eps:
@@ -168,17 +185,197 @@ class TelemetryWriter(threading.Thread):
             return None
 
         if self.keep > 0:
-            while len(st.index["episodes"]) > self.keep and (e := oldest()) is not None:
+            while len(eps) > self.keep and (e := oldest()) is not None:
                 st.evict(e["group"])
                 self.evicted += 1
         if self.max_bytes > 0:
             def total():
-                return sum(e.get("bytes", 0) for e in st.index["episodes"]
-                           if e["group"] != current) + (st.group_bytes(current) if current else 0)
+                return sum(e.get("bytes", 0) for e in eps if e["group"] != current) + (
+                    st.group_bytes(current) if current else 0)
 
             while total() > self.max_bytes and (e := oldest()) is not None:
                 st.evict(e["group"])
                 self.evicted += 1
+
+
+def _serve(core: _WriterCore, get, flush_s: float) -> None:
+    """The writer's loop: ``get(timeout)`` -> message or None (timeout; EOFError: the control side is gone)."""
+    pending, last = False, time.monotonic()
+    while True:
+        try:
+            msg = get(flush_s if pending else None)
+        except EOFError:  # the run's process went away: keep what was written
+            core.commit()
+            return
+        if msg is not None:
+            if core.handle(msg):
+                return
+            pending = pending or msg[0] in ("data", "skip")
+        if pending and (msg is None or time.monotonic() - last >= flush_s):
+            core.commit()
+            pending, last = False, time.monotonic()
+
+
+def _writer_main(argv=None) -> None:
+    """The writer process's entry: ``python -c '...; _writer_main()' JSON`` (imports numpy and zarr, never torch)."""
+    import json
+    from multiprocessing.connection import Connection
+
+    a = json.loads((argv or sys.argv)[1])
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C reaches the process group: the run stops us
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    if a["nice"] > 0 and hasattr(os, "nice"):
+        try:
+            os.nice(a["nice"])
+        except OSError:
+            pass
+    conn_in, conn_out = Connection(a["fd_in"], writable=False), Connection(a["fd_out"], readable=False)
+    ring = _Ring(*a["ring"], name=a["shm"])
+    try:  # this process's resource tracker must not unlink the run's segment when we exit
+        from multiprocessing import resource_tracker
+
+        resource_tracker.unregister(ring.shm._name, "shared_memory")
+    except Exception:  # noqa: BLE001 - only a warning at exit otherwise
+        pass
+    store = TelemetryStore(a["run_dir"])
+    core = _WriterCore(store, ring, conn_out.send, a["keep"], a["max_gb"],
+                       lambda m: print(m, file=sys.stderr, flush=True), a["delay_s"])
+
+    def get(timeout):
+        if timeout is not None and not conn_in.poll(timeout):
+            return None
+        return conn_in.recv()
+
+    try:
+        _serve(core, get, a["flush_s"])
+    finally:
+        ring.close()
+
+
+class _ThreadChannel:
+    """The writer in a daemon thread of this process (``telemetry.writer = "thread"``)."""
+
+    def __init__(self, store, ring, keep, max_gb, flush_s, nice, delay_s, log):
+        self.q: queue.SimpleQueue = queue.SimpleQueue()
+        self.back: queue.SimpleQueue = queue.SimpleQueue()
+        self.core = _WriterCore(store, ring, self.back.put, keep, max_gb, log, delay_s)
+        self.nice = nice
+
+        def get(timeout):
+            try:
+                return self.q.get(timeout=timeout)
+            except queue.Empty:
+                return None
+
+        def run():
+            if nice > 0 and hasattr(os, "setpriority"):
+                try:  # Linux: this thread only; the control thread keeps its priority
+                    tid = threading.get_native_id()
+                    os.setpriority(os.PRIO_PROCESS, tid, min(19, os.getpriority(os.PRIO_PROCESS, tid) + nice))
+                except OSError:
+                    pass
+            _serve(self.core, get, flush_s)
+
+        self.thread = threading.Thread(target=run, name="po4ao-telemetry", daemon=True)
+        self.thread.start()
+
+    def try_send(self, msg) -> bool:
+        self.q.put(msg)
+        return True
+
+    def poll(self):
+        try:
+            return self.back.get_nowait()
+        except queue.Empty:
+            return None
+
+    def recv(self, timeout):
+        try:
+            return self.back.get(timeout=timeout)
+        except queue.Empty:
+            return None
+
+    def alive(self) -> bool:
+        return self.thread.is_alive()
+
+    def join(self, timeout) -> None:
+        self.thread.join(timeout)
+
+
+class _ProcessChannel:
+    """The writer in a child process (``telemetry.writer = "process"``): two pipes, the ring in shared memory.
+
+    The child is started as ``python -c`` (not :mod:`multiprocessing`'s spawn, which would
+    import the user's main script again: ``po4ao.run(plant)`` from a script without a
+    ``__main__`` guard must work).  It exits when told to, or when its pipe closes (this
+    process died).
+    """
+
+    def __init__(self, run_dir, ring, keep, max_gb, flush_s, nice, delay_s):
+        import json
+        import subprocess
+        import weakref
+        from multiprocessing.connection import Connection
+        from pathlib import Path
+
+        r_in, w_in = os.pipe()
+        r_out, w_out = os.pipe()
+        args = {"run_dir": str(run_dir), "ring": list(ring.args), "shm": ring.name, "keep": keep, "max_gb": max_gb,
+                "flush_s": flush_s, "nice": nice, "delay_s": delay_s, "fd_in": r_in, "fd_out": w_out}
+        env = dict(os.environ)
+        root = str(Path(__file__).resolve().parents[2])  # where this po4ao is imported from
+        env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
+        self.proc = subprocess.Popen(
+            [sys.executable, "-c", "from po4ao.telemetry.tap import _writer_main; _writer_main()", json.dumps(args)],
+            pass_fds=(r_in, w_out), env=env, stdin=subprocess.DEVNULL)
+        os.close(r_in)
+        os.close(w_out)
+        self.w_in, self.r_out = Connection(w_in, readable=False), Connection(r_out, writable=False)
+        self._fd = w_in
+        # a Telemetry never closed (an embedding program's bug): the child still goes away with us
+        self._finalizer = weakref.finalize(self, _reap, self.proc, self.w_in, self.r_out)
+
+    def try_send(self, msg) -> bool:
+        """Send if the pipe takes it now (a message < PIPE_BUF bytes is written whole or not at all)."""
+        if not select.select([], [self._fd], [], 0)[1]:
+            return False
+        try:
+            self.w_in.send(msg)
+        except OSError:  # the writer is gone: the message is lost, not the run
+            return True
+        return True
+
+    def poll(self):
+        try:
+            return self.r_out.recv() if self.r_out.poll(0) else None
+        except (EOFError, OSError):
+            return None
+
+    def recv(self, timeout):
+        try:
+            return self.r_out.recv() if self.r_out.poll(timeout) else None
+        except (EOFError, OSError):
+            return None
+
+    def alive(self) -> bool:
+        return self.proc.poll() is None
+
+    def join(self, timeout) -> None:
+        self._finalizer.detach()
+        _reap(self.proc, self.w_in, self.r_out, timeout)
+
+
+def _reap(proc, w_in, r_out, timeout: float = 5.0) -> None:
+    for c in (w_in, r_out):
+        try:
+            c.close()
+        except OSError:
+            pass
+    try:
+        proc.wait(timeout)
+    except Exception:  # noqa: BLE001 - subprocess.TimeoutExpired
+        proc.kill()
+        proc.wait(5)
 
 
 class TelemetryTap:
@@ -186,14 +383,12 @@ class TelemetryTap:
 
     Parameters
     ----------
-    writer : TelemetryWriter
-        Where full chunks go (its queue).
-    free : queue.SimpleQueue
-        The ring of free chunks (``ring_chunks`` of them, filled here).
+    channel : _ThreadChannel or _ProcessChannel
+        To the writer.
+    ring : _Ring
+        The chunks (all free at first).
     batch, n_act : int
         Systems and actuator grid side.
-    chunk_frames, ring_chunks : int
-        Frames per chunk; chunks preallocated.
     flush_s : float
         A partial chunk older than this is handed over (s).
     fields : sequence of str, optional
@@ -203,20 +398,71 @@ class TelemetryTap:
         rule; :class:`Telemetry` waits only for a lockstep plant, ``telemetry.when_behind``).
     """
 
-    def __init__(self, writer: TelemetryWriter, free, batch: int, n_act: int, chunk_frames: int = 100,
-                 ring_chunks: int = 16, flush_s: float = 0.5, fields=None, wait_s: float = 0.0):
-        self.writer, self.q, self.free = writer, writer.q, free
-        self.C, self.batch, self.n_act = int(chunk_frames), int(batch), int(n_act)
+    def __init__(self, channel, ring: _Ring, batch: int, n_act: int, flush_s: float = 0.5, fields=None,
+                 wait_s: float = 0.0):
+        import torch
+
+        self.chan, self.ring = channel, ring
+        self.C, self.batch, self.n_act = ring.args[0], int(batch), int(n_act)
         self.flush_ns = int(flush_s * 1e9)
         self.want = set(fields) if fields else set(FIELDS)
-        for _ in range(int(ring_chunks)):
-            free.put(_Chunk(self.C, self.batch, self.n_act))
-        self._drop = _Chunk(self.C, self.batch, self.n_act)  # scratch for the frames of a dropped chunk
+        self.free = collections.deque(range(len(ring.chunks)))
+        self.arrays = list(ring.chunks)
+        drop = _Ring(self.C, self.batch, self.n_act, 1).chunks[0]  # scratch for the rows of a dropped chunk
+        self.arrays.append(drop)
+        self.DROP = len(self.arrays) - 1
+        self.views = [{k: torch.from_numpy(a[k]) for k in GRID_FIELDS} for a in self.arrays]
         self._stage: dict = {}  # device -> staging tensors of the grids (a loop not on the CPU)
+        self.outbox: collections.deque = collections.deque()  # messages the channel could not take yet
+        self.replies: list = []
         self.on = False  # an episode is open
         self.dropped_chunks = self.dropped_frames = self.frames = self.waits = 0
+        self._skip = [0, 0]  # dropped rows and chunks not yet told to the writer
         self.wait_s = float(wait_s)
         self.cur = None
+        self.fm = None
+
+    # ----------------------------------------------------------------- the channel (never blocks)
+    def _send(self, msg) -> None:
+        self.outbox.append(msg)
+        self._pump()
+
+    def _pump(self) -> None:
+        out = self.outbox
+        while out and self.chan.try_send(out[0]):
+            out.popleft()
+
+    def _collect(self, m) -> None:
+        if m[0] == "free":
+            self.free.append(m[1])
+        else:
+            self.replies.append(m)
+
+    def _drain(self) -> None:
+        while (m := self.chan.poll()) is not None:
+            self._collect(m)
+
+    def _take(self) -> int:
+        self._drain()
+        if self.free:
+            return self.free.popleft()
+        if self.wait_s > 0 and self.chan.alive():
+            # a lockstep plant (a simulator) waits for the loop anyway: lose nothing
+            self.waits += 1
+            deadline = time.monotonic() + self.wait_s
+            while (left := deadline - time.monotonic()) > 0 and self.chan.alive():
+                self._pump()  # what the writer waits for may still be in the outbox
+                m = self.chan.recv(min(left, 0.05))
+                if m is not None:
+                    self._collect(m)
+                    if self.free:
+                        return self.free.popleft()
+        return self.DROP  # the writer is behind: this chunk is dropped, the loop does not wait
+
+    def _flush_skip(self) -> None:
+        if self._skip[0]:
+            self._send(("skip", self._skip[0], self._skip[1]))
+            self._skip = [0, 0]
 
     # ----------------------------------------------------------------- episodes (between runs)
     def begin_episode(self, episode: int, phase: str, frames: int, first_frame: int, policy_version: int = -1,
@@ -232,7 +478,7 @@ class TelemetryTap:
         self.guard = guard
         self.grids = not decimated and bool(self.want & set(GRID_FIELDS))
         self.capacity = int(frames)
-        self.ep_rows = 0  # rows handed over in this episode (sealed chunks)
+        self.ep_rows = 0  # rows handed over in this episode
         self.begun = False  # the writer got the "begin" (sent with the first chunk, when the fields are known)
         self.latency = False
         self._mkeys: set = set()  # the plant metrics seen in this episode
@@ -250,9 +496,10 @@ class TelemetryTap:
         if self.done:
             self._seal(None)
         if self.begun:
-            self.q.put(("close", bool(complete), extra))
-        if self.cur is not None and self.cur is not self._drop:
-            self.free.put(self.cur)
+            self._flush_skip()
+            self._send(("close", bool(complete), extra))
+        if self.cur is not None and self.cur != self.DROP:
+            self.free.appendleft(self.cur)
         self.cur = None
 
     # ----------------------------------------------------------------- called by ControlLoop.run
@@ -268,6 +515,8 @@ class TelemetryTap:
         if dev.type == "cpu":
             self._dev = None
         else:  # copies on the device, one host copy per chunk (no synchronisation per frame)
+            import torch
+
             if dev not in self._stage:
                 shape = (self.C, self.batch, self.n_act, self.n_act)
                 self._stage[dev] = {k: torch.zeros(shape, device=dev) for k in GRID_FIELDS}
@@ -276,16 +525,16 @@ class TelemetryTap:
         return True
 
     def _bind(self) -> None:
-        g = self._dev if self._dev is not None else self.cur.views
+        g = self._dev if self._dev is not None else self.views[self.cur]
         self._o, self._a, self._v = g["obs"], g["action"], g["command"]
-        self._t = self.cur.arrays["t_ns"]
-        self._g = self.cur.arrays["guard"]
+        a = self.arrays[self.cur]
+        self._t, self._g = a["t_ns"], a["guard"]
 
     def frame(self, i: int, a, v, prev_obs, t_prev: int) -> None:
-        """Frame ``i`` of the run, after its command was written: row of ``a``/``v``; the previous row's obs ``prev_obs`` (o_i) read at ``t_prev`` (ns)."""
+        """Frame ``i`` of the run, after its command was written: the row of ``a``/``v``; the previous row's
+        observation ``prev_obs`` (o_i, the history's newest) read at ``t_prev`` (ns)."""
         j = self.j
         if i:
-            # the previous row is complete now: its observation is the history's newest
             if self.grids:
                 self._o[j - 1].copy_(prev_obs)
             self._t[j - 1] = t_prev
@@ -313,25 +562,12 @@ class TelemetryTap:
             self._t[self.j - 1] = t_last
             self.done = self.j
         self._copy_scalars(n)
-        self.j = self.done  # a row begun but never completed (the run raised mid-frame) is dropped
+        self.j = self.done  # a row begun but never completed (the run raised mid-frame) is not recorded
         if self.done:
             self._seal(n)  # the loop may pause now (training, a bridge): the monitor gets every frame so far
         self.fm = None
 
     # ----------------------------------------------------------------- chunks
-    def _take(self):
-        try:
-            return self.free.get_nowait()
-        except queue.Empty:
-            pass
-        if self.wait_s > 0 and self.writer.is_alive() and self.writer.error is None:
-            try:  # a lockstep plant (a simulator) waits for the loop anyway: lose nothing
-                self.waits += 1
-                return self.free.get(timeout=self.wait_s)
-            except queue.Empty:
-                pass
-        return self._drop  # the writer is behind: this chunk will be dropped, the loop does not wait
-
     def _copy_scalars(self, upto: int) -> None:
         """The scalars the loop keeps per run (‖o‖², metrics, latency stamps) of run rows ``[sc_run, upto)``."""
         fm, a = self.fm, self.sc_run
@@ -341,9 +577,9 @@ class TelemetryTap:
         s = self.sc_slot
         self.sc_run, self.sc_slot = upto, s + n
         self._mkeys.update(fm.cols or ())
-        if self.cur is self._drop:
+        if self.cur == self.DROP:
             return
-        arr = self.cur.arrays
+        arr = self.arrays[self.cur]
         arr["obs_sq"][s:s + n] = fm.obs_sq[a:upto].cpu().numpy()
         for k, col in (fm.cols or {}).items():
             arr[k][s:s + n] = col[a:upto].cpu().numpy()
@@ -365,33 +601,37 @@ class TelemetryTap:
 
     def _seal(self, i_run) -> None:
         """Hand over the ``done`` complete rows of the current chunk; take the next chunk."""
-        n = self.done
         if i_run is not None:
             self._copy_scalars(i_run)
-        chunk = self.cur
-        if n > self.capacity - self.ep_rows:
-            n = self.capacity - self.ep_rows
+        n = min(self.done, self.capacity - self.ep_rows)
+        c = self.cur
+        handed = False
         if n > 0:
             if not self.begun:
-                self.q.put(("begin", {**self.spec, "fields": self._fields()}))
+                self._send(("begin", {**self.spec, "fields": self._fields()}))
                 self.begun = True
-            if chunk is self._drop:
-                self.q.put(("skip", n))
+            if c == self.DROP:
+                self._skip[0] += n
+                self._skip[1] += 1
                 self.dropped_chunks += 1
                 self.dropped_frames += n
             else:
+                arr = self.arrays[c]
                 if self._dev is not None and self.grids:
                     for k in GRID_FIELDS:
-                        chunk.views[k][:n].copy_(self._dev[k][:n])
-                chunk.arrays["policy_version"][:n] = self.version
+                        self.views[c][k][:n].copy_(self._dev[k][:n])
+                arr["policy_version"][:n] = self.version
                 if self.guard is None:
-                    chunk.arrays["guard"][:n] = 0
-                self.q.put(("data", chunk, n))
-                chunk = None
+                    arr["guard"][:n] = 0
+                self._flush_skip()
+                self._send(("data", c, n))
+                handed = True
             self.ep_rows += n
             self.frames += n
-        if chunk is not None and chunk is not self._drop:  # nothing handed over: keep it
-            self.cur = chunk
+        else:
+            self._pump()
+        if not handed and c != self.DROP:
+            self.cur = c  # nothing handed over: keep it
         else:
             self.cur = self._take()
         self.j = self.done = 0
@@ -402,14 +642,15 @@ class TelemetryTap:
 
 
 class Telemetry:
-    """A run's telemetry: the store, the writer thread and the control thread's tap.
+    """A run's telemetry: the store, the writer (a child process or a thread) and the control thread's tap.
 
     Parameters
     ----------
     run_dir : path
         The run directory (the store is ``run_dir/telemetry``; an existing one is appended to).
     cfg : po4ao.telemetry.config.TelemetryConfig
-        ``chunk_frames``, ``flush_s``, ``ring_chunks``, ``keep_episodes``, ``max_gb``, ``decimate``, ``fields``.
+        ``chunk_frames``, ``flush_s``, ``ring_chunks``, ``keep_episodes``, ``max_gb``, ``decimate``,
+        ``fields``, ``when_behind``, ``writer``.
     batch, n_act : int
         Systems and actuator grid side.
     meta : dict, optional
@@ -417,36 +658,44 @@ class Telemetry:
     basis : array, optional
         ``(n_valid, m)`` modal basis saved once as ``basis.npy`` (``meta["basis"]``).
     nice : int
-        Niceness of the writer thread.
+        Niceness of the writer (its process, or its thread on Linux).
     log : callable, optional
         ``log(message)``.
     clock : {"free", "lockstep"}
         The plant's clock (:func:`po4ao.loop.plant_clock`): with ``telemetry.when_behind =
         "auto"`` a lockstep plant (a simulator, which waits for the loop anyway) makes the tap
         wait for a free chunk instead of dropping one; a free-running plant (a bench) never waits.
+    write_delay_s : float
+        Tests only: the writer sleeps this long before each chunk (a slow disk).
     """
 
     def __init__(self, run_dir, cfg, batch: int, n_act: int, meta: dict | None = None, basis=None, nice: int = 10,
-                 log=None, clock: str = "free"):
-        self.cfg = cfg
+                 log=None, clock: str = "free", write_delay_s: float = 0.0):
+        self.cfg, self.run_dir = cfg, run_dir
         self.log = log or (lambda msg: None)
-        self.store = TelemetryStore(run_dir, meta)
-        if basis is not None:
-            self.store.index["meta"]["basis"] = self.store.save_array("basis", basis)
-            self.store.commit()
-        free: queue.SimpleQueue = queue.SimpleQueue()
-        self.writer = TelemetryWriter(self.store, free, cfg.flush_s, cfg.keep_episodes, cfg.max_gb, nice, self.log)
         wait = cfg.when_behind == "wait" or (cfg.when_behind == "auto" and clock == "lockstep")
         self.when_behind = "wait" if wait else "drop"
-        self.store.index["meta"]["when_behind"] = self.when_behind
-        self.tap = TelemetryTap(self.writer, free, batch, n_act, cfg.chunk_frames, cfg.ring_chunks, cfg.flush_s,
-                                cfg.fields or None, wait_s=10.0 if wait else 0.0)
-        self.writer.start()
+        store = TelemetryStore(run_dir, {**(meta or {}), "when_behind": self.when_behind, "writer": cfg.writer})
+        if basis is not None:
+            store.index["meta"]["basis"] = store.save_array("basis", basis)
+            store.commit()
+        self.root = store.root
+        self.ring = _Ring(cfg.chunk_frames, batch, n_act, cfg.ring_chunks, shared=cfg.writer == "process")
+        args = (cfg.keep_episodes, cfg.max_gb, cfg.flush_s, int(nice), float(write_delay_s))
+        if cfg.writer == "process":
+            del store  # from now on only the writer process writes the index
+            self.chan = _ProcessChannel(run_dir, self.ring, *args)
+        else:
+            self.chan = _ThreadChannel(store, self.ring, *args, self.log)
+        self.tap = TelemetryTap(self.chan, self.ring, batch, n_act, cfg.flush_s, cfg.fields or None,
+                                wait_s=10.0 if wait else 0.0)
         self.closed = False
+        self._stopped: dict = {}
+        self._token = 0
 
     def begin_episode(self, episode: int, phase: str, frames: int, first_frame: int, policy_version: int = -1,
                       guard=None, stream: str = "main") -> None:
-        """Open an episode (``telemetry.decimate``: only every k-th of the main stream keeps its grids)."""
+        """Open an episode (``telemetry.decimate``: only every k-th keeps its grids)."""
         k = self.cfg.decimate
         self.tap.begin_episode(episode, phase, frames, first_frame, policy_version, guard, stream,
                                decimated=k > 1 and episode % k != 0)
@@ -456,37 +705,65 @@ class Telemetry:
 
     def resume_from(self, episode: int) -> None:
         """A resumed run re-runs the main stream from ``episode``: what a crash left of those is superseded."""
+        self.tap._send(("supersede", int(episode)))
         self.sync()
-        self.store.supersede_from(episode)
+
+    def _wait_reply(self, kind: str, timeout: float, token=None):
+        deadline = time.monotonic() + timeout
+        while (left := deadline - time.monotonic()) > 0:
+            for i, m in enumerate(self.tap.replies):
+                if m[0] == kind and (token is None or m[1] == token):
+                    return self.tap.replies.pop(i)
+            self.tap._pump()
+            if not self.chan.alive() and not self.tap.outbox:
+                m = self.chan.poll()
+                if m is None:
+                    return None
+                self.tap._collect(m)
+                continue
+            m = self.chan.recv(min(left, 0.05))
+            if m is not None:
+                self.tap._collect(m)
+        return None
 
     def sync(self, timeout: float = 30.0) -> bool:
-        """Wait until the writer has written everything handed over so far (not for the control thread)."""
-        if not self.writer.is_alive():
+        """Wait until the writer has written and committed everything handed over so far (not on the control path)."""
+        if self.closed:
             return False
-        ev = threading.Event()
-        self.writer.q.put(("sync", ev))
-        return ev.wait(timeout)
+        self._token += 1
+        self.tap._send(("sync", self._token))
+        return self._wait_reply("synced", timeout, self._token) is not None
 
     def stats(self) -> dict:
-        return {"telemetry_frames": self.tap.frames, "telemetry_dropped_chunks": self.tap.dropped_chunks,
-                "telemetry_dropped_frames": self.tap.dropped_frames, "telemetry_evicted": self.writer.evicted,
-                "telemetry_waits": self.tap.waits, "telemetry_when_behind": self.when_behind,
-                "telemetry_error": None if self.writer.error is None else str(self.writer.error)}
+        t = self.tap
+        return {"telemetry_frames": t.frames, "telemetry_dropped_chunks": t.dropped_chunks,
+                "telemetry_dropped_frames": t.dropped_frames, "telemetry_waits": t.waits,
+                "telemetry_when_behind": self.when_behind, "telemetry_evicted": self._stopped.get("evicted"),
+                "telemetry_error": self._stopped.get("error")}
 
     def close(self, timeout: float = 60.0) -> dict:
         """End an open episode (as incomplete), write what is queued, stop the writer; returns :meth:`stats`."""
         if self.closed:
             return self.stats()
-        self.closed = True
         self.tap.end_episode(complete=False)
-        if self.writer.is_alive():
-            ev = threading.Event()
-            self.writer.q.put(("stop", ev))
-            if not ev.wait(timeout):
-                self.log(f"telemetry: the writer did not finish within {timeout:g} s; the last chunks may be missing")
-        if self.writer.error is not None:
-            self.log(f"telemetry: {self.writer.error}")
+        self.tap._flush_skip()
+        self.tap._send(("stop",))
+        m = self._wait_reply("stopped", timeout)
+        self.closed = True
+        if m is None:
+            self.log(f"telemetry: the writer did not finish within {timeout:g} s; the last chunks may be missing")
+        else:
+            self._stopped = m[1]
+            if m[1].get("error"):
+                self.log(f"telemetry: {m[1]['error']}")
+        self.chan.join(10)
+        self.tap.views, self.tap.arrays, self.tap._o = [], [], None
+        self.tap._a = self.tap._v = self.tap._t = self.tap._g = None
+        self.ring.close(unlink=True)
         return self.stats()
+
+    def reader(self) -> TelemetryReader:
+        return TelemetryReader(self.run_dir)
 
     def __enter__(self) -> "Telemetry":
         return self
