@@ -81,6 +81,7 @@ def main(argv=None) -> int:
     ap.add_argument("--frames", type=int, default=2000, help="frames per block")
     ap.add_argument("--chunk-frames", type=int, default=100)
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--writer", default="process", choices=["process", "thread"], help="telemetry.writer")
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
 
@@ -107,7 +108,8 @@ def main(argv=None) -> int:
     st = LatencyRecorder(args.frames)
     res = {"off": ([], []), "on": ([], [])}
     with tempfile.TemporaryDirectory() as d:
-        tel = Telemetry(d, TelemetryConfig(enabled=True, chunk_frames=args.chunk_frames, when_behind="drop"),
+        tel = Telemetry(d, TelemetryConfig(enabled=True, chunk_frames=args.chunk_frames, when_behind="drop",
+                                                  writer=args.writer),
                         1, grid.n_act, clock="free")
         for b in range(args.blocks):
             for variant in (("off", "on") if b % 2 == 0 else ("on", "off")):
@@ -129,7 +131,7 @@ def main(argv=None) -> int:
     p99_ok = on["p99"] <= max(off["p99"] * 1.05, off["p99"] + 20.0)
     info = {"scenario": args.scenario, "n_act": grid.n_act, "controller": args.controller,
             "filters": args.filters if args.controller == "policy" else None, "k": k, "blocks": args.blocks,
-            "frames": args.frames, "chunk_frames": args.chunk_frames, "telemetry": stats,
+            "frames": args.frames, "chunk_frames": args.chunk_frames, "writer": args.writer, "telemetry": stats,
             "telemetry_bytes": size, "cpu": model, "avx512": avx, "commit": _commit(), **machine(load0, t0)}
     print(f"## Telemetry cost ({info['date']}, commit {info['commit']})\n")
     print(f"CPU: {model}; AVX-512: {avx}; threads {info['threads']}; load average before "
@@ -137,7 +139,7 @@ def main(argv=None) -> int:
           f"{args.scenario} ({grid.n_act}x{grid.n_act}), {args.controller} controller"
           + (f" ({args.filters} filters, k = {k})" if args.controller == "policy" else "")
           + f"; {args.blocks} x {args.frames} frames per variant, interleaved A/B, B/A; chunks of "
-            f"{args.chunk_frames} frames, {stats['telemetry_dropped_chunks']} dropped, {size / 1e6:.1f} MB written\n")
+            f"{args.chunk_frames} frames, writer {args.writer}, {stats['telemetry_dropped_chunks']} dropped, {size / 1e6:.1f} MB written\n")
     print("| telemetry | end to end p50 | p99 | p99.9 | frame period p50 | p99 | p99.9 |")
     print("|---|---|---|---|---|---|---|")
     for v in ("off", "on"):
