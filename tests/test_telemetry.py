@@ -310,6 +310,11 @@ def test_decimate_keeps_the_scalars_of_the_other_episodes(tmp_path):
     assert "obs" in full["fields"] and "obs" not in dec["fields"] and dec["decimated"]
     assert {"obs_sq", "t_ns", "residual_rms_nm"} <= set(dec["fields"])
     assert r.read(dec, "obs_sq").shape == (100, 1)
+    with Telemetry(tmp_path / "f", TelemetryConfig(fields=["obs_sq", "t_ns"], writer="thread"), 1,
+                   loop.grid.n_act) as tel:
+        _episodes(tel, loop, ctl, 1, 50)
+    (e,) = TelemetryReader(tmp_path / "f").episodes()
+    assert e["fields"] == ["obs_sq", "t_ns"] and e["frames"] == 50
 
 
 @pytest.mark.parametrize("key,value", [("max_gb", "-1"), ("chunk_frames", "0"), ("decimate", "0"),

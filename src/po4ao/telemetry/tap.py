@@ -608,7 +608,9 @@ class TelemetryTap:
         handed = False
         if n > 0:
             if not self.begun:
-                self._send(("begin", {**self.spec, "fields": self._fields()}))
+                fields = self._fields()  # an episode without obs (decimated, or not asked for) requires obs_sq
+                self._send(("begin", {**self.spec, "fields": fields,
+                                      "decimated": self.spec["decimated"] or "obs" not in fields}))
                 self.begun = True
             if c == self.DROP:
                 self._skip[0] += n
@@ -671,6 +673,9 @@ class Telemetry:
 
     def __init__(self, run_dir, cfg, batch: int, n_act: int, meta: dict | None = None, basis=None, nice: int = 10,
                  log=None, clock: str = "free", write_delay_s: float = 0.0):
+        from .store import _zarr
+
+        _zarr()  # no zarr: a clear error now, not a silent writer later
         self.cfg, self.run_dir = cfg, run_dir
         self.log = log or (lambda msg: None)
         wait = cfg.when_behind == "wait" or (cfg.when_behind == "auto" and clock == "lockstep")
