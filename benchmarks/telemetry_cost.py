@@ -82,6 +82,8 @@ def main(argv=None) -> int:
     ap.add_argument("--chunk-frames", type=int, default=100)
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--writer", default="process", choices=["process", "thread"], help="telemetry.writer")
+    ap.add_argument("--pin", action="store_true", help="the loop on one core, the writer on the others "
+                                                       "(realtime.pin_cores = auto, as with a training worker)")
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
 
@@ -92,6 +94,10 @@ def main(argv=None) -> int:
     from po4ao.sim import AOSystem, get_scenario
     from po4ao.telemetry import Telemetry, TelemetryConfig
 
+    from po4ao.agent.timing import CorePinning
+
+    pin = CorePinning("auto") if args.pin else CorePinning("off")
+    pin.pin_control()
     load0, t0 = os.getloadavg(), time.perf_counter()
     sc = get_scenario(args.scenario)
     plant = AOSystem(sc, batch=1)
@@ -110,7 +116,7 @@ def main(argv=None) -> int:
     with tempfile.TemporaryDirectory() as d:
         tel = Telemetry(d, TelemetryConfig(enabled=True, chunk_frames=args.chunk_frames, when_behind="drop",
                                                   writer=args.writer),
-                        1, grid.n_act, clock="free")
+                        1, grid.n_act, clock="free", cores=pin.training)
         for b in range(args.blocks):
             for variant in (("off", "on") if b % 2 == 0 else ("on", "off")):
                 st.clear()
@@ -131,7 +137,7 @@ def main(argv=None) -> int:
     p99_ok = on["p99"] <= max(off["p99"] * 1.05, off["p99"] + 20.0)
     info = {"scenario": args.scenario, "n_act": grid.n_act, "controller": args.controller,
             "filters": args.filters if args.controller == "policy" else None, "k": k, "blocks": args.blocks,
-            "frames": args.frames, "chunk_frames": args.chunk_frames, "writer": args.writer, "telemetry": stats,
+            "frames": args.frames, "chunk_frames": args.chunk_frames, "writer": args.writer, "pinning": pin.describe(), "telemetry": stats,
             "telemetry_bytes": size, "cpu": model, "avx512": avx, "commit": _commit(), **machine(load0, t0)}
     print(f"## Telemetry cost ({info['date']}, commit {info['commit']})\n")
     print(f"CPU: {model}; AVX-512: {avx}; threads {info['threads']}; load average before "
@@ -139,7 +145,7 @@ def main(argv=None) -> int:
           f"{args.scenario} ({grid.n_act}x{grid.n_act}), {args.controller} controller"
           + (f" ({args.filters} filters, k = {k})" if args.controller == "policy" else "")
           + f"; {args.blocks} x {args.frames} frames per variant, interleaved A/B, B/A; chunks of "
-            f"{args.chunk_frames} frames, writer {args.writer}, {stats['telemetry_dropped_chunks']} dropped, {size / 1e6:.1f} MB written\n")
+            f"{args.chunk_frames} frames, writer {args.writer}, {pin.describe()}, {stats['telemetry_dropped_chunks']} dropped, {size / 1e6:.1f} MB written\n")
     print("| telemetry | end to end p50 | p99 | p99.9 | frame period p50 | p99 | p99.9 |")
     print("|---|---|---|---|---|---|---|")
     for v in ("off", "on"):

@@ -327,8 +327,14 @@ class MainJob:
         from ..telemetry import Telemetry
 
         meta, basis = telemetry_meta(self.cfg, po_plant, self.plants, self.gain)
+        rt = self.cfg.po4ao.realtime
+        cores = None
+        if rt.mode != "sync":  # the control core is pinned then (realtime.pin_cores): the writer keeps off it
+            from ..agent.timing import CorePinning
+
+            cores = CorePinning(rt.pin_cores).training
         tel = Telemetry(self.rd.path, tc, po_plant.batch, po_plant.grid.n_act, meta=meta, basis=basis,
-                        nice=self.cfg.po4ao.realtime.worker_nice, log=self.log, clock=plant_clock(po_plant))
+                        nice=rt.worker_nice, log=self.log, clock=plant_clock(po_plant), cores=cores)
         self.telemetry = self.agent.telemetry = tel
         if self.resume and self.ck_episode is not None:
             tel.resume_from(self.agent.episode)

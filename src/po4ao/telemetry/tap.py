@@ -216,6 +216,15 @@ def _serve(core: _WriterCore, get, flush_s: float) -> None:
             pending, last = False, time.monotonic()
 
 
+def _pin(cores) -> None:
+    """The calling thread (a process's main thread: the process) on ``cores`` (off the control core)."""
+    if cores and hasattr(os, "sched_setaffinity"):
+        try:
+            os.sched_setaffinity(0, set(cores))
+        except OSError:
+            pass
+
+
 def _writer_main(argv=None) -> None:
     """The writer process's entry: ``python -c '...; _writer_main()' JSON`` (imports numpy and zarr, never torch)."""
     import json
@@ -229,6 +238,7 @@ def _writer_main(argv=None) -> None:
             os.nice(a["nice"])
         except OSError:
             pass
+    _pin(a.get("cores"))
     conn_in, conn_out = Connection(a["fd_in"], writable=False), Connection(a["fd_out"], readable=False)
     ring = _Ring(*a["ring"], name=a["shm"])
     try:  # this process's resource tracker must not unlink the run's segment when we exit
@@ -255,7 +265,7 @@ def _writer_main(argv=None) -> None:
 class _ThreadChannel:
     """The writer in a daemon thread of this process (``telemetry.writer = "thread"``)."""
 
-    def __init__(self, store, ring, keep, max_gb, flush_s, nice, delay_s, log):
+    def __init__(self, store, ring, keep, max_gb, flush_s, nice, delay_s, cores, log):
         self.q: queue.SimpleQueue = queue.SimpleQueue()
         self.back: queue.SimpleQueue = queue.SimpleQueue()
         self.core = _WriterCore(store, ring, self.back.put, keep, max_gb, log, delay_s)
@@ -274,6 +284,7 @@ class _ThreadChannel:
                     os.setpriority(os.PRIO_PROCESS, tid, min(19, os.getpriority(os.PRIO_PROCESS, tid) + nice))
                 except OSError:
                     pass
+            _pin(cores)
             _serve(self.core, get, flush_s)
 
         self.thread = threading.Thread(target=run, name="po4ao-telemetry", daemon=True)
@@ -311,7 +322,7 @@ class _ProcessChannel:
     process died).
     """
 
-    def __init__(self, run_dir, ring, keep, max_gb, flush_s, nice, delay_s):
+    def __init__(self, run_dir, ring, keep, max_gb, flush_s, nice, delay_s, cores):
         import json
         import subprocess
         import weakref
@@ -321,7 +332,8 @@ class _ProcessChannel:
         r_in, w_in = os.pipe()
         r_out, w_out = os.pipe()
         args = {"run_dir": str(run_dir), "ring": list(ring.args), "shm": ring.name, "keep": keep, "max_gb": max_gb,
-                "flush_s": flush_s, "nice": nice, "delay_s": delay_s, "fd_in": r_in, "fd_out": w_out}
+                "flush_s": flush_s, "nice": nice, "delay_s": delay_s, "fd_in": r_in, "fd_out": w_out,
+                "cores": list(cores) if cores else None}
         env = dict(os.environ)
         root = str(Path(__file__).resolve().parents[2])  # where this po4ao is imported from
         env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
@@ -667,12 +679,14 @@ class Telemetry:
         The plant's clock (:func:`po4ao.loop.plant_clock`): with ``telemetry.when_behind =
         "auto"`` a lockstep plant (a simulator, which waits for the loop anyway) makes the tap
         wait for a free chunk instead of dropping one; a free-running plant (a bench) never waits.
+    cores : sequence of int, optional
+        Cores of the writer (the training cores of ``realtime.pin_cores``: never the control core).
     write_delay_s : float
         Tests only: the writer sleeps this long before each chunk (a slow disk).
     """
 
     def __init__(self, run_dir, cfg, batch: int, n_act: int, meta: dict | None = None, basis=None, nice: int = 10,
-                 log=None, clock: str = "free", write_delay_s: float = 0.0):
+                 log=None, clock: str = "free", cores=None, write_delay_s: float = 0.0):
         from .store import _zarr
 
         _zarr()  # no zarr: a clear error now, not a silent writer later
@@ -686,7 +700,8 @@ class Telemetry:
             store.commit()
         self.root = store.root
         self.ring = _Ring(cfg.chunk_frames, batch, n_act, cfg.ring_chunks, shared=cfg.writer == "process")
-        args = (cfg.keep_episodes, cfg.max_gb, cfg.flush_s, int(nice), float(write_delay_s))
+        args = (cfg.keep_episodes, cfg.max_gb, cfg.flush_s, int(nice), float(write_delay_s),
+                tuple(cores) if cores else None)
         if cfg.writer == "process":
             del store  # from now on only the writer process writes the index
             self.chan = _ProcessChannel(run_dir, self.ring, *args)
