@@ -36,7 +36,9 @@ def _rows(d):
 @pytest.fixture(scope="module")
 def tiny_run(tmp_path_factory):
     d = tmp_path_factory.mktemp("tel") / "run"
-    run_job(_cfg(), d, progress=False, log=lambda m: None)
+    cfg = _cfg()
+    cfg.run.heldout_frames, cfg.run.heldout_seeds = 50, [7]
+    run_job(cfg, d, progress=False, log=lambda m: None)
     return d
 
 
@@ -100,6 +102,12 @@ def test_tiny_run_records_every_frame_of_every_episode(tiny_run):
     assert [e["episode"] for e in refs] == list(range(4)) and all(e["phase"] == "integrator" for e in refs)
     for e, m in zip(refs, ref["mean_obs_sq"]):
         assert r.read(e, "obs_sq")[:, 0].astype(np.float64).mean() == pytest.approx(m, rel=1e-6)
+    # the held-out evaluation: the integrator and the frozen final policy on seed 7
+    ev = r.episodes(stream="eval")
+    assert [(e["episode"], e["phase"], e["frames"], e["seed"]) for e in ev] == [(0, "eval-integrator", 50, 7),
+                                                                               (1, "eval", 50, 7)]
+    # the last round's policy (trained after the last episode ran)
+    assert ev[0]["policy_version"] is None and ev[1]["policy_version"] >= main[-1]["policy_version"]
     meta = r.meta
     assert meta["n_act"] == 8 and meta["batch"] == 1 and meta["frame_s"] == pytest.approx(1 / 500)
     assert meta["delay_frames"] == 2 and meta["integrator_gain"] == 0.75
@@ -148,7 +156,7 @@ def test_npz_and_fits_exports_and_the_cli(tiny_run, tmp_path, capsys):
     capsys.readouterr()
     assert main(["telemetry", "info", str(tiny_run), "--json"]) == 0
     info = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
-    assert info["episodes"] == 8 and info["frames"] == 8 * T and info["bytes"] > 0
+    assert info["episodes"] == 10 and info["frames"] == 8 * T + 100 and info["bytes"] > 0
     assert info["phases"]["main/warmup"]["episodes"] == 2
     # a selection without frames is bad input (exit 2), naming what the store has
     assert main(["telemetry", "export", str(tiny_run), "--format", "npz", "--out", str(tmp_path / "x"),

@@ -57,7 +57,8 @@ def add_parser(sub, bench) -> None:
     e.add_argument("--out", required=True, metavar="FILE")
     e.add_argument("--episodes", default=None, metavar="A:B", help="episodes A..B-1 (A:, :B, or one number; default all)")
     e.add_argument("--phase", default=None, help="only this phase (warmup, po4ao, integrator)")
-    e.add_argument("--stream", default="main", choices=["main", "reference"],
-                   help="PO4AO's episodes (main, the default) or the integrator reference's")
+    e.add_argument("--stream", default="main", choices=["main", "reference", "eval"],
+                   help="PO4AO's episodes (main, the default), the integrator reference's, or the held-out "
+                        "evaluation's (eval: integrator and frozen policy per seed)")
     e.add_argument("--json", action="store_true")
     e.set_defaults(func=cmd_export)

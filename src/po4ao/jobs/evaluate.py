@@ -46,16 +46,23 @@ def _close_with_integrator(loop, gain: float, handover: int) -> None:
 
 
 def _run_after_handover(plant, controller, k: int, leak: float, seed: int, frames: int, gain: float,
-                        handover: int, device=None, recorder=None, metrics: bool = True):
+                        handover: int, device=None, recorder=None, metrics: bool = True, telemetry=None,
+                        episode: int = 0, phase: str = "eval", policy_version: int = -1):
     """``controller`` for ``frames`` frames on a loop reset with ``seed`` and first closed by the
     integrator of ``gain`` for ``handover`` frames (not scored; ``recorder`` sees only the
-    ``frames`` after it)."""
+    ``frames`` after it).  With ``telemetry``: the scored frames as episode ``episode`` of the
+    stream ``"eval"`` (phase ``phase``, the seed in the index entry)."""
     from ..loop import ControlLoop
 
     loop = ControlLoop(plant, k=k, leak=leak, device=device)
     loop.reset(seed)
     _close_with_integrator(loop, gain, handover)
-    return loop.run(controller, frames, recorder=recorder, metrics=metrics)
+    if telemetry is None:
+        return loop.run(controller, frames, recorder=recorder, metrics=metrics)
+    telemetry.begin_episode(episode, phase, frames, loop.t, policy_version=policy_version, stream="eval")
+    res = loop.run(controller, frames, recorder=recorder, metrics=metrics, tap=telemetry.tap)
+    telemetry.end_episode(complete=True, seed=int(seed), handover=int(handover))
+    return res
 
 
 def _run_training(cfg, plant, checkpoint: Path, n_modes: int, gain: float, seed: int, frames: int,
@@ -88,11 +95,14 @@ def _run_training(cfg, plant, checkpoint: Path, n_modes: int, gain: float, seed:
 
 
 def evaluate_frozen_policy(cfg, policy, make, seeds, frames: int, block: int, gain: float,
-                           handover: int = 0) -> list[dict]:
+                           handover: int = 0, telemetry=None, policy_version: int = -1) -> list[dict]:
     """Frozen ``policy`` vs the integrator of ``gain`` on each seed; ``make()`` builds a fresh plant.
 
     ``handover`` frames of the integrator close the loop before the scored ``frames`` (module
-    docstring); 0 starts both controllers from a flat DM.
+    docstring); 0 starts both controllers from a flat DM.  ``telemetry``
+    (:class:`po4ao.telemetry.Telemetry`) records the scored frames of both, stream ``"eval"``:
+    episodes ``2 i`` (phase ``"eval-integrator"``) and ``2 i + 1`` (phase ``"eval"``, ``policy_version``)
+    for seed ``i``.
     """
     from ..agent.inference import PolicyController
     from ..control.integrator import IntegratorController
@@ -100,11 +110,13 @@ def evaluate_frozen_policy(cfg, policy, make, seeds, frames: int, block: int, ga
     pc = cfg.po4ao
     handover = _check_handover(handover)
     rows = []
-    for seed in seeds:
+    for i, seed in enumerate(seeds):
         dev, leak = pc.device.inference, pc.integrator.leak
-        ri = _run_after_handover(make(), IntegratorController(gain), 1, leak, seed, frames, gain, handover, dev)
+        ri = _run_after_handover(make(), IntegratorController(gain), 1, leak, seed, frames, gain, handover, dev,
+                                 telemetry=telemetry, episode=2 * i, phase="eval-integrator")
         rp = _run_after_handover(make(), PolicyController(policy, dev), pc.mdp.n_history, leak, seed, frames,
-                                 gain, handover, dev)
+                                 gain, handover, dev, telemetry=telemetry, episode=2 * i + 1, phase="eval",
+                                 policy_version=policy_version)
         row = _compare(seed, ri.obs_sq[:, 0], rp.obs_sq[:, 0], ri.residual_rms_nm, rp.residual_rms_nm, block)
         row["handover"] = handover
         rows.append(row)

@@ -472,7 +472,8 @@ class MainJob:
         self.log(f"held-out evaluation: the final policy, frozen, on seeds {seeds} x {spec.heldout_frames} frames")
         self.agent.take_newest_weights()  # the last round's policy
         held = evaluate_frozen_policy(self.cfg, self.agent.controller.policy, lambda: self.plants("held-out"), seeds,
-                                      spec.heldout_frames, min(T, spec.heldout_frames), self.gain)
+                                      spec.heldout_frames, min(T, spec.heldout_frames), self.gain,
+                                      telemetry=self.telemetry, policy_version=self.agent.controller.version)
         hs = summarise_seeds(held)
         return {"heldout_seeds": seeds, "heldout_frames": spec.heldout_frames,
                 "heldout_ratio": hs["ratio_mean"], "heldout_ratio_std": hs["ratio_std"],
