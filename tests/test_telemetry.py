@@ -404,3 +404,23 @@ def test_backend_rtc_is_recorded_the_same_way(tmp_path, capsys):
         if not e.get("dropped_frames"):
             assert r.read(e, "obs_sq")[:, 0].astype(np.float64).mean() == pytest.approx(row["mean_obs_sq"], rel=1e-6)
             assert np.isfinite(r.read(e, "residual_rms_nm")).all()  # the bench's metrics stream
+
+
+def test_guard_column_follows_the_guard_frame_by_frame(tmp_path):
+    from types import SimpleNamespace
+
+    loop, ctl = _loop()
+    guard = SimpleNamespace(tripped=False)
+
+    def trip(t, obs):  # after frame t; the action of frame t (0-based row t) is the fallback's from then on
+        if t == 50:
+            guard.tripped = True
+
+    with Telemetry(tmp_path, TelemetryConfig(chunk_frames=16, writer="thread"), 1, loop.grid.n_act) as tel:
+        tel.begin_episode(4, "po4ao", 100, loop.t, policy_version=7, guard=guard)
+        loop.run(ctl, 100, tap=tel.tap, frame_hook=trip)
+        tel.end_episode()
+    r = TelemetryReader(tmp_path)
+    g = r.read(4, "guard")
+    assert g[:50].sum() == 0 and g[50:].all()
+    assert set(r.read(4, "policy_version")) == {7} and r.episodes()[0]["policy_version"] == 7
