@@ -338,6 +338,9 @@ class MainJob:
         self.telemetry = self.agent.telemetry = tel
         if self.resume and self.ck_episode is not None:
             tel.resume_from(self.agent.episode)
+        if not tel.sync(60):  # the writer answers before the loop starts, or the run says so (and goes on)
+            self.log(f"warning: the telemetry writer ({tc.writer}) did not answer within 60 s: frames will be dropped "
+                     "(telemetry.writer = 'thread' avoids a child process)")
         self.log(f"telemetry: every frame into {tel.root} (chunks of {tc.chunk_frames} frames, "
                  f"{'at most ' + format(tc.max_gb, 'g') + ' GB' if tc.max_gb > 0 else 'no size bound'}"
                  f"{f', the last {tc.keep_episodes} episodes' if tc.keep_episodes else ''}; when the writer is "
