@@ -223,6 +223,27 @@ class TelemetryStore:
         shutil.rmtree(self.root / group, ignore_errors=True)
 
 
+def _set_all(items) -> None:
+    """``array[sel] = value`` for each ``(array, sel, value)``: concurrently through zarr's async API
+    (the fields' chunks are encoded and stored together, about half the time of one after the other),
+    one after the other where that API is not there."""
+    try:
+        import asyncio
+
+        from zarr.core.sync import sync
+
+        coros = [arr._async_array.setitem(sel, v) for arr, sel, v in items]
+    except (ImportError, AttributeError):  # another zarr: the public, sequential way
+        for arr, sel, v in items:
+            arr[sel] = v
+        return
+
+    async def _all():
+        await asyncio.gather(*coros)
+
+    sync(_all())
+
+
 class EpisodeWriter:
     """Writes one episode's frames in order; :meth:`write` commits what it wrote."""
 
@@ -242,10 +263,10 @@ class EpisodeWriter:
         a = self.entry["frames"]
         if a + n > self.entry["capacity"]:
             raise TelemetryError(f"episode {self.entry['episode']}: {a + n} frames > capacity {self.entry['capacity']}")
-        for name, v in data.items():
+        for name in data:
             if name not in self.arrays:
                 raise TelemetryError(f"episode {self.entry['episode']}: field {name!r} was not declared")
-            self.arrays[name][a:a + n] = np.asarray(v)
+        _set_all([(self.arrays[name], slice(a, a + n), np.asarray(v)) for name, v in data.items()])
         self.entry["frames"] = a + n
         if commit:
             self.store.commit()
