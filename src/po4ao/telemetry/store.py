@@ -166,8 +166,11 @@ class TelemetryStore:
             kind, dtype = FIELDS[name]
             tail = tails[kind]
             fill = np.nan if dtype.startswith("float") else 0
+            # the grids stored raw: float32 residuals are noise-like (zstd saved ~8 % of the bytes) and the
+            # writer shares the control machine's cores; the small columns keep zarr's default codec
+            extra = {"compressors": None} if kind == "grid" else {}
             arrays[name] = g.create_array(name, shape=(capacity, *tail), chunks=(chunk, *tail), dtype=dtype,
-                                          fill_value=fill)
+                                          fill_value=fill, **extra)
         entry = {"episode": int(episode), "phase": str(phase), "group": group, "capacity": int(capacity),
                  "frames": 0, "first_frame": int(first_frame), "policy_version": policy_version,
                  "complete": False, "t_start_unix": time.time(), "fields": sorted(fields), "batch": int(batch),
