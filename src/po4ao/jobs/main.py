@@ -356,6 +356,8 @@ class MainJob:
             self.log(f"{why}: recomputing the integrator reference")
         if ref is None:
             T = pc.rl.episode_length
+            if self.telemetry is not None:  # a new reference: none of an earlier one's episodes belongs to it
+                self.telemetry.resume_from(0, stream="reference")
             bar = _progress(self.n_ref * T, "integrator", self.progress)
             ref, closed = integrator_reference(plants("integrator"), self.gain, pc.integrator.leak,
                                                 self.cfg.run.seed, self.n_ref, T, bar, telemetry=self.telemetry,

@@ -101,19 +101,26 @@ class _WriterCore:
     """The writer's work: messages -> :class:`TelemetryStore`, with the disk bound (one writer: this).
 
     Messages (tuples): ``("begin", spec)``, ``("data", chunk_index, n)``, ``("skip", n, chunks)``,
-    ``("close", complete, extra)``, ``("supersede", episode)``, ``("sync", token)``, ``("stop",)``.
+    ``("close", complete, extra)``, ``("supersede", episode, stream)``, ``("sync", token)``, ``("stop",)``.
     Replies through ``reply``: ``("free", chunk_index)``, ``("synced", token)``, ``("stopped", stats)``.
     """
 
     def __init__(self, store: TelemetryStore, ring: _Ring, reply, keep_episodes: int = 0, max_gb: float = 0.0,
                  log=None, delay_s: float = 0.0):
-        self.store, self.ring, self.reply = store, ring, reply
+        self.store, self.ring, self._reply = store, ring, reply
         self.keep, self.max_bytes = int(keep_episodes), float(max_gb) * 1e9
         self.log = log or (lambda msg: None)
         self.delay_s = float(delay_s)  # tests: a writer slower than the loop
         self.w = None  # the episode being written
         self.error: str | None = None
         self.evicted = 0
+
+    def reply(self, msg) -> None:
+        """Answer the control side; if it is gone (a second Ctrl-C), go on writing what it sent."""
+        try:
+            self._reply(msg)
+        except (OSError, EOFError, ValueError):
+            pass
 
     def handle(self, msg) -> bool:
         """Do one message; True after ``stop``."""
@@ -149,7 +156,7 @@ class _WriterCore:
                     self._bound()
                     self.store.commit()
             elif kind == "supersede":
-                self.store.supersede_from(msg[1])
+                self.store.supersede_from(msg[1], msg[2] if len(msg) > 2 else "main")
         except Exception as e:  # noqa: BLE001 - telemetry must never stop the run
             self.error = f"{type(e).__name__}: {e}"
             self.w = None
@@ -723,9 +730,9 @@ class Telemetry:
     def end_episode(self, complete: bool = True, **extra) -> None:
         self.tap.end_episode(complete, **extra)
 
-    def resume_from(self, episode: int) -> None:
-        """A resumed run re-runs the main stream from ``episode``: what a crash left of those is superseded."""
-        self.tap._send(("supersede", int(episode)))
+    def resume_from(self, episode: int, stream: str = "main") -> None:
+        """A resumed run re-runs ``stream`` from ``episode``: what a crash left of those is superseded."""
+        self.tap._send(("supersede", int(episode), str(stream)))
         self.sync()
 
     def _wait_reply(self, kind: str, timeout: float, token=None):
@@ -762,24 +769,31 @@ class Telemetry:
                 "telemetry_error": self._stopped.get("error")}
 
     def close(self, timeout: float = 60.0) -> dict:
-        """End an open episode (as incomplete), write what is queued, stop the writer; returns :meth:`stats`."""
+        """End an open episode (as incomplete), write what is queued, stop the writer; returns :meth:`stats`.
+
+        Interrupted itself (a second Ctrl-C), it lets a writer process finish on its own: the
+        child writes what it was sent, sees its pipe close when this process exits, commits and
+        exits.
+        """
         if self.closed:
             return self.stats()
-        self.tap.end_episode(complete=False)
-        self.tap._flush_skip()
-        self.tap._send(("stop",))
-        m = self._wait_reply("stopped", timeout)
         self.closed = True
-        if m is None:
-            self.log(f"telemetry: the writer did not finish within {timeout:g} s; the last chunks may be missing")
-        else:
-            self._stopped = m[1]
-            if m[1].get("error"):
-                self.log(f"telemetry: {m[1]['error']}")
-        self.chan.join(10)
-        self.tap.views, self.tap.arrays, self.tap._o = [], [], None
-        self.tap._a = self.tap._v = self.tap._t = self.tap._g = None
-        self.ring.close(unlink=True)
+        try:
+            self.tap.end_episode(complete=False)
+            self.tap._flush_skip()
+            self.tap._send(("stop",))
+            m = self._wait_reply("stopped", timeout)
+            if m is None:
+                self.log(f"telemetry: the writer did not finish within {timeout:g} s; the last chunks may be missing")
+            else:
+                self._stopped = m[1]
+                if m[1].get("error"):
+                    self.log(f"telemetry: {m[1]['error']}")
+                self.chan.join(10)
+        finally:
+            self.tap.views, self.tap.arrays, self.tap._o = [], [], None
+            self.tap._a = self.tap._v = self.tap._t = self.tap._g = None
+            self.ring.close(unlink=True)  # a child keeps its mapping until it exits
         return self.stats()
 
     def reader(self) -> TelemetryReader:
