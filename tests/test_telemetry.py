@@ -424,3 +424,38 @@ def test_guard_column_follows_the_guard_frame_by_frame(tmp_path):
     g = r.read(4, "guard")
     assert g[:50].sum() == 0 and g[50:].all()
     assert set(r.read(4, "policy_version")) == {7} and r.episodes()[0]["policy_version"] == 7
+
+
+def test_a_killed_run_keeps_what_it_handed_to_the_writer(tmp_path):
+    """The run's process dies without closing (os._exit): the writer process writes what it was sent and commits."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    src = Path(__file__).resolve().parents[1] / "src"
+    script = f"""
+import os, sys
+sys.path.insert(0, {str(src)!r})
+from po4ao.control.integrator import IntegratorController
+from po4ao.loop import ControlLoop
+from po4ao.sim import AOSystem, get_scenario
+from po4ao.telemetry import Telemetry, TelemetryConfig
+loop = ControlLoop(AOSystem(get_scenario("tiny"), batch=1), leak=0.99)
+loop.reset(0)
+tel = Telemetry({str(tmp_path)!r}, TelemetryConfig(chunk_frames=20), 1, loop.grid.n_act, clock="lockstep")
+assert tel.sync()  # the writer is up (the main job waits for it too)
+tel.begin_episode(0, "integrator", 200, loop.t)
+loop.run(IntegratorController(0.5), 150, tap=tel.tap)  # the run's end hands over its last rows
+os._exit(3)  # no close, no finally: a crash
+"""
+    rc = subprocess.run([sys.executable, "-c", script], timeout=120).returncode
+    assert rc == 3
+    r = TelemetryReader(tmp_path)
+    for _ in range(100):  # the orphaned writer finishes on its own
+        r.refresh()
+        if r.episodes() and r.episodes()[0]["frames"] == 150:
+            break
+        time.sleep(0.1)
+    (e,) = r.episodes()
+    assert e["frames"] == 150 and not e["complete"]
+    assert np.isfinite(r.read(e, "obs")).all()
