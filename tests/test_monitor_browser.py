@@ -6,9 +6,8 @@ finished run is replayed by ``python -m po4ao.monitor RUN`` (``po4ao monitor RUN
 ``$PO4AO_MONITOR_SCREENSHOTS`` (e.g. ``docs/figures``) when set: ``monitor-live.png`` and
 ``monitor-replay.png``.
 
-The frame-level telemetry: until ``po4ao run --telemetry`` (the recorder) is on this branch,
-:class:`tests._monitor_synth.TelemetryFeeder` writes synthetic telemetry for each episode row the
-run writes.  Switching to the recorder is the one line ``RECORDER = True``.
+The frame-level telemetry is the run's own (``po4ao run --telemetry``); with ``RECORDER = False``
+:class:`tests._monitor_synth.TelemetryFeeder` writes synthetic telemetry for each episode row instead.
 
 Skipped when Chromium, chromedriver or selenium is missing -- except under CI (``$CI`` set),
 where ``scripts/setup.sh`` installs them (extra ``browser``), so there it fails instead.
@@ -30,7 +29,7 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-RECORDER = False  # True once `po4ao run --telemetry` (the telemetry recorder) is on this branch
+RECORDER = True  # the run records its own telemetry (`po4ao run --telemetry`); False: a synthetic feeder writes it
 
 CHROMIUM = next((p for p in ("/usr/bin/chromium", shutil.which("chromium") or "", shutil.which("chromium-browser") or "")
                  if p and os.path.exists(p)), None)

@@ -30,6 +30,7 @@ COMMAND_MODULES = (
     "po4ao.cli.linear",
     "po4ao.cli.experiment",  # experiment delay|flux|history|misregistration
     "po4ao.cli.monitor",  # monitor (the live web page)
+    "po4ao.cli.telemetry",  # telemetry info|export
 )
 
 
