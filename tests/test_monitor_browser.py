@@ -178,10 +178,10 @@ def test_monitor_in_chromium_live_then_replay(browser, tmp_path):
             time.sleep(0.3)
         _screenshot(browser, "monitor-live.png", tmp_path)
         late = _severe(browser)
-        if proc.poll() is None:
-            assert not late, late
-        else:  # the run ended meanwhile and its monitor with it: the page's polls find the port closed
-            assert all("ERR_CONNECTION_REFUSED" in e["message"] for e in late), late
+        refused = bool(late) and all("ERR_CONNECTION_REFUSED" in e["message"] for e in late)
+        if refused:  # the run is ending: it stops its monitor just before it exits, and the polls find the port closed
+            proc.wait(60)
+        assert not late or (refused and proc.poll() is not None), late
         assert not browser.execute_script("return window.po4aoMonitor.errors"), \
             browser.execute_script("return window.po4aoMonitor.errors")
         t_live = time.monotonic() - t_start
