@@ -18,13 +18,25 @@ import json
 import os
 import platform
 import shlex
+import subprocess
 import sys
 import tempfile
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from heldout_seeds import _child_json, _commit  # noqa: E402
+
+def commit() -> str:
+    """The repository's short HEAD commit (the table's stamp)."""
+    return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
+                          cwd=Path(__file__).parent).stdout.strip()
+
+
+def child_json(cmd: list[str]) -> dict:
+    """Run ``cmd`` (one thread); its last stdout line, parsed, or exit with the end of its stderr."""
+    p = subprocess.run(cmd, capture_output=True, text=True, env=dict(os.environ, OMP_NUM_THREADS="1"))
+    if p.returncode != 0:
+        raise SystemExit(f"{' '.join(map(str, cmd))} failed:\n{p.stderr[-3000:]}")
+    return json.loads(p.stdout.strip().splitlines()[-1])
 
 
 def _sections(md: str, titles: tuple[str, ...]) -> str:
@@ -47,13 +59,13 @@ def main(argv=None) -> int:
     out = args.out or tempfile.mkdtemp(prefix=f"po4ao-experiment-{args.name}-")
     cmd = [sys.executable, "-m", "po4ao.cli", "experiment", args.name, "--out", out, "--overwrite", "--json", *rest]
     load0, t0 = os.getloadavg()[0], time.time()
-    summary = _child_json(cmd)
+    summary = child_json(cmd)
     wall = time.time() - t0
-    commit = _commit()
+    stamp = commit()
     md = Path(summary["table"]).read_text()
     shown = " ".join(shlex.quote(a) for a in ["po4ao", "experiment", args.name, "--out", "DIR", "--json", *rest])
     print(f"`{shown}`, {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime(t0))}, {platform.machine()} "
-          f"{os.cpu_count()} cores, commit {commit}, load {load0:.1f} -> {os.getloadavg()[0]:.1f}, "
+          f"{os.cpu_count()} cores, commit {stamp}, load {load0:.1f} -> {os.getloadavg()[0]:.1f}, "
           f"**{wall:.0f} s**; sync mode, one thread per cell.\n")
     print(_sections(md, ("Results", "The paper beside ours")))
     print(json.dumps(summary))

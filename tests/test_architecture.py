@@ -16,8 +16,9 @@ LAYERS = {
     "learning": 3,  # models, replay, trainer
     "agent": 4,  # Algorithm 1, training workers, weight slot, hooks
     "jobs": 5, "plots": 5, "gym": 5,  # orchestration; Gymnasium environments over the plants
-    "cli": 6,
-    "__init__": 7,  # po4ao's lazy top-level exports
+    "experiments": 6,  # the paper's experiments: cells, runner, reports, one module per experiment (above jobs)
+    "cli": 7,
+    "__init__": 8,  # po4ao's lazy top-level exports
 }
 
 

@@ -314,7 +314,7 @@ def test_bad_name_and_options_name_the_option(args, needle, tmp_path, capsys):
 
 
 def test_ray_missing_is_bad_input_naming_the_extra(tmp_path, capsys, monkeypatch):
-    import po4ao.jobs.experiment_ray as er
+    import po4ao.experiments.runner as er
     from po4ao.cli import main
 
     monkeypatch.setattr(er, "ray_available", lambda: False)
@@ -337,7 +337,7 @@ def test_plot_only_needs_a_finished_experiment(tmp_path, capsys):
 def test_instrumented_plant_schedule_and_recorders():
     from po4ao.backends import make_plant
     from po4ao.control.integrator import IntegratorController
-    from po4ao.jobs.experiment_cells import InstrumentedPlant, ModeRecorder, _tip_shape
+    from po4ao.experiments.instruments import InstrumentedPlant, ModeRecorder, tip_shape
     from po4ao.loop import ControlLoop
     from po4ao.sim.scenarios import get_scenario
 
@@ -348,7 +348,7 @@ def test_instrumented_plant_schedule_and_recorders():
         def on_frame(self, frame, p):
             seen.append((frame, p.misregistration[0]))
 
-    rec = ModeRecorder(plant, _tip_shape(plant), 11, 20)
+    rec = ModeRecorder(plant, tip_shape(plant), 11, 20)
     schedule = [(0, lambda p: p.set_misregistration(0.0)), (11, lambda p: p.set_misregistration(0.25))]
     ip = InstrumentedPlant(plant, schedule, [Probe(), rec])
     loop = ControlLoop(ip, leak=0.99)
@@ -378,7 +378,7 @@ def test_recalibrate_centred_is_the_original_calibration():
 
 
 def test_line_attenuation_of_a_known_sinusoid():
-    from po4ao.jobs.experiment_cells import line_attenuation, tip_psd
+    from po4ao.experiments.instruments import line_attenuation, tip_psd
 
     fs, n = 350.0, 8192
     t = np.arange(n) / fs
@@ -390,3 +390,91 @@ def test_line_attenuation_of_a_known_sinusoid():
     out = line_attenuation(f, pr, pd, 16.0)
     assert out["attenuation_db"] == pytest.approx(-20.0, abs=0.5)
     assert out["spike_db"] > 10  # the residual line still stands out of its noise
+
+
+# ---------------------------------------------------------------------- the protocol: plan, registry, runner
+def test_plan_cells_and_content_keys(tmp_path):
+    from po4ao.experiments.planning import plan_experiment
+    from po4ao.experiments.protocol import ExperimentOptions
+
+    o = ExperimentOptions(scenario="tiny", quick=True, delays=[0, 2], seeds=[0, 1])
+    meta, cells = plan_experiment("delay", o, tmp_path)
+    assert [c.name for c in cells] == ["delay0-seed0", "delay2-seed0", "references-seed0",
+                                       "delay0-seed1", "delay2-seed1", "references-seed1"]
+    assert [c.kind for c in cells[:3]] == ["po4ao", "po4ao", "references"]
+    assert cells[1].params == {"extra_delay": 2, "total_delay": cells[1].cfg.scenario.loop.total_delay}
+    assert cells[0].dir == str(tmp_path / "cells" / "delay0-seed0") and cells[0].psf_dir == str(tmp_path / "psf")
+    assert meta["late_episodes"] == [meta["warmup_episodes"] + 1, meta["warmup_episodes"] + meta["episodes"]]
+    # the key is the content: the same plan elsewhere has the same keys, another budget other keys
+    _, again = plan_experiment("delay", o, tmp_path / "elsewhere")
+    assert [c.key for c in again] == [c.key for c in cells] and len({c.key for c in cells}) == len(cells)
+    _, longer = plan_experiment("delay", ExperimentOptions(scenario="tiny", quick=True, delays=[0, 2], seeds=[0, 1],
+                                                           episodes=5), tmp_path)
+    assert longer[0].key != cells[0].key
+    # a dependency's key enters its dependant's
+    meta, cells = plan_experiment("misregistration", ExperimentOptions(scenario="tiny", quick=True), tmp_path)
+    po = next(c for c in cells if c.name == "po4ao-seed0")
+    assert po.deps == ["pretrain-seed0"] and po.pretrained == str(tmp_path / "cells" / "pretrain-seed0")
+
+
+def test_an_interrupted_cell_names_the_experiment_command(tmp_path):
+    from po4ao.experiments.cells import _resume_hint
+    from po4ao.experiments.planning import plan_experiment
+    from po4ao.experiments.protocol import ExperimentOptions
+
+    _, cells = plan_experiment("delay", ExperimentOptions(scenario="tiny", quick=True), tmp_path)
+    hint = _resume_hint(cells[0])
+    assert f"po4ao experiment delay --resume --out {tmp_path}" in hint and "restarts from scratch" in hint
+    assert "po4ao run" not in hint
+
+
+def test_a_new_experiment_is_one_module_and_one_registry_line(tmp_path):
+    """A tiny fake experiment: registered, planned, run through the runner, reported, resumed, redrawn."""
+    from po4ao.experiments import driver, registry
+    from po4ao.experiments.protocol import Experiment
+    from po4ao.experiments.rows import last_fraction
+    from po4ao.experiments.tables import header, md_table, paper_lines
+
+    class Fake(Experiment):
+        name = "fake"
+        scenario = "tiny"
+        takes = ("extra_delay",)
+        quick_episodes = 2
+        section = "nowhere"
+        quotes = (("gain", "the integrator closes the loop", None),)
+
+        def plan(self, p):
+            for s in p.opts.seeds:
+                for g in (0.3, 0.6):
+                    p.cell("integrator", f"g{g}-seed{s}", p.run_config(p.scenario(p.opts.extra_delay), s), s,
+                           {"gain": g}, episodes=p.W + p.E, gain=g)
+
+        def report(self, meta, cells, results, out):
+            rows = [{"cell": c.name, "seed": c.seed, "gain": c.params["gain"],
+                     "residual": last_fraction([e.mean_obs_sq for e in results[c.name].episodes()])} for c in cells]
+            ours = {"gain": f"{len(rows)} integrators"}
+            md = header(self.name, meta) + ["## Results", ""]
+            md += md_table(rows, [("cell", "cell", "{}"), ("residual", "residual", "{:.3g}")]) + paper_lines(self, ours)
+            return {"rows": rows, "figures": {}, "ours": ours, "markdown": md, "over_seeds": []}
+
+    registry.register(Fake())
+    try:
+        out = tmp_path / "fake"
+        opts = driver.ExperimentOptions(quick=True, extra_delay=1)
+        s = driver.run_experiment("fake", opts, out, log=lambda m: None)
+        assert [e["cell"] for e in s["cells"]] == ["g0.3-seed0", "g0.6-seed0"]
+        assert all(e["integrator_residual"] > 0 and e["kind"] == "integrator" for e in s["cells"])
+        assert [r["gain"] for r in s["rows"]] == [0.3, 0.6] and s["ours"]["gain"] == "2 integrators"
+        assert "| g0.3-seed0 |" in (out / "results.md").read_text()
+        assert (out / "results.csv").read_text().splitlines()[0] == "cell,seed,gain,residual"
+        # only this experiment takes --extra-delay now, and the error says so
+        from po4ao.config import ConfigError
+
+        with pytest.raises(ConfigError, match="fake"):
+            driver.run_experiment("delay", driver.ExperimentOptions(extra_delay=1), tmp_path / "d", log=lambda m: None)
+        said = []
+        again = driver.run_experiment("fake", opts, out, resume=True, log=said.append)
+        assert sum("(--resume): kept" in m for m in said) == 2 and numbers(again) == numbers(s)
+        assert numbers(driver.plot_only("fake", out)) == numbers(s)
+    finally:
+        registry.REGISTRY.pop("fake", None)

@@ -54,7 +54,9 @@ _episode_range.__name__ = "episode range"
 
 
 def cmd_experiment(args) -> int:
-    from ..jobs.experiment import ExperimentOptions, RayOptions, plot_only, run_experiment
+    from ..experiments.driver import plot_only, run_experiment
+    from ..experiments.protocol import ExperimentOptions
+    from ..experiments.runner import RayOptions
 
     log = (lambda m: print(m, file=sys.stderr, flush=True))
     if args.plot_only is not None:
@@ -114,8 +116,10 @@ _nonneg_float_arg.__name__ = "number >= 0"
 
 def add_parser(sub, bench) -> None:
     """Register ``experiment``."""
-    from ..jobs.experiment import EXPERIMENTS
+    from ..experiments.registry import names
     from ..learning.config import PRESETS
+
+    EXPERIMENTS = names()
 
     p = sub.add_parser("experiment", help="one of the paper's experiments: figures, table, the paper's numbers",
                        description="Run one of the paper's experiments as independent cells (controller "

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -10,8 +11,8 @@ import torch
 from ..control.integrator import IntegratorController
 from ..loop import ControlLoop, LoopResult, run_loop, settle_frames
 
-__all__ = ["DEFAULT_GAINS", "GainScanResult", "gain_scan", "loop_closed", "score_obs_sq", "score_true_residual",
-           "integrator_reference"]
+__all__ = ["DEFAULT_GAINS", "GainScanResult", "gain_scan", "best_gain_scan", "scan_record", "loop_closed",
+           "score_obs_sq", "score_true_residual", "integrator_reference"]
 
 DEFAULT_GAINS = tuple(round(g, 2) for g in np.arange(0.1, 1.91, 0.1))
 """Coarse grid of the gain scan; refined by ±0.05 around the best value."""
@@ -112,6 +113,31 @@ def gain_scan(make_plant, gains=DEFAULT_GAINS, frames: int = 1000, seed: int = 0
     gs = sorted(tried)
     best = min(tried, key=tried.get)
     return GainScanResult(best_gain=best, gains=gs, residual_var=[tried[g] for g in gs])
+
+
+def best_gain_scan(make_plant, frames: int, seed: int, leak: float, label: str) -> GainScanResult:
+    """The best-gain integrator of one exact case (:func:`gain_scan`), refusing a case no gain closes.
+
+    What the main job and the experiments' integrator cells both score against: ``make_plant(batch)``
+    builds the case's plant (identical turbulence across the batch), ``label`` names it in the error.
+
+    Raises
+    ------
+    RuntimeError
+        Every gain diverged or left the residual >= 90% of the open loop's.
+    """
+    scan = gain_scan(make_plant, frames=frames, seed=seed, leak=leak)
+    if not math.isfinite(min(scan.residual_var)):
+        raise RuntimeError(f"gain scan on {label}: no gain of {scan.gains[0]:g}..{scan.gains[-1]:g} "
+                           "closes the loop (every one diverged or left the residual >= 90% of open loop); "
+                           "there is no integrator baseline for this case")
+    return scan
+
+
+def scan_record(scan: GainScanResult, seed: int, frames: int, **extra) -> dict:
+    """``gain_scan.json``: the gains, their scores (None for a gain that did not close), the best, and ``extra``."""
+    return {"gains": scan.gains, "residual_var": [v if math.isfinite(v) else None for v in scan.residual_var],
+            "best_gain": scan.best_gain, "seed": seed, "frames": frames, **extra}
 
 
 def integrator_reference(plant, gain: float, leak: float, seed: int, episodes: int, T: int, progress=None):

@@ -27,7 +27,7 @@ from ..learning.config import PO4AOConfig, get_preset
 from ..pipeline import check_pipeline
 from ..runs import CheckpointError, RunDir, RunDirError, atomic_write_text
 from .evaluate import evaluate_frozen_policy, summarise_seeds
-from .gain_scan import gain_scan, integrator_reference
+from .gain_scan import best_gain_scan, integrator_reference, scan_record
 from .plant_factory import PlantFactory, check_plant_request, release_plants, sigterm_interrupts
 from .rundir import (CONFIG_HEADER, MAX_SEED, RunConfig, RunSpec, gain_scan_case, open_run, reference_key,
                      reference_problem, resumable_episode, split_overrides)
@@ -39,7 +39,7 @@ __all__ = ["RunSpec", "RunConfig", "MainJob", "run_job", "run", "summarise", "he
 
 def run_job(cfg: RunConfig | None, out: str | Path, resume: bool = False, pretrained: str | Path | None = None,
             progress: bool = True, log=None, plant=None, n_modes: int | None = None, overwrite: bool = False,
-            plant_wrapper=None) -> dict:
+            plant_wrapper=None, resume_hint: str | None = None) -> dict:
     """Run (or resume) the main job in run directory ``out``; returns the summary.
 
     Parameters
@@ -68,8 +68,11 @@ def run_job(cfg: RunConfig | None, out: str | Path, resume: bool = False, pretra
     plant_wrapper : callable, optional
         ``plant_wrapper(plant, role) -> plant`` applied to every plant the job uses, ``role``
         one of ``"gain scan"``, ``"po4ao"``, ``"integrator"`` (the reference) and ``"held-out"``:
-        experiments (:mod:`po4ao.jobs.experiment`) instrument them (a science camera, a
+        experiments (:mod:`po4ao.experiments`) instrument them (a science camera, a
         misregistration schedule) without another copy of the job.
+    resume_hint : str, optional
+        What an interrupt tells the user to run instead of ``po4ao run --resume DIR`` (an
+        experiment's cell: the experiment's own command).
 
     Returns
     -------
@@ -94,7 +97,7 @@ def run_job(cfg: RunConfig | None, out: str | Path, resume: bool = False, pretra
         raise CheckpointError(f"{out}: {what}, so not a run directory to resume")
     rd = RunDir(out, create=not resume)
     rd.lock("po4ao run --resume" if resume else "po4ao run")
-    job = MainJob(rd, log, progress)
+    job = MainJob(rd, log, progress, resume_hint)
     error = None
     try:
         with sigterm_interrupts():
@@ -129,8 +132,9 @@ class MainJob:
         Show progress bars.
     """
 
-    def __init__(self, rd: RunDir, log, progress: bool):
+    def __init__(self, rd: RunDir, log, progress: bool, resume_hint: str | None = None):
         self.rd, self.log, self.progress = rd, log, progress
+        self.resume_hint = resume_hint  # what an interrupt tells the user to run (None: po4ao run --resume DIR)
         self.t_start = time.perf_counter()
         self.cfg: RunConfig | None = None
         self.plants: PlantFactory | None = None
@@ -161,12 +165,13 @@ class MainJob:
             phase = "integrator reference"
             self.integrator_reference()
         except KeyboardInterrupt:
-            self.log(f"interrupted during the {phase}; {self.rd.path} is resumable: po4ao run --resume {self.rd.path}")
+            self.log(f"interrupted during the {phase}; "
+                     + (self.resume_hint or f"{self.rd.path} is resumable: po4ao run --resume {self.rd.path}"))
             return self._interrupted(phase, 0)
         self.train()
         if self.agent.interrupted:
-            self.log(f"interrupted: checkpoint of episode {self.agent.episode} in {self.rd.path}; continue with "
-                     f"--resume {self.rd.path}")
+            self.log(f"interrupted: checkpoint of episode {self.agent.episode} in {self.rd.path}; "
+                     + (self.resume_hint or f"continue with --resume {self.rd.path}"))
             return self._interrupted("po4ao", self.agent.episode)
         summary = self.summarise()
         summary.update(self.evaluate_heldout())
@@ -266,17 +271,12 @@ class MainJob:
             self.log(f"gain scan on {plants.label} ({'user plant' if plants.user_plant else spec.backend}, "
                      f"{pc.integrator.scan_frames} frames per gain)...")
             batched = plants.scans_in_batch  # all gains side by side, same turbulence
-            scan = gain_scan(lambda b: plants("gain scan", b if batched else 1, identical=True),
-                             frames=pc.integrator.scan_frames, seed=spec.seed, leak=pc.integrator.leak)
-            if not math.isfinite(min(scan.residual_var)):
-                raise RuntimeError(f"gain scan on {plants.label}: no gain of {scan.gains[0]:g}..{scan.gains[-1]:g} "
-                                   "closes the loop (every one diverged or left the residual >= 90% of open loop); "
-                                   "there is no integrator baseline for this case")
+            scan = best_gain_scan(lambda b: plants("gain scan", b if batched else 1, identical=True),
+                                  pc.integrator.scan_frames, spec.seed, pc.integrator.leak, plants.label)
             pc.integrator.gain = scan.best_gain
             spec.gain_scan_seed, spec.gain_scan_case = spec.seed, case
-            atomic_write_text(self.rd.path / "gain_scan.json", json.dumps(
-                {"gains": scan.gains, "residual_var": [v if math.isfinite(v) else None for v in scan.residual_var],
-                 "best_gain": scan.best_gain, "seed": spec.seed, "frames": pc.integrator.scan_frames}))
+            atomic_write_text(self.rd.path / "gain_scan.json",
+                              json.dumps(scan_record(scan, spec.seed, pc.integrator.scan_frames)))
             self.log(f"best integrator gain {scan.best_gain:.2f}")
             if not self.resume:
                 self._write_config()

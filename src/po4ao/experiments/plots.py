@@ -11,11 +11,11 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["learning_curves", "psf_grid", "contrast_curves", "psd_figure", "misregistration_figure", "band",
-           "summary_figure"]
+__all__ = ["learning_curves", "history_curves", "psf_grid", "contrast_curves", "psd_figure", "misregistration_figure",
+           "band", "summary_figure", "PO4AO_COLOR", "INTEGRATOR_COLOR", "STYLES", "colormap"]
 
 PO4AO_COLOR, INTEGRATOR_COLOR = "tab:red", "tab:blue"
-_STYLES = ("-", "--", ":", "-.", (0, (5, 1)), (0, (3, 1, 1, 1)))
+STYLES = ("-", "--", ":", "-.", (0, (5, 1)), (0, (3, 1, 1, 1)))
 
 
 def _plt():
@@ -91,6 +91,32 @@ def learning_curves(panels: list[dict], path, title: str = "", episode_length: i
         fig.suptitle(title, fontsize=11)
     fig.tight_layout()
     return _save(fig, path)
+
+
+def history_curves(curves: list[dict], path, title: str, T: int, W: int) -> Path:
+    """Cumulative ‖o‖² per episode after the shared warm-up, one curve per history length (Fig. 9).
+
+    ``curves``: ``{"label", "color", "values"}`` (values from episode ``W + 1``; one list per seed: mean and band).
+    """
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(7, 4.2), dpi=110)
+    for c in curves:
+        v = c["values"]
+        n = min(len(x) for x in v) if _is_multi(v) else len(v)
+        band(ax, range(W + 1, W + 1 + n), v, c["label"], log=True, color=c["color"],
+             lw=1.6 if "integrator" in c["label"] else 1.2)
+    ax.set_xlabel(f"episode ({T} frames)")
+    ax.set_ylabel(r"cumulative $\|o_t\|^2$ per episode")
+    ax.set_title(title, fontsize=9)
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+def colormap(name: str = "viridis"):
+    """A matplotlib colormap (headless backend)."""
+    return _plt().get_cmap(name)
 
 
 def psf_grid(images: list[list[np.ndarray]], row_labels: list[str], col_labels: list[str], path,
