@@ -19,6 +19,7 @@ Output directory::
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import shutil
@@ -175,6 +176,17 @@ def _finish_all(subs: dict, out: Path, **extra) -> dict:
     return summary
 
 
+@contextlib.contextmanager
+def _resume_hint_on_interrupt(name: str, out: Path, log):
+    """On Ctrl-C / SIGTERM: say what is kept and the command that goes on (then the interrupt goes on up)."""
+    try:
+        yield
+    except KeyboardInterrupt:
+        log(f"interrupted: the finished cells are kept in {out}; po4ao experiment {name} --resume --out {out} "
+            "(the same options) runs the others, an interrupted cell from scratch")
+        raise
+
+
 # ---------------------------------------------------------------------- the commands
 def run_experiment(name: str, opts: ExperimentOptions, out: str | Path, jobs: int = 1, overwrite: bool = False,
                    resume: bool = False, log=None, command: str | None = None,
@@ -195,7 +207,8 @@ def run_experiment(name: str, opts: ExperimentOptions, out: str | Path, jobs: in
     _prepare_dir(out, name, _OURS, overwrite, resume, log)
     _write_config(out, meta, command)
     t0 = time.perf_counter()
-    results = {n: r for (_, n), r in run_cells(cells, jobs=jobs, resume=resume, log=log, ray=ray).items()}
+    with _resume_hint_on_interrupt(name, out, log):
+        results = {n: r for (_, n), r in run_cells(cells, jobs=jobs, resume=resume, log=log, ray=ray).items()}
     wall = time.perf_counter() - t0
     return _finish(name, meta, cells, results, out, wall_s=wall, n_cells=len(cells), jobs=jobs,
                    ray=None if ray is None else (ray.address or "local"))
@@ -222,7 +235,8 @@ def run_all(opts: ExperimentOptions, out: str | Path, jobs: int = 1, overwrite: 
     for n, (meta, _) in plans.items():
         _write_config(out / n, meta, command)
     t0 = time.perf_counter()
-    results = run_cells([c for n in names for c in plans[n][1]], jobs=jobs, resume=resume, log=log, ray=ray)
+    with _resume_hint_on_interrupt("all", out, log):
+        results = run_cells([c for n in names for c in plans[n][1]], jobs=jobs, resume=resume, log=log, ray=ray)
     wall = time.perf_counter() - t0
     subs = {}
     ray_name = None if ray is None else (ray.address or "local")

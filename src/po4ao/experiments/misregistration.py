@@ -150,14 +150,15 @@ class Misregistration(Experiment):
             else:
                 series = [(base, r.episodes())]
             for label, eps in series:
-                st = [score_segment(eps, a, b, shift, pitch, open_loop.get(c.seed, [])).row() for a, b, shift in segs]
+                st = [score_segment(eps, a, b, shift, pitch, open_loop.get(c.seed, [])) for a, b, shift in segs]
+                known = [x.diverged for x in st if x.diverged is not None]
                 row = {"cell": c.name, "seed": c.seed, "controller": _STYLES.get(label, (0, 0, label))[2],
-                       "gain_centred": gain, "segments": st, "gains_by_shift": r.summary.get("gains_by_shift"),
-                       "stable": (not any(s.get("diverged") for s in st)) if any("diverged" in s for s in st)
-                       else None}
-                for i, s in enumerate(st):
-                    row[f"rms_{i}"] = s["residual_rms_nm"]
-                    row[f"obs_{i}"] = s["mean_obs_sq"]
+                       "gain_centred": gain, "segments": [x.row() for x in st],
+                       "gains_by_shift": r.summary.get("gains_by_shift"),
+                       "stable": (not any(known)) if known else None}
+                for i, x in enumerate(st):
+                    row[f"rms_{i}"] = x.residual_rms_nm
+                    row[f"obs_{i}"] = x.mean_obs_sq
                 if label == "po4ao":
                     row["guard_trips"] = r.summary.get("guard_trips")
                 rows.append(row)
