@@ -86,7 +86,7 @@ def test_delay_smoke(tmp_path):
     from po4ao.sim.camera import read_fits
 
     out = tmp_path / "delay"
-    s, err = run_ok("experiment", "delay", "--scenario", "tiny", "--quick", "--episodes", "2", "--out", str(out),
+    s, err = run_ok("experiment", "delay", "--scenario", "tiny", "--smoke", "--episodes", "2", "--out", str(out),
                     stderr=True)
     cfg, md, lines = check_common(out, s, 4)  # 3 delays + the references
     # one progress line per cell: done/total and the ratio so far
@@ -138,7 +138,7 @@ def test_delay_smoke(tmp_path):
 
 def test_flux_smoke(tmp_path):
     out = tmp_path / "flux"
-    s = run_ok("experiment", "flux", "--scenario", "tiny", "--quick", "--out", str(out))
+    s = run_ok("experiment", "flux", "--scenario", "tiny", "--smoke", "--out", str(out))
     cfg, md, lines = check_common(out, s, 4)
     assert cfg["extra_delay"] == 1
     assert {"fig7", "fig8"} <= set(s["figures"])
@@ -157,7 +157,7 @@ def test_flux_smoke(tmp_path):
 
 def test_history_smoke(tmp_path):
     out = tmp_path / "history"
-    s = run_ok("experiment", "history", "--scenario", "tiny", "--quick", "--history", "2,6",
+    s = run_ok("experiment", "history", "--scenario", "tiny", "--smoke", "--history", "2,6",
                "--set", "vibration.lines=[[16.0, 20.0]]", "--out", str(out))
     cfg, md, lines = check_common(out, s, 2)
     assert cfg["history"] == [2, 6] and cfg["extra_delay"] == 1 and cfg["vibration_line_hz"] == 16.0
@@ -176,7 +176,7 @@ def test_history_smoke(tmp_path):
 
 def test_misregistration_smoke_and_resume(tmp_path):
     out = tmp_path / "misreg"
-    s = run_ok("experiment", "misregistration", "--scenario", "tiny", "--quick", "--out", str(out))
+    s = run_ok("experiment", "misregistration", "--scenario", "tiny", "--smoke", "--out", str(out))
     cfg, md, lines = check_common(out, s, 4)
     E = cfg["episodes"]
     assert [x["first_episode"] for x in cfg["schedule"]] == [1, 1 + E // 4, 1 + E // 2, 1 + 3 * E // 4]
@@ -198,14 +198,14 @@ def test_misregistration_smoke_and_resume(tmp_path):
     rec = read_jsonl(out / "cells" / "integrator-recalibrated-seed0" / "metrics.jsonl")
     assert [round(r["misregistration_pitch"], 4) for r in rec[E // 4 - 1:E // 4 + 1]] == [0.0, 0.1333]
     # a finished experiment: refused without a flag, every cell kept with --resume
-    p = po4ao("experiment", "misregistration", "--scenario", "tiny", "--quick", "--out", str(out))
+    p = po4ao("experiment", "misregistration", "--scenario", "tiny", "--smoke", "--out", str(out))
     assert p.returncode == 2 and "--resume" in p.stderr and "Traceback" not in p.stderr
-    p = po4ao("experiment", "misregistration", "--scenario", "tiny", "--quick", "--out", str(out), "--resume")
+    p = po4ao("experiment", "misregistration", "--scenario", "tiny", "--smoke", "--out", str(out), "--resume")
     assert p.returncode == 0, p.stderr[-2000:]
     assert p.stderr.count("(--resume): kept") == 4
 
 
-MISREG_SMALL = ("experiment", "misregistration", "--scenario", "tiny", "--quick", "--episodes", "4",
+MISREG_SMALL = ("experiment", "misregistration", "--scenario", "tiny", "--smoke", "--episodes", "4",
                 "--pretrain-episodes", "2")
 
 
@@ -241,7 +241,7 @@ def test_pool_and_ray_give_the_numbers_of_cells_one_by_one(how, one_by_one, tmp_
 @pytest.mark.slow  # the four experiments on a small budget: ~35 s on 2 loaded cores
 def test_all_one_report_beside_the_paper(tmp_path):
     out = tmp_path / "all"
-    s = run_ok("experiment", "all", "--scenario", "tiny", "--quick", "--episodes", "4", "--delays", "0",
+    s = run_ok("experiment", "all", "--scenario", "tiny", "--smoke", "--episodes", "4", "--delays", "0",
                "--history", "2", "--heldout-frames", "0", "--set", "vibration.lines=[[16.0, 20.0]]",
                "--out", str(out))
     assert s["experiment"] == "all" and s["dir"] == str(out)
@@ -268,7 +268,7 @@ def test_all_one_report_beside_the_paper(tmp_path):
 
 def test_several_seeds_mean_and_spread(tmp_path):
     out = tmp_path / "seeds"
-    s = run_ok("experiment", "delay", "--scenario", "tiny", "--quick", "--episodes", "1", "--delays", "0",
+    s = run_ok("experiment", "delay", "--scenario", "tiny", "--smoke", "--episodes", "1", "--delays", "0",
                "--heldout-frames", "0", "--seeds", "0", "1", "--out", str(out))
     md = (out / "results.md").read_text()
     assert "## Over seeds (mean ± standard deviation over 2 training seeds)" in md
@@ -285,16 +285,17 @@ def test_several_seeds_mean_and_spread(tmp_path):
     (["flux", "--delays", "0,1"], "--delays"),
     (["delay", "--history", "4"], "--history"),
     (["history", "--history", "2,x"], "--history"),
-    (["history", "--quick", "--scenario", "tiny", "--history", "4,200"], "--history"),
-    (["delay", "--quick", "--scenario", "tiny", "--late-episodes", "1:99"], "--late-episodes"),
+    (["history", "--smoke", "--scenario", "tiny", "--history", "4,200"], "--history"),
+    (["delay", "--smoke", "--scenario", "tiny", "--late-episodes", "1:99"], "--late-episodes"),
     (["delay", "--late-episodes", "5:3"], "--late-episodes"),
-    (["misregistration", "--quick", "--scenario", "tiny", "--shifts-um", "900"], "--shifts-um"),
+    (["misregistration", "--smoke", "--scenario", "tiny", "--shifts-um", "900"], "--shifts-um"),
     (["misregistration", "--late-episodes", "1:2"], "--late-episodes"),
     (["delay", "--extra-delay", "1"], "--extra-delay"),
     (["delay", "--seeds", "1", "1"], "--seeds"),
     (["delay", "--scenario", "no-such"], "no-such"),
     (["delay", "--set", "rl.no_such_key=1"], "rl.no_such_key"),
     (["delay", "--jobs", "0"], "--jobs"),
+    (["delay", "--quick", "--smoke"], "--smoke"),
     (["delay", "--cpus-per-cell", "2"], "--cpus-per-cell"),
     (["all", "--delays", "0,0"], "--delays"),
     (["all", "--history", "4,x"], "--history"),
@@ -397,7 +398,7 @@ def test_plan_cells_and_content_keys(tmp_path):
     from po4ao.experiments.planning import plan_experiment
     from po4ao.experiments.protocol import ExperimentOptions
 
-    o = ExperimentOptions(scenario="tiny", quick=True, delays=[0, 2], seeds=[0, 1])
+    o = ExperimentOptions(scenario="tiny", smoke=True, delays=[0, 2], seeds=[0, 1])
     meta, cells = plan_experiment("delay", o, tmp_path)
     assert [c.name for c in cells] == ["delay0-seed0", "delay2-seed0", "references-seed0",
                                        "delay0-seed1", "delay2-seed1", "references-seed1"]
@@ -408,11 +409,11 @@ def test_plan_cells_and_content_keys(tmp_path):
     # the key is the content: the same plan elsewhere has the same keys, another budget other keys
     _, again = plan_experiment("delay", o, tmp_path / "elsewhere")
     assert [c.key for c in again] == [c.key for c in cells] and len({c.key for c in cells}) == len(cells)
-    _, longer = plan_experiment("delay", ExperimentOptions(scenario="tiny", quick=True, delays=[0, 2], seeds=[0, 1],
+    _, longer = plan_experiment("delay", ExperimentOptions(scenario="tiny", smoke=True, delays=[0, 2], seeds=[0, 1],
                                                            episodes=5), tmp_path)
     assert longer[0].key != cells[0].key
     # a dependency's key enters its dependant's
-    meta, cells = plan_experiment("misregistration", ExperimentOptions(scenario="tiny", quick=True), tmp_path)
+    meta, cells = plan_experiment("misregistration", ExperimentOptions(scenario="tiny", smoke=True), tmp_path)
     po = next(c for c in cells if c.name == "po4ao-seed0")
     assert po.deps == ["pretrain-seed0"] and po.pretrained == str(tmp_path / "cells" / "pretrain-seed0")
 
@@ -422,7 +423,7 @@ def test_an_interrupted_cell_names_the_experiment_command(tmp_path):
     from po4ao.experiments.planning import plan_experiment
     from po4ao.experiments.protocol import ExperimentOptions
 
-    _, cells = plan_experiment("delay", ExperimentOptions(scenario="tiny", quick=True), tmp_path)
+    _, cells = plan_experiment("delay", ExperimentOptions(scenario="tiny", smoke=True), tmp_path)
     hint = _resume_hint(cells[0])
     assert f"po4ao experiment delay --resume --out {tmp_path}" in hint and "restarts from scratch" in hint
     assert "po4ao run" not in hint
@@ -439,7 +440,7 @@ def test_a_new_experiment_is_one_module_and_one_registry_line(tmp_path):
         name = "fake"
         scenario = "tiny"
         takes = ("extra_delay",)
-        quick_episodes = 2
+        smoke_episodes = 2
         section = "nowhere"
         quotes = (("gain", "the integrator closes the loop", None),)
 
@@ -460,7 +461,7 @@ def test_a_new_experiment_is_one_module_and_one_registry_line(tmp_path):
     registry.register(Fake())
     try:
         out = tmp_path / "fake"
-        opts = driver.ExperimentOptions(quick=True, extra_delay=1)
+        opts = driver.ExperimentOptions(smoke=True, extra_delay=1)
         s = driver.run_experiment("fake", opts, out, log=lambda m: None)
         assert [e["cell"] for e in s["cells"]] == ["g0.3-seed0", "g0.6-seed0"]
         assert all(e["integrator_residual"] > 0 and e["kind"] == "integrator" for e in s["cells"])
@@ -478,3 +479,27 @@ def test_a_new_experiment_is_one_module_and_one_registry_line(tmp_path):
         assert numbers(driver.plot_only("fake", out)) == numbers(s)
     finally:
         registry.REGISTRY.pop("fake", None)
+
+
+def test_quick_is_the_quick_preset_and_smoke_the_smoke_budget(tmp_path):
+    from po4ao.config import ConfigError
+    from po4ao.experiments.planning import plan_experiment
+    from po4ao.experiments.protocol import ExperimentOptions
+    from po4ao.learning.config import get_preset
+
+    q = get_preset("quick")
+    meta, cells = plan_experiment("delay", ExperimentOptions(quick=True), tmp_path)
+    assert (meta["budget"], meta["preset"], meta["scenario"]) == ("quick", "quick", "ghost-like")
+    assert (meta["episode_length"], meta["warmup_episodes"], meta["episodes"]) == \
+        (q.rl.episode_length, q.rl.warmup_episodes, q.rl.episodes)
+    assert cells[0].cfg.po4ao.training.dynamics_steps == q.training.dynamics_steps  # not cut
+    assert meta["heldout_frames"] == 1000 and cells[0].camera["every"] == 2
+    meta, _ = plan_experiment("misregistration", ExperimentOptions(quick=True), tmp_path)
+    assert meta["episodes"] == 12 and meta["pretrain_episodes"] == q.rl.episodes
+    meta, _ = plan_experiment("history", ExperimentOptions(quick=True), tmp_path)
+    assert meta["history"] == [4, 8, 16]
+    meta, cells = plan_experiment("delay", ExperimentOptions(smoke=True), tmp_path)
+    assert (meta["budget"], meta["episode_length"], meta["warmup_episodes"], meta["episodes"]) == ("smoke", 100, 2, 3)
+    assert meta["heldout_frames"] == 100
+    with pytest.raises(ConfigError, match="exclude"):
+        plan_experiment("delay", ExperimentOptions(quick=True, smoke=True), tmp_path)

@@ -64,7 +64,7 @@ def cmd_experiment(args) -> int:
         what = "redrawn from the saved results"
     else:
         opts = ExperimentOptions(
-            scenario=args.scenario, preset=args.preset, quick=args.quick, seeds=list(args.seeds),
+            scenario=args.scenario, preset=args.preset, quick=args.quick, smoke=args.smoke, seeds=list(args.seeds),
             episodes=args.episodes, warmup=args.warmup, episode_length=args.episode_length,
             extra_delay=args.extra_delay, delays=args.delays, history=args.history, shifts_um=args.shifts_um,
             pitch_um=args.pitch_um, pretrain_episodes=args.pretrain_episodes, late_episodes=args.late_episodes,
@@ -135,8 +135,11 @@ def add_parser(sub, bench) -> None:
     p.add_argument("--preset", default="cpu", choices=list(PRESETS),
                    help="PO4AO hyper-parameters: a preset of po4ao run --help (default cpu)")
     p.add_argument("--quick", action="store_true",
-                   help="smoke budget: the quick preset with 100-frame episodes, 2 warm-up and a few episodes "
-                        "(on --scenario tiny each experiment takes well under a minute)")
+                   help="a budget of minutes that shows each claim's direction: the quick preset (4 warm-up + 12 "
+                        "episodes of 300 frames), history k = 4,8,16, 1000 held-out frames")
+    p.add_argument("--smoke", action="store_true",
+                   help="smoke budget: the quick preset cut to 100-frame episodes, 2 warm-up and a few episodes; it "
+                        "checks that every piece runs (on --scenario tiny well under a minute), not the method")
     p.add_argument("--seeds", type=seed_int, nargs="+", default=[0], metavar="SEED",
                    help="training seeds, one cell per configuration and seed (default 0)")
     p.add_argument("--episodes", type=pos_int, default=None,
@@ -161,9 +164,10 @@ def add_parser(sub, bench) -> None:
                    help="1-based episodes (warm-up included) of the science-camera exposure (delay, flux; default "
                         "the last 6) or of the PSD (history; default the last 10)")
     p.add_argument("--heldout-frames", type=nonneg_int, default=None,
-                   help="frames per held-out seed of the frozen evaluation (default 5000, --quick 100; 0 skips)")
+                   help="frames per held-out seed of the frozen evaluation (default 5000, --quick 1000, --smoke 100; "
+                        "0 skips)")
     p.add_argument("--camera-every", type=pos_int, default=None,
-                   help="image one frame in N of the exposure (default 1, --quick 2)")
+                   help="image one frame in N of the exposure (default 1, --quick and --smoke 2)")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="override a scenario or PO4AO setting, e.g. --set science.wavelength_nm=770 (repeatable)")
     p.add_argument("--out", default=None, help="output directory (default runs/experiment-NAME-<time>)")

@@ -57,9 +57,13 @@ def report_all(subs: dict, out: Path) -> dict:
         md.append(f"- `{n}`: scenario `{s['scenario']}`, preset `{s['preset']}`, seeds {s['training_seeds']}, "
                   f"{len(s['cells'])} cells, {fmt(s.get('wall_s'), '{:.0f}')} s of cells; "
                   f"[{n}/results.md]({n}/results.md)")
-    quick = [n for n, s in subs.items() if s.get("preset") == "quick"]
+    quick = [n for n, s in subs.items() if s.get("budget") == "quick"]
     if quick:
-        md += ["", f"**Smoke budget** (`--quick`: {', '.join(quick)}): a few 100-frame episodes check that every "
+        md += ["", f"**Quick budget** (`--quick`: {', '.join(quick)}): the `quick` preset, 4 warm-up + 12 episodes "
+               "of 300 frames: each claim's direction, not its size (the paper trains 80+ episodes of 500 frames)."]
+    smoke = [n for n, s in subs.items() if s.get("budget") == "smoke"]
+    if smoke:
+        md += ["", f"**Smoke budget** (`--smoke`: {', '.join(smoke)}): a few 100-frame episodes check that every "
                "piece runs; these numbers say nothing about the method, and the paper's are not expected."]
     md += ["", "## The paper beside ours", "",
            "Agrees: whether our number says what the paper says (the paper's GHOST bench vs our simulator; "

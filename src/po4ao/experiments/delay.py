@@ -44,7 +44,7 @@ class Delay(Experiment):
     name = "delay"
     scenario = "ghost-like"
     takes = ("delays", "late_episodes", "camera_every", "heldout_frames")
-    quick_episodes = 3
+    smoke_episodes = 3
     heldout = True
     section = "Experiments, subsection \"Time delay experiment\" (sec:delay), Figs. 4-6"
     quotes = (

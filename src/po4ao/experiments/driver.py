@@ -101,7 +101,7 @@ def report(name: str, meta: dict, cells: list[Cell], results: dict[str, CellResu
            f"{Path(c.dir).relative_to(out)} |" for c in cells]
     atomic_write_text(out / "results.md", "\n".join(md) + "\n")
     write_csv(out / "results.csv", r["rows"])
-    return {"experiment": name, "scenario": meta["scenario"], "preset": meta["preset"],
+    return {"experiment": name, "scenario": meta["scenario"], "preset": meta["preset"], "budget": meta.get("budget"),
             "training_seeds": meta["training_seeds"], "heldout_seeds": meta.get("heldout_seeds"),
             "paper": {"section": exp.section, "quotes": [{"key": k, "quote": q, "value": v} for k, q, v in exp.quotes]},
             **r, "cells": cell_entries(name, meta, cells, results), "table": str(out / "results.md"),

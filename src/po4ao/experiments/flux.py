@@ -26,7 +26,7 @@ class Flux(Experiment):
     name = "flux"
     scenario = "ghost-like-faint"
     takes = ("extra_delay", "late_episodes", "camera_every", "heldout_frames")
-    quick_episodes = 6
+    smoke_episodes = 6
     heldout = True
     section = "Experiments, subsection \"Low flux experiment\", Figs. 7-8"
     quotes = (

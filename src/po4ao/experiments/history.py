@@ -19,17 +19,17 @@ from .protocol import Experiment, Plan, check
 from .rows import Claims, compare_to_integrator, verdict
 from .tables import by, fmt, header, md_table, mean, over_seeds, over_seeds_md, paper_lines, pm, seeds_label, spearman
 
-__all__ = ["History", "QUICK_HISTORY"]
+__all__ = ["History", "SMALL_HISTORY"]
 
-QUICK_HISTORY = (4, 8, 16)
-"""History lengths under ``--quick``."""
+SMALL_HISTORY = (4, 8, 16)
+"""History lengths under ``--quick`` and ``--smoke``."""
 
 
 class History(Experiment):
     name = "history"
     scenario = "ghost-like-vibration"
     takes = ("history", "extra_delay", "late_episodes", "heldout_frames")
-    quick_episodes = 3
+    smoke_episodes = 3
     heldout = True
     section = ("Experiments, subsection \"Vibration reduction and effect of MDP formulation\" (sec:horizon), "
                "Figs. 9-10")
@@ -45,7 +45,8 @@ class History(Experiment):
     def plan(self, p: Plan) -> None:
         o = p.opts
         extra = 1 if o.extra_delay is None else o.extra_delay
-        ks = o.history if o.history is not None else (list(QUICK_HISTORY) if o.quick else [4, 8, 16, 32, 64, 128])
+        ks = o.history if o.history is not None else (list(SMALL_HISTORY) if o.quick or o.smoke
+                                                      else [4, 8, 16, 32, 64, 128])
         check(bool(ks) and all(k >= 1 for k in ks), "history", f"history lengths >= 1 expected, got {ks}")
         check(len(set(ks)) == len(ks), "history", f"repeats a history length: {ks}")
         check(max(ks) < p.T - 1, "history", f"k = {max(ks)} does not fit in an episode of {p.T} frames "

@@ -22,7 +22,7 @@ __all__ = ["Misregistration", "segments"]
 
 PAPER_EPISODES = 320
 """The paper's whole schedule."""
-QUICK_PRETRAIN = 3
+SMOKE_PRETRAIN = 3
 
 
 def segments(meta: dict, n_ep: int) -> list[tuple[int, int, float]]:
@@ -45,7 +45,8 @@ class Misregistration(Experiment):
     name = "misregistration"
     scenario = "ghost-like"
     takes = ("shifts_um", "pitch_um", "pretrain_episodes", "extra_delay")
-    quick_episodes = 8
+    quick_episodes = 12  # 3 episodes per DM position
+    smoke_episodes = 8
     section = "Experiments, subsection \"Misregistration experiment\", Fig. 11"
     quotes = (
         ("schedule", "The whole experiment lasts 320 episodes. The first 80 episodes are run with no "
@@ -74,9 +75,9 @@ class Misregistration(Experiment):
               f"shifts must be within ±2 pitches ({2 * pitch:g} µm), got {shifts_um}")
         n_seg = len(shifts_um) + 1
         check(E >= n_seg, "episodes", f"{E} episodes cannot hold {n_seg} segments (one per DM position)")
-        # pre-training: the preset's own main-job budget
+        # pre-training: the preset's own main-job budget (--quick: the quick preset's)
         pre = o.pretrain_episodes if o.pretrain_episodes is not None else (
-            QUICK_PRETRAIN if o.quick else get_preset(o.preset).rl.episodes)
+            SMOKE_PRETRAIN if o.smoke else get_preset("quick" if o.quick else o.preset).rl.episodes)
         check(pre >= 1, "pretrain_episodes", f"must be >= 1, got {pre}")
         starts = [round(E * i / n_seg) for i in range(n_seg)]
         sched = [(0, 0.0)] + [(starts[i + 1], u / pitch) for i, u in enumerate(shifts_um)]

@@ -1,7 +1,7 @@
 """Planning an experiment: the options every experiment shares, checked once, then the experiment's own plan.
 
 :func:`plan_experiment` validates seeds, budget and episode counts and the options an
-experiment does not take, resolves the PO4AO config (``--preset``, ``--quick``, ``--set``)
+experiment does not take, resolves the PO4AO config (``--preset``, ``--quick``, ``--smoke``, ``--set``)
 and hands the experiment a :class:`~po4ao.experiments.protocol.Plan` to add its cells to;
 then it gives every cell its content key.  Nothing runs, nothing is written.
 """
@@ -15,7 +15,8 @@ from pathlib import Path
 
 from ..config import ConfigError
 from .cells import Cell, content_key
-from .protocol import (OPTIONAL, QUICK_CAMERA_EVERY, QUICK_HELDOUT, QUICK_OVERRIDES, Experiment, ExperimentOptions,
+from .protocol import (OPTIONAL, QUICK_HELDOUT, SMALL_CAMERA_EVERY, SMOKE_HELDOUT, SMOKE_OVERRIDES, Experiment,
+                       ExperimentOptions,
                        Plan, check, flag)
 from .registry import REGISTRY, get_experiment
 
@@ -47,7 +48,9 @@ def _budget(exp: Experiment, o: ExperimentOptions):
             raise ConfigError(flag(opt), f"applies to the {' and '.join(names)} experiment"
                                          f"{'s' if len(names) > 1 else ''} only, not to {exp.name!r}")
     scen_over, po_over = split_overrides(list(o.overrides))
-    items = list(QUICK_OVERRIDES) if o.quick else []
+    if o.quick and o.smoke:
+        raise ConfigError("--smoke", "--quick and --smoke exclude each other")
+    items = list(SMOKE_OVERRIDES) if o.smoke else []
     items += po_over
     if o.warmup is not None:
         check(o.warmup >= 1, "warmup", f"must be >= 1, got {o.warmup}")
@@ -57,9 +60,16 @@ def _budget(exp: Experiment, o: ExperimentOptions):
         items.append(f"rl.episode_length={o.episode_length}")
     items += [f"device.threads={o.threads}", f"device.inference={json.dumps(o.device)}",
               f"device.training={json.dumps(o.device)}"]
-    pc = get_preset("quick" if o.quick else o.preset, items)
+    pc = get_preset("quick" if o.quick or o.smoke else o.preset, items)
     W = pc.rl.warmup_episodes
-    E = o.episodes if o.episodes is not None else (exp.quick_episodes if o.quick else exp.episodes(pc, W))
+    if o.episodes is not None:
+        E = o.episodes
+    elif o.smoke:
+        E = exp.smoke_episodes
+    elif o.quick:
+        E = exp.quick_episodes or pc.rl.episodes
+    else:
+        E = exp.episodes(pc, W)
     check(E >= 1, "episodes", f"must be >= 1, got {E}")
     pc.rl.episodes = E
     return pc, scen_over, W, E
@@ -83,11 +93,13 @@ def plan_experiment(name: str, opts: ExperimentOptions, out: str | Path) -> tupl
     check(len(set(o.seeds)) == len(o.seeds), "seeds", f"repeats a seed: {o.seeds}")
     check(all(0 <= s <= 2**62 for s in o.seeds), "seeds", "seeds must be in 0..2**62")
     pc, scen_over, W, E = _budget(exp, o)
-    heldout = (o.heldout_frames if o.heldout_frames is not None else (QUICK_HELDOUT if o.quick else 5000))
-    every = o.camera_every if o.camera_every is not None else (QUICK_CAMERA_EVERY if o.quick else 1)
+    heldout = (o.heldout_frames if o.heldout_frames is not None else
+               (SMOKE_HELDOUT if o.smoke else QUICK_HELDOUT if o.quick else 5000))
+    every = o.camera_every if o.camera_every is not None else (SMALL_CAMERA_EVERY if o.quick or o.smoke else 1)
     check(every >= 1, "camera_every", f"must be >= 1, got {every}")
     scen_name = o.scenario or exp.scenario
-    meta = {"experiment": name, "scenario": scen_name, "preset": pc.preset, "episode_length": pc.rl.episode_length,
+    meta = {"experiment": name, "scenario": scen_name, "preset": pc.preset,
+            "budget": "smoke" if o.smoke else "quick" if o.quick else "full", "episode_length": pc.rl.episode_length,
             "warmup_episodes": W, "episodes": E, "training_seeds": list(o.seeds), "options": dataclasses.asdict(o)}
     p = Plan(exp=exp, opts=o, pc=pc, scen_over=scen_over, W=W, E=E, scen_name=scen_name, out=Path(out),
              heldout=heldout, every=every, meta=meta)

@@ -20,15 +20,19 @@ from ..config import ConfigError
 from .cells import Cell
 from .rows import Claims
 
-__all__ = ["Experiment", "ExperimentOptions", "Plan", "OPTIONAL", "check", "flag", "QUICK_OVERRIDES"]
+__all__ = ["Experiment", "ExperimentOptions", "Plan", "OPTIONAL", "check", "flag", "SMOKE_OVERRIDES"]
 
-QUICK_OVERRIDES = ("rl.episode_length=100", "rl.warmup_episodes=2", "replay.warmup_buffer_episodes=2",
+SMOKE_OVERRIDES = ("rl.episode_length=100", "rl.warmup_episodes=2", "replay.warmup_buffer_episodes=2",
                    "replay.replay_episodes=10", "training.warmup_dynamics_steps=20",
                    "training.warmup_policy_steps=10", "training.dynamics_steps=5", "training.policy_steps=3",
                    "integrator.scan_frames=100")
-"""``--quick``: the ``quick`` preset cut to a smoke budget (on ``tiny`` each experiment takes well under a minute)."""
-QUICK_HELDOUT = 100
-QUICK_CAMERA_EVERY = 2
+"""``--smoke``: the ``quick`` preset cut to a smoke budget (on ``tiny`` each experiment takes well under a minute;
+it checks that every piece runs and says nothing about the method)."""
+SMOKE_HELDOUT = 100
+QUICK_HELDOUT = 1000
+"""Frames per held-out seed under ``--smoke`` / ``--quick``."""
+SMALL_CAMERA_EVERY = 2
+"""``--smoke`` and ``--quick`` image one frame in 2."""
 
 OPTIONAL = ("delays", "history", "shifts_um", "pitch_um", "pretrain_episodes", "extra_delay", "late_episodes",
             "camera_every", "heldout_frames")
@@ -44,7 +48,9 @@ class ExperimentOptions:
     preset: str = "cpu"
     """PO4AO hyper-parameters (learning preset)."""
     quick: bool = False
-    """Smoke budget (:data:`QUICK_OVERRIDES`, short episode counts)."""
+    """The ``quick`` preset as it is (4 warm-up + 12 episodes of 300 frames): minutes, and each claim's direction."""
+    smoke: bool = False
+    """Smoke budget (:data:`SMOKE_OVERRIDES`, a few 100-frame episodes): checks the pieces, not the method."""
     seeds: list[int] = field(default_factory=lambda: [0])
     """Training seeds: turbulence, noise and networks; learning curves, PSFs and PSDs are on-line on them."""
     episodes: int | None = None
@@ -89,8 +95,10 @@ class Experiment:
     """The scenario it runs on unless ``--scenario`` says otherwise."""
     takes: tuple[str, ...] = ()
     """Which of :data:`OPTIONAL` it takes (another one given to it is an error naming the option)."""
-    quick_episodes: int = 3
-    """PO4AO episodes under ``--quick``."""
+    quick_episodes: int | None = None
+    """PO4AO episodes under ``--quick`` (None: the ``quick`` preset's)."""
+    smoke_episodes: int = 3
+    """PO4AO episodes under ``--smoke``."""
     heldout: bool = False
     """Whether its PO4AO cells run the held-out frozen evaluation (``--heldout-frames``)."""
     section: str = ""
@@ -99,7 +107,7 @@ class Experiment:
     """The paper's statements: ``(key, quote, value)``, ``key`` the entry of :meth:`report`'s ``ours``."""
 
     def episodes(self, pc, warmup: int) -> int:
-        """PO4AO episodes unless ``--episodes`` or ``--quick`` say otherwise (default: the preset's)."""
+        """PO4AO episodes unless ``--episodes``, ``--quick`` or ``--smoke`` say otherwise (default: the preset's)."""
         return pc.rl.episodes
 
     def plan(self, p: "Plan") -> None:
