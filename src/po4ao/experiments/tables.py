@@ -15,7 +15,8 @@ __all__ = ["fmt", "md_table", "paper_lines", "header", "seeds_label", "mean", "s
            "over_seeds_md", "write_csv", "spearman", "seed_statement"]
 
 
-def fmt(v, f="{:.3g}"):
+def fmt(v, f="{:.3g}") -> str:
+    """A table cell: ``n/a`` for None, ``yes``/``no`` for a boolean, ``f`` for a number, ``str`` otherwise."""
     if v is None:
         return "n/a"
     if isinstance(v, bool):
@@ -26,6 +27,7 @@ def fmt(v, f="{:.3g}"):
 
 
 def md_table(rows: list[dict], cols: list[tuple[str, str, str]]) -> list[str]:
+    """A markdown table of ``rows``: ``cols`` are ``(header, key, format)``; a missing key is ``n/a``."""
     lines = ["| " + " | ".join(h for h, _, _ in cols) + " |", "|" + "---|" * len(cols)]
     for r in rows:
         lines.append("| " + " | ".join(fmt(r.get(k), f) for _, k, f in cols) + " |")
@@ -46,6 +48,7 @@ def paper_lines(exp, ours: dict) -> list[str]:
 
 
 def seed_statement(meta: dict) -> list[str]:
+    """The results.md lines that say which seeds trained and which evaluated."""
     held = meta.get("heldout_seeds")
     s = [f"- training seeds (turbulence, noise, networks): {meta['training_seeds']}; learning curves, PSFs, "
          "PSDs and the table's on-line numbers are on these (last 20% of the PO4AO episodes, integrator on the "
@@ -58,6 +61,7 @@ def seed_statement(meta: dict) -> list[str]:
 
 
 def header(name: str, meta: dict) -> list[str]:
+    """The top of results.md: title, scenario, preset, budget (episodes x frames), seeds, command."""
     return [f"# po4ao experiment {name}", "",
             f"Scenario `{meta['scenario']}`, preset `{meta['preset']}`, {meta['warmup_episodes']} warm-up + "
             f"{meta['episodes']} episodes of {meta['episode_length']} frames"
@@ -68,19 +72,23 @@ def header(name: str, meta: dict) -> list[str]:
 
 # ---------------------------------------------------------------------- seeds
 def seeds_label(seeds) -> str:
+    """``seed 0``, or ``3 seeds, min-max band`` (figure titles)."""
     return f"seed {seeds[0]}" if len(seeds) == 1 else f"{len(seeds)} seeds, min-max band"
 
 
 def num(v) -> bool:
+    """A finite int or float (not a boolean)."""
     return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
 
 
 def mean(vals) -> float | None:
+    """Mean of the finite numbers in ``vals`` (None without any)."""
     v = [x for x in vals if num(x)]
     return sum(v) / len(v) if v else None
 
 
 def std(vals) -> float | None:
+    """Sample standard deviation (n - 1) of the finite numbers in ``vals`` (None with fewer than two)."""
     v = [x for x in vals if num(x)]
     return float(np.std(v, ddof=1)) if len(v) > 1 else None
 
@@ -95,6 +103,7 @@ def pm(vals, f: str = "{:.2f}") -> str:
 
 
 def by(rows: list[dict], key: str) -> dict:
+    """``rows`` grouped by ``row[key]``, in first-seen order."""
     out: dict = {}
     for r in rows:
         out.setdefault(r.get(key), []).append(r)
