@@ -135,8 +135,8 @@ def add_parser(sub, bench) -> None:
     p.add_argument("--preset", default="cpu", choices=list(PRESETS),
                    help="PO4AO hyper-parameters: a preset of po4ao run --help (default cpu)")
     p.add_argument("--quick", action="store_true",
-                   help="a budget of minutes that shows each claim's direction: the quick preset (4 warm-up + 12 "
-                        "episodes of 300 frames), history k = 4,8,16, 1000 held-out frames")
+                   help="a budget of minutes in which PO4AO leads its best-gain integrator: the quick preset (4 "
+                        "warm-up + 12 episodes of 300 frames), history k = 4,8,16, 1000 held-out frames")
     p.add_argument("--smoke", action="store_true",
                    help="smoke budget: the quick preset cut to 100-frame episodes, 2 warm-up and a few episodes; it "
                         "checks that every piece runs (on --scenario tiny well under a minute), not the method")

@@ -60,7 +60,8 @@ def report_all(subs: dict, out: Path) -> dict:
     quick = [n for n, s in subs.items() if s.get("budget") == "quick"]
     if quick:
         md += ["", f"**Quick budget** (`--quick`: {', '.join(quick)}): the `quick` preset, 4 warm-up + 12 episodes "
-               "of 300 frames: each claim's direction, not its size (the paper trains 80+ episodes of 500 frames)."]
+               "of 300 frames (the paper trains 80+ episodes of 500 frames): PO4AO's lead over its integrator, not "
+               "its size; claims that need a converged policy (the vibration line, the history trend) may not show."]
     smoke = [n for n, s in subs.items() if s.get("budget") == "smoke"]
     if smoke:
         md += ["", f"**Smoke budget** (`--smoke`: {', '.join(smoke)}): a few 100-frame episodes check that every "
