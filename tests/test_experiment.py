@@ -86,7 +86,7 @@ def test_delay_smoke(tmp_path):
     from po4ao.sim.camera import read_fits
 
     out = tmp_path / "delay"
-    s, err = run_ok("experiment", "delay", "--scenario", "tiny", "--quick", "--episodes", "2", "--out", str(out),
+    s, err = run_ok("experiment", "delay", "--scenario", "tiny", "--smoke", "--episodes", "2", "--out", str(out),
                     stderr=True)
     cfg, md, lines = check_common(out, s, 4)  # 3 delays + the references
     # one progress line per cell: done/total and the ratio so far
@@ -138,7 +138,7 @@ def test_delay_smoke(tmp_path):
 
 def test_flux_smoke(tmp_path):
     out = tmp_path / "flux"
-    s = run_ok("experiment", "flux", "--scenario", "tiny", "--quick", "--out", str(out))
+    s = run_ok("experiment", "flux", "--scenario", "tiny", "--smoke", "--out", str(out))
     cfg, md, lines = check_common(out, s, 4)
     assert cfg["extra_delay"] == 1
     assert {"fig7", "fig8"} <= set(s["figures"])
@@ -157,7 +157,7 @@ def test_flux_smoke(tmp_path):
 
 def test_history_smoke(tmp_path):
     out = tmp_path / "history"
-    s = run_ok("experiment", "history", "--scenario", "tiny", "--quick", "--history", "2,6",
+    s = run_ok("experiment", "history", "--scenario", "tiny", "--smoke", "--history", "2,6",
                "--set", "vibration.lines=[[16.0, 20.0]]", "--out", str(out))
     cfg, md, lines = check_common(out, s, 2)
     assert cfg["history"] == [2, 6] and cfg["extra_delay"] == 1 and cfg["vibration_line_hz"] == 16.0
@@ -176,7 +176,7 @@ def test_history_smoke(tmp_path):
 
 def test_misregistration_smoke_and_resume(tmp_path):
     out = tmp_path / "misreg"
-    s = run_ok("experiment", "misregistration", "--scenario", "tiny", "--quick", "--out", str(out))
+    s = run_ok("experiment", "misregistration", "--scenario", "tiny", "--smoke", "--out", str(out))
     cfg, md, lines = check_common(out, s, 4)
     E = cfg["episodes"]
     assert [x["first_episode"] for x in cfg["schedule"]] == [1, 1 + E // 4, 1 + E // 2, 1 + 3 * E // 4]
@@ -198,14 +198,14 @@ def test_misregistration_smoke_and_resume(tmp_path):
     rec = read_jsonl(out / "cells" / "integrator-recalibrated-seed0" / "metrics.jsonl")
     assert [round(r["misregistration_pitch"], 4) for r in rec[E // 4 - 1:E // 4 + 1]] == [0.0, 0.1333]
     # a finished experiment: refused without a flag, every cell kept with --resume
-    p = po4ao("experiment", "misregistration", "--scenario", "tiny", "--quick", "--out", str(out))
+    p = po4ao("experiment", "misregistration", "--scenario", "tiny", "--smoke", "--out", str(out))
     assert p.returncode == 2 and "--resume" in p.stderr and "Traceback" not in p.stderr
-    p = po4ao("experiment", "misregistration", "--scenario", "tiny", "--quick", "--out", str(out), "--resume")
+    p = po4ao("experiment", "misregistration", "--scenario", "tiny", "--smoke", "--out", str(out), "--resume")
     assert p.returncode == 0, p.stderr[-2000:]
     assert p.stderr.count("(--resume): kept") == 4
 
 
-MISREG_SMALL = ("experiment", "misregistration", "--scenario", "tiny", "--quick", "--episodes", "4",
+MISREG_SMALL = ("experiment", "misregistration", "--scenario", "tiny", "--smoke", "--episodes", "4",
                 "--pretrain-episodes", "2")
 
 
@@ -241,7 +241,7 @@ def test_pool_and_ray_give_the_numbers_of_cells_one_by_one(how, one_by_one, tmp_
 @pytest.mark.slow  # the four experiments on a small budget: ~35 s on 2 loaded cores
 def test_all_one_report_beside_the_paper(tmp_path):
     out = tmp_path / "all"
-    s = run_ok("experiment", "all", "--scenario", "tiny", "--quick", "--episodes", "4", "--delays", "0",
+    s = run_ok("experiment", "all", "--scenario", "tiny", "--smoke", "--episodes", "4", "--delays", "0",
                "--history", "2", "--heldout-frames", "0", "--set", "vibration.lines=[[16.0, 20.0]]",
                "--out", str(out))
     assert s["experiment"] == "all" and s["dir"] == str(out)
@@ -268,7 +268,7 @@ def test_all_one_report_beside_the_paper(tmp_path):
 
 def test_several_seeds_mean_and_spread(tmp_path):
     out = tmp_path / "seeds"
-    s = run_ok("experiment", "delay", "--scenario", "tiny", "--quick", "--episodes", "1", "--delays", "0",
+    s = run_ok("experiment", "delay", "--scenario", "tiny", "--smoke", "--episodes", "1", "--delays", "0",
                "--heldout-frames", "0", "--seeds", "0", "1", "--out", str(out))
     md = (out / "results.md").read_text()
     assert "## Over seeds (mean ± standard deviation over 2 training seeds)" in md
@@ -285,16 +285,17 @@ def test_several_seeds_mean_and_spread(tmp_path):
     (["flux", "--delays", "0,1"], "--delays"),
     (["delay", "--history", "4"], "--history"),
     (["history", "--history", "2,x"], "--history"),
-    (["history", "--quick", "--scenario", "tiny", "--history", "4,200"], "--history"),
-    (["delay", "--quick", "--scenario", "tiny", "--late-episodes", "1:99"], "--late-episodes"),
+    (["history", "--smoke", "--scenario", "tiny", "--history", "4,200"], "--history"),
+    (["delay", "--smoke", "--scenario", "tiny", "--late-episodes", "1:99"], "--late-episodes"),
     (["delay", "--late-episodes", "5:3"], "--late-episodes"),
-    (["misregistration", "--quick", "--scenario", "tiny", "--shifts-um", "900"], "--shifts-um"),
+    (["misregistration", "--smoke", "--scenario", "tiny", "--shifts-um", "900"], "--shifts-um"),
     (["misregistration", "--late-episodes", "1:2"], "--late-episodes"),
     (["delay", "--extra-delay", "1"], "--extra-delay"),
     (["delay", "--seeds", "1", "1"], "--seeds"),
     (["delay", "--scenario", "no-such"], "no-such"),
     (["delay", "--set", "rl.no_such_key=1"], "rl.no_such_key"),
     (["delay", "--jobs", "0"], "--jobs"),
+    (["delay", "--quick", "--smoke"], "--smoke"),
     (["delay", "--cpus-per-cell", "2"], "--cpus-per-cell"),
     (["all", "--delays", "0,0"], "--delays"),
     (["all", "--history", "4,x"], "--history"),
@@ -314,7 +315,7 @@ def test_bad_name_and_options_name_the_option(args, needle, tmp_path, capsys):
 
 
 def test_ray_missing_is_bad_input_naming_the_extra(tmp_path, capsys, monkeypatch):
-    import po4ao.jobs.experiment_ray as er
+    import po4ao.experiments.runner as er
     from po4ao.cli import main
 
     monkeypatch.setattr(er, "ray_available", lambda: False)
@@ -337,7 +338,7 @@ def test_plot_only_needs_a_finished_experiment(tmp_path, capsys):
 def test_instrumented_plant_schedule_and_recorders():
     from po4ao.backends import make_plant
     from po4ao.control.integrator import IntegratorController
-    from po4ao.jobs.experiment_cells import InstrumentedPlant, ModeRecorder, _tip_shape
+    from po4ao.experiments.instruments import InstrumentedPlant, ModeRecorder, tip_shape
     from po4ao.loop import ControlLoop
     from po4ao.sim.scenarios import get_scenario
 
@@ -348,7 +349,7 @@ def test_instrumented_plant_schedule_and_recorders():
         def on_frame(self, frame, p):
             seen.append((frame, p.misregistration[0]))
 
-    rec = ModeRecorder(plant, _tip_shape(plant), 11, 20)
+    rec = ModeRecorder(plant, tip_shape(plant), 11, 20)
     schedule = [(0, lambda p: p.set_misregistration(0.0)), (11, lambda p: p.set_misregistration(0.25))]
     ip = InstrumentedPlant(plant, schedule, [Probe(), rec])
     loop = ControlLoop(ip, leak=0.99)
@@ -378,7 +379,7 @@ def test_recalibrate_centred_is_the_original_calibration():
 
 
 def test_line_attenuation_of_a_known_sinusoid():
-    from po4ao.jobs.experiment_cells import line_attenuation, tip_psd
+    from po4ao.experiments.instruments import line_attenuation, tip_psd
 
     fs, n = 350.0, 8192
     t = np.arange(n) / fs
@@ -390,3 +391,115 @@ def test_line_attenuation_of_a_known_sinusoid():
     out = line_attenuation(f, pr, pd, 16.0)
     assert out["attenuation_db"] == pytest.approx(-20.0, abs=0.5)
     assert out["spike_db"] > 10  # the residual line still stands out of its noise
+
+
+# ---------------------------------------------------------------------- the protocol: plan, registry, runner
+def test_plan_cells_and_content_keys(tmp_path):
+    from po4ao.experiments.planning import plan_experiment
+    from po4ao.experiments.protocol import ExperimentOptions
+
+    o = ExperimentOptions(scenario="tiny", smoke=True, delays=[0, 2], seeds=[0, 1])
+    meta, cells = plan_experiment("delay", o, tmp_path)
+    assert [c.name for c in cells] == ["delay0-seed0", "delay2-seed0", "references-seed0",
+                                       "delay0-seed1", "delay2-seed1", "references-seed1"]
+    assert [c.kind for c in cells[:3]] == ["po4ao", "po4ao", "references"]
+    assert cells[1].params == {"extra_delay": 2, "total_delay": cells[1].cfg.scenario.loop.total_delay}
+    assert cells[0].dir == str(tmp_path / "cells" / "delay0-seed0") and cells[0].psf_dir == str(tmp_path / "psf")
+    assert meta["late_episodes"] == [meta["warmup_episodes"] + 1, meta["warmup_episodes"] + meta["episodes"]]
+    # the key is the content: the same plan elsewhere has the same keys, another budget other keys
+    _, again = plan_experiment("delay", o, tmp_path / "elsewhere")
+    assert [c.key for c in again] == [c.key for c in cells] and len({c.key for c in cells}) == len(cells)
+    _, longer = plan_experiment("delay", ExperimentOptions(scenario="tiny", smoke=True, delays=[0, 2], seeds=[0, 1],
+                                                           episodes=5), tmp_path)
+    assert longer[0].key != cells[0].key
+    # a dependency's key enters its dependant's
+    meta, cells = plan_experiment("misregistration", ExperimentOptions(scenario="tiny", smoke=True), tmp_path)
+    po = next(c for c in cells if c.name == "po4ao-seed0")
+    assert po.deps == ["pretrain-seed0"] and po.pretrained == str(tmp_path / "cells" / "pretrain-seed0")
+
+
+def test_an_interrupted_cell_names_the_experiment_command(tmp_path):
+    from po4ao.experiments.cells import _resume_hint
+    from po4ao.experiments.planning import plan_experiment
+    from po4ao.experiments.protocol import ExperimentOptions
+
+    _, cells = plan_experiment("delay", ExperimentOptions(scenario="tiny", smoke=True), tmp_path)
+    hint = _resume_hint(cells[0])
+    assert f"po4ao experiment delay --resume --out {tmp_path}" in hint and "restarts from scratch" in hint
+    assert "po4ao run" not in hint
+
+
+def test_a_new_experiment_is_one_module_and_one_registry_line(tmp_path):
+    """A tiny fake experiment: registered, planned, run through the runner, reported, resumed, redrawn."""
+    from po4ao.experiments import driver, registry
+    from po4ao.experiments.protocol import Experiment
+    from po4ao.experiments.rows import last_fraction
+    from po4ao.experiments.tables import header, md_table, paper_lines
+
+    class Fake(Experiment):
+        name = "fake"
+        scenario = "tiny"
+        takes = ("extra_delay",)
+        smoke_episodes = 2
+        section = "nowhere"
+        quotes = (("gain", "the integrator closes the loop", None),)
+
+        def plan(self, p):
+            for s in p.opts.seeds:
+                for g in (0.3, 0.6):
+                    p.cell("integrator", f"g{g}-seed{s}", p.run_config(p.scenario(p.opts.extra_delay), s), s,
+                           {"gain": g}, episodes=p.W + p.E, gain=g)
+
+        def report(self, meta, cells, results, out):
+            rows = [{"cell": c.name, "seed": c.seed, "gain": c.params["gain"],
+                     "residual": last_fraction([e.mean_obs_sq for e in results[c.name].episodes()])} for c in cells]
+            ours = {"gain": f"{len(rows)} integrators"}
+            md = header(self.name, meta) + ["## Results", ""]
+            md += md_table(rows, [("cell", "cell", "{}"), ("residual", "residual", "{:.3g}")]) + paper_lines(self, ours)
+            return {"rows": rows, "figures": {}, "ours": ours, "markdown": md, "over_seeds": []}
+
+    registry.register(Fake())
+    try:
+        out = tmp_path / "fake"
+        opts = driver.ExperimentOptions(smoke=True, extra_delay=1)
+        s = driver.run_experiment("fake", opts, out, log=lambda m: None)
+        assert [e["cell"] for e in s["cells"]] == ["g0.3-seed0", "g0.6-seed0"]
+        assert all(e["integrator_residual"] > 0 and e["kind"] == "integrator" for e in s["cells"])
+        assert [r["gain"] for r in s["rows"]] == [0.3, 0.6] and s["ours"]["gain"] == "2 integrators"
+        assert "| g0.3-seed0 |" in (out / "results.md").read_text()
+        assert (out / "results.csv").read_text().splitlines()[0] == "cell,seed,gain,residual"
+        # only this experiment takes --extra-delay now, and the error says so
+        from po4ao.config import ConfigError
+
+        with pytest.raises(ConfigError, match="fake"):
+            driver.run_experiment("delay", driver.ExperimentOptions(extra_delay=1), tmp_path / "d", log=lambda m: None)
+        said = []
+        again = driver.run_experiment("fake", opts, out, resume=True, log=said.append)
+        assert sum("(--resume): kept" in m for m in said) == 2 and numbers(again) == numbers(s)
+        assert numbers(driver.plot_only("fake", out)) == numbers(s)
+    finally:
+        registry.REGISTRY.pop("fake", None)
+
+
+def test_quick_is_the_quick_preset_and_smoke_the_smoke_budget(tmp_path):
+    from po4ao.config import ConfigError
+    from po4ao.experiments.planning import plan_experiment
+    from po4ao.experiments.protocol import ExperimentOptions
+    from po4ao.learning.config import get_preset
+
+    q = get_preset("quick")
+    meta, cells = plan_experiment("delay", ExperimentOptions(quick=True), tmp_path)
+    assert (meta["budget"], meta["preset"], meta["scenario"]) == ("quick", "quick", "ghost-like")
+    assert (meta["episode_length"], meta["warmup_episodes"], meta["episodes"]) == \
+        (q.rl.episode_length, q.rl.warmup_episodes, q.rl.episodes)
+    assert cells[0].cfg.po4ao.training.dynamics_steps == q.training.dynamics_steps  # not cut
+    assert meta["heldout_frames"] == 1000 and cells[0].camera["every"] == 2
+    meta, _ = plan_experiment("misregistration", ExperimentOptions(quick=True), tmp_path)
+    assert meta["episodes"] == 12 and meta["pretrain_episodes"] == q.rl.episodes
+    meta, _ = plan_experiment("history", ExperimentOptions(quick=True), tmp_path)
+    assert meta["history"] == [4, 8, 16]
+    meta, cells = plan_experiment("delay", ExperimentOptions(smoke=True), tmp_path)
+    assert (meta["budget"], meta["episode_length"], meta["warmup_episodes"], meta["episodes"]) == ("smoke", 100, 2, 3)
+    assert meta["heldout_frames"] == 100
+    with pytest.raises(ConfigError, match="exclude"):
+        plan_experiment("delay", ExperimentOptions(quick=True, smoke=True), tmp_path)

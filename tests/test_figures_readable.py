@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from po4ao.jobs import experiment_plots as ep
+from po4ao.experiments import plots as ep
 
 
 @pytest.fixture
