@@ -187,3 +187,17 @@ def test_the_kernels_are_compiled_when_loaded_for_the_simulators_argument_types(
         p.step(torch.zeros((b, p.n_act, p.n_act)))
         p.metrics()
     assert {f: len(getattr(ns, f).signatures) for f in before} == before
+
+
+def test_a_recalibration_reaches_the_compiled_frame():
+    """recalibrate() rewrites the reconstructor in place: the compiled frame must not keep its old copy
+    (it did: the misregistration experiment's re-calibrated integrator was the centred one)."""
+    a, b = _pair("tiny")
+    for s in (a, b):
+        s.reset(3)
+        s.step(torch.zeros(1, s.n_act, s.n_act))  # the compiled frame caches the reconstructor here
+        s.set_misregistration(0.4)
+        s.recalibrate()
+    v = 0.02 * torch.randn(1, a.n_act, a.n_act, generator=torch.Generator().manual_seed(0))
+    oa, ob = a.step(v.clone()), b.step(v.clone())
+    assert float((oa - ob).abs().max()) <= 1e-4 * float(oa.abs().max())

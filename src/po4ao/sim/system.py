@@ -351,6 +351,8 @@ class AOSystem:
         self.interaction_matrix = d
         self.reconstructor = rec
         self._rec_img[:, self._act_idx] = -rec.T  # in place: the grid and everything holding it stay valid
+        if getattr(self, "_np_ops", None) is not None:  # the compiled frame's copy of it is now stale
+            self._np_ops["rec_src"] = None
 
     def calibration_state(self) -> dict:
         """The calibration (KL modes, interaction matrix, reconstructor) as CPU tensors.
