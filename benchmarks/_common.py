@@ -35,8 +35,9 @@ HERE = Path(__file__).resolve().parent
 
 def commit() -> str:
     """The repository's short HEAD commit (for the tables' stamps)."""
-    return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
-                          cwd=HERE).stdout.strip()
+    return subprocess.run(
+        ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, cwd=HERE
+    ).stdout.strip()
 
 
 def child_json(cmd: list[str]) -> dict:
@@ -147,8 +148,9 @@ class ControlStep:
         The variant's name in a side-by-side comparison.
     """
 
-    def __init__(self, ctrl, grid, k: int, first_obs: torch.Tensor, frames: int, after_write: bool = True,
-                 name: str = ""):
+    def __init__(
+        self, ctrl, grid, k: int, first_obs: torch.Tensor, frames: int, after_write: bool = True, name: str = ""
+    ):
         import numpy as np
         import torch
 
@@ -186,8 +188,12 @@ def percentiles_us(x_ns) -> dict:
     import numpy as np
 
     x = np.asarray(x_ns, dtype=np.float64) / 1e3
-    return {"p50": float(np.percentile(x, 50)), "p99": float(np.percentile(x, 99)),
-            "p999": float(np.percentile(x, 99.9)), "mean": float(x.mean())}
+    return {
+        "p50": float(np.percentile(x, 50)),
+        "p99": float(np.percentile(x, 99)),
+        "p999": float(np.percentile(x, 99.9)),
+        "mean": float(x.mean()),
+    }
 
 
 def machine(load_before, t0: float) -> dict:
@@ -195,7 +201,13 @@ def machine(load_before, t0: float) -> dict:
     ``t0`` (``time.perf_counter()``), processor, cores, torch version, date."""
     import torch
 
-    return {"threads": torch.get_num_threads(), "loadavg_before": list(load_before),
-            "loadavg_after": list(os.getloadavg()), "wall_s": time.perf_counter() - t0,
-            "processor": platform.processor() or platform.machine(), "cpu_count": os.cpu_count(),
-            "torch": torch.__version__, "date": time.strftime("%Y-%m-%d %H:%M")}
+    return {
+        "threads": torch.get_num_threads(),
+        "loadavg_before": list(load_before),
+        "loadavg_after": list(os.getloadavg()),
+        "wall_s": time.perf_counter() - t0,
+        "processor": platform.processor() or platform.machine(),
+        "cpu_count": os.cpu_count(),
+        "torch": torch.__version__,
+        "date": time.strftime("%Y-%m-%d %H:%M"),
+    }

@@ -38,7 +38,7 @@ def _sections(md: str, titles: tuple[str, ...]) -> str:
 
 def main(argv=None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
-    rest = argv[argv.index("--") + 1:] if "--" in argv else []
+    rest = argv[argv.index("--") + 1 :] if "--" in argv else []
     argv = argv[: argv.index("--")] if "--" in argv else argv
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("name", help="delay, flux, history or misregistration")
@@ -52,9 +52,11 @@ def main(argv=None) -> int:
     stamp = commit()
     md = Path(summary["table"]).read_text()
     shown = " ".join(shlex.quote(a) for a in ["po4ao", "experiment", args.name, "--out", "DIR", "--json", *rest])
-    print(f"`{shown}`, {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime(t0))}, {platform.machine()} "
-          f"{os.cpu_count()} cores, commit {stamp}, load {load0:.1f} -> {os.getloadavg()[0]:.1f}, "
-          f"**{wall:.0f} s**; sync mode, one thread per cell.\n")
+    print(
+        f"`{shown}`, {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime(t0))}, {platform.machine()} "
+        f"{os.cpu_count()} cores, commit {stamp}, load {load0:.1f} -> {os.getloadavg()[0]:.1f}, "
+        f"**{wall:.0f} s**; sync mode, one thread per cell.\n"
+    )
     print(_sections(md, ("Results", "The paper beside ours")))
     print(json.dumps(summary))
     return 0

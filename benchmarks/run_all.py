@@ -58,157 +58,522 @@ def _script(path: str, *args: str) -> list[str]:
     return [PY, str(HERE / path), *args]
 
 
-STEPS_3X_LRDECAY = ("training.dynamics_steps=90,training.policy_steps=45,training.warmup_dynamics_steps=900,"
-                    "training.warmup_policy_steps=450,training.lr_policy=1e-3,training.lr_policy_final=2.5e-4")
+STEPS_3X_LRDECAY = (
+    "training.dynamics_steps=90,training.policy_steps=45,training.warmup_dynamics_steps=900,"
+    "training.warmup_policy_steps=450,training.lr_policy=1e-3,training.lr_policy_final=2.5e-4"
+)
 
 
 BENCHMARKS: dict[str, tuple[list[str], float, str]] = {
     # name: (command, minutes on the 2-core machine, what it measures); the minutes are the wall time
     # its block in RESULTS.md records (rounded up; see ESTIMATED for the one that is not)
     "main_job": (_script("studies/main_job.py"), 5, "the main job on ghost-like, cpu preset, +1 frame, seed 0 (sync)"),
-    "main_job_realtime": (_script("studies/main_job.py", "--po4ao-arg=--parallel", "--po4ao-arg=process",
-                                  "--po4ao-arg=--realtime", "--po4ao-arg=350"), 4,
-                          "the same job with training in a process, paced at 350 Hz"),
-    "heldout_seeds": (_script("studies/heldout_seeds.py", "--seeds", "4", "5", "6", "--heldout", "2000", "2001",
-                              "--out", "/tmp/po4ao-run-all-heldout"), 23,
-                      "three training seeds, each frozen on two held-out seeds"),
-    "heldout_seeds_tiny": (_script("studies/heldout_seeds.py", "--scenario", "tiny", "--seeds", "4", "5", "6", "--heldout",
-                                   "2000", "2001", "--out", "/tmp/po4ao-run-all-heldout-tiny"), 6,
-                           "the same on tiny (first PO4AO episode, frozen held-out ratio)"),
-    "heldout_seeds_3x": (_script("studies/heldout_seeds.py", "--seeds", "4", "5", "6", "--heldout", "2000", "2001",
-                                 "--set", "training.dynamics_steps=90", "--set", "training.policy_steps=45",
-                                 "--set", "training.warmup_dynamics_steps=900", "--set", "training.warmup_policy_steps=450",
-                                 "--out", "/tmp/po4ao-run-all-heldout-3x"), 32,
-                         "the cpu preset with 3x the gradient steps per round, same seeds as heldout_seeds"),
-    "heldout_seeds_paper": (_script("studies/heldout_seeds.py", "--preset", "cpu-paper", "--seeds", "4", "5", "6",
-                                    "--heldout", "2000", "2001", "--out", "/tmp/po4ao-run-all-heldout-paper"), 23,
-                            "the paper's method (cpu-paper) on the same three training seeds and held-out seeds"),
-    "deviations": (_script("studies/deviations.py", "--seeds", "4", "5", "6", "--heldout", "2000", "2001", "--jobs", "2",
-                           "--out", "/tmp/po4ao-run-all-deviations"), 54,
-                   "each of po4ao's deviations from the paper's method reverted alone, cpu preset, seeds 4-6"),
-    "linear_gap": (_script("studies/linear_gap.py"), 19, "PO4AO (cpu, cpu with 3x steps) vs the linear predictor, tiny, held-out seeds"),
-    "linear_frames": (_script("studies/linear_frames.py"), 18, "the linear predictor's ratio against its telemetry frames, ghost-like"),
-    "paper_method": (_script("studies/main_job.py", "--preset", "cpu-paper"), 5,
-                     "the paper's method at cpu size (ablation of po4ao's deviations), seed 0"),
-    "cascade": (_script("studies/main_job.py", "--scenario", "ghost-cascade"), 8,
-                "PO4AO on the paper's two-stage setting, live first stage"),
-    "cascade_seeds": (_script("studies/heldout_seeds.py", "--scenario", "ghost-cascade", "--seeds", "4", "5", "6",
-                              "--heldout", "2000", "2001", "--out", "/tmp/po4ao-run-all-cascade"), 35,
-                      "PO4AO on ghost-cascade (+1 frame), three training seeds, each frozen on two held-out seeds"),
-    "cascade_seeds_noise": (_script("studies/heldout_seeds.py", "--scenario", "ghost-cascade", "--seeds", "4", "5", "6",
-                                    "--heldout", "2000", "2001", "--set", "rl.warmup_noise_reference=integrator",
-                                    "--set", "rl.warmup_noise_initial_pct=47", "--set", "rl.warmup_noise_min_pct=23",
-                                    "--out", "/tmp/po4ao-run-all-cascade-noise"), 33,
-                            "the same with the warm-up noise relative to the integrator's residual (ghost-like's "
-                            "2 % -> 1 % of stroke is 47 % -> 23 % of it)"),
-    "bench_latency_rtc": (_po4ao("bench", "latency", "--backend", "rtc"), 2,
-                          "end-to-end latency through shared memory vs in process"),
-    "shm_floor": (_script("speed/shm_floor.py"), 1, "process-to-process wake-up: pipe and ISIO ping-pong (the overhead's floor)"),
+    "main_job_realtime": (
+        _script(
+            "studies/main_job.py",
+            "--po4ao-arg=--parallel",
+            "--po4ao-arg=process",
+            "--po4ao-arg=--realtime",
+            "--po4ao-arg=350",
+        ),
+        4,
+        "the same job with training in a process, paced at 350 Hz",
+    ),
+    "heldout_seeds": (
+        _script(
+            "studies/heldout_seeds.py",
+            "--seeds",
+            "4",
+            "5",
+            "6",
+            "--heldout",
+            "2000",
+            "2001",
+            "--out",
+            "/tmp/po4ao-run-all-heldout",
+        ),
+        23,
+        "three training seeds, each frozen on two held-out seeds",
+    ),
+    "heldout_seeds_tiny": (
+        _script(
+            "studies/heldout_seeds.py",
+            "--scenario",
+            "tiny",
+            "--seeds",
+            "4",
+            "5",
+            "6",
+            "--heldout",
+            "2000",
+            "2001",
+            "--out",
+            "/tmp/po4ao-run-all-heldout-tiny",
+        ),
+        6,
+        "the same on tiny (first PO4AO episode, frozen held-out ratio)",
+    ),
+    "heldout_seeds_3x": (
+        _script(
+            "studies/heldout_seeds.py",
+            "--seeds",
+            "4",
+            "5",
+            "6",
+            "--heldout",
+            "2000",
+            "2001",
+            "--set",
+            "training.dynamics_steps=90",
+            "--set",
+            "training.policy_steps=45",
+            "--set",
+            "training.warmup_dynamics_steps=900",
+            "--set",
+            "training.warmup_policy_steps=450",
+            "--out",
+            "/tmp/po4ao-run-all-heldout-3x",
+        ),
+        32,
+        "the cpu preset with 3x the gradient steps per round, same seeds as heldout_seeds",
+    ),
+    "heldout_seeds_paper": (
+        _script(
+            "studies/heldout_seeds.py",
+            "--preset",
+            "cpu-paper",
+            "--seeds",
+            "4",
+            "5",
+            "6",
+            "--heldout",
+            "2000",
+            "2001",
+            "--out",
+            "/tmp/po4ao-run-all-heldout-paper",
+        ),
+        23,
+        "the paper's method (cpu-paper) on the same three training seeds and held-out seeds",
+    ),
+    "deviations": (
+        _script(
+            "studies/deviations.py",
+            "--seeds",
+            "4",
+            "5",
+            "6",
+            "--heldout",
+            "2000",
+            "2001",
+            "--jobs",
+            "2",
+            "--out",
+            "/tmp/po4ao-run-all-deviations",
+        ),
+        54,
+        "each of po4ao's deviations from the paper's method reverted alone, cpu preset, seeds 4-6",
+    ),
+    "linear_gap": (
+        _script("studies/linear_gap.py"),
+        19,
+        "PO4AO (cpu, cpu with 3x steps) vs the linear predictor, tiny, held-out seeds",
+    ),
+    "linear_frames": (
+        _script("studies/linear_frames.py"),
+        18,
+        "the linear predictor's ratio against its telemetry frames, ghost-like",
+    ),
+    "paper_method": (
+        _script("studies/main_job.py", "--preset", "cpu-paper"),
+        5,
+        "the paper's method at cpu size (ablation of po4ao's deviations), seed 0",
+    ),
+    "cascade": (
+        _script("studies/main_job.py", "--scenario", "ghost-cascade"),
+        8,
+        "PO4AO on the paper's two-stage setting, live first stage",
+    ),
+    "cascade_seeds": (
+        _script(
+            "studies/heldout_seeds.py",
+            "--scenario",
+            "ghost-cascade",
+            "--seeds",
+            "4",
+            "5",
+            "6",
+            "--heldout",
+            "2000",
+            "2001",
+            "--out",
+            "/tmp/po4ao-run-all-cascade",
+        ),
+        35,
+        "PO4AO on ghost-cascade (+1 frame), three training seeds, each frozen on two held-out seeds",
+    ),
+    "cascade_seeds_noise": (
+        _script(
+            "studies/heldout_seeds.py",
+            "--scenario",
+            "ghost-cascade",
+            "--seeds",
+            "4",
+            "5",
+            "6",
+            "--heldout",
+            "2000",
+            "2001",
+            "--set",
+            "rl.warmup_noise_reference=integrator",
+            "--set",
+            "rl.warmup_noise_initial_pct=47",
+            "--set",
+            "rl.warmup_noise_min_pct=23",
+            "--out",
+            "/tmp/po4ao-run-all-cascade-noise",
+        ),
+        33,
+        "the same with the warm-up noise relative to the integrator's residual (ghost-like's "
+        "2 % -> 1 % of stroke is 47 % -> 23 % of it)",
+    ),
+    "bench_latency_rtc": (
+        _po4ao("bench", "latency", "--backend", "rtc"),
+        2,
+        "end-to-end latency through shared memory vs in process",
+    ),
+    "shm_floor": (
+        _script("speed/shm_floor.py"),
+        1,
+        "process-to-process wake-up: pipe and ISIO ping-pong (the overhead's floor)",
+    ),
     "rtc_po4ao": (_script("speed/rtc_po4ao.py"), 10, "PO4AO through shared memory vs in process on tiny, five seeds"),
-    "free_running": (_script("speed/free_running.py", "--scenario", "ghost-like", "--rates", "200", "350", "500",
-                             "--modes", "sync", "process", "--seeds", "0", "1", "2"), 32,
-                     "PO4AO against the emulator on its own clock (200/350/500 Hz, sync and process) vs lockstep, "
-                     "ghost-like +1, quick preset, three seeds (run it alone: the late fraction depends on the load)"),
-    "soak": (_script("speed/soak.py", "--frames", "1000000", "--hz", "1000"), 18,
-             "1 000 000 frames through shared memory, process training, free-running emulator at 1 kHz: "
-             "lost/torn frames, each process's RSS and the control step's p99.9, first tenth vs last"),
-    "linear_gap_pyramid": (_script("studies/linear_gap.py", "--scenario", "ghost-like", "--backend", "oopao", "--set",
-                                   "wfs.kind=pyramid", "--seeds", "4", "--heldout", "3000", "--handover", "200",
-                                   "--variant", "cpu="), 45,
-                           "PO4AO vs the linear predictor on OOPAO's pyramid WFS"),
-    "misregistration_linear": (_script("studies/misregistration_linear.py"), 21,
-                               "PO4AO (frozen and still learning) vs the linear predictors and integrators, DM "
-                               "shifted after calibration"),
-    "linear_frames_local": (_script("studies/linear_frames.py", "--local-radius", "2", "--no-mimo", "--frames-list", "1000",
-                                    "2500", "5000", "25000"), 8,
-                            "the local linear predictor's ratio against its telemetry frames, ghost-like"),
+    "free_running": (
+        _script(
+            "speed/free_running.py",
+            "--scenario",
+            "ghost-like",
+            "--rates",
+            "200",
+            "350",
+            "500",
+            "--modes",
+            "sync",
+            "process",
+            "--seeds",
+            "0",
+            "1",
+            "2",
+        ),
+        32,
+        "PO4AO against the emulator on its own clock (200/350/500 Hz, sync and process) vs lockstep, "
+        "ghost-like +1, quick preset, three seeds (run it alone: the late fraction depends on the load)",
+    ),
+    "soak": (
+        _script("speed/soak.py", "--frames", "1000000", "--hz", "1000"),
+        18,
+        "1 000 000 frames through shared memory, process training, free-running emulator at 1 kHz: "
+        "lost/torn frames, each process's RSS and the control step's p99.9, first tenth vs last",
+    ),
+    "linear_gap_pyramid": (
+        _script(
+            "studies/linear_gap.py",
+            "--scenario",
+            "ghost-like",
+            "--backend",
+            "oopao",
+            "--set",
+            "wfs.kind=pyramid",
+            "--seeds",
+            "4",
+            "--heldout",
+            "3000",
+            "--handover",
+            "200",
+            "--variant",
+            "cpu=",
+        ),
+        45,
+        "PO4AO vs the linear predictor on OOPAO's pyramid WFS",
+    ),
+    "misregistration_linear": (
+        _script("studies/misregistration_linear.py"),
+        21,
+        "PO4AO (frozen and still learning) vs the linear predictors and integrators, DM shifted after calibration",
+    ),
+    "linear_frames_local": (
+        _script(
+            "studies/linear_frames.py",
+            "--local-radius",
+            "2",
+            "--no-mimo",
+            "--frames-list",
+            "1000",
+            "2500",
+            "5000",
+            "25000",
+        ),
+        8,
+        "the local linear predictor's ratio against its telemetry frames, ghost-like",
+    ),
 }
 
 # Entries whose block was never produced: estimated minutes (by the entry's own parameters against the
 # measured entries it resembles), never run by a plain ``run_all``.  ``--only NAME`` runs one and appends
 # its block; then it moves to BENCHMARKS with the block's wall time (tests/test_run_all.py checks both).
 CANDIDATES: dict[str, tuple[list[str], float, str]] = {
-    "turbulence_cost": (_script("speed/turbulence_cost.py", "--cascade"), 3,
-                        "simulator frames/s, extruded vs periodic screens, live vs replayed cascade"),
+    "turbulence_cost": (
+        _script("speed/turbulence_cost.py", "--cascade"),
+        3,
+        "simulator frames/s, extruded vs periodic screens, live vs replayed cascade",
+    ),
     "sim_speed": (_script("speed/sim_speed.py"), 5, "simulator frames/s, one system and batched"),
     "latency_history": (_script("speed/latency_history.py"), 3, "control step with/without the history precompute"),
     "forward_backends": (_script("speed/forward_backends.py"), 3, "CPU forward backends and core pinning"),
-    "train_round": (_script("speed/train_round.py"), 8,
-                    "the cpu preset's training round (fp32, bf16), alone and beside a busy core, "
-                    "and its arithmetic floor"),
-    "main_job_kernels": (_script("studies/main_job.py", "--seed", "6"), 6,
-                         "the cpu main job with the simulator's compiled frame (compare main_job_torch_kernel)"),
-    "main_job_torch_kernel": (_script("studies/main_job.py", "--seed", "6", "--no-numba"), 6,
-                              "the same job on the simulator's torch path"),
-    "handover": (_script("studies/handover.py"), 20,
-                 "the frozen policy engaged after an integrator hand-over, 10 000 frames on two unseen seeds"),
-    "linear_sweep": (_script("studies/linear_gap.py", "--scenario", "ghost-like", "--seeds", "0", "--heldout", "1000",
-                             "--handover", "200", "--variant", "cpu=", "--variant", "cpu, 32 filters=nn.filters=32",
-                             "--variant", "cpu, k 32=mdp.n_history=32", "--variant", "cpu, horizon 8=mdp.horizon=8",
-                             "--variant", "cpu, ensemble 5=nn.ensemble_size=5",
-                             "--variant", "cpu, 3x steps + lr decay=" + STEPS_3X_LRDECAY), 60,
-                     "one change at a time against the linear predictor, ghost-like, tuning seed 0"),
-    "frozen_drift": (_script("studies/frozen_drift.py", "/tmp/po4ao-run-all-vib32", "--train",
-                             "--scenario ghost-like-vibration --preset cpu --extra-delay 1 --seed 0 "
-                             "--set mdp.n_history=32"), 12,
-                     "the frozen k = 32 vibration policy per block at leaks 0.99/0.98/0.95, by KL-mode group"),
-    "state_linear": (_script("studies/state_linear.py", "--k", "16", "24", "32"), 10,
-                     "the best linear controller in PO4AO's state alone, on the MIMO predictor's telemetry, ghost-like +1"),
-    "state_linear_levels": (_script("studies/state_linear.py", "--k", "16", "32", "--levels", "0", "4"), 15,
-                            "the same law with 4 pseudo-open-loop levels (it then reads the DM command)"),
-    "linear_path": (_script("studies/linear_gap.py", "--scenario", "ghost-like", "--seeds", "4", "5", "6", "--heldout", "3000",
-                            "3001", "--handover", "200", "--variant",
-                            "linear path k32 fit30=mdp.n_history=32,nn.linear_path=true,nn.linear_path_fit_episodes=30"),
-                    45, "PO4AO with its linear path fitted after 30 episodes vs the MIMO predictor, held-out seeds"),
-    "linear_path_levels": (_script("studies/linear_gap.py", "--scenario", "ghost-like", "--seeds", "4", "5", "6", "--heldout",
-                                   "3000", "3001", "--handover", "200", "--variant",
-                                   "linear path k32 fit30 levels4=mdp.n_history=32,nn.linear_path=true,"
-                                   "nn.linear_path_fit_episodes=30,nn.linear_path_levels=4"),
-                           50, "the same with 4 pseudo-open-loop levels in the path's law (it reads the DM command)"),
-    "linear_path_refit": (_script("studies/linear_gap.py", "--scenario", "ghost-like", "--seeds", "4", "5", "6", "--heldout",
-                                  "3002", "3003", "--handover", "200", "--variant",
-                                  "linear path k32 fit30 refit10 levels4=mdp.n_history=32,nn.linear_path=true,"
-                                  "nn.linear_path_fit_episodes=30,nn.linear_path_refit_episodes=10,"
-                                  "nn.linear_path_levels=4"),
-                          100, "the level path refitted after 40 and 50 episodes, on held-out seeds 3002/3003"),
-    "state_linear_fit_cost": (_script("speed/state_linear_fit_cost.py"), 9,
-                              "one fit of the state-space law, part by part (dense vs lagged Gram, a ridge solve)"),
-    "cpu_path": (_script("studies/linear_gap.py", "--scenario", "ghost-like", "--preset", "cpu-path", "--seeds", "4", "5", "6",
-                         "--heldout", "3004", "3005", "--handover", "200", "--variant", "cpu-path="),
-                 60, "the cpu-path preset (k = 24, level path refitted) vs the MIMO predictor, held-out seeds 3004/3005"),
-    "main_job_cpu_path": (_script("studies/main_job.py", "--preset", "cpu-path", "--seed", "6"), 10,
-                          "the main job with the cpu-path preset (run it alone: its fits use both cores)"),
-    "linear_gap_faint": (_script("studies/linear_gap.py", "--scenario", "ghost-like-faint", "--seeds", "4", "--heldout", "3000",
-                                 "--variant", "cpu, 130 episodes=rl.episodes=130"), 21,
-                         "PO4AO vs the linear predictor at low flux (ghost-like-faint)"),
-    "deviations_tuning": (_script("studies/deviations.py", "--only", "cpu", "optim", "lr", "noclip", "lrdecay", "leak98",
-                                  "--seeds", "0", "2", "--heldout", "1000", "1001", "--jobs", "2",
-                                  "--out", "/tmp/po4ao-run-all-deviations-tuning"), 40,
-                          "the optimiser, the decaying rate and the leak candidate on the tuning seeds 0 and 2"),
+    "train_round": (
+        _script("speed/train_round.py"),
+        8,
+        "the cpu preset's training round (fp32, bf16), alone and beside a busy core, and its arithmetic floor",
+    ),
+    "main_job_kernels": (
+        _script("studies/main_job.py", "--seed", "6"),
+        6,
+        "the cpu main job with the simulator's compiled frame (compare main_job_torch_kernel)",
+    ),
+    "main_job_torch_kernel": (
+        _script("studies/main_job.py", "--seed", "6", "--no-numba"),
+        6,
+        "the same job on the simulator's torch path",
+    ),
+    "handover": (
+        _script("studies/handover.py"),
+        20,
+        "the frozen policy engaged after an integrator hand-over, 10 000 frames on two unseen seeds",
+    ),
+    "linear_sweep": (
+        _script(
+            "studies/linear_gap.py",
+            "--scenario",
+            "ghost-like",
+            "--seeds",
+            "0",
+            "--heldout",
+            "1000",
+            "--handover",
+            "200",
+            "--variant",
+            "cpu=",
+            "--variant",
+            "cpu, 32 filters=nn.filters=32",
+            "--variant",
+            "cpu, k 32=mdp.n_history=32",
+            "--variant",
+            "cpu, horizon 8=mdp.horizon=8",
+            "--variant",
+            "cpu, ensemble 5=nn.ensemble_size=5",
+            "--variant",
+            "cpu, 3x steps + lr decay=" + STEPS_3X_LRDECAY,
+        ),
+        60,
+        "one change at a time against the linear predictor, ghost-like, tuning seed 0",
+    ),
+    "frozen_drift": (
+        _script(
+            "studies/frozen_drift.py",
+            "/tmp/po4ao-run-all-vib32",
+            "--train",
+            "--scenario ghost-like-vibration --preset cpu --extra-delay 1 --seed 0 --set mdp.n_history=32",
+        ),
+        12,
+        "the frozen k = 32 vibration policy per block at leaks 0.99/0.98/0.95, by KL-mode group",
+    ),
+    "state_linear": (
+        _script("studies/state_linear.py", "--k", "16", "24", "32"),
+        10,
+        "the best linear controller in PO4AO's state alone, on the MIMO predictor's telemetry, ghost-like +1",
+    ),
+    "state_linear_levels": (
+        _script("studies/state_linear.py", "--k", "16", "32", "--levels", "0", "4"),
+        15,
+        "the same law with 4 pseudo-open-loop levels (it then reads the DM command)",
+    ),
+    "linear_path": (
+        _script(
+            "studies/linear_gap.py",
+            "--scenario",
+            "ghost-like",
+            "--seeds",
+            "4",
+            "5",
+            "6",
+            "--heldout",
+            "3000",
+            "3001",
+            "--handover",
+            "200",
+            "--variant",
+            "linear path k32 fit30=mdp.n_history=32,nn.linear_path=true,nn.linear_path_fit_episodes=30",
+        ),
+        45,
+        "PO4AO with its linear path fitted after 30 episodes vs the MIMO predictor, held-out seeds",
+    ),
+    "linear_path_levels": (
+        _script(
+            "studies/linear_gap.py",
+            "--scenario",
+            "ghost-like",
+            "--seeds",
+            "4",
+            "5",
+            "6",
+            "--heldout",
+            "3000",
+            "3001",
+            "--handover",
+            "200",
+            "--variant",
+            "linear path k32 fit30 levels4=mdp.n_history=32,nn.linear_path=true,"
+            "nn.linear_path_fit_episodes=30,nn.linear_path_levels=4",
+        ),
+        50,
+        "the same with 4 pseudo-open-loop levels in the path's law (it reads the DM command)",
+    ),
+    "linear_path_refit": (
+        _script(
+            "studies/linear_gap.py",
+            "--scenario",
+            "ghost-like",
+            "--seeds",
+            "4",
+            "5",
+            "6",
+            "--heldout",
+            "3002",
+            "3003",
+            "--handover",
+            "200",
+            "--variant",
+            "linear path k32 fit30 refit10 levels4=mdp.n_history=32,nn.linear_path=true,"
+            "nn.linear_path_fit_episodes=30,nn.linear_path_refit_episodes=10,"
+            "nn.linear_path_levels=4",
+        ),
+        100,
+        "the level path refitted after 40 and 50 episodes, on held-out seeds 3002/3003",
+    ),
+    "state_linear_fit_cost": (
+        _script("speed/state_linear_fit_cost.py"),
+        9,
+        "one fit of the state-space law, part by part (dense vs lagged Gram, a ridge solve)",
+    ),
+    "cpu_path": (
+        _script(
+            "studies/linear_gap.py",
+            "--scenario",
+            "ghost-like",
+            "--preset",
+            "cpu-path",
+            "--seeds",
+            "4",
+            "5",
+            "6",
+            "--heldout",
+            "3004",
+            "3005",
+            "--handover",
+            "200",
+            "--variant",
+            "cpu-path=",
+        ),
+        60,
+        "the cpu-path preset (k = 24, level path refitted) vs the MIMO predictor, held-out seeds 3004/3005",
+    ),
+    "main_job_cpu_path": (
+        _script("studies/main_job.py", "--preset", "cpu-path", "--seed", "6"),
+        10,
+        "the main job with the cpu-path preset (run it alone: its fits use both cores)",
+    ),
+    "linear_gap_faint": (
+        _script(
+            "studies/linear_gap.py",
+            "--scenario",
+            "ghost-like-faint",
+            "--seeds",
+            "4",
+            "--heldout",
+            "3000",
+            "--variant",
+            "cpu, 130 episodes=rl.episodes=130",
+        ),
+        21,
+        "PO4AO vs the linear predictor at low flux (ghost-like-faint)",
+    ),
+    "deviations_tuning": (
+        _script(
+            "studies/deviations.py",
+            "--only",
+            "cpu",
+            "optim",
+            "lr",
+            "noclip",
+            "lrdecay",
+            "leak98",
+            "--seeds",
+            "0",
+            "2",
+            "--heldout",
+            "1000",
+            "1001",
+            "--jobs",
+            "2",
+            "--out",
+            "/tmp/po4ao-run-all-deviations-tuning",
+        ),
+        40,
+        "the optimiser, the decaying rate and the leak candidate on the tuning seeds 0 and 2",
+    ),
     "experiment_delay": (_script("experiment.py", "delay", "--", "--jobs", "2"), 15, "the paper's delay experiment"),
     "experiment_flux": (_script("experiment.py", "flux", "--", "--jobs", "2"), 10, "the paper's low-flux experiment"),
-    "experiment_history": (_script("experiment.py", "history", "--", "--jobs", "2"), 28,
-                           "the paper's history-length experiment"),
-    "experiment_misregistration": (_script("experiment.py", "misregistration"), 40,
-                                   "the paper's misregistration experiment"),
-    "experiment_misregistration_fast": (_script("experiment.py", "misregistration", "--", "--set",
-                                                "realtime.guard_fast_factor=2", "--set", "realtime.guard_follow=true"),
-                                        40, "the same with the fast guard at 2x and a level that follows the system"),
+    "experiment_history": (
+        _script("experiment.py", "history", "--", "--jobs", "2"),
+        28,
+        "the paper's history-length experiment",
+    ),
+    "experiment_misregistration": (
+        _script("experiment.py", "misregistration"),
+        40,
+        "the paper's misregistration experiment",
+    ),
+    "experiment_misregistration_fast": (
+        _script(
+            "experiment.py",
+            "misregistration",
+            "--",
+            "--set",
+            "realtime.guard_fast_factor=2",
+            "--set",
+            "realtime.guard_follow=true",
+        ),
+        40,
+        "the same with the fast guard at 2x and a level that follows the system",
+    ),
 }
 
 
 # Entries whose minutes are not their block's wall time, and why.
 ESTIMATED = {
     "free_running": "its block holds the process rows only (936 s); the sync rows took as long (RESULTS.md), "
-                    "so the entry is estimated at twice that",
+    "so the entry is estimated at twice that",
 }
+
 
 def _commit() -> str:
     r = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, cwd=HERE)
     # RESULTS.md itself is what run_all rewrites between benchmarks: not a change to the measured code
-    dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no", "--", ":/",
-                            ":(top,exclude)benchmarks/RESULTS.md"],
-                           capture_output=True, text=True, cwd=HERE).stdout.strip()
+    dirty = subprocess.run(
+        ["git", "status", "--porcelain", "--untracked-files=no", "--", ":/", ":(top,exclude)benchmarks/RESULTS.md"],
+        capture_output=True,
+        text=True,
+        cwd=HERE,
+    ).stdout.strip()
     return r.stdout.strip() + ("+dirty" if dirty else "")
 
 
@@ -250,8 +615,9 @@ def block_wall_s(text: str, name: str) -> float | None:
 
 def has_block(text: str, name: str) -> bool:
     """Block ``name`` is in ``text`` and holds more than whitespace."""
-    m = re.search(re.escape(f"<!-- BEGIN run_all:{name} -->") + r"(.*?)" + re.escape(f"<!-- END run_all:{name} -->"),
-                  text, re.S)
+    m = re.search(
+        re.escape(f"<!-- BEGIN run_all:{name} -->") + r"(.*?)" + re.escape(f"<!-- END run_all:{name} -->"), text, re.S
+    )
     return bool(m and m.group(1).strip())
 
 
@@ -283,8 +649,13 @@ FRONT_FROM_JSON = {"heldout_seeds", "cascade_seeds"}
 
 def _front_rows(name: str, values: dict | None) -> list[dict]:
     """Front-table rows of a measured entry's JSON line (heldout_seeds' three-seed tables), else none."""
-    if (name not in FRONT_FROM_JSON or not values or "rows" not in values or "preset" not in values
-            or values.get("overrides")):
+    if (
+        name not in FRONT_FROM_JSON
+        or not values
+        or "rows" not in values
+        or "preset" not in values
+        or values.get("overrides")
+    ):
         return []
     rows = values["rows"]
 
@@ -296,10 +667,17 @@ def _front_rows(name: str, values: dict | None) -> list[dict]:
         return [m, math.sqrt(sum((x - m) ** 2 for x in v) / (len(v) - 1)) if len(v) > 1 else 0.0]
 
     nm = ms("po_nm")
-    return [{"scenario": f"{values['scenario']} +{values['extra_delay']}", "controller": f"PO4AO `{values['preset']}`",
-             "training": ms("ratio"), "frozen": ms("frozen"), "nm": None if nm is None else round(nm[0], 1),
-             "integrator_nm": (lambda v: None if v is None else round(v[0], 1))(ms("int_nm")),
-             "seeds": f"{'/'.join(str(r['seed']) for r in rows)} / {'/'.join(map(str, values['heldout']))}"}]
+    return [
+        {
+            "scenario": f"{values['scenario']} +{values['extra_delay']}",
+            "controller": f"PO4AO `{values['preset']}`",
+            "training": ms("ratio"),
+            "frozen": ms("frozen"),
+            "nm": None if nm is None else round(nm[0], 1),
+            "integrator_nm": (lambda v: None if v is None else round(v[0], 1))(ms("int_nm")),
+            "seeds": f"{'/'.join(str(r['seed']) for r in rows)} / {'/'.join(map(str, values['heldout']))}",
+        }
+    ]
 
 
 def write_record(name: str, cmd: list[str], stdout: str, commit: str, wall: float, records: Path = RECORDS) -> Path:
@@ -313,24 +691,55 @@ def write_record(name: str, cmd: list[str], stdout: str, commit: str, wall: floa
     front = _front_rows(name, values)
     if not front and path.exists():  # no extractor for this script: the old rows stay, shown as transcribed
         old = json.loads(path.read_text())
-        front = [dict(r, transcribed=True, commit=r.get("commit", old.get("commit")),
-                      machine=r.get("machine", old.get("machine_short", old.get("machine"))))
-                 for r in old.get("front", [])]
-    rec = {"name": name, "provenance": "measured", "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
-           "commit": commit, "machine": machine_summary(), "mode": _mode(cmd),
-           "seeds": _arg_values(cmd, "--seed", "--seeds"), "heldout": _arg_values(cmd, "--heldout"),
-           "wall_s": round(wall, 1), "command": " ".join(c.replace(str(HERE.parent) + "/", "") for c in cmd[1:]),
-           "link": f"#{name}", "values": values, "front": front}
+        front = [
+            dict(
+                r,
+                transcribed=True,
+                commit=r.get("commit", old.get("commit")),
+                machine=r.get("machine", old.get("machine_short", old.get("machine"))),
+            )
+            for r in old.get("front", [])
+        ]
+    rec = {
+        "name": name,
+        "provenance": "measured",
+        "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
+        "commit": commit,
+        "machine": machine_summary(),
+        "mode": _mode(cmd),
+        "seeds": _arg_values(cmd, "--seed", "--seeds"),
+        "heldout": _arg_values(cmd, "--heldout"),
+        "wall_s": round(wall, 1),
+        "command": " ".join(c.replace(str(HERE.parent) + "/", "") for c in cmd[1:]),
+        "link": f"#{name}",
+        "values": values,
+        "front": front,
+    }
     records.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(rec, indent=1) + "\n")
     return path
 
 
 # The front table's order; a row of another scenario or controller goes after these, in file order.
-SCENARIOS = ["ghost-like +0", "ghost-like +1", "ghost-like +2", "ghost-like-faint +1", "OOPAO pyramid +1",
-             "misregistration 80 µm, +0", "misregistration 80 µm, +1", "ghost-like-vibration +1", "ghost-cascade +1", "tiny +1"]
-CONTROLLERS = ["modal-gain integrator", "MIMO linear predictor", "local linear predictor", "PO4AO `cpu`",
-               "PO4AO `cpu-path`"]
+SCENARIOS = [
+    "ghost-like +0",
+    "ghost-like +1",
+    "ghost-like +2",
+    "ghost-like-faint +1",
+    "OOPAO pyramid +1",
+    "misregistration 80 µm, +0",
+    "misregistration 80 µm, +1",
+    "ghost-like-vibration +1",
+    "ghost-cascade +1",
+    "tiny +1",
+]
+CONTROLLERS = [
+    "modal-gain integrator",
+    "MIMO linear predictor",
+    "local linear predictor",
+    "PO4AO `cpu`",
+    "PO4AO `cpu-path`",
+]
 
 
 def _cell(v) -> str:
@@ -368,8 +777,11 @@ def front_table(records: Path = RECORDS) -> str:
         return sc, ctl
 
     rows.sort(key=key)  # stable: file order within a key
-    out = ["| scenario (+extra delay) | controller | ratio while training | frozen held-out ratio | residual nm "
-           "(integrator) | seeds (training / held-out) | commit | machine |", "|---|---|---|---|---|---|---|---|"]
+    out = [
+        "| scenario (+extra delay) | controller | ratio while training | frozen held-out ratio | residual nm "
+        "(integrator) | seeds (training / held-out) | commit | machine |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
     last = None
     for rec, r in rows:
         scen = r["scenario"] if r["scenario"] != last else ""
@@ -377,13 +789,17 @@ def front_table(records: Path = RECORDS) -> str:
         nm = _nm(r.get("nm")) + (f" ({_nm(r['integrator_nm'])})" if r.get("integrator_nm") is not None else "")
         mark = "†" if rec.get("provenance") == "transcribed" or r.get("transcribed") else ""
         ctl = f"[{r['controller']}]({r['link']})" if r.get("link") else r["controller"]
-        out.append(f"| {scen} | {ctl} | {_cell(r.get('training'))} | {_cell(r.get('frozen'))} | {nm} | "
-                   f"{r.get('seeds', '—')} | {r.get('commit', rec.get('commit', '—'))}{mark} | "
-                   f"{r.get('machine', rec.get('machine_short', rec.get('machine', '—')))} |")
+        out.append(
+            f"| {scen} | {ctl} | {_cell(r.get('training'))} | {_cell(r.get('frozen'))} | {nm} | "
+            f"{r.get('seeds', '—')} | {r.get('commit', rec.get('commit', '—'))}{mark} | "
+            f"{r.get('machine', rec.get('machine_short', rec.get('machine', '—')))} |"
+        )
     if any(rec.get("provenance") == "transcribed" or r.get("transcribed") for rec, r in rows):
         out.append("")
-        out.append("† transcribed from a dated measurement: its record (`benchmarks/records/NAME.json`) names the "
-                   "section and commit; `python benchmarks/run_all.py --only NAME` re-measures it where NAME is an entry.")
+        out.append(
+            "† transcribed from a dated measurement: its record (`benchmarks/records/NAME.json`) names the "
+            "section and commit; `python benchmarks/run_all.py --only NAME` re-measures it where NAME is an entry."
+        )
     return "\n".join(out)
 
 
@@ -400,11 +816,19 @@ def replace_front_page(text: str, table: str) -> str:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--only", nargs="+", default=None, metavar="NAME",
-                    help="benchmarks to run (default: every entry of BENCHMARKS; a CANDIDATES entry only by name)")
+    ap.add_argument(
+        "--only",
+        nargs="+",
+        default=None,
+        metavar="NAME",
+        help="benchmarks to run (default: every entry of BENCHMARKS; a CANDIDATES entry only by name)",
+    )
     ap.add_argument("--list", action="store_true", help="list the benchmarks and exit")
-    ap.add_argument("--front-page", action="store_true",
-                    help="rebuild the front table of RESULTS.md from benchmarks/records/ (no measurement) and exit")
+    ap.add_argument(
+        "--front-page",
+        action="store_true",
+        help="rebuild the front table of RESULTS.md from benchmarks/records/ (no measurement) and exit",
+    )
     ap.add_argument("--results", default=str(HERE / "RESULTS.md"), help="file to update")
     ap.add_argument("--records", default=str(RECORDS), help="folder of the JSON records")
     args = ap.parse_args(argv)
@@ -426,16 +850,16 @@ def main(argv=None) -> int:
     names = args.only or list(BENCHMARKS)
     unknown = [n for n in names if n not in known]
     if unknown:
-        print(f"run_all: error: unknown benchmark(s) {', '.join(unknown)} (known: {', '.join(known)})",
-              file=sys.stderr)
+        print(f"run_all: error: unknown benchmark(s) {', '.join(unknown)} (known: {', '.join(known)})", file=sys.stderr)
         return 2
     failed = []
     for name in names:
         cmd, _, what = known[name]
         commit, load0, t0 = _commit(), os.getloadavg()[0], time.time()
         print(f"run_all: {name}: {what} ...", file=sys.stderr, flush=True)
-        p = subprocess.run(cmd, capture_output=True, text=True, cwd=HERE.parent,
-                           env=dict(os.environ, OMP_NUM_THREADS="1"))
+        p = subprocess.run(
+            cmd, capture_output=True, text=True, cwd=HERE.parent, env=dict(os.environ, OMP_NUM_THREADS="1")
+        )
         wall = time.time() - t0
         text = path.read_text() if path.exists() else "# Benchmark results\n"
         if p.returncode != 0:
@@ -443,10 +867,12 @@ def main(argv=None) -> int:
             text = mark_failed(text, name, commit, f"exit status {p.returncode}")
             print(p.stderr[-2000:], file=sys.stderr)
         else:
-            stamp = (f"*Regenerated by `benchmarks/run_all.py --only {name}` on "
-                     f"{time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}, commit {commit}, "
-                     f"{platform.machine()} {machine_summary()}, load {load0:.1f} -> {os.getloadavg()[0]:.1f}, "
-                     f"{wall:.0f} s: {what}.*")
+            stamp = (
+                f"*Regenerated by `benchmarks/run_all.py --only {name}` on "
+                f"{time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}, commit {commit}, "
+                f"{platform.machine()} {machine_summary()}, load {load0:.1f} -> {os.getloadavg()[0]:.1f}, "
+                f"{wall:.0f} s: {what}.*"
+            )
             text = replace_block(text, name, f"{stamp}\n\n{_markdown(p.stdout)}")
             write_record(name, cmd, p.stdout, commit, wall, Path(args.records))
         path.write_text(text)

@@ -25,8 +25,21 @@ class NumpyPlant:
 
     reproducible = True  # reset(seed) replays the same disturbance and noise
 
-    def __init__(self, scenario=None, batch=1, device="cpu", n_act=12, delay=2, rms=0.1, wind=0.3,
-                 noise=0.01, gain=1.0, n_waves=40, frame_rate_hz=1000.0, stroke_nm=1000.0):
+    def __init__(
+        self,
+        scenario=None,
+        batch=1,
+        device="cpu",
+        n_act=12,
+        delay=2,
+        rms=0.1,
+        wind=0.3,
+        noise=0.01,
+        gain=1.0,
+        n_waves=40,
+        frame_rate_hz=1000.0,
+        stroke_nm=1000.0,
+    ):
         mask = circular_actuator_mask(n_act)
         self.grid = ActuatorGrid(mask=torch.from_numpy(mask), frame_rate_hz=frame_rate_hz, stroke_nm=stroke_nm)
         self.batch, self.device, self.total_delay = batch, "cpu", delay  # the scenario is not used
@@ -42,7 +55,7 @@ class NumpyPlant:
         ang, wdir = rng.uniform(0, 2 * np.pi, (b, j)), rng.uniform(0, 2 * np.pi, (b, 1))
         k = f[..., None] * np.stack([np.cos(ang), np.sin(ang)], -1)  # (b, j, 2)
         amp = f ** (-11 / 6)
-        self._amp = amp * self.rms * np.sqrt(2 / (amp ** 2).sum(1, keepdims=True))  # total RMS = rms
+        self._amp = amp * self.rms * np.sqrt(2 / (amp**2).sum(1, keepdims=True))  # total RMS = rms
         self._base = 2 * np.pi * k @ self._xy.T + rng.uniform(0, 2 * np.pi, (b, j, 1))  # (b, j, n_valid)
         wind = self.wind * np.concatenate([np.cos(wdir), np.sin(wdir)], -1)  # (b, 2) pitches per frame
         self._omega = 2 * np.pi * np.einsum("bjx,bx->bj", k, wind)  # frozen flow: phase drift per frame
@@ -80,10 +93,14 @@ def main(preset: str = "tiny", out: str | None = None) -> dict:
     print("check_pipeline:", po4ao.check_pipeline(plant))
     out = out or tempfile.mkdtemp(prefix="po4ao-numpy-plant-")
     s = po4ao.run(plant, preset=preset, out=out, progress=False, heldout_frames=1000, log=lambda m: None)
-    print(f"PO4AO (preset {preset}, {s['episodes']} episodes) vs the best-gain integrator (gain "
-          f"{s['integrator_gain']:.2f}) on NumpyPlant, mean ||o||^2 per frame:")
-    print(f"  integrator {s['integrator_residual']:.4g}   PO4AO {s['po4ao_residual']:.4g}   "
-          f"ratio {s['ratio']:.2f} (> 1: PO4AO better)")
+    print(
+        f"PO4AO (preset {preset}, {s['episodes']} episodes) vs the best-gain integrator (gain "
+        f"{s['integrator_gain']:.2f}) on NumpyPlant, mean ||o||^2 per frame:"
+    )
+    print(
+        f"  integrator {s['integrator_residual']:.4g}   PO4AO {s['po4ao_residual']:.4g}   "
+        f"ratio {s['ratio']:.2f} (> 1: PO4AO better)"
+    )
     if s.get("heldout_ratio") is not None:
         print(f"  frozen final policy on held-out seeds {s['heldout_seeds']}: ratio {s['heldout_ratio']:.2f}")
     print(f"run directory: {s['run_dir']} (summary.md, learning_curve.png)")

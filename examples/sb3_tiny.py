@@ -119,8 +119,9 @@ def build_model(algo: str, env, steps: int, seed: int):
         model = sb3.PPO("MlpPolicy", env, n_steps=min(512, steps), batch_size=64, seed=seed, verbose=0)
     else:
         cls = {"sac": sb3.SAC, "td3": sb3.TD3}[algo]
-        model = cls("MlpPolicy", env, buffer_size=max(steps, 1), learning_starts=min(100, steps // 2), seed=seed,
-                    verbose=0)
+        model = cls(
+            "MlpPolicy", env, buffer_size=max(steps, 1), learning_starts=min(100, steps // 2), seed=seed, verbose=0
+        )
     # a logger with no outputs: SB3's default makes an empty SB3-<date> folder in the temp directory per run
     model.set_logger(Logger(folder=None, output_formats=[]))
     return model
@@ -175,19 +176,33 @@ def main(argv=None) -> dict:
         torch.set_num_threads(threads)
 
     frames = int(model.num_timesteps)
-    print(f"{args.algo.upper()} on {ENV_ID}: {frames} training frames (seed {args.seed}, {train_s:.1f} s); "
-          f"evaluation seeds {eval_seeds}")
+    print(
+        f"{args.algo.upper()} on {ENV_ID}: {frames} training frames (seed {args.seed}, {train_s:.1f} s); "
+        f"evaluation seeds {eval_seeds}"
+    )
     print(f"{'controller':<24}{'reward/frame':>14}{'‖o‖²/frame':>14}")
     rows = {"agent": trained, "untrained": untrained, "integrator": integ, "zero": zero}
     names = (f"{args.algo} trained", f"{args.algo} untrained", f"integrator g={gain:.2f}", "zero action")
     for name, r in zip(names, rows.values()):
         print(f"{name:<24}{r['reward']:>14.5f}{r['obs_sq']:>14.5f}")
-    out = {"algo": args.algo, "steps": args.steps, "trained_frames": frames, "train_seed": args.seed,
-           "eval_seed": args.eval_seed, "eval_seeds": eval_seeds, "gain": gain}
+    out = {
+        "algo": args.algo,
+        "steps": args.steps,
+        "trained_frames": frames,
+        "train_seed": args.seed,
+        "eval_seed": args.eval_seed,
+        "eval_seeds": eval_seeds,
+        "gain": gain,
+    }
     for key, r in rows.items():
         out.update({f"{key}_obs_sq": r["obs_sq"], f"{key}_reward": r["reward"]})
-    out.update({"param_change": float((after - before).norm() / before.norm()), "train_episodes": len(train_seeds),
-                "train_s": train_s})
+    out.update(
+        {
+            "param_change": float((after - before).norm() / before.norm()),
+            "train_episodes": len(train_seeds),
+            "train_s": train_s,
+        }
+    )
     if args.json:
         print(json.dumps(out))
     return out

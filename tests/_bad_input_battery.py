@@ -47,13 +47,24 @@ HERE = Path(__file__).resolve()
 CLASSES = ("clear", "edge_ok", "traceback", "unclear", "silent", "data_lost")
 GOOD = ("clear", "edge_ok")
 
-SMALL = ["rl.warmup_episodes=2", "replay.warmup_buffer_episodes=2", "rl.episode_length=60", "mdp.n_history=2",
-         "nn.filters=8", "nn.ensemble_size=2", "training.batch_size=8", "training.warmup_dynamics_steps=10",
-         "training.warmup_policy_steps=5", "training.dynamics_steps=3", "training.policy_steps=2",
-         "integrator.scan_frames=100"]
+SMALL = [
+    "rl.warmup_episodes=2",
+    "replay.warmup_buffer_episodes=2",
+    "rl.episode_length=60",
+    "mdp.n_history=2",
+    "nn.filters=8",
+    "nn.ensemble_size=2",
+    "training.batch_size=8",
+    "training.warmup_dynamics_steps=10",
+    "training.warmup_policy_steps=5",
+    "training.dynamics_steps=3",
+    "training.policy_steps=2",
+    "integrator.scan_frames=100",
+]
 CLI_SMALL = [a for kv in SMALL for a in ("--set", kv)]
-SMALL_KW = {kv.split("=")[0]: float(kv.split("=")[1]) if "." in kv.split("=")[1] else int(kv.split("=")[1])
-            for kv in SMALL}
+SMALL_KW = {
+    kv.split("=")[0]: float(kv.split("=")[1]) if "." in kv.split("=")[1] else int(kv.split("=")[1]) for kv in SMALL
+}
 
 INT = ["integrator", "--scenario", "tiny", "--frames", "50"]
 RUN = ["run", "--scenario", "tiny", "--out", "{tmp}/r", "--episodes", "1", "--checkpoint-every", "1", *CLI_SMALL]
@@ -93,8 +104,9 @@ def OK(name, group, args, check=None, code=0, **kw):
 
 
 def LIB(name, group, exc=("ValueError",), needles=(), expect="error"):
-    CASES.append(Case(name, group, kind="lib", expect=expect, exc=tuple(exc), needles=tuple(needles),
-                      args=[name], code=0))
+    CASES.append(
+        Case(name, group, kind="lib", expect=expect, exc=tuple(exc), needles=tuple(needles), args=[name], code=0)
+    )
 
 
 # ------------------------------------------------------------------------- setup helpers
@@ -115,6 +127,7 @@ def _edit_config(old, new):
         t = p.read_text()
         assert old in t, (old, "not in config.toml")
         p.write_text(t.replace(old, new, 1))
+
     return f
 
 
@@ -123,6 +136,7 @@ def _write(rel, data):
         p = c.tmp / rel if not rel.startswith("run/") else c.run / rel[4:]
         p.parent.mkdir(parents=True, exist_ok=True)
         p.write_bytes(data if isinstance(data, bytes) else data.encode())
+
     return f
 
 
@@ -140,6 +154,7 @@ def _ck_edit(fn):
         d = torch.load(p, weights_only=True)
         d = fn(d)
         torch.save(d, p)
+
     return f
 
 
@@ -168,6 +183,7 @@ def _del_key(*path):
             node = node[k]
         del node[path[-1]]
         return d
+
     return fn
 
 
@@ -178,6 +194,7 @@ def _set_key(value, *path):
             node = node[k]
         node[path[-1]] = value
         return d
+
     return fn
 
 
@@ -205,6 +222,7 @@ def _resumed_to(n):
     def check(c, p):
         eps = [r["episode"] for r in _rows(c)]
         return None if eps == list(range(n)) else f"metrics episodes {eps}, expected 0..{n - 1}"
+
     return check
 
 
@@ -219,6 +237,7 @@ def _not_created(*names):
     def check(c, p):
         made = [n for n in names if (c.tmp / n).exists()]
         return f"created {made}" if made else None
+
     return check
 
 
@@ -227,8 +246,13 @@ def _bench_file(c):
 
     from po4ao.rtc.bench import write_bench
 
-    write_bench(c.tmp / "bench.toml", residual="absent_residual", dm="absent_dm", directory=str(c.tmp),
-                mask=np.ones((4, 4), bool))
+    write_bench(
+        c.tmp / "bench.toml",
+        residual="absent_residual",
+        dm="absent_dm",
+        directory=str(c.tmp),
+        mask=np.ones((4, 4), bool),
+    )
 
 
 # ------------------------------------------------------------------------- integrator
@@ -248,8 +272,13 @@ E("int-scan-frames-zero", "integrator", INT + ["--tune-gain", "--scan-frames", "
 E("int-gain-and-tune-gain", "integrator", INT + ["--gain", "0.3", "--tune-gain"], ["--tune-gain"])
 E("int-scenario-unknown", "integrator", ["integrator", "--scenario", "nope", "--frames", "50"], ["scenario", "nope"])
 E("int-extra-delay-negative", "integrator", INT + ["--extra-delay", "-1"], ["--extra-delay"])
-E("int-tune-gain-all-diverge", "integrator", INT + ["--tune-gain", "--extra-delay", "100", "--scan-frames", "200"],
-  ["no gain", "closes"], code=1)
+E(
+    "int-tune-gain-all-diverge",
+    "integrator",
+    INT + ["--tune-gain", "--extra-delay", "100", "--scan-frames", "200"],
+    ["no gain", "closes"],
+    code=1,
+)
 E("int-seed-negative", "integrator", INT + ["--seed", "-1"], ["--seed"])
 E("int-seed-1e20", "integrator", INT + ["--seed", "1e20"], ["--seed"])
 E("int-threads-negative", "integrator", INT + ["--threads", "-1"], ["--threads"])
@@ -271,8 +300,12 @@ def _not_closed(c, p):
     return None if "did not close" in p.stderr else "no warning that the loop did not close"
 
 
-OK("int-gain-1e9-reported-not-closed", "integrator", ["integrator", "--scenario", "tiny", "--frames", "300", "--gain",
-                                                      "1e9", "--json"], _not_closed)
+OK(
+    "int-gain-1e9-reported-not-closed",
+    "integrator",
+    ["integrator", "--scenario", "tiny", "--frames", "300", "--gain", "1e9", "--json"],
+    _not_closed,
+)
 
 # ------------------------------------------------------------------------- scenario --set, every section
 for name, kv, needles in [
@@ -358,8 +391,15 @@ for name, extra, needles, code in [
     ("run-scenario-unknown", ["--scenario", "nope"], ["scenario", "nope"], 2),
     ("run-extra-delay-negative", ["--extra-delay", "-1"], ["--extra-delay"], 2),
 ]:
-    E(name, "run", RUN + extra, needles, code=code,
-      check=lambda c, p: "a checkpoint was written" if (c.tmp / "r" / "checkpoint.pt").exists() else None)
+    E(
+        name,
+        "run",
+        RUN + extra,
+        needles,
+        code=code,
+        check=lambda c, p: "a checkpoint was written" if (c.tmp / "r" / "checkpoint.pt").exists() else None,
+    )
+
 
 # ------------------------------------------------------------------------- --config files
 def _cfg_from_base(c, seed=None):
@@ -375,32 +415,79 @@ E("cfg-invalid-toml", "config", CFG, ["c.toml", "TOML"], setup=_write("c.toml", 
 E("cfg-binary-garbage", "config", CFG, ["c.toml"], setup=_write("c.toml", bytes(range(256))))
 E("cfg-unknown-section", "config", CFG, ["nope", "c.toml"], setup=_write("c.toml", "[nope]\nx = 1\n"))
 E("cfg-unknown-key", "config", CFG, ["po4ao.rl.nope", "c.toml"], setup=_write("c.toml", "[po4ao.rl]\nnope = 1\n"))
-E("cfg-wrong-type", "config", CFG, ["po4ao.rl.episodes", "c.toml"],
-  setup=_write("c.toml", '[po4ao.rl]\nepisodes = "ten"\n'))
-E("cfg-checkpoint-every-zero", "config", CFG, ["run.checkpoint_every", "c.toml"],
-  setup=_write("c.toml", "[run]\ncheckpoint_every = 0\n"))
-E("cfg-scenario-wrong-type", "config", CFG, ["scenario.dm.n_act", "c.toml"],
-  setup=_write("c.toml", '[scenario.dm]\nn_act = "8"\n'))
-E("cfg-gain-nan", "config", CFG, ["po4ao.integrator.gain", "c.toml"],
-  setup=_write("c.toml", "[po4ao.integrator]\ngain = nan\n"))
+E(
+    "cfg-wrong-type",
+    "config",
+    CFG,
+    ["po4ao.rl.episodes", "c.toml"],
+    setup=_write("c.toml", '[po4ao.rl]\nepisodes = "ten"\n'),
+)
+E(
+    "cfg-checkpoint-every-zero",
+    "config",
+    CFG,
+    ["run.checkpoint_every", "c.toml"],
+    setup=_write("c.toml", "[run]\ncheckpoint_every = 0\n"),
+)
+E(
+    "cfg-scenario-wrong-type",
+    "config",
+    CFG,
+    ["scenario.dm.n_act", "c.toml"],
+    setup=_write("c.toml", '[scenario.dm]\nn_act = "8"\n'),
+)
+E(
+    "cfg-gain-nan",
+    "config",
+    CFG,
+    ["po4ao.integrator.gain", "c.toml"],
+    setup=_write("c.toml", "[po4ao.integrator]\ngain = nan\n"),
+)
 E("cfg-seed-negative", "config", CFG, ["run.seed", "c.toml"], run=True, setup=lambda c: _cfg_from_base(c, "seed = -1"))
-E("cfg-seed-huge", "config", CFG, ["run.seed", "c.toml"], run=True,
-  setup=lambda c: _cfg_from_base(c, "seed = 9223372036854775807"))
+E(
+    "cfg-seed-huge",
+    "config",
+    CFG,
+    ["run.seed", "c.toml"],
+    run=True,
+    setup=lambda c: _cfg_from_base(c, "seed = 9223372036854775807"),
+)
 E("cfg-backend-empty", "config", CFG, ["run.backend", "c.toml"], setup=_write("c.toml", '[run]\nbackend = ""\n'))
 E("cfg-section-not-table", "config", CFG, ["run", "c.toml"], setup=_write("c.toml", "run = 3\n"))
 
 
-OK("cfg-a-runs-config-toml", "config", CFG + ["--episodes", "1", "--json"],
-   lambda c, p: None if (_last_json(p) or {}).get("episodes") == 3 else f"summary {_last_json(p)}",
-   setup=_cfg_from_base, run=True)
+OK(
+    "cfg-a-runs-config-toml",
+    "config",
+    CFG + ["--episodes", "1", "--json"],
+    lambda c, p: None if (_last_json(p) or {}).get("episodes") == 3 else f"summary {_last_json(p)}",
+    setup=_cfg_from_base,
+    run=True,
+)
 
 # ------------------------------------------------------------------------- run directories
-E("dir-out-holds-a-run", "rundir", ["run", "--scenario", "tiny", "--out", "{run}", *CLI_SMALL, "--episodes", "1"],
-  ["already holds a run", "--overwrite"], run=True, preserve=True)
-E("dir-out-is-a-file", "rundir", ["run", "--scenario", "tiny", "--out", "{tmp}/afile", *CLI_SMALL],
-  ["afile", "not a directory"], setup=_write("afile", "keep me"))
-E("dir-out-under-a-file", "rundir", ["run", "--scenario", "tiny", "--out", "{tmp}/afile/sub", *CLI_SMALL],
-  ["afile"], setup=_write("afile", "keep me"))
+E(
+    "dir-out-holds-a-run",
+    "rundir",
+    ["run", "--scenario", "tiny", "--out", "{run}", *CLI_SMALL, "--episodes", "1"],
+    ["already holds a run", "--overwrite"],
+    run=True,
+    preserve=True,
+)
+E(
+    "dir-out-is-a-file",
+    "rundir",
+    ["run", "--scenario", "tiny", "--out", "{tmp}/afile", *CLI_SMALL],
+    ["afile", "not a directory"],
+    setup=_write("afile", "keep me"),
+)
+E(
+    "dir-out-under-a-file",
+    "rundir",
+    ["run", "--scenario", "tiny", "--out", "{tmp}/afile/sub", *CLI_SMALL],
+    ["afile"],
+    setup=_write("afile", "keep me"),
+)
 
 
 def _foreign_kept(c, p):
@@ -419,80 +506,309 @@ def _overwritten(c, p):
     return None if s.get("seed") == 3 and [r["episode"] for r in _rows(c)] == [0, 1, 2] else f"summary {s}"
 
 
-OK("dir-overwrite", "rundir", ["run", "--scenario", "tiny", "--out", "{run}", "--overwrite", "--seed", "3",
-                               *CLI_SMALL, "--episodes", "1", "--json"], _overwritten, run=True,
-   setup=_write("run/notes.txt", "mine"))
+OK(
+    "dir-overwrite",
+    "rundir",
+    [
+        "run",
+        "--scenario",
+        "tiny",
+        "--out",
+        "{run}",
+        "--overwrite",
+        "--seed",
+        "3",
+        *CLI_SMALL,
+        "--episodes",
+        "1",
+        "--json",
+    ],
+    _overwritten,
+    run=True,
+    setup=_write("run/notes.txt", "mine"),
+)
 E("dir-resume-missing", "rundir", ["run", "--resume", "{tmp}/nope"], ["nope"], check=_not_created("nope"))
-E("dir-resume-a-file", "rundir", ["run", "--resume", "{tmp}/afile"], ["afile: is not a directory"],
-  setup=_write("afile", "x"))
-E("dir-resume-empty-dir", "rundir", ["run", "--resume", "{tmp}/empty"], ["config.toml"],
-  setup=lambda c: (c.tmp / "empty").mkdir())
+E(
+    "dir-resume-a-file",
+    "rundir",
+    ["run", "--resume", "{tmp}/afile"],
+    ["afile: is not a directory"],
+    setup=_write("afile", "x"),
+)
+E(
+    "dir-resume-empty-dir",
+    "rundir",
+    ["run", "--resume", "{tmp}/empty"],
+    ["config.toml"],
+    setup=lambda c: (c.tmp / "empty").mkdir(),
+)
 E("dir-resume-with-seed", "rundir", RESUME + ["--seed", "3"], ["--seed", "--resume"], run=True, preserve=True)
-E("dir-resume-with-set", "rundir", RESUME + ["--set", "atmosphere.wind_scale=2.0"], ["--set", "--resume"], run=True,
-  preserve=True)
+E(
+    "dir-resume-with-set",
+    "rundir",
+    RESUME + ["--set", "atmosphere.wind_scale=2.0"],
+    ["--set", "--resume"],
+    run=True,
+    preserve=True,
+)
 E("dir-resume-with-scenario", "rundir", RESUME + ["--scenario", "ghost-like"], ["--scenario"], run=True, preserve=True)
 E("dir-resume-and-overwrite", "rundir", RESUME + ["--overwrite"], ["--overwrite"], run=True, preserve=True)
-E("dir-resume-below-done", "rundir", ["run", "--resume", "{run}", "--episodes", "0"],
-  ["rl.episodes", "nothing was changed"], run=True, preserve=True)
+E(
+    "dir-resume-below-done",
+    "rundir",
+    ["run", "--resume", "{run}", "--episodes", "0"],
+    ["rl.episodes", "nothing was changed"],
+    run=True,
+    preserve=True,
+)
 E("dir-resume-locked", "rundir", RESUME, ["in use by PID", "battery"], run=True, preserve=True, setup=_lock)
-E("dir-resume-config-deleted", "rundir", RESUME, ["config.toml"], run=True, preserve=True,
-  setup=lambda c: (c.run / "config.toml").unlink())
-E("dir-resume-config-invalid-value", "rundir", RESUME, ["run.checkpoint_every", "config.toml"], run=True,
-  preserve=True, setup=_edit_config("checkpoint_every = 1", "checkpoint_every = 0"))
-E("dir-resume-config-invalid-toml", "rundir", RESUME, ["config.toml", "TOML"], run=True, preserve=True,
-  setup=_edit_config("[run]", "[run"))
-E("dir-resume-config-unknown-key", "rundir", RESUME, ["run.sede", "config.toml"], run=True, preserve=True,
-  setup=_edit_config("seed = 0", "sede = 0"))
-E("dir-resume-config-not-utf8", "rundir", RESUME, ["config.toml", "UTF-8"], run=True, preserve=True,
-  setup=_write("run/config.toml", b"\xff\xfe not utf-8"))
-E("dir-resume-config-history-changed", "rundir", RESUME, ["n_history", "checkpoint 2 vs run 3"], run=True,
-  preserve=True, setup=_edit_config("n_history = 2", "n_history = 3"))
-E("dir-resume-config-delay-changed", "rundir", RESUME, ["plant_delay_frames"], run=True, preserve=True,
-  setup=_edit_config("extra_delay_frames = 0", "extra_delay_frames = 2"))
+E(
+    "dir-resume-config-deleted",
+    "rundir",
+    RESUME,
+    ["config.toml"],
+    run=True,
+    preserve=True,
+    setup=lambda c: (c.run / "config.toml").unlink(),
+)
+E(
+    "dir-resume-config-invalid-value",
+    "rundir",
+    RESUME,
+    ["run.checkpoint_every", "config.toml"],
+    run=True,
+    preserve=True,
+    setup=_edit_config("checkpoint_every = 1", "checkpoint_every = 0"),
+)
+E(
+    "dir-resume-config-invalid-toml",
+    "rundir",
+    RESUME,
+    ["config.toml", "TOML"],
+    run=True,
+    preserve=True,
+    setup=_edit_config("[run]", "[run"),
+)
+E(
+    "dir-resume-config-unknown-key",
+    "rundir",
+    RESUME,
+    ["run.sede", "config.toml"],
+    run=True,
+    preserve=True,
+    setup=_edit_config("seed = 0", "sede = 0"),
+)
+E(
+    "dir-resume-config-not-utf8",
+    "rundir",
+    RESUME,
+    ["config.toml", "UTF-8"],
+    run=True,
+    preserve=True,
+    setup=_write("run/config.toml", b"\xff\xfe not utf-8"),
+)
+E(
+    "dir-resume-config-history-changed",
+    "rundir",
+    RESUME,
+    ["n_history", "checkpoint 2 vs run 3"],
+    run=True,
+    preserve=True,
+    setup=_edit_config("n_history = 2", "n_history = 3"),
+)
+E(
+    "dir-resume-config-delay-changed",
+    "rundir",
+    RESUME,
+    ["plant_delay_frames"],
+    run=True,
+    preserve=True,
+    setup=_edit_config("extra_delay_frames = 0", "extra_delay_frames = 2"),
+)
 
 # checkpoints
 E("ck-truncated", "checkpoint", RESUME, ["checkpoint.pt", "corrupt"], run=True, preserve=True, setup=_truncate_ck)
-E("ck-garbage", "checkpoint", RESUME, ["checkpoint.pt", "corrupt"], run=True, preserve=True,
-  setup=_write("run/checkpoint.pt", os.urandom(4096)))
-E("ck-empty-file", "checkpoint", RESUME, ["checkpoint.pt"], run=True, preserve=True,
-  setup=_write("run/checkpoint.pt", b""))
-E("ck-crafted-pickle", "checkpoint", RESUME, ["checkpoint.pt", "unsafe"], run=True, preserve=True, setup=_crafted,
-  check=_not_pwned)
-E("ck-missing-loop", "checkpoint", RESUME, ["checkpoint.pt", "'loop'"], run=True, preserve=True,
-  setup=_ck_edit(_del_key("loop")))
-E("ck-missing-trainer", "checkpoint", RESUME, ["checkpoint.pt", "'trainer'"], run=True, preserve=True,
-  setup=_ck_edit(_del_key("trainer")))
-E("ck-nan-weights", "checkpoint", RESUME, ["checkpoint.pt", "non-finite"], run=True, preserve=True,
-  setup=_ck_edit(_nan_policy))
-E("ck-not-a-dict", "checkpoint", RESUME, ["checkpoint.pt", "not a po4ao checkpoint"], run=True, preserve=True,
-  setup=_ck_edit(lambda d: [1, 2, 3]))
-E("ck-other-version", "checkpoint", RESUME, ["checkpoint.pt", "version"], run=True, preserve=True,
-  setup=_ck_edit(_set_key(99, "version")))
-E("ck-episode-wrong-type", "checkpoint", RESUME, ["checkpoint.pt", "episode"], run=True, preserve=True,
-  setup=_ck_edit(_set_key("three", "episode")))
-E("ck-episode-negative", "checkpoint", RESUME, ["checkpoint.pt", "episode"], run=True, preserve=True,
-  setup=_ck_edit(_set_key(-4, "episode")))
-E("ck-buffer-wrong-shape", "checkpoint", RESUME, ["checkpoint.pt", "buffer"], run=True, preserve=True,
-  setup=_ck_edit(lambda d: _set_key(d["replay_buffer"]["obs"][..., :3].clone(), "replay_buffer", "obs")(d)))
-E("ck-a-directory", "checkpoint", RESUME, ["checkpoint.pt"], run=True, preserve=True,
-  setup=lambda c: ((c.run / "checkpoint.pt").unlink(), (c.run / "checkpoint.pt").mkdir()))
+E(
+    "ck-garbage",
+    "checkpoint",
+    RESUME,
+    ["checkpoint.pt", "corrupt"],
+    run=True,
+    preserve=True,
+    setup=_write("run/checkpoint.pt", os.urandom(4096)),
+)
+E(
+    "ck-empty-file",
+    "checkpoint",
+    RESUME,
+    ["checkpoint.pt"],
+    run=True,
+    preserve=True,
+    setup=_write("run/checkpoint.pt", b""),
+)
+E(
+    "ck-crafted-pickle",
+    "checkpoint",
+    RESUME,
+    ["checkpoint.pt", "unsafe"],
+    run=True,
+    preserve=True,
+    setup=_crafted,
+    check=_not_pwned,
+)
+E(
+    "ck-missing-loop",
+    "checkpoint",
+    RESUME,
+    ["checkpoint.pt", "'loop'"],
+    run=True,
+    preserve=True,
+    setup=_ck_edit(_del_key("loop")),
+)
+E(
+    "ck-missing-trainer",
+    "checkpoint",
+    RESUME,
+    ["checkpoint.pt", "'trainer'"],
+    run=True,
+    preserve=True,
+    setup=_ck_edit(_del_key("trainer")),
+)
+E(
+    "ck-nan-weights",
+    "checkpoint",
+    RESUME,
+    ["checkpoint.pt", "non-finite"],
+    run=True,
+    preserve=True,
+    setup=_ck_edit(_nan_policy),
+)
+E(
+    "ck-not-a-dict",
+    "checkpoint",
+    RESUME,
+    ["checkpoint.pt", "not a po4ao checkpoint"],
+    run=True,
+    preserve=True,
+    setup=_ck_edit(lambda d: [1, 2, 3]),
+)
+E(
+    "ck-other-version",
+    "checkpoint",
+    RESUME,
+    ["checkpoint.pt", "version"],
+    run=True,
+    preserve=True,
+    setup=_ck_edit(_set_key(99, "version")),
+)
+E(
+    "ck-episode-wrong-type",
+    "checkpoint",
+    RESUME,
+    ["checkpoint.pt", "episode"],
+    run=True,
+    preserve=True,
+    setup=_ck_edit(_set_key("three", "episode")),
+)
+E(
+    "ck-episode-negative",
+    "checkpoint",
+    RESUME,
+    ["checkpoint.pt", "episode"],
+    run=True,
+    preserve=True,
+    setup=_ck_edit(_set_key(-4, "episode")),
+)
+E(
+    "ck-buffer-wrong-shape",
+    "checkpoint",
+    RESUME,
+    ["checkpoint.pt", "buffer"],
+    run=True,
+    preserve=True,
+    setup=_ck_edit(lambda d: _set_key(d["replay_buffer"]["obs"][..., :3].clone(), "replay_buffer", "obs")(d)),
+)
+E(
+    "ck-a-directory",
+    "checkpoint",
+    RESUME,
+    ["checkpoint.pt"],
+    run=True,
+    preserve=True,
+    setup=lambda c: ((c.run / "checkpoint.pt").unlink(), (c.run / "checkpoint.pt").mkdir()),
+)
 
 # metrics and caches
-OK("metrics-torn-last-line", "rundir", RESUME, _resumed_to(4), run=True,
-   setup=lambda c: open(c.run / "metrics.jsonl", "a").write('{"episode": 3, "phase": "po4a'))
-E("metrics-corrupt-line", "rundir", RESUME, ["metrics.jsonl", "line 2"], run=True, preserve=True,
-  setup=lambda c: _write("run/metrics.jsonl", (c.run / "metrics.jsonl").read_text().replace("\n", "\nnot json\n", 1))(c))
-E("metrics-not-utf8", "rundir", RESUME, ["metrics.jsonl"], run=True, preserve=True,
-  setup=lambda c: _write("run/metrics.jsonl", b"\xff\xfe\n" + (c.run / "metrics.jsonl").read_bytes())(c))
-E("metrics-deleted", "rundir", RESUME, ["metrics.jsonl"], run=True, preserve=True,
-  setup=lambda c: (c.run / "metrics.jsonl").unlink())
-E("metrics-rows-missing", "rundir", RESUME, ["metrics.jsonl"], run=True, preserve=True,
-  setup=lambda c: _write("run/metrics.jsonl", (c.run / "metrics.jsonl").read_text().split("\n", 1)[0] + "\n")(c))
-OK("cache-integrator-json-corrupt", "rundir", RESUME, _resumed_to(4), run=True,
-   setup=_write("run/integrator.json", "{not json"))
-OK("cache-integrator-json-a-list", "rundir", RESUME, _resumed_to(4), run=True, setup=_write("run/integrator.json", "[]"))
-OK("cache-integrator-json-not-utf8", "rundir", RESUME, _resumed_to(4), run=True,
-   setup=_write("run/integrator.json", b"\xff\xfe"))
+OK(
+    "metrics-torn-last-line",
+    "rundir",
+    RESUME,
+    _resumed_to(4),
+    run=True,
+    setup=lambda c: open(c.run / "metrics.jsonl", "a").write('{"episode": 3, "phase": "po4a'),
+)
+E(
+    "metrics-corrupt-line",
+    "rundir",
+    RESUME,
+    ["metrics.jsonl", "line 2"],
+    run=True,
+    preserve=True,
+    setup=lambda c: _write("run/metrics.jsonl", (c.run / "metrics.jsonl").read_text().replace("\n", "\nnot json\n", 1))(
+        c
+    ),
+)
+E(
+    "metrics-not-utf8",
+    "rundir",
+    RESUME,
+    ["metrics.jsonl"],
+    run=True,
+    preserve=True,
+    setup=lambda c: _write("run/metrics.jsonl", b"\xff\xfe\n" + (c.run / "metrics.jsonl").read_bytes())(c),
+)
+E(
+    "metrics-deleted",
+    "rundir",
+    RESUME,
+    ["metrics.jsonl"],
+    run=True,
+    preserve=True,
+    setup=lambda c: (c.run / "metrics.jsonl").unlink(),
+)
+E(
+    "metrics-rows-missing",
+    "rundir",
+    RESUME,
+    ["metrics.jsonl"],
+    run=True,
+    preserve=True,
+    setup=lambda c: _write("run/metrics.jsonl", (c.run / "metrics.jsonl").read_text().split("\n", 1)[0] + "\n")(c),
+)
+OK(
+    "cache-integrator-json-corrupt",
+    "rundir",
+    RESUME,
+    _resumed_to(4),
+    run=True,
+    setup=_write("run/integrator.json", "{not json"),
+)
+OK(
+    "cache-integrator-json-a-list",
+    "rundir",
+    RESUME,
+    _resumed_to(4),
+    run=True,
+    setup=_write("run/integrator.json", "[]"),
+)
+OK(
+    "cache-integrator-json-not-utf8",
+    "rundir",
+    RESUME,
+    _resumed_to(4),
+    run=True,
+    setup=_write("run/integrator.json", b"\xff\xfe"),
+)
 
 
 def _short_ref(c):
@@ -502,40 +818,112 @@ def _short_ref(c):
     p.write_text(json.dumps(d))
 
 
-OK("cache-integrator-json-right-key-short", "rundir", ["run", "--resume", "{run}", "--json"],
-   lambda c, p: _resumed_to(3)(c, p) or (None if (_last_json(p) or {}).get("ratio") else f"summary {_last_json(p)}"),
-   run=True, setup=_short_ref)
-OK("dir-resume-a-finished-run", "rundir", ["run", "--resume", "{run}", "--json"],
-   lambda c, p: _resumed_to(3)(c, p) or (None if (_last_json(p) or {}).get("episodes") == 3 else f"summary {_last_json(p)}"),
-   run=True)
-OK("cache-gain-scan-json-corrupt", "rundir", RESUME, _resumed_to(4), run=True,
-   setup=_write("run/gain_scan.json", "{not json"))
-OK("cache-stale-temporary", "rundir", RESUME,
-   lambda c, p: _resumed_to(4)(c, p) or ("temporary left" if list(c.run.glob(".*.tmp")) else None), run=True,
-   setup=_write("run/.checkpoint.pt.abc.tmp", b"half"))
+OK(
+    "cache-integrator-json-right-key-short",
+    "rundir",
+    ["run", "--resume", "{run}", "--json"],
+    lambda c, p: _resumed_to(3)(c, p) or (None if (_last_json(p) or {}).get("ratio") else f"summary {_last_json(p)}"),
+    run=True,
+    setup=_short_ref,
+)
+OK(
+    "dir-resume-a-finished-run",
+    "rundir",
+    ["run", "--resume", "{run}", "--json"],
+    lambda c, p: (
+        _resumed_to(3)(c, p) or (None if (_last_json(p) or {}).get("episodes") == 3 else f"summary {_last_json(p)}")
+    ),
+    run=True,
+)
+OK(
+    "cache-gain-scan-json-corrupt",
+    "rundir",
+    RESUME,
+    _resumed_to(4),
+    run=True,
+    setup=_write("run/gain_scan.json", "{not json"),
+)
+OK(
+    "cache-stale-temporary",
+    "rundir",
+    RESUME,
+    lambda c, p: _resumed_to(4)(c, p) or ("temporary left" if list(c.run.glob(".*.tmp")) else None),
+    run=True,
+    setup=_write("run/.checkpoint.pt.abc.tmp", b"half"),
+)
 
 # --pretrained
 PRE = ["run", "--scenario", "tiny", "--out", "{tmp}/p", *CLI_SMALL, "--episodes", "1"]
-E("pre-missing", "pretrained", PRE + ["--pretrained", "{tmp}/nope"], ["nope"], check=_not_created("nope", "p/checkpoint.pt"))
+E(
+    "pre-missing",
+    "pretrained",
+    PRE + ["--pretrained", "{tmp}/nope"],
+    ["nope"],
+    check=_not_created("nope", "p/checkpoint.pt"),
+)
 E("pre-a-file", "pretrained", PRE + ["--pretrained", "{tmp}/afile"], ["afile"], setup=_write("afile", "x"))
-E("pre-no-checkpoint", "pretrained", PRE + ["--pretrained", "{tmp}/empty"], ["checkpoint"],
-  setup=lambda c: (c.tmp / "empty").mkdir())
+E(
+    "pre-no-checkpoint",
+    "pretrained",
+    PRE + ["--pretrained", "{tmp}/empty"],
+    ["checkpoint"],
+    setup=lambda c: (c.tmp / "empty").mkdir(),
+)
 E("pre-crafted", "pretrained", PRE + ["--pretrained", "{run}"], ["unsafe"], run=True, setup=_crafted, check=_not_pwned)
-E("pre-delay-mismatch", "pretrained", PRE + ["--pretrained", "{run}", "--extra-delay", "2"], ["plant_delay_frames"],
-  run=True, preserve=True)
-E("pre-nan-weights", "pretrained", PRE + ["--pretrained", "{run}"], ["non-finite"], run=True,
-  setup=_ck_edit(_nan_policy))
-E("pre-not-trained", "pretrained", PRE + ["--pretrained", "{run}"], ["warm-up"], run=True,
-  setup=_ck_edit(_set_key(False, "trained")))
-E("pre-into-itself", "pretrained", ["run", "--scenario", "tiny", "--out", "{run}", "--pretrained", "{run}", *CLI_SMALL],
-  ["already holds a run"], run=True, preserve=True)
+E(
+    "pre-delay-mismatch",
+    "pretrained",
+    PRE + ["--pretrained", "{run}", "--extra-delay", "2"],
+    ["plant_delay_frames"],
+    run=True,
+    preserve=True,
+)
+E(
+    "pre-nan-weights",
+    "pretrained",
+    PRE + ["--pretrained", "{run}"],
+    ["non-finite"],
+    run=True,
+    setup=_ck_edit(_nan_policy),
+)
+E(
+    "pre-not-trained",
+    "pretrained",
+    PRE + ["--pretrained", "{run}"],
+    ["warm-up"],
+    run=True,
+    setup=_ck_edit(_set_key(False, "trained")),
+)
+E(
+    "pre-into-itself",
+    "pretrained",
+    ["run", "--scenario", "tiny", "--out", "{run}", "--pretrained", "{run}", *CLI_SMALL],
+    ["already holds a run"],
+    run=True,
+    preserve=True,
+)
 E("pre-with-resume", "pretrained", RESUME + ["--pretrained", "{run}"], ["--pretrained"], run=True, preserve=True)
 
 
-
 def _pretrained_run(c):
-    p = _cli(["run", "--scenario", "tiny", "--pretrained", str(c.run), "--out", str(c.tmp / "p"), *CLI_SMALL,
-              "--episodes", "1", "--checkpoint-every", "1", "--json"], 300)
+    p = _cli(
+        [
+            "run",
+            "--scenario",
+            "tiny",
+            "--pretrained",
+            str(c.run),
+            "--out",
+            str(c.tmp / "p"),
+            *CLI_SMALL,
+            "--episodes",
+            "1",
+            "--checkpoint-every",
+            "1",
+            "--json",
+        ],
+        300,
+    )
     assert p.returncode == 0, p.stderr[-2000:]
     c.first = _last_json(p)
 
@@ -546,37 +934,97 @@ def _pretrained_resumed(c, p):
     if eps != [2, 3]:
         return f"metrics episodes {eps}, expected [2, 3]"
     if s.get("warmup_episodes") != 0 or s.get("first_episode_ratio") != c.first.get("first_episode_ratio"):
-        return (f"the resumed summary compares other episodes: warm-up {s.get('warmup_episodes')}, first-episode "
-                f"ratio {s.get('first_episode_ratio')} (before the resume {c.first.get('first_episode_ratio')})")
+        return (
+            f"the resumed summary compares other episodes: warm-up {s.get('warmup_episodes')}, first-episode "
+            f"ratio {s.get('first_episode_ratio')} (before the resume {c.first.get('first_episode_ratio')})"
+        )
     return None
 
 
-OK("pre-run-then-resume", "pretrained", ["run", "--resume", "{tmp}/p", "--episodes", "2", "--json"],
-   _pretrained_resumed, run=True, setup=_pretrained_run, timeout=300)
-E("pre-overwrite-itself", "pretrained", ["run", "--scenario", "tiny", "--out", "{run}", "--overwrite", "--pretrained",
-                                         "{run}", *CLI_SMALL], ["pretrained", "itself"], run=True,
-  preserve=True)
-E("dir-overwrite-with-bad-input", "rundir", ["run", "--scenario", "tiny", "--out", "{run}", "--overwrite", "--device",
-                                             "tpu", *CLI_SMALL], ["device.inference"], run=True, preserve=True)
+OK(
+    "pre-run-then-resume",
+    "pretrained",
+    ["run", "--resume", "{tmp}/p", "--episodes", "2", "--json"],
+    _pretrained_resumed,
+    run=True,
+    setup=_pretrained_run,
+    timeout=300,
+)
+E(
+    "pre-overwrite-itself",
+    "pretrained",
+    ["run", "--scenario", "tiny", "--out", "{run}", "--overwrite", "--pretrained", "{run}", *CLI_SMALL],
+    ["pretrained", "itself"],
+    run=True,
+    preserve=True,
+)
+E(
+    "dir-overwrite-with-bad-input",
+    "rundir",
+    ["run", "--scenario", "tiny", "--out", "{run}", "--overwrite", "--device", "tpu", *CLI_SMALL],
+    ["device.inference"],
+    run=True,
+    preserve=True,
+)
 
 # export-onnx
 E("onnx-missing", "export-onnx", ["export-onnx", "{tmp}/nope"], ["nope"], check=_not_created("nope"))
 E("onnx-a-file", "export-onnx", ["export-onnx", "{tmp}/afile"], ["afile"], setup=_write("afile", "x"))
-E("onnx-no-config", "export-onnx", ["export-onnx", "{tmp}/empty"], ["config.toml"], setup=lambda c: (c.tmp / "empty").mkdir())
-E("onnx-no-checkpoint", "export-onnx", ["export-onnx", "{run}"], ["checkpoint"], run=True,
-  setup=lambda c: (c.run / "checkpoint.pt").unlink())
+E(
+    "onnx-no-config",
+    "export-onnx",
+    ["export-onnx", "{tmp}/empty"],
+    ["config.toml"],
+    setup=lambda c: (c.tmp / "empty").mkdir(),
+)
+E(
+    "onnx-no-checkpoint",
+    "export-onnx",
+    ["export-onnx", "{run}"],
+    ["checkpoint"],
+    run=True,
+    setup=lambda c: (c.run / "checkpoint.pt").unlink(),
+)
 E("onnx-truncated", "export-onnx", ["export-onnx", "{run}"], ["checkpoint.pt", "corrupt"], run=True, setup=_truncate_ck)
 E("onnx-crafted", "export-onnx", ["export-onnx", "{run}"], ["unsafe"], run=True, setup=_crafted, check=_not_pwned)
-E("onnx-config-mismatch", "export-onnx", ["export-onnx", "{run}"], ["does not match"], run=True,
-  setup=_edit_config("filters = 8", "filters = 16"))
+E(
+    "onnx-config-mismatch",
+    "export-onnx",
+    ["export-onnx", "{run}"],
+    ["does not match"],
+    run=True,
+    setup=_edit_config("filters = 8", "filters = 16"),
+)
 E("onnx-no-policy", "export-onnx", ["export-onnx", "{run}"], ["policy"], run=True, setup=_ck_edit(_del_key("trainer")))
-E("onnx-policy-without-mask", "export-onnx", ["export-onnx", "{run}"], ["mask"], run=True,
-  setup=_ck_edit(_del_key("trainer", "policy", "mask")))
-E("onnx-out-dir-missing", "export-onnx", ["export-onnx", "{run}", "--out", "{tmp}/nodir/p.onnx"],
-  ["nodir/p.onnx: No such file"], run=True)
-E("onnx-out-is-a-directory", "export-onnx", ["export-onnx", "{run}", "--out", "{tmp}"], ["{tmp}: Is a directory"], run=True)
-OK("onnx-writes-the-policy", "export-onnx", ["export-onnx", "{run}", "--out", "{tmp}/p.onnx", "--json"],
-   lambda c, p: None if (c.tmp / "p.onnx").stat().st_size > 1000 else "empty ONNX file", run=True)
+E(
+    "onnx-policy-without-mask",
+    "export-onnx",
+    ["export-onnx", "{run}"],
+    ["mask"],
+    run=True,
+    setup=_ck_edit(_del_key("trainer", "policy", "mask")),
+)
+E(
+    "onnx-out-dir-missing",
+    "export-onnx",
+    ["export-onnx", "{run}", "--out", "{tmp}/nodir/p.onnx"],
+    ["nodir/p.onnx: No such file"],
+    run=True,
+)
+E(
+    "onnx-out-is-a-directory",
+    "export-onnx",
+    ["export-onnx", "{run}", "--out", "{tmp}"],
+    ["{tmp}: Is a directory"],
+    run=True,
+)
+OK(
+    "onnx-writes-the-policy",
+    "export-onnx",
+    ["export-onnx", "{run}", "--out", "{tmp}/p.onnx", "--json"],
+    lambda c, p: None if (c.tmp / "p.onnx").stat().st_size > 1000 else "empty ONNX file",
+    run=True,
+)
 
 # ------------------------------------------------------------------------- bench sim / train / latency
 BSIM = ["bench", "sim", "--scenario", "tiny", "--frames", "100", "--batch", "2"]
@@ -614,19 +1062,50 @@ E("val-scenario-unknown", "validate", VAL + ["--scenario", "nope"], ["nope"])
 # ------------------------------------------------------------------------- rtc check / selftest / bench-emulator
 E("rtcc-bench-missing", "rtc", ["rtc", "check", "--bench", "{tmp}/nope.toml"], ["nope.toml"])
 E("rtcc-bench-a-directory", "rtc", ["rtc", "check", "--bench", "{tmp}"], ["{tmp}"])
-E("rtcc-bench-invalid-toml", "rtc", ["rtc", "check", "--bench", "{tmp}/b.toml"], ["b.toml", "TOML"],
-  setup=_write("b.toml", "[streams\n"))
-E("rtcc-bench-unknown-section", "rtc", ["rtc", "check", "--bench", "{tmp}/b.toml"], ["nope", "b.toml"],
-  setup=_write("b.toml", "[nope]\nx = 1\n"))
-E("rtcc-bench-not-utf8", "rtc", ["rtc", "check", "--bench", "{tmp}/b.toml"], ["b.toml"],
-  setup=_write("b.toml", b"\xff\xfe"))
+E(
+    "rtcc-bench-invalid-toml",
+    "rtc",
+    ["rtc", "check", "--bench", "{tmp}/b.toml"],
+    ["b.toml", "TOML"],
+    setup=_write("b.toml", "[streams\n"),
+)
+E(
+    "rtcc-bench-unknown-section",
+    "rtc",
+    ["rtc", "check", "--bench", "{tmp}/b.toml"],
+    ["nope", "b.toml"],
+    setup=_write("b.toml", "[nope]\nx = 1\n"),
+)
+E(
+    "rtcc-bench-not-utf8",
+    "rtc",
+    ["rtc", "check", "--bench", "{tmp}/b.toml"],
+    ["b.toml"],
+    setup=_write("b.toml", b"\xff\xfe"),
+)
 E("rtcc-streams-absent", "rtc", ["rtc", "check", "--bench", "{tmp}/bench.toml"], ["absent_residual"], setup=_bench_file)
 E("rtcc-no-bench", "rtc", ["rtc", "check"], ["--bench"])
-E("rtcc-poke-nan", "rtc", ["rtc", "check", "--bench", "{tmp}/bench.toml", "--poke", "nan"], ["--poke"], setup=_bench_file)
-E("rtcc-max-delay-negative", "rtc", ["rtc", "check", "--bench", "{tmp}/bench.toml", "--max-delay", "-1"],
-  ["--max-delay"], setup=_bench_file)
-E("rtcc-cycles-zero", "rtc", ["rtc", "check", "--bench", "{tmp}/bench.toml", "--cycles", "0"], ["--cycles"],
-  setup=_bench_file)
+E(
+    "rtcc-poke-nan",
+    "rtc",
+    ["rtc", "check", "--bench", "{tmp}/bench.toml", "--poke", "nan"],
+    ["--poke"],
+    setup=_bench_file,
+)
+E(
+    "rtcc-max-delay-negative",
+    "rtc",
+    ["rtc", "check", "--bench", "{tmp}/bench.toml", "--max-delay", "-1"],
+    ["--max-delay"],
+    setup=_bench_file,
+)
+E(
+    "rtcc-cycles-zero",
+    "rtc",
+    ["rtc", "check", "--bench", "{tmp}/bench.toml", "--cycles", "0"],
+    ["--cycles"],
+    setup=_bench_file,
+)
 SELF = ["rtc", "selftest", "--frames", "50"]
 E("rtcs-frames-zero", "rtc", SELF + ["--frames", "0"], ["--frames"])
 E("rtcs-frames-negative", "rtc", SELF + ["--frames", "-5"], ["--frames"])
@@ -647,9 +1126,15 @@ E("emu-prefix-with-slash", "rtc", EMU + ["--prefix", "a/b"], ["--prefix"], timeo
 E("emu-spin-negative", "rtc", EMU + ["--spin-us", "-1"], ["--spin-us"], timeout=40)
 E("emu-format-bogus", "rtc", EMU + ["--format", "fits"], ["--format"], timeout=40)
 E("emu-set-out-of-range", "rtc", EMU + ["--set", "dm.n_act=2"], ["dm.n_act"], timeout=40)
-E("emu-write-bench-under-a-file", "rtc", EMU + ["--write-bench", "{tmp}/afile/b.toml"], ["--write-bench", "afile"],
-  timeout=40,
-  setup=_write("afile", "x"))
+E(
+    "emu-write-bench-under-a-file",
+    "rtc",
+    EMU + ["--write-bench", "{tmp}/afile/b.toml"],
+    ["--write-bench", "afile"],
+    timeout=40,
+    setup=_write("afile", "x"),
+)
+
 
 # ------------------------------------------------------------------------- signals
 def _sig_resumable(phase_done):
@@ -665,18 +1150,47 @@ def _sig_resumable(phase_done):
             if ck["episode"] != n or n < 1:
                 return f"checkpoint at episode {ck['episode']} but {n} metrics rows"
         return None if "--resume" in p.stderr else "no resume hint"
+
     return check
 
 
 SIG = ["run", "--scenario", "tiny", "--out", "{tmp}/r", "--checkpoint-every", "50", *CLI_SMALL]
-CASES.append(Case("sig-int-in-po4ao-episodes", "signal", kind="signal", expect="ok", code=130,
-                  args=SIG + ["--episodes", "40"], signal_at="episode 3/", check=_sig_resumable(True)))
-CASES.append(Case("sig-int-in-gain-scan", "signal", kind="signal", expect="ok", code=130,
-                  args=SIG + ["--set", "integrator.scan_frames=20000"], signal_at="gain scan on",
-                  check=_sig_resumable(False)))
-CASES.append(Case("sig-int-in-thread-mode", "signal", kind="signal", expect="ok", code=130,
-                  args=SIG + ["--episodes", "40", "--parallel", "thread"], signal_at="episode 3/",
-                  check=_sig_resumable(True)))
+CASES.append(
+    Case(
+        "sig-int-in-po4ao-episodes",
+        "signal",
+        kind="signal",
+        expect="ok",
+        code=130,
+        args=SIG + ["--episodes", "40"],
+        signal_at="episode 3/",
+        check=_sig_resumable(True),
+    )
+)
+CASES.append(
+    Case(
+        "sig-int-in-gain-scan",
+        "signal",
+        kind="signal",
+        expect="ok",
+        code=130,
+        args=SIG + ["--set", "integrator.scan_frames=20000"],
+        signal_at="gain scan on",
+        check=_sig_resumable(False),
+    )
+)
+CASES.append(
+    Case(
+        "sig-int-in-thread-mode",
+        "signal",
+        kind="signal",
+        expect="ok",
+        code=130,
+        args=SIG + ["--episodes", "40", "--parallel", "thread"],
+        signal_at="episode 3/",
+        check=_sig_resumable(True),
+    )
+)
 
 
 # =============================================================================== library cases
@@ -934,8 +1448,12 @@ def lib_child(name: str, tmp: str) -> None:
     try:
         _lib_cases()[name](Path(tmp))
     except BaseException as e:  # noqa: BLE001 - everything is classified by the parent
-        out = {"raised": type(e).__name__, "mro": [k.__name__ for k in type(e).__mro__], "message": str(e),
-               "traceback": traceback.format_exc()[-3000:]}
+        out = {
+            "raised": type(e).__name__,
+            "mro": [k.__name__ for k in type(e).__mro__],
+            "message": str(e),
+            "traceback": traceback.format_exc()[-3000:],
+        }
     print(json.dumps(out))
 
 
@@ -945,8 +1463,14 @@ def _env():
 
 
 def _cli(args, timeout):
-    return subprocess.run([sys.executable, "-m", "po4ao.cli", *args], capture_output=True, text=True,
-                          timeout=timeout, env=_env(), stdin=subprocess.DEVNULL)
+    return subprocess.run(
+        [sys.executable, "-m", "po4ao.cli", *args],
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        env=_env(),
+        stdin=subprocess.DEVNULL,
+    )
 
 
 def _snapshot(d: Path) -> dict:
@@ -956,8 +1480,14 @@ def _snapshot(d: Path) -> dict:
 
 
 def _signal_run(args, at, timeout):
-    p = subprocess.Popen([sys.executable, "-m", "po4ao.cli", *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                         text=True, env=_env(), stdin=subprocess.DEVNULL)
+    p = subprocess.Popen(
+        [sys.executable, "-m", "po4ao.cli", *args],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=_env(),
+        stdin=subprocess.DEVNULL,
+    )
     seen, sent = [], False
     try:
         deadline = time.monotonic() + timeout
@@ -994,7 +1524,10 @@ def classify_cli(case: Case, ctx: Ctx, p, before) -> tuple[str, str]:
         return "traceback", (tail[0][:160] if tail else "traceback")
     if case.expect == "ok":
         if p.returncode != case.code:
-            return "silent", f"exit {p.returncode}, expected {case.code}: {err.strip().splitlines()[-1:] if err else ''}"
+            return (
+                "silent",
+                f"exit {p.returncode}, expected {case.code}: {err.strip().splitlines()[-1:] if err else ''}",
+            )
         return ("silent", extra) if extra else ("edge_ok", "")
     if p.returncode == 0:
         return "silent", "accepted (exit 0)" + (f"; {extra}" if extra else "")
@@ -1049,8 +1582,14 @@ def run_case(case: Case, base: Path | None, root: Path) -> dict:
             case.setup(ctx)
         before = _snapshot(ctx.run) if case.preserve else None
         if case.kind == "lib":
-            p = subprocess.run([sys.executable, str(HERE), "--lib", case.name, "--tmp", str(tmp)], capture_output=True,
-                               text=True, timeout=case.timeout, env=_env(), stdin=subprocess.DEVNULL)
+            p = subprocess.run(
+                [sys.executable, str(HERE), "--lib", case.name, "--tmp", str(tmp)],
+                capture_output=True,
+                text=True,
+                timeout=case.timeout,
+                env=_env(),
+                stdin=subprocess.DEVNULL,
+            )
             cls, detail = classify_lib(case, p)
         elif case.kind == "signal":
             p, sent = _signal_run(ctx.fmt(case.args), case.signal_at, case.timeout)
@@ -1067,15 +1606,22 @@ def run_case(case: Case, base: Path | None, root: Path) -> dict:
     finally:
         for rd in ctx.held:
             rd.unlock()
-    return {"name": case.name, "group": case.group, "kind": case.kind, "class": cls, "detail": detail,
-            "wall_s": round(time.perf_counter() - t0, 2)}
+    return {
+        "name": case.name,
+        "group": case.group,
+        "kind": case.kind,
+        "class": cls,
+        "detail": detail,
+        "wall_s": round(time.perf_counter() - t0, 2),
+    }
 
 
 def make_base(root: Path) -> Path:
     """One finished tiny run (2 warm-up + 1 PO4AO episodes, checkpoint every episode) that cases copy."""
     base = root / "base"
-    p = _cli(["run", "--scenario", "tiny", "--out", str(base), "--episodes", "1", "--checkpoint-every", "1",
-              *CLI_SMALL], 300)
+    p = _cli(
+        ["run", "--scenario", "tiny", "--out", str(base), "--episodes", "1", "--checkpoint-every", "1", *CLI_SMALL], 300
+    )
     if p.returncode != 0:
         raise SystemExit(f"the base run failed:\n{p.stderr[-3000:]}")
     return base

@@ -24,9 +24,14 @@ def child(code: str, *args, env: dict | None = None, stdin: bool = False) -> sub
     """
     full = dict(os.environ, PYTHONPATH=SRC + os.pathsep + os.environ.get("PYTHONPATH", ""))
     full.update({k: str(v) for k, v in (env or {}).items()})
-    return subprocess.Popen([sys.executable, "-c", textwrap.dedent(code), *map(str, args)], env=full,
-                            stdin=subprocess.PIPE if stdin else None, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)
+    return subprocess.Popen(
+        [sys.executable, "-c", textwrap.dedent(code), *map(str, args)],
+        env=full,
+        stdin=subprocess.PIPE if stdin else None,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
 
 
 @contextmanager

@@ -38,10 +38,10 @@ def base(tmp_path_factory):
 # open findings, reported, not fixed here.  A finding that is fixed shows as XPASS: drop it.
 FINDINGS = {
     "dir-resume-config-delay-changed": "data_lost: `--resume` of a run whose config.toml changed its delay "
-                                       "rewrites gain_scan.json before refusing (exit 2)",
+    "rewrites gain_scan.json before refusing (exit 2)",
     "sig-int-in-gain-scan": "silent, timing-dependent: a SIGINT during the gain scan either leaves no "
-                            "config.toml (not resumable) or kills the process (exit -2, not 130) after it "
-                            "printed the resume line",
+    "config.toml (not resumable) or kills the process (exit -2, not 130) after it "
+    "printed the resume line",
 }
 
 

@@ -10,12 +10,24 @@ SRC = Path(__file__).resolve().parents[1] / "src" / "po4ao"
 
 LAYERS = {
     # shared ground: the contract, geometry, calibration, config, run directories
-    "config": 0, "runs": 0, "pipeline": 0, "pipeline_check": 0, "geometry": 0, "calibration": 0, "turbulence": 0,
-    "sim": 1, "backends": 1, "rtc": 1,  # plants (rtc: shared-memory streams and the bench plant)
-    "control": 2, "loop": 2, "telemetry": 2,  # controllers, history, the frame loop and its telemetry
+    "config": 0,
+    "runs": 0,
+    "pipeline": 0,
+    "pipeline_check": 0,
+    "geometry": 0,
+    "calibration": 0,
+    "turbulence": 0,
+    "sim": 1,
+    "backends": 1,
+    "rtc": 1,  # plants (rtc: shared-memory streams and the bench plant)
+    "control": 2,
+    "loop": 2,
+    "telemetry": 2,  # controllers, history, the frame loop and its telemetry
     "learning": 3,  # models, replay, trainer
     "agent": 4,  # Algorithm 1, training workers, weight slot, hooks
-    "jobs": 5, "plots": 5, "gym": 5,  # orchestration; Gymnasium environments over the plants
+    "jobs": 5,
+    "plots": 5,
+    "gym": 5,  # orchestration; Gymnasium environments over the plants
     "monitor": 5,  # the live monitor (its own process): reads run directories, serves a page
     "experiments": 6,  # the paper's experiments: cells, runner, reports, one module per experiment (above jobs)
     "cli": 7,
@@ -154,8 +166,9 @@ def test_no_import_circle():
     across packages would also be an upward import.
     """
     cycles = _cycles(_module_graph())
-    assert not cycles, "import circles (break each by moving what both need into a module of its own):\n" + \
-        "\n".join(" <-> ".join(c) for c in cycles)
+    assert not cycles, "import circles (break each by moving what both need into a module of its own):\n" + "\n".join(
+        " <-> ".join(c) for c in cycles
+    )
 
 
 def test_no_global_seeding_and_no_test_switches_in_production_code():

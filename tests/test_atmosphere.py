@@ -105,10 +105,23 @@ def test_screens_seeded_determinism():
 
 
 # ------------------------------------------------------------------------ frozen flow
-def _single_layer(speed, direction_deg, n_px=32, dx=0.1, size_m=12.8, batch=1, identical=False, seed=0,
-                  screens="periodic"):
-    atm = FrozenFlowAtmosphere(batch, n_px, dx, 0.1, 5.0, (1.0,), (speed,), (direction_deg,), size_m,
-                               dtype=torch.float64, identical_batch=identical, screens=screens)
+def _single_layer(
+    speed, direction_deg, n_px=32, dx=0.1, size_m=12.8, batch=1, identical=False, seed=0, screens="periodic"
+):
+    atm = FrozenFlowAtmosphere(
+        batch,
+        n_px,
+        dx,
+        0.1,
+        5.0,
+        (1.0,),
+        (speed,),
+        (direction_deg,),
+        size_m,
+        dtype=torch.float64,
+        identical_batch=identical,
+        screens=screens,
+    )
     atm.reset(torch.Generator().manual_seed(seed))
     return atm
 
@@ -160,8 +173,12 @@ def test_frozen_flow_subpixel_is_bilinear_interpolation():
     scr = _base_screen(atm)
     fx, fy = sx - 2, sy - 1
     r = lambda a, kx, ky: np.roll(np.roll(a, ky, axis=0), kx, axis=1)  # noqa: E731
-    expected = ((1 - fx) * (1 - fy) * r(scr, 2, 1) + fx * (1 - fy) * r(scr, 3, 1)
-                + (1 - fx) * fy * r(scr, 2, 2) + fx * fy * r(scr, 3, 2))[:n, :n]
+    expected = (
+        (1 - fx) * (1 - fy) * r(scr, 2, 1)
+        + fx * (1 - fy) * r(scr, 3, 1)
+        + (1 - fx) * fy * r(scr, 2, 2)
+        + fx * fy * r(scr, 3, 2)
+    )[:n, :n]
     np.testing.assert_allclose(atm.phase(0.01)[0].numpy(), expected, atol=1e-8)
 
 
@@ -180,8 +197,9 @@ def test_frozen_flow_is_periodic_and_wind_scale_is_time_scale():
 
 def test_layer_fractions_scale_layer_variance():
     """Layer l has r0_l = r0 f_l^{-3/5}: its variance is f_l times the total."""
-    atm = FrozenFlowAtmosphere(4, 16, 0.1, 0.1, 5.0, (0.8, 0.2), (10.0, 10.0), (0.0, 90.0), 25.6,
-                               dtype=torch.float64, screens="periodic")
+    atm = FrozenFlowAtmosphere(
+        4, 16, 0.1, 0.1, 5.0, (0.8, 0.2), (10.0, 10.0), (0.0, 90.0), 25.6, dtype=torch.float64, screens="periodic"
+    )
     atm.reset(torch.Generator().manual_seed(2))
     scr = atm.screens[:, :, : atm.size, : atm.size] / NM_PER_RAD_500
     var = scr.var(dim=(2, 3)).mean(0).numpy()
@@ -255,8 +273,9 @@ def _extruded(batch, px_per_frame, n_px=92, dx=GL_DX, seed=1, layers=None):
     """One layer moving by ``px_per_frame = (sx, sy)`` pupil pixels per 350 Hz frame."""
     sx, sy = px_per_frame
     speed, ang = math.hypot(sx, sy) * dx * GL_RATE, math.degrees(math.atan2(sy, sx))
-    atm = FrozenFlowAtmosphere(batch, n_px, dx, GL_R0, GL_L0, (1.0,), (speed,), (ang,), 64.0,
-                               dtype=torch.float64, screens="extruded")
+    atm = FrozenFlowAtmosphere(
+        batch, n_px, dx, GL_R0, GL_L0, (1.0,), (speed,), (ang,), 64.0, dtype=torch.float64, screens="extruded"
+    )
     atm.reset(torch.Generator().manual_seed(seed))
     return atm
 
@@ -275,8 +294,9 @@ def test_extruded_screen_structure_function_vs_von_karman(px_per_frame):
         if k >= frames and (k - frames) % 40 == 0:
             scr = atm.screen()[0][:, 0].numpy() / NM_PER_RAD_500  # (B, n, n) rad
             for sep in acc:
-                acc[sep].append((((scr[:, :, sep:] - scr[:, :, :-sep]) ** 2).mean(),
-                                 ((scr[:, sep:] - scr[:, :-sep]) ** 2).mean()))
+                acc[sep].append(
+                    (((scr[:, :, sep:] - scr[:, :, :-sep]) ** 2).mean(), ((scr[:, sep:] - scr[:, :-sep]) ** 2).mean())
+                )
     assert (np.abs(atm._corner[0]) > 2 * n).any()  # the first (FFT) screen has long left
     for sep, v in acc.items():
         theory = float(von_karman_structure_function(sep * GL_DX, GL_R0, GL_L0))
@@ -310,8 +330,9 @@ def test_extruded_flow_is_a_translation(px_per_frame):
             s = scr[:, 0].numpy()
             n = p.shape[-1]
             w = lambda ox, oy: s[:, y0 + oy : y0 + oy + n, x0 + ox : x0 + ox + n]  # noqa: E731
-            expected = ((1 - fx) * (1 - fy) * w(0, 0) + fx * (1 - fy) * w(1, 0)
-                        + (1 - fx) * fy * w(0, 1) + fx * fy * w(1, 1))
+            expected = (
+                (1 - fx) * (1 - fy) * w(0, 0) + fx * (1 - fy) * w(1, 0) + (1 - fx) * fy * w(0, 1) + fx * fy * w(1, 1)
+            )
             np.testing.assert_allclose(p, expected, rtol=0, atol=1e-9)
 
 
@@ -327,7 +348,10 @@ def test_extruded_temporal_cross_correlation_peaks_at_the_wind_shift():
     a, b = a - a.mean(axis=(1, 2), keepdims=True), b - b.mean(axis=(1, 2), keepdims=True)
     xc = np.fft.ifft2(np.conj(np.fft.fft2(a)) * np.fft.fft2(b)).real.sum(0)
     iy, ix = np.unravel_index(np.argmax(xc), xc.shape)
-    iy, ix = (iy + xc.shape[0] // 2) % xc.shape[0] - xc.shape[0] // 2, (ix + xc.shape[1] // 2) % xc.shape[1] - xc.shape[1] // 2
+    iy, ix = (
+        (iy + xc.shape[0] // 2) % xc.shape[0] - xc.shape[0] // 2,
+        (ix + xc.shape[1] // 2) % xc.shape[1] - xc.shape[1] // 2,
+    )
     assert (ix, iy) == (round(sx * lag), round(sy * lag))  # content moves along +v
 
 
@@ -335,9 +359,11 @@ def test_extruded_turbulence_never_repeats_in_1e5_frames():
     """No frame of 10⁵ comes back: the best match of a frame's phase gradient among all frames
     more than a screen crossing away stays far from a repeat.  The periodic screen, run the
     same way, repeats exactly (correlation 1) — the check can fail."""
+
     def best_match(screens, frames):
-        atm = FrozenFlowAtmosphere(1, 16, 0.1, 0.15, 30.0, (1.0,), (0.1 * GL_RATE,), (0.0,), 6.4,
-                                   dtype=torch.float64, screens=screens)
+        atm = FrozenFlowAtmosphere(
+            1, 16, 0.1, 0.15, 30.0, (1.0,), (0.1 * GL_RATE,), (0.0,), 6.4, dtype=torch.float64, screens=screens
+        )
         atm.reset(torch.Generator().manual_seed(4))
         anchors, best, chunk = None, 0.0, []
         for k in range(frames):
@@ -427,7 +453,11 @@ def _reference_frame(atm, screens, corner, target, noise):
             along = n - op.depth if step > 0 else op.depth - 1
             new = a @ scr[op.pos, along] + math.sqrt(atm.fractions[l]) * (b @ noise[row])
             row += 1
-            scr = np.concatenate([scr[:, 1:], new[:, None]], 1) if step > 0 else np.concatenate([new[:, None], scr[:, :-1]], 1)
+            scr = (
+                np.concatenate([scr[:, 1:], new[:, None]], 1)
+                if step > 0
+                else np.concatenate([new[:, None], scr[:, :-1]], 1)
+            )
             s[l] = scr if axis == 0 else scr.T
     return np.stack(s), row
 
@@ -439,8 +469,19 @@ def test_extrusion_matches_the_line_by_line_reference(batch):
     definition applied line by line, to float32 rounding, for the ghost-like layers (up to ~3.4
     lines per frame, all four edges), for every system of a batch (the last one checked)."""
     a = get_scenario("ghost-like").atmosphere
-    atm = FrozenFlowAtmosphere(batch, 40, GL_DX, a.r0_m, a.L0_m, a.cn2_fractions, a.wind_speed_mps, a.wind_dir_deg,
-                               64.0, dtype=torch.float64, screens="extruded")
+    atm = FrozenFlowAtmosphere(
+        batch,
+        40,
+        GL_DX,
+        a.r0_m,
+        a.L0_m,
+        a.cn2_fractions,
+        a.wind_speed_mps,
+        a.wind_dir_deg,
+        64.0,
+        dtype=torch.float64,
+        screens="extruded",
+    )
     atm.reset(torch.Generator().manual_seed(4))
     for k in range(40):  # past the first buffer moves of the fast layers
         atm.phase(k / GL_RATE)

@@ -26,6 +26,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from _stream_helpers import child, reaped
+from test_rtc_e2e import _MID_EPISODE_4, _rows, _small_run
 
 from po4ao.cli import main
 from po4ao.config import ConfigError
@@ -36,9 +38,6 @@ from po4ao.rtc.emulator import EmulatorProcess
 from po4ao.rtc.isio import IsioStream
 from po4ao.rtc.plant import DM_CHECK_S, RTCPlant
 from po4ao.rtc.stream import FrameReader, StreamError, StreamNotFound, create_stream, open_stream
-
-from _stream_helpers import child, reaped
-from test_rtc_e2e import _MID_EPISODE_4, _rows, _small_run
 
 # the emulator's simulator with a fault at residual frame t (o_t; o_0 is the reset frame), in the child
 # process only: "nan", "inf", "huge" (1e6 normalised units: 1e6 times the stroke) replace o_t; "stall"
@@ -99,7 +98,7 @@ class FaultEmulator(EmulatorProcess):
 
     def command(self):
         cmd = super().command()
-        return [sys.executable, "-c", _CHILD, json.dumps(self.plan)] + cmd[cmd.index("bench-emulator"):]
+        return [sys.executable, "-c", _CHILD, json.dumps(self.plan)] + cmd[cmd.index("bench-emulator") :]
 
 
 def _error_line(err: str) -> str:
@@ -167,9 +166,11 @@ def test_a_bench_fault_stops_the_run_safely_and_resume_continues(tmp_path, capsy
             th.join(10)
             assert removed and not os.path.exists(removed[0])
             # no DM stream to hold the safe state: the line says so (at once, without a second wait)
-            assert stopped.endswith("was removed while po4ao was running and did not come back within "
-                                    "streams.timeout_s = 1 s (bench file " + str(emu.bench) + "): the RTC stopped "
-                                    "or re-created it elsewhere): check the DM"), stopped
+            assert stopped.endswith(
+                "was removed while po4ao was running and did not come back within "
+                "streams.timeout_s = 1 s (bench file " + str(emu.bench) + "): the RTC stopped "
+                "or re-created it elsewhere): check the DM"
+            ), stopped
             assert "could not set the DM to its safe state (StreamNotFound: DM stream 'po4ao_dm'" in stopped
         else:
             assert stopped.endswith("the DM was set to a zero command (safety.dm_on_exit = 'zero')"), stopped
@@ -186,7 +187,7 @@ def test_a_bench_fault_stops_the_run_safely_and_resume_continues(tmp_path, capsy
         # noticed within DM_CHECK_S: at lockstep speed the episode in progress may have finished by then)
         rows = _rows(run)
         episodes = [(0, "warmup"), (1, "warmup"), (2, "po4ao"), (3, "po4ao"), (4, "po4ao")]
-        assert [(r["episode"], r["phase"]) for r in rows] == episodes[:3 if fault != "dm_removed" else len(rows)]
+        assert [(r["episode"], r["phase"]) for r in rows] == episodes[: 3 if fault != "dm_removed" else len(rows)]
         assert len(rows) in (3, 4), rows
         assert (run / "checkpoint.pt").is_file() and not any(p.name.endswith(".tmp") for p in run.iterdir())
         again.wait_ready()
@@ -196,7 +197,7 @@ def test_a_bench_fault_stops_the_run_safely_and_resume_continues(tmp_path, capsy
             e.kill()
             e.stop()
     rows2 = _rows(run)
-    assert rows2[:len(rows)] == rows  # nothing before the fault rewritten; the episodes continue without a gap
+    assert rows2[: len(rows)] == rows  # nothing before the fault rewritten; the episodes continue without a gap
     assert [(r["episode"], r["phase"]) for r in rows2] == episodes, rows2
     assert (run / "summary.json").is_file()
 
@@ -225,7 +226,8 @@ def test_streams_recreated_by_the_rtc_during_a_run_the_run_goes_on(tmp_path, cap
     assert 0 < c < 200 and not np.any(v), c
     rows = _rows(run)
     assert [(r["episode"], r["phase"]) for r in rows] == [(0, "warmup"), (1, "warmup")] + [
-        (e, "po4ao") for e in (2, 3, 4)]
+        (e, "po4ao") for e in (2, 3, 4)
+    ]
     for r in rows:
         assert r.get("dropped_frames", 0) == 0 and r.get("timeouts", 0) == 0 and r.get("torn_frames", 0) == 0, r
     assert rows[3]["episode"] == 3 and json.loads(cap.out.strip().splitlines()[-1])["episodes"] == 5
@@ -296,8 +298,11 @@ def test_po4ao_killed_mid_write_never_hands_a_reader_half_a_command(port, fifo):
             outcomes["mid_write"] += any(s._mm[o] for o in flags)
             if s.writing:  # killed mid-write: the flag says so, and the frame was never posted as new
                 outcomes["flagged"] += 1
-                with pytest.raises(StreamError, match=rf"'{name}'.*write flag stayed set.*writer died or stopped "
-                                                      r"in the middle of a frame"):
+                with pytest.raises(
+                    StreamError,
+                    match=rf"'{name}'.*write flag stayed set.*writer died or stopped "
+                    r"in the middle of a frame",
+                ):
                     s.read(retries=50)
             else:  # the last complete frame
                 outcomes["complete"] += 1
@@ -319,8 +324,8 @@ def test_po4ao_killed_mid_write_never_hands_a_reader_half_a_command(port, fifo):
         reader.close()
         s.destroy()
         if port == "dao":
-            from po4ao.rtc.dao import semaphore_names, stream_path
             from po4ao.rtc._posix import Libc
+            from po4ao.rtc.dao import semaphore_names, stream_path
 
             sems, log = semaphore_names(stream_path(name, d))
             for sem in sems + [log]:
@@ -363,9 +368,12 @@ sys.stdin.readline()                   # ... killed here
         w.kill()
         w.wait(10)
     assert s.writing and s.cnt0 == 1  # never announced: cnt0 is the complete frame's
-    with pytest.raises(StreamError, match=rf"stream 'dead' \({s.path}\): no complete frame: the write flag "
-                                          rf"stayed set for 100 reads .*writer died or stopped in the middle of a "
-                                          rf"frame \(last writer PID {pid}, not running\)"):
+    with pytest.raises(
+        StreamError,
+        match=rf"stream 'dead' \({s.path}\): no complete frame: the write flag "
+        rf"stayed set for 100 reads .*writer died or stopped in the middle of a "
+        rf"frame \(last writer PID {pid}, not running\)",
+    ):
         s.read(retries=100)
     s.write(np.full(s.shape, 3, s.dtype))  # the next writer completes a frame
     v, c = s.read()
@@ -384,8 +392,9 @@ def bench(tmp_path):
     dm = IsioStream.create("dm", (32,), np.float32, shm)
 
     def make(**kw):
-        return write_bench(tmp_path / "bench.toml", residual="res", dm="dm", mask=mask, directory=str(shm),
-                           timeout_s=0.3, **kw)
+        return write_bench(
+            tmp_path / "bench.toml", residual="res", dm="dm", mask=mask, directory=str(shm), timeout_s=0.3, **kw
+        )
 
     yield res, dm, make, shm
     res.destroy()
@@ -406,9 +415,12 @@ def test_an_out_of_stroke_frame_stops_the_plant_naming_stream_cnt0_and_value(ben
     frame = np.zeros(32, np.float32)
     frame[5] = -2.5e3
     res.write(frame)
-    with pytest.raises(PipelineError, match=rf"residual stream 'res' \({shm}/res.im.shm\): observation beyond "
-                                            r"format.max_abs_residual = 100 in frame cnt0 3 \(-2500 normalised units, "
-                                            r"-2500 in stream units, at actuator \(row \d, column \d\)"):
+    with pytest.raises(
+        PipelineError,
+        match=rf"residual stream 'res' \({shm}/res.im.shm\): observation beyond "
+        r"format.max_abs_residual = 100 in frame cnt0 3 \(-2500 normalised units, "
+        r"-2500 in stream units, at actuator \(row \d, column \d\)",
+    ):
         p.read_observation()
     p.close()
     # 0 disables the range check; NaN/Inf are refused whatever the bound
@@ -471,8 +483,11 @@ def test_a_removed_dm_stream_is_noticed_within_the_check_interval(bench):
     p.read_observation()
     time.sleep(DM_CHECK_S * 1.5)
     t0 = time.monotonic()
-    with pytest.raises(StreamNotFound, match=rf"DM stream 'dm' \({path}\) was removed while po4ao was running "
-                                             r"and did not come back within streams.timeout_s = 0.3 s"):
+    with pytest.raises(
+        StreamNotFound,
+        match=rf"DM stream 'dm' \({path}\) was removed while po4ao was running "
+        r"and did not come back within streams.timeout_s = 0.3 s",
+    ):
         p.write_command(cmd)
     assert 0.25 < time.monotonic() - t0 < 2
     t0 = time.monotonic()

@@ -51,7 +51,7 @@ def test_flat_wavefront_peak_on_axis_and_first_dark_ring(sampling):
     first_min = r[np.flatnonzero((c[0, 1:-1] < c[0, :-2]) & (c[0, 1:-1] < c[0, 2:]))[0] + 1]
     assert abs(first_min - 1.22) <= 1 / sampling
     # and so does a cut along x, on pixel centres
-    cut = img[cam.centre, cam.centre:]
+    cut = img[cam.centre, cam.centre :]
     i = np.flatnonzero((cut[1:-1] < cut[:-2]) & (cut[1:-1] < cut[2:]))[0] + 1
     assert abs(i / cam.sampling - 1.22) <= 1 / sampling
     assert cut[i] < 0.02  # dark
@@ -63,7 +63,7 @@ def test_strehl_from_peak_ratio_follows_marechal(rms_rad):
     cam = ScienceCamera(pupil, LAM)
     opd = smooth_phase_opd(64, rms_rad, seed=int(rms_rad * 10), pupil=pupil)
     cam.add(opd)
-    marechal = math.exp(-rms_rad**2)
+    marechal = math.exp(-(rms_rad**2))
     peak_ratio = cam.psf().max() / 1.0  # the reference peak is 1 in "peak" units
     assert peak_ratio == pytest.approx(marechal, rel=0.03)
     assert cam.strehl()[0] == pytest.approx(marechal, rel=0.03)  # on-axis value
@@ -196,13 +196,16 @@ def test_bad_arguments():
 # ----------------------------------------------------------------------------- FITS
 def test_fits_round_trip(tmp_path):
     pupil = disc_pupil()
-    cam = ScienceCamera(pupil, LAM, coronagraph="lyot", every=2, control_radius_lambda_over_d=11.5,
-                        frame_rate_hz=350.0)
+    cam = ScienceCamera(pupil, LAM, coronagraph="lyot", every=2, control_radius_lambda_over_d=11.5, frame_rate_hz=350.0)
     for k in range(5):
         cam.add(smooth_phase_opd(64, 0.4, seed=k, pupil=pupil))
     path = tmp_path / "psf.fits"
-    cam.save_fits(path, {"SEED": 7, "scenario_name": "ghost-like", "GAIN": (0.5, "integrator gain")},
-                  controller="integrator", episodes=(20, 39))
+    cam.save_fits(
+        path,
+        {"SEED": 7, "scenario_name": "ghost-like", "GAIN": (0.5, "integrator gain")},
+        controller="integrator",
+        episodes=(20, 39),
+    )
     back = read_fits(path)
     h = back["header"]
     assert h["WAVELEN"] == LAM and h["SAMPLING"] == pytest.approx(cam.sampling)

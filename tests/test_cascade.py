@@ -14,8 +14,9 @@ from po4ao.pipeline_check import check_pipeline
 from po4ao.sim import cascade
 from po4ao.sim.scenarios import CascadeConfig, get_scenario
 
-SMALL = CascadeConfig(n_act=13, frame_rate_hz=250.0, n_modes=60, px_per_subap=2, replay_frames=120,
-                      settle_frames=40, mode="replay")
+SMALL = CascadeConfig(
+    n_act=13, frame_rate_hz=250.0, n_modes=60, px_per_subap=2, replay_frames=120, settle_frames=40, mode="replay"
+)
 
 
 def small(**kw):

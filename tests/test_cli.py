@@ -13,8 +13,9 @@ import pytest
 
 def po4ao(*args, timeout=120):
     env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
-    return subprocess.run([sys.executable, "-m", "po4ao.cli", *args], capture_output=True, text=True,
-                          timeout=timeout, env=env)
+    return subprocess.run(
+        [sys.executable, "-m", "po4ao.cli", *args], capture_output=True, text=True, timeout=timeout, env=env
+    )
 
 
 def last_json(proc):
@@ -36,8 +37,23 @@ def test_integrator_json():
 
 
 def test_integrator_tune_gain_and_overrides():
-    out = last_json(po4ao("integrator", "--scenario", "tiny", "--frames", "200", "--tune-gain",
-                          "--scan-frames", "200", "--extra-delay", "1", "--set", "wfs.noise=false", "--json"))
+    out = last_json(
+        po4ao(
+            "integrator",
+            "--scenario",
+            "tiny",
+            "--frames",
+            "200",
+            "--tune-gain",
+            "--scan-frames",
+            "200",
+            "--extra-delay",
+            "1",
+            "--set",
+            "wfs.noise=false",
+            "--json",
+        )
+    )
     assert out["total_delay_frames"] == 2
     scan = out["gain_scan"]
     assert len(scan["gains"]) == len(scan["residual_var"]) >= 15
@@ -55,8 +71,10 @@ def test_bench_sim_json():
     process_s = time.perf_counter() - t0
     assert out["scenario"] == "tiny" and out["frames"] == 200 and out["batch"] == 2
     assert out["batch_frames"] == 100  # max(frames // batch, 100) loop frames of 2 systems each
-    timed = [(out["frames"], out["wall_s"], out["frames_per_s"]),
-             (out["batch"] * out["batch_frames"], out["batch_wall_s"], out["total_frames_per_s"])]
+    timed = [
+        (out["frames"], out["wall_s"], out["frames_per_s"]),
+        (out["batch"] * out["batch_frames"], out["batch_wall_s"], out["total_frames_per_s"]),
+    ]
     if out.get("oopao_frames_per_s") is not None:
         assert out["oopao_frames"] == 100
         timed.append((out["oopao_frames"], out["oopao_wall_s"], out["oopao_frames_per_s"]))
@@ -150,22 +168,61 @@ def plugin(tmp_path, monkeypatch):
     sys.modules.pop("po4ao_test_plugin", None)
 
 
-@pytest.mark.parametrize("factory,code,line", [
-    ("Disconnects", 1, "po4ao: plant error: backend 'po4ao_test_plugin:Disconnects': Disconnects.step() raised "
-                       "ConnectionResetError: [Errno 104] the bench closed the link"),
-    ("EIO", 1, "po4ao: plant error: backend 'po4ao_test_plugin:EIO': EIO.step() raised OSError: [Errno 5] "
-               "Input/output error"),
-    ("Buggy", 1, "po4ao: plant error: backend 'po4ao_test_plugin:Buggy': Buggy.step() raised KeyError: 'slopes' (at "),
-    ("BadFrame", 1, "po4ao: plant error: backend 'po4ao_test_plugin:BadFrame': BadFrame.step() raised ValueError: "
-                    "frame 3 has 31 values, expected 32"),
-    ("broken", 1, "po4ao: plant error: backend 'po4ao_test_plugin:broken': its factory broken raised RuntimeError: "
-                  "no licence server"),
-    ("Unreachable", 1, "po4ao: plant error: backend 'po4ao_test_plugin:Unreachable': its factory Unreachable raised "
-                       "ConnectionRefusedError: [Errno 111] Connection refused"),
-    ("missing_file", 2, "po4ao: error: backend 'po4ao_test_plugin:missing_file': its factory missing_file "
-                        "raised FileNotFoundError: [Errno 2] No such file or directory: '/nonexistent/po4ao/calibration.fits'"),
-], ids=["connection-error-in-step", "eio-in-step", "bug-in-step", "value-error-in-step", "factory-raises", "factory-cannot-connect",
-        "factory-missing-file"])
+@pytest.mark.parametrize(
+    "factory,code,line",
+    [
+        (
+            "Disconnects",
+            1,
+            "po4ao: plant error: backend 'po4ao_test_plugin:Disconnects': Disconnects.step() raised "
+            "ConnectionResetError: [Errno 104] the bench closed the link",
+        ),
+        (
+            "EIO",
+            1,
+            "po4ao: plant error: backend 'po4ao_test_plugin:EIO': EIO.step() raised OSError: [Errno 5] "
+            "Input/output error",
+        ),
+        (
+            "Buggy",
+            1,
+            "po4ao: plant error: backend 'po4ao_test_plugin:Buggy': Buggy.step() raised KeyError: 'slopes' (at ",
+        ),
+        (
+            "BadFrame",
+            1,
+            "po4ao: plant error: backend 'po4ao_test_plugin:BadFrame': BadFrame.step() raised ValueError: "
+            "frame 3 has 31 values, expected 32",
+        ),
+        (
+            "broken",
+            1,
+            "po4ao: plant error: backend 'po4ao_test_plugin:broken': its factory broken raised RuntimeError: "
+            "no licence server",
+        ),
+        (
+            "Unreachable",
+            1,
+            "po4ao: plant error: backend 'po4ao_test_plugin:Unreachable': its factory Unreachable raised "
+            "ConnectionRefusedError: [Errno 111] Connection refused",
+        ),
+        (
+            "missing_file",
+            2,
+            "po4ao: error: backend 'po4ao_test_plugin:missing_file': its factory missing_file "
+            "raised FileNotFoundError: [Errno 2] No such file or directory: '/nonexistent/po4ao/calibration.fits'",
+        ),
+    ],
+    ids=[
+        "connection-error-in-step",
+        "eio-in-step",
+        "bug-in-step",
+        "value-error-in-step",
+        "factory-raises",
+        "factory-cannot-connect",
+        "factory-missing-file",
+    ],
+)
 def test_a_plant_or_factory_that_raises_is_named_with_the_exception_type(plugin, capsys, factory, code, line):
     """A plant's ConnectionError/OSError while running is a failure (1), not bad input (2), and the line names
     the backend and the exception type; so does a raising factory (a missing file there stays bad input)."""

@@ -51,9 +51,9 @@ def test_cn2_fractions_must_sum_to_one():
         ("loop.delay_frames=two", "loop.delay_frames", "expected an integer"),
         ("loop.delay_frames=1.5", "loop.delay_frames", "expected an integer"),
         ("wfs.noise=1", "wfs.noise", "true/false"),
-        ("atmosphere.r0_m=\"big\"", "atmosphere.r0_m", "expected a number"),
+        ('atmosphere.r0_m="big"', "atmosphere.r0_m", "expected a number"),
         ("atmosphere.wind_speed_mps=3.0", "atmosphere.wind_speed_mps", "expected a list"),
-        ("wfs.kind=\"pyramid-xyz\"", "wfs.kind", "must be one of"),
+        ('wfs.kind="pyramid-xyz"', "wfs.kind", "must be one of"),
         ("loop.delay_frames", "loop.delay_frames", "section.key=value"),
     ],
 )
@@ -64,8 +64,9 @@ def test_unknown_keys_and_wrong_types(override, key, msg):
 
 
 def test_overrides_parse_toml_literals():
-    s = get_scenario("tiny", ["loop.delay_frames=3", "atmosphere.wind_scale=0.5", "wfs.noise=false",
-                              "loop.frame_rate_hz=1000"])
+    s = get_scenario(
+        "tiny", ["loop.delay_frames=3", "atmosphere.wind_scale=0.5", "wfs.noise=false", "loop.frame_rate_hz=1000"]
+    )
     assert s.loop.delay_frames == 3 and isinstance(s.loop.delay_frames, int)
     assert s.atmosphere.wind_scale == 0.5 and s.wfs.noise is False
     assert s.loop.frame_rate_hz == 1000.0 and isinstance(s.loop.frame_rate_hz, float)

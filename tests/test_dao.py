@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from _stream_helpers import child, reaped, receive, signed, wait_file
 
 from po4ao.config import ConfigError
 from po4ao.geometry import circular_actuator_mask
@@ -26,10 +27,16 @@ from po4ao.rtc import dao
 from po4ao.rtc.bench import load_bench, write_bench
 from po4ao.rtc.dao import DaoStream
 from po4ao.rtc.plant import RTCPlant
-from po4ao.rtc.stream import (FrameReader, Stream, StreamError, StreamMismatch, StreamNotFound, StreamTimeout,
-                              create_stream, open_stream)
-
-from _stream_helpers import child, reaped, receive, signed, wait_file
+from po4ao.rtc.stream import (
+    FrameReader,
+    Stream,
+    StreamError,
+    StreamMismatch,
+    StreamNotFound,
+    StreamTimeout,
+    create_stream,
+    open_stream,
+)
 
 _ids = itertools.count()
 
@@ -56,9 +63,27 @@ def shm():
 # adds fifo_size, fifo_last_written u32 -> 4296, 4300: sizeof 4304 (4296 before it).  Checked against
 # offsetof() of both generations' compiled headers by scripts/dao_interop.sh.
 DAO_OFFSETS = {
-    "name": 0, "naxis": 80, "size": 84, "nelement": 96, "atype": 104, "creation_time": 112, "last_access": 120,
-    "atime": 128, "shared": 144, "status": 145, "logflag": 146, "sem": 148, "cnt0": 152, "cnt1": 160, "cnt2": 168,
-    "write": 176, "NBkw": 178, "lastPos": 180, "lastNb": 184, "packetNb": 188, "packetTotal": 192,
+    "name": 0,
+    "naxis": 80,
+    "size": 84,
+    "nelement": 96,
+    "atype": 104,
+    "creation_time": 112,
+    "last_access": 120,
+    "atime": 128,
+    "shared": 144,
+    "status": 145,
+    "logflag": 146,
+    "sem": 148,
+    "cnt0": 152,
+    "cnt1": 160,
+    "cnt2": 168,
+    "write": 176,
+    "NBkw": 178,
+    "lastPos": 180,
+    "lastNb": 184,
+    "packetNb": 188,
+    "packetTotal": 192,
     "lastNbArray": 200,
 }
 
@@ -72,8 +97,19 @@ def test_metadata_field_offsets_match_the_c_struct():
     assert {k: o for k, (o, _) in dao.KW_FIELDS.items()} == {"name": 0, "type": 16, "value": 24, "comment": 40}
     assert dao.KW_SIZE == 120
     assert {k: v.str for k, v in dao.DATATYPES.items()} == {
-        1: "|u1", 2: "|i1", 3: "<u2", 4: "<i2", 5: "<u4", 6: "<i4", 7: "<u8", 8: "<i8", 9: "<f4", 10: "<f8",
-        11: "<c8", 12: "<c16"}
+        1: "|u1",
+        2: "|i1",
+        3: "<u2",
+        4: "<i2",
+        5: "<u4",
+        6: "<i4",
+        7: "<u8",
+        8: "<i8",
+        9: "<f4",
+        10: "<f8",
+        11: "<c8",
+        12: "<c16",
+    }
 
 
 def test_file_layout_blocks():
@@ -94,7 +130,7 @@ def test_create_writes_the_header_at_the_c_offsets(shm):
     raw = path.read_bytes()
     u = lambda off, fmt: np.frombuffer(raw, fmt, 1, off)[0]  # noqa: E731
     assert len(raw) == dao.layout(168, 1, 2)["total"] == 4304 + 168 + 240
-    assert raw[:len(str(path)) + 1] == str(path).encode() + b"\0"  # the name is the file's path
+    assert raw[: len(str(path)) + 1] == str(path).encode() + b"\0"  # the name is the file's path
     assert u(80, "u1") == 2 and list(np.frombuffer(raw, "u4", 3, 84)) == [6, 7, 0]
     assert u(96, "u8") == 42 and u(104, "u1") == 9 and u(144, "u1") == 1 and u(148, "u2") == 10
     assert abs(u(112, "f8") - time.time()) < 5 and u(152, "u8") == 0 and u(176, "u1") == 0 and u(178, "u2") == 2
@@ -227,8 +263,11 @@ def test_wait_times_out_and_names_the_silent_stream(shm):
     s = DaoStream.create(f"{pre}t", (3,), np.float32, d)
     fr = FrameReader(DaoStream.open(f"{pre}t", d))
     t0 = time.monotonic()
-    with pytest.raises(StreamTimeout, match=rf"stream '{pre}t' \({d}/{pre}t\.im\.shm\) went silent: no new frame "
-                                            r"for 0\.[23]\d* s \(last cnt0 0\)"):
+    with pytest.raises(
+        StreamTimeout,
+        match=rf"stream '{pre}t' \({d}/{pre}t\.im\.shm\) went silent: no new frame "
+        r"for 0\.[23]\d* s \(last cnt0 0\)",
+    ):
         fr.next(0.25)
     assert 0.24 < time.monotonic() - t0 < 2 and fr.stats.timeouts == 1
     s.write(np.ones(3))
@@ -239,6 +278,7 @@ def test_wait_times_out_and_names_the_silent_stream(shm):
 
 def test_wait_releases_the_gil(shm):
     import threading
+
     d, pre = shm
     s = DaoStream.create(f"{pre}g", (3,), np.float32, d)
     fr = FrameReader(DaoStream.open(f"{pre}g", d), poll_s=1.0)
@@ -388,9 +428,11 @@ def test_bench_port_dao_and_semaphore_key(shm, tmp_path):
     assert (b.port, b.semaphore) == ("dao", 4)
     assert load_bench(write_bench(tmp_path / "c.toml", residual="r", dm="d", mask=mask)).port == "isio"
     text = p.read_text()
-    for bad, key in ((text.replace('port = "dao"', 'port = "zmq"'), "streams.port"),
-                     (text.replace("semaphore = 4", "semaphore = -1"), "streams.semaphore"),
-                     (text.replace("semaphore = 4", 'semaphore = "a"'), "streams.semaphore")):
+    for bad, key in (
+        (text.replace('port = "dao"', 'port = "zmq"'), "streams.port"),
+        (text.replace("semaphore = 4", "semaphore = -1"), "streams.semaphore"),
+        (text.replace("semaphore = 4", 'semaphore = "a"'), "streams.semaphore"),
+    ):
         p.write_text(bad)
         with pytest.raises(ConfigError) as e:
             load_bench(p)
@@ -403,8 +445,16 @@ def test_rtc_plant_over_dao_streams(shm, tmp_path):
     idx = np.flatnonzero(mask.ravel())
     res = create_stream("dao", pre + "res", (32,), np.float32, d)
     dm = create_stream("dao", pre + "dm", (32,), np.float32, d)
-    path = write_bench(tmp_path / "bench.toml", residual=pre + "res", dm=pre + "dm", mask=mask, directory=str(d),
-                       timeout_s=0.2, port="dao", semaphore=3)
+    path = write_bench(
+        tmp_path / "bench.toml",
+        residual=pre + "res",
+        dm=pre + "dm",
+        mask=mask,
+        directory=str(d),
+        timeout_s=0.2,
+        port="dao",
+        semaphore=3,
+    )
     res.write(np.arange(32, dtype=np.float32))
     p = RTCPlant(bench=path)
     assert p.reader._sem is p.residual.semaphore(3)
@@ -434,8 +484,9 @@ def _c_library():
     return path if path and os.path.exists(path) else None
 
 
-needs_c = pytest.mark.skipif(_c_library() is None, reason="libdao.so not given (set PO4AO_DAO_LIB; "
-                                                          "scripts/dao_interop.sh builds one)")
+needs_c = pytest.mark.skipif(
+    _c_library() is None, reason="libdao.so not given (set PO4AO_DAO_LIB; scripts/dao_interop.sh builds one)"
+)
 
 C_SIDE = """
 import ctypes, json, sys, time
@@ -548,7 +599,7 @@ def test_c_reader_holding_the_mapping_sees_the_stream_recreated_in_place(shm):
     # counter twice: equal neighbours are no restart)
     restart = [i for i in range(1, len(cnts)) if cnts[i] < cnts[i - 1]]
     assert len(restart) == 1 and cnts[-1] == n, cnts
-    before, after = got[:restart[0]], got[restart[0]:]
+    before, after = got[: restart[0]], got[restart[0] :]
     assert all(g[1:] == [g[0] + i for i in range(5)] for g in before)
     assert all(g[1:] == [g[0] + 100 + i for i in range(5)] for g in after)  # each frame whole, the new stream's
     s.destroy()

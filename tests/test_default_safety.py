@@ -15,8 +15,11 @@ def trained(tmp_path_factory):
     from po4ao.learning.config import get_preset
 
     out = tmp_path_factory.mktemp("default-safety") / "run"
-    cfg = RunConfig(run=RunSpec(scenario="tiny", seed=5, heldout_frames=0),
-                    po4ao=get_preset("tiny", ["rl.episodes=6"]), scenario=get_scenario("tiny"))
+    cfg = RunConfig(
+        run=RunSpec(scenario="tiny", seed=5, heldout_frames=0),
+        po4ao=get_preset("tiny", ["rl.episodes=6"]),
+        scenario=get_scenario("tiny"),
+    )
     run_job(cfg, out, progress=False, log=lambda m: None)
     return out
 

@@ -15,8 +15,12 @@ USER_DOCS = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
 def test_user_docs_name_no_internal_issue_numbers():
     """'(issue 11)', 'issue #9', 'issues 12-14' mean nothing to a user: say what the thing is."""
     pattern = re.compile(r"\bissues?\s*#?\s*\d+|\(issue\b", re.IGNORECASE)
-    found = [f"{p.relative_to(ROOT)}:{i}: {line.strip()[:120]}" for p in USER_DOCS
-             for i, line in enumerate(p.read_text().splitlines(), 1) if pattern.search(line)]
+    found = [
+        f"{p.relative_to(ROOT)}:{i}: {line.strip()[:120]}"
+        for p in USER_DOCS
+        for i, line in enumerate(p.read_text().splitlines(), 1)
+        if pattern.search(line)
+    ]
     assert not found, "\n".join(found)
 
 
@@ -30,6 +34,6 @@ def test_quick_is_not_described_as_minutes():
     texts.update({str(p.relative_to(ROOT)): " ".join(p.read_text().split()) for p in USER_DOCS})
     for where, text in texts.items():
         for m in re.finditer(r"quick", text):
-            near = text[max(0, m.start() - 150):m.end() + 150]
+            near = text[max(0, m.start() - 150) : m.end() + 150]
             assert not re.search(r"few minutes|minutes\)", near, re.IGNORECASE), (where, near)
     assert "25-80 s" in texts["po4ao run --help"] and "25-80 s" in texts["README.md"]

@@ -17,8 +17,9 @@ PNG = b"\x89PNG\r\n\x1a\n"
 
 def po4ao(*args, timeout=120):
     env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
-    return subprocess.run([sys.executable, "-m", "po4ao.cli", *args], capture_output=True, text=True,
-                          timeout=timeout, env=env)
+    return subprocess.run(
+        [sys.executable, "-m", "po4ao.cli", *args], capture_output=True, text=True, timeout=timeout, env=env
+    )
 
 
 def run_ok(*args, stderr=False, timeout=120):
@@ -34,8 +35,10 @@ ENTRY_KEYS = {"experiment", "cell", "kind", "seed", "ratio", "rms_ratio", "integ
 
 def numbers(summary):
     """What a run computed (its cells' entries and table rows), without wall times and paths."""
+
     def strip(d):
         return {k: v for k, v in d.items() if k not in ("wall_s", "fits")}
+
     return [strip(e) for e in summary["cells"]], [strip(r) for r in summary["rows"]]
 
 
@@ -86,8 +89,9 @@ def test_delay_smoke(tmp_path):
     from po4ao.sim.camera import read_fits
 
     out = tmp_path / "delay"
-    s, err = run_ok("experiment", "delay", "--scenario", "tiny", "--smoke", "--episodes", "2", "--out", str(out),
-                    stderr=True)
+    s, err = run_ok(
+        "experiment", "delay", "--scenario", "tiny", "--smoke", "--episodes", "2", "--out", str(out), stderr=True
+    )
     cfg, md, lines = check_common(out, s, 4)  # 3 delays + the references
     # one progress line per cell: done/total and the ratio so far
     progress = [ln for ln in err.splitlines() if ln.startswith("[") and "/4] " in ln]
@@ -121,8 +125,10 @@ def test_delay_smoke(tmp_path):
     rows = {r["cell"]: r for r in s["rows"]}
     assert all(r["heldout_seeds"] == [1000, 1001] for r in rows.values())
     # servo lag: the best integrator gain falls with the delay (each delay scanned on its own)
-    gains = {d: json.loads((out / "cells" / f"delay{d}-seed0" / "gain_scan.json").read_text())["best_gain"]
-             for d in (0, 1, 2)}
+    gains = {
+        d: json.loads((out / "cells" / f"delay{d}-seed0" / "gain_scan.json").read_text())["best_gain"]
+        for d in (0, 1, 2)
+    }
     assert gains[2] < gains[0], gains
     assert gains == {int(k): v for k, v in s["gain_by_delay"].items()}
     assert s["rows"][0]["contrast_gain"]["mean"] > 0
@@ -157,8 +163,19 @@ def test_flux_smoke(tmp_path):
 
 def test_history_smoke(tmp_path):
     out = tmp_path / "history"
-    s = run_ok("experiment", "history", "--scenario", "tiny", "--smoke", "--history", "2,6",
-               "--set", "vibration.lines=[[16.0, 20.0]]", "--out", str(out))
+    s = run_ok(
+        "experiment",
+        "history",
+        "--scenario",
+        "tiny",
+        "--smoke",
+        "--history",
+        "2,6",
+        "--set",
+        "vibration.lines=[[16.0, 20.0]]",
+        "--out",
+        str(out),
+    )
     cfg, md, lines = check_common(out, s, 2)
     assert cfg["history"] == [2, 6] and cfg["extra_delay"] == 1 and cfg["vibration_line_hz"] == 16.0
     assert {"fig9", "fig10"} <= set(s["figures"])
@@ -183,8 +200,11 @@ def test_misregistration_smoke_and_resume(tmp_path):
     assert [round(x["shift_pitch"], 4) for x in cfg["schedule"]] == [0.0, 0.1333, 0.2667, 0.4]
     assert set(s["figures"]) == {"fig11"}
     controllers = {r["controller"] for r in s["rows"]}
-    assert {"PO4AO (calibrated, tuned, pre-trained centred)", "integrator calibrated centred",
-            "integrator re-calibrated + re-tuned at each shift"} <= controllers
+    assert {
+        "PO4AO (calibrated, tuned, pre-trained centred)",
+        "integrator calibrated centred",
+        "integrator re-calibrated + re-tuned at each shift",
+    } <= controllers
     for r in s["rows"]:
         assert len(r["segments"]) == 4 and all(x["residual_rms_nm"] > 0 for x in r["segments"])
     entries = {e["cell"]: e for e in s["cells"]}
@@ -196,7 +216,7 @@ def test_misregistration_smoke_and_resume(tmp_path):
     assert [ln["episode"] for ln in po] == list(range(1, E + 1))
     assert all(ln["phase"] == "po4ao" for ln in po)  # pre-trained: no warm-up
     rec = read_jsonl(out / "cells" / "integrator-recalibrated-seed0" / "metrics.jsonl")
-    assert [round(r["misregistration_pitch"], 4) for r in rec[E // 4 - 1:E // 4 + 1]] == [0.0, 0.1333]
+    assert [round(r["misregistration_pitch"], 4) for r in rec[E // 4 - 1 : E // 4 + 1]] == [0.0, 0.1333]
     # a finished experiment: refused without a flag, every cell kept with --resume
     p = po4ao("experiment", "misregistration", "--scenario", "tiny", "--smoke", "--out", str(out))
     assert p.returncode == 2 and "--resume" in p.stderr and "Traceback" not in p.stderr
@@ -205,8 +225,17 @@ def test_misregistration_smoke_and_resume(tmp_path):
     assert p.stderr.count("(--resume): kept") == 4
 
 
-MISREG_SMALL = ("experiment", "misregistration", "--scenario", "tiny", "--smoke", "--episodes", "4",
-                "--pretrain-episodes", "2")
+MISREG_SMALL = (
+    "experiment",
+    "misregistration",
+    "--scenario",
+    "tiny",
+    "--smoke",
+    "--episodes",
+    "4",
+    "--pretrain-episodes",
+    "2",
+)
 
 
 @pytest.fixture(scope="module")
@@ -215,11 +244,19 @@ def one_by_one(tmp_path_factory):
     return run_ok(*MISREG_SMALL, "--out", str(tmp_path_factory.mktemp("one") / "x"))
 
 
-@pytest.mark.parametrize("how", [
-    pytest.param(["--jobs", "2"], id="pool"),
-    pytest.param(["--ray"], id="ray", marks=pytest.mark.skipif(
-        __import__("importlib.util").util.find_spec("ray") is None, reason="ray is not installed (po4ao[ray])")),
-])
+@pytest.mark.parametrize(
+    "how",
+    [
+        pytest.param(["--jobs", "2"], id="pool"),
+        pytest.param(
+            ["--ray"],
+            id="ray",
+            marks=pytest.mark.skipif(
+                __import__("importlib.util").util.find_spec("ray") is None, reason="ray is not installed (po4ao[ray])"
+            ),
+        ),
+    ],
+)
 def test_pool_and_ray_give_the_numbers_of_cells_one_by_one(how, one_by_one, tmp_path):
     # ~15-25 s each on 2 loaded cores (a local Ray instance starts in ~5 s)
     out = tmp_path / "x"
@@ -241,9 +278,25 @@ def test_pool_and_ray_give_the_numbers_of_cells_one_by_one(how, one_by_one, tmp_
 @pytest.mark.slow  # the four experiments on a small budget: ~35 s on 2 loaded cores
 def test_all_one_report_beside_the_paper(tmp_path):
     out = tmp_path / "all"
-    s = run_ok("experiment", "all", "--scenario", "tiny", "--smoke", "--episodes", "4", "--delays", "0",
-               "--history", "2", "--heldout-frames", "0", "--set", "vibration.lines=[[16.0, 20.0]]",
-               "--out", str(out))
+    s = run_ok(
+        "experiment",
+        "all",
+        "--scenario",
+        "tiny",
+        "--smoke",
+        "--episodes",
+        "4",
+        "--delays",
+        "0",
+        "--history",
+        "2",
+        "--heldout-frames",
+        "0",
+        "--set",
+        "vibration.lines=[[16.0, 20.0]]",
+        "--out",
+        str(out),
+    )
     assert s["experiment"] == "all" and s["dir"] == str(out)
     assert {e["experiment"] for e in s["cells"]} == {"delay", "flux", "history", "misregistration"}
     assert all(ENTRY_KEYS <= set(e) for e in s["cells"])
@@ -268,8 +321,24 @@ def test_all_one_report_beside_the_paper(tmp_path):
 
 def test_several_seeds_mean_and_spread(tmp_path):
     out = tmp_path / "seeds"
-    s = run_ok("experiment", "delay", "--scenario", "tiny", "--smoke", "--episodes", "1", "--delays", "0",
-               "--heldout-frames", "0", "--seeds", "0", "1", "--out", str(out))
+    s = run_ok(
+        "experiment",
+        "delay",
+        "--scenario",
+        "tiny",
+        "--smoke",
+        "--episodes",
+        "1",
+        "--delays",
+        "0",
+        "--heldout-frames",
+        "0",
+        "--seeds",
+        "0",
+        "1",
+        "--out",
+        str(out),
+    )
     md = (out / "results.md").read_text()
     assert "## Over seeds (mean ± standard deviation over 2 training seeds)" in md
     (over,) = s["over_seeds"]
@@ -280,26 +349,29 @@ def test_several_seeds_mean_and_spread(tmp_path):
 
 
 # ---------------------------------------------------------------------- bad input
-@pytest.mark.parametrize("args, needle", [
-    (["nope"], "NAME"),
-    (["flux", "--delays", "0,1"], "--delays"),
-    (["delay", "--history", "4"], "--history"),
-    (["history", "--history", "2,x"], "--history"),
-    (["history", "--smoke", "--scenario", "tiny", "--history", "4,200"], "--history"),
-    (["delay", "--smoke", "--scenario", "tiny", "--late-episodes", "1:99"], "--late-episodes"),
-    (["delay", "--late-episodes", "5:3"], "--late-episodes"),
-    (["misregistration", "--smoke", "--scenario", "tiny", "--shifts-um", "900"], "--shifts-um"),
-    (["misregistration", "--late-episodes", "1:2"], "--late-episodes"),
-    (["delay", "--extra-delay", "1"], "--extra-delay"),
-    (["delay", "--seeds", "1", "1"], "--seeds"),
-    (["delay", "--scenario", "no-such"], "no-such"),
-    (["delay", "--set", "rl.no_such_key=1"], "rl.no_such_key"),
-    (["delay", "--jobs", "0"], "--jobs"),
-    (["delay", "--quick", "--smoke"], "--smoke"),
-    (["delay", "--cpus-per-cell", "2"], "--cpus-per-cell"),
-    (["all", "--delays", "0,0"], "--delays"),
-    (["all", "--history", "4,x"], "--history"),
-])
+@pytest.mark.parametrize(
+    "args, needle",
+    [
+        (["nope"], "NAME"),
+        (["flux", "--delays", "0,1"], "--delays"),
+        (["delay", "--history", "4"], "--history"),
+        (["history", "--history", "2,x"], "--history"),
+        (["history", "--smoke", "--scenario", "tiny", "--history", "4,200"], "--history"),
+        (["delay", "--smoke", "--scenario", "tiny", "--late-episodes", "1:99"], "--late-episodes"),
+        (["delay", "--late-episodes", "5:3"], "--late-episodes"),
+        (["misregistration", "--smoke", "--scenario", "tiny", "--shifts-um", "900"], "--shifts-um"),
+        (["misregistration", "--late-episodes", "1:2"], "--late-episodes"),
+        (["delay", "--extra-delay", "1"], "--extra-delay"),
+        (["delay", "--seeds", "1", "1"], "--seeds"),
+        (["delay", "--scenario", "no-such"], "no-such"),
+        (["delay", "--set", "rl.no_such_key=1"], "rl.no_such_key"),
+        (["delay", "--jobs", "0"], "--jobs"),
+        (["delay", "--quick", "--smoke"], "--smoke"),
+        (["delay", "--cpus-per-cell", "2"], "--cpus-per-cell"),
+        (["all", "--delays", "0,0"], "--delays"),
+        (["all", "--history", "4,x"], "--history"),
+    ],
+)
 def test_bad_name_and_options_name_the_option(args, needle, tmp_path, capsys):
     from po4ao.cli import main
 
@@ -400,8 +472,14 @@ def test_plan_cells_and_content_keys(tmp_path):
 
     o = ExperimentOptions(scenario="tiny", smoke=True, delays=[0, 2], seeds=[0, 1])
     meta, cells = plan_experiment("delay", o, tmp_path)
-    assert [c.name for c in cells] == ["delay0-seed0", "delay2-seed0", "references-seed0",
-                                       "delay0-seed1", "delay2-seed1", "references-seed1"]
+    assert [c.name for c in cells] == [
+        "delay0-seed0",
+        "delay2-seed0",
+        "references-seed0",
+        "delay0-seed1",
+        "delay2-seed1",
+        "references-seed1",
+    ]
     assert [c.kind for c in cells[:3]] == ["po4ao", "po4ao", "references"]
     assert cells[1].params == {"extra_delay": 2, "total_delay": cells[1].cfg.scenario.loop.total_delay}
     assert cells[0].dir == str(tmp_path / "cells" / "delay0-seed0") and cells[0].psf_dir == str(tmp_path / "psf")
@@ -409,8 +487,9 @@ def test_plan_cells_and_content_keys(tmp_path):
     # the key is the content: the same plan elsewhere has the same keys, another budget other keys
     _, again = plan_experiment("delay", o, tmp_path / "elsewhere")
     assert [c.key for c in again] == [c.key for c in cells] and len({c.key for c in cells}) == len(cells)
-    _, longer = plan_experiment("delay", ExperimentOptions(scenario="tiny", smoke=True, delays=[0, 2], seeds=[0, 1],
-                                                           episodes=5), tmp_path)
+    _, longer = plan_experiment(
+        "delay", ExperimentOptions(scenario="tiny", smoke=True, delays=[0, 2], seeds=[0, 1], episodes=5), tmp_path
+    )
     assert longer[0].key != cells[0].key
     # a dependency's key enters its dependant's
     meta, cells = plan_experiment("misregistration", ExperimentOptions(scenario="tiny", smoke=True), tmp_path)
@@ -447,12 +526,26 @@ def test_a_new_experiment_is_one_module_and_one_registry_line(tmp_path):
         def plan(self, p):
             for s in p.opts.seeds:
                 for g in (0.3, 0.6):
-                    p.cell("integrator", f"g{g}-seed{s}", p.run_config(p.scenario(p.opts.extra_delay), s), s,
-                           {"gain": g}, episodes=p.W + p.E, gain=g)
+                    p.cell(
+                        "integrator",
+                        f"g{g}-seed{s}",
+                        p.run_config(p.scenario(p.opts.extra_delay), s),
+                        s,
+                        {"gain": g},
+                        episodes=p.W + p.E,
+                        gain=g,
+                    )
 
         def report(self, meta, cells, results, out):
-            rows = [{"cell": c.name, "seed": c.seed, "gain": c.params["gain"],
-                     "residual": last_fraction([e.mean_obs_sq for e in results[c.name].episodes()])} for c in cells]
+            rows = [
+                {
+                    "cell": c.name,
+                    "seed": c.seed,
+                    "gain": c.params["gain"],
+                    "residual": last_fraction([e.mean_obs_sq for e in results[c.name].episodes()]),
+                }
+                for c in cells
+            ]
             ours = {"gain": f"{len(rows)} integrators"}
             md = header(self.name, meta) + ["## Results", ""]
             md += md_table(rows, [("cell", "cell", "{}"), ("residual", "residual", "{:.3g}")]) + paper_lines(self, ours)
@@ -490,8 +583,11 @@ def test_quick_is_the_quick_preset_and_smoke_the_smoke_budget(tmp_path):
     q = get_preset("quick")
     meta, cells = plan_experiment("delay", ExperimentOptions(quick=True), tmp_path)
     assert (meta["budget"], meta["preset"], meta["scenario"]) == ("quick", "quick", "ghost-like")
-    assert (meta["episode_length"], meta["warmup_episodes"], meta["episodes"]) == \
-        (q.rl.episode_length, q.rl.warmup_episodes, q.rl.episodes)
+    assert (meta["episode_length"], meta["warmup_episodes"], meta["episodes"]) == (
+        q.rl.episode_length,
+        q.rl.warmup_episodes,
+        q.rl.episodes,
+    )
     assert cells[0].cfg.po4ao.training.dynamics_steps == q.training.dynamics_steps  # not cut
     assert meta["heldout_frames"] == 1000 and cells[0].camera["every"] == 2
     meta, _ = plan_experiment("misregistration", ExperimentOptions(quick=True), tmp_path)

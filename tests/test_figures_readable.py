@@ -67,8 +67,15 @@ def _curves():
     out = []
     for d in range(3):
         for name, color, f in (("integrator (best gain)", "tab:blue", 3.0), ("PO4AO", "tab:red", 1.0)):
-            out.append({"radius": r, "contrast": f * (d + 1) * 1e-4 * np.exp(-r / 8), "color": color, "label": name,
-                        "group": f"extra delay {d}"})
+            out.append(
+                {
+                    "radius": r,
+                    "contrast": f * (d + 1) * 1e-4 * np.exp(-r / 8),
+                    "color": color,
+                    "label": name,
+                    "group": f"extra delay {d}",
+                }
+            )
     out.append({"radius": r, "contrast": 1e-6 * np.exp(-r / 8), "color": "0.5", "label": "flat DM, no turbulence"})
     out.append({"radius": r, "contrast": 3e-2 * np.exp(-r / 8), "color": "k", "ls": "--", "label": "open loop"})
     return out
@@ -90,8 +97,15 @@ def test_contrast_figure_with_8_curves_small_multiples_legend_outside(figs, tmp_
 def test_psf_grid_is_cropped_to_the_core_with_tight_margins(figs, tmp_path):
     yy, xx = np.mgrid[-75:75, -75:75]
     img = np.exp(-np.hypot(xx, yy) / 10.0) + 1e-7
-    ep.psf_grid([[img, img, img], [img, img, img]], ["integrator", "PO4AO"], ["0", "1", "2"], tmp_path / "p.png",
-                sampling=3.0, control_radius=11.5, title="PSFs")
+    ep.psf_grid(
+        [[img, img, img], [img, img, img]],
+        ["integrator", "PO4AO"],
+        ["0", "1", "2"],
+        tmp_path / "p.png",
+        sampling=3.0,
+        control_radius=11.5,
+        title="PSFs",
+    )
     fig = figs[0]
     fig.canvas.draw()
     panels = [a for a in fig.axes if a.get_images()]

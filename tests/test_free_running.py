@@ -17,6 +17,7 @@ import time
 
 import pytest
 import torch
+from _trainers import SlowTrainer
 
 from po4ao.agent import PO4AOAgent
 from po4ao.control.integrator import IntegratorController
@@ -24,8 +25,6 @@ from po4ao.learning.config import get_preset
 from po4ao.loop import ControlLoop, LoopBridge, plant_clock
 from po4ao.pipeline import PipelineError
 from po4ao.sim import AOSystem, get_scenario
-
-from _trainers import SlowTrainer
 
 
 class ClockedPlant:
@@ -182,7 +181,9 @@ def test_sync_training_on_a_free_running_plant_keeps_the_loop_closed(clocked):
     """The sync round (slowed to >= 0.5 s) runs while the integrator closes the loop; the next episode's
     history is fresh; late frames and the jitter are counted per episode; the fast guard is on."""
     plant = clocked()
-    agent = PO4AOAgent(_po(), plant, plant.n_modes, 0.5, seed=0, trainer_factory=functools.partial(SlowTrainer, sleep_s=0.1))
+    agent = PO4AOAgent(
+        _po(), plant, plant.n_modes, 0.5, seed=0, trainer_factory=functools.partial(SlowTrainer, sleep_s=0.1)
+    )
     assert agent.free_running and agent.guard.fast_factor == agent.rt.guard_free_fast_factor > 1
     agent.reset()
     rows = agent.run()
@@ -214,8 +215,15 @@ def test_the_guard_hands_over_when_po4ao_does_not_keep_up(clocked):
     logs = []
     # only the late rule (and the slow rule's 50 frames) may trip: the late frames also raise ‖o‖², and the
     # fast rule could otherwise trip first on a loaded machine
-    agent = PO4AOAgent(_po(**{"realtime.guard_late_window": 20, "realtime.guard_free_fast_factor": 0}), plant,
-                       plant.n_modes, 0.5, seed=0, frame_hooks=[lag], log=logs.append)
+    agent = PO4AOAgent(
+        _po(**{"realtime.guard_late_window": 20, "realtime.guard_free_fast_factor": 0}),
+        plant,
+        plant.n_modes,
+        0.5,
+        seed=0,
+        frame_hooks=[lag],
+        log=logs.append,
+    )
     agent.reset()
     agent.run(episodes=2)  # the warm-up, on time
     slow["on"] = True
@@ -238,8 +246,14 @@ def test_lockstep_plant_is_never_bridged():
 
 def test_keep_closed_off_leaves_the_dm_frozen_while_training(clocked):
     plant = clocked()
-    agent = PO4AOAgent(_po(**{"realtime.keep_closed": "false"}), plant, plant.n_modes, 0.5, seed=0,
-                       trainer_factory=functools.partial(SlowTrainer, sleep_s=0.1))
+    agent = PO4AOAgent(
+        _po(**{"realtime.keep_closed": "false"}),
+        plant,
+        plant.n_modes,
+        0.5,
+        seed=0,
+        trainer_factory=functools.partial(SlowTrainer, sleep_s=0.1),
+    )
     agent.reset()
     rows = agent.run()
     assert not any("bridge_frames" in r for r in rows)
@@ -255,17 +269,40 @@ def test_job_against_the_clocked_emulator_accounts_for_every_frame(tmp_path, cap
     from po4ao.rtc.emulator import EmulatorProcess
 
     with EmulatorProcess("tiny", ["loop.extra_delay_frames=1"], seed=2, hz=250, idle_timeout_s=600) as emu:
-        assert "clock = \"free\"" in emu.bench.read_text()
-        args = ["run", "--backend", "rtc", "--bench", str(emu.bench), "--scenario", "tiny", "--preset", "tiny",
-                "--heldout-frames", "0", "--seed", "1", "--out", str(tmp_path / "run"), "--json"]
+        assert 'clock = "free"' in emu.bench.read_text()
+        args = [
+            "run",
+            "--backend",
+            "rtc",
+            "--bench",
+            str(emu.bench),
+            "--scenario",
+            "tiny",
+            "--preset",
+            "tiny",
+            "--heldout-frames",
+            "0",
+            "--seed",
+            "1",
+            "--out",
+            str(tmp_path / "run"),
+            "--json",
+        ]
         for o in ["rl.episode_length=100", "integrator.gain=0.4"]:  # a given gain: no scan
             args += ["--set", o]
         assert main(args) == 0, emu.log_text()[-2000:]
     s = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     rows = [json.loads(line) for line in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
     for r in rows:
-        assert {"late_frames", "dropped_commands", "late_commands", "stale_frames", "late_fraction",
-                "frame_jitter_us", "frame_interval_us"} <= r.keys(), r
+        assert {
+            "late_frames",
+            "dropped_commands",
+            "late_commands",
+            "stale_frames",
+            "late_fraction",
+            "frame_jitter_us",
+            "frame_interval_us",
+        } <= r.keys(), r
         assert 2000 < r["frame_interval_us"] < 40000  # the bench's 4 ms clock, as po4ao saw it
     assert all(r["bridge_frames"] >= 2 + 1 + 2 for r in rows[1:])
     assert s["headline_metric"] == "true_residual" and "late_fraction" in s and s["bridge_frames"] > 0
@@ -318,11 +355,11 @@ def test_the_bench_dm_is_left_safe_when_the_job_fails(tmp_path, how):
     """A NaN residual frame mid-run stops the job (exit 1); with safety.dm_on_exit = zero the DM stream then
     holds a zero command, with hold po4ao's last one."""
     import numpy as np
+    from test_rtc_e2e import FaultyEmulator, _small_run
 
     from po4ao.cli import main
     from po4ao.rtc.bench import load_bench
     from po4ao.rtc.stream import open_stream
-    from test_rtc_e2e import FaultyEmulator, _small_run
 
     (tmp_path / "shm").mkdir()
     with FaultyEmulator("tiny", faults={500: "nan"}, directory=tmp_path / "shm", seed=1, idle_timeout_s=60) as emu:

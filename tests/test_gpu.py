@@ -95,8 +95,10 @@ def test_a_training_step_on_the_gpu_matches_the_cpu(no_tf32):
     mask = torch.ones(8, 8)
     mask[0, 0] = 0
     n = int(mask.sum())
-    cfgs = {d: get_preset("quick", [f"device.training={d}", "mdp.n_history=4", "nn.filters=8",
-                                    "training.batch_size=4"]) for d in ("cpu", DEV)}
+    cfgs = {
+        d: get_preset("quick", [f"device.training={d}", "mdp.n_history=4", "nn.filters=8", "training.batch_size=4"])
+        for d in ("cpu", DEV)
+    }
     trs = {d: Trainer(c, mask, torch.eye(n), skip_gain=0.3, seed=0) for d, c in cfgs.items()}
     g = torch.Generator().manual_seed(3)
     states = torch.randn(4, 9, 8, 8, generator=g) * 0.05 * mask
@@ -129,13 +131,20 @@ def test_the_simulator_on_the_gpu_matches_the_cpu(no_tf32):
     assert float((oa - ob.cpu()).abs().max() / oa.abs().max()) < 1e-3
 
 
-@pytest.mark.parametrize("cmd", [
-    ["bench", "latency", "--frames", "300", "--history", "4", "--no-integrator", "--train-steps", "1"],
-    ["bench", "train", "--preset", "quick", "--steps", "2"],
-])
+@pytest.mark.parametrize(
+    "cmd",
+    [
+        ["bench", "latency", "--frames", "300", "--history", "4", "--no-integrator", "--train-steps", "1"],
+        ["bench", "train", "--preset", "quick", "--steps", "2"],
+    ],
+)
 def test_gpu_benchmark_commands_print_their_rows(cmd):
-    p = subprocess.run([sys.executable, "-m", "po4ao.cli", *cmd, "--device", DEV, "--json"],
-                       capture_output=True, text=True, timeout=600)
+    p = subprocess.run(
+        [sys.executable, "-m", "po4ao.cli", *cmd, "--device", DEV, "--json"],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     assert p.returncode == 0, p.stderr[-2000:]
     out = json.loads(p.stdout.strip().splitlines()[-1])
     assert out["rows"]

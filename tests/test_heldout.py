@@ -22,8 +22,11 @@ def test_block_means():
 @pytest.fixture(scope="module")
 def tiny_run(tmp_path_factory):
     out = tmp_path_factory.mktemp("heldout") / "run"
-    cfg = RunConfig(run=RunSpec(scenario="tiny", seed=3, heldout_frames=900), po4ao=get_preset("quick", ["rl.episodes=10"]),
-                    scenario=get_scenario("tiny", ["loop.extra_delay_frames=1"]))
+    cfg = RunConfig(
+        run=RunSpec(scenario="tiny", seed=3, heldout_frames=900),
+        po4ao=get_preset("quick", ["rl.episodes=10"]),
+        scenario=get_scenario("tiny", ["loop.extra_delay_frames=1"]),
+    )
     run_job(cfg, out, progress=False, log=lambda m: None)
     return out
 
@@ -121,8 +124,24 @@ def test_hand_over_from_a_closed_loop(tiny_run):
 def test_evaluate_cli_hand_over(tiny_run, capsys):
     from po4ao.cli import main
 
-    assert main(["evaluate", str(tiny_run), "--seeds", "100", "--frames", "300", "--block", "300",
-                 "--handover", "100", "--json"]) == 0
+    assert (
+        main(
+            [
+                "evaluate",
+                str(tiny_run),
+                "--seeds",
+                "100",
+                "--frames",
+                "300",
+                "--block",
+                "300",
+                "--handover",
+                "100",
+                "--json",
+            ]
+        )
+        == 0
+    )
     cap = capsys.readouterr()
     out = json.loads(cap.out.strip().splitlines()[-1])
     assert out["handover"] == 100 and out["per_seed"][0]["frames"] == 300

@@ -50,8 +50,15 @@ class _Frames:
         return torch.randn((self.batch,) + tuple(self.mask.shape), generator=self.g) * 0.05 * self.mask
 
 
-def _drive(ctrl: PolicyController, ref: torch.nn.Module, hist: History, frames: _Frames, n: int,
-           after_write: bool = True, events: dict | None = None) -> float:
+def _drive(
+    ctrl: PolicyController,
+    ref: torch.nn.Module,
+    hist: History,
+    frames: _Frames,
+    n: int,
+    after_write: bool = True,
+    events: dict | None = None,
+) -> float:
     """Run ``n`` frames; returns max |a_inc - a_full| / max |a_full| over the frames."""
     cmd = CommandIntegrator(frames.mask, frames.batch, 0.99)
     err, scale = 0.0, 0.0
@@ -124,8 +131,13 @@ def test_reset_set_state_and_new_weights_invalidate_the_partial():
             return ref_holder[0](s)
 
     # k(k+1) - 1 = 19: a reset right after frame 19 leaves the ring pointers where one frame would
-    events = {20: lambda: hist.reset(frames.obs()), 23: lambda: snap.update(s=hist.get_state()),
-              30: lambda: hist.set_state(snap["s"]), 35: lambda: hist.reset(None), 41: new_weights}
+    events = {
+        20: lambda: hist.reset(frames.obs()),
+        23: lambda: snap.update(s=hist.get_state()),
+        30: lambda: hist.set_state(snap["s"]),
+        35: lambda: hist.reset(None),
+        41: new_weights,
+    }
     for t in range(42, 90, 7):
         events[t] = (lambda: hist.reset(frames.obs())) if t % 2 else (lambda: hist.set_state(hist.get_state()))
     assert _drive(ctrl, Ref(), hist, frames, 100, events=events) <= RTOL_SCALE

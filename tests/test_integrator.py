@@ -7,8 +7,8 @@ import torch
 
 from po4ao.control.history import CommandIntegrator, History
 from po4ao.control.integrator import IntegratorController, ModalNoise
-from po4ao.jobs.gain_scan import gain_scan
 from po4ao.geometry import circular_actuator_mask
+from po4ao.jobs.gain_scan import gain_scan
 from po4ao.loop import ControlLoop, run_loop, settle_frames
 from po4ao.sim import AOSystem, get_scenario
 

@@ -7,8 +7,8 @@ import sys
 
 import pytest
 
-from po4ao.learning.config import get_preset
 from po4ao.jobs.main import RunConfig, RunSpec, run_job
+from po4ao.learning.config import get_preset
 from po4ao.runs import CheckpointError
 from po4ao.sim import get_scenario
 
@@ -16,12 +16,17 @@ TIMING_KEYS = {"control_s", "control_fps", "train_s", "dynamics_s", "policy_s", 
 
 
 def _cfg(episodes=2, warmup=2, T=60, extra=None, seed=0, **po):
-    over = [f"rl.episodes={episodes}", f"rl.warmup_episodes={warmup}", f"replay.warmup_buffer_episodes={warmup}",
-            f"rl.episode_length={T}"]
+    over = [
+        f"rl.episodes={episodes}",
+        f"rl.warmup_episodes={warmup}",
+        f"replay.warmup_buffer_episodes={warmup}",
+        f"rl.episode_length={T}",
+    ]
     over += [f"{k}={v}" for k, v in po.items()]
     sc = get_scenario("tiny", ["loop.extra_delay_frames=1"] + (extra or []))
-    return RunConfig(run=RunSpec(scenario="tiny", seed=seed, checkpoint_every=1), po4ao=get_preset("tiny", over),
-                     scenario=sc)
+    return RunConfig(
+        run=RunSpec(scenario="tiny", seed=seed, checkpoint_every=1), po4ao=get_preset("tiny", over), scenario=sc
+    )
 
 
 def _strip(rows):
@@ -34,8 +39,11 @@ def _rows(d):
 
 def test_po4ao_beats_best_gain_integrator_on_tiny(tmp_path):
     """2 frames total delay: PO4AO's residual is >= 1.5x lower than the best-gain integrator's."""
-    cfg = RunConfig(run=RunSpec(scenario="tiny", seed=3), po4ao=get_preset("quick", ["rl.episodes=10"]),
-                    scenario=get_scenario("tiny", ["loop.extra_delay_frames=1"]))
+    cfg = RunConfig(
+        run=RunSpec(scenario="tiny", seed=3),
+        po4ao=get_preset("quick", ["rl.episodes=10"]),
+        scenario=get_scenario("tiny", ["loop.extra_delay_frames=1"]),
+    )
     assert cfg.scenario.loop.total_delay == 2
     s = run_job(cfg, tmp_path / "run", progress=False, log=lambda m: None)
     # seeds 0-8 of this configuration measured ‖o‖² ratios 1.69-1.96 (seed 3: 1.94; 1.83-2.09 with the
@@ -49,14 +57,22 @@ def test_po4ao_beats_best_gain_integrator_on_tiny(tmp_path):
     # same turbulence (integrator.json holds the integrator's residual of each episode); seeds 0-8: every
     # PO4AO episode 1.17-1.37
     ref = json.loads((tmp_path / "run" / "integrator.json").read_text())
-    last = [r for r in _rows(tmp_path / "run") if r["phase"] == "po4ao"][-s["last_episodes_scored"]:]
+    last = [r for r in _rows(tmp_path / "run") if r["phase"] == "po4ao"][-s["last_episodes_scored"] :]
     per_episode = [(ref["residual_rms_nm"][r["episode"]] / r["residual_rms_nm"]) ** 2 for r in last]
     assert len(per_episode) == 2 and all(x >= 1.1 for x in per_episode), per_episode
     assert s["po4ao_residual_rms_nm"] == pytest.approx(
-        math.sqrt(sum(r["residual_rms_nm"] ** 2 for r in last) / len(last)), rel=1e-9)
+        math.sqrt(sum(r["residual_rms_nm"] ** 2 for r in last) / len(last)), rel=1e-9
+    )
     assert s["frames_to_beat_integrator"] is not None
-    for f in ("config.toml", "metrics.jsonl", "checkpoint.pt", "learning_curve.png", "summary.json", "summary.md",
-              "integrator.json"):
+    for f in (
+        "config.toml",
+        "metrics.jsonl",
+        "checkpoint.pt",
+        "learning_curve.png",
+        "summary.json",
+        "summary.md",
+        "integrator.json",
+    ):
         assert (tmp_path / "run" / f).is_file(), f
     rows = _rows(tmp_path / "run")
     assert [r["phase"] for r in rows] == ["warmup"] * 4 + ["po4ao"] * 10
@@ -100,16 +116,16 @@ def test_corrupt_and_mismatched_checkpoints(tmp_path):
 
 def test_pretrained_skips_warmup(tmp_path):
     run_job(_cfg(episodes=1), tmp_path / "base", progress=False, log=lambda m: None)
-    s = run_job(_cfg(episodes=2), tmp_path / "pre", pretrained=tmp_path / "base", progress=False,
-                log=lambda m: None)
+    s = run_job(_cfg(episodes=2), tmp_path / "pre", pretrained=tmp_path / "base", progress=False, log=lambda m: None)
     rows = _rows(tmp_path / "pre")
     assert [r["phase"] for r in rows] == ["po4ao", "po4ao"]
     assert s["warmup_episodes"] == 0
 
 
 def test_integrator_mode_keeps_integrator_in_control(tmp_path):
-    run_job(_cfg(episodes=2, **{"integrator.integrator_mode": "true"}), tmp_path / "im", progress=False,
-            log=lambda m: None)
+    run_job(
+        _cfg(episodes=2, **{"integrator.integrator_mode": "true"}), tmp_path / "im", progress=False, log=lambda m: None
+    )
     rows = _rows(tmp_path / "im")
     assert [r["phase"] for r in rows] == ["warmup", "warmup", "integrator", "integrator"]
     assert all(r.get("dynamics_steps") == 3 for r in rows[2:])  # training continues
@@ -117,21 +133,55 @@ def test_integrator_mode_keeps_integrator_in_control(tmp_path):
 
 def test_cli_run_smoke(tmp_path):
     out = tmp_path / "cli"
-    cmd = [sys.executable, "-m", "po4ao.cli", "run", "--scenario", "tiny", "--quick", "--episodes", "1",
-           "--extra-delay", "1", "--set", "rl.warmup_episodes=1", "--set", "replay.warmup_buffer_episodes=1",
-           "--set", "rl.episode_length=40", "--set", "training.warmup_dynamics_steps=5",
-           "--set", "training.warmup_policy_steps=2", "--set", "integrator.scan_frames=60",
-           "--out", str(out), "--json"]
+    cmd = [
+        sys.executable,
+        "-m",
+        "po4ao.cli",
+        "run",
+        "--scenario",
+        "tiny",
+        "--quick",
+        "--episodes",
+        "1",
+        "--extra-delay",
+        "1",
+        "--set",
+        "rl.warmup_episodes=1",
+        "--set",
+        "replay.warmup_buffer_episodes=1",
+        "--set",
+        "rl.episode_length=40",
+        "--set",
+        "training.warmup_dynamics_steps=5",
+        "--set",
+        "training.warmup_policy_steps=2",
+        "--set",
+        "integrator.scan_frames=60",
+        "--out",
+        str(out),
+        "--json",
+    ]
     p = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
     assert p.returncode == 0, p.stderr
     s = json.loads(p.stdout.strip().splitlines()[-1])
-    for k in ("integrator_gain", "integrator_residual", "po4ao_residual", "ratio", "frames_to_beat_integrator",
-              "frames_to_90pct", "wall_s"):
+    for k in (
+        "integrator_gain",
+        "integrator_residual",
+        "po4ao_residual",
+        "ratio",
+        "frames_to_beat_integrator",
+        "frames_to_90pct",
+        "wall_s",
+    ):
         assert k in s
     text = (out / "config.toml").read_text()
     assert "n_history = 16" in text and "extra_delay_frames = 1" in text
-    bad = subprocess.run(cmd[:4] + ["--set", "mdp.horizon=0", "--out", str(tmp_path / "bad")],
-                         capture_output=True, text=True, timeout=120)
+    bad = subprocess.run(
+        cmd[:4] + ["--set", "mdp.horizon=0", "--out", str(tmp_path / "bad")],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert bad.returncode != 0 and "mdp.horizon" in bad.stderr
 
 

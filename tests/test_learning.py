@@ -6,10 +6,10 @@ import pytest
 import torch
 
 from po4ao.config import ConfigError
-from po4ao.geometry import circular_actuator_mask, modal_projector
-from po4ao.learning.config import get_preset
 from po4ao.control.state import StateLayout
+from po4ao.geometry import circular_actuator_mask, modal_projector
 from po4ao.jobs.bench_train import ensemble_forward_loop
+from po4ao.learning.config import get_preset
 from po4ao.learning.models import EnsembleDynamics, Policy
 from po4ao.learning.replay import EpisodeBuffer, ReplayMixture
 from po4ao.learning.trainer import Trainer
@@ -147,8 +147,13 @@ def test_buffer_save_load_round_trip(tmp_path):
 
 
 def _tiny_cfg(**over):
-    items = ["mdp.n_history=2", "nn.filters=8", "nn.ensemble_size=2", "training.batch_size=16",
-             "rl.episode_length=50"] + [f"{k}={v}" for k, v in over.items()]
+    items = [
+        "mdp.n_history=2",
+        "nn.filters=8",
+        "nn.ensemble_size=2",
+        "training.batch_size=16",
+        "rl.episode_length=50",
+    ] + [f"{k}={v}" for k, v in over.items()]
     return get_preset("cpu", items)
 
 
@@ -231,8 +236,10 @@ def _closed_form(mode, coefs, theta, horizon, alpha):
         return sum(r ** (2 * h + 2) + alpha * theta**2 * r ** (2 * h) for h in range(horizon))
     if mode == "member0":
         return sum(((coefs[0] + theta) ** 2 + alpha * theta**2) * r ** (2 * h) for h in range(horizon))
-    return sum(sum((c + theta) ** (2 * h + 2) + alpha * theta**2 * (c + theta) ** (2 * h) for h in range(horizon))
-               for c in coefs) / len(coefs)
+    return sum(
+        sum((c + theta) ** (2 * h + 2) + alpha * theta**2 * (c + theta) ** (2 * h) for h in range(horizon))
+        for c in coefs
+    ) / len(coefs)
 
 
 @pytest.mark.parametrize("mode", ["mean", "member0", "members"])
@@ -289,8 +296,8 @@ def test_rollout_modes_agree_on_identical_members_and_train_the_policy(mode):
             for conv in (dyn.conv1, dyn.conv2, dyn.conv3):
                 per = conv.weight.shape[0] // dyn.members
                 for i in range(1, dyn.members):
-                    conv.weight[i * per:(i + 1) * per] = conv.weight[:per]
-                    conv.bias[i * per:(i + 1) * per] = conv.bias[:per]
+                    conv.weight[i * per : (i + 1) * per] = conv.weight[:per]
+                    conv.bias[i * per : (i + 1) * per] = conv.bias[:per]
         states = torch.randn(4, 5, 8, 8, generator=torch.Generator().manual_seed(2)) * mask
         losses[m] = float(tr.rollout_loss(states).detach())
     assert losses[mode] == pytest.approx(losses["mean"], rel=1e-5)
@@ -339,12 +346,22 @@ def test_config_errors_name_the_key():
 def test_paper_preset_is_the_published_method_and_full_is_ours_at_table_1_size():
     paper, full, cpu, cpu_paper = (get_preset(n) for n in ("paper", "full", "cpu", "cpu-paper"))
     # the published method: plain CNN + P_m, reference head and rollout scoring, raw inputs, Adam 1e-3
-    assert (paper.nn.policy_skip, paper.nn.policy_head, paper.nn.policy_bound, paper.nn.rollout,
-            paper.nn.input_scaling, paper.nn.predict_delta) == (False, "clamp", 0.08, "member0", False, False)
+    assert (
+        paper.nn.policy_skip,
+        paper.nn.policy_head,
+        paper.nn.policy_bound,
+        paper.nn.rollout,
+        paper.nn.input_scaling,
+        paper.nn.predict_delta,
+    ) == (False, "clamp", 0.08, "member0", False, False)
     assert (paper.training.lr_policy, paper.training.grad_clip) == (1e-3, 0.0)
     # ours at Table 1 size differs from it only in the named deviations
     assert (full.nn.policy_skip, full.nn.policy_head, full.nn.rollout, full.nn.input_scaling) == (
-        True, "tanh", "mean", True)
+        True,
+        "tanh",
+        "mean",
+        True,
+    )
     for a, b in ((paper, full), (cpu_paper, cpu)):
         assert (a.mdp, a.rl, a.nn.filters, a.nn.ensemble_size) == (b.mdp, b.rl, b.nn.filters, b.nn.ensemble_size)
         assert a.training.batch_size == b.training.batch_size
@@ -390,10 +407,20 @@ def test_raw_inputs_keep_unit_scales():
 
 def test_paper_preset_is_table_1():
     c = get_preset("paper")
-    assert (c.rl.episode_length, c.rl.warmup_episodes, c.rl.warmup_noise_initial_pct, c.rl.warmup_noise_min_pct,
-            c.rl.reward_alpha) == (500, 20, 2.0, 1.0, 0.1)
-    assert (c.training.warmup_dynamics_steps, c.training.warmup_policy_steps, c.training.dynamics_steps,
-            c.training.policy_steps, c.training.batch_size) == (300, 150, 30, 15, 32)
+    assert (
+        c.rl.episode_length,
+        c.rl.warmup_episodes,
+        c.rl.warmup_noise_initial_pct,
+        c.rl.warmup_noise_min_pct,
+        c.rl.reward_alpha,
+    ) == (500, 20, 2.0, 1.0, 0.1)
+    assert (
+        c.training.warmup_dynamics_steps,
+        c.training.warmup_policy_steps,
+        c.training.dynamics_steps,
+        c.training.policy_steps,
+        c.training.batch_size,
+    ) == (300, 150, 30, 15, 32)
     assert (c.mdp.n_history, c.mdp.horizon) == (32, 4)
     assert (c.replay.replay_episodes, c.replay.warmup_buffer_episodes, c.replay.warmup_fraction) == (20, 20, 0.2)
     assert c.nn.filters == 64
@@ -424,9 +451,11 @@ def _tiny_run_with(tmp_path, option: str, param: str):
     from po4ao.jobs.main import RunConfig, RunSpec, run_job
     from po4ao.sim import get_scenario
 
-    cfg = RunConfig(run=RunSpec(scenario="tiny", seed=2, heldout_frames=0),
-                    po4ao=get_preset("quick", ["rl.episodes=3", option]),
-                    scenario=get_scenario("tiny", ["loop.extra_delay_frames=1"]))
+    cfg = RunConfig(
+        run=RunSpec(scenario="tiny", seed=2, heldout_frames=0),
+        po4ao=get_preset("quick", ["rl.episodes=3", option]),
+        scenario=get_scenario("tiny", ["loop.extra_delay_frames=1"]),
+    )
     out = run_job(cfg, tmp_path / "run", progress=False, log=lambda m: None)
     assert out["ratio"] > 1.0, out
     rebuilt, _ = policy_from_run(tmp_path / "run")

@@ -10,8 +10,16 @@ import torch
 
 from po4ao.config import ConfigError
 from po4ao.control.integrator import IntegratorController
-from po4ao.control.linear import (LinearPredictiveController, LinearPredictor, PolRecorder, PseudoOpenLoop,
-                                  fit_local_predictor, fit_predictor, identify_delay, modal_basis)
+from po4ao.control.linear import (
+    LinearPredictiveController,
+    LinearPredictor,
+    PolRecorder,
+    PseudoOpenLoop,
+    fit_local_predictor,
+    fit_predictor,
+    identify_delay,
+    modal_basis,
+)
 from po4ao.control.modal_gains import ModalIntegratorController, optimise_modal_gains
 from po4ao.jobs.linear import LinearSpec, collect_pol, evaluate, run_linear
 from po4ao.loop import ControlLoop
@@ -51,8 +59,9 @@ def test_pol_matches_the_simulators_turbulence_phase():
     c = _pol_run(plant, 0.5, 60, seed=4, delay=2).double()
     modes, _ = modal_basis(plant.grid, plant.n_modes)
     pupil = torch.from_numpy(plant.pupil.ravel())
-    dm = torch.stack([plant.dm_phase(plant.grid.to_image(modes[:, i].float())[None])[0].flatten()
-                      for i in range(modes.shape[1])], 1).double()[pupil]  # (n_pupil, m) nm per coefficient
+    dm = torch.stack(
+        [plant.dm_phase(plant.grid.to_image(modes[:, i].float())[None])[0].flatten() for i in range(modes.shape[1])], 1
+    ).double()[pupil]  # (n_pupil, m) nm per coefficient
 
     def rms(x):
         return float((x - x.mean()).pow(2).mean().sqrt())
@@ -157,9 +166,18 @@ def test_persistence_predictor_with_delay_1_is_the_unit_gain_integrator():
     """a_t = M ĉ - l v_{t-1} with ĉ = c_t = B o_t + z_{t-1} and l = 1 is v_t = v_{t-1} + o_t."""
     plant = tiny("wfs.noise=false")
     m = plant.n_modes
-    persist = LinearPredictor(weights_T=torch.eye(m), history=1, delay=1, n_modes=m, ridge=torch.zeros(m),
-                              val_error=torch.zeros(m), val_energy=torch.zeros(m),
-                              persistence_error=torch.zeros(m), fit_s=0.0, n_windows=0)
+    persist = LinearPredictor(
+        weights_T=torch.eye(m),
+        history=1,
+        delay=1,
+        n_modes=m,
+        ridge=torch.zeros(m),
+        val_error=torch.zeros(m),
+        val_energy=torch.zeros(m),
+        persistence_error=torch.zeros(m),
+        fit_s=0.0,
+        n_windows=0,
+    )
     ctrl = LinearPredictiveController(persist, PseudoOpenLoop(plant.grid, m, 1, leak=1.0))
     runs = []
     for c in (ctrl, IntegratorController(1.0)):
@@ -217,8 +235,12 @@ def test_modal_gain_replay_equals_the_closed_loop():
     _, b = modal_basis(plant.grid, plant.n_modes)
     loop = ControlLoop(plant)
     ys = [plant.grid.to_vector(loop.reset(6)[0]).double() @ b.T]  # B o_0
-    loop.run(IntegratorController(0.5), 399, metrics=False,
-             frame_hook=lambda t, o: ys.append(plant.grid.to_vector(o[0]).double() @ b.T))
+    loop.run(
+        IntegratorController(0.5),
+        399,
+        metrics=False,
+        frame_hook=lambda t, o: ys.append(plant.grid.to_vector(o[0]).double() @ b.T),
+    )
     y = torch.stack(ys)  # y_t = B o_t, t = 0..399
     torch.testing.assert_close(rep.residual[0], y[50:].pow(2).mean(0), rtol=2e-3, atol=1e-6)
     # uniform modal gains are the single-gain integrator (o lies in the span of the modes)
@@ -233,8 +255,16 @@ def test_modal_gain_replay_equals_the_closed_loop():
 @pytest.fixture(scope="module")
 def frozen_flow():
     """tiny, 2 frames delay: frozen flow is a linear process the predictor can learn."""
-    spec = LinearSpec(get_scenario("tiny", ["loop.delay_frames=2"]), history=6, train_frames=6000,
-                      train_seeds=(1, 2, 3), tune_seed=4, eval_seed=0, frames=1500, scan_frames=300)
+    spec = LinearSpec(
+        get_scenario("tiny", ["loop.delay_frames=2"]),
+        history=6,
+        train_frames=6000,
+        train_seeds=(1, 2, 3),
+        tune_seed=4,
+        eval_seed=0,
+        frames=1500,
+        scan_frames=300,
+    )
     return spec, run_linear(spec)
 
 
@@ -261,12 +291,44 @@ def test_cli_linear_json_and_bad_input(capsys):
     from po4ao.cli import main
     from tests.test_cli import last_json, po4ao
 
-    out = last_json(po4ao("linear", "--scenario", "tiny", "--extra-delay", "1", "--history", "3",
-                          "--train-frames", "1500", "--train-seeds", "1", "2", "--frames", "400",
-                          "--scan-frames", "200", "--misregistration", "0.25", "--json"))
+    out = last_json(
+        po4ao(
+            "linear",
+            "--scenario",
+            "tiny",
+            "--extra-delay",
+            "1",
+            "--history",
+            "3",
+            "--train-frames",
+            "1500",
+            "--train-seeds",
+            "1",
+            "2",
+            "--frames",
+            "400",
+            "--scan-frames",
+            "200",
+            "--misregistration",
+            "0.25",
+            "--json",
+        )
+    )
     assert [r["shift_x_pitch"] for r in out["misregistration"]] == [0.25]
-    for key in ("scenario", "history", "train_frames", "train_seeds", "eval_seed", "fit_s", "integrator_residual",
-                "linear_residual", "ratio", "rms_ratio", "modal_integrator_residual", "modal_ratio"):
+    for key in (
+        "scenario",
+        "history",
+        "train_frames",
+        "train_seeds",
+        "eval_seed",
+        "fit_s",
+        "integrator_residual",
+        "linear_residual",
+        "ratio",
+        "rms_ratio",
+        "modal_integrator_residual",
+        "modal_ratio",
+    ):
         assert key in out, key
     assert out["train_seeds"] == [1, 2] and out["history"] == 3 and out["eval_seed"] == 0
     assert math.isclose(out["ratio"], out["integrator_residual"] / out["linear_residual"])
@@ -282,8 +344,9 @@ def test_misregistration_rows_reuse_the_centred_fits(frozen_flow):
     """Shift 0 reproduces the centred scores exactly; a DM shifted by 0.4 pitch after the
     calibration and fits raises every fixed controller's true residual."""
     spec, out = frozen_flow
-    spec2 = LinearSpec(**{**spec.__dict__, "misregistration": (0.0, 0.4), "modal": False, "local_radius": 1,
-                          "refit_frames": 900})
+    spec2 = LinearSpec(
+        **{**spec.__dict__, "misregistration": (0.0, 0.4), "modal": False, "local_radius": 1, "refit_frames": 900}
+    )
     res = run_linear(spec2)
     assert [r["shift_x_pitch"] for r in res["misregistration"]] == [0.0, 0.4]
     centred, shifted = res["misregistration"]
@@ -306,8 +369,25 @@ def test_local_only_runs_below_the_mimo_fits_minimum(capsys):
     from po4ao.cli import main
     from tests.test_cli import last_json, po4ao
 
-    args = ("linear", "--scenario", "tiny", "--extra-delay", "1", "--history", "6", "--train-frames", "200",
-            "--train-seeds", "1", "2", "--frames", "400", "--scan-frames", "200", "--no-modal")
+    args = (
+        "linear",
+        "--scenario",
+        "tiny",
+        "--extra-delay",
+        "1",
+        "--history",
+        "6",
+        "--train-frames",
+        "200",
+        "--train-seeds",
+        "1",
+        "2",
+        "--frames",
+        "400",
+        "--scan-frames",
+        "200",
+        "--no-modal",
+    )
     assert main([*args, "--local-radius", "1"]) == 2  # 6 x 20 windows needed from ~90: the MIMO fit refuses
     assert "train_frames" in capsys.readouterr().err
     out = last_json(po4ao(*args, "--local-radius", "1", "--no-mimo", "--json"))

@@ -269,8 +269,10 @@ def test_pinning_is_a_no_op_on_one_core_and_off():
     assert (p.control, p.training) == (2, (3, 5))
 
 
-@pytest.mark.skipif(not hasattr(os, "sched_setaffinity") or len(os.sched_getaffinity(0)) < 2,
-                    reason="needs 2 cores and os.sched_setaffinity")
+@pytest.mark.skipif(
+    not hasattr(os, "sched_setaffinity") or len(os.sched_getaffinity(0)) < 2,
+    reason="needs 2 cores and os.sched_setaffinity",
+)
 def test_pinning_applies_to_the_calling_thread_only_and_is_restored():
     before = os.sched_getaffinity(0)
     p = CorePinning("auto")
@@ -294,8 +296,10 @@ def test_pinning_applies_to_the_calling_thread_only_and_is_restored():
     assert out["restored"] == before and os.sched_getaffinity(0) == before
 
 
-@pytest.mark.skipif(not hasattr(os, "sched_setaffinity") or len(os.sched_getaffinity(0)) < 2,
-                    reason="needs 2 cores and os.sched_setaffinity")
+@pytest.mark.skipif(
+    not hasattr(os, "sched_setaffinity") or len(os.sched_getaffinity(0)) < 2,
+    reason="needs 2 cores and os.sched_setaffinity",
+)
 def test_parallel_training_pins_the_loop_and_the_worker_and_restores():
     cfg = get_preset("quick")
     plant = _plant()

@@ -103,7 +103,7 @@ def test_panels_of_a_finished_synthetic_run(synth):
     fr = d.panel("frames")
     assert fr["available"] and fr["next"] == 9 * 200 and len(fr["obs_sq"]) == len(fr["x"])
     assert d.panel("frames", since=fr["next"])["x"] == []
-    assert d.panel("frames", since=10 ** 6)["reset"]  # ahead of the store: start over
+    assert d.panel("frames", since=10**6)["reset"]  # ahead of the store: start over
     mp = d.panel("maps")
     assert mp["available"] and mp["n"] == 8 and mp["residual"][0][0] is None  # outside the pupil: null
     md = d.panel("modes")
@@ -184,8 +184,12 @@ def test_page_and_assets_are_served_by_the_package_no_cdn(server):
     html = body.decode()
     assert status == 200 and "http://" not in html and "https://" not in html
     assert "default-src 'self'" in headers["content-security-policy"]
-    for asset in ("static/vendor/uPlot.iife.min.js", "static/vendor/uPlot.min.css", "static/monitor.js",
-                  "static/monitor.css"):
+    for asset in (
+        "static/vendor/uPlot.iife.min.js",
+        "static/vendor/uPlot.min.css",
+        "static/monitor.js",
+        "static/monitor.css",
+    ):
         assert asset in html and _get(url + asset)[0] == 200
     assert (STATIC / "vendor" / "uPlot.LICENSE").read_text().startswith("The MIT License")
     js = (STATIC / "monitor.js").read_text()
@@ -238,8 +242,14 @@ def test_token_is_required_on_every_request_and_sets_a_cookie(synth):
 
 def _cli(*args, timeout=20):
     env = dict(os.environ, PYTHONPATH=str(ROOT / "src"))
-    return subprocess.Popen([sys.executable, "-m", "po4ao.monitor", *args], cwd=ROOT, env=env,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    return subprocess.Popen(
+        [sys.executable, "-m", "po4ao.monitor", *args],
+        cwd=ROOT,
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
 
 
 def test_cli_refuses_another_interface_without_token_and_prints_the_token(synth):

@@ -31,10 +31,17 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 RECORDER = True  # the run records its own telemetry (`po4ao run --telemetry`); False: a synthetic feeder writes it
 
-CHROMIUM = next((p for p in ("/usr/bin/chromium", shutil.which("chromium") or "", shutil.which("chromium-browser") or "")
-                 if p and os.path.exists(p)), None)
-CHROMEDRIVER = next((p for p in ("/usr/bin/chromedriver", shutil.which("chromedriver") or "")
-                     if p and os.path.exists(p)), None)
+CHROMIUM = next(
+    (
+        p
+        for p in ("/usr/bin/chromium", shutil.which("chromium") or "", shutil.which("chromium-browser") or "")
+        if p and os.path.exists(p)
+    ),
+    None,
+)
+CHROMEDRIVER = next(
+    (p for p in ("/usr/bin/chromedriver", shutil.which("chromedriver") or "") if p and os.path.exists(p)), None
+)
 
 
 def _need(what: str, ok: bool):
@@ -60,8 +67,17 @@ def browser():
             _need(f"{mod} (the monitor/telemetry extras)", False)
     opts = webdriver.ChromeOptions()
     opts.binary_location = CHROMIUM
-    for a in ("--headless=new", "--no-sandbox", "--disable-gpu", "--disable-dev-shm-usage", "--window-size=1400,1900",
-              "--hide-scrollbars", "--force-device-scale-factor=1", "--no-first-run", "--disable-extensions"):
+    for a in (
+        "--headless=new",
+        "--no-sandbox",
+        "--disable-gpu",
+        "--disable-dev-shm-usage",
+        "--window-size=1400,1900",
+        "--hide-scrollbars",
+        "--force-device-scale-factor=1",
+        "--no-first-run",
+        "--disable-extensions",
+    ):
         opts.add_argument(a)
     opts.set_capability("goog:loggingPrefs", {"browser": "ALL"})
     driver = webdriver.Chrome(options=opts, service=webdriver.ChromeService(executable_path=CHROMEDRIVER))
@@ -104,11 +120,13 @@ def _wait(driver, js: str, timeout: float, what: str, output=None):
         if v:
             return v
         time.sleep(0.2)
-    state = driver.execute_script("const m = window.po4aoMonitor; m.errors = m.errors.slice(-3); "
-                                  "return JSON.stringify(m)")
+    state = driver.execute_script(
+        "const m = window.po4aoMonitor; m.errors = m.errors.slice(-3); return JSON.stringify(m)"
+    )
     tail = "".join((output or [])[-25:])
-    raise AssertionError(f"timed out after {timeout:.0f} s waiting for {what}; page state: {state}\n"
-                         f"the command's last lines:\n{tail}")
+    raise AssertionError(
+        f"timed out after {timeout:.0f} s waiting for {what}; page state: {state}\nthe command's last lines:\n{tail}"
+    )
 
 
 NONBLANK = """
@@ -145,9 +163,28 @@ def _screenshot(driver, name: str, tmp_path: Path) -> Path:
 def test_monitor_in_chromium_live_then_replay(browser, tmp_path):
     t_start = time.monotonic()
     run = tmp_path / "run"
-    cmd = [sys.executable, "-m", "po4ao", "run", "--preset", "tiny", "--out", str(run), "--episodes", "8",
-           "--heldout-frames", "0", "--set", "integrator.gain=1.5", "--realtime", "250", "--latency",
-           "--monitor", "--monitor-port", "0"]
+    cmd = [
+        sys.executable,
+        "-m",
+        "po4ao",
+        "run",
+        "--preset",
+        "tiny",
+        "--out",
+        str(run),
+        "--episodes",
+        "8",
+        "--heldout-frames",
+        "0",
+        "--set",
+        "integrator.gain=1.5",
+        "--realtime",
+        "250",
+        "--latency",
+        "--monitor",
+        "--monitor-port",
+        "0",
+    ]
     if RECORDER:
         cmd.append("--telemetry")
     proc, lines, found, ev = _start(cmd)
@@ -160,21 +197,42 @@ def test_monitor_in_chromium_live_then_replay(browser, tmp_path):
     try:
         assert ev.wait(30) and "url" in found, "po4ao run --monitor printed no URL:\n" + "".join(lines)
         browser.get(found["url"])
-        n0 = _wait(browser, "const m = window.po4aoMonitor; return m && m.episodes >= 1 && m.episodes", 40,
-                   "the first episodes in the learning curve", lines)
-        n1 = _wait(browser, f"const m = window.po4aoMonitor; return m.episodes > {n0} && m.episodes", 40,
-                   "new episodes arriving in the learning curve", lines)
+        n0 = _wait(
+            browser,
+            "const m = window.po4aoMonitor; return m && m.episodes >= 1 && m.episodes",
+            40,
+            "the first episodes in the learning curve",
+            lines,
+        )
+        n1 = _wait(
+            browser,
+            f"const m = window.po4aoMonitor; return m.episodes > {n0} && m.episodes",
+            40,
+            "new episodes arriving in the learning curve",
+            lines,
+        )
         assert n1 > n0
-        _wait(browser, "const d = window.po4aoMonitor.drawn; return d['map-residual'] && d['map-command'] && "
-                       "d['plot-learning'] && d['plot-frames']", 20, "the maps and plots", lines)
+        _wait(
+            browser,
+            "const d = window.po4aoMonitor.drawn; return d['map-residual'] && d['map-command'] && "
+            "d['plot-learning'] && d['plot-frames']",
+            20,
+            "the maps and plots",
+            lines,
+        )
         for sel in ("#map-residual", "#map-command", "#plot-learning canvas"):
             assert browser.execute_script(NONBLANK, sel), f"{sel} is blank"
         assert proc.poll() is None or n1 >= 2, "the run ended before the page saw it live"
         assert not _severe(browser), _severe(browser)
         t_soft = time.monotonic()  # the screenshot a little later, PO4AO's episodes under way (not required)
-        while time.monotonic() - t_soft < 12 and proc.poll() is None and not browser.execute_script(
+        while (
+            time.monotonic() - t_soft < 12
+            and proc.poll() is None
+            and not browser.execute_script(
                 "const m = window.po4aoMonitor; return m.episodes >= 6 && m.drawn['plot-modes'] && "
-                "m.drawn['plot-latency']"):
+                "m.drawn['plot-latency']"
+            )
+        ):
             time.sleep(0.3)
         _screenshot(browser, "monitor-live.png", tmp_path)
         late = _severe(browser)
@@ -182,8 +240,9 @@ def test_monitor_in_chromium_live_then_replay(browser, tmp_path):
         if refused:  # the run is ending: it stops its monitor just before it exits, and the polls find the port closed
             proc.wait(60)
         assert not late or (refused and proc.poll() is not None), late
-        assert not browser.execute_script("return window.po4aoMonitor.errors"), \
-            browser.execute_script("return window.po4aoMonitor.errors")
+        assert not browser.execute_script("return window.po4aoMonitor.errors"), browser.execute_script(
+            "return window.po4aoMonitor.errors"
+        )
         t_live = time.monotonic() - t_start
         browser.get("about:blank")  # the run's monitor stops with the run: no polling of a closed port
         assert proc.wait(60) == 0, "".join(lines[-30:])
@@ -196,15 +255,21 @@ def test_monitor_in_chromium_live_then_replay(browser, tmp_path):
             feeder.join(5)
     assert feeder is None or feeder.error is None, feeder.error
     # the finished run, replayed by `po4ao monitor`
-    mon, mlines, mfound, mev = _start([sys.executable, "-m", "po4ao.monitor", str(run), "--port", "0"])  # = po4ao monitor
+    mon, mlines, mfound, mev = _start(
+        [sys.executable, "-m", "po4ao.monitor", str(run), "--port", "0"]
+    )  # = po4ao monitor
     try:
         assert mev.wait(20) and "url" in mfound, "".join(mlines)
         browser.get_log("browser")  # drained: what follows is the replay's
         browser.get(mfound["url"])
         _wait(browser, "return document.querySelector('#status .done') !== null", 20, "the run shown as finished")
-        _wait(browser, "const d = window.po4aoMonitor.drawn; return d['plot-learning'] && d['map-residual'] && "
-                       "d['plot-modes'] && d['plot-psd'] && d['plot-latency'] && d['plot-training']", 20,
-              "every panel drawn in the replay")
+        _wait(
+            browser,
+            "const d = window.po4aoMonitor.drawn; return d['plot-learning'] && d['map-residual'] && "
+            "d['plot-modes'] && d['plot-psd'] && d['plot-latency'] && d['plot-training']",
+            20,
+            "every panel drawn in the replay",
+        )
         eps = browser.execute_script("return window.po4aoMonitor.episodes")
         assert eps == len((run / "metrics.jsonl").read_text().splitlines())
         assert not browser.execute_script("return window.po4aoMonitor.errors"), "the page caught errors"
@@ -213,5 +278,7 @@ def test_monitor_in_chromium_live_then_replay(browser, tmp_path):
     finally:
         mon.terminate()
         mon.wait(10)
-    print(f"browser test: live page checked at {t_live:.1f} s, run ended at {t_run:.1f} s, "
-          f"replay checked at {time.monotonic() - t_start:.1f} s")
+    print(
+        f"browser test: live page checked at {t_live:.1f} s, run ended at {t_run:.1f} s, "
+        f"replay checked at {time.monotonic() - t_start:.1f} s"
+    )

@@ -22,19 +22,30 @@ onnx = pytest.importorskip("onnx")
 
 def _tiny_run(path, overrides=()):
     """A run directory (config.toml + checkpoint.pt) whose policy has random weights: no training needed."""
-    cfg = RunConfig(run=RunSpec(scenario="tiny", seed=0),
-                    po4ao=get_preset("quick", ["mdp.n_history=2", "nn.filters=8", "integrator.leak=0.97",
-                                               *overrides]),
-                    scenario=get_scenario("tiny"))
+    cfg = RunConfig(
+        run=RunSpec(scenario="tiny", seed=0),
+        po4ao=get_preset("quick", ["mdp.n_history=2", "nn.filters=8", "integrator.leak=0.97", *overrides]),
+        scenario=get_scenario("tiny"),
+    )
     rd = RunDir(path)
     rd.write_config(to_toml(cfg))
     grid = AOSystem(cfg.scenario).grid
     n_modes, nn_cfg = cfg.scenario.control.n_modes, cfg.po4ao.nn
     modal = nn_cfg.modal_gain or nn_cfg.linear_path
-    pol = Policy(grid.mask, cfg.po4ao.mdp.n_history, grid.projector(n_modes), nn_cfg.filters, nn_cfg.policy_bound,
-                 0.3 if nn_cfg.policy_skip else None, nn_cfg.leaky_slope, nn_cfg.policy_head,
-                 grid.modes[:, :n_modes] if modal else None, mode_gain=nn_cfg.modal_gain,
-                 linear_path=nn_cfg.linear_path, linear_path_command=nn_cfg.linear_path_levels > 0)
+    pol = Policy(
+        grid.mask,
+        cfg.po4ao.mdp.n_history,
+        grid.projector(n_modes),
+        nn_cfg.filters,
+        nn_cfg.policy_bound,
+        0.3 if nn_cfg.policy_skip else None,
+        nn_cfg.leaky_slope,
+        nn_cfg.policy_head,
+        grid.modes[:, :n_modes] if modal else None,
+        mode_gain=nn_cfg.modal_gain,
+        linear_path=nn_cfg.linear_path,
+        linear_path_command=nn_cfg.linear_path_levels > 0,
+    )
     gen = torch.Generator().manual_seed(0)
     with torch.no_grad():
         for name, p in pol.named_parameters():  # the dense linear path sums (2k+2)·m inputs: smaller weights
@@ -82,15 +93,18 @@ def _metadata_loop(model_path, meta, sidecar, plant, frames, seed):
         actions.append(a[0].copy())
         v = (np.clip(leak * v + a, -clip, clip) * mask).astype(np.float32)
         o = plant.step(torch.from_numpy(v.copy()))[0].numpy()
-        state[0, :k] = state[0, 1:k + 1]  # observations: drop o[t-k], o[t+1] into channel k
+        state[0, :k] = state[0, 1 : k + 1]  # observations: drop o[t-k], o[t+1] into channel k
         state[0, k] = o
-        state[0, k + 1:2 * k] = state[0, k + 2:]  # actions: drop a[t-k], a[t] into channel 2k
+        state[0, k + 1 : 2 * k] = state[0, k + 2 :]  # actions: drop a[t-k], a[t] into channel 2k
         state[0, 2 * k] = a[0]
     return np.stack(actions)
 
 
-@pytest.mark.parametrize("overrides", [(), ("nn.linear_path=true", "nn.linear_path_fit_episodes=2", "nn.linear_path_levels=2")],
-                         ids=["cnn", "linear-path-with-command-input"])
+@pytest.mark.parametrize(
+    "overrides",
+    [(), ("nn.linear_path=true", "nn.linear_path_fit_episodes=2", "nn.linear_path_levels=2")],
+    ids=["cnn", "linear-path-with-command-input"],
+)
 def test_a_loop_written_from_the_metadata_equals_the_torch_policy(tmp_path, overrides):
     pytest.importorskip("onnxruntime")
     from po4ao.jobs.export import export_onnx, policy_from_run
@@ -133,7 +147,9 @@ def test_the_metadata_has_everything_an_rtc_needs(tmp_path):
     assert meta["po4ao.integrator"] == "v[t] = clip(leak * v[t-1] + a[t], -command_clip, command_clip) * mask"
     assert float(meta["po4ao.stroke_nm"]) == cfg.scenario.dm.stroke_nm and "+-1 = full stroke" in meta["po4ao.units"]
     assert float(meta["po4ao.frame_rate_hz"]) == cfg.scenario.loop.frame_rate_hz
-    assert float(meta["po4ao.obs_scale"]) == pytest.approx(0.05) and float(meta["po4ao.act_scale"]) == pytest.approx(0.02)
+    assert float(meta["po4ao.obs_scale"]) == pytest.approx(0.05) and float(meta["po4ao.act_scale"]) == pytest.approx(
+        0.02
+    )
     assert meta["po4ao.mask_shape"] == "8,8" and len(meta["po4ao.mask"]) == 64
     assert meta["po4ao.mask"] == "".join("1" if m else "0" for m in grid.mask.flatten().tolist())
     assert int(meta["po4ao.n_valid"]) == grid.n_valid and int(meta["po4ao.n_modes"]) == cfg.scenario.control.n_modes

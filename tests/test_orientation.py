@@ -124,6 +124,7 @@ def test_a_dm_that_does_not_respond_is_no_response():
     with pytest.raises(RegistrationError, match="no response.*the orientation probe saw no response either") as e:
         check_pipeline(Deaf())
     assert e.value.orientation == "no response" == e.value.report.orientation
+
     class LiveDeaf(LiveNumpy):
         def step(self, command):
             return super().step(torch.zeros_like(command))
@@ -169,8 +170,9 @@ def _fake_bench(tmp_path, orientation, frames):
     nv, idx = int(mask.sum()), np.flatnonzero(mask.ravel())
     res = create_stream("isio", "or_res", (nv,), np.float32, shm)
     dm = create_stream("isio", "or_dm", (nv,), np.float32, shm)
-    bench = write_bench(tmp_path / "bench.toml", residual="or_res", dm="or_dm", mask=mask, directory=str(shm),
-                        timeout_s=5.0)
+    bench = write_bench(
+        tmp_path / "bench.toml", residual="or_res", dm="or_dm", mask=mask, directory=str(shm), timeout_s=5.0
+    )
     rng = np.random.default_rng(0)
     res.write(np.zeros(nv, np.float32))
     reader = FrameReader(dm)

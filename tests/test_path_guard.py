@@ -26,11 +26,13 @@ def _run(tmp_path, monkeypatch, wrong_fits, episodes=9, extra=()):
         return fit
 
     monkeypatch.setattr(state_linear, "fit_state_linear", sabotaged)
-    cfg = RunConfig(run=RunSpec(scenario="tiny", seed=2, heldout_frames=0),
-                    po4ao=get_preset("quick", [f"rl.episodes={episodes}", "nn.linear_path=true",
-                                               "nn.linear_path_fit_episodes=2",
-                                               *extra]),
-                    scenario=get_scenario("tiny", ["loop.extra_delay_frames=1"]))
+    cfg = RunConfig(
+        run=RunSpec(scenario="tiny", seed=2, heldout_frames=0),
+        po4ao=get_preset(
+            "quick", [f"rl.episodes={episodes}", "nn.linear_path=true", "nn.linear_path_fit_episodes=2", *extra]
+        ),
+        scenario=get_scenario("tiny", ["loop.extra_delay_frames=1"]),
+    )
     out = run_job(cfg, tmp_path / "run", progress=False, log=lambda m: None)
     rows = [json.loads(line) for line in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
     return out, [r for r in rows if r.get("phase") == "po4ao"], calls

@@ -16,7 +16,6 @@ from po4ao.pipeline import METRIC_KEYS, Pipeline, PipelineError, check_metrics, 
 from po4ao.pipeline_check import PipelineReport, check_pipeline
 from po4ao.sim import AOSystem, get_scenario
 
-
 OUTSIDE = (~torch.from_numpy(circular_actuator_mask(8))).float()
 """1 outside the 8x8 valid-actuator disc, 0 inside."""
 
@@ -164,8 +163,14 @@ def test_running_the_example_prints_the_integrator_and_po4ao(tmp_path):
     import sys
 
     path = Path(__file__).resolve().parents[1] / "examples" / "numpy_plant.py"
-    p = subprocess.run([sys.executable, str(path), "tiny", str(tmp_path / "r")], capture_output=True, text=True,
-                       timeout=120, cwd=tmp_path, env=dict(os.environ, OMP_NUM_THREADS="1"))
+    p = subprocess.run(
+        [sys.executable, str(path), "tiny", str(tmp_path / "r")],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        cwd=tmp_path,
+        env=dict(os.environ, OMP_NUM_THREADS="1"),
+    )
     assert p.returncode == 0, p.stderr[-2000:]
     out = p.stdout
     assert "pipeline OK" in out and "integrator" in out and "PO4AO" in out and "ratio" in out, out
@@ -275,7 +280,9 @@ def test_bad_metrics_are_rejected(metrics, message):
 def test_check_metrics_accepts_any_subset_and_own_keys():
     assert check_metrics({}, 3) == ()
     assert check_metrics({"strehl": torch.ones(3), "my_flux": torch.zeros(3, dtype=torch.float64)}, 3) == (
-        "strehl", "my_flux")
+        "strehl",
+        "my_flux",
+    )
 
 
 def test_non_reproducible_plant_is_measured_on_the_live_disturbance():

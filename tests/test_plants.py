@@ -17,17 +17,42 @@ sys.path.insert(0, str(EXAMPLES))
 
 from numpy_plant import NumpyPlant  # noqa: E402
 
-SMALL = {"rl.episodes": 2, "rl.warmup_episodes": 2, "replay.warmup_buffer_episodes": 2, "rl.episode_length": 60,
-         "mdp.n_history": 2, "nn.filters": 8, "nn.ensemble_size": 2, "training.batch_size": 8,
-         "training.warmup_dynamics_steps": 10, "training.warmup_policy_steps": 5, "training.dynamics_steps": 3,
-         "training.policy_steps": 2, "integrator.scan_frames": 100}
-JOB_KEYS = {"integrator_gain", "integrator_residual", "po4ao_residual", "ratio", "frames_to_beat_integrator",
-            "frames_to_90pct", "scenario", "total_delay_frames", "run_dir", "episodes", "seed", "wall_s"}
+SMALL = {
+    "rl.episodes": 2,
+    "rl.warmup_episodes": 2,
+    "replay.warmup_buffer_episodes": 2,
+    "rl.episode_length": 60,
+    "mdp.n_history": 2,
+    "nn.filters": 8,
+    "nn.ensemble_size": 2,
+    "training.batch_size": 8,
+    "training.warmup_dynamics_steps": 10,
+    "training.warmup_policy_steps": 5,
+    "training.dynamics_steps": 3,
+    "training.policy_steps": 2,
+    "integrator.scan_frames": 100,
+}
+JOB_KEYS = {
+    "integrator_gain",
+    "integrator_residual",
+    "po4ao_residual",
+    "ratio",
+    "frames_to_beat_integrator",
+    "frames_to_90pct",
+    "scenario",
+    "total_delay_frames",
+    "run_dir",
+    "episodes",
+    "seed",
+    "wall_s",
+}
 
 
 def test_top_level_exports_are_lazy_and_present():
-    code = ("import sys, po4ao; assert 'torch' not in sys.modules, 'import po4ao imported torch';"
-            "print(po4ao.__version__, po4ao.check_pipeline.__name__, po4ao.ActuatorGrid.__name__, po4ao.run.__name__)")
+    code = (
+        "import sys, po4ao; assert 'torch' not in sys.modules, 'import po4ao imported torch';"
+        "print(po4ao.__version__, po4ao.check_pipeline.__name__, po4ao.ActuatorGrid.__name__, po4ao.run.__name__)"
+    )
     p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert p.returncode == 0, p.stderr
     assert p.stdout.split()[1:] == ["check_pipeline", "ActuatorGrid", "run"]
@@ -37,8 +62,16 @@ def test_top_level_exports_are_lazy_and_present():
 
 def test_po4ao_run_on_a_user_plant(tmp_path):
     plant = NumpyPlant()
-    s = po4ao.run(plant, preset="cpu", out=tmp_path / "mine", seed=0, progress=False, log=lambda m: None,
-                  heldout_frames=120, **SMALL)
+    s = po4ao.run(
+        plant,
+        preset="cpu",
+        out=tmp_path / "mine",
+        seed=0,
+        progress=False,
+        log=lambda m: None,
+        heldout_frames=120,
+        **SMALL,
+    )
     assert JOB_KEYS <= set(s), JOB_KEYS - set(s)
     # the held-out evaluation of po4ao run, on the user's (reproducible) plant
     assert s["heldout_seeds"] == [1000, 1001] and s["heldout_frames"] == 120 and s["heldout_ratio"] > 0
@@ -66,8 +99,16 @@ def test_po4ao_run_on_a_user_plant_starts_po4ao_from_its_own_reset(tmp_path):
             log.append(("step", None))
             return super().step(command)
 
-    po4ao.run(Logged(), preset="cpu", out=tmp_path / "mine", seed=3, progress=False, log=lambda m: None,
-              heldout_frames=0, **{**SMALL, "realtime.guard": False})  # the held-out seeds' resets come after
+    po4ao.run(
+        Logged(),
+        preset="cpu",
+        out=tmp_path / "mine",
+        seed=3,
+        progress=False,
+        log=lambda m: None,
+        heldout_frames=0,
+        **{**SMALL, "realtime.guard": False},
+    )  # the held-out seeds' resets come after
     po4ao_frames = (SMALL["rl.warmup_episodes"] + SMALL["rl.episodes"]) * SMALL["rl.episode_length"]
     last_reset = max(i for i, (what, _) in enumerate(log) if what == "reset")
     assert log[last_reset] == ("reset", 3)
@@ -111,16 +152,31 @@ def test_po4ao_run_rejects_a_broken_plant_before_running(tmp_path):
 
 
 def test_cli_backend_plugin_runs_the_main_job(tmp_path):
-    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(EXAMPLES), os.environ.get("PYTHONPATH", "")]),
-               OMP_NUM_THREADS="1")
-    args = [sys.executable, "-m", "po4ao.cli", "run", "--backend", "numpy_plant:NumpyPlant", "--out", str(tmp_path / "r"),
-            "--json"] + [a for k, v in SMALL.items() for a in ("--set", f"{k}={v}")]
+    env = dict(
+        os.environ, PYTHONPATH=os.pathsep.join([str(EXAMPLES), os.environ.get("PYTHONPATH", "")]), OMP_NUM_THREADS="1"
+    )
+    args = [
+        sys.executable,
+        "-m",
+        "po4ao.cli",
+        "run",
+        "--backend",
+        "numpy_plant:NumpyPlant",
+        "--out",
+        str(tmp_path / "r"),
+        "--json",
+    ] + [a for k, v in SMALL.items() for a in ("--set", f"{k}={v}")]
     p = subprocess.run(args, capture_output=True, text=True, timeout=300, env=env)
     assert p.returncode == 0, p.stderr[-3000:]
     s = json.loads(p.stdout.strip().splitlines()[-1])
     assert s["backend"] == "numpy_plant:NumpyPlant" and s["total_delay_frames"] == 2 and s["po4ao_episodes"] == 2
-    bad = subprocess.run([sys.executable, "-m", "po4ao.cli", "integrator", "--backend", "no_such_module:Plant",
-                          "--frames", "10"], capture_output=True, text=True, timeout=120, env=env)
+    bad = subprocess.run(
+        [sys.executable, "-m", "po4ao.cli", "integrator", "--backend", "no_such_module:Plant", "--frames", "10"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        env=env,
+    )
     assert bad.returncode != 0 and "no_such_module" in bad.stderr and "Traceback" not in bad.stderr
 
 
@@ -147,15 +203,45 @@ def test_backend_args_reach_the_factory_and_the_run_records_them(tmp_path, monke
     (tmp_path / "argplant.py").write_text(_FACTORY)
     monkeypatch.syspath_prepend(str(tmp_path))
     rec = tmp_path / "calls.jsonl"
-    args = ["--backend", "argplant:make", "--backend-arg", f"record={json.dumps(str(rec))}",
-            "--backend-arg", "n=3", "--backend-arg", "scale=0.5", "--backend-arg", "flag=true",
-            "--backend-arg", "name=bench-7"]
+    args = [
+        "--backend",
+        "argplant:make",
+        "--backend-arg",
+        f"record={json.dumps(str(rec))}",
+        "--backend-arg",
+        "n=3",
+        "--backend-arg",
+        "scale=0.5",
+        "--backend-arg",
+        "flag=true",
+        "--backend-arg",
+        "name=bench-7",
+    ]
     assert main(["integrator", "--scenario", "tiny", "--frames", "20", *args]) == 0
     calls = [json.loads(x) for x in rec.read_text().splitlines()]
     assert calls == [{"n": 3, "scale": 0.5, "flag": True, "name": "bench-7"}]
     out = tmp_path / "r"
-    assert main(["run", "--scenario", "tiny", "--preset", "tiny", "--episodes", "1", "--heldout-frames", "0",
-                 "--set", "integrator.gain=0.4", "--out", str(out), *args]) == 0
+    assert (
+        main(
+            [
+                "run",
+                "--scenario",
+                "tiny",
+                "--preset",
+                "tiny",
+                "--episodes",
+                "1",
+                "--heldout-frames",
+                "0",
+                "--set",
+                "integrator.gain=0.4",
+                "--out",
+                str(out),
+                *args,
+            ]
+        )
+        == 0
+    )
     assert "n=3" in (out / "config.toml").read_text()
     n_run = len(rec.read_text().splitlines())
     assert n_run > 1
@@ -163,8 +249,12 @@ def test_backend_args_reach_the_factory_and_the_run_records_them(tmp_path, monke
     calls = [json.loads(x) for x in rec.read_text().splitlines()]
     assert len(calls) > n_run and all(c == calls[0] for c in calls)
     capsys.readouterr()
-    for bad, needle in (("nosuch=1", "takes no keyword argument 'nosuch'"), ("batch=2", "po4ao passes 'batch'"),
-                        ("n", "KEY=VALUE"), ("=1", "is not a keyword argument name")):
+    for bad, needle in (
+        ("nosuch=1", "takes no keyword argument 'nosuch'"),
+        ("batch=2", "po4ao passes 'batch'"),
+        ("n", "KEY=VALUE"),
+        ("=1", "is not a keyword argument name"),
+    ):
         rc = main(["integrator", "--scenario", "tiny", "--frames", "20", *args, "--backend-arg", bad])
         err = capsys.readouterr().err
         assert rc == 2 and "--backend-arg" in err and needle in err, (bad, err)
@@ -179,7 +269,8 @@ def test_a_module_backend_is_found_in_the_current_directory(tmp_path, monkeypatc
 
     (tmp_path / "cwdplant.py").write_text(
         "from po4ao.sim import AOSystem\n\ndef make(scenario, batch=1, device='cpu'):\n"
-        "    return AOSystem(scenario, batch=batch, device=device)\n")
+        "    return AOSystem(scenario, batch=batch, device=device)\n"
+    )
     monkeypatch.chdir(tmp_path)
     monkeypatch.setattr(sys, "path", [x for x in sys.path if x not in ("", ".", str(tmp_path))])
     assert main(["integrator", "--scenario", "tiny", "--frames", "10", "--backend", "cwdplant:make"]) == 0

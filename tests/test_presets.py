@@ -41,7 +41,8 @@ def test_every_preset_equals_its_frozen_snapshot():
     for name in PRESETS:
         # JSON text, not parsed values: 10 and 10.0 compare equal in Python, not here
         assert _json(get_preset(name)) == json.dumps(frozen[name], indent=1, sort_keys=True), (
-            f"preset {name} changed; if meant, rewrite {SNAPSHOT} (see this module's docstring)")
+            f"preset {name} changed; if meant, rewrite {SNAPSHOT} (see this module's docstring)"
+        )
 
 
 def test_the_bare_defaults_say_they_are_the_full_preset():
@@ -87,20 +88,29 @@ def _files(tmp_path, monkeypatch, **files):
     monkeypatch.setattr(lc, "_preset_dir", lambda: tmp_path)
 
 
-@pytest.mark.parametrize("body,key,message,same_as_set", [
-    ("[nn]\nfilters = 0\n", "nn.filters", "must be >= 1", "nn.filters=0"),  # a section's validate()
-    ("[nn]\nfilters = \"many\"\n", "nn.filters", "expected an integer", 'nn.filters="many"'),  # the type
-    ("[nn]\nfliters = 8\n", "nn.fliters", "unknown key", "nn.fliters=8"),
-    ("[nnn]\nfilters = 8\n", "nnn", "unknown section", "nnn.filters=8"),
-    ("[nn.filters]\nx = 1\n", "nn.filters", "unknown section", "nn.filters.x=1"),
-    ("[rl]\nepisode_length = 12\n", "mdp.n_history", "shorter than the episode", "rl.episode_length=12"),
-    ("preset = \"other\"\n", "preset", "the file's name", None),
-])
-def test_a_bad_value_in_a_preset_file_names_the_dotted_key_and_the_file(tmp_path, monkeypatch, body, key, message,
-                                                                         same_as_set):
-    _files(tmp_path, monkeypatch, base='description = "the base"\nextends = "cpu"\n',
-           bad='description = "bad"\nextends = "base"\n' + body, cpu=(ROOT / "src/po4ao/presets/cpu.toml").read_text(),
-           full=(ROOT / "src/po4ao/presets/full.toml").read_text())
+@pytest.mark.parametrize(
+    "body,key,message,same_as_set",
+    [
+        ("[nn]\nfilters = 0\n", "nn.filters", "must be >= 1", "nn.filters=0"),  # a section's validate()
+        ('[nn]\nfilters = "many"\n', "nn.filters", "expected an integer", 'nn.filters="many"'),  # the type
+        ("[nn]\nfliters = 8\n", "nn.fliters", "unknown key", "nn.fliters=8"),
+        ("[nnn]\nfilters = 8\n", "nnn", "unknown section", "nnn.filters=8"),
+        ("[nn.filters]\nx = 1\n", "nn.filters", "unknown section", "nn.filters.x=1"),
+        ("[rl]\nepisode_length = 12\n", "mdp.n_history", "shorter than the episode", "rl.episode_length=12"),
+        ('preset = "other"\n', "preset", "the file's name", None),
+    ],
+)
+def test_a_bad_value_in_a_preset_file_names_the_dotted_key_and_the_file(
+    tmp_path, monkeypatch, body, key, message, same_as_set
+):
+    _files(
+        tmp_path,
+        monkeypatch,
+        base='description = "the base"\nextends = "cpu"\n',
+        bad='description = "bad"\nextends = "base"\n' + body,
+        cpu=(ROOT / "src/po4ao/presets/cpu.toml").read_text(),
+        full=(ROOT / "src/po4ao/presets/full.toml").read_text(),
+    )
     with pytest.raises(ConfigError, match=message) as e:
         get_preset("bad")
     assert e.value.key == key and str(tmp_path / "bad.toml") in str(e.value)
@@ -111,9 +121,13 @@ def test_a_bad_value_in_a_preset_file_names_the_dotted_key_and_the_file(tmp_path
 
 
 def test_extends_chains_resolve_and_a_circle_names_the_files(tmp_path, monkeypatch):
-    _files(tmp_path, monkeypatch, a='description = "a"\n[nn]\nfilters = 8\n',
-           b='description = "b"\nextends = "a"\n[rl]\nepisodes = 7\n',
-           c='description = "c"\nextends = "b"\n[nn]\nfilters = 4\n')
+    _files(
+        tmp_path,
+        monkeypatch,
+        a='description = "a"\n[nn]\nfilters = 8\n',
+        b='description = "b"\nextends = "a"\n[rl]\nepisodes = 7\n',
+        c='description = "c"\nextends = "b"\n[nn]\nfilters = 4\n',
+    )
     c = get_preset("c")
     assert (c.nn.filters, c.rl.episodes, c.preset) == (4, 7, "c")
     assert (get_preset("b").nn.filters, get_preset("b").preset) == (8, "b")
@@ -154,7 +168,7 @@ def test_run_help_the_readme_and_po4ao_run_list_every_preset():
     sub = next(a for a in parser._actions if a.dest == "command").choices["run"]
     text = " ".join(sub.format_help().split())
     readme = (ROOT / "README.md").read_text()
-    table = readme[readme.index("## Scenarios and presets"):readme.index("## Documentation")]
+    table = readme[readme.index("## Scenarios and presets") : readme.index("## Documentation")]
     for name, p in PRESETS.items():
         assert f"{name} {p.description}" in text, name
         assert f"| `{name}` |" in table, name

@@ -14,25 +14,23 @@ import time
 import numpy as np
 import pytest
 import torch
+from _trainers import CrashOnceTrainer, NaNOnceTrainer, SlowTrainer
 
-from po4ao.backends import make_plant
-from po4ao.config import ConfigError
-from po4ao.control.integrator import IntegratorController
-from po4ao.learning.config import get_preset
-from po4ao.jobs.main import RunConfig, RunSpec, run_job
-from po4ao.learning.models import Policy
-from po4ao.loop import ControlLoop
 from po4ao.agent import PO4AOAgent
 from po4ao.agent.inference import PolicyController
 from po4ao.agent.safety import DivergenceGuard, GuardedController, check_weights
 from po4ao.agent.slot import FlatLayout, WeightSlot
 from po4ao.agent.timing import LatencyRecorder, Pacer, latency_stats
+from po4ao.backends import make_plant
+from po4ao.config import ConfigError
+from po4ao.control.integrator import IntegratorController
+from po4ao.jobs.main import RunConfig, RunSpec, run_job
+from po4ao.learning.config import get_preset
+from po4ao.learning.models import Policy
+from po4ao.loop import ControlLoop
 from po4ao.sim import get_scenario
 
-from _trainers import CrashOnceTrainer, NaNOnceTrainer, SlowTrainer
-
 QUIET = dict(progress=False, log=lambda m: None)
-
 
 
 def _interruptible():
@@ -40,9 +38,14 @@ def _interruptible():
     background (a shell starts background jobs with SIGINT ignored, and Python then keeps it ignored)."""
     signal.signal(signal.SIGINT, signal.SIG_DFL)
 
+
 def _po(T=60, warmup=2, episodes=4, **kw):
-    over = [f"rl.episodes={episodes}", f"rl.warmup_episodes={warmup}", f"replay.warmup_buffer_episodes={warmup}",
-            f"rl.episode_length={T}"]
+    over = [
+        f"rl.episodes={episodes}",
+        f"rl.warmup_episodes={warmup}",
+        f"replay.warmup_buffer_episodes={warmup}",
+        f"rl.episode_length={T}",
+    ]
     over += [f"{k}={v}" for k, v in kw.items()]
     return get_preset("tiny", over)
 
@@ -333,8 +336,25 @@ def test_latency_recorder_and_pacer():
 def test_bench_latency_cli_json():
     """The latency table's values, not only its keys: counts, order statistics, units."""
     t0 = time.perf_counter()
-    p = subprocess.run([sys.executable, "-m", "po4ao.cli", "bench", "latency", "--frames", "300", "--history", "4",
-                        "--train-steps", "0", "--json"], capture_output=True, text=True, timeout=120)
+    p = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "po4ao.cli",
+            "bench",
+            "latency",
+            "--frames",
+            "300",
+            "--history",
+            "4",
+            "--train-steps",
+            "0",
+            "--json",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     process_s = time.perf_counter() - t0
     assert p.returncode == 0, p.stderr
     out = json.loads(p.stdout.strip().splitlines()[-1])
@@ -368,8 +388,11 @@ def test_bench_latency_cli_json():
 
 # --------------------------------------------------------------------- job, ONNX
 def _run_cfg(**kw):
-    return RunConfig(run=RunSpec(scenario="tiny", seed=0, checkpoint_every=1), po4ao=_po(**kw),
-                     scenario=get_scenario("tiny", ["loop.extra_delay_frames=1"]))
+    return RunConfig(
+        run=RunSpec(scenario="tiny", seed=0, checkpoint_every=1),
+        po4ao=_po(**kw),
+        scenario=get_scenario("tiny", ["loop.extra_delay_frames=1"]),
+    )
 
 
 def test_sync_realtime_job_reports_fit_and_onnx_parity(tmp_path):
@@ -399,15 +422,41 @@ def test_sigint_leaves_a_resumable_run_directory(tmp_path):
     """~30 s: a spawned worker, Ctrl-C, --resume, export-onnx of the resumed run."""
     out = tmp_path / "sig"
     base = [sys.executable, "-m", "po4ao.cli", "run"]
-    cmd = base + ["--scenario", "tiny", "--quick", "--extra-delay", "1", "--parallel", "process",
-                  "--episodes", "500", "--checkpoint-every", "50",
-                  "--set", "rl.warmup_episodes=1", "--set", "replay.warmup_buffer_episodes=1",
-                  "--set", "rl.episode_length=40", "--set", "training.warmup_dynamics_steps=5",
-                  "--set", "training.warmup_policy_steps=2", "--set", "training.dynamics_steps=2",
-                  "--set", "training.policy_steps=1", "--set", "integrator.scan_frames=60", "--out", str(out)]
+    cmd = base + [
+        "--scenario",
+        "tiny",
+        "--quick",
+        "--extra-delay",
+        "1",
+        "--parallel",
+        "process",
+        "--episodes",
+        "500",
+        "--checkpoint-every",
+        "50",
+        "--set",
+        "rl.warmup_episodes=1",
+        "--set",
+        "replay.warmup_buffer_episodes=1",
+        "--set",
+        "rl.episode_length=40",
+        "--set",
+        "training.warmup_dynamics_steps=5",
+        "--set",
+        "training.warmup_policy_steps=2",
+        "--set",
+        "training.dynamics_steps=2",
+        "--set",
+        "training.policy_steps=1",
+        "--set",
+        "integrator.scan_frames=60",
+        "--out",
+        str(out),
+    ]
     env = dict(os.environ, OMP_NUM_THREADS="1")
-    p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
-                         preexec_fn=_interruptible)
+    p = subprocess.Popen(
+        cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env, preexec_fn=_interruptible
+    )
     metrics = out / "metrics.jsonl"
     deadline = time.monotonic() + 120
     try:
@@ -430,15 +479,24 @@ def test_sigint_leaves_a_resumable_run_directory(tmp_path):
     assert ck["episode"] == len(rows) and len(rows) < 501
     assert "realtime" in ck
     n = len(rows) + 2 - 1  # two more PO4AO episodes
-    r = subprocess.run(base + ["--resume", str(out), "--episodes", str(n), "--json"], capture_output=True, text=True,
-                       timeout=120, env=env)
+    r = subprocess.run(
+        base + ["--resume", str(out), "--episodes", str(n), "--json"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        env=env,
+    )
     assert r.returncode == 0, r.stderr
     rows2 = [json.loads(x) for x in metrics.read_text().splitlines()]
     assert len(rows2) == len(rows) + 2 and [x["episode"] for x in rows2] == list(range(len(rows2)))
     s = json.loads(r.stdout.strip().splitlines()[-1])
     assert s["episodes"] == len(rows2)
-    e = subprocess.run(base[:3] + ["export-onnx", str(out), "--out", str(tmp_path / "p.onnx")], capture_output=True,
-                       text=True, timeout=120)
+    e = subprocess.run(
+        base[:3] + ["export-onnx", str(out), "--out", str(tmp_path / "p.onnx")],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert e.returncode == 0, e.stderr
     assert (tmp_path / "p.onnx").stat().st_size > 0
 
@@ -447,8 +505,14 @@ def test_warmup_noise_relative_to_the_integrator():
     """rl.warmup_noise_reference: % of the stroke (paper) or of the integrator's observation RMS per actuator."""
     stroke = _agent(_po(warmup=3))
     assert stroke.warmup_sigma(0) == pytest.approx(0.02) and stroke.warmup_sigma(2) == pytest.approx(0.01)
-    po = _po(warmup=3, **{"rl.warmup_noise_reference": '"integrator"', "rl.warmup_noise_initial_pct": 50.0,
-                          "rl.warmup_noise_min_pct": 25.0})
+    po = _po(
+        warmup=3,
+        **{
+            "rl.warmup_noise_reference": '"integrator"',
+            "rl.warmup_noise_initial_pct": 50.0,
+            "rl.warmup_noise_min_pct": 25.0,
+        },
+    )
     rel = _agent(po)
     with pytest.raises(ValueError, match="warmup_noise_reference"):
         rel.warmup_sigma(0)  # no integrator level known yet
@@ -469,8 +533,11 @@ def test_first_po4ao_episode_has_a_tight_guard():
     from po4ao.jobs.summary import divergent_episodes as _divergent_episodes
 
     assert get_preset("cpu").realtime.guard_first_factor == 0  # off by default: same as guard_factor
-    po = _po(warmup=2, episodes=2, **{"realtime.guard_factor": 3.0, "realtime.guard_frames": 10,
-                                      "realtime.guard_first_factor": 1.5})
+    po = _po(
+        warmup=2,
+        episodes=2,
+        **{"realtime.guard_factor": 3.0, "realtime.guard_frames": 10, "realtime.guard_first_factor": 1.5},
+    )
     agent = _agent(po)
     agent.set_guard_reference(1e-9)  # any policy is "clearly worse" than this level: the guard must trip
     rows = agent.run(episodes=3)
@@ -478,9 +545,13 @@ def test_first_po4ao_episode_has_a_tight_guard():
     assert first["phase"] != "warmup" and first.get("guard_trip_frames")
     assert first["guard_trip_frames"][0] < 2 * 60 + 10 + 2  # within guard_frames of the episode start
     assert first.get("guard_factor") == 1.5 and agent.guard.factor == 3.0  # restored after the episode
-    assert _divergent_episodes([{"episode": 0, "phase": "warmup", "mean_obs_sq": 1.0},
-                                {"episode": 1, "phase": "po4ao", "mean_obs_sq": 1.6},
-                                {"episode": 2, "phase": "po4ao", "mean_obs_sq": 2.0}]) == [1]
+    assert _divergent_episodes(
+        [
+            {"episode": 0, "phase": "warmup", "mean_obs_sq": 1.0},
+            {"episode": 1, "phase": "po4ao", "mean_obs_sq": 1.6},
+            {"episode": 2, "phase": "po4ao", "mean_obs_sq": 2.0},
+        ]
+    ) == [1]
 
 
 def test_fast_guard_rule_in_the_agent():
@@ -511,9 +582,9 @@ def test_guard_level_follows_the_fallback_integrator():
     logs = []
     agent.log = logs.append
     rows = agent.run(episodes=3)
-    ep = torch.tensor(sq[2 * 60:3 * 60], dtype=torch.float64)
+    ep = torch.tensor(sq[2 * 60 : 3 * 60], dtype=torch.float64)
     trip = rows[2]["guard_trip_frames"][0] - 2 * 60  # the fallback acts from the episode's frame `trip` on
-    level = float(ep[trip + 10:].mean())
+    level = float(ep[trip + 10 :].mean())
     assert agent.guard.reference == pytest.approx(level, rel=1e-6)
     assert rows[2]["guard_reference_followed"] == pytest.approx(level, rel=1e-6)
     assert rows[2]["guard_reference"] == pytest.approx(level, rel=1e-6)

@@ -22,12 +22,21 @@ from po4ao.runs import CheckpointError, RunDir, RunDirError, atomic_torch_save, 
 from po4ao.sim import AOSystem, get_scenario
 
 QUIET = dict(progress=False, log=lambda m: None)
-SMALL = ["rl.warmup_episodes=2", "replay.warmup_buffer_episodes=2", "rl.episode_length=60", "mdp.n_history=2",
-         "nn.filters=8", "nn.ensemble_size=2", "training.batch_size=8", "training.warmup_dynamics_steps=10",
-         "training.warmup_policy_steps=5", "training.dynamics_steps=3", "training.policy_steps=2",
-         "integrator.scan_frames=100"]
+SMALL = [
+    "rl.warmup_episodes=2",
+    "replay.warmup_buffer_episodes=2",
+    "rl.episode_length=60",
+    "mdp.n_history=2",
+    "nn.filters=8",
+    "nn.ensemble_size=2",
+    "training.batch_size=8",
+    "training.warmup_dynamics_steps=10",
+    "training.warmup_policy_steps=5",
+    "training.dynamics_steps=3",
+    "training.policy_steps=2",
+    "integrator.scan_frames=100",
+]
 CLI_SMALL = [a for kv in SMALL for a in ("--set", kv)]
-
 
 
 def _interruptible():
@@ -35,16 +44,26 @@ def _interruptible():
     background (a shell starts background jobs with SIGINT ignored, and Python then keeps it ignored)."""
     signal.signal(signal.SIGINT, signal.SIG_DFL)
 
+
 def _cfg(episodes=2, seed=0, extra=(), **po):
     over = [f"rl.episodes={episodes}"] + [f"{k}={v}" for k, v in po.items()]
-    return RunConfig(run=RunSpec(scenario="tiny", seed=seed, checkpoint_every=1), po4ao=get_preset("tiny", over),
-                     scenario=get_scenario("tiny", ["loop.extra_delay_frames=1", *extra]))
+    return RunConfig(
+        run=RunSpec(scenario="tiny", seed=seed, checkpoint_every=1),
+        po4ao=get_preset("tiny", over),
+        scenario=get_scenario("tiny", ["loop.extra_delay_frames=1", *extra]),
+    )
 
 
 def po4ao(*args, timeout=180, **kw):
     env = dict(os.environ, OMP_NUM_THREADS="1")
-    return subprocess.run([sys.executable, "-m", "po4ao.cli", *map(str, args)], capture_output=True, text=True,
-                          timeout=timeout, env=env, **kw)
+    return subprocess.run(
+        [sys.executable, "-m", "po4ao.cli", *map(str, args)],
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        env=env,
+        **kw,
+    )
 
 
 def one_clear_line(p, code=2, *needles):
@@ -96,20 +115,23 @@ def test_config_file_applies_every_section(tmp_path):
     assert "seed = 4" in saved and "wind_scale = 0.5" in saved
 
 
-@pytest.mark.parametrize("args,needles", [
-    (["--checkpoint-every", "0"], ["--checkpoint-every"]),
-    (["--checkpoint-every", "-3"], ["--checkpoint-every"]),
-    (["--threads", "-1"], ["--threads"]),
-    (["--seed", "100000000000000000000"], ["--seed"]),
-    (["--seed", "1e20"], ["--seed"]),
-    (["--episodes", "-1"], ["--episodes"]),
-    (["--device", "cuda"], ["device.inference", "CUDA"]),
-    (["--set", "integrator.gain=nan"], ["integrator.gain"]),
-    (["--set", "no_section.key=1"], ["no_section"]),
-    (["--backend", "no_such_module:Plant"], ["no_such_module"]),
-    (["--config", "/"], ["directory"]),
-    (["--preset", "cpu", "--config", "x.toml"], ["--config"]),
-])
+@pytest.mark.parametrize(
+    "args,needles",
+    [
+        (["--checkpoint-every", "0"], ["--checkpoint-every"]),
+        (["--checkpoint-every", "-3"], ["--checkpoint-every"]),
+        (["--threads", "-1"], ["--threads"]),
+        (["--seed", "100000000000000000000"], ["--seed"]),
+        (["--seed", "1e20"], ["--seed"]),
+        (["--episodes", "-1"], ["--episodes"]),
+        (["--device", "cuda"], ["device.inference", "CUDA"]),
+        (["--set", "integrator.gain=nan"], ["integrator.gain"]),
+        (["--set", "no_section.key=1"], ["no_section"]),
+        (["--backend", "no_such_module:Plant"], ["no_such_module"]),
+        (["--config", "/"], ["directory"]),
+        (["--preset", "cpu", "--config", "x.toml"], ["--config"]),
+    ],
+)
 def test_bad_run_arguments_are_one_clear_line(tmp_path, args, needles):
     p = po4ao("run", "--scenario", "tiny", "--out", tmp_path / "r", *CLI_SMALL, *args)
     assert p.returncode == 2, (p.returncode, p.stderr[-2000:])
@@ -119,15 +141,18 @@ def test_bad_run_arguments_are_one_clear_line(tmp_path, args, needles):
     assert not (tmp_path / "r" / "checkpoint.pt").exists()
 
 
-@pytest.mark.parametrize("args,code,needles", [
-    (["--gain", "-1"], 2, ["--gain"]),
-    (["--gain", "nan"], 2, ["--gain"]),
-    (["--leak", "0"], 2, ["--leak"]),
-    (["--frames", str(2**63)], 2, ["--frames"]),
-    (["--frames", "1e12"], 2, ["--frames"]),
-    (["--frames", "0"], 2, ["--frames"]),
-    (["--tune-gain", "--extra-delay", "100", "--scan-frames", "200"], 1, ["no gain", "closes"]),
-])
+@pytest.mark.parametrize(
+    "args,code,needles",
+    [
+        (["--gain", "-1"], 2, ["--gain"]),
+        (["--gain", "nan"], 2, ["--gain"]),
+        (["--leak", "0"], 2, ["--leak"]),
+        (["--frames", str(2**63)], 2, ["--frames"]),
+        (["--frames", "1e12"], 2, ["--frames"]),
+        (["--frames", "0"], 2, ["--frames"]),
+        (["--tune-gain", "--extra-delay", "100", "--scan-frames", "200"], 1, ["no gain", "closes"]),
+    ],
+)
 def test_bad_integrator_arguments_are_one_clear_line(args, code, needles):
     p = po4ao("integrator", "--scenario", "tiny", "--frames", "50", *args)
     assert p.returncode == code, (p.returncode, p.stderr[-2000:])
@@ -204,8 +229,11 @@ def test_a_crafted_checkpoint_runs_no_code(tmp_path):
     torch.save({"version": 2, "payload": _Evil(marker)}, tmp_path / "r" / "checkpoint.pt")
     with pytest.raises(CheckpointError, match="unsafe"):
         load_checkpoint_file(tmp_path / "r" / "checkpoint.pt")
-    for args in (["run", "--resume", tmp_path / "r"], ["export-onnx", tmp_path / "r"],
-                 ["run", "--scenario", "tiny", "--pretrained", tmp_path / "r", "--out", tmp_path / "p", *CLI_SMALL]):
+    for args in (
+        ["run", "--resume", tmp_path / "r"],
+        ["export-onnx", tmp_path / "r"],
+        ["run", "--scenario", "tiny", "--pretrained", tmp_path / "r", "--out", tmp_path / "p", *CLI_SMALL],
+    ):
         p = po4ao(*args)
         one_clear_line(p, 2, "unsafe")
     assert not marker.exists()
@@ -221,7 +249,10 @@ def test_checkpoint_problems_are_named(tmp_path):
     torch.save(bad, ck)
     with pytest.raises(CheckpointError, match="'loop'"):
         run_job(_cfg(episodes=2), tmp_path / "r", resume=True, **QUIET)
-    nan = {**good, "trainer": {**good["trainer"], "policy": {k: v.clone() for k, v in good["trainer"]["policy"].items()}}}
+    nan = {
+        **good,
+        "trainer": {**good["trainer"], "policy": {k: v.clone() for k, v in good["trainer"]["policy"].items()}},
+    }
     nan["trainer"]["policy"]["conv1.weight"].fill_(float("nan"))
     torch.save(nan, ck)
     with pytest.raises(CheckpointError, match="non-finite.*conv1.weight"):
@@ -236,8 +267,11 @@ def test_checkpoint_problems_are_named(tmp_path):
 
 
 def test_mistyped_paths_are_errors_not_new_directories(tmp_path):
-    for args in (["run", "--resume", tmp_path / "nope"], ["export-onnx", tmp_path / "nope2"],
-                 ["run", "--scenario", "tiny", "--pretrained", tmp_path / "nope3", "--out", tmp_path / "o", *CLI_SMALL]):
+    for args in (
+        ["run", "--resume", tmp_path / "nope"],
+        ["export-onnx", tmp_path / "nope2"],
+        ["run", "--scenario", "tiny", "--pretrained", tmp_path / "nope3", "--out", tmp_path / "o", *CLI_SMALL],
+    ):
         p = po4ao(*args)
         one_clear_line(p, 2)
     assert not any((tmp_path / n).exists() for n in ("nope", "nope2", "nope3"))
@@ -313,11 +347,26 @@ def test_a_full_disk_during_a_checkpoint_write(tmp_path):
 def _interrupt(tmp_path, wait_for: str, extra=(), name="r"):
     """Start a tiny run, send SIGINT once ``wait_for`` appears on stderr; return (returncode, stderr)."""
     out = tmp_path / name
-    cmd = [sys.executable, "-m", "po4ao.cli", "run", "--scenario", "tiny", "--extra-delay", "1", "--out", str(out),
-           "--checkpoint-every", "50", *CLI_SMALL, *extra]
+    cmd = [
+        sys.executable,
+        "-m",
+        "po4ao.cli",
+        "run",
+        "--scenario",
+        "tiny",
+        "--extra-delay",
+        "1",
+        "--out",
+        str(out),
+        "--checkpoint-every",
+        "50",
+        *CLI_SMALL,
+        *extra,
+    ]
     env = dict(os.environ, OMP_NUM_THREADS="1")
-    p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
-                         preexec_fn=_interruptible)
+    p = subprocess.Popen(
+        cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env, preexec_fn=_interruptible
+    )
     seen = []
     try:
         deadline = time.monotonic() + 120
@@ -337,12 +386,15 @@ def _interrupt(tmp_path, wait_for: str, extra=(), name="r"):
 
 
 @pytest.mark.parametrize("mode", ["sync", "thread"])
-@pytest.mark.parametrize("phase,wait_for,extra", [
-    ("gain scan", "gain scan on", ["--set", "integrator.scan_frames=20000"]),
-    ("integrator reference", "best integrator gain", ["--episodes", "3000"]),
-    ("warm-up", "episode 1/", ["--episodes", "3"]),
-    ("po4ao", "episode 3/", ["--episodes", "40"]),
-])
+@pytest.mark.parametrize(
+    "phase,wait_for,extra",
+    [
+        ("gain scan", "gain scan on", ["--set", "integrator.scan_frames=20000"]),
+        ("integrator reference", "best integrator gain", ["--episodes", "3000"]),
+        ("warm-up", "episode 1/", ["--episodes", "3"]),
+        ("po4ao", "episode 3/", ["--episodes", "40"]),
+    ],
+)
 def test_ctrl_c_in_every_phase_leaves_a_resumable_directory(tmp_path, mode, phase, wait_for, extra):
     if mode == "thread" and phase in ("gain scan", "integrator reference"):
         pytest.skip("the training mode plays no part before PO4AO starts")
@@ -354,8 +406,15 @@ def test_ctrl_c_in_every_phase_leaves_a_resumable_directory(tmp_path, mode, phas
     if phase in ("warm-up", "po4ao"):
         ck = load_checkpoint_file(out / "checkpoint.pt")
         assert ck["episode"] == n_rows >= 1  # the episode in progress was finished and checkpointed
-    p = po4ao("run", "--resume", out, "--episodes", "1" if phase != "po4ao" else str(max(1, n_rows - 1)),
-              "--json", timeout=300)
+    p = po4ao(
+        "run",
+        "--resume",
+        out,
+        "--episodes",
+        "1" if phase != "po4ao" else str(max(1, n_rows - 1)),
+        "--json",
+        timeout=300,
+    )
     assert p.returncode == 0, p.stderr[-3000:]
     s = json.loads(p.stdout.strip().splitlines()[-1])
     rows = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines()]
@@ -370,10 +429,31 @@ def test_a_run_started_with_sigint_ignored_keeps_it_ignored(tmp_path):
     """``nohup po4ao run ... &`` starts the run with SIGINT ignored: a SIGINT during training neither stops
     it after the episode nor aborts it; the run ends normally."""
     out = tmp_path / "r"
-    cmd = [sys.executable, "-m", "po4ao.cli", "run", "--scenario", "tiny", "--extra-delay", "1", "--out", str(out),
-           "--heldout-frames", "0", *CLI_SMALL, "--episodes", "2"]
-    p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                         env=dict(os.environ, OMP_NUM_THREADS="1"), preexec_fn=_ignore_sigint)
+    cmd = [
+        sys.executable,
+        "-m",
+        "po4ao.cli",
+        "run",
+        "--scenario",
+        "tiny",
+        "--extra-delay",
+        "1",
+        "--out",
+        str(out),
+        "--heldout-frames",
+        "0",
+        *CLI_SMALL,
+        "--episodes",
+        "2",
+    ]
+    p = subprocess.Popen(
+        cmd,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=dict(os.environ, OMP_NUM_THREADS="1"),
+        preexec_fn=_ignore_sigint,
+    )
     seen, sent = [], 0
     try:
         deadline = time.monotonic() + 120
@@ -468,60 +548,66 @@ def _one_line(code, err, want, *needles):
         assert n in lines[0], (n, lines[0])
 
 
-@pytest.mark.parametrize("argv,needles", [
-    (["integrator", "--device", "cuda"], ["--device", "CUDA"]),
-    (["integrator", "--device", "tpu"], ["--device", "'tpu' is not a device"]),
-    (["integrator", "--backend", "no_such_module:Plant"], ["--backend", "no_such_module"]),
-    (["integrator", "--set", 'wfs.kind="pyramid"'], ["wfs.kind", "Shack-Hartmann"]),
-    (["integrator", "--set", "loop.extra_delay_frames=1000000000"], ["loop.extra_delay_frames", "0..10000"]),
-    (["bench", "sim", "--device", "cuda"], ["--device", "CUDA"]),
-    (["bench", "train", "--device", "cuda"], ["--device", "CUDA"]),
-    (["bench", "latency", "--frames", "0"], ["--frames"]),
-    (["bench", "latency", "--history", "0"], ["--history"]),
-    (["bench", "latency", "--filters", "0"], ["--filters"]),
-    (["bench", "latency", "--train-steps", "-1"], ["--train-steps"]),
-    (["bench", "latency", "--threads", "-1"], ["--threads"]),
-    (["bench", "latency", "--device", "cuda"], ["--device", "CUDA"]),
-    (["validate-sim", "--reduced", "--frames", "0"], ["--frames"]),
-    (["validate-sim", "--reduced", "--seed", "-1"], ["--seed"]),
-    (["rtc", "check", "--bench", "b.toml", "--poke", "nan"], ["--poke"]),
-    (["rtc", "check", "--bench", "b.toml", "--cycles", "0"], ["--cycles"]),
-    (["rtc", "check", "--bench", "b.toml", "--max-delay", "-1"], ["--max-delay"]),
-    (["rtc", "selftest", "--frames", "-5"], ["--frames"]),
-    (["rtc", "selftest", "--gain", "nan"], ["--gain"]),
-    (["rtc", "selftest", "--seed", "-1"], ["--seed"]),
-    (["rtc", "selftest", "--spin-us", "-1"], ["--spin-us"]),
-    (["bench-emulator", "--frames", "-1"], ["--frames"]),
-    (["bench-emulator", "--hz", "-1"], ["--hz"]),
-    (["bench-emulator", "--idle-timeout", "nan"], ["--idle-timeout"]),
-    (["bench-emulator", "--prefix", "a/b"], ["--prefix"]),
-    (["bench-emulator", "--spin-us", "-1"], ["--spin-us"]),
-    (["evaluate", "some_run", "--threads", "-1"], ["--threads"]),  # was exit 1 from torch, the flag not named
-    (["evaluate", "some_run", "--misregistration", "nan"], ["--misregistration"]),
-    (["evaluate", "some_run", "--seeds", "-1"], ["--seeds"]),
-    (["linear", "--train-seeds", "-1", "2"], ["--train-seeds"]),  # accepted
-    (["linear", "--tune-seed", "-1"], ["--tune-seed"]),  # accepted
-    (["linear", "--eval-seed", "-1"], ["--eval-seed"]),  # accepted
-    (["linear", "--history", "0"], ["--history"]),
-    (["linear", "--train-frames", "0"], ["--train-frames"]),
-    (["linear", "--frames", "-5"], ["--frames"]),
-    (["linear", "--scan-frames", "0"], ["--scan-frames"]),
-    (["linear", "--leak", "1.5"], ["--leak"]),
-    (["linear", "--noise", "-0.1"], ["--noise"]),
-    (["linear", "--delay", "0"], ["--delay"]),
-    (["linear", "--ridge", "0"], ["--ridge"]),
-    (["linear", "--local-radius", "-1"], ["--local-radius"]),
-    (["linear", "--misregistration", "inf"], ["--misregistration"]),
-    (["linear", "--refit-frames", "-1"], ["--refit-frames"]),
-    (["linear", "--threads", "-1"], ["--threads"]),
-    (["run", "--heldout-seeds", "-1"], ["--heldout-seeds"]),
-])
+@pytest.mark.parametrize(
+    "argv,needles",
+    [
+        (["integrator", "--device", "cuda"], ["--device", "CUDA"]),
+        (["integrator", "--device", "tpu"], ["--device", "'tpu' is not a device"]),
+        (["integrator", "--backend", "no_such_module:Plant"], ["--backend", "no_such_module"]),
+        (["integrator", "--set", 'wfs.kind="pyramid"'], ["wfs.kind", "Shack-Hartmann"]),
+        (["integrator", "--set", "loop.extra_delay_frames=1000000000"], ["loop.extra_delay_frames", "0..10000"]),
+        (["bench", "sim", "--device", "cuda"], ["--device", "CUDA"]),
+        (["bench", "train", "--device", "cuda"], ["--device", "CUDA"]),
+        (["bench", "latency", "--frames", "0"], ["--frames"]),
+        (["bench", "latency", "--history", "0"], ["--history"]),
+        (["bench", "latency", "--filters", "0"], ["--filters"]),
+        (["bench", "latency", "--train-steps", "-1"], ["--train-steps"]),
+        (["bench", "latency", "--threads", "-1"], ["--threads"]),
+        (["bench", "latency", "--device", "cuda"], ["--device", "CUDA"]),
+        (["validate-sim", "--reduced", "--frames", "0"], ["--frames"]),
+        (["validate-sim", "--reduced", "--seed", "-1"], ["--seed"]),
+        (["rtc", "check", "--bench", "b.toml", "--poke", "nan"], ["--poke"]),
+        (["rtc", "check", "--bench", "b.toml", "--cycles", "0"], ["--cycles"]),
+        (["rtc", "check", "--bench", "b.toml", "--max-delay", "-1"], ["--max-delay"]),
+        (["rtc", "selftest", "--frames", "-5"], ["--frames"]),
+        (["rtc", "selftest", "--gain", "nan"], ["--gain"]),
+        (["rtc", "selftest", "--seed", "-1"], ["--seed"]),
+        (["rtc", "selftest", "--spin-us", "-1"], ["--spin-us"]),
+        (["bench-emulator", "--frames", "-1"], ["--frames"]),
+        (["bench-emulator", "--hz", "-1"], ["--hz"]),
+        (["bench-emulator", "--idle-timeout", "nan"], ["--idle-timeout"]),
+        (["bench-emulator", "--prefix", "a/b"], ["--prefix"]),
+        (["bench-emulator", "--spin-us", "-1"], ["--spin-us"]),
+        (["evaluate", "some_run", "--threads", "-1"], ["--threads"]),  # was exit 1 from torch, the flag not named
+        (["evaluate", "some_run", "--misregistration", "nan"], ["--misregistration"]),
+        (["evaluate", "some_run", "--seeds", "-1"], ["--seeds"]),
+        (["linear", "--train-seeds", "-1", "2"], ["--train-seeds"]),  # accepted
+        (["linear", "--tune-seed", "-1"], ["--tune-seed"]),  # accepted
+        (["linear", "--eval-seed", "-1"], ["--eval-seed"]),  # accepted
+        (["linear", "--history", "0"], ["--history"]),
+        (["linear", "--train-frames", "0"], ["--train-frames"]),
+        (["linear", "--frames", "-5"], ["--frames"]),
+        (["linear", "--scan-frames", "0"], ["--scan-frames"]),
+        (["linear", "--leak", "1.5"], ["--leak"]),
+        (["linear", "--noise", "-0.1"], ["--noise"]),
+        (["linear", "--delay", "0"], ["--delay"]),
+        (["linear", "--ridge", "0"], ["--ridge"]),
+        (["linear", "--local-radius", "-1"], ["--local-radius"]),
+        (["linear", "--misregistration", "inf"], ["--misregistration"]),
+        (["linear", "--refit-frames", "-1"], ["--refit-frames"]),
+        (["linear", "--threads", "-1"], ["--threads"]),
+        (["run", "--heldout-seeds", "-1"], ["--heldout-seeds"]),
+    ],
+)
 def test_every_command_checks_its_arguments(capsys, argv, needles):
     """Before the battery: tracebacks (CUDA assertion, zero-size tensors), allocation failures, runs accepting
     negative frame counts or clocks, exit 1 for bad input."""
     if argv[0] in ("integrator", "bench") and argv[1] != "latency":
-        argv = argv[:2] + ["--scenario", "tiny", "--frames", "50"] + argv[2:] if argv[0] == "bench" else \
-            argv[:1] + ["--scenario", "tiny", "--frames", "50"] + argv[1:]
+        argv = (
+            argv[:2] + ["--scenario", "tiny", "--frames", "50"] + argv[2:]
+            if argv[0] == "bench"
+            else argv[:1] + ["--scenario", "tiny", "--frames", "50"] + argv[1:]
+        )
     if argv[:2] == ["bench", "train"]:
         argv = [a for a in argv if a != "--frames" and a != "50"]
     code, err = _main(argv, capsys)
@@ -536,11 +622,20 @@ def test_a_bench_file_that_is_not_text_is_named(tmp_path, capsys):
     _one_line(code, err, 2, "--bench", "directory")
 
 
-@pytest.mark.parametrize("args,needles", [
-    (["--train-device", "cuda"], ["device.training", "CUDA"]),  # was accepted: only --device set the training device
-    (["--set", "rl.episode_length=1000000000"], ["does not fit", "rl.episode_length"]),  # was an allocator error, exit 1
-    (["--set", "replay.replay_episodes=100000000"], ["does not fit", "replay.replay_episodes"]),
-])
+@pytest.mark.parametrize(
+    "args,needles",
+    [
+        (
+            ["--train-device", "cuda"],
+            ["device.training", "CUDA"],
+        ),  # was accepted: only --device set the training device
+        (
+            ["--set", "rl.episode_length=1000000000"],
+            ["does not fit", "rl.episode_length"],
+        ),  # was an allocator error, exit 1
+        (["--set", "replay.replay_episodes=100000000"], ["does not fit", "replay.replay_episodes"]),
+    ],
+)
 def test_a_run_that_cannot_work_is_refused_up_front(tmp_path, capsys, args, needles):
     code, err = _main(["run", "--scenario", "tiny", "--out", tmp_path / "r", *CLI_SMALL, *args], capsys)
     _one_line(code, err, 2, *needles)
@@ -553,11 +648,15 @@ def test_a_refused_run_leaves_out_as_it_found_it(tmp_path, capsys, monkeypatch, 
     """A bad bench file, a plant factory that raises or a budget that does not fit: ``--out`` keeps what it
     held (nothing of this run: no config.toml, no .lock, no new directory), so the corrected command runs."""
     (tmp_path / "b.toml").write_text("garbage = [\n")
-    (tmp_path / "refusing_plant.py").write_text("def factory(scenario, **kw):\n    raise ValueError('no such camera')\n")
+    (tmp_path / "refusing_plant.py").write_text(
+        "def factory(scenario, **kw):\n    raise ValueError('no such camera')\n"
+    )
     monkeypatch.syspath_prepend(str(tmp_path))
-    args = {"bench-file": ["--backend", "rtc", "--bench", tmp_path / "b.toml"],
-            "raising-factory": ["--backend", "refusing_plant:factory"],
-            "memory": ["--set", "replay.replay_episodes=100000000"]}[refusal]
+    args = {
+        "bench-file": ["--backend", "rtc", "--bench", tmp_path / "b.toml"],
+        "raising-factory": ["--backend", "refusing_plant:factory"],
+        "memory": ["--set", "replay.replay_episodes=100000000"],
+    }[refusal]
     out = tmp_path / "runs" / "r" if where == "new" else tmp_path / "mine"
     if where == "existing":
         out.mkdir()
@@ -577,8 +676,21 @@ def test_overwrite_keeps_the_run_when_the_plant_cannot_be_built(base_run, tmp_pa
     monkeypatch.syspath_prepend(str(tmp_path))
     d = _copy(base_run, tmp_path / "r")
     before = _snapshot(d)
-    code, err = _main(["run", "--scenario", "tiny", "--preset", "tiny", "--out", d, "--overwrite",
-                       "--backend", "refusing_plant2:factory"], capsys)
+    code, err = _main(
+        [
+            "run",
+            "--scenario",
+            "tiny",
+            "--preset",
+            "tiny",
+            "--out",
+            d,
+            "--overwrite",
+            "--backend",
+            "refusing_plant2:factory",
+        ],
+        capsys,
+    )
     assert code == 2 and "no camera" in err, err
     assert _snapshot(d) == before
     sys.modules.pop("refusing_plant2", None)
@@ -587,7 +699,9 @@ def test_overwrite_keeps_the_run_when_the_plant_cannot_be_built(base_run, tmp_pa
 def test_a_config_file_seed_out_of_range_is_named(tmp_path, capsys):
     run_job(_cfg(episodes=1), tmp_path / "a", **QUIET)
     for seed in ("-1", "9223372036854775807"):
-        (tmp_path / "c.toml").write_text((tmp_path / "a" / "config.toml").read_text().replace("seed = 0", f"seed = {seed}"))
+        (tmp_path / "c.toml").write_text(
+            (tmp_path / "a" / "config.toml").read_text().replace("seed = 0", f"seed = {seed}")
+        )
         code, err = _main(["run", "--config", tmp_path / "c.toml", "--out", tmp_path / "b"], capsys)
         _one_line(code, err, 2, "run.seed", "c.toml")
 
@@ -612,6 +726,7 @@ def _set_episode(v):
         ck = torch.load(d / "checkpoint.pt", weights_only=True)
         ck["episode"] = v
         torch.save(ck, d / "checkpoint.pt")
+
     return f
 
 
@@ -622,17 +737,29 @@ def _metrics(edit):
             p.unlink()
         else:
             p.write_bytes(edit(p.read_bytes()))
+
     return f
 
 
-@pytest.mark.parametrize("damage,error,match", [
-    (_set_episode("three"), CheckpointError, "'episode' is 'three'.*nothing was changed"),
-    (_set_episode(-4), CheckpointError, "'episode' is -4"),  # was resumed, rewriting the whole directory
-    (_metrics(None), CheckpointError, "metrics.jsonl: the checkpoint is at episode 3 but the file holds 0 of its 3"),
-    (_metrics(lambda b: b.split(b"\n", 1)[0] + b"\n"), CheckpointError, "holds 1 of its 3 rows"),
-    (_metrics(lambda b: b.replace(b"\n", b"\nnot json\n", 1)), CheckpointError, "metrics.jsonl: line 2 is not JSON"),
-    (_metrics(lambda b: b"\xff\xfe\n" + b), CheckpointError, "metrics.jsonl: line 1 is not UTF-8"),
-])
+@pytest.mark.parametrize(
+    "damage,error,match",
+    [
+        (_set_episode("three"), CheckpointError, "'episode' is 'three'.*nothing was changed"),
+        (_set_episode(-4), CheckpointError, "'episode' is -4"),  # was resumed, rewriting the whole directory
+        (
+            _metrics(None),
+            CheckpointError,
+            "metrics.jsonl: the checkpoint is at episode 3 but the file holds 0 of its 3",
+        ),
+        (_metrics(lambda b: b.split(b"\n", 1)[0] + b"\n"), CheckpointError, "holds 1 of its 3 rows"),
+        (
+            _metrics(lambda b: b.replace(b"\n", b"\nnot json\n", 1)),
+            CheckpointError,
+            "metrics.jsonl: line 2 is not JSON",
+        ),
+        (_metrics(lambda b: b"\xff\xfe\n" + b), CheckpointError, "metrics.jsonl: line 1 is not UTF-8"),
+    ],
+)
 def test_a_damaged_run_directory_is_named_and_left_as_it_was(base_run, tmp_path, damage, error, match):
     """The metrics used to be read after config.toml was rewritten; a missing or short file was resumed into a
     summary over the wrong episodes."""
@@ -734,25 +861,47 @@ def test_a_plant_without_signal_is_named_not_the_gains(tmp_path, gain):
         sys.path.pop(0)
     over = {} if gain is None else {"integrator.gain": gain}
     with pytest.raises(RuntimeError, match="gives no signal") as e:
-        po4ao.run(_P(rms=0.0, noise=0.0), preset="tiny", out=tmp_path / "r", validate=False, progress=False,
-                  log=lambda m: None, **over)
+        po4ao.run(
+            _P(rms=0.0, noise=0.0),
+            preset="tiny",
+            out=tmp_path / "r",
+            validate=False,
+            progress=False,
+            log=lambda m: None,
+            **over,
+        )
     assert "does not close" not in str(e.value) and "no gain of" not in str(e.value)
 
 
-@pytest.mark.parametrize("item,needle", [("=5", "the key before '=' is empty"), (" =5", "the key before '=' is empty"),
-                                         ("rl.=5", "empty part"), ("rl..episodes=5", "empty part")])
+@pytest.mark.parametrize(
+    "item,needle",
+    [
+        ("=5", "the key before '=' is empty"),
+        (" =5", "the key before '=' is empty"),
+        ("rl.=5", "empty part"),
+        ("rl..episodes=5", "empty part"),
+    ],
+)
 @pytest.mark.parametrize("cmd", ["run", "integrator"])
 def test_set_with_an_empty_key_says_so(tmp_path, capsys, cmd, item, needle):
-    code, err = _main([cmd, "--scenario", "tiny", "--set", item] + (
-        ["--preset", "tiny", "--out", tmp_path / "r"] if cmd == "run" else ["--frames", "10"]), capsys)
+    code, err = _main(
+        [cmd, "--scenario", "tiny", "--set", item]
+        + (["--preset", "tiny", "--out", tmp_path / "r"] if cmd == "run" else ["--frames", "10"]),
+        capsys,
+    )
     _one_line(code, err, 2, needle, repr(item))
     assert not (tmp_path / "r").exists()
 
 
-@pytest.mark.parametrize("argv", [["integrator", "--scenario", "tiny", "--frames", "10", "--backend", "oopao"],
-                                  ["run", "--scenario", "tiny", "--preset", "tiny", "--backend", "oopao"],
-                                  ["linear", "--scenario", "tiny", "--frames", "10", "--backend", "oopao"],
-                                  ["validate-sim", "--reduced"]])
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["integrator", "--scenario", "tiny", "--frames", "10", "--backend", "oopao"],
+        ["run", "--scenario", "tiny", "--preset", "tiny", "--backend", "oopao"],
+        ["linear", "--scenario", "tiny", "--frames", "10", "--backend", "oopao"],
+        ["validate-sim", "--reduced"],
+    ],
+)
 def test_a_missing_oopao_is_bad_input_exit_2(tmp_path, capsys, monkeypatch, argv):
     """docs/reliability.md: an uninstalled backend is bad input (2), named with how to install it."""
     monkeypatch.setitem(sys.modules, "OOPAO", None)  # as if OOPAO were not installed
@@ -774,17 +923,27 @@ def test_export_names_a_policy_without_its_mask(base_run, tmp_path):
         export_onnx(d)
 
 
-@pytest.mark.parametrize("kw,match", [
-    (dict(n_modes=0), "control.n_modes: must be between 1 and"),  # 0 meant "all modes" silently
-    (dict(seed=-1), "seed: must be in 0..2"),  # was accepted
-    (dict(seed="abc"), "seed: must be an integer"),  # was int()'s bare ValueError
-])
+@pytest.mark.parametrize(
+    "kw,match",
+    [
+        (dict(n_modes=0), "control.n_modes: must be between 1 and"),  # 0 meant "all modes" silently
+        (dict(seed=-1), "seed: must be in 0..2"),  # was accepted
+        (dict(seed="abc"), "seed: must be an integer"),  # was int()'s bare ValueError
+    ],
+)
 def test_po4ao_run_names_bad_arguments(tmp_path, kw, match):
     import po4ao
 
     with pytest.raises(ConfigError, match=match):
-        po4ao.run(_NaNAfter(10**9), out=tmp_path / "r", validate=False, progress=False, log=lambda m: None,
-                  **{k: json.loads(v) for k, v in [kv.split("=") for kv in SMALL]}, **kw)
+        po4ao.run(
+            _NaNAfter(10**9),
+            out=tmp_path / "r",
+            validate=False,
+            progress=False,
+            log=lambda m: None,
+            **{k: json.loads(v) for k, v in [kv.split("=") for kv in SMALL]},
+            **kw,
+        )
     assert not (tmp_path / "r" / "config.toml").exists()
 
 

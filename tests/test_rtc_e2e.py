@@ -66,7 +66,7 @@ class FaultyEmulator(EmulatorProcess):
 
     def command(self):
         cmd = super().command()
-        return [sys.executable, "-c", _FAULTY_CHILD, json.dumps(self.faults)] + cmd[cmd.index("bench-emulator"):]
+        return [sys.executable, "-c", _FAULTY_CHILD, json.dumps(self.faults)] + cmd[cmd.index("bench-emulator") :]
 
 
 def _last_json(capsys) -> dict:
@@ -83,9 +83,29 @@ def test_po4ao_through_shared_memory_beats_the_integrator_on_tiny(tmp_path, caps
     ‖o‖² and its true residual (the emulator's metrics stream) beat the best-gain integrator, as in-process
     (tests/test_job.py: ‖o‖² ratio >= 1.5, true-residual variance ratio >= 1.15)."""
     with EmulatorProcess("tiny", ["loop.extra_delay_frames=1"], seed=3, idle_timeout_s=900) as emu:
-        rc = main(["run", "--backend", "rtc", "--bench", str(emu.bench), "--scenario", "tiny", "--set",
-                   "loop.extra_delay_frames=1", "--quick", "--episodes", "10", "--seed", "3", "--heldout-frames", "0",
-                   "--out", str(tmp_path / "run"), "--json"])
+        rc = main(
+            [
+                "run",
+                "--backend",
+                "rtc",
+                "--bench",
+                str(emu.bench),
+                "--scenario",
+                "tiny",
+                "--set",
+                "loop.extra_delay_frames=1",
+                "--quick",
+                "--episodes",
+                "10",
+                "--seed",
+                "3",
+                "--heldout-frames",
+                "0",
+                "--out",
+                str(tmp_path / "run"),
+                "--json",
+            ]
+        )
         assert rc == 0, emu.log_text()[-2000:]
         s = _last_json(capsys)
     assert s["backend"] == "rtc" and s["turbulence_replayed"] is False
@@ -103,7 +123,9 @@ def test_a_bench_run_is_labelled_by_its_bench_not_the_scenario(tmp_path, capsys)
     """The logs, summary and figure title of a bench run name the bench file and say the delay is unknown
     (not "gain scan on ghost-like (rtc, ...)", "delay None frames", "rtc (rtc)")."""
     with EmulatorProcess("tiny", seed=1, idle_timeout_s=300) as emu:
-        args = [a if a != "integrator.gain=0.4" else "integrator.gain=0" for a in _small_run(emu.bench, tmp_path / "run")]
+        args = [
+            a if a != "integrator.gain=0.4" else "integrator.gain=0" for a in _small_run(emu.bench, tmp_path / "run")
+        ]
         rc = main(args + ["--set", "integrator.scan_frames=50", "--json"])  # gain 0: the gain scan runs
         assert rc == 0, emu.log_text()[-2000:]
     cap = capsys.readouterr()
@@ -123,8 +145,25 @@ _MID_EPISODE_4 = 5 * 60 + 2 * 60 + 60 + 30
 
 
 def _small_run(bench, out) -> list[str]:
-    args = ["run", "--backend", "rtc", "--bench", str(bench), "--scenario", "tiny", "--preset", "tiny",
-            "--heldout-frames", "0", "--checkpoint-every", "1", "--seed", "1", "--out", str(out)]
+    args = [
+        "run",
+        "--backend",
+        "rtc",
+        "--bench",
+        str(bench),
+        "--scenario",
+        "tiny",
+        "--preset",
+        "tiny",
+        "--heldout-frames",
+        "0",
+        "--checkpoint-every",
+        "1",
+        "--seed",
+        "1",
+        "--out",
+        str(out),
+    ]
     for o in _SMALL:
         args += ["--set", o]
     return args
@@ -197,8 +236,11 @@ def test_nan_in_the_residual_stops_the_loop_at_that_frame(tmp_path):
         loop = ControlLoop(p)
         loop.reset(None)
         # o_7 is the stream's frame cnt0 8 (o_0 is cnt0 1); the plant refuses it: the loop's frame 7 never ran
-        with pytest.raises(PipelineError, match=r"'po4ao_residual'.*non-finite observation in frame cnt0 8 \(nan at "
-                                                r"actuator .*the loop stopped"):
+        with pytest.raises(
+            PipelineError,
+            match=r"'po4ao_residual'.*non-finite observation in frame cnt0 8 \(nan at "
+            r"actuator .*the loop stopped",
+        ):
             loop.run(IntegratorController(0.4), 20)
         assert loop.t == 6 and p.stats.torn == 0
         p.close()
@@ -211,8 +253,11 @@ def test_writer_that_stops_names_the_stream_and_the_silence(tmp_path):
         loop = ControlLoop(p)
         loop.reset(None)
         t0 = time.monotonic()
-        with pytest.raises(StreamTimeout, match=r"'po4ao_residual'.*went silent: no new frame for 0\.4.* s "
-                                                r"\(last cnt0 5, writer PID \d+\)"):
+        with pytest.raises(
+            StreamTimeout,
+            match=r"'po4ao_residual'.*went silent: no new frame for 0\.4.* s "
+            r"\(last cnt0 5, writer PID \d+\)",
+        ):
             loop.run(IntegratorController(0.4), 20)
         assert time.monotonic() - t0 < 5 and loop.t == 4 and p.reader.stats.timeouts == 1
         p.close()
@@ -233,12 +278,21 @@ def test_streams_recreated_by_the_rtc_mid_episode(tmp_path, port):
     pre = f"rc{os.getpid()}"  # DAO semaphores are named after the streams
 
     def make():
-        return (create_stream(port, f"{pre}_res", (nv,), np.float32, shm),
-                create_stream(port, f"{pre}_dm", (nv,), np.float32, shm))
+        return (
+            create_stream(port, f"{pre}_res", (nv,), np.float32, shm),
+            create_stream(port, f"{pre}_dm", (nv,), np.float32, shm),
+        )
 
     res, dm = make()
-    bench = write_bench(tmp_path / "bench.toml", residual=f"{pre}_res", dm=f"{pre}_dm", mask=mask,
-                        directory=str(shm), port=port, timeout_s=5.0)
+    bench = write_bench(
+        tmp_path / "bench.toml",
+        residual=f"{pre}_res",
+        dm=f"{pre}_dm",
+        mask=mask,
+        directory=str(shm),
+        port=port,
+        timeout_s=5.0,
+    )
     res.write(np.zeros(nv, np.float32))  # o_0
     reader = FrameReader(dm)
     errors = []
@@ -307,9 +361,29 @@ def test_bench_emulator_with_a_relative_dir_writes_a_bench_file_its_readers_foll
     src = str(Path(__file__).resolve().parents[1] / "src")
     env = dict(os.environ, PYTHONPATH=src + os.pathsep + os.environ.get("PYTHONPATH", ""))
     (tmp_path / "D").mkdir()
-    proc = subprocess.Popen([sys.executable, "-m", "po4ao.cli", "bench-emulator", "--scenario", "tiny", "--dir", "D",
-                             "--write-bench", "D/bench.toml", "--idle-timeout", "20", "--prefix", "rel"],
-                            cwd=tmp_path, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "po4ao.cli",
+            "bench-emulator",
+            "--scenario",
+            "tiny",
+            "--dir",
+            "D",
+            "--write-bench",
+            "D/bench.toml",
+            "--idle-timeout",
+            "20",
+            "--prefix",
+            "rel",
+        ],
+        cwd=tmp_path,
+        env=env,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     bench = tmp_path / "D" / "bench.toml"
     try:
         t0 = time.monotonic()
@@ -336,12 +410,18 @@ def test_selftest_over_dao_streams(capsys):
     out = _last_json(capsys)
     assert rc == 0
     assert (out["port"], out["frames"], out["lost"], out["torn"], out["out_of_order"], out["bit_identical"]) == (
-        "dao", 300, 0, 0, 0, True)
+        "dao",
+        300,
+        0,
+        0,
+        0,
+        True,
+    )
 
 
 def test_rtc_check_against_a_dao_emulator(capsys):
     with EmulatorProcess("tiny", port="dao") as emu:
-        assert "port = \"dao\"" in emu.bench.read_text()
+        assert 'port = "dao"' in emu.bench.read_text()
         assert main(["rtc", "check", "--bench", str(emu.bench), "--cycles", "8", "--json"]) == 0
         rep = _last_json(capsys)["report"]
         assert rep["sign"] == 1 and rep["delay_frames"] == 1 and rep["orientation"] == "ok"
@@ -350,8 +430,28 @@ def test_rtc_check_against_a_dao_emulator(capsys):
 # ------------------------------------------------------------------------------------------ latency
 def test_bench_latency_rtc_against_the_emulator(tmp_path, capsys):
     md = tmp_path / "lat.md"
-    assert main(["bench", "latency", "--backend", "rtc", "--scenario", "tiny", "--frames", "200", "--history", "2",
-                 "--filters", "8", "--markdown", str(md), "--json"]) == 0
+    assert (
+        main(
+            [
+                "bench",
+                "latency",
+                "--backend",
+                "rtc",
+                "--scenario",
+                "tiny",
+                "--frames",
+                "200",
+                "--history",
+                "2",
+                "--filters",
+                "8",
+                "--markdown",
+                str(md),
+                "--json",
+            ]
+        )
+        == 0
+    )
     out = _last_json(capsys)
     assert out["backend"] == "rtc" and out["emulator"] and out["port"] == "isio"
     assert [(r["controller"], r["history"]) for r in out["rows_shm"]] == [("integrator", None), ("cnn", 2)]

@@ -15,12 +15,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from _stream_helpers import child, reaped, receive, signed, wait_file
 
 from po4ao.rtc import isio
 from po4ao.rtc.isio import IsioStream
 from po4ao.rtc.stream import FrameReader, StreamError, StreamMismatch, StreamNotFound, StreamTimeout
-
-from _stream_helpers import child, reaped, receive, signed, wait_file
 
 
 @pytest.fixture
@@ -40,19 +39,50 @@ def _child(code: str, *args, shm, stdin=False):
 # IMAGE_METADATA of ImageStreamIO v2.00 (ImageStruct.h, x86_64, without DAO_COMPAT), by hand from the C
 # declaration order and alignment rules (and checked against offsetof() of the compiled header).
 V200_OFFSETS = {
-    "version": 0, "name": 32, "naxis": 112, "size": 116, "nelement": 128, "datatype": 136, "imagetype": 144,
-    "creationtime": 152, "lastaccesstime": 168, "atime": 184, "writetime": 200, "creatorPID": 216,
-    "ownerPID": 220, "shared": 224, "inode": 232, "location": 240, "status": 241, "flag": 248, "logflag": 256,
-    "sem": 258, "NBproctrace": 260, "cnt0": 264, "cnt1": 272, "cnt2": 280, "write": 288, "NBkw": 290,
-    "CBsize": 292, "CBindex": 296, "CBcycle": 304, "imdatamemsize": 312, "cudaMemHandle": 320,
+    "version": 0,
+    "name": 32,
+    "naxis": 112,
+    "size": 116,
+    "nelement": 128,
+    "datatype": 136,
+    "imagetype": 144,
+    "creationtime": 152,
+    "lastaccesstime": 168,
+    "atime": 184,
+    "writetime": 200,
+    "creatorPID": 216,
+    "ownerPID": 220,
+    "shared": 224,
+    "inode": 232,
+    "location": 240,
+    "status": 241,
+    "flag": 248,
+    "logflag": 256,
+    "sem": 258,
+    "NBproctrace": 260,
+    "cnt0": 264,
+    "cnt1": 272,
+    "cnt2": 280,
+    "write": 288,
+    "NBkw": 290,
+    "CBsize": 292,
+    "CBindex": 296,
+    "CBcycle": 304,
+    "imdatamemsize": 312,
+    "cudaMemHandle": 320,
 }
 
 
 def test_metadata_field_offsets_match_v200():
     assert {k: o for k, (o, _) in isio.MD_FIELDS.items()} == V200_OFFSETS
     assert isio.MD_SIZE == 384 and isio.KW_SIZE == 128
-    assert {k: o for k, (o, _) in isio.KW_FIELDS.items()} == {"name": 0, "type": 16, "value": 24, "cnt": 40,
-                                                               "comment": 48}
+    assert {k: o for k, (o, _) in isio.KW_FIELDS.items()} == {
+        "name": 0,
+        "type": 16,
+        "value": 24,
+        "cnt": 40,
+        "comment": 48,
+    }
 
 
 def test_file_layout_blocks():
@@ -91,8 +121,14 @@ def test_create_writes_the_header_at_the_v200_offsets(shm):
     assert abs(wt[0] + wt[1] * 1e-9 - time.clock_gettime(time.CLOCK_TAI)) < 5
     assert list(np.frombuffer(raw, "i4", 10, lay["semWritePID"])) == [os.getpid()] * 10
     h = s.header()
-    assert (h["name"], h["size"], h["datatype"], h["cnt0"], h["write"], h["creatorPID"]) == \
-        ("hdr", [7, 6, 0], 9, 1, 0, os.getpid())
+    assert (h["name"], h["size"], h["datatype"], h["cnt0"], h["write"], h["creatorPID"]) == (
+        "hdr",
+        [7, 6, 0],
+        9,
+        1,
+        0,
+        os.getpid(),
+    )
     s.destroy()
     assert not (shm / "hdr.im.shm").exists()
 
@@ -170,7 +206,7 @@ def test_claims_distinct_semaphores_and_reuses_dead_slots(shm):
     r1, r2 = IsioStream.open("claims"), IsioStream.open("claims")
     a, b = r1.claim_semaphore(), r2.claim_semaphore()
     assert a.label != b.label
-    s._read_pid[2] = 2 ** 22 + 12345  # a PID that does not exist: free again
+    s._read_pid[2] = 2**22 + 12345  # a PID that does not exist: free again
     c = r1.claim_semaphore()
     assert c.label.endswith("[2]")
     with pytest.raises(StreamError, match="all 3 semaphores are claimed"):
@@ -337,8 +373,14 @@ def test_c_writer_our_reader(shm):
         assert p.stdout.readline().strip() == "ready", p.stderr.read()
         s = IsioStream.open("cstream", shape=(6, 7), dtype=np.float32)
         h = s.header()
-        assert (h["name"], h["size"], h["naxis"], h["NBkw"], h["sem"], h["creatorPID"]) == \
-            ("cstream", [7, 6, 0], 2, 2, 10, p.pid)
+        assert (h["name"], h["size"], h["naxis"], h["NBkw"], h["sem"], h["creatorPID"]) == (
+            "cstream",
+            [7, 6, 0],
+            2,
+            2,
+            10,
+            p.pid,
+        )
         fr = FrameReader(s)
         p.stdin.write("go\n")
         p.stdin.flush()

@@ -39,8 +39,17 @@ def _streams(shm, mask, res_fmt="vector", dm_fmt="vector", **bench_kw):
     nv, n = int(mask.sum()), mask.shape[0]
     res = IsioStream.create("res", (nv,) if res_fmt == "vector" else (n, n), np.float32, shm)
     dm = IsioStream.create("dm", (nv,) if dm_fmt == "vector" else (n, n), np.float32, shm)
-    path = write_bench(shm.parent / "bench.toml", residual="res", dm="dm", mask=mask, directory=str(shm),
-                       residual_format=res_fmt, dm_format=dm_fmt, timeout_s=0.2, **bench_kw)
+    path = write_bench(
+        shm.parent / "bench.toml",
+        residual="res",
+        dm="dm",
+        mask=mask,
+        directory=str(shm),
+        residual_format=res_fmt,
+        dm_format=dm_fmt,
+        timeout_s=0.2,
+        **bench_kw,
+    )
     return res, dm, path
 
 
@@ -49,20 +58,31 @@ def test_bench_file_errors_name_the_key(tmp_path):
     mask = circular_actuator_mask(6)
     p = write_bench(tmp_path / "b.toml", residual="r", dm="d", mask=mask)
     b = load_bench(p)
-    assert (b.residual, b.dm, b.n_valid, b.sign, b.commands, b.modes) == ("r", "d", int(mask.sum()), 1, "absolute", None)
+    assert (b.residual, b.dm, b.n_valid, b.sign, b.commands, b.modes) == (
+        "r",
+        "d",
+        int(mask.sum()),
+        1,
+        "absolute",
+        None,
+    )
     text = p.read_text()
-    for bad, key in ((text.replace('residual = "r"\n', ""), "streams.residual"),
-                     (text.replace("sign = 1", "sign = 2"), "format.sign"),
-                     (text.replace('commands = "absolute"', 'commands = "relative"'), "format.commands"),
-                     (text + "\n[extra]\nx = 1\n", "extra"),
-                     (text.replace("[format]", "[format]\nsgn = 1"), "format.sgn"),
-                     (text.replace("b_mask.npy", "nope.npy"), "grid.mask")):
+    for bad, key in (
+        (text.replace('residual = "r"\n', ""), "streams.residual"),
+        (text.replace("sign = 1", "sign = 2"), "format.sign"),
+        (text.replace('commands = "absolute"', 'commands = "relative"'), "format.commands"),
+        (text + "\n[extra]\nx = 1\n", "extra"),
+        (text.replace("[format]", "[format]\nsgn = 1"), "format.sgn"),
+        (text.replace("b_mask.npy", "nope.npy"), "grid.mask"),
+    ):
         p.write_text(bad)
         with pytest.raises(ConfigError) as e:
             load_bench(p)
         assert e.value.key == key and str(p) in str(e.value)
     np.save(tmp_path / "modes.npy", np.zeros((3, 2)))
-    p.write_text(text.replace("[format]", "[format]").replace('mask = "b_mask.npy"', 'mask = "b_mask.npy"\nmodes = "modes.npy"'))
+    p.write_text(
+        text.replace("[format]", "[format]").replace('mask = "b_mask.npy"', 'mask = "b_mask.npy"\nmodes = "modes.npy"')
+    )
     with pytest.raises(ConfigError, match=r"grid.modes.*n_valid=32"):
         load_bench(p)
     with pytest.raises(FileNotFoundError, match="bench file"):
@@ -94,7 +114,10 @@ def test_step_writes_the_command_and_returns_the_next_residual(shm):
     assert p.reproducible is False and p.batch == 1 and p.grid.n_valid == 32 and p.grid.modes is None
     o0 = p.reset(123)
     assert o0.shape == (1, 6, 6) and o0.dtype == torch.float32
-    assert np.array_equal(o0.numpy().reshape(-1)[idx], np.arange(32)) and float(o0[0][~torch.from_numpy(mask)].abs().sum()) == 0
+    assert (
+        np.array_equal(o0.numpy().reshape(-1)[idx], np.arange(32))
+        and float(o0[0][~torch.from_numpy(mask)].abs().sum()) == 0
+    )
     cmd = torch.zeros(1, 6, 6)
     cmd.view(-1)[idx] = torch.linspace(-0.5, 0.5, 32)
     p.write_command(cmd)
@@ -170,8 +193,15 @@ def test_metrics_row_and_torn_frames_from_the_crc(shm):
     idx = np.flatnonzero(mask.ravel())
     res, dm, _ = _streams(shm, mask)
     met = IsioStream.create("met", (len(METRIC_COLUMNS),), np.float64, shm)
-    path = write_bench(shm.parent / "bench_m.toml", residual="res", dm="dm", metrics="met", mask=mask,
-                       directory=str(shm), timeout_s=0.2)
+    path = write_bench(
+        shm.parent / "bench_m.toml",
+        residual="res",
+        dm="dm",
+        metrics="met",
+        mask=mask,
+        directory=str(shm),
+        timeout_s=0.2,
+    )
     p = RTCPlant(bench=path)
     row = np.zeros(len(METRIC_COLUMNS))
 
@@ -211,9 +241,29 @@ def test_metrics_row_and_torn_frames_from_the_crc(shm):
 def _start_emulator(shm, *extra, prefix="po4ao"):
     bench = shm.parent / f"{prefix}.toml"
     env = dict(os.environ, PYTHONPATH=SRC + os.pathsep + os.environ.get("PYTHONPATH", ""))
-    proc = subprocess.Popen([sys.executable, "-m", "po4ao.cli", "bench-emulator", "--scenario", "tiny", "--dir",
-                             str(shm), "--write-bench", str(bench), "--idle-timeout", "20", "--prefix", prefix,
-                             *extra], env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "po4ao.cli",
+            "bench-emulator",
+            "--scenario",
+            "tiny",
+            "--dir",
+            str(shm),
+            "--write-bench",
+            str(bench),
+            "--idle-timeout",
+            "20",
+            "--prefix",
+            prefix,
+            *extra,
+        ],
+        env=env,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     t0 = time.monotonic()
     while True:
         assert proc.poll() is None, proc.stderr.read()

@@ -19,8 +19,10 @@ def _load():
 
 def test_blocks_are_replaced_in_place_and_appended_when_missing():
     ra = _load()
-    text = ("# R\n\nprose before\n\n<!-- BEGIN run_all:a -->\nold a\n<!-- END run_all:a -->\n\nprose between\n\n"
-            "<!-- BEGIN run_all:b -->\nold b\n<!-- END run_all:b -->\n")
+    text = (
+        "# R\n\nprose before\n\n<!-- BEGIN run_all:a -->\nold a\n<!-- END run_all:a -->\n\nprose between\n\n"
+        "<!-- BEGIN run_all:b -->\nold b\n<!-- END run_all:b -->\n"
+    )
     new = ra.replace_block(text, "a", "new a\n| 1 |")
     assert "old a" not in new and "new a\n| 1 |" in new and "old b" in new
     assert new.index("prose before") < new.index("new a") < new.index("prose between") < new.index("old b")
@@ -38,8 +40,11 @@ def test_every_benchmark_script_exists_and_unknown_names_are_refused(tmp_path):
         scripts = [c for c in cmd if c.endswith(".py")]
         assert all(Path(s).exists() for s in scripts), name
         assert minutes > 0 and what
-    p = subprocess.run([sys.executable, str(SCRIPT), "--only", "nope", "--results", str(tmp_path / "R.md")],
-                       capture_output=True, text=True)
+    p = subprocess.run(
+        [sys.executable, str(SCRIPT), "--only", "nope", "--results", str(tmp_path / "R.md")],
+        capture_output=True,
+        text=True,
+    )
     assert p.returncode == 2 and "unknown benchmark" in p.stderr and "main_job" in p.stderr
     assert not (tmp_path / "R.md").exists()  # nothing written
 
@@ -87,21 +92,59 @@ def test_front_table_is_built_from_records(tmp_path):
     import json
 
     ra = _load()
-    (tmp_path / "b.json").write_text(json.dumps({
-        "name": "b", "provenance": "transcribed", "source": "RESULTS.md § x, commit abc1234", "commit": "abc1234",
-        "machine_short": "EPYC", "front": [{"scenario": "tiny +1", "controller": "PO4AO `cpu`", "training": [3.014, 0.055],
-                                            "frozen": [3.04, 0.04], "nm": None, "seeds": "4/5/6 / 3000/3001",
-                                            "link": "docs/notes/n.md#tiny"}]}))
-    (tmp_path / "a.json").write_text(json.dumps({
-        "name": "a", "provenance": "measured", "commit": "def5678", "machine": "Xeon, 2 cores",
-        "front": [{"scenario": "ghost-like +1", "controller": "PO4AO `cpu`", "training": [3.176, 0.023],
-                   "frozen": [3.173, 0.028], "nm": 131.3, "integrator_nm": 227.4, "seeds": "4/5/6 / 2000/2001"}]}))
+    (tmp_path / "b.json").write_text(
+        json.dumps(
+            {
+                "name": "b",
+                "provenance": "transcribed",
+                "source": "RESULTS.md § x, commit abc1234",
+                "commit": "abc1234",
+                "machine_short": "EPYC",
+                "front": [
+                    {
+                        "scenario": "tiny +1",
+                        "controller": "PO4AO `cpu`",
+                        "training": [3.014, 0.055],
+                        "frozen": [3.04, 0.04],
+                        "nm": None,
+                        "seeds": "4/5/6 / 3000/3001",
+                        "link": "docs/notes/n.md#tiny",
+                    }
+                ],
+            }
+        )
+    )
+    (tmp_path / "a.json").write_text(
+        json.dumps(
+            {
+                "name": "a",
+                "provenance": "measured",
+                "commit": "def5678",
+                "machine": "Xeon, 2 cores",
+                "front": [
+                    {
+                        "scenario": "ghost-like +1",
+                        "controller": "PO4AO `cpu`",
+                        "training": [3.176, 0.023],
+                        "frozen": [3.173, 0.028],
+                        "nm": 131.3,
+                        "integrator_nm": 227.4,
+                        "seeds": "4/5/6 / 2000/2001",
+                    }
+                ],
+            }
+        )
+    )
     table = ra.front_table(tmp_path).splitlines()
     assert table[0].startswith("| scenario")
-    assert table[2] == ("| ghost-like +1 | PO4AO `cpu` | 3.176 ± 0.023 | 3.173 ± 0.028 | 131.3 (227.4) | "
-                        "4/5/6 / 2000/2001 | def5678 | Xeon, 2 cores |")
-    assert table[3] == ("| tiny +1 | [PO4AO `cpu`](docs/notes/n.md#tiny) | 3.014 ± 0.055 | 3.040 ± 0.040 | — | "
-                        "4/5/6 / 3000/3001 | abc1234† | EPYC |")
+    assert table[2] == (
+        "| ghost-like +1 | PO4AO `cpu` | 3.176 ± 0.023 | 3.173 ± 0.028 | 131.3 (227.4) | "
+        "4/5/6 / 2000/2001 | def5678 | Xeon, 2 cores |"
+    )
+    assert table[3] == (
+        "| tiny +1 | [PO4AO `cpu`](docs/notes/n.md#tiny) | 3.014 ± 0.055 | 3.040 ± 0.040 | — | "
+        "4/5/6 / 3000/3001 | abc1234† | EPYC |"
+    )
     assert table[-1].startswith("† transcribed")
     # and the block in RESULTS.md is replaced in place, nothing else touched
     text = "# R\n\n<!-- BEGIN front_page -->\nold\n<!-- END front_page -->\n\nprose\n"
@@ -143,7 +186,10 @@ def test_no_benchmark_script_imports_another_script():
                 bad.append(f"{p.relative_to(BENCH)}: {line.strip()}")
     assert not bad, bad
     assert not list(BENCH.glob("*.py")) or {p.name for p in BENCH.glob("*.py")} <= {
-        "run_all.py", "experiment.py", "_common.py"}, "scripts belong in speed/ or studies/"
+        "run_all.py",
+        "experiment.py",
+        "_common.py",
+    }, "scripts belong in speed/ or studies/"
 
 
 def _slugs(md: str) -> set[str]:
@@ -190,9 +236,17 @@ def test_write_record_from_a_json_line_and_old_rows_kept_as_transcribed(tmp_path
     import json
 
     ra = _load()
-    values = {"scenario": "ghost-like", "extra_delay": 1, "preset": "cpu", "overrides": [], "heldout": [2000, 2001],
-              "rows": [{"seed": 4, "ratio": 3.0, "frozen": 3.1, "po_nm": 130.0, "int_nm": 220.0},
-                       {"seed": 5, "ratio": 3.2, "frozen": 3.3, "po_nm": 132.0, "int_nm": 230.0}]}
+    values = {
+        "scenario": "ghost-like",
+        "extra_delay": 1,
+        "preset": "cpu",
+        "overrides": [],
+        "heldout": [2000, 2001],
+        "rows": [
+            {"seed": 4, "ratio": 3.0, "frozen": 3.1, "po_nm": 130.0, "int_nm": 220.0},
+            {"seed": 5, "ratio": 3.2, "frozen": 3.3, "po_nm": 132.0, "int_nm": 230.0},
+        ],
+    }
     cmd = [sys.executable, "benchmarks/studies/heldout_seeds.py", "--seeds", "4", "5", "--heldout", "2000", "2001"]
     path = ra.write_record("heldout_seeds", cmd, "| table |\n" + json.dumps(values) + "\n", "abc1234", 61.0, tmp_path)
     rec = json.loads(path.read_text())
@@ -203,12 +257,21 @@ def test_write_record_from_a_json_line_and_old_rows_kept_as_transcribed(tmp_path
     assert abs(row["training"][0] - 3.1) < 1e-12 and row["seeds"] == "4/5 / 2000/2001"
     assert "†" not in ra.front_table(tmp_path)
     # an entry without an extractor keeps its transcribed rows, still marked, with their own commit
-    (tmp_path / "linear_gap.json").write_text(json.dumps({
-        "name": "linear_gap", "provenance": "transcribed", "source": "RESULTS.md § x, commit old1234",
-        "commit": "old1234", "machine_short": "EPYC",
-        "front": [{"scenario": "tiny +1", "controller": "PO4AO `cpu`", "frozen": 3.04}]}))
-    ra.write_record("linear_gap", [sys.executable, "x.py", "--parallel", "process"], "no json\n", "new5678", 5.0,
-                    tmp_path)
+    (tmp_path / "linear_gap.json").write_text(
+        json.dumps(
+            {
+                "name": "linear_gap",
+                "provenance": "transcribed",
+                "source": "RESULTS.md § x, commit old1234",
+                "commit": "old1234",
+                "machine_short": "EPYC",
+                "front": [{"scenario": "tiny +1", "controller": "PO4AO `cpu`", "frozen": 3.04}],
+            }
+        )
+    )
+    ra.write_record(
+        "linear_gap", [sys.executable, "x.py", "--parallel", "process"], "no json\n", "new5678", 5.0, tmp_path
+    )
     rec = json.loads((tmp_path / "linear_gap.json").read_text())
     assert rec["provenance"] == "measured" and rec["mode"] == "parallel" and rec["values"] is None
     assert rec["front"][0]["transcribed"] and rec["front"][0]["commit"] == "old1234"
@@ -219,13 +282,26 @@ def test_front_page_option_measures_nothing(tmp_path):
     import json
 
     (tmp_path / "rec").mkdir()
-    (tmp_path / "rec" / "a.json").write_text(json.dumps({
-        "name": "a", "provenance": "measured", "commit": "c0ffee1", "date": "d", "machine": "m",
-        "front": [{"scenario": "tiny +1", "controller": "PO4AO `cpu`", "frozen": 3.0}]}))
+    (tmp_path / "rec" / "a.json").write_text(
+        json.dumps(
+            {
+                "name": "a",
+                "provenance": "measured",
+                "commit": "c0ffee1",
+                "date": "d",
+                "machine": "m",
+                "front": [{"scenario": "tiny +1", "controller": "PO4AO `cpu`", "frozen": 3.0}],
+            }
+        )
+    )
     results = tmp_path / "R.md"
     results.write_text("# R\n\nprose\n")
-    p = subprocess.run([sys.executable, str(SCRIPT), "--front-page", "--results", str(results), "--records",
-                        str(tmp_path / "rec")], capture_output=True, text=True, timeout=60)
+    p = subprocess.run(
+        [sys.executable, str(SCRIPT), "--front-page", "--results", str(results), "--records", str(tmp_path / "rec")],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert p.returncode == 0, p.stderr
     text = results.read_text()
     assert text.startswith("# R\n\n<!-- BEGIN front_page -->\n| scenario") and text.endswith("prose\n")

@@ -23,14 +23,37 @@ def _load_example():
 def test_sb3_example_trains_and_its_harness_is_deterministic(tmp_path, capsys):
     ex = _load_example()
     model_path = tmp_path / "ppo.zip"
-    ret = ex.main(["--algo", "ppo", "--steps", "512", "--seed", "0", "--eval-seed", "1000", "--eval-episodes", "2",
-                   "--save", str(model_path), "--json"])
+    ret = ex.main(
+        [
+            "--algo",
+            "ppo",
+            "--steps",
+            "512",
+            "--seed",
+            "0",
+            "--eval-seed",
+            "1000",
+            "--eval-episodes",
+            "2",
+            "--save",
+            str(model_path),
+            "--json",
+        ]
+    )
     r = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert r == ret
     assert (r["algo"], r["steps"], r["train_seed"], r["eval_seeds"]) == ("ppo", 512, 0, [1000, 1001])
     assert r["trained_frames"] == 512 and r["train_episodes"] >= 2  # one rollout: 300-frame episodes
-    numbers = ["agent_obs_sq", "agent_reward", "untrained_obs_sq", "integrator_obs_sq", "zero_obs_sq", "gain",
-               "param_change", "train_s"]
+    numbers = [
+        "agent_obs_sq",
+        "agent_reward",
+        "untrained_obs_sq",
+        "integrator_obs_sq",
+        "zero_obs_sq",
+        "gain",
+        "param_change",
+        "train_s",
+    ]
     assert all(math.isfinite(r[k]) for k in numbers), r
     # training happened: the policy moved and acts differently from its untrained self
     assert r["param_change"] > 1e-3

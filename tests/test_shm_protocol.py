@@ -28,13 +28,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from _stream_helpers import reaped
 
 from po4ao.rtc import dao
 from po4ao.rtc.dao import DaoStream
 from po4ao.rtc.isio import IsioStream
 from po4ao.rtc.stream import FrameReader
-
-from _stream_helpers import reaped
 
 _ids = itertools.count()
 POLL_S = 0.3  # each poller polls at least this long once it has seen the first frame,
@@ -251,8 +250,9 @@ def c_poller(tmp_path_factory):
         pytest.skip("no C compiler (cc): the C poller is not built")
     d = tmp_path_factory.mktemp("poller")
     (d / "poller.c").write_text(C_POLLER)
-    r = subprocess.run([cc, "-O2", "-std=gnu99", "-o", str(d / "poller"), str(d / "poller.c")],
-                       capture_output=True, text=True)
+    r = subprocess.run(
+        [cc, "-O2", "-std=gnu99", "-o", str(d / "poller"), str(d / "poller.c")], capture_output=True, text=True
+    )
     assert r.returncode == 0, r.stderr
     return str(d / "poller")
 
@@ -317,7 +317,7 @@ def _masked(path: str, fifo_size: int, md_size: int) -> bytes:
     """A DAO file's bytes without its creation_time/last_access (of every record)."""
     b = bytearray(Path(path).read_bytes())
     for k in range(fifo_size):
-        b[k * md_size + 112:k * md_size + 128] = bytes(16)
+        b[k * md_size + 112 : k * md_size + 128] = bytes(16)
     return bytes(b)
 
 
@@ -365,8 +365,11 @@ def test_dao_recreated_in_place_an_old_mapping_sees_the_new_frames(shm):
     s3.destroy()
 
 
-@pytest.mark.parametrize("other", [dict(shape=(6, 4)), dict(shape=(4, 7)), dict(fifo_size=2), dict(n_sem=4),
-                                   dict(dtype=np.int32)], ids=["transposed", "bigger", "fifo", "sem", "dtype"])
+@pytest.mark.parametrize(
+    "other",
+    [dict(shape=(6, 4)), dict(shape=(4, 7)), dict(fifo_size=2), dict(n_sem=4), dict(dtype=np.int32)],
+    ids=["transposed", "bigger", "fifo", "sem", "dtype"],
+)
 def test_dao_another_layout_makes_a_new_file(shm, other):
     d, pre = shm
     kw = dict(shape=(4, 6), dtype=np.float32, fifo_size=3, n_sem=10)

@@ -200,8 +200,9 @@ def test_residual_grows_as_flux_falls():
 
 
 def _noise_only_obs_power(photons, read_noise, frames=150):
-    s = tiny(["atmosphere.enabled=false", f"wfs.photons_per_frame={photons}", f"wfs.read_noise_e={read_noise}"],
-             batch=4)
+    s = tiny(
+        ["atmosphere.enabled=false", f"wfs.photons_per_frame={photons}", f"wfs.read_noise_e={read_noise}"], batch=4
+    )
     o = s.reset(0)
     z = torch.zeros_like(o)
     acc = []
@@ -233,8 +234,11 @@ def _noise_slopes(photons, read_noise, frames=300, batch=4):
     kernel: the compiled frame does not call ``reconstruct`` (it draws the same noise,
     tests/test_sim_kernels.py).
     """
-    s = tiny(["atmosphere.enabled=false", f"wfs.photons_per_frame={photons}", f"wfs.read_noise_e={read_noise}"],
-             batch=batch, kernel="torch")
+    s = tiny(
+        ["atmosphere.enabled=false", f"wfs.photons_per_frame={photons}", f"wfs.read_noise_e={read_noise}"],
+        batch=batch,
+        kernel="torch",
+    )
     captured = []
     reconstruct = s.reconstruct
 
@@ -425,7 +429,7 @@ def test_metrics_shapes_units_and_marechal():
         assert torch.isfinite(v).all()
     assert ((m["strehl"] > 0) & (m["strehl"] <= 1)).all()
     lam = s.scenario.science.wavelength_nm
-    torch.testing.assert_close(m["strehl"], torch.exp(-(2 * math.pi * m["residual_rms_nm"] / lam) ** 2))
+    torch.testing.assert_close(m["strehl"], torch.exp(-((2 * math.pi * m["residual_rms_nm"] / lam) ** 2)))
     # tiny: 2 m pupil, r0 = 12 cm -> several hundred nm open loop
     assert ((m["open_loop_rms_nm"] > 200) & (m["open_loop_rms_nm"] < 1500)).all()
 
@@ -443,7 +447,7 @@ def test_residual_rms_is_piston_removed_pupil_rms_of_dm_phase():
     assert float(m["residual_rms_nm"][0]) == pytest.approx(expected, rel=1e-4)
     assert float(m["open_loop_rms_nm"][0]) == 0.0
     lam = s.scenario.science.wavelength_nm
-    assert float(m["strehl"][0]) == pytest.approx(math.exp(-(2 * math.pi * expected / lam) ** 2), rel=1e-4)
+    assert float(m["strehl"][0]) == pytest.approx(math.exp(-((2 * math.pi * expected / lam) ** 2)), rel=1e-4)
     s.step(torch.zeros(1, 8, 8))
     assert float(s.metrics()["residual_rms_nm"][0]) == 0.0  # flat DM again
 
@@ -494,8 +498,9 @@ def test_frame_is_the_sum_of_its_parts(batch):
         want = x.double()[:, pup].std(dim=1, correction=0)
         torch.testing.assert_close(m[key].double(), want, rtol=2e-4, atol=0)
     k2 = (2 * math.pi / s.scenario.science.wavelength_nm) ** 2
-    torch.testing.assert_close(m["strehl"].double(), torch.exp(-k2 * m["residual_rms_nm"].double() ** 2),
-                               rtol=1e-5, atol=0)
+    torch.testing.assert_close(
+        m["strehl"].double(), torch.exp(-k2 * m["residual_rms_nm"].double() ** 2), rtol=1e-5, atol=0
+    )
 
 
 def test_dm_operators_hold_no_subnormal_floats():

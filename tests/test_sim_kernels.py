@@ -72,7 +72,7 @@ def test_compiled_metrics_are_the_float64_pupil_statistics():
     assert torch.allclose(m["residual_rms_nm"].double(), res, rtol=2e-6)
     assert torch.allclose(m["open_loop_rms_nm"].double(), atm, rtol=2e-6)
     lam = b.scenario.science.wavelength_nm
-    assert torch.allclose(m["strehl"].double(), torch.exp(-(2 * math.pi * res / lam) ** 2), rtol=2e-6)
+    assert torch.allclose(m["strehl"].double(), torch.exp(-((2 * math.pi * res / lam) ** 2)), rtol=2e-6)
 
 
 def test_periodic_screens_vibration_and_noise_free_frames_agree():

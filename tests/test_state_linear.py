@@ -7,8 +7,13 @@ from po4ao.backends import make_plant
 from po4ao.config import ConfigError
 from po4ao.control.integrator import IntegratorController, ModalNoise
 from po4ao.control.linear import modal_basis
-from po4ao.control.state_linear import (StateLinearController, _features, fit_state_linear,
-                                        identify_delay_from_data, modal_runs)
+from po4ao.control.state_linear import (
+    StateLinearController,
+    _features,
+    fit_state_linear,
+    identify_delay_from_data,
+    modal_runs,
+)
 from po4ao.learning.models import Policy
 from po4ao.learning.replay import EpisodeBuffer
 from po4ao.loop import ControlLoop
@@ -45,8 +50,9 @@ def test_delay_is_identified_from_closed_loop_telemetry(extra):
 
 def test_delay_identification_refuses_data_without_a_response():
     g = torch.Generator().manual_seed(0)
-    runs = [(torch.randn(201, 5, generator=g, dtype=torch.float64), torch.randn(200, 5, generator=g,
-                                                                                 dtype=torch.float64))]
+    runs = [
+        (torch.randn(201, 5, generator=g, dtype=torch.float64), torch.randn(200, 5, generator=g, dtype=torch.float64))
+    ]
     with pytest.raises(ConfigError, match="delay"):
         identify_delay_from_data(runs)
 
@@ -74,7 +80,7 @@ def test_dense_weight_is_the_structured_law_on_the_state():
     e, t = torch.zeros(5, dtype=torch.long), torch.arange(K, K + 5)
     states, _, _ = buf.windows(e, t)
     c = states.double().flatten(2)  # identity basis: coefficients = pixels
-    direct = (c.flatten(1) @ w.reshape(-1, m))
+    direct = c.flatten(1) @ w.reshape(-1, m)
     law = (star - y)[:5] + x[:5] @ kh  # base + K·Δ
     torch.testing.assert_close(direct, law, rtol=1e-5, atol=1e-5)
 
@@ -98,14 +104,15 @@ def test_state_linear_controller_beats_the_integrator_and_matches_the_policy_pat
     lin = StateLinearController(fit, modes.float(), grid.mask)
     assert score(lin) < 0.9 * best_int
 
-    pol = Policy(grid.mask, K, grid.projector(m), filters=4, bound=0.05, skip_gain=0.0,
-                 modes=modes.float(), linear_path=True)
+    pol = Policy(
+        grid.mask, K, grid.projector(m), filters=4, bound=0.05, skip_gain=0.0, modes=modes.float(), linear_path=True
+    )
     assert pol.lin_weight.abs().sum() == 0
     from po4ao.agent.slot import FlatLayout
 
     lay = FlatLayout(pol)  # the swap-time norm check leaves the fitted path out, the CNN in
     o = lay.offsets[lay.names.index("lin_weight")]
-    assert not lay.param_mask[o: o + pol.lin_weight.numel()].any()
+    assert not lay.param_mask[o : o + pol.lin_weight.numel()].any()
     assert lay.param_mask[lay.offsets[lay.names.index("conv1.weight")]]
     with torch.no_grad():
         pol.lin_weight.copy_(fit.weight)
@@ -142,10 +149,19 @@ def test_main_job_fits_the_linear_path_once_and_a_checkpoint_keeps_it(tmp_path, 
     from po4ao.jobs.main import RunConfig, RunSpec, run_job
     from po4ao.learning.config import get_preset
 
-    cfg = RunConfig(run=RunSpec(scenario="tiny", seed=2, heldout_frames=0),
-                    po4ao=get_preset("quick", [f"rl.episodes={3 if mode == 'sync' else 6}", "nn.linear_path=true",
-                                               "nn.linear_path_fit_episodes=2", f"realtime.mode={mode}"]),
-                    scenario=get_scenario("tiny", ["loop.extra_delay_frames=1"]))
+    cfg = RunConfig(
+        run=RunSpec(scenario="tiny", seed=2, heldout_frames=0),
+        po4ao=get_preset(
+            "quick",
+            [
+                f"rl.episodes={3 if mode == 'sync' else 6}",
+                "nn.linear_path=true",
+                "nn.linear_path_fit_episodes=2",
+                f"realtime.mode={mode}",
+            ],
+        ),
+        scenario=get_scenario("tiny", ["loop.extra_delay_frames=1"]),
+    )
     out = run_job(cfg, tmp_path / "run", progress=False, log=lambda m: None)
     assert out["ratio"] > 1.0, out
     ck = torch.load(tmp_path / "run" / "checkpoint.pt", weights_only=False)
@@ -189,7 +205,9 @@ def test_dense_weight_with_levels_reads_the_command_and_rolls_it_back(levels):
     buf = _command_buffer(g, leak=leak)
     runs = modal_runs([buf], torch.eye(m, dtype=torch.float64), torch.ones(2, 2, dtype=torch.bool))
     assert len(runs[0]) == 3 and runs[0][2].shape == (61, m)
-    torch.testing.assert_close(runs[0][2][1:], leak * runs[0][2][:-1] + runs[0][1], rtol=1e-5, atol=1e-7)  # row i: v_(i-1)
+    torch.testing.assert_close(
+        runs[0][2][1:], leak * runs[0][2][:-1] + runs[0][1], rtol=1e-5, atol=1e-7
+    )  # row i: v_(i-1)
     o, a, v = runs[1]
     x, y, star = _features(o, a, K, d, v, levels)
     h = K - d + 1
@@ -255,8 +273,17 @@ def test_level_law_in_the_loop_equals_the_policy_path_reading_the_loop_command()
     fit = fit_state_linear(runs, K, levels=3, leak=0.99)
     assert fit.delay == 2 and float(fit.val_error.sum()) < float(fit.base_error.sum())
     lin = StateLinearController(fit, modes.float(), grid.mask)
-    pol = Policy(grid.mask, K, grid.projector(m), filters=4, bound=0.05, skip_gain=0.0, modes=modes.float(),
-                 linear_path=True, linear_path_command=True)
+    pol = Policy(
+        grid.mask,
+        K,
+        grid.projector(m),
+        filters=4,
+        bound=0.05,
+        skip_gain=0.0,
+        modes=modes.float(),
+        linear_path=True,
+        linear_path_command=True,
+    )
     assert pol.lin_weight.shape == ((2 * K + 2) * m, m)
     with torch.no_grad():
         pol.lin_weight.copy_(fit.weight)
@@ -278,16 +305,24 @@ def test_level_law_in_the_loop_equals_the_policy_path_reading_the_loop_command()
 def test_main_job_with_levels_records_commands_and_exports_a_command_input(tmp_path, monkeypatch):
     """nn.linear_path_levels: buffers record the command, the fit uses the levels (and is redone
     with nn.linear_path_refit_episodes), the swap passes, and the exported ONNX policy has a second input (the command) matching the PyTorch forward."""
+    import po4ao.control.state_linear as sl
     from po4ao.jobs.export import export_onnx, policy_from_run
     from po4ao.jobs.main import RunConfig, RunSpec, run_job
     from po4ao.learning.config import get_preset
 
-    import po4ao.control.state_linear as sl
-
-    over = ["rl.episodes=3", "nn.linear_path=true", "nn.linear_path_fit_episodes=2", "nn.linear_path_levels=2",
-            "nn.linear_path_refit_episodes=1", "nn.linear_path_fit_threads=2"]
-    cfg = RunConfig(run=RunSpec(scenario="tiny", seed=2, heldout_frames=0), po4ao=get_preset("quick", over),
-                    scenario=get_scenario("tiny", ["loop.extra_delay_frames=1"]))
+    over = [
+        "rl.episodes=3",
+        "nn.linear_path=true",
+        "nn.linear_path_fit_episodes=2",
+        "nn.linear_path_levels=2",
+        "nn.linear_path_refit_episodes=1",
+        "nn.linear_path_fit_threads=2",
+    ]
+    cfg = RunConfig(
+        run=RunSpec(scenario="tiny", seed=2, heldout_frames=0),
+        po4ao=get_preset("quick", over),
+        scenario=get_scenario("tiny", ["loop.extra_delay_frames=1"]),
+    )
     threads, fit = [], sl.fit_state_linear
 
     def counting(*args, **kwargs):  # the fits run on nn.linear_path_fit_threads threads (sync mode)
@@ -314,11 +349,12 @@ def test_main_job_with_levels_records_commands_and_exports_a_command_input(tmp_p
     v = 0.1 * torch.randn(2, *pol.mask.shape, generator=g)
     got = sess.run(None, {"state": s.numpy(), "command": v.numpy()})[0]
     torch.testing.assert_close(torch.from_numpy(got), pol(s, v), rtol=1e-4, atol=1e-6)
-    for bad, key in ((["nn.linear_path_levels=2"], "linear_path_levels"),
-                     (["nn.linear_path=true", "nn.linear_path_fit_episodes=2", "nn.linear_path_levels=-1"],
-                      "linear_path_levels"),
-                     (["nn.linear_path=true", "nn.linear_path_refit_episodes=5"], "linear_path_refit_episodes"),
-                     (["nn.linear_path_fit_threads=-1"], "linear_path_fit_threads")):
+    for bad, key in (
+        (["nn.linear_path_levels=2"], "linear_path_levels"),
+        (["nn.linear_path=true", "nn.linear_path_fit_episodes=2", "nn.linear_path_levels=-1"], "linear_path_levels"),
+        (["nn.linear_path=true", "nn.linear_path_refit_episodes=5"], "linear_path_refit_episodes"),
+        (["nn.linear_path_fit_threads=-1"], "linear_path_fit_threads"),
+    ):
         with pytest.raises(ConfigError, match=key):
             get_preset("quick", bad)
 
@@ -357,8 +393,10 @@ def test_ridge_descent_stops_early_and_chooses_as_the_whole_grid():
     stops within the top half of the grid with the whole grid's choice; on closed-loop telemetry, where some
     modes gain down to the grid's bottom, it tries everything.  A bad grid is refused by name."""
     g = torch.Generator().manual_seed(2)
-    noise = [(torch.randn(81, 4, generator=g, dtype=torch.float64),
-              torch.randn(80, 4, generator=g, dtype=torch.float64)) for _ in range(6)]
+    noise = [
+        (torch.randn(81, 4, generator=g, dtype=torch.float64), torch.randn(80, 4, generator=g, dtype=torch.float64))
+        for _ in range(6)
+    ]
     plant, buf, m = _telemetry(1, episodes=5, length=150)
     loop = modal_runs([buf], modal_basis(plant.grid, m)[1], plant.grid.mask)
     grid = (1e-6, 1e-5, 1e-4, 1e-3, 1e-2, 1e-1, 1.0, 10.0)
@@ -381,10 +419,19 @@ def test_cpu_path_preset_is_cpu_with_the_refitted_level_path():
     from po4ao.learning.config import get_preset
 
     path, cpu = get_preset("cpu-path"), get_preset("cpu")
-    assert (path.nn.linear_path, path.nn.linear_path_fit_episodes, path.nn.linear_path_refit_episodes,
-            path.nn.linear_path_levels, path.mdp.n_history, path.nn.linear_path_fit_threads) == (True, 30, 10, 4, 24, 2)
+    assert (
+        path.nn.linear_path,
+        path.nn.linear_path_fit_episodes,
+        path.nn.linear_path_refit_episodes,
+        path.nn.linear_path_levels,
+        path.mdp.n_history,
+        path.nn.linear_path_fit_threads,
+    ) == (True, 30, 10, 4, 24, 2)
     assert (path.rl, path.training, path.replay, path.integrator) == (cpu.rl, cpu.training, cpu.replay, cpu.integrator)
-    assert (path.nn.filters, path.nn.ensemble_size, path.mdp.horizon) == (cpu.nn.filters, cpu.nn.ensemble_size,
-                                                                          cpu.mdp.horizon)
+    assert (path.nn.filters, path.nn.ensemble_size, path.mdp.horizon) == (
+        cpu.nn.filters,
+        cpu.nn.ensemble_size,
+        cpu.mdp.horizon,
+    )
     with pytest.raises(ConfigError, match="linear_path_levels"):
         get_preset("cpu-path", ["nn.linear_path_levels=26"])  # more than k + 1

@@ -22,11 +22,21 @@ T = 60
 
 
 def _cfg(episodes=2, warmup=2, **po):
-    over = [f"rl.episodes={episodes}", f"rl.warmup_episodes={warmup}", f"replay.warmup_buffer_episodes={warmup}",
-            f"rl.episode_length={T}", "integrator.gain=0.75", "telemetry.enabled=true", "telemetry.chunk_frames=16"]
+    over = [
+        f"rl.episodes={episodes}",
+        f"rl.warmup_episodes={warmup}",
+        f"replay.warmup_buffer_episodes={warmup}",
+        f"rl.episode_length={T}",
+        "integrator.gain=0.75",
+        "telemetry.enabled=true",
+        "telemetry.chunk_frames=16",
+    ]
     over += [f"{k}={v}" for k, v in po.items()]
-    return RunConfig(run=RunSpec(scenario="tiny", seed=0, checkpoint_every=1), po4ao=get_preset("tiny", over),
-                     scenario=get_scenario("tiny", ["loop.extra_delay_frames=1"]))
+    return RunConfig(
+        run=RunSpec(scenario="tiny", seed=0, checkpoint_every=1),
+        po4ao=get_preset("tiny", over),
+        scenario=get_scenario("tiny", ["loop.extra_delay_frames=1"]),
+    )
 
 
 def _rows(d):
@@ -92,7 +102,7 @@ def test_tiny_run_records_every_frame_of_every_episode(tiny_run):
         sq = r.read(e, "obs_sq")[:, 0].astype(np.float64)
         assert sq.mean() == pytest.approx(row["mean_obs_sq"], rel=1e-6)
         obs = r.read(e, "obs").astype(np.float64)
-        np.testing.assert_allclose((obs ** 2).sum((1, 2, 3)), sq, rtol=1e-5)
+        np.testing.assert_allclose((obs**2).sum((1, 2, 3)), sq, rtol=1e-5)
         assert np.isfinite(r.read(e, "residual_rms_nm")).all()
         assert (np.diff(r.read(e, "t_ns")) > 0).all()
         assert set(r.read(e, "policy_version")) == {-1 if e["policy_version"] is None else e["policy_version"]}
@@ -104,8 +114,10 @@ def test_tiny_run_records_every_frame_of_every_episode(tiny_run):
         assert r.read(e, "obs_sq")[:, 0].astype(np.float64).mean() == pytest.approx(m, rel=1e-6)
     # the held-out evaluation: the integrator and the frozen final policy on seed 7
     ev = r.episodes(stream="eval")
-    assert [(e["episode"], e["phase"], e["frames"], e["seed"]) for e in ev] == [(0, "eval-integrator", 50, 7),
-                                                                               (1, "eval", 50, 7)]
+    assert [(e["episode"], e["phase"], e["frames"], e["seed"]) for e in ev] == [
+        (0, "eval-integrator", 50, 7),
+        (1, "eval", 50, 7),
+    ]
     # the last round's policy (trained after the last episode ran)
     assert ev[0]["policy_version"] is None and ev[1]["policy_version"] >= main[-1]["policy_version"]
     meta = r.meta
@@ -144,14 +156,31 @@ def test_npz_and_fits_exports_and_the_cli(tiny_run, tmp_path, capsys):
 
     from po4ao.cli import main
 
-    assert main(["telemetry", "export", str(tiny_run), "--format", "npz", "--out", str(tmp_path / "t.npz"),
-                 "--episodes", "1:3", "--json"]) == 0
+    assert (
+        main(
+            [
+                "telemetry",
+                "export",
+                str(tiny_run),
+                "--format",
+                "npz",
+                "--out",
+                str(tmp_path / "t.npz"),
+                "--episodes",
+                "1:3",
+                "--json",
+            ]
+        )
+        == 0
+    )
     z = np.load(tmp_path / "t.npz")
     assert list(np.unique(z["episode"])) == [1, 2] and z["obs"].shape == (2 * T, 1, 8, 8)
     assert json.loads(str(z["meta_json"]))["n_act"] == 8
     assert main(["telemetry", "export", str(tiny_run), "--format", "fits", "--out", str(tmp_path / "t.fits")]) == 0
     with fits.open(tmp_path / "t.fits") as h:
-        np.testing.assert_array_equal(h["OBS_SQ"].data, TelemetryReader(tiny_run).tail("obs_sq", 4 * T, ["warmup", "po4ao"]))
+        np.testing.assert_array_equal(
+            h["OBS_SQ"].data, TelemetryReader(tiny_run).tail("obs_sq", 4 * T, ["warmup", "po4ao"])
+        )
         assert len(h["EPISODES"].data) == 4
     capsys.readouterr()
     assert main(["telemetry", "info", str(tiny_run), "--json"]) == 0
@@ -159,8 +188,10 @@ def test_npz_and_fits_exports_and_the_cli(tiny_run, tmp_path, capsys):
     assert info["episodes"] == 10 and info["frames"] == 8 * T + 100 and info["bytes"] > 0
     assert info["phases"]["main/warmup"]["episodes"] == 2
     # a selection without frames is bad input (exit 2), naming what the store has
-    assert main(["telemetry", "export", str(tiny_run), "--format", "npz", "--out", str(tmp_path / "x"),
-                 "--phase", "nope"]) == 2
+    assert (
+        main(["telemetry", "export", str(tiny_run), "--format", "npz", "--out", str(tmp_path / "x"), "--phase", "nope"])
+        == 2
+    )
     assert "warmup" in capsys.readouterr().err
 
 
@@ -207,8 +238,9 @@ def test_resumed_run_appends_continuously(tmp_path, monkeypatch):
 def test_tap_records_what_the_loop_saw_across_runs_with_stamps(tmp_path, writer):
     loop, ctl = _loop()
     rec, st = _Recorder(), LatencyRecorder(100)
-    with Telemetry(tmp_path, TelemetryConfig(chunk_frames=32, writer=writer), 1, loop.grid.n_act,
-                   clock="lockstep") as tel:
+    with Telemetry(
+        tmp_path, TelemetryConfig(chunk_frames=32, writer=writer), 1, loop.grid.n_act, clock="lockstep"
+    ) as tel:
         for ep in range(3):
             st.clear()
             tel.begin_episode(ep, "integrator", 100, loop.t)
@@ -248,8 +280,14 @@ def test_slow_writer_drops_chunks_and_never_blocks_the_loop(tmp_path, writer):
 
 def test_lockstep_plant_waits_for_the_writer_instead_of_dropping(tmp_path):
     loop, ctl = _loop()
-    with Telemetry(tmp_path, TelemetryConfig(chunk_frames=10, ring_chunks=2), 1, loop.grid.n_act,
-                   clock="lockstep", write_delay_s=0.01) as tel:
+    with Telemetry(
+        tmp_path,
+        TelemetryConfig(chunk_frames=10, ring_chunks=2),
+        1,
+        loop.grid.n_act,
+        clock="lockstep",
+        write_delay_s=0.01,
+    ) as tel:
         _episodes(tel, loop, ctl, 1, 200)
     assert tel.stats()["telemetry_dropped_chunks"] == 0 and tel.stats()["telemetry_waits"] > 0
     assert TelemetryReader(tmp_path).episodes()[0]["frames"] == 200
@@ -277,8 +315,9 @@ def test_a_live_reader_sees_frames_within_flush_s(tmp_path):
 
 def test_disk_bound_keeps_the_newest_episodes(tmp_path):
     loop, ctl = _loop()
-    with Telemetry(tmp_path / "a", TelemetryConfig(keep_episodes=2, chunk_frames=25), 1, loop.grid.n_act,
-                   clock="lockstep") as tel:
+    with Telemetry(
+        tmp_path / "a", TelemetryConfig(keep_episodes=2, chunk_frames=25), 1, loop.grid.n_act, clock="lockstep"
+    ) as tel:
         _episodes(tel, loop, ctl, 4, 50)
     r = TelemetryReader(tmp_path / "a")
     assert [e["episode"] for e in r.episodes()] == [2, 3]
@@ -291,8 +330,9 @@ def test_disk_bound_keeps_the_newest_episodes(tmp_path):
         _episodes(tel, loop, ctl, 1, 50)
     one = TelemetryReader(probe).episodes()[0]["bytes"]
     bound = 2.5 * one
-    with Telemetry(tmp_path / "b", TelemetryConfig(max_gb=bound / 1e9, chunk_frames=25), 1, loop.grid.n_act,
-                   clock="lockstep") as tel:
+    with Telemetry(
+        tmp_path / "b", TelemetryConfig(max_gb=bound / 1e9, chunk_frames=25), 1, loop.grid.n_act, clock="lockstep"
+    ) as tel:
         for ep in range(5):
             _episodes(tel, loop, ctl, 1, 50)  # (numbered 0 each time: superseded, then evicted)
             size = sum(p.stat().st_size for p in (tmp_path / "b" / "telemetry").rglob("*") if p.is_file())
@@ -302,33 +342,44 @@ def test_disk_bound_keeps_the_newest_episodes(tmp_path):
     eps = r.episodes(superseded=True)
     assert 1 <= len(eps) <= 3 and len(r.index["evicted"]) == 5 - len(eps)
     assert not eps[-1].get("superseded")  # the newest is kept
-    with Telemetry(tmp_path / "c", TelemetryConfig(max_gb=1e-9, chunk_frames=25), 1, loop.grid.n_act,
-                   clock="lockstep") as tel:
+    with Telemetry(
+        tmp_path / "c", TelemetryConfig(max_gb=1e-9, chunk_frames=25), 1, loop.grid.n_act, clock="lockstep"
+    ) as tel:
         _episodes(tel, loop, ctl, 2, 50)
     assert [e["episode"] for e in TelemetryReader(tmp_path / "c").episodes()] == [1]  # over the bound alone: kept
 
 
 def test_decimate_keeps_the_scalars_of_the_other_episodes(tmp_path):
     loop, ctl = _loop()
-    with Telemetry(tmp_path, TelemetryConfig(decimate=2, chunk_frames=30), 1, loop.grid.n_act,
-                   clock="lockstep") as tel:
+    with Telemetry(tmp_path, TelemetryConfig(decimate=2, chunk_frames=30), 1, loop.grid.n_act, clock="lockstep") as tel:
         _episodes(tel, loop, ctl, 3, split=(40,))
     r = TelemetryReader(tmp_path)
     full, dec = r.episodes()[0], r.episodes()[1]
     assert "obs" in full["fields"] and "obs" not in dec["fields"] and dec["decimated"]
     assert {"obs_sq", "t_ns", "residual_rms_nm"} <= set(dec["fields"])
     assert r.read(dec, "obs_sq").shape == (100, 1)
-    with Telemetry(tmp_path / "f", TelemetryConfig(fields=["obs_sq", "t_ns"], writer="thread"), 1,
-                   loop.grid.n_act) as tel:
+    with Telemetry(
+        tmp_path / "f", TelemetryConfig(fields=["obs_sq", "t_ns"], writer="thread"), 1, loop.grid.n_act
+    ) as tel:
         _episodes(tel, loop, ctl, 1, 50)
     (e,) = TelemetryReader(tmp_path / "f").episodes()
     assert e["fields"] == ["obs_sq", "t_ns"] and e["frames"] == 50
 
 
-@pytest.mark.parametrize("key,value", [("max_gb", "-1"), ("chunk_frames", "0"), ("decimate", "0"),
-                                       ("flush_s", "0"), ("keep_episodes", "-2"), ("when_behind", '"later"'),
-                                       ("fields", '["obs", "nope"]'), ("ring_chunks", "1"),
-                                       ("writer", '"fork"')])
+@pytest.mark.parametrize(
+    "key,value",
+    [
+        ("max_gb", "-1"),
+        ("chunk_frames", "0"),
+        ("decimate", "0"),
+        ("flush_s", "0"),
+        ("keep_episodes", "-2"),
+        ("when_behind", '"later"'),
+        ("fields", '["obs", "nope"]'),
+        ("ring_chunks", "1"),
+        ("writer", '"fork"'),
+    ],
+)
 def test_bad_telemetry_config_names_the_key(key, value):
     with pytest.raises(ConfigError, match=rf"telemetry\.{key}"):
         get_preset("tiny", [f"telemetry.{key}={value}"])
@@ -366,10 +417,23 @@ class _FreeRunningPlant:
 def test_a_user_plant_on_its_own_clock_is_recorded_through_po4ao_run(tmp_path):
     import po4ao
 
-    s = po4ao.run(_FreeRunningPlant(), preset="tiny", out=tmp_path / "r", progress=False, log=lambda m: None,
-                  heldout_frames=0, validate=False, **{"rl.episodes": 1, "rl.warmup_episodes": 2,
-                                                       "replay.warmup_buffer_episodes": 2, "rl.episode_length": T,
-                                                       "integrator.gain": 0.75, "telemetry.enabled": True})
+    s = po4ao.run(
+        _FreeRunningPlant(),
+        preset="tiny",
+        out=tmp_path / "r",
+        progress=False,
+        log=lambda m: None,
+        heldout_frames=0,
+        validate=False,
+        **{
+            "rl.episodes": 1,
+            "rl.warmup_episodes": 2,
+            "replay.warmup_buffer_episodes": 2,
+            "rl.episode_length": T,
+            "integrator.gain": 0.75,
+            "telemetry.enabled": True,
+        },
+    )
     r = TelemetryReader(tmp_path / "r")
     assert r.meta["when_behind"] == "drop" and r.meta["clock"] == "free" and r.meta["plant"]
     main = r.episodes(stream="main")
@@ -388,9 +452,30 @@ def test_backend_rtc_is_recorded_the_same_way(tmp_path, capsys):
     from po4ao.rtc.emulator import EmulatorProcess
 
     with EmulatorProcess("tiny", seed=1, idle_timeout_s=300) as emu:
-        rc = main(["run", "--backend", "rtc", "--bench", str(emu.bench), "--scenario", "tiny", "--preset", "tiny",
-                   "--heldout-frames", "0", "--seed", "1", "--set", "integrator.gain=0.4", "--set", "rl.episodes=1",
-                   "--out", str(tmp_path / "run"), "--telemetry"])
+        rc = main(
+            [
+                "run",
+                "--backend",
+                "rtc",
+                "--bench",
+                str(emu.bench),
+                "--scenario",
+                "tiny",
+                "--preset",
+                "tiny",
+                "--heldout-frames",
+                "0",
+                "--seed",
+                "1",
+                "--set",
+                "integrator.gain=0.4",
+                "--set",
+                "rl.episodes=1",
+                "--out",
+                str(tmp_path / "run"),
+                "--telemetry",
+            ]
+        )
         assert rc == 0, emu.log_text()[-2000:]
     r = TelemetryReader(tmp_path / "run")
     # the emulator's bench file says lockstep or free; the tap waits only on a lockstep one

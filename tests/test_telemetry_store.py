@@ -11,15 +11,26 @@ from po4ao.telemetry import TelemetryError, TelemetryReader, TelemetryStore  # n
 
 
 def _chunk(rng, n, b=1, m=6):
-    return {"obs": rng.standard_normal((n, b, m, m)).astype("f4"), "obs_sq": rng.random((n, b)).astype("f4"),
-            "t_ns": np.arange(n, dtype="i8"), "policy_version": np.full(n, 3, "i4")}
+    return {
+        "obs": rng.standard_normal((n, b, m, m)).astype("f4"),
+        "obs_sq": rng.random((n, b)).astype("f4"),
+        "t_ns": np.arange(n, dtype="i8"),
+        "policy_version": np.full(n, 3, "i4"),
+    }
 
 
 def test_reader_sees_committed_frames_only_and_round_trips(tmp_path):
     rng = np.random.default_rng(0)
     st = TelemetryStore(tmp_path, meta={"n_act": 6})
-    w = st.begin_episode(0, "warmup", capacity=250, batch=1, n_act=6, fields=["obs", "obs_sq", "t_ns", "policy_version"],
-                         chunk_frames=100)
+    w = st.begin_episode(
+        0,
+        "warmup",
+        capacity=250,
+        batch=1,
+        n_act=6,
+        fields=["obs", "obs_sq", "t_ns", "policy_version"],
+        chunk_frames=100,
+    )
     c1 = _chunk(rng, 100)
     w.write(c1)
     r = TelemetryReader(tmp_path)

@@ -20,8 +20,14 @@ def _projector(mask, m=10, seed=0):
 
 
 def _cfg(**over):
-    items = ["mdp.n_history=4", "mdp.horizon=4", "nn.filters=8", "nn.ensemble_size=3", "training.batch_size=8",
-             "rl.episode_length=40"] + [f"{k}={v}" for k, v in over.items()]
+    items = [
+        "mdp.n_history=4",
+        "mdp.horizon=4",
+        "nn.filters=8",
+        "nn.ensemble_size=3",
+        "training.batch_size=8",
+        "rl.episode_length=40",
+    ] + [f"{k}={v}" for k, v in over.items()]
     return get_preset("cpu", items)
 
 
@@ -92,8 +98,12 @@ def test_split_rollout_with_the_linear_path_equals_the_reference(levels):
     mask = _mask()
     n = int(mask.sum())
     modes = torch.linalg.qr(torch.randn(n, 10, generator=torch.Generator().manual_seed(6), dtype=torch.float64))[0]
-    over = {"nn.linear_path": "true", "nn.linear_path_levels": str(levels), "nn.linear_path_trainable": "true",
-            "nn.linear_path_fit_episodes": "2"}
+    over = {
+        "nn.linear_path": "true",
+        "nn.linear_path_levels": str(levels),
+        "nn.linear_path_trainable": "true",
+        "nn.linear_path_fit_episodes": "2",
+    }
     for dtype, rel in ((torch.float64, 1e-12), (torch.float32, 2e-5)):
         tr = Trainer(_cfg(**over), mask, modal_projector(modes.float()), skip_gain=0.3, seed=0, modes=modes.float())
         tr.set_scales(0.05, 0.02)

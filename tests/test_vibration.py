@@ -104,9 +104,9 @@ def test_mode_shapes_are_unit_rms_over_the_pupil():
         ("vibration.lines=[[16.0, 1.0, -0.1]]", "vibration.lines[0]", "jitter_hz must be >= 0"),
         ("vibration.lines=[[16.0, 1.0, 0.0, 0.0, 1.0]]", "vibration.lines[0]", "got 5 values"),
         ("vibration.lines=[[300.0, 1.0]]", "vibration.lines[0]", "Nyquist"),
-        ("vibration.lines=[[16.0, \"big\"]]", "vibration.lines[0][1]", "expected a number"),
+        ('vibration.lines=[[16.0, "big"]]', "vibration.lines[0][1]", "expected a number"),
         ("vibration.lines=[16.0, 1.0]", "vibration.lines[0]", "expected a list"),
-        ("vibration.mode=\"piston\"", "vibration.mode", "must be one of"),
+        ('vibration.mode="piston"', "vibration.mode", "must be one of"),
         ("vibration.jitter_time_s=0", "vibration.jitter_time_s", "must be > 0"),
         ("vibration.kl_index=-1", "vibration.kl_index", "must be >= 0"),
         ("vibration.amplitude=3", "vibration.amplitude", "unknown key"),
@@ -120,7 +120,7 @@ def test_config_errors_name_the_field(override, key, msg):
 
 def test_kl_index_must_be_a_controlled_mode():
     with pytest.raises(ConfigError, match="control.n_modes") as e:
-        get_scenario("tiny", ["vibration.lines=[[16.0, 1.0]]", "vibration.mode=\"kl\"", "vibration.kl_index=20"])
+        get_scenario("tiny", ["vibration.lines=[[16.0, 1.0]]", 'vibration.mode="kl"', "vibration.kl_index=20"])
     assert e.value.key == "vibration.kl_index"
 
 

@@ -71,6 +71,7 @@ def _settings(mkldnn: bool = True, denormal: bool = False):
     def enter():
         torch.backends.mkldnn.enabled = mkldnn
         torch.set_flush_denormal(denormal)
+
     return enter
 
 
@@ -87,8 +88,15 @@ def build_backends(policy, o, partial, log=print, compile: bool = True) -> list[
     step_cl = Step(policy)
     out.append({"name": "eager", "fn": step_cl, "enter": _settings(), "build_s": 0.0})
     pol_nchw = copy.deepcopy(policy).to(memory_format=torch.contiguous_format)
-    out.append({"name": "eager_nchw", "fn": Step(pol_nchw, channels_last=False), "enter": _settings(),
-                "build_s": 0.0, "partial_nchw": True})
+    out.append(
+        {
+            "name": "eager_nchw",
+            "fn": Step(pol_nchw, channels_last=False),
+            "enter": _settings(),
+            "build_s": 0.0,
+            "partial_nchw": True,
+        }
+    )
 
     t0 = time.perf_counter()
     try:
@@ -121,8 +129,15 @@ def build_backends(policy, o, partial, log=print, compile: bool = True) -> list[
         buf = io.BytesIO()
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            torch.onnx.export(Step(copy.deepcopy(policy)), (o, partial), buf, input_names=["o", "partial"],
-                              output_names=["action"], opset_version=17, dynamo=False)
+            torch.onnx.export(
+                Step(copy.deepcopy(policy)),
+                (o, partial),
+                buf,
+                input_names=["o", "partial"],
+                output_names=["action"],
+                opset_version=17,
+                dynamo=False,
+            )
         so = ort.SessionOptions()
         so.intra_op_num_threads = 1
         so.inter_op_num_threads = 1
@@ -143,15 +158,17 @@ def build_backends(policy, o, partial, log=print, compile: bool = True) -> list[
     return out
 
 
-def bench_backends(grid, projector, k: int, filters: int, frames: int, warmup: int, log=print,
-                   compile: bool = True) -> list[dict]:
+def bench_backends(
+    grid, projector, k: int, filters: int, frames: int, warmup: int, log=print, compile: bool = True
+) -> list[dict]:
     pol = _policy(grid, projector, k, filters)
     g = torch.Generator().manual_seed(1)
     mask = grid.mask.to(torch.float32)
     shape = (1,) + tuple(grid.shape)
     stream = torch.randn((64,) + shape, generator=g) * 0.05 * mask
     known = (torch.randn((64, 2 * k) + tuple(grid.shape), generator=g) * 0.05 * mask).contiguous(
-        memory_format=torch.channels_last)
+        memory_format=torch.channels_last
+    )
     _, w_known, bias = pol.split_first_layer()
     with torch.no_grad():
         partials = [pol.first_layer_part(known[i : i + 1], w_known, bias) for i in range(64)]
@@ -168,7 +185,7 @@ def bench_backends(grid, projector, k: int, filters: int, frames: int, warmup: i
             i = j - warmup
             o = stream[j % 64]
             ref = None
-            order = live[j % len(live):] + live[: j % len(live)]
+            order = live[j % len(live) :] + live[: j % len(live)]
             acts = {}
             for b in order:
                 p = (partials_nchw if b.get("partial_nchw") else partials)[j % 64]
@@ -206,9 +223,13 @@ def _trainer_proc(filters: int, k: int, n: int, core, ready, stop) -> None:
     if core is not None:
         os.sched_setaffinity(0, {core})
     torch.set_num_threads(1)
-    net = torch.nn.Sequential(torch.nn.Conv2d(2 * k + 1, filters, 3, padding=1), torch.nn.LeakyReLU(),
-                              torch.nn.Conv2d(filters, filters, 3, padding=1), torch.nn.LeakyReLU(),
-                              torch.nn.Conv2d(filters, 1, 3, padding=1))
+    net = torch.nn.Sequential(
+        torch.nn.Conv2d(2 * k + 1, filters, 3, padding=1),
+        torch.nn.LeakyReLU(),
+        torch.nn.Conv2d(filters, filters, 3, padding=1),
+        torch.nn.LeakyReLU(),
+        torch.nn.Conv2d(filters, 1, 3, padding=1),
+    )
     opt = torch.optim.Adam(net.parameters(), 1e-3)
     x = torch.randn(16, 2 * k + 1, n, n)
     y = torch.randn(16, 1, n, n)
@@ -245,13 +266,16 @@ def bench_pinning(grid, projector, k: int, filters: int, frames: int, warmup: in
     pooled = {p: ([], []) for p in phases}
     original = set(os.sched_getaffinity(0))
     for rnd in range(2):
-        for ph in (phases if rnd == 0 else phases[::-1]):
+        for ph in phases if rnd == 0 else phases[::-1]:
             _, pinned, train = ph
             proc = stop = None
             if train:
                 ready, stop = ctx.Event(), ctx.Event()
-                proc = ctx.Process(target=_trainer_proc, args=(filters, k, grid.shape[0],
-                                                               cores[1] if pinned else None, ready, stop), daemon=True)
+                proc = ctx.Process(
+                    target=_trainer_proc,
+                    args=(filters, k, grid.shape[0], cores[1] if pinned else None, ready, stop),
+                    daemon=True,
+                )
                 proc.start()
                 ready.wait(60)
                 time.sleep(0.3)
@@ -271,36 +295,55 @@ def bench_pinning(grid, projector, k: int, filters: int, frames: int, warmup: in
             log(f"# pinning round {rnd} {ph}: critical p50 {np.median(crit) / 1e3:.0f} us")
     rows = []
     for (name, pinned, train), (c, a) in pooled.items():
-        rows.append({"phase": name, "pinned": pinned, "k": k, "filters": filters, "frames": int(sum(map(len, c))),
-                     "critical_us": percentiles_us(np.concatenate(c)),
-                     "after_write_us": percentiles_us(np.concatenate(a))})
+        rows.append(
+            {
+                "phase": name,
+                "pinned": pinned,
+                "k": k,
+                "filters": filters,
+                "frames": int(sum(map(len, c))),
+                "critical_us": percentiles_us(np.concatenate(c)),
+                "after_write_us": percentiles_us(np.concatenate(a)),
+            }
+        )
     return rows
 
 
 def format_tables(out: dict) -> str:
     la, lb = out["loadavg_before"], out["loadavg_after"]
-    lines = [f"critical path (o_t, P_t) -> a_t, {out['scenario']} {out['grid'][0]}x{out['grid'][1]}, 1 thread, "
-             f"{out['frames']} frames per backend, interleaved; load average {la[0]:.2f} -> {lb[0]:.2f} "
-             f"on {out['cpu_count']} cores; {out['processor']}, torch {out['torch']}, {out['date']}", "",
-             "| preset (k, filters) | backend | p50 µs | p99 µs | p99.9 µs | speed-up p50 | max rel diff | build s |",
-             "|---|---|---:|---:|---:|---:|---:|---:|"]
+    lines = [
+        f"critical path (o_t, P_t) -> a_t, {out['scenario']} {out['grid'][0]}x{out['grid'][1]}, 1 thread, "
+        f"{out['frames']} frames per backend, interleaved; load average {la[0]:.2f} -> {lb[0]:.2f} "
+        f"on {out['cpu_count']} cores; {out['processor']}, torch {out['torch']}, {out['date']}",
+        "",
+        "| preset (k, filters) | backend | p50 µs | p99 µs | p99.9 µs | speed-up p50 | max rel diff | build s |",
+        "|---|---|---:|---:|---:|---:|---:|---:|",
+    ]
     for r in out["backends"]:
         head = f"| {r['preset']} ({r['k']}, {r['filters']}) | {r['backend']} "
         if "unavailable" in r:
             lines.append(head + f"| unavailable: {r['unavailable'][:60]} | | | | | |")
         else:
             bs = "" if r["build_s"] is None else f"{r['build_s']:.1f}"
-            lines.append(head + f"| {r['p50']:.0f} | {r['p99']:.0f} | {r['p999']:.0f} | {r['speedup_p50']:.2f} "
-                         f"| {r['max_rel_diff']:.1e} | {bs} |")
+            lines.append(
+                head + f"| {r['p50']:.0f} | {r['p99']:.0f} | {r['p999']:.0f} | {r['speedup_p50']:.2f} "
+                f"| {r['max_rel_diff']:.1e} | {bs} |"
+            )
     if out["pinning"]:
-        lines += ["", "control step (push + incremental act + command update), with and without a training process "
-                  "on the other core", "",
-                  "| preset (k, filters) | phase | pinned | critical p50 / p99 / p99.9 µs | after-write p50 / p99 µs |",
-                  "|---|---|---|---|---|"]
+        lines += [
+            "",
+            "control step (push + incremental act + command update), with and without a training process "
+            "on the other core",
+            "",
+            "| preset (k, filters) | phase | pinned | critical p50 / p99 / p99.9 µs | after-write p50 / p99 µs |",
+            "|---|---|---|---|---|",
+        ]
         for r in out["pinning"]:
             c, a = r["critical_us"], r["after_write_us"]
-            lines.append(f"| {r['preset']} ({r['k']}, {r['filters']}) | {r['phase']} | {'yes' if r['pinned'] else 'no'} "
-                         f"| {c['p50']:.0f} / {c['p99']:.0f} / {c['p999']:.0f} | {a['p50']:.0f} / {a['p99']:.0f} |")
+            lines.append(
+                f"| {r['preset']} ({r['k']}, {r['filters']}) | {r['phase']} | {'yes' if r['pinned'] else 'no'} "
+                f"| {c['p50']:.0f} / {c['p99']:.0f} / {c['p999']:.0f} | {a['p50']:.0f} / {a['p99']:.0f} |"
+            )
     return "\n".join(lines)
 
 
@@ -329,8 +372,15 @@ def main(argv=None) -> dict:
         if not args.no_pinning:
             for r in bench_pinning(grid, projector, k, filters, args.frames // 2, args.warmup):
                 pin.append({"preset": preset, **r})
-    out = {"benchmark": "forward_backends", "scenario": args.scenario, "grid": list(grid.shape), "frames": args.frames,
-           **machine(load_before, t0), "backends": back, "pinning": pin}
+    out = {
+        "benchmark": "forward_backends",
+        "scenario": args.scenario,
+        "grid": list(grid.shape),
+        "frames": args.frames,
+        **machine(load_before, t0),
+        "backends": back,
+        "pinning": pin,
+    }
     print(format_tables(out))
     print(json.dumps(out))
     return out

@@ -32,13 +32,40 @@ import tempfile
 import time
 from pathlib import Path
 
-KEYS = ("rms_ratio", "ratio", "po4ao_residual_rms_nm", "integrator_residual_rms_nm", "late_fraction",
-        "dropped_commands", "guard_trips", "peak_ratio_max", "wall_s")
+KEYS = (
+    "rms_ratio",
+    "ratio",
+    "po4ao_residual_rms_nm",
+    "integrator_residual_rms_nm",
+    "late_fraction",
+    "dropped_commands",
+    "guard_trips",
+    "peak_ratio_max",
+    "wall_s",
+)
 
 
 def _job(bench: Path, out: Path, scenario_over: list[str], preset: str, seed: int, mode: str) -> dict:
-    args = [sys.executable, "-m", "po4ao.cli", "run", "--backend", "rtc", "--bench", str(bench), "--preset", preset,
-            "--heldout-frames", "0", "--seed", str(seed), "--out", str(out), "--json", "--overwrite"]
+    args = [
+        sys.executable,
+        "-m",
+        "po4ao.cli",
+        "run",
+        "--backend",
+        "rtc",
+        "--bench",
+        str(bench),
+        "--preset",
+        preset,
+        "--heldout-frames",
+        "0",
+        "--seed",
+        str(seed),
+        "--out",
+        str(out),
+        "--json",
+        "--overwrite",
+    ]
     for o in scenario_over:
         args += ["--set", o]
     if mode != "sync":
@@ -54,8 +81,14 @@ def one(scenario: str, over: list[str], preset: str, seed: int, hz: float | None
 
     tag = f"{'lockstep' if hz is None else f'{hz:g}Hz'}-{mode}-s{seed}"
     load0 = os.getloadavg()[0]
-    with EmulatorProcess(scenario, over, seed=seed, hz=hz, idle_timeout_s=None if hz else 900,
-                         directory=tempfile.mkdtemp(prefix="po4ao-fr-")) as emu:
+    with EmulatorProcess(
+        scenario,
+        over,
+        seed=seed,
+        hz=hz,
+        idle_timeout_s=None if hz else 900,
+        directory=tempfile.mkdtemp(prefix="po4ao-fr-"),
+    ) as emu:
         s = _job(emu.bench, work / tag, over, preset, seed, mode)
     row = {"clock": "lockstep" if hz is None else hz, "mode": mode, "seed": seed}
     row.update({k: s.get(k) for k in KEYS})
@@ -79,23 +112,30 @@ def table(rows: list[dict]) -> str:
     groups: dict = {}
     for r in rows:
         groups.setdefault((str(r["clock"]), r["mode"]), []).append(r)
-    out = ["| bench clock | training | seeds | true-residual var. ratio | ‖o‖² ratio | PO4AO nm | integrator nm "
-           "| late fraction | DM commands dropped | guard trips | worst peak / integrator | gain vs lockstep | load |",
-           "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    out = [
+        "| bench clock | training | seeds | true-residual var. ratio | ‖o‖² ratio | PO4AO nm | integrator nm "
+        "| late fraction | DM commands dropped | guard trips | worst peak / integrator | gain vs lockstep | load |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
     for (clock, mode), g in groups.items():
         ok = [r for r in g if "error" not in r and r.get("rms_ratio")]
-        rel = [r["rms_ratio"] / lock[r["seed"]]["rms_ratio"] for r in ok
-               if clock != "lockstep" and r["seed"] in lock and lock[r["seed"]].get("rms_ratio")]
+        rel = [
+            r["rms_ratio"] / lock[r["seed"]]["rms_ratio"]
+            for r in ok
+            if clock != "lockstep" and r["seed"] in lock and lock[r["seed"]].get("rms_ratio")
+        ]
         err = len(g) - len(ok)
         label = clock if clock == "lockstep" else f"{float(clock):g} Hz"
-        out.append(f"| {label} | {mode} | {len(ok)}"
-                   + (f" ({err} failed)" if err else "")
-                   + f" | {_ms([r['rms_ratio'] for r in ok])} | {_ms([r['ratio'] for r in ok])} "
-                   f"| {_ms([r['po4ao_residual_rms_nm'] for r in ok])} | {_ms([r['integrator_residual_rms_nm'] for r in ok])} "
-                   f"| {_ms([r.get('late_fraction') for r in ok])} | {_ms([r.get('dropped_commands') for r in ok])} "
-                   f"| {sum(r.get('guard_trips') or 0 for r in ok)} | {_ms([r.get('peak_ratio_max') for r in ok])} "
-                   f"| {_ms(rel) if rel else '—'} "
-                   f"| {min(min(r['load']) for r in g):.1f}-{max(max(r['load']) for r in g):.1f} |")
+        out.append(
+            f"| {label} | {mode} | {len(ok)}"
+            + (f" ({err} failed)" if err else "")
+            + f" | {_ms([r['rms_ratio'] for r in ok])} | {_ms([r['ratio'] for r in ok])} "
+            f"| {_ms([r['po4ao_residual_rms_nm'] for r in ok])} | {_ms([r['integrator_residual_rms_nm'] for r in ok])} "
+            f"| {_ms([r.get('late_fraction') for r in ok])} | {_ms([r.get('dropped_commands') for r in ok])} "
+            f"| {sum(r.get('guard_trips') or 0 for r in ok)} | {_ms([r.get('peak_ratio_max') for r in ok])} "
+            f"| {_ms(rel) if rel else '—'} "
+            f"| {min(min(r['load']) for r in g):.1f}-{max(max(r['load']) for r in g):.1f} |"
+        )
     return "\n".join(out)
 
 
@@ -123,9 +163,11 @@ def main(argv=None) -> int:
                 with open(a.json_out, "a") as f:
                     f.write(json.dumps(r) + "\n")
     commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip()
-    print(f"\n{a.scenario} +{a.extra_delay} frame, preset {a.preset}, seeds {a.seeds}; commit {commit}, "
-          f"{time.strftime('%Y-%m-%d')}, {platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
-          f"{time.time() - t0:.0f} s\n")
+    print(
+        f"\n{a.scenario} +{a.extra_delay} frame, preset {a.preset}, seeds {a.seeds}; commit {commit}, "
+        f"{time.strftime('%Y-%m-%d')}, {platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
+        f"{time.time() - t0:.0f} s\n"
+    )
     print(table(rows))
     return 0
 

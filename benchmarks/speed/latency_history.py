@@ -49,25 +49,32 @@ def bench_pair(grid, projector, k: int, filters: int, frames: int, warmup: int, 
     g = torch.Generator().manual_seed(seed + 1)
     mask = grid.mask.to(torch.float32)
     stream = torch.randn((256, 1) + tuple(grid.shape), generator=g) * 0.05 * mask
-    variants = [ControlStep(PolicyController(pol, incremental=False), grid, k, stream[0], frames, name="full"),
-                ControlStep(PolicyController(pol), grid, k, stream[0], frames, name="incremental"),
-                ControlStep(PolicyController(pol), grid, k, stream[0], frames, after_write=False, name="catch_up")]
+    variants = [
+        ControlStep(PolicyController(pol, incremental=False), grid, k, stream[0], frames, name="full"),
+        ControlStep(PolicyController(pol), grid, k, stream[0], frames, name="incremental"),
+        ControlStep(PolicyController(pol), grid, k, stream[0], frames, after_write=False, name="catch_up"),
+    ]
     assert variants[1].ctrl.incremental is not None and variants[0].ctrl.incremental is None
     err = scale = 0.0
     with torch.inference_mode():
         for j in range(warmup + frames):
             i, rec = j - warmup, j >= warmup
             obs = stream[j % len(stream)]
-            order = variants[j % 3:] + variants[: j % 3]  # rotate which variant runs first
+            order = variants[j % 3 :] + variants[: j % 3]  # rotate which variant runs first
             acts = {v.name: v.frame(i, obs, rec) for v in order}
             err = max(err, float((acts["incremental"] - acts["full"]).abs().max()))
             assert torch.equal(acts["incremental"], acts["catch_up"])  # when, not what
             scale = max(scale, float(acts["full"].abs().max()))
     inc = variants[1].ctrl.incremental
     assert inc.caught_up == 1 and variants[2].ctrl.incremental.precomputed == 0
-    row = {"k": k, "filters": filters, "frames": frames,
-           "precomputed_frames": inc.precomputed, "caught_up_frames": inc.caught_up,
-           "max_rel_diff": err / max(scale, 1e-30)}
+    row = {
+        "k": k,
+        "filters": filters,
+        "frames": frames,
+        "precomputed_frames": inc.precomputed,
+        "caught_up_frames": inc.caught_up,
+        "max_rel_diff": err / max(scale, 1e-30),
+    }
     for v in variants:
         row[v.name] = {"critical_us": percentiles_us(v.ns[:, 0]), "after_write_us": percentiles_us(v.ns[:, 1])}
     f, n = row["full"]["critical_us"], row["incremental"]["critical_us"]
@@ -90,10 +97,12 @@ def format_table(out: dict) -> str:
     for r in out["rows"]:
         f, n, w = r["full"]["critical_us"], r["incremental"]["critical_us"], r["incremental"]["after_write_us"]
         q = r["ratio_full_over_incremental"]
-        lines.append(f"| {r['preset']} ({r['filters']}) | {r['k']} | {f['p50']:.0f} / {f['p99']:.0f} / {f['p999']:.0f} "
-                     f"| {n['p50']:.0f} / {n['p99']:.0f} / {n['p999']:.0f} | {w['p50']:.0f} / {w['p99']:.0f} "
-                     f"| {q['p50']:.2f} | {q['p99']:.2f} | {q['p999']:.2f} "
-                     f"| {r['catch_up']['critical_us']['p50']:.0f} ({r['ratio_catch_up_over_full_p50']:.2f}) |")
+        lines.append(
+            f"| {r['preset']} ({r['filters']}) | {r['k']} | {f['p50']:.0f} / {f['p99']:.0f} / {f['p999']:.0f} "
+            f"| {n['p50']:.0f} / {n['p99']:.0f} / {n['p999']:.0f} | {w['p50']:.0f} / {w['p99']:.0f} "
+            f"| {q['p50']:.2f} | {q['p99']:.2f} | {q['p999']:.2f} "
+            f"| {r['catch_up']['critical_us']['p50']:.0f} ({r['ratio_catch_up_over_full_p50']:.2f}) |"
+        )
     return "\n".join(lines)
 
 
@@ -119,12 +128,22 @@ def main(argv=None) -> dict:
             row = {"preset": preset, **bench_pair(grid, projector, k, filters, args.frames, args.warmup)}
             rows.append(row)
             inc = row["incremental"]
-            print(f"# {preset} k={k}: full {row['full']['critical_us']['p50']:.0f} us, incremental "
-                  f"{inc['critical_us']['p50']:.0f} us (+{inc['after_write_us']['p50']:.0f} after write), "
-                  f"max rel diff {row['max_rel_diff']:.1e}", flush=True)
-    out = {"benchmark": "latency_history", "scenario": args.scenario, "grid": list(grid.shape),
-           "n_valid": grid.n_valid, "frames": args.frames, "warmup": args.warmup, **machine(load_before, t0),
-           "rows": rows}
+            print(
+                f"# {preset} k={k}: full {row['full']['critical_us']['p50']:.0f} us, incremental "
+                f"{inc['critical_us']['p50']:.0f} us (+{inc['after_write_us']['p50']:.0f} after write), "
+                f"max rel diff {row['max_rel_diff']:.1e}",
+                flush=True,
+            )
+    out = {
+        "benchmark": "latency_history",
+        "scenario": args.scenario,
+        "grid": list(grid.shape),
+        "n_valid": grid.n_valid,
+        "frames": args.frames,
+        "warmup": args.warmup,
+        **machine(load_before, t0),
+        "rows": rows,
+    }
     print(format_table(out))
     print(json.dumps(out))
     return out

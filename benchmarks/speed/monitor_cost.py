@@ -73,8 +73,13 @@ def make_recorder(run_dir):
 def start_watch(run_dir, poll_hz: float = 2.0):
     """(monitor process, client process) on ``run_dir``: the monitor niced as po4ao run --monitor does."""
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(ROOT / "src"), os.environ.get("PYTHONPATH", "")]))
-    mon = subprocess.Popen([sys.executable, "-m", "po4ao.monitor", str(run_dir), "--port", "0"], env=env,
-                           stdout=subprocess.PIPE, text=True, preexec_fn=lambda: os.nice(19))
+    mon = subprocess.Popen(
+        [sys.executable, "-m", "po4ao.monitor", str(run_dir), "--port", "0"],
+        env=env,
+        stdout=subprocess.PIPE,
+        text=True,
+        preexec_fn=lambda: os.nice(19),
+    )
     line = mon.stdout.readline()
     url = line.split(" at ", 1)[1].strip()
     cli = subprocess.Popen([sys.executable, "-c", CLIENT, url, str(1.0 / poll_hz)], env=env)
@@ -103,8 +108,9 @@ def stop(*procs):
 
 def git_commit() -> str:
     try:
-        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True,
-                              check=True).stdout.strip()
+        return subprocess.run(
+            ["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True, check=True
+        ).stdout.strip()
     except Exception:
         return "unknown"
 
@@ -153,7 +159,7 @@ def main(argv=None) -> int:
     e2e = {"bare": [], "watched": []}
     cpu = {"monitor": 0.0, "client": 0.0, "wall": 0.0}
     for b in range(args.blocks):
-        for arm in (("bare", "watched") if b % 2 == 0 else ("watched", "bare")):
+        for arm in ("bare", "watched") if b % 2 == 0 else ("watched", "bare"):
             procs = start_watch(run_dir, args.poll_hz) if arm == "watched" else ()
             c0 = [cpu_s(p.pid) for p in procs]
             t_b = time.perf_counter()
@@ -172,26 +178,50 @@ def main(argv=None) -> int:
     rows = {}
     for arm, parts in e2e.items():
         x = np.concatenate(parts)
-        rows[arm] = {"frames": int(len(x)), "p50_us": float(np.percentile(x, 50)), "p99_us": float(np.percentile(x, 99)),
-                     "p999_us": float(np.percentile(x, 99.9))}
+        rows[arm] = {
+            "frames": int(len(x)),
+            "p50_us": float(np.percentile(x, 50)),
+            "p99_us": float(np.percentile(x, 99)),
+            "p999_us": float(np.percentile(x, 99.9)),
+        }
     a, w = rows["bare"], rows["watched"]
     allowed = max(1.05 * a["p99_us"], a["p99_us"] + 20.0)
-    print(f"\nmonitor cost, {time.strftime('%Y-%m-%d %H:%M')}, commit {git_commit()}, "
-          f"{machine(load0, t0)['processor']} x{os.cpu_count()}, load {os.getloadavg()[0]:.1f}")
+    print(
+        f"\nmonitor cost, {time.strftime('%Y-%m-%d %H:%M')}, commit {git_commit()}, "
+        f"{machine(load0, t0)['processor']} x{os.cpu_count()}, load {os.getloadavg()[0]:.1f}"
+    )
     print("| arm | frames | p50 µs | p99 µs | p99.9 µs |\n|---|---|---|---|---|")
     for arm, r in rows.items():
         print(f"| {arm} | {r['frames']} | {r['p50_us']:.1f} | {r['p99_us']:.1f} | {r['p999_us']:.1f} |")
     ok = w["p99_us"] <= allowed
     share = {k: cpu[k] / cpu["wall"] if cpu["wall"] else float("nan") for k in ("monitor", "client")}
-    print(f"during the watched blocks the monitor used {100 * share['monitor']:.1f} % of a core, the client "
-          f"{100 * share['client']:.1f} %")
-    print(f"p99 watched / bare = {w['p99_us'] / a['p99_us']:.3f} (allowed <= {allowed:.1f} µs): "
-          f"{'met' if ok else 'NOT met'}; telemetry recorder: {'on' if recorder else 'not on this branch (latency only)'}")
-    print(json.dumps({"bench": "monitor_cost", "rows": rows, "p99_ratio": w["p99_us"] / a["p99_us"],
-                      "p99_allowed_us": allowed, "met": ok, "blocks": args.blocks, "frames_per_block": args.frames,
-                      "poll_hz": args.poll_hz, "recorder": bool(recorder),
-                      "monitor_core_share": share["monitor"], "client_core_share": share["client"], "commit": git_commit(),
-                      **machine(load0, t0)}))
+    print(
+        f"during the watched blocks the monitor used {100 * share['monitor']:.1f} % of a core, the client "
+        f"{100 * share['client']:.1f} %"
+    )
+    print(
+        f"p99 watched / bare = {w['p99_us'] / a['p99_us']:.3f} (allowed <= {allowed:.1f} µs): "
+        f"{'met' if ok else 'NOT met'}; telemetry recorder: {'on' if recorder else 'not on this branch (latency only)'}"
+    )
+    print(
+        json.dumps(
+            {
+                "bench": "monitor_cost",
+                "rows": rows,
+                "p99_ratio": w["p99_us"] / a["p99_us"],
+                "p99_allowed_us": allowed,
+                "met": ok,
+                "blocks": args.blocks,
+                "frames_per_block": args.frames,
+                "poll_hz": args.poll_hz,
+                "recorder": bool(recorder),
+                "monitor_core_share": share["monitor"],
+                "client_core_share": share["client"],
+                "commit": git_commit(),
+                **machine(load0, t0),
+            }
+        )
+    )
     return 0
 
 
@@ -201,7 +231,7 @@ def _end_to_end_us(rec) -> np.ndarray:
 
     ns = rec.ns[: rec.n].astype(np.float64)  # as latency_stats: command of frame i - measurement of frame i-1
     e2e = ns[1:, CMD] - ns[:-1, AVAIL]
-    return e2e[rec.e2e_valid[1: rec.n]] / 1e3
+    return e2e[rec.e2e_valid[1 : rec.n]] / 1e3
 
 
 if __name__ == "__main__":

@@ -29,8 +29,12 @@ _SET = ["--scenario", "tiny", "--set", "loop.extra_delay_frames=1", "--quick", "
 
 
 def _run(args, out: Path) -> dict:
-    p = subprocess.run([sys.executable, "-m", "po4ao.cli", "run", *args, "--out", str(out), "--json", "--overwrite"],
-                       capture_output=True, text=True, env=dict(os.environ, OMP_NUM_THREADS="1"))
+    p = subprocess.run(
+        [sys.executable, "-m", "po4ao.cli", "run", *args, "--out", str(out), "--json", "--overwrite"],
+        capture_output=True,
+        text=True,
+        env=dict(os.environ, OMP_NUM_THREADS="1"),
+    )
     if p.returncode != 0:
         raise SystemExit(f"po4ao run {' '.join(args)} failed:\n{p.stderr[-3000:]}")
     return json.loads(p.stdout.strip().splitlines()[-1])
@@ -40,8 +44,21 @@ def _shm(seed: int, episodes: int, out: Path, extra: list[str]) -> dict:
     from po4ao.rtc.emulator import EmulatorProcess
 
     with EmulatorProcess("tiny", ["loop.extra_delay_frames=1"], seed=seed, idle_timeout_s=900) as emu:
-        return _run(["--backend", "rtc", "--bench", str(emu.bench), *_SET, "--episodes", str(episodes),
-                     "--seed", str(seed), *extra], out)
+        return _run(
+            [
+                "--backend",
+                "rtc",
+                "--bench",
+                str(emu.bench),
+                *_SET,
+                "--episodes",
+                str(episodes),
+                "--seed",
+                str(seed),
+                *extra,
+            ],
+            out,
+        )
 
 
 def _var_ratio(s: dict) -> float:
@@ -73,14 +90,19 @@ def main() -> int:
         ip = _run([*_SET, "--episodes", str(args.episodes), "--seed", str(seed), *extra], root / f"inproc{seed}")
         shm = [_shm(seed, args.episodes, root / f"shm{seed}_{k}", extra) for k in range(2 if i == 0 else 1)]
         rows.append({"seed": seed, "inproc": ip, "shm": shm})
-    print("PO4AO on `tiny` (+1 frame, 2 frames total delay), quick preset, sync mode, "
-          f"{args.episodes} PO4AO episodes of 300 frames after 4 warm-up episodes; ratio = best-gain integrator ‖o‖² "
-          "/ PO4AO ‖o‖² over the last 2 episodes (training, not frozen); true-residual ratio = variance ratio of "
-          "the residual in nm (through shared memory: from the emulator's metrics stream). Through shared memory "
-          "the integrator reference runs as its own episodes on the live turbulence."
-          + (f" Overrides: {', '.join(args.set)}." if args.set else "") + "\n")
-    print("| seed | in process: ratio / true residual | shared memory: ratio / true residual | guard trips "
-          "(in process; shm) | worst 10-frame stretch ÷ integrator (in process; shm) |")
+    print(
+        "PO4AO on `tiny` (+1 frame, 2 frames total delay), quick preset, sync mode, "
+        f"{args.episodes} PO4AO episodes of 300 frames after 4 warm-up episodes; ratio = best-gain integrator ‖o‖² "
+        "/ PO4AO ‖o‖² over the last 2 episodes (training, not frozen); true-residual ratio = variance ratio of "
+        "the residual in nm (through shared memory: from the emulator's metrics stream). Through shared memory "
+        "the integrator reference runs as its own episodes on the live turbulence."
+        + (f" Overrides: {', '.join(args.set)}." if args.set else "")
+        + "\n"
+    )
+    print(
+        "| seed | in process: ratio / true residual | shared memory: ratio / true residual | guard trips "
+        "(in process; shm) | worst 10-frame stretch ÷ integrator (in process; shm) |"
+    )
     print("|---|---|---|---|---|")
     for r in rows:
         ip = r["inproc"]
@@ -93,9 +115,14 @@ def main() -> int:
     print(f"| mean ± std | {_ms(ip_r)} | {_ms(shm_r)} | | |")
     rep = rows[0]["shm"]
     same = len(rep) > 1 and rep[0]["ratio"] == rep[1]["ratio"] and rep[0]["po4ao_residual"] == rep[1]["po4ao_residual"]
-    print(f"\nSeed {rows[0]['seed']} through shared memory twice: "
-          + ("identical ‖o‖² (bit for bit)." if same else
-             f"**different** ({rep[0]['ratio']:.4f} vs {rep[1]['ratio']:.4f}): not reproducible."))
+    print(
+        f"\nSeed {rows[0]['seed']} through shared memory twice: "
+        + (
+            "identical ‖o‖² (bit for bit)."
+            if same
+            else f"**different** ({rep[0]['ratio']:.4f} vs {rep[1]['ratio']:.4f}): not reproducible."
+        )
+    )
     print(json.dumps({"seeds": args.seeds, "inproc_ratio": ip_r, "shm_ratio": shm_r, "shm_reproducible": same}))
     return 0 if same and min(shm_r) >= 1.4 else 1
 

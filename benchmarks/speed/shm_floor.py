@@ -64,8 +64,11 @@ def _run(kind: str, frames: int) -> np.ndarray:
         from po4ao.rtc.stream import FrameReader
 
         streams = [IsioStream.create("ping", (N,), np.float32, d), IsioStream.create("pong", (N,), np.float32, d)]
-    child = subprocess.Popen([sys.executable, __file__, "--child", kind, d, str(frames), str(a_r), str(b_w)],
-                             pass_fds=(a_r, b_w), env=dict(os.environ))
+    child = subprocess.Popen(
+        [sys.executable, __file__, "--child", kind, d, str(frames), str(a_r), str(b_w)],
+        pass_fds=(a_r, b_w),
+        env=dict(os.environ),
+    )
     os.close(a_r)
     os.close(b_w)
     rt = np.empty(frames, np.int64)
@@ -106,10 +109,15 @@ def main() -> int:
     out = {}
     for kind in ("pipe", "isio", "isio-spin"):
         rt = _run(kind, args.frames)[100:] / 2e3  # one way, µs; the first 100 warm the caches
-        out[kind] = {"p50_us": float(np.percentile(rt, 50)), "p99_us": float(np.percentile(rt, 99)),
-                     "p99.9_us": float(np.percentile(rt, 99.9))}
-    print(f"One-way process-to-process latency, half of a ping-pong's round trip ({args.frames} round trips per "
-          f"row, the first 100 dropped), {os.cpu_count()} cores, load {load0:.2f} -> {os.getloadavg()[0]:.2f}:\n")
+        out[kind] = {
+            "p50_us": float(np.percentile(rt, 50)),
+            "p99_us": float(np.percentile(rt, 99)),
+            "p99.9_us": float(np.percentile(rt, 99.9)),
+        }
+    print(
+        f"One-way process-to-process latency, half of a ping-pong's round trip ({args.frames} round trips per "
+        f"row, the first 100 dropped), {os.cpu_count()} cores, load {load0:.2f} -> {os.getloadavg()[0]:.2f}:\n"
+    )
     print("| path | p50 µs | p99 µs | p99.9 µs |")
     print("|---|---|---|---|")
     for kind, r in out.items():

@@ -106,8 +106,12 @@ def measure(cases: dict, frames: dict, chunk_s: float = 0.15, warmup: int = 60) 
 
 def _commit() -> str:
     try:
-        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
-                              cwd=os.path.dirname(os.path.abspath(__file__))).stdout.strip()
+        return subprocess.run(
+            ["git", "rev-parse", "--short", "HEAD"],
+            capture_output=True,
+            text=True,
+            cwd=os.path.dirname(os.path.abspath(__file__)),
+        ).stdout.strip()
     except OSError:
         return ""
 
@@ -117,12 +121,21 @@ def main(argv=None) -> dict:
     ap.add_argument("--frames", type=int, default=2000, help="frames of each batch-1 case")
     ap.add_argument("--batches", type=int, nargs="*", default=[1, 4, 16, 64])
     ap.add_argument("--batch-frames", type=int, default=4000, help="system-frames of each batched case")
-    ap.add_argument("--baseline", default=None, metavar="DIR",
-                    help="directory holding a package po4ao_before to measure side by side")
+    ap.add_argument(
+        "--baseline",
+        default=None,
+        metavar="DIR",
+        help="directory holding a package po4ao_before to measure side by side",
+    )
     ap.add_argument("--pin", type=int, default=None, metavar="CORE", help="pin the process to this core")
     ap.add_argument("--no-loop", action="store_true", help="skip the closed-loop (ControlLoop) case")
-    ap.add_argument("--kernels", nargs="+", default=["torch", "numba"], choices=["torch", "numba", "auto"],
-                    help="simulator kernels side by side (without --baseline; numba needs numba)")
+    ap.add_argument(
+        "--kernels",
+        nargs="+",
+        default=["torch", "numba"],
+        choices=["torch", "numba", "auto"],
+        help="simulator kernels side by side (without --baseline; numba needs numba)",
+    )
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
     if args.pin is not None and hasattr(os, "sched_setaffinity"):
@@ -154,9 +167,11 @@ def main(argv=None) -> dict:
     bat_cpu = {k: v * k[1] for k, v in bat_cpu.items()}
 
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
-    print(f"date {time.strftime('%Y-%m-%d %H:%M')}, commit {_commit()}, {platform.machine()}, "
-          f"{os.cpu_count()} CPUs, load {load:.1f}, torch {torch.__version__}, 1 thread"
-          + (f", pinned to core {args.pin}" if args.pin is not None else ""))
+    print(
+        f"date {time.strftime('%Y-%m-%d %H:%M')}, commit {_commit()}, {platform.machine()}, "
+        f"{os.cpu_count()} CPUs, load {load:.1f}, torch {torch.__version__}, 1 thread"
+        + (f", pinned to core {args.pin}" if args.pin is not None else "")
+    )
     tags = list(pkgs)
     two = len(tags) == 2
     ratio_name = f"{tags[1]} / {tags[0]}" if two else ""
@@ -166,16 +181,28 @@ def main(argv=None) -> dict:
         print(f"\n| {title} | {head} |\n|---|" + "---|" * (len(tags) + two))
         for key in keys:
             vals = [f"{wall[(t, key)]:.0f} ({cpu[(t, key)]:.0f})" for t in tags]
-            ratio = (f" | {wall[(tags[1], key)] / wall[(tags[0], key)]:.2f} "
-                     f"({cpu[(tags[1], key)] / cpu[(tags[0], key)]:.2f})") if two else ""
+            ratio = (
+                (
+                    f" | {wall[(tags[1], key)] / wall[(tags[0], key)]:.2f} "
+                    f"({cpu[(tags[1], key)] / cpu[(tags[0], key)]:.2f})"
+                )
+                if two
+                else ""
+            )
             print(f"| {key} | " + " | ".join(vals) + ratio + " |")
 
     table("case (batch 1)", list(dict.fromkeys(name for _, name in one)), one, one_cpu, "frames/s")
     table("batch (extruded)", args.batches, bat, bat_cpu, "total frames/s")
-    out = {"date": time.strftime("%Y-%m-%d"), "commit": _commit(), "load": load, "pin": args.pin,
-           "one": [{"pkg": t, "case": n, "fps": v, "cpu_fps": one_cpu[(t, n)]} for (t, n), v in one.items()],
-           "batch": [{"pkg": t, "batch": b, "total_fps": v, "cpu_total_fps": bat_cpu[(t, b)]}
-                     for (t, b), v in bat.items()]}
+    out = {
+        "date": time.strftime("%Y-%m-%d"),
+        "commit": _commit(),
+        "load": load,
+        "pin": args.pin,
+        "one": [{"pkg": t, "case": n, "fps": v, "cpu_fps": one_cpu[(t, n)]} for (t, n), v in one.items()],
+        "batch": [
+            {"pkg": t, "batch": b, "total_fps": v, "cpu_total_fps": bat_cpu[(t, b)]} for (t, b), v in bat.items()
+        ],
+    }
     print(json.dumps(out))
     return out
 

@@ -73,8 +73,10 @@ def main(argv=None) -> int:
     torch.set_num_threads(1)
     T = a.episode_length
     episodes = max(2, a.frames // T)
-    po = get_preset(a.preset, [f"rl.episode_length={T}", f"rl.episodes={episodes}", "realtime.mode=process",
-                               "realtime.latency=true"])
+    po = get_preset(
+        a.preset,
+        [f"rl.episode_length={T}", f"rl.episodes={episodes}", "realtime.mode=process", "realtime.latency=true"],
+    )
     over = [f"loop.extra_delay_frames={a.extra_delay}"]
     rows: list[dict] = []
     t0 = time.time()
@@ -84,8 +86,9 @@ def main(argv=None) -> int:
         ref = ControlLoop(plant, leak=po.integrator.leak)
         ref.reset(None)
         level = float(ref.run(IntegratorController(a.gain), 3000).obs_sq[500:].double().mean())
-        agent = PO4AOAgent(po, plant, plant.grid.n_modes_available, a.gain, seed=0,
-                           log=lambda m: print(m, file=sys.stderr, flush=True))
+        agent = PO4AOAgent(
+            po, plant, plant.grid.n_modes_available, a.gain, seed=0, log=lambda m: print(m, file=sys.stderr, flush=True)
+        )
         agent.set_guard_reference(level)
         agent.reset()
 
@@ -96,9 +99,12 @@ def main(argv=None) -> int:
             r["rss_emulator_mb"] = rss_mb(emu.proc.pid if emu.proc is not None else None)
             rows.append(r)
             if len(rows) % 50 == 0 or len(rows) <= 2:
-                print(f"episode {r['episode']}: p99.9 {r.get('latency_p999_us')} us, late {r.get('late_fraction')}, "
-                      f"RSS {r['rss_control_mb']:.0f}/{r['rss_worker_mb'] or 0:.0f}/{r['rss_emulator_mb'] or 0:.0f} MB",
-                      file=sys.stderr, flush=True)
+                print(
+                    f"episode {r['episode']}: p99.9 {r.get('latency_p999_us')} us, late {r.get('late_fraction')}, "
+                    f"RSS {r['rss_control_mb']:.0f}/{r['rss_worker_mb'] or 0:.0f}/{r['rss_emulator_mb'] or 0:.0f} MB",
+                    file=sys.stderr,
+                    flush=True,
+                )
 
         agent.run(checkpoint_every=0, on_episode=on_episode)
         st = plant.describe()
@@ -106,15 +112,30 @@ def main(argv=None) -> int:
     wall = time.time() - t0
     po_rows = [r for r in rows if r["phase"] != "warmup"]
     frames = sum(T for _ in rows)
-    out = {"frames": frames, "hz": a.hz, "scenario": a.scenario, "episode_length": T, "wall_s": wall,
-           "torn_frames": st["torn"], "out_of_order": st["out_of_order"], "timeouts": st["timeouts"],
-           "dropped_frames": sum(r.get("dropped_frames", 0) for r in rows),
-           "stale_frames": sum(r.get("stale_frames", 0) for r in rows),
-           "late_frames": sum(r.get("late_frames", 0) for r in rows),
-           "dropped_commands": sum(r.get("dropped_commands", 0) for r in rows),
-           "guard_trips": sum(len(r.get("guard_trip_frames", [])) for r in rows)}
-    for key in ("rss_control_mb", "rss_worker_mb", "rss_emulator_mb", "latency_p999_us", "latency_p99_us",
-                "latency_p50_us", "late_fraction"):
+    out = {
+        "frames": frames,
+        "hz": a.hz,
+        "scenario": a.scenario,
+        "episode_length": T,
+        "wall_s": wall,
+        "torn_frames": st["torn"],
+        "out_of_order": st["out_of_order"],
+        "timeouts": st["timeouts"],
+        "dropped_frames": sum(r.get("dropped_frames", 0) for r in rows),
+        "stale_frames": sum(r.get("stale_frames", 0) for r in rows),
+        "late_frames": sum(r.get("late_frames", 0) for r in rows),
+        "dropped_commands": sum(r.get("dropped_commands", 0) for r in rows),
+        "guard_trips": sum(len(r.get("guard_trip_frames", [])) for r in rows),
+    }
+    for key in (
+        "rss_control_mb",
+        "rss_worker_mb",
+        "rss_emulator_mb",
+        "latency_p999_us",
+        "latency_p99_us",
+        "latency_p50_us",
+        "late_fraction",
+    ):
         first, last = _tenth(po_rows, key, False), _tenth(po_rows, key, True)
         out[f"{key}_first_tenth"], out[f"{key}_last_tenth"] = first, last
         if first:
@@ -125,10 +146,15 @@ def main(argv=None) -> int:
     if a.json_out:
         with open(a.json_out, "w") as f:
             json.dump({"summary": out, "episodes": rows}, f)
-    ok = (out["torn_frames"] == 0 and out["out_of_order"] == 0
-          and all(abs(out.get(f"{k}_drift", 0)) < 0.05 for k in ("rss_control_mb", "rss_worker_mb", "rss_emulator_mb"))
-          and out.get("latency_p999_us_drift", 0) <= 0.10)
-    print("soak " + ("PASSED" if ok else "FAILED") + f": {frames} frames at {a.hz:g} Hz in {wall:.0f} s", file=sys.stderr)
+    ok = (
+        out["torn_frames"] == 0
+        and out["out_of_order"] == 0
+        and all(abs(out.get(f"{k}_drift", 0)) < 0.05 for k in ("rss_control_mb", "rss_worker_mb", "rss_emulator_mb"))
+        and out.get("latency_p999_us_drift", 0) <= 0.10
+    )
+    print(
+        "soak " + ("PASSED" if ok else "FAILED") + f": {frames} frames at {a.hz:g} Hz in {wall:.0f} s", file=sys.stderr
+    )
     return 0 if ok else 1
 
 

@@ -48,6 +48,7 @@ def main() -> int:
         return _refit(args)
     g = torch.Generator().manual_seed(0)
     m, d, n = args.modes, args.delay, args.length
+
     def series(rows):
         return torch.randn(rows, m, generator=g, dtype=torch.float64)
 
@@ -74,18 +75,32 @@ def main() -> int:
         t_solve = time.perf_counter() - t0
         del lag, mo
         fit = fit_state_linear(runs, k, delay=d, levels=lv, leak=0.99)
-        rows.append({"k": k, "levels": lv, "features": f, "dense_gram_s": t_dense, "lagged_gram_s": t_lag,
-                     "gram_speedup": t_dense / t_lag, "ridge_solve_s": t_solve, "fit_s": fit.fit_s,
-                     "solves": fit.info["ridge_tried"] + sum(1 for c in fit.info["ridge_counts"] if c)})
+        rows.append(
+            {
+                "k": k,
+                "levels": lv,
+                "features": f,
+                "dense_gram_s": t_dense,
+                "lagged_gram_s": t_lag,
+                "gram_speedup": t_dense / t_lag,
+                "ridge_solve_s": t_solve,
+                "fit_s": fit.fit_s,
+                "solves": fit.info["ridge_tried"] + sum(1 for c in fit.info["ridge_counts"] if c),
+            }
+        )
         print(json.dumps(rows[-1]), flush=True)
     print(f"\n{args.episodes} synthetic episodes x {n} frames, {m} modes, delay {d}, one thread.\n")
-    print("| k | levels | features | Gram, dense (scaled) | Gram, lagged | dense ÷ lagged | one ridge solve "
-          "| whole fit (solves) |")
+    print(
+        "| k | levels | features | Gram, dense (scaled) | Gram, lagged | dense ÷ lagged | one ridge solve "
+        "| whole fit (solves) |"
+    )
     print("|---|---|---|---|---|---|---|---|")
     for r in rows:
-        print(f"| {r['k']} | {r['levels']} | {r['features']} | {r['dense_gram_s']:.1f} s | "
-              f"{r['lagged_gram_s']:.1f} s | "
-              f"{r['gram_speedup']:.1f} | {r['ridge_solve_s']:.1f} s | {r['fit_s']:.0f} s ({r['solves']}) |")
+        print(
+            f"| {r['k']} | {r['levels']} | {r['features']} | {r['dense_gram_s']:.1f} s | "
+            f"{r['lagged_gram_s']:.1f} s | "
+            f"{r['gram_speedup']:.1f} | {r['ridge_solve_s']:.1f} s | {r['fit_s']:.0f} s ({r['solves']}) |"
+        )
     print(json.dumps({"rows": rows}))
     return 0
 
@@ -122,16 +137,27 @@ def _refit(args) -> int:
     for name, full in (("descent", False), ("whole grid", True)):
         f = fit_state_linear(runs, k, last["delay"], levels=last["levels"], leak=leak, full_grid=full)
         res[name] = f
-        print(json.dumps({"variant": name, "fit_s": f.fit_s, "ridge_tried": f.info["ridge_tried"],
-                          "ridge_counts": f.info["ridge_counts"]}), flush=True)
+        print(
+            json.dumps(
+                {
+                    "variant": name,
+                    "fit_s": f.fit_s,
+                    "ridge_tried": f.info["ridge_tried"],
+                    "ridge_counts": f.info["ridge_counts"],
+                }
+            ),
+            flush=True,
+        )
     a, b = res["descent"], res["whole grid"]
     diff = float((a.weight - b.weight).abs().max() / b.weight.abs().max())
     print(f"\n{args.run}: {len(runs)} episodes, k = {k}, {last['levels']} levels, {n_modes} modes, one thread.\n")
     print("| ridge grid | fit s | values tried | solves | ridge counts |")
     print("|---|---|---|---|---|")
     for name, f in res.items():
-        print(f"| {name} | {f.fit_s:.0f} | {f.info['ridge_tried']} | "
-              f"{f.info['ridge_tried'] + sum(1 for c in f.info['ridge_counts'] if c)} | {f.info['ridge_counts']} |")
+        print(
+            f"| {name} | {f.fit_s:.0f} | {f.info['ridge_tried']} | "
+            f"{f.info['ridge_tried'] + sum(1 for c in f.info['ridge_counts'] if c)} | {f.info['ridge_counts']} |"
+        )
     print(f"\nLargest weight difference ÷ largest weight: {diff:.1e}")
     print(json.dumps({"run": str(args.run), "fit_s": {n: f.fit_s for n, f in res.items()}, "weight_rel_diff": diff}))
     return 0

@@ -52,10 +52,16 @@ def _cpu() -> tuple[str, str]:
 def _commit() -> str:
     try:
         here = os.path.dirname(os.path.abspath(__file__))
-        c = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, cwd=here,
-                           timeout=10).stdout.strip()
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], capture_output=True,
-                               text=True, cwd=here, timeout=10).stdout.strip()
+        c = subprocess.run(
+            ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, cwd=here, timeout=10
+        ).stdout.strip()
+        dirty = subprocess.run(
+            ["git", "status", "--porcelain", "--untracked-files=no"],
+            capture_output=True,
+            text=True,
+            cwd=here,
+            timeout=10,
+        ).stdout.strip()
         return c + ("+dirty" if dirty else "")
     except (OSError, subprocess.SubprocessError):
         return "unknown"
@@ -64,7 +70,7 @@ def _commit() -> str:
 def _e2e_and_period(st) -> tuple[np.ndarray, np.ndarray]:
     from po4ao.agent.timing import AVAIL, CMD, START
 
-    ns = st.ns[:st.n].astype(np.int64)
+    ns = st.ns[: st.n].astype(np.int64)
     e2e = ns[1:, CMD] - ns[:-1, AVAIL]  # command of frame i - measurement of frame i-1 (latency_stats' rule)
     period = np.diff(ns[:, START])
     return e2e, period
@@ -81,19 +87,20 @@ def main(argv=None) -> int:
     ap.add_argument("--chunk-frames", type=int, default=100)
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--writer", default="process", choices=["process", "thread"], help="telemetry.writer")
-    ap.add_argument("--pin", action="store_true", help="the loop on one core, the writer on the others "
-                                                       "(realtime.pin_cores = auto, as with a training worker)")
+    ap.add_argument(
+        "--pin",
+        action="store_true",
+        help="the loop on one core, the writer on the others (realtime.pin_cores = auto, as with a training worker)",
+    )
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
 
     from po4ao.agent.inference import PolicyController
-    from po4ao.agent.timing import LatencyRecorder
+    from po4ao.agent.timing import CorePinning, LatencyRecorder
     from po4ao.control.integrator import IntegratorController
     from po4ao.loop import ControlLoop
     from po4ao.sim import AOSystem, get_scenario
     from po4ao.telemetry import Telemetry, TelemetryConfig
-
-    from po4ao.agent.timing import CorePinning
 
     pin = CorePinning("auto") if args.pin else CorePinning("off")
     pin.pin_control()
@@ -113,11 +120,16 @@ def main(argv=None) -> int:
     st = LatencyRecorder(args.frames)
     res = {"off": ([], []), "on": ([], [])}
     with tempfile.TemporaryDirectory() as d:
-        tel = Telemetry(d, TelemetryConfig(enabled=True, chunk_frames=args.chunk_frames, when_behind="drop",
-                                                  writer=args.writer),
-                        1, grid.n_act, clock="free", cores=pin.training)
+        tel = Telemetry(
+            d,
+            TelemetryConfig(enabled=True, chunk_frames=args.chunk_frames, when_behind="drop", writer=args.writer),
+            1,
+            grid.n_act,
+            clock="free",
+            cores=pin.training,
+        )
         for b in range(args.blocks):
-            for variant in (("off", "on") if b % 2 == 0 else ("on", "off")):
+            for variant in ("off", "on") if b % 2 == 0 else ("on", "off"):
                 st.clear()
                 if variant == "on":
                     tel.begin_episode(b, "bench", args.frames, loop.t)
@@ -129,30 +141,52 @@ def main(argv=None) -> int:
                 res[variant][1].append(period)
         stats = tel.close()
         size = sum(os.path.getsize(os.path.join(r, f)) for r, _, fs in os.walk(d) for f in fs)
-    out = {v: {"end_to_end": percentiles_us(np.concatenate(e)), "period": percentiles_us(np.concatenate(p))}
-           for v, (e, p) in res.items()}
+    out = {
+        v: {"end_to_end": percentiles_us(np.concatenate(e)), "period": percentiles_us(np.concatenate(p))}
+        for v, (e, p) in res.items()
+    }
     model, avx = _cpu()
     off, on = out["off"]["end_to_end"], out["on"]["end_to_end"]
     p99_ok = on["p99"] <= max(off["p99"] * 1.05, off["p99"] + 20.0)
-    info = {"scenario": args.scenario, "n_act": grid.n_act, "controller": args.controller,
-            "filters": args.filters if args.controller == "policy" else None, "k": k, "blocks": args.blocks,
-            "frames": args.frames, "chunk_frames": args.chunk_frames, "writer": args.writer, "pinning": pin.describe(), "telemetry": stats,
-            "telemetry_bytes": size, "cpu": model, "avx512": avx, "commit": _commit(), **machine(load0, t0)}
+    info = {
+        "scenario": args.scenario,
+        "n_act": grid.n_act,
+        "controller": args.controller,
+        "filters": args.filters if args.controller == "policy" else None,
+        "k": k,
+        "blocks": args.blocks,
+        "frames": args.frames,
+        "chunk_frames": args.chunk_frames,
+        "writer": args.writer,
+        "pinning": pin.describe(),
+        "telemetry": stats,
+        "telemetry_bytes": size,
+        "cpu": model,
+        "avx512": avx,
+        "commit": _commit(),
+        **machine(load0, t0),
+    }
     print(f"## Telemetry cost ({info['date']}, commit {info['commit']})\n")
-    print(f"CPU: {model}; AVX-512: {avx}; threads {info['threads']}; load average before "
-          f"{' '.join(f'{x:.2f}' for x in load0)}, after {' '.join(f'{x:.2f}' for x in info['loadavg_after'])}; "
-          f"{args.scenario} ({grid.n_act}x{grid.n_act}), {args.controller} controller"
-          + (f" ({args.filters} filters, k = {k})" if args.controller == "policy" else "")
-          + f"; {args.blocks} x {args.frames} frames per variant, interleaved A/B, B/A; chunks of "
-            f"{args.chunk_frames} frames, writer {args.writer}, {pin.describe()}, {stats['telemetry_dropped_chunks']} dropped, {size / 1e6:.1f} MB written\n")
+    print(
+        f"CPU: {model}; AVX-512: {avx}; threads {info['threads']}; load average before "
+        f"{' '.join(f'{x:.2f}' for x in load0)}, after {' '.join(f'{x:.2f}' for x in info['loadavg_after'])}; "
+        f"{args.scenario} ({grid.n_act}x{grid.n_act}), {args.controller} controller"
+        + (f" ({args.filters} filters, k = {k})" if args.controller == "policy" else "")
+        + f"; {args.blocks} x {args.frames} frames per variant, interleaved A/B, B/A; chunks of "
+        f"{args.chunk_frames} frames, writer {args.writer}, {pin.describe()}, {stats['telemetry_dropped_chunks']} dropped, {size / 1e6:.1f} MB written\n"
+    )
     print("| telemetry | end to end p50 | p99 | p99.9 | frame period p50 | p99 | p99.9 |")
     print("|---|---|---|---|---|---|---|")
     for v in ("off", "on"):
         e, p = out[v]["end_to_end"], out[v]["period"]
-        print(f"| {v} | {e['p50']:.1f} | {e['p99']:.1f} | {e['p999']:.1f} | {p['p50']:.1f} | {p['p99']:.1f} | "
-              f"{p['p999']:.1f} |")
-    print(f"\nµs. End-to-end p99 on - off: {on['p99'] - off['p99']:+.1f} µs ({on['p99'] / off['p99'] - 1:+.1%}): "
-          f"{'within' if p99_ok else 'NOT within'} +5 % or +20 µs.")
+        print(
+            f"| {v} | {e['p50']:.1f} | {e['p99']:.1f} | {e['p999']:.1f} | {p['p50']:.1f} | {p['p99']:.1f} | "
+            f"{p['p999']:.1f} |"
+        )
+    print(
+        f"\nµs. End-to-end p99 on - off: {on['p99'] - off['p99']:+.1f} µs ({on['p99'] / off['p99'] - 1:+.1%}): "
+        f"{'within' if p99_ok else 'NOT within'} +5 % or +20 µs."
+    )
     print(json.dumps({**info, "results": out, "p99_within_bound": p99_ok}))
     return 0
 

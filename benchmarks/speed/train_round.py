@@ -50,8 +50,9 @@ BUDGET_S = 500 / 350.0
 VARIANTS = ("reference", "optimized", "optimized+bf16")
 
 
-def _smooth_ar1(buf, n_episodes: int, scale: float, act_scale: float, mask: torch.Tensor, seed: int,
-                leak: float = 0.99) -> None:
+def _smooth_ar1(
+    buf, n_episodes: int, scale: float, act_scale: float, mask: torch.Tensor, seed: int, leak: float = 0.99
+) -> None:
     """Fill ``n_episodes`` complete episodes with AR(1) (0.95), 3x3-smoothed images (and, for a
     buffer that records them, the commands the actions integrate to, ``v <- l v + a``)."""
     g = torch.Generator().manual_seed(seed)
@@ -104,8 +105,15 @@ def _setup(cores: list[int], preset: str = "cpu"):
     _smooth_ar1(warm, cfg.replay.warmup_buffer_episodes, 0.05, 0.02, mask, 1, cfg.integrator.leak)
     _smooth_ar1(replay, 20, 0.05, 0.02, mask, 2, cfg.integrator.leak)
     modes = modal_basis(grid, plant.n_modes)[0].to(torch.float32) if cfg.nn.linear_path else None
-    return (cfg, grid, grid.projector(plant.n_modes), warm, replay,
-            ReplayMixture(warm, replay, cfg.replay.warmup_fraction), modes)
+    return (
+        cfg,
+        grid,
+        grid.projector(plant.n_modes),
+        warm,
+        replay,
+        ReplayMixture(warm, replay, cfg.replay.warmup_fraction),
+        modes,
+    )
 
 
 def _trainers(cfg, grid, projector, warm, variants, modes=None):
@@ -113,8 +121,16 @@ def _trainers(cfg, grid, projector, warm, variants, modes=None):
 
     out = {}
     for v in variants:
-        tr = Trainer(cfg, grid.mask, projector, skip_gain=0.3, seed=0, modes=modes,
-                     fast_rollout=(v != "reference"), precision="bf16" if v.endswith("bf16") else "fp32")
+        tr = Trainer(
+            cfg,
+            grid.mask,
+            projector,
+            skip_gain=0.3,
+            seed=0,
+            modes=modes,
+            fast_rollout=(v != "reference"),
+            precision="bf16" if v.endswith("bf16") else "fp32",
+        )
         tr.fit_scales(warm)
         if tr.policy.lin_weight is not None:  # a fitted-looking path (its cost does not depend on the values)
             with torch.no_grad():
@@ -154,8 +170,10 @@ def _accuracy(trainers, data) -> dict:
         tr.policy.load_state_dict(ref.policy.state_dict())
         tr.dynamics.load_state_dict(ref.dynamics.state_dict())
         lv, gv = lg(tr)
-        out[v] = {"loss_rel_diff": abs(lv - l0) / abs(l0),
-                  "grad_rel_diff": float((gv - g0).norm() / g0.norm().clamp_min(1e-30))}
+        out[v] = {
+            "loss_rel_diff": abs(lv - l0) / abs(l0),
+            "grad_rel_diff": float((gv - g0).norm() / g0.norm().clamp_min(1e-30)),
+        }
     return out
 
 
@@ -201,10 +219,14 @@ def run(rounds: int, conditions, variants, preset: str = "cpu") -> dict:
     probe = _trainers(cfg, grid, projector, warm, ["optimized"], modes)["optimized"]
     fd, fp = _round_flops(probe, data)
     peak = _sgemm_gflops()
-    floor = {"dynamics_step_gflop": fd / 1e9, "policy_step_gflop": fp / 1e9,
-             "round_gflop": (kd * fd + kp * fp) / 1e9, "sgemm_gflops": peak,
-             "round_floor_s": (kd * fd + kp * fp) / 1e9 / peak,
-             "needed_gflops": (kd * fd + kp * fp) / 1e9 / BUDGET_S}
+    floor = {
+        "dynamics_step_gflop": fd / 1e9,
+        "policy_step_gflop": fp / 1e9,
+        "round_gflop": (kd * fd + kp * fp) / 1e9,
+        "sgemm_gflops": peak,
+        "round_floor_s": (kd * fd + kp * fp) / 1e9 / peak,
+        "needed_gflops": (kd * fd + kp * fp) / 1e9 / BUDGET_S,
+    }
     results = {}
     for cond in conditions:
         stop, proc = None, None
@@ -236,23 +258,40 @@ def run(rounds: int, conditions, variants, preset: str = "cpu") -> dict:
         for v, sts in times.items():
             med = lambda key: statistics.median(s[key] for s in sts)  # noqa: E731
             results[(cond, v)] = {
-                "round_s": med("train_s"), "round_min_s": min(s["train_s"] for s in sts),
-                "dynamics_step_ms": 1e3 * med("dynamics_s") / kd, "policy_step_ms": 1e3 * med("policy_s") / kp,
-                "dynamics_loss": sts[-1]["dynamics_loss"], "policy_loss": sts[-1]["policy_loss"],
+                "round_s": med("train_s"),
+                "round_min_s": min(s["train_s"] for s in sts),
+                "dynamics_step_ms": 1e3 * med("dynamics_s") / kd,
+                "policy_step_ms": 1e3 * med("policy_s") / kp,
+                "dynamics_loss": sts[-1]["dynamics_loss"],
+                "policy_loss": sts[-1]["policy_loss"],
             }
     ref_of = {c: results.get((c, "reference"), {}).get("round_s") for c in conditions}
     rows = []
     for (cond, v), res in results.items():
-        res.update(condition=cond, variant=v,
-                   speedup=(ref_of[cond] / res["round_s"]) if ref_of[cond] else None,
-                   fits_budget=res["round_s"] <= BUDGET_S)
+        res.update(
+            condition=cond,
+            variant=v,
+            speedup=(ref_of[cond] / res["round_s"]) if ref_of[cond] else None,
+            fits_budget=res["round_s"] <= BUDGET_S,
+        )
         rows.append(res)
     return {
-        "benchmark": "train_round", "preset": preset, "scenario": "ghost-like", "rounds": rounds,
-        "K_d": cfg.training.dynamics_steps, "K_p": cfg.training.policy_steps, "budget_s": BUDGET_S,
-        "threads": torch.get_num_threads(), "pinned_core": main_core, "busy_core": other_core,
-        "loadavg_before_after": None, "accuracy_vs_reference": accuracy, "rows": rows, "floor": floor,
-        "torch": torch.__version__, "bf16_supported": bool(torch.ops.mkldnn._is_mkldnn_bf16_supported()),
+        "benchmark": "train_round",
+        "preset": preset,
+        "scenario": "ghost-like",
+        "rounds": rounds,
+        "K_d": cfg.training.dynamics_steps,
+        "K_p": cfg.training.policy_steps,
+        "budget_s": BUDGET_S,
+        "threads": torch.get_num_threads(),
+        "pinned_core": main_core,
+        "busy_core": other_core,
+        "loadavg_before_after": None,
+        "accuracy_vs_reference": accuracy,
+        "rows": rows,
+        "floor": floor,
+        "torch": torch.__version__,
+        "bf16_supported": bool(torch.ops.mkldnn._is_mkldnn_bf16_supported()),
     }
 
 
@@ -266,26 +305,36 @@ def main(argv=None) -> None:
     load0 = os.getloadavg()
     out = run(a.rounds, a.conditions, a.variants, a.preset)
     out["loadavg_before_after"] = [round(load0[0], 2), round(os.getloadavg()[0], 2)]
-    print(f"{out['preset']} preset round (K_d={out['K_d']} + K_p={out['K_p']}), ghost-like 24x24, 1 thread, "
-          f"budget {BUDGET_S:.2f} s; load average {out['loadavg_before_after'][0]} -> {out['loadavg_before_after'][1]}")
+    print(
+        f"{out['preset']} preset round (K_d={out['K_d']} + K_p={out['K_p']}), ghost-like 24x24, 1 thread, "
+        f"budget {BUDGET_S:.2f} s; load average {out['loadavg_before_after'][0]} -> {out['loadavg_before_after'][1]}"
+    )
     print()
-    print("| condition | variant | round s (median) | round s (min) | dynamics step ms | policy step ms | vs reference | ≤ 1.43 s |")
+    print(
+        "| condition | variant | round s (median) | round s (min) | dynamics step ms | policy step ms | vs reference | ≤ 1.43 s |"
+    )
     print("|---|---|---|---|---|---|---|---|")
     for r in out["rows"]:
         sp = f"{r['speedup']:.2f}x" if r["speedup"] else "-"
-        print(f"| {r['condition']} | {r['variant']} | {r['round_s']:.3f} | {r['round_min_s']:.3f} | "
-              f"{r['dynamics_step_ms']:.1f} | {r['policy_step_ms']:.1f} | {sp} | {'yes' if r['fits_budget'] else 'no'} |")
+        print(
+            f"| {r['condition']} | {r['variant']} | {r['round_s']:.3f} | {r['round_min_s']:.3f} | "
+            f"{r['dynamics_step_ms']:.1f} | {r['policy_step_ms']:.1f} | {sp} | {'yes' if r['fits_budget'] else 'no'} |"
+        )
     for v, acc in out["accuracy_vs_reference"].items():
-        print(f"\n{v} vs reference (same weights, one batch): rollout loss rel. diff {acc['loss_rel_diff']:.2e}, "
-              f"policy gradient rel. diff {acc['grad_rel_diff']:.2e}")
+        print(
+            f"\n{v} vs reference (same weights, one batch): rollout loss rel. diff {acc['loss_rel_diff']:.2e}, "
+            f"policy gradient rel. diff {acc['grad_rel_diff']:.2e}"
+        )
     f = out["floor"]
     fp32 = [r for r in out["rows"] if r["variant"] == "optimized" and r["condition"] == "alone"]
     got = f" (the fp32 round alone: {f['round_gflop'] / fp32[0]['round_s']:.0f} GFLOP/s)" if fp32 else ""
-    print(f"\nArithmetic: {f['round_gflop']:.1f} GFLOP per round (dynamics step {f['dynamics_step_gflop']:.2f}, "
-          f"policy step {f['policy_step_gflop']:.2f}); this core's fp32 sgemm peak {f['sgemm_gflops']:.0f} GFLOP/s, "
-          f"so no fp32 round is shorter than {f['round_floor_s']:.2f} s; the budget needs "
-          f"{f['needed_gflops']:.0f} GFLOP/s sustained, "
-          f"{f['needed_gflops'] / f['sgemm_gflops']:.0%} of that peak{got}.")
+    print(
+        f"\nArithmetic: {f['round_gflop']:.1f} GFLOP per round (dynamics step {f['dynamics_step_gflop']:.2f}, "
+        f"policy step {f['policy_step_gflop']:.2f}); this core's fp32 sgemm peak {f['sgemm_gflops']:.0f} GFLOP/s, "
+        f"so no fp32 round is shorter than {f['round_floor_s']:.2f} s; the budget needs "
+        f"{f['needed_gflops']:.0f} GFLOP/s sustained, "
+        f"{f['needed_gflops'] / f['sgemm_gflops']:.0%} of that peak{got}."
+    )
     print()
     print(json.dumps(out))
 

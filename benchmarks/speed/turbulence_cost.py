@@ -52,8 +52,10 @@ def main(argv=None) -> dict:
     from po4ao.sim import get_scenario
 
     rows = []
-    plants = {kind: make_plant(get_scenario("ghost-like", [f"atmosphere.screens={kind}"]))
-              for kind in ("extruded", "periodic")}
+    plants = {
+        kind: make_plant(get_scenario("ghost-like", [f"atmosphere.screens={kind}"]))
+        for kind in ("extruded", "periodic")
+    }
     fps = _fps(plants, args.frames, args.chunk)
     rows.append(("ghost-like", "extruded", "periodic", fps["extruded"], fps["periodic"]))
     if args.cascade:
@@ -61,13 +63,19 @@ def main(argv=None) -> dict:
         fps = _fps(plants, args.frames // 2, args.chunk)
         rows.append(("ghost-cascade", "live first stage", "replayed", fps["live"], fps["replay"]))
     try:
-        commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
-                                cwd=os.path.dirname(os.path.abspath(__file__))).stdout.strip()
+        commit = subprocess.run(
+            ["git", "rev-parse", "--short", "HEAD"],
+            capture_output=True,
+            text=True,
+            cwd=os.path.dirname(os.path.abspath(__file__)),
+        ).stdout.strip()
     except OSError:
         commit = ""
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
-    print(f"date {time.strftime('%Y-%m-%d')}, commit {commit}, {platform.machine()}, "
-          f"{os.cpu_count()} CPUs, load {load:.1f}, torch {torch.__version__}, 1 thread")
+    print(
+        f"date {time.strftime('%Y-%m-%d')}, commit {commit}, {platform.machine()}, "
+        f"{os.cpu_count()} CPUs, load {load:.1f}, torch {torch.__version__}, 1 thread"
+    )
     print("| scenario | new | frames/s | old | frames/s | new / old |")
     print("|---|---|---|---|---|---|")
     out = {"date": time.strftime("%Y-%m-%d"), "commit": commit, "load": load, "rows": []}

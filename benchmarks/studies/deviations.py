@@ -28,7 +28,8 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # benchmarks/_common.py
-from _common import ms as _ms, po4ao as _po4ao  # noqa: E402
+from _common import ms as _ms  # noqa: E402
+from _common import po4ao as _po4ao
 
 VARIANTS = {
     # name: (preset, overrides, what it is)
@@ -42,11 +43,17 @@ VARIANTS = {
     "lr": ("cpu", ["training.lr_policy=1e-3"], "policy Adam 1e-3, gradient clipping kept"),
     "noclip": ("cpu", ["training.grad_clip=0"], "no gradient clipping, policy Adam 5e-4 kept"),
     # the paper's rate early (faster learning), a quarter of it by the last round (a steadier final policy)
-    "lrdecay": ("cpu", ["training.lr_policy=1e-3", "training.lr_policy_final=2.5e-4"],
-                "policy Adam 1e-3 falling linearly to 2.5e-4 over the run, clipping kept"),
+    "lrdecay": (
+        "cpu",
+        ["training.lr_policy=1e-3", "training.lr_policy_final=2.5e-4"],
+        "policy Adam 1e-3 falling linearly to 2.5e-4 over the run, clipping kept",
+    ),
     # the failure case above with the fast divergence guard on (a 10-frame mean above 2x the integrator)
-    "inputs-fast": ("cpu", ["nn.input_scaling=false", "realtime.guard_fast_factor=2"],
-                    "raw inputs, with the fast guard (10-frame mean > 2x the integrator)"),
+    "inputs-fast": (
+        "cpu",
+        ["nn.input_scaling=false", "realtime.guard_fast_factor=2"],
+        "raw inputs, with the fast guard (10-frame mean > 2x the integrator)",
+    ),
     "replay": ("cpu", ["replay.replay_episodes=20"], "replay of the last 20 episodes, not the whole run"),
     # a candidate, not a deviation: the command leak that stopped the frozen k = 32 vibration decay
     "leak98": ("cpu", ["integrator.leak=0.98"], "command leak 0.98 instead of 0.99 (integrator and PO4AO)"),
@@ -58,15 +65,37 @@ def _one(variant: str, seed: int, args) -> dict:
     preset, overrides, _ = VARIANTS[variant]
     out = Path(args.out) / variant / f"seed{seed}"
     sets = [a for o in overrides for a in ("--set", o)]
-    s = _po4ao("run", "--scenario", args.scenario, "--extra-delay", args.extra_delay, "--preset", preset,
-               "--seed", seed, "--out", out, "--overwrite", *sets)
+    s = _po4ao(
+        "run",
+        "--scenario",
+        args.scenario,
+        "--extra-delay",
+        args.extra_delay,
+        "--preset",
+        preset,
+        "--seed",
+        seed,
+        "--out",
+        out,
+        "--overwrite",
+        *sets,
+    )
     e = _po4ao("evaluate", out, "--seeds", *args.heldout, "--frames", args.frames)
-    row = {"variant": variant, "seed": seed, "ratio": s["ratio"], "rms_ratio": s.get("rms_ratio"),
-           "first": s.get("first_episode_ratio"), "frozen": e["ratio_mean"],
-           "frozen_min_block": min(r["min_block_ratio"] for r in e["per_seed"]), "frozen_rms": e["rms_ratio_mean"],
-           "guard_trips": int(s.get("guard_trips") or 0), "divergent": len(s.get("divergent_episodes") or []),
-           "peak": s.get("peak_ratio_max"), "divergent_peaks": s.get("divergent_peak_ratios"),
-           "wall_s": s["wall_s"]}
+    row = {
+        "variant": variant,
+        "seed": seed,
+        "ratio": s["ratio"],
+        "rms_ratio": s.get("rms_ratio"),
+        "first": s.get("first_episode_ratio"),
+        "frozen": e["ratio_mean"],
+        "frozen_min_block": min(r["min_block_ratio"] for r in e["per_seed"]),
+        "frozen_rms": e["rms_ratio_mean"],
+        "guard_trips": int(s.get("guard_trips") or 0),
+        "divergent": len(s.get("divergent_episodes") or []),
+        "peak": s.get("peak_ratio_max"),
+        "divergent_peaks": s.get("divergent_peak_ratios"),
+        "wall_s": s["wall_s"],
+    }
     print(json.dumps(row), file=sys.stderr, flush=True)
     return row
 
@@ -100,25 +129,36 @@ def main(argv=None) -> int:
     tasks = [(v, s) for v in names for s in args.seeds]
     with ThreadPoolExecutor(max_workers=max(1, args.jobs)) as pool:  # each task runs its own processes
         rows = list(pool.map(lambda t: _one(t[0], t[1], args), tasks))
-    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
-                            cwd=Path(__file__).parent).stdout.strip()
-    print(f"{args.scenario} +{args.extra_delay} frame(s), sync mode, training seeds {args.seeds}, frozen evaluation "
-          f"on held-out seeds {args.heldout} x {args.frames} frames; {args.jobs} runs at a time, one thread each. "
-          f"{time.strftime('%Y-%m-%d')}, {platform.machine()} {os.cpu_count()} cores, commit {commit}, "
-          f"load {load0:.1f} -> {os.getloadavg()[0]:.1f}, {time.time() - t0:.0f} s.\n")
-    print("| variant | what differs from `cpu` | ratio while training | frozen held-out ratio | worst frozen block "
-          "| true-residual ratio (training) | first PO4AO episode | guard trips | divergent episodes "
-          "| worst 10-frame stretch ÷ integrator (of the divergent episodes) |")
+    commit = subprocess.run(
+        ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, cwd=Path(__file__).parent
+    ).stdout.strip()
+    print(
+        f"{args.scenario} +{args.extra_delay} frame(s), sync mode, training seeds {args.seeds}, frozen evaluation "
+        f"on held-out seeds {args.heldout} x {args.frames} frames; {args.jobs} runs at a time, one thread each. "
+        f"{time.strftime('%Y-%m-%d')}, {platform.machine()} {os.cpu_count()} cores, commit {commit}, "
+        f"load {load0:.1f} -> {os.getloadavg()[0]:.1f}, {time.time() - t0:.0f} s.\n"
+    )
+    print(
+        "| variant | what differs from `cpu` | ratio while training | frozen held-out ratio | worst frozen block "
+        "| true-residual ratio (training) | first PO4AO episode | guard trips | divergent episodes "
+        "| worst 10-frame stretch ÷ integrator (of the divergent episodes) |"
+    )
     print("|---|---|---|---|---|---|---|---|---|---|")
     for v in names:
         rs = [r for r in rows if r["variant"] == v]
-        print(f"| {v} | {VARIANTS[v][2]} | {_ms(r['ratio'] for r in rs)} | {_ms(r['frozen'] for r in rs)} | "
-              f"{min(r['frozen_min_block'] for r in rs):.2f} | {_ms(r['rms_ratio'] for r in rs)} | "
-              f"{_ms(r['first'] for r in rs)} | {sum(r['guard_trips'] for r in rs)} | "
-              f"{sum(r['divergent'] for r in rs)} | {_peaks(rs)} |")
-    print("\nPer seed (ratio while training / frozen): " + "; ".join(
-        f"{v}: " + ", ".join(f"{r['seed']} {r['ratio']:.2f}/{r['frozen']:.2f}" for r in rows if r["variant"] == v)
-        for v in names))
+        print(
+            f"| {v} | {VARIANTS[v][2]} | {_ms(r['ratio'] for r in rs)} | {_ms(r['frozen'] for r in rs)} | "
+            f"{min(r['frozen_min_block'] for r in rs):.2f} | {_ms(r['rms_ratio'] for r in rs)} | "
+            f"{_ms(r['first'] for r in rs)} | {sum(r['guard_trips'] for r in rs)} | "
+            f"{sum(r['divergent'] for r in rs)} | {_peaks(rs)} |"
+        )
+    print(
+        "\nPer seed (ratio while training / frozen): "
+        + "; ".join(
+            f"{v}: " + ", ".join(f"{r['seed']} {r['ratio']:.2f}/{r['frozen']:.2f}" for r in rows if r["variant"] == v)
+            for v in names
+        )
+    )
     print(json.dumps({"rows": rows, "seeds": args.seeds, "heldout": args.heldout, "commit": commit}))
     return 0
 

@@ -74,7 +74,7 @@ def run_one(run_dir: str, test_episodes: int, ridge: float, grid_cache: dict) ->
     for e in train:
         s, a, nxt = _windows(buf, [e], k)
         obs = s[:, : k + 1]  # o_{t-k} .. o_t (StateLayout: observations first)
-        acts = torch.cat([s[:, k + 1:], a.unsqueeze(1)], 1)  # a_{t-k} .. a_t
+        acts = torch.cat([s[:, k + 1 :], a.unsqueeze(1)], 1)  # a_{t-k} .. a_t
         f = torch.cat([_coefficients(obs, idx, pinv), _coefficients(acts, idx, pinv)], 1)  # (n, 2k+2, m)
         y = _coefficients(nxt, idx, pinv)  # (n, m)
         gram += torch.einsum("nfm,ngm->mfg", f, f)
@@ -82,15 +82,19 @@ def run_one(run_dir: str, test_episodes: int, ridge: float, grid_cache: dict) ->
     lam = ridge * gram.diagonal(dim1=1, dim2=2).mean(1)
     w = torch.linalg.solve(gram + lam[:, None, None] * torch.eye(2 * k + 2, dtype=torch.float64), cross)
 
-    err = {"model": torch.zeros(n_modes, dtype=torch.float64), "persistence": torch.zeros(n_modes, dtype=torch.float64),
-           "arx": torch.zeros(n_modes, dtype=torch.float64), "signal": torch.zeros(n_modes, dtype=torch.float64)}
+    err = {
+        "model": torch.zeros(n_modes, dtype=torch.float64),
+        "persistence": torch.zeros(n_modes, dtype=torch.float64),
+        "arx": torch.zeros(n_modes, dtype=torch.float64),
+        "signal": torch.zeros(n_modes, dtype=torch.float64),
+    }
     n = 0
     for e in test:
         s, a, nxt = _windows(buf, [e], k)
         pred = dyn(s, a).mean(1)
         y = _coefficients(nxt, idx, pinv)
         obs = s[:, : k + 1]
-        acts = torch.cat([s[:, k + 1:], a.unsqueeze(1)], 1)
+        acts = torch.cat([s[:, k + 1 :], a.unsqueeze(1)], 1)
         f = torch.cat([_coefficients(obs, idx, pinv), _coefficients(acts, idx, pinv)], 1)
         err["model"] += (_coefficients(pred, idx, pinv) - y).pow(2).sum(0)
         err["persistence"] += (_coefficients(s[:, k], idx, pinv) - y).pow(2).sum(0)
@@ -114,15 +118,19 @@ def main() -> int:
     for r in args.runs:
         res = run_one(r, args.test_episodes, args.ridge, cache)
         out.append(res)
-        print(f"One-step prediction error of o_(t+1), `{r}` (k = {res['k']}; {res['test_windows']} windows of the "
-              f"replay buffer's last {args.test_episodes} episodes; ARX fitted on the other "
-              f"{res['train_episodes']}): mean square per frame in nm² of phase, per KL-mode group.\n")
+        print(
+            f"One-step prediction error of o_(t+1), `{r}` (k = {res['k']}; {res['test_windows']} windows of the "
+            f"replay buffer's last {args.test_episodes} episodes; ARX fitted on the other "
+            f"{res['train_episodes']}): mean square per frame in nm² of phase, per KL-mode group.\n"
+        )
         print("| KL modes | o_(t+1) itself | persistence | per-mode ARX | dynamics ensemble | ensemble ÷ ARX |")
         print("|---|---|---|---|---|---|")
         for g in res["groups"]:
             a, b = g["modes"]
-            print(f"| {a + 1}-{b} | {g['signal']:.0f} | {g['persistence']:.0f} | {g['arx']:.0f} | {g['model']:.0f} | "
-                  f"{g['model'] / g['arx']:.2f} |")
+            print(
+                f"| {a + 1}-{b} | {g['signal']:.0f} | {g['persistence']:.0f} | {g['arx']:.0f} | {g['model']:.0f} | "
+                f"{g['model'] / g['arx']:.2f} |"
+            )
         print()
     print(json.dumps(out))
     return 0

@@ -32,7 +32,8 @@ from pathlib import Path
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # benchmarks/_common.py
-from _common import commit as _commit, po4ao as _po4ao  # noqa: E402
+from _common import commit as _commit  # noqa: E402
+from _common import po4ao as _po4ao
 
 
 def _run(cfg, policy, seed: int, frames: int, handover: int, leak: float, modes_pinv=None):
@@ -70,10 +71,20 @@ def main(argv=None) -> int:
     ap.add_argument("--frames", type=int, default=4000)
     ap.add_argument("--block", type=int, default=500)
     ap.add_argument("--handover", type=int, default=50)
-    ap.add_argument("--leaks", type=float, nargs="+", default=None,
-                    help="command-integrator leaks (default: the run's, then 0.98 and 0.95)")
-    ap.add_argument("--groups", type=int, nargs="+", default=[0, 2, 10, 50, 150, 250, 300],
-                    help="KL-mode group edges (the last group runs to the run's controlled modes)")
+    ap.add_argument(
+        "--leaks",
+        type=float,
+        nargs="+",
+        default=None,
+        help="command-integrator leaks (default: the run's, then 0.98 and 0.95)",
+    )
+    ap.add_argument(
+        "--groups",
+        type=int,
+        nargs="+",
+        default=[0, 2, 10, 50, 150, 250, 300],
+        help="KL-mode group edges (the last group runs to the run's controlled modes)",
+    )
     ap.add_argument("--train", default=None, metavar="ARGS", help="train the run first with these po4ao run arguments")
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
@@ -105,25 +116,34 @@ def main(argv=None) -> int:
                 groups.append({"modes": [lo, hi], "obs_sq_blocks": part.tolist(), "command_sq_blocks": dm.tolist()})
         print(json.dumps(rows[-1]), file=sys.stderr, flush=True)
     commit = _commit()
-    print(f"Frozen final policy of `{args.run_dir}` (scenario `{cfg.scenario.name}`, k = {cfg.po4ao.mdp.n_history}, "
-          f"trained at leak {cfg.po4ao.integrator.leak}), seed {args.seed}, engaged after {args.handover} integrator "
-          f"frames; mean ‖o‖² per {args.block}-frame block. Commit {commit}, {platform.machine()} "
-          f"{os.cpu_count()} cores, load {os.getloadavg()[0]:.1f}.\n")
+    print(
+        f"Frozen final policy of `{args.run_dir}` (scenario `{cfg.scenario.name}`, k = {cfg.po4ao.mdp.n_history}, "
+        f"trained at leak {cfg.po4ao.integrator.leak}), seed {args.seed}, engaged after {args.handover} integrator "
+        f"frames; mean ‖o‖² per {args.block}-frame block. Commit {commit}, {platform.machine()} "
+        f"{os.cpu_count()} cores, load {os.getloadavg()[0]:.1f}.\n"
+    )
     print("| command leak | " + " | ".join(f"block {j + 1}" for j in range(nb)) + " |")
     print("|---|" + "---|" * nb)
     for r in rows:
         print(f"| {r['leak']:g} | " + " | ".join(f"{x:.3f}" for x in r["blocks"]) + " |")
     if groups:
-        print(f"\nAt leak {leaks[0]:g}, the residual's part in each group of KL modes (‖o‖² of its span), "
-              "first and last block, and the DM command's:\n")
+        print(
+            f"\nAt leak {leaks[0]:g}, the residual's part in each group of KL modes (‖o‖² of its span), "
+            "first and last block, and the DM command's:\n"
+        )
         print("| KL modes | ‖o‖², first block | ‖o‖², last block | last ÷ first | command², first | command², last |")
         print("|---|---|---|---|---|---|")
         for g in groups:
             a, b = g["obs_sq_blocks"][0], g["obs_sq_blocks"][-1]
-            print(f"| {g['modes'][0]}-{g['modes'][1] - 1} | {a:.4f} | {b:.4f} | {b / a if a > 0 else float('nan'):.2f} | "
-                  f"{g['command_sq_blocks'][0]:.3g} | {g['command_sq_blocks'][-1]:.3g} |")
-    print(json.dumps({"run_dir": str(args.run_dir), "seed": args.seed, "handover": args.handover, "rows": rows,
-                      "groups": groups}))
+            print(
+                f"| {g['modes'][0]}-{g['modes'][1] - 1} | {a:.4f} | {b:.4f} | {b / a if a > 0 else float('nan'):.2f} | "
+                f"{g['command_sq_blocks'][0]:.3g} | {g['command_sq_blocks'][-1]:.3g} |"
+            )
+    print(
+        json.dumps(
+            {"run_dir": str(args.run_dir), "seed": args.seed, "handover": args.handover, "rows": rows, "groups": groups}
+        )
+    )
     return 0
 
 

@@ -21,9 +21,10 @@ import sys
 import time
 from pathlib import Path
 
-
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # benchmarks/_common.py
-from _common import commit as _commit, ms as _ms, po4ao as _po4ao  # noqa: E402
+from _common import commit as _commit  # noqa: E402
+from _common import ms as _ms
+from _common import po4ao as _po4ao
 
 
 def main() -> int:
@@ -42,33 +43,80 @@ def main() -> int:
     rows = []
     for seed in args.seeds:
         out = Path(args.out) / f"seed{seed}"
-        s = _po4ao("run", "--scenario", args.scenario, "--extra-delay", args.extra_delay, "--preset", args.preset,
-                   "--seed", seed, "--out", out, "--overwrite", *[a for o in args.overrides for a in ("--set", o)])
+        s = _po4ao(
+            "run",
+            "--scenario",
+            args.scenario,
+            "--extra-delay",
+            args.extra_delay,
+            "--preset",
+            args.preset,
+            "--seed",
+            seed,
+            "--out",
+            out,
+            "--overwrite",
+            *[a for o in args.overrides for a in ("--set", o)],
+        )
         e = _po4ao("evaluate", out, "--seeds", *args.heldout, "--frames", args.frames)
-        rms = (s["integrator_residual_rms_nm"] / s["po4ao_residual_rms_nm"]) ** 2 if "po4ao_residual_rms_nm" in s else None
-        rows.append({"seed": seed, "ratio": s["ratio"], "rms_ratio": rms, "first": s.get("first_episode_ratio"),
-                     "po_nm": s.get("po4ao_residual_rms_nm"), "int_nm": s.get("integrator_residual_rms_nm"),
-                     "frozen": e["ratio_mean"], "frozen_min_block": min(r["min_block_ratio"] for r in e["per_seed"]),
-                     "frozen_rms": e["rms_ratio_mean"], "guard_trips": s.get("guard_trips"), "wall_s": s["wall_s"]})
+        rms = (
+            (s["integrator_residual_rms_nm"] / s["po4ao_residual_rms_nm"]) ** 2
+            if "po4ao_residual_rms_nm" in s
+            else None
+        )
+        rows.append(
+            {
+                "seed": seed,
+                "ratio": s["ratio"],
+                "rms_ratio": rms,
+                "first": s.get("first_episode_ratio"),
+                "po_nm": s.get("po4ao_residual_rms_nm"),
+                "int_nm": s.get("integrator_residual_rms_nm"),
+                "frozen": e["ratio_mean"],
+                "frozen_min_block": min(r["min_block_ratio"] for r in e["per_seed"]),
+                "frozen_rms": e["rms_ratio_mean"],
+                "guard_trips": s.get("guard_trips"),
+                "wall_s": s["wall_s"],
+            }
+        )
         print(json.dumps(rows[-1]), file=sys.stderr, flush=True)
     commit = _commit()
-    print(f"{args.scenario} +{args.extra_delay} frame(s), preset {args.preset} {' '.join(args.overrides)}, sync mode; "
-          f"training seeds {args.seeds}, frozen evaluation on held-out seeds {args.heldout} x {args.frames} frames. "
-          f"{time.strftime('%Y-%m-%d')}, {platform.machine()} {os.cpu_count()} cores, commit {commit}, "
-          f"load {load0:.1f} -> {os.getloadavg()[0]:.1f}, {time.time() - t0:.0f} s.\n")
-    print("| training seed | ratio while training (last 20%) | true-residual variance ratio | first PO4AO episode "
-          "ratio | frozen held-out ratio | worst 500-frame block, frozen | frozen true-residual ratio | guard trips |")
+    print(
+        f"{args.scenario} +{args.extra_delay} frame(s), preset {args.preset} {' '.join(args.overrides)}, sync mode; "
+        f"training seeds {args.seeds}, frozen evaluation on held-out seeds {args.heldout} x {args.frames} frames. "
+        f"{time.strftime('%Y-%m-%d')}, {platform.machine()} {os.cpu_count()} cores, commit {commit}, "
+        f"load {load0:.1f} -> {os.getloadavg()[0]:.1f}, {time.time() - t0:.0f} s.\n"
+    )
+    print(
+        "| training seed | ratio while training (last 20%) | true-residual variance ratio | first PO4AO episode "
+        "ratio | frozen held-out ratio | worst 500-frame block, frozen | frozen true-residual ratio | guard trips |"
+    )
     print("|---|---|---|---|---|---|---|---|")
     for r in rows:
-        print(f"| {r['seed']} | {r['ratio']:.3f} | {r['rms_ratio']:.3f} ({r['po_nm']:.1f} vs {r['int_nm']:.1f} nm) | "
-              f"{r['first']:.2f} | {r['frozen']:.3f} | {r['frozen_min_block']:.2f} | {r['frozen_rms']:.3f} | "
-              f"{r['guard_trips']} |")
-    print(f"| **mean ± std** | **{_ms(r['ratio'] for r in rows)}** | {_ms(r['rms_ratio'] for r in rows)} | "
-          f"{_ms(r['first'] for r in rows)} | **{_ms(r['frozen'] for r in rows)}** | "
-          f"{_ms(r['frozen_min_block'] for r in rows)} | {_ms(r['frozen_rms'] for r in rows)} | |")
-    print(json.dumps({"scenario": args.scenario, "extra_delay": args.extra_delay, "preset": args.preset,
-                      "overrides": args.overrides, "heldout": args.heldout, "frames": args.frames, "mode": "sync",
-                      "rows": rows}))
+        print(
+            f"| {r['seed']} | {r['ratio']:.3f} | {r['rms_ratio']:.3f} ({r['po_nm']:.1f} vs {r['int_nm']:.1f} nm) | "
+            f"{r['first']:.2f} | {r['frozen']:.3f} | {r['frozen_min_block']:.2f} | {r['frozen_rms']:.3f} | "
+            f"{r['guard_trips']} |"
+        )
+    print(
+        f"| **mean ± std** | **{_ms(r['ratio'] for r in rows)}** | {_ms(r['rms_ratio'] for r in rows)} | "
+        f"{_ms(r['first'] for r in rows)} | **{_ms(r['frozen'] for r in rows)}** | "
+        f"{_ms(r['frozen_min_block'] for r in rows)} | {_ms(r['frozen_rms'] for r in rows)} | |"
+    )
+    print(
+        json.dumps(
+            {
+                "scenario": args.scenario,
+                "extra_delay": args.extra_delay,
+                "preset": args.preset,
+                "overrides": args.overrides,
+                "heldout": args.heldout,
+                "frames": args.frames,
+                "mode": "sync",
+                "rows": rows,
+            }
+        )
+    )
     return 0
 
 

@@ -36,26 +36,49 @@ def main() -> int:
     args = ap.parse_args()
     if args.no_mimo and args.local_radius is None:
         ap.error("--no-mimo needs --local-radius")
-    extra = (["--local-radius", str(args.local_radius)] if args.local_radius is not None else []) + \
-        (["--no-mimo"] if args.no_mimo else [])
+    extra = (["--local-radius", str(args.local_radius)] if args.local_radius is not None else []) + (
+        ["--no-mimo"] if args.no_mimo else []
+    )
     rows = []
     for n in args.frames_list:
-        p = subprocess.run([sys.executable, "-m", "po4ao.cli", "linear", "--scenario", args.scenario, "--extra-delay",
-                            str(args.extra_delay), "--eval-seed", str(args.eval_seed), "--train-frames", str(n),
-                            "--json", *extra], capture_output=True, text=True, env=dict(os.environ, OMP_NUM_THREADS="1"))
+        p = subprocess.run(
+            [
+                sys.executable,
+                "-m",
+                "po4ao.cli",
+                "linear",
+                "--scenario",
+                args.scenario,
+                "--extra-delay",
+                str(args.extra_delay),
+                "--eval-seed",
+                str(args.eval_seed),
+                "--train-frames",
+                str(n),
+                "--json",
+                *extra,
+            ],
+            capture_output=True,
+            text=True,
+            env=dict(os.environ, OMP_NUM_THREADS="1"),
+        )
         if p.returncode != 0:
             raise SystemExit(f"po4ao linear --train-frames {n} failed:\n{p.stderr[-3000:]}")
         r = json.loads(p.stdout.strip().splitlines()[-1])
         rows.append(r)
         print(f"{n} frames: ratio {r['ratio']}, local {r.get('local_ratio')}", file=sys.stderr, flush=True)
     flags = " ".join(extra)
-    print(f"`po4ao linear --scenario {args.scenario} --extra-delay {args.extra_delay} --eval-seed {args.eval_seed} "
-          f"--train-frames N{' ' + flags if flags else ''}` (24 past frames; telemetry split over seeds 1-4, the last "
-          "holding out the ridge choice). Ratio = best-gain integrator ÷ predictor on the held-out seed, ‖o‖² "
-          "(true-residual variance in brackets).\n")
-    cols = ([] if args.no_mimo else ["MIMO ratio", "MIMO residual RMS", "MIMO fit s"]) + \
-        ([] if args.local_radius is None else [f"local (R = {args.local_radius}) ratio", "local residual RMS",
-                                                "local fit s"])
+    print(
+        f"`po4ao linear --scenario {args.scenario} --extra-delay {args.extra_delay} --eval-seed {args.eval_seed} "
+        f"--train-frames N{' ' + flags if flags else ''}` (24 past frames; telemetry split over seeds 1-4, the last "
+        "holding out the ridge choice). Ratio = best-gain integrator ÷ predictor on the held-out seed, ‖o‖² "
+        "(true-residual variance in brackets).\n"
+    )
+    cols = ([] if args.no_mimo else ["MIMO ratio", "MIMO residual RMS", "MIMO fit s"]) + (
+        []
+        if args.local_radius is None
+        else [f"local (R = {args.local_radius}) ratio", "local residual RMS", "local fit s"]
+    )
     print("| telemetry frames N | " + " | ".join(cols) + " | integrator RMS |")
     print("|---" * (len(cols) + 2) + "|")
     for r in rows:
@@ -63,13 +86,31 @@ def main() -> int:
         if not args.no_mimo:
             cells += [f"{r['ratio']:.3f} ({r['rms_ratio']:.3f})", f"{r['linear_rms_nm']:.1f} nm", f"{r['fit_s']:.1f}"]
         if args.local_radius is not None:
-            cells += [f"{r['local_ratio']:.3f} ({r['local_rms_ratio']:.3f})", f"{r['local_rms_nm']:.1f} nm",
-                      f"{r['local_fit_s']:.1f}"]
+            cells += [
+                f"{r['local_ratio']:.3f} ({r['local_rms_ratio']:.3f})",
+                f"{r['local_rms_nm']:.1f} nm",
+                f"{r['local_fit_s']:.1f}",
+            ]
         print(f"| {r['train_frames']} | " + " | ".join(cells) + f" | {r['integrator_rms_nm']:.1f} nm |")
-    print(json.dumps({"scenario": args.scenario, "eval_seed": args.eval_seed, "local_radius": args.local_radius,
-                      "points": [{"train_frames": r["train_frames"], "ratio": r["ratio"], "rms_ratio": r["rms_ratio"],
-                                  "local_ratio": r.get("local_ratio"), "local_rms_ratio": r.get("local_rms_ratio")}
-                                 for r in rows]}))
+    print(
+        json.dumps(
+            {
+                "scenario": args.scenario,
+                "eval_seed": args.eval_seed,
+                "local_radius": args.local_radius,
+                "points": [
+                    {
+                        "train_frames": r["train_frames"],
+                        "ratio": r["ratio"],
+                        "rms_ratio": r["rms_ratio"],
+                        "local_ratio": r.get("local_ratio"),
+                        "local_rms_ratio": r.get("local_rms_ratio"),
+                    }
+                    for r in rows
+                ],
+            }
+        )
+    )
     return 0
 
 

@@ -65,16 +65,23 @@ def main() -> int:
     args = ap.parse_args()
     torch.set_num_threads(1)
 
+    from po4ao.agent.inference import PolicyController
     from po4ao.backends import make_plant
     from po4ao.config import load_toml
     from po4ao.control.integrator import IntegratorController
-    from po4ao.control.linear import (DEFAULT_RIDGE, LinearPredictiveController, PseudoOpenLoop,
-                                      fit_local_predictor, fit_predictor, identify_delay, modal_basis)
+    from po4ao.control.linear import (
+        DEFAULT_RIDGE,
+        LinearPredictiveController,
+        PseudoOpenLoop,
+        fit_local_predictor,
+        fit_predictor,
+        identify_delay,
+        modal_basis,
+    )
     from po4ao.jobs.evaluate import _run_after_handover
     from po4ao.jobs.export import policy_from_run
     from po4ao.jobs.linear import collect_telemetry
     from po4ao.jobs.main import RunConfig
-    from po4ao.agent.inference import PolicyController
     from po4ao.loop import settle_frames
 
     cfgs = [load_toml(RunConfig, os.path.join(r, "config.toml")) for r in args.runs]
@@ -91,8 +98,11 @@ def main() -> int:
     seeds = (1, 2, 3, 4)
     runs = collect_telemetry(plant, gain, seeds, args.train_frames // len(seeds), n_modes, delay, leak)
     pred = fit_predictor(runs, args.history, delay, DEFAULT_RIDGE)
-    local = (fit_local_predictor(runs, plant.grid, args.history, delay, args.local_radius, DEFAULT_RIDGE)
-             if args.local_radius >= 0 else None)
+    local = (
+        fit_local_predictor(runs, plant.grid, args.history, delay, args.local_radius, DEFAULT_RIDGE)
+        if args.local_radius >= 0
+        else None
+    )
     del runs
     print(f"delay {delay}, telemetry + fit {time.perf_counter() - t0:.0f} s", file=sys.stderr, flush=True)
 
@@ -100,12 +110,15 @@ def main() -> int:
         rec = ModalRecorder(pinv, idx, skip - handover)
         if callable(getattr(ctrl, "reset", None)):
             ctrl.reset()
-        _run_after_handover(plant, ctrl, k, leak, args.seed, args.frames - handover, gain, handover,
-                            recorder=rec, metrics=False)
+        _run_after_handover(
+            plant, ctrl, k, leak, args.seed, args.frames - handover, gain, handover, recorder=rec, metrics=False
+        )
         return rec
 
-    res = {"integrator": score(IntegratorController(gain)),
-           "linear": score(LinearPredictiveController(pred, PseudoOpenLoop(plant.grid, n_modes, delay, 1, leak)))}
+    res = {
+        "integrator": score(IntegratorController(gain)),
+        "linear": score(LinearPredictiveController(pred, PseudoOpenLoop(plant.grid, n_modes, delay, 1, leak))),
+    }
     if local is not None:
         res["local"] = score(LinearPredictiveController(local, PseudoOpenLoop(plant.grid, n_modes, delay, 1, leak)))
     for r, c in zip(args.runs, cfgs):
@@ -119,23 +132,46 @@ def main() -> int:
     names = list(res)
     first = 2  # the controllers compared with the linear predictor: all but the integrator and itself
     groups = [(a, min(b, n_modes)) for a, b in GROUPS if a < n_modes]
-    print(f"Held-out seed {args.seed}, frames {skip}-{args.frames}, {cfg.scenario.name} (delay {delay} frames): "
-          "mean square per frame of the KL coefficients of o_t (nm² of phase) summed over each mode group, "
-          "and each controller ÷ linear per group; the last row is ‖o‖² per frame (command units, all valid actuators) "
-          "and its ratio.\n")
+    print(
+        f"Held-out seed {args.seed}, frames {skip}-{args.frames}, {cfg.scenario.name} (delay {delay} frames): "
+        "mean square per frame of the KL coefficients of o_t (nm² of phase) summed over each mode group, "
+        "and each controller ÷ linear per group; the last row is ‖o‖² per frame (command units, all valid actuators) "
+        "and its ratio.\n"
+    )
     print("| KL modes | " + " | ".join(names) + " | " + " | ".join(f"{n} ÷ linear" for n in names[first:]) + " |")
     print("|---" * (1 + len(names) + len(names) - 2) + "|")
     rows = []
     for a, b in groups + [(0, n_modes)]:
         v = {n: float(res[n].per_mode()[a:b].sum()) for n in names}
         rows.append({"modes": [a, b], **v})
-        print(f"| {a + 1}-{b} | " + " | ".join(f"{v[n]:.0f}" for n in names) + " | "
-              + " | ".join(f"{v[n] / v['linear']:.2f}" for n in names[first:]) + " |")
+        print(
+            f"| {a + 1}-{b} | "
+            + " | ".join(f"{v[n]:.0f}" for n in names)
+            + " | "
+            + " | ".join(f"{v[n] / v['linear']:.2f}" for n in names[first:])
+            + " |"
+        )
     tot = {n: res[n].total / max(res[n].n, 1) for n in names}
-    print("| ‖o‖² | " + " | ".join(f"{tot[n]:.4f}" for n in names) + " | "
-          + " | ".join(f"{tot[n] / tot['linear']:.2f}" for n in names[first:]) + " |")
-    print(json.dumps({"seed": args.seed, "frames": args.frames, "skip": skip, "delay": delay, "groups": rows,
-                      "obs_sq": tot, "ratio_to_integrator": {n: tot["integrator"] / tot[n] for n in names}}))
+    print(
+        "| ‖o‖² | "
+        + " | ".join(f"{tot[n]:.4f}" for n in names)
+        + " | "
+        + " | ".join(f"{tot[n] / tot['linear']:.2f}" for n in names[first:])
+        + " |"
+    )
+    print(
+        json.dumps(
+            {
+                "seed": args.seed,
+                "frames": args.frames,
+                "skip": skip,
+                "delay": delay,
+                "groups": rows,
+                "obs_sq": tot,
+                "ratio_to_integrator": {n: tot["integrator"] / tot[n] for n in names},
+            }
+        )
+    )
     return 0
 
 

@@ -39,13 +39,34 @@ def main(argv=None) -> int:
     ap.add_argument("--no-numba", action="store_true", help="the simulator's torch path (PO4AO_NO_NUMBA=1)")
     args = ap.parse_args(argv)
     out = args.out or tempfile.mkdtemp(prefix="po4ao-main-job-")
-    cmd = [sys.executable, "-m", "po4ao.cli", "run", "--scenario", args.scenario, "--preset", args.preset,
-           "--extra-delay", str(args.extra_delay), "--seed", str(args.seed), "--out", out, "--overwrite", "--json",
-           *[a for o in args.overrides for a in ("--set", o)], *args.extra]
+    cmd = [
+        sys.executable,
+        "-m",
+        "po4ao.cli",
+        "run",
+        "--scenario",
+        args.scenario,
+        "--preset",
+        args.preset,
+        "--extra-delay",
+        str(args.extra_delay),
+        "--seed",
+        str(args.seed),
+        "--out",
+        out,
+        "--overwrite",
+        "--json",
+        *[a for o in args.overrides for a in ("--set", o)],
+        *args.extra,
+    ]
     load0, t0 = os.getloadavg()[0], time.time()
     env = dict(os.environ, OMP_NUM_THREADS="1", **({"PO4AO_NO_NUMBA": "1"} if args.no_numba else {}))
-    kernel = subprocess.run([sys.executable, "-c", "from po4ao.sim.kernels import resolve; print(resolve('auto'))"],
-                            capture_output=True, text=True, env=env).stdout.strip()
+    kernel = subprocess.run(
+        [sys.executable, "-c", "from po4ao.sim.kernels import resolve; print(resolve('auto'))"],
+        capture_output=True,
+        text=True,
+        env=env,
+    ).stdout.strip()
     p = subprocess.run(cmd, capture_output=True, text=True, env=env)
     wall = time.time() - t0
     if p.returncode != 0:
@@ -53,17 +74,23 @@ def main(argv=None) -> int:
         return p.returncode
     s = json.loads(p.stdout.strip().splitlines()[-1])
     rss_mb = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024  # kB on Linux
-    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
-                            cwd=Path(__file__).parent).stdout.strip()
-    print(f"`po4ao run --scenario {args.scenario} --preset {args.preset} --extra-delay {args.extra_delay} "
-          f"--seed {args.seed}{''.join(' --set ' + o for o in args.overrides)}{''.join(' ' + a for a in args.extra)}`"
-          f" ({s.get('mode', '?')} mode, simulator kernel {kernel}). "
-          f"{time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}, "
-          f"{platform.machine()} {os.cpu_count()} cores, commit {commit}, load {load0:.1f} -> "
-          f"{os.getloadavg()[0]:.1f}.\n")
+    commit = subprocess.run(
+        ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, cwd=Path(__file__).parent
+    ).stdout.strip()
+    print(
+        f"`po4ao run --scenario {args.scenario} --preset {args.preset} --extra-delay {args.extra_delay} "
+        f"--seed {args.seed}{''.join(' --set ' + o for o in args.overrides)}{''.join(' ' + a for a in args.extra)}`"
+        f" ({s.get('mode', '?')} mode, simulator kernel {kernel}). "
+        f"{time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}, "
+        f"{platform.machine()} {os.cpu_count()} cores, commit {commit}, load {load0:.1f} -> "
+        f"{os.getloadavg()[0]:.1f}.\n"
+    )
     g = s.get("integrator_gain")
-    print(f"| | best-gain integrator (g = {g:.2f}) | PO4AO ({args.preset}) |" if g is not None else
-          f"| | best-gain integrator | PO4AO ({args.preset}) |")
+    print(
+        f"| | best-gain integrator (g = {g:.2f}) | PO4AO ({args.preset}) |"
+        if g is not None
+        else f"| | best-gain integrator | PO4AO ({args.preset}) |"
+    )
     print("|---|---|---|")
     print(f"| mean ‖o‖² per frame, last 20% of episodes | {s['integrator_residual']:.4g} | {s['po4ao_residual']:.4g} |")
     if "po4ao_residual_rms_nm" in s:
@@ -71,14 +98,20 @@ def main(argv=None) -> int:
     if "po4ao_strehl" in s:
         print(f"| Strehl (Maréchal, science band) | {s['integrator_strehl']:.3f} | {s['po4ao_strehl']:.3f} |")
     print()
-    print(f"- ratio integrator / PO4AO (‖o‖², training seed) **{s['ratio']:.3f}**; true-residual variance "
-          f"ratio {s.get('rms_ratio', float('nan')):.3f}")
+    print(
+        f"- ratio integrator / PO4AO (‖o‖², training seed) **{s['ratio']:.3f}**; true-residual variance "
+        f"ratio {s.get('rms_ratio', float('nan')):.3f}"
+    )
     if s.get("heldout_ratio") is not None:
-        print(f"- frozen held-out ratio {s['heldout_ratio']:.3f} on seeds {s.get('heldout_seeds')} "
-              f"(worst block {s.get('heldout_min_block_ratio', float('nan')):.2f}; true-residual "
-              f"{s.get('heldout_rms_ratio', float('nan')):.3f})")
-    print(f"- first PO4AO episode ratio {s.get('first_episode_ratio', float('nan')):.2f}; guard trips "
-          f"{s.get('guard_trips')}")
+        print(
+            f"- frozen held-out ratio {s['heldout_ratio']:.3f} on seeds {s.get('heldout_seeds')} "
+            f"(worst block {s.get('heldout_min_block_ratio', float('nan')):.2f}; true-residual "
+            f"{s.get('heldout_rms_ratio', float('nan')):.3f})"
+        )
+    print(
+        f"- first PO4AO episode ratio {s.get('first_episode_ratio', float('nan')):.2f}; guard trips "
+        f"{s.get('guard_trips')}"
+    )
     print(f"- wall time {wall:.0f} s; maximum RSS {rss_mb:.0f} MB")
     s.update({"wall_s_measured": wall, "max_rss_mb": rss_mb, "commit": commit, "sim_kernel": kernel})
     print(json.dumps(s))

@@ -24,7 +24,8 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # benchmarks/_common.py
-from _common import commit as _commit, machine_summary  # noqa: E402
+from _common import commit as _commit  # noqa: E402
+from _common import machine_summary
 
 
 def main(argv=None) -> int:
@@ -46,30 +47,63 @@ def main(argv=None) -> int:
     for preset in args.presets:
         run = Path(args.out) / f"{preset}-s{args.seed}"
         if not (args.reuse and (run / "summary.json").exists()):
-            subprocess.run([sys.executable, "-m", "po4ao.cli", "run", "--scenario", "ghost-like", "--preset", preset,
-                            "--extra-delay", "1", "--seed", str(args.seed), "--heldout-frames", "0", "--out", str(run),
-                            "--overwrite"], check=True, stdout=subprocess.DEVNULL)
+            subprocess.run(
+                [
+                    sys.executable,
+                    "-m",
+                    "po4ao.cli",
+                    "run",
+                    "--scenario",
+                    "ghost-like",
+                    "--preset",
+                    preset,
+                    "--extra-delay",
+                    "1",
+                    "--seed",
+                    str(args.seed),
+                    "--heldout-frames",
+                    "0",
+                    "--out",
+                    str(run),
+                    "--overwrite",
+                ],
+                check=True,
+                stdout=subprocess.DEVNULL,
+            )
         cases = [(s, False) for s in args.shifts] + ([(args.train_shift, True)] if args.train_shift >= 0 else [])
         for shift, train in cases:
             seeds = args.heldout if not train else args.heldout[:1]
             out = evaluate(run, seeds, frames=args.frames, handover=args.handover, misregistration=shift, train=train)
             for r in out["per_seed"]:
-                rows.append({"preset": preset, "shift_pitch": shift, "mode": "learning" if train else "frozen",
-                             "seed": r["seed"], "ratio": r["ratio"],
-                             "integrator_nm": r.get("integrator_residual_rms_nm"),
-                             "po4ao_nm": r.get("po4ao_residual_rms_nm"),
-                             "worst_block_nm": max(r.get("po4ao_rms_blocks") or [float("nan")]),
-                             "path_trips": r.get("path_guard_trip_frames", []),
-                             "guard_trips": r.get("guard_trip_frames", [])})
-    print(f"{time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}, commit {_commit()}, {machine_summary()}, "
-          f"{time.time() - t0:.0f} s, sync mode, training seed {args.seed}, ghost-like +1 frame\n")
-    print("| preset | shift (pitch) | policy | held-out seed | ‖o‖² ratio | integrator nm | PO4AO nm | worst 500-frame block nm "
-          "| path supervisor trips (frame) | integrator guard trips |")
+                rows.append(
+                    {
+                        "preset": preset,
+                        "shift_pitch": shift,
+                        "mode": "learning" if train else "frozen",
+                        "seed": r["seed"],
+                        "ratio": r["ratio"],
+                        "integrator_nm": r.get("integrator_residual_rms_nm"),
+                        "po4ao_nm": r.get("po4ao_residual_rms_nm"),
+                        "worst_block_nm": max(r.get("po4ao_rms_blocks") or [float("nan")]),
+                        "path_trips": r.get("path_guard_trip_frames", []),
+                        "guard_trips": r.get("guard_trip_frames", []),
+                    }
+                )
+    print(
+        f"{time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}, commit {_commit()}, {machine_summary()}, "
+        f"{time.time() - t0:.0f} s, sync mode, training seed {args.seed}, ghost-like +1 frame\n"
+    )
+    print(
+        "| preset | shift (pitch) | policy | held-out seed | ‖o‖² ratio | integrator nm | PO4AO nm | worst 500-frame block nm "
+        "| path supervisor trips (frame) | integrator guard trips |"
+    )
     print("|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
-        print(f"| {r['preset']} | {r['shift_pitch']:g} | {r['mode']} | {r['seed']} | {r['ratio']:.2f} | "
-              f"{r['integrator_nm']:.1f} | {r['po4ao_nm']:.1f} | {r['worst_block_nm']:.1f} | "
-              f"{r['path_trips'] or '-'} | {r['guard_trips'] or '-'} |")
+        print(
+            f"| {r['preset']} | {r['shift_pitch']:g} | {r['mode']} | {r['seed']} | {r['ratio']:.2f} | "
+            f"{r['integrator_nm']:.1f} | {r['po4ao_nm']:.1f} | {r['worst_block_nm']:.1f} | "
+            f"{r['path_trips'] or '-'} | {r['guard_trips'] or '-'} |"
+        )
     print(json.dumps({"rows": rows, "commit": _commit(), "cpu": machine_summary()}))
     return 0
 

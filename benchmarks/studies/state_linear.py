@@ -62,11 +62,13 @@ def main() -> int:
     m = int(plant.n_modes)
     gain = args.gain
     if gain is None:
-        gain = gain_scan(lambda b: make_plant(sc, "embedded", batch=b, identical_batch=True), frames=1000,
-                         seed=5, leak=args.leak).best_gain
+        gain = gain_scan(
+            lambda b: make_plant(sc, "embedded", batch=b, identical_batch=True), frames=1000, seed=5, leak=args.leak
+        ).best_gain
     modes, pinv = modal_basis(grid, m)
-    buf = EpisodeBuffer(len(args.train_seeds) * args.episodes_per_seed, length, grid.shape, 1,
-                        commands=max(args.levels) > 0)
+    buf = EpisodeBuffer(
+        len(args.train_seeds) * args.episodes_per_seed, length, grid.shape, 1, commands=max(args.levels) > 0
+    )
     t0 = time.perf_counter()
     for seed in args.train_seeds:
         loop = ControlLoop(plant, leak=args.leak)  # the integrator needs no history; the fits read the episodes
@@ -85,8 +87,10 @@ def main() -> int:
         loop = ControlLoop(plant, k=k, leak=args.leak)
         loop.reset(args.eval_seed)
         r = loop.run(ctl, args.frames)
-        return (float(r.residual_var_per_system(200)[0]),
-                float(r.residual_rms_nm[200:, 0].double().pow(2).mean().sqrt()))
+        return (
+            float(r.residual_var_per_system(200)[0]),
+            float(r.residual_rms_nm[200:, 0].double().pow(2).mean().sqrt()),
+        )
 
     oi, ri = score(IntegratorController(gain), 1)
     rows = []
@@ -94,31 +98,61 @@ def main() -> int:
         for nl in args.levels:
             fit = fit_state_linear(runs, k, levels=nl, leak=args.leak)
             ol, rl = score(StateLinearController(fit, modes.float(), grid.mask), k)
-            rows.append({"k": k, "levels": nl, "delay": fit.delay, "fit_s": round(fit.fit_s, 1),
-                         "features": (k - fit.delay + 1 + nl) * m, "ridge_counts": fit.info["ridge_counts"],
-                         "val_error_rel": float(fit.val_error.sum() / fit.base_error.sum()),
-                         "state_linear_residual": ol, "ratio": oi / ol, "state_linear_rms_nm": rl,
-                         "rms_ratio": (ri / rl) ** 2})
+            rows.append(
+                {
+                    "k": k,
+                    "levels": nl,
+                    "delay": fit.delay,
+                    "fit_s": round(fit.fit_s, 1),
+                    "features": (k - fit.delay + 1 + nl) * m,
+                    "ridge_counts": fit.info["ridge_counts"],
+                    "val_error_rel": float(fit.val_error.sum() / fit.base_error.sum()),
+                    "state_linear_residual": ol,
+                    "ratio": oi / ol,
+                    "state_linear_rms_nm": rl,
+                    "rms_ratio": (ri / rl) ** 2,
+                }
+            )
             print(json.dumps(rows[-1]), file=sys.stderr, flush=True)
-    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
-                            cwd=Path(__file__).parent).stdout.strip()
+    commit = subprocess.run(
+        ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, cwd=Path(__file__).parent
+    ).stdout.strip()
     n_frames = len(args.train_seeds) * args.episodes_per_seed * length
-    print(f"The state-space linear law alone ({args.scenario} +{args.extra_delay}, {n_frames} frames of integrator "
-          f"(g {gain:.2f}) + noise telemetry on seeds {' '.join(map(str, args.train_seeds))}, held-out seed "
-          f"{args.eval_seed}, frames 200-{args.frames}, leak {args.leak}; ratio = integrator ÷ law, ‖o‖² (true-residual variance)):\n")
+    print(
+        f"The state-space linear law alone ({args.scenario} +{args.extra_delay}, {n_frames} frames of integrator "
+        f"(g {gain:.2f}) + noise telemetry on seeds {' '.join(map(str, args.train_seeds))}, held-out seed "
+        f"{args.eval_seed}, frames 200-{args.frames}, leak {args.leak}; ratio = integrator ÷ law, ‖o‖² (true-residual variance)):\n"
+    )
     print("| state history k | POL levels | features | fit s | held-out fit error ÷ K = 0 | ratio | residual RMS |")
     print("|---|---|---|---|---|---|---|")
     print(f"| (best-gain integrator) | - | - | - | - | 1 | {ri:.1f} nm |")
     for r in rows:
-        print(f"| {r['k']} | {r['levels']} | {r['features']} | {r['fit_s']} | {r['val_error_rel']:.4f} | "
-              f"{r['ratio']:.2f} ({r['rms_ratio']:.2f}) | {r['state_linear_rms_nm']:.1f} nm |")
-    print(json.dumps({
-        "scenario": args.scenario, "extra_delay": args.extra_delay, "n_modes": m, "train_seeds": args.train_seeds,
-        "train_frames": n_frames, "eval_seed": args.eval_seed, "gain": gain, "leak": args.leak,
-        "telemetry_s": round(telemetry_s, 1),
-        "integrator_residual": oi, "integrator_rms_nm": ri, "rows": rows,
-        "wall_s": round(time.perf_counter() - t_all, 1), "commit": commit, "machine": platform.processor() or
-        platform.machine(), "threads": torch.get_num_threads()}))
+        print(
+            f"| {r['k']} | {r['levels']} | {r['features']} | {r['fit_s']} | {r['val_error_rel']:.4f} | "
+            f"{r['ratio']:.2f} ({r['rms_ratio']:.2f}) | {r['state_linear_rms_nm']:.1f} nm |"
+        )
+    print(
+        json.dumps(
+            {
+                "scenario": args.scenario,
+                "extra_delay": args.extra_delay,
+                "n_modes": m,
+                "train_seeds": args.train_seeds,
+                "train_frames": n_frames,
+                "eval_seed": args.eval_seed,
+                "gain": gain,
+                "leak": args.leak,
+                "telemetry_s": round(telemetry_s, 1),
+                "integrator_residual": oi,
+                "integrator_rms_nm": ri,
+                "rows": rows,
+                "wall_s": round(time.perf_counter() - t_all, 1),
+                "commit": commit,
+                "machine": platform.processor() or platform.machine(),
+                "threads": torch.get_num_threads(),
+            }
+        )
+    )
     return 0
 
 

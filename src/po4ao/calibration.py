@@ -25,7 +25,7 @@ of :mod:`po4ao.turbulence`, never a plant, a backend, a controller or the loop.
 
 from __future__ import annotations
 
-from typing import Callable
+from collections.abc import Callable
 
 import numpy as np
 import torch
@@ -37,7 +37,11 @@ from .turbulence import von_karman_covariance
 
 __all__ = [
     "delay_clock",
-    "CalibrationError", "piston_removed_covariance", "kl_modes_von_karman", "push_pull", "modal_reconstructor",
+    "CalibrationError",
+    "piston_removed_covariance",
+    "kl_modes_von_karman",
+    "push_pull",
+    "modal_reconstructor",
     "DelayLine",
 ]
 
@@ -75,8 +79,9 @@ def piston_removed_covariance(pixel_xy_m: np.ndarray, r0_m: float, L0_m: float) 
     return cov - cov.mean(1, keepdims=True)  # piston removed: Q C Q
 
 
-def kl_modes_von_karman(influence_nm: np.ndarray, pixel_xy_m: np.ndarray, r0_m: float, L0_m: float,
-                        n_valid: int | None = None) -> tuple[torch.Tensor, np.ndarray]:
+def kl_modes_von_karman(
+    influence_nm: np.ndarray, pixel_xy_m: np.ndarray, r0_m: float, L0_m: float, n_valid: int | None = None
+) -> tuple[torch.Tensor, np.ndarray]:
     """KL modes of the DM under piston-removed Von Kármán turbulence.
 
     Builds the Von Kármán phase covariance of the sample points with the piston removed
@@ -112,8 +117,9 @@ def kl_modes_von_karman(influence_nm: np.ndarray, pixel_xy_m: np.ndarray, r0_m: 
 
 
 # ------------------------------------------------------------------ interaction matrix
-def push_pull(measure: Callable, n_valid: int, amplitude: float, chunk: int | None = None,
-              dtype=torch.float32, device="cpu") -> torch.Tensor:
+def push_pull(
+    measure: Callable, n_valid: int, amplitude: float, chunk: int | None = None, dtype=torch.float32, device="cpu"
+) -> torch.Tensor:
     """Push-pull zonal interaction matrix ``D = (s(+a e_i) - s(-a e_i)) / 2a``.
 
     Parameters
@@ -187,8 +193,10 @@ def modal_reconstructor(interaction_matrix: torch.Tensor, modes: torch.Tensor, n
     m = n_modes
     n_avail = int(modes.shape[1])
     if m > n_avail:
-        raise CalibrationError("control.n_modes", f"{m} modes requested, but the DM supports only {n_avail} KL modes "
-                               f"(1 <= control.n_modes <= {n_avail})")
+        raise CalibrationError(
+            "control.n_modes",
+            f"{m} modes requested, but the DM supports only {n_avail} KL modes (1 <= control.n_modes <= {n_avail})",
+        )
     if m < 1:
         raise CalibrationError("control.n_modes", f"{m} modes requested: at least one mode must be controlled")
     q, _ = torch.linalg.qr(modes.to(torch.float64)[:, :m])

@@ -189,8 +189,9 @@ def _split_override(item: str) -> tuple[str, Any]:
     path, text = item.split("=", 1)
     path = path.strip()
     if not path:
-        raise ConfigError("", f"--set {item!r}: the key before '=' is empty (expected section.key=value, "
-                              "e.g. rl.episodes=5)")
+        raise ConfigError(
+            "", f"--set {item!r}: the key before '=' is empty (expected section.key=value, e.g. rl.episodes=5)"
+        )
     if any(not part.strip() for part in path.split(".")):
         raise ConfigError(path, f"--set {item!r}: the key has an empty part (expected section.key=value)")
     return path, _parse_literal(text.strip())
@@ -216,13 +217,24 @@ def apply_values(cfg, items: Iterable[tuple[str, Any]]):
         for i, p in enumerate(parts[:-1]):
             where = ".".join(parts[: i + 1])
             if isinstance(node, dict) and p in node and node[p] is None:
-                raise ConfigError(where, f"this configuration has no {p!r} section (it is not set), so it has no "
-                                         "keys to override")
+                raise ConfigError(
+                    where, f"this configuration has no {p!r} section (it is not set), so it has no keys to override"
+                )
             if not isinstance(node, dict) or p not in node or not isinstance(node[p], dict):
-                known = sorted(k for k, v in node.items() if isinstance(v, dict) or v is None) \
-                    if isinstance(node, dict) else []
-                raise ConfigError(where, "unknown section" + (f" (valid sections: {', '.join(known)})" if known else
-                                                              f" ({'.'.join(parts[:i]) or 'it'} has no sections)"))
+                known = (
+                    sorted(k for k, v in node.items() if isinstance(v, dict) or v is None)
+                    if isinstance(node, dict)
+                    else []
+                )
+                raise ConfigError(
+                    where,
+                    "unknown section"
+                    + (
+                        f" (valid sections: {', '.join(known)})"
+                        if known
+                        else f" ({'.'.join(parts[:i]) or 'it'} has no sections)"
+                    ),
+                )
             node = node[p]
         if parts[-1] not in node:
             raise ConfigError(path, f"unknown key (valid keys: {', '.join(sorted(node))})")
@@ -308,8 +320,9 @@ def device_problem(dev: str) -> str | None:
     """What is wrong with torch device ``dev`` on this machine, or None (``cpu``, ``cuda``, ``cuda:N``, ``mps``)."""
     import torch
 
-    if not isinstance(dev, str) or not (dev in ("cpu", "cuda", "mps") or
-                                        (dev.startswith("cuda:") and dev[5:].isdigit())):
+    if not isinstance(dev, str) or not (
+        dev in ("cpu", "cuda", "mps") or (dev.startswith("cuda:") and dev[5:].isdigit())
+    ):
         return f"{dev!r} is not a device: expected 'cpu', 'cuda', 'cuda:N' or 'mps'"
     if dev.startswith("cuda") and not torch.cuda.is_available():
         return f"{dev!r} requested but CUDA is not available on this machine (torch {torch.__version__}); use cpu"

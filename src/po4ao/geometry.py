@@ -148,8 +148,10 @@ class ActuatorGrid:
                 raise ValueError(f"n_modes must be between 1 and {available} (the {what} of this grid), got {n_modes}")
         if self.modes is None:
             if n_modes is None:
-                raise ValueError("this grid has no modal basis (grid.modes is None): pass n_modes "
-                                 f"(1..{available}) for the zonal fallback, the identity on the valid actuators")
+                raise ValueError(
+                    "this grid has no modal basis (grid.modes is None): pass n_modes "
+                    f"(1..{available}) for the zonal fallback, the identity on the valid actuators"
+                )
             return torch.eye(self.n_valid)
         m = self.modes if n_modes is None else self.modes[:, :n_modes]
         return modal_projector(m)

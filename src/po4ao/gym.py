@@ -41,8 +41,11 @@ __all__ = ["PO4AOEnv", "PO4AOVectorEnv", "register_envs", "ENV_IDS"]
 
 ENV_IDS = {
     "po4ao/Tiny-v0": {"scenario": "tiny", "overrides": ("loop.extra_delay_frames=1",), "episode_length": 300},
-    "po4ao/GhostLike-v0": {"scenario": "ghost-like", "overrides": ("loop.extra_delay_frames=1",),
-                           "episode_length": 500},
+    "po4ao/GhostLike-v0": {
+        "scenario": "ghost-like",
+        "overrides": ("loop.extra_delay_frames=1",),
+        "episode_length": 500,
+    },
 }
 """Registered environment ids and their keyword arguments."""
 
@@ -89,8 +92,17 @@ class PO4AOEnv(gymnasium.Env):
 
     metadata = {"render_modes": []}
 
-    def __init__(self, plant=None, scenario: str = "tiny", overrides=(), k: int = 4, episode_length: int = 300,
-                 action_bound: float = 0.1, alpha: float = 0.1, leak: float = 0.99):
+    def __init__(
+        self,
+        plant=None,
+        scenario: str = "tiny",
+        overrides=(),
+        k: int = 4,
+        episode_length: int = 300,
+        action_bound: float = 0.1,
+        alpha: float = 0.1,
+        leak: float = 0.99,
+    ):
         plant = plant if plant is not None else make_plant(get_scenario(scenario, list(overrides)))
         if plant.batch != 1:
             raise ValueError(f"PO4AOEnv runs one system; plant.batch is {plant.batch} (use PO4AOVectorEnv)")
@@ -137,8 +149,17 @@ class PO4AOVectorEnv(gymnasium.vector.VectorEnv):
 
     metadata = {"autoreset_mode": gymnasium.vector.AutoresetMode.NEXT_STEP}
 
-    def __init__(self, num_envs: int = 4, scenario: str = "tiny", overrides=(), k: int = 4,
-                 episode_length: int = 300, action_bound: float = 0.1, alpha: float = 0.1, leak: float = 0.99):
+    def __init__(
+        self,
+        num_envs: int = 4,
+        scenario: str = "tiny",
+        overrides=(),
+        k: int = 4,
+        episode_length: int = 300,
+        action_bound: float = 0.1,
+        alpha: float = 0.1,
+        leak: float = 0.99,
+    ):
         plant = make_plant(get_scenario(scenario, list(overrides)), batch=int(num_envs))
         if plant.batch != num_envs:
             raise ValueError(f"the backend returned batch {plant.batch}, asked for {num_envs}")
@@ -190,5 +211,9 @@ def register_envs() -> None:
     for env_id, kwargs in ENV_IDS.items():
         if env_id not in gymnasium.registry:
             # max_episode_steps: the env truncates itself there; tools read it from the spec
-            gymnasium.register(id=env_id, entry_point="po4ao.gym:PO4AOEnv", kwargs=dict(kwargs),
-                               max_episode_steps=int(kwargs["episode_length"]))
+            gymnasium.register(
+                id=env_id,
+                entry_point="po4ao.gym:PO4AOEnv",
+                kwargs=dict(kwargs),
+                max_episode_steps=int(kwargs["episode_length"]),
+            )

@@ -124,8 +124,7 @@ class _FrameMetrics:
         if self.plant is not None:
             m = self.plant.metrics()
             if self.cols is None:
-                self.cols = {k: torch.zeros((self.frames, self.batch), device=self.device) for k in self.KEYS
-                             if k in m}
+                self.cols = {k: torch.zeros((self.frames, self.batch), device=self.device) for k in self.KEYS if k in m}
             for k, col in self.cols.items():
                 col[i] = m[k]
 
@@ -203,8 +202,17 @@ class ControlLoop:
         """o_t, ``(batch, n_act, n_act)`` (a view into the history)."""
         return self.history.latest_obs
 
-    def run(self, controller, frames: int, recorder=None, progress=None, metrics: bool = True,
-            frame_hook=None, stamper=None, tap=None) -> LoopResult:
+    def run(
+        self,
+        controller,
+        frames: int,
+        recorder=None,
+        progress=None,
+        metrics: bool = True,
+        frame_hook=None,
+        stamper=None,
+        tap=None,
+    ) -> LoopResult:
         """Run ``frames`` frames with ``controller``; state carries over between calls.
 
         Parameters
@@ -318,8 +326,10 @@ class ControlLoop:
                 if tapped:
                     done = i + 1
                 if i % every == 0 and not math.isfinite(float(obs_sq[i].sum())):
-                    raise PipelineError(f"non-finite observation at frame {self.t} (NaN/Inf from the plant, or "
-                                        "after a NaN command): the loop stopped")
+                    raise PipelineError(
+                        f"non-finite observation at frame {self.t} (NaN/Inf from the plant, or "
+                        "after a NaN command): the loop stopped"
+                    )
                 if frame_hook is not None:
                     frame_hook(self.t, o)
                 if progress is not None and (i + 1) % 100 == 0:
@@ -448,7 +458,7 @@ class LoopBridge:
         finally:
             self.wall_s = time.perf_counter() - t0
 
-    def __enter__(self) -> "LoopBridge":
+    def __enter__(self) -> LoopBridge:
         if self.enabled:
             self._thread = threading.Thread(target=self._run, name="po4ao-loop-bridge", daemon=True)
             self._thread.start()
@@ -477,8 +487,9 @@ class LoopBridge:
         return d
 
 
-def run_loop(plant, controller, frames: int, seed: int | None = 0, leak: float = 0.99, k: int = 1,
-             progress=None) -> LoopResult:
+def run_loop(
+    plant, controller, frames: int, seed: int | None = 0, leak: float = 0.99, k: int = 1, progress=None
+) -> LoopResult:
     """Reset ``plant`` with ``seed`` and run ``controller`` for ``frames`` frames."""
     loop = ControlLoop(plant, k=k, leak=leak)
     loop.reset(seed)

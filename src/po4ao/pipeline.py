@@ -58,8 +58,17 @@ import torch
 from .config import ConfigError, as_int
 from .geometry import ActuatorGrid
 
-__all__ = ["Pipeline", "PipelineError", "RegistrationError", "METRIC_KEYS", "ORIENTATIONS", "check_observation",
-           "check_metrics", "check_n_modes", "apply_orientation"]
+__all__ = [
+    "Pipeline",
+    "PipelineError",
+    "RegistrationError",
+    "METRIC_KEYS",
+    "ORIENTATIONS",
+    "check_observation",
+    "check_metrics",
+    "check_n_modes",
+    "apply_orientation",
+]
 
 
 METRIC_KEYS: dict[str, str] = {
@@ -102,8 +111,20 @@ MIN_ORIENTATION_COSINE = 0.3
 """A mis-orientation is reported only when the probe's echo in that orientation has at least this
 cosine with the response (the right orientation of a linear plant scores ~0.5 on ``tiny``)."""
 
-ORIENTATIONS: tuple[str, ...] = ("ok", "transposed", "anti_transposed", "flip_x", "flip_y", "rot90", "rot180",
-                                 "rot270", "shift +1 x", "shift -1 x", "shift +1 y", "shift -1 y")
+ORIENTATIONS: tuple[str, ...] = (
+    "ok",
+    "transposed",
+    "anti_transposed",
+    "flip_x",
+    "flip_y",
+    "rot90",
+    "rot180",
+    "rot270",
+    "shift +1 x",
+    "shift -1 x",
+    "shift +1 y",
+    "shift -1 y",
+)
 """What a DM can do to the command image, as named by :func:`check_pipeline` (``report.orientation``).
 
 ``x`` is the column index (the last axis of the ``(n_act, n_act)`` image), ``y`` the row
@@ -114,18 +135,28 @@ mirrors about the other diagonal; ``shift +1 x`` moves the command one actuator 
 larger column indices.  :func:`apply_orientation` applies one.
 """
 
-INVERSE_ORIENTATION = {"rot90": "rot270", "rot270": "rot90", "shift +1 x": "shift -1 x", "shift -1 x": "shift +1 x",
-            "shift +1 y": "shift -1 y", "shift -1 y": "shift +1 y"}  # the others are their own inverse
+INVERSE_ORIENTATION = {
+    "rot90": "rot270",
+    "rot270": "rot90",
+    "shift +1 x": "shift -1 x",
+    "shift -1 x": "shift +1 x",
+    "shift +1 y": "shift -1 y",
+    "shift -1 y": "shift +1 y",
+}  # the others are their own inverse
 
-ORIENTATION_WORDS = {"transposed": "transposed (rows and columns swapped)",
-             "anti_transposed": "mirrored about the anti-diagonal",
-             "flip_x": "flipped along x (columns reversed)", "flip_y": "flipped along y (rows reversed)",
-             "rot90": "rotated by 90° (torch.rot90(v, 1, (-2, -1)))", "rot180": "rotated by 180°",
-             "rot270": "rotated by 270° (torch.rot90(v, 3, (-2, -1)))",
-             "shift +1 x": "shifted by +1 actuator along x (towards larger column indices)",
-             "shift -1 x": "shifted by -1 actuator along x (towards smaller column indices)",
-             "shift +1 y": "shifted by +1 actuator along y (towards larger row indices)",
-             "shift -1 y": "shifted by -1 actuator along y (towards smaller row indices)"}
+ORIENTATION_WORDS = {
+    "transposed": "transposed (rows and columns swapped)",
+    "anti_transposed": "mirrored about the anti-diagonal",
+    "flip_x": "flipped along x (columns reversed)",
+    "flip_y": "flipped along y (rows reversed)",
+    "rot90": "rotated by 90° (torch.rot90(v, 1, (-2, -1)))",
+    "rot180": "rotated by 180°",
+    "rot270": "rotated by 270° (torch.rot90(v, 3, (-2, -1)))",
+    "shift +1 x": "shifted by +1 actuator along x (towards larger column indices)",
+    "shift -1 x": "shifted by -1 actuator along x (towards smaller column indices)",
+    "shift +1 y": "shifted by +1 actuator along y (towards larger row indices)",
+    "shift -1 y": "shifted by -1 actuator along y (towards smaller row indices)",
+}
 
 
 def _shift(img: torch.Tensor, d: int, dim: int) -> torch.Tensor:
@@ -156,13 +187,20 @@ def apply_orientation(img: torch.Tensor, orientation: str) -> torch.Tensor:
         :func:`check_pipeline`, apply its inverse (``rot90`` <-> ``rot270``, ``shift +1 x``
         <-> ``shift -1 x``, ...; the others are their own inverse).
     """
-    t = {"ok": lambda x: x.clone(), "transposed": lambda x: x.transpose(-2, -1).clone(),
-         "anti_transposed": lambda x: torch.rot90(x, 2, (-2, -1)).transpose(-2, -1).clone(),
-         "flip_x": lambda x: x.flip(-1), "flip_y": lambda x: x.flip(-2),
-         "rot90": lambda x: torch.rot90(x, 1, (-2, -1)), "rot180": lambda x: torch.rot90(x, 2, (-2, -1)),
-         "rot270": lambda x: torch.rot90(x, 3, (-2, -1)),
-         "shift +1 x": lambda x: _shift(x, 1, -1), "shift -1 x": lambda x: _shift(x, -1, -1),
-         "shift +1 y": lambda x: _shift(x, 1, -2), "shift -1 y": lambda x: _shift(x, -1, -2)}
+    t = {
+        "ok": lambda x: x.clone(),
+        "transposed": lambda x: x.transpose(-2, -1).clone(),
+        "anti_transposed": lambda x: torch.rot90(x, 2, (-2, -1)).transpose(-2, -1).clone(),
+        "flip_x": lambda x: x.flip(-1),
+        "flip_y": lambda x: x.flip(-2),
+        "rot90": lambda x: torch.rot90(x, 1, (-2, -1)),
+        "rot180": lambda x: torch.rot90(x, 2, (-2, -1)),
+        "rot270": lambda x: torch.rot90(x, 3, (-2, -1)),
+        "shift +1 x": lambda x: _shift(x, 1, -1),
+        "shift -1 x": lambda x: _shift(x, -1, -1),
+        "shift +1 y": lambda x: _shift(x, 1, -2),
+        "shift -1 y": lambda x: _shift(x, -1, -2),
+    }
     if orientation not in t:
         raise ValueError(f"orientation {orientation!r}: expected one of {', '.join(ORIENTATIONS)}")
     if img.shape[-1] != img.shape[-2]:
@@ -287,6 +325,7 @@ def check_n_modes(grid: ActuatorGrid, n_modes) -> int:
     what = "KL modes" if grid.modes is not None else "valid actuators (zonal control: grid.modes is None)"
     n = as_int(n_modes, "control.n_modes", f"must be an int, got {n_modes!r}")
     if not 1 <= n <= available:
-        raise ConfigError("control.n_modes", f"must be between 1 and {available} (the {what} of this plant's grid), "
-                                             f"got {n}")
+        raise ConfigError(
+            "control.n_modes", f"must be between 1 and {available} (the {what} of this plant's grid), got {n}"
+        )
     return n if grid.modes is not None else grid.n_valid

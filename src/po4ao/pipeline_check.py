@@ -15,8 +15,17 @@ from dataclasses import asdict, dataclass, field
 import torch
 
 from .geometry import ActuatorGrid
-from .pipeline import (ORIENTATION_WORDS, INVERSE_ORIENTATION, MIN_ORIENTATION_COSINE, ORIENTATIONS, PipelineError,
-                       RegistrationError, apply_orientation, check_metrics, check_observation)
+from .pipeline import (
+    INVERSE_ORIENTATION,
+    MIN_ORIENTATION_COSINE,
+    ORIENTATION_WORDS,
+    ORIENTATIONS,
+    PipelineError,
+    RegistrationError,
+    apply_orientation,
+    check_metrics,
+    check_observation,
+)
 
 __all__ = ["PipelineReport", "check_pipeline"]
 
@@ -100,13 +109,18 @@ class PipelineReport:
     def __str__(self) -> str:
         lines = ["pipeline OK: " + ", ".join(self.checks)]
         if self.poke is not None:
-            lines.append(f"  push of {self.poke} ({self.poke_amplitude:g} peak): delay {self.delay_frames} frame(s), "
-                         f"sign OK, gain {self.gain:.3g}, correlation {self.correlation:.3g}")
+            lines.append(
+                f"  push of {self.poke} ({self.poke_amplitude:g} peak): delay {self.delay_frames} frame(s), "
+                f"sign OK, gain {self.gain:.3g}, correlation {self.correlation:.3g}"
+            )
         if self.orientation is not None:
-            lines.append(f"  orientation {self.orientation} (probe of {self.probe}): "
-                         f"{_score_text(self.orientation_scores)}")
-        lines.append(f"  metrics: {', '.join(self.metric_keys) or 'none'}; "
-                     f"control.n_modes <= {self.n_modes_available}; reproducible: {self.reproducible}")
+            lines.append(
+                f"  orientation {self.orientation} (probe of {self.probe}): {_score_text(self.orientation_scores)}"
+            )
+        lines.append(
+            f"  metrics: {', '.join(self.metric_keys) or 'none'}; "
+            f"control.n_modes <= {self.n_modes_available}; reproducible: {self.reproducible}"
+        )
         lines += [f"  skipped {s}" for s in self.skipped]
         lines += [f"  warning: {w}" for w in self.warnings]
         return "\n".join(lines)
@@ -136,9 +150,18 @@ def _poke_pattern(grid: ActuatorGrid) -> tuple[torch.Tensor, str]:
     return img / peak, name
 
 
-def check_pipeline(p, n_steps: int = 5, seed: int = 123, *, poke: float | None = 0.05, max_delay: int = 10,
-                   min_gain: float = 0.05, cycles: int = 16, soak: int = 200,
-                   orientation: bool = True) -> PipelineReport:
+def check_pipeline(
+    p,
+    n_steps: int = 5,
+    seed: int = 123,
+    *,
+    poke: float | None = 0.05,
+    max_delay: int = 10,
+    min_gain: float = 0.05,
+    cycles: int = 16,
+    soak: int = 200,
+    orientation: bool = True,
+) -> PipelineReport:
     """Validate any pipeline implementation against the contract, and measure it.
 
     Checks, in order:
@@ -225,7 +248,9 @@ def check_pipeline(p, n_steps: int = 5, seed: int = 123, *, poke: float | None =
             raise PipelineError(f"pipeline has no callable {name}()")
     if grid.modes is not None:
         if grid.modes.ndim != 2 or grid.modes.shape[0] != grid.n_valid:
-            raise PipelineError(f"grid.modes has shape {tuple(grid.modes.shape)}, expected (n_valid={grid.n_valid}, n_modes)")
+            raise PipelineError(
+                f"grid.modes has shape {tuple(grid.modes.shape)}, expected (n_valid={grid.n_valid}, n_modes)"
+            )
     reproducible = bool(getattr(p, "reproducible", True))
     metrics_fn = getattr(p, "metrics", None)
     has_metrics = callable(metrics_fn)
@@ -285,9 +310,11 @@ def check_pipeline(p, n_steps: int = 5, seed: int = 123, *, poke: float | None =
                 checks.append("reproducible")
                 c = run(seed + 1, n_steps, cmd_seed=seed)  # same commands, another plant seed
                 if torch.equal(a, c):
-                    warn(f"reset({seed}) and reset({seed + 1}) give identical observations: if the plant has "
-                         "turbulence or noise, reset ignores its seed, and 'unseen seeds' would be the same "
-                         "turbulence")
+                    warn(
+                        f"reset({seed}) and reset({seed + 1}) give identical observations: if the plant has "
+                        "turbulence or noise, reset ignores its seed, and 'unseen seeds' would be the same "
+                        "turbulence"
+                    )
                 n_alias = max(n_steps, 8)
                 fresh = a if n_alias == n_steps else run(seed, n_alias)
                 reused = run(seed, n_alias, reuse=True)
@@ -296,7 +323,8 @@ def check_pipeline(p, n_steps: int = 5, seed: int = 123, *, poke: float | None =
                     raise PipelineError(
                         "step() keeps a reference to the command tensor instead of a copy: overwriting the caller's "
                         f"tensor after step() changed observation {k} (a delay ring must store command.clone() or "
-                        "command.numpy().copy() — command.numpy() alone is a view)")
+                        "command.numpy().copy() — command.numpy() alone is a view)"
+                    )
                 checks.append("command copy")
             else:
                 for what in ("reproducible", "command copy"):
@@ -306,24 +334,39 @@ def check_pipeline(p, n_steps: int = 5, seed: int = 123, *, poke: float | None =
             try:
                 o_none = p.reset(None)
             except Exception as e:
-                raise PipelineError(f"reset(None) raised {type(e).__name__}: {e}; by the contract reset(None) means "
-                                    "'no seed requested', the plant picks its own seed or state") from e
+                raise PipelineError(
+                    f"reset(None) raised {type(e).__name__}: {e}; by the contract reset(None) means "
+                    "'no seed requested', the plant picks its own seed or state"
+                ) from e
             check_observation(o_none, grid, batch, "reset(None) observation")
 
             res = dict(delay_frames=None, sign=None, gain=None, correlation=None, poke=None, response=())
             failure = None
             if poke:
-                res, failure = _measure_push(p, grid, batch, seed, float(poke), int(max_delay), float(min_gain),
-                                             int(cycles), reproducible, do_step, bool(orientation))
+                res, failure = _measure_push(
+                    p,
+                    grid,
+                    batch,
+                    seed,
+                    float(poke),
+                    int(max_delay),
+                    float(min_gain),
+                    int(cycles),
+                    reproducible,
+                    do_step,
+                    bool(orientation),
+                )
                 checks.append("push")
                 if orientation:
                     checks.append("orientation")
                 else:
                     skipped.append("orientation: orientation=False")
                 if res["orientation"] == "undetermined" and failure is None:
-                    warn(f"the orientation probe did not decide ({_score_text(res['orientation_scores'])}): the "
-                         "response is weak, or between two orientations (a misregistration of a fraction of an "
-                         "actuator?)")
+                    warn(
+                        f"the orientation probe did not decide ({_score_text(res['orientation_scores'])}): the "
+                        "response is weak, or between two orientations (a misregistration of a fraction of an "
+                        "actuator?)"
+                    )
             else:
                 skipped += ["push: poke=None", "orientation: poke=None"]
     except PipelineError:
@@ -333,9 +376,16 @@ def check_pipeline(p, n_steps: int = 5, seed: int = 123, *, poke: float | None =
 
     if failure is not None:  # checks lists what passed
         checks = [c for c in checks if c not in ("push", "orientation")]
-    report = PipelineReport(poke_amplitude=float(poke or 0.0), reproducible=reproducible,
-                            metric_keys=tuple(metric_keys), n_modes_available=grid.n_modes_available,
-                            checks=tuple(checks), skipped=tuple(skipped), warnings=tuple(notes), **res)
+    report = PipelineReport(
+        poke_amplitude=float(poke or 0.0),
+        reproducible=reproducible,
+        metric_keys=tuple(metric_keys),
+        n_modes_available=grid.n_modes_available,
+        checks=tuple(checks),
+        skipped=tuple(skipped),
+        warnings=tuple(notes),
+        **res,
+    )
     if failure is not None:
         raise RegistrationError(failure[0], failure[1], report)
     return report
@@ -376,8 +426,9 @@ def _scores(response: torch.Tensor, pattern: torch.Tensor, maskd: torch.Tensor) 
     return out
 
 
-def _measure_push(p, grid, batch, seed, poke, max_delay, min_gain, cycles, reproducible, do_step,
-                  orientation) -> tuple[dict, tuple[str, str] | None]:
+def _measure_push(
+    p, grid, batch, seed, poke, max_delay, min_gain, cycles, reproducible, do_step, orientation
+) -> tuple[dict, tuple[str, str] | None]:
     """Check 5 of :func:`check_pipeline` and the orientation probe.
 
     Returns the report fields, and ``(message, orientation)`` when the DM is
@@ -434,7 +485,7 @@ def _measure_push(p, grid, batch, seed, poke, max_delay, min_gain, cycles, repro
         fits = torch.einsum("dk,ckb->dcb", steps, per) / length  # (D, cycles, batch)
         best = int(fits.mean((1, 2)).abs().argmax())
         steady = fits[best].mean(0)
-        noise = fits[best].std(0) / cycles ** 0.5 if cycles > 1 else torch.zeros_like(steady)
+        noise = fits[best].std(0) / cycles**0.5 if cycles > 1 else torch.zeros_like(steady)
         late = torch.einsum("k,ckbij->bij", steps[best], half) / (cycles * length)
 
     gain_b = steady  # (batch,)
@@ -453,7 +504,7 @@ def _measure_push(p, grid, batch, seed, poke, max_delay, min_gain, cycles, repro
             # its own delay, where its response has the most energy (whatever the orientation; the push's
             # delay is noise when a mis-oriented DM missed the push)
             late_d = torch.einsum("dk,ckbij->dij", steps, half_p)
-            bp = int((late_d ** 2).sum((-2, -1)).argmax())
+            bp = int((late_d**2).sum((-2, -1)).argmax())
             per_cycle = -torch.einsum("k,ckbij->cij", steps[bp], half_p) / (length * batch * poke)  # (cycles, n, n)
             resp = per_cycle.mean(0)
         scores = _scores(resp, probe_img, maskd)
@@ -464,10 +515,13 @@ def _measure_push(p, grid, batch, seed, poke, max_delay, min_gain, cycles, repro
         probe_ok = abs(probe_gain) >= min_gain
         if per_cycle is not None and cycles > 1:
             g_c = (per_cycle * t).sum((-2, -1)) / norm_t
-            probe_ok = probe_ok and abs(probe_gain) > 3 * float(g_c.std()) / cycles ** 0.5
+            probe_ok = probe_ok and abs(probe_gain) > 3 * float(g_c.std()) / cycles**0.5
         runner = max((k for k in ORIENTATIONS if k != found), key=lambda k: abs(scores[k]))
-        if probe_ok and found != "ok" and (abs(scores[found]) - abs(scores[runner]) < 0.05
-                                           or abs(scores[found]) < MIN_ORIENTATION_COSINE):
+        if (
+            probe_ok
+            and found != "ok"
+            and (abs(scores[found]) - abs(scores[runner]) < 0.05 or abs(scores[found]) < MIN_ORIENTATION_COSINE)
+        ):
             # between two orientations (a sub-actuator misregistration?), or too faint an echo of the probe
             # (a nonlinear sensor, e.g. OOPAO's pyramid: 'shift +1 y' 0.25 against 'ok' 0.19): not a verdict
             found = "undetermined"
@@ -480,32 +534,43 @@ def _measure_push(p, grid, batch, seed, poke, max_delay, min_gain, cycles, repro
     if found in ORIENTATIONS and found != "ok":
         inv = INVERSE_ORIENTATION.get(found, found)
         sign = " and the observation's sign inverted" if scores[found] < 0 else ""
-        msg = (f"DM orientation: the DM applies the command {ORIENTATION_WORDS[found]}{sign}: the probe "
-               f"({probe_text}) came back as {found!r} (cosine {scores[found]:+.2f}; as sent, 'ok' "
-               f"{scores['ok']:+.2f}; gain {abs(probe_gain):.3g}); "
-               + (f"the push of {name} was not seen, " if bool(weak.any()) else "")
-               + "fix the actuator map between po4ao's (n_act, n_act) command image and the DM "
-               f"(apply_orientation(command, {inv!r}) undoes it) or the bench's mask/ordering")
-        return dict(delay_frames=None, sign=None, gain=None, correlation=None, poke=name, response=(),
-                    **fields), (msg, found)
+        msg = (
+            f"DM orientation: the DM applies the command {ORIENTATION_WORDS[found]}{sign}: the probe "
+            f"({probe_text}) came back as {found!r} (cosine {scores[found]:+.2f}; as sent, 'ok' "
+            f"{scores['ok']:+.2f}; gain {abs(probe_gain):.3g}); "
+            + (f"the push of {name} was not seen, " if bool(weak.any()) else "")
+            + "fix the actuator map between po4ao's (n_act, n_act) command image and the DM "
+            f"(apply_orientation(command, {inv!r}) undoes it) or the bench's mask/ordering"
+        )
+        return dict(delay_frames=None, sign=None, gain=None, correlation=None, poke=name, response=(), **fields), (
+            msg,
+            found,
+        )
     if bool(weak.any()):
         b = int(weak.nonzero()[0])
-        probe_note = {"no response": "; the orientation probe saw no response either",
-                      "ok": "; the orientation probe did come back, in the right orientation",
-                      "undetermined": "; the orientation probe did not decide"}.get(found, "")
-        msg = (f"no response to {where} within {max_delay} frames: observation moved by "
-               f"{float(-gain_b[b]) + 0.0:+.3g}·push on system {b} (|gain| < {min_gain:g}"
-               f"{' or < 3 standard errors' if not reproducible else ''}){probe_note}; "
-               "does step() apply the command to the DM, and does the observation see the DM?"
-               + ("" if reproducible else " (live disturbance: raise poke= or cycles=, or stop the turbulence)"))
-        return dict(delay_frames=None, sign=None, gain=None, correlation=None, poke=name, response=(),
-                    **fields), (msg, "no response")
+        probe_note = {
+            "no response": "; the orientation probe saw no response either",
+            "ok": "; the orientation probe did come back, in the right orientation",
+            "undetermined": "; the orientation probe did not decide",
+        }.get(found, "")
+        msg = (
+            f"no response to {where} within {max_delay} frames: observation moved by "
+            f"{float(-gain_b[b]) + 0.0:+.3g}·push on system {b} (|gain| < {min_gain:g}"
+            f"{' or < 3 standard errors' if not reproducible else ''}){probe_note}; "
+            "does step() apply the command to the DM, and does the observation see the DM?"
+            + ("" if reproducible else " (live disturbance: raise poke= or cycles=, or stop the turbulence)")
+        )
+        return dict(delay_frames=None, sign=None, gain=None, correlation=None, poke=name, response=(), **fields), (
+            msg,
+            "no response",
+        )
     if bool((gain_b < 0).any()):
         b = int((gain_b < 0).nonzero()[0])
         raise PipelineError(
             f"observation sign is inverted: {where} moved the observation by {float(-gain_b[b]):+.3g}·push on "
             f"system {b}; by the convention of po4ao.pipeline o_t is the command change that cancels the residual, "
-            "so pushing the DM by +δ·m must move the observation by -δ·m (negate the plant's observation)")
+            "so pushing the DM by +δ·m must move the observation by -δ·m (negate the plant's observation)"
+        )
     dm = d.mean(1)
     if reproducible:  # 0 before the delay, gain after it: the first frame at half the final value
         g = float(dm[-3:].mean())
@@ -514,9 +579,18 @@ def _measure_push(p, grid, batch, seed, poke, max_delay, min_gain, cycles, repro
     else:
         g, k = float(gain_b.mean()), best + 1
     if k is None or k > max_delay:
-        raise PipelineError(f"no response to {where} within max_delay={max_delay} frames (it first reaches half its "
-                            f"final value at frame {k}); raise max_delay if the plant's delay is longer")
+        raise PipelineError(
+            f"no response to {where} within max_delay={max_delay} frames (it first reaches half its "
+            f"final value at frame {k}); raise max_delay if the plant's delay is longer"
+        )
     ideal = -pattern
     corr = (late * ideal).sum((-2, -1)) / (late.flatten(-2).norm(dim=-1) * ideal.norm()).clamp_min(1e-300)
-    return dict(delay_frames=k, sign=1, gain=g, correlation=float(corr.mean()), poke=name,
-                response=tuple(float(x) / g for x in dm), **fields), None
+    return dict(
+        delay_frames=k,
+        sign=1,
+        gain=g,
+        correlation=float(corr.mean()),
+        poke=name,
+        response=tuple(float(x) / g for x in dm),
+        **fields,
+    ), None

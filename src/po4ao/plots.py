@@ -41,14 +41,22 @@ def plain_log_axis(ax, which: str = "y") -> None:
     subs = (1.0, 2.0, 3.0, 5.0) if decades < 1.3 else (1.0, 2.0, 5.0) if decades < 3 else (1.0,)
     axis.set_major_locator(LogLocator(base=10, subs=subs))
     axis.set_major_formatter(FuncFormatter(_plain))
-    axis.set_minor_locator(LogLocator(base=10, subs=[k for k in range(1, 10) if float(k) not in subs]
-                                      if decades < 3 else "auto"))
+    axis.set_minor_locator(
+        LogLocator(base=10, subs=[k for k in range(1, 10) if float(k) not in subs] if decades < 3 else "auto")
+    )
     axis.set_minor_formatter(NullFormatter())
 
 
-def learning_curve(po4ao_cum: list[float], integrator_cum: list[float], warmup_episodes: int, path: str | Path,
-                   title: str = "", episode_length: int | None = None, po4ao_rms_nm: list[float] | None = None,
-                   integrator_rms_nm: list[float] | None = None) -> Path:
+def learning_curve(
+    po4ao_cum: list[float],
+    integrator_cum: list[float],
+    warmup_episodes: int,
+    path: str | Path,
+    title: str = "",
+    episode_length: int | None = None,
+    po4ao_rms_nm: list[float] | None = None,
+    integrator_rms_nm: list[float] | None = None,
+) -> Path:
     """Cumulative ‖o‖² per episode for PO4AO and the integrator (the paper's Fig. 4).
 
     Parameters
@@ -69,10 +77,12 @@ def learning_curve(po4ao_cum: list[float], integrator_cum: list[float], warmup_e
     import matplotlib.pyplot as plt
 
     if po4ao_rms_nm is not None and integrator_rms_nm is not None:
-        fig, (top, ax) = plt.subplots(2, 1, figsize=(7, 6.5), dpi=120, sharex=True,
-                                      gridspec_kw={"height_ratios": [1, 1]})
-        top.plot(range(1, len(integrator_rms_nm) + 1), integrator_rms_nm, color="tab:blue",
-                 label="integrator (best gain)")
+        fig, (top, ax) = plt.subplots(
+            2, 1, figsize=(7, 6.5), dpi=120, sharex=True, gridspec_kw={"height_ratios": [1, 1]}
+        )
+        top.plot(
+            range(1, len(integrator_rms_nm) + 1), integrator_rms_nm, color="tab:blue", label="integrator (best gain)"
+        )
         top.plot(range(1, len(po4ao_rms_nm) + 1), po4ao_rms_nm, color="tab:red", label="PO4AO")
         top.axvline(warmup_episodes + 0.5, color="gray", ls="--", lw=1)
         top.set_ylabel("true residual RMS (nm)")

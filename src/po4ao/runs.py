@@ -30,11 +30,27 @@ from pathlib import Path
 
 import torch
 
-__all__ = ["atomic_write_text", "atomic_torch_save", "load_checkpoint_file", "CheckpointError", "RunDir",
-           "RunDirError", "RUN_FILES", "json_safe"]
+__all__ = [
+    "atomic_write_text",
+    "atomic_torch_save",
+    "load_checkpoint_file",
+    "CheckpointError",
+    "RunDir",
+    "RunDirError",
+    "RUN_FILES",
+    "json_safe",
+]
 
-RUN_FILES = ("config.toml", "metrics.jsonl", "checkpoint.pt", "gain_scan.json", "integrator.json",
-             "learning_curve.png", "summary.json", "summary.md")
+RUN_FILES = (
+    "config.toml",
+    "metrics.jsonl",
+    "checkpoint.pt",
+    "gain_scan.json",
+    "integrator.json",
+    "learning_curve.png",
+    "summary.json",
+    "summary.md",
+)
 """Files po4ao writes in a run directory (``--overwrite`` removes exactly these)."""
 
 
@@ -70,14 +86,19 @@ def _atomic(path: Path, write) -> None:
             if e.errno == errno.ENOSPC:
                 raise OSError(e.errno, f"no space left on device writing {path}; the previous file is intact") from None
             if e.errno == errno.EFBIG:
-                raise OSError(e.errno, f"file too large writing {path} (a file-size limit); the previous file is "
-                                       "intact") from None
-            raise OSError(e.errno, f"{path}: could not write ({e.strerror or e}); the previous file is intact") from None
+                raise OSError(
+                    e.errno, f"file too large writing {path} (a file-size limit); the previous file is intact"
+                ) from None
+            raise OSError(
+                e.errno, f"{path}: could not write ({e.strerror or e}); the previous file is intact"
+            ) from None
         if isinstance(e, RuntimeError) and _torch_write_failure(e):
             # torch.save reports a full disk (or a file-size limit) as a RuntimeError of its own, whose text
             # ("[enforce fail at inline_container.cc:...] unexpected pos ...") says nothing to a user
-            raise OSError(errno.ENOSPC, f"no space left on device writing {path} (or a file-size limit reached); "
-                                        "the previous file is intact") from None
+            raise OSError(
+                errno.ENOSPC,
+                f"no space left on device writing {path} (or a file-size limit reached); the previous file is intact",
+            ) from None
         raise OSError(f"{path}: could not write ({type(e).__name__}: {e}); the previous file is intact") from None
 
 
@@ -120,8 +141,13 @@ def load_checkpoint_file(path: str | Path) -> dict:
             what, msg = "unsafe checkpoint (it needs arbitrary code to load; refused, nothing ran)", glob
         else:
             what = "corrupt or unreadable checkpoint (truncated, or not a torch file)"
-            boiler = ("Weights only load failed", "Please file an issue", "Check the documentation", "Re-running",
-                      "In PyTorch 2.6")
+            boiler = (
+                "Weights only load failed",
+                "Please file an issue",
+                "Check the documentation",
+                "Re-running",
+                "In PyTorch 2.6",
+            )
             msg = next((ln for ln in lines if not ln.startswith(boiler)), lines[0] if lines else "")
             msg = msg or type(e).__name__
         raise CheckpointError(f"{path}: {what} ({type(e).__name__}: {msg[:200]})") from None
@@ -254,8 +280,9 @@ class RunDir:
                 text = raw[: raw.rfind(b"\n") + 1].decode(errors="strict")  # only a torn last line may be bad
             except UnicodeDecodeError:
                 line = raw[: e.start].count(b"\n") + 1
-                raise CheckpointError(f"{self.metrics_path}: line {line} is not UTF-8 text ({e.reason} at byte "
-                                      f"{e.start})") from None
+                raise CheckpointError(
+                    f"{self.metrics_path}: line {line} is not UTF-8 text ({e.reason} at byte {e.start})"
+                ) from None
         lines = text.split("\n")
         torn = lines[-1] != ""
         rows = []

@@ -37,9 +37,7 @@ def von_karman_covariance(r: np.ndarray, r0: float, L0: float) -> np.ndarray:
         Covariance, same shape as ``r``, float64; the variance at ``r = 0``.
     """
     r = np.asarray(r, dtype=float)
-    c0 = (L0 / r0) ** (5 / 3) * gamma(11 / 6) / (2 ** (5 / 6) * math.pi ** (8 / 3)) * (
-        24 / 5 * gamma(6 / 5)
-    ) ** (5 / 6)
+    c0 = (L0 / r0) ** (5 / 3) * gamma(11 / 6) / (2 ** (5 / 6) * math.pi ** (8 / 3)) * (24 / 5 * gamma(6 / 5)) ** (5 / 6)
     x = 2 * math.pi * np.maximum(r, 1e-12) / L0
     cov = c0 * x ** (5 / 6) * kv(5 / 6, x)
     var = c0 * gamma(5 / 6) * 2 ** (-1 / 6)  # limit of x^{5/6} K_{5/6}(x) at x -> 0

@@ -51,6 +51,7 @@ def _raise_interrupt(signum, frame):
     """A second SIGINT/SIGTERM: stop at once (``finally`` blocks still run: checkpoint, safe DM)."""
     raise KeyboardInterrupt(signal.Signals(signum).name)
 
+
 CHECKPOINT_VERSION = 2
 """Version 2: one agent for every mode (slot, controller and training states)."""
 
@@ -93,9 +94,21 @@ class PO4AOAgent:
         later as the ``telemetry`` attribute.
     """
 
-    def __init__(self, cfg: PO4AOConfig, plant, n_modes: int, integrator_gain: float, seed: int = 0,
-                 run_dir: RunDir | None = None, log=None, guard_reference: float | None = None,
-                 trainer_factory=Trainer, frame_hooks=(), plant_delay: int | None = None, telemetry=None):
+    def __init__(
+        self,
+        cfg: PO4AOConfig,
+        plant,
+        n_modes: int,
+        integrator_gain: float,
+        seed: int = 0,
+        run_dir: RunDir | None = None,
+        log=None,
+        guard_reference: float | None = None,
+        trainer_factory=Trainer,
+        frame_hooks=(),
+        plant_delay: int | None = None,
+        telemetry=None,
+    ):
         if plant.batch != 1:
             raise ValueError(f"PO4AO controls one system; plant.batch is {plant.batch}")
         self.cfg = cfg
@@ -129,13 +142,21 @@ class PO4AOAgent:
             from ..control.linear import modal_basis
 
             modes = modal_basis(self.grid, self.n_modes)[0].to(torch.float32)
-        spec = TrainingSpec(cfg=cfg, mask=self.grid.mask.clone(), projector=projector.clone(), skip_gain=self.gain,
-                            seed=self.seed, trainer_factory=trainer_factory, modes=modes,
-                            delay=self.plant_delay)
+        spec = TrainingSpec(
+            cfg=cfg,
+            mask=self.grid.mask.clone(),
+            projector=projector.clone(),
+            skip_gain=self.gain,
+            seed=self.seed,
+            trainer_factory=trainer_factory,
+            modes=modes,
+            delay=self.plant_delay,
+        )
         self.training = make_training(self.mode, spec, self.warmup_buffer, self.replay_buffer, self.log)
         self.slot = self.training.slot
-        self.controller = PolicyController(self.training.policy_template, dev, compile=rt.compile,
-                                           cuda_graph=rt.cuda_graph)
+        self.controller = PolicyController(
+            self.training.policy_template, dev, compile=rt.compile, cuda_graph=rt.cuda_graph
+        )
         self.layout = self.controller.layout
         self._cand = torch.empty(self.layout.numel, dtype=torch.float32)
 
@@ -147,12 +168,22 @@ class PO4AOAgent:
         if rt.guard:
             ref = guard_reference if self._guard_ref_given else float("inf")
             fast = rt.guard_fast_factor or (rt.guard_free_fast_factor if self.free_running else 0.0)
-            self.guard = DivergenceGuard(ref, rt.guard_factor, rt.guard_frames, device=dev,
-                                         fast_factor=fast, fast_frames=rt.guard_fast_frames,
-                                         settle=rt.guard_settle)
-        self.path_guard = (PathSupervisor(self.controller, rt.path_guard_factor, rt.path_guard_frames,
-                                          settle=rt.guard_settle, log=self.log)
-                           if cfg.nn.linear_path and rt.path_guard_factor > 0 else None)
+            self.guard = DivergenceGuard(
+                ref,
+                rt.guard_factor,
+                rt.guard_frames,
+                device=dev,
+                fast_factor=fast,
+                fast_frames=rt.guard_fast_frames,
+                settle=rt.guard_settle,
+            )
+        self.path_guard = (
+            PathSupervisor(
+                self.controller, rt.path_guard_factor, rt.path_guard_frames, settle=rt.guard_settle, log=self.log
+            )
+            if cfg.nn.linear_path and rt.path_guard_factor > 0
+            else None
+        )
         self.pacer = Pacer(rt.hz) if rt.hz > 0 else None
         self.latency = LatencyRecorder(T) if rt.latency else None
         self.frame_hooks = list(frame_hooks)
@@ -195,8 +226,10 @@ class PO4AOAgent:
         if rl.warmup_noise_reference == "stroke":
             sigma = pct / 100.0
         elif self._integrator_level is None:
-            raise ValueError("rl.warmup_noise_reference = 'integrator' needs the integrator's ‖o‖² level: "
-                             "call set_guard_reference(level) before the warm-up (the main job does)")
+            raise ValueError(
+                "rl.warmup_noise_reference = 'integrator' needs the integrator's ‖o‖² level: "
+                "call set_guard_reference(level) before the warm-up (the main job does)"
+            )
         else:
             sigma = pct / 100.0 * (self._integrator_level / self.grid.n_valid) ** 0.5
         bound = self.cfg.safety.warmup_max_ratio
@@ -224,8 +257,12 @@ class PO4AOAgent:
         w = self.cfg.rl.warmup_episodes
         s0, s1 = self.warmup_sigma(0), self.warmup_sigma(max(w - 1, 0))
         g = self._noise_gain()
-        out = {"sigma_first": s0, "sigma_last": s1, "excess_first": s0 * s0 * self.grid.n_valid * g,
-               "delay_assumed": self.plant_delay is None}
+        out = {
+            "sigma_first": s0,
+            "sigma_last": s1,
+            "excess_first": s0 * s0 * self.grid.n_valid * g,
+            "delay_assumed": self.plant_delay is None,
+        }
         if self._integrator_level:
             lvl = self._integrator_level
             out["ratio_first"] = 1 + out["excess_first"] / lvl
@@ -237,8 +274,7 @@ class PO4AOAgent:
         self.loop.reset(self.seed)
 
     # -------------------------------------------------------------------- run
-    def run(self, episodes: int | None = None, checkpoint_every: int = 1, progress=None,
-            on_episode=None) -> list[dict]:
+    def run(self, episodes: int | None = None, checkpoint_every: int = 1, progress=None, on_episode=None) -> list[dict]:
         """Run until ``episodes`` episodes (default warm-up + ``rl.episodes``) are done, or Ctrl-C.
 
         The first Ctrl-C finishes the current episode (and, in sync mode, its training
@@ -255,8 +291,12 @@ class PO4AOAgent:
             rows.append(self._finish(row))
             if on_episode is not None:
                 on_episode(row)
-            if self.run_dir is not None and not self.stop_requested and self.episode % every == 0 \
-                    and self.episode < target:
+            if (
+                self.run_dir is not None
+                and not self.stop_requested
+                and self.episode % every == 0
+                and self.episode < target
+            ):
                 self.save_checkpoint()
 
         with self._sigint_finishes_episode():
@@ -282,11 +322,13 @@ class PO4AOAgent:
                         row.update(self.training.episode_done(self.episode + 1))
                         fit = row.get("linear_fit")
                         if fit:
-                            self.log(f"linear path fitted on {fit['episodes']} episodes ({fit['windows']} windows, "
-                                     f"delay {fit['delay']} from the {fit['delay_from']}) in {fit['fit_s']:.0f} s: "
-                                     f"held-out error {fit['held_out_error'] / fit['held_out_energy']:.3f} of the "
-                                     f"target's energy ({fit['held_out_base_error'] / fit['held_out_energy']:.3f} "
-                                     "without the predictor)")
+                            self.log(
+                                f"linear path fitted on {fit['episodes']} episodes ({fit['windows']} windows, "
+                                f"delay {fit['delay']} from the {fit['delay_from']}) in {fit['fit_s']:.0f} s: "
+                                f"held-out error {fit['held_out_error'] / fit['held_out_energy']:.3f} of the "
+                                f"target's energy ({fit['held_out_base_error'] / fit['held_out_energy']:.3f} "
+                                "without the predictor)"
+                            )
                         done(row)
                     self._info.update(bridge.stats())  # reported with the episode that follows it
                 self.interrupted = self.stop_requested and self.episode < target
@@ -303,8 +345,12 @@ class PO4AOAgent:
         next episode's history holds only fresh frames.
         """
         k = self.cfg.mdp.n_history
-        return LoopBridge(self.loop, self.fallback, min_frames=k + 1 + (self.plant_delay or 2),
-                          enabled=self.free_running and self.rt.keep_closed)
+        return LoopBridge(
+            self.loop,
+            self.fallback,
+            min_frames=k + 1 + (self.plant_delay or 2),
+            enabled=self.free_running and self.rt.keep_closed,
+        )
 
     @contextlib.contextmanager
     def _sigint_finishes_episode(self):
@@ -315,15 +361,20 @@ class PO4AOAgent:
         def on_signal(signum, frame):
             self.stop_requested = True
             name = signal.Signals(signum).name
-            self.log(f"{name}: stopping after this episode ({'Ctrl-C' if signum == signal.SIGINT else name} "
-                     "again to abort now)")
+            self.log(
+                f"{name}: stopping after this episode ({'Ctrl-C' if signum == signal.SIGINT else name} "
+                "again to abort now)"
+            )
             signal.signal(signum, _raise_interrupt)
 
         # SIGTERM (a service manager, kill) ends the run like Ctrl-C: the episode, a checkpoint, the DM safe.
         # A signal the run was started with ignored (``nohup po4ao run ... &``: a shell starts background jobs
         # with SIGINT ignored) stays ignored, as it is for the rest of the job
-        old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)
-               if signal.getsignal(s) is not signal.SIG_IGN}
+        old = {
+            s: signal.signal(s, on_signal)
+            for s in (signal.SIGINT, signal.SIGTERM)
+            if signal.getsignal(s) is not signal.SIG_IGN
+        }
         try:
             yield
         finally:
@@ -359,8 +410,10 @@ class PO4AOAgent:
             self.rejected_version = max(self.rejected_version, int(v))
             self.training.min_version = self.rejected_version
             self._info.setdefault("swap_rejected", []).append(f"v{v}: {reason}")
-            self.log(f"episode {self.episode}: rejected policy version {v}: {reason}; "
-                     f"keeping version {self.controller.version}")
+            self.log(
+                f"episode {self.episode}: rejected policy version {v}: {reason}; "
+                f"keeping version {self.controller.version}"
+            )
             return
         if self.path_guard is not None:
             self._info.update(self.path_guard.on_swap(self._cand, self.episode))
@@ -387,8 +440,13 @@ class PO4AOAgent:
             self.guard.factor = self.rt.guard_first_factor
         late_hook = self._late_rule() if guarded else None
         path_hook = self.path_guard.frame_hook() if self.path_guard is not None and phase == "po4ao" else None
-        hook = chain_hooks(self.guard.frame_hook if guarded else None, path_hook, late_hook, *self.frame_hooks,
-                           self.pacer.frame_hook if self.pacer is not None else None)
+        hook = chain_hooks(
+            self.guard.frame_hook if guarded else None,
+            path_hook,
+            late_hook,
+            *self.frame_hooks,
+            self.pacer.frame_hook if self.pacer is not None else None,
+        )
         if self.latency is not None:
             self.latency.clear()
         instrumented = self.pacer is not None or self.latency is not None or self.mode != "sync"
@@ -400,11 +458,23 @@ class PO4AOAgent:
         c0 = self._counters() if self._counters is not None else None
         tel = self.telemetry
         if tel is not None:  # the warm-up's and the integrator mode's actions are no policy's: version -1
-            tel.begin_episode(self.episode, phase, self.cfg.rl.episode_length, self.loop.t,
-                              policy_version=self.controller.version if phase == "po4ao" else -1,
-                              guard=self.guard if guarded else None)
-        res = self.loop.run(controller, self.cfg.rl.episode_length, recorder=buffer, progress=progress,
-                            frame_hook=hook, stamper=self.latency, tap=tel.tap if tel is not None else None)
+            tel.begin_episode(
+                self.episode,
+                phase,
+                self.cfg.rl.episode_length,
+                self.loop.t,
+                policy_version=self.controller.version if phase == "po4ao" else -1,
+                guard=self.guard if guarded else None,
+            )
+        res = self.loop.run(
+            controller,
+            self.cfg.rl.episode_length,
+            recorder=buffer,
+            progress=progress,
+            frame_hook=hook,
+            stamper=self.latency,
+            tap=tel.tap if tel is not None else None,
+        )
         if tel is not None:
             tel.end_episode(complete=True)
         if c0 is not None:
@@ -420,11 +490,16 @@ class PO4AOAgent:
             info["guard_tripped"] = self.guard.tripped
             if new:
                 info["guard_trip_frames"] = new
-                why = (f"more than {self.rt.guard_late_fraction:.0%} of the bench's frames late over "
-                       f"{self.rt.guard_late_window} frames: po4ao does not keep up"
-                       if info.get("guard_late_trip") == new[0] else self.guard.describe())
-                self.log(f"episode {self.episode}: divergence guard tripped at frame {new[0]} "
-                         f"({why}); integrator in control until the next accepted swap")
+                why = (
+                    f"more than {self.rt.guard_late_fraction:.0%} of the bench's frames late over "
+                    f"{self.rt.guard_late_window} frames: po4ao does not keep up"
+                    if info.get("guard_late_trip") == new[0]
+                    else self.guard.describe()
+                )
+                self.log(
+                    f"episode {self.episode}: divergence guard tripped at frame {new[0]} "
+                    f"({why}); integrator in control until the next accepted swap"
+                )
             if self.rt.guard_follow and self.guard.tripped:
                 # the fallback's frames start the frame after the trip (frame_hook(t) follows frame t)
                 self._follow_fallback_level(res.obs_sq[:, 0], 0 if tripped_before else new[0] - t_begin)
@@ -432,8 +507,13 @@ class PO4AOAgent:
         if phase != "warmup":
             row["policy_version"] = self.controller.version
         s = res.obs_sq[:, 0].double()
-        row.update(frames_total=(self.episode + 1) * self.cfg.rl.episode_length, cum_obs_sq=float(s.sum()),
-                   mean_obs_sq=float(s.mean()), control_s=res.wall_s, control_fps=res.frames / res.wall_s)
+        row.update(
+            frames_total=(self.episode + 1) * self.cfg.rl.episode_length,
+            cum_obs_sq=float(s.sum()),
+            mean_obs_sq=float(s.mean()),
+            control_s=res.wall_s,
+            control_fps=res.frames / res.wall_s,
+        )
         w = min(self.rt.guard_fast_frames, s.numel())
         if w:  # the episode's worst short stretch: what a fast divergence guard would have seen
             row["peak_obs_sq"] = float(s.unfold(0, w, 1).mean(1).max())
@@ -460,13 +540,18 @@ class PO4AOAgent:
         rt = self.rt
         if not (self.free_running and self._counters is not None and rt.guard_late_fraction > 0):
             return None
-        return late_hook(self._counters, self.guard, rt.guard_late_window, rt.guard_late_fraction,
-                         lambda t: self._info.__setitem__("guard_late_trip", t))
+        return late_hook(
+            self._counters,
+            self.guard,
+            rt.guard_late_window,
+            rt.guard_late_fraction,
+            lambda t: self._info.__setitem__("guard_late_trip", t),
+        )
 
     def _follow_fallback_level(self, obs_sq: torch.Tensor, first: int) -> None:
         """Set the guard's level to the fallback integrator's mean ‖o‖² over ``obs_sq[first + settle:]``."""
         settle = self.rt.guard_settle
-        tail = obs_sq[first + settle:].double()
+        tail = obs_sq[first + settle :].double()
         if tail.numel() < max(settle, 10):
             return  # too few settled integrator frames in this episode; the next one measures it
         level = float(tail.mean())
@@ -475,8 +560,10 @@ class PO4AOAgent:
         old = self.guard.reference
         self.guard.set_reference(level)
         self._info["guard_reference_followed"] = level
-        self.log(f"episode {self.episode}: the guard's level follows the fallback integrator: "
-                 f"{old:.4g} -> {level:.4g} (mean |o|^2 over its last {tail.numel()} frames)")
+        self.log(
+            f"episode {self.episode}: the guard's level follows the fallback integrator: "
+            f"{old:.4g} -> {level:.4g} (mean |o|^2 over its last {tail.numel()} frames)"
+        )
 
     def _finish(self, row: dict) -> dict:
         """Add the episode's events and timing, count the episode, append the metrics row."""
@@ -499,16 +586,28 @@ class PO4AOAgent:
     # ------------------------------------------------------------- checkpoints
     def _arch(self) -> dict:
         c = self.cfg
-        return {"n_history": c.mdp.n_history, "filters": c.nn.filters, "ensemble_size": c.nn.ensemble_size,
-                "grid": list(self.grid.shape), "n_valid": self.grid.n_valid, "policy_skip": c.nn.policy_skip,
-                "episode_length": c.rl.episode_length, "plant_delay_frames": self.plant_delay}
+        return {
+            "n_history": c.mdp.n_history,
+            "filters": c.nn.filters,
+            "ensemble_size": c.nn.ensemble_size,
+            "grid": list(self.grid.shape),
+            "n_valid": self.grid.n_valid,
+            "policy_skip": c.nn.policy_skip,
+            "episode_length": c.rl.episode_length,
+            "plant_delay_frames": self.plant_delay,
+        }
 
     def state_dict(self) -> dict:
         """Everything needed to continue the run (see :meth:`load_checkpoint`)."""
         return {
             "version": CHECKPOINT_VERSION,
-            "episode": self.episode, "trained": self.trained, "seed": self.seed,
-            "gain": self.gain, "n_modes": self.n_modes, "mode": self.mode, "arch": self._arch(),
+            "episode": self.episode,
+            "trained": self.trained,
+            "seed": self.seed,
+            "gain": self.gain,
+            "n_modes": self.n_modes,
+            "mode": self.mode,
+            "arch": self._arch(),
             "trainer": self.training.trainer_state(),
             "controller": {"flat": self.controller.flat.clone(), "version": self.controller.version},
             "slot": self.slot.state_dict(),
@@ -518,7 +617,8 @@ class PO4AOAgent:
             "loop": self.loop.get_state(),
             "realtime": {
                 "guard": self.guard.state_dict() if self.guard is not None else None,
-                "warm_levels": list(self._warm_levels), "rejected_version": self.rejected_version,
+                "warm_levels": list(self._warm_levels),
+                "rejected_version": self.rejected_version,
                 "swaps": dict(self.swaps),
                 "trainer_failures": getattr(self.training, "failures", 0),
                 "respawns": getattr(self.training, "respawns", 0),
@@ -533,8 +633,10 @@ class PO4AOAgent:
 
     def _check_arch(self, d: dict, path) -> None:
         if d.get("version") != CHECKPOINT_VERSION:
-            raise CheckpointError(f"{path}: checkpoint version {d.get('version')} != {CHECKPOINT_VERSION} "
-                                  "(written by another po4ao version)")
+            raise CheckpointError(
+                f"{path}: checkpoint version {d.get('version')} != {CHECKPOINT_VERSION} "
+                "(written by another po4ao version)"
+            )
         mine, theirs = self._arch(), d.get("arch", {})
         diff = {k: (theirs.get(k), v) for k, v in mine.items() if theirs.get(k) != v}
         if diff:
@@ -556,13 +658,16 @@ class PO4AOAgent:
         except CheckpointError:
             raise
         except KeyError as e:
-            raise CheckpointError(f"{path}: checkpoint has no {e.args[0]!r} entry (incomplete or from another "
-                                  "program)") from None
+            raise CheckpointError(
+                f"{path}: checkpoint has no {e.args[0]!r} entry (incomplete or from another program)"
+            ) from None
         except (RuntimeError, ValueError, TypeError, IndexError, AttributeError) as e:
             raise CheckpointError(f"{path}: checkpoint content does not load ({type(e).__name__}: {e})") from None
 
     def _load(self, d: dict, resume: bool, path) -> None:
-        bad = [n for n, t in d["trainer"]["policy"].items() if t.is_floating_point() and not bool(torch.isfinite(t).all())]
+        bad = [
+            n for n, t in d["trainer"]["policy"].items() if t.is_floating_point() and not bool(torch.isfinite(t).all())
+        ]
         bad += ["controller weights"] if resume and not bool(torch.isfinite(d["controller"]["flat"]).all()) else []
         if bad:
             raise CheckpointError(f"{path}: non-finite (NaN/Inf) policy weights in {', '.join(bad)}; refused")
@@ -582,8 +687,11 @@ class PO4AOAgent:
             self.controller.load_flat(d["controller"]["flat"], version=d["controller"]["version"])
             self.slot.load_state_dict(d["slot"])
             self.rejected_version = int(rt.get("rejected_version", 0))
-            if self.guard is not None and rt.get("guard") is not None and (
-                    not self._guard_ref_given or self.rt.guard_follow):  # a followed level outlives a resume
+            if (
+                self.guard is not None
+                and rt.get("guard") is not None
+                and (not self._guard_ref_given or self.rt.guard_follow)
+            ):  # a followed level outlives a resume
                 self.guard.load_state_dict(rt["guard"])
         else:
             if not self.trained:
@@ -591,4 +699,3 @@ class PO4AOAgent:
             self.episode = self.cfg.rl.warmup_episodes
             self.slot.write(policy_flat, self.slot.version + 1)
         self.training.min_version = max(self.controller.version, self.rejected_version)
-

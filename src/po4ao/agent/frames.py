@@ -11,8 +11,15 @@ import math
 
 __all__ = ["COUNTER_KEYS", "late_and_published", "frame_accounting", "late_hook"]
 
-COUNTER_KEYS = ("late_frames", "dropped_commands", "late_commands", "stale_frames", "dropped_frames", "torn_frames",
-                "timeouts")
+COUNTER_KEYS = (
+    "late_frames",
+    "dropped_commands",
+    "late_commands",
+    "stale_frames",
+    "dropped_frames",
+    "torn_frames",
+    "timeouts",
+)
 """Per-episode frame accounting copied from the plant's optional ``frame_counters()`` (differences)."""
 
 

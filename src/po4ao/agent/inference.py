@@ -105,8 +105,13 @@ class IncrementalStep:
         c = policy.conv1
         if getattr(policy, "arx_weight", None) is not None or getattr(policy, "lin_weight", None) is not None:
             return False  # their linear paths read the whole state
-        return (type(c) is torch.nn.Conv2d and c.groups == 1 and c.padding_mode == "zeros"
-                and c.in_channels == policy.layout.channels and c.bias is not None)
+        return (
+            type(c) is torch.nn.Conv2d
+            and c.groups == 1
+            and c.padding_mode == "zeros"
+            and c.in_channels == policy.layout.channels
+            and c.bias is not None
+        )
 
     def refresh(self) -> None:
         """Re-derive the split weights from the policy (after a weight or scale change)."""
@@ -120,7 +125,8 @@ class IncrementalStep:
         if self._known is None or self._known.shape != shape or self._known.device != o.device:
             with torch.inference_mode(False):  # a normal tensor: writable in and out of inference mode
                 self._known = torch.zeros(shape, dtype=o.dtype, device=o.device).contiguous(
-                    memory_format=torch.channels_last)
+                    memory_format=torch.channels_last
+                )
         return self._known
 
     def _compute_partial(self) -> None:
@@ -152,8 +158,9 @@ class IncrementalStep:
         if tok is None or tok[0] is not history or _versions(history) != tok[1:]:
             return False
         k, known = self.k, self._known
-        return (torch.equal(history.act_window()[:, k - 1], known[:, 2 * k - 1])
-                and torch.equal(history.obs_window()[:, k - 1], known[:, k - 1]))
+        return torch.equal(history.act_window()[:, k - 1], known[:, 2 * k - 1]) and torch.equal(
+            history.obs_window()[:, k - 1], known[:, k - 1]
+        )
 
     def act(self, history) -> torch.Tensor:
         """a_t ``(batch, H, W)`` from the history at frame t."""
@@ -196,8 +203,14 @@ class PolicyController:
         The incremental step in use, None for the full forward.
     """
 
-    def __init__(self, policy: torch.nn.Module, device="cpu", compile: str = "none", cuda_graph: bool = True,
-                 incremental: bool = True):
+    def __init__(
+        self,
+        policy: torch.nn.Module,
+        device="cpu",
+        compile: str = "none",
+        cuda_graph: bool = True,
+        incremental: bool = True,
+    ):
         self.device = torch.device(device)
         if self.device.type == "cuda" and not torch.cuda.is_available():
             raise RuntimeError(f"inference device {self.device} requested but CUDA is not available")
@@ -213,8 +226,9 @@ class PolicyController:
         self._static_in = None
         self._static_out = None
         self.backend = "eager"
-        use_inc = (incremental and compile == "none" and self.device.type == "cpu"
-                   and IncrementalStep.supports(self.policy))
+        use_inc = (
+            incremental and compile == "none" and self.device.type == "cpu" and IncrementalStep.supports(self.policy)
+        )
         self.incremental = IncrementalStep(self.policy) if use_inc else None
         self._reads_command = bool(getattr(self.policy, "lin_command", False))  # fixed: not looked up per frame
         if use_inc:
@@ -294,8 +308,9 @@ class PolicyController:
         s = history.state()
         if self._reads_command:
             if history.command is None:
-                raise RuntimeError("the policy's linear path reads the DM command: run it in a ControlLoop "
-                                   "(history.command is None)")
+                raise RuntimeError(
+                    "the policy's linear path reads the DM command: run it in a ControlLoop (history.command is None)"
+                )
             return self.policy(s, history.command)
         if self._fn is None:
             self._build(s)

@@ -86,8 +86,15 @@ class PathSupervisor:
         fb = PolicyController(c.policy, c.device, compile="none", cuda_graph=False)
         fb.load_flat(flat.clone(), version)
         self.fallback, self.fallback_version = fb, int(version)
-        self.guard = DivergenceGuard(self.level, self.factor, self.frames, device=c.device,
-                                     fast_factor=self.factor, fast_frames=self.frames, settle=self.settle)
+        self.guard = DivergenceGuard(
+            self.level,
+            self.factor,
+            self.frames,
+            device=c.device,
+            fast_factor=self.factor,
+            fast_frames=self.frames,
+            settle=self.settle,
+        )
 
     def on_swap(self, new_flat: torch.Tensor, episode: int) -> dict:
         """Call before the controller loads ``new_flat``; returns events for the episode row."""
@@ -97,14 +104,18 @@ class PathSupervisor:
         if self.fallback is None:
             level = self._last_level
             if level is None or not (math.isfinite(level) and level > 0):
-                self.log(f"episode {episode}: the linear path's first fit came before any policy episode: "
-                         "no CNN-only level to supervise it with (path supervisor off)")
+                self.log(
+                    f"episode {episode}: the linear path's first fit came before any policy episode: "
+                    "no CNN-only level to supervise it with (path supervisor off)"
+                )
                 return {}
             self.level = level
             self._make_fallback(self.controller.flat, self.controller.version)
-            self.log(f"episode {episode}: the linear path is on; the CNN-only policy (version "
-                     f"{self.fallback_version}, mean |o|^2 {level:.4g}) takes over if the mean |o|^2 over "
-                     f"{self.frames} frames exceeds {self.factor:g} x that")
+            self.log(
+                f"episode {episode}: the linear path is on; the CNN-only policy (version "
+                f"{self.fallback_version}, mean |o|^2 {level:.4g}) takes over if the mean |o|^2 over "
+                f"{self.frames} frames exceeds {self.factor:g} x that"
+            )
             return {"path_guard_level": level, "path_fit": new}
         was = self.guard.tripped
         self.guard.rearm()
@@ -133,16 +144,23 @@ class PathSupervisor:
             # the refit may use the episodes from the next one on: all of them after the change
             replay.fit_from.fill_(int(replay.count))
             info["path_guard_trip_frames"] = new
-            self.log(f"episode {episode}: the linear path's law went wrong (mean |o|^2 over {self.frames} frames "
-                     f"> {self.factor:g} x {self.level:.4g}) at frame {new[0]}: the CNN-only policy is in "
-                     "control until a refit on the data from here on")
+            self.log(
+                f"episode {episode}: the linear path's law went wrong (mean |o|^2 over {self.frames} frames "
+                f"> {self.factor:g} x {self.level:.4g}) at frame {new[0]}: the CNN-only policy is in "
+                "control until a refit on the data from here on"
+            )
         return info
 
     def state_dict(self) -> dict | None:
         if self.fallback is None:
             return {"last_level": self._last_level}
-        return {"last_level": self._last_level, "level": self.level, "flat": self.fallback.flat.clone(),
-                "version": self.fallback_version, "guard": self.guard.state_dict()}
+        return {
+            "last_level": self._last_level,
+            "level": self.level,
+            "flat": self.fallback.flat.clone(),
+            "version": self.fallback_version,
+            "guard": self.guard.state_dict(),
+        }
 
     def load_state_dict(self, d: dict | None) -> None:
         if not d:

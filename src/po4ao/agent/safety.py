@@ -19,8 +19,12 @@ import torch
 __all__ = ["check_weights", "DivergenceGuard", "GuardedController"]
 
 
-def check_weights(new: torch.Tensor, current: torch.Tensor | None, param_mask: torch.Tensor | None = None,
-                  max_norm_factor: float = 10.0) -> str | None:
+def check_weights(
+    new: torch.Tensor,
+    current: torch.Tensor | None,
+    param_mask: torch.Tensor | None = None,
+    max_norm_factor: float = 10.0,
+) -> str | None:
     """Why the flat weight vector ``new`` must be rejected, or None if it is acceptable."""
     if not bool(torch.isfinite(new).all()):
         n_bad = int((~torch.isfinite(new)).sum())
@@ -60,8 +64,16 @@ class DivergenceGuard:
         Loop frame counts at which the guard tripped.
     """
 
-    def __init__(self, reference: float, factor: float = 10.0, frames: int = 50, device="cpu",
-                 fast_factor: float = 0.0, fast_frames: int = 10, settle: int = 0):
+    def __init__(
+        self,
+        reference: float,
+        factor: float = 10.0,
+        frames: int = 50,
+        device="cpu",
+        fast_factor: float = 0.0,
+        fast_frames: int = 10,
+        settle: int = 0,
+    ):
         self.reference = float(reference)
         self.factor = float(factor)
         self.frames = int(frames)
@@ -134,8 +146,9 @@ class DivergenceGuard:
             if fast:
                 self._win_t[t % self.fast_frames] = torch.where(bad, torch.inf, sq)
                 self._n_win_t.add_(1)
-                trip = trip | ((self._n_win_t >= self.fast_frames)
-                               & (self._win_t.sum() > self.fast_frames * self.fast_threshold))
+                trip = trip | (
+                    (self._n_win_t >= self.fast_frames) & (self._win_t.sum() > self.fast_frames * self.fast_threshold)
+                )
             newly = trip & ~self._tripped_t
             self._trip_frame_t.masked_fill_(newly, t)
             self._tripped_t |= trip

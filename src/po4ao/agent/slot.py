@@ -66,8 +66,10 @@ class FlatLayout:
 
     def unflatten(self, flat: torch.Tensor) -> dict:
         """State dict of views into ``flat``."""
-        return {name: flat[o : o + _numel(shape)].view(shape)
-                for name, shape, o in zip(self.names, self.shapes, self.offsets)}
+        return {
+            name: flat[o : o + _numel(shape)].view(shape)
+            for name, shape, o in zip(self.names, self.shapes, self.offsets)
+        }
 
     def copy_into(self, module: torch.nn.Module, flat: torch.Tensor) -> None:
         """Write ``flat`` into ``module``'s parameters and buffers in place (same storage)."""
@@ -104,7 +106,7 @@ class WeightSlot:
             self.buf.share_memory_()
             self.meta.share_memory_()
 
-    def share_memory(self) -> "WeightSlot":
+    def share_memory(self) -> WeightSlot:
         """Move the storage to shared memory (a training process), keeping the content."""
         self.buf.share_memory_()
         self.meta.share_memory_()

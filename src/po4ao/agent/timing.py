@@ -46,8 +46,18 @@ class LatencyRecorder:
         self.n = 0
         self.e2e_valid[:] = False
 
-    def stamp(self, i: int, t_avail: int, t_start: int, t_inf: int, t_cmd: int, t_state: int, t_save: int,
-              t_pre: int = 0, t_pre_end: int = 0) -> None:
+    def stamp(
+        self,
+        i: int,
+        t_avail: int,
+        t_start: int,
+        t_inf: int,
+        t_cmd: int,
+        t_state: int,
+        t_save: int,
+        t_pre: int = 0,
+        t_pre_end: int = 0,
+    ) -> None:
         """Record frame ``i`` of the current run (ns); end to end is valid from the second frame.
 
         ``t_pre``, ``t_pre_end``: start and end of the controller's ``after_write`` (equal
@@ -56,7 +66,15 @@ class LatencyRecorder:
         if r < self.capacity:
             row = self.ns[r]
             row[AVAIL], row[START], row[INFER], row[CMD], row[STATE], row[SAVE], row[PRE], row[PRE_END] = (
-                t_avail, t_start, t_inf, t_cmd, t_state, t_save, t_pre, t_pre_end)
+                t_avail,
+                t_start,
+                t_inf,
+                t_cmd,
+                t_state,
+                t_save,
+                t_pre,
+                t_pre_end,
+            )
             self.e2e_valid[r] = i > 0
             self.n = r + 1
 
@@ -73,9 +91,14 @@ class LatencyRecorder:
 def _pct(x: np.ndarray) -> dict:
     if x.size == 0:
         return {"p50_us": None, "p99_us": None, "p999_us": None, "max_us": None, "jitter_us": None, "mean_us": None}
-    return {"p50_us": float(np.percentile(x, 50)), "p99_us": float(np.percentile(x, 99)),
-            "p999_us": float(np.percentile(x, 99.9)), "max_us": float(x.max()),
-            "jitter_us": float(x.std()), "mean_us": float(x.mean())}
+    return {
+        "p50_us": float(np.percentile(x, 50)),
+        "p99_us": float(np.percentile(x, 99)),
+        "p999_us": float(np.percentile(x, 99.9)),
+        "max_us": float(x.max()),
+        "jitter_us": float(x.std()),
+        "mean_us": float(x.mean()),
+    }
 
 
 def latency_stats(rec: LatencyRecorder, skip: int = 0) -> dict:
@@ -93,8 +116,13 @@ def latency_stats(rec: LatencyRecorder, skip: int = 0) -> dict:
         avail_prev[0] = np.nan
     e2e = (ns[:, CMD] - avail_prev)[valid] / 1e3
     out = {"frames": int(len(ns)), "e2e_frames": int(valid.sum()), **_pct(e2e)}
-    for name, a, b in (("inference", START, INFER), ("command", INFER, CMD), ("state", AVAIL, STATE),
-                       ("save", STATE, SAVE), ("after_write", PRE, PRE_END)):
+    for name, a, b in (
+        ("inference", START, INFER),
+        ("command", INFER, CMD),
+        ("state", AVAIL, STATE),
+        ("save", STATE, SAVE),
+        ("after_write", PRE, PRE_END),
+    ):
         d = (ns[:, b] - ns[:, a]) / 1e3
         out[f"{name}_us"] = float(d.mean()) if len(d) else None
         out[f"{name}_p50_us"] = float(np.median(d)) if len(d) else None
@@ -218,13 +246,16 @@ class CorePinning:
             self.control, self.training = cores[0], tuple(cores[1:])
             return
         if avail is None:
-            raise ValueError(f"realtime.pin_cores = {spec!r}: core pinning needs os.sched_setaffinity (Linux); "
-                             "use 'auto' or 'off'")
+            raise ValueError(
+                f"realtime.pin_cores = {spec!r}: core pinning needs os.sched_setaffinity (Linux); use 'auto' or 'off'"
+            )
         c, t = parsed
         missing = sorted({c, *t} - avail)
         if missing:
-            raise ValueError(f"realtime.pin_cores = {spec!r}: core(s) {missing} not available to this process "
-                             f"(available: {sorted(avail)})")
+            raise ValueError(
+                f"realtime.pin_cores = {spec!r}: core(s) {missing} not available to this process "
+                f"(available: {sorted(avail)})"
+            )
         self.control, self.training = c, t
 
     @property

@@ -46,8 +46,9 @@ import signal
 import threading
 import time
 import traceback
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, Callable
+from typing import Any
 
 import torch
 
@@ -56,8 +57,15 @@ from ..learning.trainer import Trainer
 from .slot import FlatLayout, WeightSlot
 from .timing import CorePinning
 
-__all__ = ["TrainingSpec", "SyncTraining", "ParallelTraining", "TrainingWorker", "make_training",
-           "serialise", "deserialise"]
+__all__ = [
+    "TrainingSpec",
+    "SyncTraining",
+    "ParallelTraining",
+    "TrainingWorker",
+    "make_training",
+    "serialise",
+    "deserialise",
+]
 
 STOP, EPISODES, ROUNDS, ROUND_EP, BUSY, FAILED, PID, HEARTBEAT = range(8)
 N_CTRL = 8
@@ -102,8 +110,9 @@ class TrainingSpec:
         extra = {} if self.modes is None else {"modes": self.modes}
         if self.cfg.nn.linear_path:
             extra["delay"] = self.delay
-        tr = self.trainer_factory(self.cfg, self.mask, self.projector, skip_gain=self.skip_gain, seed=self.seed,
-                                  **extra)
+        tr = self.trainer_factory(
+            self.cfg, self.mask, self.projector, skip_gain=self.skip_gain, seed=self.seed, **extra
+        )
         if state is not None:
             tr.load_state_dict(state)
         return tr
@@ -194,8 +203,17 @@ def worker_loop(args: _WorkerArgs, warm, replay, slot: WeightSlot, ctrl: torch.T
         ctrl[ROUNDS] += 1
         ctrl[ROUND_EP] = ep
         ctrl[BUSY] = 0
-        out.put({"kind": "round", "version": version, "episodes_seen": ep, "t_start": t_start,
-                 "t_end": time.monotonic(), "pretrain": pretrain, **stats})
+        out.put(
+            {
+                "kind": "round",
+                "version": version,
+                "episodes_seen": ep,
+                "t_start": t_start,
+                "t_end": time.monotonic(),
+                "pretrain": pretrain,
+                **stats,
+            }
+        )
         if args.snapshot_every and n_rounds % args.snapshot_every == 0:
             out.put({"kind": "snapshot", "version": version, "trainer": serialise(trainer.state_dict())})
 
@@ -268,15 +286,23 @@ class TrainingWorker:
             self.ctrl.share_memory_()
             ctx = torch.multiprocessing.get_context("spawn")
             self.queue = ctx.Queue()
-            self._handle = ctx.Process(target=_entry, args=(args, warm, replay, slot, self.ctrl, self.queue, True),
-                                       name="po4ao-trainer", daemon=True)
+            self._handle = ctx.Process(
+                target=_entry,
+                args=(args, warm, replay, slot, self.ctrl, self.queue, True),
+                name="po4ao-trainer",
+                daemon=True,
+            )
         else:
             self.queue = queue.Queue()
-            self._handle = threading.Thread(target=_entry, args=(args, warm, replay, slot, self.ctrl, self.queue, False),
-                                            name="po4ao-trainer", daemon=True)
+            self._handle = threading.Thread(
+                target=_entry,
+                args=(args, warm, replay, slot, self.ctrl, self.queue, False),
+                name="po4ao-trainer",
+                daemon=True,
+            )
         self.stopping = False
 
-    def start(self) -> "TrainingWorker":
+    def start(self) -> TrainingWorker:
         self._handle.start()
         return self
 
@@ -406,10 +432,17 @@ class ParallelTraining:
         if self.pinning.active and not self.pinning.pinned:
             self.pinning.pin_control()  # the calling thread runs the loop; restored by stop()
             self.log(f"core pinning: {self.pinning.describe()}")
-        args = _WorkerArgs(spec=self.spec, trainer_state=self.snapshot,
-                           first_version=max(self.slot.version, self.min_version), start_episodes=self._episodes,
-                           pretrain=pretrain, snapshot_every=self.snapshot_every, threads=self.rt.worker_threads,
-                           cores=self.pinning.training, nice=int(getattr(self.rt, "worker_nice", 0)))
+        args = _WorkerArgs(
+            spec=self.spec,
+            trainer_state=self.snapshot,
+            first_version=max(self.slot.version, self.min_version),
+            start_episodes=self._episodes,
+            pretrain=pretrain,
+            snapshot_every=self.snapshot_every,
+            threads=self.rt.worker_threads,
+            cores=self.pinning.training,
+            nice=int(getattr(self.rt, "worker_nice", 0)),
+        )
         self.worker = TrainingWorker(self.mode, args, self.warm, self.replay, self.slot).start()
         self._requested = None
         self._last_round = None

@@ -38,8 +38,11 @@ BACKENDS = ("embedded", "oopao")
 ENTRY_POINT_GROUP = "po4ao.backends"
 """Entry-point group in which installed distributions register plugin backends."""
 
-_BUILTIN = {"embedded": "po4ao.sim.system:AOSystem", "oopao": "po4ao.backends.oopao:OOPAOPlant",
-            "rtc": "po4ao.rtc.plant:RTCPlant"}  # rtc: a real bench over ImageStreamIO streams (--bench FILE)
+_BUILTIN = {
+    "embedded": "po4ao.sim.system:AOSystem",
+    "oopao": "po4ao.backends.oopao:OOPAOPlant",
+    "rtc": "po4ao.rtc.plant:RTCPlant",
+}  # rtc: a real bench over ImageStreamIO streams (--bench FILE)
 _OPTIONS = ("batch", "device", "identical_batch", "disturbance", "bench")
 
 
@@ -65,8 +68,10 @@ def _load(spec: str, backend: str):
     except ImportError as e:
         hint = " (the OOPAO backend needs the optional extra: pip install 'po4ao[oopao]')" if backend == "oopao" else ""
         if plugin and isinstance(e, ModuleNotFoundError) and e.name == mod_name.split(".")[0]:
-            hint = (f" (looked in the current directory {os.getcwd()} and on sys.path: run from the directory that "
-                    f"holds it, or set PYTHONPATH=<that directory>)")
+            hint = (
+                f" (looked in the current directory {os.getcwd()} and on sys.path: run from the directory that "
+                f"holds it, or set PYTHONPATH=<that directory>)"
+            )
         raise RuntimeError(f"backend {backend!r}: cannot import module {mod_name!r}: {e}{hint}") from e
     try:
         for part in attr.split("."):
@@ -115,10 +120,12 @@ def resolve_backend(backend: str):
         try:
             return ep.load()
         except ImportError as e:
-            raise RuntimeError(f"backend {backend!r}: cannot import entry point {ep.value!r} "
-                               f"(group {ENTRY_POINT_GROUP!r}): {e}") from e
-    raise ValueError(f"backend: unknown backend {backend!r} (known: {', '.join(known_backends())}; "
-                     "or 'package.module:Factory')")
+            raise RuntimeError(
+                f"backend {backend!r}: cannot import entry point {ep.value!r} (group {ENTRY_POINT_GROUP!r}): {e}"
+            ) from e
+    raise ValueError(
+        f"backend: unknown backend {backend!r} (known: {', '.join(known_backends())}; or 'package.module:Factory')"
+    )
 
 
 def _accepted(factory, options: dict) -> dict:
@@ -129,8 +136,11 @@ def _accepted(factory, options: dict) -> dict:
         return dict(options)
     if any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params.values()):
         return dict(options)
-    ok = {n for n, p in params.items() if p.kind in (inspect.Parameter.POSITIONAL_OR_KEYWORD,
-                                                       inspect.Parameter.KEYWORD_ONLY)}
+    ok = {
+        n
+        for n, p in params.items()
+        if p.kind in (inspect.Parameter.POSITIONAL_OR_KEYWORD, inspect.Parameter.KEYWORD_ONLY)
+    }
     return {k: v for k, v in options.items() if k in ok}
 
 
@@ -158,16 +168,26 @@ def parse_backend_args(items, key: str = "--backend-arg") -> dict:
         if not name.isidentifier():
             raise ConfigError(key, f"{item!r}: {name!r} is not a keyword argument name")
         if name in _OPTIONS:
-            raise ConfigError(key, f"{item!r}: po4ao passes {name!r} itself" +
-                              (" (use --bench)" if name == "bench" else " (use --device)" if name == "device" else ""))
+            raise ConfigError(
+                key,
+                f"{item!r}: po4ao passes {name!r} itself"
+                + (" (use --bench)" if name == "bench" else " (use --device)" if name == "device" else ""),
+            )
         if name in out:
             raise ConfigError(key, f"{item!r}: {name!r} given twice")
         out[name] = _parse_literal(text.strip())
     return out
 
 
-def make_plant(scenario, backend: str = "embedded", batch: int = 1, device="cpu", identical_batch: bool = False,
-               bench: str | None = None, options: dict | None = None):
+def make_plant(
+    scenario,
+    backend: str = "embedded",
+    batch: int = 1,
+    device="cpu",
+    identical_batch: bool = False,
+    bench: str | None = None,
+    options: dict | None = None,
+):
     """Build a pipeline for ``scenario`` on the named backend.
 
     Parameters
@@ -205,8 +225,10 @@ def make_plant(scenario, backend: str = "embedded", batch: int = 1, device="cpu"
 
     user_options = options
     if not isinstance(scenario, Scenario):
-        raise ValueError(f"scenario: expected a po4ao Scenario (e.g. po4ao.sim.get_scenario({scenario!r})), "
-                         f"got {type(scenario).__name__}")
+        raise ValueError(
+            f"scenario: expected a po4ao Scenario (e.g. po4ao.sim.get_scenario({scenario!r})), "
+            f"got {type(scenario).__name__}"
+        )
     problem = device_problem(str(device))
     if problem:
         raise ValueError(f"device: {problem}")
@@ -224,20 +246,27 @@ def make_plant(scenario, backend: str = "embedded", batch: int = 1, device="cpu"
             raise ValueError(f"backend: po4ao passes {', '.join(taken)} itself; not as a factory option")
         refused = sorted(set(extra) - set(_accepted(factory, extra)))
         if refused:
-            raise ValueError(f"backend: {backend!r} takes no keyword argument {', '.join(map(repr, refused))} "
-                             f"(--backend-arg {refused[0]}=...)")
+            raise ValueError(
+                f"backend: {backend!r} takes no keyword argument {', '.join(map(repr, refused))} "
+                f"(--backend-arg {refused[0]}=...)"
+            )
         options.update(extra)
     if getattr(scenario, "cascade", None) is not None:  # two-stage: replayed first-stage residuals
         if "disturbance" not in options:
-            raise ValueError(f"backend: {backend!r} takes no disturbance= and cannot run the cascade scenario "
-                             f"{scenario.name!r}")
+            raise ValueError(
+                f"backend: {backend!r} takes no disturbance= and cannot run the cascade scenario {scenario.name!r}"
+            )
         from ..sim.cascade import make_disturbance
 
         pupil_px = getattr(factory, "pupil_px", None)
         n_px = int(pupil_px(scenario)) if pupil_px is not None else (scenario.dm.n_act - 1) * scenario.wfs.px_per_subap
         options["disturbance"] = make_disturbance(
-            scenario, n_px, batch=int(options.get("batch", 1)), identical_batch=bool(identical_batch),
-            device=getattr(factory, "disturbance_device", device))
+            scenario,
+            n_px,
+            batch=int(options.get("batch", 1)),
+            identical_batch=bool(identical_batch),
+            device=getattr(factory, "disturbance_device", device),
+        )
     try:
         return factory(scenario, **options)
     except ImportError as e:  # e.g. OOPAO itself is imported when the plant is built

@@ -75,8 +75,13 @@ def import_oopao():
         from OOPAO.Source import Source
         from OOPAO.Telescope import Telescope
     return {
-        "Atmosphere": Atmosphere, "DeformableMirror": DeformableMirror, "MisRegistration": MisRegistration,
-        "Pyramid": Pyramid, "ShackHartmann": ShackHartmann, "Source": Source, "Telescope": Telescope,
+        "Atmosphere": Atmosphere,
+        "DeformableMirror": DeformableMirror,
+        "MisRegistration": MisRegistration,
+        "Pyramid": Pyramid,
+        "ShackHartmann": ShackHartmann,
+        "Source": Source,
+        "Telescope": Telescope,
     }
 
 
@@ -163,8 +168,12 @@ class OOPAOPlant:
     # ------------------------------------------------------------------ building
     def _build(self, radius_pitch: float) -> None:
         oo, sc = self._oo, self.scenario
-        self.tel = oo["Telescope"](resolution=self.n_px, diameter=self.D, samplingTime=1.0 / self.frame_rate,
-                                   centralObstruction=sc.telescope.obstruction)
+        self.tel = oo["Telescope"](
+            resolution=self.n_px,
+            diameter=self.D,
+            samplingTime=1.0 / self.frame_rate,
+            centralObstruction=sc.telescope.obstruction,
+        )
         self.ngs = oo["Source"](optBand="I", magnitude=0, display_properties=False)
         self.ngs.wavelength = sc.wfs.wavelength_nm * 1e-9
         pupil = np.asarray(self.tel.pupil, dtype=bool)
@@ -179,40 +188,59 @@ class OOPAOPlant:
         if a.enabled and self.disturbance is None:
             speeds = [float(v) * a.wind_scale for v in a.wind_speed_mps]
             dirs = [90.0 - float(d) for d in a.wind_dir_deg]
-            self.atm = oo["Atmosphere"](telescope=self.tel, r0=a.r0_m, L0=a.L0_m, windSpeed=speeds,
-                                        fractionalR0=list(a.cn2_fractions), windDirection=dirs,
-                                        altitude=[0.0] * len(a.cn2_fractions))
+            self.atm = oo["Atmosphere"](
+                telescope=self.tel,
+                r0=a.r0_m,
+                L0=a.L0_m,
+                windSpeed=speeds,
+                fractionalR0=list(a.cn2_fractions),
+                windDirection=dirs,
+                altitude=[0.0] * len(a.cn2_fractions),
+            )
             self.atm.initializeAtmosphere(self.tel)
 
         # DM: po4ao's circular valid-actuator mask, centred DM for the calibration
         r_out = radius_pitch * self.pitch * (1 + 1e-6)
-        self._dm_kwargs = dict(telescope=self.tel, nSubap=self.n_sub, mechCoupling=sc.dm.coupling,
-                               actuator_selection=[-1.0, r_out], print_dm_properties=False)
+        self._dm_kwargs = dict(
+            telescope=self.tel,
+            nSubap=self.n_sub,
+            mechCoupling=sc.dm.coupling,
+            actuator_selection=[-1.0, r_out],
+            print_dm_properties=False,
+        )
         self.dm_calib = oo["DeformableMirror"](**self._dm_kwargs)
         if int(self.dm_calib.nValidAct) != int(self.act_mask.sum()):
-            raise PipelineError(f"OOPAO selected {self.dm_calib.nValidAct} valid actuators, po4ao's mask has "
-                                f"{int(self.act_mask.sum())} (dm.mask_radius_pitch)")
+            raise PipelineError(
+                f"OOPAO selected {self.dm_calib.nValidAct} valid actuators, po4ao's mask has "
+                f"{int(self.act_mask.sum())} (dm.mask_radius_pitch)"
+            )
         self.dm = self.dm_calib
 
         w = sc.wfs
         if self.kind == "pyramid":
-            self.wfs = oo["Pyramid"](nSubap=self.n_sub, telescope=self.tel,
-                                     modulation=float(getattr(w, "modulation_lambda_over_d", 4.0)),
-                                     lightRatio=0.5, n_pix_separation=2, psfCentering=False,
-                                     postProcessing="slopesMaps")
+            self.wfs = oo["Pyramid"](
+                nSubap=self.n_sub,
+                telescope=self.tel,
+                modulation=float(getattr(w, "modulation_lambda_over_d", 4.0)),
+                lightRatio=0.5,
+                n_pix_separation=2,
+                psfCentering=False,
+                postProcessing="slopesMaps",
+            )
             self.wfs.compute_focal_plane = False
         else:
-            self.wfs = oo["ShackHartmann"](nSubap=self.n_sub, telescope=self.tel, lightRatio=w.min_illumination,
-                                           is_geometric=self.geometric_sh)
+            self.wfs = oo["ShackHartmann"](
+                nSubap=self.n_sub, telescope=self.tel, lightRatio=w.min_illumination, is_geometric=self.geometric_sh
+            )
         self.wfs.nJobs = 1
         self.n_signals = int(self.wfs.nSignal) if hasattr(self.wfs, "nSignal") else None
 
     def _measure_signal(self, coefs_m: np.ndarray | None, atm: bool) -> np.ndarray:
         """WFS signal for DM coefficients (m), with or without the atmosphere (no noise control)."""
         if atm and self.atm is not None:
-            self.ngs ** self.atm * self.tel
+            self.ngs**self.atm * self.tel
         else:
-            self.ngs ** self.tel
+            self.ngs**self.tel
         if coefs_m is not None:
             self.dm.coefs = coefs_m
             self.ngs * self.dm
@@ -227,12 +255,12 @@ class OOPAOPlant:
         nv = modes_if.shape[1]
         # KL modes from the Von Kármán covariance on a ~2 px/subaperture grid
         step = max(1, self.p // 2)
-        f2d = modes_if.reshape(self.n_px, self.n_px, nv)[step // 2::step, step // 2::step]
+        f2d = modes_if.reshape(self.n_px, self.n_px, nv)[step // 2 :: step, step // 2 :: step]
         nk = f2d.shape[0]
         c = (np.arange(self.n_px) + 0.5) * self.D / self.n_px - self.D / 2
-        ck = c[step // 2::step]
+        ck = c[step // 2 :: step]
         yy, xx = np.meshgrid(ck, ck, indexing="ij")
-        pk = self.pupil[step // 2::step, step // 2::step].ravel()
+        pk = self.pupil[step // 2 :: step, step // 2 :: step].ravel()
         f = f2d.reshape(nk * nk, nv)[pk] * self.stroke  # nm per unit command
         pts = np.stack([xx.ravel()[pk], yy.ravel()[pk]], 1)
         modes_t, self.kl_variances = kl_modes_von_karman(f, pts, sc.atmosphere.r0_m, sc.atmosphere.L0_m, nv)
@@ -247,9 +275,13 @@ class OOPAOPlant:
         m = sc.control.n_modes
         self.reconstructor = modal_reconstructor(self.interaction_matrix, modes_t, m)  # (n_valid, n_signals)
         self._rec_neg = (-self.reconstructor).numpy().astype(np.float32)
-        self.grid = ActuatorGrid(mask=torch.from_numpy(self.act_mask), pitch_m=self.pitch,
-                                 frame_rate_hz=self.frame_rate, stroke_nm=self.stroke,
-                                 modes=modes_t.to(torch.float32))
+        self.grid = ActuatorGrid(
+            mask=torch.from_numpy(self.act_mask),
+            pitch_m=self.pitch,
+            frame_rate_hz=self.frame_rate,
+            stroke_nm=self.stroke,
+            modes=modes_t.to(torch.float32),
+        )
         self.n_modes = m
 
         # noise for the closed loop
@@ -263,8 +295,9 @@ class OOPAOPlant:
         coefs = np.ascontiguousarray((-(commands.numpy().T * self.stroke_m)).astype(np.float32))  # m, (n_valid, k)
         return self._measure_signal(coefs, atm=False).reshape(-1, k).T
 
-    def set_misregistration(self, shift_x_pitch: float = 0.0, shift_y_pitch: float = 0.0,
-                            rotation_deg: float = 0.0) -> None:
+    def set_misregistration(
+        self, shift_x_pitch: float = 0.0, shift_y_pitch: float = 0.0, rotation_deg: float = 0.0
+    ) -> None:
         """Move the DM relative to the pupil and WFS (OOPAO ``MisRegistration``); no recalibration."""
         if shift_x_pitch == 0 and shift_y_pitch == 0 and rotation_deg == 0:
             self.dm = self.dm_calib
@@ -314,12 +347,12 @@ class OOPAOPlant:
             if self.disturbance is not None:
                 opd = self.disturbance.phase(self.t / self.frame_rate, self.scenario.atmosphere.wind_scale)
                 opd = opd.reshape(self.n_px, self.n_px).to("cpu", torch.float32).numpy() * 1e-9
-                self.ngs ** self.tel
+                self.ngs**self.tel
                 self.ngs.OPD_no_pupil = self.ngs.OPD_no_pupil + opd  # also sets ngs.OPD (pupil mask)
             elif self.atm is not None:
-                self.ngs ** self.atm * self.tel
+                self.ngs**self.atm * self.tel
             else:
-                self.ngs ** self.tel
+                self.ngs**self.tel
             atm_opd = np.array(self.ngs.OPD, dtype=np.float64)
             self.dm.coefs = (-self.stroke_m * applied).astype(np.float32)
             self.ngs * self.dm * self.wfs
@@ -337,14 +370,21 @@ class OOPAOPlant:
         for name, x in (("residual_rms_nm", res), ("open_loop_rms_nm", atm)):
             out[name] = torch.tensor([float(np.std(x[self.pupil]) * 1e9)], dtype=torch.float32)
         k = 2 * math.pi / self.scenario.science.wavelength_nm
-        out["strehl"] = torch.exp(-(k * out["residual_rms_nm"]) ** 2)
+        out["strehl"] = torch.exp(-((k * out["residual_rms_nm"]) ** 2))
         return out
 
     def describe(self) -> dict:
         """Physical summary of the system."""
         return {
-            "backend": "oopao", "wfs": self.kind, "n_act": self.n_act, "n_valid_act": self.grid.n_valid,
-            "n_signals": self.n_signals, "n_modes": self.n_modes, "pitch_m": self.pitch, "pupil_px": self.n_px,
-            "frame_rate_hz": self.frame_rate, "total_delay_frames": self.total_delay,
+            "backend": "oopao",
+            "wfs": self.kind,
+            "n_act": self.n_act,
+            "n_valid_act": self.grid.n_valid,
+            "n_signals": self.n_signals,
+            "n_modes": self.n_modes,
+            "pitch_m": self.pitch,
+            "pupil_px": self.n_px,
+            "frame_rate_hz": self.frame_rate,
+            "total_delay_frames": self.total_delay,
             "misregistration": self.misregistration,
         }

@@ -37,7 +37,6 @@ COMMAND_MODULES = (
 def emit_json(obj: dict) -> None:
     """Print ``obj`` as the last stdout line (non-finite floats become null)."""
 
-
     sys.stdout.write(json.dumps(json_safe(obj)) + "\n")
     sys.stdout.flush()
 
@@ -78,8 +77,9 @@ seed_int = _typed("seed", int, lambda v: 0 <= v <= MAX_SEED, "a seed in 0..2**62
 seed32_int = _typed("seed", int, lambda v: 0 <= v < 2**32, "a seed in 0..2**32-1")
 nonneg_float = _typed("nonneg_float", float, lambda v: math.isfinite(v) and v >= 0, "a finite number >= 0")
 pos_float = _typed("pos_float", float, lambda v: math.isfinite(v) and v > 0, "a finite number > 0")
-pitch_float = _typed("pitch", float, lambda v: math.isfinite(v) and abs(v) <= 2,
-                     "a fraction of the actuator pitch within ±2")
+pitch_float = _typed(
+    "pitch", float, lambda v: math.isfinite(v) and abs(v) <= 2, "a fraction of the actuator pitch within ±2"
+)
 
 
 def device_arg(text: str) -> str:
@@ -111,25 +111,53 @@ def add_scenario_args(p: argparse.ArgumentParser, backend: bool = True, typed_de
     configuration names the device keys in its own error).
     """
     p.add_argument("--scenario", default="ghost-like", help="scenario preset (default: ghost-like)")
-    p.add_argument("--extra-delay", type=nonneg_int, default=None,
-                   help="extra loop delay in frames (unknown to the controller)")
+    p.add_argument(
+        "--extra-delay", type=nonneg_int, default=None, help="extra loop delay in frames (unknown to the controller)"
+    )
     p.add_argument("--seed", type=seed_int, default=0, help="random seed (turbulence, noise, networks)")
-    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                   help="override a scenario field, e.g. --set atmosphere.wind_scale=0.5 (repeatable)")
+    p.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a scenario field, e.g. --set atmosphere.wind_scale=0.5 (repeatable)",
+    )
     if backend:
-        p.add_argument("--backend", default="embedded",
-                       help="plant backend: embedded (default), oopao, package.module:Factory, or an entry point "
-                            "of group po4ao.backends")
-        p.add_argument("--bench", default=None, metavar="FILE",
-                       help="bench description file for backends that take one (a real RTC)")
-        p.add_argument("--backend-arg", dest="backend_args", action="append", default=[], metavar="KEY=VALUE",
-                       help="keyword argument for the backend's factory, the value a TOML literal (3, 0.5, true, "
-                            "\"text\"; anything else is a string), e.g. --backend-arg n_act=16 (repeatable)")
-    p.add_argument("--device", default="cpu", type=device_arg if typed_device else str,
-                   help="torch device of the simulator and controller")
-    p.add_argument("--threads", type=nonneg_int, default=1,
-                   help="torch CPU threads (default 1: the loop's tensors are small, and a thread pool "
-                        "competing with other processes for the cores slows it down by orders of magnitude; 0 = torch default)")
+        p.add_argument(
+            "--backend",
+            default="embedded",
+            help="plant backend: embedded (default), oopao, package.module:Factory, or an entry point "
+            "of group po4ao.backends",
+        )
+        p.add_argument(
+            "--bench",
+            default=None,
+            metavar="FILE",
+            help="bench description file for backends that take one (a real RTC)",
+        )
+        p.add_argument(
+            "--backend-arg",
+            dest="backend_args",
+            action="append",
+            default=[],
+            metavar="KEY=VALUE",
+            help="keyword argument for the backend's factory, the value a TOML literal (3, 0.5, true, "
+            '"text"; anything else is a string), e.g. --backend-arg n_act=16 (repeatable)',
+        )
+    p.add_argument(
+        "--device",
+        default="cpu",
+        type=device_arg if typed_device else str,
+        help="torch device of the simulator and controller",
+    )
+    p.add_argument(
+        "--threads",
+        type=nonneg_int,
+        default=1,
+        help="torch CPU threads (default 1: the loop's tensors are small, and a thread pool "
+        "competing with other processes for the cores slows it down by orders of magnitude; 0 = torch default)",
+    )
     p.add_argument("--json", action="store_true", help="print a JSON summary as the last stdout line")
 
 
@@ -220,8 +248,11 @@ def main(argv: list[str] | None = None) -> int:
         if origin is not None:  # a plant's link to its hardware (ConnectionError, EIO, ...): a failure, named
             # a factory that cannot find its files is bad input (2); one that cannot connect, a failure (1)
             code = 2 if "factory" in origin and not isinstance(e, ConnectionError) else 1
-            print(f"po4ao: {'plant error' if code == 1 else 'error'}: {origin} raised {type(e).__name__}: "
-                  f"{str(e) or e.strerror or ''}", file=sys.stderr)
+            print(
+                f"po4ao: {'plant error' if code == 1 else 'error'}: {origin} raised {type(e).__name__}: "
+                f"{str(e) or e.strerror or ''}",
+                file=sys.stderr,
+            )
             return code
         if getattr(e, "filename", None) and e.strerror:  # "<file>: No such file or directory", not "[Errno 2] ..."
             print(f"po4ao: error: {e.filename}: {e.strerror}", file=sys.stderr)
@@ -240,8 +271,11 @@ def main(argv: list[str] | None = None) -> int:
         # a raising factory or plant: which backend, and what it raised; a ValueError is bad input only
         # from a factory (its options), from a running plant it is a failure
         code = 2 if isinstance(e, ValueError) and "factory" in origin else 1
-        print(f"po4ao: {'plant error' if code == 1 else 'error'}: {origin} raised {type(e).__name__}"
-              + (f": {first}" if first else ""), file=sys.stderr)
+        print(
+            f"po4ao: {'plant error' if code == 1 else 'error'}: {origin} raised {type(e).__name__}"
+            + (f": {first}" if first else ""),
+            file=sys.stderr,
+        )
         return code
     except KeyboardInterrupt:
         print("po4ao: interrupted", file=sys.stderr)
@@ -253,6 +287,9 @@ def main(argv: list[str] | None = None) -> int:
         tb = e.__traceback__
         while tb.tb_next is not None:
             tb = tb.tb_next
-        print(f"po4ao: plant error: {origin} raised {type(e).__name__}: {e} "
-              f"(at {tb.tb_frame.f_code.co_filename}:{tb.tb_lineno})", file=sys.stderr)
+        print(
+            f"po4ao: plant error: {origin} raised {type(e).__name__}: {e} "
+            f"(at {tb.tb_frame.f_code.co_filename}:{tb.tb_lineno})",
+            file=sys.stderr,
+        )
         return 1

@@ -12,5 +12,8 @@ __all__ = ["add_parser"]
 def add_parser(sub, bench) -> None:
     from ..monitor.cli import configure
 
-    configure(sub.add_parser("monitor", help="live web page of a run directory (local, read-only; also replays a "
-                                              "finished run)"))
+    configure(
+        sub.add_parser(
+            "monitor", help="live web page of a run directory (local, read-only; also replays a finished run)"
+        )
+    )

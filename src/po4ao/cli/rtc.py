@@ -11,8 +11,18 @@ import signal
 import sys
 import time
 
-from . import (ConfigError, add_scenario_args, emit_json, frames_int, nonneg_float, nonneg_int, pos_float, pos_int,
-               scenario_from_args, seed_int)
+from . import (
+    ConfigError,
+    add_scenario_args,
+    emit_json,
+    frames_int,
+    nonneg_float,
+    nonneg_int,
+    pos_float,
+    pos_int,
+    scenario_from_args,
+    seed_int,
+)
 
 __all__ = ["add_parser"]
 
@@ -59,12 +69,27 @@ def cmd_bench_emulator(args) -> int:
 
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, on_signal)
-    out = run_emulator(sc, seed=args.seed, directory=args.dir, prefix=args.prefix, fmt=args.format, hz=args.hz,
-                       frames=args.frames, idle_timeout_s=args.idle_timeout, bench_path=args.write_bench,
-                       device=args.device, stop=lambda: bool(stopping), log=lambda m: print(m, file=sys.stderr),
-                       spin_us=args.spin_us, port=args.port)
-    print(f"bench-emulator: {out['frames']} frames, {out['late_frames']} late, {out['dm_dropped']} DM commands "
-          f"dropped, {out['wall_s']:.2f} s", file=sys.stderr)
+    out = run_emulator(
+        sc,
+        seed=args.seed,
+        directory=args.dir,
+        prefix=args.prefix,
+        fmt=args.format,
+        hz=args.hz,
+        frames=args.frames,
+        idle_timeout_s=args.idle_timeout,
+        bench_path=args.write_bench,
+        device=args.device,
+        stop=lambda: bool(stopping),
+        log=lambda m: print(m, file=sys.stderr),
+        spin_us=args.spin_us,
+        port=args.port,
+    )
+    print(
+        f"bench-emulator: {out['frames']} frames, {out['late_frames']} late, {out['dm_dropped']} DM commands "
+        f"dropped, {out['wall_s']:.2f} s",
+        file=sys.stderr,
+    )
     if args.json:
         emit_json(out)
     return 0
@@ -74,9 +99,17 @@ def cmd_bench_emulator(args) -> int:
 def cmd_selftest(args) -> int:
     from ..jobs.rtc_selftest import selftest
 
-    out = selftest(frames=args.frames, scenario=args.scenario, overrides=args.overrides, seed=args.seed,
-                   gain=args.gain, fmt=args.format, spin_us=args.spin_us, port=args.port,
-                   log=lambda m: print(m, file=sys.stderr))
+    out = selftest(
+        frames=args.frames,
+        scenario=args.scenario,
+        overrides=args.overrides,
+        seed=args.seed,
+        gain=args.gain,
+        fmt=args.format,
+        spin_us=args.spin_us,
+        port=args.port,
+        log=lambda m: print(m, file=sys.stderr),
+    )
     keys = ("frames", "lost", "torn", "out_of_order", "bit_identical", "overhead_p50_us", "overhead_p99_us")
     for k in keys:
         v = out[k]
@@ -101,8 +134,11 @@ def cmd_check(args) -> int:
         o = plant.reset(None)
         t0 = time.perf_counter()
         c0 = plant.residual.cnt0
-        print(f"bench {args.bench}: residual {plant.residual.path} (cnt0 {c0}, {plant.residual.shape} "
-              f"{plant.residual.dtype}), DM {plant.dm.path}; |o_0| = {float(o.norm()):.4g}", file=sys.stderr)
+        print(
+            f"bench {args.bench}: residual {plant.residual.path} (cnt0 {c0}, {plant.residual.shape} "
+            f"{plant.residual.dtype}), DM {plant.dm.path}; |o_0| = {float(o.norm()):.4g}",
+            file=sys.stderr,
+        )
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             try:
@@ -115,16 +151,23 @@ def cmd_check(args) -> int:
         print(rep, file=sys.stderr)
         if rep.delay_frames is not None and plant.bench.delay_frames != rep.delay_frames:
             have = "has none" if plant.bench.delay_frames is None else f"says {plant.bench.delay_frames}"
-            print(f"  the bench file {have}: add 'delay_frames = {rep.delay_frames}' to its [grid] section (labels, "
-                  "checkpoints and the warm-up's expected excess use it)", file=sys.stderr)
+            print(
+                f"  the bench file {have}: add 'delay_frames = {rep.delay_frames}' to its [grid] section (labels, "
+                "checkpoints and the warm-up's expected excess use it)",
+                file=sys.stderr,
+            )
     else:
-        scores = ", ".join(f"{k} {v:+.2f}" for k, v in sorted(rep.orientation_scores.items(),
-                                                              key=lambda kv: -abs(kv[1]))[:4])
+        scores = ", ".join(
+            f"{k} {v:+.2f}" for k, v in sorted(rep.orientation_scores.items(), key=lambda kv: -abs(kv[1]))[:4]
+        )
         print(f"po4ao: plant error: {failed}", file=sys.stderr)
         print(f"  orientation: {rep.orientation} ({scores or 'no scores'})", file=sys.stderr)
     frames = d["frames"]
-    print(f"  {frames} frames in {wall:.2f} s ({frames / wall:.0f} frames/s), dropped {d['dropped']}, "
-          f"out of order {d['out_of_order']}, torn {d['torn']}", file=sys.stderr)
+    print(
+        f"  {frames} frames in {wall:.2f} s ({frames / wall:.0f} frames/s), dropped {d['dropped']}, "
+        f"out of order {d['out_of_order']}, torn {d['torn']}",
+        file=sys.stderr,
+    )
     if args.json:
         out = {"report": rep.to_dict(), "streams": d, "wall_s": wall}
         if failed is not None:
@@ -137,23 +180,36 @@ def add_parser(sub, bench) -> None:
     """Register ``bench-emulator`` and ``rtc {selftest, check}`` on ``sub``."""
     e = sub.add_parser("bench-emulator", help="the embedded simulator as a bench behind ImageStreamIO (or DAO) streams")
     add_scenario_args(e, backend=False)
-    e.add_argument("--port", default="isio", choices=["isio", "dao"],
-                   help="stream format: isio (ImageStreamIO v2.00, default) or dao (daoBase)")
-    e.add_argument("--dir", default=None,
-                   help="stream directory (default: isio $MILK_SHM_DIR, /milk/shm, /tmp; dao /tmp)")
-    e.add_argument("--prefix", default="po4ao", type=_stream_prefix,
-                   help="stream names PREFIX_residual, PREFIX_dm, PREFIX_metrics")
+    e.add_argument(
+        "--port",
+        default="isio",
+        choices=["isio", "dao"],
+        help="stream format: isio (ImageStreamIO v2.00, default) or dao (daoBase)",
+    )
+    e.add_argument(
+        "--dir", default=None, help="stream directory (default: isio $MILK_SHM_DIR, /milk/shm, /tmp; dao /tmp)"
+    )
+    e.add_argument(
+        "--prefix", default="po4ao", type=_stream_prefix, help="stream names PREFIX_residual, PREFIX_dm, PREFIX_metrics"
+    )
     e.add_argument("--format", default="vector", choices=["vector", "image"], help="residual and DM stream format")
     e.add_argument("--hz", type=pos_float, default=None, help="frame clock (default: lockstep, one frame per command)")
     e.add_argument("--frames", type=frames_int, default=None, help="stop after this many frames")
-    e.add_argument("--idle-timeout", type=pos_float, default=None, help="stop after this many seconds without a command")
+    e.add_argument(
+        "--idle-timeout", type=pos_float, default=None, help="stop after this many seconds without a command"
+    )
     e.add_argument("--write-bench", default=None, metavar="FILE", help="write a bench file for these streams")
-    e.add_argument("--spin-us", type=nonneg_float, default=0.0,
-                   help="busy-poll for a command this long before sleeping (and streams.spin_us of the bench file)")
+    e.add_argument(
+        "--spin-us",
+        type=nonneg_float,
+        default=0.0,
+        help="busy-poll for a command this long before sleeping (and streams.spin_us of the bench file)",
+    )
     e.set_defaults(func=cmd_bench_emulator)
 
-    r = sub.add_parser("rtc", help="real-time-controller port: selftest, check").add_subparsers(dest="rtc",
-                                                                                                 required=True)
+    r = sub.add_parser("rtc", help="real-time-controller port: selftest, check").add_subparsers(
+        dest="rtc", required=True
+    )
     s = r.add_parser("selftest", help="integrator through an emulator process vs in-process: lost, torn, bit-identical")
     s.add_argument("--frames", type=frames_int, default=2000, help="frames (default 2000)")
     s.add_argument("--scenario", default="tiny", help="scenario of the emulator (default tiny)")
@@ -162,13 +218,18 @@ def add_parser(sub, bench) -> None:
     s.add_argument("--gain", type=nonneg_float, default=0.4, help="integrator gain (default 0.4)")
     s.add_argument("--format", default="vector", choices=["vector", "image"])
     s.add_argument("--port", default="isio", choices=["isio", "dao"], help="stream format (default isio)")
-    s.add_argument("--spin-us", type=nonneg_float, default=0.0, help="busy-poll before sleeping, both sides (default 0)")
+    s.add_argument(
+        "--spin-us", type=nonneg_float, default=0.0, help="busy-poll before sleeping, both sides (default 0)"
+    )
     s.add_argument("--threads", type=nonneg_int, default=1)
     s.add_argument("--json", action="store_true")
     s.set_defaults(func=cmd_selftest)
 
-    c = r.add_parser("check", help="read frames from a bench, push a mode and an orientation probe: sign, delay, "
-                                    "orientation (check_pipeline)")
+    c = r.add_parser(
+        "check",
+        help="read frames from a bench, push a mode and an orientation probe: sign, delay, "
+        "orientation (check_pipeline)",
+    )
     c.add_argument("--bench", required=True, metavar="FILE", help="bench file (docs/rtc.md)")
     c.add_argument("--poke", type=pos_float, default=0.05, help="push amplitude, peak, normalised units (default 0.05)")
     c.add_argument("--max-delay", type=pos_int, default=10, help="longest delay searched for (frames)")

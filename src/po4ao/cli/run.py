@@ -17,16 +17,41 @@ from . import add_scenario_args, device_arg, emit_json, nonneg_float, nonneg_int
 __all__ = ["add_parser"]
 
 
-RESUME_FLAGS = ("episodes", "parallel", "realtime", "latency", "compile", "threads", "telemetry", "json", "monitor",
-                "monitor_port", "monitor_host")
+RESUME_FLAGS = (
+    "episodes",
+    "parallel",
+    "realtime",
+    "latency",
+    "compile",
+    "threads",
+    "telemetry",
+    "json",
+    "monitor",
+    "monitor_port",
+    "monitor_host",
+)
 """What ``--resume`` may change; every other flag is refused (the run's config.toml holds the rest)."""
 
-_NOT_WITH_RESUME = (("scenario", "--scenario"), ("seed", "--seed"), ("overrides", "--set"), ("extra_delay", "--extra-delay"),
-                    ("config", "--config"), ("preset", "--preset"), ("quick", "--quick"), ("backend", "--backend"),
-                    ("bench", "--bench"), ("backend_args", "--backend-arg"), ("out", "--out"), ("pretrained", "--pretrained"),
-                    ("overwrite", "--overwrite"), ("checkpoint_every", "--checkpoint-every"), ("device", "--device"),
-                    ("train_device", "--train-device"), ("heldout_frames", "--heldout-frames"),
-                    ("heldout_seeds", "--heldout-seeds"))
+_NOT_WITH_RESUME = (
+    ("scenario", "--scenario"),
+    ("seed", "--seed"),
+    ("overrides", "--set"),
+    ("extra_delay", "--extra-delay"),
+    ("config", "--config"),
+    ("preset", "--preset"),
+    ("quick", "--quick"),
+    ("backend", "--backend"),
+    ("bench", "--bench"),
+    ("backend_args", "--backend-arg"),
+    ("out", "--out"),
+    ("pretrained", "--pretrained"),
+    ("overwrite", "--overwrite"),
+    ("checkpoint_every", "--checkpoint-every"),
+    ("device", "--device"),
+    ("train_device", "--train-device"),
+    ("heldout_frames", "--heldout-frames"),
+    ("heldout_seeds", "--heldout-seeds"),
+)
 
 
 def build_run_config(args) -> RunConfig:
@@ -44,11 +69,13 @@ def build_run_config(args) -> RunConfig:
         scen_over.append(f"loop.extra_delay_frames={args.extra_delay}")
     if args.config:
         if args.preset is not None or args.quick:
-            raise ConfigError("preset", "--preset/--quick and --config exclude each other (the file holds the "
-                                        "hyper-parameters)")
+            raise ConfigError(
+                "preset", "--preset/--quick and --config exclude each other (the file holds the hyper-parameters)"
+            )
         base = read_config(args.config)
-        scenario = (get_scenario(args.scenario, scen_over) if args.scenario
-                    else apply_overrides(base.scenario, scen_over))
+        scenario = (
+            get_scenario(args.scenario, scen_over) if args.scenario else apply_overrides(base.scenario, scen_over)
+        )
         po = apply_overrides(base.po4ao, po_over)
         spec = base.run
         if any(o.split("=", 1)[0].strip().removeprefix("po4ao.") == "integrator.gain" for o in args.overrides):
@@ -106,9 +133,12 @@ def cmd_run(args) -> int:
     if args.resume:
         given = [flag for name, flag in _NOT_WITH_RESUME if getattr(args, name, None) not in (None, False, [])]
         if given:
-            raise ConfigError("resume", f"--resume continues the run as its config.toml says; {', '.join(given)} "
-                                        "cannot change it (allowed: --episodes, --parallel, --realtime, --latency, "
-                                        "--compile, --threads, --telemetry)")
+            raise ConfigError(
+                "resume",
+                f"--resume continues the run as its config.toml says; {', '.join(given)} "
+                "cannot change it (allowed: --episodes, --parallel, --realtime, --latency, "
+                "--compile, --threads, --telemetry)",
+            )
         cfg = None
         rt_over = _realtime_overrides(args)
         if args.episodes is not None or rt_over:
@@ -122,19 +152,35 @@ def cmd_run(args) -> int:
         out = args.out or f"runs/{time.strftime('%Y%m%d-%H%M%S')}-{cfg.scenario.name}-{cfg.po4ao.preset}"
     monitor = start_monitor(out, args.monitor_port, args.monitor_host) if getattr(args, "monitor", False) else None
     try:
-        summary = run_job(cfg, out, resume=bool(args.resume), pretrained=args.pretrained, progress=True,
-                          overwrite=bool(getattr(args, "overwrite", False)))
+        summary = run_job(
+            cfg,
+            out,
+            resume=bool(args.resume),
+            pretrained=args.pretrained,
+            progress=True,
+            overwrite=bool(getattr(args, "overwrite", False)),
+        )
     finally:
         if monitor is not None:
             stop_monitor(monitor)
     if summary.get("interrupted"):
-        print(f"interrupted ({summary.get('phase')}) after episode {summary['episodes_done']}; resume with: "
-              f"po4ao run --resume {summary['run_dir']}", file=sys.stderr)
+        print(
+            f"interrupted ({summary.get('phase')}) after episode {summary['episodes_done']}; resume with: "
+            f"po4ao run --resume {summary['run_dir']}",
+            file=sys.stderr,
+        )
         if args.json:
             emit_json(summary)
         return 130
-    keys = ("integrator_gain", "integrator_residual", "po4ao_residual", "ratio", "frames_to_beat_integrator",
-            "frames_to_90pct", "wall_s")
+    keys = (
+        "integrator_gain",
+        "integrator_residual",
+        "po4ao_residual",
+        "ratio",
+        "frames_to_beat_integrator",
+        "frames_to_90pct",
+        "wall_s",
+    )
     print("\n".join(f"{k:>26}: {summary.get(k)}" for k in keys), file=sys.stderr)
     print(f"run directory: {summary['run_dir']} (summary.md, learning_curve.png)", file=sys.stderr)
     if args.json:
@@ -161,8 +207,14 @@ def start_monitor(run_dir, port: int, host: str, timeout_s: float = 20.0):
             pass
 
     try:
-        proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, bufsize=1,
-                                preexec_fn=lower_priority if os.name == "posix" else None)
+        proc = subprocess.Popen(
+            cmd,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+            bufsize=1,
+            preexec_fn=lower_priority if os.name == "posix" else None,
+        )
     except OSError as e:
         print(f"warning: the monitor did not start ({e}); the run goes on without it", file=sys.stderr)
         return None
@@ -177,13 +229,16 @@ def start_monitor(run_dir, port: int, host: str, timeout_s: float = 20.0):
         first.set()
         rc = proc.wait()
         if rc not in (0, -15) and not stopping.is_set():  # not our terminate(): say so, the run goes on
-            print(f"warning: the monitor exited with status {rc}; the run goes on without it", file=sys.stderr,
-                  flush=True)
+            print(
+                f"warning: the monitor exited with status {rc}; the run goes on without it", file=sys.stderr, flush=True
+            )
 
     threading.Thread(target=relay, daemon=True).start()
     if not first.wait(timeout_s) or proc.poll() not in (None, 0):
-        print(f"warning: the monitor did not announce its URL (exit {proc.poll()}); the run goes on without it",
-              file=sys.stderr)
+        print(
+            f"warning: the monitor did not announce its URL (exit {proc.poll()}); the run goes on without it",
+            file=sys.stderr,
+        )
     return proc
 
 
@@ -207,9 +262,12 @@ def cmd_bench_train(args) -> int:
 
     out = bench_train(presets=args.preset, steps=args.steps, scenario_name=args.scenario, device=args.device)
     for row in out["rows"]:
-        print(f"{row['preset']:>6}: dynamics {row['dynamics_step_s'] * 1e3:8.1f} ms/step "
-              f"(loop {row['dynamics_step_loop_s'] * 1e3:8.1f}, speedup {row['ensemble_speedup']:.2f}x), "
-              f"policy {row['policy_step_s'] * 1e3:8.1f} ms/step", file=sys.stderr)
+        print(
+            f"{row['preset']:>6}: dynamics {row['dynamics_step_s'] * 1e3:8.1f} ms/step "
+            f"(loop {row['dynamics_step_loop_s'] * 1e3:8.1f}, speedup {row['ensemble_speedup']:.2f}x), "
+            f"policy {row['policy_step_s'] * 1e3:8.1f} ms/step",
+            file=sys.stderr,
+        )
     if args.json:
         emit_json(out)
     return 0
@@ -218,56 +276,111 @@ def cmd_bench_train(args) -> int:
 def presets_epilog() -> str:
     """The presets, one line each (name and the file's ``description``), for a parser's epilog."""
     width = max(len(n) for n in PRESETS)
-    lines = [textwrap.fill(p.description, 100, initial_indent=f"  {n:<{width}}  ", subsequent_indent=" " * (width + 4))
-             for n, p in PRESETS.items()]
-    return ("PO4AO presets (--preset NAME; the files src/po4ao/presets/NAME.toml; cpu is the default, --quick is "
-            "quick):\n" + "\n".join(lines))
+    lines = [
+        textwrap.fill(p.description, 100, initial_indent=f"  {n:<{width}}  ", subsequent_indent=" " * (width + 4))
+        for n, p in PRESETS.items()
+    ]
+    return (
+        "PO4AO presets (--preset NAME; the files src/po4ao/presets/NAME.toml; cpu is the default, --quick is "
+        "quick):\n" + "\n".join(lines)
+    )
 
 
 def add_parser(sub, bench) -> None:
     """Register ``run`` and ``bench train``."""
     # the raw formatter keeps the epilog's one line per preset (this parser has no description to rewrap)
-    p = sub.add_parser("run", help="the main job: best-gain integrator, then PO4AO, same scenario and seed",
-                       epilog=presets_epilog(), formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = sub.add_parser(
+        "run",
+        help="the main job: best-gain integrator, then PO4AO, same scenario and seed",
+        epilog=presets_epilog(),
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     add_scenario_args(p, typed_device=False)  # the configuration names device.inference/.training in its error
     # None = not given: a --config file or the run being resumed supplies these
     p.set_defaults(device=None, scenario=None, seed=None, backend=None)
-    p.add_argument("--preset", default=None, choices=list(PRESETS),
-                   help="PO4AO hyper-parameters, one of the presets listed below (default cpu)")
+    p.add_argument(
+        "--preset",
+        default=None,
+        choices=list(PRESETS),
+        help="PO4AO hyper-parameters, one of the presets listed below (default cpu)",
+    )
     p.add_argument("--config", default=None, help="TOML file with a RunConfig (e.g. a run's config.toml)")
     p.add_argument("--episodes", type=nonneg_int, default=None, help="PO4AO episodes after the warm-up")
-    p.add_argument("--out", default=None, help="run directory (default runs/<time>-<scenario>-<preset>); "
-                                                "a directory holding a run is refused unless --overwrite")
+    p.add_argument(
+        "--out",
+        default=None,
+        help="run directory (default runs/<time>-<scenario>-<preset>); "
+        "a directory holding a run is refused unless --overwrite",
+    )
     p.add_argument("--overwrite", action="store_true", help="replace the run in --out")
-    p.add_argument("--heldout-frames", type=nonneg_int, default=None,
-                   help="after training, the final policy frozen vs the integrator on held-out seeds, frames per "
-                        "seed (default 5000; 0 skips)")
-    p.add_argument("--heldout-seeds", type=seed_int, nargs="+", default=None, metavar="SEED",
-                   help="held-out seeds (default: seed + 1000, seed + 1001)")
-    p.add_argument("--quick", action="store_true",
-                   help="smoke-level budget (preset quick; 25-80 s on 2 CPU cores with --scenario tiny): shows the "
-                        "job runs end to end, not a result")
+    p.add_argument(
+        "--heldout-frames",
+        type=nonneg_int,
+        default=None,
+        help="after training, the final policy frozen vs the integrator on held-out seeds, frames per "
+        "seed (default 5000; 0 skips)",
+    )
+    p.add_argument(
+        "--heldout-seeds",
+        type=seed_int,
+        nargs="+",
+        default=None,
+        metavar="SEED",
+        help="held-out seeds (default: seed + 1000, seed + 1001)",
+    )
+    p.add_argument(
+        "--quick",
+        action="store_true",
+        help="smoke-level budget (preset quick; 25-80 s on 2 CPU cores with --scenario tiny): shows the "
+        "job runs end to end, not a result",
+    )
     p.add_argument("--resume", default=None, metavar="RUN_DIR", help="continue a run from its last checkpoint")
-    p.add_argument("--pretrained", default=None, metavar="RUN_DIR", help="start from a run's models and buffers, no warm-up")
+    p.add_argument(
+        "--pretrained", default=None, metavar="RUN_DIR", help="start from a run's models and buffers, no warm-up"
+    )
     p.add_argument("--train-device", default=None, help="training device (default: --device)")
     p.add_argument("--checkpoint-every", type=pos_int, default=None, help="episodes between checkpoints (default 5)")
-    p.add_argument("--parallel", default=None, choices=["sync", "thread", "process"],
-                   help="training between episodes (sync, the default) or in parallel with control (thread, process)")
-    p.add_argument("--realtime", type=nonneg_float, default=None, metavar="HZ",
-                   help="pace the simulated loop at HZ frames per second (GHOST: 350) and report whether each "
-                        "training round fits in its episode")
+    p.add_argument(
+        "--parallel",
+        default=None,
+        choices=["sync", "thread", "process"],
+        help="training between episodes (sync, the default) or in parallel with control (thread, process)",
+    )
+    p.add_argument(
+        "--realtime",
+        type=nonneg_float,
+        default=None,
+        metavar="HZ",
+        help="pace the simulated loop at HZ frames per second (GHOST: 350) and report whether each "
+        "training round fits in its episode",
+    )
     p.add_argument("--latency", action="store_true", help="record per-frame latency and report it per episode")
-    p.add_argument("--compile", default=None, choices=["none", "script", "compile"],
-                   help="inference path: eager, TorchScript trace or torch.compile")
-    p.add_argument("--telemetry", action="store_true",
-                   help="record every frame of every episode into RUN_DIR/telemetry (the [telemetry] section: "
-                        "--set telemetry.max_gb=..., keep_episodes, decimate; read with po4ao telemetry)")
-    p.add_argument("--monitor", action="store_true",
-                   help="serve the live monitor of this run (po4ao monitor RUN_DIR, its own process) while it runs; "
-                        "the URL is printed")
-    p.add_argument("--monitor-port", type=nonneg_int, default=8765, help="the monitor's port (default 8765; 0 = any free)")
-    p.add_argument("--monitor-host", default="127.0.0.1",
-                   help="the monitor's interface (default 127.0.0.1; another one prints a URL with a token)")
+    p.add_argument(
+        "--compile",
+        default=None,
+        choices=["none", "script", "compile"],
+        help="inference path: eager, TorchScript trace or torch.compile",
+    )
+    p.add_argument(
+        "--telemetry",
+        action="store_true",
+        help="record every frame of every episode into RUN_DIR/telemetry (the [telemetry] section: "
+        "--set telemetry.max_gb=..., keep_episodes, decimate; read with po4ao telemetry)",
+    )
+    p.add_argument(
+        "--monitor",
+        action="store_true",
+        help="serve the live monitor of this run (po4ao monitor RUN_DIR, its own process) while it runs; "
+        "the URL is printed",
+    )
+    p.add_argument(
+        "--monitor-port", type=nonneg_int, default=8765, help="the monitor's port (default 8765; 0 = any free)"
+    )
+    p.add_argument(
+        "--monitor-host",
+        default="127.0.0.1",
+        help="the monitor's interface (default 127.0.0.1; another one prints a URL with a token)",
+    )
     p.set_defaults(func=cmd_run)
 
     b = bench.add_parser("train", help="seconds per dynamics and policy step, grouped ensemble vs member loop")

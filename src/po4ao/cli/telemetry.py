@@ -17,9 +17,12 @@ def cmd_info(args) -> int:
     from ..telemetry.export import telemetry_info
 
     d = telemetry_info(args.run_dir)
-    print(f"{d['path']}: {d['episodes']} episodes, {d['frames']} frames, {_mb(d['bytes'])}"
-          f" ({d['superseded']} superseded, {d['evicted']} evicted, {d['incomplete']} incomplete, "
-          f"{d['dropped_chunks']} chunks / {d['dropped_frames']} frames dropped)", file=sys.stderr)
+    print(
+        f"{d['path']}: {d['episodes']} episodes, {d['frames']} frames, {_mb(d['bytes'])}"
+        f" ({d['superseded']} superseded, {d['evicted']} evicted, {d['incomplete']} incomplete, "
+        f"{d['dropped_chunks']} chunks / {d['dropped_frames']} frames dropped)",
+        file=sys.stderr,
+    )
     for k, p in sorted(d["phases"].items()):
         print(f"  {k:<22} episodes {p['first']}..{p['last']} ({p['episodes']}), {p['frames']} frames", file=sys.stderr)
     print(f"  fields: {', '.join(d['fields'])}", file=sys.stderr)
@@ -32,8 +35,11 @@ def cmd_export(args) -> int:
     from ..telemetry.export import export
 
     d = export(args.run_dir, args.format, args.out, episodes=args.episodes, phase=args.phase, stream=args.stream)
-    print(f"{d['out']}: {d['format']}, episodes {d['first_episode']}..{d['last_episode']} ({d['episodes']}), "
-          f"{d['frames']} frames, {_mb(d['bytes'])}", file=sys.stderr)
+    print(
+        f"{d['out']}: {d['format']}, episodes {d['first_episode']}..{d['last_episode']} ({d['episodes']}), "
+        f"{d['frames']} frames, {_mb(d['bytes'])}",
+        file=sys.stderr,
+    )
     if args.json:
         emit_json(d)
     return 0
@@ -51,14 +57,24 @@ def add_parser(sub, bench) -> None:
     i.set_defaults(func=cmd_info)
     e = tsub.add_parser("export", help="telemetry as an AOT FITS file (aotpy), npz or plain FITS arrays")
     e.add_argument("run_dir", metavar="RUN_DIR")
-    e.add_argument("--format", required=True, choices=list(FORMATS),
-                   help="aot: ESO's Adaptive Optics Telemetry standard (read back with aotpy); npz: arrays + meta "
-                        "json; fits: one HDU per field")
+    e.add_argument(
+        "--format",
+        required=True,
+        choices=list(FORMATS),
+        help="aot: ESO's Adaptive Optics Telemetry standard (read back with aotpy); npz: arrays + meta "
+        "json; fits: one HDU per field",
+    )
     e.add_argument("--out", required=True, metavar="FILE")
-    e.add_argument("--episodes", default=None, metavar="A:B", help="episodes A..B-1 (A:, :B, or one number; default all)")
+    e.add_argument(
+        "--episodes", default=None, metavar="A:B", help="episodes A..B-1 (A:, :B, or one number; default all)"
+    )
     e.add_argument("--phase", default=None, help="only this phase (warmup, po4ao, integrator)")
-    e.add_argument("--stream", default="main", choices=["main", "reference", "eval"],
-                   help="PO4AO's episodes (main, the default), the integrator reference's, or the held-out "
-                        "evaluation's (eval: integrator and frozen policy per seed)")
+    e.add_argument(
+        "--stream",
+        default="main",
+        choices=["main", "reference", "eval"],
+        help="PO4AO's episodes (main, the default), the integrator reference's, or the held-out "
+        "evaluation's (eval: integrator and frozen policy per seed)",
+    )
     e.add_argument("--json", action="store_true")
     e.set_defaults(func=cmd_export)

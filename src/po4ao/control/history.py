@@ -118,8 +118,9 @@ class CommandIntegrator:
         Commands are clipped to ``[-clip, clip]`` (normalised units, 1 = full stroke).
     """
 
-    def __init__(self, mask: torch.Tensor, batch: int, leak: float = 0.99, clip: float = 1.0,
-                 device="cpu", dtype=torch.float32):
+    def __init__(
+        self, mask: torch.Tensor, batch: int, leak: float = 0.99, clip: float = 1.0, device="cpu", dtype=torch.float32
+    ):
         if not 0 < leak <= 1:
             raise ValueError(f"leak must be in (0, 1], got {leak}")
         self.leak = float(leak)

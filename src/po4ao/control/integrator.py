@@ -5,7 +5,6 @@ The gain scan that tunes it is an experiment, in :mod:`po4ao.jobs.gain_scan`.
 
 from __future__ import annotations
 
-
 import torch
 
 from ..geometry import ActuatorGrid
@@ -23,8 +22,7 @@ class ModalNoise:
     maximum stroke.
     """
 
-    def __init__(self, grid: ActuatorGrid, n_modes: int, batch: int, seed: int = 0, device="cpu",
-                 dtype=torch.float32):
+    def __init__(self, grid: ActuatorGrid, n_modes: int, batch: int, seed: int = 0, device="cpu", dtype=torch.float32):
         self.grid = grid
         self.batch = batch
         rank = check_n_modes(grid, n_modes)  # n_modes, or n_valid for a zonal grid

@@ -52,9 +52,17 @@ from .history import CommandIntegrator
 from .ridge import DEFAULT_RIDGE, Moments, as_runs, held_out_error, positive_int, ridge_solve, split_runs
 
 __all__ = [
-    "DEFAULT_RIDGE", "modal_basis", "identify_delay", "PseudoOpenLoop", "PolRecorder", "LinearPredictor",
-    "fit_predictor", "fit_local_predictor", "LinearPredictiveController",
+    "DEFAULT_RIDGE",
+    "modal_basis",
+    "identify_delay",
+    "PseudoOpenLoop",
+    "PolRecorder",
+    "LinearPredictor",
+    "fit_predictor",
+    "fit_local_predictor",
+    "LinearPredictiveController",
 ]
+
 
 def modal_basis(grid: ActuatorGrid, n_modes: int) -> tuple[torch.Tensor, torch.Tensor]:
     """The controlled modes ``M`` and their pseudo-inverse ``B = M^†`` (float64, CPU).
@@ -125,8 +133,17 @@ class PseudoOpenLoop:
         ``(batch, n_act, n_act)`` the mirror of the loop's last command ``v_{t-1}``.
     """
 
-    def __init__(self, grid: ActuatorGrid, n_modes: int, delay: int, batch: int = 1, leak: float = 0.99,
-                 clip: float = 1.0, device="cpu", dtype=torch.float32):
+    def __init__(
+        self,
+        grid: ActuatorGrid,
+        n_modes: int,
+        delay: int,
+        batch: int = 1,
+        leak: float = 0.99,
+        clip: float = 1.0,
+        device="cpu",
+        dtype=torch.float32,
+    ):
         self.grid = grid
         self.delay = positive_int(delay, "delay")
         self.batch = positive_int(batch, "batch")
@@ -190,8 +207,9 @@ class PolRecorder:
     def __init__(self, inner, pol: PseudoOpenLoop, capacity: int):
         self.inner = inner
         self.pol = pol
-        self.buffer = torch.zeros((positive_int(capacity, "capacity"), pol.batch, pol.n_modes),
-                                  device=pol.device, dtype=pol.dtype)
+        self.buffer = torch.zeros(
+            (positive_int(capacity, "capacity"), pol.batch, pol.n_modes), device=pol.device, dtype=pol.dtype
+        )
         self.n = 0
 
     @property
@@ -317,10 +335,13 @@ def fit_predictor(pol, history: int, delay: int, ridge=DEFAULT_RIDGE, val_fracti
     val_windows = sum(max(r.shape[0] - length + 1, 0) for r in val_runs)
     frames = sum(r.shape[0] for r in runs)
     if windows < n * m or (val_windows < 1 and not single):
-        raise ConfigError("train_frames", f"{frames} POL frames in {len(runs)} run(s) give {windows} training and "
-                          f"{val_windows} held-out windows of {length} frames (history={n} + delay={d}); the fit "
-                          f"needs at least history x n_modes = {n * m} training windows and one held-out window: "
-                          "record more frames, or lower history")
+        raise ConfigError(
+            "train_frames",
+            f"{frames} POL frames in {len(runs)} run(s) give {windows} training and "
+            f"{val_windows} held-out windows of {length} frames (history={n} + delay={d}); the fit "
+            f"needs at least history x n_modes = {n * m} training windows and one held-out window: "
+            "record more frames, or lower history",
+        )
     fit, val = Moments(n, m), Moments(n, m)
     for r in fit_runs:
         fit.add(r, d)
@@ -346,17 +367,32 @@ def fit_predictor(pol, history: int, delay: int, ridge=DEFAULT_RIDGE, val_fracti
         scored = val
         val_err = errors.gather(0, best[None])[0] / val.windows
     return LinearPredictor(
-        weights_T=wt.float().contiguous(), history=n, delay=d, n_modes=m, ridge=lam_t,
-        val_error=val_err, val_energy=scored.energy / scored.windows,
-        persistence_error=scored.persist / scored.windows, fit_s=time.perf_counter() - t0, n_windows=total.windows,
-        info={"ridge_grid": list(ridge), "ridge_counts": [int((best == k).sum()) for k in range(len(ridge))],
-              "held_out_windows": 0 if single else scored.windows,
-              "held_out": "none (one ridge value: in-sample errors)" if single
-              else "last run" if len(runs) >= 2 else "tail of the run"})
+        weights_T=wt.float().contiguous(),
+        history=n,
+        delay=d,
+        n_modes=m,
+        ridge=lam_t,
+        val_error=val_err,
+        val_energy=scored.energy / scored.windows,
+        persistence_error=scored.persist / scored.windows,
+        fit_s=time.perf_counter() - t0,
+        n_windows=total.windows,
+        info={
+            "ridge_grid": list(ridge),
+            "ridge_counts": [int((best == k).sum()) for k in range(len(ridge))],
+            "held_out_windows": 0 if single else scored.windows,
+            "held_out": "none (one ridge value: in-sample errors)"
+            if single
+            else "last run"
+            if len(runs) >= 2
+            else "tail of the run",
+        },
+    )
 
 
-def fit_local_predictor(pol, grid: ActuatorGrid, history: int, delay: int, radius: int = 2,
-                        ridge=DEFAULT_RIDGE, val_fraction: float = 0.2) -> LinearPredictor:
+def fit_local_predictor(
+    pol, grid: ActuatorGrid, history: int, delay: int, radius: int = 2, ridge=DEFAULT_RIDGE, val_fraction: float = 0.2
+) -> LinearPredictor:
     """The spatially-local, translation-invariant variant: one small filter for every actuator.
 
     The zonal POL ``w_t = M c_t`` (an image on the actuator grid, zero outside the mask)
@@ -410,8 +446,10 @@ def fit_local_predictor(pol, grid: ActuatorGrid, history: int, delay: int, radiu
     length = n + d
     frames = sum(max(x.shape[0] - length + 1, 0) for x in fit_runs)
     if frames * grid.n_valid < n * f or (not single and sum(max(x.shape[0] - length + 1, 0) for x in val_runs) < 1):
-        raise ConfigError("train_frames", f"too few POL frames for history={n} + delay={d} (at least one window in "
-                                          "every training and held-out run)")
+        raise ConfigError(
+            "train_frames",
+            f"too few POL frames for history={n} + delay={d} (at least one window in every training and held-out run)",
+        )
     centre = torch.tensor([r * k + r])
     fit, val = Moments(n, f, centre), Moments(n, f, centre)
     for x in fit_runs:
@@ -426,21 +464,34 @@ def fit_local_predictor(pol, grid: ActuatorGrid, history: int, delay: int, radiu
     fit.merge(val)
     kernel = ridge_solve(fit, ridge[best])[:, 0]  # (n·k²,)
     scored = fit if single else val
-    err = (held_out_error(kernel[:, None], fit) / fit.windows) if single else errors[best:best + 1] / val.windows
+    err = (held_out_error(kernel[:, None], fit) / fit.windows) if single else errors[best : best + 1] / val.windows
     # the MIMO form: W_j = B (K_j ⋆ M), block j of W^T is (K_j ⋆ M)^T B^T
     kern = kernel.view(n, 1, 1, k, k)
     mimg = grid.to_image(modes.T)[:, None]  # (m, 1, H, W)
     wt = torch.zeros((n * m, m), dtype=torch.float64)
     for j in range(n):
         zm = torch.nn.functional.conv2d(mimg, kern[j], padding=r)[:, 0].flatten(1)[:, idx]  # (K_j ⋆ M)^T (m, n_valid)
-        wt[j * m:(j + 1) * m] = zm @ pinv.T
+        wt[j * m : (j + 1) * m] = zm @ pinv.T
     return LinearPredictor(
-        weights_T=wt.float().contiguous(), history=n, delay=d, n_modes=m, ridge=torch.full((m,), ridge[best]),
-        val_error=err, val_energy=scored.energy / scored.windows, persistence_error=scored.persist / scored.windows,
-        fit_s=time.perf_counter() - t0, n_windows=fit.windows,
-        info={"variant": "local", "radius": r, "ridge_grid": list(ridge), "ridge": ridge[best],
-              "kernel": kernel.view(n, k, k).float(), "held_out": "none" if single else "last run"
-              if len(runs) >= 2 else "tail of the run"})
+        weights_T=wt.float().contiguous(),
+        history=n,
+        delay=d,
+        n_modes=m,
+        ridge=torch.full((m,), ridge[best]),
+        val_error=err,
+        val_energy=scored.energy / scored.windows,
+        persistence_error=scored.persist / scored.windows,
+        fit_s=time.perf_counter() - t0,
+        n_windows=fit.windows,
+        info={
+            "variant": "local",
+            "radius": r,
+            "ridge_grid": list(ridge),
+            "ridge": ridge[best],
+            "kernel": kernel.view(n, k, k).float(),
+            "held_out": "none" if single else "last run" if len(runs) >= 2 else "tail of the run",
+        },
+    )
 
 
 # ------------------------------------------------------------------------ the controller
@@ -467,8 +518,10 @@ class LinearPredictiveController:
         if predictor.n_modes != pol.n_modes:
             raise ConfigError("n_modes", f"predictor has {predictor.n_modes} modes, the POL estimator {pol.n_modes}")
         if predictor.delay != pol.delay:
-            raise ConfigError("delay", f"predictor predicts {predictor.delay} frames ahead, the plant's delay "
-                                       f"(POL estimator) is {pol.delay}")
+            raise ConfigError(
+                "delay",
+                f"predictor predicts {predictor.delay} frames ahead, the plant's delay (POL estimator) is {pol.delay}",
+            )
         self.pol = pol
         self.grid = pol.grid
         b, m, dev, dt = pol.batch, pol.n_modes, pol.device, pol.dtype
@@ -476,7 +529,7 @@ class LinearPredictiveController:
         self._idx = pol._idx
         self._pred = torch.zeros((b, m), device=dev, dtype=dt)
         self._vvec = torch.zeros((b, self.grid.n_valid), device=dev, dtype=dt)
-        self._target = torch.zeros((b, self.grid.n_act ** 2), device=dev, dtype=dt)
+        self._target = torch.zeros((b, self.grid.n_act**2), device=dev, dtype=dt)
         self._action = torch.zeros((b,) + self.grid.shape, device=dev, dtype=dt)
         self._recorder = PolRecorder(None, pol, record) if record else None
         self.set_predictor(predictor)
@@ -509,7 +562,7 @@ class LinearPredictiveController:
         self._ring[:, self._p].copy_(c)  # double-written ring: the window is one contiguous slice
         self._ring[:, self._p + n].copy_(c)
         self._p = (self._p + 1) % n
-        x = self._ring[:, self._p: self._p + n].reshape(b, -1)  # oldest first, a view
+        x = self._ring[:, self._p : self._p + n].reshape(b, -1)  # oldest first, a view
         torch.mm(x, self._w_T, out=self._pred)  # ĉ_{t+d}
         torch.mm(self._pred, self._modes_T, out=self._vvec)
         self._target.index_copy_(1, self._idx, self._vvec)  # M ĉ as an image, zero outside the mask

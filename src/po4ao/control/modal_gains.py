@@ -23,7 +23,6 @@ DEFAULT_MODAL_GAINS = tuple(round(0.05 * i, 2) for i in range(1, 39))
 """Per-mode gain grid of :func:`optimise_modal_gains` (0.05 ... 1.9)."""
 
 
-
 @dataclass
 class ModalGains:
     """Per-mode integrator gains from :func:`optimise_modal_gains`.
@@ -49,8 +48,9 @@ class ModalGains:
     fit_s: float
 
 
-def optimise_modal_gains(pol, delay: int, leak: float = 0.99, gains=DEFAULT_MODAL_GAINS,
-                         settle: int = 200) -> ModalGains:
+def optimise_modal_gains(
+    pol, delay: int, leak: float = 0.99, gains=DEFAULT_MODAL_GAINS, settle: int = 200
+) -> ModalGains:
     """Optimise one integrator gain per mode on POL telemetry (Gendron & Léna 1994).
 
     For a linear sensor the modal closed loop is exactly replayable on the POL
@@ -78,8 +78,10 @@ def optimise_modal_gains(pol, delay: int, leak: float = 0.99, gains=DEFAULT_MODA
     runs = as_runs(pol)
     t_n = min(r.shape[0] for r in runs)
     if t_n <= settle + 1:
-        raise ConfigError("train_frames", f"the shortest POL run has {t_n} frames; the gain replay needs more than "
-                          f"settle={settle} + 1")
+        raise ConfigError(
+            "train_frames",
+            f"the shortest POL run has {t_n} frames; the gain replay needs more than settle={settle} + 1",
+        )
     c = torch.stack([r[:t_n] for r in runs]).float()  # (R, T, m)
     g = torch.tensor([float(x) for x in gains], dtype=torch.float32)
     if g.numel() == 0 or bool((g <= 0).any()):
@@ -132,7 +134,7 @@ class ModalIntegratorController:
         self._idx = grid.index.to(dev)
         self._vec = torch.zeros((self.batch, grid.n_valid), device=dev, dtype=dtype)
         self._out = torch.zeros((self.batch, grid.n_valid), device=dev, dtype=dtype)
-        self._action = torch.zeros((self.batch, grid.n_act ** 2), device=dev, dtype=dtype)
+        self._action = torch.zeros((self.batch, grid.n_act**2), device=dev, dtype=dtype)
 
     def reset(self) -> None:
         """Stateless (for symmetry with the other controllers)."""

@@ -24,6 +24,7 @@ Chosen per mode on held-out frames.  On ghost-like (24 frames x 300 modes) every
 of 1e-5..1e-2 is picked by some modes, and at +2 frames 71 modes picked 1e-2, the top
 of the grid then, hence 1e-1."""
 
+
 def positive_int(value, key: str, minimum: int = 1) -> int:
     """``value`` as an int ``>= minimum``, else :class:`ConfigError` naming ``key``."""
     try:
@@ -40,8 +41,11 @@ def as_runs(pol) -> list[torch.Tensor]:
         pol = [pol] if pol.ndim == 2 else list(pol.unbind(0))
     runs = [torch.as_tensor(r).detach().cpu().double() for r in pol]
     if not runs or any(r.ndim != 2 for r in runs) or len({r.shape[1] for r in runs}) != 1:
-        raise ConfigError("pol", "expects (runs, frames, m) or a list of (frames, m) POL runs with the same m, got "
-                          + ", ".join(str(tuple(r.shape)) for r in runs))
+        raise ConfigError(
+            "pol",
+            "expects (runs, frames, m) or a list of (frames, m) POL runs with the same m, got "
+            + ", ".join(str(tuple(r.shape)) for r in runs),
+        )
     return runs
 
 
@@ -81,17 +85,17 @@ class Moments:
         flat = c.reshape(-1, f)
         xx = xy = yy = None
         for k in range(length):
-            blk = flat[: s_n * rows].T @ flat[k * rows: (k + s_n) * rows]
+            blk = flat[: s_n * rows].T @ flat[k * rows : (k + s_n) * rows]
             for i in range(length - k):
                 j = i + k
                 if i > 0:
                     blk.addmm_(c[i - 1].T, c[j - 1], alpha=-1.0).addmm_(c[s_n + i - 1].T, c[s_n + j - 1])
                 if j < n:
-                    self.gram[i * f:(i + 1) * f, j * f:(j + 1) * f] += blk
+                    self.gram[i * f : (i + 1) * f, j * f : (j + 1) * f] += blk
                     if k:
-                        self.gram[j * f:(j + 1) * f, i * f:(i + 1) * f] += blk.T
+                        self.gram[j * f : (j + 1) * f, i * f : (i + 1) * f] += blk.T
                 elif j == length - 1 and i < n:
-                    self.cross[i * f:(i + 1) * f] += blk[:, tg]
+                    self.cross[i * f : (i + 1) * f] += blk[:, tg]
                 if k == 0 and i == n - 1:
                     xx = torch.diagonal(blk)[tg].clone()
                 if k == 0 and i == length - 1:
@@ -102,7 +106,7 @@ class Moments:
         self.persist += yy + xx - 2 * xy
         self.windows += s_n * rows
 
-    def merge(self, other: "Moments") -> None:
+    def merge(self, other: Moments) -> None:
         """Add ``other``'s statistics in place."""
         self.gram += other.gram
         self.cross += other.cross
@@ -120,6 +124,7 @@ def split_runs(runs, single: bool, val_fraction: float):
         return runs[:-1], runs[-1:]
     cut = int(round(runs[0].shape[0] * (1 - val_fraction)))
     return [runs[0][:cut]], [runs[0][cut:]]
+
 
 def ridge_solve(mo: Moments, lam: float, work: torch.Tensor | None = None) -> torch.Tensor:
     """``W^T`` ``(n·m, m)`` of the standardised ridge ``(G + λ diag(G)) W^T = X^T Y``.
@@ -146,5 +151,3 @@ def ridge_solve(mo: Moments, lam: float, work: torch.Tensor | None = None) -> to
 def held_out_error(wt: torch.Tensor, val: Moments) -> torch.Tensor:
     """Per-mode Σ (y - W x)² on the held-out windows, from their moments alone."""
     return val.energy - 2 * (wt * val.cross).sum(0) + (wt * (val.gram @ wt)).sum(0)
-
-

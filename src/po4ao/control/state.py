@@ -68,8 +68,9 @@ class StateLayout:
         return state[..., self.k, :, :]
 
     # ------------------------------------------------------------- building
-    def assemble(self, obs: torch.Tensor, act: torch.Tensor, out: torch.Tensor | None = None,
-                 dim: int = -3) -> torch.Tensor:
+    def assemble(
+        self, obs: torch.Tensor, act: torch.Tensor, out: torch.Tensor | None = None, dim: int = -3
+    ) -> torch.Tensor:
         """The state from ``obs`` (o_{t-k..t}, ``k + 1`` channels) and ``act`` (a_{t-k..t-1}).
 
         ``out`` (optional) receives the result without allocation (the history's buffer).
@@ -94,8 +95,9 @@ class StateLayout:
         a = self.actions(state)
         return torch.cat([o[..., 1:, :, :], obs.unsqueeze(-3), a[..., 1:, :, :], act.unsqueeze(-3)], dim=-3)
 
-    def windows(self, obs: torch.Tensor, act: torch.Tensor, episode: torch.Tensor,
-                t: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    def windows(
+        self, obs: torch.Tensor, act: torch.Tensor, episode: torch.Tensor, t: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Training windows ending at frame ``t`` of stored episodes.
 
         Parameters

@@ -59,8 +59,14 @@ RIDGE_STOP_RTOL = 1e-6
 """Relative held-out gain below which a smaller ridge counts as no gain (the descent stops):
 modes whose error is flat in ``λ`` (no signal to fit) otherwise keep the descent going."""
 
-__all__ = ["RIDGE_STOP_RTOL", "StateLinearFit", "modal_runs", "identify_delay_from_data", "fit_state_linear",
-           "StateLinearController"]
+__all__ = [
+    "RIDGE_STOP_RTOL",
+    "StateLinearFit",
+    "modal_runs",
+    "identify_delay_from_data",
+    "fit_state_linear",
+    "StateLinearController",
+]
 
 
 @dataclass
@@ -107,7 +113,9 @@ class StateLinearFit:
     leak: float = 1.0
 
 
-def modal_runs(buffers, pinv: torch.Tensor, mask: torch.Tensor, first_episode=None) -> list[tuple[torch.Tensor, torch.Tensor]]:
+def modal_runs(
+    buffers, pinv: torch.Tensor, mask: torch.Tensor, first_episode=None
+) -> list[tuple[torch.Tensor, torch.Tensor]]:
     """The complete episodes of replay buffers as modal runs.
 
     Parameters
@@ -186,25 +194,32 @@ def identify_delay_from_data(runs, max_delay: int = 8) -> int:
         n = a.shape[0]
         if n <= J:
             continue
-        dy = o[J: n + 1] - o[J - 1: n]  # o_{t+1} - o_t for t = J-1 .. n-1: (n - J + 1, m)
-        lags = torch.stack([a[J - 1 - j: n - j] for j in range(J)] + [o[J - 1 - j: n - j] for j in range(J)])
+        dy = o[J : n + 1] - o[J - 1 : n]  # o_{t+1} - o_t for t = J-1 .. n-1: (n - J + 1, m)
+        lags = torch.stack([a[J - 1 - j : n - j] for j in range(J)] + [o[J - 1 - j : n - j] for j in range(J)])
         flat = lags.reshape(2 * J, -1)
         xtx += flat @ flat.T
         xty += flat @ dy.reshape(-1)
     if float(torch.diagonal(xtx).min()) <= 0:
-        raise ConfigError("delay", f"no telemetry to identify the delay from (episodes longer than {J} frames "
-                                   "with non-zero actions are needed)")
+        raise ConfigError(
+            "delay",
+            f"no telemetry to identify the delay from (episodes longer than {J} frames "
+            "with non-zero actions are needed)",
+        )
     beta = torch.linalg.lstsq(xtx, xty[:, None]).solution[:J, 0]
     j = int(beta.argmin())
     if float(beta[j]) > -0.5:
-        raise ConfigError("delay", "the delay could not be identified from the telemetry: the response of "
-                                   f"o_(t+1) - o_t to a_(t-j), j = 0..{J - 1}, is {[round(float(x), 3) for x in beta]}"
-                                   " with no lag near -1; give the plant's delay")
+        raise ConfigError(
+            "delay",
+            "the delay could not be identified from the telemetry: the response of "
+            f"o_(t+1) - o_t to a_(t-j), j = 0..{J - 1}, is {[round(float(x), 3) for x in beta]}"
+            " with no lag near -1; give the plant's delay",
+        )
     return j + 1
 
 
-def _features(o: torch.Tensor, a: torch.Tensor, k: int, d: int, v: torch.Tensor | None = None,
-              levels: int = 0) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+def _features(
+    o: torch.Tensor, a: torch.Tensor, k: int, d: int, v: torch.Tensor | None = None, levels: int = 0
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Windows of one run: features ``(N, (H + levels)·m)``, predictor target ``(N, m)``, full target ``a*`` ``(N, m)``.
 
     Window ``t = k .. L - d`` (``L`` actions): ``Δ_s`` for ``s = t-H+1 .. t`` oldest first,
@@ -218,13 +233,13 @@ def _features(o: torch.Tensor, a: torch.Tensor, k: int, d: int, v: torch.Tensor 
     if last < k:
         f = (h + levels) * m
         return o.new_zeros((0, f)), o.new_zeros((0, m)), o.new_zeros((0, m))
-    delta = o[d: L + 1] - o[d - 1: L] + a[0: L - d + 1]  # Δ_s for s = d .. L
+    delta = o[d : L + 1] - o[d - 1 : L] + a[0 : L - d + 1]  # Δ_s for s = d .. L
     # windows t = k .. last use Δ_{t-h+1 .. t}: rows t-h+1-d .. t-d of delta
     x = delta[: last - d + 1].unfold(0, h, 1).transpose(1, 2).reshape(-1, h * m)
     if levels:
-        pol = o[d - 1: L + 1] + v[: L - d + 2]  # p_s for s = d-1 .. L (row s-d+1)
+        pol = o[d - 1 : L + 1] + v[: L - d + 2]  # p_s for s = d-1 .. L (row s-d+1)
         # windows t = k .. last use p_{t-N+1 .. t}: rows t-N+2-d .. t-d+1
-        xp = pol[k - levels + 2 - d: last - d + 2].unfold(0, levels, 1).transpose(1, 2).reshape(-1, levels * m)
+        xp = pol[k - levels + 2 - d : last - d + 2].unfold(0, levels, 1).transpose(1, 2).reshape(-1, levels * m)
         x = torch.cat([x, xp], dim=1)
     y, star = _targets(o, a, k, d)
     return x, y, star
@@ -246,16 +261,17 @@ def _layout(k: int, d: int, levels: int = 0) -> list[tuple[int, int]]:
     return [(0, i) for i in range(k - d + 1)] + [(1, k - levels + 2 - d + i) for i in range(levels)]
 
 
-def _channels(o: torch.Tensor, a: torch.Tensor, k: int, d: int, v: torch.Tensor | None = None,
-              levels: int = 0) -> tuple[list[torch.Tensor], int]:
+def _channels(
+    o: torch.Tensor, a: torch.Tensor, k: int, d: int, v: torch.Tensor | None = None, levels: int = 0
+) -> tuple[list[torch.Tensor], int]:
     """The windows of :func:`_features` as lagged copies of (:func:`_layout`) the series
     ``Δ_s`` for ``s = d .. L`` and, with ``levels``, ``p_s`` for ``s = d-1 .. L`` (each
     ``(rows, m)``), without forming them.  Returns the series and the number of windows.
     """
     L = a.shape[0]
-    series = [o[d: L + 1] - o[d - 1: L] + a[0: L - d + 1]]
+    series = [o[d : L + 1] - o[d - 1 : L] + a[0 : L - d + 1]]
     if levels:
-        series.append(o[d - 1: L + 1] + v[: L - d + 2])
+        series.append(o[d - 1 : L + 1] + v[: L - d + 2])
     return series, max(L - d - k + 1, 0)
 
 
@@ -276,7 +292,7 @@ class _Dense:
         self.star += star.pow(2).sum(0)
         self.windows += x.shape[0]
 
-    def merge(self, other: "_Dense") -> None:
+    def merge(self, other: _Dense) -> None:
         self.gram += other.gram
         self.cross += other.cross
         self.energy += other.energy
@@ -310,7 +326,7 @@ class _Lagged:
         m, chans, mo = self.m, self.chans, self.moments
         self.runs.append((series, nw))
         for c, (s_, o_) in enumerate(chans):
-            mo.cross[c * m: (c + 1) * m].addmm_(series[s_][o_: o_ + nw].T, y)
+            mo.cross[c * m : (c + 1) * m].addmm_(series[s_][o_ : o_ + nw].T, y)
         mo.energy += y.pow(2).sum(0)
         mo.star += star.pow(2).sum(0)
         mo.windows += nw
@@ -328,20 +344,22 @@ class _Lagged:
         for (s1, s2, lag), blocks in diagonals.items():
             blocks.sort()
             q0, q1 = blocks[0][0], blocks[-1][0]
-            acc = (torch.cat([z[s1][q0: q0 + n] for z, n in self.runs]).T
-                   @ torch.cat([z[s2][q0 + lag: q0 + lag + n] for z, n in self.runs]))[None]
+            acc = (
+                torch.cat([z[s1][q0 : q0 + n] for z, n in self.runs]).T
+                @ torch.cat([z[s2][q0 + lag : q0 + lag + n] for z, n in self.runs])
+            )[None]
             if q1 > q0:  # block at q: the frames q0+n .. q+n-1 of each run enter, q0 .. q-1 leave
-                enter1 = torch.stack([z[s1][q0 + n: q1 + n] for z, n in self.runs], dim=1)  # (q1-q0, runs, m)
-                enter2 = torch.stack([z[s2][q0 + lag + n: q1 + lag + n] for z, n in self.runs], dim=1)
-                leave1 = torch.stack([z[s1][q0: q1] for z, _ in self.runs], dim=1)
-                leave2 = torch.stack([z[s2][q0 + lag: q1 + lag] for z, _ in self.runs], dim=1)
+                enter1 = torch.stack([z[s1][q0 + n : q1 + n] for z, n in self.runs], dim=1)  # (q1-q0, runs, m)
+                enter2 = torch.stack([z[s2][q0 + lag + n : q1 + lag + n] for z, n in self.runs], dim=1)
+                leave1 = torch.stack([z[s1][q0:q1] for z, _ in self.runs], dim=1)
+                leave2 = torch.stack([z[s2][q0 + lag : q1 + lag] for z, _ in self.runs], dim=1)
                 step = enter1.transpose(1, 2) @ enter2 - leave1.transpose(1, 2) @ leave2
                 acc = torch.cat([acc, acc + step.cumsum(0)])
             for o1, c1, c2 in blocks:
                 b = acc[o1 - q0]
-                mo.gram[c1 * m: (c1 + 1) * m, c2 * m: (c2 + 1) * m] = b
+                mo.gram[c1 * m : (c1 + 1) * m, c2 * m : (c2 + 1) * m] = b
                 if c2 != c1:
-                    mo.gram[c2 * m: (c2 + 1) * m, c1 * m: (c1 + 1) * m] = b.T
+                    mo.gram[c2 * m : (c2 + 1) * m, c1 * m : (c1 + 1) * m] = b.T
         return mo
 
 
@@ -360,7 +378,7 @@ def _dense_weight(kh: torch.Tensor, k: int, d: int, m: int, levels: int = 0, lea
     for j in range(1, d):
         w[2 * k + 1 - j] -= eye  # a_{t-j}
     if levels:
-        lb = kh[h * m:].reshape(levels, m, m)
+        lb = kh[h * m :].reshape(levels, m, m)
         for i in range(levels):  # p_s = o_s + v_q, q = s - d, s = t-N+1+i (times relative to t = 0)
             s_, q = i + 1 - levels, i + 1 - levels - d
             w[k + s_] += lb[i]
@@ -371,9 +389,17 @@ def _dense_weight(kh: torch.Tensor, k: int, d: int, m: int, levels: int = 0, lea
     return w.reshape(-1, m)
 
 
-def fit_state_linear(runs, k: int, delay: int | None = None, ridge=DEFAULT_RIDGE, val_every: int = 5,
-                     max_delay: int = 8, levels: int = 0, leak: float = 0.99,
-                     full_grid: bool = False) -> StateLinearFit:
+def fit_state_linear(
+    runs,
+    k: int,
+    delay: int | None = None,
+    ridge=DEFAULT_RIDGE,
+    val_every: int = 5,
+    max_delay: int = 8,
+    levels: int = 0,
+    leak: float = 0.99,
+    full_grid: bool = False,
+) -> StateLinearFit:
     """Fit the structured state-space law of the module docstring on modal runs.
 
     Parameters
@@ -426,11 +452,14 @@ def fit_state_linear(runs, k: int, delay: int | None = None, ridge=DEFAULT_RIDGE
     h = k - d + 1
     levels = int(levels)
     if not 0 <= levels <= k - d + 2:
-        raise ConfigError("nn.linear_path_levels", f"must be in 0..k - d + 2 = {k - d + 2} (k = {k}, delay {d}), "
-                                                   f"got {levels}")
+        raise ConfigError(
+            "nn.linear_path_levels", f"must be in 0..k - d + 2 = {k - d + 2} (k = {k}, delay {d}), got {levels}"
+        )
     if levels and any(len(r) < 3 for r in runs):
-        raise ConfigError("nn.linear_path_levels", "the POL levels need the DM commands: runs from buffers that "
-                                                   "record them (EpisodeBuffer(commands=True))")
+        raise ConfigError(
+            "nn.linear_path_levels",
+            "the POL levels need the DM commands: runs from buffers that record them (EpisodeBuffer(commands=True))",
+        )
     f = (h + levels) * m
     fit, val = _Lagged(_layout(k, d, levels), m), _Lagged(_layout(k, d, levels), m)
     for i, (o, a, *v) in enumerate(runs):
@@ -438,10 +467,13 @@ def fit_state_linear(runs, k: int, delay: int | None = None, ridge=DEFAULT_RIDGE
         (val if i % val_every == val_every - 1 else fit).add(series, nw, *_targets(o, a, k, d))
     fit, val = fit.dense(), val.dense()
     if fit.windows < f or val.windows < 1:
-        raise ConfigError("train_frames", f"{len(runs)} episode(s) give {fit.windows} training and {val.windows} "
-                                          f"held-out windows; the fit needs at least (k - d + 1 + levels) x m = {f} "
-                                          f"training windows (k = {k}, d = {d}, levels = {levels}, m = {m}) and one "
-                                          "held-out episode")
+        raise ConfigError(
+            "train_frames",
+            f"{len(runs)} episode(s) give {fit.windows} training and {val.windows} "
+            f"held-out windows; the fit needs at least (k - d + 1 + levels) x m = {f} "
+            f"training windows (k = {k}, d = {d}, levels = {levels}, m = {m}) and one "
+            "held-out episode",
+        )
     ridge = tuple(sorted(float(x) for x in ridge))
     if not ridge or ridge[0] <= 0:
         raise ConfigError("ridge", f"the ridge grid must be non-empty and positive, got {list(ridge)}")
@@ -450,7 +482,7 @@ def fit_state_linear(runs, k: int, delay: int | None = None, ridge=DEFAULT_RIDGE
     for j in reversed(range(len(ridge))):  # largest first: the cheap end of the trade-off
         errors[j] = held_out_error(ridge_solve(fit, ridge[j], work), val)
         if not full_grid and j < len(ridge) - 1:
-            prev = errors[j + 1:].min(0).values
+            prev = errors[j + 1 :].min(0).values
             if not bool((errors[j] < prev * (1 - RIDGE_STOP_RTOL)).any()):
                 break  # no mode gained from less ridge: every mode is past its optimum (unimodal in λ)
     tried = int(torch.isfinite(errors[:, 0]).sum())
@@ -463,14 +495,26 @@ def fit_state_linear(runs, k: int, delay: int | None = None, ridge=DEFAULT_RIDGE
         cols = best == j
         kh[:, cols] = ridge_solve(fit, ridge[j], work)[:, cols]
     return StateLinearFit(
-        weight=_dense_weight(kh, k, d, m, levels, leak).float().contiguous(), k=int(k), delay=d, n_modes=m,
-        ridge=torch.tensor(ridge, dtype=torch.float64)[best], val_error=errors.gather(0, best[None])[0] / nv,
-        val_energy=val_star / nv, base_error=val_energy / nv,  # with K = 0 the error is y itself
+        weight=_dense_weight(kh, k, d, m, levels, leak).float().contiguous(),
+        k=int(k),
+        delay=d,
+        n_modes=m,
+        ridge=torch.tensor(ridge, dtype=torch.float64)[best],
+        val_error=errors.gather(0, best[None])[0] / nv,
+        val_energy=val_star / nv,
+        base_error=val_energy / nv,  # with K = 0 the error is y itself
         fit_s=time.perf_counter() - t0,
         n_windows=fit.windows,
-        info={"episodes": len(runs), "held_out_windows": nv, "ridge_grid": list(ridge), "ridge_tried": tried,
-              "ridge_counts": [int((best == j).sum()) for j in range(len(ridge))]},
-        levels=levels, leak=float(leak))
+        info={
+            "episodes": len(runs),
+            "held_out_windows": nv,
+            "ridge_grid": list(ridge),
+            "ridge_tried": tried,
+            "ridge_counts": [int((best == j).sum()) for j in range(len(ridge))],
+        },
+        levels=levels,
+        leak=float(leak),
+    )
 
 
 class StateLinearController:
@@ -504,8 +548,9 @@ class StateLinearController:
         b = s.shape[0]
         if self.fit.levels:
             if history.command is None:
-                raise ConfigError("levels", "the fit uses POL levels: the history needs the DM command "
-                                            "(run it in a ControlLoop)")
+                raise ConfigError(
+                    "levels", "the fit uses POL levels: the history needs the DM command (run it in a ControlLoop)"
+                )
             s = torch.cat([s, history.command.unsqueeze(1)], dim=1)
         c = s.flatten(2).index_select(2, self._idx) @ self._pinv_T  # (B, 2k+1(+1), m)
         u = (c.reshape(b, -1) @ self._w) @ self._modes_T  # (B, n_valid)

@@ -14,8 +14,15 @@ a process pool or Ray; resume by content key), :mod:`~po4ao.experiments.rows` (t
 
 from __future__ import annotations
 
-__all__ = ["ExperimentOptions", "RayOptions", "run_experiment", "run_all", "plot_only", "plan_experiment",
-           "experiment_names"]
+__all__ = [
+    "ExperimentOptions",
+    "RayOptions",
+    "run_experiment",
+    "run_all",
+    "plot_only",
+    "plan_experiment",
+    "experiment_names",
+]
 
 
 def __getattr__(name):  # lazy: importing the package does not import torch or matplotlib

@@ -39,8 +39,15 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .instruments import (CameraRecorder, InstrumentedPlant, ModeRecorder, episode_series, line_attenuation,
-                          tip_psd, tip_shape)
+from .instruments import (
+    CameraRecorder,
+    InstrumentedPlant,
+    ModeRecorder,
+    episode_series,
+    line_attenuation,
+    tip_psd,
+    tip_shape,
+)
 from .rows import CellResult, EpisodeRow
 
 __all__ = ["Cell", "content_key", "run_cell", "load_cell", "KINDS"]
@@ -99,16 +106,19 @@ class Cell:
 
     def settings(self) -> dict:
         """The fields that define the cell's work (not where it runs, not its dependencies), unset ones left out."""
-        return {f.name: getattr(self, f.name) for f in dataclasses.fields(self)
-                if f.name not in self._UNKEYED and getattr(self, f.name) is not None}
+        return {
+            f.name: getattr(self, f.name)
+            for f in dataclasses.fields(self)
+            if f.name not in self._UNKEYED and getattr(self, f.name) is not None
+        }
 
-    def rebased(self, old: str, new: str) -> "Cell":
+    def rebased(self, old: str, new: str) -> Cell:
         """A copy with the paths under ``old`` moved under ``new`` (a Ray worker's temporary directory)."""
         kw = {}
         for k in ("dir", "psf_dir", "pretrained", "gain_from"):
             v = getattr(self, k)
             if isinstance(v, str) and v.startswith(old):
-                kw[k] = new + v[len(old):]
+                kw[k] = new + v[len(old) :]
         return dataclasses.replace(self, **kw)
 
 
@@ -150,14 +160,22 @@ def _camera_for(system, camera: dict):
     from ..sim.camera import ScienceCamera, control_radius
 
     cr = control_radius(system)
-    return ScienceCamera.for_system(system, coronagraph=camera.get("coronagraph", "lyot"), every=camera.get("every", 1),
-                                    field_lambda_over_d=min(system.n_px / 2, 2 * cr + 2))
+    return ScienceCamera.for_system(
+        system,
+        coronagraph=camera.get("coronagraph", "lyot"),
+        every=camera.get("every", 1),
+        field_lambda_over_d=min(system.n_px / 2, 2 * cr + 2),
+    )
 
 
 def _save_psf(camera, path: Path, cell: Cell, controller: str, episodes) -> str:
-    extra = {"EXPERIM": cell.experiment, "CELL": cell.name, "SEED": cell.seed,
-             "SCENARIO": cell.cfg.scenario.name, "DELAY": (cell.cfg.scenario.loop.total_delay,
-                                                          "total loop delay (frames)")}
+    extra = {
+        "EXPERIM": cell.experiment,
+        "CELL": cell.name,
+        "SEED": cell.seed,
+        "SCENARIO": cell.cfg.scenario.name,
+        "DELAY": (cell.cfg.scenario.loop.total_delay, "total loop delay (frames)"),
+    }
     camera.save_fits(path, extra, controller=controller, episodes=episodes, overwrite=True)
     return str(path)
 
@@ -165,8 +183,13 @@ def _save_psf(camera, path: Path, cell: Cell, controller: str, episodes) -> str:
 def _psd_summary(rec: ModeRecorder, frame_rate: float, f0: float | None) -> dict:
     f, pr = tip_psd(rec.residual, frame_rate)
     _, pd = tip_psd(rec.disturbance, frame_rate)
-    out = {"frequency_hz": f.tolist(), "psd_residual": pr.tolist(), "psd_disturbance": pd.tolist(),
-           "frames": len(rec.residual), "rms_residual_nm": float(np.sqrt(np.mean(np.square(rec.residual))))}
+    out = {
+        "frequency_hz": f.tolist(),
+        "psd_residual": pr.tolist(),
+        "psd_disturbance": pd.tolist(),
+        "frames": len(rec.residual),
+        "rms_residual_nm": float(np.sqrt(np.mean(np.square(rec.residual)))),
+    }
     if f0 is not None and f0 < frame_rate / 2:
         out["line"] = line_attenuation(f, pr, pd, f0)
     return out
@@ -191,8 +214,7 @@ def _instrument_factory(cell: Cell, store: dict):
             store[f"modes:{role}"] = rec
         if cell.misregistration and role in cell.misregistration.get("roles", ("po4ao",)):
             for ep, shift in cell.misregistration["shifts"]:  # (0-based run episode, fraction of pitch)
-                schedule.append((ep * T + 1 if ep > 0 else 0,
-                                 lambda p, s=shift: p.set_misregistration(s, 0.0, 0.0)))
+                schedule.append((ep * T + 1 if ep > 0 else 0, lambda p, s=shift: p.set_misregistration(s, 0.0, 0.0)))
         if not recorders and not schedule:
             return plant
         store[f"plant:{role}"] = plant
@@ -203,8 +225,10 @@ def _instrument_factory(cell: Cell, store: dict):
 
 def _resume_hint(cell: Cell) -> str:
     root = Path(cell.psf_dir).parent
-    return (f"the cell {cell.name} restarts from scratch when the experiment resumes: po4ao experiment "
-            f"{cell.experiment} --resume --out {root} (the same options; `all`: its own --out), finished cells kept")
+    return (
+        f"the cell {cell.name} restarts from scratch when the experiment resumes: po4ao experiment "
+        f"{cell.experiment} --resume --out {root} (the same options; `all`: its own --out), finished cells kept"
+    )
 
 
 # ---------------------------------------------------------------------- the kinds
@@ -219,26 +243,54 @@ def _cell_po4ao(cell: Cell, out: Path, log) -> CellResult:
         gain = json.loads((Path(cell.gain_from) / "cell.json").read_text())["summary"]["integrator_gain"]
         cfg.po4ao.integrator.gain = float(gain)
     store: dict = {}
-    summary = run_job(cfg, out, pretrained=cell.pretrained, progress=False, log=log, overwrite=True,
-                      plant_wrapper=_instrument_factory(cell, store), resume_hint=_resume_hint(cell))
+    summary = run_job(
+        cfg,
+        out,
+        pretrained=cell.pretrained,
+        progress=False,
+        log=log,
+        overwrite=True,
+        plant_wrapper=_instrument_factory(cell, store),
+        resume_hint=_resume_hint(cell),
+    )
     if summary.get("interrupted"):
         raise KeyboardInterrupt
     rows = RunDir(out, create=False).read_metrics()
     ref = json.loads((out / "integrator.json").read_text())
     T = cfg.po4ao.rl.episode_length
     first = rows[0]["episode"] if rows else 0  # 0 or, from a pre-trained run, its warm-up count
-    po = [EpisodeRow(episode=r["episode"] - first + 1, phase=r["phase"], mean_obs_sq=r["mean_obs_sq"],
-                     cum_obs_sq=r["cum_obs_sq"], residual_rms_nm=r.get("residual_rms_nm"), strehl=r.get("strehl"),
-                     guard_tripped=True if r.get("guard_trip_frames") else None) for r in rows]
-    integ = [EpisodeRow(episode=j + 1, phase="integrator", mean_obs_sq=m, cum_obs_sq=c)
-             for j, (m, c) in enumerate(zip(ref["mean_obs_sq"], ref["cum_obs_sq"]))]
+    po = [
+        EpisodeRow(
+            episode=r["episode"] - first + 1,
+            phase=r["phase"],
+            mean_obs_sq=r["mean_obs_sq"],
+            cum_obs_sq=r["cum_obs_sq"],
+            residual_rms_nm=r.get("residual_rms_nm"),
+            strehl=r.get("strehl"),
+            guard_tripped=True if r.get("guard_trip_frames") else None,
+        )
+        for r in rows
+    ]
+    integ = [
+        EpisodeRow(episode=j + 1, phase="integrator", mean_obs_sq=m, cum_obs_sq=c)
+        for j, (m, c) in enumerate(zip(ref["mean_obs_sq"], ref["cum_obs_sq"]))
+    ]
     for j, v in enumerate(ref.get("residual_rms_nm", [])):
         integ[j].residual_rms_nm = v
     for j, v in enumerate(ref.get("strehl", [])):
         integ[j].strehl = v
-    result = CellResult(name=cell.name, kind=cell.kind, key=cell.key, seed=cell.seed, params=cell.params,
-                        dir=str(out), summary=summary, controllers={"po4ao": po, "integrator": integ},
-                        episode_length=T, warmup_episodes=0 if cell.pretrained else cfg.po4ao.rl.warmup_episodes)
+    result = CellResult(
+        name=cell.name,
+        kind=cell.kind,
+        key=cell.key,
+        seed=cell.seed,
+        params=cell.params,
+        dir=str(out),
+        summary=summary,
+        controllers={"po4ao": po, "integrator": integ},
+        episode_length=T,
+        warmup_episodes=0 if cell.pretrained else cfg.po4ao.rl.warmup_episodes,
+    )
     scan = out / "gain_scan.json"
     if scan.exists():
         result.gain_scan = json.loads(scan.read_text())
@@ -256,8 +308,11 @@ def _cell_po4ao(cell: Cell, out: Path, log) -> CellResult:
             rec = store.get(f"modes:{role}")
             if rec is not None and len(rec.residual) >= 16:
                 psd[role] = _psd_summary(rec, cfg.scenario.loop.frame_rate_hz, f0)
-                np.savez(out / f"tip-{role}.npz", residual_nm=np.array(rec.residual),
-                         disturbance_nm=np.array(rec.disturbance))
+                np.savez(
+                    out / f"tip-{role}.npz",
+                    residual_nm=np.array(rec.residual),
+                    disturbance_nm=np.array(rec.disturbance),
+                )
         result.psd = psd
     return result
 
@@ -275,8 +330,17 @@ def _scan_gain(sc, pc, seed: int, out: Path, recalibrated: bool = False) -> floa
         return p
 
     scan = best_gain_scan(make, pc.integrator.scan_frames, seed, pc.integrator.leak, sc.name)
-    (out / "gain_scan.json").write_text(json.dumps(scan_record(
-        scan, seed, pc.integrator.scan_frames, misregistration_pitch=sc.dm.shift_x_pitch, recalibrated=recalibrated)))
+    (out / "gain_scan.json").write_text(
+        json.dumps(
+            scan_record(
+                scan,
+                seed,
+                pc.integrator.scan_frames,
+                misregistration_pitch=sc.dm.shift_x_pitch,
+                recalibrated=recalibrated,
+            )
+        )
+    )
     return float(scan.best_gain)
 
 
@@ -324,13 +388,19 @@ def _cell_integrator(cell: Cell, out: Path, log) -> CellResult:
                 gain = _scan_gain(sc_s, pc, seed, scan_dir, recalibrated=True)
                 tuned[s] = gain
                 ctrl = IntegratorController(float(gain))
-                log(f"episode {j + 1}: DM shifted to {s:.3f} pitch, re-calibrated, re-tuned gain {gain:.3g} "
-                    f"({time.perf_counter() - t0:.1f} s)")
+                log(
+                    f"episode {j + 1}: DM shifted to {s:.3f} pitch, re-calibrated, re-tuned gain {gain:.3g} "
+                    f"({time.perf_counter() - t0:.1f} s)"
+                )
             else:
                 log(f"episode {j + 1}: DM shifted to {s:.3f} pitch (calibration unchanged)")
         res = loop.run(ctrl, T)
-        row = episode_series(res.obs_sq[:, 0], T, None if res.residual_rms_nm is None else res.residual_rms_nm[:, 0],
-                             None if res.strehl is None else res.strehl[:, 0])[0]
+        row = episode_series(
+            res.obs_sq[:, 0],
+            T,
+            None if res.residual_rms_nm is None else res.residual_rms_nm[:, 0],
+            None if res.strehl is None else res.strehl[:, 0],
+        )[0]
         if res.open_loop_rms_nm is not None:
             row.open_loop_rms_nm = float(res.open_loop_rms_nm[:, 0].double().pow(2).mean().sqrt())
         row.episode, row.phase, row.gain = j + 1, label, float(gain)
@@ -338,10 +408,20 @@ def _cell_integrator(cell: Cell, out: Path, log) -> CellResult:
         rows.append(row)
         with metrics_path.open("a") as fh:
             fh.write(json.dumps(row.to_json()) + "\n")
-    return CellResult(name=cell.name, kind=cell.kind, key=cell.key, seed=cell.seed, params=cell.params, dir=str(out),
-                      controllers={label: rows}, episode_length=T,
-                      summary={"integrator_gain": tuned.get(0.0, float(cell.gain) if cell.gain is not None else None),
-                               "gains_by_shift": {f"{k:g}": v for k, v in tuned.items()}})
+    return CellResult(
+        name=cell.name,
+        kind=cell.kind,
+        key=cell.key,
+        seed=cell.seed,
+        params=cell.params,
+        dir=str(out),
+        controllers={label: rows},
+        episode_length=T,
+        summary={
+            "integrator_gain": tuned.get(0.0, float(cell.gain) if cell.gain is not None else None),
+            "gains_by_shift": {f"{k:g}": v for k, v in tuned.items()},
+        },
+    )
 
 
 def _cell_references(cell: Cell, out: Path, log) -> CellResult:
@@ -354,14 +434,24 @@ def _cell_references(cell: Cell, out: Path, log) -> CellResult:
     cam = _camera_for(plant, cell.camera)
     field_ = cam.field_lambda_over_d
     bench = bench_limit(plant, field_lambda_over_d=field_, **kw)
-    ol = open_loop(plant, int(cell.frames), seed=cfg.run.seed, every=cell.camera.get("every", 1),
-                   field_lambda_over_d=field_, **kw)
+    ol = open_loop(
+        plant, int(cell.frames), seed=cfg.run.seed, every=cell.camera.get("every", 1), field_lambda_over_d=field_, **kw
+    )
     psf = Path(cell.psf_dir)
-    fits = {"bench_limit": _save_psf(bench, psf / f"{cell.name}-bench-limit.fits", cell, "flat DM, no turbulence",
-                                     None),
-            "open_loop": _save_psf(ol, psf / f"{cell.name}-open-loop.fits", cell, "open loop (flat DM)", None)}
-    return CellResult(name=cell.name, kind=cell.kind, key=cell.key, seed=cell.seed, params=cell.params, dir=str(out),
-                      fits=fits, summary={"frames": int(cell.frames), "system": plant.describe()})
+    fits = {
+        "bench_limit": _save_psf(bench, psf / f"{cell.name}-bench-limit.fits", cell, "flat DM, no turbulence", None),
+        "open_loop": _save_psf(ol, psf / f"{cell.name}-open-loop.fits", cell, "open loop (flat DM)", None),
+    }
+    return CellResult(
+        name=cell.name,
+        kind=cell.kind,
+        key=cell.key,
+        seed=cell.seed,
+        params=cell.params,
+        dir=str(out),
+        fits=fits,
+        summary={"frames": int(cell.frames), "system": plant.describe()},
+    )
 
 
 KINDS = {"po4ao": _cell_po4ao, "integrator": _cell_integrator, "references": _cell_references}

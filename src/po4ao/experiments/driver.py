@@ -58,8 +58,18 @@ def _metrics_lines(name: str, cells: list[Cell], results: dict[str, CellResult])
     for c in cells:
         for ctrl, rows in (results[c.name].controllers or {}).items():
             for row in rows:
-                out.append(json.dumps({"experiment": name, "cell": c.name, **c.params, "controller": ctrl,
-                                       "seed": c.seed, **row.to_json()}))
+                out.append(
+                    json.dumps(
+                        {
+                            "experiment": name,
+                            "cell": c.name,
+                            **c.params,
+                            "controller": ctrl,
+                            "seed": c.seed,
+                            **row.to_json(),
+                        }
+                    )
+                )
     return out
 
 
@@ -75,8 +85,15 @@ def cell_entries(name: str, meta: dict, cells: list[Cell], results: dict[str, Ce
     for c in cells:
         r = results[c.name]
         s = r.summary or {}
-        e = {"experiment": name, "cell": c.name, "kind": c.kind, **c.params, "seed": c.seed,
-             **{k: s.get(k) for k in _ENTRY_KEYS}, "wall_s": r.wall_s}
+        e = {
+            "experiment": name,
+            "cell": c.name,
+            "kind": c.kind,
+            **c.params,
+            "seed": c.seed,
+            **{k: s.get(k) for k in _ENTRY_KEYS},
+            "wall_s": r.wall_s,
+        }
         if c.kind == "integrator":
             e["integrator_residual"] = last_fraction([x.mean_obs_sq for x in r.episodes()])
         out.append(e)
@@ -97,15 +114,25 @@ def report(name: str, meta: dict, cells: list[Cell], results: dict[str, CellResu
     md += ["", "## Figures (PDF beside each PNG)", ""]
     md += [f"![{k}]({Path(v).relative_to(out)})" for k, v in r["figures"].items()]
     md += ["", "## Cells", "", "| cell | kind | seconds | directory |", "|---|---|---|---|"]
-    md += [f"| {c.name} | {c.kind} | {fmt(results[c.name].wall_s, '{:.1f}')} | "
-           f"{Path(c.dir).relative_to(out)} |" for c in cells]
+    md += [
+        f"| {c.name} | {c.kind} | {fmt(results[c.name].wall_s, '{:.1f}')} | {Path(c.dir).relative_to(out)} |"
+        for c in cells
+    ]
     atomic_write_text(out / "results.md", "\n".join(md) + "\n")
     write_csv(out / "results.csv", r["rows"])
-    return {"experiment": name, "scenario": meta["scenario"], "preset": meta["preset"], "budget": meta.get("budget"),
-            "training_seeds": meta["training_seeds"], "heldout_seeds": meta.get("heldout_seeds"),
-            "paper": {"section": exp.section, "quotes": [{"key": k, "quote": q, "value": v} for k, q, v in exp.quotes]},
-            **r, "cells": cell_entries(name, meta, cells, results), "table": str(out / "results.md"),
-            "csv": str(out / "results.csv")}
+    return {
+        "experiment": name,
+        "scenario": meta["scenario"],
+        "preset": meta["preset"],
+        "budget": meta.get("budget"),
+        "training_seeds": meta["training_seeds"],
+        "heldout_seeds": meta.get("heldout_seeds"),
+        "paper": {"section": exp.section, "quotes": [{"key": k, "quote": q, "value": v} for k, q, v in exp.quotes]},
+        **r,
+        "cells": cell_entries(name, meta, cells, results),
+        "table": str(out / "results.md"),
+        "csv": str(out / "results.csv"),
+    }
 
 
 # ---------------------------------------------------------------------- directories
@@ -182,15 +209,25 @@ def _resume_hint_on_interrupt(name: str, out: Path, log):
     try:
         yield
     except KeyboardInterrupt:
-        log(f"interrupted: the finished cells are kept in {out}; po4ao experiment {name} --resume --out {out} "
-            "(the same options) runs the others, an interrupted cell from scratch")
+        log(
+            f"interrupted: the finished cells are kept in {out}; po4ao experiment {name} --resume --out {out} "
+            "(the same options) runs the others, an interrupted cell from scratch"
+        )
         raise
 
 
 # ---------------------------------------------------------------------- the commands
-def run_experiment(name: str, opts: ExperimentOptions, out: str | Path, jobs: int = 1, overwrite: bool = False,
-                   resume: bool = False, log=None, command: str | None = None,
-                   ray: RayOptions | None = None) -> dict:
+def run_experiment(
+    name: str,
+    opts: ExperimentOptions,
+    out: str | Path,
+    jobs: int = 1,
+    overwrite: bool = False,
+    resume: bool = False,
+    log=None,
+    command: str | None = None,
+    ray: RayOptions | None = None,
+) -> dict:
     """Plan, run and report one experiment in directory ``out``; returns the summary (results.json).
 
     ``name`` may be ``all``: every experiment, in ``out/<name>/``, and one report (:func:`run_all`).
@@ -210,12 +247,29 @@ def run_experiment(name: str, opts: ExperimentOptions, out: str | Path, jobs: in
     with _resume_hint_on_interrupt(name, out, log):
         results = {n: r for (_, n), r in run_cells(cells, jobs=jobs, resume=resume, log=log, ray=ray).items()}
     wall = time.perf_counter() - t0
-    return _finish(name, meta, cells, results, out, wall_s=wall, n_cells=len(cells), jobs=jobs,
-                   ray=None if ray is None else (ray.address or "local"))
+    return _finish(
+        name,
+        meta,
+        cells,
+        results,
+        out,
+        wall_s=wall,
+        n_cells=len(cells),
+        jobs=jobs,
+        ray=None if ray is None else (ray.address or "local"),
+    )
 
 
-def run_all(opts: ExperimentOptions, out: str | Path, jobs: int = 1, overwrite: bool = False, resume: bool = False,
-            log=None, command: str | None = None, ray: RayOptions | None = None) -> dict:
+def run_all(
+    opts: ExperimentOptions,
+    out: str | Path,
+    jobs: int = 1,
+    overwrite: bool = False,
+    resume: bool = False,
+    log=None,
+    command: str | None = None,
+    ray: RayOptions | None = None,
+) -> dict:
     """``po4ao experiment all``: every experiment in ``out/<name>/`` (one pool or Ray session for all
     their cells), then one report (``report.md``, ``report.json``, ``results.csv``, ``figures/``)
     with each of our results beside the paper's numbers.
@@ -230,8 +284,7 @@ def run_all(opts: ExperimentOptions, out: str | Path, jobs: int = 1, overwrite: 
     _prepare_dir(out, "all", (*_OURS_ALL, *names), overwrite, resume, log)
     for n in names:
         _prepare_dir(out / n, n, _OURS, overwrite, resume, log)
-    _write_config(out, {"experiment": "all", "experiments": list(names), "options": dataclasses.asdict(opts)},
-                  command)
+    _write_config(out, {"experiment": "all", "experiments": list(names), "options": dataclasses.asdict(opts)}, command)
     for n, (meta, _) in plans.items():
         _write_config(out / n, meta, command)
     t0 = time.perf_counter()
@@ -242,8 +295,17 @@ def run_all(opts: ExperimentOptions, out: str | Path, jobs: int = 1, overwrite: 
     ray_name = None if ray is None else (ray.address or "local")
     for n, (meta, cells) in plans.items():
         res = {c.name: results[(c.experiment, c.name)] for c in cells}
-        subs[n] = _finish(n, meta, cells, res, out / n, wall_s=sum(r.wall_s or 0 for r in res.values()),
-                          n_cells=len(cells), jobs=jobs, ray=ray_name)
+        subs[n] = _finish(
+            n,
+            meta,
+            cells,
+            res,
+            out / n,
+            wall_s=sum(r.wall_s or 0 for r in res.values()),
+            n_cells=len(cells),
+            jobs=jobs,
+            ray=ray_name,
+        )
     return _finish_all(subs, out, wall_s=wall, jobs=jobs, ray=ray_name)
 
 
@@ -271,8 +333,9 @@ def plot_only(name: str, out: str | Path, log=None) -> dict:
                 old = {}
     if name == "all":
         subs = {n: plot_only(n, out / n, log) for n in meta.get("experiments", experiment_names())}
-        return _finish_all(subs, out, wall_s=old.get("wall_s"), jobs=old.get("jobs"), ray=old.get("ray"),
-                           plot_only=True)
+        return _finish_all(
+            subs, out, wall_s=old.get("wall_s"), jobs=old.get("jobs"), ray=old.get("ray"), plot_only=True
+        )
     o = dict(meta["options"])
     if o.get("late_episodes") is not None:
         o["late_episodes"] = tuple(o["late_episodes"])
@@ -287,7 +350,19 @@ def plot_only(name: str, out: str | Path, log=None) -> dict:
         else:
             results[c.name] = r
     if missing:
-        raise RunDirError(f"{out}: no finished results for cell(s) {', '.join(missing)}; "
-                          f"run `po4ao experiment {name} --resume --out {out}` first")
-    return _finish(name, meta, cells, results, out, wall_s=old.get("wall_s"), n_cells=len(cells),
-                   jobs=old.get("jobs"), ray=old.get("ray"), plot_only=True)
+        raise RunDirError(
+            f"{out}: no finished results for cell(s) {', '.join(missing)}; "
+            f"run `po4ao experiment {name} --resume --out {out}` first"
+        )
+    return _finish(
+        name,
+        meta,
+        cells,
+        results,
+        out,
+        wall_s=old.get("wall_s"),
+        n_cells=len(cells),
+        jobs=old.get("jobs"),
+        ray=old.get("ray"),
+        plot_only=True,
+    )

@@ -18,8 +18,17 @@ import torch
 
 from .rows import EpisodeRow
 
-__all__ = ["InstrumentedPlant", "CameraRecorder", "ModeRecorder", "tip_psd", "line_attenuation", "dark_hole_ratio",
-           "episode_series", "read_fits", "tip_shape"]
+__all__ = [
+    "InstrumentedPlant",
+    "CameraRecorder",
+    "ModeRecorder",
+    "tip_psd",
+    "line_attenuation",
+    "dark_hole_ratio",
+    "episode_series",
+    "read_fits",
+    "tip_shape",
+]
 
 
 # ---------------------------------------------------------------------- instruments
@@ -134,8 +143,11 @@ def line_attenuation(f, p_res, p_dist, f0: float) -> dict:
     band = np.abs(f - f0) <= hw
     near = (np.abs(f - f0) >= 2 * hw) & (np.abs(f - f0) <= 6 * hw) & (f > 0)
     pr, pd = float(np.sum(p_res[band])), float(np.sum(p_dist[band]))
-    out = {"frequency_hz": f0, "band_hz": [f0 - hw, f0 + hw],
-           "attenuation_db": 10 * math.log10(pr / pd) if pr > 0 and pd > 0 else None}
+    out = {
+        "frequency_hz": f0,
+        "band_hz": [f0 - hw, f0 + hw],
+        "attenuation_db": 10 * math.log10(pr / pd) if pr > 0 and pd > 0 else None,
+    }
     if near.any() and pr > 0:
         floor = float(np.median(p_res[near]))
         out["spike_db"] = 10 * math.log10(float(np.mean(p_res[band])) / floor) if floor > 0 else None
@@ -147,8 +159,10 @@ def episode_series(obs_sq: torch.Tensor, T: int, rms=None, strehl=None) -> list[
     RMS (nm, the root of the mean square), Strehl (mean); ``episode`` 1-based, ``phase`` empty."""
     n = int(obs_sq.shape[0]) // T
     s = obs_sq[: n * T].double().view(n, T)
-    rows = [EpisodeRow(episode=j + 1, phase="", mean_obs_sq=float(s[j].mean()), cum_obs_sq=float(s[j].sum()))
-            for j in range(n)]
+    rows = [
+        EpisodeRow(episode=j + 1, phase="", mean_obs_sq=float(s[j].mean()), cum_obs_sq=float(s[j].sum()))
+        for j in range(n)
+    ]
     if rms is not None:
         r = rms[: n * T].double().view(n, T)
         for j in range(n):
@@ -192,6 +206,9 @@ def dark_hole_ratio(int_fits: str, po_fits: str) -> dict | None:
         return None
     ca, cb = a["contrast"][0][sel], b["contrast"][0][sel]
     ratio = ca / np.where(cb > 0, cb, np.nan)
-    return {"mean": float(ca.mean() / cb.mean()) if cb.mean() > 0 else None,
-            "min": float(np.nanmin(ratio)), "max": float(np.nanmax(ratio)),
-            "region_lambda_over_d": [float(r[sel].min()), float(r[sel].max())]}
+    return {
+        "mean": float(ca.mean() / cb.mean()) if cb.mean() > 0 else None,
+        "min": float(np.nanmin(ratio)),
+        "max": float(np.nanmax(ratio)),
+        "region_lambda_over_d": [float(r[sel].min()), float(r[sel].max())],
+    }

@@ -36,9 +36,11 @@ def segments(meta: dict, n_ep: int) -> list[tuple[int, int, float]]:
     return out
 
 
-_STYLES = {"po4ao": (plots.PO4AO_COLOR, "-", "PO4AO (calibrated, tuned, pre-trained centred)"),
-           "integrator-centred": (plots.INTEGRATOR_COLOR, "-", "integrator calibrated centred"),
-           "integrator-recalibrated": ("tab:green", "-", "integrator re-calibrated + re-tuned at each shift")}
+_STYLES = {
+    "po4ao": (plots.PO4AO_COLOR, "-", "PO4AO (calibrated, tuned, pre-trained centred)"),
+    "integrator-centred": (plots.INTEGRATOR_COLOR, "-", "integrator calibrated centred"),
+    "integrator-recalibrated": ("tab:green", "-", "integrator re-calibrated + re-tuned at each shift"),
+}
 
 
 class Misregistration(Experiment):
@@ -47,16 +49,28 @@ class Misregistration(Experiment):
     takes = ("shifts_um", "pitch_um", "pretrain_episodes", "extra_delay")
     quick_episodes = 12  # 3 episodes per DM position
     smoke_episodes = 8
-    section = "Experiments, subsection \"Misregistration experiment\", Fig. 11"
+    section = 'Experiments, subsection "Misregistration experiment", Fig. 11'
     quotes = (
-        ("schedule", "The whole experiment lasts 320 episodes. The first 80 episodes are run with no "
-                     "misregistration. [...] The DM actuator spacing is 300 µm, meaning that 120 µm corresponds "
-                     "to a 40% shift.", [40, 80, 120]),
-        ("stability", "PO4AO is able to obtain stability and performance with dynamic misregistration while "
-                      "the integrator gets unstable.", None),
+        (
+            "schedule",
+            "The whole experiment lasts 320 episodes. The first 80 episodes are run with no "
+            "misregistration. [...] The DM actuator spacing is 300 µm, meaning that 120 µm corresponds "
+            "to a 40% shift.",
+            [40, 80, 120],
+        ),
+        (
+            "stability",
+            "PO4AO is able to obtain stability and performance with dynamic misregistration while "
+            "the integrator gets unstable.",
+            None,
+        ),
         ("recalibrated", "PO4AO Also outperforms the re-calibrated integrator by a large margin.", None),
-        ("spike", "we observed PO4AO some instability when we first moved the mirror (see the spike around "
-                  "episode (76)), but PO4AO automatically recovered from this.", None),
+        (
+            "spike",
+            "we observed PO4AO some instability when we first moved the mirror (see the spike around "
+            "episode (76)), but PO4AO automatically recovered from this.",
+            None,
+        ),
     )
 
     def episodes(self, pc, warmup: int) -> int:
@@ -71,33 +85,67 @@ class Misregistration(Experiment):
         pitch = o.pitch_um if o.pitch_um is not None else 300.0
         check(pitch > 0 and math.isfinite(pitch), "pitch_um", f"must be > 0, got {pitch}")
         check(bool(shifts_um), "shifts_um", "needs at least one shift")
-        check(all(abs(u / pitch) <= 2 for u in shifts_um), "shifts_um",
-              f"shifts must be within ±2 pitches ({2 * pitch:g} µm), got {shifts_um}")
+        check(
+            all(abs(u / pitch) <= 2 for u in shifts_um),
+            "shifts_um",
+            f"shifts must be within ±2 pitches ({2 * pitch:g} µm), got {shifts_um}",
+        )
         n_seg = len(shifts_um) + 1
         check(E >= n_seg, "episodes", f"{E} episodes cannot hold {n_seg} segments (one per DM position)")
         # pre-training: the preset's own main-job budget (--quick: the quick preset's)
-        pre = o.pretrain_episodes if o.pretrain_episodes is not None else (
-            SMOKE_PRETRAIN if o.smoke else get_preset("quick" if o.quick else o.preset).rl.episodes)
+        pre = (
+            o.pretrain_episodes
+            if o.pretrain_episodes is not None
+            else (SMOKE_PRETRAIN if o.smoke else get_preset("quick" if o.quick else o.preset).rl.episodes)
+        )
         check(pre >= 1, "pretrain_episodes", f"must be >= 1, got {pre}")
         starts = [round(E * i / n_seg) for i in range(n_seg)]
         sched = [(0, 0.0)] + [(starts[i + 1], u / pitch) for i, u in enumerate(shifts_um)]
-        p.meta.update(extra_delay=extra, shifts_um=list(shifts_um), pitch_um=pitch,
-                      schedule=[{"first_episode": ep + 1, "shift_pitch": s} for ep, s in sched],
-                      pretrain_episodes=pre)
+        p.meta.update(
+            extra_delay=extra,
+            shifts_um=list(shifts_um),
+            pitch_um=pitch,
+            schedule=[{"first_episode": ep + 1, "shift_pitch": s} for ep, s in sched],
+            pretrain_episodes=pre,
+        )
         misreg = {"shifts": sched, "roles": ["po4ao"]}
         sc = p.scenario(extra)
         for s in o.seeds:
             pp = copy.deepcopy(p.pc)
             pp.rl.episodes = pre
             pretrain = p.cell("po4ao", f"pretrain-seed{s}", p.run_config(sc, s, 0, pc=pp), s, {"phase": "pre-training"})
-            p.cell("po4ao", f"po4ao-seed{s}", p.run_config(sc, s, 0), s, {"configuration": "PO4AO, pre-trained centred"},
-                   misregistration=misreg, pretrained=pretrain.dir, gain_from=pretrain.dir, deps=[pretrain.name])
-            p.cell("integrator", f"integrator-centred-seed{s}", p.run_config(sc, s, 0), s,
-                   {"configuration": "integrator, calibrated centred"}, episodes=E, misregistration=misreg,
-                   controller="integrator (centred calibration)")
-            p.cell("integrator", f"integrator-recalibrated-seed{s}", p.run_config(sc, s, 0), s,
-                   {"configuration": "integrator, re-calibrated at each shift"}, episodes=E, misregistration=misreg,
-                   recalibrate=True, controller="integrator (re-calibrated)")
+            p.cell(
+                "po4ao",
+                f"po4ao-seed{s}",
+                p.run_config(sc, s, 0),
+                s,
+                {"configuration": "PO4AO, pre-trained centred"},
+                misregistration=misreg,
+                pretrained=pretrain.dir,
+                gain_from=pretrain.dir,
+                deps=[pretrain.name],
+            )
+            p.cell(
+                "integrator",
+                f"integrator-centred-seed{s}",
+                p.run_config(sc, s, 0),
+                s,
+                {"configuration": "integrator, calibrated centred"},
+                episodes=E,
+                misregistration=misreg,
+                controller="integrator (centred calibration)",
+            )
+            p.cell(
+                "integrator",
+                f"integrator-recalibrated-seed{s}",
+                p.run_config(sc, s, 0),
+                s,
+                {"configuration": "integrator, re-calibrated at each shift"},
+                episodes=E,
+                misregistration=misreg,
+                recalibrate=True,
+                controller="integrator (re-calibrated)",
+            )
 
     def entries(self, meta, cells, results, entries):
         """At the last DM position (``shift_um``): PO4AO against the integrator calibrated centred (both see
@@ -115,9 +163,15 @@ class Misregistration(Experiment):
                 e["shift_um"] = 0.0  # the pre-training: centred
                 continue
             mine = segs[c.name]
-            e.update(shift_um=mine[-1].shift_um, shifts_um=[x.shift_um for x in mine],
-                     segments=[x.entry() for x in mine], ratio=None, rms_ratio=None, po4ao_residual=None,
-                     integrator_residual=mine[-1].mean_obs_sq if c.kind == "integrator" else None)
+            e.update(
+                shift_um=mine[-1].shift_um,
+                shifts_um=[x.shift_um for x in mine],
+                segments=[x.entry() for x in mine],
+                ratio=None,
+                rms_ratio=None,
+                po4ao_residual=None,
+                integrator_residual=mine[-1].mean_obs_sq if c.kind == "integrator" else None,
+            )
             if c.kind == "po4ao":
                 e["po4ao_residual"] = mine[-1].mean_obs_sq
                 ref = segs.get(f"integrator-centred-seed{c.seed}")
@@ -153,10 +207,15 @@ class Misregistration(Experiment):
             for label, eps in series:
                 st = [score_segment(eps, a, b, shift, pitch, open_loop.get(c.seed, [])) for a, b, shift in segs]
                 known = [x.diverged for x in st if x.diverged is not None]
-                row = {"cell": c.name, "seed": c.seed, "controller": _STYLES.get(label, (0, 0, label))[2],
-                       "gain_centred": gain, "segments": [x.row() for x in st],
-                       "gains_by_shift": r.summary.get("gains_by_shift"),
-                       "stable": (not any(known)) if known else None}
+                row = {
+                    "cell": c.name,
+                    "seed": c.seed,
+                    "controller": _STYLES.get(label, (0, 0, label))[2],
+                    "gain_centred": gain,
+                    "segments": [x.row() for x in st],
+                    "gains_by_shift": r.summary.get("gains_by_shift"),
+                    "stable": (not any(known)) if known else None,
+                }
                 for i, x in enumerate(st):
                     row[f"rms_{i}"] = x.residual_rms_nm
                     row[f"obs_{i}"] = x.mean_obs_sq
@@ -165,8 +224,14 @@ class Misregistration(Experiment):
                 rows.append(row)
                 color, ls, lab = _STYLES.get(label, ("0.5", ":", "integrator, no misregistration (reference)"))
                 if lab not in curves:
-                    curves[lab] = {"label": lab, "color": color, "ls": ls, "lw": 1.0 if color == "0.5" else 1.4,
-                                   "cum_obs_sq": [], "residual_rms_nm": []}
+                    curves[lab] = {
+                        "label": lab,
+                        "color": color,
+                        "ls": ls,
+                        "lw": 1.0 if color == "0.5" else 1.4,
+                        "cum_obs_sq": [],
+                        "residual_rms_nm": [],
+                    }
                 curves[lab]["cum_obs_sq"].append([e.cum_obs_sq for e in eps])
                 curves[lab]["residual_rms_nm"].append([e.residual_rms_nm for e in eps])
         marks = [(a, f"{shift * pitch:g} µm ({shift:.2f} pitch)") for a, _, shift in segs[1:]]
@@ -174,11 +239,22 @@ class Misregistration(Experiment):
             if any(x is None for v in cv["residual_rms_nm"] for x in v):
                 cv["residual_rms_nm"] = None
         seeds = meta["training_seeds"]
-        figures = {"fig11": str(plots.misregistration_figure(
-            list(curves.values()), marks, figs / "fig11_misregistration.png",
-            f"{meta['scenario']}: DM shifted along x while the loop runs ({seeds_label(seeds)})"))}
-        cols = [("cell", "cell", "{}"), ("controller", "controller", "{}"), ("seed", "seed", "{}"),
-                ("gain (centred)", "gain_centred", "{:.2f}")]
+        figures = {
+            "fig11": str(
+                plots.misregistration_figure(
+                    list(curves.values()),
+                    marks,
+                    figs / "fig11_misregistration.png",
+                    f"{meta['scenario']}: DM shifted along x while the loop runs ({seeds_label(seeds)})",
+                )
+            )
+        }
+        cols = [
+            ("cell", "cell", "{}"),
+            ("controller", "controller", "{}"),
+            ("seed", "seed", "{}"),
+            ("gain (centred)", "gain_centred", "{:.2f}"),
+        ]
         for i, (a, b, shift) in enumerate(segs):
             cols.append((f"RMS nm @ {shift * pitch:g} µm (ep. {a}-{b})", f"rms_{i}", "{:.1f}"))
         for i, (a, b, shift) in enumerate(segs):
@@ -193,26 +269,40 @@ class Misregistration(Experiment):
         def rms(r, i):
             return fmt(r.get(f"rms_{i}"), "{:.1f}")
 
-        ours = {"schedule": (f"{E} episodes; shifts {meta['shifts_um']} µm of a {pitch:g} µm pitch = "
-                             f"{[round(s, 3) for _, _, s in segs[1:]]} pitch at episodes {[a for a, _, _ in segs[1:]]}"),
-                "stability": (f"residual RMS at the last shift: PO4AO {rms(po, last)} nm (stable: "
-                              f"{fmt(po.get('stable'))}), integrator calibrated centred {rms(ic, last)} nm "
-                              f"(stable: {fmt(ic.get('stable'))})"),
-                "recalibrated": (f"re-calibrated integrator {rms(rc, last)} nm vs PO4AO {rms(po, last)} nm at the "
-                                 "last shift"),
-                "spike": f"PO4AO guard trips: {fmt(po.get('guard_trips'))}; episode RMS in fig11"}
+        ours = {
+            "schedule": (
+                f"{E} episodes; shifts {meta['shifts_um']} µm of a {pitch:g} µm pitch = "
+                f"{[round(s, 3) for _, _, s in segs[1:]]} pitch at episodes {[a for a, _, _ in segs[1:]]}"
+            ),
+            "stability": (
+                f"residual RMS at the last shift: PO4AO {rms(po, last)} nm (stable: "
+                f"{fmt(po.get('stable'))}), integrator calibrated centred {rms(ic, last)} nm "
+                f"(stable: {fmt(ic.get('stable'))})"
+            ),
+            "recalibrated": (
+                f"re-calibrated integrator {rms(rc, last)} nm vs PO4AO {rms(po, last)} nm at the last shift"
+            ),
+            "spike": f"PO4AO guard trips: {fmt(po.get('guard_trips'))}; episode RMS in fig11",
+        }
         md = header("misregistration", meta)
-        md += ["- the pre-training cell ran the main job centred (gain scan, warm-up, PO4AO); PO4AO then continues "
-               "from its models and buffers (no warm-up) while the DM moves; both integrators run the same schedule "
-               "on the same turbulence (training seed); the reference row is the centred integrator without "
-               "misregistration (the main job's own reference)", "",
-               "## Results (one row per controller and seed)", ""]
+        md += [
+            "- the pre-training cell ran the main job centred (gain scan, warm-up, PO4AO); PO4AO then continues "
+            "from its models and buffers (no warm-up) while the DM moves; both integrators run the same schedule "
+            "on the same turbulence (training seed); the reference row is the centred integrator without "
+            "misregistration (the main job's own reference)",
+            "",
+            "## Results (one row per controller and seed)",
+            "",
+        ]
         md += md_table(rows, cols)
         over = over_seeds(rows, ["controller"], [k for _, k, _ in cols[4:]])
         md += over_seeds_md(over, len(seeds), cols)
-        md += ["", "RMS: true residual OPD RMS over the pupil (the only measure comparable across calibrations: ‖o‖² "
-               "goes through each controller's own reconstructor). Stable: no episode's residual reached 90% of the "
-               "open loop's."]
+        md += [
+            "",
+            "RMS: true residual OPD RMS over the pupil (the only measure comparable across calibrations: ‖o‖² "
+            "goes through each controller's own reconstructor). Stable: no episode's residual reached 90% of the "
+            "open loop's.",
+        ]
         md += paper_lines(self, ours)
         return {"rows": rows, "figures": figures, "ours": ours, "markdown": md, "over_seeds": over}
 
@@ -230,29 +320,55 @@ class Misregistration(Experiment):
             return [r["segments"][i]["residual_rms_nm"] for r in g if len(r["segments"]) > i]
 
         stable = all(r.get("stable") for r in po) if po and all(r.get("stable") is not None for r in po) else None
-        out.add("misregistration", "PO4AO stable through the last shift", "yes (Fig. 11)",
-                f"RMS {pm(at(po, last), '{:.1f}')} nm at the last position; stable: {verdict(stable)}",
-                verdict(stable))
+        out.add(
+            "misregistration",
+            "PO4AO stable through the last shift",
+            "yes (Fig. 11)",
+            f"RMS {pm(at(po, last), '{:.1f}')} nm at the last position; stable: {verdict(stable)}",
+            verdict(stable),
+        )
         worse = (mean(at(ic, last)) > mean(at(ic, 0))) if ic and n > 1 else None
-        out.add("misregistration", "the integrator calibrated centred degrades as the DM moves", "gets unstable",
-                f"RMS {pm(at(ic, 0), '{:.1f}')} nm centred -> {pm(at(ic, last), '{:.1f}')} nm at the last position; "
-                f"stable: {verdict(all(r.get('stable') for r in ic) if ic else None)}",
-                verdict(worse) + " (degrades; unstable: "
-                + verdict(not all(r.get("stable") for r in ic) if ic else None) + ")")
+        out.add(
+            "misregistration",
+            "the integrator calibrated centred degrades as the DM moves",
+            "gets unstable",
+            f"RMS {pm(at(ic, 0), '{:.1f}')} nm centred -> {pm(at(ic, last), '{:.1f}')} nm at the last position; "
+            f"stable: {verdict(all(r.get('stable') for r in ic) if ic else None)}",
+            verdict(worse)
+            + " (degrades; unstable: "
+            + verdict(not all(r.get("stable") for r in ic) if ic else None)
+            + ")",
+        )
         if po and rc:
             pairs = [(a, b) for a, b in zip(at(po, last), at(rc, last)) if a is not None and b is not None]
             loses = all(b > a for a, b in pairs) if pairs else None
         else:
             loses = None
-        out.add("misregistration", "the re-calibrated integrator still loses to PO4AO", "by a large margin",
-                f"last position: re-calibrated {pm(at(rc, last), '{:.1f}')} nm vs PO4AO {pm(at(po, last), '{:.1f}')} nm",
-                verdict(loses))
+        out.add(
+            "misregistration",
+            "the re-calibrated integrator still loses to PO4AO",
+            "by a large margin",
+            f"last position: re-calibrated {pm(at(rc, last), '{:.1f}')} nm vs PO4AO {pm(at(po, last), '{:.1f}')} nm",
+            verdict(loses),
+        )
         if n:
             labels = [f"{s['shift_um']:g} µm" for s in po[0]["segments"]]
-            series = [{"label": lab, "values": [at(g, i) for i in range(n)], "color": col, "marker": mk}
-                      for lab, g, col, mk in (("PO4AO", po, plots.PO4AO_COLOR, "o"),
-                                              ("integrator centred", ic, plots.INTEGRATOR_COLOR, "s"),
-                                              ("integrator re-calibrated", rc, "tab:green", "^")) if g]
-            out.panels.append({"title": "misregistration: true residual RMS per DM position", "ylabel": "RMS (nm)",
-                               "labels": labels, "paper": None, "series": series})
+            series = [
+                {"label": lab, "values": [at(g, i) for i in range(n)], "color": col, "marker": mk}
+                for lab, g, col, mk in (
+                    ("PO4AO", po, plots.PO4AO_COLOR, "o"),
+                    ("integrator centred", ic, plots.INTEGRATOR_COLOR, "s"),
+                    ("integrator re-calibrated", rc, "tab:green", "^"),
+                )
+                if g
+            ]
+            out.panels.append(
+                {
+                    "title": "misregistration: true residual RMS per DM position",
+                    "ylabel": "RMS (nm)",
+                    "labels": labels,
+                    "paper": None,
+                    "series": series,
+                }
+            )
         return out

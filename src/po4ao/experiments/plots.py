@@ -13,8 +13,20 @@ import numpy as np
 
 from ..plots import plain_log_axis
 
-__all__ = ["learning_curves", "history_curves", "psf_grid", "contrast_curves", "psd_figure", "misregistration_figure",
-           "band", "summary_figure", "PO4AO_COLOR", "INTEGRATOR_COLOR", "STYLES", "colormap"]
+__all__ = [
+    "learning_curves",
+    "history_curves",
+    "psf_grid",
+    "contrast_curves",
+    "psd_figure",
+    "misregistration_figure",
+    "band",
+    "summary_figure",
+    "PO4AO_COLOR",
+    "INTEGRATOR_COLOR",
+    "STYLES",
+    "colormap",
+]
 
 PO4AO_COLOR, INTEGRATOR_COLOR = "tab:red", "tab:blue"
 STYLES = ("-", "--", ":", "-.", (0, (5, 1)), (0, (3, 1, 1, 1)))
@@ -53,20 +65,20 @@ def band(ax, x, values, label: str = "", log: bool = False, **kw):
         xs = np.arange(1, n + 1) if x is None else np.asarray(x)[:n]
         if len(values) > 1:
             label = f"{label} (mean, min-max of {len(values)} seeds)" if label else label
-            ax.fill_between(xs, np.nanmin(arr, axis=0), np.nanmax(arr, axis=0), color=kw.get("color"),
-                            alpha=0.2, lw=0)
+            ax.fill_between(xs, np.nanmin(arr, axis=0), np.nanmax(arr, axis=0), color=kw.get("color"), alpha=0.2, lw=0)
         values = mean
     else:
         values = np.array([np.nan if y is None else y for y in values], dtype=float)
-        xs = np.arange(1, len(values) + 1) if x is None else np.asarray(x)[:len(values)]
+        xs = np.arange(1, len(values) + 1) if x is None else np.asarray(x)[: len(values)]
     line = ax.plot(xs, values, label=label, **kw)
     if log:
         ax.set_yscale("log")
     return line
 
 
-def learning_curves(panels: list[dict], path, title: str = "", episode_length: int | None = None,
-                    floor: list[dict] | None = None) -> Path:
+def learning_curves(
+    panels: list[dict], path, title: str = "", episode_length: int | None = None, floor: list[dict] | None = None
+) -> Path:
     """Cumulative ‖o‖² per episode, one panel per entry (Figs. 4 and 7).
 
     ``panels``: ``{"title", "po4ao": [...], "integrator": [...], "warmup": W}`` (one value per
@@ -80,8 +92,9 @@ def learning_curves(panels: list[dict], path, title: str = "", episode_length: i
         band(ax, None, p["integrator"], "integrator (best gain)", log=True, color=INTEGRATOR_COLOR)
         band(ax, None, p["po4ao"], "PO4AO", log=True, color=PO4AO_COLOR)
         for fl in floor or []:
-            band(ax, None, fl["values"], fl["label"], log=True, color=fl.get("color", "tab:green"),
-                 ls=fl.get("ls", "--"))
+            band(
+                ax, None, fl["values"], fl["label"], log=True, color=fl.get("color", "tab:green"), ls=fl.get("ls", "--")
+            )
         if p.get("warmup"):
             ax.axvline(p["warmup"] + 0.5, color="gray", ls="--", lw=1, label="end of warm-up")
         ax.set_ylabel(r"cumulative $\|o_t\|^2$")
@@ -109,8 +122,15 @@ def history_curves(curves: list[dict], path, title: str, T: int, W: int) -> Path
     for c in curves:
         v = c["values"]
         n = min(len(x) for x in v) if _is_multi(v) else len(v)
-        band(ax, range(W + 1, W + 1 + n), v, c["label"], log=True, color=c["color"],
-             lw=1.6 if "integrator" in c["label"] else 1.2)
+        band(
+            ax,
+            range(W + 1, W + 1 + n),
+            v,
+            c["label"],
+            log=True,
+            color=c["color"],
+            lw=1.6 if "integrator" in c["label"] else 1.2,
+        )
     ax.set_xlabel(f"episode ({T} frames)")
     ax.set_ylabel(r"cumulative $\|o_t\|^2$ per episode")
     ax.set_title(title, fontsize=9)
@@ -125,9 +145,16 @@ def colormap(name: str = "viridis"):
     return _plt().get_cmap(name)
 
 
-def psf_grid(images: list[list[np.ndarray]], row_labels: list[str], col_labels: list[str], path,
-             sampling: float, control_radius: float | None = None, title: str = "",
-             crop: float | None = None) -> Path:
+def psf_grid(
+    images: list[list[np.ndarray]],
+    row_labels: list[str],
+    col_labels: list[str],
+    path,
+    sampling: float,
+    control_radius: float | None = None,
+    title: str = "",
+    crop: float | None = None,
+) -> Path:
     """Long-exposure PSFs (units of the diffraction-limited peak), log scale, one colour scale (Figs. 5, 8).
 
     ``crop``: half-width of the field shown (λ/D); default 1.25 × the control radius (the dark
@@ -145,21 +172,35 @@ def psf_grid(images: list[list[np.ndarray]], row_labels: list[str], col_labels: 
         for im in row:
             h = im.shape[0] / 2 / sampling
             k = int(round((h - c) * sampling)) if c < h else 0
-            sub = im[k:im.shape[0] - k, k:im.shape[1] - k] if k else im
+            sub = im[k : im.shape[0] - k, k : im.shape[1] - k] if k else im
             vals.append(sub[sub > 0].ravel())
     vals = np.concatenate(vals) if vals else np.zeros(0)
     vmax = float(vals.max()) if vals.size else 1.0
     vmin = max(vmax * 1e-6, float(np.percentile(vals, 1)) if vals.size else 1e-8)
-    fig, axes = plt.subplots(nr, nc, figsize=(2.3 * nc + 1.1, 2.3 * nr + (0.45 if title else 0.15)), dpi=130,
-                             squeeze=False, sharex=True, sharey=True, layout="constrained")
+    fig, axes = plt.subplots(
+        nr,
+        nc,
+        figsize=(2.3 * nc + 1.1, 2.3 * nr + (0.45 if title else 0.15)),
+        dpi=130,
+        squeeze=False,
+        sharex=True,
+        sharey=True,
+        layout="constrained",
+    )
     fig.get_layout_engine().set(w_pad=0.02, h_pad=0.02, wspace=0.02, hspace=0.02)
     im_h = None
     for i, row in enumerate(images):
         for j, im in enumerate(row):
             ax = axes[i, j]
             h = im.shape[0] / 2 / sampling
-            im_h = ax.imshow(np.clip(im, vmin, None), origin="lower", norm=LogNorm(vmin=vmin, vmax=vmax),
-                             extent=(-h, h, -h, h), cmap="inferno", interpolation="nearest")
+            im_h = ax.imshow(
+                np.clip(im, vmin, None),
+                origin="lower",
+                norm=LogNorm(vmin=vmin, vmax=vmax),
+                extent=(-h, h, -h, h),
+                cmap="inferno",
+                interpolation="nearest",
+            )
             ax.set_xlim(-c, c)
             ax.set_ylim(-c, c)
             if control_radius:
@@ -172,8 +213,7 @@ def psf_grid(images: list[list[np.ndarray]], row_labels: list[str], col_labels: 
             if i == nr - 1:
                 ax.set_xlabel("λ/D", fontsize=9)
             ax.tick_params(labelsize=7)
-    fig.colorbar(im_h, ax=axes, shrink=0.9, pad=0.01, aspect=25 * nr,
-                 label="intensity / diffraction-limited peak")
+    fig.colorbar(im_h, ax=axes, shrink=0.9, pad=0.01, aspect=25 * nr, label="intensity / diffraction-limited peak")
     if title:
         fig.suptitle(title, fontsize=10)
     return _save(fig, path)
@@ -191,19 +231,30 @@ def contrast_curves(curves: list[dict], path, control_radius: float | None = Non
     groups = list(dict.fromkeys(c["group"] for c in curves if c.get("group") is not None))
     common = [c for c in curves if c.get("group") is None]
     n = max(1, len(groups))
-    fig, axes = plt.subplots(1, n, figsize=(3.6 * n + 0.8 if n > 1 else 7.0, 4.2), dpi=120, sharey=True,
-                             squeeze=False, layout="constrained")
+    fig, axes = plt.subplots(
+        1, n, figsize=(3.6 * n + 0.8 if n > 1 else 7.0, 4.2), dpi=120, sharey=True, squeeze=False, layout="constrained"
+    )
     handles = {}
     for k, ax in enumerate(axes[0]):
         mine = [c for c in curves if c.get("group") == groups[k]] if groups else curves
         for c in (mine + common) if groups else mine:
             ref = c.get("group") is None and groups
-            line = band(ax, c["radius"], c["contrast"], c["label"], log=True, color=c.get("color"),
-                        ls=c.get("ls", "-"), lw=c.get("lw", 1.0 if ref else 1.5), alpha=0.8 if ref else 1.0)
+            line = band(
+                ax,
+                c["radius"],
+                c["contrast"],
+                c["label"],
+                log=True,
+                color=c.get("color"),
+                ls=c.get("ls", "-"),
+                lw=c.get("lw", 1.0 if ref else 1.5),
+                alpha=0.8 if ref else 1.0,
+            )
             handles.setdefault(line[0].get_label(), line[0])
         if control_radius:
-            v = ax.axvline(control_radius, color="gray", ls=":", lw=1,
-                           label=f"DM control radius {control_radius:.1f} λ/D")
+            v = ax.axvline(
+                control_radius, color="gray", ls=":", lw=1, label=f"DM control radius {control_radius:.1f} λ/D"
+            )
             handles.setdefault(v.get_label(), v)
         if groups:
             ax.set_title(str(groups[k]), fontsize=10)
@@ -211,8 +262,14 @@ def contrast_curves(curves: list[dict], path, control_radius: float | None = Non
         ax.grid(True, which="both", alpha=0.3)
         plain_log_axis(ax)
     axes[0, 0].set_ylabel("contrast (azimuthal mean / unmasked peak)")
-    fig.legend(list(handles.values()), list(handles), loc="outside lower center", ncol=min(len(handles), 5),
-               fontsize=8, frameon=False)
+    fig.legend(
+        list(handles.values()),
+        list(handles),
+        loc="outside lower center",
+        ncol=min(len(handles), 5),
+        fontsize=8,
+        frameon=False,
+    )
     if title:
         fig.suptitle(title, fontsize=11)
     return _save(fig, path)
@@ -297,8 +354,15 @@ def summary_figure(panels: list[dict], path, title: str = "") -> Path:
                 lo.append(min(v) if v else np.nan)
                 hi.append(max(v) if v else np.nan)
             mean, lo, hi = (np.array(a, dtype=float) for a in (mean, lo, hi))
-            ax.errorbar(x + off, mean, yerr=[mean - lo, hi - mean], fmt=s.get("marker", "o"), color=s.get("color"),
-                        capsize=3, label=s["label"])
+            ax.errorbar(
+                x + off,
+                mean,
+                yerr=[mean - lo, hi - mean],
+                fmt=s.get("marker", "o"),
+                color=s.get("color"),
+                capsize=3,
+                label=s["label"],
+            )
         paper = p.get("paper")
         if isinstance(paper, (list, tuple)):
             ax.axhspan(paper[0], paper[1], color="0.5", alpha=0.2, label=f"paper {paper[0]:g}-{paper[1]:g}")

@@ -22,10 +22,17 @@ from .rows import Claims
 
 __all__ = ["Experiment", "ExperimentOptions", "Plan", "OPTIONAL", "check", "flag", "SMOKE_OVERRIDES"]
 
-SMOKE_OVERRIDES = ("rl.episode_length=100", "rl.warmup_episodes=2", "replay.warmup_buffer_episodes=2",
-                   "replay.replay_episodes=10", "training.warmup_dynamics_steps=20",
-                   "training.warmup_policy_steps=10", "training.dynamics_steps=5", "training.policy_steps=3",
-                   "integrator.scan_frames=100")
+SMOKE_OVERRIDES = (
+    "rl.episode_length=100",
+    "rl.warmup_episodes=2",
+    "replay.warmup_buffer_episodes=2",
+    "replay.replay_episodes=10",
+    "training.warmup_dynamics_steps=20",
+    "training.warmup_policy_steps=10",
+    "training.dynamics_steps=5",
+    "training.policy_steps=3",
+    "integrator.scan_frames=100",
+)
 """``--smoke``: the ``quick`` preset cut to a smoke budget (on ``tiny`` each experiment takes well under a minute;
 it checks that every piece runs and says nothing about the method)."""
 SMOKE_HELDOUT = 100
@@ -34,8 +41,17 @@ QUICK_HELDOUT = 1000
 SMALL_CAMERA_EVERY = 2
 """``--smoke`` and ``--quick`` image one frame in 2."""
 
-OPTIONAL = ("delays", "history", "shifts_um", "pitch_um", "pretrain_episodes", "extra_delay", "late_episodes",
-            "camera_every", "heldout_frames")
+OPTIONAL = (
+    "delays",
+    "history",
+    "shifts_um",
+    "pitch_um",
+    "pretrain_episodes",
+    "extra_delay",
+    "late_episodes",
+    "camera_every",
+    "heldout_frames",
+)
 """The options only some experiments take (:attr:`Experiment.takes`); the others apply to every one."""
 
 
@@ -110,7 +126,7 @@ class Experiment:
         """PO4AO episodes unless ``--episodes``, ``--quick`` or ``--smoke`` say otherwise (default: the preset's)."""
         return pc.rl.episodes
 
-    def plan(self, p: "Plan") -> None:
+    def plan(self, p: Plan) -> None:
         """Add the cells (:meth:`Plan.cell`) and the experiment's entries of ``p.meta``; check its options."""
         raise NotImplementedError
 
@@ -176,8 +192,7 @@ class Plan:
         from ..jobs.rundir import RunConfig, RunSpec
 
         spec = RunSpec(scenario=scenario.name, seed=seed, heldout_frames=heldout_frames, checkpoint_every=10**6)
-        return RunConfig(run=spec, po4ao=copy.deepcopy(self.pc if pc is None else pc),
-                         scenario=copy.deepcopy(scenario))
+        return RunConfig(run=spec, po4ao=copy.deepcopy(self.pc if pc is None else pc), scenario=copy.deepcopy(scenario))
 
     def late(self, default_n: int) -> tuple[int, int]:
         """The late episode range: ``--late-episodes`` or the last ``default_n`` PO4AO episodes (never the warm-up)."""
@@ -186,13 +201,25 @@ class Plan:
             n = min(default_n, self.E)
             return (total - n + 1, total)
         a, b = (int(x) for x in o.late_episodes)
-        check(1 <= a <= b <= total, "late_episodes",
-              f"{a}:{b} is not a range of the run's episodes 1..{total} (warm-up included; FIRST:LAST, inclusive)")
+        check(
+            1 <= a <= b <= total,
+            "late_episodes",
+            f"{a}:{b} is not a range of the run's episodes 1..{total} (warm-up included; FIRST:LAST, inclusive)",
+        )
         return (a, b)
 
     def cell(self, kind: str, name: str, cfg, seed: int, params: dict, **settings) -> Cell:
         """Add a cell named ``name`` (its directory ``cells/<name>``); ``settings``: :class:`Cell`'s fields."""
-        c = Cell(kind=kind, name=name, dir=str(self.out / "cells" / name), psf_dir=str(self.out / "psf"), cfg=cfg,
-                 seed=seed, experiment=self.exp.name, params=params, **settings)
+        c = Cell(
+            kind=kind,
+            name=name,
+            dir=str(self.out / "cells" / name),
+            psf_dir=str(self.out / "psf"),
+            cfg=cfg,
+            seed=seed,
+            experiment=self.exp.name,
+            params=params,
+            **settings,
+        )
         self.cells.append(c)
         return c

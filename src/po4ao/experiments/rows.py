@@ -13,8 +13,19 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field, fields
 
-__all__ = ["EpisodeRow", "CellResult", "ComparisonRow", "Segment", "Claim", "Claims", "compare_to_integrator",
-           "score_segment", "last_fraction", "rms_last", "verdict"]
+__all__ = [
+    "EpisodeRow",
+    "CellResult",
+    "ComparisonRow",
+    "Segment",
+    "Claim",
+    "Claims",
+    "compare_to_integrator",
+    "score_segment",
+    "last_fraction",
+    "rms_last",
+    "verdict",
+]
 
 
 def _drop_none(obj) -> dict:
@@ -44,7 +55,7 @@ class EpisodeRow:
         return _drop_none(self)
 
     @classmethod
-    def from_json(cls, d: dict) -> "EpisodeRow":
+    def from_json(cls, d: dict) -> EpisodeRow:
         names = {f.name for f in fields(cls)}
         return cls(**{k: v for k, v in d.items() if k in names})
 
@@ -88,7 +99,7 @@ class CellResult:
         return d
 
     @classmethod
-    def from_json(cls, d: dict) -> "CellResult":
+    def from_json(cls, d: dict) -> CellResult:
         names = {f.name for f in fields(cls)}
         kw = {k: v for k, v in d.items() if k in names}
         if kw.get("controllers") is not None:
@@ -144,9 +155,21 @@ class ComparisonRow:
     wall_s: float | None = None
     fits: dict | None = None
 
-    _TABLE = ("integrator_gain", "integrator_residual", "po4ao_residual", "ratio", "integrator_rms_nm",
-              "po4ao_rms_nm", "integrator_strehl", "po4ao_strehl", "heldout_ratio", "heldout_seeds",
-              "frames_to_beat_integrator", "guard_trips", "wall_s")
+    _TABLE = (
+        "integrator_gain",
+        "integrator_residual",
+        "po4ao_residual",
+        "ratio",
+        "integrator_rms_nm",
+        "po4ao_rms_nm",
+        "integrator_strehl",
+        "po4ao_strehl",
+        "heldout_ratio",
+        "heldout_seeds",
+        "frames_to_beat_integrator",
+        "guard_trips",
+        "wall_s",
+    )
 
     def table_row(self) -> dict:
         """The results table's row: cell, seed, the cell's parameters, then the scores (JSON/CSV/markdown)."""
@@ -162,13 +185,25 @@ def compare_to_integrator(cell, result: CellResult) -> ComparisonRow:
     the main job's scores (:func:`po4ao.jobs.summary.summarise`, :meth:`po4ao.jobs.main.MainJob.evaluate_heldout`)."""
     s = result.summary
     return ComparisonRow(
-        cell=cell.name, seed=cell.seed, params=dict(cell.params), integrator_gain=s.get("integrator_gain"),
-        integrator_residual=s.get("integrator_residual"), po4ao_residual=s.get("po4ao_residual"),
-        ratio=s.get("ratio"), rms_ratio=s.get("rms_ratio"), integrator_rms_nm=s.get("integrator_residual_rms_nm"),
-        po4ao_rms_nm=s.get("po4ao_residual_rms_nm"), integrator_strehl=s.get("integrator_strehl"),
-        po4ao_strehl=s.get("po4ao_strehl"), heldout_ratio=s.get("heldout_ratio"),
-        heldout_seeds=s.get("heldout_seeds"), frames_to_beat_integrator=s.get("frames_to_beat_integrator"),
-        guard_trips=s.get("guard_trips"), wall_s=result.wall_s, fits=result.fits or None)
+        cell=cell.name,
+        seed=cell.seed,
+        params=dict(cell.params),
+        integrator_gain=s.get("integrator_gain"),
+        integrator_residual=s.get("integrator_residual"),
+        po4ao_residual=s.get("po4ao_residual"),
+        ratio=s.get("ratio"),
+        rms_ratio=s.get("rms_ratio"),
+        integrator_rms_nm=s.get("integrator_residual_rms_nm"),
+        po4ao_rms_nm=s.get("po4ao_residual_rms_nm"),
+        integrator_strehl=s.get("integrator_strehl"),
+        po4ao_strehl=s.get("po4ao_strehl"),
+        heldout_ratio=s.get("heldout_ratio"),
+        heldout_seeds=s.get("heldout_seeds"),
+        frames_to_beat_integrator=s.get("frames_to_beat_integrator"),
+        guard_trips=s.get("guard_trips"),
+        wall_s=result.wall_s,
+        fits=result.fits or None,
+    )
 
 
 @dataclass
@@ -186,8 +221,13 @@ class Segment:
 
     def row(self) -> dict:
         """The table's form (results.json ``rows[].segments``)."""
-        d = {"shift_um": self.shift_um, "shift_pitch": self.shift_pitch, "episodes": [self.first, self.last],
-             "mean_obs_sq": self.mean_obs_sq, "residual_rms_nm": self.residual_rms_nm}
+        d = {
+            "shift_um": self.shift_um,
+            "shift_pitch": self.shift_pitch,
+            "episodes": [self.first, self.last],
+            "mean_obs_sq": self.mean_obs_sq,
+            "residual_rms_nm": self.residual_rms_nm,
+        }
         if self.diverged is not None:
             d["diverged"] = self.diverged
         return d
@@ -197,17 +237,22 @@ class Segment:
         return {"shift_um": self.shift_um, "mean_obs_sq": self.mean_obs_sq, "residual_rms_nm": self.residual_rms_nm}
 
 
-def score_segment(eps: list[EpisodeRow], first: int, last: int, shift_pitch: float, pitch_um: float,
-                  open_loop_rms=None) -> Segment:
+def score_segment(
+    eps: list[EpisodeRow], first: int, last: int, shift_pitch: float, pitch_um: float, open_loop_rms=None
+) -> Segment:
     """The episodes ``first..last`` of ``eps`` at one DM position (``open_loop_rms``: the open loop's
     RMS per episode, for ``diverged``)."""
-    part = eps[first - 1:last]
+    part = eps[first - 1 : last]
     rms = [e.residual_rms_nm for e in part]
-    seg = Segment(shift_um=shift_pitch * pitch_um, shift_pitch=shift_pitch, first=first, last=last,
-                  mean_obs_sq=sum(e.mean_obs_sq for e in part) / len(part) if part else None,
-                  residual_rms_nm=(math.sqrt(sum(x * x for x in rms) / len(rms)) if part and None not in rms
-                                   else None))
-    olp = [x for x in (open_loop_rms or [])[first - 1:last] if x is not None]
+    seg = Segment(
+        shift_um=shift_pitch * pitch_um,
+        shift_pitch=shift_pitch,
+        first=first,
+        last=last,
+        mean_obs_sq=sum(e.mean_obs_sq for e in part) / len(part) if part else None,
+        residual_rms_nm=(math.sqrt(sum(x * x for x in rms) / len(rms)) if part and None not in rms else None),
+    )
+    olp = [x for x in (open_loop_rms or [])[first - 1 : last] if x is not None]
     if olp and seg.residual_rms_nm is not None:
         olr = math.sqrt(sum(x * x for x in olp) / len(olp))
         seg.diverged = any(x is not None and x >= 0.9 * olr for x in rms)
@@ -231,8 +276,13 @@ class Claim:
     agrees: str
 
     def to_json(self) -> dict:
-        return {"experiment": self.experiment, "claim": self.claim, "paper": self.paper, "ours": self.ours,
-                "agrees": self.agrees}
+        return {
+            "experiment": self.experiment,
+            "claim": self.claim,
+            "paper": self.paper,
+            "ours": self.ours,
+            "agrees": self.agrees,
+        }
 
 
 @dataclass

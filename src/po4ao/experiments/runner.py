@@ -66,8 +66,9 @@ def _progress_value(r: CellResult) -> tuple[float | None, str]:
     return None, "no ratio (reference cell)"
 
 
-def run_cells(cells: list[Cell], jobs: int = 1, resume: bool = False, log=None,
-              ray: RayOptions | None = None) -> dict[tuple[str, str], CellResult]:
+def run_cells(
+    cells: list[Cell], jobs: int = 1, resume: bool = False, log=None, ray: RayOptions | None = None
+) -> dict[tuple[str, str], CellResult]:
     """Run ``cells`` (of one or several experiments; dependencies first); ``{(experiment, name): result}``.
 
     With ``resume``, a cell whose directory holds a finished ``cell.json`` of the same key is
@@ -168,8 +169,11 @@ def _unpack(blob: bytes, dest: Path) -> None:
         if hasattr(tarfile, "data_filter"):  # Python >= 3.11.4 / 3.10.12: no absolute paths, links out, ...
             tar.extractall(dest, filter="data")
         else:  # what we packed: relative regular files and directories only
-            members = [m for m in tar.getmembers() if (m.isfile() or m.isdir()) and not Path(m.name).is_absolute()
-                       and ".." not in Path(m.name).parts]
+            members = [
+                m
+                for m in tar.getmembers()
+                if (m.isfile() or m.isdir()) and not Path(m.name).is_absolute() and ".." not in Path(m.name).parts
+            ]
             tar.extractall(dest, members=members)
 
 
@@ -200,8 +204,9 @@ class RayRunner:
         Resources of every cell (a cell on a CUDA device asks for ``gpus``, others for none).
     """
 
-    def __init__(self, address: str | None = None, cpus: float = 1.0, gpus: float = 0.0,
-                 local_cpus: int | None = None, log=None):
+    def __init__(
+        self, address: str | None = None, cpus: float = 1.0, gpus: float = 0.0, local_cpus: int | None = None, log=None
+    ):
         try:
             import ray
         except ImportError as e:
@@ -217,9 +222,11 @@ class RayRunner:
             else:
                 ray.init(num_cpus=local_cpus, **kw)
         res = ray.cluster_resources()
-        self.log(f"Ray {'cluster ' + address if address else 'local instance'}: {res.get('CPU', 0):g} CPUs, "
-                 f"{res.get('GPU', 0):g} GPUs; each cell asks for {self.cpus:g} CPU(s)"
-                 + (f", {self.gpus:g} GPU(s) on CUDA" if self.gpus else ""))
+        self.log(
+            f"Ray {'cluster ' + address if address else 'local instance'}: {res.get('CPU', 0):g} CPUs, "
+            f"{res.get('GPU', 0):g} GPUs; each cell asks for {self.cpus:g} CPU(s)"
+            + (f", {self.gpus:g} GPU(s) on CUDA" if self.gpus else "")
+        )
         self._task = ray.remote(_remote_cell)
         self._specs = {}
 
@@ -228,10 +235,12 @@ class RayRunner:
         root = _root(cell)
         archives = [_pack(root, [str(Path(d).relative_to(root))]) for d in deps]
         portable = cell.rebased(str(root), _ROOT)
-        cuda = str(cell.cfg.po4ao.device.inference).startswith("cuda") or \
-            str(cell.cfg.po4ao.device.training).startswith("cuda")
-        ref = self._task.options(num_cpus=self.cpus, num_gpus=self.gpus if cuda else 0.0,
-                                 name=f"po4ao-{cell.experiment}-{cell.name}").remote(portable, archives)
+        cuda = str(cell.cfg.po4ao.device.inference).startswith("cuda") or str(
+            cell.cfg.po4ao.device.training
+        ).startswith("cuda")
+        ref = self._task.options(
+            num_cpus=self.cpus, num_gpus=self.gpus if cuda else 0.0, name=f"po4ao-{cell.experiment}-{cell.name}"
+        ).remote(portable, archives)
         self._specs[ref] = cell
         return ref
 

@@ -11,8 +11,22 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["fmt", "md_table", "paper_lines", "header", "seeds_label", "mean", "std", "pm", "by", "over_seeds",
-           "over_seeds_md", "write_csv", "spearman", "seed_statement"]
+__all__ = [
+    "fmt",
+    "md_table",
+    "paper_lines",
+    "header",
+    "seeds_label",
+    "mean",
+    "std",
+    "pm",
+    "by",
+    "over_seeds",
+    "over_seeds_md",
+    "write_csv",
+    "spearman",
+    "seed_statement",
+]
 
 
 def fmt(v, f="{:.3g}") -> str:
@@ -36,23 +50,33 @@ def md_table(rows: list[dict], cols: list[tuple[str, str, str]]) -> list[str]:
 
 def paper_lines(exp, ours: dict) -> list[str]:
     """The section "The paper beside ours": each of ``exp.quotes`` with its value and ours (``ours[key]``)."""
-    lines = ["", f"## The paper beside ours ({exp.section})", "",
-             "Quoted from `po4ao-ghost-paper.tex` (TeX markup rendered).", "",
-             "| paper says | paper value | ours |", "|---|---|---|"]
+    lines = [
+        "",
+        f"## The paper beside ours ({exp.section})",
+        "",
+        "Quoted from `po4ao-ghost-paper.tex` (TeX markup rendered).",
+        "",
+        "| paper says | paper value | ours |",
+        "|---|---|---|",
+    ]
     for key, quote, value in exp.quotes:
-        shown = "n/a" if value is None else (" - ".join(f"{x:g}" for x in value) if isinstance(value, list)
-                                            else f"{value:g}")
-        lines.append(f"| \"{quote}\" | {shown} | "
-                     f"{ours.get(key, 'n/a')} |")
+        shown = (
+            "n/a"
+            if value is None
+            else (" - ".join(f"{x:g}" for x in value) if isinstance(value, list) else f"{value:g}")
+        )
+        lines.append(f'| "{quote}" | {shown} | {ours.get(key, "n/a")} |')
     return lines
 
 
 def seed_statement(meta: dict) -> list[str]:
     """The results.md lines that say which seeds trained and which evaluated."""
     held = meta.get("heldout_seeds")
-    s = [f"- training seeds (turbulence, noise, networks): {meta['training_seeds']}; learning curves, PSFs, "
-         "PSDs and the table's on-line numbers are on these (last 20% of the PO4AO episodes, integrator on the "
-         "same frames)"]
+    s = [
+        f"- training seeds (turbulence, noise, networks): {meta['training_seeds']}; learning curves, PSFs, "
+        "PSDs and the table's on-line numbers are on these (last 20% of the PO4AO episodes, integrator on the "
+        "same frames)"
+    ]
     if held:
         s.append(f"- held-out evaluation seeds: {held['seeds']} ({held['frames']} frames each): {held['what']}")
     else:
@@ -62,12 +86,18 @@ def seed_statement(meta: dict) -> list[str]:
 
 def header(name: str, meta: dict) -> list[str]:
     """The top of results.md: title, scenario, preset, budget (episodes x frames), seeds, command."""
-    return [f"# po4ao experiment {name}", "",
-            f"Scenario `{meta['scenario']}`, preset `{meta['preset']}`, {meta['warmup_episodes']} warm-up + "
-            f"{meta['episodes']} episodes of {meta['episode_length']} frames"
-            + (f" (pre-training {meta['pretrain_episodes']} episodes)" if "pretrain_episodes" in meta else "")
-            + ".", "", *seed_statement(meta),
-            *([f"- command: `{meta['command']}`"] if meta.get("command") else []), ""]
+    return [
+        f"# po4ao experiment {name}",
+        "",
+        f"Scenario `{meta['scenario']}`, preset `{meta['preset']}`, {meta['warmup_episodes']} warm-up + "
+        f"{meta['episodes']} episodes of {meta['episode_length']} frames"
+        + (f" (pre-training {meta['pretrain_episodes']} episodes)" if "pretrain_episodes" in meta else "")
+        + ".",
+        "",
+        *seed_statement(meta),
+        *([f"- command: `{meta['command']}`"] if meta.get("command") else []),
+        "",
+    ]
 
 
 # ---------------------------------------------------------------------- seeds
@@ -138,9 +168,13 @@ def over_seeds_md(over: list[dict], n_seeds: int, cols=None) -> list[str]:
                 keys.append(k[:-5])
     group = [k for k in over[0] if not k.endswith(("_mean", "_std")) and k != "n_seeds"]
     names = {k: h for h, k, _ in (cols or [])}
-    lines = ["", f"## Over seeds (mean ± standard deviation over {n_seeds} training seeds)", "",
-             "| " + " | ".join(names.get(k, k) for k in group + ["seeds"] + keys) + " |",
-             "|" + "---|" * (len(group) + 1 + len(keys))]
+    lines = [
+        "",
+        f"## Over seeds (mean ± standard deviation over {n_seeds} training seeds)",
+        "",
+        "| " + " | ".join(names.get(k, k) for k in group + ["seeds"] + keys) + " |",
+        "|" + "---|" * (len(group) + 1 + len(keys)),
+    ]
     for d in over:
         cells = [fmt(d.get(g), "{}") for g in group] + [str(d["n_seeds"])]
         for k in keys:
@@ -165,14 +199,17 @@ def write_csv(path, rows: list[dict]) -> Path:
     w = csv.DictWriter(buf, fieldnames=cols, extrasaction="ignore", lineterminator="\n")
     w.writeheader()
     for r in rows:
-        w.writerow({k: ("" if r.get(k) is None else r.get(k)) for k in cols
-                    if r.get(k) is None or isinstance(r.get(k), (str, int, float, bool))})
+        w.writerow(
+            {
+                k: ("" if r.get(k) is None else r.get(k))
+                for k in cols
+                if r.get(k) is None or isinstance(r.get(k), (str, int, float, bool))
+            }
+        )
     from ..runs import atomic_write_text
 
     atomic_write_text(path, buf.getvalue())
     return Path(path)
-
-
 
 
 def spearman(x, y) -> float | None:

@@ -93,8 +93,13 @@ def _train_time(k: int, grid, projector, device: str, steps: int) -> dict:
     mask = grid.mask.to(torch.float32)
     shape = tuple(grid.shape)
     states = torch.randn((bs * m, 2 * k + 1) + shape, generator=g) * 0.05 * mask
-    batch = Batch((states, torch.randn((bs * m,) + shape, generator=g) * 0.02 * mask,
-                   torch.randn((bs * m,) + shape, generator=g) * 0.05 * mask))
+    batch = Batch(
+        (
+            states,
+            torch.randn((bs * m,) + shape, generator=g) * 0.02 * mask,
+            torch.randn((bs * m,) + shape, generator=g) * 0.05 * mask,
+        )
+    )
 
     def timed(fn):
         fn()  # first call: allocations, algorithm selection
@@ -113,10 +118,20 @@ def _train_time(k: int, grid, projector, device: str, steps: int) -> dict:
     return {"dynamics_step_s": d, "policy_step_s": p, "train_s_per_episode": kd * d + kp * p}
 
 
-def bench_latency(device: str = "cpu", frames: int = 10000, histories=HISTORIES, filters: int = 64,
-                  compile: str = "none", train_steps: int = 1, train_device: str | None = None,
-                  scenario: str = "ghost-like", episode_length: int = 500, warmup: int = 300,
-                  integrator: bool = True, log=None) -> dict:
+def bench_latency(
+    device: str = "cpu",
+    frames: int = 10000,
+    histories=HISTORIES,
+    filters: int = 64,
+    compile: str = "none",
+    train_steps: int = 1,
+    train_device: str | None = None,
+    scenario: str = "ghost-like",
+    episode_length: int = 500,
+    warmup: int = 300,
+    integrator: bool = True,
+    log=None,
+) -> dict:
     """Latency table rows (integrator first, then each k); see the module docstring."""
     log = log or (lambda m: None)
     dev = torch.device(device)
@@ -147,32 +162,51 @@ def bench_latency(device: str = "cpu", frames: int = 10000, histories=HISTORIES,
         else:
             row["train_s_per_episode"] = None
         rows.append(row)
-        log(f"k={k}: p50 {st['p50_us']:.0f} us, p99 {st['p99_us']:.0f} us, inference {st['inference_us']:.0f} us"
-            + (f", training {row['train_s_per_episode']:.2f} s/episode" if row.get("train_s_per_episode") else ""))
+        log(
+            f"k={k}: p50 {st['p50_us']:.0f} us, p99 {st['p99_us']:.0f} us, inference {st['inference_us']:.0f} us"
+            + (f", training {row['train_s_per_episode']:.2f} s/episode" if row.get("train_s_per_episode") else "")
+        )
     return {
-        "device": str(dev), "train_device": train_device or device, "frames": frames, "filters": filters,
-        "grid": list(grid.shape), "n_valid": grid.n_valid, "compile": compile, "train_steps": train_steps,
-        "train_note": (f"training time measured with {train_steps} dynamics + {train_steps} policy steps "
-                       "(after one untimed step each), scaled to K_d=30, K_p=15" if train_steps else "not measured"),
-        "loadavg_before": list(load_before), "loadavg_after": list(os.getloadavg()),
-        "rows": rows, **machine_info(),
+        "device": str(dev),
+        "train_device": train_device or device,
+        "frames": frames,
+        "filters": filters,
+        "grid": list(grid.shape),
+        "n_valid": grid.n_valid,
+        "compile": compile,
+        "train_steps": train_steps,
+        "train_note": (
+            f"training time measured with {train_steps} dynamics + {train_steps} policy steps "
+            "(after one untimed step each), scaled to K_d=30, K_p=15"
+            if train_steps
+            else "not measured"
+        ),
+        "loadavg_before": list(load_before),
+        "loadavg_after": list(os.getloadavg()),
+        "rows": rows,
+        **machine_info(),
     }
 
 
 def format_table(out: dict) -> str:
     """The rows as a text table like the paper's Tables 3-4 (µs; training in s)."""
+
     def f(v, fmt="{:8.0f}"):
         return f"{'-':>8}" if v is None else fmt.format(v)
 
-    lines = [f"latency on {out['device']} ({out['frames']} frames per row, {out['filters']} filters, "
-             f"{out['grid'][0]}x{out['grid'][1]} actuators, load {out['loadavg_before'][0]:.1f})",
-             f"{'':>10} {'k':>4} {'p50':>8} {'p99':>8} {'p99.9':>8} {'max':>8} {'jitter':>8} "
-             f"{'infer':>8} {'state':>8} {'save':>8} {'train s':>8}"]
+    lines = [
+        f"latency on {out['device']} ({out['frames']} frames per row, {out['filters']} filters, "
+        f"{out['grid'][0]}x{out['grid'][1]} actuators, load {out['loadavg_before'][0]:.1f})",
+        f"{'':>10} {'k':>4} {'p50':>8} {'p99':>8} {'p99.9':>8} {'max':>8} {'jitter':>8} "
+        f"{'infer':>8} {'state':>8} {'save':>8} {'train s':>8}",
+    ]
     for r in out["rows"]:
-        lines.append(f"{r['controller']:>10} {('-' if r['history'] is None else r['history']):>4} {f(r['p50_us'])} "
-                     f"{f(r['p99_us'])} {f(r['p999_us'])} {f(r['max_us'])} {f(r['jitter_us'])} "
-                     f"{f(r['inference_us'])} {f(r['state_us'])} {f(r['save_us'])} "
-                     f"{f(r.get('train_s_per_episode'), '{:8.2f}')}")
+        lines.append(
+            f"{r['controller']:>10} {('-' if r['history'] is None else r['history']):>4} {f(r['p50_us'])} "
+            f"{f(r['p99_us'])} {f(r['p999_us'])} {f(r['max_us'])} {f(r['jitter_us'])} "
+            f"{f(r['inference_us'])} {f(r['state_us'])} {f(r['save_us'])} "
+            f"{f(r.get('train_s_per_episode'), '{:8.2f}')}"
+        )
     return "\n".join(lines)
 
 
@@ -184,15 +218,27 @@ def _dist(x) -> dict:
     x = np.asarray(x, dtype=np.float64)
     x = x[np.isfinite(x)]
     if x.size == 0:
-        return {"p50_us": None, "p99_us": None, "p999_us": None, "max_us": None, "jitter_us": None, "mean_us": None,
-                "n": 0}
-    return {"p50_us": float(np.percentile(x, 50)), "p99_us": float(np.percentile(x, 99)),
-            "p999_us": float(np.percentile(x, 99.9)), "max_us": float(x.max()), "jitter_us": float(x.std()),
-            "mean_us": float(x.mean()), "n": int(x.size)}
+        return {
+            "p50_us": None,
+            "p99_us": None,
+            "p999_us": None,
+            "max_us": None,
+            "jitter_us": None,
+            "mean_us": None,
+            "n": 0,
+        }
+    return {
+        "p50_us": float(np.percentile(x, 50)),
+        "p99_us": float(np.percentile(x, 99)),
+        "p999_us": float(np.percentile(x, 99.9)),
+        "max_us": float(x.max()),
+        "jitter_us": float(x.std()),
+        "mean_us": float(x.mean()),
+        "n": int(x.size),
+    }
 
 
-def _measure_rtc(loop: ControlLoop, plant, ctrl, buffer: EpisodeBuffer, frames: int, episode: int,
-                 warmup: int) -> dict:
+def _measure_rtc(loop: ControlLoop, plant, ctrl, buffer: EpisodeBuffer, frames: int, episode: int, warmup: int) -> dict:
     """One row through shared memory: the loop's own stamps plus the plant's stream time stamps."""
     import numpy as np
 
@@ -230,10 +276,23 @@ def _measure_rtc(loop: ControlLoop, plant, ctrl, buffer: EpisodeBuffer, frames: 
     return out
 
 
-def bench_latency_rtc(bench: str | None = None, scenario: str = "ghost-like", overrides=(), port: str = "isio",
-                      frames: int = 5000, histories=(4, 16, 32), filters: int = 64, compile: str = "none",
-                      episode_length: int = 500, warmup: int = 300, integrator: bool = True, spin_us: float = 0.0,
-                      seed: int = 0, inprocess: bool = True, log=None) -> dict:
+def bench_latency_rtc(
+    bench: str | None = None,
+    scenario: str = "ghost-like",
+    overrides=(),
+    port: str = "isio",
+    frames: int = 5000,
+    histories=(4, 16, 32),
+    filters: int = 64,
+    compile: str = "none",
+    episode_length: int = 500,
+    warmup: int = 300,
+    integrator: bool = True,
+    spin_us: float = 0.0,
+    seed: int = 0,
+    inprocess: bool = True,
+    log=None,
+) -> dict:
     """Latency rows through shared memory (integrator, then each k) beside the in-process rows.
 
     Parameters
@@ -276,11 +335,13 @@ def bench_latency_rtc(bench: str | None = None, scenario: str = "ghost-like", ov
         if integrator:
             ctrls.append(("integrator", None, lambda: IntegratorController(0.5)))
         for k in histories:
+
             def make(k=k):
                 pol = Policy(grid.mask, k, projector, filters, 0.2, 0.3)
                 with torch.no_grad():  # a trained-looking policy (the untrained one has a zero last layer)
                     pol.conv3.weight.normal_(0, 0.01, generator=torch.Generator().manual_seed(k))
                 return PolicyController(pol, "cpu", compile=compile)
+
             ctrls.append(("cnn", k, make))
         rows_shm, rows_in = [], []
         for name, k, make in ctrls:
@@ -290,8 +351,10 @@ def bench_latency_rtc(bench: str | None = None, scenario: str = "ghost-like", ov
             buf = EpisodeBuffer(2, episode_length, grid.shape, kk)
             st = _measure_rtc(loop, plant, ctrl, buf, frames, episode_length, warmup)
             rows_shm.append({"controller": name, "history": k, **st})
-            msg = (f"{name}{'' if k is None else f' k={k}'} (shm): end to end p50 {st['p50_us']:.0f} us, "
-                   f"p99 {st['p99_us']:.0f} us, jitter {st['jitter_us']:.0f} us")
+            msg = (
+                f"{name}{'' if k is None else f' k={k}'} (shm): end to end p50 {st['p50_us']:.0f} us, "
+                f"p99 {st['p99_us']:.0f} us, jitter {st['jitter_us']:.0f} us"
+            )
             if inprocess:
                 ctrl = make()
                 loop = ControlLoop(stub, k=kk, leak=0.99)
@@ -307,33 +370,53 @@ def bench_latency_rtc(bench: str | None = None, scenario: str = "ghost-like", ov
         if emu is not None:
             emu.stop()
     return {
-        "backend": "rtc", "port": port if emu is not None else plant.bench.port, "bench": None if emu else bench,
-        "scenario": scenario if emu is not None else None, "emulator": emu is not None, "spin_us": spin_us,
-        "frames": frames, "filters": filters, "compile": compile, "grid": list(grid.shape), "n_valid": grid.n_valid,
-        "n_modes": n_modes, "histories": list(histories), "episode_length": episode_length, "warmup": warmup,
+        "backend": "rtc",
+        "port": port if emu is not None else plant.bench.port,
+        "bench": None if emu else bench,
+        "scenario": scenario if emu is not None else None,
+        "emulator": emu is not None,
+        "spin_us": spin_us,
+        "frames": frames,
+        "filters": filters,
+        "compile": compile,
+        "grid": list(grid.shape),
+        "n_valid": grid.n_valid,
+        "n_modes": n_modes,
+        "histories": list(histories),
+        "episode_length": episode_length,
+        "warmup": warmup,
         "definition": "end to end: residual frame written by the RTC (its stream time stamp) -> command written "
-                      "to the DM stream (its time stamp); in-process: measurement returned by the plant -> "
-                      "command in host memory",
+        "to the DM stream (its time stamp); in-process: measurement returned by the plant -> "
+        "command in host memory",
         "streams": {k: desc[k] for k in ("frames", "dropped", "out_of_order", "torn", "timeouts", "relinked")},
-        "loadavg_before": list(load_before), "loadavg_after": list(os.getloadavg()),
-        "rows_shm": rows_shm, "rows_inprocess": rows_in, **machine_info(),
+        "loadavg_before": list(load_before),
+        "loadavg_after": list(os.getloadavg()),
+        "rows_shm": rows_shm,
+        "rows_inprocess": rows_in,
+        **machine_info(),
     }
 
 
 def format_rtc_markdown(out: dict) -> str:
     """Markdown table: each controller through shared memory and in-process, side by side (µs)."""
+
     def f(v, fmt="{:.0f}"):
         return "-" if v is None else fmt.format(v)
 
-    where = (f"`po4ao bench-emulator` ({out['scenario']}, {out['port']}, lockstep, spin {out['spin_us']:g} µs)"
-             if out["emulator"] else f"bench {out['bench']} ({out['port']})")
-    lines = [f"End-to-end latency through shared memory ({where}), {out['grid'][0]}x{out['grid'][1]} actuators "
-             f"({out['n_valid']} valid), {out['filters']} filters, {out['frames']} frames per row, load "
-             f"{out['loadavg_before'][0]:.2f} -> {out['loadavg_after'][0]:.2f}, {out.get('processor', '')}".rstrip(", "),
-             "",
-             "| controller | k | path | p50 | p99 | p99.9 | max | jitter (std) | read | state | inference | save "
-             "| write | after write |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    where = (
+        f"`po4ao bench-emulator` ({out['scenario']}, {out['port']}, lockstep, spin {out['spin_us']:g} µs)"
+        if out["emulator"]
+        else f"bench {out['bench']} ({out['port']})"
+    )
+    lines = [
+        f"End-to-end latency through shared memory ({where}), {out['grid'][0]}x{out['grid'][1]} actuators "
+        f"({out['n_valid']} valid), {out['filters']} filters, {out['frames']} frames per row, load "
+        f"{out['loadavg_before'][0]:.2f} -> {out['loadavg_after'][0]:.2f}, {out.get('processor', '')}".rstrip(", "),
+        "",
+        "| controller | k | path | p50 | p99 | p99.9 | max | jitter (std) | read | state | inference | save "
+        "| write | after write |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
     inproc = {(r["controller"], r["history"]): r for r in out.get("rows_inprocess", [])}
 
     def stage(r, k):
@@ -346,20 +429,28 @@ def format_rtc_markdown(out: dict) -> str:
         if i is not None:
             rows.append(("in-process", i))
         for path, x in rows:
-            lines.append(f"| {r['controller']} | {k} | {path} | {f(x['p50_us'])} | {f(x['p99_us'])} | {f(x['p999_us'])} "
-                         f"| {f(x['max_us'])} | {f(x['jitter_us'])} | "
-                         + " | ".join(stage(x, s) for s in ("read", "state", "inference", "save", "write", "after_write")) + " |")
+            lines.append(
+                f"| {r['controller']} | {k} | {path} | {f(x['p50_us'])} | {f(x['p99_us'])} | {f(x['p999_us'])} "
+                f"| {f(x['max_us'])} | {f(x['jitter_us'])} | "
+                + " | ".join(stage(x, s) for s in ("read", "state", "inference", "save", "write", "after_write"))
+                + " |"
+            )
         if i is not None and r["p50_us"] is not None and i["p50_us"] is not None:
-            lines.append(f"| | | shm - in-process | {r['p50_us'] - i['p50_us']:+.0f} | {r['p99_us'] - i['p99_us']:+.0f} "
-                         "| | | | | | | | | |")
-    lines += ["", "µs. End to end through shared memory: residual written by the RTC (its stream time stamp) -> "
-                  "command written to the DM stream (its time stamp); in-process: measurement returned -> command "
-                  "in host memory. Stages are medians: read = residual written -> observation returned (wake-up, "
-                  "copy, conversion), state = history push, inference = policy forward, save = replay append, "
-                  "write = command to the DM stream (the command update, metrics and loop make the rest; means "
-                  "and p99 of every stage are in the JSON); after write = the policy's precompute for the next "
-                  "frame, after the DM write and before the wait (not in the end to end unless it outlasts the "
-                  "bench's frame). "
-                  f"Streams: {out['streams']['dropped']} dropped, {out['streams']['torn']} torn, "
-                  f"{out['streams']['timeouts']} timeouts."]
+            lines.append(
+                f"| | | shm - in-process | {r['p50_us'] - i['p50_us']:+.0f} | {r['p99_us'] - i['p99_us']:+.0f} "
+                "| | | | | | | | | |"
+            )
+    lines += [
+        "",
+        "µs. End to end through shared memory: residual written by the RTC (its stream time stamp) -> "
+        "command written to the DM stream (its time stamp); in-process: measurement returned -> command "
+        "in host memory. Stages are medians: read = residual written -> observation returned (wake-up, "
+        "copy, conversion), state = history push, inference = policy forward, save = replay append, "
+        "write = command to the DM stream (the command update, metrics and loop make the rest; means "
+        "and p99 of every stage are in the JSON); after write = the policy's precompute for the next "
+        "frame, after the DM write and before the wait (not in the end to end unless it outlasts the "
+        "bench's frame). "
+        f"Streams: {out['streams']['dropped']} dropped, {out['streams']['torn']} torn, "
+        f"{out['streams']['timeouts']} timeouts.",
+    ]
     return "\n".join(lines)

@@ -20,8 +20,10 @@ __all__ = ["bench_sim", "machine_info", "loop_fps", "loop_wall_s"]
 def machine_info() -> dict:
     """Machine description recorded with every benchmark."""
     return {
-        "machine": platform.machine(), "processor": platform.processor() or platform.machine(),
-        "cpu_threads": torch.get_num_threads(), "torch": torch.__version__,
+        "machine": platform.machine(),
+        "processor": platform.processor() or platform.machine(),
+        "cpu_threads": torch.get_num_threads(),
+        "torch": torch.__version__,
         "date": time.strftime("%Y-%m-%d"),
     }
 
@@ -40,8 +42,9 @@ def loop_fps(plant, frames: int, seed: int = 0, gain: float = 0.3, warmup: int =
     return frames / loop_wall_s(plant, frames, seed, gain, warmup)
 
 
-def bench_sim(scenario, batch: int = 8, frames: int = 2000, device="cpu", backend: str = "embedded",
-              options: dict | None = None) -> dict:
+def bench_sim(
+    scenario, batch: int = 8, frames: int = 2000, device="cpu", backend: str = "embedded", options: dict | None = None
+) -> dict:
     """Frames per second of one system, of a batch, and of OOPAO on the matching system.
 
     Every number comes from the same process, one after the other, so ratios are

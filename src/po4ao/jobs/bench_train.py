@@ -35,11 +35,13 @@ def ensemble_forward_loop(dyn: EnsembleDynamics, state: torch.Tensor, action: to
     outs = []
     for i in range(dyn.members):
         xi = (x if x.ndim == 4 else x[:, i]).contiguous(memory_format=torch.channels_last)
-        y = F.leaky_relu(F.conv2d(xi, dyn.conv1.weight[i * f:(i + 1) * f], dyn.conv1.bias[i * f:(i + 1) * f],
-                                  padding=1), s)
-        y = F.leaky_relu(F.conv2d(y, dyn.conv2.weight[i * f:(i + 1) * f], dyn.conv2.bias[i * f:(i + 1) * f],
-                                  padding=1), s)
-        outs.append(F.conv2d(y, dyn.conv3.weight[i:i + 1], dyn.conv3.bias[i:i + 1], padding=1))
+        y = F.leaky_relu(
+            F.conv2d(xi, dyn.conv1.weight[i * f : (i + 1) * f], dyn.conv1.bias[i * f : (i + 1) * f], padding=1), s
+        )
+        y = F.leaky_relu(
+            F.conv2d(y, dyn.conv2.weight[i * f : (i + 1) * f], dyn.conv2.bias[i * f : (i + 1) * f], padding=1), s
+        )
+        outs.append(F.conv2d(y, dyn.conv3.weight[i : i + 1], dyn.conv3.bias[i : i + 1], padding=1))
     y = torch.cat(outs, 1) * dyn.obs_scale
     if dyn.predict_delta:
         o_t = dyn.layout.latest_obs(state)
@@ -74,10 +76,22 @@ def bench_train(presets=None, steps: int = 5, scenario_name: str = "ghost-like",
         bs, m = cfg.training.batch_size, cfg.nn.ensemble_size
         mask = grid.mask.float()
         states = torch.randn((bs * m, 2 * k + 1) + grid.shape, generator=g) * 0.05 * mask
-        batch = Batch((states, torch.randn((bs * m,) + grid.shape, generator=g) * 0.02 * mask,
-                       torch.randn((bs * m,) + grid.shape, generator=g) * 0.05 * mask))
-        row = {"preset": name, "n_history": k, "filters": cfg.nn.filters, "ensemble_size": m,
-               "batch_size": bs, "horizon": cfg.mdp.horizon, "device": device}
+        batch = Batch(
+            (
+                states,
+                torch.randn((bs * m,) + grid.shape, generator=g) * 0.02 * mask,
+                torch.randn((bs * m,) + grid.shape, generator=g) * 0.05 * mask,
+            )
+        )
+        row = {
+            "preset": name,
+            "n_history": k,
+            "filters": cfg.nn.filters,
+            "ensemble_size": m,
+            "batch_size": bs,
+            "horizon": cfg.mdp.horizon,
+            "device": device,
+        }
         for impl in ("grouped", "loop"):
             # the loop variant replaces this instance's forward for the timing only (the trainer
             # then takes its reference paths, which call forward)
@@ -97,11 +111,14 @@ def bench_train(presets=None, steps: int = 5, scenario_name: str = "ghost-like",
         row["policy_step_bf16_s"] = _time(lambda: tr.policy_step(states[:bs]), steps)
         tr.precision = "fp32"
         row["split_rollout_speedup"] = row["policy_step_reference_s"] / row["policy_step_s"]
-        row["train_s_per_episode_bf16"] = (cfg.training.dynamics_steps * row["dynamics_step_bf16_s"]
-                                           + cfg.training.policy_steps * row["policy_step_bf16_s"])
+        row["train_s_per_episode_bf16"] = (
+            cfg.training.dynamics_steps * row["dynamics_step_bf16_s"]
+            + cfg.training.policy_steps * row["policy_step_bf16_s"]
+        )
         row["ensemble_speedup"] = row["dynamics_step_loop_s"] / row["dynamics_step_s"]
         row["policy_ensemble_speedup"] = row["policy_step_loop_s"] / row["policy_step_s"]
-        row["train_s_per_episode"] = (cfg.training.dynamics_steps * row["dynamics_step_s"]
-                                      + cfg.training.policy_steps * row["policy_step_s"])
+        row["train_s_per_episode"] = (
+            cfg.training.dynamics_steps * row["dynamics_step_s"] + cfg.training.policy_steps * row["policy_step_s"]
+        )
         rows.append(row)
     return {"scenario": scenario_name, "steps": steps, "rows": rows, **machine_info()}

@@ -45,9 +45,23 @@ def _close_with_integrator(loop, gain: float, handover: int) -> None:
         loop.run(IntegratorController(gain), handover, metrics=False)
 
 
-def _run_after_handover(plant, controller, k: int, leak: float, seed: int, frames: int, gain: float,
-                        handover: int, device=None, recorder=None, metrics: bool = True, telemetry=None,
-                        episode: int = 0, phase: str = "eval", policy_version: int = -1):
+def _run_after_handover(
+    plant,
+    controller,
+    k: int,
+    leak: float,
+    seed: int,
+    frames: int,
+    gain: float,
+    handover: int,
+    device=None,
+    recorder=None,
+    metrics: bool = True,
+    telemetry=None,
+    episode: int = 0,
+    phase: str = "eval",
+    policy_version: int = -1,
+):
     """``controller`` for ``frames`` frames on a loop reset with ``seed`` and first closed by the
     integrator of ``gain`` for ``handover`` frames (not scored; ``recorder`` sees only the
     ``frames`` after it).  With ``telemetry``: the scored frames as episode ``episode`` of the
@@ -65,8 +79,17 @@ def _run_after_handover(plant, controller, k: int, leak: float, seed: int, frame
     return res
 
 
-def _run_training(cfg, plant, checkpoint: Path, n_modes: int, gain: float, seed: int, frames: int,
-                  handover: int = 0, reference: float | None = None):
+def _run_training(
+    cfg,
+    plant,
+    checkpoint: Path,
+    n_modes: int,
+    gain: float,
+    seed: int,
+    frames: int,
+    handover: int = 0,
+    reference: float | None = None,
+):
     """PO4AO continuing to learn from ``checkpoint`` on ``plant`` (no warm-up); per-frame ‖o‖² and residual.
 
     ``reference``: the divergence guard's level (the integrator's mean ‖o‖² on the same seed);
@@ -127,16 +150,33 @@ def guarded_policy(pc, policy, gain: float, reference: float, path_state: dict |
         sup.guard.rearm()  # judged afresh on the new system
         ctrl, guards["path_guard"] = sup.wrap(ctrl), sup.guard
     if rt.guard and math.isfinite(reference) and reference > 0:
-        g = DivergenceGuard(reference, rt.guard_factor, rt.guard_frames, device=dev,
-                            fast_factor=rt.guard_fast_factor, fast_frames=rt.guard_fast_frames, settle=rt.guard_settle)
+        g = DivergenceGuard(
+            reference,
+            rt.guard_factor,
+            rt.guard_frames,
+            device=dev,
+            fast_factor=rt.guard_fast_factor,
+            fast_frames=rt.guard_fast_frames,
+            settle=rt.guard_settle,
+        )
         ctrl, guards["guard"] = GuardedController(ctrl, IntegratorController(gain), g), g
     hooks = [guards[k].frame_hook for k in ("guard", "path_guard") if k in guards]
     return ctrl, (chain_hooks(*hooks) if hooks else None), guards
 
 
-def evaluate_frozen_policy(cfg, policy, make, seeds, frames: int, block: int, gain: float,
-                           handover: int = 0, path_state: dict | None = None, telemetry=None,
-                           policy_version: int = -1) -> list[dict]:
+def evaluate_frozen_policy(
+    cfg,
+    policy,
+    make,
+    seeds,
+    frames: int,
+    block: int,
+    gain: float,
+    handover: int = 0,
+    path_state: dict | None = None,
+    telemetry=None,
+    policy_version: int = -1,
+) -> list[dict]:
     """Frozen ``policy`` vs the integrator of ``gain`` on each seed; ``make()`` builds a fresh plant.
 
     ``handover`` frames of the integrator close the loop before the scored ``frames`` (module
@@ -155,9 +195,21 @@ def evaluate_frozen_policy(cfg, policy, make, seeds, frames: int, block: int, ga
     rows = []
     for i, seed in enumerate(seeds):
         dev, leak = pc.device.inference, pc.integrator.leak
-        ri = _run_after_handover(make(), IntegratorController(gain), 1, leak, seed, frames, gain, handover, dev,
-                                 telemetry=telemetry, episode=2 * i, phase="eval-integrator")
-        level = float(ri.obs_sq[settle_frames(frames):, 0].double().mean())
+        ri = _run_after_handover(
+            make(),
+            IntegratorController(gain),
+            1,
+            leak,
+            seed,
+            frames,
+            gain,
+            handover,
+            dev,
+            telemetry=telemetry,
+            episode=2 * i,
+            phase="eval-integrator",
+        )
+        level = float(ri.obs_sq[settle_frames(frames) :, 0].double().mean())
         ctrl, hook, guards = guarded_policy(pc, policy, gain, level, path_state)
         loop = ControlLoop(make(), k=pc.mdp.n_history, leak=leak, device=dev)
         loop.reset(seed)
@@ -186,10 +238,16 @@ def _check_handover(handover) -> int:
 
 def _compare(seed, o_int, o_po, r_int, r_po, block) -> dict:
     bi, bp = block_means(o_int, block), block_means(o_po, block)
-    out = {"seed": int(seed), "frames": int(o_int.shape[0]), "block": block,
-           "integrator_residual": float(o_int.double().mean()), "po4ao_residual": float(o_po.double().mean()),
-           "integrator_blocks": bi, "po4ao_blocks": bp,
-           "block_ratios": [a / b if b > 0 else float("inf") for a, b in zip(bi, bp)]}
+    out = {
+        "seed": int(seed),
+        "frames": int(o_int.shape[0]),
+        "block": block,
+        "integrator_residual": float(o_int.double().mean()),
+        "po4ao_residual": float(o_po.double().mean()),
+        "integrator_blocks": bi,
+        "po4ao_blocks": bp,
+        "block_ratios": [a / b if b > 0 else float("inf") for a, b in zip(bi, bp)],
+    }
     out["ratio"] = out["integrator_residual"] / out["po4ao_residual"] if out["po4ao_residual"] > 0 else float("inf")
     out["min_block_ratio"] = min(out["block_ratios"]) if out["block_ratios"] else None
     if r_int is not None and r_po is not None:
@@ -199,13 +257,14 @@ def _compare(seed, o_int, o_po, r_int, r_po, block) -> dict:
         out["po4ao_residual_rms_nm"] = float(rp.pow(2).mean().sqrt())
         out["rms_ratio"] = (out["integrator_residual_rms_nm"] / out["po4ao_residual_rms_nm"]) ** 2
         # true residual RMS (nm) per block: comparable across calibrations, unlike ||o||^2
-        out["integrator_rms_blocks"] = [v ** 0.5 for v in block_means(ri.pow(2), block)]
-        out["po4ao_rms_blocks"] = [v ** 0.5 for v in block_means(rp.pow(2), block)]
+        out["integrator_rms_blocks"] = [v**0.5 for v in block_means(ri.pow(2), block)]
+        out["po4ao_rms_blocks"] = [v**0.5 for v in block_means(rp.pow(2), block)]
     return out
 
 
 def summarise_seeds(rows: list[dict]) -> dict:
     """Mean and spread (sample std) over seeds of the ratios."""
+
     def stats(key):
         v = [r[key] for r in rows if r.get(key) is not None and math.isfinite(r[key])]
         if not v:
@@ -221,8 +280,17 @@ def summarise_seeds(rows: list[dict]) -> dict:
     return out
 
 
-def evaluate(run_dir: str | Path, seeds, frames: int = 10000, block: int = 500, train: bool = False,
-             log=None, handover: int = 0, misregistration: float = 0.0, plant=None) -> dict:
+def evaluate(
+    run_dir: str | Path,
+    seeds,
+    frames: int = 10000,
+    block: int = 500,
+    train: bool = False,
+    log=None,
+    handover: int = 0,
+    misregistration: float = 0.0,
+    plant=None,
+) -> dict:
     """Evaluate a run directory's final policy on ``seeds`` (see the module docstring).
 
     ``misregistration`` shifts the DM along x by this fraction of the actuator pitch after the
@@ -246,8 +314,7 @@ def evaluate(run_dir: str | Path, seeds, frames: int = 10000, block: int = 500, 
     rd, cfg = open_run(run_dir)
     rd.lock("po4ao evaluate")
     try:
-        return _evaluate_locked(rd, cfg, run_dir, seeds, frames, block, train, log, handover, misregistration,
-                                plant)
+        return _evaluate_locked(rd, cfg, run_dir, seeds, frames, block, train, log, handover, misregistration, plant)
     finally:
         rd.unlock()
 
@@ -259,8 +326,11 @@ def result_name(mode: str, seeds, frames: int, handover: int = 0, shift: float =
         which = "-".join(map(str, seeds))
     else:  # a long list: its first and last, and how many
         which = f"{seeds[0]}..{seeds[-1]}x{len(seeds)}"
-    return (f"evaluate-{mode}-seeds{which}-{int(frames)}f" + (f"-handover{int(handover)}" if handover else "")
-            + (f"-shift{shift:g}" if shift else ""))
+    return (
+        f"evaluate-{mode}-seeds{which}-{int(frames)}f"
+        + (f"-handover{int(handover)}" if handover else "")
+        + (f"-shift{shift:g}" if shift else "")
+    )
 
 
 def _new_result_path(directory: Path, stem: str) -> Path:
@@ -285,9 +355,12 @@ def _evaluate_locked(rd, cfg, run_dir, seeds, frames, block, train, log, handove
     from .plant_factory import PYTHON_PLANT_HINT
 
     if plant is None and cfg.run.backend == "python":
-        raise ConfigError("run.backend", f"'python' in {rd.config_path}: {rd.path} was run on a plant object in "
-                                         f"Python (po4ao.run(plant)), which po4ao evaluate cannot rebuild: "
-                                         f"{PYTHON_PLANT_HINT}")
+        raise ConfigError(
+            "run.backend",
+            f"'python' in {rd.config_path}: {rd.path} was run on a plant object in "
+            f"Python (po4ao.run(plant)), which po4ao evaluate cannot rebuild: "
+            f"{PYTHON_PLANT_HINT}",
+        )
     if plant is not None and getattr(plant, "batch", 1) != 1:
         raise ValueError(f"plant.batch is {plant.batch}: the evaluation controls one system (batch 1)")
     seeds = [int(s) for s in seeds]
@@ -302,10 +375,18 @@ def _evaluate_locked(rd, cfg, run_dir, seeds, frames, block, train, log, handove
         raise ValueError(f"misregistration must be a fraction of the actuator pitch within ±2, got {misregistration!r}")
 
     def make():
-        p = plant if plant is not None else make_plant(cfg.scenario, cfg.run.backend, batch=1,
-                                                       device=cfg.po4ao.device.inference, bench=cfg.run.bench or None,
-                                                       options=parse_backend_args(cfg.run.backend_args,
-                                                                                  "run.backend_args"))
+        p = (
+            plant
+            if plant is not None
+            else make_plant(
+                cfg.scenario,
+                cfg.run.backend,
+                batch=1,
+                device=cfg.po4ao.device.inference,
+                bench=cfg.run.bench or None,
+                options=parse_backend_args(cfg.run.backend_args, "run.backend_args"),
+            )
+        )
         if shift:
             if not callable(getattr(p, "set_misregistration", None)):
                 what = f"plant {type(p).__name__}" if plant is not None else f"the {cfg.run.backend!r} backend"
@@ -319,28 +400,41 @@ def _evaluate_locked(rd, cfg, run_dir, seeds, frames, block, train, log, handove
         for seed in seeds:
             from ..control.integrator import IntegratorController
 
-            ri = _run_after_handover(make(), IntegratorController(gain), 1, cfg.po4ao.integrator.leak, seed, frames,
-                                     gain, handover)
-            level = float(ri.obs_sq[settle_frames(frames):, 0].double().mean())
-            o, r, trips = _run_training(cfg, make(), rd.checkpoint_path, n_modes, gain, seed, frames,
-                                        handover=handover, reference=level)
+            ri = _run_after_handover(
+                make(), IntegratorController(gain), 1, cfg.po4ao.integrator.leak, seed, frames, gain, handover
+            )
+            level = float(ri.obs_sq[settle_frames(frames) :, 0].double().mean())
+            o, r, trips = _run_training(
+                cfg, make(), rd.checkpoint_path, n_modes, gain, seed, frames, handover=handover, reference=level
+            )
             rows.append(_compare(seed, ri.obs_sq[:, 0], o, ri.residual_rms_nm, r, block))
             rows[-1].update(trips)
             rows[-1]["handover"] = handover
-            log(f"seed {seed} (still learning): ratio {rows[-1]['ratio']:.3g}, min block {rows[-1]['min_block_ratio']:.3g}")
+            log(
+                f"seed {seed} (still learning): ratio {rows[-1]['ratio']:.3g}, min block {rows[-1]['min_block_ratio']:.3g}"
+            )
     else:
         policy, _ = policy_from_run(run_dir)
         path_state = (load_checkpoint_file(rd.checkpoint_path).get("realtime") or {}).get("path_guard")
         rows = []
         for seed in seeds:
-            rows += evaluate_frozen_policy(cfg, policy, make, [seed], frames, block, gain, handover=handover,
-                                           path_state=path_state)
+            rows += evaluate_frozen_policy(
+                cfg, policy, make, [seed], frames, block, gain, handover=handover, path_state=path_state
+            )
             log(f"seed {seed} (frozen): ratio {rows[-1]['ratio']:.3g}, min block {rows[-1]['min_block_ratio']:.3g}")
-    out = {"run_dir": str(rd.path), "mode": "train" if train else "frozen", "seeds": seeds, "frames": frames,
-           "block": block, "handover": handover, "misregistration_pitch": shift, "integrator_gain": gain,
-           "training_seed": cfg.run.seed,
-           "per_seed": rows,
-           **summarise_seeds(rows)}
+    out = {
+        "run_dir": str(rd.path),
+        "mode": "train" if train else "frozen",
+        "seeds": seeds,
+        "frames": frames,
+        "block": block,
+        "handover": handover,
+        "misregistration_pitch": shift,
+        "integrator_gain": gain,
+        "training_seed": cfg.run.seed,
+        "per_seed": rows,
+        **summarise_seeds(rows),
+    }
     import json
 
     path = _new_result_path(rd.path, result_name(out["mode"], seeds, frames, handover, shift))

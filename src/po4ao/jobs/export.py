@@ -41,8 +41,10 @@ def policy_from_run(run_dir: str | Path) -> tuple[Policy, dict]:
         raise CheckpointError(f"{rd.checkpoint_path}: no trainer policy in the checkpoint") from None
     nn_cfg, k = cfg.po4ao.nn, cfg.po4ao.mdp.n_history
     if not isinstance(sd, dict) or not isinstance(sd.get("mask"), torch.Tensor) or sd["mask"].ndim != 2:
-        raise CheckpointError(f"{rd.checkpoint_path}: the trainer policy has no valid 'mask' entry (the valid-actuator "
-                              "mask, (n_act, n_act)); incomplete or from another program")
+        raise CheckpointError(
+            f"{rd.checkpoint_path}: the trainer policy has no valid 'mask' entry (the valid-actuator "
+            "mask, (n_act, n_act)); incomplete or from another program"
+        )
     mask = sd["mask"] > 0.5
     n_valid = int(mask.sum())
     skip = 0.0 if "skip" in sd else None
@@ -50,9 +52,21 @@ def policy_from_run(run_dir: str | Path) -> tuple[Policy, dict]:
     if gain or arx or lin:
         m = sd["mode_gain" if gain else "arx_weight" if arx else "lin_weight"].shape[-1]
         modes = torch.eye(n_valid, m)  # placeholder: the buffers come from the state dict
-    pol = Policy(mask, k, torch.eye(n_valid), nn_cfg.filters, nn_cfg.policy_bound, skip, nn_cfg.leaky_slope,
-                 nn_cfg.policy_head, modes, mode_gain=gain, arx=arx, linear_path=lin,
-                 linear_path_command=lin and nn_cfg.linear_path_levels > 0)
+    pol = Policy(
+        mask,
+        k,
+        torch.eye(n_valid),
+        nn_cfg.filters,
+        nn_cfg.policy_bound,
+        skip,
+        nn_cfg.leaky_slope,
+        nn_cfg.policy_head,
+        modes,
+        mode_gain=gain,
+        arx=arx,
+        linear_path=lin,
+        linear_path_command=lin and nn_cfg.linear_path_levels > 0,
+    )
     if lin and "lin_fits" not in sd:  # a checkpoint of before the path supervisor: fits not counted
         sd = {**sd, "lin_fits": torch.tensor(float(bool(sd["lin_weight"].abs().max() > 0)))}
     try:
@@ -60,16 +74,25 @@ def policy_from_run(run_dir: str | Path) -> tuple[Policy, dict]:
     except RuntimeError as e:
         raise CheckpointError(f"{rd.checkpoint_path}: policy does not match config.toml ({e})") from None
     pol.eval().requires_grad_(False)
-    info = {"n_history": k, "filters": nn_cfg.filters, "grid": list(mask.shape), "channels": 2 * k + 1,
-            "episode": ck.get("episode"), "command_input": pol.lin_command}
+    info = {
+        "n_history": k,
+        "filters": nn_cfg.filters,
+        "grid": list(mask.shape),
+        "channels": 2 * k + 1,
+        "episode": ck.get("episode"),
+        "command_input": pol.lin_command,
+    }
     return pol, info
 
 
 def _plant_units(cfg, run_dir: Path) -> dict:
     """Stroke and frame rate of the run's plant: the bench file's for a bench, else the scenario's."""
     sc = cfg.scenario
-    out = {"stroke_nm": float(sc.dm.stroke_nm), "frame_rate_hz": float(sc.loop.frame_rate_hz),
-           "units_from": f"scenario {sc.name!r} (dm.stroke_nm, loop.frame_rate_hz)"}
+    out = {
+        "stroke_nm": float(sc.dm.stroke_nm),
+        "frame_rate_hz": float(sc.loop.frame_rate_hz),
+        "units_from": f"scenario {sc.name!r} (dm.stroke_nm, loop.frame_rate_hz)",
+    }
     if cfg.run.bench:
         from ..rtc.bench import load_bench
 
@@ -118,40 +141,69 @@ def onnx_metadata(pol: Policy, info: dict, cfg, run_dir: str | Path, sidecar: st
     n_modes = round(float(pol.projector_img.double().trace())) if modal == "projector" else int(pol.mode_gain.numel())
     inputs = ["state"] + (["command"] if pol.lin_command else [])
     d = {
-        "format": METADATA_FORMAT, "version": version, "run_id": rd.name, "run_dir": str(rd),
-        "episode": info.get("episode"), "inputs": inputs, "outputs": ["action"], "dtype": "float32",
-        "state_shape": ["batch", 2 * k + 1, h, w], "action_shape": ["batch", h, w],
+        "format": METADATA_FORMAT,
+        "version": version,
+        "run_id": rd.name,
+        "run_dir": str(rd),
+        "episode": info.get("episode"),
+        "inputs": inputs,
+        "outputs": ["action"],
+        "dtype": "float32",
+        "state_shape": ["batch", 2 * k + 1, h, w],
+        "action_shape": ["batch", h, w],
         "command_shape": ["batch", h, w] if pol.lin_command else None,
-        "k": k, "state_channels": channels,
-        "state_layout": (f"state[:, c] for c = 0..{k}: observations o[t-{k}]..o[t], oldest first; c = {k + 1}.."
-                         f"{2 * k}: actions a[t-{k}]..a[t-1], oldest first (po4ao.control.state.StateLayout)"),
+        "k": k,
+        "state_channels": channels,
+        "state_layout": (
+            f"state[:, c] for c = 0..{k}: observations o[t-{k}]..o[t], oldest first; c = {k + 1}.."
+            f"{2 * k}: actions a[t-{k}]..a[t-1], oldest first (po4ao.control.state.StateLayout)"
+        ),
         "state_reset": f"all channels 0, then o[0] in channel {k}; the command v = 0",
-        "state_update": (f"after frame t: channels 0..{k - 1} <- 1..{k}, channel {k} <- o[t+1]; channels "
-                         f"{k + 1}..{2 * k - 1} <- {k + 2}..{2 * k}, channel {2 * k} <- a[t]"),
+        "state_update": (
+            f"after frame t: channels 0..{k - 1} <- 1..{k}, channel {k} <- o[t+1]; channels "
+            f"{k + 1}..{2 * k - 1} <- {k + 2}..{2 * k}, channel {2 * k} <- a[t]"
+        ),
         "integrator": "v[t] = clip(leak * v[t-1] + a[t], -command_clip, command_clip) * mask",
-        "leak": float(cfg.po4ao.integrator.leak), "command_clip": 1.0,
+        "leak": float(cfg.po4ao.integrator.leak),
+        "command_clip": 1.0,
         "integrator_gain": float(cfg.po4ao.integrator.gain),
-        "action_bound": float(pol.bound), "action_head": pol.head_kind,
-        "action": (f"a[t] = model(state[t]): the command increment, {pol.head_kind} bound "
-                   f"{pol.bound:g} per actuator before the modal filter (inside the model), zero outside the mask"),
-        "command_input": ("command = v[t-1], the DM command held when a[t] is computed (normalised units)"
-                          if pol.lin_command else None),
-        "units": ("normalised DM units: +-1 = full stroke, 1 unit = stroke_nm nm of optical path; observations, "
-                  "actions and commands alike"),
+        "action_bound": float(pol.bound),
+        "action_head": pol.head_kind,
+        "action": (
+            f"a[t] = model(state[t]): the command increment, {pol.head_kind} bound "
+            f"{pol.bound:g} per actuator before the modal filter (inside the model), zero outside the mask"
+        ),
+        "command_input": (
+            "command = v[t-1], the DM command held when a[t] is computed (normalised units)"
+            if pol.lin_command
+            else None
+        ),
+        "units": (
+            "normalised DM units: +-1 = full stroke, 1 unit = stroke_nm nm of optical path; observations, "
+            "actions and commands alike"
+        ),
         **_plant_units(cfg, rd),
-        "observation": ("o[t]: the WFS measurement in DM space on the (n_act, n_act) actuator image, zero outside "
-                        "the mask; o is the command change that cancels the residual (pushing the DM by +d moves o "
-                        "by -d: po4ao.pipeline's sign convention)"),
-        "normalisation": ("inside the model: observation channels / obs_scale, action channels / act_scale; feed "
-                          "raw o and a"),
-        "obs_scale": float(pol.obs_scale), "act_scale": float(pol.act_scale),
-        "mask_shape": [h, w], "n_valid": int(mask.sum()),
+        "observation": (
+            "o[t]: the WFS measurement in DM space on the (n_act, n_act) actuator image, zero outside "
+            "the mask; o is the command change that cancels the residual (pushing the DM by +d moves o "
+            "by -d: po4ao.pipeline's sign convention)"
+        ),
+        "normalisation": (
+            "inside the model: observation channels / obs_scale, action channels / act_scale; feed raw o and a"
+        ),
+        "obs_scale": float(pol.obs_scale),
+        "act_scale": float(pol.act_scale),
+        "mask_shape": [h, w],
+        "n_valid": int(mask.sum()),
         "mask": "".join("1" if m else "0" for m in mask.ravel()),
-        "modal_filter": (f"inside the model ({modal}): a[t] is already projected on the {n_modes} controlled "
-                         "modes; the modes and projector are in the sidecar for reference"),
-        "n_modes": n_modes, "sidecar": sidecar,
+        "modal_filter": (
+            f"inside the model ({modal}): a[t] is already projected on the {n_modes} controlled "
+            "modes; the modes and projector are in the sidecar for reference"
+        ),
+        "n_modes": n_modes,
+        "sidecar": sidecar,
         "sidecar_arrays": "mask (n_act, n_act) bool; projector (n_valid, n_valid) float32 on valid-actuator "
-                          "vectors (row-major order); modes (n_valid, n_modes) float32 if the policy has them",
+        "vectors (row-major order); modes (n_valid, n_modes) float32 if the policy has them",
     }
 
     def text(v):
@@ -192,8 +244,9 @@ def export_onnx(run_dir: str | Path, out: str | Path | None = None, opset: int =
     try:
         import onnx
     except ImportError as e:
-        raise RuntimeError("export-onnx writes the model's metadata with the onnx package: "
-                           "pip install 'po4ao[onnx]'") from e
+        raise RuntimeError(
+            "export-onnx writes the model's metadata with the onnx package: pip install 'po4ao[onnx]'"
+        ) from e
     pol, info = policy_from_run(run_dir)
     _, cfg = open_run(run_dir)
     out = Path(out) if out is not None else Path(run_dir) / "policy.onnx"
@@ -217,8 +270,10 @@ def export_onnx(run_dir: str | Path, out: str | Path | None = None, opset: int =
     del model.metadata_props[:]
     for key, value in meta.items():
         model.metadata_props.add(key=key, value=value)
-    model.doc_string = ("PO4AO policy a[t] = model(state[t]); loop and units in metadata_props po4ao.* "
-                        "(po4ao.json: all of them as JSON)")
+    model.doc_string = (
+        "PO4AO policy a[t] = model(state[t]); loop and units in metadata_props po4ao.* "
+        "(po4ao.json: all of them as JSON)"
+    )
     onnx.save(model, str(out))
     np.savez(sidecar, **_sidecar_arrays(pol))
     info["path"] = str(out)

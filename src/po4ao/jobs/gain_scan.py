@@ -11,8 +11,19 @@ import torch
 from ..control.integrator import IntegratorController
 from ..loop import ControlLoop, LoopResult, run_loop, settle_frames
 
-__all__ = ["DEFAULT_GAINS", "GainScanResult", "NoSignalError", "check_signal", "gain_scan", "best_gain_scan",
-           "scan_record", "loop_closed", "score_obs_sq", "score_true_residual", "integrator_reference"]
+__all__ = [
+    "DEFAULT_GAINS",
+    "GainScanResult",
+    "NoSignalError",
+    "check_signal",
+    "gain_scan",
+    "best_gain_scan",
+    "scan_record",
+    "loop_closed",
+    "score_obs_sq",
+    "score_true_residual",
+    "integrator_reference",
+]
 
 DEFAULT_GAINS = tuple(round(g, 2) for g in np.arange(0.1, 1.91, 0.1))
 """Coarse grid of the gain scan; refined by ±0.05 around the best value."""
@@ -79,14 +90,24 @@ def check_signal(res: LoopResult, plant, what: str) -> None:
     """Raise :class:`NoSignalError` when every observation of ``res`` was zero (‖o‖² = 0 on every frame)."""
     if res.frames and bool((res.obs_sq == 0).all()):
         name = getattr(plant, "name", None) or type(plant).__name__
-        raise NoSignalError(f"the plant {name} gives no signal: its observation was zero on all {res.frames} frames "
-                            f"of the {what} (||o||^2 = 0), so no gain or controller can be compared; check the "
-                            "plant (a disturbance of amplitude 0, no flux, a sensor that is not read, or "
-                            "observations that are not the command change that cancels the residual)")
+        raise NoSignalError(
+            f"the plant {name} gives no signal: its observation was zero on all {res.frames} frames "
+            f"of the {what} (||o||^2 = 0), so no gain or controller can be compared; check the "
+            "plant (a disturbance of amplitude 0, no flux, a sensor that is not read, or "
+            "observations that are not the command change that cancels the residual)"
+        )
 
 
-def gain_scan(make_plant, gains=DEFAULT_GAINS, frames: int = 1000, seed: int = 0, leak: float = 0.99,
-              refine: bool = True, progress=None, score=score_obs_sq) -> GainScanResult:
+def gain_scan(
+    make_plant,
+    gains=DEFAULT_GAINS,
+    frames: int = 1000,
+    seed: int = 0,
+    leak: float = 0.99,
+    refine: bool = True,
+    progress=None,
+    score=score_obs_sq,
+) -> GainScanResult:
     """Find the integrator gain with the lowest score for a fixed frame budget and seed.
 
     Parameters
@@ -155,20 +176,37 @@ def best_gain_scan(make_plant, frames: int, seed: int, leak: float, label: str) 
     """
     scan = gain_scan(make_plant, frames=frames, seed=seed, leak=leak)
     if not math.isfinite(min(scan.residual_var)):
-        raise RuntimeError(f"gain scan on {label}: no gain of {scan.gains[0]:g}..{scan.gains[-1]:g} "
-                           "closes the loop (every one diverged or left the residual >= 90% of open loop); "
-                           "there is no integrator baseline for this case")
+        raise RuntimeError(
+            f"gain scan on {label}: no gain of {scan.gains[0]:g}..{scan.gains[-1]:g} "
+            "closes the loop (every one diverged or left the residual >= 90% of open loop); "
+            "there is no integrator baseline for this case"
+        )
     return scan
 
 
 def scan_record(scan: GainScanResult, seed: int, frames: int, **extra) -> dict:
     """``gain_scan.json``: the gains, their scores (None for a gain that did not close), the best, and ``extra``."""
-    return {"gains": scan.gains, "residual_var": [v if math.isfinite(v) else None for v in scan.residual_var],
-            "best_gain": scan.best_gain, "seed": seed, "frames": frames, **extra}
+    return {
+        "gains": scan.gains,
+        "residual_var": [v if math.isfinite(v) else None for v in scan.residual_var],
+        "best_gain": scan.best_gain,
+        "seed": seed,
+        "frames": frames,
+        **extra,
+    }
 
 
-def integrator_reference(plant, gain: float, leak: float, seed: int, episodes: int, T: int, progress=None,
-                         telemetry=None, first_episode: int = 0):
+def integrator_reference(
+    plant,
+    gain: float,
+    leak: float,
+    seed: int,
+    episodes: int,
+    T: int,
+    progress=None,
+    telemetry=None,
+    first_episode: int = 0,
+):
     """The main job's reference: the integrator of ``gain`` on ``plant`` (reset with ``seed``), ``episodes`` x ``T``.
 
     Returns the per-episode cumulative and mean ‖o‖² (and the plant's residual RMS and
@@ -193,8 +231,14 @@ def integrator_reference(plant, gain: float, leak: float, seed: int, episodes: i
     check_signal(res, plant, "integrator reference")
     closed = bool(loop_closed(res)[0])
     s = res.obs_sq[:, 0].double().view(episodes, T)
-    out = {"gain": gain, "episodes": episodes, "episode_length": T, "cum_obs_sq": s.sum(1).tolist(),
-           "mean_obs_sq": s.mean(1).tolist(), "fps": res.frames / res.wall_s}
+    out = {
+        "gain": gain,
+        "episodes": episodes,
+        "episode_length": T,
+        "cum_obs_sq": s.sum(1).tolist(),
+        "mean_obs_sq": s.mean(1).tolist(),
+        "fps": res.frames / res.wall_s,
+    }
     if res.residual_rms_nm is not None:
         r = res.residual_rms_nm[:, 0].double().view(episodes, T)
         out["residual_rms_nm"] = r.pow(2).mean(1).sqrt().tolist()

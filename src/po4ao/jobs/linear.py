@@ -23,8 +23,15 @@ import torch
 
 from ..config import ConfigError
 from ..control.integrator import IntegratorController, ModalNoise
-from ..control.linear import (DEFAULT_RIDGE, LinearPredictiveController, PolRecorder, PseudoOpenLoop,
-                              fit_local_predictor, fit_predictor, identify_delay)
+from ..control.linear import (
+    DEFAULT_RIDGE,
+    LinearPredictiveController,
+    PolRecorder,
+    PseudoOpenLoop,
+    fit_local_predictor,
+    fit_predictor,
+    identify_delay,
+)
 from ..control.modal_gains import ModalIntegratorController, optimise_modal_gains
 from ..loop import ControlLoop, LoopResult, settle_frames
 from .gain_scan import gain_scan
@@ -111,8 +118,10 @@ class LinearSpec:
         if not seeds or len(set(seeds)) != len(seeds):
             raise ConfigError("train_seeds", f"must be distinct seeds, at least one, got {self.train_seeds}")
         if self.eval_seed in seeds:
-            raise ConfigError("eval_seed", f"{self.eval_seed} is a training seed ({seeds}): the comparison must be "
-                                           "on held-out turbulence")
+            raise ConfigError(
+                "eval_seed",
+                f"{self.eval_seed} is a training seed ({seeds}): the comparison must be on held-out turbulence",
+            )
         if self.tune_seed == self.eval_seed:
             raise ConfigError("tune_seed", f"must differ from eval_seed ({self.eval_seed})")
         for key in ("history", "train_frames", "frames", "scan_frames"):
@@ -130,20 +139,21 @@ class LinearSpec:
         if isinstance(self.refit_frames, bool) or not isinstance(self.refit_frames, int) or self.refit_frames < 0:
             raise ConfigError("refit_frames", f"must be an int >= 0, got {self.refit_frames!r}")
         if self.refit_frames and (self.local_radius is None or not self.misregistration):
-            raise ConfigError("refit_frames", "re-fits the local predictor at each shift: needs local_radius and "
-                                              "misregistration")
+            raise ConfigError(
+                "refit_frames", "re-fits the local predictor at each shift: needs local_radius and misregistration"
+            )
         if not self.mimo and self.local_radius is None:
             raise ConfigError("mimo", "without the MIMO predictor, local_radius must be given (nothing to fit)")
         if self.noise_sigma < 0:
             raise ConfigError("noise_sigma", f"must be >= 0, got {self.noise_sigma}")
         for v in self.misregistration:
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or abs(v) > 2:
-                raise ConfigError("misregistration", f"shifts are fractions of the actuator pitch within ±2, "
-                                                     f"got {v!r}")
+                raise ConfigError("misregistration", f"shifts are fractions of the actuator pitch within ±2, got {v!r}")
 
 
-def collect_pol(plant, controller, frames: int, seed: int, n_modes: int, delay: int, leak: float = 0.99,
-                progress=None) -> torch.Tensor:
+def collect_pol(
+    plant, controller, frames: int, seed: int, n_modes: int, delay: int, leak: float = 0.99, progress=None
+) -> torch.Tensor:
     """POL telemetry of ``controller`` on ``plant``: ``(batch, frames, m)`` coefficients (nm).
 
     The loop is reset with ``seed``; :class:`~po4ao.control.linear.PolRecorder` wraps the controller.
@@ -157,8 +167,18 @@ def collect_pol(plant, controller, frames: int, seed: int, n_modes: int, delay: 
     return rec.pol_runs().cpu()
 
 
-def collect_telemetry(plant, gain: float, seeds, frames_per_seed: int, n_modes: int, delay: int, leak: float = 0.99,
-                      noise_sigma: float = 0.005, progress=None, what: str = "telemetry") -> list:
+def collect_telemetry(
+    plant,
+    gain: float,
+    seeds,
+    frames_per_seed: int,
+    n_modes: int,
+    delay: int,
+    leak: float = 0.99,
+    noise_sigma: float = 0.005,
+    progress=None,
+    what: str = "telemetry",
+) -> list:
     """POL telemetry of the integrator of ``gain`` plus modal noise (RMS ``noise_sigma``), one run per seed.
 
     Returns a list of ``(frames_per_seed, m)`` runs (nm), the input of the fits; ``progress`` as
@@ -172,8 +192,9 @@ def collect_telemetry(plant, gain: float, seeds, frames_per_seed: int, n_modes: 
             noise = ModalNoise(plant.grid, n_modes, plant.batch, seed=seed, device=getattr(plant, "device", "cpu"))
             noise.sigma = noise_sigma
         b = bar(frames_per_seed, f"{what} {i + 1}/{len(seeds)}")
-        runs.append(collect_pol(plant, IntegratorController(gain, noise), frames_per_seed, seed, n_modes, delay,
-                                leak, b)[0])
+        runs.append(
+            collect_pol(plant, IntegratorController(gain, noise), frames_per_seed, seed, n_modes, delay, leak, b)[0]
+        )
         if b is not None:
             b.close()
     return runs
@@ -223,8 +244,9 @@ def run_linear(spec: LinearSpec, log=None, progress=None) -> dict:
     plant = make_plant(sc, spec.backend, batch=1, device=spec.device, bench=spec.bench, options=spec.backend_options)
     n_modes = int(getattr(plant, "n_modes", None) or plant.grid.n_modes_available)
     if spec.misregistration and not callable(getattr(plant, "set_misregistration", None)):
-        raise ConfigError("misregistration", f"the {spec.backend!r} backend cannot move its DM "
-                                             "(no set_misregistration)")
+        raise ConfigError(
+            "misregistration", f"the {spec.backend!r} backend cannot move its DM (no set_misregistration)"
+        )
 
     t0 = time.perf_counter()
     delay = spec.delay if spec.delay is not None else identify_delay(plant)
@@ -233,15 +255,27 @@ def run_linear(spec: LinearSpec, log=None, progress=None) -> dict:
 
     t0 = time.perf_counter()
     embedded = spec.backend == "embedded"
-    scan = gain_scan(lambda b: make_plant(sc, spec.backend, batch=b if embedded else 1, device=spec.device,
-                                          identical_batch=True, bench=spec.bench, options=spec.backend_options),
-                     frames=spec.scan_frames, seed=spec.tune_seed, leak=spec.leak)
+    scan = gain_scan(
+        lambda b: make_plant(
+            sc,
+            spec.backend,
+            batch=b if embedded else 1,
+            device=spec.device,
+            identical_batch=True,
+            bench=spec.bench,
+            options=spec.backend_options,
+        ),
+        frames=spec.scan_frames,
+        seed=spec.tune_seed,
+        leak=spec.leak,
+    )
     gain, scan_s = scan.best_gain, time.perf_counter() - t0
     say(f"gain scan on seed {spec.tune_seed}: best gain {gain:.2f} ({scan_s:.0f} s)")
 
     def telemetry(frames_per_seed: int, what: str) -> list:
-        return collect_telemetry(plant, gain, spec.train_seeds, frames_per_seed, n_modes, delay, spec.leak,
-                                 spec.noise_sigma, bar, what)
+        return collect_telemetry(
+            plant, gain, spec.train_seeds, frames_per_seed, n_modes, delay, spec.leak, spec.noise_sigma, bar, what
+        )
 
     t0 = time.perf_counter()
     per_seed = spec.train_frames // len(spec.train_seeds)
@@ -251,16 +285,20 @@ def run_linear(spec: LinearSpec, log=None, progress=None) -> dict:
 
     pred = fit_predictor(runs, spec.history, delay, spec.ridge) if spec.mimo else None
     if pred is not None:
-        say(f"fit: {spec.history} frames x {n_modes} modes in {pred.fit_s:.1f} s; held-out prediction error "
-            f"{float(pred.val_error.sum()):.4g} nm² vs {float(pred.persistence_error.sum()):.4g} nm² for c_t")
+        say(
+            f"fit: {spec.history} frames x {n_modes} modes in {pred.fit_s:.1f} s; held-out prediction error "
+            f"{float(pred.val_error.sum()):.4g} nm² vs {float(pred.persistence_error.sum()):.4g} nm² for c_t"
+        )
     local = None
     if spec.local_radius is not None:
         local = fit_local_predictor(runs, plant.grid, spec.history, delay, spec.local_radius, spec.ridge)
         say(f"local fit (radius {spec.local_radius}, {local.info['kernel'].numel()} weights) in {local.fit_s:.1f} s")
     modal = optimise_modal_gains(runs, delay, spec.leak) if spec.modal else None
     if modal is not None:
-        say(f"modal gains in {modal.fit_s:.1f} s: {float(modal.gains.min()):.2f}..{float(modal.gains.max()):.2f} "
-            f"(replayed single gain {modal.single_gain:.2f})")
+        say(
+            f"modal gains in {modal.fit_s:.1f} s: {float(modal.gains.min()):.2f}..{float(modal.gains.max()):.2f} "
+            f"(replayed single gain {modal.single_gain:.2f})"
+        )
     del runs
 
     dev = getattr(plant, "device", "cpu")
@@ -269,18 +307,22 @@ def run_linear(spec: LinearSpec, log=None, progress=None) -> dict:
         controllers["modal_integrator"] = ModalIntegratorController(plant.grid, modal.gains, plant.batch, device=dev)
     if pred is not None:
         controllers["linear"] = LinearPredictiveController(
-            pred, PseudoOpenLoop(plant.grid, n_modes, delay, plant.batch, spec.leak, device=dev))
+            pred, PseudoOpenLoop(plant.grid, n_modes, delay, plant.batch, spec.leak, device=dev)
+        )
     if local is not None:
         controllers["local"] = LinearPredictiveController(
-            local, PseudoOpenLoop(plant.grid, n_modes, delay, plant.batch, spec.leak, device=dev))
+            local, PseudoOpenLoop(plant.grid, n_modes, delay, plant.batch, spec.leak, device=dev)
+        )
     scores = {}
     for name, ctrl in controllers.items():
         b = bar(spec.frames, name)
         scores[name], _ = evaluate(plant, ctrl, spec.frames, spec.eval_seed, spec.leak, b)
         if b is not None:
             b.close()
-        say(f"{name}: <|o|^2> {scores[name]['residual']:.4g}"
-            + (f", {scores[name]['residual_rms_nm']:.1f} nm RMS" if "residual_rms_nm" in scores[name] else ""))
+        say(
+            f"{name}: <|o|^2> {scores[name]['residual']:.4g}"
+            + (f", {scores[name]['residual_rms_nm']:.1f} nm RMS" if "residual_rms_nm" in scores[name] else "")
+        )
 
     shifted = []
     if spec.misregistration:
@@ -293,7 +335,8 @@ def run_linear(spec: LinearSpec, log=None, progress=None) -> dict:
                 rr = telemetry(spec.refit_frames // len(spec.train_seeds), f"re-fit telemetry, shift {shift:g}")
                 refit = fit_local_predictor(rr, plant.grid, spec.history, delay, spec.local_radius, spec.ridge)
                 ctrls["local_refit"] = LinearPredictiveController(
-                    refit, PseudoOpenLoop(plant.grid, n_modes, delay, plant.batch, spec.leak, device=dev))
+                    refit, PseudoOpenLoop(plant.grid, n_modes, delay, plant.batch, spec.leak, device=dev)
+                )
                 row["refit_frames"] = (spec.refit_frames // len(spec.train_seeds)) * len(spec.train_seeds)
             for name, ctrl in ctrls.items():
                 sc_, _ = evaluate(plant, ctrl, spec.frames, spec.eval_seed, spec.leak)
@@ -305,50 +348,78 @@ def run_linear(spec: LinearSpec, log=None, progress=None) -> dict:
                     key = "" if name == "linear" else f"{name}_"
                     row[f"{key}ratio"] = _ratio(row["integrator_residual"], row[f"{name}_residual"])
                     row[f"{key}rms_ratio"] = _ratio(row["integrator_var_nm2"], row[f"{name}_var_nm2"])
-            say(f"DM shifted by {shift:g} pitch: " + ", ".join(
-                f"{n} {row[f'{n}_rms_nm']:.1f} nm" for n in ctrls if row[f"{n}_rms_nm"] is not None))
+            say(
+                f"DM shifted by {shift:g} pitch: "
+                + ", ".join(f"{n} {row[f'{n}_rms_nm']:.1f} nm" for n in ctrls if row[f"{n}_rms_nm"] is not None)
+            )
             shifted.append(row)
         plant.set_misregistration(0.0, 0.0, 0.0)
 
     integ, lin = scores["integrator"], scores.get("linear", {})
     pinfo = pred.info if pred is not None else {}
     out = {
-        "scenario": sc.name, "backend": spec.backend, "history": spec.history, "n_modes": n_modes,
-        "delay_frames": delay, "delay_measured": spec.delay is None,
-        "train_frames": per_seed * len(spec.train_seeds), "train_seeds": list(spec.train_seeds),
-        "tune_seed": spec.tune_seed, "eval_seed": spec.eval_seed, "frames": spec.frames,
-        "settle_frames": settle_frames(spec.frames), "leak": spec.leak, "noise_sigma": spec.noise_sigma,
-        "fit_s": pred.fit_s if pred is not None else None, "telemetry_s": telemetry_s, "gain_scan_s": scan_s,
-        "ridge_grid": pinfo.get("ridge_grid"), "ridge_counts": pinfo.get("ridge_counts"),
+        "scenario": sc.name,
+        "backend": spec.backend,
+        "history": spec.history,
+        "n_modes": n_modes,
+        "delay_frames": delay,
+        "delay_measured": spec.delay is None,
+        "train_frames": per_seed * len(spec.train_seeds),
+        "train_seeds": list(spec.train_seeds),
+        "tune_seed": spec.tune_seed,
+        "eval_seed": spec.eval_seed,
+        "frames": spec.frames,
+        "settle_frames": settle_frames(spec.frames),
+        "leak": spec.leak,
+        "noise_sigma": spec.noise_sigma,
+        "fit_s": pred.fit_s if pred is not None else None,
+        "telemetry_s": telemetry_s,
+        "gain_scan_s": scan_s,
+        "ridge_grid": pinfo.get("ridge_grid"),
+        "ridge_counts": pinfo.get("ridge_counts"),
         "held_out_prediction_error_nm2": float(pred.val_error.sum()) if pred is not None else None,
         "held_out_persistence_error_nm2": float(pred.persistence_error.sum()) if pred is not None else None,
         "integrator_gain": gain,
-        "integrator_residual": integ["residual"], "linear_residual": lin.get("residual"),
+        "integrator_residual": integ["residual"],
+        "linear_residual": lin.get("residual"),
         "ratio": _ratio(integ["residual"], lin.get("residual")),
         "rms_ratio": _ratio(integ.get("residual_var_nm2"), lin.get("residual_var_nm2")),
-        "integrator_rms_nm": integ.get("residual_rms_nm"), "linear_rms_nm": lin.get("residual_rms_nm"),
+        "integrator_rms_nm": integ.get("residual_rms_nm"),
+        "linear_rms_nm": lin.get("residual_rms_nm"),
         "open_loop_rms_nm": integ.get("open_loop_rms_nm"),
-        "integrator_strehl": integ.get("strehl"), "linear_strehl": lin.get("strehl"),
-        "linear_frames_per_s": lin.get("frames_per_s"), "integrator_frames_per_s": integ["frames_per_s"],
+        "integrator_strehl": integ.get("strehl"),
+        "linear_strehl": lin.get("strehl"),
+        "linear_frames_per_s": lin.get("frames_per_s"),
+        "integrator_frames_per_s": integ["frames_per_s"],
     }
     if modal is not None:
         mi = scores["modal_integrator"]
-        out.update({
-            "modal_integrator_residual": mi["residual"], "modal_ratio": _ratio(integ["residual"], mi["residual"]),
-            "modal_rms_ratio": _ratio(integ.get("residual_var_nm2"), mi.get("residual_var_nm2")),
-            "modal_integrator_rms_nm": mi.get("residual_rms_nm"), "modal_fit_s": modal.fit_s,
-            "modal_gain_min": float(modal.gains.min()), "modal_gain_max": float(modal.gains.max()),
-            "modal_gain_median": float(modal.gains.median()),
-            "linear_vs_modal_ratio": _ratio(mi["residual"], lin.get("residual")),
-        })
+        out.update(
+            {
+                "modal_integrator_residual": mi["residual"],
+                "modal_ratio": _ratio(integ["residual"], mi["residual"]),
+                "modal_rms_ratio": _ratio(integ.get("residual_var_nm2"), mi.get("residual_var_nm2")),
+                "modal_integrator_rms_nm": mi.get("residual_rms_nm"),
+                "modal_fit_s": modal.fit_s,
+                "modal_gain_min": float(modal.gains.min()),
+                "modal_gain_max": float(modal.gains.max()),
+                "modal_gain_median": float(modal.gains.median()),
+                "linear_vs_modal_ratio": _ratio(mi["residual"], lin.get("residual")),
+            }
+        )
     if local is not None:
         lo = scores["local"]
-        out.update({
-            "local_radius": spec.local_radius, "local_ridge": local.info["ridge"], "local_fit_s": local.fit_s,
-            "local_residual": lo["residual"], "local_ratio": _ratio(integ["residual"], lo["residual"]),
-            "local_rms_ratio": _ratio(integ.get("residual_var_nm2"), lo.get("residual_var_nm2")),
-            "local_rms_nm": lo.get("residual_rms_nm"),
-        })
+        out.update(
+            {
+                "local_radius": spec.local_radius,
+                "local_ridge": local.info["ridge"],
+                "local_fit_s": local.fit_s,
+                "local_residual": lo["residual"],
+                "local_ratio": _ratio(integ["residual"], lo["residual"]),
+                "local_rms_ratio": _ratio(integ.get("residual_var_nm2"), lo.get("residual_var_nm2")),
+                "local_rms_nm": lo.get("residual_rms_nm"),
+            }
+        )
     if shifted:
         out["misregistration"] = shifted
     out["wall_s"] = time.perf_counter() - t_all

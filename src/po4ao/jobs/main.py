@@ -29,17 +29,50 @@ from ..runs import CheckpointError, RunDir, RunDirError, atomic_write_text
 from .evaluate import evaluate_frozen_policy, summarise_seeds
 from .gain_scan import best_gain_scan, integrator_reference, scan_record
 from .plant_factory import PlantFactory, check_plant_request, release_plants, sigterm_interrupts
-from .rundir import (CONFIG_HEADER, MAX_SEED, RunConfig, RunSpec, gain_scan_case, open_run, reference_key,
-                     reference_problem, resumable_episode, split_overrides)
-from .summary import (LATE_WARN, divergent_episodes, frame_accounting, headline, peak_ratio, summarise,
-                      summary_md)
+from .rundir import (
+    CONFIG_HEADER,
+    MAX_SEED,
+    RunConfig,
+    RunSpec,
+    gain_scan_case,
+    open_run,
+    reference_key,
+    reference_problem,
+    resumable_episode,
+    split_overrides,
+)
+from .summary import LATE_WARN, divergent_episodes, frame_accounting, headline, peak_ratio, summarise, summary_md
 
-__all__ = ["RunSpec", "RunConfig", "MainJob", "run_job", "run", "summarise", "headline", "frame_accounting",
-           "split_overrides", "check_plant_request", "device_problem", "MAX_SEED", "LATE_WARN"]
+__all__ = [
+    "RunSpec",
+    "RunConfig",
+    "MainJob",
+    "run_job",
+    "run",
+    "summarise",
+    "headline",
+    "frame_accounting",
+    "split_overrides",
+    "check_plant_request",
+    "device_problem",
+    "MAX_SEED",
+    "LATE_WARN",
+]
 
-def run_job(cfg: RunConfig | None, out: str | Path, resume: bool = False, pretrained: str | Path | None = None,
-            progress: bool = True, log=None, plant=None, n_modes: int | None = None, overwrite: bool = False,
-            plant_wrapper=None, resume_hint: str | None = None) -> dict:
+
+def run_job(
+    cfg: RunConfig | None,
+    out: str | Path,
+    resume: bool = False,
+    pretrained: str | Path | None = None,
+    progress: bool = True,
+    log=None,
+    plant=None,
+    n_modes: int | None = None,
+    overwrite: bool = False,
+    plant_wrapper=None,
+    resume_hint: str | None = None,
+) -> dict:
     """Run (or resume) the main job in run directory ``out``; returns the summary.
 
     Parameters
@@ -110,8 +143,15 @@ def run_job(cfg: RunConfig | None, out: str | Path, resume: bool = False, pretra
                 gone = rd.clean_temporaries()
                 if gone:
                     log(f"removed {len(gone)} temporary file(s) left by an interrupted write in {rd.path}")
-                return job.run(cfg, resume=resume, pretrained=pretrained, plant=plant, n_modes=n_modes,
-                               overwrite=overwrite, plant_wrapper=plant_wrapper)
+                return job.run(
+                    cfg,
+                    resume=resume,
+                    pretrained=pretrained,
+                    plant=plant,
+                    n_modes=n_modes,
+                    overwrite=overwrite,
+                    plant_wrapper=plant_wrapper,
+                )
         except BaseException as e:
             error = e
             raise
@@ -192,8 +232,16 @@ class MainJob:
         self._overwrite = False
         self.telemetry = None  # po4ao.telemetry.Telemetry when [telemetry] enabled
 
-    def run(self, cfg: RunConfig | None, resume: bool = False, pretrained=None, plant=None,
-            n_modes: int | None = None, overwrite: bool = False, plant_wrapper=None) -> dict:
+    def run(
+        self,
+        cfg: RunConfig | None,
+        resume: bool = False,
+        pretrained=None,
+        plant=None,
+        n_modes: int | None = None,
+        overwrite: bool = False,
+        plant_wrapper=None,
+    ) -> dict:
         """All the steps, in order; returns the summary (see :func:`run_job`)."""
         self.resolve_config(cfg, resume, pretrained, overwrite)
         self.check_request(plant is not None)
@@ -207,13 +255,17 @@ class MainJob:
             phase = "integrator reference"
             self.integrator_reference()
         except KeyboardInterrupt:
-            self.log(f"interrupted during the {phase}; "
-                     + (self.resume_hint or f"{self.rd.path} is resumable: po4ao run --resume {self.rd.path}"))
+            self.log(
+                f"interrupted during the {phase}; "
+                + (self.resume_hint or f"{self.rd.path} is resumable: po4ao run --resume {self.rd.path}")
+            )
             return self._interrupted(phase, 0)
         self.train()
         if self.agent.interrupted:
-            self.log(f"interrupted: checkpoint of episode {self.agent.episode} in {self.rd.path}; "
-                     + (self.resume_hint or f"continue with --resume {self.rd.path}"))
+            self.log(
+                f"interrupted: checkpoint of episode {self.agent.episode} in {self.rd.path}; "
+                + (self.resume_hint or f"continue with --resume {self.rd.path}")
+            )
             return self._interrupted("po4ao", self.agent.episode)
         summary = self.summarise()
         summary.update(self.evaluate_heldout())
@@ -239,17 +291,22 @@ class MainJob:
             raise ConfigError("config", "a new run needs a configuration")
         existing = rd.po4ao_files()
         if existing and not overwrite:
-            raise RunDirError(f"{rd.path} already holds a run ({', '.join(f.name for f in existing)}); "
-                              f"continue it with --resume {rd.path}, replace it with --overwrite, or choose "
-                              "another --out")
+            raise RunDirError(
+                f"{rd.path} already holds a run ({', '.join(f.name for f in existing)}); "
+                f"continue it with --resume {rd.path}, replace it with --overwrite, or choose "
+                "another --out"
+            )
         pretrained = pretrained or cfg.run.pretrained or None
         if pretrained:
             src = RunDir(pretrained, create=False)  # a mistyped path is an error, not a new directory
             if not src.checkpoint_path.exists():
                 raise CheckpointError(f"{src.checkpoint_path}: checkpoint not found (--pretrained {pretrained})")
             if src.path.resolve() == rd.path.resolve():
-                raise ConfigError("pretrained", f"{pretrained} is the run directory itself (--out): a run cannot "
-                                                "start from the models it would replace")
+                raise ConfigError(
+                    "pretrained",
+                    f"{pretrained} is the run directory itself (--out): a run cannot "
+                    "start from the models it would replace",
+                )
             pretrained = str(src.path.resolve())
         cfg.run.pretrained = pretrained or ""
         self.cfg, self.pretrained = cfg, pretrained
@@ -260,8 +317,10 @@ class MainJob:
 
         cfg = self.cfg
         validate_config(cfg)
-        for key, dev in (("device.inference", cfg.po4ao.device.inference),
-                         ("device.training", cfg.po4ao.device.training)):
+        for key, dev in (
+            ("device.inference", cfg.po4ao.device.inference),
+            ("device.training", cfg.po4ao.device.training),
+        ):
             problem = device_problem(dev)
             if problem:
                 raise ConfigError(key, problem)
@@ -309,25 +368,41 @@ class MainJob:
         """
         pc, spec, plants = self.cfg.po4ao, self.cfg.run, self.plants
         case = gain_scan_case(self.cfg, plants.label)
-        if pc.integrator.gain > 0 and spec.gain_scan_seed >= 0 and \
-                (spec.gain_scan_seed != spec.seed or spec.gain_scan_case != case):
-            other = (f"seed {spec.gain_scan_seed}, not this run's {spec.seed}" if spec.gain_scan_seed != spec.seed
-                     else "the same seed")
+        if (
+            pc.integrator.gain > 0
+            and spec.gain_scan_seed >= 0
+            and (spec.gain_scan_seed != spec.seed or spec.gain_scan_case != case)
+        ):
+            other = (
+                f"seed {spec.gain_scan_seed}, not this run's {spec.seed}"
+                if spec.gain_scan_seed != spec.seed
+                else "the same seed"
+            )
             if spec.gain_scan_case != case:
                 other += ", and other physics, plant, leak or scan frames"
-            self.log(f"integrator.gain {pc.integrator.gain:g} was scanned for another case ({other}): scanning "
-                     f"again (--set integrator.gain={pc.integrator.gain:g} keeps it)")
+            self.log(
+                f"integrator.gain {pc.integrator.gain:g} was scanned for another case ({other}): scanning "
+                f"again (--set integrator.gain={pc.integrator.gain:g} keeps it)"
+            )
             pc.integrator.gain = 0.0
         if pc.integrator.gain <= 0:
-            self.log(f"gain scan on {plants.label} ({'user plant' if plants.user_plant else spec.backend}, "
-                     f"{pc.integrator.scan_frames} frames per gain)...")
+            self.log(
+                f"gain scan on {plants.label} ({'user plant' if plants.user_plant else spec.backend}, "
+                f"{pc.integrator.scan_frames} frames per gain)..."
+            )
             batched = plants.scans_in_batch  # all gains side by side, same turbulence
-            scan = best_gain_scan(lambda b: plants("gain scan", b if batched else 1, identical=True),
-                                  pc.integrator.scan_frames, spec.seed, pc.integrator.leak, plants.label)
+            scan = best_gain_scan(
+                lambda b: plants("gain scan", b if batched else 1, identical=True),
+                pc.integrator.scan_frames,
+                spec.seed,
+                pc.integrator.leak,
+                plants.label,
+            )
             pc.integrator.gain = scan.best_gain
             spec.gain_scan_seed, spec.gain_scan_case = spec.seed, case
-            atomic_write_text(self.rd.path / "gain_scan.json",
-                              json.dumps(scan_record(scan, spec.seed, pc.integrator.scan_frames)))
+            atomic_write_text(
+                self.rd.path / "gain_scan.json", json.dumps(scan_record(scan, spec.seed, pc.integrator.scan_frames))
+            )
             self.log(f"best integrator gain {scan.best_gain:.2f}")
             if not self.resume:
                 self._write_config()
@@ -345,10 +420,13 @@ class MainJob:
                 self._write_config()
         self.replayed = bool(getattr(po_plant, "reproducible", True))
         if not self.replayed:
-            self.log("the plant is not reproducible (reproducible = False): the integrator reference ran on other "
-                     "turbulence than PO4AO; compare A-B-A-B blocks on the live turbulence instead (docs/plants.md)")
-        agent = PO4AOAgent(pc, po_plant, plants.n_modes, self.gain, seed=spec.seed, run_dir=rd, log=self.log,
-                           plant_delay=plants.delay)
+            self.log(
+                "the plant is not reproducible (reproducible = False): the integrator reference ran on other "
+                "turbulence than PO4AO; compare A-B-A-B blocks on the live turbulence instead (docs/plants.md)"
+            )
+        agent = PO4AOAgent(
+            pc, po_plant, plants.n_modes, self.gain, seed=spec.seed, run_dir=rd, log=self.log, plant_delay=plants.delay
+        )
         if self.resume and self.ck_episode is not None:
             agent.load_checkpoint(rd.checkpoint_path, resume=True)
             self._write_config()  # the resume works: record what changed
@@ -382,18 +460,32 @@ class MainJob:
             from ..agent.timing import CorePinning
 
             cores = CorePinning(rt.pin_cores).training
-        tel = Telemetry(self.rd.path, tc, po_plant.batch, po_plant.grid.n_act, meta=meta, basis=basis,
-                        nice=rt.worker_nice, log=self.log, clock=plant_clock(po_plant), cores=cores)
+        tel = Telemetry(
+            self.rd.path,
+            tc,
+            po_plant.batch,
+            po_plant.grid.n_act,
+            meta=meta,
+            basis=basis,
+            nice=rt.worker_nice,
+            log=self.log,
+            clock=plant_clock(po_plant),
+            cores=cores,
+        )
         self.telemetry = self.agent.telemetry = tel
         if self.resume and self.ck_episode is not None:
             tel.resume_from(self.agent.episode)
         if not tel.sync(60):  # the writer answers before the loop starts, or the run says so (and goes on)
-            self.log(f"warning: the telemetry writer ({tc.writer}) did not answer within 60 s: frames will be dropped "
-                     "(telemetry.writer = 'thread' avoids a child process)")
-        self.log(f"telemetry: every frame into {tel.root} (chunks of {tc.chunk_frames} frames, "
-                 f"{'at most ' + format(tc.max_gb, 'g') + ' GB' if tc.max_gb > 0 else 'no size bound'}"
-                 f"{f', the last {tc.keep_episodes} episodes' if tc.keep_episodes else ''}; when the writer is "
-                 f"behind: {tel.when_behind}; writer: {tc.writer})")
+            self.log(
+                f"warning: the telemetry writer ({tc.writer}) did not answer within 60 s: frames will be dropped "
+                "(telemetry.writer = 'thread' avoids a child process)"
+            )
+        self.log(
+            f"telemetry: every frame into {tel.root} (chunks of {tc.chunk_frames} frames, "
+            f"{'at most ' + format(tc.max_gb, 'g') + ' GB' if tc.max_gb > 0 else 'no size bound'}"
+            f"{f', the last {tc.keep_episodes} episodes' if tc.keep_episodes else ''}; when the writer is "
+            f"behind: {tel.when_behind}; writer: {tc.writer})"
+        )
 
     # ------------------------------------------------------------------ 2. the integrator reference
     def integrator_reference(self) -> None:
@@ -408,9 +500,17 @@ class MainJob:
             if self.telemetry is not None:  # a new reference: none of an earlier one's episodes belongs to it
                 self.telemetry.resume_from(0, stream="reference")
             bar = _progress(self.n_ref * T, "integrator", self.progress)
-            ref, closed = integrator_reference(plants("integrator"), self.gain, pc.integrator.leak,
-                                                self.cfg.run.seed, self.n_ref, T, bar, telemetry=self.telemetry,
-                                                first_episode=self.first_episode)
+            ref, closed = integrator_reference(
+                plants("integrator"),
+                self.gain,
+                pc.integrator.leak,
+                self.cfg.run.seed,
+                self.n_ref,
+                T,
+                bar,
+                telemetry=self.telemetry,
+                first_episode=self.first_episode,
+            )
             resumed = self.resume and self.ck_episode is not None
             if plants.user_plant:  # one plant object: the reference ran on it after PO4AO's reset
                 if resumed:
@@ -422,9 +522,11 @@ class MainJob:
             if bar is not None:
                 bar.close()
             if not closed:
-                raise RuntimeError(f"the integrator (gain {self.gain:g}, leak {pc.integrator.leak:g}) does not close "
-                                   f"the loop on {plants.label}: it is no baseline, and a ratio against it would be "
-                                   "meaningless (set integrator.gain=0 to scan for the best gain)")
+                raise RuntimeError(
+                    f"the integrator (gain {self.gain:g}, leak {pc.integrator.leak:g}) does not close "
+                    f"the loop on {plants.label}: it is no baseline, and a ratio against it would be "
+                    "meaningless (set integrator.gain=0 to scan for the best gain)"
+                )
             ref["key"] = key
             atomic_write_text(rd.path / "integrator.json", json.dumps(ref))
         self.ref = ref
@@ -435,16 +537,20 @@ class MainJob:
         pc, agent, ref, first = self.cfg.po4ao, self.agent, self.ref, self.first_episode
         # the guard's reference: the integrator's ‖o‖² level over the warm-up's span (episode 0, the
         # loop closing from a flat DM, left out), the same however many episodes the run has
-        span = ref["mean_obs_sq"][1:pc.rl.warmup_episodes + 1] or ref["mean_obs_sq"]
+        span = ref["mean_obs_sq"][1 : pc.rl.warmup_episodes + 1] or ref["mean_obs_sq"]
         agent.set_guard_reference(sum(span) / len(span))
         rt = pc.realtime
         ignored = rt.not_in_effect(pc.device.inference)
         if ignored:
-            self.log(f"warning: {', '.join(ignored)} set but not in effect with realtime.mode = {rt.mode!r} "
-                     f"and inference on {pc.device.inference} (recorded in config.toml, ignored)")
+            self.log(
+                f"warning: {', '.join(ignored)} set but not in effect with realtime.mode = {rt.mode!r} "
+                f"and inference on {pc.device.inference} (recorded in config.toml, ignored)"
+            )
         if rt.mode != "sync" or rt.hz > 0 or rt.latency:
-            self.log(f"real-time: training {rt.mode}, pacing {rt.hz or 'off'} Hz, guard "
-                     f"{'on' if rt.guard else 'off'}, inference {pc.device.inference}, training {pc.device.training}")
+            self.log(
+                f"real-time: training {rt.mode}, pacing {rt.hz or 'off'} Hz, guard "
+                f"{'on' if rt.guard else 'off'}, inference {pc.device.inference}, training {pc.device.training}"
+            )
         if agent.episode < pc.rl.warmup_episodes:
             self._log_warmup_excess()
         T = pc.rl.episode_length
@@ -461,9 +567,11 @@ class MainJob:
                 rn = ref["residual_rms_nm"][e - first]
                 head = f"residual {r['residual_rms_nm']:.1f} nm (integrator {rn:.1f} nm) "
             late = f" late {r['late_fraction']:.1%}" if "late_fraction" in r else ""
-            self.log(f"episode {e + 1}/{agent.total_episodes} [{r['phase']}] {head}<|o|^2> {r['mean_obs_sq']:.4g} "
-                     f"(integrator {ir:.4g}, ratio {ratio}) "
-                     f"control {r['control_s']:.1f}s train {r.get('train_s') or 0.0:.1f}s{late}")
+            self.log(
+                f"episode {e + 1}/{agent.total_episodes} [{r['phase']}] {head}<|o|^2> {r['mean_obs_sq']:.4g} "
+                f"(integrator {ir:.4g}, ratio {ratio}) "
+                f"control {r['control_s']:.1f}s train {r.get('train_s') or 0.0:.1f}s{late}"
+            )
 
         agent.run(checkpoint_every=self.cfg.run.checkpoint_every, progress=bar, on_episode=on_episode)
         if bar is not None:
@@ -473,12 +581,17 @@ class MainJob:
         ex = self.agent.warmup_excess()
         if "ratio_first" in ex:
             bound = self.cfg.po4ao.safety.warmup_max_ratio
-            self.log(f"warm-up: exploration noise {100 * ex['sigma_first']:.2g}% -> {100 * ex['sigma_last']:.2g}% of "
-                     f"the stroke (RMS per actuator); expected mean |o|^2 {ex['ratio_first']:.2f}x -> "
-                     f"{ex['ratio_last']:.2f}x the integrator's" + (" (2 frames of delay assumed)"
-                                                                     if ex["delay_assumed"] else "")
-                     + (f", bounded by safety.warmup_max_ratio = {bound:g}" if bound > 0 else
-                        "; bound it with --set safety.warmup_max_ratio=R"))
+            self.log(
+                f"warm-up: exploration noise {100 * ex['sigma_first']:.2g}% -> {100 * ex['sigma_last']:.2g}% of "
+                f"the stroke (RMS per actuator); expected mean |o|^2 {ex['ratio_first']:.2f}x -> "
+                f"{ex['ratio_last']:.2f}x the integrator's"
+                + (" (2 frames of delay assumed)" if ex["delay_assumed"] else "")
+                + (
+                    f", bounded by safety.warmup_max_ratio = {bound:g}"
+                    if bound > 0
+                    else "; bound it with --set safety.warmup_max_ratio=R"
+                )
+            )
 
     # ------------------------------------------------------------------ 4. the summary
     def summarise(self) -> dict:
@@ -493,12 +606,15 @@ class MainJob:
         has_rms = all("residual_rms_nm" in r for r in rows) and "residual_rms_nm" in ref
         delay = plants.delay
         self.figure = learning_curve(
-            po_cum, ref["cum_obs_sq"], 0 if self.pretrained else pc.rl.warmup_episodes,
+            po_cum,
+            ref["cum_obs_sq"],
+            0 if self.pretrained else pc.rl.warmup_episodes,
             self.rd.path / "learning_curve.png",
             title=f"{plants.label}, delay {f'{delay} frames' if delay is not None else 'unknown'}, preset {pc.preset}",
             episode_length=pc.rl.episode_length,
             po4ao_rms_nm=[r["residual_rms_nm"] for r in rows] if has_rms else None,
-            integrator_rms_nm=ref["residual_rms_nm"] if has_rms else None)
+            integrator_rms_nm=ref["residual_rms_nm"] if has_rms else None,
+        )
         if "po4ao_residual_rms_nm" in summary:
             summary["rms_ratio"] = (summary["integrator_residual_rms_nm"] / summary["po4ao_residual_rms_nm"]) ** 2
         summary.update(headline(summary))
@@ -506,9 +622,11 @@ class MainJob:
             self.log(f"warning: {summary['metrics_disagree']}")
         summary.update(frame_accounting(rows))
         if summary.get("late_fraction", 0) > LATE_WARN:
-            self.log(f"warning: {summary['late_fraction']:.1%} of PO4AO's frames were late on this plant (the bench "
-                     "applied the previous command): the machine does not keep up with its frame rate; lower the "
-                     "rate, use --parallel process, or a smaller policy (docs/rtc.md)")
+            self.log(
+                f"warning: {summary['late_fraction']:.1%} of PO4AO's frames were late on this plant (the bench "
+                "applied the previous command): the machine does not keep up with its frame rate; lower the "
+                "rate, use --parallel process, or a smaller policy (docs/rtc.md)"
+            )
         return summary
 
     # ------------------------------------------------------------------ 5. the held-out evaluation
@@ -519,55 +637,84 @@ class MainJob:
         if spec.heldout_frames <= 0:
             return {}
         if not self.replayed:
-            self.log("no held-out evaluation: the plant is not reproducible (the same seed does not replay the "
-                     "same turbulence for both controllers)")
+            self.log(
+                "no held-out evaluation: the plant is not reproducible (the same seed does not replay the "
+                "same turbulence for both controllers)"
+            )
             return {}
         seeds = list(spec.heldout_seeds) or [spec.seed + 1000, spec.seed + 1001]
         self.log(f"held-out evaluation: the final policy, frozen, on seeds {seeds} x {spec.heldout_frames} frames")
         self.agent.take_newest_weights()  # the last round's policy
         pg = self.agent.path_guard
-        held = evaluate_frozen_policy(self.cfg, self.agent.controller.policy, lambda: self.plants("held-out"), seeds,
-                                      spec.heldout_frames, min(T, spec.heldout_frames), self.gain,
-                                      path_state=pg.state_dict() if pg is not None else None,
-                                      telemetry=self.telemetry, policy_version=self.agent.controller.version)
+        held = evaluate_frozen_policy(
+            self.cfg,
+            self.agent.controller.policy,
+            lambda: self.plants("held-out"),
+            seeds,
+            spec.heldout_frames,
+            min(T, spec.heldout_frames),
+            self.gain,
+            path_state=pg.state_dict() if pg is not None else None,
+            telemetry=self.telemetry,
+            policy_version=self.agent.controller.version,
+        )
         hs = summarise_seeds(held)
-        return {"heldout_seeds": seeds, "heldout_frames": spec.heldout_frames,
-                "heldout_ratio": hs["ratio_mean"], "heldout_ratio_std": hs["ratio_std"],
-                "heldout_min_block_ratio": min(r["min_block_ratio"] for r in held),
-                "heldout_rms_ratio": hs["rms_ratio_mean"],
-                "heldout_guard_trips": sum(len(r.get("guard_trip_frames", [])) + len(r.get("path_guard_trip_frames", []))
-                                           for r in held)}
+        return {
+            "heldout_seeds": seeds,
+            "heldout_frames": spec.heldout_frames,
+            "heldout_ratio": hs["ratio_mean"],
+            "heldout_ratio_std": hs["ratio_std"],
+            "heldout_min_block_ratio": min(r["min_block_ratio"] for r in held),
+            "heldout_rms_ratio": hs["rms_ratio_mean"],
+            "heldout_guard_trips": sum(
+                len(r.get("guard_trip_frames", [])) + len(r.get("path_guard_trip_frames", [])) for r in held
+            ),
+        }
 
     # ------------------------------------------------------------------ 6. the record
     def write_summary(self, summary: dict) -> dict:
         """The run's identity and reliability figures added to ``summary``; summary.json and summary.md written."""
         pc, spec, rows, agent = self.cfg.po4ao, self.cfg.run, self.rows, self.agent
         divergent = divergent_episodes(rows)
-        summary.update({
-            "run_dir": str(self.rd.path), "scenario": self.plants.label, "backend": self.plants.backend,
-            "preset": pc.preset, "seed": spec.seed, "total_delay_frames": self.plants.delay,
-            "episode_length": pc.rl.episode_length,
-            "warmup_episodes": 0 if self.pretrained else pc.rl.warmup_episodes, "episodes": len(rows),
-            "integrator_gain": self.gain, "figure": str(self.figure), "turbulence_replayed": self.replayed,
-            "mode": pc.realtime.mode,
-            "guard_trips": sum(len(r.get("guard_trip_frames", [])) for r in rows),
-            "divergent_episodes": divergent,
-            # the worst short stretch (realtime.guard_fast_frames frames) of any PO4AO episode, and of each
-            # divergent one, in units of the guard's integrator level: what a fast guard would have seen
-            "peak_ratio_max": peak_ratio(rows, {r["episode"] for r in rows if r.get("phase") == "po4ao"}),
-            "divergent_peak_ratios": [peak_ratio(rows, {e}) for e in divergent],
-            # the run's largest preallocation (issue 12): warm-up + replay episodes, float32 images
-            "replay_buffers_mb": (agent.warmup_buffer.nbytes + agent.replay_buffer.nbytes) / 2**20,
-            "wall_s": time.perf_counter() - self.t_start,
-        })
+        summary.update(
+            {
+                "run_dir": str(self.rd.path),
+                "scenario": self.plants.label,
+                "backend": self.plants.backend,
+                "preset": pc.preset,
+                "seed": spec.seed,
+                "total_delay_frames": self.plants.delay,
+                "episode_length": pc.rl.episode_length,
+                "warmup_episodes": 0 if self.pretrained else pc.rl.warmup_episodes,
+                "episodes": len(rows),
+                "integrator_gain": self.gain,
+                "figure": str(self.figure),
+                "turbulence_replayed": self.replayed,
+                "mode": pc.realtime.mode,
+                "guard_trips": sum(len(r.get("guard_trip_frames", [])) for r in rows),
+                "divergent_episodes": divergent,
+                # the worst short stretch (realtime.guard_fast_frames frames) of any PO4AO episode, and of each
+                # divergent one, in units of the guard's integrator level: what a fast guard would have seen
+                "peak_ratio_max": peak_ratio(rows, {r["episode"] for r in rows if r.get("phase") == "po4ao"}),
+                "divergent_peak_ratios": [peak_ratio(rows, {e}) for e in divergent],
+                # the run's largest preallocation (issue 12): warm-up + replay episodes, float32 images
+                "replay_buffers_mb": (agent.warmup_buffer.nbytes + agent.replay_buffer.nbytes) / 2**20,
+                "wall_s": time.perf_counter() - self.t_start,
+            }
+        )
         atomic_write_text(self.rd.path / "summary.json", json.dumps(summary, indent=2))
         atomic_write_text(self.rd.path / "summary.md", summary_md(summary))
         return summary
 
     # ------------------------------------------------------------------ however the job ends
     def _interrupted(self, phase: str, episodes_done: int) -> dict:
-        return {"interrupted": True, "phase": phase, "run_dir": str(self.rd.path), "episodes_done": episodes_done,
-                "wall_s": time.perf_counter() - self.t_start}
+        return {
+            "interrupted": True,
+            "phase": phase,
+            "run_dir": str(self.rd.path),
+            "episodes_done": episodes_done,
+            "wall_s": time.perf_counter() - self.t_start,
+        }
 
     def release(self, error: BaseException | None = None) -> None:
         """The bench's DM in ``safety.dm_on_exit`` through PO4AO's plant, however the job ended (``error``: how)."""
@@ -578,8 +725,10 @@ class MainJob:
             if self.telemetry is not None:
                 st = self.telemetry.close()
                 if st.get("telemetry_dropped_chunks"):
-                    self.log(f"telemetry: {st['telemetry_dropped_chunks']} chunk(s) ({st['telemetry_dropped_frames']} "
-                             "frames) dropped: the writer did not keep up (telemetry.ring_chunks, a faster disk)")
+                    self.log(
+                        f"telemetry: {st['telemetry_dropped_chunks']} chunk(s) ({st['telemetry_dropped_frames']} "
+                        "frames) dropped: the writer did not keep up (telemetry.ring_chunks, a faster disk)"
+                    )
 
 
 def telemetry_meta(cfg: RunConfig, plant, plants: PlantFactory, gain: float | None) -> tuple[dict, object]:
@@ -603,18 +752,38 @@ def telemetry_meta(cfg: RunConfig, plant, plants: PlantFactory, gain: float | No
     basis = None
     if grid.modes is not None:
         basis = grid.modes[:, :n_modes].detach().cpu().float().numpy()
-    meta = {"n_act": int(grid.n_act), "batch": int(plant.batch), "mask": grid.mask.int().tolist(),
-            "n_valid": int(grid.n_valid), "frame_s": 1.0 / rate if rate > 0 else None,
-            "frame_rate_hz": rate or None, "delay_frames": plants.delay, "plant": plants.label,
-            "backend": cfg.run.backend, "integrator_gain": gain, "leak": pc.integrator.leak, "n_modes": n_modes,
-            "episode_length": pc.rl.episode_length, "warmup_episodes": pc.rl.warmup_episodes,
-            "preset": pc.preset, "seed": cfg.run.seed, "clock": plant_clock(plant),
-            "stroke_nm": float(getattr(grid, "stroke_nm", 0) or 0) or None,
-            "units": {"obs": "normalised residual on the actuator grid (command units: 1 = the DM stroke)",
-                      "action": "normalised command units", "command": "normalised command units",
-                      "obs_sq": "normalised units^2 (sum over the grid)", "residual_rms_nm": "nm",
-                      "open_loop_rms_nm": "nm", "strehl": "1", "t_ns": "ns since the Unix epoch (time.time_ns)",
-                      "latency_ns": "ns, time.perf_counter_ns", "basis": "command units per unit mode coefficient"}}
+    meta = {
+        "n_act": int(grid.n_act),
+        "batch": int(plant.batch),
+        "mask": grid.mask.int().tolist(),
+        "n_valid": int(grid.n_valid),
+        "frame_s": 1.0 / rate if rate > 0 else None,
+        "frame_rate_hz": rate or None,
+        "delay_frames": plants.delay,
+        "plant": plants.label,
+        "backend": cfg.run.backend,
+        "integrator_gain": gain,
+        "leak": pc.integrator.leak,
+        "n_modes": n_modes,
+        "episode_length": pc.rl.episode_length,
+        "warmup_episodes": pc.rl.warmup_episodes,
+        "preset": pc.preset,
+        "seed": cfg.run.seed,
+        "clock": plant_clock(plant),
+        "stroke_nm": float(getattr(grid, "stroke_nm", 0) or 0) or None,
+        "units": {
+            "obs": "normalised residual on the actuator grid (command units: 1 = the DM stroke)",
+            "action": "normalised command units",
+            "command": "normalised command units",
+            "obs_sq": "normalised units^2 (sum over the grid)",
+            "residual_rms_nm": "nm",
+            "open_loop_rms_nm": "nm",
+            "strehl": "1",
+            "t_ns": "ns since the Unix epoch (time.time_ns)",
+            "latency_ns": "ns, time.perf_counter_ns",
+            "basis": "command units per unit mode coefficient",
+        },
+    }
     return meta, basis
 
 
@@ -635,11 +804,14 @@ def _check_memory(pc: PO4AOConfig, grid_shape: tuple, n_ref: int) -> None:
         return
     gb = 1e9
     shape = "x".join(map(str, grid_shape))
-    raise ConfigError("", f"the budget does not fit in this machine's {ram / gb:.3g} GB of memory: replay buffers of "
-                          f"{pc.replay.replay_episodes} + {pc.replay.warmup_buffer_episodes} episodes "
-                          f"(replay.replay_episodes, replay.warmup_buffer_episodes) x {T} frames (rl.episode_length) "
-                          f"on a {shape} grid need {buffers / gb:.3g} GB, the integrator reference over {n_ref} "
-                          f"episodes (rl.episodes + rl.warmup_episodes) {reference / gb:.3g} GB")
+    raise ConfigError(
+        "",
+        f"the budget does not fit in this machine's {ram / gb:.3g} GB of memory: replay buffers of "
+        f"{pc.replay.replay_episodes} + {pc.replay.warmup_buffer_episodes} episodes "
+        f"(replay.replay_episodes, replay.warmup_buffer_episodes) x {T} frames (rl.episode_length) "
+        f"on a {shape} grid need {buffers / gb:.3g} GB, the integrator reference over {n_ref} "
+        f"episodes (rl.episodes + rl.warmup_episodes) {reference / gb:.3g} GB",
+    )
 
 
 def _progress(total, desc, enabled):
@@ -650,9 +822,21 @@ def _progress(total, desc, enabled):
     return tqdm(total=total, desc=desc, unit="frame", file=sys.stderr, disable=None, leave=False)
 
 
-def run(plant, preset: str = "cpu", out: str | Path | None = None, seed: int = 0, n_modes: int | None = None,
-        resume: bool = False, overwrite: bool = False, validate: bool = True, progress: bool = True, log=None,
-        heldout_frames: int = 5000, heldout_seeds: list[int] | None = None, **overrides) -> dict:
+def run(
+    plant,
+    preset: str = "cpu",
+    out: str | Path | None = None,
+    seed: int = 0,
+    n_modes: int | None = None,
+    resume: bool = False,
+    overwrite: bool = False,
+    validate: bool = True,
+    progress: bool = True,
+    log=None,
+    heldout_frames: int = 5000,
+    heldout_seeds: list[int] | None = None,
+    **overrides,
+) -> dict:
     """Run the main job (gain scan, integrator reference, PO4AO, held-out evaluation) on a plant object.
 
     Parameters
@@ -698,17 +882,22 @@ def run(plant, preset: str = "cpu", out: str | Path | None = None, seed: int = 0
     items = [f"{k}={_toml_value(v)}" for k, v in overrides.items()]
     po = get_preset(preset, items)  # bad settings are named before the plant is exercised
     po.validate("po4ao")
-    spec = RunSpec(scenario=type(plant).__name__, backend="python", seed=seed, heldout_frames=heldout_frames,
-                   heldout_seeds=[as_int(s, "heldout_seeds", f"must be integer seeds, got {s!r}")
-                                  for s in (heldout_seeds or [])])
+    spec = RunSpec(
+        scenario=type(plant).__name__,
+        backend="python",
+        seed=seed,
+        heldout_frames=heldout_frames,
+        heldout_seeds=[as_int(s, "heldout_seeds", f"must be integer seeds, got {s!r}") for s in (heldout_seeds or [])],
+    )
     spec.validate("run")
     if validate:
         check_pipeline(plant)
     cfg = RunConfig(run=spec, po4ao=po)
     if out is None:
         out = f"runs/{time.strftime('%Y%m%d-%H%M%S')}-{type(plant).__name__}-{po.preset}"
-    return run_job(cfg, out, resume=resume, progress=progress, log=log, plant=plant, n_modes=n_modes,
-                   overwrite=overwrite)
+    return run_job(
+        cfg, out, resume=resume, progress=progress, log=log, plant=plant, n_modes=n_modes, overwrite=overwrite
+    )
 
 
 def _toml_value(v) -> str:

@@ -19,11 +19,20 @@ from ..loop import release_plant
 from ..pipeline import check_n_modes
 from ..sim.scenarios import Scenario
 
-__all__ = ["PlantFactory", "ROLES", "PYTHON_PLANT_HINT", "check_plant_request", "plant_label", "release_plants",
-           "sigterm_interrupts"]
+__all__ = [
+    "PlantFactory",
+    "ROLES",
+    "PYTHON_PLANT_HINT",
+    "check_plant_request",
+    "plant_label",
+    "release_plants",
+    "sigterm_interrupts",
+]
 
-PYTHON_PLANT_HINT = ("resume it with po4ao.run(plant, out=run_dir, resume=True), evaluate it with "
-                     "po4ao.evaluate(run_dir, seeds, plant=plant)")
+PYTHON_PLANT_HINT = (
+    "resume it with po4ao.run(plant, out=run_dir, resume=True), evaluate it with "
+    "po4ao.evaluate(run_dir, seeds, plant=plant)"
+)
 """What to do with a run directory whose plant was an object given to ``po4ao.run``."""
 
 ROLES = ("gain scan", "po4ao", "integrator", "held-out")
@@ -35,8 +44,11 @@ def check_plant_request(scenario: Scenario | None, backend: str, key: str = "run
     from ..backends import resolve_backend
 
     if backend == "python":
-        raise ConfigError(key, f"{backend!r}: this run was made on a plant object in Python (po4ao.run(plant)), which "
-                               f"only Python can rebuild: {PYTHON_PLANT_HINT}")
+        raise ConfigError(
+            key,
+            f"{backend!r}: this run was made on a plant object in Python (po4ao.run(plant)), which "
+            f"only Python can rebuild: {PYTHON_PLANT_HINT}",
+        )
     try:
         resolve_backend(backend)
     except (ValueError, RuntimeError) as e:
@@ -45,11 +57,15 @@ def check_plant_request(scenario: Scenario | None, backend: str, key: str = "run
         import importlib.util
 
         if importlib.util.find_spec("OOPAO") is None:  # po4ao's module imports OOPAO only when a plant is built
-            raise ConfigError(key, "'oopao': OOPAO is not installed; install the optional extra: "
-                                   "pip install 'po4ao[oopao]'")
+            raise ConfigError(
+                key, "'oopao': OOPAO is not installed; install the optional extra: pip install 'po4ao[oopao]'"
+            )
     if scenario is not None and backend == "embedded" and scenario.wfs.kind != "shack-hartmann":
-        raise ConfigError("wfs.kind", f"{scenario.wfs.kind!r}: the embedded simulator has only a Shack-Hartmann "
-                                      "(use --backend oopao for a pyramid)")
+        raise ConfigError(
+            "wfs.kind",
+            f"{scenario.wfs.kind!r}: the embedded simulator has only a Shack-Hartmann "
+            "(use --backend oopao for a pyramid)",
+        )
 
 
 def plant_label(plant, default: str) -> str:
@@ -142,8 +158,15 @@ class PlantFactory:
         if self._plant is not None:
             p = self._plant
         else:
-            p = make_plant(self._scenario, self._spec.backend, batch=batch, device=self._device,
-                           identical_batch=identical, bench=self._spec.bench or None, options=self._options)
+            p = make_plant(
+                self._scenario,
+                self._spec.backend,
+                batch=batch,
+                device=self._device,
+                identical_batch=identical,
+                bench=self._spec.bench or None,
+                options=self._options,
+            )
         if self.on_built is not None:
             self.on_built()
         if self._wrapper is not None:
@@ -187,8 +210,10 @@ def sigterm_interrupts():
     program's own handler is kept).  The agent's episodes handle it more gently (the
     episode finishes, then a checkpoint).
     """
-    if threading.current_thread() is not threading.main_thread() or \
-            signal.getsignal(signal.SIGTERM) is not signal.SIG_DFL:
+    if (
+        threading.current_thread() is not threading.main_thread()
+        or signal.getsignal(signal.SIGTERM) is not signal.SIG_DFL
+    ):
         yield
         return
 

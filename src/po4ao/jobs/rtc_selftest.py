@@ -18,9 +18,19 @@ def _percentile_us(x, q):
     return float(np.percentile(x, q) * 1e6) if x.size else None
 
 
-def selftest(frames: int = 2000, scenario: str = "tiny", overrides=(), seed: int = 0, gain: float = 0.4,
-             leak: float = 0.99, fmt: str = "vector", spin_us: float = 0.0, startup_timeout_s: float = 120.0,
-             port: str = "isio", log=None) -> dict:
+def selftest(
+    frames: int = 2000,
+    scenario: str = "tiny",
+    overrides=(),
+    seed: int = 0,
+    gain: float = 0.4,
+    leak: float = 0.99,
+    fmt: str = "vector",
+    spin_us: float = 0.0,
+    startup_timeout_s: float = 120.0,
+    port: str = "isio",
+    log=None,
+) -> dict:
     """Run the integrator through an emulator process and in-process on the same seed; compare.
 
     Parameters
@@ -48,13 +58,23 @@ def selftest(frames: int = 2000, scenario: str = "tiny", overrides=(), seed: int
 
     log = log or (lambda m: None)
     sc = get_scenario(scenario, list(overrides))
-    emu = EmulatorProcess(scenario, overrides, seed=seed, port=port, fmt=fmt, spin_us=spin_us, idle_timeout_s=30,
-                          startup_timeout_s=startup_timeout_s)
+    emu = EmulatorProcess(
+        scenario,
+        overrides,
+        seed=seed,
+        port=port,
+        fmt=fmt,
+        spin_us=spin_us,
+        idle_timeout_s=30,
+        startup_timeout_s=startup_timeout_s,
+    )
     plant = None
     try:
+
         def record(store):
             def hook(t, o):
                 store[t % frames].copy_(o[0])
+
             return hook
 
         emu.launch()  # the emulator starts while the in-process reference runs
@@ -74,23 +94,38 @@ def selftest(frames: int = 2000, scenario: str = "tiny", overrides=(), seed: int
         o0 = loop2.reset(seed).clone()
         res = loop2.run(IntegratorController(gain), frames, frame_hook=record(shm_obs))
         log(f"shared memory ({port}): {frames} frames, {res.wall_s / frames * 1e6:.0f} us/frame")
-        same = bool(torch.equal(o0, ref_o0) and torch.equal(shm_obs, ref_obs) and torch.equal(res.obs_sq, ref.obs_sq)
-                    and all(torch.equal(getattr(res, k), getattr(ref, k))
-                            for k in ("residual_rms_nm", "open_loop_rms_nm", "strehl")))
+        same = bool(
+            torch.equal(o0, ref_o0)
+            and torch.equal(shm_obs, ref_obs)
+            and torch.equal(res.obs_sq, ref.obs_sq)
+            and all(
+                torch.equal(getattr(res, k), getattr(ref, k)) for k in ("residual_rms_nm", "open_loop_rms_nm", "strehl")
+            )
+        )
         over = plant.step_s - plant.bench_s
         row = plant.metrics_row()
         st = plant.reader.stats
         out = {
-            "frames": frames, "lost": int(st.dropped + int(row.get("dm_dropped", 0))), "torn": int(plant.stats.torn),
-            "out_of_order": int(st.out_of_order), "bit_identical": same,
-            "overhead_p50_us": _percentile_us(over, 50), "overhead_p99_us": _percentile_us(over, 99),
-            "inprocess_frame_us": ref.wall_s / frames * 1e6, "shm_frame_us": res.wall_s / frames * 1e6,
-            "scenario": scenario, "seed": seed, "gain": gain, "format": fmt, "spin_us": spin_us, "port": port,
-            "residual_var_inprocess": ref.summary()["residual_var"], "residual_var_shm": res.summary()["residual_var"],
+            "frames": frames,
+            "lost": int(st.dropped + int(row.get("dm_dropped", 0))),
+            "torn": int(plant.stats.torn),
+            "out_of_order": int(st.out_of_order),
+            "bit_identical": same,
+            "overhead_p50_us": _percentile_us(over, 50),
+            "overhead_p99_us": _percentile_us(over, 99),
+            "inprocess_frame_us": ref.wall_s / frames * 1e6,
+            "shm_frame_us": res.wall_s / frames * 1e6,
+            "scenario": scenario,
+            "seed": seed,
+            "gain": gain,
+            "format": fmt,
+            "spin_us": spin_us,
+            "port": port,
+            "residual_var_inprocess": ref.summary()["residual_var"],
+            "residual_var_shm": res.summary()["residual_var"],
         }
         return out
     finally:
         if plant is not None:
             plant.close()
         emu.stop()
-

@@ -20,9 +20,19 @@ from ..learning.config import PO4AOConfig
 from ..runs import CheckpointError, RunDir
 from ..sim.scenarios import Scenario
 
-__all__ = ["RunSpec", "RunConfig", "MAX_SEED", "CONFIG_HEADER", "split_overrides", "read_config", "open_run",
-           "gain_scan_case", "resumable_episode",
-           "reference_problem", "reference_key"]
+__all__ = [
+    "RunSpec",
+    "RunConfig",
+    "MAX_SEED",
+    "CONFIG_HEADER",
+    "split_overrides",
+    "read_config",
+    "open_run",
+    "gain_scan_case",
+    "resumable_episode",
+    "reference_problem",
+    "reference_key",
+]
 
 MAX_SEED = 2**62
 """Largest seed (the noise and sampling generators use offsets of it, which must stay in int64)."""
@@ -71,13 +81,19 @@ class RunSpec:
 
         parse_backend_args(self.backend_args, f"{key}.backend_args")
         check(0 <= self.heldout_frames <= 10**7, f"{key}.heldout_frames", "must be in 0..10**7")
-        check(all(0 <= x <= MAX_SEED and x != self.seed for x in self.heldout_seeds), f"{key}.heldout_seeds",
-              "must be seeds in 0..2**62 other than the training seed")
+        check(
+            all(0 <= x <= MAX_SEED and x != self.seed for x in self.heldout_seeds),
+            f"{key}.heldout_seeds",
+            "must be seeds in 0..2**62 other than the training seed",
+        )
         check(self.checkpoint_every >= 1, f"{key}.checkpoint_every", "must be >= 1")
         check(0 <= self.seed <= MAX_SEED, f"{key}.seed", f"must be in 0..2**62, got {self.seed}")
         check(self.n_modes >= 0, f"{key}.n_modes", f"must be >= 0, got {self.n_modes}")
-        check(-1 <= self.gain_scan_seed <= MAX_SEED, f"{key}.gain_scan_seed",
-              f"must be -1 (not scanned) or a seed in 0..2**62, got {self.gain_scan_seed}")
+        check(
+            -1 <= self.gain_scan_seed <= MAX_SEED,
+            f"{key}.gain_scan_seed",
+            f"must be -1 (not scanned) or a seed in 0..2**62, got {self.gain_scan_seed}",
+        )
 
 
 @dataclass
@@ -96,9 +112,15 @@ def gain_scan_case(cfg: RunConfig, plant_label: str) -> str:
     integrator's leak and the scan's frames per gain; not the devices, the threads or the
     PO4AO settings, which do not move the best gain.
     """
-    d = {"scenario": to_dict(cfg.scenario), "backend": cfg.run.backend, "bench": cfg.run.bench,
-         "plant": plant_label, "leak": cfg.po4ao.integrator.leak, "frames": cfg.po4ao.integrator.scan_frames,
-         "version": 1}
+    d = {
+        "scenario": to_dict(cfg.scenario),
+        "backend": cfg.run.backend,
+        "bench": cfg.run.bench,
+        "plant": plant_label,
+        "leak": cfg.po4ao.integrator.leak,
+        "frames": cfg.po4ao.integrator.scan_frames,
+        "version": 1,
+    }
     if cfg.run.backend_args:  # only when given: the hashes of runs without them are unchanged
         d["backend_args"] = list(cfg.run.backend_args)
     return hashlib.sha256(json.dumps(d, sort_keys=True, default=str).encode()).hexdigest()[:16]
@@ -185,23 +207,32 @@ def resumable_episode(rd: RunDir, cfg: RunConfig, pretrained: bool) -> int | Non
     total = rl.warmup_episodes + rl.episodes
     first = rl.warmup_episodes if pretrained else 0
     if isinstance(ck_episode, bool) or not isinstance(ck_episode, int) or ck_episode < first:
-        raise CheckpointError(f"{rd.checkpoint_path}: 'episode' is {ck_episode!r}, not a count of episodes "
-                              f"done (an integer >= {first}); nothing was changed")
+        raise CheckpointError(
+            f"{rd.checkpoint_path}: 'episode' is {ck_episode!r}, not a count of episodes "
+            f"done (an integer >= {first}); nothing was changed"
+        )
     if ck_episode > total:
-        raise ConfigError("rl.episodes", f"{rl.episodes} PO4AO episodes asked, but the checkpoint "
-                          f"in {rd.path} is at episode {ck_episode} ({ck_episode - rl.warmup_episodes} "
-                          f"PO4AO episodes done): give --episodes >= "
-                          f"{ck_episode - rl.warmup_episodes}; nothing was changed")
+        raise ConfigError(
+            "rl.episodes",
+            f"{rl.episodes} PO4AO episodes asked, but the checkpoint "
+            f"in {rd.path} is at episode {ck_episode} ({ck_episode - rl.warmup_episodes} "
+            f"PO4AO episodes done): give --episodes >= "
+            f"{ck_episode - rl.warmup_episodes}; nothing was changed",
+        )
     # the metrics must hold every episode the checkpoint has done (rows after it are dropped)
     rows = rd.read_metrics(tolerate_torn_tail=True)
     want = list(range(first, ck_episode))
-    have = [r.get("episode") if isinstance(r, dict) else None for r in rows[:len(want)]]
+    have = [r.get("episode") if isinstance(r, dict) else None for r in rows[: len(want)]]
     if have != want:
         raise CheckpointError(
             f"{rd.metrics_path}: the checkpoint is at episode {ck_episode} but the file holds "
-            + (f"{len(rows)} of its {len(want)} rows" if len(rows) < len(want) else
-               f"episodes {_span(have)} where {_span(want)} belong")
-            + " (restore the file, or start a new run); nothing was changed")
+            + (
+                f"{len(rows)} of its {len(want)} rows"
+                if len(rows) < len(want)
+                else f"episodes {_span(have)} where {_span(want)} belong"
+            )
+            + " (restore the file, or start a new run); nothing was changed"
+        )
     return ck_episode
 
 
@@ -222,8 +253,11 @@ def reference_problem(d, key: str, n_ref: int) -> str | None:
         return None if "key" not in d else "belongs to another configuration (its key differs)"
     for name in ("mean_obs_sq", "cum_obs_sq"):
         v = d.get(name)
-        if not isinstance(v, list) or len(v) != n_ref or not all(
-                isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) for x in v):
+        if (
+            not isinstance(v, list)
+            or len(v) != n_ref
+            or not all(isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) for x in v)
+        ):
             return f"has no valid {name!r} ({n_ref} finite numbers expected)"
     for name in ("residual_rms_nm", "strehl"):
         if name in d and (not isinstance(d[name], list) or len(d[name]) != n_ref):
@@ -233,10 +267,20 @@ def reference_problem(d, key: str, n_ref: int) -> str | None:
 
 def reference_key(cfg: RunConfig, label: str, gain: float, n_ref: int, first_episode: int) -> str:
     """Everything the integrator reference depends on, hashed (a cached integrator.json must match it)."""
-    d = {"scenario": to_dict(cfg.scenario), "backend": cfg.run.backend, "bench": cfg.run.bench, "plant": label,
-         "seed": cfg.run.seed, "gain": gain, "leak": cfg.po4ao.integrator.leak, "episodes": n_ref,
-         "episode_length": cfg.po4ao.rl.episode_length, "first_episode": first_episode,
-         "device": cfg.po4ao.device.inference, "version": 1}
+    d = {
+        "scenario": to_dict(cfg.scenario),
+        "backend": cfg.run.backend,
+        "bench": cfg.run.bench,
+        "plant": label,
+        "seed": cfg.run.seed,
+        "gain": gain,
+        "leak": cfg.po4ao.integrator.leak,
+        "episodes": n_ref,
+        "episode_length": cfg.po4ao.rl.episode_length,
+        "first_episode": first_episode,
+        "device": cfg.po4ao.device.inference,
+        "version": 1,
+    }
     if cfg.run.backend_args:
         d["backend_args"] = list(cfg.run.backend_args)
     return hashlib.sha256(json.dumps(d, sort_keys=True, default=str).encode()).hexdigest()[:20]

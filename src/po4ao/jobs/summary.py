@@ -11,8 +11,16 @@ import math
 
 from ..agent.frames import COUNTER_KEYS
 
-__all__ = ["summarise", "headline", "frame_accounting", "divergent_episodes", "peak_ratio", "summary_md",
-           "delay_text", "LATE_WARN"]
+__all__ = [
+    "summarise",
+    "headline",
+    "frame_accounting",
+    "divergent_episodes",
+    "peak_ratio",
+    "summary_md",
+    "delay_text",
+    "LATE_WARN",
+]
 
 
 def summarise(rows: list[dict], ref: dict, warmup_episodes: int, first_episode: int = 0) -> dict:
@@ -42,17 +50,21 @@ def summarise(rows: list[dict], ref: dict, warmup_episodes: int, first_episode: 
         p90 = next((r["frames_total"] for r in po if ref_of(r) - r["mean_obs_sq"] >= 0.9 * final_gain), None)
     first = po[0]
     out = {
-        "po4ao_episodes": len(po), "last_episodes_scored": n_last,
-        "integrator_residual": int_res, "po4ao_residual": po_res,
+        "po4ao_episodes": len(po),
+        "last_episodes_scored": n_last,
+        "integrator_residual": int_res,
+        "po4ao_residual": po_res,
         "ratio": int_res / po_res if po_res > 0 else float("inf"),
         "first_episode_ratio": ref_of(first) / first["mean_obs_sq"] if first["mean_obs_sq"] > 0 else None,
-        "frames_to_beat_integrator": beat, "frames_to_90pct": p90,
+        "frames_to_beat_integrator": beat,
+        "frames_to_90pct": p90,
         "train_s_per_episode": sum(r.get("train_s", 0.0) for r in po) / len(po),
     }
     if "residual_rms_nm" in last[0] and "residual_rms_nm" in ref:
         out["po4ao_residual_rms_nm"] = math.sqrt(sum(r["residual_rms_nm"] ** 2 for r in last) / n_last)
         out["integrator_residual_rms_nm"] = math.sqrt(
-            sum(ref["residual_rms_nm"][r["episode"] - first_episode] ** 2 for r in last) / n_last)
+            sum(ref["residual_rms_nm"][r["episode"] - first_episode] ** 2 for r in last) / n_last
+        )
     if "strehl" in last[0] and "strehl" in ref:
         out["po4ao_strehl"] = sum(r["strehl"] for r in last) / n_last
         out["integrator_strehl"] = sum(ref["strehl"][r["episode"] - first_episode] for r in last) / n_last
@@ -77,11 +89,12 @@ def headline(summary: dict) -> dict:
     out = {"headline_metric": "true_residual", "headline_ratio": rms}
     opposite = (ratio > 1) != (rms > 1)
     if opposite or max(ratio, rms) > 1.5 * min(ratio, rms):
-        out["metrics_disagree"] = (f"the ‖o‖² ratio ({ratio:.2f}) and the true-residual variance ratio ({rms:.2f}) "
-                                   + ("disagree on which controller is better" if opposite else
-                                      "differ by more than 1.5x")
-                                   + ": the WFS measurement is not the residual here (noise, aliasing, "
-                                     "late frames, a misregistered DM); trust the true residual")
+        out["metrics_disagree"] = (
+            f"the ‖o‖² ratio ({ratio:.2f}) and the true-residual variance ratio ({rms:.2f}) "
+            + ("disagree on which controller is better" if opposite else "differ by more than 1.5x")
+            + ": the WFS measurement is not the residual here (noise, aliasing, "
+            "late frames, a misregistered DM); trust the true residual"
+        )
     return out
 
 
@@ -109,17 +122,22 @@ def divergent_episodes(rows: list[dict], factor: float = 1.5) -> list[int]:
     """PO4AO episodes whose mean ‖o‖² exceeds ``factor`` x the previous episode's (issue 9's definition)."""
     out = []
     for prev, r in zip(rows, rows[1:]):
-        if r.get("phase") != "warmup" and prev.get("mean_obs_sq", 0) > 0 and \
-                r.get("mean_obs_sq", 0) > factor * prev["mean_obs_sq"]:
+        if (
+            r.get("phase") != "warmup"
+            and prev.get("mean_obs_sq", 0) > 0
+            and r.get("mean_obs_sq", 0) > factor * prev["mean_obs_sq"]
+        ):
             out.append(int(r["episode"]))
     return out
 
 
 def peak_ratio(rows: list[dict], episodes: set[int]) -> float | None:
     """Highest ``peak_obs_sq / guard_reference`` over ``episodes`` (None without the fields)."""
-    vals = [r["peak_obs_sq"] / r["guard_reference"] for r in rows
-            if r["episode"] in episodes and r.get("peak_obs_sq") is not None
-            and 0 < r.get("guard_reference", 0) < math.inf]
+    vals = [
+        r["peak_obs_sq"] / r["guard_reference"]
+        for r in rows
+        if r["episode"] in episodes and r.get("peak_obs_sq") is not None and 0 < r.get("guard_reference", 0) < math.inf
+    ]
     return max(vals) if vals else None
 
 
@@ -130,6 +148,7 @@ def delay_text(delay) -> str:
 
 def summary_md(s: dict) -> str:
     """summary.md of a run: the table of both controllers and the headline bullets, from :func:`summarise`'s summary."""
+
     def f(v, fmt="{:.4g}"):
         return "n/a" if v is None else fmt.format(v)
 
@@ -145,30 +164,44 @@ def summary_md(s: dict) -> str:
         f"{f(s.get('integrator_residual'))} | {f(s.get('po4ao_residual'))} |",
     ]
     if "po4ao_residual_rms_nm" in s:
-        lines.append(f"| residual RMS (nm) | {f(s['integrator_residual_rms_nm'], '{:.1f}')} | "
-                     f"{f(s['po4ao_residual_rms_nm'], '{:.1f}')} |")
+        lines.append(
+            f"| residual RMS (nm) | {f(s['integrator_residual_rms_nm'], '{:.1f}')} | "
+            f"{f(s['po4ao_residual_rms_nm'], '{:.1f}')} |"
+        )
     if "po4ao_strehl" in s:
-        lines.append(f"| Strehl (Maréchal) | {f(s['integrator_strehl'], '{:.3f}')} | {f(s['po4ao_strehl'], '{:.3f}')} |")
+        lines.append(
+            f"| Strehl (Maréchal) | {f(s['integrator_strehl'], '{:.3f}')} | {f(s['po4ao_strehl'], '{:.3f}')} |"
+        )
     lead = []
     if s.get("headline_metric") == "true_residual":
-        lead.append(f"- true-residual variance ratio integrator / PO4AO: **{f(s.get('rms_ratio'), '{:.2f}')}** "
-                    f"while training (mode {s.get('mode')})")
+        lead.append(
+            f"- true-residual variance ratio integrator / PO4AO: **{f(s.get('rms_ratio'), '{:.2f}')}** "
+            f"while training (mode {s.get('mode')})"
+        )
     if s.get("metrics_disagree"):
         lead.append(f"- **warning**: {s['metrics_disagree']}")
     if "late_fraction" in s or "bridge_frames" in s:
-        lead.append(f"- frame accounting: late fraction of PO4AO frames {f(s.get('late_fraction'), '{:.1%}')}, "
-                    f"late frames {s.get('late_frames', 'n/a')}, dropped DM commands {s.get('dropped_commands', 'n/a')}, "
-                    f"stale frames {s.get('stale_frames', 'n/a')}, frame jitter "
-                    f"{f(s.get('frame_jitter_us'), '{:.0f}')} µs; frames closed by the integrator between "
-                    f"episodes {s.get('bridge_frames', 0)}")
+        lead.append(
+            f"- frame accounting: late fraction of PO4AO frames {f(s.get('late_fraction'), '{:.1%}')}, "
+            f"late frames {s.get('late_frames', 'n/a')}, dropped DM commands {s.get('dropped_commands', 'n/a')}, "
+            f"stale frames {s.get('stale_frames', 'n/a')}, frame jitter "
+            f"{f(s.get('frame_jitter_us'), '{:.0f}')} µs; frames closed by the integrator between "
+            f"episodes {s.get('bridge_frames', 0)}"
+        )
     lines += [
         "",
         *lead,
         f"- ratio integrator / PO4AO (‖o‖²): **{f(s.get('ratio'), '{:.2f}')}** while training (mode {s.get('mode')})",
-        *([f"- frozen final policy on held-out seeds {s['heldout_seeds']} ({s['heldout_frames']} frames each): "
-           f"ratio {f(s.get('heldout_ratio'), '{:.2f}')} ± {f(s.get('heldout_ratio_std'), '{:.2f}')}, worst block "
-           f"{f(s.get('heldout_min_block_ratio'), '{:.2f}')}, true-residual ratio "
-           f"{f(s.get('heldout_rms_ratio'), '{:.2f}')}"] if "heldout_ratio" in s else []),
+        *(
+            [
+                f"- frozen final policy on held-out seeds {s['heldout_seeds']} ({s['heldout_frames']} frames each): "
+                f"ratio {f(s.get('heldout_ratio'), '{:.2f}')} ± {f(s.get('heldout_ratio_std'), '{:.2f}')}, worst block "
+                f"{f(s.get('heldout_min_block_ratio'), '{:.2f}')}, true-residual ratio "
+                f"{f(s.get('heldout_rms_ratio'), '{:.2f}')}"
+            ]
+            if "heldout_ratio" in s
+            else []
+        ),
         f"- frames to beat the integrator: {s.get('frames_to_beat_integrator')}",
         f"- frames to 90% of the final gain: {s.get('frames_to_90pct')}",
         f"- first PO4AO episode ratio {f(s.get('first_episode_ratio'), '{:.2f}')}; guard trips "

@@ -40,8 +40,9 @@ VALIDATION_GAINS = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.8, 1.0, 1.2, 1.5, 1.8)
 """Coarse gain grid of the scans (refined by ±0.05 around the best), the same on both backends."""
 
 
-def tuned_integrator(scenario, backend: str, frames: int, scan_frames: int, seed: int = 0,
-                     gains=VALIDATION_GAINS, leak: float = 0.99) -> dict:
+def tuned_integrator(
+    scenario, backend: str, frames: int, scan_frames: int, seed: int = 0, gains=VALIDATION_GAINS, leak: float = 0.99
+) -> dict:
     """Gain scan on ``backend`` (grid, then ±0.05 around the best) on the *true* residual RMS,
     and a ``frames``-frame run with the best gain on the next seed.
 
@@ -72,15 +73,28 @@ def tuned_integrator(scenario, backend: str, frames: int, scan_frames: int, seed
     res = run_loop(plant, IntegratorController(best), frames, seed=seed + 1, leak=leak)
     s = res.summary()
     return {
-        "gain": best, "residual_rms_nm": s["residual_rms_nm"], "open_loop_rms_nm": s["open_loop_rms_nm"],
-        "strehl": s["strehl"], "residual_var": s["residual_var"], "frames_per_s": frames / res.wall_s,
-        "scan": {str(g): v for g, v in zip(scan.gains, scan.residual_var)}, "wall_s": time.perf_counter() - t0,
+        "gain": best,
+        "residual_rms_nm": s["residual_rms_nm"],
+        "open_loop_rms_nm": s["open_loop_rms_nm"],
+        "strehl": s["strehl"],
+        "residual_var": s["residual_var"],
+        "frames_per_s": frames / res.wall_s,
+        "scan": {str(g): v for g, v in zip(scan.gains, scan.residual_var)},
+        "wall_s": time.perf_counter() - t0,
     }
 
 
-def validate_sim(scenario_name: str = "ghost-like", reduced: bool = False, frames: int | None = None,
-                 scan_frames: int | None = None, wfs: str = "both", seed: int = 0, overrides=None,
-                 cases: list[str] | None = None, log=sys.stderr) -> dict:
+def validate_sim(
+    scenario_name: str = "ghost-like",
+    reduced: bool = False,
+    frames: int | None = None,
+    scan_frames: int | None = None,
+    wfs: str = "both",
+    seed: int = 0,
+    overrides=None,
+    cases: list[str] | None = None,
+    log=sys.stderr,
+) -> dict:
     """Run the validation cases; returns the JSON summary (see the module docstring)."""
     from ..sim.scenarios import get_scenario
     from .bench_sim import machine_info
@@ -113,18 +127,33 @@ def validate_sim(scenario_name: str = "ghost-like", reduced: bool = False, frame
             oo = tuned_integrator(sc_o, "oopao", frames, scan_frames, seed)
             ratio = oo["residual_rms_nm"] / emb["residual_rms_nm"]
             row = {
-                "case": name, "wfs": kind, "overrides": table[name], "total_delay_frames": sc.loop.total_delay,
-                "embedded": emb, "oopao": oo, "ratio": ratio,
+                "case": name,
+                "wfs": kind,
+                "overrides": table[name],
+                "total_delay_frames": sc.loop.total_delay,
+                "embedded": emb,
+                "oopao": oo,
+                "ratio": ratio,
                 "within_20pct": bool(abs(ratio - 1) <= 0.2) if kind == "shack-hartmann" else None,
             }
             out_cases.append(row)
-            print(f"{kind:>14} {name:>10}: embedded {emb['residual_rms_nm']:7.1f} nm (g {emb['gain']:.2f}, "
-                  f"OL {emb['open_loop_rms_nm']:.0f})  oopao {oo['residual_rms_nm']:7.1f} nm (g {oo['gain']:.2f}, "
-                  f"OL {oo['open_loop_rms_nm']:.0f})  ratio {ratio:.3f}  [{oo['wall_s']:.0f} s]", file=log, flush=True)
+            print(
+                f"{kind:>14} {name:>10}: embedded {emb['residual_rms_nm']:7.1f} nm (g {emb['gain']:.2f}, "
+                f"OL {emb['open_loop_rms_nm']:.0f})  oopao {oo['residual_rms_nm']:7.1f} nm (g {oo['gain']:.2f}, "
+                f"OL {oo['open_loop_rms_nm']:.0f})  ratio {ratio:.3f}  [{oo['wall_s']:.0f} s]",
+                file=log,
+                flush=True,
+            )
     sh = [c for c in out_cases if c["wfs"] == "shack-hartmann"]
     return {
-        "scenario": scenario_name, "reduced": reduced, "frames": frames, "scan_frames": scan_frames, "seed": seed,
-        "gains": list(VALIDATION_GAINS), "cases": out_cases,
+        "scenario": scenario_name,
+        "reduced": reduced,
+        "frames": frames,
+        "scan_frames": scan_frames,
+        "seed": seed,
+        "gains": list(VALIDATION_GAINS),
+        "cases": out_cases,
         "sh_all_within_20pct": all(c["within_20pct"] for c in sh) if sh else None,
-        "wall_s": time.perf_counter() - t0, **machine_info(),
+        "wall_s": time.perf_counter() - t0,
+        **machine_info(),
     }

@@ -25,8 +25,19 @@ from ..config import ConfigError, apply_overrides, apply_values, check
 from ..telemetry.config import TelemetryConfig
 
 __all__ = [
-    "RLConfig", "TrainingConfig", "MDPConfig", "ReplayConfig", "IntegratorConfig", "NNConfig",
-    "DeviceConfig", "RealtimeConfig", "PO4AOConfig", "Preset", "PRESETS", "get_preset", "parse_pin_cores",
+    "RLConfig",
+    "TrainingConfig",
+    "MDPConfig",
+    "ReplayConfig",
+    "IntegratorConfig",
+    "NNConfig",
+    "DeviceConfig",
+    "RealtimeConfig",
+    "PO4AOConfig",
+    "Preset",
+    "PRESETS",
+    "get_preset",
+    "parse_pin_cores",
 ]
 
 
@@ -58,10 +69,16 @@ class RLConfig:
         check(self.episode_length >= 10, f"{key}.episode_length", f"must be >= 10, got {self.episode_length}")
         check(self.warmup_episodes >= 1, f"{key}.warmup_episodes", f"must be >= 1, got {self.warmup_episodes}")
         check(self.warmup_noise_initial_pct >= 0, f"{key}.warmup_noise_initial_pct", "must be >= 0")
-        check(0 <= self.warmup_noise_min_pct <= self.warmup_noise_initial_pct, f"{key}.warmup_noise_min_pct",
-              "must be in [0, warmup_noise_initial_pct]")
-        check(self.warmup_noise_reference in ("stroke", "integrator"), f"{key}.warmup_noise_reference",
-              f"must be 'stroke' or 'integrator', got {self.warmup_noise_reference!r}")
+        check(
+            0 <= self.warmup_noise_min_pct <= self.warmup_noise_initial_pct,
+            f"{key}.warmup_noise_min_pct",
+            "must be in [0, warmup_noise_initial_pct]",
+        )
+        check(
+            self.warmup_noise_reference in ("stroke", "integrator"),
+            f"{key}.warmup_noise_reference",
+            f"must be 'stroke' or 'integrator', got {self.warmup_noise_reference!r}",
+        )
         check(self.reward_alpha >= 0, f"{key}.reward_alpha", "must be >= 0")
         check(self.episodes >= 0, f"{key}.episodes", "must be >= 0")
 
@@ -104,8 +121,9 @@ class TrainingConfig:
         check(self.lr_dynamics > 0, f"{key}.lr_dynamics", "must be > 0")
         check(self.lr_policy > 0, f"{key}.lr_policy", "must be > 0")
         check(self.lr_policy_final >= 0, f"{key}.lr_policy_final", "must be >= 0 (0: constant lr_policy)")
-        check(self.precision in ("fp32", "bf16"), f"{key}.precision",
-              f"must be 'fp32' or 'bf16', got {self.precision!r}")
+        check(
+            self.precision in ("fp32", "bf16"), f"{key}.precision", f"must be 'fp32' or 'bf16', got {self.precision!r}"
+        )
         check(self.grad_clip >= 0, f"{key}.grad_clip", "must be >= 0")
 
 
@@ -137,7 +155,9 @@ class ReplayConfig:
     def validate(self, key: str) -> None:
         check(self.replay_episodes >= 1, f"{key}.replay_episodes", "must be >= 1")
         check(self.warmup_buffer_episodes >= 1, f"{key}.warmup_buffer_episodes", "must be >= 1")
-        check(0 <= self.warmup_fraction <= 1, f"{key}.warmup_fraction", f"must be in [0, 1], got {self.warmup_fraction}")
+        check(
+            0 <= self.warmup_fraction <= 1, f"{key}.warmup_fraction", f"must be in [0, 1], got {self.warmup_fraction}"
+        )
 
 
 @dataclass
@@ -243,23 +263,47 @@ class NNConfig:
         check(self.ensemble_size >= 1, f"{key}.ensemble_size", f"must be >= 1, got {self.ensemble_size}")
         check(0 <= self.leaky_slope < 1, f"{key}.leaky_slope", "must be in [0, 1)")
         check(self.policy_bound > 0, f"{key}.policy_bound", "must be > 0")
-        check(self.policy_head in ("tanh", "clamp"), f"{key}.policy_head",
-              f"must be 'tanh' or 'clamp', got {self.policy_head!r}")
-        check(self.linear_path_fit_episodes >= 0, f"{key}.linear_path_fit_episodes",
-              f"must be >= 0, got {self.linear_path_fit_episodes}")
-        check(self.linear_path or self.linear_path_fit_episodes == 0, f"{key}.linear_path_fit_episodes",
-              "needs nn.linear_path = true")
-        check(self.linear_path_refit_episodes >= 0, f"{key}.linear_path_refit_episodes",
-              f"must be >= 0, got {self.linear_path_refit_episodes}")
-        check(self.linear_path_refit_episodes == 0 or self.linear_path_fit_episodes > 0,
-              f"{key}.linear_path_refit_episodes", "needs nn.linear_path_fit_episodes > 0 (a first fit)")
+        check(
+            self.policy_head in ("tanh", "clamp"),
+            f"{key}.policy_head",
+            f"must be 'tanh' or 'clamp', got {self.policy_head!r}",
+        )
+        check(
+            self.linear_path_fit_episodes >= 0,
+            f"{key}.linear_path_fit_episodes",
+            f"must be >= 0, got {self.linear_path_fit_episodes}",
+        )
+        check(
+            self.linear_path or self.linear_path_fit_episodes == 0,
+            f"{key}.linear_path_fit_episodes",
+            "needs nn.linear_path = true",
+        )
+        check(
+            self.linear_path_refit_episodes >= 0,
+            f"{key}.linear_path_refit_episodes",
+            f"must be >= 0, got {self.linear_path_refit_episodes}",
+        )
+        check(
+            self.linear_path_refit_episodes == 0 or self.linear_path_fit_episodes > 0,
+            f"{key}.linear_path_refit_episodes",
+            "needs nn.linear_path_fit_episodes > 0 (a first fit)",
+        )
         check(self.linear_path_levels >= 0, f"{key}.linear_path_levels", f"must be >= 0, got {self.linear_path_levels}")
-        check(self.linear_path_levels == 0 or self.linear_path_fit_episodes > 0, f"{key}.linear_path_levels",
-              "needs nn.linear_path = true and nn.linear_path_fit_episodes > 0 (the levels come from the fit)")
-        check(self.linear_path_fit_threads >= 0, f"{key}.linear_path_fit_threads",
-              f"must be >= 0, got {self.linear_path_fit_threads}")
-        check(self.rollout in ("mean", "member0", "members"), f"{key}.rollout",
-              f"must be 'mean', 'member0' or 'members', got {self.rollout!r}")
+        check(
+            self.linear_path_levels == 0 or self.linear_path_fit_episodes > 0,
+            f"{key}.linear_path_levels",
+            "needs nn.linear_path = true and nn.linear_path_fit_episodes > 0 (the levels come from the fit)",
+        )
+        check(
+            self.linear_path_fit_threads >= 0,
+            f"{key}.linear_path_fit_threads",
+            f"must be >= 0, got {self.linear_path_fit_threads}",
+        )
+        check(
+            self.rollout in ("mean", "member0", "members"),
+            f"{key}.rollout",
+            f"must be 'mean', 'member0' or 'members', got {self.rollout!r}",
+        )
 
 
 @dataclass
@@ -278,8 +322,11 @@ class DeviceConfig:
     def validate(self, key: str) -> None:
         for f in ("inference", "training"):
             v = getattr(self, f)
-            check(v == "cpu" or v == "cuda" or v.startswith("cuda:") or v == "mps", f"{key}.{f}",
-                  f"must be 'cpu', 'cuda', 'cuda:N' or 'mps', got {v!r}")
+            check(
+                v == "cpu" or v == "cuda" or v.startswith("cuda:") or v == "mps",
+                f"{key}.{f}",
+                f"must be 'cpu', 'cuda', 'cuda:N' or 'mps', got {v!r}",
+            )
         check(self.threads >= 0, f"{key}.threads", "must be >= 0")
 
 
@@ -414,8 +461,9 @@ class RealtimeConfig:
         d = RealtimeConfig()
         out = []
         if self.mode == "sync":
-            out += [f for f in ("respawn", "max_respawns", "pin_cores", "worker_nice")
-                    if getattr(self, f) != getattr(d, f)]
+            out += [
+                f for f in ("respawn", "max_respawns", "pin_cores", "worker_nice") if getattr(self, f) != getattr(d, f)
+            ]
         if self.mode != "process" and self.worker_threads != d.worker_threads:
             out.append("worker_threads")
         if not str(inference_device).startswith("cuda") and self.cuda_graph != d.cuda_graph:
@@ -427,13 +475,20 @@ class RealtimeConfig:
             parse_pin_cores(self.pin_cores)
         except ValueError as e:
             raise ConfigError(f"{key}.pin_cores", str(e)) from None
-        check(self.path_guard_factor == 0 or self.path_guard_factor > 1, f"{key}.path_guard_factor",
-              f"must be 0 (off) or > 1, got {self.path_guard_factor}")
+        check(
+            self.path_guard_factor == 0 or self.path_guard_factor > 1,
+            f"{key}.path_guard_factor",
+            f"must be 0 (off) or > 1, got {self.path_guard_factor}",
+        )
         check(self.path_guard_frames >= 1, f"{key}.path_guard_frames", f"must be >= 1, got {self.path_guard_frames}")
-        check(self.path_refit_episodes >= 1, f"{key}.path_refit_episodes",
-              f"must be >= 1, got {self.path_refit_episodes}")
-        check(self.mode in ("sync", "thread", "process"), f"{key}.mode",
-              f"must be 'sync', 'thread' or 'process', got {self.mode!r}")
+        check(
+            self.path_refit_episodes >= 1, f"{key}.path_refit_episodes", f"must be >= 1, got {self.path_refit_episodes}"
+        )
+        check(
+            self.mode in ("sync", "thread", "process"),
+            f"{key}.mode",
+            f"must be 'sync', 'thread' or 'process', got {self.mode!r}",
+        )
         check(self.hz >= 0, f"{key}.hz", "must be >= 0")
         check(self.worker_threads >= 0, f"{key}.worker_threads", "must be >= 0")
         check(0 <= self.worker_nice <= 19, f"{key}.worker_nice", "must be in 0..19")
@@ -441,18 +496,30 @@ class RealtimeConfig:
         check(self.max_norm_factor >= 0, f"{key}.max_norm_factor", "must be >= 0")
         check(self.guard_factor > 1, f"{key}.guard_factor", "must be > 1")
         check(self.guard_frames >= 1, f"{key}.guard_frames", "must be >= 1")
-        check(self.guard_first_factor == 0 or self.guard_first_factor > 1, f"{key}.guard_first_factor",
-              "must be 0 (same as guard_factor) or > 1")
-        check(self.guard_fast_factor == 0 or self.guard_fast_factor > 1, f"{key}.guard_fast_factor",
-              "must be 0 (off) or > 1")
+        check(
+            self.guard_first_factor == 0 or self.guard_first_factor > 1,
+            f"{key}.guard_first_factor",
+            "must be 0 (same as guard_factor) or > 1",
+        )
+        check(
+            self.guard_fast_factor == 0 or self.guard_fast_factor > 1,
+            f"{key}.guard_fast_factor",
+            "must be 0 (off) or > 1",
+        )
         check(self.guard_fast_frames >= 1, f"{key}.guard_fast_frames", "must be >= 1")
-        check(self.guard_free_fast_factor == 0 or self.guard_free_fast_factor > 1, f"{key}.guard_free_fast_factor",
-              "must be 0 (off) or > 1")
+        check(
+            self.guard_free_fast_factor == 0 or self.guard_free_fast_factor > 1,
+            f"{key}.guard_free_fast_factor",
+            "must be 0 (off) or > 1",
+        )
         check(0 <= self.guard_late_fraction < 1, f"{key}.guard_late_fraction", "must be in [0, 1) (0: off)")
         check(self.guard_late_window >= 10, f"{key}.guard_late_window", "must be >= 10")
         check(self.guard_settle >= 0, f"{key}.guard_settle", "must be >= 0")
-        check(self.compile in ("none", "script", "compile"), f"{key}.compile",
-              f"must be 'none', 'script' or 'compile', got {self.compile!r}")
+        check(
+            self.compile in ("none", "script", "compile"),
+            f"{key}.compile",
+            f"must be 'none', 'script' or 'compile', got {self.compile!r}",
+        )
 
 
 @dataclass
@@ -473,10 +540,16 @@ class SafetyConfig:
     schedule; the expected excess is still printed)."""
 
     def validate(self, key: str) -> None:
-        check(self.dm_on_exit in ("zero", "hold"), f"{key}.dm_on_exit",
-              f"must be 'zero' or 'hold', got {self.dm_on_exit!r}")
-        check(self.warmup_max_ratio == 0 or self.warmup_max_ratio > 1, f"{key}.warmup_max_ratio",
-              "must be 0 (no bound) or > 1")
+        check(
+            self.dm_on_exit in ("zero", "hold"),
+            f"{key}.dm_on_exit",
+            f"must be 'zero' or 'hold', got {self.dm_on_exit!r}",
+        )
+        check(
+            self.warmup_max_ratio == 0 or self.warmup_max_ratio > 1,
+            f"{key}.warmup_max_ratio",
+            "must be 0 (no bound) or > 1",
+        )
 
 
 @dataclass
@@ -501,12 +574,21 @@ class PO4AOConfig:
     telemetry: TelemetryConfig = field(default_factory=TelemetryConfig)
 
     def validate(self, key: str) -> None:
-        check(self.mdp.n_history < self.rl.episode_length - 1, "mdp.n_history",
-              f"must be shorter than the episode ({self.rl.episode_length} frames)")
-        check(self.nn.linear_path_fit_episodes <= self.rl.episodes, "nn.linear_path_fit_episodes",
-              f"must be <= rl.episodes = {self.rl.episodes}, or the fit never happens")
-        check(self.nn.linear_path_levels <= self.mdp.n_history + 1, "nn.linear_path_levels",
-              f"must be <= mdp.n_history + 1 = {self.mdp.n_history + 1} (at most k - d + 2 for a delay of d frames)")
+        check(
+            self.mdp.n_history < self.rl.episode_length - 1,
+            "mdp.n_history",
+            f"must be shorter than the episode ({self.rl.episode_length} frames)",
+        )
+        check(
+            self.nn.linear_path_fit_episodes <= self.rl.episodes,
+            "nn.linear_path_fit_episodes",
+            f"must be <= rl.episodes = {self.rl.episodes}, or the fit never happens",
+        )
+        check(
+            self.nn.linear_path_levels <= self.mdp.n_history + 1,
+            "nn.linear_path_levels",
+            f"must be <= mdp.n_history + 1 = {self.mdp.n_history + 1} (at most k - d + 2 for a delay of d frames)",
+        )
 
 
 @dataclass(frozen=True)
@@ -554,11 +636,17 @@ def _read_preset(name: str) -> Preset:
     except tomllib.TOMLDecodeError as e:
         raise ConfigError(src, f"invalid TOML: {e}") from None
     desc = data.pop("description", None)
-    check(isinstance(desc, str) and desc.strip() != "" and "\n" not in desc, "description",
-          f"a preset file needs a one-line description string, got {desc!r} (in {src})")
+    check(
+        isinstance(desc, str) and desc.strip() != "" and "\n" not in desc,
+        "description",
+        f"a preset file needs a one-line description string, got {desc!r} (in {src})",
+    )
     extends = data.pop("extends", None)
-    check(extends is None or isinstance(extends, str), "extends",
-          f"must be the name of a preset, got {extends!r} (in {src})")
+    check(
+        extends is None or isinstance(extends, str),
+        "extends",
+        f"must be the name of a preset, got {extends!r} (in {src})",
+    )
     check("preset" not in data, "preset", f"is the file's name ({name}), not a setting (in {src})")
     return Preset(name, desc.strip(), extends, tuple(_flatten(data)), src)
 

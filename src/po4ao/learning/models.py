@@ -65,8 +65,15 @@ class EnsembleDynamics(_Scaled):
     predict_delta : predict o_{t+1} - o_t and add o_t back.
     """
 
-    def __init__(self, mask: torch.Tensor, k: int, members: int = 5, filters: int = 64,
-                 leaky_slope: float = 0.01, predict_delta: bool = True):
+    def __init__(
+        self,
+        mask: torch.Tensor,
+        k: int,
+        members: int = 5,
+        filters: int = 64,
+        leaky_slope: float = 0.01,
+        predict_delta: bool = True,
+    ):
         super().__init__(mask, k)
         self.members = int(members)
         self.c_in = self.layout.channels + 1  # state + action
@@ -109,6 +116,7 @@ class EnsembleDynamics(_Scaled):
             y = y + (o_t.unsqueeze(1) if o_t.ndim == 3 else o_t)
         return y * self.mask
 
+
 class Policy(_Scaled):
     """π(s_t) = P_m [ bound_b( F_θ(s_t) + g o_t ) (+ M C(s_t) W) ]: a CNN, a bound and the KL modal filter.
 
@@ -150,10 +158,22 @@ class Policy(_Scaled):
     """Parameters the swap-time norm check ignores (:class:`po4ao.agent.slot.FlatLayout`): the
     linear path's fit replaces it in one step, by design."""
 
-    def __init__(self, mask: torch.Tensor, k: int, projector: torch.Tensor, filters: int = 64,
-                 bound: float = 0.2, skip_gain: float | None = None, leaky_slope: float = 0.01,
-                 head: str = "tanh", modes: torch.Tensor | None = None, mode_gain: bool = False,
-                 arx: bool = False, linear_path: bool = False, linear_path_command: bool = False):
+    def __init__(
+        self,
+        mask: torch.Tensor,
+        k: int,
+        projector: torch.Tensor,
+        filters: int = 64,
+        bound: float = 0.2,
+        skip_gain: float | None = None,
+        leaky_slope: float = 0.01,
+        head: str = "tanh",
+        modes: torch.Tensor | None = None,
+        mode_gain: bool = False,
+        arx: bool = False,
+        linear_path: bool = False,
+        linear_path_command: bool = False,
+    ):
         super().__init__(mask, k)
         if linear_path_command and not linear_path:
             raise ValueError("linear_path_command needs linear_path")
@@ -224,12 +244,22 @@ class Policy(_Scaled):
         x = self._normalise_state(state).reshape((-1,) + state.shape[-3:]).contiguous(memory_format=_CL)
         if command is not None:  # linear_part says so when it needs one and gets none
             command = command.reshape((-1,) + state.shape[-2:])
-        a = self.head(self.conv1(x), self.layout.latest_obs(state.reshape(x.shape)),
-                      x if self.arx_weight is not None or self.lin_weight is not None else None, command)
+        a = self.head(
+            self.conv1(x),
+            self.layout.latest_obs(state.reshape(x.shape)),
+            x if self.arx_weight is not None or self.lin_weight is not None else None,
+            command,
+        )
         return a.reshape(lead + a.shape[-2:])
 
-    def head(self, z1: torch.Tensor, o_t: torch.Tensor, x: torch.Tensor | None = None,
-             command: torch.Tensor | None = None, lin: torch.Tensor | None = None) -> torch.Tensor:
+    def head(
+        self,
+        z1: torch.Tensor,
+        o_t: torch.Tensor,
+        x: torch.Tensor | None = None,
+        command: torch.Tensor | None = None,
+        lin: torch.Tensor | None = None,
+    ) -> torch.Tensor:
         """Everything after the first convolution: activations, layers 2-3, skip, bound, P_m.
 
         Shared by :meth:`forward` and the incremental control step

@@ -70,8 +70,7 @@ class EpisodeBuffer:
         as the observations).
     """
 
-    def __init__(self, capacity: int, episode_length: int, shape, k: int, dtype=torch.float32,
-                 commands: bool = False):
+    def __init__(self, capacity: int, episode_length: int, shape, k: int, dtype=torch.float32, commands: bool = False):
         if episode_length < k + 2:
             raise ValueError(f"episode_length {episode_length} is too short for windows of k={k}")
         self.capacity = int(capacity)
@@ -100,7 +99,7 @@ class EpisodeBuffer:
         """Whether :meth:`append` takes the command (:meth:`po4ao.loop.ControlLoop.run` passes it)."""
         return self.cmd is not None
 
-    def share_memory(self) -> "EpisodeBuffer":
+    def share_memory(self) -> EpisodeBuffer:
         """Move storage to shared memory (for a training process)."""
         for t in self._tensors():
             t.share_memory_()
@@ -205,9 +204,18 @@ class EpisodeBuffer:
         return e, t
 
     def state_dict(self) -> dict:
-        d = {"obs": self.obs, "act": self.act, "lengths": self.lengths, "complete": self.complete,
-             "count": self.count, "fit_from": self.fit_from, "capacity": self.capacity, "T": self.T, "k": self.k,
-             "shape": self.shape}
+        d = {
+            "obs": self.obs,
+            "act": self.act,
+            "lengths": self.lengths,
+            "complete": self.complete,
+            "count": self.count,
+            "fit_from": self.fit_from,
+            "capacity": self.capacity,
+            "T": self.T,
+            "k": self.k,
+            "shape": self.shape,
+        }
         if self.cmd is not None:
             d["cmd"] = self.cmd
         return d
@@ -219,8 +227,10 @@ class EpisodeBuffer:
         if tuple(d["shape"]) != self.shape:
             raise ValueError(f"{what}: checkpoint actuator shape {tuple(d['shape'])} != {self.shape}")
         if (self.cmd is not None) != ("cmd" in d):
-            raise ValueError(f"{what}: the checkpoint {'has' if 'cmd' in d else 'has no'} DM commands, this run "
-                             f"{'records' if self.cmd is not None else 'does not record'} them (nn.linear_path_levels)")
+            raise ValueError(
+                f"{what}: the checkpoint {'has' if 'cmd' in d else 'has no'} DM commands, this run "
+                f"{'records' if self.cmd is not None else 'does not record'} them (nn.linear_path_levels)"
+            )
         for key in ("obs", "act", "lengths", "complete", "count") + (("cmd",) if self.cmd is not None else ()):
             getattr(self, key).copy_(d[key])
         self.fit_from.fill_(int(d.get("fit_from", 0)))  # absent from checkpoints of before the path supervisor

@@ -50,9 +50,18 @@ class Trainer:
         (:meth:`fit_linear_path`); None identifies it from the replay data.
     """
 
-    def __init__(self, cfg: PO4AOConfig, mask: torch.Tensor, projector: torch.Tensor, skip_gain: float = 0.0,
-                 seed: int = 0, fast_rollout: bool = True, precision: str | None = None,
-                 modes: torch.Tensor | None = None, delay: int | None = None):
+    def __init__(
+        self,
+        cfg: PO4AOConfig,
+        mask: torch.Tensor,
+        projector: torch.Tensor,
+        skip_gain: float = 0.0,
+        seed: int = 0,
+        fast_rollout: bool = True,
+        precision: str | None = None,
+        modes: torch.Tensor | None = None,
+        delay: int | None = None,
+    ):
         self.cfg = cfg
         self.delay = delay
         """The plant's total delay (frames) for the linear path's fit; None: identified from the data."""
@@ -61,18 +70,30 @@ class Trainer:
         nn_cfg = cfg.nn
         modal = nn_cfg.modal_gain or nn_cfg.modal_arx or nn_cfg.linear_path
         if modal and modes is None:
-            raise ValueError("nn.modal_gain, nn.modal_arx and nn.linear_path need the controlled modes "
-                             "(Trainer(..., modes=...))")
+            raise ValueError(
+                "nn.modal_gain, nn.modal_arx and nn.linear_path need the controlled modes (Trainer(..., modes=...))"
+            )
         self.modes = modes if modal else None
         with torch.random.fork_rng(devices=[]):  # seeded initialisation, the caller's global RNG untouched
             torch.manual_seed(seed)
-            self.dynamics = EnsembleDynamics(mask, k, nn_cfg.ensemble_size, nn_cfg.filters, nn_cfg.leaky_slope,
-                                             nn_cfg.predict_delta).to(self.device)
-            self.policy = Policy(mask, k, projector, nn_cfg.filters, nn_cfg.policy_bound,
-                                 skip_gain if nn_cfg.policy_skip else None, nn_cfg.leaky_slope,
-                                 nn_cfg.policy_head, modes if modal else None, mode_gain=nn_cfg.modal_gain,
-                                 arx=nn_cfg.modal_arx, linear_path=nn_cfg.linear_path,
-                                 linear_path_command=nn_cfg.linear_path_levels > 0).to(self.device)
+            self.dynamics = EnsembleDynamics(
+                mask, k, nn_cfg.ensemble_size, nn_cfg.filters, nn_cfg.leaky_slope, nn_cfg.predict_delta
+            ).to(self.device)
+            self.policy = Policy(
+                mask,
+                k,
+                projector,
+                nn_cfg.filters,
+                nn_cfg.policy_bound,
+                skip_gain if nn_cfg.policy_skip else None,
+                nn_cfg.leaky_slope,
+                nn_cfg.policy_head,
+                modes if modal else None,
+                mode_gain=nn_cfg.modal_gain,
+                arx=nn_cfg.modal_arx,
+                linear_path=nn_cfg.linear_path,
+                linear_path_command=nn_cfg.linear_path_levels > 0,
+            ).to(self.device)
         if self.policy.lin_weight is not None and not nn_cfg.linear_path_trainable:
             self.policy.lin_weight.requires_grad_(False)
         self.layout = self.policy.layout
@@ -95,10 +116,13 @@ class Trainer:
         (weights, optimiser state and losses stay float32).  Changes the training trajectory
         beyond rounding, hence off by default (benchmarks/speed/train_round.py measures it)."""
         if precision == "bf16" and self.device.type == "cpu" and not cpu_has_native_bf16():
-            warnings.warn("training.precision = 'bf16' on a CPU without native bfloat16 (AVX512-BF16 or AMX): "
-                          "oneDNN emulates it, ~10x slower than fp32 (benchmarks/speed/train_round.py measured 20.4 s "
-                          "against 2.1 s per cpu-preset round on an AVX2 machine); use fp32 here", RuntimeWarning,
-                          stacklevel=2)
+            warnings.warn(
+                "training.precision = 'bf16' on a CPU without native bfloat16 (AVX512-BF16 or AMX): "
+                "oneDNN emulates it, ~10x slower than fp32 (benchmarks/speed/train_round.py measured 20.4 s "
+                "against 2.1 s per cpu-preset round on an AVX2 machine); use fp32 here",
+                RuntimeWarning,
+                stacklevel=2,
+            )
 
     def _policy_optimiser(self) -> torch.optim.Optimizer:
         params = [p for p in self.policy.parameters() if p.requires_grad]  # a fixed linear path stays out
@@ -200,8 +224,9 @@ class Trainer:
         if switch:
             torch.set_num_threads(threads)
         try:
-            fit = fit_state_linear(runs, self.layout.k, self.delay, levels=self.cfg.nn.linear_path_levels,
-                                   leak=self.cfg.integrator.leak)
+            fit = fit_state_linear(
+                runs, self.layout.k, self.delay, levels=self.cfg.nn.linear_path_levels, leak=self.cfg.integrator.leak
+            )
         except ConfigError as e:
             if since > 0 and e.key == "train_frames":  # too few post-change episodes yet: the next round
                 return None
@@ -218,12 +243,20 @@ class Trainer:
             pol.lin_fits.add_(1)
         self.opt_policy = self._policy_optimiser()
         self.linear_fit = {
-            "delay": fit.delay, "delay_from": "plant" if self.delay is not None else "data", "fit_s": fit.fit_s,
-            "episodes": fit.info["episodes"], "windows": fit.n_windows,
-            "held_out_error": float(fit.val_error.sum()), "held_out_base_error": float(fit.base_error.sum()),
-            "held_out_energy": float(fit.val_energy.sum()), "ridge_counts": fit.info["ridge_counts"],
-            "levels": fit.levels, "at_round": self.rounds, "replay_episodes": count,
-            "fits": 1 if last is None else int(last.get("fits", 1)) + 1, "fit_from": since,
+            "delay": fit.delay,
+            "delay_from": "plant" if self.delay is not None else "data",
+            "fit_s": fit.fit_s,
+            "episodes": fit.info["episodes"],
+            "windows": fit.n_windows,
+            "held_out_error": float(fit.val_error.sum()),
+            "held_out_base_error": float(fit.base_error.sum()),
+            "held_out_energy": float(fit.val_energy.sum()),
+            "ridge_counts": fit.info["ridge_counts"],
+            "levels": fit.levels,
+            "at_round": self.rounds,
+            "replay_episodes": count,
+            "fits": 1 if last is None else int(last.get("fits", 1)) + 1,
+            "fit_from": since,
         }
         return dict(self.linear_fit)
 
@@ -282,8 +315,10 @@ class Trainer:
         s, v = states, None
         if getattr(self.policy, "lin_command", False):
             if commands is None:
-                raise ValueError("the policy's linear path reads the DM command: rollout_loss(states, commands) "
-                                 "(a replay buffer that records commands)")
+                raise ValueError(
+                    "the policy's linear path reads the DM command: rollout_loss(states, commands) "
+                    "(a replay buffer that records commands)"
+                )
             v = commands
         if mode == "members":
             s = s.unsqueeze(1).expand(-1, m, -1, -1, -1)
@@ -311,12 +346,19 @@ class Trainer:
         """The split rollout needs the stock networks, a shared state and H <= k + 1 (and the
         DM commands for a linear path that reads them)."""
         pol, dyn = self.policy, self.dynamics
-        return (type(pol) is Policy and type(dyn) is EnsembleDynamics
-                and "forward" not in vars(pol) and "forward" not in vars(dyn) and pol.arx_weight is None
-                and (not getattr(pol, "lin_command", False) or commands is not None)
-                and self.cfg.nn.rollout in ("mean", "member0") and states.ndim == 4
-                and self.cfg.mdp.horizon <= self.layout.k + 1
-                and bool(torch.equal(pol.obs_scale, dyn.obs_scale)) and bool(torch.equal(pol.act_scale, dyn.act_scale)))
+        return (
+            type(pol) is Policy
+            and type(dyn) is EnsembleDynamics
+            and "forward" not in vars(pol)
+            and "forward" not in vars(dyn)
+            and pol.arx_weight is None
+            and (not getattr(pol, "lin_command", False) or commands is not None)
+            and self.cfg.nn.rollout in ("mean", "member0")
+            and states.ndim == 4
+            and self.cfg.mdp.horizon <= self.layout.k + 1
+            and bool(torch.equal(pol.obs_scale, dyn.obs_scale))
+            and bool(torch.equal(pol.act_scale, dyn.act_scale))
+        )
 
     def _shifted_first_layer(self, w: torch.Tensor, h: int) -> torch.Tensor:
         """First-layer weights for the *data* channels of s_0 as they sit in s_h.
@@ -388,7 +430,7 @@ class Trainer:
                 z = z + F.conv2d(new, self._new_channel_weights(wp, h).contiguous(memory_format=cl), None, 1, 1)
             lin = None
             if lin_w is not None:  # s_h's rows: s_0's shifted by h, then the rollout channels
-                rows = [c0[:, h: k + 1], *c_obs, c0[:, k + 1 + h:], *c_act]
+                rows = [c0[:, h : k + 1], *c_obs, c0[:, k + 1 + h :], *c_act]
                 if v is not None:
                     rows.append((v.reshape(v.shape[0], -1) @ pol.lin_in.T).unsqueeze(1))
                 u = torch.cat(rows, dim=1).flatten(1) @ lin_w  # (B, m)
@@ -461,16 +503,23 @@ class Trainer:
         return {
             "dynamics_loss": sum(d_losses) / len(d_losses) if d_losses else None,
             "policy_loss": sum(p_losses) / len(p_losses) if p_losses else None,
-            "dynamics_s": t1 - t0, "policy_s": t2 - t1, "train_s": t2 - t0,
-            "dynamics_steps": len(d_losses), "policy_steps": len(p_losses),
+            "dynamics_s": t1 - t0,
+            "policy_s": t2 - t1,
+            "train_s": t2 - t0,
+            "dynamics_steps": len(d_losses),
+            "policy_steps": len(p_losses),
         }
 
     # ------------------------------------------------------------- checkpoints
     def state_dict(self) -> dict:
         return {
-            "dynamics": self.dynamics.state_dict(), "policy": self.policy.state_dict(),
-            "opt_dynamics": self.opt_dynamics.state_dict(), "opt_policy": self.opt_policy.state_dict(),
-            "generator": self.generator.get_state(), "steps": dict(self.steps), "rounds": self.rounds,
+            "dynamics": self.dynamics.state_dict(),
+            "policy": self.policy.state_dict(),
+            "opt_dynamics": self.opt_dynamics.state_dict(),
+            "opt_policy": self.opt_policy.state_dict(),
+            "generator": self.generator.get_state(),
+            "steps": dict(self.steps),
+            "rounds": self.rounds,
             "linear_fit": self.linear_fit,
         }
 

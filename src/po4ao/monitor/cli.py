@@ -26,11 +26,17 @@ def _port(text: str) -> int:
 def configure(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
     p.add_argument("run_dir", metavar="RUN_DIR", help="the run directory (it may not exist yet)")
     p.add_argument("--port", type=_port, default=DEFAULT_PORT, help=f"TCP port (default {DEFAULT_PORT}; 0 = any free)")
-    p.add_argument("--host", default="127.0.0.1",
-                   help="interface to bind (default 127.0.0.1: this computer only); another interface needs a "
-                        "token, made and printed unless --token gives one")
-    p.add_argument("--token", default=None,
-                   help="the access token to require (default: a random one off loopback, none on loopback)")
+    p.add_argument(
+        "--host",
+        default="127.0.0.1",
+        help="interface to bind (default 127.0.0.1: this computer only); another interface needs a "
+        "token, made and printed unless --token gives one",
+    )
+    p.add_argument(
+        "--token",
+        default=None,
+        help="the access token to require (default: a random one off loopback, none on loopback)",
+    )
     p.add_argument("--no-token", action="store_true", help=argparse.SUPPRESS)  # to test the refusal
     p.set_defaults(func=cmd_monitor)
     return p
@@ -57,8 +63,11 @@ def cmd_monitor(args) -> int:
     def announce(url: str) -> None:
         print(f"po4ao monitor: {args.run_dir} at {url}", flush=True)
         if token:
-            print("po4ao monitor: every request must carry the token in this URL; share it only with those who "
-                  "may watch this run", flush=True)
+            print(
+                "po4ao monitor: every request must carry the token in this URL; share it only with those who "
+                "may watch this run",
+                flush=True,
+            )
 
     try:
         serve(args.run_dir, host=args.host, port=args.port, token=token, announce=announce)

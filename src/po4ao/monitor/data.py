@@ -58,9 +58,9 @@ def _arr(a, digits: int = 6) -> list:
     if a.ndim <= 1:
         return flat
     step = a.shape[-1]
-    rows = [flat[i:i + step] for i in range(0, len(flat), step)]
+    rows = [flat[i : i + step] for i in range(0, len(flat), step)]
     for d in reversed(a.shape[1:-1]):
-        rows = [rows[i:i + d] for i in range(0, len(rows), d)]
+        rows = [rows[i : i + d] for i in range(0, len(rows), d)]
     return rows
 
 
@@ -147,8 +147,13 @@ class RunData:
     def _stamp(self) -> tuple:
         """What the run directory looks like, cheaply (stat calls): an answer is reused while it holds."""
         out = []
-        for p in (self.run_dir / "metrics.jsonl", self.run_dir / "telemetry" / "index.json",
-                  self.run_dir / "summary.json", self.run_dir / "integrator.json", self.run_dir / "config.toml"):
+        for p in (
+            self.run_dir / "metrics.jsonl",
+            self.run_dir / "telemetry" / "index.json",
+            self.run_dir / "summary.json",
+            self.run_dir / "integrator.json",
+            self.run_dir / "config.toml",
+        ):
             try:
                 st = p.stat()
                 out.append((st.st_mtime_ns, st.st_size, st.st_ino))
@@ -252,35 +257,77 @@ class RunData:
         summary = self._json("summary.json")
         tel = self.telemetry()
         rows = self._rows()
-        return {"run_dir": str(self.run_dir), "exists": self.run_dir.is_dir(),
-                "finished": summary is not None, "summary": summary,
-                "scenario": cfg.get("run", {}).get("scenario") or (summary or {}).get("scenario"),
-                "preset": cfg.get("po4ao", {}).get("preset") or (summary or {}).get("preset"),
-                "episode_length": rl.get("episode_length"), "warmup_episodes": rl.get("warmup_episodes"),
-                "episodes_planned": rl.get("episodes"), "episodes_done": len(rows),
-                "last_row_unix": (self.run_dir / "metrics.jsonl").stat().st_mtime
-                if (self.run_dir / "metrics.jsonl").exists() else None,
-                "telemetry": tel is not None, "telemetry_frames": tel.frames_total if tel else 0,
-                "telemetry_meta": {k: v for k, v in (tel.meta if tel else {}).items() if k != "mask"},
-                "metrics_bad_lines": self._metrics.bad_lines}
+        return {
+            "run_dir": str(self.run_dir),
+            "exists": self.run_dir.is_dir(),
+            "finished": summary is not None,
+            "summary": summary,
+            "scenario": cfg.get("run", {}).get("scenario") or (summary or {}).get("scenario"),
+            "preset": cfg.get("po4ao", {}).get("preset") or (summary or {}).get("preset"),
+            "episode_length": rl.get("episode_length"),
+            "warmup_episodes": rl.get("warmup_episodes"),
+            "episodes_planned": rl.get("episodes"),
+            "episodes_done": len(rows),
+            "last_row_unix": (self.run_dir / "metrics.jsonl").stat().st_mtime
+            if (self.run_dir / "metrics.jsonl").exists()
+            else None,
+            "telemetry": tel is not None,
+            "telemetry_frames": tel.frames_total if tel else 0,
+            "telemetry_meta": {k: v for k, v in (tel.meta if tel else {}).items() if k != "mask"},
+            "metrics_bad_lines": self._metrics.bad_lines,
+        }
 
-    ROW_KEYS = ("episode", "phase", "policy_version", "frames_total", "cum_obs_sq", "mean_obs_sq", "peak_obs_sq",
-                "residual_rms_nm", "strehl", "train_s", "dynamics_s", "policy_s", "episode_period_s", "episode_s",
-                "control_s", "train_fit", "train_version", "swapped_to", "guard_tripped", "guard_trip_frames",
-                "guard_late_trip", "late_frames", "paced_late_frames", "late_commands", "dropped_frames",
-                "dropped_commands", "stale_frames", "late_fraction", "latency_p50_us", "latency_p99_us",
-                "latency_p999_us", "latency_max_us")
+    ROW_KEYS = (
+        "episode",
+        "phase",
+        "policy_version",
+        "frames_total",
+        "cum_obs_sq",
+        "mean_obs_sq",
+        "peak_obs_sq",
+        "residual_rms_nm",
+        "strehl",
+        "train_s",
+        "dynamics_s",
+        "policy_s",
+        "episode_period_s",
+        "episode_s",
+        "control_s",
+        "train_fit",
+        "train_version",
+        "swapped_to",
+        "guard_tripped",
+        "guard_trip_frames",
+        "guard_late_trip",
+        "late_frames",
+        "paced_late_frames",
+        "late_commands",
+        "dropped_frames",
+        "dropped_commands",
+        "stale_frames",
+        "late_fraction",
+        "latency_p50_us",
+        "latency_p99_us",
+        "latency_p999_us",
+        "latency_max_us",
+    )
 
     def p_episodes(self, since: int = 0) -> dict:
         """Episode rows from ``since`` on (a cursor: the client sends back ``next``)."""
         rows = self._rows()
         integ = self._json("integrator.json") or {}
         out = [{k: r[k] for k in self.ROW_KEYS if k in r} for r in rows if int(r["episode"]) >= since]
-        return {"rows": _finite_rows(out), "next": (int(rows[-1]["episode"]) + 1) if rows else 0,
-                "integrator": {"gain": integ.get("gain"), "cum_obs_sq": _finite(integ.get("cum_obs_sq", [])),
-                               "mean_obs_sq": _finite(integ.get("mean_obs_sq", [])),
-                               "residual_rms_nm": _finite(integ.get("residual_rms_nm", []))},
-                "warmup_episodes": self._config().get("po4ao", {}).get("rl", {}).get("warmup_episodes")}
+        return {
+            "rows": _finite_rows(out),
+            "next": (int(rows[-1]["episode"]) + 1) if rows else 0,
+            "integrator": {
+                "gain": integ.get("gain"),
+                "cum_obs_sq": _finite(integ.get("cum_obs_sq", [])),
+                "mean_obs_sq": _finite(integ.get("mean_obs_sq", [])),
+                "residual_rms_nm": _finite(integ.get("residual_rms_nm", [])),
+            },
+            "warmup_episodes": self._config().get("po4ao", {}).get("rl", {}).get("warmup_episodes"),
+        }
 
     def p_frames(self, since: int = 0) -> dict:
         """‖o‖² per frame (batch mean), guard and policy version, from global frame ``since`` on."""
@@ -302,12 +349,23 @@ class RunData:
                 x.extend(range(first + lo, first + hi))
                 y.extend(q.tolist())
                 guard.extend(tel.read(e, "guard", lo, hi).tolist() if "guard" in e["fields"] else [0] * (hi - lo))
-                pv.extend(tel.read(e, "policy_version", lo, hi).tolist() if "policy_version" in e["fields"]
-                          else [-1] * (hi - lo))
+                pv.extend(
+                    tel.read(e, "policy_version", lo, hi).tolist()
+                    if "policy_version" in e["fields"]
+                    else [-1] * (hi - lo)
+                )
             bounds.append({"episode": e["episode"], "phase": e["phase"], "first": first})
             first += n
-        return {"available": True, "x": x, "obs_sq": _finite(y), "guard": guard, "policy_version": pv,
-                "episodes": bounds, "next": total, "reset": reset}
+        return {
+            "available": True,
+            "x": x,
+            "obs_sq": _finite(y),
+            "guard": guard,
+            "policy_version": pv,
+            "episodes": bounds,
+            "next": total,
+            "reset": reset,
+        }
 
     def _mask(self, tel, n: int):
         m = tel.meta.get("mask")
@@ -329,8 +387,15 @@ class RunData:
         f = e["frames"] - 1
         obs = tel.read(e, "obs", f, f + 1)[0, 0]
         mask = self._mask(tel, obs.shape[-1])
-        out = {"available": True, "episode": e["episode"], "phase": e["phase"], "frame": f, "n": int(obs.shape[-1]),
-               "mask": mask.astype(int).tolist(), "residual": _arr(np.where(mask, obs, np.nan), 4)}
+        out = {
+            "available": True,
+            "episode": e["episode"],
+            "phase": e["phase"],
+            "frame": f,
+            "n": int(obs.shape[-1]),
+            "mask": mask.astype(int).tolist(),
+            "residual": _arr(np.where(mask, obs, np.nan), 4),
+        }
         name = "command" if "command" in e["fields"] else "action" if "action" in e["fields"] else None
         if name:
             c = tel.read(e, name, f, f + 1)[0, 0]
@@ -409,7 +474,7 @@ class RunData:
         cols = []
         for g in (xx, yy):
             v = g[mask] - g[mask].mean()
-            cols.append(v / np.sqrt(np.mean(v ** 2)))
+            cols.append(v / np.sqrt(np.mean(v**2)))
         return np.stack(cols, 1), "x and y ramps over the valid actuators (unit RMS)"
 
     def p_psd(self) -> dict:
@@ -423,8 +488,10 @@ class RunData:
         fs = 1.0 / frame_s if frame_s else 1.0
         ref, what = self._reference(tel)
         series, f_out, mode_label = {}, None, None
-        for name, x in (("integrator", ref if ref is not None else np.zeros((0,))),
-                        ("po4ao", self._samples(tel, PO4AO_PHASES))):
+        for name, x in (
+            ("integrator", ref if ref is not None else np.zeros((0,))),
+            ("po4ao", self._samples(tel, PO4AO_PHASES)),
+        ):
             if len(x) < 16:
                 continue
             mask = self._mask(tel, x.shape[-1])
@@ -436,16 +503,27 @@ class RunData:
             series[name] = {"tip": _arr(p[:, 0], 4), "tilt": _arr(p[:, 1], 4), "frames": int(len(x))}
         if not series:
             return {"available": False, "why": "fewer than 16 frames per controller yet"}
-        return {"available": True, "f": _arr(f_out, 5), "unit_hz": bool(frame_s), "series": series,
-                "modes": mode_label, "reference": what}
+        return {
+            "available": True,
+            "f": _arr(f_out, 5),
+            "unit_hz": bool(frame_s),
+            "series": series,
+            "modes": mode_label,
+            "reference": what,
+        }
 
     def p_latency(self) -> dict:
         """Histogram of the end-to-end control latency (command written − measurement available)."""
         tel = self.telemetry()
         rows = self._rows()
-        late = [{"episode": r["episode"], "late": r.get("late_frames", r.get("late_commands", 0)) or 0,
-                 "dropped": (r.get("dropped_frames", 0) or 0) + (r.get("dropped_commands", 0) or 0)}
-                for r in rows]
+        late = [
+            {
+                "episode": r["episode"],
+                "late": r.get("late_frames", r.get("late_commands", 0)) or 0,
+                "dropped": (r.get("dropped_frames", 0) or 0) + (r.get("dropped_commands", 0) or 0),
+            }
+            for r in rows
+        ]
         out = {"late": late, "available": False}
         if tel is None:
             return out
@@ -478,17 +556,27 @@ class RunData:
         hi = float(np.percentile(d, 99.9)) * 1.2
         counts, edges = np.histogram(np.clip(d, 0, hi), bins=40, range=(0, hi))
         frame_us = float(tel.meta.get("frame_s") or 0) * 1e6 or None
-        out.update({"available": True, "episode": ep["episode"], "frames": int(len(d)), "edges_us": _arr(edges, 5),
-                    "counts": counts.tolist(), "p50_us": float(np.percentile(d, 50)),
-                    "p99_us": float(np.percentile(d, 99)), "p999_us": float(np.percentile(d, 99.9)),
-                    "frame_us": frame_us,
-                    "over_frame": int(np.sum(d > frame_us)) if frame_us else None})
+        out.update(
+            {
+                "available": True,
+                "episode": ep["episode"],
+                "frames": int(len(d)),
+                "edges_us": _arr(edges, 5),
+                "counts": counts.tolist(),
+                "p50_us": float(np.percentile(d, 50)),
+                "p99_us": float(np.percentile(d, 99)),
+                "p999_us": float(np.percentile(d, 99.9)),
+                "frame_us": frame_us,
+                "over_frame": int(np.sum(d > frame_us)) if frame_us else None,
+            }
+        )
         return out
 
     def p_camera(self) -> dict:
         """The newest science-camera exposures (FITS files of the run): PSF (log10, cropped) and contrast."""
-        files = sorted(set(self.run_dir.glob("*.fits")) | set(self.run_dir.glob("*/*.fits")),
-                       key=lambda p: p.stat().st_mtime)
+        files = sorted(
+            set(self.run_dir.glob("*.fits")) | set(self.run_dir.glob("*/*.fits")), key=lambda p: p.stat().st_mtime
+        )
         if not files:
             return {"available": False}
         from ..sim.camera import read_fits  # (imports torch: only when there is a camera file)
@@ -509,10 +597,16 @@ class RunData:
             with np.errstate(divide="ignore"):
                 lg = np.log10(np.maximum(psf, psf.max() * 1e-7 if psf.max() > 0 else 1e-12))
             c = np.asarray(d["contrast"], float)
-            images.append({"name": str(d["header"].get("CONTROLR", stem)), "file": p.name,
-                           "log10_psf": _arr(lg, 3), "radius": _arr(d["radius"], 4),
-                           "contrast": _arr(c[0] if c.ndim == 2 else c, 4),
-                           "episodes": [d["header"].get("EPIFIRST"), d["header"].get("EPILAST")]})
+            images.append(
+                {
+                    "name": str(d["header"].get("CONTROLR", stem)),
+                    "file": p.name,
+                    "log10_psf": _arr(lg, 3),
+                    "radius": _arr(d["radius"], 4),
+                    "contrast": _arr(c[0] if c.ndim == 2 else c, 4),
+                    "episodes": [d["header"].get("EPIFIRST"), d["header"].get("EPILAST")],
+                }
+            )
         return {"available": True, "images": images}
 
 

@@ -33,13 +33,25 @@ from urllib.parse import parse_qs
 
 from .data import RunData
 
-__all__ = ["make_app", "serve", "build", "in_thread", "check_bind", "is_loopback", "new_token", "MonitorError", "STATIC"]
+__all__ = [
+    "make_app",
+    "serve",
+    "build",
+    "in_thread",
+    "check_bind",
+    "is_loopback",
+    "new_token",
+    "MonitorError",
+    "STATIC",
+]
 
 STATIC = Path(str(resources.files("po4ao.monitor") / "static"))
 COOKIE = "po4ao_monitor_token"
 LOOPBACK_NAMES = ("localhost", "127.0.0.1", "::1", "[::1]")
-CSP = ("default-src 'self'; script-src 'self'; style-src 'self' 'unsafe-inline'; img-src 'self' data:; "
-       "connect-src 'self'; frame-ancestors 'none'; base-uri 'none'; form-action 'none'")
+CSP = (
+    "default-src 'self'; script-src 'self'; style-src 'self' 'unsafe-inline'; img-src 'self' data:; "
+    "connect-src 'self'; frame-ancestors 'none'; base-uri 'none'; form-action 'none'"
+)
 
 
 class MonitorError(ValueError):
@@ -66,8 +78,10 @@ def check_bind(host: str, token: str | None) -> None:
     if is_loopback(host):
         return
     if not token:
-        raise MonitorError(f"--host {host}: serving another interface than the loopback needs a token "
-                           "(po4ao monitor makes one and prints it; do not pass --no-token)")
+        raise MonitorError(
+            f"--host {host}: serving another interface than the loopback needs a token "
+            "(po4ao monitor makes one and prints it; do not pass --no-token)"
+        )
     if len(token) < 16:
         raise MonitorError("the monitor's token must be at least 16 characters")
 
@@ -122,8 +136,12 @@ class _Guard:
         async def send_with_headers(message):
             if message["type"] == "http.response.start":
                 h = list(message.get("headers", []))
-                h += [(b"content-security-policy", CSP.encode()), (b"x-content-type-options", b"nosniff"),
-                      (b"referrer-policy", b"no-referrer"), (b"cache-control", b"no-store")]
+                h += [
+                    (b"content-security-policy", CSP.encode()),
+                    (b"x-content-type-options", b"nosniff"),
+                    (b"referrer-policy", b"no-referrer"),
+                    (b"cache-control", b"no-store"),
+                ]
                 if via_query:
                     h.append((b"set-cookie", f"{COOKIE}={self.token}; Path=/; HttpOnly; SameSite=Strict".encode()))
                 message = {**message, "headers": h}
@@ -134,9 +152,13 @@ class _Guard:
 
 async def _plain(send, status: int, text: str, headers=()):
     body = json.dumps({"error": text}).encode()
-    await send({"type": "http.response.start", "status": status,
-                "headers": [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode()),
-                            *headers]})
+    await send(
+        {
+            "type": "http.response.start",
+            "status": status,
+            "headers": [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode()), *headers],
+        }
+    )
     await send({"type": "http.response.body", "body": body})
 
 
@@ -172,9 +194,12 @@ def make_app(run_dir, token: str | None = None, loopback: bool = True, ttl_s: fl
     def healthz(request):
         return JSONResponse({"ok": True, "run_dir": str(data.run_dir)})
 
-    routes = [Route("/", index, methods=["GET"]), Route("/healthz", healthz, methods=["GET"]),
-              Route("/api/{panel}", api, methods=["GET"]),
-              Mount("/static", StaticFiles(directory=str(STATIC)), name="static")]
+    routes = [
+        Route("/", index, methods=["GET"]),
+        Route("/healthz", healthz, methods=["GET"]),
+        Route("/api/{panel}", api, methods=["GET"]),
+        Mount("/static", StaticFiles(directory=str(STATIC)), name="static"),
+    ]
     app = Starlette(routes=routes)
     app.state.data = data
     return _Guard(app, token, loopback)
@@ -204,13 +229,15 @@ def build(run_dir, host: str = "127.0.0.1", port: int = 8765, token: str | None 
     h = host.strip("[]")
     shown = "127.0.0.1" if h == "localhost" else f"[{h}]" if ":" in h else h
     url = f"http://{shown}:{real_port}/" + (f"?token={token}" if token else "")
-    cfg = uvicorn.Config(app, log_level="warning", access_log=False, timeout_keep_alive=5, limit_concurrency=64,
-                         lifespan="off")
+    cfg = uvicorn.Config(
+        app, log_level="warning", access_log=False, timeout_keep_alive=5, limit_concurrency=64, lifespan="off"
+    )
     return uvicorn.Server(cfg), sock, url
 
 
-def serve(run_dir, host: str = "127.0.0.1", port: int = 8765, token: str | None = None, announce=print,
-          ttl_s: float = 0.4) -> None:
+def serve(
+    run_dir, host: str = "127.0.0.1", port: int = 8765, token: str | None = None, announce=print, ttl_s: float = 0.4
+) -> None:
     """Serve the monitor of ``run_dir`` until interrupted (binds first, then announces the URL)."""
     server, sock, url = build(run_dir, host, port, token, ttl_s)
     _warm_imports()

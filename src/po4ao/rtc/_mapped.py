@@ -45,8 +45,14 @@ _KEYWORD_TYPES = (b"L", b"D", b"S")
 
 def struct_dtype(fields: dict[str, tuple[int, str]], itemsize: int) -> np.dtype:
     """The numpy structured dtype of a C struct given as ``field -> (byte offset, numpy dtype)``."""
-    return np.dtype({"names": list(fields), "formats": [f for _, f in fields.values()],
-                     "offsets": [o for o, _ in fields.values()], "itemsize": itemsize})
+    return np.dtype(
+        {
+            "names": list(fields),
+            "formats": [f for _, f in fields.values()],
+            "offsets": [o for o, _ in fields.values()],
+            "itemsize": itemsize,
+        }
+    )
 
 
 def c_string(v, encoding: str) -> str:
@@ -111,13 +117,16 @@ class MappedStream:
         except FileNotFoundError:
             d = os.path.dirname(path)
             hint = "" if os.path.isdir(d) else " (the directory does not exist)"
-            raise StreamNotFound(f"{self._LABEL} {self.name!r} not found: no file {path} in directory {d}{hint}; "
-                                 f"is the RTC running, and {self._NOT_FOUND_HINT}?") from None
+            raise StreamNotFound(
+                f"{self._LABEL} {self.name!r} not found: no file {path} in directory {d}{hint}; "
+                f"is the RTC running, and {self._NOT_FOUND_HINT}?"
+            ) from None
         try:
             st = os.fstat(fd)
             if st.st_size < self._MIN_FILE_SIZE:
-                raise self._error(f"file of {st.st_size} bytes, too small for the {self._FORMAT} metadata "
-                                  f"({self._MD_SIZE} bytes)")
+                raise self._error(
+                    f"file of {st.st_size} bytes, too small for the {self._FORMAT} metadata ({self._MD_SIZE} bytes)"
+                )
             self._mm = mmap.mmap(fd, st.st_size, mmap.MAP_SHARED, mmap.PROT_READ | mmap.PROT_WRITE)
         finally:
             os.close(fd)
@@ -125,8 +134,9 @@ class MappedStream:
         try:
             self._attach(self._mm, st)
             # each slot's cnt0 as one aligned 8-byte word: a load or store never sees half of it
-            self._cnt0v = [ctypes.c_uint64.from_buffer(self._mm, k * self._mdsz + self._OFF_CNT0)
-                           for k in range(len(self._slots))]
+            self._cnt0v = [
+                ctypes.c_uint64.from_buffer(self._mm, k * self._mdsz + self._OFF_CNT0) for k in range(len(self._slots))
+            ]
         except BaseException:
             self._unmap()
             raise
@@ -180,8 +190,10 @@ class MappedStream:
         dt = np.dtype(dtype)
         codes = {v: k for k, v in cls._DATATYPES.items()}
         if dt not in codes:
-            raise ValueError(f"{cls._LABEL} {name!r}: datatype {dt} has no {cls._FORMAT} code (supported: "
-                             f"{', '.join(str(d) for d in cls._DATATYPES.values())})")
+            raise ValueError(
+                f"{cls._LABEL} {name!r}: datatype {dt} has no {cls._FORMAT} code (supported: "
+                f"{', '.join(str(d) for d in cls._DATATYPES.values())})"
+            )
         if not 1 <= len(shape) <= 3 or min(shape) < 1:
             raise ValueError(f"{cls._LABEL} {name!r}: shape {shape} must have 1 to 3 positive axes")
         return shape, dt, codes[dt]
@@ -193,8 +205,9 @@ class MappedStream:
             raise StreamNotFound(f"{cls._LABEL} {name!r}: directory {d} does not exist")
 
     @classmethod
-    def _create_file(cls, name: str, path: str, nbytes: int, fill, mode: int | None = None,
-                     layout_of=None, write_flags=()) -> None:
+    def _create_file(
+        cls, name: str, path: str, nbytes: int, fill, mode: int | None = None, layout_of=None, write_flags=()
+    ) -> None:
         """Write the stream file ``path`` of ``nbytes``: a new file, or the existing one rewritten in place.
 
         ``fill(buf, inode)`` writes the header into ``buf`` (a zeroed mapping or buffer of
@@ -281,7 +294,7 @@ class MappedStream:
                 old64[diff] = new64[diff]  # aligned 8-byte copies, ascending
                 del old64, new64, diff
                 if nbytes % 8:
-                    mm[n8 * 8:] = new[n8 * 8:]
+                    mm[n8 * 8 :] = new[n8 * 8 :]
                 for o in flags:
                     mm[o] = 0
                 mm.flush()
@@ -289,8 +302,10 @@ class MappedStream:
                 try:
                     os.fchmod(fd, int(mode))
                 except OSError as e:
-                    raise StreamError(f"{cls._LABEL} {name!r}: rewritten in place, but cannot set the mode of "
-                                      f"{path} to {int(mode):o}: {e.strerror}") from e
+                    raise StreamError(
+                        f"{cls._LABEL} {name!r}: rewritten in place, but cannot set the mode of "
+                        f"{path} to {int(mode):o}: {e.strerror}"
+                    ) from e
         finally:
             os.close(fd)
         return True
@@ -335,8 +350,13 @@ class MappedStream:
             if t not in _KEYWORD_TYPES:
                 continue
             raw = np.frombuffer(bytes(kw["value"]).ljust(16, b"\0"), np.uint8)
-            val = (int(raw[:8].view(np.int64)[0]) if t == b"L" else float(raw[:8].view(np.float64)[0]) if t == b"D"
-                   else raw.tobytes().split(b"\0")[0].decode(enc, "replace"))
+            val = (
+                int(raw[:8].view(np.int64)[0])
+                if t == b"L"
+                else float(raw[:8].view(np.float64)[0])
+                if t == b"D"
+                else raw.tobytes().split(b"\0")[0].decode(enc, "replace")
+            )
             out[c_string(kw["name"], enc)] = (val, c_string(kw["comment"], enc))
         return out
 
@@ -389,11 +409,15 @@ class MappedStream:
                 return out, c
         ms = (time.monotonic() - t0) * 1e3
         if mm[ow]:  # a live writer holds the flag for the copy of one frame (µs): this one died or hangs
-            raise self._error(f"no complete frame: the write flag stayed set for {retries} reads ({ms:.3g} ms); its "
-                              f"writer died or stopped in the middle of a frame{self._writer_hint()}, so the frame "
-                              "in the file is incomplete (the writer's next complete write clears the flag)")
-        raise self._error(f"no consistent frame after {retries} reads ({ms:.3g} ms): the frame changed during "
-                          "every copy (a writer faster than this reader's copy)")
+            raise self._error(
+                f"no complete frame: the write flag stayed set for {retries} reads ({ms:.3g} ms); its "
+                f"writer died or stopped in the middle of a frame{self._writer_hint()}, so the frame "
+                "in the file is incomplete (the writer's next complete write clears the flag)"
+            )
+        raise self._error(
+            f"no consistent frame after {retries} reads ({ms:.3g} ms): the frame changed during "
+            "every copy (a writer faster than this reader's copy)"
+        )
 
     def _writer_hint(self) -> str:
         """``" (PID n, not running)"``: the last writer, where the port records it (ISIO ``semWritePID``)."""
@@ -552,5 +576,7 @@ class MappedStream:
         return ""
 
     def __repr__(self) -> str:
-        return (f"{type(self).__name__}({self.name!r}, shape={self.shape}, dtype={self.dtype}, "
-                f"path={self.path!r}{self._repr_extra()})")
+        return (
+            f"{type(self).__name__}({self.name!r}, shape={self.shape}, dtype={self.dtype}, "
+            f"path={self.path!r}{self._repr_extra()})"
+        )

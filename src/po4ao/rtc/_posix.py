@@ -23,8 +23,9 @@ __all__ = ["Libc", "Semaphore", "SEM_T_SIZE", "FAST_SEMVALUE"]
 SEM_T_SIZE = 32
 """``sizeof(sem_t)`` on x86_64 glibc (and aarch64): the stride of ISIO's semaphore array."""
 
-FAST_SEMVALUE = platform.system() == "Linux" and platform.machine() in ("x86_64", "aarch64") \
-    and platform.libc_ver()[0] == "glibc"
+FAST_SEMVALUE = (
+    platform.system() == "Linux" and platform.machine() in ("x86_64", "aarch64") and platform.libc_ver()[0] == "glibc"
+)
 """A semaphore's value can be read from memory: glibc's ``sem_t`` with 64-bit atomics keeps it
 in the low 32 bits of its first word (x86_64, aarch64).  Writers read every value before each
 post this way instead of one ``sem_getvalue`` call per semaphore."""
@@ -57,8 +58,10 @@ class Libc:
             except (OSError, AttributeError):
                 continue
         if lib is None:
-            raise OSError("po4ao.rtc needs POSIX semaphores: no C library with sem_timedwait "
-                          f"(tried {', '.join(n for n in names if n)})")
+            raise OSError(
+                "po4ao.rtc needs POSIX semaphores: no C library with sem_timedwait "
+                f"(tried {', '.join(n for n in names if n)})"
+            )
         vp = ctypes.c_void_p
         for name, args, res in (
             ("sem_init", [vp, ctypes.c_int, ctypes.c_uint], ctypes.c_int),

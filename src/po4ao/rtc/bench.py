@@ -51,8 +51,16 @@ from ..config import ConfigError
 
 __all__ = ["Bench", "load_bench", "write_bench", "METRIC_COLUMNS"]
 
-METRIC_COLUMNS = ("cnt0", "residual_rms_nm", "open_loop_rms_nm", "strehl", "sim_step_s", "crc32",
-                  "late_frames", "dm_dropped")
+METRIC_COLUMNS = (
+    "cnt0",
+    "residual_rms_nm",
+    "open_loop_rms_nm",
+    "strehl",
+    "sim_step_s",
+    "crc32",
+    "late_frames",
+    "dm_dropped",
+)
 """Columns of the optional metrics stream (float64 vector); a bench may send only the first ones.
 
 ``cnt0`` is the residual frame the row belongs to; ``sim_step_s``, ``crc32`` (of the residual
@@ -108,8 +116,9 @@ def _array(path: Path, key: str, bench: str) -> np.ndarray:
         try:
             from astropy.io import fits
         except ImportError as e:
-            raise ConfigError(key, f"{path} is FITS: reading it needs astropy (pip install astropy), or save "
-                                   "the array as .npy") from e
+            raise ConfigError(
+                key, f"{path} is FITS: reading it needs astropy (pip install astropy), or save the array as .npy"
+            ) from e
         return np.asarray(fits.getdata(path))
     try:
         return np.load(path, allow_pickle=False)
@@ -134,16 +143,19 @@ def load_bench(path: str | os.PathLike) -> Bench:
         d = tomllib.loads(p.read_text())
     except tomllib.TOMLDecodeError as e:
         raise ConfigError("bench", f"{p} is not valid TOML: {e}") from e
-    known = {"streams": {"port", "directory", "residual", "dm", "metrics", "timeout_s", "spin_us",
-                         "semaphore", "clock"},
-             "grid": {"mask", "modes", "frame_rate_hz", "stroke_nm", "pitch_m", "delay_frames"},
-             "format": {"residual", "dm", "sign", "residual_scale", "dm_scale", "commands", "max_abs_residual"}}
+    known = {
+        "streams": {"port", "directory", "residual", "dm", "metrics", "timeout_s", "spin_us", "semaphore", "clock"},
+        "grid": {"mask", "modes", "frame_rate_hz", "stroke_nm", "pitch_m", "delay_frames"},
+        "format": {"residual", "dm", "sign", "residual_scale", "dm_scale", "commands", "max_abs_residual"},
+    }
     for sec, v in d.items():
         if sec not in known or not isinstance(v, dict):
             raise ConfigError(sec, f"unknown section in bench file {p} (known: {', '.join(known)})")
         for k in v:
             if k not in known[sec]:
-                raise ConfigError(f"{sec}.{k}", f"unknown key in bench file {p} (known: {', '.join(sorted(known[sec]))})")
+                raise ConfigError(
+                    f"{sec}.{k}", f"unknown key in bench file {p} (known: {', '.join(sorted(known[sec]))})"
+                )
     st, gr, fm = d.get("streams", {}), d.get("grid", {}), d.get("format", {})
     for key, sec in (("streams.residual", st), ("streams.dm", st), ("grid.mask", gr)):
         if key.split(".")[1] not in sec:
@@ -151,32 +163,51 @@ def load_bench(path: str | os.PathLike) -> Bench:
     base = p.parent
     mask = _array(base / gr["mask"], "grid.mask", str(p))
     if mask.ndim != 2 or mask.shape[0] != mask.shape[1] or not mask.any():
-        raise ConfigError("grid.mask", f"{gr['mask']}: expected a square (n_act, n_act) mask with valid actuators, "
-                                       f"got shape {mask.shape}")
+        raise ConfigError(
+            "grid.mask",
+            f"{gr['mask']}: expected a square (n_act, n_act) mask with valid actuators, got shape {mask.shape}",
+        )
     mask = mask.astype(bool)
     modes = None
     if gr.get("modes"):
         modes = _array(base / gr["modes"], "grid.modes", str(p)).astype(np.float64)
         if modes.ndim != 2 or modes.shape[0] != int(mask.sum()):
-            raise ConfigError("grid.modes", f"{gr['modes']}: expected (n_valid={int(mask.sum())}, n_modes), "
-                                            f"got shape {modes.shape}")
-    b = Bench(path=str(p), residual=str(st["residual"]), dm=str(st["dm"]), mask=mask, modes=modes,
-              metrics=st.get("metrics") or None, directory=st.get("directory") or None,
-              port=str(st.get("port", "isio")), timeout_s=float(st.get("timeout_s", 1.0)),
-              spin_us=float(st.get("spin_us", 0.0)), semaphore=st.get("semaphore"),
-              frame_rate_hz=float(gr.get("frame_rate_hz", 1000.0)), stroke_nm=float(gr.get("stroke_nm", 1.0)),
-              pitch_m=float(gr.get("pitch_m", 1.0)), residual_format=str(fm.get("residual", "vector")),
-              dm_format=str(fm.get("dm", "vector")), sign=int(fm.get("sign", 1)),
-              residual_scale=float(fm.get("residual_scale", 1.0)), dm_scale=float(fm.get("dm_scale", 1.0)),
-              commands=str(fm.get("commands", "absolute")), clock=str(st.get("clock", "free")),
-              max_abs_residual=_number(fm.get("max_abs_residual", 100.0), "format.max_abs_residual", p))
+            raise ConfigError(
+                "grid.modes", f"{gr['modes']}: expected (n_valid={int(mask.sum())}, n_modes), got shape {modes.shape}"
+            )
+    b = Bench(
+        path=str(p),
+        residual=str(st["residual"]),
+        dm=str(st["dm"]),
+        mask=mask,
+        modes=modes,
+        metrics=st.get("metrics") or None,
+        directory=st.get("directory") or None,
+        port=str(st.get("port", "isio")),
+        timeout_s=float(st.get("timeout_s", 1.0)),
+        spin_us=float(st.get("spin_us", 0.0)),
+        semaphore=st.get("semaphore"),
+        frame_rate_hz=float(gr.get("frame_rate_hz", 1000.0)),
+        stroke_nm=float(gr.get("stroke_nm", 1.0)),
+        pitch_m=float(gr.get("pitch_m", 1.0)),
+        residual_format=str(fm.get("residual", "vector")),
+        dm_format=str(fm.get("dm", "vector")),
+        sign=int(fm.get("sign", 1)),
+        residual_scale=float(fm.get("residual_scale", 1.0)),
+        dm_scale=float(fm.get("dm_scale", 1.0)),
+        commands=str(fm.get("commands", "absolute")),
+        clock=str(st.get("clock", "free")),
+        max_abs_residual=_number(fm.get("max_abs_residual", 100.0), "format.max_abs_residual", p),
+    )
     if b.directory is not None and not os.path.isabs(b.directory):
         b.directory = str(base / b.directory)
-    for key, val, ok in (("streams.port", b.port, ("isio", "dao")),
-                         ("format.residual", b.residual_format, ("vector", "image")),
-                         ("format.dm", b.dm_format, ("vector", "image")),
-                         ("format.commands", b.commands, ("absolute", "delta")),
-                         ("streams.clock", b.clock, ("free", "lockstep"))):
+    for key, val, ok in (
+        ("streams.port", b.port, ("isio", "dao")),
+        ("format.residual", b.residual_format, ("vector", "image")),
+        ("format.dm", b.dm_format, ("vector", "image")),
+        ("format.commands", b.commands, ("absolute", "delta")),
+        ("streams.clock", b.clock, ("free", "lockstep")),
+    ):
         if val not in ok:
             raise ConfigError(key, f"{val!r} in bench file {p}: expected one of {', '.join(ok)}")
     if "delay_frames" in gr:
@@ -186,28 +217,54 @@ def load_bench(path: str | os.PathLike) -> Bench:
         b.delay_frames = int(dv)
     if b.sign not in (1, -1):
         raise ConfigError("format.sign", f"{b.sign} in bench file {p}: expected 1 or -1")
-    for key, val in (("streams.timeout_s", b.timeout_s), ("grid.frame_rate_hz", b.frame_rate_hz),
-                     ("format.residual_scale", b.residual_scale), ("format.dm_scale", b.dm_scale)):
+    for key, val in (
+        ("streams.timeout_s", b.timeout_s),
+        ("grid.frame_rate_hz", b.frame_rate_hz),
+        ("format.residual_scale", b.residual_scale),
+        ("format.dm_scale", b.dm_scale),
+    ):
         if not np.isfinite(val) or val <= 0:
             raise ConfigError(key, f"{val} in bench file {p}: expected a positive number")
-    if b.semaphore is not None and (isinstance(b.semaphore, bool) or not isinstance(b.semaphore, int)
-                                    or not 0 <= b.semaphore <= 99):
-        raise ConfigError("streams.semaphore", f"{b.semaphore!r} in bench file {p}: expected an integer 0..99 "
-                                               "(a semaphore index of the residual stream)")
+    if b.semaphore is not None and (
+        isinstance(b.semaphore, bool) or not isinstance(b.semaphore, int) or not 0 <= b.semaphore <= 99
+    ):
+        raise ConfigError(
+            "streams.semaphore",
+            f"{b.semaphore!r} in bench file {p}: expected an integer 0..99 (a semaphore index of the residual stream)",
+        )
     if not np.isfinite(b.spin_us) or b.spin_us < 0:
         raise ConfigError("streams.spin_us", f"{b.spin_us} in bench file {p}: expected a number >= 0")
     if not np.isfinite(b.max_abs_residual) or b.max_abs_residual < 0:
-        raise ConfigError("format.max_abs_residual", f"{b.max_abs_residual} in bench file {p}: expected a number "
-                                                     ">= 0 (normalised units; 0 disables the range check)")
+        raise ConfigError(
+            "format.max_abs_residual",
+            f"{b.max_abs_residual} in bench file {p}: expected a number "
+            ">= 0 (normalised units; 0 disables the range check)",
+        )
     return b
 
 
-def write_bench(path: str | os.PathLike, *, residual: str, dm: str, mask: np.ndarray, modes: np.ndarray | None = None,
-                metrics: str | None = None, directory: str | None = None, frame_rate_hz: float = 1000.0,
-                stroke_nm: float = 1.0, pitch_m: float = 1.0, residual_format: str = "vector",
-                dm_format: str = "vector", sign: int = 1, timeout_s: float = 1.0, spin_us: float = 0.0,
-                port: str = "isio", semaphore: int | None = None, clock: str = "free",
-                max_abs_residual: float | None = None) -> Path:
+def write_bench(
+    path: str | os.PathLike,
+    *,
+    residual: str,
+    dm: str,
+    mask: np.ndarray,
+    modes: np.ndarray | None = None,
+    metrics: str | None = None,
+    directory: str | None = None,
+    frame_rate_hz: float = 1000.0,
+    stroke_nm: float = 1.0,
+    pitch_m: float = 1.0,
+    residual_format: str = "vector",
+    dm_format: str = "vector",
+    sign: int = 1,
+    timeout_s: float = 1.0,
+    spin_us: float = 0.0,
+    port: str = "isio",
+    semaphore: int | None = None,
+    clock: str = "free",
+    max_abs_residual: float | None = None,
+) -> Path:
     """Write a bench file and its ``.npy`` arrays (``<stem>_mask.npy``, ``<stem>_modes.npy``) beside it.
 
     ``max_abs_residual``: ``format.max_abs_residual`` (None: not written, the default applies).
@@ -227,14 +284,28 @@ def write_bench(path: str | os.PathLike, *, residual: str, dm: str, mask: np.nda
         lines.append(f"metrics = {_q(metrics)}")
     if semaphore is not None:
         lines.append(f"semaphore = {int(semaphore)}")
-    lines += [f"timeout_s = {float(timeout_s)!r}", f"spin_us = {float(spin_us)!r}", f"clock = {_q(clock)}", "",
-              "[grid]", f"mask = {_q(p.stem + '_mask.npy')}"]
+    lines += [
+        f"timeout_s = {float(timeout_s)!r}",
+        f"spin_us = {float(spin_us)!r}",
+        f"clock = {_q(clock)}",
+        "",
+        "[grid]",
+        f"mask = {_q(p.stem + '_mask.npy')}",
+    ]
     if modes is not None:
         np.save(p.with_name(p.stem + "_modes.npy"), np.asarray(modes, np.float64))
         lines.append(f"modes = {_q(p.stem + '_modes.npy')}")
-    lines += [f"frame_rate_hz = {float(frame_rate_hz)!r}", f"stroke_nm = {float(stroke_nm)!r}",
-              f"pitch_m = {float(pitch_m)!r}", "", "[format]", f"residual = {_q(residual_format)}",
-              f"dm = {_q(dm_format)}", f"sign = {int(sign)}", 'commands = "absolute"']
+    lines += [
+        f"frame_rate_hz = {float(frame_rate_hz)!r}",
+        f"stroke_nm = {float(stroke_nm)!r}",
+        f"pitch_m = {float(pitch_m)!r}",
+        "",
+        "[format]",
+        f"residual = {_q(residual_format)}",
+        f"dm = {_q(dm_format)}",
+        f"sign = {int(sign)}",
+        'commands = "absolute"',
+    ]
     if max_abs_residual is not None:
         lines.append(f"max_abs_residual = {float(max_abs_residual)!r}")
     lines.append("")

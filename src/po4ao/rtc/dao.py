@@ -73,9 +73,24 @@ from ._mapped import MappedStream, struct_dtype
 from ._posix import FAST_SEMVALUE, Libc, Semaphore
 from .errors import StreamError
 
-__all__ = ["DaoStream", "stream_path", "semaphore_names", "layout", "MD_FIELDS", "FIFO_FIELDS", "KW_FIELDS",
-           "MD_SIZE", "MD_SIZE_CLASSIC", "KW_SIZE", "DATATYPES", "DEFAULT_DIR", "NB_SEM", "SEM_MAXVAL",
-           "FILE_MODE", "SEM_MODE"]
+__all__ = [
+    "DaoStream",
+    "stream_path",
+    "semaphore_names",
+    "layout",
+    "MD_FIELDS",
+    "FIFO_FIELDS",
+    "KW_FIELDS",
+    "MD_SIZE",
+    "MD_SIZE_CLASSIC",
+    "KW_SIZE",
+    "DATATYPES",
+    "DEFAULT_DIR",
+    "NB_SEM",
+    "SEM_MAXVAL",
+    "FILE_MODE",
+    "SEM_MODE",
+]
 
 DEFAULT_DIR = "/tmp"
 MD_SIZE = 4304
@@ -88,24 +103,56 @@ SEM_MAXVAL = 1
 NAME_LEN = 80
 
 MD_FIELDS: dict[str, tuple[int, str]] = {
-    "name": (0, "S80"), "naxis": (80, "u1"), "size": (84, "3u4"), "nelement": (96, "u8"), "atype": (104, "u1"),
-    "creation_time": (112, "f8"), "last_access": (120, "f8"), "atime": (128, "2i8"), "shared": (144, "u1"),
-    "status": (145, "u1"), "logflag": (146, "u1"), "sem": (148, "u2"), "cnt0": (152, "u8"), "cnt1": (160, "u8"),
-    "cnt2": (168, "u8"), "write": (176, "u1"), "NBkw": (178, "u2"), "lastPos": (180, "u4"), "lastNb": (184, "u4"),
-    "packetNb": (188, "u4"), "packetTotal": (192, "u4"), "lastNbArray": (200, "512u8"),
+    "name": (0, "S80"),
+    "naxis": (80, "u1"),
+    "size": (84, "3u4"),
+    "nelement": (96, "u8"),
+    "atype": (104, "u1"),
+    "creation_time": (112, "f8"),
+    "last_access": (120, "f8"),
+    "atime": (128, "2i8"),
+    "shared": (144, "u1"),
+    "status": (145, "u1"),
+    "logflag": (146, "u1"),
+    "sem": (148, "u2"),
+    "cnt0": (152, "u8"),
+    "cnt1": (160, "u8"),
+    "cnt2": (168, "u8"),
+    "write": (176, "u1"),
+    "NBkw": (178, "u2"),
+    "lastPos": (180, "u4"),
+    "lastNb": (184, "u4"),
+    "packetNb": (188, "u4"),
+    "packetTotal": (192, "u4"),
+    "lastNbArray": (200, "512u8"),
 }
 """``IMAGE_METADATA`` field -> (byte offset, numpy dtype), common to both generations."""
 
 FIFO_FIELDS: dict[str, tuple[int, str]] = {"fifo_size": (4296, "u4"), "fifo_last_written": (4300, "u4")}
 """The FIFO members (``"fifo"`` generation only; meaningful in the first record)."""
 
-KW_FIELDS: dict[str, tuple[int, str]] = {"name": (0, "S16"), "type": (16, "S1"), "value": (24, "S16"),
-                                         "comment": (40, "S80")}
+KW_FIELDS: dict[str, tuple[int, str]] = {
+    "name": (0, "S16"),
+    "type": (16, "S1"),
+    "value": (24, "S16"),
+    "comment": (40, "S80"),
+}
 """``IMAGE_KEYWORD`` field -> (byte offset, numpy dtype); ``value`` is a union (int64, double, char[16])."""
 
-DATATYPES: dict[int, np.dtype] = {1: np.dtype("u1"), 2: np.dtype("i1"), 3: np.dtype("u2"), 4: np.dtype("i2"),
-                                  5: np.dtype("u4"), 6: np.dtype("i4"), 7: np.dtype("u8"), 8: np.dtype("i8"),
-                                  9: np.dtype("f4"), 10: np.dtype("f8"), 11: np.dtype("c8"), 12: np.dtype("c16")}
+DATATYPES: dict[int, np.dtype] = {
+    1: np.dtype("u1"),
+    2: np.dtype("i1"),
+    3: np.dtype("u2"),
+    4: np.dtype("i2"),
+    5: np.dtype("u4"),
+    6: np.dtype("i4"),
+    7: np.dtype("u8"),
+    8: np.dtype("i8"),
+    9: np.dtype("f4"),
+    10: np.dtype("f8"),
+    11: np.dtype("c8"),
+    12: np.dtype("c16"),
+}
 """DAO ``_DATATYPE_*`` code -> numpy dtype."""
 
 _OFF_ATIME_NS = MD_FIELDS["atime"][0] + 8  # tsfixed.secondlong
@@ -198,16 +245,23 @@ def _sem_create(libc: Libc, stream: str, name: str, mode: int, force_mode: bool)
             pass
         except OSError as e:
             libc.sem_close(addr)
-            raise StreamError(f"DAO stream {stream!r}: cannot set the mode of semaphore {name} ({f}) to "
-                              f"{mode:o}: {e.strerror}") from e
+            raise StreamError(
+                f"DAO stream {stream!r}: cannot set the mode of semaphore {name} ({f}) to {mode:o}: {e.strerror}"
+            ) from e
     return addr
 
 
 def _layout_key(buf, generation: str) -> tuple:
     """What fixes a stream file's layout, from its first metadata record (in-place re-creation)."""
     md = np.ndarray((), _MD_DTYPE, buffer=buf, offset=0)
-    key = (int(md["naxis"]), tuple(int(x) for x in md["size"]), int(md["nelement"]), int(md["atype"]),
-           int(md["NBkw"]), int(md["sem"]))
+    key = (
+        int(md["naxis"]),
+        tuple(int(x) for x in md["size"]),
+        int(md["nelement"]),
+        int(md["atype"]),
+        int(md["NBkw"]),
+        int(md["sem"]),
+    )
     del md  # no view of the mapping outlives the call
     if generation == "fifo":
         key += (struct.unpack_from("<I", buf, _OFF_FIFO_SIZE)[0],)
@@ -277,7 +331,8 @@ class DaoStream(MappedStream):
             raise self._error(
                 f"file of {st.st_size} bytes: the DAO layout of its metadata needs {fifo['total']} "
                 f"({fifo_size} x {MD_SIZE}-byte records with the FIFO) or {classic['total']} (one {MD_SIZE_CLASSIC}-"
-                "byte record, before the FIFO); not an x86_64 Linux daoBase stream (packed, or another version?)")
+                "byte record, before the FIFO); not an x86_64 Linux daoBase stream (packed, or another version?)"
+            )
         self._size, self._ctime = st.st_size, ctime
         self.shape, self.dtype, self.generation, self.fifo_size = shape, dt, generation, int(fifo_size)
         self.layout, self.n_sem, self._nkw = lay, nsem, nkw
@@ -299,15 +354,20 @@ class DaoStream(MappedStream):
             if a is None:
                 for b in addrs:
                     self._libc.sem_close(b)
-                raise StreamError(f"DAO stream {self.name!r} ({self.path}): semaphore {nm} ({i} of {self.n_sem}) "
-                                  f"cannot be opened: {os.strerror(err)} (on Linux: /dev/shm/sem.{nm[1:]}; was the "
-                                  "stream created on this machine, by a running writer?)")
+                raise StreamError(
+                    f"DAO stream {self.name!r} ({self.path}): semaphore {nm} ({i} of {self.n_sem}) "
+                    f"cannot be opened: {os.strerror(err)} (on Linux: /dev/shm/sem.{nm[1:]}; was the "
+                    "stream created on this machine, by a running writer?)"
+                )
             addrs.append(a)
         self._sem_addrs = addrs
         self._semlog_addr, _ = _sem_open(self._libc, logname, create=False)  # optional, like daoBase's reader
         self._sems = [Semaphore(self._libc, a, f"{self.name}.sem[{i}] ({names[i]})") for i, a in enumerate(addrs)]
-        self._semlog = None if self._semlog_addr is None else Semaphore(self._libc, self._semlog_addr,
-                                                                        f"{self.name}.semlog ({logname})")
+        self._semlog = (
+            None
+            if self._semlog_addr is None
+            else Semaphore(self._libc, self._semlog_addr, f"{self.name}.semlog ({logname})")
+        )
         all_addrs = addrs + ([self._semlog_addr] if self._semlog_addr is not None else [])
         self._semvals = [ctypes.c_uint32.from_address(a) for a in all_addrs] if FAST_SEMVALUE else None
 
@@ -352,9 +412,18 @@ class DaoStream(MappedStream):
         return (shape[0], 1) if len(shape) == 1 else shape
 
     @classmethod
-    def create(cls, name: str, shape, dtype=np.float32, directory: str | os.PathLike | None = None,
-               n_sem: int = NB_SEM, n_keywords: int = 0, fifo_size: int = 1, generation: str = "fifo",
-               mode: int | None = None) -> DaoStream:
+    def create(
+        cls,
+        name: str,
+        shape,
+        dtype=np.float32,
+        directory: str | os.PathLike | None = None,
+        n_sem: int = NB_SEM,
+        n_keywords: int = 0,
+        fifo_size: int = 1,
+        generation: str = "fifo",
+        mode: int | None = None,
+    ) -> DaoStream:
         """Create (or replace) stream ``name`` like ``daoShmImageCreate_FIFO``.
 
         The semaphores are opened or created and emptied (those numbered ``n_sem`` to 99
@@ -422,8 +491,15 @@ class DaoStream(MappedStream):
             kw = np.ndarray((n_keywords,), _KW_DTYPE, buffer=mm, offset=lay["keywords"])
             kw["type"] = b"N"
 
-        cls._create_file(name, path, lay["total"], fill, mode, layout_of=lambda buf: _layout_key(buf, generation),
-                         write_flags=[k * md_size + MD_FIELDS["write"][0] for k in range(fifo_size)])
+        cls._create_file(
+            name,
+            path,
+            lay["total"],
+            fill,
+            mode,
+            layout_of=lambda buf: _layout_key(buf, generation),
+            write_flags=[k * md_size + MD_FIELDS["write"][0] for k in range(fifo_size)],
+        )
         return cls(path, _display_name(name), owner=True)
 
     # ---------------------------------------------------------------- metadata
@@ -528,14 +604,18 @@ class DaoStream(MappedStream):
         self._check()
         if index is not None:
             if not 0 <= int(index) < self.n_sem:
-                raise StreamError(f"DAO stream {self.name!r} ({self.path}): semaphore {index} requested, the stream "
-                                  f"has {self.n_sem} (0..{self.n_sem - 1})")
+                raise StreamError(
+                    f"DAO stream {self.name!r} ({self.path}): semaphore {index} requested, the stream "
+                    f"has {self.n_sem} (0..{self.n_sem - 1})"
+                )
             i = int(index)
         else:
             free = [j for j in range(self.n_sem - 1, -1, -1) if j not in self._claimed]
             if not free:
-                raise StreamError(f"DAO stream {self.name!r} ({self.path}): all {self.n_sem} semaphores already "
-                                  "handed out to readers of this process")
+                raise StreamError(
+                    f"DAO stream {self.name!r} ({self.path}): all {self.n_sem} semaphores already "
+                    "handed out to readers of this process"
+                )
             i = free[0]
         return self._claim(i)
 

@@ -51,10 +51,23 @@ def stream_names(prefix: str) -> dict:
     return {k: f"{prefix}_{k}" for k in ("residual", "dm", "metrics")}
 
 
-def run_emulator(scenario, *, seed: int = 0, directory=None, prefix: str = "po4ao", fmt: str = "vector",
-                 hz: float | None = None, frames: int | None = None, idle_timeout_s: float | None = None,
-                 bench_path=None, device="cpu", stop=None, log=None, spin_us: float = 0.0,
-                 port: str = "isio") -> dict:
+def run_emulator(
+    scenario,
+    *,
+    seed: int = 0,
+    directory=None,
+    prefix: str = "po4ao",
+    fmt: str = "vector",
+    hz: float | None = None,
+    frames: int | None = None,
+    idle_timeout_s: float | None = None,
+    bench_path=None,
+    device="cpu",
+    stop=None,
+    log=None,
+    spin_us: float = 0.0,
+    port: str = "isio",
+) -> dict:
     """Serve ``scenario`` on streams until stopped; returns the counters.
 
     Parameters
@@ -137,12 +150,29 @@ def run_emulator(scenario, *, seed: int = 0, directory=None, prefix: str = "po4a
         if bench_path is not None:
             modes = None
             if grid.modes is not None:  # the controlled modes: the bench's reconstructor sees no others
-                modes = grid.modes.detach().cpu().double().numpy()[:, :min(int(scenario.control.n_modes),
-                                                                           grid.modes.shape[1])]
-            write_bench(bench_path, residual=names["residual"], dm=names["dm"], metrics=names["metrics"],
-                        directory=directory, mask=mask, modes=modes, frame_rate_hz=grid.frame_rate_hz,
-                        stroke_nm=grid.stroke_nm, pitch_m=grid.pitch_m, residual_format=fmt, dm_format=fmt,
-                        spin_us=spin_us, port=port, clock="free" if hz else "lockstep")
+                modes = (
+                    grid.modes.detach()
+                    .cpu()
+                    .double()
+                    .numpy()[:, : min(int(scenario.control.n_modes), grid.modes.shape[1])]
+                )
+            write_bench(
+                bench_path,
+                residual=names["residual"],
+                dm=names["dm"],
+                metrics=names["metrics"],
+                directory=directory,
+                mask=mask,
+                modes=modes,
+                frame_rate_hz=grid.frame_rate_hz,
+                stroke_nm=grid.stroke_nm,
+                pitch_m=grid.pitch_m,
+                residual_format=fmt,
+                dm_format=fmt,
+                spin_us=spin_us,
+                port=port,
+                clock="free" if hz else "lockstep",
+            )
         row = np.zeros(len(METRIC_COLUMNS))
         out = np.zeros(shape, np.float32)
         cmd = torch.zeros((1, n, n), dtype=torch.float32)
@@ -153,15 +183,25 @@ def run_emulator(scenario, *, seed: int = 0, directory=None, prefix: str = "po4a
             flat = o.detach().cpu().numpy().reshape(-1)
             out.reshape(-1)[:] = flat[index] if fmt == "vector" else flat
             m = plant.metrics()
-            row[:] = (residual.cnt0 + 1, float(m["residual_rms_nm"][0]), float(m["open_loop_rms_nm"][0]),
-                      float(m["strehl"][0]), 0.0, zlib.crc32(out.tobytes()), late, reader.stats.dropped)
+            row[:] = (
+                residual.cnt0 + 1,
+                float(m["residual_rms_nm"][0]),
+                float(m["open_loop_rms_nm"][0]),
+                float(m["strehl"][0]),
+                0.0,
+                zlib.crc32(out.tobytes()),
+                late,
+                reader.stats.dropped,
+            )
             row[4] = time.perf_counter() - t0  # the bench's own work: command in -> frame ready (no stream I/O)
             metrics.write(row)
             residual.write(out)
 
         publish(plant.reset(seed), time.perf_counter())
-        log(f"bench-emulator: {scenario.name}, {n}x{n} actuators ({nv} valid), {fmt} {port} streams in {directory}, "
-            + (f"clock {hz:g} Hz" if hz else "lockstep"))
+        log(
+            f"bench-emulator: {scenario.name}, {n}x{n} actuators ({nv} valid), {fmt} {port} streams in {directory}, "
+            + (f"clock {hz:g} Hz" if hz else "lockstep")
+        )
         t_start = time.perf_counter()
         period = 1.0 / hz if hz else None
         k = 0
@@ -202,8 +242,13 @@ def run_emulator(scenario, *, seed: int = 0, directory=None, prefix: str = "po4a
             k += 1
         wall = time.perf_counter() - t_start
         st = reader.stats
-        return {"frames": k, "late_frames": late, "dm_dropped": st.dropped,
-                "dm_out_of_order": st.out_of_order, "wall_s": wall}
+        return {
+            "frames": k,
+            "late_frames": late,
+            "dm_dropped": st.dropped,
+            "dm_out_of_order": st.out_of_order,
+            "wall_s": wall,
+        }
     finally:
         for s in streams:
             s.destroy()
@@ -241,16 +286,35 @@ class EmulatorProcess:
 
     _count = 0
 
-    def __init__(self, scenario: str = "tiny", overrides=(), *, seed: int = 0, directory=None, port: str = "isio",
-                 prefix: str | None = None, fmt: str = "vector", hz: float | None = None, spin_us: float = 0.0,
-                 frames: int | None = None, idle_timeout_s: float | None = 60.0, threads: int = 1,
-                 startup_timeout_s: float = 120.0):
+    def __init__(
+        self,
+        scenario: str = "tiny",
+        overrides=(),
+        *,
+        seed: int = 0,
+        directory=None,
+        port: str = "isio",
+        prefix: str | None = None,
+        fmt: str = "vector",
+        hz: float | None = None,
+        spin_us: float = 0.0,
+        frames: int | None = None,
+        idle_timeout_s: float | None = 60.0,
+        threads: int = 1,
+        startup_timeout_s: float = 120.0,
+    ):
         if port not in PORTS:
             raise ValueError(f"port {port!r}: expected one of {', '.join(PORTS)}")
         EmulatorProcess._count += 1
         self.scenario, self.overrides, self.seed, self.port, self.fmt = scenario, list(overrides), seed, port, fmt
         self.prefix = prefix or ("po4ao" if port == "isio" else f"po4ao{os.getpid()}x{EmulatorProcess._count}")
-        self.hz, self.spin_us, self.frames, self.idle_timeout_s, self.threads = hz, spin_us, frames, idle_timeout_s, threads
+        self.hz, self.spin_us, self.frames, self.idle_timeout_s, self.threads = (
+            hz,
+            spin_us,
+            frames,
+            idle_timeout_s,
+            threads,
+        )
         self.startup_timeout_s = float(startup_timeout_s)
         self._own_dir = directory is None
         self.directory = Path(tempfile.mkdtemp(prefix="po4ao-emu-")) if directory is None else Path(directory)
@@ -262,10 +326,30 @@ class EmulatorProcess:
 
     def command(self) -> list[str]:
         """The ``po4ao bench-emulator`` command line."""
-        cmd = [sys.executable, "-m", "po4ao.cli", "bench-emulator", "--scenario", self.scenario, "--seed",
-               str(self.seed), "--dir", str(self.directory), "--write-bench", str(self.bench), "--format", self.fmt,
-               "--threads", str(self.threads), "--spin-us", str(self.spin_us), "--prefix", self.prefix,
-               "--port", self.port]
+        cmd = [
+            sys.executable,
+            "-m",
+            "po4ao.cli",
+            "bench-emulator",
+            "--scenario",
+            self.scenario,
+            "--seed",
+            str(self.seed),
+            "--dir",
+            str(self.directory),
+            "--write-bench",
+            str(self.bench),
+            "--format",
+            self.fmt,
+            "--threads",
+            str(self.threads),
+            "--spin-us",
+            str(self.spin_us),
+            "--prefix",
+            self.prefix,
+            "--port",
+            self.port,
+        ]
         if self.hz:
             cmd += ["--hz", str(self.hz)]
         if self.frames is not None:
@@ -313,8 +397,10 @@ class EmulatorProcess:
                     pass
             if time.monotonic() - t0 > self.startup_timeout_s:
                 self.stop()
-                raise RuntimeError(f"bench-emulator did not publish its first frame within {self.startup_timeout_s:g} s: "
-                                   f"{self.log_text()[-2000:]}")
+                raise RuntimeError(
+                    f"bench-emulator did not publish its first frame within {self.startup_timeout_s:g} s: "
+                    f"{self.log_text()[-2000:]}"
+                )
             time.sleep(0.02)
 
     @property
@@ -354,8 +440,8 @@ class EmulatorProcess:
             self._log.close()
             self._log = None
         if self.port == "dao":  # a killed emulator leaves its named semaphores behind
-            from .dao import semaphore_names, stream_path
             from ._posix import Libc
+            from .dao import semaphore_names, stream_path
 
             libc = Libc()
             for nm in self.names.values():

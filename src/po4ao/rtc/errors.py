@@ -40,8 +40,9 @@ def check_layout(stream, shape=None, dtype=None) -> None:
     dtype : numpy dtype-like, optional
     """
     if dtype is not None and np.dtype(dtype) != stream.dtype:
-        raise StreamMismatch(f"stream {stream.name!r} ({stream.path}): datatype {stream.dtype} found, "
-                             f"{np.dtype(dtype)} expected")
+        raise StreamMismatch(
+            f"stream {stream.name!r} ({stream.path}): datatype {stream.dtype} found, {np.dtype(dtype)} expected"
+        )
     if shape is not None:
         shape = tuple(int(s) for s in shape)
         found = tuple(stream.shape)

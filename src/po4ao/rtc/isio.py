@@ -46,8 +46,7 @@ from ._mapped import MappedStream, c_string, struct_dtype
 from ._posix import FAST_SEMVALUE, SEM_T_SIZE, Libc, Semaphore
 from .errors import StreamError
 
-__all__ = ["IsioStream", "shm_dir", "stream_path", "MD_FIELDS", "MD_SIZE", "KW_SIZE", "DATATYPES", "VERSION",
-           "layout"]
+__all__ = ["IsioStream", "shm_dir", "stream_path", "MD_FIELDS", "MD_SIZE", "KW_SIZE", "DATATYPES", "VERSION", "layout"]
 
 VERSION = "2.00"
 DEFAULT_DIR = "/milk/shm"
@@ -60,25 +59,64 @@ SEM_MAXVAL = 10
 MATH_DATA = 0x0002
 
 MD_FIELDS: dict[str, tuple[int, str]] = {
-    "version": (0, "S32"), "name": (32, "S80"), "naxis": (112, "u1"), "size": (116, "3u4"),
-    "nelement": (128, "u8"), "datatype": (136, "u1"), "imagetype": (144, "u8"),
-    "creationtime": (152, "2i8"), "lastaccesstime": (168, "2i8"), "atime": (184, "2i8"),
-    "writetime": (200, "2i8"), "creatorPID": (216, "i4"), "ownerPID": (220, "i4"), "shared": (224, "u1"),
-    "inode": (232, "u8"), "location": (240, "i1"), "status": (241, "u1"), "flag": (248, "u8"),
-    "logflag": (256, "u1"), "sem": (258, "u2"), "NBproctrace": (260, "u2"), "cnt0": (264, "u8"),
-    "cnt1": (272, "u8"), "cnt2": (280, "u8"), "write": (288, "u1"), "NBkw": (290, "u2"), "CBsize": (292, "u4"),
-    "CBindex": (296, "u4"), "CBcycle": (304, "u8"), "imdatamemsize": (312, "u8"), "cudaMemHandle": (320, "S64"),
+    "version": (0, "S32"),
+    "name": (32, "S80"),
+    "naxis": (112, "u1"),
+    "size": (116, "3u4"),
+    "nelement": (128, "u8"),
+    "datatype": (136, "u1"),
+    "imagetype": (144, "u8"),
+    "creationtime": (152, "2i8"),
+    "lastaccesstime": (168, "2i8"),
+    "atime": (184, "2i8"),
+    "writetime": (200, "2i8"),
+    "creatorPID": (216, "i4"),
+    "ownerPID": (220, "i4"),
+    "shared": (224, "u1"),
+    "inode": (232, "u8"),
+    "location": (240, "i1"),
+    "status": (241, "u1"),
+    "flag": (248, "u8"),
+    "logflag": (256, "u1"),
+    "sem": (258, "u2"),
+    "NBproctrace": (260, "u2"),
+    "cnt0": (264, "u8"),
+    "cnt1": (272, "u8"),
+    "cnt2": (280, "u8"),
+    "write": (288, "u1"),
+    "NBkw": (290, "u2"),
+    "CBsize": (292, "u4"),
+    "CBindex": (296, "u4"),
+    "CBcycle": (304, "u8"),
+    "imdatamemsize": (312, "u8"),
+    "cudaMemHandle": (320, "S64"),
 }
 """``IMAGE_METADATA`` field -> (byte offset, numpy dtype), x86_64 (``timespec`` = two int64)."""
 
-KW_FIELDS: dict[str, tuple[int, str]] = {"name": (0, "S16"), "type": (16, "S1"), "value": (24, "S16"),
-                                         "cnt": (40, "u8"), "comment": (48, "S80")}
+KW_FIELDS: dict[str, tuple[int, str]] = {
+    "name": (0, "S16"),
+    "type": (16, "S1"),
+    "value": (24, "S16"),
+    "cnt": (40, "u8"),
+    "comment": (48, "S80"),
+}
 """``IMAGE_KEYWORD`` field -> (byte offset, numpy dtype); ``value`` is a union (int64, double, char[16])."""
 
-DATATYPES: dict[int, np.dtype] = {1: np.dtype("u1"), 2: np.dtype("i1"), 3: np.dtype("u2"), 4: np.dtype("i2"),
-                                  5: np.dtype("u4"), 6: np.dtype("i4"), 7: np.dtype("u8"), 8: np.dtype("i8"),
-                                  9: np.dtype("f4"), 10: np.dtype("f8"), 11: np.dtype("c8"), 12: np.dtype("c16"),
-                                  13: np.dtype("f2")}
+DATATYPES: dict[int, np.dtype] = {
+    1: np.dtype("u1"),
+    2: np.dtype("i1"),
+    3: np.dtype("u2"),
+    4: np.dtype("i2"),
+    5: np.dtype("u4"),
+    6: np.dtype("i4"),
+    7: np.dtype("u8"),
+    8: np.dtype("i8"),
+    9: np.dtype("f4"),
+    10: np.dtype("f8"),
+    11: np.dtype("c8"),
+    12: np.dtype("c16"),
+    13: np.dtype("f2"),
+}
 """ISIO ``_DATATYPE_*`` code -> numpy dtype."""
 
 _OFF_ATIME = MD_FIELDS["atime"][0]
@@ -118,10 +156,19 @@ def layout(nbytes_data: int, nb_sem: int = NB_SEM, nb_kw: int = 0, nb_proctrace:
         ``sem``, ``NBkw``, ``NBproctrace`` of the metadata.
     """
     off, out = 0, {}
-    for block, size in (("metadata", MD_SIZE), ("data", nbytes_data), ("keywords", KW_SIZE * nb_kw),
-                        ("semaphores", SEM_T_SIZE * nb_sem), ("semlog", SEM_T_SIZE), ("semReadPID", 4 * nb_sem),
-                        ("semWritePID", 4 * nb_sem), ("semctrl", 4 * nb_sem), ("semstatus", 4 * nb_sem),
-                        ("proctrace", PROCTRACE_SIZE * nb_proctrace), ("cb_metadata", 0)):
+    for block, size in (
+        ("metadata", MD_SIZE),
+        ("data", nbytes_data),
+        ("keywords", KW_SIZE * nb_kw),
+        ("semaphores", SEM_T_SIZE * nb_sem),
+        ("semlog", SEM_T_SIZE),
+        ("semReadPID", 4 * nb_sem),
+        ("semWritePID", 4 * nb_sem),
+        ("semctrl", 4 * nb_sem),
+        ("semstatus", 4 * nb_sem),
+        ("proctrace", PROCTRACE_SIZE * nb_proctrace),
+        ("cb_metadata", 0),
+    ):
         out[block] = off
         off += _r8(size)
     out["total"] = off
@@ -174,14 +221,17 @@ class IsioStream(MappedStream):
         md = self._md = np.ndarray((), _MD_DTYPE, buffer=mm, offset=0)
         version = c_string(md["version"], "ascii")
         if version != VERSION:
-            raise self._error(f"ISIO version {version!r} found, {VERSION!r} expected "
-                              "(or the stream is still being created)")
+            raise self._error(
+                f"ISIO version {version!r} found, {VERSION!r} expected (or the stream is still being created)"
+            )
         naxis, size, code = int(md["naxis"]), [int(s) for s in md["size"]], int(md["datatype"])
         if code not in DATATYPES:
             raise self._error(f"unknown ISIO datatype {code}")
         if not 1 <= naxis <= 3 or int(md["location"]) != -1 or int(md["shared"]) != 1:
-            raise self._error(f"naxis={naxis}, location={int(md['location'])}, shared={int(md['shared'])}: "
-                              "only CPU shared-memory streams with 1-3 axes are supported")
+            raise self._error(
+                f"naxis={naxis}, location={int(md['location'])}, shared={int(md['shared'])}: "
+                "only CPU shared-memory streams with 1-3 axes are supported"
+            )
         if int(md["CBsize"]) or (int(md["imagetype"]) & 0xF000F) == 0x20001:
             raise self._error("circular-buffer streams are not supported")
         self.shape = tuple(reversed(size[:naxis]))
@@ -189,9 +239,11 @@ class IsioStream(MappedStream):
         nsem, nkw, ntrace = int(md["sem"]), int(md["NBkw"]), int(md["NBproctrace"])
         lay = layout(int(md["imdatamemsize"]), nsem, nkw, ntrace)
         if lay["total"] != st.st_size or int(md["imdatamemsize"]) != self.dtype.itemsize * int(md["nelement"]):
-            raise self._error(f"file of {st.st_size} bytes, the ISIO v{VERSION} layout of its metadata needs "
-                              f"{lay['total']} (not an x86_64 ImageStreamIO v2.00 stream, or built with DAO_COMPAT "
-                              "/ IMAGESTRUCT_WRITEHISTORY)")
+            raise self._error(
+                f"file of {st.st_size} bytes, the ISIO v{VERSION} layout of its metadata needs "
+                f"{lay['total']} (not an x86_64 ImageStreamIO v2.00 stream, or built with DAO_COMPAT "
+                "/ IMAGESTRUCT_WRITEHISTORY)"
+            )
         self.layout = lay
         self.n_sem = nsem
         self.data = np.ndarray(self.shape, self.dtype, buffer=mm, offset=lay["data"])
@@ -203,12 +255,17 @@ class IsioStream(MappedStream):
         self._times = (ctypes.c_int64 * 4).from_buffer(mm, _OFF_ATIME)
         self._anchor = ctypes.c_char.from_buffer(mm)  # base address for the semaphores
         base = ctypes.addressof(self._anchor)
-        self._sems = [Semaphore(self._libc, base + lay["semaphores"] + SEM_T_SIZE * i, f"{self.name}.sem[{i}]")
-                      for i in range(nsem)]
+        self._sems = [
+            Semaphore(self._libc, base + lay["semaphores"] + SEM_T_SIZE * i, f"{self.name}.sem[{i}]")
+            for i in range(nsem)
+        ]
         self._semlog = Semaphore(self._libc, base + lay["semlog"], f"{self.name}.semlog")
         # every value in one read (FAST_SEMVALUE), semlog's as the last
-        self._semvals = (np.ndarray((nsem + 1,), np.uint32, buffer=mm, offset=lay["semaphores"], strides=(SEM_T_SIZE,))
-                         if FAST_SEMVALUE else None)
+        self._semvals = (
+            np.ndarray((nsem + 1,), np.uint32, buffer=mm, offset=lay["semaphores"], strides=(SEM_T_SIZE,))
+            if FAST_SEMVALUE
+            else None
+        )
         self._pid = os.getpid()
 
     # ---------------------------------------------------------------- builders
@@ -237,8 +294,16 @@ class IsioStream(MappedStream):
         return cls._open_checked(stream_path(name, directory), name, shape, dtype)
 
     @classmethod
-    def create(cls, name: str, shape, dtype=np.float32, directory: str | os.PathLike | None = None,
-               n_sem: int = NB_SEM, n_keywords: int = 0, mode: int | None = None) -> IsioStream:
+    def create(
+        cls,
+        name: str,
+        shape,
+        dtype=np.float32,
+        directory: str | os.PathLike | None = None,
+        n_sem: int = NB_SEM,
+        n_keywords: int = 0,
+        mode: int | None = None,
+    ) -> IsioStream:
         """Create (or replace) stream ``name`` like ``ImageStreamIO_createIm``.
 
         An existing file of that name is replaced by a new file (a new inode), as
@@ -291,7 +356,7 @@ class IsioStream(MappedStream):
             base = ctypes.addressof(anchor)
             for i in range(n_sem):
                 Semaphore(libc, base + lay["semaphores"] + SEM_T_SIZE * i).init(0)
-            mm[0:len(VERSION)] = VERSION.encode()  # last: the stream is usable from here
+            mm[0 : len(VERSION)] = VERSION.encode()  # last: the stream is usable from here
 
         cls._create_file(name, path, lay["total"], fill, mode)
         return cls(path, name, owner=True)
@@ -335,11 +400,14 @@ class IsioStream(MappedStream):
         names = [bytes(k).split(b"\0")[0] for k in self._kw["name"]]
         types = [bytes(t) for t in self._kw["type"]]
         free = [i for i, t in enumerate(types) if t not in (b"L", b"D", b"S")]
-        i = next((j for j, (n, t) in enumerate(zip(names, types)) if n == key and t in (b"L", b"D", b"S")),
-                 free[0] if free else None)
+        i = next(
+            (j for j, (n, t) in enumerate(zip(names, types)) if n == key and t in (b"L", b"D", b"S")),
+            free[0] if free else None,
+        )
         if i is None:
-            raise StreamError(f"stream {self.name!r} ({self.path}): no free keyword slot for {name!r} "
-                              f"({len(types)} slots)")
+            raise StreamError(
+                f"stream {self.name!r} ({self.path}): no free keyword slot for {name!r} ({len(types)} slots)"
+            )
         if isinstance(value, bool) or isinstance(value, (int, np.integer)):
             t, raw = b"L", np.int64(value).tobytes()
         elif isinstance(value, (float, np.floating)):
@@ -402,8 +470,10 @@ class IsioStream(MappedStream):
         if not slots:
             slots = [i for i in range(self.n_sem) if not _pid_alive(int(rp[i])) and i not in self._claimed]
         if not slots:
-            raise StreamError(f"stream {self.name!r} ({self.path}): all {self.n_sem} semaphores are claimed by live "
-                              f"processes (semReadPID {list(map(int, rp))})")
+            raise StreamError(
+                f"stream {self.name!r} ({self.path}): all {self.n_sem} semaphores are claimed by live "
+                f"processes (semReadPID {list(map(int, rp))})"
+            )
         i = slots[0]
         rp[i] = pid
         return self._claim(i)

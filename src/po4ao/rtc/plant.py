@@ -120,8 +120,9 @@ class RTCPlant:
 
     def __init__(self, scenario=None, bench=None, device="cpu", record_timing: int = 0):
         if bench is None:
-            raise ValueError("backend 'rtc' needs a bench file: --bench bench.toml (make_plant(..., bench=...); "
-                             "see docs/rtc.md)")
+            raise ValueError(
+                "backend 'rtc' needs a bench file: --bench bench.toml (make_plant(..., bench=...); see docs/rtc.md)"
+            )
         b = bench if isinstance(bench, Bench) else load_bench(bench)
         if b.port not in PORTS:
             raise ValueError(f"bench {b.path}: streams.port {b.port!r} is not supported ({', '.join(PORTS)})")
@@ -129,8 +130,13 @@ class RTCPlant:
         self.clock = b.clock
         self.device = torch.device(device)
         modes = None if b.modes is None else torch.from_numpy(b.modes).to(torch.float32)
-        self.grid = ActuatorGrid(mask=torch.from_numpy(b.mask), pitch_m=b.pitch_m, frame_rate_hz=b.frame_rate_hz,
-                                 stroke_nm=b.stroke_nm, modes=modes)
+        self.grid = ActuatorGrid(
+            mask=torch.from_numpy(b.mask),
+            pitch_m=b.pitch_m,
+            frame_rate_hz=b.frame_rate_hz,
+            stroke_nm=b.stroke_nm,
+            modes=modes,
+        )
         n, nv = self.grid.n_act, self.grid.n_valid
         self._index = np.flatnonzero(b.mask.ravel())
         self._streams: list = []
@@ -186,8 +192,10 @@ class RTCPlant:
         self._streams.append(s)
         if s.dtype.kind != "f":
             s.close()
-            raise StreamMismatch(f"stream {name!r} ({s.path}): datatype {s.dtype} found, float32 or float64 expected "
-                                 f"(bench file {self.bench.path})")
+            raise StreamMismatch(
+                f"stream {name!r} ({s.path}): datatype {s.dtype} found, float32 or float64 expected "
+                f"(bench file {self.bench.path})"
+            )
         return s
 
     # ------------------------------------------------------------------ contract
@@ -344,7 +352,7 @@ class RTCPlant:
         if self.device.type != "cpu":
             t = t.to(self.device)
         keys = ("residual_rms_nm", "open_loop_rms_nm", "strehl")
-        return {k: t[j + 1:j + 2] for j, k in enumerate(keys) if j + 1 < t.shape[0]}
+        return {k: t[j + 1 : j + 2] for j, k in enumerate(keys) if j + 1 < t.shape[0]}
 
     # ------------------------------------------------------------------ public counters
     @property
@@ -374,9 +382,16 @@ class RTCPlant:
         """
         st = self.reader.stats
         iv = self._intervals
-        out = {"stale_frames": st.stale, "dropped_frames": st.dropped, "late_commands": self._late_commands,
-               "torn_frames": self.stats.torn, "timeouts": st.timeouts, "frame_intervals": iv[0],
-               "frame_interval_sum_s": iv[1], "frame_interval_sumsq_s2": iv[2]}
+        out = {
+            "stale_frames": st.stale,
+            "dropped_frames": st.dropped,
+            "late_commands": self._late_commands,
+            "torn_frames": self.stats.torn,
+            "timeouts": st.timeouts,
+            "frame_intervals": iv[0],
+            "frame_interval_sum_s": iv[1],
+            "frame_interval_sumsq_s2": iv[2],
+        }
         r = self._row
         if r.shape[0] > 7 and np.isfinite(r[6]) and np.isfinite(r[7]):
             out["late_frames"] = float(r[6])
@@ -431,8 +446,11 @@ class RTCPlant:
             copy, metrics row, conversion).
         """
         nc, nr = self._n_cmd, self._n_read
-        return {"end_to_end": self._lat[0, :nc] / 1e3, "write": self._lat[1, :nc] / 1e3,
-                "read": self._lat[2, :nr] / 1e3}
+        return {
+            "end_to_end": self._lat[0, :nc] / 1e3,
+            "write": self._lat[1, :nc] / 1e3,
+            "read": self._lat[2, :nr] / 1e3,
+        }
 
     # ------------------------------------------------------------------ helpers
     def _frame_stamp(self, cnt0: int) -> int | None:
@@ -463,9 +481,11 @@ class RTCPlant:
         if bad.any():
             what = f"non-finite observation in frame cnt0 {cnt0} ({v} at {where}, {int(bad.sum())} values in all)"
         else:
-            what = (f"observation beyond format.max_abs_residual = {self._max_abs:g} in frame cnt0 {cnt0} ({v:.4g} "
-                    f"normalised units, {v / b.sign / b.residual_scale:.4g} in stream units, at {where}; 0 "
-                    "disables the check)")
+            what = (
+                f"observation beyond format.max_abs_residual = {self._max_abs:g} in frame cnt0 {cnt0} ({v:.4g} "
+                f"normalised units, {v / b.sign / b.residual_scale:.4g} in stream units, at {where}; 0 "
+                "disables the check)"
+            )
         raise PipelineError(f"residual stream {s.name!r} ({s.path}): {what}: the loop stopped (bench file {b.path})")
 
     def _read_metrics(self, f) -> None:
@@ -504,7 +524,8 @@ class RTCPlant:
                     self._gone = self._gone or (
                         f"{role} stream {s.name!r} ({s.path}) was removed while po4ao was running and did not "
                         f"come back within streams.timeout_s = {self.bench.timeout_s:g} s (bench file "
-                        f"{self.bench.path}): the RTC stopped or re-created it elsewhere")
+                        f"{self.bench.path}): the RTC stopped or re-created it elsewhere"
+                    )
                     raise StreamNotFound(self._gone)
                 time.sleep(0.01)
             s.reopen(timeout_s=self.bench.timeout_s)
@@ -518,12 +539,23 @@ class RTCPlant:
     def describe(self) -> dict:
         """Bench file, streams and counters (for logs and run directories)."""
         st = self.reader.stats
-        return {"bench": self.bench.path, "residual": self.residual.path, "dm": self.dm.path,
-                "metrics": self.metrics_stream.path if self.metrics_stream else None,
-                "n_act": self.grid.n_act, "n_valid_act": self.grid.n_valid,
-                "n_modes": None if self.grid.modes is None else int(self.grid.modes.shape[1]),
-                "frames": st.frames, "dropped": st.dropped, "stale": st.stale, "out_of_order": st.out_of_order,
-                "torn": self.stats.torn, "timeouts": st.timeouts, "relinked": st.relinked, "pid": os.getpid()}
+        return {
+            "bench": self.bench.path,
+            "residual": self.residual.path,
+            "dm": self.dm.path,
+            "metrics": self.metrics_stream.path if self.metrics_stream else None,
+            "n_act": self.grid.n_act,
+            "n_valid_act": self.grid.n_valid,
+            "n_modes": None if self.grid.modes is None else int(self.grid.modes.shape[1]),
+            "frames": st.frames,
+            "dropped": st.dropped,
+            "stale": st.stale,
+            "out_of_order": st.out_of_order,
+            "torn": self.stats.torn,
+            "timeouts": st.timeouts,
+            "relinked": st.relinked,
+            "pid": os.getpid(),
+        }
 
     def close(self) -> None:
         """Unmap the streams (they stay: they belong to the RTC)."""

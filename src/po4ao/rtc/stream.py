@@ -40,8 +40,20 @@ import numpy as np
 
 from .errors import StreamError, StreamMismatch, StreamNotFound, StreamTimeout, check_layout
 
-__all__ = ["StreamError", "StreamNotFound", "StreamMismatch", "StreamTimeout", "Frame", "FrameReader",
-           "ReaderStats", "check_layout", "Stream", "open_stream", "create_stream", "PORTS"]
+__all__ = [
+    "StreamError",
+    "StreamNotFound",
+    "StreamMismatch",
+    "StreamTimeout",
+    "Frame",
+    "FrameReader",
+    "ReaderStats",
+    "check_layout",
+    "Stream",
+    "open_stream",
+    "create_stream",
+    "PORTS",
+]
 
 PORTS = ("isio", "dao")
 """Shared-memory stream formats: ImageStreamIO v2.00 (:mod:`po4ao.rtc.isio`) and DAO (:mod:`po4ao.rtc.dao`)."""
@@ -96,9 +108,11 @@ class Stream(Protocol):
 def _port(port: str):
     if port == "isio":
         from .isio import IsioStream
+
         return IsioStream
     if port == "dao":
         from .dao import DaoStream
+
         return DaoStream
     raise ValueError(f"stream port {port!r}: expected one of {', '.join(PORTS)}")
 
@@ -112,8 +126,7 @@ def open_stream(port: str, name: str, directory: str | os.PathLike | None = None
     return _port(port).open(name, directory, shape=shape, dtype=dtype)
 
 
-def create_stream(port: str, name: str, shape, dtype=np.float32, directory: str | os.PathLike | None = None,
-                  **kw):
+def create_stream(port: str, name: str, shape, dtype=np.float32, directory: str | os.PathLike | None = None, **kw):
     """Create (or replace) stream ``name`` of ``port``; ``kw`` go to the port's ``create``
     (``n_sem``, ``n_keywords``, ``mode``; DAO: ``fifo_size``, ``generation``)."""
     return _port(port).create(name, shape, dtype, directory, **kw)
@@ -194,8 +207,9 @@ class FrameReader:
         scheduler's wake-up latency at the price of a core (0: never spin).
     """
 
-    def __init__(self, stream, semaphore: int | None = None, poll_s: float = 0.05, fresh: bool = True,
-                 spin_s: float = 0.0):
+    def __init__(
+        self, stream, semaphore: int | None = None, poll_s: float = 0.05, fresh: bool = True, spin_s: float = 0.0
+    ):
         self.stream = stream
         self._sem_index = semaphore
         self.poll_s = float(poll_s)
@@ -283,9 +297,11 @@ class FrameReader:
             if left <= 0:
                 self.stats.timeouts += 1
                 pid = getattr(st, "creator_pid", None)
-                raise StreamTimeout(f"stream {st.name!r} ({st.path}) went silent: no new frame for "
-                                    f"{time.perf_counter() - t0:.3g} s (last cnt0 {last}"
-                                    + (f", writer PID {pid})" if pid is not None else ")"))
+                raise StreamTimeout(
+                    f"stream {st.name!r} ({st.path}) went silent: no new frame for "
+                    f"{time.perf_counter() - t0:.3g} s (last cnt0 {last}"
+                    + (f", writer PID {pid})" if pid is not None else ")")
+                )
             if not self._sem.wait(left):
                 if self._relink():
                     last = None

@@ -79,7 +79,6 @@ def fft_phase_screens(
     return screens * _RAD_TO_NM_500
 
 
-
 class ExtrusionOperator:
     """Conditional-Gaussian extrusion of a Von Kármán screen by one line (after Assémat et al. 2006).
 
@@ -192,9 +191,23 @@ class FrozenFlowAtmosphere:
         stream.  :attr:`kernel` is the one in use.
     """
 
-    def __init__(self, batch, n_px, dx, r0, L0, cn2_fractions, wind_speed_mps, wind_dir_deg,
-                 screen_size_m, dtype=torch.float32, device="cpu", identical_batch=False, screens="extruded",
-                 kernel="auto"):
+    def __init__(
+        self,
+        batch,
+        n_px,
+        dx,
+        r0,
+        L0,
+        cn2_fractions,
+        wind_speed_mps,
+        wind_dir_deg,
+        screen_size_m,
+        dtype=torch.float32,
+        device="cpu",
+        identical_batch=False,
+        screens="extruded",
+        kernel="auto",
+    ):
         if screens not in SCREEN_KINDS:
             raise ValueError(f"screens={screens!r}: must be one of {SCREEN_KINDS}")
         kernel = resolve_kernel(kernel)
@@ -236,8 +249,9 @@ class FrozenFlowAtmosphere:
             # torch views of the first k rows (k <= L: one line per layer and round), no allocation
             zb = torch.empty((self.n_layers, op.depth.size + n), dtype=torch.float32)
             xb = torch.empty((self.n_layers, n), dtype=torch.float32)
-            self._round_bufs = [None] + [(zb[:k].numpy(), zb[:k], xb[:k], xb[:k].numpy())
-                                         for k in range(1, self.n_layers + 1)]
+            self._round_bufs = [None] + [
+                (zb[:k].numpy(), zb[:k], xb[:k], xb[:k].numpy()) for k in range(1, self.n_layers + 1)
+            ]
             self._rngs = None
             # flat offsets (from a screen's [0, 0] in the buffer) of the stencil and of the new
             # line, for the four edges 2 * axis + (step > 0): x-, x+, y-, y+
@@ -275,8 +289,12 @@ class FrozenFlowAtmosphere:
         # one FFT screen at a time (peak memory of one, ~30 MB at 64 m / 8.7 cm), cropped at once
         # to the extruded screen: only the periodic kind keeps the whole screen
         keep = self.size if self.kind == "periodic" else self.n_ext
-        scr = torch.stack([fft_phase_screens(1, self.size, self.dx, self.r0, self.L0, generator)[0, :keep, :keep]
-                           for _ in range(nb * self.n_layers)]).view(nb, self.n_layers, keep, keep)
+        scr = torch.stack(
+            [
+                fft_phase_screens(1, self.size, self.dx, self.r0, self.L0, generator)[0, :keep, :keep]
+                for _ in range(nb * self.n_layers)
+            ]
+        ).view(nb, self.n_layers, keep, keep)
         scr = scr * torch.from_numpy(np.sqrt(self.fractions)).view(1, -1, 1, 1)  # r0_l = r0 f_l^{-3/5}
         n1 = self.n_px + 1
         if self.kind == "periodic":
@@ -337,8 +355,14 @@ class FrozenFlowAtmosphere:
                 if abs(dy) > 2 * n:
                     c[1] += dy - (2 * n if dy > 0 else -2 * n)
             # more steps than a buffer has room for: in parts
-            self._extrude(np.array([[c[0] + max(-room, min(room, tx - c[0])), c[1] + max(-room, min(room, ty - c[1]))]
-                                    for (tx, ty), c in zip(target, corner)]))
+            self._extrude(
+                np.array(
+                    [
+                        [c[0] + max(-room, min(room, tx - c[0])), c[1] + max(-room, min(room, ty - c[1]))]
+                        for (tx, ty), c in zip(target, corner)
+                    ]
+                )
+            )
             return self._extrude(target)
         lines = []  # (round, layer, edge 2 * axis + (step > 0), flat index of the screen's [0, 0] before the step)
         for l, (dx, dy) in enumerate(steps):
@@ -480,8 +504,9 @@ class FrozenFlowAtmosphere:
                 win4[:, l] = scr[:, l, y : y + n1, x : x + n1]
             win = self._win if cpu else self._win.to(self.device)
         else:
-            self._win[..., : n1 * n1].view(nb, self.n_layers, n1, n1).copy_(torch.stack(
-                [self.screens[:, l, y : y + n1, x : x + n1] for l, (x, y) in enumerate(i0)], dim=1))
+            self._win[..., : n1 * n1].view(nb, self.n_layers, n1, n1).copy_(
+                torch.stack([self.screens[:, l, y : y + n1, x : x + n1] for l, (x, y) in enumerate(i0)], dim=1)
+            )
             win = self._win
         if out is None:
             out = torch.empty((self.batch, n, n1), dtype=self.dtype, device=self.device)
@@ -508,8 +533,9 @@ class FrozenFlowAtmosphere:
         """
         g, room = self.guard, self.buf_side - self.n_ext
         target, frac = self._target, self._frac
-        total = self._kern.atmosphere_plan(self._neg_velocity, t * wind_scale, self.dx, g, room, self._corner,
-                                           target, frac)
+        total = self._kern.atmosphere_plan(
+            self._neg_velocity, t * wind_scale, self.dx, g, room, self._corner, target, frac
+        )
         if total < 0:
             self._extrude(target.copy())  # a jump beyond the buffer: in parts, as the numpy path does
             total = 0
@@ -523,9 +549,23 @@ class FrozenFlowAtmosphere:
             out = torch.empty((self.batch, n_px, n_px + 1), dtype=self.dtype)
         elif not out.is_contiguous():
             raise ValueError("phase(out=...): out must be a contiguous (batch, n_px, n_px + 1) tensor")
-        self._kern.atmosphere_frame(self._flat, self._origin, self._corner, target, self._AB_np, self._zw_off,
-                                    self._sqrt_f, noise, self.buf_side, n, self._n_z, g, frac, n_px,
-                                    out.numpy().reshape(self.batch, -1))
+        self._kern.atmosphere_frame(
+            self._flat,
+            self._origin,
+            self._corner,
+            target,
+            self._AB_np,
+            self._zw_off,
+            self._sqrt_f,
+            noise,
+            self.buf_side,
+            n,
+            self._n_z,
+            g,
+            frac,
+            n_px,
+            out.numpy().reshape(self.batch, -1),
+        )
         if nb != self.batch:  # the systems share their screens
             out[nb:] = out[:1]
         return out[..., :n_px]
@@ -540,8 +580,11 @@ class FrozenFlowAtmosphere:
         if self.kind == "periodic" or self.screens is None:
             return None
         scr, corner = self.screen()
-        return {"screens": scr, "corner": torch.from_numpy(corner),
-                "generators": [r.bit_generator.state for r in self._rngs]}
+        return {
+            "screens": scr,
+            "corner": torch.from_numpy(corner),
+            "generators": [r.bit_generator.state for r in self._rngs],
+        }
 
     def set_state(self, state: dict | None) -> None:
         """Restore :meth:`get_state` after :meth:`reset` (same configuration)."""
@@ -550,8 +593,9 @@ class FrozenFlowAtmosphere:
         scr = state["screens"]
         n = self.n_ext
         if tuple(scr.shape) != (self._nb, self.n_layers, n, n):
-            raise ValueError(f"atmosphere state has screens of shape {tuple(scr.shape)}, "
-                             f"expected {(self._nb, self.n_layers, n, n)}")
+            raise ValueError(
+                f"atmosphere state has screens of shape {tuple(scr.shape)}, expected {(self._nb, self.n_layers, n, n)}"
+            )
         self._np_screens[...] = 0.0
         self._np_screens[:, :, :n, :n] = scr.float().numpy()
         self._origin = [[0, 0] for _ in range(self.n_layers)]

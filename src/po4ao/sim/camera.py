@@ -145,10 +145,20 @@ class ScienceCamera:
         Systems in the exposure (set by the first :meth:`add`).
     """
 
-    def __init__(self, pupil, wavelength_nm: float = 1650.0, sampling: float = 3.0, coronagraph: str = "none",
-                 every: int = 1, mask_radius_lambda_over_d: float = 2.0, lyot_stop: float = 0.85,
-                 field_lambda_over_d: float | None = None, pupil_diameter_px: float | None = None,
-                 control_radius_lambda_over_d: float | None = None, frame_rate_hz: float | None = None):
+    def __init__(
+        self,
+        pupil,
+        wavelength_nm: float = 1650.0,
+        sampling: float = 3.0,
+        coronagraph: str = "none",
+        every: int = 1,
+        mask_radius_lambda_over_d: float = 2.0,
+        lyot_stop: float = 0.85,
+        field_lambda_over_d: float | None = None,
+        pupil_diameter_px: float | None = None,
+        control_radius_lambda_over_d: float | None = None,
+        frame_rate_hz: float | None = None,
+    ):
         pupil = np.asarray(pupil.cpu() if isinstance(pupil, torch.Tensor) else pupil).astype(bool)
         if pupil.ndim != 2 or pupil.shape[0] != pupil.shape[1]:
             raise ValueError(f"pupil must be a square (n, n) array, got shape {pupil.shape}")
@@ -204,13 +214,16 @@ class ScienceCamera:
         self.clear()
 
     @classmethod
-    def for_system(cls, system, **kwargs) -> "ScienceCamera":
+    def for_system(cls, system, **kwargs) -> ScienceCamera:
         """A camera on ``system``'s pupil at its science wavelength, with its control radius and frame rate.
 
         ``kwargs`` are passed to the constructor and override these.
         """
-        kw = dict(wavelength_nm=system.scenario.science.wavelength_nm,
-                  control_radius_lambda_over_d=control_radius(system), frame_rate_hz=system.frame_rate)
+        kw = dict(
+            wavelength_nm=system.scenario.science.wavelength_nm,
+            control_radius_lambda_over_d=control_radius(system),
+            frame_rate_hz=system.frame_rate,
+        )
         kw.update(kwargs)
         return cls(system.pupil, **kw)
 
@@ -227,8 +240,12 @@ class ScienceCamera:
         key = (str(device), cdtype)
         if key not in self._t:
             rdtype = torch.float64 if cdtype == torch.complex128 else torch.float32
-            d = {"pupil": torch.from_numpy(self.pupil).to(device), "stop": torch.from_numpy(self._stop).to(device),
-                 "k": 2 * math.pi / self.wavelength_nm, "rdtype": rdtype}
+            d = {
+                "pupil": torch.from_numpy(self.pupil).to(device),
+                "stop": torch.from_numpy(self._stop).to(device),
+                "k": 2 * math.pi / self.wavelength_nm,
+                "rdtype": rdtype,
+            }
             if self.coronagraph == "lyot":
                 d["A"] = torch.from_numpy(self._mft).to(device, cdtype)
                 d["AT"] = d["A"].T.contiguous()
@@ -260,8 +277,9 @@ class ScienceCamera:
         """
         opd = residual_opd if residual_opd.dim() == 3 else residual_opd.unsqueeze(0)
         if tuple(opd.shape[-2:]) != (self.n, self.n):
-            raise ValueError(f"residual OPD has shape {tuple(opd.shape)}, the camera's pupil grid is "
-                             f"({self.n}, {self.n})")
+            raise ValueError(
+                f"residual OPD has shape {tuple(opd.shape)}, the camera's pupil grid is ({self.n}, {self.n})"
+            )
         cdtype = torch.complex128 if opd.dtype == torch.float64 else torch.complex64
         c = self._const(opd.device, cdtype)
         phase = opd.to(c["rdtype"]) * c["k"]
@@ -291,8 +309,9 @@ class ScienceCamera:
         if self.batch is None:
             self.batch = b
         elif b != self.batch:
-            raise ValueError(f"batch changed within an exposure: {b} systems, the exposure has {self.batch} "
-                             "(call clear() first)")
+            raise ValueError(
+                f"batch changed within an exposure: {b} systems, the exposure has {self.batch} (call clear() first)"
+            )
         take = self.frames % self.every == 0
         self.frames += 1
         if not take:
@@ -371,8 +390,9 @@ class ScienceCamera:
         i = np.arange(n_img) - self.centre
         return np.hypot(i[:, None], i[None, :]) / self.sampling
 
-    def contrast_curve(self, bin_width: float | None = None, normalization: str = "exposure"
-                       ) -> tuple[np.ndarray, np.ndarray]:
+    def contrast_curve(
+        self, bin_width: float | None = None, normalization: str = "exposure"
+    ) -> tuple[np.ndarray, np.ndarray]:
         """Azimuthally averaged contrast of the exposure.
 
         Parameters
@@ -448,8 +468,15 @@ class ScienceCamera:
                 h["STREHL"] = (float(s[0]), "on-axis unmasked / diffraction-limited peak")
         return h
 
-    def save_fits(self, path, header_extra: dict | None = None, *, controller: str | None = None,
-                  episodes: tuple[int, int] | None = None, overwrite: bool = False) -> Path:
+    def save_fits(
+        self,
+        path,
+        header_extra: dict | None = None,
+        *,
+        controller: str | None = None,
+        episodes: tuple[int, int] | None = None,
+        overwrite: bool = False,
+    ) -> Path:
         """Write the exposure to a FITS file (written to a temporary file, then renamed).
 
         HDUs: ``PRIMARY`` the image (:meth:`psf` "peak"; ``(n_img, n_img)`` for one system,
@@ -498,8 +525,10 @@ class ScienceCamera:
             u = self.unmasked_psf()
             hdus.append(fits.ImageHDU((u[0] if squeeze else u).astype(np.float32), name="UNMASKED"))
         r, c = self.contrast_curve()
-        cols = [fits.Column(name="RADIUS", format="D", unit="lambda/D", array=r),
-                fits.Column(name="CONTRAST", format=f"{c.shape[0]}D", array=np.ascontiguousarray(c.T))]
+        cols = [
+            fits.Column(name="RADIUS", format="D", unit="lambda/D", array=r),
+            fits.Column(name="CONTRAST", format=f"{c.shape[0]}D", array=np.ascontiguousarray(c.T)),
+        ]
         hdus.append(fits.BinTableHDU.from_columns(cols, name="CONTRAST"))
         tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
         try:
@@ -523,8 +552,11 @@ def read_fits(path) -> dict:
     from astropy.io import fits
 
     with fits.open(path) as f:
-        out = {"psf": np.array(f[0].data), "header": f[0].header.copy(),
-               "unmasked": np.array(f["UNMASKED"].data) if "UNMASKED" in f else None}
+        out = {
+            "psf": np.array(f[0].data),
+            "header": f[0].header.copy(),
+            "unmasked": np.array(f["UNMASKED"].data) if "UNMASKED" in f else None,
+        }
         t = f["CONTRAST"].data
         out["radius"] = np.array(t["RADIUS"])
         c = np.array(t["CONTRAST"])

@@ -51,9 +51,18 @@ import torch.nn.functional as F
 from ..config import ConfigError
 
 __all__ = [
-    "CACHE_VERSION", "cache_dir", "cache_path", "stage1_scenario", "FirstStage", "simulate_first_stage",
-    "load_or_build_residuals", "load_or_build_calibration", "ReplayDisturbance", "replay_disturbance",
-    "LiveCascade", "make_disturbance",
+    "CACHE_VERSION",
+    "cache_dir",
+    "cache_path",
+    "stage1_scenario",
+    "FirstStage",
+    "simulate_first_stage",
+    "load_or_build_residuals",
+    "load_or_build_calibration",
+    "ReplayDisturbance",
+    "replay_disturbance",
+    "LiveCascade",
+    "make_disturbance",
 ]
 
 CACHE_VERSION = 2
@@ -159,8 +168,13 @@ class FirstStage:
             while self._pending and self._pending[0][0] <= k:
                 self._applied = self._pending.pop(0)[1]
             res = sys1.atmosphere.phase(k / self.rate, self.wind_scale) - sys1.dm_phase(self._applied)
-            r = F.interpolate(res.unsqueeze(1), size=(self.n_px_out, self.n_px_out), mode="bilinear",
-                              align_corners=False, antialias=True)[:, 0]
+            r = F.interpolate(
+                res.unsqueeze(1),
+                size=(self.n_px_out, self.n_px_out),
+                mode="bilinear",
+                align_corners=False,
+                antialias=True,
+            )[:, 0]
             r = r - (r.reshape(r.shape[0], -1) @ self._w_out).view(-1, 1, 1)
             sl = sys1.slopes(res)
             self._s_acc = sl if k % 2 == 0 else 0.5 * (self._s_acc + sl)
@@ -177,9 +191,15 @@ class FirstStage:
 
     def get_state(self) -> dict:
         """State to continue bit-identically after :meth:`set_state`."""
-        return {"system": self.system.get_state(), "k": self.k, "v": self._v.clone(),
-                "applied": self._applied.clone(), "pending": [(int(t), c.clone()) for t, c in self._pending],
-                "s_acc": None if self._s_acc is None else self._s_acc.clone(), "noise": self._gen.get_state()}
+        return {
+            "system": self.system.get_state(),
+            "k": self.k,
+            "v": self._v.clone(),
+            "applied": self._applied.clone(),
+            "pending": [(int(t), c.clone()) for t, c in self._pending],
+            "s_acc": None if self._s_acc is None else self._s_acc.clone(),
+            "noise": self._gen.get_state(),
+        }
 
     def set_state(self, d: dict) -> None:
         """Restore :meth:`get_state`."""
@@ -264,8 +284,9 @@ class LiveCascade:
         Where and how :meth:`phase` returns the OPD.
     """
 
-    def __init__(self, scenario, n_px: int, batch: int = 1, identical_batch: bool = False, device="cpu",
-                 dtype=torch.float32):
+    def __init__(
+        self, scenario, n_px: int, batch: int = 1, identical_batch: bool = False, device="cpu", dtype=torch.float32
+    ):
         self.batch = int(batch)
         self._nb = 1 if identical_batch else self.batch
         self.stage = FirstStage(scenario, n_px, batch=self._nb, calibration=load_or_build_calibration(scenario))
@@ -288,8 +309,10 @@ class LiveCascade:
             raise RuntimeError("LiveCascade.reset(generator) must be called first")
         k = self._t0 + int(round(t_s * self.frame_rate))
         if k < self.stage.k - 1:
-            raise RuntimeError(f"LiveCascade.phase: time runs forward only (tick {k - self._t0} requested, "
-                               f"{self.stage.k - 1 - self._t0} already passed)")
+            raise RuntimeError(
+                f"LiveCascade.phase: time runs forward only (tick {k - self._t0} requested, "
+                f"{self.stage.k - 1 - self._t0} already passed)"
+            )
         while self.stage.k - 1 < k:
             self._cur = self.stage.tick()
         f = self._cur.to(self.device, self.dtype)
@@ -305,8 +328,15 @@ class LiveCascade:
         self._t0, self._cur = int(d["t0"]), d["cur"].clone()
 
 
-def make_disturbance(scenario, n_px: int, batch: int = 1, identical_batch: bool = False, device="cpu",
-                     dtype=torch.float32, progress: bool = True):
+def make_disturbance(
+    scenario,
+    n_px: int,
+    batch: int = 1,
+    identical_batch: bool = False,
+    device="cpu",
+    dtype=torch.float32,
+    progress: bool = True,
+):
     """The second stage's disturbance for ``scenario.cascade.mode``: :class:`LiveCascade` or a replay."""
     if scenario.cascade is None:
         raise ConfigError("cascade", f"scenario {scenario.name!r} has no cascade section")
@@ -337,8 +367,15 @@ def load_or_build_residuals(scenario, n_px_out: int, progress: bool = True) -> t
     frames = simulate_first_stage(scenario, n_px_out, progress=progress)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(f".tmp{os.getpid()}")
-    torch.save({"params_json": json.dumps(params, sort_keys=True), "frames": frames,
-                "frame_rate_hz": 2 * scenario.cascade.frame_rate_hz, "units": "nm OPD, piston removed"}, tmp)
+    torch.save(
+        {
+            "params_json": json.dumps(params, sort_keys=True),
+            "frames": frames,
+            "frame_rate_hz": 2 * scenario.cascade.frame_rate_hz,
+            "units": "nm OPD, piston removed",
+        },
+        tmp,
+    )
     os.replace(tmp, path)
     return frames, path
 
@@ -350,8 +387,7 @@ class ReplayDisturbance:
     and seed); ``wind_scale`` is ignored (the first stage fixed the wind).
     """
 
-    def __init__(self, frames: torch.Tensor, frame_rate_hz: float, batch: int = 1, device="cpu",
-                 dtype=torch.float32):
+    def __init__(self, frames: torch.Tensor, frame_rate_hz: float, batch: int = 1, device="cpu", dtype=torch.float32):
         self.frames = frames.to(device)
         self.frame_rate = float(frame_rate_hz)
         self.batch = int(batch)
@@ -368,8 +404,9 @@ class ReplayDisturbance:
         return f.unsqueeze(0).expand(self.batch, -1, -1).contiguous()
 
 
-def replay_disturbance(scenario, n_px: int, batch: int = 1, device="cpu", dtype=torch.float32,
-                       progress: bool = True) -> ReplayDisturbance:
+def replay_disturbance(
+    scenario, n_px: int, batch: int = 1, device="cpu", dtype=torch.float32, progress: bool = True
+) -> ReplayDisturbance:
     """The second stage's disturbance: the cached first-stage residuals, replayed.
 
     Parameters

@@ -42,8 +42,12 @@ def load():
         ns = _build()
         _warm(ns)
     except Exception as e:  # an incompatible numba/LLVM: the torch path still works
-        warnings.warn(f"po4ao.sim.kernels: numba could not compile the simulator's frame "
-                      f"({type(e).__name__}: {e}); using the torch path", RuntimeWarning, stacklevel=2)
+        warnings.warn(
+            f"po4ao.sim.kernels: numba could not compile the simulator's frame "
+            f"({type(e).__name__}: {e}); using the torch path",
+            RuntimeWarning,
+            stacklevel=2,
+        )
         return None
     return ns
 
@@ -57,16 +61,44 @@ def _warm(ns) -> None:
     target, frac = np.zeros((1, 2), dtype=i64), np.zeros((1, 2))
     ns.atmosphere_plan(np.ones((1, 2)), 0.0, 1.0, 1, 2, corner, target, frac)
     # one layer, a 4 x 4 buffer, lines of 2, a 1-pixel pupil; no step (target == corner)
-    ns.atmosphere_frame(np.zeros((1, 16), dtype=f32), np.zeros((1, 2), dtype=i64), corner, corner.copy(),
-                        np.zeros((3, 2), dtype=f32), np.zeros((4, 3), dtype=i64), np.ones(1, dtype=f32),
-                        np.zeros((1, 0, 2), dtype=f32), 4, 2, 1, 1, frac, 1, np.zeros((1, 2), dtype=f32))
+    ns.atmosphere_frame(
+        np.zeros((1, 16), dtype=f32),
+        np.zeros((1, 2), dtype=i64),
+        corner,
+        corner.copy(),
+        np.zeros((3, 2), dtype=f32),
+        np.zeros((4, 3), dtype=i64),
+        np.ones(1, dtype=f32),
+        np.zeros((1, 0, 2), dtype=f32),
+        4,
+        2,
+        1,
+        1,
+        frac,
+        1,
+        np.zeros((1, 2), dtype=f32),
+    )
     # a 1-pixel pupil (rows padded to 2), one actuator, one slope
     for slopes in (np.zeros((0, 0), dtype=f32), np.zeros((1, 1), dtype=f32)):
-        ns.measure_frame(np.ones((1, 2), dtype=f32), np.ones((1, 1, 1), dtype=f32), np.ones((1, 1), dtype=f32),
-                         np.ones((1, 2), dtype=f32), np.array([0, 1], dtype=i64), np.zeros(1, dtype=i64),
-                         np.ones(1, dtype=f32), np.zeros((1, 1), dtype=f32), 1.0, np.ones((1, 1), dtype=f32),
-                         np.zeros(1, dtype=i64), np.array([1.0, 0.0], dtype=f32), 1.0, np.zeros((1, 2), dtype=f32),
-                         np.zeros((1, 1), dtype=f32), slopes, np.zeros((1, 3), dtype=f32))
+        ns.measure_frame(
+            np.ones((1, 2), dtype=f32),
+            np.ones((1, 1, 1), dtype=f32),
+            np.ones((1, 1), dtype=f32),
+            np.ones((1, 2), dtype=f32),
+            np.array([0, 1], dtype=i64),
+            np.zeros(1, dtype=i64),
+            np.ones(1, dtype=f32),
+            np.zeros((1, 1), dtype=f32),
+            1.0,
+            np.ones((1, 1), dtype=f32),
+            np.zeros(1, dtype=i64),
+            np.array([1.0, 0.0], dtype=f32),
+            1.0,
+            np.zeros((1, 2), dtype=f32),
+            np.zeros((1, 1), dtype=f32),
+            slopes,
+            np.zeros((1, 3), dtype=f32),
+        )
 
 
 def resolve(kernel: str) -> str:
@@ -83,8 +115,9 @@ def resolve(kernel: str) -> str:
         return "torch"
     if load() is None:
         if kernel == "numba":
-            raise ValueError("kernel='numba': numba is not importable (pip install 'po4ao[fast]'), "
-                             "or PO4AO_NO_NUMBA is set")
+            raise ValueError(
+                "kernel='numba': numba is not importable (pip install 'po4ao[fast]'), or PO4AO_NO_NUMBA is set"
+            )
         return "torch"
     return "numba"
 
@@ -117,8 +150,7 @@ def _build():
         return total if fits else -1
 
     @jit
-    def atmosphere_frame(flat, origin, corner, target, ab, zw_off, sqrt_f, noise, m, n, nz, guard,
-                         frac, n_px, out):
+    def atmosphere_frame(flat, origin, corner, target, ab, zw_off, sqrt_f, noise, m, n, nz, guard, frac, n_px, out):
         """Extrude every layer to ``target``, then sample the pupil into ``out``.
 
         flat (nb, L*m*m) f32 screens; origin, corner, target (L, 2) int64 (origin and corner
@@ -155,10 +187,10 @@ def _build():
                         fb = flat[b]
                         for i in range(n):
                             r = l * mm + (y0 + i) * m + x0
-                            block[i, :] = fb[r: r + n]
+                            block[i, :] = fb[r : r + n]
                         for i in range(n):
                             r = l * mm + (y1 + i) * m + x1
-                            fb[r: r + n] = block[i, :]
+                            fb[r : r + n] = block[i, :]
             b0 = l * mm + origin[l, 1] * m + origin[l, 0]
             if dx != 0:
                 e, s = (1, 1) if dx > 0 else (0, -1)
@@ -232,15 +264,16 @@ def _build():
                 w3 = np.float32(fx * fy)
                 s0 = l * mm + (origin[l, 1] + guard) * m + origin[l, 0] + guard
                 for i in range(n_px):
-                    a = fb[s0 + i * m: s0 + i * m + n1]
-                    c = fb[s0 + (i + 1) * m: s0 + (i + 1) * m + n1]
-                    o = ob[i * n1: i * n1 + n_px]
+                    a = fb[s0 + i * m : s0 + i * m + n1]
+                    c = fb[s0 + (i + 1) * m : s0 + (i + 1) * m + n1]
+                    o = ob[i * n1 : i * n1 + n_px]
                     for j in range(n_px):
                         o[j] += w0 * a[j] + w1 * a[j + 1] + w2 * c[j] + w3 * c[j + 1]
 
     @jit
-    def measure_frame(atm, v, gy, gxt, crow, col, val, noise, noise_nm, rec, rec_cols, w, k_strehl,
-                      res, obs, slopes, metrics):
+    def measure_frame(
+        atm, v, gy, gxt, crow, col, val, noise, noise_nm, rec, rec_cols, w, k_strehl, res, obs, slopes, metrics
+    ):
         """One frame's residual, slopes, noise, reconstruction and metrics.
 
         atm (nb, n_px*(n_px+1)) f32 disturbance OPD, rows padded by one column; v (nb, n_act,
@@ -271,8 +304,8 @@ def _build():
                     gk, vk = g[k], vb[k]
                     for j in range(n_act):
                         t[j] += gk * vk[j]
-                r = rb[i * n1: (i + 1) * n1]
-                r[:] = ab[i * n1: (i + 1) * n1]
+                r = rb[i * n1 : (i + 1) * n1]
+                r[:] = ab[i * n1 : (i + 1) * n1]
                 k = 0
                 while k + 4 <= n_act:
                     t0, t1, t2, t3 = t[k], t[k + 1], t[k + 2], t[k + 3]
@@ -330,5 +363,6 @@ def _build():
             metrics[b, 1] = np.sqrt(var_a)
             metrics[b, 2] = np.exp(-k_strehl * var_r)
 
-    return types.SimpleNamespace(atmosphere_plan=atmosphere_plan, atmosphere_frame=atmosphere_frame,
-                                 measure_frame=measure_frame)
+    return types.SimpleNamespace(
+        atmosphere_plan=atmosphere_plan, atmosphere_frame=atmosphere_frame, measure_frame=measure_frame
+    )

@@ -113,15 +113,21 @@ class AtmosphereConfig:
         check(self.L0_m > 0, f"{key}.L0_m", f"must be > 0, got {self.L0_m}")
         check(n >= 1, f"{key}.cn2_fractions", "needs at least one layer")
         check(all(c >= 0 for c in self.cn2_fractions), f"{key}.cn2_fractions", "fractions must be >= 0")
-        check(abs(sum(self.cn2_fractions) - 1) < 1e-3, f"{key}.cn2_fractions",
-              f"must sum to 1, sums to {sum(self.cn2_fractions):.4f}")
+        check(
+            abs(sum(self.cn2_fractions) - 1) < 1e-3,
+            f"{key}.cn2_fractions",
+            f"must sum to 1, sums to {sum(self.cn2_fractions):.4f}",
+        )
         check(len(self.wind_speed_mps) == n, f"{key}.wind_speed_mps", f"needs {n} values (one per layer)")
         check(len(self.wind_dir_deg) == n, f"{key}.wind_dir_deg", f"needs {n} values (one per layer)")
         check(all(v >= 0 for v in self.wind_speed_mps), f"{key}.wind_speed_mps", "speeds must be >= 0")
         check(self.wind_scale >= 0, f"{key}.wind_scale", f"must be >= 0, got {self.wind_scale}")
         check(self.screen_size_m > 0, f"{key}.screen_size_m", "must be > 0")
-        check(self.screens in ("extruded", "periodic"), f"{key}.screens",
-              f"must be 'extruded' or 'periodic', got {self.screens!r}")
+        check(
+            self.screens in ("extruded", "periodic"),
+            f"{key}.screens",
+            f"must be 'extruded' or 'periodic', got {self.screens!r}",
+        )
 
 
 @dataclass
@@ -181,8 +187,11 @@ class WFSConfig:
 
     def validate(self, key: str) -> None:
         check(self.modulation_lambda_over_d >= 0, f"{key}.modulation_lambda_over_d", "must be >= 0")
-        check(self.pyramid_px_per_subap >= 1 and (self.pyramid_px_per_subap == 1 or self.pyramid_px_per_subap % 2 == 0),
-              f"{key}.pyramid_px_per_subap", f"must be 1 or even, got {self.pyramid_px_per_subap}")
+        check(
+            self.pyramid_px_per_subap >= 1 and (self.pyramid_px_per_subap == 1 or self.pyramid_px_per_subap % 2 == 0),
+            f"{key}.pyramid_px_per_subap",
+            f"must be 1 or even, got {self.pyramid_px_per_subap}",
+        )
         check(self.px_per_subap >= 2, f"{key}.px_per_subap", f"must be >= 2, got {self.px_per_subap}")
         check(self.wavelength_nm > 0, f"{key}.wavelength_nm", "must be > 0")
         check(self.photons_per_frame > 0, f"{key}.photons_per_frame", f"must be > 0, got {self.photons_per_frame}")
@@ -209,10 +218,16 @@ class LoopConfig:
 
     def validate(self, key: str) -> None:
         check(self.frame_rate_hz > 0, f"{key}.frame_rate_hz", f"must be > 0, got {self.frame_rate_hz}")
-        check(1 <= self.delay_frames <= MAX_DELAY_FRAMES, f"{key}.delay_frames",
-              f"must be in 1..{MAX_DELAY_FRAMES}, got {self.delay_frames}")
-        check(0 <= self.extra_delay_frames <= MAX_DELAY_FRAMES, f"{key}.extra_delay_frames",
-              f"must be in 0..{MAX_DELAY_FRAMES}, got {self.extra_delay_frames}")
+        check(
+            1 <= self.delay_frames <= MAX_DELAY_FRAMES,
+            f"{key}.delay_frames",
+            f"must be in 1..{MAX_DELAY_FRAMES}, got {self.delay_frames}",
+        )
+        check(
+            0 <= self.extra_delay_frames <= MAX_DELAY_FRAMES,
+            f"{key}.extra_delay_frames",
+            f"must be in 0..{MAX_DELAY_FRAMES}, got {self.extra_delay_frames}",
+        )
 
     @property
     def total_delay(self) -> int:
@@ -273,8 +288,11 @@ class VibrationConfig:
     def validate(self, key: str) -> None:
         for i, line in enumerate(self.lines):
             k = f"{key}.lines[{i}]"
-            check(2 <= len(line) <= 4, k, f"a line is (frequency_hz, amplitude_nm[, jitter_hz[, phase_deg]]), "
-                                          f"got {len(line)} values")
+            check(
+                2 <= len(line) <= 4,
+                k,
+                f"a line is (frequency_hz, amplitude_nm[, jitter_hz[, phase_deg]]), got {len(line)} values",
+            )
             check(all(math.isfinite(v) for v in line), k, f"values must be finite, got {list(line)}")
             check(line[0] > 0, k, f"frequency_hz must be > 0, got {line[0]}")
             check(line[1] >= 0, k, f"amplitude_nm must be >= 0, got {line[1]}")
@@ -357,25 +375,36 @@ class Scenario:
     def validate(self, key: str) -> None:
         n_sub = self.dm.n_act - 1
         max_modes = int(round(math.pi * (self.dm.n_act / 2) ** 2 * 1.2))
-        check(self.control.n_modes <= max_modes, "control.n_modes",
-              f"{self.control.n_modes} modes exceed what a {self.dm.n_act}x{self.dm.n_act} DM can make")
+        check(
+            self.control.n_modes <= max_modes,
+            "control.n_modes",
+            f"{self.control.n_modes} modes exceed what a {self.dm.n_act}x{self.dm.n_act} DM can make",
+        )
         check(n_sub >= 2, "dm.n_act", "needs at least 2 subapertures across")
         if self.cascade is not None:
-            check(abs(self.loop.frame_rate_hz - 2 * self.cascade.frame_rate_hz) < 1e-6, "loop.frame_rate_hz",
-                  f"a cascade second stage runs at twice the first stage's rate "
-                  f"(2 x cascade.frame_rate_hz = {2 * self.cascade.frame_rate_hz:g} Hz), got {self.loop.frame_rate_hz:g}")
+            check(
+                abs(self.loop.frame_rate_hz - 2 * self.cascade.frame_rate_hz) < 1e-6,
+                "loop.frame_rate_hz",
+                f"a cascade second stage runs at twice the first stage's rate "
+                f"(2 x cascade.frame_rate_hz = {2 * self.cascade.frame_rate_hz:g} Hz), got {self.loop.frame_rate_hz:g}",
+            )
         if self.vibration.lines:
             nyquist = self.loop.frame_rate_hz / 2
             for i, line in enumerate(self.vibration.lines):
-                check(line[0] < nyquist, f"vibration.lines[{i}]",
-                      f"frequency_hz {line[0]:g} must be below the Nyquist frequency {nyquist:g} Hz "
-                      f"(loop.frame_rate_hz / 2)")
+                check(
+                    line[0] < nyquist,
+                    f"vibration.lines[{i}]",
+                    f"frequency_hz {line[0]:g} must be below the Nyquist frequency {nyquist:g} Hz "
+                    f"(loop.frame_rate_hz / 2)",
+                )
             if self.vibration.mode == "kl":
-                check(self.vibration.kl_index < self.control.n_modes, "vibration.kl_index",
-                      f"{self.vibration.kl_index} is not a controlled KL mode "
-                      f"(control.n_modes = {self.control.n_modes})")
+                check(
+                    self.vibration.kl_index < self.control.n_modes,
+                    "vibration.kl_index",
+                    f"{self.vibration.kl_index} is not a controlled KL mode (control.n_modes = {self.control.n_modes})",
+                )
 
-    def replace(self, overrides: list[str] | None = None, **sections) -> "Scenario":
+    def replace(self, overrides: list[str] | None = None, **sections) -> Scenario:
         """Copy with ``section.key=value`` overrides applied and validated."""
         new = copy.deepcopy(self)
         for k, v in sections.items():
@@ -386,7 +415,7 @@ class Scenario:
 def effective_wind_speed(atm: AtmosphereConfig) -> float:
     """Turbulence-weighted effective wind speed ``(Σ c_l v_l^{5/3})^{3/5}`` (m/s)."""
     s = sum(c * (v * atm.wind_scale) ** (5 / 3) for c, v in zip(atm.cn2_fractions, atm.wind_speed_mps))
-    return s ** 0.6
+    return s**0.6
 
 
 def _ghost_like() -> Scenario:
@@ -433,8 +462,12 @@ def _tiny() -> Scenario:
         name="tiny",
         telescope=TelescopeConfig(diameter_m=2.0),
         atmosphere=AtmosphereConfig(
-            r0_m=0.12, L0_m=20.0, cn2_fractions=(0.7, 0.3), wind_speed_mps=(15.0, 25.0),
-            wind_dir_deg=(0.0, 60.0), screen_size_m=24.0,
+            r0_m=0.12,
+            L0_m=20.0,
+            cn2_fractions=(0.7, 0.3),
+            wind_speed_mps=(15.0, 25.0),
+            wind_dir_deg=(0.0, 60.0),
+            screen_size_m=24.0,
         ),
         dm=DMConfig(n_act=8),
         wfs=WFSConfig(px_per_subap=4, photons_per_frame=1e6),

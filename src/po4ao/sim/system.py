@@ -101,15 +101,25 @@ class AOSystem:
         Frames between a command and the first measurement that sees it.
     """
 
-    def __init__(self, scenario: Scenario, batch: int = 1, device="cpu", dtype=torch.float32,
-                 identical_batch: bool = False, disturbance=None, calibration: dict | None = None,
-                 kernel: str = "auto"):
+    def __init__(
+        self,
+        scenario: Scenario,
+        batch: int = 1,
+        device="cpu",
+        dtype=torch.float32,
+        identical_batch: bool = False,
+        disturbance=None,
+        calibration: dict | None = None,
+        kernel: str = "auto",
+    ):
         if batch < 1:
             raise ValueError(f"batch must be >= 1, got {batch}")
         kernel = resolve_kernel(kernel)
         if scenario.wfs.kind != "shack-hartmann":
-            raise PipelineError(f"wfs.kind={scenario.wfs.kind!r}: the embedded simulator has only a Shack-Hartmann "
-                                "(use --backend oopao for a pyramid)")
+            raise PipelineError(
+                f"wfs.kind={scenario.wfs.kind!r}: the embedded simulator has only a Shack-Hartmann "
+                "(use --backend oopao for a pyramid)"
+            )
         self.scenario = scenario
         self.batch = int(batch)
         self.device = torch.device(device)
@@ -199,18 +209,35 @@ class AOSystem:
         a = sc.atmosphere
         self.wind_scale = a.wind_scale
         self.atmosphere = (
-            FrozenFlowAtmosphere(self.batch, self.n_px, self.dx, a.r0_m, a.L0_m, a.cn2_fractions,
-                                 a.wind_speed_mps, a.wind_dir_deg, a.screen_size_m, dtype, self.device,
-                                 identical_batch=identical_batch, screens=a.screens, kernel=kernel)
-            if a.enabled else None
-        ) if disturbance is None else disturbance
+            (
+                FrozenFlowAtmosphere(
+                    self.batch,
+                    self.n_px,
+                    self.dx,
+                    a.r0_m,
+                    a.L0_m,
+                    a.cn2_fractions,
+                    a.wind_speed_mps,
+                    a.wind_dir_deg,
+                    a.screen_size_m,
+                    dtype,
+                    self.device,
+                    identical_batch=identical_batch,
+                    screens=a.screens,
+                    kernel=kernel,
+                )
+                if a.enabled
+                else None
+            )
+            if disturbance is None
+            else disturbance
+        )
 
         if calibration is None:
             self._calibrate()
         else:
             self._apply_calibration(calibration)
-        self._delay = DelayLine(self.total_delay, (self.batch, self.n_act, self.n_act), dtype=dtype,
-                                device=self.device)
+        self._delay = DelayLine(self.total_delay, (self.batch, self.n_act, self.n_act), dtype=dtype, device=self.device)
         self._gen = None
         self._x = None
         # the compiled measurement (po4ao.sim.kernels) for float32 on the CPU, separable DM frames
@@ -220,10 +247,14 @@ class AOSystem:
         self._metrics = None  # (batch, 3) float32 metrics of the last compiled frame
         if use:  # numpy views of the operators (the reconstructor and DM ones refreshed when replaced)
             op = self._slope_op_pad
-            self._np_ops = {"csr": (op.crow_indices().numpy(), op.col_indices().numpy(), op.values().numpy()),
-                            "w": self._pupil_w_pad.numpy(), "rec_src": None, "dm_src": None,
-                            "k_strehl": (2 * math.pi / sc.science.wavelength_nm) ** 2,
-                            "no_slopes": np.zeros((0, 0), dtype=np.float32)}
+            self._np_ops = {
+                "csr": (op.crow_indices().numpy(), op.col_indices().numpy(), op.values().numpy()),
+                "w": self._pupil_w_pad.numpy(),
+                "rec_src": None,
+                "dm_src": None,
+                "k_strehl": (2 * math.pi / sc.science.wavelength_nm) ** 2,
+                "no_slopes": np.zeros((0, 0), dtype=np.float32),
+            }
             self._no_noise = np.zeros((self.batch, self.n_slopes), dtype=np.float32)
         vib = getattr(sc, "vibration", None)  # vibration lines (po4ao.sim.vibration), added to the disturbance
         self.vibration = Vibration.from_system(self, vib, identical_batch) if vib is not None and vib.lines else None
@@ -238,8 +269,9 @@ class AOSystem:
         yr = math.sin(th) * x + math.cos(th) * y + shift_y * self.pitch
         return xr, yr
 
-    def influence_matrix(self, px_coord: np.ndarray | None = None, shift_x=0.0, shift_y=0.0,
-                         rotation_deg=0.0) -> np.ndarray:
+    def influence_matrix(
+        self, px_coord: np.ndarray | None = None, shift_x=0.0, shift_y=0.0, rotation_deg=0.0
+    ) -> np.ndarray:
         """Dense influence functions ``(n_pix², n_valid)``, OPD (nm) per unit command."""
         c = self._px_coord if px_coord is None else px_coord
         xa, ya = self.actuator_positions(shift_x, shift_y, rotation_deg)
@@ -248,8 +280,9 @@ class AOSystem:
         gy = _gaussian_if(c[:, None] - ya[None, :], self.pitch, self.scenario.dm.coupling)
         return self.stroke * (gy[:, None, :] * gx[None, :, :]).reshape(len(c) ** 2, -1)
 
-    def set_misregistration(self, shift_x_pitch: float = 0.0, shift_y_pitch: float = 0.0,
-                            rotation_deg: float = 0.0) -> None:
+    def set_misregistration(
+        self, shift_x_pitch: float = 0.0, shift_y_pitch: float = 0.0, rotation_deg: float = 0.0
+    ) -> None:
         """Move the DM relative to the pupil and WFS; takes effect at the next frame.
 
         The calibration (interaction matrix, reconstructor) is *not* redone, exactly as
@@ -301,8 +334,12 @@ class AOSystem:
 
     def _sparse_rows(self, rows, cols, vals, n_cols: int) -> torch.Tensor:
         """``(n_slopes, n_cols)`` sparse CSR matrix of the given entries, on the device."""
-        m = torch.sparse_coo_tensor(torch.from_numpy(np.stack([rows, cols])), torch.from_numpy(np.asarray(vals, dtype=np.float64)),
-                                    (self.n_slopes, n_cols), check_invariants=True).coalesce()
+        m = torch.sparse_coo_tensor(
+            torch.from_numpy(np.stack([rows, cols])),
+            torch.from_numpy(np.asarray(vals, dtype=np.float64)),
+            (self.n_slopes, n_cols),
+            check_invariants=True,
+        ).coalesce()
         with warnings.catch_warnings():  # "sparse CSR support is in beta": matrix-vector products are all we use
             warnings.simplefilter("ignore", UserWarning)
             return m.to(self.dtype).to_sparse_csr().to(self.device)
@@ -324,14 +361,21 @@ class AOSystem:
         # push-pull interaction matrix on the calibration (centred) DM, no turbulence, no noise;
         # the WFS sees the residual, i.e. minus the DM
         self.set_misregistration(0.0, 0.0, 0.0)
-        self.interaction_matrix = push_pull(self._calibration_slopes, nv, sc.control.poke_amplitude,
-                                            dtype=self.dtype, device=self.device)  # (n_slopes, n_valid)
+        self.interaction_matrix = push_pull(
+            self._calibration_slopes, nv, sc.control.poke_amplitude, dtype=self.dtype, device=self.device
+        )  # (n_slopes, n_valid)
         self.set_misregistration(*saved)
 
         m = sc.control.n_modes
         reconstructor = modal_reconstructor(self.interaction_matrix, modes_t, m)
-        self._apply_calibration({"modes": modes_t, "kl_variances": self.kl_variances,
-                                 "interaction_matrix": self.interaction_matrix, "reconstructor": reconstructor})
+        self._apply_calibration(
+            {
+                "modes": modes_t,
+                "kl_variances": self.kl_variances,
+                "interaction_matrix": self.interaction_matrix,
+                "reconstructor": reconstructor,
+            }
+        )
 
     def recalibrate(self) -> None:
         """Re-measure the interaction matrix and reconstructor with the DM where it is now.
@@ -345,8 +389,9 @@ class AOSystem:
         from ..calibration import modal_reconstructor, push_pull
 
         nv = self.grid.n_valid
-        d = push_pull(self._calibration_slopes, nv, self.scenario.control.poke_amplitude, dtype=self.dtype,
-                      device=self.device)
+        d = push_pull(
+            self._calibration_slopes, nv, self.scenario.control.poke_amplitude, dtype=self.dtype, device=self.device
+        )
         rec = modal_reconstructor(d, self.grid.modes.double(), self.n_modes).to(self.device, self.dtype)
         self.interaction_matrix = d
         self.reconstructor = rec
@@ -360,17 +405,23 @@ class AOSystem:
         Handing it to a new :class:`AOSystem` of the same scenario as ``calibration=``
         skips the calibration (e.g. the cascade's first stage, cached on disk).
         """
-        return {"modes": self.grid.modes.cpu(), "kl_variances": torch.as_tensor(self.kl_variances).cpu(),
-                "interaction_matrix": self.interaction_matrix.cpu(), "reconstructor": self.reconstructor.cpu()}
+        return {
+            "modes": self.grid.modes.cpu(),
+            "kl_variances": torch.as_tensor(self.kl_variances).cpu(),
+            "interaction_matrix": self.interaction_matrix.cpu(),
+            "reconstructor": self.reconstructor.cpu(),
+        }
 
     def _apply_calibration(self, cal: dict) -> None:
         sc = self.scenario
         modes_t = cal["modes"]
         nv = int(self.act_mask.sum())
         if modes_t.shape[0] != nv or tuple(cal["reconstructor"].shape) != (nv, self.n_slopes):
-            raise ValueError(f"calibration: modes {tuple(modes_t.shape)} / reconstructor "
-                             f"{tuple(cal['reconstructor'].shape)} do not fit {nv} valid actuators and "
-                             f"{self.n_slopes} slopes")
+            raise ValueError(
+                f"calibration: modes {tuple(modes_t.shape)} / reconstructor "
+                f"{tuple(cal['reconstructor'].shape)} do not fit {nv} valid actuators and "
+                f"{self.n_slopes} slopes"
+            )
         self.kl_variances = cal["kl_variances"]
         self.interaction_matrix = cal["interaction_matrix"].to(self.device)  # kept in its own (float64) precision
         self.reconstructor = cal["reconstructor"].to(self.device, self.dtype)  # C_m (n_valid, n_slopes)
@@ -380,8 +431,11 @@ class AOSystem:
         rec_img[:, self._act_idx] = -self.reconstructor.T
         self._rec_img = rec_img
         self.grid = ActuatorGrid(
-            mask=torch.from_numpy(self.act_mask), pitch_m=self.pitch, frame_rate_hz=self.frame_rate,
-            stroke_nm=self.stroke, modes=modes_t.to(torch.float32),
+            mask=torch.from_numpy(self.act_mask),
+            pitch_m=self.pitch,
+            frame_rate_hz=self.frame_rate,
+            stroke_nm=self.stroke,
+            modes=modes_t.to(torch.float32),
         )
         self.n_modes = sc.control.n_modes
 
@@ -447,8 +501,7 @@ class AOSystem:
             if tuple(command.shape) == shape[1:] and self.batch == 1:
                 command = command.unsqueeze(0)
             else:
-                raise PipelineError(
-                    f"command has shape {tuple(command.shape)}, expected {shape} (batch, n_act, n_act)")
+                raise PipelineError(f"command has shape {tuple(command.shape)}, expected {shape} (batch, n_act, n_act)")
         return self._measure(self._delay.push(command, clip=1.0, mask=self._mask_t))
 
     def _measure(self, applied: torch.Tensor) -> torch.Tensor:
@@ -485,8 +538,10 @@ class AOSystem:
         else:
             s = torch.mm(self._slope_op_pad, res.view(b, -1).T).T  # (B, n_slopes)
         if self.noise_nm > 0:
-            s.add_(torch.randn((b, self.n_slopes), generator=self._gen, device=self.device, dtype=self.dtype),
-                   alpha=self.noise_nm)
+            s.add_(
+                torch.randn((b, self.n_slopes), generator=self._gen, device=self.device, dtype=self.dtype),
+                alpha=self.noise_nm,
+            )
         self._x = x
         return self.reconstruct(s)
 
@@ -498,8 +553,11 @@ class AOSystem:
         """
         b = self.batch
         xf = x.view(2, b, -1).numpy()
-        noise = (torch.randn((b, self.n_slopes), generator=self._gen, dtype=self.dtype).numpy()
-                 if self.noise_nm > 0 else self._no_noise)  # the torch path's draw
+        noise = (
+            torch.randn((b, self.n_slopes), generator=self._gen, dtype=self.dtype).numpy()
+            if self.noise_nm > 0
+            else self._no_noise
+        )  # the torch path's draw
         obs = torch.empty((b, self.n_act, self.n_act), dtype=self.dtype)
         met = np.empty((b, 3), dtype=np.float32)
         c = self._np_ops
@@ -512,9 +570,25 @@ class AOSystem:
         crow, col, val = c["csr"]
         # a batch reconstructs in one product (the 1.6 MB reconstructor read once, not per system)
         s = torch.empty((b, self.n_slopes), dtype=self.dtype) if b > 1 else None
-        self._kern.measure_frame(xf[1], applied.contiguous().numpy(), c["gy"], c["gxt"], crow, col, val, noise,
-                                 float(self.noise_nm), c["rec"], c["rec_cols"], c["w"], c["k_strehl"],
-                                 xf[0], obs.view(b, -1).numpy(), c["no_slopes"] if s is None else s.numpy(), met)
+        self._kern.measure_frame(
+            xf[1],
+            applied.contiguous().numpy(),
+            c["gy"],
+            c["gxt"],
+            crow,
+            col,
+            val,
+            noise,
+            float(self.noise_nm),
+            c["rec"],
+            c["rec_cols"],
+            c["w"],
+            c["k_strehl"],
+            xf[0],
+            obs.view(b, -1).numpy(),
+            c["no_slopes"] if s is None else s.numpy(),
+            met,
+        )
         self._x = x
         self._metrics = met
         if s is not None:
@@ -547,17 +621,24 @@ class AOSystem:
         mean = torch.mv(x, w)
         var = torch.addcmul(torch.mv(x * x, w), mean, mean, value=-1).clamp_(min=0)
         rms = var.sqrt()
-        strehl = torch.exp(var[:b] * -(2 * math.pi / lam) ** 2)
+        strehl = torch.exp(var[:b] * -((2 * math.pi / lam) ** 2))
         return {"residual_rms_nm": rms[:b], "open_loop_rms_nm": rms[b:], "strehl": strehl}
 
     def describe(self) -> dict:
         """Physical summary of the system (for logs and run directories)."""
         return {
-            "n_act": self.n_act, "n_valid_act": self.grid.n_valid, "n_subaps": self.n_subaps,
-            "n_modes": self.n_modes, "pitch_m": self.pitch, "pupil_px": self.n_px,
-            "frame_rate_hz": self.frame_rate, "total_delay_frames": self.total_delay,
-            "photons_per_subap": self.photons_per_subap, "snr_per_subap": self.snr,
-            "slope_noise_nm": self.noise_nm, "misregistration": self.misregistration,
+            "n_act": self.n_act,
+            "n_valid_act": self.grid.n_valid,
+            "n_subaps": self.n_subaps,
+            "n_modes": self.n_modes,
+            "pitch_m": self.pitch,
+            "pupil_px": self.n_px,
+            "frame_rate_hz": self.frame_rate,
+            "total_delay_frames": self.total_delay,
+            "photons_per_subap": self.photons_per_subap,
+            "snr_per_subap": self.snr,
+            "slope_noise_nm": self.noise_nm,
+            "misregistration": self.misregistration,
             "kernel": self.kernel,
         }
 
@@ -569,8 +650,13 @@ class AOSystem:
         extruded ones are, with their generator (``"atmosphere"``, ~1 MB per layer and system).
         """
         delay = self._delay.get_state()
-        d = {"seed": self._seed, "t": delay["t"], "ring": delay["ring"],
-             "noise_generator": self._gen.get_state(), "misregistration": self.misregistration}
+        d = {
+            "seed": self._seed,
+            "t": delay["t"],
+            "ring": delay["ring"],
+            "noise_generator": self._gen.get_state(),
+            "misregistration": self.misregistration,
+        }
         atm = getattr(self.atmosphere, "get_state", None)
         if callable(atm) and (a := atm()) is not None:
             d["atmosphere"] = a

@@ -120,8 +120,16 @@ class Vibration:
     >>> c = vib.coefficients(seed=0, t0=0, n=3500)                 # (3500, batch) nm  # doctest: +SKIP
     """
 
-    def __init__(self, config: VibrationConfig, shape, frame_rate_hz: float, batch: int = 1,
-                 identical_batch: bool = False, dtype=torch.float32, device="cpu"):
+    def __init__(
+        self,
+        config: VibrationConfig,
+        shape,
+        frame_rate_hz: float,
+        batch: int = 1,
+        identical_batch: bool = False,
+        dtype=torch.float32,
+        device="cpu",
+    ):
         if frame_rate_hz <= 0:
             raise ValueError(f"frame_rate_hz must be > 0, got {frame_rate_hz}")
         self.config = config
@@ -142,10 +150,17 @@ class Vibration:
         self._block = None  # (seed, first frame, (_BLOCK, B) coefficients on the device)
 
     @classmethod
-    def from_system(cls, system, config: VibrationConfig, identical_batch: bool = False) -> "Vibration":
+    def from_system(cls, system, config: VibrationConfig, identical_batch: bool = False) -> Vibration:
         """The vibration of ``config`` on ``system``'s grid, frame rate, batch, dtype and device."""
-        return cls(config, mode_shape(system, config), system.frame_rate, system.batch,
-                   identical_batch=identical_batch, dtype=system.dtype, device=system.device)
+        return cls(
+            config,
+            mode_shape(system, config),
+            system.frame_rate,
+            system.batch,
+            identical_batch=identical_batch,
+            dtype=system.dtype,
+            device=system.device,
+        )
 
     @property
     def rms_nm(self) -> float:
@@ -203,7 +218,7 @@ class Vibration:
                 self._chunk = (first + len(self._chunk[1]), coef, state)
                 continue
             stop = min(end, first + len(coef))
-            out.append(coef[t - first:stop - first])
+            out.append(coef[t - first : stop - first])
             t = stop
         return np.concatenate(out, 0)
 

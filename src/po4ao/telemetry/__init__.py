@@ -7,9 +7,18 @@
 """
 
 from .config import TelemetryConfig
-from .store import (FIELDS, LATENCY_STAGES, EpisodeWriter, TelemetryError, TelemetryReader, TelemetryStore,
-                    telemetry_dir)
+from .store import FIELDS, LATENCY_STAGES, EpisodeWriter, TelemetryError, TelemetryReader, TelemetryStore, telemetry_dir
 from .tap import Telemetry, TelemetryTap
 
-__all__ = ["FIELDS", "LATENCY_STAGES", "EpisodeWriter", "TelemetryError", "TelemetryReader", "TelemetryStore",
-           "telemetry_dir", "Telemetry", "TelemetryTap", "TelemetryConfig"]
+__all__ = [
+    "FIELDS",
+    "LATENCY_STAGES",
+    "EpisodeWriter",
+    "TelemetryError",
+    "TelemetryReader",
+    "TelemetryStore",
+    "telemetry_dir",
+    "Telemetry",
+    "TelemetryTap",
+    "TelemetryConfig",
+]

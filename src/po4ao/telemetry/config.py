@@ -50,18 +50,34 @@ class TelemetryConfig:
     the loop provide.  ``obs`` (or ``obs_sq``) must be among them."""
 
     def validate(self, key: str) -> None:
-        check(1 <= self.chunk_frames <= 100_000, f"{key}.chunk_frames", f"must be in 1..100000, got {self.chunk_frames}")
+        check(
+            1 <= self.chunk_frames <= 100_000, f"{key}.chunk_frames", f"must be in 1..100000, got {self.chunk_frames}"
+        )
         check(math.isfinite(self.flush_s) and self.flush_s > 0, f"{key}.flush_s", f"must be > 0 s, got {self.flush_s}")
         check(2 <= self.ring_chunks <= 4096, f"{key}.ring_chunks", f"must be in 2..4096, got {self.ring_chunks}")
-        check(self.when_behind in ("auto", "drop", "wait"), f"{key}.when_behind",
-              f"must be 'auto', 'drop' or 'wait', got {self.when_behind!r}")
-        check(self.writer in ("process", "thread"), f"{key}.writer",
-              f"must be 'process' or 'thread', got {self.writer!r}")
-        check(self.keep_episodes >= 0, f"{key}.keep_episodes", f"must be >= 0 (0: no count bound), got {self.keep_episodes}")
-        check(math.isfinite(self.max_gb) and self.max_gb >= 0, f"{key}.max_gb",
-              f"must be >= 0 GB (0: no bound), got {self.max_gb}")
+        check(
+            self.when_behind in ("auto", "drop", "wait"),
+            f"{key}.when_behind",
+            f"must be 'auto', 'drop' or 'wait', got {self.when_behind!r}",
+        )
+        check(
+            self.writer in ("process", "thread"), f"{key}.writer", f"must be 'process' or 'thread', got {self.writer!r}"
+        )
+        check(
+            self.keep_episodes >= 0,
+            f"{key}.keep_episodes",
+            f"must be >= 0 (0: no count bound), got {self.keep_episodes}",
+        )
+        check(
+            math.isfinite(self.max_gb) and self.max_gb >= 0,
+            f"{key}.max_gb",
+            f"must be >= 0 GB (0: no bound), got {self.max_gb}",
+        )
         check(self.decimate >= 1, f"{key}.decimate", f"must be >= 1 (1: every episode), got {self.decimate}")
         unknown = [f for f in self.fields if f not in FIELDS]
         check(not unknown, f"{key}.fields", f"unknown field(s) {unknown} (known: {', '.join(FIELDS)})")
-        check(not self.fields or "obs" in self.fields or "obs_sq" in self.fields, f"{key}.fields",
-              "must include 'obs' or 'obs_sq'")
+        check(
+            not self.fields or "obs" in self.fields or "obs_sq" in self.fields,
+            f"{key}.fields",
+            "must include 'obs' or 'obs_sq'",
+        )

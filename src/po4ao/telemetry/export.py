@@ -34,8 +34,16 @@ import numpy as np
 
 from .store import TelemetryError, TelemetryReader, telemetry_dir
 
-__all__ = ["telemetry_info", "select_episodes", "gather", "export_npz", "export_fits", "export_aot", "export",
-           "FORMATS"]
+__all__ = [
+    "telemetry_info",
+    "select_episodes",
+    "gather",
+    "export_npz",
+    "export_fits",
+    "export_aot",
+    "export",
+    "FORMATS",
+]
 
 FORMATS = ("aot", "npz", "fits")
 
@@ -69,13 +77,20 @@ def telemetry_info(run_dir) -> dict:
         p["first"], p["last"] = min(p["first"], e["episode"]), max(p["last"], e["episode"])
     root = telemetry_dir(run_dir)
     size = sum(p.stat().st_size for p in root.rglob("*") if p.is_file())
-    return {"path": str(root), "episodes": len(eps), "frames": sum(e["frames"] for e in eps), "bytes": size,
-            "dropped_chunks": sum(e.get("dropped_chunks", 0) for e in eps),
-            "dropped_frames": sum(e.get("dropped_frames", 0) for e in eps),
-            "evicted": len(r.index.get("evicted", [])), "superseded": len(r.episodes(superseded=True)) - len(eps),
-            "incomplete": sum(not e["complete"] for e in eps), "phases": phases,
-            "fields": sorted({f for e in eps for f in e["fields"]}),
-            "meta": {k: v for k, v in r.meta.items() if k != "mask"}}
+    return {
+        "path": str(root),
+        "episodes": len(eps),
+        "frames": sum(e["frames"] for e in eps),
+        "bytes": size,
+        "dropped_chunks": sum(e.get("dropped_chunks", 0) for e in eps),
+        "dropped_frames": sum(e.get("dropped_frames", 0) for e in eps),
+        "evicted": len(r.index.get("evicted", [])),
+        "superseded": len(r.episodes(superseded=True)) - len(eps),
+        "incomplete": sum(not e["complete"] for e in eps),
+        "phases": phases,
+        "fields": sorted({f for e in eps for f in e["fields"]}),
+        "meta": {k: v for k, v in r.meta.items() if k != "mask"},
+    }
 
 
 def _parse_range(spec: str | None) -> tuple[int | None, int | None]:
@@ -92,8 +107,9 @@ def _parse_range(spec: str | None) -> tuple[int | None, int | None]:
     return lo, hi
 
 
-def select_episodes(reader: TelemetryReader, episodes: str | None = None, phase: str | None = None,
-                    stream: str = "main") -> list[dict]:
+def select_episodes(
+    reader: TelemetryReader, episodes: str | None = None, phase: str | None = None, stream: str = "main"
+) -> list[dict]:
     """Index entries of ``stream`` with episode numbers in ``episodes`` (``"A:B"``: A..B-1) and ``phase``.
 
     Raises
@@ -102,12 +118,20 @@ def select_episodes(reader: TelemetryReader, episodes: str | None = None, phase:
         A malformed range, or a selection without frames (the message lists what the store has).
     """
     lo, hi = _parse_range(episodes)
-    out = [e for e in reader.episodes(stream=stream) if (lo is None or e["episode"] >= lo)
-           and (hi is None or e["episode"] < hi) and (phase is None or e["phase"] == phase) and e["frames"]]
+    out = [
+        e
+        for e in reader.episodes(stream=stream)
+        if (lo is None or e["episode"] >= lo)
+        and (hi is None or e["episode"] < hi)
+        and (phase is None or e["phase"] == phase)
+        and e["frames"]
+    ]
     if not out:
         have = sorted({(e.get("stream", "main"), e["phase"]) for e in reader.episodes()})
-        raise ValueError(f"{reader.root}: no telemetry frames for stream {stream!r}, episodes {episodes or 'all'}, "
-                             f"phase {phase or 'any'} (the store has stream/phase {have})")
+        raise ValueError(
+            f"{reader.root}: no telemetry frames for stream {stream!r}, episodes {episodes or 'all'}, "
+            f"phase {phase or 'any'} (the store has stream/phase {have})"
+        )
     return out
 
 
@@ -144,8 +168,18 @@ def gather(reader: TelemetryReader, entries: list[dict], fields=None) -> dict[st
 
 
 def _entries_table(entries: list[dict]) -> list[dict]:
-    keys = ("episode", "phase", "stream", "group", "frames", "first_frame", "policy_version", "complete",
-            "decimated", "dropped_frames")
+    keys = (
+        "episode",
+        "phase",
+        "stream",
+        "group",
+        "frames",
+        "first_frame",
+        "policy_version",
+        "complete",
+        "decimated",
+        "dropped_frames",
+    )
     return [{k: e.get(k) for k in keys} for e in entries]
 
 
@@ -183,13 +217,18 @@ def export_fits(reader: TelemetryReader, entries: list[dict], out) -> Path:
     if basis is not None:
         hdus.append(fits.ImageHDU(basis, name="BASIS"))
     tab = _entries_table(entries)
-    cols = [fits.Column(name="episode", format="J", array=[t["episode"] for t in tab]),
-            fits.Column(name="phase", format="16A", array=[t["phase"] for t in tab]),
-            fits.Column(name="frames", format="J", array=[t["frames"] for t in tab]),
-            fits.Column(name="first_frame", format="K", array=[t["first_frame"] for t in tab]),
-            fits.Column(name="policy_version", format="J",
-                        array=[-1 if t["policy_version"] is None else t["policy_version"] for t in tab]),
-            fits.Column(name="complete", format="L", array=[bool(t["complete"]) for t in tab])]
+    cols = [
+        fits.Column(name="episode", format="J", array=[t["episode"] for t in tab]),
+        fits.Column(name="phase", format="16A", array=[t["phase"] for t in tab]),
+        fits.Column(name="frames", format="J", array=[t["frames"] for t in tab]),
+        fits.Column(name="first_frame", format="K", array=[t["first_frame"] for t in tab]),
+        fits.Column(
+            name="policy_version",
+            format="J",
+            array=[-1 if t["policy_version"] is None else t["policy_version"] for t in tab],
+        ),
+        fits.Column(name="complete", format="L", array=[bool(t["complete"]) for t in tab]),
+    ]
     hdus.append(fits.BinTableHDU.from_columns(cols, name="EPISODES"))
     out = Path(out)
     fits.HDUList(hdus).writeto(out, overwrite=True)
@@ -211,8 +250,15 @@ def export_aot(reader: TelemetryReader, entries: list[dict], out, system: int = 
     meta = reader.meta
     mask = np.asarray(meta.get("mask") or np.ones((entries[0]["n_act"],) * 2), dtype=bool)
     n_valid = int(mask.sum())
-    data = gather(reader, entries, [f for f in ("obs", "command", "action", "obs_sq", "t_ns", "residual_rms_nm",
-                                                "strehl") if any(f in e["fields"] for e in entries)])
+    data = gather(
+        reader,
+        entries,
+        [
+            f
+            for f in ("obs", "command", "action", "obs_sq", "t_ns", "residual_rms_nm", "strehl")
+            if any(f in e["fields"] for e in entries)
+        ],
+    )
     if "obs" not in data or "command" not in data:
         raise TelemetryError("the AOT export needs the obs and command fields (a decimated-only selection has none)")
     t_ns = data["t_ns"]
@@ -225,11 +271,21 @@ def export_aot(reader: TelemetryReader, entries: list[dict], out, system: int = 
     index[mask] = np.arange(n_valid)
     tel = aotpy.MainTelescope(uid="PO4AO PLANT")
     star = aotpy.NaturalGuideStar(uid="PO4AO GUIDE STAR")
-    wfs = aotpy.Pyramid(uid="PO4AO WFS", source=star, n_valid_subapertures=n_valid, n_sides=4, dimensions=1,
-                        measurements=aotpy.Image("PO4AO OBSERVATIONS", valid(data["obs"])[:, None, :], time=tm),
-                        subaperture_mask=aotpy.Image("PO4AO ACTUATOR INDEX", index))
-    dm = aotpy.DeformableMirror(uid="PO4AO DM", telescope=tel, n_valid_actuators=n_valid,
-                                pupil_mask=aotpy.Image("PO4AO VALID ACTUATORS", mask.astype(np.int32)))
+    wfs = aotpy.Pyramid(
+        uid="PO4AO WFS",
+        source=star,
+        n_valid_subapertures=n_valid,
+        n_sides=4,
+        dimensions=1,
+        measurements=aotpy.Image("PO4AO OBSERVATIONS", valid(data["obs"])[:, None, :], time=tm),
+        subaperture_mask=aotpy.Image("PO4AO ACTUATOR INDEX", index),
+    )
+    dm = aotpy.DeformableMirror(
+        uid="PO4AO DM",
+        telescope=tel,
+        n_valid_actuators=n_valid,
+        pupil_mask=aotpy.Image("PO4AO VALID ACTUATORS", mask.astype(np.int32)),
+    )
     kw = {}
     if "action" in data:
         kw["residual_commands"] = aotpy.Image("PO4AO ACTIONS", valid(data["action"]), time=tm)
@@ -237,20 +293,30 @@ def export_aot(reader: TelemetryReader, entries: list[dict], out, system: int = 
     if basis is not None:
         kw["modes_to_commands"] = aotpy.Image("PO4AO MODES TO COMMANDS", np.asarray(basis, np.float32))
     frame_s = meta.get("frame_s")
-    loop = aotpy.ControlLoop(uid="PO4AO LOOP", input_sensor=wfs, commanded_corrector=dm, time=tm,
-                             commands=aotpy.Image("PO4AO DM COMMANDS", valid(data["command"]), time=tm),
-                             framerate=1.0 / frame_s if frame_s else None,
-                             delay=float(meta["delay_frames"]) if meta.get("delay_frames") is not None else None,
-                             **kw)
+    loop = aotpy.ControlLoop(
+        uid="PO4AO LOOP",
+        input_sensor=wfs,
+        commanded_corrector=dm,
+        time=tm,
+        commands=aotpy.Image("PO4AO DM COMMANDS", valid(data["command"]), time=tm),
+        framerate=1.0 / frame_s if frame_s else None,
+        delay=float(meta["delay_frames"]) if meta.get("delay_frames") is not None else None,
+        **kw,
+    )
     phases = [str(p) for p in data["phases"]]
-    md = [aotpy.Metadatum("PO4AO_MEAS_LAG", 1, "meas[t] read after cmd[t]"),
-          aotpy.Metadatum("PO4AO_EPISODES", f"{entries[0]['episode']}-{entries[-1]['episode']}", "episodes"),
-          aotpy.Metadatum("PO4AO_PHASES", ",".join(phases), "phases"),
-          aotpy.Metadatum("PO4AO_SYSTEM", int(system), "system of the batch")]
-    for k, key, comment in (("integrator_gain", "PO4AO_GAIN", "integrator gain"),
-                            ("leak", "PO4AO_LEAK", "v_t = l v_(t-1) + a_t"),
-                            ("plant", "PO4AO_PLANT", "plant"), ("backend", "PO4AO_BACKEND", "plant backend"),
-                            ("seed", "PO4AO_SEED", "run seed")):
+    md = [
+        aotpy.Metadatum("PO4AO_MEAS_LAG", 1, "meas[t] read after cmd[t]"),
+        aotpy.Metadatum("PO4AO_EPISODES", f"{entries[0]['episode']}-{entries[-1]['episode']}", "episodes"),
+        aotpy.Metadatum("PO4AO_PHASES", ",".join(phases), "phases"),
+        aotpy.Metadatum("PO4AO_SYSTEM", int(system), "system of the batch"),
+    ]
+    for k, key, comment in (
+        ("integrator_gain", "PO4AO_GAIN", "integrator gain"),
+        ("leak", "PO4AO_LEAK", "v_t = l v_(t-1) + a_t"),
+        ("plant", "PO4AO_PLANT", "plant"),
+        ("backend", "PO4AO_BACKEND", "plant backend"),
+        ("seed", "PO4AO_SEED", "run seed"),
+    ):
         if meta.get(k) is not None:
             md.append(aotpy.Metadatum(key, meta[k], comment))
     for f, key in (("obs_sq", "PO4AO_MEAN_OBS_SQ"), ("residual_rms_nm", "PO4AO_MEAN_RESIDUAL_NM")):
@@ -259,30 +325,49 @@ def export_aot(reader: TelemetryReader, entries: list[dict], out, system: int = 
     finite = t_ns[t_ns > 0]
     dates = {}
     if finite.size:
-        dates = {"date_beginning": datetime.datetime.fromtimestamp(finite.min() / 1e9, datetime.timezone.utc),
-                 "date_end": datetime.datetime.fromtimestamp(finite.max() / 1e9, datetime.timezone.utc)}
+        dates = {
+            "date_beginning": datetime.datetime.fromtimestamp(finite.min() / 1e9, datetime.UTC),
+            "date_end": datetime.datetime.fromtimestamp(finite.max() / 1e9, datetime.UTC),
+        }
     strehl = _mean(data["strehl"][:, system]) if "strehl" in data else None
-    config = ("po4ao telemetry (model-based RL control, PO4AO). The WFS measurements are po4ao's observation: the "
-              "reconstructed residual on the DM's actuator grid in normalised command units (1 = the DM stroke), "
-              "not raw WFS slopes; the subapertures are the valid actuators. measurements[t] is the measurement read "
-              "after commands[t] was applied; residual_commands are the controller's actions a_t (v_t = leak v_(t-1) "
-              f"+ a_t). Units: {json.dumps(meta.get('units', {}))}")
-    system_ = aotpy.AOSystem(ao_mode="SCAO", name=f"po4ao {meta.get('plant', '')}".strip(), config=config,
-                             main_telescope=tel, sources=[star], wavefront_sensors=[wfs], wavefront_correctors=[dm],
-                             loops=[loop], metadata=md, strehl_ratio=strehl, **dates)
+    config = (
+        "po4ao telemetry (model-based RL control, PO4AO). The WFS measurements are po4ao's observation: the "
+        "reconstructed residual on the DM's actuator grid in normalised command units (1 = the DM stroke), "
+        "not raw WFS slopes; the subapertures are the valid actuators. measurements[t] is the measurement read "
+        "after commands[t] was applied; residual_commands are the controller's actions a_t (v_t = leak v_(t-1) "
+        f"+ a_t). Units: {json.dumps(meta.get('units', {}))}"
+    )
+    system_ = aotpy.AOSystem(
+        ao_mode="SCAO",
+        name=f"po4ao {meta.get('plant', '')}".strip(),
+        config=config,
+        main_telescope=tel,
+        sources=[star],
+        wavefront_sensors=[wfs],
+        wavefront_correctors=[dm],
+        loops=[loop],
+        metadata=md,
+        strehl_ratio=strehl,
+        **dates,
+    )
     out = Path(out)
     system_.write_to_file(out, file_type="fits", overwrite=True)
     return out
 
 
-def export(run_dir, fmt: str, out, episodes: str | None = None, phase: str | None = None,
-           stream: str = "main") -> dict:
+def export(run_dir, fmt: str, out, episodes: str | None = None, phase: str | None = None, stream: str = "main") -> dict:
     """Export a run's telemetry (``fmt`` one of :data:`FORMATS`); returns what was written."""
     if fmt not in FORMATS:
         raise ValueError(f"--format {fmt!r}: expected one of {', '.join(FORMATS)}")
     r = _reader(run_dir)
     entries = select_episodes(r, episodes, phase, stream)
     path = {"aot": export_aot, "npz": export_npz, "fits": export_fits}[fmt](r, entries, out)
-    return {"out": str(path), "format": fmt, "episodes": len(entries), "frames": sum(e["frames"] for e in entries),
-            "first_episode": entries[0]["episode"], "last_episode": entries[-1]["episode"],
-            "bytes": Path(path).stat().st_size}
+    return {
+        "out": str(path),
+        "format": fmt,
+        "episodes": len(entries),
+        "frames": sum(e["frames"] for e in entries),
+        "first_episode": entries[0]["episode"],
+        "last_episode": entries[-1]["episode"],
+        "bytes": Path(path).stat().st_size,
+    }

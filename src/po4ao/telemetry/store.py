@@ -49,19 +49,34 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["FORMAT", "VERSION", "LATENCY_STAGES", "FIELDS", "TelemetryError", "TelemetryStore",
-           "EpisodeWriter", "TelemetryReader", "telemetry_dir"]
+__all__ = [
+    "FORMAT",
+    "VERSION",
+    "LATENCY_STAGES",
+    "FIELDS",
+    "TelemetryError",
+    "TelemetryStore",
+    "EpisodeWriter",
+    "TelemetryReader",
+    "telemetry_dir",
+]
 
 FORMAT, VERSION = "po4ao-telemetry", 1
 # columns of latency_ns: the stamps of po4ao.agent.timing.LatencyRecorder, in its order
 LATENCY_STAGES = ("available", "start", "inference", "command", "state", "save", "after_write", "after_write_end")
 # name -> (trailing shape kind, dtype); "frame" = per frame, "system" = (B,), "grid" = (B, n, n)
 FIELDS = {
-    "obs": ("grid", "float32"), "action": ("grid", "float32"), "command": ("grid", "float32"),
-    "obs_sq": ("system", "float32"), "residual_rms_nm": ("system", "float32"),
-    "open_loop_rms_nm": ("system", "float32"), "strehl": ("system", "float32"),
-    "t_ns": ("frame", "int64"), "latency_ns": ("stages", "int64"),
-    "policy_version": ("frame", "int32"), "guard": ("frame", "int8"),
+    "obs": ("grid", "float32"),
+    "action": ("grid", "float32"),
+    "command": ("grid", "float32"),
+    "obs_sq": ("system", "float32"),
+    "residual_rms_nm": ("system", "float32"),
+    "open_loop_rms_nm": ("system", "float32"),
+    "strehl": ("system", "float32"),
+    "t_ns": ("frame", "int64"),
+    "latency_ns": ("stages", "int64"),
+    "policy_version": ("frame", "int32"),
+    "guard": ("frame", "int8"),
 }
 INDEX = "index.json"
 
@@ -132,9 +147,20 @@ class TelemetryStore:
         self.index["updated_unix"] = time.time()
         _write_json_atomic(self.index_path, self.index)
 
-    def begin_episode(self, episode: int, phase: str, capacity: int, batch: int, n_act: int,
-                      fields, first_frame: int = 0, policy_version: int | None = None,
-                      chunk_frames: int = 100, stream: str = "main", decimated: bool = False) -> "EpisodeWriter":
+    def begin_episode(
+        self,
+        episode: int,
+        phase: str,
+        capacity: int,
+        batch: int,
+        n_act: int,
+        fields,
+        first_frame: int = 0,
+        policy_version: int | None = None,
+        chunk_frames: int = 100,
+        stream: str = "main",
+        decimated: bool = False,
+    ) -> EpisodeWriter:
         """Create the group of a new episode with arrays for ``fields`` (names of :data:`FIELDS`).
 
         ``stream`` names the sequence the episode belongs to (``"main"``: PO4AO's episodes,
@@ -146,8 +172,11 @@ class TelemetryStore:
         unknown = [f for f in fields if f not in FIELDS]
         need = "obs_sq" if decimated else "obs"
         if unknown or need not in fields:
-            raise TelemetryError(f"telemetry fields {sorted(fields)}: unknown {unknown}" if unknown
-                                 else f"telemetry fields must include {need!r}")
+            raise TelemetryError(
+                f"telemetry fields {sorted(fields)}: unknown {unknown}"
+                if unknown
+                else f"telemetry fields must include {need!r}"
+            )
         for e in self.index["episodes"]:  # a resumed run writes this episode again: keep the old one
             if e["episode"] == episode and e.get("stream", "main") == stream and not e.get("superseded"):
                 e["superseded"] = True
@@ -169,12 +198,24 @@ class TelemetryStore:
             # the grids stored raw: float32 residuals are noise-like (zstd saved ~8 % of the bytes) and the
             # writer shares the control machine's cores; the small columns keep zarr's default codec
             extra = {"compressors": None} if kind == "grid" else {}
-            arrays[name] = g.create_array(name, shape=(capacity, *tail), chunks=(chunk, *tail), dtype=dtype,
-                                          fill_value=fill, **extra)
-        entry = {"episode": int(episode), "phase": str(phase), "group": group, "capacity": int(capacity),
-                 "frames": 0, "first_frame": int(first_frame), "policy_version": policy_version,
-                 "complete": False, "t_start_unix": time.time(), "fields": sorted(fields), "batch": int(batch),
-                 "n_act": int(n_act), "stream": str(stream)}
+            arrays[name] = g.create_array(
+                name, shape=(capacity, *tail), chunks=(chunk, *tail), dtype=dtype, fill_value=fill, **extra
+            )
+        entry = {
+            "episode": int(episode),
+            "phase": str(phase),
+            "group": group,
+            "capacity": int(capacity),
+            "frames": 0,
+            "first_frame": int(first_frame),
+            "policy_version": policy_version,
+            "complete": False,
+            "t_start_unix": time.time(),
+            "fields": sorted(fields),
+            "batch": int(batch),
+            "n_act": int(n_act),
+            "stream": str(stream),
+        }
         if decimated:
             entry["decimated"] = True
         self.index["episodes"].append(entry)
@@ -326,8 +367,11 @@ class TelemetryReader:
         """
         if not self.index:
             return []
-        return [dict(e) for e in self.index["episodes"] if (superseded or not e.get("superseded"))
-                and (stream is None or e.get("stream", "main") == stream)]
+        return [
+            dict(e)
+            for e in self.index["episodes"]
+            if (superseded or not e.get("superseded")) and (stream is None or e.get("stream", "main") == stream)
+        ]
 
     def array(self, name: str) -> np.ndarray | None:
         """A run constant saved with :meth:`TelemetryStore.save_array` (e.g. ``meta["basis"]``), or None."""

@@ -80,8 +80,10 @@ class _Ring:
         else:
             buf = bytearray(max(1, size * count))
         self.name = self.shm.name if self.shm is not None else None
-        self.chunks = [{f: np.ndarray(shape, dtype, buffer=buf, offset=i * size + off) for f, shape, dtype, off in layout}
-                       for i in range(count)]
+        self.chunks = [
+            {f: np.ndarray(shape, dtype, buffer=buf, offset=i * size + off) for f, shape, dtype, off in layout}
+            for i in range(count)
+        ]
 
     def close(self, unlink: bool = False) -> None:
         if self.shm is not None:
@@ -105,8 +107,16 @@ class _WriterCore:
     Replies through ``reply``: ``("free", chunk_index)``, ``("synced", token)``, ``("stopped", stats)``.
     """
 
-    def __init__(self, store: TelemetryStore, ring: _Ring, reply, keep_episodes: int = 0, max_gb: float = 0.0,
-                 log=None, delay_s: float = 0.0):
+    def __init__(
+        self,
+        store: TelemetryStore,
+        ring: _Ring,
+        reply,
+        keep_episodes: int = 0,
+        max_gb: float = 0.0,
+        log=None,
+        delay_s: float = 0.0,
+    ):
         self.store, self.ring, self._reply = store, ring, reply
         self.keep, self.max_bytes = int(keep_episodes), float(max_gb) * 1e9
         self.log = log or (lambda msg: None)
@@ -196,9 +206,11 @@ class _WriterCore:
                 st.evict(e["group"])
                 self.evicted += 1
         if self.max_bytes > 0:
+
             def total():
                 return sum(e.get("bytes", 0) for e in eps if e["group"] != current) + (
-                    st.group_bytes(current) if current else 0)
+                    st.group_bytes(current) if current else 0
+                )
 
             while total() > self.max_bytes and (e := oldest()) is not None:
                 st.evict(e["group"])
@@ -255,8 +267,15 @@ def _writer_main(argv=None) -> None:
     except Exception:  # noqa: BLE001 - only a warning at exit otherwise
         pass
     store = TelemetryStore(a["run_dir"])
-    core = _WriterCore(store, ring, conn_out.send, a["keep"], a["max_gb"],
-                       lambda m: print(m, file=sys.stderr, flush=True), a["delay_s"])
+    core = _WriterCore(
+        store,
+        ring,
+        conn_out.send,
+        a["keep"],
+        a["max_gb"],
+        lambda m: print(m, file=sys.stderr, flush=True),
+        a["delay_s"],
+    )
 
     def get(timeout):
         if timeout is not None and not conn_in.poll(timeout):
@@ -338,15 +357,28 @@ class _ProcessChannel:
 
         r_in, w_in = os.pipe()
         r_out, w_out = os.pipe()
-        args = {"run_dir": str(run_dir), "ring": list(ring.args), "shm": ring.name, "keep": keep, "max_gb": max_gb,
-                "flush_s": flush_s, "nice": nice, "delay_s": delay_s, "fd_in": r_in, "fd_out": w_out,
-                "cores": list(cores) if cores else None}
+        args = {
+            "run_dir": str(run_dir),
+            "ring": list(ring.args),
+            "shm": ring.name,
+            "keep": keep,
+            "max_gb": max_gb,
+            "flush_s": flush_s,
+            "nice": nice,
+            "delay_s": delay_s,
+            "fd_in": r_in,
+            "fd_out": w_out,
+            "cores": list(cores) if cores else None,
+        }
         env = dict(os.environ)
         root = str(Path(__file__).resolve().parents[2])  # where this po4ao is imported from
         env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
         self.proc = subprocess.Popen(
             [sys.executable, "-c", "from po4ao.telemetry.tap import _writer_main; _writer_main()", json.dumps(args)],
-            pass_fds=(r_in, w_out), env=env, stdin=subprocess.DEVNULL)
+            pass_fds=(r_in, w_out),
+            env=env,
+            stdin=subprocess.DEVNULL,
+        )
         os.close(r_in)
         os.close(w_out)
         self.w_in, self.r_out = Connection(w_in, readable=False), Connection(r_out, writable=False)
@@ -417,8 +449,9 @@ class TelemetryTap:
         rule; :class:`Telemetry` waits only for a lockstep plant, ``telemetry.when_behind``).
     """
 
-    def __init__(self, channel, ring: _Ring, batch: int, n_act: int, flush_s: float = 0.5, fields=None,
-                 wait_s: float = 0.0):
+    def __init__(
+        self, channel, ring: _Ring, batch: int, n_act: int, flush_s: float = 0.5, fields=None, wait_s: float = 0.0
+    ):
         import torch
 
         self.chan, self.ring = channel, ring
@@ -484,15 +517,32 @@ class TelemetryTap:
             self._skip = [0, 0]
 
     # ----------------------------------------------------------------- episodes (between runs)
-    def begin_episode(self, episode: int, phase: str, frames: int, first_frame: int, policy_version: int = -1,
-                      guard=None, stream: str = "main", decimated: bool = False) -> None:
+    def begin_episode(
+        self,
+        episode: int,
+        phase: str,
+        frames: int,
+        first_frame: int,
+        policy_version: int = -1,
+        guard=None,
+        stream: str = "main",
+        decimated: bool = False,
+    ) -> None:
         """Open an episode of ``frames`` planned frames (the next :meth:`ControlLoop.run` calls record into it)."""
         if self.on:
             self.end_episode(complete=False)
-        self.spec = {"episode": int(episode), "phase": str(phase), "capacity": int(frames), "batch": self.batch,
-                     "n_act": self.n_act, "first_frame": int(first_frame),
-                     "policy_version": None if policy_version is None or policy_version < 0 else int(policy_version),
-                     "chunk_frames": self.C, "stream": stream, "decimated": bool(decimated)}
+        self.spec = {
+            "episode": int(episode),
+            "phase": str(phase),
+            "capacity": int(frames),
+            "batch": self.batch,
+            "n_act": self.n_act,
+            "first_frame": int(first_frame),
+            "policy_version": None if policy_version is None or policy_version < 0 else int(policy_version),
+            "chunk_frames": self.C,
+            "stream": stream,
+            "decimated": bool(decimated),
+        }
         self.version = -1 if policy_version is None else int(policy_version)
         self.guard = guard
         self.grids = not decimated and bool(self.want & set(GRID_FIELDS))
@@ -599,16 +649,16 @@ class TelemetryTap:
         if self.cur == self.DROP:
             return
         arr = self.arrays[self.cur]
-        arr["obs_sq"][s:s + n] = fm.obs_sq[a:upto].cpu().numpy()
+        arr["obs_sq"][s : s + n] = fm.obs_sq[a:upto].cpu().numpy()
         for k, col in (fm.cols or {}).items():
-            arr[k][s:s + n] = col[a:upto].cpu().numpy()
+            arr[k][s : s + n] = col[a:upto].cpu().numpy()
         st = self.stamper
         if st is not None:
             r0, r1 = self.st0 + a, min(self.st0 + upto, st.n)
             lat = arr["latency_ns"]
-            lat[s:s + n] = 0
+            lat[s : s + n] = 0
             if r1 > r0:
-                lat[s:s + r1 - r0] = st.ns[r0:r1]
+                lat[s : s + r1 - r0] = st.ns[r0:r1]
 
     def _fields(self) -> list[str]:
         have = {"obs_sq", "t_ns", "policy_version", "guard"} | self._mkeys
@@ -628,8 +678,12 @@ class TelemetryTap:
         if n > 0:
             if not self.begun:
                 fields = self._fields()  # an episode without obs (decimated, or not asked for) requires obs_sq
-                self._send(("begin", {**self.spec, "fields": fields,
-                                      "decimated": self.spec["decimated"] or "obs" not in fields}))
+                self._send(
+                    (
+                        "begin",
+                        {**self.spec, "fields": fields, "decimated": self.spec["decimated"] or "obs" not in fields},
+                    )
+                )
                 self.begun = True
             if c == self.DROP:
                 self._skip[0] += n
@@ -692,8 +746,20 @@ class Telemetry:
         Tests only: the writer sleeps this long before each chunk (a slow disk).
     """
 
-    def __init__(self, run_dir, cfg, batch: int, n_act: int, meta: dict | None = None, basis=None, nice: int = 10,
-                 log=None, clock: str = "free", cores=None, write_delay_s: float = 0.0):
+    def __init__(
+        self,
+        run_dir,
+        cfg,
+        batch: int,
+        n_act: int,
+        meta: dict | None = None,
+        basis=None,
+        nice: int = 10,
+        log=None,
+        clock: str = "free",
+        cores=None,
+        write_delay_s: float = 0.0,
+    ):
         from .store import _zarr
 
         _zarr()  # no zarr: a clear error now, not a silent writer later
@@ -707,25 +773,41 @@ class Telemetry:
             store.commit()
         self.root = store.root
         self.ring = _Ring(cfg.chunk_frames, batch, n_act, cfg.ring_chunks, shared=cfg.writer == "process")
-        args = (cfg.keep_episodes, cfg.max_gb, cfg.flush_s, int(nice), float(write_delay_s),
-                tuple(cores) if cores else None)
+        args = (
+            cfg.keep_episodes,
+            cfg.max_gb,
+            cfg.flush_s,
+            int(nice),
+            float(write_delay_s),
+            tuple(cores) if cores else None,
+        )
         if cfg.writer == "process":
             del store  # from now on only the writer process writes the index
             self.chan = _ProcessChannel(run_dir, self.ring, *args)
         else:
             self.chan = _ThreadChannel(store, self.ring, *args, self.log)
-        self.tap = TelemetryTap(self.chan, self.ring, batch, n_act, cfg.flush_s, cfg.fields or None,
-                                wait_s=10.0 if wait else 0.0)
+        self.tap = TelemetryTap(
+            self.chan, self.ring, batch, n_act, cfg.flush_s, cfg.fields or None, wait_s=10.0 if wait else 0.0
+        )
         self.closed = False
         self._stopped: dict = {}
         self._token = 0
 
-    def begin_episode(self, episode: int, phase: str, frames: int, first_frame: int, policy_version: int = -1,
-                      guard=None, stream: str = "main") -> None:
+    def begin_episode(
+        self,
+        episode: int,
+        phase: str,
+        frames: int,
+        first_frame: int,
+        policy_version: int = -1,
+        guard=None,
+        stream: str = "main",
+    ) -> None:
         """Open an episode (``telemetry.decimate``: only every k-th keeps its grids)."""
         k = self.cfg.decimate
-        self.tap.begin_episode(episode, phase, frames, first_frame, policy_version, guard, stream,
-                               decimated=k > 1 and episode % k != 0)
+        self.tap.begin_episode(
+            episode, phase, frames, first_frame, policy_version, guard, stream, decimated=k > 1 and episode % k != 0
+        )
 
     def end_episode(self, complete: bool = True, **extra) -> None:
         self.tap.end_episode(complete, **extra)
@@ -763,10 +845,15 @@ class Telemetry:
 
     def stats(self) -> dict:
         t = self.tap
-        return {"telemetry_frames": t.frames, "telemetry_dropped_chunks": t.dropped_chunks,
-                "telemetry_dropped_frames": t.dropped_frames, "telemetry_waits": t.waits,
-                "telemetry_when_behind": self.when_behind, "telemetry_evicted": self._stopped.get("evicted"),
-                "telemetry_error": self._stopped.get("error")}
+        return {
+            "telemetry_frames": t.frames,
+            "telemetry_dropped_chunks": t.dropped_chunks,
+            "telemetry_dropped_frames": t.dropped_frames,
+            "telemetry_waits": t.waits,
+            "telemetry_when_behind": self.when_behind,
+            "telemetry_evicted": self._stopped.get("evicted"),
+            "telemetry_error": self._stopped.get("error"),
+        }
 
     def close(self, timeout: float = 60.0) -> dict:
         """End an open episode (as incomplete), write what is queued, stop the writer; returns :meth:`stats`.
@@ -799,7 +886,7 @@ class Telemetry:
     def reader(self) -> TelemetryReader:
         return TelemetryReader(self.run_dir)
 
-    def __enter__(self) -> "Telemetry":
+    def __enter__(self) -> Telemetry:
         return self
 
     def __exit__(self, *exc) -> None:
