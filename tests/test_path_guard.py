@@ -50,9 +50,13 @@ def test_a_wrong_law_hands_over_to_the_cnn_only_policy_and_a_refit_brings_the_pa
     start = rows[on - 1]["frames_total"]  # the episode's first loop frame
     assert start < trip <= start + 20, "tripped within the episode's first frames"
     assert not rows[on].get("guard_tripped"), "the integrator's guard was not needed"
-    assert rows[on + 1]["path_guard_tripped"] and rows[on + 1]["mean_obs_sq"] < 1.5 * level
-    back = [i for i, r in enumerate(rows) if r.get("path_guard_rearmed")]
-    assert back and back[0] > on, "the refit brought the path back"
+    assert rows[on + 1]["mean_obs_sq"] < 1.5 * level
+    # until the refit, the trainer trains the CNN-only policy on (the path taken off), and it controls
+    reset = [i for i, r in enumerate(rows) if r.get("path_reset")]
+    assert reset and reset[0] > on and any(r.get("path_reset_from") for r in rows[on:])
+    assert all(not r["path_guard_tripped"] for r in rows[reset[0] :])
+    back = [i for i, r in enumerate(rows) if r.get("path_fit") == 1 and i > reset[0]]
+    assert back, "the refit brought the path back"
     assert len(calls) >= 2
     ck = torch.load(tmp_path / "run" / "checkpoint.pt", weights_only=False)
     assert ck["trainer"]["linear_fit"]["fit_from"] > 0  # the refit used the data after the trip only

@@ -99,6 +99,11 @@ class PathSupervisor:
     def on_swap(self, new_flat: torch.Tensor, episode: int) -> dict:
         """Call before the controller loads ``new_flat``; returns events for the episode row."""
         old, new = lin_fits(self.layout, self.controller.flat), lin_fits(self.layout, new_flat)
+        if new < old and self.fallback is not None:
+            # the trainer took the path off after the change: the CNN-only policy, learning on, controls
+            self.guard.rearm()
+            self.log(f"episode {episode}: the CNN-only policy learns on the changed system until the path's refit")
+            return {"path_reset": True}
         if new <= old:
             return {}
         if self.fallback is None:

@@ -105,6 +105,10 @@ class Trainer:
         self.steps = {"dynamics": 0, "policy": 0}
         self.rounds = 0  # episode rounds done (the policy learning-rate schedule's clock)
         self.linear_fit: dict | None = None
+        self.cnn_state: dict | None = None
+        """The policy as it was before the path's first fit (CNN only): restored after a change of
+        the system (:meth:`reset_path_after_change`)."""
+        self.path_reset_from = 0  # the replay episode of the last change the path was reset for
         """Summary of the linear path's fit (``nn.linear_path_fit_episodes``) once done."""
         self.fast_rollout = bool(fast_rollout)
         """Policy rollouts by :meth:`_rollout_loss_split` where it applies (False: the reference)."""
@@ -171,6 +175,7 @@ class Trainer:
     def episode_round(self, data, should_stop=None) -> dict:
         """One training round between episodes: K_d dynamics then K_p policy steps."""
         t = self.cfg.training
+        reset = self.reset_path_after_change(data)
         fit = self.fit_linear_path(data)
         lr = self.policy_lr(self.rounds)
         for g in self.opt_policy.param_groups:
@@ -179,7 +184,28 @@ class Trainer:
         self.rounds += 1
         if fit is not None:
             out["linear_fit"] = fit
+        if reset is not None:
+            out["path_reset_from"] = reset
         return out
+
+    def reset_path_after_change(self, data) -> int | None:
+        """After the path supervisor's trip, train on as the CNN-only policy until the refit.
+
+        When ``data.replay.fit_from`` marks a change that no refit has followed yet, the policy
+        goes back to its state of before the first fit (the CNN only, the path zero: the
+        control side's fallback, :mod:`po4ao.agent.path_guard`) and its optimiser restarts, so
+        that what is published meanwhile is that policy learning the changed system.  Returns
+        the change's replay episode when it resets, else None.
+        """
+        pol, since, last = self.policy, int(data.replay.fit_from), self.linear_fit
+        if pol.lin_weight is None or self.cnn_state is None or since <= max(0, self.path_reset_from):
+            return None
+        if last is not None and last.get("fit_from", 0) >= since:
+            return None  # refit already on the changed system
+        pol.load_state_dict(self.cnn_state)
+        self.opt_policy = self._policy_optimiser()
+        self.path_reset_from = since
+        return since
 
     def fit_linear_path(self, data) -> dict | None:
         """Set the policy's linear path to the best state-space linear controller of the replay data.
@@ -234,6 +260,8 @@ class Trainer:
         finally:
             if switch:  # a parallel mode's trainer thread never touches the process-wide setting
                 torch.set_num_threads(before)
+        if self.cnn_state is None:  # the CNN-only policy the supervisor falls back to, kept to learn on
+            self.cnn_state = {k: v.detach().clone() for k, v in pol.state_dict().items()}
         with torch.no_grad():
             pol.lin_weight.copy_(fit.weight.to(pol.lin_weight.device))
             pol.conv3.weight.zero_()
@@ -521,6 +549,8 @@ class Trainer:
             "steps": dict(self.steps),
             "rounds": self.rounds,
             "linear_fit": self.linear_fit,
+            "cnn_state": self.cnn_state,
+            "path_reset_from": self.path_reset_from,
         }
 
     def load_state_dict(self, d: dict) -> None:
@@ -532,3 +562,5 @@ class Trainer:
         self.steps = dict(d["steps"])
         self.rounds = int(d.get("rounds", 0))  # checkpoints before the schedule: a constant rate anyway
         self.linear_fit = d.get("linear_fit")
+        self.cnn_state = d.get("cnn_state")
+        self.path_reset_from = int(d.get("path_reset_from", 0))
