@@ -54,9 +54,11 @@ def test_a_wrong_law_hands_over_to_the_cnn_only_policy_and_a_refit_brings_the_pa
     # until the refit, the trainer trains the CNN-only policy on (the path taken off), and it controls
     reset = [i for i, r in enumerate(rows) if r.get("path_reset")]
     assert reset and reset[0] > on and any(r.get("path_reset_from") for r in rows[on:])
-    assert all(not r["path_guard_tripped"] for r in rows[reset[0] :])
     back = [i for i, r in enumerate(rows) if r.get("path_fit") == 1 and i > reset[0]]
     assert back, "the refit brought the path back"
+    # meanwhile nothing supervises a path (there is none); the divergence guard still watches
+    assert all(r.get("path_off") and not r.get("path_guard_tripped") for r in rows[reset[0] : back[0]])
+    assert "path_guard_tripped" in rows[back[0]] and not rows[back[0]]["path_guard_tripped"]
     assert len(calls) >= 2
     ck = torch.load(tmp_path / "run" / "checkpoint.pt", weights_only=False)
     assert ck["trainer"]["linear_fit"]["fit_from"] > 0  # the refit used the data after the trip only

@@ -73,7 +73,7 @@ class PathSupervisor:
         self.guard = None
         self.level = None  # mean ‖o‖² of the CNN-only policy's last episode
         self._last_level = None  # of the last episode any policy controlled
-        self._path_on_since = None
+        self.path_off = False  # the trainer took the path off (after a trip): nothing to supervise until the refit
 
     @property
     def tripped(self) -> bool:
@@ -101,7 +101,9 @@ class PathSupervisor:
         old, new = lin_fits(self.layout, self.controller.flat), lin_fits(self.layout, new_flat)
         if new < old and self.fallback is not None:
             # the trainer took the path off after the change: the CNN-only policy, learning on, controls
+            # (the divergence guard still watches it; this supervisor's level is the old system's)
             self.guard.rearm()
+            self.path_off = True
             self.log(f"episode {episode}: the CNN-only policy learns on the changed system until the path's refit")
             return {"path_reset": True}
         if new <= old:
@@ -124,24 +126,27 @@ class PathSupervisor:
             return {"path_guard_level": level, "path_fit": new}
         was = self.guard.tripped
         self.guard.rearm()
+        self.path_off = False
         if was:
             self.log(f"episode {episode}: the linear path is back on with its refit law (fit {new})")
         return {"path_fit": new, **({"path_guard_rearmed": True} if was else {})}
 
     def wrap(self, policy_controller):
         """The controller of an episode: the path's policy, or the CNN-only fallback once tripped."""
-        if self.fallback is None:
+        if self.fallback is None or self.path_off:
             return policy_controller
         return GuardedController(policy_controller, self.fallback, self.guard)
 
     def frame_hook(self):
-        return self.guard.frame_hook if self.guard is not None else None
+        return self.guard.frame_hook if self.guard is not None and not self.path_off else None
 
     def end_episode(self, mean_obs_sq: float, replay, episode: int, first_frame: int) -> dict:
         """After a policy episode: the CNN level while the path is off; a new trip marks the replay."""
         if self.fallback is None:
             self._last_level = float(mean_obs_sq)
             return {}
+        if self.path_off:
+            return {"path_off": True}
         self.guard.sync()
         info = {"path_guard_tripped": self.guard.tripped}
         new = [t for t in self.guard.trips if t > first_frame]
@@ -165,6 +170,7 @@ class PathSupervisor:
             "flat": self.fallback.flat.clone(),
             "version": self.fallback_version,
             "guard": self.guard.state_dict(),
+            "path_off": self.path_off,
         }
 
     def load_state_dict(self, d: dict | None) -> None:
@@ -175,3 +181,4 @@ class PathSupervisor:
             self.level = float(d["level"])
             self._make_fallback(d["flat"], int(d["version"]))
             self.guard.load_state_dict(d["guard"])
+            self.path_off = bool(d.get("path_off", False))

@@ -144,7 +144,7 @@ def guarded_policy(pc, policy, gain: float, reference: float, path_state: dict |
     rt, dev = pc.realtime, pc.device.inference
     ctrl = PolicyController(policy, dev)
     guards = {}
-    if path_state and "flat" in path_state and rt.path_guard_factor > 0:
+    if path_state and "flat" in path_state and not path_state.get("path_off") and rt.path_guard_factor > 0:
         sup = PathSupervisor(ctrl, rt.path_guard_factor, rt.path_guard_frames, settle=rt.guard_settle)
         sup.load_state_dict(path_state)
         sup.guard.rearm()  # judged afresh on the new system
