@@ -400,7 +400,12 @@ def test_ctrl_c_in_every_phase_leaves_a_resumable_directory(tmp_path, mode, phas
         pytest.skip("the training mode plays no part before PO4AO starts")
     code, err, out = _interrupt(tmp_path, wait_for, [*extra, "--parallel", mode])
     assert code == 130, err[-3000:]
-    assert "Traceback" not in err and "resume" in err
+    assert "Traceback" not in err
+    if phase == "gain scan" and "before this run wrote anything" in err:
+        # the interrupt came before the first plant was built: the directory is as it was (no run to resume)
+        assert not (out / "config.toml").exists()
+        return
+    assert "resume" in err
     assert (out / "config.toml").is_file()
     n_rows = len((out / "metrics.jsonl").read_text().splitlines()) if (out / "metrics.jsonl").exists() else 0
     if phase in ("warm-up", "po4ao"):

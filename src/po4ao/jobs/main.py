@@ -255,6 +255,12 @@ class MainJob:
             phase = "integrator reference"
             self.integrator_reference()
         except KeyboardInterrupt:
+            if not self.committed:  # before the first plant was built: nothing of this run was written
+                self.log(
+                    f"interrupted during the {phase}, before this run wrote anything: {self.rd.path} is as it "
+                    "was; run the same command again"
+                )
+                return self._interrupted(phase, 0)
             self.log(
                 f"interrupted during the {phase}; "
                 + (self.resume_hint or f"{self.rd.path} is resumable: po4ao run --resume {self.rd.path}")

@@ -197,8 +197,11 @@ class Trainer:
         that what is published meanwhile is that policy learning the changed system.  Returns
         the change's replay episode when it resets, else None.
         """
-        pol, since, last = self.policy, int(data.replay.fit_from), self.linear_fit
-        if pol.lin_weight is None or self.cnn_state is None or since <= max(0, self.path_reset_from):
+        pol, last = self.policy, self.linear_fit
+        if pol.lin_weight is None or self.cnn_state is None:
+            return None
+        since = int(data.replay.fit_from)
+        if since <= max(0, self.path_reset_from):
             return None
         if last is not None and last.get("fit_from", 0) >= since:
             return None  # refit already on the changed system
