@@ -15,10 +15,10 @@ The monitor is started fresh for each ``watched`` block and stopped after it, so
 blocks run with neither process alive.  Target: p99(watched) <= max(1.05 p99(bare), p99(bare) +
 20 µs).
 
-Telemetry: the frame recorder of ``po4ao run --telemetry`` is not on this branch yet; until it
-is, the loop records latency only in both arms, and the monitor reads a synthetic run directory
-(tests/_monitor_synth.py) -- so this measures the monitor and its client, not the recorder.
-Plug the recorder in :func:`make_recorder` when it lands (the one place to change).
+Telemetry: in the ``watched`` arm the loop's tap feeds the recorder of ``po4ao run --telemetry``
+(:func:`make_recorder`: a process writer niced +10, every field, ``when_behind = "drop"``) into the
+run directory the monitor serves (its metrics rows are synthetic, tests/_monitor_synth.py; its
+telemetry is the loop's own, written while the monitor reads it).
 
     PYTHONPATH=src python benchmarks/speed/monitor_cost.py [--blocks 6] [--frames 3000]
 
@@ -61,13 +61,12 @@ while True:
 """
 
 
-def make_recorder(run_dir):
-    """The loop's telemetry recorder writing into ``run_dir``, or None when this po4ao has none."""
-    try:
-        import po4ao.telemetry.recorder  # noqa: F401  (the recorder's module, once it is on this branch)
-    except ImportError:
-        return None
-    return None  # TODO(issue 29 item 1): construct the recorder here and pass it to loop.run
+def make_recorder(run_dir, grid, meta: dict | None = None):
+    """The telemetry recorder of ``po4ao run --telemetry`` (process writer, niced +10) writing into ``run_dir``."""
+    from po4ao.telemetry import Telemetry, TelemetryConfig
+
+    cfg = TelemetryConfig(enabled=True, when_behind="drop", writer="process")
+    return Telemetry(run_dir, cfg, 1, grid.n_act, meta=meta or {}, nice=10, clock="free")
 
 
 def start_watch(run_dir, poll_hz: float = 2.0):
@@ -123,7 +122,7 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
 
     from _monitor_synth import write_run
-    from _timing import grid_and_projector, machine, make_policy
+    from _common import grid_and_projector, machine, make_policy
 
     from po4ao.agent.inference import PolicyController
     from po4ao.agent.timing import LatencyRecorder
@@ -134,9 +133,9 @@ def main(argv=None) -> int:
     torch.set_num_threads(1)
     t0, load0 = time.perf_counter(), os.getloadavg()
     tmp = Path(tempfile.mkdtemp(prefix="po4ao-monitor-cost-"))
-    run_dir = write_run(tmp / "run", episodes=20, frames_per_ep=500)
-    recorder = make_recorder(run_dir)
+    run_dir = write_run(tmp / "run", episodes=20, frames_per_ep=500, telemetry=False)
     grid, projector = grid_and_projector("ghost-like")
+    recorder = make_recorder(run_dir, grid, {"n_act": grid.n_act, "batch": 1, "mask": grid.mask.int().tolist()})
     k = 4
     ctrl = PolicyController(make_policy(grid, projector, k, 16), torch.device("cpu"))
     plant = StubPlant(grid)
@@ -147,10 +146,14 @@ def main(argv=None) -> int:
     loop.run(ctrl, 500, recorder=buf, metrics=False)  # warm-up
     buf.end_episode()
 
-    def block() -> np.ndarray:
+    def block(b: int, watched: bool):
         rec = LatencyRecorder(args.frames)
         buf.begin_episode(loop.latest_obs)
-        loop.run(ctrl, args.frames, recorder=buf, metrics=False, stamper=rec)
+        if watched:
+            recorder.begin_episode(b, "po4ao", args.frames, loop.t)
+        loop.run(ctrl, args.frames, recorder=buf, metrics=False, stamper=rec, tap=recorder.tap if watched else None)
+        if watched:
+            recorder.end_episode()
         buf.end_episode()
         return rec, None
 
@@ -164,7 +167,7 @@ def main(argv=None) -> int:
             c0 = [cpu_s(p.pid) for p in procs]
             t_b = time.perf_counter()
             try:
-                rec, _ = block()
+                rec, _ = block(b, arm == "watched")
             finally:
                 if procs:
                     c1 = [cpu_s(p.pid) for p in procs]
@@ -175,6 +178,7 @@ def main(argv=None) -> int:
             e2e[arm].append(_end_to_end_us(rec))
             s = latency_stats(rec)
             print(f"block {b} {arm:>7}: p50 {s['p50_us']:.0f} us, p99 {s['p99_us']:.0f} us", file=sys.stderr)
+    tel_stats = recorder.close()
     rows = {}
     for arm, parts in e2e.items():
         x = np.concatenate(parts)
@@ -201,7 +205,7 @@ def main(argv=None) -> int:
     )
     print(
         f"p99 watched / bare = {w['p99_us'] / a['p99_us']:.3f} (allowed <= {allowed:.1f} µs): "
-        f"{'met' if ok else 'NOT met'}; telemetry recorder: {'on' if recorder else 'not on this branch (latency only)'}"
+        f"{'met' if ok else 'NOT met'}; telemetry recorder on in the watched arm"
     )
     print(
         json.dumps(
@@ -214,7 +218,7 @@ def main(argv=None) -> int:
                 "blocks": args.blocks,
                 "frames_per_block": args.frames,
                 "poll_hz": args.poll_hz,
-                "recorder": bool(recorder),
+                "telemetry": tel_stats,
                 "monitor_core_share": share["monitor"],
                 "client_core_share": share["client"],
                 "commit": git_commit(),
