@@ -121,8 +121,8 @@ def main(argv=None) -> int:
     ap.add_argument("--poll-hz", type=float, default=2.0)
     args = ap.parse_args(argv)
 
-    from _monitor_synth import write_run
     from _common import grid_and_projector, machine, make_policy
+    from _monitor_synth import write_run
 
     from po4ao.agent.inference import PolicyController
     from po4ao.agent.timing import LatencyRecorder
