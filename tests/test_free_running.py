@@ -201,6 +201,66 @@ def test_sync_training_on_a_free_running_plant_keeps_the_loop_closed(clocked):
     assert max(b - a for a, b in zip(t, t[1:])) < 0.2
 
 
+def test_every_episode_boundary_is_bridged_end_to_end(clocked):
+    """From an episode's last frame to the next one's first, the integrator holds the loop: the row's
+    bookkeeping, the training round and the checkpoint all run while the bridge does; the DM waits only for
+    the hand-over itself (``handover_s``)."""
+    plant = clocked()
+    agent = PO4AOAgent(_po(), plant, plant.n_modes, 0.5, seed=0)
+    live = []
+    for name in ("_finish", "take_newest_weights", "_pretrain"):
+        f = getattr(agent, name)
+
+        def spy(*a, _f=f, _n=name, **kw):
+            live.append((_n, agent._live_bridge is not None and agent._live_bridge.running))
+            return _f(*a, **kw)
+
+        setattr(agent, name, spy)
+    episode_done = agent.training.episode_done
+    agent.training.episode_done = lambda *a, **kw: (
+        live.append(("episode_done", agent._live_bridge is not None and agent._live_bridge.running)),
+        episode_done(*a, **kw),
+    )[1]
+    agent.reset()
+    rows = agent.run()
+    assert {n for n, _ in live} == {"_finish", "take_newest_weights", "_pretrain", "episode_done"}
+    assert all(on for _, on in live), live
+    assert agent._live_bridge is None  # stopped when run() returns: the loop is the caller's again
+    for r in rows[1:]:
+        assert r["bridge_frames"] >= 2 + 1 + plant.total_delay and 0 <= r["handover_s"] < 0.5, r
+
+
+def test_the_job_holds_a_bench_loop_closed_while_it_builds_the_agent(clocked, tmp_path, monkeypatch):
+    """Between the gain scan and the integrator reference the job builds PO4AO's agent (2 s on a first run:
+    torch's optimiser imports): on a free-running plant the best-gain integrator holds the loop meanwhile."""
+    from po4ao.jobs import main as job_main
+    from po4ao.jobs.main import RunConfig, RunSpec, run_job
+
+    built = []
+
+    class SlowAgent(job_main.PO4AOAgent):
+        def __init__(self, *a, **kw):
+            built.append(time.perf_counter())
+            time.sleep(0.6)  # a slow build, as the first one of a process is
+            super().__init__(*a, **kw)
+            built.append(time.perf_counter())
+
+    monkeypatch.setattr(job_main, "PO4AOAgent", SlowAgent)
+    plant = clocked()
+    over = ["rl.episodes=1", "rl.warmup_episodes=2", "replay.warmup_buffer_episodes=2", "rl.episode_length=60"]
+    cfg = RunConfig(
+        run=RunSpec(scenario="tiny", seed=0),
+        po4ao=get_preset("tiny", over + ["integrator.scan_frames=50"]),
+        scenario=get_scenario("tiny", ["loop.extra_delay_frames=1"]),
+    )
+    logs = []
+    run_job(cfg, tmp_path / "run", progress=False, log=logs.append, plant=plant)
+    assert any("keeps the loop closed until the integrator reference" in m for m in logs), logs
+    t = [x for x in plant.steps_during if built[0] - 0.05 <= x <= built[1] + 0.05]
+    assert len(t) > 50 and t[0] - built[0] < 0.05 and built[1] - t[-1] < 0.05, (built, t[:3], t[-3:])
+    assert max(b - a for a, b in zip(t, t[1:])) < 0.1  # the 0.6 s build was bridged, with no gap of note
+
+
 def test_the_guard_hands_over_when_po4ao_does_not_keep_up(clocked):
     """A policy that takes 2.5 frame periods per frame (a hook sleeping 5 ms on a 2 ms bench): most of
     the bench's frames are late, the late rule trips the guard within its window, and says why."""

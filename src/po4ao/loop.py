@@ -26,6 +26,7 @@ calls, so consecutive episodes continue the same closed loop.
 from __future__ import annotations
 
 import math
+import sys
 import threading
 import time
 from dataclasses import dataclass, field
@@ -412,6 +413,9 @@ class LoopBridge:
         Frames per :meth:`ControlLoop.run` call: the block's end waits at most one chunk.
     enabled : bool
         False: a no-op context.
+    switch_s : float
+        The interpreter's thread switch interval while the bridge runs (``sys.setswitchinterval``,
+        restored after): how long the bridge may wait for the GIL while the caller works in Python.
 
     Attributes
     ----------
@@ -429,8 +433,18 @@ class LoopBridge:
         re-raised when the block ends (unless the block itself raised).
     """
 
-    def __init__(self, loop: ControlLoop, controller, min_frames: int = 0, chunk: int = 10, enabled: bool = True):
+    def __init__(
+        self,
+        loop: ControlLoop,
+        controller,
+        min_frames: int = 0,
+        chunk: int = 10,
+        enabled: bool = True,
+        switch_s: float = 0.0005,
+    ):
         self.loop, self.controller = loop, controller
+        self.switch_s = float(switch_s)
+        self._switch = sys.getswitchinterval()
         self.min_frames, self.chunk, self.enabled = int(min_frames), max(1, int(chunk)), bool(enabled)
         self.frames = 0
         self.wall_s = 0.0
@@ -458,24 +472,47 @@ class LoopBridge:
         finally:
             self.wall_s = time.perf_counter() - t0
 
-    def __enter__(self) -> LoopBridge:
-        if self.enabled:
+    @property
+    def running(self) -> bool:
+        """True between :meth:`start` and :meth:`stop` of an enabled bridge."""
+        return self._thread is not None
+
+    def start(self) -> LoopBridge:
+        """Start closing the loop in the bridge's thread (a no-op when disabled); returns ``self``."""
+        if self.enabled and self._thread is None:
+            # the caller's Python work (a training round) and the bridge share the GIL: a thread that
+            # wants it waits up to the switch interval (5 ms by default, a frame at 200 Hz) each time
+            self._switch = sys.getswitchinterval()
+            sys.setswitchinterval(min(self._switch, self.switch_s))
             self._thread = threading.Thread(target=self._run, name="po4ao-loop-bridge", daemon=True)
             self._thread.start()
         return self
 
-    def __exit__(self, et, ev, tb) -> None:
+    def stop(self, raise_error: bool = True) -> LoopBridge:
+        """Stop after the frames still owed to ``min_frames``; the loop is the caller's again.
+
+        Re-raises what the plant raised in the bridge's thread unless ``raise_error`` is False
+        (the caller is already handling an error).
+        """
         if self._thread is None:
-            return
+            return self
         self._stop.set()
         self._thread.join()
         self._thread = None
+        sys.setswitchinterval(self._switch)
         if self.frames:
             self.mean_obs_sq = self._sums[0] / self.frames
         if self._sums[2]:
             self.residual_rms_nm = math.sqrt(self._sums[1] / self._sums[2])
-        if self._error is not None and et is None:
+        if self._error is not None and raise_error:
             raise self._error
+        return self
+
+    def __enter__(self) -> LoopBridge:
+        return self.start()
+
+    def __exit__(self, et, ev, tb) -> None:
+        self.stop(raise_error=et is None)
 
     def stats(self) -> dict:
         """``bridge_frames``, ``bridge_s``, ``bridge_mean_obs_sq`` (and ``bridge_residual_rms_nm``); ``{}`` if disabled."""

@@ -198,6 +198,7 @@ class PO4AOAgent:
         self._warm_levels: list[float] = []
         self._info: dict = {}
         self._loop_end: float | None = None
+        self._live_bridge: LoopBridge | None = None  # closing a bench's loop between two episodes' frames
         self.stop_requested = False
         self.interrupted = False
 
@@ -299,26 +300,24 @@ class PO4AOAgent:
             ):
                 self.save_checkpoint()
 
-        with self._sigint_finishes_episode():
-            try:
-                # 1. warm-up: the noisy integrator fills the warm-up buffer
-                while self.episode < min(W, target) and not self.stop_requested:
-                    self.noise.sigma = self.warmup_sigma(self.episode)
-                    row = self._control_episode(self.integrator, self.warmup_buffer, "warmup", progress)
-                    row["noise_sigma"] = self.noise.sigma
-                    with self._bridge() as bridge:
+        try:
+            with self._sigint_finishes_episode():
+                try:
+                    # 1. warm-up: the noisy integrator fills the warm-up buffer
+                    while self.episode < min(W, target) and not self.stop_requested:
+                        self.noise.sigma = self.warmup_sigma(self.episode)
+                        row = self._control_episode(self.integrator, self.warmup_buffer, "warmup", progress)
+                        row["noise_sigma"] = self.noise.sigma
                         if self.episode == W - 1:
                             # 2. pre-training on the warm-up data (dynamics, then policy); the loop waits
                             # (on a bench the integrator keeps it closed meanwhile)
                             row.update(self._pretrain())
                         done(row)
-                    self._info.update(bridge.stats())
-                # 3. each episode: newest weights -> T frames of control -> training round
-                while self.episode < target and not self.stop_requested:
-                    self.take_newest_weights()
-                    controller, phase = self._episode_controller()
-                    row = self._control_episode(controller, self.replay_buffer, phase, progress)
-                    with self._bridge() as bridge:
+                    # 3. each episode: newest weights -> T frames of control -> training round
+                    while self.episode < target and not self.stop_requested:
+                        self.take_newest_weights()
+                        controller, phase = self._episode_controller()
+                        row = self._control_episode(controller, self.replay_buffer, phase, progress)
                         row.update(self.training.episode_done(self.episode + 1))
                         fit = row.get("linear_fit")
                         if fit:
@@ -330,13 +329,23 @@ class PO4AOAgent:
                                 "without the predictor)"
                             )
                         done(row)
-                    self._info.update(bridge.stats())  # reported with the episode that follows it
-                self.interrupted = self.stop_requested and self.episode < target
-            finally:
-                self.training.stop()
-        if self.run_dir is not None and (rows or self.interrupted):
-            self.save_checkpoint()
+                    self.interrupted = self.stop_requested and self.episode < target
+                finally:
+                    self.training.stop()
+            if self.run_dir is not None and (rows or self.interrupted):
+                self.save_checkpoint()
+        except BaseException:
+            self._end_bridge(raise_error=False)
+            raise
+        self._end_bridge()
         return rows
+
+    def _end_bridge(self, raise_error: bool = True) -> None:
+        """Stop the bridge that closed the loop since the last episode's frames; its stats go with the next row."""
+        bridge, self._live_bridge = self._live_bridge, None
+        if bridge is not None:
+            bridge.stop(raise_error=raise_error)
+            self._info.update(bridge.stats())
 
     def _bridge(self) -> LoopBridge:
         """The integrator keeping a free-running plant's loop closed between two episodes (a no-op otherwise).
@@ -430,6 +439,11 @@ class PO4AOAgent:
     def _control_episode(self, controller, buffer: EpisodeBuffer, phase: str, progress=None) -> dict:
         """``T`` frames of ``controller`` recorded into ``buffer``; returns the episode's metrics row."""
         t0 = time.perf_counter()
+        # on a bench the integrator has kept the loop closed since the last episode's frames (its
+        # bookkeeping, the training round, the checkpoint): the loop is ours again from here
+        bridged = self._live_bridge is not None and self._live_bridge.running
+        self._end_bridge()
+        t_handover = time.perf_counter()
         info = self._info
         guarded = isinstance(controller, GuardedController)
         n_trips = len(self.guard.trips) if guarded else 0
@@ -466,6 +480,8 @@ class PO4AOAgent:
                 policy_version=self.controller.version if phase == "po4ao" else -1,
                 guard=self.guard if guarded else None,
             )
+        if bridged:  # the only time the DM waits for po4ao between two episodes: the hand-over itself
+            info["handover_s"] = time.perf_counter() - t_handover
         res = self.loop.run(
             controller,
             self.cfg.rl.episode_length,
@@ -475,12 +491,16 @@ class PO4AOAgent:
             stamper=self.latency,
             tap=tel.tap if tel is not None else None,
         )
+        c1 = self._counters() if c0 is not None else None
+        self._loop_end = time.perf_counter()
+        # from the episode's last frame to the next one's first, the integrator keeps a bench's loop
+        # closed (a no-op on a plant that waits): nothing below touches the loop
+        self._live_bridge = self._bridge().start()
         if tel is not None:
             tel.end_episode(complete=True)
         if c0 is not None:
-            info.update(frame_accounting(c0, self._counters(), res.frames))
+            info.update(frame_accounting(c0, c1, res.frames))
         buffer.end_episode()
-        self._loop_end = time.perf_counter()
         if guarded:
             self.guard.sync()
             if first_po4ao:

@@ -9,7 +9,7 @@ import numpy as np
 import torch
 
 from ..control.integrator import IntegratorController
-from ..loop import ControlLoop, LoopResult, run_loop, settle_frames
+from ..loop import ControlLoop, LoopResult, plant_clock, run_loop, settle_frames
 
 __all__ = [
     "DEFAULT_GAINS",
@@ -116,7 +116,8 @@ def gain_scan(
         ``make_plant(batch) -> pipeline``; when the pipeline supports ``batch > 1`` all
         gains of one pass run side by side (same turbulence when the plant shares it
         across the batch, see :class:`po4ao.sim.AOSystem`).  A plant whose ``batch``
-        differs from the request is run one gain at a time.
+        differs from the request is run one gain at a time.  A free-running plant
+        (``clock = "free"``, a bench) is built once and serves the refinement too.
     gains : sequence of float
         Coarse grid.
     frames : int
@@ -130,9 +131,13 @@ def gain_scan(
         :func:`score_obs_sq` (default) or :func:`score_true_residual`.
     """
 
+    built = []  # a free-running plant (a bench), built once: re-attaching it leaves the DM waiting
+
     def evaluate(gs):
         gs = [float(g) for g in gs]
-        plant = make_plant(len(gs))
+        plant = built[0] if built else make_plant(len(gs))
+        if not built and plant.batch == 1 and plant_clock(plant) == "free":
+            built.append(plant)
 
         def run(ctrl):
             res = run_loop(plant, ctrl, frames, seed=seed, leak=leak, progress=progress)

@@ -24,11 +24,12 @@ import torch
 from ..agent import PO4AOAgent
 from ..config import ConfigError, as_int, check, device_problem, to_toml
 from ..learning.config import PO4AOConfig, get_preset
+from ..loop import LoopBridge
 from ..pipeline_check import check_pipeline
 from ..runs import CheckpointError, RunDir, RunDirError, atomic_write_text
 from .evaluate import evaluate_frozen_policy, summarise_seeds
 from .gain_scan import best_gain_scan, integrator_reference, scan_record
-from .plant_factory import PlantFactory, check_plant_request, release_plants, sigterm_interrupts
+from .plant_factory import PlantFactory, check_plant_request, hold_loop, release_plants, sigterm_interrupts
 from .rundir import (
     CONFIG_HEADER,
     MAX_SEED,
@@ -231,6 +232,7 @@ class MainJob:
         self.committed = False  # the directory holds this run (config.toml written): a failure leaves it resumable
         self._overwrite = False
         self.telemetry = None  # po4ao.telemetry.Telemetry when [telemetry] enabled
+        self.hold = None  # LoopBridge: the integrator closing a bench's loop between two steps of the job
 
     def run(
         self,
@@ -249,9 +251,15 @@ class MainJob:
         self.prepare_directory(overwrite)
         self.plants.on_built = self.commit_directory
         phase = "gain scan"
+        # torch's optimisers import torch._dynamo on first use (2 s here, holding the GIL): done now, before
+        # po4ao writes a bench's DM, it cannot starve the integrator that holds the loop while the agent is built
+        import torch._dynamo  # noqa: F401
+
+        freeze_heap(collect=True)
         try:
             self.best_gain()
             self.start_agent()
+            freeze_heap(collect=False)  # the agent's models and buffers live as long as the job
             phase = "integrator reference"
             self.integrator_reference()
         except KeyboardInterrupt:
@@ -410,6 +418,10 @@ class MainJob:
                 self.rd.path / "gain_scan.json", json.dumps(scan_record(scan, spec.seed, pc.integrator.scan_frames))
             )
             self.log(f"best integrator gain {scan.best_gain:.2f}")
+            if pc.realtime.keep_closed:
+                self.hold = hold_loop(plants.built, "gain scan", scan.best_gain, pc.integrator.leak)
+            if self.hold is not None:
+                self.log("on the bench the best-gain integrator keeps the loop closed until the integrator reference")
             if not self.resume:
                 self._write_config()
         self.gain = pc.integrator.gain
@@ -506,8 +518,10 @@ class MainJob:
             if self.telemetry is not None:  # a new reference: none of an earlier one's episodes belongs to it
                 self.telemetry.resume_from(0, stream="reference")
             bar = _progress(self.n_ref * T, "integrator", self.progress)
+            plant = plants("integrator")
+            self.end_hold()  # the reference's loop writes the DM from here
             ref, closed = integrator_reference(
-                plants("integrator"),
+                plant,
                 self.gain,
                 pc.integrator.leak,
                 self.cfg.run.seed,
@@ -535,7 +549,14 @@ class MainJob:
                 )
             ref["key"] = key
             atomic_write_text(rd.path / "integrator.json", json.dumps(ref))
+        self.end_hold()
         self.ref = ref
+
+    def end_hold(self, raise_error: bool = True) -> None:
+        """Stop the integrator that kept the bench's loop closed since the gain scan (if it runs)."""
+        hold, self.hold = self.hold, None
+        if hold is not None:
+            hold.stop(raise_error=raise_error)
 
     # ------------------------------------------------------------------ 3. PO4AO
     def train(self) -> None:
@@ -580,6 +601,10 @@ class MainJob:
             )
 
         agent.run(checkpoint_every=self.cfg.run.checkpoint_every, progress=bar, on_episode=on_episode)
+        if agent.free_running and rt.keep_closed and not agent.interrupted:
+            # the summary, the figure and a held-out step take seconds: the integrator holds the bench's loop
+            # (from the DM's state of now) until the next step writes the DM or the job sets its safe state
+            self.hold = LoopBridge(agent.loop, agent.fallback).start()
         if bar is not None:
             bar.close()
 
@@ -655,7 +680,7 @@ class MainJob:
         held = evaluate_frozen_policy(
             self.cfg,
             self.agent.controller.policy,
-            lambda: self.plants("held-out"),
+            lambda: (self.end_hold(), self.plants("held-out"))[1],
             seeds,
             spec.heldout_frames,
             min(T, spec.heldout_frames),
@@ -724,6 +749,7 @@ class MainJob:
 
     def release(self, error: BaseException | None = None) -> None:
         """The bench's DM in ``safety.dm_on_exit`` through PO4AO's plant, however the job ended (``error``: how)."""
+        self.end_hold(raise_error=False)  # nothing writes the DM after its safe state
         try:
             if self.plants is not None:
                 release_plants(self.plants.built, self.dm_on_exit, error, self.log)
@@ -791,6 +817,24 @@ def telemetry_meta(cfg: RunConfig, plant, plants: PlantFactory, gain: float | No
         },
     }
     return meta, basis
+
+
+def freeze_heap(collect: bool) -> None:
+    """Keep what lives now out of the garbage collector's full passes (``gc.freeze``).
+
+    A full collection walks every tracked object while holding the GIL: with torch, the
+    models and matplotlib loaded that took 0.2-0.45 s on the 2-core machine, during which
+    neither the control loop nor the integrator bridging a bench's loop can run (the bench
+    keeps its clock: tens of late frames).  Frozen objects are still freed when their last
+    reference goes; only reference cycles among them are no longer collected, and what is
+    frozen here (modules, the agent, its buffers) lives as long as the job.  ``collect``:
+    collect first (a pause, taken before po4ao writes the DM).
+    """
+    import gc
+
+    if collect:
+        gc.collect()
+    gc.freeze()
 
 
 def _check_memory(pc: PO4AOConfig, grid_shape: tuple, n_ref: int) -> None:

@@ -15,7 +15,7 @@ from pathlib import Path
 
 from ..backends import BACKENDS, make_plant
 from ..config import ConfigError
-from ..loop import release_plant
+from ..loop import ControlLoop, LoopBridge, plant_clock, release_plant
 from ..pipeline import check_n_modes
 from ..sim.scenarios import Scenario
 
@@ -24,6 +24,7 @@ __all__ = [
     "ROLES",
     "PYTHON_PLANT_HINT",
     "check_plant_request",
+    "hold_loop",
     "plant_label",
     "release_plants",
     "sigterm_interrupts",
@@ -180,6 +181,26 @@ class PlantFactory:
             self.n_modes = plant.grid.n_modes_available
             self.label = plant_label(plant, self.label)
             self.delay = getattr(plant, "total_delay", None)
+
+
+def hold_loop(plants: list, role: str, gain: float, leak: float, min_frames: int = 0) -> LoopBridge | None:
+    """The integrator keeping a bench's loop closed between two steps of the job, or None.
+
+    A free-running plant (``clock = "free"``) does not wait while po4ao builds PO4AO's agent
+    or starts its telemetry writer (seconds): without a controller its DM holds the last
+    command meanwhile.  This starts a :class:`po4ao.loop.LoopBridge` with the integrator at
+    ``gain`` (from a flat DM, as each gain of the scan starts) on the newest plant of
+    ``role`` in ``plants`` (:attr:`PlantFactory.built`); the caller stops it right before the
+    next step's loop writes the DM.  None for a plant that waits for its command.
+    """
+    from ..control.integrator import IntegratorController
+
+    plant = next((p for r, p in reversed(plants) if r == role), None)
+    if plant is None or plant_clock(plant) != "free":
+        return None
+    loop = ControlLoop(plant, k=1, leak=leak)
+    loop.reset(None)
+    return LoopBridge(loop, IntegratorController(gain), min_frames=min_frames).start()
 
 
 def release_plants(plants: list, how: str, error: BaseException | None, log) -> None:
