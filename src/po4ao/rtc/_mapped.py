@@ -38,9 +38,15 @@ import numpy as np
 from ._posix import Libc, Semaphore
 from .errors import StreamError, StreamMismatch, StreamNotFound, check_layout
 
-__all__ = ["MappedStream", "struct_dtype", "c_string"]
+__all__ = ["MappedStream", "struct_dtype", "c_string", "COMMON_DATATYPES"]
 
 _KEYWORD_TYPES = (b"L", b"D", b"S")
+
+COMMON_DATATYPES: dict[int, np.dtype] = {
+    code: np.dtype(t)
+    for code, t in enumerate(("u1", "i1", "u2", "i2", "u4", "i4", "u8", "i8", "f4", "f8", "c8", "c16"), 1)
+}
+"""The ``_DATATYPE_*`` codes ISIO and DAO share (1 to 12: uint8 ... complex double) -> numpy dtype."""
 
 
 def struct_dtype(fields: dict[str, tuple[int, str]], itemsize: int) -> np.dtype:

@@ -30,7 +30,7 @@ finds one post and the newest frame, and counts what it skipped from the ``cnt0`
 There is no claim table in the file (unlike ISIO's ``semReadPID``): readers of one
 stream must agree on distinct semaphore indices (``streams.semaphore`` of the bench
 file); by default a reader here takes the highest index (9), daoBase's own Python
-reader the lowest (0).
+reader the lowest (0).  Their names, opening, creation and removal: :mod:`po4ao.rtc._dao_sem`.
 
 Protocol of one write (daoBase's ``daoShmImage2Shm``): slot ``i = (last + 1) %
 fifo_size``; ``write[i] = 1``, copy the frame, ``write[i] = 0``, ``fifo_last_written =
@@ -61,7 +61,6 @@ reverse.  daoBase's C reader refuses ``size[1] = 0``, so a 1-D stream is created
 from __future__ import annotations
 
 import ctypes
-import errno
 import math
 import os
 import struct
@@ -69,8 +68,18 @@ import time
 
 import numpy as np
 
-from ._mapped import MappedStream, struct_dtype
-from ._posix import FAST_SEMVALUE, Libc, Semaphore
+from ._dao_sem import (
+    NB_SEM,
+    SEM_MAXVAL,
+    SEM_MODE,
+    create_semaphores,
+    local_name,  # noqa: F401  (re-exported: po4ao.rtc.dao.local_name)
+    open_semaphores,
+    semaphore_names,
+    unlink_semaphores,
+)
+from ._mapped import COMMON_DATATYPES, MappedStream, struct_dtype
+from ._posix import FAST_SEMVALUE, Semaphore
 from .errors import StreamError
 
 __all__ = [
@@ -98,8 +107,6 @@ MD_SIZE = 4304
 MD_SIZE_CLASSIC = 4296
 """``sizeof(IMAGE_METADATA)`` of daoBase before the FIFO members."""
 KW_SIZE = 120
-NB_SEM = 10
-SEM_MAXVAL = 1
 NAME_LEN = 80
 
 MD_FIELDS: dict[str, tuple[int, str]] = {
@@ -139,27 +146,12 @@ KW_FIELDS: dict[str, tuple[int, str]] = {
 }
 """``IMAGE_KEYWORD`` field -> (byte offset, numpy dtype); ``value`` is a union (int64, double, char[16])."""
 
-DATATYPES: dict[int, np.dtype] = {
-    1: np.dtype("u1"),
-    2: np.dtype("i1"),
-    3: np.dtype("u2"),
-    4: np.dtype("i2"),
-    5: np.dtype("u4"),
-    6: np.dtype("i4"),
-    7: np.dtype("u8"),
-    8: np.dtype("i8"),
-    9: np.dtype("f4"),
-    10: np.dtype("f8"),
-    11: np.dtype("c8"),
-    12: np.dtype("c16"),
-}
+DATATYPES: dict[int, np.dtype] = dict(COMMON_DATATYPES)
 """DAO ``_DATATYPE_*`` code -> numpy dtype."""
 
 _OFF_ATIME_NS = MD_FIELDS["atime"][0] + 8  # tsfixed.secondlong
 _OFF_FIFO_SIZE, _OFF_LAST = FIFO_FIELDS["fifo_size"][0], FIFO_FIELDS["fifo_last_written"][0]
 _OFF_CTIME = MD_FIELDS["creation_time"][0]
-_O_CREAT = getattr(os, "O_CREAT", 0o100)
-_SEM_FAILED = ctypes.c_void_p(-1).value
 
 _MD_DTYPE = struct_dtype(MD_FIELDS, MD_SIZE_CLASSIC)
 _KW_DTYPE = struct_dtype(KW_FIELDS, KW_SIZE)
@@ -171,21 +163,6 @@ def stream_path(name: str, directory: str | os.PathLike | None = None) -> str:
     if name.endswith(".im.shm") and os.sep in name:
         return name
     return os.path.join(os.fspath(directory) if directory is not None else DEFAULT_DIR, f"{name}.im.shm")
-
-
-def local_name(path: str) -> str:
-    """The semaphores' stem: the file name up to its first ``.``."""
-    base = os.path.basename(path)
-    stem = base.split(".")[0]
-    if not stem:
-        raise ValueError(f"DAO stream file {path!r}: its name must not start with '.' (expected <name>.im.shm)")
-    return stem
-
-
-def semaphore_names(path: str, n_sem: int = NB_SEM) -> tuple[list[str], str]:
-    """The ``sem_open`` names of a stream's semaphores and of its log semaphore."""
-    stem = local_name(path)
-    return [f"/{stem}_sem{i:02d}" for i in range(n_sem)], f"/{stem}_semlog"
 
 
 def layout(nbytes_frame: int, fifo_size: int = 1, nb_kw: int = 0, generation: str = "fifo") -> dict:
@@ -211,44 +188,8 @@ def layout(nbytes_frame: int, fifo_size: int = 1, nb_kw: int = 0, generation: st
     return out
 
 
-SEM_MODE = 0o644
-"""Permission bits of the named semaphores daoBase creates."""
 FILE_MODE = 0o600
 """Permission bits of the stream files daoBase creates."""
-
-
-def _sem_open(libc: Libc, name: str, create: bool, mode: int = SEM_MODE):
-    """``sem_open`` (``create``: ``O_CREAT``) -> (handle or None, errno)."""
-    flags = _O_CREAT if create else 0
-    addr = libc.sem_open(name.encode(), flags, mode, 0)
-    if addr in (None, 0, _SEM_FAILED):
-        return None, ctypes.get_errno()
-    return addr, 0
-
-
-def _sem_create(libc: Libc, stream: str, name: str, mode: int, force_mode: bool):
-    """Open named semaphore ``name``, creating it if missing; a new one (or any, with
-    ``force_mode``) gets the permission bits ``mode``, not narrowed by the umask."""
-    addr = libc.sem_open(name.encode(), _O_CREAT | os.O_EXCL, mode, 0)
-    created = addr not in (None, 0, _SEM_FAILED)
-    if not created:
-        err = ctypes.get_errno()
-        if err == errno.EEXIST:  # reused as it is, like daoBase's sem_open(O_CREAT)
-            addr, err = _sem_open(libc, name, create=False)
-        if addr in (None, 0, _SEM_FAILED):
-            raise StreamError(f"DAO stream {stream!r}: cannot create semaphore {name}: {os.strerror(err)}")
-    if created or force_mode:
-        f = f"/dev/shm/sem.{name[1:]}"  # glibc's named semaphores (Linux); elsewhere the mode stays sem_open's
-        try:
-            os.chmod(f, mode)
-        except FileNotFoundError:
-            pass
-        except OSError as e:
-            libc.sem_close(addr)
-            raise StreamError(
-                f"DAO stream {stream!r}: cannot set the mode of semaphore {name} ({f}) to {mode:o}: {e.strerror}"
-            ) from e
-    return addr
 
 
 def _layout_key(buf, generation: str) -> tuple:
@@ -348,20 +289,8 @@ class DaoStream(MappedStream):
 
     def _open_semaphores(self) -> None:
         names, logname = semaphore_names(self.path, self.n_sem)
-        addrs = []
-        for i, nm in enumerate(names):
-            a, err = _sem_open(self._libc, nm, create=False)
-            if a is None:
-                for b in addrs:
-                    self._libc.sem_close(b)
-                raise StreamError(
-                    f"DAO stream {self.name!r} ({self.path}): semaphore {nm} ({i} of {self.n_sem}) "
-                    f"cannot be opened: {os.strerror(err)} (on Linux: /dev/shm/sem.{nm[1:]}; was the "
-                    "stream created on this machine, by a running writer?)"
-                )
-            addrs.append(a)
-        self._sem_addrs = addrs
-        self._semlog_addr, _ = _sem_open(self._libc, logname, create=False)  # optional, like daoBase's reader
+        self._sem_addrs, self._semlog_addr = open_semaphores(self._libc, self.name, self.path, self.n_sem)
+        addrs = self._sem_addrs
         self._sems = [Semaphore(self._libc, a, f"{self.name}.sem[{i}] ({names[i]})") for i, a in enumerate(addrs)]
         self._semlog = (
             None
@@ -462,16 +391,7 @@ class DaoStream(MappedStream):
         if len(path.encode()) >= NAME_LEN:
             raise ValueError(f"DAO stream path {path!r} is longer than {NAME_LEN - 1} bytes (the metadata holds it)")
         cls._check_directory(name, path)
-        libc = Libc()
-        sem_mode = SEM_MODE if mode is None else int(mode)
-        names, logname = semaphore_names(path, 99)
-        for i, nm in enumerate(names + [logname]):
-            if i < n_sem or nm == logname:
-                a = _sem_create(libc, name, nm, sem_mode, mode is not None)
-                Semaphore(libc, a, nm).drain()
-                libc.sem_close(a)
-            else:
-                libc.sem_unlink(nm.encode())  # readers of daoBase count semaphores until one is missing
+        create_semaphores(name, path, n_sem, mode)
         nel = int(np.prod(shape))
         lay = layout(nel * dt.itemsize, fifo_size, n_keywords, generation)
         md_size = lay["md_size"]
@@ -638,9 +558,7 @@ class DaoStream(MappedStream):
         return len(raw) == 8 and struct.unpack("<d", raw)[0] != self._ctime
 
     def _unlinked(self, path: str) -> None:
-        names, logname = semaphore_names(path, getattr(self, "n_sem", NB_SEM))
-        for nm in names + [logname]:
-            self._libc.sem_unlink(nm.encode())
+        unlink_semaphores(self._libc, path, getattr(self, "n_sem", NB_SEM))
 
     def _repr_extra(self) -> str:
         return f", generation={self.generation!r}, fifo_size={self.fifo_size}"

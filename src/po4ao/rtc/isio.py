@@ -42,7 +42,7 @@ import time
 
 import numpy as np
 
-from ._mapped import MappedStream, c_string, struct_dtype
+from ._mapped import COMMON_DATATYPES, MappedStream, c_string, struct_dtype
 from ._posix import FAST_SEMVALUE, SEM_T_SIZE, Libc, Semaphore
 from .errors import StreamError
 
@@ -102,21 +102,7 @@ KW_FIELDS: dict[str, tuple[int, str]] = {
 }
 """``IMAGE_KEYWORD`` field -> (byte offset, numpy dtype); ``value`` is a union (int64, double, char[16])."""
 
-DATATYPES: dict[int, np.dtype] = {
-    1: np.dtype("u1"),
-    2: np.dtype("i1"),
-    3: np.dtype("u2"),
-    4: np.dtype("i2"),
-    5: np.dtype("u4"),
-    6: np.dtype("i4"),
-    7: np.dtype("u8"),
-    8: np.dtype("i8"),
-    9: np.dtype("f4"),
-    10: np.dtype("f8"),
-    11: np.dtype("c8"),
-    12: np.dtype("c16"),
-    13: np.dtype("f2"),
-}
+DATATYPES: dict[int, np.dtype] = {**COMMON_DATATYPES, 13: np.dtype("f2")}
 """ISIO ``_DATATYPE_*`` code -> numpy dtype."""
 
 _OFF_ATIME = MD_FIELDS["atime"][0]
