@@ -58,6 +58,29 @@ def _script(path: str, *args: str) -> list[str]:
     return [PY, str(HERE / path), *args]
 
 
+def _path_vs_predictor(
+    variant: str, heldout: tuple[str, str] = ("3000", "3001"), preset: str | None = None
+) -> list[str]:
+    """``studies/linear_gap.py``: PO4AO's ``variant`` vs the linear predictor on ghost-like, training
+    seeds 4-6, the held-out seeds ``heldout``, a 200-frame hand-over (``preset``: ``--preset``)."""
+    return _script(
+        "studies/linear_gap.py",
+        "--scenario",
+        "ghost-like",
+        *(("--preset", preset) if preset else ()),
+        "--seeds",
+        "4",
+        "5",
+        "6",
+        "--heldout",
+        *heldout,
+        "--handover",
+        "200",
+        "--variant",
+        variant,
+    )
+
+
 STEPS_3X_LRDECAY = (
     "training.dynamics_steps=90,training.policy_steps=45,training.warmup_dynamics_steps=900,"
     "training.warmup_policy_steps=450,training.lr_policy=1e-3,training.lr_policy_final=2.5e-4"
@@ -397,40 +420,14 @@ CANDIDATES: dict[str, tuple[list[str], float, str]] = {
         "the same law with 4 pseudo-open-loop levels (it then reads the DM command)",
     ),
     "linear_path": (
-        _script(
-            "studies/linear_gap.py",
-            "--scenario",
-            "ghost-like",
-            "--seeds",
-            "4",
-            "5",
-            "6",
-            "--heldout",
-            "3000",
-            "3001",
-            "--handover",
-            "200",
-            "--variant",
+        _path_vs_predictor(
             "linear path k32 fit30=mdp.n_history=32,nn.linear_path=true,nn.linear_path_fit_episodes=30",
         ),
         45,
         "PO4AO with its linear path fitted after 30 episodes vs the MIMO predictor, held-out seeds",
     ),
     "linear_path_levels": (
-        _script(
-            "studies/linear_gap.py",
-            "--scenario",
-            "ghost-like",
-            "--seeds",
-            "4",
-            "5",
-            "6",
-            "--heldout",
-            "3000",
-            "3001",
-            "--handover",
-            "200",
-            "--variant",
+        _path_vs_predictor(
             "linear path k32 fit30 levels4=mdp.n_history=32,nn.linear_path=true,"
             "nn.linear_path_fit_episodes=30,nn.linear_path_levels=4",
         ),
@@ -438,23 +435,11 @@ CANDIDATES: dict[str, tuple[list[str], float, str]] = {
         "the same with 4 pseudo-open-loop levels in the path's law (it reads the DM command)",
     ),
     "linear_path_refit": (
-        _script(
-            "studies/linear_gap.py",
-            "--scenario",
-            "ghost-like",
-            "--seeds",
-            "4",
-            "5",
-            "6",
-            "--heldout",
-            "3002",
-            "3003",
-            "--handover",
-            "200",
-            "--variant",
+        _path_vs_predictor(
             "linear path k32 fit30 refit10 levels4=mdp.n_history=32,nn.linear_path=true,"
             "nn.linear_path_fit_episodes=30,nn.linear_path_refit_episodes=10,"
             "nn.linear_path_levels=4",
+            heldout=("3002", "3003"),
         ),
         100,
         "the level path refitted after 40 and 50 episodes, on held-out seeds 3002/3003",
@@ -465,24 +450,7 @@ CANDIDATES: dict[str, tuple[list[str], float, str]] = {
         "one fit of the state-space law, part by part (dense vs lagged Gram, a ridge solve)",
     ),
     "cpu_path": (
-        _script(
-            "studies/linear_gap.py",
-            "--scenario",
-            "ghost-like",
-            "--preset",
-            "cpu-path",
-            "--seeds",
-            "4",
-            "5",
-            "6",
-            "--heldout",
-            "3004",
-            "3005",
-            "--handover",
-            "200",
-            "--variant",
-            "cpu-path=",
-        ),
+        _path_vs_predictor("cpu-path=", heldout=("3004", "3005"), preset="cpu-path"),
         60,
         "the cpu-path preset (k = 24, level path refitted) vs the MIMO predictor, held-out seeds 3004/3005",
     ),
