@@ -13,7 +13,16 @@ from . import plots
 from .instruments import dark_hole_ratio, read_fits
 from .protocol import Experiment, Plan, check
 from .rows import Claims, compare_to_integrator, verdict
-from .tables import by, fmt, header, md_table, mean, over_seeds, over_seeds_md, paper_lines, pm, seeds_label
+from .tables import (
+    COMPARISON_COLUMNS,
+    COMPARISON_KEYS,
+    by,
+    fmt,
+    mean,
+    pm,
+    results_md,
+    seeds_label,
+)
 
 __all__ = ["Delay", "contrast_row"]
 
@@ -200,13 +209,7 @@ class Delay(Experiment):
             ("extra delay", "extra_delay", "{}"),
             ("total delay", "total_delay", "{}"),
             ("seed", "seed", "{}"),
-            ("integrator gain", "integrator_gain", "{:.2f}"),
-            ("integrator ‖o‖²", "integrator_residual", "{:.4g}"),
-            ("PO4AO ‖o‖²", "po4ao_residual", "{:.4g}"),
-            ("ratio", "ratio", "{:.2f}"),
-            ("integrator RMS nm", "integrator_rms_nm", "{:.1f}"),
-            ("PO4AO RMS nm", "po4ao_rms_nm", "{:.1f}"),
-            ("held-out ratio", "heldout_ratio", "{:.2f}"),
+            *COMPARISON_COLUMNS,
             ("contrast gain (dark hole)", "contrast_gain_mean", "{:.2f}"),
             ("frames to beat integrator", "frames_to_beat_integrator", "{}"),
         ]
@@ -227,27 +230,11 @@ class Delay(Experiment):
             else "n/a",
             "exposure": f"{(late[1] - late[0] + 1) * T} frames (episodes {late[0]}-{late[1]})",
         }
-        md = header("delay", meta) + ["## Results (one row per cell)", ""] + md_table(rows, cols)
-        over = over_seeds(
-            rows,
-            ["extra_delay"],
-            [
-                "integrator_residual",
-                "po4ao_residual",
-                "ratio",
-                "integrator_rms_nm",
-                "po4ao_rms_nm",
-                "heldout_ratio",
-                "contrast_gain_mean",
-            ],
-        )
-        md += over_seeds_md(over, len(seeds), cols)
-        md += [
-            "",
+        note = (
             "Ratio: integrator ÷ PO4AO mean ‖o‖² per frame (> 1: PO4AO better). Contrast gain: integrator ÷ "
-            "PO4AO azimuthal contrast between the mask edge + 1 λ/D and the DM control radius.",
-        ]
-        md += paper_lines(self, ours)
+            "PO4AO azimuthal contrast between the mask edge + 1 λ/D and the DM control radius."
+        )
+        md, over = results_md(self, meta, rows, cols, ["extra_delay"], COMPARISON_KEYS, len(seeds), [note], ours)
         return {
             "rows": rows,
             "figures": figures,

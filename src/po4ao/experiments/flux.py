@@ -14,7 +14,14 @@ from .delay import contrast_row, reference_curves
 from .instruments import read_fits
 from .protocol import Experiment, Plan
 from .rows import Claims, last_fraction, rms_last, verdict
-from .tables import header, md_table, mean, over_seeds, over_seeds_md, paper_lines, pm, seeds_label
+from .tables import (
+    COMPARISON_COLUMNS,
+    COMPARISON_KEYS,
+    mean,
+    pm,
+    results_md,
+    seeds_label,
+)
 
 __all__ = ["Flux"]
 
@@ -213,36 +220,14 @@ class Flux(Experiment):
             ("cell", "cell", "{}"),
             ("seed", "seed", "{}"),
             ("controller", "controller", "{}"),
-            ("integrator gain", "integrator_gain", "{:.2f}"),
-            ("integrator ‖o‖²", "integrator_residual", "{:.4g}"),
-            ("PO4AO ‖o‖²", "po4ao_residual", "{:.4g}"),
-            ("ratio", "ratio", "{:.2f}"),
-            ("integrator RMS nm", "integrator_rms_nm", "{:.1f}"),
-            ("PO4AO RMS nm", "po4ao_rms_nm", "{:.1f}"),
-            ("held-out ratio", "heldout_ratio", "{:.2f}"),
+            *COMPARISON_COLUMNS,
             ("dark-hole gain", "contrast_gain_mean", "{:.2f}"),
         ]
-        md = header("flux", meta) + ["## Results (one row per cell)", ""] + md_table(rows, cols)
-        over = over_seeds(
-            rows,
-            ["controller"],
-            [
-                "integrator_residual",
-                "po4ao_residual",
-                "ratio",
-                "integrator_rms_nm",
-                "po4ao_rms_nm",
-                "heldout_ratio",
-                "contrast_gain_mean",
-            ],
-        )
-        md += over_seeds_md(over, len(seeds), cols)
-        md += [
-            "",
+        note = (
             "Floor cells: the same loop with the turbulence off (noise only), for as many episodes; their "
-            "‖o‖² is in the integrator column.",
-        ]
-        md += paper_lines(self, ours)
+            "‖o‖² is in the integrator column."
+        )
+        md, over = results_md(self, meta, rows, cols, ["controller"], COMPARISON_KEYS, len(seeds), [note], ours)
         return {"rows": rows, "figures": figures, "ours": ours, "markdown": md, "system": system, "over_seeds": over}
 
     def claims(self, f: dict) -> Claims:

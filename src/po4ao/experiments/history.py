@@ -17,7 +17,15 @@ from pathlib import Path
 from . import plots
 from .protocol import Experiment, Plan, check
 from .rows import Claims, compare_to_integrator, verdict
-from .tables import by, fmt, header, md_table, mean, over_seeds, over_seeds_md, paper_lines, pm, seeds_label, spearman
+from .tables import (
+    by,
+    fmt,
+    mean,
+    pm,
+    results_md,
+    seeds_label,
+    spearman,
+)
 
 __all__ = ["History", "SMALL_HISTORY"]
 
@@ -254,26 +262,19 @@ class History(Experiment):
             (f"{f0:g} Hz line dB", "line_db", "{:.1f}"),
             ("spike over neighbours dB", "spike_db", "{:.1f}"),
         ]
-        md = header("history", meta) + [
+        preamble = [
             f"- one warm-up for every k (identical warm-up episodes in every cell of a "
             f"seed): {'yes' if shared else 'NO'}",
             "",
-            "## Results (one row per cell)",
-            "",
         ]
-        md += md_table(rows, cols)
-        over = over_seeds(
-            rows, ["controller"], ["obs", "ratio", "rms", "heldout_ratio", "tip_rms", "line_db", "spike_db"]
-        )
-        md += over_seeds_md(over, len(seeds), cols)
-        md += [
-            "",
+        note = (
             f"Line dB: band power of the residual tip coefficient over the disturbance's within ±max(1 Hz, 2 "
             f"bins) of {f0:g} Hz (negative: attenuated). Spike dB: that band over the neighbouring bands of the "
             "residual (0 dB: no spike left). The last row is the integrator (the same in every cell: same seed, "
-            "same gain).",
-        ]
-        md += paper_lines(self, ours)
+            "same gain)."
+        )
+        keys = ["obs", "ratio", "rms", "heldout_ratio", "tip_rms", "line_db", "spike_db"]
+        md, over = results_md(self, meta, rows, cols, ["controller"], keys, len(seeds), [note], ours, preamble)
         return {
             "rows": rows,
             "figures": figures,

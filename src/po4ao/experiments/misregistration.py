@@ -16,7 +16,7 @@ from pathlib import Path
 from . import plots
 from .protocol import Experiment, Plan, check
 from .rows import Claims, score_segment, verdict
-from .tables import by, fmt, header, md_table, mean, over_seeds, over_seeds_md, paper_lines, pm, seeds_label
+from .tables import by, fmt, mean, pm, results_md, seeds_label
 
 __all__ = ["Misregistration", "segments"]
 
@@ -284,26 +284,31 @@ class Misregistration(Experiment):
             ),
             "spike": f"PO4AO guard trips: {fmt(po.get('guard_trips'))}; episode RMS in fig11",
         }
-        md = header("misregistration", meta)
-        md += [
+        preamble = [
             "- the pre-training cell ran the main job centred (gain scan, warm-up, PO4AO); PO4AO then continues "
             "from its models and buffers (no warm-up) while the DM moves; both integrators run the same schedule "
             "on the same turbulence (training seed); the reference row is the centred integrator without "
             "misregistration (the main job's own reference)",
             "",
-            "## Results (one row per controller and seed)",
-            "",
         ]
-        md += md_table(rows, cols)
-        over = over_seeds(rows, ["controller"], [k for _, k, _ in cols[4:]])
-        md += over_seeds_md(over, len(seeds), cols)
-        md += [
-            "",
+        note = (
             "RMS: true residual OPD RMS over the pupil (the only measure comparable across calibrations: ‖o‖² "
             "goes through each controller's own reconstructor). Stable: no episode's residual reached 90% of the "
-            "open loop's.",
-        ]
-        md += paper_lines(self, ours)
+            "open loop's."
+        )
+        md, over = results_md(
+            self,
+            meta,
+            rows,
+            cols,
+            ["controller"],
+            [k for _, k, _ in cols[4:]],
+            len(seeds),
+            [note],
+            ours,
+            preamble,
+            heading="## Results (one row per controller and seed)",
+        )
         return {"rows": rows, "figures": figures, "ours": ours, "markdown": md, "over_seeds": over}
 
     def claims(self, mr: dict) -> Claims:

@@ -23,6 +23,9 @@ __all__ = [
     "by",
     "over_seeds",
     "over_seeds_md",
+    "results_md",
+    "COMPARISON_COLUMNS",
+    "COMPARISON_KEYS",
     "write_csv",
     "spearman",
     "seed_statement",
@@ -182,6 +185,77 @@ def over_seeds_md(over: list[dict], n_seeds: int, cols=None) -> list[str]:
             cells.append("n/a" if m is None else f"{m:.4g}" + (f" ± {sd:.2g}" if sd is not None else ""))
         lines.append("| " + " | ".join(cells) + " |")
     return lines
+
+
+COMPARISON_COLUMNS: list[tuple[str, str, str]] = [
+    ("integrator gain", "integrator_gain", "{:.2f}"),
+    ("integrator ‖o‖²", "integrator_residual", "{:.4g}"),
+    ("PO4AO ‖o‖²", "po4ao_residual", "{:.4g}"),
+    ("ratio", "ratio", "{:.2f}"),
+    ("integrator RMS nm", "integrator_rms_nm", "{:.1f}"),
+    ("PO4AO RMS nm", "po4ao_rms_nm", "{:.1f}"),
+    ("held-out ratio", "heldout_ratio", "{:.2f}"),
+]
+"""The results-table columns of a PO4AO-vs-integrator comparison (:class:`~po4ao.experiments.rows.ComparisonRow`)."""
+
+COMPARISON_KEYS: list[str] = [k for _, k, _ in COMPARISON_COLUMNS[1:]] + ["contrast_gain_mean"]
+"""The comparison's values averaged over seeds: its columns but the gain, and the dark-hole gain."""
+
+
+def results_md(
+    exp,
+    meta: dict,
+    rows: list[dict],
+    cols: list[tuple[str, str, str]],
+    group: list[str],
+    keys: list[str],
+    n_seeds: int,
+    notes: list[str],
+    ours: dict,
+    preamble: list[str] = (),
+    heading: str = "## Results (one row per cell)",
+) -> tuple[list[str], list[dict]]:
+    """The body of an experiment's results.md, in the order every experiment writes it.
+
+    :func:`header`, ``preamble``, the results table, the mean ± spread table over seeds (with
+    several seeds), ``notes`` after an empty line, then :func:`paper_lines`.
+
+    Parameters
+    ----------
+    exp : Experiment
+        The experiment (its ``name``, ``section`` and ``quotes``).
+    meta : dict
+        Its metadata (:func:`header`).
+    rows : list of dict
+        One row per cell (or per controller and seed).
+    cols : list of (header, key, format)
+        The results table's columns (:func:`md_table`).
+    group, keys : list of str
+        The configuration keys and the values of :func:`over_seeds`.
+    n_seeds : int
+        Training seeds (the table over seeds needs 2 or more).
+    notes : list of str
+        Lines under the tables (what the columns mean).
+    ours : dict
+        Our values beside the paper's (:func:`paper_lines`).
+    preamble : list of str
+        Lines between the header and the results heading.
+    heading : str
+        The results table's heading.
+
+    Returns
+    -------
+    markdown : list of str
+        The lines.
+    over : list of dict
+        :func:`over_seeds` of ``rows``.
+    """
+    md = header(exp.name, meta) + list(preamble) + [heading, ""] + md_table(rows, cols)
+    over = over_seeds(rows, group, keys)
+    md += over_seeds_md(over, n_seeds, cols)
+    md += ["", *notes]
+    md += paper_lines(exp, ours)
+    return md, over
 
 
 def write_csv(path, rows: list[dict]) -> Path:
