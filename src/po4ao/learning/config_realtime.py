@@ -98,9 +98,11 @@ class RealtimeConfig:
     """Frames of the late rule's window (the plant's counters are read once per window)."""
     keep_closed: bool = True
     """On a plant that runs on its own clock, keep the loop closed with the best-gain
-    integrator while po4ao trains, pre-trains or saves a checkpoint between episodes
-    (:class:`po4ao.loop.LoopBridge`), and refill the history with fresh frames before the
-    next policy episode.  False leaves the DM frozen on its last command meanwhile."""
+    integrator from one episode's last frame to the next one's first (the bookkeeping, a
+    training round, the pre-training, a checkpoint; :class:`po4ao.loop.LoopBridge`) and between
+    the job's steps (after the gain scan while PO4AO's agent is built; after the last episode
+    until the DM's safe state), and refill the history with fresh frames before the next policy
+    episode.  False leaves the DM frozen on its last command meanwhile."""
     guard_follow: bool = False
     """Let the guard's level follow the system: after a trip, the fallback integrator's own mean
     ‖o‖² on the episode's remaining frames (after ``guard_settle`` frames, when at least as many
