@@ -4,7 +4,8 @@ For each seed: ``po4ao run --backend rtc`` against ``po4ao bench-emulator`` in l
 reference: the bench waits for po4ao), then against the emulator free-running at each rate
 (``--hz``), in sync mode (the integrator keeps the loop closed while a round trains) and with
 ``--parallel process``.  Each job's own best-gain integrator runs on the same bench at the same
-rate.  Prints a markdown table (mean ± standard deviation over seeds) and one JSON line per job::
+rate.  Prints a markdown table (mean ± standard deviation over seeds) and one JSON line (every job's row; the
+same rows on stderr as the jobs end)::
 
     python benchmarks/speed/free_running.py [--scenario ghost-like] [--rates 200 350 500] [--seeds 0 1 2]
         [--modes sync process] [--preset quick] [--json-out FILE]
@@ -158,7 +159,7 @@ def main(argv=None) -> int:
         for hz, mode in plan:
             r = one(a.scenario, over, a.preset, seed, hz, mode, work)
             rows.append(r)
-            print(json.dumps(r), flush=True)
+            print(json.dumps(r), file=sys.stderr, flush=True)  # progress; the table and one JSON line at the end
             if a.json_out:
                 with open(a.json_out, "a") as f:
                     f.write(json.dumps(r) + "\n")
@@ -169,6 +170,7 @@ def main(argv=None) -> int:
         f"{time.time() - t0:.0f} s\n"
     )
     print(table(rows))
+    print(json.dumps({"bench": "free_running", "commit": commit, "rows": rows}))
     return 0
 
 
