@@ -15,7 +15,10 @@ Sources (nothing here ever opens a file for writing):
     episode length and the warm-up.
 ``telemetry/``
     the frame-level store (:class:`po4ao.telemetry.store.TelemetryReader`): ‖o‖² per frame, the
-    residual and command maps, per-mode variance, tip/tilt PSD, the latency histogram.
+    residual and command maps, per-mode variance, tip/tilt PSD, the latency histogram.  Its
+    frames are read through a :class:`ChunkCache` (committed rows never change, so a chunk is
+    decoded once, not once per poll; bounded in bytes) and its index is re-read only when
+    ``index.json`` was replaced.
 ``*.fits`` (the run directory and one level below)
     science-camera exposures (:func:`po4ao.sim.camera.read_fits`): long-exposure PSF, contrast.
 """
@@ -27,17 +30,19 @@ import math
 import threading
 import time
 import tomllib
+from collections import OrderedDict
 from pathlib import Path
 
 import numpy as np
 
-__all__ = ["RunData", "JsonlTail", "INTEGRATOR_PHASES", "PO4AO_PHASES"]
+__all__ = ["RunData", "JsonlTail", "ChunkCache", "INTEGRATOR_PHASES", "PO4AO_PHASES"]
 
 INTEGRATOR_PHASES = ("integrator", "reference", "heldout-integrator")
 """Telemetry phases that are the best-gain integrator (the comparison of the mode and PSD panels)."""
 PO4AO_PHASES = ("po4ao", "heldout-po4ao", "pretrained")
 MAX_FRAMES_SENT = 6000  # the ‖o‖² panel: at most this many newest frames per answer
 PSD_FRAMES = 4096  # frames per controller that enter the mode-variance and PSD panels
+CACHE_BYTES = 128 << 20  # decoded telemetry rows the monitor keeps (ChunkCache)
 
 
 def _finite(x):
@@ -116,6 +121,199 @@ class JsonlTail:
         return added or replaced
 
 
+class ChunkCache:
+    """Decoded telemetry rows, one entry per (episode group, field, zarr chunk), bounded in bytes (LRU).
+
+    What the writer committed never changes (it appends; a dropped chunk is committed as fill
+    values; an episode written again gets a new group; a run written again starts its groups
+    at another ``t_start_unix``), so the committed rows of a chunk, once decoded, answer every
+    later read of them.  A chunk read while partly committed is kept with the rows it had and
+    read again when a read needs more.  :meth:`read` answers what
+    :meth:`po4ao.telemetry.store.TelemetryReader.read` answers (same values, dtype and shape).
+
+    A chunk it does not hold is decoded from its file directly where the array is laid out as
+    :class:`po4ao.telemetry.store.TelemetryStore` writes it (zarr v3, regular chunks along the
+    frames only, the ``bytes`` codec with or without ``zstd``): about 30 µs a chunk, where a read
+    through zarr costs about 0.6 ms a chunk plus 1 ms a call (at 2500 frames/s the page's reads
+    of new frames were most of the monitor's CPU).  Any other layout, and any chunk that does
+    not decode as expected, is read through zarr (:meth:`TelemetryReader.read`).
+
+    Parameters
+    ----------
+    max_bytes : int
+        The bound: least recently used chunks go first beyond it.
+    """
+
+    def __init__(self, max_bytes: int = CACHE_BYTES):
+        self.max_bytes = int(max_bytes)
+        self.bytes = 0
+        self.hits = self.misses = 0  # chunks served from the cache / decoded
+        self.direct = 0  # chunks decoded from their file (the rest of the misses: through zarr)
+        self._chunks: OrderedDict = OrderedDict()
+        self._layouts: dict = {}
+        self._lock = threading.Lock()
+
+    @staticmethod
+    def _ident(e: dict) -> tuple:
+        return (e["group"], e.get("t_start_unix"))
+
+    def _layout(self, tel, e: dict, field: str):
+        """How ``field``'s chunks lie on disk (a dict), False where only zarr reads them, None: unreadable.
+
+        Read once per (group, field): the writer fixes an array's metadata when the episode begins.
+        """
+        key = (self._ident(e), field)
+        if key in self._layouts:
+            return self._layouts[key]
+        d = tel.root / e["group"] / field
+        try:
+            meta = json.loads((d / "zarr.json").read_text())
+        except (OSError, ValueError):
+            return None  # not (yet) there: TelemetryReader.read says why
+        lay = _direct_layout(meta, d)
+        if lay is False:
+            try:  # the chunk length through zarr, to keep the cache aligned on its chunks
+                from ..telemetry.store import _zarr
+
+                lay = {"size": int(_zarr().open_array(str(d), mode="r").chunks[0]), "zarr": True}
+            except Exception:
+                return None
+        if len(self._layouts) > 4096:
+            self._layouts.clear()
+        self._layouts[key] = lay
+        return lay
+
+    def clear(self) -> None:
+        with self._lock:
+            self._chunks.clear()
+            self.bytes = 0
+
+    def read(self, tel, e: dict, field: str, start: int = 0, stop: int | None = None) -> np.ndarray:
+        """Committed frames ``[start, stop)`` of ``field`` in episode entry ``e`` (``tel.read(e, field, start, stop)``)."""
+        n = int(e["frames"])
+        stop = n if stop is None else min(int(stop), n)
+        start = max(0, min(int(start), stop))
+        if field not in e["fields"] or start >= stop:
+            return tel.read(e, field, start, stop)  # the reader's error, or its empty answer
+        lay = self._layout(tel, e, field)
+        if lay is None:
+            return tel.read(e, field, start, stop)
+        size = lay["size"]
+        ident = self._ident(e)
+        first, last = start // size, (stop - 1) // size
+        parts, missing = {}, []
+        with self._lock:
+            for c in range(first, last + 1):
+                got = self._chunks.get((ident, field, c))
+                if got is not None and len(got) >= min(stop - c * size, size):
+                    self._chunks.move_to_end((ident, field, c))
+                    parts[c] = got
+                else:
+                    missing.append(c)
+            self.hits += len(parts)
+            self.misses += len(missing)
+        fresh = {}
+        if not lay.get("zarr"):
+            try:
+                for c in missing:
+                    fresh[c] = _decode_chunk(lay, c)[: min(size, n - c * size)]
+                self.direct += len(missing)
+            except Exception:  # a chunk being replaced, a codec surprise: zarr reads them
+                fresh = {}
+        if missing and not fresh:  # one read through zarr, first missing chunk to the committed end of the last
+            lo, hi = missing[0] * size, min((missing[-1] + 1) * size, n)
+            block = tel.read(e, field, lo, hi)
+            fresh = {c: block[c * size - lo : min((c + 1) * size, n) - lo] for c in range(missing[0], missing[-1] + 1)}
+        with self._lock:
+            for c, rows in fresh.items():
+                rows = rows.copy()
+                rows.flags.writeable = False
+                parts[c] = rows
+                self._put((ident, field, c), rows)
+        out = [parts[c][max(start - c * size, 0) : stop - c * size] for c in range(first, last + 1)]
+        return out[0] if len(out) == 1 else np.concatenate(out, axis=0)
+
+    def _put(self, key, rows: np.ndarray) -> None:
+        old = self._chunks.pop(key, None)
+        if old is not None:
+            self.bytes -= old.nbytes
+        if rows.nbytes > self.max_bytes:
+            return
+        self._chunks[key] = rows
+        self.bytes += rows.nbytes
+        while self.bytes > self.max_bytes:
+            _, v = self._chunks.popitem(last=False)
+            self.bytes -= v.nbytes
+
+    def tail(self, tel, field: str, n: int, phases=None) -> np.ndarray:
+        """The last ``n`` committed frames of ``field`` across episodes, newest last (``tel.tail``)."""
+        parts, left = [], int(n)
+        for e in reversed(tel.episodes()):
+            if left <= 0:
+                break
+            if (phases is not None and e["phase"] not in phases) or field not in e["fields"] or not e["frames"]:
+                continue
+            k = min(left, e["frames"])
+            parts.append(self.read(tel, e, field, e["frames"] - k))
+            left -= k
+        if not parts:
+            return np.zeros((0,))
+        return np.concatenate(parts[::-1], axis=0)
+
+
+def _direct_layout(meta: dict, d: Path):
+    """The chunk layout of a zarr v3 array's metadata where :func:`_decode_chunk` reads it, else False."""
+    try:
+        if meta.get("zarr_format") != 3 or meta.get("node_type") != "array" or meta.get("storage_transformers"):
+            return False
+        grid, keys = meta["chunk_grid"], meta["chunk_key_encoding"]
+        shape, chunk = list(meta["shape"]), list(grid["configuration"]["chunk_shape"])
+        if grid["name"] != "regular" or keys["name"] != "default" or shape[1:] != chunk[1:] or chunk[0] < 1:
+            return False  # chunked along the frames only, as the store writes
+        codecs = meta["codecs"]
+        names = [c["name"] for c in codecs]
+        if names not in (["bytes"], ["bytes", "zstd"]):
+            return False
+        endian = (codecs[0].get("configuration") or {}).get("endian", "little")
+        dtype = np.dtype(meta["data_type"]).newbyteorder("<" if endian == "little" else ">")
+        if dtype.kind not in "fiub":
+            return False
+        fill = meta.get("fill_value")
+        if dtype.kind == "f":
+            fill = {"NaN": np.nan, "Infinity": np.inf, "-Infinity": -np.inf}.get(fill, fill)
+            if isinstance(fill, str):
+                return False  # a hex-coded fill: not written by the store
+        sep = (keys.get("configuration") or {}).get("separator", "/")
+    except (KeyError, TypeError, ValueError, IndexError):
+        return False
+    return {
+        "size": int(chunk[0]),
+        "tail": tuple(int(x) for x in chunk[1:]),
+        "dtype": dtype,
+        "fill": fill,
+        "zstd": len(names) == 2,
+        "dir": d,
+        "sep": str(sep),
+    }
+
+
+def _decode_chunk(lay: dict, c: int) -> np.ndarray:
+    """Chunk ``c`` of an array of layout ``lay`` (a chunk with no file: all fill, as zarr reads it)."""
+    shape = (lay["size"], *lay["tail"])
+    try:
+        raw = (lay["dir"] / lay["sep"].join(["c", str(c)] + ["0"] * len(lay["tail"]))).read_bytes()
+    except FileNotFoundError:
+        return np.full(shape, lay["fill"], dtype=lay["dtype"].newbyteorder("="))
+    if lay["zstd"]:
+        from numcodecs.zstd import Zstd
+
+        raw = Zstd().decode(raw)
+    a = np.frombuffer(raw, dtype=lay["dtype"])
+    if a.size != int(np.prod(shape)):
+        raise ValueError(f"chunk {c}: {a.size} values, expected {shape}")
+    return a.reshape(shape).astype(lay["dtype"].newbyteorder("="), copy=False)
+
+
 class RunData:
     """The panels of one run directory (thread-safe; the server's worker threads share it).
 
@@ -125,9 +323,11 @@ class RunData:
         The run directory; it may not exist yet.
     ttl_s : float
         How long an answer is reused before the files are looked at again.
+    cache_bytes : int
+        The bound of the decoded telemetry rows kept (:class:`ChunkCache`).
     """
 
-    def __init__(self, run_dir, ttl_s: float = 0.4):
+    def __init__(self, run_dir, ttl_s: float = 0.4, cache_bytes: int = CACHE_BYTES):
         self.run_dir = Path(run_dir)
         self.ttl_s = float(ttl_s)
         self._metrics = JsonlTail(self.run_dir / "metrics.jsonl")
@@ -137,6 +337,8 @@ class RunData:
         self._tel_lock = threading.Lock()
         self._cache: dict = {}
         self._telemetry = None
+        self._tel_stamp = None
+        self.chunks = ChunkCache(cache_bytes)
         self._basis_cache = None
         self.reads = 0  # how many times a panel was computed (the cache test counts them)
 
@@ -245,10 +447,25 @@ class RunData:
                 from ..telemetry.store import TelemetryReader
 
                 self._telemetry = TelemetryReader(self.run_dir)
+                self._tel_stamp = self._index_stamp()
             elif time.monotonic() - getattr(self, "_tel_refreshed", 0) > self.ttl_s / 2:
-                self._telemetry.refresh()
+                stamp = self._index_stamp()
+                if stamp is None or stamp != self._tel_stamp:  # the writer replaced index.json: read it again
+                    self._telemetry.refresh()
+                    self._tel_stamp = stamp
             self._tel_refreshed = time.monotonic()
             return self._telemetry if self._telemetry.exists else None
+
+    def _index_stamp(self):
+        try:
+            st = (self.run_dir / "telemetry" / "index.json").stat()
+        except OSError:
+            return None
+        return (st.st_mtime_ns, st.st_size, st.st_ino)
+
+    def _read(self, tel, e: dict, field: str, start: int = 0, stop: int | None = None) -> np.ndarray:
+        """``tel.read(e, field, start, stop)`` through the chunk cache."""
+        return self.chunks.read(tel, e, field, start, stop)
 
     # ------------------------------------------------------------------ panels
     def p_status(self) -> dict:
@@ -344,13 +561,15 @@ class RunData:
             n = e["frames"]
             lo, hi = max(since - first, 0), n
             if lo < hi and "obs_sq" in e["fields"]:
-                q = tel.read(e, "obs_sq", lo, hi)
+                q = self._read(tel, e, "obs_sq", lo, hi)
                 q = q.reshape(len(q), -1).mean(axis=1)
                 x.extend(range(first + lo, first + hi))
                 y.extend(q.tolist())
-                guard.extend(tel.read(e, "guard", lo, hi).tolist() if "guard" in e["fields"] else [0] * (hi - lo))
+                guard.extend(
+                    self._read(tel, e, "guard", lo, hi).tolist() if "guard" in e["fields"] else [0] * (hi - lo)
+                )
                 pv.extend(
-                    tel.read(e, "policy_version", lo, hi).tolist()
+                    self._read(tel, e, "policy_version", lo, hi).tolist()
                     if "policy_version" in e["fields"]
                     else [-1] * (hi - lo)
                 )
@@ -385,7 +604,7 @@ class RunData:
         else:
             return {"available": False}
         f = e["frames"] - 1
-        obs = tel.read(e, "obs", f, f + 1)[0, 0]
+        obs = self._read(tel, e, "obs", f, f + 1)[0, 0]
         mask = self._mask(tel, obs.shape[-1])
         out = {
             "available": True,
@@ -398,13 +617,13 @@ class RunData:
         }
         name = "command" if "command" in e["fields"] else "action" if "action" in e["fields"] else None
         if name:
-            c = tel.read(e, name, f, f + 1)[0, 0]
+            c = self._read(tel, e, name, f, f + 1)[0, 0]
             out["command"], out["command_field"] = _arr(np.where(mask, c, np.nan), 4), name
         return out
 
     def _samples(self, tel, phases, field: str = "obs") -> np.ndarray:
         """Up to :data:`PSD_FRAMES` newest frames of ``field`` (system 0) of episodes in ``phases``, (T, n, n)."""
-        x = tel.tail(field, PSD_FRAMES, phases=phases)
+        x = self.chunks.tail(tel, field, PSD_FRAMES, phases=phases)
         if x.ndim < 4 or not len(x):
             return np.zeros((0,))
         return x[:, 0]
@@ -535,7 +754,7 @@ class RunData:
         lat = None
         for e in reversed(tel.episodes()):
             if e["frames"] and "latency_ns" in e["fields"]:
-                lat = tel.read(e, "latency_ns", max(0, e["frames"] - 5000))
+                lat = self._read(tel, e, "latency_ns", max(0, e["frames"] - 5000))
                 ep = e
                 break
         if lat is None:
