@@ -49,6 +49,7 @@ def cmd_monitor(args) -> int:
     except ImportError:
         print("po4ao: error: the monitor needs starlette and uvicorn: pip install 'po4ao[monitor]'", file=sys.stderr)
         return 2
+    _one_blas_thread()
     from .server import MonitorError, check_bind, is_loopback, new_token, serve
 
     token = args.token
@@ -77,6 +78,17 @@ def cmd_monitor(args) -> int:
     except KeyboardInterrupt:
         pass
     return 0
+
+
+def _one_blas_thread() -> None:
+    """One BLAS/OpenMP thread for the monitor's numpy (set before numpy is imported, as with
+    ``python -m po4ao.monitor``): a BLAS pool would take every core for the PSD's few-ms products
+    and spin on them after, the control core included (twice the CPU for the same answer)."""
+    import os
+
+    if "numpy" not in sys.modules:
+        for k in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+            os.environ.setdefault(k, "1")
 
 
 def main(argv=None) -> int:
