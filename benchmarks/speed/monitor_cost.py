@@ -202,6 +202,11 @@ def main(argv=None) -> int:
     ap.add_argument("--client", choices=sorted(CLIENTS), default="page", help="what the client asks (see above)")
     ap.add_argument("--poll-hz", type=float, default=None, help="the client's polls per second (page 1, heavy 2)")
     ap.add_argument(
+        "--telemetry-arm",
+        action="store_true",
+        help="a third arm: telemetry recorded, no monitor (what of the watched arm's cost is the writer's)",
+    )
+    ap.add_argument(
         "--pin",
         action="store_true",
         help="the loop on one core; the writer, the monitor and its client on the others (realtime.pin_cores = auto)",
@@ -238,28 +243,31 @@ def main(argv=None) -> int:
     loop.run(ctrl, 500, recorder=buf, metrics=False)  # warm-up
     buf.end_episode()
 
-    def block(b: int, watched: bool):
+    episodes = iter(range(10**6))
+
+    def block(b: int, record: bool):
         rec = LatencyRecorder(args.frames)
         buf.begin_episode(loop.latest_obs)
-        if watched:
-            recorder.begin_episode(b, "po4ao", args.frames, loop.t)
-        loop.run(ctrl, args.frames, recorder=buf, metrics=False, stamper=rec, tap=recorder.tap if watched else None)
-        if watched:
+        if record:
+            recorder.begin_episode(next(episodes), "po4ao", args.frames, loop.t)
+        loop.run(ctrl, args.frames, recorder=buf, metrics=False, stamper=rec, tap=recorder.tap if record else None)
+        if record:
             recorder.end_episode()
         buf.end_episode()
         return rec, None
 
     from po4ao.agent.timing import latency_stats
 
-    e2e = {"bare": [], "watched": []}
+    arms = ("bare", "telemetry", "watched") if args.telemetry_arm else ("bare", "watched")
+    e2e = {arm: [] for arm in arms}
     cpu = {"monitor": 0.0, "client": 0.0, "wall": 0.0}
     for b in range(args.blocks):
-        for arm in ("bare", "watched") if b % 2 == 0 else ("watched", "bare"):
+        for arm in arms if b % 2 == 0 else arms[::-1]:
             procs = start_watch(run_dir, args.poll_hz, args.client, pin.training) if arm == "watched" else ()
             c0 = [cpu_s(p.pid) for p in procs]
             t_b = time.perf_counter()
             try:
-                rec, _ = block(b, arm == "watched")
+                rec, _ = block(b, arm != "bare")
             finally:
                 if procs:
                     c1 = [cpu_s(p.pid) for p in procs]
@@ -300,6 +308,12 @@ def main(argv=None) -> int:
         f"p99 watched / bare = {w['p99_us'] / a['p99_us']:.3f} (allowed <= {allowed:.1f} µs): "
         f"{'met' if ok else 'NOT met'}; telemetry recorder on in the watched arm"
     )
+    if "telemetry" in rows:
+        t = rows["telemetry"]
+        print(
+            f"p99 telemetry alone / bare = {t['p99_us'] / a['p99_us']:.3f}, "
+            f"watched / telemetry alone = {w['p99_us'] / t['p99_us']:.3f} (the monitor's own share)"
+        )
     print(
         json.dumps(
             {
