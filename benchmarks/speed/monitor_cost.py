@@ -4,9 +4,11 @@ The loop: :class:`po4ao.loop.ControlLoop` on the ghost-like grid (24x24) with a 
 (:class:`po4ao.agent.inference.PolicyController`, k = 4, 16 filters) and a plant that answers
 instantly (``po4ao.jobs.bench_latency.StubPlant``), its control step timed by
 :class:`po4ao.agent.timing.LatencyRecorder` (end to end: measurement available -> command written).
-Two arms, run in interleaved blocks (A B A B ..., the same frames per block), pooled per arm:
+Two arms (three with ``--telemetry-arm``), run in interleaved blocks (A B B A ..., the same frames
+per block), pooled per arm:
 
 ``bare``     no telemetry, no monitor;
+``telemetry`` (``--telemetry-arm``) telemetry recorded, no monitor: what of ``watched`` is the writer's;
 ``watched``  telemetry (see below) + a ``po4ao monitor`` process on the run directory and a client
              process asking for its panels (``--client``):
 
@@ -33,6 +35,7 @@ run directory the monitor serves (its metrics rows are synthetic, tests/_monitor
 telemetry is the loop's own, written while the monitor reads it).
 
     PYTHONPATH=src python benchmarks/speed/monitor_cost.py [--blocks 6] [--frames 3000] [--client page|heavy] [--pin]
+        [--telemetry-arm]
 
 Prints the table and one JSON line (date, CPU, commit, load average).
 """
