@@ -4,7 +4,7 @@ Top-level names are resolved lazily, so ``import po4ao`` imports nothing heavy a
 no side effects:
 
 ``po4ao.run(plant, preset=..., out=..., **overrides)``
-    the main job on a plant object (:func:`po4ao.jobs.main.run`)
+    the main job on a plant object (:func:`po4ao.jobs.run_api.run`)
 ``po4ao.evaluate(run_dir, seeds, plant=None, ...)``
     a run's policy against its integrator on held-out seeds (:func:`po4ao.jobs.evaluate.evaluate`;
     pass ``plant`` for a run made with ``po4ao.run(plant)``)
@@ -21,7 +21,7 @@ from importlib import import_module
 __version__ = "0.2.0"
 
 _EXPORTS = {
-    "run": "po4ao.jobs.main",
+    "run": "po4ao.jobs.run_api",
     "evaluate": "po4ao.jobs.evaluate",
     "check_pipeline": "po4ao.pipeline_check",
     "Pipeline": "po4ao.pipeline",

@@ -14,7 +14,6 @@ re-exported here.
 from __future__ import annotations
 
 import json
-import math
 import sys
 import time
 from pathlib import Path
@@ -22,20 +21,23 @@ from pathlib import Path
 import torch
 
 from ..agent import PO4AOAgent
-from ..config import ConfigError, as_int, check, device_problem, to_toml
-from ..learning.config import PO4AOConfig, get_preset
+from ..config import ConfigError, device_problem, to_toml
 from ..loop import LoopBridge
-from ..pipeline_check import check_pipeline
 from ..runs import CheckpointError, RunDir, RunDirError, atomic_write_text
 from .evaluate import evaluate_frozen_policy, summarise_seeds
 from .gain_scan import best_gain_scan, integrator_reference, scan_record
+from .job_telemetry import start_run_telemetry
 from .plant_factory import PlantFactory, check_plant_request, hold_loop, release_plants, sigterm_interrupts
+from .resources import check_memory, freeze_heap, progress_bar
+from .run_api import run
 from .rundir import (
     CONFIG_HEADER,
     MAX_SEED,
     RunConfig,
     RunSpec,
+    first_missing,
     gain_scan_case,
+    leave_as_found,
     open_run,
     reference_key,
     reference_problem,
@@ -132,7 +134,7 @@ def run_job(
     # a new run refused before its first plant is built (bad input, a raising factory, a bench file it
     # cannot read, a budget that does not fit) leaves ``out`` as it found it
     out_path = Path(out)
-    created = None if resume else _first_missing(out_path)
+    created = None if resume else first_missing(out_path)
     before = set() if resume or not out_path.is_dir() else {f.name for f in out_path.iterdir()}
     rd = RunDir(out, create=not resume)
     job = MainJob(rd, log, progress, resume_hint)
@@ -163,36 +165,7 @@ def run_job(
                 rd.unlock()
     finally:
         if not resume and not job.committed:
-            _leave_as_found(out_path, before, created)
-
-
-def _first_missing(path: Path) -> Path | None:
-    """The topmost of ``path`` and its parents that does not exist (what ``mkdir(parents=True)`` creates), or None."""
-    missing = None
-    for p in (path, *path.parents):
-        if p.exists():
-            break
-        missing = p
-    return missing
-
-
-def _leave_as_found(out: Path, before: set, created: Path | None) -> None:
-    """Remove the files a refused run created in ``out`` (never one that was there), then the directories it made."""
-    if out.is_dir():
-        for f in out.iterdir():
-            if f.name not in before and not f.is_dir():
-                try:
-                    f.unlink()
-                except OSError:
-                    pass
-    if created is not None:
-        for d in (out, *out.parents):
-            try:
-                d.rmdir()  # only if empty
-            except OSError:
-                break
-            if d == created:
-                break
+            leave_as_found(out_path, before, created)
 
 
 class MainJob:
@@ -350,7 +323,7 @@ class MainJob:
         pc = self.cfg.po4ao
         self.first_episode = pc.rl.warmup_episodes if self.pretrained else 0
         self.n_ref = pc.rl.warmup_episodes + pc.rl.episodes - self.first_episode
-        _check_memory(pc, self.plants.grid_shape, self.n_ref)
+        check_memory(pc, self.plants.grid_shape, self.n_ref)
         # what ``po4ao evaluate --train`` rebuilds the policy with: a plant object's modes; the scenario's (0)
         # for a built-in plant, whatever a --config file said; a plugin's once built (start_agent)
         plants, spec = self.plants, self.cfg.run
@@ -463,47 +436,18 @@ class MainJob:
         self.start_telemetry(po_plant)
 
     def start_telemetry(self, po_plant) -> None:
-        """The run's telemetry (``[telemetry]`` enabled): the store in RUN/telemetry with the run's constants,
-        its writer thread, the tap of PO4AO's loop; on resume it appends (the re-run episodes supersede theirs)."""
-        tc = self.cfg.po4ao.telemetry
-        if not tc.enabled:
-            return
-        from ..loop import plant_clock
-        from ..telemetry import Telemetry
-
-        meta, basis = telemetry_meta(self.cfg, po_plant, self.plants, self.gain)
-        rt = self.cfg.po4ao.realtime
-        cores = None
-        if rt.mode != "sync":  # the control core is pinned then (realtime.pin_cores): the writer keeps off it
-            from ..agent.timing import CorePinning
-
-            cores = CorePinning(rt.pin_cores).training
-        tel = Telemetry(
-            self.rd.path,
-            tc,
-            po_plant.batch,
-            po_plant.grid.n_act,
-            meta=meta,
-            basis=basis,
-            nice=rt.worker_nice,
-            log=self.log,
-            clock=plant_clock(po_plant),
-            cores=cores,
+        """The run's telemetry (``[telemetry]`` enabled, :func:`po4ao.jobs.job_telemetry.start_run_telemetry`)."""
+        tel = start_run_telemetry(
+            self.cfg,
+            self.rd,
+            po_plant,
+            self.plants,
+            self.gain,
+            self.agent.episode if self.resume and self.ck_episode is not None else None,
+            self.log,
         )
-        self.telemetry = self.agent.telemetry = tel
-        if self.resume and self.ck_episode is not None:
-            tel.resume_from(self.agent.episode)
-        if not tel.sync(60):  # the writer answers before the loop starts, or the run says so (and goes on)
-            self.log(
-                f"warning: the telemetry writer ({tc.writer}) did not answer within 60 s: frames will be dropped "
-                "(telemetry.writer = 'thread' avoids a child process)"
-            )
-        self.log(
-            f"telemetry: every frame into {tel.root} (chunks of {tc.chunk_frames} frames, "
-            f"{'at most ' + format(tc.max_gb, 'g') + ' GB' if tc.max_gb > 0 else 'no size bound'}"
-            f"{f', the last {tc.keep_episodes} episodes' if tc.keep_episodes else ''}; when the writer is "
-            f"behind: {tel.when_behind}; writer: {tc.writer})"
-        )
+        if tel is not None:
+            self.telemetry = self.agent.telemetry = tel
 
     # ------------------------------------------------------------------ 2. the integrator reference
     def integrator_reference(self) -> None:
@@ -517,7 +461,7 @@ class MainJob:
             T = pc.rl.episode_length
             if self.telemetry is not None:  # a new reference: none of an earlier one's episodes belongs to it
                 self.telemetry.resume_from(0, stream="reference")
-            bar = _progress(self.n_ref * T, "integrator", self.progress)
+            bar = progress_bar(self.n_ref * T, "integrator", self.progress)
             plant = plants("integrator")
             self.end_hold()  # the reference's loop writes the DM from here
             ref, closed = integrator_reference(
@@ -581,7 +525,7 @@ class MainJob:
         if agent.episode < pc.rl.warmup_episodes:
             self._log_warmup_excess()
         T = pc.rl.episode_length
-        bar = _progress(agent.total_episodes * T, "po4ao", self.progress)
+        bar = progress_bar(agent.total_episodes * T, "po4ao", self.progress)
         if bar is not None:
             bar.update(agent.episode * T)
 
@@ -761,198 +705,3 @@ class MainJob:
                         f"telemetry: {st['telemetry_dropped_chunks']} chunk(s) ({st['telemetry_dropped_frames']} "
                         "frames) dropped: the writer did not keep up (telemetry.ring_chunks, a faster disk)"
                     )
-
-
-def telemetry_meta(cfg: RunConfig, plant, plants: PlantFactory, gain: float | None) -> tuple[dict, object]:
-    """The run constants the telemetry index holds (what a monitor and the AOT export need), and the modal basis.
-
-    Returns
-    -------
-    meta : dict
-        ``n_act``, ``batch``, ``mask`` (``n_act`` lists of 0/1: the valid actuators), ``n_valid``,
-        ``frame_s`` (s; from ``realtime.hz`` or the grid's frame rate, None if unknown),
-        ``delay_frames``, ``plant``, ``backend``, ``integrator_gain``, ``leak``, ``n_modes``,
-        ``episode_length``, ``warmup_episodes``, ``preset``, ``seed``, ``clock``, ``units``.
-    basis : numpy.ndarray or None
-        ``(n_valid, n_modes)`` float32: the grid's KL modes the policy controls (None: zonal).
-    """
-    from ..loop import plant_clock
-
-    grid, pc = plant.grid, cfg.po4ao
-    rate = pc.realtime.hz if pc.realtime.hz > 0 else float(getattr(grid, "frame_rate_hz", 0) or 0)
-    n_modes = plants.n_modes
-    basis = None
-    if grid.modes is not None:
-        basis = grid.modes[:, :n_modes].detach().cpu().float().numpy()
-    meta = {
-        "n_act": int(grid.n_act),
-        "batch": int(plant.batch),
-        "mask": grid.mask.int().tolist(),
-        "n_valid": int(grid.n_valid),
-        "frame_s": 1.0 / rate if rate > 0 else None,
-        "frame_rate_hz": rate or None,
-        "delay_frames": plants.delay,
-        "plant": plants.label,
-        "backend": cfg.run.backend,
-        "integrator_gain": gain,
-        "leak": pc.integrator.leak,
-        "n_modes": n_modes,
-        "episode_length": pc.rl.episode_length,
-        "warmup_episodes": pc.rl.warmup_episodes,
-        "preset": pc.preset,
-        "seed": cfg.run.seed,
-        "clock": plant_clock(plant),
-        "stroke_nm": float(getattr(grid, "stroke_nm", 0) or 0) or None,
-        "units": {
-            "obs": "normalised residual on the actuator grid (command units: 1 = the DM stroke)",
-            "action": "normalised command units",
-            "command": "normalised command units",
-            "obs_sq": "normalised units^2 (sum over the grid)",
-            "residual_rms_nm": "nm",
-            "open_loop_rms_nm": "nm",
-            "strehl": "1",
-            "t_ns": "ns since the Unix epoch (time.time_ns)",
-            "latency_ns": "ns, time.perf_counter_ns",
-            "basis": "command units per unit mode coefficient",
-        },
-    }
-    return meta, basis
-
-
-def freeze_heap(collect: bool) -> None:
-    """Keep what lives now out of the garbage collector's full passes (``gc.freeze``).
-
-    A full collection walks every tracked object while holding the GIL: with torch, the
-    models and matplotlib loaded that took 0.2-0.45 s on the 2-core machine, during which
-    neither the control loop nor the integrator bridging a bench's loop can run (the bench
-    keeps its clock: tens of late frames).  Frozen objects are still freed when their last
-    reference goes; only reference cycles among them are no longer collected, and what is
-    frozen here (modules, the agent, its buffers) lives as long as the job.  ``collect``:
-    collect first (a pause, taken before po4ao writes the DM).
-    """
-    import gc
-
-    if collect:
-        gc.collect()
-    gc.freeze()
-
-
-def _check_memory(pc: PO4AOConfig, grid_shape: tuple, n_ref: int) -> None:
-    """Refuse, before any work, a budget whose preallocated buffers cannot fit in this machine's memory."""
-    import os
-
-    try:
-        ram = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
-    except (ValueError, OSError, AttributeError):
-        return
-    px = math.prod(grid_shape)
-    T = pc.rl.episode_length
-    n_buf = pc.replay.replay_episodes + pc.replay.warmup_buffer_episodes
-    buffers = n_buf * (2 * T + 1) * px * 4  # observations and actions, float32
-    reference = n_ref * T * 4 * 4  # the integrator reference's per-frame metrics
-    if buffers + reference <= ram:
-        return
-    gb = 1e9
-    shape = "x".join(map(str, grid_shape))
-    raise ConfigError(
-        "",
-        f"the budget does not fit in this machine's {ram / gb:.3g} GB of memory: replay buffers of "
-        f"{pc.replay.replay_episodes} + {pc.replay.warmup_buffer_episodes} episodes "
-        f"(replay.replay_episodes, replay.warmup_buffer_episodes) x {T} frames (rl.episode_length) "
-        f"on a {shape} grid need {buffers / gb:.3g} GB, the integrator reference over {n_ref} "
-        f"episodes (rl.episodes + rl.warmup_episodes) {reference / gb:.3g} GB",
-    )
-
-
-def _progress(total, desc, enabled):
-    if not enabled:
-        return None
-    from tqdm import tqdm
-
-    return tqdm(total=total, desc=desc, unit="frame", file=sys.stderr, disable=None, leave=False)
-
-
-def run(
-    plant,
-    preset: str = "cpu",
-    out: str | Path | None = None,
-    seed: int = 0,
-    n_modes: int | None = None,
-    resume: bool = False,
-    overwrite: bool = False,
-    validate: bool = True,
-    progress: bool = True,
-    log=None,
-    heldout_frames: int = 5000,
-    heldout_seeds: list[int] | None = None,
-    **overrides,
-) -> dict:
-    """Run the main job (gain scan, integrator reference, PO4AO, held-out evaluation) on a plant object.
-
-    Parameters
-    ----------
-    plant : Pipeline
-        Any object implementing the pipeline contract (:mod:`po4ao.pipeline`), batch 1.
-    preset : {"cpu", "cpu-paper", "cpu-path", "full", "paper", "quick", "tiny"}
-        PO4AO hyper-parameters, a file ``src/po4ao/presets/NAME.toml`` (``po4ao run --help``
-        lists them): ``cpu`` (the default: Table 1 scaled to 2 CPU cores), ``paper`` (the
-        method as published, GPU-sized), ``full`` (po4ao's method at Table 1 size),
-        ``cpu-paper`` (the paper's method at ``cpu`` size), ``cpu-path`` (``cpu`` with a
-        refitted linear path), ``quick`` (a smoke-level budget) or ``tiny`` (the smallest
-        budget, for tests).
-    out : path, optional
-        Run directory (default ``runs/<time>-<PlantClass>-<preset>``).
-    seed : int
-        Seed passed to ``plant.reset`` and of PO4AO's networks, sampling and noise.
-    n_modes : int, optional
-        Controlled modes of the policy's modal filter (default: all of ``plant.grid.modes``,
-        zonal control when the grid has none).
-    validate : bool
-        Run :func:`po4ao.pipeline_check.check_pipeline` on the plant first.
-    heldout_frames : int
-        Frames per held-out seed on which the final policy, frozen, is compared with the
-        integrator after training, as ``po4ao run`` does (0 skips; a plant with
-        ``reproducible = False`` is never evaluated so).
-    heldout_seeds : list of int, optional
-        The held-out seeds (default ``seed + 1000`` and ``seed + 1001``).
-    **overrides
-        PO4AO settings as dotted keys, e.g. ``**{"rl.episodes": 20, "realtime.mode": "thread"}``.
-
-    Returns
-    -------
-    dict
-        The summary, same keys as ``po4ao run --json``; ``scenario`` is the plant's class
-        name, ``backend`` is ``"python"`` and ``total_delay_frames`` the plant's
-        ``total_delay`` attribute (None if absent).  Evaluate the run again later with
-        :func:`po4ao.evaluate` ``(out, seeds, plant=plant)``.
-    """
-    seed = as_int(seed, "seed", f"must be an integer in 0..2**62, got {seed!r}")
-    check(0 <= seed <= MAX_SEED, "seed", f"must be in 0..2**62, got {seed}")
-    heldout_frames = as_int(heldout_frames, "heldout_frames", f"must be an integer >= 0, got {heldout_frames!r}")
-    items = [f"{k}={_toml_value(v)}" for k, v in overrides.items()]
-    po = get_preset(preset, items)  # bad settings are named before the plant is exercised
-    po.validate("po4ao")
-    spec = RunSpec(
-        scenario=type(plant).__name__,
-        backend="python",
-        seed=seed,
-        heldout_frames=heldout_frames,
-        heldout_seeds=[as_int(s, "heldout_seeds", f"must be integer seeds, got {s!r}") for s in (heldout_seeds or [])],
-    )
-    spec.validate("run")
-    if validate:
-        check_pipeline(plant)
-    cfg = RunConfig(run=spec, po4ao=po)
-    if out is None:
-        out = f"runs/{time.strftime('%Y%m%d-%H%M%S')}-{type(plant).__name__}-{po.preset}"
-    return run_job(
-        cfg, out, resume=resume, progress=progress, log=log, plant=plant, n_modes=n_modes, overwrite=overwrite
-    )
-
-
-def _toml_value(v) -> str:
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, str):
-        return json.dumps(v)
-    return repr(v)

@@ -32,6 +32,8 @@ __all__ = [
     "resumable_episode",
     "reference_problem",
     "reference_key",
+    "first_missing",
+    "leave_as_found",
 ]
 
 MAX_SEED = 2**62
@@ -284,3 +286,32 @@ def reference_key(cfg: RunConfig, label: str, gain: float, n_ref: int, first_epi
     if cfg.run.backend_args:
         d["backend_args"] = list(cfg.run.backend_args)
     return hashlib.sha256(json.dumps(d, sort_keys=True, default=str).encode()).hexdigest()[:20]
+
+
+def first_missing(path: Path) -> Path | None:
+    """The topmost of ``path`` and its parents that does not exist (what ``mkdir(parents=True)`` creates), or None."""
+    missing = None
+    for p in (path, *path.parents):
+        if p.exists():
+            break
+        missing = p
+    return missing
+
+
+def leave_as_found(out: Path, before: set, created: Path | None) -> None:
+    """Remove the files a refused run created in ``out`` (never one that was there), then the directories it made."""
+    if out.is_dir():
+        for f in out.iterdir():
+            if f.name not in before and not f.is_dir():
+                try:
+                    f.unlink()
+                except OSError:
+                    pass
+    if created is not None:
+        for d in (out, *out.parents):
+            try:
+                d.rmdir()  # only if empty
+            except OSError:
+                break
+            if d == created:
+                break
