@@ -150,7 +150,9 @@ def cmd_run(args) -> int:
     else:
         cfg = build_run_config(args)
         out = args.out or f"runs/{time.strftime('%Y%m%d-%H%M%S')}-{cfg.scenario.name}-{cfg.po4ao.preset}"
-    monitor = start_monitor(out, args.monitor_port, args.monitor_host) if getattr(args, "monitor", False) else None
+    monitor = None
+    if getattr(args, "monitor", False):
+        monitor = start_monitor(out, args.monitor_port, args.monitor_host, cores=_off_control_cores(cfg))
     try:
         summary = run_job(
             cfg,
@@ -188,11 +190,22 @@ def cmd_run(args) -> int:
     return 0
 
 
-def start_monitor(run_dir, port: int, host: str, timeout_s: float = 20.0):
+def _off_control_cores(cfg):
+    """The cores other than the control core when the run pins its loop (``realtime.mode`` not sync), or None."""
+    if cfg is None or cfg.po4ao.realtime.mode == "sync":
+        return None
+    from ..agent.timing import CorePinning
+
+    return CorePinning(cfg.po4ao.realtime.pin_cores).training
+
+
+def start_monitor(run_dir, port: int, host: str, timeout_s: float = 20.0, cores=None):
     """Start ``po4ao monitor run_dir`` as its own process (nice 19: the loop keeps the CPU) and print its URL.
 
-    The monitor reads what the loop writes; the loop never waits for it.  Returns the process
-    (or None when it could not start: the run goes on without it, with a warning).
+    The monitor reads what the loop writes; the loop never waits for it.  ``cores``: where the
+    monitor may run (the training cores of ``realtime.pin_cores``: never the control core).
+    Returns the process (or None when it could not start: the run goes on without it, with a
+    warning).
     """
     import os
     import subprocess
@@ -203,7 +216,9 @@ def start_monitor(run_dir, port: int, host: str, timeout_s: float = 20.0):
     def lower_priority():  # in the child, before exec
         try:
             os.nice(19)
-        except OSError:
+            if cores:
+                os.sched_setaffinity(0, cores)
+        except (OSError, AttributeError):
             pass
 
     try:
