@@ -162,7 +162,7 @@ def test_the_files_ship_as_package_data():
 
 def test_run_help_the_readme_and_po4ao_run_list_every_preset():
     from po4ao.cli import build_parser
-    from po4ao.jobs.main import run
+    from po4ao.jobs.run_api import run
 
     parser = build_parser()
     sub = next(a for a in parser._actions if a.dest == "command").choices["run"]

@@ -6,18 +6,18 @@ otherwise) on a plant that runs on its own clock: the test suite's ``ClockedPlan
 the newest command applied, like ``po4ao bench-emulator --hz``).  Every DM write is
 time-stamped; every full (generation 2) garbage collection is timed (``gc.callbacks``).
 
-Two arms in one process run, one after the other (``--arms``):
+Two arms, each in a fresh process as ``po4ao run`` is (``--arms``; a warm process rarely runs a
+full collection at all):
 
 ``freeze``    the job as it is (the heap frozen before the gain scan and after the agent is built,
               :func:`po4ao.jobs.resources.freeze_heap`);
 ``no-freeze`` the same job with that freeze replaced by a no-op.
 
-The first arm also pays the process's first imports; ``--warm`` runs one unreported job first.
 Prints per arm: DM writes, the largest gaps between two writes (ms) and where they fell (the
 job's last log line before), the write-interval p50/p99/p99.9, late frames (frames the clock
 published without a new command), and the full collections (count, largest, total ms)::
 
-    PYTHONPATH=src python benchmarks/speed/dm_gaps.py [--scenario tiny] [--preset quick] [--warm]
+    PYTHONPATH=src python benchmarks/speed/dm_gaps.py [--scenario tiny] [--preset quick] [--repeats 2]
 """
 
 from __future__ import annotations
@@ -26,6 +26,7 @@ import argparse
 import gc
 import json
 import os
+import subprocess
 import sys
 import tempfile
 import time
@@ -110,6 +111,23 @@ def one_job(args, freeze: bool) -> dict:
     }
 
 
+def _pool(rs: list[dict], top: int) -> dict:
+    """One arm's repeats together: sums of writes and late frames, the worst of the rest."""
+    gaps = sorted((g for r in rs for g in r["largest"]), key=lambda g: -g["gap_ms"])[:top]
+    return {
+        "writes": sum(r["writes"] for r in rs),
+        "late_frames": sum(r["late_frames"] for r in rs),
+        "interval_ms": {q: max(r["interval_ms"][q] for r in rs) for q in ("p50", "p99", "p999")},
+        "largest": gaps,
+        "full_gc": {
+            "count": sum(r["full_gc"]["count"] for r in rs),
+            "max_ms": max(r["full_gc"]["max_ms"] for r in rs),
+            "total_ms": sum(r["full_gc"]["total_ms"] for r in rs),
+        },
+        "repeats": len(rs),
+    }
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--scenario", default="tiny")
@@ -119,21 +137,32 @@ def main(argv=None) -> int:
     ap.add_argument("--episode-length", type=int, default=300)
     ap.add_argument("--period", type=float, default=0.002, help="the clock's frame period (s)")
     ap.add_argument("--arms", nargs="+", default=["freeze", "no-freeze"], choices=["freeze", "no-freeze"])
-    ap.add_argument("--warm", action="store_true", help="one unreported job first (the process's imports)")
+    ap.add_argument("--repeats", type=int, default=1, help="fresh processes per arm, alternating arms")
     ap.add_argument("--top", type=int, default=5)
+    ap.add_argument("--child", default=None, help=argparse.SUPPRESS)  # one arm, in this process
     args = ap.parse_args(argv)
     import torch
 
     torch.set_num_threads(1)
+    if args.child:
+        print(json.dumps(one_job(args, args.child == "freeze")))
+        return 0
     load0 = os.getloadavg()
-    if args.warm:
-        one_job(args, True)
-    out = {arm: one_job(args, arm == "freeze") for arm in args.arms}
+    runs: dict[str, list[dict]] = {arm: [] for arm in args.arms}
+    for _ in range(args.repeats):
+        for arm in args.arms:
+            cmd = [sys.executable, __file__, *(argv if argv is not None else sys.argv[1:]), "--child", arm]
+            p = subprocess.run(cmd, capture_output=True, text=True, env=dict(os.environ, OMP_NUM_THREADS="1"))
+            if p.returncode != 0:
+                raise SystemExit(f"{arm} arm failed:\n{p.stderr[-3000:]}")
+            runs[arm].append(json.loads(p.stdout.strip().splitlines()[-1]))
+    out = {arm: _pool(rs, args.top) for arm, rs in runs.items()}
     print(f"## DM gaps over one main job ({time.strftime('%Y-%m-%d %H:%M')}, commit {commit()})\n")
     print(
         f"{machine_summary()}; load before {load0[0]:.2f}, after {os.getloadavg()[0]:.2f}; {args.scenario} "
         f"+{args.extra_delay}, preset {args.preset}, {args.episodes} episodes of {args.episode_length} frames, "
-        f"clock period {args.period * 1e3:g} ms\n"
+        f"clock period {args.period * 1e3:g} ms; {args.repeats} fresh process(es) per arm, alternating (the interval "
+        "percentiles: the worst repeat's)\n"
     )
     print(
         "| arm | DM writes | late frames | interval p50 / p99 / p99.9 ms | largest gaps ms | full GCs | largest GC ms |"

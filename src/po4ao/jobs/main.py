@@ -1,7 +1,7 @@
 """The main job: best-gain integrator, then PO4AO, on the same plant, seed and frames.
 
-:func:`run_job` is what ``po4ao run`` executes; :func:`run` is the same job on a plant
-object the user built (``po4ao.run(plant, ...)``).  Both are library functions, so tests
+:func:`run_job` is what ``po4ao run`` executes; :func:`po4ao.jobs.run_api.run` is the same
+job on a plant object the user built (``po4ao.run(plant, ...)``).  Both are library functions, so tests
 and experiments call them directly.  The job is :class:`MainJob`'s named steps, which
 :meth:`MainJob.run` calls top to bottom; every step's plant comes from one
 :class:`~po4ao.jobs.plant_factory.PlantFactory`.
@@ -29,7 +29,6 @@ from .gain_scan import best_gain_scan, integrator_reference, scan_record
 from .job_telemetry import start_run_telemetry
 from .plant_factory import PlantFactory, check_plant_request, hold_loop, release_plants, sigterm_interrupts
 from .resources import check_memory, freeze_heap, progress_bar
-from .run_api import run
 from .rundir import (
     CONFIG_HEADER,
     MAX_SEED,
@@ -51,7 +50,6 @@ __all__ = [
     "RunConfig",
     "MainJob",
     "run_job",
-    "run",
     "summarise",
     "headline",
     "frame_accounting",
