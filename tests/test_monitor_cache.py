@@ -1,4 +1,4 @@
-"""The monitor's chunk cache (po4ao.monitor.data.ChunkCache): the same answers as an uncached read, live."""
+"""The monitor's chunk cache (po4ao.monitor.chunks.ChunkCache): the same answers as an uncached read, live."""
 
 from __future__ import annotations
 
@@ -11,6 +11,7 @@ pytest.importorskip("zarr")
 
 from _monitor_synth import N_ACT, frames, store, write_run  # noqa: E402
 
+import po4ao.monitor.chunks as chunks  # noqa: E402
 import po4ao.monitor.data as data  # noqa: E402
 from po4ao.monitor.data import ChunkCache, RunData  # noqa: E402
 from po4ao.telemetry.store import TelemetryReader  # noqa: E402
@@ -77,7 +78,7 @@ def test_a_layout_zarr_must_read_and_a_bad_chunk_file_fall_back_to_zarr(tmp_path
     tel = TelemetryReader(tmp_path)
     e = tel.episodes()[0]
     with monkeypatch.context() as m:
-        m.setattr(data, "_direct_layout", lambda meta, d: False)
+        m.setattr(chunks, "_direct_layout", lambda meta, d: False)
         cache = ChunkCache()
         for field in e["fields"]:
             _same(cache.read(tel, e, field, 10, 110), tel.read(e, field, 10, 110))
