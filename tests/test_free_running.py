@@ -236,7 +236,9 @@ def test_the_job_holds_a_bench_loop_closed_while_it_builds_the_agent(clocked, tm
     from po4ao.jobs import main as job_main
     from po4ao.jobs.main import RunConfig, RunSpec, run_job
 
-    built = []
+    import gc
+
+    built, frozen = [], []
 
     class SlowAgent(job_main.PO4AOAgent):
         def __init__(self, *a, **kw):
@@ -244,6 +246,7 @@ def test_the_job_holds_a_bench_loop_closed_while_it_builds_the_agent(clocked, tm
             time.sleep(0.6)  # a slow build, as the first one of a process is
             super().__init__(*a, **kw)
             built.append(time.perf_counter())
+            frozen.append(gc.get_freeze_count())
 
     monkeypatch.setattr(job_main, "PO4AOAgent", SlowAgent)
     plant = clocked()
@@ -259,6 +262,8 @@ def test_the_job_holds_a_bench_loop_closed_while_it_builds_the_agent(clocked, tm
     t = [x for x in plant.steps_during if built[0] - 0.05 <= x <= built[1] + 0.05]
     assert len(t) > 50 and t[0] - built[0] < 0.05 and built[1] - t[-1] < 0.05, (built, t[:3], t[-3:])
     assert max(b - a for a, b in zip(t, t[1:])) < 0.1  # the 0.6 s build was bridged, with no gap of note
+    # the heap was frozen before the bench's first frame (full collections hold the GIL), and is not after the job
+    assert frozen[0] > 0 and gc.get_freeze_count() == 0
 
 
 def test_the_guard_hands_over_when_po4ao_does_not_keep_up(clocked):

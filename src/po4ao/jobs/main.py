@@ -22,7 +22,7 @@ import torch
 
 from ..agent import PO4AOAgent
 from ..config import ConfigError, device_problem, to_toml
-from ..loop import LoopBridge
+from ..loop import LoopBridge, plant_clock
 from ..runs import CheckpointError, RunDir, RunDirError, atomic_write_text
 from .evaluate import evaluate_frozen_policy, summarise_seeds
 from .gain_scan import best_gain_scan, integrator_reference, scan_record
@@ -204,6 +204,7 @@ class MainJob:
         self._overwrite = False
         self.telemetry = None  # po4ao.telemetry.Telemetry when [telemetry] enabled
         self.hold = None  # LoopBridge: the integrator closing a bench's loop between two steps of the job
+        self.frozen = False  # the heap frozen for a bench (gc.freeze; undone when the job ends)
 
     def run(
         self,
@@ -221,16 +222,17 @@ class MainJob:
         self.plants = PlantFactory(self.cfg, plant, n_modes, plant_wrapper)
         self.prepare_directory(overwrite)
         self.plants.on_built = self.commit_directory
+        self.plants.on_plant = self._on_plant
         phase = "gain scan"
         # torch's optimisers import torch._dynamo on first use (2 s here, holding the GIL): done now, before
         # po4ao writes a bench's DM, it cannot starve the integrator that holds the loop while the agent is built
         import torch._dynamo  # noqa: F401
 
-        freeze_heap(collect=True)
         try:
             self.best_gain()
             self.start_agent()
-            freeze_heap(collect=False)  # the agent's models and buffers live as long as the job
+            if self.frozen:
+                freeze_heap(collect=False)  # the agent's models and buffers live as long as the job
             phase = "integrator reference"
             self.integrator_reference()
         except KeyboardInterrupt:
@@ -327,6 +329,12 @@ class MainJob:
         plants, spec = self.plants, self.cfg.run
         spec.n_modes = plants.n_modes if plants.user_plant else 0 if plants.builtin else spec.n_modes
         self._overwrite = overwrite
+
+    def _on_plant(self, plant) -> None:
+        """The first plant on its own clock (a bench): the heap collected and frozen before its first frame."""
+        if not self.frozen and plant_clock(plant) == "free":
+            freeze_heap(collect=True)
+            self.frozen = True
 
     def commit_directory(self) -> None:
         """Once the first plant is built (a new run): clear an overwritten run and write config.toml, from which
@@ -692,6 +700,11 @@ class MainJob:
     def release(self, error: BaseException | None = None) -> None:
         """The bench's DM in ``safety.dm_on_exit`` through PO4AO's plant, however the job ended (``error``: how)."""
         self.end_hold(raise_error=False)  # nothing writes the DM after its safe state
+        if self.frozen:  # what the job froze is collectable again (a process may run many jobs)
+            import gc
+
+            gc.unfreeze()
+            self.frozen = False
         try:
             if self.plants is not None:
                 release_plants(self.plants.built, self.dm_on_exit, error, self.log)

@@ -116,6 +116,7 @@ class PlantFactory:
         self._plant, self._wrapper = plant, wrapper
         self.built: list = []
         self.on_built = None  # called once a plant has been built (the main job then writes its directory)
+        self.on_plant = None  # on_plant(plant): each plant as the step gets it, before any frame
         if plant is not None:
             if plant.batch != 1:
                 raise ValueError(f"plant.batch is {plant.batch}: po4ao.run controls one system (batch 1)")
@@ -173,6 +174,8 @@ class PlantFactory:
         if self._wrapper is not None:
             p = self._wrapper(p, role)
         self.built.append((role, p))
+        if self.on_plant is not None:
+            self.on_plant(p)
         return p
 
     def learn_from(self, plant) -> None:

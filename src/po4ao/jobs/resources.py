@@ -18,8 +18,9 @@ def freeze_heap(collect: bool) -> None:
     models and matplotlib loaded that took 0.2-0.45 s on the 2-core machine, during which
     neither the control loop nor the integrator bridging a bench's loop can run (the bench
     keeps its clock: tens of late frames).  Frozen objects are still freed when their last
-    reference goes; only reference cycles among them are no longer collected, and what is
-    frozen here (modules, the agent, its buffers) lives as long as the job.  ``collect``:
+    reference goes; only reference cycles among them are no longer collected until the job
+    ends and unfreezes them (``gc.unfreeze``: a process may run many jobs).  The main job
+    freezes only for a plant on its own clock (a bench), before its first frame.  ``collect``:
     collect first (a pause, taken before po4ao writes the DM).
     """
     import gc
