@@ -233,10 +233,10 @@ def test_every_episode_boundary_is_bridged_end_to_end(clocked):
 def test_the_job_holds_a_bench_loop_closed_while_it_builds_the_agent(clocked, tmp_path, monkeypatch):
     """Between the gain scan and the integrator reference the job builds PO4AO's agent (2 s on a first run:
     torch's optimiser imports): on a free-running plant the best-gain integrator holds the loop meanwhile."""
+    import gc
+
     from po4ao.jobs import main as job_main
     from po4ao.jobs.main import RunConfig, RunSpec, run_job
-
-    import gc
 
     built, frozen = [], []
 
