@@ -186,3 +186,28 @@ def _in_fork(text: str, lineno: int) -> bool:
     """``torch.manual_seed`` inside a ``torch.random.fork_rng()`` block (the caller's RNG untouched)."""
     lines = text.splitlines()
     return any("fork_rng" in lines[j] for j in range(max(0, lineno - 3), lineno - 1))
+
+
+def test_every_configuration_validates_one_way():
+    """One validation idiom (docs/architecture.md, "Configuration"): a configuration dataclass checks
+    itself in ``validate(self, key)``, naming its fields under ``key`` (``po4ao.config.validate`` walks a
+    tree of them, ``check`` raises).  A ``validate`` without the key, or one that is not a dataclass's,
+    would be a second idiom."""
+    bad = []
+    for path in SRC.rglob("*.py"):
+        for node in ast.walk(ast.parse(path.read_text())):
+            if not isinstance(node, ast.ClassDef):
+                continue
+            is_dc = any(
+                (isinstance(d, ast.Name) and d.id == "dataclass")
+                or (isinstance(d, ast.Call) and getattr(d.func, "id", None) == "dataclass")
+                for d in node.decorator_list
+            )
+            for fn in node.body:
+                if isinstance(fn, ast.FunctionDef) and fn.name == "validate":
+                    names = [a.arg for a in fn.args.args]
+                    if not is_dc or names[:2] != ["self", "key"]:
+                        bad.append(
+                            f"{path.relative_to(SRC.parent)}:{fn.lineno} {node.name}.validate({', '.join(names)})"
+                        )
+    assert not bad, bad

@@ -74,6 +74,12 @@ def test_bench_file_errors_name_the_key(tmp_path):
         (text + "\n[extra]\nx = 1\n", "extra"),
         (text.replace("[format]", "[format]\nsgn = 1"), "format.sgn"),
         (text.replace("b_mask.npy", "nope.npy"), "grid.mask"),
+        # a wrong type names its key too (it was a bare ValueError from float())
+        (text.replace("timeout_s = 1.0", 'timeout_s = "1 s"'), "streams.timeout_s"),
+        (text.replace("sign = 1", 'sign = "+"'), "format.sign"),
+        (text.replace("frame_rate_hz = 1000.0", "frame_rate_hz = 0.0"), "grid.frame_rate_hz"),
+        (text.replace('clock = "free"', 'clock = "camera"'), "streams.clock"),
+        (text.replace("[grid]", "[grid]\ndelay_frames = true"), "grid.delay_frames"),
     ):
         p.write_text(bad)
         with pytest.raises(ConfigError) as e:

@@ -387,6 +387,55 @@ def test_lagged_moments_equal_the_dense_ones(levels):
     assert mo.windows == dense.windows
 
 
+def test_in_place_ridge_solve_restores_the_gram_matrix_and_equals_the_dense_solve():
+    """The fit's one (f, f) array: the ridge system is factored over one triangle of the Gram matrix
+    itself and solved, and the matrix comes back bit for bit; the solution equals torch's dense
+    solve to float64 rounding, for several ridge values in a row.  The held-out error computed from
+    the held-out windows equals the moments' formula."""
+    from po4ao.control.ridge import held_out_error
+    from po4ao.control.state_linear import (
+        _channels,
+        _Dense,
+        _Lagged,
+        _layout,
+        _restore_triangle,
+        _solve_in_place,
+        _targets,
+    )
+
+    g = torch.Generator().manual_seed(4)
+    m, d, levels = 3, 2, 2
+    lagged, held, dense_val = _Lagged(_layout(K, d, levels), m), _Lagged(_layout(K, d, levels), m, gram=False), None
+    every = _Lagged(_layout(K, d, levels), m)  # all four runs, for the merged moments
+    for i, length in enumerate((60, 45, 70, 52)):
+        o = torch.randn(length + 1, m, generator=g, dtype=torch.float64)
+        a = torch.randn(length, m, generator=g, dtype=torch.float64)
+        v = torch.randn(length + 1, m, generator=g, dtype=torch.float64)
+        series, nw = _channels(o, a, K, d, v, levels)
+        (held if i == 3 else lagged).add(series, nw, *_targets(o, a, K, d))
+        every.add(series, nw, *_targets(o, a, K, d))
+        if i == 3:
+            x, y, star = _features(o, a, K, d, v, levels)
+            dense_val = _Dense(x.shape[1], m)
+            dense_val.add(x, y, star)
+    mo = lagged.dense()
+    _restore_triangle(mo.gram, torch.diagonal(mo.gram).clone())
+    before = mo.gram.clone()
+    assert torch.equal(before, before.T)
+    for lam in (1e-1, 1e-3, 1e-5):
+        want = torch.linalg.solve(before + lam * torch.diag(torch.diagonal(before)), mo.cross)
+        got = _solve_in_place(mo, lam)
+        assert torch.equal(mo.gram, before)  # bit for bit
+        torch.testing.assert_close(got, want, rtol=1e-9, atol=1e-12)
+        torch.testing.assert_close(held.held_out_error(got), held_out_error(got, dense_val), rtol=1e-9, atol=1e-12)
+    # the held-out moments added into the fit's, block by block, equal the dense moments of all windows
+    n_fit = mo.windows
+    assert held.dense(into=mo) is mo and mo.windows == n_fit + held.moments.windows
+    ref = every.dense()
+    for name in ("gram", "cross", "energy", "star"):
+        torch.testing.assert_close(getattr(mo, name), getattr(ref, name), rtol=1e-12, atol=1e-10)
+
+
 def test_ridge_descent_stops_early_and_chooses_as_the_whole_grid():
     """The grid is tried from the largest ridge down and stops at the first value no mode gains
     from.  On telemetry without anything to predict (noise: every mode wants a large ridge) it

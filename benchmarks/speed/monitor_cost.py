@@ -9,6 +9,9 @@ per block), pooled per arm:
 
 ``bare``     no telemetry, no monitor;
 ``telemetry`` (``--telemetry-arm``) telemetry recorded, no monitor: what of ``watched`` is the writer's;
+``burn``     (``--burn-arm``) no telemetry, a process busy-looping in Python on the other cores: what
+             *any* work beside the loop costs it on this machine (vCPUs that share a physical core,
+             memory bandwidth), the floor under ``telemetry`` and ``watched``;
 ``watched``  telemetry (see below) + a ``po4ao monitor`` process on the run directory and a client
              process asking for its panels (``--client``):
 
@@ -35,7 +38,7 @@ run directory the monitor serves (its metrics rows are synthetic, tests/_monitor
 telemetry is the loop's own, written while the monitor reads it).
 
     PYTHONPATH=src python benchmarks/speed/monitor_cost.py [--blocks 6] [--frames 3000] [--client page|heavy] [--pin]
-        [--telemetry-arm]
+        [--telemetry-arm] [--burn-arm]
 
 Prints the table and one JSON line (date, CPU, commit, load average).
 """
@@ -170,6 +173,20 @@ def start_watch(run_dir, poll_hz: float | None = None, client: str = "page", cor
     return mon, cli
 
 
+def start_burner(cores=None) -> subprocess.Popen:
+    """A process busy-looping in Python on ``cores`` (all when None), until stopped."""
+    pre = None
+    if cores:
+        cs = set(cores)
+
+        def pre():
+            os.sched_setaffinity(0, cs)
+
+    p = subprocess.Popen([sys.executable, "-c", "while True: pass"], preexec_fn=pre)
+    time.sleep(0.2)  # running before the block starts
+    return p
+
+
 def cpu_s(pid: int) -> float:
     """CPU seconds (user + system) used so far by process ``pid`` (Linux /proc)."""
     try:
@@ -208,6 +225,12 @@ def main(argv=None) -> int:
         "--telemetry-arm",
         action="store_true",
         help="a third arm: telemetry recorded, no monitor (what of the watched arm's cost is the writer's)",
+    )
+    ap.add_argument(
+        "--burn-arm",
+        action="store_true",
+        help="another arm: no telemetry, a busy-looping process on the other cores (what any work beside the "
+        "loop costs it on this machine, e.g. vCPUs that share a physical core)",
     )
     ap.add_argument(
         "--pin",
@@ -262,11 +285,14 @@ def main(argv=None) -> int:
     from po4ao.agent.timing import latency_stats
 
     arms = ("bare", "telemetry", "watched") if args.telemetry_arm else ("bare", "watched")
+    if args.burn_arm:
+        arms = arms + ("burn",)
     e2e = {arm: [] for arm in arms}
     cpu = {"monitor": 0.0, "client": 0.0, "wall": 0.0}
     for b in range(args.blocks):
         for arm in arms if b % 2 == 0 else arms[::-1]:
             procs = start_watch(run_dir, args.poll_hz, args.client, pin.training) if arm == "watched" else ()
+            burner = start_burner(pin.training) if arm == "burn" else None
             c0 = [cpu_s(p.pid) for p in procs]
             t_b = time.perf_counter()
             try:
@@ -278,6 +304,8 @@ def main(argv=None) -> int:
                     cpu["monitor"] += c1[0] - c0[0]
                     cpu["client"] += c1[1] - c0[1]
                     stop(*procs)
+                if burner is not None:
+                    stop(burner)
             e2e[arm].append(_end_to_end_us(rec))
             s = latency_stats(rec)
             print(f"block {b} {arm:>7}: p50 {s['p50_us']:.0f} us, p99 {s['p99_us']:.0f} us", file=sys.stderr)
@@ -311,6 +339,11 @@ def main(argv=None) -> int:
         f"p99 watched / bare = {w['p99_us'] / a['p99_us']:.3f} (allowed <= {allowed:.1f} µs): "
         f"{'met' if ok else 'NOT met'}; telemetry recorder on in the watched arm"
     )
+    if "burn" in rows:
+        print(
+            f"p99 with a busy process beside the loop / bare = {rows['burn']['p99_us'] / a['p99_us']:.3f}, "
+            f"p50 {rows['burn']['p50_us'] / a['p50_us']:.3f} (no telemetry: what any work on the other cores costs)"
+        )
     if "telemetry" in rows:
         t = rows["telemetry"]
         print(

@@ -4,7 +4,7 @@ On synthetic telemetry of the ghost-like size (``--modes`` 300 KL modes, ``--epi
 500 frames, the main job's buffers when the path is refitted at the end), per state history k
 and POL levels: the Gram matrix formed from the windows (the dense ``X^T X``, timed on a few
 episodes and scaled, and the lagged assembly the fit uses, on all of them; both on one thread),
-then one ridge solve (float64 Cholesky), and the whole :func:`fit_state_linear` (the ridge
+then one ridge solve (float64 Cholesky, factored over the Gram matrix's own other triangle), and the whole :func:`fit_state_linear` (the ridge
 values tried, then one solve per value kept).  The data are random, so the ridge counts (and the
 number of solves) are those of noise, not of turbulence::
 
@@ -28,8 +28,17 @@ import time
 
 import torch
 
-from po4ao.control.ridge import ridge_solve as _ridge_solve
-from po4ao.control.state_linear import _channels, _Dense, _features, _Lagged, _layout, _targets, fit_state_linear
+from po4ao.control.state_linear import (
+    _channels,
+    _Dense,
+    _features,
+    _Lagged,
+    _layout,
+    _restore_triangle,
+    _solve_in_place,
+    _targets,
+    fit_state_linear,
+)
 
 
 def main() -> int:
@@ -71,7 +80,8 @@ def main() -> int:
         mo = lag.dense()
         t_lag = time.perf_counter() - t0
         t0 = time.perf_counter()
-        _ridge_solve(mo, 1e-3)
+        _restore_triangle(mo.gram, torch.diagonal(mo.gram).clone())
+        _solve_in_place(mo, 1e-3)
         t_solve = time.perf_counter() - t0
         del lag, mo
         fit = fit_state_linear(runs, k, delay=d, levels=lv, leak=0.99)

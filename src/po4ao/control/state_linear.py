@@ -50,10 +50,11 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass, field
 
+import numpy as np
 import torch
 
 from ..config import ConfigError
-from .ridge import DEFAULT_RIDGE, held_out_error, ridge_solve
+from .ridge import DEFAULT_RIDGE
 
 RIDGE_STOP_RTOL = 1e-6
 """Relative held-out gain below which a smaller ridge counts as no gain (the descent stops):
@@ -276,10 +277,10 @@ def _channels(
 
 
 class _Dense:
-    """Moments of a dense least-squares problem (the fields :func:`ridge_solve` reads)."""
+    """Moments of a dense least-squares problem (``gram=False``: all but the Gram matrix)."""
 
-    def __init__(self, f: int, q: int):
-        self.gram = torch.zeros((f, f), dtype=torch.float64)
+    def __init__(self, f: int, q: int, gram: bool = True):
+        self.gram = torch.zeros((f, f) if gram else (0, 0), dtype=torch.float64)
         self.cross = torch.zeros((f, q), dtype=torch.float64)
         self.energy = torch.zeros(q, dtype=torch.float64)
         self.star = torch.zeros(q, dtype=torch.float64)
@@ -313,11 +314,12 @@ class _Lagged:
     to float64 rounding.  The runs' series are kept until :meth:`dense` (a few MB per episode).
     """
 
-    def __init__(self, chans: list[tuple[int, int]], m: int):
+    def __init__(self, chans: list[tuple[int, int]], m: int, gram: bool = True):
         self.chans = chans
         self.m = m
         self.runs: list[tuple[list[torch.Tensor], int]] = []
-        self.moments = _Dense(len(chans) * m, m)
+        self.targets: list[torch.Tensor] = []  # with gram=False: each run's y, for held_out_error
+        self.moments = _Dense(len(chans) * m, m, gram)
 
     def add(self, series: list[torch.Tensor], nw: int, y: torch.Tensor, star: torch.Tensor) -> None:
         """One run: its series (:func:`_channels`), windows and targets (:func:`_targets`)."""
@@ -325,15 +327,39 @@ class _Lagged:
             return
         m, chans, mo = self.m, self.chans, self.moments
         self.runs.append((series, nw))
+        if not mo.gram.numel():
+            self.targets.append(y)
         for c, (s_, o_) in enumerate(chans):
             mo.cross[c * m : (c + 1) * m].addmm_(series[s_][o_ : o_ + nw].T, y)
         mo.energy += y.pow(2).sum(0)
         mo.star += star.pow(2).sum(0)
         mo.windows += nw
 
-    def dense(self) -> _Dense:
-        """The moments with the Gram matrix ``(C m, C m)`` assembled."""
+    def held_out_error(self, wt: torch.Tensor) -> torch.Tensor:
+        """Per-mode Σ (y - x W)² over this set's windows, ``(m,)``, for a solution ``wt`` ``(C m, m)``.
+
+        Computed from the windows themselves (each run's series and targets; needs ``gram=False``):
+        no Gram matrix of its own, and no cancellation between the moments' large terms.
+        """
+        m = self.m
+        err = torch.zeros(m, dtype=torch.float64)
+        for (series, nw), y in zip(self.runs, self.targets):
+            r = y.clone()
+            for c, (s_, o_) in enumerate(self.chans):
+                r.addmm_(series[s_][o_ : o_ + nw], wt[c * m : (c + 1) * m], alpha=-1.0)
+            err += r.pow(2).sum(0)
+        return err
+
+    def dense(self, into: _Dense | None = None) -> _Dense:
+        """The moments with the Gram matrix ``(C m, C m)`` assembled; with ``into``, added to that one's
+        (its Gram matrix written block by block, no second ``(C m, C m)`` array) and ``into`` returned."""
         m, chans, mo = self.m, self.chans, self.moments
+        if into is not None:
+            into.cross += mo.cross
+            into.energy += mo.energy
+            into.star += mo.star
+            into.windows += mo.windows
+            mo = into
         if not self.runs:
             return mo
         diagonals: dict[tuple[int, int, int], list[tuple[int, int, int]]] = {}
@@ -357,10 +383,65 @@ class _Lagged:
                 acc = torch.cat([acc, acc + step.cumsum(0)])
             for o1, c1, c2 in blocks:
                 b = acc[o1 - q0]
-                mo.gram[c1 * m : (c1 + 1) * m, c2 * m : (c2 + 1) * m] = b
-                if c2 != c1:
-                    mo.gram[c2 * m : (c2 + 1) * m, c1 * m : (c1 + 1) * m] = b.T
+                if into is None:
+                    mo.gram[c1 * m : (c1 + 1) * m, c2 * m : (c2 + 1) * m] = b
+                    if c2 != c1:
+                        mo.gram[c2 * m : (c2 + 1) * m, c1 * m : (c1 + 1) * m] = b.T
+                else:
+                    mo.gram[c1 * m : (c1 + 1) * m, c2 * m : (c2 + 1) * m] += b
+                    if c2 != c1:
+                        mo.gram[c2 * m : (c2 + 1) * m, c1 * m : (c1 + 1) * m] += b.T
         return mo
+
+
+def _solve_in_place(mo: _Dense, lam: float) -> torch.Tensor:
+    """``K`` ``(f, m)`` of the ridge ``(G + λ diag(G)) K = X^T Y`` without a second ``(f, f)`` array.
+
+    The Cholesky factor is written over one triangle of ``G`` itself (LAPACK ``dpotrf`` with
+    the other triangle left as it is); the solve reads the factor, and the triangle and the
+    diagonal are then restored from the untouched triangle and a saved copy: ``G`` comes back
+    bit for bit (it is exactly symmetric by construction, :meth:`_Lagged.dense`).  Peak memory
+    is ``G`` alone, where a factor beside it (and the column-major copy ``torch.linalg.cholesky``
+    makes of a row-major input) took two more.
+    """
+    from scipy.linalg import lapack
+
+    g = mo.gram
+    f = g.shape[0]
+    d0 = torch.diagonal(g).clone()
+    a = g.numpy().T  # column-major view of the same memory: LAPACK works on it in place
+    try:
+        for jitter in (0.0, 1e-10):
+            dg = torch.diagonal(g)
+            dg.copy_(d0 + lam * d0.clamp_min(1e-300))
+            if jitter:  # not positive definite in floating point: add a relative jitter
+                dg += jitter * float(dg.mean())
+            c, info = lapack.dpotrf(a, lower=1, clean=0, overwrite_a=1)
+            if not np.shares_memory(c, a):  # a LAPACK wrapper that copied: nothing of G was touched
+                raise RuntimeError("dpotrf did not factor in place")
+            if info == 0:
+                break
+            _restore_triangle(g, d0)
+        else:
+            raise torch.linalg.LinAlgError(f"ridge system of {f} features is not positive definite (info {info})")
+        x, info = lapack.dpotrs(c, mo.cross.numpy(), lower=1)
+        if info != 0:
+            raise torch.linalg.LinAlgError(f"dpotrs failed (info {info})")
+        return torch.from_numpy(x)
+    finally:
+        _restore_triangle(g, d0)
+
+
+def _restore_triangle(g: torch.Tensor, d0: torch.Tensor, block: int = 1024) -> None:
+    """``g``'s upper triangle (row-major; the factor's) copied back from its strict lower one, its diagonal from ``d0``."""
+    f = g.shape[0]
+    for r0 in range(0, f, block):
+        r1 = min(r0 + block, f)
+        g[r0:r1, r1:] = g[r1:, r0:r1].T
+        blk = g[r0:r1, r0:r1]
+        low = torch.tril(blk, -1)
+        blk.copy_(low + low.T)
+    torch.diagonal(g).copy_(d0)
 
 
 def _dense_weight(kh: torch.Tensor, k: int, d: int, m: int, levels: int = 0, leak: float = 1.0) -> torch.Tensor:
@@ -461,11 +542,14 @@ def fit_state_linear(
             "the POL levels need the DM commands: runs from buffers that record them (EpisodeBuffer(commands=True))",
         )
     f = (h + levels) * m
-    fit, val = _Lagged(_layout(k, d, levels), m), _Lagged(_layout(k, d, levels), m)
+    # the held-out episodes keep their windows (no Gram matrix of their own: their errors are computed from
+    # them, and their moments are added into the fit's for the final solve)
+    fit, held = _Lagged(_layout(k, d, levels), m), _Lagged(_layout(k, d, levels), m, gram=False)
     for i, (o, a, *v) in enumerate(runs):
         series, nw = _channels(o, a, k, d, v[0] if levels else None, levels)
-        (val if i % val_every == val_every - 1 else fit).add(series, nw, *_targets(o, a, k, d))
-    fit, val = fit.dense(), val.dense()
+        (held if i % val_every == val_every - 1 else fit).add(series, nw, *_targets(o, a, k, d))
+    fit, val = fit.dense(), held.moments
+    _restore_triangle(fit.gram, torch.diagonal(fit.gram).clone())  # exactly symmetric (GEMM rounding aside)
     if fit.windows < f or val.windows < 1:
         raise ConfigError(
             "train_frames",
@@ -478,22 +562,21 @@ def fit_state_linear(
     if not ridge or ridge[0] <= 0:
         raise ConfigError("ridge", f"the ridge grid must be non-empty and positive, got {list(ridge)}")
     errors = torch.full((len(ridge), m), float("inf"), dtype=torch.float64)  # (n_ridge, m); inf: not tried
-    work = torch.empty_like(fit.gram)  # the one Cholesky factor every solve reuses
     for j in reversed(range(len(ridge))):  # largest first: the cheap end of the trade-off
-        errors[j] = held_out_error(ridge_solve(fit, ridge[j], work), val)
+        errors[j] = held.held_out_error(_solve_in_place(fit, ridge[j]))
         if not full_grid and j < len(ridge) - 1:
             prev = errors[j + 1 :].min(0).values
             if not bool((errors[j] < prev * (1 - RIDGE_STOP_RTOL)).any()):
                 break  # no mode gained from less ridge: every mode is past its optimum (unimodal in λ)
     tried = int(torch.isfinite(errors[:, 0]).sum())
     best = errors.argmin(0)
-    fit.merge(val)
-    nv, val_star, val_energy = val.windows, val.star, val.energy
-    del val  # its Gram matrix: peak memory is fit's, val's and the factor's (3 (f, f) float64)
+    nv, val_star, val_energy = val.windows, val.star.clone(), val.energy.clone()
+    held.dense(into=fit)  # the final solve uses every episode; peak memory stays one (f, f) float64 array
+    del held
     kh = torch.zeros((f, m), dtype=torch.float64)
     for j in sorted(set(best.tolist())):
         cols = best == j
-        kh[:, cols] = ridge_solve(fit, ridge[j], work)[:, cols]
+        kh[:, cols] = _solve_in_place(fit, ridge[j])[:, cols]
     return StateLinearFit(
         weight=_dense_weight(kh, k, d, m, levels, leak).float().contiguous(),
         k=int(k),

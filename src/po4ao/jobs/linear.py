@@ -21,7 +21,7 @@ from dataclasses import dataclass, field
 
 import torch
 
-from ..config import ConfigError
+from ..config import ConfigError, as_int, check
 from ..control.integrator import IntegratorController, ModalNoise
 from ..control.linear import (
     DEFAULT_RIDGE,
@@ -112,43 +112,60 @@ class LinearSpec:
     misregistration: tuple = ()
     refit_frames: int = 0
 
-    def validate(self) -> None:
-        """Raise :class:`ConfigError` naming the field of an inconsistent spec."""
+    def validate(self, key: str = "") -> None:
+        """Raise :class:`ConfigError` naming the field of an inconsistent spec (prefixed by ``key``)."""
+
+        def k(name: str) -> str:
+            return f"{key}.{name}" if key else name
+
         seeds = tuple(int(s) for s in self.train_seeds)
-        if not seeds or len(set(seeds)) != len(seeds):
-            raise ConfigError("train_seeds", f"must be distinct seeds, at least one, got {self.train_seeds}")
-        if self.eval_seed in seeds:
-            raise ConfigError(
-                "eval_seed",
-                f"{self.eval_seed} is a training seed ({seeds}): the comparison must be on held-out turbulence",
+        check(
+            bool(seeds) and len(set(seeds)) == len(seeds),
+            k("train_seeds"),
+            f"must be distinct seeds, at least one, got {self.train_seeds}",
+        )
+        check(
+            self.eval_seed not in seeds,
+            k("eval_seed"),
+            f"{self.eval_seed} is a training seed ({seeds}): the comparison must be on held-out turbulence",
+        )
+        check(self.tune_seed != self.eval_seed, k("tune_seed"), f"must differ from eval_seed ({self.eval_seed})")
+        for name in ("history", "train_frames", "frames", "scan_frames"):
+            v = getattr(self, name)
+            check(
+                as_int(v, k(name), f"must be an int >= 1, got {v!r}") >= 1, k(name), f"must be an int >= 1, got {v!r}"
             )
-        if self.tune_seed == self.eval_seed:
-            raise ConfigError("tune_seed", f"must differ from eval_seed ({self.eval_seed})")
-        for key in ("history", "train_frames", "frames", "scan_frames"):
-            v = getattr(self, key)
-            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
-                raise ConfigError(key, f"must be an int >= 1, got {v!r}")
-        if self.train_frames // len(seeds) < 2:
-            raise ConfigError("train_frames", f"{self.train_frames} frames over {len(seeds)} seeds is too few")
-        if self.delay is not None and (not isinstance(self.delay, int) or self.delay < 1):
-            raise ConfigError("delay", f"must be None (measured) or an int >= 1, got {self.delay!r}")
-        if not 0 < self.leak <= 1:
-            raise ConfigError("leak", f"must be in (0, 1], got {self.leak}")
-        if self.local_radius is not None and (not isinstance(self.local_radius, int) or self.local_radius < 0):
-            raise ConfigError("local_radius", f"must be None or an int >= 0, got {self.local_radius!r}")
-        if isinstance(self.refit_frames, bool) or not isinstance(self.refit_frames, int) or self.refit_frames < 0:
-            raise ConfigError("refit_frames", f"must be an int >= 0, got {self.refit_frames!r}")
-        if self.refit_frames and (self.local_radius is None or not self.misregistration):
-            raise ConfigError(
-                "refit_frames", "re-fits the local predictor at each shift: needs local_radius and misregistration"
-            )
-        if not self.mimo and self.local_radius is None:
-            raise ConfigError("mimo", "without the MIMO predictor, local_radius must be given (nothing to fit)")
-        if self.noise_sigma < 0:
-            raise ConfigError("noise_sigma", f"must be >= 0, got {self.noise_sigma}")
+        check(
+            self.train_frames // len(seeds) >= 2,
+            k("train_frames"),
+            f"{self.train_frames} frames over {len(seeds)} seeds is too few",
+        )
+        if self.delay is not None:
+            msg = f"must be None (measured) or an int >= 1, got {self.delay!r}"
+            check(as_int(self.delay, k("delay"), msg) >= 1, k("delay"), msg)
+        check(0 < self.leak <= 1, k("leak"), f"must be in (0, 1], got {self.leak}")
+        if self.local_radius is not None:
+            msg = f"must be None or an int >= 0, got {self.local_radius!r}"
+            check(as_int(self.local_radius, k("local_radius"), msg) >= 0, k("local_radius"), msg)
+        msg = f"must be an int >= 0, got {self.refit_frames!r}"
+        check(as_int(self.refit_frames, k("refit_frames"), msg) >= 0, k("refit_frames"), msg)
+        check(
+            not self.refit_frames or (self.local_radius is not None and bool(self.misregistration)),
+            k("refit_frames"),
+            "re-fits the local predictor at each shift: needs local_radius and misregistration",
+        )
+        check(
+            self.mimo or self.local_radius is not None,
+            k("mimo"),
+            "without the MIMO predictor, local_radius must be given (nothing to fit)",
+        )
+        check(self.noise_sigma >= 0, k("noise_sigma"), f"must be >= 0, got {self.noise_sigma}")
         for v in self.misregistration:
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or abs(v) > 2:
-                raise ConfigError("misregistration", f"shifts are fractions of the actuator pitch within ±2, got {v!r}")
+            check(
+                not isinstance(v, bool) and isinstance(v, (int, float)) and math.isfinite(v) and abs(v) <= 2,
+                k("misregistration"),
+                f"shifts are fractions of the actuator pitch within ±2, got {v!r}",
+            )
 
 
 def collect_pol(

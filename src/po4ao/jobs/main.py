@@ -4,7 +4,10 @@
 job on a plant object the user built (``po4ao.run(plant, ...)``).  Both are library functions, so tests
 and experiments call them directly.  The job is :class:`MainJob`'s named steps, which
 :meth:`MainJob.run` calls top to bottom; every step's plant comes from one
-:class:`~po4ao.jobs.plant_factory.PlantFactory`.
+:class:`~po4ao.jobs.plant_factory.PlantFactory`.  The integrator's steps (the gain scan, the
+reference) are :mod:`po4ao.jobs.job_reference`'s, those after training (the summary, the
+held-out evaluation, the record) :mod:`po4ao.jobs.job_record`'s; this module holds the
+directory, the agent, training and how the job ends.
 
 The run directory's schema (:class:`RunConfig`, :class:`RunSpec`) is
 :mod:`po4ao.jobs.rundir`'s and the summary's functions :mod:`po4ao.jobs.summary`'s; both are
@@ -13,7 +16,6 @@ re-exported here.
 
 from __future__ import annotations
 
-import json
 import sys
 import time
 from pathlib import Path
@@ -23,11 +25,11 @@ import torch
 from ..agent import PO4AOAgent
 from ..config import ConfigError, device_problem, to_toml
 from ..loop import LoopBridge, plant_clock
-from ..runs import CheckpointError, RunDir, RunDirError, atomic_write_text
-from .evaluate import evaluate_frozen_policy, summarise_seeds
-from .gain_scan import best_gain_scan, integrator_reference, scan_record
+from ..runs import CheckpointError, RunDir, RunDirError
+from .job_record import RecordSteps
+from .job_reference import ReferenceSteps
 from .job_telemetry import start_run_telemetry
-from .plant_factory import PlantFactory, check_plant_request, hold_loop, release_plants, sigterm_interrupts
+from .plant_factory import PlantFactory, check_plant_request, release_plants, sigterm_interrupts
 from .resources import check_memory, freeze_heap, progress_bar
 from .rundir import (
     CONFIG_HEADER,
@@ -35,15 +37,12 @@ from .rundir import (
     RunConfig,
     RunSpec,
     first_missing,
-    gain_scan_case,
     leave_as_found,
     open_run,
-    reference_key,
-    reference_problem,
     resumable_episode,
     split_overrides,
 )
-from .summary import LATE_WARN, divergent_episodes, frame_accounting, headline, peak_ratio, summarise, summary_md
+from .summary import LATE_WARN, frame_accounting, headline, summarise
 
 __all__ = [
     "RunSpec",
@@ -166,7 +165,7 @@ def run_job(
             leave_as_found(out_path, before, created)
 
 
-class MainJob:
+class MainJob(ReferenceSteps, RecordSteps):
     """One run of the main job in a locked run directory, as named steps.
 
     :meth:`run` calls the steps in order; each reads what the previous ones left on the
@@ -352,59 +351,6 @@ class MainJob:
     def _write_config(self) -> None:
         self.rd.write_config(to_toml(self.cfg, header=CONFIG_HEADER))
 
-    # ------------------------------------------------------------------ 1. the best-gain integrator
-    def best_gain(self) -> None:
-        """The integrator gain of the reference: scanned for this exact case unless ``integrator.gain`` is set.
-
-        A gain that a scan found for another seed or case (a run's config.toml given to
-        ``--config``) is scanned again; ``--set integrator.gain=G`` keeps a gain as given.
-        """
-        pc, spec, plants = self.cfg.po4ao, self.cfg.run, self.plants
-        case = gain_scan_case(self.cfg, plants.label)
-        if (
-            pc.integrator.gain > 0
-            and spec.gain_scan_seed >= 0
-            and (spec.gain_scan_seed != spec.seed or spec.gain_scan_case != case)
-        ):
-            other = (
-                f"seed {spec.gain_scan_seed}, not this run's {spec.seed}"
-                if spec.gain_scan_seed != spec.seed
-                else "the same seed"
-            )
-            if spec.gain_scan_case != case:
-                other += ", and other physics, plant, leak or scan frames"
-            self.log(
-                f"integrator.gain {pc.integrator.gain:g} was scanned for another case ({other}): scanning "
-                f"again (--set integrator.gain={pc.integrator.gain:g} keeps it)"
-            )
-            pc.integrator.gain = 0.0
-        if pc.integrator.gain <= 0:
-            self.log(
-                f"gain scan on {plants.label} ({'user plant' if plants.user_plant else spec.backend}, "
-                f"{pc.integrator.scan_frames} frames per gain)..."
-            )
-            batched = plants.scans_in_batch  # all gains side by side, same turbulence
-            scan = best_gain_scan(
-                lambda b: plants("gain scan", b if batched else 1, identical=True),
-                pc.integrator.scan_frames,
-                spec.seed,
-                pc.integrator.leak,
-                plants.label,
-            )
-            pc.integrator.gain = scan.best_gain
-            spec.gain_scan_seed, spec.gain_scan_case = spec.seed, case
-            atomic_write_text(
-                self.rd.path / "gain_scan.json", json.dumps(scan_record(scan, spec.seed, pc.integrator.scan_frames))
-            )
-            self.log(f"best integrator gain {scan.best_gain:.2f}")
-            if pc.realtime.keep_closed:
-                self.hold = hold_loop(plants.built, "gain scan", scan.best_gain, pc.integrator.leak)
-            if self.hold is not None:
-                self.log("on the bench the best-gain integrator keeps the loop closed until the integrator reference")
-            if not self.resume:
-                self._write_config()
-        self.gain = pc.integrator.gain
-
     # ------------------------------------------------------------------ PO4AO's agent
     def start_agent(self) -> None:
         """PO4AO's agent on its plant, and on resume its checkpoint, before anything else in the directory changes."""
@@ -454,59 +400,6 @@ class MainJob:
         )
         if tel is not None:
             self.telemetry = self.agent.telemetry = tel
-
-    # ------------------------------------------------------------------ 2. the integrator reference
-    def integrator_reference(self) -> None:
-        """The best-gain integrator on the same turbulence as PO4AO (same seed, same frames), or its cached copy."""
-        rd, pc, plants, agent = self.rd, self.cfg.po4ao, self.plants, self.agent
-        key = reference_key(self.cfg, plants.label, self.gain, self.n_ref, self.first_episode)
-        ref, why = rd.read_cache("integrator.json", lambda d: reference_problem(d, key, self.n_ref))
-        if why:
-            self.log(f"{why}: recomputing the integrator reference")
-        if ref is None:
-            T = pc.rl.episode_length
-            if self.telemetry is not None:  # a new reference: none of an earlier one's episodes belongs to it
-                self.telemetry.resume_from(0, stream="reference")
-            bar = progress_bar(self.n_ref * T, "integrator", self.progress)
-            plant = plants("integrator")
-            self.end_hold()  # the reference's loop writes the DM from here
-            ref, closed = integrator_reference(
-                plant,
-                self.gain,
-                pc.integrator.leak,
-                self.cfg.run.seed,
-                self.n_ref,
-                T,
-                bar,
-                telemetry=self.telemetry,
-                first_episode=self.first_episode,
-            )
-            resumed = self.resume and self.ck_episode is not None
-            if plants.user_plant:  # one plant object: the reference ran on it after PO4AO's reset
-                if resumed:
-                    agent.load_checkpoint(rd.checkpoint_path, resume=True)
-                else:
-                    agent.reset()
-            elif not self.replayed and not resumed:
-                agent.reset()  # a live bench moved on meanwhile: PO4AO's history starts from its frame of now
-            if bar is not None:
-                bar.close()
-            if not closed:
-                raise RuntimeError(
-                    f"the integrator (gain {self.gain:g}, leak {pc.integrator.leak:g}) does not close "
-                    f"the loop on {plants.label}: it is no baseline, and a ratio against it would be "
-                    "meaningless (set integrator.gain=0 to scan for the best gain)"
-                )
-            ref["key"] = key
-            atomic_write_text(rd.path / "integrator.json", json.dumps(ref))
-        self.end_hold()
-        self.ref = ref
-
-    def end_hold(self, raise_error: bool = True) -> None:
-        """Stop the integrator that kept the bench's loop closed since the gain scan (if it runs)."""
-        hold, self.hold = self.hold, None
-        if hold is not None:
-            hold.stop(raise_error=raise_error)
 
     # ------------------------------------------------------------------ 3. PO4AO
     def train(self) -> None:
@@ -573,119 +466,6 @@ class MainJob:
                     else "; bound it with --set safety.warmup_max_ratio=R"
                 )
             )
-
-    # ------------------------------------------------------------------ 4. the summary
-    def summarise(self) -> dict:
-        """PO4AO's episodes scored against the reference, the learning-curve figure, the headline and
-        the frame accounting, with their warnings."""
-        from ..plots import learning_curve
-
-        pc, ref, plants = self.cfg.po4ao, self.ref, self.plants
-        rows = self.rows = self.rd.read_metrics()
-        summary = summarise(rows, ref, pc.rl.warmup_episodes, self.first_episode)
-        po_cum = [r["cum_obs_sq"] for r in rows]
-        has_rms = all("residual_rms_nm" in r for r in rows) and "residual_rms_nm" in ref
-        delay = plants.delay
-        self.figure = learning_curve(
-            po_cum,
-            ref["cum_obs_sq"],
-            0 if self.pretrained else pc.rl.warmup_episodes,
-            self.rd.path / "learning_curve.png",
-            title=f"{plants.label}, delay {f'{delay} frames' if delay is not None else 'unknown'}, preset {pc.preset}",
-            episode_length=pc.rl.episode_length,
-            po4ao_rms_nm=[r["residual_rms_nm"] for r in rows] if has_rms else None,
-            integrator_rms_nm=ref["residual_rms_nm"] if has_rms else None,
-        )
-        if "po4ao_residual_rms_nm" in summary:
-            summary["rms_ratio"] = (summary["integrator_residual_rms_nm"] / summary["po4ao_residual_rms_nm"]) ** 2
-        summary.update(headline(summary))
-        if summary.get("metrics_disagree"):
-            self.log(f"warning: {summary['metrics_disagree']}")
-        summary.update(frame_accounting(rows))
-        if summary.get("late_fraction", 0) > LATE_WARN:
-            self.log(
-                f"warning: {summary['late_fraction']:.1%} of PO4AO's frames were late on this plant (the bench "
-                "applied the previous command): the machine does not keep up with its frame rate; lower the "
-                "rate, use --parallel process, or a smaller policy (docs/rtc.md)"
-            )
-        return summary
-
-    # ------------------------------------------------------------------ 5. the held-out evaluation
-    def evaluate_heldout(self) -> dict:
-        """The final policy, frozen, against the integrator on held-out seeds (``run.heldout_frames`` > 0 and a
-        reproducible plant); the summary's ``heldout_*`` keys."""
-        spec, T = self.cfg.run, self.cfg.po4ao.rl.episode_length
-        if spec.heldout_frames <= 0:
-            return {}
-        if not self.replayed:
-            self.log(
-                "no held-out evaluation: the plant is not reproducible (the same seed does not replay the "
-                "same turbulence for both controllers)"
-            )
-            return {}
-        seeds = list(spec.heldout_seeds) or [spec.seed + 1000, spec.seed + 1001]
-        self.log(f"held-out evaluation: the final policy, frozen, on seeds {seeds} x {spec.heldout_frames} frames")
-        self.agent.take_newest_weights()  # the last round's policy
-        pg = self.agent.path_guard
-        held = evaluate_frozen_policy(
-            self.cfg,
-            self.agent.controller.policy,
-            lambda: (self.end_hold(), self.plants("held-out"))[1],
-            seeds,
-            spec.heldout_frames,
-            min(T, spec.heldout_frames),
-            self.gain,
-            path_state=pg.state_dict() if pg is not None else None,
-            telemetry=self.telemetry,
-            policy_version=self.agent.controller.version,
-        )
-        hs = summarise_seeds(held)
-        return {
-            "heldout_seeds": seeds,
-            "heldout_frames": spec.heldout_frames,
-            "heldout_ratio": hs["ratio_mean"],
-            "heldout_ratio_std": hs["ratio_std"],
-            "heldout_min_block_ratio": min(r["min_block_ratio"] for r in held),
-            "heldout_rms_ratio": hs["rms_ratio_mean"],
-            "heldout_guard_trips": sum(
-                len(r.get("guard_trip_frames", [])) + len(r.get("path_guard_trip_frames", [])) for r in held
-            ),
-        }
-
-    # ------------------------------------------------------------------ 6. the record
-    def write_summary(self, summary: dict) -> dict:
-        """The run's identity and reliability figures added to ``summary``; summary.json and summary.md written."""
-        pc, spec, rows, agent = self.cfg.po4ao, self.cfg.run, self.rows, self.agent
-        divergent = divergent_episodes(rows)
-        summary.update(
-            {
-                "run_dir": str(self.rd.path),
-                "scenario": self.plants.label,
-                "backend": self.plants.backend,
-                "preset": pc.preset,
-                "seed": spec.seed,
-                "total_delay_frames": self.plants.delay,
-                "episode_length": pc.rl.episode_length,
-                "warmup_episodes": 0 if self.pretrained else pc.rl.warmup_episodes,
-                "episodes": len(rows),
-                "integrator_gain": self.gain,
-                "figure": str(self.figure),
-                "turbulence_replayed": self.replayed,
-                "mode": pc.realtime.mode,
-                "guard_trips": sum(len(r.get("guard_trip_frames", [])) for r in rows),
-                "divergent_episodes": divergent,
-                # the worst short stretch (realtime.guard_fast_frames frames) of any PO4AO episode, and of each
-                # divergent one, in units of the guard's integrator level: what a fast guard would have seen
-                "peak_ratio_max": peak_ratio(rows, {r["episode"] for r in rows if r.get("phase") == "po4ao"}),
-                "divergent_peak_ratios": [peak_ratio(rows, {e}) for e in divergent],
-                # the run's largest preallocation (issue 12): warm-up + replay episodes, float32 images
-                "replay_buffers_mb": (agent.warmup_buffer.nbytes + agent.replay_buffer.nbytes) / 2**20,
-                "wall_s": time.perf_counter() - self.t_start,
-            }
-        )
-        atomic_write_text(self.rd.path / "summary.json", json.dumps(summary, indent=2))
-        atomic_write_text(self.rd.path / "summary.md", summary_md(summary))
-        return summary
 
     # ------------------------------------------------------------------ however the job ends
     def _interrupted(self, phase: str, episodes_done: int) -> dict:

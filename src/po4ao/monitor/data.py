@@ -26,7 +26,6 @@ Sources (nothing here ever opens a file for writing):
 from __future__ import annotations
 
 import json
-import math
 import threading
 import time
 import tomllib
@@ -35,6 +34,8 @@ from pathlib import Path
 import numpy as np
 
 from .chunks import CACHE_BYTES, ChunkCache
+from .jsonio import JsonlTail, _arr, _finite, _finite_rows
+from .modal import kl_like_basis, mode_variance, tiptilt_psd, tiptilt_ramps
 
 __all__ = ["RunData", "JsonlTail", "ChunkCache", "INTEGRATOR_PHASES", "PO4AO_PHASES"]
 
@@ -43,82 +44,6 @@ INTEGRATOR_PHASES = ("integrator", "reference", "heldout-integrator")
 PO4AO_PHASES = ("po4ao", "heldout-po4ao", "pretrained")
 MAX_FRAMES_SENT = 6000  # the ‖o‖² panel: at most this many newest frames per answer
 PSD_FRAMES = 4096  # frames per controller that enter the mode-variance and PSD panels
-
-
-def _finite(x):
-    """A float for JSON (None for NaN/inf), recursively through lists."""
-    if isinstance(x, (list, tuple)):
-        return [_finite(v) for v in x]
-    try:
-        f = float(x)
-    except (TypeError, ValueError):
-        return None
-    return f if math.isfinite(f) else None
-
-
-def _arr(a, digits: int = 6) -> list:
-    """An array as nested lists with NaN/inf -> None, rounded to ``digits`` significant digits."""
-    a = np.asarray(a, dtype=float)
-    flat = [float(f"{v:.{digits}g}") if math.isfinite(v) else None for v in a.ravel().tolist()]
-    if a.ndim <= 1:
-        return flat
-    step = a.shape[-1]
-    rows = [flat[i : i + step] for i in range(0, len(flat), step)]
-    for d in reversed(a.shape[1:-1]):
-        rows = [rows[i : i + d] for i in range(0, len(rows), d)]
-    return rows
-
-
-class JsonlTail:
-    """Rows of a growing JSON-lines file, read incrementally.
-
-    A last line without its newline is not parsed until the newline arrives; a line that does
-    not parse is skipped (counted in :attr:`bad_lines`); a file that got shorter than what was
-    read (the run was started again with ``--overwrite``) is read again from the start.
-    """
-
-    def __init__(self, path):
-        self.path = Path(path)
-        self.rows: list[dict] = []
-        self.offset = 0
-        self.bad_lines = 0
-        self._partial = b""
-        self._ino = None
-
-    def poll(self) -> bool:
-        """Read what was appended; True when rows were added (or the file was replaced)."""
-        try:
-            st = self.path.stat()
-        except FileNotFoundError:
-            if self.rows or self.offset:
-                self.__init__(self.path)
-                return True
-            return False
-        replaced = self._ino is not None and (st.st_ino != self._ino or st.st_size < self.offset)
-        if replaced:
-            self.rows, self.offset, self._partial, self.bad_lines = [], 0, b"", 0
-        self._ino = st.st_ino
-        if st.st_size == self.offset:
-            return replaced
-        with open(self.path, "rb") as f:
-            f.seek(self.offset)
-            data = f.read(st.st_size - self.offset)
-        self.offset += len(data)
-        data = self._partial + data
-        *lines, self._partial = data.split(b"\n")
-        added = False
-        for line in lines:
-            if not line.strip():
-                continue
-            try:
-                row = json.loads(line)
-            except ValueError:
-                self.bad_lines += 1
-                continue
-            if isinstance(row, dict):
-                self.rows.append(row)
-                added = True
-        return added or replaced
 
 
 class RunData:
@@ -453,10 +378,7 @@ class RunData:
         key = ("kl", what, len(ref))
         if self._basis_cache and self._basis_cache[0][:2] == key[:2] and self._basis_cache[0][2] >= min(len(ref), 512):
             return self._basis_cache[1], self._basis_cache[2]
-        v = ref[:, mask].astype(np.float64)
-        v = v - v.mean(axis=0)
-        w, vec = np.linalg.eigh(v.T @ v / len(v))
-        b = vec[:, ::-1]
+        b = kl_like_basis(ref, mask)
         label = f"KL-like modes: eigenvectors of the {what} frames' ‖o‖ covariance (the run wrote no basis)"
         self._basis_cache = (key, b, label)
         return b, label
@@ -484,8 +406,7 @@ class RunData:
         out = {"available": True, "basis": label, "reference": what, "series": {}}
         for name, x in (("integrator", ref), ("po4ao", self._samples(tel, PO4AO_PHASES))):
             if len(x):
-                c = x[:, mask] @ pinv.T
-                out["series"][name] = _arr(np.var(c, axis=0), 4)
+                out["series"][name] = _arr(mode_variance(x, mask, pinv), 4)
                 out[f"{name}_frames"] = int(len(x))
         out["modes"] = int(basis.shape[1])
         return out
@@ -495,18 +416,10 @@ class RunData:
         if tel.meta.get("basis"):
             b, _ = self._basis(tel, mask)
             return b[:, :2], "modes 1-2 of the run's basis"
-        n = mask.shape[0]
-        yy, xx = np.mgrid[0:n, 0:n].astype(float)
-        cols = []
-        for g in (xx, yy):
-            v = g[mask] - g[mask].mean()
-            cols.append(v / np.sqrt(np.mean(v**2)))
-        return np.stack(cols, 1), "x and y ramps over the valid actuators (unit RMS)"
+        return tiptilt_ramps(mask), "x and y ramps over the valid actuators (unit RMS)"
 
     def p_psd(self) -> dict:
         """Temporal PSD of the tip and tilt coefficients of ``obs`` (Welch), PO4AO vs the integrator (Fig. 10)."""
-        from scipy.signal import welch
-
         tel = self.telemetry()
         if tel is None:
             return {"available": False}
@@ -522,9 +435,7 @@ class RunData:
                 continue
             mask = self._mask(tel, x.shape[-1])
             tt, mode_label = self._tiptilt(tel, mask)
-            c = x[:, mask] @ np.linalg.pinv(tt).T
-            nper = int(min(256, 2 ** int(np.log2(len(x)))))
-            f, p = welch(c, fs=fs, nperseg=nper, axis=0)
+            f, p = tiptilt_psd(x, mask, tt, fs)
             f_out = f
             series[name] = {"tip": _arr(p[:, 0], 4), "tilt": _arr(p[:, 1], 4), "frames": int(len(x))}
         if not series:
@@ -634,7 +545,3 @@ class RunData:
                 }
             )
         return {"available": True, "images": images}
-
-
-def _finite_rows(rows):
-    return [{k: (_finite(v) if isinstance(v, float) else v) for k, v in r.items()} for r in rows]

@@ -40,14 +40,16 @@ Relative file names are relative to the bench file.
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import tomllib
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 
-from ..config import ConfigError
+from ..config import ConfigError, check, from_dict, validate
 
 __all__ = ["Bench", "load_bench", "write_bench", "METRIC_COLUMNS"]
 
@@ -126,8 +128,84 @@ def _array(path: Path, key: str, bench: str) -> np.ndarray:
         raise ConfigError(key, f"cannot read {path} as .npy: {e}") from e
 
 
+@dataclass
+class _Streams:
+    """``[streams]`` of a bench file (typed; see the module docstring)."""
+
+    residual: str
+    dm: str
+    port: Literal["isio", "dao"] = "isio"
+    directory: str = ""
+    metrics: str = ""
+    timeout_s: float = 1.0
+    spin_us: float = 0.0
+    semaphore: int | None = None
+    clock: Literal["free", "lockstep"] = "free"
+
+    def validate(self, key: str) -> None:
+        check(self.timeout_s > 0, f"{key}.timeout_s", f"{self.timeout_s}: expected a positive number (seconds)")
+        check(self.spin_us >= 0, f"{key}.spin_us", f"{self.spin_us}: expected a number >= 0 (microseconds)")
+        check(
+            self.semaphore is None or 0 <= self.semaphore <= 99,
+            f"{key}.semaphore",
+            f"{self.semaphore!r}: expected an integer 0..99 (a semaphore index of the residual stream)",
+        )
+
+
+@dataclass
+class _Grid:
+    """``[grid]`` of a bench file."""
+
+    mask: str
+    modes: str = ""
+    frame_rate_hz: float = 1000.0
+    stroke_nm: float = 1.0
+    pitch_m: float = 1.0
+    delay_frames: int | None = None
+
+    def validate(self, key: str) -> None:
+        for name in ("frame_rate_hz", "stroke_nm", "pitch_m"):
+            v = getattr(self, name)
+            check(v > 0, f"{key}.{name}", f"{v}: expected a positive number")
+        check(
+            self.delay_frames is None or self.delay_frames >= 1,
+            f"{key}.delay_frames",
+            f"{self.delay_frames!r}: expected an integer >= 1 (frames)",
+        )
+
+
+@dataclass
+class _Format:
+    """``[format]`` of a bench file."""
+
+    residual: Literal["vector", "image"] = "vector"
+    dm: Literal["vector", "image"] = "vector"
+    sign: int = 1
+    residual_scale: float = 1.0
+    dm_scale: float = 1.0
+    commands: Literal["absolute", "delta"] = "absolute"
+    max_abs_residual: float = 100.0
+
+    def validate(self, key: str) -> None:
+        check(self.sign in (1, -1), f"{key}.sign", f"{self.sign}: expected 1 or -1")
+        for name in ("residual_scale", "dm_scale"):
+            v = getattr(self, name)
+            check(v > 0, f"{key}.{name}", f"{v}: expected a positive number")
+        check(
+            self.max_abs_residual >= 0,
+            f"{key}.max_abs_residual",
+            f"{self.max_abs_residual}: expected a number >= 0 (normalised units; 0 disables the range check)",
+        )
+
+
+_SECTIONS = {"streams": _Streams, "grid": _Grid, "format": _Format}
+
+
 def load_bench(path: str | os.PathLike) -> Bench:
     """Read and validate a bench file.
+
+    Each section is a typed dataclass read by :func:`po4ao.config.from_dict` and checked by its
+    ``validate(key)``, the idiom of every po4ao configuration; errors also name the file.
 
     Raises
     ------
@@ -143,104 +221,69 @@ def load_bench(path: str | os.PathLike) -> Bench:
         d = tomllib.loads(p.read_text())
     except tomllib.TOMLDecodeError as e:
         raise ConfigError("bench", f"{p} is not valid TOML: {e}") from e
-    known = {
-        "streams": {"port", "directory", "residual", "dm", "metrics", "timeout_s", "spin_us", "semaphore", "clock"},
-        "grid": {"mask", "modes", "frame_rate_hz", "stroke_nm", "pitch_m", "delay_frames"},
-        "format": {"residual", "dm", "sign", "residual_scale", "dm_scale", "commands", "max_abs_residual"},
-    }
-    for sec, v in d.items():
-        if sec not in known or not isinstance(v, dict):
-            raise ConfigError(sec, f"unknown section in bench file {p} (known: {', '.join(known)})")
-        for k in v:
-            if k not in known[sec]:
-                raise ConfigError(
-                    f"{sec}.{k}", f"unknown key in bench file {p} (known: {', '.join(sorted(known[sec]))})"
-                )
-    st, gr, fm = d.get("streams", {}), d.get("grid", {}), d.get("format", {})
-    for key, sec in (("streams.residual", st), ("streams.dm", st), ("grid.mask", gr)):
-        if key.split(".")[1] not in sec:
-            raise ConfigError(key, f"required in bench file {p}")
+    try:
+        sec = {}
+        for name, v in d.items():
+            check(
+                name in _SECTIONS and isinstance(v, dict),
+                name,
+                f"unknown section (known: {', '.join(_SECTIONS)})",
+            )
+        for name, cls in _SECTIONS.items():
+            data = d.get(name, {})
+            for f in dataclasses.fields(cls):
+                required = f.default is dataclasses.MISSING
+                check(not required or f.name in data, f"{name}.{f.name}", "required")
+            sec[name] = from_dict(cls, data, prefix=name)
+            validate(sec[name], name)
+    except ConfigError as e:
+        raise ConfigError(e.key, f"{e.message} (bench file {p})") from None
+    st, gr, fm = sec["streams"], sec["grid"], sec["format"]
     base = p.parent
-    mask = _array(base / gr["mask"], "grid.mask", str(p))
+    mask = _array(base / gr.mask, "grid.mask", str(p))
     if mask.ndim != 2 or mask.shape[0] != mask.shape[1] or not mask.any():
         raise ConfigError(
             "grid.mask",
-            f"{gr['mask']}: expected a square (n_act, n_act) mask with valid actuators, got shape {mask.shape}",
+            f"{gr.mask}: expected a square (n_act, n_act) mask with valid actuators, got shape {mask.shape}"
+            f" (bench file {p})",
         )
     mask = mask.astype(bool)
     modes = None
-    if gr.get("modes"):
-        modes = _array(base / gr["modes"], "grid.modes", str(p)).astype(np.float64)
+    if gr.modes:
+        modes = _array(base / gr.modes, "grid.modes", str(p)).astype(np.float64)
         if modes.ndim != 2 or modes.shape[0] != int(mask.sum()):
             raise ConfigError(
-                "grid.modes", f"{gr['modes']}: expected (n_valid={int(mask.sum())}, n_modes), got shape {modes.shape}"
+                "grid.modes",
+                f"{gr.modes}: expected (n_valid={int(mask.sum())}, n_modes), got shape {modes.shape} (bench file {p})",
             )
-    b = Bench(
+    directory = st.directory or None
+    if directory is not None and not os.path.isabs(directory):
+        directory = str(base / directory)
+    return Bench(
         path=str(p),
-        residual=str(st["residual"]),
-        dm=str(st["dm"]),
+        residual=st.residual,
+        dm=st.dm,
         mask=mask,
         modes=modes,
-        metrics=st.get("metrics") or None,
-        directory=st.get("directory") or None,
-        port=str(st.get("port", "isio")),
-        timeout_s=float(st.get("timeout_s", 1.0)),
-        spin_us=float(st.get("spin_us", 0.0)),
-        semaphore=st.get("semaphore"),
-        frame_rate_hz=float(gr.get("frame_rate_hz", 1000.0)),
-        stroke_nm=float(gr.get("stroke_nm", 1.0)),
-        pitch_m=float(gr.get("pitch_m", 1.0)),
-        residual_format=str(fm.get("residual", "vector")),
-        dm_format=str(fm.get("dm", "vector")),
-        sign=int(fm.get("sign", 1)),
-        residual_scale=float(fm.get("residual_scale", 1.0)),
-        dm_scale=float(fm.get("dm_scale", 1.0)),
-        commands=str(fm.get("commands", "absolute")),
-        clock=str(st.get("clock", "free")),
-        max_abs_residual=_number(fm.get("max_abs_residual", 100.0), "format.max_abs_residual", p),
+        metrics=st.metrics or None,
+        directory=directory,
+        port=st.port,
+        timeout_s=st.timeout_s,
+        spin_us=st.spin_us,
+        semaphore=st.semaphore,
+        frame_rate_hz=gr.frame_rate_hz,
+        stroke_nm=gr.stroke_nm,
+        pitch_m=gr.pitch_m,
+        residual_format=fm.residual,
+        dm_format=fm.dm,
+        sign=fm.sign,
+        residual_scale=fm.residual_scale,
+        dm_scale=fm.dm_scale,
+        commands=fm.commands,
+        clock=st.clock,
+        delay_frames=gr.delay_frames,
+        max_abs_residual=fm.max_abs_residual,
     )
-    if b.directory is not None and not os.path.isabs(b.directory):
-        b.directory = str(base / b.directory)
-    for key, val, ok in (
-        ("streams.port", b.port, ("isio", "dao")),
-        ("format.residual", b.residual_format, ("vector", "image")),
-        ("format.dm", b.dm_format, ("vector", "image")),
-        ("format.commands", b.commands, ("absolute", "delta")),
-        ("streams.clock", b.clock, ("free", "lockstep")),
-    ):
-        if val not in ok:
-            raise ConfigError(key, f"{val!r} in bench file {p}: expected one of {', '.join(ok)}")
-    if "delay_frames" in gr:
-        dv = gr["delay_frames"]
-        if isinstance(dv, bool) or not isinstance(dv, int) or dv < 1:
-            raise ConfigError("grid.delay_frames", f"{dv!r} in bench file {p}: expected an integer >= 1 (frames)")
-        b.delay_frames = int(dv)
-    if b.sign not in (1, -1):
-        raise ConfigError("format.sign", f"{b.sign} in bench file {p}: expected 1 or -1")
-    for key, val in (
-        ("streams.timeout_s", b.timeout_s),
-        ("grid.frame_rate_hz", b.frame_rate_hz),
-        ("format.residual_scale", b.residual_scale),
-        ("format.dm_scale", b.dm_scale),
-    ):
-        if not np.isfinite(val) or val <= 0:
-            raise ConfigError(key, f"{val} in bench file {p}: expected a positive number")
-    if b.semaphore is not None and (
-        isinstance(b.semaphore, bool) or not isinstance(b.semaphore, int) or not 0 <= b.semaphore <= 99
-    ):
-        raise ConfigError(
-            "streams.semaphore",
-            f"{b.semaphore!r} in bench file {p}: expected an integer 0..99 (a semaphore index of the residual stream)",
-        )
-    if not np.isfinite(b.spin_us) or b.spin_us < 0:
-        raise ConfigError("streams.spin_us", f"{b.spin_us} in bench file {p}: expected a number >= 0")
-    if not np.isfinite(b.max_abs_residual) or b.max_abs_residual < 0:
-        raise ConfigError(
-            "format.max_abs_residual",
-            f"{b.max_abs_residual} in bench file {p}: expected a number "
-            ">= 0 (normalised units; 0 disables the range check)",
-        )
-    return b
 
 
 def write_bench(
@@ -313,13 +356,6 @@ def write_bench(
     tmp.write_text("\n".join(lines))
     os.replace(tmp, p)
     return p
-
-
-def _number(v, key: str, path: Path) -> float:
-    """A TOML number (not a bool or a string) as a float, else a ConfigError naming ``key``."""
-    if isinstance(v, bool) or not isinstance(v, (int, float)):
-        raise ConfigError(key, f"{v!r} in bench file {path}: expected a number")
-    return float(v)
 
 
 def _q(s: str) -> str:
