@@ -18,9 +18,9 @@ regenerated at this commit, and makes ``run_all`` exit non-zero.
 
 **Cost.** Every entry of :data:`BENCHMARKS` has a block in RESULTS.md, and its minutes are that
 block's recorded wall time (one, ``free_running``, is twice its block's half: see
-:data:`ESTIMATED`).  The whole set takes **about 402 minutes (6.7 hours)** on the 2-core machine
-(the sum of the entries, checked by tests/test_run_all.py).  :data:`CANDIDATES` (26 entries, about
-622 minutes estimated) have never produced a block and are not run by a plain ``run_all``;
+:data:`ESTIMATED`).  The whole set takes **about 403 minutes (6.7 hours)** on the 2-core machine
+(the sum of the entries, checked by tests/test_run_all.py).  :data:`CANDIDATES` (25 entries, about
+619 minutes estimated) have never produced a block and are not run by a plain ``run_all``;
 ``--only NAME`` runs one.  ``--only`` selects::
 
     python benchmarks/run_all.py --list
@@ -297,6 +297,12 @@ BENCHMARKS: dict[str, tuple[list[str], float, str]] = {
         "1 000 000 frames through shared memory, process training, free-running emulator at 1 kHz: "
         "lost/torn frames, each process's RSS and the control step's p99.9, first tenth vs last",
     ),
+    "state_linear_fit_memory": (
+        _script("speed/state_linear_fit_memory.py"),
+        1,
+        "the peak memory of one fit of the state-space law at the ghost-like size (8 100 features), in units "
+        "of its Gram matrix",
+    ),
     "linear_gap_pyramid": (
         _script(
             "studies/linear_gap.py",
@@ -443,12 +449,6 @@ CANDIDATES: dict[str, tuple[list[str], float, str]] = {
         ),
         100,
         "the level path refitted after 40 and 50 episodes, on held-out seeds 3002/3003",
-    ),
-    "state_linear_fit_memory": (
-        _script("speed/state_linear_fit_memory.py"),
-        3,
-        "the peak memory of one fit of the state-space law at the ghost-like size (8 100 features), in units "
-        "of its Gram matrix",
     ),
     "state_linear_fit_cost": (
         _script("speed/state_linear_fit_cost.py"),
