@@ -92,3 +92,40 @@ def test_frozen_evaluation_runs_the_jobs_guards(tmp_path, monkeypatch):
     # the law (loop gain -3) explodes within the rule's window; the CNN-only policy then holds the loop
     assert math.isfinite(wrong_law["po4ao_residual"])
     assert wrong_law["po4ao_blocks"][-1] < 2.0 * ck["realtime"]["path_guard"]["level"]  # the CNN-only level
+
+
+def test_a_loop_closing_from_a_flat_dm_is_not_a_changed_system():
+    """The supervisor's guard during the settle frames after a reset: a loop that closes from the
+    open-loop level (far above 3x the CNN level for longer than the rule's 10 frames) is left alone;
+    a law that grows from that level trips within the rule's frames.  Without ``settle_growth`` (the
+    guard as it was) the closing loop trips at frame 10: what cost a held-out seed of a cpu-path run
+    32 % of its ratio on 2026-12-25."""
+    from po4ao.agent.safety import DivergenceGuard
+
+    level, settle = 0.2, 50
+
+    def frames(kind):
+        for t in range(1, 200):
+            if kind == "closing":  # open loop ~40, decaying to the level within ~30 frames
+                sq = level + 40.0 * 0.8**t
+            else:  # an unstable law: grows x1.5 per frame from the open-loop level
+                sq = 40.0 * 1.5**t
+            yield t, torch.full((1, 1), sq**0.5)
+
+    def first_trip(kind, growth):
+        g = DivergenceGuard(level, 3.0, 10, fast_factor=3.0, fast_frames=10, settle=settle, settle_growth=growth)
+        for t, o in frames(kind):
+            g.frame_hook(t, o)
+            if g.tripped:
+                return t
+        return None
+
+    assert first_trip("closing", growth=False) == 10  # the false trip
+    assert first_trip("closing", growth=True) is None
+    assert first_trip("growing", growth=True) is not None and first_trip("growing", growth=True) <= 15
+    # a second reset (t back to 1) measures its own open-loop level
+    g = DivergenceGuard(level, 3.0, 10, fast_factor=3.0, fast_frames=10, settle=settle, settle_growth=True)
+    for _ in range(2):
+        for t, o in frames("closing"):
+            g.frame_hook(t, o)
+    assert not g.tripped

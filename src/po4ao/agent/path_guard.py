@@ -52,7 +52,8 @@ class PathSupervisor:
     frames : int
         ``realtime.path_guard_frames``.
     settle : int
-        Loop frames after a reset that the fast rule does not judge (``realtime.guard_settle``).
+        Loop frames after a reset that the fast rule does not judge and the slow rule judges for
+        growth only (``realtime.guard_settle``; :class:`~po4ao.agent.safety.DivergenceGuard`'s ``settle_growth``).
     log : callable, optional
 
     Attributes
@@ -94,6 +95,10 @@ class PathSupervisor:
             fast_factor=self.factor,
             fast_frames=self.frames,
             settle=self.settle,
+            # a reset from a flat DM (an evaluation's seed, a resumed run) is not a changed system: during
+            # the settle frames only growth above the open-loop level counts (a false trip there cost a
+            # held-out seed 32 % of its ratio: docs/notes/2026-12-25-soak-tap-fit-memory.md)
+            settle_growth=True,
         )
 
     def on_swap(self, new_flat: torch.Tensor, episode: int) -> dict:

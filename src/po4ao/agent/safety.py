@@ -50,7 +50,10 @@ class DivergenceGuard:
     integrator, transients included.  Its window restarts at :meth:`rearm`, so that a new
     policy is judged on its own frames, and it ignores loop frames ``t <= settle`` (the loop
     closing after a reset from a flat DM, where no controller is at the integrator's
-    closed-loop level).
+    closed-loop level).  With ``settle_growth`` the slow rule judges those frames too, but
+    against growth: its threshold there is the larger of ``factor`` x ``reference`` and
+    ``factor`` x the run's first ‖o‖² (the open-loop level the loop closes from), so a law that
+    explodes from a reset trips within ``frames`` frames while a loop that closes does not.
 
     Use :meth:`frame_hook` as (part of) the loop's ``frame_hook``.  On the CPU the test
     is a Python scalar comparison per frame; on other devices it stays on the device
@@ -73,8 +76,12 @@ class DivergenceGuard:
         fast_factor: float = 0.0,
         fast_frames: int = 10,
         settle: int = 0,
+        settle_growth: bool = False,
     ):
         self.reference = float(reference)
+        self.settle_growth = bool(settle_growth)
+        self._start_sq = math.inf  # ‖o‖² of the first frame after the last reset (settle_growth)
+        self._last_t = None
         self.factor = float(factor)
         self.frames = int(frames)
         self.fast_factor = float(fast_factor)
@@ -121,10 +128,16 @@ class DivergenceGuard:
 
     def frame_hook(self, t: int, obs: torch.Tensor) -> None:
         fast = self.fast_factor > 0 and t > self.settle
+        growth = self.settle_growth and t <= self.settle  # the loop closing after a reset: judge growth only
+        restart = self._last_t is None or t <= self._last_t  # the loop was reset (or this is its first frame)
+        self._last_t = t
         if self.on_cpu:
             sq = float(torch.sum(obs * obs))
             finite = math.isfinite(sq)
-            if sq > self.threshold or not finite:
+            if growth and restart:
+                self._start_sq = sq if finite else math.inf
+            thr = max(self.threshold, self.factor * self._start_sq) if growth else self.threshold
+            if sq > thr or not finite:
                 self._run += 1
             else:
                 self._run = 0
@@ -140,7 +153,12 @@ class DivergenceGuard:
         else:
             sq = torch.sum(obs * obs)
             bad = ~torch.isfinite(sq)
-            over = (sq > self.threshold) | bad
+            if growth:
+                if restart:
+                    self._start_sq_t = torch.where(bad, torch.inf, sq)
+                over = (sq > torch.clamp(self.factor * self._start_sq_t, min=self.threshold)) | bad
+            else:
+                over = (sq > self.threshold) | bad
             self._run_t.add_(1).mul_(over)
             trip = self._run_t >= self.frames
             if fast:
