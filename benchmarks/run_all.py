@@ -18,9 +18,9 @@ regenerated at this commit, and makes ``run_all`` exit non-zero.
 
 **Cost.** Every entry of :data:`BENCHMARKS` has a block in RESULTS.md, and its minutes are that
 block's recorded wall time (one, ``free_running``, is twice its block's half: see
-:data:`ESTIMATED`).  The whole set takes **about 403 minutes (6.7 hours)** on the 2-core machine
-(the sum of the entries, checked by tests/test_run_all.py).  :data:`CANDIDATES` (25 entries, about
-619 minutes estimated) have never produced a block and are not run by a plain ``run_all``;
+:data:`ESTIMATED`).  The whole set takes **about 414 minutes (6.9 hours)** on the 2-core machine
+(the sum of the entries, checked by tests/test_run_all.py).  :data:`CANDIDATES` (24 entries, about
+609 minutes estimated) have never produced a block and are not run by a plain ``run_all``;
 ``--only NAME`` runs one.  ``--only`` selects::
 
     python benchmarks/run_all.py --list
@@ -297,6 +297,11 @@ BENCHMARKS: dict[str, tuple[list[str], float, str]] = {
         "1 000 000 frames through shared memory, process training, free-running emulator at 1 kHz: "
         "lost/torn frames, each process's RSS and the control step's p99.9, first tenth vs last",
     ),
+    "main_job_cpu_path": (
+        _script("studies/main_job.py", "--preset", "cpu-path", "--seed", "6"),
+        11,
+        "the main job with the cpu-path preset (run it alone: its fits use both cores)",
+    ),
     "state_linear_fit_memory": (
         _script("speed/state_linear_fit_memory.py"),
         1,
@@ -459,11 +464,6 @@ CANDIDATES: dict[str, tuple[list[str], float, str]] = {
         _path_vs_predictor("cpu-path=", heldout=("3004", "3005"), preset="cpu-path"),
         60,
         "the cpu-path preset (k = 24, level path refitted) vs the MIMO predictor, held-out seeds 3004/3005",
-    ),
-    "main_job_cpu_path": (
-        _script("studies/main_job.py", "--preset", "cpu-path", "--seed", "6"),
-        10,
-        "the main job with the cpu-path preset (run it alone: its fits use both cores)",
     ),
     "linear_gap_faint": (
         _script(
