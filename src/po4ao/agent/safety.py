@@ -128,9 +128,11 @@ class DivergenceGuard:
 
     def frame_hook(self, t: int, obs: torch.Tensor) -> None:
         fast = self.fast_factor > 0 and t > self.settle
-        growth = self.settle_growth and t <= self.settle  # the loop closing after a reset: judge growth only
-        restart = self._last_t is None or t <= self._last_t  # the loop was reset (or this is its first frame)
-        self._last_t = t
+        growth = restart = False
+        if self.settle_growth:  # only the path supervisor's guard: no extra work per frame for the others
+            growth = t <= self.settle  # the loop closing after a reset: judge growth only
+            restart = self._last_t is None or t <= self._last_t  # the loop was reset (or its first frame)
+            self._last_t = t
         if self.on_cpu:
             sq = float(torch.sum(obs * obs))
             finite = math.isfinite(sq)

@@ -31,13 +31,6 @@ class _Dense:
         self.star += star.pow(2).sum(0)
         self.windows += x.shape[0]
 
-    def merge(self, other: _Dense) -> None:
-        self.gram += other.gram
-        self.cross += other.cross
-        self.energy += other.energy
-        self.star += other.star
-        self.windows += other.windows
-
 
 class _Lagged:
     """The moments of :class:`_Dense` for features that are lagged copies of a few series
