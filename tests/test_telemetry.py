@@ -1,6 +1,7 @@
 """Frame-level telemetry (issue 29): the tap and writer, the main job's recording, resume, disk bound, export."""
 
 import json
+import os
 import time
 
 import numpy as np
@@ -74,6 +75,18 @@ def _loop():
     loop = ControlLoop(p, leak=0.99)
     loop.reset(0)
     return loop, IntegratorController(0.5)
+
+
+def _bytes_on_disk(root):
+    """Bytes under ``root``, tolerating files and folders the writer removes during the walk."""
+    total = 0
+    for d, _, files in os.walk(root):  # os.walk skips a folder that vanished (onerror=None)
+        for f in files:
+            try:
+                total += os.stat(os.path.join(d, f)).st_size
+            except FileNotFoundError:
+                pass
+    return total
 
 
 def _episodes(tel, loop, ctl, n, frames=100, split=(), **run):
@@ -335,9 +348,10 @@ def test_disk_bound_keeps_the_newest_episodes(tmp_path):
     ) as tel:
         for ep in range(5):
             _episodes(tel, loop, ctl, 1, 50)  # (numbered 0 each time: superseded, then evicted)
-            size = sum(p.stat().st_size for p in (tmp_path / "b" / "telemetry").rglob("*") if p.is_file())
+            # measured while the writer may still be evicting (a group can vanish mid-walk), then after it caught up
+            assert _bytes_on_disk(tmp_path / "b" / "telemetry") <= bound + 2 * one
             tel.sync()
-            assert size <= bound + 2 * one
+            assert _bytes_on_disk(tmp_path / "b" / "telemetry") <= bound + one
     r = TelemetryReader(tmp_path / "b")
     eps = r.episodes(superseded=True)
     assert 1 <= len(eps) <= 3 and len(r.index["evicted"]) == 5 - len(eps)
