@@ -1154,6 +1154,17 @@ def _sig_resumable(phase_done):
     return check
 
 
+def _sig_resumable_or_untouched(c, p):
+    """An interrupt before the first plant is built leaves nothing (and says to run the command again, with no
+    resume hint); after it, the directory is resumable (config.toml and the hint)."""
+    out = c.tmp / "r"
+    if "before this run wrote anything" in p.stderr:
+        if out.exists() and any(out.iterdir()):
+            return f"says it wrote nothing but {out} holds {sorted(f.name for f in out.iterdir())}"
+        return "a resume hint for a directory that holds nothing" if "--resume" in p.stderr else None
+    return _sig_resumable(False)(c, p)
+
+
 SIG = ["run", "--scenario", "tiny", "--out", "{tmp}/r", "--checkpoint-every", "50", *CLI_SMALL]
 CASES.append(
     Case(
@@ -1176,7 +1187,7 @@ CASES.append(
         code=130,
         args=SIG + ["--set", "integrator.scan_frames=20000"],
         signal_at="gain scan on",
-        check=_sig_resumable(False),
+        check=_sig_resumable_or_untouched,
     )
 )
 CASES.append(

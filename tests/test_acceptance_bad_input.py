@@ -34,15 +34,10 @@ def base(tmp_path_factory):
     return root, battery.make_base(root)
 
 
-# What the battery found when it moved into the tests (commit fb8b7a3, a run of these cases alone):
-# open findings, reported, not fixed here.  A finding that is fixed shows as XPASS: drop it.
-FINDINGS = {
-    "dir-resume-config-delay-changed": "data_lost: `--resume` of a run whose config.toml changed its delay "
-    "rewrites gain_scan.json before refusing (exit 2)",
-    "sig-int-in-gain-scan": "silent, timing-dependent: a SIGINT during the gain scan either leaves no "
-    "config.toml (not resumable) or kills the process (exit -2, not 130) after it "
-    "printed the resume line",
-}
+# Open findings of the battery (case name -> what it found), reported, not fixed: a finding that is fixed shows
+# as XPASS, drop it.  The two of commit fb8b7a3 (a resume with a changed delay rewrote gain_scan.json; an
+# interrupt in the gain scan printed a resume hint for a directory it had not written) are fixed.
+FINDINGS: dict[str, str] = {}
 
 
 def _param(c):

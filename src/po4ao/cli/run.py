@@ -166,11 +166,12 @@ def cmd_run(args) -> int:
         if monitor is not None:
             stop_monitor(monitor)
     if summary.get("interrupted"):
-        print(
-            f"interrupted ({summary.get('phase')}) after episode {summary['episodes_done']}; resume with: "
-            f"po4ao run --resume {summary['run_dir']}",
-            file=sys.stderr,
-        )
+        if summary.get("resumable", True):
+            print(
+                f"interrupted ({summary.get('phase')}) after episode {summary['episodes_done']}; resume with: "
+                f"po4ao run --resume {summary['run_dir']}",
+                file=sys.stderr,
+            )
         if args.json:
             emit_json(summary)
         return 130

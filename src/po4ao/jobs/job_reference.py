@@ -23,6 +23,12 @@ class ReferenceSteps:
     """The main job's integrator steps (mixed into :class:`~po4ao.jobs.main.MainJob`)."""
 
     # ------------------------------------------------------------------ 1. the best-gain integrator
+    def write_pending_scan(self) -> None:
+        """A resume's new gain scan, into ``gain_scan.json`` now that the checkpoint was accepted."""
+        if self.pending_scan is not None:
+            atomic_write_text(self.rd.path / "gain_scan.json", self.pending_scan)
+            self.pending_scan = None
+
     def best_gain(self) -> None:
         """The integrator gain of the reference: scanned for this exact case unless ``integrator.gain`` is set.
 
@@ -63,9 +69,11 @@ class ReferenceSteps:
             )
             pc.integrator.gain = scan.best_gain
             spec.gain_scan_seed, spec.gain_scan_case = spec.seed, case
-            atomic_write_text(
-                self.rd.path / "gain_scan.json", json.dumps(scan_record(scan, spec.seed, pc.integrator.scan_frames))
-            )
+            record = json.dumps(scan_record(scan, spec.seed, pc.integrator.scan_frames))
+            if self.resume:  # the old run's scan stays until its checkpoint is known to fit (start_agent)
+                self.pending_scan = record
+            else:
+                atomic_write_text(self.rd.path / "gain_scan.json", record)
             self.log(f"best integrator gain {scan.best_gain:.2f}")
             if pc.realtime.keep_closed:
                 self.hold = hold_loop(plants.built, "gain scan", scan.best_gain, pc.integrator.leak)

@@ -110,8 +110,9 @@ def run_job(
     Returns
     -------
     dict
-        The summary; ``{"interrupted": True, ...}`` after a Ctrl-C (the directory is
-        resumable with ``resume=True``).
+        The summary; ``{"interrupted": True, "resumable": ..., ...}`` after a Ctrl-C (the
+        directory is resumable with ``resume=True`` unless the interrupt came before the first
+        plant was built: then nothing was written and ``resumable`` is False).
 
     Notes
     -----
@@ -202,6 +203,7 @@ class MainJob(ReferenceSteps, RecordSteps):
         self.committed = False  # the directory holds this run (config.toml written): a failure leaves it resumable
         self._overwrite = False
         self.telemetry = None  # po4ao.telemetry.Telemetry when [telemetry] enabled
+        self.pending_scan: str | None = None  # gain_scan.json of a resume, written once its checkpoint is accepted
         self.hold = None  # LoopBridge: the integrator closing a bench's loop between two steps of the job
         self.frozen = False  # the heap frozen for a bench (gc.freeze; undone when the job ends)
 
@@ -373,11 +375,13 @@ class MainJob(ReferenceSteps, RecordSteps):
         if self.resume and self.ck_episode is not None:
             agent.load_checkpoint(rd.checkpoint_path, resume=True)
             self._write_config()  # the resume works: record what changed
+            self.write_pending_scan()
             rd.truncate_metrics(agent.episode - self.first_episode if self.pretrained else agent.episode)
             self.log(f"resumed {rd.path} at episode {agent.episode}")
         else:
             if self.resume:
                 self.log(f"{rd.path}: no checkpoint yet, starting from the beginning")
+                self.write_pending_scan()
             if rd.metrics_path.exists():
                 rd.metrics_path.unlink()
             agent.reset()
@@ -474,6 +478,7 @@ class MainJob(ReferenceSteps, RecordSteps):
             "phase": phase,
             "run_dir": str(self.rd.path),
             "episodes_done": episodes_done,
+            "resumable": self.committed,  # False: interrupted before the directory held this run (nothing written)
             "wall_s": time.perf_counter() - self.t_start,
         }
 
