@@ -363,6 +363,21 @@ def test_disk_bound_keeps_the_newest_episodes(tmp_path):
     assert [e["episode"] for e in TelemetryReader(tmp_path / "c").episodes()] == [1]  # over the bound alone: kept
 
 
+def test_keep_episodes_counts_each_stream_on_its_own(tmp_path):
+    """A bridge after every main episode must not halve the main episodes a ring of N keeps."""
+    loop, ctl = _loop()
+    with Telemetry(tmp_path, TelemetryConfig(keep_episodes=2, chunk_frames=25), 1, loop.grid.n_act) as tel:
+        for ep in range(4):
+            for stream in ("main", "bridge"):
+                tel.begin_episode(ep, "po4ao" if stream == "main" else "bridge", 30, loop.t, stream=stream)
+                loop.run(ctl, 30, tap=tel.tap)
+                tel.end_episode()
+    r = TelemetryReader(tmp_path)
+    assert [e["episode"] for e in r.episodes(stream="main")] == [2, 3]
+    assert [e["episode"] for e in r.episodes(stream="bridge")] == [2, 3]
+    assert len(r.index["evicted"]) == 4
+
+
 def test_decimate_keeps_the_scalars_of_the_other_episodes(tmp_path):
     loop, ctl = _loop()
     with Telemetry(tmp_path, TelemetryConfig(decimate=2, chunk_frames=30), 1, loop.grid.n_act, clock="lockstep") as tel:
@@ -456,8 +471,20 @@ def test_a_user_plant_on_its_own_clock_is_recorded_through_po4ao_run(tmp_path):
         assert e["frames"] == T
         if not e.get("dropped_frames"):
             assert r.read(e, "obs_sq")[:, 0].astype(np.float64).mean() == pytest.approx(row["mean_obs_sq"], rel=1e-6)
-    # the bridge's frames between episodes (the loop kept closed) are not episodes: first_frame jumps over them
-    assert all(b["first_frame"] >= a["first_frame"] + T for a, b in zip(main, main[1:]))
+    # the integrator's frames between episodes (the bridge keeping the loop closed while po4ao trains) and after
+    # the last one (the hold until the job ends) are the "bridge" stream: with them every frame of the loop is there
+    bridges = r.episodes(stream="bridge")
+    assert [b["label"] for b in bridges] == ["training"] * 3 + ["end of training"]
+    assert [b["episode"] for b in bridges] == [0, 1, 2, 3]
+    seq = sorted(main + bridges, key=lambda e: e["first_frame"])
+    assert [e.get("stream") for e in seq] == ["main", "bridge"] * 3 + ["bridge"]
+    for a, b in zip(seq, seq[1:]):
+        assert b["first_frame"] == a["first_frame"] + a.get("frames_run", a["frames"]), (a, b)
+    for b in bridges:
+        assert b["phase"] == "bridge" and b["complete"] and b["policy_version"] is None
+        assert b["frames"] == b["frames_run"] >= 3  # at least k + 1 + delay frames (a fresh history)
+        if not b.get("dropped_frames"):
+            assert np.isfinite(r.read(b, "obs_sq")).all() and (r.read(b, "policy_version") == -1).all()
 
 
 def test_backend_rtc_is_recorded_the_same_way(tmp_path, capsys):

@@ -77,7 +77,8 @@ def report(out: dict, rows: list[dict], a) -> str:
     n_warm = out["frames"] // a.episode_length - len(rows)
     lines = [
         f"PO4AO (`{a.preset}` preset, `realtime.mode = process`, latency stamps on) on `{a.scenario}` "
-        f"+{a.extra_delay} frame against `po4ao bench-emulator --hz {a.hz:g}` (ISIO streams; emulator on "
+        f"+{a.extra_delay} frame against `po4ao bench-emulator --hz {a.hz:g}` (ISIO streams, the reader "
+        f"busy-polling {a.spin_us:g} µs before it sleeps; emulator on "
         f"cores {out['emulator_cores']}, the control loop on the first core, `realtime.pin_cores = auto`), "
         f"{out['frames']:,} frames ({n_warm} warm-up + {len(rows)} PO4AO episodes of {a.episode_length} frames), "
         f"{out['wall_s']:.0f} s; first tenth vs last tenth of the PO4AO episodes (medians of the per-episode values).",
@@ -169,8 +170,18 @@ def main(argv=None) -> int:
         "VM of 2026-12-25 that made 13 %% of the frames late against 8 %%, the worker's round 1.18 s against "
         "0.46 s) or a list like '1' or '1,2'",
     )
+    ap.add_argument(
+        "--spin-us",
+        type=float,
+        default=0.0,
+        help="the bench file's streams.spin_us: the controller's reader busy-polls the residual this long (µs) "
+        "before sleeping on its semaphore (default 0; 2000 at 500 Hz on the 2-core VM of 2026-12-25 cut the "
+        "late frames from 5.4 %% to 2.5 %%: an idle core that sleeps wakes late)",
+    )
     ap.add_argument("--json-out", default=None)
     a = ap.parse_args(argv)
+    if a.spin_us < 0:
+        ap.error(f"--spin-us: {a.spin_us}: expected a number >= 0 (microseconds)")
 
     import torch
 
@@ -191,7 +202,7 @@ def main(argv=None) -> int:
     over = [f"loop.extra_delay_frames={a.extra_delay}"]
     rows: list[dict] = []
     t0 = time.time()
-    with EmulatorProcess(a.scenario, over, seed=11, hz=a.hz, idle_timeout_s=None) as emu:
+    with EmulatorProcess(a.scenario, over, seed=11, hz=a.hz, idle_timeout_s=None, spin_us=a.spin_us) as emu:
         emu_cores = pin_process(emu.proc.pid if emu.proc is not None else None, a.emulator_cores)
         plant = RTCPlant(bench=emu.bench)
         # the guard's level: the integrator's own mean ‖o‖² on the live bench (3 000 frames, the first 500 settling)
@@ -230,6 +241,7 @@ def main(argv=None) -> int:
     out = {
         "frames": frames,
         "hz": a.hz,
+        "spin_us": a.spin_us,
         "scenario": a.scenario,
         "episode_length": T,
         "wall_s": wall,

@@ -417,6 +417,10 @@ class LoopBridge:
         The interpreter's thread switch interval while the bridge runs (``sys.setswitchinterval``,
         restored after): how long the bridge may wait for the GIL while the caller works in Python.
 
+    Telemetry: :meth:`record` before :meth:`start` makes the bridge's thread record its frames
+    as one episode of the ``"bridge"`` stream (phase ``"bridge"``, policy version -1), closed by
+    :meth:`stop`; the thread owns the telemetry tap in between.
+
     Attributes
     ----------
     frames : int
@@ -454,14 +458,46 @@ class LoopBridge:
         self._thread: threading.Thread | None = None
         self._error: BaseException | None = None
         self._sums = [0.0, 0.0, 0]  # sum of ‖o‖², sum of residual², frames with a residual
+        self._tel = None  # (telemetry, episode, label, capacity, close_first) from record()
+        self._recording = False  # the bridge's telemetry episode is open
+
+    def record(self, telemetry, episode: int, label: str, capacity: int, close_first: bool = False) -> LoopBridge:
+        """Record the bridge's frames into ``telemetry`` (:class:`po4ao.telemetry.Telemetry`); returns ``self``.
+
+        Parameters
+        ----------
+        telemetry : Telemetry or None
+            None: record nothing.
+        episode : int
+            The bridge episode's number in the ``"bridge"`` stream (the main episode it follows).
+        label : str
+            Why the integrator holds the loop (``"training"``, ``"end of training"``), kept in the index entry.
+        capacity : int
+            Frames recorded at most; the index entry's ``frames_run`` counts all the bridge ran.
+        close_first : bool
+            The bridge's thread first closes the telemetry episode still open (the one whose
+            last frame the bridge follows), so the loop is never left without a controller meanwhile.
+        """
+        if telemetry is not None and self.enabled:
+            self._tel = (telemetry, int(episode), str(label), max(1, int(capacity)), bool(close_first))
+        return self
+
+    def _begin_recording(self):
+        tel, episode, _, capacity, close_first = self._tel
+        if close_first:
+            tel.end_episode(complete=True)
+        tel.begin_episode(episode, "bridge", capacity, self.loop.t, policy_version=-1, stream="bridge")
+        self._recording = True
+        return tel.tap
 
     def _run(self) -> None:
         t0 = time.perf_counter()
         try:
+            tap = self._begin_recording() if self._tel is not None else None
             while not self._stop.is_set() or self.frames < self.min_frames:
                 # once told to stop, only the frames still owed to min_frames
                 n = self.chunk if not self._stop.is_set() else min(self.chunk, self.min_frames - self.frames)
-                res = self.loop.run(self.controller, n)
+                res = self.loop.run(self.controller, n, tap=tap)
                 self.frames += n
                 self._sums[0] += float(res.obs_sq[:, 0].double().sum())
                 if res.residual_rms_nm is not None:
@@ -500,6 +536,9 @@ class LoopBridge:
         self._thread.join()
         self._thread = None
         sys.setswitchinterval(self._switch)
+        if self._recording:
+            self._recording = False
+            self._tel[0].end_episode(complete=self._error is None, frames_run=self.frames, label=self._tel[2])
         if self.frames:
             self.mean_obs_sq = self._sums[0] / self.frames
         if self._sums[2]:

@@ -290,6 +290,11 @@ class PO4AOAgent(WarmupSchedule, AgentCheckpoint):
             bridge.stop(raise_error=raise_error)
             self._info.update(bridge.stats())
 
+    def bridge_capacity(self) -> int:
+        """Frames of a bridge that telemetry records at most: 100 episodes' worth (a training round or a
+        checkpoint takes far less; a longer bridge's ``frames_run`` still counts all of it)."""
+        return 100 * self.cfg.rl.episode_length
+
     def _bridge(self) -> LoopBridge:
         """The integrator keeping a free-running plant's loop closed between two episodes (a no-op otherwise).
 
@@ -438,9 +443,13 @@ class PO4AOAgent(WarmupSchedule, AgentCheckpoint):
         self._loop_end = time.perf_counter()
         # from the episode's last frame to the next one's first, the integrator keeps a bench's loop
         # closed (a no-op on a plant that waits): nothing below touches the loop
-        self._live_bridge = self._bridge().start()
+        bridge = self._bridge()
         if tel is not None:
-            tel.end_episode(complete=True)
+            if bridge.enabled:  # its thread closes this episode, then records its own frames ("bridge" stream)
+                bridge.record(tel, self.episode, "training", self.bridge_capacity(), close_first=True)
+            else:
+                tel.end_episode(complete=True)
+        self._live_bridge = bridge.start()
         if c0 is not None:
             info.update(frame_accounting(c0, c1, res.frames))
         buffer.end_episode()

@@ -72,9 +72,10 @@ def add_parser(sub, bench) -> None:
     e.add_argument(
         "--stream",
         default="main",
-        choices=["main", "reference", "eval"],
-        help="PO4AO's episodes (main, the default), the integrator reference's, or the held-out "
-        "evaluation's (eval: integrator and frozen policy per seed)",
+        choices=["main", "reference", "bridge", "eval"],
+        help="PO4AO's episodes (main, the default), the integrator reference's, the integrator's holding a "
+        "bench's loop between episodes (bridge), or the held-out evaluation's (eval: integrator and frozen "
+        "policy per seed)",
     )
     e.add_argument("--json", action="store_true")
     e.set_defaults(func=cmd_export)

@@ -451,7 +451,11 @@ class MainJob(ReferenceSteps, RecordSteps):
         if agent.free_running and rt.keep_closed and not agent.interrupted:
             # the summary, the figure and a held-out step take seconds: the integrator holds the bench's loop
             # (from the DM's state of now) until the next step writes the DM or the job sets its safe state
-            self.hold = LoopBridge(agent.loop, agent.fallback).start()
+            self.hold = (
+                LoopBridge(agent.loop, agent.fallback)
+                .record(self.telemetry, agent.episode, "end of training", agent.bridge_capacity())
+                .start()
+            )
         if bar is not None:
             bar.close()
 

@@ -37,8 +37,9 @@ class TelemetryConfig:
     shared memory: its zarr and Python work never hold the control process's GIL) or
     ``"thread"`` (a daemon thread of the run's process: nothing to start, the GIL shared)."""
     keep_episodes: int = 0
-    """Keep only the newest N episodes' frames (a ring; older groups are evicted, the index says
-    so); 0: no count bound (a run's worth, within ``max_gb``)."""
+    """Keep only the newest N episodes' frames of each stream (``main``, ``reference``, ``bridge``,
+    ``eval``: a ring; older groups are evicted, the index says so); 0: no count bound (a run's
+    worth, within ``max_gb``)."""
     max_gb: float = 2.0
     """Bound on the store's size on disk (GB = 1e9 bytes): the oldest episodes are evicted beyond
     it, never the one being written; 0: no bound."""

@@ -187,16 +187,21 @@ class WriterCore:
         eps = st.index["episodes"]
         keep = {current, eps[-1]["group"] if eps else None}
 
-        def oldest():
+        def oldest(stream=None):
             for e in eps:
-                if e["group"] not in keep:
+                if e["group"] not in keep and (stream is None or e.get("stream", "main") == stream):
                     return e
             return None
 
-        if self.keep > 0:
-            while len(eps) > self.keep and (e := oldest()) is not None:
-                st.evict(e["group"])
-                self.evicted += 1
+        if self.keep > 0:  # per stream: the bridges between episodes do not halve the main episodes kept
+            for stream in sorted({e.get("stream", "main") for e in eps}):
+
+                def count():
+                    return sum(1 for e in eps if e.get("stream", "main") == stream)  # noqa: B023
+
+                while count() > self.keep and (e := oldest(stream)) is not None:
+                    st.evict(e["group"])
+                    self.evicted += 1
         if self.max_bytes > 0:
 
             def total():

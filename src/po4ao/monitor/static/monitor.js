@@ -169,6 +169,15 @@
       hooks: { draw: [u => {  // episode boundaries and guard-controlled frames
         const ctx = u.ctx, top = u.bbox.top, h = u.bbox.height;
         ctx.save();
+        const last = state.fx[state.fx.length - 1];
+        ctx.fillStyle = "rgba(31,119,180,0.12)";  // the integrator holding a bench's loop between episodes
+        state.fBounds.forEach((b, i) => {
+          if (b.phase !== "bridge") return;
+          const end = i + 1 < state.fBounds.length ? state.fBounds[i + 1].first : last;
+          if (end < state.fx[0]) return;
+          const x0 = u.valToPos(Math.max(b.first, state.fx[0]), "x", true), x1 = u.valToPos(end, "x", true);
+          ctx.fillRect(x0, top, Math.max(1, x1 - x0), h);
+        });
         for (const b of state.fBounds) {
           if (b.first < state.fx[0]) continue;
           const x = u.valToPos(b.first, "x", true);
