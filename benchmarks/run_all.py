@@ -18,9 +18,9 @@ regenerated at this commit, and makes ``run_all`` exit non-zero.
 
 **Cost.** Every entry of :data:`BENCHMARKS` has a block in RESULTS.md, and its minutes are that
 block's recorded wall time (one, ``free_running``, is twice its block's half: see
-:data:`ESTIMATED`).  The whole set takes **about 414 minutes (6.9 hours)** on the 2-core machine
-(the sum of the entries, checked by tests/test_run_all.py).  :data:`CANDIDATES` (25 entries, about
-645 minutes estimated) have never produced a block and are not run by a plain ``run_all``;
+:data:`ESTIMATED`).  The whole set takes **about 450 minutes (7.5 hours)** on the 2-core machine
+(the sum of the entries, checked by tests/test_run_all.py).  :data:`CANDIDATES` (24 entries, about
+609 minutes estimated) have never produced a block and are not run by a plain ``run_all``;
 ``--only NAME`` runs one.  ``--only`` selects::
 
     python benchmarks/run_all.py --list
@@ -297,6 +297,12 @@ BENCHMARKS: dict[str, tuple[list[str], float, str]] = {
         "1 000 000 frames through shared memory, process training, free-running emulator at 1 kHz: "
         "lost/torn frames, each process's RSS and the control step's p99.9, first tenth vs last",
     ),
+    "soak_500hz_spin": (
+        _script("speed/soak.py", "--frames", "1000000", "--hz", "500", "--spin-us", "2000"),
+        36,
+        "the soak at 500 Hz with the reader busy-polling 2 ms before it sleeps (1 000 000 frames, 33 min of "
+        "bench clock): lost/torn frames, RSS and p99.9 drift, late frames (run it alone)",
+    ),
     "main_job_cpu_path": (
         _script("studies/main_job.py", "--preset", "cpu-path", "--seed", "6"),
         11,
@@ -355,12 +361,6 @@ BENCHMARKS: dict[str, tuple[list[str], float, str]] = {
 # measured entries it resembles), never run by a plain ``run_all``.  ``--only NAME`` runs one and appends
 # its block; then it moves to BENCHMARKS with the block's wall time (tests/test_run_all.py checks both).
 CANDIDATES: dict[str, tuple[list[str], float, str]] = {
-    "soak_500hz_spin": (
-        _script("speed/soak.py", "--frames", "1000000", "--hz", "500", "--spin-us", "2000"),
-        36,
-        "the soak at 500 Hz with the reader busy-polling 2 ms before it sleeps (1 000 000 frames, 33 min of "
-        "bench clock): lost/torn frames, RSS and p99.9 drift, late frames (run it alone)",
-    ),
     "turbulence_cost": (
         _script("speed/turbulence_cost.py", "--cascade"),
         3,

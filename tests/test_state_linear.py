@@ -85,6 +85,22 @@ def test_dense_weight_is_the_structured_law_on_the_state():
     torch.testing.assert_close(direct, law, rtol=1e-5, atol=1e-5)
 
 
+def test_a_fit_that_consumes_its_runs_gives_the_same_law_and_empties_the_list():
+    """consume=True (the trainer's way: each run released as its series are built) changes nothing but memory."""
+    g = torch.Generator().manual_seed(5)
+    m, length = 3, 80
+
+    def run():
+        return tuple(torch.randn(r, m, generator=g, dtype=torch.float64) for r in (length + 1, length, length + 1))
+
+    runs = [run() for _ in range(7)]
+    kept = fit_state_linear(list(runs), K, delay=2, levels=2)
+    given = list(runs)
+    gone = fit_state_linear(given, K, delay=2, levels=2, consume=True)
+    assert given == [] and gone.info["episodes"] == kept.info["episodes"] == 7
+    assert torch.equal(gone.weight, kept.weight) and torch.equal(gone.val_error, kept.val_error)
+
+
 def test_state_linear_controller_beats_the_integrator_and_matches_the_policy_path():
     """Fitted on integrator telemetry of tiny +1, the law beats the best-gain integrator on a
     held-out seed; the policy's linear path (CNN output and skip at zero) is the same controller."""

@@ -101,10 +101,12 @@ class _Lagged:
         for (s1, s2, lag), blocks in diagonals.items():
             blocks.sort()
             q0, q1 = blocks[0][0], blocks[-1][0]
-            acc = (
-                torch.cat([z[s1][q0 : q0 + n] for z, n in self.runs]).T
-                @ torch.cat([z[s2][q0 + lag : q0 + lag + n] for z, n in self.runs])
-            )[None]
+            # run by run into one (m, m) block: no concatenated copy of every run's series (~0.1 GB at
+            # ghost-like's size) beside the Gram matrix
+            first = torch.zeros(m, m, dtype=torch.float64)
+            for z, n in self.runs:
+                first.addmm_(z[s1][q0 : q0 + n].T, z[s2][q0 + lag : q0 + lag + n])
+            acc = first[None]
             if q1 > q0:  # block at q: the frames q0+n .. q+n-1 of each run enter, q0 .. q-1 leave
                 enter1 = torch.stack([z[s1][q0 + n : q1 + n] for z, n in self.runs], dim=1)  # (q1-q0, runs, m)
                 enter2 = torch.stack([z[s2][q0 + lag + n : q1 + lag + n] for z, n in self.runs], dim=1)

@@ -312,6 +312,7 @@ def fit_state_linear(
     levels: int = 0,
     leak: float = 0.99,
     full_grid: bool = False,
+    consume: bool = False,
 ) -> StateLinearFit:
     """Fit the structured state-space law of the module docstring on modal runs.
 
@@ -341,6 +342,11 @@ def fit_state_linear(
         The loop's leak (``integrator.leak``), for the levels' command roll-back.
     full_grid : bool
         Try every ridge value (no early stop).
+    consume : bool
+        Release each run's tensors once its lagged series are built: a list ``runs`` is emptied
+        (the caller keeps nothing it passed).  The fit's peak memory is then lower by the runs'
+        own size (``3 (L + 1) m`` float64 per episode: ~0.2 GB for 60 episodes at ghost-like's
+        300 modes); the result is the same.
 
     Returns
     -------
@@ -355,7 +361,10 @@ def fit_state_linear(
         non-positive ridge grid (key ``ridge``).
     """
     t0 = time.perf_counter()
-    runs = list(runs)
+    given, runs = runs, list(runs)
+    if consume and isinstance(given, list):
+        given.clear()  # from here on only this function holds the runs
+    n_runs = len(runs)
     if not runs:
         raise ConfigError("train_frames", "no complete episode to fit the state-space linear controller on")
     d = identify_delay_from_data(runs, max_delay) if delay is None else int(delay)
@@ -377,15 +386,19 @@ def fit_state_linear(
     # the held-out episodes keep their windows (no Gram matrix of their own: their errors are computed from
     # them, and their moments are added into the fit's for the final solve)
     fit, held = _Lagged(_layout(k, d, levels), m), _Lagged(_layout(k, d, levels), m, gram=False)
-    for i, (o, a, *v) in enumerate(runs):
+    for i in range(n_runs):
+        o, a, *v = runs[i]
+        if consume:
+            runs[i] = None  # its series and targets are new tensors: the run itself goes
         series, nw = _channels(o, a, k, d, v[0] if levels else None, levels)
         (held if i % val_every == val_every - 1 else fit).add(series, nw, *_targets(o, a, k, d))
+        del o, a, v
     fit, val = fit.dense(), held.moments
     _restore_triangle(fit.gram, torch.diagonal(fit.gram).clone())  # exactly symmetric (GEMM rounding aside)
     if fit.windows < f or val.windows < 1:
         raise ConfigError(
             "train_frames",
-            f"{len(runs)} episode(s) give {fit.windows} training and {val.windows} "
+            f"{n_runs} episode(s) give {fit.windows} training and {val.windows} "
             f"held-out windows; the fit needs at least (k - d + 1 + levels) x m = {f} "
             f"training windows (k = {k}, d = {d}, levels = {levels}, m = {m}) and one "
             "held-out episode",
@@ -421,7 +434,7 @@ def fit_state_linear(
         fit_s=time.perf_counter() - t0,
         n_windows=fit.windows,
         info={
-            "episodes": len(runs),
+            "episodes": n_runs,
             "held_out_windows": nv,
             "ridge_grid": list(ridge),
             "ridge_tried": tried,

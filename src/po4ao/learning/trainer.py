@@ -254,7 +254,12 @@ class Trainer:
             torch.set_num_threads(threads)
         try:
             fit = fit_state_linear(
-                runs, self.layout.k, self.delay, levels=self.cfg.nn.linear_path_levels, leak=self.cfg.integrator.leak
+                runs,
+                self.layout.k,
+                self.delay,
+                levels=self.cfg.nn.linear_path_levels,
+                leak=self.cfg.integrator.leak,
+                consume=True,  # the modal runs go as their series are built (~0.2 GB at ghost-like's size)
             )
         except ConfigError as e:
             if since > 0 and e.key == "train_frames":  # too few post-change episodes yet: the next round
