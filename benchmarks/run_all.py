@@ -18,7 +18,7 @@ regenerated at this commit, and makes ``run_all`` exit non-zero.
 
 **Cost.** Every entry of :data:`BENCHMARKS` has a block in RESULTS.md, and its minutes are that
 block's recorded wall time (one, ``free_running``, is twice its block's half: see
-:data:`ESTIMATED`).  The whole set takes **about 450 minutes (7.5 hours)** on the 2-core machine
+:data:`ESTIMATED`).  The whole set takes **about 448 minutes (7.5 hours)** on the 2-core machine
 (the sum of the entries, checked by tests/test_run_all.py).  :data:`CANDIDATES` (24 entries, about
 609 minutes estimated) have never produced a block and are not run by a plain ``run_all``;
 ``--only NAME`` runs one.  ``--only`` selects::
@@ -305,12 +305,12 @@ BENCHMARKS: dict[str, tuple[list[str], float, str]] = {
     ),
     "main_job_cpu_path": (
         _script("studies/main_job.py", "--preset", "cpu-path", "--seed", "6"),
-        11,
+        8,
         "the main job with the cpu-path preset (run it alone: its fits use both cores)",
     ),
     "state_linear_fit_memory": (
         _script("speed/state_linear_fit_memory.py"),
-        1,
+        2,
         "the peak memory of one fit of the state-space law at the ghost-like size (8 100 features), in units "
         "of its Gram matrix",
     ),
