@@ -187,19 +187,16 @@ class WriterCore:
         eps = st.index["episodes"]
         keep = {current, eps[-1]["group"] if eps else None}
 
-        def oldest(stream=None):
+        def oldest():
             for e in eps:
-                if e["group"] not in keep and (stream is None or e.get("stream", "main") == stream):
+                if e["group"] not in keep:
                     return e
             return None
 
         if self.keep > 0:  # per stream: the bridges between episodes do not halve the main episodes kept
             for stream in sorted({e.get("stream", "main") for e in eps}):
-
-                def count():
-                    return sum(1 for e in eps if e.get("stream", "main") == stream)  # noqa: B023
-
-                while count() > self.keep and (e := oldest(stream)) is not None:
+                mine = [e for e in eps if e.get("stream", "main") == stream]
+                for e in [e for e in mine if e["group"] not in keep][: max(0, len(mine) - self.keep)]:
                     st.evict(e["group"])
                     self.evicted += 1
         if self.max_bytes > 0:
