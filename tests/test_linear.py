@@ -130,11 +130,11 @@ def test_fit_errors_name_the_field():
         fit_predictor(runs, history=2, delay=1, ridge=(0.0,))
     assert e.value.key == "ridge"
     with pytest.raises(ConfigError) as e:
-        LinearSpec(get_scenario("tiny"), train_seeds=(0, 1), eval_seed=0).validate()
-    assert e.value.key == "eval_seed"
+        LinearSpec(get_scenario("tiny"), train_seeds=(0, 1), eval_seed=0).validate("linear")
+    assert e.value.key == "linear.eval_seed"
     with pytest.raises(ConfigError) as e:
-        LinearSpec(get_scenario("tiny"), history=0).validate()
-    assert e.value.key == "history"
+        LinearSpec(get_scenario("tiny"), history=0).validate("linear")
+    assert e.value.key == "linear.history"
 
 
 def test_local_predictor_is_one_shared_filter_and_needs_few_frames():
@@ -359,9 +359,9 @@ def test_misregistration_rows_reuse_the_centred_fits(frozen_flow):
     assert shifted["refit_frames"] == 900 and shifted["local_refit_rms_nm"] is not None
     assert centred["local_refit_residual"] == pytest.approx(centred["local_residual"], rel=0.2)
     with pytest.raises(ConfigError, match="misregistration"):
-        LinearSpec(spec.scenario, misregistration=(float("nan"),)).validate()
+        LinearSpec(spec.scenario, misregistration=(float("nan"),)).validate("linear")
     with pytest.raises(ConfigError, match="refit_frames"):
-        LinearSpec(spec.scenario, refit_frames=100).validate()
+        LinearSpec(spec.scenario, refit_frames=100).validate("linear")
 
 
 def test_local_only_runs_below_the_mimo_fits_minimum(capsys):

@@ -112,58 +112,60 @@ class LinearSpec:
     misregistration: tuple = ()
     refit_frames: int = 0
 
-    def validate(self, key: str = "") -> None:
-        """Raise :class:`ConfigError` naming the field of an inconsistent spec (prefixed by ``key``)."""
+    def validate(self, key: str) -> None:
+        """Raise :class:`ConfigError` naming the field of an inconsistent spec.
 
-        def k(name: str) -> str:
-            return f"{key}.{name}" if key else name
-
+        Parameters
+        ----------
+        key : str
+            The spec's dotted prefix: :func:`run_linear` passes ``"linear"`` (errors name
+            ``linear.eval_seed``, ``linear.history``, ...: the field of the ``po4ao linear`` flag).
+        """
         seeds = tuple(int(s) for s in self.train_seeds)
         check(
             bool(seeds) and len(set(seeds)) == len(seeds),
-            k("train_seeds"),
+            f"{key}.train_seeds",
             f"must be distinct seeds, at least one, got {self.train_seeds}",
         )
         check(
             self.eval_seed not in seeds,
-            k("eval_seed"),
+            f"{key}.eval_seed",
             f"{self.eval_seed} is a training seed ({seeds}): the comparison must be on held-out turbulence",
         )
-        check(self.tune_seed != self.eval_seed, k("tune_seed"), f"must differ from eval_seed ({self.eval_seed})")
+        check(self.tune_seed != self.eval_seed, f"{key}.tune_seed", f"must differ from eval_seed ({self.eval_seed})")
         for name in ("history", "train_frames", "frames", "scan_frames"):
             v = getattr(self, name)
-            check(
-                as_int(v, k(name), f"must be an int >= 1, got {v!r}") >= 1, k(name), f"must be an int >= 1, got {v!r}"
-            )
+            msg = f"must be an int >= 1, got {v!r}"
+            check(as_int(v, f"{key}.{name}", msg) >= 1, f"{key}.{name}", msg)
         check(
             self.train_frames // len(seeds) >= 2,
-            k("train_frames"),
+            f"{key}.train_frames",
             f"{self.train_frames} frames over {len(seeds)} seeds is too few",
         )
         if self.delay is not None:
             msg = f"must be None (measured) or an int >= 1, got {self.delay!r}"
-            check(as_int(self.delay, k("delay"), msg) >= 1, k("delay"), msg)
-        check(0 < self.leak <= 1, k("leak"), f"must be in (0, 1], got {self.leak}")
+            check(as_int(self.delay, f"{key}.delay", msg) >= 1, f"{key}.delay", msg)
+        check(0 < self.leak <= 1, f"{key}.leak", f"must be in (0, 1], got {self.leak}")
         if self.local_radius is not None:
             msg = f"must be None or an int >= 0, got {self.local_radius!r}"
-            check(as_int(self.local_radius, k("local_radius"), msg) >= 0, k("local_radius"), msg)
+            check(as_int(self.local_radius, f"{key}.local_radius", msg) >= 0, f"{key}.local_radius", msg)
         msg = f"must be an int >= 0, got {self.refit_frames!r}"
-        check(as_int(self.refit_frames, k("refit_frames"), msg) >= 0, k("refit_frames"), msg)
+        check(as_int(self.refit_frames, f"{key}.refit_frames", msg) >= 0, f"{key}.refit_frames", msg)
         check(
             not self.refit_frames or (self.local_radius is not None and bool(self.misregistration)),
-            k("refit_frames"),
+            f"{key}.refit_frames",
             "re-fits the local predictor at each shift: needs local_radius and misregistration",
         )
         check(
             self.mimo or self.local_radius is not None,
-            k("mimo"),
+            f"{key}.mimo",
             "without the MIMO predictor, local_radius must be given (nothing to fit)",
         )
-        check(self.noise_sigma >= 0, k("noise_sigma"), f"must be >= 0, got {self.noise_sigma}")
+        check(self.noise_sigma >= 0, f"{key}.noise_sigma", f"must be >= 0, got {self.noise_sigma}")
         for v in self.misregistration:
             check(
                 not isinstance(v, bool) and isinstance(v, (int, float)) and math.isfinite(v) and abs(v) <= 2,
-                k("misregistration"),
+                f"{key}.misregistration",
                 f"shifts are fractions of the actuator pitch within ±2, got {v!r}",
             )
 
@@ -254,7 +256,7 @@ def run_linear(spec: LinearSpec, log=None, progress=None) -> dict:
     """
     from ..backends import make_plant
 
-    spec.validate()
+    spec.validate("linear")
     say = log or (lambda s: None)
     bar = progress or (lambda total, desc: None)
     sc, t_all = spec.scenario, time.perf_counter()
@@ -262,7 +264,7 @@ def run_linear(spec: LinearSpec, log=None, progress=None) -> dict:
     n_modes = int(getattr(plant, "n_modes", None) or plant.grid.n_modes_available)
     if spec.misregistration and not callable(getattr(plant, "set_misregistration", None)):
         raise ConfigError(
-            "misregistration", f"the {spec.backend!r} backend cannot move its DM (no set_misregistration)"
+            "linear.misregistration", f"the {spec.backend!r} backend cannot move its DM (no set_misregistration)"
         )
 
     t0 = time.perf_counter()

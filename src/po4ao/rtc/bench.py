@@ -111,23 +111,6 @@ class Bench:
         return int(self.mask.sum())
 
 
-def _array(path: Path, key: str, bench: str) -> np.ndarray:
-    if not path.exists():
-        raise ConfigError(key, f"file {path} not found (bench file {bench})")
-    if path.suffix.lower() in (".fits", ".fit", ".fts"):
-        try:
-            from astropy.io import fits
-        except ImportError as e:
-            raise ConfigError(
-                key, f"{path} is FITS: reading it needs astropy (pip install astropy), or save the array as .npy"
-            ) from e
-        return np.asarray(fits.getdata(path))
-    try:
-        return np.load(path, allow_pickle=False)
-    except Exception as e:
-        raise ConfigError(key, f"cannot read {path} as .npy: {e}") from e
-
-
 @dataclass
 class _Streams:
     """``[streams]`` of a bench file (typed; see the module docstring)."""
@@ -201,6 +184,51 @@ class _Format:
 _SECTIONS = {"streams": _Streams, "grid": _Grid, "format": _Format}
 
 
+def _array(path: Path, key: str) -> np.ndarray:
+    """The array of file ``path`` (``.npy``, or FITS with astropy); :class:`ConfigError` for ``key`` if unreadable."""
+    check(path.exists(), key, f"file {path} not found")
+    if path.suffix.lower() in (".fits", ".fit", ".fts"):
+        try:
+            from astropy.io import fits
+        except ImportError as e:
+            raise ConfigError(
+                key, f"{path} is FITS: reading it needs astropy (pip install astropy), or save the array as .npy"
+            ) from e
+        try:
+            return np.asarray(fits.getdata(path))
+        except Exception as e:
+            raise ConfigError(key, f"cannot read {path} as FITS: {e}") from e
+    try:
+        return np.load(path, allow_pickle=False)
+    except Exception as e:
+        raise ConfigError(key, f"cannot read {path} as .npy: {e}") from e
+
+
+def _grid_arrays(gr: _Grid, base: Path) -> tuple[np.ndarray, np.ndarray | None]:
+    """``grid.mask`` and ``grid.modes`` of ``[grid]`` ``gr`` read (relative to ``base``) and checked."""
+    mask = _array(base / gr.mask, "grid.mask")
+    check(
+        mask.ndim == 2 and mask.shape[0] == mask.shape[1] and bool(mask.any()),
+        "grid.mask",
+        f"{gr.mask}: expected a square (n_act, n_act) mask with valid actuators, got shape {mask.shape}",
+    )
+    mask = mask.astype(bool)
+    if not gr.modes:
+        return mask, None
+    modes = _array(base / gr.modes, "grid.modes")
+    try:
+        modes = modes.astype(np.float64)
+    except (TypeError, ValueError) as e:  # an array that is not numbers
+        raise ConfigError("grid.modes", f"{gr.modes}: expected numbers, got {modes.dtype} ({e})") from e
+    n_valid = int(mask.sum())
+    check(
+        modes.ndim == 2 and modes.shape[0] == n_valid,
+        "grid.modes",
+        f"{gr.modes}: expected (n_valid={n_valid}, n_modes), got shape {modes.shape}",
+    )
+    return mask, modes
+
+
 def load_bench(path: str | os.PathLike) -> Bench:
     """Read and validate a bench file.
 
@@ -212,7 +240,9 @@ def load_bench(path: str | os.PathLike) -> Bench:
     FileNotFoundError
         No such bench file.
     ConfigError
-        A missing or invalid key (the message names it and the file).
+        A file that is not UTF-8 TOML, a missing, unknown or invalid key, or a ``grid.mask`` or
+        ``grid.modes`` array that cannot be read or has the wrong shape (the message names the
+        dotted key and the file).
     """
     p = Path(path)
     if not p.is_file():
@@ -221,6 +251,9 @@ def load_bench(path: str | os.PathLike) -> Bench:
         d = tomllib.loads(p.read_text())
     except tomllib.TOMLDecodeError as e:
         raise ConfigError("bench", f"{p} is not valid TOML: {e}") from e
+    except UnicodeDecodeError as e:
+        raise ConfigError("bench", f"{p} is not UTF-8 text ({e})") from e
+    base = p.parent
     try:
         sec = {}
         for name, v in d.items():
@@ -236,26 +269,10 @@ def load_bench(path: str | os.PathLike) -> Bench:
                 check(not required or f.name in data, f"{name}.{f.name}", "required")
             sec[name] = from_dict(cls, data, prefix=name)
             validate(sec[name], name)
+        st, gr, fm = sec["streams"], sec["grid"], sec["format"]
+        mask, modes = _grid_arrays(gr, base)
     except ConfigError as e:
         raise ConfigError(e.key, f"{e.message} (bench file {p})") from None
-    st, gr, fm = sec["streams"], sec["grid"], sec["format"]
-    base = p.parent
-    mask = _array(base / gr.mask, "grid.mask", str(p))
-    if mask.ndim != 2 or mask.shape[0] != mask.shape[1] or not mask.any():
-        raise ConfigError(
-            "grid.mask",
-            f"{gr.mask}: expected a square (n_act, n_act) mask with valid actuators, got shape {mask.shape}"
-            f" (bench file {p})",
-        )
-    mask = mask.astype(bool)
-    modes = None
-    if gr.modes:
-        modes = _array(base / gr.modes, "grid.modes", str(p)).astype(np.float64)
-        if modes.ndim != 2 or modes.shape[0] != int(mask.sum()):
-            raise ConfigError(
-                "grid.modes",
-                f"{gr.modes}: expected (n_valid={int(mask.sum())}, n_modes), got shape {modes.shape} (bench file {p})",
-            )
     directory = st.directory or None
     if directory is not None and not os.path.isabs(directory):
         directory = str(base / directory)
