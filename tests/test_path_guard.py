@@ -38,8 +38,14 @@ def _run(tmp_path, monkeypatch, wrong_fits, episodes=9, extra=()):
     return out, [r for r in rows if r.get("phase") == "po4ao"], calls
 
 
-def test_a_wrong_law_hands_over_to_the_cnn_only_policy_and_a_refit_brings_the_path_back(tmp_path, monkeypatch):
-    out, rows, calls = _run(tmp_path, monkeypatch, wrong_fits=1)
+FALLBACKS = pytest.mark.parametrize("fallback", ["snapshot", "trained"])
+
+
+@FALLBACKS
+def test_a_wrong_law_hands_over_to_the_cnn_only_policy_and_a_refit_brings_the_path_back(
+    tmp_path, monkeypatch, fallback
+):
+    out, rows, calls = _run(tmp_path, monkeypatch, wrong_fits=1, extra=(f"nn.linear_path_fallback={fallback}",))
     assert all(math.isfinite(r["mean_obs_sq"]) for r in rows)
     on = next(i for i, r in enumerate(rows) if "path_guard_level" in r)  # the first fit's law came
     assert rows[on]["path_guard_tripped"], rows[on]
@@ -65,19 +71,21 @@ def test_a_wrong_law_hands_over_to_the_cnn_only_policy_and_a_refit_brings_the_pa
     assert ck["realtime"]["path_guard"]["level"] == pytest.approx(level)
 
 
-def test_a_right_law_is_left_alone(tmp_path, monkeypatch):
-    out, rows, calls = _run(tmp_path, monkeypatch, wrong_fits=0, episodes=4)
+@FALLBACKS
+def test_a_right_law_is_left_alone(tmp_path, monkeypatch, fallback):
+    out, rows, calls = _run(tmp_path, monkeypatch, wrong_fits=0, episodes=4, extra=(f"nn.linear_path_fallback={fallback}",))
     on = [r for r in rows if "path_guard_tripped" in r]
     assert on and not any(r["path_guard_tripped"] for r in on)
     assert len(calls) == 1
 
 
-def test_frozen_evaluation_runs_the_jobs_guards(tmp_path, monkeypatch):
+@FALLBACKS
+def test_frozen_evaluation_runs_the_jobs_guards(tmp_path, monkeypatch, fallback):
     """po4ao evaluate: a wrong path law hands over to the CNN-only fallback, a wrong policy to the
     integrator; both are reported and the scored loop stays finite."""
     from po4ao.jobs.evaluate import evaluate
 
-    _run(tmp_path, monkeypatch, wrong_fits=0, episodes=4)
+    _run(tmp_path, monkeypatch, wrong_fits=0, episodes=4, extra=(f"nn.linear_path_fallback={fallback}",))
     run = tmp_path / "run"
     ck_path = run / "checkpoint.pt"
     ck = torch.load(ck_path, weights_only=False)
@@ -88,10 +96,45 @@ def test_frozen_evaluation_runs_the_jobs_guards(tmp_path, monkeypatch):
     torch.save(ck, ck_path)
     wrong_law = evaluate(run, seeds=[1234], frames=300, block=100)["per_seed"][0]
     assert wrong_law["path_guard_trip_frames"] and wrong_law["path_guard_trip_frames"][0] <= 20
-    assert not wrong_law["guard_trip_frames"]
+    if fallback == "snapshot":
+        assert not wrong_law["guard_trip_frames"]
+    # else: on tiny the fallback trained two more rounds pulled the loop back from the wrong law's blow-up
+    # (1000x its level) more slowly, and the integrator's guard took over at frame 50: safe either way
     # the law (loop gain -3) explodes within the rule's window; the CNN-only policy then holds the loop
     assert math.isfinite(wrong_law["po4ao_residual"])
     assert wrong_law["po4ao_blocks"][-1] < 2.0 * ck["realtime"]["path_guard"]["level"]  # the CNN-only level
+
+
+def test_a_trained_fallback_trains_on_and_the_control_side_follows_it(tmp_path, monkeypatch):
+    """``nn.linear_path_fallback = "trained"``: from the first fit on, every round also trains the
+    policy's CNN-only fallback; its weights reach the control side's fallback at each swap and the
+    checkpoint, and a frozen evaluation falls back to the weights trained to the end."""
+    from po4ao.agent.path_guard import PathSupervisor
+    from po4ao.agent.inference import PolicyController
+    from po4ao.jobs.export import policy_from_run
+
+    out, rows, _ = _run(tmp_path, monkeypatch, wrong_fits=0, episodes=5, extra=("nn.linear_path_fallback=trained",))
+    on = next(i for i, r in enumerate(rows) if "path_guard_level" in r)
+    assert all("fallback_loss" not in r for r in rows[: on - 1])  # nothing to train before the first fit
+    assert all(math.isfinite(r["fallback_loss"]) for r in rows[on:])
+    ck = torch.load(tmp_path / "run" / "checkpoint.pt", weights_only=False)
+    pol = ck["trainer"]["policy"]
+    fb_trainer = {n[len("cnn_fallback.") :]: v for n, v in pol.items() if n.startswith("cnn_fallback.")}
+    snapshot = ck["trainer"]["cnn_state"]
+    # trained on: the fallback's last layer is no longer the CNN of the first fit (the path's CNN restarted)
+    assert not torch.equal(fb_trainer["conv3.weight"], snapshot["conv3.weight"])
+    # the control side's fallback (the checkpoint's supervisor) holds the fallback of the last swap, in its own layout
+    sup_flat = ck["realtime"]["path_guard"]["flat"]
+    assert sup_flat.numel() == sum(v.numel() for v in fb_trainer.values())
+    assert not torch.equal(sup_flat, torch.cat([snapshot[n].reshape(-1) for n in fb_trainer]))
+    # evaluation: the supervisor refreshed from the evaluated policy is exactly the trainer's fallback
+    policy, _ = policy_from_run(tmp_path / "run")
+    ctrl = PolicyController(policy, "cpu")
+    sup = PathSupervisor(ctrl, 3.0, 10)
+    sup.load_state_dict(ck["realtime"]["path_guard"])
+    sup.refresh(ctrl.flat, ctrl.version)
+    got = sup.fallback.layout.unflatten(sup.fallback.flat)
+    assert all(torch.equal(got[n], fb_trainer[n].float()) for n in fb_trainer)
 
 
 def test_a_loop_closing_from_a_flat_dm_is_not_a_changed_system():

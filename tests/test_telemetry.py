@@ -471,13 +471,15 @@ def test_a_user_plant_on_its_own_clock_is_recorded_through_po4ao_run(tmp_path):
         assert e["frames"] == T
         if not e.get("dropped_frames"):
             assert r.read(e, "obs_sq")[:, 0].astype(np.float64).mean() == pytest.approx(row["mean_obs_sq"], rel=1e-6)
-    # the integrator's frames between episodes (the bridge keeping the loop closed while po4ao trains) and after
-    # the last one (the hold until the job ends) are the "bridge" stream: with them every frame of the loop is there
+    # the integrator's frames before the first episode (from the end of the integrator reference), between
+    # episodes (the bridge keeping the loop closed while po4ao trains) and after the last one (the hold until the
+    # job ends) are the "bridge" stream: with them every frame of PO4AO's loop is there
     bridges = r.episodes(stream="bridge")
-    assert [b["label"] for b in bridges] == ["training"] * 3 + ["end of training"]
-    assert [b["episode"] for b in bridges] == [0, 1, 2, 3]
+    assert [b["label"] for b in bridges] == ["before training"] + ["training"] * 3 + ["end of training"]
+    assert [b["episode"] for b in bridges] == [-1, 0, 1, 2, 3]
     seq = sorted(main + bridges, key=lambda e: e["first_frame"])
-    assert [e.get("stream") for e in seq] == ["main", "bridge"] * 3 + ["bridge"]
+    assert [e.get("stream") for e in seq] == ["bridge"] + ["main", "bridge"] * 3 + ["bridge"]
+    assert seq[0]["first_frame"] == 0  # the agent's loop starts with the hold
     for a, b in zip(seq, seq[1:]):
         assert b["first_frame"] == a["first_frame"] + a.get("frames_run", a["frames"]), (a, b)
     for b in bridges:

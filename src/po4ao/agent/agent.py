@@ -290,6 +290,25 @@ class PO4AOAgent(WarmupSchedule, AgentCheckpoint):
             bridge.stop(raise_error=raise_error)
             self._info.update(bridge.stats())
 
+    def hold_loop(self, label: str) -> None:
+        """Keep a free-running plant's loop closed from now until this agent's next episode (a no-op otherwise).
+
+        The agent's integrator (:meth:`_bridge`) runs on the agent's own loop, so the next
+        episode starts from its state and fresh frames; :meth:`_control_episode` stops it right
+        before that episode's first frame.  Its frames are recorded as a ``bridge`` episode named
+        ``label`` when telemetry is on, numbered after the main episode it follows (-1 before the
+        first).  Used by the main job between the integrator reference and the first episode.
+        """
+        self._end_bridge()
+        bridge = self._bridge()
+        if bridge.enabled and self.telemetry is not None:  # numbered after the main episode it follows (-1: none)
+            bridge.record(self.telemetry, self.episode - 1, label, self.bridge_capacity())
+        self._live_bridge = bridge.start()
+
+    def end_hold(self, raise_error: bool = True) -> None:
+        """Stop the integrator that keeps the loop closed since :meth:`hold_loop` or the last episode (if any)."""
+        self._end_bridge(raise_error=raise_error)
+
     def bridge_capacity(self) -> int:
         """Frames of a bridge that telemetry records at most: 100 episodes' worth (a training round or a
         checkpoint takes far less; a longer bridge's ``frames_run`` still counts all of it)."""
@@ -373,7 +392,7 @@ class PO4AOAgent(WarmupSchedule, AgentCheckpoint):
             )
             return
         if self.path_guard is not None:
-            self._info.update(self.path_guard.on_swap(self._cand, self.episode))
+            self._info.update(self.path_guard.on_swap(self._cand, self.episode, int(v)))
         self.controller.load_flat(self._cand, v)
         self.swaps["accepted"] += 1
         self._info["swapped_to"] = int(v)

@@ -8,7 +8,11 @@ the CNN-only policy holds; benchmarks/RESULTS.md).  The supervisor keeps what ho
 
 * when a swap brings the path's **first** fit, the weights it replaces (the CNN-only policy,
   trained up to then) are kept as the fallback, with their own level: the mean ‖o‖² of the
-  last episode they controlled;
+  last episode they controlled.  With ``nn.linear_path_fallback = "trained"`` the policy holds
+  that CNN as :attr:`~po4ao.learning.models.Policy.cnn_fallback`, the trainer keeps training
+  it, and every swap brings its newest weights (:meth:`PathSupervisor.refresh`): a snapshot
+  taken 30 episodes into a 50-episode run held a DM shifted 120 µm far worse than the same
+  CNN trained to the end (docs/notes/2026-12-25-trained-fallback.md);
 * every frame the path is on, a :class:`~po4ao.agent.safety.DivergenceGuard` with that level
   and ``realtime.path_guard_factor`` (its fast rule, over ``realtime.path_guard_frames``
   frames, and its slow rule over as many) hands control to the CNN-only fallback;
@@ -80,11 +84,31 @@ class PathSupervisor:
     def tripped(self) -> bool:
         return self.guard is not None and self.guard.tripped
 
+    @property
+    def trained(self) -> bool:
+        """Whether the fallback is the policy's own CNN-only fallback trained on beside it
+        (``nn.linear_path_fallback = "trained"``: :attr:`Policy.cnn_fallback`), refreshed at every swap."""
+        return getattr(self.controller.policy, "cnn_fallback", None) is not None
+
+    def _fallback_flat(self, flat: torch.Tensor) -> torch.Tensor:
+        """The fallback's weights in a flat vector of the controller's layout (its own layout's vector)."""
+        if not self.trained:
+            return flat.clone()
+        return flat[self.controller.policy.fallback_slice(self.layout)].clone()
+
+    def refresh(self, flat: torch.Tensor, version: int) -> None:
+        """With a trained fallback, take its weights from ``flat`` (the controller's layout); else nothing."""
+        if self.trained and self.fallback is not None:
+            self.fallback.load_flat(self._fallback_flat(flat), version)
+            self.fallback_version = int(version)
+
     def _make_fallback(self, flat: torch.Tensor, version: int) -> None:
+        """The fallback controller from ``flat``, a vector of its own layout (:meth:`_fallback_flat`)."""
         from .inference import PolicyController
 
         c = self.controller
-        fb = PolicyController(c.policy, c.device, compile="none", cuda_graph=False)
+        template = c.policy.cnn_fallback if self.trained else c.policy
+        fb = PolicyController(template, c.device, compile="none", cuda_graph=False)
         fb.load_flat(flat.clone(), version)
         self.fallback, self.fallback_version = fb, int(version)
         self.guard = DivergenceGuard(
@@ -101,9 +125,11 @@ class PathSupervisor:
             settle_growth=True,
         )
 
-    def on_swap(self, new_flat: torch.Tensor, episode: int) -> dict:
-        """Call before the controller loads ``new_flat``; returns events for the episode row."""
+    def on_swap(self, new_flat: torch.Tensor, episode: int, version: int | None = None) -> dict:
+        """Call before the controller loads ``new_flat`` (of ``version``); returns events for the episode row."""
         old, new = lin_fits(self.layout, self.controller.flat), lin_fits(self.layout, new_flat)
+        if version is not None:
+            self.refresh(new_flat, version)  # a trained fallback follows the policy's (no-op for a snapshot)
         if new < old and self.fallback is not None:
             # the trainer took the path off after the change: the CNN-only policy, learning on, controls
             # (the divergence guard still watches it; this supervisor's level is the old system's)
@@ -122,7 +148,10 @@ class PathSupervisor:
                 )
                 return {}
             self.level = level
-            self._make_fallback(self.controller.flat, self.controller.version)
+            if self.trained:  # the policy's CNN-only fallback: at the first fit, the CNN that controlled so far
+                self._make_fallback(self._fallback_flat(new_flat), self.controller.version if version is None else version)
+            else:
+                self._make_fallback(self.controller.flat, self.controller.version)
             self.log(
                 f"episode {episode}: the linear path is on; the CNN-only policy (version "
                 f"{self.fallback_version}, mean |o|^2 {level:.4g}) takes over if the mean |o|^2 over "

@@ -147,6 +147,7 @@ def guarded_policy(pc, policy, gain: float, reference: float, path_state: dict |
     if path_state and "flat" in path_state and not path_state.get("path_off") and rt.path_guard_factor > 0:
         sup = PathSupervisor(ctrl, rt.path_guard_factor, rt.path_guard_frames, settle=rt.guard_settle)
         sup.load_state_dict(path_state)
+        sup.refresh(ctrl.flat, ctrl.version)  # a trained fallback: as trained as the policy evaluated
         sup.guard.rearm()  # judged afresh on the new system
         ctrl, guards["path_guard"] = sup.wrap(ctrl), sup.guard
     if rt.guard and math.isfinite(reference) and reference > 0:

@@ -66,6 +66,7 @@ def policy_from_run(run_dir: str | Path) -> tuple[Policy, dict]:
         arx=arx,
         linear_path=lin,
         linear_path_command=lin and nn_cfg.linear_path_levels > 0,
+        cnn_fallback=lin and any(n.startswith("cnn_fallback.") for n in sd),
     )
     if lin and "lin_fits" not in sd:  # a checkpoint of before the path supervisor: fits not counted
         sd = {**sd, "lin_fits": torch.tensor(float(bool(sd["lin_weight"].abs().max() > 0)))}

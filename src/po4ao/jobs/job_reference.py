@@ -117,6 +117,8 @@ class ReferenceSteps:
                     agent.reset()
             elif not self.replayed and not resumed:
                 agent.reset()  # a live bench moved on meanwhile: PO4AO's history starts from its frame of now
+            # a bench's loop stays closed until PO4AO's first episode (a no-op on a plant that waits)
+            agent.hold_loop("before training")
             if bar is not None:
                 bar.close()
             if not closed:
@@ -127,7 +129,9 @@ class ReferenceSteps:
                 )
             ref["key"] = key
             atomic_write_text(rd.path / "integrator.json", json.dumps(ref))
-        self.end_hold()
+        else:  # the cached reference: the gain scan's hold hands over to the agent's
+            self.end_hold()
+            agent.hold_loop("before training")
         self.ref = ref
 
     def end_hold(self, raise_error: bool = True) -> None:

@@ -489,6 +489,8 @@ class MainJob(ReferenceSteps, RecordSteps):
     def release(self, error: BaseException | None = None) -> None:
         """The bench's DM in ``safety.dm_on_exit`` through PO4AO's plant, however the job ended (``error``: how)."""
         self.end_hold(raise_error=False)  # nothing writes the DM after its safe state
+        if self.agent is not None:
+            self.agent.end_hold(raise_error=False)
         if self.frozen:  # what the job froze is collectable again (a process may run many jobs)
             import gc
 

@@ -241,6 +241,12 @@ class NNConfig:
     increments (:mod:`po4ao.control.state_linear`), so the path also reads the DM command
     v_{t-1} (which the replay buffers then record too: memory as for the observations).
     At most ``k - d + 2``; 0: increments only."""
+    linear_path_fallback: str = "snapshot"
+    """With ``linear_path``: the CNN-only policy that the path supervisor hands control to
+    (:mod:`po4ao.agent.path_guard`).  ``"snapshot"``: the policy as it was before the path's
+    first fit; ``"trained"``: that policy trained on beside the path's policy, one step on the
+    same windows after each of its policy steps (about 1.8x the policy steps' time once the
+    path is on), so that the fallback is as trained as the run."""
     linear_path_fit_threads: int = 0
     """Torch CPU threads of each linear-path fit (its Gram products and Choleskys dominate
     the training time of a run that refits); 0: the run's own.  Applied in ``sync`` mode only,
@@ -297,6 +303,16 @@ class NNConfig:
             self.linear_path_levels == 0 or self.linear_path_fit_episodes > 0,
             f"{key}.linear_path_levels",
             "needs nn.linear_path = true and nn.linear_path_fit_episodes > 0 (the levels come from the fit)",
+        )
+        check(
+            self.linear_path_fallback in ("snapshot", "trained"),
+            f"{key}.linear_path_fallback",
+            f"must be 'snapshot' or 'trained', got {self.linear_path_fallback!r}",
+        )
+        check(
+            self.linear_path or self.linear_path_fallback == "snapshot",
+            f"{key}.linear_path_fallback",
+            "'trained' needs nn.linear_path = true",
         )
         check(
             self.linear_path_fit_threads >= 0,

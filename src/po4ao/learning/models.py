@@ -152,6 +152,13 @@ class Policy(_Scaled):
     linear_path_command : bool
         The linear path also reads the DM command v_{t-1} (``forward(state, command)``;
         ``W`` gets one more block of ``m`` rows): the law with pseudo-open-loop levels.
+    cnn_fallback : bool
+        With ``linear_path``: also hold :attr:`cnn_fallback`, a CNN-only policy of the same
+        size (no path) that the trainer keeps training beside the path's policy, so that the
+        path supervisor's fallback (:mod:`po4ao.agent.path_guard`) is a policy trained to the
+        end rather than the snapshot of before the first fit.  It is the module's last
+        submodule, so its weights are the tail of the flat vector (:meth:`fallback_slice`);
+        :meth:`forward` never reads it.
     """
 
     norm_exempt = ("lin_weight",)
@@ -173,10 +180,13 @@ class Policy(_Scaled):
         arx: bool = False,
         linear_path: bool = False,
         linear_path_command: bool = False,
+        cnn_fallback: bool = False,
     ):
         super().__init__(mask, k)
         if linear_path_command and not linear_path:
             raise ValueError("linear_path_command needs linear_path")
+        if cnn_fallback and not linear_path:
+            raise ValueError("cnn_fallback needs linear_path")
         self.lin_command = bool(linear_path_command)
         if head not in ("tanh", "clamp"):
             raise ValueError(f"head={head!r}: must be 'tanh' or 'clamp'")
@@ -232,7 +242,32 @@ class Policy(_Scaled):
             nn.init.zeros_(self.conv3.bias)
         else:
             self.skip = None
+        self.cnn_fallback = None
+        if cnn_fallback:  # registered last: its state is the tail of the state dict (fallback_slice)
+            self.cnn_fallback = Policy(mask, k, projector, filters, bound, skip_gain, leaky_slope, head)
         self.to(memory_format=_CL)
+
+    def set_scales(self, obs_scale: float, act_scale: float) -> None:
+        """Fix the normalisation (RMS of warm-up observations and actions per valid actuator); the fallback's too."""
+        super().set_scales(obs_scale, act_scale)
+        if self.cnn_fallback is not None:
+            self.cnn_fallback.set_scales(obs_scale, act_scale)
+
+    def cnn_state(self) -> dict:
+        """The CNN-only part of this policy as :attr:`cnn_fallback`'s state dict (copies; no path)."""
+        sd = self.state_dict()
+        return {n: sd[n].detach().clone() for n in self.cnn_fallback.state_dict()}
+
+    def fallback_slice(self, layout) -> slice:
+        """Where :attr:`cnn_fallback`'s weights lie in a flat vector of this policy's ``layout``.
+
+        ``layout``: :class:`po4ao.agent.slot.FlatLayout` of this policy; the slice's entries
+        are the fallback's own flat vector (the order of its state dict).
+        """
+        first = next(i for i, n in enumerate(layout.names) if n.startswith("cnn_fallback."))
+        if not all(n.startswith("cnn_fallback.") for n in layout.names[first:]):
+            raise RuntimeError("cnn_fallback's state is not the tail of the policy's flat vector")
+        return slice(layout.offsets[first], layout.numel)
 
     def forward(self, state: torch.Tensor, command: torch.Tensor | None = None) -> torch.Tensor:
         """Action a_t ``(..., H, W)`` for states ``(..., 2k+1, H, W)``.

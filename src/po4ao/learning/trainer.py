@@ -93,6 +93,7 @@ class Trainer:
                 arx=nn_cfg.modal_arx,
                 linear_path=nn_cfg.linear_path,
                 linear_path_command=nn_cfg.linear_path_levels > 0,
+                cnn_fallback=nn_cfg.linear_path_fallback == "trained",
             ).to(self.device)
         if self.policy.lin_weight is not None and not nn_cfg.linear_path_trainable:
             self.policy.lin_weight.requires_grad_(False)
@@ -100,6 +101,7 @@ class Trainer:
         self.mask = mask
         self.opt_dynamics = torch.optim.Adam(self.dynamics.parameters(), lr=cfg.training.lr_dynamics)
         self.opt_policy = self._policy_optimiser()
+        self.opt_fallback: torch.optim.Optimizer | None = None  # the CNN-only fallback's, from the first fit
         self.generator = torch.Generator().manual_seed(seed + 104729)
         self.n_valid = float(mask.sum())
         self.steps = {"dynamics": 0, "policy": 0}
@@ -129,8 +131,29 @@ class Trainer:
             )
 
     def _policy_optimiser(self) -> torch.optim.Optimizer:
-        params = [p for p in self.policy.parameters() if p.requires_grad]  # a fixed linear path stays out
+        # a fixed linear path stays out, and the CNN-only fallback has its own (:meth:`fallback_step`)
+        params = [p for n, p in self.policy.named_parameters() if p.requires_grad and not n.startswith("cnn_fallback.")]
         return torch.optim.Adam(params, lr=self.cfg.training.lr_policy)
+
+    def _fallback_optimiser(self) -> torch.optim.Optimizer:
+        """Adam for the CNN-only fallback, continuing the policy optimiser's moments of the same weights:
+        the fallback trains on as the CNN would have without the path (a fresh Adam's first steps are
+        lr-sized whatever the gradient, a jolt to a trained policy)."""
+        pol = self.policy
+        opt = torch.optim.Adam(pol.cnn_fallback.parameters(), lr=self.policy_lr(self.rounds))
+        main = dict(pol.named_parameters())
+        for n, p in pol.cnn_fallback.named_parameters():
+            st = self.opt_policy.state.get(main[n])
+            if st:
+                opt.state[p] = {k: v.detach().clone() if torch.is_tensor(v) else v for k, v in st.items()}
+        return opt
+
+    @property
+    def fallback_training(self) -> bool:
+        """Whether the rounds train the CNN-only fallback: ``nn.linear_path_fallback = "trained"``
+        and the path's law in the policy (its first fit done, not taken off after a change)."""
+        pol = self.policy
+        return pol.cnn_fallback is not None and self.opt_fallback is not None and float(pol.lin_fits) > 0
 
     def _autocast(self):
         """bfloat16 autocast for ``precision="bf16"``, else nothing."""
@@ -178,8 +201,9 @@ class Trainer:
         reset = self.reset_path_after_change(data)
         fit = self.fit_linear_path(data)
         lr = self.policy_lr(self.rounds)
-        for g in self.opt_policy.param_groups:
-            g["lr"] = lr
+        for opt in (self.opt_policy, self.opt_fallback):
+            for g in opt.param_groups if opt is not None else ():
+                g["lr"] = lr
         out = self.train_round(data, t.dynamics_steps, t.policy_steps, should_stop)
         self.rounds += 1
         if fit is not None:
@@ -205,7 +229,11 @@ class Trainer:
             return None
         if last is not None and last.get("fit_from", 0) >= since:
             return None  # refit already on the changed system
-        pol.load_state_dict(self.cnn_state)
+        state = dict(self.cnn_state)
+        if pol.cnn_fallback is not None:  # the CNN trained on to here, not the snapshot of the first fit
+            for n, v in pol.cnn_fallback.state_dict().items():
+                state[n] = state["cnn_fallback." + n] = v.detach().clone()
+        pol.load_state_dict(state)
         self.opt_policy = self._policy_optimiser()
         self.path_reset_from = since
         return since
@@ -270,6 +298,11 @@ class Trainer:
                 torch.set_num_threads(before)
         if self.cnn_state is None:  # the CNN-only policy the supervisor falls back to, kept to learn on
             self.cnn_state = {k: v.detach().clone() for k, v in pol.state_dict().items()}
+        if pol.cnn_fallback is not None and float(pol.lin_fits) == 0:
+            # the CNN controls alone up to here (the first fit, or a refit after a change): it becomes the
+            # fallback, which trains on beside the path's policy from now on
+            pol.cnn_fallback.load_state_dict(pol.cnn_state())
+            self.opt_fallback = self._fallback_optimiser()
         with torch.no_grad():
             pol.lin_weight.copy_(fit.weight.to(pol.lin_weight.device))
             pol.conv3.weight.zero_()
@@ -327,7 +360,9 @@ class Trainer:
         self.steps["dynamics"] += 1
         return float(loss.detach())
 
-    def rollout_loss(self, states: torch.Tensor, commands: torch.Tensor | None = None) -> torch.Tensor:
+    def rollout_loss(
+        self, states: torch.Tensor, commands: torch.Tensor | None = None, policy: Policy | None = None
+    ) -> torch.Tensor:
         """Negative H-step model return from ``states`` (B, 2k+1, H, W), normalised per actuator.
 
         Loss = mean over the batch of Σ_h (‖ô_{h+1}‖² + α‖a_h‖²) / (n_valid obs_scale²).
@@ -337,19 +372,24 @@ class Trainer:
 
         With ``self.fast_rollout`` (default) and the stock networks, the shared-state modes
         (``mean``, ``member0``) run :meth:`_rollout_loss_split`: the same function, equal
-        within float rounding; otherwise :meth:`rollout_loss_reference`.
+        within float rounding; otherwise :meth:`rollout_loss_reference`.  ``policy``: the policy
+        rolled out (default :attr:`policy`; the trainer's CNN-only fallback too).
         """
-        if self.fast_rollout and self._split_applies(states, commands):
-            return self._rollout_loss_split(states, commands)
-        return self.rollout_loss_reference(states, commands)
+        policy = self.policy if policy is None else policy
+        if self.fast_rollout and self._split_applies(states, commands, policy):
+            return self._rollout_loss_split(states, commands, policy)
+        return self.rollout_loss_reference(states, commands, policy)
 
-    def rollout_loss_reference(self, states: torch.Tensor, commands: torch.Tensor | None = None) -> torch.Tensor:
+    def rollout_loss_reference(
+        self, states: torch.Tensor, commands: torch.Tensor | None = None, policy: Policy | None = None
+    ) -> torch.Tensor:
         """:meth:`rollout_loss` as written: the state is shifted and both networks re-evaluated per step."""
+        policy = self.policy if policy is None else policy
         cfg = self.cfg
         alpha, mode = cfg.rl.reward_alpha, cfg.nn.rollout
         m = self.dynamics.members
         s, v = states, None
-        if getattr(self.policy, "lin_command", False):
+        if getattr(policy, "lin_command", False):
             if commands is None:
                 raise ValueError(
                     "the policy's linear path reads the DM command: rollout_loss(states, commands) "
@@ -363,9 +403,9 @@ class Trainer:
         total = s.new_zeros(())
         for _ in range(cfg.mdp.horizon):
             if v is None:
-                a = self.policy(s)
+                a = policy(s)
             else:
-                a = self.policy(s, v)
+                a = policy(s, v)
                 v = leak * v + a
             pred = self.dynamics(s, a)  # (B, M, H, W)
             if mode == "members":
@@ -378,10 +418,12 @@ class Trainer:
         return total / (self.n_valid * self.dynamics.obs_scale**2)
 
     # ------------------------------------------------------- split rollout
-    def _split_applies(self, states: torch.Tensor, commands: torch.Tensor | None = None) -> bool:
+    def _split_applies(
+        self, states: torch.Tensor, commands: torch.Tensor | None = None, policy: Policy | None = None
+    ) -> bool:
         """The split rollout needs the stock networks, a shared state and H <= k + 1 (and the
         DM commands for a linear path that reads them)."""
-        pol, dyn = self.policy, self.dynamics
+        pol, dyn = self.policy if policy is None else policy, self.dynamics
         return (
             type(pol) is Policy
             and type(dyn) is EnsembleDynamics
@@ -413,7 +455,9 @@ class Trainer:
         k = self.layout.k
         return torch.cat([w[:, k + 1 - h : k + 1], w[:, 2 * k + 1 - h : 2 * k + 1]], dim=1)
 
-    def _rollout_loss_split(self, states: torch.Tensor, commands: torch.Tensor | None = None) -> torch.Tensor:
+    def _rollout_loss_split(
+        self, states: torch.Tensor, commands: torch.Tensor | None = None, policy: Policy | None = None
+    ) -> torch.Tensor:
         """:meth:`rollout_loss_reference` for a shared state, with the first layers split by channel.
 
         Both first convolutions are linear in their input channels, and the channels of s_h
@@ -434,7 +478,7 @@ class Trainer:
         """
         cfg = self.cfg
         alpha, mode, horizon = cfg.rl.reward_alpha, cfg.nn.rollout, cfg.mdp.horizon
-        pol, dyn = self.policy, self.dynamics
+        pol, dyn = self.policy if policy is None else policy, self.dynamics
         k, cl = self.layout.k, torch.channels_last
         f_p, f_d = pol.conv1.out_channels, dyn.conv1.out_channels
         obs_scale, act_scale = dyn.obs_scale, dyn.act_scale
@@ -501,19 +545,26 @@ class Trainer:
 
         ``commands``: v_{t-1} per state, for a policy that reads the DM command.
         """
+        return self._step(self.policy, self.opt_policy, states, commands, "policy")
+
+    def fallback_step(self, states: torch.Tensor) -> float:
+        """One Adam step of the CNN-only fallback (:attr:`Policy.cnn_fallback`) on the same rollout loss."""
+        return self._step(self.policy.cnn_fallback, self.opt_fallback, states, None, "fallback")
+
+    def _step(self, policy, opt, states, commands, count: str) -> float:
         states = states.to(self.device)
         commands = None if commands is None else commands.to(self.device)
         self.dynamics.requires_grad_(False)
         try:
             with self._autocast():
-                loss = _full(self.rollout_loss(states, commands))
-            self.opt_policy.zero_grad(set_to_none=True)
+                loss = _full(self.rollout_loss(states, commands, policy=policy))
+            opt.zero_grad(set_to_none=True)
             loss.backward()
         finally:
             self.dynamics.requires_grad_(True)
-        self._clip(self.policy.parameters())
-        self.opt_policy.step()
-        self.steps["policy"] += 1
+        self._clip(policy.parameters())
+        opt.step()
+        self.steps[count] = self.steps.get(count, 0) + 1
         return float(loss.detach())
 
     def train_round(self, data, n_dynamics: int, n_policy: int, should_stop=None) -> dict:
@@ -523,7 +574,8 @@ class Trainer:
         """
         bs = self.cfg.training.batch_size
         t0 = time.perf_counter()
-        d_losses, p_losses = [], []
+        d_losses, p_losses, f_losses = [], [], []
+        fallback = self.fallback_training
         for _ in range(n_dynamics):
             if should_stop is not None and should_stop():
                 break
@@ -535,6 +587,8 @@ class Trainer:
             batch = data.sample(bs, self.generator)
             reads = getattr(self.policy, "lin_command", False)
             p_losses.append(self.policy_step(batch.states, batch.commands if reads else None))
+            if fallback:  # on the same windows: the main policy's batches stay what they were
+                f_losses.append(self.fallback_step(batch.states))
         t2 = time.perf_counter()
         return {
             "dynamics_loss": sum(d_losses) / len(d_losses) if d_losses else None,
@@ -544,6 +598,7 @@ class Trainer:
             "train_s": t2 - t0,
             "dynamics_steps": len(d_losses),
             "policy_steps": len(p_losses),
+            **({"fallback_loss": sum(f_losses) / len(f_losses)} if f_losses else {}),
         }
 
     # ------------------------------------------------------------- checkpoints
@@ -559,6 +614,7 @@ class Trainer:
             "linear_fit": self.linear_fit,
             "cnn_state": self.cnn_state,
             "path_reset_from": self.path_reset_from,
+            "opt_fallback": None if self.opt_fallback is None else self.opt_fallback.state_dict(),
         }
 
     def load_state_dict(self, d: dict) -> None:
@@ -572,3 +628,7 @@ class Trainer:
         self.linear_fit = d.get("linear_fit")
         self.cnn_state = d.get("cnn_state")
         self.path_reset_from = int(d.get("path_reset_from", 0))
+        self.opt_fallback = None
+        if d.get("opt_fallback") is not None and self.policy.cnn_fallback is not None:
+            self.opt_fallback = self._fallback_optimiser()
+            self.opt_fallback.load_state_dict(d["opt_fallback"])
