@@ -119,6 +119,28 @@ def test_a_training_step_on_the_gpu_matches_the_cpu(no_tf32):
     assert all(p.device.type == torch.device(DEV).type for p in tr.policy.parameters())
 
 
+def test_the_guard_on_the_gpu_trips_where_the_cpus_does():
+    """DivergenceGuard's device-side rules (no host synchronisation per frame) against its CPU ones:
+    the fast rule and the min-gain rule, through a settle, a trip, a rearm and a second trip."""
+    from po4ao.agent.safety import DivergenceGuard
+
+    g = torch.Generator().manual_seed(3)
+    vals = torch.cat([torch.full((30,), 9.0), 0.5 + 0.05 * torch.rand(300, generator=g), torch.full((150,), 0.97)])
+    vals = torch.cat([vals, vals[30:], torch.full((20,), 40.0)])
+    kw = dict(factor=10.0, frames=50, fast_factor=20.0, fast_frames=10, settle=30, min_gain=1.2, min_gain_frames=100)
+    trips = []
+    for dev in ("cpu", DEV):
+        gd = DivergenceGuard(1.0, device=dev, **kw)
+        for t, v in enumerate(vals.tolist(), 1):
+            if t == 481:
+                gd.sync()
+                gd.rearm()
+            gd.frame_hook(t, torch.full((1, 1), v**0.5, device=dev))
+        gd.sync()
+        trips.append(list(gd.trips))
+    assert trips[0] == trips[1] and len(trips[0]) == 2, trips
+
+
 def test_the_simulator_on_the_gpu_matches_the_cpu(no_tf32):
     sc = get_scenario("tiny", ["atmosphere.screens=periodic"])
     a, b = AOSystem(sc, kernel="torch"), AOSystem(sc, device=DEV, kernel="torch" if not CUDA else "auto")

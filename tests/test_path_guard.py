@@ -7,6 +7,7 @@ import math
 import pytest
 import torch
 
+from po4ao.config import ConfigError
 from po4ao.control import state_linear
 from po4ao.sim.scenarios import get_scenario
 
@@ -73,7 +74,9 @@ def test_a_wrong_law_hands_over_to_the_cnn_only_policy_and_a_refit_brings_the_pa
 
 @FALLBACKS
 def test_a_right_law_is_left_alone(tmp_path, monkeypatch, fallback):
-    out, rows, calls = _run(tmp_path, monkeypatch, wrong_fits=0, episodes=4, extra=(f"nn.linear_path_fallback={fallback}",))
+    out, rows, calls = _run(
+        tmp_path, monkeypatch, wrong_fits=0, episodes=4, extra=(f"nn.linear_path_fallback={fallback}",)
+    )
     on = [r for r in rows if "path_guard_tripped" in r]
     assert on and not any(r["path_guard_tripped"] for r in on)
     assert len(calls) == 1
@@ -92,6 +95,15 @@ def test_frozen_evaluation_runs_the_jobs_guards(tmp_path, monkeypatch, fallback)
     assert ck["realtime"]["path_guard"]["flat"] is not None
     ok = evaluate(run, seeds=[1234], frames=300, block=100)
     assert ok["per_seed"][0]["guard_trip_frames"] == [] and ok["per_seed"][0]["path_guard_trip_frames"] == []
+    if fallback == "snapshot":  # the guards' settings for one evaluation (po4ao evaluate --guard)
+        floor = ["realtime.guard_min_gain=1000", "realtime.guard_min_gain_frames=50"]
+        hard = evaluate(run, seeds=[1234], frames=300, block=100, guard=floor)
+        assert hard["guard_overrides"] == floor
+        trips = hard["per_seed"][0]["guard_trip_frames"]
+        assert trips and trips[0] <= 50 + 50  # a gain of 1000 is out of reach: the first full window trips
+        with pytest.raises(ConfigError, match="realtime.guard"):
+            evaluate(run, seeds=[1234], frames=300, block=100, guard=["rl.episodes=3"])
+        assert "guard_overrides" not in ok
     ck["trainer"]["policy"]["lin_weight"] *= -2.0  # the law turned wrong after the run
     torch.save(ck, ck_path)
     wrong_law = evaluate(run, seeds=[1234], frames=300, block=100)["per_seed"][0]
@@ -109,8 +121,8 @@ def test_a_trained_fallback_trains_on_and_the_control_side_follows_it(tmp_path, 
     """``nn.linear_path_fallback = "trained"``: from the first fit on, every round also trains the
     policy's CNN-only fallback; its weights reach the control side's fallback at each swap and the
     checkpoint, and a frozen evaluation falls back to the weights trained to the end."""
-    from po4ao.agent.path_guard import PathSupervisor
     from po4ao.agent.inference import PolicyController
+    from po4ao.agent.path_guard import PathSupervisor
     from po4ao.jobs.export import policy_from_run
 
     out, rows, _ = _run(tmp_path, monkeypatch, wrong_fits=0, episodes=5, extra=("nn.linear_path_fallback=trained",))

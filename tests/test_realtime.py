@@ -313,6 +313,50 @@ def test_guard_fast_rule_nan_and_rearm():
         DivergenceGuard(1.0, fast_factor=3.0, fast_frames=0)
 
 
+def test_guard_min_gain_rule_trips_when_the_policy_is_no_better_than_the_integrator():
+    """``min_gain``: the mean ‖o‖² over the last ``min_gain_frames`` frames above ``reference / min_gain``
+    trips (the policy's gain over the integrator fell below it); the window starts after ``settle``
+    and at each rearm, and a non-finite frame counts as over."""
+    g = DivergenceGuard(1.0, factor=10.0, frames=50, settle=20, min_gain=1.25, min_gain_frames=100)
+    _feed(g, [5.0] * 20, t0=1)  # the loop closing after a reset: not judged
+    _feed(g, [0.5] * 300, t0=21)  # gain 2: never trips
+    assert not g.tripped
+    _feed(g, [0.95] * 200, t0=321)  # gain 1.05 < 1.25 from frame 321 on
+    # window mean = 0.5 + 0.45 j / 100 after j frames at 0.95: > 0.8 from j = 67 (frame 387)
+    assert g.trips == [387]
+    assert "mean over 100 frames > 1 / 1.25" in g.describe()
+    g.rearm()
+    _feed(g, [0.95] * 99, t0=521)
+    assert g.trips == [387] and not g.tripped  # a new policy is judged on a full window of its own
+    _feed(g, [0.95], t0=620)
+    assert g.trips == [387, 620]
+    long = DivergenceGuard(1.0, settle=0, min_gain=1.25, min_gain_frames=3)
+    _feed(long, [0.1, float("nan")], t0=1)
+    assert not long.tripped
+    _feed(long, [0.1], t0=3)
+    assert long.trips == [3]  # the NaN in the full window
+    off = DivergenceGuard(1.0, settle=0)
+    _feed(off, [0.99] * 2000, t0=1)
+    assert not off.tripped and off.gain_threshold == math.inf
+    with pytest.raises(ValueError, match="min_gain"):
+        DivergenceGuard(1.0, min_gain=-1)
+    with pytest.raises(ConfigError, match="realtime.guard_min_gain"):
+        get_preset("cpu", ["realtime.guard_min_gain=-0.5"])
+
+
+def test_guard_min_gain_rule_in_the_agent():
+    """In the agent the rule judges each policy episode (the guard re-arms at each swap): a reference
+    so low that no policy reaches the gain trips at the first full window, and the row says so."""
+    po = _po(warmup=2, episodes=1, **{"realtime.guard_min_gain": 1.5, "realtime.guard_min_gain_frames": 30})
+    agent = _agent(po)
+    agent.set_guard_reference(1e-9)
+    rows = agent.run(episodes=3)
+    settle = po.realtime.guard_settle
+    start = 2 * 60  # the policy episode's first loop frame is start + 1
+    assert rows[2]["guard_trip_frames"] == [max(start, settle) + 30]
+    assert "mean over 30 frames > 1e-09 / 1.5" in agent.guard.describe()
+
+
 # ------------------------------------------------------------------- latency, pacing
 def test_latency_recorder_and_pacer():
     sc = get_scenario("tiny")

@@ -175,6 +175,8 @@ class PO4AOAgent(WarmupSchedule, AgentCheckpoint):
                 fast_factor=fast,
                 fast_frames=rt.guard_fast_frames,
                 settle=rt.guard_settle,
+                min_gain=rt.guard_min_gain,
+                min_gain_frames=rt.guard_min_gain_frames,
             )
         self.path_guard = (
             PathSupervisor(

@@ -12,7 +12,7 @@ the CNN-only policy holds; benchmarks/RESULTS.md).  The supervisor keeps what ho
   that CNN as :attr:`~po4ao.learning.models.Policy.cnn_fallback`, the trainer keeps training
   it, and every swap brings its newest weights (:meth:`PathSupervisor.refresh`): a snapshot
   taken 30 episodes into a 50-episode run held a DM shifted 120 µm far worse than the same
-  CNN trained to the end (docs/notes/2026-12-25-trained-fallback.md);
+  CNN trained to the end (docs/notes/2026-12-25-gain-floor.md);
 * every frame the path is on, a :class:`~po4ao.agent.safety.DivergenceGuard` with that level
   and ``realtime.path_guard_factor`` (its fast rule, over ``realtime.path_guard_frames``
   frames, and its slow rule over as many) hands control to the CNN-only fallback;
@@ -149,7 +149,9 @@ class PathSupervisor:
                 return {}
             self.level = level
             if self.trained:  # the policy's CNN-only fallback: at the first fit, the CNN that controlled so far
-                self._make_fallback(self._fallback_flat(new_flat), self.controller.version if version is None else version)
+                self._make_fallback(
+                    self._fallback_flat(new_flat), self.controller.version if version is None else version
+                )
             else:
                 self._make_fallback(self.controller.flat, self.controller.version)
             self.log(

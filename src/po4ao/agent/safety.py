@@ -55,6 +55,13 @@ class DivergenceGuard:
     ``factor`` x the run's first ‖o‖² (the open-loop level the loop closes from), so a law that
     explodes from a reset trips within ``frames`` frames while a loop that closes does not.
 
+    A third rule, ``min_gain`` (0: off), judges the controller's *value*, not a divergence: it
+    trips when the mean ‖o‖² over the last ``min_gain_frames`` frames (after ``settle``) exceeds
+    ``reference / min_gain``, i.e. when the policy's gain over the integrator's level has fallen
+    below ``min_gain``.  Under a DM misregistration a policy whose ‖o‖² is only about the
+    integrator's was measured *worse* than the integrator in true residual (modes the shifted
+    DM makes and the WFS barely sees), which the other two rules cannot see.
+
     Use :meth:`frame_hook` as (part of) the loop's ``frame_hook``.  On the CPU the test
     is a Python scalar comparison per frame; on other devices it stays on the device
     (no host synchronisation) and the controller blends actions with ``torch.where``.
@@ -77,8 +84,14 @@ class DivergenceGuard:
         fast_frames: int = 10,
         settle: int = 0,
         settle_growth: bool = False,
+        min_gain: float = 0.0,
+        min_gain_frames: int = 500,
     ):
         self.reference = float(reference)
+        self.min_gain = float(min_gain)
+        self.min_gain_frames = int(min_gain_frames)
+        if self.min_gain < 0 or self.min_gain_frames < 1:
+            raise ValueError(f"min_gain must be >= 0 and min_gain_frames >= 1, got {min_gain}, {min_gain_frames}")
         self.settle_growth = bool(settle_growth)
         self._start_sq = math.inf  # ‖o‖² of the first frame after the last reset (settle_growth)
         self._last_t = None
@@ -98,12 +111,18 @@ class DivergenceGuard:
         self.tripped = False
         self._win = [0.0] * self.fast_frames  # the last fast_frames values of ‖o‖² (ring)
         self._n_win = 0  # frames seen since the last rearm
+        self._gwin = [0.0] * (self.min_gain_frames if self.min_gain > 0 else 0)  # min_gain's ring
+        self._gsum = 0.0  # its running sum (recomputed once per pass round the ring: no drift)
+        self._n_g = 0
         if not self.on_cpu:
             self._run_t = torch.zeros((), dtype=torch.int64, device=self.device)
             self._tripped_t = torch.zeros((), dtype=torch.bool, device=self.device)
             self._trip_frame_t = torch.full((), -1, dtype=torch.int64, device=self.device)
             self._win_t = torch.zeros(self.fast_frames, dtype=torch.float32, device=self.device)
             self._n_win_t = torch.zeros((), dtype=torch.int64, device=self.device)
+            if self.min_gain > 0:
+                self._gwin_t = torch.zeros(self.min_gain_frames, dtype=torch.float64, device=self.device)
+                self._n_g_t = torch.zeros((), dtype=torch.int64, device=self.device)
 
     @property
     def threshold(self) -> float:
@@ -115,11 +134,18 @@ class DivergenceGuard:
         """Mean ‖o‖² level of the fast rule (inf when it is off)."""
         return self.fast_factor * self.reference if self.fast_factor > 0 else math.inf
 
+    @property
+    def gain_threshold(self) -> float:
+        """Mean ‖o‖² level of the ``min_gain`` rule (inf when it is off)."""
+        return self.reference / self.min_gain if self.min_gain > 0 else math.inf
+
     def describe(self) -> str:
         """The rules in words (for log lines)."""
         s = f"|o|^2 > {self.factor:g} x {self.reference:.4g} for {self.frames} frames"
         if self.fast_factor > 0:
             s += f", or its mean over {self.fast_frames} frames > {self.fast_factor:g} x {self.reference:.4g}"
+        if self.min_gain > 0:
+            s += f", or its mean over {self.min_gain_frames} frames > {self.reference:.4g} / {self.min_gain:g}"
         return s
 
     def set_reference(self, reference: float) -> None:
@@ -149,6 +175,16 @@ class DivergenceGuard:
                 self._n_win += 1
                 if self._n_win >= self.fast_frames:
                     trip = trip or sum(self._win) > self.fast_frames * self.fast_threshold
+            if self.min_gain > 0 and t > self.settle:
+                n, i = self.min_gain_frames, self._n_g % self.min_gain_frames
+                v = sq if finite else math.inf
+                self._gsum += v - self._gwin[i]
+                self._gwin[i] = v
+                self._n_g += 1
+                if i == n - 1:
+                    self._gsum = math.fsum(self._gwin)
+                if self._n_g >= n:
+                    trip = trip or not self._gsum <= n * self.gain_threshold
             if trip and not self.tripped:
                 self.tripped = True
                 self.trips.append(t)
@@ -169,6 +205,11 @@ class DivergenceGuard:
                 trip = trip | (
                     (self._n_win_t >= self.fast_frames) & (self._win_t.sum() > self.fast_frames * self.fast_threshold)
                 )
+            if self.min_gain > 0 and t > self.settle:
+                self._gwin_t[t % self.min_gain_frames] = torch.where(bad, torch.inf, sq.double())
+                self._n_g_t.add_(1)
+                n = self.min_gain_frames
+                trip = trip | ((self._n_g_t >= n) & ~(self._gwin_t.sum() <= n * self.gain_threshold))
             newly = trip & ~self._tripped_t
             self._trip_frame_t.masked_fill_(newly, t)
             self._tripped_t |= trip
@@ -200,9 +241,14 @@ class DivergenceGuard:
         self.tripped = False
         self._run = 0
         self._n_win = 0
+        self._n_g, self._gsum = 0, 0.0
+        self._gwin = [0.0] * len(self._gwin)
         if not self.on_cpu:
             self._run_t.zero_()
             self._n_win_t.zero_()
+            if self.min_gain > 0:
+                self._n_g_t.zero_()
+                self._gwin_t.zero_()
             self._tripped_t.zero_()
             self._trip_frame_t.fill_(-1)
 

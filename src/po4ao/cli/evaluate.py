@@ -21,6 +21,7 @@ def cmd_evaluate(args) -> int:
         log=lambda m: print(m, file=sys.stderr),
         handover=args.handover,
         misregistration=args.misregistration,
+        guard=args.guard,
     )
 
     def f(v, fmt=".3g"):
@@ -74,6 +75,14 @@ def add_parser(sub, bench) -> None:
         metavar="PITCH",
         help="shift the DM along x by this fraction of the actuator pitch after calibration, for "
         "both controllers (a DM that drifted after training; default 0)",
+    )
+    p.add_argument(
+        "--guard",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="a guard setting for this evaluation only (realtime.guard*, realtime.path_guard*), e.g. "
+        "realtime.guard_min_gain=1.1; repeatable, recorded in the result",
     )
     p.add_argument("--train", action="store_true", help="keep learning from the checkpoint (default: frozen)")
     p.add_argument("--threads", type=nonneg_int, default=1, help="torch CPU threads (default 1; 0 = torch default)")

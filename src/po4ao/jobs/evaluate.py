@@ -159,6 +159,8 @@ def guarded_policy(pc, policy, gain: float, reference: float, path_state: dict |
             fast_factor=rt.guard_fast_factor,
             fast_frames=rt.guard_fast_frames,
             settle=rt.guard_settle,
+            min_gain=rt.guard_min_gain,
+            min_gain_frames=rt.guard_min_gain_frames,
         )
         ctrl, guards["guard"] = GuardedController(ctrl, IntegratorController(gain), g), g
     hooks = [guards[k].frame_hook for k in ("guard", "path_guard") if k in guards]
@@ -291,8 +293,13 @@ def evaluate(
     handover: int = 0,
     misregistration: float = 0.0,
     plant=None,
+    guard: list[str] | tuple = (),
 ) -> dict:
     """Evaluate a run directory's final policy on ``seeds`` (see the module docstring).
+
+    ``guard``: ``realtime.KEY=VALUE`` overrides of the guards' settings (the keys
+    ``realtime.guard*`` and ``realtime.path_guard*``) for this evaluation only, e.g.
+    ``["realtime.guard_min_gain=1.1"]``; recorded in the result (``guard_overrides``).
 
     ``misregistration`` shifts the DM along x by this fraction of the actuator pitch after the
     plant's (centred) calibration, for the integrator and the policy alike: a DM that drifted
@@ -313,11 +320,32 @@ def evaluate(
     log = log or (lambda m: None)
     handover = _check_handover(handover)
     rd, cfg = open_run(run_dir)
+    guard = list(guard or ())
+    if guard:
+        cfg = _with_guard(cfg, guard)
     rd.lock("po4ao evaluate")
     try:
-        return _evaluate_locked(rd, cfg, run_dir, seeds, frames, block, train, log, handover, misregistration, plant)
+        out = _evaluate_locked(rd, cfg, run_dir, seeds, frames, block, train, log, handover, misregistration, plant)
+        return {**out, "guard_overrides": guard} if guard else out
     finally:
         rd.unlock()
+
+
+def _with_guard(cfg, overrides: list[str]):
+    """``cfg`` with the guard overrides applied to ``cfg.po4ao`` (only ``realtime.guard*`` and ``realtime.path_guard*``)."""
+    import dataclasses
+
+    from ..config import ConfigError, apply_overrides
+
+    for item in overrides:
+        key = item.split("=", 1)[0].strip()
+        if "=" not in item or not key.startswith(("realtime.guard", "realtime.path_guard")):
+            raise ConfigError(
+                key or item, f"--guard {item!r}: expected realtime.guard*=VALUE or realtime.path_guard*=VALUE"
+            )
+    po = apply_overrides(cfg.po4ao, overrides)
+    po.realtime.validate("realtime")
+    return dataclasses.replace(cfg, po4ao=po)
 
 
 def result_name(mode: str, seeds, frames: int, handover: int = 0, shift: float = 0.0) -> str:

@@ -10,6 +10,7 @@ section is :class:`po4ao.telemetry.config.TelemetryConfig`.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Literal
 
@@ -103,6 +104,15 @@ class RealtimeConfig:
     the job's steps (after the gain scan while PO4AO's agent is built; after the last episode
     until the DM's safe state), and refill the history with fresh frames before the next policy
     episode.  False leaves the DM frozen on its last command meanwhile."""
+    guard_min_gain: float = 1.1
+    """A third rule of the guard, on the policy's value (0: off): it trips when the mean ‖o‖² over
+    the last ``guard_min_gain_frames`` frames exceeds the integrator's level divided by this, i.e.
+    when PO4AO's gain over the integrator has fallen below it (:class:`po4ao.agent.safety.DivergenceGuard`).
+    With the DM shifted 120 µm after training, frozen policies at about the integrator's ‖o‖² (gain
+    0.91-1.06) were 9-33 % *worse* than the integrator in true residual, and the other rules did not
+    trip (docs/notes/2026-12-25-gain-floor.md)."""
+    guard_min_gain_frames: int = 500
+    """Window of ``guard_min_gain`` (frames, after ``guard_settle``): long, as it judges value, not a divergence."""
     guard_follow: bool = False
     """Let the guard's level follow the system: after a trip, the fallback integrator's own mean
     ‖o‖² on the episode's remaining frames (after ``guard_settle`` frames, when at least as many
@@ -197,6 +207,12 @@ class RealtimeConfig:
             "must be 0 (off) or > 1",
         )
         check(self.guard_fast_frames >= 1, f"{key}.guard_fast_frames", "must be >= 1")
+        check(
+            math.isfinite(self.guard_min_gain) and self.guard_min_gain >= 0,
+            f"{key}.guard_min_gain",
+            f"must be 0 (off) or > 0, got {self.guard_min_gain}",
+        )
+        check(self.guard_min_gain_frames >= 1, f"{key}.guard_min_gain_frames", "must be >= 1")
         check(
             self.guard_free_fast_factor == 0 or self.guard_free_fast_factor > 1,
             f"{key}.guard_free_fast_factor",
