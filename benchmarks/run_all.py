@@ -19,8 +19,8 @@ regenerated at this commit, and makes ``run_all`` exit non-zero.
 **Cost.** Every entry of :data:`BENCHMARKS` has a block in RESULTS.md, and its minutes are that
 block's recorded wall time (one, ``free_running``, is twice its block's half: see
 :data:`ESTIMATED`).  The whole set takes **about 448 minutes (7.5 hours)** on the 2-core machine
-(the sum of the entries, checked by tests/test_run_all.py).  :data:`CANDIDATES` (24 entries, about
-609 minutes estimated) have never produced a block and are not run by a plain ``run_all``;
+(the sum of the entries, checked by tests/test_run_all.py).  :data:`CANDIDATES` (26 entries, about
+642 minutes estimated) have never produced a block and are not run by a plain ``run_all``;
 ``--only NAME`` runs one.  ``--only`` selects::
 
     python benchmarks/run_all.py --list
@@ -361,6 +361,18 @@ BENCHMARKS: dict[str, tuple[list[str], float, str]] = {
 # measured entries it resembles), never run by a plain ``run_all``.  ``--only NAME`` runs one and appends
 # its block; then it moves to BENCHMARKS with the block's wall time (tests/test_run_all.py checks both).
 CANDIDATES: dict[str, tuple[list[str], float, str]] = {
+    "soak_700hz_spin": (
+        _script("speed/soak.py", "--frames", "200000", "--hz", "700", "--spin-us", "1400"),
+        6,
+        "200 000 frames at 700 Hz with the reader busy-polling 1.4 ms: whether this machine holds a rate "
+        "above 500 Hz (late frames, unapplied commands, guard trips; run it alone)",
+    ),
+    "gain_floor": (
+        _script("studies/gain_floor.py"),
+        27,
+        "the guard's gain floor with the DM shifted 0/80/120 µm after training: cpu, training seeds 4/5/6, "
+        "held-out 3006/3007, frozen, with the floor off and at 1.1",
+    ),
     "turbulence_cost": (
         _script("speed/turbulence_cost.py", "--cascade"),
         3,
