@@ -636,11 +636,45 @@ def _mode(cmd: list[str]) -> str:
 
 # Entries whose JSON line gives front-table rows (studies/heldout_seeds.py's, plain preset); the other records'
 # rows are transcribed and stay as they are when their entry is re-measured (marked so).
-FRONT_FROM_JSON = {"heldout_seeds", "cascade_seeds"}
+FRONT_FROM_JSON = {"heldout_seeds", "cascade_seeds", "gain_floor"}
+
+
+def _gain_floor_rows(values: dict) -> list[dict]:
+    """studies/gain_floor.py's rows: per shift (> 0), `cpu` frozen with the gain floor on, and at 120 µm off."""
+    rows, out = values.get("rows") or [], []
+    for shift in sorted({r["shift_pitch"] for r in rows}):
+        for arm in ("on", "off"):
+            sel = [r for r in rows if r["shift_pitch"] == shift and r["arm"] == arm]
+            if not sel or shift == 0 or (arm == "off" and shift < 0.4):
+                continue
+            ratio = [r["ratio"] for r in sel]
+            m = sum(ratio) / len(ratio)
+            sd = math.sqrt(sum((x - m) ** 2 for x in ratio) / (len(ratio) - 1)) if len(ratio) > 1 else 0.0
+            nm = [r["po4ao_nm"] for r in sel]
+            worse = sum(r["po4ao_nm"] > r["integrator_nm"] for r in sel)
+            g = sel[0]["min_gain"]
+            out.append(
+                {
+                    "scenario": f"misregistration {shift * 300:.0f} µm, +1",
+                    "controller": "PO4AO `cpu`"
+                    + (f" (gain floor {g:g}, the default)" if arm == "on" else ", gain floor off"),
+                    "training": None,
+                    "frozen": [m, sd],
+                    "nm": f"{min(nm):.1f}-{max(nm):.1f} ({worse} of {len(sel)} worse than the integrator)",
+                    "integrator_nm": f"{min(r['integrator_nm'] for r in sel):.1f}-"
+                    f"{max(r['integrator_nm'] for r in sel):.1f}",
+                    "seeds": f"{'/'.join(sorted({str(r['training_seed']) for r in sel}))} / "
+                    f"{'/'.join(sorted({str(r['seed']) for r in sel}))}",
+                    "link": "../docs/notes/2026-12-25-gain-floor.md",
+                }
+            )
+    return out
 
 
 def _front_rows(name: str, values: dict | None) -> list[dict]:
     """Front-table rows of a measured entry's JSON line (heldout_seeds' three-seed tables), else none."""
+    if name == "gain_floor":
+        return _gain_floor_rows(values or {})
     if (
         name not in FRONT_FROM_JSON
         or not values
@@ -721,6 +755,7 @@ SCENARIOS = [
     "OOPAO pyramid +1",
     "misregistration 80 µm, +0",
     "misregistration 80 µm, +1",
+    "misregistration 120 µm, +1",
     "ghost-like-vibration +1",
     "ghost-cascade +1",
     "tiny +1",
