@@ -284,6 +284,7 @@ def test_guard_fast_rule_trips_when_the_window_mean_crosses_its_level():
     # mean of the last 10 frames = (10 + 3j) / 10 after j frames at 4: > 3 from j = 7 (frame 106)
     assert g.trips == [106] and g.tripped
     assert "mean over 10 frames > 3 x 1" in g.describe()
+    assert g.explain(106) == "mean |o|^2 over 10 frames > 3 x 1" and slow_only.reasons == {}
 
 
 def test_guard_fast_rule_lets_the_loop_close_after_a_reset():
@@ -325,6 +326,7 @@ def test_guard_min_gain_rule_trips_when_the_policy_is_no_better_than_the_integra
     # window mean = 0.5 + 0.45 j / 100 after j frames at 0.95: > 0.8 from j = 67 (frame 387)
     assert g.trips == [387]
     assert "mean over 100 frames > 1 / 1.25" in g.describe()
+    assert g.explain(387).startswith("gain floor: mean |o|^2 over 100 frames > 1 / 1.25")
     g.rearm()
     _feed(g, [0.95] * 99, t0=521)
     assert g.trips == [387] and not g.tripped  # a new policy is judged on a full window of its own

@@ -487,7 +487,7 @@ class PO4AOAgent(WarmupSchedule, AgentCheckpoint):
                     f"more than {self.rt.guard_late_fraction:.0%} of the bench's frames late over "
                     f"{self.rt.guard_late_window} frames: po4ao does not keep up"
                     if info.get("guard_late_trip") == new[0]
-                    else self.guard.describe()
+                    else self.guard.explain(new[0])
                 )
                 self.log(
                     f"episode {self.episode}: divergence guard tripped at frame {new[0]} "

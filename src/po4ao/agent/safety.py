@@ -72,6 +72,9 @@ class DivergenceGuard:
         The fallback is active (CPU; see :meth:`is_tripped` for any device).
     trips : list of int
         Loop frame counts at which the guard tripped.
+    reasons : dict
+        Which rule tripped at each of ``trips`` (``"slow"``, ``"fast"``, ``"gain floor"``, or the
+        caller's reason of :meth:`trip`); known on the CPU only.
     """
 
     def __init__(
@@ -107,6 +110,7 @@ class DivergenceGuard:
         self.device = torch.device(device)
         self.on_cpu = self.device.type == "cpu"
         self.trips: list[int] = []
+        self.reasons: dict[int, str] = {}
         self._run = 0
         self.tripped = False
         self._win = [0.0] * self.fast_frames  # the last fast_frames values of ‖o‖² (ring)
@@ -169,12 +173,12 @@ class DivergenceGuard:
                 self._run += 1
             else:
                 self._run = 0
-            trip = self._run >= self.frames
+            why = "slow" if self._run >= self.frames else None
             if fast:
                 self._win[self._n_win % self.fast_frames] = sq if finite else math.inf
                 self._n_win += 1
-                if self._n_win >= self.fast_frames:
-                    trip = trip or sum(self._win) > self.fast_frames * self.fast_threshold
+                if self._n_win >= self.fast_frames and sum(self._win) > self.fast_frames * self.fast_threshold:
+                    why = why or "fast"
             if self.min_gain > 0 and t > self.settle:
                 n, i = self.min_gain_frames, self._n_g % self.min_gain_frames
                 v = sq if finite else math.inf
@@ -183,11 +187,12 @@ class DivergenceGuard:
                 self._n_g += 1
                 if i == n - 1:
                     self._gsum = math.fsum(self._gwin)
-                if self._n_g >= n:
-                    trip = trip or not self._gsum <= n * self.gain_threshold
-            if trip and not self.tripped:
+                if self._n_g >= n and not self._gsum <= n * self.gain_threshold:
+                    why = why or "gain floor"
+            if why is not None and not self.tripped:
                 self.tripped = True
                 self.trips.append(t)
+                self.reasons[t] = why
         else:
             sq = torch.sum(obs * obs)
             bad = ~torch.isfinite(sq)
@@ -214,12 +219,29 @@ class DivergenceGuard:
             self._trip_frame_t.masked_fill_(newly, t)
             self._tripped_t |= trip
 
-    def trip(self, t: int) -> None:
+    def explain(self, t: int) -> str:
+        """The rule that tripped at frame ``t``, in words (every rule where it is not known: a device guard)."""
+        why = self.reasons.get(t)
+        ref = f"{self.reference:.4g}"
+        if why == "slow":
+            return f"|o|^2 > {self.factor:g} x {ref} for {self.frames} frames"
+        if why == "fast":
+            return f"mean |o|^2 over {self.fast_frames} frames > {self.fast_factor:g} x {ref}"
+        if why == "gain floor":
+            return (
+                f"gain floor: mean |o|^2 over {self.min_gain_frames} frames > {ref} / {self.min_gain:g}, "
+                f"PO4AO's gain over the integrator below {self.min_gain:g}"
+            )
+        return why or self.describe()
+
+    def trip(self, t: int, reason: str | None = None) -> None:
         """Hand control to the fallback now, at loop frame ``t``, for a reason of the caller's (a late loop)."""
         if self.on_cpu:
             if not self.tripped:
                 self.tripped = True
                 self.trips.append(t)
+                if reason:
+                    self.reasons[t] = reason
         else:
             self._trip_frame_t.masked_fill_(~self._tripped_t, t)
             self._tripped_t.fill_(True)
