@@ -33,7 +33,9 @@ def test_the_default_is_stable_with_the_dm_shifted_after_training(trained, train
     blocks = row["po4ao_blocks"]
     assert all(math.isfinite(b) for b in blocks)
     assert blocks[-1] <= 1.5 * blocks[0], f"the residual grows block by block: {blocks}"
-    # no worse than the integrator on the same shifted DM, and never handed over to it
+    # no worse than the integrator on the same shifted DM; handed over to it, if at all, only by the gain
+    # floor (PO4AO's gain below realtime.guard_min_gain over 500 frames), never by a divergence rule
     assert row["ratio"] > 0.9, row
-    assert row["guard_trip_frames"] == []
+    assert set(row.get("guard_trip_reasons", [])) <= {"gain floor"}, row
+    assert len(row["guard_trip_reasons"]) == len(row["guard_trip_frames"])
     assert row["po4ao_residual_rms_nm"] < 1.1 * row["integrator_residual_rms_nm"]

@@ -123,6 +123,8 @@ def _run_training(
         if g is not None:
             g.sync()
             trips[f"{name}_trip_frames"] = [t - start for t in g.trips if t > start]
+            if name == "guard":
+                trips["guard_trip_reasons"] = [g.reasons.get(t, "") for t in g.trips if t > start]
     return o, r, trips
 
 
@@ -229,6 +231,8 @@ def evaluate_frozen_policy(
         for name, g in guards.items():
             g.sync()
             row[f"{name}_trip_frames"] = [t - start for t in g.trips]
+            if name == "guard":  # which rule: "slow", "fast", "gain floor" (the CPU's guard knows)
+                row["guard_trip_reasons"] = [g.reasons.get(t, "") for t in g.trips]
         rows.append(row)
     return rows
 
