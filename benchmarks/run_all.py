@@ -18,9 +18,9 @@ regenerated at this commit, and makes ``run_all`` exit non-zero.
 
 **Cost.** Every entry of :data:`BENCHMARKS` has a block in RESULTS.md, and its minutes are that
 block's recorded wall time (one, ``free_running``, is twice its block's half: see
-:data:`ESTIMATED`).  The whole set takes **about 448 minutes (7.5 hours)** on the 2-core machine
-(the sum of the entries, checked by tests/test_run_all.py).  :data:`CANDIDATES` (26 entries, about
-642 minutes estimated) have never produced a block and are not run by a plain ``run_all``;
+:data:`ESTIMATED`).  The whole set takes **about 466 minutes (7.8 hours)** on the 2-core machine
+(the sum of the entries, checked by tests/test_run_all.py).  :data:`CANDIDATES` (25 entries, about
+615 minutes estimated) have never produced a block and are not run by a plain ``run_all``;
 ``--only NAME`` runs one.  ``--only`` selects::
 
     python benchmarks/run_all.py --list
@@ -308,6 +308,12 @@ BENCHMARKS: dict[str, tuple[list[str], float, str]] = {
         8,
         "the main job with the cpu-path preset (run it alone: its fits use both cores)",
     ),
+    "gain_floor": (
+        _script("studies/gain_floor.py"),
+        18,
+        "the guard's gain floor with the DM shifted 0/80/120 µm after training: cpu, training seeds 4/5/6, "
+        "held-out 3006/3007, frozen, with the floor off and at 1.1",
+    ),
     "state_linear_fit_memory": (
         _script("speed/state_linear_fit_memory.py"),
         2,
@@ -366,12 +372,6 @@ CANDIDATES: dict[str, tuple[list[str], float, str]] = {
         6,
         "200 000 frames at 700 Hz with the reader busy-polling 1.4 ms: whether this machine holds a rate "
         "above 500 Hz (late frames, unapplied commands, guard trips; run it alone)",
-    ),
-    "gain_floor": (
-        _script("studies/gain_floor.py"),
-        27,
-        "the guard's gain floor with the DM shifted 0/80/120 µm after training: cpu, training seeds 4/5/6, "
-        "held-out 3006/3007, frozen, with the floor off and at 1.1",
     ),
     "turbulence_cost": (
         _script("speed/turbulence_cost.py", "--cascade"),
@@ -655,7 +655,7 @@ def _gain_floor_rows(values: dict) -> list[dict]:
             g = sel[0]["min_gain"]
             out.append(
                 {
-                    "scenario": f"misregistration {shift * 300:.0f} µm, +1",
+                    "scenario": f"misregistration {round(shift * 30) * 10} µm, +1",  # 0.27, 0.405 pitch: 80, 120
                     "controller": "PO4AO `cpu`"
                     + (f" (gain floor {g:g}, the default)" if arm == "on" else ", gain floor off"),
                     "training": None,
