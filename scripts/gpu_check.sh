@@ -6,7 +6,7 @@
 # It uses the python3 on PATH (a torch with CUDA; nothing is installed) and the package from
 # src/, and writes one log per step to OUTDIR (default: $OUT, else ./gpu_check_out):
 #   env      the GPU and torch
-#   tests    tests/test_gpu.py: CUDA-graph inference, a GPU training step, the simulator on the GPU
+#   tests    tests/test_gpu.py: CUDA-graph inference, a GPU training step, the guard on the GPU, the simulator on the GPU
 #   latency  po4ao bench latency --device cuda: the paper's Table 3-4 rows (control step p50/p99
 #            per history length, training seconds per episode; goals: p50 <= 100 us at k = 32)
 #   train    po4ao bench train --device cuda: paper and cpu presets, grouped ensemble vs a loop

@@ -25,6 +25,6 @@ def test_gpu_check_script_runs_every_step_on_the_cpu(tmp_path):
     for step in ("env", "tests", "latency", "train", "sim"):
         log = (tmp_path / f"{step}.log").read_text()
         assert log.rstrip().endswith("rc=0"), (step, log[-1500:])
-    assert "5 passed" in (tmp_path / "tests.log").read_text()
+    assert "6 passed" in (tmp_path / "tests.log").read_text()
     sim = (tmp_path / "sim.log").read_text()
     assert sim.count('"total_frames_per_s"') == 2  # extruded and periodic batched totals
