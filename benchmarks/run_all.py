@@ -19,8 +19,8 @@ regenerated at this commit, and makes ``run_all`` exit non-zero.
 **Cost.** Every entry of :data:`BENCHMARKS` has a block in RESULTS.md, and its minutes are that
 block's recorded wall time (one, ``free_running``, is twice its block's half: see
 :data:`ESTIMATED`).  The whole set takes **about 466 minutes (7.8 hours)** on the 2-core machine
-(the sum of the entries, checked by tests/test_run_all.py).  :data:`CANDIDATES` (25 entries, about
-615 minutes estimated) have never produced a block and are not run by a plain ``run_all``;
+(the sum of the entries, checked by tests/test_run_all.py).  :data:`CANDIDATES` (26 entries, about
+660 minutes estimated) have never produced a block and are not run by a plain ``run_all``;
 ``--only NAME`` runs one.  ``--only`` selects::
 
     python benchmarks/run_all.py --list
@@ -367,6 +367,12 @@ BENCHMARKS: dict[str, tuple[list[str], float, str]] = {
 # measured entries it resembles), never run by a plain ``run_all``.  ``--only NAME`` runs one and appends
 # its block; then it moves to BENCHMARKS with the block's wall time (tests/test_run_all.py checks both).
 CANDIDATES: dict[str, tuple[list[str], float, str]] = {
+    "gain_floor_cpu_path": (
+        _script("studies/gain_floor.py", "--preset", "cpu-path", "--out", "/tmp/po4ao-gain-floor-cpu-path"),
+        45,
+        "the gain floor with the DM shifted 0/80/120 µm after training, as gain_floor, for cpu-path (its path "
+        "supervisor on): training seeds 4/5/6, held-out 3006/3007, frozen (run it alone: its fits use both cores)",
+    ),
     "soak_700hz_spin": (
         _script("speed/soak.py", "--frames", "200000", "--hz", "700", "--spin-us", "1400"),
         6,
@@ -636,12 +642,13 @@ def _mode(cmd: list[str]) -> str:
 
 # Entries whose JSON line gives front-table rows (studies/heldout_seeds.py's, plain preset); the other records'
 # rows are transcribed and stay as they are when their entry is re-measured (marked so).
-FRONT_FROM_JSON = {"heldout_seeds", "cascade_seeds", "gain_floor"}
+FRONT_FROM_JSON = {"heldout_seeds", "cascade_seeds", "gain_floor", "gain_floor_cpu_path"}
 
 
 def _gain_floor_rows(values: dict) -> list[dict]:
-    """studies/gain_floor.py's rows: per shift (> 0), `cpu` frozen with the gain floor on, and at 120 µm off."""
+    """studies/gain_floor.py's rows: per shift (> 0), its preset frozen with the gain floor on, and at 120 µm off."""
     rows, out = values.get("rows") or [], []
+    preset = values.get("preset", "cpu")  # blocks before the study's --preset were all `cpu`
     for shift in sorted({r["shift_pitch"] for r in rows}):
         for arm in ("on", "off"):
             sel = [r for r in rows if r["shift_pitch"] == shift and r["arm"] == arm]
@@ -656,7 +663,7 @@ def _gain_floor_rows(values: dict) -> list[dict]:
             out.append(
                 {
                     "scenario": f"misregistration {round(shift * 30) * 10} µm, +1",  # 0.27, 0.405 pitch: 80, 120
-                    "controller": "PO4AO `cpu`"
+                    "controller": f"PO4AO `{preset}`"
                     + (f" (gain floor {g:g}, the default)" if arm == "on" else ", gain floor off"),
                     "training": None,
                     "frozen": [m, sd],
@@ -673,7 +680,7 @@ def _gain_floor_rows(values: dict) -> list[dict]:
 
 def _front_rows(name: str, values: dict | None) -> list[dict]:
     """Front-table rows of a measured entry's JSON line (heldout_seeds' three-seed tables), else none."""
-    if name == "gain_floor":
+    if name.startswith("gain_floor"):
         return _gain_floor_rows(values or {})
     if (
         name not in FRONT_FROM_JSON

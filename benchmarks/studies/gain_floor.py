@@ -1,6 +1,6 @@
 """The guard's gain floor (``realtime.guard_min_gain``) with the DM shifted after training, over training seeds.
 
-Trains (or reuses) one ``cpu`` run per training seed on ghost-like +1 frame, then evaluates each
+Trains (or reuses) one run per training seed (``--preset``, default ``cpu``) on ghost-like +1 frame, then evaluates each
 final policy frozen with ``po4ao evaluate`` on held-out seeds, the DM shifted by each ``--shifts``
 fraction of the 300 µm actuator pitch after calibration and training (0.27 = 80 µm, 0.405 =
 120 µm), twice: with the gain floor off (``realtime.guard_min_gain=0``) and at ``--min-gain``
@@ -10,7 +10,7 @@ shift and arm the true residual's mean ± spread over all policies and seeds, th
 many were worse than the integrator; a JSON line last::
 
     python benchmarks/studies/gain_floor.py [--seeds 4 5 6] [--heldout 3006 3007] [--shifts 0 0.27 0.405]
-        [--min-gain 1.1] [--out /tmp/po4ao-gain-floor] [--reuse]
+        [--min-gain 1.1] [--preset cpu] [--out /tmp/po4ao-gain-floor] [--reuse]
 
 ~27 min on the 2-core machine (three 4-5 min runs, then about 40 s per evaluation).  Sync mode:
 the ratios do not depend on the machine's load.
@@ -31,10 +31,10 @@ from _common import commit as _commit  # noqa: E402
 from _common import machine_summary
 
 
-def _train(run: Path, seed: int, reuse: bool) -> None:
+def _train(run: Path, seed: int, reuse: bool, preset: str) -> None:
     if reuse and (run / "summary.json").exists():
         return
-    cmd = [sys.executable, "-m", "po4ao.cli", "run", "--scenario", "ghost-like", "--preset", "cpu"]
+    cmd = [sys.executable, "-m", "po4ao.cli", "run", "--scenario", "ghost-like", "--preset", preset]
     cmd += ["--extra-delay", "1", "--seed", str(seed), "--heldout-frames", "0", "--out", str(run), "--overwrite"]
     subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
 
@@ -45,6 +45,7 @@ def main(argv=None) -> int:
     ap.add_argument("--heldout", type=int, nargs="+", default=[3006, 3007])
     ap.add_argument("--shifts", type=float, nargs="+", default=[0.0, 0.27, 0.405])
     ap.add_argument("--min-gain", type=float, default=1.1)
+    ap.add_argument("--preset", default="cpu", help="the trained runs' preset")
     ap.add_argument("--frames", type=int, default=4800)
     ap.add_argument("--handover", type=int, default=200)
     ap.add_argument("--out", default="/tmp/po4ao-gain-floor")
@@ -58,8 +59,8 @@ def main(argv=None) -> int:
     t0, rows = time.time(), []
     arms = {"off": 0.0, "on": args.min_gain}
     for seed in args.seeds:
-        run = Path(args.out) / f"cpu-s{seed}"
-        _train(run, seed, args.reuse)
+        run = Path(args.out) / f"{args.preset}-s{seed}"
+        _train(run, seed, args.reuse, args.preset)
         for shift in args.shifts:
             for arm, g in arms.items():
                 out = evaluate(
@@ -86,7 +87,7 @@ def main(argv=None) -> int:
                     )
     print(
         f"{time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}, commit {_commit()}, {machine_summary()}, "
-        f"{time.time() - t0:.0f} s, sync mode, `cpu` preset, ghost-like +1 frame, training seeds "
+        f"{time.time() - t0:.0f} s, sync mode, `{args.preset}` preset, ghost-like +1 frame, training seeds "
         f"{' '.join(map(str, args.seeds))}, held-out seeds {' '.join(map(str, args.heldout))}, frozen, "
         f"{args.frames} frames after a {args.handover}-frame integrator hand-over\n"
     )
@@ -124,7 +125,11 @@ def main(argv=None) -> int:
                 f"| {shift * 300:.0f} µm | {g or 'off'} | {s['po4ao_nm_mean']:.1f} ± {s['po4ao_nm_std']:.1f} | "
                 f"{s['po4ao_nm_worst']:.1f} | {s['integrator_nm_mean']:.1f} | {worse} of {len(sel)} |"
             )
-    print(json.dumps({"rows": rows, "summary": summary, "commit": _commit(), "cpu": machine_summary()}))
+    print(
+        json.dumps(
+            {"preset": args.preset, "rows": rows, "summary": summary, "commit": _commit(), "cpu": machine_summary()}
+        )
+    )
     return 0
 
 
