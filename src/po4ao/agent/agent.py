@@ -280,13 +280,14 @@ class PO4AOAgent(WarmupSchedule, AgentCheckpoint):
             if self.run_dir is not None and (rows or self.interrupted):
                 self.save_checkpoint()
         except BaseException:
-            self._end_bridge(raise_error=False)
+            self.end_hold(raise_error=False)
             raise
-        self._end_bridge()
+        self.end_hold()
         return rows
 
-    def _end_bridge(self, raise_error: bool = True) -> None:
-        """Stop the bridge that closed the loop since the last episode's frames; its stats go with the next row."""
+    def end_hold(self, raise_error: bool = True) -> None:
+        """Stop the integrator that keeps the loop closed since :meth:`hold_loop` or the last episode (if any);
+        its stats go with the next row."""
         bridge, self._live_bridge = self._live_bridge, None
         if bridge is not None:
             bridge.stop(raise_error=raise_error)
@@ -301,15 +302,11 @@ class PO4AOAgent(WarmupSchedule, AgentCheckpoint):
         ``label`` when telemetry is on, numbered after the main episode it follows (-1 before the
         first).  Used by the main job between the integrator reference and the first episode.
         """
-        self._end_bridge()
+        self.end_hold()
         bridge = self._bridge()
         if bridge.enabled and self.telemetry is not None:  # numbered after the main episode it follows (-1: none)
             bridge.record(self.telemetry, self.episode - 1, label, self.bridge_capacity())
         self._live_bridge = bridge.start()
-
-    def end_hold(self, raise_error: bool = True) -> None:
-        """Stop the integrator that keeps the loop closed since :meth:`hold_loop` or the last episode (if any)."""
-        self._end_bridge(raise_error=raise_error)
 
     def bridge_capacity(self) -> int:
         """Frames of a bridge that telemetry records at most: 100 episodes' worth (a training round or a
@@ -411,7 +408,7 @@ class PO4AOAgent(WarmupSchedule, AgentCheckpoint):
         # on a bench the integrator has kept the loop closed since the last episode's frames (its
         # bookkeeping, the training round, the checkpoint): the loop is ours again from here
         bridged = self._live_bridge is not None and self._live_bridge.running
-        self._end_bridge()
+        self.end_hold()
         t_handover = time.perf_counter()
         info = self._info
         guarded = isinstance(controller, GuardedController)
@@ -483,15 +480,9 @@ class PO4AOAgent(WarmupSchedule, AgentCheckpoint):
             info["guard_tripped"] = self.guard.tripped
             if new:
                 info["guard_trip_frames"] = new
-                why = (
-                    f"more than {self.rt.guard_late_fraction:.0%} of the bench's frames late over "
-                    f"{self.rt.guard_late_window} frames: po4ao does not keep up"
-                    if info.get("guard_late_trip") == new[0]
-                    else self.guard.explain(new[0])
-                )
                 self.log(
                     f"episode {self.episode}: divergence guard tripped at frame {new[0]} "
-                    f"({why}); integrator in control until the next accepted swap"
+                    f"({self.guard.explain(new[0])}); integrator in control until the next accepted swap"
                 )
             if self.rt.guard_follow and self.guard.tripped:
                 # the fallback's frames start the frame after the trip (frame_hook(t) follows frame t)

@@ -66,7 +66,10 @@ def late_hook(counters, guard, window: int, limit: float, on_trip):
         state["n"], state["c"] = 0, c1
         late, published = late_and_published(c0, c1, window)
         if late is not None and late > limit * published and not guard.tripped:
-            guard.trip(t)
+            guard.trip(
+                t,
+                reason=f"more than {limit:.0%} of the bench's frames late over {window} frames: po4ao does not keep up",
+            )
             on_trip(t)
 
     return hook

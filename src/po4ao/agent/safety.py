@@ -236,12 +236,12 @@ class DivergenceGuard:
 
     def trip(self, t: int, reason: str | None = None) -> None:
         """Hand control to the fallback now, at loop frame ``t``, for a reason of the caller's (a late loop)."""
+        if reason and not self.tripped:
+            self.reasons[t] = reason  # explain(t) says it (a device guard's trip frame reaches trips at sync)
         if self.on_cpu:
             if not self.tripped:
                 self.tripped = True
                 self.trips.append(t)
-                if reason:
-                    self.reasons[t] = reason
         else:
             self._trip_frame_t.masked_fill_(~self._tripped_t, t)
             self._tripped_t.fill_(True)
