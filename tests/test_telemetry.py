@@ -142,6 +142,33 @@ def test_tiny_run_records_every_frame_of_every_episode(tiny_run):
     assert basis.shape == (int(mask.sum()), meta["n_modes"])
 
 
+def test_the_evaluations_handover_frames_are_recorded_before_its_scored_frames(tiny_run, tmp_path):
+    # po4ao evaluate's integrator hand-over (frames the loop runs before the scored ones): the stream
+    # "handover", numbered as the eval episode it precedes; with it no frame of the evaluation's loops is missing
+    from po4ao.jobs.evaluate import evaluate_frozen_policy
+    from po4ao.jobs.export import policy_from_run
+
+    cfg = _cfg()
+    policy, _ = policy_from_run(tiny_run)
+    make = lambda: AOSystem(get_scenario("tiny", ["loop.extra_delay_frames=1"]), batch=1)  # noqa: E731
+    tel = Telemetry(tmp_path, TelemetryConfig(enabled=True, chunk_frames=16), 1, make().grid.n_act, clock="lockstep")
+    try:
+        rows = evaluate_frozen_policy(cfg, policy, make, [7, 8], 40, 20, 0.75, handover=25, telemetry=tel)
+    finally:
+        tel.close()
+    assert [r["handover"] for r in rows] == [25, 25]
+    r = TelemetryReader(tmp_path)
+    ev, ho = r.episodes(stream="eval"), r.episodes(stream="handover")
+    assert [(e["episode"], e["seed"], e["frames"]) for e in ev] == [(0, 7, 40), (1, 7, 40), (2, 8, 40), (3, 8, 40)]
+    assert [(e["episode"], e["phase"], e["seed"], e["frames"]) for e in ho] == [
+        (i, "handover", s, 25) for i, s in enumerate([7, 7, 8, 8])
+    ]
+    for h, e in zip(ho, ev):
+        assert h["complete"] and h["first_frame"] + h["frames"] == e["first_frame"]
+        assert np.isfinite(r.read(h, "residual_rms_nm")).all()
+        assert set(r.read(h, "policy_version")) == {-1}  # the integrator's frames
+
+
 def test_aot_export_round_trips_through_aotpy(tiny_run, tmp_path):
     aotpy = pytest.importorskip("aotpy")
     from po4ao.telemetry.export import export, gather, select_episodes

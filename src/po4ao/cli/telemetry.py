@@ -72,10 +72,10 @@ def add_parser(sub, bench) -> None:
     e.add_argument(
         "--stream",
         default="main",
-        choices=["main", "reference", "bridge", "eval"],
+        choices=["main", "reference", "bridge", "eval", "handover"],
         help="PO4AO's episodes (main, the default), the integrator reference's, the integrator's holding a "
-        "bench's loop between episodes (bridge), or the held-out evaluation's (eval: integrator and frozen "
-        "policy per seed)",
+        "bench's loop between episodes (bridge), the held-out evaluation's (eval: integrator and frozen "
+        "policy per seed), or the integrator's hand-over before each of those (handover)",
     )
     e.add_argument("--json", action="store_true")
     e.set_defaults(func=cmd_export)

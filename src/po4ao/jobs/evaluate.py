@@ -37,12 +37,21 @@ def block_means(x: torch.Tensor, block: int) -> list[float]:
     return x[:n].double().view(-1, block).mean(1).tolist() if n else []
 
 
-def _close_with_integrator(loop, gain: float, handover: int) -> None:
-    """Run the integrator for ``handover`` frames on a reset ``loop`` (state carries over)."""
+def _close_with_integrator(loop, gain: float, handover: int, telemetry=None, episode: int = 0, seed=None) -> None:
+    """Run the integrator for ``handover`` frames on a reset ``loop`` (state carries over).
+
+    With ``telemetry``: those frames as episode ``episode`` of the stream ``"handover"`` (phase
+    ``handover``, the seed in the index entry), numbered as the ``"eval"`` episode they precede,
+    so that with it every frame the evaluation's loop ran is on disk."""
     if handover > 0:
         from ..control.integrator import IntegratorController
 
-        loop.run(IntegratorController(gain), handover, metrics=False)
+        if telemetry is None:
+            loop.run(IntegratorController(gain), handover, metrics=False)
+            return
+        telemetry.begin_episode(episode, "handover", handover, loop.t, stream="handover")
+        loop.run(IntegratorController(gain), handover, tap=telemetry.tap)  # with the true metrics, for the record
+        telemetry.end_episode(complete=True, seed=None if seed is None else int(seed))
 
 
 def _run_after_handover(
@@ -65,12 +74,13 @@ def _run_after_handover(
     """``controller`` for ``frames`` frames on a loop reset with ``seed`` and first closed by the
     integrator of ``gain`` for ``handover`` frames (not scored; ``recorder`` sees only the
     ``frames`` after it).  With ``telemetry``: the scored frames as episode ``episode`` of the
-    stream ``"eval"`` (phase ``phase``, the seed in the index entry)."""
+    stream ``"eval"`` (phase ``phase``, the seed in the index entry), the hand-over before them
+    as the same episode of the stream ``"handover"``."""
     from ..loop import ControlLoop
 
     loop = ControlLoop(plant, k=k, leak=leak, device=device)
     loop.reset(seed)
-    _close_with_integrator(loop, gain, handover)
+    _close_with_integrator(loop, gain, handover, telemetry, episode, seed)
     if telemetry is None:
         return loop.run(controller, frames, recorder=recorder, metrics=metrics)
     telemetry.begin_episode(episode, phase, frames, loop.t, policy_version=policy_version, stream="eval")
@@ -218,7 +228,7 @@ def evaluate_frozen_policy(
         ctrl, hook, guards = guarded_policy(pc, policy, gain, level, path_state)
         loop = ControlLoop(make(), k=pc.mdp.n_history, leak=leak, device=dev)
         loop.reset(seed)
-        _close_with_integrator(loop, gain, handover)
+        _close_with_integrator(loop, gain, handover, telemetry, 2 * i + 1, seed)
         start = loop.t
         if telemetry is None:
             rp = loop.run(ctrl, frames, frame_hook=hook)
