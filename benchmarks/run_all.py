@@ -19,8 +19,8 @@ regenerated at this commit, and makes ``run_all`` exit non-zero.
 **Cost.** Every entry of :data:`BENCHMARKS` has a block in RESULTS.md, and its minutes are that
 block's recorded wall time (one, ``free_running``, is twice its block's half: see
 :data:`ESTIMATED`).  The whole set takes **about 466 minutes (7.8 hours)** on the 2-core machine
-(the sum of the entries, checked by tests/test_run_all.py).  :data:`CANDIDATES` (26 entries, about
-660 minutes estimated) have never produced a block and are not run by a plain ``run_all``;
+(the sum of the entries, checked by tests/test_run_all.py).  :data:`CANDIDATES` (27 entries, about
+673 minutes estimated) have never produced a block and are not run by a plain ``run_all``;
 ``--only NAME`` runs one.  ``--only`` selects::
 
     python benchmarks/run_all.py --list
@@ -367,6 +367,12 @@ BENCHMARKS: dict[str, tuple[list[str], float, str]] = {
 # measured entries it resembles), never run by a plain ``run_all``.  ``--only NAME`` runs one and appends
 # its block; then it moves to BENCHMARKS with the block's wall time (tests/test_run_all.py checks both).
 CANDIDATES: dict[str, tuple[list[str], float, str]] = {
+    "job_memory": (
+        _script("speed/job_memory.py"),
+        13,
+        "the main job's RSS phase by phase (gain scan, agent, warm-up, episodes, fits, held-out) for cpu and "
+        "cpu-path, and the floor of a po4ao process (torch, the simulator); run it alone",
+    ),
     "gain_floor_cpu_path": (
         _script("studies/gain_floor.py", "--preset", "cpu-path", "--out", "/tmp/po4ao-gain-floor-cpu-path"),
         45,
