@@ -19,13 +19,14 @@ regenerated at this commit, and makes ``run_all`` exit non-zero.
 **Cost.** Every entry of :data:`BENCHMARKS` has a block in RESULTS.md, and its minutes are that
 block's recorded wall time (one, ``free_running``, is twice its block's half: see
 :data:`ESTIMATED`).  The whole set takes **about 466 minutes (7.8 hours)** on the 2-core machine
-(the sum of the entries, checked by tests/test_run_all.py).  :data:`CANDIDATES` (27 entries, about
-673 minutes estimated) have never produced a block and are not run by a plain ``run_all``;
+(the sum of the entries, checked by tests/test_run_all.py).  :data:`CANDIDATES` (29 entries, about
+773 minutes estimated) have never produced a block and are not run by a plain ``run_all``;
 ``--only NAME`` runs one.  ``--only`` selects::
 
     python benchmarks/run_all.py --list
     python benchmarks/run_all.py --only heldout_seeds_tiny shm_floor
     python benchmarks/run_all.py --front-page   # the front table from benchmarks/records/, no measurement
+    python benchmarks/run_all.py --front-rows   # every entry behind the front table at one commit, then the table
     python benchmarks/run_all.py                # every entry of BENCHMARKS
 """
 
@@ -367,6 +368,26 @@ BENCHMARKS: dict[str, tuple[list[str], float, str]] = {
 # measured entries it resembles), never run by a plain ``run_all``.  ``--only NAME`` runs one and appends
 # its block; then it moves to BENCHMARKS with the block's wall time (tests/test_run_all.py checks both).
 CANDIDATES: dict[str, tuple[list[str], float, str]] = {
+    "cpu_path_misregistration": (
+        _script(
+            "studies/path_supervisor.py",
+            *("--presets", "cpu-path", "--seed", "6", "--heldout", "3004", "3005"),
+            *("--shifts", "0.27", "0.405", "--train-shift", "0.27", "0.405", "--out", "/tmp/po4ao-run-all-path-sup"),
+        ),
+        30,
+        "cpu-path behind its path supervisor with the DM shifted 80/120 µm after training, frozen (held-out "
+        "3004/3005) and still learning (3004), training seed 6 (run it alone: its fits use both cores)",
+    ),
+    "baselines_every_delay": (
+        _script(
+            "studies/baselines.py",
+            *("--delays", "0", "1", "2", "--heldout", "3000", "3001", "--local-radius", "2"),
+            *("--po4ao-seeds", "4", "5", "6", "--po4ao-delays", "0", "2"),
+        ),
+        70,
+        "every baseline at every delay (best-gain and modal-gain integrators, MIMO and local linear predictors; "
+        "cpu at +0/+2, training seeds 4-6), ghost-like, held-out seeds 3000/3001",
+    ),
     "job_memory": (
         _script("speed/job_memory.py"),
         13,
@@ -648,7 +669,14 @@ def _mode(cmd: list[str]) -> str:
 
 # Entries whose JSON line gives front-table rows (studies/heldout_seeds.py's, plain preset); the other records'
 # rows are transcribed and stay as they are when their entry is re-measured (marked so).
-FRONT_FROM_JSON = {"heldout_seeds", "cascade_seeds", "gain_floor", "gain_floor_cpu_path"}
+FRONT_FROM_JSON = {
+    "heldout_seeds",
+    "cascade_seeds",
+    "gain_floor",
+    "gain_floor_cpu_path",
+    "baselines_every_delay",
+    "cpu_path_misregistration",
+}
 
 
 def _gain_floor_rows(values: dict) -> list[dict]:
@@ -684,10 +712,64 @@ def _gain_floor_rows(values: dict) -> list[dict]:
     return out
 
 
+def _baselines_rows(values: dict) -> list[dict]:
+    """studies/baselines.py's rows: per delay, each baseline (and PO4AO) frozen on the held-out seeds."""
+    out = []
+    for s in values.get("summary") or []:
+        if s["controller"] == "best-gain integrator":
+            continue  # every row's integrator, in brackets
+        out.append(
+            {
+                "scenario": f"{values['scenario']} +{s['delay']}",
+                "controller": s["controller"],
+                "training": None,
+                "frozen": s["ratio"],
+                "nm": round(s["nm"][0], 1),
+                "integrator_nm": round(s["integrator_nm"], 1),
+                "seeds": f"{'/'.join(map(str, s['training_seeds'])) or '—'} / {'/'.join(map(str, s['heldout']))}",
+                "link": "../docs/notes/2026-12-14-linear-gap.md#every-baseline-at-every-delay-current-code-held-out-seed-3000",
+            }
+        )
+    return out
+
+
+def _path_supervisor_rows(values: dict) -> list[dict]:
+    """studies/path_supervisor.py's rows: per preset and shift (> 0), frozen and still learning."""
+    rows, out = values.get("rows") or [], []
+    for key in dict.fromkeys((r["preset"], r["shift_pitch"], r["mode"]) for r in rows if r["shift_pitch"] > 0):
+        sel = [r for r in rows if (r["preset"], r["shift_pitch"], r["mode"]) == key]
+        preset, shift, mode = key
+        ratio = [r["ratio"] for r in sel]
+        m = sum(ratio) / len(ratio)
+        sd = math.sqrt(sum((x - m) ** 2 for x in ratio) / (len(ratio) - 1)) if len(ratio) > 1 else 0.0
+        learning = mode == "learning"
+        nm = ", ".join(f"{r['po4ao_nm']:.1f}" for r in sel)
+        out.append(
+            {
+                "scenario": f"misregistration {round(shift * 30) * 10} µm, +1",
+                "controller": f"PO4AO `{preset}`"
+                + (" + path supervisor" if "path" in preset else "")
+                + (", still learning" if learning else ""),
+                "training": [m, sd] if learning else None,
+                "frozen": None if learning else [m, sd],
+                "nm": nm
+                + (f" (worst 500-frame block {max(r['worst_block_nm'] for r in sel):.1f})" if learning else ""),
+                "integrator_nm": ", ".join(f"{r['integrator_nm']:.1f}" for r in sel),
+                "seeds": f"{values.get('seed', '?')} / {'/'.join(str(r['seed']) for r in sel)}",
+                "link": "../docs/notes/2026-12-24-path-supervisor.md",
+            }
+        )
+    return out
+
+
 def _front_rows(name: str, values: dict | None) -> list[dict]:
     """Front-table rows of a measured entry's JSON line (heldout_seeds' three-seed tables), else none."""
     if name.startswith("gain_floor"):
         return _gain_floor_rows(values or {})
+    if name == "baselines_every_delay":
+        return _baselines_rows(values or {})
+    if name == "cpu_path_misregistration":
+        return _path_supervisor_rows(values or {})
     if (
         name not in FRONT_FROM_JSON
         or not values
@@ -854,6 +936,11 @@ def replace_front_page(text: str, table: str) -> str:
     return f"{head}\n\n{block}\n{rest}"
 
 
+def front_entries(records: Path = RECORDS) -> list[str]:
+    """The entries behind the front table: every ``records/NAME.json`` with front rows, by name (file order)."""
+    return [p.stem for p in sorted(records.glob("*.json")) if json.loads(p.read_text()).get("front")]
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument(
@@ -869,10 +956,28 @@ def main(argv=None) -> int:
         action="store_true",
         help="rebuild the front table of RESULTS.md from benchmarks/records/ (no measurement) and exit",
     )
+    ap.add_argument(
+        "--front-rows",
+        action="store_true",
+        help="re-measure every entry behind the front table (front_entries) at this one commit, then rebuild "
+        "the table; with --list: only say which and how long",
+    )
     ap.add_argument("--results", default=str(HERE / "RESULTS.md"), help="file to update")
     ap.add_argument("--records", default=str(RECORDS), help="folder of the JSON records")
     args = ap.parse_args(argv)
     known = {**BENCHMARKS, **CANDIDATES}
+    if args.front_rows:
+        if args.only:
+            ap.error("--front-rows and --only: choose one")
+        args.only = front_entries(Path(args.records))
+        minutes = sum(known[n][1] for n in args.only if n in known)
+        print(
+            f"run_all: the front table's {len(args.only)} entries, about {minutes:.0f} minutes "
+            f"({minutes / 60:.1f} h) on the 2-core machine: {' '.join(args.only)}",
+            file=sys.stderr,
+        )
+        if args.list:
+            return 0
     if args.list:
         for name, (cmd, minutes, what) in BENCHMARKS.items():
             est = " (estimated)" if name in ESTIMATED else ""
@@ -916,6 +1021,8 @@ def main(argv=None) -> int:
             text = replace_block(text, name, f"{stamp}\n\n{_markdown(p.stdout)}")
             write_record(name, cmd, p.stdout, commit, wall, Path(args.records))
         path.write_text(text)
+    if args.front_rows:  # the table from the records just written (a failed entry's row stays as it was)
+        path.write_text(replace_front_page(path.read_text(), front_table(Path(args.records))))
     if failed:
         print(f"run_all: error: failed: {', '.join(failed)}", file=sys.stderr)
         return 1

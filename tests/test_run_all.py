@@ -306,3 +306,53 @@ def test_front_page_option_measures_nothing(tmp_path):
     text = results.read_text()
     assert text.startswith("# R\n\n<!-- BEGIN front_page -->\n| scenario") and text.endswith("prose\n")
     assert "| tiny +1 | PO4AO `cpu` | — | 3.00 | — | — | c0ffee1 | m |" in text
+
+
+def test_every_front_row_has_an_entry_that_regenerates_it(tmp_path):
+    # `run_all.py --front-rows` re-measures the whole front table at one commit: every record with front
+    # rows must be an entry it can run; with --list it only says which and how long
+    ra = _load()
+    names = ra.front_entries()
+    assert names and set(names) <= {**ra.BENCHMARKS, **ra.CANDIDATES}.keys()
+    rec = tmp_path / "records"
+    rec.mkdir()
+    (rec / "x.json").write_text('{"front": [{"scenario": "s", "controller": "c"}]}')
+    (rec / "y.json").write_text('{"front": []}')
+    assert ra.front_entries(rec) == ["x"]
+    p = subprocess.run(
+        [sys.executable, str(SCRIPT), "--front-rows", "--list"], capture_output=True, text=True, timeout=60
+    )
+    assert p.returncode == 0, p.stderr
+    assert f"the front table's {len(names)} entries" in p.stderr and all(n in p.stderr for n in names)
+
+
+def test_study_front_rows_name_each_controller_with_mean_and_spread():
+    ra = _load()
+    base = {
+        "scenario": "ghost-like",
+        "summary": [
+            {"delay": 0, "controller": "best-gain integrator", "ratio": [1.0, 0.0], "nm": [130.0, 1.0],
+             "integrator_nm": 130.0, "heldout": [3000, 3001], "training_seeds": [], "gain": [1.5, 1.5]},
+            {"delay": 0, "controller": "MIMO linear predictor", "ratio": [2.3, 0.02], "nm": [109.26, 0.5],
+             "integrator_nm": 130.0, "heldout": [3000, 3001], "training_seeds": [], "gain": []},
+            {"delay": 2, "controller": "PO4AO `cpu`", "ratio": [3.2, 0.1], "nm": [161.6, 2.0],
+             "integrator_nm": 324.1, "heldout": [3000, 3001], "training_seeds": [4, 5, 6], "gain": []},
+        ],
+    }  # fmt: skip
+    rows = ra._front_rows("baselines_every_delay", base)
+    assert [(r["scenario"], r["controller"], r["frozen"], r["nm"], r["seeds"]) for r in rows] == [
+        ("ghost-like +0", "MIMO linear predictor", [2.3, 0.02], 109.3, "— / 3000/3001"),
+        ("ghost-like +2", "PO4AO `cpu`", [3.2, 0.1], 161.6, "4/5/6 / 3000/3001"),
+    ]
+    sup = {"seed": 6, "rows": [
+        {"preset": "cpu-path", "shift_pitch": sh, "mode": mode, "seed": s, "ratio": ratio, "integrator_nm": 250.0,
+         "po4ao_nm": 140.0, "worst_block_nm": 150.0, "path_trips": [], "guard_trips": []}
+        for sh, mode, s, ratio in [(0.0, "frozen", 3004, 4.6), (0.27, "frozen", 3004, 3.3), (0.27, "frozen", 3005, 3.5),
+                                   (0.27, "learning", 3004, 3.6)]
+    ]}  # fmt: skip
+    rows = ra._front_rows("cpu_path_misregistration", sup)
+    assert [(r["scenario"], r["controller"], r["training"], r["seeds"]) for r in rows] == [
+        ("misregistration 80 µm, +1", "PO4AO `cpu-path` + path supervisor", None, "6 / 3004/3005"),
+        ("misregistration 80 µm, +1", "PO4AO `cpu-path` + path supervisor, still learning", [3.6, 0.0], "6 / 3004"),
+    ]
+    assert rows[0]["frozen"][0] == 3.4 and rows[0]["frozen"][1] > 0

@@ -8,7 +8,7 @@ residuals, and where the guards tripped (the path supervisor's CNN-only fallback
 divergence guard's integrator)::
 
     python benchmarks/studies/path_supervisor.py [--presets cpu-path cpu] [--seed 6]
-        [--heldout 3004 3005] [--shifts 0 0.27 0.405] [--train-shift 0.27] [--out /tmp/po4ao-path-sup]
+        [--heldout 3004 3005] [--shifts 0 0.27 0.405] [--train-shift 0.27 ...] [--out /tmp/po4ao-path-sup]
 
 Prints a markdown table and a JSON line.  ~25 min per preset on the 2-core machine (cpu-path:
 a 10-20 min run, then 1 min per frozen shift and 5 min per still-learning seed).
@@ -34,7 +34,13 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=6)
     ap.add_argument("--heldout", type=int, nargs="+", default=[3004, 3005])
     ap.add_argument("--shifts", type=float, nargs="+", default=[0.0, 0.27, 0.405])
-    ap.add_argument("--train-shift", type=float, default=0.27, help="shift of the still-learning evaluation (-1: none)")
+    ap.add_argument(
+        "--train-shift",
+        type=float,
+        nargs="*",
+        default=[0.27],
+        help="shifts of the still-learning evaluation (on the first held-out seed; none: no such evaluation)",
+    )
     ap.add_argument("--frames", type=int, default=4800)
     ap.add_argument("--handover", type=int, default=200)
     ap.add_argument("--out", default="/tmp/po4ao-path-sup")
@@ -70,7 +76,7 @@ def main(argv=None) -> int:
                 check=True,
                 stdout=subprocess.DEVNULL,
             )
-        cases = [(s, False) for s in args.shifts] + ([(args.train_shift, True)] if args.train_shift >= 0 else [])
+        cases = [(s, False) for s in args.shifts] + [(s, True) for s in args.train_shift if s >= 0]
         for shift, train in cases:
             seeds = args.heldout if not train else args.heldout[:1]
             out = evaluate(run, seeds, frames=args.frames, handover=args.handover, misregistration=shift, train=train)
@@ -104,7 +110,7 @@ def main(argv=None) -> int:
             f"{r['integrator_nm']:.1f} | {r['po4ao_nm']:.1f} | {r['worst_block_nm']:.1f} | "
             f"{r['path_trips'] or '-'} | {r['guard_trips'] or '-'} |"
         )
-    print(json.dumps({"rows": rows, "commit": _commit(), "cpu": machine_summary()}))
+    print(json.dumps({"seed": args.seed, "rows": rows, "commit": _commit(), "cpu": machine_summary()}))
     return 0
 
 
