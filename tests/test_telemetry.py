@@ -157,6 +157,11 @@ def test_the_evaluations_handover_frames_are_recorded_before_its_scored_frames(t
     finally:
         tel.close()
     assert [r["handover"] for r in rows] == [25, 25]
+    # recording changes nothing the evaluation measures
+    plain = evaluate_frozen_policy(cfg, policy, make, [7, 8], 40, 20, 0.75, handover=25)
+    assert [(r["ratio"], r["po4ao_residual_rms_nm"]) for r in rows] == [
+        (r["ratio"], r["po4ao_residual_rms_nm"]) for r in plain
+    ]
     r = TelemetryReader(tmp_path)
     ev, ho = r.episodes(stream="eval"), r.episodes(stream="handover")
     assert [(e["episode"], e["seed"], e["frames"]) for e in ev] == [(0, 7, 40), (1, 7, 40), (2, 8, 40), (3, 8, 40)]
