@@ -81,6 +81,20 @@ def _curves():
     return out
 
 
+def test_learning_curve_legend_is_outside_the_panels(figs, tmp_path):
+    # the low-flux figure (Fig. 7): the warm-up's curve starts high, top left, where a legend inside would sit
+    po = [1200.0 - 30 * i for i in range(10)] + [850.0] * 40
+    floor = [{"label": "turbulence off, loop open", "values": [430.0] * 50, "color": "tab:green"}]
+    ep.learning_curves(
+        [{"title": "faint", "po4ao": po, "integrator": [1040.0] * 50, "warmup": 10}], tmp_path / "f.png", floor=floor
+    )
+    fig = figs[0]
+    fig.canvas.draw()
+    assert not fig.axes[0].get_legend() and len(fig.legends) == 1
+    assert len(fig.legends[0].get_texts()) == 4  # integrator, PO4AO, the floor, end of warm-up
+    assert not fig.legends[0].get_window_extent().overlaps(fig.axes[0].get_window_extent())
+
+
 def test_contrast_figure_with_8_curves_small_multiples_legend_outside(figs, tmp_path):
     ep.contrast_curves(_curves(), tmp_path / "c.png", control_radius=11.5, title="contrast")
     fig = figs[0]

@@ -83,11 +83,15 @@ def learning_curves(
 
     ``panels``: ``{"title", "po4ao": [...], "integrator": [...], "warmup": W}`` (one value per
     episode, episode 1 first; or one such list per seed: mean and band); ``floor``: extra dashed
-    curves ``{"label", "values", "color"}`` drawn on every panel (the low-flux noise floor).
+    curves ``{"label", "values", "color"}`` drawn on every panel (the low-flux noise floor).  The
+    legend sits under the panels, outside the data (the warm-up's curves start high, where a
+    legend inside a panel would cover them).
     """
     plt = _plt()
     n = len(panels)
-    fig, axes = plt.subplots(n, 1, figsize=(7, 2.6 * n + 0.6), dpi=110, sharex=True, squeeze=False)
+    fig, axes = plt.subplots(
+        n, 1, figsize=(7, 2.6 * n + 0.9), dpi=110, sharex=True, squeeze=False, layout="constrained"
+    )
     for ax, p in zip(axes[:, 0], panels):
         band(ax, None, p["integrator"], "integrator (best gain)", log=True, color=INTEGRATOR_COLOR)
         band(ax, None, p["po4ao"], "PO4AO", log=True, color=PO4AO_COLOR)
@@ -101,14 +105,14 @@ def learning_curves(
         ax.set_title(p.get("title", ""), fontsize=10)
         ax.grid(True, which="both", alpha=0.3)
         plain_log_axis(ax)
-    axes[0, 0].legend(fontsize=8)
+    handles, labels = axes[0, 0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="outside lower center", ncol=min(len(labels), 3), fontsize=8, frameon=False)
     from matplotlib.ticker import MaxNLocator
 
     axes[-1, 0].xaxis.set_major_locator(MaxNLocator(integer=True))  # whole episodes
     axes[-1, 0].set_xlabel("episode" + (f" ({episode_length} frames)" if episode_length else ""))
     if title:
         fig.suptitle(title, fontsize=11)
-    fig.tight_layout()
     return _save(fig, path)
 
 
