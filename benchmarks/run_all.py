@@ -18,9 +18,9 @@ regenerated at this commit, and makes ``run_all`` exit non-zero.
 
 **Cost.** Every entry of :data:`BENCHMARKS` has a block in RESULTS.md, and its minutes are that
 block's recorded wall time (one, ``free_running``, is twice its block's half: see
-:data:`ESTIMATED`).  The whole set takes **about 466 minutes (7.8 hours)** on the 2-core machine
-(the sum of the entries, checked by tests/test_run_all.py).  :data:`CANDIDATES` (29 entries, about
-773 minutes estimated) have never produced a block and are not run by a plain ``run_all``;
+:data:`ESTIMATED`).  The whole set takes **about 506 minutes (8.4 hours)** on the 2-core machine
+(the sum of the entries, checked by tests/test_run_all.py).  :data:`CANDIDATES` (28 entries, about
+728 minutes estimated) have never produced a block and are not run by a plain ``run_all``;
 ``--only NAME`` runs one.  ``--only`` selects::
 
     python benchmarks/run_all.py --list
@@ -315,6 +315,12 @@ BENCHMARKS: dict[str, tuple[list[str], float, str]] = {
         "the guard's gain floor with the DM shifted 0/80/120 µm after training: cpu, training seeds 4/5/6, "
         "held-out 3006/3007, frozen, with the floor off and at 1.1",
     ),
+    "gain_floor_cpu_path": (
+        _script("studies/gain_floor.py", "--preset", "cpu-path", "--out", "/tmp/po4ao-gain-floor-cpu-path"),
+        40,
+        "the gain floor with the DM shifted 0/80/120 µm after training, as gain_floor, for cpu-path (its path "
+        "supervisor on): training seeds 4/5/6, held-out 3006/3007, frozen (run it alone: its fits use both cores)",
+    ),
     "state_linear_fit_memory": (
         _script("speed/state_linear_fit_memory.py"),
         2,
@@ -393,12 +399,6 @@ CANDIDATES: dict[str, tuple[list[str], float, str]] = {
         13,
         "the main job's RSS phase by phase (gain scan, agent, warm-up, episodes, fits, held-out) for cpu and "
         "cpu-path, and the floor of a po4ao process (torch, the simulator); run it alone",
-    ),
-    "gain_floor_cpu_path": (
-        _script("studies/gain_floor.py", "--preset", "cpu-path", "--out", "/tmp/po4ao-gain-floor-cpu-path"),
-        45,
-        "the gain floor with the DM shifted 0/80/120 µm after training, as gain_floor, for cpu-path (its path "
-        "supervisor on): training seeds 4/5/6, held-out 3006/3007, frozen (run it alone: its fits use both cores)",
     ),
     "soak_700hz_spin": (
         _script("speed/soak.py", "--frames", "200000", "--hz", "700", "--spin-us", "1400"),
@@ -698,6 +698,7 @@ def _gain_floor_rows(values: dict) -> list[dict]:
                 {
                     "scenario": f"misregistration {round(shift * 30) * 10} µm, +1",  # 0.27, 0.405 pitch: 80, 120
                     "controller": f"PO4AO `{preset}`"
+                    + (" + path supervisor" if preset == "cpu-path" else "")
                     + (f" (gain floor {g:g}, the default)" if arm == "on" else ", gain floor off"),
                     "training": None,
                     "frozen": [m, sd],
@@ -706,7 +707,9 @@ def _gain_floor_rows(values: dict) -> list[dict]:
                     f"{max(r['integrator_nm'] for r in sel):.1f}",
                     "seeds": f"{'/'.join(sorted({str(r['training_seed']) for r in sel}))} / "
                     f"{'/'.join(sorted({str(r['seed']) for r in sel}))}",
-                    "link": "../docs/notes/2026-12-25-gain-floor.md",
+                    "link": "../docs/notes/2026-12-25-gain-floor.md"
+                    if preset == "cpu"
+                    else "../docs/notes/2026-12-25-cpu-path-seeds-memory.md",
                 }
             )
     return out
@@ -827,6 +830,8 @@ def write_record(name: str, cmd: list[str], stdout: str, commit: str, wall: floa
         "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
         "commit": commit,
         "machine": machine_summary(),
+        # the front table's column: the CPU model's last word ("EPYC", "Xeon"), the flags are in `machine`
+        "machine_short": machine_summary().split(",")[0].split()[-1],
         "mode": _mode(cmd),
         "seeds": _arg_values(cmd, "--seed", "--seeds"),
         "heldout": _arg_values(cmd, "--heldout"),
