@@ -925,7 +925,8 @@ def front_table(records: Path = RECORDS) -> str:
         out.append("")
         out.append(
             "† transcribed from a dated measurement: its record (`benchmarks/records/NAME.json`) names the "
-            "section and commit; `python benchmarks/run_all.py --only NAME` re-measures it where NAME is an entry."
+            "section and commit; `python benchmarks/run_all.py --only NAME` re-measures it, and `--front-rows` every "
+            "row of this table at one commit (`--front-rows --list`: which entries, how long)."
         )
     return "\n".join(out)
 
