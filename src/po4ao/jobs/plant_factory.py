@@ -104,8 +104,10 @@ class PlantFactory:
     backend : str
         ``cfg.run.backend``, or ``"python"`` for a plant object.
     built : list of (str, Pipeline)
-        Every plant handed out, in order, with its role (PO4AO's controlled the DM last: the
-        integrator reference's ran before it).
+        The newest plant handed out for each role, in the order they were handed out (PO4AO's
+        controlled the DM last: the integrator reference's ran before it).  An older plant of a
+        role is dropped, so that a step's finished plants are freed (the held-out evaluation
+        builds two per seed: each held the simulator's ~30 MB for the rest of the job).
     """
 
     def __init__(self, cfg, plant=None, n_modes: int | None = None, wrapper=None):
@@ -173,7 +175,7 @@ class PlantFactory:
             self.on_built()
         if self._wrapper is not None:
             p = self._wrapper(p, role)
-        self.built.append((role, p))
+        self.built = [(r, q) for r, q in self.built if r != role] + [(role, p)]
         if self.on_plant is not None:
             self.on_plant(p)
         return p
