@@ -81,6 +81,18 @@ def _curves():
     return out
 
 
+def test_history_curves_log_axis_reads_plain_numbers(figs, tmp_path):
+    # Fig. 9 (one curve per history length): the same plain labels as the learning curves
+    curves = [{"label": "integrator (best gain)", "color": "tab:blue", "values": [310.0] * 50}]
+    curves += [
+        {"label": f"PO4AO k = {k}", "color": "tab:red", "values": list(np.geomspace(200, 90, 50))} for k in (4, 8)
+    ]
+    ep.history_curves(curves, tmp_path / "h.png", "history", 500, 10)
+    labels = _labels(figs[0].axes[0].yaxis)
+    assert {"100", "200", "300"} <= set(labels), labels
+    assert not any("times" in s or "^" in s for s in labels), labels
+
+
 def test_learning_curve_legend_is_outside_the_panels(figs, tmp_path):
     # the low-flux figure (Fig. 7): the warm-up's curve starts high, top left, where a legend inside would sit
     po = [1200.0 - 30 * i for i in range(10)] + [850.0] * 40

@@ -139,6 +139,7 @@ def history_curves(curves: list[dict], path, title: str, T: int, W: int) -> Path
     ax.set_ylabel(r"cumulative $\|o_t\|^2$ per episode")
     ax.set_title(title, fontsize=9)
     ax.grid(True, which="both", alpha=0.3)
+    plain_log_axis(ax)
     ax.legend(fontsize=8)
     fig.tight_layout()
     return _save(fig, path)
