@@ -18,9 +18,9 @@ regenerated at this commit, and makes ``run_all`` exit non-zero.
 
 **Cost.** Every entry of :data:`BENCHMARKS` has a block in RESULTS.md, and its minutes are that
 block's recorded wall time (one, ``free_running``, is twice its block's half: see
-:data:`ESTIMATED`).  The whole set takes **about 506 minutes (8.4 hours)** on the 2-core machine
-(the sum of the entries, checked by tests/test_run_all.py).  :data:`CANDIDATES` (28 entries, about
-728 minutes estimated) have never produced a block and are not run by a plain ``run_all``;
+:data:`ESTIMATED`).  The whole set takes **about 516 minutes (8.6 hours)** on the 2-core machine
+(the sum of the entries, checked by tests/test_run_all.py).  :data:`CANDIDATES` (27 entries, about
+715 minutes estimated) have never produced a block and are not run by a plain ``run_all``;
 ``--only NAME`` runs one.  ``--only`` selects::
 
     python benchmarks/run_all.py --list
@@ -321,6 +321,12 @@ BENCHMARKS: dict[str, tuple[list[str], float, str]] = {
         "the gain floor with the DM shifted 0/80/120 µm after training, as gain_floor, for cpu-path (its path "
         "supervisor on): training seeds 4/5/6, held-out 3006/3007, frozen (run it alone: its fits use both cores)",
     ),
+    "job_memory": (
+        _script("speed/job_memory.py"),
+        10,
+        "the main job's RSS phase by phase (gain scan, agent, warm-up, episodes, fits, held-out) for cpu and "
+        "cpu-path, and the floor of a po4ao process (torch, the simulator); run it alone",
+    ),
     "state_linear_fit_memory": (
         _script("speed/state_linear_fit_memory.py"),
         2,
@@ -393,12 +399,6 @@ CANDIDATES: dict[str, tuple[list[str], float, str]] = {
         70,
         "every baseline at every delay (best-gain and modal-gain integrators, MIMO and local linear predictors; "
         "cpu at +0/+2, training seeds 4-6), ghost-like, held-out seeds 3000/3001",
-    ),
-    "job_memory": (
-        _script("speed/job_memory.py"),
-        13,
-        "the main job's RSS phase by phase (gain scan, agent, warm-up, episodes, fits, held-out) for cpu and "
-        "cpu-path, and the floor of a po4ao process (torch, the simulator); run it alone",
     ),
     "soak_700hz_spin": (
         _script("speed/soak.py", "--frames", "200000", "--hz", "700", "--spin-us", "1400"),

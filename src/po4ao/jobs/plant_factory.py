@@ -106,8 +106,8 @@ class PlantFactory:
     built : list of (str, Pipeline)
         The newest plant handed out for each role, in the order they were handed out (PO4AO's
         controlled the DM last: the integrator reference's ran before it).  An older plant of a
-        role is dropped, so that a step's finished plants are freed (the held-out evaluation
-        builds two per seed: each held the simulator's ~30 MB for the rest of the job).
+        role is dropped, so that nothing here keeps a finished step's plant alive (the held-out
+        evaluation builds two per seed); the job's peak RSS did not measurably change with it.
     """
 
     def __init__(self, cfg, plant=None, n_modes: int | None = None, wrapper=None):
