@@ -18,9 +18,9 @@ regenerated at this commit, and makes ``run_all`` exit non-zero.
 
 **Cost.** Every entry of :data:`BENCHMARKS` has a block in RESULTS.md, and its minutes are that
 block's recorded wall time (one, ``free_running``, is twice its block's half: see
-:data:`ESTIMATED`).  The whole set takes **about 516 minutes (8.6 hours)** on the 2-core machine
-(the sum of the entries, checked by tests/test_run_all.py).  :data:`CANDIDATES` (27 entries, about
-715 minutes estimated) have never produced a block and are not run by a plain ``run_all``;
+:data:`ESTIMATED`).  The whole set takes **about 526 minutes (8.8 hours)** on the 2-core machine
+(the sum of the entries, checked by tests/test_run_all.py).  :data:`CANDIDATES` (26 entries, about
+685 minutes estimated) have never produced a block and are not run by a plain ``run_all``;
 ``--only NAME`` runs one.  ``--only`` selects::
 
     python benchmarks/run_all.py --list
@@ -327,6 +327,16 @@ BENCHMARKS: dict[str, tuple[list[str], float, str]] = {
         "the main job's RSS phase by phase (gain scan, agent, warm-up, episodes, fits, held-out) for cpu and "
         "cpu-path, and the floor of a po4ao process (torch, the simulator); run it alone",
     ),
+    "cpu_path_misregistration": (
+        _script(
+            "studies/path_supervisor.py",
+            *("--presets", "cpu-path", "--seed", "6", "--heldout", "3004", "3005"),
+            *("--shifts", "0.27", "0.405", "--train-shift", "0.27", "0.405", "--out", "/tmp/po4ao-run-all-path-sup"),
+        ),
+        10,
+        "cpu-path behind its path supervisor with the DM shifted 80/120 µm after training, frozen (held-out "
+        "3004/3005) and still learning (3004), training seed 6 (run it alone: its fits use both cores)",
+    ),
     "state_linear_fit_memory": (
         _script("speed/state_linear_fit_memory.py"),
         2,
@@ -380,16 +390,6 @@ BENCHMARKS: dict[str, tuple[list[str], float, str]] = {
 # measured entries it resembles), never run by a plain ``run_all``.  ``--only NAME`` runs one and appends
 # its block; then it moves to BENCHMARKS with the block's wall time (tests/test_run_all.py checks both).
 CANDIDATES: dict[str, tuple[list[str], float, str]] = {
-    "cpu_path_misregistration": (
-        _script(
-            "studies/path_supervisor.py",
-            *("--presets", "cpu-path", "--seed", "6", "--heldout", "3004", "3005"),
-            *("--shifts", "0.27", "0.405", "--train-shift", "0.27", "0.405", "--out", "/tmp/po4ao-run-all-path-sup"),
-        ),
-        30,
-        "cpu-path behind its path supervisor with the DM shifted 80/120 µm after training, frozen (held-out "
-        "3004/3005) and still learning (3004), training seed 6 (run it alone: its fits use both cores)",
-    ),
     "baselines_every_delay": (
         _script(
             "studies/baselines.py",
@@ -737,9 +737,11 @@ def _baselines_rows(values: dict) -> list[dict]:
 
 
 def _path_supervisor_rows(values: dict) -> list[dict]:
-    """studies/path_supervisor.py's rows: per preset and shift (> 0), frozen and still learning."""
+    """studies/path_supervisor.py's rows: per preset and shift (> 0), still learning (one training seed; the
+    frozen policies' rows are gain_floor_cpu_path's, over three training seeds, and stay in the block only)."""
     rows, out = values.get("rows") or [], []
-    for key in dict.fromkeys((r["preset"], r["shift_pitch"], r["mode"]) for r in rows if r["shift_pitch"] > 0):
+    learning = [r for r in rows if r["shift_pitch"] > 0 and r["mode"] == "learning"]
+    for key in dict.fromkeys((r["preset"], r["shift_pitch"], r["mode"]) for r in learning):
         sel = [r for r in rows if (r["preset"], r["shift_pitch"], r["mode"]) == key]
         preset, shift, mode = key
         ratio = [r["ratio"] for r in sel]
@@ -753,8 +755,9 @@ def _path_supervisor_rows(values: dict) -> list[dict]:
                 "controller": f"PO4AO `{preset}`"
                 + (" + path supervisor" if "path" in preset else "")
                 + (", still learning" if learning else ""),
-                "training": [m, sd] if learning else None,
-                "frozen": None if learning else [m, sd],
+                # one seed: its value, not a spread of zero
+                "training": (m if len(sel) == 1 else [m, sd]) if learning else None,
+                "frozen": None if learning else (m if len(sel) == 1 else [m, sd]),
                 "nm": nm
                 + (f" (worst 500-frame block {max(r['worst_block_nm'] for r in sel):.1f})" if learning else ""),
                 "integrator_nm": ", ".join(f"{r['integrator_nm']:.1f}" for r in sel),

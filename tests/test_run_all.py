@@ -350,9 +350,13 @@ def test_study_front_rows_name_each_controller_with_mean_and_spread():
         for sh, mode, s, ratio in [(0.0, "frozen", 3004, 4.6), (0.27, "frozen", 3004, 3.3), (0.27, "frozen", 3005, 3.5),
                                    (0.27, "learning", 3004, 3.6)]
     ]}  # fmt: skip
-    rows = ra._front_rows("cpu_path_misregistration", sup)
-    assert [(r["scenario"], r["controller"], r["training"], r["seeds"]) for r in rows] == [
-        ("misregistration 80 µm, +1", "PO4AO `cpu-path` + path supervisor", None, "6 / 3004/3005"),
-        ("misregistration 80 µm, +1", "PO4AO `cpu-path` + path supervisor, still learning", [3.6, 0.0], "6 / 3004"),
+    rows = ra._front_rows("cpu_path_misregistration", sup)  # frozen rows: gain_floor_cpu_path's three seeds
+    assert [(r["scenario"], r["controller"], r["training"], r["frozen"], r["seeds"]) for r in rows] == [
+        (
+            "misregistration 80 µm, +1",
+            "PO4AO `cpu-path` + path supervisor, still learning",
+            3.6,
+            None,
+            "6 / 3004",
+        ),
     ]
-    assert rows[0]["frozen"][0] == 3.4 and rows[0]["frozen"][1] > 0
