@@ -521,6 +521,61 @@ def test_a_user_plant_on_its_own_clock_is_recorded_through_po4ao_run(tmp_path):
             assert np.isfinite(r.read(b, "obs_sq")).all() and (r.read(b, "policy_version") == -1).all()
 
 
+def test_a_bench_gain_scan_and_the_hold_after_it_are_recorded(tmp_path):
+    """On a free-running plant the scan runs one gain at a time: each gain is an episode of ``gain_scan``,
+    the integrator holding the loop until the reference is bridge episode -2, the scanned gain in the meta."""
+    import po4ao
+
+    po4ao.run(
+        _FreeRunningPlant(),
+        preset="tiny",
+        out=tmp_path / "r",
+        progress=False,
+        log=lambda m: None,
+        heldout_frames=0,
+        validate=False,
+        **{
+            "rl.episodes": 1,
+            "rl.warmup_episodes": 1,
+            "replay.warmup_buffer_episodes": 1,
+            "rl.episode_length": T,
+            "integrator.gain": 0.0,
+            "integrator.scan_frames": 50,
+            "telemetry.enabled": True,
+        },
+    )
+    scan = json.loads((tmp_path / "r" / "gain_scan.json").read_text())
+    r = TelemetryReader(tmp_path / "r")
+    eps = r.episodes(stream="gain_scan")
+    assert sorted(e["gain"] for e in eps) == scan["gains"]  # the coarse grid and the refinements, each once
+    assert [e["episode"] for e in eps] == list(range(len(eps))) and len(eps) >= 19
+    assert r.meta["integrator_gain"] == scan["best_gain"]
+    for e in eps:
+        assert e["phase"] == "gain scan" and e["complete"] and e["frames"] == 50 and e["seed"] == 0
+        assert e["first_frame"] == 0  # each gain starts from a flat DM, its own loop
+    # the recorded frames are what the scan scored (mean ||o||^2 after its 20 % settling)
+    from po4ao.loop import settle_frames
+
+    for e in eps:
+        v = scan["residual_var"][scan["gains"].index(e["gain"])]
+        if v is not None and not e.get("dropped_frames"):
+            assert r.read(e, "obs_sq")[settle_frames(50) :, 0].astype(np.float64).mean() == pytest.approx(v, rel=1e-5)
+    hold = [b for b in r.episodes(stream="bridge") if b["label"] == "after gain scan"]
+    assert len(hold) == 1 and hold[0]["episode"] == -2 and hold[0]["complete"] and hold[0]["frames_run"] > 0
+
+
+def test_the_gain_scan_records_without_changing_a_score(tmp_path):
+    from po4ao.jobs.gain_scan import gain_scan
+
+    plant = _FreeRunningPlant()
+    plain = gain_scan(lambda b: plant, gains=(0.3, 0.6), frames=30, seed=3, refine=False)
+    with Telemetry(tmp_path, TelemetryConfig(chunk_frames=16), 1, plant.grid.n_act, clock="lockstep") as tel:
+        rec = gain_scan(lambda b: plant, gains=(0.3, 0.6), frames=30, seed=3, refine=False, telemetry=lambda p: tel)
+    assert rec.residual_var == plain.residual_var and rec.best_gain == plain.best_gain
+    eps = TelemetryReader(tmp_path).episodes(stream="gain_scan")
+    assert [(e["episode"], e["gain"], e["frames"]) for e in eps] == [(0, 0.3, 30), (1, 0.6, 30)]
+
+
 def test_backend_rtc_is_recorded_the_same_way(tmp_path, capsys):
     """``po4ao run --backend rtc --telemetry`` against the emulator in its own process: the same store."""
     from po4ao.cli import main

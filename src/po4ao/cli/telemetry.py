@@ -72,10 +72,11 @@ def add_parser(sub, bench) -> None:
     e.add_argument(
         "--stream",
         default="main",
-        choices=["main", "reference", "bridge", "eval", "handover"],
+        choices=["main", "reference", "bridge", "eval", "handover", "gain_scan"],
         help="PO4AO's episodes (main, the default), the integrator reference's, the integrator's holding a "
         "bench's loop between episodes (bridge), the held-out evaluation's (eval: integrator and frozen "
-        "policy per seed), or the integrator's hand-over before each of those (handover)",
+        "policy per seed), the integrator's hand-over before each of those (handover), or a bench's gain "
+        "scan (gain_scan: one episode per gain)",
     )
     e.add_argument("--json", action="store_true")
     e.set_defaults(func=cmd_export)

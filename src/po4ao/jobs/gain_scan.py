@@ -107,6 +107,7 @@ def gain_scan(
     refine: bool = True,
     progress=None,
     score=score_obs_sq,
+    telemetry=None,
 ) -> GainScanResult:
     """Find the integrator gain with the lowest score for a fixed frame budget and seed.
 
@@ -129,24 +130,49 @@ def gain_scan(
     score : callable
         ``score(LoopResult) -> list`` of one value per system, lower is better:
         :func:`score_obs_sq` (default) or :func:`score_true_residual`.
+    telemetry : Telemetry or None, or callable
+        Records a scan that runs one gain at a time on a plant of the telemetry's batch (a
+        bench): each gain's frames as one episode of the ``"gain_scan"`` stream (phase
+        ``"gain scan"``, numbered 0, 1, ... in the order the gains ran, its index entry holding
+        the ``gain``).  A callable ``telemetry(plant) -> Telemetry or None`` is called with the
+        first plant built (the job starts its telemetry from it).  Gains run side by side on a
+        batched plant are not recorded (the telemetry holds one system per frame).
     """
 
     built = []  # a free-running plant (a bench), built once: re-attaching it leaves the DM waiting
+
+    tel = [None if callable(telemetry) else telemetry, callable(telemetry)]  # [Telemetry, not asked yet]
+    n_run = [0]  # gains run one at a time so far: their episode numbers
 
     def evaluate(gs):
         gs = [float(g) for g in gs]
         plant = built[0] if built else make_plant(len(gs))
         if not built and plant.batch == 1 and plant_clock(plant) == "free":
             built.append(plant)
+        if tel[1]:
+            tel[:] = [telemetry(plant), False]
 
-        def run(ctrl):
-            res = run_loop(plant, ctrl, frames, seed=seed, leak=leak, progress=progress)
+        def run(ctrl, gain=None):
+            t = tel[0] if gain is not None and tel[0] is not None and tel[0].tap.batch == plant.batch else None
+            if t is None:
+                res = run_loop(plant, ctrl, frames, seed=seed, leak=leak, progress=progress)
+            else:
+                loop = ControlLoop(plant, k=1, leak=leak)  # as run_loop's
+                loop.reset(seed)
+                t.begin_episode(n_run[0], "gain scan", frames, loop.t, stream="gain_scan")
+                n_run[0] += 1
+                ok = False
+                try:
+                    res = loop.run(ctrl, frames, progress=progress, tap=t.tap)
+                    ok = True
+                finally:
+                    t.end_episode(complete=ok, gain=gain, seed=seed)
             check_signal(res, plant, "gain scan")
             return score(res)
 
         if plant.batch == len(gs):
-            return run(IntegratorController(torch.tensor(gs)))
-        return [run(IntegratorController(g))[0] for g in gs]
+            return run(IntegratorController(torch.tensor(gs)), gs[0] if len(gs) == 1 else None)
+        return [run(IntegratorController(g), g)[0] for g in gs]
 
     tried = dict(zip([float(g) for g in gains], evaluate(gains)))
     if refine:
@@ -168,18 +194,19 @@ def _concat(parts: list[LoopResult]) -> LoopResult:
     return out
 
 
-def best_gain_scan(make_plant, frames: int, seed: int, leak: float, label: str) -> GainScanResult:
+def best_gain_scan(make_plant, frames: int, seed: int, leak: float, label: str, telemetry=None) -> GainScanResult:
     """The best-gain integrator of one exact case (:func:`gain_scan`), refusing a case no gain closes.
 
     What the main job and the experiments' integrator cells both score against: ``make_plant(batch)``
-    builds the case's plant (identical turbulence across the batch), ``label`` names it in the error.
+    builds the case's plant (identical turbulence across the batch), ``label`` names it in the error;
+    ``telemetry`` as :func:`gain_scan`'s.
 
     Raises
     ------
     RuntimeError
         Every gain diverged or left the residual >= 90% of the open loop's.
     """
-    scan = gain_scan(make_plant, frames=frames, seed=seed, leak=leak)
+    scan = gain_scan(make_plant, frames=frames, seed=seed, leak=leak, telemetry=telemetry)
     if not math.isfinite(min(scan.residual_var)):
         raise RuntimeError(
             f"gain scan on {label}: no gain of {scan.gains[0]:g}..{scan.gains[-1]:g} "

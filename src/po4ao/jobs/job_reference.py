@@ -66,8 +66,13 @@ class ReferenceSteps:
                 spec.seed,
                 pc.integrator.leak,
                 plants.label,
+                # one gain at a time (a bench): each gain's frames recorded; a resume starts its telemetry
+                # only once the checkpoint is accepted (nothing in the directory changes before)
+                telemetry=None if batched or self.resume else self._scan_telemetry,
             )
             pc.integrator.gain = scan.best_gain
+            if self.telemetry is not None:
+                self.telemetry.update_meta(integrator_gain=scan.best_gain)
             spec.gain_scan_seed, spec.gain_scan_case = spec.seed, case
             record = json.dumps(scan_record(scan, spec.seed, pc.integrator.scan_frames))
             if self.resume:  # the old run's scan stays until its checkpoint is known to fit (start_agent)
@@ -76,12 +81,24 @@ class ReferenceSteps:
                 atomic_write_text(self.rd.path / "gain_scan.json", record)
             self.log(f"best integrator gain {scan.best_gain:.2f}")
             if pc.realtime.keep_closed:
-                self.hold = hold_loop(plants.built, "gain scan", scan.best_gain, pc.integrator.leak)
+                self.hold = hold_loop(
+                    plants.built,
+                    "gain scan",
+                    scan.best_gain,
+                    pc.integrator.leak,
+                    # bridge episode -2: before the reference, as "before training" (-1) is after it
+                    record=(self.telemetry, -2, "after gain scan", 100 * pc.rl.episode_length),
+                )
             if self.hold is not None:
                 self.log("on the bench the best-gain integrator keeps the loop closed until the integrator reference")
             if not self.resume:
                 self._write_config()
         self.gain = pc.integrator.gain
+
+    def _scan_telemetry(self, plant):
+        """The run's telemetry started from the gain scan's first plant (a plugin's names itself first)."""
+        self.plants.learn_from(plant)
+        return self.start_telemetry(plant)
 
     # ------------------------------------------------------------------ 2. the integrator reference
     def integrator_reference(self) -> None:
@@ -93,11 +110,12 @@ class ReferenceSteps:
             self.log(f"{why}: recomputing the integrator reference")
         if ref is None:
             T = pc.rl.episode_length
-            if self.telemetry is not None:  # a new reference: none of an earlier one's episodes belongs to it
-                self.telemetry.resume_from(0, stream="reference")
             bar = progress_bar(self.n_ref * T, "integrator", self.progress)
             plant = plants("integrator")
             self.end_hold()  # the reference's loop writes the DM from here
+            if self.telemetry is not None:  # a new reference: none of an earlier one's episodes belongs to it
+                # (after the hold, whose thread used the tap; handed over only: the DM does not wait for the disk)
+                self.telemetry.resume_from(0, stream="reference", wait=False)
             ref, closed = integrator_reference(
                 plant,
                 self.gain,

@@ -389,21 +389,23 @@ class MainJob(ReferenceSteps, RecordSteps):
                 agent.load_checkpoint(RunDir(self.pretrained, create=False).checkpoint_path, resume=False)
                 self.log(f"starting from the models and buffers of {self.pretrained} (no warm-up)")
         self.agent = agent
-        self.start_telemetry(po_plant)
+        if self.telemetry is None:  # else started by the gain scan (a bench's scan, one gain at a time)
+            self.start_telemetry(po_plant)
+        agent.telemetry = self.telemetry
 
-    def start_telemetry(self, po_plant) -> None:
-        """The run's telemetry (``[telemetry]`` enabled, :func:`po4ao.jobs.job_telemetry.start_run_telemetry`)."""
-        tel = start_run_telemetry(
+    def start_telemetry(self, plant):
+        """The run's telemetry (``[telemetry]`` enabled, :func:`po4ao.jobs.job_telemetry.start_run_telemetry`),
+        from ``plant`` (any of the run's, batch 1); returns it (None when off)."""
+        self.telemetry = start_run_telemetry(
             self.cfg,
             self.rd,
-            po_plant,
+            plant,
             self.plants,
             self.gain,
-            self.agent.episode if self.resume and self.ck_episode is not None else None,
+            self.ck_episode if self.resume else None,  # a resume's re-run episodes supersede theirs
             self.log,
         )
-        if tel is not None:
-            self.telemetry = self.agent.telemetry = tel
+        return self.telemetry
 
     # ------------------------------------------------------------------ 3. PO4AO
     def train(self) -> None:

@@ -188,7 +188,9 @@ class PlantFactory:
             self.delay = getattr(plant, "total_delay", None)
 
 
-def hold_loop(plants: list, role: str, gain: float, leak: float, min_frames: int = 0) -> LoopBridge | None:
+def hold_loop(
+    plants: list, role: str, gain: float, leak: float, min_frames: int = 0, record: tuple | None = None
+) -> LoopBridge | None:
     """The integrator keeping a bench's loop closed between two steps of the job, or None.
 
     A free-running plant (``clock = "free"``) does not wait while po4ao builds PO4AO's agent
@@ -197,6 +199,8 @@ def hold_loop(plants: list, role: str, gain: float, leak: float, min_frames: int
     ``gain`` (from a flat DM, as each gain of the scan starts) on the newest plant of
     ``role`` in ``plants`` (:attr:`PlantFactory.built`); the caller stops it right before the
     next step's loop writes the DM.  None for a plant that waits for its command.
+    ``record``: ``(telemetry, episode, label, capacity)`` of :meth:`LoopBridge.record` (its
+    frames as a ``"bridge"`` episode; telemetry None: not recorded).
     """
     from ..control.integrator import IntegratorController
 
@@ -205,7 +209,10 @@ def hold_loop(plants: list, role: str, gain: float, leak: float, min_frames: int
         return None
     loop = ControlLoop(plant, k=1, leak=leak)
     loop.reset(None)
-    return LoopBridge(loop, IntegratorController(gain), min_frames=min_frames).start()
+    bridge = LoopBridge(loop, IntegratorController(gain), min_frames=min_frames)
+    if record is not None:
+        bridge.record(*record)
+    return bridge.start()
 
 
 def release_plants(plants: list, how: str, error: BaseException | None, log) -> None:

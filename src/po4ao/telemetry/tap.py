@@ -424,10 +424,19 @@ class Telemetry:
     def end_episode(self, complete: bool = True, **extra) -> None:
         self.tap.end_episode(complete, **extra)
 
-    def resume_from(self, episode: int, stream: str = "main") -> None:
-        """A resumed run re-runs ``stream`` from ``episode``: what a crash left of those is superseded."""
+    def resume_from(self, episode: int, stream: str = "main", wait: bool = True) -> None:
+        """A resumed run re-runs ``stream`` from ``episode``: what a crash left of those is superseded.
+
+        ``wait``: until the writer has done it (False: only handed over; the writer does it before
+        any episode begun after this call, so a bench's loop need not wait for the disk).
+        """
         self.tap._send(("supersede", int(episode), str(stream)))
-        self.sync()
+        if wait:
+            self.sync()
+
+    def update_meta(self, **values) -> None:
+        """Add run constants to the index's ``meta`` (one the store did not know when it opened: the scanned gain)."""
+        self.tap._send(("meta", dict(values)))
 
     def _wait_reply(self, kind: str, timeout: float, token=None):
         deadline = time.monotonic() + timeout

@@ -95,7 +95,8 @@ class WriterCore:
     """The writer's work: messages -> :class:`TelemetryStore`, with the disk bound (one writer: this).
 
     Messages (tuples): ``("begin", spec)``, ``("data", chunk_index, n)``, ``("skip", n, chunks)``,
-    ``("close", complete, extra)``, ``("supersede", episode, stream)``, ``("sync", token)``, ``("stop",)``.
+    ``("close", complete, extra)``, ``("supersede", episode, stream)``, ``("meta", dict)``, ``("sync", token)``,
+    ``("stop",)``.
     Replies through ``reply``: ``("free", chunk_index)``, ``("synced", token)``, ``("stopped", stats)``.
     """
 
@@ -159,6 +160,9 @@ class WriterCore:
                     self.store.commit()
             elif kind == "supersede":
                 self.store.supersede_from(msg[1], msg[2] if len(msg) > 2 else "main")
+            elif kind == "meta":  # a run constant known only once the store was open (the scanned gain)
+                self.store.index["meta"].update(msg[1])
+                self.store.commit()
         except Exception as e:  # noqa: BLE001 - telemetry must never stop the run
             self.error = f"{type(e).__name__}: {e}"
             self.w = None
