@@ -679,6 +679,14 @@ FRONT_FROM_JSON = {
 }
 
 
+def _trips(rows: list[dict]) -> str | None:
+    """The divergence guard's trips over a study's runs (``guard_trips``: each run's trip frames), e.g. "2 in 6 runs"."""
+    if not rows or any("guard_trips" not in r for r in rows):
+        return None
+    n = sum(len(r["guard_trips"] or []) for r in rows)
+    return f"{n} in {len(rows)} run{'s' if len(rows) > 1 else ''}"
+
+
 def _gain_floor_rows(values: dict) -> list[dict]:
     """studies/gain_floor.py's rows: per shift (> 0), its preset frozen with the gain floor on, and at 120 µm off."""
     rows, out = values.get("rows") or [], []
@@ -707,6 +715,7 @@ def _gain_floor_rows(values: dict) -> list[dict]:
                     f"{max(r['integrator_nm'] for r in sel):.1f}",
                     "seeds": f"{'/'.join(sorted({str(r['training_seed']) for r in sel}))} / "
                     f"{'/'.join(sorted({str(r['seed']) for r in sel}))}",
+                    "trips": _trips(sel),
                     "link": "../docs/notes/2026-12-25-gain-floor.md"
                     if preset == "cpu"
                     else "../docs/notes/2026-12-25-cpu-path-seeds-memory.md",
@@ -762,6 +771,7 @@ def _path_supervisor_rows(values: dict) -> list[dict]:
                 + (f" (worst 500-frame block {max(r['worst_block_nm'] for r in sel):.1f})" if learning else ""),
                 "integrator_nm": ", ".join(f"{r['integrator_nm']:.1f}" for r in sel),
                 "seeds": f"{values.get('seed', '?')} / {'/'.join(str(r['seed']) for r in sel)}",
+                "trips": _trips(sel),
                 "link": "../docs/notes/2026-12-24-path-supervisor.md",
             }
         )
@@ -897,7 +907,12 @@ def front_table(records: Path = RECORDS) -> str:
     rows = []
     for path in sorted(records.glob("*.json")):
         rec = json.loads(path.read_text())
-        for r in rec.get("front", []):
+        front = rec.get("front", [])
+        if rec.get("provenance") == "measured" and rec.get("values") and front:
+            # a measured record's rows drawn by this commit's extractor from its stored values (a column added
+            # since shows in every row it can); the record's own rows where there is none
+            front = _front_rows(rec["name"], rec["values"]) or front
+        for r in front:
             rows.append((rec, r))
 
     def key(item):
@@ -909,8 +924,8 @@ def front_table(records: Path = RECORDS) -> str:
     rows.sort(key=key)  # stable: file order within a key
     out = [
         "| scenario (+extra delay) | controller | ratio while training | frozen held-out ratio | residual nm "
-        "(integrator) | seeds (training / held-out) | commit | machine |",
-        "|---|---|---|---|---|---|---|---|",
+        "(integrator) | guard trips | seeds (training / held-out) | commit | machine |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     last = None
     for rec, r in rows:
@@ -921,7 +936,7 @@ def front_table(records: Path = RECORDS) -> str:
         ctl = f"[{r['controller']}]({r['link']})" if r.get("link") else r["controller"]
         out.append(
             f"| {scen} | {ctl} | {_cell(r.get('training'))} | {_cell(r.get('frozen'))} | {nm} | "
-            f"{r.get('seeds', '—')} | {r.get('commit', rec.get('commit', '—'))}{mark} | "
+            f"{r.get('trips') or '—'} | {r.get('seeds', '—')} | {r.get('commit', rec.get('commit', '—'))}{mark} | "
             f"{r.get('machine', rec.get('machine_short', rec.get('machine', '—')))} |"
         )
     if any(rec.get("provenance") == "transcribed" or r.get("transcribed") for rec, r in rows):

@@ -138,11 +138,11 @@ def test_front_table_is_built_from_records(tmp_path):
     table = ra.front_table(tmp_path).splitlines()
     assert table[0].startswith("| scenario")
     assert table[2] == (
-        "| ghost-like +1 | PO4AO `cpu` | 3.176 ± 0.023 | 3.173 ± 0.028 | 131.3 (227.4) | "
+        "| ghost-like +1 | PO4AO `cpu` | 3.176 ± 0.023 | 3.173 ± 0.028 | 131.3 (227.4) | — | "
         "4/5/6 / 2000/2001 | def5678 | Xeon, 2 cores |"
     )
     assert table[3] == (
-        "| tiny +1 | [PO4AO `cpu`](docs/notes/n.md#tiny) | 3.014 ± 0.055 | 3.040 ± 0.040 | — | "
+        "| tiny +1 | [PO4AO `cpu`](docs/notes/n.md#tiny) | 3.014 ± 0.055 | 3.040 ± 0.040 | — | — | "
         "4/5/6 / 3000/3001 | abc1234† | EPYC |"
     )
     assert table[-1].startswith("† transcribed")
@@ -305,7 +305,7 @@ def test_front_page_option_measures_nothing(tmp_path):
     assert p.returncode == 0, p.stderr
     text = results.read_text()
     assert text.startswith("# R\n\n<!-- BEGIN front_page -->\n| scenario") and text.endswith("prose\n")
-    assert "| tiny +1 | PO4AO `cpu` | — | 3.00 | — | — | c0ffee1 | m |" in text
+    assert "| tiny +1 | PO4AO `cpu` | — | 3.00 | — | — | — | c0ffee1 | m |" in text
 
 
 def test_every_front_row_has_an_entry_that_regenerates_it(tmp_path):
@@ -360,3 +360,16 @@ def test_study_front_rows_name_each_controller_with_mean_and_spread():
             "6 / 3004",
         ),
     ]
+    assert rows[0]["trips"] == "0 in 1 run"
+    floor = {"preset": "cpu", "rows": [
+        {"training_seed": t, "shift_pitch": 0.405, "arm": arm, "min_gain": 1.1, "seed": s, "ratio": 1.0,
+         "integrator_nm": 280.0, "po4ao_nm": 290.0, "guard_trips": [500] if (arm == "on" and t == 4) else []}
+        for t in (4, 5) for s in (3006, 3007) for arm in ("on", "off")
+    ]}  # fmt: skip
+    rows = ra._front_rows("gain_floor", floor)
+    assert [(r["controller"], r["trips"]) for r in rows] == [
+        ("PO4AO `cpu` (gain floor 1.1, the default)", "2 in 4 runs"),
+        ("PO4AO `cpu`, gain floor off", "0 in 4 runs"),
+    ]
+    table = ra.front_table()
+    assert "| guard trips |" in table.splitlines()[0]
