@@ -90,6 +90,40 @@ def test_split_rollout_equals_the_reference_rollout(mode, delta):
             assert float((a - b).norm()) <= rel * float(a.norm()) + 1e-30
 
 
+def test_a_trainable_path_with_a_fit_learns_only_from_the_fit_on_and_a_checkpoint_keeps_that():
+    """nn.linear_path_trainable with a fit: the path stays zero (out of the optimiser) until the fitted law is
+    in the policy, then learns; a reset after a change takes it out again; load_state_dict restores either."""
+    mask = _mask()
+    n = int(mask.sum())
+    modes = torch.linalg.qr(torch.randn(n, 10, generator=torch.Generator().manual_seed(6), dtype=torch.float64))[0]
+    over = {"nn.linear_path": "true", "nn.linear_path_trainable": "true", "nn.linear_path_fit_episodes": "2"}
+
+    def trainer():
+        return Trainer(_cfg(**over), mask, modal_projector(modes.float()), seed=0, modes=modes.float())
+
+    def in_optimiser(tr):
+        return any(p is tr.policy.lin_weight for grp in tr.opt_policy.param_groups for p in grp["params"])
+
+    tr = trainer()
+    assert not tr.policy.lin_weight.requires_grad and not in_optimiser(tr)  # before the fit
+    with torch.no_grad():  # what fit_linear_path does with the fitted law
+        tr.policy.lin_weight.normal_(0, 0.02, generator=torch.Generator().manual_seed(1))
+        tr.policy.lin_fits.add_(1)
+    tr._path_grad()
+    tr.opt_policy = tr._policy_optimiser()
+    assert tr.policy.lin_weight.requires_grad and in_optimiser(tr)
+    fresh = trainer()
+    fresh.load_state_dict(tr.state_dict())  # a resume after the fit: the optimiser's state fits its parameters
+    assert fresh.policy.lin_weight.requires_grad and in_optimiser(fresh)
+    with torch.no_grad():  # a change took the path off (reset_path_after_change: the pre-fit policy)
+        tr.policy.lin_weight.zero_()
+        tr.policy.lin_fits.zero_()
+    tr._path_grad()
+    assert not tr.policy.lin_weight.requires_grad
+    over["nn.linear_path_fit_episodes"] = "0"  # no fit: the path trains from the start, as before
+    assert trainer().policy.lin_weight.requires_grad
+
+
 @pytest.mark.parametrize("levels", [0, 3])
 def test_split_rollout_with_the_linear_path_equals_the_reference(levels):
     """nn.linear_path (and its DM-command levels): the coefficients rolled like the channels equal the
@@ -111,6 +145,8 @@ def test_split_rollout_with_the_linear_path_equals_the_reference(levels):
         with torch.no_grad():
             tr.policy.conv3.weight.normal_(0, 0.05, generator=g)
             tr.policy.lin_weight.normal_(0, 0.02, generator=g)
+            tr.policy.lin_fits.add_(1)  # as after the fit: from there on a trainable path learns
+        tr._path_grad()
         tr.policy.to(dtype)
         tr.dynamics.to(dtype)
         g = torch.Generator().manual_seed(2)

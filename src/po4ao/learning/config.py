@@ -234,7 +234,11 @@ class NNConfig:
     regime the law then controls."""
     linear_path_trainable: bool = False
     """Whether the policy's gradient steps also move the linear path (false: a fixed prior,
-    the CNN learns a correction to it)."""
+    the CNN learns a correction to it).  With ``linear_path_fit_episodes``, only from the first
+    fit on (the fitted law learning through the model's rollouts) and not while a change has
+    taken the path off; without a fit, from the start.  Not a default: trained from zero
+    before its fit, it drove a `cpu-path` run on ghost-like to divergence
+    (docs/notes/2026-12-25-trainable-path.md)."""
     linear_path_levels: int = 0
     """With ``linear_path`` and ``linear_path_fit_episodes``: the fitted law also uses the
     pseudo-open-loop *levels* ``p_s = o_s + v_{s-d}`` of the last N frames, not only their

@@ -59,6 +59,7 @@ class PathTraining:
             for n, v in pol.cnn_fallback.state_dict().items():
                 state[n] = state["cnn_fallback." + n] = v.detach().clone()
         pol.load_state_dict(state)
+        self._path_grad()  # the path is zero until the refit: not trained meanwhile
         self.opt_policy = self._policy_optimiser()
         self.path_reset_from = since
         return since
@@ -135,6 +136,7 @@ class PathTraining:
             if pol.skip is not None:
                 pol.skip.zero_()
             pol.lin_fits.add_(1)
+        self._path_grad()  # nn.linear_path_trainable: the fitted law learns on from here
         self.opt_policy = self._policy_optimiser()
         self.linear_fit = {
             "delay": fit.delay,

@@ -95,8 +95,7 @@ class Trainer(PathTraining):
                 linear_path_command=nn_cfg.linear_path_levels > 0,
                 cnn_fallback=nn_cfg.linear_path_fallback == "trained",
             ).to(self.device)
-        if self.policy.lin_weight is not None and not nn_cfg.linear_path_trainable:
-            self.policy.lin_weight.requires_grad_(False)
+        self._path_grad()
         self.layout = self.policy.layout
         self.mask = mask
         self.opt_dynamics = torch.optim.Adam(self.dynamics.parameters(), lr=cfg.training.lr_dynamics)
@@ -129,6 +128,16 @@ class Trainer(PathTraining):
                 RuntimeWarning,
                 stacklevel=2,
             )
+
+    def _path_grad(self) -> None:
+        """Whether the policy's steps move the linear path (``nn.linear_path_trainable``): from the start
+        without a fit; with one, only once the fitted law is in the policy (the path trained from zero
+        before its first fit drove a cpu-path run to divergence: docs/notes/2026-12-25-trainable-path.md)."""
+        pol, nn_cfg = self.policy, self.cfg.nn
+        if pol.lin_weight is None:
+            return
+        on = nn_cfg.linear_path_trainable and (nn_cfg.linear_path_fit_episodes <= 0 or float(pol.lin_fits) > 0)
+        pol.lin_weight.requires_grad_(bool(on))
 
     def _policy_optimiser(self) -> torch.optim.Optimizer:
         # a fixed linear path stays out, and the CNN-only fallback has its own (:meth:`fallback_step`)
@@ -479,6 +488,8 @@ class Trainer(PathTraining):
     def load_state_dict(self, d: dict) -> None:
         self.dynamics.load_state_dict(d["dynamics"])
         self.policy.load_state_dict(d["policy"])
+        self._path_grad()  # the optimiser's parameters as they were when its state was saved
+        self.opt_policy = self._policy_optimiser()
         self.opt_dynamics.load_state_dict(d["opt_dynamics"])
         self.opt_policy.load_state_dict(d["opt_policy"])
         self.generator.set_state(d["generator"])
