@@ -18,9 +18,9 @@ regenerated at this commit, and makes ``run_all`` exit non-zero.
 
 **Cost.** Every entry of :data:`BENCHMARKS` has a block in RESULTS.md, and its minutes are that
 block's recorded wall time (one, ``free_running``, is twice its block's half: see
-:data:`ESTIMATED`).  The whole set takes **about 526 minutes (8.8 hours)** on the 2-core machine
-(the sum of the entries, checked by tests/test_run_all.py).  :data:`CANDIDATES` (26 entries, about
-685 minutes estimated) have never produced a block and are not run by a plain ``run_all``;
+:data:`ESTIMATED`).  The whole set takes **about 541 minutes (9.0 hours)** on the 2-core machine
+(the sum of the entries, checked by tests/test_run_all.py).  :data:`CANDIDATES` (25 entries, about
+645 minutes estimated) have never produced a block and are not run by a plain ``run_all``;
 ``--only NAME`` runs one.  ``--only`` selects::
 
     python benchmarks/run_all.py --list
@@ -384,6 +384,11 @@ BENCHMARKS: dict[str, tuple[list[str], float, str]] = {
         8,
         "the local linear predictor's ratio against its telemetry frames, ghost-like",
     ),
+    "experiment_misregistration": (
+        _script("experiment.py", "misregistration"),
+        15,
+        "the paper's misregistration experiment",
+    ),
 }
 
 # Entries whose block was never produced: estimated minutes (by the entry's own parameters against the
@@ -561,11 +566,6 @@ CANDIDATES: dict[str, tuple[list[str], float, str]] = {
         _script("experiment.py", "history", "--", "--jobs", "2"),
         28,
         "the paper's history-length experiment",
-    ),
-    "experiment_misregistration": (
-        _script("experiment.py", "misregistration"),
-        40,
-        "the paper's misregistration experiment",
     ),
     "experiment_misregistration_fast": (
         _script(

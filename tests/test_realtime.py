@@ -356,6 +356,7 @@ def test_guard_min_gain_rule_in_the_agent():
     settle = po.realtime.guard_settle
     start = 2 * 60  # the policy episode's first loop frame is start + 1
     assert rows[2]["guard_trip_frames"] == [max(start, settle) + 30]
+    assert rows[2]["guard_trip_reasons"] == ["gain floor"]  # which rule, in the episode's row
     assert "mean over 30 frames > 1e-09 / 1.5" in agent.guard.describe()
 
 

@@ -480,6 +480,7 @@ class PO4AOAgent(WarmupSchedule, AgentCheckpoint):
             info["guard_tripped"] = self.guard.tripped
             if new:
                 info["guard_trip_frames"] = new
+                info["guard_trip_reasons"] = [self.guard.reasons.get(t, "") for t in new]  # "" where unknown
                 self.log(
                     f"episode {self.episode}: divergence guard tripped at frame {new[0]} "
                     f"({self.guard.explain(new[0])}); integrator in control until the next accepted swap"
