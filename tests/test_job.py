@@ -247,3 +247,26 @@ def test_cli_set_integrator_gain_keeps_a_config_files_gain(tmp_path):
     assert (kept.run.gain_scan_seed, kept.run.seed) == (0, 3)  # the job will rescan: seed 3 is not the scan's 0
     given = build_run_config(parse(["run", "--config", str(path), "--seed", "3", "--set", "integrator.gain=0.4"]))
     assert (given.run.gain_scan_seed, given.run.gain_scan_case, given.po4ao.integrator.gain) == (-1, "", 0.4)
+
+
+def test_a_simulators_finished_steps_do_not_keep_their_plants(tmp_path):
+    """The gain scan's batched simulator and the integrator reference's are collectable once their step is
+    done (the scan's 19 systems held ~170 MB to the job's end); PO4AO's plant lives on."""
+    import gc
+    import weakref
+
+    refs, alive = {}, {}
+
+    def wrap(plant, role):
+        if role == "held-out" and not alive:  # after training: which earlier plants still exist?
+            gc.collect()
+            alive.update({r: ref() is not None for r, ref in refs.items()})
+        refs.setdefault(role, weakref.ref(plant))
+        return plant
+
+    cfg = _cfg(episodes=1, warmup=1)
+    cfg.po4ao.integrator.gain = 0.0  # scan
+    cfg.po4ao.integrator.scan_frames = 50
+    cfg.run.heldout_frames, cfg.run.heldout_seeds = 50, [7]
+    run_job(cfg, tmp_path / "r", progress=False, log=lambda m: None, plant_wrapper=wrap)
+    assert refs["gain scan"] and alive == {"gain scan": False, "integrator": False, "po4ao": True}

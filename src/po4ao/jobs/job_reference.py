@@ -91,6 +91,7 @@ class ReferenceSteps:
                 )
             if self.hold is not None:
                 self.log("on the bench the best-gain integrator keeps the loop closed until the integrator reference")
+            plants.finished("gain scan")
             if not self.resume:
                 self._write_config()
         self.gain = pc.integrator.gain
@@ -147,6 +148,7 @@ class ReferenceSteps:
                 )
             ref["key"] = key
             atomic_write_text(rd.path / "integrator.json", json.dumps(ref))
+            plants.finished("integrator")
         else:  # the cached reference: the gain scan's hold hands over to the agent's
             self.end_hold()
             agent.hold_loop("before training")

@@ -108,6 +108,7 @@ class PlantFactory:
         controlled the DM last: the integrator reference's ran before it).  An older plant of a
         role is dropped, so that nothing here keeps a finished step's plant alive (the held-out
         evaluation builds two per seed); the job's peak RSS did not measurably change with it.
+        A simulator's plant also goes once its step is done (:meth:`finished`).
     """
 
     def __init__(self, cfg, plant=None, n_modes: int | None = None, wrapper=None):
@@ -179,6 +180,18 @@ class PlantFactory:
         if self.on_plant is not None:
             self.on_plant(p)
         return p
+
+    def finished(self, role: str) -> None:
+        """Step ``role`` is done: forget its plant if it is a simulator's (it waits for its command), so that
+        nothing here keeps it alive for the rest of the job.
+
+        The gain scan's batched simulator (19 systems) held ~170 MB from the scan to the job's end
+        (docs/notes/2026-12-25-cpu-path-seeds-memory.md).  A plant on its own clock (a bench) is
+        kept: :func:`release_plants` and :func:`hold_loop` may need it; so is a user's plant object.
+        """
+        if self._plant is not None:
+            return
+        self.built = [(r, q) for r, q in self.built if r != role or plant_clock(q) == "free"]
 
     def learn_from(self, plant) -> None:
         """A plugin plant, once built, names itself, its modes (its grid's) and its delay."""
