@@ -475,26 +475,31 @@ class _FreeRunningPlant:
         return self.sim.metrics()
 
 
-def test_a_user_plant_on_its_own_clock_is_recorded_through_po4ao_run(tmp_path):
+def _run_free(out, warmup: int, **over):
+    """``po4ao.run`` on :class:`_FreeRunningPlant` with telemetry: ``warmup`` + 1 episodes of ``T`` frames."""
     import po4ao
 
-    s = po4ao.run(
+    return po4ao.run(
         _FreeRunningPlant(),
         preset="tiny",
-        out=tmp_path / "r",
+        out=out,
         progress=False,
         log=lambda m: None,
         heldout_frames=0,
         validate=False,
         **{
             "rl.episodes": 1,
-            "rl.warmup_episodes": 2,
-            "replay.warmup_buffer_episodes": 2,
+            "rl.warmup_episodes": warmup,
+            "replay.warmup_buffer_episodes": warmup,
             "rl.episode_length": T,
-            "integrator.gain": 0.75,
             "telemetry.enabled": True,
+            **over,
         },
     )
+
+
+def test_a_user_plant_on_its_own_clock_is_recorded_through_po4ao_run(tmp_path):
+    s = _run_free(tmp_path / "r", warmup=2, **{"integrator.gain": 0.75})
     r = TelemetryReader(tmp_path / "r")
     assert r.meta["when_behind"] == "drop" and r.meta["clock"] == "free" and r.meta["plant"]
     main = r.episodes(stream="main")
@@ -524,26 +529,7 @@ def test_a_user_plant_on_its_own_clock_is_recorded_through_po4ao_run(tmp_path):
 def test_a_bench_gain_scan_and_the_hold_after_it_are_recorded(tmp_path):
     """On a free-running plant the scan runs one gain at a time: each gain is an episode of ``gain_scan``,
     the integrator holding the loop until the reference is bridge episode -2, the scanned gain in the meta."""
-    import po4ao
-
-    po4ao.run(
-        _FreeRunningPlant(),
-        preset="tiny",
-        out=tmp_path / "r",
-        progress=False,
-        log=lambda m: None,
-        heldout_frames=0,
-        validate=False,
-        **{
-            "rl.episodes": 1,
-            "rl.warmup_episodes": 1,
-            "replay.warmup_buffer_episodes": 1,
-            "rl.episode_length": T,
-            "integrator.gain": 0.0,
-            "integrator.scan_frames": 50,
-            "telemetry.enabled": True,
-        },
-    )
+    _run_free(tmp_path / "r", warmup=1, **{"integrator.gain": 0.0, "integrator.scan_frames": 50})
     scan = json.loads((tmp_path / "r" / "gain_scan.json").read_text())
     r = TelemetryReader(tmp_path / "r")
     eps = r.episodes(stream="gain_scan")
