@@ -18,7 +18,7 @@ regenerated at this commit, and makes ``run_all`` exit non-zero.
 
 **Cost.** Every entry of :data:`BENCHMARKS` has a block in RESULTS.md, and its minutes are that
 block's recorded wall time (one, ``free_running``, is twice its block's half: see
-:data:`ESTIMATED`).  The whole set takes **about 541 minutes (9.0 hours)** on the 2-core machine
+:data:`ESTIMATED`).  The whole set takes **about 542 minutes (9.0 hours)** on the 2-core machine
 (the sum of the entries, checked by tests/test_run_all.py).  :data:`CANDIDATES` (25 entries, about
 645 minutes estimated) have never produced a block and are not run by a plain ``run_all``;
 ``--only NAME`` runs one.  ``--only`` selects::
@@ -323,7 +323,7 @@ BENCHMARKS: dict[str, tuple[list[str], float, str]] = {
     ),
     "job_memory": (
         _script("speed/job_memory.py"),
-        10,
+        11,
         "the main job's RSS phase by phase (gain scan, agent, warm-up, episodes, fits, held-out) for cpu and "
         "cpu-path, and the floor of a po4ao process (torch, the simulator); run it alone",
     ),
