@@ -385,9 +385,9 @@ BENCHMARKS: dict[str, tuple[list[str], float, str]] = {
         "the local linear predictor's ratio against its telemetry frames, ghost-like",
     ),
     "experiment_misregistration": (
-        _script("experiment.py", "misregistration"),
+        _script("experiment.py", "misregistration", "--", "--seeds", "0", "1", "--jobs", "2"),
         15,
-        "the paper's misregistration experiment",
+        "the paper's misregistration experiment, training seeds 0 and 1",
     ),
 }
 
