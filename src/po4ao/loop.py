@@ -564,9 +564,9 @@ class LoopBridge:
 
 
 def run_loop(
-    plant, controller, frames: int, seed: int | None = 0, leak: float = 0.99, k: int = 1, progress=None
+    plant, controller, frames: int, seed: int | None = 0, leak: float = 0.99, k: int = 1, progress=None, tap=None
 ) -> LoopResult:
-    """Reset ``plant`` with ``seed`` and run ``controller`` for ``frames`` frames."""
+    """Reset ``plant`` with ``seed`` and run ``controller`` for ``frames`` frames (``tap``: as :meth:`ControlLoop.run`'s)."""
     loop = ControlLoop(plant, k=k, leak=leak)
     loop.reset(seed)
-    return loop.run(controller, frames, progress=progress)
+    return loop.run(controller, frames, progress=progress, tap=tap)

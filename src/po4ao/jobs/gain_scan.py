@@ -157,13 +157,11 @@ def gain_scan(
             if t is None:
                 res = run_loop(plant, ctrl, frames, seed=seed, leak=leak, progress=progress)
             else:
-                loop = ControlLoop(plant, k=1, leak=leak)  # as run_loop's
-                loop.reset(seed)
-                t.begin_episode(n_run[0], "gain scan", frames, loop.t, stream="gain_scan")
+                t.begin_episode(n_run[0], "gain scan", frames, 0, stream="gain_scan")  # a fresh loop: frame 0
                 n_run[0] += 1
                 ok = False
                 try:
-                    res = loop.run(ctrl, frames, progress=progress, tap=t.tap)
+                    res = run_loop(plant, ctrl, frames, seed=seed, leak=leak, progress=progress, tap=t.tap)
                     ok = True
                 finally:
                     t.end_episode(complete=ok, gain=gain, seed=seed)
